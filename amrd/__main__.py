@@ -1,0 +1,5 @@
+import sys
+
+from amrd.cli.main import main
+
+sys.exit(main())

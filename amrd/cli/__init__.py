@@ -1,0 +1,1 @@
+"""Command-line entry points: ``amrd`` (main.py) and ``amrctl`` (amrctl.py)."""

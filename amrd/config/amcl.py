@@ -1,0 +1,47 @@
+"""AMCL (seed §2.3, §4.3; parameter names follow ROS amcl)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from .base import Field, Section
+
+
+class InitialPose(Section):
+    x_m: float = Field(0.0, description="initial x in map (m); the seed starts at the map origin")
+    y_m: float = Field(0.0, description="initial y in map (m)")
+    theta_rad: float = Field(0.0, description="initial heading (rad)")
+    sigma_xy_m: float = Field(0.25, gt=0, description="initial position std dev (m)")
+    sigma_theta_rad: float = Field(0.2, gt=0, description="initial heading std dev (rad)")
+
+
+class AmclConfig(Section):
+    min_particles: int = Field(500, ge=10, description="KLD lower bound on the particle count")
+    max_particles: int = Field(5000, ge=10, description="KLD upper bound on the particle count")
+    kld_err: float = Field(0.01, gt=0, lt=1, description="KLD bound on the approximation error")
+    kld_z: float = Field(0.99, gt=0.5, lt=1, description="upper standard-normal quantile for KLD (as ROS amcl's kld_z)")
+    kld_bin_xy_m: float = Field(0.5, gt=0, description="histogram bin size in x/y for KLD (m)")
+    kld_bin_theta_rad: float = Field(0.1745, gt=0, description="histogram bin size in theta for KLD (rad)")
+    update_min_d_m: float = Field(0.01, ge=0, description="translation before a filter update (m), seed value")
+    update_min_a_rad: float = Field(0.015, ge=0, description="rotation before a filter update (rad), seed value")
+    resample_interval: int = Field(1, ge=1, description="filter updates between resamplings")
+    selective_resampling: bool = Field(True, description="resample only when N_eff < N/2")
+    recovery_alpha_slow: float = Field(0.001, ge=0, le=1, description="long-term likelihood average rate (0 disables recovery)")
+    recovery_alpha_fast: float = Field(0.1, ge=0, le=1, description="short-term likelihood average rate (0 disables recovery)")
+    laser_model: Literal["likelihood_field"] = "likelihood_field"
+    laser_max_range_m: float = Field(25.0, gt=0, description="beams beyond are ignored (m), seed value")
+    laser_min_range_m: float = Field(0.2, ge=0, description="beams nearer are ignored (m)")
+    laser_max_beams: int = Field(60, ge=2, description="beams used per update, evenly chosen")
+    laser_z_hit: float = Field(0.95, ge=0, le=1, description="likelihood-field hit weight")
+    laser_z_rand: float = Field(0.05, ge=0, le=1, description="likelihood-field random weight")
+    laser_sigma_hit_m: float = Field(0.2, gt=0, description="std dev of the hit model (m)")
+    laser_likelihood_max_dist_m: float = Field(2.0, gt=0, description="distance-field saturation (m)")
+    odom_alpha1: float = Field(0.2, ge=0, description="rotation noise from rotation")
+    odom_alpha2: float = Field(0.2, ge=0, description="rotation noise from translation")
+    odom_alpha3: float = Field(0.2, ge=0, description="translation noise from translation")
+    odom_alpha4: float = Field(0.2, ge=0, description="translation noise from rotation")
+    initial_pose: InitialPose = Field(default_factory=InitialPose)
+    global_localization_at_start: bool = Field(False, description="spread particles over all free space at start")
+    particles_publish_every: int = Field(5, ge=1, description="publish amcl/particles every N filter updates")
+    particles_publish_max: int = Field(500, ge=1, description="at most this many particles per amcl/particles message")
+    seed: int | None = Field(None, description="random seed (None: from the OS)")

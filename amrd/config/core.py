@@ -1,0 +1,36 @@
+"""Daemon-wide settings: robot id, services to run, bus, logging, supervision."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from .base import Field, Section
+
+
+class BusConfig(Section):
+    mode: Literal["peer", "client", "router"] = Field("peer", description="zenoh session mode; the daemon is the hub (peer)")
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description="zenoh listen endpoints (loopback only by default)")
+    connect: list[str] = Field(default_factory=list, description="zenoh endpoints to connect to (a remote router or peer)")
+    multicast_scouting: bool = Field(False, description="zenoh multicast scouting (off: explicit endpoints only)")
+    key_prefix: str = Field("amr", description="key expressions are <key_prefix>/<robot_id>/<topic>")
+    queue_size: int = Field(8, ge=1, le=100000, description="default bounded queue per subscription (drop oldest)")
+    query_timeout_s: float = Field(2.0, gt=0, description="default timeout of bus queries (s)")
+
+
+class LoggingConfig(Section):
+    level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
+    format: Literal["auto", "json", "console"] = Field("auto", description="auto: JSON lines unless stdout is a terminal")
+
+
+class SupervisorConfig(Section):
+    backoff_initial_s: float = Field(0.2, gt=0, description="first restart delay after a crash (s)")
+    backoff_max_s: float = Field(10.0, gt=0, description="restart delay cap (s)")
+    backoff_factor: float = Field(2.0, ge=1, description="delay multiplier per consecutive crash")
+    max_restarts: int = Field(5, ge=0, description="crashes within window_s that mark a service failed")
+    window_s: float = Field(60.0, gt=0, description="crash counting window (s)")
+    health_period_s: float = Field(1.0, gt=0, description="period of health/<name> publications (s)")
+    stop_timeout_s: float = Field(3.0, gt=0, description="time allowed for one service's stop() (s)")
+
+
+class SystemdConfig(Section):
+    notify: bool = Field(True, description="send READY/WATCHDOG/STOPPING when NOTIFY_SOCKET is set")

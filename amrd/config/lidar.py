@@ -1,0 +1,23 @@
+"""RPLIDAR A3 driver settings (rplidar-protocol.md §1, §12)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from .base import Field, Section
+
+
+class LidarConfig(Section):
+    port: str = Field("/dev/ttyUSB0", description="serial device of the LiDAR (a pty path in simulation)")
+    baudrate: int = Field(256000, gt=0, description="A3: 256000 baud, 8N1")
+    scan_mode: str = Field("Sensitivity", description="scan mode name as the device enumerates it (Standard, Express, Boost, Sensitivity, Stability) or 'typical'")
+    motor_pwm: int = Field(660, ge=0, le=1023, description="SET_MOTOR_PWM value (0..1023)")
+    min_range_m: float = Field(0.2, ge=0, description="drop points nearer than this (m)")
+    max_range_m: float = Field(25.0, gt=0, description="drop points farther than this (m)")
+    min_points_per_scan: int = Field(50, ge=1, description="revolutions with fewer valid points are dropped")
+    reconnect_initial_s: float = Field(0.5, gt=0, description="first reconnect delay after the device vanished (s)")
+    reconnect_max_s: float = Field(5.0, gt=0, description="reconnect delay cap (s)")
+    health_error_resets: int = Field(2, ge=0, description="RESETs tried when the device reports Error before giving up")
+    reset_settle_s: float = Field(1.0, gt=0, description="wait after RESET for the banner to pass (s)")
+    read_timeout_s: float = Field(2.0, gt=0, description="no scan bytes for this long means the link is lost (s)")
+    frame_id: Literal["laser"] = "laser"

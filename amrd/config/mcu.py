@@ -1,0 +1,42 @@
+"""MCU link: I2C writer (seed Table 3.1, §3.4), UART reader (Table 3.2), MCU-side thresholds (§3.3)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from .base import Field, Section
+
+
+class I2CConfig(Section):
+    backend: Literal["smbus2", "sim"] = Field("smbus2", description="real /dev/i2c-N via smbus2, or the simulated bus")
+    bus: int = Field(1, ge=0, description="I2C bus number (/dev/i2c-<bus>)")
+    address: int = Field(0x08, ge=0x03, le=0x77, description="7-bit target address of the MCU")
+    encoding: Literal["seed", "wide"] = Field("seed", description="seed: sign/int8/hundredths; wide: the seed's extra-byte proposal (+-9999.99, 0.0001)")
+
+
+class UartConfig(Section):
+    port: str = Field("/dev/ttyTHS1", description="serial device of the MCU feedback (a pty path in simulation)")
+    baudrate: int = Field(115200, gt=0, description="UART baud rate")
+    start_sequence: list[int] = Field(default_factory=lambda: [0xAA, 0x55], description="frame start bytes (Table 3.2 'starting sequence')")
+    checksum: bool = Field(False, description="append/require an XOR checksum byte (the seed's frames have none)")
+
+
+class OutlierConfig(Section):
+    linear_threshold_m: float = Field(0.5, gt=0, description="MCU rejects x/y jumps larger than this (m), eq. 3.6")
+    angular_threshold_rad: float = Field(1.5, gt=0, description="MCU rejects theta jumps larger than this (rad), eq. 3.6")
+    angle_rule: Literal["exact", "seed"] = Field("exact", description="exact wrapped difference, or the seed's sign-change rule (eq. 3.9)")
+
+
+class I2CWriterConfig(Section):
+    localization_rate_hz: float = Field(20.0, gt=0, description="rate of localization messages (Hz)")
+    ack_timeout_s: float = Field(0.15, gt=0, description="resend if the UART echo has not matched after this (s)")
+    max_retries: int = Field(50, ge=1, description="give up (and report) after this many resends of one value")
+    ramp_margin: float = Field(0.9, gt=0, lt=1, description="tuning-ramp step as a fraction of the rejection threshold")
+
+
+class McuConfig(Section):
+    control_mode: Literal["computer", "mcu"] = Field("computer", description="computer: the daemon sends duty cycles (seed's final set-up); mcu: it sends pose, target and enable bits")
+    i2c: I2CConfig = Field(default_factory=I2CConfig)
+    uart: UartConfig = Field(default_factory=UartConfig)
+    outlier: OutlierConfig = Field(default_factory=OutlierConfig)
+    writer: I2CWriterConfig = Field(default_factory=I2CWriterConfig)

@@ -1,0 +1,42 @@
+"""Map server, planner, tracker and controller (seed chapter 5)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from .base import Field, Section
+
+
+class MapServerConfig(Section):
+    map_file: str = Field("etc/maps/seed_room.yaml", description="ROS map_server YAML to load at start")
+
+
+class PlannerConfig(Section):
+    inflation: Literal["round", "seed_square"] = Field("round", description="round: by the robot radius from a distance transform; seed_square: B cells in a square (§5.1)")
+    boundary_cells: int = Field(5, ge=0, description="seed_square boundary increase B (cells)")
+    inflation_radius_m: float | None = Field(None, description="round inflation radius (m); None: robot.footprint.radius_m")
+    free_threshold_byte: int = Field(250, ge=0, le=255, description="PGM byte at or above which a cell is free for planning (seed: 250, p = 0.98)")
+    unknown_is_free: bool = Field(False, description="treat unknown cells as traversable")
+    neighbours: Literal["8", "rays"] = Field("8", description="8-connected A*, or the seed's radial ray neighbours")
+    ray_length_cells: int = Field(10, ge=1, description="ray neighbours: maximum ray length (cells)")
+    ray_count: int = Field(16, ge=4, description="ray neighbours: rays per expansion")
+    goal_snap_radius_m: float = Field(0.0, ge=0, description="snap a goal inside an obstacle's inflation to the nearest free cell within this radius (0: refuse)")
+    path_spacing_m: float = Field(0.25, gt=0, description="spacing of published path points (m)")
+
+
+class TrackerConfig(Section):
+    threshold_m: float = Field(0.25, gt=0, description="reach threshold T (m); the seed tested 0.15, 0.25, 0.35, 0.45")
+    mode: Literal["seed", "lookahead"] = Field("seed", description="seed: first point not within T; lookahead: a carrot at lookahead_m along the path")
+    lookahead_m: float = Field(0.5, gt=0, description="carrot distance for the lookahead mode (m)")
+    goal_tolerance_m: float = Field(0.15, gt=0, description="distance to the final point that counts as arrived (m)")
+
+
+class ControllerConfig(Section):
+    kv: float = Field(0.3, gt=0, description="linear gain Kv (1/s), Table 5.1")
+    kw: float = Field(0.55, gt=0, description="angular gain Komega (1/s), Table 5.1")
+    rate_hz: float = Field(20.0, gt=0, description="control loop rate (Hz)")
+    max_linear_speed_mps: float = Field(0.5, gt=0, description="commanded linear speed limit (m/s)")
+    max_angular_speed_radps: float = Field(1.5, gt=0, description="commanded turn-rate limit (rad/s)")
+    stale_pose_s: float = Field(0.3, gt=0, description="a pose older than this stops the motors (s)")
+    max_position_std_m: float = Field(0.5, gt=0, description="localization std dev above which the motors stop (m)")
+    max_heading_std_rad: float = Field(0.5, gt=0, description="localization heading std dev above which the motors stop (rad)")

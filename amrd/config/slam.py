@@ -1,0 +1,23 @@
+"""Hector-style scan matcher (seed §2.2.1, §4.1, §4.2)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from .base import Field, Section
+
+
+class SlamConfig(Section):
+    mode: Literal["odometry", "mapping"] = Field("odometry", description="odometry: publish base_link in 'odom' (virtual odometry); mapping: build and publish the map in 'map'")
+    resolution_m: float = Field(0.05, gt=0, description="finest map cell size (m)")
+    size_cells: int = Field(2048, ge=64, le=8192, description="map side length at the finest level (cells)")
+    levels: int = Field(3, ge=1, le=6, description="multi-resolution levels (1x, 2x, 4x, ...)")
+    iterations_per_level: list[int] = Field(default_factory=lambda: [5, 5, 10], description="Gauss-Newton iterations, finest level first")
+    update_factor_free: float = Field(0.4, gt=0, lt=0.5, description="hector update factor for free cells (probability)")
+    update_factor_occupied: float = Field(0.9, gt=0.5, lt=1, description="hector update factor for occupied cells (probability)")
+    map_update_distance_m: float = Field(0.1, ge=0, description="update the map after this much travel (m)")
+    map_update_angle_rad: float = Field(0.06, ge=0, description="update the map after this much rotation (rad)")
+    laser_min_range_m: float = Field(0.2, ge=0, description="ignore returns nearer than this (m)")
+    laser_max_range_m: float = Field(25.0, gt=0, description="ignore returns farther than this (m)")
+    map_publish_period_s: float = Field(2.0, gt=0, description="period of map publications in mapping mode (s)")
+    map_dir: str = Field("maps", description="folder where 'amrctl map save NAME' writes NAME.pgm and NAME.yaml")

@@ -1,0 +1,23 @@
+"""Typed bus messages (msgpack). ``DecodeError`` is the single error type for bad payloads."""
+
+from .base import Array, DecodeError, Message, NonFinite, decode_any, message, registered_schemas
+from .types import (
+    Health,
+    KeyboardCommand,
+    LaserScan,
+    McuFeedback,
+    OccupancyGridMsg,
+    ParticleCloud,
+    Path,
+    Pose,
+    SimTruth,
+    TrackerTarget,
+    Transform,
+    WheelCommand,
+)
+
+__all__ = [
+    "Array", "DecodeError", "Message", "NonFinite", "decode_any", "message", "registered_schemas",
+    "Health", "KeyboardCommand", "LaserScan", "McuFeedback", "OccupancyGridMsg", "ParticleCloud",
+    "Path", "Pose", "SimTruth", "TrackerTarget", "Transform", "WheelCommand",
+]

@@ -1,0 +1,312 @@
+"""Typed bus messages encoded with msgpack.
+
+Every message is a dataclass registered under a schema name and version. On the wire it is a
+msgpack map ``{"_s": schema, "_v": version, <field>: <value>, ...}``; numpy arrays travel as
+``{"dt": "<f4", "sh": [n, ...], "b": <raw little-endian bytes>}``.
+
+Decoding never trusts the payload: random bytes, a wrong schema or version, a missing field, a
+wrong type, a wrong dtype or shape, or NaN/inf where a finite number is required all raise
+``DecodeError`` (one error type, which the bus layer counts and logs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from typing import Any, ClassVar, TypeVar, get_args, get_origin, get_type_hints
+
+import msgpack
+import numpy as np
+
+
+class DecodeError(ValueError):
+    """A payload that is not a valid message of the expected schema."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Array:
+    """Annotation for ndarray fields: ``Annotated[np.ndarray, Array("float32", ndim=1)]``.
+
+    ``ndim=None`` accepts any rank; ``shape`` entries of ``None`` are free. Float arrays must be
+    finite unless ``finite=False``.
+    """
+
+    dtype: str
+    ndim: int | None = None
+    shape: tuple[int | None, ...] | None = None
+    finite: bool = True
+
+
+class NonFinite:
+    """Marker: ``Annotated[float, NonFinite]`` lets a float field carry NaN/inf."""
+
+
+_REGISTRY: dict[str, type["Message"]] = {}
+_MAX_PAYLOAD = 64 * 1024 * 1024
+
+M = TypeVar("M", bound="Message")
+
+
+@dataclasses.dataclass(frozen=True)
+class _FieldSpec:
+    name: str
+    kind: str  # float, int, bool, str, bytes, array, message, any, list, dict
+    optional: bool
+    array: Array | None = None
+    msg_type: type["Message"] | None = None
+    finite: bool = True
+    elem: "_FieldSpec | None" = None
+    has_default: bool = False
+
+
+def _spec_for(name: str, tp: Any, has_default: bool) -> _FieldSpec:
+    optional = False
+    origin = get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in get_args(tp) if a is not type(None)]
+        if len(args) != 1:
+            raise TypeError(f"field {name}: only Optional[X] unions are supported")
+        optional = True
+        tp = args[0]
+        origin = get_origin(tp)
+    finite = True
+    arr = None
+    if origin is typing.Annotated:
+        base, *meta = get_args(tp)
+        for m in meta:
+            if isinstance(m, Array):
+                arr = m
+            elif m is NonFinite:
+                finite = False
+        tp = base
+        origin = get_origin(tp)
+    if tp is np.ndarray:
+        if arr is None:
+            raise TypeError(f"field {name}: ndarray fields need an Array(...) annotation")
+        return _FieldSpec(name, "array", optional, array=arr, has_default=has_default)
+    if isinstance(tp, type) and issubclass(tp, Message):
+        return _FieldSpec(name, "message", optional, msg_type=tp, has_default=has_default)
+    if origin in (list, tuple):
+        args = get_args(tp)
+        elem = _spec_for(name + "[]", args[0], False) if args else _FieldSpec(name, "any", False)
+        return _FieldSpec(name, "list", optional, elem=elem, has_default=has_default)
+    if origin is dict or tp is dict:
+        return _FieldSpec(name, "dict", optional, has_default=has_default)
+    for kind, t in (("bool", bool), ("int", int), ("float", float), ("str", str), ("bytes", bytes)):
+        if tp is t:
+            return _FieldSpec(name, kind, optional, finite=finite, has_default=has_default)
+    if tp is Any:
+        return _FieldSpec(name, "any", optional, has_default=has_default)
+    raise TypeError(f"field {name}: unsupported type {tp!r}")
+
+
+class Message:
+    """Base class of bus messages. Subclasses are declared with ``@message(schema, version)``."""
+
+    _schema: ClassVar[str] = ""
+    _version: ClassVar[int] = 0
+    _fields: ClassVar[tuple[_FieldSpec, ...]] = ()
+
+    # --- encoding ---------------------------------------------------------------------------
+    def to_wire(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"_s": self._schema, "_v": self._version}
+        for f in self._fields:
+            out[f.name] = _encode_value(f, getattr(self, f.name))
+        return out
+
+    def encode(self) -> bytes:
+        return msgpack.packb(self.to_wire(), use_bin_type=True)
+
+    # --- decoding ---------------------------------------------------------------------------
+    @classmethod
+    def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+        try:
+            if len(payload) > _MAX_PAYLOAD:
+                raise DecodeError(f"payload of {len(payload)} bytes exceeds the limit")
+            obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
+        except DecodeError:
+            raise
+        except Exception as exc:  # msgpack raises many types on garbage
+            raise DecodeError(f"not a msgpack payload: {type(exc).__name__}: {exc}") from None
+        return cls.from_wire(obj)
+
+    @classmethod
+    def from_wire(cls: type[M], obj: Any) -> M:
+        if not isinstance(obj, dict):
+            raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
+        schema = obj.get("_s")
+        if not isinstance(schema, str):
+            raise DecodeError("missing schema name '_s'")
+        target: type[Message]
+        if cls is Message:
+            t = _REGISTRY.get(schema)
+            if t is None:
+                raise DecodeError(f"unknown schema {schema!r}")
+            target = t
+        else:
+            if schema != cls._schema:
+                raise DecodeError(f"wrong schema: expected {cls._schema!r}, got {schema!r}")
+            target = cls
+        version = obj.get("_v")
+        if type(version) is not int or version != target._version:
+            raise DecodeError(f"{target._schema}: unsupported version {version!r} (expected {target._version})")
+        kwargs: dict[str, Any] = {}
+        for f in target._fields:
+            if f.name not in obj:
+                if f.has_default:
+                    continue
+                raise DecodeError(f"{target._schema}: missing field {f.name!r}")
+            kwargs[f.name] = _decode_value(target._schema, f, obj[f.name])
+        try:
+            return target(**kwargs)  # type: ignore[return-value]
+        except DecodeError:
+            raise
+        except Exception as exc:  # __post_init__ validation
+            raise DecodeError(f"{target._schema}: {exc}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python view (arrays as lists) for printing as JSON."""
+        out: dict[str, Any] = {"schema": self._schema}
+        for f in self._fields:
+            v = getattr(self, f.name)
+            out[f.name] = _plain(v)
+        return out
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, Message):
+        return v.to_dict()
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v
+
+
+def _encode_value(f: _FieldSpec, v: Any) -> Any:
+    if v is None:
+        return None
+    if f.kind == "array":
+        a = np.ascontiguousarray(v, dtype=np.dtype(f.array.dtype).newbyteorder("<"))  # type: ignore[union-attr]
+        return {"dt": a.dtype.str, "sh": list(a.shape), "b": a.tobytes()}
+    if f.kind == "message":
+        return v.to_wire()
+    if f.kind == "list" and f.elem is not None:
+        return [_encode_value(f.elem, x) for x in v]
+    if f.kind == "float":
+        return float(v)
+    if f.kind == "int":
+        return int(v)
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
+    where = f"{schema}.{f.name}"
+    if v is None:
+        if f.optional:
+            return None
+        raise DecodeError(f"{where}: null where a value is required")
+    k = f.kind
+    if k == "float":
+        if type(v) not in (float, int):
+            raise DecodeError(f"{where}: expected a number, got {type(v).__name__}")
+        v = float(v)
+        if f.finite and not math.isfinite(v):
+            raise DecodeError(f"{where}: must be finite, got {v}")
+        return v
+    if k == "int":
+        if type(v) is not int:
+            raise DecodeError(f"{where}: expected an integer, got {type(v).__name__}")
+        return v
+    if k == "bool":
+        if type(v) is not bool:
+            raise DecodeError(f"{where}: expected a boolean, got {type(v).__name__}")
+        return v
+    if k == "str":
+        if type(v) is not str:
+            raise DecodeError(f"{where}: expected a string, got {type(v).__name__}")
+        return v
+    if k == "bytes":
+        if type(v) is not bytes:
+            raise DecodeError(f"{where}: expected bytes, got {type(v).__name__}")
+        return v
+    if k == "dict":
+        if type(v) is not dict:
+            raise DecodeError(f"{where}: expected a map, got {type(v).__name__}")
+        return v
+    if k == "list":
+        if type(v) is not list:
+            raise DecodeError(f"{where}: expected a list, got {type(v).__name__}")
+        assert f.elem is not None
+        return [_decode_value(schema, f.elem, x) for x in v]
+    if k == "message":
+        assert f.msg_type is not None
+        return f.msg_type.from_wire(v)
+    if k == "array":
+        return _decode_array(where, f.array, v)  # type: ignore[arg-type]
+    return v
+
+
+def _decode_array(where: str, spec: Array, v: Any) -> np.ndarray:
+    if type(v) is not dict or set(v) != {"dt", "sh", "b"}:
+        raise DecodeError(f"{where}: expected an array map with dt, sh, b")
+    dt, sh, b = v["dt"], v["sh"], v["b"]
+    if type(dt) is not str or type(b) is not bytes or type(sh) is not list:
+        raise DecodeError(f"{where}: malformed array header")
+    want = np.dtype(spec.dtype).newbyteorder("<")
+    try:
+        got = np.dtype(dt)
+    except Exception:
+        raise DecodeError(f"{where}: unknown dtype {dt!r}") from None
+    if got != want:
+        raise DecodeError(f"{where}: expected dtype {want.str}, got {got.str}")
+    if not all(type(n) is int and 0 <= n < 2**31 for n in sh):
+        raise DecodeError(f"{where}: bad shape {sh!r}")
+    if spec.ndim is not None and len(sh) != spec.ndim:
+        raise DecodeError(f"{where}: expected {spec.ndim} dimensions, got shape {tuple(sh)}")
+    if spec.shape is not None:
+        if len(sh) != len(spec.shape) or any(e is not None and e != n for e, n in zip(spec.shape, sh)):
+            raise DecodeError(f"{where}: expected shape {spec.shape}, got {tuple(sh)}")
+    n = int(np.prod(sh, dtype=np.int64)) if sh else 1
+    if n * want.itemsize != len(b):
+        raise DecodeError(f"{where}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}")
+    a = np.frombuffer(b, dtype=want).reshape(sh)
+    if spec.finite and want.kind == "f" and a.size and not np.isfinite(a).all():
+        raise DecodeError(f"{where}: array must be finite")
+    return a.astype(want.newbyteorder("="), copy=False)
+
+
+def message(schema: str, version: int = 1):
+    """Class decorator: make a dataclass message registered under ``schema``/``version``."""
+
+    def wrap(cls: type[M]) -> type[M]:
+        if schema in _REGISTRY and _REGISTRY[schema].__qualname__ != cls.__qualname__:
+            raise TypeError(f"schema {schema!r} already registered by {_REGISTRY[schema]!r}")
+        dc = dataclasses.dataclass(kw_only=True)(cls)
+        hints = get_type_hints(dc, include_extras=True)
+        specs = []
+        for fld in dataclasses.fields(dc):
+            has_default = fld.default is not dataclasses.MISSING or fld.default_factory is not dataclasses.MISSING
+            specs.append(_spec_for(fld.name, hints[fld.name], has_default))
+        dc._schema = schema  # type: ignore[attr-defined]
+        dc._version = version  # type: ignore[attr-defined]
+        dc._fields = tuple(specs)  # type: ignore[attr-defined]
+        _REGISTRY[schema] = dc
+        return dc
+
+    return wrap
+
+
+def registered_schemas() -> dict[str, type[Message]]:
+    return dict(_REGISTRY)
+
+
+def decode_any(payload: bytes) -> Message:
+    """Decode a payload of any registered schema (used by ``amrctl tap``)."""
+    return Message.decode(payload)

@@ -1,0 +1,192 @@
+"""The bus messages shared between services (see docs/architecture.md for the topics).
+
+Conventions: ``stamp`` is seconds on the daemon's ``Clock`` (sim time in simulation); angles are
+radians, counter-clockwise, 0 along the frame's x axis; lengths in metres; frames follow REP 105
+(map, odom, base_link, laser).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+
+from .base import Array, Message, message
+
+F32_1D = Annotated[np.ndarray, Array("float32", ndim=1)]
+F64_1D = Annotated[np.ndarray, Array("float64", ndim=1)]
+COV3 = Annotated[np.ndarray, Array("float64", shape=(3, 3))]
+
+
+def _check_same_length(name: str, *arrays: np.ndarray) -> None:
+    n = len(arrays[0])
+    if any(len(a) != n for a in arrays):
+        raise ValueError(f"{name}: per-point arrays differ in length {[len(a) for a in arrays]}")
+
+
+@message("amrd/LaserScan", 1)
+class LaserScan(Message):
+    """One revolution in the laser frame, valid points only, sorted by angle.
+
+    ``time_offset[i]`` is the time of point i relative to ``stamp`` (the revolution start), so
+    a consumer can de-skew for the robot's motion during the sweep.
+    """
+
+    stamp: float
+    frame_id: str = "laser"
+    angle: F32_1D
+    range: F32_1D
+    quality: Annotated[np.ndarray, Array("uint8", ndim=1)]
+    time_offset: F32_1D
+    range_min: float = 0.2
+    range_max: float = 25.0
+    scan_time: float = 0.0  # duration of the revolution (s)
+
+    def __post_init__(self) -> None:
+        _check_same_length("LaserScan", self.angle, self.range, self.quality, self.time_offset)
+
+
+@message("amrd/Pose", 1)
+class Pose(Message):
+    """A pose of ``child_frame_id`` in ``frame_id`` with a 3x3 covariance over (x, y, theta)."""
+
+    stamp: float
+    frame_id: str
+    child_frame_id: str = "base_link"
+    x: float
+    y: float
+    theta: float
+    covariance: COV3 = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.covariance is None:
+            self.covariance = np.zeros((3, 3))
+
+    @property
+    def xyt(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.theta)
+
+
+@message("amrd/Transform", 1)
+class Transform(Message):
+    """Rigid transform parent -> child (e.g. map -> odom)."""
+
+    stamp: float
+    parent: str
+    child: str
+    x: float
+    y: float
+    theta: float
+
+    @property
+    def xyt(self) -> tuple[float, float, float]:
+        return (self.x, self.y, self.theta)
+
+
+@message("amrd/OccupancyGrid", 1)
+class OccupancyGridMsg(Message):
+    """ROS-style occupancy: int8 row-major, row 0 at the map origin (bottom of the image);
+    -1 unknown, 0..100 occupancy probability in percent."""
+
+    stamp: float
+    frame_id: str = "map"
+    resolution: float
+    origin_x: float
+    origin_y: float
+    origin_yaw: float = 0.0
+    data: Annotated[np.ndarray, Array("int8", ndim=2)]
+    name: str = ""
+
+
+@message("amrd/Path", 1)
+class Path(Message):
+    """Planned path, ``points`` is N x 2 in ``frame_id``; ``goal_theta`` NaN-free (None = any)."""
+
+    stamp: float
+    frame_id: str = "map"
+    points: Annotated[np.ndarray, Array("float64", ndim=2, shape=(None, 2))]
+    goal_id: int = 0
+    goal_theta: float | None = None
+
+
+@message("amrd/TrackerTarget", 1)
+class TrackerTarget(Message):
+    stamp: float
+    frame_id: str = "map"
+    x: float
+    y: float
+    index: int
+    final: bool
+    goal_id: int = 0
+
+
+@message("amrd/WheelCommand", 1)
+class WheelCommand(Message):
+    """Duty cycles in percent, signed (negative = reverse), per wheel."""
+
+    stamp: float
+    dc_right: float
+    dc_left: float
+    enabled: bool = True
+    reason: str = ""
+
+
+@message("amrd/KeyboardCommand", 1)
+class KeyboardCommand(Message):
+    """Seed §3.1.1: linear and angular commands, each -1, 0 or 1."""
+
+    stamp: float
+    linear: int
+    angular: int
+
+    def __post_init__(self) -> None:
+        for name in ("linear", "angular"):
+            if getattr(self, name) not in (-1, 0, 1):
+                raise ValueError(f"{name} must be -1, 0 or 1, got {getattr(self, name)!r}")
+
+
+@message("amrd/McuFeedback", 1)
+class McuFeedback(Message):
+    """One decoded UART feedback frame (seed Table 3.2); ``values`` by field name."""
+
+    stamp: float
+    name: str
+    msg_id: int
+    values: dict[str, Any]
+
+
+@message("amrd/Health", 1)
+class Health(Message):
+    stamp: float
+    service: str
+    state: str  # starting, running, restarting, stopped, failed, degraded
+    restarts: int = 0
+    last_error: str = ""
+    counters: dict[str, Any] = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.counters is None:
+            self.counters = {}
+
+
+@message("amrd/ParticleCloud", 1)
+class ParticleCloud(Message):
+    stamp: float
+    frame_id: str = "map"
+    poses: Annotated[np.ndarray, Array("float32", ndim=2, shape=(None, 3))]
+    weights: F32_1D
+
+
+@message("amrd/SimTruth", 1)
+class SimTruth(Message):
+    """Ground truth from the simulator, for evaluation only (no navigation service reads it)."""
+
+    stamp: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    omega: float
+    wheel_omega_right: float
+    wheel_omega_left: float
+    collision: bool = False

@@ -1,0 +1,90 @@
+"""The service interface every coroutine service implements (Nav2: one server per capability).
+
+Lifecycle, driven by the supervisor in ``amrd.daemon``:
+  ``await svc.start()``  open devices, declare subscriptions/queryables, warm up numba kernels.
+  ``await svc.run()``    the main loop. Returning means the service is done; raising is a crash
+                         (logged with its traceback, restarted with exponential backoff).
+  ``await svc.stop()``   release everything; motor paths send zero duty cycles here. Called
+                         after ``run`` ends or is cancelled, and also after a failed ``start``.
+
+Services never contain numerics: they move messages between the bus, drivers and the pure
+algorithm modules.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import TYPE_CHECKING, Any, ClassVar
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .bus import Bus
+    from .clock import Clock
+    from .config import AmrdConfig
+
+
+class HealthCounters:
+    """Counters and gauges a service exposes on ``health/<name>``."""
+
+    def __init__(self) -> None:
+        self.counters: dict[str, Any] = {}
+        self.state: str = "starting"
+        self.last_error: str = ""
+        self.last_error_time: float = 0.0
+        self.degraded_reason: str = ""
+
+    def inc(self, key: str, n: int = 1) -> None:
+        self.counters[key] = self.counters.get(key, 0) + n
+
+    def set(self, key: str, value: Any) -> None:
+        self.counters[key] = value
+
+    def error(self, text: str) -> None:
+        """Record a non-fatal error (bad input, a retry) without changing the state."""
+        self.last_error = text
+        self.last_error_time = time.time()
+        self.inc("errors")
+
+    def degrade(self, reason: str) -> None:
+        """Mark the service as running but not delivering (e.g. LiDAR unplugged, pose untrusted)."""
+        self.degraded_reason = reason
+
+    def recover(self) -> None:
+        self.degraded_reason = ""
+
+
+@dataclasses.dataclass
+class ServiceContext:
+    """What a service gets from the daemon."""
+
+    name: str
+    config: "AmrdConfig"
+    bus: "Bus"
+    clock: "Clock"
+    log: Any  # structlog BoundLogger bound with service=<name>
+    health: HealthCounters
+    extras: dict[str, Any] = dataclasses.field(default_factory=dict)  # e.g. sim handles (I2C target)
+
+
+class Service:
+    """Base class. Subclasses set ``kind`` (the registry name) and override the coroutines."""
+
+    kind: ClassVar[str] = ""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        self.ctx = ctx
+        self.name = ctx.name
+        self.config = ctx.config
+        self.bus = ctx.bus
+        self.clock = ctx.clock
+        self.log = ctx.log
+        self.health = ctx.health
+
+    async def start(self) -> None:
+        return None
+
+    async def run(self) -> None:
+        raise NotImplementedError
+
+    async def stop(self) -> None:
+        return None

@@ -1,0 +1,22 @@
+"""Coroutine services, by registry name (the names used in the config's ``services`` list).
+
+Each entry is ``module:Class``; the daemon imports only the services it runs.
+"""
+
+REGISTRY: dict[str, str] = {
+    # chapter 3: LiDAR and MCU link
+    "lidar": "amrd.services.lidar:LidarService",
+    "i2c_writer": "amrd.services.i2c_writer:I2CWriterService",
+    "uart_reader": "amrd.services.uart_reader:UartReaderService",
+    # chapter 4: scan matching and localization
+    "scan_matcher": "amrd.services.scan_matcher:ScanMatcherService",
+    "amcl": "amrd.services.amcl:AmclService",
+    # chapter 5: map, planning, tracking and control
+    "map_server": "amrd.services.map_server:MapServerService",
+    "planner": "amrd.services.planner:PlannerService",
+    "controller": "amrd.services.controller:ControllerService",
+    # simulation (sim config only): the embedded world, LiDAR and MCU emulators
+    "sim_world": "amrd.services.sim_world:SimWorldService",
+    # test helper: a service that crashes on purpose (supervision tests)
+    "crashy": "amrd.services.crashy:CrashyService",
+}

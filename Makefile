@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 sim: $(STAMP)
-	$(BIN)/amrd sim --goal 4.0 3.2
+	$(BIN)/amrd sim --goal 3.8 2.8
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from .base import Field, Section
 
@@ -17,7 +17,7 @@ class I2CConfig(Section):
 class UartConfig(Section):
     port: str = Field("/dev/ttyTHS1", description="serial device of the MCU feedback (a pty path in simulation)")
     baudrate: int = Field(115200, gt=0, description="UART baud rate")
-    start_sequence: list[int] = Field(default_factory=lambda: [0xAA, 0x55], description="frame start bytes (Table 3.2 'starting sequence')")
+    start_sequence: list[Annotated[int, Field(ge=0, le=255)]] = Field(default_factory=lambda: [0xAA, 0x55], min_length=1, max_length=8, description="frame start bytes (Table 3.2 'starting sequence')")
     checksum: bool = Field(False, description="append/require an XOR checksum byte (the seed's frames have none)")
 
 
@@ -32,6 +32,21 @@ class I2CWriterConfig(Section):
     ack_timeout_s: float = Field(0.15, gt=0, description="resend if the UART echo has not matched after this (s)")
     max_retries: int = Field(50, ge=1, description="give up (and report) after this many resends of one value")
     ramp_margin: float = Field(0.9, gt=0, lt=1, description="tuning-ramp step as a fraction of the rejection threshold")
+    ramp_repeats: int = Field(2, ge=1, description="each ramp step is written this many times, so one lost write does not break the chain")
+    lock_tolerance_m: float = Field(0.05, gt=0, description="the MCU's echoed x/y must be this close to the sent pose to count as locked (m)")
+    lock_tolerance_rad: float = Field(0.05, gt=0, description="the MCU's echoed theta must be this close to the sent pose to count as locked (rad)")
+    lock_timeout_s: float = Field(1.0, gt=0, description="re-run the tuning ramp when the echoed localization has not matched for this long (s)")
+    target_timeout_s: float = Field(2.0, gt=0, description="PRB drops when no tracker target arrived for this long (s)")
+    stop_timeout_s: float = Field(1.0, gt=0, description="on stop, resend zero duty cycles and cleared enables for at most this long until echoed (s)")
+
+
+class FirmwareConfig(Section):
+    """Behaviour of the MCU program itself (amrd.protocol.mcu_logic is its reference model)."""
+
+    keyboard_linear_dc_pct: float = Field(25.0, ge=0, le=100, description="duty cycle of a keyboard forward/reverse command (%), both wheels (seed §5.6: DC tests by keyboard)")
+    keyboard_angular_dc_pct: float = Field(20.0, ge=0, le=100, description="duty cycle of a keyboard turn command (%), opposite on the two wheels")
+    keyboard_duration_s: float = Field(1.0, gt=0, description="motion time of one keyboard command (s), seed §3.1.1")
+    command_timeout_s: float = Field(0.5, gt=0, description="computer mode: the MCU stops the motors when no duty cycle arrived for this long (s)")
 
 
 class McuConfig(Section):
@@ -40,3 +55,4 @@ class McuConfig(Section):
     uart: UartConfig = Field(default_factory=UartConfig)
     outlier: OutlierConfig = Field(default_factory=OutlierConfig)
     writer: I2CWriterConfig = Field(default_factory=I2CWriterConfig)
+    firmware: FirmwareConfig = Field(default_factory=FirmwareConfig)

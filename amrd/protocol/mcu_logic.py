@@ -1,0 +1,328 @@
+"""The MCU program as a pure state machine (seed §3.1-3.4, §5.5-5.6): the reference model for the
+firmware and what the MCU emulator runs.
+
+Inputs are raw I2C writes (``on_i2c``) and the time (``step``); outputs are the signed duty cycles
+of the two motors (``motor_command``) and the values of every UART feedback frame
+(``feedback_values``).
+
+What it does, and where it departs from a literal reading of the seed:
+
+* Float reconstruction is ``sign * (integer + hundredths/100)`` (see ``fixedpoint``). A write
+  whose bytes are not a legal encoding (sign byte not +-1, integer byte > 127, hundredths > 99,
+  unknown data address, wrong length) is dropped and counted; the seed's MCU would have
+  reconstructed garbage from it, which its outlier rejection then had to catch.
+* Localization outlier rejection (§3.3, eq. 3.6-3.9): a held value per coordinate, initialised
+  at zero like the seed's unit delay z^-1, updated only when the new value is close enough:
+  ``|x(k) - x(k-1)| < T_x`` (same for y); for theta either the exact wrapped difference
+  ``|wrap(theta(k) - theta(k-1))| < T_theta`` (``angle_rule="exact"``, the new value is stored
+  wrapped to (-pi, pi]) or the seed's rule (``"seed"``): eq. 3.8 ``|theta(k) - theta(k-1)| < T``,
+  OR, when the two values have opposite signs, eq. 3.9 ``|theta(k)| + |theta(k-1)| - 2 pi + T > 0``,
+  AND the new value inside [-pi, pi]. For values inside [-pi, pi] and T < pi the two rules accept
+  exactly the same inputs (for opposite signs the wrapped difference is
+  min(|a|+|b|, 2 pi - |a| - |b|)); they disagree on values just outside the range, which the wide
+  0.0001 encoding produces for theta near +-pi (pi -> 3.1416): the seed rule rejects them and
+  the MCU's heading sticks while the robot faces +-pi; the exact rule wraps and accepts them.
+* Enable bits (§3.1.2): each of LRB and PRB is updated only by a byte of 0 or 1; anything else
+  keeps the old value.
+* Keyboard (§3.1.1, §5.6): linear and angular commands -1/0/1 (anything else is ignored); a
+  non-zero command drives for ``keyboard_duration_s`` at predefined duty cycles (the seed fitted
+  its DC model from such 1 s keyboard runs), (0, 0) stops at once. Keyboard motion overrides
+  the autonomous modes while it lasts.
+* Control modes: "computer" applies the received DCr/DCl (|DC| <= 100 %, else the write is
+  ignored), and stops the motors when none arrived for ``command_timeout_s`` (a watchdog the
+  seed did not have: a dead computer must not leave the wheels spinning); "mcu" runs the
+  daemon's own controller (``amrd.control.controller``: eq. 5.4-5.6, 5.8, 5.10) on the held
+  pose and the received path point while LRB and PRB are both 1, and stops otherwise.
+
+Pure: no I/O, no asyncio.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Callable
+
+from ..geometry import wrap_angle
+from .fixedpoint import UART_SEED
+from .i2c_messages import DataAddress, EnableMessage, FloatMessage, I2CCodec, I2CDecodeError, KeyboardMessage
+from .uart_frames import FRAME_SPECS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..config import AmrdConfig
+
+PI = math.pi
+TWO_PI = 2.0 * math.pi
+
+
+# --- outlier rejection (pure functions, also used by the tests and the ramp) -------------------
+def accept_linear(new: float, held: float, threshold: float) -> bool:
+    """Eq. 3.7."""
+    return abs(new - held) < threshold
+
+
+def accept_angle_exact(new: float, held: float, threshold: float) -> bool:
+    """The exact wrapped difference; ``new`` may be slightly outside [-pi, pi]."""
+    return abs(wrap_angle(new - held)) < threshold
+
+
+def accept_angle_seed(new: float, held: float, threshold: float) -> bool:
+    """The seed's sign-change rule (eq. 3.8 OR eq. 3.9 on a sign change) AND the range check."""
+    if not (-PI <= new <= PI):
+        return False
+    ok = abs(new - held) < threshold  # eq. 3.8
+    if new * held < 0.0:  # opposite signs: crossing zero or jumping across +-pi
+        ok = ok or (abs(new) + abs(held) - TWO_PI + threshold > 0.0)  # eq. 3.9
+    return ok
+
+
+@dataclass(frozen=True)
+class McuParams:
+    linear_threshold_m: float = 0.5
+    angular_threshold_rad: float = 1.5
+    angle_rule: str = "exact"
+    encoding: str = "seed"
+    control_mode: str = "computer"
+    keyboard_linear_dc_pct: float = 25.0
+    keyboard_angular_dc_pct: float = 20.0
+    keyboard_duration_s: float = 1.0
+    command_timeout_s: float = 0.5
+    # controller ("mcu" mode): the daemon's parameters
+    kv: float = 0.3
+    kw: float = 0.55
+    max_linear_speed_mps: float = 0.5
+    max_angular_speed_radps: float = 1.5
+    wheel_radius_m: float = 0.08
+    axle_length_m: float = 0.39
+    dc_m: float = 37.299
+    dc_q: float = 9.855
+    dc_min_pct: float = 15.0
+    dc_max_pct: float = 50.0
+
+    def __post_init__(self) -> None:
+        if self.angle_rule not in ("exact", "seed"):
+            raise ValueError(f"angle_rule must be 'exact' or 'seed', got {self.angle_rule!r}")
+        if self.control_mode not in ("computer", "mcu"):
+            raise ValueError(f"control_mode must be 'computer' or 'mcu', got {self.control_mode!r}")
+        for name in ("linear_threshold_m", "angular_threshold_rad", "keyboard_duration_s", "command_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+    @classmethod
+    def from_config(cls, config: "AmrdConfig") -> "McuParams":
+        m, r, c, fw = config.mcu, config.robot, config.controller, config.mcu.firmware
+        return cls(
+            linear_threshold_m=m.outlier.linear_threshold_m,
+            angular_threshold_rad=m.outlier.angular_threshold_rad,
+            angle_rule=m.outlier.angle_rule,
+            encoding=m.i2c.encoding,
+            control_mode=m.control_mode,
+            keyboard_linear_dc_pct=fw.keyboard_linear_dc_pct,
+            keyboard_angular_dc_pct=fw.keyboard_angular_dc_pct,
+            keyboard_duration_s=fw.keyboard_duration_s,
+            command_timeout_s=fw.command_timeout_s,
+            kv=c.kv,
+            kw=c.kw,
+            max_linear_speed_mps=c.max_linear_speed_mps,
+            max_angular_speed_radps=c.max_angular_speed_radps,
+            wheel_radius_m=r.wheel_radius_m,
+            axle_length_m=r.axle_length_m,
+            dc_m=r.duty_cycle.m,
+            dc_q=r.duty_cycle.q,
+            dc_min_pct=r.duty_cycle.dc_min_pct,
+            dc_max_pct=r.duty_cycle.dc_max_pct,
+        )
+
+
+@dataclass
+class McuCounters:
+    writes: int = 0
+    decode_errors: int = 0
+    rejected: dict[str, int] = field(default_factory=lambda: {"x": 0, "y": 0, "theta": 0})
+    accepted: dict[str, int] = field(default_factory=lambda: {"x": 0, "y": 0, "theta": 0})
+    invalid_enable: int = 0
+    invalid_keyboard: int = 0
+    invalid_duty_cycle: int = 0
+
+
+def _load_controller() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
+    try:
+        from ..control.controller import control_command, duty_cycles, wheel_speeds
+    except ImportError as exc:  # pragma: no cover - depends on the control package being present
+        raise RuntimeError(f"'mcu' control mode needs amrd.control.controller: {exc}") from None
+    return control_command, wheel_speeds, duty_cycles
+
+
+class McuLogic:
+    """One MCU: feed it I2C writes with ``on_i2c``, advance it with ``step``."""
+
+    def __init__(self, params: McuParams) -> None:
+        self.p = params
+        self.codec = I2CCodec(params.encoding)
+        self.counters = McuCounters()
+        # unit delays initialised at zero, as on the seed's MCU
+        self.loc = [0.0, 0.0, 0.0]
+        self.path = [0.0, 0.0]
+        self.lrb = 0
+        self.prb = 0
+        self.dc_received = [0.0, 0.0]  # DCr, DCl as last received (messages 16, 17)
+        self._dc_time = [-math.inf, -math.inf]
+        self.keyboard = (0, 0)
+        self._keyboard_until = -math.inf
+        self.last_i2c_bytes = (0, 0, 0)
+        self.wheel_omega = (0.0, 0.0)  # measured wheel speeds (message 12), from the motors' encoders
+        self.motor_enable = False
+        self.dc_out = (0.0, 0.0)  # signed duty cycles applied to the motors
+        self._now = 0.0
+        self._accept_theta = accept_angle_exact if params.angle_rule == "exact" else accept_angle_seed
+        self._controller = _load_controller() if params.control_mode == "mcu" else None
+
+    # --- inputs -----------------------------------------------------------------------------
+    def on_i2c(self, data: bytes, now: float) -> None:
+        """Process one I2C write as received (data address first)."""
+        self._now = now
+        self.counters.writes += 1
+        raw = bytes(data[1:4])
+        if len(raw) == 3:
+            self.last_i2c_bytes = (raw[0], raw[1], raw[2])
+        try:
+            msg = self.codec.decode(data)
+        except I2CDecodeError:
+            self.counters.decode_errors += 1
+            return
+        if isinstance(msg, FloatMessage):
+            self._on_float(msg.address, msg.value, now)
+        elif isinstance(msg, EnableMessage):
+            self._on_enable(msg)
+        elif isinstance(msg, KeyboardMessage):
+            self._on_keyboard(msg, now)
+
+    def _on_float(self, addr: DataAddress, v: float, now: float) -> None:
+        p = self.p
+        if addr in (DataAddress.LOC_X, DataAddress.LOC_Y):
+            i, key = (0, "x") if addr is DataAddress.LOC_X else (1, "y")
+            if accept_linear(v, self.loc[i], p.linear_threshold_m):
+                self.loc[i] = v
+                self.counters.accepted[key] += 1
+            else:
+                self.counters.rejected[key] += 1
+        elif addr is DataAddress.LOC_THETA:
+            if self._accept_theta(v, self.loc[2], p.angular_threshold_rad):
+                self.loc[2] = wrap_angle(v) if p.angle_rule == "exact" else v
+                self.counters.accepted["theta"] += 1
+            else:
+                self.counters.rejected["theta"] += 1
+        elif addr is DataAddress.PATH_X:
+            self.path[0] = v
+        elif addr is DataAddress.PATH_Y:
+            self.path[1] = v
+        else:  # duty cycles
+            if abs(v) > 100.0:
+                self.counters.invalid_duty_cycle += 1
+                return
+            i = 0 if addr is DataAddress.DC_RIGHT else 1
+            self.dc_received[i] = v
+            self._dc_time[i] = now
+
+    def _on_enable(self, msg: EnableMessage) -> None:
+        ok = True
+        if msg.lrb in (0, 1):
+            self.lrb = msg.lrb
+        else:
+            ok = False
+        if msg.prb in (0, 1):
+            self.prb = msg.prb
+        else:
+            ok = False
+        if not ok:
+            self.counters.invalid_enable += 1
+
+    def _on_keyboard(self, msg: KeyboardMessage, now: float) -> None:
+        if msg.linear not in (-1, 0, 1) or msg.angular not in (-1, 0, 1):
+            self.counters.invalid_keyboard += 1
+            return
+        self.keyboard = (msg.linear, msg.angular)
+        if msg.linear == 0 and msg.angular == 0:
+            self._keyboard_until = -math.inf
+        else:
+            self._keyboard_until = now + self.p.keyboard_duration_s
+
+    def set_wheel_feedback(self, omega_right: float, omega_left: float) -> None:
+        self.wheel_omega = (float(omega_right), float(omega_left))
+
+    # --- the control cycle --------------------------------------------------------------------
+    def keyboard_active(self, now: float | None = None) -> bool:
+        t = self._now if now is None else now
+        return t < self._keyboard_until
+
+    def step(self, now: float) -> tuple[float, float]:
+        """One MCU cycle at time ``now``: returns the signed (DCr, DCl) applied to the motors."""
+        self._now = now
+        p = self.p
+        dc: tuple[float, float] = (0.0, 0.0)
+        enable = False
+        if self.keyboard_active(now):
+            lin, ang = self.keyboard
+            r = lin * p.keyboard_linear_dc_pct + ang * p.keyboard_angular_dc_pct
+            l = lin * p.keyboard_linear_dc_pct - ang * p.keyboard_angular_dc_pct
+            dc = (max(-100.0, min(100.0, r)), max(-100.0, min(100.0, l)))
+            enable = True
+        elif p.control_mode == "computer":
+            fresh = all(now - t <= p.command_timeout_s for t in self._dc_time)
+            if fresh:
+                dc = (self.dc_received[0], self.dc_received[1])
+                enable = True
+        elif self.lrb == 1 and self.prb == 1:
+            assert self._controller is not None
+            control_command, wheel_speeds, duty_cycles = self._controller
+            v, w = control_command(
+                (self.loc[0], self.loc[1], self.loc[2]), (self.path[0], self.path[1]),
+                p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps,
+            )
+            wr, wl = wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
+            dcr, dcl = duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct)
+            dc = (float(dcr), float(dcl))
+            enable = True
+        self.motor_enable = enable
+        self.dc_out = dc if enable else (0.0, 0.0)
+        return self.dc_out
+
+    def motor_command(self) -> tuple[float, float]:
+        """Signed (DCr, DCl) in percent from the last ``step``; 0 when the motors are disabled."""
+        return self.dc_out
+
+    # --- UART feedback -------------------------------------------------------------------------
+    def feedback_values(self, msg_id: int) -> dict[str, Any]:
+        """The values of UART frame ``msg_id`` (Table 3.2) from the current state."""
+        lim = UART_SEED.max_value
+
+        def clamp(v: float) -> float:  # the debug channel saturates rather than failing
+            return max(-lim, min(lim, v))
+
+        if msg_id in (1, 2, 3):
+            return {"value": self.loc[msg_id - 1]}
+        if msg_id in (5, 6):
+            return {"value": self.path[msg_id - 5]}
+        if msg_id == 10:
+            active = self.keyboard_active()
+            lin, ang = self.keyboard if active else (0, 0)
+            return {"keyboard_enable": active, "forward": lin == 1, "reverse": lin == -1, "left": ang == 1, "right": ang == -1}
+        if msg_id == 11:
+            return {"lrb": bool(self.lrb), "prb": bool(self.prb)}
+        if msg_id == 12:
+            return {"omega_right": clamp(self.wheel_omega[0]), "omega_left": clamp(self.wheel_omega[1])}
+        if msg_id == 13:
+            return {
+                "dc_right": min(255, int(round(abs(self.dc_out[0])))),
+                "dc_left": min(255, int(round(abs(self.dc_out[1])))),
+                "motor_enable": self.motor_enable,
+            }
+        if msg_id == 14:
+            return {"motor_enable": self.motor_enable, "dir_right": self.dc_out[0] >= 0.0, "dir_left": self.dc_out[1] >= 0.0}
+        if msg_id == 15:
+            b1, b2, b3 = self.last_i2c_bytes
+            return {"b1": b1, "b2": b2, "b3": b3}
+        if msg_id in (16, 17):
+            return {"value": self.dc_received[msg_id - 16]}
+        raise ValueError(f"unknown UART message id {msg_id!r}; one of {sorted(FRAME_SPECS)}")

@@ -19,6 +19,8 @@ class UartConfig(Section):
     baudrate: int = Field(115200, gt=0, description="UART baud rate")
     start_sequence: list[Annotated[int, Field(ge=0, le=255)]] = Field(default_factory=lambda: [0xAA, 0x55], min_length=1, max_length=8, description="frame start bytes (Table 3.2 'starting sequence')")
     checksum: bool = Field(False, description="append/require an XOR checksum byte (the seed's frames have none)")
+    reconnect_min_s: float = Field(0.1, gt=0, description="first wait before reopening a port that went away (s); doubles up to reconnect_max_s")
+    reconnect_max_s: float = Field(2.0, gt=0, description="longest wait between reopen attempts (s)")
 
 
 class OutlierConfig(Section):
@@ -36,6 +38,7 @@ class I2CWriterConfig(Section):
     lock_tolerance_m: float = Field(0.05, gt=0, description="the MCU's echoed x/y must be this close to the sent pose to count as locked (m)")
     lock_tolerance_rad: float = Field(0.05, gt=0, description="the MCU's echoed theta must be this close to the sent pose to count as locked (rad)")
     lock_timeout_s: float = Field(1.0, gt=0, description="re-run the tuning ramp when the echoed localization has not matched for this long (s)")
+    echo_window_s: float = Field(5.0, gt=0, description="an echoed localization matching any pose sent within this window counts as locked (covers the MCU lag) (s)")
     target_timeout_s: float = Field(2.0, gt=0, description="PRB drops when no tracker target arrived for this long (s)")
     stop_timeout_s: float = Field(1.0, gt=0, description="on stop, resend zero duty cycles and cleared enables for at most this long until echoed (s)")
 

@@ -1,0 +1,387 @@
+"""``i2c_writer``: everything the computer sends to the MCU over I2C (seed §3.1, §3.3-3.4, §5.5).
+
+* Localization (topic ``pose``) at ``mcu.writer.localization_rate_hz``, after the §3.3 tuning
+  ramp that walks the MCU's outlier filter from its held value (zero at power-up) to the pose.
+  Lock is verified on the UART echo (``mcu/feedback/loc_*``): an echo matching any pose sent in
+  the last ``echo_window_s`` (the MCU may lag seconds behind) is "locked"; no match for
+  ``lock_timeout_s`` means the filter lost the robot, and the ramp runs again from the echoed
+  value. A pose jump too large for the filter (a relocalization) is ramped to directly.
+* Path point (``tracker/target``), enable bits and keyboard commands (``cmd/keyboard``) are
+  resent every ``ack_timeout_s`` until the UART feedback echoes the sent value, at most
+  ``max_retries`` times (§3.4). LRB = the localization ramp has completed; PRB = a target arrived
+  within ``target_timeout_s``, its echo matched, and it is not the final point already reached
+  (§5.5: PRB drops at the end of the path).
+* "computer" control mode: the duty cycles of ``cmd/wheels`` are written as they arrive.
+* ``stop()`` writes zero duty cycles and cleared enable bits, and resends them until echoed or
+  ``stop_timeout_s`` passes.
+
+Health: sent, resent, acked, given_up (acknowledged channels), loc_sent, ramps, ramp_steps,
+relocks, dc_sent, i2c_errors, locked (bool).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import math
+from typing import Any, Callable
+
+from ..drivers.i2c import I2CBus, I2CError, make_i2c_bus
+from ..geometry import wrap_angle
+from ..messages.types import KeyboardCommand, McuFeedback, Pose, TrackerTarget, WheelCommand
+from ..protocol.fixedpoint import UART_SEED, FixedPointError
+from ..protocol.i2c_messages import I2CCodec
+from ..protocol.ramp import tuning_ramp
+from ..service import Service
+
+FEEDBACK_NAMES = ("loc_x", "loc_y", "loc_theta", "path_x", "path_y", "drive", "enable", "dc_right", "dc_left")
+
+
+class AckedValue:
+    """One value that must reach the MCU: sent, then resent every ``timeout`` until ``matches``
+    says the echo equals it, at most ``max_retries`` resends (then given up until a new value)."""
+
+    def __init__(self, name: str, timeout: float, max_retries: int, counters: Callable[[str], None]) -> None:
+        self.name = name
+        self.timeout = timeout
+        self.max_retries = max_retries
+        self._count = counters
+        self.desired: Any = None
+        self.state = "idle"  # idle, pending, acked, given_up
+        self.retries = 0
+        self.last_sent: float | None = None
+        self.first_sent: float | None = None
+
+    def set(self, value: Any, force: bool = False) -> bool:
+        """A new value to deliver; ``force`` restarts delivery of an equal value (keyboard)."""
+        if value == self.desired and not force and self.state != "idle":
+            return False
+        self.desired = value
+        self.state = "pending"
+        self.retries = 0
+        self.last_sent = self.first_sent = None
+        return True
+
+    def due(self, now: float) -> bool:
+        return self.state == "pending" and (self.last_sent is None or now - self.last_sent >= self.timeout)
+
+    def mark_sent(self, now: float) -> None:
+        if self.last_sent is None:
+            self.first_sent = now
+            self._count("sent")
+        else:
+            self.retries += 1
+            self._count("resent")
+        self.last_sent = now
+        if self.retries >= self.max_retries:
+            self.state = "given_up"
+            self._count("given_up")
+
+    def echo(self, matches: bool, need_send: bool = False) -> None:
+        """Call on every echo; ``need_send``: only an echo after our first write counts."""
+        if self.state in ("pending", "given_up") and matches and (not need_send or self.first_sent is not None):
+            self.state = "acked"
+            self._count("acked")
+
+
+def _uart_echo_of(codec_quantize: Callable[[float], float], v: float) -> float:
+    """The value the MCU echoes for ``v`` sent over I2C (I2C rounding, then UART rounding)."""
+    return UART_SEED.quantize(codec_quantize(v))
+
+
+class I2CWriterService(Service):
+    kind = "i2c_writer"
+
+    async def start(self) -> None:
+        m = self.config.mcu
+        self.mode = m.control_mode
+        self.w = m.writer
+        self.codec = I2CCodec(m.i2c.encoding)
+        self.address = m.i2c.address
+        self.i2c: I2CBus = make_i2c_bus(self.config, self.ctx.extras)
+        self._owns_bus = m.i2c.backend != "sim"
+        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="i2c") if self.i2c.blocking else None
+        for key in ("sent", "resent", "acked", "given_up", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
+            self.health.set(key, 0)
+        self.health.set("locked", False)
+        cnt = self.health.inc
+        self.path_ack = AckedValue("path", self.w.ack_timeout_s, self.w.max_retries, cnt)
+        self.enable_ack = AckedValue("enable", self.w.ack_timeout_s, self.w.max_retries, cnt)
+        self.keyboard_ack = AckedValue("keyboard", self.w.ack_timeout_s, self.w.max_retries, cnt)
+        self.enable_ack.set((0, 0))  # the MCU powers up with both bits cleared; make sure it agrees
+        self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
+        self.target_sub = self.bus.subscribe("tracker/target", TrackerTarget, maxsize=1)
+        self.keyboard_sub = self.bus.subscribe("cmd/keyboard", KeyboardCommand, maxsize=8)
+        self.wheels_sub = self.bus.subscribe("cmd/wheels", WheelCommand, maxsize=2) if self.mode == "computer" else None
+        self.fb_subs = {n: self.bus.subscribe(f"mcu/feedback/{n}", McuFeedback, maxsize=4) for n in FEEDBACK_NAMES}
+        self.echo: dict[str, McuFeedback] = {}
+        # localization state
+        self.loc_state = "waiting_pose"  # waiting_pose, ramping, streaming
+        self._ramp: list[tuple[float, float, float]] = []
+        self._sent_history: list[tuple[float, tuple[float, float, float]]] = []
+        self._last_sent_pose: tuple[float, float, float] | None = None
+        self._last_match = 0.0
+        self._target: TrackerTarget | None = None
+        self._target_time = -math.inf
+        self._tasks: list[asyncio.Task[None]] = []
+
+    # --- I2C writes -----------------------------------------------------------------------------
+    async def _write(self, data: bytes) -> bool:
+        try:
+            if self._executor is not None:
+                await asyncio.get_running_loop().run_in_executor(self._executor, self.i2c.write, self.address, data)
+            else:
+                self.i2c.write(self.address, data)
+            return True
+        except I2CError as exc:
+            self.health.inc("i2c_errors")
+            self.health.error(str(exc))
+            return False
+
+    async def _write_all(self, msgs: list[bytes]) -> bool:
+        ok = True
+        for d in msgs:
+            ok = await self._write(d) and ok
+        return ok
+
+    # --- feedback --------------------------------------------------------------------------------
+    def _fb_value(self, name: str, key: str = "value") -> Any:
+        fb = self.echo.get(name)
+        return None if fb is None else fb.values.get(key)
+
+    def _echo_pose(self) -> tuple[float, float, float] | None:
+        vals = [self._fb_value(n) for n in ("loc_x", "loc_y", "loc_theta")]
+        if any(v is None for v in vals):
+            return None
+        return (float(vals[0]), float(vals[1]), float(vals[2]))
+
+    def _on_feedback(self, fb: McuFeedback) -> None:
+        self.echo[fb.name] = fb
+        now = self.clock.now()
+        if fb.name in ("path_x", "path_y") and self.path_ack.desired is not None:
+            px, py = self._fb_value("path_x"), self._fb_value("path_y")
+            if px is not None and py is not None:
+                ex, ey = self.path_ack.desired
+                self.path_ack.echo(abs(px - ex) < 1e-6 and abs(py - ey) < 1e-6)
+        elif fb.name == "enable":
+            lrb, prb = fb.values.get("lrb"), fb.values.get("prb")
+            self.enable_ack.echo((int(bool(lrb)), int(bool(prb))) == self.enable_ack.desired)
+        elif fb.name == "drive" and self.keyboard_ack.desired is not None:
+            self.keyboard_ack.echo(self._drive_matches(fb.values, self.keyboard_ack.desired), need_send=True)
+        elif fb.name.startswith("loc_"):
+            echo = self._echo_pose()
+            if echo is not None and self._matches_recent(echo, now):
+                self._last_match = now
+
+    @staticmethod
+    def _drive_matches(values: dict[str, Any], cmd: tuple[int, int]) -> bool:
+        lin, ang = cmd
+        want = {
+            "keyboard_enable": lin != 0 or ang != 0,
+            "forward": lin == 1,
+            "reverse": lin == -1,
+            "left": ang == 1,
+            "right": ang == -1,
+        }
+        return all(bool(values.get(k)) == v for k, v in want.items())
+
+    def _matches_recent(self, echo: tuple[float, float, float], now: float) -> bool:
+        tol_m, tol_r = self.w.lock_tolerance_m, self.w.lock_tolerance_rad
+        for t, p in reversed(self._sent_history):
+            if now - t > self.w.echo_window_s:
+                break
+            if abs(echo[0] - p[0]) <= tol_m and abs(echo[1] - p[1]) <= tol_m and abs(wrap_angle(echo[2] - p[2])) <= tol_r:
+                return True
+        return False
+
+    async def _feedback_loop(self, name: str) -> None:
+        async for fb in self.fb_subs[name]:
+            self._on_feedback(fb)
+
+    # --- inputs ------------------------------------------------------------------------------------
+    async def _keyboard_loop(self) -> None:
+        async for cmd in self.keyboard_sub:
+            self.keyboard_ack.set((cmd.linear, cmd.angular), force=True)
+            await self._service_acks(self.clock.now())
+
+    async def _wheels_loop(self) -> None:
+        assert self.wheels_sub is not None
+        async for cmd in self.wheels_sub:
+            dcr, dcl = (cmd.dc_right, cmd.dc_left) if cmd.enabled else (0.0, 0.0)
+            try:
+                msgs = self.codec.duty_cycles(dcr, dcl)
+            except FixedPointError as exc:
+                self.health.error(f"cmd/wheels not sendable: {exc}")
+                continue
+            if await self._write_all(msgs):
+                self.health.inc("dc_sent")
+
+    # --- localization -----------------------------------------------------------------------------
+    def _start_ramp(self, target: tuple[float, float, float], start: tuple[float, float, float]) -> None:
+        o = self.config.mcu.outlier
+        self._ramp = tuning_ramp(target, o.linear_threshold_m, o.angular_threshold_rad, self.w.ramp_margin, start=start, resolution=self.codec.floats.resolution)
+        self._ramp = [p for p in self._ramp for _ in range(self.w.ramp_repeats)]
+        self.loc_state = "ramping"
+        self.health.inc("ramps")
+        self.health.set("locked", False)
+        self._sent_history.append((self.clock.now(), start))
+
+    def _jump_too_large(self, pose: tuple[float, float, float]) -> bool:
+        if self._last_sent_pose is None:
+            return True
+        o, mg = self.config.mcu.outlier, self.w.ramp_margin
+        lx, ly, lt = self._last_sent_pose
+        return (
+            abs(pose[0] - lx) >= mg * o.linear_threshold_m
+            or abs(pose[1] - ly) >= mg * o.linear_threshold_m
+            or abs(wrap_angle(pose[2] - lt)) >= mg * o.angular_threshold_rad
+        )
+
+    async def _send_pose(self, pose: tuple[float, float, float], now: float) -> None:
+        try:
+            msgs = self.codec.localization(*pose)
+        except FixedPointError as exc:
+            self.health.error(f"pose not sendable: {exc}")
+            return
+        if await self._write_all(msgs):
+            self.health.inc("loc_sent")
+        self._last_sent_pose = pose
+        self._sent_history.append((now, pose))
+        horizon = now - self.w.echo_window_s - 1.0
+        if self._sent_history and self._sent_history[0][0] < horizon:
+            self._sent_history = [(t, p) for t, p in self._sent_history if t >= horizon]
+
+    async def _localization_tick(self, now: float) -> None:
+        msg = self.pose_sub.latest()
+        if msg is None:
+            return
+        pose = (msg.x, msg.y, wrap_angle(msg.theta))
+        if self.loc_state == "waiting_pose":
+            echo = self._echo_pose()
+            self._start_ramp(pose, echo if echo is not None else (0.0, 0.0, 0.0))
+        if self.loc_state == "ramping":
+            if self._ramp:
+                await self._send_pose(self._ramp.pop(0), now)
+                self.health.inc("ramp_steps")
+                return
+            self.loc_state = "streaming"
+            self._last_match = now
+            self.health.set("locked", True)
+        # streaming
+        if self._jump_too_large(pose):
+            self._start_ramp(pose, self._last_sent_pose or (0.0, 0.0, 0.0))
+            await self._send_pose(self._ramp.pop(0), now)
+            self.health.inc("ramp_steps")
+            return
+        await self._send_pose(pose, now)
+        if self._echo_pose() is not None and now - self._last_match > self.w.lock_timeout_s:
+            echo = self._echo_pose()
+            assert echo is not None
+            self.log.warning("mcu_lock_lost", echo=echo, pose=pose)
+            self.health.inc("relocks")
+            self._start_ramp(pose, echo)
+
+    # --- acknowledged channels -----------------------------------------------------------------------
+    def _update_targets(self, now: float) -> None:
+        msg = self.target_sub.latest()
+        if msg is not None and (self._target is None or msg.stamp != self._target.stamp):
+            self._target = msg
+            self._target_time = now
+            q = self.codec.floats.quantize
+            try:
+                self.path_ack.set((_uart_echo_of(q, msg.x), _uart_echo_of(q, msg.y)))
+                self._target_xy = (msg.x, msg.y)
+            except FixedPointError as exc:
+                self.health.error(f"tracker target not sendable: {exc}")
+        lrb = 1 if self.loc_state == "streaming" else 0
+        prb = 0
+        t = self._target
+        if t is not None and now - self._target_time <= self.w.target_timeout_s and self.path_ack.state == "acked":
+            prb = 1
+            pose = self.pose_sub.latest()
+            if t.final and pose is not None and math.hypot(pose.x - t.x, pose.y - t.y) < self.config.tracker.goal_tolerance_m:
+                prb = 0  # §5.5: PRB drops once the last path point is reached
+        self.enable_ack.set((lrb, prb))
+
+    async def _service_acks(self, now: float) -> None:
+        if self.path_ack.due(now):
+            self.path_ack.mark_sent(now)
+            await self._write_all(self.codec.path_point(*self._target_xy))
+        if self.enable_ack.due(now):
+            self.enable_ack.mark_sent(now)
+            await self._write(self.codec.encode_enable(*self.enable_ack.desired))
+        if self.keyboard_ack.due(now):
+            self.keyboard_ack.mark_sent(now)
+            await self._write(self.codec.encode_keyboard(*self.keyboard_ack.desired))
+
+    # --- lifecycle -----------------------------------------------------------------------------------
+    async def run(self) -> None:
+        self._tasks = [asyncio.create_task(self._feedback_loop(n)) for n in FEEDBACK_NAMES]
+        self._tasks.append(asyncio.create_task(self._keyboard_loop()))
+        if self.wheels_sub is not None:
+            self._tasks.append(asyncio.create_task(self._wheels_loop()))
+        loc_period = 1.0 / self.w.localization_rate_hz
+        tick = min(loc_period, self.w.ack_timeout_s / 3.0)
+        next_loc = self.clock.now()
+        try:
+            while True:
+                now = self.clock.now()
+                for t in self._tasks:
+                    if t.done() and not t.cancelled() and t.exception() is not None:
+                        raise t.exception()  # type: ignore[misc]
+                if now >= next_loc:
+                    await self._localization_tick(now)
+                    next_loc = max(next_loc + loc_period, now - loc_period)
+                self._update_targets(now)
+                await self._service_acks(now)
+                self._publish_ack_state()
+                await self.clock.sleep(tick)
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            self._tasks = []
+
+    def _publish_ack_state(self) -> None:
+        for a in (self.path_ack, self.enable_ack, self.keyboard_ack):
+            self.health.set(f"{a.name}_state", a.state)
+            self.health.set(f"{a.name}_retries", a.retries)
+
+    async def stop(self) -> None:
+        if not hasattr(self, "i2c"):
+            return
+        try:
+            await self._send_safe_state()
+        finally:
+            for sub in [self.pose_sub, self.target_sub, self.keyboard_sub, self.wheels_sub, *self.fb_subs.values()]:
+                if sub is not None:
+                    sub.close()
+            if self._owns_bus:
+                self.i2c.close()
+            if self._executor is not None:
+                self._executor.shutdown(wait=False)
+
+    async def _send_safe_state(self) -> None:
+        """Zero duty cycles and cleared enables, resent until echoed or ``stop_timeout_s``."""
+        zero = self.codec.duty_cycles(0.0, 0.0) + [self.codec.encode_enable(0, 0)]
+        t0 = self.clock.now()
+        deadline = t0 + self.w.stop_timeout_s
+        sends = 0
+        while True:
+            await self._write_all(zero)
+            sends += 1
+            await self.clock.sleep(self.w.ack_timeout_s)
+            for name, sub in self.fb_subs.items():
+                fb = sub.latest()
+                if fb is not None and fb.stamp >= t0:  # only echoes of what the MCU did after our writes
+                    self.echo[name] = fb
+                elif name in self.echo and self.echo[name].stamp < t0:
+                    del self.echo[name]
+            en, dr, dl = self.echo.get("enable"), self._fb_value("dc_right"), self._fb_value("dc_left")
+            have_echo = en is not None
+            if have_echo and not en.values.get("lrb") and not en.values.get("prb") and (self.mode != "computer" or (dr == 0.0 and dl == 0.0)):
+                break
+            if self.clock.now() >= deadline or (not have_echo and sends >= 3):
+                self.log.warning("mcu_stop_unconfirmed", sends=sends, echo=have_echo)
+                break
+        self.health.set("stop_sends", sends)

@@ -1,0 +1,81 @@
+"""``uart_reader``: decodes the MCU's UART feedback (seed Table 3.2) and publishes every frame on
+``mcu/feedback/<name>`` as ``McuFeedback``.
+
+The port is ``mcu.uart.port`` (in simulation the sim world passes the emulator's pty path in
+``extras["mcu_uart_port"]``). When the device goes away the service degrades, drops the partial
+frame and reopens the port with exponential backoff (``mcu.uart.reconnect_min_s`` doubling up to
+``reconnect_max_s``). Health: frames (good), bad_frames, skipped_bytes, connects, disconnects,
+open_failures, and frames per message name.
+"""
+
+from __future__ import annotations
+
+from ..drivers.serial import SerialClosed, SerialPort, open_serial
+from ..messages.types import McuFeedback
+from ..protocol.uart_frames import UartFrameDecoder
+from ..service import Service
+
+
+class UartReaderService(Service):
+    kind = "uart_reader"
+
+    async def start(self) -> None:
+        u = self.config.mcu.uart
+        self.port_path: str = self.ctx.extras.get("mcu_uart_port") or u.port
+        self.baudrate = u.baudrate
+        self.decoder = UartFrameDecoder(u.start_sequence, u.checksum)
+        self._port: SerialPort | None = None
+        self.health.set("port", self.port_path)
+        for key in ("frames", "bad_frames", "skipped_bytes", "connects", "disconnects", "open_failures"):
+            self.health.set(key, 0)
+
+    def _sync_counters(self) -> None:
+        c = self.decoder.counters
+        self.health.set("frames", c.good)
+        self.health.set("bad_frames", c.bad)
+        self.health.set("skipped_bytes", c.skipped_bytes)
+
+    async def run(self) -> None:
+        u = self.config.mcu.uart
+        backoff = u.reconnect_min_s
+        while True:
+            try:
+                port = await open_serial(self.port_path, self.baudrate)
+            except SerialClosed as exc:
+                self.health.inc("open_failures")
+                self.health.degrade(f"cannot open {self.port_path}: {exc}")
+                await self.clock.sleep(backoff)
+                backoff = min(backoff * 2.0, u.reconnect_max_s)
+                continue
+            self._port = port
+            backoff = u.reconnect_min_s
+            self.decoder.reset()
+            self.health.inc("connects")
+            self.health.recover()
+            self.log.info("uart_open", port=self.port_path, baudrate=self.baudrate)
+            try:
+                while True:
+                    data = await port.read(4096)
+                    frames = self.decoder.feed(data)
+                    if frames:
+                        stamp = self.clock.now()
+                        for f in frames:
+                            self.bus.publish(
+                                f"mcu/feedback/{f.name}",
+                                McuFeedback(stamp=stamp, name=f.name, msg_id=f.msg_id, values=f.values),
+                            )
+                            self.health.inc(f"frames_{f.name}")
+                    self._sync_counters()
+            except SerialClosed as exc:
+                self.health.inc("disconnects")
+                self.health.degrade(f"{self.port_path} went away: {exc}")
+                self.log.warning("uart_lost", port=self.port_path, error=str(exc))
+            finally:
+                port.close()
+                self._port = None
+                self._sync_counters()
+
+    async def stop(self) -> None:
+        if getattr(self, "_port", None) is not None:
+            self._port.close()  # type: ignore[union-attr]
+            self._port = None

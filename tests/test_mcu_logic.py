@@ -1,0 +1,267 @@
+"""The MCU program (outlier rejection, enable bits, keyboard, control modes) and the tuning ramp."""
+
+import math
+import random
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from amrd.protocol.fixedpoint import I2C_SEED
+from amrd.protocol.i2c_messages import DataAddress, I2CCodec
+from amrd.protocol.mcu_logic import McuLogic, McuParams, accept_angle_exact, accept_angle_seed, accept_linear
+from amrd.protocol.ramp import RampError, tuning_ramp
+
+PI = math.pi
+C = I2CCodec("seed")
+
+
+def send_pose(mcu, pose, now=0.0, codec=C):
+    for d in codec.localization(*pose):
+        mcu.on_i2c(d, now)
+
+
+# --- outlier rejection --------------------------------------------------------------------------
+
+
+def test_linear_rejection_eq_3_7():
+    assert accept_linear(0.49, 0.0, 0.5)
+    assert not accept_linear(0.5, 0.0, 0.5)  # strict, as eq. 3.7
+    assert accept_linear(-0.2, 0.2, 0.5)  # across zero the difference is the sum of magnitudes
+    assert not accept_linear(-0.3, 0.3, 0.5)
+
+
+def test_unit_delay_starts_at_zero_so_a_far_first_pose_sticks_without_the_ramp():
+    mcu = McuLogic(McuParams())
+    for _ in range(20):
+        send_pose(mcu, (3.0, -2.0, 2.5))
+    assert mcu.loc == [0.0, 0.0, 0.0]
+    assert mcu.counters.rejected == {"x": 20, "y": 20, "theta": 20}
+
+
+def test_angle_wrap_across_pi_is_accepted_both_rules():
+    for rule in (accept_angle_exact, accept_angle_seed):
+        assert rule(-3.10, 3.10, 1.5)  # 0.083 rad across +-pi
+        assert rule(3.0, -3.0, 1.5)
+        assert not rule(-1.0, 1.0, 1.5)  # 2 rad across zero
+        assert rule(-0.7, 0.7, 1.5)
+
+
+def test_seed_rule_equals_the_exact_difference_inside_the_range():
+    """For T < pi and values in [-pi, pi] eq. 3.8/3.9 accept exactly what |wrap(a-b)| < T accepts;
+    checked on a dense grid (this is what the seed's Simulink scheme computes)."""
+    rng = random.Random(5)
+    for _ in range(20000):
+        a, b = rng.uniform(-PI, PI), rng.uniform(-PI, PI)
+        t = rng.choice([0.3, 1.0, 1.5, 2.5])
+        d = abs(math.remainder(a - b, 2 * PI))
+        if abs(d - t) < 1e-9:
+            continue  # exactly on the threshold, floating-point order decides
+        assert accept_angle_seed(a, b, t) == accept_angle_exact(a, b, t), (a, b, t)
+
+
+@pytest.mark.parametrize(
+    "new, held",
+    [
+        (3.1416, 3.10),  # the wide 0.0001 encoding of pi rounds above pi
+        (-3.1416, -3.10),
+        (3.1416, -3.1416),
+        (3.20, -3.05),  # an unwrapped heading sent by a client that does not wrap
+    ],
+)
+def test_seed_rule_and_exact_wrap_disagree_just_outside_pi(new, held):
+    assert accept_angle_exact(new, held, 1.5)
+    assert not accept_angle_seed(new, held, 1.5)
+
+
+def test_heading_sticks_near_pi_with_the_seed_rule_and_wide_encoding():
+    """With the 0.0001 encoding a robot facing +-pi sends 3.1416: the seed rule rejects it forever,
+    the exact rule follows (stored wrapped)."""
+    wide = I2CCodec("wide")
+    for rule, expect_follow in (("seed", False), ("exact", True)):
+        mcu = McuLogic(McuParams(angle_rule=rule, encoding="wide"))
+        for th in (1.0, 2.0, 3.0):
+            send_pose(mcu, (0.0, 0.0, th), codec=wide)
+        send_pose(mcu, (0.0, 0.0, math.pi), codec=wide)
+        if expect_follow:
+            assert mcu.loc[2] == pytest.approx(-math.pi + (3.1416 - math.pi), abs=1e-9)
+        else:
+            assert mcu.loc[2] == pytest.approx(3.0)
+            assert mcu.counters.rejected["theta"] == 1
+
+
+def test_outlier_thresholds_are_configurable():
+    mcu = McuLogic(McuParams(linear_threshold_m=0.2, angular_threshold_rad=0.3))
+    send_pose(mcu, (0.19, 0.25, 0.29))
+    assert mcu.loc == pytest.approx([0.19, 0.0, 0.29])
+
+
+def test_garbage_writes_are_dropped_and_counted():
+    mcu = McuLogic(McuParams())
+    send_pose(mcu, (0.3, 0.3, 0.3))
+    for bad in (b"\x01\x07\x00\x10", b"\x04\x01\x00\x00", b"\x01\x01\x00", b""):
+        mcu.on_i2c(bad, 0.0)
+    assert mcu.loc == pytest.approx([0.3, 0.3, 0.3])
+    assert mcu.counters.decode_errors == 4
+    assert mcu.feedback_values(15) == {"b1": 1, "b2": 0, "b3": 0}  # last 3 value bytes as they arrived
+
+
+# --- enable bits and keyboard ------------------------------------------------------------------
+
+
+def test_enable_bits_keep_old_value_on_anything_but_0_1():
+    mcu = McuLogic(McuParams())
+    mcu.on_i2c(b"\x0b\x01\x01\x00", 0.0)
+    assert (mcu.lrb, mcu.prb) == (1, 1)
+    mcu.on_i2c(b"\x0b\x02\x00\x00", 0.0)  # LRB byte corrupted, PRB byte legal
+    assert (mcu.lrb, mcu.prb) == (1, 0)
+    mcu.on_i2c(b"\x0b\xff\x80\x00", 0.0)
+    assert (mcu.lrb, mcu.prb) == (1, 0)
+    assert mcu.counters.invalid_enable == 2
+    assert mcu.feedback_values(11) == {"lrb": True, "prb": False}
+
+
+def test_keyboard_command_moves_for_one_second_at_predefined_duty_cycles():
+    p = McuParams(keyboard_linear_dc_pct=25.0, keyboard_angular_dc_pct=20.0, keyboard_duration_s=1.0)
+    mcu = McuLogic(p)
+    mcu.on_i2c(C.encode_keyboard(1, 0), 10.0)
+    assert mcu.step(10.5) == (25.0, 25.0)
+    assert mcu.feedback_values(10) == {"keyboard_enable": True, "forward": True, "reverse": False, "left": False, "right": False}
+    assert mcu.step(11.01) == (0.0, 0.0)
+    assert mcu.feedback_values(10)["keyboard_enable"] is False
+    mcu.on_i2c(C.encode_keyboard(0, 1), 12.0)  # counter-clockwise: right wheel forward
+    assert mcu.step(12.1) == (20.0, -20.0)
+    mcu.on_i2c(C.encode_keyboard(-1, -1), 12.2)  # a new command restarts the second
+    assert mcu.step(13.1) == (-45.0, -5.0)
+    assert mcu.feedback_values(14) == {"motor_enable": True, "dir_right": False, "dir_left": False}
+    mcu.on_i2c(C.encode_keyboard(0, 0), 13.15)  # zero stops at once
+    assert mcu.step(13.16) == (0.0, 0.0)
+    mcu.on_i2c(b"\x0a\x02\x00\x00", 13.2)  # illegal command ignored
+    assert mcu.counters.invalid_keyboard == 1 and mcu.step(13.3) == (0.0, 0.0)
+
+
+# --- control modes ---------------------------------------------------------------------------------
+
+
+def test_computer_mode_applies_received_duty_cycles_with_a_watchdog():
+    mcu = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    assert mcu.step(0.0) == (0.0, 0.0)
+    for d in C.duty_cycles(30.0, -22.5):
+        mcu.on_i2c(d, 1.0)
+    assert mcu.step(1.2) == (30.0, -22.5)
+    assert mcu.feedback_values(13) == {"dc_right": 30, "dc_left": 22, "motor_enable": True}
+    assert mcu.feedback_values(16) == {"value": 30.0} and mcu.feedback_values(17) == {"value": -22.5}
+    mcu.on_i2c(C.encode_float(DataAddress.DC_RIGHT, 120.0), 1.3)  # beyond 100 %: ignored
+    assert mcu.counters.invalid_duty_cycle == 1
+    assert mcu.step(1.4) == (30.0, -22.5)
+    assert mcu.step(1.6) == (0.0, 0.0)  # no DC for 0.6 s: motors stop
+    assert mcu.motor_enable is False
+
+
+def test_mcu_mode_runs_the_daemon_controller_when_lrb_and_prb():
+    ctl = pytest.importorskip("amrd.control.controller", reason="amrd.control.controller not written yet")
+    p = McuParams(control_mode="mcu")
+    mcu = McuLogic(p)
+    send_pose(mcu, (0.4, 0.2, 0.3))
+    for d in C.path_point(1.5, 1.0):
+        mcu.on_i2c(d, 0.0)
+    assert mcu.step(0.1) == (0.0, 0.0)  # LRB/PRB still 0
+    mcu.on_i2c(C.encode_enable(1, 1), 0.1)
+    got = mcu.step(0.2)
+    v, w = ctl.control_command((0.4, 0.2, 0.3), (1.5, 1.0), p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps)
+    wr, wl = ctl.wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
+    want = ctl.duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct)
+    assert got == pytest.approx(tuple(want))
+    assert got != (0.0, 0.0)
+    mcu.on_i2c(C.encode_enable(1, 0), 0.3)  # PRB dropped at the end of the path
+    assert mcu.step(0.4) == (0.0, 0.0)
+
+
+def test_params_validation():
+    with pytest.raises(ValueError, match="angle_rule"):
+        McuParams(angle_rule="fuzzy")
+    with pytest.raises(ValueError, match="control_mode"):
+        McuParams(control_mode="remote")
+    with pytest.raises(ValueError, match="linear_threshold_m"):
+        McuParams(linear_threshold_m=0.0)
+    with pytest.raises(ValueError, match="unknown UART message id"):
+        McuLogic(McuParams()).feedback_values(4)
+
+
+# --- tuning ramp ---------------------------------------------------------------------------------
+
+
+def run_ramp_through_mcu(target, start=(0.0, 0.0, 0.0), params=McuParams(), margin=0.9):
+    mcu = McuLogic(params)
+    mcu.loc = list(start)
+    steps = tuning_ramp(target, params.linear_threshold_m, params.angular_threshold_rad, margin, start=start, resolution=I2C_SEED.resolution)
+    for p in steps:
+        send_pose(mcu, p)
+    return mcu, steps
+
+
+@pytest.mark.parametrize(
+    "target",
+    [
+        (3.0, -2.0, 2.5),
+        (-7.3, 12.81, -3.14),  # negative values, theta near -pi
+        (0.2, -0.1, 3.14),  # theta near +pi
+        (-100.0, 0.0, -1.2),
+        (0.0, 0.0, 0.0),
+    ],
+)
+@pytest.mark.parametrize("rule", ["exact", "seed"])
+def test_ramp_locks_the_mcu_filter(target, rule):
+    mcu, steps = run_ramp_through_mcu(target, params=McuParams(angle_rule=rule))
+    assert mcu.loc == pytest.approx([I2C_SEED.quantize(v) for v in target], abs=1e-9)
+    assert sum(mcu.counters.rejected.values()) == 0
+    assert len(steps) == (0 if target == (0, 0, 0) else len(steps))
+
+
+def test_ramp_steps_stay_just_under_the_threshold():
+    steps = tuning_ramp((5.0, -5.0, 3.0), 0.5, 1.5, 0.9)
+    prev = (0.0, 0.0, 0.0)
+    for p in steps:
+        assert abs(p[0] - prev[0]) <= 0.45 and abs(p[1] - prev[1]) <= 0.45
+        assert abs(math.remainder(p[2] - prev[2], 2 * PI)) <= 1.35
+        prev = p
+    assert len(steps) == math.ceil(5.0 / (0.45 - 0.01))
+    assert steps[-1] == (5.0, -5.0, 3.0)
+
+
+def test_ramp_crosses_pi_the_short_way():
+    steps = tuning_ramp((0.0, 0.0, -3.0), 0.5, 1.5, 0.9, start=(0.0, 0.0, 3.0))
+    assert len(steps) == 1  # 0.28 rad across +-pi, not 6 rad through zero
+    mcu, _ = run_ramp_through_mcu((0.0, 0.0, -3.0), start=(0.0, 0.0, 3.0))
+    assert mcu.loc[2] == pytest.approx(-3.0)
+
+
+def test_ramp_from_a_held_value_relocks():
+    mcu, _ = run_ramp_through_mcu((1.0, 2.0, -2.0), start=(4.0, -3.0, 2.0))
+    assert mcu.loc == pytest.approx([1.0, 2.0, -2.0])
+
+
+def test_ramp_refuses_impossible_parameters():
+    with pytest.raises(RampError, match="margin"):
+        tuning_ramp((1, 1, 1), 0.5, 1.5, 1.0)
+    with pytest.raises(RampError, match="resolution"):
+        tuning_ramp((1, 1, 1), 0.01, 1.5, 0.9, resolution=0.01)
+    with pytest.raises(RampError, match="finite"):
+        tuning_ramp((math.nan, 1, 1), 0.5, 1.5, 0.9)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.tuples(st.floats(-120, 120), st.floats(-120, 120), st.floats(-PI, PI)),
+    st.tuples(st.floats(-120, 120), st.floats(-120, 120), st.floats(-PI, PI)),
+    st.sampled_from(["exact", "seed"]),
+    st.floats(0.3, 0.95),
+)
+def test_ramp_property_any_start_any_target(target, start, rule, margin):
+    start_q = tuple(I2C_SEED.quantize(v) for v in start)
+    mcu, _ = run_ramp_through_mcu(target, start=start_q, params=McuParams(angle_rule=rule), margin=margin)
+    want = [I2C_SEED.quantize(v) for v in target]
+    assert mcu.loc[0] == pytest.approx(want[0], abs=1e-9)
+    assert mcu.loc[1] == pytest.approx(want[1], abs=1e-9)
+    assert abs(math.remainder(mcu.loc[2] - want[2], 2 * PI)) < 1e-9
+    assert sum(mcu.counters.rejected.values()) == 0

@@ -1,0 +1,86 @@
+"""``lidar``: runs the RPLIDAR driver on ``config.lidar.port`` and publishes ``scan`` (LaserScan,
+laser frame, counter-clockwise, valid points only, sorted by angle).
+
+In simulation the sim world fills ``config.lidar.port`` with the emulator's pty path before the
+services start (``ctx.extras["lidar_port"]``, when present, takes precedence).
+
+Health counters: revolutions, points, bad_packets, good_packets, discarded_bytes, reconnects,
+resets, rate_hz, state, device model / firmware / hardware / serial, device health, scan mode.
+The service is degraded while the device is missing, refuses the configured mode, or stays in
+Error after the allowed RESETs (then it waits ``lidar.health_retry_s`` before trying again, so a
+repaired sensor comes back without a daemon restart).
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+from ..drivers.rplidar import LidarDriver, LidarHealthError, LidarModeError, RPLidarDriver
+from ..service import Service
+
+
+class LidarService(Service):
+    kind = "lidar"
+
+    async def start(self) -> None:
+        cfg = self.config.lidar
+        port = self.ctx.extras.get("lidar_port") or cfg.port
+        if port != cfg.port:
+            cfg = cfg.model_copy(update={"port": port})
+        self.lidar_config = cfg
+        self.driver: LidarDriver = self.ctx.extras.get("lidar_driver") or RPLidarDriver(cfg, self.clock, log=self.log)
+        self.health.set("port", cfg.port)
+        self.health.set("scan_mode_wanted", cfg.scan_mode)
+        self._sync()
+
+    def _sync(self) -> None:
+        for key, value in self.driver.status.counters().items():
+            if key == "last_error":
+                continue
+            self.health.set(key, round(value, 3) if isinstance(value, float) else value)
+
+    async def _watch(self) -> None:
+        """Keep health current between scans: the driver reconnects on its own, silently."""
+        while True:
+            await self.clock.sleep(0.5)
+            self._sync()
+            st = self.driver.status
+            if st.state in ("disconnected", "connecting") and st.last_error:
+                self.health.degrade(f"lidar {st.state}: {st.last_error}")
+
+    async def run(self) -> None:
+        cfg = self.lidar_config
+        watcher = asyncio.get_running_loop().create_task(self._watch(), name="lidar.health")
+        try:
+            while True:
+                try:
+                    async for scan in self.driver.scans():
+                        self.bus.publish("scan", scan)
+                        self._sync()
+                        if self.health.degraded_reason:
+                            self.health.recover()
+                            self.log.info("lidar_scanning", mode=self.driver.status.mode, model=self.driver.status.model)
+                    return  # the driver was closed
+                except LidarModeError as exc:
+                    # a configuration problem: retrying soon cannot help, but the unit may be swapped
+                    self._report(f"scan mode unavailable: {exc}")
+                    await self.clock.sleep(cfg.health_retry_s)
+                except LidarHealthError as exc:
+                    self._report(f"device unhealthy: {exc}")
+                    await self.clock.sleep(cfg.health_retry_s)
+        finally:
+            watcher.cancel()
+
+    def _report(self, reason: str) -> None:
+        self._sync()
+        self.health.error(reason)
+        self.health.degrade(reason)
+        self.log.error("lidar_unusable", reason=reason)
+
+    async def stop(self) -> None:
+        driver = getattr(self, "driver", None)
+        if driver is not None:
+            try:
+                await asyncio.wait_for(driver.close(), timeout=2.0)
+            except (asyncio.TimeoutError, OSError):
+                pass

@@ -622,6 +622,11 @@ def cli_main(args: argparse.Namespace) -> int:
 
     async def main() -> None:
         emu = LidarEmulator(cfg, source, clock, seed=args.seed, link=args.link)
+        import signal
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            loop.add_signal_handler(sig, task.cancel)  # so the pty link is removed on kill
         emu.set_health({"good": 0, "warning": 1, "error": 2}[args.health], 0x0 if args.health == "good" else 0x8001)
         print(emu.path, flush=True)
         print(f"RPLIDAR {emu.info.model_name} fw {emu.info.firmware_str} emulated on {emu.path} (256000 baud); "
@@ -633,6 +638,6 @@ def cli_main(args: argparse.Namespace) -> int:
 
     try:
         asyncio.run(main())
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, asyncio.CancelledError):
         pass
     return 0

@@ -42,6 +42,14 @@ class AmclConfig(Section):
     odom_alpha4: float = Field(0.2, ge=0, description="translation noise from rotation")
     initial_pose: InitialPose = Field(default_factory=InitialPose)
     global_localization_at_start: bool = Field(False, description="spread particles over all free space at start")
+    global_localization_particles: int = Field(
+        100000, ge=10, description="particles spread by global localization; the first resampling "
+        "brings the set back within [min_particles, max_particles] (one dense importance-sampling step)")
+    nonfree_log_penalty: float = Field(
+        -13.8, le=0, description="log-weight added to a particle standing in an occupied, unknown or "
+        "off-map cell (-13.8 = factor 1e-6; 0 disables)")
+    localized_max_std_xy_m: float = Field(0.15, gt=0, description="localized when the largest position std dev is below (m)")
+    localized_max_std_theta_rad: float = Field(0.1, gt=0, description="... and the heading std dev is below (rad)")
     particles_publish_every: int = Field(5, ge=1, description="publish amcl/particles every N filter updates")
     particles_publish_max: int = Field(500, ge=1, description="at most this many particles per amcl/particles message")
     seed: int | None = Field(None, description="random seed (None: from the OS)")

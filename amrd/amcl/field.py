@@ -1,0 +1,130 @@
+"""The likelihood-field laser model's precomputation (Thrun et al., Probabilistic Robotics §6.4).
+
+For every map cell: the exact Euclidean distance d to the nearest obstacle surface (see
+``distance_field(surface=True)``), saturated at ``max_dist``, and the log-probability of a beam endpoint falling there,
+
+    log p(z) = log( z_hit * exp(-d^2 / (2 sigma_hit^2)) + z_rand / range_max ),
+
+the same unnormalised mixture ROS / Nav2 amcl evaluate per beam, but tabulated once so a beam
+costs one float32 load. Endpoints off the map count as d = max_dist. The free cells are kept
+as flat indices for drawing random particles (global localization, recovery).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ..maps.grid import OccupancyGrid
+from .kernels import distance_tables
+
+
+@dataclasses.dataclass(frozen=True)
+class FieldParams:
+    z_hit: float = 0.95
+    z_rand: float = 0.05
+    sigma_hit_m: float = 0.2
+    max_dist_m: float = 2.0
+    range_max_m: float = 25.0
+    occupied_threshold: int = 65  # ROS occupied_thresh 0.65 in percent
+    free_threshold: int = 20  # cells below this (and known) are free, ROS free_thresh 0.196
+
+    def __post_init__(self) -> None:
+        for name in ("z_hit", "z_rand"):
+            v = getattr(self, name)
+            if not (0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
+        if self.z_hit + self.z_rand <= 0.0:
+            raise ValueError("z_hit + z_rand must be > 0")
+        for name in ("sigma_hit_m", "max_dist_m", "range_max_m"):
+            v = getattr(self, name)
+            if not (v > 0.0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+        if not (0 < self.free_threshold <= self.occupied_threshold <= 100):
+            raise ValueError(f"need 0 < free_threshold <= occupied_threshold <= 100, got "
+                             f"{self.free_threshold}, {self.occupied_threshold}")
+
+    def log_pz(self, dist: np.ndarray) -> np.ndarray:
+        d = np.minimum(np.asarray(dist, dtype=np.float64), self.max_dist_m)
+        return np.log(self.z_hit * np.exp(-0.5 * (d / self.sigma_hit_m) ** 2) + self.z_rand / self.range_max_m)
+
+
+def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, params: FieldParams | None,
+            surface: bool):
+    occ = np.ascontiguousarray(occupied, dtype=np.uint8)
+    if occ.ndim != 2 or occ.size == 0:
+        raise ValueError(f"occupied mask must be a non-empty 2-D array, got shape {occ.shape}")
+    h, w = occ.shape
+    max_cells = h + w if max_dist is None else int(math.ceil(max_dist / resolution)) + 1
+    d2 = np.arange(max_cells * max_cells + 1, dtype=np.float64)
+    lut_dist = np.sqrt(d2) * resolution
+    if surface:
+        lut_dist = np.maximum(lut_dist - 0.5 * resolution, 0.0)
+    if max_dist is not None:
+        np.minimum(lut_dist, max_dist, out=lut_dist)
+    lut_logpz = params.log_pz(lut_dist) if params is not None else np.zeros_like(lut_dist)
+    lut_dist32, lut_logpz32 = lut_dist.astype(np.float32), lut_logpz.astype(np.float32)
+    dist = np.zeros(occ.shape, dtype=np.float32)
+    logpz = np.full(occ.shape, lut_logpz32[0], dtype=np.float32)
+    distance_tables(occ, max_cells, lut_dist32, lut_logpz32, dist, logpz)  # the cells outside walls
+    if surface and occ.any():
+        # inside the walls: distance to the free side, so the field is symmetric about the surface
+        distance_tables(np.ascontiguousarray(occ ^ 1), max_cells, lut_dist32, lut_logpz32, dist, logpz)
+    return dist, logpz
+
+
+def distance_field(occupied: np.ndarray, resolution: float, max_dist: float | None = None, *,
+                   surface: bool = False) -> np.ndarray:
+    """Exact Euclidean distance (m) from every cell centre to the nearest occupied cell centre.
+
+    ``occupied``: bool/uint8 H x W. Saturates at ``max_dist``; with ``max_dist=None`` cells of
+    a map without any obstacle get the (h + w) cells bound. float32 result, 0 on obstacles.
+
+    ``surface=True`` gives the distance to the obstacle *surface* instead: half a cell less for
+    cells outside the obstacles, and for the obstacle cells their distance to the free side less
+    half a cell. A beam ends on the boundary of the cell it hits; centre-to-centre distances
+    would put the minimum half a cell inside the wall and pull every pose towards the nearest
+    wall (about 2 cm at 0.05 m cells), the symmetric field does not.
+    """
+    return _tables(occupied, resolution, max_dist, None, surface)[0]
+
+
+class LikelihoodField:
+    """Precomputed tables of one map for the measurement kernel."""
+
+    def __init__(self, grid: OccupancyGrid, params: FieldParams | None = None) -> None:
+        self.grid = grid
+        self.params = params or FieldParams()
+        p = self.params
+        occupied = grid.data >= p.occupied_threshold
+        self.distance, self.log_pz = _tables(occupied, grid.resolution, p.max_dist_m, p, True)
+        self.log_pz_outside = float(p.log_pz(np.array(p.max_dist_m)))
+        self.free = np.ascontiguousarray((grid.data >= 0) & (grid.data < p.free_threshold), dtype=np.uint8)
+        # flat indices, not coordinates: 4 bytes per free cell (14 MB on a 2048^2 floor plan)
+        self.free_idx = np.flatnonzero(self.free.ravel()).astype(np.int32)
+        ox, oy, yaw = grid.origin
+        self.origin_x, self.origin_y = float(ox), float(oy)
+        self.cos_yaw, self.sin_yaw = math.cos(yaw), math.sin(yaw)
+        self.inv_res = 1.0 / grid.resolution
+
+    @property
+    def n_free(self) -> int:
+        return int(self.free_idx.shape[0])
+
+    def random_free_poses(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n poses uniform over the free cells (uniform inside each cell), uniform heading."""
+        cells = self.free_idx[rng.integers(0, self.n_free, n)].astype(np.int64)
+        w = self.grid.width
+        lx = (cells % w + rng.random(n)) * self.grid.resolution
+        ly = (cells // w + rng.random(n)) * self.grid.resolution
+        out = np.empty((n, 3))
+        out[:, 0] = self.origin_x + self.cos_yaw * lx - self.sin_yaw * ly
+        out[:, 1] = self.origin_y + self.sin_yaw * lx + self.cos_yaw * ly
+        out[:, 2] = rng.uniform(-np.pi, np.pi, n)
+        return out
+
+    def is_free(self, x: float, y: float) -> bool:
+        r, c = self.grid.world_to_cell(x, y)
+        return bool(self.grid.in_bounds(r, c)) and bool(self.free[int(r), int(c)])

@@ -1,0 +1,362 @@
+"""Adaptive Monte Carlo localization (seed §2.3 Fig. 2.10; Thrun, Burgard, Fox ch. 8; Fox 2003).
+
+``ParticleFilter`` owns the particle set and runs the compiled kernels: odometry motion model,
+likelihood-field weighting, KLD-sampling systematic resampling with random-particle injection,
+and the cluster estimate. ``Amcl`` is the localizer on top: it gates filter updates on the
+odometry motion (update_min_d / update_min_a), tracks the recovery averages w_slow / w_fast,
+applies the resample interval and selective resampling, and turns the estimate into the
+``map -> odom`` correction.
+
+Pure numerics: arrays in, arrays and dataclasses out; no bus, no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import statistics
+import time
+
+import numpy as np
+
+from ..config.amcl import AmclConfig
+from ..geometry import compose, inverse, wrap_angle
+from ..maps.grid import OccupancyGrid
+from . import kernels as K
+from .field import FieldParams, LikelihoodField
+
+Pose2 = tuple[float, float, float]
+
+# Translations below this are pure rotations for the motion model: the direction of travel of
+# a sub-millimetre step is noise (ROS amcl uses the same idea with 1 cm).
+_MIN_TRANS_FOR_HEADING_M = 1e-3
+
+
+class AmclError(ValueError):
+    """Bad input to the localizer (malformed pose, covariance, scan, map)."""
+
+
+def field_params(config: AmclConfig) -> FieldParams:
+    return FieldParams(
+        z_hit=config.laser_z_hit,
+        z_rand=config.laser_z_rand,
+        sigma_hit_m=config.laser_sigma_hit_m,
+        max_dist_m=config.laser_likelihood_max_dist_m,
+        range_max_m=config.laser_max_range_m,
+    )
+
+
+def odometry_increment(p0: Pose2, p1: Pose2) -> tuple[float, float, float]:
+    """(rot1, trans, rot2) of the odometry motion model between two odometry poses."""
+    dx, dy = p1[0] - p0[0], p1[1] - p0[1]
+    trans = math.hypot(dx, dy)
+    rot1 = wrap_angle(math.atan2(dy, dx) - p0[2]) if trans >= _MIN_TRANS_FOR_HEADING_M else 0.0
+    rot2 = wrap_angle(p1[2] - p0[2] - rot1)
+    return rot1, trans, rot2
+
+
+def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """Standard deviations of (rot1, trans, rot2) from alpha1..alpha4 (variance form, PR table 5.6).
+
+    A rotation of nearly pi (driving backwards) is as small a turn as a rotation near 0, so the
+    noise uses the smaller of the two (ROS amcl does the same).
+    """
+    a1, a2, a3, a4 = alphas
+    r1 = min(abs(rot1), abs(wrap_angle(rot1 - math.pi)))
+    r2 = min(abs(rot2), abs(wrap_angle(rot2 - math.pi)))
+    sd_rot1 = math.sqrt(a1 * r1 * r1 + a2 * trans * trans)
+    sd_trans = math.sqrt(a3 * trans * trans + a4 * (r1 * r1 + r2 * r2))
+    sd_rot2 = math.sqrt(a1 * r2 * r2 + a2 * trans * trans)
+    return sd_rot1, sd_trans, sd_rot2
+
+
+def beam_endpoints(ranges: np.ndarray, bearings: np.ndarray, *, range_min: float, range_max: float,
+                   max_beams: int, mount: Pose2) -> tuple[np.ndarray, np.ndarray]:
+    """Endpoints in base_link of at most ``max_beams`` valid beams, evenly spread over the scan.
+
+    Beams that are not finite or outside [range_min, range_max) are dropped first, so the chosen
+    beams are all usable (ROS amcl picks every k-th beam and then skips the invalid ones).
+    """
+    r = np.asarray(ranges, dtype=np.float64).ravel()
+    b = np.asarray(bearings, dtype=np.float64).ravel()
+    if r.shape != b.shape:
+        raise AmclError(f"scan: {r.size} ranges but {b.size} bearings")
+    ok = np.isfinite(r) & np.isfinite(b) & (r >= range_min) & (r < range_max)
+    idx = np.flatnonzero(ok)
+    if idx.size > max_beams:
+        idx = idx[np.round(np.linspace(0, idx.size - 1, max_beams)).astype(np.int64)]
+    rr, bb = r[idx], b[idx]
+    mx, my, mt = mount
+    lx, ly = rr * np.cos(bb + mt), rr * np.sin(bb + mt)
+    return np.ascontiguousarray(mx + lx), np.ascontiguousarray(my + ly)
+
+
+def _table_size(n: int) -> int:
+    return 1 << max(4, int(math.ceil(math.log2(2 * max(n, 1)))))
+
+
+def _validate_cov(cov) -> np.ndarray:
+    c = np.asarray(cov, dtype=np.float64)
+    if c.shape != (3, 3):
+        raise AmclError(f"covariance must be 3x3, got shape {c.shape}")
+    if not np.all(np.isfinite(c)):
+        raise AmclError("covariance must be finite")
+    if not np.allclose(c, c.T, atol=1e-9):
+        raise AmclError("covariance must be symmetric")
+    if np.min(np.linalg.eigvalsh(c)) < -1e-12:
+        raise AmclError("covariance must be positive semi-definite")
+    return c
+
+
+class ParticleFilter:
+    """The particle set and the kernels that act on it."""
+
+    def __init__(self, field: LikelihoodField, config: AmclConfig, *, seed: int | None = None) -> None:
+        if config.min_particles > config.max_particles:
+            raise AmclError(f"min_particles {config.min_particles} > max_particles {config.max_particles}")
+        self.field = field
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.capacity = max(config.max_particles, config.global_localization_particles)
+        cap = self.capacity
+        self.poses = np.zeros((cap, 3))
+        self.weights = np.zeros(cap)
+        self.n = 0
+        self._scratch = np.empty(cap)
+        self._noise = np.empty((cap, 3))
+        self._buf = np.empty((config.max_particles, 3))
+        self._keys = np.full(_table_size(cap), -1, dtype=np.int64)
+        self._vals = np.zeros(self._keys.shape[0], dtype=np.int64)
+        self._bins = np.zeros((cap, 3), dtype=np.int64)
+        self._label = np.zeros(cap, dtype=np.int64)
+        self._inv_bxy = 1.0 / config.kld_bin_xy_m
+        self._n_th = max(1, int(math.ceil(2.0 * math.pi / config.kld_bin_theta_rad)))
+        self._inv_bth = self._n_th / (2.0 * math.pi)
+        self._kld_z = statistics.NormalDist().inv_cdf(config.kld_z)
+
+    # --- initialisation ---------------------------------------------------------------------
+    def set_gaussian(self, mean: Pose2, cov: np.ndarray, n: int | None = None) -> None:
+        """Draw n particles (default max_particles) from N(mean, cov)."""
+        n = self.config.max_particles if n is None else int(n)
+        c = _validate_cov(cov)
+        # eigen-decomposition instead of Cholesky: accepts a singular (e.g. exact heading) cov
+        vals, vecs = np.linalg.eigh(c)
+        draw = self.rng.standard_normal((n, 3)) * np.sqrt(np.clip(vals, 0.0, None))
+        p = draw @ vecs.T + np.asarray(mean, dtype=np.float64)
+        p[:, 2] = np.mod(p[:, 2] + np.pi, 2 * np.pi) - np.pi
+        self._set(p)
+
+    def set_uniform(self, n: int | None = None) -> None:
+        """Spread n particles (default global_localization_particles) over the free space."""
+        f = self.field
+        if f.n_free == 0:
+            raise AmclError("the map has no free cell to spread particles over")
+        n = self.config.global_localization_particles if n is None else int(n)
+        self._set(f.random_free_poses(self.rng, n))
+
+    def _set(self, p: np.ndarray) -> None:
+        n = p.shape[0]
+        if not 1 <= n <= self.capacity:
+            raise AmclError(f"particle count {n} outside [1, {self.capacity}]")
+        self.poses[:n] = p
+        self.weights[:n] = 1.0 / n
+        self.n = n
+
+    # --- the three steps --------------------------------------------------------------------
+    def predict(self, rot1: float, trans: float, rot2: float) -> None:
+        c = self.config
+        sd = motion_noise(rot1, trans, rot2, (c.odom_alpha1, c.odom_alpha2, c.odom_alpha3, c.odom_alpha4))
+        noise = self._noise[: self.n]
+        noise[:] = self.rng.standard_normal((self.n, 3)) if any(sd) else 0.0
+        K.sample_motion(self.poses, self.n, rot1, trans, rot2, sd[0], sd[1], sd[2], self._noise)
+
+    def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float]:
+        """Measurement update with beam endpoints in base_link. Returns (log sum w p(z|x), N_eff)."""
+        f = self.field
+        log_total, sq = K.weigh_particles(
+            self.poses, self.weights, self.n, ex, ey, ex.shape[0], f.log_pz, f.free,
+            f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside,
+            self.config.nonfree_log_penalty, self._scratch)
+        return float(log_total), 1.0 / sq
+
+    def resample(self, p_random: float) -> int:
+        c = self.config
+        f = self.field
+        n_max = c.max_particles
+        if p_random > 0.0 and f.n_free > 0:
+            rand_u = self.rng.random(n_max)
+            rand_cell = self.rng.integers(0, f.n_free, n_max)
+            rand_jit = self.rng.random((n_max, 3))
+        else:
+            p_random = 0.0
+            rand_u = np.empty(0)
+            rand_cell = np.empty(0, dtype=np.int64)
+            rand_jit = np.empty((0, 3))
+        u1, u2 = self.rng.random(2)
+        self._keys.fill(-1)
+        m = K.kld_resample(
+            self.poses, self.weights, self.n, c.min_particles, n_max, u1, u2, p_random,
+            rand_u, rand_cell, rand_jit, f.free_idx, f.grid.width, f.grid.resolution,
+            f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw,
+            self._inv_bxy, self._inv_bth, self._n_th, c.kld_err, self._kld_z,
+            self._keys, self._buf, self.poses)
+        self.n = int(m)
+        self.weights[: self.n] = 1.0 / self.n
+        return self.n
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """(mean, covariance 3x3, number of clusters, weight of the chosen cluster)."""
+        mean = np.zeros(3)
+        cov = np.zeros((3, 3))
+        self._keys.fill(-1)
+        ncl, w = K.cluster_estimate(self.poses, self.weights, self.n, self._inv_bxy, self._inv_bth,
+                                    self._n_th, self._keys, self._vals, self._bins, self._label, mean, cov)
+        return mean, cov, int(ncl), float(w)
+
+    def particles(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.poses[: self.n], self.weights[: self.n]
+
+
+@dataclasses.dataclass
+class UpdateResult:
+    pose: Pose2  # base_link in map
+    covariance: np.ndarray  # 3x3 over (x, y, theta)
+    map_odom: Pose2  # T_map_odom with compose(map_odom, odom_pose) == pose
+    odom_pose: Pose2  # the odometry pose the scan was associated with
+    particles: int
+    n_eff: float
+    beams: int
+    resampled: bool
+    clusters: int
+    w_slow: float
+    w_fast: float
+    p_random: float
+    duration_s: float
+    localized: bool
+
+
+class Amcl:
+    """The localizer: gating, recovery averages, resampling policy, the map -> odom correction."""
+
+    def __init__(self, config: AmclConfig, laser_mount: Pose2 = (0.0, 0.0, 0.0), *, seed: int | None = None) -> None:
+        self.config = config
+        self.mount = tuple(float(v) for v in laser_mount)
+        self._seed_seq = np.random.SeedSequence(seed)
+        self.field: LikelihoodField | None = None
+        self.pf: ParticleFilter | None = None
+        self.last_odom: Pose2 | None = None
+        self.force_update = True
+        self.w_slow = 0.0
+        self.w_fast = 0.0
+        self.updates = 0
+        self.map_odom: Pose2 = (0.0, 0.0, 0.0)
+        self.last_result: UpdateResult | None = None
+        self.field_build_s = 0.0
+
+    # --- map and initialisation ------------------------------------------------------------
+    def set_map(self, grid: OccupancyGrid) -> None:
+        """Use a new map: rebuild the likelihood field; the first map also places the particles."""
+        t0 = time.perf_counter()
+        field = LikelihoodField(grid, field_params(self.config))
+        self.field_build_s = time.perf_counter() - t0
+        self.field = field
+        if self.pf is None:
+            self.pf = ParticleFilter(field, self.config, seed=self._seed_seq.spawn(1)[0].generate_state(1)[0])
+            if self.config.global_localization_at_start:
+                self.global_localization()
+            else:
+                ip = self.config.initial_pose
+                self.set_initial_pose((ip.x_m, ip.y_m, ip.theta_rad),
+                                      np.diag([ip.sigma_xy_m ** 2, ip.sigma_xy_m ** 2, ip.sigma_theta_rad ** 2]))
+        else:
+            self.pf.field = field
+            self.force_update = True
+
+    def _need_map(self) -> ParticleFilter:
+        if self.pf is None:
+            raise AmclError("no map yet")
+        return self.pf
+
+    def set_initial_pose(self, pose: Pose2, cov: np.ndarray) -> None:
+        pf = self._need_map()
+        if len(pose) != 3 or not all(math.isfinite(float(v)) for v in pose):
+            raise AmclError(f"initial pose must be three finite numbers, got {pose!r}")
+        pf.set_gaussian((float(pose[0]), float(pose[1]), wrap_angle(float(pose[2]))), cov)
+        self._reset_filter_state()
+
+    def global_localization(self) -> None:
+        self._need_map().set_uniform()
+        self._reset_filter_state()
+
+    def _reset_filter_state(self) -> None:
+        self.w_slow = self.w_fast = 0.0
+        self.force_update = True
+        mean, cov, _, _ = self.pf.estimate()  # type: ignore[union-attr]
+        if self.last_odom is not None:
+            self.map_odom = compose(tuple(mean), inverse(self.last_odom))
+
+    # --- the filter step --------------------------------------------------------------------
+    def needs_update(self, odom_pose: Pose2) -> bool:
+        if self.force_update or self.last_odom is None:
+            return True
+        d = compose(inverse(self.last_odom), odom_pose)
+        return math.hypot(d[0], d[1]) > self.config.update_min_d_m or abs(d[2]) > self.config.update_min_a_rad
+
+    def update(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray) -> UpdateResult | None:
+        """One scan with the odometry pose of its stamp; None when the robot has not moved enough."""
+        pf = self._need_map()
+        if len(odom_pose) != 3 or not all(math.isfinite(float(v)) for v in odom_pose):
+            raise AmclError(f"odometry pose must be three finite numbers, got {odom_pose!r}")
+        odom_pose = (float(odom_pose[0]), float(odom_pose[1]), float(odom_pose[2]))
+        if not self.needs_update(odom_pose):
+            return None
+        c = self.config
+        t0 = time.perf_counter()
+        ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
+                                max_beams=c.laser_max_beams, mount=self.mount)
+        if self.last_odom is not None:
+            pf.predict(*odometry_increment(self.last_odom, odom_pose))
+        self.last_odom = odom_pose
+        self.force_update = False
+        nb = int(ex.shape[0])
+        n_eff = 1.0 / float(np.sum(pf.weights[: pf.n] ** 2))
+        if nb > 0:
+            log_total, n_eff = pf.weigh(ex, ey)
+            if math.isfinite(log_total):
+                w_avg = math.exp(log_total / nb)  # per-beam geometric mean: independent of nb
+                if self.w_slow == 0.0:
+                    self.w_slow = w_avg
+                else:
+                    self.w_slow += c.recovery_alpha_slow * (w_avg - self.w_slow)
+                if self.w_fast == 0.0:
+                    self.w_fast = w_avg
+                else:
+                    self.w_fast += c.recovery_alpha_fast * (w_avg - self.w_fast)
+        mean, cov, ncl, _ = pf.estimate()
+        self.updates += 1
+        p_random = 0.0
+        if c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0 and self.w_slow > 0.0:
+            p_random = max(0.0, 1.0 - self.w_fast / self.w_slow)
+        resampled = False
+        if nb > 0 and self.updates % c.resample_interval == 0:
+            if (not c.selective_resampling) or n_eff < 0.5 * pf.n or pf.n > c.max_particles or p_random > 0.0:
+                pf.resample(p_random)
+                resampled = True
+        pose = (float(mean[0]), float(mean[1]), float(mean[2]))
+        self.map_odom = compose(pose, inverse(odom_pose))
+        res = UpdateResult(
+            pose=pose, covariance=cov, map_odom=self.map_odom, odom_pose=odom_pose, particles=pf.n,
+            n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
+            w_fast=self.w_fast, p_random=p_random, duration_s=time.perf_counter() - t0,
+            localized=self.is_localized(cov))
+        self.last_result = res
+        return res
+
+    def is_localized(self, cov: np.ndarray) -> bool:
+        c = self.config
+        sxy = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov[:2, :2])))))
+        return sxy <= c.localized_max_std_xy_m and math.sqrt(max(0.0, float(cov[2, 2]))) <= c.localized_max_std_theta_rad
+
+    def pose_in_map(self, odom_pose: Pose2) -> Pose2:
+        """The continuous pose: the latest correction applied to an odometry pose."""
+        return compose(self.map_odom, odom_pose)

@@ -1,0 +1,410 @@
+"""Compiled kernels of the particle filter (numba, ``cache=True, nogil=True``).
+
+Five kernels (plus small inlined helpers), each called once per filter step (or once per map for the distance transform):
+
+``distance_tables``    exact Euclidean distance transform (Meijster column sweeps, Felzenszwalb
+                       lower envelope along rows, O(cells)) straight into the distance and
+                       log-likelihood tables.
+``sample_motion``      odometry motion model (Thrun et al., Probabilistic Robotics, table 5.6)
+                       applied to every particle with pre-drawn standard normals.
+``weigh_particles``    likelihood-field measurement update: projects the beam endpoints of every
+                       particle into the precomputed log-likelihood table, multiplies the weights
+                       (in the log domain, so 1000 beams cannot underflow) and normalises them.
+``kld_resample``       systematic (low-variance) resampling with random-particle injection and the
+                       KLD-sampling particle count, O(N) with a grid histogram kept in a hash
+                       table (ROS amcl resamples with a linear search per sample, O(N^2)).
+``cluster_estimate``   connected components of the occupied histogram bins, and the weighted mean
+                       and 3x3 covariance of the heaviest cluster (angles on the circle).
+
+Everything here takes arrays and returns arrays or scalars: no I/O, no Python objects.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_BIG = 1.0e20  # "no obstacle in this line" in the distance transform
+_EMPTY = np.int64(-1)
+
+
+# --------------------------------------------------------------------------------------------
+# distance transform
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _lower_envelope_1d(f, n, out, v, z):
+    """1-D squared distance transform of the sampled function f[0:n] (Felzenszwalb 2012)."""
+    k = -1
+    for q in range(n):
+        fq = f[q]
+        if fq >= _BIG:
+            continue  # an infinite parabola never belongs to the envelope
+        if k < 0:
+            k = 0
+            v[0] = q
+            z[0] = -np.inf
+            z[1] = np.inf
+            continue
+        while True:
+            p = v[k]
+            s = ((fq + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+            if s <= z[k]:
+                k -= 1
+                if k < 0:
+                    break
+            else:
+                break
+        k += 1
+        v[k] = q
+        z[k] = s if k > 0 else -np.inf
+        z[k + 1] = np.inf
+    if k < 0:
+        for q in range(n):
+            out[q] = _BIG
+        return
+    j = 0
+    for q in range(n):
+        while z[j + 1] < q:
+            j += 1
+        p = v[j]
+        out[q] = (q - p) * (q - p) + f[p]
+
+
+@njit(cache=True, nogil=True)
+def distance_tables(obstacle, max_cells, lut_dist, lut_logpz, dist_out, logpz_out):
+    """Exact Euclidean distance transform of ``obstacle`` (uint8 H x W), saturated, tabulated.
+
+    Only the cells that are not ``obstacle`` are written (the caller fills the obstacle cells,
+    e.g. with a second pass on the complement).
+
+    Meijster's first phase (per-column distance to the nearest obstacle, two sweeps along rows,
+    contiguous in memory) then Felzenszwalb's lower envelope along each row. Column distances
+    are capped at ``max_cells + 1``: a capped value is still >= the saturation distance, so every
+    result below saturation is exact. The squared distance in cells d2 (an integer, clamped to
+    the LUT size - 1) indexes ``lut_dist`` / ``lut_logpz`` to fill ``dist_out`` / ``logpz_out``
+    (float32 H x W), so the Gaussian is evaluated once per distinct distance, not per cell.
+    """
+    h, w = obstacle.shape
+    cap = max_cells + 1
+    g = np.empty((h, w), dtype=np.int32)
+    for c in range(w):
+        g[0, c] = 0 if obstacle[0, c] else cap
+    for r in range(1, h):
+        for c in range(w):
+            if obstacle[r, c]:
+                g[r, c] = 0
+            else:
+                v = g[r - 1, c] + 1
+                g[r, c] = v if v < cap else cap
+    for r in range(h - 2, -1, -1):
+        for c in range(w):
+            v = g[r + 1, c] + 1
+            if v < g[r, c]:
+                g[r, c] = v
+    f = np.empty(w, dtype=np.float64)
+    d = np.empty(w, dtype=np.float64)
+    v = np.empty(w, dtype=np.int64)
+    z = np.empty(w + 1, dtype=np.float64)
+    top = lut_dist.shape[0] - 1
+    for r in range(h):
+        for c in range(w):
+            gv = g[r, c]
+            f[c] = _BIG if gv >= cap else float(gv) * float(gv)
+        _lower_envelope_1d(f, w, d, v, z)
+        for c in range(w):
+            if obstacle[r, c]:
+                continue
+            dc = d[c]
+            k = top if dc >= top else int(dc)
+            dist_out[r, c] = lut_dist[k]
+            logpz_out[r, c] = lut_logpz[k]
+
+
+# --------------------------------------------------------------------------------------------
+# motion model
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _wrap(a):
+    """Wrap to (-pi, pi] (numba has no math.fmod)."""
+    w = a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
+    if w <= -math.pi:
+        w += 2.0 * math.pi
+    return w
+
+
+@njit(cache=True, nogil=True)
+def sample_motion(poses, n, rot1, trans, rot2, sd_rot1, sd_trans, sd_rot2, noise):
+    """Move poses[0:n] by the odometry increment (rot1, trans, rot2) with Gaussian noise.
+
+    ``noise`` is (>= n, 3) standard normals; the standard deviations come from alpha1..alpha4
+    (computed once per step by the caller, they are the same for every particle).
+    """
+    for i in range(n):
+        r1 = rot1 - sd_rot1 * noise[i, 0]
+        t = trans - sd_trans * noise[i, 1]
+        r2 = rot2 - sd_rot2 * noise[i, 2]
+        th = poses[i, 2]
+        poses[i, 0] += t * math.cos(th + r1)
+        poses[i, 1] += t * math.sin(th + r1)
+        poses[i, 2] = _wrap(th + r1 + r2)
+
+
+# --------------------------------------------------------------------------------------------
+# measurement model
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw, sin_yaw,
+                    inv_res, log_pz_outside, log_nonfree, scratch):
+    """Multiply weights[0:n] by the likelihood-field probability of the beams and normalise.
+
+    ``ex, ey`` (nb): beam endpoints in base_link (laser mount and bearing already applied).
+    ``log_pz`` (H x W float32): per-cell log p(z) of an endpoint there; endpoints off the map get
+    ``log_pz_outside``. A particle whose own cell is not free (``free`` uint8) is multiplied by
+    exp(log_nonfree): a robot cannot stand inside a wall or in unknown space.
+
+    Returns (log of sum_i w_i * p(z | x_i) before normalisation, sum of squared new weights);
+    the first is the filter's estimate of the measurement likelihood (recovery averages), the
+    second gives the effective sample size 1 / sum w^2.
+    """
+    h, w = log_pz.shape
+    best = -np.inf
+    for i in range(n):
+        wi = weights[i]
+        if wi <= 0.0:
+            scratch[i] = -np.inf
+            continue
+        dx = poses[i, 0] - ox
+        dy = poses[i, 1] - oy
+        gx = (cos_yaw * dx + sin_yaw * dy) * inv_res  # particle in grid cells
+        gy = (-sin_yaw * dx + cos_yaw * dy) * inv_res
+        th = poses[i, 2]
+        c = math.cos(th) * cos_yaw + math.sin(th) * sin_yaw  # heading relative to the grid
+        s = math.sin(th) * cos_yaw - math.cos(th) * sin_yaw
+        ll = 0.0
+        col = int(math.floor(gx))
+        row = int(math.floor(gy))
+        if row < 0 or row >= h or col < 0 or col >= w or free[row, col] == 0:
+            ll += log_nonfree
+        for j in range(nb):
+            bx = gx + (c * ex[j] - s * ey[j]) * inv_res
+            by = gy + (s * ex[j] + c * ey[j]) * inv_res
+            col = int(math.floor(bx))
+            row = int(math.floor(by))
+            if row < 0 or row >= h or col < 0 or col >= w:
+                ll += log_pz_outside
+            else:
+                ll += log_pz[row, col]
+        lw = math.log(wi) + ll
+        scratch[i] = lw
+        if lw > best:
+            best = lw
+    if best == -np.inf:  # every weight was zero: nothing to learn, restart uniform
+        for i in range(n):
+            weights[i] = 1.0 / n
+        return -np.inf, 1.0 / n
+    total = 0.0
+    for i in range(n):
+        e = math.exp(scratch[i] - best) if scratch[i] > -np.inf else 0.0
+        weights[i] = e
+        total += e
+    sq = 0.0
+    inv = 1.0 / total
+    for i in range(n):
+        weights[i] *= inv
+        sq += weights[i] * weights[i]
+    return best + math.log(total), sq
+
+
+# --------------------------------------------------------------------------------------------
+# histogram (KLD bins and clusters): open-addressing hash table of integer bin keys
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _bin_key(x, y, th, inv_bxy, inv_bth, n_th):
+    ix = np.int64(math.floor(x * inv_bxy))
+    iy = np.int64(math.floor(y * inv_bxy))
+    it = np.int64(math.floor((th + math.pi) * inv_bth)) % n_th
+    return ix, iy, it
+
+
+@njit(cache=True, nogil=True)
+def _pack(ix, iy, it):
+    # 2^21 bins per axis: +-524 km at 0.5 m bins, far beyond any floor plan
+    return ((ix + 1048576) << 42) | ((iy + 1048576) << 21) | it
+
+
+@njit(cache=True, nogil=True)
+def _slot(keys, key):
+    """Index of key in the table, or of the empty slot where it would go."""
+    mask = keys.shape[0] - 1
+    h = (key * np.int64(0x9E3779B1)) ^ (key >> 29)
+    s = h & mask
+    while keys[s] != _EMPTY and keys[s] != key:
+        s = (s + 1) & mask
+    return s
+
+
+@njit(cache=True, nogil=True)
+def kld_limit(k, kld_err, z):
+    """Fox (2003): particles needed so that the KL distance to the true posterior over k bins is
+    below kld_err with probability quantile z (Wilson-Hilferty approximation of chi-square)."""
+    if k <= 1:
+        return 0
+    a = 2.0 / (9.0 * (k - 1))
+    b = 1.0 - a + math.sqrt(a) * z
+    return int(math.ceil((k - 1) / (2.0 * kld_err) * b * b * b))
+
+
+@njit(cache=True, nogil=True)
+def kld_resample(poses, weights, n, n_min, n_max, u1, u2, p_random, rand_u, rand_cell, rand_jit,
+                 free_idx, grid_w, res, ox, oy, cos_yaw, sin_yaw, inv_bxy, inv_bth, n_th,
+                 kld_err, kld_z, keys, buf, out):
+    """Draw the new particle set into ``out``; returns its size.
+
+    1. n_max low-variance (systematic) draws from weights[0:n] with offset u1, each replaced with
+       probability ``p_random`` (``rand_u``) by a random pose in free space (``free_idx``: flat
+       indices of the free cells of a grid ``grid_w`` wide; ``rand_cell`` picks one, ``rand_jit``
+       in [0, 1)^3 gives the offset inside the cell and the heading). The draws go to ``buf`` and their KLD bins into the hash table ``keys``
+       (size a power of two >= 2 n_max, filled with -1 by the caller).
+    2. The KLD bound for the k occupied bins gives the count m in [n_min, n_max]; m evenly spaced
+       elements of ``buf`` (offset u2) form the new set, so it stays a low-variance sample.
+    """
+    step = 1.0 / n_max
+    u = u1 * step
+    c = weights[0]
+    i = 0
+    k = 0
+    for j in range(n_max):
+        target = u + j * step
+        while c < target and i < n - 1:
+            i += 1
+            c += weights[i]
+        if p_random > 0.0 and rand_u[j] < p_random:
+            cell = free_idx[rand_cell[j]]
+            lx = (cell % grid_w + rand_jit[j, 0]) * res
+            ly = (cell // grid_w + rand_jit[j, 1]) * res
+            buf[j, 0] = ox + cos_yaw * lx - sin_yaw * ly
+            buf[j, 1] = oy + sin_yaw * lx + cos_yaw * ly
+            buf[j, 2] = _wrap((2.0 * rand_jit[j, 2] - 1.0) * math.pi)
+        else:
+            buf[j, 0] = poses[i, 0]
+            buf[j, 1] = poses[i, 1]
+            buf[j, 2] = poses[i, 2]
+        ix, iy, it = _bin_key(buf[j, 0], buf[j, 1], buf[j, 2], inv_bxy, inv_bth, n_th)
+        key = _pack(ix, iy, it)
+        s = _slot(keys, key)
+        if keys[s] == _EMPTY:
+            keys[s] = key
+            k += 1
+    m = kld_limit(k, kld_err, kld_z)
+    if m < n_min:
+        m = n_min
+    if m > n_max:
+        m = n_max
+    stride = n_max / m
+    for j in range(m):
+        src = int((j + u2) * stride)
+        if src >= n_max:
+            src = n_max - 1
+        out[j, 0] = buf[src, 0]
+        out[j, 1] = buf[src, 1]
+        out[j, 2] = buf[src, 2]
+    return m
+
+
+# --------------------------------------------------------------------------------------------
+# clusters and the estimate
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def _find(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@njit(cache=True, nogil=True)
+def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins, label,
+                     mean_out, cov_out):
+    """Group particles into connected histogram bins (26-neighbourhood, heading wraps) and write
+    the weighted mean and covariance of the heaviest cluster. Returns (clusters, its weight).
+
+    ``keys`` / ``vals``: hash table (power of two >= 2 n, keys filled with -1); ``bins`` (n, 3)
+    int64 and ``label`` (n) int64 scratch.
+    """
+    nbins = 0
+    for i in range(n):
+        ix, iy, it = _bin_key(poses[i, 0], poses[i, 1], poses[i, 2], inv_bxy, inv_bth, n_th)
+        key = _pack(ix, iy, it)
+        s = _slot(keys, key)
+        if keys[s] == _EMPTY:
+            keys[s] = key
+            vals[s] = nbins
+            bins[nbins, 0] = ix
+            bins[nbins, 1] = iy
+            bins[nbins, 2] = it
+            nbins += 1
+        label[i] = vals[s]
+    parent = np.arange(nbins)
+    for b in range(nbins):
+        for ddx in range(-1, 2):
+            for ddy in range(-1, 2):
+                for ddt in range(-1, 2):
+                    if ddx == 0 and ddy == 0 and ddt == 0:
+                        continue
+                    key = _pack(bins[b, 0] + ddx, bins[b, 1] + ddy, (bins[b, 2] + ddt) % n_th)
+                    s = _slot(keys, key)
+                    if keys[s] != _EMPTY:
+                        ra = _find(parent, b)
+                        rb = _find(parent, vals[s])
+                        if ra != rb:
+                            parent[max(ra, rb)] = min(ra, rb)
+    # per-root sums
+    wsum = np.zeros(nbins)
+    nclusters = 0
+    for b in range(nbins):
+        if _find(parent, b) == b:
+            nclusters += 1
+    for i in range(n):
+        wsum[_find(parent, label[i])] += weights[i]
+    best = 0
+    for b in range(nbins):
+        if wsum[b] > wsum[best]:
+            best = b
+    # weights sum to 1 after every measurement update; a zero-weight set (never produced by
+    # weigh_particles) falls back to equal weights instead of dividing by zero
+    uniform = wsum[best] <= 0.0
+    wt = 0.0
+    sx = 0.0
+    sy = 0.0
+    sc = 0.0
+    ss = 0.0
+    for i in range(n):
+        if _find(parent, label[i]) == best:
+            wi = 1.0 if uniform else weights[i]
+            wt += wi
+            sx += wi * poses[i, 0]
+            sy += wi * poses[i, 1]
+            sc += wi * math.cos(poses[i, 2])
+            ss += wi * math.sin(poses[i, 2])
+    mx = sx / wt
+    my = sy / wt
+    mt = math.atan2(ss, sc)
+    mean_out[0] = mx
+    mean_out[1] = my
+    mean_out[2] = mt
+    for a in range(3):
+        for b in range(3):
+            cov_out[a, b] = 0.0
+    d = np.empty(3)
+    for i in range(n):
+        if _find(parent, label[i]) == best:
+            wi = (1.0 if uniform else weights[i]) / wt
+            d[0] = poses[i, 0] - mx
+            d[1] = poses[i, 1] - my
+            d[2] = _wrap(poses[i, 2] - mt)
+            for a in range(3):
+                for b in range(3):
+                    cov_out[a, b] += wi * d[a] * d[b]
+    return nclusters, 0.0 if uniform else wt

@@ -1,0 +1,224 @@
+"""Obstacle inflation: which cells the robot's reference point (base_link) may occupy.
+
+Two rules:
+
+* ``seed_square`` -- the seed's boundary increase (§5.1): a cell is an obstacle when its PGM byte
+  is below ``free_threshold_byte`` (250, i.e. p > 0.0196 by eq. 5.1, so unknown 205 counts too);
+  every free cell within B cells of an obstacle in the square (Chebyshev) neighbourhood becomes
+  boundary. The square over-inflates along the diagonals by a factor sqrt(2).
+* ``round`` -- the better default: a cell is inflated when the Euclidean distance between its
+  centre and the centre of the nearest obstacle cell is at most the robot radius (in cells), from
+  an exact Euclidean distance transform (Felzenszwalb & Huttenlocher 2012, separable, linear time).
+
+The result is a cost-class grid in the ``OccupancyGrid`` layout (row 0 at the origin):
+FREE 0, INFLATED 1 (the seed's dark grey boundary), OBSTACLE 2, UNKNOWN 3. Only FREE is traversable
+(UNKNOWN is FREE as well when ``unknown_is_free``). Pure numpy + numba, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+FREE = 0
+INFLATED = 1
+OBSTACLE = 2
+UNKNOWN = 3
+
+
+class InflationError(ValueError):
+    """Bad input to the inflation functions (shape, dtype or parameter)."""
+
+
+def occupancy_threshold_pct(free_threshold_byte: int) -> float:
+    """The occupancy percent equivalent of the seed's byte threshold: byte >= t <=> occ <= this.
+
+    Eq. 5.1: p = (255 - x) / 255, so x >= 250 <=> p <= 5/255 <=> occupancy <= 1.96 %.
+    """
+    if not 0 <= int(free_threshold_byte) <= 255:
+        raise InflationError(f"free_threshold_byte must be in 0..255, got {free_threshold_byte!r}")
+    return 100.0 * (255 - int(free_threshold_byte)) / 255.0
+
+
+def classify_grid(data: np.ndarray, *, free_threshold_byte: int = 250, unknown_is_free: bool = False) -> np.ndarray:
+    """Cost classes (FREE / OBSTACLE / UNKNOWN) of an int8 occupancy grid, before inflation.
+
+    A known cell is FREE when its occupancy is at most the percent equivalent of the byte
+    threshold; an unknown (-1) cell is UNKNOWN, or FREE when ``unknown_is_free``.
+    """
+    d = np.asarray(data)
+    if d.ndim != 2 or d.size == 0:
+        raise InflationError(f"occupancy grid must be a non-empty 2-D array, got shape {d.shape}")
+    if d.dtype != np.int8:
+        raise InflationError(f"occupancy grid must be int8 (-1 unknown, 0..100), got {d.dtype}")
+    limit = occupancy_threshold_pct(free_threshold_byte)
+    cls = np.full(d.shape, OBSTACLE, dtype=np.uint8)
+    cls[(d >= 0) & (d.astype(np.float64) <= limit + 1e-9)] = FREE
+    cls[d < 0] = FREE if unknown_is_free else UNKNOWN
+    return cls
+
+
+def classify_image(image: np.ndarray, *, free_threshold_byte: int = 250, unknown_byte: int | None = None,
+                   unknown_is_free: bool = False) -> np.ndarray:
+    """Cost classes straight from the PGM bytes (top row first), the seed's own rule (§5.1).
+
+    Byte >= threshold: FREE, otherwise OBSTACLE. When ``unknown_byte`` is given (map_saver writes
+    205), those pixels are UNKNOWN (or FREE with ``unknown_is_free``). Returned in the grid layout
+    (row 0 at the origin, i.e. the image flipped upside down).
+    """
+    img = np.asarray(image)
+    if img.ndim != 2 or img.size == 0:
+        raise InflationError(f"map image must be a non-empty 2-D array, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        raise InflationError(f"map image must be uint8 grey bytes, got {img.dtype}")
+    occupancy_threshold_pct(free_threshold_byte)  # validates the threshold
+    cls = np.where(img >= free_threshold_byte, FREE, OBSTACLE).astype(np.uint8)
+    if unknown_byte is not None and unknown_byte < free_threshold_byte:
+        cls[img == unknown_byte] = FREE if unknown_is_free else UNKNOWN
+    return np.ascontiguousarray(cls[::-1])
+
+
+def _sources(cls: np.ndarray) -> np.ndarray:
+    """Cells that push the robot away: obstacles and (not traversable) unknown cells."""
+    return (cls == OBSTACLE) | (cls == UNKNOWN)
+
+
+def inflate_square(cls: np.ndarray, boundary_cells: int) -> np.ndarray:
+    """The seed's boundary increase: FREE cells within ``boundary_cells`` (Chebyshev) of a source
+    become INFLATED. Separable sliding-window maximum through prefix sums (O(cells))."""
+    cls = _check_cls(cls)
+    b = int(boundary_cells)
+    if b < 0:
+        raise InflationError(f"boundary_cells must be >= 0, got {boundary_cells!r}")
+    out = cls.copy()
+    if b == 0:
+        return out
+    src = _sources(cls).astype(np.int32)
+    near = _window_any(_window_any(src, b, axis=0), b, axis=1)
+    out[(cls == FREE) & (near > 0)] = INFLATED
+    return out
+
+
+def _window_any(a: np.ndarray, b: int, axis: int) -> np.ndarray:
+    """out[i] = sum of a[i-b .. i+b] along ``axis`` (clipped at the borders)."""
+    n = a.shape[axis]
+    cs = np.cumsum(a, axis=axis, dtype=np.int64)
+    cs = np.concatenate([np.zeros_like(np.take(cs, [0], axis=axis)), cs], axis=axis)
+    hi = np.minimum(np.arange(n) + b + 1, n)
+    lo = np.maximum(np.arange(n) - b, 0)
+    return np.take(cs, hi, axis=axis) - np.take(cs, lo, axis=axis)
+
+
+def inflate_round(cls: np.ndarray, radius_cells: float) -> np.ndarray:
+    """FREE cells whose centre is within ``radius_cells`` of a source cell's centre -> INFLATED."""
+    cls = _check_cls(cls)
+    r = float(radius_cells)
+    if not (r >= 0.0 and math.isfinite(r)):
+        raise InflationError(f"inflation radius must be a finite number >= 0 (cells), got {radius_cells!r}")
+    out = cls.copy()
+    if r == 0.0:
+        return out
+    d2 = squared_distance_transform(_sources(cls))
+    out[(cls == FREE) & (d2 <= r * r + 1e-9)] = INFLATED
+    return out
+
+
+def squared_distance_transform(sources: np.ndarray) -> np.ndarray:
+    """Exact squared Euclidean distance (in cells) from every cell to the nearest True cell.
+
+    With no source at all every distance is +inf.
+    """
+    s = np.asarray(sources, dtype=bool)
+    if s.ndim != 2:
+        raise InflationError(f"sources must be a 2-D boolean array, got shape {s.shape}")
+    f = np.where(s, 0.0, np.inf)
+    return _edt2d(np.ascontiguousarray(f))
+
+
+@njit(cache=True, nogil=True)
+def _edt1d(f, d, v, z, n):  # pragma: no cover - numba
+    # Lower envelope of parabolas rooted at (q, f[q]); f may hold +inf (no source).
+    k = -1
+    for q in range(n):
+        if f[q] == np.inf:
+            continue
+        if k < 0:
+            k = 0
+            v[0] = q
+            z[0] = -np.inf
+            z[1] = np.inf
+            continue
+        while True:
+            p = v[k]
+            s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * q - 2.0 * p)
+            if s <= z[k]:
+                k -= 1
+                if k < 0:
+                    break
+            else:
+                break
+        if k < 0:
+            k = 0
+            v[0] = q
+            z[0] = -np.inf
+            z[1] = np.inf
+            continue
+        k += 1
+        v[k] = q
+        z[k] = s
+        z[k + 1] = np.inf
+    if k < 0:
+        for q in range(n):
+            d[q] = np.inf
+        return
+    j = 0
+    for q in range(n):
+        while z[j + 1] < q:
+            j += 1
+        p = v[j]
+        d[q] = (q - p) * (q - p) + f[p]
+
+
+@njit(cache=True, nogil=True)
+def _edt2d(f):  # pragma: no cover - numba
+    h, w = f.shape
+    n = max(h, w)
+    tmp = np.empty((h, w))
+    col = np.empty(n)
+    out1 = np.empty(n)
+    v = np.empty(n, dtype=np.int64)
+    z = np.empty(n + 1)
+    for c in range(w):  # along rows (vertical) for each column
+        for r in range(h):
+            col[r] = f[r, c]
+        _edt1d(col, out1, v, z, h)
+        for r in range(h):
+            tmp[r, c] = out1[r]
+    out = np.empty((h, w))
+    for r in range(h):
+        _edt1d(tmp[r], out1, v, z, w)
+        for c in range(w):
+            out[r, c] = out1[c]
+    return out
+
+
+def _check_cls(cls: np.ndarray) -> np.ndarray:
+    c = np.asarray(cls)
+    if c.ndim != 2 or c.size == 0 or c.dtype != np.uint8:
+        raise InflationError(f"cost classes must be a non-empty 2-D uint8 array, got {c.dtype} {c.shape}")
+    if c.max() > UNKNOWN:
+        raise InflationError(f"cost classes must be FREE/INFLATED/OBSTACLE/UNKNOWN (0..3), got a {int(c.max())}")
+    return c
+
+
+def inflate(cls: np.ndarray, *, mode: str, boundary_cells: int = 5, radius_cells: float = 6.0) -> np.ndarray:
+    """Dispatch on the config's ``planner.inflation``."""
+    if mode == "seed_square":
+        return inflate_square(cls, boundary_cells)
+    if mode == "round":
+        return inflate_round(cls, radius_cells)
+    if mode == "none":
+        return _check_cls(cls).copy()
+    raise InflationError(f"inflation mode must be round, seed_square or none, got {mode!r}")

@@ -1,0 +1,296 @@
+"""The global planner: inflated cost classes + grid search + post-processing (seed §5.1-5.3).
+
+``GridPlanner(grid, ...)`` builds the traversability of one map once (inflation, padding, the
+search's scratch arrays); ``plan(start_xy, goal_xy)`` then answers in milliseconds. Points come
+back in the ``map`` frame through the grid's frame alignment (``OccupancyGrid.cell_to_world``,
+the seed's eq. 5.3 with the origin yaw; the seed planned in image pixels and converted each point,
+we search the grid directly -- grid row r is image row H - 1 - r -- which is the same transform).
+
+Post-processing: the optimal 8-connected cell path is shortened by line-of-sight shortcuts on the
+inflated grid (``smooth``), then every segment is split into pieces of at most ``spacing_m``.
+The vertices are kept, so every published point lies on a segment that was checked free: the
+resampled path is collision-free wherever the polyline is.
+
+Refusals raise ``PlanningError`` with a machine-readable ``reason`` and a sentence.
+Pure numpy/numba: no I/O, no bus.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+
+import numpy as np
+
+from ..maps.grid import OccupancyGrid
+from . import inflation as infl
+from . import search
+
+
+class PlanningError(ValueError):
+    """A request the planner refuses; ``reason`` is one of ``REASONS``."""
+
+    REASONS = ("not_a_number", "outside_map", "start_outside_map", "goal_blocked", "start_blocked", "no_path")
+
+    def __init__(self, reason: str, message: str) -> None:
+        assert reason in self.REASONS, reason
+        self.reason = reason
+        super().__init__(message)
+
+
+@dataclasses.dataclass
+class PlanResult:
+    points: np.ndarray          # (N, 2) map-frame points, start first, spacing <= spacing_m
+    vertices: np.ndarray        # (K, 2) map-frame corners of the smoothed polyline
+    cells: np.ndarray           # (M, 2) grid (row, col) of the optimal search path
+    cost_cells: float           # optimal 8-connected cost in cells (before smoothing)
+    length_m: float             # length of the published polyline (m)
+    planning_time_s: float
+    expanded: int               # nodes popped (jump points for JPS)
+    goal_xy: tuple[float, float]
+    goal_snapped: bool
+    start_snapped: bool
+    explored: np.ndarray | None = None  # bool (H, W) cells touched by the search (debug image)
+
+
+def _finite_xy(name: str, xy) -> tuple[float, float]:
+    try:
+        x, y = xy
+        x, y = float(x), float(y)
+    except (TypeError, ValueError):
+        raise PlanningError("not_a_number", f"{name} must be two numbers (x, y), got {xy!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise PlanningError("not_a_number", f"{name} must be finite, got ({x}, {y})")
+    return x, y
+
+
+class GridPlanner:
+    """Plans on one map. Thread-safe (one query at a time; the scratch arrays are shared)."""
+
+    def __init__(self, grid: OccupancyGrid, *, inflation: str = "round", boundary_cells: int = 5,
+                 inflation_radius_m: float = 0.30, free_threshold_byte: int = 250,
+                 unknown_is_free: bool = False, image: np.ndarray | None = None,
+                 algorithm: str = "jps", neighbours: str = "8", heuristic: str = "octile",
+                 ray_count: int = 16, ray_length_cells: int = 10, smooth: bool = True,
+                 spacing_m: float = 0.25, goal_snap_radius_m: float = 0.0) -> None:
+        if not isinstance(grid, OccupancyGrid):
+            raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
+        if algorithm not in ("jps", "astar"):
+            raise ValueError(f"algorithm must be jps or astar, got {algorithm!r}")
+        if neighbours not in ("8", "rays"):
+            raise ValueError(f"neighbours must be '8' or 'rays', got {neighbours!r}")
+        if heuristic not in ("euclidean", "octile"):
+            raise ValueError(f"heuristic must be euclidean or octile, got {heuristic!r}")
+        if not (spacing_m > 0 and math.isfinite(spacing_m)):
+            raise ValueError(f"spacing_m must be a finite number > 0, got {spacing_m!r}")
+        if not (goal_snap_radius_m >= 0 and math.isfinite(goal_snap_radius_m)):
+            raise ValueError(f"goal_snap_radius_m must be a finite number >= 0, got {goal_snap_radius_m!r}")
+        self.grid = grid
+        self.algorithm = "astar" if neighbours == "rays" else algorithm
+        self.neighbours = neighbours
+        self.heuristic = search.H_OCTILE if heuristic == "octile" else search.H_EUCLIDEAN
+        self.smooth = bool(smooth)
+        self.spacing_m = float(spacing_m)
+        self.goal_snap_cells = goal_snap_radius_m / grid.resolution
+        radius_cells = inflation_radius_m / grid.resolution
+        if image is not None:
+            if np.asarray(image).shape != grid.shape:
+                raise ValueError(f"image shape {np.asarray(image).shape} differs from the grid {grid.shape}")
+            raw = infl.classify_image(image, free_threshold_byte=free_threshold_byte,
+                                      unknown_byte=205, unknown_is_free=unknown_is_free)
+        else:
+            raw = infl.classify_grid(grid.data, free_threshold_byte=free_threshold_byte, unknown_is_free=unknown_is_free)
+        self.classes = infl.inflate(raw, mode=inflation, boundary_cells=boundary_cells, radius_cells=radius_cells)
+        # the start may sit in the inflation (the robot brushed a wall): leave it the short way
+        self.start_snap_cells = (boundary_cells * math.sqrt(2.0) if inflation == "seed_square" else radius_cells) + 2.0
+        h, w = grid.shape
+        self.free = np.zeros((h + 2, w + 2), dtype=np.uint8)
+        self.free[1:-1, 1:-1] = self.classes == infl.FREE
+        if max(h, w) + 2 > np.iinfo(np.int16).max:
+            raise ValueError(f"grid {h}x{w} is too large for the jump tables (at most 32765 cells a side)")
+        self._jt = search.jump_tables(self.free) if self.algorithm == "jps" else np.zeros((4, 0), dtype=np.int16)
+        n = (h + 2) * (w + 2)
+        self._stamp = np.zeros(n, dtype=np.int32)
+        self._g = np.zeros(n, dtype=np.float64)
+        self._parent = np.zeros(n, dtype=np.int32)
+        self._explored = np.zeros(n, dtype=np.uint8)
+        self._query = 0
+        self._lock = threading.Lock()
+        if neighbours == "rays":
+            _d, self._ray_cells, self._ray_len, self._ray_mark = search.ray_tables(ray_count, ray_length_cells)
+            self._ray_dirs = _d
+        else:
+            self._ray_dirs = np.zeros((0, 2), dtype=np.int64)
+            self._ray_cells = np.zeros((0, 1, 2), dtype=np.int64)
+            self._ray_len = np.zeros(0, dtype=np.int64)
+            self._ray_mark = np.zeros((0, 1), dtype=np.int64)
+
+    @classmethod
+    def from_config(cls, grid: OccupancyGrid, planner_cfg, robot_cfg, image: np.ndarray | None = None) -> "GridPlanner":
+        radius = planner_cfg.inflation_radius_m if planner_cfg.inflation_radius_m is not None else robot_cfg.footprint.radius_m
+        return cls(grid, inflation=planner_cfg.inflation, boundary_cells=planner_cfg.boundary_cells,
+                   inflation_radius_m=radius, free_threshold_byte=planner_cfg.free_threshold_byte,
+                   unknown_is_free=planner_cfg.unknown_is_free, image=image,
+                   algorithm=planner_cfg.algorithm, neighbours=planner_cfg.neighbours,
+                   heuristic=planner_cfg.heuristic, ray_count=planner_cfg.ray_count,
+                   ray_length_cells=planner_cfg.ray_length_cells, smooth=planner_cfg.smooth,
+                   spacing_m=planner_cfg.path_spacing_m, goal_snap_radius_m=planner_cfg.goal_snap_radius_m)
+
+    # --- queries -----------------------------------------------------------------------------
+    def cell_of(self, xy) -> tuple[int, int] | None:
+        r, c = self.grid.world_to_cell(xy[0], xy[1])
+        r, c = int(r), int(c)
+        return (r, c) if (0 <= r < self.grid.height and 0 <= c < self.grid.width) else None
+
+    def check_goal(self, goal_xy) -> tuple[tuple[int, int], bool]:
+        """The goal cell (snapped when allowed) and whether it was snapped; raises PlanningError."""
+        gx, gy = _finite_xy("goal", goal_xy)
+        cell = self.cell_of((gx, gy))
+        if cell is None:
+            xmin, ymin, xmax, ymax = self.grid.bounds()
+            raise PlanningError("outside_map", f"goal ({gx:.3f}, {gy:.3f}) is outside the map "
+                                f"[{xmin:.2f}, {xmax:.2f}] x [{ymin:.2f}, {ymax:.2f}] m")
+        if self.classes[cell] == infl.FREE:
+            return cell, False
+        what = {infl.OBSTACLE: "an obstacle", infl.INFLATED: "an obstacle's inflation", infl.UNKNOWN: "unknown space"}[int(self.classes[cell])]
+        snapped = self._nearest_free(cell, self.goal_snap_cells)
+        if snapped is None:
+            extra = f" and no free cell within {self.goal_snap_cells * self.grid.resolution:.2f} m" if self.goal_snap_cells > 0 else ""
+            raise PlanningError("goal_blocked", f"goal ({gx:.3f}, {gy:.3f}) is inside {what}{extra}")
+        return snapped, True
+
+    def _nearest_free(self, cell: tuple[int, int], radius_cells: float) -> tuple[int, int] | None:
+        if radius_cells <= 0:
+            return None
+        r0, c0 = cell
+        k = int(math.ceil(radius_cells))
+        rlo, rhi = max(0, r0 - k), min(self.grid.height, r0 + k + 1)
+        clo, chi = max(0, c0 - k), min(self.grid.width, c0 + k + 1)
+        win = self.classes[rlo:rhi, clo:chi] == infl.FREE
+        if not win.any():
+            return None
+        rr, cc = np.nonzero(win)
+        d2 = (rr + rlo - r0) ** 2 + (cc + clo - c0) ** 2
+        i = int(np.argmin(d2))
+        if d2[i] > radius_cells * radius_cells + 1e-9:
+            return None
+        return int(rr[i] + rlo), int(cc[i] + clo)
+
+    def plan(self, start_xy, goal_xy, *, record: bool = False) -> PlanResult:
+        t0 = time.perf_counter()
+        sx, sy = _finite_xy("start", start_xy)
+        goal_cell, goal_snapped = self.check_goal(goal_xy)
+        start_cell = self.cell_of((sx, sy))
+        if start_cell is None:
+            raise PlanningError("start_outside_map", f"start ({sx:.3f}, {sy:.3f}) is outside the map")
+        start_snapped = False
+        if self.classes[start_cell] != infl.FREE:
+            snapped = self._nearest_free(start_cell, self.start_snap_cells)
+            if snapped is None:
+                raise PlanningError("start_blocked", f"start ({sx:.3f}, {sy:.3f}) is inside an obstacle with no free cell "
+                                    f"within {self.start_snap_cells * self.grid.resolution:.2f} m")
+            start_cell, start_snapped = snapped, True
+        cells, cost, expanded, explored = self._search(start_cell, goal_cell, record)
+        if cells is None:
+            raise PlanningError("no_path", f"no collision-free path from ({sx:.3f}, {sy:.3f}) to the goal cell "
+                                f"{goal_cell} ({expanded} nodes expanded)")
+        vertices_cells = search.shortcut(self.free, cells + 1) - 1 if self.smooth else _corners(cells)
+        vx, vy = self.grid.cell_to_world(vertices_cells[:, 0], vertices_cells[:, 1])
+        vertices = np.column_stack([vx, vy])
+        # the robot is somewhere inside its start cell: start the path where it really is
+        vertices[0] = (sx, sy)
+        if not goal_snapped:
+            vertices[-1] = _finite_xy("goal", goal_xy)
+        if len(vertices) == 1:
+            vertices = np.vstack([vertices, vertices])
+        points = densify(vertices, self.spacing_m)
+        length = float(np.sum(np.hypot(*np.diff(vertices, axis=0).T)))
+        return PlanResult(points=points, vertices=vertices, cells=cells, cost_cells=cost, length_m=length,
+                          planning_time_s=time.perf_counter() - t0, expanded=expanded,
+                          goal_xy=(float(vertices[-1, 0]), float(vertices[-1, 1])), goal_snapped=goal_snapped,
+                          start_snapped=start_snapped, explored=explored)
+
+    def search_cells(self, start_cell: tuple[int, int], goal_cell: tuple[int, int], record: bool = False):
+        """Raw grid search between two traversable cells: (cells or None, cost in cells, expanded)."""
+        cells, cost, expanded, _ = self._search(start_cell, goal_cell, record)
+        return cells, cost, expanded
+
+    def _search(self, start_cell, goal_cell, record):
+        w = self.free.shape[1]
+        s = (start_cell[0] + 1) * w + start_cell[1] + 1
+        g = (goal_cell[0] + 1) * w + goal_cell[1] + 1
+        with self._lock:
+            self._query += 1
+            if 2 * self._query + 1 >= np.iinfo(np.int32).max:
+                self._stamp[:] = 0
+                self._query = 1
+            if record:
+                self._explored[:] = 0
+            if self.algorithm == "jps":
+                cost, expanded = search.jps(self.free, self._jt, s, g, self.heuristic, self._stamp, self._g, self._parent,
+                                            self._query, self._explored, record)
+            else:
+                cost, expanded = search.astar(self.free, s, g, self.heuristic, self._stamp, self._g, self._parent,
+                                              self._query, self._explored, record, self._ray_dirs, self._ray_cells,
+                                              self._ray_len, self._ray_mark)
+            explored = None
+            if record:
+                h, ww = self.grid.shape
+                explored = self._explored.reshape(h + 2, ww + 2)[1:-1, 1:-1].astype(bool)
+            if cost < 0:
+                return None, math.inf, int(expanded), explored
+            cells = search.reconstruct(self._parent, g, w) - 1
+        return cells, float(cost), int(expanded), explored
+
+    def warm_up(self) -> None:
+        """Compile (or load from the cache) every kernel this planner uses, on a tiny grid."""
+        warm_up_kernels()
+
+
+def _corners(cells: np.ndarray) -> np.ndarray:
+    """Drop the cells where the direction does not change (the unsmoothed polyline)."""
+    if len(cells) <= 2:
+        return cells
+    d = np.diff(cells, axis=0)
+    turn = np.any(d[1:] != d[:-1], axis=1)
+    keep = np.concatenate([[True], turn, [True]])
+    return cells[keep]
+
+
+def densify(vertices: np.ndarray, spacing: float) -> np.ndarray:
+    """Points along the polyline with every vertex kept and no gap longer than ``spacing``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    out = [v[:1]]
+    for a, b in zip(v[:-1], v[1:]):
+        seg = float(np.hypot(*(b - a)))
+        n = max(1, int(math.ceil(seg / spacing - 1e-9)))
+        t = np.arange(1, n + 1, dtype=np.float64)[:, None] / n
+        out.append(a + (b - a) * t)
+    pts = np.vstack(out)
+    # zero-length segments (start == first vertex) would repeat a point
+    keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-9])
+    pts = pts[keep]
+    if len(pts) == 1:
+        pts = np.vstack([pts, pts])
+    return pts
+
+
+def warm_up_kernels() -> None:
+    free = np.zeros((6, 6), dtype=np.uint8)
+    free[1:-1, 1:-1] = 1
+    n = free.size
+    stamp = np.zeros(n, dtype=np.int32)
+    g = np.zeros(n)
+    parent = np.zeros(n, dtype=np.int32)
+    explored = np.zeros(n, dtype=np.uint8)
+    s, e = 1 * 6 + 1, 4 * 6 + 4
+    search.jps(free, search.jump_tables(free), s, e, 1, stamp, g, parent, 1, explored, False)
+    cells = search.reconstruct(parent, e, 6)
+    search.shortcut(free, cells)
+    dirs, rc, rl, rm = search.ray_tables(8, 3)
+    search.astar(free, s, e, 0, stamp, g, parent, 2, explored, True, dirs, rc, rl, rm)
+    search.astar(free, s, e, 1, stamp, g, parent, 3, explored, False, np.zeros((0, 2), dtype=np.int64),
+                 np.zeros((0, 1, 2), dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, 1), dtype=np.int64))
+    infl.squared_distance_transform(np.eye(4, dtype=bool))

@@ -41,8 +41,9 @@ class AckedValue:
     """One value that must reach the MCU: sent, then resent every ``timeout`` until ``matches``
     says the echo equals it, at most ``max_retries`` resends (then given up until a new value)."""
 
-    def __init__(self, name: str, timeout: float, max_retries: int, counters: Callable[[str], None]) -> None:
+    def __init__(self, name: str, timeout: float, max_retries: int, counters: Callable[[str], None], rearm: bool = True) -> None:
         self.name = name
+        self.rearm = rearm  # an echo that stops matching after the ack sends the value again
         self.timeout = timeout
         self.max_retries = max_retries
         self._count = counters
@@ -82,6 +83,13 @@ class AckedValue:
         if self.state in ("pending", "given_up") and matches and (not need_send or self.first_sent is not None):
             self.state = "acked"
             self._count("acked")
+        elif self.state == "acked" and not matches and self.rearm:
+            # the MCU's copy changed after it had the right value (a corrupted write landed on
+            # this data address): deliver it again
+            self.state = "pending"
+            self.retries = 0
+            self.last_sent = None
+            self._count("rearmed")
 
 
 def _uart_echo_of(codec_quantize: Callable[[float], float], v: float) -> float:
@@ -101,13 +109,14 @@ class I2CWriterService(Service):
         self.i2c: I2CBus = make_i2c_bus(self.config, self.ctx.extras)
         self._owns_bus = m.i2c.backend != "sim"
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="i2c") if self.i2c.blocking else None
-        for key in ("sent", "resent", "acked", "given_up", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
+        for key in ("sent", "resent", "acked", "given_up", "rearmed", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
             self.health.set(key, 0)
         self.health.set("locked", False)
         cnt = self.health.inc
         self.path_ack = AckedValue("path", self.w.ack_timeout_s, self.w.max_retries, cnt)
         self.enable_ack = AckedValue("enable", self.w.ack_timeout_s, self.w.max_retries, cnt)
-        self.keyboard_ack = AckedValue("keyboard", self.w.ack_timeout_s, self.w.max_retries, cnt)
+        # a keyboard motion ends by itself after its second: its echo stops matching, by design
+        self.keyboard_ack = AckedValue("keyboard", self.w.ack_timeout_s, self.w.max_retries, cnt, rearm=False)
         self.enable_ack.set((0, 0))  # the MCU powers up with both bits cleared; make sure it agrees
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.target_sub = self.bus.subscribe("tracker/target", TrackerTarget, maxsize=1)
@@ -123,6 +132,7 @@ class I2CWriterService(Service):
         self._last_match = 0.0
         self._target: TrackerTarget | None = None
         self._target_time = -math.inf
+        self._path_ever_acked = False
         self._tasks: list[asyncio.Task[None]] = []
 
     # --- I2C writes -----------------------------------------------------------------------------
@@ -268,11 +278,12 @@ class I2CWriterService(Service):
             self._last_match = now
             self.health.set("locked", True)
         # streaming
-        if self._jump_too_large(pose):
-            self._start_ramp(pose, self._last_sent_pose or (0.0, 0.0, 0.0))
-            await self._send_pose(self._ramp.pop(0), now)
-            self.health.inc("ramp_steps")
-            return
+        if self._last_sent_pose is not None and self._jump_too_large(pose):
+            self._start_ramp(pose, self._last_sent_pose)
+            if self._ramp:
+                await self._send_pose(self._ramp.pop(0), now)
+                self.health.inc("ramp_steps")
+                return
         await self._send_pose(pose, now)
         if self._echo_pose() is not None and now - self._last_match > self.w.lock_timeout_s:
             echo = self._echo_pose()
@@ -296,7 +307,14 @@ class I2CWriterService(Service):
         lrb = 1 if self.loc_state == "streaming" else 0
         prb = 0
         t = self._target
-        if t is not None and now - self._target_time <= self.w.target_timeout_s and self.path_ack.state == "acked":
+        fresh = t is not None and now - self._target_time <= self.w.target_timeout_s
+        if self.path_ack.state == "acked":
+            self._path_ever_acked = True
+        elif not fresh:
+            self._path_ever_acked = False
+        # while the next point is being delivered the MCU keeps driving to the previous one (as
+        # on the seed's robot) instead of stopping at every path point
+        if t is not None and fresh and self._path_ever_acked:
             prb = 1
             pose = self.pose_sub.latest()
             if t.final and pose is not None and math.hypot(pose.x - t.x, pose.y - t.y) < self.config.tracker.goal_tolerance_m:

@@ -1,0 +1,303 @@
+"""The MCU link end to end: i2c_writer -> simulated I2C bus -> MCU emulator -> real pty -> uart_reader.
+
+Until ``amrd.bus`` is in, the services talk through ``FakeBus`` below (the same API as
+docs/architecture.md, payloads really encoded and decoded); the zenoh test at the end runs once
+the bus lands.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import math
+import os
+import tempfile
+
+import pytest
+import structlog
+
+from amrd.clock import Clock
+from amrd.config import config_from_dict
+from amrd.drivers.i2c import SimulatedI2CBus
+from amrd.messages.types import KeyboardCommand, McuFeedback, Pose, TrackerTarget, WheelCommand
+from amrd.protocol.fixedpoint import I2C_SEED
+from amrd.service import HealthCounters, ServiceContext
+from amrd.services.i2c_writer import I2CWriterService
+from amrd.services.uart_reader import UartReaderService
+from amrd.sim.mcu_emulator import McuEmulator
+
+TIME_SCALE = 4.0  # sim seconds per wall second: the whole link runs faster than real time
+
+
+class FakeSub:
+    def __init__(self, typ, maxsize):
+        self.typ = typ
+        self.q = collections.deque(maxlen=maxsize)
+        self._latest = None
+        self._event = asyncio.Event()
+        self.closed = False
+        self.errors = 0
+
+    def _put(self, payload):
+        msg = self.typ.decode(payload)
+        self.q.append(msg)
+        self._latest = msg
+        self._event.set()
+
+    def latest(self):
+        return self._latest
+
+    async def get(self, timeout=None):
+        async def wait():
+            while not self.q:
+                self._event.clear()
+                await self._event.wait()
+            return self.q.popleft()
+
+        return await asyncio.wait_for(wait(), timeout)
+
+    def __aiter__(self):
+        return self
+
+    async def __anext__(self):
+        if self.closed:
+            raise StopAsyncIteration
+        return await self.get()
+
+    def close(self):
+        self.closed = True
+
+
+class FakeBus:
+    def __init__(self):
+        self.subs = collections.defaultdict(list)
+        self.published = collections.defaultdict(list)
+
+    def publish(self, topic, msg):
+        payload = msg.encode()
+        self.published[topic].append(msg)
+        for s in self.subs[topic]:
+            if not s.closed:
+                s._put(payload)
+
+    def subscribe(self, topic, typ, maxsize=2):
+        s = FakeSub(typ, maxsize)
+        self.subs[topic].append(s)
+        return s
+
+    def close(self):
+        pass
+
+
+def make_config(**mcu):
+    sim_mcu = mcu.pop("sim_mcu", {})
+    m = {"i2c": {"backend": "sim"}, "control_mode": "computer"}
+    m.update(mcu)
+    return config_from_dict({"mcu": m, "sim": {"seed": 3, "mcu": sim_mcu}})
+
+
+def make_ctx(name, config, bus, clock, extras):
+    return ServiceContext(name=name, config=config, bus=bus, clock=clock, log=structlog.get_logger(name), health=HealthCounters(), extras=extras)
+
+
+@contextlib.asynccontextmanager
+async def mcu_link(config, bus=None, link=None, with_writer=True):
+    """Emulator + reader (+ writer) running; on exit the writer stops first so its safe state is
+    echoed by a still-running MCU and reader."""
+    clock = Clock(TIME_SCALE)
+    i2c = SimulatedI2CBus.from_sim_config(config.sim.mcu, config.sim.seed, clock.now)
+    emu = McuEmulator(config, i2c, clock, link=link)
+    bus = bus or FakeBus()
+    extras = {"i2c_bus": i2c, "mcu_uart_port": emu.uart_path}
+    reader = UartReaderService(make_ctx("uart_reader", config, bus, clock, extras))
+    writer = I2CWriterService(make_ctx("i2c_writer", config, bus, clock, extras)) if with_writer else None
+    tasks = [asyncio.create_task(emu.run())]
+    await reader.start()
+    tasks.append(asyncio.create_task(reader.run()))
+    if writer is not None:
+        await writer.start()
+        wtask = asyncio.create_task(writer.run())
+    rig = type("Rig", (), dict(clock=clock, i2c=i2c, emu=emu, bus=bus, reader=reader, writer=writer))
+    try:
+        yield rig
+    finally:
+        crashed = [t for t in tasks + ([wtask] if writer is not None else []) if t.done() and not t.cancelled() and t.exception()]
+        if writer is not None:
+            wtask.cancel()
+            await asyncio.gather(wtask, return_exceptions=True)
+            await asyncio.wait_for(writer.stop(), 10)
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await reader.stop()
+        emu.close()
+        if crashed:
+            raise crashed[0].exception()
+
+
+async def wait_for(cond, timeout=10.0, what="condition"):
+    async def poll():
+        while not cond():
+            await asyncio.sleep(0.01)
+
+    try:
+        await asyncio.wait_for(poll(), timeout)
+    except asyncio.TimeoutError:
+        raise AssertionError(f"timed out waiting for {what}") from None
+
+
+def publish_pose(rig, x, y, th):
+    rig.bus.publish("pose", Pose(stamp=rig.clock.now(), frame_id="map", x=x, y=y, theta=th))
+
+
+# --- uart_reader on a real pty ---------------------------------------------------------------
+
+
+async def test_uart_reader_publishes_feedback_and_survives_unplug_replug():
+    with tempfile.TemporaryDirectory() as d:
+        link = os.path.join(d, "mcu-uart")
+        config = make_config(uart={"port": link})
+        async with mcu_link(config, link=link, with_writer=False) as rig:
+            sub = rig.bus.subscribe("mcu/feedback/enable", McuFeedback, maxsize=100)
+            fb = await sub.get(timeout=5)
+            assert fb.values == {"lrb": False, "prb": False} and fb.msg_id == 11
+            assert rig.reader.health.counters["connects"] == 1
+            rig.emu.pty.unplug()
+            await wait_for(lambda: rig.reader.health.counters["disconnects"] == 1, what="disconnect")
+            assert rig.reader.health.degraded_reason
+            await asyncio.sleep(0.3)
+            assert rig.reader.health.counters["open_failures"] >= 1  # the link is gone while unplugged
+            rig.emu.pty.replug()
+            await wait_for(lambda: rig.reader.health.counters["connects"] == 2, what="reconnect")
+            rig.emu.logic.lrb = 1
+            while True:
+                fb = await sub.get(timeout=5)
+                if fb.values["lrb"]:
+                    break
+            assert not rig.reader.health.degraded_reason
+            names = set(rig.bus.published)
+            assert {"mcu/feedback/loc_x", "mcu/feedback/drive", "mcu/feedback/omega_wheels", "mcu/feedback/i2c_bytes"} <= names
+            assert rig.reader.health.counters["frames"] > 20
+
+
+async def test_uart_reader_counts_corrupted_frames():
+    config = make_config(uart={"checksum": True}, sim_mcu={"uart_corruption_prob": 0.02})
+    async with mcu_link(config, with_writer=False) as rig:
+        await wait_for(lambda: rig.reader.health.counters["frames"] > 300, what="frames")
+        c = rig.reader.health.counters
+        assert c["bad_frames"] > 0
+        # with the checksum on, nothing wrong gets through: every published loc_x is the true 0.0
+        assert all(m.values["value"] == 0.0 for m in rig.bus.published["mcu/feedback/loc_x"])
+
+
+# --- i2c_writer + MCU emulator ----------------------------------------------------------------
+
+
+async def test_writer_ramps_localization_acks_and_drives_in_computer_mode():
+    config = make_config()
+    async with mcu_link(config) as rig:
+        emu, w = rig.emu, rig.writer
+        publish_pose(rig, 3.0, -2.0, 2.5)
+        await wait_for(lambda: emu.logic.loc == pytest.approx([3.0, -2.0, 2.5]), what="MCU locked on the pose")
+        await wait_for(lambda: w.loc_state == "streaming", what="ramp done")
+        assert w.health.counters["ramps"] == 1 and w.health.counters["ramp_steps"] == 2 * 7  # ceil(3.0 / 0.44) steps, each twice
+        assert sum(emu.logic.counters.rejected.values()) == 0
+        # the robot moves: the MCU follows
+        publish_pose(rig, 3.05, -1.98, 2.6)
+        await wait_for(lambda: emu.logic.loc == pytest.approx([3.05, -1.98, 2.6]), what="MCU follows")
+        # a path point: sent, echoed, acked; PRB follows
+        rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=4.25, y=-1.5, index=1, final=False))
+        await wait_for(lambda: w.path_ack.state == "acked" and emu.logic.path == [4.25, -1.5], what="path ack")
+        await wait_for(lambda: (emu.logic.lrb, emu.logic.prb) == (1, 1) and w.enable_ack.state == "acked", what="enable bits")
+        # computer mode: duty cycles reach the motors
+        rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=31.5, dc_left=-18.25))
+        await wait_for(lambda: emu.motor_command() == (31.5, -18.25), what="duty cycles")
+        # keyboard through the I2C path
+        rig.bus.publish("cmd/keyboard", KeyboardCommand(stamp=rig.clock.now(), linear=1, angular=0))
+        await wait_for(lambda: w.keyboard_ack.state == "acked", what="keyboard ack")
+        assert w.health.counters["given_up"] == 0
+    # stop(): zero duty cycles and cleared enables, seen by the MCU
+    assert emu.logic.dc_received == [0.0, 0.0]
+    assert (emu.logic.lrb, emu.logic.prb) == (0, 0)
+    assert w.health.counters["stop_sends"] >= 1
+
+
+async def test_prb_drops_when_the_final_point_is_reached():
+    config = make_config()
+    async with mcu_link(config) as rig:
+        publish_pose(rig, 1.0, 1.0, 0.0)
+        rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=2.0, y=1.0, index=3, final=True))
+        await wait_for(lambda: rig.emu.logic.prb == 1, what="PRB set")
+        publish_pose(rig, 1.95, 1.0, 0.0)  # within goal_tolerance_m of the final point
+        await wait_for(lambda: rig.emu.logic.prb == 0 and rig.emu.logic.lrb == 1, what="PRB cleared")
+
+
+async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corruption():
+    config = make_config(sim_mcu={"i2c_corruption_prob": 0.10}, uart={"checksum": True})
+    async with mcu_link(config) as rig:
+        emu, w = rig.emu, rig.writer
+        publish_pose(rig, 0.0, 0.0, 0.0)
+        await wait_for(lambda: w.loc_state == "streaming", what="localization streaming")
+        n_points = 16
+        points = [(0.5 * k - 3.0, 2.0 - 0.37 * k) for k in range(n_points)]
+        delivered = 0
+        enable_changes = 0
+        for k, (x, y) in enumerate(points):
+            final = k % 2 == 1
+            # odd points are final and at the robot: PRB must drop; even points set it again
+            if final:
+                publish_pose(rig, x, y, 0.0)
+            rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=x, y=y, index=k, final=final))
+            want = [I2C_SEED.quantize(x), I2C_SEED.quantize(y)]
+            await wait_for(lambda: w.path_ack.state == "acked" and emu.logic.path == pytest.approx(want, abs=1e-9), 20, f"path point {k}")
+            want_prb = 0 if final else 1
+            await wait_for(lambda: w.enable_ack.state == "acked" and emu.logic.prb == want_prb and emu.logic.lrb == 1, 20, f"enable bits after point {k}")
+            delivered += 1
+            enable_changes += 1
+        c = w.health.counters
+        print(
+            f"\n10 % I2C byte corruption: {delivered} path points and {enable_changes} enable states delivered; "
+            f"sent {c['sent']}, resent {c['resent']}, re-armed {c['rearmed']}, acked {c['acked']}, given up {c['given_up']}; "
+            f"bus corrupted {rig.i2c.corrupted_writes} of {rig.i2c.writes} writes; MCU dropped {emu.logic.counters.decode_errors} undecodable writes"
+        )
+        assert delivered == n_points
+        assert c["given_up"] == 0
+        assert c["resent"] + c["rearmed"] > 0  # the corruption really cost retries
+        assert rig.i2c.corrupted_writes > 50
+
+
+async def test_writer_locks_through_a_lagging_mcu():
+    """The seed's MCU processed its I2C input seconds late; the writer still locks (echo matched
+    against the poses it sent in the last echo_window_s) and its acks arrive late, not never."""
+    config = make_config(sim_mcu={"cycle_lag_s": 1.0})
+    async with mcu_link(config) as rig:
+        publish_pose(rig, 1.2, 0.4, -1.0)
+        rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=2.0, y=0.5, index=1, final=False))
+        t0 = rig.clock.now()
+        await wait_for(lambda: rig.writer.path_ack.state == "acked", 15, "path ack through the lag")
+        assert rig.clock.now() - t0 >= 1.0
+        await wait_for(lambda: rig.emu.logic.loc == pytest.approx([1.2, 0.4, -1.0]), 15, "lagged lock")
+        assert rig.writer.health.counters["relocks"] == 0
+        assert rig.writer.health.counters["resent"] > 0  # resends while the MCU had not caught up
+
+
+async def test_writer_relocks_when_the_mcu_loses_the_pose():
+    config = make_config()
+    async with mcu_link(config) as rig:
+        publish_pose(rig, 2.0, 2.0, 1.0)
+        await wait_for(lambda: rig.emu.logic.loc == pytest.approx([2.0, 2.0, 1.0]), what="lock")
+        rig.emu.logic.loc = [0.0, 0.0, 0.0]  # e.g. an MCU reset
+        await wait_for(lambda: rig.writer.health.counters["relocks"] >= 1, what="relock detected")
+        await wait_for(lambda: rig.emu.logic.loc == pytest.approx([2.0, 2.0, 1.0]), what="locked again")
+
+
+async def test_writer_ramps_across_a_relocalization_jump():
+    config = make_config()
+    async with mcu_link(config) as rig:
+        publish_pose(rig, 0.3, 0.0, 0.0)
+        await wait_for(lambda: rig.writer.loc_state == "streaming", what="streaming")
+        publish_pose(rig, 5.0, -3.0, math.pi - 0.01)
+        await wait_for(lambda: rig.emu.logic.loc == pytest.approx([5.0, -3.0, 3.13]), what="jump followed")
+        assert rig.writer.health.counters["ramps"] == 2
+        assert sum(rig.emu.logic.counters.rejected.values()) == 0

@@ -232,18 +232,28 @@ class Request:
         return pwm
 
 
+# Payload sizes clients send (§4, §4.4: GET_LIDAR_CONF comes as 4, 6 or 36 bytes).
+_PAYLOAD_SIZES = {
+    Cmd.EXPRESS_SCAN: (5, 5), Cmd.GET_LIDAR_CONF: (4, 36), Cmd.SET_LIDAR_CONF: (4, 64), Cmd.SET_MOTOR_PWM: (2, 2),
+    Cmd.GET_ACC_BOARD_FLAG: (4, 4), Cmd.HQ_MOTOR_SPEED_CTRL: (2, 2), Cmd.HQ_SCAN: (33, 33), Cmd.NEW_BAUDRATE_CONFIRM: (8, 8),
+}
+_MAX_UNKNOWN_PAYLOAD = 64
+
+
 class RequestParser:
     """Device-side request parser: arbitrary chunks in, complete ``Request`` objects out.
 
     Bytes before an ``A5`` are skipped (including the 0x41 autobaud bursts of newer firmware); a
-    payload request with a bad checksum is dropped, as the device does not answer it (§2), and
-    parsing resumes at the byte after its ``A5``.
+    payload request with a bad checksum, or with a size no client sends for that command, is
+    dropped, as the device does not answer it (§2), and parsing resumes at the byte after its
+    ``A5``.
     """
 
     def __init__(self) -> None:
         self._buf = bytearray()
         self.good = 0
         self.bad_checksum = 0
+        self.bad_size = 0
         self.skipped_bytes = 0
 
     def feed(self, data: bytes) -> list[Request]:
@@ -268,6 +278,14 @@ class RequestParser:
             if i + 2 >= n:
                 break
             size = buf[i + 2]
+            lo, hi = _PAYLOAD_SIZES.get(cmd, (0, _MAX_UNKNOWN_PAYLOAD))
+            if not lo <= size <= hi:
+                # not a request this device could be sent (e.g. an A5 inside a corrupted one):
+                # resynchronise now rather than wait for up to 255 bytes of "payload"
+                self.bad_size += 1
+                self.skipped_bytes += 1
+                i += 1
+                continue
             end = i + 3 + size
             if end >= n:
                 break

@@ -1,0 +1,175 @@
+"""The mapping phase (seed §4.1) in the simulated seed room: ``amrd experiment mapping``.
+
+The seed moved the robot by hand, slowly, with hector_mapping running and the map saved by
+``map_saver`` at the end. Here a scripted route stands in for the hand: the daemon runs with the
+scan matcher in mapping mode (no map server, AMCL, planner or controller), a route follower
+reads the mapping pose (``slam/pose``, the only localization there is while mapping: no truth
+is used to drive) and sends duty cycles on ``cmd/wheels``, which the I2C writer hands to the MCU
+as in the seed's computer-control set-up. At the end the map is saved through the scan matcher's
+``map/save`` queryable (what ``amrctl map save NAME`` does) and compared with the true map
+(``metrics.map_match``): the built map's frame is the mapping start pose.
+
+The route follower turns in place when the next waypoint is more than ``turn_in_place_rad`` off
+the heading and otherwise drives with the seed's proportional law (eq. 5.4-5.6); wheel speeds and
+duty cycles come from ``amrd.control.controller`` (eq. 5.8, 5.10), the same code the daemon uses.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from ..config import AmrdConfig
+from . import metrics as M
+
+#: A loop around the seed room's central obstacle (x 1.5-2.7, y 0.9-2.2 in the true map) that
+#: keeps >= 0.5 m from every wall and obstacle (robot radius 0.3 m) and sees every surface,
+#: starting and ending at the start pose (0, 0).
+SEED_ROOM_ROUTE: tuple[tuple[float, float], ...] = (
+    (0.6, 0.3), (3.6, 0.3), (3.7, 1.5), (3.7, 2.9), (2.1, 2.9), (0.4, 2.9), (0.4, 1.5), (0.4, 0.3), (0.0, 0.0),
+)
+
+MAPPING_SERVICES = ["sim_world", "lidar", "scan_matcher", "uart_reader", "i2c_writer"]
+
+
+@dataclass
+class MappingOptions:
+    out: str = "mapping"
+    name: str = "built_seed_room"
+    seed: int = 1
+    time_scale: float = 1.0
+    route: tuple[tuple[float, float], ...] = SEED_ROOM_ROUTE
+    reach_m: float = 0.15
+    max_speed_mps: float = 0.25          # "the robot has to be moved slowly for better results" (§4.1)
+    max_turn_radps: float = 0.8
+    turn_in_place_rad: float = 0.5
+    kv: float = 0.6
+    kw: float = 1.2
+    rate_hz: float = 20.0
+    timeout_s: float = 240.0             # sim seconds for the whole route
+    pose_timeout_s: float = 30.0         # sim seconds for the first slam/pose
+
+
+def route_command(pose_xyt, target_xy, opts: MappingOptions) -> tuple[float, float]:
+    """(v, omega) towards the waypoint: turn in place beyond ``turn_in_place_rad``, else eq. 5.4-5.6."""
+    from ..control.controller import control_command, heading_error
+
+    x, y, th = pose_xyt
+    te = heading_error(th, math.atan2(target_xy[1] - y, target_xy[0] - x))
+    if abs(te) > opts.turn_in_place_rad:
+        w = max(-opts.max_turn_radps, min(opts.max_turn_radps, opts.kw * te))
+        return 0.0, w
+    return control_command(pose_xyt, target_xy, opts.kv, opts.kw, opts.max_speed_mps, opts.max_turn_radps)
+
+
+def mapping_config(base: AmrdConfig, opts: MappingOptions, map_dir: str) -> AmrdConfig:
+    from .runner import free_tcp_port, run_config, ExperimentOptions
+
+    eo = ExperimentOptions(seed=opts.seed, time_scale=opts.time_scale,
+                           extra={"services": list(MAPPING_SERVICES), "slam.map_dir": map_dir})
+    cfg = run_config(base, eo, base.tracker.threshold_m, 0, port=free_tcp_port())
+    d = cfg.model_dump(mode="python")
+    d["slam"]["mode"] = "mapping"
+    from ..config import config_from_dict
+
+    return config_from_dict(d, source="mapping phase")
+
+
+async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Drive the route, save the map, compare it with the true map; returns the figures."""
+    from ..clock import Clock
+    from ..control.controller import duty_cycles, wheel_speeds
+    from ..maps.io import load_map
+    from ..messages.types import Pose, SimTruth, WheelCommand
+    from .runner import ExperimentError, _daemon_bus, _stack, resolve
+
+    say = progress or (lambda _s: None)
+    out = os.path.abspath(opts.out)
+    os.makedirs(out, exist_ok=True)
+    cfg = mapping_config(base, opts, out)
+    Daemon, SimWorld = _stack()
+    clock = Clock(cfg.sim.time_scale)
+    world = SimWorld(cfg, clock)
+    extras = world.prepare(cfg)
+    daemon = Daemon(cfg, clock=clock, extras=extras)
+    robot = cfg.robot
+    dcm = robot.duty_cycle
+    truth_xy: list[tuple[float, float, float, bool]] = []
+    slam_xy: list[tuple[float, float, float]] = []
+    wall0 = time.monotonic()
+    subs: list = []
+    try:
+        await daemon.start()
+        bus = _daemon_bus(daemon)
+        pose_sub = bus.subscribe("slam/pose", Pose, maxsize=4)
+        truth_sub = bus.subscribe("sim/truth", SimTruth, maxsize=100_000)
+        subs += [pose_sub, truth_sub]
+
+        async def keep_truth():
+            async for t in truth_sub:
+                truth_xy.append((t.stamp, t.x, t.y, bool(t.collision)))
+
+        truth_task = asyncio.get_running_loop().create_task(keep_truth())
+        try:
+            pose = await pose_sub.get(timeout=opts.pose_timeout_s / cfg.sim.time_scale)
+        except asyncio.TimeoutError:
+            raise ExperimentError(f"mapping: no slam/pose within {opts.pose_timeout_s:.0f} s (is the scan matcher in mapping mode running?)") from None
+        say(f"mapping: driving {len(opts.route)} waypoints")
+        i = 0
+        deadline = clock.now() + opts.timeout_s
+        period = 1.0 / opts.rate_hz
+        while i < len(opts.route):
+            p = pose_sub.latest() or pose
+            pose = p
+            slam_xy.append((p.stamp, p.x, p.y))
+            wx, wy = opts.route[i]
+            if math.hypot(wx - p.x, wy - p.y) < opts.reach_m:
+                i += 1
+                say(f"mapping: waypoint {i}/{len(opts.route)} at ({wx:.2f}, {wy:.2f})")
+                continue
+            if clock.now() > deadline:
+                raise ExperimentError(f"mapping: route not finished in {opts.timeout_s:.0f} s (waypoint {i + 1} of {len(opts.route)})")
+            if truth_xy and truth_xy[-1][3]:
+                raise ExperimentError(f"mapping: the robot hit an obstacle at ({truth_xy[-1][1]:.2f}, {truth_xy[-1][2]:.2f})")
+            v, w = route_command((p.x, p.y, p.theta), (wx, wy), opts)
+            wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
+            dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct)
+            bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=dcr, dc_left=dcl, enabled=True, reason="mapping route"))
+            await clock.sleep(period)
+        for _ in range(int(opts.rate_hz)):  # stop, and let the last scans in
+            bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=0.0, dc_left=0.0, enabled=True, reason="mapping done"))
+            await clock.sleep(period)
+        await clock.sleep(max(2.0, cfg.slam.map_publish_period_s))
+        reply = await bus.query("map/save", {"name": opts.name}, timeout=10.0)
+        if not reply.get("ok"):
+            raise ExperimentError(f"mapping: map/save refused: {reply.get('error', reply)}")
+        yaml_path = reply.get("yaml") or os.path.join(out, f"{opts.name}.yaml")
+        truth_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await truth_task
+    finally:
+        for s in subs:
+            with contextlib.suppress(Exception):
+                s.close()
+        with contextlib.suppress(Exception):
+            await daemon.stop()
+        summary = {}
+        with contextlib.suppress(Exception):
+            summary = world.summary()
+        with contextlib.suppress(Exception):
+            world.close()
+    true_map = load_map(resolve(cfg.sim.map_file)).grid
+    built = load_map(yaml_path).grid
+    start = (cfg.sim.start.x_m, cfg.sim.start.y_m, cfg.sim.start.theta_rad)
+    mm = M.map_match(true_map.data, true_map.resolution, true_map.origin, built.data, built.resolution, built.origin,
+                     start_pose=start)
+    res = {"yaml": yaml_path, "recall": mm.recall, "precision": mm.precision, "true_cells": mm.true_cells,
+           "built_cells": mm.built_cells, "collisions": int(summary.get("collisions", 0) or 0),
+           "wall_time_s": time.monotonic() - wall0, "route_points": len(opts.route)}
+    say(f"mapping: saved {yaml_path}: recall {mm.recall:.1%}, precision {mm.precision:.1%}")
+    return res

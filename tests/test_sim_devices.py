@@ -1,0 +1,52 @@
+"""The world's emulated LiDAR read by the real RPLIDAR driver: the scans it assembles match the
+ray cast from the robot's true laser pose, within the A3 noise model."""
+
+import asyncio
+import contextlib
+import math
+
+import numpy as np
+
+from amrd.clock import Clock
+from amrd.config import config_from_dict
+from amrd.drivers.rplidar import RPLidarDriver
+from amrd.geometry import compose
+from amrd.sim.raycast import RayCaster
+from amrd.sim.world import SimWorld
+
+
+async def test_driver_scans_of_the_world_match_the_true_ranges():
+    cfg = config_from_dict({"sim": {"start": {"x_m": 0.3, "y_m": 0.4, "theta_rad": 0.7},
+                                    "lidar": {"dropout_prob": 0.0}}})
+    clock = Clock()
+    world = SimWorld(cfg, clock)
+    world.prepare(cfg)
+    emu = asyncio.ensure_future(world.lidar.run())
+    driver = RPLidarDriver(cfg.lidar, clock)
+    scans = []
+    try:
+        async def collect():
+            async for scan in driver.scans():
+                scans.append(scan)
+                if len(scans) == 3:
+                    return
+
+        await asyncio.wait_for(collect(), 20.0)
+    finally:
+        await driver.close()
+        emu.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await emu
+        world.close()
+    scan = scans[-1]
+    assert scan.frame_id == "laser" and len(scan.angle) > 500  # Sensitivity mode at 15 Hz: ~1060 points
+    truth = RayCaster(world.grid).scan(compose(world.state.pose, (0.10, 0.0, 0.0)), scan.angle.astype(np.float64), 25.0)
+    rel = (scan.range - truth) / truth
+    # A3 model: 1 % std up to 3 m, 2 % to 5 m; the room is at most ~5.4 m across
+    assert abs(float(np.median(rel))) < 0.005
+    # robust spread: a point at a range discontinuity (an edge seen at a slightly other
+    # angle) has a large error that says nothing about the noise model
+    assert float(np.percentile(np.abs(rel), 68)) < 0.025
+    assert float(np.mean(np.abs(rel) < 0.06)) > 0.97
+    # the scan covers the whole circle, counter-clockwise in the laser frame
+    assert scan.angle.min() < -math.pi + 0.05 and scan.angle.max() > math.pi - 0.05

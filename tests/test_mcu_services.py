@@ -301,3 +301,75 @@ async def test_writer_ramps_across_a_relocalization_jump():
         await wait_for(lambda: rig.emu.logic.loc == pytest.approx([5.0, -3.0, 3.13]), what="jump followed")
         assert rig.writer.health.counters["ramps"] == 2
         assert sum(rig.emu.logic.counters.rejected.values()) == 0
+
+
+# --- the same link over a real zenoh session ------------------------------------------------------
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def test_mcu_link_over_zenoh_loopback():
+    bus_mod = pytest.importorskip("amrd.bus")
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    config = config_from_dict(
+        {
+            "mcu": {"i2c": {"backend": "sim"}},
+            "sim": {"seed": 3},
+            "bus": {"listen": [endpoint], "multicast_scouting": False},
+        }
+    )
+    daemon_bus = bus_mod.Bus(config)
+    client = None
+    try:
+        client = bus_mod.Bus.client(endpoint)
+        enable_sub = client.subscribe("mcu/feedback/enable", McuFeedback, maxsize=50)
+        async with mcu_link(config, bus=daemon_bus) as rig:
+            emu, w = rig.emu, rig.writer
+
+            async def drive():
+                while True:
+                    client.publish("pose", Pose(stamp=rig.clock.now(), frame_id="map", x=-1.5, y=2.25, theta=-2.0))
+                    client.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=-1.0, y=3.0, index=0, final=False))
+                    await asyncio.sleep(0.05)
+
+            feeder = asyncio.create_task(drive())
+            try:
+                await wait_for(lambda: emu.logic.loc == pytest.approx([-1.5, 2.25, -2.0]) and (emu.logic.lrb, emu.logic.prb) == (1, 1), 20, "lock and enables over zenoh")
+                while True:  # the uart_reader's feedback reaches a remote client
+                    fb = await enable_sub.get(timeout=5)
+                    if fb.values == {"lrb": True, "prb": True}:
+                        break
+                assert w.path_ack.state == "acked"
+            finally:
+                feeder.cancel()
+                await asyncio.gather(feeder, return_exceptions=True)
+        assert (emu.logic.lrb, emu.logic.prb) == (0, 0)  # stop() cleared them
+    finally:
+        if client is not None:
+            client.close()
+        daemon_bus.close()
+
+
+async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
+    ctl = pytest.importorskip("amrd.control.controller")
+    config = make_config(control_mode="mcu")
+    async with mcu_link(config) as rig:
+        emu = rig.emu
+        publish_pose(rig, 0.5, -0.5, 0.2)
+        rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=1.5, y=0.5, index=0, final=True))
+        await wait_for(lambda: emu.logic.motor_enable and emu.logic.path == [1.5, 0.5], what="MCU driving")
+        await wait_for(lambda: emu.logic.loc == pytest.approx([0.5, -0.5, 0.2]), what="MCU pose")
+        c, r = config.controller, config.robot
+        v, w = ctl.control_command((0.5, -0.5, 0.2), (1.5, 0.5), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
+        wr, wl = ctl.wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
+        want = ctl.duty_cycles(wr, wl, r.wheel_radius_m, r.duty_cycle.m, r.duty_cycle.q, r.duty_cycle.dc_min_pct, r.duty_cycle.dc_max_pct)
+        assert emu.motor_command() == pytest.approx(tuple(want))
+        # the robot reaches the final point: PRB drops, the MCU stops the motors
+        publish_pose(rig, 1.45, 0.48, 0.9)
+        await wait_for(lambda: emu.motor_command() == (0.0, 0.0) and emu.logic.prb == 0, what="stopped at the goal")

@@ -54,16 +54,13 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.action == "mapping":
-            from ..experiment.mapping import MappingOptions, run_mapping
+            from ..experiment.mapping import mapping_main
             from ..experiment.runner import load_base_config
 
             base = load_base_config(args.config)
-            res = asyncio.run(run_mapping(base, MappingOptions(out=args.out, name=args.name, seed=args.seed,
-                                                               time_scale=args.time_scale), progress=_say))
-            print(f"map saved: {res['yaml']}")
-            print(f"match with the true map: {res['recall']:.1%} of the true occupied cells have a built occupied "
-                  f"cell within 1 cell; precision {res['precision']:.1%}")
-            return 0 if res["recall"] >= 0.9 else 1
+            base.sim.seed = args.seed
+            base.sim.time_scale = args.time_scale
+            return mapping_main(base, args.name, args.out)
         opts = ExperimentOptions(
             thresholds=tuple(args.thresholds), runs=args.runs, seed=args.seed, out=args.out, config=args.config,
             map=args.map, built_map=args.built_map, control_mode=args.control_mode, time_scale=args.time_scale,

@@ -173,3 +173,23 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
            "wall_time_s": time.monotonic() - wall0, "route_points": len(opts.route)}
     say(f"mapping: saved {yaml_path}: recall {mm.recall:.1%}, precision {mm.precision:.1%}")
     return res
+
+
+def mapping_main(config: AmrdConfig, name: str, out_dir: str | None = None) -> int:
+    """``amrd sim --mapping`` / ``amrd experiment mapping``: run, print the figures; exit status 0
+    when at least 90 % of the true occupied cells were mapped (issue 7), 1 otherwise, 2 on error."""
+    import sys
+
+    from .runner import ExperimentError
+
+    opts = MappingOptions(out=out_dir or config.slam.map_dir, name=name, seed=config.sim.seed if config.sim else 1,
+                          time_scale=config.sim.time_scale if config.sim else 1.0)
+    try:
+        res = asyncio.run(run_mapping(config, opts, progress=lambda s: print(s, file=sys.stderr, flush=True)))
+    except ExperimentError as exc:
+        print(f"mapping: {exc}", file=sys.stderr)
+        return 2
+    print(f"map saved: {res['yaml']}")
+    print(f"match with the true map: {res['recall']:.1%} of the true occupied cells have a built occupied cell "
+          f"within 1 cell (precision {res['precision']:.1%}); collisions: {res['collisions']}")
+    return 0 if res["recall"] >= 0.9 and res["collisions"] == 0 else 1

@@ -19,8 +19,8 @@ mean a mean over the path's length, not over time: a robot that stands or turns 
 otherwise pile samples on one spot and weigh it by the time spent there, which the seed's
 hand-measured points never did. Measuring against the polyline (rather than its vertices)
 removes the quantisation of the seed's method: with vertices 0.25 m apart, a point lying exactly
-on the path between two vertices would count up to 0.125 m of error. It is therefore never
-larger than the seed's closest-vertex distance on the same data. ``keypoint_errors`` reproduces
+on the path between two vertices would count up to 0.125 m of error; each point's distance to
+the polyline is never larger than its distance to the closest vertex. ``keypoint_errors`` reproduces
 the seed's own procedure (closest collected point to each ideal point, then the three pairwise
 distances) for Fig. 6.11 and as a cross-check.
 

@@ -1,0 +1,171 @@
+"""The seed's navigation controller (§5.6), differential-drive kinematics and duty-cycle model.
+
+Pure functions of floats (no numpy needed, no I/O): the daemon runs them in "computer" mode and
+the MCU emulator runs the very same code in "mcu" mode, so both give the same duty cycles.
+
+Controller (eq. 5.4-5.6)::
+
+    d_e     = hypot(x_pp - x_r, y_pp - y_r)
+    theta_n = atan2(y_pp - y_r, x_pp - x_r)          (the seed writes atan; atan2 is the quadrant-correct one)
+    theta_e = wrap(theta_n - theta_r)  in (-pi, pi]  (the short way round, see below)
+    v       = Kv * d_e,   omega = Kw * theta_e
+
+The short way (the seed's "special case"): the seed computed theta_e = theta_n - theta_r with both
+angles in [-pi, pi], which is off by 2*pi whenever |theta_n - theta_r| > pi, so the robot turned
+the long way; its fix moved the negative angle to [0, 2*pi) in exactly those cases. That equals
+``wrap`` for every pair of wrapped inputs (``seed_heading_error`` reproduces it, the tests compare
+all quadrant pairs); the wrap also stays right for unwrapped inputs (an odometry heading of 4 rad),
+where the seed's rule does not, and it resolves the exact tie |theta_e| = pi to +pi.
+
+Speed limits: v is never negative (the seed's controller only drives forwards; a target behind is
+reached by turning first, which Kw * theta_e does). When v or omega exceeds its limit both are
+scaled by the same factor, so the commanded arc (curvature omega / v) is kept: the robot follows
+the same circle, only slower.
+
+Kinematics (eq. 5.7-5.8): omega_r = (v + omega d / 2) / r, omega_l = (v - omega d / 2) / r.
+
+Duty cycle (eq. 5.10): |DC| = m r |omega_wheel| + q, signed with the wheel's direction (negative =
+reverse). The seed fitted it for 15 %..50 % and found that below 15 % the robot barely moves, so:
+
+* a wheel asked for (practically) nothing, |r omega| < ``STOP_SPEED_MPS``, gets DC 0 -- stopped,
+  not q (9.855 %, which would hum without moving);
+* a non-zero request whose DC falls below dc_min is raised to dc_min (the slowest speed that moves,
+  m = 37.299, q = 9.855: 0.138 m/s), so small corrections near a target still move the robot;
+* above dc_max both wheels are scaled down together (keeping their ratio, hence the curvature)
+  until the faster one is at dc_max.
+
+``wheel_speed_from_duty_cycle`` is the inverse with the dead band: |DC| < dc_min -> 0, otherwise
+sign(DC) (|DC| - q) / (m r); above dc_max it extrapolates the fitted line (the sim's physics uses
+it; the MCU never sends more than dc_max).
+"""
+
+from __future__ import annotations
+
+import math
+
+TWO_PI = 2.0 * math.pi
+STOP_SPEED_MPS = 1e-3  # wheel rim speed below which a wheel is simply stopped (m/s)
+
+
+class ControlError(ValueError):
+    """A non-finite or out-of-range input to a control formula."""
+
+
+def _finite(name: str, v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ControlError(f"{name} must be a number, got {v!r}") from None
+    if not math.isfinite(f):
+        raise ControlError(f"{name} must be finite, got {f}")
+    return f
+
+
+def _positive(name: str, v) -> float:
+    f = _finite(name, v)
+    if f <= 0.0:
+        raise ControlError(f"{name} must be > 0, got {f}")
+    return f
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap to (-pi, pi] (same rule as ``amrd.geometry.wrap_angle``, kept here so the MCU code
+    has no dependency outside this module)."""
+    w = math.fmod(a + math.pi, TWO_PI)
+    if w <= 0.0:
+        w += TWO_PI
+    return w - math.pi
+
+
+def heading_error(theta_r: float, theta_n: float) -> float:
+    """theta_e = wrap(theta_n - theta_r): the signed turn, the short way, in (-pi, pi]."""
+    return wrap_angle(_finite("theta_n", theta_n) - _finite("theta_r", theta_r))
+
+
+def seed_heading_error(theta_r: float, theta_n: float) -> float:
+    """The seed's special-case code (§5.6), verbatim in logic, for comparison only."""
+    if (theta_n < 0 and theta_r > math.pi + theta_n) or (theta_n > 0 and theta_r < -math.pi + theta_n):
+        if theta_n < 0:
+            theta_n = theta_n + TWO_PI
+        if theta_r < 0:
+            theta_r = theta_r + TWO_PI
+    return theta_n - theta_r
+
+
+def control_command(pose_xyt, target_xy, kv, kw, max_v, max_w) -> tuple[float, float]:
+    """(v, omega) towards the target: eq. 5.4-5.6 with the short-way heading and the limits."""
+    try:
+        x, y, th = pose_xyt
+        tx, ty = target_xy
+    except (TypeError, ValueError):
+        raise ControlError(f"pose must be (x, y, theta) and target (x, y), got {pose_xyt!r}, {target_xy!r}") from None
+    x, y, th = _finite("pose x", x), _finite("pose y", y), _finite("pose theta", th)
+    tx, ty = _finite("target x", tx), _finite("target y", ty)
+    kv, kw = _positive("kv", kv), _positive("kw", kw)
+    max_v, max_w = _positive("max_v", max_v), _positive("max_w", max_w)
+    dx, dy = tx - x, ty - y
+    d_e = math.hypot(dx, dy)
+    if d_e == 0.0:
+        return 0.0, 0.0
+    theta_e = wrap_angle(math.atan2(dy, dx) - th)
+    v = kv * d_e
+    w = kw * theta_e
+    scale = min(1.0, max_v / v, max_w / abs(w) if w != 0.0 else math.inf)
+    return v * scale, w * scale
+
+
+def wheel_speeds(v, omega, wheel_radius, axle_length) -> tuple[float, float]:
+    """(omega_r, omega_l) in rad/s, eq. 5.8."""
+    v, omega = _finite("v", v), _finite("omega", omega)
+    r, d = _positive("wheel_radius", wheel_radius), _positive("axle_length", axle_length)
+    return (v + omega * d / 2.0) / r, (v - omega * d / 2.0) / r
+
+
+def body_speeds(omega_r, omega_l, wheel_radius, axle_length) -> tuple[float, float]:
+    """(v, omega) from the wheel speeds, eq. 5.7 (the forward kinematics)."""
+    wr, wl = _finite("omega_r", omega_r), _finite("omega_l", omega_l)
+    r, d = _positive("wheel_radius", wheel_radius), _positive("axle_length", axle_length)
+    return r * (wr + wl) / 2.0, r * (wr - wl) / d
+
+
+def _check_model(wheel_radius, m, q, dc_min):
+    r = _positive("wheel_radius", wheel_radius)
+    m = _positive("m", m)
+    q = _finite("q", q)
+    dc_min = _finite("dc_min", dc_min)
+    if q < 0 or dc_min < 0:
+        raise ControlError(f"q and dc_min must be >= 0, got q={q}, dc_min={dc_min}")
+    return r, m, q, dc_min
+
+
+def duty_cycles(omega_r, omega_l, wheel_radius, m, q, dc_min, dc_max) -> tuple[float, float]:
+    """Signed duty cycles (%) for the right and left wheel, eq. 5.10 with the valid range."""
+    wr, wl = _finite("omega_r", omega_r), _finite("omega_l", omega_l)
+    r, m, q, dc_min = _check_model(wheel_radius, m, q, dc_min)
+    dc_max = _finite("dc_max", dc_max)
+    if not dc_min < dc_max <= 100.0:
+        raise ControlError(f"need dc_min < dc_max <= 100, got dc_min={dc_min}, dc_max={dc_max}")
+    # the fastest wheel's speed that dc_max still reaches: scale both wheels together above it
+    w_top = (dc_max - q) / (m * r)
+    fastest = max(abs(wr), abs(wl))
+    if fastest > w_top:
+        s = w_top / fastest
+        wr, wl = wr * s, wl * s
+
+    def one(w: float) -> float:
+        if abs(w) * r < STOP_SPEED_MPS:
+            return 0.0
+        dc = m * r * abs(w) + q
+        dc = min(max(dc, dc_min), dc_max)
+        return math.copysign(dc, w)
+
+    return one(wr), one(wl)
+
+
+def wheel_speed_from_duty_cycle(dc, wheel_radius, m, q, dc_min) -> float:
+    """Steady wheel speed (rad/s, signed) a duty cycle gives: eq. 5.10 inverted, dead band below dc_min."""
+    dc = _finite("dc", dc)
+    r, m, q, dc_min = _check_model(wheel_radius, m, q, dc_min)
+    if abs(dc) < dc_min or abs(dc) <= q:
+        return 0.0
+    return math.copysign((abs(dc) - q) / (m * r), dc)

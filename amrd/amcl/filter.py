@@ -129,6 +129,7 @@ class ParticleFilter:
         self._vals = np.zeros(self._keys.shape[0], dtype=np.int64)
         self._bins = np.zeros((cap, 3), dtype=np.int64)
         self._label = np.zeros(cap, dtype=np.int64)
+        self._rough_sd = np.zeros((cap, 3))
         self._inv_bxy = 1.0 / config.kld_bin_xy_m
         self._n_th = max(1, int(math.ceil(2.0 * math.pi / config.kld_bin_theta_rad)))
         self._inv_bth = self._n_th / (2.0 * math.pi)
@@ -180,6 +181,7 @@ class ParticleFilter:
         return float(log_total), 1.0 / sq
 
     def resample(self, p_random: float) -> int:
+        """KLD resampling; call ``estimate()`` first (it computes the roughening spreads)."""
         c = self.config
         f = self.field
         n_max = c.max_particles
@@ -192,12 +194,14 @@ class ParticleFilter:
             rand_u = np.empty(0)
             rand_cell = np.empty(0, dtype=np.int64)
             rand_jit = np.empty((0, 3))
+        rough = c.roughening_k > 0.0
+        rough_noise = self.rng.standard_normal((n_max, 3)) if rough else np.empty((0, 3))
         u1, u2 = self.rng.random(2)
         self._keys.fill(-1)
         m = K.kld_resample(
             self.poses, self.weights, self.n, c.min_particles, n_max, u1, u2, p_random,
             rand_u, rand_cell, rand_jit, f.free_idx, f.grid.width, f.grid.resolution,
-            f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw,
+            f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, rough, self._rough_sd, rough_noise,
             self._inv_bxy, self._inv_bth, self._n_th, c.kld_err, self._kld_z,
             self._keys, self._buf, self.poses)
         self.n = int(m)
@@ -210,7 +214,8 @@ class ParticleFilter:
         cov = np.zeros((3, 3))
         self._keys.fill(-1)
         ncl, w = K.cluster_estimate(self.poses, self.weights, self.n, self._inv_bxy, self._inv_bth,
-                                    self._n_th, self._keys, self._vals, self._bins, self._label, mean, cov)
+                                    self._n_th, self._keys, self._vals, self._bins, self._label, mean, cov,
+                                    self.config.roughening_k, self._rough_sd)
         return mean, cov, int(ncl), float(w)
 
     def particles(self) -> tuple[np.ndarray, np.ndarray]:

@@ -238,8 +238,14 @@ def _pack(ix, iy, it):
 def _slot(keys, key):
     """Index of key in the table, or of the empty slot where it would go."""
     mask = keys.shape[0] - 1
-    h = (key * np.int64(0x9E3779B1)) ^ (key >> 29)
-    s = h & mask
+    # splitmix64 finaliser: every key bit reaches the low bits (the packed axes sit 21 bits apart)
+    h = np.uint64(key)
+    h ^= h >> np.uint64(30)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    h ^= h >> np.uint64(27)
+    h *= np.uint64(0x94D049BB133111EB)
+    h ^= h >> np.uint64(31)
+    s = np.int64(h & np.uint64(mask))
     while keys[s] != _EMPTY and keys[s] != key:
         s = (s + 1) & mask
     return s
@@ -258,15 +264,19 @@ def kld_limit(k, kld_err, z):
 
 @njit(cache=True, nogil=True)
 def kld_resample(poses, weights, n, n_min, n_max, u1, u2, p_random, rand_u, rand_cell, rand_jit,
-                 free_idx, grid_w, res, ox, oy, cos_yaw, sin_yaw, inv_bxy, inv_bth, n_th,
-                 kld_err, kld_z, keys, buf, out):
+                 free_idx, grid_w, res, ox, oy, cos_yaw, sin_yaw, rough, rough_sd, rough_noise,
+                 inv_bxy, inv_bth, n_th, kld_err, kld_z, keys, buf, out):
     """Draw the new particle set into ``out``; returns its size.
 
     1. n_max low-variance (systematic) draws from weights[0:n] with offset u1, each replaced with
        probability ``p_random`` (``rand_u``) by a random pose in free space (``free_idx``: flat
        indices of the free cells of a grid ``grid_w`` wide; ``rand_cell`` picks one, ``rand_jit``
-       in [0, 1)^3 gives the offset inside the cell and the heading). The draws go to ``buf`` and their KLD bins into the hash table ``keys``
-       (size a power of two >= 2 n_max, filled with -1 by the caller).
+       in [0, 1)^3 gives the offset inside the cell and the heading). With ``rough`` a copied
+       particle i is jittered by ``rough_sd[i] * rough_noise[j]`` (roughening, Gordon et al.
+       1993: a posterior narrower than the particle spacing would otherwise collapse onto one
+       particle that the motion model cannot move sideways). The draws go to ``buf`` and their
+       KLD bins into the hash table ``keys`` (size a power of two >= 2 n_max, filled with -1 by
+       the caller).
     2. The KLD bound for the k occupied bins gives the count m in [n_min, n_max]; m evenly spaced
        elements of ``buf`` (offset u2) form the new set, so it stays a low-variance sample.
     """
@@ -287,6 +297,10 @@ def kld_resample(poses, weights, n, n_min, n_max, u1, u2, p_random, rand_u, rand
             buf[j, 0] = ox + cos_yaw * lx - sin_yaw * ly
             buf[j, 1] = oy + sin_yaw * lx + cos_yaw * ly
             buf[j, 2] = _wrap((2.0 * rand_jit[j, 2] - 1.0) * math.pi)
+        elif rough:
+            buf[j, 0] = poses[i, 0] + rough_sd[i, 0] * rough_noise[j, 0]
+            buf[j, 1] = poses[i, 1] + rough_sd[i, 1] * rough_noise[j, 1]
+            buf[j, 2] = _wrap(poses[i, 2] + rough_sd[i, 2] * rough_noise[j, 2])
         else:
             buf[j, 0] = poses[i, 0]
             buf[j, 1] = poses[i, 1]
@@ -326,9 +340,13 @@ def _find(parent, a):
 
 @njit(cache=True, nogil=True)
 def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins, label,
-                     mean_out, cov_out):
+                     mean_out, cov_out, rough_k, rough_sd):
     """Group particles into connected histogram bins (26-neighbourhood, heading wraps) and write
     the weighted mean and covariance of the heaviest cluster. Returns (clusters, its weight).
+
+    Also writes the roughening standard deviations ``rough_sd`` (n, 3) of every particle from the
+    unweighted spread of its cluster (the particle spacing there): Gordon's K * E * m^(-1/3)
+    with E = sqrt(12) * std (the extent of a uniform spread) and m the cluster's count.
 
     ``keys`` / ``vals``: hash table (power of two >= 2 n, keys filled with -1); ``bins`` (n, 3)
     int64 and ``label`` (n) int64 scratch.
@@ -366,8 +384,38 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
     for b in range(nbins):
         if _find(parent, b) == b:
             nclusters += 1
+    cnt = np.zeros(nbins)
+    mom = np.zeros((nbins, 6))  # sum x, x^2, y, y^2, cos, sin (unweighted)
     for i in range(n):
-        wsum[_find(parent, label[i])] += weights[i]
+        r = _find(parent, label[i])
+        label[i] = r  # from here on: the cluster root of every particle
+        wsum[r] += weights[i]
+        cnt[r] += 1.0
+        x = poses[i, 0]
+        y = poses[i, 1]
+        mom[r, 0] += x
+        mom[r, 1] += x * x
+        mom[r, 2] += y
+        mom[r, 3] += y * y
+        mom[r, 4] += math.cos(poses[i, 2])
+        mom[r, 5] += math.sin(poses[i, 2])
+    if rough_k > 0.0:
+        for b in range(nbins):
+            if cnt[b] > 0.0:
+                m = cnt[b]
+                sdx = math.sqrt(max(0.0, mom[b, 1] / m - (mom[b, 0] / m) ** 2))
+                sdy = math.sqrt(max(0.0, mom[b, 3] / m - (mom[b, 2] / m) ** 2))
+                rr = min(1.0, math.hypot(mom[b, 4], mom[b, 5]) / m)
+                sdt = math.sqrt(-2.0 * math.log(rr)) if rr > 1e-12 else math.pi
+                f = rough_k * math.sqrt(12.0) * m ** (-1.0 / 3.0)
+                mom[b, 0] = f * sdx
+                mom[b, 2] = f * sdy
+                mom[b, 4] = f * min(sdt, math.pi)
+        for i in range(n):
+            r = label[i]
+            rough_sd[i, 0] = mom[r, 0]
+            rough_sd[i, 1] = mom[r, 2]
+            rough_sd[i, 2] = mom[r, 4]
     best = 0
     for b in range(nbins):
         if wsum[b] > wsum[best]:
@@ -381,7 +429,7 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
     sc = 0.0
     ss = 0.0
     for i in range(n):
-        if _find(parent, label[i]) == best:
+        if label[i] == best:
             wi = 1.0 if uniform else weights[i]
             wt += wi
             sx += wi * poses[i, 0]
@@ -399,7 +447,7 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
             cov_out[a, b] = 0.0
     d = np.empty(3)
     for i in range(n):
-        if _find(parent, label[i]) == best:
+        if label[i] == best:
             wi = (1.0 if uniform else weights[i]) / wt
             d[0] = poses[i, 0] - mx
             d[1] = poses[i, 1] - my

@@ -45,6 +45,9 @@ class AmclConfig(Section):
     global_localization_particles: int = Field(
         100000, ge=10, description="particles spread by global localization; the first resampling "
         "brings the set back within [min_particles, max_particles] (one dense importance-sampling step)")
+    roughening_k: float = Field(
+        0.2, ge=0, description="resampling jitter K * extent * n^(-1/3) per cluster (Gordon et al. 1993); "
+        "keeps a posterior narrower than the particle spacing from collapsing onto one particle (0 disables)")
     nonfree_log_penalty: float = Field(
         -13.8, le=0, description="log-weight added to a particle standing in an occupied, unknown or "
         "off-map cell (-13.8 = factor 1e-6; 0 disables)")

@@ -1,0 +1,127 @@
+"""Obstacle inflation: the seed's square boundary increase (§5.1) and the round default."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from amrd.maps import load_map
+from amrd.planning import FREE, INFLATED, OBSTACLE, UNKNOWN, InflationError, classify_grid, classify_image, inflate
+from amrd.planning.inflation import occupancy_threshold_pct, squared_distance_transform
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def brute_classes(cls, mode, b=0, radius=0.0):
+    out = cls.copy()
+    src = np.argwhere((cls == OBSTACLE) | (cls == UNKNOWN))
+    for r, c in np.argwhere(cls == FREE):
+        if len(src) == 0:
+            continue
+        if mode == "seed_square":
+            hit = np.any(np.maximum(abs(src[:, 0] - r), abs(src[:, 1] - c)) <= b)
+        else:
+            hit = np.any(np.hypot(src[:, 0] - r, src[:, 1] - c) <= radius + 1e-9)
+        if hit:
+            out[r, c] = INFLATED
+    return out
+
+
+def test_seed_byte_threshold_250_is_occupancy_196_percent():
+    assert occupancy_threshold_pct(250) == pytest.approx(100 * 5 / 255)
+    cls = classify_grid(np.array([[0, 1, 2, 50, 100, -1]], dtype=np.int8))
+    assert list(cls[0]) == [FREE, FREE, OBSTACLE, OBSTACLE, OBSTACLE, UNKNOWN]
+    cls = classify_grid(np.array([[-1]], dtype=np.int8), unknown_is_free=True)
+    assert cls[0, 0] == FREE
+
+
+def test_classify_image_uses_the_bytes_and_flips_to_the_grid_layout():
+    img = np.array([[255, 250, 249], [205, 0, 254]], dtype=np.uint8)  # top row first
+    cls = classify_image(img, unknown_byte=205)
+    # grid row 0 is the image's bottom row
+    assert list(cls[0]) == [UNKNOWN, OBSTACLE, FREE]
+    assert list(cls[1]) == [FREE, FREE, OBSTACLE]
+    # without an unknown byte the seed's single threshold makes 205 an obstacle
+    assert classify_image(img)[0, 0] == OBSTACLE
+
+
+@pytest.mark.parametrize("b", [0, 1, 2, 5])
+def test_square_boundary_increase_matches_brute_force(b):
+    rng = np.random.default_rng(b)
+    cls = np.where(rng.random((25, 31)) < 0.05, OBSTACLE, FREE).astype(np.uint8)
+    cls[rng.random(cls.shape) < 0.02] = UNKNOWN
+    got = inflate(cls, mode="seed_square", boundary_cells=b)
+    assert np.array_equal(got, brute_classes(cls, "seed_square", b=b))
+
+
+def test_square_boundary_is_a_2b_plus_1_square_around_one_obstacle():
+    cls = np.zeros((21, 21), dtype=np.uint8)
+    cls[10, 10] = OBSTACLE
+    got = inflate(cls, mode="seed_square", boundary_cells=5)
+    assert (got == INFLATED).sum() == 11 * 11 - 1
+    assert got[5, 5] == INFLATED and got[4, 10] == FREE and got[15, 15] == INFLATED
+
+
+@pytest.mark.parametrize("radius", [0.5, 1.0, 2.5, 6.0])
+def test_round_inflation_matches_brute_force(radius):
+    rng = np.random.default_rng(int(radius * 10))
+    cls = np.where(rng.random((30, 27)) < 0.04, OBSTACLE, FREE).astype(np.uint8)
+    got = inflate(cls, mode="round", radius_cells=radius)
+    assert np.array_equal(got, brute_classes(cls, "round", radius=radius))
+
+
+def test_round_is_a_disc_and_smaller_than_the_square():
+    cls = np.zeros((31, 31), dtype=np.uint8)
+    cls[15, 15] = OBSTACLE
+    r = inflate(cls, mode="round", radius_cells=6.0)
+    s = inflate(cls, mode="seed_square", boundary_cells=6)
+    assert r[15, 21] == INFLATED and r[21, 21] == FREE and s[21, 21] == INFLATED
+    assert (r == INFLATED).sum() == sum(1 for i in range(-6, 7) for j in range(-6, 7) if 0 < i * i + j * j <= 36)
+
+
+def test_distance_transform_exact_and_empty():
+    rng = np.random.default_rng(1)
+    src = rng.random((17, 23)) < 0.03
+    d2 = squared_distance_transform(src)
+    pts = np.argwhere(src)
+    for r in range(17):
+        for c in range(23):
+            assert d2[r, c] == pytest.approx(np.min((pts[:, 0] - r) ** 2 + (pts[:, 1] - c) ** 2))
+    assert np.all(np.isinf(squared_distance_transform(np.zeros((3, 4), dtype=bool))))
+
+
+def test_unknown_is_a_source_unless_configured_free():
+    g = np.zeros((9, 9), dtype=np.int8)
+    g[4, 4] = -1
+    blocked = inflate(classify_grid(g), mode="round", radius_cells=1.0)
+    assert blocked[4, 4] == UNKNOWN and blocked[4, 5] == INFLATED
+    free = inflate(classify_grid(g, unknown_is_free=True), mode="round", radius_cells=1.0)
+    assert np.all(free == FREE)
+
+
+def test_seed_room_boundary_increase_keeps_the_start_free_and_closes_the_obstacle():
+    mf = load_map(os.path.join(REPO, "etc", "maps", "seed_room.yaml"))
+    cls = inflate(classify_image(mf.image, unknown_byte=205), mode="seed_square", boundary_cells=5)
+    g = mf.grid
+    r, c = g.world_to_cell(0.0, 0.0)
+    assert cls[int(r), int(c)] == FREE
+    r, c = g.world_to_cell(2.1, 1.55)  # the central obstacle x [1.5, 2.7], y [0.9, 2.2]
+    assert cls[int(r), int(c)] == OBSTACLE
+    r, c = g.world_to_cell(1.5 - 0.15, 1.55)  # 3 cells left of it: the boundary
+    assert cls[int(r), int(c)] == INFLATED
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: classify_grid(np.zeros((3, 3), dtype=np.int16)), "int8"),
+    (lambda: classify_grid(np.zeros(3, dtype=np.int8)), "2-D"),
+    (lambda: classify_image(np.zeros((2, 2), dtype=np.float32)), "uint8"),
+    (lambda: classify_grid(np.zeros((2, 2), dtype=np.int8), free_threshold_byte=300), "0..255"),
+    (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="square"), "mode"),
+    (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="seed_square", boundary_cells=-1), "boundary_cells"),
+    (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="round", radius_cells=math.nan), "radius"),
+    (lambda: inflate(np.full((2, 2), 7, dtype=np.uint8), mode="round", radius_cells=1.0), "0..3"),
+])
+def test_bad_inputs_name_the_problem(call, match):
+    with pytest.raises(InflationError, match=match):
+        call()

@@ -17,6 +17,7 @@ from amrd.protocol.fixedpoint import (
     seed_text_reconstruction,
 )
 from amrd.protocol.i2c_messages import (
+    FLOAT_ADDRESSES,
     DataAddress,
     EnableMessage,
     FloatMessage,
@@ -24,6 +25,7 @@ from amrd.protocol.i2c_messages import (
     I2CDecodeError,
     KeyboardMessage,
 )
+from amrd.protocol.mcu_logic import McuLogic, McuParams
 from amrd.protocol.uart_frames import (
     FRAME_SPECS,
     FrameError,
@@ -203,10 +205,18 @@ messages = st.one_of(
 )
 
 
+wide_messages = st.one_of(
+    st.builds(FloatMessage, st.sampled_from(sorted(FLOAT_ADDRESSES)), st.floats(-9999.9999, 9999.9999).map(I2C_WIDE.quantize)),
+    st.builds(KeyboardMessage, st.sampled_from([-1, 0, 1]), st.sampled_from([-1, 0, 1])),
+    st.builds(EnableMessage, st.sampled_from([0, 1]), st.sampled_from([0, 1])),
+)
+
+
 @settings(max_examples=300, deadline=None)
-@given(messages)
-def test_i2c_message_round_trip(msg):
-    c = I2CCodec("seed")
+@given(st.one_of(messages.map(lambda m: ("seed", m)), wide_messages.map(lambda m: ("wide", m))))
+def test_i2c_message_round_trip(enc_msg):
+    encoding, msg = enc_msg
+    c = I2CCodec(encoding)
     back = c.decode(c.encode(msg))
     if isinstance(msg, FloatMessage):
         assert back.address == msg.address and back.value == pytest.approx(msg.value, abs=1e-9)
@@ -219,6 +229,7 @@ def test_i2c_decoder_fuzz_raises_only_its_error():
     c = I2CCodec("seed")
     w = I2CCodec("wide")
     valid = [c.encode_float(DataAddress.LOC_X, 1.23), c.encode_enable(1, 1), c.encode_keyboard(-1, 0)]
+    mcus = [McuLogic(McuParams()), McuLogic(McuParams(angle_rule="seed", encoding="wide"))]
     for i in range(10_000):
         if i % 2:
             data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 8)))
@@ -230,6 +241,13 @@ def test_i2c_decoder_fuzz_raises_only_its_error():
                 codec.decode(bytes(data))
             except I2CDecodeError:
                 pass
+        for mcu in mcus:  # the MCU program takes any write without raising
+            mcu.on_i2c(bytes(data), i * 0.001)
+            mcu.step(i * 0.001)
+    for mcu in mcus:
+        assert mcu.counters.decode_errors > 1000
+        assert all(math.isfinite(v) and abs(v) < 128 for v in mcu.loc + mcu.path)
+        assert mcu.lrb in (0, 1) and mcu.prb in (0, 1)
 
 
 # --- UART frames -------------------------------------------------------------------------------
@@ -352,7 +370,7 @@ def test_uart_decoder_fuzz_10000_inputs():
         e = UartFrameEncoder(checksum=checksum)
         valid = b"".join(e.encode(i, decode_payload(i, bytes(FRAME_SPECS[i].payload_length)).values) for i in FRAME_SPECS)
         d = UartFrameDecoder(checksum=checksum)
-        for i in range(5_000):
+        for i in range(10_000):
             if i % 3 == 0:
                 data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 64)))
             else:  # mutated valid streams: flips, insertions, deletions, start sequences everywhere

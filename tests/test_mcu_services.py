@@ -233,7 +233,7 @@ async def test_prb_drops_when_the_final_point_is_reached():
         await wait_for(lambda: rig.emu.logic.prb == 0 and rig.emu.logic.lrb == 1, what="PRB cleared")
 
 
-async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corruption():
+async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corruption(capsys):
     config = make_config(sim_mcu={"i2c_corruption_prob": 0.10}, uart={"checksum": True})
     async with mcu_link(config) as rig:
         emu, w = rig.emu, rig.writer
@@ -256,11 +256,12 @@ async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corru
             delivered += 1
             enable_changes += 1
         c = w.health.counters
-        print(
-            f"\n10 % I2C byte corruption: {delivered} path points and {enable_changes} enable states delivered; "
-            f"sent {c['sent']}, resent {c['resent']}, re-armed {c['rearmed']}, acked {c['acked']}, given up {c['given_up']}; "
-            f"bus corrupted {rig.i2c.corrupted_writes} of {rig.i2c.writes} writes; MCU dropped {emu.logic.counters.decode_errors} undecodable writes"
-        )
+        with capsys.disabled():  # the retries it took are part of the result: always shown
+            print(
+                f"\n10 % I2C byte corruption: {delivered} path points and {enable_changes} enable states delivered; "
+                f"sent {c['sent']}, resent {c['resent']}, re-armed {c['rearmed']}, acked {c['acked']}, given up {c['given_up']}; "
+                f"bus corrupted {rig.i2c.corrupted_writes} of {rig.i2c.writes} writes; MCU dropped {emu.logic.counters.decode_errors} undecodable writes"
+            )
         assert delivered == n_points
         assert c["given_up"] == 0
         assert c["resent"] + c["rearmed"] > 0  # the corruption really cost retries
@@ -373,3 +374,38 @@ async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
         # the robot reaches the final point: PRB drops, the MCU stops the motors
         publish_pose(rig, 1.45, 0.48, 0.9)
         await wait_for(lambda: emu.motor_command() == (0.0, 0.0) and emu.logic.prb == 0, what="stopped at the goal")
+
+
+# --- the resend-until-echo state machine alone ----------------------------------------------------
+
+
+def test_acked_value_resend_ack_rearm_and_give_up():
+    from amrd.services.i2c_writer import AckedValue
+
+    counts = collections.Counter()
+    a = AckedValue("path", timeout=0.1, max_retries=3, counters=lambda k: counts.update([k]))
+    assert a.set((1.0, 2.0)) and a.due(0.0)
+    a.mark_sent(0.0)
+    assert not a.due(0.05) and a.due(0.1)
+    a.mark_sent(0.1)
+    a.echo(False)
+    assert a.state == "pending"
+    a.echo(True)
+    assert a.state == "acked" and counts == {"sent": 1, "resent": 1, "acked": 1}
+    assert not a.set((1.0, 2.0))  # the same value again is not re-sent
+    a.echo(False)  # the MCU's copy changed afterwards (a corrupted write on this address)
+    assert a.state == "pending" and counts["rearmed"] == 1 and a.due(0.2)
+    for t in (0.2, 0.3, 0.4, 0.5):
+        a.mark_sent(t)
+    assert a.state == "given_up" and counts["given_up"] == 1 and not a.due(1.0)
+    a.echo(True)  # a late echo still counts
+    assert a.state == "acked"
+    k = AckedValue("keyboard", 0.1, 3, lambda key: counts.update([key]), rearm=False)
+    k.set((1, 0), force=True)
+    k.echo(True, need_send=True)
+    assert k.state == "pending"  # an echo from before our write does not count
+    k.mark_sent(0.0)
+    k.echo(True, need_send=True)
+    k.echo(False)  # the motion ended after its second: no resend
+    assert k.state == "acked"
+    assert k.set((1, 0), force=True) and k.state == "pending"  # a new key press is a new command

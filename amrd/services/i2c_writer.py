@@ -361,9 +361,16 @@ class I2CWriterService(Service):
             self._tasks = []
 
     def _publish_ack_state(self) -> None:
+        given_up = []
         for a in (self.path_ack, self.enable_ack, self.keyboard_ack):
             self.health.set(f"{a.name}_state", a.state)
             self.health.set(f"{a.name}_retries", a.retries)
+            if a.state == "given_up":
+                given_up.append(a.name)
+        if given_up:
+            self.health.degrade(f"the MCU did not echo the {', '.join(given_up)} after {self.w.max_retries} resends")
+        elif self.health.degraded_reason:
+            self.health.recover()
 
     async def stop(self) -> None:
         if not hasattr(self, "i2c"):

@@ -218,6 +218,7 @@ class PacketGenerator:
         true_m = np.full(n, np.inf)
         todo = np.ones(n, dtype=bool)
         bearings = np.zeros(n)
+        comp_used = comp.copy()
         for _ in range(_ANGLE_ITERATIONS):
             dec_q6 = ((raw - comp) >> 10) % P.ANGLE_FULL_Q6
             b = device_deg_to_laser_rad(dec_q6 / 64.0)
@@ -227,6 +228,7 @@ class PacketGenerator:
             mm[idx] = m_i
             true_m[idx] = t_i
             bearings[idx] = b[idx]
+            comp_used[idx] = comp[idx]
             new_comp = self._comp_q16(mm, legacy)
             todo = ((raw - new_comp) >> 10) != ((raw - comp) >> 10)
             comp = new_comp
@@ -235,7 +237,10 @@ class PacketGenerator:
         if self.on_samples is not None:
             self.on_samples(bearings, true_m, mm.astype(np.float64), t)
         self.samples_measured += n
-        dtheta = self._dtheta_q3(mm) if legacy else None
+        # Legacy capsules carry the compensation explicitly: send the one the sample was taken
+        # with, so the decoded angle is exactly the sampled bearing even where the optical model
+        # sits on a rounding boundary. (Ultra angles follow from the distance alone.)
+        dtheta = comp_used >> 13 if legacy else None
         cap = _Capsule(w0, mm, dtheta, self._first, float(self._time(self.k)))
         self._first = False
         return cap

@@ -1,0 +1,264 @@
+"""The LiDAR emulator: what a client decodes equals what the emulator sampled (§8.3), the A3
+sensor model, and the device behaviour on a real pty (answers, health, RESET banner, motor,
+pacing to the link, a reader that stops reading loses data)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import time
+import tty
+
+import numpy as np
+import pytest
+
+from amrd.clock import Clock
+from amrd.drivers.serial import open_serial
+from amrd.protocol import rplidar as P
+from amrd.sim.lidar_emulator import A3_MODES, PacketGenerator, SensorModel, device_deg_to_laser_rad
+
+from test_rplidar_support import fast_sim_config, noise_sigma_m, room_source, running_emulator
+
+
+def ellipse_source(a=6.0, b=1.5, at=(0.3, 0.2)):
+    """A room with strongly varying range (0.6..6 m), so the optical offset varies per sample."""
+    x0, y0 = at
+
+    def source(bearings, t):
+        c, s = np.cos(bearings), np.sin(bearings)
+        A = (c / a) ** 2 + (s / b) ** 2
+        B = 2 * (x0 * c / a ** 2 + y0 * s / b ** 2)
+        C = (x0 / a) ** 2 + (y0 / b) ** 2 - 1
+        return (-B + np.sqrt(B * B - 4 * A * C)) / (2 * A)
+
+    return source
+
+
+def _angle_diff(a, b):
+    return np.abs(np.mod(a - b + math.pi, 2 * math.pi) - math.pi)
+
+
+@pytest.mark.parametrize("mode_id", [0, 1, 3])
+def test_decoded_bearing_and_range_equal_what_the_emulator_sampled(mode_id):
+    mode = A3_MODES[mode_id]
+    cfg = fast_sim_config(noise_pct_near=0.0, noise_pct_mid=0.0, noise_pct_far=0.0)
+    rec = []
+    src = ellipse_source()
+    gen = PacketGenerator(mode, cfg, src, SensorModel(cfg, np.random.default_rng(1)), t0=100.0, phase_deg=12.3,
+                          on_samples=lambda b, r, mm, t: rec.append((b.copy(), r.copy(), mm.copy())))
+    times, wire = [], []
+    for _ in range(400 if mode_id == 0 else 60):
+        t, pkt = gen.next_packet()
+        times.append(t)
+        wire.append(pkt)
+    assert all(t1 > t0 for t0, t1 in zip(times, times[1:]))
+    m = P.make_stream_decoder(mode.stream_type).feed(b"".join(wire))
+    bear = np.concatenate([r[0] for r in rec])[:len(m)]
+    valid = m.dist_q2 > 0
+    assert valid.mean() > 0.95
+    dec_b = device_deg_to_laser_rad(m.angle_deg)
+    err = np.degrees(_angle_diff(dec_b, bear))
+    # the angle a client decodes is the bearing the world was asked about, to the wire's 1/64 deg
+    assert np.quantile(err[valid], 0.99) <= 1 / 64 + 1e-9, np.quantile(err[valid], 0.99)
+    assert err[valid].max() < 0.1
+    # and the range it decodes is the truth at that decoded bearing (noise off; encoding resolution)
+    truth = src(dec_b[valid], 0.0)
+    assert np.quantile(np.abs(m.distance_mm[valid] / 1000 - truth), 0.99) < 0.01
+
+
+def test_capsule_streams_mark_revolutions_from_the_angle_wrap():
+    cfg = fast_sim_config(scan_rate_hz=10.0)
+    mode = A3_MODES[3]
+    gen = PacketGenerator(mode, cfg, room_source(), SensorModel(cfg, np.random.default_rng(2)), 0.0, 0.0)
+    seconds = 1.0
+    n = int(seconds / (96 * mode.sample_period_s))
+    m = P.CapsuleDecoder(P.StreamType.ULTRA).feed(b"".join(gen.next_packet()[1] for _ in range(n)))
+    starts = np.flatnonzero(m.start)
+    assert len(starts) in (9, 10)  # 10 Hz for ~1 s (one capsule of decoding latency)
+    per_rev = np.diff(starts)
+    assert np.all(np.abs(per_rev - 1 / (10.0 * mode.sample_period_s)) <= 2)
+
+
+def test_sensor_model_noise_bands_dropouts_limits_and_blind_sector():
+    cfg = fast_sim_config(dropout_prob=0.1, blind_sector_center_rad=math.pi, blind_sector_width_rad=math.radians(60))
+    sm = SensorModel(cfg, np.random.default_rng(3))
+    n = 40000
+    for r in (2.0, 4.0, 10.0):
+        true = np.full(n, r)
+        bearings = np.zeros(n)
+        z, drop = sm.draw(n)
+        mm = sm.measure_mm(true, bearings, z, drop, 28656)
+        ok = mm > 0
+        assert abs((~ok).mean() - 0.1) < 0.01
+        sigma = float(noise_sigma_m(np.array([r]), cfg)[0])
+        assert abs(np.std(mm[ok] / 1000.0) / sigma - 1.0) < 0.05
+        assert abs(np.mean(mm[ok] / 1000.0) - r) < 3 * sigma / math.sqrt(ok.sum()) + 0.0005
+    z, drop = np.zeros(5), np.zeros(5, bool)
+    out = sm.measure_mm(np.array([0.1, 30.0, np.inf, 1.0, 1.0]), np.array([0, 0, 0, math.pi - 0.4, math.pi - 0.6]), z, drop, 28656)
+    assert out.tolist() == [0, 0, 0, 0, 1000]  # too near, too far, no hit, in the blind sector, just outside
+
+
+def test_emulator_is_seeded():
+    cfg = fast_sim_config(dropout_prob=0.05)
+    a, b = (PacketGenerator(A3_MODES[3], cfg, room_source(), SensorModel(cfg, np.random.default_rng(9)), 0.0, 0.0) for _ in range(2))
+    assert [a.next_packet()[1] for _ in range(5)] == [b.next_packet()[1] for _ in range(5)]
+
+
+async def _ask(port, packet: bytes, n: int, timeout=1.0) -> bytes:
+    port.write(packet)
+    buf = b""
+    deadline = time.monotonic() + timeout
+    while len(buf) < n:
+        buf += await asyncio.wait_for(port.read(4096), timeout=max(0.01, deadline - time.monotonic()))
+    return buf
+
+
+async def _silence(port, seconds: float) -> bytes:
+    buf = b""
+    end = time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        try:
+            buf += await asyncio.wait_for(port.read(4096), timeout=left)
+        except asyncio.TimeoutError:
+            break
+    return buf
+
+
+async def test_emulator_answers_like_an_a3_on_a_pty():
+    async with running_emulator() as emu:
+        port = await open_serial(emu.path, 256000)
+        try:
+            info = await _ask(port, P.encode_request(P.Cmd.GET_INFO), 27)
+            assert info[:7] == bytes.fromhex("A55A1400000004") and info[7:11] == bytes((0x31, 29, 1, 6))
+            assert await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10) == bytes.fromhex("A55A03000000 06 000000".replace(" ", ""))
+            assert await _ask(port, P.request_acc_board_flag(), 11) == bytes.fromhex("A55A04000000FF01000000")
+            assert await _ask(port, P.encode_request(P.Cmd.GET_SAMPLERATE), 11) == bytes.fromhex("A55A0400000015FC007E00")
+            conf = lambda t, m=None, sdk1=False: _ask(port, P.request_get_conf(t, m, sdk1), 7)  # noqa: E731
+            got = await _ask(port, P.request_get_conf(0x70), 13)
+            assert P.conf_u16(P.decode_conf_payload(got[7:], 0x70), "n") == 5
+            got = await _ask(port, P.request_get_conf(0x7C), 13)
+            assert P.conf_u16(P.decode_conf_payload(got[7:], 0x7C), "t") == 3
+            want = {0: (64512, 0x81, "Standard"), 1: (32256, 0x82, "Express"), 2: (16128, 0x84, "Boost"),
+                    3: (16128, 0x84, "Sensitivity"), 4: (25600, 0x84, "Stability")}
+            for mode, (us, ans, name) in want.items():
+                for sdk1 in (False, True):  # the SDK 2.x 6-byte and SDK 1.x 36-byte forms
+                    got = await _ask(port, P.request_get_conf(0x71, mode, sdk1), 15)
+                    assert P.conf_u32(P.decode_conf_payload(got[7:], 0x71), "us") == us
+                got = await _ask(port, P.request_get_conf(0x74, mode), 15)
+                assert P.conf_u32(P.decode_conf_payload(got[7:], 0x74), "d") == 6400
+                got = await _ask(port, P.request_get_conf(0x75, mode), 12)
+                assert got[-1] == ans
+                got = await _ask(port, P.request_get_conf(0x7F, mode), 12 + len(name))
+                assert got[11:] == name.encode() + b"\x00"
+            # an A3 does not answer conf types it lacks: the client times out
+            port.write(P.request_get_conf(0x01))
+            assert await _silence(port, 0.2) == b""
+            del conf
+        finally:
+            port.close()
+
+
+async def test_no_scan_data_until_the_motor_spins_then_paced_to_the_mode_and_link():
+    async with running_emulator(fast_sim_config(motor_spin_up_s=0.2)) as emu:
+        port = await open_serial(emu.path, 256000)
+        try:
+            desc = await _ask(port, P.request_express_scan(3), 7)
+            assert desc == bytes.fromhex("A55A8400004084")
+            assert await _silence(port, 0.3) == b""  # motor stopped: descriptor only
+            port.write(P.request_motor_pwm(660))
+            assert emu.scanning  # SET_MOTOR_PWM does not end the scan
+            await asyncio.sleep(0.25)
+            port.reset_input()
+            t0 = time.monotonic()
+            data = await _silence(port, 1.0)
+            rate = len(data) / (time.monotonic() - t0)
+            want = 132 / (96 * 63e-6)  # 21.8 kB/s: the sample rate, under the 25.6 kB/s link
+            assert abs(rate / want - 1) < 0.12, rate
+            dec = P.CapsuleDecoder(P.StreamType.ULTRA)
+            dec.feed(data)
+            assert dec.bad == 0 and dec.good >= 140
+            port.write(P.encode_request(P.Cmd.STOP))
+            await asyncio.sleep(0.05)
+            port.reset_input()
+            assert await _silence(port, 0.2) == b""
+        finally:
+            port.close()
+
+
+async def test_time_scale_speeds_the_device_up_with_the_clock():
+    async with running_emulator(fast_sim_config(motor_spin_up_s=0.0), clock=Clock(2.0)) as emu:
+        port = await open_serial(emu.path, 256000)
+        try:
+            port.write(P.request_motor_pwm(660))
+            await _ask(port, P.request_express_scan(3), 7)
+            await asyncio.sleep(0.1)
+            port.reset_input()  # count only what arrives from now on
+            t0 = time.monotonic()
+            data = await _silence(port, 0.6)
+            rate = len(data) / (time.monotonic() - t0)
+            assert abs(rate / (2 * 132 / (96 * 63e-6)) - 1) < 0.15, rate
+        finally:
+            port.close()
+
+
+async def test_a_reader_that_stops_reading_loses_data_like_a_real_link():
+    async with running_emulator(fast_sim_config(motor_spin_up_s=0.0)) as emu:
+        fd = os.open(emu.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)  # a host that never reads
+        try:
+            tty.setraw(fd)
+            os.write(fd, P.request_motor_pwm(660) + P.encode_request(P.Cmd.SCAN))
+            await asyncio.sleep(1.4)  # ~28 kB of nodes produced; the pty holds ~18 kB
+            assert emu.stats.bytes_lost > 0
+            got = bytearray()
+            end = time.monotonic() + 0.6
+            while time.monotonic() < end:  # the host reads again: what it finds resynchronises
+                try:
+                    got += os.read(fd, 65536)
+                except BlockingIOError:
+                    await asyncio.sleep(0.01)
+            dec = P.StandardNodeDecoder()
+            m = dec.feed(bytes(got[7:]))
+            assert len(m) > 2000 and dec.good > 2000
+        finally:
+            os.close(fd)
+
+
+async def test_health_error_refuses_scans_until_reset_and_reset_prints_the_banner():
+    async with running_emulator(fast_sim_config(reset_boot_s=0.2)) as emu:
+        emu.set_health(P.HealthStatus.ERROR, 0x8001)
+        port = await open_serial(emu.path, 256000)
+        try:
+            h = await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10)
+            assert P.HealthInfo.decode_payload(h[7:]) == P.HealthInfo(P.HealthStatus.ERROR, 0x8001)
+            port.write(P.encode_request(P.Cmd.SCAN))
+            assert await _silence(port, 0.2) == b""  # protection stop: ignored
+            assert emu.stats.scans_refused == 1
+            port.write(P.encode_request(P.Cmd.RESET))
+            port.write(P.encode_request(P.Cmd.GET_INFO))  # during the reboot: discarded
+            banner = await _silence(port, 0.45)
+            assert banner == b"RP LIDAR System.\r\nFirmware Ver 1.29 - rtm, HW Ver 6\r\nModel: 31\r\n"
+            h = await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10)
+            assert P.HealthInfo.decode_payload(h[7:]).status is P.HealthStatus.GOOD
+            assert emu.motor_pwm == 0  # a reboot stops the motor
+        finally:
+            port.close()
+
+
+async def test_a_new_request_ends_the_scan_stream():
+    async with running_emulator(fast_sim_config(motor_spin_up_s=0.0)) as emu:
+        port = await open_serial(emu.path, 256000)
+        try:
+            port.write(P.request_motor_pwm(660))
+            await _ask(port, P.encode_request(P.Cmd.SCAN), 7)
+            await asyncio.sleep(0.1)
+            assert emu.scanning
+            port.write(P.encode_request(P.Cmd.GET_HEALTH))
+            await asyncio.sleep(0.05)
+            assert not emu.scanning
+            port.reset_input()
+            await asyncio.sleep(0.05)
+            port.reset_input()
+            assert await _silence(port, 0.15) == b""
+        finally:
+            port.close()

@@ -8,9 +8,11 @@ Each section lives in its own module, next to the chapter of the seed it configu
 from __future__ import annotations
 
 import os
+import re
 from typing import Any
 
 import yaml
+from pydantic import field_validator
 
 from .amcl import AmclConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
@@ -44,6 +46,39 @@ class AmrdConfig(Section):
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     sim: SimConfig | None = Field(None, description="present only in simulation")
 
+    @field_validator("services")
+    @classmethod
+    def _known_services(cls, names: list[str]) -> list[str]:
+        from amrd.services import REGISTRY  # a plain dict; importing it imports no service
+
+        unknown = [n for n in names if n not in REGISTRY]
+        if unknown:
+            raise ValueError(f"unknown service {unknown[0]!r}; known services: {', '.join(sorted(REGISTRY))}")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"service {dup[0]!r} is listed more than once")
+        return names
+
+
+class _ConfigLoader(yaml.SafeLoader):
+    """SafeLoader that also reads ``1e-3`` / ``5E+2`` as floats.
+
+    PyYAML follows YAML 1.1, where a float needs a dot (``1.0e-3``); ``1e-3`` would become the
+    string '1e-3' and be refused as "must be a number", which surprises everyone who writes a
+    config by hand. YAML 1.2 (and every other YAML library) reads it as a float.
+    """
+
+
+_ConfigLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                 |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                 |\.[0-9_]+(?:[eE][-+][0-9]+)?
+                 |[-+]?\.(?:inf|Inf|INF)
+                 |\.(?:nan|NaN|NAN))$""", re.X),
+    list("-+0123456789."),
+)
+
 
 def config_from_dict(data: Any, source: str = "<config>") -> AmrdConfig:
     if data is None:
@@ -60,7 +95,7 @@ def load_config(path: str | os.PathLike[str]) -> AmrdConfig:
     source = os.fspath(path)
     try:
         with open(source, encoding="utf-8") as fh:
-            data = yaml.safe_load(fh)
+            data = yaml.load(fh, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
     except FileNotFoundError:
         raise ConfigError(source, ["file not found"]) from None
     except OSError as exc:
@@ -72,4 +107,9 @@ def load_config(path: str | os.PathLike[str]) -> AmrdConfig:
     return config_from_dict(data, source)
 
 
-__all__ = ["AmrdConfig", "ConfigError", "Section", "Field", "config_from_dict", "load_config"]
+def dump_config(config: AmrdConfig) -> str:
+    """The resolved config as YAML (every default filled in), as ``amrd check-config`` prints it."""
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False, default_flow_style=False)
+
+
+__all__ = ["AmrdConfig", "BusConfig", "ConfigError", "Section", "Field", "config_from_dict", "dump_config", "load_config"]

@@ -43,6 +43,9 @@ _TEMPLATES = {
     "finite_number": "must be a finite number",
     "too_short": "must have at least {min_length} items",
     "too_long": "must have at most {max_length} items",
+    "string_pattern_mismatch": "must match {pattern}",
+    "int_from_float": "must be an integer",
+    "bool_parsing": "must be true or false",
 }
 
 
@@ -56,9 +59,16 @@ def format_validation_error(exc: ValidationError) -> list[str]:
     """One line per error: ``tracker.threshold_m: must be > 0, got -1``."""
     lines = []
     for err in exc.errors():
-        path = ".".join(str(p) for p in err["loc"]) or "<root>"
+        path = ""
+        for part in err["loc"]:
+            path += f"[{part}]" if isinstance(part, int) else (f".{part}" if path else str(part))
+        path = path or "<root>"
         tmpl = _TEMPLATES.get(err["type"])
         ctx = {k: _fmt_num(v) for k, v in (err.get("ctx") or {}).items()}
+        if err["type"] == "value_error" and "error" in ctx:
+            # our own validators: the exception text is the message (already says what is expected)
+            lines.append(f"{path}: {ctx['error']}")
+            continue
         if tmpl is not None:
             try:
                 msg = tmpl.format(**ctx)

@@ -2,17 +2,32 @@
 
 from __future__ import annotations
 
-from typing import Literal
+import re
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator
 
 from .base import Field, Section
 
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/[^/\s]\S*$")
+
+
+def _check_endpoint(value: str) -> str:
+    if not _ENDPOINT.match(value):
+        raise ValueError(f"must be a zenoh endpoint <protocol>/<address> such as tcp/127.0.0.1:7447, got {value!r}")
+    return value
+
+
+# A zenoh locator: <protocol>/<address>[#config], e.g. tcp/127.0.0.1:7447, tls/robot.local:7447.
+Endpoint = Annotated[str, AfterValidator(_check_endpoint)]
+
 
 class BusConfig(Section):
-    mode: Literal["peer", "client", "router"] = Field("peer", description="zenoh session mode; the daemon is the hub (peer)")
-    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description="zenoh listen endpoints (loopback only by default)")
-    connect: list[str] = Field(default_factory=list, description="zenoh endpoints to connect to (a remote router or peer)")
+    mode: Literal["peer", "client", "router"] = Field("peer", description="zenoh session mode; the daemon is the hub (peer), tools connect as clients")
+    listen: list[Endpoint] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description="zenoh listen endpoints (loopback only by default; expose remotely with tls/ and an ACL)")
+    connect: list[Endpoint] = Field(default_factory=list, description="zenoh endpoints to connect to (a remote router or peer)")
     multicast_scouting: bool = Field(False, description="zenoh multicast scouting (off: explicit endpoints only)")
-    key_prefix: str = Field("amr", description="key expressions are <key_prefix>/<robot_id>/<topic>")
+    key_prefix: str = Field("amr", pattern=r"^[A-Za-z0-9_-]+$", description="key expressions are <key_prefix>/<robot_id>/<topic>")
     queue_size: int = Field(8, ge=1, le=100000, description="default bounded queue per subscription (drop oldest)")
     query_timeout_s: float = Field(2.0, gt=0, description="default timeout of bus queries (s)")
 
@@ -29,8 +44,10 @@ class SupervisorConfig(Section):
     max_restarts: int = Field(5, ge=0, description="crashes within window_s that mark a service failed")
     window_s: float = Field(60.0, gt=0, description="crash counting window (s)")
     health_period_s: float = Field(1.0, gt=0, description="period of health/<name> publications (s)")
+    start_timeout_s: float = Field(60.0, gt=0, description="time allowed for one service's start(), numba warm-up included (s); longer counts as a crash")
     stop_timeout_s: float = Field(3.0, gt=0, description="time allowed for one service's stop() (s)")
 
 
 class SystemdConfig(Section):
-    notify: bool = Field(True, description="send READY/WATCHDOG/STOPPING when NOTIFY_SOCKET is set")
+    notify: bool = Field(True, description="send READY/WATCHDOG/STOPPING/STATUS when NOTIFY_SOCKET is set (systemd Type=notify)")
+    watchdog: bool = Field(True, description="send WATCHDOG=1 from the event loop at half of WATCHDOG_USEC when systemd asks for it")

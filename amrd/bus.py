@@ -1,0 +1,702 @@
+"""The zenoh layer: one session per process, typed publish/subscribe, queryables and queries.
+
+Key expressions are ``<bus.key_prefix>/<robot_id>/<topic>``; services use relative topics
+(``scan``, ``health/*``). Everything here is non-blocking for the event loop:
+
+* Zenoh callbacks run on zenoh's own threads. A subscription decodes on that thread, appends to
+  a bounded deque that drops the oldest entry (counting the drop) and wakes the loop with
+  ``loop.call_soon_threadsafe`` -- at most one pending wake-up per subscription, so a stalled
+  loop cannot pile up an unbounded backlog of callbacks (an unbounded queue let latency climb to
+  about a second under overload).
+* Malformed payloads raise ``DecodeError`` on the zenoh thread; they are counted per topic,
+  logged (rate limited) and skipped. Nothing a remote peer sends can raise into a service.
+* Queryable handlers are coroutines run on the loop; the reply is sent when the ``Query`` is
+  dropped, which we do explicitly in a ``finally`` so a crashing handler still answers.
+* Queries are zenoh ``get``s whose replies are handed to an asyncio future.
+
+Zenoh facts that shape this module (measured on this kind of machine, see design.md): a session
+that is not closed keeps a background thread alive and hangs the process at exit, so ``Bus`` is
+a context manager and every owner closes it in ``finally``; a client-mode open fails at once
+when nothing listens at the endpoint; opening a second listener on a port in use fails with
+"Address already in use".
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import json
+import threading
+import time
+from typing import TYPE_CHECKING, Any, AsyncIterator, Awaitable, Callable, Generic, TypeVar
+
+import msgpack
+import structlog
+import zenoh
+
+from .messages.base import DecodeError, Message
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .clock import Clock
+    from .config import AmrdConfig
+
+M = TypeVar("M", bound=Message)
+QueryHandler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
+
+_log = structlog.get_logger("amrd.bus")
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# Queries served concurrently per queryable; beyond this a request is answered "busy" from the
+# zenoh thread instead of queueing tasks without bound on the loop.
+MAX_INFLIGHT_QUERIES = 64
+# At most one decode-error log line per topic per this many seconds (a fuzzing peer must not
+# flood the journal); the counters stay exact.
+_DECODE_LOG_PERIOD_S = 5.0
+
+
+class BusError(RuntimeError):
+    """A bus operation failed (no answer, an error reply, a closed bus)."""
+
+
+class BusTimeout(BusError, TimeoutError):
+    """A query got no reply within its timeout."""
+
+
+class NotConnected(BusError):
+    """The session could not reach the endpoint it was told to connect to."""
+
+
+class EndpointInUse(BusError):
+    """A listen endpoint is already taken (typically: another daemon is running)."""
+
+
+class BusClosed(BusError):
+    """The subscription or bus was closed."""
+
+
+def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: bool) -> zenoh.Config:
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    # A client never listens; peers and routers listen on the configured endpoints only.
+    cfg.insert_json5("listen/endpoints", json.dumps([] if mode == "client" else list(listen)))
+    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    # Gossip would make peers learn each other's addresses through the hub; the daemon is the
+    # hub and tools connect to it explicitly, so it is off (and keeps open() at milliseconds).
+    cfg.insert_json5("scouting/gossip/enabled", "false")
+    return cfg
+
+
+def _strip_zenoh_location(text: str) -> str:
+    """Zenoh errors end with ' at <rust source path>'; keep the human part."""
+    return text.split(" at /", 1)[0].strip().rstrip(".!").replace("  ", " ")
+
+
+def pack_request(obj: dict[str, Any]) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def unpack_map(payload: bytes, what: str) -> dict[str, Any]:
+    """Decode a msgpack map (a query request or reply); ``DecodeError`` on anything else."""
+    if not payload:
+        return {}
+    try:
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except Exception as exc:
+        raise DecodeError(f"{what} is not msgpack: {type(exc).__name__}: {exc}") from None
+    if not isinstance(obj, dict):
+        raise DecodeError(f"{what} must be a msgpack map, got {type(obj).__name__}")
+    if not all(isinstance(k, str) for k in obj):
+        raise DecodeError(f"{what} keys must be strings")
+    return obj
+
+
+class _TopicStats:
+    """Per-topic receive counters, shared by every subscription on that topic in this process."""
+
+    __slots__ = ("received", "drops", "decode_errors", "last_error", "_last_log")
+
+    def __init__(self) -> None:
+        self.received = 0
+        self.drops = 0
+        self.decode_errors = 0
+        self.last_error = ""
+        self._last_log = -1e9
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"received": self.received, "drops": self.drops, "decode_errors": self.decode_errors, "last_error": self.last_error}
+
+
+class Subscription(Generic[M]):
+    """A subscription feeding a bounded queue that drops the oldest item.
+
+    Items are decoded messages of ``msg_type`` (``Message`` accepts any registered schema), or
+    raw ``bytes`` when ``msg_type`` is None. ``get``/``__anext__`` return the message alone;
+    ``get_item``/``items()`` return ``(topic, message)`` with the relative topic of the sample
+    (useful with wildcards such as ``health/*``).
+    """
+
+    def __init__(self, bus: "Bus", topic: str, msg_type: type[M] | None, maxsize: int, owner: str) -> None:
+        if maxsize < 1:
+            raise ValueError(f"subscription maxsize must be >= 1, got {maxsize}")
+        self.bus = bus
+        self.topic = topic
+        self.key = bus.key(topic)
+        self.msg_type = msg_type
+        self.maxsize = maxsize
+        self.owner = owner
+        self.received = 0
+        self.drops = 0
+        self.errors = 0
+        self.last_error = ""
+        self._queue: collections.deque[tuple[str, Any]] = collections.deque()
+        self._lock = threading.Lock()
+        self._latest: Any = None
+        self._loop = asyncio.get_running_loop()
+        self._waiter: asyncio.Future[None] | None = None
+        self._wake_pending = False
+        self._closed = False
+        self._sub = bus._session.declare_subscriber(self.key, zenoh.handlers.Callback(self._on_sample, self._on_drop))
+
+    # --- zenoh thread ---------------------------------------------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            topic = self.bus.relative(key)
+            payload = sample.payload.to_bytes()
+            stats = self.bus._stats_for(topic)
+            if self.msg_type is None:
+                item: Any = payload
+            else:
+                try:
+                    item = self.msg_type.decode(payload)
+                except DecodeError as exc:
+                    self._count_error(topic, stats, str(exc))
+                    return
+            with self._lock:
+                if self._closed:
+                    return
+                self.received += 1
+                stats.received += 1
+                if len(self._queue) >= self.maxsize:
+                    self._queue.popleft()
+                    self.drops += 1
+                    stats.drops += 1
+                self._queue.append((topic, item))
+                self._latest = item
+                need_wake = not self._wake_pending
+                self._wake_pending = True
+            if need_wake:
+                self._loop.call_soon_threadsafe(self._wake)
+        except RuntimeError:
+            pass  # the loop is closed: the process is shutting down
+        except Exception as exc:  # zenoh prints and swallows callback errors: count them instead
+            self.bus._callback_errors += 1
+            _log.error("subscriber callback failed", topic=self.topic, error=f"{type(exc).__name__}: {exc}")
+
+    def _count_error(self, topic: str, stats: _TopicStats, text: str) -> None:
+        with self._lock:
+            self.errors += 1
+            self.last_error = text
+            stats.decode_errors += 1
+            stats.last_error = text
+            now = time.monotonic()
+            log_it = now - stats._last_log >= _DECODE_LOG_PERIOD_S
+            if log_it:
+                stats._last_log = now
+        if log_it:
+            _log.warning("malformed payload dropped", topic=topic, owner=self.owner, error=text, decode_errors=stats.decode_errors)
+
+    def _on_drop(self) -> None:
+        # Zenoh dropped the subscriber (undeclared or the session closed): end the iterator.
+        try:
+            self._loop.call_soon_threadsafe(self._mark_closed)
+        except RuntimeError:
+            pass
+
+    # --- loop thread ----------------------------------------------------------------------
+    def _wake(self) -> None:
+        with self._lock:
+            self._wake_pending = False
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    def _mark_closed(self) -> None:
+        self._closed = True
+        self._wake()
+
+    def latest(self) -> M | None:
+        """The newest message received (consumed or not), or None; never blocks."""
+        return self._latest
+
+    def pending(self) -> int:
+        return len(self._queue)
+
+    async def get_item(self, timeout: float | None = None) -> tuple[str, M]:
+        """Next ``(topic, message)``; ``asyncio.TimeoutError`` after ``timeout`` s, ``BusClosed`` once closed and drained."""
+        deadline = None if timeout is None else self._loop.time() + timeout
+        while True:
+            with self._lock:
+                if self._queue:
+                    return self._queue.popleft()
+                closed = self._closed
+            if closed:
+                raise BusClosed(f"subscription to {self.topic!r} is closed")
+            if self._waiter is not None and not self._waiter.done():
+                raise BusError(f"subscription to {self.topic!r} already has a reader waiting")
+            self._waiter = self._loop.create_future()
+            try:
+                if deadline is None:
+                    await self._waiter
+                else:
+                    remaining = deadline - self._loop.time()
+                    if remaining <= 0:
+                        raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s")
+                    try:
+                        await asyncio.wait_for(self._waiter, remaining)
+                    except asyncio.TimeoutError:
+                        raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s") from None
+            finally:
+                self._waiter = None
+
+    async def get(self, timeout: float | None = None) -> M:
+        """Next message; ``asyncio.TimeoutError`` after ``timeout`` s."""
+        return (await self.get_item(timeout))[1]
+
+    def __aiter__(self) -> "Subscription[M]":
+        return self
+
+    async def __anext__(self) -> M:
+        try:
+            return (await self.get_item())[1]
+        except BusClosed:
+            raise StopAsyncIteration from None
+
+    async def items(self) -> AsyncIterator[tuple[str, M]]:
+        while True:
+            try:
+                yield await self.get_item()
+            except BusClosed:
+                return
+
+    def stats(self) -> dict[str, Any]:
+        return {"topic": self.topic, "key": self.key, "owner": self.owner, "received": self.received,
+                "drops": self.drops, "decode_errors": self.errors, "pending": len(self._queue),
+                "decodes": self.msg_type is not None}
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        if self._sub is None:
+            return
+        sub, self._sub = self._sub, None
+        with self._lock:
+            self._closed = True
+        try:
+            sub.undeclare()
+        except Exception:  # the session may already be closed
+            pass
+        self.bus._forget(self)
+        if not self._loop.is_closed():  # wake a reader so it sees the end
+            self._loop.call_soon_threadsafe(self._wake)
+
+
+class Queryable:
+    """A queryable whose async handler runs on the event loop."""
+
+    def __init__(self, bus: "Bus", topic: str, handler: QueryHandler, owner: str) -> None:
+        if not asyncio.iscoroutinefunction(handler):
+            raise TypeError(f"queryable {topic!r}: handler must be an async function (request dict -> reply dict)")
+        self.bus = bus
+        self.topic = topic
+        self.key = bus.key(topic)
+        self.handler = handler
+        self.owner = owner
+        self.served = 0
+        self.bad_requests = 0
+        self.handler_errors = 0
+        self._inflight = 0
+        self._lock = threading.Lock()
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._loop = asyncio.get_running_loop()
+        self._q = bus._session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            busy = self._inflight >= MAX_INFLIGHT_QUERIES
+            if not busy:
+                self._inflight += 1
+        if busy:
+            self._reply_now(query, {"ok": False, "error": f"{self.topic}: too many requests in flight, retry"})
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._spawn, query)
+        except RuntimeError:  # loop closed: answer from here so the caller is not left waiting
+            self._reply_now(query, {"ok": False, "error": f"{self.topic}: daemon is shutting down"})
+
+    @staticmethod
+    def _reply_now(query: zenoh.Query, reply: dict[str, Any]) -> None:
+        try:
+            query.reply(query.key_expr, pack_request(reply))
+        finally:
+            query.drop()
+
+    def _spawn(self, query: zenoh.Query) -> None:
+        task = self._loop.create_task(self._serve(query))
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _serve(self, query: zenoh.Query) -> None:
+        reply: dict[str, Any] = {"ok": False, "error": f"{self.topic}: internal error"}
+        try:
+            payload = query.payload
+            raw = payload.to_bytes() if payload is not None else b""
+            try:
+                request = unpack_map(raw, f"request to {self.topic!r}")
+            except DecodeError as exc:
+                self.bad_requests += 1
+                reply = {"ok": False, "error": str(exc)}
+            else:
+                try:
+                    reply = await self.handler(request)
+                    if not isinstance(reply, dict):
+                        raise TypeError(f"handler returned {type(reply).__name__}, not a dict")
+                    reply.setdefault("ok", True)
+                except asyncio.CancelledError:
+                    reply = {"ok": False, "error": f"{self.topic}: service stopped while handling the request"}
+                    raise
+                except Exception as exc:
+                    self.handler_errors += 1
+                    _log.exception("query handler failed", topic=self.topic, owner=self.owner)
+                    reply = {"ok": False, "error": f"{self.topic}: internal error: {type(exc).__name__}: {exc}"}
+            self.served += 1
+        except asyncio.CancelledError:
+            reply = {"ok": False, "error": f"{self.topic}: service stopped while handling the request"}
+            raise
+        finally:
+            with self._lock:
+                self._inflight -= 1
+            try:
+                try:
+                    data = pack_request(reply)
+                except Exception as exc:
+                    data = pack_request({"ok": False, "error": f"{self.topic}: reply not serialisable: {exc}"})
+                query.reply(query.key_expr, data)
+            except Exception as exc:
+                _log.warning("cannot send reply", topic=self.topic, error=str(exc))
+            finally:
+                query.drop()
+
+    def close(self) -> None:
+        if self._q is None:
+            return
+        q, self._q = self._q, None
+        try:
+            q.undeclare()
+        except Exception:
+            pass
+        for t in list(self._tasks):
+            t.cancel()
+        self.bus._forget(self)
+
+
+class Bus:
+    """One zenoh session per process. See docs/architecture.md for the API contract."""
+
+    def __init__(self, config: "AmrdConfig", *, clock: "Clock | None" = None) -> None:
+        bc = config.bus
+        self.config = config
+        self.clock = clock
+        self.prefix = f"{bc.key_prefix}/{config.robot_id}"
+        self.mode = bc.mode
+        self.listen = list(bc.listen) if bc.mode != "client" else []
+        self.connect = list(bc.connect)
+        self.default_queue_size = bc.queue_size
+        self.default_query_timeout_s = bc.query_timeout_s
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscriptions: list[Subscription[Any]] = []
+        self._queryables: list[Queryable] = []
+        self._stats: dict[str, _TopicStats] = {}
+        self._stats_lock = threading.Lock()
+        self._callback_errors = 0
+        self.published = 0
+        self._closed = False
+        try:
+            self._session = zenoh.open(_zenoh_config(bc.mode, self.listen, self.connect, bc.multicast_scouting))
+        except zenoh.ZError as exc:
+            raise self._open_error(str(exc)) from None
+
+    def _open_error(self, text: str) -> BusError:
+        human = _strip_zenoh_location(text)
+        if "Address already in use" in text:
+            which = next((e for e in self.listen if e.split("/", 1)[-1] in text), ", ".join(self.listen))
+            return EndpointInUse(f"cannot listen on {which}: address already in use (is another amrd running?)")
+        if "Unable to connect" in text:
+            return NotConnected(f"cannot reach {', '.join(self.connect) or 'any endpoint'}: {human} (is the daemon running and listening there?)")
+        return BusError(f"cannot open the zenoh session ({self.mode}): {human}")
+
+    # --- construction helpers -------------------------------------------------------------
+    @classmethod
+    def client(cls, endpoint: str = DEFAULT_ENDPOINT, *, robot_id: str = "amr1", key_prefix: str = "amr",
+               query_timeout_s: float = 2.0, clock: "Clock | None" = None) -> "Bus":
+        """A client-mode session connected to the daemon at ``endpoint`` (for tools and remote programs)."""
+        from .config import AmrdConfig, BusConfig
+
+        cfg = AmrdConfig(robot_id=robot_id, services=[],
+                         bus=BusConfig(mode="client", listen=[], connect=[endpoint], key_prefix=key_prefix,
+                                       query_timeout_s=query_timeout_s))
+        return cls(cfg, clock=clock)
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # --- keys -----------------------------------------------------------------------------
+    def key(self, topic: str) -> str:
+        if not isinstance(topic, str) or not topic or topic.startswith("/") or topic.endswith("/") or "//" in topic:
+            raise ValueError(f"bad topic {topic!r}: a relative key like 'scan' or 'health/*'")
+        return f"{self.prefix}/{topic}"
+
+    def relative(self, key: str) -> str:
+        p = self.prefix + "/"
+        return key[len(p):] if key.startswith(p) else key
+
+    # --- publish --------------------------------------------------------------------------
+    def publish(self, topic: str, msg: Message) -> None:
+        """Encode and send ``msg`` on ``topic``; never blocks (congestion control: drop)."""
+        self._check_open()
+        if not isinstance(msg, Message):
+            raise TypeError(f"publish({topic!r}): expected a Message, got {type(msg).__name__}")
+        self.publish_bytes(topic, msg.encode())
+
+    def publish_bytes(self, topic: str, payload: bytes) -> None:
+        """Send raw bytes (tests and tools; services publish typed messages)."""
+        self._check_open()
+        pub = self._publishers.get(topic)
+        if pub is None:
+            if any(c in topic for c in "*$?#"):
+                raise ValueError(f"cannot publish on a wildcard topic {topic!r}")
+            pub = self._session.declare_publisher(self.key(topic))
+            self._publishers[topic] = pub
+        pub.put(payload)
+        self.published += 1
+
+    # --- subscribe ------------------------------------------------------------------------
+    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *, owner: str = "") -> Subscription[M]:
+        """Subscribe ``topic`` (wildcards allowed) into a bounded queue; must be called on the loop."""
+        self._check_open()
+        if msg_type is not None and not (isinstance(msg_type, type) and issubclass(msg_type, Message)):
+            raise TypeError(f"subscribe({topic!r}): msg_type must be a Message class or None, got {msg_type!r}")
+        sub: Subscription[M] = Subscription(self, topic, msg_type, maxsize or self.default_queue_size, owner)
+        self._subscriptions.append(sub)
+        return sub
+
+    def subscriptions(self) -> list[Subscription[Any]]:
+        """Every open subscription of this process (the fuzz test iterates over them)."""
+        return list(self._subscriptions)
+
+    def _stats_for(self, topic: str) -> _TopicStats:
+        s = self._stats.get(topic)
+        if s is None:
+            with self._stats_lock:
+                s = self._stats.setdefault(topic, _TopicStats())
+        return s
+
+    def topic_stats(self) -> dict[str, dict[str, Any]]:
+        """Per received topic: received, drops, decode_errors, last_error."""
+        with self._stats_lock:
+            return {t: s.as_dict() for t, s in sorted(self._stats.items())}
+
+    # --- queries --------------------------------------------------------------------------
+    def declare_queryable(self, topic: str, handler: QueryHandler, *, owner: str = "") -> Queryable:
+        self._check_open()
+        q = Queryable(self, topic, handler, owner)
+        self._queryables.append(q)
+        return q
+
+    def queryables(self) -> list[Queryable]:
+        return list(self._queryables)
+
+    async def query(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None) -> dict[str, Any]:
+        """Send ``request`` to the queryable on ``topic``; the first reply as a dict.
+
+        Raises ``BusTimeout`` when nothing replied in time and ``BusError`` when nobody serves
+        the topic or the reply is an error / not a map. An ``{"ok": false}`` reply is returned
+        as is: whether that is an exception is the caller's business (see ``amrd.client``).
+        """
+        replies = await self.query_all(topic, request, timeout, first_only=True)
+        return replies[0][1]
+
+    async def query_all(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None,
+                        *, first_only: bool = False) -> list[tuple[str, dict[str, Any]]]:
+        """Every reply as ``(topic, dict)`` (wildcard queries); same errors as ``query``."""
+        self._check_open()
+        if request is not None and not isinstance(request, dict):
+            raise TypeError(f"query({topic!r}): request must be a dict, got {type(request).__name__}")
+        timeout = self.default_query_timeout_s if timeout is None else float(timeout)
+        if not timeout > 0:
+            raise ValueError(f"query timeout must be > 0 s, got {timeout}")
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+        replies: list[tuple[str, dict[str, Any]]] = []
+        errors: list[str] = []
+
+        def on_reply_loop(item: tuple[str, Any, str | None]) -> None:
+            key, data, err = item
+            if err is not None:
+                errors.append(err)
+                return
+            try:
+                replies.append((self.relative(key), unpack_map(data, f"reply from {key!r}")))
+            except DecodeError as exc:
+                errors.append(str(exc))
+            if first_only and replies and not done.done():
+                done.set_result(None)
+
+        def on_reply(reply: zenoh.Reply) -> None:  # zenoh thread
+            try:
+                if reply.ok is not None:
+                    item = (str(reply.ok.key_expr), reply.ok.payload.to_bytes(), None)
+                else:
+                    err = reply.err
+                    item = ("", b"", err.payload.to_string() if err is not None else "error reply")
+                loop.call_soon_threadsafe(on_reply_loop, item)
+            except RuntimeError:
+                pass
+
+        def on_done() -> None:  # zenoh thread: every reply was delivered (or the timeout hit)
+            try:
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+            except RuntimeError:
+                pass
+
+        payload = pack_request(request or {})
+        self._session.get(self.key(topic), zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout)
+        try:
+            # Zenoh enforces the timeout itself; the margin only guards against a lost callback.
+            await asyncio.wait_for(asyncio.shield(done), timeout + 1.0)
+        except asyncio.TimeoutError:
+            pass
+        # Replies queued by call_soon_threadsafe before ``done`` are already applied (FIFO).
+        if replies:
+            return replies
+        if any(e.strip().lower() == "timeout" for e in errors) or not done.done():
+            raise BusTimeout(f"no reply to {topic!r} within {timeout:g} s")
+        if errors:
+            raise BusError(f"{topic}: {errors[0]}")
+        raise BusError(f"nobody serves {topic!r} on {self.prefix} (is the daemon running that service?)")
+
+    # --- health / lifecycle ---------------------------------------------------------------
+    def stats(self) -> dict[str, Any]:
+        return {"mode": self.mode, "prefix": self.prefix, "published": self.published,
+                "subscriptions": len(self._subscriptions), "queryables": len(self._queryables),
+                "callback_errors": self._callback_errors, "topics": self.topic_stats()}
+
+    def _forget(self, obj: Any) -> None:
+        for lst in (self._subscriptions, self._queryables):
+            try:
+                lst.remove(obj)
+            except ValueError:
+                pass
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusClosed("the bus is closed")
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def scoped(self, owner: str) -> "BusScope":
+        return BusScope(self, owner)
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (idempotent). A session left open hangs the process at exit."""
+        if self._closed:
+            return
+        self._closed = True
+        for q in list(self._queryables):
+            q.close()
+        for s in list(self._subscriptions):
+            s.close()
+        for p in self._publishers.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        try:
+            self._session.close()
+        except Exception as exc:  # pragma: no cover - closing must never mask the original error
+            _log.warning("closing the zenoh session failed", error=str(exc))
+
+
+class BusScope:
+    """The bus as one service sees it: same API, but it remembers what the service declared so
+    the supervisor can close it all when the service stops or crashes (a restarted service
+    declares its subscriptions again) and attribute drop/decode counters to the service."""
+
+    def __init__(self, bus: Bus, owner: str) -> None:
+        self.bus = bus
+        self.owner = owner
+        self._subs: list[Subscription[Any]] = []
+        self._queryables: list[Queryable] = []
+        self._retired: dict[str, int] = {}  # counters of subscriptions closed by earlier runs
+
+    # the Bus API ---------------------------------------------------------------------------
+    def key(self, topic: str) -> str:
+        return self.bus.key(topic)
+
+    def relative(self, key: str) -> str:
+        return self.bus.relative(key)
+
+    def publish(self, topic: str, msg: Message) -> None:
+        self.bus.publish(topic, msg)
+
+    def publish_bytes(self, topic: str, payload: bytes) -> None:
+        self.bus.publish_bytes(topic, payload)
+
+    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None) -> Subscription[M]:
+        sub = self.bus.subscribe(topic, msg_type, maxsize, owner=self.owner)
+        self._subs.append(sub)
+        return sub
+
+    def declare_queryable(self, topic: str, handler: QueryHandler) -> Queryable:
+        q = self.bus.declare_queryable(topic, handler, owner=self.owner)
+        self._queryables.append(q)
+        return q
+
+    async def query(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None) -> dict[str, Any]:
+        return await self.bus.query(topic, request, timeout)
+
+    async def query_all(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None) -> list[tuple[str, dict[str, Any]]]:
+        return await self.bus.query_all(topic, request, timeout)
+
+    # supervision ---------------------------------------------------------------------------
+    def subscriptions(self) -> list[Subscription[Any]]:
+        return [s for s in self._subs if not s.closed]
+
+    def counters(self) -> dict[str, int]:
+        """Bus counters of this service's subscriptions, keyed ``bus.<topic>.<counter>``."""
+        out: dict[str, int] = dict(self._retired)
+        for s in self._subs:
+            for name, value in (("received", s.received), ("drops", s.drops), ("decode_errors", s.errors)):
+                k = f"bus.{s.topic}.{name}"
+                out[k] = out.get(k, 0) + value
+        return out
+
+    def close(self) -> None:
+        """Undeclare everything this service declared (publishers are shared and stay)."""
+        for q in self._queryables:
+            q.close()
+        for s in self._subs:
+            s.close()
+        # Counters are cumulative over restarts: fold the closed subscriptions into _retired.
+        self._retired = self.counters()
+        self._queryables.clear()
+        self._subs.clear()

@@ -1,0 +1,31 @@
+"""``amrd run --config FILE [--log-level L]``: run the daemon until SIGTERM/SIGINT."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from amrd.config import ConfigError, load_config
+from amrd.log import LEVELS, configure_logging, get_logger
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", "-c", required=True, metavar="FILE", help="YAML config (see etc/amrd.yaml)")
+    parser.add_argument("--log-level", choices=list(LEVELS), default=None, help="overrides logging.level of the config")
+    parser.add_argument("--log-format", choices=["auto", "json", "console"], default=None,
+                        help="overrides logging.format (auto: JSON lines unless stdout is a terminal)")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        print(f"amrd: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(args.log_level or config.logging.level, args.log_format or config.logging.format)
+    log = get_logger("amrd.run")
+    log.info("amrd starting", config=args.config, robot_id=config.robot_id, services=config.services)
+    from amrd.daemon import run_daemon  # after logging: imports the service modules lazily
+
+    return asyncio.run(run_daemon(config))

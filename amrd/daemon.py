@@ -1,0 +1,287 @@
+"""The daemon: one bus, the configured services under supervision, health, status, systemd.
+
+    daemon = Daemon(config)
+    await daemon.start()   # open the bus, start services in config order, READY=1
+    await daemon.wait()    # until SIGTERM/SIGINT or request_stop()
+    await daemon.stop()    # STOPPING=1, stop services in reverse order, close the bus
+
+``run_daemon(config)`` does all of that with signal handlers and returns the exit code.
+
+Services start one after the other, each ``start()`` awaited before the next begins, because
+later services depend on earlier ones (the sim world creates the pseudo-terminals the LiDAR and
+MCU drivers open). They stop in reverse order, so the motor path (i2c_writer, last) sends its zero
+duty cycles while everything upstream still exists. A service whose first start fails does not
+hold the others back: it is restarted with backoff in the background.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+import os
+import signal
+import time
+from typing import Any
+
+import structlog
+
+from .bus import Bus, BusError, Queryable
+from .clock import Clock
+from .config import AmrdConfig
+from .messages.types import Health
+from .sdnotify import SdNotifier
+from .service import Service, ServiceContext
+from .supervisor import ServiceRunner, make_context
+
+_log = structlog.get_logger("amrd.daemon")
+
+DAEMON_HEALTH_NAME = "daemon"
+
+
+def load_service_class(name: str) -> type[Service]:
+    """Import the class registered under ``name`` in ``amrd.services.REGISTRY``."""
+    from .services import REGISTRY
+
+    try:
+        target = REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown service {name!r}; known: {', '.join(sorted(REGISTRY))}") from None
+    module_name, _, class_name = target.partition(":")
+    module = importlib.import_module(module_name)
+    cls = getattr(module, class_name, None)
+    if cls is None:
+        raise ImportError(f"{module_name} has no class {class_name!r} (REGISTRY entry {name!r})")
+    if not (isinstance(cls, type) and issubclass(cls, Service)):
+        raise TypeError(f"{target} is not a Service subclass")
+    return cls
+
+
+class _FailedImport(Service):
+    """Stands in for a service whose module cannot be imported: every start raises the import
+    error, so it is reported (and eventually marked failed) like any other crash."""
+
+    kind = "unavailable"
+    error: BaseException
+
+    async def start(self) -> None:
+        raise self.error
+
+    async def run(self) -> None:  # pragma: no cover - start always raises
+        raise self.error
+
+
+class Daemon:
+    def __init__(self, config: AmrdConfig, *, clock: Clock | None = None, extras: dict[str, Any] | None = None,
+                 bus: Bus | None = None) -> None:
+        self.config = config
+        scale = config.sim.time_scale if config.sim is not None else 1.0
+        self.clock = clock or Clock(scale)
+        self.extras: dict[str, Any] = extras if extras is not None else {}
+        self.bus: Bus | None = bus
+        self._owns_bus = bus is None
+        self.runners: dict[str, ServiceRunner] = {}
+        self.notifier = SdNotifier(enabled=config.systemd.notify, watchdog=config.systemd.watchdog)
+        self.state = "created"
+        self.stop_reason = ""
+        self.started_at: float | None = None
+        self._stop_event = asyncio.Event()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._status_q: Queryable | None = None
+        self._stopped = False
+        self._start_lock = asyncio.Lock()
+
+    # --- public API -----------------------------------------------------------------------
+    async def start(self) -> None:
+        async with self._start_lock:
+            if self.state != "created":
+                raise RuntimeError(f"Daemon.start() called twice (state {self.state})")
+            self.state = "starting"
+            self.started_at = time.monotonic()
+            self.notifier.status("starting")
+            if self.bus is None:
+                self.bus = Bus(self.config, clock=self.clock)  # raises EndpointInUse / NotConnected
+            _log.info("bus open", mode=self.bus.mode, listen=self.bus.listen, connect=self.bus.connect, prefix=self.bus.prefix)
+            self._status_q = self.bus.declare_queryable("status", self._handle_status, owner=DAEMON_HEALTH_NAME)
+            loop = asyncio.get_running_loop()
+            self._tasks.append(loop.create_task(self.notifier.run_watchdog(), name="sd-watchdog"))
+            self._tasks.append(loop.create_task(self._publish_health_forever(), name="health"))
+            for name in self.config.services:
+                if self._stop_event.is_set():
+                    break
+                runner = self._build_runner(name)
+                self.runners[name] = runner
+                self.notifier.status(f"starting {name}")
+                # A SIGTERM during a long start (numba warm-up) must not wait for it to finish.
+                starting = asyncio.ensure_future(runner.start())
+                stop_wait = asyncio.ensure_future(self._stop_event.wait())
+                await asyncio.wait({starting, stop_wait}, return_when=asyncio.FIRST_COMPLETED)
+                stop_wait.cancel()
+                if not starting.done():
+                    starting.cancel()
+                    break
+                ok = starting.result()
+                (_log.info if ok else _log.error)("service started" if ok else "service did not start",
+                                                  service=name, state=runner.state)
+            self.state = "running"
+            failed = [n for n, r in self.runners.items() if r.state not in ("running", "degraded", "stopped")]
+            summary = f"running {len(self.runners) - len(failed)}/{len(self.runners)} services" + (
+                f"; not running: {', '.join(failed)}" if failed else "")
+            # Every start() returned (numba kernels are warm): now systemd may consider us up.
+            self.notifier.ready(status=summary)
+            self._publish_health()
+            _log.info("daemon ready", services=list(self.runners), not_running=failed, robot_id=self.config.robot_id)
+
+    async def wait(self) -> None:
+        await self._stop_event.wait()
+
+    def request_stop(self, reason: str = "") -> None:
+        if not self._stop_event.is_set():
+            self.stop_reason = reason or "requested"
+            _log.info("stop requested", reason=self.stop_reason)
+        self._stop_event.set()
+
+    @property
+    def stop_requested(self) -> bool:
+        return self._stop_event.is_set()
+
+    async def stop(self) -> None:
+        if self._stopped:
+            return
+        self._stopped = True
+        self._stop_event.set()
+        self.state = "stopping"
+        self.notifier.stopping(status=f"stopping: {self.stop_reason or 'requested'}")
+        _log.info("stopping services", order=list(reversed(self.runners)))
+        for name in reversed(list(self.runners)):
+            runner = self.runners[name]
+            t0 = time.monotonic()
+            await runner.stop()
+            _log.info("service stopped", service=name, state=runner.state, took_s=round(time.monotonic() - t0, 3))
+        for t in self._tasks:
+            t.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks.clear()
+        if self.bus is not None and not self.bus.closed:
+            try:
+                self._publish_health()  # last word: every service "stopped"
+            except BusError:
+                pass
+            if self._status_q is not None:
+                self._status_q.close()
+            if self._owns_bus:
+                self.bus.close()
+        self.state = "stopped"
+        self.notifier.close()
+        _log.info("daemon stopped", reason=self.stop_reason)
+
+    def service(self, name: str) -> Service:
+        runner = self.runners.get(name)
+        if runner is None:
+            raise KeyError(f"no service {name!r} in this daemon; running: {', '.join(self.runners) or 'none'}")
+        if runner.instance is None:
+            raise KeyError(f"service {name!r} has no instance yet (state {runner.state})")
+        return runner.instance
+
+    def health(self) -> dict[str, dict[str, Any]]:
+        return {name: r.health_dict() for name, r in self.runners.items()}
+
+    def daemon_health(self) -> dict[str, Any]:
+        """Daemon-level counters: bus decode errors and drops per topic."""
+        assert self.bus is not None
+        counters: dict[str, Any] = {}
+        for topic, st in self.bus.topic_stats().items():
+            counters[f"bus.{topic}.received"] = st["received"]
+            counters[f"bus.{topic}.drops"] = st["drops"]
+            counters[f"bus.{topic}.decode_errors"] = st["decode_errors"]
+        counters["bus.callback_errors"] = self.bus._callback_errors
+        counters["bus.published"] = self.bus.published
+        states = [r.state for r in self.runners.values()]
+        for s in ("running", "restarting", "failed", "stopped"):
+            counters[f"services.{s}"] = states.count(s)
+        if self.started_at is not None:
+            counters["uptime_s"] = round(time.monotonic() - self.started_at, 3)
+        last = ""
+        for topic, st in self.bus.topic_stats().items():
+            if st["last_error"]:
+                last = f"{topic}: {st['last_error']}"
+        return {"state": self.state, "restarts": 0, "last_error": last, "counters": counters}
+
+    # --- internals ------------------------------------------------------------------------
+    def _build_runner(self, name: str) -> ServiceRunner:
+        assert self.bus is not None
+        scope = self.bus.scoped(name)
+        ctx: ServiceContext = make_context(name, self.config, scope, self.clock, self.extras)
+        try:
+            cls = load_service_class(name)
+            factory: Any = cls
+        except Exception as exc:  # the import error is reported as the service's crash
+            _log.error("cannot load service", service=name, error=f"{type(exc).__name__}: {exc}")
+            err = exc
+
+            def factory(c: ServiceContext, _err: BaseException = err) -> Service:
+                svc = _FailedImport(c)
+                svc.error = _err
+                return svc
+
+        return ServiceRunner(name, factory, ctx, scope, self.config.supervisor)
+
+    def _publish_health(self) -> None:
+        if self.bus is None or self.bus.closed:
+            return
+        stamp = self.clock.now()
+        for name, runner in self.runners.items():
+            try:
+                self.bus.publish(f"health/{name}", runner.health_message(stamp))
+            except Exception as exc:  # a bad counter value must not stop health for the others
+                _log.warning("cannot publish health", service=name, error=f"{type(exc).__name__}: {exc}")
+        d = self.daemon_health()
+        self.bus.publish(f"health/{DAEMON_HEALTH_NAME}", Health(stamp=stamp, service=DAEMON_HEALTH_NAME, state=d["state"],
+                                                              restarts=0, last_error=d["last_error"], counters=d["counters"]))
+
+    async def _publish_health_forever(self) -> None:
+        period = self.config.supervisor.health_period_s
+        while True:
+            await asyncio.sleep(period)
+            try:
+                self._publish_health()
+            except Exception as exc:
+                _log.warning("health publication failed", error=f"{type(exc).__name__}: {exc}")
+
+    async def _handle_status(self, request: dict[str, Any]) -> dict[str, Any]:
+        unknown = set(request) - {"service"}
+        if unknown:
+            return {"ok": False, "error": f"status: unknown request keys {sorted(unknown)}; accepted: 'service' (optional)"}
+        services = self.health()
+        if "service" in request:
+            name = request["service"]
+            if name not in services:
+                return {"ok": False, "error": f"status: no service {name!r}; running: {', '.join(services) or 'none'}"}
+            services = {name: services[name]}
+        return {"ok": True, "robot_id": self.config.robot_id, "pid": os.getpid(), "state": self.state,
+                "uptime_s": round(time.monotonic() - (self.started_at or time.monotonic()), 3),
+                "services": services, "daemon": self.daemon_health()}
+
+
+async def run_daemon(config: AmrdConfig, *, clock: Clock | None = None, extras: dict[str, Any] | None = None) -> int:
+    """Run until SIGTERM/SIGINT; 0 on a clean stop, 1 when the daemon could not start."""
+    daemon = Daemon(config, clock=clock, extras=extras)
+    loop = asyncio.get_running_loop()
+    installed = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            loop.add_signal_handler(sig, daemon.request_stop, f"signal {sig.name}")
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError):  # not the main thread
+            pass
+    try:
+        try:
+            await daemon.start()
+        except BusError as exc:
+            _log.error("cannot start the daemon", error=str(exc))
+            return 1
+        await daemon.wait()
+        return 0
+    finally:
+        await daemon.stop()
+        for sig in installed:
+            loop.remove_signal_handler(sig)

@@ -259,11 +259,19 @@ class Amcl:
         self.field_build_s = 0.0
 
     # --- map and initialisation ------------------------------------------------------------
-    def set_map(self, grid: OccupancyGrid) -> None:
-        """Use a new map: rebuild the likelihood field; the first map also places the particles."""
-        t0 = time.perf_counter()
-        field = LikelihoodField(grid, field_params(self.config))
-        self.field_build_s = time.perf_counter() - t0
+    def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
+        """The likelihood field of a map for this configuration (pure, may run in a thread)."""
+        return LikelihoodField(grid, field_params(self.config))
+
+    def set_map(self, grid: OccupancyGrid, field: LikelihoodField | None = None) -> None:
+        """Use a new map: rebuild the likelihood field (unless given, built by ``build_field``);
+        the first map also places the particles (initial pose or global localization)."""
+        if field is None:
+            t0 = time.perf_counter()
+            field = self.build_field(grid)
+            self.field_build_s = time.perf_counter() - t0
+        elif field.grid is not grid:
+            raise AmclError("the likelihood field was built for another map")
         self.field = field
         if self.pf is None:
             self.pf = ParticleFilter(field, self.config, seed=self._seed_seq.spawn(1)[0].generate_state(1)[0])
@@ -353,15 +361,35 @@ class Amcl:
             pose=pose, covariance=cov, map_odom=self.map_odom, odom_pose=odom_pose, particles=pf.n,
             n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
             w_fast=self.w_fast, p_random=p_random, duration_s=time.perf_counter() - t0,
-            localized=self.is_localized(cov))
+            localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff)
         self.last_result = res
         return res
 
     def is_localized(self, cov: np.ndarray) -> bool:
         c = self.config
         sxy = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov[:2, :2])))))
-        return sxy <= c.localized_max_std_xy_m and math.sqrt(max(0.0, float(cov[2, 2]))) <= c.localized_max_std_theta_rad
+        return (sxy <= c.localized_max_std_xy_m
+                and math.sqrt(max(0.0, float(cov[2, 2]))) <= c.localized_max_std_theta_rad)
 
     def pose_in_map(self, odom_pose: Pose2) -> Pose2:
         """The continuous pose: the latest correction applied to an odometry pose."""
         return compose(self.map_odom, odom_pose)
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel with the production argument types, on a
+    tiny map, so the first real scan does not wait for numba."""
+    data = np.zeros((24, 24), dtype=np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = 100
+    data[8:12, 14:18] = 100
+    grid = OccupancyGrid(data, 0.1, (-1.0, -1.0, 0.0))
+    cfg = AmclConfig(min_particles=20, max_particles=60, global_localization_particles=80, seed=0)
+    amcl = Amcl(cfg, (0.05, 0.0, 0.0), seed=0)
+    amcl.set_map(grid)
+    bearings = np.linspace(-math.pi, math.pi, 32, endpoint=False)
+    ranges = np.full(32, 0.5, dtype=np.float32)
+    amcl.update((0.0, 0.0, 0.0), ranges, bearings)
+    amcl.update((0.05, 0.0, 0.02), ranges, bearings)
+    amcl.global_localization()
+    amcl.update((0.1, 0.0, 0.04), ranges, bearings)
+    amcl.pf.resample(0.5)  # type: ignore[union-attr]

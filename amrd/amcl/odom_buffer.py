@@ -1,0 +1,70 @@
+"""Odometry history for associating a scan with the odometry pose of its stamp.
+
+The scan matcher publishes ``odom`` at scan rate, usually just after the scan itself, so a
+scan often arrives before the odometry pose of its stamp: ``lookup`` then answers ``WAIT``.
+Between two stored poses the pose is interpolated (linear in x, y; shortest way in theta).
+"""
+
+from __future__ import annotations
+
+import bisect
+import collections
+import math
+
+from ..geometry import wrap_angle
+
+Pose2 = tuple[float, float, float]
+
+WAIT = "wait"  # the stamp is newer than the newest odometry: try again after the next one
+TOO_OLD = "too_old"  # the stamp is older than the whole history: the scan cannot be used
+
+
+class OdomBuffer:
+    def __init__(self, maxlen: int = 256, tolerance_s: float = 1e-3) -> None:
+        if maxlen < 2:
+            raise ValueError(f"odometry buffer needs maxlen >= 2, got {maxlen}")
+        self.tolerance_s = float(tolerance_s)
+        self._stamps: collections.deque[float] = collections.deque(maxlen=maxlen)
+        self._poses: collections.deque[Pose2] = collections.deque(maxlen=maxlen)
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    def clear(self) -> None:
+        self._stamps.clear()
+        self._poses.clear()
+
+    def add(self, stamp: float, pose: Pose2) -> bool:
+        """Append a pose; returns False (and ignores it) if it is not newer than the newest."""
+        if not (math.isfinite(stamp) and all(math.isfinite(v) for v in pose)):
+            raise ValueError(f"odometry stamp and pose must be finite, got {stamp!r}, {pose!r}")
+        if self._stamps and stamp <= self._stamps[-1]:
+            return False
+        self._stamps.append(float(stamp))
+        self._poses.append((float(pose[0]), float(pose[1]), float(pose[2])))
+        return True
+
+    @property
+    def newest(self) -> tuple[float, Pose2] | None:
+        return (self._stamps[-1], self._poses[-1]) if self._stamps else None
+
+    def lookup(self, stamp: float) -> Pose2 | str:
+        """The odometry pose at ``stamp``, or ``WAIT`` / ``TOO_OLD``."""
+        if not self._stamps:
+            return WAIT
+        tol = self.tolerance_s
+        if stamp > self._stamps[-1] + tol:
+            return WAIT
+        if stamp >= self._stamps[-1] - tol:
+            return self._poses[-1]
+        if stamp < self._stamps[0] - tol:
+            return TOO_OLD
+        if stamp <= self._stamps[0] + tol:
+            return self._poses[0]
+        stamps = list(self._stamps)
+        i = bisect.bisect_left(stamps, stamp)  # stamps[i-1] < stamp <= stamps[i]
+        t0, t1 = stamps[i - 1], stamps[i]
+        p0, p1 = self._poses[i - 1], self._poses[i]
+        a = (stamp - t0) / (t1 - t0)
+        return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]),
+                wrap_angle(p0[2] + a * wrap_angle(p1[2] - p0[2])))

@@ -1,0 +1,256 @@
+"""``amcl``: localization on the known map, correcting the scan-matcher odometry (seed §4.3).
+
+Subscribes ``map`` (OccupancyGridMsg, rebuilds the likelihood field when the map changes),
+``odom`` (Pose of base_link in ``odom``, from the scan matcher used as virtual odometry) and
+``scan`` (LaserScan in the laser frame). Each scan is paired with the odometry pose of its stamp
+(interpolated; a scan newer than the newest odometry waits for the next one). A filter update
+publishes ``amcl/pose`` (frame map, 3x3 covariance) and ``tf/map_odom`` (map -> odom, so that
+compose(map_odom, odom) is the AMCL pose); every odometry message publishes the continuous
+``pose`` = compose(latest map_odom, odom); every ``particles_publish_every`` updates a decimated
+``amcl/particles``.
+
+Queryables: ``amcl/initial_pose`` ``{"x", "y", "theta", "cov"?}`` (cov 3x3 nested or 9 flat;
+default from ``amcl.initial_pose``) and ``amcl/global_localization`` ``{}``; both reply
+``{"ok": true}`` or ``{"ok": false, "error": ...}``.
+
+Health: updates, particles, n_eff, w_slow, w_fast, p_random, update_ms, localized, scans,
+odom, scans_too_old, scans_replaced, maps, field_build_ms. Degraded while not localized.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from ..amcl import TOO_OLD, WAIT, Amcl, AmclError, OdomBuffer, UpdateResult, warm_up
+from ..maps.grid import OccupancyGrid
+from ..messages.base import DecodeError
+from ..messages.types import LaserScan, OccupancyGridMsg, ParticleCloud, Pose, Transform
+from ..service import Service
+
+_MAP_QUERY_PERIOD_S = 1.0
+
+
+def _number(req: dict[str, Any], key: str) -> float:
+    v = req.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise AmclError(f"{key!r} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def parse_initial_pose(req: Any, default_cov: np.ndarray) -> tuple[tuple[float, float, float], np.ndarray]:
+    """Validate an ``amcl/initial_pose`` request; raises AmclError naming the problem."""
+    if not isinstance(req, dict):
+        raise AmclError(f"request must be a map, got {type(req).__name__}")
+    unknown = sorted(set(req) - {"x", "y", "theta", "cov"})
+    if unknown:
+        raise AmclError(f"unknown key(s) {unknown}; expected x, y, theta and optionally cov")
+    for key in ("x", "y", "theta"):
+        if key not in req:
+            raise AmclError(f"missing {key!r}")
+    pose = (_number(req, "x"), _number(req, "y"), _number(req, "theta"))
+    cov = default_cov
+    if req.get("cov") is not None:
+        raw = req["cov"]
+        try:
+            cov = np.array(raw, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise AmclError(f"cov must be a 3x3 or 9-element list of numbers, got {raw!r}") from None
+        if cov.shape == (9,):
+            cov = cov.reshape(3, 3)
+        if cov.shape != (3, 3):
+            raise AmclError(f"cov must be 3x3 or 9 numbers, got shape {cov.shape}")
+    return pose, cov
+
+
+def grid_from_msg(msg: OccupancyGridMsg) -> OccupancyGrid:
+    try:
+        return OccupancyGrid(msg.data, msg.resolution, (msg.origin_x, msg.origin_y, msg.origin_yaw))
+    except ValueError as exc:
+        raise AmclError(f"map: {exc}") from None
+
+
+def _same_map(a: OccupancyGrid | None, b: OccupancyGrid) -> bool:
+    return (a is not None and a.shape == b.shape and a.resolution == b.resolution
+            and a.origin == b.origin and np.array_equal(a.data, b.data))
+
+
+class AmclService(Service):
+    kind = "amcl"
+
+    async def start(self) -> None:
+        cfg = self.config.amcl
+        mount = self.config.robot.laser
+        t0 = time.perf_counter()
+        await asyncio.to_thread(warm_up)
+        self.health.set("warm_up_ms", round(1e3 * (time.perf_counter() - t0), 1))
+        self.amcl = Amcl(cfg, (mount.x_m, mount.y_m, mount.theta_rad), seed=cfg.seed)
+        ip = cfg.initial_pose
+        self.default_cov = np.diag([ip.sigma_xy_m ** 2, ip.sigma_xy_m ** 2, ip.sigma_theta_rad ** 2])
+        self.odom = OdomBuffer()
+        self.grid: OccupancyGrid | None = None
+        self.pending_scan: LaserScan | None = None
+        self.last_cov = np.zeros((3, 3))
+        self._map_event = asyncio.Event()
+        self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
+        self.odom_sub = self.bus.subscribe("odom", Pose, maxsize=64)
+        self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=2)
+        self.bus.declare_queryable("amcl/initial_pose", self._on_initial_pose)
+        self.bus.declare_queryable("amcl/global_localization", self._on_global_localization)
+        for key in ("updates", "scans", "odom", "scans_too_old", "scans_replaced", "maps", "particles"):
+            self.health.set(key, 0)
+        self.health.set("localized", False)
+        self.health.degrade("no map yet")
+
+    async def run(self) -> None:
+        await asyncio.gather(self._map_loop(), self._map_query_loop(), self._odom_loop(), self._scan_loop())
+
+    async def stop(self) -> None:
+        for sub in (getattr(self, "map_sub", None), getattr(self, "odom_sub", None), getattr(self, "scan_sub", None)):
+            if sub is not None:
+                sub.close()
+
+    # --- map ----------------------------------------------------------------------------------
+    async def _map_loop(self) -> None:
+        async for msg in self.map_sub:
+            await self._use_map(msg)
+
+    async def _map_query_loop(self) -> None:
+        """The map server published before we subscribed: ask its ``map`` queryable until a map
+        arrives by either path (the reply carries the encoded message under ``map``)."""
+        while not self._map_event.is_set():
+            try:
+                reply = await self.bus.query("map", {}, timeout=_MAP_QUERY_PERIOD_S)
+                payload = reply.get("map") if isinstance(reply, dict) and reply.get("ok", True) else None
+                if isinstance(payload, (bytes, bytearray)):
+                    await self._use_map(OccupancyGridMsg.decode(payload))
+            except (DecodeError, asyncio.TimeoutError) as exc:
+                self.health.error(f"map query: {exc}")
+            except Exception as exc:  # nobody serves "map" yet, a BusError: keep listening
+                self.health.set("map_query", str(exc)[:120])
+            if not self._map_event.is_set():
+                try:
+                    await asyncio.wait_for(self._map_event.wait(), _MAP_QUERY_PERIOD_S)
+                except asyncio.TimeoutError:
+                    pass
+
+    async def _use_map(self, msg: OccupancyGridMsg) -> None:
+        try:
+            grid = grid_from_msg(msg)
+        except AmclError as exc:
+            self.health.error(str(exc))
+            return
+        if _same_map(self.grid, grid):
+            self.health.inc("maps_unchanged")
+            return
+        t0 = time.perf_counter()
+        field = await asyncio.to_thread(self.amcl.build_field, grid)  # nogil kernel, loop stays live
+        self.amcl.field_build_s = time.perf_counter() - t0
+        self.amcl.set_map(grid, field)
+        self.grid = grid
+        self._map_event.set()
+        self.health.inc("maps")
+        self.health.set("map", msg.name or f"{grid.width}x{grid.height}@{grid.resolution}")
+        self.health.set("field_build_ms", round(1e3 * self.amcl.field_build_s, 1))
+        self.health.set("particles", self.amcl.pf.n if self.amcl.pf else 0)
+        self.log.info("amcl_map", cells=grid.width * grid.height, field_build_ms=round(1e3 * self.amcl.field_build_s, 1))
+        self.health.degrade("not localized yet")
+        self._try_pending_scan()
+
+    # --- odometry and scans ---------------------------------------------------------------------
+    async def _odom_loop(self) -> None:
+        async for msg in self.odom_sub:
+            self.health.inc("odom")
+            if msg.frame_id != "odom":
+                self.health.error(f"odom: frame_id {msg.frame_id!r}, expected 'odom'")
+                continue
+            if not self.odom.add(msg.stamp, msg.xyt):
+                self.health.inc("odom_out_of_order")
+                continue
+            x, y, th = self.amcl.pose_in_map(msg.xyt)
+            self.bus.publish("pose", Pose(stamp=msg.stamp, frame_id="map", child_frame_id="base_link",
+                                          x=x, y=y, theta=th, covariance=self.last_cov))
+            self._try_pending_scan()
+
+    async def _scan_loop(self) -> None:
+        async for msg in self.scan_sub:
+            self.health.inc("scans")
+            if self.pending_scan is not None:
+                self.health.inc("scans_replaced")  # a newer scan arrived before odometry for the old one
+            self.pending_scan = msg
+            self._try_pending_scan()
+
+    def _try_pending_scan(self) -> None:
+        scan = self.pending_scan
+        if scan is None or self.amcl.pf is None:
+            return
+        odom = self.odom.lookup(scan.stamp)
+        if odom == WAIT:
+            return
+        self.pending_scan = None
+        if odom == TOO_OLD:
+            self.health.inc("scans_too_old")
+            return
+        try:
+            result = self.amcl.update(odom, scan.range, scan.angle)  # type: ignore[arg-type]
+        except AmclError as exc:
+            self.health.error(f"scan: {exc}")
+            return
+        if result is not None:
+            self._publish(scan.stamp, result)
+
+    def _publish(self, stamp: float, r: UpdateResult) -> None:
+        self.last_cov = np.ascontiguousarray(r.covariance, dtype=np.float64)
+        x, y, th = r.pose
+        self.bus.publish("amcl/pose", Pose(stamp=stamp, frame_id="map", child_frame_id="base_link",
+                                           x=x, y=y, theta=th, covariance=self.last_cov))
+        mx, my, mth = r.map_odom
+        self.bus.publish("tf/map_odom", Transform(stamp=stamp, parent="map", child="odom", x=mx, y=my, theta=mth))
+        cfg = self.config.amcl
+        if self.amcl.updates % cfg.particles_publish_every == 0:
+            poses, weights = self.amcl.pf.particles()  # type: ignore[union-attr]
+            idx = np.linspace(0, poses.shape[0] - 1, min(poses.shape[0], cfg.particles_publish_max)).astype(np.int64)
+            self.bus.publish("amcl/particles", ParticleCloud(
+                stamp=stamp, frame_id="map", poses=poses[idx].astype(np.float32),
+                weights=weights[idx].astype(np.float32)))
+        h = self.health
+        h.inc("updates")
+        h.set("particles", r.particles)
+        h.set("n_eff", round(r.n_eff, 1))
+        h.set("w_slow", r.w_slow)
+        h.set("w_fast", r.w_fast)
+        h.set("p_random", round(r.p_random, 4))
+        h.set("update_ms", round(1e3 * r.duration_s, 3))
+        h.set("clusters", r.clusters)
+        h.set("beams", r.beams)
+        h.set("localized", r.localized)
+        if r.localized:
+            h.recover()
+        else:
+            h.degrade("not localized (covariance above the threshold)")
+
+    # --- queryables -----------------------------------------------------------------------------
+    async def _on_initial_pose(self, request: dict[str, Any]) -> dict[str, Any]:
+        try:
+            pose, cov = parse_initial_pose(request, self.default_cov)
+            self.amcl.set_initial_pose(pose, cov)
+        except AmclError as exc:
+            return {"ok": False, "error": str(exc)}
+        self.health.inc("initial_poses")
+        self.log.info("amcl_initial_pose", x=pose[0], y=pose[1], theta=pose[2])
+        return {"ok": True}
+
+    async def _on_global_localization(self, request: dict[str, Any]) -> dict[str, Any]:
+        if not isinstance(request, dict) or request:
+            return {"ok": False, "error": f"global_localization takes an empty request, got {request!r}"}
+        try:
+            self.amcl.global_localization()
+        except AmclError as exc:
+            return {"ok": False, "error": str(exc)}
+        self.health.inc("global_localizations")
+        self.log.info("amcl_global_localization", particles=self.amcl.pf.n if self.amcl.pf else 0)
+        return {"ok": True}

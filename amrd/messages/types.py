@@ -190,3 +190,22 @@ class SimTruth(Message):
     wheel_omega_right: float
     wheel_omega_left: float
     collision: bool = False
+
+
+@message("amrd/NavStatus", 1)
+class NavStatus(Message):
+    """Navigation state of one goal (controller, topic ``nav/status``): ``state`` is idle, active,
+    reached, failed or aborted; ``reason`` says why driving is held or ended (empty otherwise)."""
+
+    stamp: float
+    goal_id: int
+    state: str
+    distance_left_m: float = 0.0
+    speed_mps: float = 0.0
+    reason: str = ""
+
+    STATES = ("idle", "active", "reached", "failed", "aborted")
+
+    def __post_init__(self) -> None:
+        if self.state not in self.STATES:
+            raise ValueError(f"NavStatus.state must be one of {', '.join(self.STATES)}, got {self.state!r}")

@@ -409,3 +409,25 @@ def test_acked_value_resend_ack_rearm_and_give_up():
     k.echo(False)  # the motion ended after its second: no resend
     assert k.state == "acked"
     assert k.set((1, 0), force=True) and k.state == "pending"  # a new key press is a new command
+
+
+async def test_writer_cancels_keyboard_motion_it_did_not_ask_for():
+    """A corrupted write can land on data address 0x0A with legal bytes; the drive echo shows it
+    and the writer stops it long before its second is over."""
+    config = make_config()
+    async with mcu_link(config) as rig:
+        publish_pose(rig, 0.0, 0.0, 0.0)
+        await wait_for(lambda: rig.writer.loc_state == "streaming", what="streaming")
+        rig.i2c.write(0x08, b"\x0a\x01\x00\x00")  # as if a localization write had been corrupted
+        t0 = rig.clock.now()
+        await wait_for(
+            lambda: rig.writer.health.counters["spurious_keyboard"] == 1 and rig.emu.logic.keyboard == (0, 0) and not rig.emu.logic.keyboard_active(),
+            what="spurious motion seen and cancelled",
+        )
+        assert rig.clock.now() - t0 < 0.6  # well before the 1 s of a keyboard command
+        assert rig.writer.health.counters["spurious_keyboard"] == 1
+        # a real key press is not cancelled
+        rig.bus.publish("cmd/keyboard", KeyboardCommand(stamp=rig.clock.now(), linear=0, angular=1))
+        await wait_for(lambda: rig.writer.keyboard_ack.state == "acked", what="keyboard ack")
+        await asyncio.sleep(0.1)
+        assert rig.emu.logic.keyboard_active() and rig.writer.health.counters["spurious_keyboard"] == 1

@@ -15,8 +15,12 @@
 * ``stop()`` writes zero duty cycles and cleared enable bits, and resends them until echoed or
   ``stop_timeout_s`` passes.
 
-Health: sent, resent, acked, given_up (acknowledged channels), loc_sent, ramps, ramp_steps,
-relocks, dc_sent, i2c_errors, locked (bool).
+A corrupted write can land on the keyboard data address with legal bytes and start a second of
+motion nobody asked for; when the ``drive`` echo shows keyboard motion that no recent
+``cmd/keyboard`` explains, the writer cancels it with a (0, 0) command.
+
+Health: sent, resent, acked, given_up, rearmed (acknowledged channels), spurious_keyboard,
+loc_sent, ramps, ramp_steps, relocks, dc_sent, i2c_errors, locked (bool).
 """
 
 from __future__ import annotations
@@ -109,7 +113,7 @@ class I2CWriterService(Service):
         self.i2c: I2CBus = make_i2c_bus(self.config, self.ctx.extras)
         self._owns_bus = m.i2c.backend != "sim"
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="i2c") if self.i2c.blocking else None
-        for key in ("sent", "resent", "acked", "given_up", "rearmed", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
+        for key in ("sent", "resent", "acked", "given_up", "rearmed", "spurious_keyboard", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
             self.health.set(key, 0)
         self.health.set("locked", False)
         cnt = self.health.inc
@@ -133,6 +137,7 @@ class I2CWriterService(Service):
         self._target: TrackerTarget | None = None
         self._target_time = -math.inf
         self._path_ever_acked = False
+        self._keyboard_time = -math.inf
         self._tasks: list[asyncio.Task[None]] = []
 
     # --- I2C writes -----------------------------------------------------------------------------
@@ -176,12 +181,29 @@ class I2CWriterService(Service):
         elif fb.name == "enable":
             lrb, prb = fb.values.get("lrb"), fb.values.get("prb")
             self.enable_ack.echo((int(bool(lrb)), int(bool(prb))) == self.enable_ack.desired)
-        elif fb.name == "drive" and self.keyboard_ack.desired is not None:
-            self.keyboard_ack.echo(self._drive_matches(fb.values, self.keyboard_ack.desired), need_send=True)
+        elif fb.name == "drive":
+            if self.keyboard_ack.desired is not None:
+                self.keyboard_ack.echo(self._drive_matches(fb.values, self.keyboard_ack.desired), need_send=True)
+            if fb.values.get("keyboard_enable") and self._keyboard_motion_unexpected(now):
+                # A corrupted write that landed on data address 0x0A with legal bytes starts a
+                # second of keyboard motion nobody asked for: cancel it at once.
+                self.log.warning("mcu_spurious_keyboard_motion", values=fb.values)
+                self.health.inc("spurious_keyboard")
+                self.keyboard_ack.set((0, 0), force=True)
+                self._keyboard_time = now
         elif fb.name.startswith("loc_"):
             echo = self._echo_pose()
             if echo is not None and self._matches_recent(echo, now):
                 self._last_match = now
+
+    def _keyboard_motion_unexpected(self, now: float) -> bool:
+        desired = self.keyboard_ack.desired
+        if desired is None:
+            return True
+        if desired == (0, 0):
+            return self.keyboard_ack.state == "acked"  # the MCU had stopped, and moves again
+        # a real command's echo can come late (MCU lag), but not later than this
+        return now - self._keyboard_time > self.config.mcu.firmware.keyboard_duration_s + self.w.echo_window_s
 
     @staticmethod
     def _drive_matches(values: dict[str, Any], cmd: tuple[int, int]) -> bool:
@@ -212,6 +234,7 @@ class I2CWriterService(Service):
     async def _keyboard_loop(self) -> None:
         async for cmd in self.keyboard_sub:
             self.keyboard_ack.set((cmd.linear, cmd.angular), force=True)
+            self._keyboard_time = self.clock.now()
             await self._service_acks(self.clock.now())
 
     async def _wheels_loop(self) -> None:

@@ -20,7 +20,9 @@ the motors are disabled), ``set_wheel_feedback(omega_right, omega_left)`` (messa
 Standalone (``amrd emulate mcu``): the I2C side is stdin, one write per line as hex bytes with
 the data address first (``01 01 02 32`` = localization x = +2.50 m; ``0b 01 01 00`` = LRB = PRB =
 1). Lines starting with ``#`` are comments. The pty path is printed first, then every change of
-the motor command.
+the motor command. In "computer" mode the MCU stops the motors ``mcu.firmware.command_timeout_s``
+after the last duty-cycle write (its watchdog), so a hand-typed ``10 .. / 11 ..`` pair moves the
+wheels only briefly; pipe a stream of them to keep them turning.
 """
 
 from __future__ import annotations
@@ -155,9 +157,13 @@ class McuEmulator:
     async def run(self) -> None:
         """Run the MCU cycle until cancelled."""
         self._uart_last = self.clock.now()
+        # at a high --time-scale the cycle would spin thousands of times per wall second: keep
+        # at least 2 ms of wall time between cycles (the lag queue is processed by time stamps,
+        # so a coarser cycle only coarsens the timing, it loses nothing)
+        period = max(self.cycle_period, self.clock.wall_to_clock(0.002))
         while not self._closed:
             self.cycle(self.clock.now())
-            await self.clock.sleep(self.cycle_period)
+            await self.clock.sleep(period)
 
     def close(self) -> None:
         if not self._closed:

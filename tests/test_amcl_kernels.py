@@ -1,0 +1,343 @@
+"""AMCL numerics: distance field, motion model, measurement kernel, KLD resampling, clusters."""
+
+from __future__ import annotations
+
+import math
+import statistics
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amrd.amcl import (Amcl, AmclError, LikelihoodField, ParticleFilter, beam_endpoints, distance_field,
+                       motion_noise, odometry_increment)
+from amrd.amcl import kernels as K
+from amrd.amcl.field import FieldParams
+from amrd.amcl.reference import kld_count_np, log_likelihood_np, sample_motion_np, systematic_resample_np, weigh_np
+from amrd.config.amcl import AmclConfig
+from amrd.maps import load_map
+from amrd.maps.grid import OccupancyGrid
+
+
+MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
+
+
+@pytest.fixture(scope="module")
+def hospital_grid() -> OccupancyGrid:
+    return load_map(MAPS / "hospital_floor.yaml").grid
+
+
+def brute_distance(occ: np.ndarray) -> np.ndarray:
+    r, c = np.nonzero(occ)
+    rr, cc = np.mgrid[0:occ.shape[0], 0:occ.shape[1]]
+    return np.sqrt(((rr[..., None] - r) ** 2 + (cc[..., None] - c) ** 2).min(-1))
+
+
+def room_grid(res=0.05) -> OccupancyGrid:
+    data = np.zeros((60, 80), dtype=np.int8)
+    data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = 100
+    data[20:35, 30:50] = 100
+    data[45:50, 5:10] = -1
+    return OccupancyGrid(data, res, (-1.0, -0.5, 0.0))
+
+
+# --- distance field -----------------------------------------------------------------------------
+@pytest.mark.parametrize("shape,density", [((37, 53), 0.02), ((64, 20), 0.2), ((1, 30), 0.1), ((25, 25), 0.0005)])
+def test_distance_field_is_the_exact_euclidean_transform(shape, density):
+    rng = np.random.default_rng(sum(shape))
+    occ = rng.random(shape) < density
+    occ.flat[rng.integers(occ.size)] = True
+    d = distance_field(occ, 1.0)
+    np.testing.assert_allclose(d, brute_distance(occ), atol=1e-4)
+    # saturated version at 0.05 m cells
+    ds = distance_field(occ, 0.05, max_dist=0.3)
+    np.testing.assert_allclose(ds, np.minimum(brute_distance(occ) * 0.05, 0.3), atol=1e-6)
+
+
+def test_distance_field_without_obstacles_saturates_and_bad_input_is_refused():
+    d = distance_field(np.zeros((5, 7), bool), 0.1, max_dist=2.0)
+    assert np.all(d == pytest.approx(2.0))
+    with pytest.raises(ValueError, match="non-empty 2-D"):
+        distance_field(np.zeros((0, 3), bool), 0.1)
+    with pytest.raises(ValueError, match="non-empty 2-D"):
+        distance_field(np.zeros(5, bool), 0.1)
+
+
+def test_surface_field_is_symmetric_about_the_wall_boundary():
+    occ = np.zeros((9, 20), bool)
+    occ[:, 10:] = True  # wall surface between columns 9 and 10
+    d = distance_field(occ, 1.0, max_dist=5.0, surface=True)
+    row = d[4]
+    # column 9 (free, touching) and column 10 (wall, touching) are both half a cell from the surface
+    assert row[9] == pytest.approx(0.5) and row[10] == pytest.approx(0.5)
+    for k in range(1, 5):
+        assert row[9 - k] == pytest.approx(0.5 + k) and row[10 + k] == pytest.approx(0.5 + k)
+
+
+def test_likelihood_field_tables_and_free_cells():
+    g = room_grid()
+    f = LikelihoodField(g, FieldParams(sigma_hit_m=0.1, max_dist_m=0.5))
+    p = f.params
+    assert f.log_pz.dtype == np.float32 and f.log_pz.shape == g.shape
+    np.testing.assert_allclose(f.log_pz, p.log_pz(f.distance), rtol=1e-5, atol=1e-5)
+    assert f.log_pz_outside == pytest.approx(float(p.log_pz(np.array(0.5))))
+    assert f.log_pz.max() <= math.log(p.z_hit + p.z_rand / p.range_max_m) + 1e-6
+    assert f.n_free == int(np.sum(g.data == 0))
+    assert f.is_free(0.0, 0.0) and not f.is_free(-0.98, 0.0) and not f.is_free(100.0, 0.0)
+    with pytest.raises(ValueError, match="z_hit"):
+        FieldParams(z_hit=1.5)
+    with pytest.raises(ValueError, match="sigma_hit_m"):
+        FieldParams(sigma_hit_m=0.0)
+
+
+def test_hospital_field_precompute_is_exact_near_the_walls(hospital_grid):
+    f = LikelihoodField(hospital_grid)
+    occ = hospital_grid.data >= 65
+    # a window: brute force against the nearest occupied cell centre, minus half a cell
+    win = (slice(1000, 1040), slice(1000, 1040))
+    pad = 45  # 2 m saturation + margin, in cells
+    big = (slice(1000 - pad, 1040 + pad), slice(1000 - pad, 1040 + pad))
+    bd = brute_distance(occ[big])[pad:-pad, pad:-pad] * 0.05
+    outside = ~occ[win]
+    want = np.minimum(np.maximum(bd - 0.025, 0.0), 2.0)
+    np.testing.assert_allclose(f.distance[win][outside], want[outside], atol=1e-5)
+
+
+# --- motion model -------------------------------------------------------------------------------
+def test_odometry_increment_and_noise():
+    r1, t, r2 = odometry_increment((1.0, 2.0, 0.5), (1.0 + math.cos(0.7), 2.0 + math.sin(0.7), 1.0))
+    assert (r1, t, r2) == pytest.approx((0.2, 1.0, 0.3))
+    assert odometry_increment((0, 0, 0), (0, 0, 0.4)) == pytest.approx((0.0, 0.0, 0.4))  # pure rotation
+    r1, t, r2 = odometry_increment((0, 0, 0), (-0.5, 0, 0))  # backwards
+    assert abs(abs(r1) - math.pi) < 1e-12 and t == pytest.approx(0.5)
+    # backwards driving is not a half-turn for the noise
+    assert motion_noise(math.pi, 0.5, -math.pi, (0.2, 0.2, 0.2, 0.2)) == pytest.approx(motion_noise(0.0, 0.5, 0.0, (0.2, 0.2, 0.2, 0.2)))
+    assert motion_noise(0, 0, 0, (1, 1, 1, 1)) == (0.0, 0.0, 0.0)
+
+
+def test_motion_kernel_matches_numpy_and_its_spread_matches_the_model():
+    rng = np.random.default_rng(4)
+    n = 20000
+    poses = np.zeros((n, 3))
+    poses[:, 2] = 0.3
+    rot1, trans, rot2 = 0.1, 0.5, -0.05
+    sd = motion_noise(rot1, trans, rot2, (0.1, 0.05, 0.1, 0.02))
+    noise = rng.standard_normal((n, 3))
+    want = sample_motion_np(poses, rot1, trans, rot2, sd, noise)
+    got = poses.copy()
+    K.sample_motion(got, n, rot1, trans, rot2, sd[0], sd[1], sd[2], noise)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    d = np.hypot(got[:, 0], got[:, 1])
+    assert np.mean(d) == pytest.approx(trans, abs=3 * sd[1] / math.sqrt(n) + 1e-4)
+    assert np.std(d) == pytest.approx(sd[1], rel=0.03)
+    heading = got[:, 2] - 0.3
+    assert np.mean(heading) == pytest.approx(rot1 + rot2, abs=1e-3)
+    assert np.var(heading) == pytest.approx(sd[0] ** 2 + sd[2] ** 2, rel=0.05)
+
+
+# --- measurement -----------------------------------------------------------------------------------
+def test_beam_endpoints_choose_valid_beams_evenly_with_the_mount():
+    b = np.linspace(-math.pi, math.pi, 400, endpoint=False)
+    r = np.full(400, 2.0)
+    r[::7] = np.inf
+    r[1::11] = 30.0  # beyond laser_max_range
+    r[2::13] = 0.05  # below range_min
+    ex, ey = beam_endpoints(r, b, range_min=0.2, range_max=25.0, max_beams=60, mount=(0.1, 0.05, math.pi / 2))
+    assert ex.shape == (60,)
+    np.testing.assert_allclose(np.hypot(ex - 0.1, ey - 0.05), 2.0)
+    ang = np.unwrap(np.arctan2(ey - 0.05, ex - 0.1) - math.pi / 2)
+    assert np.all(np.diff(ang) > 0) and np.max(np.diff(ang)) < 3 * (2 * math.pi / 60)
+    ex, ey = beam_endpoints(np.full(5, np.inf), b[:5], range_min=0.2, range_max=25.0, max_beams=60, mount=(0, 0, 0))
+    assert ex.size == 0
+    with pytest.raises(AmclError, match="ranges but"):
+        beam_endpoints(np.ones(3), np.ones(4), range_min=0.2, range_max=25.0, max_beams=60, mount=(0, 0, 0))
+
+
+def test_weigh_kernel_matches_numpy_reference_on_a_rotated_map():
+    data = room_grid().data
+    g = OccupancyGrid(data, 0.05, (0.3, -0.2, 0.4))  # non-zero origin yaw
+    f = LikelihoodField(g)
+    rng = np.random.default_rng(1)
+    n = 3000
+    poses = np.column_stack([rng.uniform(-1, 4, n), rng.uniform(-1, 4, n), rng.uniform(-np.pi, np.pi, n)])
+    weights = rng.random(n)
+    weights /= weights.sum()
+    ex, ey = rng.uniform(-3, 3, 45), rng.uniform(-3, 3, 45)
+    want_w, want_lt, want_sq = weigh_np(poses, weights, ex, ey, f, -13.8)
+    w = weights.copy()
+    lt, sq = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
+                               f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, np.empty(n))
+    np.testing.assert_allclose(w, want_w, rtol=1e-6, atol=1e-15)
+    assert lt == pytest.approx(want_lt, rel=1e-9) and sq == pytest.approx(want_sq, rel=1e-6)
+
+
+def test_likelihood_peaks_at_the_true_pose_and_penalises_walls():
+    g = room_grid()
+    f = LikelihoodField(g)
+    from amrd.sim.raycast import RayCaster
+
+    truth = (0.0, 1.6, 0.3)
+    b = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    r = RayCaster(g).scan(truth, b)
+    ex, ey = beam_endpoints(r, b, range_min=0.1, range_max=25.0, max_beams=60, mount=(0, 0, 0))
+    offsets = np.array([[0, 0, 0], [0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0], [0, -0.1, 0], [0, 0, 0.05], [0, 0, -0.05]])
+    ll = log_likelihood_np(np.asarray(truth) + offsets, ex, ey, f, -13.8)
+    assert np.argmax(ll) == 0
+    inside_wall = log_likelihood_np(np.array([[1.0, 0.9, 0.0]]), ex, ey, f, -13.8)  # in the block
+    assert inside_wall[0] < ll.min() - 10
+
+
+def test_weigh_degenerate_inputs_never_give_nan():
+    f = LikelihoodField(room_grid())
+    n = 50
+    poses = np.zeros((n, 3))
+    # all weights zero: restart uniform instead of 0/0
+    w = np.zeros(n)
+    lt, sq = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
+                               f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, np.empty(n))
+    assert lt == -np.inf and np.allclose(w, 1 / n) and sq == pytest.approx(1 / n)
+    # every particle far off the map: equal (tiny) likelihoods, finite result
+    poses[:, 0] = 1e6
+    w = np.full(n, 1 / n)
+    lt, sq = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
+                               f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, np.empty(n))
+    assert math.isfinite(lt) and np.allclose(w, 1 / n)
+
+
+# --- resampling ---------------------------------------------------------------------------------
+def _resample(poses, weights, n_min, n_max, *, p_random=0.0, seed=0, field=None, kld_err=0.01):
+    rng = np.random.default_rng(seed)
+    f = field or LikelihoodField(room_grid())
+    buf = np.empty((n_max, 3))
+    out = np.empty((n_max, 3))
+    keys = np.full(1 << int(math.ceil(math.log2(2 * n_max)) + 1), -1, dtype=np.int64)
+    z = statistics.NormalDist().inv_cdf(0.99)
+    m = K.kld_resample(poses, weights, poses.shape[0], n_min, n_max, rng.random(), rng.random(), p_random,
+                       rng.random(n_max), rng.integers(0, f.n_free, n_max), rng.random((n_max, 3)), f.free_idx,
+                       f.grid.width, f.grid.resolution, f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw,
+                       False, np.zeros((poses.shape[0], 3)), np.zeros((n_max, 3)),
+                       2.0, 36 / (2 * math.pi), 36, kld_err, z, keys, buf, out)
+    return out[:m].copy(), buf
+
+
+def test_systematic_resampling_is_low_variance_and_linear():
+    rng = np.random.default_rng(3)
+    n = 1000
+    weights = rng.random(n) ** 4
+    weights /= weights.sum()
+    poses = np.column_stack([np.arange(n, dtype=float), np.zeros(n), np.zeros(n)])  # x = index
+    _, buf = _resample(poses, weights, 10, 5000)
+    counts = np.bincount(buf[:, 0].astype(int), minlength=n)
+    expected = 5000 * weights
+    assert np.all(np.abs(counts - expected) < 1.0 + 1e-9)  # every count is floor or ceil of N w
+    # the numpy reference draws the same multiset
+    idx = systematic_resample_np(weights, 5000, 0.5)
+    assert np.all(np.abs(np.bincount(idx, minlength=n) - expected) < 1.0 + 1e-9)
+
+
+def test_kld_count_stays_within_bounds_and_grows_with_spread():
+    n = 4000
+    rng = np.random.default_rng(5)
+    w = np.full(n, 1.0 / n)
+    tight = np.column_stack([rng.normal(0.2, 0.01, n), rng.normal(0.2, 0.01, n), rng.normal(0.08, 0.01, n)])
+    out, _ = _resample(tight, w, 300, 3000)
+    assert len(out) == 300  # one bin: the lower bound
+    wide = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), rng.uniform(-np.pi, np.pi, n)])
+    out, _ = _resample(wide, w, 300, 3000)
+    assert len(out) == 3000  # thousands of bins: the upper bound
+    mid = np.column_stack([rng.uniform(0, 2, n), rng.uniform(0, 2, n), rng.uniform(-0.5, 0.5, n)])
+    out, buf = _resample(mid, w, 10, 100000, kld_err=0.05)
+    z = statistics.NormalDist().inv_cdf(0.99)
+    assert len(out) == kld_count_np(buf[:100000], 0.5, 2 * math.pi / 36, 10, 100000, 0.05, z)
+    assert 10 < len(out) < 100000
+    ks = [K.kld_limit(k, 0.01, z) for k in range(1, 200)]
+    assert ks[0] == 0 and all(b > a for a, b in zip(ks[1:], ks[2:]))
+    assert K.kld_limit(2, 0.01, 3.0) == math.ceil(50 * (1 - 2 / 9 + math.sqrt(2 / 9) * 3.0) ** 3)
+
+
+def test_random_injection_draws_from_free_space():
+    f = LikelihoodField(room_grid())
+    n = 2000
+    poses = np.tile([0.5, 0.5, 0.0], (n, 1))
+    w = np.full(n, 1.0 / n)
+    out, _ = _resample(poses, w, 100, n, p_random=0.5, field=f)
+    moved = np.any(out != [0.5, 0.5, 0.0], axis=1)
+    assert 0.35 < moved.mean() < 0.65
+    assert all(f.is_free(x, y) for x, y, _ in out[moved])
+    assert np.all(np.abs(out[:, 2]) <= math.pi)
+
+
+# --- clusters -----------------------------------------------------------------------------------
+def _estimate(poses, weights):
+    n = poses.shape[0]
+    size = 1 << int(math.ceil(math.log2(2 * n)) + 1)
+    mean, cov, rough = np.zeros(3), np.zeros((3, 3)), np.zeros((n, 3))
+    ncl, wt = K.cluster_estimate(poses, weights, n, 2.0, 36 / (2 * math.pi), 36, np.full(size, -1, dtype=np.int64),
+                                 np.zeros(size, dtype=np.int64), np.zeros((n, 3), dtype=np.int64),
+                                 np.zeros(n, dtype=np.int64), mean, cov, 0.2, rough)
+    return mean, cov, ncl, wt, rough
+
+
+def test_cluster_estimate_picks_the_heaviest_cluster_with_its_covariance():
+    rng = np.random.default_rng(7)
+    a = np.column_stack([rng.normal(1.0, 0.05, 600), rng.normal(1.0, 0.08, 600), rng.normal(math.pi - 0.02, 0.05, 600)])
+    b = np.column_stack([rng.normal(8.0, 0.05, 400), rng.normal(3.0, 0.05, 400), rng.normal(0.0, 0.05, 400)])
+    poses = np.vstack([a, b])
+    w = np.concatenate([np.full(600, 0.4 / 600), np.full(400, 0.6 / 400)])
+    mean, cov, ncl, wt, rough = _estimate(poses, w)
+    assert ncl == 2 and wt == pytest.approx(0.6)
+    assert mean[:2] == pytest.approx(b[:, :2].mean(0), abs=1e-9)
+    np.testing.assert_allclose(cov[:2, :2], np.cov(b[:, :2].T, bias=True), rtol=1e-6, atol=1e-12)
+    assert np.all(rough[600:, :2] > 0) and np.all(rough[600:, :2] < 0.05)
+    # the other cluster straddles +-pi: its heading mean must be near pi, not near 0
+    w2 = np.concatenate([np.full(600, 0.9 / 600), np.full(400, 0.1 / 400)])
+    mean, cov, ncl, wt, _ = _estimate(poses, w2)
+    assert abs(abs(mean[2]) - (math.pi - 0.02)) < 0.02
+    assert math.sqrt(cov[2, 2]) == pytest.approx(0.05, rel=0.15)
+    assert np.allclose(cov, cov.T)
+
+
+def test_cluster_estimate_handles_many_bins():
+    rng = np.random.default_rng(8)
+    n = 30000
+    poses = np.column_stack([rng.uniform(0, 300, n), rng.uniform(0, 300, n), rng.uniform(-np.pi, np.pi, n)])
+    w = np.full(n, 1.0 / n)
+    mean, cov, ncl, wt, _ = _estimate(poses, w)
+    assert ncl > 1000 and np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))
+
+
+# --- the filter object ----------------------------------------------------------------------------
+def test_particle_filter_initialisation_and_validation():
+    f = LikelihoodField(room_grid())
+    cfg = AmclConfig(min_particles=50, max_particles=400, global_localization_particles=1000)
+    pf = ParticleFilter(f, cfg, seed=1)
+    pf.set_gaussian((1.0, 1.0, 3.1), np.diag([0.01, 0.04, 0.0]))
+    p, w = pf.particles()
+    assert p.shape == (400, 3) and w.sum() == pytest.approx(1.0)
+    assert np.std(p[:, 0]) == pytest.approx(0.1, rel=0.15) and np.std(p[:, 1]) == pytest.approx(0.2, rel=0.15)
+    assert np.all(np.abs(p[:, 2] - 3.1) < 1e-9)  # zero heading variance is allowed
+    pf.set_uniform()
+    p, _ = pf.particles()
+    assert p.shape == (1000, 3) and all(f.is_free(x, y) for x, y, _ in p)
+    for bad, msg in [(np.eye(2), "3x3"), (np.diag([1, 1, -1.0]), "positive"), (np.array([[1, 2, 0], [0, 1, 0], [0, 0, 1.0]]), "symmetric"),
+                     (np.diag([1, np.nan, 1]), "finite")]:
+        with pytest.raises(AmclError, match=msg):
+            pf.set_gaussian((0, 0, 0), bad)
+    with pytest.raises(AmclError, match="min_particles"):
+        ParticleFilter(f, AmclConfig(min_particles=500, max_particles=100))
+
+
+def test_degenerate_scans_never_produce_nan():
+    g = room_grid()
+    amcl = Amcl(AmclConfig(min_particles=50, max_particles=300, seed=1), (0.1, 0.0, 0.0), seed=1)
+    with pytest.raises(AmclError, match="no map"):
+        amcl.update((0, 0, 0), np.ones(3), np.zeros(3))
+    amcl.set_map(g)
+    b = np.linspace(-math.pi, math.pi, 360, endpoint=False).astype(np.float32)
+    for k, ranges in enumerate([np.empty(0, np.float32), np.full(360, 25.0, np.float32), np.full(360, np.inf, np.float32),
+                                np.full(360, np.nan, np.float32), np.full(360, 0.01, np.float32)]):
+        res = amcl.update((0.02 * (k + 1), 0.0, 0.0), ranges, b[: ranges.size])
+        assert res is not None and res.beams == 0
+        assert np.all(np.isfinite(res.pose)) and np.all(np.isfinite(res.covariance)) and math.isfinite(res.n_eff)
+    with pytest.raises(AmclError, match="odometry pose"):
+        amcl.update((0.0, float("nan"), 0.0), np.ones(3), np.zeros(3))

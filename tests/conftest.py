@@ -1,0 +1,40 @@
+"""Shared fixtures (keep additive: every area uses these)."""
+
+from __future__ import annotations
+
+import socket
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = REPO.parent / "shared"  # CI clones the repo with shared/ beside it
+
+
+def free_tcp_port() -> int:
+    """A TCP port that was free a moment ago (bind port 0 and read what the kernel picked)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def free_port() -> int:
+    return free_tcp_port()
+
+
+@pytest.fixture
+def endpoint(free_port: int) -> str:
+    """A fresh loopback zenoh endpoint for one test."""
+    return f"tcp/127.0.0.1:{free_port}"
+
+
+@pytest.fixture
+def repo_root() -> Path:
+    return REPO
+
+
+@pytest.fixture
+def python_exe() -> str:
+    return sys.executable

@@ -1,0 +1,216 @@
+"""Supervision in-process: crash -> restart with backoff -> failed, stop order, stop timeout,
+health on the bus, the status queryable, READY after every start."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from amrd.bus import Bus
+from amrd.config import AmrdConfig, BusConfig, SupervisorConfig
+from amrd.daemon import Daemon
+from amrd.messages import Health
+from amrd.service import Service
+from amrd.services import REGISTRY
+
+EVENTS: list[tuple[str, str]] = []
+
+
+class Recorder(Service):
+    """Records its lifecycle in EVENTS; subscribes so scope cleanup can be checked."""
+
+    kind = "recorder"
+
+    async def start(self) -> None:
+        EVENTS.append((self.name, "start"))
+        self.sub = self.bus.subscribe(f"{self.name}/in", maxsize=4)
+
+    async def run(self) -> None:
+        EVENTS.append((self.name, "run"))
+        await asyncio.Event().wait()
+
+    async def stop(self) -> None:
+        EVENTS.append((self.name, "stop"))
+
+
+class SlowStop(Recorder):
+    async def stop(self) -> None:
+        EVENTS.append((self.name, "stop"))
+        await asyncio.sleep(30)
+
+
+class FailStart(Service):
+    async def start(self) -> None:
+        raise OSError("device /dev/nothing missing")
+
+    async def run(self) -> None:  # pragma: no cover
+        pass
+
+
+class Finishes(Service):
+    async def run(self) -> None:
+        self.health.set("done", True)
+
+
+@pytest.fixture
+def registry(monkeypatch):
+    EVENTS.clear()
+    for name, cls in (("rec_a", Recorder), ("rec_b", Recorder), ("rec_c", Recorder), ("slow_stop", SlowStop),
+                      ("fail_start", FailStart), ("finishes", Finishes)):
+        monkeypatch.setitem(REGISTRY, name, f"{__name__}:{cls.__name__}")
+    return REGISTRY
+
+
+def make_config(endpoint: str, services: list[str], **sup) -> AmrdConfig:
+    params = dict(backoff_initial_s=0.05, backoff_max_s=0.2, max_restarts=3, window_s=30.0,
+                  health_period_s=0.1, stop_timeout_s=0.5)
+    params.update(sup)
+    return AmrdConfig(services=services, bus=BusConfig(listen=[endpoint]), supervisor=SupervisorConfig(**params))
+
+
+async def wait_until(pred, timeout: float, what: str) -> None:
+    t_end = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > t_end:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.02)
+
+
+async def test_start_order_reverse_stop_and_scope_cleanup(registry, endpoint):
+    d = Daemon(make_config(endpoint, ["rec_a", "rec_b", "rec_c"]))
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        assert [e for e in EVENTS if e[1] == "start"] == [("rec_a", "start"), ("rec_b", "start"), ("rec_c", "start")]
+        assert {n: h["state"] for n, h in d.health().items()} == {"rec_a": "running", "rec_b": "running", "rec_c": "running"}
+        assert sorted(s.topic for s in d.bus.subscriptions()) == ["rec_a/in", "rec_b/in", "rec_c/in"]
+        assert isinstance(d.service("rec_b"), Recorder)
+        with pytest.raises(KeyError, match="no service 'nope'"):
+            d.service("nope")
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+    assert [e[0] for e in EVENTS if e[1] == "stop"] == ["rec_c", "rec_b", "rec_a"]
+    assert d.bus.closed
+
+
+async def test_crash_restarts_with_backoff_then_failed(registry, endpoint):
+    cfg = make_config(endpoint, ["crashy", "rec_a"], max_restarts=3)
+    d = Daemon(cfg, extras={"crashy": {"crash_after_s": 0.05}})
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        await wait_until(lambda: d.health()["crashy"]["state"] == "failed", 15, "crashy to be marked failed")
+        h = d.health()["crashy"]
+        # max_restarts=3: crashes 1..3 are restarted, the 4th within the window marks it failed
+        assert h["restarts"] == 3
+        assert h["counters"]["crashes"] == 4
+        assert h["counters"]["runs"] == 4
+        assert h["counters"]["stops"] == 4  # stop() is called on every crashed instance
+        assert "run(): CrashyCrash: crashing on purpose after 0.05 s" == h["last_error"]
+        assert d.health()["rec_a"]["state"] == "running"  # a crashing neighbour does not disturb it
+        # the restarted instance re-subscribed; only the live subscriptions remain declared
+        assert [s.topic for s in d.bus.subscriptions() if s.owner == "crashy"] == []
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+
+
+async def test_backoff_grows_exponentially(registry, endpoint):
+    cfg = make_config(endpoint, ["crashy"], backoff_initial_s=0.1, backoff_factor=2.0, backoff_max_s=10.0, max_restarts=10)
+    d = Daemon(cfg, extras={"crashy": {"crash_after_s": 0.0}})
+    starts: list[float] = []
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        runner = d.runners["crashy"]
+        seen = runner.ctx.health.counters.get("runs", 0)
+        t_end = time.monotonic() + 5
+        while len(starts) < 4 and time.monotonic() < t_end:
+            runs = runner.ctx.health.counters.get("runs", 0)
+            if runs != seen:
+                seen = runs
+                starts.append(time.monotonic())
+            await asyncio.sleep(0.005)
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+    assert len(starts) == 4, starts
+    gaps = [b - a for a, b in zip(starts, starts[1:])]
+    # delays 0.2, 0.4, 0.8 s (crash n in the window waits initial * factor**(n-1))
+    for gap, want in zip(gaps, (0.2, 0.4, 0.8)):
+        assert want * 0.9 <= gap <= want + 0.25, gaps
+
+
+async def test_failed_start_is_a_crash_and_does_not_block_the_others(registry, endpoint):
+    d = Daemon(make_config(endpoint, ["fail_start", "rec_a"], max_restarts=1))
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        assert d.health()["rec_a"]["state"] == "running"
+        await wait_until(lambda: d.health()["fail_start"]["state"] == "failed", 10, "fail_start failed")
+        assert d.health()["fail_start"]["last_error"] == "start(): OSError: device /dev/nothing missing"
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+
+
+async def test_unimportable_service_is_reported_failed(registry, endpoint, monkeypatch):
+    monkeypatch.setitem(REGISTRY, "ghost", "amrd.services.no_such_module:Ghost")
+    d = Daemon(make_config(endpoint, ["ghost", "rec_a"], max_restarts=0))
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        assert d.health()["ghost"]["state"] == "failed"
+        assert "No module named 'amrd.services.no_such_module'" in d.health()["ghost"]["last_error"]
+        assert d.health()["rec_a"]["state"] == "running"
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+
+
+async def test_stop_timeout_is_honoured(registry, endpoint):
+    d = Daemon(make_config(endpoint, ["rec_a", "slow_stop"], stop_timeout_s=0.3))
+    await asyncio.wait_for(d.start(), 10)
+    t0 = time.monotonic()
+    await asyncio.wait_for(d.stop(), 10)
+    took = time.monotonic() - t0
+    assert took < 2.0, took
+    assert [e[0] for e in EVENTS if e[1] == "stop"] == ["slow_stop", "rec_a"]
+
+
+async def test_run_returning_means_stopped_not_restarted(registry, endpoint):
+    d = Daemon(make_config(endpoint, ["finishes"]))
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        await wait_until(lambda: d.health()["finishes"]["state"] == "stopped", 5, "finishes stopped")
+        await asyncio.sleep(0.2)
+        assert d.health()["finishes"]["restarts"] == 0
+        assert d.health()["finishes"]["counters"]["done"] is True
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+
+
+async def test_health_topics_and_status_queryable(registry, endpoint):
+    d = Daemon(make_config(endpoint, ["crashy", "rec_a"], max_restarts=50),
+               extras={"crashy": {"crash_after_s": 0.1}})
+    client = None
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        client = Bus.client(endpoint)
+        sub = client.subscribe("health/*", Health, maxsize=64)
+        seen: dict[str, Health] = {}
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end and not (seen.get("crashy") and seen["crashy"].restarts >= 2 and "daemon" in seen):
+            topic, h = await sub.get_item(timeout=5)
+            assert topic == f"health/{h.service}"
+            seen[h.service] = h
+        assert seen["crashy"].restarts >= 2
+        assert seen["rec_a"].state == "running"
+        assert "bus.rec_a/in.decode_errors" in seen["rec_a"].counters
+        assert seen["daemon"].counters["services.running"] >= 1
+        reply = await client.query("status", {}, timeout=2)
+        assert reply["ok"] is True and set(reply["services"]) == {"crashy", "rec_a"}
+        assert reply["services"]["crashy"]["restarts"] >= 2
+        one = await client.query("status", {"service": "rec_a"}, timeout=2)
+        assert set(one["services"]) == {"rec_a"}
+        bad = await client.query("status", {"service": "nope"}, timeout=2)
+        assert bad == {"ok": False, "error": "status: no service 'nope'; running: crashy, rec_a"}
+        worse = await client.query("status", {"verbose": 1}, timeout=2)
+        assert worse["ok"] is False and "unknown request keys ['verbose']" in worse["error"]
+    finally:
+        if client is not None:
+            client.close()
+        await asyncio.wait_for(d.stop(), 10)

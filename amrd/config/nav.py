@@ -8,7 +8,8 @@ from .base import Field, Section
 
 
 class MapServerConfig(Section):
-    map_file: str = Field("etc/maps/seed_room.yaml", description="ROS map_server YAML to load at start")
+    map_file: str = Field("etc/maps/seed_room.yaml", description="ROS map_server YAML to load at start (relative: to the working directory, else to the repository)")
+    publish_period_s: float = Field(5.0, gt=0, description="republish the map this often so late joiners get it (s)")
 
 
 class PlannerConfig(Section):
@@ -25,6 +26,8 @@ class PlannerConfig(Section):
     ray_count: int = Field(16, ge=4, description="ray neighbours: rays per expansion")
     goal_snap_radius_m: float = Field(0.0, ge=0, description="snap a goal inside an obstacle's inflation to the nearest free cell within this radius (0: refuse)")
     path_spacing_m: float = Field(0.25, gt=0, description="spacing of published path points (m)")
+    path_republish_s: float = Field(1.0, gt=0, description="republish the active path this often so a restarted controller gets it (s)")
+    max_pose_age_s: float = Field(2.0, gt=0, description="a goal is refused when the newest pose is older than this (s)")
 
 
 class TrackerConfig(Section):
@@ -43,3 +46,5 @@ class ControllerConfig(Section):
     stale_pose_s: float = Field(0.3, gt=0, description="a pose older than this stops the motors (s)")
     max_position_std_m: float = Field(0.5, gt=0, description="localization std dev above which the motors stop (m)")
     max_heading_std_rad: float = Field(0.5, gt=0, description="localization heading std dev above which the motors stop (rad)")
+    abort_after_untrusted_s: float = Field(30.0, gt=0, description="a goal fails when the pose stays untrusted this long (s)")
+    status_rate_hz: float = Field(5.0, gt=0, description="rate of nav/status publications while nothing changes (Hz)")

@@ -50,6 +50,19 @@ class MapFile:
         return Path(self.yaml_path).stem
 
 
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def resolve_map_path(path: str | os.PathLike[str]) -> str:
+    """A configured map path: absolute as given; relative to the working directory when it exists
+    there, else relative to the repository (``etc/maps/...`` works from any directory)."""
+    p = Path(os.path.expanduser(os.fspath(path)))
+    if p.is_absolute() or p.exists():
+        return str(p)
+    q = REPO_ROOT / p
+    return str(q) if q.exists() else str(p)
+
+
 def _number(path, key, v) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise MapError(path, f"{key}: must be a finite number, got {v!r}")

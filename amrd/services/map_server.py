@@ -1,0 +1,100 @@
+"""``map_server``: serves the robot's map (seed §5.1-5.3 read it from the PGM/YAML pair).
+
+* Loads ``map_server.map_file`` (ROS map_server YAML + PGM/PNG) at start; a bad file at start is
+  fatal (there is no previous map to keep), so the supervisor reports it.
+* Publishes ``map`` (OccupancyGridMsg) at start and every ``map_server.publish_period_s``, so a
+  service that starts later still gets it.
+* Queryable ``map``: ``{}`` -> ``{"ok": true, "map": <OccupancyGridMsg bytes>, "name", "width",
+  "height", "resolution", "origin"}``.
+* Queryable ``map/load``: ``{"file": path}`` -> loads another map; on any ``MapError`` replies
+  ``{"ok": false, "error": "<file>: <problem>", "file": path}`` and keeps serving the previous map.
+
+Health: map (name), width, height, resolution_m, loads, load_failures, published.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from typing import Any
+
+from ..maps import MapError, MapFile, load_map, resolve_map_path
+from ..maps.convert import grid_to_msg
+from ..service import Service
+
+
+class MapServerService(Service):
+    kind = "map_server"
+
+    async def start(self) -> None:
+        self.period_s = self.config.map_server.publish_period_s
+        self.health.set("loads", 0)
+        self.health.set("load_failures", 0)
+        self.health.set("published", 0)
+        path = resolve_map_path(self.config.map_server.map_file)
+        try:
+            mf = await asyncio.to_thread(load_map, path)
+        except MapError as exc:
+            raise RuntimeError(f"map_server cannot load its map: {exc}") from None
+        self._install(mf)
+        self._queryables = [
+            self.bus.declare_queryable("map", self._on_map_query),
+            self.bus.declare_queryable("map/load", self._on_load_query),
+        ]
+        self._publish()
+
+    def _install(self, mf: MapFile) -> None:
+        self.map_file = mf
+        g = mf.grid
+        # encode once per map: the periodic publication and the queries reuse the bytes
+        self._msg_bytes = grid_to_msg(g, self.clock.now(), mf.name).encode()
+        self.health.inc("loads")
+        self.health.set("map", mf.name)
+        self.health.set("file", mf.yaml_path)
+        self.health.set("width", g.width)
+        self.health.set("height", g.height)
+        self.health.set("resolution_m", g.resolution)
+        for w in mf.warnings:
+            self.log.warning("map_warning", file=mf.yaml_path, warning=w)
+        self.log.info("map_loaded", file=mf.yaml_path, width=g.width, height=g.height, resolution=g.resolution, origin=g.origin)
+
+    def _publish(self) -> None:
+        g = self.map_file.grid
+        # a fresh stamp each time: consumers tell "same map again" from the content, not the stamp
+        self.bus.publish("map", grid_to_msg(g, self.clock.now(), self.map_file.name))
+        self.health.inc("published")
+
+    async def run(self) -> None:
+        while True:
+            await self.clock.sleep(self.period_s)
+            self._publish()
+
+    async def _on_map_query(self, request: dict[str, Any]) -> dict[str, Any]:
+        g = self.map_file.grid
+        return {"ok": True, "map": self._msg_bytes, "name": self.map_file.name, "width": g.width, "height": g.height,
+                "resolution": g.resolution, "origin": list(g.origin)}
+
+    async def _on_load_query(self, request: dict[str, Any]) -> dict[str, Any]:
+        path = request.get("file")
+        if not isinstance(path, str) or not path:
+            return {"ok": False, "error": f"map/load needs {{'file': '<map.yaml>'}}, got file={path!r}"}
+        resolved = resolve_map_path(path)
+        try:
+            mf = await asyncio.to_thread(load_map, resolved)
+        except MapError as exc:
+            self.health.inc("load_failures")
+            self.health.error(str(exc))
+            self.log.warning("map_load_failed", file=path, error=str(exc), kept=self.map_file.name)
+            return {"ok": False, "error": str(exc), "file": path, "kept": self.map_file.name}
+        self._install(mf)
+        self._publish()
+        g = mf.grid
+        return {"ok": True, "name": mf.name, "file": mf.yaml_path, "width": g.width, "height": g.height,
+                "resolution": g.resolution, "origin": [v if math.isfinite(v) else 0.0 for v in g.origin]}
+
+    async def stop(self) -> None:
+        for q in getattr(self, "_queryables", []):
+            try:
+                q.close()
+            except Exception:  # the bus may already be closed
+                pass

@@ -1,0 +1,122 @@
+"""map_server over a real zenoh loopback session: publishes and serves the map, map/load keeps the
+previous map on every bad file."""
+
+import asyncio
+import contextlib
+import os
+import socket
+
+import numpy as np
+import pytest
+import structlog
+
+from amrd.bus import Bus
+from amrd.clock import Clock
+from amrd.config import config_from_dict
+from amrd.maps import OccupancyGrid, load_map, save_map
+from amrd.messages.types import OccupancyGridMsg
+from amrd.service import HealthCounters, ServiceContext
+from amrd.services.map_server import MapServerService
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.asynccontextmanager
+async def running(service_cls, config, bus, clock):
+    ctx = ServiceContext(name=service_cls.kind, config=config, bus=bus, clock=clock,
+                         log=structlog.get_logger().bind(service=service_cls.kind), health=HealthCounters())
+    svc = service_cls(ctx)
+    await asyncio.wait_for(svc.start(), 30)
+    task = asyncio.create_task(svc.run())
+    try:
+        yield svc
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await asyncio.wait_for(svc.stop(), 10)
+
+
+@contextlib.asynccontextmanager
+async def buses(extra=None):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    d = {"bus": {"listen": [endpoint], "multicast_scouting": False},
+         "map_server": {"map_file": SEED_ROOM, "publish_period_s": 0.3}}
+    for k, v in (extra or {}).items():
+        d.setdefault(k, {}).update(v)
+    config = config_from_dict(d)
+    daemon = Bus(config)
+    client = None
+    try:
+        client = Bus.client(endpoint)
+        yield config, daemon, client
+    finally:
+        if client is not None:
+            client.close()
+        daemon.close()
+
+
+async def test_map_published_periodically_and_served_as_a_queryable():
+    async with buses() as (config, bus, client):
+        want = load_map(SEED_ROOM).grid
+        async with running(MapServerService, config, bus, Clock()) as svc:
+            sub = client.subscribe("map", OccupancyGridMsg, maxsize=2)
+            msg = await sub.get(timeout=5)  # a late joiner still gets it (periodic)
+            assert np.array_equal(msg.data, want.data) and msg.resolution == want.resolution
+            assert (msg.origin_x, msg.origin_y, msg.origin_yaw) == want.origin and msg.name == "seed_room"
+            reply = await client.query("map", {}, timeout=5)
+            assert reply["ok"] and reply["name"] == "seed_room" and reply["width"] == want.width
+            served = OccupancyGridMsg.decode(reply["map"])
+            assert np.array_equal(served.data, want.data)
+            assert svc.health.counters["published"] >= 2
+            sub.close()
+
+
+async def test_map_load_keeps_the_previous_map_on_errors(tmp_path):
+    (tmp_path / "broken.yaml").write_text("image: [oops\n")
+    (tmp_path / "noimage.yaml").write_text("image: nothere.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    (tmp_path / "fake.pgm").write_bytes(b"P5 garbage")
+    (tmp_path / "notimage.yaml").write_text("image: fake.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    data = np.zeros((10, 12), dtype=np.int8)
+    data[4, :] = 100
+    good = save_map(OccupancyGrid(data, 0.1, (1.0, 2.0, 0.0)), tmp_path / "corridor")
+    async with buses() as (config, bus, client):
+        async with running(MapServerService, config, bus, Clock()) as svc:
+            for name, words, named in [("broken.yaml", "malformed YAML", "broken.yaml"),
+                                       ("noimage.yaml", "does not exist", "nothere.pgm"),
+                                       ("notimage.yaml", "cannot read image", "fake.pgm"),
+                                       ("absent.yaml", "does not exist", "absent.yaml")]:
+                path = str(tmp_path / name)
+                reply = await client.query("map/load", {"file": path}, timeout=5)
+                assert reply["ok"] is False and reply["file"] == path
+                assert words in reply["error"] and named in reply["error"]
+                assert reply["kept"] == "seed_room"
+            reply = await client.query("map/load", {}, timeout=5)
+            assert reply["ok"] is False and "file" in reply["error"]
+            still = await client.query("map", {}, timeout=5)
+            assert still["name"] == "seed_room"
+            assert svc.health.counters["load_failures"] == 4
+            sub = client.subscribe("map", OccupancyGridMsg, maxsize=4)
+            reply = await client.query("map/load", {"file": good}, timeout=5)
+            assert reply["ok"] and reply["name"] == "corridor" and (reply["width"], reply["height"]) == (12, 10)
+            for _ in range(10):
+                msg = await sub.get(timeout=5)
+                if msg.name == "corridor":
+                    break
+            assert np.array_equal(msg.data, data) and (msg.origin_x, msg.origin_y) == (1.0, 2.0)
+            sub.close()
+
+
+async def test_bad_map_at_start_is_fatal_with_the_reason(tmp_path):
+    (tmp_path / "bad.yaml").write_text("resolution: 0.05\n")
+    async with buses({"map_server": {"map_file": str(tmp_path / "bad.yaml")}}) as (config, bus, client):
+        ctx = ServiceContext(name="map_server", config=config, bus=bus, clock=Clock(),
+                             log=structlog.get_logger(), health=HealthCounters())
+        with pytest.raises(RuntimeError, match="missing required key 'image'"):
+            await MapServerService(ctx).start()

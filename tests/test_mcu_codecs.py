@@ -112,6 +112,19 @@ def test_decode_refuses_illegal_bytes(codec, data, what):
         codec.decode(data)
 
 
+def test_wrong_input_types_raise_the_codec_errors():
+    import numpy as np
+
+    assert I2C_SEED.encode(np.float32(1.5)) == b"\x01\x01\x32"
+    for bad in ("1.5", None, True):
+        with pytest.raises(FixedPointError, match="expected a number"):
+            I2C_SEED.encode(bad)
+    with pytest.raises(FixedPointError, match="expected bytes"):
+        I2C_SEED.decode(3)
+    with pytest.raises(I2CDecodeError, match="expected bytes"):
+        I2CCodec().decode(4)
+
+
 def test_seed_text_reconstruction_is_wrong_for_negatives():
     # the seed's sentence read literally: sign * integer + hundredths / 100
     assert seed_text_reconstruction(-1, 0, 50) == pytest.approx(0.5)  # sign lost

@@ -33,6 +33,7 @@ Pure: no I/O.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Literal
 
@@ -84,7 +85,7 @@ class FloatCodec:
     # --- encoding -------------------------------------------------------------------------
     def quantize_units(self, value: float) -> int:
         """The signed integer number of resolution units ``value`` rounds to (half away from zero)."""
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise FixedPointError(f"{self.name}: expected a number, got {type(value).__name__}")
         v = float(value)
         if not math.isfinite(v):
@@ -122,6 +123,8 @@ class FloatCodec:
 
     # --- decoding -------------------------------------------------------------------------
     def decode(self, data: bytes | bytearray | memoryview) -> float:
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise FixedPointError(f"{self.name}: expected bytes, got {type(data).__name__}")
         b = bytes(data)
         if len(b) != self.size:
             raise FixedPointError(f"{self.name}: expected {self.size} bytes, got {len(b)}")

@@ -145,10 +145,9 @@ class I2CCodec:
 
     # --- decoding -------------------------------------------------------------------------
     def decode(self, data: bytes | bytearray | memoryview) -> I2CMessage:
-        try:
-            b = bytes(data)
-        except Exception:
-            raise I2CDecodeError(f"expected bytes, got {type(data).__name__}") from None
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise I2CDecodeError(f"expected bytes, got {type(data).__name__}")
+        b = bytes(data)
         if not b:
             raise I2CDecodeError("empty I2C write")
         try:

@@ -53,7 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="give up when not localized this many sim seconds after start (default 60)")
     parser.add_argument("--seed", type=int, help="seed of every noise source (default: sim.seed)")
     parser.add_argument("--listen", metavar="ENDPOINT", help="zenoh endpoint the daemon listens on (default: bus.listen)")
-    parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"], help="log level")
+    parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
+                        help="log level (default: logging.level, or warning with --goal); logs go to stderr")
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the result")
 
 
@@ -132,8 +133,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"amrd sim: {exc}", file=sys.stderr)
         return EXIT_USAGE
     from ..clock import Clock
+    from ..log import configure_logging
     from ..sim.world import SimWorld
 
+    # stdout carries the progress and the result; logs go to stderr, and with --goal only
+    # warnings and errors unless asked otherwise
+    level = args.log_level or ("warning" if args.goal is not None else config.logging.level)
+    configure_logging(level, config.logging.format, stream=sys.stderr)
     clock = Clock(config.sim.time_scale)
     try:
         world = SimWorld(config, clock)

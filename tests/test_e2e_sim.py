@@ -1,0 +1,105 @@
+"""End to end: the whole daemon in the embedded simulated world drives to the seed's goal.
+
+The robot's code is the robot's: LiDAR emulator -> pty -> RPLIDAR driver -> scan matcher
+(virtual odometry) -> AMCL -> planner -> tracker/controller -> i2c_writer -> simulated I2C ->
+MCU emulator -> physics. The ground truth is read only here, for the assertions.
+
+1. In-process (the same code path as ``amrd sim --goal``): arrival within T of the goal
+   (3.8, 2.8) in the seed room, and the true footprint never touched an obstacle -- checked on
+   every physics step by the physics, and re-checked here on the whole truth history.
+2. ``amrd sim --goal 3.8 2.8`` as a subprocess with 10 % of the I2C bytes corrupted and UART
+   corruption on: exit status 0 and the result paragraph.
+"""
+
+import argparse
+import math
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+GOAL = (3.8, 2.8)
+DRIVE_TIMEOUT_S = 90.0  # sim seconds after the goal was accepted
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def sim_args(**kw) -> argparse.Namespace:
+    ns = argparse.Namespace(config="etc/sim.yaml", goal=list(GOAL), time_scale=None, map_file=None, start=None,
+                            i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=DRIVE_TIMEOUT_S,
+                            localization_timeout=30.0, seed=None, listen=f"tcp/127.0.0.1:{free_port()}",
+                            log_level="warning", quiet=True)
+    for k, v in kw.items():
+        setattr(ns, k, v)
+    return ns
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
+    from amrd.cli import sim as sim_cli
+    from amrd.clock import Clock
+    from amrd.daemon import Daemon
+    from amrd.sim.world import SimWorld
+
+    args = sim_args()
+    config = sim_cli.build_config(args)
+    clock = Clock(config.sim.time_scale)
+    world = SimWorld(config, clock)
+    try:
+        extras = world.prepare(config)
+        daemon = Daemon(config, clock=clock, extras=extras)
+        try:
+            await daemon.start()
+            result = await sim_cli.drive_to_goal(daemon.bus, clock, world, args)
+        finally:
+            await daemon.stop()
+        paragraph = sim_cli.result_paragraph(result, world, clock, args.goal, config)
+        print(paragraph)
+        assert result.code == sim_cli.EXIT_REACHED, paragraph
+        st = world.state
+        T = config.tracker.threshold_m
+        assert math.hypot(st.x - GOAL[0], st.y - GOAL[1]) <= T, paragraph
+        # the footprint never touched an obstacle: the physics refused no step ...
+        assert world.physics.collisions == 0 and world.physics.collision_events == 0, paragraph
+        # ... and every recorded true pose is clear (independent re-check of the whole run)
+        hist = world.history.array()
+        assert len(hist) > 100 and not hist[:, 6].any()
+        for row in hist[:: max(1, len(hist) // 2000)]:
+            c = world.physics.contact((row[1], row[2], row[3]))
+            assert not c.collides, f"footprint on an obstacle at {tuple(row[1:4])}"
+        assert world.physics.distance_m > math.hypot(*GOAL)  # it went round the obstacle
+        errs = [e for _, e, _ in result.samples if math.isfinite(e)]
+        assert errs and sum(errs) / len(errs) < 0.10, "mean localization error"
+    finally:
+        world.close()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_amrd_sim_goal_arrives_with_i2c_and_uart_corruption():
+    port = free_port()
+    cmd = [sys.executable, "-m", "amrd", "sim", "--goal", str(GOAL[0]), str(GOAL[1]),
+           "--i2c-corruption", "0.1", "--uart-corruption", "0.01", "--timeout", str(DRIVE_TIMEOUT_S),
+           "--localization-timeout", "30", "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "warning"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=140)
+    out = proc.stdout
+    print(out[-3000:])
+    print(proc.stderr[-3000:], file=sys.stderr)
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{out[-2000:]}\n{proc.stderr[-2000:]}"
+    assert "Reached the goal (3.8, 2.8)" in out
+    m = re.search(r"Final true position \(([-\d.]+), ([-\d.]+)\), ([\d.]+) m from the goal", out)
+    assert m, out[-2000:]
+    assert float(m.group(3)) <= 0.25
+    assert "Collisions: 0" in out
+    assert re.search(r"distance left +[\d.]+ m", out)  # progress lines were printed

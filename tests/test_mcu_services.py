@@ -118,7 +118,15 @@ async def mcu_link(config, bus=None, link=None, with_writer=True):
     if writer is not None:
         await writer.start()
         wtask = asyncio.create_task(writer.run())
-    rig = type("Rig", (), dict(clock=clock, i2c=i2c, emu=emu, bus=bus, reader=reader, writer=writer))
+    rig = type("Rig", (), dict(clock=clock, i2c=i2c, emu=emu, bus=bus, reader=reader, writer=writer, pose=None))
+
+    async def feed_pose():  # localization keeps publishing, as AMCL does
+        while True:
+            if rig.pose is not None:
+                bus.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=rig.pose[0], y=rig.pose[1], theta=rig.pose[2]))
+            await clock.sleep(0.05)
+
+    tasks.append(asyncio.create_task(feed_pose()))
     try:
         yield rig
     finally:
@@ -148,6 +156,7 @@ async def wait_for(cond, timeout=10.0, what="condition"):
 
 
 def publish_pose(rig, x, y, th):
+    rig.pose = (x, y, th)
     rig.bus.publish("pose", Pose(stamp=rig.clock.now(), frame_id="map", x=x, y=y, theta=th))
 
 
@@ -266,6 +275,17 @@ async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corru
         assert c["given_up"] == 0
         assert c["resent"] + c["rearmed"] > 0  # the corruption really cost retries
         assert rig.i2c.corrupted_writes > 50
+
+
+async def test_lrb_drops_when_the_pose_freezes():
+    config = make_config(writer={"stale_pose_s": 0.5})
+    async with mcu_link(config) as rig:
+        publish_pose(rig, 1.0, 1.0, 0.0)
+        await wait_for(lambda: rig.emu.logic.lrb == 1, what="LRB set")
+        rig.pose = None  # localization stops publishing
+        await wait_for(lambda: rig.emu.logic.lrb == 0, what="LRB cleared on a frozen pose")
+        publish_pose(rig, 1.0, 1.0, 0.0)
+        await wait_for(lambda: rig.emu.logic.lrb == 1, what="LRB set again")
 
 
 async def test_writer_locks_through_a_lagging_mcu():
@@ -388,25 +408,30 @@ def test_acked_value_resend_ack_rearm_and_give_up():
     a.mark_sent(0.0)
     assert not a.due(0.05) and a.due(0.1)
     a.mark_sent(0.1)
-    a.echo(False)
+    a.echo(False, 0.12)
     assert a.state == "pending"
-    a.echo(True)
+    a.echo(True, 0.15)
     assert a.state == "acked" and counts == {"sent": 1, "resent": 1, "acked": 1}
     assert not a.set((1.0, 2.0))  # the same value again is not re-sent
-    a.echo(False)  # the MCU's copy changed afterwards (a corrupted write on this address)
+    a.echo(False, 0.18)  # the MCU's copy changed afterwards (a corrupted write on this address)
     assert a.state == "pending" and counts["rearmed"] == 1 and a.due(0.2)
     for t in (0.2, 0.3, 0.4, 0.5):
         a.mark_sent(t)
     assert a.state == "given_up" and counts["given_up"] == 1 and not a.due(1.0)
-    a.echo(True)  # a late echo still counts
+    a.echo(False, 0.6)  # too soon after giving up: stays given up
+    assert a.state == "given_up"
+    a.echo(False, 0.81)  # a round's length later the MCU still disagrees: one more round
+    assert a.state == "pending" and counts["rearmed"] == 2
+    a.mark_sent(0.81)
+    a.echo(True, 0.9)
     assert a.state == "acked"
     k = AckedValue("keyboard", 0.1, 3, lambda key: counts.update([key]), rearm=False)
     k.set((1, 0), force=True)
-    k.echo(True, need_send=True)
+    k.echo(True, 0.0, need_send=True)
     assert k.state == "pending"  # an echo from before our write does not count
     k.mark_sent(0.0)
-    k.echo(True, need_send=True)
-    k.echo(False)  # the motion ended after its second: no resend
+    k.echo(True, 0.05, need_send=True)
+    k.echo(False, 1.2)  # the motion ended after its second: no resend
     assert k.state == "acked"
     assert k.set((1, 0), force=True) and k.state == "pending"  # a new key press is a new command
 

@@ -40,6 +40,7 @@ class I2CWriterConfig(Section):
     lock_timeout_s: float = Field(1.0, gt=0, description="re-run the tuning ramp when the echoed localization has not matched for this long (s)")
     echo_window_s: float = Field(5.0, gt=0, description="an echoed localization matching any pose sent within this window counts as locked (covers the MCU lag) (s)")
     target_timeout_s: float = Field(2.0, gt=0, description="PRB drops when no tracker target arrived for this long (s)")
+    stale_pose_s: float = Field(1.0, gt=0, description="LRB drops when the newest pose is older than this, so the MCU never steers on a frozen pose (s)")
     stop_timeout_s: float = Field(1.0, gt=0, description="on stop, resend zero duty cycles and cleared enables for at most this long until echoed (s)")
 
 

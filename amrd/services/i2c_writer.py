@@ -8,7 +8,8 @@
   value. A pose jump too large for the filter (a relocalization) is ramped to directly.
 * Path point (``tracker/target``), enable bits and keyboard commands (``cmd/keyboard``) are
   resent every ``ack_timeout_s`` until the UART feedback echoes the sent value, at most
-  ``max_retries`` times (§3.4). LRB = the localization ramp has completed; PRB = a target arrived
+  ``max_retries`` times (§3.4). LRB = the localization ramp has completed and the newest pose is
+  younger than ``stale_pose_s`` (the seed's MCU kept steering on a frozen pose); PRB = a target arrived
   within ``target_timeout_s``, its echo matched, and it is not the final point already reached
   (§5.5: PRB drops at the end of the path).
 * "computer" control mode: the duty cycles of ``cmd/wheels`` are written as they arrive.
@@ -42,8 +43,9 @@ FEEDBACK_NAMES = ("loc_x", "loc_y", "loc_theta", "path_x", "path_y", "drive", "e
 
 
 class AckedValue:
-    """One value that must reach the MCU: sent, then resent every ``timeout`` until ``matches``
-    says the echo equals it, at most ``max_retries`` resends (then given up until a new value)."""
+    """One value that must reach the MCU: sent, then resent every ``timeout`` until the echo
+    equals it, at most ``max_retries`` resends; then given up (counted, health degraded) until a
+    new value, or until a mismatching echo arrives after a pause as long as the round."""
 
     def __init__(self, name: str, timeout: float, max_retries: int, counters: Callable[[str], None], rearm: bool = True) -> None:
         self.name = name
@@ -82,14 +84,19 @@ class AckedValue:
             self.state = "given_up"
             self._count("given_up")
 
-    def echo(self, matches: bool, need_send: bool = False) -> None:
+    def echo(self, matches: bool, now: float, need_send: bool = False) -> None:
         """Call on every echo; ``need_send``: only an echo after our first write counts."""
         if self.state in ("pending", "given_up") and matches and (not need_send or self.first_sent is not None):
             self.state = "acked"
             self._count("acked")
-        elif self.state == "acked" and not matches and self.rearm:
+        elif not matches and self.rearm and (
+            self.state == "acked"
             # the MCU's copy changed after it had the right value (a corrupted write landed on
             # this data address): deliver it again
+            or (self.state == "given_up" and self.last_sent is not None and now - self.last_sent >= self.max_retries * self.timeout)
+            # given up, but the MCU is talking again (e.g. the UART came back): try another
+            # round after a pause as long as the round itself
+        ):
             self.state = "pending"
             self.retries = 0
             self.last_sent = None
@@ -177,13 +184,13 @@ class I2CWriterService(Service):
             px, py = self._fb_value("path_x"), self._fb_value("path_y")
             if px is not None and py is not None:
                 ex, ey = self.path_ack.desired
-                self.path_ack.echo(abs(px - ex) < 1e-6 and abs(py - ey) < 1e-6)
+                self.path_ack.echo(abs(px - ex) < 1e-6 and abs(py - ey) < 1e-6, now)
         elif fb.name == "enable":
             lrb, prb = fb.values.get("lrb"), fb.values.get("prb")
-            self.enable_ack.echo((int(bool(lrb)), int(bool(prb))) == self.enable_ack.desired)
+            self.enable_ack.echo((int(bool(lrb)), int(bool(prb))) == self.enable_ack.desired, now)
         elif fb.name == "drive":
             if self.keyboard_ack.desired is not None:
-                self.keyboard_ack.echo(self._drive_matches(fb.values, self.keyboard_ack.desired), need_send=True)
+                self.keyboard_ack.echo(self._drive_matches(fb.values, self.keyboard_ack.desired), now, need_send=True)
             if fb.values.get("keyboard_enable") and self._keyboard_motion_unexpected(now):
                 # A corrupted write that landed on data address 0x0A with legal bytes starts a
                 # second of keyboard motion nobody asked for: cancel it at once.
@@ -327,7 +334,9 @@ class I2CWriterService(Service):
                 self._target_xy = (msg.x, msg.y)
             except FixedPointError as exc:
                 self.health.error(f"tracker target not sendable: {exc}")
-        lrb = 1 if self.loc_state == "streaming" else 0
+        pose = self.pose_sub.latest()
+        pose_fresh = pose is not None and now - pose.stamp <= self.w.stale_pose_s
+        lrb = 1 if self.loc_state == "streaming" and pose_fresh else 0
         prb = 0
         t = self._target
         fresh = t is not None and now - self._target_time <= self.w.target_timeout_s
@@ -339,7 +348,6 @@ class I2CWriterService(Service):
         # on the seed's robot) instead of stopping at every path point
         if t is not None and fresh and self._path_ever_acked:
             prb = 1
-            pose = self.pose_sub.latest()
             if t.final and pose is not None and math.hypot(pose.x - t.x, pose.y - t.y) < self.config.tracker.goal_tolerance_m:
                 prb = 0  # §5.5: PRB drops once the last path point is reached
         self.enable_ack.set((lrb, prb))

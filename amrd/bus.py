@@ -500,6 +500,10 @@ class Bus:
         """Every open subscription of this process (the fuzz test iterates over them)."""
         return list(self._subscriptions)
 
+    def subscription_stats(self) -> list[dict[str, Any]]:
+        """Per open subscription: topic, key, owner, counters (``status`` lists them)."""
+        return [s.stats() for s in self._subscriptions]
+
     def _stats_for(self, topic: str) -> _TopicStats:
         s = self._stats.get(topic)
         if s is None:

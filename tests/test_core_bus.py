@@ -1,0 +1,206 @@
+"""Bus over real zenoh sessions on loopback (a peer 'daemon' session and a client session)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from amrd.bus import Bus, BusClosed, BusError, BusTimeout, EndpointInUse, NotConnected
+from amrd.config import AmrdConfig, BusConfig
+from amrd.messages import LaserScan, Message, Pose
+
+
+def scan(n: int = 1600, stamp: float = 1.0) -> LaserScan:
+    a = np.linspace(-np.pi, np.pi, n, endpoint=False, dtype=np.float32)
+    return LaserScan(stamp=stamp, angle=a, range=np.full(n, 2.0, np.float32), quality=np.full(n, 47, np.uint8),
+                     time_offset=np.linspace(0, 0.066, n, dtype=np.float32))
+
+
+@pytest.fixture
+async def pair(endpoint):
+    daemon = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
+    try:
+        client = Bus.client(endpoint)
+        try:
+            yield daemon, client
+        finally:
+            client.close()
+    finally:
+        daemon.close()
+
+
+async def settle() -> None:
+    await asyncio.sleep(0.15)  # declarations propagate to the other session
+
+
+async def until(pred, timeout: float = 3.0) -> None:
+    t_end = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < t_end, "condition not reached in time"
+        await asyncio.sleep(0.01)
+
+
+async def test_publish_subscribe_roundtrip_and_latest(pair):
+    daemon, client = pair
+    sub = daemon.subscribe("scan", LaserScan, maxsize=4)
+    assert sub.latest() is None
+    await settle()
+    sent = scan(stamp=42.0)
+    client.publish("scan", sent)
+    got = await sub.get(timeout=3)
+    assert got.stamp == 42.0 and np.array_equal(got.range, sent.range) and got.angle.dtype == np.float32
+    assert sub.latest() is got
+    assert daemon.key("scan") == "amr/amr1/scan" and sub.key == "amr/amr1/scan"
+
+
+async def test_bounded_queue_drops_oldest_and_counts(pair):
+    daemon, client = pair
+    sub = daemon.subscribe("pose", Pose, maxsize=3)
+    await settle()
+    for i in range(10):
+        client.publish("pose", Pose(stamp=float(i), frame_id="map", x=float(i), y=0.0, theta=0.0))
+    await until(lambda: sub.received == 10)
+    assert sub.drops == 7 and sub.pending() == 3
+    assert [(await sub.get(timeout=1)).x for _ in range(3)] == [7.0, 8.0, 9.0]  # the newest survive
+    assert sub.latest().x == 9.0
+    assert daemon.topic_stats()["pose"]["drops"] == 7
+    with pytest.raises(asyncio.TimeoutError, match="no message on 'pose' within 0.05 s"):
+        await sub.get(timeout=0.05)
+
+
+async def test_malformed_payloads_are_counted_never_raised(pair):
+    daemon, client = pair
+    sub = daemon.subscribe("scan", LaserScan, maxsize=8)
+    await settle()
+    bad = [os.urandom(64), b"", msgpack.packb({"_s": "amrd/Pose", "_v": 1}),  # wrong schema
+           msgpack.packb([1, 2, 3]), Pose(stamp=0, frame_id="map", x=1, y=2, theta=3).encode()]
+    for payload in bad:
+        client.publish_bytes("scan", payload)
+    client.publish("scan", scan(stamp=7.0))
+    got = await sub.get(timeout=3)
+    assert got.stamp == 7.0
+    assert sub.errors == len(bad) and sub.received == 1
+    st = daemon.topic_stats()["scan"]
+    assert st["decode_errors"] == len(bad) and "wrong schema" in st["last_error"]
+
+
+async def test_wildcard_subscription_reports_topics_and_any_schema(pair):
+    daemon, client = pair
+    sub = daemon.subscribe("health/*", Message, maxsize=8)
+    await settle()
+    client.publish("health/a", Pose(stamp=0, frame_id="map", x=1, y=0, theta=0))
+    client.publish("other", Pose(stamp=0, frame_id="map", x=2, y=0, theta=0))
+    client.publish("health/b", scan(8))
+    items = [await sub.get_item(timeout=3) for _ in range(2)]
+    assert [(t, type(m).__name__) for t, m in items] == [("health/a", "Pose"), ("health/b", "LaserScan")]
+
+
+async def test_async_iteration_ends_on_close(pair):
+    daemon, client = pair
+    sub = daemon.subscribe("pose", Pose, maxsize=8)
+    await settle()
+    for i in range(3):
+        client.publish("pose", Pose(stamp=0, frame_id="map", x=float(i), y=0, theta=0))
+    await until(lambda: sub.received == 3)
+    got = []
+
+    async def consume():
+        async for m in sub:
+            got.append(m.x)
+            if len(got) == 3:
+                sub.close()
+
+    await asyncio.wait_for(consume(), 3)
+    assert got == [0.0, 1.0, 2.0]
+    with pytest.raises(BusClosed):
+        await sub.get(timeout=0.1)
+    assert sub not in daemon.subscriptions()
+
+
+async def test_queryable_roundtrip_errors_and_malformed_requests(pair):
+    daemon, client = pair
+
+    async def goal(req):
+        if req.get("op") != "set":
+            return {"ok": False, "error": f"unknown op {req.get('op')!r}"}
+        return {"x": req["x"] * 2}
+
+    async def broken(req):
+        raise RuntimeError("kaput")
+
+    daemon.declare_queryable("goal", goal)
+    daemon.declare_queryable("broken", broken)
+    await settle()
+    assert await client.query("goal", {"op": "set", "x": 1.5}) == {"ok": True, "x": 3.0}
+    assert await client.query("goal", {"op": "jump"}) == {"ok": False, "error": "unknown op 'jump'"}
+    reply = await client.query("broken", {})
+    assert reply == {"ok": False, "error": "broken: internal error: RuntimeError: kaput"}
+    # malformed requests (raw bytes through zenoh directly) get an ok:false reply, not a crash
+    for payload, why in ((b"\xc1\xc1garbage", "not msgpack"), (msgpack.packb([1, 2]), "must be a msgpack map")):
+        # a blocking get: off the loop, since the queryable's handler runs on this loop
+        replies = await asyncio.to_thread(lambda: list(client._session.get(client.key("goal"), payload=payload, timeout=2.0)))
+        assert len(replies) == 1
+        r = msgpack.unpackb(replies[0].ok.payload.to_bytes())
+        assert r["ok"] is False and why in r["error"]
+    assert daemon.queryables()[0].bad_requests == 2
+    with pytest.raises(TypeError, match="must be an async function"):
+        daemon.declare_queryable("sync", lambda req: {})
+
+
+async def test_query_without_responder_and_timeout(pair):
+    daemon, client = pair
+    with pytest.raises(BusError, match="nobody serves 'goal'"):
+        await client.query("goal", {"op": "cancel"}, timeout=1.0)
+
+    async def slow(req):
+        await asyncio.sleep(5)
+        return {}
+
+    daemon.declare_queryable("slow", slow)
+    await settle()
+    t0 = time.monotonic()
+    with pytest.raises(BusTimeout, match="no reply to 'slow' within 0.3 s"):
+        await client.query("slow", {}, timeout=0.3)
+    assert time.monotonic() - t0 < 1.0
+
+
+async def test_publishers_are_declared_once_per_topic(pair):
+    daemon, client = pair
+    for _ in range(5):
+        client.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))
+    assert list(client._publishers) == ["pose"]
+    with pytest.raises(ValueError, match="wildcard"):
+        client.publish_bytes("health/*", b"x")
+    with pytest.raises(TypeError, match="expected a Message"):
+        client.publish("pose", {"x": 1})
+    with pytest.raises(ValueError, match="bad topic"):
+        client.key("/abs")
+
+
+async def test_second_listener_on_same_port_names_the_endpoint(endpoint):
+    first = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
+    try:
+        with pytest.raises(EndpointInUse, match=f"cannot listen on {endpoint}: address already in use"):
+            Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
+    finally:
+        first.close()
+
+
+async def test_client_cannot_reach_a_missing_daemon(endpoint):
+    t0 = time.monotonic()
+    with pytest.raises(NotConnected, match=f"cannot reach {endpoint}"):
+        Bus.client(endpoint)
+    assert time.monotonic() - t0 < 2.0  # fails at once, no scouting wait
+
+
+async def test_closed_bus_refuses_use(endpoint):
+    b = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
+    b.close()
+    b.close()  # idempotent
+    with pytest.raises(BusClosed):
+        b.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))

@@ -56,6 +56,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
                         help="log level (default: logging.level, or warning with --goal); logs go to stderr")
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the result")
+    # mapping phase (seed §4.1), implemented in amrd.experiment.mapping (experiment engineer)
+    parser.add_argument("--mapping", action="store_true",
+                        help="mapping phase: drive a scripted route with the scan matcher in mapping mode, save the map "
+                             "(--map-name, under slam.map_dir) and compare it with the true map")
+    parser.add_argument("--map-name", default="built_seed_room", metavar="NAME", help="with --mapping: saved map name")
 
 
 @dataclass
@@ -132,6 +137,10 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"amrd sim: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.mapping:
+        from ..experiment.mapping import mapping_main
+
+        return mapping_main(config, args.map_name)
     from ..clock import Clock
     from ..log import configure_logging
     from ..sim.world import SimWorld

@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=150.0, metavar="S", help="sim seconds allowed per run after the goal (default 150)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--name", default="built_seed_room", help="mapping: name of the saved map (default built_seed_room)")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="warning",
+                   help="daemon log level; logs go to stderr (default warning)")
 
 
 def _say(text: str) -> None:
@@ -51,7 +53,9 @@ def _say(text: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..experiment.runner import ExperimentError, ExperimentOptions, run_experiment
+    from ..log import configure_logging
 
+    configure_logging(args.log_level, "auto", stream=sys.stderr)
     try:
         if args.action == "mapping":
             from ..experiment.mapping import mapping_main

@@ -175,13 +175,15 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
     return res
 
 
-def mapping_main(config: AmrdConfig, name: str, out_dir: str | None = None) -> int:
+def mapping_main(config: AmrdConfig, name: str, out_dir: str | None = None, log_level: str = "warning") -> int:
     """``amrd sim --mapping`` / ``amrd experiment mapping``: run, print the figures; exit status 0
     when at least 90 % of the true occupied cells were mapped (issue 7), 1 otherwise, 2 on error."""
     import sys
 
+    from ..log import configure_logging
     from .runner import ExperimentError
 
+    configure_logging(log_level, "auto", stream=sys.stderr)
     opts = MappingOptions(out=out_dir or config.slam.map_dir, name=name, seed=config.sim.seed if config.sim else 1,
                           time_scale=config.sim.time_scale if config.sim else 1.0)
     try:

@@ -102,7 +102,7 @@ def make_ctx(name, config, bus, clock, extras):
 
 
 @contextlib.asynccontextmanager
-async def mcu_link(config, bus=None, link=None, with_writer=True):
+async def mcu_link(config, bus=None, link=None, with_writer=True, reader_config=None):
     """Emulator + reader (+ writer) running; on exit the writer stops first so its safe state is
     echoed by a still-running MCU and reader."""
     clock = Clock(TIME_SCALE)
@@ -110,7 +110,7 @@ async def mcu_link(config, bus=None, link=None, with_writer=True):
     emu = McuEmulator(config, i2c, clock, link=link)
     bus = bus or FakeBus()
     extras = {"i2c_bus": i2c, "mcu_uart_port": emu.uart_path}
-    reader = UartReaderService(make_ctx("uart_reader", config, bus, clock, extras))
+    reader = UartReaderService(make_ctx("uart_reader", reader_config or config, bus, clock, extras))
     writer = I2CWriterService(make_ctx("i2c_writer", config, bus, clock, extras)) if with_writer else None
     tasks = [asyncio.create_task(emu.run())]
     await reader.start()
@@ -198,6 +198,14 @@ async def test_uart_reader_counts_corrupted_frames():
         assert c["bad_frames"] > 0
         # with the checksum on, nothing wrong gets through: every published loc_x is the true 0.0
         assert all(m.values["value"] == 0.0 for m in rig.bus.published["mcu/feedback/loc_x"])
+
+
+async def test_uart_reader_flags_a_checksum_mismatch():
+    config = make_config()  # the MCU sends the seed's frames without checksum
+    reader_config = make_config(uart={"checksum": True})
+    async with mcu_link(config, with_writer=False, reader_config=reader_config) as rig:
+        await wait_for(lambda: "no valid frame" in rig.reader.health.degraded_reason, 10, "misconfiguration flagged")
+        assert "checksum" in rig.reader.health.degraded_reason
 
 
 # --- i2c_writer + MCU emulator ----------------------------------------------------------------

@@ -15,6 +15,8 @@ from ..messages.types import McuFeedback
 from ..protocol.uart_frames import UartFrameDecoder
 from ..service import Service
 
+NO_FRAME_WARNING_S = 2.0  # bytes without a single valid frame for this long degrade the health
+
 
 class UartReaderService(Service):
     kind = "uart_reader"
@@ -53,12 +55,24 @@ class UartReaderService(Service):
             self.health.inc("connects")
             self.health.recover()
             self.log.info("uart_open", port=self.port_path, baudrate=self.baudrate)
+            last_good = self.clock.now()
             try:
                 while True:
                     data = await port.read(4096)
                     frames = self.decoder.feed(data)
+                    now = self.clock.now()
+                    if not frames and now - last_good > NO_FRAME_WARNING_S:
+                        # bytes keep arriving but none frames: a wrong baud rate, start sequence
+                        # or checksum setting, more likely than a broken MCU
+                        self.health.degrade(
+                            f"{self.port_path}: bytes arrive but no valid frame for {now - last_good:.1f} s "
+                            f"(check mcu.uart.baudrate, start_sequence and checksum against the MCU)"
+                        )
                     if frames:
-                        stamp = self.clock.now()
+                        if now - last_good > NO_FRAME_WARNING_S:
+                            self.health.recover()
+                        last_good = now
+                        stamp = now
                         for f in frames:
                             self.bus.publish(
                                 f"mcu/feedback/{f.name}",

@@ -1,0 +1,62 @@
+"""``amrd slam --log FILE --out TRAJ.txt [--map-out NAME] [--use-odom]``: the scan matcher
+offline over a CARMEN log or an amrd recording (see ``amrd/slam/logs.py`` for both formats)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log", required=True, help="CARMEN log (.clf / .log, gzip or plain) or amrd recording (.amrdlog)")
+    p.add_argument("--out", required=True, help="trajectory file to write: one 'timestamp x y theta' line per scan")
+    p.add_argument("--map-out", metavar="NAME", help="also save the map as NAME.pgm + NAME.yaml (ROS map_server)")
+    p.add_argument("--use-odom", action="store_true", help="use the log's odometry as the prediction of each match")
+    p.add_argument("--config", help="amrd config file (its slam and robot.laser sections); defaults otherwise")
+    p.add_argument("--max-range", type=float, default=None, help="readings at or beyond this (m) are 'no return' (CARMEN FLASER)")
+    p.add_argument("--max-scans", type=int, default=None, help="stop after this many scans")
+    p.add_argument("--relations", help="reference relations file: print the Kümmerle et al. relative-pose error")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..config import AmrdConfig, ConfigError, load_config
+    from ..slam.logs import LogError, read_log
+    from ..slam.matcher import MatcherParams
+    from ..slam.offline import run_offline, write_trajectory
+
+    try:
+        cfg = load_config(args.config) if args.config else AmrdConfig()
+    except ConfigError as exc:
+        print(f"amrd slam: {exc}", file=sys.stderr)
+        return 2
+    params = MatcherParams.from_config(cfg.slam)  # the log's own laser mount wins when it has one
+
+    def progress(i, m):
+        if not args.quiet and i % 500 == 0:
+            print(f"scan {i}: pose ({m.pose[0]:.2f}, {m.pose[1]:.2f}, {m.pose[2]:.2f}) {m.status}, "
+                  f"lost {m.lost_scans}", file=sys.stderr)
+
+    try:
+        result = run_offline(read_log(args.log, args.max_range), params, use_odom=args.use_odom,
+                             progress=progress, max_scans=args.max_scans)
+    except (LogError, ValueError) as exc:
+        print(f"amrd slam: {exc}", file=sys.stderr)
+        return 1
+    write_trajectory(args.out, result.stamps, result.poses)
+    m = result.matcher
+    t = result.process_s * 1e3
+    print(f"{len(result.stamps)} scans -> {args.out}; lost {m.lost_scans} scans in {m.lost_events} events, "
+          f"{m.recoveries} recoveries, {m.map_updates} map updates; per scan median {float(__import__('numpy').median(t)):.3f} ms")
+    if args.map_out:
+        from ..maps import save_map
+
+        path = save_map(m.map.to_occupancy_grid(), args.map_out)
+        print(f"map -> {path}")
+    if args.relations:
+        from ..slam.evaluation import read_relations, relation_errors
+
+        s = relation_errors(result.stamps, result.poses, read_relations(args.relations)).summary()
+        print(f"relations: {s['used']} used, {s['skipped']} skipped; translational {s['trans_mean_m']:.4f} +- "
+              f"{s['trans_std_m']:.4f} m, rotational {s['rot_mean_deg']:.3f} +- {s['rot_std_deg']:.3f} deg")
+    return 0

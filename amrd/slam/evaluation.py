@@ -1,0 +1,85 @@
+"""Relative-pose error of Kümmerle et al., "On measuring the accuracy of SLAM algorithms" (2009).
+
+A relation ``t1 t2 x y z roll pitch yaw`` is the true pose at t2 in the robot frame at t1. The
+estimate is d = P(t1)^-1 (+) P(t2) with P(t) the pose of the scan stamped within ``tolerance_s``
+of t; the translational error is |d_xy - ref_xy|, the rotational |wrap(d_theta - yaw)|.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+import numpy as np
+
+from ..geometry import between, wrap_angle
+
+
+@dataclasses.dataclass
+class RelationError:
+    trans: np.ndarray  # m, per used relation
+    rot_deg: np.ndarray  # deg, per used relation
+    used: int
+    skipped: int  # relations whose stamps have no scan within the tolerance
+
+    def summary(self) -> dict[str, float]:
+        def ms(a):
+            if a.size == 0:
+                return float("nan"), float("nan")
+            return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+        t, ts = ms(self.trans)
+        r, rs = ms(self.rot_deg)
+        t2, t2s = ms(self.trans ** 2)
+        r2, r2s = ms(self.rot_deg ** 2)
+        return {"trans_mean_m": t, "trans_std_m": ts, "rot_mean_deg": r, "rot_std_deg": rs,
+                "trans2_mean_m2": t2, "trans2_std_m2": t2s, "rot2_mean_deg2": r2, "rot2_std_deg2": r2s,
+                "used": self.used, "skipped": self.skipped}
+
+
+def read_relations(path: str | os.PathLike[str]) -> np.ndarray:
+    """(N, 4) array of t1, t2, x, y, yaw."""
+    p = os.fspath(path)
+    rows = []
+    with open(p, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, 1):
+            tok = line.split()
+            if not tok or tok[0].startswith("#"):
+                continue
+            if len(tok) < 8:
+                raise ValueError(f"{p}:{lineno}: a relation has 8 fields (t1 t2 x y z roll pitch yaw), got {len(tok)}")
+            try:
+                v = [float(t) for t in tok[:8]]
+            except ValueError:
+                raise ValueError(f"{p}:{lineno}: not numbers: {line.strip()!r}") from None
+            rows.append([v[0], v[1], v[2], v[3], v[7]])
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+
+
+def relation_errors(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray,
+                    tolerance_s: float = 0.1) -> RelationError:
+    order = np.argsort(stamps)
+    st = np.asarray(stamps, dtype=np.float64)[order]
+    ps = np.asarray(poses, dtype=np.float64)[order]
+
+    def nearest(t):
+        i = int(np.searchsorted(st, t))
+        best = None
+        for j in (i - 1, i):
+            if 0 <= j < st.size and (best is None or abs(st[j] - t) < abs(st[best] - t)):
+                best = j
+        if best is None or abs(st[best] - t) > tolerance_s:
+            return None
+        return best
+
+    trans, rot = [], []
+    skipped = 0
+    for t1, t2, x, y, yaw in relations:
+        i, j = nearest(t1), nearest(t2)
+        if i is None or j is None:
+            skipped += 1
+            continue
+        d = between(tuple(ps[i]), tuple(ps[j]))
+        trans.append(math.hypot(d[0] - x, d[1] - y))
+        rot.append(abs(math.degrees(wrap_angle(d[2] - yaw))))
+    return RelationError(np.asarray(trans), np.asarray(rot), len(trans), skipped)

@@ -1,0 +1,135 @@
+"""Log-odds occupancy grids for scan matching, and hector's multi-resolution stack.
+
+``LogOddsGrid`` is one level: float32 log-odds, the float32 ``value`` the matcher interpolates
+(probability, 0 where the cell is believed free, as hector does), and int32 update marks that let
+each scan update a cell at most once. ``MultiResolutionMap`` holds ``levels`` grids with cell
+sizes 1x, 2x, 4x, ... of the finest one, all sharing one world origin and updated together with
+the same scan, so a coarse level is a real map of its own (not a down-sampled image) and keeps
+the wide basin of convergence hector relies on. Pure numpy/numba, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..maps.grid import OccupancyGrid
+from . import kernels
+
+
+def logodds(p: float) -> float:
+    """log(p / (1 - p)) for an update probability in (0, 1)."""
+    if not (0.0 < p < 1.0):
+        raise ValueError(f"an update probability must be in (0, 1), got {p!r}")
+    return math.log(p / (1.0 - p))
+
+
+class LogOddsGrid:
+    """One square level: ``size`` x ``size`` cells of ``resolution`` m, lower-left corner at
+    ``origin`` (x, y) in the map frame."""
+
+    def __init__(self, size: int, resolution: float, origin: tuple[float, float]) -> None:
+        if size < 2:
+            raise ValueError(f"grid size must be >= 2 cells, got {size}")
+        if not (resolution > 0 and math.isfinite(resolution)):
+            raise ValueError(f"resolution must be a finite number > 0, got {resolution!r}")
+        self.size = int(size)
+        self.resolution = float(resolution)
+        self.origin = (float(origin[0]), float(origin[1]))
+        self.logodds = np.zeros((size, size), dtype=np.float32)
+        self.value = np.full((size, size), 0.0, dtype=np.float32)  # unknown
+        self.marks = np.zeros((size, size), dtype=np.int32)  # 0: never updated
+
+    def reset(self) -> None:
+        self.logodds[:] = 0.0
+        self.value[:] = 0.0
+        self.marks[:] = 0
+
+    def world_to_cell_f(self, x, y):
+        """Fractional (gx, gy) = (column, row) cell coordinates of world points."""
+        return ((np.asarray(x, dtype=np.float64) - self.origin[0]) / self.resolution,
+                (np.asarray(y, dtype=np.float64) - self.origin[1]) / self.resolution)
+
+    def interpolate(self, x, y) -> np.ndarray:
+        """(M, dM/dx, dM/dy) per world point (gradient per metre); NaN rows outside the map."""
+        gx, gy = self.world_to_cell_f(np.atleast_1d(x), np.atleast_1d(y))
+        out = np.empty((gx.shape[0], 3))
+        kernels.interpolate(self.value, np.ascontiguousarray(gx), np.ascontiguousarray(gy), out)
+        out[:, 1:] /= self.resolution
+        return out
+
+    def probability(self) -> np.ndarray:
+        """Occupancy probability of every cell (0.5 where unknown)."""
+        return (1.0 - 1.0 / (1.0 + np.exp(self.logodds.astype(np.float64)))).astype(np.float32)
+
+    def known_mask(self) -> np.ndarray:
+        return self.marks > 0
+
+    def to_occupancy_grid(self, crop: bool = True, margin_cells: int = 5) -> OccupancyGrid:
+        """ROS-style grid (0..100 percent, -1 unknown); ``crop`` keeps the known bounding box."""
+        known = self.known_mask()
+        pct = np.clip(np.rint(self.probability() * 100.0), 0, 100).astype(np.int8)
+        data = np.where(known, pct, np.int8(-1)).astype(np.int8)
+        r0, c0 = 0, 0
+        if crop and known.any():
+            rows = np.flatnonzero(known.any(axis=1))
+            cols = np.flatnonzero(known.any(axis=0))
+            r0 = max(int(rows[0]) - margin_cells, 0)
+            r1 = min(int(rows[-1]) + margin_cells + 1, self.size)
+            c0 = max(int(cols[0]) - margin_cells, 0)
+            c1 = min(int(cols[-1]) + margin_cells + 1, self.size)
+            data = data[r0:r1, c0:c1]
+        origin = (self.origin[0] + c0 * self.resolution, self.origin[1] + r0 * self.resolution, 0.0)
+        return OccupancyGrid(np.ascontiguousarray(data), self.resolution, origin)
+
+
+class MultiResolutionMap:
+    """``levels`` grids, index 0 the finest. The finest level has ``size`` cells of
+    ``resolution``; level k has ``size / 2**k`` cells of ``resolution * 2**k``. The map is
+    centred on ``center`` (the start pose, usually)."""
+
+    def __init__(self, size: int, resolution: float, levels: int, *, p_free: float, p_occupied: float,
+                 center: tuple[float, float] = (0.0, 0.0), logodds_limit: float = 50.0) -> None:
+        if levels < 1:
+            raise ValueError(f"levels must be >= 1, got {levels}")
+        if size % (1 << (levels - 1)):
+            raise ValueError(f"size {size} must be divisible by 2**(levels-1) = {1 << (levels - 1)}")
+        if not (p_free < 0.5 < p_occupied):
+            raise ValueError(f"need p_free < 0.5 < p_occupied, got {p_free}, {p_occupied}")
+        half = 0.5 * size * resolution
+        self.origin = (float(center[0]) - half, float(center[1]) - half)
+        self.levels = [LogOddsGrid(size >> k, resolution * (1 << k), self.origin) for k in range(levels)]
+        self.l_free = logodds(p_free)
+        self.l_occ = logodds(p_occupied)
+        self.l_min = -float(logodds_limit)
+        self.l_max = float(logodds_limit)
+        self._scan_mark = 0
+        self.updates = 0
+
+    @property
+    def finest(self) -> LogOddsGrid:
+        return self.levels[0]
+
+    def update(self, pose: np.ndarray, laser_origin: tuple[float, float], pts: np.ndarray, n: int) -> int:
+        """Insert one scan (endpoints ``pts[:n]`` in base_link, robot at ``pose``) into every level."""
+        self._scan_mark += 2
+        mark_free = self._scan_mark - 1
+        mark_occ = self._scan_mark
+        touched = 0
+        p = np.ascontiguousarray(pose, dtype=np.float64)
+        for g in self.levels:
+            touched += kernels.update_map(g.logodds, g.value, g.marks, mark_free, mark_occ, g.origin[0], g.origin[1],
+                                          g.resolution, p, float(laser_origin[0]), float(laser_origin[1]),
+                                          pts, n, self.l_free, self.l_occ, self.l_min, self.l_max)
+        self.updates += 1
+        return touched
+
+    def reset(self) -> None:
+        for g in self.levels:
+            g.reset()
+        self._scan_mark = 0
+        self.updates = 0
+
+    def to_occupancy_grid(self, crop: bool = True) -> OccupancyGrid:
+        return self.finest.to_occupancy_grid(crop=crop)

@@ -1,0 +1,385 @@
+"""Compiled kernels of the scan matcher: the whole per-scan path (seed §2.2.1, eq. 2.2-2.7).
+
+Five kernels, all ``@njit(cache=True, nogil=True)``, shared by every caller:
+
+``scan_to_points``      range filter, spacing filter, de-skew and laser -> base_link transform.
+``gauss_newton``        Gauss-Newton iterations of eq. 2.5 on one map level, with a weak prior.
+``correlative_search``  brute-force search of a pose window (recovery when Gauss-Newton fails).
+``update_map``          ray-cast map update of one level with hector's marks (free / occupied).
+``interpolate``         eq. 2.2-2.7 bilinear value and gradient at arbitrary points (tests, tools).
+
+Grid coordinates: a world point (x, y) of a level with origin (ox, oy) and cell size ``res`` sits
+at fractional cell coordinates ``gx = (x - ox) / res`` (column), ``gy = (y - oy) / res`` (row);
+cell (r, c) covers [c, c+1) x [r, r+1) and its value is taken at its centre (c + 0.5, r + 0.5),
+matching ``amrd.maps.OccupancyGrid``. The matcher works in cell units of the level for the
+translation (as hector does) so that the Hessian is well scaled on every level.
+
+``value`` arrays hold what the matcher matches against: the occupancy probability of a cell,
+except that cells believed free (log-odds < 0) count as 0 (hector's convention), unknown as 0.5.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# Stats vector written by gauss_newton (index names used by the Python side).
+ST_H = 0  # 9 entries: Hessian (data term only), row-major, cell units for translation
+ST_SCORE = 9  # sum of M over endpoints inside the map
+ST_INSIDE = 10  # endpoints inside the map
+ST_MATCHED = 11  # endpoints touching a cell believed occupied (one of the 4 neighbours > 0.5)
+ST_RESID = 12  # sum of (1 - M)^2 over endpoints inside the map
+ST_ITERS = 13  # iterations actually run
+ST_SIZE = 14
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bilinear(value, gx, gy):
+    """Bilinear value and gradient (per cell unit) at fractional cell coordinates (eq. 2.2-2.7).
+
+    Returns (M, dM/dgx, dM/dgy, largest of the four cell values, inside). Outside the map (any
+    of the four neighbours missing) M = 0 with zero gradient, so such endpoints drop out."""
+    h, w = value.shape
+    u = gx - 0.5
+    v = gy - 0.5
+    c0 = int(math.floor(u))
+    r0 = int(math.floor(v))
+    if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
+        return 0.0, 0.0, 0.0, 0.0, False
+    fx = u - c0
+    fy = v - r0
+    v00 = value[r0, c0]
+    v01 = value[r0, c0 + 1]
+    v10 = value[r0 + 1, c0]
+    v11 = value[r0 + 1, c0 + 1]
+    m = (1.0 - fy) * ((1.0 - fx) * v00 + fx * v01) + fy * ((1.0 - fx) * v10 + fx * v11)
+    dmx = (1.0 - fy) * (v01 - v00) + fy * (v11 - v10)
+    dmy = (1.0 - fx) * (v10 - v00) + fx * (v11 - v01)
+    return m, dmx, dmy, max(max(v00, v01), max(v10, v11)), True
+
+
+@njit(cache=True, nogil=True)
+def interpolate(value, gx, gy, out):
+    """out[i] = (M, dM/dgx, dM/dgy) at (gx[i], gy[i]) in cell units; NaN rows outside the map."""
+    for i in range(gx.shape[0]):
+        m, dx, dy, _vmax, inside = _bilinear(value, gx[i], gy[i])
+        if inside:
+            out[i, 0] = m
+            out[i, 1] = dx
+            out[i, 2] = dy
+        else:
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            out[i, 2] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def scan_to_points(ranges, angles, time_offsets, min_range, max_range, min_spacing,
+                   laser_x, laser_y, laser_th, vx, vy, omega, out):
+    """Filter a scan and map its endpoints to base_link at the scan stamp; returns the count.
+
+    Keeps finite ranges in [min_range, max_range]; drops an endpoint nearer than ``min_spacing``
+    to the previously kept one (dense scans carry little extra information per point and cost
+    time per point). De-skew: point i was measured at ``time_offsets[i]`` after the stamp, while
+    the base moved with velocity (vx, vy, omega) (base frame, per second); its endpoint is mapped
+    through that small motion so all points refer to the pose at the stamp.
+    """
+    n = 0
+    cl = math.cos(laser_th)
+    sl = math.sin(laser_th)
+    last_x = 1e30
+    last_y = 1e30
+    sp2 = min_spacing * min_spacing
+    for i in range(ranges.shape[0]):
+        r = ranges[i]
+        if not (r >= min_range and r <= max_range):  # also rejects NaN
+            continue
+        a = angles[i]
+        if not math.isfinite(a):
+            continue
+        px = r * math.cos(a)
+        py = r * math.sin(a)
+        bx = laser_x + cl * px - sl * py
+        by = laser_y + sl * px + cl * py
+        t = time_offsets[i]
+        if t != 0.0 and math.isfinite(t):
+            th = omega * t
+            c = math.cos(th)
+            s = math.sin(th)
+            bx, by = vx * t + c * bx - s * by, vy * t + s * bx + c * by
+        dx = bx - last_x
+        dy = by - last_y
+        if sp2 > 0.0 and dx * dx + dy * dy < sp2:
+            continue
+        out[n, 0] = bx
+        out[n, 1] = by
+        last_x = bx
+        last_y = by
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _solve3(a, b, out):
+    """Solve the 3x3 system a x = b by Cramer's rule; False if (near) singular or non-finite."""
+    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+           - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+           + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+    scale = abs(a[0, 0] * a[1, 1] * a[2, 2]) + 1e-300
+    if not math.isfinite(det) or abs(det) < 1e-12 * scale or det == 0.0:
+        return False
+    inv = 1.0 / det
+    out[0] = inv * (b[0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
+                    - a[0, 1] * (b[1] * a[2, 2] - a[1, 2] * b[2])
+                    + a[0, 2] * (b[1] * a[2, 1] - a[1, 1] * b[2]))
+    out[1] = inv * (a[0, 0] * (b[1] * a[2, 2] - a[1, 2] * b[2])
+                    - b[0] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+                    + a[0, 2] * (a[1, 0] * b[2] - b[1] * a[2, 0]))
+    out[2] = inv * (a[0, 0] * (a[1, 1] * b[2] - b[1] * a[2, 1])
+                    - a[0, 1] * (a[1, 0] * b[2] - b[1] * a[2, 0])
+                    + b[0] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+    return math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])
+
+
+@njit(cache=True, nogil=True)
+def gauss_newton(value, ox, oy, res, pts, n_pts, pose, prior, prior_w, n_iter,
+                 max_step_cells, max_step_rad, stats):
+    """Run up to ``n_iter`` Gauss-Newton steps of eq. 2.5 on one level; ``pose`` is updated in place.
+
+    The data term is hector's: minimise sum (1 - M(S_i(xi)))^2 with the Jacobian of eq. 2.7.
+    A weak quadratic prior towards ``prior`` (weights ``prior_w`` on x/res, y/res, theta) keeps
+    directions that the scan does not constrain (a corridor, a single wall) at the prediction
+    instead of drifting, and makes the system solvable for degenerate scans. Steps are clamped
+    (``max_step_cells`` per axis, ``max_step_rad``); a singular or non-finite system stops the
+    iterations and leaves the pose unchanged. ``stats`` receives the data-term Hessian and the
+    match quality at the final pose (see ST_*).
+    """
+    inv_res = 1.0 / res
+    hm = np.zeros((3, 3))
+    bv = np.zeros(3)
+    step = np.zeros(3)
+    it_done = 0
+    for it in range(n_iter + 1):
+        x = pose[0]
+        y = pose[1]
+        th = pose[2]
+        c = math.cos(th)
+        s = math.sin(th)
+        h00 = h01 = h02 = h11 = h12 = h22 = 0.0
+        b0 = b1 = b2 = 0.0
+        score = 0.0
+        resid = 0.0
+        inside_n = 0
+        matched = 0
+        for i in range(n_pts):
+            qx = pts[i, 0]
+            qy = pts[i, 1]
+            gx = (x + c * qx - s * qy - ox) * inv_res
+            gy = (y + s * qx + c * qy - oy) * inv_res
+            m, dmx, dmy, vmax, inside = _bilinear(value, gx, gy)
+            if not inside:
+                continue
+            inside_n += 1
+            score += m
+            if vmax > 0.5:  # the endpoint touches a cell believed occupied
+                matched += 1
+            r = 1.0 - m
+            resid += r * r
+            # d(gx, gy)/d(theta) in cell units (eq. 2.7, scaled by 1/res)
+            dth = dmx * (-s * qx - c * qy) * inv_res + dmy * (c * qx - s * qy) * inv_res
+            h00 += dmx * dmx
+            h01 += dmx * dmy
+            h02 += dmx * dth
+            h11 += dmy * dmy
+            h12 += dmy * dth
+            h22 += dth * dth
+            b0 += dmx * r
+            b1 += dmy * r
+            b2 += dth * r
+        stats[0] = h00
+        stats[1] = h01
+        stats[2] = h02
+        stats[3] = h01
+        stats[4] = h11
+        stats[5] = h12
+        stats[6] = h02
+        stats[7] = h12
+        stats[8] = h22
+        stats[ST_SCORE] = score
+        stats[ST_INSIDE] = inside_n
+        stats[ST_MATCHED] = matched
+        stats[ST_RESID] = resid
+        stats[ST_ITERS] = it_done
+        if it == n_iter:
+            break
+        # prior: w * (prior - pose), translation in cell units
+        ex = (prior[0] - x) * inv_res
+        ey = (prior[1] - y) * inv_res
+        et = prior[2] - th
+        et = math.atan2(math.sin(et), math.cos(et))
+        hm[0, 0] = h00 + prior_w[0]
+        hm[0, 1] = h01
+        hm[0, 2] = h02
+        hm[1, 0] = h01
+        hm[1, 1] = h11 + prior_w[1]
+        hm[1, 2] = h12
+        hm[2, 0] = h02
+        hm[2, 1] = h12
+        hm[2, 2] = h22 + prior_w[2]
+        bv[0] = b0 + prior_w[0] * ex
+        bv[1] = b1 + prior_w[1] * ey
+        bv[2] = b2 + prior_w[2] * et
+        if not _solve3(hm, bv, step):
+            break
+        for k in range(2):
+            if step[k] > max_step_cells:
+                step[k] = max_step_cells
+            elif step[k] < -max_step_cells:
+                step[k] = -max_step_cells
+        if step[2] > max_step_rad:
+            step[2] = max_step_rad
+        elif step[2] < -max_step_rad:
+            step[2] = -max_step_rad
+        pose[0] = x + step[0] * res
+        pose[1] = y + step[1] * res
+        t = th + step[2]
+        pose[2] = math.atan2(math.sin(t), math.cos(t))
+        it_done += 1
+        if abs(step[0]) < 1e-3 and abs(step[1]) < 1e-3 and abs(step[2]) < 1e-5:
+            # converged: one more pass refreshes the stats at the final pose
+            n_iter = it + 1
+
+
+@njit(cache=True, nogil=True)
+def correlative_search(value, ox, oy, res, pts, n_pts, stride, center, lin_window, ang_window,
+                       ang_step, out):
+    """Exhaustive search of translations (one-cell steps within +-lin_window) and rotations
+    (``ang_step`` within +-ang_window) around ``center``; scores each pose by the sum of the
+    cell values under every ``stride``-th endpoint (nearest cell). ``out`` = (x, y, theta, score,
+    points used). Rotations are the outer loop: each rotated point set is scored against every
+    translation with integer cell offsets, which is the classic branch-free correlative matcher."""
+    h, w = value.shape
+    inv_res = 1.0 / res
+    n_lin = int(math.floor(lin_window * inv_res + 0.5))
+    n_ang = int(math.floor(ang_window / ang_step + 0.5)) if ang_step > 0.0 else 0
+    m = (n_pts + stride - 1) // stride
+    cells = np.empty((m, 2), dtype=np.int64)
+    side = 2 * n_lin + 1
+    scores = np.empty(side * side)
+    best = -1.0
+    best_pen = 1 << 30
+    bx = center[0]
+    by = center[1]
+    bt = center[2]
+    for ia in range(-n_ang, n_ang + 1):
+        th = center[2] + ia * ang_step
+        c = math.cos(th)
+        s = math.sin(th)
+        k = 0
+        for i in range(0, n_pts, stride):
+            qx = pts[i, 0]
+            qy = pts[i, 1]
+            cells[k, 0] = int(math.floor((center[0] + c * qx - s * qy - ox) * inv_res))
+            cells[k, 1] = int(math.floor((center[1] + s * qx + c * qy - oy) * inv_res))
+            k += 1
+        scores[:] = 0.0
+        for k in range(m):
+            col0 = cells[k, 0]
+            row0 = cells[k, 1]
+            for dj in range(-n_lin, n_lin + 1):
+                row = row0 + dj
+                if row < 0 or row >= h:
+                    continue
+                base = (dj + n_lin) * side + n_lin
+                for di in range(-n_lin, n_lin + 1):
+                    col = col0 + di
+                    if col < 0 or col >= w:
+                        continue
+                    scores[base + di] += value[row, col]
+        for dj in range(-n_lin, n_lin + 1):
+            for di in range(-n_lin, n_lin + 1):
+                sc = scores[(dj + n_lin) * side + n_lin + di]
+                pen = di * di + dj * dj + ia * ia
+                # ties: prefer the pose nearest the centre (the prediction)
+                if sc > best + 1e-9 or (sc > best - 1e-9 and pen < best_pen):
+                    best = sc
+                    best_pen = pen
+                    bx = center[0] + di * res
+                    by = center[1] + dj * res
+                    bt = th
+    out[0] = bx
+    out[1] = by
+    out[2] = math.atan2(math.sin(bt), math.cos(bt))
+    out[3] = best
+    out[4] = m
+
+
+@njit(cache=True, nogil=True)
+def update_map(logodds, value, marks, mark_free, mark_occ, ox, oy, res, pose, origin_x, origin_y,
+               pts, n_pts, l_free, l_occ, l_min, l_max):
+    """Ray-cast one scan into one level (hector's update): every cell from the laser origin to
+    the cell before the endpoint gets ``l_free`` once per scan, the endpoint cell ``l_occ`` once
+    (an occupied mark replaces a free update of the same scan, so a wall cell crossed by a
+    grazing ray stays occupied). ``marks`` holds the scan mark of each cell's last update;
+    callers pass ``mark_free`` < ``mark_occ``, increasing per scan. Log-odds are clamped to
+    [l_min, l_max] so a cell can still change its mind after a long time. ``value`` is kept in
+    step: probability, 0 for cells believed free. Returns the number of cells touched."""
+    h, w = logodds.shape
+    inv_res = 1.0 / res
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    sx = (pose[0] + c * origin_x - s * origin_y - ox) * inv_res
+    sy = (pose[1] + s * origin_x + c * origin_y - oy) * inv_res
+    c0 = int(math.floor(sx))
+    r0 = int(math.floor(sy))
+    if c0 < 0 or r0 < 0 or c0 >= w or r0 >= h:
+        return 0
+    touched = 0
+    for i in range(n_pts):
+        qx = pts[i, 0]
+        qy = pts[i, 1]
+        ex = (pose[0] + c * qx - s * qy - ox) * inv_res
+        ey = (pose[1] + s * qx + c * qy - oy) * inv_res
+        c1 = int(math.floor(ex))
+        r1 = int(math.floor(ey))
+        if c1 < 0 or r1 < 0 or c1 >= w or r1 >= h:
+            continue  # hector skips rays whose endpoint leaves the map
+        # Bresenham from (r0, c0) to (r1, c1), excluding the end cell
+        dc = abs(c1 - c0)
+        dr = abs(r1 - r0)
+        stc = 1 if c1 > c0 else -1
+        str_ = 1 if r1 > r0 else -1
+        err = dc - dr
+        col = c0
+        row = r0
+        while col != c1 or row != r1:
+            if marks[row, col] < mark_free:
+                marks[row, col] = mark_free
+                l = logodds[row, col] + l_free
+                if l < l_min:
+                    l = l_min
+                logodds[row, col] = l
+                value[row, col] = 0.0 if l < 0.0 else 1.0 - 1.0 / (1.0 + math.exp(l))
+                touched += 1
+            e2 = 2 * err
+            if e2 > -dr:
+                err -= dr
+                col += stc
+            if e2 < dc:
+                err += dc
+                row += str_
+        mk = marks[row, col]
+        if mk < mark_occ:
+            l = logodds[row, col]
+            if mk == mark_free:
+                l -= l_free  # undo this scan's free update of the same cell
+            l += l_occ
+            if l > l_max:
+                l = l_max
+            logodds[row, col] = l
+            value[row, col] = 0.0 if l < 0.0 else 1.0 - 1.0 / (1.0 + math.exp(l))
+            marks[row, col] = mark_occ
+            touched += 1
+    return touched

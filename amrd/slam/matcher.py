@@ -1,0 +1,375 @@
+"""Hector-style scan matcher with a failure detector and a correlative recovery.
+
+Per scan (``ScanMatcher.process``):
+  1. predict the pose: the log's / robot's odometry increment when there is one, otherwise a
+     constant-velocity model (the seed's failure mode is a fast turn in place: hector starts every
+     match at the previous pose, so a 0.1 rad turn between scans already leaves its basin);
+  2. filter and de-skew the endpoints (``kernels.scan_to_points``);
+  3. Gauss-Newton on each level, coarse to fine (eq. 2.5), with a weak prior on the prediction;
+  4. judge the match at the finest level: fraction of endpoints inside the known map, fraction on
+     occupied cells, Hessian conditioning; a bad match triggers a correlative search of a pose
+     window around the prediction on a coarse level, refined again by Gauss-Newton; if that is
+     also bad the scan is declared lost: the prediction is returned (always finite) and the map
+     is not touched, so a lost scan cannot corrupt the map;
+  5. update every level when the robot moved ``map_update_distance_m`` / ``map_update_angle_rad``
+     since the last update.
+
+Pure numerics: numpy + the compiled kernels, no I/O.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from ..geometry import between, compose, wrap_angle
+from . import kernels
+from .grid import MultiResolutionMap
+
+TRACKING = "tracking"
+RECOVERED = "recovered"
+LOST = "lost"
+DEGENERATE = "degenerate"  # matched, but one direction is held by the prediction only
+
+
+@dataclasses.dataclass(frozen=True)
+class MatcherParams:
+    resolution_m: float = 0.05
+    size_cells: int = 2048
+    levels: int = 3
+    iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
+    update_factor_free: float = 0.4
+    update_factor_occupied: float = 0.9
+    map_update_distance_m: float = 0.1
+    map_update_angle_rad: float = 0.06
+    laser_min_range_m: float = 0.2
+    laser_max_range_m: float = 25.0
+    logodds_limit: float = 10.0
+    scan_min_spacing_m: float = 0.0
+    motion_prediction: bool = True
+    prior_weight_translation: float = 4.0
+    prior_weight_rotation: float = 4.0
+    min_match_fraction: float = 0.35
+    min_inside_fraction: float = 0.3
+    degenerate_condition: float = 0.02
+    recovery_window_m: float = 0.6
+    recovery_window_rad: float = 0.6
+    recovery_angle_step_rad: float = 0.0175
+    recovery_max_points: int = 240
+    laser_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # base_link -> laser
+
+    def __post_init__(self) -> None:
+        if len(self.iterations_per_level) != self.levels:
+            raise ValueError(f"iterations_per_level has {len(self.iterations_per_level)} entries for "
+                             f"{self.levels} levels; give one per level, finest first")
+        if any(int(n) < 0 for n in self.iterations_per_level):
+            raise ValueError(f"iterations_per_level must be >= 0, got {list(self.iterations_per_level)}")
+        if not self.laser_min_range_m < self.laser_max_range_m:
+            raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be < laser_max_range_m ({self.laser_max_range_m})")
+        if not all(math.isfinite(v) for v in self.laser_pose):
+            raise ValueError(f"laser_pose must be finite, got {self.laser_pose}")
+
+    @classmethod
+    def from_config(cls, slam, laser=None, **overrides) -> "MatcherParams":
+        """From a ``SlamConfig`` (and ``RobotConfig.laser``); keyword overrides win."""
+        kw = dict(
+            resolution_m=slam.resolution_m, size_cells=slam.size_cells, levels=slam.levels,
+            iterations_per_level=tuple(slam.iterations_per_level),
+            update_factor_free=slam.update_factor_free, update_factor_occupied=slam.update_factor_occupied,
+            map_update_distance_m=slam.map_update_distance_m, map_update_angle_rad=slam.map_update_angle_rad,
+            laser_min_range_m=slam.laser_min_range_m, laser_max_range_m=slam.laser_max_range_m,
+            logodds_limit=slam.logodds_limit, scan_min_spacing_m=slam.scan_min_spacing_m,
+            motion_prediction=slam.motion_prediction,
+            prior_weight_translation=slam.prior_weight_translation, prior_weight_rotation=slam.prior_weight_rotation,
+            min_match_fraction=slam.min_match_fraction, min_inside_fraction=slam.min_inside_fraction,
+            degenerate_condition=slam.degenerate_condition, recovery_window_m=slam.recovery_window_m,
+            recovery_window_rad=slam.recovery_window_rad, recovery_angle_step_rad=slam.recovery_angle_step_rad,
+            recovery_max_points=slam.recovery_max_points,
+        )
+        if laser is not None:
+            kw["laser_pose"] = (float(laser.x_m), float(laser.y_m), float(laser.theta_rad))
+        kw.update(overrides)
+        return cls(**kw)
+
+
+@dataclasses.dataclass
+class MatchResult:
+    stamp: float
+    pose: tuple[float, float, float]  # base_link in the matcher's frame (map / odom)
+    covariance: np.ndarray  # 3x3 over (x, y, theta), m^2 / rad^2
+    status: str  # tracking, recovered, degenerate, lost
+    n_points: int
+    inside_fraction: float
+    match_fraction: float
+    condition: float
+    map_updated: bool
+    recovery_tried: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.status != LOST
+
+
+@dataclasses.dataclass
+class _Quality:
+    inside: float
+    matched: float
+    condition: float
+    info: float  # largest translation eigenvalue (per cell^2), 0 if no information
+    hessian: np.ndarray
+    resid: float
+    n_inside: int
+
+
+class ScanMatcher:
+    """Incremental matcher and mapper. ``process`` takes one scan (laser frame, CCW radians)."""
+
+    def __init__(self, params: MatcherParams | None = None, initial_pose=(0.0, 0.0, 0.0)) -> None:
+        self.params = params or MatcherParams()
+        p = self.params
+        init = tuple(float(v) for v in initial_pose)
+        if not all(math.isfinite(v) for v in init):
+            raise ValueError(f"initial pose must be finite, got {initial_pose!r}")
+        self.map = MultiResolutionMap(p.size_cells, p.resolution_m, p.levels, p_free=p.update_factor_free,
+                                      p_occupied=p.update_factor_occupied, center=init[:2],
+                                      logodds_limit=p.logodds_limit)
+        self._initial = init
+        self._stats = np.zeros(kernels.ST_SIZE)
+        self._pose_buf = np.zeros(3)
+        self._prior_buf = np.zeros(3)
+        self._w_buf = np.zeros(3)
+        self._corr_out = np.zeros(5)
+        self._pts = np.zeros((0, 2))
+        self.reset(init)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, pose=(0.0, 0.0, 0.0)) -> None:
+        """Forget the map and the motion; start again at ``pose``."""
+        self.map.reset()
+        self.pose = tuple(float(v) for v in pose)
+        self.velocity = (0.0, 0.0, 0.0)  # base frame, per second
+        self.last_stamp: float | None = None
+        self.last_odom: tuple[float, float, float] | None = None
+        self.last_update_pose: tuple[float, float, float] | None = None
+        self.status = TRACKING
+        self.scans = 0
+        self.lost_scans = 0
+        self.lost_events = 0
+        self.recoveries = 0
+        self.map_updates = 0
+        self._consecutive_lost = 0
+
+    def warm_up(self) -> None:
+        """Run every kernel once on a throw-away map so compilation (or the cache load) happens
+        now, not on the first real scan."""
+        tmp = ScanMatcher(dataclasses.replace(self.params, size_cells=64 << (self.params.levels - 1)))
+        a = np.linspace(-math.pi, math.pi, 90, endpoint=False).astype(np.float32)
+        r = (1.0 + 0.2 * np.cos(3 * a)).astype(np.float32)
+        tmp.process(0.0, r, a)
+        tmp.process(0.1, r, a)
+        g = tmp.map.finest
+        g.interpolate(np.array([0.0]), np.array([0.0]))
+        pts = np.ascontiguousarray(tmp._pts[:10])
+        kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, pts.shape[0], 1,
+                                   np.zeros(3), 0.1, 0.05, 0.05, np.zeros(5))
+
+    # ------------------------------------------------------------------ main entry
+    def process(self, stamp: float, ranges, angles, time_offsets=None, odom=None) -> MatchResult:
+        """Match one scan and update the map. ``ranges``/``angles`` in the laser frame (m, rad CCW),
+        ``time_offsets`` per point (s after ``stamp``, for de-skew), ``odom`` the base pose in any
+        fixed frame at ``stamp`` (only its increments are used) or None."""
+        p = self.params
+        if not (isinstance(stamp, (int, float)) and math.isfinite(stamp)):
+            raise ValueError(f"scan stamp must be a finite number, got {stamp!r}")
+        rng = np.ascontiguousarray(ranges, dtype=np.float64).ravel()
+        ang = np.ascontiguousarray(angles, dtype=np.float64).ravel()
+        if rng.shape != ang.shape:
+            raise ValueError(f"scan has {rng.shape[0]} ranges but {ang.shape[0]} angles")
+        if time_offsets is None:
+            tof = np.zeros_like(rng)
+        else:
+            tof = np.ascontiguousarray(time_offsets, dtype=np.float64).ravel()
+            if tof.shape != rng.shape:
+                raise ValueError(f"scan has {rng.shape[0]} ranges but {tof.shape[0]} time offsets")
+        if odom is not None:
+            odom = tuple(float(v) for v in odom)
+            if len(odom) != 3 or not all(math.isfinite(v) for v in odom):
+                odom = None  # unusable odometry: fall back on the motion model for this scan
+
+        dt = 0.0 if self.last_stamp is None else stamp - self.last_stamp
+        if dt < 0.0:
+            raise ValueError(f"scan stamp {stamp} is earlier than the previous one {self.last_stamp}")
+        pred, vel = self._predict(dt, odom)
+
+        if self._pts.shape[0] < rng.shape[0]:
+            self._pts = np.zeros((rng.shape[0], 2))
+        lx, ly, lth = p.laser_pose
+        n = kernels.scan_to_points(rng, ang, tof, p.laser_min_range_m, p.laser_max_range_m, p.scan_min_spacing_m,
+                                   lx, ly, lth, vel[0], vel[1], vel[2], self._pts)
+        pts = self._pts
+
+        first = self.map.updates == 0
+        recovery_tried = False
+        cov = np.diag([1e-4, 1e-4, 1e-4])
+        if first:
+            pose = self._initial if self.scans == 0 else pred
+            status = TRACKING if n > 0 else LOST
+            q = None
+        else:
+            pose, q = self._refine(pred, pts, n, self.params.levels - 1)
+            status = self._judge(q)
+            if status == LOST and n > 0:
+                recovery_tried = True
+                pose2, q2 = self._recover(pred, pts, n)
+                s2 = self._judge(q2)
+                if s2 != LOST:
+                    pose, q, status = pose2, q2, RECOVERED
+            if status == LOST:
+                pose = pred
+            else:
+                cov = self._covariance(q)
+
+        if not all(math.isfinite(v) for v in pose):  # cannot happen by construction; never leak it
+            pose, status = pred, LOST
+        if not all(math.isfinite(v) for v in pose):
+            pose, status = self.pose, LOST
+
+        if status == LOST:
+            cov = self._lost_covariance()
+            self.lost_scans += 1
+            if self._consecutive_lost == 0:
+                self.lost_events += 1
+            self._consecutive_lost += 1
+        else:
+            if status == RECOVERED:
+                self.recoveries += 1
+            self._consecutive_lost = 0
+
+        updated = False
+        if status != LOST and n > 0 and self._needs_update(pose):
+            self.map.update(np.asarray(pose), (lx, ly), pts, n)
+            self.last_update_pose = pose
+            self.map_updates += 1
+            updated = True
+
+        # motion model state
+        if self.last_stamp is not None and dt > 1e-6 and status != LOST:
+            d = between(self.pose, pose)
+            self.velocity = (d[0] / dt, d[1] / dt, d[2] / dt)
+        elif status == LOST:
+            # no measurement: let the extrapolated velocity fade out instead of running away
+            self.velocity = tuple(0.5 * v for v in self.velocity)
+        self.pose = pose
+        self.last_stamp = float(stamp)
+        if odom is not None:
+            self.last_odom = odom
+        self.status = status
+        self.scans += 1
+        inside = q.inside if q is not None else 1.0
+        matched = q.matched if q is not None else 1.0
+        cond = q.condition if q is not None else 1.0
+        return MatchResult(float(stamp), pose, cov, status, int(n), inside, matched, cond, updated, recovery_tried)
+
+    # ------------------------------------------------------------------ pieces
+    def _predict(self, dt: float, odom):
+        """Predicted pose and the base velocity used for de-skew."""
+        if odom is not None and self.last_odom is not None:
+            d = between(self.last_odom, odom)
+            vel = (d[0] / dt, d[1] / dt, d[2] / dt) if dt > 1e-6 else (0.0, 0.0, 0.0)
+            return compose(self.pose, d), vel
+        if not self.params.motion_prediction or dt <= 0.0:
+            return self.pose, (0.0, 0.0, 0.0)
+        vx, vy, w = self.velocity
+        return compose(self.pose, (vx * dt, vy * dt, w * dt)), self.velocity
+
+    def _refine(self, start, pts, n, top_level):
+        """Gauss-Newton from ``start`` on levels top_level .. 0; returns (pose, quality at level 0)."""
+        p = self.params
+        pose = self._pose_buf
+        pose[:] = start
+        prior = self._prior_buf
+        prior[:] = start
+        for k in range(top_level, -1, -1):
+            g = self.map.levels[k]
+            w = self._w_buf
+            w[0] = w[1] = p.prior_weight_translation * g.resolution ** 2
+            w[2] = p.prior_weight_rotation
+            kernels.gauss_newton(g.value, g.origin[0], g.origin[1], g.resolution, pts, n, pose, prior, w,
+                                 int(p.iterations_per_level[k]), 3.0, 0.2, self._stats)
+        return (float(pose[0]), float(pose[1]), float(pose[2])), self._quality(n)
+
+    def _quality(self, n) -> _Quality:
+        st = self._stats
+        h = st[:9].reshape(3, 3).copy()
+        n_inside = int(st[kernels.ST_INSIDE])
+        inside = n_inside / n if n else 0.0
+        matched = st[kernels.ST_MATCHED] / n_inside if n_inside else 0.0
+        ht = h[:2, :2]
+        tr = ht[0, 0] + ht[1, 1]
+        det = ht[0, 0] * ht[1, 1] - ht[0, 1] ** 2
+        disc = math.sqrt(max(tr * tr / 4.0 - det, 0.0))
+        lmax = tr / 2.0 + disc
+        lmin = tr / 2.0 - disc
+        cond = lmin / lmax if lmax > 1e-12 else 0.0
+        return _Quality(inside, matched, max(cond, 0.0), max(lmax, 0.0), h, float(st[kernels.ST_RESID]), n_inside)
+
+    def _judge(self, q: _Quality) -> str:
+        p = self.params
+        if q.n_inside < 3 or q.info <= 1e-9 or q.inside < p.min_inside_fraction or q.matched < p.min_match_fraction:
+            return LOST
+        if q.condition < p.degenerate_condition:
+            return DEGENERATE
+        return TRACKING
+
+    def _recover(self, pred, pts, n):
+        """Correlative search around the prediction on the second level (or the only one), then
+        Gauss-Newton from the best cell down to the finest level."""
+        p = self.params
+        k = min(1, p.levels - 1)
+        g = self.map.levels[k]
+        grow = min(1.0 + 0.25 * self._consecutive_lost, 2.0)  # widen while lost
+        stride = max(1, n // p.recovery_max_points)
+        c = np.asarray(pred, dtype=np.float64)
+        kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, n, stride, c,
+                                   p.recovery_window_m * grow, min(p.recovery_window_rad * grow, math.pi),
+                                   p.recovery_angle_step_rad, self._corr_out)
+        start = (float(self._corr_out[0]), float(self._corr_out[1]), float(self._corr_out[2]))
+        return self._refine(start, pts, n, k)
+
+    def _needs_update(self, pose) -> bool:
+        if self.last_update_pose is None:
+            return True
+        d = between(self.last_update_pose, pose)
+        return (math.hypot(d[0], d[1]) >= self.params.map_update_distance_m
+                or abs(d[2]) >= self.params.map_update_angle_rad)
+
+    def _covariance(self, q: _Quality) -> np.ndarray:
+        """sigma^2 H^-1 at the finest level, in metres / radians; the prior is part of H so the
+        result is finite for a degenerate scan (large along the unconstrained direction)."""
+        p = self.params
+        res = self.map.finest.resolution
+        h = q.hessian.copy()
+        h[0, 0] += p.prior_weight_translation * res ** 2
+        h[1, 1] += p.prior_weight_translation * res ** 2
+        h[2, 2] += p.prior_weight_rotation
+        dof = max(q.n_inside - 3, 1)
+        sigma2 = max(q.resid / dof, 1e-4)
+        try:
+            cov = sigma2 * np.linalg.inv(h)
+        except np.linalg.LinAlgError:
+            return self._lost_covariance()
+        d = np.array([res, res, 1.0])
+        cov = cov * np.outer(d, d)
+        cov = 0.5 * (cov + cov.T)
+        if not np.all(np.isfinite(cov)):
+            return self._lost_covariance()
+        return cov
+
+    def _lost_covariance(self) -> np.ndarray:
+        k = 1.0 + self._consecutive_lost
+        return np.diag([0.25 * k, 0.25 * k, 0.1 * k])
+
+
+__all__ = ["MatcherParams", "MatchResult", "ScanMatcher", "TRACKING", "RECOVERED", "LOST", "DEGENERATE"]

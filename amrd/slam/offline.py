@@ -1,0 +1,90 @@
+"""Offline front end: the same ``ScanMatcher`` over a recorded log, one pose per scan.
+
+``run_offline`` is pure (scans in, trajectory out); ``amrd slam`` (``amrd/cli/slam.py``) wraps it
+with file I/O. Timing covers ``ScanMatcher.process`` only (matching + map update), not parsing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from typing import Callable, Iterable
+
+import numpy as np
+
+from .logs import LogScan
+from .matcher import LOST, MatcherParams, ScanMatcher
+
+
+@dataclasses.dataclass
+class OfflineResult:
+    stamps: np.ndarray  # (N,)
+    poses: np.ndarray  # (N, 3)
+    status: list[str]
+    process_s: np.ndarray  # (N,) wall time of each ScanMatcher.process call
+    matcher: ScanMatcher
+
+    @property
+    def lost_scans(self) -> int:
+        return sum(1 for s in self.status if s == LOST)
+
+
+def run_offline(scans: Iterable[LogScan], params: MatcherParams, *, use_odom: bool = False,
+                progress: Callable[[int, ScanMatcher], None] | None = None,
+                max_scans: int | None = None) -> OfflineResult:
+    """Match every scan in order. ``use_odom`` feeds the log's odometry as the prediction."""
+    it = iter(scans)
+    matcher: ScanMatcher | None = None
+    stamps: list[float] = []
+    poses: list[tuple[float, float, float]] = []
+    status: list[str] = []
+    times: list[float] = []
+    for i, scan in enumerate(it):
+        if max_scans is not None and i >= max_scans:
+            break
+        if matcher is None:
+            p = params
+            if scan.laser_pose is not None and all(math.isfinite(v) for v in scan.laser_pose):
+                p = dataclasses.replace(params, laser_pose=tuple(float(v) for v in scan.laser_pose))
+            matcher = ScanMatcher(p)
+            matcher.warm_up()
+        t0 = time.perf_counter()
+        res = matcher.process(scan.stamp, scan.ranges, scan.angles, scan.time_offsets,
+                              odom=scan.odom if use_odom else None)
+        times.append(time.perf_counter() - t0)
+        stamps.append(scan.stamp)
+        poses.append(res.pose)
+        status.append(res.status)
+        if progress is not None:
+            progress(i, matcher)
+    if matcher is None:
+        raise ValueError("the log holds no laser scans")
+    return OfflineResult(np.asarray(stamps), np.asarray(poses, dtype=np.float64).reshape(-1, 3), status,
+                         np.asarray(times), matcher)
+
+
+def write_trajectory(path: str | os.PathLike[str], stamps: np.ndarray, poses: np.ndarray) -> None:
+    """One line per scan: ``timestamp x y theta``."""
+    with open(os.fspath(path), "w", encoding="utf-8") as fh:
+        for t, (x, y, th) in zip(stamps, poses):
+            fh.write(f"{t:.6f} {x:.6f} {y:.6f} {th:.6f}\n")
+
+
+def read_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    p = os.fspath(path)
+    rows = []
+    with open(p, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, 1):
+            tok = line.split()
+            if not tok or tok[0].startswith("#"):
+                continue
+            if len(tok) != 4:
+                raise ValueError(f"{p}:{lineno}: expected 'timestamp x y theta', got {len(tok)} fields")
+            try:
+                rows.append([float(t) for t in tok])
+            except ValueError:
+                raise ValueError(f"{p}:{lineno}: not numbers: {line.strip()!r}") from None
+    a = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    return a[:, 0], a[:, 1:]

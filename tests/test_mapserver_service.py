@@ -38,9 +38,12 @@ async def running(service_cls, config, bus, clock):
     try:
         yield svc
     finally:
+        crashed = task.done() and not task.cancelled() and task.exception() is not None
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         await asyncio.wait_for(svc.stop(), 10)
+        if crashed:  # a service whose run() raised must fail the test, not hide behind a timeout
+            raise task.exception()
 
 
 @contextlib.asynccontextmanager

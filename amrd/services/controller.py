@@ -1,0 +1,208 @@
+"""``controller``: path tracker + the seed's proportional controller (§5.4-5.6), with the safety stop.
+
+Subscribes ``pose`` (Pose in ``map``, continuous), ``amcl/pose`` (its covariance) and ``path``.
+Every ``1 / controller.rate_hz`` s:
+
+1. A new ``path`` (goal_id or stamp differs from the current one) restarts the tracker; an empty
+   path ends the goal as ``aborted`` (the planner's cancel, or a failed replan).
+2. Trust: the pose must exist, be in ``map``, be younger than ``controller.stale_pose_s``, and the
+   localization std devs (of the newest ``amcl/pose``, else of ``pose``) within
+   ``controller.max_position_std_m`` / ``max_heading_std_rad``. A lost bus peer shows up here too:
+   the pose stops arriving and turns stale within ``stale_pose_s``. Untrusted -> zero duty cycles
+   at once (``WheelCommand(enabled=False, reason)``), ``health.degrade(reason)``; driving resumes by
+   itself when the pose is trusted again; after ``controller.abort_after_untrusted_s`` the goal fails.
+3. Tracker -> ``tracker/target`` (TrackerTarget). In "computer" mode (``mcu.control_mode``) the
+   controller also computes (v, omega) -> wheel speeds -> duty cycles and publishes ``cmd/wheels``;
+   in "mcu" mode only the target (the i2c_writer sends pose, target and enable bits and the MCU
+   runs the same ``amrd.control.controller`` code). To stop an MCU-driven robot at once the target
+   becomes the robot's own position marked final, which the i2c_writer turns into PRB = 0 (§5.5).
+4. At the final point: state ``reached``, zero duty cycles (PRB -> 0).
+
+``nav/status`` (NavStatus) is published on every state change and at ``controller.status_rate_hz``.
+``stop()`` publishes zero duty cycles. Health: cycles, commands, stops, paths, state, trusted.
+"""
+
+from __future__ import annotations
+
+import math
+
+from ..clock import Rate
+from ..control import PathTracker, control_command, duty_cycles, wheel_speeds
+from ..control.tracker import TrackerError
+from ..messages.types import NavStatus, Path, Pose, TrackerTarget, WheelCommand
+from ..service import Service
+
+
+class ControllerService(Service):
+    kind = "controller"
+
+    async def start(self) -> None:
+        self.mode = self.config.mcu.control_mode
+        self.tracker = PathTracker.from_config(self.config.tracker)
+        self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
+        self.amcl_sub = self.bus.subscribe("amcl/pose", Pose, maxsize=1)
+        self.path_sub = self.bus.subscribe("path", Path, maxsize=8)
+        self.goal_id = 0
+        self.state = "idle"
+        self.reason = ""
+        self._path_key: tuple[int, float] | None = None
+        self._untrusted_since: float | None = None
+        self._distance_left = 0.0
+        self._speed = 0.0
+        self._last_status = -math.inf
+        self._last_idle_stop = -math.inf
+        self._last_target: tuple[float, float] | None = None
+        for key in ("cycles", "commands", "stops", "paths"):
+            self.health.set(key, 0)
+        self.health.set("state", self.state)
+        self.health.set("mode", self.mode)
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def _publish_stop(self, reason: str) -> None:
+        if self.mode == "computer":
+            self.bus.publish("cmd/wheels", WheelCommand(stamp=self.clock.now(), dc_right=0.0, dc_left=0.0, enabled=False, reason=reason))
+        self.health.inc("stops")
+        self._speed = 0.0
+
+    def _set_state(self, state: str, reason: str = "") -> None:
+        changed = state != self.state or reason != self.reason
+        self.state, self.reason = state, reason
+        self.health.set("state", state)
+        if changed:
+            self.log.info("nav_state", goal_id=self.goal_id, state=state, reason=reason)
+            self._publish_status()
+
+    def _publish_status(self) -> None:
+        self._last_status = self.clock.now()
+        self.bus.publish("nav/status", NavStatus(stamp=self._last_status, goal_id=self.goal_id, state=self.state,
+                                                 distance_left_m=float(self._distance_left), speed_mps=float(self._speed),
+                                                 reason=self.reason))
+
+    def trust(self, pose: Pose | None, now: float) -> str:
+        """Why the pose cannot be driven on ('' when it can)."""
+        c = self.config.controller
+        if pose is None:
+            return "no pose yet"
+        if pose.frame_id != "map":
+            return f"pose is in frame {pose.frame_id!r}, not 'map'"
+        age = now - pose.stamp
+        if age > c.stale_pose_s:
+            return f"pose is stale: {age:.2f} s old (limit {c.stale_pose_s} s)"
+        amcl = self.amcl_sub.latest()
+        cov = amcl.covariance if amcl is not None else pose.covariance
+        pos_std = math.sqrt(max(0.0, float(cov[0, 0]), float(cov[1, 1])))
+        head_std = math.sqrt(max(0.0, float(cov[2, 2])))
+        if not (pos_std <= c.max_position_std_m):
+            return f"localization too uncertain: position std {pos_std:.2f} m > {c.max_position_std_m} m"
+        if not (head_std <= c.max_heading_std_rad):
+            return f"localization too uncertain: heading std {head_std:.2f} rad > {c.max_heading_std_rad} rad"
+        return ""
+
+    async def _take_paths(self) -> None:
+        while self.path_sub.pending():
+            msg = await self.path_sub.get(timeout=1.0)
+            key = (msg.goal_id, msg.stamp)
+            if key == self._path_key:
+                continue  # the planner's periodic republication of the path we follow
+            self._path_key = key
+            self.health.inc("paths")
+            if len(msg.points) == 0:
+                if msg.goal_id == self.goal_id and self.state == "active":
+                    self._publish_stop("goal cancelled")
+                    self.tracker.clear()
+                    self._set_state("aborted", "goal cancelled or its path was dropped")
+                continue
+            if msg.frame_id != "map":
+                self.health.error(f"path for goal {msg.goal_id} is in frame {msg.frame_id!r}, not 'map': ignored")
+                continue
+            if msg.goal_id < self.goal_id or (msg.goal_id == self.goal_id and self.state in ("reached", "aborted", "failed")):
+                continue  # an old goal's path arriving late, or one we already finished
+            try:
+                self.tracker.set_path(msg.points)
+            except TrackerError as exc:
+                self.health.error(f"path for goal {msg.goal_id} unusable: {exc}")
+                continue
+            self.goal_id = msg.goal_id
+            self._untrusted_since = None
+            self._distance_left = float(sum(math.hypot(*(b - a)) for a, b in zip(msg.points[:-1], msg.points[1:])))
+            self._set_state("active")
+
+    # --- one control cycle -------------------------------------------------------------------------
+    async def step(self) -> None:
+        await self._take_paths()
+        now = self.clock.now()
+        self.health.inc("cycles")
+        if self.bus.closed:
+            return
+        if self.state != "active":
+            # keep the motors stopped while idle (the writer may have restarted since)
+            if now - self._last_idle_stop >= 0.5:
+                self._last_idle_stop = now
+                self._publish_stop(f"no active goal ({self.state})")
+            self._maybe_status(now)
+            return
+        pose = self.pose_sub.latest()
+        why = self.trust(pose, now)
+        if why:
+            if self._untrusted_since is None:
+                self._untrusted_since = now
+                self.log.warning("pose_untrusted", goal_id=self.goal_id, reason=why)
+            self.health.degrade(why)
+            self.health.set("trusted", False)
+            self._publish_stop(why)
+            if self.mode == "mcu" and pose is not None:
+                self.bus.publish("tracker/target", TrackerTarget(stamp=now, x=pose.x, y=pose.y, index=self.tracker.index,
+                                                                 final=True, goal_id=self.goal_id))
+            if now - self._untrusted_since > self.config.controller.abort_after_untrusted_s:
+                self.tracker.clear()
+                self._set_state("failed", f"pose untrusted for {now - self._untrusted_since:.1f} s: {why}")
+            else:
+                self._set_state("active", f"holding: {why}")
+            self._maybe_status(now)
+            return
+        if self._untrusted_since is not None:
+            self.log.info("pose_trusted_again", goal_id=self.goal_id, after_s=round(now - self._untrusted_since, 3))
+            self._untrusted_since = None
+        self.health.recover()
+        self.health.set("trusted", True)
+        out = self.tracker.update(pose.x, pose.y)
+        if out is None:  # cleared meanwhile
+            return
+        self._distance_left = out.distance_left_m
+        self.bus.publish("tracker/target", TrackerTarget(stamp=now, x=out.target[0], y=out.target[1], index=out.index,
+                                                         final=out.final, goal_id=self.goal_id))
+        if out.reached:
+            self._publish_stop("goal reached")
+            self._set_state("reached")
+            return
+        if self.mode == "computer":
+            c, r = self.config.controller, self.config.robot
+            v, w = control_command(pose.xyt, out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
+            wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
+            dc = r.duty_cycle
+            dcr, dcl = duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct)
+            self.bus.publish("cmd/wheels", WheelCommand(stamp=now, dc_right=dcr, dc_left=dcl, enabled=True))
+            self.health.inc("commands")
+            self._speed = v
+        self._set_state("active")
+        self._maybe_status(now)
+
+    def _maybe_status(self, now: float) -> None:
+        if now - self._last_status >= 1.0 / self.config.controller.status_rate_hz:
+            self._publish_status()
+
+    async def run(self) -> None:
+        self._publish_status()
+        rate = Rate(self.clock, self.config.controller.rate_hz)
+        while True:
+            await self.step()
+            await rate.wait()
+
+    async def stop(self) -> None:
+        if not hasattr(self, "pose_sub") or self.bus.closed:
+            return
+        self._publish_stop("controller stopped")
+        if self.state == "active":
+            self._set_state("aborted", "controller stopped")
+        for s in (self.pose_sub, self.amcl_sub, self.path_sub):
+            s.close()

@@ -1,0 +1,228 @@
+"""controller service over a real zenoh loopback session: duty cycles from the seed's formulas,
+the safety stop (stale pose, covariance) and recovery, reached / aborted, mcu mode, stop(), and a
+closed loop driving a simulated unicycle along a planned path to the goal."""
+
+import asyncio
+import contextlib
+import math
+import os
+
+import numpy as np
+import pytest
+
+from amrd.clock import Clock
+from amrd.control import control_command, duty_cycles, wheel_speed_from_duty_cycle, wheel_speeds
+from amrd.maps import load_map
+from amrd.messages.types import NavStatus, Path, Pose, TrackerTarget, WheelCommand
+from amrd.planning import GridPlanner
+from amrd.services.controller import ControllerService
+
+from test_mapserver_service import buses, running
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class PoseFeed:
+    """Publishes the robot's pose at 20 Hz (sim time) until paused; the covariance is settable."""
+
+    def __init__(self, client, clock, xyt=(0.0, 0.0, 0.0)):
+        self.client, self.clock = client, clock
+        self.xyt = list(xyt)
+        self.paused = False
+        self.cov = np.diag([0.01, 0.01, 0.01])
+        self.task = None
+
+    async def run(self):
+        while True:
+            if not self.paused:
+                now = self.clock.now()
+                x, y, t = self.xyt
+                self.client.publish("pose", Pose(stamp=now, frame_id="map", x=x, y=y, theta=t))
+                self.client.publish("amcl/pose", Pose(stamp=now, frame_id="map", x=x, y=y, theta=t, covariance=self.cov))
+            await self.clock.sleep(0.05)
+
+    def __enter__(self):
+        self.task = asyncio.ensure_future(self.run())
+        return self
+
+    def __exit__(self, *exc):
+        self.task.cancel()
+
+
+async def wait_msg(sub, pred, timeout=5.0, what="message"):
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while True:
+        remaining = deadline - loop.time()
+        if remaining <= 0:
+            raise AssertionError(f"timed out waiting for {what}")
+        try:
+            m = await sub.get(timeout=remaining)
+        except asyncio.TimeoutError:
+            raise AssertionError(f"timed out waiting for {what}") from None
+        if pred(m):
+            return m
+
+
+def straight_path(clock, goal_id=1):
+    pts = np.column_stack([np.linspace(0.0, 3.0, 13), np.full(13, 1.0)])
+    return Path(stamp=clock.now(), frame_id="map", points=pts, goal_id=goal_id)
+
+
+async def test_computer_mode_commands_safety_and_end_states():
+    clock = Clock()
+    async with buses() as (config, bus, client):
+        wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=64)
+        targets = client.subscribe("tracker/target", TrackerTarget, maxsize=64)
+        status = client.subscribe("nav/status", NavStatus, maxsize=64)
+        async with running(ControllerService, config, bus, clock) as ctl:
+            # idle: the motors are held at zero
+            m = await wait_msg(wheels, lambda m: True, what="idle zero command")
+            assert (m.dc_right, m.dc_left, m.enabled) == (0.0, 0.0, False) and "no active goal" in m.reason
+            with PoseFeed(client, clock, (0.0, 0.8, 0.3)) as feed:
+                await asyncio.sleep(0.2)
+                client.publish("path", straight_path(clock))
+                st = await wait_msg(status, lambda s: s.state == "active" and s.goal_id == 1, what="active")
+                t = await wait_msg(targets, lambda t: t.goal_id == 1, what="a target")
+                assert t.index == 1 and not t.final and (t.x, t.y) == pytest.approx((0.25, 1.0))
+                m = await wait_msg(wheels, lambda m: m.enabled, what="a drive command")
+                c, r = config.controller, config.robot
+                v, w = control_command((0.0, 0.8, 0.3), (0.25, 1.0), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
+                wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
+                dc = r.duty_cycle
+                assert (m.dc_right, m.dc_left) == pytest.approx(duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct))
+                # the pose stops arriving (a lost publisher): zero duty cycles within stale_pose_s + a cycle
+                feed.paused = True
+                t0 = clock.now()
+                m = await wait_msg(wheels, lambda m: not m.enabled, what="stale stop")
+                assert "stale" in m.reason and (m.dc_right, m.dc_left) == (0.0, 0.0)
+                assert clock.now() - t0 <= config.controller.stale_pose_s + 3.0 / config.controller.rate_hz + 0.1
+                assert "stale" in ctl.health.degraded_reason
+                st = await wait_msg(status, lambda s: "holding" in s.reason, what="holding status")
+                assert st.state == "active"
+                # trusted again: driving resumes by itself
+                feed.paused = False
+                await wait_msg(wheels, lambda m: m.enabled, what="resume after stale")
+                assert ctl.health.degraded_reason == ""
+                # localization too uncertain
+                feed.cov = np.diag([0.8, 0.8, 0.01])
+                m = await wait_msg(wheels, lambda m: not m.enabled, what="covariance stop")
+                assert "position std" in m.reason
+                feed.cov = np.diag([0.01, 0.01, 1.0])
+                m = await wait_msg(wheels, lambda m: not m.enabled and "heading std" in m.reason, what="heading stop")
+                feed.cov = np.diag([0.01, 0.01, 0.01])
+                await wait_msg(wheels, lambda m: m.enabled, what="resume after covariance")
+                # at the final point: reached, zero, PRB -> 0
+                for x in np.arange(0.0, 3.01, 0.1):  # the seed's tracker passes the points in order
+                    feed.xyt = [float(x), 1.0, 0.0]
+                    await asyncio.sleep(0.06)
+                st = await wait_msg(status, lambda s: s.state == "reached", what="reached")
+                assert st.goal_id == 1 and st.distance_left_m == 0.0
+                m = await wait_msg(wheels, lambda m: not m.enabled, what="stop at goal")
+                t = targets.latest()
+                assert t.final
+                # a second goal, then its cancellation (empty path): aborted and stopped
+                feed.xyt = [0.0, 1.0, 0.0]
+                client.publish("path", straight_path(clock, goal_id=2))
+                await wait_msg(status, lambda s: s.state == "active" and s.goal_id == 2, what="goal 2 active")
+                client.publish("path", Path(stamp=clock.now(), frame_id="map", points=np.zeros((0, 2)), goal_id=2))
+                st = await wait_msg(status, lambda s: s.state == "aborted", what="aborted")
+                assert st.goal_id == 2 and "cancelled" in st.reason
+                # an old goal's path arriving late is ignored
+                client.publish("path", straight_path(clock, goal_id=1))
+                await asyncio.sleep(0.3)
+                assert ctl.state == "aborted" and ctl.goal_id == 2
+                # a new goal, then the controller stops: it publishes zero duty cycles
+                client.publish("path", straight_path(clock, goal_id=3))
+                await wait_msg(status, lambda s: s.state == "active" and s.goal_id == 3, what="goal 3 active")
+                await wait_msg(wheels, lambda m: m.enabled, what="goal 3 drive")
+        m = await wait_msg(wheels, lambda m: m.reason == "controller stopped", what="stop() command")
+        assert (m.dc_right, m.dc_left, m.enabled) == (0.0, 0.0, False)
+        st = await wait_msg(status, lambda s: s.goal_id == 3 and s.state == "aborted", what="aborted by stop")
+        assert st.reason == "controller stopped"
+        for s in (wheels, targets, status):
+            s.close()
+
+
+async def test_goal_fails_when_the_pose_stays_untrusted():
+    clock = Clock(scale=4.0)
+    async with buses({"controller": {"abort_after_untrusted_s": 1.0}}) as (config, bus, client):
+        status = client.subscribe("nav/status", NavStatus, maxsize=64)
+        async with running(ControllerService, config, bus, clock):
+            with PoseFeed(client, clock, (0.0, 1.0, 0.0)) as feed:
+                await asyncio.sleep(0.1)
+                client.publish("path", straight_path(clock))
+                await wait_msg(status, lambda s: s.state == "active", what="active")
+                feed.paused = True
+                st = await wait_msg(status, lambda s: s.state == "failed", what="failed")
+                assert "untrusted" in st.reason and "stale" in st.reason
+        status.close()
+
+
+async def test_mcu_mode_publishes_targets_only_and_stops_with_a_final_target():
+    clock = Clock()
+    async with buses({"mcu": {"control_mode": "mcu"}}) as (config, bus, client):
+        wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=64)
+        targets = client.subscribe("tracker/target", TrackerTarget, maxsize=64)
+        async with running(ControllerService, config, bus, clock):
+            with PoseFeed(client, clock, (0.0, 1.0, 0.0)) as feed:
+                await asyncio.sleep(0.1)
+                client.publish("path", straight_path(clock))
+                t = await wait_msg(targets, lambda t: t.goal_id == 1 and not t.final, what="a target")
+                assert (t.x, t.y) == pytest.approx((0.25, 1.0))
+                feed.paused = True
+                t = await wait_msg(targets, lambda t: t.final, what="stop target")
+                assert (t.x, t.y) == pytest.approx((0.0, 1.0))  # the robot's own position: PRB -> 0
+        await asyncio.sleep(0.2)
+        assert wheels.latest() is None  # never a duty cycle in mcu mode
+        wheels.close()
+        targets.close()
+
+
+async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
+    """Planner path on the seed room, the controller at 20 Hz, a unicycle driven by the inverted
+    duty-cycle model (the sim's physics in miniature), 8x faster than real time."""
+    clock = Clock(scale=8.0)
+    room = load_map(os.path.join(REPO, "etc", "maps", "seed_room.yaml"))
+    async with buses({"tracker": {"mode": "lookahead"}}) as (config, bus, client):
+        planner = GridPlanner.from_config(room.grid, config.planner, config.robot)
+        res = planner.plan((0.0, 0.0), (3.8, 2.8))
+        wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=1)
+        status = client.subscribe("nav/status", NavStatus, maxsize=64)
+        r, dcm = config.robot, config.robot.duty_cycle
+        state = {"x": 0.0, "y": 0.0, "t": 0.0, "min_clear": math.inf}
+
+        async def robot():
+            dt = 0.02
+            while True:
+                cmd = wheels.latest()
+                if cmd is not None and cmd.enabled:
+                    wr = wheel_speed_from_duty_cycle(cmd.dc_right, r.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
+                    wl = wheel_speed_from_duty_cycle(cmd.dc_left, r.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
+                    v = r.wheel_radius_m * (wr + wl) / 2
+                    w = r.wheel_radius_m * (wr - wl) / r.axle_length_m
+                    state["x"] += v * math.cos(state["t"]) * dt
+                    state["y"] += v * math.sin(state["t"]) * dt
+                    state["t"] += w * dt
+                # clearance from the central obstacle x [1.5, 2.7], y [0.9, 2.2]
+                x, y = state["x"], state["y"]
+                state["min_clear"] = min(state["min_clear"], math.hypot(max(1.5 - x, 0, x - 2.7), max(0.9 - y, 0, y - 2.2)))
+                now = clock.now()
+                client.publish("pose", Pose(stamp=now, frame_id="map", x=x, y=y, theta=state["t"]))
+                await clock.sleep(dt)
+
+        async with running(ControllerService, config, bus, clock):
+            sim = asyncio.ensure_future(robot())
+            try:
+                await asyncio.sleep(0.1)
+                client.publish("path", Path(stamp=clock.now(), frame_id="map", points=res.points, goal_id=7))
+                st = await wait_msg(status, lambda s: s.state in ("reached", "failed", "aborted"), timeout=40, what="the end")
+            finally:
+                sim.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await sim
+        assert st.state == "reached" and st.goal_id == 7
+        assert math.hypot(state["x"] - 3.8, state["y"] - 2.8) < config.tracker.goal_tolerance_m + 0.05
+        assert state["min_clear"] > 0.15  # the reference point kept well clear of the obstacle
+        wheels.close()
+        status.close()

@@ -56,13 +56,16 @@ from amrd.protocol.uart_frames import (
         (127.99, b"\x01\x7f\x63"),  # the largest I2C value
         (-127.99, b"\xff\x7f\x63"),
         (127.994, b"\x01\x7f\x63"),
+        (127.99499, b"\x01\x7f\x63"),
+        (1.115, b"\x01\x01\x0b"),  # the double 1.115 is 1.1149999...: exact rounding gives 1.11
+        (1.125, b"\x01\x01\x0d"),  # exactly representable half: away from zero
     ],
 )
 def test_i2c_seed_encoding_edge_cases(value, expected):
     assert I2C_SEED.encode(value) == expected
 
 
-@pytest.mark.parametrize("value", [127.995, 128.0, -128.99, 1e6, math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("value", [127.995, 127.996, 128.0, -128.99, 1e6, math.nan, math.inf, -math.inf])
 def test_i2c_seed_refuses_out_of_range_and_non_finite(value):
     with pytest.raises(FixedPointError) as e:
         I2C_SEED.encode(value)
@@ -83,8 +86,8 @@ def test_stated_ranges():
 
 def test_wide_encoding_layout_and_edges():
     assert I2C_WIDE.encode(1234.5678) == bytes([1, 12, 34, 56, 78])
-    assert I2C_WIDE.encode(-0.00005) == bytes([0xFF, 0, 0, 0, 1])
-    assert I2C_WIDE.encode(99.99995) == bytes([1, 1, 0, 0, 0])  # carry across both fraction digits into the hundreds
+    assert I2C_WIDE.encode(-0.000051) == bytes([0xFF, 0, 0, 0, 1])
+    assert I2C_WIDE.encode(99.999951) == bytes([1, 1, 0, 0, 0])  # carry across both fraction digits into the hundreds
     assert I2C_WIDE.decode(bytes([0xFF, 99, 99, 99, 99])) == pytest.approx(-9999.9999)
     with pytest.raises(FixedPointError):
         I2C_WIDE.encode(10000.0)

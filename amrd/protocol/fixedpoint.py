@@ -11,7 +11,8 @@ Exact rules (the seed leaves them implicit; these are what the firmware must do 
 
 * The magnitude is rounded half away from zero to the resolution (0.01 or 0.0001) *before* it is
   split, so a rounding that reaches 100 hundredths carries into the integer part:
-  0.999 -> (+, 1, 0), never (+, 0, 100).
+  0.999 -> (+, 1, 0), never (+, 0, 100). The rounding is exact on the binary value received (the
+  double nearest 1.115 is 1.11499999..., so it encodes as 1.11).
 * The sign is that of the rounded value: -0.5 -> (-, 0, 50) keeps its sign although its integer
   part is 0; anything that rounds to zero is encoded as +0 (one encoding for zero).
 * I2C bytes are int8: the sign is -1 (0xFF) or +1 (0x01) and the integer part is a non-negative
@@ -34,6 +35,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from decimal import ROUND_HALF_UP, Decimal
 from dataclasses import dataclass
 from typing import Literal
 
@@ -90,9 +92,10 @@ class FloatCodec:
         v = float(value)
         if not math.isfinite(v):
             raise FixedPointError(f"{self.name}: cannot encode non-finite value {v}")
-        # repr-based decimal rounding would be slower; the +0.5 floor is exact for the magnitudes
-        # that fit (< 1e4 * 1e4 units), apart from inputs within 1 ulp of a half unit.
-        units = math.floor(abs(v) * self.scale + 0.5)
+        # Exact decimal arithmetic on the binary value: abs(v) * scale in floating point can land
+        # on .5 for a value just below a half unit (1.115 * 100 == 111.5, but the double 1.115
+        # is 1.11499999...), which floor(x + 0.5) would round the wrong way.
+        units = int((Decimal(abs(v)) * self.scale).to_integral_value(rounding=ROUND_HALF_UP))
         if units > self.max_units:
             raise FixedPointError(
                 f"{self.name}: {v!r} is out of range: the encodable range is "

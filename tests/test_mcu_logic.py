@@ -83,12 +83,29 @@ def test_heading_sticks_near_pi_with_the_seed_rule_and_wide_encoding():
         mcu = McuLogic(McuParams(angle_rule=rule, encoding="wide"))
         for th in (1.0, 2.0, 3.0):
             send_pose(mcu, (0.0, 0.0, th), codec=wide)
-        send_pose(mcu, (0.0, 0.0, math.pi), codec=wide)
+        # a sender that rounds pi naively (our codec's localization() does not, see below)
+        mcu.on_i2c(wide.encode_float(DataAddress.LOC_THETA, math.pi), 0.0)
         if expect_follow:
             assert mcu.loc[2] == pytest.approx(-math.pi + (3.1416 - math.pi), abs=1e-9)
         else:
             assert mcu.loc[2] == pytest.approx(3.0)
             assert mcu.counters.rejected["theta"] == 1
+
+
+def test_the_codec_keeps_headings_near_pi_inside_the_seed_range():
+    wide = I2CCodec("wide")
+    assert wide.heading_for_wire(math.pi) == pytest.approx(3.1415)
+    assert wide.heading_for_wire(-math.pi) == pytest.approx(3.1415)  # wrapped to +pi first
+    assert wide.heading_for_wire(-3.14159) == pytest.approx(-3.1415)
+    assert wide.heading_for_wire(3.0) == 3.0
+    assert C.heading_for_wire(math.pi) == math.pi  # 3.14 is inside already
+    # so a seed-rule MCU follows the robot across +-pi with the wide encoding
+    mcu = McuLogic(McuParams(angle_rule="seed", encoding="wide"))
+    for th in (1.0, 2.0, 3.0, math.pi, -3.1, -3.0):
+        for d in wide.localization(0.0, 0.0, th):
+            mcu.on_i2c(d, 0.0)
+        assert mcu.loc[2] == pytest.approx(wide.floats.quantize(wide.heading_for_wire(th)))
+    assert mcu.counters.rejected["theta"] == 0
 
 
 def test_outlier_thresholds_are_configurable():

@@ -24,7 +24,10 @@ Pure: no I/O.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
+
+from ..geometry import wrap_angle
 
 from .fixedpoint import FixedPointError, FloatCodec, i2c_codec
 
@@ -134,8 +137,20 @@ class I2CCodec:
             return self.encode_enable(msg.lrb, msg.prb)
         raise TypeError(f"not an I2C message: {type(msg).__name__}")
 
+    def heading_for_wire(self, theta: float) -> float:
+        """``theta`` wrapped to (-pi, pi] and, if its rounding would leave [-pi, pi] (pi rounds to
+        3.1416 at 0.0001), moved to the nearest encodable value inside: the seed's MCU refuses
+        headings outside [-pi, pi], which would freeze its heading while the robot faces +-pi."""
+        t = wrap_angle(float(theta))
+        q = self.floats.quantize(t)
+        if abs(q) > math.pi:
+            inside = math.floor(math.pi * self.floats.scale) / self.floats.scale
+            t = math.copysign(inside, t)
+        return t
+
     def localization(self, x: float, y: float, theta: float) -> list[bytes]:
-        return [self.encode_float(a, v) for a, v in zip(LOCALIZATION_ADDRESSES, (x, y, theta))]
+        """The three localization writes; theta goes through ``heading_for_wire``."""
+        return [self.encode_float(a, v) for a, v in zip(LOCALIZATION_ADDRESSES, (x, y, self.heading_for_wire(theta)))]
 
     def path_point(self, x: float, y: float) -> list[bytes]:
         return [self.encode_float(a, v) for a, v in zip(PATH_ADDRESSES, (x, y))]

@@ -312,6 +312,7 @@ class LidarEmulator:
         self._boot_until = 0.0
         self._banner_pending = False
         self._plugged_name = self.pty.slave_name
+        self._powered = True
         self._wake = asyncio.Event()
         self._closed = False
 
@@ -339,6 +340,7 @@ class LidarEmulator:
         """Pull the USB cable: the pty closes, the device loses power."""
         self.pty.unplug()
         self._power_off()
+        self._plugged_name = ""
 
     def replug(self) -> None:
         """Plug it back in: a new pty (the stable link follows), the device boots and prints its banner."""
@@ -355,12 +357,15 @@ class LidarEmulator:
 
     # --- internals -----------------------------------------------------------------------
     def _power_off(self) -> None:
-        self.stats.power_cycles += 1
+        if self._powered:
+            self.stats.power_cycles += 1
+        self._powered = False
         self._stop_scan()
         self._motor_pwm = 0
         self.parser.reset()
 
     def _boot(self) -> None:
+        self._powered = True
         self._boot_until = self.clock.now() + self.config.reset_boot_s
         self._banner_pending = True
         self._wake.set()

@@ -1,0 +1,219 @@
+"""The RPLIDAR driver: revolution assembly, and the real driver on real ptys against the
+emulator (every stream format, health Error -> RESET, giving up, a missing mode, unplug and
+replug mid-scan)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import tempfile
+
+import numpy as np
+import pytest
+
+from amrd.clock import Clock
+from amrd.drivers.rplidar import LidarHealthError, LidarModeError, RevolutionAssembler, RPLidarDriver, device_to_laser_angle
+from amrd.protocol import rplidar as P
+
+from test_rplidar_support import fast_lidar_config, fast_sim_config, noise_sigma_m, room_source, running_emulator
+
+
+# --- revolution assembly (pure) ----------------------------------------------------------
+
+def _meas(angles_deg, dist_mm, quality=188, start=None):
+    n = len(angles_deg)
+    return P.Measurements(np.rint(np.asarray(angles_deg) * 64).astype(np.int32), (np.asarray(dist_mm) * 4).astype(np.int32),
+                          np.full(n, quality, np.uint8), np.zeros(n, bool) if start is None else np.asarray(start, bool))
+
+
+def test_device_clockwise_degrees_become_counter_clockwise_laser_radians():
+    got = device_to_laser_angle(np.array([0, 90, 180, 270, 359]) * 64)
+    assert np.allclose(got, [0.0, -math.pi / 2, math.pi, math.pi / 2, math.radians(1)])
+
+
+def test_assembler_splits_at_start_flags_drops_invalid_sorts_and_times_points():
+    T = 0.001
+    asm = RevolutionAssembler(T, 0.2, 10.0, min_points=2)
+    # a partial revolution (dropped), then a full one, then the start of the next
+    ang = [300, 310, 0.5, 90, 180, 200, 270, 355, 1.0]
+    dist = [1000, 1000, 1000, 2000, 0, 50000, 3000, 100, 1000]
+    start = [0, 0, 1, 0, 0, 0, 0, 0, 1]
+    scans = asm.push(_meas(ang, dist, start=start), t_rx=10.0)
+    assert len(scans) == 1
+    s = scans[0]
+    # kept: 0.5 deg (1 m), 90 deg (2 m), 270 deg (3 m); dropped: 0 mm, beyond max, nearer than min
+    assert np.all(np.diff(s.angle) >= 0) and s.frame_id == "laser"
+    assert np.allclose(s.range, [2.0, 1.0, 3.0])  # sorted CCW: -90 deg, -0.5 deg, +90 deg
+    assert np.allclose(s.angle, np.radians([-90.0, -0.5, 90.0]), atol=1e-6)
+    # the last sample arrived at t_rx; samples are T apart; the stamp is the revolution's first sample
+    assert s.stamp == pytest.approx(10.0 - 6 * T)
+    assert np.allclose(s.time_offset, [T, 0.0, 4 * T], atol=1e-7)
+    assert s.scan_time == pytest.approx(6 * T)
+    # too few valid points: counted, not published
+    scans = asm.push(_meas([5, 6, 0.1], [0, 0, 1000], start=[0, 0, 1]), t_rx=10.003)
+    assert scans == [] and asm.short_revolutions == 1
+
+
+def test_assembler_follows_the_device_sample_clock_through_reception_jitter():
+    T = 0.0005
+    asm = RevolutionAssembler(T, 0.1, 30.0)
+    stamps, true_stamps = [], []
+    rng = np.random.default_rng(1)
+    n = 100
+    for i in range(40):
+        k = np.arange(n) + i * n
+        delay = rng.uniform(0, 0.01)  # OS buffering delays each batch by up to 10 ms
+        t_rx = (k[-1] + 1) * T + delay  # sample k is measured at (k + 1) T
+        for sc in asm.push(_meas(k * 3.6 % 360, np.full(n, 1000), start=k % 100 == 0), t_rx=t_rx):
+            stamps.append(sc.stamp)
+            true_stamps.append((len(true_stamps) * 100 + 1) * T)
+    err = np.array(stamps) - np.array(true_stamps)
+    # never earlier than the truth, never later than the jitter, and it only ever gets better
+    assert np.all(err >= -1e-9) and np.all(err <= 0.01)
+    assert np.all(np.diff(err) <= 1e-9)
+    assert err[-1] < 0.002
+
+
+# --- the driver against the emulator on a pty ---------------------------------------------
+
+async def _collect(driver: RPLidarDriver, n: int, timeout: float = 10.0) -> list:
+    out = []
+    gen = driver.scans()
+    try:
+        async def take():
+            async for scan in gen:
+                out.append(scan)
+                if len(out) >= n:
+                    return
+        await asyncio.wait_for(take(), timeout)
+    finally:
+        await gen.aclose()
+    return out
+
+
+def _check_scan_against_truth(scan, cfg, expected_points: float):
+    truth = room_source()(scan.angle.astype(np.float64), 0.0)
+    err = np.abs(scan.range - truth)
+    sigma = noise_sigma_m(truth, cfg)
+    assert np.mean(err <= 4 * sigma + 0.01) > 0.995, float(np.max(err / sigma))
+    assert abs(len(scan.range) / expected_points - 1) < 0.05
+    assert np.all(np.diff(scan.angle) >= 0) and scan.angle.min() > -math.pi - 1e-6 and scan.angle.max() <= math.pi + 1e-6
+    assert scan.time_offset.min() >= -1e-6 and scan.time_offset.max() <= scan.scan_time + 1e-3
+    assert abs(scan.scan_time - 1 / 15.0) < 0.004
+
+
+@pytest.mark.parametrize("mode,period_us", [("Sensitivity", 63), ("Express", 126), ("Standard", 252), ("typical", 63)])
+async def test_driver_streams_every_a3_format_with_ranges_matching_the_truth(mode, period_us):
+    cfg = fast_sim_config()
+    async with running_emulator(cfg) as emu:
+        driver = RPLidarDriver(fast_lidar_config(emu.path, scan_mode=mode), Clock())
+        try:
+            scans = await _collect(driver, 4)
+        finally:
+            await driver.close()
+        for s in scans[1:]:
+            _check_scan_against_truth(s, cfg, 1 / (15.0 * period_us * 1e-6))
+        await asyncio.sleep(0.05)  # let the emulator read the STOP and PWM 0 sent on close
+        st = driver.status
+        assert (st.model, st.firmware, st.hardware, st.health) == ("A3M1", "1.29", 6, "Good")
+        assert st.mode == ("Sensitivity" if mode == "typical" else mode)
+        assert st.revolutions == 4 and st.bad_packets == 0 and abs(st.rate_hz - 15.0) < 1.0
+        assert emu.motor_pwm == 0 and not emu.scanning  # close() stopped the scan and the motor
+        want_cmd = "a520" if mode == "Standard" else P.request_express_scan({"Express": 1}.get(mode, 3)).hex()
+        assert want_cmd in [r.hex() for r in emu.requests_seen]
+
+
+async def test_driver_resets_a_device_in_error_and_then_scans():
+    async with running_emulator() as emu:
+        emu.set_health(P.HealthStatus.ERROR, 0x8001, clears_on_reset=True)
+        driver = RPLidarDriver(fast_lidar_config(emu.path), Clock())
+        try:
+            scans = await _collect(driver, 2)
+        finally:
+            await driver.close()
+        assert len(scans) == 2 and driver.status.resets == 1 and emu.stats.resets == 1
+        assert driver.status.health == "Good"
+
+
+async def test_driver_gives_up_on_a_device_that_stays_in_error():
+    async with running_emulator() as emu:
+        emu.set_health(P.HealthStatus.ERROR, 0x8002, clears_on_reset=False)
+        driver = RPLidarDriver(fast_lidar_config(emu.path, health_error_resets=2), Clock())
+        with pytest.raises(LidarHealthError, match=r"code 0x8002, still after 2 RESET"):
+            await _collect(driver, 1)
+        await driver.close()
+        assert driver.status.health == "Error" and driver.status.health_code == 0x8002
+        assert emu.stats.resets == 2 and emu.stats.scans_started == 0
+
+
+async def test_driver_names_the_modes_when_the_configured_one_is_missing():
+    async with running_emulator() as emu:
+        driver = RPLidarDriver(fast_lidar_config(emu.path, scan_mode="Turbo"), Clock())
+        with pytest.raises(LidarModeError, match=r"'Turbo'.*Standard \(id 0, 0x81\).*Stability \(id 4, 0x84\)"):
+            await _collect(driver, 1)
+        assert driver.status.state == "mode_error"
+        await driver.close()
+
+
+async def test_driver_waits_for_a_missing_device_and_picks_it_up():
+    with tempfile.TemporaryDirectory() as d:
+        link = os.path.join(d, "rplidar")
+        driver = RPLidarDriver(fast_lidar_config(link), Clock())
+        task = asyncio.get_running_loop().create_task(_collect(driver, 2, timeout=8))
+        await asyncio.sleep(0.5)
+        assert driver.status.state in ("disconnected", "connecting") and driver.status.reconnects >= 2
+        async with running_emulator(link=link):
+            scans = await asyncio.wait_for(task, 8)
+        await driver.close()
+        assert len(scans) == 2
+
+
+@pytest.mark.parametrize("how", ["emulator", "pty"])
+async def test_driver_survives_unplug_and_replug_mid_scan(how):
+    with tempfile.TemporaryDirectory() as d:
+        link = os.path.join(d, "rplidar")
+        async with running_emulator(link=link) as emu:
+            driver = RPLidarDriver(fast_lidar_config(link), Clock())
+            got: list = []
+            gen = driver.scans()
+
+            async def consume():
+                async for scan in gen:
+                    got.append((scan.stamp, driver.status.reconnects))
+
+            task = asyncio.get_running_loop().create_task(consume())
+            try:
+                for _ in range(100):
+                    await asyncio.sleep(0.05)
+                    if len(got) >= 3:
+                        break
+                assert len(got) >= 3
+                # pull the cable in the middle of a revolution
+                await asyncio.sleep(0.02)
+                if how == "emulator":
+                    emu.unplug()
+                else:
+                    emu.pty.unplug()  # the device vanishes behind the emulator's back
+                await asyncio.sleep(0.4)
+                assert driver.status.state in ("disconnected", "connecting")
+                assert "went away" in driver.status.last_error or "cannot open" in driver.status.last_error
+                n_before = len(got)
+                if how == "emulator":
+                    emu.replug()
+                else:
+                    emu.pty.replug()
+                for _ in range(100):
+                    await asyncio.sleep(0.05)
+                    if len(got) >= n_before + 3:
+                        break
+                assert len(got) >= n_before + 3, driver.status
+                assert driver.status.reconnects >= 1 and driver.status.state == "scanning"
+                assert got[-1][1] >= 1
+                stamps = [g[0] for g in got]
+                assert all(b > a for a, b in zip(stamps, stamps[1:]))
+                assert emu.stats.power_cycles == 1
+            finally:
+                task.cancel()  # cancelling the consumer closes the generator it iterates
+                await asyncio.wait({task}, timeout=3)
+                await driver.close()

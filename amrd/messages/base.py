@@ -191,8 +191,10 @@ def _encode_value(f: _FieldSpec, v: Any) -> Any:
     if v is None:
         return None
     if f.kind == "array":
-        a = np.ascontiguousarray(v, dtype=np.dtype(f.array.dtype).newbyteorder("<"))  # type: ignore[union-attr]
-        return {"dt": a.dtype.str, "sh": list(a.shape), "b": a.tobytes()}
+        want = _wire_dtype(f.array.dtype)  # type: ignore[union-attr]
+        a = v if (type(v) is np.ndarray and v.dtype == want and v.flags.c_contiguous) else np.ascontiguousarray(v, dtype=want)
+        # memoryview: msgpack copies the buffer once into its output, no intermediate bytes
+        return {"dt": want.str, "sh": list(a.shape), "b": memoryview(a).cast("B") if a.size else b""}
     if f.kind == "message":
         return v.to_wire()
     if f.kind == "list" and f.elem is not None:
@@ -253,33 +255,56 @@ def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
     return v
 
 
+_DTYPES: dict[str, np.dtype] = {}
+
+
+def _wire_dtype(name: str) -> np.dtype:
+    """Little-endian numpy dtype for a dtype string, cached (dtype construction is slow)."""
+    d = _DTYPES.get(name)
+    if d is None:
+        d = np.dtype(name).newbyteorder("<")
+        _DTYPES[name] = d
+    return d
+
+
+_ARRAY_KEYS = frozenset(("dt", "sh", "b"))
+
+
 def _decode_array(where: str, spec: Array, v: Any) -> np.ndarray:
-    if type(v) is not dict or set(v) != {"dt", "sh", "b"}:
+    # This runs for every array of every message received (four per LaserScan): it is written
+    # for speed (cached dtypes, no numpy reductions on shapes), without relaxing any check.
+    if type(v) is not dict or len(v) != 3 or v.keys() != _ARRAY_KEYS:
         raise DecodeError(f"{where}: expected an array map with dt, sh, b")
     dt, sh, b = v["dt"], v["sh"], v["b"]
     if type(dt) is not str or type(b) is not bytes or type(sh) is not list:
         raise DecodeError(f"{where}: malformed array header")
-    want = np.dtype(spec.dtype).newbyteorder("<")
-    try:
-        got = np.dtype(dt)
-    except Exception:
-        raise DecodeError(f"{where}: unknown dtype {dt!r}") from None
-    if got != want:
-        raise DecodeError(f"{where}: expected dtype {want.str}, got {got.str}")
-    if not all(type(n) is int and 0 <= n < 2**31 for n in sh):
-        raise DecodeError(f"{where}: bad shape {sh!r}")
+    want = _wire_dtype(spec.dtype)
+    if dt != want.str:
+        try:
+            got = _wire_dtype(dt) if len(dt) < 16 else None
+        except Exception:
+            got = None
+        if got is None or np.dtype(dt) != want:
+            raise DecodeError(f"{where}: expected dtype {want.str}, got {dt!r}" if got is None else
+                              f"{where}: expected dtype {want.str}, got {np.dtype(dt).str}")
+    n = 1
+    for d in sh:
+        if type(d) is not int or not 0 <= d < 2**31:
+            raise DecodeError(f"{where}: bad shape {sh!r}")
+        n *= d
     if spec.ndim is not None and len(sh) != spec.ndim:
         raise DecodeError(f"{where}: expected {spec.ndim} dimensions, got shape {tuple(sh)}")
     if spec.shape is not None:
-        if len(sh) != len(spec.shape) or any(e is not None and e != n for e, n in zip(spec.shape, sh)):
+        if len(sh) != len(spec.shape) or any(e is not None and e != d for e, d in zip(spec.shape, sh)):
             raise DecodeError(f"{where}: expected shape {spec.shape}, got {tuple(sh)}")
-    n = int(np.prod(sh, dtype=np.int64)) if sh else 1
     if n * want.itemsize != len(b):
         raise DecodeError(f"{where}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}")
     a = np.frombuffer(b, dtype=want).reshape(sh)
-    if spec.finite and want.kind == "f" and a.size and not np.isfinite(a).all():
+    if spec.finite and want.kind == "f" and n and not np.isfinite(a).all():
         raise DecodeError(f"{where}: array must be finite")
-    return a.astype(want.newbyteorder("="), copy=False)
+    if not want.isnative:  # big-endian hosts only
+        a = a.astype(want.newbyteorder("="))
+    return a
 
 
 def message(schema: str, version: int = 1):

@@ -1,0 +1,66 @@
+"""Discover and run every ``bench/bench_*.py``: ``python -m bench [FILTER ...]``.
+
+A FILTER selects the benches whose name (``bus`` for bench_bus.py) contains it. Each bench runs
+in its own subprocess, so a crash, a hang (``--timeout``) or a leaked zenoh session in one bench
+cannot stop the others; the exit code is non-zero when any bench failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+
+
+def discover(filters: list[str]) -> list[str]:
+    names = sorted(p.stem[len("bench_"):] for p in HERE.glob("bench_*.py"))
+    if filters:
+        names = [n for n in names if any(f in n for f in filters)]
+    return names
+
+
+def run_one(name: str, timeout: float) -> tuple[int, float]:
+    code = f"import sys; import bench.bench_{name} as m; r = m.main(); sys.exit(r if isinstance(r, int) else 0)"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    t0 = time.monotonic()
+    try:
+        # main() reads sys.argv: give it none of ours.
+        rc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, timeout=timeout).returncode
+    except subprocess.TimeoutExpired:
+        print(f"bench {name}: timed out after {timeout:g} s", flush=True)
+        rc = -1
+    return rc, time.monotonic() - t0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__.splitlines()[0])
+    ap.add_argument("filters", nargs="*", help="run only benches whose name contains one of these")
+    ap.add_argument("--timeout", type=float, default=900.0, help="per-bench time limit (s)")
+    ap.add_argument("--list", action="store_true", help="list the benches and exit")
+    args = ap.parse_args(argv)
+    names = discover(args.filters)
+    if args.list:
+        print("\n".join(names))
+        return 0
+    if not names:
+        print(f"no bench matches {args.filters}; available: {', '.join(discover([]))}", file=sys.stderr)
+        return 2
+    results = []
+    for name in names:
+        print(f"\n===== bench {name} =====", flush=True)
+        rc, took = run_one(name, args.timeout)
+        results.append((name, rc, took))
+    print("\n===== summary =====")
+    for name, rc, took in results:
+        print(f"{name:<16} {'ok' if rc == 0 else f'FAILED (exit {rc})':<18} {took:7.1f} s")
+    return 0 if all(rc == 0 for _, rc, _ in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""Bus benchmark: a 1600-point LaserScan (about 13 KB) between two processes, through amrd's
+``Bus`` and through raw zenoh in the same run, on the same sessions.
+
+* Latency, one way, at 20 Hz (faster than the A3's 15 Hz scans): the publisher (a child process, zenoh client)
+  stamps each message with CLOCK_MONOTONIC, which is shared by all processes on Linux; the
+  receiver (this process, the peer that listens, like the daemon) subtracts on arrival.
+  - raw:  ``publisher.put(8-byte time + 13 KB)``  ->  zenoh callback reads the 8 bytes.
+  - raw + loop: raw bytes handed to the asyncio loop with ``call_soon_threadsafe``, the
+          minimal bridge any asyncio program needs (the layer's own cost is bus vs this).
+  - bus:  ``bus.publish("bench/bus", LaserScan)`` (msgpack encode)  ->  decode on the zenoh
+          thread, bounded drop-oldest queue, ``await sub.get()`` on the asyncio loop.
+  Raw and bus blocks alternate, so a burst of load from the other engineers on this shared
+  machine hits both alike. Reported: median, p90, p99, max (ms) and the bus/raw ratios.
+* Throughput: the publisher sends as fast as it can for a few seconds; messages and MB received
+  per second, raw callback vs asyncio consumer (the bus subscription has a 1000-deep queue;
+  its drops are reported).
+
+Target (issue 2): the layer adds at most 20 % to median and p99. Figures only, never pass/fail.
+Run: ``python -m bench bus`` or ``python bench/bench_bus.py [--n 200] [--rate 20]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from amrd.bus import Bus  # noqa: E402
+from amrd.config import AmrdConfig, BusConfig  # noqa: E402
+from amrd.messages import LaserScan  # noqa: E402
+
+N_POINTS = 1600
+RAW_LAT, HOP_LAT, BUS_LAT, RAW_TPUT, BUS_TPUT = "bench/raw", "bench/hop", "bench/bus", "bench/raw_tput", "bench/bus_tput"
+
+
+def make_scan(stamp: float) -> LaserScan:
+    rng = np.random.default_rng(1)
+    a = np.linspace(-np.pi, np.pi, N_POINTS, endpoint=False, dtype=np.float32)
+    return LaserScan(stamp=stamp, angle=a, range=rng.uniform(0.2, 25, N_POINTS).astype(np.float32),
+                     quality=rng.integers(0, 64, N_POINTS, dtype=np.uint8),
+                     time_offset=np.linspace(0, 1 / 15, N_POINTS, dtype=np.float32), scan_time=1 / 15)
+
+
+# --- publisher (child process) ------------------------------------------------------------
+
+def publisher(endpoint: str, plan: list[tuple[str, float]], rate: float) -> None:
+    bus = Bus.client(endpoint)
+    try:
+        raw_pub = bus._session.declare_publisher(RAW_LAT)
+        hop_pub = bus._session.declare_publisher(HOP_LAT)
+        raw_tput = bus._session.declare_publisher(RAW_TPUT)
+        template = make_scan(0.0)
+        pad = template.encode()
+        time.sleep(0.5)  # let the receiver's subscriptions reach this session
+        period = 1.0 / rate
+        for kind, amount in plan:
+            if kind in ("raw", "hop", "bus"):
+                t_next = time.monotonic()
+                for _ in range(int(amount)):
+                    t_next += period
+                    time.sleep(max(0.0, t_next - time.monotonic()))
+                    now = time.monotonic()
+                    if kind == "raw":
+                        raw_pub.put(struct.pack("<d", now) + pad)
+                    elif kind == "hop":
+                        hop_pub.put(struct.pack("<d", now) + pad)
+                    else:
+                        template.stamp = now
+                        bus.publish(BUS_LAT, template)
+            else:  # throughput for `amount` seconds
+                t_end = time.monotonic() + amount
+                while time.monotonic() < t_end:
+                    if kind == "raw_tput":
+                        raw_tput.put(struct.pack("<d", time.monotonic()) + pad)
+                    else:
+                        template.stamp = time.monotonic()
+                        bus.publish(BUS_TPUT, template)
+            time.sleep(0.3)  # drain between phases
+    finally:
+        bus.close()
+
+
+# --- receiver (this process) --------------------------------------------------------------
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def percentiles(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms)
+    return {"n": len(a), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+async def receive(n: int, rate: float, blocks: int, tput_s: float) -> dict:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bus = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
+    raw_lat: list[float] = []
+    raw_tput: list[tuple[float, int]] = []
+    lock = threading.Lock()
+    try:
+        def on_raw(sample):  # zenoh thread: no layer at all
+            now = time.monotonic()
+            b = sample.payload.to_bytes()
+            with lock:
+                raw_lat.append((now - struct.unpack_from("<d", b)[0]) * 1e3)
+
+        def on_raw_tput(sample):
+            b = sample.payload.to_bytes()
+            with lock:
+                raw_tput.append((time.monotonic(), len(b)))
+
+        loop = asyncio.get_running_loop()
+        hop_lat: list[float] = []
+
+        def on_hop_loop(b: bytes) -> None:
+            hop_lat.append((time.monotonic() - struct.unpack_from("<d", b)[0]) * 1e3)
+
+        def on_hop(sample):  # the minimal asyncio bridge: raw bytes handed to the loop, nothing else
+            loop.call_soon_threadsafe(on_hop_loop, sample.payload.to_bytes())
+
+        subs = [bus._session.declare_subscriber(RAW_LAT, on_raw), bus._session.declare_subscriber(RAW_TPUT, on_raw_tput),
+                bus._session.declare_subscriber(HOP_LAT, on_hop)]
+        lat_sub = bus.subscribe(BUS_LAT, LaserScan, maxsize=8)
+        tput_sub = bus.subscribe(BUS_TPUT, LaserScan, maxsize=1000)
+        bus_lat: list[float] = []
+        bus_tput: list[float] = []
+
+        async def consume_lat():
+            async for msg in lat_sub:
+                bus_lat.append((time.monotonic() - msg.stamp) * 1e3)
+
+        async def consume_tput():
+            async for _msg in tput_sub:
+                bus_tput.append(time.monotonic())
+
+        tasks = [asyncio.create_task(consume_lat()), asyncio.create_task(consume_tput())]
+        per = max(1, n // blocks)
+        plan = []
+        for _ in range(blocks):
+            plan += [("raw", per), ("hop", per), ("bus", per)]
+        plan += [("raw_tput", tput_s), ("bus_tput", tput_s)]
+        spec = ",".join(f"{k}:{v}" for k, v in plan)
+        child = await asyncio.create_subprocess_exec(sys.executable, str(Path(__file__).resolve()), "--role", "publisher",
+                                                     "--endpoint", endpoint, "--plan", spec, "--rate", str(rate), cwd=REPO)
+        rc = await child.wait()
+        await asyncio.sleep(0.3)
+        for t in tasks:
+            t.cancel()
+        for s in subs:
+            s.undeclare()
+        if rc != 0:
+            raise RuntimeError(f"publisher process failed with exit code {rc}")
+
+        def rate_of(times: list[float]) -> float:
+            return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
+
+        size = len(make_scan(0.0).encode())
+        return {"raw": percentiles(raw_lat), "hop": percentiles(hop_lat), "bus": percentiles(bus_lat), "size": size,
+                "raw_tput": rate_of([t for t, _ in raw_tput]), "bus_tput": rate_of(bus_tput),
+                "bus_tput_drops": tput_sub.drops, "bus_lat_drops": lat_sub.drops,
+                "sent_per_kind": per * blocks}
+    finally:
+        bus.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="amrd Bus vs raw zenoh: 1600-point scan, two processes")
+    ap.add_argument("--role", choices=["receiver", "publisher"], default="receiver")
+    ap.add_argument("--endpoint", default="")
+    ap.add_argument("--plan", default="")
+    ap.add_argument("--n", type=int, default=200, help="latency samples per path")
+    ap.add_argument("--rate", type=float, default=20.0, help="publication rate for latency (Hz)")
+    ap.add_argument("--blocks", type=int, default=4, help="alternating raw/bus blocks")
+    ap.add_argument("--tput-s", type=float, default=2.0, help="seconds of throughput per path")
+    args = ap.parse_args(argv)
+    if args.role == "publisher":
+        plan = [(k, float(v)) for k, v in (item.split(":") for item in args.plan.split(","))]
+        publisher(args.endpoint, plan, args.rate)
+        return 0
+    r = asyncio.run(receive(args.n, args.rate, args.blocks, args.tput_s))
+    raw, hop, bus = r["raw"], r["hop"], r["bus"]
+    print(f"LaserScan of {N_POINTS} points = {r['size']} bytes, {r['sent_per_kind']} messages per path at {args.rate:g} Hz, "
+          f"{args.blocks} alternating blocks; one way, client process -> listening peer")
+    print(f"{'latency (ms)':<14} {'n':>5} {'median':>8} {'p90':>8} {'p99':>8} {'max':>8}")
+    for name, s in (("raw zenoh", raw), ("raw + loop", hop), ("amrd Bus", bus)):
+        print(f"{name:<14} {s['n']:>5} {s['median']:>8.3f} {s['p90']:>8.3f} {s['p99']:>8.3f} {s['max']:>8.3f}")
+    print("  raw zenoh: arrival in zenoh's callback thread; raw + loop: the same bytes handed to the asyncio\n"
+          "  loop with call_soon_threadsafe (the least any asyncio program must do); amrd Bus: typed LaserScan,\n"
+          "  encode + decode + validation + bounded queue + await sub.get()")
+    for base_name, base in (("raw", raw), ("raw+loop", hop)):
+        print(f"ratio bus/{base_name:<8}: median {bus['median'] / base['median']:.2f}   p99 {bus['p99'] / base['p99']:.2f}   "
+              f"(target <= 1.20; added median {bus['median'] - base['median']:+.3f} ms, p99 {bus['p99'] - base['p99']:+.3f} ms)")
+    print(f"throughput     raw zenoh {r['raw_tput']:8.0f} msg/s ({r['raw_tput'] * r['size'] / 1e6:6.1f} MB/s)   "
+          f"amrd Bus {r['bus_tput']:8.0f} msg/s ({r['bus_tput'] * r['size'] / 1e6:6.1f} MB/s, {r['bus_tput_drops']} dropped by the bounded queue)"
+          f"   ratio {r['bus_tput'] / r['raw_tput'] if r['raw_tput'] else float('nan'):.2f}")
+    if r["bus_lat_drops"]:
+        print(f"note: {r['bus_lat_drops']} latency samples were dropped by the bus queue (the loop fell behind)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

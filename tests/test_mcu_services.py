@@ -285,6 +285,17 @@ async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corru
         assert rig.i2c.corrupted_writes > 50
 
 
+async def test_writer_ignores_poses_and_targets_outside_the_map_frame():
+    config = make_config()
+    async with mcu_link(config) as rig:
+        rig.bus.publish("pose", Pose(stamp=rig.clock.now(), frame_id="odom", x=0.3, y=0.0, theta=0.0))
+        rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), frame_id="odom", x=1.0, y=0.0, index=0, final=False))
+        await asyncio.sleep(0.3)
+        assert rig.writer.health.counters["wrong_frame"] == 2
+        assert rig.writer.loc_state == "waiting_pose" and rig.writer.path_ack.state == "idle"
+        assert rig.emu.logic.counters.accepted == {"x": 0, "y": 0, "theta": 0}
+
+
 async def test_lrb_drops_when_the_pose_freezes():
     config = make_config(writer={"stale_pose_s": 0.5})
     async with mcu_link(config) as rig:

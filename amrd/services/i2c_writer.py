@@ -120,7 +120,7 @@ class I2CWriterService(Service):
         self.i2c: I2CBus = make_i2c_bus(self.config, self.ctx.extras)
         self._owns_bus = m.i2c.backend != "sim"
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="i2c") if self.i2c.blocking else None
-        for key in ("sent", "resent", "acked", "given_up", "rearmed", "spurious_keyboard", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
+        for key in ("sent", "resent", "acked", "given_up", "rearmed", "spurious_keyboard", "wrong_frame", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
             self.health.set(key, 0)
         self.health.set("locked", False)
         cnt = self.health.inc
@@ -145,6 +145,7 @@ class I2CWriterService(Service):
         self._target_time = -math.inf
         self._path_ever_acked = False
         self._keyboard_time = -math.inf
+        self._bad_target_stamp = math.nan
         self._tasks: list[asyncio.Task[None]] = []
 
     # --- I2C writes -----------------------------------------------------------------------------
@@ -295,6 +296,10 @@ class I2CWriterService(Service):
         msg = self.pose_sub.latest()
         if msg is None:
             return
+        if msg.frame_id != "map":  # the MCU works in the map frame (seed §3.1.1, §5.5)
+            self.health.inc("wrong_frame")
+            self.health.error(f"pose in frame {msg.frame_id!r} ignored: the MCU needs 'map'")
+            return
         pose = (msg.x, msg.y, wrap_angle(msg.theta))
         if self.loc_state == "waiting_pose":
             echo = self._echo_pose()
@@ -325,6 +330,12 @@ class I2CWriterService(Service):
     # --- acknowledged channels -----------------------------------------------------------------------
     def _update_targets(self, now: float) -> None:
         msg = self.target_sub.latest()
+        if msg is not None and msg.frame_id != "map":
+            if msg.stamp != self._bad_target_stamp:
+                self._bad_target_stamp = msg.stamp
+                self.health.inc("wrong_frame")
+                self.health.error(f"tracker target in frame {msg.frame_id!r} ignored: the MCU needs 'map'")
+            msg = None
         if msg is not None and (self._target is None or msg.stamp != self._target.stamp):
             self._target = msg
             self._target_time = now
@@ -380,7 +391,7 @@ class I2CWriterService(Service):
                         raise t.exception()  # type: ignore[misc]
                 if now >= next_loc:
                     await self._localization_tick(now)
-                    next_loc = max(next_loc + loc_period, now - loc_period)
+                    next_loc = max(next_loc + loc_period, now)  # no catch-up burst after a stall
                 self._update_targets(now)
                 await self._service_acks(now)
                 self._publish_ack_state()

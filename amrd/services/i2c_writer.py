@@ -146,6 +146,7 @@ class I2CWriterService(Service):
         self._path_ever_acked = False
         self._keyboard_time = -math.inf
         self._bad_target_stamp = math.nan
+        self._bad_pose_stamp = math.nan
         self._tasks: list[asyncio.Task[None]] = []
 
     # --- I2C writes -----------------------------------------------------------------------------
@@ -297,8 +298,10 @@ class I2CWriterService(Service):
         if msg is None:
             return
         if msg.frame_id != "map":  # the MCU works in the map frame (seed §3.1.1, §5.5)
-            self.health.inc("wrong_frame")
-            self.health.error(f"pose in frame {msg.frame_id!r} ignored: the MCU needs 'map'")
+            if msg.stamp != self._bad_pose_stamp:
+                self._bad_pose_stamp = msg.stamp
+                self.health.inc("wrong_frame")
+                self.health.error(f"pose in frame {msg.frame_id!r} ignored: the MCU needs 'map'")
             return
         pose = (msg.x, msg.y, wrap_angle(msg.theta))
         if self.loc_state == "waiting_pose":

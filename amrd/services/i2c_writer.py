@@ -147,6 +147,7 @@ class I2CWriterService(Service):
         self._keyboard_time = -math.inf
         self._bad_target_stamp = math.nan
         self._bad_pose_stamp = math.nan
+        self._pose_msg: Pose | None = None
         self._tasks: list[asyncio.Task[None]] = []
 
     # --- I2C writes -----------------------------------------------------------------------------
@@ -303,6 +304,7 @@ class I2CWriterService(Service):
                 self.health.inc("wrong_frame")
                 self.health.error(f"pose in frame {msg.frame_id!r} ignored: the MCU needs 'map'")
             return
+        self._pose_msg = msg
         pose = (msg.x, msg.y, wrap_angle(msg.theta))
         if self.loc_state == "waiting_pose":
             echo = self._echo_pose()
@@ -348,7 +350,7 @@ class I2CWriterService(Service):
                 self._target_xy = (msg.x, msg.y)
             except FixedPointError as exc:
                 self.health.error(f"tracker target not sendable: {exc}")
-        pose = self.pose_sub.latest()
+        pose = self._pose_msg  # the newest accepted (map-frame) pose
         pose_fresh = pose is not None and now - pose.stamp <= self.w.stale_pose_s
         lrb = 1 if self.loc_state == "streaming" and pose_fresh else 0
         prb = 0

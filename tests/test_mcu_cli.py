@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 
 import pytest
 
@@ -43,14 +44,17 @@ async def test_monitor_reports_missing_port(capsys):
 
 async def test_standalone_emulator_driven_from_stdin_seen_by_the_monitor():
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    tmp = tempfile.mkdtemp()
+    link = os.path.join(tmp, "mcu-uart")
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "amrd", "emulate", "mcu", "--checksum",
+        sys.executable, "-m", "amrd", "emulate", "mcu", "--checksum", "--link", link,
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
     )
     try:
         first = (await asyncio.wait_for(proc.stdout.readline(), 30)).decode()
         assert first.startswith("uart: "), first
         path = first.split()[1]
+        assert path == link and os.path.islink(link)
         # LRB = PRB = 1, localization x = +0.25 m, then DCs (computer mode) and a garbage line
         proc.stdin.write(b"0b 01 01 00\n01 01 00 19\n10 01 1e 00\n11 01 1e 00\nnot hex\n")
         await proc.stdin.drain()
@@ -74,3 +78,5 @@ async def test_standalone_emulator_driven_from_stdin_seen_by_the_monitor():
         await asyncio.wait_for(proc.wait(), 10)
     err = (await proc.stderr.read()).decode()
     assert "not hex bytes" in err
+    assert not os.path.lexists(link)  # SIGTERM removed the pty link
+    os.rmdir(tmp)

@@ -32,6 +32,7 @@ import asyncio
 import collections
 import math
 import random
+import signal
 import sys
 import threading
 from typing import Any, Iterable
@@ -211,6 +212,10 @@ def cli_main(args: argparse.Namespace) -> int:
         updates["uart"] = config.mcu.uart.model_copy(update={"checksum": True})
     if updates:
         config = config.model_copy(update={"mcu": config.mcu.model_copy(update=updates)})
+    def on_term(signum: int, frame: Any) -> None:  # SIGTERM: unwind like Ctrl-C, so the pty link is removed
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
         return asyncio.run(_standalone(config, args.link))
     except KeyboardInterrupt:

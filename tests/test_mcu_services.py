@@ -250,8 +250,15 @@ async def test_prb_drops_when_the_final_point_is_reached():
         await wait_for(lambda: rig.emu.logic.prb == 0 and rig.emu.logic.lrb == 1, what="PRB cleared")
 
 
-async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corruption(capsys):
-    config = make_config(sim_mcu={"i2c_corruption_prob": 0.10}, uart={"checksum": True})
+@pytest.mark.parametrize(
+    "checksum, uart_corruption",
+    [(True, 0.0), (False, 0.01)],
+    ids=["uart-checksum", "seed-uart-1pct-corrupt"],
+)
+async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corruption(capsys, checksum, uart_corruption):
+    """Also with the seed's unchecked UART frames corrupted: a corrupted echo can fake an ack,
+    the next true echo disagrees and re-arms the value."""
+    config = make_config(sim_mcu={"i2c_corruption_prob": 0.10, "uart_corruption_prob": uart_corruption}, uart={"checksum": checksum})
     async with mcu_link(config) as rig:
         emu, w = rig.emu, rig.writer
         publish_pose(rig, 0.0, 0.0, 0.0)
@@ -275,7 +282,7 @@ async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corru
         c = w.health.counters
         with capsys.disabled():  # the retries it took are part of the result: always shown
             print(
-                f"\n10 % I2C byte corruption: {delivered} path points and {enable_changes} enable states delivered; "
+                f"\n10 % I2C byte corruption, UART checksum {'on' if checksum else 'off'}, UART corruption {uart_corruption:.0%}: {delivered} path points and {enable_changes} enable states delivered; "
                 f"sent {c['sent']}, resent {c['resent']}, re-armed {c['rearmed']}, acked {c['acked']}, given up {c['given_up']}; "
                 f"bus corrupted {rig.i2c.corrupted_writes} of {rig.i2c.writes} writes; MCU dropped {emu.logic.counters.decode_errors} undecodable writes"
             )

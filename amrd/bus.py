@@ -526,6 +526,10 @@ class Bus:
     def queryables(self) -> list[Queryable]:
         return list(self._queryables)
 
+    def queryable_stats(self) -> list[dict[str, Any]]:
+        return [{"topic": q.topic, "owner": q.owner, "served": q.served, "bad_requests": q.bad_requests,
+                 "handler_errors": q.handler_errors} for q in self._queryables]
+
     async def query(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None) -> dict[str, Any]:
         """Send ``request`` to the queryable on ``topic``; the first reply as a dict.
 
@@ -651,6 +655,10 @@ class BusScope:
         self._subs: list[Subscription[Any]] = []
         self._queryables: list[Queryable] = []
         self._retired: dict[str, int] = {}  # counters of subscriptions closed by earlier runs
+
+    def __getattr__(self, name: str) -> Any:
+        # Everything not scoped (closed, prefix, topic_stats, publish_bytes, ...) is the bus's.
+        return getattr(self.bus, name)
 
     # the Bus API ---------------------------------------------------------------------------
     def key(self, topic: str) -> str:

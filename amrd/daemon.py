@@ -260,7 +260,8 @@ class Daemon:
         return {"ok": True, "robot_id": self.config.robot_id, "pid": os.getpid(), "state": self.state,
                 "uptime_s": round(time.monotonic() - (self.started_at or time.monotonic()), 3),
                 "services": services, "daemon": self.daemon_health(),
-                "subscriptions": self.bus.subscription_stats() if self.bus is not None else []}
+                "subscriptions": self.bus.subscription_stats() if self.bus is not None else [],
+                "queryables": self.bus.queryable_stats() if self.bus is not None else []}
 
 
 async def run_daemon(config: AmrdConfig, *, clock: Clock | None = None, extras: dict[str, Any] | None = None) -> int:

@@ -1,4 +1,6 @@
-# amrd in the embedded simulated world (`make sim`, `amrd sim`, or `amrd run --config etc/sim.yaml`).
+# amrd in the embedded simulated world: run it with `amrd sim` (or `make sim`), which builds the
+# world in-process and hands it to the daemon; `amrd run --config etc/sim.yaml` has no world, so
+# sim_world (and i2c_writer with the sim backend) would fail to start.
 # sim_world starts first: it creates the RPLIDAR and MCU emulators on pseudo-terminals and, at run
 # time, fills in lidar.port and mcu.uart.port with the pty paths (the values below are only
 # placeholders and are overwritten), and hands the simulated I2C bus to i2c_writer through

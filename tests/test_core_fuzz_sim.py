@@ -1,0 +1,102 @@
+"""Fuzz the real daemon: ``amrd sim`` (every navigation service plus the simulated world) in a
+subprocess; random bytes on every topic it subscribes to and as requests to every queryable it
+serves. The daemon keeps running, nothing restarts, and every subscription counts exactly the
+malformed payloads it received."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+
+from amrd.bus import Bus, BusError
+
+REPO = Path(__file__).resolve().parent.parent
+PER_TOPIC = 30
+
+
+async def wait_running(client: Bus, proc: subprocess.Popen, timeout: float) -> dict:
+    t_end = time.monotonic() + timeout
+    while True:
+        assert proc.poll() is None, f"amrd sim exited with {proc.returncode}"
+        try:
+            st = await client.query("status", {}, timeout=2)
+            if st.get("state") == "running":
+                return st
+        except BusError:
+            pass
+        assert time.monotonic() < t_end, "amrd sim did not become ready"
+        await asyncio.sleep(0.2)
+
+
+async def connect(endpoint: str, proc: subprocess.Popen, timeout: float) -> Bus:
+    t_end = time.monotonic() + timeout
+    while True:
+        try:
+            return Bus.client(endpoint)
+        except BusError:
+            assert proc.poll() is None, f"amrd sim exited with {proc.returncode}"
+            assert time.monotonic() < t_end, "amrd sim never listened"
+            await asyncio.sleep(0.2)
+
+
+async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path, endpoint):
+    log = open(tmp_path / "sim.log", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "amrd", "sim", "--listen", endpoint, "--log-level", "warning"],
+                            stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    client = None
+    try:
+        client = await connect(endpoint, proc, 60)
+        before = await wait_running(client, proc, 90)
+        await asyncio.sleep(0.5)
+        before = await client.query("status", {}, timeout=5)
+        subs = [s for s in before["subscriptions"] if s["decodes"]]
+        assert len({s["topic"] for s in subs}) >= 5, subs  # the navigation services subscribe to plenty
+        rng = random.Random(11)
+        for topic in sorted({s["topic"] for s in subs}):
+            concrete = topic.replace("**", "fuzz/deep").replace("*", "fuzz")
+            for _ in range(PER_TOPIC):
+                # never a valid message: random bytes are prefixed with a byte msgpack never starts with
+                client.publish_bytes(concrete, b"\xc1" + rng.randbytes(rng.randint(0, 400)))
+        # every queryable gets garbage requests and must answer ok:false, not crash or hang
+        for q in before["queryables"]:
+            for payload in (b"\xc1garbage", msgpack.packb([1, 2, 3]), rng.randbytes(64)):
+                replies = await asyncio.to_thread(
+                    lambda: list(client._session.get(client.key(q["topic"]), payload=payload, timeout=5.0)))
+                assert replies and replies[0].ok is not None, (q, replies)
+                reply = msgpack.unpackb(replies[0].ok.payload.to_bytes())
+                assert isinstance(reply, dict) and reply.get("ok") is False, (q["topic"], reply)
+        key = lambda s: (s["owner"], s["topic"])  # noqa: E731
+        want = {key(s): s["decode_errors"] + PER_TOPIC for s in subs}
+        t_end = time.monotonic() + 15
+        while True:
+            after = await client.query("status", {}, timeout=5)
+            got = {key(s): s["decode_errors"] for s in after["subscriptions"] if key(s) in want}
+            if all(got.get(k, 0) >= v for k, v in want.items()) or time.monotonic() > t_end:
+                break
+            await asyncio.sleep(0.2)
+        assert got == want
+        assert proc.poll() is None
+        assert after["state"] == "running"
+        for name, h in before["services"].items():
+            if h["state"] in ("running", "degraded"):
+                assert after["services"][name]["restarts"] == h["restarts"], (name, after["services"][name])
+        assert after["daemon"]["counters"]["bus.callback_errors"] == 0
+    finally:
+        if client is not None:
+            client.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        log.close()

@@ -1,0 +1,167 @@
+"""amrd.client against a loopback peer serving fake goal/pose, amrctl's pure helpers, logging."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from amrd.bus import Bus, BusTimeout, NotConnected
+from amrd.cli.amrctl import RateMeter, apply_key, format_message, split_keys, summarize
+from amrd.client import GoalRefused, RequestFailed, RobotClient
+from amrd.config import AmrdConfig, BusConfig
+from amrd.log import configure_logging, get_logger
+from amrd.messages import KeyboardCommand, LaserScan, Pose
+
+
+@pytest.fixture
+async def robot(endpoint):
+    """A peer standing in for the daemon: a planner-like goal queryable, status, and pose."""
+    hub = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
+    goals = []
+
+    async def goal(req):
+        if req.get("op") == "set":
+            if req["x"] > 10:
+                return {"ok": False, "error": f"goal ({req['x']}, {req['y']}) is outside the map"}
+            goals.append(req)
+            return {"ok": True, "goal_id": len(goals)}
+        if req.get("op") == "cancel":
+            return {"ok": True, "cancelled": bool(goals)}
+        return {"ok": False, "error": f"unknown op {req.get('op')!r}"}
+
+    async def status(req):
+        return {"ok": True, "services": {}}
+
+    hub.declare_queryable("goal", goal)
+    hub.declare_queryable("status", status)
+    try:
+        yield hub, goals
+    finally:
+        hub.close()
+
+
+async def test_goals_status_and_refusals(robot, endpoint):
+    hub, goals = robot
+    async with RobotClient(endpoint, timeout=2.0) as c:
+        await asyncio.sleep(0.1)
+        assert await c.set_goal(1.0, 2.0, 0.5) == {"ok": True, "goal_id": 1}
+        assert goals == [{"op": "set", "x": 1.0, "y": 2.0, "theta": 0.5}]
+        await c.set_goal(1, 2)
+        assert "theta" not in goals[-1]
+        with pytest.raises(GoalRefused, match=r"goal: goal \(11.0, 0.0\) is outside the map") as ei:
+            await c.set_goal(11, 0)
+        assert ei.value.reply["ok"] is False
+        assert (await c.cancel_goal())["cancelled"] is True
+        with pytest.raises(RequestFailed, match="unknown op 'status'"):
+            await c.goal_status()
+        assert (await c.status())["ok"] is True
+        with pytest.raises(ValueError, match="x must be finite"):
+            await c.set_goal(float("nan"), 0)
+        with pytest.raises(ValueError, match="plain file name"):
+            await c.save_map("../etc/passwd")
+
+
+async def test_pose_subscribe_and_keyboard(robot, endpoint):
+    hub, _ = robot
+    kb = hub.subscribe("cmd/keyboard", KeyboardCommand, maxsize=4)
+    async with RobotClient(endpoint, timeout=0.3) as c:
+        with pytest.raises(BusTimeout, match="no pose received on 'pose' within 0.3 s"):
+            await c.pose()
+        hub.publish("pose", Pose(stamp=1.0, frame_id="map", x=1.0, y=2.0, theta=0.1))
+        p = await c.pose(timeout=2.0)
+        assert p.xyt == (1.0, 2.0, 0.1) and (await c.pose()).x == 1.0  # the latest, without waiting
+
+        received = []
+
+        async def take():
+            async for m in c.subscribe("pose"):
+                received.append(m.x)
+                if len(received) == 2:
+                    return
+
+        task = asyncio.create_task(take())
+        await asyncio.sleep(0.15)
+        for x in (5.0, 6.0):
+            hub.publish("pose", Pose(stamp=1.0, frame_id="map", x=x, y=0.0, theta=0.0))
+        await asyncio.wait_for(task, 3)
+        assert received == [5.0, 6.0]
+
+        await asyncio.sleep(0.1)
+        c.send_keyboard(1, -1)
+        m = await kb.get(timeout=2)
+        assert (m.linear, m.angular) == (1, -1)
+        with pytest.raises(ValueError, match="linear must be -1, 0 or 1"):
+            c.send_keyboard(2, 0)
+
+
+async def test_not_connected_errors(endpoint):
+    c = RobotClient(endpoint)
+    with pytest.raises(NotConnected, match="call 'await client.connect\\(\\)'"):
+        await c.status()
+    with pytest.raises(NotConnected, match=f"cannot reach {endpoint}"):
+        await c.connect()
+
+
+def test_teleop_keys():
+    s = (0, 0)
+    s = apply_key(s, "w")
+    assert s == (1, 0)
+    assert apply_key(s, "w") == (1, 0)             # saturates at +1
+    assert apply_key(s, "s") == (0, 0)             # back from forward: stop first
+    assert apply_key(s, "\x1b[D") == (1, 1)        # left arrow: turn counter-clockwise
+    assert apply_key((1, 1), " ") == (0, 0)
+    assert apply_key((1, 1), "x") == (1, 1)        # unknown keys change nothing
+    assert apply_key((1, 1), "q") is None
+    assert split_keys("w\x1b[Aa ") == ["w", "\x1b[A", "a", " "]
+
+
+def test_tap_formatting_and_rates():
+    n = 1600
+    scan = LaserScan(stamp=1.25, angle=np.linspace(-3, 3, n, dtype=np.float32), range=np.full(n, 2.0, np.float32),
+                     quality=np.zeros(n, np.uint8), time_offset=np.zeros(n, np.float32))
+    line = format_message("scan", scan, 14.87)
+    topic, rate, unit, schema, body = line.split(None, 4)
+    assert (topic, rate, unit, schema) == ("scan", "14.9", "Hz", "amrd/LaserScan")
+    fields = json.loads(body)
+    assert fields["range"] == {"shape": [1600], "dtype": "float32", "min": 2.0, "max": 2.0}
+    assert summarize(np.eye(2)) == [[1.0, 0.0], [0.0, 1.0]]
+    assert summarize(float("nan")) == "nan"
+    r = RateMeter(window_s=2.0)
+    assert r.tick("a", 0.0) is None
+    for i in range(1, 11):
+        rate = r.tick("a", i * 0.1)
+    assert rate == pytest.approx(10.0)
+    assert r.tick("b", 0.5) is None  # per topic
+
+
+def test_json_logs_one_object_per_line_with_traceback():
+    buf = io.StringIO()
+    configure_logging("info", "json", stream=buf)
+    try:
+        log = get_logger("amrd.test", service="lidar")
+        log.debug("hidden")
+        log.info("scan rate", rate_hz=14.9)
+        try:
+            raise ValueError("bad frame")
+        except ValueError:
+            log.exception("decoder failed")
+        logging.getLogger("asyncio").warning("from the stdlib")
+        lines = [json.loads(line) for line in buf.getvalue().splitlines()]
+    finally:
+        configure_logging("warning", "console", stream=io.StringIO())
+    assert [x["event"] for x in lines] == ["scan rate", "decoder failed", "from the stdlib"]
+    assert lines[0]["service"] == "lidar" and lines[0]["level"] == "info" and lines[0]["timestamp"].endswith("Z")
+    assert "ValueError: bad frame" in lines[1]["exception"]
+    assert lines[2]["logger"] == "asyncio"
+
+
+def test_log_level_and_format_validation():
+    with pytest.raises(ValueError, match="log level must be one of"):
+        configure_logging("loud")
+    with pytest.raises(ValueError, match="log format must be auto, json or console"):
+        configure_logging("info", "xml")

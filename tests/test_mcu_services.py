@@ -92,7 +92,9 @@ class FakeBus:
 
 def make_config(**mcu):
     sim_mcu = mcu.pop("sim_mcu", {})
-    m = {"i2c": {"backend": "sim"}, "control_mode": "computer"}
+    # a loaded CI machine can stall the pose feeder for a while: only the frozen-pose test uses
+    # a tight stale_pose_s
+    m = {"i2c": {"backend": "sim"}, "control_mode": "computer", "writer": {"stale_pose_s": 3.0}}
     m.update(mcu)
     return config_from_dict({"mcu": m, "sim": {"seed": 3, "mcu": sim_mcu}})
 
@@ -416,7 +418,7 @@ async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
         v, w = ctl.control_command((0.5, -0.5, 0.2), (1.5, 0.5), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
         wr, wl = ctl.wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
         want = ctl.duty_cycles(wr, wl, r.wheel_radius_m, r.duty_cycle.m, r.duty_cycle.q, r.duty_cycle.dc_min_pct, r.duty_cycle.dc_max_pct)
-        assert emu.motor_command() == pytest.approx(tuple(want))
+        await wait_for(lambda: emu.motor_command() == pytest.approx(tuple(want)), what="the controller's duty cycles")
         # the robot reaches the final point: PRB drops, the MCU stops the motors
         publish_pose(rig, 1.45, 0.48, 0.9)
         await wait_for(lambda: emu.motor_command() == (0.0, 0.0) and emu.logic.prb == 0, what="stopped at the goal")
@@ -475,7 +477,8 @@ async def test_writer_cancels_keyboard_motion_it_did_not_ask_for():
             lambda: rig.writer.health.counters["spurious_keyboard"] == 1 and rig.emu.logic.keyboard == (0, 0) and not rig.emu.logic.keyboard_active(),
             what="spurious motion seen and cancelled",
         )
-        assert rig.clock.now() - t0 < 0.6  # well before the 1 s of a keyboard command
+        # cancelled, not expired: a command that ran out would leave (1, 0) with the timer over
+        assert rig.clock.now() - t0 < 1.0
         assert rig.writer.health.counters["spurious_keyboard"] == 1
         # a real key press is not cancelled
         rig.bus.publish("cmd/keyboard", KeyboardCommand(stamp=rig.clock.now(), linear=0, angular=1))

@@ -9,6 +9,9 @@ received over I2C "only after different seconds from the time of the sending" (Â
 write therefore waits in a FIFO until ``arrival + cycle_lag_s`` before the MCU program sees it, so
 its motor commands and its UART echo are late by that much, as on the real board.
 
+The MCU cycle runs at ``cycle_hz`` (200 Hz by default; the seed's Simulink model had a 1 ms
+sample time, which here would only refine the timing, at a CPU cost) on the shared ``Clock``.
+
 The UART link is paced like the real one: at most ``baudrate / 10`` bytes per clock second (8N1);
 frames that do not fit are skipped and counted. Feedback values that do not fit the UART's
 +-255.99 (only possible with the wide I2C encoding) are skipped and counted too.

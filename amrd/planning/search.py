@@ -545,8 +545,12 @@ def segment_free(free, r0, c0, r1, c1):  # pragma: no cover - numba
 
 @njit(cache=True, nogil=True)
 def shortcut(free, cells):  # pragma: no cover - numba
-    """Greedy line-of-sight smoothing: from each kept vertex go to the last following cell that is
-    still in sight (``segment_free``). Never longer than the input, never leaves free cells."""
+    """Line-of-sight smoothing: from each kept vertex jump to a far following cell still in sight
+    (``segment_free``). The far cell is found by galloping (i+1, i+2, i+4, ...) and then bisecting
+    between the last visible and the first hidden one, so a path of n cells costs O(n log n)
+    segment checks instead of the O(n^2) of a cell-by-cell scan. Visibility along a path is not
+    monotone, so this may keep a vertex a full scan would drop; it never keeps a hidden segment.
+    Never longer than the input, never leaves free cells."""
     n = cells.shape[0]
     keep = np.empty(n, dtype=np.int64)
     m = 0
@@ -554,12 +558,33 @@ def shortcut(free, cells):  # pragma: no cover - numba
     m += 1
     i = 0
     while i < n - 1:
-        j = i + 1
-        while j + 1 < n and segment_free(free, cells[i, 0], cells[i, 1], cells[j + 1, 0], cells[j + 1, 1]):
-            j += 1
-        keep[m] = j
+        good = i + 1  # the next cell is always in sight (a grid move)
+        step = 1
+        bad = -1
+        while True:
+            j = i + 2 * step
+            if j >= n:
+                j = n - 1
+            if j <= good:
+                break
+            if segment_free(free, cells[i, 0], cells[i, 1], cells[j, 0], cells[j, 1]):
+                good = j
+                if j == n - 1:
+                    break
+                step *= 2
+            else:
+                bad = j
+                break
+        if bad > 0:
+            while bad - good > 1:
+                mid = (good + bad) // 2
+                if segment_free(free, cells[i, 0], cells[i, 1], cells[mid, 0], cells[mid, 1]):
+                    good = mid
+                else:
+                    bad = mid
+        keep[m] = good
         m += 1
-        i = j
+        i = good
     out = np.empty((m, 2), dtype=np.int64)
     for k in range(m):
         out[k, 0] = cells[keep[k], 0]

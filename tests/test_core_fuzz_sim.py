@@ -53,8 +53,10 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
                             stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     client = None
     try:
+        t0 = time.monotonic()
         client = await connect(endpoint, proc, 60)
         before = await wait_running(client, proc, 90)
+        print(f"sim daemon ready after {time.monotonic() - t0:.1f} s")
         await asyncio.sleep(0.5)
         before = await client.query("status", {}, timeout=5)
         subs = [s for s in before["subscriptions"] if s["decodes"]]

@@ -111,24 +111,21 @@ def test_amrctl_when_the_daemon_is_down(endpoint):
     assert time.monotonic() - t0 < 15
 
 
-def test_second_daemon_on_the_same_port_exits_with_a_clear_error(tmp_path, endpoint):
-    cfg = write_config(tmp_path, endpoint, ["crashy"])
-    with daemon_process(cfg, tmp_path / "first.log", AMRD_CRASHY_AFTER_S="never"):
-        assert amrctl(endpoint, "status").returncode == 0
-        r = subprocess.run([sys.executable, "-m", "amrd", "run", "--config", str(cfg)], capture_output=True,
-                           text=True, timeout=60, cwd=REPO)
-        assert r.returncode == 1
-        assert f"cannot listen on {endpoint}: address already in use" in r.stdout
-
-
 async def test_random_bytes_on_every_subscribed_topic(tmp_path, endpoint):
     """Fuzz every subscription the daemon declared (listed by its status reply): it keeps running,
-    nothing crashes, and each subscription counts exactly the malformed payloads it got."""
+    nothing crashes, and each subscription counts exactly the malformed payloads it got. (The
+    same against the full sim daemon: test_core_fuzz_sim.py.) Also: a second daemon on the
+    same port exits with a clear error."""
     cfg = write_config(tmp_path, endpoint, ["crashy"])
     per_topic = 50
     with daemon_process(cfg, tmp_path / "daemon.log", AMRD_CRASHY_AFTER_S="never") as proc:
         r = await asyncio.to_thread(amrctl, endpoint, "status")
         assert r.returncode == 0, r.stderr
+        # a second daemon on the same port exits at once, naming the endpoint
+        r = await asyncio.to_thread(subprocess.run, [sys.executable, "-m", "amrd", "run", "--config", str(cfg)],
+                                    capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert r.returncode == 1
+        assert f"cannot listen on {endpoint}: address already in use" in r.stdout
         client = Bus.client(endpoint)
         try:
             before = await client.query("status", {}, timeout=5)

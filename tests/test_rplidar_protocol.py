@@ -332,7 +332,7 @@ def test_roundtrip_dense_capsule(w0, w1, dist):
     assert (m.dist_q2 // 4).tolist() == dist
 
 
-@settings(max_examples=150)
+@settings(max_examples=150, deadline=None)
 @given(w0=starts, w1=starts, dist=st.lists(st.one_of(st.just(0), st.integers(1, 28000)), min_size=96, max_size=96),
        nxt=st.integers(0, 28000))
 def test_roundtrip_ultra_capsule_within_the_encoding_resolution(w0, w1, dist, nxt):
@@ -350,3 +350,35 @@ def test_roundtrip_ultra_capsule_within_the_encoding_resolution(w0, w1, dist, nx
     assert np.all(got[d == 0] == 0)
     # majors are never lost: a non-zero first sample of a cabin is always sent
     assert np.all(got[0::3][d[0::3] > 0] > 0)
+
+
+# --- the compiled streaming kernel equals the vectorised reference ---------------------------
+
+@settings(max_examples=200, deadline=None)
+@given(fmt=st.sampled_from([P.StreamType.EXPRESS, P.StreamType.DENSE, P.StreamType.ULTRA]),
+       body=st.binary(min_size=260, max_size=260), w0=starts, w1=starts)
+def test_compiled_capsule_kernel_equals_the_numpy_reference(fmt, body, w0, w1):
+    size = fmt.packet_size
+    prev = bytearray(body[:size])
+    nxt = bytearray(body[size - 4:2 * size - 4])
+    prev[2:4] = struct.pack("<H", w0)
+    nxt[2:4] = struct.pack("<H", w1)
+    rows = np.frombuffer(bytes(prev) + bytes(nxt), np.uint8).reshape(2, size)
+    got = P.decode_capsule_pairs(fmt, rows, np.array([0]), np.array([1]))
+    if fmt is P.StreamType.EXPRESS:
+        ref = P.decode_legacy_pairs(rows[:1], np.array([w1]))
+    elif fmt is P.StreamType.DENSE:
+        ref = P.decode_dense_pairs(rows[:1], np.array([w1]))
+    else:
+        major = (int(rows[1, 4]) | (int(rows[1, 5]) << 8)) & 0xFFF
+        ref = P.decode_ultra_pairs(rows[:1], np.array([major]), np.array([w1]))
+    for field in ("angle_q6", "dist_q2", "quality", "start"):
+        assert getattr(got, field).tolist() == getattr(ref, field).tolist(), field
+
+
+def test_compiled_optical_offset_equals_the_numpy_one_for_every_distance():
+    dq2 = np.arange(-400, 120_000, 7)
+    assert [int(P._ultra_offset1(int(d))) for d in dq2] == P.ultra_angle_offset_q16(dq2).tolist()
+    s = np.arange(4096)
+    mm, lvl = P.varbitscale_decode(s)
+    assert [P._vbs_decode1(int(v)) for v in s] == list(zip(mm.tolist(), lvl.tolist()))

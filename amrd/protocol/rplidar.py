@@ -31,6 +31,7 @@ import struct
 from typing import Iterable
 
 import numpy as np
+from numba import njit
 
 # --------------------------------------------------------------------------------------------
 # Constants
@@ -984,6 +985,131 @@ def encode_ultra_capsule(start_q6: int, new_stream: bool, cabins: np.ndarray) ->
 
 
 # --------------------------------------------------------------------------------------------
+# The compiled decoder of the streaming path. ``decode_*_pairs`` above are the vectorised
+# reference (tested against §14 and the real recording); this kernel does the same integer
+# arithmetic sample by sample, because a capsule per read is the common case and numpy's per-call
+# overhead would dominate (bench/bench_rplidar.py); the tests hold the two equal.
+
+
+@njit(cache=True, nogil=True)
+def _vbs_decode1(s):
+    if s >= 3328:
+        return 16384 + ((s - 3328) << 4), 4
+    if s >= 1792:
+        return 4096 + ((s - 1792) << 3), 3
+    if s >= 1280:
+        return 2048 + ((s - 1280) << 2), 2
+    if s >= 512:
+        return 512 + ((s - 512) << 1), 1
+    return s, 0
+
+
+@njit(cache=True, nogil=True)
+def _ultra_offset1(dq2):
+    off = 8578  # int(7.5 deg in rad * 65536)
+    if dq2 >= 200:
+        k2 = 98361 // dq2
+        off = 9150 - (k2 << 6) - (k2 * k2 * k2) // 98304
+    return np.int64((off * 180) / 3.14159265)  # C cast: truncation toward zero
+
+
+@njit(cache=True, nogil=True)
+def _emit(i, raw, inc, comp, dq2, angle_out, dist_out, sync_out):
+    full16 = 360 << 16
+    full6 = 360 << 6
+    sync_out[i] = ((raw + inc) % full16) < inc
+    a = (raw - comp) >> 10
+    if a < 0:
+        a += full6
+    if a >= full6:
+        a -= full6
+    angle_out[i] = a
+    dist_out[i] = dq2 if dq2 > 0 else 0
+
+
+@njit(cache=True, nogil=True)
+def _capsule_pairs_kernel(fmt, rows, pair_prev, pair_next, angle_out, dist_out, sync_out):
+    """Decode rows[pair_prev[k]] using its successor rows[pair_next[k]] (§6-§10)."""
+    for k in range(pair_prev.shape[0]):
+        P = rows[pair_prev[k]]
+        C = rows[pair_next[k]]
+        p8 = ((np.int64(P[2]) | (np.int64(P[3]) << 8)) & 0x7FFF) << 2
+        c8 = ((np.int64(C[2]) | (np.int64(C[3]) << 8)) & 0x7FFF) << 2
+        diff = c8 - p8
+        if p8 > c8:
+            diff += 360 << 8
+        raw = p8 << 8
+        if fmt == 0x82:
+            inc = diff << 3
+            base = k * 32
+            for j in range(16):
+                o = 4 + 5 * j
+                w1 = np.int64(P[o]) | (np.int64(P[o + 1]) << 8)
+                w2 = np.int64(P[o + 2]) | (np.int64(P[o + 3]) << 8)
+                b4 = np.int64(P[o + 4])
+                t1 = ((w1 & 3) << 4) | (b4 & 0xF)
+                t2 = ((w2 & 3) << 4) | (b4 >> 4)
+                _emit(base + 2 * j, raw, inc, t1 << 13, (w1 >> 2) << 2, angle_out, dist_out, sync_out)
+                raw += inc
+                _emit(base + 2 * j + 1, raw, inc, t2 << 13, (w2 >> 2) << 2, angle_out, dist_out, sync_out)
+                raw += inc
+        elif fmt == 0x85:
+            inc = (diff << 8) // 40
+            base = k * 40
+            for j in range(40):
+                d = np.int64(P[4 + 2 * j]) | (np.int64(P[5 + 2 * j]) << 8)
+                _emit(base + j, raw, inc, 0, d << 2, angle_out, dist_out, sync_out)
+                raw += inc
+        else:
+            inc = (diff << 3) // 3
+            base = k * 96
+            for j in range(32):
+                o = 4 + 4 * j
+                c = np.int64(P[o]) | (np.int64(P[o + 1]) << 8) | (np.int64(P[o + 2]) << 16) | (np.int64(P[o + 3]) << 24)
+                if j < 31:
+                    major2 = np.int64(P[o + 4]) | ((np.int64(P[o + 5]) & 0xF) << 8)
+                else:
+                    major2 = np.int64(C[4]) | ((np.int64(C[5]) & 0xF) << 8)
+                p1 = (c >> 12) & 0x3FF
+                if p1 >= 512:
+                    p1 -= 1024
+                p2 = (c >> 22) & 0x3FF
+                if p2 >= 512:
+                    p2 -= 1024
+                m1, l1 = _vbs_decode1(c & 0xFFF)
+                m2, l2 = _vbs_decode1(major2)
+                b1, lb1 = m1, l1
+                if m1 == 0 and m2 != 0:
+                    b1, lb1 = m2, l2
+                d0 = m1
+                d1 = 0 if (p1 == 511 or p1 == -512) else b1 + (p1 << lb1) if p1 >= 0 else b1 - ((-p1) << lb1)
+                d2 = 0 if (p2 == 511 or p2 == -512) else m2 + (p2 << l2) if p2 >= 0 else m2 - ((-p2) << l2)
+                for q, d in enumerate((d0, d1, d2)):
+                    dq2 = d << 2 if d >= 0 else -((-d) << 2)
+                    _emit(base + 3 * j + q, raw, inc, _ultra_offset1(dq2), dq2, angle_out, dist_out, sync_out)
+                    raw += inc
+
+
+def decode_capsule_pairs(stream: StreamType, rows: np.ndarray, pair_prev: np.ndarray, pair_next: np.ndarray) -> Measurements:
+    """Compiled decode of capsule pairs (the streaming path); equal to ``decode_*_pairs``."""
+    n = stream.samples_per_packet * pair_prev.shape[0]
+    angle = np.empty(n, np.int32)
+    dist = np.empty(n, np.int32)
+    sync = np.empty(n, np.bool_)
+    _capsule_pairs_kernel(int(stream.value), np.ascontiguousarray(rows, dtype=np.uint8),
+                          np.ascontiguousarray(pair_prev, dtype=np.int64), np.ascontiguousarray(pair_next, dtype=np.int64),
+                          angle, dist, sync)
+    return Measurements(angle, dist, np.where(dist != 0, 188, 0).astype(np.uint8), sync)
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) the kernel for every format: call from a service's start()."""
+    for st in (StreamType.EXPRESS, StreamType.DENSE, StreamType.ULTRA):
+        rows = np.zeros((2, st.packet_size), np.uint8)
+        decode_capsule_pairs(st, rows, np.array([0]), np.array([1]))
+
+
+# --------------------------------------------------------------------------------------------
 # Streaming capsule decoder
 
 
@@ -1002,7 +1128,7 @@ class CapsuleDecoder:
         self.stream = stream
         self.size = stream.packet_size
         self._buf = bytearray()
-        self._prev: np.ndarray | None = None
+        self._prev: bytes | None = None
         self.aligned = False
         self.good = 0
         self.bad = 0
@@ -1068,31 +1194,20 @@ class CapsuleDecoder:
     def _decode(self, packets: list[bytes], breaks: list[bool]) -> Measurements:
         if not packets:
             return Measurements.empty()
-        arr = np.frombuffer(b"".join(packets), dtype=np.uint8).reshape(len(packets), self.size)
-        restart = _new_stream(arr)
+        have_prev = self._prev is not None
+        blob = (self._prev if have_prev else b"") + b"".join(packets)
+        rows = np.frombuffer(blob, dtype=np.uint8).reshape(-1, self.size)
+        first = 1 if have_prev else 0
+        restart = (rows[first:, 3] & 0x80) != 0
         self.stream_restarts += int(restart.sum())
-        prev_rows: list[np.ndarray] = []
-        next_rows: list[np.ndarray] = []
-        prev = self._prev
-        for i in range(arr.shape[0]):
-            if restart[i] or breaks[i]:
-                prev = None
-            if prev is not None:
-                prev_rows.append(prev)
-                next_rows.append(arr[i])
-            prev = arr[i]
-        self._prev = None if prev is None else prev.copy()
-        if not prev_rows:
+        # pair row i with row i + 1 unless the later one restarts the stream or follows a gap
+        cont = ~(restart | np.asarray(breaks, dtype=bool))
+        nxt = np.arange(first, rows.shape[0])
+        keep = cont & (nxt >= 1)
+        self._prev = bytes(rows[-1])  # the newest capsule waits for its successor
+        if not keep.any():
             return Measurements.empty()
-        P = np.stack(prev_rows)
-        N = np.stack(next_rows)
-        ns = _start_q6(N)
-        if self.stream is StreamType.EXPRESS:
-            return decode_legacy_pairs(P, ns)
-        if self.stream is StreamType.DENSE:
-            return decode_dense_pairs(P, ns)
-        first_major = (N[:, 4].astype(np.int64) | (N[:, 5].astype(np.int64) << 8)) & 0xFFF
-        return decode_ultra_pairs(P, first_major, ns)
+        return decode_capsule_pairs(self.stream, rows, nxt[keep] - 1, nxt[keep])
 
 
 def make_stream_decoder(stream: StreamType) -> StandardNodeDecoder | CapsuleDecoder:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 
 from ..drivers.rplidar import LidarDriver, LidarHealthError, LidarModeError, RPLidarDriver
+from ..protocol import rplidar as rplidar_protocol
 from ..service import Service
 
 
@@ -23,6 +24,8 @@ class LidarService(Service):
     kind = "lidar"
 
     async def start(self) -> None:
+        # compile (or load from the numba cache) the capsule kernel before READY, off the loop
+        await asyncio.to_thread(rplidar_protocol.warm_up)
         cfg = self.config.lidar
         port = self.ctx.extras.get("lidar_port") or cfg.port
         if port != cfg.port:

@@ -20,7 +20,7 @@ class PlannerConfig(Section):
     unknown_is_free: bool = Field(False, description="treat unknown cells as traversable")
     neighbours: Literal["8", "rays"] = Field("8", description="8-connected A*, or the seed's radial ray neighbours")
     algorithm: Literal["jps", "astar"] = Field("jps", description="8-connected search: jump point search (exact, fast) or plain A* (same cost, slower)")
-    heuristic: Literal["octile", "euclidean"] = Field("octile", description="A* heuristic: octile (tight on 8-connected grids) or the seed's Euclidean (eq. 2.12); both exact")
+    heuristic: Literal["euclidean", "octile"] = Field("euclidean", description="A* heuristic: the seed's Euclidean (eq. 2.12) or octile (tighter on 8-connected grids); both admissible and consistent, so both exact")
     smooth: bool = Field(True, description="shorten the grid path by line-of-sight shortcuts on the inflated map")
     ray_length_cells: int = Field(10, ge=1, description="ray neighbours: maximum ray length (cells)")
     ray_count: int = Field(16, ge=4, description="ray neighbours: rays per expansion")

@@ -72,7 +72,7 @@ class GridPlanner:
     def __init__(self, grid: OccupancyGrid, *, inflation: str = "round", boundary_cells: int = 5,
                  inflation_radius_m: float = 0.30, free_threshold_byte: int = 250,
                  unknown_is_free: bool = False, image: np.ndarray | None = None,
-                 algorithm: str = "jps", neighbours: str = "8", heuristic: str = "octile",
+                 algorithm: str = "jps", neighbours: str = "8", heuristic: str = "euclidean",
                  ray_count: int = 16, ray_length_cells: int = 10, smooth: bool = True,
                  spacing_m: float = 0.25, goal_snap_radius_m: float = 0.0) -> None:
         if not isinstance(grid, OccupancyGrid):

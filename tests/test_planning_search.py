@@ -156,8 +156,8 @@ def test_jump_tables_match_their_definition():
                 assert jt[k, r * w + c] == want, (r, c, dr, dc)
 
 
-def test_shipped_floor_corner_to_corner_is_optimal_shape():
-    """A long query on a structured map: the JPS cost equals plain A*'s (an independent kernel)."""
+def test_structured_map_long_queries_match_plain_astar_and_dijkstra():
+    """Long queries through walls with doors: JPS, plain A* (another kernel) and Dijkstra agree."""
     free = np.ones((120, 160), dtype=bool)
     free[30, 0:150] = False
     free[60, 10:160] = False
@@ -241,3 +241,36 @@ def test_shortcut_never_longer_and_stays_free():
         assert length <= cost + 1e-9
         for s, q in zip(short[:-1], short[1:]):
             assert search.segment_free(p.free, s[0] + 1, s[1] + 1, q[0] + 1, q[1] + 1)
+
+
+def test_hospital_floor_jps_equals_plain_astar():
+    """The shipped 2048 x 2048 floor: exact costs on the real map (plain A* is the slow reference)."""
+    import os
+
+    from amrd.maps import load_map
+
+    mf = load_map(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "etc", "maps", "hospital_floor.yaml"))
+    jp = GridPlanner(mf.grid, inflation_radius_m=0.3)
+    ap = GridPlanner(mf.grid, inflation_radius_m=0.3, algorithm="astar", heuristic="octile")
+    rng = np.random.default_rng(11)
+    cf = np.argwhere(jp.classes == 0)
+    checked = 0
+    while checked < 3:
+        a = tuple(int(v) for v in cf[rng.integers(len(cf))])
+        b = (min(a[0] + int(rng.integers(-150, 150)), 2047), min(a[1] + int(rng.integers(-150, 150)), 2047))
+        b = (max(b[0], 0), max(b[1], 0))
+        if jp.classes[b] != 0:
+            continue
+        c1 = jp.search_cells(a, b)[1]
+        c2 = ap.search_cells(a, b)[1]
+        assert c1 == pytest.approx(c2) or (math.isinf(c1) and math.isinf(c2)), (a, b)
+        checked += 1
+
+
+def test_start_equals_goal():
+    free = np.ones((5, 5), dtype=bool)
+    p = planner_for(free)
+    cells, cost, _ = p.search_cells((2, 2), (2, 2))
+    assert cost == 0.0 and cells.tolist() == [[2, 2]]
+    res = p.plan((2.5, 2.5), (2.5, 2.5))
+    assert res.length_m == 0.0 and res.points.shape == (2, 2)

@@ -7,6 +7,7 @@
   - raw:  ``publisher.put(8-byte time + 13 KB)``  ->  zenoh callback reads the 8 bytes.
   - raw + loop: raw bytes handed to the asyncio loop with ``call_soon_threadsafe``, the
           minimal bridge any asyncio program needs (the layer's own cost is bus vs this).
+  - bytes: ``bus.publish_bytes`` -> ``bus.subscribe(topic, None)``: the layer's plumbing alone.
   - bus:  ``bus.publish("bench/bus", LaserScan)`` (msgpack encode)  ->  decode on the zenoh
           thread, bounded drop-oldest queue, ``await sub.get()`` on the asyncio loop.
   Raw and bus blocks alternate, so a burst of load from the other engineers on this shared
@@ -42,7 +43,8 @@ from amrd.config import AmrdConfig, BusConfig  # noqa: E402
 from amrd.messages import LaserScan  # noqa: E402
 
 N_POINTS = 1600
-RAW_LAT, HOP_LAT, BUS_LAT, RAW_TPUT, BUS_TPUT = "bench/raw", "bench/hop", "bench/bus", "bench/raw_tput", "bench/bus_tput"
+RAW_LAT, HOP_LAT, BYTES_LAT, BUS_LAT = "bench/raw", "bench/hop", "bench/bytes", "bench/bus"
+RAW_TPUT, BUS_TPUT = "bench/raw_tput", "bench/bus_tput"
 
 
 def make_scan(stamp: float) -> LaserScan:
@@ -66,7 +68,7 @@ def publisher(endpoint: str, plan: list[tuple[str, float]], rate: float) -> None
         time.sleep(0.5)  # let the receiver's subscriptions reach this session
         period = 1.0 / rate
         for kind, amount in plan:
-            if kind in ("raw", "hop", "bus"):
+            if kind in ("raw", "hop", "bytes", "bus"):
                 t_next = time.monotonic()
                 for _ in range(int(amount)):
                     t_next += period
@@ -76,6 +78,8 @@ def publisher(endpoint: str, plan: list[tuple[str, float]], rate: float) -> None
                         raw_pub.put(struct.pack("<d", now) + pad)
                     elif kind == "hop":
                         hop_pub.put(struct.pack("<d", now) + pad)
+                    elif kind == "bytes":
+                        bus.publish_bytes(BYTES_LAT, struct.pack("<d", now) + pad)
                     else:
                         template.stamp = now
                         bus.publish(BUS_LAT, template)
@@ -136,6 +140,13 @@ async def receive(n: int, rate: float, blocks: int, tput_s: float) -> dict:
         subs = [bus._session.declare_subscriber(RAW_LAT, on_raw), bus._session.declare_subscriber(RAW_TPUT, on_raw_tput),
                 bus._session.declare_subscriber(HOP_LAT, on_hop)]
         lat_sub = bus.subscribe(BUS_LAT, LaserScan, maxsize=8)
+        bytes_sub = bus.subscribe(BYTES_LAT, None, maxsize=8)
+        bytes_lat: list[float] = []
+
+        async def consume_bytes():
+            async for b in bytes_sub:
+                bytes_lat.append((time.monotonic() - struct.unpack_from("<d", b)[0]) * 1e3)
+
         tput_sub = bus.subscribe(BUS_TPUT, LaserScan, maxsize=1000)
         bus_lat: list[float] = []
         bus_tput: list[float] = []
@@ -148,11 +159,11 @@ async def receive(n: int, rate: float, blocks: int, tput_s: float) -> dict:
             async for _msg in tput_sub:
                 bus_tput.append(time.monotonic())
 
-        tasks = [asyncio.create_task(consume_lat()), asyncio.create_task(consume_tput())]
+        tasks = [asyncio.create_task(consume_lat()), asyncio.create_task(consume_tput()), asyncio.create_task(consume_bytes())]
         per = max(1, n // blocks)
         plan = []
         for _ in range(blocks):
-            plan += [("raw", per), ("hop", per), ("bus", per)]
+            plan += [("raw", per), ("hop", per), ("bytes", per), ("bus", per)]
         plan += [("raw_tput", tput_s), ("bus_tput", tput_s)]
         spec = ",".join(f"{k}:{v}" for k, v in plan)
         child = await asyncio.create_subprocess_exec(sys.executable, str(Path(__file__).resolve()), "--role", "publisher",
@@ -170,7 +181,7 @@ async def receive(n: int, rate: float, blocks: int, tput_s: float) -> dict:
             return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
 
         size = len(make_scan(0.0).encode())
-        return {"raw": percentiles(raw_lat), "hop": percentiles(hop_lat), "bus": percentiles(bus_lat), "size": size,
+        return {"raw": percentiles(raw_lat), "hop": percentiles(hop_lat), "bytes": percentiles(bytes_lat), "bus": percentiles(bus_lat), "size": size,
                 "raw_tput": rate_of([t for t, _ in raw_tput]), "bus_tput": rate_of(bus_tput),
                 "bus_tput_drops": tput_sub.drops, "bus_lat_drops": lat_sub.drops,
                 "sent_per_kind": per * blocks}
@@ -193,18 +204,20 @@ def main(argv: list[str] | None = None) -> int:
         publisher(args.endpoint, plan, args.rate)
         return 0
     r = asyncio.run(receive(args.n, args.rate, args.blocks, args.tput_s))
-    raw, hop, bus = r["raw"], r["hop"], r["bus"]
+    raw, hop, byt, bus = r["raw"], r["hop"], r["bytes"], r["bus"]
     print(f"LaserScan of {N_POINTS} points = {r['size']} bytes, {r['sent_per_kind']} messages per path at {args.rate:g} Hz, "
           f"{args.blocks} alternating blocks; one way, client process -> listening peer")
-    print(f"{'latency (ms)':<14} {'n':>5} {'median':>8} {'p90':>8} {'p99':>8} {'max':>8}")
-    for name, s in (("raw zenoh", raw), ("raw + loop", hop), ("amrd Bus", bus)):
-        print(f"{name:<14} {s['n']:>5} {s['median']:>8.3f} {s['p90']:>8.3f} {s['p99']:>8.3f} {s['max']:>8.3f}")
+    print(f"{'latency (ms)':<15} {'n':>5} {'median':>8} {'p90':>8} {'p99':>8} {'max':>8}")
+    for name, s in (("raw zenoh", raw), ("raw + loop", hop), ("Bus, bytes", byt), ("Bus, LaserScan", bus)):
+        print(f"{name:<15} {s['n']:>5} {s['median']:>8.3f} {s['p90']:>8.3f} {s['p99']:>8.3f} {s['max']:>8.3f}")
     print("  raw zenoh: arrival in zenoh's callback thread; raw + loop: the same bytes handed to the asyncio\n"
-          "  loop with call_soon_threadsafe (the least any asyncio program must do); amrd Bus: typed LaserScan,\n"
-          "  encode + decode + validation + bounded queue + await sub.get()")
-    for base_name, base in (("raw", raw), ("raw+loop", hop)):
-        print(f"ratio bus/{base_name:<8}: median {bus['median'] / base['median']:.2f}   p99 {bus['p99'] / base['p99']:.2f}   "
-              f"(target <= 1.20; added median {bus['median'] - base['median']:+.3f} ms, p99 {bus['p99'] - base['p99']:+.3f} ms)")
+          "  loop with call_soon_threadsafe (the least any asyncio program must do); Bus, bytes: the layer's\n"
+          "  plumbing only (bounded drop-oldest queue, await sub.get(), msg_type=None); Bus, LaserScan: typed\n"
+          "  messages, msgpack encode + decode + validation (dtype, shape, finiteness) on top")
+    for label, path, base_name, base in (("LaserScan", bus, "raw", raw), ("LaserScan", bus, "raw+loop", hop),
+                                         ("bytes", byt, "raw+loop", hop)):
+        print(f"ratio {label:>9}/{base_name:<8}: median {path['median'] / base['median']:.2f}   p99 {path['p99'] / base['p99']:.2f}   "
+              f"(target <= 1.20; added median {path['median'] - base['median']:+.3f} ms, p99 {path['p99'] - base['p99']:+.3f} ms)")
     print(f"throughput     raw zenoh {r['raw_tput']:8.0f} msg/s ({r['raw_tput'] * r['size'] / 1e6:6.1f} MB/s)   "
           f"amrd Bus {r['bus_tput']:8.0f} msg/s ({r['bus_tput'] * r['size'] / 1e6:6.1f} MB/s, {r['bus_tput_drops']} dropped by the bounded queue)"
           f"   ratio {r['bus_tput'] / r['raw_tput'] if r['raw_tput'] else float('nan'):.2f}")

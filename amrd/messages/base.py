@@ -270,6 +270,22 @@ def _wire_dtype(name: str) -> np.dtype:
 _ARRAY_KEYS = frozenset(("dt", "sh", "b"))
 
 
+def _all_finite(a: np.ndarray) -> bool:
+    """True when every element is finite, in one numpy call on the common path.
+
+    NaN and inf propagate through a sum; a float32 (or float16) array summed in float64 cannot
+    overflow (n * 3.4e38 << 1.8e308), so for those the sum is exact as a test. A float64 sum
+    can overflow with finite values, so a non-finite float64 sum is confirmed element-wise.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):  # inf - inf, or a float64 overflow: no warning
+        total = float(a.sum(dtype=np.float64))
+    if math.isfinite(total):
+        return True
+    if a.dtype.itemsize < 8:
+        return False
+    return bool(np.isfinite(a).all())
+
+
 def _decode_array(where: str, spec: Array, v: Any) -> np.ndarray:
     # This runs for every array of every message received (four per LaserScan): it is written
     # for speed (cached dtypes, no numpy reductions on shapes), without relaxing any check.
@@ -300,7 +316,7 @@ def _decode_array(where: str, spec: Array, v: Any) -> np.ndarray:
     if n * want.itemsize != len(b):
         raise DecodeError(f"{where}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}")
     a = np.frombuffer(b, dtype=want).reshape(sh)
-    if spec.finite and want.kind == "f" and n and not np.isfinite(a).all():
+    if spec.finite and want.kind == "f" and n and not _all_finite(a):
         raise DecodeError(f"{where}: array must be finite")
     if not want.isnative:  # big-endian hosts only
         a = a.astype(want.newbyteorder("="))

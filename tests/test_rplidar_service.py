@@ -81,7 +81,8 @@ async def test_lidar_service_publishes_scans_to_a_remote_subscriber_and_reports_
                 await _until(lambda: svc.health.degraded_reason.startswith("lidar disconnected"), 3, "degraded health")
                 emu.replug()
                 await _until(lambda: svc.health.degraded_reason == "" and svc.health.counters["reconnects"] >= 1, 6, "recovery")
-            assert emu.motor_pwm == 0 or not emu.scanning  # stop() stopped the device
+            await asyncio.sleep(0.1)  # the emulator reads what the service sent on its way out
+            assert emu.motor_pwm == 0 and not emu.scanning  # stopping the service stopped the device
         finally:
             if client is not None:
                 client.close()

@@ -14,6 +14,7 @@ repaired sensor comes back without a daemon restart).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 
 from ..drivers.rplidar import LidarDriver, LidarHealthError, LidarModeError, RPLidarDriver
 from ..protocol import rplidar as rplidar_protocol
@@ -51,18 +52,24 @@ class LidarService(Service):
             if st.state in ("disconnected", "connecting") and st.last_error:
                 self.health.degrade(f"lidar {st.state}: {st.last_error}")
 
+    def _publish(self, scan) -> None:
+        self.bus.publish("scan", scan)
+        self._sync()
+        if self.health.degraded_reason:
+            self.health.recover()
+            self.log.info("lidar_scanning", mode=self.driver.status.mode, model=self.driver.status.model)
+
     async def run(self) -> None:
         cfg = self.lidar_config
         watcher = asyncio.get_running_loop().create_task(self._watch(), name="lidar.health")
         try:
             while True:
                 try:
-                    async for scan in self.driver.scans():
-                        self.bus.publish("scan", scan)
-                        self._sync()
-                        if self.health.degraded_reason:
-                            self.health.recover()
-                            self.log.info("lidar_scanning", mode=self.driver.status.mode, model=self.driver.status.model)
+                    # aclosing: a cancelled run() closes the generator now, so the driver's
+                    # cleanup (STOP, motor off) runs before stop() returns, not at GC time
+                    async with contextlib.aclosing(self.driver.scans()) as scans:
+                        async for scan in scans:
+                            self._publish(scan)
                     return  # the driver was closed
                 except LidarModeError as exc:
                     # a configuration problem: retrying soon cannot help, but the unit may be swapped

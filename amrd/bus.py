@@ -49,6 +49,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # Queries served concurrently per queryable; beyond this a request is answered "busy" from the
 # zenoh thread instead of queueing tasks without bound on the loop.
 MAX_INFLIGHT_QUERIES = 64
+# Per-topic receive counters are kept for this many distinct topics, the rest share one entry.
+MAX_TRACKED_TOPICS = 512
+OTHER_TOPICS = "<other topics>"
 # At most one decode-error log line per topic per this many seconds (a fuzzing peer must not
 # flood the journal); the counters stay exact.
 _DECODE_LOG_PERIOD_S = 5.0
@@ -508,6 +511,10 @@ class Bus:
         s = self._stats.get(topic)
         if s is None:
             with self._stats_lock:
+                # A wildcard subscription must not let a remote peer grow this table without
+                # bound by publishing on ever new keys: past the cap they share one entry.
+                if topic not in self._stats and len(self._stats) >= MAX_TRACKED_TOPICS:
+                    topic = OTHER_TOPICS
                 s = self._stats.setdefault(topic, _TopicStats())
         return s
 

@@ -138,6 +138,9 @@ class Daemon:
         if not self._stop_event.is_set():
             self.stop_reason = reason or "requested"
             _log.info("stop requested", reason=self.stop_reason)
+        else:
+            _log.warning("already stopping", reason=reason,
+                         note=f"each service gets supervisor.stop_timeout_s = {self.config.supervisor.stop_timeout_s:g} s")
         self._stop_event.set()
 
     @property
@@ -152,26 +155,33 @@ class Daemon:
         self.state = "stopping"
         self.notifier.stopping(status=f"stopping: {self.stop_reason or 'requested'}")
         _log.info("stopping services", order=list(reversed(self.runners)))
-        for name in reversed(list(self.runners)):
-            runner = self.runners[name]
-            t0 = time.monotonic()
-            await runner.stop()
-            _log.info("service stopped", service=name, state=runner.state, took_s=round(time.monotonic() - t0, 3))
-        for t in self._tasks:
-            t.cancel()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
-        self._tasks.clear()
-        if self.bus is not None and not self.bus.closed:
-            try:
-                self._publish_health()  # last word: every service "stopped"
-            except BusError:
-                pass
-            if self._status_q is not None:
-                self._status_q.close()
-            if self._owns_bus:
-                self.bus.close()
-        self.state = "stopped"
-        self.notifier.close()
+        try:
+            for name in reversed(list(self.runners)):
+                runner = self.runners[name]
+                t0 = time.monotonic()
+                try:
+                    await runner.stop()
+                except Exception:  # one service's failure to stop must not keep the others running
+                    _log.exception("stopping a service failed", service=name)
+                _log.info("service stopped", service=name, state=runner.state, took_s=round(time.monotonic() - t0, 3))
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            self._tasks.clear()
+            if self.bus is not None and not self.bus.closed:
+                try:
+                    self._publish_health()  # last word: every service "stopped"
+                except BusError:
+                    pass
+        finally:
+            # Always close the session: a zenoh session left open hangs the process at exit.
+            if self.bus is not None and not self.bus.closed:
+                if self._status_q is not None:
+                    self._status_q.close()
+                if self._owns_bus:
+                    self.bus.close()
+            self.state = "stopped"
+            self.notifier.close()
         _log.info("daemon stopped", reason=self.stop_reason)
 
     def service(self, name: str) -> Service:

@@ -204,3 +204,17 @@ async def test_closed_bus_refuses_use(endpoint):
     b.close()  # idempotent
     with pytest.raises(BusClosed):
         b.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))
+
+
+async def test_per_topic_stats_are_bounded(pair, monkeypatch):
+    import amrd.bus as bus_mod
+
+    monkeypatch.setattr(bus_mod, "MAX_TRACKED_TOPICS", 3)
+    daemon, client = pair
+    sub = daemon.subscribe("fuzz/*", Pose, maxsize=64)
+    await settle()
+    for i in range(6):
+        client.publish_bytes(f"fuzz/t{i}", b"\xc1")
+    await until(lambda: sub.errors == 6)
+    stats = daemon.topic_stats()
+    assert len(stats) == 4 and stats[bus_mod.OTHER_TOPICS]["decode_errors"] == 3

@@ -182,26 +182,22 @@ def _edt1d(f, d, v, z, n):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _edt2d(f):  # pragma: no cover - numba
+def _edt_rows(f):  # pragma: no cover - numba
+    """The 1-D transform along every row of a C-contiguous array (unit-stride access)."""
     h, w = f.shape
-    n = max(h, w)
-    tmp = np.empty((h, w))
-    col = np.empty(n)
-    out1 = np.empty(n)
-    v = np.empty(n, dtype=np.int64)
-    z = np.empty(n + 1)
-    for c in range(w):  # along rows (vertical) for each column
-        for r in range(h):
-            col[r] = f[r, c]
-        _edt1d(col, out1, v, z, h)
-        for r in range(h):
-            tmp[r, c] = out1[r]
     out = np.empty((h, w))
+    v = np.empty(w, dtype=np.int64)
+    z = np.empty(w + 1)
     for r in range(h):
-        _edt1d(tmp[r], out1, v, z, w)
-        for c in range(w):
-            out[r, c] = out1[c]
+        _edt1d(f[r], out[r], v, z, w)
     return out
+
+
+def _edt2d(f: np.ndarray) -> np.ndarray:
+    # separable: along the columns (on the transpose, so both passes read memory in order),
+    # then along the rows of the result
+    cols = _edt_rows(np.ascontiguousarray(f.T))
+    return _edt_rows(np.ascontiguousarray(cols.T))
 
 
 def _check_cls(cls: np.ndarray) -> np.ndarray:

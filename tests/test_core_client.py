@@ -165,3 +165,22 @@ def test_log_level_and_format_validation():
         configure_logging("loud")
     with pytest.raises(ValueError, match="log format must be auto, json or console"):
         configure_logging("info", "xml")
+
+
+async def test_amrctl_commands_exit_codes_and_messages(robot, endpoint, capsys):
+    from amrd.cli.amrctl import build_parser, run_command
+
+    def args(*a):
+        return build_parser().parse_args(["--connect", endpoint, "--retries", "0", "--timeout", "0.5", *a])
+
+    await asyncio.sleep(0.1)
+    assert await run_command(args("goal", "1", "2", "0.5")) == 0
+    assert json.loads(capsys.readouterr().out) == {"ok": True, "goal_id": 1}
+    assert await run_command(args("goal", "12", "0")) == 1
+    assert capsys.readouterr().err.strip() == "amrctl: goal refused: goal (12.0, 0.0) is outside the map"
+    assert await run_command(args("pose")) == 1
+    assert "amrctl: timed out: no pose received on 'pose' within 0.5 s" in capsys.readouterr().err
+    assert await run_command(args("map", "save", "office")) == 1
+    assert "nobody serves 'map/save'" in capsys.readouterr().err
+    assert await run_command(args("cancel")) == 0
+    assert json.loads(capsys.readouterr().out)["cancelled"] is True

@@ -292,12 +292,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-async def _main(args: argparse.Namespace) -> int:
-    client = await _connect(args)
+async def run_command(args: argparse.Namespace) -> int:
+    """Run one parsed command; errors become one line on stderr and exit code 1."""
     try:
-        return await COMMANDS[args.command](client, args)
-    finally:
-        await client.close()
+        client = await _connect(args)
+        try:
+            return await COMMANDS[args.command](client, args)
+        finally:
+            await client.close()
+    except GoalRefused as exc:
+        print(f"amrctl: goal refused: {exc.reply.get('error') or exc}", file=sys.stderr)
+    except RequestFailed as exc:
+        print(f"amrctl: refused: {exc}", file=sys.stderr)
+    except BusTimeout as exc:
+        print(f"amrctl: timed out: {exc}", file=sys.stderr)
+    except (BusError, ValueError) as exc:  # NotConnected included: the text says what to check
+        print(f"amrctl: {exc}", file=sys.stderr)
+    return 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -306,20 +317,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("amrctl: --timeout must be > 0", file=sys.stderr)
         return 2
     try:
-        return asyncio.run(_main(args))
-    except GoalRefused as exc:
-        print(f"amrctl: goal refused: {exc.reply.get('error') or exc}", file=sys.stderr)
-    except RequestFailed as exc:
-        print(f"amrctl: refused: {exc}", file=sys.stderr)
-    except BusTimeout as exc:
-        print(f"amrctl: timed out: {exc}", file=sys.stderr)
-    except NotConnected as exc:
-        print(f"amrctl: {exc}", file=sys.stderr)
-    except (BusError, ValueError) as exc:
-        print(f"amrctl: {exc}", file=sys.stderr)
+        return asyncio.run(run_command(args))
     except KeyboardInterrupt:
         return 130
-    return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,6 +1,7 @@
 # Two set-up commands (see README): `make sim` runs the main job, `make test` runs the tests.
 # Each creates .venv when missing.
-PY ?= python3
+# Python 3.11 or newer: prefer an explicit python3.11 when the default python3 is older.
+PY ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed

@@ -165,10 +165,25 @@ def test_weigh_kernel_matches_numpy_reference_on_a_rotated_map():
     ex, ey = rng.uniform(-3, 3, 45), rng.uniform(-3, 3, 45)
     want_w, want_lt, want_sq = weigh_np(poses, weights, ex, ey, f, -13.8)
     w = weights.copy()
-    lt, sq = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
-                               f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, np.empty(n))
+    lt, sq, beta = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
+                                     f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, np.empty((n, 2)))
     np.testing.assert_allclose(w, want_w, rtol=1e-6, atol=1e-15)
-    assert lt == pytest.approx(want_lt, rel=1e-9) and sq == pytest.approx(want_sq, rel=1e-6)
+    assert lt == pytest.approx(want_lt, rel=1e-9) and sq == pytest.approx(want_sq, rel=1e-6) and beta == 1.0
+    assert 1.0 / sq < 30  # random poses and a real map: very few survive untempered
+    # tempering: keep at least 300 effective particles with the largest exponent that does
+    w = weights.copy()
+    lt2, sq2, beta = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
+                                       f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 300.0, np.empty((n, 2)))
+    assert lt2 == pytest.approx(want_lt, rel=1e-9)  # the recovery statistic stays untempered
+    assert 0.0 < beta < 1.0 and 1.0 / sq2 >= 300
+    ll = log_likelihood_np(poses, ex, ey, f, -13.8)
+    lw = np.log(weights) + beta * ll
+    want = np.exp(lw - lw.max())
+    np.testing.assert_allclose(w, want / want.sum(), rtol=1e-6, atol=1e-15)
+    lw_more = np.log(weights) + 1.05 * beta * ll  # a slightly larger exponent would keep too few
+    e = np.exp(lw_more - lw_more.max())
+    e /= e.sum()
+    assert 1.0 / np.sum(e * e) < 300 * 1.02
 
 
 def test_likelihood_peaks_at_the_true_pose_and_penalises_walls():
@@ -193,14 +208,14 @@ def test_weigh_degenerate_inputs_never_give_nan():
     poses = np.zeros((n, 3))
     # all weights zero: restart uniform instead of 0/0
     w = np.zeros(n)
-    lt, sq = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
-                               f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, np.empty(n))
+    lt, sq, _ = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
+                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)))
     assert lt == -np.inf and np.allclose(w, 1 / n) and sq == pytest.approx(1 / n)
     # every particle far off the map: equal (tiny) likelihoods, finite result
     poses[:, 0] = 1e6
     w = np.full(n, 1 / n)
-    lt, sq = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
-                               f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, np.empty(n))
+    lt, sq, _ = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
+                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)))
     assert math.isfinite(lt) and np.allclose(w, 1 / n)
 
 
@@ -309,16 +324,22 @@ def test_cluster_estimate_handles_many_bins():
 # --- the filter object ----------------------------------------------------------------------------
 def test_particle_filter_initialisation_and_validation():
     f = LikelihoodField(room_grid())
-    cfg = AmclConfig(min_particles=50, max_particles=400, global_localization_particles=1000)
+    cfg = AmclConfig(min_particles=50, max_particles=400, global_localization_particles_per_m2=200,
+                     global_localization_max_particles=100000)
     pf = ParticleFilter(f, cfg, seed=1)
     pf.set_gaussian((1.0, 1.0, 3.1), np.diag([0.01, 0.04, 0.0]))
     p, w = pf.particles()
     assert p.shape == (400, 3) and w.sum() == pytest.approx(1.0)
     assert np.std(p[:, 0]) == pytest.approx(0.1, rel=0.15) and np.std(p[:, 1]) == pytest.approx(0.2, rel=0.15)
     assert np.all(np.abs(p[:, 2] - 3.1) < 1e-9)  # zero heading variance is allowed
-    pf.set_uniform()
+    pf.set_uniform()  # 200 per m^2 of free space, a dense set larger than max_particles
     p, _ = pf.particles()
-    assert p.shape == (1000, 3) and all(f.is_free(x, y) for x, y, _ in p)
+    assert p.shape[0] == pf.global_particle_count() == round(200 * f.n_free * 0.05 ** 2) > 400
+    assert pf.dense and pf.capacity >= p.shape[0] and all(f.is_free(x, y) for x, y, _ in p)
+    with pytest.raises(AmclError, match="dense"):
+        pf.estimate()
+    pf.weights[: pf.n] = 1.0 / pf.n
+    assert 50 <= pf.resample(0.0) <= 400 and not pf.dense and pf.capacity == 400  # memory released
     for bad, msg in [(np.eye(2), "3x3"), (np.diag([1, 1, -1.0]), "positive"), (np.array([[1, 2, 0], [0, 1, 0], [0, 0, 1.0]]), "symmetric"),
                      (np.diag([1, np.nan, 1]), "finite")]:
         with pytest.raises(AmclError, match=msg):

@@ -117,23 +117,46 @@ class ParticleFilter:
         self.field = field
         self.config = config
         self.rng = np.random.default_rng(seed)
-        self.capacity = max(config.max_particles, config.global_localization_particles)
-        cap = self.capacity
-        self.poses = np.zeros((cap, 3))
-        self.weights = np.zeros(cap)
         self.n = 0
-        self._scratch = np.empty(cap)
-        self._noise = np.empty((cap, 3))
+        self.capacity = 0
+        self.poses = np.zeros((0, 3))
+        self.weights = np.zeros(0)
+        self._alloc(config.max_particles)
+        # the histogram tables only ever hold <= max_particles entries (clusters, KLD draws)
         self._buf = np.empty((config.max_particles, 3))
-        self._keys = np.full(_table_size(cap), -1, dtype=np.int64)
+        self._keys = np.full(_table_size(config.max_particles), -1, dtype=np.int64)
         self._vals = np.zeros(self._keys.shape[0], dtype=np.int64)
-        self._bins = np.zeros((cap, 3), dtype=np.int64)
-        self._label = np.zeros(cap, dtype=np.int64)
-        self._rough_sd = np.zeros((cap, 3))
+        self._bins = np.zeros((config.max_particles, 3), dtype=np.int64)
+        self._label = np.zeros(config.max_particles, dtype=np.int64)
         self._inv_bxy = 1.0 / config.kld_bin_xy_m
         self._n_th = max(1, int(math.ceil(2.0 * math.pi / config.kld_bin_theta_rad)))
         self._inv_bth = self._n_th / (2.0 * math.pi)
         self._kld_z = statistics.NormalDist().inv_cdf(config.kld_z)
+
+    def _alloc(self, cap: int) -> None:
+        """(Re)size the per-particle arrays, keeping the current particles. A dense global spread
+        grows them (about 100 bytes a particle); the first resampling shrinks them back."""
+        poses, weights = self.poses[: self.n], self.weights[: self.n]
+        self.capacity = cap
+        self.poses = np.zeros((cap, 3))
+        self.weights = np.zeros(cap)
+        self.poses[: self.n] = poses
+        self.weights[: self.n] = weights
+        self._scratch = np.empty((cap, 2))
+        self._noise = np.empty((cap, 3))
+        self._rough_sd = np.zeros((cap, 3))
+
+    @property
+    def dense(self) -> bool:
+        """A global spread larger than max_particles, not yet resampled: too many particles to
+        cluster (and no cluster to speak of); the next update resamples it first."""
+        return self.n > self.config.max_particles
+
+    def global_particle_count(self) -> int:
+        c = self.config
+        area = self.field.n_free * self.field.grid.resolution ** 2
+        return int(min(max(round(c.global_localization_particles_per_m2 * area), c.max_particles),
+                       c.global_localization_max_particles))
 
     # --- initialisation ---------------------------------------------------------------------
     def set_gaussian(self, mean: Pose2, cov: np.ndarray, n: int | None = None) -> None:
@@ -148,17 +171,22 @@ class ParticleFilter:
         self._set(p)
 
     def set_uniform(self, n: int | None = None) -> None:
-        """Spread n particles (default global_localization_particles) over the free space."""
+        """Spread n particles over the free space (default: global_localization_particles_per_m2
+        of free area, within [max_particles, global_localization_max_particles])."""
         f = self.field
         if f.n_free == 0:
             raise AmclError("the map has no free cell to spread particles over")
-        n = self.config.global_localization_particles if n is None else int(n)
+        n = self.global_particle_count() if n is None else int(n)
         self._set(f.random_free_poses(self.rng, n))
 
     def _set(self, p: np.ndarray) -> None:
         n = p.shape[0]
-        if not 1 <= n <= self.capacity:
-            raise AmclError(f"particle count {n} outside [1, {self.capacity}]")
+        limit = max(self.config.max_particles, self.config.global_localization_max_particles)
+        if not 1 <= n <= limit:
+            raise AmclError(f"particle count {n} outside [1, {limit}]")
+        self.n = 0
+        if n > self.capacity or (n <= self.config.max_particles < self.capacity):
+            self._alloc(max(n, self.config.max_particles))
         self.poses[:n] = p
         self.weights[:n] = 1.0 / n
         self.n = n
@@ -171,14 +199,18 @@ class ParticleFilter:
         noise[:] = self.rng.standard_normal((self.n, 3)) if any(sd) else 0.0
         K.sample_motion(self.poses, self.n, rot1, trans, rot2, sd[0], sd[1], sd[2], self._noise)
 
-    def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float]:
-        """Measurement update with beam endpoints in base_link. Returns (log sum w p(z|x), N_eff)."""
+    def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float, float]:
+        """Measurement update with beam endpoints in base_link.
+
+        Returns (log sum w p(z|x), N_eff, tempering exponent beta)."""
         f = self.field
-        log_total, sq = K.weigh_particles(
+        # of at most max_particles: a dense global spread keeps its best few hundred hypotheses
+        min_n_eff = self.config.tempering_min_n_eff_fraction * min(self.n, self.config.max_particles)
+        log_total, sq, beta = K.weigh_particles(
             self.poses, self.weights, self.n, ex, ey, ex.shape[0], f.log_pz, f.free,
             f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside,
-            self.config.nonfree_log_penalty, self._scratch)
-        return float(log_total), 1.0 / sq
+            self.config.nonfree_log_penalty, min_n_eff, self._scratch)
+        return float(log_total), 1.0 / sq, float(beta)
 
     def resample(self, p_random: float) -> int:
         """KLD resampling; call ``estimate()`` first (it computes the roughening spreads)."""
@@ -196,6 +228,13 @@ class ParticleFilter:
             rand_jit = np.empty((0, 3))
         rough = c.roughening_k > 0.0
         rough_noise = self.rng.standard_normal((n_max, 3)) if rough else np.empty((0, 3))
+        if rough and self.dense:
+            # one uniform spread: Gordon's jitter from the whole set (estimate() skips dense sets)
+            p = self.poses[: self.n]
+            r = min(1.0, float(np.hypot(np.mean(np.cos(p[:, 2])), np.mean(np.sin(p[:, 2])))))
+            sd_t = min(math.pi, math.sqrt(-2.0 * math.log(r))) if r > 1e-12 else math.pi
+            f_k = c.roughening_k * math.sqrt(12.0) * self.n ** (-1.0 / 3.0)
+            self._rough_sd[: self.n] = f_k * np.array([np.std(p[:, 0]), np.std(p[:, 1]), sd_t])
         u1, u2 = self.rng.random(2)
         self._keys.fill(-1)
         m = K.kld_resample(
@@ -206,10 +245,16 @@ class ParticleFilter:
             self._keys, self._buf, self.poses)
         self.n = int(m)
         self.weights[: self.n] = 1.0 / self.n
+        if self.capacity > n_max:
+            self._alloc(n_max)  # release the dense spread's memory
         return self.n
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray, int, float]:
-        """(mean, covariance 3x3, number of clusters, weight of the chosen cluster)."""
+        """(mean, covariance 3x3, number of clusters, weight of the chosen cluster).
+
+        Also computes the per-particle roughening spreads the next ``resample`` uses."""
+        if self.dense:
+            raise AmclError("a dense global spread has no estimate before its first resampling")
         mean = np.zeros(3)
         cov = np.zeros((3, 3))
         self._keys.fill(-1)
@@ -236,6 +281,7 @@ class UpdateResult:
     w_slow: float
     w_fast: float
     p_random: float
+    beta: float  # likelihood tempering exponent of this update (1: none)
     duration_s: float
     localized: bool
 
@@ -304,8 +350,8 @@ class Amcl:
     def _reset_filter_state(self) -> None:
         self.w_slow = self.w_fast = 0.0
         self.force_update = True
-        mean, cov, _, _ = self.pf.estimate()  # type: ignore[union-attr]
-        if self.last_odom is not None:
+        if self.last_odom is not None and not self.pf.dense:  # type: ignore[union-attr]
+            mean, _, _, _ = self.pf.estimate()  # type: ignore[union-attr]
             self.map_odom = compose(tuple(mean), inverse(self.last_odom))
 
     # --- the filter step --------------------------------------------------------------------
@@ -332,9 +378,10 @@ class Amcl:
         self.last_odom = odom_pose
         self.force_update = False
         nb = int(ex.shape[0])
+        beta = 1.0
         n_eff = 1.0 / float(np.sum(pf.weights[: pf.n] ** 2))
         if nb > 0:
-            log_total, n_eff = pf.weigh(ex, ey)
+            log_total, n_eff, beta = pf.weigh(ex, ey)
             if math.isfinite(log_total):
                 w_avg = math.exp(log_total / nb)  # per-beam geometric mean: independent of nb
                 if self.w_slow == 0.0:
@@ -345,22 +392,28 @@ class Amcl:
                     self.w_fast = w_avg
                 else:
                     self.w_fast += c.recovery_alpha_fast * (w_avg - self.w_fast)
-        mean, cov, ncl, _ = pf.estimate()
         self.updates += 1
         p_random = 0.0
         if c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0 and self.w_slow > 0.0:
             p_random = max(0.0, 1.0 - self.w_fast / self.w_slow)
         resampled = False
-        if nb > 0 and self.updates % c.resample_interval == 0:
-            if (not c.selective_resampling) or n_eff < 0.5 * pf.n or pf.n > c.max_particles or p_random > 0.0:
-                pf.resample(p_random)
-                resampled = True
+        if pf.dense:  # a global spread: resample it down to [min, max] first, then estimate
+            pf.resample(0.0)
+            resampled = True
+            mean, cov, ncl, _ = pf.estimate()
+        else:
+            # the estimate comes from the weighted set (lower variance than after resampling)
+            mean, cov, ncl, _ = pf.estimate()
+            if nb > 0 and self.updates % c.resample_interval == 0:
+                if (not c.selective_resampling) or n_eff < 0.5 * pf.n or p_random > 0.0:
+                    pf.resample(p_random)
+                    resampled = True
         pose = (float(mean[0]), float(mean[1]), float(mean[2]))
         self.map_odom = compose(pose, inverse(odom_pose))
         res = UpdateResult(
             pose=pose, covariance=cov, map_odom=self.map_odom, odom_pose=odom_pose, particles=pf.n,
             n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
-            w_fast=self.w_fast, p_random=p_random, duration_s=time.perf_counter() - t0,
+            w_fast=self.w_fast, p_random=p_random, beta=beta, duration_s=time.perf_counter() - t0,
             localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff)
         self.last_result = res
         return res
@@ -383,7 +436,7 @@ def warm_up() -> None:
     data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = 100
     data[8:12, 14:18] = 100
     grid = OccupancyGrid(data, 0.1, (-1.0, -1.0, 0.0))
-    cfg = AmclConfig(min_particles=20, max_particles=60, global_localization_particles=80, seed=0)
+    cfg = AmclConfig(min_particles=20, max_particles=60, global_localization_max_particles=80, seed=0)
     amcl = Amcl(cfg, (0.05, 0.0, 0.0), seed=0)
     amcl.set_map(grid)
     bearings = np.linspace(-math.pi, math.pi, 32, endpoint=False)

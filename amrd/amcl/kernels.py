@@ -155,8 +155,30 @@ def sample_motion(poses, n, rot1, trans, rot2, sd_rot1, sd_trans, sd_rot2, noise
 # measurement model
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
+def _normalise(scratch, n, beta, weights):
+    """weights = normalised exp(log w + beta * log p); returns (log sum, sum of squares)."""
+    best = -np.inf
+    for i in range(n):
+        lw = scratch[i, 1] + beta * scratch[i, 0]
+        if lw > best:
+            best = lw
+    total = 0.0
+    for i in range(n):
+        lw = scratch[i, 1] + beta * scratch[i, 0]
+        e = math.exp(lw - best) if lw > -np.inf else 0.0
+        weights[i] = e
+        total += e
+    sq = 0.0
+    inv = 1.0 / total
+    for i in range(n):
+        weights[i] *= inv
+        sq += weights[i] * weights[i]
+    return best + math.log(total), sq
+
+
+@njit(cache=True, nogil=True)
 def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw, sin_yaw,
-                    inv_res, log_pz_outside, log_nonfree, scratch):
+                    inv_res, log_pz_outside, log_nonfree, min_n_eff, scratch):
     """Multiply weights[0:n] by the likelihood-field probability of the beams and normalise.
 
     ``ex, ey`` (nb): beam endpoints in base_link (laser mount and bearing already applied).
@@ -164,17 +186,26 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
     ``log_pz_outside``. A particle whose own cell is not free (``free`` uint8) is multiplied by
     exp(log_nonfree): a robot cannot stand inside a wall or in unknown space.
 
-    Returns (log of sum_i w_i * p(z | x_i) before normalisation, sum of squared new weights);
-    the first is the filter's estimate of the measurement likelihood (recovery averages), the
-    second gives the effective sample size 1 / sum w^2.
+    Adaptive tempering: if the weighted set would keep fewer than ``min_n_eff`` effective
+    particles, the likelihood is raised to the largest power beta in [0, 1] that keeps that many
+    (bisection). This only happens when the posterior is far narrower than the particle spacing
+    -- the first scans of a global localization, a kidnapping -- where the full product of the
+    beams would bet everything on the one particle that happens to lie closest (often in the
+    wrong place). 0 disables it.
+
+    ``scratch`` (>= n, 2) float64. Returns (log of sum_i w_i p(z | x_i) at beta = 1, the filter's
+    estimate of the measurement likelihood for the recovery averages; sum of the squared new
+    weights, so N_eff = 1 / it; beta).
     """
     h, w = log_pz.shape
-    best = -np.inf
+    any_weight = False
     for i in range(n):
         wi = weights[i]
         if wi <= 0.0:
-            scratch[i] = -np.inf
+            scratch[i, 0] = 0.0
+            scratch[i, 1] = -np.inf
             continue
+        any_weight = True
         dx = poses[i, 0] - ox
         dy = poses[i, 1] - oy
         gx = (cos_yaw * dx + sin_yaw * dy) * inv_res  # particle in grid cells
@@ -196,25 +227,29 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
                 ll += log_pz_outside
             else:
                 ll += log_pz[row, col]
-        lw = math.log(wi) + ll
-        scratch[i] = lw
-        if lw > best:
-            best = lw
-    if best == -np.inf:  # every weight was zero: nothing to learn, restart uniform
+        scratch[i, 0] = ll
+        scratch[i, 1] = math.log(wi)
+    if not any_weight:  # every weight was zero: nothing to learn, restart uniform
         for i in range(n):
             weights[i] = 1.0 / n
-        return -np.inf, 1.0 / n
-    total = 0.0
-    for i in range(n):
-        e = math.exp(scratch[i] - best) if scratch[i] > -np.inf else 0.0
-        weights[i] = e
-        total += e
-    sq = 0.0
-    inv = 1.0 / total
-    for i in range(n):
-        weights[i] *= inv
-        sq += weights[i] * weights[i]
-    return best + math.log(total), sq
+        return -np.inf, 1.0 / n, 1.0
+    log_total, sq = _normalise(scratch, n, 1.0, weights)
+    beta = 1.0
+    if min_n_eff > 0.0 and n > min_n_eff and 1.0 / sq < min_n_eff:
+        lo = 0.0
+        hi = 1.0
+        for _ in range(40):  # beta to 2 %: N_eff is smooth in beta, no need for more
+            mid = 0.5 * (lo + hi)
+            _, sq_mid = _normalise(scratch, n, mid, weights)
+            if 1.0 / sq_mid >= min_n_eff:
+                lo = mid
+            else:
+                hi = mid
+            if hi - lo < 0.02 * hi:
+                break
+        beta = lo
+        _, sq = _normalise(scratch, n, beta, weights)
+    return log_total, sq, beta
 
 
 # --------------------------------------------------------------------------------------------

@@ -42,12 +42,18 @@ class AmclConfig(Section):
     odom_alpha4: float = Field(0.2, ge=0, description="translation noise from rotation")
     initial_pose: InitialPose = Field(default_factory=InitialPose)
     global_localization_at_start: bool = Field(False, description="spread particles over all free space at start")
-    global_localization_particles: int = Field(
-        100000, ge=10, description="particles spread by global localization; the first resampling "
-        "brings the set back within [min_particles, max_particles] (one dense importance-sampling step)")
+    global_localization_particles_per_m2: float = Field(
+        100.0, gt=0, description="density of the global spread over the free area (particles per m^2); "
+        "the first update weighs them all and resamples down to [min_particles, max_particles]")
+    global_localization_max_particles: int = Field(
+        1_000_000, ge=10, description="cap on the global spread (about 100 bytes and 60 lookups each, once)")
     roughening_k: float = Field(
         0.2, ge=0, description="resampling jitter K * extent * n^(-1/3) per cluster (Gordon et al. 1993); "
         "keeps a posterior narrower than the particle spacing from collapsing onto one particle (0 disables)")
+    tempering_min_n_eff_fraction: float = Field(
+        0.02, ge=0, lt=1, description="temper the likelihood (power beta < 1) when fewer than this fraction of "
+        "the particles would stay effective: keeps hypotheses alive while the posterior is narrower than the "
+        "particle spacing (global localization, kidnapping); 0 disables")
     nonfree_log_penalty: float = Field(
         -13.8, le=0, description="log-weight added to a particle standing in an occupied, unknown or "
         "off-map cell (-13.8 = factor 1e-6; 0 disables)")

@@ -1,0 +1,207 @@
+"""AMCL end to end on synthetic drives: tracking accuracy and covariance consistency on the seed's
+test route, global localization (seed room and hospital floor), kidnapped robot, map changes.
+
+Truth: a unicycle following waypoints at 10 Hz; odometry: the true increments with a 2 % scale
+error, 1 deg/m heading drift and per-step noise (the scan matcher as virtual odometry); scans:
+exact ray casting in the true map with RPLIDAR A3 range noise (1 / 2 / 2.5 %) and 5 % dropouts.
+All seeds fixed.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amrd.amcl import Amcl, LikelihoodField, warm_up
+from amrd.amcl import kernels as K
+from amrd.amcl.evaluation import DriftingOdometry, NoisyLidar, drive_route, inside_ellipse, pose_errors
+from amrd.config.amcl import AmclConfig
+from amrd.maps import load_map
+from amrd.maps.grid import OccupancyGrid
+from amrd.sim.raycast import RayCaster
+
+MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
+MOUNT = (0.10, 0.0, 0.0)  # config.robot.laser default
+SEED_ROUTE = [(1.0, 0.3), (3.3, 0.4), (3.8, 1.4), (3.8, 2.8)]  # start (0, 0) -> below the obstacle -> goal
+
+
+@pytest.fixture(scope="module")
+def room() -> OccupancyGrid:
+    return load_map(MAPS / "seed_room.yaml").grid
+
+
+@pytest.fixture(scope="module")
+def hospital() -> OccupancyGrid:
+    return load_map(MAPS / "hospital_floor.yaml").grid
+
+
+class Drive:
+    """Feeds a truth trajectory to the localizer through drifting odometry and a noisy LiDAR."""
+
+    def __init__(self, amcl: Amcl, grid: OccupancyGrid, seed: int, beams: int = 720) -> None:
+        rng = np.random.default_rng(seed)
+        self.amcl = amcl
+        self.odo = DriftingOdometry(rng)
+        self.lidar = NoisyLidar(RayCaster(grid), rng, beams=beams, mount=MOUNT)
+        self.rows: list[tuple[int, np.ndarray, object]] = []
+        self.steps = 0
+
+    def run(self, truth: np.ndarray, *, kidnapped: bool = False) -> list[tuple[int, np.ndarray, object]]:
+        """Drive the trajectory; ``kidnapped``: its first pose is a teleport the odometry misses."""
+        out = []
+        for k in range(len(truth)):
+            if k > 0:
+                self.odo.step(tuple(truth[k - 1]), tuple(truth[k]))
+            ranges, bearings = self.lidar.scan(tuple(truth[k]))
+            res = self.amcl.update(self.odo.pose, ranges, bearings)
+            self.steps += 1
+            if res is not None:
+                out.append((k, truth[k], res))
+        self.rows += out
+        return out
+
+
+def _summary(rows):
+    est = np.array([r.pose for _, _, r in rows])
+    tru = np.array([t for _, t, _ in rows])
+    pos, head = pose_errors(est, tru)
+    inside = np.array([inside_ellipse(r.pose[:2], r.covariance[:2, :2], t[:2]) for _, t, r in rows])
+    return pos, head, inside
+
+
+@pytest.mark.parametrize("seed,beams,noise", [(11, 720, 1.0), (12, 360, 1.0), (13, 1000, 1.5)])
+def test_tracking_the_seed_route_is_accurate_and_consistent(room, seed, beams, noise):
+    cfg = AmclConfig(seed=seed)
+    amcl = Amcl(cfg, MOUNT, seed=seed)
+    amcl.set_map(room)  # seed default: start at the map origin, sigma 0.25 m / 0.2 rad
+    drive = Drive(amcl, room, seed, beams)
+    drive.lidar.noise_scale = noise
+    truth = drive_route(SEED_ROUTE, (0.0, 0.0, 0.0))
+    rows = drive.run(truth)
+    pos, head, inside = _summary(rows)
+    n = np.array([r.particles for _, _, r in rows])
+    print(f"\nseed route, {beams} beams, noise x{noise}: {len(rows)} updates of {len(truth)} scans, "
+          f"mean position error {100 * pos.mean():.2f} cm (max {100 * pos.max():.2f}), mean heading error "
+          f"{math.degrees(head.mean()):.3f} deg, truth inside the 95 % ellipse {100 * inside.mean():.1f} %, "
+          f"particles {n.min()}..{n.max()}")
+    assert len(rows) > 0.9 * len(truth)  # update_min_d 1 cm: nearly every scan updates
+    assert np.hypot(*(truth[-1][:2] - np.array([3.8, 2.8]))) < 0.06  # the route reached the seed's goal
+    assert pos.mean() <= 0.03
+    assert math.degrees(head.mean()) <= 1.0
+    assert inside.mean() >= 0.90
+    assert np.all((n >= cfg.min_particles) & (n <= cfg.max_particles))  # KLD bounds
+    assert rows[-1][2].localized
+
+
+def test_global_localization_in_the_seed_room(room):
+    cfg = AmclConfig(global_localization_at_start=True, seed=21)
+    amcl = Amcl(cfg, MOUNT, seed=21)
+    amcl.set_map(room)
+    n0 = amcl.pf.n
+    assert n0 == max(cfg.max_particles, round(cfg.global_localization_particles_per_m2 * amcl.field.n_free * 0.05 ** 2))
+    drive = Drive(amcl, room, 21)
+    truth = drive_route(SEED_ROUTE, (0.0, 0.0, 0.0))
+    rows = drive.run(truth[:60])
+    pos, _, _ = _summary(rows)
+    converged = next(i + 1 for i in range(len(pos)) if np.all(pos[i:] < 0.2))
+    print(f"\nseed room global localization: error < 0.2 m from update {converged} on; "
+          f"error after 60 updates {100 * pos[-1]:.1f} cm; first update {1e3 * rows[0][2].duration_s:.0f} ms "
+          f"with {n0} particles")
+    assert not rows[0][2].localized  # one scan of a uniform cloud is not a localization
+    assert converged <= 20
+    assert pos[-1] < 0.05 and rows[-1][2].localized
+    assert all(cfg.min_particles <= r.particles <= cfg.max_particles for _, _, r in rows)
+
+
+def test_global_localization_on_the_hospital_floor(hospital):
+    # start in the lobby where the middle corridors cross (four pillars), heading east down the corridor
+    start = (50.0, 51.0, 0.3)
+    cfg = AmclConfig(global_localization_at_start=True, seed=31)
+    amcl = Amcl(cfg, MOUNT, seed=31)
+    amcl.set_map(hospital)
+    drive = Drive(amcl, hospital, 31)
+    truth = drive_route([(56.0, 51.5), (70.0, 51.0)], start)
+    rows = drive.run(truth[:80])
+    pos, _, _ = _summary(rows)
+    converged = next((i + 1 for i in range(len(pos)) if np.all(pos[i:] < 0.2)), None)
+    print(f"\nhospital global localization from {start}: {amcl.field.n_free} free cells, error < 0.2 m from "
+          f"update {converged} on, error after {len(rows)} updates {100 * pos[-1]:.1f} cm")
+    assert converged is not None and converged <= 60
+    assert pos[-1] < 0.1
+
+
+@pytest.mark.parametrize("recovery", [True, False])
+def test_kidnapped_robot_recovers_only_with_recovery_on(room, recovery):
+    kw = {} if recovery else {"recovery_alpha_slow": 0.0, "recovery_alpha_fast": 0.0}
+    cfg = AmclConfig(seed=41, **kw)
+    amcl = Amcl(cfg, MOUNT, seed=41)
+    amcl.set_map(room)
+    drive = Drive(amcl, room, 41)
+    before = drive.run(drive_route([(1.0, 0.0), (1.0, 0.6)], (0.0, 0.0, 0.0)))
+    assert _summary(before)[0][-1] < 0.05
+    last = before[-1][1]
+    # teleport by 2 m and 90 deg; the odometry does not see it
+    kidnap = (last[0] + 2.0, last[1], last[2] + math.pi / 2)
+    assert amcl.field.is_free(kidnap[0], kidnap[1])
+    after = drive.run(drive_route([(3.8, 1.0), (3.8, 2.8), (2.0, 3.0), (0.3, 3.0)], kidnap), kidnapped=True)
+    pos, _, _ = _summary(after)
+    t = np.array([k for k, _, _ in after]) / 10.0  # seconds of driving since the teleport
+    assert pos[0] > 1.5  # the filter was really lost
+    back = next((t[i] for i in range(len(pos)) if np.all(pos[i:] < 0.2)), None)
+    print(f"\nkidnapped (recovery {'on' if recovery else 'off'}): back within 0.2 m after {back} s of "
+          f"{t[-1]:.1f} s driving; max p_random {max(r.p_random for _, _, r in after):.3f}")
+    if recovery:
+        assert back is not None and back < 10.0
+        assert max(r.particles for _, _, r in after) > cfg.min_particles  # KLD grew the set while lost
+    else:
+        assert back is None or back > 10.0
+
+
+def test_a_map_change_rebuilds_the_field_and_keeps_tracking(room):
+    amcl = Amcl(AmclConfig(seed=51), MOUNT, seed=51)
+    amcl.set_map(room)
+    first = amcl.field
+    changed = room.data.copy()
+    r, c = room.world_to_cell(0.8, 2.8)
+    changed[int(r) - 4:int(r) + 4, int(c) - 4:int(c) + 4] = 100  # a new cabinet
+    new_grid = OccupancyGrid(changed, room.resolution, room.origin)
+    drive = Drive(amcl, room, 51)
+    truth = drive_route(SEED_ROUTE, (0.0, 0.0, 0.0))
+    drive.run(truth[:40])
+    n_before = amcl.pf.n
+    amcl.set_map(new_grid)
+    assert amcl.field is not first and amcl.field.grid is new_grid
+    assert amcl.field.distance[int(r), int(c)] > 0  # inside the new obstacle, to its surface
+    assert first.distance[int(r), int(c)] > 0.5 > amcl.field.distance[int(r) + 6, int(c)]
+    assert amcl.pf.n == n_before and amcl.force_update
+    drive.lidar.caster = RayCaster(new_grid)  # the world changed too
+    rows = drive.run(truth[40:120])
+    pos, _, _ = _summary(rows)
+    assert pos.mean() < 0.03
+
+
+def test_warm_up_compiles_every_kernel_for_the_production_types(room):
+    warm_up()
+    kernels = [K.sample_motion, K.weigh_particles, K.kld_resample, K.cluster_estimate, K.distance_tables]
+    before = [len(k.signatures) for k in kernels]
+    assert all(b >= 1 for b in before)
+    amcl = Amcl(AmclConfig(seed=61), MOUNT, seed=61)
+    amcl.set_map(room)
+    Drive(amcl, room, 61).run(drive_route(SEED_ROUTE, (0.0, 0.0, 0.0))[:20])
+    amcl.global_localization()
+    Drive(amcl, room, 62).run(drive_route(SEED_ROUTE, (0.0, 0.0, 0.0))[:5])
+    assert [len(k.signatures) for k in kernels] == before  # nothing compiled after the warm-up
+
+
+def test_field_of_a_map_without_free_space_refuses_global_localization():
+    grid = OccupancyGrid(np.full((10, 10), 100, np.int8), 0.1)
+    amcl = Amcl(AmclConfig(), MOUNT, seed=1)
+    amcl.set_map(grid)
+    assert LikelihoodField(grid).n_free == 0
+    from amrd.amcl import AmclError
+
+    with pytest.raises(AmclError, match="no free cell"):
+        amcl.global_localization()

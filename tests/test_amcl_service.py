@@ -1,0 +1,239 @@
+"""The amcl service: request parsing, odometry association, and the whole service over a real zenoh
+loopback session (map in, odom + scans in, amcl/pose, tf/map_odom, pose, particles and the two
+queryables out)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import structlog
+
+from amrd.amcl import TOO_OLD, WAIT, AmclError, OdomBuffer
+from amrd.amcl.evaluation import DriftingOdometry, NoisyLidar, drive_route
+from amrd.config import config_from_dict
+from amrd.geometry import compose
+from amrd.maps import load_map
+from amrd.messages.types import LaserScan, OccupancyGridMsg, ParticleCloud, Pose, Transform
+from amrd.service import HealthCounters, ServiceContext
+from amrd.services.amcl import AmclService, grid_from_msg, parse_initial_pose
+from amrd.sim.raycast import RayCaster
+
+MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
+DEFAULT_COV = np.diag([0.0625, 0.0625, 0.04])
+
+
+# --- pure parts -----------------------------------------------------------------------------------
+def test_parse_initial_pose_accepts_good_requests():
+    pose, cov = parse_initial_pose({"x": 1, "y": 2.5, "theta": -0.3}, DEFAULT_COV)
+    assert pose == (1.0, 2.5, -0.3) and cov is DEFAULT_COV
+    _, cov = parse_initial_pose({"x": 1, "y": 2, "theta": 0, "cov": [0.1, 0, 0, 0, 0.1, 0, 0, 0, 0.05]}, DEFAULT_COV)
+    assert cov.shape == (3, 3) and cov[2, 2] == 0.05
+    _, cov = parse_initial_pose({"x": 1, "y": 2, "theta": 0, "cov": [[0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.05]]}, DEFAULT_COV)
+    assert cov[0, 0] == 0.1
+
+
+@pytest.mark.parametrize("req,msg", [
+    ([1, 2, 3], "must be a map"),
+    ({"x": 1, "y": 2}, "missing 'theta'"),
+    ({"x": "1", "y": 2, "theta": 0}, "'x' must be a finite number"),
+    ({"x": True, "y": 2, "theta": 0}, "'x' must be a finite number"),
+    ({"x": 1, "y": float("nan"), "theta": 0}, "'y' must be a finite number"),
+    ({"x": 1, "y": 2, "theta": 0, "z": 0}, "unknown key"),
+    ({"x": 1, "y": 2, "theta": 0, "cov": [1, 2]}, "cov must be 3x3"),
+    ({"x": 1, "y": 2, "theta": 0, "cov": "big"}, "cov must be"),
+    ({"x": 1, "y": 2, "theta": 0, "cov": [[1, 2], [3]]}, "cov must be"),
+])
+def test_parse_initial_pose_names_what_is_wrong(req, msg):
+    with pytest.raises(AmclError, match=msg):
+        parse_initial_pose(req, DEFAULT_COV)
+
+
+def test_odom_buffer_interpolates_and_says_when_to_wait():
+    buf = OdomBuffer(maxlen=4)
+    assert buf.lookup(1.0) == WAIT
+    buf.add(1.0, (0.0, 0.0, 3.0))
+    buf.add(2.0, (1.0, 2.0, -3.0))  # crosses +-pi: interpolate the short way
+    x, y, th = buf.lookup(1.5)
+    assert (x, y) == pytest.approx((0.5, 1.0)) and abs(abs(th) - math.pi) < 1e-9
+    assert buf.lookup(2.0) == (1.0, 2.0, -3.0)
+    assert buf.lookup(2.0005) == (1.0, 2.0, -3.0)  # within the stamp tolerance
+    assert buf.lookup(2.1) == WAIT
+    assert not buf.add(1.5, (9.0, 9.0, 0.0))  # out of order: ignored
+    for t in (3.0, 4.0, 5.0):
+        buf.add(t, (t, 0.0, 0.0))
+    assert len(buf) == 4 and buf.lookup(1.2) == TOO_OLD
+    with pytest.raises(ValueError, match="finite"):
+        buf.add(6.0, (float("inf"), 0.0, 0.0))
+    with pytest.raises(ValueError, match="maxlen"):
+        OdomBuffer(maxlen=1)
+
+
+def test_grid_from_msg_refuses_a_broken_map():
+    msg = OccupancyGridMsg(stamp=0.0, resolution=0.0, origin_x=0.0, origin_y=0.0, data=np.zeros((3, 3), np.int8))
+    with pytest.raises(AmclError, match="resolution"):
+        grid_from_msg(msg)
+
+
+# --- the service over zenoh ----------------------------------------------------------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _map_msg(grid, name="seed_room") -> OccupancyGridMsg:
+    return OccupancyGridMsg(stamp=0.0, frame_id="map", resolution=grid.resolution, origin_x=grid.origin[0],
+                            origin_y=grid.origin[1], origin_yaw=grid.origin[2], data=grid.data, name=name)
+
+
+async def _until(pred, timeout: float, what: str, poll: float = 0.02) -> None:
+    async def loop():
+        while not pred():
+            await asyncio.sleep(poll)
+    try:
+        await asyncio.wait_for(loop(), timeout)
+    except asyncio.TimeoutError:
+        raise AssertionError(f"timed out waiting for {what}") from None
+
+
+async def _drain(sub) -> list:
+    """Every message received so far on a subscription."""
+    out = []
+    while sub.pending():
+        out.append(await sub.get(timeout=1.0))
+    return out
+
+
+async def test_amcl_service_over_zenoh_loopback():
+    bus_mod = pytest.importorskip("amrd.bus")
+    from amrd.clock import Clock
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    config = config_from_dict({
+        "bus": {"listen": [endpoint], "multicast_scouting": False},
+        "amcl": {"seed": 5, "particles_publish_every": 2, "particles_publish_max": 200},
+    })
+    room = load_map(MAPS / "seed_room.yaml").grid
+    daemon_bus = bus_mod.Bus(config)
+    client = None
+    task = None
+    svc = None
+    try:
+        client = bus_mod.Bus.client(endpoint)
+        ctx = ServiceContext(name="amcl", config=config, bus=daemon_bus, clock=Clock(),
+                             log=structlog.get_logger("amcl"), health=HealthCounters())
+        svc = AmclService(ctx)
+        await asyncio.wait_for(svc.start(), 60)
+        task = asyncio.create_task(svc.run())
+        amcl_pose = client.subscribe("amcl/pose", Pose, maxsize=1000)
+        tf = client.subscribe("tf/map_odom", Transform, maxsize=1000)
+        pose = client.subscribe("pose", Pose, maxsize=1000)
+        particles = client.subscribe("amcl/particles", ParticleCloud, maxsize=100)
+        await asyncio.sleep(0.3)  # let the subscriptions reach the daemon's session
+
+        # before any map: a well-formed initial pose is refused with a reason
+        reply = await client.query("amcl/initial_pose", {"x": 0.0, "y": 0.0, "theta": 0.0}, timeout=5)
+        assert reply == {"ok": False, "error": "no map yet"}
+
+        async def publish_map(msg, key, n):
+            await _until(lambda: (client.publish("map", msg), svc.health.counters.get(key, 0) >= n)[1], 20, key, 0.2)
+
+        await publish_map(_map_msg(room), "maps", 1)
+        assert svc.health.counters["field_build_ms"] > 0
+
+        # malformed requests get ok: false naming the problem, never an exception
+        for req, frag in [({"x": "a", "y": 0, "theta": 0}, "'x'"), ({"x": 0}, "missing"),
+                          ({"x": 0, "y": 0, "theta": 0, "cov": [1]}, "cov")]:
+            reply = await client.query("amcl/initial_pose", req, timeout=5)
+            assert reply["ok"] is False and frag in reply["error"]
+        reply = await client.query("amcl/global_localization", {"now": True}, timeout=5)
+        assert reply["ok"] is False and "empty request" in reply["error"]
+
+        rng = np.random.default_rng(9)
+        odo = DriftingOdometry(rng)
+        lidar = NoisyLidar(RayCaster(room), rng, beams=720, mount=(0.10, 0.0, 0.0))
+        truth = drive_route([(1.0, 0.3), (3.3, 0.4), (3.8, 1.4), (3.8, 2.8)], (0.0, 0.0, 0.0))
+        odom_at: dict[float, tuple] = {}
+        truth_at: dict[float, np.ndarray] = {}
+
+        async def drive(k0: int, k1: int):
+            for k in range(k0, k1):
+                stamp = 1000.0 + 0.1 * k
+                if k > 0:
+                    odo.step(tuple(truth[k - 1]), tuple(truth[k]))
+                r, b = lidar.scan(tuple(truth[k]))
+                # the scan first, its odometry just after (the scan matcher's order)
+                client.publish("scan", LaserScan(stamp=stamp, angle=b, range=r, quality=np.full(r.size, 47, np.uint8),
+                                                 time_offset=np.zeros(r.size, np.float32)))
+                await asyncio.sleep(0.005)
+                client.publish("odom", Pose(stamp=stamp, frame_id="odom", x=odo.pose[0], y=odo.pose[1], theta=odo.pose[2]))
+                odom_at[round(stamp, 3)] = odo.pose
+                truth_at[round(stamp, 3)] = truth[k]
+                await _until(lambda: svc.odom.newest is not None and svc.odom.newest[0] >= stamp - 1e-9, 10, "odom")
+                await asyncio.sleep(0.01)
+
+        await drive(0, 60)
+        await _until(lambda: svc.health.counters.get("updates", 0) >= 50, 20, "filter updates")
+        poses = await _drain(amcl_pose)
+        tfs = await _drain(tf)
+        conts = await _drain(pose)
+        clouds = await _drain(particles)
+        assert len(poses) >= 50 and len(tfs) == len(poses)
+        last = poses[-1]
+        t = truth_at[round(last.stamp, 3)]
+        assert last.frame_id == "map" and math.hypot(last.x - t[0], last.y - t[1]) < 0.05
+        assert last.covariance.shape == (3, 3) and np.all(np.linalg.eigvalsh(last.covariance) >= -1e-12)
+        # compose(T_map_odom, T_odom_base) is the AMCL pose, for every update
+        for p, tr in zip(poses, tfs):
+            assert (tr.parent, tr.child) == ("map", "odom") and tr.stamp == p.stamp
+            c = compose(tr.xyt, odom_at[round(p.stamp, 3)])
+            assert c == pytest.approx(p.xyt, abs=1e-9)
+        # the continuous pose at odometry rate: latest correction applied to each odom message
+        assert len(conts) >= 55 and all(m.frame_id == "map" for m in conts)
+        ct = truth_at[round(conts[-1].stamp, 3)]
+        assert math.hypot(conts[-1].x - ct[0], conts[-1].y - ct[1]) < 0.06
+        assert clouds and all(c.poses.shape[0] <= 200 and c.weights.shape == (c.poses.shape[0],) for c in clouds)
+        h = svc.health.counters
+        assert h["localized"] is True and 500 <= h["particles"] <= 5000 and h["n_eff"] > 0
+        assert {"w_slow", "w_fast", "update_ms", "beams"} <= set(h)
+
+        # kidnap the filter with a wrong initial pose, then ask for global localization
+        reply = await client.query("amcl/initial_pose", {"x": 0.5, "y": 3.0, "theta": 2.0,
+                                                         "cov": [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]]}, timeout=5)
+        assert reply == {"ok": True}
+        await drive(60, 64)
+        await asyncio.sleep(0.2)
+        wrong = (await _drain(amcl_pose))[-1]
+        assert math.hypot(wrong.x - 0.5, wrong.y - 3.0) < 0.5  # it believed the operator
+        reply = await client.query("amcl/global_localization", {}, timeout=10)
+        assert reply == {"ok": True}
+        await drive(64, 100)
+        await asyncio.sleep(0.3)
+        back = (await _drain(amcl_pose))[-1]
+        bt = truth_at[round(back.stamp, 3)]
+        assert math.hypot(back.x - bt[0], back.y - bt[1]) < 0.2
+
+        # the same map again changes nothing; a changed map rebuilds the field
+        await publish_map(_map_msg(room), "maps_unchanged", 1)
+        changed = room.data.copy()
+        changed[10:14, 10:14] = 100
+        await publish_map(_map_msg(type(room)(changed, room.resolution, room.origin), "changed"), "maps", 2)
+        assert svc.health.counters["map"] == "changed"
+        # garbage on a subscribed topic is counted by the bus and skipped
+        client.publish_bytes("scan", b"\x00garbage")
+        await drive(100, 110)
+        assert not task.done()
+    finally:
+        if task is not None:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+        if svc is not None:
+            await svc.stop()
+        if client is not None:
+            client.close()
+        daemon_bus.close()

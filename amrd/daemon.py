@@ -89,6 +89,7 @@ class Daemon:
         self._status_q: Queryable | None = None
         self._stopped = False
         self._start_lock = asyncio.Lock()
+        self._last_summary = ""
 
     # --- public API -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -123,9 +124,9 @@ class Daemon:
                 (_log.info if ok else _log.error)("service started" if ok else "service did not start",
                                                   service=name, state=runner.state)
             self.state = "running"
+            summary = self._summary()
+            self._last_summary = summary
             failed = [n for n, r in self.runners.items() if r.state not in ("running", "degraded", "stopped")]
-            summary = f"running {len(self.runners) - len(failed)}/{len(self.runners)} services" + (
-                f"; not running: {', '.join(failed)}" if failed else "")
             # Every start() returned (numba kernels are warm): now systemd may consider us up.
             self.notifier.ready(status=summary)
             self._publish_health()
@@ -248,12 +249,28 @@ class Daemon:
         self.bus.publish(f"health/{DAEMON_HEALTH_NAME}", Health(stamp=stamp, service=DAEMON_HEALTH_NAME, state=d["state"],
                                                               restarts=0, last_error=d["last_error"], counters=d["counters"]))
 
+    def _summary(self) -> str:
+        """One line for systemd's STATUS= (shown by ``systemctl status amrd``)."""
+        not_running = [f"{n} {r.state}" for n, r in self.runners.items() if r.state not in ("running", "degraded", "stopped")]
+        degraded = [n for n, r in self.runners.items() if r.health_dict()["state"] == "degraded"]
+        line = f"running {len(self.runners) - len(not_running)}/{len(self.runners)} services"
+        if not_running:
+            line += f"; {', '.join(not_running)}"
+        if degraded:
+            line += f"; degraded: {', '.join(degraded)}"
+        return line
+
     async def _publish_health_forever(self) -> None:
         period = self.config.supervisor.health_period_s
         while True:
             await asyncio.sleep(period)
             try:
                 self._publish_health()
+                if self.state == "running":
+                    summary = self._summary()
+                    if summary != self._last_summary:
+                        self._last_summary = summary
+                        self.notifier.status(summary)
             except Exception as exc:
                 _log.warning("health publication failed", error=f"{type(exc).__name__}: {exc}")
 

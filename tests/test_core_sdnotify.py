@@ -130,3 +130,20 @@ async def test_daemon_sends_ready_after_services_and_stopping(notify_socket, end
     assert any(m.startswith("STATUS=starting crashy") for m in msgs[:ready[0]])
     assert msgs.count("WATCHDOG=1") >= 2
     assert msgs[-1].startswith("STOPPING=1")
+
+
+async def test_status_line_follows_service_states(notify_socket, endpoint, monkeypatch):
+    from amrd.config import SupervisorConfig
+
+    path, sock = notify_socket
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    monkeypatch.delenv("WATCHDOG_USEC", raising=False)
+    cfg = AmrdConfig(services=["crashy"], bus=BusConfig(listen=[endpoint]),
+                     supervisor=SupervisorConfig(max_restarts=0, health_period_s=0.05))
+    d = Daemon(cfg, extras={"crashy": {"crash_after_s": 0.1}})
+    try:
+        await asyncio.wait_for(d.start(), 10)
+        msgs = [m for _, m in await collect(sock, 0.6)]
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+    assert "STATUS=running 0/1 services; crashy failed" in msgs, msgs

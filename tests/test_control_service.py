@@ -180,7 +180,7 @@ async def test_mcu_mode_publishes_targets_only_and_stops_with_a_final_target():
 
 
 async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
-    """Planner path on the seed room, the controller at 20 Hz, a unicycle driven by the inverted
+    """Planner path on the seed room with a goal heading, the controller at 20 Hz, a unicycle driven by the inverted
     duty-cycle model (the sim's physics in miniature), 8x faster than real time."""
     clock = Clock(scale=8.0)
     room = load_map(os.path.join(REPO, "etc", "maps", "seed_room.yaml"))
@@ -215,7 +215,7 @@ async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
             sim = asyncio.ensure_future(robot())
             try:
                 await asyncio.sleep(0.1)
-                client.publish("path", Path(stamp=clock.now(), frame_id="map", points=res.points, goal_id=7))
+                client.publish("path", Path(stamp=clock.now(), frame_id="map", points=res.points, goal_id=7, goal_theta=-2.0))
                 st = await wait_msg(status, lambda s: s.state in ("reached", "failed", "aborted"), timeout=40, what="the end")
             finally:
                 sim.cancel()
@@ -224,5 +224,7 @@ async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
         assert st.state == "reached" and st.goal_id == 7
         assert math.hypot(state["x"] - 3.8, state["y"] - 2.8) < config.tracker.goal_tolerance_m + 0.05
         assert state["min_clear"] > 0.15  # the reference point kept well clear of the obstacle
+        # with a goal heading it turned in place at the end, the short way
+        assert abs(math.remainder(state["t"] - (-2.0), 2 * math.pi)) <= config.tracker.heading_tolerance_rad + 0.05
         wheels.close()
         status.close()

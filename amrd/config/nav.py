@@ -35,6 +35,7 @@ class TrackerConfig(Section):
     mode: Literal["seed", "lookahead"] = Field("seed", description="seed: first point not within T; lookahead: a carrot at lookahead_m along the path")
     lookahead_m: float = Field(0.5, gt=0, description="carrot distance for the lookahead mode (m)")
     goal_tolerance_m: float = Field(0.15, gt=0, description="distance to the final point that counts as arrived (m)")
+    heading_tolerance_rad: float = Field(0.15, gt=0, description="with a goal theta: turn in place at the final point until the heading is within this (rad); computer mode only")
 
 
 class ControllerConfig(Section):

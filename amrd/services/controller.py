@@ -16,7 +16,11 @@ Every ``1 / controller.rate_hz`` s:
    in "mcu" mode only the target (the i2c_writer sends pose, target and enable bits and the MCU
    runs the same ``amrd.control.controller`` code). To stop an MCU-driven robot at once the target
    becomes the robot's own position marked final, which the i2c_writer turns into PRB = 0 (§5.5).
-4. At the final point: state ``reached``, zero duty cycles (PRB -> 0).
+4. At the final point: state ``reached``, zero duty cycles (PRB -> 0). When the goal has a heading
+   (``Path.goal_theta``) and the controller drives the wheels ("computer" mode), it first turns in
+   place, omega = Kw * wrap(theta_goal - theta) within the limits, until the heading is within
+   ``tracker.heading_tolerance_rad`` (the seed's MCU controller only drives to points, so in "mcu"
+   mode the heading is not controlled).
 
 ``nav/status`` (NavStatus) is published on every state change and at ``controller.status_rate_hz``.
 ``stop()`` publishes zero duty cycles. Health: cycles, commands, stops, paths, state, trusted.
@@ -27,7 +31,7 @@ from __future__ import annotations
 import math
 
 from ..clock import Rate
-from ..control import PathTracker, control_command, duty_cycles, wheel_speeds
+from ..control import PathTracker, control_command, duty_cycles, heading_error, wheel_speeds
 from ..control.tracker import TrackerError
 from ..messages.types import NavStatus, Path, Pose, TrackerTarget, WheelCommand
 from ..service import Service
@@ -51,7 +55,7 @@ class ControllerService(Service):
         self._speed = 0.0
         self._last_status = -math.inf
         self._last_idle_stop = -math.inf
-        self._last_target: tuple[float, float] | None = None
+        self._goal_theta: float | None = None
         for key in ("cycles", "commands", "stops", "paths"):
             self.health.set(key, 0)
         self.health.set("state", self.state)
@@ -123,6 +127,7 @@ class ControllerService(Service):
                 self.health.error(f"path for goal {msg.goal_id} unusable: {exc}")
                 continue
             self.goal_id = msg.goal_id
+            self._goal_theta = msg.goal_theta
             self._untrusted_since = None
             self._distance_left = float(sum(math.hypot(*(b - a)) for a, b in zip(msg.points[:-1], msg.points[1:])))
             self._set_state("active")
@@ -171,21 +176,35 @@ class ControllerService(Service):
         self._distance_left = out.distance_left_m
         self.bus.publish("tracker/target", TrackerTarget(stamp=now, x=out.target[0], y=out.target[1], index=out.index,
                                                          final=out.final, goal_id=self.goal_id))
+        c = self.config.controller
         if out.reached:
-            self._publish_stop("goal reached")
-            self._set_state("reached")
+            turn = 0.0
+            if self._goal_theta is not None and self.mode == "computer":
+                err = heading_error(pose.theta, self._goal_theta)
+                if abs(err) > self.config.tracker.heading_tolerance_rad:
+                    turn = max(-c.max_angular_speed_radps, min(c.max_angular_speed_radps, c.kw * err))
+            if turn == 0.0:
+                self._publish_stop("goal reached")
+                self._set_state("reached")
+                return
+            self._drive(now, 0.0, turn)
+            self._set_state("active", "turning to the goal heading")
+            self._maybe_status(now)
             return
         if self.mode == "computer":
-            c, r = self.config.controller, self.config.robot
             v, w = control_command(pose.xyt, out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
-            wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
-            dc = r.duty_cycle
-            dcr, dcl = duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct)
-            self.bus.publish("cmd/wheels", WheelCommand(stamp=now, dc_right=dcr, dc_left=dcl, enabled=True))
-            self.health.inc("commands")
-            self._speed = v
+            self._drive(now, v, w)
         self._set_state("active")
         self._maybe_status(now)
+
+    def _drive(self, now: float, v: float, w: float) -> None:
+        r = self.config.robot
+        wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
+        dc = r.duty_cycle
+        dcr, dcl = duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct)
+        self.bus.publish("cmd/wheels", WheelCommand(stamp=now, dc_right=dcr, dc_left=dcl, enabled=True))
+        self.health.inc("commands")
+        self._speed = v
 
     def _maybe_status(self, now: float) -> None:
         if now - self._last_status >= 1.0 / self.config.controller.status_rate_hz:

@@ -10,6 +10,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"  # CI clones the repo with shared/ beside it
+# `bench` is a top-level package of the repo (not installed): importable however pytest is run.
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
 
 
 def free_tcp_port() -> int:

@@ -315,7 +315,9 @@ def _decode_array(where: str, spec: Array, v: Any) -> np.ndarray:
             raise DecodeError(f"{where}: expected shape {spec.shape}, got {tuple(sh)}")
     if n * want.itemsize != len(b):
         raise DecodeError(f"{where}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}")
-    a = np.frombuffer(b, dtype=want).reshape(sh)
+    a = np.frombuffer(b, dtype=want)
+    if len(sh) != 1:
+        a = a.reshape(sh)
     if spec.finite and want.kind == "f" and n and not _all_finite(a):
         raise DecodeError(f"{where}: array must be finite")
     if not want.isnative:  # big-endian hosts only

@@ -128,17 +128,20 @@ async def test_computer_mode_commands_safety_and_end_states():
                 client.publish("path", Path(stamp=clock.now(), frame_id="map", points=np.zeros((0, 2)), goal_id=2))
                 st = await wait_msg(status, lambda s: s.state == "aborted", what="aborted")
                 assert st.goal_id == 2 and "cancelled" in st.reason
-                # an old goal's path arriving late is ignored
-                client.publish("path", straight_path(clock, goal_id=1))
+                # an old goal's path arriving late (older stamp) is ignored
+                late = straight_path(clock, goal_id=1)
+                late.stamp -= 5.0
+                client.publish("path", late)
                 await asyncio.sleep(0.3)
                 assert ctl.state == "aborted" and ctl.goal_id == 2
-                # a new goal, then the controller stops: it publishes zero duty cycles
-                client.publish("path", straight_path(clock, goal_id=3))
-                await wait_msg(status, lambda s: s.state == "active" and s.goal_id == 3, what="goal 3 active")
-                await wait_msg(wheels, lambda m: m.enabled, what="goal 3 drive")
+                # a new goal (numbered 1 again, as from a restarted planner), then the controller
+                # stops: it publishes zero duty cycles
+                client.publish("path", straight_path(clock, goal_id=1))
+                await wait_msg(status, lambda s: s.state == "active" and s.goal_id == 1, what="the new goal 1 active")
+                await wait_msg(wheels, lambda m: m.enabled, what="the new goal driving")
         m = await wait_msg(wheels, lambda m: m.reason == "controller stopped", what="stop() command")
         assert (m.dc_right, m.dc_left, m.enabled) == (0.0, 0.0, False)
-        st = await wait_msg(status, lambda s: s.goal_id == 3 and s.state == "aborted", what="aborted by stop")
+        st = await wait_msg(status, lambda s: s.goal_id == 1 and s.state == "aborted", what="aborted by stop")
         assert st.reason == "controller stopped"
         for s in (wheels, targets, status):
             s.close()

@@ -50,6 +50,7 @@ class ControllerService(Service):
         self.state = "idle"
         self.reason = ""
         self._path_key: tuple[int, float] | None = None
+        self._path_stamp = -math.inf
         self._untrusted_since: float | None = None
         self._distance_left = 0.0
         self._speed = 0.0
@@ -111,7 +112,7 @@ class ControllerService(Service):
             self._path_key = key
             self.health.inc("paths")
             if len(msg.points) == 0:
-                if msg.goal_id == self.goal_id and self.state == "active":
+                if msg.goal_id == self.goal_id and self.state == "active" and msg.stamp >= self._path_stamp:
                     self._publish_stop("goal cancelled")
                     self.tracker.clear()
                     self._set_state("aborted", "goal cancelled or its path was dropped")
@@ -119,14 +120,17 @@ class ControllerService(Service):
             if msg.frame_id != "map":
                 self.health.error(f"path for goal {msg.goal_id} is in frame {msg.frame_id!r}, not 'map': ignored")
                 continue
-            if msg.goal_id < self.goal_id or (msg.goal_id == self.goal_id and self.state in ("reached", "aborted", "failed")):
-                continue  # an old goal's path arriving late, or one we already finished
+            if msg.stamp < self._path_stamp:
+                continue  # older than the path we follow: it arrived late
+            # (goal ids are not compared: a restarted planner counts from 1 again; a replanned path
+            # of a goal already reached just ends again at once)
             try:
                 self.tracker.set_path(msg.points)
             except TrackerError as exc:
                 self.health.error(f"path for goal {msg.goal_id} unusable: {exc}")
                 continue
             self.goal_id = msg.goal_id
+            self._path_stamp = msg.stamp
             self._goal_theta = msg.goal_theta
             self._untrusted_since = None
             self._distance_left = float(sum(math.hypot(*(b - a)) for a, b in zip(msg.points[:-1], msg.points[1:])))

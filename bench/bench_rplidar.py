@@ -10,6 +10,7 @@ The streams are what the emulator sends (a room with ranges of 0.6-6 m, noise, d
 4096-byte chunks (a read under load) and in 132-byte chunks (one capsule per read, lowest
 latency); and once with 1 % of the bytes corrupted (the resynchronisation cost). The ratio is
 how many devices one core could decode; the decode of one device costs 1/ratio of a core.
+Also: the emulator's own cost of producing each stream, as a multiple of real time.
 
 Run: ``python -m bench`` or ``python bench/bench_rplidar.py``.
 """
@@ -28,7 +29,7 @@ if str(REPO) not in sys.path:
 
 from amrd.config.sim import SimLidarConfig  # noqa: E402
 from amrd.protocol import rplidar as P  # noqa: E402
-from amrd.sim.lidar_emulator import A3_MODES, PacketGenerator, SensorModel  # noqa: E402
+from amrd.sim.lidar_emulator import A3_MODES, PacketGenerator, SensorModel, warm_up  # noqa: E402
 
 LINK_BPS = 256000 / 10.0
 
@@ -76,10 +77,14 @@ def _throughput(stream: P.StreamType, data: bytes, chunk: int, repeats: int = 3)
 
 
 def main() -> None:
+    warm_up()  # compile (or load) every kernel before timing
     seconds = 3.0
     rows = []
+    gen_rows = []
     for mode in (A3_MODES[3], A3_MODES[1], A3_MODES[0]):
+        t0 = time.perf_counter()
         data = _stream(mode, seconds)
+        gen_rows.append((mode.name, seconds / (time.perf_counter() - t0)))
         device_bps = len(data) / seconds
         for chunk in (4096, 132):
             bps, n = _throughput(mode.stream_type, data, chunk)
@@ -92,6 +97,9 @@ def main() -> None:
         print(f"{name:<12} {fmt:<9} {chunk:>6} {kind:<13} {bps:12,.0f} {sps:11,.0f} {dev:11,.0f} {bps / dev:9.1f} {bps / LINK_BPS:8.1f}")
     print(f"link ceiling: {LINK_BPS:,.0f} B/s (256000 baud, 10 bits per byte); "
           f"one decoder at 'x device' = N decodes N A3 streams in real time on one core")
+    print("emulator stream generation (sensor model, angle iteration, encoding; analytic room, no ray casting):")
+    for name, x in gen_rows:
+        print(f"  {name:<12} {x:6.1f} x real time  ({100.0 / x:5.1f} % of a core per emulated A3)")
 
 
 if __name__ == "__main__":

@@ -941,37 +941,62 @@ def encode_ultra_cabins(dist_mm: np.ndarray, next_first_mm: int) -> UltraEncodin
 
     ``next_first_mm`` is the first distance of the next capsule: predict2 of cabin 31 is relative
     to its major (§8.2). A predicted sample whose difference from its base does not fit the 10-bit
-    predictor is sent as invalid (+511), as the encoding cannot express it.
+    predictor (or would decode to <= 0) is sent as invalid (+511): the encoding cannot express it.
+    Predictions round to the nearest step of the base's scale.
     """
-    d = np.asarray(dist_mm, dtype=np.int64)
+    d = np.ascontiguousarray(dist_mm, dtype=np.int64)
     if d.shape != (96,):
         raise RPLidarProtocolError(f"ultra capsule needs 96 distances, got {d.shape}")
     if d.min() < 0 or int(next_first_mm) < 0:
         raise RPLidarProtocolError("ultra capsule distances must be >= 0 mm")
-    d3 = d.reshape(32, 3)
-    major = varbitscale_encode(d3[:, 0])
-    major_next = np.concatenate([major[1:], varbitscale_encode(np.array([int(next_first_mm)]))])
-    m1, l1 = varbitscale_decode(major)
-    m2, l2 = varbitscale_decode(major_next)
-    use_next = (m1 == 0) & (m2 != 0)
-    base1 = np.where(use_next, m2, m1)
-    lv1 = np.where(use_next, l2, l1)
+    cabins = np.empty(32, np.int64)
+    decoded = np.empty(96, np.int64)
+    _encode_ultra_kernel(d, int(next_first_mm), cabins, decoded)
+    return UltraEncoding(cabins.astype(np.uint32), decoded)
 
-    def predict(target: np.ndarray, base: np.ndarray, lvl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        step = np.left_shift(1, lvl)
-        p = np.floor_divide(target - base + (step >> 1), step)  # nearest step
-        ok = (target > 0) & (p >= -511) & (p <= 510)
-        p = np.where(ok, p, 511)
-        dec = np.where(ok, base + p * step, 0)
-        # a prediction that decodes to <= 0 would read back as invalid or negative: send invalid
-        bad = ok & (dec <= 0)
-        return np.where(bad, 511, p), np.where(bad, 0, dec)
 
-    p1, dec1 = predict(d3[:, 1], base1, lv1)
-    p2, dec2 = predict(d3[:, 2], m2, l2)
-    c = major | ((p1 & 0x3FF) << 12) | ((p2 & 0x3FF) << 22)
-    decoded = np.stack([m1, dec1, dec2], axis=1).reshape(96)
-    return UltraEncoding(c.astype(np.uint32), decoded)
+@njit(cache=True, nogil=True)
+def _vbs_encode1(v):
+    if v >= 16384:
+        return min(3328 + ((v - 16384) >> 4), 4095)
+    if v >= 4096:
+        return 1792 + ((v - 4096) >> 3)
+    if v >= 2048:
+        return 1280 + ((v - 2048) >> 2)
+    if v >= 512:
+        return 512 + ((v - 512) >> 1)
+    return v
+
+
+@njit(cache=True, nogil=True)
+def _predict1(target, base, lvl):
+    """(10-bit predictor, the distance it decodes to) for target relative to base at scale lvl."""
+    step = np.int64(1) << lvl
+    p = (target - base + (step >> 1)) // step  # nearest step (floor division, as numpy's)
+    if target <= 0 or p < -511 or p > 510:
+        return np.int64(511), np.int64(0)
+    dec = base + p * step
+    if dec <= 0:
+        return np.int64(511), np.int64(0)
+    return p, dec
+
+
+@njit(cache=True, nogil=True)
+def _encode_ultra_kernel(d, next_first_mm, cabins, decoded):
+    for j in range(32):
+        major = _vbs_encode1(d[3 * j])
+        major2 = _vbs_encode1(d[3 * j + 3]) if j < 31 else _vbs_encode1(next_first_mm)
+        m1, l1 = _vbs_decode1(major)
+        m2, l2 = _vbs_decode1(major2)
+        b1, lb1 = m1, l1
+        if m1 == 0 and m2 != 0:
+            b1, lb1 = m2, l2
+        p1, dec1 = _predict1(d[3 * j + 1], b1, lb1)
+        p2, dec2 = _predict1(d[3 * j + 2], m2, l2)
+        cabins[j] = major | ((p1 & 0x3FF) << 12) | ((p2 & 0x3FF) << 22)
+        decoded[3 * j] = m1
+        decoded[3 * j + 1] = dec1
+        decoded[3 * j + 2] = dec2
 
 
 def encode_ultra_capsule(start_q6: int, new_stream: bool, cabins: np.ndarray) -> bytes:
@@ -1090,6 +1115,20 @@ def _capsule_pairs_kernel(fmt, rows, pair_prev, pair_next, angle_out, dist_out, 
                     raw += inc
 
 
+@njit(cache=True, nogil=True)
+def _ultra_offsets_kernel(dq2, out):
+    for i in range(dq2.shape[0]):
+        out[i] = _ultra_offset1(dq2[i])
+
+
+def ultra_offsets_q16(dist_q2: np.ndarray) -> np.ndarray:
+    """Compiled ``ultra_angle_offset_q16`` for the emulator's per-sample loop (same values)."""
+    d = np.ascontiguousarray(dist_q2, dtype=np.int64)
+    out = np.empty(d.shape, np.int64)
+    _ultra_offsets_kernel(d.reshape(-1), out.reshape(-1))
+    return out
+
+
 def decode_capsule_pairs(stream: StreamType, rows: np.ndarray, pair_prev: np.ndarray, pair_next: np.ndarray) -> Measurements:
     """Compiled decode of capsule pairs (the streaming path); equal to ``decode_*_pairs``."""
     n = stream.samples_per_packet * pair_prev.shape[0]
@@ -1107,6 +1146,7 @@ def warm_up() -> None:
     for st in (StreamType.EXPRESS, StreamType.DENSE, StreamType.ULTRA):
         rows = np.zeros((2, st.packet_size), np.uint8)
         decode_capsule_pairs(st, rows, np.array([0]), np.array([1]))
+    encode_ultra_cabins(np.zeros(96, np.int64), 0)
 
 
 # --------------------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ import sys
 from typing import Callable
 
 import numpy as np
+from numba import njit
 
 from ..clock import Clock
 from ..config.sim import SimLidarConfig
@@ -71,8 +72,32 @@ _ANGLE_ITERATIONS = 3
 # Pure numerics: the sensor model and the packet generator (no I/O, no asyncio)
 
 
+@njit(cache=True, nogil=True)
+def _measure_kernel(true_m, bearings, z, drop, rmin, rmax, pct_near, pct_mid, pct_far,
+                    blind_c, blind_half, max_mm, out_mm):
+    two_pi = 2.0 * math.pi
+    for i in range(true_m.shape[0]):
+        r = true_m[i]
+        out_mm[i] = 0
+        if not np.isfinite(r) or r < rmin or r > rmax or drop[i]:
+            continue
+        if blind_half > 0.0:
+            d = (bearings[i] - blind_c + math.pi) % two_pi - math.pi
+            if abs(d) <= blind_half:
+                continue
+        pct = pct_near if r <= 3.0 else (pct_mid if r <= 5.0 else pct_far)
+        mm = np.rint(r * (1.0 + pct * 0.01 * z[i]) * 1000.0)
+        if mm >= 1.0 and mm <= max_mm:
+            out_mm[i] = np.int64(mm)
+
+
 class SensorModel:
-    """A3 measurement model: range limits, banded noise, dropouts, blind sector (seeded)."""
+    """A3 measurement model: range limits, banded noise, dropouts, blind sector (seeded).
+
+    Noise is Gaussian with a standard deviation of ``noise_pct_*`` percent of the true range, by
+    band (<= 3 m, 3-5 m, beyond); a sample returns nothing (0) when there is no hit, it is out of
+    [range_min_m, range_max_m], it drops out, or it lies in the blind sector.
+    """
 
     def __init__(self, cfg: SimLidarConfig, rng: np.random.Generator) -> None:
         self.cfg = cfg
@@ -84,18 +109,20 @@ class SensorModel:
 
     def measure_mm(self, true_m: np.ndarray, bearings: np.ndarray, z: np.ndarray, drop: np.ndarray, max_mm: int) -> np.ndarray:
         c = self.cfg
-        r = np.asarray(true_m, dtype=np.float64)
-        finite = np.isfinite(r)
-        rf = np.where(finite, r, 0.0)
-        pct = np.where(rf <= 3.0, c.noise_pct_near, np.where(rf <= 5.0, c.noise_pct_mid, c.noise_pct_far))
-        noisy = rf * (1.0 + pct * 0.01 * z)
-        valid = finite & (rf >= c.range_min_m) & (rf <= c.range_max_m) & ~drop & (noisy > 0)
-        if c.blind_sector_width_rad > 0:
-            d = np.mod(bearings - c.blind_sector_center_rad + math.pi, 2 * math.pi) - math.pi
-            valid &= np.abs(d) > 0.5 * c.blind_sector_width_rad
-        mm = np.rint(noisy * 1000.0)
-        valid &= (mm >= 1) & (mm <= max_mm)
-        return np.where(valid, mm, 0).astype(np.int64)
+        out = np.empty(len(true_m), dtype=np.int64)
+        _measure_kernel(np.ascontiguousarray(true_m, dtype=np.float64), np.ascontiguousarray(bearings, dtype=np.float64),
+                        np.ascontiguousarray(z, dtype=np.float64), np.ascontiguousarray(drop, dtype=np.bool_),
+                        c.range_min_m, c.range_max_m, c.noise_pct_near, c.noise_pct_mid, c.noise_pct_far,
+                        c.blind_sector_center_rad, 0.5 * c.blind_sector_width_rad, float(max_mm), out)
+        return out
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) the emulator's and the protocol's kernels."""
+    sm = SensorModel(SimLidarConfig(), np.random.default_rng(0))
+    sm.measure_mm(np.ones(2), np.zeros(2), np.zeros(2), np.zeros(2, bool), 100)
+    P.ultra_offsets_q16(np.zeros(2, np.int64))
+    P.warm_up()
 
 
 def device_deg_to_laser_rad(deg: np.ndarray) -> np.ndarray:
@@ -248,12 +275,12 @@ class PacketGenerator:
     @staticmethod
     def _dtheta_q3(mm: np.ndarray) -> np.ndarray:
         # The legacy format carries the optical offset per sample, unsigned, in 1/8 deg (§6).
-        return np.clip(np.rint(P.ultra_angle_offset_deg(mm) * 8.0), 0, 63).astype(np.int64)
+        return np.clip(np.rint(P.ultra_offsets_q16(mm * 4) * (8.0 / 65536.0)), 0, 63).astype(np.int64)
 
     def _comp_q16(self, mm: np.ndarray, legacy: bool) -> np.ndarray:
         if legacy:
             return self._dtheta_q3(mm) << 13
-        return P.ultra_angle_offset_q16(mm * 4)
+        return P.ultra_offsets_q16(mm * 4)
 
     def _encode(self, cap: _Capsule, nxt: _Capsule) -> bytes:
         if self.stream is P.StreamType.EXPRESS:
@@ -286,6 +313,7 @@ class LidarEmulator:
     def __init__(self, config: SimLidarConfig, scan_source: ScanSource, clock: Clock | None = None,
                  seed: int = 1, link: str | None = None, info: P.DeviceInfo = A3_INFO,
                  modes: tuple[P.ScanMode, ...] = A3_MODES, typical_mode: int = A3_TYPICAL_MODE) -> None:
+        warm_up()  # compile or load the kernels now, not in the middle of the first scan
         self.config = config
         self.scan_source = scan_source
         self.clock = clock or Clock()

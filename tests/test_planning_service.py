@@ -144,3 +144,20 @@ async def test_no_path_refusal_and_replan_on_a_new_map(tmp_path):
             assert st["map"] == "boxed"
             assert planner.health.counters["map_builds"] >= 3
             path_sub.close()
+
+
+async def test_goal_in_the_inflation_snapped_when_configured():
+    clock = Clock()
+    async with buses({"planner": {"goal_snap_radius_m": 0.5}}) as (config, bus, client):
+        async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock):
+            await wait_ready(client, "the map", lambda r: r["has_map"])
+            client.publish("pose", pose(clock, 0.0, 0.0))
+            await wait_ready(client, "the pose", lambda r: r["has_pose"])
+            r = await client.query("goal", {"op": "set", "x": 1.35, "y": 1.55}, timeout=10)
+            assert r["ok"] and r["goal_snapped"] is True, r
+            gx, gy = r["goal"]
+            assert math.hypot(gx - 1.35, gy - 1.55) <= 0.5
+            assert gx <= 1.5 - config.robot.footprint.radius_m + 0.05  # out of the obstacle's inflation
+            # inside the obstacle itself, farther than 0.5 m from any free cell: still refused
+            r = await client.query("goal", {"op": "set", "x": 2.1, "y": 1.55}, timeout=10)
+            assert r["ok"] is False and r["reason"] == "goal_blocked" and "no free cell within 0.50 m" in r["error"]

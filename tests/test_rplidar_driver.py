@@ -219,3 +219,33 @@ async def test_driver_survives_unplug_and_replug_mid_scan(how):
                 task.cancel()  # cancelling the consumer closes the generator it iterates
                 await asyncio.wait({task}, timeout=3)
                 await driver.close()
+
+
+@pytest.mark.parametrize("mode", ["Sensitivity", "Standard"])
+async def test_driver_point_times_match_when_the_emulator_measured_them(mode):
+    records = []  # (per-sample times, bearings) as the emulator measured them
+    async with running_emulator() as emu:
+        T = {"Sensitivity": 63e-6, "Standard": 252e-6}[mode]
+
+        def on_samples(bearings, true_m, mm, t):
+            k = np.arange(len(bearings)) - len(bearings) // 2
+            records.append((t + k * T, bearings.copy()))
+
+        emu.on_samples = on_samples
+        driver = RPLidarDriver(fast_lidar_config(emu.path, scan_mode=mode), Clock())
+        try:
+            scans = await _collect(driver, 8)
+        finally:
+            await driver.close()
+    times = np.concatenate([r[0] for r in records])
+    bearings = np.concatenate([r[1] for r in records])
+    errs = []
+    for scan in scans[3:]:  # the stamp estimate has settled to the lowest reception delay
+        for i in range(0, len(scan.range), 25):
+            t_i = scan.stamp + float(scan.time_offset[i])
+            near = np.flatnonzero(np.abs(times - t_i) < 0.02)  # well inside half a revolution
+            j = near[np.argmin(np.abs(np.angle(np.exp(1j * (bearings[near] - scan.angle[i])))))]
+            errs.append(t_i - times[j])
+    errs = np.abs(np.array(errs))
+    print("time error median/p95", np.median(errs), np.quantile(errs, 0.95))
+    assert np.median(errs) < 0.002 and np.quantile(errs, 0.95) < 0.005, (np.median(errs), np.quantile(errs, 0.95))

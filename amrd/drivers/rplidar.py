@@ -103,8 +103,9 @@ def device_to_laser_angle(angle_q6: np.ndarray) -> np.ndarray:
 class RevolutionAssembler:
     """Splits decoded samples into revolutions at the start flags and builds ``LaserScan``s.
 
-    Sample times: a batch received at ``t_rx`` ends ``latency_s`` earlier (capsule formats hold a
-    capsule back until its successor arrives); samples are ``sample_period_s`` apart. Reception
+    Sample times: the newest sample of a batch received at ``t_rx`` was measured ``latency_s``
+    earlier (its wire time; capsule formats also hold a capsule back until its successor
+    arrives); samples are ``sample_period_s`` apart. Reception
     times jitter with OS buffering, so the estimate follows the device's sample clock (previous
     batch + N periods) and only falls back to the reception time when that would be later than
     it (a lost stretch of data, or a device clock running fast).
@@ -519,7 +520,12 @@ class RPLidarDriver:
         desc = await link.start_scan(mode)
         stream = P.StreamType.from_answer_type(desc.data_type)
         decoder = P.make_stream_decoder(stream)
-        latency = 0.0 if stream is P.StreamType.STANDARD else stream.samples_per_packet * mode.sample_period_s
+        # Age of the newest sample when its bytes are complete: one sample period (it is sent
+        # after it is measured), the packet's wire time, and for capsules the whole next capsule
+        # (a capsule is decoded only when its successor has arrived).
+        wire_s = stream.packet_size * 10.0 / cfg.baudrate
+        hold = 0 if stream is P.StreamType.STANDARD else stream.samples_per_packet
+        latency = (hold + 1) * mode.sample_period_s + wire_s
         asm = RevolutionAssembler(mode.sample_period_s, cfg.min_range_m, cfg.max_range_m,
                                   cfg.min_points_per_scan, latency, cfg.frame_id)
         self._log("lidar_scanning", model=info.model_name, firmware=info.firmware_str, mode=mode.name,

@@ -544,8 +544,13 @@ class LidarEmulator:
                 self._gen = None
                 continue
             t_ready, pkt = gen.next_packet()
-            t_emit = max(t_ready, self._wire_free_t)
-            self._wire_free_t = t_emit + len(pkt) * self._byte_time
+            # A packet goes out as soon as it is ready and the wire is free; the host has all of
+            # it one packet's wire time later (5.2 ms for an ultra capsule at 256000 baud).
+            # Standard nodes are written in batches for efficiency but timed as the device sends
+            # them, node by node: the batch is complete one node's wire time after its last node.
+            unit = 5 if mode.answer_type == P.AnsType.MEASUREMENT else len(pkt)
+            t_emit = max(t_ready + unit * self._byte_time, self._wire_free_t + len(pkt) * self._byte_time)
+            self._wire_free_t = t_emit
             if t_emit > now:
                 await clock.sleep(t_emit - now)
             if self._gen is gen and self._scan_mode is mode:

@@ -42,6 +42,7 @@ def errors_of(tmp_path: Path, text: str) -> list[str]:
     ("services: [lidar, lidar]\n", "services: service 'lidar' is listed more than once"),
     ("bus:\n  listen: ['127.0.0.1:7447']\n", "bus.listen[0]: must be a zenoh endpoint <protocol>/<address> such as tcp/127.0.0.1:7447, got '127.0.0.1:7447'"),
     ("robot_id: 'amr 1'\n", "robot_id: must match"),
+    ("bus:\n  mode: client\n", "bus: mode 'client' needs at least one bus.connect endpoint"),
     ("sim:\n  lidar:\n    scan_rate_hz: 40\n", "sim.lidar.scan_rate_hz: must be <= 20, got 40"),
 ])
 def test_error_names_key_path_and_expectation(tmp_path, text, expected):

@@ -24,6 +24,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"amrd: {exc}", file=sys.stderr)
         return 2
     configure_logging(args.log_level or config.logging.level, args.log_format or config.logging.format)
+    import zenoh
+
+    # zenoh's own (Rust) log on stderr only when asked: RUST_LOG=zenoh=info amrd run ...
+    zenoh.try_init_log_from_env()
     log = get_logger("amrd.run")
     log.info("amrd starting", config=args.config, robot_id=config.robot_id, services=config.services)
     from amrd.daemon import run_daemon  # after logging: imports the service modules lazily

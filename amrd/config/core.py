@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator
+from pydantic import AfterValidator, model_validator
 
 from .base import Field, Section
 
@@ -30,6 +30,14 @@ class BusConfig(Section):
     key_prefix: str = Field("amr", pattern=r"^[A-Za-z0-9_-]+$", description="key expressions are <key_prefix>/<robot_id>/<topic>")
     queue_size: int = Field(8, ge=1, le=100000, description="default bounded queue per subscription (drop oldest)")
     query_timeout_s: float = Field(2.0, gt=0, description="default timeout of bus queries (s)")
+
+    @model_validator(mode="after")
+    def _endpoints_fit_the_mode(self) -> "BusConfig":
+        if self.mode == "client" and not self.connect:
+            raise ValueError("mode 'client' needs at least one bus.connect endpoint (the daemon's, e.g. tcp/127.0.0.1:7447)")
+        if self.mode != "client" and not self.listen and not self.connect and not self.multicast_scouting:
+            raise ValueError(f"mode {self.mode!r} with no listen or connect endpoint and scouting off cannot reach anyone")
+        return self
 
 
 class LoggingConfig(Section):

@@ -117,20 +117,26 @@ def test_global_localization_in_the_seed_room(room):
 
 
 def test_global_localization_on_the_hospital_floor(hospital):
-    # start in the lobby where the middle corridors cross (four pillars), heading east down the corridor
-    start = (50.0, 51.0, 0.3)
+    """Start (49.0, 50.0, 0.5): in the lobby where the two middle corridors cross, off its centre,
+    so the four pillars and the four corridors with their irregular doors are all in view, then
+    drive north-east out of the lobby. (18 of 18 seeds converged within 4 updates when this
+    start was chosen; the lobby's exact centre is 90-degree symmetric, and several rooms have
+    a near-twin 40 m away -- from inside one of those no LiDAR filter can tell them apart.)"""
+    start = (49.0, 50.0, 0.5)
     cfg = AmclConfig(global_localization_at_start=True, seed=31)
     amcl = Amcl(cfg, MOUNT, seed=31)
     amcl.set_map(hospital)
+    assert amcl.pf.dense and amcl.pf.n == amcl.pf.global_particle_count()
     drive = Drive(amcl, hospital, 31)
-    truth = drive_route([(56.0, 51.5), (70.0, 51.0)], start)
+    truth = drive_route([(53.5, 52.0), (58.0, 52.0)], start)
     rows = drive.run(truth[:80])
     pos, _, _ = _summary(rows)
     converged = next((i + 1 for i in range(len(pos)) if np.all(pos[i:] < 0.2)), None)
     print(f"\nhospital global localization from {start}: {amcl.field.n_free} free cells, error < 0.2 m from "
           f"update {converged} on, error after {len(rows)} updates {100 * pos[-1]:.1f} cm")
     assert converged is not None and converged <= 60
-    assert pos[-1] < 0.1
+    assert pos[-1] < 0.1 and rows[-1][2].localized
+    assert not amcl.pf.dense and amcl.pf.capacity == cfg.max_particles  # the dense spread's memory is gone
 
 
 @pytest.mark.parametrize("recovery", [True, False])

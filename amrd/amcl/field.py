@@ -57,7 +57,14 @@ def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, par
     if occ.ndim != 2 or occ.size == 0:
         raise ValueError(f"occupied mask must be a non-empty 2-D array, got shape {occ.shape}")
     h, w = occ.shape
-    max_cells = h + w if max_dist is None else int(math.ceil(max_dist / resolution)) + 1
+    if max_dist is None:  # exact and unsaturated: no tables, sqrt per cell
+        if surface:
+            raise ValueError("a surface distance field needs max_dist")
+        dist = np.zeros(occ.shape, dtype=np.float32)
+        empty = np.empty(0, dtype=np.float32)
+        distance_tables(occ, h + w, empty, empty, dist, dist, float(resolution))
+        return dist, None
+    max_cells = int(math.ceil(max_dist / resolution)) + 1
     d2 = np.arange(max_cells * max_cells + 1, dtype=np.float64)
     lut_dist = np.sqrt(d2) * resolution
     if surface:
@@ -68,10 +75,10 @@ def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, par
     lut_dist32, lut_logpz32 = lut_dist.astype(np.float32), lut_logpz.astype(np.float32)
     dist = np.zeros(occ.shape, dtype=np.float32)
     logpz = np.full(occ.shape, lut_logpz32[0], dtype=np.float32)
-    distance_tables(occ, max_cells, lut_dist32, lut_logpz32, dist, logpz)  # the cells outside walls
+    distance_tables(occ, max_cells, lut_dist32, lut_logpz32, dist, logpz, 1.0)  # the cells outside walls
     if surface and occ.any():
         # inside the walls: distance to the free side, so the field is symmetric about the surface
-        distance_tables(np.ascontiguousarray(occ ^ 1), max_cells, lut_dist32, lut_logpz32, dist, logpz)
+        distance_tables(np.ascontiguousarray(occ ^ 1), max_cells, lut_dist32, lut_logpz32, dist, logpz, 1.0)
     return dist, logpz
 
 
@@ -79,8 +86,8 @@ def distance_field(occupied: np.ndarray, resolution: float, max_dist: float | No
                    surface: bool = False) -> np.ndarray:
     """Exact Euclidean distance (m) from every cell centre to the nearest occupied cell centre.
 
-    ``occupied``: bool/uint8 H x W. Saturates at ``max_dist``; with ``max_dist=None`` cells of
-    a map without any obstacle get the (h + w) cells bound. float32 result, 0 on obstacles.
+    ``occupied``: bool/uint8 H x W. Saturates at ``max_dist``; with ``max_dist=None`` it is the
+    plain exact transform (a map without any obstacle gets 1e10 cells). float32, 0 on obstacles.
 
     ``surface=True`` gives the distance to the obstacle *surface* instead: half a cell less for
     cells outside the obstacles, and for the obstacle cells their distance to the free side less

@@ -124,6 +124,7 @@ class ParticleFilter:
         self._alloc(config.max_particles)
         # the histogram tables only ever hold <= max_particles entries (clusters, KLD draws)
         self._buf = np.empty((config.max_particles, 3))
+        self._rough_noise = np.zeros((config.max_particles, 3), dtype=np.float32)
         self._keys = np.full(_table_size(config.max_particles), -1, dtype=np.int64)
         self._vals = np.zeros(self._keys.shape[0], dtype=np.int64)
         self._bins = np.zeros((config.max_particles, 3), dtype=np.int64)
@@ -143,7 +144,7 @@ class ParticleFilter:
         self.poses[: self.n] = poses
         self.weights[: self.n] = weights
         self._scratch = np.empty((cap, 2))
-        self._noise = np.empty((cap, 3))
+        self._noise = np.empty((cap, 3), dtype=np.float32)
         self._rough_sd = np.zeros((cap, 3))
 
     @property
@@ -196,7 +197,10 @@ class ParticleFilter:
         c = self.config
         sd = motion_noise(rot1, trans, rot2, (c.odom_alpha1, c.odom_alpha2, c.odom_alpha3, c.odom_alpha4))
         noise = self._noise[: self.n]
-        noise[:] = self.rng.standard_normal((self.n, 3)) if any(sd) else 0.0
+        if any(sd):
+            self.rng.standard_normal(out=noise, dtype=np.float32)  # float32: half the generator cost
+        else:
+            noise[:] = 0.0
         K.sample_motion(self.poses, self.n, rot1, trans, rot2, sd[0], sd[1], sd[2], self._noise)
 
     def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float, float]:
@@ -227,7 +231,9 @@ class ParticleFilter:
             rand_cell = np.empty(0, dtype=np.int64)
             rand_jit = np.empty((0, 3))
         rough = c.roughening_k > 0.0
-        rough_noise = self.rng.standard_normal((n_max, 3)) if rough else np.empty((0, 3))
+        rough_noise = self._rough_noise
+        if rough:
+            self.rng.standard_normal(out=rough_noise, dtype=np.float32)
         if rough and self.dense:
             # one uniform spread: Gordon's jitter from the whole set (estimate() skips dense sets)
             p = self.poses[: self.n]
@@ -379,8 +385,9 @@ class Amcl:
         self.force_update = False
         nb = int(ex.shape[0])
         beta = 1.0
-        n_eff = 1.0 / float(np.sum(pf.weights[: pf.n] ** 2))
-        if nb > 0:
+        if nb == 0:  # nothing to weigh: the weights (and N_eff) stay as they were
+            n_eff = 1.0 / float(np.sum(pf.weights[: pf.n] ** 2))
+        else:
             log_total, n_eff, beta = pf.weigh(ex, ey)
             if math.isfinite(log_total):
                 w_avg = math.exp(log_total / nb)  # per-beam geometric mean: independent of nb

@@ -73,7 +73,7 @@ def _lower_envelope_1d(f, n, out, v, z):
 
 
 @njit(cache=True, nogil=True)
-def distance_tables(obstacle, max_cells, lut_dist, lut_logpz, dist_out, logpz_out):
+def distance_tables(obstacle, max_cells, lut_dist, lut_logpz, dist_out, logpz_out, scale):
     """Exact Euclidean distance transform of ``obstacle`` (uint8 H x W), saturated, tabulated.
 
     Only the cells that are not ``obstacle`` are written (the caller fills the obstacle cells,
@@ -85,6 +85,7 @@ def distance_tables(obstacle, max_cells, lut_dist, lut_logpz, dist_out, logpz_ou
     result below saturation is exact. The squared distance in cells d2 (an integer, clamped to
     the LUT size - 1) indexes ``lut_dist`` / ``lut_logpz`` to fill ``dist_out`` / ``logpz_out``
     (float32 H x W), so the Gaussian is evaluated once per distinct distance, not per cell.
+    With empty LUTs (an unsaturated transform) ``dist_out`` gets sqrt(d2) * ``scale`` instead.
     """
     h, w = obstacle.shape
     cap = max_cells + 1
@@ -117,6 +118,9 @@ def distance_tables(obstacle, max_cells, lut_dist, lut_logpz, dist_out, logpz_ou
             if obstacle[r, c]:
                 continue
             dc = d[c]
+            if top < 0:
+                dist_out[r, c] = math.sqrt(dc) * scale
+                continue
             k = top if dc >= top else int(dc)
             dist_out[r, c] = lut_dist[k]
             logpz_out[r, c] = lut_logpz[k]
@@ -176,7 +180,7 @@ def _normalise(scratch, n, beta, weights):
     return best + math.log(total), sq
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw, sin_yaw,
                     inv_res, log_pz_outside, log_nonfree, min_n_eff, scratch):
     """Multiply weights[0:n] by the likelihood-field probability of the beams and normalise.
@@ -198,6 +202,13 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
     weights, so N_eff = 1 / it; beta).
     """
     h, w = log_pz.shape
+    fh = float(h)
+    fw = float(w)
+    bxs = np.empty(nb)  # beam endpoints in cells (base_link axes), scaled once per scan
+    bys = np.empty(nb)
+    for j in range(nb):
+        bxs[j] = ex[j] * inv_res
+        bys[j] = ey[j] * inv_res
     any_weight = False
     for i in range(n):
         wi = weights[i]
@@ -219,14 +230,13 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
         if row < 0 or row >= h or col < 0 or col >= w or free[row, col] == 0:
             ll += log_nonfree
         for j in range(nb):
-            bx = gx + (c * ex[j] - s * ey[j]) * inv_res
-            by = gy + (s * ex[j] + c * ey[j]) * inv_res
-            col = int(math.floor(bx))
-            row = int(math.floor(by))
-            if row < 0 or row >= h or col < 0 or col >= w:
-                ll += log_pz_outside
+            bx = gx + c * bxs[j] - s * bys[j]
+            by = gy + s * bxs[j] + c * bys[j]
+            # compare before truncating: int() of a value in (-1, 0) would give cell 0
+            if bx >= 0.0 and by >= 0.0 and bx < fw and by < fh:
+                ll += log_pz[int(by), int(bx)]
             else:
-                ll += log_pz[row, col]
+                ll += log_pz_outside
         scratch[i, 0] = ll
         scratch[i, 1] = math.log(wi)
     if not any_weight:  # every weight was zero: nothing to learn, restart uniform
@@ -421,19 +431,44 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
             nclusters += 1
     cnt = np.zeros(nbins)
     mom = np.zeros((nbins, 6))  # sum x, x^2, y, y^2, cos, sin (unweighted)
+    wmom = np.zeros((nbins, 4))  # sum w x, w y, w cos, w sin
     for i in range(n):
         r = _find(parent, label[i])
         label[i] = r  # from here on: the cluster root of every particle
-        wsum[r] += weights[i]
+        wi = weights[i]
+        wsum[r] += wi
         cnt[r] += 1.0
         x = poses[i, 0]
         y = poses[i, 1]
+        ct = math.cos(poses[i, 2])
+        st = math.sin(poses[i, 2])
         mom[r, 0] += x
         mom[r, 1] += x * x
         mom[r, 2] += y
         mom[r, 3] += y * y
-        mom[r, 4] += math.cos(poses[i, 2])
-        mom[r, 5] += math.sin(poses[i, 2])
+        mom[r, 4] += ct
+        mom[r, 5] += st
+        wmom[r, 0] += wi * x
+        wmom[r, 1] += wi * y
+        wmom[r, 2] += wi * ct
+        wmom[r, 3] += wi * st
+    best = 0
+    for b in range(nbins):
+        if wsum[b] > wsum[best]:
+            best = b
+    # weights sum to 1 after every measurement update; a zero-weight set (never produced by
+    # weigh_particles) falls back to equal weights instead of dividing by zero
+    uniform = wsum[best] <= 0.0
+    if uniform:
+        wt = cnt[best]
+        mx = mom[best, 0] / wt
+        my = mom[best, 2] / wt
+        mt = math.atan2(mom[best, 5], mom[best, 4])
+    else:
+        wt = wsum[best]
+        mx = wmom[best, 0] / wt
+        my = wmom[best, 1] / wt
+        mt = math.atan2(wmom[best, 3], wmom[best, 2])
     if rough_k > 0.0:
         for b in range(nbins):
             if cnt[b] > 0.0:
@@ -451,29 +486,6 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
             rough_sd[i, 0] = mom[r, 0]
             rough_sd[i, 1] = mom[r, 2]
             rough_sd[i, 2] = mom[r, 4]
-    best = 0
-    for b in range(nbins):
-        if wsum[b] > wsum[best]:
-            best = b
-    # weights sum to 1 after every measurement update; a zero-weight set (never produced by
-    # weigh_particles) falls back to equal weights instead of dividing by zero
-    uniform = wsum[best] <= 0.0
-    wt = 0.0
-    sx = 0.0
-    sy = 0.0
-    sc = 0.0
-    ss = 0.0
-    for i in range(n):
-        if label[i] == best:
-            wi = 1.0 if uniform else weights[i]
-            wt += wi
-            sx += wi * poses[i, 0]
-            sy += wi * poses[i, 1]
-            sc += wi * math.cos(poses[i, 2])
-            ss += wi * math.sin(poses[i, 2])
-    mx = sx / wt
-    my = sy / wt
-    mt = math.atan2(ss, sc)
     mean_out[0] = mx
     mean_out[1] = my
     mean_out[2] = mt

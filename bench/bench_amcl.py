@@ -1,0 +1,188 @@
+"""AMCL benchmark: one full filter update, compiled kernels vs the same update in plain numpy.
+
+One update = odometry motion model on every particle + likelihood field of 60 beams + KLD
+systematic resampling + the cluster estimate (amrd), in the hospital floor's likelihood field,
+with the particle count pinned (min = max) so both columns do the same work:
+
+* amrd:  ``Amcl.update`` (beam selection, kernels, the estimate, the resampling).
+* numpy: ``amrd.amcl.reference`` -- the same motion model, the same table lookups (an n x 60
+         gather), systematic resampling by binary search, a weighted mean and covariance.
+
+Printed: median and p90 per update (ms), particles x beams per second, the numpy/amrd ratio,
+the filter's resident arrays and the peak of Python-side allocations during one update; then the
+likelihood-field precompute of the 2048 x 2048 hospital map (exact EDT, distance and log-p tables)
+against the 0.3 s the issue quotes for Nav2's, and the dense first update of a global
+localization on that floor. Baselines measured in the same run: the numpy update, and
+``scipy.ndimage.distance_transform_edt`` (C) for the exact EDT of the whole map. Figures only: this machine is shared, so timings are noisy and only
+the ratios measured in the same run mean much. Targets (issue 5): <= 3 ms median at 5000
+particles; Nav2's C core measured 21 ms there (6.5 ms at 2000).
+
+Run: ``python -m bench amcl`` or ``python bench/bench_amcl.py [--repeat 200]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from amrd.amcl import (Amcl, LikelihoodField, beam_endpoints, distance_field, motion_noise,  # noqa: E402
+                       odometry_increment, warm_up)
+from amrd.amcl.field import FieldParams  # noqa: E402
+from amrd.amcl.reference import systematic_resample_np, weigh_np  # noqa: E402
+from amrd.config.amcl import AmclConfig  # noqa: E402
+from amrd.maps import load_map  # noqa: E402
+from amrd.sim.raycast import RayCaster  # noqa: E402
+
+NAV2_UPDATE_MS = {5000: 21.0, 2000: 6.5}
+NAV2_FIELD_S = 0.3
+MOUNT = (0.10, 0.0, 0.0)
+
+
+def _scan(grid, pose, rng, beams=720):
+    b = np.linspace(-math.pi, math.pi, beams, endpoint=False)
+    r = RayCaster(grid).scan(pose, b) * (1.0 + 0.01 * rng.standard_normal(beams))
+    ok = np.isfinite(r)
+    return r[ok].astype(np.float32), b[ok].astype(np.float32)
+
+
+def _numpy_update(poses, weights, step, ex, ey, field, cfg, rng):
+    rot1, trans, rot2 = step
+    sd = motion_noise(rot1, trans, rot2, (cfg.odom_alpha1, cfg.odom_alpha2, cfg.odom_alpha3, cfg.odom_alpha4))
+    noise = rng.standard_normal(poses.shape)
+    r1 = rot1 - sd[0] * noise[:, 0]
+    t = trans - sd[1] * noise[:, 1]
+    r2 = rot2 - sd[2] * noise[:, 2]
+    poses = np.column_stack([poses[:, 0] + t * np.cos(poses[:, 2] + r1), poses[:, 1] + t * np.sin(poses[:, 2] + r1),
+                             np.mod(poses[:, 2] + r1 + r2 + np.pi, 2 * np.pi) - np.pi])
+    w, _, _ = weigh_np(poses, weights, ex, ey, field, cfg.nonfree_log_penalty)
+    mean_xy = w @ poses[:, :2]
+    th = math.atan2(w @ np.sin(poses[:, 2]), w @ np.cos(poses[:, 2]))
+    d = np.column_stack([poses[:, :2] - mean_xy, np.mod(poses[:, 2] - th + np.pi, 2 * np.pi) - np.pi])
+    _cov = (d * w[:, None]).T @ d
+    idx = systematic_resample_np(w, poses.shape[0], rng.random())
+    return poses[idx], np.full(poses.shape[0], 1.0 / poses.shape[0])
+
+
+def bench_update(grid, field, n, repeat, rng):
+    cfg = AmclConfig(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
+                     recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
+                                                                   "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2})
+    amcl = Amcl(cfg, MOUNT, seed=1)
+    amcl.set_map(grid, field)
+    truth = (50.0, 51.0, 0.3)
+    ranges, bearings = _scan(grid, (truth[0] + 0.1, truth[1], truth[2]), rng)
+    odom = (0.0, 0.0, 0.0)
+    amcl.update(odom, ranges, bearings)
+    times = []
+    for k in range(repeat):
+        odom = (odom[0] + 0.02 * math.cos(odom[2]), odom[1] + 0.02 * math.sin(odom[2]), odom[2] + 0.005)
+        t0 = time.perf_counter()
+        res = amcl.update(odom, ranges, bearings)
+        times.append(time.perf_counter() - t0)
+        assert res is not None and res.particles == n and res.beams == 60
+    tracemalloc.start()
+    odom = (odom[0] + 0.02, odom[1], odom[2])
+    amcl.update(odom, ranges, bearings)
+    _, peak_update = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    pf = amcl.pf
+    resident = sum(a.nbytes for a in (pf.poses, pf.weights, pf._scratch, pf._noise, pf._rough_sd, pf._buf,
+                                      pf._keys, pf._vals, pf._bins, pf._label))
+
+    # numpy baseline: same cloud, same beams, same steps
+    ex, ey = beam_endpoints(ranges, bearings, range_min=cfg.laser_min_range_m, range_max=cfg.laser_max_range_m,
+                            max_beams=60, mount=MOUNT)
+    poses = pf.particles()[0].copy()
+    weights = np.full(n, 1.0 / n)
+    step = odometry_increment((0.0, 0.0, 0.0), (0.02, 0.0, 0.005))
+    np_times = []
+    for k in range(max(10, repeat // 5)):
+        t0 = time.perf_counter()
+        poses, weights = _numpy_update(poses, weights, step, ex, ey, field, cfg, rng)
+        np_times.append(time.perf_counter() - t0)
+    tracemalloc.start()
+    _numpy_update(poses, weights, step, ex, ey, field, cfg, rng)
+    _, peak_np = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+
+    med, p90 = np.median(times) * 1e3, np.percentile(times, 90) * 1e3
+    np_med = np.median(np_times) * 1e3
+    print(f"  {n:5d} particles x 60 beams: amrd median {med:.2f} ms (p90 {p90:.2f}), "
+          f"{n * 60 / (med / 1e3) / 1e6:.0f} M particle-beams/s | numpy {np_med:.2f} ms, "
+          f"{n * 60 / (np_med / 1e3) / 1e6:.1f} M/s | numpy/amrd {np_med / med:.1f}x | vs Nav2's quoted "
+          f"{NAV2_UPDATE_MS[n]} ms: {NAV2_UPDATE_MS[n] / med:.1f}x")
+    print(f"        memory: filter arrays {resident / 1e6:.2f} MB resident, Python-side peak during one update "
+          f"{peak_update / 1e3:.0f} kB (numpy baseline {peak_np / 1e6:.1f} MB)")
+    return med
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_amcl")
+    p.add_argument("--map", default=str(REPO / "etc" / "maps" / "hospital_floor.yaml"))
+    p.add_argument("--repeat", type=int, default=200)
+    p.add_argument("--skip-global", action="store_true", help="skip the dense global-localization update")
+    args = p.parse_args(argv if argv is not None else [])
+    rng = np.random.default_rng(7)
+    t0 = time.perf_counter()
+    warm_up()
+    print(f"== amcl: kernels warm-up (numba cache) {time.perf_counter() - t0:.2f} s")
+    grid = load_map(args.map).grid
+    params = FieldParams()
+    LikelihoodField(grid, params)  # first call pays page faults of the fresh arrays
+    builds = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        field = LikelihoodField(grid, params)
+        builds.append(time.perf_counter() - t0)
+    b = float(np.median(builds))
+    print(f"  likelihood field of {Path(args.map).name} ({grid.width}x{grid.height}, max dist {params.max_dist_m} m): "
+          f"median {b * 1e3:.0f} ms of {len(builds)} (two exact EDT passes -- outside and inside the walls -- "
+          f"+ distance and log-p tables + free cells) | Nav2's quoted {NAV2_FIELD_S} s: {NAV2_FIELD_S / b:.1f}x")
+    occupied = grid.data >= params.occupied_threshold
+    try:
+        from scipy import ndimage
+    except ImportError:  # pragma: no cover - bench-only dependency
+        print("  scipy is not installed (pip install 'amrd[bench]'): EDT baseline skipped")
+    else:
+        ours, theirs = [], []
+        for _ in range(3):  # alternate, so load bursts from other users hit both alike
+            t0 = time.perf_counter()
+            d_ours = distance_field(occupied, grid.resolution)
+            ours.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            d_scipy = ndimage.distance_transform_edt(~occupied, sampling=grid.resolution)
+            theirs.append(time.perf_counter() - t0)
+        err = float(np.max(np.abs(d_ours - d_scipy)))
+        o, t = float(np.median(ours)), float(np.median(theirs))
+        print(f"  one exact EDT of the whole map (unsaturated): amrd {o * 1e3:.0f} ms | scipy.ndimage "
+              f"{t * 1e3:.0f} ms | scipy/amrd {t / o:.1f}x | max difference {err:.1e} m")
+    print("  one full update (motion + likelihood field + KLD resampling + cluster estimate):")
+    for n in (5000, 2000):
+        bench_update(grid, field, n, args.repeat, rng)
+    if not args.skip_global:
+        cfg = AmclConfig(global_localization_at_start=True, seed=3)
+        amcl = Amcl(cfg, MOUNT, seed=3)
+        amcl.set_map(grid, field)
+        ranges, bearings = _scan(grid, (49.0, 50.0, 0.5), rng)
+        t0 = time.perf_counter()
+        res = amcl.update((0.0, 0.0, 0.0), ranges, bearings)
+        dt = time.perf_counter() - t0
+        print(f"  global localization, dense first update: {amcl.pf.global_particle_count():,} particles over "
+              f"{field.n_free * grid.resolution ** 2:,.0f} m^2 free in {dt:.2f} s "
+              f"({amcl.pf.global_particle_count() * 60 / dt / 1e6:.0f} M particle-beams/s), tempering beta "
+              f"{res.beta:.3f}, resampled to {res.particles}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main(sys.argv[1:]))

@@ -7,7 +7,8 @@ Subscribes ``map`` (OccupancyGridMsg, rebuilds the likelihood field when the map
 publishes ``amcl/pose`` (frame map, 3x3 covariance) and ``tf/map_odom`` (map -> odom, so that
 compose(map_odom, odom) is the AMCL pose); every odometry message publishes the continuous
 ``pose`` = compose(latest map_odom, odom); every ``particles_publish_every`` updates a decimated
-``amcl/particles``.
+``amcl/particles``. The filter step runs in a worker thread (numba kernels release the GIL), so
+a seconds-long dense global update never stalls the daemon's event loop.
 
 Queryables: ``amcl/initial_pose`` ``{"x", "y", "theta", "cov"?}`` (cov 3x3 nested or 9 flat;
 default from ``amcl.initial_pose``) and ``amcl/global_localization`` ``{}``; both reply
@@ -96,23 +97,36 @@ class AmclService(Service):
         self.pending_scan: LaserScan | None = None
         self.last_cov = np.zeros((3, 3))
         self._map_event = asyncio.Event()
+        # the filter runs in a worker thread (its kernels release the GIL: a dense global update
+        # of a large floor takes seconds and must not stall the daemon's loop); the lock keeps
+        # the queryables and map changes from touching the particles meanwhile
+        self._filter_lock = asyncio.Lock()
+        self._wake = asyncio.Event()
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.odom_sub = self.bus.subscribe("odom", Pose, maxsize=64)
         self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=2)
-        self.bus.declare_queryable("amcl/initial_pose", self._on_initial_pose)
-        self.bus.declare_queryable("amcl/global_localization", self._on_global_localization)
+        self._queryables = [
+            self.bus.declare_queryable("amcl/initial_pose", self._on_initial_pose),
+            self.bus.declare_queryable("amcl/global_localization", self._on_global_localization),
+        ]
         for key in ("updates", "scans", "odom", "scans_too_old", "scans_replaced", "maps", "particles"):
             self.health.set(key, 0)
         self.health.set("localized", False)
         self.health.degrade("no map yet")
 
     async def run(self) -> None:
-        await asyncio.gather(self._map_loop(), self._map_query_loop(), self._odom_loop(), self._scan_loop())
+        await asyncio.gather(self._map_loop(), self._map_query_loop(), self._odom_loop(), self._scan_loop(),
+                             self._filter_loop())
 
     async def stop(self) -> None:
         for sub in (getattr(self, "map_sub", None), getattr(self, "odom_sub", None), getattr(self, "scan_sub", None)):
             if sub is not None:
                 sub.close()
+        for q in getattr(self, "_queryables", []):
+            try:
+                q.close()
+            except Exception:  # the bus may already be closed
+                pass
 
     # --- map ----------------------------------------------------------------------------------
     async def _map_loop(self) -> None:
@@ -149,8 +163,9 @@ class AmclService(Service):
             return
         t0 = time.perf_counter()
         field = await asyncio.to_thread(self.amcl.build_field, grid)  # nogil kernel, loop stays live
-        self.amcl.field_build_s = time.perf_counter() - t0
-        self.amcl.set_map(grid, field)
+        async with self._filter_lock:
+            self.amcl.field_build_s = time.perf_counter() - t0
+            self.amcl.set_map(grid, field)
         self.grid = grid
         self._map_event.set()
         self.health.inc("maps")
@@ -185,23 +200,36 @@ class AmclService(Service):
             self._try_pending_scan()
 
     def _try_pending_scan(self) -> None:
+        self._wake.set()
+
+    def _take_pending(self) -> tuple[tuple[float, float, float], LaserScan] | None:
+        """The pending scan with the odometry pose of its stamp, or None (none yet / must wait)."""
         scan = self.pending_scan
         if scan is None or self.amcl.pf is None:
-            return
+            return None
         odom = self.odom.lookup(scan.stamp)
         if odom == WAIT:
-            return
+            return None
         self.pending_scan = None
         if odom == TOO_OLD:
             self.health.inc("scans_too_old")
-            return
-        try:
-            result = self.amcl.update(odom, scan.range, scan.angle)  # type: ignore[arg-type]
-        except AmclError as exc:
-            self.health.error(f"scan: {exc}")
-            return
-        if result is not None:
-            self._publish(scan.stamp, result)
+            return None
+        return odom, scan  # type: ignore[return-value]
+
+    async def _filter_loop(self) -> None:
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            while (job := self._take_pending()) is not None:
+                odom, scan = job
+                async with self._filter_lock:
+                    try:
+                        result = await asyncio.to_thread(self.amcl.update, odom, scan.range, scan.angle)
+                    except AmclError as exc:
+                        self.health.error(f"scan: {exc}")
+                        continue
+                    if result is not None:
+                        self._publish(scan.stamp, result)
 
     def _publish(self, stamp: float, r: UpdateResult) -> None:
         self.last_cov = np.ascontiguousarray(r.covariance, dtype=np.float64)
@@ -237,7 +265,8 @@ class AmclService(Service):
     async def _on_initial_pose(self, request: dict[str, Any]) -> dict[str, Any]:
         try:
             pose, cov = parse_initial_pose(request, self.default_cov)
-            self.amcl.set_initial_pose(pose, cov)
+            async with self._filter_lock:
+                self.amcl.set_initial_pose(pose, cov)
         except AmclError as exc:
             return {"ok": False, "error": str(exc)}
         self.health.inc("initial_poses")
@@ -248,7 +277,8 @@ class AmclService(Service):
         if not isinstance(request, dict) or request:
             return {"ok": False, "error": f"global_localization takes an empty request, got {request!r}"}
         try:
-            self.amcl.global_localization()
+            async with self._filter_lock:
+                self.amcl.global_localization()
         except AmclError as exc:
             return {"ok": False, "error": str(exc)}
         self.health.inc("global_localizations")

@@ -9,6 +9,8 @@ amrd is faster; length: theirs / ours). Both baselines let a diagonal step pass 
 blocked orthogonal neighbours (corner cutting), which amrd refuses for a round robot, so their
 graph has more edges and their paths may be slightly shorter; the counts of such steps are shown.
 The plain-A* kernel of amrd (same cost, binary heap) is shown too, to make the point of JPS.
+"amrd ms" is the exact search on the bare inflation (the grid all three planners get); "+post" is
+what ``plan()`` adds: the search on the preferred-clearance layer, smoothing, resampling, frames.
 Timings are noisy on a shared machine: read the ratios measured in the same run.
 """
 
@@ -64,7 +66,7 @@ def reachable_component(free: np.ndarray, seed_cell: tuple[int, int], radius_m: 
     rr, cc = np.nonzero(free)
     for k in np.argsort(rr + cc):  # some corner room is closed off for the inflated robot
         target = (int(rr[k]), int(cc[k]))
-        res = flood._search(seed_cell, target, True)
+        res = flood._search(flood.base, seed_cell, target, True)
         if res[0] is None:
             return res[3]
     return free  # everything is connected
@@ -116,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     free = jps.classes == FREE
     print(f"== planner: {Path(args.map).name} {mf.grid.width}x{mf.grid.height}, round inflation "
           f"{cfg.robot.footprint.radius_m} m, {int(free.sum()):,} free cells; map preparation "
-          f"(inflation, jump tables) {build_s * 1e3:.0f} ms")
+          f"(inflation, jump tables; the bare and the preferred-clearance layer) {build_s * 1e3:.0f} ms")
     h, w = free.shape
     rr, cc = np.nonzero(free)
     k = int(np.argmin((rr - h // 2) ** 2 + (cc - w // 2) ** 2))
@@ -166,8 +168,8 @@ def main(argv: list[str] | None = None) -> int:
 
     rnd = rows[1:]
     med = statistics.median
-    print(f"  corner-to-corner: amrd {rows[0]['ours'] * 1e3:.1f} ms search, {rows[0]['full'] * 1e3:.1f} ms with "
-          f"smoothing and resampling (target <= 100 ms)")
+    print(f"  corner-to-corner: amrd {rows[0]['ours'] * 1e3:.1f} ms search, {rows[0]['full'] * 1e3:.1f} ms for the whole "
+          f"plan() (preferred-clearance search, smoothing, resampling) (target <= 100 ms)")
     print(f"  random queries: median amrd {med(r['ours'] for r in rnd) * 1e3:.2f} ms search, "
           f"{med(r['full'] for r in rnd) * 1e3:.2f} ms full (target <= 10 ms); max {max(r['ours'] for r in rnd) * 1e3:.1f} ms")
     if astar is not None:

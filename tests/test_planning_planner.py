@@ -183,3 +183,47 @@ def test_constructor_errors():
         GridPlanner(g, image=np.zeros((3, 3), dtype=np.uint8))
     with pytest.raises(TypeError):
         GridPlanner(np.zeros((3, 3)))
+
+
+def _clearance_to_box(pts, box=(1.5, 2.7, 0.9, 2.2)):
+    x0, x1, y0, y1 = box
+    return min(math.hypot(max(x0 - x, 0, x - x1), max(y0 - y, 0, y - y1)) for x, y in pts)
+
+
+def test_preferred_clearance_keeps_off_the_obstacle_where_there_is_room(room):
+    tight = GridPlanner(room.grid, inflation_radius_m=0.30, clearance_margin_m=0.0)
+    roomy = GridPlanner(room.grid, inflation_radius_m=0.30, clearance_margin_m=0.15)
+    a = tight.plan((0.0, 0.0), (3.8, 2.8))
+    b = roomy.plan((0.0, 0.0), (3.8, 2.8))
+    assert a.clearance == "minimum" and b.clearance == "preferred"
+    assert _clearance_to_box(a.points) < 0.30 + 0.06
+    assert _clearance_to_box(b.points) >= 0.45 - 0.06  # a cell of rounding
+    assert b.length_m >= a.length_m  # the price: a slightly longer path
+    assert_collision_free(roomy, b.points[1:])
+
+
+def test_preferred_clearance_falls_back_through_a_narrow_door():
+    data = np.zeros((60, 60), dtype=np.int8)
+    data[:, 30] = 100
+    data[27:34, 30] = 0  # a 0.7 m door: open for the 0.3 m radius, closed for 0.3 + 0.15
+    grid = OccupancyGrid(data, 0.1)
+    p = GridPlanner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15)
+    res = p.plan((1.5, 3.0), (4.5, 3.05))
+    assert res.clearance == "minimum"
+    assert_collision_free(p, res.points[1:])
+    # with the door wide open the margin holds
+    data[20:41, 30] = 0
+    res = GridPlanner(OccupancyGrid(data, 0.1), inflation_radius_m=0.3, clearance_margin_m=0.15).plan((1.5, 3.0), (4.5, 3.05))
+    assert res.clearance == "preferred"
+
+
+def test_preferred_clearance_joins_a_goal_close_to_a_wall():
+    data = np.zeros((50, 50), dtype=np.int8)
+    data[:, 49] = 100  # a wall at x = 4.9 m
+    p = GridPlanner(OccupancyGrid(data, 0.1), inflation_radius_m=0.3, clearance_margin_m=0.2)
+    goal = (4.45, 2.55)  # 0.4 m from the wall: free, but inside the margin
+    res = p.plan((0.55, 2.55), goal)
+    assert res.clearance == "preferred" and not res.goal_snapped
+    assert tuple(res.points[-1]) == pytest.approx(goal)
+    assert_collision_free(p, res.points[1:])
+    assert res.length_m == pytest.approx(3.9, abs=0.01)  # straight along the row: the join is on the line

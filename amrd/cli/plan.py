@@ -32,6 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heuristic", choices=["octile", "euclidean"], help="A* heuristic")
     p.add_argument("--spacing", type=float, help="spacing of the output points (m)")
     p.add_argument("--no-smooth", action="store_true", help="keep the raw 8-connected path (no line-of-sight shortcuts)")
+    p.add_argument("--margin", type=float, help="preferred extra clearance beyond the inflation (m); 0 = shortest path")
     p.add_argument("--snap", type=float, help="snap a blocked goal to the nearest free cell within this radius (m)")
     p.add_argument("--unknown-free", action="store_true", help="treat unknown cells as traversable")
     p.add_argument("--image", metavar="OUT.png", help="write the Fig. 5.2 debug image")
@@ -57,8 +58,9 @@ def run(args: argparse.Namespace) -> int:
     boundary = args.boundary_cells if args.boundary_cells is not None else pc.boundary_cells
     spacing = args.spacing if args.spacing is not None else pc.path_spacing_m
     snap = args.snap if args.snap is not None else pc.goal_snap_radius_m
+    margin = args.margin if args.margin is not None else pc.clearance_margin_m
     for name, v, ok in (("--radius", radius, radius >= 0), ("--boundary-cells", boundary, boundary >= 0),
-                        ("--spacing", spacing, spacing > 0), ("--snap", snap, snap >= 0)):
+                        ("--spacing", spacing, spacing > 0), ("--snap", snap, snap >= 0), ("--margin", margin, margin >= 0)):
         if not (ok and math.isfinite(v)):
             return _fail(f"{name} must be a finite number {'> 0' if name == '--spacing' else '>= 0'}, got {v}")
     try:
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                               algorithm=args.algorithm or pc.algorithm, neighbours=args.neighbours or pc.neighbours,
                               heuristic=args.heuristic or pc.heuristic, ray_count=pc.ray_count,
                               ray_length_cells=pc.ray_length_cells, smooth=not args.no_smooth and pc.smooth,
-                              spacing_m=spacing, goal_snap_radius_m=snap)
+                              spacing_m=spacing, goal_snap_radius_m=snap, clearance_margin_m=margin)
         planner.warm_up()
     except ValueError as exc:
         return _fail(str(exc))
@@ -87,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
             write_debug_image(args.image, mf, planner, None)
         return 1
     out.update(ok=True, path_length_m=round(res.length_m, 4), planning_time_s=round(res.planning_time_s, 6),
-               expanded=res.expanded, goal_snapped=res.goal_snapped, start_snapped=res.start_snapped,
+               expanded=res.expanded, goal_snapped=res.goal_snapped, start_snapped=res.start_snapped, clearance=res.clearance,
                points=[[round(float(x), 4), round(float(y), 4)] for x, y in res.points])
     if args.image:
         try:

@@ -11,6 +11,13 @@ inflated grid (``smooth``), then every segment is split into pieces of at most `
 The vertices are kept, so every published point lies on a segment that was checked free: the
 resampled path is collision-free wherever the polyline is.
 
+Preferred clearance (``clearance_margin_m`` > 0): the search runs first on the inflation grown by
+the margin, between the comfortable cells nearest to the start and the goal (joined to them by
+straight segments checked on the bare inflation), so the path keeps off the walls where there is
+room; only when that finds nothing (a narrow door, a goal in a niche) does it run on the bare
+inflation, the exact minimum clearance. ``PlanResult.clearance`` says which one answered. Each
+search is exact on its own grid.
+
 Refusals raise ``PlanningError`` with a machine-readable ``reason`` and a sentence.
 Pure numpy/numba: no I/O, no bus.
 """
@@ -53,6 +60,7 @@ class PlanResult:
     goal_snapped: bool
     start_snapped: bool
     explored: np.ndarray | None = None  # bool (H, W) cells touched by the search (debug image)
+    clearance: str = "minimum"  # "preferred": found with the clearance margin; "minimum": on the bare inflation
 
 
 def _finite_xy(name: str, xy) -> tuple[float, float]:
@@ -74,7 +82,7 @@ class GridPlanner:
                  unknown_is_free: bool = False, image: np.ndarray | None = None,
                  algorithm: str = "jps", neighbours: str = "8", heuristic: str = "euclidean",
                  ray_count: int = 16, ray_length_cells: int = 10, smooth: bool = True,
-                 spacing_m: float = 0.25, goal_snap_radius_m: float = 0.0) -> None:
+                 spacing_m: float = 0.25, goal_snap_radius_m: float = 0.0, clearance_margin_m: float = 0.0) -> None:
         if not isinstance(grid, OccupancyGrid):
             raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
         if algorithm not in ("jps", "astar"):
@@ -87,6 +95,8 @@ class GridPlanner:
             raise ValueError(f"spacing_m must be a finite number > 0, got {spacing_m!r}")
         if not (goal_snap_radius_m >= 0 and math.isfinite(goal_snap_radius_m)):
             raise ValueError(f"goal_snap_radius_m must be a finite number >= 0, got {goal_snap_radius_m!r}")
+        if not (clearance_margin_m >= 0 and math.isfinite(clearance_margin_m)):
+            raise ValueError(f"clearance_margin_m must be a finite number >= 0, got {clearance_margin_m!r}")
         self.grid = grid
         self.algorithm = "astar" if neighbours == "rays" else algorithm
         self.neighbours = neighbours
@@ -106,11 +116,19 @@ class GridPlanner:
         # the start may sit in the inflation (the robot brushed a wall): leave it the short way
         self.start_snap_cells = (boundary_cells * math.sqrt(2.0) if inflation == "seed_square" else radius_cells) + 2.0
         h, w = grid.shape
-        self.free = np.zeros((h + 2, w + 2), dtype=np.uint8)
-        self.free[1:-1, 1:-1] = self.classes == infl.FREE
         if max(h, w) + 2 > np.iinfo(np.int16).max:
             raise ValueError(f"grid {h}x{w} is too large for the jump tables (at most 32765 cells a side)")
-        self._jt = search.jump_tables(self.free) if self.algorithm == "jps" else np.zeros((4, 0), dtype=np.int16)
+        self.base = _Layer(self.classes, self.algorithm)
+        self.free = self.base.free
+        # preferred clearance: the same inflation grown by the margin; a path is searched there
+        # first so it keeps off the walls where there is room (the seed controller cuts corners
+        # and the footprint's front reaches past the radius), and on the bare inflation otherwise
+        self.margin_cells = clearance_margin_m / grid.resolution
+        self.comfort: _Layer | None = None
+        if self.margin_cells > 0:
+            grown = infl.inflate(raw, mode=inflation, boundary_cells=boundary_cells + int(math.ceil(self.margin_cells)),
+                                 radius_cells=radius_cells + self.margin_cells)
+            self.comfort = _Layer(grown, self.algorithm)
         n = (h + 2) * (w + 2)
         self._stamp = np.zeros(n, dtype=np.int32)
         self._g = np.zeros(n, dtype=np.float64)
@@ -136,7 +154,8 @@ class GridPlanner:
                    algorithm=planner_cfg.algorithm, neighbours=planner_cfg.neighbours,
                    heuristic=planner_cfg.heuristic, ray_count=planner_cfg.ray_count,
                    ray_length_cells=planner_cfg.ray_length_cells, smooth=planner_cfg.smooth,
-                   spacing_m=planner_cfg.path_spacing_m, goal_snap_radius_m=planner_cfg.goal_snap_radius_m)
+                   spacing_m=planner_cfg.path_spacing_m, goal_snap_radius_m=planner_cfg.goal_snap_radius_m,
+                   clearance_margin_m=planner_cfg.clearance_margin_m)
 
     # --- queries -----------------------------------------------------------------------------
     def cell_of(self, xy) -> tuple[int, int] | None:
@@ -192,11 +211,17 @@ class GridPlanner:
                 raise PlanningError("start_blocked", f"start ({sx:.3f}, {sy:.3f}) is inside an obstacle with no free cell "
                                     f"within {self.start_snap_cells * self.grid.resolution:.2f} m")
             start_cell, start_snapped = snapped, True
-        cells, cost, expanded, explored = self._search(start_cell, goal_cell, record)
-        if cells is None:
-            raise PlanningError("no_path", f"no collision-free path from ({sx:.3f}, {sy:.3f}) to the goal cell "
-                                f"{goal_cell} ({expanded} nodes expanded)")
-        vertices_cells = search.shortcut(self.free, cells + 1) - 1 if self.smooth else _corners(cells)
+        found = self._plan_with_clearance(start_cell, goal_cell, record) if self.comfort is not None else None
+        tier = "preferred"
+        if found is None:
+            tier = "minimum"
+            cells, cost, expanded, explored = self._search(self.base, start_cell, goal_cell, record)
+            if cells is None:
+                raise PlanningError("no_path", f"no collision-free path from ({sx:.3f}, {sy:.3f}) to the goal cell "
+                                    f"{goal_cell} ({expanded} nodes expanded)")
+            vertices_cells = search.shortcut(self.base.free, cells + 1) - 1 if self.smooth else _corners(cells)
+        else:
+            cells, cost, expanded, explored, vertices_cells = found
         vx, vy = self.grid.cell_to_world(vertices_cells[:, 0], vertices_cells[:, 1])
         vertices = np.column_stack([vx, vy])
         # the robot is somewhere inside its start cell: start the path where it really is
@@ -210,15 +235,59 @@ class GridPlanner:
         return PlanResult(points=points, vertices=vertices, cells=cells, cost_cells=cost, length_m=length,
                           planning_time_s=time.perf_counter() - t0, expanded=expanded,
                           goal_xy=(float(vertices[-1, 0]), float(vertices[-1, 1])), goal_snapped=goal_snapped,
-                          start_snapped=start_snapped, explored=explored)
+                          start_snapped=start_snapped, explored=explored, clearance=tier)
+
+    def _plan_with_clearance(self, start_cell, goal_cell, record):
+        """Search on the grown inflation between the nearest comfortable cells to the start and the
+        goal (joined to them by straight segments checked on the bare inflation); None when there
+        is no such path."""
+        comfort = self.comfort
+        reach = self.margin_cells + 2.0
+        cs = self._nearest_joinable(comfort, start_cell, reach)
+        cg = self._nearest_joinable(comfort, goal_cell, reach)
+        if cs is None or cg is None:
+            return None
+        cells, cost, expanded, explored = self._search(comfort, cs, cg, record)
+        if cells is None:
+            return None
+        inner = search.shortcut(comfort.free, cells + 1) - 1 if self.smooth else _corners(cells)
+        # the joins to the real start and goal cells (straight segments, checked free above)
+        head = [np.array([start_cell])] if cs != tuple(start_cell) else []
+        tail = [np.array([goal_cell])] if cg != tuple(goal_cell) else []
+        full = np.vstack(head + [cells] + tail).astype(np.int64)
+        vertices = np.vstack(head + [inner] + tail).astype(np.int64)
+        cost += math.hypot(cs[0] - start_cell[0], cs[1] - start_cell[1]) + math.hypot(cg[0] - goal_cell[0], cg[1] - goal_cell[1])
+        return full, cost, expanded, explored, vertices
+
+    def _nearest_joinable(self, layer: "_Layer", cell, radius_cells: float):
+        """``cell`` if it is free in ``layer``, else the nearest free cell of ``layer`` within the
+        radius whose straight segment to ``cell`` is free in the bare inflation."""
+        if layer.classes[cell] == infl.FREE:
+            return tuple(cell)
+        r0, c0 = cell
+        k = int(math.ceil(radius_cells))
+        rlo, rhi = max(0, r0 - k), min(self.grid.height, r0 + k + 1)
+        clo, chi = max(0, c0 - k), min(self.grid.width, c0 + k + 1)
+        rr, cc = np.nonzero(layer.classes[rlo:rhi, clo:chi] == infl.FREE)
+        if len(rr) == 0:
+            return None
+        rr, cc = rr + rlo, cc + clo
+        d2 = (rr - r0) ** 2 + (cc - c0) ** 2
+        for i in np.argsort(d2, kind="stable"):
+            if d2[i] > radius_cells * radius_cells:
+                break
+            if search.segment_free(self.base.free, r0 + 1, c0 + 1, int(rr[i]) + 1, int(cc[i]) + 1):
+                return int(rr[i]), int(cc[i])
+        return None
 
     def search_cells(self, start_cell: tuple[int, int], goal_cell: tuple[int, int], record: bool = False):
-        """Raw grid search between two traversable cells: (cells or None, cost in cells, expanded)."""
-        cells, cost, expanded, _ = self._search(start_cell, goal_cell, record)
+        """Raw grid search on the bare inflation between two traversable cells: (cells or None,
+        cost in cells, expanded)."""
+        cells, cost, expanded, _ = self._search(self.base, start_cell, goal_cell, record)
         return cells, cost, expanded
 
-    def _search(self, start_cell, goal_cell, record):
-        w = self.free.shape[1]
+    def _search(self, layer: "_Layer", start_cell, goal_cell, record):
+        w = layer.free.shape[1]
         s = (start_cell[0] + 1) * w + start_cell[1] + 1
         g = (goal_cell[0] + 1) * w + goal_cell[1] + 1
         with self._lock:
@@ -229,10 +298,10 @@ class GridPlanner:
             if record:
                 self._explored[:] = 0
             if self.algorithm == "jps":
-                cost, expanded = search.jps(self.free, self._jt, s, g, self.heuristic, self._stamp, self._g, self._parent,
+                cost, expanded = search.jps(layer.free, layer.jt, s, g, self.heuristic, self._stamp, self._g, self._parent,
                                             self._query, self._explored, record)
             else:
-                cost, expanded = search.astar(self.free, s, g, self.heuristic, self._stamp, self._g, self._parent,
+                cost, expanded = search.astar(layer.free, s, g, self.heuristic, self._stamp, self._g, self._parent,
                                               self._query, self._explored, record, self._ray_dirs, self._ray_cells,
                                               self._ray_len, self._ray_mark)
             explored = None
@@ -247,6 +316,17 @@ class GridPlanner:
     def warm_up(self) -> None:
         """Compile (or load from the cache) every kernel this planner uses, on a tiny grid."""
         warm_up_kernels()
+
+
+class _Layer:
+    """One traversability grid for the search: cost classes, the padded free grid, jump tables."""
+
+    def __init__(self, classes: np.ndarray, algorithm: str) -> None:
+        h, w = classes.shape
+        self.classes = classes
+        self.free = np.zeros((h + 2, w + 2), dtype=np.uint8)
+        self.free[1:-1, 1:-1] = classes == infl.FREE
+        self.jt = search.jump_tables(self.free) if algorithm == "jps" else np.zeros((4, 0), dtype=np.int16)
 
 
 def _corners(cells: np.ndarray) -> np.ndarray:

@@ -8,7 +8,8 @@ Queryable ``goal``:
 
 * ``{"op": "set", "x", "y", "theta"?}`` -> plans from the CURRENT pose in ``map`` and replies
   ``{"ok": true, "goal_id", "path_length_m", "planning_time_s", "points", "goal": [x, y],
-  "goal_snapped", "start_snapped"}``, then publishes ``path``. Refusals ``{"ok": false, "error",
+  "goal_snapped", "start_snapped", "clearance"}`` (``preferred``: with the clearance margin,
+  ``minimum``: on the bare inflation), then publishes ``path``. Refusals ``{"ok": false, "error",
   "reason"}`` with reason ``bad_request``, ``not_a_number``, ``no_map``, ``no_pose``,
   ``stale_pose``, ``outside_map``, ``goal_blocked`` (inside an obstacle or its inflation, after
   the optional snap within ``planner.goal_snap_radius_m``), ``start_outside_map``,
@@ -172,7 +173,7 @@ class PlannerService(Service):
                       planning_time_s=round(res.planning_time_s, 4), snapped=res.goal_snapped)
         return {"ok": True, "goal_id": self.goal_id, "path_length_m": res.length_m, "planning_time_s": res.planning_time_s,
                 "points": int(len(res.points)), "goal": [res.goal_xy[0], res.goal_xy[1]],
-                "goal_snapped": res.goal_snapped, "start_snapped": res.start_snapped}
+                "goal_snapped": res.goal_snapped, "start_snapped": res.start_snapped, "clearance": res.clearance}
 
     def _set_path(self, goal: dict[str, Any], res) -> None:
         msg = Path(stamp=self.clock.now(), frame_id="map", points=np.ascontiguousarray(res.points, dtype=np.float64),

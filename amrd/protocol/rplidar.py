@@ -535,6 +535,13 @@ def reset_banner(info: DeviceInfo, build: str = "rtm") -> bytes:
 # Decoded measurements
 
 
+_EMPTY_I32 = np.zeros(0, np.int32)  # zero-length arrays, shared by every empty batch
+_EMPTY_U8 = np.zeros(0, np.uint8)
+_EMPTY_BOOL = np.zeros(0, bool)
+for _a in (_EMPTY_I32, _EMPTY_U8, _EMPTY_BOOL):
+    _a.flags.writeable = False
+
+
 @dataclasses.dataclass
 class Measurements:
     """A batch of decoded samples in device units (clockwise degrees x 64, mm x 4)."""
@@ -562,7 +569,7 @@ class Measurements:
 
     @classmethod
     def empty(cls) -> "Measurements":
-        return cls(np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros(0, np.uint8), np.zeros(0, bool))
+        return cls(_EMPTY_I32, _EMPTY_I32, _EMPTY_U8, _EMPTY_BOOL)
 
     @classmethod
     def concat(cls, parts: Iterable["Measurements"]) -> "Measurements":
@@ -1186,6 +1193,8 @@ class CapsuleDecoder:
         self._buf += data
         buf = self._buf
         size = self.size
+        if len(buf) < size:
+            return Measurements.empty()
         packets: list[bytes] = []
         breaks: list[bool] = []  # True: the prev capsule must not be paired with this one
         pos = 0

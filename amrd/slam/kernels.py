@@ -254,12 +254,15 @@ def gauss_newton(value, ox, oy, res, pts, n_pts, pose, prior, prior_w, n_iter,
 
 @njit(cache=True, nogil=True)
 def correlative_search(value, ox, oy, res, pts, n_pts, stride, center, lin_window, ang_window,
-                       ang_step, out):
+                       ang_step, distance_penalty, out):
     """Exhaustive search of translations (one-cell steps within +-lin_window) and rotations
     (``ang_step`` within +-ang_window) around ``center``; scores each pose by the sum of the
     cell values under every ``stride``-th endpoint (nearest cell). ``out`` = (x, y, theta, score,
     points used). Rotations are the outer loop: each rotated point set is scored against every
-    translation with integer cell offsets, which is the classic branch-free correlative matcher."""
+    translation with integer cell offsets, which is the classic branch-free correlative matcher.
+    The score is the mean cell value minus ``distance_penalty`` times the squared offset from the
+    centre relative to the window, so that in an ambiguous place (a corridor) the candidate
+    nearest the prediction wins instead of an arbitrary one along the ambiguity."""
     h, w = value.shape
     inv_res = 1.0 / res
     n_lin = int(math.floor(lin_window * inv_res + 0.5))
@@ -268,8 +271,7 @@ def correlative_search(value, ox, oy, res, pts, n_pts, stride, center, lin_windo
     cells = np.empty((m, 2), dtype=np.int64)
     side = 2 * n_lin + 1
     scores = np.empty(side * side)
-    best = -1.0
-    best_pen = 1 << 30
+    best = -1e300
     bx = center[0]
     by = center[1]
     bt = center[2]
@@ -298,14 +300,15 @@ def correlative_search(value, ox, oy, res, pts, n_pts, stride, center, lin_windo
                     if col < 0 or col >= w:
                         continue
                     scores[base + di] += value[row, col]
+        inv_m = 1.0 / max(m, 1)
+        lin_den = 1.0 / max(n_lin * n_lin, 1)
+        ang_pen = distance_penalty * (ia * ia) / max(n_ang * n_ang, 1)
         for dj in range(-n_lin, n_lin + 1):
             for di in range(-n_lin, n_lin + 1):
-                sc = scores[(dj + n_lin) * side + n_lin + di]
-                pen = di * di + dj * dj + ia * ia
-                # ties: prefer the pose nearest the centre (the prediction)
-                if sc > best + 1e-9 or (sc > best - 1e-9 and pen < best_pen):
+                sc = (scores[(dj + n_lin) * side + n_lin + di] * inv_m
+                      - distance_penalty * (di * di + dj * dj) * lin_den - ang_pen)
+                if sc > best:
                     best = sc
-                    best_pen = pen
                     bx = center[0] + di * res
                     by = center[1] + dj * res
                     bt = th

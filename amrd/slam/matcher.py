@@ -51,13 +51,19 @@ class MatcherParams:
     motion_prediction: bool = True
     prior_weight_translation: float = 4.0
     prior_weight_rotation: float = 4.0
-    min_match_fraction: float = 0.35
+    min_match_fraction: float = 0.5
     min_inside_fraction: float = 0.3
     degenerate_condition: float = 0.02
     recovery_window_m: float = 0.6
     recovery_window_rad: float = 0.6
     recovery_angle_step_rad: float = 0.0175
     recovery_max_points: int = 240
+    recovery_speed_mps: float = 0.5
+    recovery_turn_radps: float = 1.0
+    recovery_max_window_m: float = 2.0
+    recovery_distance_penalty: float = 0.1
+    recovery_min_match_fraction: float = 0.6
+    velocity_smoothing: float = 0.0
     laser_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # base_link -> laser
 
     def __post_init__(self) -> None:
@@ -86,7 +92,11 @@ class MatcherParams:
             min_match_fraction=slam.min_match_fraction, min_inside_fraction=slam.min_inside_fraction,
             degenerate_condition=slam.degenerate_condition, recovery_window_m=slam.recovery_window_m,
             recovery_window_rad=slam.recovery_window_rad, recovery_angle_step_rad=slam.recovery_angle_step_rad,
-            recovery_max_points=slam.recovery_max_points,
+            recovery_max_points=slam.recovery_max_points, recovery_speed_mps=slam.recovery_speed_mps,
+            recovery_turn_radps=slam.recovery_turn_radps, recovery_max_window_m=slam.recovery_max_window_m,
+            recovery_distance_penalty=slam.recovery_distance_penalty,
+            recovery_min_match_fraction=slam.recovery_min_match_fraction,
+            velocity_smoothing=slam.velocity_smoothing,
         )
         if laser is not None:
             kw["laser_pose"] = (float(laser.x_m), float(laser.y_m), float(laser.theta_rad))
@@ -121,6 +131,11 @@ class _Quality:
     hessian: np.ndarray
     resid: float
     n_inside: int
+    score: float  # sum of M over the endpoints
+
+
+def _moved(a, b, dist_m: float, angle_rad: float) -> bool:
+    return math.hypot(a[0] - b[0], a[1] - b[1]) > dist_m or abs(wrap_angle(a[2] - b[2])) > angle_rad
 
 
 class ScanMatcher:
@@ -160,6 +175,7 @@ class ScanMatcher:
         self.recoveries = 0
         self.map_updates = 0
         self._consecutive_lost = 0
+        self._time_since_good = 0.0
 
     def warm_up(self) -> None:
         """Run every kernel once on a throw-away map so compilation (or the cache load) happens
@@ -173,7 +189,7 @@ class ScanMatcher:
         g.interpolate(np.array([0.0]), np.array([0.0]))
         pts = np.ascontiguousarray(tmp._pts[:10])
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, pts.shape[0], 1,
-                                   np.zeros(3), 0.1, 0.05, 0.05, np.zeros(5))
+                                   np.zeros(3), 0.1, 0.05, 0.05, 0.1, np.zeros(5))
 
     # ------------------------------------------------------------------ main entry
     def process(self, stamp: float, ranges, angles, time_offsets=None, odom=None) -> MatchResult:
@@ -222,9 +238,10 @@ class ScanMatcher:
             status = self._judge(q)
             if status == LOST and n > 0:
                 recovery_tried = True
-                pose2, q2 = self._recover(pred, pts, n)
+                pose2, q2 = self._recover(pred, pts, n, dt)
                 s2 = self._judge(q2)
-                if s2 != LOST:
+                # a recovery jumps: accept it only when it is clearly right
+                if s2 != LOST and q2.matched >= p.recovery_min_match_fraction:
                     pose, q, status = pose2, q2, RECOVERED
             if status == LOST:
                 pose = pred
@@ -255,9 +272,15 @@ class ScanMatcher:
             updated = True
 
         # motion model state
-        if self.last_stamp is not None and dt > 1e-6 and status != LOST:
+        if status == LOST:
+            self._time_since_good += dt
+        else:
+            self._time_since_good = 0.0
+        if self.last_stamp is not None and dt > 1e-6 and status not in (LOST, RECOVERED):
+            # (a recovery is a correction of the prediction, not motion: it must not become velocity)
             d = between(self.pose, pose)
-            self.velocity = (d[0] / dt, d[1] / dt, d[2] / dt)
+            a = p.velocity_smoothing
+            self.velocity = tuple(a * v0 + (1.0 - a) * v1 for v0, v1 in zip(self.velocity, (d[0] / dt, d[1] / dt, d[2] / dt)))
         elif status == LOST:
             # no measurement: let the extrapolated velocity fade out instead of running away
             self.velocity = tuple(0.5 * v for v in self.velocity)
@@ -313,7 +336,8 @@ class ScanMatcher:
         lmax = tr / 2.0 + disc
         lmin = tr / 2.0 - disc
         cond = lmin / lmax if lmax > 1e-12 else 0.0
-        return _Quality(inside, matched, max(cond, 0.0), max(lmax, 0.0), h, float(st[kernels.ST_RESID]), n_inside)
+        return _Quality(inside, matched, max(cond, 0.0), max(lmax, 0.0), h, float(st[kernels.ST_RESID]), n_inside,
+                        float(st[kernels.ST_SCORE]))
 
     def _judge(self, q: _Quality) -> str:
         p = self.params
@@ -323,18 +347,20 @@ class ScanMatcher:
             return DEGENERATE
         return TRACKING
 
-    def _recover(self, pred, pts, n):
+    def _recover(self, pred, pts, n, dt):
         """Correlative search around the prediction on the second level (or the only one), then
         Gauss-Newton from the best cell down to the finest level."""
         p = self.params
         k = min(1, p.levels - 1)
         g = self.map.levels[k]
-        grow = min(1.0 + 0.25 * self._consecutive_lost, 2.0)  # widen while lost
+        # the longer since the last good match, the farther the robot may be from the prediction
+        t_lost = self._time_since_good + dt
+        lin = min(p.recovery_window_m + p.recovery_speed_mps * t_lost, p.recovery_max_window_m)
+        ang = min(p.recovery_window_rad + p.recovery_turn_radps * t_lost, math.pi)
         stride = max(1, n // p.recovery_max_points)
         c = np.asarray(pred, dtype=np.float64)
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, n, stride, c,
-                                   p.recovery_window_m * grow, min(p.recovery_window_rad * grow, math.pi),
-                                   p.recovery_angle_step_rad, self._corr_out)
+                                   lin, ang, p.recovery_angle_step_rad, p.recovery_distance_penalty, self._corr_out)
         start = (float(self._corr_out[0]), float(self._corr_out[1]), float(self._corr_out[2]))
         return self._refine(start, pts, n, k)
 

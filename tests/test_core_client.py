@@ -184,3 +184,53 @@ async def test_amrctl_commands_exit_codes_and_messages(robot, endpoint, capsys):
     assert "nobody serves 'map/save'" in capsys.readouterr().err
     assert await run_command(args("cancel")) == 0
     assert json.loads(capsys.readouterr().out)["cancelled"] is True
+
+
+async def test_amrctl_teleop_on_a_terminal_publishes_keyboard_commands(endpoint):
+    """amrctl teleop in its own process, its stdin a pseudo-terminal the test types into."""
+    import os
+    import pty
+    import subprocess
+    import sys
+    import time
+
+    hub = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
+    master, slave = pty.openpty()
+    proc = None
+    try:
+        sub = hub.subscribe("cmd/keyboard", KeyboardCommand, maxsize=1000)
+        proc = subprocess.Popen([sys.executable, "-m", "amrd.cli.amrctl", "--connect", endpoint, "--retries", "0",
+                                 "teleop", "--rate", "20"], stdin=slave, stdout=slave, stderr=slave)
+        seen: list[tuple[int, int]] = []
+
+        async def until_seen(cmd, timeout=20.0):
+            t_end = time.monotonic() + timeout
+            while cmd not in seen[-3:]:
+                assert time.monotonic() < t_end, f"never saw {cmd}; got {seen[-10:]}"
+                m = await sub.get(timeout=max(0.01, t_end - time.monotonic()))
+                seen.append((m.linear, m.angular))
+
+        await until_seen((0, 0))          # re-sent at the rate while idle
+        os.write(master, b"w")
+        await until_seen((1, 0))
+        os.write(master, b"\x1b[D")       # left arrow
+        await until_seen((1, 1))
+        os.write(master, b" ")
+        await until_seen((0, 0))
+        os.write(master, b"s")
+        await until_seen((-1, 0))
+        os.write(master, b"q")
+        rc = await asyncio.to_thread(proc.wait, 20)
+        assert rc == 0
+        await asyncio.sleep(0.2)
+        while sub.pending():
+            m = await sub.get(timeout=1)
+            seen.append((m.linear, m.angular))
+        assert seen[-1] == (0, 0)         # quitting stops the robot
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=5)
+        os.close(master)
+        os.close(slave)
+        hub.close()

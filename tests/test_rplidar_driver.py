@@ -164,11 +164,12 @@ async def test_driver_waits_for_a_missing_device_and_picks_it_up():
         driver = RPLidarDriver(fast_lidar_config(link), Clock())
         task = asyncio.get_running_loop().create_task(_collect(driver, 2, timeout=8))
         await asyncio.sleep(0.5)
-        assert driver.status.state in ("disconnected", "connecting") and driver.status.reconnects >= 2
+        assert driver.status.state in ("disconnected", "connecting") and driver.status.open_failures >= 2
         async with running_emulator(link=link):
             scans = await asyncio.wait_for(task, 8)
         await driver.close()
         assert len(scans) == 2
+        assert driver.status.reconnects == 0 and driver.status.link_losses == 0  # never lost, only late
 
 
 @pytest.mark.parametrize("how", ["emulator", "pty"])
@@ -210,7 +211,8 @@ async def test_driver_survives_unplug_and_replug_mid_scan(how):
                     if len(got) >= n_before + 3:
                         break
                 assert len(got) >= n_before + 3, driver.status
-                assert driver.status.reconnects >= 1 and driver.status.state == "scanning"
+                st = driver.status
+                assert st.reconnects == 1 and st.link_losses == 1 and st.state == "scanning"
                 assert got[-1][1] >= 1
                 stamps = [g[0] for g in got]
                 assert all(b > a for a, b in zip(stamps, stamps[1:]))

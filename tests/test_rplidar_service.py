@@ -80,7 +80,8 @@ async def test_lidar_service_publishes_scans_to_a_remote_subscriber_and_reports_
                 emu.unplug()
                 await _until(lambda: svc.health.degraded_reason.startswith("lidar disconnected"), 3, "degraded health")
                 emu.replug()
-                await _until(lambda: svc.health.degraded_reason == "" and svc.health.counters["reconnects"] >= 1, 6, "recovery")
+                await _until(lambda: svc.health.degraded_reason == "" and svc.health.counters["reconnects"] == 1, 6, "recovery")
+                assert svc.health.counters["link_losses"] == 1
             await asyncio.sleep(0.1)  # the emulator reads what the service sent on its way out
             assert emu.motor_pwm == 0 and not emu.scanning  # stopping the service stopped the device
         finally:

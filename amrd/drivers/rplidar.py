@@ -57,7 +57,7 @@ class LidarModeError(LidarError):
 
 @dataclasses.dataclass
 class LidarStatus:
-    state: str = "disconnected"  # disconnected, connecting, resetting, starting, scanning, health_error, mode_error
+    state: str = "disconnected"  # disconnected, connecting, resetting, starting, scanning, health_error, mode_error, closed
     model: str = ""
     firmware: str = ""
     hardware: int = -1
@@ -71,7 +71,9 @@ class LidarStatus:
     bad_packets: int = 0
     discarded_bytes: int = 0
     short_revolutions: int = 0
-    reconnects: int = 0
+    reconnects: int = 0  # sessions that resumed scanning after the link was lost
+    link_losses: int = 0  # sessions that ended because the device vanished or went silent
+    open_failures: int = 0  # attempts to open the port that failed (device absent)
     resets: int = 0
     rate_hz: float = 0.0
     last_error: str = ""
@@ -409,6 +411,7 @@ class RPLidarDriver:
         self.mode: P.ScanMode | None = None
         self._port: SerialPort | None = None
         self._closed = False
+        self._resumed_pending = False
         self._last_stamp: float | None = None
 
     def _log(self, event: str, **kw) -> None:
@@ -425,12 +428,12 @@ class RPLidarDriver:
             if not first:
                 await self.clock.sleep(backoff)
                 backoff = min(backoff * 2.0, cfg.reconnect_max_s)
-                self.status.reconnects += 1
             first = False
             self.status.state = "connecting"
             try:
                 port = await self.open_port(cfg.port, cfg.baudrate)
             except SerialClosed as exc:
+                self.status.open_failures += 1
                 self._lost(str(exc))
                 continue
             self._port = port
@@ -440,6 +443,8 @@ class RPLidarDriver:
                     backoff = cfg.reconnect_initial_s
                     yield scan
             except (SerialClosed, LidarTimeout, P.RPLidarProtocolError) as exc:
+                self.status.link_losses += 1
+                self._resumed_pending = True
                 self._lost(str(exc))
             finally:
                 await self._shutdown(link)
@@ -532,6 +537,11 @@ class RPLidarDriver:
                   answer_type=f"0x{desc.data_type:02X}")
         st.state = "scanning"
         st.last_error = ""
+        if self._resumed_pending:
+            st.reconnects += 1
+            self._resumed_pending = False
+        if st.health == "Warning":
+            self._log("lidar_health_warning", code=st.health_code)
         base_good, base_bad, base_disc = st.good_packets, st.bad_packets, st.discarded_bytes
         while not self._closed:
             data = await link.read_stream(cfg.read_timeout_s)
@@ -555,4 +565,4 @@ class RPLidarDriver:
         port = self._port
         if port is not None and port.is_open:
             await self._shutdown(RPLidarLink(port, self.clock))
-        self.status.state = "disconnected"
+        self.status.state = "closed"

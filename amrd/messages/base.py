@@ -209,49 +209,50 @@ def _encode_value(f: _FieldSpec, v: Any) -> Any:
 
 
 def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
-    where = f"{schema}.{f.name}"
+    # Error texts name "<schema>.<field>"; they are built only when raised (this is per field
+    # of every received message).
     if v is None:
         if f.optional:
             return None
-        raise DecodeError(f"{where}: null where a value is required")
+        raise DecodeError(f"{schema}.{f.name}: null where a value is required")
     k = f.kind
     if k == "float":
         if type(v) not in (float, int):
-            raise DecodeError(f"{where}: expected a number, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected a number, got {type(v).__name__}")
         v = float(v)
         if f.finite and not math.isfinite(v):
-            raise DecodeError(f"{where}: must be finite, got {v}")
+            raise DecodeError(f"{schema}.{f.name}: must be finite, got {v}")
         return v
     if k == "int":
         if type(v) is not int:
-            raise DecodeError(f"{where}: expected an integer, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected an integer, got {type(v).__name__}")
         return v
     if k == "bool":
         if type(v) is not bool:
-            raise DecodeError(f"{where}: expected a boolean, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected a boolean, got {type(v).__name__}")
         return v
     if k == "str":
         if type(v) is not str:
-            raise DecodeError(f"{where}: expected a string, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected a string, got {type(v).__name__}")
         return v
     if k == "bytes":
         if type(v) is not bytes:
-            raise DecodeError(f"{where}: expected bytes, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected bytes, got {type(v).__name__}")
         return v
     if k == "dict":
         if type(v) is not dict:
-            raise DecodeError(f"{where}: expected a map, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected a map, got {type(v).__name__}")
         return v
     if k == "list":
         if type(v) is not list:
-            raise DecodeError(f"{where}: expected a list, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected a list, got {type(v).__name__}")
         assert f.elem is not None
         return [_decode_value(schema, f.elem, x) for x in v]
     if k == "message":
         assert f.msg_type is not None
         return f.msg_type.from_wire(v)
     if k == "array":
-        return _decode_array(where, f.array, v)  # type: ignore[arg-type]
+        return _decode_array(schema, f.name, f.array, v)  # type: ignore[arg-type]
     return v
 
 
@@ -286,14 +287,14 @@ def _all_finite(a: np.ndarray) -> bool:
     return bool(np.isfinite(a).all())
 
 
-def _decode_array(where: str, spec: Array, v: Any) -> np.ndarray:
+def _decode_array(schema: str, name: str, spec: Array, v: Any) -> np.ndarray:
     # This runs for every array of every message received (four per LaserScan): it is written
     # for speed (cached dtypes, no numpy reductions on shapes), without relaxing any check.
     if type(v) is not dict or len(v) != 3 or v.keys() != _ARRAY_KEYS:
-        raise DecodeError(f"{where}: expected an array map with dt, sh, b")
+        raise DecodeError(f"{schema}.{name}: expected an array map with dt, sh, b")
     dt, sh, b = v["dt"], v["sh"], v["b"]
     if type(dt) is not str or type(b) is not bytes or type(sh) is not list:
-        raise DecodeError(f"{where}: malformed array header")
+        raise DecodeError(f"{schema}.{name}: malformed array header")
     want = _wire_dtype(spec.dtype)
     if dt != want.str:
         try:
@@ -301,25 +302,25 @@ def _decode_array(where: str, spec: Array, v: Any) -> np.ndarray:
         except Exception:
             got = None
         if got is None or np.dtype(dt) != want:
-            raise DecodeError(f"{where}: expected dtype {want.str}, got {dt!r}" if got is None else
-                              f"{where}: expected dtype {want.str}, got {np.dtype(dt).str}")
+            raise DecodeError(f"{schema}.{name}: expected dtype {want.str}, got {dt!r}" if got is None else
+                              f"{schema}.{name}: expected dtype {want.str}, got {np.dtype(dt).str}")
     n = 1
     for d in sh:
         if type(d) is not int or not 0 <= d < 2**31:
-            raise DecodeError(f"{where}: bad shape {sh!r}")
+            raise DecodeError(f"{schema}.{name}: bad shape {sh!r}")
         n *= d
     if spec.ndim is not None and len(sh) != spec.ndim:
-        raise DecodeError(f"{where}: expected {spec.ndim} dimensions, got shape {tuple(sh)}")
+        raise DecodeError(f"{schema}.{name}: expected {spec.ndim} dimensions, got shape {tuple(sh)}")
     if spec.shape is not None:
         if len(sh) != len(spec.shape) or any(e is not None and e != d for e, d in zip(spec.shape, sh)):
-            raise DecodeError(f"{where}: expected shape {spec.shape}, got {tuple(sh)}")
+            raise DecodeError(f"{schema}.{name}: expected shape {spec.shape}, got {tuple(sh)}")
     if n * want.itemsize != len(b):
-        raise DecodeError(f"{where}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}")
+        raise DecodeError(f"{schema}.{name}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}")
     a = np.frombuffer(b, dtype=want)
     if len(sh) != 1:
         a = a.reshape(sh)
     if spec.finite and want.kind == "f" and n and not _all_finite(a):
-        raise DecodeError(f"{where}: array must be finite")
+        raise DecodeError(f"{schema}.{name}: array must be finite")
     if not want.isnative:  # big-endian hosts only
         a = a.astype(want.newbyteorder("="))
     return a

@@ -26,7 +26,6 @@ import argparse
 import asyncio
 import socket
 import struct
-import subprocess
 import sys
 import threading
 import time

@@ -227,3 +227,16 @@ def test_preferred_clearance_joins_a_goal_close_to_a_wall():
     assert tuple(res.points[-1]) == pytest.approx(goal)
     assert_collision_free(p, res.points[1:])
     assert res.length_m == pytest.approx(3.9, abs=0.01)  # straight along the row: the join is on the line
+
+
+def test_preferred_clearance_not_taken_when_the_detour_is_too_long():
+    data = np.zeros((80, 120), dtype=np.int8)
+    data[40, :] = 100  # a wall across the map with a narrow door near the start and a wide one far away
+    data[40, 10:17] = 0    # 0.7 m: only the bare inflation passes
+    data[40, 100:115] = 0  # 1.5 m: roomy
+    grid = OccupancyGrid(data, 0.1)
+    a, b = (1.35, 2.0), (1.35, 6.0)
+    strict = GridPlanner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15, clearance_max_detour=0.25).plan(a, b)
+    assert strict.clearance == "minimum" and strict.length_m < 4.5  # through the narrow door
+    lax = GridPlanner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15, clearance_max_detour=10.0).plan(a, b)
+    assert lax.clearance == "preferred" and lax.length_m > 15.0  # the long way round, through the wide door

@@ -22,6 +22,7 @@ class PlannerConfig(Section):
     algorithm: Literal["jps", "astar"] = Field("jps", description="8-connected search: jump point search (exact, fast) or plain A* (same cost, slower)")
     heuristic: Literal["euclidean", "octile"] = Field("euclidean", description="A* heuristic: the seed's Euclidean (eq. 2.12) or octile (tighter on 8-connected grids); both admissible and consistent, so both exact")
     clearance_margin_m: float = Field(0.15, ge=0, description="preferred extra clearance: plan on the inflation grown by this first, on the bare inflation where it closes the way (m)")
+    clearance_max_detour: float = Field(0.25, ge=0, description="take the roomy path only when it is at most this fraction longer than the shortest one")
     smooth: bool = Field(True, description="shorten the grid path by line-of-sight shortcuts on the inflated map")
     ray_length_cells: int = Field(10, ge=1, description="ray neighbours: maximum ray length (cells)")
     ray_count: int = Field(16, ge=4, description="ray neighbours: rays per expansion")

@@ -14,9 +14,10 @@ resampled path is collision-free wherever the polyline is.
 Preferred clearance (``clearance_margin_m`` > 0): the search runs first on the inflation grown by
 the margin, between the comfortable cells nearest to the start and the goal (joined to them by
 straight segments checked on the bare inflation), so the path keeps off the walls where there is
-room; only when that finds nothing (a narrow door, a goal in a niche) does it run on the bare
-inflation, the exact minimum clearance. ``PlanResult.clearance`` says which one answered. Each
-search is exact on its own grid.
+room. The exact shortest path on the bare inflation (the minimum clearance) is searched as well;
+it is taken when the roomy path does not exist (a narrow door, a goal in a niche) or is more than
+``clearance_max_detour`` (a fraction) longer. ``PlanResult.clearance`` says which one was taken.
+Each search is exact on its own grid.
 
 Refusals raise ``PlanningError`` with a machine-readable ``reason`` and a sentence.
 Pure numpy/numba: no I/O, no bus.
@@ -82,7 +83,8 @@ class GridPlanner:
                  unknown_is_free: bool = False, image: np.ndarray | None = None,
                  algorithm: str = "jps", neighbours: str = "8", heuristic: str = "euclidean",
                  ray_count: int = 16, ray_length_cells: int = 10, smooth: bool = True,
-                 spacing_m: float = 0.25, goal_snap_radius_m: float = 0.0, clearance_margin_m: float = 0.0) -> None:
+                 spacing_m: float = 0.25, goal_snap_radius_m: float = 0.0, clearance_margin_m: float = 0.0,
+                 clearance_max_detour: float = 0.25) -> None:
         if not isinstance(grid, OccupancyGrid):
             raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
         if algorithm not in ("jps", "astar"):
@@ -97,6 +99,9 @@ class GridPlanner:
             raise ValueError(f"goal_snap_radius_m must be a finite number >= 0, got {goal_snap_radius_m!r}")
         if not (clearance_margin_m >= 0 and math.isfinite(clearance_margin_m)):
             raise ValueError(f"clearance_margin_m must be a finite number >= 0, got {clearance_margin_m!r}")
+        if not (clearance_max_detour >= 0 and math.isfinite(clearance_max_detour)):
+            raise ValueError(f"clearance_max_detour must be a finite number >= 0, got {clearance_max_detour!r}")
+        self.max_detour = float(clearance_max_detour)
         self.grid = grid
         self.algorithm = "astar" if neighbours == "rays" else algorithm
         self.neighbours = neighbours
@@ -155,7 +160,8 @@ class GridPlanner:
                    heuristic=planner_cfg.heuristic, ray_count=planner_cfg.ray_count,
                    ray_length_cells=planner_cfg.ray_length_cells, smooth=planner_cfg.smooth,
                    spacing_m=planner_cfg.path_spacing_m, goal_snap_radius_m=planner_cfg.goal_snap_radius_m,
-                   clearance_margin_m=planner_cfg.clearance_margin_m)
+                   clearance_margin_m=planner_cfg.clearance_margin_m,
+                   clearance_max_detour=planner_cfg.clearance_max_detour)
 
     # --- queries -----------------------------------------------------------------------------
     def cell_of(self, xy) -> tuple[int, int] | None:
@@ -211,17 +217,18 @@ class GridPlanner:
                 raise PlanningError("start_blocked", f"start ({sx:.3f}, {sy:.3f}) is inside an obstacle with no free cell "
                                     f"within {self.start_snap_cells * self.grid.resolution:.2f} m")
             start_cell, start_snapped = snapped, True
+        cells, cost, expanded, explored = self._search(self.base, start_cell, goal_cell, record)
+        if cells is None:
+            raise PlanningError("no_path", f"no collision-free path from ({sx:.3f}, {sy:.3f}) to the goal cell "
+                                f"{goal_cell} ({expanded} nodes expanded)")
+        tier = "minimum"
         found = self._plan_with_clearance(start_cell, goal_cell, record) if self.comfort is not None else None
-        tier = "preferred"
-        if found is None:
-            tier = "minimum"
-            cells, cost, expanded, explored = self._search(self.base, start_cell, goal_cell, record)
-            if cells is None:
-                raise PlanningError("no_path", f"no collision-free path from ({sx:.3f}, {sy:.3f}) to the goal cell "
-                                    f"{goal_cell} ({expanded} nodes expanded)")
-            vertices_cells = search.shortcut(self.base.free, cells + 1) - 1 if self.smooth else _corners(cells)
+        if found is not None and found[1] <= (1.0 + self.max_detour) * cost + 1e-9:
+            tier = "preferred"
+            cells, cost, expanded2, explored, vertices_cells = found
+            expanded += expanded2
         else:
-            cells, cost, expanded, explored, vertices_cells = found
+            vertices_cells = search.shortcut(self.base.free, cells + 1) - 1 if self.smooth else _corners(cells)
         vx, vy = self.grid.cell_to_world(vertices_cells[:, 0], vertices_cells[:, 1])
         vertices = np.column_stack([vx, vy])
         # the robot is somewhere inside its start cell: start the path where it really is

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from amrd.protocol import rplidar as P
 
@@ -152,3 +153,27 @@ def test_standard_decoder_needs_several_valid_nodes_before_trusting_alignment():
     m = dec.feed(b"\x00\x00\x00" + fake[:7] + real)
     assert m.angle_q6.tolist()[-8:] == (np.arange(10) * 100).tolist()[-8:]
     assert 0xFFFF not in m.dist_q2.tolist() and 0x7FFF not in m.angle_q6.tolist()
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=64), conf_type=st.integers(0, 2**32 - 1))
+def test_single_answer_decoders_raise_only_their_own_error(data, conf_type):
+    decoders = [
+        P.Descriptor.decode, P.DeviceInfo.decode_payload, P.HealthInfo.decode_payload, P.SampleRate.decode_payload,
+        P.decode_acc_board_flag, P.decode_standard_nodes, P.conf_name,
+        lambda d: P.decode_conf_payload(d, conf_type),
+        lambda d: P.conf_u8(d, "x"), lambda d: P.conf_u16(d, "x"), lambda d: P.conf_u32(d, "x"),
+        lambda d: P.Request(0x84, d).conf_type_and_mode(), lambda d: P.Request(0xF0, d).motor_pwm(),
+        lambda d: P.Request(0x82, d).express_mode(),
+    ]
+    for dec in decoders:
+        try:
+            dec(data)
+        except P.RPLidarProtocolError as exc:
+            assert str(exc)  # every refusal says what was wrong
+
+
+def test_streaming_decoders_refuse_non_bytes_with_their_own_error():
+    for kind in KINDS:
+        with pytest.raises(P.RPLidarProtocolError, match="takes bytes"):
+            _make_decoder(kind).feed("A5 5A")  # type: ignore[arg-type]

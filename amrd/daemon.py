@@ -234,7 +234,12 @@ class Daemon:
                 svc.error = _err
                 return svc
 
-        return ServiceRunner(name, factory, ctx, scope, self.config.supervisor)
+        return ServiceRunner(name, factory, ctx, scope, self.config.supervisor, on_state=self._publish_one)
+
+    def _publish_one(self, runner: ServiceRunner) -> None:
+        """A state change (crash, restart, failed) is published at once, not at the next period."""
+        if self.bus is not None and not self.bus.closed:
+            self.bus.publish(f"health/{runner.name}", runner.health_message(self.clock.now()))
 
     def _publish_health(self) -> None:
         if self.bus is None or self.bus.closed:

@@ -59,8 +59,10 @@ def _plain_counter(value: Any) -> Any:
 
 class ServiceRunner:
     def __init__(self, name: str, factory: Callable[[ServiceContext], Service], ctx: ServiceContext,
-                 scope: BusScope, config: SupervisorConfig) -> None:
+                 scope: BusScope, config: SupervisorConfig,
+                 on_state: Callable[["ServiceRunner"], None] | None = None) -> None:
         self.name = name
+        self.on_state = on_state  # called on every state change (the daemon publishes health at once)
         self.factory = factory
         self.ctx = ctx
         self.scope = scope
@@ -132,10 +134,16 @@ class ServiceRunner:
 
     # --- lifecycle ------------------------------------------------------------------------
     def _set_state(self, state: str) -> None:
-        if state != self.state:
+        changed = state != self.state
+        if changed:
             self.log.info("service state", state=state, previous=self.state, restarts=self.restarts)
         self.state = state
         self.ctx.health.state = state
+        if changed and self.on_state is not None:
+            try:
+                self.on_state(self)
+            except Exception as exc:  # observers must not break supervision
+                self.log.warning("state observer failed", error=f"{type(exc).__name__}: {exc}")
 
     async def _step(self, coro: Coroutine[Any, Any, Any], timeout: float | None, what: str) -> Any:
         """Run one lifecycle step as its own task so stop() (or a timeout) can interrupt it."""

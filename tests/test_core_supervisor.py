@@ -216,3 +216,22 @@ async def test_health_topics_and_status_queryable(registry, endpoint):
         if client is not None:
             client.close()
         await asyncio.wait_for(d.stop(), 10)
+
+
+async def test_state_changes_are_published_at_once(registry, endpoint):
+    d = Daemon(make_config(endpoint, ["crashy"], max_restarts=1, health_period_s=60.0),
+               extras={"crashy": {"crash_after_s": 0.2}})
+    client = Bus.client(endpoint)
+    try:
+        sub = client.subscribe("health/crashy", Health, maxsize=64)
+        await asyncio.sleep(0.1)
+        await asyncio.wait_for(d.start(), 10)
+        states = []
+        t_end = time.monotonic() + 5
+        while "failed" not in states and time.monotonic() < t_end:
+            states.append((await sub.get(timeout=5)).state)
+        # the 60 s period never elapsed: each of these came from the state change itself
+        assert states[-1] == "failed" and "restarting" in states, states
+    finally:
+        client.close()
+        await asyncio.wait_for(d.stop(), 10)

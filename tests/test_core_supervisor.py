@@ -219,8 +219,9 @@ async def test_health_topics_and_status_queryable(registry, endpoint):
 
 
 async def test_state_changes_are_published_at_once(registry, endpoint):
-    d = Daemon(make_config(endpoint, ["crashy"], max_restarts=1, health_period_s=60.0),
-               extras={"crashy": {"crash_after_s": 0.2}})
+    cfg = make_config(endpoint, ["crashy"], max_restarts=1, health_period_s=60.0)
+    bus = Bus(cfg)  # handed to the daemon, so the client can subscribe before start()
+    d = Daemon(cfg, extras={"crashy": {"crash_after_s": 0.2}}, bus=bus)
     client = Bus.client(endpoint)
     try:
         sub = client.subscribe("health/crashy", Health, maxsize=64)
@@ -235,3 +236,5 @@ async def test_state_changes_are_published_at_once(registry, endpoint):
     finally:
         client.close()
         await asyncio.wait_for(d.stop(), 10)
+        assert not bus.closed  # the daemon closes only a bus it opened itself
+        bus.close()

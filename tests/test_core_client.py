@@ -18,6 +18,9 @@ from amrd.log import configure_logging, get_logger
 from amrd.messages import KeyboardCommand, LaserScan, Pose
 
 
+STATUS_SERVICES: dict = {}
+
+
 @pytest.fixture
 async def robot(endpoint):
     """A peer standing in for the daemon: a planner-like goal queryable, status, and pose."""
@@ -35,7 +38,7 @@ async def robot(endpoint):
         return {"ok": False, "error": f"unknown op {req.get('op')!r}"}
 
     async def status(req):
-        return {"ok": True, "services": {}}
+        return {"ok": True, "robot_id": "amr1", "state": "running", "services": dict(STATUS_SERVICES)}
 
     hub.declare_queryable("goal", goal)
     hub.declare_queryable("status", status)
@@ -234,3 +237,19 @@ async def test_amrctl_teleop_on_a_terminal_publishes_keyboard_commands(endpoint)
         os.close(master)
         os.close(slave)
         hub.close()
+
+
+async def test_amrctl_status_check_exit_code(robot, endpoint, capsys, monkeypatch):
+    from amrd.cli.amrctl import build_parser, run_command
+
+    def args(*a):
+        return build_parser().parse_args(["--connect", endpoint, "--retries", "0", *a])
+
+    await asyncio.sleep(0.1)
+    monkeypatch.setitem(STATUS_SERVICES, "lidar", {"state": "degraded", "restarts": 0, "last_error": "no scans"})
+    assert await run_command(args("status", "--check")) == 0
+    assert "lidar          degraded" in capsys.readouterr().out
+    monkeypatch.setitem(STATUS_SERVICES, "amcl", {"state": "failed", "restarts": 5, "last_error": "run(): boom"})
+    assert await run_command(args("status", "--check")) == 3
+    assert capsys.readouterr().err.strip() == "amrctl: not running: amcl failed"
+    assert await run_command(args("status")) == 0  # without --check the state is information only

@@ -6,7 +6,7 @@
     amrctl map save NAME             amrctl teleop          (keyboard: wasd / arrows, space stops)
 
 Exit codes: 0 done, 1 refused / timed out / unreachable (the error text is printed on stderr),
-2 usage. When the daemon is down, amrctl says so and retries ``--retries`` times.
+2 usage, 3 ``status --check`` found a service that is not running. When the daemon is down, amrctl says so and retries ``--retries`` times.
 """
 
 from __future__ import annotations
@@ -148,12 +148,20 @@ def _status_table(reply: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+HEALTHY_STATES = ("running", "degraded", "stopped")
+
+
 async def cmd_status(client: RobotClient, args: argparse.Namespace) -> int:
     reply = await client.status(args.service)
     if args.json:
         _print_json(reply)
     else:
         print(_status_table(reply))
+    if args.check:
+        bad = [f"{n} {h.get('state')}" for n, h in (reply.get("services") or {}).items() if h.get("state") not in HEALTHY_STATES]
+        if bad:
+            print(f"amrctl: not running: {', '.join(bad)}", file=sys.stderr)
+            return 3
     return 0
 
 
@@ -274,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("status", help="every service's state, restarts and last error")
     s.add_argument("--service", help="only this service")
     s.add_argument("--json", action="store_true", help="the full reply with counters, as JSON")
+    s.add_argument("--check", action="store_true", help="exit 3 when a service is failed, restarting or starting (monitoring)")
     s = sub.add_parser("tap", help="print live messages on KEYEXPR (e.g. scan, 'health/*', '**')")
     s.add_argument("keyexpr")
     s.add_argument("--count", "-n", type=int, default=None, help="exit after N messages (exit 1 if fewer arrive)")

@@ -6,9 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import time
-import tty
 
 import numpy as np
 import pytest
@@ -204,24 +202,26 @@ async def test_time_scale_speeds_the_device_up_with_the_clock():
 
 async def test_a_reader_that_stops_reading_loses_data_like_a_real_link():
     async with running_emulator(fast_sim_config(motor_spin_up_s=0.0)) as emu:
-        fd = os.open(emu.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)  # a host that never reads
+        import serial
+
+        host = serial.Serial(emu.path, 256000, timeout=0)  # a host that opens the port and never reads
         try:
-            tty.setraw(fd)
-            os.write(fd, P.request_motor_pwm(660) + P.encode_request(P.Cmd.SCAN))
+            host.write(P.request_motor_pwm(660) + P.encode_request(P.Cmd.SCAN))
             await asyncio.sleep(1.4)  # ~28 kB of nodes produced; the pty holds ~18 kB
             assert emu.stats.bytes_lost > 0
             got = bytearray()
             end = time.monotonic() + 0.6
             while time.monotonic() < end:  # the host reads again: what it finds resynchronises
-                try:
-                    got += os.read(fd, 65536)
-                except BlockingIOError:
+                chunk = host.read(65536)
+                if chunk:
+                    got += chunk
+                else:
                     await asyncio.sleep(0.01)
             dec = P.StandardNodeDecoder()
             m = dec.feed(bytes(got[7:]))
             assert len(m) > 2000 and dec.good > 2000
         finally:
-            os.close(fd)
+            host.close()
 
 
 async def test_health_error_refuses_scans_until_reset_and_reset_prints_the_banner():
@@ -260,5 +260,17 @@ async def test_a_new_request_ends_the_scan_stream():
             await asyncio.sleep(0.05)
             port.reset_input()
             assert await _silence(port, 0.15) == b""
+        finally:
+            port.close()
+
+
+async def test_a_client_at_the_wrong_baud_rate_gets_no_answer():
+    async with running_emulator() as emu:
+        port = await open_serial(emu.path, 115200)  # the A1 default: wrong for an A3
+        try:
+            assert emu.host_baudrate() == 115200
+            port.write(P.encode_request(P.Cmd.GET_INFO))
+            assert await _silence(port, 0.3) == b""
+            assert emu.stats.wrong_baud_chunks >= 1 and emu.stats.requests == 0
         finally:
             port.close()

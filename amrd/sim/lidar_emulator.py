@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import fcntl
 import math
 import os
 import struct
@@ -62,6 +63,9 @@ A3_MODES: tuple[P.ScanMode, ...] = (
     P.ScanMode(4, "Stability", 100 * 256, 25 * 256, P.AnsType.ULTRA_CAPSULED),
 )
 A3_TYPICAL_MODE = 3
+
+_TCGETS2 = 0x802C542A  # struct termios2: 4 x u32 flags, c_line, c_cc[19], c_ispeed, c_ospeed
+_TERMIOS2_SIZE = 44
 
 STANDARD_NODES_PER_BATCH = 16  # pacing unit in standard mode (~4 ms of nodes)
 MAX_DIST_MM = {P.StreamType.STANDARD: 16383, P.StreamType.EXPRESS: 16383, P.StreamType.ULTRA: 28656}
@@ -305,6 +309,7 @@ class EmulatorStats:
     scans_started: int = 0
     scans_refused: int = 0
     power_cycles: int = 0
+    wrong_baud_chunks: int = 0  # input while the client's line speed was not the device's
 
 
 class LidarEmulator:
@@ -382,6 +387,17 @@ class LidarEmulator:
         self._stop_scan()
         self.pty.close()
         self._wake.set()
+
+    def host_baudrate(self) -> int | None:
+        """The line speed the client set on its end of the pty (TCGETS2 on the master, Linux),
+        or None when it cannot be read."""
+        if not self.pty.is_open:
+            return None
+        try:
+            raw = fcntl.ioctl(self.pty._master, _TCGETS2, bytes(_TERMIOS2_SIZE))
+        except OSError:
+            return None
+        return struct.unpack_from("<I", raw, _TERMIOS2_SIZE - 4)[0] or None
 
     # --- internals -----------------------------------------------------------------------
     def _power_off(self) -> None:
@@ -576,7 +592,13 @@ class LidarEmulator:
                     reader.cancel()
                     streamer.result()  # re-raise a crash of the streamer
                     return
-                for req in self.parser.feed(reader.result()):
+                data = reader.result()
+                baud = self.host_baudrate()
+                if baud is not None and baud != self.config.baudrate:
+                    # a UART at the wrong rate hears framing garbage: nothing is understood
+                    self.stats.wrong_baud_chunks += 1
+                    continue
+                for req in self.parser.feed(data):
                     self.handle(req)
         finally:
             streamer.cancel()

@@ -123,6 +123,9 @@ class Daemon:
                 ok = starting.result()
                 (_log.info if ok else _log.error)("service started" if ok else "service did not start",
                                                   service=name, state=runner.state)
+            if self._stop_event.is_set():  # SIGTERM while starting: no READY=1, stop() follows
+                _log.info("start interrupted by a stop request", started=list(self.runners))
+                return
             self.state = "running"
             summary = self._summary()
             self._last_summary = summary

@@ -238,3 +238,23 @@ async def test_state_changes_are_published_at_once(registry, endpoint):
         await asyncio.wait_for(d.stop(), 10)
         assert not bus.closed  # the daemon closes only a bus it opened itself
         bus.close()
+
+
+class SlowStart(Recorder):
+    async def start(self) -> None:
+        EVENTS.append((self.name, "start"))
+        await asyncio.sleep(30)
+
+
+async def test_stop_during_a_long_start_does_not_wait_for_it(registry, endpoint, monkeypatch):
+    monkeypatch.setitem(REGISTRY, "slow_start", f"{__name__}:SlowStart")
+    d = Daemon(make_config(endpoint, ["rec_a", "slow_start", "rec_b"]))
+    t0 = time.monotonic()
+    start = asyncio.create_task(d.start())
+    await wait_until(lambda: ("slow_start", "start") in EVENTS, 10, "slow_start to begin")
+    d.request_stop("test")
+    await asyncio.wait_for(start, 5)
+    await asyncio.wait_for(d.stop(), 10)
+    assert time.monotonic() - t0 < 8
+    assert d.state == "stopped" and "rec_b" not in d.runners  # never started
+    assert [e for e in EVENTS if e[1] == "stop"] == [("slow_start", "stop"), ("rec_a", "stop")]

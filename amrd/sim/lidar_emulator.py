@@ -25,6 +25,16 @@ bearing is found by a short fixed-point iteration per sample.
 
 The device is left-handed (clockwise degrees, §13): a laser-frame bearing b (CCW, rad) is the
 device angle ``-degrees(b) mod 360``.
+
+Capsule modes measure one capsule ahead (ultra predict2 of a capsule's last cabin needs the next
+capsule's first distance, §8.2), so ``scan_source`` may be asked about a time up to one capsule
+(about 6 ms) after ``clock.now()``. A client whose line speed is not ``baudrate`` (read from the
+pty with TCGETS2) is not understood, as a real A3 would not understand it.
+
+``amrd emulate lidar`` runs one alone and prints its pty path. Its default scene is a fixed laser
+pose (``--pose``, default the map origin) in the shipped ``etc/maps/seed_room.yaml`` ray cast with
+``amrd.sim.raycast``; without that map, or with ``--circle``, a circular room of
+``--room-radius`` metres around the laser.
 """
 
 from __future__ import annotations

@@ -211,3 +211,47 @@ def test_field_of_a_map_without_free_space_refuses_global_localization():
 
     with pytest.raises(AmclError, match="no free cell"):
         amcl.global_localization()
+
+
+def _spinning_drive(room, deskew: bool, seed: int = 71):
+    """Turn at 1.5 rad/s while creeping forward; each beam is cast from the pose at its own time
+    (a clockwise 10 Hz sweep like the A3's), the odometry is sampled at the scan stamps."""
+    from amrd.amcl import OdomBuffer
+
+    rng = np.random.default_rng(seed)
+    amcl = Amcl(AmclConfig(seed=seed, initial_pose={"x_m": 1.0, "y_m": 2.8, "theta_rad": 0.0}), MOUNT, seed=seed)
+    amcl.set_map(room)
+    caster = RayCaster(room)
+    n, period, omega, v = 720, 0.1, 1.5, 0.05
+    bearings = -math.pi + (np.arange(n) + 0.5) * (2 * math.pi / n)
+    offsets = (n - 1 - np.arange(n)) / n * period  # clockwise sweep: the last CCW bearing comes first
+
+    def truth(t):
+        return np.array([1.0 + v * t, 2.8 + 0.0 * t, np.mod(omega * t + np.pi, 2 * np.pi) - np.pi])
+
+    odom = OdomBuffer()
+    errors = []
+    for k in range(60):
+        t0 = k * period
+        poses = np.array([truth(t0 + o) for o in offsets])
+        lx = poses[:, 0] + MOUNT[0] * np.cos(poses[:, 2])
+        ly = poses[:, 1] + MOUNT[0] * np.sin(poses[:, 2])
+        r = caster.cast(lx, ly, bearings + poses[:, 2], 25.0) * (1.0 + 0.01 * rng.standard_normal(n))
+        odom.add(t0, tuple(truth(t0)))
+        rel = odom.relative_poses(t0, t0 + offsets) if deskew else None
+        ok = np.isfinite(r)
+        res = amcl.update(tuple(truth(t0)), r[ok], bearings[ok], None if rel is None else rel[ok])
+        if res is not None and k >= 10:
+            e_pos, e_th = pose_errors(np.array([res.pose]), truth(t0)[None, :])
+            errors.append((e_pos[0], e_th[0]))
+    return np.array(errors)
+
+
+def test_deskewing_the_scan_while_turning(room):
+    plain = _spinning_drive(room, deskew=False)
+    fixed = _spinning_drive(room, deskew=True)
+    print(f"\nturning at 1.5 rad/s: mean position / heading error without de-skew {100 * plain[:, 0].mean():.1f} cm / "
+          f"{math.degrees(plain[:, 1].mean()):.2f} deg, with {100 * fixed[:, 0].mean():.1f} cm / "
+          f"{math.degrees(fixed[:, 1].mean()):.2f} deg")
+    assert fixed[:, 0].mean() < 0.03 and math.degrees(fixed[:, 1].mean()) < 1.0
+    assert fixed[:, 1].mean() < 0.5 * plain[:, 1].mean()

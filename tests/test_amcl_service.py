@@ -73,6 +73,24 @@ def test_odom_buffer_interpolates_and_says_when_to_wait():
         OdomBuffer(maxlen=1)
 
 
+def test_odom_buffer_relative_poses_for_deskewing():
+    buf = OdomBuffer()
+    assert buf.relative_poses(0.0, np.array([0.0])) is None
+    for k in range(5):  # 1 m/s forward along y (heading pi/2), turning at 0.5 rad/s
+        t = 0.1 * k
+        buf.add(t, (0.0, t, math.pi / 2 + 0.5 * t))
+    rel = buf.relative_poses(0.2, np.array([0.2, 0.25, 0.4, 0.45, 0.9]))
+    assert rel[0] == pytest.approx([0.0, 0.0, 0.0], abs=1e-12)
+    # x, y interpolate linearly (the odometry samples are 10 cm apart along the map y axis)
+    for i, t in enumerate([0.25, 0.4, 0.45]):
+        dy_map = t - 0.2
+        a = math.pi / 2 + 0.1  # heading at the reference stamp
+        want = (math.cos(a) * 0 + math.sin(a) * dy_map, -math.sin(a) * 0 + math.cos(a) * dy_map, 0.5 * (t - 0.2))
+        assert rel[i + 1] == pytest.approx(want, abs=1e-9)  # 0.45 is extrapolated at the last velocity
+    assert rel[4, 2] == pytest.approx(0.5 * (0.4 + 0.25 - 0.2), abs=1e-9)  # capped at 0.25 s beyond the newest
+    assert buf.relative_poses(5.0, np.array([5.0])) is None  # reference not covered yet
+
+
 def test_grid_from_msg_refuses_a_broken_map():
     msg = OccupancyGridMsg(stamp=0.0, resolution=0.0, origin_x=0.0, origin_y=0.0, data=np.zeros((3, 3), np.int8))
     with pytest.raises(AmclError, match="resolution"):
@@ -169,7 +187,7 @@ async def test_amcl_service_over_zenoh_loopback():
                 r, b = lidar.scan(tuple(truth[k]))
                 # the scan first, its odometry just after (the scan matcher's order)
                 client.publish("scan", LaserScan(stamp=stamp, angle=b, range=r, quality=np.full(r.size, 47, np.uint8),
-                                                 time_offset=np.zeros(r.size, np.float32)))
+                                                 time_offset=np.linspace(0.0, 0.02, r.size, dtype=np.float32)))
                 await asyncio.sleep(0.005)
                 client.publish("odom", Pose(stamp=stamp, frame_id="odom", x=odo.pose[0], y=odo.pose[1], theta=odo.pose[2]))
                 odom_at[round(stamp, 3)] = odo.pose
@@ -201,6 +219,7 @@ async def test_amcl_service_over_zenoh_loopback():
         h = svc.health.counters
         assert h["localized"] is True and 500 <= h["particles"] <= 5000 and h["n_eff"] > 0
         assert {"w_slow", "w_fast", "update_ms", "beams"} <= set(h)
+        assert h["scans_deskewed"] >= 50  # point times + odometry: the motion during a sweep is undone
 
         # kidnap the filter with a wrong initial pose, then ask for global localization
         reply = await client.query("amcl/initial_pose", {"x": 0.5, "y": 3.0, "theta": 2.0,

@@ -71,24 +71,35 @@ def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, fl
 
 
 def beam_endpoints(ranges: np.ndarray, bearings: np.ndarray, *, range_min: float, range_max: float,
-                   max_beams: int, mount: Pose2) -> tuple[np.ndarray, np.ndarray]:
+                   max_beams: int, mount: Pose2, point_poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Endpoints in base_link of at most ``max_beams`` valid beams, evenly spread over the scan.
 
     Beams that are not finite or outside [range_min, range_max) are dropped first, so the chosen
     beams are all usable (ROS amcl picks every k-th beam and then skips the invalid ones).
+    ``point_poses`` (N, 3), optional: where base_link was when each point was measured, relative
+    to base_link at the scan stamp (de-skewing: a 10 Hz revolution while turning at 1 rad/s
+    smears the scan by 0.1 rad, metres at the far wall).
     """
     r = np.asarray(ranges, dtype=np.float64).ravel()
     b = np.asarray(bearings, dtype=np.float64).ravel()
     if r.shape != b.shape:
         raise AmclError(f"scan: {r.size} ranges but {b.size} bearings")
+    if point_poses is not None and np.shape(point_poses) != (r.size, 3):
+        raise AmclError(f"scan: point_poses must be ({r.size}, 3), got {np.shape(point_poses)}")
     ok = np.isfinite(r) & np.isfinite(b) & (r >= range_min) & (r < range_max)
     idx = np.flatnonzero(ok)
     if idx.size > max_beams:
         idx = idx[np.round(np.linspace(0, idx.size - 1, max_beams)).astype(np.int64)]
     rr, bb = r[idx], b[idx]
     mx, my, mt = mount
-    lx, ly = rr * np.cos(bb + mt), rr * np.sin(bb + mt)
-    return np.ascontiguousarray(mx + lx), np.ascontiguousarray(my + ly)
+    px, py = mx + rr * np.cos(bb + mt), my + rr * np.sin(bb + mt)
+    if point_poses is not None:
+        pp = np.asarray(point_poses, dtype=np.float64)[idx]
+        if not np.all(np.isfinite(pp)):
+            raise AmclError("scan: point_poses must be finite")
+        c, s = np.cos(pp[:, 2]), np.sin(pp[:, 2])
+        px, py = pp[:, 0] + c * px - s * py, pp[:, 1] + s * px + c * py
+    return np.ascontiguousarray(px), np.ascontiguousarray(py)
 
 
 def _table_size(n: int) -> int:
@@ -367,8 +378,10 @@ class Amcl:
         d = compose(inverse(self.last_odom), odom_pose)
         return math.hypot(d[0], d[1]) > self.config.update_min_d_m or abs(d[2]) > self.config.update_min_a_rad
 
-    def update(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray) -> UpdateResult | None:
-        """One scan with the odometry pose of its stamp; None when the robot has not moved enough."""
+    def update(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray,
+               point_poses: np.ndarray | None = None) -> UpdateResult | None:
+        """One scan with the odometry pose of its stamp; None when the robot has not moved enough.
+        ``point_poses``: optional de-skewing motion, see ``beam_endpoints``."""
         pf = self._need_map()
         if len(odom_pose) != 3 or not all(math.isfinite(float(v)) for v in odom_pose):
             raise AmclError(f"odometry pose must be three finite numbers, got {odom_pose!r}")
@@ -378,7 +391,7 @@ class Amcl:
         c = self.config
         t0 = time.perf_counter()
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
-                                max_beams=c.laser_max_beams, mount=self.mount)
+                                max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
         if self.last_odom is not None:
             pf.predict(*odometry_increment(self.last_odom, odom_pose))
         self.last_odom = odom_pose

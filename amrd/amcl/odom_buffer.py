@@ -3,6 +3,9 @@
 The scan matcher publishes ``odom`` at scan rate, usually just after the scan itself, so a
 scan often arrives before the odometry pose of its stamp: ``lookup`` then answers ``WAIT``.
 Between two stored poses the pose is interpolated (linear in x, y; shortest way in theta).
+``relative_poses`` gives the motion during a revolution for de-skewing the scan: the pose at
+each point's time relative to the pose at the scan stamp (extrapolated at the last odometry
+velocity beyond the newest pose, since the odometry of a scan's end arrives with the next scan).
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ from __future__ import annotations
 import bisect
 import collections
 import math
+
+import numpy as np
 
 from ..geometry import wrap_angle
 
@@ -68,3 +73,32 @@ class OdomBuffer:
         a = (stamp - t0) / (t1 - t0)
         return (p0[0] + a * (p1[0] - p0[0]), p0[1] + a * (p1[1] - p0[1]),
                 wrap_angle(p0[2] + a * wrap_angle(p1[2] - p0[2])))
+
+    def relative_poses(self, t_ref: float, times: np.ndarray, max_extrapolation_s: float = 0.25) -> np.ndarray | None:
+        """(N, 3) poses at ``times`` expressed in the frame of the pose at ``t_ref``; None with
+        fewer than two stored poses or when ``t_ref`` is not covered (see ``lookup``)."""
+        ref = self.lookup(t_ref)
+        if isinstance(ref, str) or len(self._stamps) < 2:
+            return None
+        st = np.fromiter(self._stamps, dtype=np.float64, count=len(self._stamps))
+        ps = np.array(self._poses, dtype=np.float64)
+        th = np.unwrap(ps[:, 2])
+        t = np.clip(np.asarray(times, dtype=np.float64), st[0], st[-1] + max_extrapolation_s)
+        x = np.interp(t, st, ps[:, 0])
+        y = np.interp(t, st, ps[:, 1])
+        a = np.interp(t, st, th)
+        late = t > st[-1]
+        if np.any(late):  # constant velocity of the last odometry step
+            dt = st[-1] - st[-2]
+            k = (t[late] - st[-1]) / dt
+            x[late] = ps[-1, 0] + k * (ps[-1, 0] - ps[-2, 0])
+            y[late] = ps[-1, 1] + k * (ps[-1, 1] - ps[-2, 1])
+            a[late] = th[-1] + k * (th[-1] - th[-2])
+        rx, ry, rt = ref
+        c, s = math.cos(rt), math.sin(rt)
+        dx, dy = x - rx, y - ry
+        out = np.empty((t.size, 3))
+        out[:, 0] = c * dx + s * dy
+        out[:, 1] = -s * dx + c * dy
+        out[:, 2] = np.mod(a - rt + np.pi, 2 * np.pi) - np.pi
+        return out

@@ -19,7 +19,8 @@ class AmclConfig(Section):
     min_particles: int = Field(500, ge=10, description="KLD lower bound on the particle count")
     max_particles: int = Field(5000, ge=10, description="KLD upper bound on the particle count")
     kld_err: float = Field(0.01, gt=0, lt=1, description="KLD bound on the approximation error")
-    kld_z: float = Field(0.99, gt=0.5, lt=1, description="upper standard-normal quantile for KLD (as ROS amcl's kld_z)")
+    kld_z: float = Field(0.99, gt=0.5, lt=1, description="probability 1 - delta that the KLD bound holds (Fox 2003); "
+                         "the formula uses z = Phi^-1(kld_z) = 2.33 (ROS amcl plugs 0.99 in as z itself, fewer particles)")
     kld_bin_xy_m: float = Field(0.5, gt=0, description="histogram bin size in x/y for KLD (m)")
     kld_bin_theta_rad: float = Field(0.1745, gt=0, description="histogram bin size in theta for KLD (rad)")
     update_min_d_m: float = Field(0.01, ge=0, description="translation before a filter update (m), seed value")
@@ -29,6 +30,8 @@ class AmclConfig(Section):
     recovery_alpha_slow: float = Field(0.001, ge=0, le=1, description="long-term likelihood average rate (0 disables recovery)")
     recovery_alpha_fast: float = Field(0.1, ge=0, le=1, description="short-term likelihood average rate (0 disables recovery)")
     laser_model: Literal["likelihood_field"] = "likelihood_field"
+    laser_deskew: bool = Field(True, description="undo the robot's motion during a revolution (LaserScan.time_offset "
+                               "and the odometry) before weighing")
     laser_max_range_m: float = Field(25.0, gt=0, description="beams beyond are ignored (m), seed value")
     laser_min_range_m: float = Field(0.2, ge=0, description="beams nearer are ignored (m)")
     laser_max_beams: int = Field(60, ge=2, description="beams used per update, evenly chosen")

@@ -194,6 +194,9 @@ class AmclService(Service):
     async def _scan_loop(self) -> None:
         async for msg in self.scan_sub:
             self.health.inc("scans")
+            if msg.frame_id != "laser":
+                self.health.error(f"scan: frame_id {msg.frame_id!r}, expected 'laser'")
+                continue
             if self.pending_scan is not None:
                 self.health.inc("scans_replaced")  # a newer scan arrived before odometry for the old one
             self.pending_scan = msg
@@ -222,9 +225,13 @@ class AmclService(Service):
             self._wake.clear()
             while (job := self._take_pending()) is not None:
                 odom, scan = job
+                point_poses = None
+                if self.config.amcl.laser_deskew and scan.time_offset.size and np.any(scan.time_offset != 0.0):
+                    point_poses = self.odom.relative_poses(scan.stamp, scan.stamp + scan.time_offset.astype(np.float64))
+                    self.health.inc("scans_deskewed" if point_poses is not None else "scans_not_deskewed")
                 async with self._filter_lock:
                     try:
-                        result = await asyncio.to_thread(self.amcl.update, odom, scan.range, scan.angle)
+                        result = await asyncio.to_thread(self.amcl.update, odom, scan.range, scan.angle, point_poses)
                     except AmclError as exc:
                         self.health.error(f"scan: {exc}")
                         continue

@@ -30,7 +30,8 @@ def free_port() -> int:
 
 @contextlib.asynccontextmanager
 async def running(service_cls, config, bus, clock):
-    ctx = ServiceContext(name=service_cls.kind, config=config, bus=bus, clock=clock,
+    scope = bus.scoped(service_cls.kind)  # what the daemon hands a service
+    ctx = ServiceContext(name=service_cls.kind, config=config, bus=scope, clock=clock,
                          log=structlog.get_logger().bind(service=service_cls.kind), health=HealthCounters())
     svc = service_cls(ctx)
     await asyncio.wait_for(svc.start(), 30)
@@ -42,6 +43,7 @@ async def running(service_cls, config, bus, clock):
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
         await asyncio.wait_for(svc.stop(), 10)
+        scope.close()
         if crashed:  # a service whose run() raised must fail the test, not hide behind a timeout
             raise task.exception()
 

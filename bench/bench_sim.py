@@ -110,7 +110,7 @@ async def _drive(args) -> dict:
         await daemon.start()
         cpu0, wall0, sim0 = time.process_time(), time.monotonic(), clock.now()
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
-        result = await sim_cli.drive_to_goal(daemon.bus, clock, world, ns)
+        result = await sim_cli.drive_to_goal(daemon.bus, clock, world, ns, daemon.health)
         ru1 = resource.getrusage(resource.RUSAGE_SELF)
         cpu, wall, simt = time.process_time() - cpu0, time.monotonic() - wall0, clock.now() - sim0
         health = daemon.health()

@@ -60,7 +60,7 @@ async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
         daemon = Daemon(config, clock=clock, extras=extras)
         try:
             await daemon.start()
-            result = await sim_cli.drive_to_goal(daemon.bus, clock, world, args)
+            result = await sim_cli.drive_to_goal(daemon.bus, clock, world, args, daemon.health)
         finally:
             await daemon.stop()
         paragraph = sim_cli.result_paragraph(result, world, clock, args.goal, config)

@@ -181,7 +181,7 @@ async def _main(config, clock, world, extras, args) -> int:
             for f in (stop, intr):
                 f.cancel()
             return EXIT_INTERRUPTED if interrupted.is_set() else 0
-        drive = asyncio.ensure_future(drive_to_goal(daemon.bus, clock, world, args))
+        drive = asyncio.ensure_future(drive_to_goal(daemon.bus, clock, world, args, daemon.health))
         intr = asyncio.ensure_future(interrupted.wait())
         await asyncio.wait({drive, intr}, return_when=asyncio.FIRST_COMPLETED)
         intr.cancel()
@@ -206,8 +206,19 @@ def _position_std(pose) -> float:
     return math.sqrt(max(0.0, float(cov[0, 0]) + float(cov[1, 1])))
 
 
-async def drive_to_goal(bus, clock, world, args) -> DriveResult:
-    """Wait for localization, send the goal, follow ``nav/status`` until it ends."""
+def _failed_service(health) -> str | None:
+    """'name: last error' of the first service the supervisor gave up on, if any."""
+    if health is None:
+        return None
+    for name, h in health().items():
+        if h.get("state") == "failed":
+            return f"service {name} failed: {h.get('last_error') or 'no error text'}"
+    return None
+
+
+async def drive_to_goal(bus, clock, world, args, health=None) -> DriveResult:
+    """Wait for localization, send the goal, follow ``nav/status`` until it ends. ``health`` is
+    the daemon's ``health()`` (in process): a service the supervisor gave up on ends the drive."""
     from ..messages.types import NavStatus, Pose
 
     goal = list(args.goal)
@@ -237,6 +248,9 @@ async def drive_to_goal(bus, clock, world, args) -> DriveResult:
                 return DriveResult(EXIT_TIMEOUT, f"not localized after {args.localization_timeout:.0f} s ({why})")
             if world.physics.collision_events:
                 return DriveResult(EXIT_COLLISION, "collision before the goal was sent")
+            failed = _failed_service(health)
+            if failed:
+                return DriveResult(EXIT_FAILED, f"not localized: {failed}")
             await clock.sleep(0.1)
         if not quiet:
             err = _loc_error(pose_sub.latest() or p, world)
@@ -289,6 +303,10 @@ async def drive_to_goal(bus, clock, world, args) -> DriveResult:
                 result.code = EXIT_COLLISION
                 result.reason = (f"collision at ({ev.x:.2f}, {ev.y:.2f}): the true footprint touched "
                                  f"{ev.obstacle_cells} obstacle cell(s)")
+                return result
+            failed = _failed_service(health)
+            if failed:
+                result.code, result.reason = EXIT_FAILED, failed
                 return result
             if result.sim_time_s > args.timeout:
                 result.code, result.reason = EXIT_TIMEOUT, f"timeout: not reached after {args.timeout:.0f} s ({dist_left:.2f} m left)"

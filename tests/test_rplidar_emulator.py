@@ -132,7 +132,6 @@ async def test_emulator_answers_like_an_a3_on_a_pty():
             assert await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10) == bytes.fromhex("A55A03000000 06 000000".replace(" ", ""))
             assert await _ask(port, P.request_acc_board_flag(), 11) == bytes.fromhex("A55A04000000FF01000000")
             assert await _ask(port, P.encode_request(P.Cmd.GET_SAMPLERATE), 11) == bytes.fromhex("A55A0400000015FC007E00")
-            conf = lambda t, m=None, sdk1=False: _ask(port, P.request_get_conf(t, m, sdk1), 7)  # noqa: E731
             got = await _ask(port, P.request_get_conf(0x70), 13)
             assert P.conf_u16(P.decode_conf_payload(got[7:], 0x70), "n") == 5
             got = await _ask(port, P.request_get_conf(0x7C), 13)
@@ -152,7 +151,6 @@ async def test_emulator_answers_like_an_a3_on_a_pty():
             # an A3 does not answer conf types it lacks: the client times out
             port.write(P.request_get_conf(0x01))
             assert await _silence(port, 0.2) == b""
-            del conf
         finally:
             port.close()
 

@@ -1,0 +1,147 @@
+"""``scan_matcher``: the hector-style matcher on the live ``scan`` topic (seed §4.1, §4.2).
+
+Modes (``slam.mode``):
+
+* ``odometry`` -- the seed's virtual odometry: every scan publishes ``odom`` (``Pose`` of
+  base_link in frame ``odom``, with the matcher's covariance); AMCL uses it as its motion input.
+* ``mapping`` -- builds the map in frame ``map``: every scan publishes ``slam/pose``; the map is
+  published on ``slam/map`` (``OccupancyGridMsg``, cropped to the known area) every
+  ``slam.map_publish_period_s``; queryable ``map/save`` ``{"name": NAME}`` writes NAME.pgm +
+  NAME.yaml under ``slam.map_dir`` (ROS map_server format) and replies ``{"ok": true, "yaml":
+  path}`` or ``{"ok": false, "error": ...}``.
+
+The numerics run in a worker thread (the kernels release the GIL), one scan at a time; when the
+matcher falls behind, the bounded subscription drops the oldest scans and the drop is counted.
+Health: scans, match_ms (last), match_ms_max, lost_scans, lost_events, recoveries, map_updates,
+state (tracking / lost), scan_errors, dropped; degraded while lost or without scans.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import re
+from typing import Any
+
+from ..maps import save_map
+from ..maps.convert import grid_to_msg
+from ..messages.types import LaserScan, Pose
+from ..service import Service
+from ..slam.matcher import LOST, MatcherParams, ScanMatcher
+
+_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
+_NO_SCAN_TIMEOUT_S = 2.0
+
+
+class ScanMatcherService(Service):
+    kind = "scan_matcher"
+
+    async def start(self) -> None:
+        cfg = self.config.slam
+        self.mode = cfg.mode
+        self.frame = "odom" if self.mode == "odometry" else "map"
+        self.params = MatcherParams.from_config(cfg, self.config.robot.laser)
+        self.matcher = ScanMatcher(self.params)
+        # compile (or load from the cache) every kernel before READY, off the event loop
+        await asyncio.to_thread(self.matcher.warm_up)
+        self._lock = asyncio.Lock()  # one user of the matcher at a time: scans, map export, save
+        for key in ("scans", "lost_scans", "lost_events", "recoveries", "map_updates", "scan_errors", "maps_published", "maps_saved"):
+            self.health.set(key, 0)
+        self.health.set("state", "tracking")
+        self.health.set("mode", self.mode)
+        self.health.set("match_ms", 0.0)
+        self.health.set("match_ms_max", 0.0)
+        self.sub = self.bus.subscribe("scan", LaserScan, maxsize=2, owner=self.name)
+        self._queryables = []
+        if self.mode == "mapping":
+            self._queryables.append(self.bus.declare_queryable("map/save", self._on_save))
+        self._next_map_publish = self.clock.now() + cfg.map_publish_period_s
+
+    async def run(self) -> None:
+        while True:
+            try:
+                msg = await self.sub.get(timeout=_NO_SCAN_TIMEOUT_S)
+            except (asyncio.TimeoutError, TimeoutError):
+                self.health.degrade("no scans received")
+                await self._maybe_publish_map()
+                continue
+            await self._handle(msg)
+            await self._maybe_publish_map()
+
+    async def _handle(self, msg: LaserScan) -> None:
+        if msg.frame_id != "laser":
+            self.health.inc("scan_errors")
+            self.health.error(f"scan in frame {msg.frame_id!r}, expected 'laser'")
+            return
+        async with self._lock:
+            t0 = self.clock.now()
+            try:
+                res = await asyncio.to_thread(self.matcher.process, msg.stamp, msg.range, msg.angle, msg.time_offset)
+            except ValueError as exc:  # e.g. a stamp older than the previous scan
+                self.health.inc("scan_errors")
+                self.health.error(f"scan at {msg.stamp}: {exc}")
+                return
+            ms = (self.clock.now() - t0) * 1e3
+        m = self.matcher
+        self.health.inc("scans")
+        self.health.set("match_ms", round(ms, 3))
+        self.health.set("match_ms_max", max(self.health.counters.get("match_ms_max", 0.0), round(ms, 3)))
+        self.health.set("lost_scans", m.lost_scans)
+        self.health.set("lost_events", m.lost_events)
+        self.health.set("recoveries", m.recoveries)
+        self.health.set("map_updates", m.map_updates)
+        self.health.set("dropped", self.sub.drops)
+        lost = res.status == LOST
+        self.health.set("state", "lost" if lost else "tracking")
+        if lost:
+            self.health.degrade("scan matcher lost track: pose is the motion prediction")
+        else:
+            self.health.recover()
+        x, y, th = res.pose
+        pose = Pose(stamp=float(msg.stamp), frame_id=self.frame, child_frame_id="base_link", x=float(x), y=float(y),
+                    theta=float(th), covariance=res.covariance)
+        self.bus.publish("odom" if self.mode == "odometry" else "slam/pose", pose)
+
+    async def _maybe_publish_map(self) -> None:
+        if self.mode != "mapping" or self.clock.now() < self._next_map_publish:
+            return
+        self._next_map_publish = self.clock.now() + self.config.slam.map_publish_period_s
+        if self.matcher.map.updates == 0:
+            return
+        async with self._lock:
+            grid = await asyncio.to_thread(self.matcher.map.to_occupancy_grid)
+        self.bus.publish("slam/map", grid_to_msg(grid, self.clock.now(), "slam"))
+        self.health.inc("maps_published")
+
+    async def _on_save(self, request: dict[str, Any]) -> dict[str, Any]:
+        name = request.get("name")
+        if not isinstance(name, str) or not _NAME.match(name) or name in (".", ".."):
+            return {"ok": False, "error": f"map/save needs {{'name': NAME}} with NAME of letters, digits, '_', '-', '.', got {name!r}"}
+        if self.matcher.map.updates == 0:
+            return {"ok": False, "error": "no map yet: no scan has been inserted"}
+        path = os.path.join(self.config.slam.map_dir, name)
+        async with self._lock:
+            grid = await asyncio.to_thread(self.matcher.map.to_occupancy_grid)
+        try:
+            yaml_path = await asyncio.to_thread(save_map, grid, path)
+        except (OSError, ValueError) as exc:
+            self.health.error(f"map/save {name}: {exc}")
+            return {"ok": False, "error": f"cannot write {path}: {exc}"}
+        self.health.inc("maps_saved")
+        self.log.info("map_saved", yaml=yaml_path, width=grid.width, height=grid.height)
+        return {"ok": True, "yaml": os.path.abspath(yaml_path), "width": grid.width, "height": grid.height,
+                "resolution": grid.resolution, "origin": [v if math.isfinite(v) else 0.0 for v in grid.origin]}
+
+    async def stop(self) -> None:
+        for q in getattr(self, "_queryables", []):
+            try:
+                q.close()
+            except Exception:  # the bus may already be closed
+                pass
+        sub = getattr(self, "sub", None)
+        if sub is not None:
+            try:
+                sub.close()
+            except Exception:
+                pass

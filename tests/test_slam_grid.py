@@ -1,0 +1,113 @@
+"""Log-odds grid pieces: bilinear value and gradient (seed eq. 2.2-2.7), hector's update rule,
+the multi-resolution stack."""
+
+import math
+
+import numpy as np
+import pytest
+
+from amrd.slam import kernels
+from amrd.slam.grid import LogOddsGrid, MultiResolutionMap, logodds
+
+
+def test_bilinear_value_is_exact_at_cell_centres_and_linear_between():
+    g = LogOddsGrid(8, 0.1, (0.0, 0.0))
+    rng = np.random.default_rng(0)
+    g.value[:] = rng.uniform(0, 1, g.value.shape).astype(np.float32)
+    # centre of cell (row 3, col 2) is at x = 0.25, y = 0.35
+    out = g.interpolate(np.array([0.25]), np.array([0.35]))
+    assert out[0, 0] == pytest.approx(g.value[3, 2], abs=1e-6)
+    # halfway between the centres of (3, 2) and (3, 3): the mean
+    out = g.interpolate(np.array([0.30]), np.array([0.35]))
+    assert out[0, 0] == pytest.approx(0.5 * (g.value[3, 2] + g.value[3, 3]), abs=1e-6)
+    # the middle of four centres: the mean of the four
+    out = g.interpolate(np.array([0.30]), np.array([0.40]))
+    assert out[0, 0] == pytest.approx(g.value[3:5, 2:4].mean(), abs=1e-6)
+
+
+def test_gradient_matches_finite_differences():
+    g = LogOddsGrid(16, 0.05, (-0.4, -0.4))
+    yy, xx = np.mgrid[0:16, 0:16]
+    g.value[:] = (0.5 + 0.4 * np.sin(0.7 * xx) * np.cos(0.4 * yy)).astype(np.float32)
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-0.3, 0.3, 50)
+    y = rng.uniform(-0.3, 0.3, 50)
+    h = 1e-5
+    out = g.interpolate(x, y)
+    fx = (g.interpolate(x + h, y)[:, 0] - g.interpolate(x - h, y)[:, 0]) / (2 * h)
+    fy = (g.interpolate(x, y + h)[:, 0] - g.interpolate(x, y - h)[:, 0]) / (2 * h)
+    # away from cell-centre lines the bilinear patch is smooth: the analytic gradient matches
+    np.testing.assert_allclose(out[:, 1], fx, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(out[:, 2], fy, rtol=1e-3, atol=1e-3)
+
+
+def test_interpolation_outside_the_map_is_nan_not_garbage():
+    g = LogOddsGrid(8, 0.1, (0.0, 0.0))
+    out = g.interpolate(np.array([-1.0, 0.02, 5.0]), np.array([0.3, 0.3, 0.3]))
+    assert np.isnan(out[0]).all() and np.isnan(out[1]).all() and np.isnan(out[2]).all()
+
+
+def test_update_factors_free_along_the_ray_occupied_at_the_end():
+    m = MultiResolutionMap(64, 0.1, 1, p_free=0.4, p_occupied=0.9)
+    g = m.finest
+    pts = np.array([[1.05, 0.05]])  # one endpoint 1 m ahead, in cell (row 32, col 42)
+    m.update(np.zeros(3), (0.0, 0.0), pts, 1)
+    assert g.logodds[32, 42] == pytest.approx(logodds(0.9), rel=1e-5)
+    for c in range(32, 42):  # the cells the ray crossed, from the origin cell on
+        assert g.logodds[32, c] == pytest.approx(logodds(0.4), rel=1e-5)
+        assert g.value[32, c] == 0.0  # believed free: hector matches against 0
+    assert g.value[32, 42] == pytest.approx(0.9, rel=1e-5)
+    assert g.marks[31, 40] == 0 and g.logodds[31, 40] == 0.0  # untouched cells stay unknown
+    m.update(np.zeros(3), (0.0, 0.0), pts, 1)
+    assert g.logodds[32, 42] == pytest.approx(2 * logodds(0.9), rel=1e-5)
+
+
+def test_a_cell_is_updated_once_per_scan_and_occupied_wins():
+    m = MultiResolutionMap(64, 0.1, 1, p_free=0.4, p_occupied=0.9)
+    g = m.finest
+    # many rays through the same cells, and one ray ends in a cell another ray crosses
+    pts = np.array([[1.05, 0.05]] * 10 + [[0.55, 0.05], [1.55, 0.05]])
+    m.update(np.zeros(3), (0.0, 0.0), pts, pts.shape[0])
+    assert g.logodds[32, 33] == pytest.approx(logodds(0.4), rel=1e-5)  # once, not 12 times
+    assert g.logodds[32, 37] == pytest.approx(logodds(0.9), rel=1e-5)  # endpoint beats a crossing ray
+    assert g.logodds[32, 42] == pytest.approx(logodds(0.9), rel=1e-5)
+
+
+def test_logodds_are_clamped():
+    m = MultiResolutionMap(64, 0.1, 1, p_free=0.4, p_occupied=0.9, logodds_limit=5.0)
+    pts = np.array([[1.05, 0.05]])
+    for _ in range(15):  # 15 x 0.405 > 5
+        m.update(np.zeros(3), (0.0, 0.0), pts, 1)
+    assert m.finest.logodds[32, 42] == pytest.approx(5.0)
+    assert m.finest.logodds[32, 35] == pytest.approx(-5.0)
+
+
+def test_levels_halve_resolution_share_the_origin_and_update_together():
+    m = MultiResolutionMap(256, 0.05, 3, p_free=0.4, p_occupied=0.9, center=(1.0, 2.0))
+    assert [g.size for g in m.levels] == [256, 128, 64]
+    assert [g.resolution for g in m.levels] == pytest.approx([0.05, 0.1, 0.2])
+    assert all(g.origin == m.levels[0].origin for g in m.levels)
+    assert m.levels[0].origin == pytest.approx((1.0 - 6.4, 2.0 - 6.4))
+    pts = np.array([[2.0, 0.0]])
+    m.update(np.array([1.0, 2.0, 0.0]), (0.0, 0.0), pts, 1)
+    for g in m.levels:
+        v = g.interpolate(np.array([3.0 + 0.25 * g.resolution]), np.array([2.0 + 0.25 * g.resolution]))
+        assert v[0, 0] > 0.3, g.resolution  # the same wall on every level
+    with pytest.raises(ValueError, match="divisible"):
+        MultiResolutionMap(100, 0.05, 4, p_free=0.4, p_occupied=0.9)
+    with pytest.raises(ValueError, match="p_free"):
+        MultiResolutionMap(64, 0.05, 1, p_free=0.6, p_occupied=0.9)
+
+
+def test_occupancy_grid_export_crops_and_marks_unknown():
+    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9)
+    a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    pts = np.stack([1.0 * np.cos(a), 1.0 * np.sin(a)], axis=1)
+    m.update(np.zeros(3), (0.0, 0.0), pts, pts.shape[0])
+    og = m.to_occupancy_grid()
+    assert og.width < 128 and og.height < 128  # cropped to the known box plus a margin
+    assert (og.data == -1).any() and (og.data >= 65).any() and ((og.data >= 0) & (og.data < 50)).any()
+    r, c = og.world_to_cell(0.0, 0.0)
+    assert 0 <= og.data[r, c] < 50  # the robot's cell is free
+    r, c = og.world_to_cell(1.0, 0.01)
+    assert og.data[r, c] >= 65 or og.data[r, c - 1] >= 65

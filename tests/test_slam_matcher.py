@@ -1,0 +1,246 @@
+"""The matcher on synthetic worlds: known offsets, a drive through the seed room without
+odometry, turning in place at increasing rates, degenerate scans, the saved map."""
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from amrd.geometry import between, compose, wrap_angle
+from amrd.maps import load_map, save_map
+from amrd.sim.raycast import RayCaster
+from amrd.slam import LOST, MatcherParams, ScanMatcher
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
+BEARINGS = np.linspace(-math.pi, math.pi, 1000, endpoint=False)  # ~ the A3 in Sensitivity mode at 15 Hz
+
+
+@pytest.fixture(scope="module")
+def room():
+    return RayCaster(load_map(SEED_ROOM).grid)
+
+
+def a3_scan(caster, pose, rng, bearings=BEARINGS):
+    """A3-like scan: range noise growing with range (sigma 5 mm + 0.5 %), 2 % dropouts,
+    no returns beyond 25 m; valid points only, as the driver publishes them."""
+    r = caster.scan(pose, bearings, 25.0)
+    r = r + rng.normal(0.0, 0.005 + 0.005 * np.where(np.isfinite(r), r, 0.0))
+    keep = np.isfinite(r) & (rng.uniform(size=r.shape) > 0.02)
+    return r[keep], bearings[keep]
+
+
+def params(**kw):
+    base = dict(size_cells=512)
+    base.update(kw)
+    return MatcherParams(**base)
+
+
+def test_recovers_a_known_offset_from_one_scan_pair(room):
+    rng = np.random.default_rng(11)
+    worst_t = worst_r = 0.0
+    for _ in range(12):
+        off = (rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2))
+        m = ScanMatcher(params(size_cells=1024, resolution_m=0.025, motion_prediction=False))
+        m.process(0.0, *a3_scan(room, (0.0, 0.0, 0.0), rng))
+        res = m.process(0.1, *a3_scan(room, off, rng))
+        assert res.status != LOST
+        worst_t = max(worst_t, math.hypot(res.pose[0] - off[0], res.pose[1] - off[1]))
+        worst_r = max(worst_r, abs(wrap_angle(res.pose[2] - off[2])))
+    print(f"offset recovery: worst {worst_t * 100:.2f} cm, {math.degrees(worst_r):.3f} deg")
+    assert worst_t < 0.01 and math.degrees(worst_r) < 0.5
+
+
+def scripted_path(v=0.4, w=1.2, rate_hz=15.0):
+    """A loop around the seed room's central obstacle: straight legs, turns in place at corners."""
+    legs = [(0.0, 0.0), (3.8, 0.0), (3.8, 2.9), (0.6, 2.9), (0.6, 0.4)]
+    poses = [(0.0, 0.0, 0.0)]
+    dt = 1.0 / rate_hz
+    x, y, th = poses[0]
+    for (x1, y1) in legs[1:]:
+        goal_th = math.atan2(y1 - y, x1 - x)
+        while abs(wrap_angle(goal_th - th)) > 1e-9:
+            d = wrap_angle(goal_th - th)
+            th = wrap_angle(th + max(-w * dt, min(w * dt, d)))
+            poses.append((x, y, th))
+        dist = math.hypot(x1 - x, y1 - y)
+        n = int(math.ceil(dist / (v * dt)))
+        x0, y0 = x, y
+        for k in range(1, n + 1):
+            x, y = x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n
+            poses.append((x, y, th))
+    return poses
+
+
+def test_drive_through_the_seed_room_without_odometry_ends_within_2_percent(room, tmp_path):
+    rng = np.random.default_rng(5)
+    truth = scripted_path()
+    m = ScanMatcher(params())
+    m.warm_up()
+    travelled = 0.0
+    worst = 0.0
+    for i, p in enumerate(truth):
+        res = m.process(i / 15.0, *a3_scan(room, p, rng))
+        assert res.status != LOST, f"lost at scan {i}"
+        worst = max(worst, math.hypot(res.pose[0] - p[0], res.pose[1] - p[1]))
+        if i:
+            travelled += math.hypot(p[0] - truth[i - 1][0], p[1] - truth[i - 1][1])
+    end = math.hypot(res.pose[0] - truth[-1][0], res.pose[1] - truth[-1][1])
+    print(f"drive: {len(truth)} scans, {travelled:.2f} m, end error {end * 100:.2f} cm "
+          f"({100 * end / travelled:.2f} %), worst {worst * 100:.2f} cm, heading {math.degrees(wrap_angle(res.pose[2] - truth[-1][2])):.2f} deg")
+    assert end < 0.02 * travelled
+    assert abs(wrap_angle(res.pose[2] - truth[-1][2])) < math.radians(2.0)
+
+    # the map of the drive, saved in ROS map_server format, reloads with the walls in place
+    yaml_path = save_map(m.map.to_occupancy_grid(), str(tmp_path / "room"))
+    loaded = load_map(yaml_path).grid
+    assert loaded.resolution == pytest.approx(0.05)
+    occ = np.argwhere(loaded.data == 100)
+    assert len(occ) > 200
+    xs, ys = loaded.cell_to_world(occ[:, 0], occ[:, 1])
+    true = room.grid
+    tr, tc = true.world_to_cell(xs, ys)
+    inside = true.in_bounds(tr, tc)
+    # every mapped wall cell lies on (or next to) a true wall: dilate the truth by one cell
+    t_occ = true.data >= 50
+    dil = t_occ.copy()
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            dil |= np.roll(np.roll(t_occ, dr, 0), dc, 1)
+    on_wall = dil[tr[inside], tc[inside]]
+    assert inside.all() and on_wall.mean() > 0.97
+    r0, c0 = loaded.world_to_cell(0.0, 0.0)
+    assert loaded.data[r0, c0] == 0  # the start is free
+    ro, co = loaded.world_to_cell(2.1, 1.55)
+    assert loaded.data[ro, co] != 0  # the central obstacle is not free
+
+
+def turn_in_place(room, rate, rng, revolutions=1.25, rate_hz=15.0):
+    """Stand still 10 scans, then turn at ``rate`` from one scan to the next (an abrupt start).
+    Returns the worst heading error (rad), the worst position error (m), whether a scan was lost."""
+    m = ScanMatcher(params())
+    th = 0.0
+    t = 0.0
+    worst_th = worst_xy = 0.0
+    lost = False
+    n_turn = int(revolutions * 2 * math.pi / (rate / rate_hz))
+    for k in range(10 + n_turn):
+        if k >= 10:
+            th = wrap_angle(th + rate / rate_hz)
+        res = m.process(t, *a3_scan(room, (0.0, 0.0, th), rng))
+        t += 1.0 / rate_hz
+        worst_th = max(worst_th, abs(wrap_angle(res.pose[2] - th)))
+        worst_xy = max(worst_xy, math.hypot(res.pose[0], res.pose[1]))
+        lost |= res.status == LOST
+    return worst_th, worst_xy, lost
+
+
+def test_turning_in_place_holds_at_least_1_5_rad_s_at_15_hz(room):
+    rng = np.random.default_rng(2)
+    held = []
+    lost_at = None
+    for rate in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0):
+        worst_th, worst_xy, lost = turn_in_place(room, rate, rng)
+        ok = worst_th < math.radians(2.0) and worst_xy < 0.05 and not lost
+        print(f"turn {rate:4.1f} rad/s ({math.degrees(rate / 15):.1f} deg/scan): worst heading error "
+              f"{math.degrees(worst_th):.2f} deg, position {worst_xy * 100:.1f} cm, lost {lost} -> {'holds' if ok else 'LOSES TRACK'}")
+        if ok and lost_at is None:
+            held.append(rate)
+        elif not ok and lost_at is None:
+            lost_at = rate
+    print(f"turning in place at 15 Hz: holds up to {max(held) if held else 0:.1f} rad/s; loses track at "
+          f"{lost_at if lost_at is not None else '> 15'} rad/s")
+    assert held and max(held) >= 1.5
+
+
+def corridor_scan(pose, bearings, half_width=1.0):
+    """Two infinite parallel walls y = +-half_width (world), seen from ``pose``."""
+    x, y, th = pose
+    a = bearings + th
+    s = np.sin(a)
+    with np.errstate(divide="ignore"):
+        r = np.where(s > 1e-9, (half_width - y) / s, np.where(s < -1e-9, (-half_width - y) / s, np.inf))
+    r[r > 25.0] = np.inf
+    keep = np.isfinite(r)
+    return r[keep], bearings[keep]
+
+
+def test_a_non_finite_pose_is_never_returned_on_degenerate_scans():
+    m = ScanMatcher(params())
+    bear = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    t = 0.0
+    results = []
+    # a corridor: translation along it is not observable
+    for k in range(30):
+        results.append(m.process(t, *corridor_scan((0.05 * k, 0.0, 0.0), bear)))
+        t += 0.1
+    assert abs(results[-1].pose[1]) < 0.05 and abs(results[-1].pose[2]) < 0.02  # what is observable holds
+    cov = results[-1].covariance
+    print(f"corridor: pose {np.round(results[-1].pose, 3)}, condition {results[-1].condition:.3f}, "
+          f"variances {np.diag(cov)}")
+    assert cov[0, 0] > 3 * cov[1, 1]  # the covariance says which direction is weakly known
+    # empty scans, a scan of one range everywhere (a round room: rotation unobservable),
+    # NaN and inf ranges, a single point, ranges below the minimum
+    weird = [
+        (np.array([]), np.array([])),
+        (np.full(720, 2.0), bear),
+        (np.full(720, np.nan), bear),
+        (np.full(720, np.inf), bear),
+        (np.array([1.0]), np.array([0.3])),
+        (np.full(720, 0.05), bear),
+    ]
+    for rng_, ang in weird * 3:
+        res = m.process(t, rng_, ang)
+        t += 0.1
+        results.append(res)
+    fresh = ScanMatcher(params())
+    for rng_, ang in weird:
+        results.append(fresh.process(t, rng_, ang))
+        t += 0.1
+    for r in results:
+        assert all(math.isfinite(v) for v in r.pose), r
+        assert np.all(np.isfinite(r.covariance)), r
+    assert m.lost_scans > 0 and fresh.lost_scans > 0  # empty and all-invalid scans are reported as lost
+
+
+def test_bad_input_names_the_problem():
+    m = ScanMatcher(params())
+    with pytest.raises(ValueError, match="ranges but"):
+        m.process(0.0, np.ones(3), np.ones(4))
+    with pytest.raises(ValueError, match="stamp"):
+        m.process(float("nan"), np.ones(3), np.ones(3))
+    m.process(1.0, np.ones(3), np.zeros(3))
+    with pytest.raises(ValueError, match="earlier"):
+        m.process(0.5, np.ones(3), np.zeros(3))
+    with pytest.raises(ValueError, match="iterations_per_level"):
+        MatcherParams(levels=2, iterations_per_level=(5, 5, 5))
+
+
+def test_odometry_prior_is_used_and_bad_odometry_is_ignored(room):
+    rng = np.random.default_rng(9)
+    m = ScanMatcher(params())
+    odom = (10.0, -3.0, 1.0)  # any fixed frame: only the increments count
+    m.process(0.0, *a3_scan(room, (0.0, 0.0, 0.0), rng), odom=odom)
+    # a jump the constant-velocity model cannot predict (0.5 rad in one scan), told by odometry
+    truth = (0.05, 0.0, 0.5)
+    res = m.process(0.1, *a3_scan(room, truth, rng), odom=compose(odom, truth))
+    assert res.status != LOST and not res.recovery_tried
+    assert abs(wrap_angle(res.pose[2] - 0.5)) < math.radians(0.5)
+    # unusable odometry: the scan is matched with the motion model instead, never a NaN pose
+    res = m.process(0.2, *a3_scan(room, truth, rng), odom=(float("nan"), 0.0, 0.0))
+    assert all(math.isfinite(v) for v in res.pose) and abs(wrap_angle(res.pose[2] - 0.5)) < math.radians(1.0)
+
+
+def test_recovery_after_an_unpredicted_jump(room):
+    """No odometry, a 0.45 rad + 0.3 m jump between two scans (a dropped batch of scans):
+    Gauss-Newton alone leaves its basin; the correlative search brings it back."""
+    rng = np.random.default_rng(4)
+    m = ScanMatcher(params())
+    for k in range(5):
+        m.process(0.1 * k, *a3_scan(room, (0.0, 0.0, 0.0), rng))
+    truth = (0.3, 0.1, 0.45)
+    res = m.process(0.5, *a3_scan(room, truth, rng))
+    assert res.status != LOST
+    assert math.hypot(res.pose[0] - truth[0], res.pose[1] - truth[1]) < 0.03
+    assert abs(wrap_angle(res.pose[2] - truth[2])) < math.radians(1.0)

@@ -2,10 +2,12 @@
 laser frame, counter-clockwise, valid points only, sorted by angle).
 
 In simulation the sim world fills ``config.lidar.port`` with the emulator's pty path before the
-services start (``ctx.extras["lidar_port"]``, when present, takes precedence).
+services start (``ctx.extras["lidar_port"]``, when present, takes precedence). Any other backend
+implementing ``amrd.drivers.rplidar.LidarDriver`` can be handed in as ``ctx.extras["lidar_driver"]``.
 
-Health counters: revolutions, points, bad_packets, good_packets, discarded_bytes, reconnects,
-resets, rate_hz, state, device model / firmware / hardware / serial, device health, scan mode.
+Health counters: revolutions, points, bad_packets, good_packets, discarded_bytes,
+short_revolutions, reconnects (sessions resumed after a loss), link_losses, open_failures, resets,
+rate_hz, state, device model / firmware / hardware / serial, device health and code, scan mode.
 The service is degraded while the device is missing, refuses the configured mode, or stays in
 Error after the allowed RESETs (then it waits ``lidar.health_retry_s`` before trying again, so a
 repaired sensor comes back without a daemon restart).

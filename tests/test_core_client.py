@@ -253,3 +253,24 @@ async def test_amrctl_status_check_exit_code(robot, endpoint, capsys, monkeypatc
     assert await run_command(args("status", "--check")) == 3
     assert capsys.readouterr().err.strip() == "amrctl: not running: amcl failed"
     assert await run_command(args("status")) == 0  # without --check the state is information only
+
+
+async def test_amrctl_tap_prints_decoded_lines_and_malformed_payloads(robot, endpoint, capsys):
+    from amrd.cli.amrctl import build_parser, run_command
+
+    hub, _ = robot
+
+    async def feed():
+        await asyncio.sleep(0.4)
+        hub.publish("pose", Pose(stamp=1.0, frame_id="map", x=1.5, y=0.0, theta=0.0))
+        hub.publish_bytes("pose", b"\xc1 not msgpack")
+        hub.publish("pose", Pose(stamp=1.1, frame_id="map", x=1.6, y=0.0, theta=0.0))
+
+    args = build_parser().parse_args(["--connect", endpoint, "--retries", "0", "tap", "pose", "--count", "3", "--duration", "10", "--json"])
+    feeder = asyncio.create_task(feed())
+    assert await run_command(args) == 0
+    await feeder
+    lines = capsys.readouterr().out.splitlines()
+    assert json.loads(lines[0])["fields"]["x"] == 1.5 and json.loads(lines[0])["schema"] == "amrd/Pose"
+    assert lines[1].startswith("pose") and "MALFORMED (13 bytes): not a msgpack payload: FormatError" in lines[1]
+    assert json.loads(lines[2])["rate_hz"] is not None

@@ -210,7 +210,12 @@ async def cmd_tap(client: RobotClient, args: argparse.Namespace) -> int:
             except DecodeError as exc:
                 print(f"{topic:<24} {'':>9}  MALFORMED ({len(payload)} bytes): {exc}", flush=True)
             else:
-                print(format_message(topic, msg, rate), flush=True)
+                if args.json:
+                    fields = {f.name: summarize(getattr(msg, f.name)) for f in msg._fields}
+                    print(json.dumps({"topic": topic, "rate_hz": None if rate is None else round(rate, 2),
+                                      "schema": msg._schema, "fields": fields}, default=str), flush=True)
+                else:
+                    print(format_message(topic, msg, rate), flush=True)
             n += 1
     finally:
         sub.close()
@@ -287,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("keyexpr")
     s.add_argument("--count", "-n", type=int, default=None, help="exit after N messages (exit 1 if fewer arrive)")
     s.add_argument("--duration", "-t", type=float, default=None, help="exit after S seconds")
+    s.add_argument("--json", action="store_true", help="one JSON object per line: topic, rate_hz, schema, fields")
     s = sub.add_parser("goal", help="send a goal X Y [THETA] in the map frame (m, m, rad)")
     s.add_argument("x", type=float)
     s.add_argument("y", type=float)

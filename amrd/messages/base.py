@@ -129,7 +129,8 @@ class Message:
         except DecodeError:
             raise
         except Exception as exc:  # msgpack raises many types on garbage
-            raise DecodeError(f"not a msgpack payload: {type(exc).__name__}: {exc}") from None
+            detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            raise DecodeError(f"not a msgpack payload: {detail}") from None
         return cls.from_wire(obj)
 
     @classmethod

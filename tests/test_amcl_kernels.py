@@ -345,7 +345,19 @@ def test_particle_filter_initialisation_and_validation():
         with pytest.raises(AmclError, match=msg):
             pf.set_gaussian((0, 0, 0), bad)
     with pytest.raises(AmclError, match="min_particles"):
-        ParticleFilter(f, AmclConfig(min_particles=500, max_particles=100))
+        ParticleFilter(f, AmclConfig.model_construct(**{**AmclConfig().model_dump(), "min_particles": 500,
+                                                        "max_particles": 100}))
+
+
+def test_config_refuses_inconsistent_bounds():
+    from amrd.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match="min_particles .500. must not exceed max_particles .100."):
+        config_from_dict({"amcl": {"min_particles": 500, "max_particles": 100}})
+    with pytest.raises(ConfigError, match="laser_min_range_m"):
+        config_from_dict({"amcl": {"laser_min_range_m": 30.0}})
+    with pytest.raises(ConfigError, match="kld_z"):
+        config_from_dict({"amcl": {"kld_z": 0.3}})
 
 
 def test_degenerate_scans_never_produce_nan():

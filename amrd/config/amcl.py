@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Literal
 
+from pydantic import model_validator
+
 from .base import Field, Section
 
 
@@ -66,3 +68,12 @@ class AmclConfig(Section):
     particles_publish_every: int = Field(5, ge=1, description="publish amcl/particles every N filter updates")
     particles_publish_max: int = Field(500, ge=1, description="at most this many particles per amcl/particles message")
     seed: int | None = Field(None, description="random seed (None: from the OS)")
+
+    @model_validator(mode="after")
+    def _particle_bounds_are_ordered(self) -> "AmclConfig":
+        if self.min_particles > self.max_particles:
+            raise ValueError(f"min_particles ({self.min_particles}) must not exceed max_particles ({self.max_particles})")
+        if self.laser_min_range_m >= self.laser_max_range_m:
+            raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be below laser_max_range_m "
+                             f"({self.laser_max_range_m})")
+        return self

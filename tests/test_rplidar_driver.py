@@ -251,3 +251,30 @@ async def test_driver_point_times_match_when_the_emulator_measured_them(mode):
     errs = np.abs(np.array(errs))
     print("time error median/p95", np.median(errs), np.quantile(errs, 0.95))
     assert np.median(errs) < 0.002 and np.quantile(errs, 0.95) < 0.005, (np.median(errs), np.quantile(errs, 0.95))
+
+
+async def test_driver_scans_of_the_shipped_room_match_the_ray_cast_truth():
+    from pathlib import Path
+
+    from amrd.sim.lidar_emulator import map_scene_source
+
+    room = Path(__file__).resolve().parents[1] / "etc" / "maps" / "seed_room.yaml"
+    if not room.exists():
+        pytest.skip("the shipped seed room map is not in this checkout")
+    pose = (0.4, 0.3, 0.7)  # a yawed laser: a sign error in the angle convention cannot hide
+    truth_of = map_scene_source(str(room), pose)
+    cfg = fast_sim_config(dropout_prob=0.0)
+    async with running_emulator(cfg, source=truth_of) as emu:
+        driver = RPLidarDriver(fast_lidar_config(emu.path), Clock())
+        try:
+            scans = await _collect(driver, 3)
+        finally:
+            await driver.close()
+    for scan in scans[1:]:
+        truth = truth_of(scan.angle.astype(np.float64), 0.0)
+        ok = np.isfinite(truth)
+        err = np.abs(scan.range[ok] - truth[ok])
+        sigma = noise_sigma_m(truth[ok], cfg)
+        # at depth edges the sampled and the decoded bearing straddle the edge: allow a few
+        assert np.mean(err <= 4 * sigma + 0.02) > 0.98
+        assert ok.mean() > 0.98 and len(scan.range) > 900

@@ -218,3 +218,41 @@ async def test_per_topic_stats_are_bounded(pair, monkeypatch):
     await until(lambda: sub.errors == 6)
     stats = daemon.topic_stats()
     assert len(stats) == 4 and stats[bus_mod.OTHER_TOPICS]["decode_errors"] == 3
+
+
+async def test_query_all_collects_every_replier(pair):
+    daemon, client = pair
+
+    def answer(name):
+        async def handler(req):
+            return {"name": name}
+        return handler
+
+    for name in ("a", "b", "c"):
+        daemon.declare_queryable(f"svc/{name}/info", answer(name))
+    await settle()
+    replies = await client.query_all("svc/*/info", {}, timeout=2)
+    assert sorted((t, r["name"]) for t, r in replies) == [("svc/a/info", "a"), ("svc/b/info", "b"), ("svc/c/info", "c")]
+
+
+async def test_scope_undeclares_what_a_service_declared_and_keeps_counters(pair):
+    daemon, client = pair
+    scope = daemon.scoped("svc")
+    sub = scope.subscribe("pose", Pose, maxsize=4)
+
+    async def handler(req):
+        return {}
+
+    scope.declare_queryable("svc/q", handler)
+    await settle()
+    client.publish_bytes("pose", b"\xc1")
+    client.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))
+    await until(lambda: sub.received == 1 and sub.errors == 1)
+    assert scope.counters() == {"bus.pose.received": 1, "bus.pose.drops": 0, "bus.pose.decode_errors": 1}
+    assert scope.closed is False and scope.prefix == "amr/amr1"  # unscoped attributes are the bus's
+    scope.close()
+    assert daemon.subscriptions() == [] and daemon.queryables() == []
+    with pytest.raises(BusError, match="nobody serves 'svc/q'"):
+        await client.query("svc/q", {}, timeout=1)
+    scope.subscribe("pose", Pose)  # a restarted service declares again; totals carry over
+    assert scope.counters()["bus.pose.decode_errors"] == 1

@@ -1,6 +1,7 @@
 """Compiled kernels of the particle filter (numba, ``cache=True, nogil=True``).
 
-Five kernels (plus small inlined helpers), each called once per filter step (or once per map for the distance transform):
+Five kernels (plus small helpers they call), each run once per filter step (the distance
+transform once, or twice, per map):
 
 ``distance_tables``    exact Euclidean distance transform (Meijster column sweeps, Felzenszwalb
                        lower envelope along rows, O(cells)) straight into the distance and
@@ -9,12 +10,14 @@ Five kernels (plus small inlined helpers), each called once per filter step (or 
                        applied to every particle with pre-drawn standard normals.
 ``weigh_particles``    likelihood-field measurement update: projects the beam endpoints of every
                        particle into the precomputed log-likelihood table, multiplies the weights
-                       (in the log domain, so 1000 beams cannot underflow) and normalises them.
+                       (in the log domain, so 1000 beams cannot underflow), tempers the
+                       likelihood when too few particles would survive, and normalises.
 ``kld_resample``       systematic (low-variance) resampling with random-particle injection and the
                        KLD-sampling particle count, O(N) with a grid histogram kept in a hash
                        table (ROS amcl resamples with a linear search per sample, O(N^2)).
-``cluster_estimate``   connected components of the occupied histogram bins, and the weighted mean
-                       and 3x3 covariance of the heaviest cluster (angles on the circle).
+``cluster_estimate``   connected components of the occupied histogram bins, the weighted mean
+                       and 3x3 covariance of the heaviest cluster (angles on the circle), and
+                       each cluster's roughening spread for the next resampling.
 
 Everything here takes arrays and returns arrays or scalars: no I/O, no Python objects.
 """
@@ -180,6 +183,8 @@ def _normalise(scratch, n, beta, weights):
     return best + math.log(total), sq
 
 
+# Reassociation lets LLVM vectorise the per-beam sum (3x faster); no "nnan"/"ninf": the -inf of a
+# zero weight must keep its meaning.
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw, sin_yaw,
                     inv_res, log_pz_outside, log_nonfree, min_n_eff, scratch):

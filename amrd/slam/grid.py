@@ -67,10 +67,15 @@ class LogOddsGrid:
         return self.marks > 0
 
     def to_occupancy_grid(self, crop: bool = True, margin_cells: int = 5) -> OccupancyGrid:
-        """ROS-style grid (0..100 percent, -1 unknown); ``crop`` keeps the known bounding box."""
+        """ROS-style grid as hector_mapping publishes it: 100 where the log-odds say occupied
+        (> 0), 0 where they say free (< 0), -1 unknown; ``crop`` keeps the known bounding box.
+        (Probabilities would leave a cell crossed by one ray at 40 %, which map_server's default
+        thresholds read as unknown.)"""
+        l = self.logodds
+        data = np.full(l.shape, -1, dtype=np.int8)
         known = self.known_mask()
-        pct = np.clip(np.rint(self.probability() * 100.0), 0, 100).astype(np.int8)
-        data = np.where(known, pct, np.int8(-1)).astype(np.int8)
+        data[known & (l > 0.0)] = 100
+        data[known & (l < 0.0)] = 0
         r0, c0 = 0, 0
         if crop and known.any():
             rows = np.flatnonzero(known.any(axis=1))

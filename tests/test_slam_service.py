@@ -1,0 +1,142 @@
+"""scan_matcher over a real zenoh loopback session: virtual odometry, mapping, map/save."""
+
+import asyncio
+import contextlib
+import math
+import os
+
+import numpy as np
+import pytest
+import structlog
+
+from amrd.bus import Bus
+from amrd.clock import Clock
+from amrd.config import config_from_dict
+from amrd.maps import load_map
+from amrd.messages.types import LaserScan, OccupancyGridMsg, Pose
+from amrd.service import HealthCounters, ServiceContext
+from amrd.services.scan_matcher import ScanMatcherService
+from amrd.sim.raycast import RayCaster
+
+from conftest import free_tcp_port
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
+
+
+@contextlib.asynccontextmanager
+async def running(config, bus):
+    ctx = ServiceContext(name="scan_matcher", config=config, bus=bus, clock=Clock(),
+                         log=structlog.get_logger().bind(service="scan_matcher"), health=HealthCounters())
+    svc = ScanMatcherService(ctx)
+    await asyncio.wait_for(svc.start(), 60)
+    task = asyncio.create_task(svc.run())
+    try:
+        yield svc
+    finally:
+        crashed = task.done() and not task.cancelled() and task.exception() is not None
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        await asyncio.wait_for(svc.stop(), 10)
+        if crashed:
+            raise task.exception()
+
+
+@contextlib.asynccontextmanager
+async def buses(slam):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    config = config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False},
+                               "slam": {"size_cells": 512, **slam},
+                               "robot": {"laser": {"x_m": 0.1, "y_m": 0.0, "theta_rad": 0.0}}})
+    daemon = Bus(config)
+    client = None
+    try:
+        client = Bus.client(endpoint)
+        yield config, daemon, client
+    finally:
+        if client is not None:
+            client.close()
+        daemon.close()
+
+
+_RNG = np.random.default_rng(21)
+
+
+def scan_msg(caster, base_pose, stamp, n=1000):
+    """The laser is 0.1 m ahead of base_link; ranges from the laser's true pose, 1 cm noise."""
+    lp = (base_pose[0] + 0.1 * math.cos(base_pose[2]), base_pose[1] + 0.1 * math.sin(base_pose[2]), base_pose[2])
+    bear = np.linspace(-math.pi, math.pi, n, endpoint=False)
+    r = caster.scan(lp, bear) + _RNG.normal(0.0, 0.01, n)
+    ok = np.isfinite(r)
+    k = int(ok.sum())
+    return LaserScan(stamp=stamp, angle=bear[ok].astype(np.float32), range=r[ok].astype(np.float32),
+                     quality=np.full(k, 47, np.uint8), time_offset=np.zeros(k, np.float32), scan_time=1 / 15)
+
+
+async def wait_for(pred, timeout=10.0):
+    async def loop():
+        while not pred():
+            await asyncio.sleep(0.02)
+    await asyncio.wait_for(loop(), timeout)
+
+
+async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
+    caster = RayCaster(load_map(SEED_ROOM).grid)
+    async with buses({"mode": "odometry"}) as (config, bus, client):
+        async with running(config, bus) as svc:
+            odom = client.subscribe("odom", Pose, maxsize=100)
+            await asyncio.sleep(0.5)  # let the subscriptions meet
+            truth = [(0.02 * k, 0.0, 0.03 * k) for k in range(20)]
+            for k, p in enumerate(truth):
+                client.publish("scan", scan_msg(caster, p, 100.0 + k / 15))
+                await wait_for(lambda: svc.health.counters["scans"] >= k + 1)
+            got = []
+            while len(got) < len(truth):
+                got.append(await odom.get(timeout=5))
+            last = got[-1]
+            assert last.frame_id == "odom" and last.child_frame_id == "base_link"
+            assert last.stamp == pytest.approx(100.0 + 19 / 15)
+            assert math.hypot(last.x - truth[-1][0], last.y - truth[-1][1]) < 0.03
+            assert abs(last.theta - truth[-1][2]) < math.radians(1.0)
+            assert np.all(np.isfinite(last.covariance)) and np.all(np.linalg.eigvalsh(last.covariance) > 0)
+            h = svc.health.counters
+            assert h["scans"] == 20 and h["state"] == "tracking" and h["lost_scans"] == 0 and h["match_ms"] > 0
+            # a scan in the wrong frame is refused and counted, the service goes on
+            bad = scan_msg(caster, truth[-1], 200.0)
+            bad.frame_id = "base_link"
+            client.publish("scan", bad)
+            await wait_for(lambda: svc.health.counters["scan_errors"] == 1)
+            assert "frame" in svc.health.last_error
+            # no map/save in odometry mode
+            with pytest.raises(Exception):
+                await client.query("map/save", {"name": "x"}, timeout=1.0)
+
+
+async def test_mapping_mode_publishes_the_map_and_saves_it(tmp_path):
+    caster = RayCaster(load_map(SEED_ROOM).grid)
+    async with buses({"mode": "mapping", "map_publish_period_s": 0.3, "map_dir": str(tmp_path)}) as (config, bus, client):
+        async with running(config, bus) as svc:
+            maps = client.subscribe("slam/map", OccupancyGridMsg, maxsize=2)
+            poses = client.subscribe("slam/pose", Pose, maxsize=100)
+            await asyncio.sleep(0.5)
+            reply = await client.query("map/save", {"name": "early"}, timeout=5)
+            assert reply["ok"] is False and "no map" in reply["error"]
+            for k in range(15):
+                client.publish("scan", scan_msg(caster, (0.04 * k, 0.02 * k, 0.0), 10.0 + k / 15))
+                await wait_for(lambda: svc.health.counters["scans"] >= k + 1)
+            p = await poses.get(timeout=5)
+            assert p.frame_id == "map"
+            msg = await maps.get(timeout=5)
+            assert msg.frame_id == "map" and msg.resolution == pytest.approx(0.05)
+            assert (msg.data == 100).any() and (msg.data == 0).any() and (msg.data == -1).any()
+            for bad in ({}, {"name": ""}, {"name": "../escape"}, {"name": 3}):
+                reply = await client.query("map/save", bad, timeout=5)
+                assert reply["ok"] is False and "name" in reply["error"], bad
+            reply = await client.query("map/save", {"name": "lab"}, timeout=5)
+            assert reply["ok"] is True, reply
+            assert reply["yaml"] == str(tmp_path / "lab.yaml") and (tmp_path / "lab.pgm").exists()
+            loaded = load_map(reply["yaml"]).grid
+            assert loaded.shape == (reply["height"], reply["width"])
+            r, c = loaded.world_to_cell(0.3, 0.0)
+            assert loaded.data[r, c] == 0  # driven through: free
+            assert svc.health.counters["maps_saved"] == 1 and svc.health.counters["maps_published"] >= 1

@@ -35,13 +35,20 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from amrd.amcl import (Amcl, LikelihoodField, beam_endpoints, distance_field, motion_noise,  # noqa: E402
-                       odometry_increment, warm_up)
-from amrd.amcl.field import FieldParams  # noqa: E402
-from amrd.amcl.reference import systematic_resample_np, weigh_np  # noqa: E402
-from amrd.config.amcl import AmclConfig  # noqa: E402
-from amrd.maps import load_map  # noqa: E402
-from amrd.sim.raycast import RayCaster  # noqa: E402
+from amrd.amcl import (
+    Amcl,
+    LikelihoodField,
+    beam_endpoints,
+    distance_field,
+    motion_noise,
+    odometry_increment,
+    warm_up,
+)
+from amrd.amcl.field import FieldParams
+from amrd.amcl.reference import systematic_resample_np, weigh_np
+from amrd.config.amcl import AmclConfig
+from amrd.maps import load_map
+from amrd.sim.raycast import RayCaster
 
 NAV2_UPDATE_MS = {5000: 21.0, 2000: 6.5}
 NAV2_FIELD_S = 0.3
@@ -68,9 +75,9 @@ def _numpy_update(poses, weights, step, ex, ey, field, cfg, rng):
     mean_xy = w @ poses[:, :2]
     th = math.atan2(w @ np.sin(poses[:, 2]), w @ np.cos(poses[:, 2]))
     d = np.column_stack([poses[:, :2] - mean_xy, np.mod(poses[:, 2] - th + np.pi, 2 * np.pi) - np.pi])
-    _cov = (d * w[:, None]).T @ d
+    cov = (d * w[:, None]).T @ d
     idx = systematic_resample_np(w, poses.shape[0], rng.random())
-    return poses[idx], np.full(poses.shape[0], 1.0 / poses.shape[0])
+    return poses[idx], np.full(poses.shape[0], 1.0 / poses.shape[0]), (mean_xy, th, cov)
 
 
 def bench_update(grid, field, n, repeat, rng):
@@ -108,7 +115,7 @@ def bench_update(grid, field, n, repeat, rng):
     np_times = []
     for k in range(max(10, repeat // 5)):
         t0 = time.perf_counter()
-        poses, weights = _numpy_update(poses, weights, step, ex, ey, field, cfg, rng)
+        poses, weights, _ = _numpy_update(poses, weights, step, ex, ey, field, cfg, rng)
         np_times.append(time.perf_counter() - t0)
     tracemalloc.start()
     _numpy_update(poses, weights, step, ex, ey, field, cfg, rng)

@@ -9,15 +9,28 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from amrd.amcl import (Amcl, AmclError, LikelihoodField, ParticleFilter, beam_endpoints, distance_field,
-                       motion_noise, odometry_increment)
+from amrd.amcl import (
+    Amcl,
+    AmclError,
+    LikelihoodField,
+    ParticleFilter,
+    beam_endpoints,
+    distance_field,
+    motion_noise,
+    odometry_increment,
+)
 from amrd.amcl import kernels as K
 from amrd.amcl.field import FieldParams
-from amrd.amcl.reference import kld_count_np, log_likelihood_np, sample_motion_np, systematic_resample_np, weigh_np
+from amrd.amcl.reference import (
+    kld_count_np,
+    log_likelihood_np,
+    sample_motion_np,
+    systematic_resample_np,
+    weigh_np,
+)
 from amrd.config.amcl import AmclConfig
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
-
 
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
 

@@ -17,7 +17,13 @@ import pytest
 
 from amrd.amcl import Amcl, LikelihoodField, warm_up
 from amrd.amcl import kernels as K
-from amrd.amcl.evaluation import DriftingOdometry, NoisyLidar, drive_route, inside_ellipse, pose_errors
+from amrd.amcl.evaluation import (
+    DriftingOdometry,
+    NoisyLidar,
+    drive_route,
+    inside_ellipse,
+    pose_errors,
+)
 from amrd.config.amcl import AmclConfig
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid

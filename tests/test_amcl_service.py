@@ -18,7 +18,13 @@ from amrd.amcl.evaluation import DriftingOdometry, NoisyLidar, drive_route
 from amrd.config import config_from_dict
 from amrd.geometry import compose
 from amrd.maps import load_map
-from amrd.messages.types import LaserScan, OccupancyGridMsg, ParticleCloud, Pose, Transform
+from amrd.messages.types import (
+    LaserScan,
+    OccupancyGridMsg,
+    ParticleCloud,
+    Pose,
+    Transform,
+)
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.amcl import AmclService, grid_from_msg, parse_initial_pose
 from amrd.sim.raycast import RayCaster
@@ -115,7 +121,7 @@ async def _until(pred, timeout: float, what: str, poll: float = 0.02) -> None:
             await asyncio.sleep(poll)
     try:
         await asyncio.wait_for(loop(), timeout)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         raise AssertionError(f"timed out waiting for {what}") from None
 
 
@@ -192,7 +198,7 @@ async def test_amcl_service_over_zenoh_loopback():
                 client.publish("odom", Pose(stamp=stamp, frame_id="odom", x=odo.pose[0], y=odo.pose[1], theta=odo.pose[2]))
                 odom_at[round(stamp, 3)] = odo.pose
                 truth_at[round(stamp, 3)] = truth[k]
-                await _until(lambda: svc.odom.newest is not None and svc.odom.newest[0] >= stamp - 1e-9, 10, "odom")
+                await _until(lambda s=stamp: svc.odom.newest is not None and svc.odom.newest[0] >= s - 1e-9, 10, "odom")
                 await asyncio.sleep(0.01)
 
         await drive(0, 60)

@@ -70,7 +70,7 @@ class AmclConfig(Section):
     seed: int | None = Field(None, description="random seed (None: from the OS)")
 
     @model_validator(mode="after")
-    def _particle_bounds_are_ordered(self) -> "AmclConfig":
+    def _particle_bounds_are_ordered(self) -> AmclConfig:
         if self.min_particles > self.max_particles:
             raise ValueError(f"min_particles ({self.min_particles}) must not exceed max_particles ({self.max_particles})")
         if self.laser_min_range_m >= self.laser_max_range_m:

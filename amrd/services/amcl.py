@@ -142,14 +142,14 @@ class AmclService(Service):
                 payload = reply.get("map") if isinstance(reply, dict) and reply.get("ok", True) else None
                 if isinstance(payload, (bytes, bytearray)):
                     await self._use_map(OccupancyGridMsg.decode(payload))
-            except (DecodeError, asyncio.TimeoutError) as exc:
+            except (TimeoutError, DecodeError) as exc:
                 self.health.error(f"map query: {exc}")
             except Exception as exc:  # nobody serves "map" yet, a BusError: keep listening
                 self.health.set("map_query", str(exc)[:120])
             if not self._map_event.is_set():
                 try:
                     await asyncio.wait_for(self._map_event.wait(), _MAP_QUERY_PERIOD_S)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
 
     async def _use_map(self, msg: OccupancyGridMsg) -> None:

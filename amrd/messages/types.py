@@ -29,7 +29,9 @@ class LaserScan(Message):
     """One revolution in the laser frame, valid points only, sorted by angle.
 
     ``time_offset[i]`` is the time of point i relative to ``stamp`` (the revolution start), so
-    a consumer can de-skew for the robot's motion during the sweep.
+    a consumer can de-skew for the robot's motion during the sweep. ``quality`` is on the
+    RPLIDAR SDK's 0..255 scale (the raw 6-bit quality x 4; capsule modes carry none and report
+    188 for every valid point, as the SDK does).
     """
 
     stamp: float

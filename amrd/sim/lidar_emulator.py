@@ -26,6 +26,10 @@ bearing is found by a short fixed-point iteration per sample.
 The device is left-handed (clockwise degrees, §13): a laser-frame bearing b (CCW, rad) is the
 device angle ``-degrees(b) mod 360``.
 
+The head turns at ``scan_rate_hz`` whenever SET_MOTOR_PWM is non-zero, after ``motor_spin_up_s``
+(the A3 regulates its own speed; the PWM value is not mapped to a rate). Standard nodes carry a
+quality that falls with distance (60 - 1.5/m, at least 10, raw 6-bit scale).
+
 Capsule modes measure one capsule ahead (ultra predict2 of a capsule's last cabin needs the next
 capsule's first distance, §8.2), so ``scan_source`` may be asked about a time up to one capsule
 (about 6 ms) after ``clock.now()``. A client whose line speed is not ``baudrate`` (read from the

@@ -1,0 +1,108 @@
+"""Time per scan of the scan matcher (matching + map update), log parsing excluded.
+
+180 beams: the real ACES log (first 2000 scans); 360 and 1600 beams: a scripted drive through
+the seed room (RayCaster scans with A3-like noise, 15 Hz), the default config throughout.
+Figures: median and p90 of ``ScanMatcher.process`` per scan, split into scans that only match
+and scans that also update the map (every 0.1 m / 0.06 rad), and ratios against hector_slam's
+C++ figures measured on this machine (0.04 ms / 180 beams, 0.085 ms / 360 beams, median;
+1600 beams: scaled per beam from 360). The in-run baseline is a numpy transform of the same
+endpoints (machine load moves both), printed as a ratio too. Accuracy: ``bench.slam_accuracy``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+ACES = REPO.parent / "shared" / "data" / "slam" / "aces" / "aces.clf.gz"
+HECTOR_MS = {180: 0.04, 360: 0.085}
+
+
+def synthetic_scans(n_beams: int, rng):
+    sys.path.insert(0, str(REPO / "tests"))
+    from amrd.maps import load_map
+    from amrd.sim.raycast import RayCaster
+
+    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid)
+    from test_slam_matcher import scripted_path  # the same drive the accuracy test uses
+
+    bear = np.linspace(-math.pi, math.pi, n_beams, endpoint=False)
+    out = []
+    for i, p in enumerate(scripted_path()):
+        r = caster.scan(p, bear) + rng.normal(0.0, 0.01, n_beams)
+        ok = np.isfinite(r)
+        out.append((i / 15.0, r[ok], bear[ok]))
+    return out
+
+
+def aces_scans(n: int):
+    from amrd.slam.logs import read_log
+
+    out = []
+    for i, s in enumerate(read_log(ACES)):
+        if i >= n:
+            break
+        out.append((s.stamp, s.ranges, s.angles))
+    return out
+
+
+def time_scans(scans):
+    from amrd.config import AmrdConfig
+    from amrd.slam.matcher import MatcherParams, ScanMatcher
+
+    m = ScanMatcher(MatcherParams.from_config(AmrdConfig().slam))
+    m.warm_up()
+    t_all, t_match, t_upd, base = [], [], [], []
+    for stamp, r, a in scans:
+        t0 = time.perf_counter()
+        res = m.process(stamp, r, a)
+        dt = time.perf_counter() - t0
+        t_all.append(dt)
+        (t_upd if res.map_updated else t_match).append(dt)
+        t0 = time.perf_counter()
+        c, s = math.cos(res.pose[2]), math.sin(res.pose[2])
+        fin = np.isfinite(r)
+        px, py = r[fin] * np.cos(a[fin]), r[fin] * np.sin(a[fin])
+        _ = (res.pose[0] + c * px - s * py, res.pose[1] + s * px + c * py)
+        base.append(time.perf_counter() - t0)
+    return np.array(t_all) * 1e3, np.array(t_match) * 1e3, np.array(t_upd) * 1e3, np.array(base) * 1e3, m
+
+
+def main() -> int:
+    rng = np.random.default_rng(0)
+    cases = []
+    if ACES.exists():
+        cases.append((180, "ACES log, first 2000 scans", aces_scans(2000)))
+    else:
+        print(f"bench_slam: {ACES} not found; 180 beams from the synthetic drive instead")
+        cases.append((180, "seed-room drive", synthetic_scans(180, rng)))
+    cases.append((360, "seed-room drive", synthetic_scans(360, rng)))
+    cases.append((1600, "seed-room drive", synthetic_scans(1600, rng)))
+    print("scan matcher, time per scan (ms): ScanMatcher.process = filter + Gauss-Newton on 3 levels + map update when due")
+    for beams, what, scans in cases:
+        t_all, t_match, t_upd, base, m = time_scans(scans)
+        hector = HECTOR_MS.get(beams, HECTOR_MS[360] * beams / 360.0)
+        med, p90 = float(np.median(t_all)), float(np.percentile(t_all, 90))
+        mm = float(np.median(t_match)) if t_match.size else float("nan")
+        mu = float(np.median(t_upd)) if t_upd.size else float("nan")
+        print(f"  {beams:5d} beams ({what}, {len(scans)} scans): median {med:.3f}  p90 {p90:.3f}  "
+              f"| match only {mm:.3f} ({t_match.size})  with map update {mu:.3f} ({t_upd.size})  "
+              f"| lost {m.lost_scans}, recoveries {m.recoveries}")
+        print(f"        vs hector C++ {hector:.3f} ms{'' if beams in HECTOR_MS else ' (per-beam scaled)'}: "
+              f"median x{med / hector:.2f}, match-only x{mm / hector:.2f}; vs numpy endpoint transform "
+              f"(in-run baseline, {float(np.median(base)):.3f} ms): x{med / float(np.median(base)):.1f}; "
+              f"15 Hz budget used: {100 * p90 / (1000 / 15):.1f} % at p90")
+    try:
+        from bench import slam_accuracy
+    except ImportError:  # run as a script from bench/
+        import slam_accuracy  # type: ignore[no-redef]
+    return slam_accuracy.main()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -325,6 +325,9 @@ class Queryable:
         self._lock = threading.Lock()
         self._tasks: set[asyncio.Task[None]] = set()
         self._loop = asyncio.get_running_loop()
+        # Reply on the concrete key (a wildcard query would otherwise get every reply under its
+        # own wildcard key, and zenoh's consolidation would keep only one of them).
+        self._concrete = not any(c in self.key for c in "*$?#")
         self._q = bus._session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query))
 
     def _on_query(self, query: zenoh.Query) -> None:
@@ -340,10 +343,12 @@ class Queryable:
         except RuntimeError:  # loop closed: answer from here so the caller is not left waiting
             self._reply_now(query, {"ok": False, "error": f"{self.topic}: daemon is shutting down"})
 
-    @staticmethod
-    def _reply_now(query: zenoh.Query, reply: dict[str, Any]) -> None:
+    def _reply_key(self, query: zenoh.Query) -> Any:
+        return self.key if self._concrete else query.key_expr
+
+    def _reply_now(self, query: zenoh.Query, reply: dict[str, Any]) -> None:
         try:
-            query.reply(query.key_expr, pack_request(reply))
+            query.reply(self._reply_key(query), pack_request(reply))
         finally:
             query.drop()
 
@@ -387,7 +392,7 @@ class Queryable:
                     data = pack_request(reply)
                 except Exception as exc:
                     data = pack_request({"ok": False, "error": f"{self.topic}: reply not serialisable: {exc}"})
-                query.reply(query.key_expr, data)
+                query.reply(self._reply_key(query), data)
             except Exception as exc:
                 _log.warning("cannot send reply", topic=self.topic, error=str(exc))
             finally:
@@ -591,7 +596,10 @@ class Bus:
                 pass
 
         payload = pack_request(request or {})
-        self._session.get(self.key(topic), zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=timeout)
+        # query_all asks every matching queryable; query lets zenoh pick the best match.
+        target = zenoh.QueryTarget.BEST_MATCHING if first_only else zenoh.QueryTarget.ALL
+        self._session.get(self.key(topic), zenoh.handlers.Callback(on_reply, on_done), payload=payload,
+                          timeout=timeout, target=target)
         try:
             # Zenoh enforces the timeout itself; the margin only guards against a lost callback.
             await asyncio.wait_for(asyncio.shield(done), timeout + 1.0)

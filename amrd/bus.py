@@ -159,15 +159,20 @@ class Subscription(Generic[M]):
         self._waiter: asyncio.Future[None] | None = None
         self._wake_pending = False
         self._closed = False
+        # Only a wildcard subscription needs each sample's key turned back into a topic.
+        self._wildcard = any(c in topic for c in "*$?#")
+        self._stats = None if self._wildcard else bus._stats_for(topic)
         self._sub = bus._session.declare_subscriber(self.key, zenoh.handlers.Callback(self._on_sample, self._on_drop))
 
     # --- zenoh thread ---------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            key = str(sample.key_expr)
-            topic = self.bus.relative(key)
+            if self._wildcard:
+                topic = self.bus.relative(str(sample.key_expr))
+                stats = self.bus._stats_for(topic)
+            else:
+                topic, stats = self.topic, self._stats
             payload = sample.payload.to_bytes()
-            stats = self.bus._stats_for(topic)
             if self.msg_type is None:
                 item: Any = payload
             else:

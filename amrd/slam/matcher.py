@@ -157,6 +157,7 @@ class ScanMatcher:
         self._w_buf = np.zeros(3)
         self._corr_out = np.zeros(5)
         self._pts = np.zeros((0, 2))
+        self._zeros = np.zeros(0)
         self.reset(init)
 
     # ------------------------------------------------------------------ state
@@ -204,7 +205,9 @@ class ScanMatcher:
         if rng.shape != ang.shape:
             raise ValueError(f"scan has {rng.shape[0]} ranges but {ang.shape[0]} angles")
         if time_offsets is None:
-            tof = np.zeros_like(rng)
+            if self._zeros.shape[0] < rng.shape[0]:
+                self._zeros = np.zeros(rng.shape[0])
+            tof = self._zeros[: rng.shape[0]]
         else:
             tof = np.ascontiguousarray(time_offsets, dtype=np.float64).ravel()
             if tof.shape != rng.shape:
@@ -325,7 +328,7 @@ class ScanMatcher:
 
     def _quality(self, n) -> _Quality:
         st = self._stats
-        h = st[:9].reshape(3, 3).copy()
+        h = st[:9].reshape(3, 3).copy()  # (copy: the buffer is reused by the next call)
         n_inside = int(st[kernels.ST_INSIDE])
         inside = n_inside / n if n else 0.0
         matched = st[kernels.ST_MATCHED] / n_inside if n_inside else 0.0
@@ -373,23 +376,31 @@ class ScanMatcher:
 
     def _covariance(self, q: _Quality) -> np.ndarray:
         """sigma^2 H^-1 at the finest level, in metres / radians; the prior is part of H so the
-        result is finite for a degenerate scan (large along the unconstrained direction)."""
+        result is finite for a degenerate scan (large along the unconstrained direction).
+        Closed-form symmetric 3x3 inverse: this runs every scan, and LAPACK's call overhead
+        would be most of the per-scan budget."""
         p = self.params
         res = self.map.finest.resolution
-        h = q.hessian.copy()
-        h[0, 0] += p.prior_weight_translation * res ** 2
-        h[1, 1] += p.prior_weight_translation * res ** 2
-        h[2, 2] += p.prior_weight_rotation
-        dof = max(q.n_inside - 3, 1)
-        sigma2 = max(q.resid / dof, 1e-4)
-        try:
-            cov = sigma2 * np.linalg.inv(h)
-        except np.linalg.LinAlgError:
+        h = q.hessian
+        a = h[0, 0] + p.prior_weight_translation * res * res
+        b = h[0, 1]
+        c = h[0, 2]
+        d = h[1, 1] + p.prior_weight_translation * res * res
+        e = h[1, 2]
+        f = h[2, 2] + p.prior_weight_rotation
+        c00 = d * f - e * e
+        c01 = c * e - b * f
+        c02 = b * e - c * d
+        det = a * c00 + b * c01 + c * c02
+        if not (math.isfinite(det) and det > 1e-300):
             return self._lost_covariance()
-        d = np.array([res, res, 1.0])
-        cov = cov * np.outer(d, d)
-        cov = 0.5 * (cov + cov.T)
-        if not np.all(np.isfinite(cov)):
+        sigma2 = max(q.resid / max(q.n_inside - 3, 1), 1e-4)
+        k = sigma2 / det
+        r2 = res * res
+        cov = np.array([[k * c00 * r2, k * c01 * r2, k * c02 * res],
+                        [k * c01 * r2, k * (a * f - c * c) * r2, k * (b * c - a * e) * res],
+                        [k * c02 * res, k * (b * c - a * e) * res, k * (a * d - b * b)]])
+        if not np.isfinite(cov).all():
             return self._lost_covariance()
         return cov
 

@@ -278,3 +278,22 @@ async def test_driver_scans_of_the_shipped_room_match_the_ray_cast_truth():
         # at depth edges the sampled and the decoded bearing straddle the edge: allow a few
         assert np.mean(err <= 4 * sigma + 0.02) > 0.98
         assert ok.mean() > 0.98 and len(scan.range) > 900
+
+
+async def test_driver_rides_through_a_noisy_link():
+    cfg = fast_sim_config(byte_error_prob=2e-4)  # ~4 corrupted bytes per second at 21.8 kB/s
+    async with running_emulator(cfg, seed=8) as emu:
+        driver = RPLidarDriver(fast_lidar_config(emu.path, scan_mode="Sensitivity"), Clock())
+        try:
+            scans = await _collect(driver, 20, timeout=15)
+        finally:
+            await driver.close()
+        assert emu.stats.bytes_corrupted > 0
+    st = driver.status
+    assert st.bad_packets > 0 and st.link_losses == 0  # checksums catch it; the link stays up
+    # a corrupted capsule costs its samples and its predecessor's: revolutions stay nearly full
+    full = 1 / (15.0 * 63e-6)
+    assert np.median([len(s.range) for s in scans]) > 0.95 * full
+    for scan in scans[1:]:
+        truth = room_source()(scan.angle.astype(np.float64), 0.0)
+        assert np.mean(np.abs(scan.range - truth) <= 4 * noise_sigma_m(truth, cfg) + 0.01) > 0.995

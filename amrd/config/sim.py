@@ -30,6 +30,7 @@ class SimLidarConfig(Section):
     motor_spin_up_s: float = Field(0.5, ge=0, description="time from SET_MOTOR_PWM > 0 to stable rotation; no scan data before")
     reset_boot_s: float = Field(0.67, ge=0, description="RESET/power-up to the start-up banner (a real unit: 0.671 s); requests are ignored meanwhile")
     max_lag_s: float = Field(0.25, gt=0, description="if the emulator process falls further behind than this it skips ahead (counted) instead of bursting")
+    byte_error_prob: float = Field(0.0, ge=0, le=1, description="probability each byte the device sends arrives corrupted (a noisy link)")
 
 
 class SimMcuConfig(Section):

@@ -323,6 +323,7 @@ class EmulatorStats:
     scans_started: int = 0
     scans_refused: int = 0
     power_cycles: int = 0
+    bytes_corrupted: int = 0  # flipped on the way out (byte_error_prob)
     wrong_baud_chunks: int = 0  # input while the client's line speed was not the device's
 
 
@@ -337,6 +338,7 @@ class LidarEmulator:
         self.scan_source = scan_source
         self.clock = clock or Clock()
         self.rng = np.random.default_rng(seed)
+        self._link_rng = np.random.default_rng([seed, 0x11A])  # its own stream: link faults do not shift the sensor noise
         self.sensor = SensorModel(config, self.rng)
         self.info = info
         self.modes = modes
@@ -429,9 +431,18 @@ class LidarEmulator:
         self._wake.set()
 
     def _send(self, data: bytes) -> None:
-        """Write as the UART would: what the host does not take is lost."""
+        """Write as the UART would: what the host does not take is lost; with
+        ``byte_error_prob`` > 0 some bytes arrive corrupted (a noisy cable)."""
         if not data:
             return
+        p = self.config.byte_error_prob
+        if p > 0.0:
+            hit = self._link_rng.random(len(data)) < p
+            if hit.any():
+                buf = np.frombuffer(data, dtype=np.uint8).copy()
+                buf[hit] ^= self._link_rng.integers(1, 256, int(hit.sum()), dtype=np.uint8)
+                data = buf.tobytes()
+                self.stats.bytes_corrupted += int(hit.sum())
         n = self.pty.write(data)
         self.stats.bytes_sent += n
         if n < len(data):

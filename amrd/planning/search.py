@@ -37,7 +37,7 @@ H_OCTILE = 1
 
 
 # --- binary heap over (f, h, node): ties on f broken towards the goal (smaller h) ------------------
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _less(hf, hh, i, j):  # pragma: no cover - numba
     return hf[i] < hf[j] or (hf[i] == hf[j] and hh[i] < hh[j])
 
@@ -58,6 +58,18 @@ def _heap_push(hf, hh, hn, size, f, h, node):  # pragma: no cover - numba
         else:
             break
     return size + 1
+
+
+@njit(cache=True, nogil=True)
+def _heap_grow(hf, hh, hn):  # pragma: no cover - numba
+    n = hf.shape[0]
+    hf2 = np.empty(2 * n)
+    hh2 = np.empty(2 * n)
+    hn2 = np.empty(2 * n, dtype=np.int64)
+    hf2[:n] = hf
+    hh2[:n] = hh
+    hn2[:n] = hn
+    return hf2, hh2, hn2
 
 
 @njit(cache=True, nogil=True)
@@ -86,7 +98,7 @@ def _heap_pop(hf, hh, hn, size):  # pragma: no cover - numba
     return size
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _heuristic(r, c, gr, gc, kind):  # pragma: no cover - numba
     dr = abs(r - gr)
     dc = abs(c - gc)
@@ -97,7 +109,7 @@ def _heuristic(r, c, gr, gc, kind):  # pragma: no cover - numba
     return math.sqrt(dr * dr + dc * dc)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _octile(dr, dc):  # pragma: no cover - numba
     dr = abs(dr)
     dc = abs(dc)
@@ -222,6 +234,88 @@ def _sign(x):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
+def _successor_dirs(flat, w, r, c, p, dirs):  # pragma: no cover - numba
+    """JPS pruning for the no-corner-cutting move model: the natural and forced successor
+    directions of (r, c) reached from parent ``p`` (all 8 for the start, p < 0); returns how many
+    were written to ``dirs``."""
+    nd = 0
+    if p < 0:
+        for ddr in range(-1, 2):
+            for ddc in range(-1, 2):
+                if ddr != 0 or ddc != 0:
+                    dirs[nd, 0] = ddr
+                    dirs[nd, 1] = ddc
+                    nd += 1
+    else:
+        dr = _sign(r - p // w)
+        dc = _sign(c - p % w)
+        if dr != 0 and dc != 0:
+            walk_r = flat[(r + dr) * w + c] != 0
+            walk_c = flat[r * w + c + dc] != 0
+            if walk_r:
+                dirs[nd, 0] = dr
+                dirs[nd, 1] = 0
+                nd += 1
+            if walk_c:
+                dirs[nd, 0] = 0
+                dirs[nd, 1] = dc
+                nd += 1
+            if walk_r and walk_c:
+                dirs[nd, 0] = dr
+                dirs[nd, 1] = dc
+                nd += 1
+        elif dr == 0:
+            nxt = flat[r * w + c + dc] != 0
+            up = flat[(r + 1) * w + c] != 0
+            down = flat[(r - 1) * w + c] != 0
+            if nxt:
+                dirs[nd, 0] = 0
+                dirs[nd, 1] = dc
+                nd += 1
+                if up:
+                    dirs[nd, 0] = 1
+                    dirs[nd, 1] = dc
+                    nd += 1
+                if down:
+                    dirs[nd, 0] = -1
+                    dirs[nd, 1] = dc
+                    nd += 1
+            if up:
+                dirs[nd, 0] = 1
+                dirs[nd, 1] = 0
+                nd += 1
+            if down:
+                dirs[nd, 0] = -1
+                dirs[nd, 1] = 0
+                nd += 1
+        else:
+            nxt = flat[(r + dr) * w + c] != 0
+            right = flat[r * w + c + 1] != 0
+            left = flat[r * w + c - 1] != 0
+            if nxt:
+                dirs[nd, 0] = dr
+                dirs[nd, 1] = 0
+                nd += 1
+                if right:
+                    dirs[nd, 0] = dr
+                    dirs[nd, 1] = 1
+                    nd += 1
+                if left:
+                    dirs[nd, 0] = dr
+                    dirs[nd, 1] = -1
+                    nd += 1
+            if right:
+                dirs[nd, 0] = 0
+                dirs[nd, 1] = 1
+                nd += 1
+            if left:
+                dirs[nd, 0] = 0
+                dirs[nd, 1] = -1
+                nd += 1
+    return nd
+
+
+@njit(cache=True, nogil=True)
 def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, record):  # pragma: no cover - numba
     """Jump point search from flat ``start`` to flat ``goal`` on the padded grid ``free``, with
     ``jt = jump_tables(free)``.
@@ -232,10 +326,9 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
     w = free.shape[1]
     flat = free.ravel()
     gr, gc = goal // w, goal % w
-    cap = 1024
-    hf = np.empty(cap)
-    hh = np.empty(cap)
-    hn = np.empty(cap, dtype=np.int64)
+    hf = np.empty(1024)  # the open list grows by doubling (_heap_grow)
+    hh = np.empty(1024)
+    hn = np.empty(1024, dtype=np.int64)
     seen = 2 * query
     closed = seen + 1
     stamp[start] = seen
@@ -254,82 +347,8 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
         if node == goal:
             return g[node], popped
         r, c = node // w, node % w
-        # --- pruned successor directions -----------------------------------------------------
-        nd = 0
-        p = parent[node]
-        if p < 0:
-            for ddr in (-1, 0, 1):
-                for ddc in (-1, 0, 1):
-                    if ddr != 0 or ddc != 0:
-                        dirs[nd, 0] = ddr
-                        dirs[nd, 1] = ddc
-                        nd += 1
-        else:
-            dr = _sign(r - p // w)
-            dc = _sign(c - p % w)
-            if dr != 0 and dc != 0:
-                walk_r = flat[(r + dr) * w + c] != 0
-                walk_c = flat[r * w + c + dc] != 0
-                if walk_r:
-                    dirs[nd, 0] = dr
-                    dirs[nd, 1] = 0
-                    nd += 1
-                if walk_c:
-                    dirs[nd, 0] = 0
-                    dirs[nd, 1] = dc
-                    nd += 1
-                if walk_r and walk_c:
-                    dirs[nd, 0] = dr
-                    dirs[nd, 1] = dc
-                    nd += 1
-            elif dr == 0:
-                nxt = flat[r * w + c + dc] != 0
-                up = flat[(r + 1) * w + c] != 0
-                down = flat[(r - 1) * w + c] != 0
-                if nxt:
-                    dirs[nd, 0] = 0
-                    dirs[nd, 1] = dc
-                    nd += 1
-                    if up:
-                        dirs[nd, 0] = 1
-                        dirs[nd, 1] = dc
-                        nd += 1
-                    if down:
-                        dirs[nd, 0] = -1
-                        dirs[nd, 1] = dc
-                        nd += 1
-                if up:
-                    dirs[nd, 0] = 1
-                    dirs[nd, 1] = 0
-                    nd += 1
-                if down:
-                    dirs[nd, 0] = -1
-                    dirs[nd, 1] = 0
-                    nd += 1
-            else:
-                nxt = flat[(r + dr) * w + c] != 0
-                right = flat[r * w + c + 1] != 0
-                left = flat[r * w + c - 1] != 0
-                if nxt:
-                    dirs[nd, 0] = dr
-                    dirs[nd, 1] = 0
-                    nd += 1
-                    if right:
-                        dirs[nd, 0] = dr
-                        dirs[nd, 1] = 1
-                        nd += 1
-                    if left:
-                        dirs[nd, 0] = dr
-                        dirs[nd, 1] = -1
-                        nd += 1
-                if right:
-                    dirs[nd, 0] = 0
-                    dirs[nd, 1] = 1
-                    nd += 1
-                if left:
-                    dirs[nd, 0] = 0
-                    dirs[nd, 1] = -1
-                    nd += 1
+        # --- pruned successor directions, then one jump per direction ------------------------
+        nd = _successor_dirs(flat, w, r, c, parent[node], dirs)
         # --- jumps ---------------------------------------------------------------------------
         for k in range(nd):
             j = _jump(flat, w, r, c, dirs[k, 0], dirs[k, 1], goal, explored, record, jt)
@@ -343,15 +362,8 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
                 stamp[j] = seen
                 g[j] = ng
                 parent[j] = node
-                if size == cap:
-                    cap *= 2
-                    hf2 = np.empty(cap)
-                    hh2 = np.empty(cap)
-                    hn2 = np.empty(cap, dtype=np.int64)
-                    hf2[:size] = hf[:size]
-                    hh2[:size] = hh[:size]
-                    hn2[:size] = hn[:size]
-                    hf, hh, hn = hf2, hh2, hn2
+                if size == hf.shape[0]:
+                    hf, hh, hn = _heap_grow(hf, hh, hn)
                 hv = _heuristic(jr, jc, gr, gc, heuristic)
                 size = _heap_push(hf, hh, hn, size, ng + hv, hv, j)
     return -1.0, popped
@@ -372,10 +384,9 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
     h, w = free.shape
     flat = free.ravel()
     gr, gc = goal // w, goal % w
-    cap = 4096
-    hf = np.empty(cap)
-    hh = np.empty(cap)
-    hn = np.empty(cap, dtype=np.int64)
+    hf = np.empty(4096)  # the open list grows by doubling (_heap_grow)
+    hh = np.empty(4096)
+    hn = np.empty(4096, dtype=np.int64)
     seen = 2 * query
     closed = seen + 1
     stamp[start] = seen
@@ -399,8 +410,8 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
         r, c = node // w, node % w
         nc = 0
         if nrays == 0:
-            for ddr in (-1, 0, 1):
-                for ddc in (-1, 0, 1):
+            for ddr in range(-1, 2):
+                for ddc in range(-1, 2):
                     if ddr == 0 and ddc == 0:
                         continue
                     n = (r + ddr) * w + c + ddc
@@ -431,8 +442,8 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
                     cand[nc] = best
                     nc += 1
             # the 8 adjacent cells keep narrow passages and the goal's neighbourhood reachable
-            for ddr in (-1, 0, 1):
-                for ddc in (-1, 0, 1):
+            for ddr in range(-1, 2):
+                for ddc in range(-1, 2):
                     if ddr == 0 and ddc == 0:
                         continue
                     n = (r + ddr) * w + c + ddc
@@ -454,15 +465,8 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
                 stamp[n] = seen
                 g[n] = ng
                 parent[n] = node
-                if size == cap:
-                    cap *= 2
-                    hf2 = np.empty(cap)
-                    hh2 = np.empty(cap)
-                    hn2 = np.empty(cap, dtype=np.int64)
-                    hf2[:size] = hf[:size]
-                    hh2[:size] = hh[:size]
-                    hn2[:size] = hn[:size]
-                    hf, hh, hn = hf2, hh2, hn2
+                if size == hf.shape[0]:
+                    hf, hh, hn = _heap_grow(hf, hh, hn)
                 hv = _heuristic(nr, ncol, gr, gc, heuristic)
                 size = _heap_push(hf, hh, hn, size, ng + hv, hv, n)
     return -1.0, popped

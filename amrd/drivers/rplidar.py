@@ -412,6 +412,7 @@ class RPLidarDriver:
         self._port: SerialPort | None = None
         self._closed = False
         self._resumed_pending = False
+        self._down_reason = ""
         self._last_stamp: float | None = None
 
     def _log(self, event: str, **kw) -> None:
@@ -451,11 +452,14 @@ class RPLidarDriver:
                 self._port = None
 
     def _lost(self, why: str) -> None:
+        # log the transition (and a changed reason), not every retry of a device that stays away
+        if why != self._down_reason:
+            self._log("lidar_link_lost", reason=why)
+            self._down_reason = why
         self.status.state = "disconnected"
         self.status.last_error = why
         self.status.rate_hz = 0.0
         self._last_stamp = None
-        self._log("lidar_link_lost", reason=why)
 
     async def _shutdown(self, link: RPLidarLink) -> None:
         port = link.port
@@ -537,6 +541,7 @@ class RPLidarDriver:
                   answer_type=f"0x{desc.data_type:02X}")
         st.state = "scanning"
         st.last_error = ""
+        self._down_reason = ""
         if self._resumed_pending:
             st.reconnects += 1
             self._resumed_pending = False

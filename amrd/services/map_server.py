@@ -15,7 +15,6 @@ Health: map (name), width, height, resolution_m, loads, load_failures, published
 from __future__ import annotations
 
 import asyncio
-import math
 from typing import Any
 
 from ..maps import MapError, MapFile, load_map, resolve_map_path
@@ -90,7 +89,7 @@ class MapServerService(Service):
         self._publish()
         g = mf.grid
         return {"ok": True, "name": mf.name, "file": mf.yaml_path, "width": g.width, "height": g.height,
-                "resolution": g.resolution, "origin": [v if math.isfinite(v) else 0.0 for v in g.origin]}
+                "resolution": g.resolution, "origin": list(g.origin)}
 
     async def stop(self) -> None:
         for q in getattr(self, "_queryables", []):

@@ -155,6 +155,8 @@ class PlannerService(Service):
         pose = self.pose_sub.latest()
         if pose is None:
             return self._refuse("no_pose", "no pose in map received yet (is the robot localized?)")
+        if pose.frame_id != "map":
+            return self._refuse("no_pose", f"the newest pose is in frame {pose.frame_id!r}, not 'map'")
         age = self.clock.now() - pose.stamp
         if age > self.config.planner.max_pose_age_s:
             return self._refuse("stale_pose", f"the newest pose is {age:.2f} s old (limit {self.config.planner.max_pose_age_s} s)")

@@ -52,7 +52,7 @@ class ScanMatcherService(Service):
         self.health.set("mode", self.mode)
         self.health.set("match_ms", 0.0)
         self.health.set("match_ms_max", 0.0)
-        self.sub = self.bus.subscribe("scan", LaserScan, maxsize=2, owner=self.name)
+        self.sub = self.bus.subscribe("scan", LaserScan, maxsize=2)
         self._queryables = []
         if self.mode == "mapping":
             self._queryables.append(self.bus.declare_queryable("map/save", self._on_save))

@@ -34,6 +34,10 @@ SEED_ROOM_ROUTE: tuple[tuple[float, float], ...] = (
     (0.6, 0.3), (3.6, 0.3), (3.7, 1.5), (3.7, 2.9), (2.1, 2.9), (0.4, 2.9), (0.4, 1.5), (0.4, 0.3), (0.0, 0.0),
 )
 
+#: Three sides of the loop (left, top, right of the obstacle): the A3's 25 m range sees every
+#: surface of the room from there; the tests use it to stay short.
+SHORT_ROUTE: tuple[tuple[float, float], ...] = ((0.4, 0.3), (0.4, 1.5), (0.4, 2.9), (2.1, 2.9), (3.7, 2.9), (3.7, 1.5), (3.7, 0.3))
+
 MAPPING_SERVICES = ["sim_world", "lidar", "scan_matcher", "uart_reader", "i2c_writer"]
 
 

@@ -50,3 +50,69 @@ async def test_driver_scans_of_the_world_match_the_true_ranges():
     assert float(np.mean(np.abs(rel) < 0.06)) > 0.97
     # the scan covers the whole circle, counter-clockwise in the laser frame
     assert scan.angle.min() < -math.pi + 0.05 and scan.angle.max() > math.pi - 0.05
+
+
+class SpinInPlace:
+    """Test double of the MCU's motor interface only: opposite duty cycles on the wheels."""
+
+    def __init__(self, dc):
+        self.dc = (dc, -dc)
+
+    def motor_command(self):
+        return self.dc
+
+    def set_wheel_feedback(self, wr, wl):
+        pass
+
+
+async def test_point_times_of_the_driver_match_the_world_while_turning():
+    """Turning at 2.7 rad/s a revolution sweeps 10 degrees of heading: each point must match the
+    ray cast from the true laser pose at ITS time (scan.stamp + time_offset), not the stamp's."""
+    cfg = config_from_dict({"sim": {"start": {"x_m": 0.3, "y_m": 0.4, "theta_rad": 0.7},
+                                    "lidar": {"dropout_prob": 0.0, "noise_pct_near": 0.0, "noise_pct_mid": 0.0,
+                                              "noise_pct_far": 0.0}}})
+    clock = Clock()
+    world = SimWorld(cfg, clock)
+    world.prepare(cfg)
+    mcu, world.mcu = world.mcu, SpinInPlace(30.0)
+
+    async def physics():
+        while True:
+            world.advance_to(clock.now())
+            await asyncio.sleep(0.005)
+
+    tasks = [asyncio.ensure_future(world.lidar.run()), asyncio.ensure_future(physics())]
+    driver = RPLidarDriver(cfg.lidar, clock)
+    scans = []
+    try:
+        async def collect():
+            async for scan in driver.scans():
+                if abs(world.state.omega) > 2.0:  # past the motor lag
+                    scans.append(scan)
+                if len(scans) == 2:
+                    return
+
+        await asyncio.wait_for(collect(), 20.0)
+    finally:
+        await driver.close()
+        for t in tasks:
+            t.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        world.mcu = mcu
+        world.close()
+    scan = scans[-1]
+    mount = (0.10, 0.0, 0.0)
+
+    def errors(shift):
+        e = []
+        for a, r, to in zip(scan.angle, scan.range, scan.time_offset):
+            pose = compose(world.pose_at(scan.stamp + float(to) + shift), mount)
+            e.append(abs(float(r) - world.raycaster.scan(pose, np.array([float(a)]), 25.0)[0]))
+        return np.array(e)
+
+    at_point_time = errors(0.0)
+    assert float(np.median(at_point_time)) < 0.01  # mm quantization and edges only
+    # a 30 ms error in the time base would show: the error grows when the times are shifted
+    assert float(np.median(errors(0.03))) > 3 * float(np.median(at_point_time))
+    assert float(np.median(errors(-0.03))) > 3 * float(np.median(at_point_time))

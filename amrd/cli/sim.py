@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="X Y [THETA]: drive to this goal in the map frame (m, m, rad) and exit")
     parser.add_argument("--time-scale", type=float, help="sim seconds per wall second (default: sim.time_scale)")
     parser.add_argument("--map", dest="map_file", help="true world map (ROS map_server YAML); also the robot's map")
-    parser.add_argument("--start", nargs=3, type=float, metavar=("X", "Y", "THETA"), help="true start pose (default: sim.start)")
+    parser.add_argument("--start", nargs=3, type=float, metavar=("X", "Y", "THETA"),
+                        help="true start pose, also given to AMCL as its initial pose (default: sim.start)")
     parser.add_argument("--i2c-corruption", type=float, metavar="P", help="probability each I2C byte is corrupted")
     parser.add_argument("--uart-corruption", type=float, metavar="P", help="probability each UART byte is corrupted")
     parser.add_argument("--mcu-lag", type=float, metavar="S", help="MCU processing lag (s)")
@@ -108,8 +109,11 @@ def build_config(args: argparse.Namespace):
         overrides.append(("--log-level", config.logging, "level", args.log_level))
     if args.start is not None:
         x, y, th = args.start
+        # the robot is told where it starts (amcl.initial_pose), as an operator would tell it
         overrides += [("--start", config.sim.start, "x_m", x), ("--start", config.sim.start, "y_m", y),
-                      ("--start", config.sim.start, "theta_rad", th)]
+                      ("--start", config.sim.start, "theta_rad", th),
+                      ("--start", config.amcl.initial_pose, "x_m", x), ("--start", config.amcl.initial_pose, "y_m", y),
+                      ("--start", config.amcl.initial_pose, "theta_rad", th)]
     errors = []
     for option, section, name, value in overrides:
         try:

@@ -102,6 +102,9 @@ async def _drive(args) -> dict:
                             log_level="warning", quiet=True)
     config = sim_cli.build_config(ns)
     config.sim.lidar.scan_rate_hz = 15.0
+    from amrd.log import configure_logging
+
+    configure_logging("warning", "console", stream=sys.stderr)
     clock = Clock(config.sim.time_scale)
     world = SimWorld(config, clock)
     extras = world.prepare(config)
@@ -154,10 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  CPU {r['cpu_s']:.2f} s over {r['wall_s']:.2f} s wall = {share:.2f} of one core "
           f"(user {r['utime']:.2f} s, system {r['stime']:.2f} s); real-time factor {r['sim_s'] / r['wall_s']:.2f} "
           f"at time scale {args.time_scale:g}")
-    sw = r["health"].get("sim_world", {})
-    counters = sw.get("counters", sw) if isinstance(sw, dict) else {}
-    if counters:
-        print(f"  sim_world: physics {counters.get('physics_rate_hz')} Hz, max step gap {counters.get('max_step_gap_s')} s")
+    sw = r["health"].get("sim_world", {}).get("counters", {})
+    if sw:
+        print(f"  sim_world: physics {sw.get('physics_rate_hz')} Hz, max step gap {sw.get('max_step_gap_s')} s")
+    for name, key in (("scan_matcher", "match_ms"), ("amcl", "update_ms"), ("lidar", "rate_hz")):
+        c = r["health"].get(name, {}).get("counters", {})
+        if key in c:
+            print(f"  {name}: {key} {c[key]}")
     return 0
 
 

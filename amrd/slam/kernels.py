@@ -27,10 +27,10 @@ from numba import njit
 
 # Stats vector written by gauss_newton (index names used by the Python side).
 ST_H = 0  # 9 entries: Hessian (data term only), row-major, cell units for translation
-ST_SCORE = 9  # sum of M over endpoints inside the map
-ST_INSIDE = 10  # endpoints inside the map
+ST_SCORE = 9  # sum of M over endpoints inside the grid
+ST_INSIDE = 10  # endpoints inside the grid
 ST_MATCHED = 11  # endpoints touching a cell believed occupied (one of the 4 neighbours > 0.5)
-ST_RESID = 12  # sum of (1 - M)^2 over endpoints inside the map
+ST_RESID = 12  # sum of (1 - M)^2 over endpoints inside the grid
 ST_ITERS = 13  # iterations actually run
 ST_SIZE = 14
 
@@ -155,6 +155,9 @@ def gauss_newton(value, ox, oy, res, pts, n_pts, pose, prior, prior_w, n_iter,
     (``max_step_cells`` per axis, ``max_step_rad``); a singular or non-finite system stops the
     iterations and leaves the pose unchanged. ``stats`` receives the data-term Hessian and the
     match quality at the final pose (see ST_*).
+    Endpoints in unexplored space count as unmatched on purpose: a scan that mostly lands
+    where the map has nothing is not one to trust (tried: counting only observed cells let
+    corridor slides through on ACES).
     """
     inv_res = 1.0 / res
     hm = np.zeros((3, 3))

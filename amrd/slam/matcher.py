@@ -64,6 +64,7 @@ class MatcherParams:
     recovery_distance_penalty: float = 0.1
     recovery_min_match_fraction: float = 0.6
     velocity_smoothing: float = 0.0
+    lost_velocity_decay: float = 0.9
     laser_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # base_link -> laser
 
     def __post_init__(self) -> None:
@@ -96,7 +97,7 @@ class MatcherParams:
             recovery_turn_radps=slam.recovery_turn_radps, recovery_max_window_m=slam.recovery_max_window_m,
             recovery_distance_penalty=slam.recovery_distance_penalty,
             recovery_min_match_fraction=slam.recovery_min_match_fraction,
-            velocity_smoothing=slam.velocity_smoothing,
+            velocity_smoothing=slam.velocity_smoothing, lost_velocity_decay=slam.lost_velocity_decay,
         )
         if laser is not None:
             kw["laser_pose"] = (float(laser.x_m), float(laser.y_m), float(laser.theta_rad))
@@ -238,6 +239,14 @@ class ScanMatcher:
             q = None
         else:
             pose, q = self._refine(pred, pts, n, self.params.levels - 1)
+            if odom is None and abs(wrap_angle(pred[2] - self.pose[2])) > 0.05:
+                # Without odometry the constant-velocity model overshoots when a turn stops or
+                # reverses, and its own error feeds the next prediction (an oscillation). Also
+                # start from half the predicted motion and keep the clearly better match.
+                half = compose(self.pose, tuple(0.5 * v for v in between(self.pose, pred)))
+                pose_b, q_b = self._refine(half, pts, n, self.params.levels - 1)
+                if q_b.score > 1.02 * q.score:
+                    pose, q = pose_b, q_b
             status = self._judge(q)
             if status == LOST and n > 0:
                 recovery_tried = True
@@ -285,8 +294,9 @@ class ScanMatcher:
             a = p.velocity_smoothing
             self.velocity = tuple(a * v0 + (1.0 - a) * v1 for v0, v1 in zip(self.velocity, (d[0] / dt, d[1] / dt, d[2] / dt)))
         elif status == LOST:
-            # no measurement: let the extrapolated velocity fade out instead of running away
-            self.velocity = tuple(0.5 * v for v in self.velocity)
+            # no measurement: keep extrapolating (a robot rarely stops the moment the matcher
+            # loses it) but let the velocity fade so a wrong one cannot run away for long
+            self.velocity = tuple(p.lost_velocity_decay * v for v in self.velocity)
         self.pose = pose
         self.last_stamp = float(stamp)
         if odom is not None:

@@ -178,6 +178,12 @@ async def _main(config, clock, world, extras, args) -> int:
             loop.add_signal_handler(sig, interrupted.set)
     try:
         await daemon.start()
+        if not args.quiet:
+            print(f"amrd sim: robot {config.robot_id} in {world.map_file.yaml_path} at "
+                  f"({world.state.x:g}, {world.state.y:g}, {world.state.theta:g}), time scale {clock.scale:g}; "
+                  f"bus {', '.join(config.bus.listen)}; LiDAR pty {world.lidar.path}, MCU UART pty {world.mcu.uart_path}"
+                  + ("" if args.goal is not None else "; drive with `amrctl goal X Y` or `amrctl teleop`, Ctrl-C stops"),
+                  flush=True)
         if args.goal is None:
             stop = asyncio.ensure_future(daemon.wait())
             intr = asyncio.ensure_future(interrupted.wait())

@@ -4,7 +4,7 @@ Per scan (``ScanMatcher.process``):
   1. predict the pose: the log's / robot's odometry increment when there is one, otherwise a
      constant-velocity model (the seed's failure mode is a fast turn in place: hector starts every
      match at the previous pose, so a 0.1 rad turn between scans already leaves its basin);
-  2. filter and de-skew the endpoints (``kernels.scan_to_points``);
+  2. filter the endpoints and, with odometry, de-skew them (``kernels.scan_to_points``);
   3. Gauss-Newton on each level, coarse to fine (eq. 2.5), with a weak prior on the prediction;
   4. judge the match at the finest level: fraction of endpoints inside the known map, fraction on
      occupied cells, Hessian conditioning; a bad match triggers a correlative search of a pose
@@ -196,8 +196,9 @@ class ScanMatcher:
     # ------------------------------------------------------------------ main entry
     def process(self, stamp: float, ranges, angles, time_offsets=None, odom=None) -> MatchResult:
         """Match one scan and update the map. ``ranges``/``angles`` in the laser frame (m, rad CCW),
-        ``time_offsets`` per point (s after ``stamp``, for de-skew), ``odom`` the base pose in any
-        fixed frame at ``stamp`` (only its increments are used) or None."""
+        ``time_offsets`` per point (s after ``stamp``; used to de-skew when there is odometry),
+        ``odom`` the base pose in any fixed frame at ``stamp`` (only its increments are used) or
+        None."""
         p = self.params
         if not (isinstance(stamp, (int, float)) and math.isfinite(stamp)):
             raise ValueError(f"scan stamp must be a finite number, got {stamp!r}")
@@ -222,12 +223,17 @@ class ScanMatcher:
         if dt < 0.0:
             raise ValueError(f"scan stamp {stamp} is earlier than the previous one {self.last_stamp}")
         pred, vel = self._predict(dt, odom)
+        # De-skew only with a velocity measured independently of this matcher (odometry): with
+        # its own estimate the loop closes on itself (a velocity error bends the scan, the bent
+        # scan biases the pose, the pose makes the next velocity) and diverged in the simulator
+        # at 15 Hz. Without odometry the pose refers to the sweep as a whole.
+        deskew = vel if (odom is not None and self.last_odom is not None) else (0.0, 0.0, 0.0)
 
         if self._pts.shape[0] < rng.shape[0]:
             self._pts = np.zeros((rng.shape[0], 2))
         lx, ly, lth = p.laser_pose
         n = kernels.scan_to_points(rng, ang, tof, p.laser_min_range_m, p.laser_max_range_m, p.scan_min_spacing_m,
-                                   lx, ly, lth, vel[0], vel[1], vel[2], self._pts)
+                                   lx, ly, lth, deskew[0], deskew[1], deskew[2], self._pts)
         pts = self._pts
 
         first = self.map.updates == 0

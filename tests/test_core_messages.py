@@ -102,3 +102,191 @@ def test_mutated_fields_raise_decode_error_only(msg, field, value):
         type(msg).decode(msgpack.packb(w, use_bin_type=True))
     except DecodeError:
         pass
+
+
+# --- compiled codecs: same bytes and same verdicts as the reference ------------------------------
+
+from amrd.messages import base as _base  # noqa: E402
+from amrd.messages.types import ParticleCloud, SimTruth, Transform  # noqa: E402
+
+MORE_SAMPLES = SAMPLES + [
+    scan(1600),
+    scan(0),
+    Pose(stamp=3, frame_id="odom", x=1, y=2, theta=0),  # ints in float fields, default covariance
+    Path(stamp=0.0, points=np.zeros((0, 2)), goal_theta=1.25),
+    ParticleCloud(stamp=1.0, poses=np.arange(30, dtype=np.float32).reshape(10, 3), weights=np.full(10, 0.1, np.float32)),
+    OccupancyGridMsg(stamp=0.0, resolution=0.05, origin_x=0, origin_y=0, data=np.zeros((600, 600), np.int8)),  # > copy limit
+    Transform(stamp=0.0, parent="map", child="odom", x=0.1, y=0.2, theta=3.0),
+    SimTruth(stamp=0.0, x=0, y=0, theta=0, v=0, omega=0, wheel_omega_right=0, wheel_omega_left=0, collision=True),
+]
+
+
+def reference_wire(msg: Message) -> dict:
+    return Message.to_wire(msg)  # the uncompiled reference encoder
+
+
+@pytest.mark.parametrize("msg", MORE_SAMPLES, ids=lambda m: type(m).__name__)
+def test_compiled_encoder_is_byte_compatible(msg):
+    assert msg.to_wire().keys() == reference_wire(msg).keys()
+    assert msg.encode() == msgpack.packb(reference_wire(msg), use_bin_type=True)
+    back = type(msg).decode(msg.encode())
+    assert back.encode() == msg.encode()
+
+
+def test_encoder_converts_like_the_reference():
+    odd = LaserScan(stamp=np.float32(2.5), angle=np.linspace(0, 1, 8)[::-1],  # float64, negative stride
+                    range=[1.0] * 8, quality=np.arange(8, dtype=np.int64), time_offset=np.zeros(8, ">f4"),
+                    range_min=0, scan_time=True)
+    assert odd.encode() == msgpack.packb(reference_wire(odd), use_bin_type=True)
+    back = LaserScan.decode(odd.encode())
+    assert back.angle.dtype == np.float32 and np.allclose(back.angle, np.linspace(0, 1, 8)[::-1])
+    assert back.range_min == 0.0 and type(back.range_min) is float and back.scan_time == 1.0
+
+
+def test_decoded_arrays_are_views_and_read_only():
+    back = LaserScan.decode(scan(100).encode())
+    for a in (back.angle, back.range, back.quality, back.time_offset):
+        assert not a.flags.writeable  # a frombuffer view of the payload: consumers must copy to modify
+    with pytest.raises(ValueError):
+        back.range[0] = 1.0
+
+
+def test_finite_checks_on_every_float_array_without_warnings():
+    import warnings
+
+    big = scan(16)
+    big.range = np.full(16, 3.0e38, np.float32)  # finite, but a float32 sum or dot would overflow
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(LaserScan.decode(big.encode()).range, big.range)
+        for field in ("angle", "range", "time_offset"):
+            for bad in (np.nan, np.inf, -np.inf):
+                s = wire(scan(16))
+                a = np.zeros(16, np.float32)
+                a[7] = bad
+                s[field] = {**s[field], "b": a.tobytes()}
+                with pytest.raises(DecodeError, match=f"amrd/LaserScan.{field}: array must be finite"):
+                    LaserScan.decode(msgpack.packb(s))
+        p = wire(Path(stamp=0.0, points=np.zeros((3, 2))))
+        p["points"]["b"] = np.array([0, 0, 1, np.nan, 2, 2], np.float64).tobytes()
+        with pytest.raises(DecodeError, match="amrd/Path.points: array must be finite"):
+            Path.decode(msgpack.packb(p))
+
+
+def test_defaults_and_dict_subclass_and_undeclared_subclass():
+    import collections
+
+    w = wire(scan(4))
+    for k in ("frame_id", "range_min", "scan_time"):
+        del w[k]
+    back = LaserScan.decode(msgpack.packb(w))
+    assert (back.frame_id, back.range_min, back.scan_time) == ("laser", 0.2, 0.0)
+    h = wire(Health(stamp=0.0, service="x", state="running"))
+    del h["counters"]
+    assert Health.decode(msgpack.packb(h)).counters == {}
+    assert LaserScan.from_wire(collections.OrderedDict(wire(scan(4)))).stamp == 1.5
+
+    class Louder(LaserScan):  # not declared with @message: decodes through the reference
+        pass
+
+    assert type(Louder.from_wire(wire(scan(4)))) is Louder
+
+
+def _verdict(fn):
+    try:
+        return "ok", fn()
+    except DecodeError as exc:
+        return "error", str(exc)
+
+
+def _same(a, b) -> bool:
+    if a[0] != b[0]:
+        return False
+    if a[0] == "error":
+        return a[1] == b[1]
+    x, y = a[1], b[1]
+    if type(x) is not type(y):
+        return False
+    for f in x._fields:
+        u, v = getattr(x, f.name), getattr(y, f.name)
+        if isinstance(u, np.ndarray):
+            if not (isinstance(v, np.ndarray) and u.dtype == v.dtype and u.shape == v.shape and np.array_equal(u, v)):
+                return False
+        elif not (u == v and type(u) is type(v)):
+            return False
+    return True
+
+
+array_headers = st.fixed_dictionaries({
+    "dt": st.sampled_from(["<f4", "<f8", "|u1", "|i1", "float32", "f4", ">f4", "<i4", "nonsense", 4]),
+    "sh": st.lists(st.integers(-2, 20) | st.sampled_from([2, 3, 16, 2**31, True]), max_size=3) | st.just("16"),
+    "b": st.binary(max_size=160) | st.sampled_from([np.zeros(16, np.float32).tobytes(), np.zeros(6, np.float64).tobytes(),
+                                                    np.zeros(9, np.float64).tobytes(), bytes(16), "text"]),
+}) | st.dictionaries(st.sampled_from(["dt", "sh", "b", "x"]), st.integers(0, 4), max_size=4)
+
+
+ARRAY_FIELDS = ("angle", "range", "quality", "time_offset", "covariance", "data", "points", "poses", "weights")
+
+
+@st.composite
+def near_miss_array(draw, orig: dict) -> dict:
+    """An array map one or two small steps from a valid one (the cases a fast path might get wrong)."""
+    dt, sh, b = orig["dt"], list(orig["sh"]), orig["b"]
+    n_bytes = len(b)
+    out = {"dt": dt, "sh": sh, "b": b}
+    for k in draw(st.lists(st.sampled_from(["nan", "dt", "sh", "b"]), max_size=2, unique=True)):
+        if k == "nan" and dt in ("<f4", "<f8") and n_bytes:
+            a = np.frombuffer(b, dt).copy()
+            a[draw(st.integers(0, a.size - 1))] = draw(st.sampled_from([np.nan, np.inf, -np.inf, 1e300 if dt == "<f8" else 3e38]))
+            out["b"] = a.tobytes()
+        elif k == "dt":
+            out["dt"] = draw(st.sampled_from(["<f4", "<f8", "|u1", "|i1", "float32", "f4", ">f4", "=f8", "<i4", "nonsense", 4, None]))
+        elif k == "sh":
+            out["sh"] = draw(st.sampled_from([sh[::-1], sh + [1], sh[:-1], [len(b)], [2**31] + sh[1:], [True] * len(sh),
+                                              [-1] + sh[1:], [float(d) for d in sh], tuple(sh), "16", None]))
+        elif k == "b":
+            out["b"] = draw(st.sampled_from([b[:-1], b + b"\0", "x" * n_bytes, n_bytes, None, b""]))
+    if draw(st.booleans()):
+        out = draw(st.sampled_from([{**out, "extra": 1}, {k2: v for k2, v in out.items() if k2 != "b"},
+                                    {"dt": out["dt"], "sh": out["sh"], "B": out["b"]}, [out["dt"], out["sh"], out["b"]], out]))
+    return out
+
+
+WITH_ARRAYS = [m for m in MORE_SAMPLES if any(f.kind == "array" for f in m._fields) and not isinstance(m, OccupancyGridMsg)]
+WITH_ARRAYS.append(OccupancyGridMsg(stamp=0.0, resolution=0.1, origin_x=0, origin_y=0, data=np.zeros((3, 7), np.int8)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(WITH_ARRAYS), st.data())
+def test_compiled_array_decoding_agrees_with_the_reference(msg, data):
+    w = wire(msg)
+    fields = [f for f in ARRAY_FIELDS if f in w]
+    for field in data.draw(st.lists(st.sampled_from(fields), min_size=1, max_size=2, unique=True)):
+        w[field] = data.draw(near_miss_array(w[field]) if isinstance(w[field], dict) else st.none())
+    payload = msgpack.packb(w, use_bin_type=True)
+    for cls in (type(msg), Message):
+        fast = _verdict(lambda: cls.decode(payload))
+        ref = _verdict(lambda: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
+        assert _same(fast, ref), (cls, fast, ref)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(MORE_SAMPLES[:9] + MORE_SAMPLES[10:]),
+       st.lists(st.tuples(st.sampled_from(["stamp", "angle", "range", "quality", "time_offset", "x", "covariance", "data", "points",
+                                           "counters", "linear", "goal_theta", "frame_id", "_v", "_s", "poses", "weights",
+                                           "collision", "range_min"]),
+                          st.one_of(msgpack_values, array_headers, st.just(_base._MISSING))), min_size=1, max_size=3))
+def test_compiled_decoder_agrees_with_the_reference(msg, mutations):
+    w = wire(msg)
+    for field, value in mutations:
+        if value is _base._MISSING:
+            w.pop(field, None)
+        else:
+            w[field] = value
+    payload = msgpack.packb(w, use_bin_type=True)
+    obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    for cls in (type(msg), Message):
+        fast = _verdict(lambda: cls.decode(payload))
+        ref = _verdict(lambda: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
+        assert _same(fast, ref), (cls, mutations, fast, ref)
+    assert _same(_verdict(lambda: type(msg).from_wire(obj)), _verdict(lambda: _base._from_wire_reference(type(msg), obj)))

@@ -7,12 +7,24 @@ msgpack map ``{"_s": schema, "_v": version, <field>: <value>, ...}``; numpy arra
 Decoding never trusts the payload: random bytes, a wrong schema or version, a missing field, a
 wrong type, a wrong dtype or shape, or NaN/inf where a finite number is required all raise
 ``DecodeError`` (one error type, which the bus layer counts and logs).
+
+Speed: a LaserScan travels at 15-20 Hz and is decoded by several services, so the ``@message``
+decorator compiles, once per class, an encoder and a decoder specialised to its fields (plain
+Python generated from the field specs: no per-field dispatch, no per-call dtype work, one
+``isfinite`` per float array). The compiled decoder only *accepts*: it recognises the common,
+valid shape of each field with the cheapest exact-type tests, and hands anything else to the
+reference decoder below (``_decode_value`` / ``_decode_array``), which either accepts it too
+(an int where a float is expected, an optional None, a missing field with a default) or raises
+the ``DecodeError`` that says what is wrong. So every check lives in one place, and the fast
+path can only be narrower than the reference, never more lenient (the tests compare the two on
+fuzzed payloads).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import types
 import typing
 from typing import Any, ClassVar, TypeVar, get_args, get_origin, get_type_hints
@@ -111,13 +123,14 @@ class Message:
 
     # --- encoding ---------------------------------------------------------------------------
     def to_wire(self) -> dict[str, Any]:
+        # Reference encoder; ``@message`` replaces it by a compiled one with the same output.
         out: dict[str, Any] = {"_s": self._schema, "_v": self._version}
         for f in self._fields:
             out[f.name] = _encode_value(f, getattr(self, f.name))
         return out
 
     def encode(self) -> bytes:
-        return msgpack.packb(self.to_wire(), use_bin_type=True)
+        return _packer().pack(self.to_wire())
 
     # --- decoding ---------------------------------------------------------------------------
     @classmethod
@@ -125,7 +138,7 @@ class Message:
         try:
             if len(payload) > _MAX_PAYLOAD:
                 raise DecodeError(f"payload of {len(payload)} bytes exceeds the limit")
-            obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
+            obj = _unpackb(payload if payload.__class__ is bytes else bytes(payload), raw=False, strict_map_key=False)
         except DecodeError:
             raise
         except Exception as exc:  # msgpack raises many types on garbage
@@ -135,37 +148,19 @@ class Message:
 
     @classmethod
     def from_wire(cls: type[M], obj: Any) -> M:
-        if not isinstance(obj, dict):
-            raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
-        schema = obj.get("_s")
-        if not isinstance(schema, str):
-            raise DecodeError("missing schema name '_s'")
-        target: type[Message]
         if cls is Message:
-            t = _REGISTRY.get(schema)
-            if t is None:
-                raise DecodeError(f"unknown schema {schema!r}")
-            target = t
-        else:
-            if schema != cls._schema:
-                raise DecodeError(f"wrong schema: expected {cls._schema!r}, got {schema!r}")
-            target = cls
-        version = obj.get("_v")
-        if type(version) is not int or version != target._version:
-            raise DecodeError(f"{target._schema}: unsupported version {version!r} (expected {target._version})")
-        kwargs: dict[str, Any] = {}
-        for f in target._fields:
-            if f.name not in obj:
-                if f.has_default:
-                    continue
-                raise DecodeError(f"{target._schema}: missing field {f.name!r}")
-            kwargs[f.name] = _decode_value(target._schema, f, obj[f.name])
-        try:
-            return target(**kwargs)  # type: ignore[return-value]
-        except DecodeError:
-            raise
-        except Exception as exc:  # __post_init__ validation
-            raise DecodeError(f"{target._schema}: {exc}") from None
+            # Any registered schema (``decode_any``, ``bus.subscribe(topic)``): look it up, then
+            # the target's compiled decoder checks the rest.
+            if obj.__class__ is dict:
+                schema = obj.get("_s")
+                target = _REGISTRY.get(schema) if schema.__class__ is str else None
+                if target is not None:
+                    return target.__dict__["_from_wire_compiled"](obj)  # type: ignore[no-any-return]
+            return _from_wire_reference(cls, obj)
+        compiled = cls.__dict__.get("_from_wire_compiled")
+        if compiled is None:  # a subclass of a message class that is not itself declared
+            return _from_wire_reference(cls, obj)
+        return compiled(obj)  # type: ignore[no-any-return]
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python view (arrays as lists) for printing as JSON."""
@@ -174,6 +169,67 @@ class Message:
             v = getattr(self, f.name)
             out[f.name] = _plain(v)
         return out
+
+
+_unpackb = msgpack.unpackb
+_tls = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's msgpack Packer (``packb`` builds a new Packer and its buffer on every call;
+    a Packer is not thread-safe, hence one per thread). Same bytes as ``packb(use_bin_type=True)``;
+    a failed pack leaves the Packer empty (msgpack resets its buffer on error)."""
+    try:
+        return _tls.packer  # type: ignore[no-any-return]
+    except AttributeError:
+        p = _tls.packer = msgpack.Packer(use_bin_type=True, autoreset=True)
+        return p
+
+
+def _from_wire_reference(cls: type[M], obj: Any) -> M:
+    """The reference decoder of a wire map: every check, field by field, in declaration order.
+
+    Compiled decoders defer to the pieces of this (``_check_header``, ``_decode_value``) for
+    anything outside their fast path; tests use it whole as the oracle for the compiled ones.
+    """
+    target = _check_header(cls, obj)
+    kwargs: dict[str, Any] = {}
+    for f in target._fields:
+        if f.name not in obj:
+            if f.has_default:
+                continue
+            raise DecodeError(f"{target._schema}: missing field {f.name!r}")
+        kwargs[f.name] = _decode_value(target._schema, f, obj[f.name])
+    try:
+        return target(**kwargs)  # type: ignore[return-value]
+    except DecodeError:
+        raise
+    except Exception as exc:  # __post_init__ validation
+        raise DecodeError(f"{target._schema}: {exc}") from None
+
+
+def _check_header(cls: type[Message], obj: Any) -> type[Message]:
+    """The class a wire map decodes to (``cls`` itself unless ``cls`` is ``Message``), after
+    checking it is a map with the right schema and version; ``DecodeError`` otherwise."""
+    if not isinstance(obj, dict):
+        raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
+    schema = obj.get("_s")
+    if not isinstance(schema, str):
+        raise DecodeError("missing schema name '_s'")
+    target: type[Message]
+    if cls is Message:
+        t = _REGISTRY.get(schema)
+        if t is None:
+            raise DecodeError(f"unknown schema {schema!r}")
+        target = t
+    else:
+        if schema != cls._schema:
+            raise DecodeError(f"wrong schema: expected {cls._schema!r}, got {schema!r}")
+        target = cls
+    version = obj.get("_v")
+    if type(version) is not int or version != target._version:
+        raise DecodeError(f"{target._schema}: unsupported version {version!r} (expected {target._version})")
+    return target
 
 
 def _plain(v: Any) -> Any:
@@ -273,18 +329,7 @@ _ARRAY_KEYS = frozenset(("dt", "sh", "b"))
 
 
 def _all_finite(a: np.ndarray) -> bool:
-    """True when every element is finite, in one numpy call on the common path.
-
-    NaN and inf propagate through a sum; a float32 (or float16) array summed in float64 cannot
-    overflow (n * 3.4e38 << 1.8e308), so for those the sum is exact as a test. A float64 sum
-    can overflow with finite values, so a non-finite float64 sum is confirmed element-wise.
-    """
-    with np.errstate(over="ignore", invalid="ignore"):  # inf - inf, or a float64 overflow: no warning
-        total = float(a.sum(dtype=np.float64))
-    if math.isfinite(total):
-        return True
-    if a.dtype.itemsize < 8:
-        return False
+    # isfinite raises no floating-point flags (a sum or dot would warn on inf - inf or overflow).
     return bool(np.isfinite(a).all())
 
 
@@ -327,6 +372,193 @@ def _decode_array(schema: str, name: str, spec: Array, v: Any) -> np.ndarray:
     return a
 
 
+# --- compiled codecs ----------------------------------------------------------------------------
+# Generated once per message class by ``@message``. Decoder rule: accept only what the reference
+# accepts, with the same value; anything else goes to ``_field_fallback`` (the reference for one
+# field). Generated rather than closures per field so that a LaserScan decode is one Python frame
+# with a handful of exact-type tests, not a dispatch per field.
+
+_MISSING: Any = type("_Missing", (), {"__repr__": lambda self: "<missing>"})()
+_isfinite = np.isfinite
+# count_nonzero(isfinite(a)) == n: the cheapest exact "all finite" (bool .all() costs twice as
+# much in numpy's reduction machinery; a sum or dot would raise floating-point warnings).
+_count_nonzero = np.count_nonzero
+_frombuffer = np.frombuffer
+_ndarray = np.ndarray
+_DIM_LIMIT = 2**31
+# Arrays up to this size are copied into bytes before packing (one memcpy, faster than msgpack's
+# buffer-protocol path for a memoryview); larger ones (maps) are packed from a memoryview so
+# they are copied once, not twice. Both give the same bytes on the wire.
+_COPY_LIMIT = 256 * 1024
+
+# Accepting tests per scalar kind on a local ``v`` (the fast path); the reference handles the rest.
+_SCALAR_ACCEPT = {
+    "float": "v.__class__ is float and _isfinite_f(v)",
+    "float_nonfinite": "v.__class__ is float",
+    "int": "v.__class__ is int",
+    "bool": "v.__class__ is bool",
+    "str": "v.__class__ is str",
+    "bytes": "v.__class__ is bytes",
+    "dict": "v.__class__ is dict",
+    "any": "v is not _MISSING and v is not None",
+}
+# Encoder values that go on the wire unchanged (the reference would return them as they are).
+_SCALAR_PASS = {"float": "float", "int": "int", "bool": "bool", "str": "str", "bytes": "bytes", "dict": "dict"}
+
+
+def _field_fallback(schema: str, f: _FieldSpec, default: Any, factory: Any) -> Any:
+    """The reference decoder of one field, with the dataclass default for a missing one."""
+
+    def fallback(v: Any) -> Any:
+        if v is _MISSING:
+            if factory is not dataclasses.MISSING:
+                return factory()
+            if default is not dataclasses.MISSING:
+                return default
+            raise DecodeError(f"{schema}: missing field {f.name!r}")
+        return _decode_value(schema, f, v)
+
+    return fallback
+
+
+def _array_decoder(schema: str, f: _FieldSpec, fallback: Any) -> Any:
+    """Fast decoder of one array field: the header, shape and byte count checked with exact-type
+    tests and precomputed constants, a read-only ``frombuffer`` view (no copy), one ``isfinite``
+    for float arrays. Anything unusual (another dtype spelling, a bad shape, NaN, a missing
+    field) goes to ``fallback``, which accepts it as the reference does or raises."""
+    spec = f.array
+    assert spec is not None
+    want = _wire_dtype(spec.dtype)
+    if not want.isnative:  # big-endian host: the reference decoder converts the byte order
+        return fallback
+    want_str, itemsize = want.str, want.itemsize
+    finite = spec.finite and want.kind == "f"
+    if spec.shape is not None and spec.ndim is not None and spec.ndim != len(spec.shape):
+        return fallback  # a contradictory annotation: nothing decodes, the reference says why
+    fixed = spec.shape if spec.shape is not None else None
+    ndim = len(fixed) if fixed is not None else spec.ndim
+
+    if ndim == 1:
+        want_n = fixed[0] if fixed is not None else None
+
+        def decode_1d(v: Any) -> Any:
+            if v.__class__ is dict and len(v) == 3:
+                sh, b = v.get("sh"), v.get("b")
+                if v.get("dt") == want_str and b.__class__ is bytes and sh.__class__ is list and len(sh) == 1:
+                    n = sh[0]
+                    if (n.__class__ is int and 0 <= n < _DIM_LIMIT and n * itemsize == len(b)
+                            and (want_n is None or n == want_n)):
+                        a = _frombuffer(b, want)
+                        if not finite or _count_nonzero(_isfinite(a)) == n:
+                            return a
+            return fallback(v)
+
+        return decode_1d
+
+    def decode_nd(v: Any) -> Any:
+        if v.__class__ is dict and len(v) == 3:
+            sh, b = v.get("sh"), v.get("b")
+            if (v.get("dt") == want_str and b.__class__ is bytes and sh.__class__ is list
+                    and (ndim is None or len(sh) == ndim)):
+                nbytes = itemsize
+                for i, d in enumerate(sh):
+                    if d.__class__ is not int or not 0 <= d < _DIM_LIMIT or (fixed is not None and fixed[i] is not None and d != fixed[i]):
+                        break
+                    nbytes *= d
+                else:
+                    if nbytes == len(b):
+                        a = _frombuffer(b, want)
+                        if not finite or _count_nonzero(_isfinite(a)) == a.size:
+                            return a if len(sh) == 1 else a.reshape(sh)
+        return fallback(v)
+
+    return decode_nd
+
+
+def _array_encoder(f: _FieldSpec) -> Any:
+    """Encoder of one array field: same map as the reference, constants precomputed."""
+    assert f.array is not None
+    want = _wire_dtype(f.array.dtype)
+    want_str = want.str
+    canonical = np.dtype(f.array.dtype)
+    # ``is`` on the dtype object is the cheap test; only valid when the host order is the wire's.
+    same = canonical if canonical == want else want
+
+    def encode_array(v: Any) -> Any:
+        if v.__class__ is _ndarray and (v.dtype is same or v.dtype == want) and v.flags.c_contiguous:
+            a = v
+        elif v is None:
+            return None
+        else:
+            a = np.ascontiguousarray(v, dtype=want)
+        return {"dt": want_str, "sh": list(a.shape),
+                "b": a.tobytes() if a.nbytes <= _COPY_LIMIT else memoryview(a).cast("B")}
+
+    return encode_array
+
+
+def _compile_codec(cls: type[Message]) -> tuple[Any, Any, str]:
+    """Generate ``to_wire(self)`` and ``from_wire(obj)`` for a declared message class."""
+    schema, version = cls._schema, cls._version
+    dc_fields = {fld.name: fld for fld in dataclasses.fields(cls)}
+    ns: dict[str, Any] = {"cls": cls, "SCHEMA": schema, "VERSION": version, "DecodeError": DecodeError,
+                          "_MISSING": _MISSING, "_isfinite_f": math.isfinite, "_check_header": _check_header,
+                          "_encode_value": _encode_value}
+    dec = ["def from_wire(obj):",
+           "    if (obj.__class__ is not dict or (v := obj.get('_s')).__class__ is not str or v != SCHEMA",
+           "            or (v := obj.get('_v')).__class__ is not int or v != VERSION):",
+           "        _check_header(cls, obj)  # raises unless obj is a well-formed map of a dict subclass",
+           "    get = obj.get"]
+    enc = ["def to_wire(self):"]
+    wire_items = ["'_s': SCHEMA", "'_v': VERSION"]
+    call_args = []
+    for i, f in enumerate(cls._fields):
+        fld = dc_fields[f.name]
+        key = repr(f.name)
+        fb = f"_fallback{i}"
+        ns[fb] = _field_fallback(schema, f, fld.default, fld.default_factory)
+        # decoder
+        if f.kind == "array":
+            ns[f"_dec{i}"] = _array_decoder(schema, f, ns[fb])
+            dec.append(f"    v{i} = _dec{i}(get({key}, _MISSING))")
+        elif f.kind == "message":
+            ns[f"_type{i}"] = f.msg_type
+            dec += [f"    v{i} = get({key}, _MISSING)",
+                    f"    v{i} = {fb}(v{i}) if v{i} is _MISSING or v{i} is None else _type{i}.from_wire(v{i})"]
+        elif f.kind == "list":  # elements are checked one by one by the reference
+            dec.append(f"    v{i} = {fb}(get({key}, _MISSING))")
+        else:
+            accept = _SCALAR_ACCEPT["float_nonfinite" if f.kind == "float" and not f.finite else f.kind]
+            dec += [f"    v = get({key}, _MISSING)",
+                    f"    v{i} = v if {accept} else {fb}(v)"]
+        call_args.append(f"{f.name}=v{i}")
+        # encoder
+        enc.append(f"    v{i} = self.{f.name}")
+        if f.kind == "array":
+            ns[f"_enc{i}"] = _array_encoder(f)
+            wire_items.append(f"{key}: _enc{i}(v{i})")
+        else:
+            ns[f"_spec{i}"] = f
+            if f.kind == "message":
+                value = f"None if v{i} is None else v{i}.to_wire()"
+            elif f.kind in _SCALAR_PASS:
+                value = f"v{i} if v{i}.__class__ is {_SCALAR_PASS[f.kind]} else _encode_value(_spec{i}, v{i})"
+            else:
+                value = f"_encode_value(_spec{i}, v{i})"
+            wire_items.append(f"{key}: {value}")
+    dec += ["    try:",
+            f"        return cls({', '.join(call_args)})",
+            "    except DecodeError:",
+            "        raise",
+            "    except Exception as exc:  # __post_init__ validation",
+            "        raise DecodeError(f'{SCHEMA}: {exc}') from None"]
+    enc.append("    return {" + ", ".join(wire_items) + "}")
+    source = "\n".join(enc) + "\n\n\n" + "\n".join(dec) + "\n"
+    exec(compile(source, f"<amrd.messages codec {schema}>", "exec"), ns)
+    return ns["to_wire"], ns["from_wire"], source
+
+
+
 def message(schema: str, version: int = 1):
     """Class decorator: make a dataclass message registered under ``schema``/``version``."""
 
@@ -342,6 +574,10 @@ def message(schema: str, version: int = 1):
         dc._schema = schema  # type: ignore[attr-defined]
         dc._version = version  # type: ignore[attr-defined]
         dc._fields = tuple(specs)  # type: ignore[attr-defined]
+        to_wire, from_wire, source = _compile_codec(dc)
+        dc.to_wire = to_wire  # type: ignore[method-assign]
+        dc._from_wire_compiled = staticmethod(from_wire)  # type: ignore[attr-defined]
+        dc._codec_source = source  # type: ignore[attr-defined]
         _REGISTRY[schema] = dc
         return dc
 

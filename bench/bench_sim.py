@@ -90,6 +90,30 @@ def bench_raycast(map_file: str, seconds: float = 1.0) -> dict:
     return {"map": Path(map_file).stem, "cells": world.grid.width * world.grid.height, "bulk": bulk, "batched": batched}
 
 
+def bench_physics_tick(ticks: int = 4000) -> float:
+    """Seconds per physics tick (one 5 ms step: duty cycles -> wheels -> arc -> footprint check ->
+    truth history), the robot driving a gentle arc in the seed room."""
+    from amrd.clock import Clock
+    from amrd.config import config_from_dict
+    from amrd.sim.world import SimWorld
+
+    class ArcDutyCycles:  # the MCU's motor interface only
+        def motor_command(self):
+            return (20.0, 19.0)
+
+        def set_wheel_feedback(self, wr, wl):
+            pass
+
+    world = SimWorld(config_from_dict({"sim": {}}), Clock())
+    world.warm_up()
+    world.mcu = ArcDutyCycles()
+    t = world.time
+    t0 = time.perf_counter()
+    for k in range(ticks):
+        world.advance_to(t + 0.005 * (k + 1))
+    return (time.perf_counter() - t0) / ticks
+
+
 async def _drive(args) -> dict:
     from amrd.cli import sim as sim_cli
     from amrd.clock import Clock
@@ -125,6 +149,31 @@ async def _drive(args) -> dict:
             "distance_m": world.physics.distance_m, "health": health}
 
 
+async def _share_of(services: list[str], seconds: float) -> float:
+    """Process CPU share of one core with only ``services`` running (robot at rest)."""
+    from amrd.clock import Clock
+    from amrd.config import load_config
+    from amrd.daemon import Daemon
+    from amrd.sim.world import SimWorld
+
+    config = load_config(REPO / "etc/sim.yaml")
+    config.services = services
+    config.bus.listen = [f"tcp/127.0.0.1:{_free_port()}"]
+    clock = Clock()
+    world = SimWorld(config, clock)
+    extras = world.prepare(config)
+    daemon = Daemon(config, clock=clock, extras=extras)
+    try:
+        await daemon.start()
+        await asyncio.sleep(1.0)
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        await asyncio.sleep(seconds)
+        return (time.process_time() - cpu0) / (time.monotonic() - wall0)
+    finally:
+        await daemon.stop()
+        world.close()
+
+
 def _free_port() -> int:
     import socket
 
@@ -144,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {r['map']:<15} {r['cells']:>9} cells  bulk (1600-beam revolutions) {r['bulk']:>12,.0f} beams/s = "
               f"{r['bulk'] / A3_SAMPLES_PER_S:7.1f} x A3   emulator batches of 32 {r['batched']:>11,.0f} beams/s = "
               f"{r['batched'] / A3_SAMPLES_PER_S:6.1f} x A3")
+    tick = bench_physics_tick()
+    print(f"== sim: physics tick {tick * 1e6:.1f} us = {tick * 200:.3f} of one core at 200 Hz")
     if args.no_daemon:
         return 0
     print("== sim: the full daemon driving to (3.8, 2.8) in the seed room, 15 Hz scans")
@@ -153,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  not available: {exc}")
         return 0
     share = r["cpu_s"] / r["wall_s"] if r["wall_s"] > 0 else math.nan
+    hw = asyncio.run(_share_of(["sim_world", "lidar", "uart_reader"], 8.0))
+    print(f"  the simulated hardware alone (world physics 200 Hz, LiDAR emulator + driver at 15 Hz, MCU emulator + "
+          f"UART reader), robot at rest: {hw:.2f} of one core")
     print(f"  result: exit {r['code']} {r['reason']}; drive {r['drive_s']:.1f} s sim, {r['distance_m']:.2f} m")
     print(f"  CPU {r['cpu_s']:.2f} s over {r['wall_s']:.2f} s wall = {share:.2f} of one core "
           f"(user {r['utime']:.2f} s, system {r['stime']:.2f} s); real-time factor {r['sim_s'] / r['wall_s']:.2f} "

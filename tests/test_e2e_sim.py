@@ -79,7 +79,7 @@ async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
             assert not c.collides, f"footprint on an obstacle at {tuple(row[1:4])}"
         assert world.physics.distance_m > math.hypot(*GOAL)  # it went round the obstacle
         errs = [e for _, e, _ in result.samples if math.isfinite(e)]
-        assert errs and sum(errs) / len(errs) < 0.10, "mean localization error"
+        assert errs and sum(errs) / len(errs) < 0.05, "mean localization error (robot belief vs truth)"
     finally:
         world.close()
 

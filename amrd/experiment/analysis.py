@@ -62,6 +62,11 @@ def run_figures(rec: RunRecord, spacing_m: float = 0.05) -> dict[str, Any]:
         err = M.localization_errors(rec.amcl_t, amcl, rec.truth_t, truth)
         fin = err[np.isfinite(err)]
         f["max_amcl_error_m"] = float(fin.max()) if len(fin) else NAN
+    # the continuous pose the controller drives on (odometry composed with AMCL's map->odom; the
+    # seed's slam_out_pose in map, §6.3 "AMCL - ideal"): its error is what steers the robot
+    pose = _xy(rec.pose_xyt)
+    if len(pose) and len(truth):
+        f["mean_pose_error_m"] = M.mean_localization_error(rec.pose_t, pose, rec.truth_t, truth)
     f["path_length_ideal_m"] = M.path_length(ideal) if has_ideal else NAN
     f["path_length_measured_m"] = M.path_length(truth) if has_truth else NAN
     goal = rec.meta.get("goal")

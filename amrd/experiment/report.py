@@ -43,6 +43,7 @@ TABLE_FIGURES = (
 )
 EXTRA_FIGURES = (
     ("mean_amcl_error_m", "mean AMCL error [m]", 3),
+    ("mean_pose_error_m", "mean control-pose error [m]", 3),
     ("share_truth_in_95_ellipse", "truth in 95 % ellipse", 2),
     ("seed_keypoint_rmse_measured_ideal_m", "seed-style key-point RMSE M.-I. [m]", 3),
     ("path_length_measured_m", "measured path length [m]", 2),
@@ -180,6 +181,7 @@ def write_table(out_dir: str, rows: Sequence[dict[str, Any]], *, title: str = ""
               "- Travel time: from the first non-zero duty cycle sent to the last one (seed §6.2).",
               f"- The seed's AMCL-Ideal RMSE for T = 0.45 m is 0.284 m in Table 6.3 and "
               f"{SEED_TABLE_6_2_AMCL_IDEAL_045:.3f} m in Table 6.2; the seed column uses Table 6.3.",
+              "- Mean control-pose error: the same for the continuous `pose` (odometry in map) the controller drives on.",
               "- Mean AMCL error: Euclidean distance of each AMCL pose to the truth at its stamp; "
               "ellipse share: AMCL poses whose truth lies in their 95 % covariance ellipse (chi-square, 2 dof, 5.991)."]
     lines += [f"- {n}" for n in notes]

@@ -290,3 +290,21 @@ def test_compiled_decoder_agrees_with_the_reference(msg, mutations):
         ref = _verdict(lambda: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
         assert _same(fast, ref), (cls, mutations, fast, ref)
     assert _same(_verdict(lambda: type(msg).from_wire(obj)), _verdict(lambda: _base._from_wire_reference(type(msg), obj)))
+
+
+@settings(max_examples=150, deadline=None)
+@given(n=st.sampled_from([0, 1, 15, 16, 63, 64, 255, 256, 4096, 16384, 70000]),
+       stamp=st.floats() | st.integers(-2**63, 2**63 - 1) | st.booleans(),
+       frame=st.text(max_size=300), scan_time=st.floats(allow_nan=False) | st.integers(0, 10))
+def test_compiled_encode_matches_packb_of_the_reference(n, stamp, frame, scan_time):
+    rng = np.random.default_rng(n)
+    msg = LaserScan(stamp=stamp, frame_id=frame, angle=rng.standard_normal(n).astype(np.float32), range=np.ones(n, np.float32),
+                    quality=rng.integers(0, 255, n).astype(np.uint8), time_offset=np.zeros(n, np.float32), scan_time=scan_time)
+    assert msg.encode() == msgpack.packb(reference_wire(msg), use_bin_type=True)
+    # 2-D arrays with header sizes around the bin 8/16/32 boundaries, an optional None, a dict
+    k = max(n // 2, 1)
+    path = Path(stamp=0.5, points=rng.standard_normal((k, 2)), goal_theta=None if n % 2 else float(n))
+    grid = OccupancyGridMsg(stamp=1.0, resolution=0.05, origin_x=0.0, origin_y=0.0, data=np.zeros((k, 3), np.int8), name=frame)
+    health = Health(stamp=2.0, service=frame, state="running", counters={"n": n, frame: [stamp, None]})
+    for m in (path, grid, health):
+        assert m.encode() == msgpack.packb(reference_wire(m), use_bin_type=True), type(m).__name__

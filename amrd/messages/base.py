@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import threading
 import types
 import typing
@@ -56,6 +57,9 @@ class NonFinite:
 
 
 _REGISTRY: dict[str, type["Message"]] = {}
+# The compiled ``from_wire(obj)`` of every declared class, by schema and by class.
+_DECODER_BY_SCHEMA: dict[str, Any] = {}
+_DECODER_BY_CLASS: dict[type, Any] = {}
 _MAX_PAYLOAD = 64 * 1024 * 1024
 
 M = TypeVar("M", bound="Message")
@@ -153,14 +157,14 @@ class Message:
             # the target's compiled decoder checks the rest.
             if obj.__class__ is dict:
                 schema = obj.get("_s")
-                target = _REGISTRY.get(schema) if schema.__class__ is str else None
-                if target is not None:
-                    return target.__dict__["_from_wire_compiled"](obj)  # type: ignore[no-any-return]
+                decoder = _DECODER_BY_SCHEMA.get(schema) if schema.__class__ is str else None
+                if decoder is not None:
+                    return decoder(obj)  # type: ignore[no-any-return]
             return _from_wire_reference(cls, obj)
-        compiled = cls.__dict__.get("_from_wire_compiled")
-        if compiled is None:  # a subclass of a message class that is not itself declared
+        decoder = _DECODER_BY_CLASS.get(cls)
+        if decoder is None:  # a subclass of a message class that is not itself declared
             return _from_wire_reference(cls, obj)
-        return compiled(obj)  # type: ignore[no-any-return]
+        return decoder(obj)  # type: ignore[no-any-return]
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python view (arrays as lists) for printing as JSON."""
@@ -475,30 +479,81 @@ def _array_decoder(schema: str, f: _FieldSpec, fallback: Any) -> Any:
     return decode_nd
 
 
-def _array_encoder(f: _FieldSpec) -> Any:
-    """Encoder of one array field: same map as the reference, constants precomputed."""
+def _array_converter(f: _FieldSpec) -> Any:
+    """``v -> C-contiguous little-endian ndarray of the field's dtype`` (``v`` itself when it
+    already is one), or None for None: the reference encoder's conversion, constants precomputed."""
     assert f.array is not None
     want = _wire_dtype(f.array.dtype)
-    want_str = want.str
     canonical = np.dtype(f.array.dtype)
     # ``is`` on the dtype object is the cheap test; only valid when the host order is the wire's.
     same = canonical if canonical == want else want
 
-    def encode_array(v: Any) -> Any:
+    def as_wire_array(v: Any) -> Any:
         if v.__class__ is _ndarray and (v.dtype is same or v.dtype == want) and v.flags.c_contiguous:
-            a = v
-        elif v is None:
+            return v
+        if v is None:
             return None
-        else:
-            a = np.ascontiguousarray(v, dtype=want)
+        return np.ascontiguousarray(v, dtype=want)
+
+    return as_wire_array
+
+
+def _array_encoder(f: _FieldSpec) -> Any:
+    """Encoder of one array field for ``to_wire``: the reference's map, constants precomputed."""
+    assert f.array is not None
+    want_str = _wire_dtype(f.array.dtype).str
+    as_wire_array = _array_converter(f)
+
+    def encode_array(v: Any) -> Any:
+        a = as_wire_array(v)
+        if a is None:
+            return None
         return {"dt": want_str, "sh": list(a.shape),
                 "b": a.tobytes() if a.nbytes <= _COPY_LIMIT else memoryview(a).cast("B")}
 
     return encode_array
 
 
-def _compile_codec(cls: type[Message]) -> tuple[Any, Any, str]:
-    """Generate ``to_wire(self)`` and ``from_wire(obj)`` for a declared message class."""
+_pack_f64 = struct.Struct(">Bd").pack  # msgpack float 64: 0xcb, big-endian double
+_pack_b8, _pack_b16, _pack_b32 = struct.Struct(">BB").pack, struct.Struct(">BH").pack, struct.Struct(">BI").pack
+
+
+def _bin_header(n: int) -> bytes:
+    """msgpack bin 8/16/32 header of an n-byte payload (what the Packer writes for bytes)."""
+    if n < 0x100:
+        return _pack_b8(0xC4, n)
+    if n < 0x10000:
+        return _pack_b16(0xC5, n)
+    return _pack_b32(0xC6, n)
+
+
+def _array_packer(f: _FieldSpec, key_bytes: bytes) -> Any:
+    """Packs one array field (its key included) straight to msgpack: ``(head, data)`` with the
+    bytes the Packer writes for the reference's ``{"dt", "sh", "b"}`` map. ``data`` is the
+    contiguous array itself: the encoder's join reads it through the buffer protocol, the one
+    copy of the array data on the way to the wire."""
+    assert f.array is not None
+    as_wire_array = _array_converter(f)
+    dt_str = _wire_dtype(f.array.dtype).str
+    head = key_bytes + b"\x83" + msgpack.packb("dt") + msgpack.packb(dt_str) + msgpack.packb("sh")
+    bin_key = msgpack.packb("b")
+    null = key_bytes + b"\xc0"
+
+    def pack_array(v: Any, pack: Any) -> tuple[bytes, Any]:
+        a = as_wire_array(v)
+        if a is None:
+            return null, b""
+        return head + pack(list(a.shape)) + bin_key + _bin_header(a.nbytes), a
+
+    return pack_array
+
+
+def _map_header(n: int) -> bytes:
+    return bytes([0x80 | n]) if n < 16 else b"\xde" + n.to_bytes(2, "big")
+
+
+def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, str]:
+    """Generate ``to_wire(self)``, ``encode(self)`` and ``from_wire(obj)`` for a declared message class."""
     schema, version = cls._schema, cls._version
     dc_fields = {fld.name: fld for fld in dataclasses.fields(cls)}
     ns: dict[str, Any] = {"cls": cls, "SCHEMA": schema, "VERSION": version, "DecodeError": DecodeError,
@@ -553,9 +608,43 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, str]:
             "    except Exception as exc:  # __post_init__ validation",
             "        raise DecodeError(f'{SCHEMA}: {exc}') from None"]
     enc.append("    return {" + ", ".join(wire_items) + "}")
-    source = "\n".join(enc) + "\n\n\n" + "\n".join(dec) + "\n"
+    # encode(): the msgpack bytes of to_wire(), written piece by piece (a map's encoding is its
+    # header followed by the encodings of its keys and values), so no wire dict is built and the
+    # array data is copied once, by the final join. Anything but a plain float, an array or None
+    # is packed by the Packer from the reference encoder's value.
+    ns["_packer"] = _packer
+    ns["_pack_f64"] = _pack_f64
+    ns["_join"] = b"".join
+    pk = ["def encode(self):", "    pack = _packer().pack"]
+    pieces = []
+    prefix = _map_header(len(cls._fields) + 2) + msgpack.packb("_s") + msgpack.packb(schema) + msgpack.packb("_v") + msgpack.packb(version)
+    for i, f in enumerate(cls._fields):
+        key_bytes = msgpack.packb(f.name)
+        pk.append(f"    v{i} = self.{f.name}")
+        if f.kind == "array":
+            ns[f"_pka{i}"] = _array_packer(f, prefix + key_bytes)
+            prefix = b""
+            pk.append(f"    h{i}, d{i} = _pka{i}(v{i}, pack)")
+            pieces += [f"h{i}", f"d{i}"]
+            continue
+        ns[f"_key{i}"] = prefix + key_bytes
+        prefix = b""
+        pieces.append(f"_key{i}")
+        if f.kind == "float":
+            pieces.append(f"_pack_f64(0xCB, v{i}) if v{i}.__class__ is float else pack(_encode_value(_spec{i}, v{i}))")
+        elif f.kind == "message":
+            pieces.append(f"pack(None if v{i} is None else v{i}.to_wire())")
+        elif f.kind in _SCALAR_PASS:
+            pieces.append(f"pack(v{i} if v{i}.__class__ is {_SCALAR_PASS[f.kind]} else _encode_value(_spec{i}, v{i}))")
+        else:
+            pieces.append(f"pack(_encode_value(_spec{i}, v{i}))")
+    if prefix:  # a message without fields
+        ns["_key_end"] = prefix
+        pieces.append("_key_end")
+    pk.append("    return _join((" + ", ".join(pieces) + ",))")
+    source = "\n".join(enc) + "\n\n\n" + "\n".join(pk) + "\n\n\n" + "\n".join(dec) + "\n"
     exec(compile(source, f"<amrd.messages codec {schema}>", "exec"), ns)
-    return ns["to_wire"], ns["from_wire"], source
+    return ns["to_wire"], ns["encode"], ns["from_wire"], source
 
 
 
@@ -574,11 +663,13 @@ def message(schema: str, version: int = 1):
         dc._schema = schema  # type: ignore[attr-defined]
         dc._version = version  # type: ignore[attr-defined]
         dc._fields = tuple(specs)  # type: ignore[attr-defined]
-        to_wire, from_wire, source = _compile_codec(dc)
+        to_wire, encode, from_wire, source = _compile_codec(dc)
         dc.to_wire = to_wire  # type: ignore[method-assign]
-        dc._from_wire_compiled = staticmethod(from_wire)  # type: ignore[attr-defined]
+        dc.encode = encode  # type: ignore[method-assign]
         dc._codec_source = source  # type: ignore[attr-defined]
         _REGISTRY[schema] = dc
+        _DECODER_BY_SCHEMA[schema] = from_wire
+        _DECODER_BY_CLASS[dc] = from_wire
         return dc
 
     return wrap

@@ -19,13 +19,14 @@ def _base():
 
 def test_run_config_sets_threshold_seeds_knobs_and_private_port():
     opts = ExperimentOptions(seed=7, i2c_corruption=0.1, uart_corruption=0.05, mcu_lag=0.4, latency=0.02, slip=3.0,
-                             control_mode="mcu", time_scale=2.0)
+                             control_mode="mcu", time_scale=2.0, blind_sector=1.2)
     a = run_config(_base(), opts, 0.35, 2)
     assert a.tracker.threshold_m == 0.35
     assert a.sim.seed == 9 and a.amcl.seed == 9          # seed + run: common random numbers across T
     assert a.sim.mcu.i2c_corruption_prob == 0.1 and a.sim.mcu.uart_corruption_prob == 0.05
     assert a.sim.mcu.cycle_lag_s == 0.4 and a.sim.mcu.i2c_latency_s == 0.02 and a.sim.physics.slip_pct == 3.0
     assert a.mcu.control_mode == "mcu" and a.sim.time_scale == 2.0
+    assert a.sim.lidar.blind_sector_width_rad == 1.2
     assert a.slam.mode == "odometry"
     assert (a.amcl.initial_pose.x_m, a.amcl.initial_pose.y_m) == (0.0, 0.0)
     assert len(a.bus.listen) == 1 and a.bus.listen[0].startswith("tcp/127.0.0.1:")
@@ -48,6 +49,7 @@ def test_run_config_rejects_bad_override():
     ({"i2c_corruption": 1.5}, "--i2c-corruption"),
     ({"mcu_lag": -1.0}, "--mcu-lag"),
     ({"slip": 100.0}, "--slip"),
+    ({"blind_sector": 7.0}, "--blind-sector"),
 ])
 def test_options_are_checked(kw, msg):
     with pytest.raises(ExperimentError, match=msg):

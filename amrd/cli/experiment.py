@@ -3,7 +3,7 @@
     amrd experiment [--thresholds 0.15 0.25 0.35 0.45] [--runs N] [--seed S] [--out DIR]
                     [--map true|built] [--built-map YAML] [--control-mode computer|mcu]
                     [--time-scale S] [--i2c-corruption P] [--uart-corruption P] [--mcu-lag S]
-                    [--latency S] [--slip PCT] [--config etc/sim.yaml]
+                    [--latency S] [--slip PCT] [--blind-sector RAD] [--config etc/sim.yaml]
     amrd experiment mapping [--out DIR] [--name NAME] [--seed S] [--time-scale S]
 
 The first writes DIR/results.csv, DIR/table.md + table.csv (next to the seed's Table 6.3),
@@ -40,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mcu-lag", type=float, default=None, metavar="S", help="MCU processing lag (s), the seed's overloaded MCU")
     p.add_argument("--latency", type=float, default=None, metavar="S", help="delivery latency of every I2C write to the MCU (s)")
     p.add_argument("--slip", type=float, default=None, metavar="PCT", help="systematic wheel slip (%%)")
+    p.add_argument("--blind-sector", type=float, default=None, metavar="RAD",
+                   help="LiDAR blind sector width at the rear (rad), as the seed's robot body hid it")
     p.add_argument("--timeout", type=float, default=150.0, metavar="S", help="sim seconds allowed per run after the goal (default 150)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--name", default="built_seed_room", help="mapping: name of the saved map (default built_seed_room)")
@@ -69,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             thresholds=tuple(args.thresholds), runs=args.runs, seed=args.seed, out=args.out, config=args.config,
             map=args.map, built_map=args.built_map, control_mode=args.control_mode, time_scale=args.time_scale,
             i2c_corruption=args.i2c_corruption, uart_corruption=args.uart_corruption, mcu_lag=args.mcu_lag,
-            latency=args.latency, slip=args.slip, run_timeout_s=args.timeout, plots=not args.no_plots,
+            latency=args.latency, slip=args.slip, blind_sector=args.blind_sector, run_timeout_s=args.timeout, plots=not args.no_plots,
         )
         res = asyncio.run(run_experiment(opts, progress=_say))
     except ExperimentError as exc:

@@ -118,15 +118,18 @@ KINDER_NOTE = """\
   by hand at a few points near the ideal path points (hand-measurement error included).
 - The world is the map: walls are where the map says, with no people, chair legs, glass or
   reflective panels; the LiDAR's noise is Gaussian and its dropouts independent.
-- The wheels follow the duty-cycle model the controller inverts (seed eq. 5.9-5.10) with only
-  white speed noise; the real motors had a dead band, asymmetric wheels and a varying battery.
+- The LiDAR sees all around unless `--blind-sector RAD` is given; the seed's body hid the rear,
+  which is why its localization degraded near the end wall (§6.3.1).
+- The wheels follow the duty-cycle model the controller inverts (seed eq. 5.9-5.10) with a dead
+  band, a first-order lag and seeded correlated speed noise only; the real motors had asymmetric
+  wheels, a varying battery and a model fitted to a few points.
 - The floor is flat and slip-free unless `--slip` is given; the I2C link is perfect unless
   `--i2c-corruption` is given; the MCU keeps up unless `--mcu-lag` is given (the seed's MCU fell
-  seconds behind, which is why its control moved to the computer, §6.2); the bus adds no delay
-  unless `--latency` is given.
-- Our AMCL and scan matcher see the same noise model they were tuned for.
+  seconds behind, which is why its control moved to the computer, §6.2); I2C writes arrive at
+  once unless `--latency` is given.
+- Our AMCL and scan matcher see the same sensor noise model they were tuned for.
 
-Options that make it more honest: `--slip PCT`, `--mcu-lag S`, `--latency S`,
+Options that make it more honest: `--slip PCT`, `--mcu-lag S`, `--latency S`, `--blind-sector RAD`,
 `--i2c-corruption P`, `--uart-corruption P`, `--control-mode mcu`, `--map built`.
 """
 

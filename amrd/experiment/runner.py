@@ -13,7 +13,8 @@ same command gives the same table.
 
 The options that make the simulation more honest map onto the simulator's knobs:
 ``--slip`` (sim.physics.slip_pct), ``--mcu-lag`` (sim.mcu.cycle_lag_s), ``--latency``
-(sim.mcu.i2c_latency_s: every I2C write reaches the MCU this late), ``--i2c-corruption``
+(sim.mcu.i2c_latency_s: every I2C write reaches the MCU this late), ``--blind-sector``
+(sim.lidar.blind_sector_width_rad: the rear the seed's robot body hid), ``--i2c-corruption``
 and ``--uart-corruption`` (byte corruption probabilities).
 """
 
@@ -58,6 +59,7 @@ class ExperimentOptions:
     mcu_lag: float | None = None
     latency: float | None = None
     slip: float | None = None
+    blind_sector: float | None = None      # rad, centred on the rear (sim.lidar.blind_sector_width_rad)
     goal: tuple[float, float] = SEED_GOAL
     start: tuple[float, float, float] = SEED_START
     run_timeout_s: float = 150.0           # sim seconds from the goal to giving up
@@ -90,6 +92,8 @@ class ExperimentOptions:
                 raise ExperimentError(f"--{name.replace('_', '-')}: seconds >= 0, got {v!r}")
         if self.slip is not None and not (0 <= self.slip < 100):
             raise ExperimentError(f"--slip: a percentage in [0, 100), got {self.slip!r}")
+        if self.blind_sector is not None and not (0 <= self.blind_sector < 2 * math.pi):
+            raise ExperimentError(f"--blind-sector: an angle in [0, 2 pi) rad, got {self.blind_sector!r}")
         if self.run_timeout_s <= 0 or self.localize_timeout_s <= 0:
             raise ExperimentError("timeouts must be > 0 s")
 
@@ -160,6 +164,8 @@ def run_config(base: AmrdConfig, opts: ExperimentOptions, T: float, run: int, *,
         _set(d, "sim.mcu.i2c_latency_s", float(opts.latency))
     if opts.slip is not None:
         _set(d, "sim.physics.slip_pct", float(opts.slip))
+    if opts.blind_sector is not None:
+        _set(d, "sim.lidar.blind_sector_width_rad", float(opts.blind_sector))
     if map_yaml:
         _set(d, "map_server.map_file", map_yaml)
     port = free_tcp_port() if port is None else port
@@ -335,7 +341,7 @@ async def run_experiment(opts: ExperimentOptions, *, progress: Progress | None =
             say(f"T={T:.2f} run {k}: {rec.meta.get('reason')} ({rec.meta.get('wall_time_s', 0):.0f} s wall)")
     grid = load_map(resolve(map_yaml or base.map_server.map_file)).grid
     title = f"Final test reproduced (seed Table 6.3): {'built' if map_yaml else 'true'} map, {opts.control_mode} control, {opts.runs} run(s) per T"
-    knobs = {k: getattr(opts, k) for k in ("i2c_corruption", "uart_corruption", "mcu_lag", "latency", "slip") if getattr(opts, k) is not None}
+    knobs = {k: getattr(opts, k) for k in ("i2c_corruption", "uart_corruption", "mcu_lag", "latency", "slip", "blind_sector") if getattr(opts, k) is not None}
     if knobs:
         notes.append("Honesty options: " + ", ".join(f"{k} = {v}" for k, v in knobs.items()))
     res = R.write_report(opts.out, records, grid=grid, title=title, notes=notes, plots=opts.plots)

@@ -111,3 +111,21 @@ def test_occupancy_grid_export_crops_and_marks_unknown():
     assert 0 <= og.data[r, c] < 50  # the robot's cell is free
     r, c = og.world_to_cell(1.0, 0.01)
     assert og.data[r, c] >= 65 or og.data[r, c - 1] >= 65
+
+
+def test_scan_to_points_filters_transforms_and_deskews():
+    out = np.zeros((6, 2))
+    r = np.array([0.1, 1.0, np.nan, 30.0, 2.0, 2.0005])
+    a = np.array([0.0, 0.0, 0.0, 0.0, math.pi / 2, math.pi / 2])
+    t = np.zeros(6)
+    # laser 0.1 m ahead of base_link, turned 90 deg; min 0.2 m, max 25 m, spacing 1 cm
+    n = kernels.scan_to_points(r, a, t, 0.2, 25.0, 0.01, 0.1, 0.0, math.pi / 2, 0.0, 0.0, 0.0, out)
+    assert n == 2  # too near, NaN, too far and the 0.5 mm neighbour are gone
+    np.testing.assert_allclose(out[0], [0.1, 1.0], atol=1e-12)
+    np.testing.assert_allclose(out[1], [-1.9, 0.0], atol=1e-12)
+    # de-skew: a point seen 0.1 s after the stamp while the base turned at 1 rad/s is rotated
+    # by 0.1 rad into the stamp's frame (and shifted by the translation, 0.05 m at 0.5 m/s)
+    n = kernels.scan_to_points(np.array([2.0]), np.array([0.0]), np.array([0.1]), 0.2, 25.0, 0.0,
+                               0.0, 0.0, 0.0, 0.5, 0.0, 1.0, out)
+    assert n == 1
+    np.testing.assert_allclose(out[0], [0.05 + 2.0 * math.cos(0.1), 2.0 * math.sin(0.1)], atol=1e-12)

@@ -46,7 +46,7 @@ def _open_spot(map_file: str) -> tuple[float, float]:
     from amrd.maps.io import load_map
 
     grid = load_map(map_file).grid
-    k = int(round(0.7 / grid.resolution))
+    k = round(0.7 / grid.resolution)
     free = grid.data == 0
     for r in range(k, grid.height - k, k):
         for c in range(k, grid.width - k, k):

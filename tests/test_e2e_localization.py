@@ -57,7 +57,7 @@ def matcher_drift(cfg, scans, use_time_offsets=True):
 
 
 def test_scan_matcher_holds_still_on_emulated_scans_without_time_offsets(resting_scans):
-    cfg, world, scans = resting_scans
+    cfg, _world, scans = resting_scans
     d, a = matcher_drift(cfg, scans, use_time_offsets=False)
     print(f"no time offsets: max drift {d * 100:.1f} cm, {math.degrees(a):.2f} deg")
     assert d < 0.03 and a < math.radians(1.0)
@@ -65,7 +65,7 @@ def test_scan_matcher_holds_still_on_emulated_scans_without_time_offsets(resting
 
 def test_scan_matcher_holds_still_on_emulated_scans_with_time_offsets(resting_scans):
     """The scans as the daemon's scan matcher receives them: time offsets for de-skew."""
-    cfg, world, scans = resting_scans
+    cfg, _world, scans = resting_scans
     d, a = matcher_drift(cfg, scans, use_time_offsets=True)
     print(f"with time offsets: max drift {d * 100:.1f} cm, {math.degrees(a):.2f} deg")
     assert d < 0.03 and a < math.radians(1.0)

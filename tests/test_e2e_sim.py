@@ -92,7 +92,7 @@ def test_amrd_sim_goal_arrives_with_i2c_and_uart_corruption():
            "--i2c-corruption", "0.1", "--uart-corruption", "0.01", "--timeout", str(DRIVE_TIMEOUT_S),
            "--localization-timeout", "30", "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "warning"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=140)
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=140, check=False)
     out = proc.stdout
     print(out[-3000:])
     print(proc.stderr[-3000:], file=sys.stderr)

@@ -7,7 +7,13 @@ import pytest
 
 from amrd.config import config_from_dict
 from amrd.maps.grid import OccupancyGrid
-from amrd.sim.physics import PhysicsParams, RobotPhysics, body_velocity, integrate_arc, _footprint_contact_kernel
+from amrd.sim.physics import (
+    PhysicsParams,
+    RobotPhysics,
+    _footprint_contact_kernel,
+    body_velocity,
+    integrate_arc,
+)
 
 R, D, M, Q = 0.08, 0.39, 37.299, 9.855
 TAU = 0.1
@@ -19,14 +25,14 @@ def dc_for(v_wheel: float) -> float:
 
 
 def open_room(size_m: float = 20.0, res: float = 0.05) -> OccupancyGrid:
-    n = int(round(size_m / res))
+    n = round(size_m / res)
     data = np.zeros((n, n), dtype=np.int8)
     data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = 100
     return OccupancyGrid(data, res, (-size_m / 2, -size_m / 2, 0.0))
 
 
 def params(**kw) -> PhysicsParams:
-    base = dict(motor_time_constant_s=TAU, wheel_speed_noise_pct=0.0, slip_pct=0.0)
+    base = {"motor_time_constant_s": TAU, "wheel_speed_noise_pct": 0.0, "slip_pct": 0.0}
     base.update(kw)
     return PhysicsParams(**base)
 
@@ -165,7 +171,7 @@ def test_slip_shortens_the_distance_and_noise_is_seeded():
 def test_collision_stops_the_robot_and_is_reported():
     grid = open_room(10.0)
     # a wall across the room at x = 2.0 .. 2.2
-    c0 = int(round((2.0 + 5.0) / 0.05))
+    c0 = round((2.0 + 5.0) / 0.05)
     grid.data[:, c0:c0 + 4] = 100
     ph = RobotPhysics(grid, params(), (0.0, 0.0, 0.0))
     assert ph.contact(margin_m=5.0).clearance_m == pytest.approx(2.0 - 0.38, abs=1e-9)

@@ -2,6 +2,7 @@
 it runs the physics on the Clock and publishes the ground truth on sim/truth."""
 
 import asyncio
+import itertools
 
 import pytest
 
@@ -42,7 +43,7 @@ async def test_sim_world_publishes_truth_and_health(endpoint):
         assert (msg.x, msg.y, msg.theta) == pytest.approx((3.0, 3.0, -1.0))
         # ~20 Hz in sim time; the physics keeps pace with the clock
         stamps = [(await asyncio.wait_for(sub.get(), 5.0)).stamp for _ in range(10)]
-        gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+        gaps = [b - a for a, b in itertools.pairwise(stamps)]
         assert 0.03 < sum(gaps) / len(gaps) < 0.08
         assert abs(world.time - clock.now()) < 0.2
         await asyncio.sleep(1.3)  # the gauges are set once per wall second

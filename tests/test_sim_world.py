@@ -61,7 +61,7 @@ def test_scan_source_at_rest_is_the_ray_cast_from_the_laser_mount():
 
 
 def test_scan_source_follows_the_robot_during_a_sweep():
-    cfg, world = make_world()
+    _cfg, world = make_world()
     world.mcu = FixedDutyCycles(35.0, 25.0)  # an arc to the left
     t0 = world.time
     for k in range(1, 101):
@@ -95,7 +95,7 @@ def test_scan_source_follows_the_robot_during_a_sweep():
 
 
 def test_teleport_restarts_the_history_and_refuses_walls():
-    cfg, world = make_world()
+    _cfg, world = make_world()
     world.mcu = FixedDutyCycles(30.0, 30.0)
     world.advance_to(world.time + 0.5)
     before = world.time
@@ -109,7 +109,7 @@ def test_teleport_restarts_the_history_and_refuses_walls():
 
 
 def test_driving_into_the_central_obstacle_is_stopped_and_counted():
-    cfg, world = make_world()
+    _cfg, world = make_world()
     world.teleport((0.7, 1.5, 0.0))  # facing the central obstacle's left face at x = 1.5
     world.mcu = FixedDutyCycles(30.0, 30.0)
     assert world.clearance() == pytest.approx(1.5 - 0.7 - 0.38, abs=1e-9)

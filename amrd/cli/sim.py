@@ -229,6 +229,7 @@ def _failed_service(health) -> str | None:
 async def drive_to_goal(bus, clock, world, args, health=None) -> DriveResult:
     """Wait for localization, send the goal, follow ``nav/status`` until it ends. ``health`` is
     the daemon's ``health()`` (in process): a service the supervisor gave up on ends the drive."""
+    from ..bus import BusError
     from ..messages.types import NavStatus, Pose
 
     goal = list(args.goal)
@@ -272,7 +273,7 @@ async def drive_to_goal(bus, clock, world, args, health=None) -> DriveResult:
             request["theta"] = goal[2]
         try:
             reply = await bus.query("goal", request, timeout=10.0)
-        except Exception as exc:  # the bus names the timeout / missing queryable
+        except (BusError, TimeoutError) as exc:  # the bus names the timeout / missing queryable
             return DriveResult(EXIT_FAILED, f"goal query failed: {exc}")
         if not reply.get("ok"):
             return DriveResult(EXIT_REFUSED, f"goal refused: {reply.get('error', 'no reason given')}")

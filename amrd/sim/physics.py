@@ -33,7 +33,6 @@ from ..control.controller import wheel_speed_from_duty_cycle
 from ..geometry import wrap_angle
 from ..maps.grid import OccupancyGrid
 
-
 # --- compiled kernel: footprint against the obstacle cells ---------------------------------------
 
 @njit(cache=True, nogil=True)
@@ -164,7 +163,7 @@ class PhysicsParams:
                              f"{self.wheel_speed_noise_pct!r}, {self.slip_pct!r}")
 
     @classmethod
-    def from_config(cls, config) -> "PhysicsParams":
+    def from_config(cls, config) -> PhysicsParams:
         """From an ``AmrdConfig`` with a ``sim`` section (robot geometry, motor model, sim physics)."""
         robot = config.robot
         phys = config.sim.physics
@@ -337,7 +336,7 @@ class RobotPhysics:
             return False
         wr_ss = self.steady_wheel_speed(dc_right_pct)
         wl_ss = self.steady_wheel_speed(dc_left_pct)
-        n = max(1, int(math.ceil(dt / self.params.max_step_s - 1e-3)))
+        n = max(1, math.ceil(dt / self.params.max_step_s - 1e-3))
         h = dt / n
         hit = False
         for _ in range(n):

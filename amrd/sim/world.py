@@ -223,7 +223,7 @@ class SimWorld:
         h = self.params.max_step_s
         # stamps are epoch seconds (~1.8e9, ulp 0.24 us): a tolerance of 1e-3 step keeps the
         # count exact where dt is a whole number of steps up to rounding
-        n = max(1, int(math.ceil(dt / h - 1e-3)))
+        n = max(1, math.ceil(dt / h - 1e-3))
         h = dt / n
         hits = 0
         for k in range(n):

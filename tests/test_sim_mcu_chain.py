@@ -65,3 +65,40 @@ async def test_wheel_commands_move_the_true_robot_through_the_mcu_link(endpoint)
         world.close()
     # stop() of i2c_writer left the motors at zero duty cycles
     assert world.mcu.motor_command() == (0.0, 0.0)
+
+
+async def test_a_keyboard_command_drives_the_true_robot_for_one_second(endpoint):
+    """Teleoperation (`amrctl teleop`) goes through the I2C path: one forward command is one
+    second of motion at the firmware's keyboard duty cycle (seed §3.1.1), then the robot stops."""
+    from amrd.messages.types import KeyboardCommand
+
+    config = config_from_dict({
+        "services": ["sim_world", "uart_reader", "i2c_writer"],
+        "bus": {"listen": [endpoint], "multicast_scouting": False},
+        "mcu": {"control_mode": "computer", "i2c": {"backend": "sim"}},
+        "sim": {"physics": {"wheel_speed_noise_pct": 0.0}},
+    })
+    clock = Clock()
+    world = SimWorld(config, clock)
+    extras = world.prepare(config)
+    daemon = Daemon(config, clock=clock, extras=extras)
+    fw, dcm = config.mcu.firmware, config.robot.duty_cycle
+    v = (fw.keyboard_linear_dc_pct - dcm.q) / dcm.m  # 0.41 m/s at 25 %
+    try:
+        await daemon.start()
+        feedback = daemon.bus.subscribe("mcu/feedback/**", McuFeedback, maxsize=64)
+        await asyncio.wait_for(feedback.get(), 10.0)
+        feedback.close()
+        daemon.bus.publish("cmd/keyboard", KeyboardCommand(stamp=clock.now(), linear=1, angular=0))
+        t_end = clock.now() + 5.0
+        while world.state.v < 0.5 * v and clock.now() < t_end:
+            await clock.sleep(0.02)
+        assert world.motor_command() == pytest.approx((fw.keyboard_linear_dc_pct, fw.keyboard_linear_dc_pct))
+        await clock.sleep(fw.keyboard_duration_s + 1.0)
+        assert world.motor_command() == (0.0, 0.0) and abs(world.state.v) < 1e-3
+        # one second at v plus the lag's run-out (the lag costs and returns tau * v)
+        assert world.state.x == pytest.approx(v * fw.keyboard_duration_s, rel=0.15)
+        assert abs(world.state.y) < 1e-6 and world.physics.collision_events == 0
+    finally:
+        await daemon.stop()
+        world.close()

@@ -15,6 +15,10 @@
 * Throughput: the publisher sends as fast as it can for a few seconds; messages and MB received
   per second, raw callback vs asyncio consumer (the bus subscription has a 1000-deep queue;
   its drops are reported).
+* Codec, in this process, warm: encode and decode of the same LaserScan by the compiled codec
+  (what the bus uses), by the reference codec it falls back to (field-by-field dispatch, the
+  pre-compilation implementation) and by bare msgpack on the wire map (the floor: no
+  validation, no arrays built). Best of several rounds, so other engineers' load mostly cancels.
 
 Target (issue 2): the layer adds at most 20 % to median and p99. Figures only, never pass/fail.
 Run: ``python -m bench bus`` or ``python bench/bench_bus.py [--n 200] [--rate 20]``.
@@ -93,6 +97,67 @@ def publisher(endpoint: str, plan: list[tuple[str, float]], rate: float) -> None
             time.sleep(0.3)  # drain between phases
     finally:
         bus.close()
+
+
+# --- codec (this process) ----------------------------------------------------------------
+
+def codec_figures(rounds: int = 7, number: int = 300) -> dict[str, float]:
+    """Warm per-call times (us) of encode and decode, compiled vs reference vs bare msgpack."""
+    import timeit
+
+    import msgpack
+
+    from amrd.messages import Message, base
+
+    scan = make_scan(1.0)
+    payload = scan.encode()
+    wire = msgpack.unpackb(payload, raw=False)
+
+    def unpack() -> object:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=False)
+
+    cases = {
+        "encode compiled": scan.encode,
+        "encode reference": lambda: msgpack.packb(Message.to_wire(scan), use_bin_type=True),
+        "encode msgpack": lambda: msgpack.packb(wire, use_bin_type=True),
+        "decode compiled": lambda: LaserScan.decode(payload),
+        "decode any compiled": lambda: Message.decode(payload),
+        "decode reference": lambda: base._from_wire_reference(LaserScan, unpack()),
+        "decode msgpack": unpack,
+    }
+    best = {name: float("inf") for name in cases}
+    for _ in range(rounds):  # interleaved, so a burst of load hits every case alike
+        for name, fn in cases.items():
+            best[name] = min(best[name], timeit.timeit(fn, number=number) / number * 1e6)
+    # Cold: one encode + decode every 25 ms, as the bus sees a 15-20 Hz topic; between calls the
+    # other processes on the machine evict this one's caches, which is most of what the latency
+    # block above pays for typed messages.
+    cold: dict[str, list[float]] = {"compiled": [], "reference": []}
+    for i in range(2 * 40):
+        time.sleep(0.025)
+        name = "compiled" if i % 2 else "reference"
+        t0 = time.perf_counter()
+        cases[f"encode {name}"]()
+        cases[f"decode {name}"]()
+        cold[name].append((time.perf_counter() - t0) * 1e6)
+    for name, v in cold.items():
+        best[f"cold {name}"] = float(np.median(v))
+    return best
+
+
+def print_codec(c: dict[str, float]) -> None:
+    print(f"codec, warm, best of rounds (us)   {'encode':>8} {'decode':>8} {'sum':>8}")
+    for name in ("compiled", "reference", "msgpack"):
+        e, d = c[f"encode {name}"], c[f"decode {name}"]
+        print(f"  {name:<33}{e:8.2f} {d:8.2f} {e + d:8.2f}")
+    comp = c["encode compiled"] + c["decode compiled"]
+    ref = c["encode reference"] + c["decode reference"]
+    print(f"  decode of any schema (Message.decode, the bus default): {c['decode any compiled']:.2f} us")
+    print(f"ratio reference/compiled: encode {c['encode reference'] / c['encode compiled']:.2f}   "
+          f"decode {c['decode reference'] / c['decode compiled']:.2f}   encode+decode {ref / comp:.2f}   "
+          f"(compiled is {comp / (c['encode msgpack'] + c['decode msgpack']):.2f}x bare msgpack)")
+    print(f"cold, one encode+decode per 25 ms (median us): compiled {c['cold compiled']:.1f}   reference {c['cold reference']:.1f}   "
+          f"ratio {c['cold reference'] / c['cold compiled']:.2f}")
 
 
 # --- receiver (this process) --------------------------------------------------------------
@@ -222,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
           f"   ratio {r['bus_tput'] / r['raw_tput'] if r['raw_tput'] else float('nan'):.2f}")
     if r["bus_lat_drops"]:
         print(f"note: {r['bus_lat_drops']} latency samples were dropped by the bus queue (the loop fell behind)")
+    print_codec(codec_figures())
     return 0
 
 

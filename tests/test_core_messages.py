@@ -10,8 +10,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from amrd.messages import (DecodeError, Health, KeyboardCommand, LaserScan, Message, OccupancyGridMsg, Path, Pose,
-                           decode_any, registered_schemas)
+from amrd.messages import (
+    DecodeError,
+    Health,
+    KeyboardCommand,
+    LaserScan,
+    Message,
+    OccupancyGridMsg,
+    ParticleCloud,
+    Path,
+    Pose,
+    SimTruth,
+    Transform,
+    decode_any,
+    registered_schemas,
+)
+from amrd.messages import base as _base
 
 
 def scan(n: int = 16) -> LaserScan:
@@ -106,8 +120,6 @@ def test_mutated_fields_raise_decode_error_only(msg, field, value):
 
 # --- compiled codecs: same bytes and same verdicts as the reference ------------------------------
 
-from amrd.messages import base as _base  # noqa: E402
-from amrd.messages.types import ParticleCloud, SimTruth, Transform  # noqa: E402
 
 MORE_SAMPLES = SAMPLES + [
     scan(1600),
@@ -265,8 +277,8 @@ def test_compiled_array_decoding_agrees_with_the_reference(msg, data):
         w[field] = data.draw(near_miss_array(w[field]) if isinstance(w[field], dict) else st.none())
     payload = msgpack.packb(w, use_bin_type=True)
     for cls in (type(msg), Message):
-        fast = _verdict(lambda: cls.decode(payload))
-        ref = _verdict(lambda: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
+        fast = _verdict(lambda cls=cls: cls.decode(payload))
+        ref = _verdict(lambda cls=cls: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
         assert _same(fast, ref), (cls, fast, ref)
 
 
@@ -286,8 +298,8 @@ def test_compiled_decoder_agrees_with_the_reference(msg, mutations):
     payload = msgpack.packb(w, use_bin_type=True)
     obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     for cls in (type(msg), Message):
-        fast = _verdict(lambda: cls.decode(payload))
-        ref = _verdict(lambda: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
+        fast = _verdict(lambda cls=cls: cls.decode(payload))
+        ref = _verdict(lambda cls=cls: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
         assert _same(fast, ref), (cls, mutations, fast, ref)
     assert _same(_verdict(lambda: type(msg).from_wire(obj)), _verdict(lambda: _base._from_wire_reference(type(msg), obj)))
 

@@ -643,7 +643,7 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, str]:
         pieces.append("_key_end")
     pk.append("    return _join((" + ", ".join(pieces) + ",))")
     source = "\n".join(enc) + "\n\n\n" + "\n".join(pk) + "\n\n\n" + "\n".join(dec) + "\n"
-    exec(compile(source, f"<amrd.messages codec {schema}>", "exec"), ns)
+    exec(compile(source, f"<amrd.messages codec {schema}>", "exec"), ns)  # noqa: S102 - our own generated source
     return ns["to_wire"], ns["encode"], ns["from_wire"], source
 
 

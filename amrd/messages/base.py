@@ -390,9 +390,9 @@ _count_nonzero = np.count_nonzero
 _frombuffer = np.frombuffer
 _ndarray = np.ndarray
 _DIM_LIMIT = 2**31
-# Arrays up to this size are copied into bytes before packing (one memcpy, faster than msgpack's
-# buffer-protocol path for a memoryview); larger ones (maps) are packed from a memoryview so
-# they are copied once, not twice. Both give the same bytes on the wire.
+# to_wire() puts arrays up to this size into its map as bytes (one memcpy, and msgpack packs
+# bytes faster than a memoryview); larger ones (maps) as a memoryview, so packing that map copies
+# them once, not twice. Same bytes on the wire either way. (encode() does not build the map.)
 _COPY_LIMIT = 256 * 1024
 
 # Accepting tests per scalar kind on a local ``v`` (the fast path); the reference handles the rest.

@@ -18,20 +18,24 @@ _MISSING = [m for m in ("amrd.daemon", "amrd.sim.world", "amrd.services.scan_mat
 pytestmark = pytest.mark.skipif(bool(_MISSING), reason=f"stack not landed: {_MISSING}")
 
 
-def test_route_clears_every_obstacle_of_the_true_map():
-    """The scripted route keeps the robot's footprint radius plus a margin from every obstacle."""
+@pytest.mark.parametrize("route", [MP.SEED_ROOM_ROUTE, MP.SHORT_ROUTE])
+def test_route_clears_every_obstacle_of_the_true_map(route):
+    """The robot turns in place on the route, so every route point keeps the footprint's
+    circumscribed radius plus a margin from every obstacle cell's edge."""
     import numpy as np
 
     from amrd.experiment.metrics import resample_polyline
     from amrd.experiment.runner import resolve
 
     base = load_base_config("etc/sim.yaml")
+    fp = base.robot.footprint
+    r_circ = math.hypot(max(fp.front_m, fp.rear_m), fp.half_width_m)
     grid = load_map(resolve(base.sim.map_file)).grid
     occ = np.argwhere(grid.data >= 50)
     ox, oy = grid.cell_to_world(occ[:, 0], occ[:, 1])
-    pts = resample_polyline(np.vstack([[0.0, 0.0], np.array(MP.SEED_ROOM_ROUTE)]), 0.05)
+    pts = resample_polyline(np.vstack([[0.0, 0.0], np.array(route)]), 0.05)
     d = np.sqrt((pts[:, None, 0] - ox[None, :]) ** 2 + (pts[:, None, 1] - oy[None, :]) ** 2).min(axis=1)
-    assert d.min() > base.robot.footprint.radius_m + 0.1
+    assert d.min() - grid.resolution / 2 > r_circ + 0.03
 
 
 def test_route_command_turns_in_place_then_drives():

@@ -27,16 +27,17 @@ from typing import Any, Callable
 from ..config import AmrdConfig
 from . import metrics as M
 
-#: A loop around the seed room's central obstacle (x 1.5-2.7, y 0.9-2.2 in the true map) that
-#: keeps >= 0.5 m from every wall and obstacle (robot radius 0.3 m) and sees every surface,
-#: starting and ending at the start pose (0, 0).
+#: A loop around the seed room's central obstacle (x 1.5-2.7, y 0.9-2.2 in the true map),
+#: starting and ending at the start pose (0, 0). The robot turns in place at the corners, so every
+#: point keeps the footprint's circumscribed radius (0.44 m: front 0.38, half-width 0.23) plus a
+#: margin from every wall and obstacle (the bottom leg passes 0.6 m above the cabinet).
 SEED_ROOM_ROUTE: tuple[tuple[float, float], ...] = (
-    (0.6, 0.3), (3.6, 0.3), (3.7, 1.5), (3.7, 2.9), (2.1, 2.9), (0.4, 2.9), (0.4, 1.5), (0.4, 0.3), (0.0, 0.0),
+    (0.8, 0.4), (3.7, 0.4), (3.7, 1.5), (3.7, 2.9), (2.1, 2.9), (0.4, 2.9), (0.4, 1.5), (0.4, 0.4), (0.0, 0.0),
 )
 
 #: Three sides of the loop (left, top, right of the obstacle): the A3's 25 m range sees every
 #: surface of the room from there; the tests use it to stay short.
-SHORT_ROUTE: tuple[tuple[float, float], ...] = ((0.4, 0.3), (0.4, 1.5), (0.4, 2.9), (2.1, 2.9), (3.7, 2.9), (3.7, 1.5), (3.7, 0.3))
+SHORT_ROUTE: tuple[tuple[float, float], ...] = ((0.4, 0.4), (0.4, 1.5), (0.4, 2.9), (2.1, 2.9), (3.7, 2.9), (3.7, 1.5), (3.7, 0.4))
 
 MAPPING_SERVICES = ["sim_world", "lidar", "scan_matcher", "uart_reader", "i2c_writer"]
 

@@ -111,6 +111,10 @@ class MultiResolutionMap:
         self.l_max = float(logodds_limit)
         self._scan_mark = 0
         self.updates = 0
+        # the per-level arrays as tuples, for the kernels that run on every level in one call
+        self.values = tuple(g.value for g in self.levels)
+        self._logodds = tuple(g.logodds for g in self.levels)
+        self._marks = tuple(g.marks for g in self.levels)
 
     @property
     def finest(self) -> LogOddsGrid:
@@ -121,12 +125,11 @@ class MultiResolutionMap:
         self._scan_mark += 2
         mark_free = self._scan_mark - 1
         mark_occ = self._scan_mark
-        touched = 0
         p = np.ascontiguousarray(pose, dtype=np.float64)
-        for g in self.levels:
-            touched += kernels.update_map(g.logodds, g.value, g.marks, mark_free, mark_occ, g.origin[0], g.origin[1],
-                                          g.resolution, p, float(laser_origin[0]), float(laser_origin[1]),
-                                          pts, n, self.l_free, self.l_occ, self.l_min, self.l_max)
+        touched = kernels.update_levels(self._logodds, self.values, self._marks, mark_free, mark_occ,
+                                        self.origin[0], self.origin[1], self.finest.resolution, p,
+                                        float(laser_origin[0]), float(laser_origin[1]), pts, int(n),
+                                        self.l_free, self.l_occ, self.l_min, self.l_max)
         self.updates += 1
         return touched
 

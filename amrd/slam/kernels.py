@@ -1,11 +1,12 @@
 """Compiled kernels of the scan matcher: the whole per-scan path (seed §2.2.1, eq. 2.2-2.7).
 
-Five kernels, all ``@njit(cache=True, nogil=True)``, shared by every caller:
+Six kernels, all ``@njit(cache=True, nogil=True)``, shared by every caller:
 
 ``scan_to_points``      range filter, spacing filter, de-skew and laser -> base_link transform.
-``gauss_newton``        Gauss-Newton iterations of eq. 2.5 on one map level, with a weak prior.
+``match_levels``        Gauss-Newton of eq. 2.5 on every map level, coarse to fine, in one call.
 ``correlative_search``  brute-force search of a pose window (recovery when Gauss-Newton fails).
-``update_map``          ray-cast map update of one level with hector's marks (free / occupied).
+``update_map``          ray-cast map update of one level with hector's marks (free / occupied);
+                        ``update_levels`` runs it on every level in one call.
 ``interpolate``         eq. 2.2-2.7 bilinear value and gradient at arbitrary points (tests, tools).
 
 Grid coordinates: a world point (x, y) of a level with origin (ox, oy) and cell size ``res`` sits
@@ -15,7 +16,8 @@ matching ``amrd.maps.OccupancyGrid``. The matcher works in cell units of the lev
 translation (as hector does) so that the Hessian is well scaled on every level.
 
 ``value`` arrays hold what the matcher matches against: the occupancy probability of a cell,
-except that cells believed free (log-odds < 0) count as 0 (hector's convention), unknown as 0.5.
+except that cells believed free (log-odds < 0) count as 0 (hector's convention), and so do cells
+never observed (an endpoint in unexplored space is not a match).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ ST_INSIDE = 10  # endpoints inside the grid
 ST_MATCHED = 11  # endpoints touching a cell believed occupied (one of the 4 neighbours > 0.5)
 ST_RESID = 12  # sum of (1 - M)^2 over endpoints inside the grid
 ST_ITERS = 13  # iterations actually run
-ST_SIZE = 14
+ST_SIZE = 14  # then the data-term gradient b (3 entries): allocate ST_SIZE + 3
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -121,138 +123,192 @@ def scan_to_points(ranges, angles, time_offsets, min_range, max_range, min_spaci
     return n
 
 
-@njit(cache=True, nogil=True)
-def _solve3(a, b, out):
-    """Solve the 3x3 system a x = b by Cramer's rule; False if (near) singular or non-finite."""
-    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-           - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-           + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
-    scale = abs(a[0, 0] * a[1, 1] * a[2, 2]) + 1e-300
-    if not math.isfinite(det) or abs(det) < 1e-12 * scale or det == 0.0:
-        return False
-    inv = 1.0 / det
-    out[0] = inv * (b[0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1])
-                    - a[0, 1] * (b[1] * a[2, 2] - a[1, 2] * b[2])
-                    + a[0, 2] * (b[1] * a[2, 1] - a[1, 1] * b[2]))
-    out[1] = inv * (a[0, 0] * (b[1] * a[2, 2] - a[1, 2] * b[2])
-                    - b[0] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-                    + a[0, 2] * (a[1, 0] * b[2] - b[1] * a[2, 0]))
-    out[2] = inv * (a[0, 0] * (a[1, 1] * b[2] - b[1] * a[2, 1])
-                    - a[0, 1] * (a[1, 0] * b[2] - b[1] * a[2, 0])
-                    + b[0] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
-    return math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])
+@njit(cache=True, nogil=True, inline="always")
+def _sums(value, ox, oy, inv_res, pts, n_pts, x, y, th, acc):
+    """One pass over the endpoints at pose (x, y, th) of one level: the data-term Hessian and
+    gradient of eq. 2.5 (cell units for translation) and the match quality, into ``acc``
+    (the ST_* layout, then b0, b1, b2 at ST_SIZE..ST_SIZE+2)."""
+    c = math.cos(th)
+    s = math.sin(th)
+    h00 = h01 = h02 = h11 = h12 = h22 = 0.0
+    b0 = b1 = b2 = 0.0
+    score = 0.0
+    resid = 0.0
+    inside_n = 0
+    matched = 0
+    for i in range(n_pts):
+        qx = pts[i, 0]
+        qy = pts[i, 1]
+        gx = (x + c * qx - s * qy - ox) * inv_res
+        gy = (y + s * qx + c * qy - oy) * inv_res
+        m, dmx, dmy, vmax, inside = _bilinear(value, gx, gy)
+        if not inside:
+            continue
+        inside_n += 1
+        score += m
+        if vmax > 0.5:  # the endpoint touches a cell believed occupied
+            matched += 1
+        r = 1.0 - m
+        resid += r * r
+        # d(gx, gy)/d(theta) in cell units (eq. 2.7, scaled by 1/res)
+        dth = (dmx * (-s * qx - c * qy) + dmy * (c * qx - s * qy)) * inv_res
+        h00 += dmx * dmx
+        h01 += dmx * dmy
+        h02 += dmx * dth
+        h11 += dmy * dmy
+        h12 += dmy * dth
+        h22 += dth * dth
+        b0 += dmx * r
+        b1 += dmy * r
+        b2 += dth * r
+    acc[0] = h00
+    acc[1] = h01
+    acc[2] = h02
+    acc[3] = h01
+    acc[4] = h11
+    acc[5] = h12
+    acc[6] = h02
+    acc[7] = h12
+    acc[8] = h22
+    acc[ST_SCORE] = score
+    acc[ST_INSIDE] = inside_n
+    acc[ST_MATCHED] = matched
+    acc[ST_RESID] = resid
+    acc[ST_SIZE] = b0
+    acc[ST_SIZE + 1] = b1
+    acc[ST_SIZE + 2] = b2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _weak_direction(h00, h01, h11, degenerate_condition):
+    """Unit eigenvector (ex, ey) of the smallest eigenvalue of the 2x2 translation Hessian when
+    its ratio to the largest is below ``degenerate_condition`` (a corridor, a single wall);
+    (0, 0) when both directions are constrained or there is no information at all."""
+    tr = h00 + h11
+    det = h00 * h11 - h01 * h01
+    disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
+    lmax = 0.5 * tr + disc
+    lmin = 0.5 * tr - disc
+    if not (lmax > 1e-12) or lmin >= degenerate_condition * lmax:
+        return 0.0, 0.0
+    # (H - lmin I) e = 0: e is orthogonal to the rows of H - lmin I; take the longer row
+    ax = h00 - lmin
+    ay = h01
+    bx = h01
+    by = h11 - lmin
+    if ax * ax + ay * ay >= bx * bx + by * by:
+        ex, ey = -ay, ax
+    else:
+        ex, ey = -by, bx
+    nrm = math.sqrt(ex * ex + ey * ey)
+    if nrm < 1e-300:
+        return 0.0, 0.0
+    return ex / nrm, ey / nrm
 
 
 @njit(cache=True, nogil=True)
-def gauss_newton(value, ox, oy, res, pts, n_pts, pose, prior, prior_w, n_iter,
-                 max_step_cells, max_step_rad, stats):
-    """Run up to ``n_iter`` Gauss-Newton steps of eq. 2.5 on one level; ``pose`` is updated in place.
+def match_levels(values, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, iterations, top_level,
+                 max_step_cells, max_step_rad, tol_cells, degenerate_condition, pose, stats):
+    """Gauss-Newton of eq. 2.5 on levels ``top_level`` .. 0 (coarse to fine) in one call; ``pose``
+    receives the result (it starts at ``start``). ``values[k]`` is level k's value grid, cell size
+    ``res0 * 2**k``, all levels sharing the origin (ox, oy); ``iterations[k]`` caps the steps on
+    level k.
 
     The data term is hector's: minimise sum (1 - M(S_i(xi)))^2 with the Jacobian of eq. 2.7.
-    A weak quadratic prior towards ``prior`` (weights ``prior_w`` on x/res, y/res, theta) keeps
-    directions that the scan does not constrain (a corridor, a single wall) at the prediction
-    instead of drifting, and makes the system solvable for degenerate scans. Steps are clamped
-    (``max_step_cells`` per axis, ``max_step_rad``); a singular or non-finite system stops the
-    iterations and leaves the pose unchanged. ``stats`` receives the data-term Hessian and the
-    match quality at the final pose (see ST_*).
-    Endpoints in unexplored space count as unmatched on purpose: a scan that mostly lands
-    where the map has nothing is not one to trust (tried: counting only observed cells let
-    corridor slides through on ACES).
+    A weak quadratic prior towards ``start`` (``prior_w_t`` per m^2, ``prior_w_r`` per rad^2)
+    makes the system solvable for any scan. Where the translation Hessian of the data is
+    degenerate (eigenvalue ratio < ``degenerate_condition``: a corridor, a single wall), the step
+    is solved in the constrained subspace only, so the pose along the unconstrained direction
+    stays at the prediction instead of sliding on noise. Steps are clamped (``max_step_cells`` per
+    axis, ``max_step_rad``); a level stops as soon as its step moves every endpoint by less than
+    ``tol_cells`` of its cells (rotation counted at the mean endpoint range), so a scan that is
+    already aligned costs one pass per level. A singular or non-finite system stops the level and
+    leaves the pose unchanged.
+
+    ``stats`` (ST_SIZE + 3 entries) receives the finest level's data-term Hessian and match
+    quality at the returned pose (see ST_*); ST_ITERS the steps taken on all levels.
     """
-    inv_res = 1.0 / res
-    hm = np.zeros((3, 3))
-    bv = np.zeros(3)
-    step = np.zeros(3)
-    it_done = 0
-    for it in range(n_iter + 1):
-        x = pose[0]
-        y = pose[1]
-        th = pose[2]
-        c = math.cos(th)
-        s = math.sin(th)
-        h00 = h01 = h02 = h11 = h12 = h22 = 0.0
-        b0 = b1 = b2 = 0.0
-        score = 0.0
-        resid = 0.0
-        inside_n = 0
-        matched = 0
-        for i in range(n_pts):
-            qx = pts[i, 0]
-            qy = pts[i, 1]
-            gx = (x + c * qx - s * qy - ox) * inv_res
-            gy = (y + s * qx + c * qy - oy) * inv_res
-            m, dmx, dmy, vmax, inside = _bilinear(value, gx, gy)
-            if not inside:
-                continue
-            inside_n += 1
-            score += m
-            if vmax > 0.5:  # the endpoint touches a cell believed occupied
-                matched += 1
-            r = 1.0 - m
-            resid += r * r
-            # d(gx, gy)/d(theta) in cell units (eq. 2.7, scaled by 1/res)
-            dth = dmx * (-s * qx - c * qy) * inv_res + dmy * (c * qx - s * qy) * inv_res
-            h00 += dmx * dmx
-            h01 += dmx * dmy
-            h02 += dmx * dth
-            h11 += dmy * dmy
-            h12 += dmy * dth
-            h22 += dth * dth
-            b0 += dmx * r
-            b1 += dmy * r
-            b2 += dth * r
-        stats[0] = h00
-        stats[1] = h01
-        stats[2] = h02
-        stats[3] = h01
-        stats[4] = h11
-        stats[5] = h12
-        stats[6] = h02
-        stats[7] = h12
-        stats[8] = h22
-        stats[ST_SCORE] = score
-        stats[ST_INSIDE] = inside_n
-        stats[ST_MATCHED] = matched
-        stats[ST_RESID] = resid
-        stats[ST_ITERS] = it_done
-        if it == n_iter:
-            break
-        # prior: w * (prior - pose), translation in cell units
-        ex = (prior[0] - x) * inv_res
-        ey = (prior[1] - y) * inv_res
-        et = prior[2] - th
-        et = math.atan2(math.sin(et), math.cos(et))
-        hm[0, 0] = h00 + prior_w[0]
-        hm[0, 1] = h01
-        hm[0, 2] = h02
-        hm[1, 0] = h01
-        hm[1, 1] = h11 + prior_w[1]
-        hm[1, 2] = h12
-        hm[2, 0] = h02
-        hm[2, 1] = h12
-        hm[2, 2] = h22 + prior_w[2]
-        bv[0] = b0 + prior_w[0] * ex
-        bv[1] = b1 + prior_w[1] * ey
-        bv[2] = b2 + prior_w[2] * et
-        if not _solve3(hm, bv, step):
-            break
-        for k in range(2):
-            if step[k] > max_step_cells:
-                step[k] = max_step_cells
-            elif step[k] < -max_step_cells:
-                step[k] = -max_step_cells
-        if step[2] > max_step_rad:
-            step[2] = max_step_rad
-        elif step[2] < -max_step_rad:
-            step[2] = -max_step_rad
-        pose[0] = x + step[0] * res
-        pose[1] = y + step[1] * res
-        t = th + step[2]
-        pose[2] = math.atan2(math.sin(t), math.cos(t))
-        it_done += 1
-        if abs(step[0]) < 1e-3 and abs(step[1]) < 1e-3 and abs(step[2]) < 1e-5:
-            # converged: one more pass refreshes the stats at the final pose
-            n_iter = it + 1
+    pose[0] = start[0]
+    pose[1] = start[1]
+    pose[2] = start[2]
+    r_sum = 0.0
+    for i in range(n_pts):
+        r_sum += math.sqrt(pts[i, 0] * pts[i, 0] + pts[i, 1] * pts[i, 1])
+    r_mean = r_sum / n_pts if n_pts > 0 else 1.0
+    steps = 0
+    for k in range(top_level, -1, -1):
+        value = values[k]
+        res = res0 * (1 << k)
+        inv_res = 1.0 / res
+        wt = prior_w_t * res * res  # per cell^2
+        n_iter = iterations[k]
+        fresh = False  # stats describe the current pose
+        for it in range(n_iter):
+            x = pose[0]
+            y = pose[1]
+            th = pose[2]
+            _sums(value, ox, oy, inv_res, pts, n_pts, x, y, th, stats)
+            fresh = True
+            h00 = stats[0]
+            h01 = stats[1]
+            h02 = stats[2]
+            h11 = stats[4]
+            h12 = stats[5]
+            h22 = stats[8]
+            # prior: w * (start - pose), translation in cell units
+            ex = (start[0] - x) * inv_res
+            ey = (start[1] - y) * inv_res
+            et = start[2] - th
+            et = math.atan2(math.sin(et), math.cos(et))
+            g0 = stats[ST_SIZE] + wt * ex
+            g1 = stats[ST_SIZE + 1] + wt * ey
+            g2 = stats[ST_SIZE + 2] + prior_w_r * et
+            a00 = h00 + wt
+            a11 = h11 + wt
+            a22 = h22 + prior_w_r
+            wx, wy = _weak_direction(h00, h01, h11, degenerate_condition)
+            if wx == 0.0 and wy == 0.0:
+                det = (a00 * (a11 * a22 - h12 * h12) - h01 * (h01 * a22 - h12 * h02)
+                       + h02 * (h01 * h12 - a11 * h02))
+                if not math.isfinite(det) or abs(det) <= 1e-12 * abs(a00 * a11 * a22) or det == 0.0:
+                    break
+                inv = 1.0 / det
+                s0 = inv * (g0 * (a11 * a22 - h12 * h12) - h01 * (g1 * a22 - h12 * g2) + h02 * (g1 * h12 - a11 * g2))
+                s1 = inv * (a00 * (g1 * a22 - h12 * g2) - g0 * (h01 * a22 - h12 * h02) + h02 * (h01 * g2 - g1 * h02))
+                s2 = inv * (a00 * (a11 * g2 - g1 * h12) - h01 * (h01 * g2 - g1 * h02) + g0 * (h01 * h12 - a11 * h02))
+            else:
+                # constrained direction u = (-wy, wx); unknowns: a (along u) and the rotation
+                ux = -wy
+                uy = wx
+                huu = ux * ux * a00 + 2.0 * ux * uy * h01 + uy * uy * a11
+                hut = ux * h02 + uy * h12
+                gu = ux * g0 + uy * g1
+                det = huu * a22 - hut * hut
+                if not math.isfinite(det) or abs(det) <= 1e-12 * abs(huu * a22) or det == 0.0:
+                    break
+                a = (gu * a22 - hut * g2) / det
+                s2 = (huu * g2 - hut * gu) / det
+                s0 = a * ux
+                s1 = a * uy
+            if not (math.isfinite(s0) and math.isfinite(s1) and math.isfinite(s2)):
+                break
+            s0 = min(max(s0, -max_step_cells), max_step_cells)
+            s1 = min(max(s1, -max_step_cells), max_step_cells)
+            s2 = min(max(s2, -max_step_rad), max_step_rad)
+            pose[0] = x + s0 * res
+            pose[1] = y + s1 * res
+            t = th + s2
+            pose[2] = math.atan2(math.sin(t), math.cos(t))
+            steps += 1
+            move = math.sqrt(s0 * s0 + s1 * s1) + abs(s2) * r_mean * inv_res
+            if move < tol_cells:
+                break  # the stats of this pass describe the final pose to within tol_cells
+            fresh = False
+        if k == 0 and not fresh:
+            # the finest level's stats must describe the returned pose (iteration cap reached,
+            # a zero-iteration level, or a failed solve)
+            _sums(value, ox, oy, inv_res, pts, n_pts, pose[0], pose[1], pose[2], stats)
+    stats[ST_ITERS] = steps
 
 
 @njit(cache=True, nogil=True)
@@ -388,4 +444,16 @@ def update_map(logodds, value, marks, mark_free, mark_occ, ox, oy, res, pose, or
             value[row, col] = 0.0 if l < 0.0 else 1.0 - 1.0 / (1.0 + math.exp(l))
             marks[row, col] = mark_occ
             touched += 1
+    return touched
+
+
+@njit(cache=True, nogil=True)
+def update_levels(logodds, values, marks, mark_free, mark_occ, ox, oy, res0, pose, origin_x, origin_y,
+                  pts, n_pts, l_free, l_occ, l_min, l_max):
+    """``update_map`` on every level (tuples of per-level arrays, cell size ``res0 * 2**k``,
+    shared origin) in one call; returns the cells touched on all levels."""
+    touched = 0
+    for k in range(len(logodds)):
+        touched += update_map(logodds[k], values[k], marks[k], mark_free, mark_occ, ox, oy, res0 * (1 << k),
+                              pose, origin_x, origin_y, pts, n_pts, l_free, l_occ, l_min, l_max)
     return touched

@@ -40,6 +40,7 @@ class MatcherParams:
     size_cells: int = 2048
     levels: int = 3
     iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
+    convergence_tol_cells: float = 0.01
     update_factor_free: float = 0.4
     update_factor_occupied: float = 0.9
     map_update_distance_m: float = 0.1
@@ -49,6 +50,10 @@ class MatcherParams:
     logodds_limit: float = 10.0
     scan_min_spacing_m: float = 0.0
     motion_prediction: bool = True
+    nonholonomic_prediction: bool = True
+    max_speed_mps: float = 1.5
+    max_turn_radps: float = 6.0
+    velocity_condition: float = 0.3
     prior_weight_translation: float = 4.0
     prior_weight_rotation: float = 4.0
     min_match_fraction: float = 0.5
@@ -73,6 +78,8 @@ class MatcherParams:
                              f"{self.levels} levels; give one per level, finest first")
         if any(int(n) < 0 for n in self.iterations_per_level):
             raise ValueError(f"iterations_per_level must be >= 0, got {list(self.iterations_per_level)}")
+        if not (self.convergence_tol_cells >= 0.0 and math.isfinite(self.convergence_tol_cells)):
+            raise ValueError(f"convergence_tol_cells must be a finite number >= 0, got {self.convergence_tol_cells!r}")
         if not self.laser_min_range_m < self.laser_max_range_m:
             raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be < laser_max_range_m ({self.laser_max_range_m})")
         if not all(math.isfinite(v) for v in self.laser_pose):
@@ -83,12 +90,14 @@ class MatcherParams:
         """From a ``SlamConfig`` (and ``RobotConfig.laser``); keyword overrides win."""
         kw = dict(
             resolution_m=slam.resolution_m, size_cells=slam.size_cells, levels=slam.levels,
-            iterations_per_level=tuple(slam.iterations_per_level),
+            iterations_per_level=tuple(slam.iterations_per_level), convergence_tol_cells=slam.convergence_tol_cells,
             update_factor_free=slam.update_factor_free, update_factor_occupied=slam.update_factor_occupied,
             map_update_distance_m=slam.map_update_distance_m, map_update_angle_rad=slam.map_update_angle_rad,
             laser_min_range_m=slam.laser_min_range_m, laser_max_range_m=slam.laser_max_range_m,
             logodds_limit=slam.logodds_limit, scan_min_spacing_m=slam.scan_min_spacing_m,
-            motion_prediction=slam.motion_prediction,
+            motion_prediction=slam.motion_prediction, nonholonomic_prediction=slam.nonholonomic_prediction,
+            max_speed_mps=slam.max_speed_mps, max_turn_radps=slam.max_turn_radps,
+            velocity_condition=slam.velocity_condition,
             prior_weight_translation=slam.prior_weight_translation, prior_weight_rotation=slam.prior_weight_rotation,
             min_match_fraction=slam.min_match_fraction, min_inside_fraction=slam.min_inside_fraction,
             degenerate_condition=slam.degenerate_condition, recovery_window_m=slam.recovery_window_m,
@@ -152,10 +161,10 @@ class ScanMatcher:
                                       p_occupied=p.update_factor_occupied, center=init[:2],
                                       logodds_limit=p.logodds_limit)
         self._initial = init
-        self._stats = np.zeros(kernels.ST_SIZE)
+        self._stats = np.zeros(kernels.ST_SIZE + 3)
+        self._iters = np.asarray(self.params.iterations_per_level, dtype=np.int64)
         self._pose_buf = np.zeros(3)
         self._prior_buf = np.zeros(3)
-        self._w_buf = np.zeros(3)
         self._corr_out = np.zeros(5)
         self._pts = np.zeros((0, 2))
         self._zeros = np.zeros(0)
@@ -296,9 +305,9 @@ class ScanMatcher:
             self._time_since_good = 0.0
         if self.last_stamp is not None and dt > 1e-6 and status not in (LOST, RECOVERED):
             # (a recovery is a correction of the prediction, not motion: it must not become velocity)
-            d = between(self.pose, pose)
             a = p.velocity_smoothing
-            self.velocity = tuple(a * v0 + (1.0 - a) * v1 for v0, v1 in zip(self.velocity, (d[0] / dt, d[1] / dt, d[2] / dt)))
+            meas = self._measured_velocity(between(self.pose, self._velocity_pose(pred, pose, q)), dt)
+            self.velocity = tuple(a * v0 + (1.0 - a) * v1 for v0, v1 in zip(self.velocity, meas))
         elif status == LOST:
             # no measurement: keep extrapolating (a robot rarely stops the moment the matcher
             # loses it) but let the velocity fade so a wrong one cannot run away for long
@@ -321,25 +330,84 @@ class ScanMatcher:
             d = between(self.last_odom, odom)
             vel = (d[0] / dt, d[1] / dt, d[2] / dt) if dt > 1e-6 else (0.0, 0.0, 0.0)
             return compose(self.pose, d), vel
-        if not self.params.motion_prediction or dt <= 0.0:
+        p = self.params
+        if not p.motion_prediction or dt <= 0.0:
             return self.pose, (0.0, 0.0, 0.0)
         vx, vy, w = self.velocity
+        if p.nonholonomic_prediction:
+            # a differential drive moves along an arc: the chord points along the mid heading
+            half = 0.5 * w * dt
+            return compose(self.pose, (vx * dt * math.cos(half), vx * dt * math.sin(half), w * dt)), self.velocity
         return compose(self.pose, (vx * dt, vy * dt, w * dt)), self.velocity
 
-    def _refine(self, start, pts, n, top_level):
-        """Gauss-Newton from ``start`` on levels top_level .. 0; returns (pose, quality at level 0)."""
+    def _velocity_pose(self, pred, pose, q):
+        """The pose the velocity estimate is taken from: the match, except that along a weakly
+        constrained translation direction (a corridor) the correction of the prediction counts
+        only in proportion to how well the scan constrains it (gain = eigenvalue ratio /
+        ``velocity_condition``, at most 1). Along such a direction the match is mostly noise and
+        the map's own drift; fed into the constant-velocity model it becomes velocity, the next
+        prediction slides further and the next match follows it (the loop that made the ACES
+        runs slide along corridors). The pose itself stays the match."""
         p = self.params
-        pose = self._pose_buf
-        pose[:] = start
+        if q is None or p.velocity_condition <= 0.0 or q.info <= 0.0:
+            return pose
+        h = q.hessian
+        a, b, c = h[0, 0], h[0, 1], h[1, 1]
+        tr, det = a + c, a * c - b * b
+        disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
+        lmax, lmin = 0.5 * tr + disc, max(0.5 * tr - disc, 0.0)
+        gain_weak = min(1.0, lmin / lmax / p.velocity_condition)
+        if gain_weak >= 1.0:
+            return pose
+        # eigenvector of lmax (the constrained direction); the weak one is orthogonal
+        if abs(b) > 1e-12 * lmax:
+            ux, uy = lmax - c, b
+        elif a >= c:
+            ux, uy = 1.0, 0.0
+        else:
+            ux, uy = 0.0, 1.0
+        nrm = math.hypot(ux, uy)
+        ux, uy = ux / nrm, uy / nrm
+        ex, ey = pose[0] - pred[0], pose[1] - pred[1]
+        along_u = ex * ux + ey * uy
+        along_w = -ex * uy + ey * ux
+        along_w *= gain_weak
+        return (pred[0] + along_u * ux - along_w * uy, pred[1] + along_u * uy + along_w * ux, pose[2])
+
+    def _measured_velocity(self, d, dt: float):
+        """Base-frame velocity (vx, vy, omega) implied by the matched increment ``d`` over ``dt``,
+        for the constant-velocity model. A differential drive cannot move sideways, so with
+        ``nonholonomic_prediction`` the increment is read as an arc (speed along the chord
+        projected on the mid heading, vy = 0): a lateral match error then cannot become lateral
+        velocity and run away. Speed and turn rate are clamped to what the base can do; a match
+        that implies more is an error, and extrapolating it would carry the error forward."""
+        p = self.params
+        w = d[2] / dt
+        if p.nonholonomic_prediction:
+            half = 0.5 * d[2]
+            vx = (d[0] * math.cos(half) + d[1] * math.sin(half)) / dt
+            vy = 0.0
+        else:
+            vx = d[0] / dt
+            vy = d[1] / dt
+        sp = math.hypot(vx, vy)
+        if sp > p.max_speed_mps:
+            vx *= p.max_speed_mps / sp
+            vy *= p.max_speed_mps / sp
+        w = min(max(w, -p.max_turn_radps), p.max_turn_radps)
+        return vx, vy, w
+
+    def _refine(self, start, pts, n, top_level):
+        """Gauss-Newton from ``start`` on levels top_level .. 0 (one compiled call); returns
+        (pose, quality at level 0)."""
+        p = self.params
         prior = self._prior_buf
-        prior[:] = start
-        for k in range(top_level, -1, -1):
-            g = self.map.levels[k]
-            w = self._w_buf
-            w[0] = w[1] = p.prior_weight_translation * g.resolution ** 2
-            w[2] = p.prior_weight_rotation
-            kernels.gauss_newton(g.value, g.origin[0], g.origin[1], g.resolution, pts, n, pose, prior, w,
-                                 int(p.iterations_per_level[k]), 3.0, 0.2, self._stats)
+        prior[0], prior[1], prior[2] = start
+        kernels.match_levels(self.map.values, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
+                             pts, n, prior, p.prior_weight_translation, p.prior_weight_rotation, self._iters,
+                             top_level, 3.0, 0.2, p.convergence_tol_cells, p.degenerate_condition, self._pose_buf,
+                             self._stats)
+        pose = self._pose_buf
         return (float(pose[0]), float(pose[1]), float(pose[2])), self._quality(n)
 
     def _quality(self, n) -> _Quality:

@@ -25,16 +25,40 @@ BASELINES = [
 ]
 
 
-def evaluate(use_odom: bool):
+# Robustness: the same log without odometry under small changes of the parameters. A matcher that
+# is right only at its tuned point is not robust; every variation is printed, none is hidden.
+VARIATIONS = [
+    ("prior weights x0.5", dict(prior_weight_translation=2.0, prior_weight_rotation=2.0)),
+    ("prior weights x2", dict(prior_weight_translation=8.0, prior_weight_rotation=8.0)),
+    ("map update every 0.05 m / 0.03 rad", dict(map_update_distance_m=0.05, map_update_angle_rad=0.03)),
+    ("map update every 0.2 m / 0.1 rad", dict(map_update_distance_m=0.2, map_update_angle_rad=0.1)),
+    ("iterations (3, 3, 6)", dict(iterations_per_level=(3, 3, 6))),
+    ("iterations (10, 10, 20)", dict(iterations_per_level=(10, 10, 20))),
+    ("no early stop", dict(convergence_tol_cells=0.0)),
+    ("free 2-D velocity model", dict(nonholonomic_prediction=False)),
+]
+
+_SCANS = None
+
+
+def _scans():
+    global _SCANS
+    from amrd.slam.logs import read_log
+
+    if _SCANS is None:
+        _SCANS = list(read_log(ACES / "aces.clf.gz"))  # parse first: parsing is not part of the timing
+    return _SCANS
+
+
+def evaluate(use_odom: bool, **overrides):
     from amrd.config import AmrdConfig
     from amrd.slam.evaluation import read_relations, relation_errors
-    from amrd.slam.logs import read_log
     from amrd.slam.matcher import MatcherParams
     from amrd.slam.offline import run_offline
 
-    scans = list(read_log(ACES / "aces.clf.gz"))  # parse first: parsing is not part of the timing
+    scans = _scans()
     t0 = time.perf_counter()
-    res = run_offline(scans, MatcherParams.from_config(AmrdConfig().slam), use_odom=use_odom)
+    res = run_offline(scans, MatcherParams.from_config(AmrdConfig().slam, **overrides), use_odom=use_odom)
     wall = time.perf_counter() - t0
     err = relation_errors(res.stamps, res.poses, read_relations(ACES / "aces.relations"))
     return res, err.summary(), wall
@@ -58,6 +82,16 @@ def main() -> int:
         print(f"  {'':28s} {s['used']} relations used, {s['skipped']} skipped; lost {m.lost_scans} scans in "
               f"{m.lost_events} events, {m.recoveries} recoveries; non-finite poses: "
               f"{int((~__import__('numpy').isfinite(res.poses)).any(axis=1).sum())}; {wall:.1f} s for the log")
+    print("  robustness, no odometry, one parameter changed at a time (translational / rotational mean +- std):")
+    means = [rows[0][1]["trans_mean_m"]]
+    for name, kw in VARIATIONS:
+        res, v, _wall = evaluate(False, **kw)
+        means.append(v["trans_mean_m"])
+        print(f"    {name:36s} trans {v['trans_mean_m']:.4f} +- {v['trans_std_m']:.4f} m   rot {v['rot_mean_deg']:.3f} +- "
+              f"{v['rot_std_deg']:.3f} deg   lost {res.matcher.lost_scans}, recoveries {res.matcher.recoveries}")
+    good = sum(1 for v in means if v < 0.173)
+    print(f"    {good} of {len(means)} settings beat the scan-matching-only baseline (0.173 m); worst mean {max(means):.4f} m, "
+          f"median {sorted(means)[len(means) // 2]:.4f} m")
     print("  published translational error on ACES (m, mean +- std):")
     best = rows[0][1]["trans_mean_m"]
     for name, mean, std in BASELINES:

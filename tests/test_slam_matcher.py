@@ -244,3 +244,52 @@ def test_recovery_after_an_unpredicted_jump(room):
     assert res.status != LOST
     assert math.hypot(res.pose[0] - truth[0], res.pose[1] - truth[1]) < 0.03
     assert abs(wrap_angle(res.pose[2] - truth[2])) < math.radians(1.0)
+
+
+def test_corridor_step_stays_at_the_prediction_along_the_unconstrained_direction():
+    """In a corridor the Gauss-Newton step is solved in the constrained subspace: the pose along
+    the corridor stays where the prediction put it, across it the walls pull it into place."""
+    from amrd.slam import kernels
+
+    bear = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    m = ScanMatcher(params(motion_prediction=False))
+    m.process(0.0, *corridor_scan((0.0, 0.0, 0.0), bear))
+    pts = np.ascontiguousarray(m._pts)
+    n = m.process(0.1, *corridor_scan((0.0, 0.0, 0.0), bear)).n_points
+    start = np.array([0.137, 0.04, 0.01])  # off along the corridor, across it and in heading
+    pose = np.zeros(3)
+    stats = np.zeros(kernels.ST_SIZE + 3)
+    it = np.array([5, 5, 10], dtype=np.int64)
+    g = m.map
+    kernels.match_levels(g.values, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
+                         3.0, 0.2, 0.01, 0.0, pose, stats)
+    h = stats[:9].reshape(3, 3)[:2, :2]
+    ev = np.linalg.eigvalsh(h)
+    ratio = ev[0] / ev[1]
+    assert ratio < 0.3  # weak along the corridor (only the quantised wall cells and the far ends hold x)
+    kernels.match_levels(g.values, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
+                         3.0, 0.2, 0.01, 2 * ratio, pose, stats)
+    held = abs(pose[0] - start[0])
+    assert held < 0.005  # (the weak eigenvector is a little off x: the quantised walls)
+    assert abs(pose[1]) < 0.5 * start[1] and abs(pose[2]) < math.radians(0.5)  # pulled towards the walls
+    # with the subspace step switched off the step follows the weak information along the corridor
+    # (here the quantised wall cells of the same scan, which lead back to x = 0; in a real corridor
+    # the drift of the map): the test shows which of the two the kernel does, not which is better
+    kernels.match_levels(g.values, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
+                         3.0, 0.2, 0.01, 0.0, pose, stats)
+    slid = abs(pose[0] - start[0])
+    print(f"corridor: along-corridor move {held * 100:.2f} cm with the subspace step, {slid * 100:.2f} cm without")
+    assert slid > 3 * held and slid > 0.01
+
+
+def test_velocity_model_is_a_differential_drive_with_bounded_speed():
+    """The constant-velocity model takes no sideways velocity and never more than the limits,
+    so one wrong match cannot launch the next predictions."""
+    p = params(max_speed_mps=1.0, max_turn_radps=2.0)
+    m = ScanMatcher(p)
+    assert m._measured_velocity((0.5, 0.5, 0.0), 0.1) == pytest.approx((1.0, 0.0, 0.0))  # 5 m/s clamped, no vy
+    assert m._measured_velocity((0.0, 0.0, 1.0), 0.1)[2] == pytest.approx(2.0)
+    vx, vy, w = m._measured_velocity((0.05 * math.cos(0.05), 0.05 * math.sin(0.05), 0.1), 0.1)
+    assert (vx, vy, w) == pytest.approx((0.5, 0.0, 1.0))  # an arc: speed along the chord
+    free = ScanMatcher(params(nonholonomic_prediction=False, max_speed_mps=10.0))
+    assert free._measured_velocity((0.1, 0.2, 0.0), 0.1) == pytest.approx((1.0, 2.0, 0.0))

@@ -1,6 +1,9 @@
 """The ``lidar`` service over a real zenoh session on loopback: the driver on the emulator's pty
 publishes ``scan`` to a remote subscriber; health shows the device, the counters, an unplugged
-device and a device that stays in Error."""
+device and a device that stays in Error. Stopping the service (cancel run, then stop(), as the
+supervisor does) takes well under 0.5 s, also when the cancellation lands in the same loop step
+in which a read of the scan stream completes (the race that made Python 3.11's wait_for swallow
+it, and the daemon wait its 3 s stop timeout)."""
 
 from __future__ import annotations
 
@@ -15,6 +18,8 @@ import structlog
 from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
+from amrd.drivers.rplidar import RPLidarDriver
+from amrd.drivers.serial import open_serial
 from amrd.messages import LaserScan
 from amrd.protocol import rplidar as P
 from amrd.service import HealthCounters, ServiceContext
@@ -104,3 +109,120 @@ async def test_lidar_service_degrades_with_a_clear_reason_when_the_device_stays_
                 assert emu.stats.resets == 1 and emu.stats.scans_started == 0
         finally:
             bus.close()
+
+
+STOP_LIMIT_S = 0.5
+
+
+class _RecordingBus:
+    """The one bus call the lidar service makes; no zenoh needed to time its stop."""
+
+    def __init__(self) -> None:
+        self.scans = 0
+
+    def publish(self, topic: str, msg) -> None:
+        assert topic == "scan"
+        self.scans += 1
+
+
+class CancelWhenDataIsReady:
+    """A real serial port whose ``read`` hands back a future; once ``arm(task)`` was called, the
+    next read completes and ``task`` is cancelled in the same callback, before the reader could
+    resume. ``asyncio.wait_for`` of Python 3.11 then returned the data and dropped the
+    cancellation (CPython gh-86296): a scan stream completes a read every few ms, so a daemon
+    stop hit this window now and then."""
+
+    def __init__(self, port) -> None:
+        self._port = port
+        self._target: asyncio.Task | None = None
+        self.fired = False
+
+    def __getattr__(self, name):  # name, write, drain, reset_input, close, is_open
+        return getattr(self._port, name)
+
+    def arm(self, task: asyncio.Task) -> None:
+        self._target = task
+
+    def read(self, max_bytes: int = 4096) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+
+        async def pump() -> None:
+            try:
+                data = await self._port.read(max_bytes)
+            except BaseException as exc:  # SerialClosed, or this pump cancelled with ``fut``
+                if not fut.done() and not isinstance(exc, asyncio.CancelledError):
+                    fut.set_exception(exc)
+                return
+            if fut.done():
+                return
+            fut.set_result(data)
+            if self._target is not None:
+                target, self._target = self._target, None
+                target.cancel()
+                self.fired = True
+
+        pump_task = loop.create_task(pump())
+        fut.add_done_callback(lambda f: pump_task.cancel() if f.cancelled() else None)
+        return fut
+
+
+async def _stop_like_the_supervisor(svc: LidarService, task: asyncio.Task) -> float:
+    """Cancel run(), wait for it, then stop(); the wall time of the whole stop."""
+    t0 = time.monotonic()
+    task.cancel()
+    done, _ = await asyncio.wait({task}, timeout=3.0)
+    assert done, f"run() still running {time.monotonic() - t0:.2f} s after its cancellation"
+    assert task.cancelled(), f"run() ended with {task.exception()!r} instead of the cancellation"
+    await asyncio.wait_for(svc.stop(), timeout=3.0)
+    return time.monotonic() - t0
+
+
+def _bare_service(config, bus, clock, **extras) -> LidarService:
+    ctx = ServiceContext("lidar", config, bus, clock, structlog.get_logger("test"), HealthCounters(), extras)
+    return LidarService(ctx)
+
+
+async def test_stopping_the_lidar_service_takes_under_half_a_second():
+    bus = _RecordingBus()
+    async with running_emulator() as emu:
+        config = config_from_dict({"services": ["lidar"], "lidar": fast_lidar_config(emu.path).model_dump()})
+        for delay in (0.0, 0.05, 0.37, 0.8):  # connecting, querying the device, scanning
+            svc = _bare_service(config, bus, Clock())
+            await svc.start()
+            task = asyncio.get_running_loop().create_task(svc.run())
+            await asyncio.sleep(delay)
+            took = await _stop_like_the_supervisor(svc, task)
+            assert took < STOP_LIMIT_S, f"stop after {delay} s of running took {took:.3f} s"
+            assert svc.driver.status.state == "closed"
+        await asyncio.sleep(0.1)  # the emulator reads what the last session sent on its way out
+        assert bus.scans > 0 and emu.motor_pwm == 0 and not emu.scanning
+
+
+async def test_a_cancellation_landing_with_a_completed_read_still_stops_the_service_at_once():
+    bus = _RecordingBus()
+    clock = Clock()
+    async with running_emulator() as emu:
+        cfg = fast_lidar_config(emu.path)
+        ports: list[CancelWhenDataIsReady] = []
+
+        async def open_racy(path: str, baudrate: int):
+            ports.append(CancelWhenDataIsReady(await open_serial(path, baudrate)))
+            return ports[-1]
+
+        config = config_from_dict({"services": ["lidar"], "lidar": cfg.model_dump()})
+        driver = RPLidarDriver(cfg, clock, open_port=open_racy)
+        svc = _bare_service(config, bus, clock, lidar_driver=driver)
+        await svc.start()
+        task = asyncio.get_running_loop().create_task(svc.run())
+        await _until(lambda: bus.scans >= 2, 5, "scans")
+        t0 = time.monotonic()
+        ports[-1].arm(task)
+        await _until(lambda: ports[-1].fired, 2, "a completed read")
+        done, _ = await asyncio.wait({task}, timeout=STOP_LIMIT_S)
+        assert done and task.cancelled(), "run() went on scanning after a cancellation that came with data"
+        await asyncio.wait_for(svc.stop(), timeout=3.0)
+        assert time.monotonic() - t0 < STOP_LIMIT_S
+        assert driver.status.state == "closed" and not ports[-1].is_open
+        await asyncio.sleep(0.1)
+        assert emu.motor_pwm == 0 and not emu.scanning

@@ -24,7 +24,7 @@ import asyncio
 import dataclasses
 import math
 import time
-from typing import AsyncIterator, Awaitable, Callable, Protocol
+from typing import AsyncIterator, Awaitable, Callable, Protocol, TypeVar
 
 import numpy as np
 
@@ -33,6 +33,21 @@ from ..config.lidar import LidarConfig
 from ..messages import LaserScan
 from ..protocol import rplidar as P
 from .serial import SerialClosed, SerialPort, open_serial
+
+T = TypeVar("T")
+
+
+async def _within(aw: Awaitable[T], timeout_s: float) -> T:
+    """``await aw`` for at most ``timeout_s`` wall seconds (``TimeoutError`` after that).
+
+    Not ``asyncio.wait_for``: on Python 3.11 it *swallows a cancellation* that arrives in the
+    same loop iteration in which the awaited read completes (it returns the data instead,
+    CPython gh-86296, fixed in 3.12). A scan stream completes a read every few milliseconds, so a
+    cancelled ``run()`` of the lidar service kept scanning until the supervisor's stop timeout.
+    ``asyncio.timeout`` tells its own cancellation from an outside one and re-raises the latter.
+    """
+    async with asyncio.timeout(timeout_s):
+        return await aw
 
 
 class LidarError(Exception):
@@ -226,7 +241,7 @@ class RPLidarLink:
         if left <= 0:
             raise LidarTimeout(f"{self.port.name}: no answer within {self.timeout_s:g} s")
         try:
-            self._rx += await asyncio.wait_for(self.port.read(4096), timeout=left)
+            self._rx += await _within(self.port.read(4096), left)
         except asyncio.TimeoutError:
             raise LidarTimeout(f"{self.port.name}: no answer within {self.timeout_s:g} s") from None
 
@@ -288,7 +303,7 @@ class RPLidarLink:
         if self._rx:
             return self.take_buffered()
         try:
-            return await asyncio.wait_for(self.port.read(8192), timeout=self.clock.clock_to_wall(timeout_s))
+            return await _within(self.port.read(8192), self.clock.clock_to_wall(timeout_s))
         except asyncio.TimeoutError:
             raise LidarTimeout(f"{self.port.name}: no scan data for {timeout_s:g} s") from None
 
@@ -317,7 +332,7 @@ class RPLidarLink:
             if left <= 0:
                 break
             try:
-                drained += await asyncio.wait_for(self.port.read(4096), timeout=left)
+                drained += await _within(self.port.read(4096), left)
             except asyncio.TimeoutError:
                 break
         self.port.reset_input()
@@ -467,7 +482,7 @@ class RPLidarDriver:
             try:
                 link.send(P.encode_request(P.Cmd.STOP))
                 link.send(P.request_motor_pwm(0))
-                await asyncio.wait_for(port.drain(), timeout=0.5)
+                await _within(port.drain(), 0.5)
             except (SerialClosed, OSError, asyncio.TimeoutError):
                 pass
         port.close()

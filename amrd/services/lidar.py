@@ -25,6 +25,7 @@ from ..service import Service
 
 class LidarService(Service):
     kind = "lidar"
+    STOP_TIMEOUT_S = 1.0  # the driver's own shutdown gives the STOP/motor-off write 0.5 s
 
     async def start(self) -> None:
         # compile (or load from the numba cache) the capsule kernel before READY, off the loop
@@ -90,9 +91,14 @@ class LidarService(Service):
         self.log.error("lidar_unusable", reason=reason)
 
     async def stop(self) -> None:
+        # run() has normally been cancelled already and its generator closed the port (STOP,
+        # motor off); this covers a stop() without a run() and a driver given in ctx.extras.
+        # asyncio.timeout, not wait_for: on Python 3.11 wait_for can swallow a cancellation
+        # (see amrd.drivers.rplidar._within).
         driver = getattr(self, "driver", None)
         if driver is not None:
             try:
-                await asyncio.wait_for(driver.close(), timeout=2.0)
-            except (asyncio.TimeoutError, OSError):
-                pass
+                async with asyncio.timeout(self.STOP_TIMEOUT_S):
+                    await driver.close()
+            except (TimeoutError, OSError) as exc:
+                self.log.warning("lidar_close_failed", error=f"{type(exc).__name__}: {exc}")

@@ -6,12 +6,18 @@ MCU emulator -> physics. The ground truth is read only here, for the assertions.
 
 1. In-process (the same code path as ``amrd sim --goal``): arrival within T of the goal
    (3.8, 2.8) in the seed room, and the true footprint never touched an obstacle -- checked on
-   every physics step by the physics, and re-checked here on the whole truth history.
+   every physics step by the physics, and re-checked here on the whole truth history. The same
+   drive proves AMCL's accuracy criteria (issue 5) through the pipeline: every ``amcl/pose``
+   against the truth at its stamp (interpolated in the world's truth history) -- mean position
+   error <= 3 cm, mean heading error <= 1 deg, and the 95 % covariance ellipse (chi-square 2 dof,
+   5.991, on the x-y block) contains the true position on at least 90 % of the updates.
 2. ``amrd sim --goal 3.8 2.8`` as a subprocess with 10 % of the I2C bytes corrupted and UART
    corruption on: exit status 0 and the result paragraph.
 """
 
 import argparse
+import asyncio
+import contextlib
 import math
 import os
 import re
@@ -20,11 +26,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 GOAL = (3.8, 2.8)
 DRIVE_TIMEOUT_S = 90.0  # sim seconds after the goal was accepted
+CHI2_2DOF_95 = 5.991
 
 
 def free_port() -> int:
@@ -43,12 +51,53 @@ def sim_args(**kw) -> argparse.Namespace:
     return ns
 
 
+def amcl_accuracy(poses, world) -> dict:
+    """Each AMCL pose against the truth at its stamp: mean position / heading error and the share
+    of updates whose 95 % x-y covariance ellipse contains the true position."""
+    from amrd.geometry import wrap_angle
+
+    hist = world.history
+    pos, head, nees, std, inside, outside_history = [], [], [], [], 0, 0
+    for p in poses:
+        truth = hist.pose_at(p.stamp)  # None after the newest sample: not guessed
+        if truth is None:
+            outside_history += 1
+            continue
+        tx, ty, tth = truth
+        d = np.array([tx - p.x, ty - p.y])
+        pos.append(math.hypot(*d))
+        head.append(abs(wrap_angle(p.theta - tth)))
+        cov = np.asarray(p.covariance, dtype=np.float64)[:2, :2]
+        std.append(math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov)[-1]))))
+        try:
+            m2 = float(d @ np.linalg.solve(cov, d))  # squared Mahalanobis distance (NEES, 2 dof)
+        except np.linalg.LinAlgError:  # a singular covariance contains nothing but its mean
+            m2 = math.inf
+        nees.append(m2)
+        inside += m2 <= CHI2_2DOF_95
+    n = len(pos)
+    if n == 0:
+        return {"n": 0, "mean_pos_m": math.inf, "mean_heading_deg": math.inf, "inside_95": 0.0,
+                "text": f"AMCL: no amcl/pose with a truth at its stamp ({len(poses)} received)"}
+    pos_a, head_a = np.array(pos), np.degrees(np.array(head))
+    out = {"n": n, "mean_pos_m": float(pos_a.mean()), "mean_heading_deg": float(head_a.mean()),
+           "inside_95": inside / n}
+    out["text"] = (f"AMCL through the pipeline: {n} updates ({outside_history} without truth); position error "
+                   f"mean {100 * out['mean_pos_m']:.2f} cm, p95 {100 * np.percentile(pos_a, 95):.2f} cm, max "
+                   f"{100 * pos_a.max():.2f} cm; heading error mean {out['mean_heading_deg']:.2f} deg, max "
+                   f"{head_a.max():.2f} deg; true position inside the 95 % ellipse on {100 * out['inside_95']:.1f} % "
+                   f"of the updates (largest position std dev median {100 * np.median(std):.1f} cm; NEES median "
+                   f"{np.median(nees):.2f}, 1.39 if the covariance were exact)")
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(150)
 async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
     from amrd.cli import sim as sim_cli
     from amrd.clock import Clock
     from amrd.daemon import Daemon
+    from amrd.messages.types import Pose
     from amrd.sim.world import SimWorld
 
     args = sim_args()
@@ -58,13 +107,30 @@ async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
     try:
         extras = world.prepare(config)
         daemon = Daemon(config, clock=clock, extras=extras)
+        amcl_poses: list = []
         try:
             await daemon.start()
-            result = await sim_cli.drive_to_goal(daemon.bus, clock, world, args, daemon.health)
+            amcl_sub = daemon.bus.subscribe("amcl/pose", Pose, maxsize=4096)  # every update, none dropped
+
+            async def record() -> None:
+                async for p in amcl_sub:
+                    amcl_poses.append(p)
+
+            recorder = asyncio.ensure_future(record())
+            try:
+                result = await sim_cli.drive_to_goal(daemon.bus, clock, world, args, daemon.health)
+                await clock.sleep(0.3)  # the updates of the last scans still on their way
+            finally:
+                recorder.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await recorder
+                amcl_sub.close()
         finally:
             await daemon.stop()
         paragraph = sim_cli.result_paragraph(result, world, clock, args.goal, config)
         print(paragraph)
+        accuracy = amcl_accuracy(amcl_poses, world)
+        print(accuracy["text"])
         assert result.code == sim_cli.EXIT_REACHED, paragraph
         st = world.state
         T = config.tracker.threshold_m
@@ -80,6 +146,11 @@ async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
         assert world.physics.distance_m > math.hypot(*GOAL)  # it went round the obstacle
         errs = [e for _, e, _ in result.samples if math.isfinite(e)]
         assert errs and sum(errs) / len(errs) < 0.05, "mean localization error (robot belief vs truth)"
+        # AMCL's accuracy criteria (issue 5) on the same drive
+        assert accuracy["n"] >= 100, accuracy["text"]  # the filter updated all along the route
+        assert accuracy["mean_pos_m"] <= 0.03, accuracy["text"]
+        assert accuracy["mean_heading_deg"] <= 1.0, accuracy["text"]
+        assert accuracy["inside_95"] >= 0.90, accuracy["text"]
     finally:
         world.close()
 

@@ -1,0 +1,187 @@
+"""AMCL's recovery criteria (issue 5) through the whole simulated robot, not on synthetic data:
+LiDAR emulator -> pty -> RPLIDAR driver -> scan matcher (virtual odometry) -> AMCL, the motors
+driven by ``cmd/wheels`` -> i2c_writer -> simulated I2C -> MCU emulator -> physics. The planner
+and the controller are left out so the test alone commands the wheels: a turn in place at a pose
+whose footprint clears every obstacle at every heading, so the robot keeps moving (and AMCL
+keeps updating) without a path and without ever touching anything.
+
+1. Kidnapped robot: localized at the start, the true robot is teleported by 2 m and 90 degrees
+   while it turns; with recovery on (config defaults) the estimate is back within 0.2 m of the
+   truth, and stays there, in under 10 s of driving.
+2. Global localization: AMCL starts with a wrong prior; after the ``amcl/global_localization``
+   query it has converged (error below 0.2 m, and staying there) within 20 filter updates.
+
+Errors are taken against the truth at each ``amcl/pose`` stamp (the world's truth history,
+interpolated); the truth is read only here, for the assertions.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import socket
+
+import pytest
+
+from amrd.clock import Clock
+from amrd.config import load_config
+from amrd.daemon import Daemon
+from amrd.geometry import wrap_angle
+from amrd.messages.types import Pose, WheelCommand
+from amrd.sim.world import SimWorld, resolve_data_path
+
+# the robot's services without planner and controller: the test drives the wheels
+SERVICES = ["sim_world", "map_server", "lidar", "scan_matcher", "amcl", "uart_reader", "i2c_writer"]
+# footprint clearance >= 0.45 m at every heading at both poses (RobotPhysics.contact), 2.01 m apart
+KIDNAP_FROM = (0.5, 0.6, 0.0)
+KIDNAP_TO_XY = (0.7, 2.6)
+TURN_DC_PCT = 18.0  # wheel speed 0.22 m/s by the duty-cycle model, about 1.1 rad/s in place
+SEED = 1
+RECOVERED_M = 0.2
+STAY_UPDATES = 5  # "back" means within RECOVERED_M on this many consecutive updates, not a fly-by
+
+
+def sim_config(port: int, start, prior):
+    cfg = load_config(resolve_data_path("etc/sim.yaml"))
+    cfg.services = list(SERVICES)
+    cfg.bus.listen = [f"tcp/127.0.0.1:{port}"]
+    cfg.logging.level = "warning"
+    cfg.sim.seed = SEED
+    cfg.amcl.seed = SEED
+    cfg.sim.start.x_m, cfg.sim.start.y_m, cfg.sim.start.theta_rad = start
+    ip = cfg.amcl.initial_pose
+    ip.x_m, ip.y_m, ip.theta_rad = prior
+    return cfg
+
+
+class AmclRecorder:
+    """Every ``amcl/pose`` with the truth at its stamp: (stamp, position error, heading error)."""
+
+    def __init__(self, bus, world) -> None:
+        self.world = world
+        self.rows: list[tuple[float, float, float]] = []
+        self.t_valid = -math.inf  # truth before this stamp is unknown (a teleport cleared it)
+        self._sub = bus.subscribe("amcl/pose", Pose, maxsize=256)
+        self._task = asyncio.ensure_future(self._run())
+
+    async def _run(self) -> None:
+        async for p in self._sub:
+            if p.stamp < self.t_valid:
+                continue  # the scan was taken before the kidnapping; its truth is gone
+            tx, ty, tth = self.world.pose_at(p.stamp)
+            self.rows.append((p.stamp, math.hypot(p.x - tx, p.y - ty), abs(wrap_angle(p.theta - tth))))
+
+    async def close(self) -> None:
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        self._sub.close()
+
+
+def converged_index(errors: list[float], limit: float, stay: int) -> int | None:
+    """Index of the first update from which ``stay`` consecutive errors are below ``limit``."""
+    for i in range(len(errors) - stay + 1):
+        if all(e < limit for e in errors[i:i + stay]):
+            return i
+    return None
+
+
+async def turn(bus, clock, seconds: float, until=None) -> None:
+    """Turn in place (left) for ``seconds`` of sim time, or until ``until()`` is true; commands at
+    20 Hz (the MCU stops the motors when commands stop)."""
+    t_end = clock.now() + seconds
+    while clock.now() < t_end and not (until is not None and until()):
+        bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=TURN_DC_PCT, dc_left=-TURN_DC_PCT))
+        await clock.sleep(0.05)
+
+
+async def run_in_sim(start, prior, scenario):
+    port = _free_port()
+    cfg = sim_config(port, start, prior)
+    clock = Clock(cfg.sim.time_scale)
+    world = SimWorld(cfg, clock)
+    try:
+        daemon = Daemon(cfg, clock=clock, extras=world.prepare(cfg))
+        try:
+            await daemon.start()
+            rec = AmclRecorder(daemon.bus, world)
+            try:
+                return await scenario(daemon, clock, world, rec)
+            finally:
+                await rec.close()
+        finally:
+            await daemon.stop()
+    finally:
+        world.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(90)
+async def test_kidnapped_robot_is_found_again_within_10_s_of_driving():
+    async def scenario(daemon, clock, world, rec):
+        bus = daemon.bus
+        # localized at the start: a few updates close to the truth while turning
+        await asyncio.wait_for(turn(bus, clock, 20.0, until=lambda: len(rec.rows) >= 10 and
+                                    all(e < 0.05 for _, e, _ in rec.rows[-5:])), 30.0)
+        before = [e for _, e, _ in rec.rows]
+        assert len(before) >= 10 and max(before[-5:]) < 0.05, f"not localized before the kidnapping: {before[-10:]}"
+        x0, y0, th0 = world.state.pose
+        target = (KIDNAP_TO_XY[0], KIDNAP_TO_XY[1], wrap_angle(th0 + math.pi / 2))
+        world.teleport(target)
+        t_kidnap = world.time
+        rec.t_valid = t_kidnap
+        n_before = len(rec.rows)
+        jump = math.hypot(target[0] - x0, target[1] - y0)
+        assert jump >= 1.95 and world.physics.contact(margin_m=0.5).clearance_m > 0.3
+        await asyncio.wait_for(turn(bus, clock, 12.0), 30.0)
+        assert world.physics.collision_events == 0
+        after = [r for r in rec.rows[n_before:] if r[0] >= t_kidnap]
+        return jump, t_kidnap, after
+
+    jump, t_kidnap, after = await run_in_sim(KIDNAP_FROM, KIDNAP_FROM, scenario)
+    errs = [e for _, e, _ in after]
+    i = converged_index(errs, RECOVERED_M, STAY_UPDATES)
+    t_rec = after[i][0] - t_kidnap if i is not None else math.inf
+    print(f"kidnapped by {jump:.2f} m and 90 deg: {len(after)} updates in 12 s after it; "
+          f"back within {RECOVERED_M} m after {t_rec:.2f} s of driving ({i} updates); "
+          f"errors at 0/25/50/75/100 % of the run: "
+          f"{[round(errs[int(k * (len(errs) - 1))], 3) for k in (0, .25, .5, .75, 1)] if errs else []}")
+    assert len(after) >= 20, "AMCL stopped updating after the kidnapping"
+    assert errs[0] > 1.0, "the first update after the kidnapping already knew the new pose?"
+    assert i is not None and t_rec < 10.0, f"not back within {RECOVERED_M} m in 10 s: errors {errs}"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(90)
+async def test_global_localization_from_a_wrong_prior_converges_within_20_updates():
+    start = (0.5, 0.6, 0.3)
+    wrong_prior = (3.6, 2.0, math.pi)  # 3.4 m and 160 deg away
+
+    async def scenario(daemon, clock, world, rec):
+        bus = daemon.bus
+        await asyncio.wait_for(turn(bus, clock, 20.0, until=lambda: len(rec.rows) >= 3), 30.0)
+        assert min(e for _, e, _ in rec.rows) > 1.0, "the wrong prior was not wrong"
+        reply = await bus.query("amcl/global_localization", {}, timeout=10.0)
+        assert reply == {"ok": True}, reply
+        t_query = clock.now()
+        n0 = len(rec.rows)
+        await asyncio.wait_for(turn(bus, clock, 15.0, until=lambda: len(rec.rows) >= n0 + 30), 30.0)
+        assert world.physics.collision_events == 0
+        # the first poses after the reply may come from scans taken before it
+        return [r for r in rec.rows[n0:] if r[0] >= t_query]
+
+    after = await run_in_sim(start, wrong_prior, scenario)
+    errs = [e for _, e, _ in after]
+    i = converged_index(errs, RECOVERED_M, STAY_UPDATES)
+    print(f"global localization: {len(after)} updates after the query; error below {RECOVERED_M} m "
+          f"(for {STAY_UPDATES} updates) from update {None if i is None else i + 1}; first errors "
+          f"{[round(e, 2) for e in errs[:25]]}")
+    assert len(after) >= 25, "too few filter updates after the query"
+    assert i is not None and i + 1 <= 20, f"no convergence within 20 updates: errors {errs}"

@@ -70,6 +70,7 @@ def test_distance_field_is_the_exact_euclidean_transform(shape, density):
 def test_distance_field_without_obstacles_saturates_and_bad_input_is_refused():
     d = distance_field(np.zeros((5, 7), bool), 0.1, max_dist=2.0)
     assert np.all(d == pytest.approx(2.0))
+    assert np.all(np.isinf(distance_field(np.zeros((5, 7), bool), 0.1)))  # unsaturated: nothing is near
     with pytest.raises(ValueError, match="non-empty 2-D"):
         distance_field(np.zeros((0, 3), bool), 0.1)
     with pytest.raises(ValueError, match="non-empty 2-D"):

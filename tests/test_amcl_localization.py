@@ -17,6 +17,7 @@ import pytest
 
 from amrd.amcl import Amcl, LikelihoodField, warm_up
 from amrd.amcl import kernels as K
+from amrd.maps import distance as D
 from amrd.amcl.evaluation import (
     DriftingOdometry,
     NoisyLidar,
@@ -197,7 +198,7 @@ def test_a_map_change_rebuilds_the_field_and_keeps_tracking(room):
 
 def test_warm_up_compiles_every_kernel_for_the_production_types(room):
     warm_up()
-    kernels = [K.sample_motion, K.weigh_particles, K.kld_resample, K.cluster_estimate, K.distance_tables]
+    kernels = [K.sample_motion, K.weigh_particles, K.kld_resample, K.cluster_estimate, D.tabulate_distances]
     before = [len(k.signatures) for k in kernels]
     assert all(b >= 1 for b in before)
     amcl = Amcl(AmclConfig(seed=61), MOUNT, seed=61)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from amrd.maps import load_map
+from amrd.maps.distance import DistanceError, squared_distance_transform
 from amrd.planning import FREE, INFLATED, OBSTACLE, UNKNOWN, InflationError, classify_grid, classify_image, inflate
-from amrd.planning.inflation import occupancy_threshold_pct, squared_distance_transform
+from amrd.planning.inflation import occupancy_threshold_pct
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -89,6 +90,34 @@ def test_distance_transform_exact_and_empty():
         for c in range(23):
             assert d2[r, c] == pytest.approx(np.min((pts[:, 0] - r) ** 2 + (pts[:, 1] - c) ** 2))
     assert np.all(np.isinf(squared_distance_transform(np.zeros((3, 4), dtype=bool))))
+
+
+@pytest.mark.parametrize("max_cells", [0, 1, 3, 6])
+def test_saturated_distance_transform_is_exact_up_to_the_cap_and_inf_beyond(max_cells):
+    rng = np.random.default_rng(7 + max_cells)
+    src = rng.random((29, 41)) < 0.01
+    src[3, 5] = True
+    pts = np.argwhere(src)
+    rr, cc = np.mgrid[0:29, 0:41]
+    brute = ((rr[..., None] - pts[:, 0]) ** 2 + (cc[..., None] - pts[:, 1]) ** 2).min(-1).astype(np.float64)
+    want = np.where(brute <= max_cells * max_cells, brute, np.inf)
+    got = squared_distance_transform(src, max_cells=max_cells)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, want)
+    assert np.all(np.isinf(squared_distance_transform(np.zeros((4, 3), dtype=bool), max_cells=max_cells)))
+
+
+@pytest.mark.parametrize("call,match", [
+    (lambda: squared_distance_transform(np.zeros(5, dtype=bool)), "non-empty 2-D"),
+    (lambda: squared_distance_transform(np.zeros((0, 4), dtype=bool)), "non-empty 2-D"),
+    (lambda: squared_distance_transform(np.zeros((3, 3), dtype=np.float32)), "boolean"),
+    (lambda: squared_distance_transform(np.zeros((3, 3), dtype=bool), max_cells=-1), "max_cells"),
+    (lambda: squared_distance_transform(np.zeros((3, 3), dtype=bool), max_cells=2.5), "max_cells"),
+])
+def test_distance_transform_bad_inputs_name_the_problem(call, match):
+    with pytest.raises(DistanceError, match=match):
+        call()
+
 
 
 def test_unknown_is_a_source_unless_configured_free():

@@ -17,8 +17,8 @@ import math
 
 import numpy as np
 
+from ..maps.distance import DistanceError, distances_into, obstacle_mask, tabulate_distances
 from ..maps.grid import OccupancyGrid
-from .kernels import distance_tables
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,33 +53,32 @@ class FieldParams:
 
 def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, params: FieldParams | None,
             surface: bool):
-    occ = np.ascontiguousarray(occupied, dtype=np.uint8)
-    if occ.ndim != 2 or occ.size == 0:
-        raise ValueError(f"occupied mask must be a non-empty 2-D array, got shape {occ.shape}")
-    h, w = occ.shape
+    try:
+        occ = obstacle_mask(occupied, "occupied mask")
+    except DistanceError as exc:
+        raise ValueError(str(exc)) from None
     if max_dist is None:  # exact and unsaturated: no tables, sqrt per cell
         if surface:
             raise ValueError("a surface distance field needs max_dist")
-        dist = np.zeros(occ.shape, dtype=np.float32)
-        empty = np.empty(0, dtype=np.float32)
-        distance_tables(occ, h + w, empty, empty, dist, dist, float(resolution))
+        dist = np.empty(occ.shape, dtype=np.float32)
+        distances_into(occ, -1, False, float(resolution), dist)
         return dist, None
     max_cells = int(math.ceil(max_dist / resolution)) + 1
     d2 = np.arange(max_cells * max_cells + 1, dtype=np.float64)
     lut_dist = np.sqrt(d2) * resolution
     if surface:
         lut_dist = np.maximum(lut_dist - 0.5 * resolution, 0.0)
-    if max_dist is not None:
-        np.minimum(lut_dist, max_dist, out=lut_dist)
-    lut_logpz = params.log_pz(lut_dist) if params is not None else np.zeros_like(lut_dist)
-    lut_dist32, lut_logpz32 = lut_dist.astype(np.float32), lut_logpz.astype(np.float32)
-    dist = np.zeros(occ.shape, dtype=np.float32)
-    logpz = np.full(occ.shape, lut_logpz32[0], dtype=np.float32)
-    distance_tables(occ, max_cells, lut_dist32, lut_logpz32, dist, logpz, 1.0)  # the cells outside walls
+    np.minimum(lut_dist, max_dist, out=lut_dist)
+    columns = [lut_dist] if params is None else [lut_dist, params.log_pz(lut_dist)]
+    lut = np.ascontiguousarray(np.stack(columns, axis=1), dtype=np.float32)  # (T, 1 or 2)
+    # one block, so the distance and log-p tables are each a contiguous H x W view
+    tables = np.empty((lut.shape[1],) + occ.shape, dtype=np.float32)
+    tables[:] = lut[0][:, None, None]  # the obstacle cells, when no surface pass overwrites them
+    tabulate_distances(occ, max_cells, lut, tables)  # the cells outside walls
     if surface and occ.any():
         # inside the walls: distance to the free side, so the field is symmetric about the surface
-        distance_tables(np.ascontiguousarray(occ ^ 1), max_cells, lut_dist32, lut_logpz32, dist, logpz, 1.0)
-    return dist, logpz
+        tabulate_distances(np.ascontiguousarray(occ ^ 1), max_cells, lut, tables)
+    return tables[0], (tables[1] if params is not None else None)
 
 
 def distance_field(occupied: np.ndarray, resolution: float, max_dist: float | None = None, *,
@@ -87,7 +86,7 @@ def distance_field(occupied: np.ndarray, resolution: float, max_dist: float | No
     """Exact Euclidean distance (m) from every cell centre to the nearest occupied cell centre.
 
     ``occupied``: bool/uint8 H x W. Saturates at ``max_dist``; with ``max_dist=None`` it is the
-    plain exact transform (a map without any obstacle gets 1e10 cells). float32, 0 on obstacles.
+    plain exact transform (+inf everywhere on a map without any obstacle). float32, 0 on obstacles.
 
     ``surface=True`` gives the distance to the obstacle *surface* instead: half a cell less for
     cells outside the obstacles, and for the obstacle cells their distance to the free side less

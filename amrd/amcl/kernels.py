@@ -1,11 +1,8 @@
 """Compiled kernels of the particle filter (numba, ``cache=True, nogil=True``).
 
-Five kernels (plus small helpers they call), each run once per filter step (the distance
-transform once, or twice, per map):
+Four kernels (plus small helpers they call), each run once per filter step. The likelihood
+field's distance transform (once or twice per map) is the shared one of ``amrd.maps.distance``.
 
-``distance_tables``    exact Euclidean distance transform (Meijster column sweeps, Felzenszwalb
-                       lower envelope along rows, O(cells)) straight into the distance and
-                       log-likelihood tables.
 ``sample_motion``      odometry motion model (Thrun et al., Probabilistic Robotics, table 5.6)
                        applied to every particle with pre-drawn standard normals.
 ``weigh_particles``    likelihood-field measurement update: projects the beam endpoints of every
@@ -29,104 +26,7 @@ import math
 import numpy as np
 from numba import njit
 
-_BIG = 1.0e20  # "no obstacle in this line" in the distance transform
 _EMPTY = np.int64(-1)
-
-
-# --------------------------------------------------------------------------------------------
-# distance transform
-# --------------------------------------------------------------------------------------------
-@njit(cache=True, nogil=True)
-def _lower_envelope_1d(f, n, out, v, z):
-    """1-D squared distance transform of the sampled function f[0:n] (Felzenszwalb 2012)."""
-    k = -1
-    for q in range(n):
-        fq = f[q]
-        if fq >= _BIG:
-            continue  # an infinite parabola never belongs to the envelope
-        if k < 0:
-            k = 0
-            v[0] = q
-            z[0] = -np.inf
-            z[1] = np.inf
-            continue
-        while True:
-            p = v[k]
-            s = ((fq + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
-            if s <= z[k]:
-                k -= 1
-                if k < 0:
-                    break
-            else:
-                break
-        k += 1
-        v[k] = q
-        z[k] = s if k > 0 else -np.inf
-        z[k + 1] = np.inf
-    if k < 0:
-        for q in range(n):
-            out[q] = _BIG
-        return
-    j = 0
-    for q in range(n):
-        while z[j + 1] < q:
-            j += 1
-        p = v[j]
-        out[q] = (q - p) * (q - p) + f[p]
-
-
-@njit(cache=True, nogil=True)
-def distance_tables(obstacle, max_cells, lut_dist, lut_logpz, dist_out, logpz_out, scale):
-    """Exact Euclidean distance transform of ``obstacle`` (uint8 H x W), saturated, tabulated.
-
-    Only the cells that are not ``obstacle`` are written (the caller fills the obstacle cells,
-    e.g. with a second pass on the complement).
-
-    Meijster's first phase (per-column distance to the nearest obstacle, two sweeps along rows,
-    contiguous in memory) then Felzenszwalb's lower envelope along each row. Column distances
-    are capped at ``max_cells + 1``: a capped value is still >= the saturation distance, so every
-    result below saturation is exact. The squared distance in cells d2 (an integer, clamped to
-    the LUT size - 1) indexes ``lut_dist`` / ``lut_logpz`` to fill ``dist_out`` / ``logpz_out``
-    (float32 H x W), so the Gaussian is evaluated once per distinct distance, not per cell.
-    With empty LUTs (an unsaturated transform) ``dist_out`` gets sqrt(d2) * ``scale`` instead.
-    """
-    h, w = obstacle.shape
-    cap = max_cells + 1
-    g = np.empty((h, w), dtype=np.int32)
-    for c in range(w):
-        g[0, c] = 0 if obstacle[0, c] else cap
-    for r in range(1, h):
-        for c in range(w):
-            if obstacle[r, c]:
-                g[r, c] = 0
-            else:
-                v = g[r - 1, c] + 1
-                g[r, c] = v if v < cap else cap
-    for r in range(h - 2, -1, -1):
-        for c in range(w):
-            v = g[r + 1, c] + 1
-            if v < g[r, c]:
-                g[r, c] = v
-    f = np.empty(w, dtype=np.float64)
-    d = np.empty(w, dtype=np.float64)
-    v = np.empty(w, dtype=np.int64)
-    z = np.empty(w + 1, dtype=np.float64)
-    top = lut_dist.shape[0] - 1
-    for r in range(h):
-        for c in range(w):
-            gv = g[r, c]
-            f[c] = _BIG if gv >= cap else float(gv) * float(gv)
-        _lower_envelope_1d(f, w, d, v, z)
-        for c in range(w):
-            if obstacle[r, c]:
-                continue
-            dc = d[c]
-            if top < 0:
-                dist_out[r, c] = math.sqrt(dc) * scale
-                continue
-            k = top if dc >= top else int(dc)
-            dist_out[r, c] = lut_dist[k]
-            logpz_out[r, c] = lut_logpz[k]
 
 
 # --------------------------------------------------------------------------------------------

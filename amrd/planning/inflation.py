@@ -8,7 +8,7 @@ Two rules:
   boundary. The square over-inflates along the diagonals by a factor sqrt(2).
 * ``round`` -- the better default: a cell is inflated when the Euclidean distance between its
   centre and the centre of the nearest obstacle cell is at most the robot radius (in cells), from
-  an exact Euclidean distance transform (Felzenszwalb & Huttenlocher 2012, separable, linear time).
+  the exact Euclidean distance transform of ``amrd.maps.distance`` (saturated at the radius).
 
 The result is a cost-class grid in the ``OccupancyGrid`` layout (row 0 at the origin):
 FREE 0, INFLATED 1 (the seed's dark grey boundary), OBSTACLE 2, UNKNOWN 3. Only FREE is traversable
@@ -20,7 +20,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from ..maps.distance import squared_distance_transform
 
 FREE = 0
 INFLATED = 1
@@ -120,84 +121,10 @@ def inflate_round(cls: np.ndarray, radius_cells: float) -> np.ndarray:
     out = cls.copy()
     if r == 0.0:
         return out
-    d2 = squared_distance_transform(_sources(cls))
+    # only distances up to the radius matter: the saturated transform is exact there and cheaper
+    d2 = squared_distance_transform(_sources(cls), max_cells=int(math.ceil(r)))
     out[(cls == FREE) & (d2 <= r * r + 1e-9)] = INFLATED
     return out
-
-
-def squared_distance_transform(sources: np.ndarray) -> np.ndarray:
-    """Exact squared Euclidean distance (in cells) from every cell to the nearest True cell.
-
-    With no source at all every distance is +inf.
-    """
-    s = np.asarray(sources, dtype=bool)
-    if s.ndim != 2:
-        raise InflationError(f"sources must be a 2-D boolean array, got shape {s.shape}")
-    f = np.where(s, 0.0, np.inf)
-    return _edt2d(np.ascontiguousarray(f))
-
-
-@njit(cache=True, nogil=True)
-def _edt1d(f, d, v, z, n):  # pragma: no cover - numba
-    # Lower envelope of parabolas rooted at (q, f[q]); f may hold +inf (no source).
-    k = -1
-    for q in range(n):
-        if f[q] == np.inf:
-            continue
-        if k < 0:
-            k = 0
-            v[0] = q
-            z[0] = -np.inf
-            z[1] = np.inf
-            continue
-        while True:
-            p = v[k]
-            s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * q - 2.0 * p)
-            if s <= z[k]:
-                k -= 1
-                if k < 0:
-                    break
-            else:
-                break
-        if k < 0:
-            k = 0
-            v[0] = q
-            z[0] = -np.inf
-            z[1] = np.inf
-            continue
-        k += 1
-        v[k] = q
-        z[k] = s
-        z[k + 1] = np.inf
-    if k < 0:
-        for q in range(n):
-            d[q] = np.inf
-        return
-    j = 0
-    for q in range(n):
-        while z[j + 1] < q:
-            j += 1
-        p = v[j]
-        d[q] = (q - p) * (q - p) + f[p]
-
-
-@njit(cache=True, nogil=True)
-def _edt_rows(f):  # pragma: no cover - numba
-    """The 1-D transform along every row of a C-contiguous array (unit-stride access)."""
-    h, w = f.shape
-    out = np.empty((h, w))
-    v = np.empty(w, dtype=np.int64)
-    z = np.empty(w + 1)
-    for r in range(h):
-        _edt1d(f[r], out[r], v, z, w)
-    return out
-
-
-def _edt2d(f: np.ndarray) -> np.ndarray:
-    # separable: along the columns (on the transpose, so both passes read memory in order),
-    # then along the rows of the result
-    cols = _edt_rows(np.ascontiguousarray(f.T))
-    return _edt_rows(np.ascontiguousarray(cols.T))
 
 
 def _check_cls(cls: np.ndarray) -> np.ndarray:

@@ -17,7 +17,6 @@ import pytest
 
 from amrd.amcl import Amcl, LikelihoodField, warm_up
 from amrd.amcl import kernels as K
-from amrd.maps import distance as D
 from amrd.amcl.evaluation import (
     DriftingOdometry,
     NoisyLidar,
@@ -26,6 +25,7 @@ from amrd.amcl.evaluation import (
     pose_errors,
 )
 from amrd.config.amcl import AmclConfig
+from amrd.maps import distance as D
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
 from amrd.sim.raycast import RayCaster

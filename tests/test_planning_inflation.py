@@ -8,7 +8,16 @@ import pytest
 
 from amrd.maps import load_map
 from amrd.maps.distance import DistanceError, squared_distance_transform
-from amrd.planning import FREE, INFLATED, OBSTACLE, UNKNOWN, InflationError, classify_grid, classify_image, inflate
+from amrd.planning import (
+    FREE,
+    INFLATED,
+    OBSTACLE,
+    UNKNOWN,
+    InflationError,
+    classify_grid,
+    classify_image,
+    inflate,
+)
 from amrd.planning.inflation import occupancy_threshold_pct
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

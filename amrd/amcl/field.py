@@ -17,7 +17,12 @@ import math
 
 import numpy as np
 
-from ..maps.distance import DistanceError, distances_into, obstacle_mask, tabulate_distances
+from ..maps.distance import (
+    DistanceError,
+    distances_into,
+    obstacle_mask,
+    tabulate_distances,
+)
 from ..maps.grid import OccupancyGrid
 
 

@@ -56,8 +56,9 @@ def test_cycle_lag_delays_processing_by_the_configured_time():
 def test_motor_command_and_wheel_feedback_interface():
     emu, bus, t = make()
     try:
-        for d in C.duty_cycles(-40.0, 40.0):
-            bus.write(0x08, d)
+        for _ in range(2):  # a step from 0 to 40 % is applied once the next write confirms it
+            for d in C.duty_cycles(-40.0, 40.0):
+                bus.write(0x08, d)
         emu.cycle(0.0)
         assert emu.motor_command() == (-40.0, 40.0)
         emu.set_wheel_feedback(-7.5, 7.5)

@@ -139,17 +139,23 @@ def test_enable_bits_keep_old_value_on_anything_but_0_1():
     assert mcu.feedback_values(11) == {"lrb": True, "prb": False}
 
 
+def keyboard(mcu, linear, angular, now, times=2):
+    """As the i2c_writer sends a keyboard command: ``times`` writes back to back."""
+    for _ in range(times):
+        mcu.on_i2c(C.encode_keyboard(linear, angular), now)
+
+
 def test_keyboard_command_moves_for_one_second_at_predefined_duty_cycles():
     p = McuParams(keyboard_linear_dc_pct=25.0, keyboard_angular_dc_pct=20.0, keyboard_duration_s=1.0)
     mcu = McuLogic(p)
-    mcu.on_i2c(C.encode_keyboard(1, 0), 10.0)
+    keyboard(mcu, 1, 0, 10.0)
     assert mcu.step(10.5) == (25.0, 25.0)
     assert mcu.feedback_values(10) == {"keyboard_enable": True, "forward": True, "reverse": False, "left": False, "right": False}
     assert mcu.step(11.01) == (0.0, 0.0)
     assert mcu.feedback_values(10)["keyboard_enable"] is False
-    mcu.on_i2c(C.encode_keyboard(0, 1), 12.0)  # counter-clockwise: right wheel forward
+    keyboard(mcu, 0, 1, 12.0)  # counter-clockwise: right wheel forward
     assert mcu.step(12.1) == (20.0, -20.0)
-    mcu.on_i2c(C.encode_keyboard(-1, -1), 12.2)  # a new command restarts the second
+    keyboard(mcu, -1, -1, 12.2)  # a new command restarts the second
     assert mcu.step(13.1) == (-45.0, -5.0)
     assert mcu.feedback_values(14) == {"motor_enable": True, "dir_right": False, "dir_left": False}
     mcu.on_i2c(C.encode_keyboard(0, 0), 13.15)  # zero stops at once
@@ -164,8 +170,9 @@ def test_keyboard_command_moves_for_one_second_at_predefined_duty_cycles():
 def test_computer_mode_applies_received_duty_cycles_with_a_watchdog():
     mcu = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
     assert mcu.step(0.0) == (0.0, 0.0)
-    for d in C.duty_cycles(30.0, -22.5):
-        mcu.on_i2c(d, 1.0)
+    for _ in range(2):  # a step larger than dc_jump_threshold_pct needs a confirming write
+        for d in C.duty_cycles(30.0, -22.5):
+            mcu.on_i2c(d, 1.0)
     assert mcu.step(1.2) == (30.0, -22.5)
     assert mcu.feedback_values(13) == {"dc_right": 30, "dc_left": 22, "motor_enable": True}
     assert mcu.feedback_values(16) == {"value": 30.0} and mcu.feedback_values(17) == {"value": -22.5}
@@ -205,6 +212,154 @@ def test_params_validation():
     with pytest.raises(ValueError, match="unknown UART message id"):
         McuLogic(McuParams()).feedback_values(4)
 
+
+
+# --- defences against corrupted I2C bytes ------------------------------------------------------------
+
+
+def duty(mcu, dcr, dcl, now, times=1):
+    for _ in range(times):
+        for d in C.duty_cycles(dcr, dcl):
+            mcu.on_i2c(d, now)
+
+
+def test_one_bit_turns_the_enable_write_into_a_keyboard_write_and_that_alone_does_not_move():
+    enable = C.encode_enable(1, 1)
+    flipped = bytes([enable[0] ^ 0x01]) + enable[1:]
+    assert flipped == C.encode_keyboard(1, 1)  # the failure seen in the e2e run
+    mcu = McuLogic(McuParams())
+    mcu.on_i2c(flipped, 5.0)
+    assert mcu.step(5.01) == (0.0, 0.0) and not mcu.keyboard_active()
+    assert mcu.counters.keyboard_unconfirmed == 1
+    # the seed's behaviour, with the confirmation switched off: a second of "forward and left"
+    seed = McuLogic(McuParams(keyboard_confirm=False))
+    seed.on_i2c(flipped, 5.0)
+    assert seed.step(5.01) == (45.0, 5.0) and seed.keyboard_active()
+
+
+def test_a_keyboard_command_needs_two_consecutive_equal_writes_within_the_window():
+    p = McuParams(keyboard_confirm_window_s=0.25)
+    mcu = McuLogic(p)
+    mcu.on_i2c(C.encode_keyboard(1, 0), 1.0)
+    mcu.on_i2c(C.encode_keyboard(0, 1), 1.0)  # a different command does not confirm the first
+    assert mcu.step(1.01) == (0.0, 0.0)
+    mcu.on_i2c(C.encode_keyboard(0, 1), 1.5)  # equal, but 0.5 s later: too late
+    assert mcu.step(1.51) == (0.0, 0.0)
+    mcu.on_i2c(b"\x0a\x01\x07\x00", 1.6)  # an illegal write between breaks the pair
+    mcu.on_i2c(C.encode_keyboard(0, 1), 1.6)
+    assert mcu.step(1.61) == (0.0, 0.0) and mcu.counters.invalid_keyboard == 1
+    mcu.on_i2c(C.encode_keyboard(0, 1), 1.7)  # the pair (1.6, 1.7)
+    assert mcu.step(1.71) == (20.0, -20.0)
+    assert mcu.counters.keyboard_unconfirmed == 4
+    mcu.on_i2c(C.encode_keyboard(0, 1), 1.8)  # a held key repeats: each repeat extends the second
+    assert mcu.step(2.75) == (20.0, -20.0) and mcu.step(2.81) == (0.0, 0.0)
+    keyboard(mcu, 1, 0, 3.0)
+    mcu.on_i2c(C.encode_keyboard(0, 0), 3.1)  # a single stop acts at once
+    assert mcu.step(3.11) == (0.0, 0.0) and mcu.keyboard == (0, 0)
+
+
+def test_keyboard_motion_yields_to_computer_mode_driving_but_a_stop_is_always_obeyed():
+    mcu = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    duty(mcu, 30.0, 30.0, 1.0, times=2)
+    assert mcu.step(1.0) == (30.0, 30.0) and mcu.autonomous_engaged(1.0)
+    keyboard(mcu, 1, 1, 1.1)  # even confirmed, it does not take the wheels from the controller
+    assert mcu.step(1.1) == (30.0, 30.0) and not mcu.keyboard_active()
+    assert mcu.counters.keyboard_overridden == 1
+    duty(mcu, 25.0, 25.0, 1.2)
+    mcu.on_i2c(C.encode_keyboard(0, 0), 1.2)  # a stop is taken at once
+    assert mcu.keyboard == (0, 0)
+    # navigation idle (the controller sends zero duty cycles): teleoperation works
+    duty(mcu, 0.0, 0.0, 2.0, times=2)
+    assert mcu.step(2.0) == (0.0, 0.0) and not mcu.autonomous_engaged(2.0)
+    keyboard(mcu, 1, 0, 2.1)
+    assert mcu.step(2.1) == (25.0, 25.0)
+    # after the watchdog stopped a silent computer, too
+    mcu2 = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    duty(mcu2, 30.0, 30.0, 1.0, times=2)
+    assert mcu2.step(1.6) == (0.0, 0.0) and not mcu2.autonomous_engaged(1.6)
+    keyboard(mcu2, -1, 0, 1.7)
+    assert mcu2.step(1.7) == (-25.0, -25.0)
+    # switched off: keyboard overrides the controller, as on the seed's MCU
+    mcu3 = McuLogic(McuParams(control_mode="computer", keyboard_yields_to_autonomous=False))
+    duty(mcu3, 30.0, 30.0, 1.0, times=2)
+    keyboard(mcu3, 1, 0, 1.1)
+    assert mcu3.step(1.1) == (25.0, 25.0)
+
+
+def test_keyboard_motion_yields_to_the_mcu_controller_while_lrb_and_prb():
+    pytest.importorskip("amrd.control.controller", reason="amrd.control.controller not written yet")
+    mcu = McuLogic(McuParams(control_mode="mcu"))
+    mcu.on_i2c(C.encode_enable(1, 1), 0.0)
+    assert mcu.autonomous_engaged(0.0)
+    keyboard(mcu, 1, 1, 0.1)
+    assert not mcu.keyboard_active(0.1) and mcu.counters.keyboard_overridden == 1
+    mcu.on_i2c(C.encode_enable(1, 0), 0.2)  # PRB dropped (end of the path): teleoperation works
+    keyboard(mcu, 1, 1, 0.3)
+    assert mcu.step(0.3) == (45.0, 5.0)
+
+
+def test_a_duty_cycle_outlier_is_held_until_the_next_write_confirms_it():
+    mcu = McuLogic(McuParams(control_mode="computer", dc_jump_threshold_pct=10.0, dc_confirm_tolerance_pct=10.0))
+    duty(mcu, 30.0, 30.0, 0.0)  # a first step from 0 is held ...
+    assert mcu.step(0.0) == (0.0, 0.0) and mcu.counters.dc_held == 2
+    duty(mcu, 31.0, 30.5, 0.05)  # ... and confirmed by the next, nearly equal, write
+    assert mcu.step(0.05) == (31.0, 30.5) and mcu.counters.dc_confirmed == 2
+    duty(mcu, 35.0, 24.0, 0.1)  # small changes apply at once
+    assert mcu.step(0.1) == (35.0, 24.0)
+    # bit 6 of the integer byte flipped: 35 -> 99; it never reaches the motor
+    bad = bytearray(C.encode_float(DataAddress.DC_RIGHT, 35.0))
+    bad[2] ^= 0x40
+    assert C.decode(bytes(bad)).value == 99.0
+    mcu.on_i2c(bytes(bad), 0.15)
+    mcu.on_i2c(C.encode_float(DataAddress.DC_LEFT, 24.0), 0.15)
+    assert mcu.step(0.15) == (35.0, 24.0)
+    assert mcu.feedback_values(16) == {"value": 99.0}  # the debug echo still shows what arrived
+    duty(mcu, 34.0, 24.0, 0.2)  # the true value follows; the outlier is forgotten
+    assert mcu.step(0.2) == (34.0, 24.0)
+    # the wheel addresses swapped (0x10 <-> 0x11 is one bit) while turning in place
+    duty(mcu, 30.0, -30.0, 0.25, times=2)
+    assert mcu.step(0.25) == (30.0, -30.0)
+    mcu.on_i2c(C.encode_float(DataAddress.DC_LEFT, 30.0), 0.3)
+    mcu.on_i2c(C.encode_float(DataAddress.DC_LEFT, -30.0), 0.3)
+    assert mcu.step(0.3) == (30.0, -30.0)
+    # a localization write that landed on 0x11 (0x01 -> 0x11 is one bit): x = 2.5 m as 2.5 %
+    mcu.on_i2c(bytes([0x11]) + C.encode_float(DataAddress.LOC_X, 2.5)[1:], 0.35)
+    assert mcu.step(0.35) == (30.0, -30.0)
+    # switched off: the seed's behaviour, the outlier drives the wheel until the next write
+    seed = McuLogic(McuParams(control_mode="computer", dc_outlier_rejection=False))
+    duty(seed, 35.0, 24.0, 0.0)
+    seed.on_i2c(bytes(bad), 0.05)
+    assert seed.step(0.05) == (99.0, 24.0)
+
+
+def test_only_applied_duty_cycles_feed_the_watchdog():
+    mcu = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    duty(mcu, 20.0, 20.0, 0.0, times=2)
+    assert mcu.step(0.0) == (20.0, 20.0)
+    t = 0.0
+    for k in range(12):  # a stream of unconfirmed outliers (alternating far values) only
+        t += 0.05
+        v = 80.0 if k % 2 else -60.0
+        duty(mcu, v, v, t)
+        mcu.step(t)
+    assert mcu.step(0.51) == (0.0, 0.0) and mcu.counters.dc_watchdog_stops == 1
+    assert mcu.dc_applied == [0.0, 0.0]  # it starts again from standstill
+    duty(mcu, 20.0, 20.0, 0.7, times=2)
+    assert mcu.step(0.7) == (20.0, 20.0)
+
+
+def test_defence_parameters_come_from_the_config_and_are_validated():
+    from amrd.config import config_from_dict
+
+    cfg = config_from_dict({"mcu": {"firmware": {"keyboard_confirm": False, "dc_jump_threshold_pct": 25.0,
+                                                "dc_outlier_rejection": False, "keyboard_yields_to_autonomous": False}}})
+    p = McuParams.from_config(cfg)
+    assert (p.keyboard_confirm, p.dc_jump_threshold_pct, p.dc_outlier_rejection, p.keyboard_yields_to_autonomous) == (False, 25.0, False, False)
+    d = McuParams.from_config(config_from_dict({}))
+    assert d.keyboard_confirm and d.dc_outlier_rejection and d.keyboard_yields_to_autonomous  # on by default
+    for name in ("dc_jump_threshold_pct", "dc_confirm_tolerance_pct", "keyboard_confirm_window_s"):
+        with pytest.raises(ValueError, match=name):
+            McuParams(**{name: -1.0})
 
 # --- tuning ramp ---------------------------------------------------------------------------------
 

@@ -42,6 +42,7 @@ class I2CWriterConfig(Section):
     target_timeout_s: float = Field(2.0, gt=0, description="PRB drops when no tracker target arrived for this long (s)")
     stale_pose_s: float = Field(1.0, gt=0, description="LRB drops when the newest pose is older than this, so the MCU never steers on a frozen pose (s)")
     stop_timeout_s: float = Field(1.0, gt=0, description="on stop, resend zero duty cycles and cleared enables for at most this long until echoed (s)")
+    keyboard_repeats: int = Field(2, ge=1, le=8, description="each keyboard command is written this many times back to back (the MCU acts on a command only when repeated: mcu.firmware.keyboard_confirm)")
 
 
 class FirmwareConfig(Section):
@@ -50,7 +51,14 @@ class FirmwareConfig(Section):
     keyboard_linear_dc_pct: float = Field(25.0, ge=0, le=100, description="duty cycle of a keyboard forward/reverse command (%), both wheels (seed §5.6: DC tests by keyboard)")
     keyboard_angular_dc_pct: float = Field(20.0, ge=0, le=100, description="duty cycle of a keyboard turn command (%), opposite on the two wheels")
     keyboard_duration_s: float = Field(1.0, gt=0, description="motion time of one keyboard command (s), seed §3.1.1")
-    command_timeout_s: float = Field(0.5, gt=0, description="computer mode: the MCU stops the motors when no duty cycle arrived for this long (s)")
+    command_timeout_s: float = Field(0.5, gt=0, description="computer mode: the MCU stops the motors when no duty cycle was applied for this long (s), its DC watchdog")
+    # defences against corrupted I2C bytes (the seed's frames carry no checksum); see amrd.protocol.mcu_logic
+    keyboard_confirm: bool = Field(True, description="a non-zero keyboard command acts only when the previous keyboard write was the same command (the daemon sends each twice); (0, 0) acts at once")
+    keyboard_confirm_window_s: float = Field(0.25, gt=0, description="the two writes of a confirmed keyboard command are at most this far apart (s)")
+    keyboard_yields_to_autonomous: bool = Field(True, description="ignore non-zero keyboard commands while the autonomous mode drives (computer: fresh non-zero duty cycles; mcu: LRB = PRB = 1)")
+    dc_outlier_rejection: bool = Field(True, description="hold a duty cycle that jumps more than dc_jump_threshold_pct from the applied one until the next write confirms it")
+    dc_jump_threshold_pct: float = Field(10.0, gt=0, le=200, description="largest duty-cycle change applied without confirmation (percentage points)")
+    dc_confirm_tolerance_pct: float = Field(10.0, gt=0, le=200, description="the confirming write is within this of the held duty cycle (percentage points)")
 
 
 class McuConfig(Section):

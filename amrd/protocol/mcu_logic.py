@@ -34,6 +34,28 @@ What it does, and where it departs from a literal reading of the seed:
   daemon's own controller (``amrd.control.controller``: eq. 5.4-5.6, 5.8, 5.10) on the held
   pose and the received path point while LRB and PRB are both 1, and stops otherwise.
 
+Defences against a corrupted I2C byte (the seed's frames have no checksum, and the default stays
+wire-compatible with it; each defence has a switch in ``mcu.firmware``, all on by default):
+
+* A single bit flip turns the enable write [0x0B, 1, 1] into the keyboard write [0x0A, 1, 1]:
+  "forward and left for a second". ``keyboard_confirm``: a non-zero keyboard command takes
+  effect only when the same command arrived in the previous keyboard write too, at most
+  ``keyboard_confirm_window_s`` earlier (the daemon sends every keyboard command twice back to
+  back; a keyboard sender that repeats while a key is held confirms itself). A stop (0, 0)
+  acts at once: a flipped byte that stops the robot is harmless.
+* ``keyboard_yields_to_autonomous``: a non-zero keyboard command is ignored while the autonomous
+  mode drives -- in "computer" mode while a fresh applied duty cycle is non-zero, in "mcu" mode
+  while LRB = PRB = 1. A stop (0, 0) is always obeyed. Teleoperation works whenever navigation
+  is idle (the daemon then sends zero duty cycles, or clears PRB).
+* ``dc_outlier_rejection`` (the spirit of §3.3's localization filter, for the duty cycles): a
+  received DC further than ``dc_jump_threshold_pct`` from the one applied to that wheel is held,
+  not applied, until the next write to that wheel confirms it (within
+  ``dc_confirm_tolerance_pct`` of the held value); the daemon writes DCs at the control rate,
+  so a true step costs one control period. A flipped bit in the integer byte (+-16, 32, 64 %),
+  a swapped wheel address (0x10 <-> 0x11 while turning) or a localization write that landed on
+  0x11 thus never reaches the motors; what gets through is bounded by the threshold, for one
+  or two control periods. Only applied DCs feed the watchdog (``command_timeout_s``).
+
 Pure: no I/O, no asyncio.
 """
 
@@ -87,6 +109,13 @@ class McuParams:
     keyboard_angular_dc_pct: float = 20.0
     keyboard_duration_s: float = 1.0
     command_timeout_s: float = 0.5
+    # defences against corrupted I2C bytes (see the module docstring)
+    keyboard_confirm: bool = True
+    keyboard_confirm_window_s: float = 0.25
+    keyboard_yields_to_autonomous: bool = True
+    dc_outlier_rejection: bool = True
+    dc_jump_threshold_pct: float = 10.0
+    dc_confirm_tolerance_pct: float = 10.0
     # controller ("mcu" mode): the daemon's parameters
     kv: float = 0.3
     kw: float = 0.55
@@ -104,7 +133,8 @@ class McuParams:
             raise ValueError(f"angle_rule must be 'exact' or 'seed', got {self.angle_rule!r}")
         if self.control_mode not in ("computer", "mcu"):
             raise ValueError(f"control_mode must be 'computer' or 'mcu', got {self.control_mode!r}")
-        for name in ("linear_threshold_m", "angular_threshold_rad", "keyboard_duration_s", "command_timeout_s"):
+        for name in ("linear_threshold_m", "angular_threshold_rad", "keyboard_duration_s", "command_timeout_s",
+                     "keyboard_confirm_window_s", "dc_jump_threshold_pct", "dc_confirm_tolerance_pct"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -122,6 +152,12 @@ class McuParams:
             keyboard_angular_dc_pct=fw.keyboard_angular_dc_pct,
             keyboard_duration_s=fw.keyboard_duration_s,
             command_timeout_s=fw.command_timeout_s,
+            keyboard_confirm=fw.keyboard_confirm,
+            keyboard_confirm_window_s=fw.keyboard_confirm_window_s,
+            keyboard_yields_to_autonomous=fw.keyboard_yields_to_autonomous,
+            dc_outlier_rejection=fw.dc_outlier_rejection,
+            dc_jump_threshold_pct=fw.dc_jump_threshold_pct,
+            dc_confirm_tolerance_pct=fw.dc_confirm_tolerance_pct,
             kv=c.kv,
             kw=c.kw,
             max_linear_speed_mps=c.max_linear_speed_mps,
@@ -144,6 +180,11 @@ class McuCounters:
     invalid_enable: int = 0
     invalid_keyboard: int = 0
     invalid_duty_cycle: int = 0
+    keyboard_unconfirmed: int = 0  # non-zero keyboard commands not (yet) repeated: not acted on
+    keyboard_overridden: int = 0  # non-zero keyboard commands ignored while autonomous mode drives
+    dc_held: int = 0  # duty cycles held as outliers (a jump larger than dc_jump_threshold_pct)
+    dc_confirmed: int = 0  # held duty cycles that the next write confirmed
+    dc_watchdog_stops: int = 0  # times the motors stopped because no duty cycle was applied in time
 
 
 def _load_controller() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
@@ -167,9 +208,13 @@ class McuLogic:
         self.lrb = 0
         self.prb = 0
         self.dc_received = [0.0, 0.0]  # DCr, DCl as last received (messages 16, 17)
-        self._dc_time = [-math.inf, -math.inf]
+        self.dc_applied = [0.0, 0.0]  # DCr, DCl accepted by the outlier filter (drive the motors)
+        self._dc_held: list[float | None] = [None, None]  # an outlier waiting for its confirmation
+        self._dc_time = [-math.inf, -math.inf]  # when each wheel's DC was last applied
+        self._dc_stopped_by_watchdog = True
         self.keyboard = (0, 0)
         self._keyboard_until = -math.inf
+        self._keyboard_last: tuple[tuple[int, int], float] | None = None  # previous keyboard write
         self.last_i2c_bytes = (0, 0, 0)
         self.wheel_omega = (0.0, 0.0)  # measured wheel speeds (message 12), from the motors' encoders
         self.motor_enable = False
@@ -223,7 +268,20 @@ class McuLogic:
                 return
             i = 0 if addr is DataAddress.DC_RIGHT else 1
             self.dc_received[i] = v
-            self._dc_time[i] = now
+            self._on_duty_cycle(i, v, now)
+
+    def _on_duty_cycle(self, i: int, v: float, now: float) -> None:
+        p = self.p
+        if p.dc_outlier_rejection and abs(v - self.dc_applied[i]) > p.dc_jump_threshold_pct:
+            held = self._dc_held[i]
+            if held is None or abs(v - held) > p.dc_confirm_tolerance_pct:
+                self._dc_held[i] = v  # an outlier until the next write says the same
+                self.counters.dc_held += 1
+                return
+            self.counters.dc_confirmed += 1
+        self._dc_held[i] = None
+        self.dc_applied[i] = v
+        self._dc_time[i] = now
 
     def _on_enable(self, msg: EnableMessage) -> None:
         ok = True
@@ -239,14 +297,38 @@ class McuLogic:
             self.counters.invalid_enable += 1
 
     def _on_keyboard(self, msg: KeyboardMessage, now: float) -> None:
+        p = self.p
+        previous, self._keyboard_last = self._keyboard_last, None
         if msg.linear not in (-1, 0, 1) or msg.angular not in (-1, 0, 1):
             self.counters.invalid_keyboard += 1
-            return
-        self.keyboard = (msg.linear, msg.angular)
-        if msg.linear == 0 and msg.angular == 0:
+            return  # also breaks a pair: the two writes of a command must be consecutive
+        cmd = (msg.linear, msg.angular)
+        self._keyboard_last = (cmd, now)
+        if cmd == (0, 0):  # stopping is always safe: at once, unconfirmed, in every mode
+            self.keyboard = cmd
             self._keyboard_until = -math.inf
-        else:
-            self._keyboard_until = now + self.p.keyboard_duration_s
+            return
+        if p.keyboard_confirm and not (
+            previous is not None and previous[0] == cmd and now - previous[1] <= p.keyboard_confirm_window_s
+        ):
+            self.counters.keyboard_unconfirmed += 1
+            return
+        if p.keyboard_yields_to_autonomous and self.autonomous_engaged(now):
+            self.counters.keyboard_overridden += 1
+            return
+        self.keyboard = cmd
+        self._keyboard_until = now + p.keyboard_duration_s
+
+    def _dc_fresh(self, now: float) -> bool:
+        return all(now - t <= self.p.command_timeout_s for t in self._dc_time)
+
+    def autonomous_engaged(self, now: float | None = None) -> bool:
+        """The computer (or the MCU's own controller) is driving: in "computer" mode fresh applied
+        duty cycles that are not both zero, in "mcu" mode LRB = PRB = 1."""
+        t = self._now if now is None else now
+        if self.p.control_mode == "computer":
+            return self._dc_fresh(t) and (self.dc_applied[0] != 0.0 or self.dc_applied[1] != 0.0)
+        return self.lrb == 1 and self.prb == 1
 
     def set_wheel_feedback(self, omega_right: float, omega_left: float) -> None:
         self.wheel_omega = (float(omega_right), float(omega_left))
@@ -269,10 +351,17 @@ class McuLogic:
             dc = (max(-100.0, min(100.0, r)), max(-100.0, min(100.0, l)))
             enable = True
         elif p.control_mode == "computer":
-            fresh = all(now - t <= p.command_timeout_s for t in self._dc_time)
-            if fresh:
-                dc = (self.dc_received[0], self.dc_received[1])
+            if self._dc_fresh(now):
+                dc = (self.dc_applied[0], self.dc_applied[1])
                 enable = True
+                self._dc_stopped_by_watchdog = False
+            elif not self._dc_stopped_by_watchdog:
+                # the computer went silent: stop, and start again from zero, so the first duty
+                # cycles after the silence pass the outlier filter as a confirmed step
+                self._dc_stopped_by_watchdog = True
+                self.counters.dc_watchdog_stops += 1
+                self.dc_applied = [0.0, 0.0]
+                self._dc_held = [None, None]
         elif self.lrb == 1 and self.prb == 1:
             assert self._controller is not None
             control_command, wheel_speeds, duty_cycles = self._controller

@@ -144,12 +144,13 @@ async def test_amcl_service_over_zenoh_loopback():
     })
     room = load_map(MAPS / "seed_room.yaml").grid
     daemon_bus = bus_mod.Bus(config)
+    scope = daemon_bus.scoped("amcl")  # what the daemon hands a service; it undeclares after stop()
     client = None
     task = None
     svc = None
     try:
         client = bus_mod.Bus.client(endpoint)
-        ctx = ServiceContext(name="amcl", config=config, bus=daemon_bus, clock=Clock(),
+        ctx = ServiceContext(name="amcl", config=config, bus=scope, clock=Clock(),
                              log=structlog.get_logger("amcl"), health=HealthCounters())
         svc = AmclService(ctx)
         await asyncio.wait_for(svc.start(), 60)
@@ -259,6 +260,7 @@ async def test_amcl_service_over_zenoh_loopback():
             await asyncio.gather(task, return_exceptions=True)
         if svc is not None:
             await svc.stop()
+        scope.close()
         if client is not None:
             client.close()
         daemon_bus.close()

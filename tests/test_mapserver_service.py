@@ -125,3 +125,61 @@ async def test_bad_map_at_start_is_fatal_with_the_reason(tmp_path):
                              log=structlog.get_logger(), health=HealthCounters())
         with pytest.raises(RuntimeError, match="missing required key 'image'"):
             await MapServerService(ctx).start()
+
+
+async def test_the_daemon_undeclares_what_each_nav_service_declared(monkeypatch):
+    """The services own no closing code: the daemon's bus scope undeclares their subscriptions and
+    queryables when one stops, and before a crashed one is built again (no second declaration)."""
+    from amrd.bus import BusError
+    from amrd.daemon import Daemon
+    from amrd.services.planner import PlannerService
+
+    runs = {"n": 0}
+    real_run = PlannerService.run
+
+    async def crash_once(self):
+        runs["n"] += 1
+        if runs["n"] == 1:
+            raise RuntimeError("planner crashes once on purpose")
+        await real_run(self)
+
+    monkeypatch.setattr(PlannerService, "run", crash_once)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = config_from_dict({
+        "services": ["map_server", "amcl", "planner", "controller"],
+        "bus": {"listen": [endpoint], "multicast_scouting": False},
+        "map_server": {"map_file": SEED_ROOM},
+        "supervisor": {"backoff_initial_s": 0.05, "backoff_max_s": 0.1, "stop_timeout_s": 2.0},
+    })
+    declared = {"map_server": ({"map", "map/load"}, set()),
+                "amcl": ({"amcl/initial_pose", "amcl/global_localization"}, {"map", "odom", "scan"}),
+                "planner": ({"goal"}, {"map", "pose", "nav/status"}),
+                "controller": (set(), {"pose", "amcl/pose", "path"})}
+
+    def owned(d, name):
+        return (sorted(q.topic for q in d.bus.queryables() if q.owner == name),
+                sorted(s.topic for s in d.bus.subscriptions() if s.owner == name))
+
+    d = Daemon(config)
+    client = None
+    try:
+        await asyncio.wait_for(d.start(), 60)
+        for _ in range(200):  # the crashed planner is back: one declaration of each, not two
+            if runs["n"] >= 2 and d.runners["planner"].state == "running":
+                break
+            await asyncio.sleep(0.05)
+        assert runs["n"] >= 2 and d.health()["planner"]["restarts"] == 1
+        for name, (queryables, subs) in declared.items():
+            assert owned(d, name) == (sorted(queryables), sorted(subs)), name
+        client = Bus.client(endpoint)
+        assert (await client.query("goal", {"op": "status"}, timeout=5))["ok"]
+        for name in ("planner", "controller", "amcl", "map_server"):
+            await asyncio.wait_for(d.runners[name].stop(), 10)
+            assert owned(d, name) == ([], []), name
+            assert not d.bus.closed
+        with pytest.raises(BusError, match="nobody serves 'goal'"):
+            await client.query("goal", {"op": "status"}, timeout=1)
+    finally:
+        if client is not None:
+            client.close()
+        await asyncio.wait_for(d.stop(), 20)

@@ -105,10 +105,9 @@ class AmclService(Service):
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.odom_sub = self.bus.subscribe("odom", Pose, maxsize=64)
         self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=2)
-        self._queryables = [
-            self.bus.declare_queryable("amcl/initial_pose", self._on_initial_pose),
-            self.bus.declare_queryable("amcl/global_localization", self._on_global_localization),
-        ]
+        # the daemon's bus scope undeclares these (and the subscriptions) when the service stops
+        self.bus.declare_queryable("amcl/initial_pose", self._on_initial_pose)
+        self.bus.declare_queryable("amcl/global_localization", self._on_global_localization)
         for key in ("updates", "scans", "odom", "scans_too_old", "scans_replaced", "maps", "particles"):
             self.health.set(key, 0)
         self.health.set("localized", False)
@@ -117,16 +116,6 @@ class AmclService(Service):
     async def run(self) -> None:
         await asyncio.gather(self._map_loop(), self._map_query_loop(), self._odom_loop(), self._scan_loop(),
                              self._filter_loop())
-
-    async def stop(self) -> None:
-        for sub in (getattr(self, "map_sub", None), getattr(self, "odom_sub", None), getattr(self, "scan_sub", None)):
-            if sub is not None:
-                sub.close()
-        for q in getattr(self, "_queryables", []):
-            try:
-                q.close()
-            except Exception:  # the bus may already be closed
-                pass
 
     # --- map ----------------------------------------------------------------------------------
     async def _map_loop(self) -> None:

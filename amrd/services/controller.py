@@ -222,10 +222,9 @@ class ControllerService(Service):
             await rate.wait()
 
     async def stop(self) -> None:
+        """Stop the wheels and abort an active goal (the bus scope undeclares the subscriptions)."""
         if not hasattr(self, "pose_sub") or self.bus.closed:
             return
         self._publish_stop("controller stopped")
         if self.state == "active":
             self._set_state("aborted", "controller stopped")
-        for s in (self.pose_sub, self.amcl_sub, self.path_sub):
-            s.close()

@@ -36,10 +36,9 @@ class MapServerService(Service):
         except MapError as exc:
             raise RuntimeError(f"map_server cannot load its map: {exc}") from None
         self._install(mf)
-        self._queryables = [
-            self.bus.declare_queryable("map", self._on_map_query),
-            self.bus.declare_queryable("map/load", self._on_load_query),
-        ]
+        # the daemon's bus scope undeclares these when the service stops
+        self.bus.declare_queryable("map", self._on_map_query)
+        self.bus.declare_queryable("map/load", self._on_load_query)
         self._publish()
 
     def _install(self, mf: MapFile) -> None:
@@ -90,10 +89,3 @@ class MapServerService(Service):
         g = mf.grid
         return {"ok": True, "name": mf.name, "file": mf.yaml_path, "width": g.width, "height": g.height,
                 "resolution": g.resolution, "origin": list(g.origin)}
-
-    async def stop(self) -> None:
-        for q in getattr(self, "_queryables", []):
-            try:
-                q.close()
-            except Exception:  # the bus may already be closed
-                pass

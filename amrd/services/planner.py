@@ -61,7 +61,8 @@ class PlannerService(Service):
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.status_sub = self.bus.subscribe("nav/status", NavStatus, maxsize=1)
-        self._queryable = self.bus.declare_queryable("goal", self._on_goal)
+        # the daemon's bus scope undeclares this and the subscriptions when the service stops
+        self.bus.declare_queryable("goal", self._on_goal)
         for key in ("maps", "map_builds", "goals", "refused"):
             self.health.set(key, 0)
         self.health.set("state", "no_map")
@@ -236,13 +237,3 @@ class PlannerService(Service):
                 elif a is not None and "path" in a:
                     self.bus.publish("path", a["path"])
 
-    async def stop(self) -> None:
-        q = getattr(self, "_queryable", None)
-        if q is not None:
-            try:
-                q.close()
-            except Exception:
-                pass
-        for s in (getattr(self, "map_sub", None), getattr(self, "pose_sub", None), getattr(self, "status_sub", None)):
-            if s is not None:
-                s.close()

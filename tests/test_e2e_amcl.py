@@ -96,9 +96,11 @@ async def turn(bus, clock, seconds: float, until=None) -> None:
         await clock.sleep(0.05)
 
 
-async def run_in_sim(start, prior, scenario):
+async def run_in_sim(start, prior, scenario, config_hook=None):
     port = _free_port()
     cfg = sim_config(port, start, prior)
+    if config_hook is not None:
+        config_hook(cfg)
     clock = Clock(cfg.sim.time_scale)
     world = SimWorld(cfg, clock)
     try:
@@ -122,40 +124,111 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+class OdomJumps:
+    """Stamps of ``odom`` steps longer than ``min_step_m`` between consecutive messages: the scan
+    matcher relocalizing itself in its own map after it lost track (the robot only turns in
+    place, so its true step between two scans is a few millimetres)."""
+
+    def __init__(self, bus, min_step_m: float = 0.3) -> None:
+        self.min_step_m = min_step_m
+        self.stamps: list[float] = []
+        self._last = None
+        self._sub = bus.subscribe("odom", Pose, maxsize=256)
+        self._task = asyncio.ensure_future(self._run())
+
+    async def _run(self) -> None:
+        async for p in self._sub:
+            if self._last is not None and math.hypot(p.x - self._last[0], p.y - self._last[1]) > self.min_step_m:
+                self.stamps.append(p.stamp)
+            self._last = (p.x, p.y)
+
+    def first_after(self, t: float) -> float:
+        return next((s for s in self.stamps if s >= t), math.inf)
+
+    async def close(self) -> None:
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+        self._sub.close()
+
+
+async def kidnap(recovery: bool):
+    """Localize while turning at KIDNAP_FROM, teleport the true robot by 2 m and 90 deg, keep
+    turning for 12 s. Returns (jump m, AMCL rows after the kidnapping with times from it, time of
+    the first odometry relocalization jump after it)."""
+
+    async def scenario(daemon, clock, world, rec):
+        bus = daemon.bus
+        odom = OdomJumps(bus)
+        try:
+            # localized at the start: a few updates close to the truth while turning
+            await asyncio.wait_for(turn(bus, clock, 20.0, until=lambda: len(rec.rows) >= 10 and
+                                        all(e < 0.05 for _, e, _ in rec.rows[-5:])), 30.0)
+            before = [e for _, e, _ in rec.rows]
+            assert len(before) >= 10 and max(before[-5:]) < 0.05, f"not localized before the kidnapping: {before[-10:]}"
+            x0, y0, th0 = world.state.pose
+            target = (KIDNAP_TO_XY[0], KIDNAP_TO_XY[1], wrap_angle(th0 + math.pi / 2))
+            world.teleport(target)
+            t_kidnap = world.time
+            rec.t_valid = t_kidnap
+            n_before = len(rec.rows)
+            jump = math.hypot(target[0] - x0, target[1] - y0)
+            assert jump >= 1.95 and world.physics.contact(margin_m=0.5).clearance_m > 0.3
+            await asyncio.wait_for(turn(bus, clock, 12.0), 30.0)
+            assert world.physics.collision_events == 0
+            after = [(t - t_kidnap, e, h) for t, e, h in rec.rows[n_before:] if t >= t_kidnap]
+            return jump, after, odom.first_after(t_kidnap) - t_kidnap
+        finally:
+            await odom.close()
+
+    def config_hook(cfg):
+        if not recovery:
+            cfg.amcl.recovery_alpha_slow = cfg.amcl.recovery_alpha_fast = 0.0
+
+    return await run_in_sim(KIDNAP_FROM, KIDNAP_FROM, scenario, config_hook)
+
+
+def _summary(after) -> str:
+    errs = [e for _, e, _ in after]
+    if not errs:
+        return "no updates"
+    return ", ".join(f"{t:.2f} s: {e:.2f} m" for t, e, _ in after[:: max(1, len(after) // 8)])
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(90)
 async def test_kidnapped_robot_is_found_again_within_10_s_of_driving():
-    async def scenario(daemon, clock, world, rec):
-        bus = daemon.bus
-        # localized at the start: a few updates close to the truth while turning
-        await asyncio.wait_for(turn(bus, clock, 20.0, until=lambda: len(rec.rows) >= 10 and
-                                    all(e < 0.05 for _, e, _ in rec.rows[-5:])), 30.0)
-        before = [e for _, e, _ in rec.rows]
-        assert len(before) >= 10 and max(before[-5:]) < 0.05, f"not localized before the kidnapping: {before[-10:]}"
-        x0, y0, th0 = world.state.pose
-        target = (KIDNAP_TO_XY[0], KIDNAP_TO_XY[1], wrap_angle(th0 + math.pi / 2))
-        world.teleport(target)
-        t_kidnap = world.time
-        rec.t_valid = t_kidnap
-        n_before = len(rec.rows)
-        jump = math.hypot(target[0] - x0, target[1] - y0)
-        assert jump >= 1.95 and world.physics.contact(margin_m=0.5).clearance_m > 0.3
-        await asyncio.wait_for(turn(bus, clock, 12.0), 30.0)
-        assert world.physics.collision_events == 0
-        after = [r for r in rec.rows[n_before:] if r[0] >= t_kidnap]
-        return jump, t_kidnap, after
-
-    jump, t_kidnap, after = await run_in_sim(KIDNAP_FROM, KIDNAP_FROM, scenario)
+    """Recovery on (config defaults): back within 0.2 m in under 10 s. The scan matcher loses
+    track at the kidnapping too and, 2-3 s later, relocalizes in its own map of the room (an
+    odometry jump that carries AMCL's particles along); meanwhile its odometry fades to rest, so
+    AMCL gets few updates to draw recovery particles in. Whether AMCL is back before or only with
+    that jump varies from run to run (0.1-3.7 s measured): printed, not asserted."""
+    jump, after, t_odom_jump = await kidnap(recovery=True)
     errs = [e for _, e, _ in after]
     i = converged_index(errs, RECOVERED_M, STAY_UPDATES)
-    t_rec = after[i][0] - t_kidnap if i is not None else math.inf
-    print(f"kidnapped by {jump:.2f} m and 90 deg: {len(after)} updates in 12 s after it; "
-          f"back within {RECOVERED_M} m after {t_rec:.2f} s of driving ({i} updates); "
-          f"errors at 0/25/50/75/100 % of the run: "
-          f"{[round(errs[int(k * (len(errs) - 1))], 3) for k in (0, .25, .5, .75, 1)] if errs else []}")
+    t_rec = after[i][0] if i is not None else math.inf
+    print(f"kidnapped by {jump:.2f} m and 90 deg, recovery on: back within {RECOVERED_M} m after {t_rec:.2f} s "
+          f"of driving ({i} updates, {'before' if t_rec < t_odom_jump else 'after'} the scan matcher's odometry "
+          f"relocalized, after {t_odom_jump:.2f} s); "
+          f"{len(after)} updates; errors {_summary(after)}")
     assert len(after) >= 20, "AMCL stopped updating after the kidnapping"
     assert errs[0] > 1.0, "the first update after the kidnapping already knew the new pose?"
     assert i is not None and t_rec < 10.0, f"not back within {RECOVERED_M} m in 10 s: errors {errs}"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(90)
+async def test_kidnapped_robot_without_recovery_stays_lost_until_the_odometry_relocalizes():
+    """The control of the test above: with alpha_slow = alpha_fast = 0 no random particles are
+    drawn, and AMCL stays lost until the scan matcher's relocalization jump carries it."""
+    jump, after, t_odom_jump = await kidnap(recovery=False)
+    before_jump = [e for t, e, _ in after if t < t_odom_jump]
+    print(f"kidnapped by {jump:.2f} m and 90 deg, recovery off: {len(before_jump)} updates before the scan matcher "
+          f"relocalized (after {t_odom_jump:.2f} s), smallest error then "
+          f"{min(before_jump) if before_jump else math.nan:.2f} m; errors {_summary(after)}")
+    if len(before_jump) < 3:
+        pytest.skip(f"the scan matcher relocalized after {t_odom_jump:.2f} s, before AMCL's third update: no control")
+    assert min(before_jump) > RECOVERED_M, "AMCL found the kidnapped robot without recovery particles"
 
 
 @pytest.mark.slow

@@ -55,8 +55,9 @@ async def test_standalone_emulator_driven_from_stdin_seen_by_the_monitor():
         assert first.startswith("uart: "), first
         path = first.split()[1]
         assert path == link and os.path.islink(link)
-        # LRB = PRB = 1, localization x = +0.25 m, then DCs (computer mode) and a garbage line
-        proc.stdin.write(b"0b 01 01 00\n01 01 00 19\n10 01 1e 00\n11 01 1e 00\nnot hex\n")
+        # LRB = PRB = 1, localization x = +0.25 m, then DCs (computer mode; twice: the MCU applies
+        # a step larger than its outlier threshold when the next write confirms it) and garbage
+        proc.stdin.write(b"0b 01 01 00\n01 01 00 19\n10 01 1e 00\n11 01 1e 00\n10 01 1e 00\n11 01 1e 00\nnot hex\n")
         await proc.stdin.drain()
         out = io.StringIO()
         rc = await asyncio.wait_for(mcu_cli.monitor(monitor_args(path, checksum=True, count=200), out=out), 30)

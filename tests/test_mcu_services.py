@@ -229,13 +229,25 @@ async def test_writer_ramps_localization_acks_and_drives_in_computer_mode():
         rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=4.25, y=-1.5, index=1, final=False))
         await wait_for(lambda: w.path_ack.state == "acked" and emu.logic.path == [4.25, -1.5], what="path ack")
         await wait_for(lambda: (emu.logic.lrb, emu.logic.prb) == (1, 1) and w.enable_ack.state == "acked", what="enable bits")
-        # computer mode: duty cycles reach the motors
-        rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=31.5, dc_left=-18.25))
+        # computer mode: duty cycles reach the motors (at the control rate: a step from 0 is
+        # applied when the next write confirms it)
+        for _ in range(2):
+            rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=31.5, dc_left=-18.25))
+            await asyncio.sleep(0.05)
         await wait_for(lambda: emu.motor_command() == (31.5, -18.25), what="duty cycles")
-        # keyboard through the I2C path
+        # keyboard through the I2C path: ignored while the computer drives, taken once the MCU's
+        # watchdog has stopped the motors (the writer resends until the echo matches)
         rig.bus.publish("cmd/keyboard", KeyboardCommand(stamp=rig.clock.now(), linear=1, angular=0))
         await wait_for(lambda: w.keyboard_ack.state == "acked", what="keyboard ack")
+        assert emu.logic.counters.keyboard_overridden >= 1
         assert w.health.counters["given_up"] == 0
+        # a stop is taken at once, though zero is a step larger than the outlier threshold
+        for _ in range(2):
+            rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=40.0, dc_left=40.0))
+            await asyncio.sleep(0.05)
+        await wait_for(lambda: emu.logic.dc_applied == [40.0, 40.0], what="driving again")  # (the keyboard second may still run)
+        rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=0.0, dc_left=0.0, enabled=False))
+        await wait_for(lambda: emu.logic.dc_applied == [0.0, 0.0], timeout=0.3, what="stop applied at once")
     # stop(): zero duty cycles and cleared enables, seen by the MCU
     assert emu.logic.dc_received == [0.0, 0.0]
     assert (emu.logic.lrb, emu.logic.prb) == (0, 0)
@@ -472,6 +484,11 @@ async def test_writer_cancels_keyboard_motion_it_did_not_ask_for():
         publish_pose(rig, 0.0, 0.0, 0.0)
         await wait_for(lambda: rig.writer.loc_state == "streaming", what="streaming")
         rig.i2c.write(0x08, b"\x0a\x01\x00\x00")  # as if a localization write had been corrupted
+        await wait_for(lambda: rig.emu.logic.counters.keyboard_unconfirmed == 1, what="unconfirmed keyboard write")
+        assert not rig.emu.logic.keyboard_active()  # one corrupted write alone does not move the MCU
+        # two in a row (the MCU's keyboard confirmation beaten): the writer's echo check catches it
+        for _ in range(2):
+            rig.i2c.write(0x08, b"\x0a\x01\x00\x00")
         t0 = rig.clock.now()
         await wait_for(
             lambda: rig.writer.health.counters["spurious_keyboard"] == 1 and rig.emu.logic.keyboard == (0, 0) and not rig.emu.logic.keyboard_active(),

@@ -42,6 +42,7 @@ class I2CWriterConfig(Section):
     target_timeout_s: float = Field(2.0, gt=0, description="PRB drops when no tracker target arrived for this long (s)")
     stale_pose_s: float = Field(1.0, gt=0, description="LRB drops when the newest pose is older than this, so the MCU never steers on a frozen pose (s)")
     stop_timeout_s: float = Field(1.0, gt=0, description="on stop, resend zero duty cycles and cleared enables for at most this long until echoed (s)")
+    stop_repeats: int = Field(2, ge=1, le=8, description="zero duty cycles (a stop) are written this many times back to back, so the MCU's outlier filter (mcu.firmware.dc_outlier_rejection) applies a stop at once")
     keyboard_repeats: int = Field(2, ge=1, le=8, description="each keyboard command is written this many times back to back (the MCU acts on a command only when repeated: mcu.firmware.keyboard_confirm)")
 
 

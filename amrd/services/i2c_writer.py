@@ -8,11 +8,14 @@
   value. A pose jump too large for the filter (a relocalization) is ramped to directly.
 * Path point (``tracker/target``), enable bits and keyboard commands (``cmd/keyboard``) are
   resent every ``ack_timeout_s`` until the UART feedback echoes the sent value, at most
-  ``max_retries`` times (§3.4). LRB = the localization ramp has completed and the newest pose is
+  ``max_retries`` times (§3.4). Each keyboard send is ``keyboard_repeats`` writes back to back
+  (the MCU acts on a keyboard command only when it is repeated, see ``amrd.protocol.mcu_logic``). LRB = the localization ramp has completed and the newest pose is
   younger than ``stale_pose_s`` (the seed's MCU kept steering on a frozen pose); PRB = a target arrived
   within ``target_timeout_s``, its echo matched, and it is not the final point already reached
   (§5.5: PRB drops at the end of the path).
-* "computer" control mode: the duty cycles of ``cmd/wheels`` are written as they arrive.
+* "computer" control mode: the duty cycles of ``cmd/wheels`` are written as they arrive; a stop
+  (zero duty cycles) ``stop_repeats`` times back to back, so the MCU's duty-cycle outlier filter
+  takes it at once.
 * ``stop()`` writes zero duty cycles and cleared enable bits, and resends them until echoed or
   ``stop_timeout_s`` passes.
 
@@ -256,6 +259,11 @@ class I2CWriterService(Service):
             except FixedPointError as exc:
                 self.health.error(f"cmd/wheels not sendable: {exc}")
                 continue
+            if dcr == 0.0 and dcl == 0.0:
+                # a stop is repeated at once, so the MCU's outlier filter (a step larger than
+                # mcu.firmware.dc_jump_threshold_pct waits for a confirming write) applies it now
+                # rather than one control period later
+                msgs = msgs * self.w.stop_repeats
             if await self._write_all(msgs):
                 self.health.inc("dc_sent")
 
@@ -377,7 +385,12 @@ class I2CWriterService(Service):
             await self._write(self.codec.encode_enable(*self.enable_ack.desired))
         if self.keyboard_ack.due(now):
             self.keyboard_ack.mark_sent(now)
-            await self._write(self.codec.encode_keyboard(*self.keyboard_ack.desired))
+            # back to back: the MCU acts on a keyboard command only when the next keyboard write
+            # repeats it (mcu.firmware.keyboard_confirm), so that one flipped bit of an enable
+            # write, [0x0B, 1, 1] -> [0x0A, 1, 1], cannot start a second of motion
+            data = self.codec.encode_keyboard(*self.keyboard_ack.desired)
+            for _ in range(self.w.keyboard_repeats):
+                await self._write(data)
 
     # --- lifecycle -----------------------------------------------------------------------------------
     async def run(self) -> None:
@@ -435,7 +448,7 @@ class I2CWriterService(Service):
 
     async def _send_safe_state(self) -> None:
         """Zero duty cycles and cleared enables, resent until echoed or ``stop_timeout_s``."""
-        zero = self.codec.duty_cycles(0.0, 0.0) + [self.codec.encode_enable(0, 0)]
+        zero = self.codec.duty_cycles(0.0, 0.0) * self.w.stop_repeats + [self.codec.encode_enable(0, 0)]
         t0 = self.clock.now()
         deadline = t0 + self.w.stop_timeout_s
         sends = 0

@@ -24,8 +24,11 @@ Standalone (``amrd emulate mcu``): the I2C side is stdin, one write per line as 
 the data address first (``01 01 02 32`` = localization x = +2.50 m; ``0b 01 01 00`` = LRB = PRB =
 1). Lines starting with ``#`` are comments. The pty path is printed first, then every change of
 the motor command. In "computer" mode the MCU stops the motors ``mcu.firmware.command_timeout_s``
-after the last duty-cycle write (its watchdog), so a hand-typed ``10 .. / 11 ..`` pair moves the
-wheels only briefly; pipe a stream of them to keep them turning.
+after the last duty-cycle write (its watchdog), and a duty cycle further than
+``mcu.firmware.dc_jump_threshold_pct`` from the applied one waits for a confirming write (its
+outlier filter), so a hand-typed ``10 .. / 11 ..`` pair must be typed twice and moves the wheels
+only briefly; pipe a stream of them to keep them turning. Likewise a keyboard write (``0a ..``)
+acts only when the next keyboard write repeats it.
 """
 
 from __future__ import annotations

@@ -7,7 +7,10 @@ keeps updating) without a path and without ever touching anything.
 
 1. Kidnapped robot: localized at the start, the true robot is teleported by 2 m and 90 degrees
    while it turns; with recovery on (config defaults) the estimate is back within 0.2 m of the
-   truth, and stays there, in under 10 s of driving.
+   truth, and stays there, in under 10 s of driving. Through the pipeline the scan matcher is
+   kidnapped too: it loses track, its odometry fades to rest (few AMCL updates), and 2-3 s later
+   it relocalizes in its own map of the room with an odometry jump that carries AMCL along. The
+   control -- recovery off -- shows AMCL alone stays lost until that jump.
 2. Global localization: AMCL starts with a wrong prior; after the ``amcl/global_localization``
    query it has converged (error below 0.2 m, and staying there) within 20 filter updates.
 

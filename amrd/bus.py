@@ -261,8 +261,12 @@ class Subscription(Generic[M]):
                     remaining = deadline - self._loop.time()
                     if remaining <= 0:
                         raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s")
+                    # asyncio.timeout, not wait_for: on Python 3.11 wait_for swallows a
+                    # cancellation that arrives together with a message (CPython gh-86296), and
+                    # the service then ignores its stop until the supervisor's timeout.
                     try:
-                        await asyncio.wait_for(self._waiter, remaining)
+                        async with asyncio.timeout(remaining):
+                            await self._waiter
                     except asyncio.TimeoutError:
                         raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s") from None
             finally:
@@ -607,7 +611,8 @@ class Bus:
                           timeout=timeout, target=target)
         try:
             # Zenoh enforces the timeout itself; the margin only guards against a lost callback.
-            await asyncio.wait_for(asyncio.shield(done), timeout + 1.0)
+            async with asyncio.timeout(timeout + 1.0):
+                await asyncio.shield(done)
         except asyncio.TimeoutError:
             pass
         # Replies queued by call_soon_threadsafe before ``done`` are already applied (FIFO).

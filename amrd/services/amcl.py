@@ -137,7 +137,8 @@ class AmclService(Service):
                 self.health.set("map_query", str(exc)[:120])
             if not self._map_event.is_set():
                 try:
-                    await asyncio.wait_for(self._map_event.wait(), _MAP_QUERY_PERIOD_S)
+                    async with asyncio.timeout(_MAP_QUERY_PERIOD_S):  # not wait_for (gh-86296)
+                        await self._map_event.wait()
                 except TimeoutError:
                     pass
 

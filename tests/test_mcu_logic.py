@@ -299,7 +299,8 @@ def test_keyboard_motion_yields_to_the_mcu_controller_while_lrb_and_prb():
 
 
 def test_a_duty_cycle_outlier_is_held_until_the_next_write_confirms_it():
-    mcu = McuLogic(McuParams(control_mode="computer", dc_jump_threshold_pct=10.0, dc_confirm_tolerance_pct=10.0))
+    # (range check off: the outlier filter alone)
+    mcu = McuLogic(McuParams(control_mode="computer", dc_jump_threshold_pct=10.0, dc_confirm_tolerance_pct=3.0, dc_range_check=False))
     duty(mcu, 30.0, 30.0, 0.0)  # a first step from 0 is held ...
     assert mcu.step(0.0) == (0.0, 0.0) and mcu.counters.dc_held == 2
     duty(mcu, 31.0, 30.5, 0.05)  # ... and confirmed by the next, nearly equal, write
@@ -326,10 +327,35 @@ def test_a_duty_cycle_outlier_is_held_until_the_next_write_confirms_it():
     mcu.on_i2c(bytes([0x11]) + C.encode_float(DataAddress.LOC_X, 2.5)[1:], 0.35)
     assert mcu.step(0.35) == (30.0, -30.0)
     # switched off: the seed's behaviour, the outlier drives the wheel until the next write
-    seed = McuLogic(McuParams(control_mode="computer", dc_outlier_rejection=False))
+    seed = McuLogic(McuParams(control_mode="computer", dc_outlier_rejection=False, dc_range_check=False))
     duty(seed, 35.0, 24.0, 0.0)
     seed.on_i2c(bytes(bad), 0.05)
     assert seed.step(0.05) == (99.0, 24.0)
+
+
+def test_duty_cycles_the_daemon_never_sends_are_dropped():
+    p = McuParams(control_mode="computer", dc_min_pct=15.0, dc_max_pct=50.0)
+    mcu = McuLogic(p)
+    duty(mcu, 15.0, -50.0, 0.0, times=2)  # the range's ends are legal
+    assert mcu.step(0.0) == (15.0, -50.0)
+    for bad in (14.99, 50.01, -7.0, 88.0):
+        duty(mcu, bad, bad, 0.05, times=2)  # even repeated
+    assert mcu.step(0.05) == (15.0, -50.0) and mcu.counters.invalid_duty_cycle == 16
+    duty(mcu, 0.0, 0.0, 0.1)  # zero is a stop: legal, and applied at once
+    assert mcu.step(0.1) == (0.0, 0.0)
+    off = McuLogic(McuParams(control_mode="computer", dc_range_check=False))
+    duty(off, 7.0, 7.0, 0.0)
+    assert off.step(0.0) == (7.0, 7.0)
+
+
+def test_a_single_zero_stops_its_wheel_at_once():
+    mcu = McuLogic(McuParams(control_mode="computer"))
+    duty(mcu, 30.0, 30.0, 0.0, times=2)
+    # the stop's first right-wheel write was lost: the second one alone stops the wheel
+    mcu.on_i2c(C.encode_float(DataAddress.DC_LEFT, 0.0), 0.05)
+    mcu.on_i2c(C.encode_float(DataAddress.DC_RIGHT, 0.0), 0.05)
+    mcu.on_i2c(C.encode_float(DataAddress.DC_LEFT, 0.0), 0.05)
+    assert mcu.step(0.05) == (0.0, 0.0)
 
 
 def test_only_applied_duty_cycles_feed_the_watchdog():
@@ -339,9 +365,10 @@ def test_only_applied_duty_cycles_feed_the_watchdog():
     t = 0.0
     for k in range(12):  # a stream of unconfirmed outliers (alternating far values) only
         t += 0.05
-        v = 80.0 if k % 2 else -60.0
+        v = 48.0 if k % 2 else -40.0
         duty(mcu, v, v, t)
         mcu.step(t)
+    assert mcu.counters.invalid_duty_cycle == 0 and mcu.counters.dc_held == 2 + 24
     assert mcu.step(0.51) == (0.0, 0.0) and mcu.counters.dc_watchdog_stops == 1
     assert mcu.dc_applied == [0.0, 0.0]  # it starts again from standstill
     duty(mcu, 20.0, 20.0, 0.7, times=2)
@@ -352,11 +379,12 @@ def test_defence_parameters_come_from_the_config_and_are_validated():
     from amrd.config import config_from_dict
 
     cfg = config_from_dict({"mcu": {"firmware": {"keyboard_confirm": False, "dc_jump_threshold_pct": 25.0,
-                                                "dc_outlier_rejection": False, "keyboard_yields_to_autonomous": False}}})
+                                                "dc_outlier_rejection": False, "keyboard_yields_to_autonomous": False,
+                                                "dc_range_check": False}}})
     p = McuParams.from_config(cfg)
-    assert (p.keyboard_confirm, p.dc_jump_threshold_pct, p.dc_outlier_rejection, p.keyboard_yields_to_autonomous) == (False, 25.0, False, False)
+    assert (p.keyboard_confirm, p.dc_jump_threshold_pct, p.dc_outlier_rejection, p.keyboard_yields_to_autonomous, p.dc_range_check) == (False, 25.0, False, False, False)
     d = McuParams.from_config(config_from_dict({}))
-    assert d.keyboard_confirm and d.dc_outlier_rejection and d.keyboard_yields_to_autonomous  # on by default
+    assert d.keyboard_confirm and d.dc_outlier_rejection and d.keyboard_yields_to_autonomous and d.dc_range_check  # on by default
     for name in ("dc_jump_threshold_pct", "dc_confirm_tolerance_pct", "keyboard_confirm_window_s"):
         with pytest.raises(ValueError, match=name):
             McuParams(**{name: -1.0})

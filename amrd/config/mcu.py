@@ -59,7 +59,8 @@ class FirmwareConfig(Section):
     keyboard_yields_to_autonomous: bool = Field(True, description="ignore non-zero keyboard commands while the autonomous mode drives (computer: fresh non-zero duty cycles; mcu: LRB = PRB = 1)")
     dc_outlier_rejection: bool = Field(True, description="hold a duty cycle that jumps more than dc_jump_threshold_pct from the applied one until the next write confirms it")
     dc_jump_threshold_pct: float = Field(10.0, gt=0, le=200, description="largest duty-cycle change applied without confirmation (percentage points)")
-    dc_confirm_tolerance_pct: float = Field(10.0, gt=0, le=200, description="the confirming write is within this of the held duty cycle (percentage points)")
+    dc_confirm_tolerance_pct: float = Field(3.0, gt=0, le=200, description="the confirming write is within this of the held duty cycle (percentage points)")
+    dc_range_check: bool = Field(True, description="drop a duty cycle the daemon's model never sends: not 0 and outside [robot.duty_cycle.dc_min_pct, dc_max_pct]")
 
 
 class McuConfig(Section):

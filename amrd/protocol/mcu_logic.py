@@ -51,10 +51,17 @@ wire-compatible with it; each defence has a switch in ``mcu.firmware``, all on b
   received DC further than ``dc_jump_threshold_pct`` from the one applied to that wheel is held,
   not applied, until the next write to that wheel confirms it (within
   ``dc_confirm_tolerance_pct`` of the held value); the daemon writes DCs at the control rate,
-  so a true step costs one control period. A flipped bit in the integer byte (+-16, 32, 64 %),
+  so a true step costs one control period. A zero is applied at once (stopping a wheel is the
+  safe side; a held stop whose twin write was lost would keep the wheel turning until the
+  watchdog). A flipped bit in the integer byte (+-16, 32, 64 %),
   a swapped wheel address (0x10 <-> 0x11 while turning) or a localization write that landed on
   0x11 thus never reaches the motors; what gets through is bounded by the threshold, for one
   or two control periods. Only applied DCs feed the watchdog (``command_timeout_s``).
+* ``dc_range_check``: the daemon's duty-cycle model (eq. 5.10 with its valid range) only ever
+  sends 0 or a magnitude in [``dc_min_pct``, ``dc_max_pct``]; anything else is a corrupted
+  write, dropped and counted (``invalid_duty_cycle``) like a DC beyond 100 %. Fuzzing found
+  that without it two consecutive corrupted writes to one wheel that happen to agree (values
+  up to 99 %) pass the confirmation.
 
 Pure: no I/O, no asyncio.
 """
@@ -115,7 +122,8 @@ class McuParams:
     keyboard_yields_to_autonomous: bool = True
     dc_outlier_rejection: bool = True
     dc_jump_threshold_pct: float = 10.0
-    dc_confirm_tolerance_pct: float = 10.0
+    dc_confirm_tolerance_pct: float = 3.0
+    dc_range_check: bool = True
     # controller ("mcu" mode): the daemon's parameters
     kv: float = 0.3
     kw: float = 0.55
@@ -158,6 +166,7 @@ class McuParams:
             dc_outlier_rejection=fw.dc_outlier_rejection,
             dc_jump_threshold_pct=fw.dc_jump_threshold_pct,
             dc_confirm_tolerance_pct=fw.dc_confirm_tolerance_pct,
+            dc_range_check=fw.dc_range_check,
             kv=c.kv,
             kw=c.kw,
             max_linear_speed_mps=c.max_linear_speed_mps,
@@ -263,7 +272,7 @@ class McuLogic:
         elif addr is DataAddress.PATH_Y:
             self.path[1] = v
         else:  # duty cycles
-            if abs(v) > 100.0:
+            if abs(v) > 100.0 or (p.dc_range_check and v != 0.0 and not p.dc_min_pct <= abs(v) <= p.dc_max_pct):
                 self.counters.invalid_duty_cycle += 1
                 return
             i = 0 if addr is DataAddress.DC_RIGHT else 1
@@ -272,7 +281,9 @@ class McuLogic:
 
     def _on_duty_cycle(self, i: int, v: float, now: float) -> None:
         p = self.p
-        if p.dc_outlier_rejection and abs(v - self.dc_applied[i]) > p.dc_jump_threshold_pct:
+        # a zero (stop this wheel) is applied at once: holding it would keep the wheel turning,
+        # until the watchdog, when the stop's other write was the corrupted one
+        if p.dc_outlier_rejection and v != 0.0 and abs(v - self.dc_applied[i]) > p.dc_jump_threshold_pct:
             held = self._dc_held[i]
             if held is None or abs(v - held) > p.dc_confirm_tolerance_pct:
                 self._dc_held[i] = v  # an outlier until the next write says the same

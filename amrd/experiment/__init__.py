@@ -6,5 +6,8 @@
 - ``runner``: ``amrd experiment`` (fresh simulated world and daemon per T and run);
 - ``mapping``: ``amrd experiment mapping`` / ``amrd sim --mapping``.
 
-The full four-T report: ``amrd experiment --out experiment`` (add ``--runs 3`` for mean ± std).
+The full four-T report: ``amrd experiment --out experiment --time-scale 0.5`` (add ``--runs 3``
+for mean ± std; ``--map built`` runs the mapping phase first and drives on its map). Half speed
+gives every service twice the CPU per sim second on a shared 2-core machine; all timing is on
+the sim clock, so the figures are in sim seconds either way.
 """

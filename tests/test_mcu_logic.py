@@ -192,6 +192,8 @@ def test_mcu_mode_runs_the_daemon_controller_when_lrb_and_prb():
         mcu.on_i2c(d, 0.0)
     assert mcu.step(0.1) == (0.0, 0.0)  # LRB/PRB still 0
     mcu.on_i2c(C.encode_enable(1, 1), 0.1)
+    assert mcu.step(0.1) == (0.0, 0.0)  # raised only by a repeated enable write
+    mcu.on_i2c(C.encode_enable(1, 1), 0.1)
     got = mcu.step(0.2)
     v, w = ctl.control_command((0.4, 0.2, 0.3), (1.5, 1.0), p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps)
     wr, wl = ctl.wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
@@ -289,13 +291,40 @@ def test_keyboard_motion_yields_to_computer_mode_driving_but_a_stop_is_always_ob
 def test_keyboard_motion_yields_to_the_mcu_controller_while_lrb_and_prb():
     pytest.importorskip("amrd.control.controller", reason="amrd.control.controller not written yet")
     mcu = McuLogic(McuParams(control_mode="mcu"))
-    mcu.on_i2c(C.encode_enable(1, 1), 0.0)
+    for _ in range(2):
+        mcu.on_i2c(C.encode_enable(1, 1), 0.0)
     assert mcu.autonomous_engaged(0.0)
     keyboard(mcu, 1, 1, 0.1)
     assert not mcu.keyboard_active(0.1) and mcu.counters.keyboard_overridden == 1
     mcu.on_i2c(C.encode_enable(1, 0), 0.2)  # PRB dropped (end of the path): teleoperation works
     keyboard(mcu, 1, 1, 0.3)
     assert mcu.step(0.3) == (45.0, 5.0)
+
+
+def test_in_mcu_mode_enable_bits_rise_only_on_a_repeated_write_and_clear_at_once():
+    pytest.importorskip("amrd.control.controller", reason="amrd.control.controller not written yet")
+    mcu = McuLogic(McuParams(control_mode="mcu"))
+    keyboard_write = C.encode_keyboard(1, 1)
+    flipped = bytes([keyboard_write[0] ^ 0x01]) + keyboard_write[1:]
+    assert flipped == C.encode_enable(1, 1)  # a key press that turned into "drive autonomously"
+    mcu.on_i2c(flipped, 1.0)
+    assert (mcu.lrb, mcu.prb) == (0, 0) and mcu.counters.enable_unconfirmed == 2
+    mcu.on_i2c(C.encode_enable(1, 0), 1.1)
+    mcu.on_i2c(C.encode_enable(1, 0), 1.1)
+    assert (mcu.lrb, mcu.prb) == (1, 0)
+    mcu.on_i2c(C.encode_enable(1, 1), 1.2)  # the previous write differs: PRB stays down
+    assert (mcu.lrb, mcu.prb) == (1, 0)
+    mcu.on_i2c(C.encode_enable(1, 1), 1.2)
+    assert (mcu.lrb, mcu.prb) == (1, 1)
+    mcu.on_i2c(C.encode_enable(1, 0), 1.3)  # clearing a bit is taken at once
+    assert (mcu.lrb, mcu.prb) == (1, 0)
+    seed = McuLogic(McuParams(control_mode="mcu", enable_confirm=False))
+    seed.on_i2c(flipped, 1.0)
+    assert (seed.lrb, seed.prb) == (1, 1)
+    # computer mode: the bits only report state, the seed's behaviour is kept
+    comp = McuLogic(McuParams(control_mode="computer"))
+    comp.on_i2c(C.encode_enable(1, 1), 1.0)
+    assert (comp.lrb, comp.prb) == (1, 1)
 
 
 def test_a_duty_cycle_outlier_is_held_until_the_next_write_confirms_it():

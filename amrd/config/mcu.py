@@ -43,6 +43,7 @@ class I2CWriterConfig(Section):
     stale_pose_s: float = Field(1.0, gt=0, description="LRB drops when the newest pose is older than this, so the MCU never steers on a frozen pose (s)")
     stop_timeout_s: float = Field(1.0, gt=0, description="on stop, resend zero duty cycles and cleared enables for at most this long until echoed (s)")
     stop_repeats: int = Field(2, ge=1, le=8, description="zero duty cycles (a stop) are written this many times back to back, so the MCU's outlier filter (mcu.firmware.dc_outlier_rejection) applies a stop at once")
+    enable_repeats: int = Field(2, ge=1, le=8, description="each enable write is sent this many times back to back (in mcu mode the MCU raises LRB/PRB only on a repeat: mcu.firmware.enable_confirm)")
     keyboard_repeats: int = Field(2, ge=1, le=8, description="each keyboard command is written this many times back to back (the MCU acts on a command only when repeated: mcu.firmware.keyboard_confirm)")
 
 
@@ -55,11 +56,12 @@ class FirmwareConfig(Section):
     command_timeout_s: float = Field(0.5, gt=0, description="computer mode: the MCU stops the motors when no duty cycle was applied for this long (s), its DC watchdog")
     # defences against corrupted I2C bytes (the seed's frames carry no checksum); see amrd.protocol.mcu_logic
     keyboard_confirm: bool = Field(True, description="a non-zero keyboard command acts only when the previous keyboard write was the same command (the daemon sends each twice); (0, 0) acts at once")
-    keyboard_confirm_window_s: float = Field(0.25, gt=0, description="the two writes of a confirmed keyboard command are at most this far apart (s)")
+    keyboard_confirm_window_s: float = Field(0.25, gt=0, description="the two writes of a confirmed keyboard command (or enable write) are at most this far apart (s)")
     keyboard_yields_to_autonomous: bool = Field(True, description="ignore non-zero keyboard commands while the autonomous mode drives (computer: fresh non-zero duty cycles; mcu: LRB = PRB = 1)")
     dc_outlier_rejection: bool = Field(True, description="hold a duty cycle that jumps more than dc_jump_threshold_pct from the applied one until the next write confirms it")
     dc_jump_threshold_pct: float = Field(10.0, gt=0, le=200, description="largest duty-cycle change applied without confirmation (percentage points)")
     dc_confirm_tolerance_pct: float = Field(3.0, gt=0, le=200, description="the confirming write is within this of the held duty cycle (percentage points)")
+    enable_confirm: bool = Field(True, description="mcu mode: LRB/PRB are raised only by an enable write that repeats the previous one (within keyboard_confirm_window_s); cleared at once")
     dc_range_check: bool = Field(True, description="drop a duty cycle the daemon's model never sends: not 0 and outside [robot.duty_cycle.dc_min_pct, dc_max_pct]")
 
 

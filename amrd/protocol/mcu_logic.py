@@ -57,6 +57,9 @@ wire-compatible with it; each defence has a switch in ``mcu.firmware``, all on b
   a swapped wheel address (0x10 <-> 0x11 while turning) or a localization write that landed on
   0x11 thus never reaches the motors; what gets through is bounded by the threshold, for one
   or two control periods. Only applied DCs feed the watchdog (``command_timeout_s``).
+* ``enable_confirm`` ("mcu" mode, where LRB = PRB = 1 starts the MCU's controller): an enable
+  bit is raised only when the previous enable write was the same, within
+  ``keyboard_confirm_window_s``; clearing acts at once. The daemon writes enables twice.
 * ``dc_range_check``: the daemon's duty-cycle model (eq. 5.10 with its valid range) only ever
   sends 0 or a magnitude in [``dc_min_pct``, ``dc_max_pct``]; anything else is a corrupted
   write, dropped and counted (``invalid_duty_cycle``) like a DC beyond 100 %. Fuzzing found
@@ -124,6 +127,7 @@ class McuParams:
     dc_jump_threshold_pct: float = 10.0
     dc_confirm_tolerance_pct: float = 3.0
     dc_range_check: bool = True
+    enable_confirm: bool = True
     # controller ("mcu" mode): the daemon's parameters
     kv: float = 0.3
     kw: float = 0.55
@@ -167,6 +171,7 @@ class McuParams:
             dc_jump_threshold_pct=fw.dc_jump_threshold_pct,
             dc_confirm_tolerance_pct=fw.dc_confirm_tolerance_pct,
             dc_range_check=fw.dc_range_check,
+            enable_confirm=fw.enable_confirm,
             kv=c.kv,
             kw=c.kw,
             max_linear_speed_mps=c.max_linear_speed_mps,
@@ -194,6 +199,7 @@ class McuCounters:
     dc_held: int = 0  # duty cycles held as outliers (a jump larger than dc_jump_threshold_pct)
     dc_confirmed: int = 0  # held duty cycles that the next write confirmed
     dc_watchdog_stops: int = 0  # times the motors stopped because no duty cycle was applied in time
+    enable_unconfirmed: int = 0  # enable bits not raised: the write was not a repeat ("mcu" mode)
 
 
 def _load_controller() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
@@ -224,6 +230,7 @@ class McuLogic:
         self.keyboard = (0, 0)
         self._keyboard_until = -math.inf
         self._keyboard_last: tuple[tuple[int, int], float] | None = None  # previous keyboard write
+        self._enable_last: tuple[tuple[int, int], float] | None = None  # previous enable write
         self.last_i2c_bytes = (0, 0, 0)
         self.wheel_omega = (0.0, 0.0)  # measured wheel speeds (message 12), from the motors' encoders
         self.motor_enable = False
@@ -248,7 +255,7 @@ class McuLogic:
         if isinstance(msg, FloatMessage):
             self._on_float(msg.address, msg.value, now)
         elif isinstance(msg, EnableMessage):
-            self._on_enable(msg)
+            self._on_enable(msg, now)
         elif isinstance(msg, KeyboardMessage):
             self._on_keyboard(msg, now)
 
@@ -294,16 +301,23 @@ class McuLogic:
         self.dc_applied[i] = v
         self._dc_time[i] = now
 
-    def _on_enable(self, msg: EnableMessage) -> None:
+    def _on_enable(self, msg: EnableMessage, now: float) -> None:
+        p = self.p
+        previous, self._enable_last = self._enable_last, ((msg.lrb, msg.prb), now)
+        # "mcu" mode: LRB = PRB = 1 starts the MCU's own controller, and one flipped bit turns the
+        # keyboard write [0x0A, 1, 1] into [0x0B, 1, 1]; a bit is raised only when the previous
+        # enable write said the same (the daemon sends each twice), cleared at once
+        confirmed = not (p.enable_confirm and p.control_mode == "mcu") or (
+            previous is not None and previous[0] == (msg.lrb, msg.prb) and now - previous[1] <= p.keyboard_confirm_window_s
+        )
         ok = True
-        if msg.lrb in (0, 1):
-            self.lrb = msg.lrb
-        else:
-            ok = False
-        if msg.prb in (0, 1):
-            self.prb = msg.prb
-        else:
-            ok = False
+        for name, v in (("lrb", msg.lrb), ("prb", msg.prb)):
+            if v not in (0, 1):
+                ok = False  # keeps the old value (seed §3.1.2)
+            elif v == 0 or confirmed or getattr(self, name) == 1:
+                setattr(self, name, v)
+            else:
+                self.counters.enable_unconfirmed += 1
         if not ok:
             self.counters.invalid_enable += 1
 

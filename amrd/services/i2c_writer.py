@@ -382,7 +382,9 @@ class I2CWriterService(Service):
             await self._write_all(self.codec.path_point(*self._target_xy))
         if self.enable_ack.due(now):
             self.enable_ack.mark_sent(now)
-            await self._write(self.codec.encode_enable(*self.enable_ack.desired))
+            data = self.codec.encode_enable(*self.enable_ack.desired)
+            for _ in range(self.w.enable_repeats):  # the MCU raises a bit only on a repeat (mcu mode)
+                await self._write(data)
         if self.keyboard_ack.due(now):
             self.keyboard_ack.mark_sent(now)
             # back to back: the MCU acts on a keyboard command only when the next keyboard write

@@ -120,10 +120,8 @@ def run_mcu(p: McuParams, writes: list[tuple[float, bytes]], end_s: float) -> tu
     return out, kb
 
 
-def lurch(p: McuParams, writes, sent_dc, model: str, seed: int) -> dict[str, float]:
-    end = writes[-1][0] + 0.5
-    clean, _ = run_mcu(p, writes, end)
-    bad, kb = run_mcu(p, corrupt(writes, model, seed), end)
+def lurch(p: McuParams, writes, sent_dc, clean, model: str, seed: int) -> dict[str, float]:
+    bad, kb = run_mcu(p, corrupt(writes, model, seed), writes[-1][0] + 0.5)
     foreign = longest = run = 0.0
     j = 0
     window = int(p.command_timeout_s / CONTROL_S) + 4
@@ -148,7 +146,8 @@ def lurch(p: McuParams, writes, sent_dc, model: str, seed: int) -> dict[str, flo
 
 def worst(p: McuParams, model: str) -> dict[str, float]:
     writes, sent = daemon_sequence(p)
-    figures = [lurch(p, writes, sent, model, seed) for seed in SEEDS]
+    clean, _ = run_mcu(p, writes, writes[-1][0] + 0.5)
+    figures = [lurch(p, writes, sent, clean, model, seed) for seed in SEEDS]
     return {k: max(f[k] for f in figures) for k in figures[0]}
 
 

@@ -315,6 +315,49 @@ def _successor_dirs(flat, w, r, c, p, dirs):  # pragma: no cover - numba
     return nd
 
 
+# --- the best-first core both searches share ---------------------------------------------------------
+# The per-node helpers are inlined at numba IR level (inline="always"): as ordinary njit calls the
+# plain A*, which runs them millions of times per query, measured 10 % slower.
+@njit(cache=True, nogil=True)
+def _open_start(start, goal, w, heuristic, stamp, g, parent, query, capacity):  # pragma: no cover - numba
+    """A fresh open list (``capacity`` entries, grown by ``_heap_grow``) holding only ``start``,
+    which is marked seen with cost 0 and no parent. Returns (hf, hh, hn, size)."""
+    hf = np.empty(capacity)
+    hh = np.empty(capacity)
+    hn = np.empty(capacity, dtype=np.int64)
+    stamp[start] = 2 * query
+    g[start] = 0.0
+    parent[start] = -1
+    f0 = _heuristic(start // w, start % w, goal // w, goal % w, heuristic)
+    return hf, hh, hn, _heap_push(hf, hh, hn, 0, f0, 0.0, start)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _pop_open(hf, hh, hn, size, stamp, closed):  # pragma: no cover - numba
+    """Pop the best open node that is not closed yet (skipping stale duplicates) and close it.
+    Returns (node or -1 when the open list ran empty, new size)."""
+    while size > 0:
+        node = hn[0]
+        size = _heap_pop(hf, hh, hn, size)
+        if stamp[node] != closed:
+            stamp[node] = closed
+            return node, size
+    return -1, size
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _improves(stamp, g, parent, seen, node, n, ng):  # pragma: no cover - numba
+    """Reach the not closed node ``n`` from ``node`` with cost ``ng``: when ``n`` is new or this is
+    cheaper, record it (seen, cost, parent) and return True -- the caller then pushes it (a
+    helper that also pushed made the plain A* 20 % slower, even inlined)."""
+    if stamp[n] != seen or ng < g[n]:
+        stamp[n] = seen
+        g[n] = ng
+        parent[n] = node
+        return True
+    return False
+
+
 @njit(cache=True, nogil=True)
 def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, record):  # pragma: no cover - numba
     """Jump point search from flat ``start`` to flat ``goal`` on the padded grid ``free``, with
@@ -326,42 +369,27 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
     w = free.shape[1]
     flat = free.ravel()
     gr, gc = goal // w, goal % w
-    hf = np.empty(1024)  # the open list grows by doubling (_heap_grow)
-    hh = np.empty(1024)
-    hn = np.empty(1024, dtype=np.int64)
-    seen = 2 * query
-    closed = seen + 1
-    stamp[start] = seen
-    g[start] = 0.0
-    parent[start] = -1
-    size = _heap_push(hf, hh, hn, 0, _heuristic(start // w, start % w, gr, gc, heuristic), 0.0, start)
+    seen, closed = 2 * query, 2 * query + 1
+    hf, hh, hn, size = _open_start(start, goal, w, heuristic, stamp, g, parent, query, 1024)
     popped = 0
     dirs = np.empty((8, 2), dtype=np.int64)
-    while size > 0:
-        node = hn[0]
-        size = _heap_pop(hf, hh, hn, size)
-        if stamp[node] == closed:
-            continue  # a stale duplicate
-        stamp[node] = closed
+    while True:
+        node, size = _pop_open(hf, hh, hn, size, stamp, closed)
+        if node < 0:
+            break
         popped += 1
         if node == goal:
             return g[node], popped
         r, c = node // w, node % w
-        # --- pruned successor directions, then one jump per direction ------------------------
+        # pruned successor directions, then one jump per direction
         nd = _successor_dirs(flat, w, r, c, parent[node], dirs)
-        # --- jumps ---------------------------------------------------------------------------
         for k in range(nd):
             j = _jump(flat, w, r, c, dirs[k, 0], dirs[k, 1], goal, explored, record, jt)
-            if j < 0:
-                continue
-            if stamp[j] == closed:
+            if j < 0 or stamp[j] == closed:
                 continue
             jr, jc = j // w, j % w
             ng = g[node] + _octile(jr - r, jc - c)
-            if stamp[j] != seen or ng < g[j]:
-                stamp[j] = seen
-                g[j] = ng
-                parent[j] = node
+            if _improves(stamp, g, parent, seen, node, j, ng):
                 if size == hf.shape[0]:
                     hf, hh, hn = _heap_grow(hf, hh, hn)
                 hv = _heuristic(jr, jc, gr, gc, heuristic)
@@ -370,6 +398,24 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
 
 
 # --- plain A*: 8 neighbours or the seed's ray neighbours -------------------------------------------
+@njit(cache=True, nogil=True, inline="always")
+def _neighbours8(flat, w, r, c, cand, nc):  # pragma: no cover - numba
+    """Append the free 8-neighbours of (r, c) a step may reach (no corner cutting) to cand[nc:];
+    returns the new count."""
+    for ddr in range(-1, 2):
+        for ddc in range(-1, 2):
+            if ddr == 0 and ddc == 0:
+                continue
+            n = (r + ddr) * w + c + ddc
+            if flat[n] == 0:
+                continue
+            if ddr != 0 and ddc != 0 and (flat[(r + ddr) * w + c] == 0 or flat[r * w + c + ddc] == 0):
+                continue
+            cand[nc] = n
+            nc += 1
+    return nc
+
+
 @njit(cache=True, nogil=True)
 def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, record,
           ray_dirs, ray_cells, ray_len, ray_mark):  # pragma: no cover - numba
@@ -384,24 +430,15 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
     h, w = free.shape
     flat = free.ravel()
     gr, gc = goal // w, goal % w
-    hf = np.empty(4096)  # the open list grows by doubling (_heap_grow)
-    hh = np.empty(4096)
-    hn = np.empty(4096, dtype=np.int64)
-    seen = 2 * query
-    closed = seen + 1
-    stamp[start] = seen
-    g[start] = 0.0
-    parent[start] = -1
-    size = _heap_push(hf, hh, hn, 0, _heuristic(start // w, start % w, gr, gc, heuristic), 0.0, start)
+    seen, closed = 2 * query, 2 * query + 1
+    hf, hh, hn, size = _open_start(start, goal, w, heuristic, stamp, g, parent, query, 4096)
     popped = 0
     nrays = ray_dirs.shape[0]
     cand = np.empty(max(8, nrays * 2 + 8), dtype=np.int64)
-    while size > 0:
-        node = hn[0]
-        size = _heap_pop(hf, hh, hn, size)
-        if stamp[node] == closed:
-            continue
-        stamp[node] = closed
+    while True:
+        node, size = _pop_open(hf, hh, hn, size, stamp, closed)
+        if node < 0:
+            break
         popped += 1
         if record:
             explored[node] = 1
@@ -409,50 +446,27 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
             return g[node], popped
         r, c = node // w, node % w
         nc = 0
-        if nrays == 0:
-            for ddr in range(-1, 2):
-                for ddc in range(-1, 2):
-                    if ddr == 0 and ddc == 0:
-                        continue
-                    n = (r + ddr) * w + c + ddc
-                    if flat[n] == 0:
-                        continue
-                    if ddr != 0 and ddc != 0 and (flat[(r + ddr) * w + c] == 0 or flat[r * w + c + ddc] == 0):
-                        continue
-                    cand[nc] = n
-                    nc += 1
-        else:
-            for k in range(nrays):
-                best = -1
-                for i in range(ray_len[k]):
-                    rr = r + ray_cells[k, i, 0]
-                    cc = c + ray_cells[k, i, 1]
-                    if rr < 0 or rr >= h or cc < 0 or cc >= w:
-                        break
-                    idx = rr * w + cc
-                    if flat[idx] == 0:
-                        break
-                    if record:
-                        explored[idx] = 1
-                    if ray_mark[k, i] > 0:
-                        best = idx
-                        if idx == goal:
-                            break  # the goal is a ray end: stop the ray there
-                if best >= 0:
-                    cand[nc] = best
-                    nc += 1
-            # the 8 adjacent cells keep narrow passages and the goal's neighbourhood reachable
-            for ddr in range(-1, 2):
-                for ddc in range(-1, 2):
-                    if ddr == 0 and ddc == 0:
-                        continue
-                    n = (r + ddr) * w + c + ddc
-                    if flat[n] == 0:
-                        continue
-                    if ddr != 0 and ddc != 0 and (flat[(r + ddr) * w + c] == 0 or flat[r * w + c + ddc] == 0):
-                        continue
-                    cand[nc] = n
-                    nc += 1
+        for k in range(nrays):
+            best = -1
+            for i in range(ray_len[k]):
+                rr = r + ray_cells[k, i, 0]
+                cc = c + ray_cells[k, i, 1]
+                if rr < 0 or rr >= h or cc < 0 or cc >= w:
+                    break
+                idx = rr * w + cc
+                if flat[idx] == 0:
+                    break
+                if record:
+                    explored[idx] = 1
+                if ray_mark[k, i] > 0:
+                    best = idx
+                    if idx == goal:
+                        break  # the goal is a ray end: stop the ray there
+            if best >= 0:
+                cand[nc] = best
+                nc += 1
+        # with rays, the 8 adjacent cells keep narrow passages and the goal's neighbourhood reachable
+        nc = _neighbours8(flat, w, r, c, cand, nc)
         for k in range(nc):
             n = cand[k]
             if stamp[n] == closed:
@@ -461,10 +475,7 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
             dr = nr - r
             dc = ncol - c
             ng = g[node] + math.sqrt(dr * dr + dc * dc)
-            if stamp[n] != seen or ng < g[n]:
-                stamp[n] = seen
-                g[n] = ng
-                parent[n] = node
+            if _improves(stamp, g, parent, seen, node, n, ng):
                 if size == hf.shape[0]:
                     hf, hh, hn = _heap_grow(hf, hh, hn)
                 hv = _heuristic(nr, ncol, gr, gc, heuristic)

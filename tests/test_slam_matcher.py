@@ -293,3 +293,23 @@ def test_velocity_model_is_a_differential_drive_with_bounded_speed():
     assert (vx, vy, w) == pytest.approx((0.5, 0.0, 1.0))  # an arc: speed along the chord
     free = ScanMatcher(params(nonholonomic_prediction=False, max_speed_mps=10.0))
     assert free._measured_velocity((0.1, 0.2, 0.0), 0.1) == pytest.approx((1.0, 2.0, 0.0))
+
+
+def test_lost_for_long_resumes_mapping_instead_of_staying_lost(room):
+    """A lost matcher does not map, so a robot that left the mapped area while lost would stay
+    lost for good; after lost_remap_s it maps again from its best estimate and then tracks."""
+    rng = np.random.default_rng(3)
+    bear = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    m = ScanMatcher(params(lost_remap_s=1.0))
+    for k in range(3):
+        m.process(0.1 * k, *a3_scan(room, (0.0, 0.0, 0.0), rng))
+    other = (np.full(720, 4.0) + 0.3 * np.cos(5 * bear), bear)  # nothing like the room
+    statuses = [m.process(0.3 + 0.1 * k, *other) for k in range(20)]
+    first_ok = next(i for i, r in enumerate(statuses) if r.status != LOST)
+    assert statuses[0].status == LOST and 8 <= first_ok <= 11  # ~1 s of lost scans, then mapping again
+    assert statuses[first_ok].map_updated and m.remaps == 1
+    assert all(r.status != LOST for r in statuses[first_ok:])
+    never = ScanMatcher(params(lost_remap_s=0.0))
+    for k in range(3):
+        never.process(0.1 * k, *a3_scan(room, (0.0, 0.0, 0.0), rng))
+    assert all(never.process(0.3 + 0.1 * k, *other).status == LOST for k in range(20))

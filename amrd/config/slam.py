@@ -29,6 +29,7 @@ class SlamConfig(Section):
     max_speed_mps: float = Field(1.5, gt=0.0, description="constant-velocity model: the speed estimate is clamped to this (m/s); a faster match is an error, not motion")
     max_turn_radps: float = Field(6.0, gt=0.0, description="constant-velocity model: the turn-rate estimate is clamped to this (rad/s)")
     velocity_condition: float = Field(0.3, ge=0.0, le=1.0, description="constant-velocity model: along a translation direction whose Hessian eigenvalue ratio is below this, the match corrects the velocity only in proportion (0: always fully)")
+    lost_remap_s: float = Field(3.0, ge=0.0, description="lost for this long (s): resume mapping from the best estimate (the robot has left the mapped area); 0 never")
     prior_weight_translation: float = Field(4.0, ge=0.0, description="weight of the prediction in Gauss-Newton, translation (1/m^2); holds unconstrained directions")
     prior_weight_rotation: float = Field(4.0, ge=0.0, description="weight of the prediction in Gauss-Newton, rotation (1/rad^2)")
     min_match_fraction: float = Field(0.5, ge=0.0, le=1.0, description="a match is bad when fewer endpoints than this fraction touch a cell believed occupied")

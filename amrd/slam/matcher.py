@@ -54,6 +54,7 @@ class MatcherParams:
     max_speed_mps: float = 1.5
     max_turn_radps: float = 6.0
     velocity_condition: float = 0.3
+    lost_remap_s: float = 3.0
     prior_weight_translation: float = 4.0
     prior_weight_rotation: float = 4.0
     min_match_fraction: float = 0.5
@@ -97,7 +98,7 @@ class MatcherParams:
             logodds_limit=slam.logodds_limit, scan_min_spacing_m=slam.scan_min_spacing_m,
             motion_prediction=slam.motion_prediction, nonholonomic_prediction=slam.nonholonomic_prediction,
             max_speed_mps=slam.max_speed_mps, max_turn_radps=slam.max_turn_radps,
-            velocity_condition=slam.velocity_condition,
+            velocity_condition=slam.velocity_condition, lost_remap_s=slam.lost_remap_s,
             prior_weight_translation=slam.prior_weight_translation, prior_weight_rotation=slam.prior_weight_rotation,
             min_match_fraction=slam.min_match_fraction, min_inside_fraction=slam.min_inside_fraction,
             degenerate_condition=slam.degenerate_condition, recovery_window_m=slam.recovery_window_m,
@@ -184,6 +185,7 @@ class ScanMatcher:
         self.lost_scans = 0
         self.lost_events = 0
         self.recoveries = 0
+        self.remaps = 0  # lost for lost_remap_s: mapping resumed from the best estimate
         self.map_updates = 0
         self._consecutive_lost = 0
         self._time_since_good = 0.0
@@ -270,8 +272,21 @@ class ScanMatcher:
                 # a recovery jumps: accept it only when it is clearly right
                 if s2 != LOST and q2.matched >= p.recovery_min_match_fraction:
                     pose, q, status = pose2, q2, RECOVERED
+            remap = False
+            if status == LOST and n > 0 and p.lost_remap_s > 0.0 and self._time_since_good + dt >= p.lost_remap_s:
+                # Lost for long: the robot has most likely left the mapped area, and a lost
+                # matcher never maps, so the area would stay unknown and the matcher lost for
+                # good (ACES: 1843 scans). Map again from the best estimate at hand; the jump this
+                # may leave is reported as a recovery, and the covariance stays large.
+                remap = True
+                if not (q.n_inside >= 3 and q.info > 1e-9):
+                    pose = pred
+                status = RECOVERED
+                self.remaps += 1
             if status == LOST:
                 pose = pred
+            elif remap:
+                cov = self._lost_covariance()
             else:
                 cov = self._covariance(q)
 

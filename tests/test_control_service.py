@@ -19,6 +19,21 @@ from amrd.services.controller import ControllerService
 
 from test_mapserver_service import buses, running
 
+
+def step_robot(state: dict, cmd: WheelCommand | None, robot, dt: float) -> None:
+    """Advance the true robot ``state`` (x, y, t) by ``dt`` on the wheel command: the duty cycles
+    back to wheel speeds through the inverted duty-cycle model, then the unicycle."""
+    if cmd is None or not cmd.enabled:
+        return
+    dcm = robot.duty_cycle
+    wr = wheel_speed_from_duty_cycle(cmd.dc_right, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
+    wl = wheel_speed_from_duty_cycle(cmd.dc_left, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
+    v = robot.wheel_radius_m * (wr + wl) / 2
+    w = robot.wheel_radius_m * (wr - wl) / robot.axle_length_m
+    state["x"] += v * math.cos(state["t"]) * dt
+    state["y"] += v * math.sin(state["t"]) * dt
+    state["t"] += w * dt
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -192,21 +207,12 @@ async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
         res = planner.plan((0.0, 0.0), (3.8, 2.8))
         wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=1)
         status = client.subscribe("nav/status", NavStatus, maxsize=64)
-        r, dcm = config.robot, config.robot.duty_cycle
         state = {"x": 0.0, "y": 0.0, "t": 0.0, "min_clear": math.inf}
 
         async def robot():
             dt = 0.02
             while True:
-                cmd = wheels.latest()
-                if cmd is not None and cmd.enabled:
-                    wr = wheel_speed_from_duty_cycle(cmd.dc_right, r.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
-                    wl = wheel_speed_from_duty_cycle(cmd.dc_left, r.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
-                    v = r.wheel_radius_m * (wr + wl) / 2
-                    w = r.wheel_radius_m * (wr - wl) / r.axle_length_m
-                    state["x"] += v * math.cos(state["t"]) * dt
-                    state["y"] += v * math.sin(state["t"]) * dt
-                    state["t"] += w * dt
+                step_robot(state, wheels.latest(), config.robot, dt)
                 # clearance from the central obstacle x [1.5, 2.7], y [0.9, 2.2]
                 x, y = state["x"], state["y"]
                 state["min_clear"] = min(state["min_clear"], math.hypot(max(1.5 - x, 0, x - 2.7), max(0.9 - y, 0, y - 2.2)))

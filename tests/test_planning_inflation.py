@@ -56,13 +56,17 @@ def test_classify_image_uses_the_bytes_and_flips_to_the_grid_layout():
     assert classify_image(img)[0, 0] == OBSTACLE
 
 
-@pytest.mark.parametrize("b", [0, 1, 2, 5])
-def test_square_boundary_increase_matches_brute_force(b):
-    rng = np.random.default_rng(b)
+@pytest.mark.parametrize("mode,size", [("seed_square", 0), ("seed_square", 1), ("seed_square", 2), ("seed_square", 5),
+                                       ("round", 0.5), ("round", 1.0), ("round", 2.5), ("round", 6.0)])
+def test_inflation_matches_brute_force(mode, size):
+    rng = np.random.default_rng(int(size * 10))
     cls = np.where(rng.random((25, 31)) < 0.05, OBSTACLE, FREE).astype(np.uint8)
-    cls[rng.random(cls.shape) < 0.02] = UNKNOWN
-    got = inflate(cls, mode="seed_square", boundary_cells=b)
-    assert np.array_equal(got, brute_classes(cls, "seed_square", b=b))
+    cls[rng.random(cls.shape) < 0.02] = UNKNOWN  # unknown cells push the robot away too
+    if mode == "seed_square":
+        got, want = inflate(cls, mode=mode, boundary_cells=size), brute_classes(cls, mode, b=size)
+    else:
+        got, want = inflate(cls, mode=mode, radius_cells=size), brute_classes(cls, mode, radius=size)
+    assert np.array_equal(got, want)
 
 
 def test_square_boundary_is_a_2b_plus_1_square_around_one_obstacle():
@@ -71,14 +75,6 @@ def test_square_boundary_is_a_2b_plus_1_square_around_one_obstacle():
     got = inflate(cls, mode="seed_square", boundary_cells=5)
     assert (got == INFLATED).sum() == 11 * 11 - 1
     assert got[5, 5] == INFLATED and got[4, 10] == FREE and got[15, 15] == INFLATED
-
-
-@pytest.mark.parametrize("radius", [0.5, 1.0, 2.5, 6.0])
-def test_round_inflation_matches_brute_force(radius):
-    rng = np.random.default_rng(int(radius * 10))
-    cls = np.where(rng.random((30, 27)) < 0.04, OBSTACLE, FREE).astype(np.uint8)
-    got = inflate(cls, mode="round", radius_cells=radius)
-    assert np.array_equal(got, brute_classes(cls, "round", radius=radius))
 
 
 def test_round_is_a_disc_and_smaller_than_the_square():

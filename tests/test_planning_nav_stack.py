@@ -7,19 +7,18 @@ import contextlib
 import math
 
 from amrd.clock import Clock
-from amrd.control import wheel_speed_from_duty_cycle
 from amrd.messages.types import NavStatus, Pose, WheelCommand
 from amrd.services.controller import ControllerService
 from amrd.services.map_server import MapServerService
 from amrd.services.planner import PlannerService
 
+from test_control_service import step_robot
 from test_mapserver_service import buses, running
 
 
 async def test_goal_query_to_arrival_through_the_whole_stack():
     clock = Clock(scale=8.0)
     async with buses({"planner": {"path_republish_s": 0.5}, "tracker": {"mode": "lookahead"}}) as (config, bus, client):
-        r, dcm = config.robot, config.robot.duty_cycle
         wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=1)
         status = client.subscribe("nav/status", NavStatus, maxsize=64)
         robot = {"x": 0.0, "y": 0.0, "t": 0.0}
@@ -27,15 +26,7 @@ async def test_goal_query_to_arrival_through_the_whole_stack():
         async def simulate():
             dt = 0.02
             while True:
-                cmd = wheels.latest()
-                if cmd is not None and cmd.enabled:
-                    wr = wheel_speed_from_duty_cycle(cmd.dc_right, r.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
-                    wl = wheel_speed_from_duty_cycle(cmd.dc_left, r.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
-                    v = r.wheel_radius_m * (wr + wl) / 2
-                    w = r.wheel_radius_m * (wr - wl) / r.axle_length_m
-                    robot["x"] += v * math.cos(robot["t"]) * dt
-                    robot["y"] += v * math.sin(robot["t"]) * dt
-                    robot["t"] += w * dt
+                step_robot(robot, wheels.latest(), config.robot, dt)
                 client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"], y=robot["y"], theta=robot["t"]))
                 await clock.sleep(dt)
 

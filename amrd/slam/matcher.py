@@ -2,17 +2,25 @@
 
 Per scan (``ScanMatcher.process``):
   1. predict the pose: the log's / robot's odometry increment when there is one, otherwise a
-     constant-velocity model (the seed's failure mode is a fast turn in place: hector starts every
-     match at the previous pose, so a 0.1 rad turn between scans already leaves its basin);
+     constant-velocity model of a differential drive (arcs, no sideways velocity, speed and turn
+     rate clamped; the seed's failure mode is a fast turn in place: hector starts every match at
+     the previous pose, so a 0.1 rad turn between scans already leaves its basin);
   2. filter the endpoints and, with odometry, de-skew them (``kernels.scan_to_points``);
-  3. Gauss-Newton on each level, coarse to fine (eq. 2.5), with a weak prior on the prediction;
+  3. Gauss-Newton on every level, coarse to fine (eq. 2.5), in one compiled call
+     (``kernels.match_levels``) with a weak prior on the prediction, stopping a level as soon as
+     its step is negligible; where the translation Hessian is degenerate (a corridor) the step
+     is taken in the constrained subspace only;
   4. judge the match at the finest level: fraction of endpoints inside the known map, fraction on
      occupied cells, Hessian conditioning; a bad match triggers a correlative search of a pose
      window around the prediction on a coarse level, refined again by Gauss-Newton; if that is
      also bad the scan is declared lost: the prediction is returned (always finite) and the map
-     is not touched, so a lost scan cannot corrupt the map;
-  5. update every level when the robot moved ``map_update_distance_m`` / ``map_update_angle_rad``
-     since the last update.
+     is not touched, so a lost scan cannot corrupt the map; lost for ``lost_remap_s``, mapping
+     resumes from the best estimate (the robot has left the mapped area);
+  5. update every level (one compiled call) when the robot moved ``map_update_distance_m`` /
+     ``map_update_angle_rad`` since the last update;
+  6. update the constant-velocity model from the match, except along a weakly constrained
+     direction, where the match corrects it only in proportion to the information (a corridor's
+     noise must not become velocity).
 
 Pure numerics: numpy + the compiled kernels, no I/O.
 """

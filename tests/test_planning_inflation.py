@@ -18,7 +18,7 @@ from amrd.planning import (
     classify_image,
     inflate,
 )
-from amrd.planning.inflation import occupancy_threshold_pct
+from amrd.planning.inflation import inflate_with_margin, occupancy_threshold_pct
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -75,6 +75,21 @@ def test_square_boundary_is_a_2b_plus_1_square_around_one_obstacle():
     got = inflate(cls, mode="seed_square", boundary_cells=5)
     assert (got == INFLATED).sum() == 11 * 11 - 1
     assert got[5, 5] == INFLATED and got[4, 10] == FREE and got[15, 15] == INFLATED
+
+
+@pytest.mark.parametrize("mode", ["round", "seed_square", "none"])
+def test_inflation_with_margin_is_the_inflation_grown_by_the_margin(mode):
+    rng = np.random.default_rng(11)
+    cls = np.where(rng.random((40, 33)) < 0.03, OBSTACLE, FREE).astype(np.uint8)
+    cls[rng.random(cls.shape) < 0.01] = UNKNOWN
+    bare, grown = inflate_with_margin(cls, mode=mode, boundary_cells=2, radius_cells=2.5, margin_cells=1.5)
+    assert np.array_equal(bare, inflate(cls, mode=mode, boundary_cells=2, radius_cells=2.5))
+    assert np.array_equal(grown, inflate(cls, mode=mode, boundary_cells=4, radius_cells=4.0))
+    if mode != "none":
+        assert (grown == INFLATED).sum() > (bare == INFLATED).sum()
+    assert inflate_with_margin(cls, mode=mode, radius_cells=2.5)[1] is None  # no margin: no second layer
+    with pytest.raises(InflationError, match="margin"):
+        inflate_with_margin(cls, mode=mode, margin_cells=-1.0)
 
 
 def test_round_is_a_disc_and_smaller_than_the_square():

@@ -114,17 +114,28 @@ def _window_any(a: np.ndarray, b: int, axis: int) -> np.ndarray:
 
 def inflate_round(cls: np.ndarray, radius_cells: float) -> np.ndarray:
     """FREE cells whose centre is within ``radius_cells`` of a source cell's centre -> INFLATED."""
+    return inflate_round_layers(cls, (radius_cells,))[0]
+
+
+def inflate_round_layers(cls: np.ndarray, radii_cells) -> list[np.ndarray]:
+    """``inflate_round`` for each radius, from one distance transform (the planner's bare and
+    preferred-clearance layers differ only in the radius)."""
     cls = _check_cls(cls)
-    r = float(radius_cells)
-    if not (r >= 0.0 and math.isfinite(r)):
-        raise InflationError(f"inflation radius must be a finite number >= 0 (cells), got {radius_cells!r}")
-    out = cls.copy()
-    if r == 0.0:
-        return out
-    # only distances up to the radius matter: the saturated transform is exact there and cheaper
-    d2 = squared_distance_transform(_sources(cls), max_cells=int(math.ceil(r)))
-    out[(cls == FREE) & (d2 <= r * r + 1e-9)] = INFLATED
-    return out
+    radii = [float(r) for r in radii_cells]
+    for r in radii:
+        if not (r >= 0.0 and math.isfinite(r)):
+            raise InflationError(f"inflation radius must be a finite number >= 0 (cells), got {r!r}")
+    outs = [cls.copy() for _ in radii]
+    largest = max(radii, default=0.0)
+    if largest == 0.0:
+        return outs
+    # only distances up to the largest radius matter: the saturated transform is exact there
+    d2 = squared_distance_transform(_sources(cls), max_cells=int(math.ceil(largest)))
+    free = cls == FREE
+    for out, r in zip(outs, radii):
+        if r > 0.0:
+            out[free & (d2 <= r * r + 1e-9)] = INFLATED
+    return outs
 
 
 def _check_cls(cls: np.ndarray) -> np.ndarray:
@@ -138,10 +149,25 @@ def _check_cls(cls: np.ndarray) -> np.ndarray:
 
 def inflate(cls: np.ndarray, *, mode: str, boundary_cells: int = 5, radius_cells: float = 6.0) -> np.ndarray:
     """Dispatch on the config's ``planner.inflation``."""
+    return inflate_with_margin(cls, mode=mode, boundary_cells=boundary_cells, radius_cells=radius_cells)[0]
+
+
+def inflate_with_margin(cls: np.ndarray, *, mode: str, boundary_cells: int = 5, radius_cells: float = 6.0,
+                        margin_cells: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """The inflation and, with ``margin_cells`` > 0, the same inflation grown by the margin
+    (``seed_square``: by ceil(margin) cells); ``None`` for the grown one without a margin."""
+    m = float(margin_cells)
+    if not (m >= 0.0 and math.isfinite(m)):
+        raise InflationError(f"margin must be a finite number >= 0 (cells), got {margin_cells!r}")
     if mode == "seed_square":
-        return inflate_square(cls, boundary_cells)
+        bare = inflate_square(cls, boundary_cells)
+        return bare, (inflate_square(cls, boundary_cells + int(math.ceil(m))) if m > 0 else None)
     if mode == "round":
-        return inflate_round(cls, radius_cells)
+        if m == 0:
+            return inflate_round(cls, radius_cells), None
+        bare, grown = inflate_round_layers(cls, (radius_cells, float(radius_cells) + m))
+        return bare, grown
     if mode == "none":
-        return _check_cls(cls).copy()
+        bare = _check_cls(cls).copy()
+        return bare, (bare.copy() if m > 0 else None)
     raise InflationError(f"inflation mode must be round, seed_square or none, got {mode!r}")

@@ -117,7 +117,12 @@ class GridPlanner:
                                       unknown_byte=205, unknown_is_free=unknown_is_free)
         else:
             raw = infl.classify_grid(grid.data, free_threshold_byte=free_threshold_byte, unknown_is_free=unknown_is_free)
-        self.classes = infl.inflate(raw, mode=inflation, boundary_cells=boundary_cells, radius_cells=radius_cells)
+        # preferred clearance: the same inflation grown by the margin; a path is searched there
+        # first so it keeps off the walls where there is room (the seed controller cuts corners
+        # and the footprint's front reaches past the radius), and on the bare inflation otherwise
+        self.margin_cells = clearance_margin_m / grid.resolution
+        self.classes, grown = infl.inflate_with_margin(raw, mode=inflation, boundary_cells=boundary_cells,
+                                                       radius_cells=radius_cells, margin_cells=self.margin_cells)
         # the start may sit in the inflation (the robot brushed a wall): leave it the short way
         self.start_snap_cells = (boundary_cells * math.sqrt(2.0) if inflation == "seed_square" else radius_cells) + 2.0
         h, w = grid.shape
@@ -125,15 +130,7 @@ class GridPlanner:
             raise ValueError(f"grid {h}x{w} is too large for the jump tables (at most 32765 cells a side)")
         self.base = _Layer(self.classes, self.algorithm)
         self.free = self.base.free
-        # preferred clearance: the same inflation grown by the margin; a path is searched there
-        # first so it keeps off the walls where there is room (the seed controller cuts corners
-        # and the footprint's front reaches past the radius), and on the bare inflation otherwise
-        self.margin_cells = clearance_margin_m / grid.resolution
-        self.comfort: _Layer | None = None
-        if self.margin_cells > 0:
-            grown = infl.inflate(raw, mode=inflation, boundary_cells=boundary_cells + int(math.ceil(self.margin_cells)),
-                                 radius_cells=radius_cells + self.margin_cells)
-            self.comfort = _Layer(grown, self.algorithm)
+        self.comfort: _Layer | None = None if grown is None else _Layer(grown, self.algorithm)
         n = (h + 2) * (w + 2)
         self._stamp = np.zeros(n, dtype=np.int32)
         self._g = np.zeros(n, dtype=np.float64)
@@ -152,7 +149,7 @@ class GridPlanner:
 
     @classmethod
     def from_config(cls, grid: OccupancyGrid, planner_cfg, robot_cfg, image: np.ndarray | None = None) -> "GridPlanner":
-        radius = planner_cfg.inflation_radius_m if planner_cfg.inflation_radius_m is not None else robot_cfg.footprint.radius_m
+        radius = planner_cfg.inflation_radius_m if planner_cfg.inflation_radius_m is not None else robot_cfg.footprint.effective_radius_m
         return cls(grid, inflation=planner_cfg.inflation, boundary_cells=planner_cfg.boundary_cells,
                    inflation_radius_m=radius, free_threshold_byte=planner_cfg.free_threshold_byte,
                    unknown_is_free=planner_cfg.unknown_is_free, image=image,

@@ -130,7 +130,7 @@ def inflate_round_layers(cls: np.ndarray, radii_cells) -> list[np.ndarray]:
     if largest == 0.0:
         return outs
     # only distances up to the largest radius matter: the saturated transform is exact there
-    d2 = squared_distance_transform(_sources(cls), max_cells=int(math.ceil(largest)))
+    d2 = squared_distance_transform(_sources(cls), max_cells=math.ceil(largest))
     free = cls == FREE
     for out, r in zip(outs, radii):
         if r > 0.0:
@@ -161,7 +161,7 @@ def inflate_with_margin(cls: np.ndarray, *, mode: str, boundary_cells: int = 5, 
         raise InflationError(f"margin must be a finite number >= 0 (cells), got {margin_cells!r}")
     if mode == "seed_square":
         bare = inflate_square(cls, boundary_cells)
-        return bare, (inflate_square(cls, boundary_cells + int(math.ceil(m))) if m > 0 else None)
+        return bare, (inflate_square(cls, boundary_cells + math.ceil(m)) if m > 0 else None)
     if mode == "round":
         if m == 0:
             return inflate_round(cls, radius_cells), None

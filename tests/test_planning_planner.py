@@ -48,7 +48,7 @@ def test_seed_room_path_goes_around_the_central_obstacle(room):
     assert_collision_free(p, pts[1:])
     # it passes the obstacle x [1.5, 2.7], y [0.9, 2.2] with at least the robot radius to spare
     box_d = [max(1.5 - x, 0, x - 2.7) ** 2 + max(0.9 - y, 0, y - 2.2) ** 2 for x, y in pts]
-    assert math.sqrt(min(box_d)) >= cfg.robot.footprint.radius_m - room.grid.resolution
+    assert math.sqrt(min(box_d)) >= cfg.robot.footprint.effective_radius_m - room.grid.resolution
 
 
 def test_seed_square_from_the_pgm_bytes_and_rays_option(room):

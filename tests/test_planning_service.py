@@ -114,7 +114,7 @@ async def test_no_path_refusal_and_replan_on_a_new_map(tmp_path):
     data[20, 50:71] = data[39, 50:71] = 100
     boxed = save_map(OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0)), tmp_path / "boxed")
     opened = data.copy()
-    opened[26:34, 50] = 0  # a door in the left wall
+    opened[24:36, 50] = 0  # a 1.2 m door in the left wall (wider than twice the inflation radius)
     door = save_map(OccupancyGrid(opened, 0.1, (0.0, 0.0, 0.0)), tmp_path / "door")
     clock = Clock()
     async with buses({"map_server": {"map_file": boxed}}) as (config, bus, client):
@@ -157,7 +157,7 @@ async def test_goal_in_the_inflation_snapped_when_configured():
             assert r["ok"] and r["goal_snapped"] is True, r
             gx, gy = r["goal"]
             assert math.hypot(gx - 1.35, gy - 1.55) <= 0.5
-            assert gx <= 1.5 - config.robot.footprint.radius_m + 0.05  # out of the obstacle's inflation
+            assert gx <= 1.5 - config.robot.footprint.effective_radius_m + 0.05  # out of the obstacle's inflation
             # inside the obstacle itself, farther than 0.5 m from any free cell: still refused
             r = await client.query("goal", {"op": "set", "x": 2.1, "y": 1.55}, timeout=10)
             assert r["ok"] is False and r["reason"] == "goal_blocked" and "no free cell within 0.50 m" in r["error"]

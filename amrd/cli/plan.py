@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     pc = cfg.planner
     inflation = args.inflation or pc.inflation
-    radius = args.radius if args.radius is not None else (pc.inflation_radius_m if pc.inflation_radius_m is not None else cfg.robot.footprint.radius_m)
+    radius = args.radius if args.radius is not None else (pc.inflation_radius_m if pc.inflation_radius_m is not None else cfg.robot.footprint.effective_radius_m)
     boundary = args.boundary_cells if args.boundary_cells is not None else pc.boundary_cells
     spacing = args.spacing if args.spacing is not None else pc.path_spacing_m
     snap = args.snap if args.snap is not None else pc.goal_snap_radius_m

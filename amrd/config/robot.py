@@ -3,6 +3,8 @@ Defaults are the seed's platform (eq. 3.1-3.4, 5.7-5.10, §5.1, §6.1)."""
 
 from __future__ import annotations
 
+import math
+
 from .base import Field, Section
 
 
@@ -25,7 +27,16 @@ class Footprint(Section):
     half_width_m: float = Field(0.23, gt=0, description="base_link to the side of the body (m)")
     front_m: float = Field(0.38, gt=0, description="base_link to the front of the body (m)")
     rear_m: float = Field(0.15, gt=0, description="base_link to the rear of the body (m)")
-    radius_m: float = Field(0.30, gt=0, description="radius used for round inflation and collision checks (m)")
+    radius_m: float | None = Field(None, gt=0, description="radius of the round inflation (m); None: the footprint's circumscribed radius about base_link (the robot turns in place about it)")
+
+    @property
+    def effective_radius_m(self) -> float:
+        """The round-inflation radius: ``radius_m`` or the circumscribed radius of the rectangle.
+        A smaller radius (e.g. the half-width) lets a front corner (0.44 m out with the seed's
+        0.38 m x 0.23 m) sweep into an obstacle while the robot turns in place."""
+        if self.radius_m is not None:
+            return self.radius_m
+        return max(math.hypot(self.front_m, self.half_width_m), math.hypot(self.rear_m, self.half_width_m))
 
 
 class RobotConfig(Section):

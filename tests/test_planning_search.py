@@ -214,6 +214,26 @@ def test_ray_tables_lattice_directions_and_marks():
         assert math.hypot(*ends[-1]) <= 10 + 1e-9
 
 
+def test_ray_cells_are_exactly_the_cells_segment_free_checks():
+    """The ray tables (built once, in Python) and ``segment_free`` (the compiled check with an early
+    exit) walk the same supercover: blocking any one cell stops the ray's segment exactly when the
+    cell is among the ray's cells."""
+    dirs, cells, lens, marks = search.ray_tables(24, 9)
+    half = 11
+    for k in range(len(dirs)):
+        on_ray = {tuple(int(v) for v in cells[k, i]) for i in range(lens[k])}
+        assert marks[k, lens[k] - 1]  # the walk ends on the ray's farthest lattice point
+        er, ec = (int(v) for v in cells[k, lens[k] - 1])
+        for r in range(-half + 1, half):
+            for c in range(-half + 1, half):
+                if (r, c) == (0, 0):
+                    continue
+                free = np.ones((2 * half + 1, 2 * half + 1), dtype=np.uint8)
+                free[r + half, c + half] = 0
+                blocked = not search.segment_free(free, half, half, er + half, ec + half)
+                assert blocked == ((r, c) in on_ray), (tuple(dirs[k]), (r, c))
+
+
 def test_segment_free_supercover_and_corners():
     free = np.ones((7, 7), dtype=np.uint8)
     assert search.segment_free(free, 1, 1, 5, 5)

@@ -35,12 +35,13 @@ from amrd.protocol.mcu_logic import McuLogic, McuParams
 C = I2CCodec("seed")
 CYCLE_S = 1.0 / 200.0
 CONTROL_S = 1.0 / 20.0
-SEED_FIRMWARE = dict(keyboard_confirm=False, keyboard_yields_to_autonomous=False, dc_outlier_rejection=False, dc_range_check=False)
+SEED_FIRMWARE = {"keyboard_confirm": False, "keyboard_yields_to_autonomous": False, "dc_outlier_rejection": False, "dc_range_check": False}
 SEEDS = range(4)
 
 
-def daemon_sequence(p: McuParams = McuParams()) -> tuple[list[tuple[float, bytes]], list[tuple[float, float, float]]]:
+def daemon_sequence(p: McuParams | None = None) -> tuple[list[tuple[float, bytes]], list[tuple[float, float, float]]]:
     """(time, write) as the i2c_writer sends them, and (time, dcr, dcl) of every DC write."""
+    p = p if p is not None else McuParams()
     writes: list[tuple[float, bytes]] = []
     sent_dc: list[tuple[float, float, float]] = []
 

@@ -14,18 +14,23 @@ import time
 
 import numpy as np
 import structlog
+from test_rplidar_support import (
+    fast_lidar_config,
+    fast_sim_config,
+    noise_sigma_m,
+    room_source,
+    running_emulator,
+)
 
 from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.drivers.rplidar import RPLidarDriver
-from amrd.drivers.serial import open_serial
+from amrd.drivers.serial import SerialClosed, open_serial
 from amrd.messages import LaserScan
 from amrd.protocol import rplidar as P
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.lidar import LidarService
-
-from test_rplidar_support import fast_lidar_config, fast_sim_config, noise_sigma_m, room_source, running_emulator
 
 
 def _config(endpoint: str, port: str, **lidar):
@@ -150,8 +155,10 @@ class CancelWhenDataIsReady:
         async def pump() -> None:
             try:
                 data = await self._port.read(max_bytes)
-            except BaseException as exc:  # SerialClosed, or this pump cancelled with ``fut``
-                if not fut.done() and not isinstance(exc, asyncio.CancelledError):
+            except asyncio.CancelledError:  # the reader gave up (``fut`` cancelled)
+                return
+            except (SerialClosed, OSError) as exc:  # the device went away: hand it to the reader
+                if not fut.done():
                     fut.set_exception(exc)
                 return
             if fut.done():

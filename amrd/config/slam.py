@@ -30,6 +30,8 @@ class SlamConfig(Section):
     max_turn_radps: float = Field(6.0, gt=0.0, description="constant-velocity model: the turn-rate estimate is clamped to this (rad/s)")
     velocity_condition: float = Field(0.3, ge=0.0, le=1.0, description="constant-velocity model: along a translation direction whose Hessian eigenvalue ratio is below this, the match corrects the velocity only in proportion (0: always fully)")
     lost_remap_s: float = Field(3.0, ge=0.0, description="lost for this long (s): resume mapping from the best estimate (the robot has left the mapped area); 0 never")
+    standstill_turn_check_rad: float = Field(0.1, ge=0.0, le=1.0, description="without odometry, from rest: a match that moved the robot more than standstill_jump_m is also tried from turns in place of +-this and twice this (rad); 0 disables")
+    standstill_jump_m: float = Field(0.1, gt=0.0, description="see standstill_turn_check_rad (m)")
     prior_weight_translation: float = Field(4.0, ge=0.0, description="weight of the prediction in Gauss-Newton, translation (1/m^2); holds unconstrained directions")
     prior_weight_rotation: float = Field(4.0, ge=0.0, description="weight of the prediction in Gauss-Newton, rotation (1/rad^2)")
     min_match_fraction: float = Field(0.5, ge=0.0, le=1.0, description="a match is bad when fewer endpoints than this fraction touch a cell believed occupied")

@@ -63,6 +63,8 @@ class MatcherParams:
     max_turn_radps: float = 6.0
     velocity_condition: float = 0.3
     lost_remap_s: float = 3.0
+    standstill_turn_check_rad: float = 0.1
+    standstill_jump_m: float = 0.1
     prior_weight_translation: float = 4.0
     prior_weight_rotation: float = 4.0
     min_match_fraction: float = 0.5
@@ -107,6 +109,7 @@ class MatcherParams:
             motion_prediction=slam.motion_prediction, nonholonomic_prediction=slam.nonholonomic_prediction,
             max_speed_mps=slam.max_speed_mps, max_turn_radps=slam.max_turn_radps,
             velocity_condition=slam.velocity_condition, lost_remap_s=slam.lost_remap_s,
+            standstill_turn_check_rad=slam.standstill_turn_check_rad, standstill_jump_m=slam.standstill_jump_m,
             prior_weight_translation=slam.prior_weight_translation, prior_weight_rotation=slam.prior_weight_rotation,
             min_match_fraction=slam.min_match_fraction, min_inside_fraction=slam.min_inside_fraction,
             degenerate_condition=slam.degenerate_condition, recovery_window_m=slam.recovery_window_m,
@@ -272,6 +275,18 @@ class ScanMatcher:
                 pose_b, q_b = self._refine(half, pts, n, self.params.levels - 1)
                 if q_b.score > 1.02 * q.score:
                     pose, q = pose_b, q_b
+            if (odom is None and p.standstill_turn_check_rad > 0.0 and self._standing()
+                    and math.hypot(pose[0] - pred[0], pose[1] - pred[1]) > p.standstill_jump_m):
+                # At a standstill the prediction is the previous pose. A differential drive
+                # leaves a standstill mostly by turning in place, and Gauss-Newton can read the
+                # first few degrees of such a turn as a slide (ACES scan 4608: 5 deg turn matched
+                # as 0.2 m + -3 deg, which then became velocity). When the match moved the robot
+                # this far from rest, also start from turns in place and keep a clearly better fit.
+                t = p.standstill_turn_check_rad
+                for dth in (t, -t, 2.0 * t, -2.0 * t):
+                    pose_b, q_b = self._refine(compose(self.pose, (0.0, 0.0, dth)), pts, n, self.params.levels - 1)
+                    if q_b.score > 1.01 * q.score:
+                        pose, q = pose_b, q_b
             status = self._judge(q)
             if status == LOST and n > 0:
                 recovery_tried = True
@@ -473,6 +488,11 @@ class ScanMatcher:
                                    lin, ang, p.recovery_angle_step_rad, p.recovery_distance_penalty, self._corr_out)
         start = (float(self._corr_out[0]), float(self._corr_out[1]), float(self._corr_out[2]))
         return self._refine(start, pts, n, k)
+
+    def _standing(self) -> bool:
+        """The constant-velocity model says the robot is at rest."""
+        vx, vy, w = self.velocity
+        return math.hypot(vx, vy) < 0.05 and abs(w) < 0.1
 
     def _needs_update(self, pose) -> bool:
         if self.last_update_pose is None:

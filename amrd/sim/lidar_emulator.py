@@ -600,8 +600,9 @@ class LidarEmulator:
 
     async def _idle(self, dt: float) -> None:
         self._wake.clear()
-        try:
-            await asyncio.wait_for(self._wake.wait(), timeout=self.clock.clock_to_wall(dt))
+        try:  # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a cancellation (gh-86296)
+            async with asyncio.timeout(self.clock.clock_to_wall(dt)):
+                await self._wake.wait()
         except asyncio.TimeoutError:
             pass
 

@@ -48,7 +48,7 @@ class MatcherParams:
     size_cells: int = 2048
     levels: int = 3
     iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
-    convergence_tol_cells: float = 0.01
+    convergence_tol_cells: float = 0.003
     update_factor_free: float = 0.4
     update_factor_occupied: float = 0.9
     map_update_distance_m: float = 0.1

@@ -114,15 +114,16 @@ def main(argv: list[str] | None = None) -> int:
     jps = GridPlanner.from_config(mf.grid, cfg.planner, cfg.robot)
     build_s = time.perf_counter() - t0
     jps.warm_up()
-    astar = None if args.no_plain_astar else GridPlanner(mf.grid, inflation_radius_m=cfg.robot.footprint.radius_m, algorithm="astar")
+    radius_m = cfg.planner.inflation_radius_m if cfg.planner.inflation_radius_m is not None else cfg.robot.footprint.effective_radius_m
+    astar = None if args.no_plain_astar else GridPlanner(mf.grid, inflation_radius_m=radius_m, algorithm="astar")
     free = jps.classes == FREE
     print(f"== planner: {Path(args.map).name} {mf.grid.width}x{mf.grid.height}, round inflation "
-          f"{cfg.robot.footprint.radius_m} m, {int(free.sum()):,} free cells; map preparation "
+          f"{radius_m:.2f} m, {int(free.sum()):,} free cells; map preparation "
           f"(inflation, jump tables; the bare and the preferred-clearance layer) {build_s * 1e3:.0f} ms")
     h, w = free.shape
     rr, cc = np.nonzero(free)
     k = int(np.argmin((rr - h // 2) ** 2 + (cc - w // 2) ** 2))
-    component = reachable_component(free, (int(rr[k]), int(cc[k])), cfg.robot.footprint.radius_m, mf.grid)
+    component = reachable_component(free, (int(rr[k]), int(cc[k])), radius_m, mf.grid)
     print(f"  {int(component.sum()):,} free cells reachable from the centre (the queries' ends are among them)")
     c2c, pairs = pick_queries(component, args.queries, args.seed)
     queries = [("corner-to-corner", *c2c)] + [(f"random {k + 1:2d}", a, b) for k, (a, b) in enumerate(pairs)]

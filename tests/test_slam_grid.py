@@ -129,3 +129,26 @@ def test_scan_to_points_filters_transforms_and_deskews():
                                0.0, 0.0, 0.0, 0.5, 0.0, 1.0, out)
     assert n == 1
     np.testing.assert_allclose(out[0], [0.05 + 2.0 * math.cos(0.1), 2.0 * math.sin(0.1)], atol=1e-12)
+
+
+def test_surface_peaks_where_the_hits_fell_not_on_the_cell_centre():
+    # a wall at x = 1.0 m, exactly on a cell line of a 0.05 m level (origin -3.2 m), hit from
+    # the robot at the origin with +-2 mm noise: plain interpolation peaks on the centre of the
+    # cells the hits fell in (up to half a cell off), the surface on the wall itself
+    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9)
+    rng = np.random.default_rng(3)
+    y = np.linspace(-0.5, 0.5, 200)
+    for _ in range(5):
+        pts = np.ascontiguousarray(np.column_stack([1.0 + rng.uniform(0.0005, 0.002, y.size), y]))
+        m.update(np.zeros(3), (0.0, 0.0), pts, pts.shape[0])
+    g = m.finest
+    xs = np.linspace(0.9, 1.1, 801)
+    ys = np.full_like(xs, 0.1)
+    plain = g.interpolate(xs, ys)[:, 0]
+    surface = g.interpolate_at_surface(xs, ys)[:, 0]
+    assert abs(xs[np.argmax(plain)] - 1.025) < 0.002  # the centre of the cell [1.0, 1.05)
+    peak = xs[np.argmax(surface)]
+    assert abs(peak - 1.001) < 0.003, peak
+    assert surface.max() == pytest.approx(plain.max(), abs=1e-3)  # the same peak, moved to the wall
+    mean = g.hit_mean[int((0.1 + 3.2) / 0.05), int((1.0 + 3.2) / 0.05)]
+    assert mean[2] > 0 and mean[0] == pytest.approx(-0.5 + 0.0012 / 0.05, abs=0.01)

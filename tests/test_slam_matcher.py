@@ -37,18 +37,22 @@ def params(**kw):
     return MatcherParams(**base)
 
 
-def test_recovers_a_known_offset_from_one_scan_pair(room):
+@pytest.mark.parametrize("resolution_m", [0.05, 0.025])  # the default, and a finer map
+def test_recovers_a_known_offset_from_one_scan_pair(room, resolution_m):
+    # the seed room's walls lie on cell lines of a 0.05 m map centred on the start: matched
+    # against cell centres the optimum would sit 1.6 cm off; the sub-cell surface removes that
     rng = np.random.default_rng(11)
     worst_t = worst_r = 0.0
     for _ in range(12):
         off = (rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2))
-        m = ScanMatcher(params(size_cells=1024, resolution_m=0.025, motion_prediction=False))
+        m = ScanMatcher(params(size_cells=int(round(25.6 / resolution_m)), resolution_m=resolution_m,
+                               motion_prediction=False))
         m.process(0.0, *a3_scan(room, (0.0, 0.0, 0.0), rng))
         res = m.process(0.1, *a3_scan(room, off, rng))
         assert res.status != LOST
         worst_t = max(worst_t, math.hypot(res.pose[0] - off[0], res.pose[1] - off[1]))
         worst_r = max(worst_r, abs(wrap_angle(res.pose[2] - off[2])))
-    print(f"offset recovery: worst {worst_t * 100:.2f} cm, {math.degrees(worst_r):.3f} deg")
+    print(f"offset recovery at {resolution_m} m: worst {worst_t * 100:.2f} cm, {math.degrees(worst_r):.3f} deg")
     assert worst_t < 0.01 and math.degrees(worst_r) < 0.5
 
 
@@ -261,22 +265,22 @@ def test_corridor_step_stays_at_the_prediction_along_the_unconstrained_direction
     stats = np.zeros(kernels.ST_SIZE + 3)
     it = np.array([5, 5, 10], dtype=np.int64)
     g = m.map
-    kernels.match_levels(g.values, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.0, pose, stats)
+    kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
+                         3.0, 0.2, 0.01, 0.0, 0.1, pose, stats)
     h = stats[:9].reshape(3, 3)[:2, :2]
     ev = np.linalg.eigvalsh(h)
     ratio = ev[0] / ev[1]
     assert ratio < 0.3  # weak along the corridor (only the quantised wall cells and the far ends hold x)
-    kernels.match_levels(g.values, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 2 * ratio, pose, stats)
+    kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
+                         3.0, 0.2, 0.01, 2 * ratio, 0.1, pose, stats)
     held = abs(pose[0] - start[0])
     assert held < 0.005  # (the weak eigenvector is a little off x: the quantised walls)
     assert abs(pose[1]) < 0.5 * start[1] and abs(pose[2]) < math.radians(0.5)  # pulled towards the walls
     # with the subspace step switched off the step follows the weak information along the corridor
     # (here the quantised wall cells of the same scan, which lead back to x = 0; in a real corridor
     # the drift of the map): the test shows which of the two the kernel does, not which is better
-    kernels.match_levels(g.values, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.0, pose, stats)
+    kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
+                         3.0, 0.2, 0.01, 0.0, 0.1, pose, stats)
     slid = abs(pose[0] - start[0])
     print(f"corridor: along-corridor move {held * 100:.2f} cm with the subspace step, {slid * 100:.2f} cm without")
     assert slid > 3 * held and slid > 0.01

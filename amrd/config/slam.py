@@ -14,6 +14,7 @@ class SlamConfig(Section):
     levels: int = Field(3, ge=1, le=6, description="multi-resolution levels (1x, 2x, 4x, ...)")
     iterations_per_level: list[int] = Field(default_factory=lambda: [5, 5, 10], description="Gauss-Newton iterations, finest level first")
     convergence_tol_cells: float = Field(0.003, ge=0.0, le=1.0, description="a Gauss-Newton level stops when its step moves every endpoint by less than this fraction of a cell")
+    subcell_switch_cells: float = Field(0.1, ge=0.0, le=1.0, description="the finest level switches to matching where the hits fell (per-cell mean hit position) instead of cell centres once a Gauss-Newton step is below this many cells; 0 turns the sub-cell surface off (hector's cell-centre optimum)")
     update_factor_free: float = Field(0.4, gt=0, lt=0.5, description="hector update factor for free cells (probability)")
     update_factor_occupied: float = Field(0.9, gt=0.5, lt=1, description="hector update factor for occupied cells (probability)")
     map_update_distance_m: float = Field(0.1, ge=0, description="update the map after this much travel (m)")

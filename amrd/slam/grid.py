@@ -17,6 +17,10 @@ import numpy as np
 from ..maps.grid import OccupancyGrid
 from . import kernels
 
+# Levels (finest first) whose cells track their mean hit position for the matcher's sub-cell
+# surface; coarser levels keep plain cell-centre interpolation (their wide basin of convergence).
+SURFACE_LEVELS = 1
+
 
 def logodds(p: float) -> float:
     """log(p / (1 - p)) for an update probability in (0, 1)."""
@@ -40,11 +44,15 @@ class LogOddsGrid:
         self.logodds = np.zeros((size, size), dtype=np.float32)
         self.value = np.full((size, size), 0.0, dtype=np.float32)  # unknown
         self.marks = np.zeros((size, size), dtype=np.int32)  # 0: never updated
+        # per cell: mean hit position relative to the centre (cell units) and hit count, so the
+        # matcher's optimum lies on the surface the hits came from, not on cell centres
+        self.hit_mean = np.zeros((size, size, 3), dtype=np.float32)
 
     def reset(self) -> None:
         self.logodds[:] = 0.0
         self.value[:] = 0.0
         self.marks[:] = 0
+        self.hit_mean[:] = 0.0
 
     def world_to_cell_f(self, x, y):
         """Fractional (gx, gy) = (column, row) cell coordinates of world points."""
@@ -56,6 +64,16 @@ class LogOddsGrid:
         gx, gy = self.world_to_cell_f(np.atleast_1d(x), np.atleast_1d(y))
         out = np.empty((gx.shape[0], 3))
         kernels.interpolate(self.value, np.ascontiguousarray(gx), np.ascontiguousarray(gy), out)
+        out[:, 1:] /= self.resolution
+        return out
+
+    def interpolate_at_surface(self, x, y) -> np.ndarray:
+        """What the matcher matches against: ``interpolate`` read where the hits fell (each
+        cell's mean hit position, see ``kernels._bilinear_at_surface``)."""
+        gx, gy = self.world_to_cell_f(np.atleast_1d(x), np.atleast_1d(y))
+        out = np.empty((gx.shape[0], 3))
+        kernels.interpolate_at_surface(self.value, self.hit_mean, np.ascontiguousarray(gx),
+                                       np.ascontiguousarray(gy), out)
         out[:, 1:] /= self.resolution
         return out
 
@@ -115,6 +133,8 @@ class MultiResolutionMap:
         self.values = tuple(g.value for g in self.levels)
         self._logodds = tuple(g.logodds for g in self.levels)
         self._marks = tuple(g.marks for g in self.levels)
+        self.hit_means = tuple(g.hit_mean for g in self.levels)
+        self.surface_levels = SURFACE_LEVELS
 
     @property
     def finest(self) -> LogOddsGrid:
@@ -126,7 +146,7 @@ class MultiResolutionMap:
         mark_free = self._scan_mark - 1
         mark_occ = self._scan_mark
         p = np.ascontiguousarray(pose, dtype=np.float64)
-        touched = kernels.update_levels(self._logodds, self.values, self._marks, mark_free, mark_occ,
+        touched = kernels.update_levels(self._logodds, self.values, self._marks, self.hit_means, self.surface_levels, mark_free, mark_occ,
                                         self.origin[0], self.origin[1], self.finest.resolution, p,
                                         float(laser_origin[0]), float(laser_origin[1]), pts, int(n),
                                         self.l_free, self.l_occ, self.l_min, self.l_max)

@@ -36,6 +36,9 @@ ST_RESID = 12  # sum of (1 - M)^2 over endpoints inside the grid
 ST_ITERS = 13  # iterations actually run
 ST_SIZE = 14  # then the data-term gradient b (3 entries): allocate ST_SIZE + 3
 
+# A cell's mean hit position is a running mean over at most this many hits.
+HIT_MEAN_WINDOW = 32.0
+
 
 @njit(cache=True, nogil=True, inline="always")
 def _bilinear(value, gx, gy):
@@ -62,11 +65,62 @@ def _bilinear(value, gx, gy):
     return m, dmx, dmy, max(max(v00, v01), max(v10, v11)), True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _bilinear_at_surface(value, hit_mean, gx, gy):
+    """``_bilinear`` evaluated where the hits fell, not at the cell centres.
+
+    A cell's value sits at its centre, so plain bilinear interpolation (piecewise linear across
+    a wall) has its maximum on the centre of the occupied cells, up to half a cell from the
+    surface the hits came from: Gauss-Newton then pulls endpoints to cell centres (1.6 cm at
+    0.05 m cells on walls lying on cell lines). ``hit_mean[r, c]`` holds the mean hit position
+    in cell (r, c) relative to its centre (cell units). Their average over the four neighbours,
+    weighted by bilinear weight times cell value (free and unknown cells carry no surface), is
+    the local offset d of the surface; M is read at (gx, gy) - d, so the maximum lies on the
+    mean hit position. The gradient is that of the shifted field (d is taken as locally
+    constant, exact along a straight wall)."""
+    h, w = value.shape
+    u = gx - 0.5
+    v = gy - 0.5
+    c0 = int(math.floor(u))
+    r0 = int(math.floor(v))
+    if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
+        return 0.0, 0.0, 0.0, 0.0, False
+    fx = u - c0
+    fy = v - r0
+    w00 = (1.0 - fx) * (1.0 - fy) * value[r0, c0]
+    w01 = fx * (1.0 - fy) * value[r0, c0 + 1]
+    w10 = (1.0 - fx) * fy * value[r0 + 1, c0]
+    w11 = fx * fy * value[r0 + 1, c0 + 1]
+    sw = w00 + w01 + w10 + w11
+    if sw > 1e-9:
+        dx = (w00 * hit_mean[r0, c0, 0] + w01 * hit_mean[r0, c0 + 1, 0]
+              + w10 * hit_mean[r0 + 1, c0, 0] + w11 * hit_mean[r0 + 1, c0 + 1, 0]) / sw
+        dy = (w00 * hit_mean[r0, c0, 1] + w01 * hit_mean[r0, c0 + 1, 1]
+              + w10 * hit_mean[r0 + 1, c0, 1] + w11 * hit_mean[r0 + 1, c0 + 1, 1]) / sw
+        return _bilinear(value, gx - dx, gy - dy)
+    return _bilinear(value, gx, gy)
+
+
 @njit(cache=True, nogil=True)
 def interpolate(value, gx, gy, out):
     """out[i] = (M, dM/dgx, dM/dgy) at (gx[i], gy[i]) in cell units; NaN rows outside the map."""
     for i in range(gx.shape[0]):
         m, dx, dy, _vmax, inside = _bilinear(value, gx[i], gy[i])
+        if inside:
+            out[i, 0] = m
+            out[i, 1] = dx
+            out[i, 2] = dy
+        else:
+            out[i, 0] = np.nan
+            out[i, 1] = np.nan
+            out[i, 2] = np.nan
+
+
+@njit(cache=True, nogil=True)
+def interpolate_at_surface(value, hit_mean, gx, gy, out):
+    """``interpolate`` with the matcher's sub-cell surface correction (``_bilinear_at_surface``)."""
+    for i in range(gx.shape[0]):
+        m, dx, dy, _vmax, inside = _bilinear_at_surface(value, hit_mean, gx[i], gy[i])
         if inside:
             out[i, 0] = m
             out[i, 1] = dx
@@ -124,7 +178,7 @@ def scan_to_points(ranges, angles, time_offsets, min_range, max_range, min_spaci
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sums(value, ox, oy, inv_res, pts, n_pts, x, y, th, acc):
+def _sums(value, hit_mean, surface, ox, oy, inv_res, pts, n_pts, x, y, th, acc):
     """One pass over the endpoints at pose (x, y, th) of one level: the data-term Hessian and
     gradient of eq. 2.5 (cell units for translation) and the match quality, into ``acc``
     (the ST_* layout, then b0, b1, b2 at ST_SIZE..ST_SIZE+2)."""
@@ -141,7 +195,10 @@ def _sums(value, ox, oy, inv_res, pts, n_pts, x, y, th, acc):
         qy = pts[i, 1]
         gx = (x + c * qx - s * qy - ox) * inv_res
         gy = (y + s * qx + c * qy - oy) * inv_res
-        m, dmx, dmy, vmax, inside = _bilinear(value, gx, gy)
+        if surface:
+            m, dmx, dmy, vmax, inside = _bilinear_at_surface(value, hit_mean, gx, gy)
+        else:
+            m, dmx, dmy, vmax, inside = _bilinear(value, gx, gy)
         if not inside:
             continue
         inside_n += 1
@@ -207,8 +264,8 @@ def _weak_direction(h00, h01, h11, degenerate_condition):
 
 
 @njit(cache=True, nogil=True)
-def match_levels(values, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, iterations, top_level,
-                 max_step_cells, max_step_rad, tol_cells, degenerate_condition, pose, stats):
+def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, iterations, top_level,
+                 max_step_cells, max_step_rad, tol_cells, degenerate_condition, surface_switch_cells, pose, stats):
     """Gauss-Newton of eq. 2.5 on levels ``top_level`` .. 0 (coarse to fine) in one call; ``pose``
     receives the result (it starts at ``start``). ``values[k]`` is level k's value grid, cell size
     ``res0 * 2**k``, all levels sharing the origin (ox, oy); ``iterations[k]`` caps the steps on
@@ -227,6 +284,11 @@ def match_levels(values, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, 
 
     ``stats`` (ST_SIZE + 3 entries) receives the finest level's data-term Hessian and match
     quality at the returned pose (see ST_*); ST_ITERS the steps taken on all levels.
+
+    ``hit_means[k]`` holds level k's per-cell mean hit positions; the finest level is matched
+    against the sub-cell surface (``_bilinear_at_surface``) once a plain step is below
+    ``surface_switch_cells``, so the optimum lies where the hits fell rather than on cell
+    centres; <= 0 matches plain cell-centre interpolation only (hector).
     """
     pose[0] = start[0]
     pose[1] = start[1]
@@ -236,19 +298,25 @@ def match_levels(values, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, 
         r_sum += math.sqrt(pts[i, 0] * pts[i, 0] + pts[i, 1] * pts[i, 1])
     r_mean = r_sum / n_pts if n_pts > 0 else 1.0
     steps = 0
+    use_surface = surface_switch_cells > 0.0
     for k in range(top_level, -1, -1):
         value = values[k]
+        hit_mean = hit_means[k]
         res = res0 * (1 << k)
         inv_res = 1.0 / res
         wt = prior_w_t * res * res  # per cell^2
         n_iter = iterations[k]
         fresh = False  # stats describe the current pose
+        # plain cell-centre interpolation finds the basin; on the finest level the sub-cell
+        # surface takes over once a step is below surface_switch_cells (it moves the optimum by
+        # at most half a cell, and its gradient is only exact close to a surface); <= 0: never
+        surface = False
         for it in range(n_iter):
             x = pose[0]
             y = pose[1]
             th = pose[2]
-            _sums(value, ox, oy, inv_res, pts, n_pts, x, y, th, stats)
-            fresh = True
+            _sums(value, hit_mean, surface, ox, oy, inv_res, pts, n_pts, x, y, th, stats)
+            fresh = surface or k > 0 or not use_surface  # level 0 reports the surface match
             h00 = stats[0]
             h01 = stats[1]
             h02 = stats[2]
@@ -301,13 +369,15 @@ def match_levels(values, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, 
             pose[2] = math.atan2(math.sin(t), math.cos(t))
             steps += 1
             move = math.sqrt(s0 * s0 + s1 * s1) + abs(s2) * r_mean * inv_res
-            if move < tol_cells:
+            if k == 0 and not surface and move < surface_switch_cells:
+                surface = True
+            elif move < tol_cells:
                 break  # the stats of this pass describe the final pose to within tol_cells
             fresh = False
         if k == 0 and not fresh:
             # the finest level's stats must describe the returned pose (iteration cap reached,
             # a zero-iteration level, or a failed solve)
-            _sums(value, ox, oy, inv_res, pts, n_pts, pose[0], pose[1], pose[2], stats)
+            _sums(value, hit_mean, use_surface, ox, oy, inv_res, pts, n_pts, pose[0], pose[1], pose[2], stats)
     stats[ST_ITERS] = steps
 
 
@@ -379,7 +449,7 @@ def correlative_search(value, ox, oy, res, pts, n_pts, stride, center, lin_windo
 
 
 @njit(cache=True, nogil=True)
-def update_map(logodds, value, marks, mark_free, mark_occ, ox, oy, res, pose, origin_x, origin_y,
+def update_map(logodds, value, marks, hit_mean, track_hits, mark_free, mark_occ, ox, oy, res, pose, origin_x, origin_y,
                pts, n_pts, l_free, l_occ, l_min, l_max):
     """Ray-cast one scan into one level (hector's update): every cell from the laser origin to
     the cell before the endpoint gets ``l_free`` once per scan, the endpoint cell ``l_occ`` once
@@ -387,7 +457,11 @@ def update_map(logodds, value, marks, mark_free, mark_occ, ox, oy, res, pose, or
     grazing ray stays occupied). ``marks`` holds the scan mark of each cell's last update;
     callers pass ``mark_free`` < ``mark_occ``, increasing per scan. Log-odds are clamped to
     [l_min, l_max] so a cell can still change its mind after a long time. ``value`` is kept in
-    step: probability, 0 for cells believed free. Returns the number of cells touched."""
+    step: probability, 0 for cells believed free. ``hit_mean[r, c]`` = (mean dx, mean dy, hits)
+    of the endpoints that fell in the cell, relative to its centre in cell units: every endpoint
+    counts (not once per scan: they all locate the surface), as a running mean over at most
+    ``HIT_MEAN_WINDOW`` hits so it follows a surface that moves. Returns the number of cells
+    touched."""
     h, w = logodds.shape
     inv_res = 1.0 / res
     c = math.cos(pose[2])
@@ -432,6 +506,16 @@ def update_map(logodds, value, marks, mark_free, mark_occ, ox, oy, res, pose, or
             if e2 < dc:
                 err += dc
                 row += str_
+        if track_hits:
+            nh = hit_mean[row, col, 2]
+            if nh < HIT_MEAN_WINDOW:
+                nh += 1.0
+                hit_mean[row, col, 2] = nh
+            inv_nh = 1.0 / nh
+            hx = hit_mean[row, col, 0]
+            hy = hit_mean[row, col, 1]
+            hit_mean[row, col, 0] = hx + (ex - col - 0.5 - hx) * inv_nh
+            hit_mean[row, col, 1] = hy + (ey - row - 0.5 - hy) * inv_nh
         mk = marks[row, col]
         if mk < mark_occ:
             l = logodds[row, col]
@@ -448,12 +532,12 @@ def update_map(logodds, value, marks, mark_free, mark_occ, ox, oy, res, pose, or
 
 
 @njit(cache=True, nogil=True)
-def update_levels(logodds, values, marks, mark_free, mark_occ, ox, oy, res0, pose, origin_x, origin_y,
-                  pts, n_pts, l_free, l_occ, l_min, l_max):
+def update_levels(logodds, values, marks, hit_means, surface_levels, mark_free, mark_occ, ox, oy, res0, pose,
+                  origin_x, origin_y, pts, n_pts, l_free, l_occ, l_min, l_max):
     """``update_map`` on every level (tuples of per-level arrays, cell size ``res0 * 2**k``,
     shared origin) in one call; returns the cells touched on all levels."""
     touched = 0
     for k in range(len(logodds)):
-        touched += update_map(logodds[k], values[k], marks[k], mark_free, mark_occ, ox, oy, res0 * (1 << k),
+        touched += update_map(logodds[k], values[k], marks[k], hit_means[k], k < surface_levels, mark_free, mark_occ, ox, oy, res0 * (1 << k),
                               pose, origin_x, origin_y, pts, n_pts, l_free, l_occ, l_min, l_max)
     return touched

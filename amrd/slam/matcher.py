@@ -49,6 +49,7 @@ class MatcherParams:
     levels: int = 3
     iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
     convergence_tol_cells: float = 0.003
+    subcell_switch_cells: float = 0.1  # finest level matches the sub-cell surface below this step; 0: off
     update_factor_free: float = 0.4
     update_factor_occupied: float = 0.9
     map_update_distance_m: float = 0.1
@@ -89,6 +90,8 @@ class MatcherParams:
                              f"{self.levels} levels; give one per level, finest first")
         if any(int(n) < 0 for n in self.iterations_per_level):
             raise ValueError(f"iterations_per_level must be >= 0, got {list(self.iterations_per_level)}")
+        if not (self.subcell_switch_cells >= 0.0 and math.isfinite(self.subcell_switch_cells)):
+            raise ValueError(f"subcell_switch_cells must be a finite number >= 0, got {self.subcell_switch_cells!r}")
         if not (self.convergence_tol_cells >= 0.0 and math.isfinite(self.convergence_tol_cells)):
             raise ValueError(f"convergence_tol_cells must be a finite number >= 0, got {self.convergence_tol_cells!r}")
         if not self.laser_min_range_m < self.laser_max_range_m:
@@ -102,6 +105,7 @@ class MatcherParams:
         kw = dict(
             resolution_m=slam.resolution_m, size_cells=slam.size_cells, levels=slam.levels,
             iterations_per_level=tuple(slam.iterations_per_level), convergence_tol_cells=slam.convergence_tol_cells,
+            subcell_switch_cells=slam.subcell_switch_cells,
             update_factor_free=slam.update_factor_free, update_factor_occupied=slam.update_factor_occupied,
             map_update_distance_m=slam.map_update_distance_m, map_update_angle_rad=slam.map_update_angle_rad,
             laser_min_range_m=slam.laser_min_range_m, laser_max_range_m=slam.laser_max_range_m,
@@ -211,6 +215,7 @@ class ScanMatcher:
         tmp.process(0.1, r, a)
         g = tmp.map.finest
         g.interpolate(np.array([0.0]), np.array([0.0]))
+        g.interpolate_at_surface(np.array([0.0]), np.array([0.0]))
         pts = np.ascontiguousarray(tmp._pts[:10])
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, pts.shape[0], 1,
                                    np.zeros(3), 0.1, 0.05, 0.05, 0.1, np.zeros(5))
@@ -441,9 +446,10 @@ class ScanMatcher:
         p = self.params
         prior = self._prior_buf
         prior[0], prior[1], prior[2] = start
-        kernels.match_levels(self.map.values, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
+        kernels.match_levels(self.map.values, self.map.hit_means, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
                              pts, n, prior, p.prior_weight_translation, p.prior_weight_rotation, self._iters,
-                             top_level, 3.0, 0.2, p.convergence_tol_cells, p.degenerate_condition, self._pose_buf,
+                             top_level, 3.0, 0.2, p.convergence_tol_cells, p.degenerate_condition,
+                             p.subcell_switch_cells, self._pose_buf,
                              self._stats)
         pose = self._pose_buf
         return (float(pose[0]), float(pose[1]), float(pose[2])), self._quality(n)

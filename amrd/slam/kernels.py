@@ -1,13 +1,14 @@
 """Compiled kernels of the scan matcher: the whole per-scan path (seed §2.2.1, eq. 2.2-2.7).
 
-Six kernels, all ``@njit(cache=True, nogil=True)``, shared by every caller:
+Seven kernels, all ``@njit(cache=True, nogil=True)``, shared by every caller:
 
 ``scan_to_points``      range filter, spacing filter, de-skew and laser -> base_link transform.
 ``match_levels``        Gauss-Newton of eq. 2.5 on every map level, coarse to fine, in one call.
 ``correlative_search``  brute-force search of a pose window (recovery when Gauss-Newton fails).
 ``update_map``          ray-cast map update of one level with hector's marks (free / occupied);
                         ``update_levels`` runs it on every level in one call.
-``interpolate``         eq. 2.2-2.7 bilinear value and gradient at arbitrary points (tests, tools).
+``interpolate``         eq. 2.2-2.7 bilinear value and gradient at arbitrary points (tests, tools);
+``interpolate_at_surface``  the same read where the hits fell (what the finest level matches).
 
 Grid coordinates: a world point (x, y) of a level with origin (ox, oy) and cell size ``res`` sits
 at fractional cell coordinates ``gx = (x - ox) / res`` (column), ``gy = (y - oy) / res`` (row);

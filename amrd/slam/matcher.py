@@ -9,7 +9,9 @@ Per scan (``ScanMatcher.process``):
   3. Gauss-Newton on every level, coarse to fine (eq. 2.5), in one compiled call
      (``kernels.match_levels``) with a weak prior on the prediction, stopping a level as soon as
      its step is negligible; where the translation Hessian is degenerate (a corridor) the step
-     is taken in the constrained subspace only;
+     is taken in the constrained subspace only; once the finest level's step is below
+     ``subcell_switch_cells`` it matches the sub-cell surface (each cell's mean hit position)
+     instead of cell centres, so the optimum lies on the walls, not up to half a cell off;
   4. judge the match at the finest level: fraction of endpoints inside the known map, fraction on
      occupied cells, Hessian conditioning; a bad match triggers a correlative search of a pose
      window around the prediction on a coarse level, refined again by Gauss-Newton; if that is

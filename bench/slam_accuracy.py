@@ -36,6 +36,7 @@ VARIATIONS = [
     ("iterations (10, 10, 20)", dict(iterations_per_level=(10, 10, 20))),
     ("no early stop", dict(convergence_tol_cells=0.0)),
     ("free 2-D velocity model", dict(nonholonomic_prediction=False)),
+    ("sub-cell surface off (cell centres)", dict(subcell_switch_cells=0.0)),
 ]
 
 _SCANS = None

@@ -6,44 +6,23 @@ the matcher reaches).
 """
 
 import asyncio
-import contextlib
 import math
 
 import numpy as np
 import pytest
 
-from amrd.clock import Clock
 from amrd.config import load_config
-from amrd.drivers.rplidar import RPLidarDriver
 from amrd.geometry import compose
-from amrd.sim.world import SimWorld, resolve_data_path
+from amrd.sim.world import resolve_data_path
 from amrd.slam.matcher import MatcherParams, ScanMatcher
+from sim_support import driver_scans_of_world
 
 
 @pytest.fixture(scope="module")
 def resting_scans():
     async def collect():
         cfg = load_config(resolve_data_path("etc/sim.yaml"))
-        clock = Clock()
-        world = SimWorld(cfg, clock)
-        world.prepare(cfg)
-        emu = asyncio.ensure_future(world.lidar.run())
-        driver = RPLidarDriver(cfg.lidar, clock)
-        scans = []
-        try:
-            async def take():
-                async for scan in driver.scans():
-                    scans.append(scan)
-                    if len(scans) == 32:
-                        return
-
-            await asyncio.wait_for(take(), 30.0)
-        finally:
-            await driver.close()
-            emu.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await emu
-            world.close()
+        world, scans = await driver_scans_of_world(cfg, 32, 30.0)
         return cfg, world, scans
 
     return asyncio.run(collect())

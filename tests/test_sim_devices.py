@@ -13,31 +13,13 @@ from amrd.drivers.rplidar import RPLidarDriver
 from amrd.geometry import compose
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
+from sim_support import driver_scans_of_world
 
 
 async def test_driver_scans_of_the_world_match_the_true_ranges():
     cfg = config_from_dict({"sim": {"start": {"x_m": 0.3, "y_m": 0.4, "theta_rad": 0.7},
                                     "lidar": {"dropout_prob": 0.0}}})
-    clock = Clock()
-    world = SimWorld(cfg, clock)
-    world.prepare(cfg)
-    emu = asyncio.ensure_future(world.lidar.run())
-    driver = RPLidarDriver(cfg.lidar, clock)
-    scans = []
-    try:
-        async def collect():
-            async for scan in driver.scans():
-                scans.append(scan)
-                if len(scans) == 3:
-                    return
-
-        await asyncio.wait_for(collect(), 20.0)
-    finally:
-        await driver.close()
-        emu.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await emu
-        world.close()
+    world, scans = await driver_scans_of_world(cfg, 3, 20.0)
     scan = scans[-1]
     assert scan.frame_id == "laser" and len(scan.angle) > 500  # Sensitivity mode at 15 Hz: ~1060 points
     truth = RayCaster(world.grid).scan(compose(world.state.pose, (0.10, 0.0, 0.0)), scan.angle.astype(np.float64), 25.0)

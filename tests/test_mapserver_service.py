@@ -29,12 +29,12 @@ def free_port() -> int:
 
 
 @contextlib.asynccontextmanager
-async def running(service_cls, config, bus, clock):
+async def running(service_cls, config, bus, clock, start_timeout_s: float = 30.0):
     scope = bus.scoped(service_cls.kind)  # what the daemon hands a service
     ctx = ServiceContext(name=service_cls.kind, config=config, bus=scope, clock=clock,
                          log=structlog.get_logger().bind(service=service_cls.kind), health=HealthCounters())
     svc = service_cls(ctx)
-    await asyncio.wait_for(svc.start(), 30)
+    await asyncio.wait_for(svc.start(), start_timeout_s)
     task = asyncio.create_task(svc.run())
     try:
         yield svc

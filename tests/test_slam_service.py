@@ -7,39 +7,20 @@ import os
 
 import numpy as np
 import pytest
-import structlog
 
 from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.maps import load_map
 from amrd.messages.types import LaserScan, OccupancyGridMsg, Pose
-from amrd.service import HealthCounters, ServiceContext
 from amrd.services.scan_matcher import ScanMatcherService
 from amrd.sim.raycast import RayCaster
+from test_mapserver_service import running
 
 from conftest import free_tcp_port
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
-
-
-@contextlib.asynccontextmanager
-async def running(config, bus):
-    ctx = ServiceContext(name="scan_matcher", config=config, bus=bus, clock=Clock(),
-                         log=structlog.get_logger().bind(service="scan_matcher"), health=HealthCounters())
-    svc = ScanMatcherService(ctx)
-    await asyncio.wait_for(svc.start(), 60)
-    task = asyncio.create_task(svc.run())
-    try:
-        yield svc
-    finally:
-        crashed = task.done() and not task.cancelled() and task.exception() is not None
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await asyncio.wait_for(svc.stop(), 10)
-        if crashed:
-            raise task.exception()
 
 
 @contextlib.asynccontextmanager
@@ -83,7 +64,7 @@ async def wait_for(pred, timeout=10.0):
 async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
     caster = RayCaster(load_map(SEED_ROOM).grid)
     async with buses({"mode": "odometry"}) as (config, bus, client):
-        async with running(config, bus) as svc:
+        async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
             odom = client.subscribe("odom", Pose, maxsize=100)
             await asyncio.sleep(0.5)  # let the subscriptions meet
             truth = [(0.02 * k, 0.0, 0.03 * k) for k in range(20)]
@@ -115,7 +96,7 @@ async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
 async def test_mapping_mode_publishes_the_map_and_saves_it(tmp_path):
     caster = RayCaster(load_map(SEED_ROOM).grid)
     async with buses({"mode": "mapping", "map_publish_period_s": 0.3, "map_dir": str(tmp_path)}) as (config, bus, client):
-        async with running(config, bus) as svc:
+        async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
             maps = client.subscribe("slam/map", OccupancyGridMsg, maxsize=2)
             poses = client.subscribe("slam/pose", Pose, maxsize=100)
             await asyncio.sleep(0.5)

@@ -15,7 +15,8 @@ from amrd.messages.types import McuFeedback, WheelCommand
 from amrd.sim.world import SimWorld
 
 
-async def test_wheel_commands_move_the_true_robot_through_the_mcu_link(endpoint):
+def mcu_chain(endpoint):
+    """The simulated hardware with only the MCU link's services: sim_world, uart_reader, i2c_writer."""
     config = config_from_dict({
         "services": ["sim_world", "uart_reader", "i2c_writer"],
         "bus": {"listen": [endpoint], "multicast_scouting": False},
@@ -24,8 +25,11 @@ async def test_wheel_commands_move_the_true_robot_through_the_mcu_link(endpoint)
     })
     clock = Clock()
     world = SimWorld(config, clock)
-    extras = world.prepare(config)
-    daemon = Daemon(config, clock=clock, extras=extras)
+    return config, clock, world, Daemon(config, clock=clock, extras=world.prepare(config))
+
+
+async def test_wheel_commands_move_the_true_robot_through_the_mcu_link(endpoint):
+    config, clock, world, daemon = mcu_chain(endpoint)
     dc = 30.0
     v_expected = (dc - config.robot.duty_cycle.q) / config.robot.duty_cycle.m  # eq. 5.9 inverted: 0.54 m/s
     try:
@@ -72,16 +76,7 @@ async def test_a_keyboard_command_drives_the_true_robot_for_one_second(endpoint)
     second of motion at the firmware's keyboard duty cycle (seed §3.1.1), then the robot stops."""
     from amrd.messages.types import KeyboardCommand
 
-    config = config_from_dict({
-        "services": ["sim_world", "uart_reader", "i2c_writer"],
-        "bus": {"listen": [endpoint], "multicast_scouting": False},
-        "mcu": {"control_mode": "computer", "i2c": {"backend": "sim"}},
-        "sim": {"physics": {"wheel_speed_noise_pct": 0.0}},
-    })
-    clock = Clock()
-    world = SimWorld(config, clock)
-    extras = world.prepare(config)
-    daemon = Daemon(config, clock=clock, extras=extras)
+    config, clock, world, daemon = mcu_chain(endpoint)
     fw, dcm = config.mcu.firmware, config.robot.duty_cycle
     v = (fw.keyboard_linear_dc_pct - dcm.q) / dcm.m  # 0.41 m/s at 25 %
     try:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import socket
 import struct
 import sys
@@ -35,19 +36,24 @@ import threading
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from amrd.bus import Bus  # noqa: E402
+from amrd.bus import Bus, Subscription  # noqa: E402
 from amrd.config import AmrdConfig, BusConfig  # noqa: E402
 from amrd.messages import LaserScan  # noqa: E402
 
 N_POINTS = 1600
 RAW_LAT, HOP_LAT, BYTES_LAT, BUS_LAT = "bench/raw", "bench/hop", "bench/bytes", "bench/bus"
 RAW_TPUT, BUS_TPUT = "bench/raw_tput", "bench/bus_tput"
+# Stage-instrumented twins of the raw, bare-msgpack and typed paths (separate topics and blocks,
+# so the instrumentation's own few microseconds never reach the headline figures).
+STG_RAW, STG_MSGPACK, STG_BUS = "bench/stg_raw", "bench/stg_msgpack", "bench/stg_bus"
+STAGED = ("stg_raw", "stg_msgpack", "stg_bus")
 
 
 def make_scan(stamp: float) -> LaserScan:
@@ -66,12 +72,38 @@ def publisher(endpoint: str, plan: list[tuple[str, float]], rate: float) -> None
         raw_pub = bus._session.declare_publisher(RAW_LAT)
         hop_pub = bus._session.declare_publisher(HOP_LAT)
         raw_tput = bus._session.declare_publisher(RAW_TPUT)
+        stg_raw_pub = bus._session.declare_publisher(STG_RAW)
+        stg_msgpack_pub = bus._session.declare_publisher(STG_MSGPACK)
         template = make_scan(0.0)
         pad = template.encode()
+        wire = template.to_wire()
+        pub_stages: dict[str, list[tuple[float, float, float]]] = {k: [] for k in STAGED}
         time.sleep(0.5)  # let the receiver's subscriptions reach this session
         period = 1.0 / rate
         for kind, amount in plan:
-            if kind in ("raw", "hop", "bytes", "bus"):
+            if kind in STAGED:  # stamp -> after encode -> after put, reported on stdout at the end
+                out = pub_stages[kind]
+                t_next = time.monotonic()
+                for _ in range(int(amount)):
+                    t_next += period
+                    time.sleep(max(0.0, t_next - time.monotonic()))
+                    now = time.monotonic()
+                    if kind == "stg_raw":
+                        data = struct.pack("<d", now) + pad
+                        t_enc = time.monotonic()
+                        stg_raw_pub.put(data)
+                    elif kind == "stg_msgpack":
+                        wire["stamp"] = now
+                        data = msgpack.packb(wire, use_bin_type=True)
+                        t_enc = time.monotonic()
+                        stg_msgpack_pub.put(data)
+                    else:  # what bus.publish does, with a stamp between its encode and its put
+                        template.stamp = now
+                        data = template.encode()
+                        t_enc = time.monotonic()
+                        bus.publish_bytes(STG_BUS, data)
+                    out.append((now, t_enc, time.monotonic()))
+            elif kind in ("raw", "hop", "bytes", "bus"):
                 t_next = time.monotonic()
                 for _ in range(int(amount)):
                     t_next += period
@@ -95,6 +127,7 @@ def publisher(endpoint: str, plan: list[tuple[str, float]], rate: float) -> None
                         template.stamp = time.monotonic()
                         bus.publish(BUS_TPUT, template)
             time.sleep(0.3)  # drain between phases
+        print(json.dumps(pub_stages), flush=True)
     finally:
         bus.close()
 
@@ -162,6 +195,52 @@ def print_codec(c: dict[str, float]) -> None:
 
 # --- receiver (this process) --------------------------------------------------------------
 
+# Stage stamps (CLOCK_MONOTONIC, shared by the two processes) of one staged message, in path order.
+STAGES = ("stamp", "encoded", "put", "callback", "decoded", "loop", "consumer")
+
+
+class _StagedDecode:
+    """Stands in for ``msg_type`` on a staged subscription: decodes as ``LaserScan`` does and
+    stamps the end of the decode (the subscription only calls ``msg_type.decode``)."""
+
+    def __init__(self, records: dict[float, list[float]]) -> None:
+        self.records = records
+        self.entry = float("nan")
+
+    def decode(self, payload: bytes) -> LaserScan:
+        msg = LaserScan.decode(payload)
+        self.records[msg.stamp] = [msg.stamp, np.nan, np.nan, self.entry, time.monotonic(), np.nan, np.nan]
+        return msg
+
+
+class _StagedSubscription(Subscription):
+    """A Bus subscription that stamps zenoh-callback entry and each loop wake-up (bench only)."""
+
+    def __init__(self, bus: Bus, topic: str, maxsize: int) -> None:
+        self.records: dict[float, list[float]] = {}
+        self.wakes: list[float] = []
+        self.staged_decode = _StagedDecode(self.records)
+        super().__init__(bus, topic, LaserScan, maxsize, "bench")
+        self.msg_type = self.staged_decode  # type: ignore[assignment]
+
+    def _on_sample(self, sample) -> None:
+        self.staged_decode.entry = time.monotonic()
+        super()._on_sample(sample)
+
+    def _wake(self) -> None:
+        self.wakes.append(time.monotonic())
+        super()._wake()
+
+
+def stage_table(records: list[list[float]]) -> dict[str, dict[str, float]]:
+    """Per stage: median and p99 of (stage - stamp) in ms over the messages that reached the consumer."""
+    a = np.asarray([r for r in records if np.isfinite(r[-1])], dtype=float)
+    if not len(a):
+        return {}
+    rel = (a - a[:, :1]) * 1e3
+    return {name: {"median": float(np.nanmedian(rel[:, i])), "p99": float(np.nanpercentile(rel[:, i], 99))}
+            for i, name in enumerate(STAGES) if i and np.isfinite(rel[:, i]).any()}
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -174,7 +253,7 @@ def percentiles(ms: list[float]) -> dict[str, float]:
             "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-async def receive(n: int, rate: float, blocks: int, tput_s: float) -> dict:
+async def receive(n: int, rate: float, blocks: int, tput_s: float, staged: bool) -> dict:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bus = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
     raw_lat: list[float] = []
@@ -223,16 +302,53 @@ async def receive(n: int, rate: float, blocks: int, tput_s: float) -> dict:
             async for _msg in tput_sub:
                 bus_tput.append(time.monotonic())
 
-        tasks = [asyncio.create_task(consume_lat()), asyncio.create_task(consume_tput()), asyncio.create_task(consume_bytes())]
+        # Staged paths: raw (bytes handed to the loop), bare msgpack (unpackb, handed to the loop),
+        # Bus typed (the real Subscription, stamped at callback entry, decode end, loop wake-up).
+        stg_raw_rec: dict[float, list[float]] = {}
+        stg_mp_rec: dict[float, list[float]] = {}
+
+        def on_stg_loop(rec: list[float]) -> None:  # the consumer of the raw and msgpack paths
+            rec[5] = rec[6] = time.monotonic()
+
+        def on_stg_raw(sample):
+            t_entry = time.monotonic()
+            b = sample.payload.to_bytes()
+            stamp = struct.unpack_from("<d", b)[0]
+            rec = stg_raw_rec[stamp] = [stamp, np.nan, np.nan, t_entry, time.monotonic(), np.nan, np.nan]
+            loop.call_soon_threadsafe(on_stg_loop, rec)
+
+        def on_stg_msgpack(sample):
+            t_entry = time.monotonic()
+            obj = msgpack.unpackb(sample.payload.to_bytes(), raw=False, strict_map_key=False)
+            rec = stg_mp_rec[obj["stamp"]] = [obj["stamp"], np.nan, np.nan, t_entry, time.monotonic(), np.nan, np.nan]
+            loop.call_soon_threadsafe(on_stg_loop, rec)
+
+        subs += [bus._session.declare_subscriber(STG_RAW, on_stg_raw), bus._session.declare_subscriber(STG_MSGPACK, on_stg_msgpack)]
+        stg_sub = _StagedSubscription(bus, STG_BUS, maxsize=8)
+        bus._subscriptions.append(stg_sub)
+
+        async def consume_staged():
+            async for msg in stg_sub:
+                now = time.monotonic()
+                rec = stg_sub.records.get(msg.stamp)
+                if rec is not None:
+                    rec[6] = now
+
+        tasks = [asyncio.create_task(consume_lat()), asyncio.create_task(consume_tput()), asyncio.create_task(consume_bytes()),
+                 asyncio.create_task(consume_staged())]
         per = max(1, n // blocks)
         plan = []
         for _ in range(blocks):
             plan += [("raw", per), ("hop", per), ("bytes", per), ("bus", per)]
+            if staged:
+                plan += [(k, max(1, per // 2)) for k in STAGED]
         plan += [("raw_tput", tput_s), ("bus_tput", tput_s)]
         spec = ",".join(f"{k}:{v}" for k, v in plan)
         child = await asyncio.create_subprocess_exec(sys.executable, str(Path(__file__).resolve()), "--role", "publisher",
-                                                     "--endpoint", endpoint, "--plan", spec, "--rate", str(rate), cwd=REPO)
-        rc = await child.wait()
+                                                     "--endpoint", endpoint, "--plan", spec, "--rate", str(rate), cwd=REPO,
+                                                     stdout=asyncio.subprocess.PIPE)
+        out, _ = await child.communicate()
+        rc = child.returncode
         await asyncio.sleep(0.3)
         for t in tasks:
             t.cancel()
@@ -244,13 +360,39 @@ async def receive(n: int, rate: float, blocks: int, tput_s: float) -> dict:
         def rate_of(times: list[float]) -> float:
             return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
 
+        stages: dict[str, dict[str, dict[str, float]]] = {}
+        if staged:
+            pub_stages = json.loads(out.decode().strip().splitlines()[-1])
+            wakes = np.asarray(stg_sub.wakes)
+            for rec in stg_sub.records.values():  # the first loop wake-up after the callback began
+                i = np.searchsorted(wakes, rec[3])
+                rec[5] = wakes[i] if i < len(wakes) else np.nan
+            for kind, recs in (("stg_raw", stg_raw_rec), ("stg_msgpack", stg_mp_rec), ("stg_bus", stg_sub.records)):
+                for t0, t_enc, t_put in pub_stages[kind]:
+                    rec = recs.get(t0)
+                    if rec is not None:
+                        rec[1], rec[2] = t_enc, t_put
+                stages[kind] = stage_table(list(recs.values()))
         size = len(make_scan(0.0).encode())
         return {"raw": percentiles(raw_lat), "hop": percentiles(hop_lat), "bytes": percentiles(bytes_lat), "bus": percentiles(bus_lat), "size": size,
                 "raw_tput": rate_of([t for t, _ in raw_tput]), "bus_tput": rate_of(bus_tput),
                 "bus_tput_drops": tput_sub.drops, "bus_lat_drops": lat_sub.drops,
-                "sent_per_kind": per * blocks}
+                "sent_per_kind": per * blocks, "stages": stages}
     finally:
         bus.close()
+
+
+def print_stages(stages: dict[str, dict[str, dict[str, float]]]) -> None:
+    print("stages, ms since the publisher's stamp, median / p99 (separate instrumented blocks):")
+    cols = STAGES[1:]
+    print(f"  {'path':<13}" + "".join(f"{c:>14}" for c in cols))
+    labels = {"stg_raw": "raw + loop", "stg_msgpack": "msgpack+loop", "stg_bus": "Bus LaserScan"}
+    for kind, table in stages.items():
+        cells = [f"{table[c]['median']:6.3f}/{table[c]['p99']:<6.2f}" if c in table else "-" for c in cols]
+        print(f"  {labels[kind]:<13}" + "".join(f"{c:>14}" for c in cells))
+    print("  encoded/put: publisher (encode = struct stamp, msgpack.packb of the wire map, LaserScan.encode);\n"
+          "  callback: entry of zenoh's callback; decoded: after payload.to_bytes() (+ unpackb, + LaserScan.decode);\n"
+          "  loop: the callback handed over by call_soon_threadsafe runs on the loop; consumer: the message in user code")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -262,12 +404,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=20.0, help="publication rate for latency (Hz)")
     ap.add_argument("--blocks", type=int, default=4, help="alternating raw/bus blocks")
     ap.add_argument("--tput-s", type=float, default=2.0, help="seconds of throughput per path")
+    ap.add_argument("--no-stages", action="store_true", help="skip the stage-instrumented blocks")
     args = ap.parse_args(argv)
     if args.role == "publisher":
         plan = [(k, float(v)) for k, v in (item.split(":") for item in args.plan.split(","))]
         publisher(args.endpoint, plan, args.rate)
         return 0
-    r = asyncio.run(receive(args.n, args.rate, args.blocks, args.tput_s))
+    r = asyncio.run(receive(args.n, args.rate, args.blocks, args.tput_s, not args.no_stages))
     raw, hop, byt, bus = r["raw"], r["hop"], r["bytes"], r["bus"]
     print(f"LaserScan of {N_POINTS} points = {r['size']} bytes, {r['sent_per_kind']} messages per path at {args.rate:g} Hz, "
           f"{args.blocks} alternating blocks; one way, client process -> listening peer")
@@ -282,6 +425,8 @@ def main(argv: list[str] | None = None) -> int:
                                          ("bytes", byt, "raw+loop", hop)):
         print(f"ratio {label:>9}/{base_name:<8}: median {path['median'] / base['median']:.2f}   p99 {path['p99'] / base['p99']:.2f}   "
               f"(target <= 1.20; added median {path['median'] - base['median']:+.3f} ms, p99 {path['p99'] - base['p99']:+.3f} ms)")
+    if r["stages"]:
+        print_stages(r["stages"])
     print(f"throughput     raw zenoh {r['raw_tput']:8.0f} msg/s ({r['raw_tput'] * r['size'] / 1e6:6.1f} MB/s)   "
           f"amrd Bus {r['bus_tput']:8.0f} msg/s ({r['bus_tput'] * r['size'] / 1e6:6.1f} MB/s, {r['bus_tput_drops']} dropped by the bounded queue)"
           f"   ratio {r['bus_tput'] / r['raw_tput'] if r['raw_tput'] else float('nan'):.2f}")

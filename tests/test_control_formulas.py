@@ -5,6 +5,8 @@ import itertools
 import math
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from amrd.config import AmrdConfig
 from amrd.control import (ControlError, body_speeds, control_command, duty_cycles, heading_error, seed_heading_error,
@@ -53,6 +55,7 @@ def test_eq_5_10_duty_cycle_for_half_a_metre_per_second():
 def test_duty_cycle_dead_band_and_stop():
     # 0.04 m/s rim speed: 37.299 * 0.04 + 9.855 = 11.35 % < 15 % -> raised to dc_min, direction kept
     assert duty_cycles(0.5, -0.5, R, M, Q, DCMIN, DCMAX) == pytest.approx((15.0, -15.0))
+    assert duty_cycles(0.5, 0.5, R, M, Q, DCMIN, DCMAX) == pytest.approx((15.0, 15.0))
     # nothing asked: stopped, not q (9.855 % would hum without moving)
     assert duty_cycles(0.0, 0.0, R, M, Q, DCMIN, DCMAX) == (0.0, 0.0)
     assert duty_cycles(1e-4, 0.0, R, M, Q, DCMIN, DCMAX) == (0.0, 0.0)
@@ -66,6 +69,65 @@ def test_duty_cycle_above_dc_max_scales_both_wheels_keeping_the_ratio():
     assert dcr == pytest.approx(50.0)
     assert dcl == pytest.approx(M * R * w_top / 2 + Q)  # 29.93 %: the left wheel still runs at half the right's speed
     assert dcl == pytest.approx(29.93, abs=0.01)
+
+
+W_DEAD = (DCMIN - Q) / (M * R)  # 1.7243 rad/s = 0.138 m/s: the slowest wheel speed that moves
+
+
+def _rim(dc):
+    return wheel_speed_from_duty_cycle(dc, R, M, Q, DCMIN) * R
+
+
+def test_duty_cycle_below_the_dead_band_scales_both_wheels_up_keeping_the_arc():
+    v_dead = (DCMIN - Q) / M  # 0.138 m/s
+    # (0.08, 0.05) m/s rim speeds: both under 0.138 m/s. Scaled up together until the faster one is
+    # at dc_min, the slower one is at 0.625 * 0.138 = 0.086 m/s, more than half-way out of the dead
+    # band: both go up once more until it moves, (0.221, 0.138) m/s, the ratio (the arc) kept
+    dcr, dcl = duty_cycles(0.08 / R, 0.05 / R, R, M, Q, DCMIN, DCMAX)
+    assert dcl == pytest.approx(DCMIN)
+    assert _rim(dcr) == pytest.approx(v_dead / 0.625) and _rim(dcr) == pytest.approx(0.2207, abs=1e-4)
+    assert _rim(dcl) / _rim(dcr) == pytest.approx(0.625)
+    # (0.08, 0.03): the slower one lands at 0.052 m/s, under half-way: it stops, the robot pivots
+    assert duty_cycles(0.08 / R, 0.03 / R, R, M, Q, DCMIN, DCMAX) == (pytest.approx(DCMIN), 0.0)
+    assert duty_cycles(0.03 / R, 0.08 / R, R, M, Q, DCMIN, DCMAX) == (0.0, pytest.approx(DCMIN))
+    # directions survive the scaling: opposite wheels stay opposite, ratio kept
+    dcr, dcl = duty_cycles(-0.06 / R, 0.04 / R, R, M, Q, DCMIN, DCMAX)
+    assert dcl == pytest.approx(DCMIN) and dcr < -DCMIN and _rim(dcl) / _rim(dcr) == pytest.approx(-2.0 / 3.0)
+    # the faster wheel above the dead band: the same rule for the slower one
+    assert duty_cycles(0.3 / R, 0.05 / R, R, M, Q, DCMIN, DCMAX) == (pytest.approx(M * 0.3 + Q), 0.0)
+    dcr, dcl = duty_cycles(0.3 / R, 0.1 / R, R, M, Q, DCMIN, DCMAX)
+    assert dcl == pytest.approx(DCMIN) and _rim(dcr) == pytest.approx(3 * v_dead)
+    # ... unless keeping the arc would pass dc_max: then the slower wheel is only rounded
+    top = (DCMAX - Q) / M  # 1.076 m/s
+    assert duty_cycles(0.9 * top / R, 0.1 / R, R, M, Q, DCMIN, DCMAX) == pytest.approx((M * 0.9 * top + Q, DCMIN))
+
+
+def test_slow_request_still_turns_towards_the_target():
+    # the robot heads 20 deg off a target 0.25 m away (the carrot at T = 0.25): v = 0.075 m/s,
+    # omega = 0.19 rad/s, both wheels under the dead band. Raising each wheel to dc_min on its own
+    # drove straight (no correction until ~33 deg); scaled together the robot turns the right way.
+    v, w = control_command((0.0, 0.0, 0.0), (0.25 * math.cos(0.35), 0.25 * math.sin(0.35)), 0.3, 0.55, 0.5, 1.5)
+    wr, wl = wheel_speeds(v, w, R, D)
+    assert max(abs(wr), abs(wl)) * R < 0.138
+    dcr, dcl = duty_cycles(wr, wl, R, M, Q, DCMIN, DCMAX)
+    vr = wheel_speed_from_duty_cycle(dcr, R, M, Q, DCMIN)
+    vl = wheel_speed_from_duty_cycle(dcl, R, M, Q, DCMIN)
+    _v, turn = body_speeds(vr, vl, R, D)
+    assert turn > 0.0  # left, towards the target
+    assert _v > 0.0
+
+
+@given(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0))
+def test_duty_cycles_below_dc_max_put_the_faster_wheel_at_or_above_dc_min_with_its_direction(wr, wl):
+    dcr, dcl = duty_cycles(wr, wl, R, M, Q, DCMIN, DCMAX)
+    if max(abs(wr), abs(wl)) * R < 1e-3:
+        assert (dcr, dcl) == (0.0, 0.0)
+        return
+    fast_req, fast_dc = (wr, dcr) if abs(wr) >= abs(wl) else (wl, dcl)
+    assert abs(fast_dc) >= DCMIN - 1e-9 and math.copysign(1.0, fast_dc) == math.copysign(1.0, fast_req)
+    for req, dc in ((wr, dcr), (wl, dcl)):
+        assert dc == 0.0 or DCMIN - 1e-9 <= abs(dc) <= DCMAX + 1e-9
+        assert dc == 0.0 or math.copysign(1.0, dc) == math.copysign(1.0, req)
 
 
 def test_inverse_duty_cycle_model_with_dead_band():

@@ -29,10 +29,25 @@ reverse). The seed fitted it for 15 %..50 % and found that below 15 % the robot 
 
 * a wheel asked for (practically) nothing, |r omega| < ``STOP_SPEED_MPS``, gets DC 0 -- stopped,
   not q (9.855 %, which would hum without moving);
-* a non-zero request whose DC falls below dc_min is raised to dc_min (the slowest speed that moves,
-  m = 37.299, q = 9.855: 0.138 m/s), so small corrections near a target still move the robot;
 * above dc_max both wheels are scaled down together (keeping their ratio, hence the curvature)
-  until the faster one is at dc_max.
+  until the faster one is at dc_max;
+* below the dead band -- the faster wheel's DC under dc_min (the slowest speed that moves,
+  m = 37.299, q = 9.855: 0.138 m/s) -- both wheels are scaled *up* together, the same way, until
+  the faster one is at dc_min, so a slow request still moves the robot;
+* a slower wheel still inside the dead band after that (only the slower one can be) cannot run at
+  its speed. At least half-way to dc_min, both wheels are sped up together once more until it is
+  at dc_min: the arc is kept, at most twice as fast. Under half-way it stops: the robot pivots on
+  it, the nearest motion to the request it can make without going faster still.
+
+Why the arc is kept at the bottom too: the robot commanded below the dead band is the normal case
+here (Kv * d_e is 0.05..0.2 m/s with the target T..T + spacing ahead). Raising each wheel to
+dc_min on its own turned every request whose wheels were both under 0.138 m/s into driving
+straight, and rounding the slower wheel alone up or down still drove straight for every small
+heading correction: with the target L ahead, an offset from the path under about 0.93 L^2
+(0.06 m at L = 0.25, 0.11 m at L = 0.35) was never corrected. The robot ran parallel to the path
+by a T-dependent amount, and the seed's final test showed its measured-ideal RMSE flat from
+T = 0.35 to 0.45 for that reason (tests/test_control_final_test_replay.py replays it). Keeping the
+arc, the robot converges on every straight and only cuts the corners, more as T grows.
 
 ``wheel_speed_from_duty_cycle`` is the inverse with the dead band: |DC| < dc_min -> 0, otherwise
 sign(DC) (|DC| - q) / (m r); above dc_max it extrapolates the fitted line (the sim's physics uses
@@ -145,18 +160,38 @@ def duty_cycles(omega_r, omega_l, wheel_radius, m, q, dc_min, dc_max) -> tuple[f
     dc_max = _finite("dc_max", dc_max)
     if not dc_min < dc_max <= 100.0:
         raise ControlError(f"need dc_min < dc_max <= 100, got dc_min={dc_min}, dc_max={dc_max}")
+    fastest = max(abs(wr), abs(wl))
+    if fastest * r < STOP_SPEED_MPS:
+        return 0.0, 0.0
     # the fastest wheel's speed that dc_max still reaches: scale both wheels together above it
     w_top = (dc_max - q) / (m * r)
-    fastest = max(abs(wr), abs(wl))
+    # the slowest wheel speed that moves (dc_min); none when q alone already reaches dc_min
+    w_dead = max(0.0, (dc_min - q) / (m * r))
     if fastest > w_top:
         s = w_top / fastest
+    elif fastest < w_dead:
+        s = w_dead / fastest
+    else:
+        s = 1.0
+    wr, wl = wr * s, wl * s
+    fastest *= s
+    slowest = min(abs(wr), abs(wl))
+    # a slower wheel half-way into the dead band or more: both up together until it moves,
+    # unless that passes dc_max (then it is rounded like any other, below)
+    if 0.5 * w_dead <= slowest < w_dead and fastest * w_dead / slowest <= w_top:
+        s = w_dead / slowest
         wr, wl = wr * s, wl * s
 
     def one(w: float) -> float:
-        if abs(w) * r < STOP_SPEED_MPS:
+        a = abs(w)
+        if a < w_dead:
+            # cannot run at this speed: the nearer one it can have, stopped or dc_min
+            if a < 0.5 * w_dead or a * r < STOP_SPEED_MPS:
+                return 0.0
+            return math.copysign(dc_min, w)
+        if a * r < STOP_SPEED_MPS:
             return 0.0
-        dc = m * r * abs(w) + q
-        dc = min(max(dc, dc_min), dc_max)
+        dc = min(max(m * r * a + q, dc_min), dc_max)
         return math.copysign(dc, w)
 
     return one(wr), one(wl)

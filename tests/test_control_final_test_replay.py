@@ -1,0 +1,81 @@
+"""The seed's final test (§6.2, Table 6.3) replayed without the daemon: the planner's path in the
+seed room, the seed tracker, the controller and its duty cycles, and the simulator's physics (motor
+lag, seeded wheel noise, footprint collisions), on the true pose. A few seconds instead of minutes;
+it isolates what the tracker and the controller do with T from localization.
+
+It guards the trend of the seed's Table 6.3: the measured-ideal RMSE rises with T and the travel
+time falls. Raising each wheel to dc_min on its own (instead of both together) broke the first:
+the robot ran parallel to the path, offset by a T-dependent amount, and T = 0.35 and 0.45 came out
+equal (0.131 m both, here).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from amrd.config import config_from_dict
+from amrd.control import PathTracker, control_command, duty_cycles, wheel_speeds
+from amrd.experiment import metrics as M
+from amrd.maps import load_map
+from amrd.planning import GridPlanner
+from amrd.sim.physics import PhysicsParams, RobotPhysics
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SEED_MI_RMSE = {0.15: 0.079, 0.25: 0.119, 0.35: 0.135, 0.45: 0.167}
+GOAL = (3.8, 2.8)
+
+
+def replay(cfg, grid, points, T, seed=1, max_s=120.0):
+    """Drive the path at T; (reached, collisions, M-I RMSE, travel time)."""
+    robot, dc, c = cfg.robot, cfg.robot.duty_cycle, cfg.controller
+    phys = RobotPhysics(grid, PhysicsParams.from_config(cfg), (0.0, 0.0, 0.0), seed=seed)
+    tracker = PathTracker(T, goal_tolerance_m=T)  # the seed stopped within T of the final point
+    tracker.set_path(points)
+    dt = 1.0 / c.rate_hz
+    truth, moving = [phys.state.pose[:2]], []
+    for k in range(int(max_s / dt)):
+        x, y, th = phys.state.pose
+        out = tracker.update(x, y)
+        if out.reached:
+            break
+        v, w = control_command((x, y, th), out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
+        wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
+        dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct)
+        if dcr or dcl:
+            moving.append(k * dt)
+        phys.step(dcr, dcl, dt)
+        truth.append(phys.state.pose[:2])
+    rmse = M.path_rmse(np.array(truth), points, 0.05)
+    return tracker.reached, phys.collision_events, rmse, moving[-1] - moving[0]
+
+
+@pytest.fixture(scope="module")
+def final_test():
+    cfg = config_from_dict({"sim": {}, "mcu": {"i2c": {"backend": "sim"}}})
+    grid = load_map(os.path.join(REPO, "etc", "maps", "seed_room.yaml")).grid
+    points = GridPlanner.from_config(grid, cfg.planner, cfg.robot).plan((0.0, 0.0), GOAL).points
+    return {T: replay(cfg, grid, points, T) for T in SEED_MI_RMSE}
+
+
+def test_every_threshold_reaches_the_goal_without_collision(final_test):
+    for T, (reached, collisions, _rmse, _time) in final_test.items():
+        assert reached, f"T = {T}: not reached"
+        assert collisions == 0, f"T = {T}: {collisions} collision(s)"
+
+
+def test_measured_ideal_rmse_rises_with_T_and_stays_below_the_seed(final_test):
+    rmse = [final_test[T][2] for T in sorted(final_test)]
+    # a step of at least 5 mm between neighbours: not a tie decided by noise
+    assert all(b - a >= 0.005 for a, b in zip(rmse, rmse[1:])), rmse
+    for T, r in zip(sorted(final_test), rmse):
+        assert r < SEED_MI_RMSE[T], (T, r)
+
+
+def test_travel_time_falls_with_T(final_test):
+    times = [final_test[T][3] for T in sorted(final_test)]
+    assert all(b < a for a, b in zip(times, times[1:])), times
+    assert math.isfinite(times[0]) and times[0] < 120.0

@@ -22,6 +22,7 @@ def test_run_config_sets_threshold_seeds_knobs_and_private_port():
                              control_mode="mcu", time_scale=2.0, blind_sector=1.2)
     a = run_config(_base(), opts, 0.35, 2)
     assert a.tracker.threshold_m == 0.35
+    assert a.tracker.goal_tolerance_m == 0.35           # the seed stopped within T of the final point
     assert a.sim.seed == 9 and a.amcl.seed == 9          # seed + run: common random numbers across T
     assert a.sim.mcu.i2c_corruption_prob == 0.1 and a.sim.mcu.uart_corruption_prob == 0.05
     assert a.sim.mcu.cycle_lag_s == 0.4 and a.sim.mcu.i2c_latency_s == 0.02 and a.sim.physics.slip_pct == 3.0

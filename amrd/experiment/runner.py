@@ -2,7 +2,8 @@
 
 For each reach threshold T and each run: a fresh ``SimWorld`` and a full in-process ``Daemon``
 (sim world, LiDAR driver, scan matcher as virtual odometry, AMCL, map server, planner, tracker +
-controller, I2C writer, MCU emulator, UART reader) with ``tracker.threshold_m = T``; wait until
+controller, I2C writer, MCU emulator, UART reader) with ``tracker.threshold_m = T`` and
+``tracker.goal_tolerance_m = T`` (the seed stopped within T of the final point); wait until
 the robot is localized, send the goal (3.8, 2.8) from the start (0, 0), record every topic of
 the run (``Recorder``) until the controller reports the goal reached (or failed, a collision, a
 timeout), and save the run. Then the report folder (``report.write_report``).
@@ -142,6 +143,8 @@ def run_config(base: AmrdConfig, opts: ExperimentOptions, T: float, run: int, *,
     d = base.model_dump(mode="python")
     seed = int(opts.seed) + int(run)
     _set(d, "tracker.threshold_m", float(T))
+    # the seed's tracker stopped once the final point was within T too (§5.4, §6.3.1)
+    _set(d, "tracker.goal_tolerance_m", float(T))
     _set(d, "sim.seed", seed)
     _set(d, "amcl.seed", seed)
     _set(d, "sim.time_scale", float(opts.time_scale))

@@ -35,7 +35,14 @@ ST_INSIDE = 10  # endpoints inside the grid
 ST_MATCHED = 11  # endpoints touching a cell believed occupied (one of the 4 neighbours > 0.5)
 ST_RESID = 12  # sum of (1 - M)^2 over endpoints inside the grid
 ST_ITERS = 13  # iterations actually run
-ST_SIZE = 14  # then the data-term gradient b (3 entries): allocate ST_SIZE + 3
+ST_SIZE = 14  # then the data-term gradient b (3 entries)
+# What the matcher judges a match by, computed in the kernel from the entries above (so the
+# per-scan Python side only copies numbers; at 360 beams it was a tenth of the time per scan).
+ST_COND = 17  # translation eigenvalue ratio lmin / lmax of the data Hessian, 0 without information
+ST_INFO = 18  # largest translation eigenvalue of the data Hessian (per cell^2), 0 without information
+ST_COV_OK = 19  # 1 when ST_COV holds a finite covariance, else 0
+ST_COV = 20  # 9 entries: covariance sigma^2 (H + prior)^-1 over (x, y, theta), m^2 / rad^2, row-major
+ST_LEN = 29  # entries of a stats vector
 
 # A cell's mean hit position is a running mean over at most this many hits.
 HIT_MEAN_WINDOW = 32.0
@@ -264,9 +271,62 @@ def _weak_direction(h00, h01, h11, degenerate_condition):
     return ex / nrm, ey / nrm
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _judge_stats(stats, res0, prior_w_t, prior_w_r):
+    """ST_COND, ST_INFO and the covariance (ST_COV_OK, ST_COV) from the finest level's Hessian
+    and residual in ``stats``. The covariance is sigma^2 (H + prior)^-1 in metres / radians, with
+    sigma^2 the residual per degree of freedom: the prior is part of H so it is finite for a
+    degenerate scan (large along the unconstrained direction). Closed-form symmetric 3x3 inverse."""
+    h00 = stats[0]
+    h01 = stats[1]
+    h02 = stats[2]
+    h11 = stats[4]
+    h12 = stats[5]
+    h22 = stats[8]
+    tr = h00 + h11
+    det2 = h00 * h11 - h01 * h01
+    disc = math.sqrt(max(tr * tr / 4.0 - det2, 0.0))
+    lmax = tr / 2.0 + disc
+    lmin = tr / 2.0 - disc
+    cond = lmin / lmax if lmax > 1e-12 else 0.0
+    stats[ST_COND] = max(cond, 0.0)
+    stats[ST_INFO] = max(lmax, 0.0)
+    wt = prior_w_t * res0 * res0
+    a = h00 + wt
+    b = h01
+    c = h02
+    d = h11 + wt
+    e = h12
+    f = h22 + prior_w_r
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    det = a * c00 + b * c01 + c * c02
+    stats[ST_COV_OK] = 0.0
+    if not (math.isfinite(det) and det > 1e-300):
+        return
+    n_inside = stats[ST_INSIDE]
+    sigma2 = max(stats[ST_RESID] / max(n_inside - 3.0, 1.0), 1e-4)
+    k = sigma2 / det
+    r2 = res0 * res0
+    c11 = a * f - c * c
+    c12 = b * c - a * e
+    c22 = a * d - b * b
+    cov = (k * c00 * r2, k * c01 * r2, k * c02 * res0,
+           k * c01 * r2, k * c11 * r2, k * c12 * res0,
+           k * c02 * res0, k * c12 * res0, k * c22)
+    ok = True
+    for j in range(9):
+        stats[ST_COV + j] = cov[j]
+        if not math.isfinite(cov[j]):
+            ok = False
+    stats[ST_COV_OK] = 1.0 if ok else 0.0
+
+
 @njit(cache=True, nogil=True)
 def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, iterations, top_level,
-                 max_step_cells, max_step_rad, tol_cells, degenerate_condition, surface_switch_cells, pose, stats):
+                 max_step_cells, max_step_rad, tol_cells, tol_coarse_cells, degenerate_condition, surface_switch_cells,
+                 pose, stats):
     """Gauss-Newton of eq. 2.5 on levels ``top_level`` .. 0 (coarse to fine) in one call; ``pose``
     receives the result (it starts at ``start``). ``values[k]`` is level k's value grid, cell size
     ``res0 * 2**k``, all levels sharing the origin (ox, oy); ``iterations[k]`` caps the steps on
@@ -279,18 +339,22 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
     is solved in the constrained subspace only, so the pose along the unconstrained direction
     stays at the prediction instead of sliding on noise. Steps are clamped (``max_step_cells`` per
     axis, ``max_step_rad``); a level stops as soon as its step moves every endpoint by less than
-    ``tol_cells`` of its cells (rotation counted at the mean endpoint range), so a scan that is
-    already aligned costs one pass per level. A singular or non-finite system stops the level and
-    leaves the pose unchanged.
+    a tolerance (rotation counted at the mean endpoint range): ``tol_cells`` of a cell on the
+    finest level, ``tol_coarse_cells`` of its cells on a coarser one, which only hands the next
+    level a start (that level's optimum lies up to half of its own cell away, the cell-centre
+    bias of the interpolation), so a scan that is already aligned costs one pass per level. A
+    singular or non-finite system stops the level and leaves the pose unchanged.
 
-    ``stats`` (ST_SIZE + 3 entries) receives the finest level's data-term Hessian and match
-    quality at the returned pose (see ST_*); ST_ITERS the steps taken on all levels.
+    ``stats`` (ST_LEN entries) receives the finest level's data-term Hessian and match quality at
+    the returned pose (see ST_*, including the covariance); ST_ITERS the steps taken on all levels.
 
     ``hit_means[k]`` holds level k's per-cell mean hit positions; the finest level is matched
     against the sub-cell surface (``_bilinear_at_surface``) once a plain step is below
     ``surface_switch_cells``, so the optimum lies where the hits fell rather than on cell
     centres; <= 0 matches plain cell-centre interpolation only (hector).
     """
+    if stats.shape[0] < ST_LEN:
+        raise ValueError("match_levels: stats needs ST_LEN entries")
     pose[0] = start[0]
     pose[1] = start[1]
     pose[2] = start[2]
@@ -307,6 +371,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
         inv_res = 1.0 / res
         wt = prior_w_t * res * res  # per cell^2
         n_iter = iterations[k]
+        tol = tol_cells if k == 0 else tol_coarse_cells
         fresh = False  # stats describe the current pose
         # plain cell-centre interpolation finds the basin; on the finest level the sub-cell
         # surface takes over once a step is below surface_switch_cells (it moves the optimum by
@@ -372,7 +437,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
             move = math.sqrt(s0 * s0 + s1 * s1) + abs(s2) * r_mean * inv_res
             if k == 0 and not surface and move < surface_switch_cells:
                 surface = True
-            elif move < tol_cells:
+            elif move < tol:
                 break  # the stats of this pass describe the final pose to within tol_cells
             fresh = False
         if k == 0 and not fresh:
@@ -380,6 +445,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
             # a zero-iteration level, or a failed solve)
             _sums(value, hit_mean, use_surface, ox, oy, inv_res, pts, n_pts, pose[0], pose[1], pose[2], stats)
     stats[ST_ITERS] = steps
+    _judge_stats(stats, res0, prior_w_t, prior_w_r)
 
 
 @njit(cache=True, nogil=True)

@@ -50,7 +50,8 @@ class MatcherParams:
     size_cells: int = 2048
     levels: int = 3
     iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
-    convergence_tol_cells: float = 0.003
+    convergence_tol_cells: float = 0.003  # finest level
+    coarse_convergence_tol_cells: float = 0.003  # coarser levels (they only hand on a start)
     subcell_switch_cells: float = 0.1  # finest level matches the sub-cell surface below this step; 0: off
     update_factor_free: float = 0.4
     update_factor_occupied: float = 0.9
@@ -94,8 +95,10 @@ class MatcherParams:
             raise ValueError(f"iterations_per_level must be >= 0, got {list(self.iterations_per_level)}")
         if not (self.subcell_switch_cells >= 0.0 and math.isfinite(self.subcell_switch_cells)):
             raise ValueError(f"subcell_switch_cells must be a finite number >= 0, got {self.subcell_switch_cells!r}")
-        if not (self.convergence_tol_cells >= 0.0 and math.isfinite(self.convergence_tol_cells)):
-            raise ValueError(f"convergence_tol_cells must be a finite number >= 0, got {self.convergence_tol_cells!r}")
+        for name in ("convergence_tol_cells", "coarse_convergence_tol_cells"):
+            v = getattr(self, name)
+            if not (v >= 0.0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if not self.laser_min_range_m < self.laser_max_range_m:
             raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be < laser_max_range_m ({self.laser_max_range_m})")
         if not all(math.isfinite(v) for v in self.laser_pose):
@@ -107,6 +110,7 @@ class MatcherParams:
         kw = dict(
             resolution_m=slam.resolution_m, size_cells=slam.size_cells, levels=slam.levels,
             iterations_per_level=tuple(slam.iterations_per_level), convergence_tol_cells=slam.convergence_tol_cells,
+            coarse_convergence_tol_cells=slam.coarse_convergence_tol_cells,
             subcell_switch_cells=slam.subcell_switch_cells,
             update_factor_free=slam.update_factor_free, update_factor_occupied=slam.update_factor_occupied,
             map_update_distance_m=slam.map_update_distance_m, map_update_angle_rad=slam.map_update_angle_rad,
@@ -150,16 +154,34 @@ class MatchResult:
         return self.status != LOST
 
 
-@dataclasses.dataclass
 class _Quality:
-    inside: float
-    matched: float
-    condition: float
-    info: float  # largest translation eigenvalue (per cell^2), 0 if no information
-    hessian: np.ndarray
-    resid: float
-    n_inside: int
-    score: float  # sum of M over the endpoints
+    """How well one Gauss-Newton result fits the finest level: a snapshot of the kernel's stats
+    vector (``kernels.ST_*``), which computes all of it; here only numbers are copied."""
+
+    __slots__ = ("inside", "matched", "condition", "info", "h00", "h01", "h11", "resid", "n_inside", "score",
+                 "_stats")
+
+    def __init__(self, stats: np.ndarray, n: int) -> None:
+        st = stats.tolist()
+        n_inside = int(st[kernels.ST_INSIDE])
+        self.n_inside = n_inside
+        self.inside = n_inside / n if n else 0.0
+        self.matched = st[kernels.ST_MATCHED] / n_inside if n_inside else 0.0
+        self.condition = st[kernels.ST_COND]
+        self.info = st[kernels.ST_INFO]  # largest translation eigenvalue (per cell^2), 0 if no information
+        self.h00 = st[0]  # translation block of the data-term Hessian (per cell^2)
+        self.h01 = st[1]
+        self.h11 = st[4]
+        self.resid = st[kernels.ST_RESID]
+        self.score = st[kernels.ST_SCORE]  # sum of M over the endpoints
+        self._stats = st
+
+    def covariance(self) -> np.ndarray | None:
+        """sigma^2 (H + prior)^-1 (m^2 / rad^2), None when it is not finite."""
+        st = self._stats
+        if st[kernels.ST_COV_OK] != 1.0:
+            return None
+        return np.array(st[kernels.ST_COV:kernels.ST_COV + 9]).reshape(3, 3)
 
 
 def _moved(a, b, dist_m: float, angle_rad: float) -> bool:
@@ -179,7 +201,7 @@ class ScanMatcher:
                                       p_occupied=p.update_factor_occupied, center=init[:2],
                                       logodds_limit=p.logodds_limit)
         self._initial = init
-        self._stats = np.zeros(kernels.ST_SIZE + 3)
+        self._stats = np.zeros(kernels.ST_LEN)
         self._iters = np.asarray(self.params.iterations_per_level, dtype=np.int64)
         self._pose_buf = np.zeros(3)
         self._prior_buf = np.zeros(3)
@@ -267,8 +289,8 @@ class ScanMatcher:
 
         first = self.map.updates == 0
         recovery_tried = False
-        cov = np.diag([1e-4, 1e-4, 1e-4])
         if first:
+            cov = np.diag([1e-4, 1e-4, 1e-4])
             pose = self._initial if self.scans == 0 else pred
             status = TRACKING if n > 0 else LOST
             q = None
@@ -396,8 +418,7 @@ class ScanMatcher:
         p = self.params
         if q is None or p.velocity_condition <= 0.0 or q.info <= 0.0:
             return pose
-        h = q.hessian
-        a, b, c = h[0, 0], h[0, 1], h[1, 1]
+        a, b, c = q.h00, q.h01, q.h11
         tr, det = a + c, a * c - b * b
         disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
         lmax, lmin = 0.5 * tr + disc, max(0.5 * tr - disc, 0.0)
@@ -450,27 +471,13 @@ class ScanMatcher:
         prior[0], prior[1], prior[2] = start
         kernels.match_levels(self.map.values, self.map.hit_means, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
                              pts, n, prior, p.prior_weight_translation, p.prior_weight_rotation, self._iters,
-                             top_level, 3.0, 0.2, p.convergence_tol_cells, p.degenerate_condition,
+                             top_level, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells,
+                             p.degenerate_condition,
                              p.subcell_switch_cells, self._pose_buf,
                              self._stats)
         pose = self._pose_buf
-        return (float(pose[0]), float(pose[1]), float(pose[2])), self._quality(n)
-
-    def _quality(self, n) -> _Quality:
-        st = self._stats
-        h = st[:9].reshape(3, 3).copy()  # (copy: the buffer is reused by the next call)
-        n_inside = int(st[kernels.ST_INSIDE])
-        inside = n_inside / n if n else 0.0
-        matched = st[kernels.ST_MATCHED] / n_inside if n_inside else 0.0
-        ht = h[:2, :2]
-        tr = ht[0, 0] + ht[1, 1]
-        det = ht[0, 0] * ht[1, 1] - ht[0, 1] ** 2
-        disc = math.sqrt(max(tr * tr / 4.0 - det, 0.0))
-        lmax = tr / 2.0 + disc
-        lmin = tr / 2.0 - disc
-        cond = lmin / lmax if lmax > 1e-12 else 0.0
-        return _Quality(inside, matched, max(cond, 0.0), max(lmax, 0.0), h, float(st[kernels.ST_RESID]), n_inside,
-                        float(st[kernels.ST_SCORE]))
+        x, y, th = pose.tolist()
+        return (x, y, th), _Quality(self._stats, n)
 
     def _judge(self, q: _Quality) -> str:
         p = self.params
@@ -510,34 +517,11 @@ class ScanMatcher:
                 or abs(d[2]) >= self.params.map_update_angle_rad)
 
     def _covariance(self, q: _Quality) -> np.ndarray:
-        """sigma^2 H^-1 at the finest level, in metres / radians; the prior is part of H so the
-        result is finite for a degenerate scan (large along the unconstrained direction).
-        Closed-form symmetric 3x3 inverse: this runs every scan, and LAPACK's call overhead
-        would be most of the per-scan budget."""
-        p = self.params
-        res = self.map.finest.resolution
-        h = q.hessian
-        a = h[0, 0] + p.prior_weight_translation * res * res
-        b = h[0, 1]
-        c = h[0, 2]
-        d = h[1, 1] + p.prior_weight_translation * res * res
-        e = h[1, 2]
-        f = h[2, 2] + p.prior_weight_rotation
-        c00 = d * f - e * e
-        c01 = c * e - b * f
-        c02 = b * e - c * d
-        det = a * c00 + b * c01 + c * c02
-        if not (math.isfinite(det) and det > 1e-300):
-            return self._lost_covariance()
-        sigma2 = max(q.resid / max(q.n_inside - 3, 1), 1e-4)
-        k = sigma2 / det
-        r2 = res * res
-        cov = np.array([[k * c00 * r2, k * c01 * r2, k * c02 * res],
-                        [k * c01 * r2, k * (a * f - c * c) * r2, k * (b * c - a * e) * res],
-                        [k * c02 * res, k * (b * c - a * e) * res, k * (a * d - b * b)]])
-        if not np.isfinite(cov).all():
-            return self._lost_covariance()
-        return cov
+        """sigma^2 H^-1 at the finest level, in metres / radians (``kernels._judge_stats``: the
+        prior is part of H so the result is finite for a degenerate scan, large along the
+        unconstrained direction); the lost covariance when it is not finite."""
+        cov = q.covariance()
+        return self._lost_covariance() if cov is None else cov
 
     def _lost_covariance(self) -> np.ndarray:
         k = 1.0 + self._consecutive_lost

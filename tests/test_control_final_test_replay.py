@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -70,12 +71,12 @@ def test_every_threshold_reaches_the_goal_without_collision(final_test):
 def test_measured_ideal_rmse_rises_with_T_and_stays_below_the_seed(final_test):
     rmse = [final_test[T][2] for T in sorted(final_test)]
     # a step of at least 5 mm between neighbours: not a tie decided by noise
-    assert all(b - a >= 0.005 for a, b in zip(rmse, rmse[1:])), rmse
+    assert all(b - a >= 0.005 for a, b in pairwise(rmse)), rmse
     for T, r in zip(sorted(final_test), rmse):
         assert r < SEED_MI_RMSE[T], (T, r)
 
 
 def test_travel_time_falls_with_T(final_test):
     times = [final_test[T][3] for T in sorted(final_test)]
-    assert all(b < a for a, b in zip(times, times[1:])), times
+    assert all(b < a for a, b in pairwise(times)), times
     assert math.isfinite(times[0]) and times[0] < 120.0

@@ -266,13 +266,13 @@ def test_corridor_step_stays_at_the_prediction_along_the_unconstrained_direction
     it = np.array([5, 5, 10], dtype=np.int64)
     g = m.map
     kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.01, 0.0, 0.1, pose, stats)
+                         3.0, 0.2, 0.01, 0.01, 0.0, 0.0, 0.1, pose, stats)
     h = stats[:9].reshape(3, 3)[:2, :2]
     ev = np.linalg.eigvalsh(h)
     ratio = ev[0] / ev[1]
     assert ratio < 0.3  # weak along the corridor (only the quantised wall cells and the far ends hold x)
     kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.01, 2 * ratio, 0.1, pose, stats)
+                         3.0, 0.2, 0.01, 0.01, 0.0, 2 * ratio, 0.1, pose, stats)
     held = abs(pose[0] - start[0])
     assert held < 0.005  # (the weak eigenvector is a little off x: the quantised walls)
     assert abs(pose[1]) < 0.5 * start[1] and abs(pose[2]) < math.radians(0.5)  # pulled towards the walls
@@ -280,7 +280,7 @@ def test_corridor_step_stays_at_the_prediction_along_the_unconstrained_direction
     # (here the quantised wall cells of the same scan, which lead back to x = 0; in a real corridor
     # the drift of the map): the test shows which of the two the kernel does, not which is better
     kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.01, 0.0, 0.1, pose, stats)
+                         3.0, 0.2, 0.01, 0.01, 0.0, 0.0, 0.1, pose, stats)
     slid = abs(pose[0] - start[0])
     print(f"corridor: along-corridor move {held * 100:.2f} cm with the subspace step, {slid * 100:.2f} cm without")
     assert slid > 3 * held and slid > 0.01

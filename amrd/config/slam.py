@@ -15,6 +15,7 @@ class SlamConfig(Section):
     iterations_per_level: list[int] = Field(default_factory=lambda: [5, 5, 10], description="Gauss-Newton iterations, finest level first")
     convergence_tol_cells: float = Field(0.003, ge=0.0, le=1.0, description="the finest Gauss-Newton level stops when its step moves every endpoint by less than this fraction of a cell")
     coarse_convergence_tol_cells: float = Field(0.003, ge=0.0, le=1.0, description="the same for the coarser levels, in their own cells: they only hand the next level a start, whose optimum lies up to half of its cell away")
+    quality_tol_cells: float = Field(0.01, ge=0.0, le=1.0, description="when the finest level ends at its iteration cap with a last step below this fraction of a cell, the match is judged (quality, covariance) by its last pass, at the pose before that step, instead of one more pass at the final pose; 0: always that extra pass")
     subcell_switch_cells: float = Field(0.1, ge=0.0, le=1.0, description="the finest level switches to matching where the hits fell (per-cell mean hit position) instead of cell centres once a Gauss-Newton step is below this many cells; 0 turns the sub-cell surface off (hector's cell-centre optimum)")
     update_factor_free: float = Field(0.4, gt=0, lt=0.5, description="hector update factor for free cells (probability)")
     update_factor_occupied: float = Field(0.9, gt=0.5, lt=1, description="hector update factor for occupied cells (probability)")

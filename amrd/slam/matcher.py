@@ -52,6 +52,7 @@ class MatcherParams:
     iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
     convergence_tol_cells: float = 0.003  # finest level
     coarse_convergence_tol_cells: float = 0.003  # coarser levels (they only hand on a start)
+    quality_tol_cells: float = 0.01  # match quality may be read this far (finest cells) from the result
     subcell_switch_cells: float = 0.1  # finest level matches the sub-cell surface below this step; 0: off
     update_factor_free: float = 0.4
     update_factor_occupied: float = 0.9
@@ -95,7 +96,7 @@ class MatcherParams:
             raise ValueError(f"iterations_per_level must be >= 0, got {list(self.iterations_per_level)}")
         if not (self.subcell_switch_cells >= 0.0 and math.isfinite(self.subcell_switch_cells)):
             raise ValueError(f"subcell_switch_cells must be a finite number >= 0, got {self.subcell_switch_cells!r}")
-        for name in ("convergence_tol_cells", "coarse_convergence_tol_cells"):
+        for name in ("convergence_tol_cells", "coarse_convergence_tol_cells", "quality_tol_cells"):
             v = getattr(self, name)
             if not (v >= 0.0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -110,7 +111,7 @@ class MatcherParams:
         kw = dict(
             resolution_m=slam.resolution_m, size_cells=slam.size_cells, levels=slam.levels,
             iterations_per_level=tuple(slam.iterations_per_level), convergence_tol_cells=slam.convergence_tol_cells,
-            coarse_convergence_tol_cells=slam.coarse_convergence_tol_cells,
+            coarse_convergence_tol_cells=slam.coarse_convergence_tol_cells, quality_tol_cells=slam.quality_tol_cells,
             subcell_switch_cells=slam.subcell_switch_cells,
             update_factor_free=slam.update_factor_free, update_factor_occupied=slam.update_factor_occupied,
             map_update_distance_m=slam.map_update_distance_m, map_update_angle_rad=slam.map_update_angle_rad,
@@ -472,7 +473,7 @@ class ScanMatcher:
         kernels.match_levels(self.map.values, self.map.hit_means, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
                              pts, n, prior, p.prior_weight_translation, p.prior_weight_rotation, self._iters,
                              top_level, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells,
-                             p.degenerate_condition,
+                             p.quality_tol_cells, p.degenerate_condition,
                              p.subcell_switch_cells, self._pose_buf,
                              self._stats)
         pose = self._pose_buf

@@ -45,7 +45,8 @@ def replay(cfg, grid, points, T, seed=1, max_s=120.0):
             break
         v, w = control_command((x, y, th), out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
         wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
-        dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct)
+        dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct,
+                               speed_limit_mps=c.max_linear_speed_mps)
         if dcr or dcl:
             moving.append(k * dt)
         phys.step(dcr, dcl, dt)

@@ -102,6 +102,33 @@ def test_duty_cycle_below_the_dead_band_scales_both_wheels_up_keeping_the_arc():
     assert duty_cycles(0.9 * top / R, 0.1 / R, R, M, Q, DCMIN, DCMAX) == pytest.approx((M * 0.9 * top + Q, DCMIN))
 
 
+def test_keeping_the_arc_never_passes_the_commanded_speed_limit():
+    # a sharp turn at speed: (0.45, 0.08) m/s rim speeds. Keeping the arc would lift the slower
+    # wheel to 0.138 m/s and the faster one to 0.78 m/s, past the 0.5 m/s limit: with the limit
+    # given, the faster wheel keeps its own speed and the slower one is rounded (to dc_min here)
+    free = duty_cycles(0.45 / R, 0.08 / R, R, M, Q, DCMIN, DCMAX)
+    assert _rim(free[0]) == pytest.approx(0.45 * (DCMIN - Q) / M / 0.08)
+    limited = duty_cycles(0.45 / R, 0.08 / R, R, M, Q, DCMIN, DCMAX, speed_limit_mps=0.5)
+    assert limited == (pytest.approx(M * 0.45 + Q), pytest.approx(DCMIN))
+    # a slow request is still sped up to keep its arc: 0.221 m/s is inside the limit
+    dcr, dcl = duty_cycles(0.08 / R, 0.05 / R, R, M, Q, DCMIN, DCMAX, speed_limit_mps=0.5)
+    assert _rim(dcr) == pytest.approx(0.2207, abs=1e-4) and dcl == pytest.approx(DCMIN)
+    for bad in (0.0, -1.0, float("nan"), "fast"):
+        with pytest.raises(ControlError, match="speed_limit_mps"):
+            duty_cycles(0.08 / R, 0.05 / R, R, M, Q, DCMIN, DCMAX, speed_limit_mps=bad)
+
+
+@given(st.floats(-0.5, 0.5), st.floats(-1.5, 1.5))
+def test_every_command_within_the_limits_stays_within_the_speed_limit(v, w):
+    limit = 0.5
+    wr, wl = wheel_speeds(v, w, R, D)
+    dcr, dcl = duty_cycles(wr, wl, R, M, Q, DCMIN, DCMAX, speed_limit_mps=limit)
+    for req, dc in ((wr, dcr), (wl, dcl)):
+        # no wheel faster than it was asked for, unless it was the dead band that lifted it
+        rim = _rim(dc) if dc else 0.0
+        assert rim <= max(abs(req) * R, (DCMIN - Q) / M, limit) + 1e-9
+
+
 def test_slow_request_still_turns_towards_the_target():
     # the robot heads 20 deg off a target 0.25 m away (the carrot at T = 0.25): v = 0.075 m/s,
     # omega = 0.19 rad/s, both wheels under the dead band. Raising each wheel to dc_min on its own

@@ -105,7 +105,8 @@ async def test_computer_mode_commands_safety_and_end_states():
                 v, w = control_command((0.0, 0.8, 0.3), (0.25, 1.0), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
                 wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
                 dc = r.duty_cycle
-                assert (m.dc_right, m.dc_left) == pytest.approx(duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct))
+                assert (m.dc_right, m.dc_left) == pytest.approx(duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct,
+                                                                                     speed_limit_mps=c.max_linear_speed_mps))
                 # the pose stops arriving (a lost publisher): zero duty cycles within stale_pose_s + a cycle
                 feed.paused = True
                 t0 = clock.now()

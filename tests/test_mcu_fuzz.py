@@ -71,7 +71,8 @@ def daemon_sequence(p: McuParams | None = None) -> tuple[list[tuple[float, bytes
             if i == 2 and abs(math.atan2(target[1] - pose[1], target[0] - pose[0]) - pose[2]) > 0.3:
                 v = 0.0  # this leg starts with a turn in place: opposite duty cycles
             wr, wl = wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
-            dcr, dcl = duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct)
+            dcr, dcl = duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct,
+                                   speed_limit_mps=p.max_linear_speed_mps)
             dc(t, dcr, dcl)
             if int(t / 1.0) != int((t - CONTROL_S) / 1.0):
                 enable(t, 1, 1)  # the enable echo was corrupted: resent

@@ -36,8 +36,10 @@ reverse). The seed fitted it for 15 %..50 % and found that below 15 % the robot 
   the faster one is at dc_min, so a slow request still moves the robot;
 * a slower wheel still inside the dead band after that (only the slower one can be) cannot run at
   its speed. At least half-way to dc_min, both wheels are sped up together once more until it is
-  at dc_min: the arc is kept, at most twice as fast. Under half-way it stops: the robot pivots on
-  it, the nearest motion to the request it can make without going faster still.
+  at dc_min: the arc is kept, at most twice as fast and never past the commanded speed limit
+  (when that would pass it, the slower wheel is rounded to the nearer of stopped and dc_min).
+  Under half-way it stops: the robot pivots on it, the nearest motion to the request it can make
+  without going faster still.
 
 Why the arc is kept at the bottom too: the robot commanded below the dead band is the normal case
 here (Kv * d_e is 0.05..0.2 m/s with the target T..T + spacing ahead). Raising each wheel to
@@ -153,8 +155,24 @@ def _check_model(wheel_radius, m, q, dc_min):
     return r, m, q, dc_min
 
 
-def duty_cycles(omega_r, omega_l, wheel_radius, m, q, dc_min, dc_max) -> tuple[float, float]:
-    """Signed duty cycles (%) for the right and left wheel, eq. 5.10 with the valid range."""
+def _positive_or_inf(name: str, v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ControlError(f"{name} must be a number, got {v!r}") from None
+    if math.isnan(f) or f <= 0:
+        raise ControlError(f"{name} must be > 0 (inf for no limit), got {f}")
+    return f
+
+
+def duty_cycles(omega_r, omega_l, wheel_radius, m, q, dc_min, dc_max, *,
+                speed_limit_mps: float = math.inf) -> tuple[float, float]:
+    """Signed duty cycles (%) for the right and left wheel, eq. 5.10 with the valid range.
+
+    ``speed_limit_mps`` bounds the dead-band speed-up that keeps the arc: it never takes a wheel's
+    rim speed past the commanded speed limit (a sharp turn at speed would otherwise be sped up to
+    twice the speed asked for, up to dc_max). Give it the controller's ``max_linear_speed_mps``.
+    """
     wr, wl = _finite("omega_r", omega_r), _finite("omega_l", omega_l)
     r, m, q, dc_min = _check_model(wheel_radius, m, q, dc_min)
     dc_max = _finite("dc_max", dc_max)
@@ -177,8 +195,9 @@ def duty_cycles(omega_r, omega_l, wheel_radius, m, q, dc_min, dc_max) -> tuple[f
     fastest *= s
     slowest = min(abs(wr), abs(wl))
     # a slower wheel half-way into the dead band or more: both up together until it moves,
-    # unless that passes dc_max (then it is rounded like any other, below)
-    if 0.5 * w_dead <= slowest < w_dead and fastest * w_dead / slowest <= w_top:
+    # unless that passes dc_max or the speed limit (then it is rounded like any other, below)
+    limit = _positive_or_inf("speed_limit_mps", speed_limit_mps) / r
+    if 0.5 * w_dead <= slowest < w_dead and fastest * w_dead / slowest <= min(w_top, max(limit, w_dead)):
         s = w_dead / slowest
         wr, wl = wr * s, wl * s
 

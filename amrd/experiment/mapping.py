@@ -143,7 +143,8 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
                 raise ExperimentError(f"mapping: the robot hit an obstacle at ({truth_xy[-1][1]:.2f}, {truth_xy[-1][2]:.2f})")
             v, w = route_command((p.x, p.y, p.theta), (wx, wy), opts)
             wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
-            dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct)
+            dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct,
+                                    speed_limit_mps=opts.max_speed_mps)
             bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=dcr, dc_left=dcl, enabled=True, reason="mapping route"))
             await clock.sleep(period)
         for _ in range(int(opts.rate_hz)):  # stop, and let the last scans in

@@ -395,7 +395,8 @@ class McuLogic:
                 p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps,
             )
             wr, wl = wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
-            dcr, dcl = duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct)
+            dcr, dcl = duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct,
+                                   speed_limit_mps=p.max_linear_speed_mps)
             dc = (float(dcr), float(dcl))
             enable = True
         self.motor_enable = enable

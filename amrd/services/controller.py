@@ -205,7 +205,8 @@ class ControllerService(Service):
         r = self.config.robot
         wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
         dc = r.duty_cycle
-        dcr, dcl = duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct)
+        dcr, dcl = duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct,
+                               speed_limit_mps=self.config.controller.max_linear_speed_mps)
         self.bus.publish("cmd/wheels", WheelCommand(stamp=now, dc_right=dcr, dc_left=dcl, enabled=True))
         self.health.inc("commands")
         self._speed = v

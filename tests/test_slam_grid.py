@@ -119,14 +119,23 @@ def test_scan_to_points_filters_transforms_and_deskews():
     a = np.array([0.0, 0.0, 0.0, 0.0, math.pi / 2, math.pi / 2])
     t = np.zeros(6)
     # laser 0.1 m ahead of base_link, turned 90 deg; min 0.2 m, max 25 m, spacing 1 cm
-    n = kernels.scan_to_points(r, a, t, 0.2, 25.0, 0.01, 0.1, 0.0, math.pi / 2, 0.0, 0.0, 0.0, out)
+    trig = np.full((6, 3), np.nan)
+    n = kernels.scan_to_points(r, a, trig, t, 0.2, 25.0, 0.01, 0.1, 0.0, math.pi / 2, 0.0, 0.0, 0.0, out)
     assert n == 2  # too near, NaN, too far and the 0.5 mm neighbour are gone
     np.testing.assert_allclose(out[0], [0.1, 1.0], atol=1e-12)
     np.testing.assert_allclose(out[1], [-1.9, 0.0], atol=1e-12)
+    # the beam cache: cos / sin are kept per beam and recomputed where the angle changed
+    np.testing.assert_allclose(trig[4], [math.pi / 2, math.cos(math.pi / 2), 1.0])
+    a2 = a.copy()
+    a2[1] = math.pi  # beam 1 now points backwards: (-1, 0) in the laser frame
+    n = kernels.scan_to_points(r, a2, trig, t, 0.2, 25.0, 0.01, 0.1, 0.0, math.pi / 2, 0.0, 0.0, 0.0, out)
+    assert n == 2
+    np.testing.assert_allclose(out[0], [0.1, -1.0], atol=1e-12)
+    np.testing.assert_allclose(trig[1], [math.pi, -1.0, math.sin(math.pi)])
     # de-skew: a point seen 0.1 s after the stamp while the base turned at 1 rad/s is rotated
     # by 0.1 rad into the stamp's frame (and shifted by the translation, 0.05 m at 0.5 m/s)
-    n = kernels.scan_to_points(np.array([2.0]), np.array([0.0]), np.array([0.1]), 0.2, 25.0, 0.0,
-                               0.0, 0.0, 0.0, 0.5, 0.0, 1.0, out)
+    n = kernels.scan_to_points(np.array([2.0]), np.array([0.0]), np.full((1, 3), np.nan), np.array([0.1]), 0.2, 25.0,
+                               0.0, 0.0, 0.0, 0.0, 0.5, 0.0, 1.0, out)
     assert n == 1
     np.testing.assert_allclose(out[0], [0.05 + 2.0 * math.cos(0.1), 2.0 * math.sin(0.1)], atol=1e-12)
 

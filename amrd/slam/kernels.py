@@ -140,9 +140,13 @@ def interpolate_at_surface(value, hit_mean, gx, gy, out):
 
 
 @njit(cache=True, nogil=True)
-def scan_to_points(ranges, angles, time_offsets, min_range, max_range, min_spacing,
+def scan_to_points(ranges, angles, trig, time_offsets, min_range, max_range, min_spacing,
                    laser_x, laser_y, laser_th, vx, vy, omega, out):
     """Filter a scan and map its endpoints to base_link at the scan stamp; returns the count.
+
+    ``trig[i]`` = (angle, cos, sin) of beam i as last computed: a scanner's beam angles are
+    mostly the same from scan to scan, and their cos / sin were a third of this kernel's time, so
+    they are recomputed only where ``angles[i]`` differs (start with NaN angles: all computed).
 
     Keeps finite ranges in [min_range, max_range]; drops an endpoint nearer than ``min_spacing``
     to the previously kept one (dense scans carry little extra information per point and cost
@@ -163,8 +167,12 @@ def scan_to_points(ranges, angles, time_offsets, min_range, max_range, min_spaci
         a = angles[i]
         if not math.isfinite(a):
             continue
-        px = r * math.cos(a)
-        py = r * math.sin(a)
+        if trig[i, 0] != a:
+            trig[i, 0] = a
+            trig[i, 1] = math.cos(a)
+            trig[i, 2] = math.sin(a)
+        px = r * trig[i, 1]
+        py = r * trig[i, 2]
         bx = laser_x + cl * px - sl * py
         by = laser_y + sl * px + cl * py
         t = time_offsets[i]

@@ -185,6 +185,10 @@ class _Quality:
         return np.array(st[kernels.ST_COV:kernels.ST_COV + 9]).reshape(3, 3)
 
 
+def _finite3(p) -> bool:
+    return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
+
+
 def _moved(a, b, dist_m: float, angle_rad: float) -> bool:
     return math.hypot(a[0] - b[0], a[1] - b[1]) > dist_m or abs(wrap_angle(a[2] - b[2])) > angle_rad
 
@@ -208,6 +212,7 @@ class ScanMatcher:
         self._prior_buf = np.zeros(3)
         self._corr_out = np.zeros(5)
         self._pts = np.zeros((0, 2))
+        self._trig = np.full((0, 3), np.nan)  # beam (angle, cos, sin) cache of scan_to_points
         self._zeros = np.zeros(0)
         self.reset(init)
 
@@ -283,8 +288,9 @@ class ScanMatcher:
 
         if self._pts.shape[0] < rng.shape[0]:
             self._pts = np.zeros((rng.shape[0], 2))
+            self._trig = np.full((rng.shape[0], 3), np.nan)
         lx, ly, lth = p.laser_pose
-        n = kernels.scan_to_points(rng, ang, tof, p.laser_min_range_m, p.laser_max_range_m, p.scan_min_spacing_m,
+        n = kernels.scan_to_points(rng, ang, self._trig, tof, p.laser_min_range_m, p.laser_max_range_m, p.scan_min_spacing_m,
                                    lx, ly, lth, deskew[0], deskew[1], deskew[2], self._pts)
         pts = self._pts
 
@@ -343,9 +349,9 @@ class ScanMatcher:
             else:
                 cov = self._covariance(q)
 
-        if not all(math.isfinite(v) for v in pose):  # cannot happen by construction; never leak it
+        if not _finite3(pose):  # cannot happen by construction; never leak it
             pose, status = pred, LOST
-        if not all(math.isfinite(v) for v in pose):
+        if not _finite3(pose):
             pose, status = self.pose, LOST
 
         if status == LOST:
@@ -374,8 +380,9 @@ class ScanMatcher:
         if self.last_stamp is not None and dt > 1e-6 and status not in (LOST, RECOVERED):
             # (a recovery is a correction of the prediction, not motion: it must not become velocity)
             a = p.velocity_smoothing
-            meas = self._measured_velocity(between(self.pose, self._velocity_pose(pred, pose, q)), dt)
-            self.velocity = tuple(a * v0 + (1.0 - a) * v1 for v0, v1 in zip(self.velocity, meas))
+            mx, my, mw = self._measured_velocity(between(self.pose, self._velocity_pose(pred, pose, q)), dt)
+            vx, vy, vw = self.velocity
+            self.velocity = (a * vx + (1.0 - a) * mx, a * vy + (1.0 - a) * my, a * vw + (1.0 - a) * mw)
         elif status == LOST:
             # no measurement: keep extrapolating (a robot rarely stops the moment the matcher
             # loses it) but let the velocity fade so a wrong one cannot run away for long

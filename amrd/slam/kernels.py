@@ -193,13 +193,161 @@ def scan_to_points(ranges, angles, trig, time_offsets, min_range, max_range, min
     return n
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _sums(value, hit_mean, surface, ox, oy, inv_res, pts, n_pts, x, y, th, acc):
+# Rows of the work array of ``_sums`` (one column per endpoint; allocated by ``match_levels``).
+_W_PX, _W_PY, _W_GX, _W_GY, _W_FX, _W_FY, _W_COL, _W_ROW = 0, 1, 2, 3, 4, 5, 6, 7
+_W_V = 8  # 4 rows: the four cell values of the bilinear quad (00, 01, 10, 11)
+_W_HM = 12  # 8 rows: the four cells' mean hit offsets, x then y per cell (sub-cell surface only)
+_W_ROWS = 20
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work, ok):
     """One pass over the endpoints at pose (x, y, th) of one level: the data-term Hessian and
     gradient of eq. 2.5 (cell units for translation) and the match quality, into ``acc``
-    (the ST_* layout, then b0, b1, b2 at ST_SIZE..ST_SIZE+2)."""
+    (the ST_* layout, then b0, b1, b2 at ST_SIZE..ST_SIZE+2). ``surface``: read the sub-cell
+    surface (``_bilinear_at_surface``) instead of plain cell-centre interpolation (``_bilinear``).
+
+    The same arithmetic as those two, per endpoint and in the same order (the result is
+    bit-identical; tests compare it with ``interpolate`` / ``interpolate_at_surface``), but
+    staged over all endpoints: the arithmetic stages are branch-free loops the compiler turns
+    into SIMD code, only the table look-ups are scalar, and the sums run last, in endpoint
+    order. Done point by point, the dependency chain of each endpoint (transform, floor, look-up,
+    weights, look-up, sums) left the core idle: a pass took twice as long. ``work`` has
+    ``_W_ROWS`` rows of at least ``n_pts`` columns, the endpoints in rows _W_PX, _W_PY; ``ok``
+    (n_pts booleans) receives which endpoints fell inside the map. error_model="numpy": the one
+    division is guarded (sw > 1e-9), and Python's zero-division check would keep the loop scalar."""
+    h, w = value.shape
+    px = work[_W_PX]
+    py = work[_W_PY]
+    gxa = work[_W_GX]
+    gya = work[_W_GY]
+    fxa = work[_W_FX]
+    fya = work[_W_FY]
+    cola = work[_W_COL]
+    rowa = work[_W_ROW]
+    v00 = work[_W_V]
+    v01 = work[_W_V + 1]
+    v10 = work[_W_V + 2]
+    v11 = work[_W_V + 3]
     c = math.cos(th)
     s = math.sin(th)
+    # stage 1: fractional cell coordinates of the bilinear quad
+    for i in range(n_pts):
+        qx = px[i]
+        qy = py[i]
+        gx = (x + c * qx - s * qy - ox) * inv_res
+        gy = (y + s * qx + c * qy - oy) * inv_res
+        gxa[i] = gx
+        gya[i] = gy
+        u = gx - 0.5
+        v = gy - 0.5
+        fu = math.floor(u)
+        fv = math.floor(v)
+        fxa[i] = u - fu
+        fya[i] = v - fv
+        cola[i] = fu
+        rowa[i] = fv
+    # stage 2: look-ups (outside the map: all four neighbours must exist)
+    for i in range(n_pts):
+        c0 = int(cola[i])
+        r0 = int(rowa[i])
+        if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
+            ok[i] = False
+            v00[i] = 0.0
+            v01[i] = 0.0
+            v10[i] = 0.0
+            v11[i] = 0.0
+            if surface:
+                for j in range(8):
+                    work[_W_HM + j, i] = 0.0
+            continue
+        ok[i] = True
+        v00[i] = value[r0, c0]
+        v01[i] = value[r0, c0 + 1]
+        v10[i] = value[r0 + 1, c0]
+        v11[i] = value[r0 + 1, c0 + 1]
+        if surface:
+            work[_W_HM, i] = hit_mean[r0, c0, 0]
+            work[_W_HM + 1, i] = hit_mean[r0, c0 + 1, 0]
+            work[_W_HM + 2, i] = hit_mean[r0 + 1, c0, 0]
+            work[_W_HM + 3, i] = hit_mean[r0 + 1, c0 + 1, 0]
+            work[_W_HM + 4, i] = hit_mean[r0, c0, 1]
+            work[_W_HM + 5, i] = hit_mean[r0, c0 + 1, 1]
+            work[_W_HM + 6, i] = hit_mean[r0 + 1, c0, 1]
+            work[_W_HM + 7, i] = hit_mean[r0 + 1, c0 + 1, 1]
+    if surface:
+        hx00 = work[_W_HM]
+        hx01 = work[_W_HM + 1]
+        hx10 = work[_W_HM + 2]
+        hx11 = work[_W_HM + 3]
+        hy00 = work[_W_HM + 4]
+        hy01 = work[_W_HM + 5]
+        hy10 = work[_W_HM + 6]
+        hy11 = work[_W_HM + 7]
+        # stage 3: the local surface offset d (value-weighted mean hit offset of the quad) and
+        # the quad around (gx, gy) - d, where the surface read is taken
+        for i in range(n_pts):
+            fx = fxa[i]
+            fy = fya[i]
+            w00 = (1.0 - fx) * (1.0 - fy) * v00[i]
+            w01 = fx * (1.0 - fy) * v01[i]
+            w10 = (1.0 - fx) * fy * v10[i]
+            w11 = fx * fy * v11[i]
+            sw = w00 + w01 + w10 + w11
+            gx = gxa[i]
+            gy = gya[i]
+            if sw > 1e-9:
+                gx = gx - (w00 * hx00[i] + w01 * hx01[i] + w10 * hx10[i] + w11 * hx11[i]) / sw
+                gy = gy - (w00 * hy00[i] + w01 * hy01[i] + w10 * hy10[i] + w11 * hy11[i]) / sw
+            u = gx - 0.5
+            v = gy - 0.5
+            fu = math.floor(u)
+            fv = math.floor(v)
+            fxa[i] = u - fu
+            fya[i] = v - fv
+            cola[i] = fu
+            rowa[i] = fv
+        # stage 4: look-ups of the shifted quad
+        for i in range(n_pts):
+            if not ok[i]:
+                continue
+            c0 = int(cola[i])
+            r0 = int(rowa[i])
+            if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
+                ok[i] = False
+                v00[i] = 0.0
+                v01[i] = 0.0
+                v10[i] = 0.0
+                v11[i] = 0.0
+                continue
+            v00[i] = value[r0, c0]
+            v01[i] = value[r0, c0 + 1]
+            v10[i] = value[r0 + 1, c0]
+            v11[i] = value[r0 + 1, c0 + 1]
+    # stage 5: bilinear value and gradient (eq. 2.2-2.7) and the rotation Jacobian (eq. 2.7)
+    ma = gxa
+    dmxa = gya
+    dmya = cola
+    dtha = rowa
+    vmaxa = work[_W_HM]  # (its offsets are consumed)
+    for i in range(n_pts):
+        fx = fxa[i]
+        fy = fya[i]
+        a00 = v00[i]
+        a01 = v01[i]
+        a10 = v10[i]
+        a11 = v11[i]
+        dmx = (1.0 - fy) * (a01 - a00) + fy * (a11 - a10)
+        dmy = (1.0 - fx) * (a10 - a00) + fx * (a11 - a01)
+        ma[i] = (1.0 - fy) * ((1.0 - fx) * a00 + fx * a01) + fy * ((1.0 - fx) * a10 + fx * a11)
+        dmxa[i] = dmx
+        dmya[i] = dmy
+        qx = px[i]
+        qy = py[i]
+        # d(gx, gy)/d(theta) in cell units (eq. 2.7, scaled by 1/res)
+        dtha[i] = (dmx * (-s * qx - c * qy) + dmy * (c * qx - s * qy)) * inv_res
+        vmaxa[i] = max(max(a00, a01), max(a10, a11))
+    # stage 6: the sums, in endpoint order
     h00 = h01 = h02 = h11 = h12 = h22 = 0.0
     b0 = b1 = b2 = 0.0
     score = 0.0
@@ -207,24 +355,18 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, pts, n_pts, x, y, th, acc):
     inside_n = 0
     matched = 0
     for i in range(n_pts):
-        qx = pts[i, 0]
-        qy = pts[i, 1]
-        gx = (x + c * qx - s * qy - ox) * inv_res
-        gy = (y + s * qx + c * qy - oy) * inv_res
-        if surface:
-            m, dmx, dmy, vmax, inside = _bilinear_at_surface(value, hit_mean, gx, gy)
-        else:
-            m, dmx, dmy, vmax, inside = _bilinear(value, gx, gy)
-        if not inside:
+        if not ok[i]:
             continue
+        m = ma[i]
+        dmx = dmxa[i]
+        dmy = dmya[i]
+        dth = dtha[i]
         inside_n += 1
         score += m
-        if vmax > 0.5:  # the endpoint touches a cell believed occupied
+        if vmaxa[i] > 0.5:  # the endpoint touches a cell believed occupied
             matched += 1
         r = 1.0 - m
         resid += r * r
-        # d(gx, gy)/d(theta) in cell units (eq. 2.7, scaled by 1/res)
-        dth = (dmx * (-s * qx - c * qy) + dmy * (c * qx - s * qy)) * inv_res
         h00 += dmx * dmx
         h01 += dmx * dmy
         h02 += dmx * dth
@@ -370,8 +512,12 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
     pose[0] = start[0]
     pose[1] = start[1]
     pose[2] = start[2]
+    work = np.empty((_W_ROWS, max(n_pts, 1)))
+    ok = np.empty(max(n_pts, 1), dtype=np.bool_)
     r_sum = 0.0
     for i in range(n_pts):
+        work[_W_PX, i] = pts[i, 0]
+        work[_W_PY, i] = pts[i, 1]
         r_sum += math.sqrt(pts[i, 0] * pts[i, 0] + pts[i, 1] * pts[i, 1])
     r_mean = r_sum / n_pts if n_pts > 0 else 1.0
     steps = 0
@@ -393,7 +539,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
             x = pose[0]
             y = pose[1]
             th = pose[2]
-            _sums(value, hit_mean, surface, ox, oy, inv_res, pts, n_pts, x, y, th, stats)
+            _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, stats, work, ok)
             fresh = surface or k > 0 or not use_surface  # level 0 reports the surface match
             h00 = stats[0]
             h01 = stats[1]
@@ -456,7 +602,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
             # the finest level's stats must describe the returned pose (iteration cap reached
             # with a last step above quality_tol_cells, a zero-iteration level, or a failed solve
             # in the plain phase)
-            _sums(value, hit_mean, use_surface, ox, oy, inv_res, pts, n_pts, pose[0], pose[1], pose[2], stats)
+            _sums(value, hit_mean, use_surface, ox, oy, inv_res, n_pts, pose[0], pose[1], pose[2], stats, work, ok)
     stats[ST_ITERS] = steps
     _judge_stats(stats, res0, prior_w_t, prior_w_r)
 

@@ -161,3 +161,58 @@ def test_surface_peaks_where_the_hits_fell_not_on_the_cell_centre():
     assert surface.max() == pytest.approx(plain.max(), abs=1e-3)  # the same peak, moved to the wall
     mean = g.hit_mean[int((0.1 + 3.2) / 0.05), int((1.0 + 3.2) / 0.05)]
     assert mean[2] > 0 and mean[0] == pytest.approx(-0.5 + 0.0012 / 0.05, abs=0.01)
+
+
+@pytest.mark.parametrize("surface", [False, True])
+def test_matcher_pass_sums_exactly_what_the_point_by_point_interpolation_gives(surface):
+    """``kernels._sums`` (the staged Gauss-Newton pass) against ``interpolate`` /
+    ``interpolate_at_surface`` per endpoint, summed in endpoint order: bit-identical, including
+    endpoints outside the map and endpoints in unknown space."""
+    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9)
+    rng = np.random.default_rng(5)
+    a = np.linspace(-math.pi, math.pi, 300, endpoint=False)
+    r = 1.5 + 0.4 * np.cos(3 * a)
+    for _ in range(4):
+        pts = np.ascontiguousarray(np.column_stack([r * np.cos(a), r * np.sin(a)]) + rng.normal(0, 0.004, (a.size, 2)))
+        m.update(np.zeros(3), (0.0, 0.0), pts, pts.shape[0])
+    g = m.finest
+    q = np.column_stack([r * np.cos(a), r * np.sin(a)]) + rng.normal(0, 0.01, (a.size, 2))
+    q[:7] *= 3.0  # beyond the 6.4 m map, and into unknown cells
+    x, y, th = 0.013, -0.021, 0.017
+    n = q.shape[0]
+    work = np.zeros((kernels._W_ROWS, n))
+    work[kernels._W_PX], work[kernels._W_PY] = q[:, 0], q[:, 1]
+    acc = np.zeros(kernels.ST_LEN)
+    kernels._sums(g.value, g.hit_mean, surface, g.origin[0], g.origin[1], 1.0 / g.resolution, n, x, y, th, acc,
+                  work, np.zeros(n, dtype=np.bool_))
+    # reference: the same cell coordinates, the per-point kernels, sums in Python in the same order
+    c, s, inv_res = math.cos(th), math.sin(th), 1.0 / g.resolution
+    gx = (x + c * q[:, 0] - s * q[:, 1] - g.origin[0]) * inv_res
+    gy = (y + s * q[:, 0] + c * q[:, 1] - g.origin[1]) * inv_res
+    out = np.empty((n, 3))
+    if surface:
+        kernels.interpolate_at_surface(g.value, g.hit_mean, gx, gy, out)
+    else:
+        kernels.interpolate(g.value, gx, gy, out)
+    h = np.zeros(6)
+    b = np.zeros(3)
+    score = resid = 0.0
+    inside = 0
+    for i in range(n):
+        mi, dmx, dmy = out[i]
+        if math.isnan(mi):
+            continue
+        inside += 1
+        score += mi
+        res = 1.0 - mi
+        resid += res * res
+        qx, qy = q[i]
+        dth = (dmx * (-s * qx - c * qy) + dmy * (c * qx - s * qy)) * inv_res
+        for k, v in enumerate((dmx * dmx, dmx * dmy, dmx * dth, dmy * dmy, dmy * dth, dth * dth)):
+            h[k] += v
+        b += (dmx * res, dmy * res, dth * res)
+    assert 0 < inside < n - 3  # some endpoints fell outside the map
+    assert acc[kernels.ST_INSIDE] == inside
+    assert acc[[0, 1, 2, 4, 5, 8]].tolist() == h.tolist()
+    assert acc[kernels.ST_SIZE:kernels.ST_SIZE + 3].tolist() == b.tolist()
+    assert acc[kernels.ST_SCORE] == score and acc[kernels.ST_RESID] == resid

@@ -4,10 +4,10 @@ Key expressions are ``<bus.key_prefix>/<robot_id>/<topic>``; services use relati
 (``scan``, ``health/*``). Everything here is non-blocking for the event loop:
 
 * Zenoh callbacks run on zenoh's own threads. A subscription decodes on that thread, appends to
-  a bounded deque that drops the oldest entry (counting the drop) and wakes the loop with
-  ``loop.call_soon_threadsafe`` -- at most one pending wake-up per subscription, so a stalled
-  loop cannot pile up an unbounded backlog of callbacks (an unbounded queue let latency climb to
-  about a second under overload).
+  a bounded deque that drops the oldest entry (counting the drop) and, when a reader waits,
+  schedules that reader's task wake-up with ``loop.call_soon_threadsafe`` (see ``_Waiter``) --
+  at most one pending wake-up per subscription, so a stalled loop cannot pile up an unbounded
+  backlog of callbacks (an unbounded queue let latency climb to about a second under overload).
 * Malformed payloads raise ``DecodeError`` on the zenoh thread; they are counted per topic,
   logged (rate limited) and skipped. Nothing a remote peer sends can raise into a service.
 * Queryable handlers are coroutines run on the loop; the reply is sent when the ``Query`` is
@@ -130,6 +130,112 @@ class _TopicStats:
         return {"received": self.received, "drops": self.drops, "decode_errors": self.decode_errors, "last_error": self.last_error}
 
 
+_PENDING, _DONE, _CANCELLED = 0, 1, 2
+
+
+class _Waiter:
+    """What a reader awaits while its subscription's queue is empty: a Future-like object (it
+    has ``_asyncio_future_blocking``, so ``asyncio.isfuture`` accepts it and a Task awaits it
+    as it awaits a Future) that the zenoh thread completes by scheduling the awaiting task's
+    own wake-up with ``call_soon_threadsafe``.
+
+    Why not an ``asyncio.Future``: completing one from another thread takes a loop callback
+    that calls ``set_result``, and a Future runs its done-callbacks (the task's wake-up) with
+    ``call_soon``, i.e. one loop iteration later: two iterations per message, each paying cold
+    caches at sensor rates (about 0.1 ms here, see bench_bus). Here the task resumes in the
+    iteration that the self-pipe write woke. Every state change happens under the
+    subscription's lock, so the task's callback is scheduled exactly once, whichever of the
+    zenoh thread (a message, ``_complete``), the loop (close, ``set_result``) or a cancellation
+    (``cancel``, e.g. ``asyncio.timeout``) gets there first.
+    """
+
+    __slots__ = ("_asyncio_future_blocking", "_loop", "_lock", "_state", "_callback", "_context", "_cancel_msg")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, lock: threading.Lock) -> None:
+        self._asyncio_future_blocking = False
+        self._loop = loop
+        self._lock = lock
+        self._state = _PENDING
+        self._callback: Callable[..., Any] | None = None
+        self._context: Any = None
+        self._cancel_msg: Any = None
+
+    # --- the protocol a Task uses -----------------------------------------------------------
+    def __await__(self) -> Any:
+        if self._state == _PENDING:
+            self._asyncio_future_blocking = True
+            yield self  # the Task calls add_done_callback, then waits for that callback
+        return self.result()
+
+    __iter__ = __await__
+
+    def get_loop(self) -> asyncio.AbstractEventLoop:
+        return self._loop
+
+    def add_done_callback(self, fn: Callable[..., Any], *, context: Any = None) -> None:
+        with self._lock:
+            if self._state == _PENDING:
+                if self._callback is not None:
+                    raise RuntimeError("a subscription waiter wakes one task")
+                self._callback, self._context = fn, context
+                return
+        self._loop.call_soon(fn, self, context=context)  # completed before the task registered
+
+    def remove_done_callback(self, fn: Callable[..., Any]) -> int:
+        with self._lock:
+            if self._callback is not None and self._callback == fn:
+                self._callback = self._context = None
+                return 1
+        return 0
+
+    def cancel(self, msg: Any = None) -> bool:
+        with self._lock:
+            if self._state != _PENDING:
+                return False
+            self._state, self._cancel_msg = _CANCELLED, msg
+            fn, ctx = self._callback, self._context
+            self._callback = self._context = None
+        if fn is not None:
+            self._loop.call_soon(fn, self, context=ctx)
+        return True
+
+    def done(self) -> bool:
+        return self._state != _PENDING
+
+    def cancelled(self) -> bool:
+        return self._state == _CANCELLED
+
+    def result(self) -> None:
+        if self._state == _CANCELLED:
+            raise asyncio.CancelledError(self._cancel_msg) if self._cancel_msg is not None else asyncio.CancelledError()
+        if self._state == _PENDING:
+            raise asyncio.InvalidStateError("the subscription waiter is not done")
+        return None
+
+    def exception(self) -> BaseException | None:
+        self.result()
+        return None
+
+    # --- completion -------------------------------------------------------------------------
+    def _complete(self) -> tuple[Callable[..., Any], Any] | None:
+        """Mark done; the caller holds the lock and schedules the returned callback, if any."""
+        if self._state != _PENDING:
+            return None
+        self._state = _DONE
+        fn, ctx = self._callback, self._context
+        self._callback = self._context = None
+        return None if fn is None else (fn, ctx)
+
+    def set_result(self, _result: None = None) -> None:
+        """Complete from the loop thread (close; the Future API)."""
+        with self._lock:
+            if self._state != _PENDING:
+                raise asyncio.InvalidStateError("the subscription waiter is already done")
+            wake = self._complete()
+        if wake is not None:
+            self._loop.call_soon(wake[0], self, context=wake[1])
+
+
 class Subscription(Generic[M]):
     """A subscription feeding a bounded queue that drops the oldest item.
 
@@ -139,6 +245,8 @@ class Subscription(Generic[M]):
     (useful with wildcards such as ``health/*``).
     """
 
+    _waiter_type = _Waiter
+
     def __init__(self, bus: "Bus", topic: str, msg_type: type[M] | None, maxsize: int, owner: str) -> None:
         if maxsize < 1:
             raise ValueError(f"subscription maxsize must be >= 1, got {maxsize}")
@@ -146,6 +254,8 @@ class Subscription(Generic[M]):
         self.topic = topic
         self.key = bus.key(topic)
         self.msg_type = msg_type
+        # The class's compiled decode, looked up once (a classmethod is re-bound on every access).
+        self._decode = None if msg_type is None else msg_type.decode
         self.maxsize = maxsize
         self.owner = owner
         self.received = 0
@@ -156,8 +266,7 @@ class Subscription(Generic[M]):
         self._lock = threading.Lock()
         self._latest: Any = None
         self._loop = asyncio.get_running_loop()
-        self._waiter: asyncio.Future[None] | None = None
-        self._wake_pending = False
+        self._waiter: _Waiter | None = None
         self._closed = False
         # Only a wildcard subscription needs each sample's key turned back into a topic.
         self._wildcard = any(c in topic for c in "*$?#")
@@ -173,11 +282,12 @@ class Subscription(Generic[M]):
             else:
                 topic, stats = self.topic, self._stats
             payload = sample.payload.to_bytes()
-            if self.msg_type is None:
+            decode = self._decode
+            if decode is None:
                 item: Any = payload
             else:
                 try:
-                    item = self.msg_type.decode(payload)
+                    item = decode(payload)
                 except DecodeError as exc:
                     self._count_error(topic, stats, str(exc))
                     return
@@ -192,10 +302,10 @@ class Subscription(Generic[M]):
                     stats.drops += 1
                 self._queue.append((topic, item))
                 self._latest = item
-                need_wake = not self._wake_pending
-                self._wake_pending = True
-            if need_wake:
-                self._loop.call_soon_threadsafe(self._wake)
+                w = self._waiter
+                wake = None if w is None else w._complete()
+            if wake is not None:  # the reader's task resumes straight from this loop callback
+                self._loop.call_soon_threadsafe(wake[0], w, context=wake[1])
         except RuntimeError:
             pass  # the loop is closed: the process is shutting down
         except Exception as exc:  # zenoh prints and swallows callback errors: count them instead
@@ -224,11 +334,13 @@ class Subscription(Generic[M]):
 
     # --- loop thread ----------------------------------------------------------------------
     def _wake(self) -> None:
-        with self._lock:
-            self._wake_pending = False
+        """Wake a waiting reader so it looks at the queue and the closed flag again."""
         w = self._waiter
-        if w is not None and not w.done():
-            w.set_result(None)
+        if w is not None:
+            with self._lock:
+                wake = w._complete()
+            if wake is not None:
+                self._loop.call_soon(wake[0], w, context=wake[1])
 
     def _mark_closed(self) -> None:
         self._closed = True
@@ -253,10 +365,10 @@ class Subscription(Generic[M]):
                 raise BusClosed(f"subscription to {self.topic!r} is closed")
             if self._waiter is not None and not self._waiter.done():
                 raise BusError(f"subscription to {self.topic!r} already has a reader waiting")
-            self._waiter = self._loop.create_future()
+            waiter = self._waiter = self._waiter_type(self._loop, self._lock)
             try:
                 if deadline is None:
-                    await self._waiter
+                    await waiter
                 else:
                     remaining = deadline - self._loop.time()
                     if remaining <= 0:
@@ -266,7 +378,7 @@ class Subscription(Generic[M]):
                     # the service then ignores its stop until the supervisor's timeout.
                     try:
                         async with asyncio.timeout(remaining):
-                            await self._waiter
+                            await waiter
                     except asyncio.TimeoutError:
                         raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s") from None
             finally:
@@ -280,10 +392,21 @@ class Subscription(Generic[M]):
         return self
 
     async def __anext__(self) -> M:
-        try:
-            return (await self.get_item())[1]
-        except BusClosed:
-            raise StopAsyncIteration from None
+        # get_item() without a timeout, inlined: one coroutine frame fewer to resume per message.
+        while True:
+            with self._lock:
+                if self._queue:
+                    return self._queue.popleft()[1]
+                closed = self._closed
+            if closed:
+                raise StopAsyncIteration
+            if self._waiter is not None and not self._waiter.done():
+                raise BusError(f"subscription to {self.topic!r} already has a reader waiting")
+            waiter = self._waiter = self._waiter_type(self._loop, self._lock)
+            try:
+                await waiter
+            finally:
+                self._waiter = None
 
     async def items(self) -> AsyncIterator[tuple[str, M]]:
         while True:
@@ -486,22 +609,28 @@ class Bus:
     # --- publish --------------------------------------------------------------------------
     def publish(self, topic: str, msg: Message) -> None:
         """Encode and send ``msg`` on ``topic``; never blocks (congestion control: drop)."""
-        self._check_open()
+        if self._closed:
+            raise BusClosed("the bus is closed")
         if not isinstance(msg, Message):
             raise TypeError(f"publish({topic!r}): expected a Message, got {type(msg).__name__}")
-        self.publish_bytes(topic, msg.encode())
+        # publish_bytes inlined (one frame fewer on the publisher's path, see bench_bus).
+        pub = self._publishers.get(topic) or self._declare_publisher(topic)
+        pub.put(msg.encode())
+        self.published += 1
 
     def publish_bytes(self, topic: str, payload: bytes) -> None:
         """Send raw bytes (tests and tools; services publish typed messages)."""
         self._check_open()
-        pub = self._publishers.get(topic)
-        if pub is None:
-            if any(c in topic for c in "*$?#"):
-                raise ValueError(f"cannot publish on a wildcard topic {topic!r}")
-            pub = self._session.declare_publisher(self.key(topic))
-            self._publishers[topic] = pub
+        pub = self._publishers.get(topic) or self._declare_publisher(topic)
         pub.put(payload)
         self.published += 1
+
+    def _declare_publisher(self, topic: str) -> zenoh.Publisher:
+        if any(c in topic for c in "*$?#"):
+            raise ValueError(f"cannot publish on a wildcard topic {topic!r}")
+        pub = self._session.declare_publisher(self.key(topic))
+        self._publishers[topic] = pub
+        return pub
 
     # --- subscribe ------------------------------------------------------------------------
     def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *, owner: str = "") -> Subscription[M]:

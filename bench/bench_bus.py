@@ -43,7 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from amrd.bus import Bus, Subscription  # noqa: E402
+from amrd.bus import Bus, Subscription, _Waiter  # noqa: E402
 from amrd.config import AmrdConfig, BusConfig  # noqa: E402
 from amrd.messages import LaserScan  # noqa: E402
 
@@ -200,8 +200,8 @@ STAGES = ("stamp", "encoded", "put", "callback", "decoded", "loop", "consumer")
 
 
 class _StagedDecode:
-    """Stands in for ``msg_type`` on a staged subscription: decodes as ``LaserScan`` does and
-    stamps the end of the decode (the subscription only calls ``msg_type.decode``)."""
+    """Stands in for the decoder of a staged subscription: decodes as ``LaserScan`` does and
+    stamps the end of the decode."""
 
     def __init__(self, records: dict[float, list[float]]) -> None:
         self.records = records
@@ -214,22 +214,27 @@ class _StagedDecode:
 
 
 class _StagedSubscription(Subscription):
-    """A Bus subscription that stamps zenoh-callback entry and each loop wake-up (bench only)."""
+    """A Bus subscription that stamps zenoh-callback entry, decode end and the moment the
+    waiting reader's task resumes on the loop (its waiter's ``result()``; bench only)."""
 
     def __init__(self, bus: Bus, topic: str, maxsize: int) -> None:
         self.records: dict[float, list[float]] = {}
-        self.wakes: list[float] = []
+        wakes: list[float] = []
+        self.wakes = wakes
         self.staged_decode = _StagedDecode(self.records)
+
+        class StagedWaiter(_Waiter):
+            def result(self) -> None:
+                wakes.append(time.monotonic())
+                return super().result()
+
+        self._waiter_type = StagedWaiter
         super().__init__(bus, topic, LaserScan, maxsize, "bench")
-        self.msg_type = self.staged_decode  # type: ignore[assignment]
+        self._decode = self.staged_decode.decode  # the subscription decodes through this
 
     def _on_sample(self, sample) -> None:
         self.staged_decode.entry = time.monotonic()
         super()._on_sample(sample)
-
-    def _wake(self) -> None:
-        self.wakes.append(time.monotonic())
-        super()._wake()
 
 
 def stage_table(records: list[list[float]]) -> dict[str, dict[str, float]]:
@@ -392,7 +397,8 @@ def print_stages(stages: dict[str, dict[str, dict[str, float]]]) -> None:
         print(f"  {labels[kind]:<13}" + "".join(f"{c:>14}" for c in cells))
     print("  encoded/put: publisher (encode = struct stamp, msgpack.packb of the wire map, LaserScan.encode);\n"
           "  callback: entry of zenoh's callback; decoded: after payload.to_bytes() (+ unpackb, + LaserScan.decode);\n"
-          "  loop: the callback handed over by call_soon_threadsafe runs on the loop; consumer: the message in user code")
+          "  loop: the callback handed over by call_soon_threadsafe runs on the loop (Bus: the reader's task resumes);\n"
+          "  consumer: the message in user code")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import threading
 import time
 
 import msgpack
@@ -256,3 +257,97 @@ async def test_scope_undeclares_what_a_service_declared_and_keeps_counters(pair)
         await client.query("svc/q", {}, timeout=1)
     scope.subscribe("pose", Pose)  # a restarted service declares again; totals carry over
     assert scope.counters()["bus.pose.decode_errors"] == 1
+
+
+async def test_reader_waiter_is_future_like_and_completes_exactly_once():
+    from amrd.bus import _Waiter
+
+    loop = asyncio.get_running_loop()
+    lock = threading.Lock()
+    # completed (by the zenoh thread) before the task registered its wake-up: await returns at once
+    w = _Waiter(loop, lock)
+    assert asyncio.isfuture(w) and not w.done()
+    with lock:
+        assert w._complete() is None  # no task registered yet: nothing to schedule
+        assert w._complete() is None  # already done: never twice
+    assert await asyncio.wait_for(asyncio.ensure_future(_await(w)), 1) is None
+    assert not w.cancel() and w.done() and not w.cancelled()
+    # a waiting task is resumed by the callback _complete hands out (what call_soon_threadsafe runs)
+    w = _Waiter(loop, lock)
+    task = asyncio.ensure_future(_await(w))
+    await asyncio.sleep(0)
+    with lock:
+        fn, ctx = w._complete()
+        assert w._complete() is None
+    loop.call_soon_threadsafe(fn, w, context=ctx)
+    assert await asyncio.wait_for(task, 1) is None
+    # a cancellation before the message: the task gets CancelledError, a later message is not delivered to it
+    w = _Waiter(loop, lock)
+    task = asyncio.ensure_future(_await(w))
+    await asyncio.sleep(0)
+    task.cancel("stop")
+    with pytest.raises(asyncio.CancelledError):
+        await asyncio.wait_for(task, 1)
+    assert w.cancelled()
+    with lock:
+        assert w._complete() is None
+    with pytest.raises(asyncio.InvalidStateError):
+        _Waiter(loop, lock).result()
+
+
+async def _await(w):
+    return await w
+
+
+async def test_no_message_lost_when_timeouts_race_deliveries(pair):
+    """Readers time out every few milliseconds while a publisher thread sends: each message is
+    delivered exactly once and in order (a timeout racing a delivery leaves the message queued)."""
+    daemon, client = pair
+    sub = daemon.subscribe("pose", Pose, maxsize=1000)
+    await settle()
+    n = 300
+
+    def send() -> None:
+        for i in range(n):
+            client.publish("pose", Pose(stamp=float(i), frame_id="map", x=float(i), y=0.0, theta=0.0))
+            if i % 7 == 0:
+                time.sleep(0.001)
+
+    sender = threading.Thread(target=send)
+    got: list[float] = []
+    timeouts = 0
+    t_end = time.monotonic() + 20
+    sender.start()
+    try:
+        while len(got) < n and time.monotonic() < t_end:
+            try:
+                got.append((await sub.get(timeout=0.0005 * (1 + len(got) % 4))).x)
+            except asyncio.TimeoutError:
+                timeouts += 1
+    finally:
+        sender.join(10)
+    assert got == [float(i) for i in range(n)]
+    assert sub.drops == 0 and sub.pending() == 0 and sub.received == n
+    assert timeouts > 0  # the race was exercised
+
+
+async def test_drop_oldest_while_a_reader_waits_and_close_wakes_it(pair):
+    daemon, client = pair
+    sub = daemon.subscribe("pose", Pose, maxsize=2)
+    await settle()
+    reader = asyncio.ensure_future(sub.get(timeout=3))
+    await asyncio.sleep(0)
+    assert sub._waiter is not None  # the reader waits on the queue's waiter
+    client.publish("pose", Pose(stamp=0.0, frame_id="map", x=1.0, y=0.0, theta=0.0))
+    assert (await asyncio.wait_for(reader, 3)).x == 1.0
+    for i in range(5):  # nobody reading: the two newest stay
+        client.publish("pose", Pose(stamp=0.0, frame_id="map", x=float(10 + i), y=0.0, theta=0.0))
+    await until(lambda: sub.received == 6)
+    assert sub.drops == 3 and [(await sub.get(timeout=1)).x for _ in range(2)] == [13.0, 14.0]
+    second = asyncio.ensure_future(sub.get())
+    await asyncio.sleep(0)
+    with pytest.raises(BusError, match="already has a reader waiting"):
+        await sub.get(timeout=1)
+    sub.close()
+    with pytest.raises(BusClosed):
+        await asyncio.wait_for(second, 3)

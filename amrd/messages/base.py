@@ -146,8 +146,7 @@ class Message:
         except DecodeError:
             raise
         except Exception as exc:  # msgpack raises many types on garbage
-            detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-            raise DecodeError(f"not a msgpack payload: {detail}") from None
+            raise _not_msgpack(exc) from None
         return cls.from_wire(obj)
 
     @classmethod
@@ -177,6 +176,11 @@ class Message:
 
 _unpackb = msgpack.unpackb
 _tls = threading.local()
+
+
+def _not_msgpack(exc: Exception) -> DecodeError:
+    detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    return DecodeError(f"not a msgpack payload: {detail}")
 
 
 def _packer() -> msgpack.Packer:
@@ -479,6 +483,32 @@ def _array_decoder(schema: str, f: _FieldSpec, fallback: Any) -> Any:
     return decode_nd
 
 
+def _inline_1d_array(f: _FieldSpec, i: int, key: str, ns: dict[str, Any]) -> list[str]:
+    """Source lines decoding array field ``i`` into ``v<i>``: the common 1-D case inline (the
+    checks of ``_array_decoder``'s fast path, without its call), anything else through
+    ``_dec<i>`` (that fast path, then the reference)."""
+    spec = f.array
+    assert spec is not None
+    want = _wire_dtype(spec.dtype)
+    fixed = spec.shape
+    one_d = (spec.ndim == 1 and fixed is None) or (fixed is not None and len(fixed) == 1 and spec.ndim in (None, 1))
+    if not (one_d and want.isnative):
+        return [f"    v{i} = _dec{i}(get({key}, _MISSING))"]
+    ns[f"_dt{i}"] = want
+    want_n = "" if fixed is None or fixed[0] is None else f" and n == {int(fixed[0])}"
+    lines = [f"    v = get({key}, _MISSING)",
+             f"    if (v.__class__ is dict and len(v) == 3 and v.get('dt') == {want.str!r} and (b := v.get('b')).__class__ is bytes",
+             "            and (sh := v.get('sh')).__class__ is list and len(sh) == 1 and (n := sh[0]).__class__ is int",
+             f"            and 0 <= n < _DIM_LIMIT and n * {want.itemsize} == len(b){want_n}):",
+             f"        v{i} = _frombuffer(b, _dt{i})"]
+    if spec.finite and want.kind == "f":
+        lines += [f"        if _count_nonzero(_isfinite(v{i})) != n:",
+                  f"            v{i} = _fallback{i}(v)  # raises: not finite"]
+    lines += ["    else:",
+              f"        v{i} = _dec{i}(v)"]
+    return lines
+
+
 def _array_converter(f: _FieldSpec) -> Any:
     """``v -> C-contiguous little-endian ndarray of the field's dtype`` (``v`` itself when it
     already is one), or None for None: the reference encoder's conversion, constants precomputed."""
@@ -552,17 +582,21 @@ def _map_header(n: int) -> bytes:
     return bytes([0x80 | n]) if n < 16 else b"\xde" + n.to_bytes(2, "big")
 
 
-def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, str]:
-    """Generate ``to_wire(self)``, ``encode(self)`` and ``from_wire(obj)`` for a declared message class."""
+def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, Any, str]:
+    """Generate ``to_wire(self)``, ``encode(self)``, ``from_wire(obj)`` and ``decode(cls, payload)``
+    for a declared message class."""
     schema, version = cls._schema, cls._version
     dc_fields = {fld.name: fld for fld in dataclasses.fields(cls)}
-    ns: dict[str, Any] = {"cls": cls, "SCHEMA": schema, "VERSION": version, "DecodeError": DecodeError,
+    ns: dict[str, Any] = {"CLS": cls, "SCHEMA": schema, "VERSION": version, "DecodeError": DecodeError,
                           "_MISSING": _MISSING, "_isfinite_f": math.isfinite, "_check_header": _check_header,
-                          "_encode_value": _encode_value}
-    dec = ["def from_wire(obj):",
-           "    if (obj.__class__ is not dict or (v := obj.get('_s')).__class__ is not str or v != SCHEMA",
+                          "_encode_value": _encode_value, "_frombuffer": _frombuffer, "_isfinite": _isfinite,
+                          "_count_nonzero": _count_nonzero, "_DIM_LIMIT": _DIM_LIMIT}
+    # The body of from_wire(obj); decode(cls, payload) is the same body after its unpackb, so a
+    # received message costs one Python frame for the whole decode (at 15-20 Hz every frame and
+    # every distinct call runs with cold caches, ~10x its warm cost: see bench_bus).
+    dec = ["    if (obj.__class__ is not dict or (v := obj.get('_s')).__class__ is not str or v != SCHEMA",
            "            or (v := obj.get('_v')).__class__ is not int or v != VERSION):",
-           "        _check_header(cls, obj)  # raises unless obj is a well-formed map of a dict subclass",
+           "        _check_header(CLS, obj)  # raises unless obj is a well-formed map of a dict subclass",
            "    get = obj.get"]
     enc = ["def to_wire(self):"]
     wire_items = ["'_s': SCHEMA", "'_v': VERSION"]
@@ -575,7 +609,7 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, str]:
         # decoder
         if f.kind == "array":
             ns[f"_dec{i}"] = _array_decoder(schema, f, ns[fb])
-            dec.append(f"    v{i} = _dec{i}(get({key}, _MISSING))")
+            dec += _inline_1d_array(f, i, key, ns)
         elif f.kind == "message":
             ns[f"_type{i}"] = f.msg_type
             dec += [f"    v{i} = get({key}, _MISSING)",
@@ -602,11 +636,25 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, str]:
                 value = f"_encode_value(_spec{i}, v{i})"
             wire_items.append(f"{key}: {value}")
     dec += ["    try:",
-            f"        return cls({', '.join(call_args)})",
+            f"        return CLS({', '.join(call_args)})",
             "    except DecodeError:",
             "        raise",
             "    except Exception as exc:  # __post_init__ validation",
             "        raise DecodeError(f'{SCHEMA}: {exc}') from None"]
+    # decode(cls, payload): an undeclared subclass, a non-bytes or oversized payload take the
+    # generic Message.decode (which converts, refuses or defers to the reference decoder).
+    ns["_generic_decode"] = Message.decode.__func__  # type: ignore[attr-defined]
+    ns["_unpackb"] = _unpackb
+    ns["_not_msgpack"] = _not_msgpack
+    ns["_MAX_PAYLOAD"] = _MAX_PAYLOAD
+    decode_src = ["def decode(cls, payload):",
+                  "    if cls is not CLS or payload.__class__ is not bytes or len(payload) > _MAX_PAYLOAD:",
+                  "        return _generic_decode(cls, payload)",
+                  "    try:",
+                  "        obj = _unpackb(payload, raw=False, strict_map_key=False)",
+                  "    except Exception as exc:  # msgpack raises many types on garbage",
+                  "        raise _not_msgpack(exc) from None"] + dec
+    dec = ["def from_wire(obj):"] + dec
     enc.append("    return {" + ", ".join(wire_items) + "}")
     # encode(): the msgpack bytes of to_wire(), written piece by piece (a map's encoding is its
     # header followed by the encodings of its keys and values), so no wire dict is built and the
@@ -642,9 +690,9 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, str]:
         ns["_key_end"] = prefix
         pieces.append("_key_end")
     pk.append("    return _join((" + ", ".join(pieces) + ",))")
-    source = "\n".join(enc) + "\n\n\n" + "\n".join(pk) + "\n\n\n" + "\n".join(dec) + "\n"
+    source = "\n\n\n".join("\n".join(part) for part in (enc, pk, dec, decode_src)) + "\n"
     exec(compile(source, f"<amrd.messages codec {schema}>", "exec"), ns)  # noqa: S102 - our own generated source
-    return ns["to_wire"], ns["encode"], ns["from_wire"], source
+    return ns["to_wire"], ns["encode"], ns["from_wire"], ns["decode"], source
 
 
 
@@ -663,9 +711,10 @@ def message(schema: str, version: int = 1):
         dc._schema = schema  # type: ignore[attr-defined]
         dc._version = version  # type: ignore[attr-defined]
         dc._fields = tuple(specs)  # type: ignore[attr-defined]
-        to_wire, encode, from_wire, source = _compile_codec(dc)
+        to_wire, encode, from_wire, decode, source = _compile_codec(dc)
         dc.to_wire = to_wire  # type: ignore[method-assign]
         dc.encode = encode  # type: ignore[method-assign]
+        dc.decode = classmethod(decode)  # type: ignore[method-assign, assignment]
         dc._codec_source = source  # type: ignore[attr-defined]
         _REGISTRY[schema] = dc
         _DECODER_BY_SCHEMA[schema] = from_wire

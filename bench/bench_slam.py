@@ -7,6 +7,13 @@ and scans that also update the map (every 0.1 m / 0.06 rad), and ratios against 
 C++ figures measured on this machine (0.04 ms / 180 beams, 0.085 ms / 360 beams, median;
 1600 beams: scaled per beam from 360). The in-run baseline is a numpy transform of the same
 endpoints (machine load moves both), printed as a ratio too. Accuracy: ``bench.slam_accuracy``.
+
+The hector figures were measured with hector_mapping's node defaults, whose map update gate is
+0.4 m / 0.9 rad (``map_update_distance_thresh`` / ``map_update_angle_thresh``), so it updates
+its map on few scans; amrd's default gate is 0.1 m / 0.06 rad (a third of the seed-room scans
+update the map). The product's default is what is measured first and what the target (issue 8:
+within 2x of hector per beam, <= 0.17 ms at 360 beams) is judged on; the same scans with
+hector's gate are printed after it, as the like-for-like comparison.
 """
 
 from __future__ import annotations
@@ -21,6 +28,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 ACES = REPO.parent / "shared" / "data" / "slam" / "aces" / "aces.clf.gz"
 HECTOR_MS = {180: 0.04, 360: 0.085}
+HECTOR_GATE = dict(map_update_distance_m=0.4, map_update_angle_rad=0.9)  # hector_mapping's node defaults
+TARGET_FACTOR = 2.0  # issue 8: within 2x of hector per beam
 
 
 def synthetic_scans(n_beams: int, rng):
@@ -51,11 +60,11 @@ def aces_scans(n: int):
     return out
 
 
-def time_scans(scans):
+def time_scans(scans, **overrides):
     from amrd.config import AmrdConfig
     from amrd.slam.matcher import MatcherParams, ScanMatcher
 
-    m = ScanMatcher(MatcherParams.from_config(AmrdConfig().slam))
+    m = ScanMatcher(MatcherParams.from_config(AmrdConfig().slam, **overrides))
     m.warm_up()
     t_all, t_match, t_upd, base = [], [], [], []
     for stamp, r, a in scans:
@@ -84,9 +93,11 @@ def main() -> int:
     cases.append((360, "seed-room drive", synthetic_scans(360, rng)))
     cases.append((1600, "seed-room drive", synthetic_scans(1600, rng)))
     print("scan matcher, time per scan (ms): ScanMatcher.process = filter + Gauss-Newton on 3 levels + map update when due")
+    medians = {}
     for beams, what, scans in cases:
         t_all, t_match, t_upd, base, m = time_scans(scans)
         hector = HECTOR_MS.get(beams, HECTOR_MS[360] * beams / 360.0)
+        medians[beams] = float(np.median(t_all))
         med, p90 = float(np.median(t_all)), float(np.percentile(t_all, 90))
         mm = float(np.median(t_match)) if t_match.size else float("nan")
         mu = float(np.median(t_upd)) if t_upd.size else float("nan")
@@ -97,6 +108,20 @@ def main() -> int:
               f"median x{med / hector:.2f}, match-only x{mm / hector:.2f}; vs numpy endpoint transform "
               f"(in-run baseline, {float(np.median(base)):.3f} ms): x{med / float(np.median(base)):.1f}; "
               f"15 Hz budget used: {100 * p90 / (1000 / 15):.1f} % at p90")
+    print(f"  with hector_mapping's map update gate ({HECTOR_GATE['map_update_distance_m']} m / "
+          f"{HECTOR_GATE['map_update_angle_rad']} rad), as the hector figures were measured:")
+    for beams, what, scans in cases:
+        if beams not in HECTOR_MS:
+            continue
+        t_all, t_match, t_upd, _base, m = time_scans(scans, **HECTOR_GATE)
+        med = float(np.median(t_all))
+        print(f"  {beams:5d} beams: median {med:.3f} (map updated on {t_upd.size} of {t_all.size} scans, lost {m.lost_scans})"
+              f"  vs hector C++ {HECTOR_MS[beams]:.3f} ms: x{med / HECTOR_MS[beams]:.2f}")
+    for beams in sorted(HECTOR_MS):
+        limit = TARGET_FACTOR * HECTOR_MS[beams]
+        print(f"  target (issue 8, <= {TARGET_FACTOR:g}x hector per beam, default config): {beams} beams <= {limit:.3f} ms: "
+              f"median {medians[beams]:.3f} ms, {'met' if medians[beams] <= limit else 'NOT met'}"
+              f"{' (the stated target)' if beams == 360 else ''}")
     try:
         from bench import slam_accuracy
     except ImportError:  # run as a script from bench/

@@ -312,6 +312,8 @@ async def test_no_message_lost_when_timeouts_race_deliveries(pair):
             client.publish("pose", Pose(stamp=float(i), frame_id="map", x=float(i), y=0.0, theta=0.0))
             if i % 7 == 0:
                 time.sleep(0.001)
+            if i % 25 == 0:  # longer than any reader timeout: some timeouts surely fire
+                time.sleep(0.006)
 
     sender = threading.Thread(target=send)
     got: list[float] = []

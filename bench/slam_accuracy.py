@@ -34,7 +34,7 @@ VARIATIONS = [
     ("map update every 0.2 m / 0.1 rad", dict(map_update_distance_m=0.2, map_update_angle_rad=0.1)),
     ("iterations (3, 3, 6)", dict(iterations_per_level=(3, 3, 6))),
     ("iterations (10, 10, 20)", dict(iterations_per_level=(10, 10, 20))),
-    ("no early stop", dict(convergence_tol_cells=0.0)),
+    ("no early stop", dict(convergence_tol_cells=0.0, coarse_convergence_tol_cells=0.0)),
     ("free 2-D velocity model", dict(nonholonomic_prediction=False)),
     ("sub-cell surface off (cell centres)", dict(subcell_switch_cells=0.0)),
 ]

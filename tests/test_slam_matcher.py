@@ -317,3 +317,33 @@ def test_lost_for_long_resumes_mapping_instead_of_staying_lost(room):
     for k in range(3):
         never.process(0.1 * k, *a3_scan(room, (0.0, 0.0, 0.0), rng))
     assert all(never.process(0.3 + 0.1 * k, *other).status == LOST for k in range(20))
+
+
+def test_quality_tolerance_changes_the_judgement_pass_only_never_the_pose(room):
+    """quality_tol_cells > 0 lets the finest level's stats come from its last pass (the pose
+    before a tiny last step) instead of one more pass: the pose must be exactly the same, the
+    stats close to the exact ones."""
+    from amrd.slam import kernels
+
+    rng = np.random.default_rng(8)
+    m = ScanMatcher(params(motion_prediction=False))
+    m.process(0.0, *a3_scan(room, (0.0, 0.0, 0.0), rng))
+    n = m.process(0.1, *a3_scan(room, (0.05, -0.03, 0.04), rng)).n_points
+    pts = np.ascontiguousarray(m._pts)
+    g = m.map
+    it = np.array([8, 5, 10], dtype=np.int64)  # enough finest-level steps for a last step below 0.05 cell
+    start = np.array([0.1, -0.08, 0.0])
+    out = []
+    for quality_tol in (0.0, 0.05):
+        pose, stats = np.zeros(3), np.zeros(kernels.ST_LEN)
+        # tol_cells 0: the finest level always runs to its cap, so its last step is tiny
+        kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0,
+                             4.0, it, 2, 3.0, 0.2, 0.0, 0.003, quality_tol, 0.02, 0.1, pose, stats)
+        out.append((pose, stats))
+    (p0, s0), (p1, s1) = out
+    assert p0.tolist() == p1.tolist() and s0[kernels.ST_ITERS] == s1[kernels.ST_ITERS]
+    assert not np.array_equal(s0, s1)  # the judgement pass was skipped ...
+    assert s1[kernels.ST_SCORE] == pytest.approx(s0[kernels.ST_SCORE], rel=1e-3)  # ... and barely mattered
+    assert s1[kernels.ST_INSIDE] == s0[kernels.ST_INSIDE] and s1[kernels.ST_COV_OK] == s0[kernels.ST_COV_OK] == 1.0
+    np.testing.assert_allclose(s1[kernels.ST_COV:kernels.ST_COV + 9], s0[kernels.ST_COV:kernels.ST_COV + 9], rtol=0.05)
+    assert math.hypot(p0[0] - 0.05, p0[1] + 0.03) < 0.01 and abs(p0[2] - 0.04) < math.radians(0.5)

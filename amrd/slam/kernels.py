@@ -499,8 +499,8 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
     the returned pose (see ST_*, including the covariance); ST_ITERS the steps taken on all levels.
     When the finest level ends at its iteration cap, the stats of its last pass describe the pose
     before the last step; if that step moved every endpoint by less than ``quality_tol_cells`` of
-    a cell they are kept (a fraction of a millimetre changes no judgement of the match; the pass
-    at the final pose cost a sixth of the matching time), otherwise one more pass is made.
+    a cell they are kept (a fraction of a millimetre barely changes the judgement of the match,
+    and the pass at the final pose is saved), otherwise (and always with 0) one more pass is made.
 
     ``hit_means[k]`` holds level k's per-cell mean hit positions; the finest level is matched
     against the sub-cell surface (``_bilinear_at_surface``) once a plain step is below

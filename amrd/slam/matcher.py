@@ -52,7 +52,7 @@ class MatcherParams:
     iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
     convergence_tol_cells: float = 0.003  # finest level
     coarse_convergence_tol_cells: float = 0.003  # coarser levels (they only hand on a start)
-    quality_tol_cells: float = 0.01  # match quality may be read this far (finest cells) from the result
+    quality_tol_cells: float = 0.0  # match quality may be read this far (finest cells) from the result; 0: exact
     subcell_switch_cells: float = 0.1  # finest level matches the sub-cell surface below this step; 0: off
     update_factor_free: float = 0.4
     update_factor_occupied: float = 0.9

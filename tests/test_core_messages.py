@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Annotated
 
 import msgpack
 import numpy as np
@@ -11,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from amrd.messages import (
+    Array,
     DecodeError,
     Health,
     KeyboardCommand,
@@ -153,6 +155,23 @@ def test_encoder_converts_like_the_reference():
     back = LaserScan.decode(odd.encode())
     assert back.angle.dtype == np.float32 and np.allclose(back.angle, np.linspace(0, 1, 8)[::-1])
     assert back.range_min == 0.0 and type(back.range_min) is float and back.scan_time == 1.0
+
+
+def test_encoder_fast_path_falls_back_for_strided_and_foreign_arrays():
+    base = scan(8)
+    cases = {"strided float32": np.arange(16, dtype=np.float32)[::2],  # right dtype, not contiguous
+             "decoded view": LaserScan.decode(base.encode()).angle,  # read-only, the wire dtype object
+             "big-endian": np.arange(8, dtype=">f4"),
+             "list": [0.5] * 8}
+    for what, angle in cases.items():
+        msg = LaserScan(stamp=1.0, angle=angle, range=base.range, quality=base.quality, time_offset=base.time_offset)
+        assert msg.encode() == msgpack.packb(reference_wire(msg), use_bin_type=True), what
+        assert np.array_equal(LaserScan.decode(msg.encode()).angle, np.asarray(angle, np.float32)), what
+    flat = scan(8)
+    flat.angle = np.zeros((2, 4), np.float32)  # right dtype, wrong rank: encoded as is, refused on decode
+    assert flat.encode() == msgpack.packb(reference_wire(flat), use_bin_type=True)
+    with pytest.raises(DecodeError, match="angle: expected 1 dimensions"):
+        LaserScan.decode(flat.encode())
 
 
 def test_decoded_arrays_are_views_and_read_only():
@@ -320,3 +339,46 @@ def test_compiled_encode_matches_packb_of_the_reference(n, stamp, frame, scan_ti
     health = Health(stamp=2.0, service=frame, state="running", counters={"n": n, frame: [stamp, None]})
     for m in (path, grid, health):
         assert m.encode() == msgpack.packb(reference_wire(m), use_bin_type=True), type(m).__name__
+
+
+@_base.message("test/Float64Vector", 1)
+class _Float64Vector(Message):  # a 1-D float64 field: no shared message has one
+    values: Annotated[np.ndarray, Array("float64", ndim=1)]
+
+
+def _bits_array(draw, dtype: str, n: int) -> np.ndarray:
+    """An array of arbitrary bit patterns, with the float specials and the near-specials (top
+    byte 0x7f/0xff but finite, e.g. 2**127) the fast finiteness screen keys on."""
+    u = np.dtype(dtype.replace("f", "u"))
+    bits = np.frombuffer(draw(st.binary(min_size=n * u.itemsize, max_size=n * u.itemsize)), u).copy()
+    f = np.dtype(dtype)
+    specials = np.array([np.nan, -np.nan, np.inf, -np.inf, 2.0**127, -(2.0**127), np.finfo(f).max, np.finfo(f).min,
+                         2.0**127 * 1.5, 0.0, -0.0, 1.0], dtype=f).view(u)
+    specials = np.concatenate([specials, np.array([0x7F800001, 0xFFC00001, 0x7FFFFFFF] if u.itemsize == 4 else
+                                                  [0x7FF0000000000001, 0xFFF8000000000001], u)])
+    for _ in range(draw(st.integers(0, 3))):
+        if n:
+            bits[draw(st.integers(0, n - 1))] = specials[draw(st.integers(0, len(specials) - 1))]
+    if draw(st.booleans()):  # mostly-finite data, like a real scan
+        bits = np.where(np.isfinite(bits.view(f)), bits, np.zeros(1, f).view(u))
+        if n:
+            bits[draw(st.integers(0, n - 1))] = specials[draw(st.integers(0, len(specials) - 1))]
+    return bits.view(f)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data(), st.sampled_from([0, 1, 7, 1600, 16385]))  # 16385 float32: past the top-byte screen's size limit
+def test_finiteness_screen_agrees_with_numpy_on_any_bit_pattern(data, n):
+    s = wire(scan(n))
+    field = data.draw(st.sampled_from(["angle", "range", "time_offset"]))
+    a = _bits_array(data.draw, "<f4", n)
+    s[field] = {**s[field], "b": a.tobytes()}
+    verdict = _verdict(lambda: LaserScan.decode(msgpack.packb(s)))
+    assert verdict[0] == ("ok" if np.isfinite(a).all() else "error"), verdict
+    if verdict[0] == "ok":
+        assert np.array_equal(getattr(verdict[1], field).view(np.uint32), a.view(np.uint32))
+    else:
+        assert verdict[1] == f"amrd/LaserScan.{field}: array must be finite"
+    v = _bits_array(data.draw, "<f8", min(n, 9000))
+    got = _verdict(lambda: _Float64Vector.decode(_Float64Vector(values=v).encode()))
+    assert got[0] == ("ok" if np.isfinite(v).all() else "error"), got

@@ -394,6 +394,9 @@ _count_nonzero = np.count_nonzero
 _frombuffer = np.frombuffer
 _ndarray = np.ndarray
 _DIM_LIMIT = 2**31
+# Float arrays up to this many bytes are screened for NaN/inf by their top bytes (see
+# _inline_1d_array); larger ones by numpy alone.
+_TOP_BYTE_LIMIT = 64 * 1024
 # to_wire() puts arrays up to this size into its map as bytes (one memcpy, and msgpack packs
 # bytes faster than a memoryview); larger ones (maps) as a memoryview, so packing that map copies
 # them once, not twice. Same bytes on the wire either way. (encode() does not build the map.)
@@ -502,8 +505,19 @@ def _inline_1d_array(f: _FieldSpec, i: int, key: str, ns: dict[str, Any]) -> lis
              f"            and 0 <= n < _DIM_LIMIT and n * {want.itemsize} == len(b){want_n}):",
              f"        v{i} = _frombuffer(b, _dt{i})"]
     if spec.finite and want.kind == "f":
-        lines += [f"        if _count_nonzero(_isfinite(v{i})) != n:",
-                  f"            v{i} = _fallback{i}(v)  # raises: not finite"]
+        if want.itemsize in (4, 8):
+            # Every NaN/inf has its exponent all ones, so its top wire byte (little-endian: the
+            # last of each item) is 0x7f or 0xff. When no item's top byte is, all are finite
+            # (two memchr over a strided copy: about a third of isfinite + count_nonzero's cost
+            # with cold caches); otherwise -- NaN, inf or |x| >= 2**127 resp. 2**1008 -- numpy
+            # decides. Large arrays go straight to numpy, which is faster warm.
+            step = want.itemsize
+            lines += [f"        if len(b) > _TOP_BYTE_LIMIT or b'\\x7f' in (top := b[{step - 1}::{step}]) or b'\\xff' in top:",
+                      f"            if _count_nonzero(_isfinite(v{i})) != n:",
+                      f"                v{i} = _fallback{i}(v)  # raises: not finite"]
+        else:
+            lines += [f"        if _count_nonzero(_isfinite(v{i})) != n:",
+                      f"            v{i} = _fallback{i}(v)  # raises: not finite"]
     lines += ["    else:",
               f"        v{i} = _dec{i}(v)"]
     return lines
@@ -590,7 +604,7 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, Any, str]:
     ns: dict[str, Any] = {"CLS": cls, "SCHEMA": schema, "VERSION": version, "DecodeError": DecodeError,
                           "_MISSING": _MISSING, "_isfinite_f": math.isfinite, "_check_header": _check_header,
                           "_encode_value": _encode_value, "_frombuffer": _frombuffer, "_isfinite": _isfinite,
-                          "_count_nonzero": _count_nonzero, "_DIM_LIMIT": _DIM_LIMIT}
+                          "_count_nonzero": _count_nonzero, "_DIM_LIMIT": _DIM_LIMIT, "_TOP_BYTE_LIMIT": _TOP_BYTE_LIMIT}
     # The body of from_wire(obj); decode(cls, payload) is the same body after its unpackb, so a
     # received message costs one Python frame for the whole decode (at 15-20 Hz every frame and
     # every distinct call runs with cold caches, ~10x its warm cost: see bench_bus).
@@ -663,17 +677,44 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, Any, str]:
     ns["_packer"] = _packer
     ns["_pack_f64"] = _pack_f64
     ns["_join"] = b"".join
-    pk = ["def encode(self):", "    pack = _packer().pack"]
+    pk = ["def encode_general(self):", "    pack = _packer().pack"]
+    # encode(): the same bytes, with 1-D arrays of the field's (native) dtype packed inline --
+    # no converter call, no flags or shape objects; contiguity is left to the join, whose buffer
+    # request refuses a strided array (TypeError), and then encode_general converts it.
+    fast = ["def encode(self):", "    pack = _packer().pack"]
+    fast_pieces: list[str] = []
+    inlined = False
+    ns.update(_ndarray=_ndarray, _b8=_pack_b8, _b16=_pack_b16, _b32=_pack_b32)
     pieces = []
     prefix = _map_header(len(cls._fields) + 2) + msgpack.packb("_s") + msgpack.packb(schema) + msgpack.packb("_v") + msgpack.packb(version)
     for i, f in enumerate(cls._fields):
         key_bytes = msgpack.packb(f.name)
         pk.append(f"    v{i} = self.{f.name}")
+        fast.append(f"    v{i} = self.{f.name}")
         if f.kind == "array":
             ns[f"_pka{i}"] = _array_packer(f, prefix + key_bytes)
-            prefix = b""
             pk.append(f"    h{i}, d{i} = _pka{i}(v{i}, pack)")
             pieces += [f"h{i}", f"d{i}"]
+            spec = f.array
+            assert spec is not None
+            want = _wire_dtype(spec.dtype)
+            if want.isnative and (spec.ndim == 1 or (spec.shape is not None and len(spec.shape) == 1)):
+                inlined = True
+                ns[f"_cdt{i}"] = np.dtype(spec.dtype)
+                ns[f"_ahead{i}"] = (prefix + key_bytes + b"\x83" + msgpack.packb("dt") + msgpack.packb(want.str)
+                                    + msgpack.packb("sh") + b"\x91")
+                ns["_bkey"] = msgpack.packb("b")
+                fast += [f"    if v{i}.__class__ is _ndarray and ((dt := v{i}.dtype) is _cdt{i} or dt == _cdt{i}) and v{i}.ndim == 1:",
+                         f"        n = len(v{i})",
+                         f"        nb = n * {want.itemsize}",
+                         f"        h{i} = _ahead{i} + pack(n) + _bkey + (_b8(0xC4, nb) if nb < 0x100 else _b16(0xC5, nb) if nb < 0x10000 else _b32(0xC6, nb))",
+                         "    else:",
+                         f"        h{i}, v{i} = _pka{i}(v{i}, pack)"]
+                fast_pieces += [f"h{i}", f"v{i}"]
+            else:
+                fast.append(f"    h{i}, d{i} = _pka{i}(v{i}, pack)")
+                fast_pieces += [f"h{i}", f"d{i}"]
+            prefix = b""
             continue
         ns[f"_key{i}"] = prefix + key_bytes
         prefix = b""
@@ -686,10 +727,20 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, Any, str]:
             pieces.append(f"pack(v{i} if v{i}.__class__ is {_SCALAR_PASS[f.kind]} else _encode_value(_spec{i}, v{i}))")
         else:
             pieces.append(f"pack(_encode_value(_spec{i}, v{i}))")
+        fast_pieces += pieces[-2:]
     if prefix:  # a message without fields
         ns["_key_end"] = prefix
         pieces.append("_key_end")
+        fast_pieces.append("_key_end")
     pk.append("    return _join((" + ", ".join(pieces) + ",))")
+    if inlined:
+        fast += ["    try:",
+                 "        return _join((" + ", ".join(fast_pieces) + ",))",
+                 "    except TypeError:  # a strided array: encode_general makes it contiguous",
+                 "        return encode_general(self)"]
+    else:
+        fast = ["encode = encode_general"]
+    pk += [""] * 3 + fast
     source = "\n\n\n".join("\n".join(part) for part in (enc, pk, dec, decode_src)) + "\n"
     exec(compile(source, f"<amrd.messages codec {schema}>", "exec"), ns)  # noqa: S102 - our own generated source
     return ns["to_wire"], ns["encode"], ns["from_wire"], ns["decode"], source

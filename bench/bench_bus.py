@@ -1,17 +1,23 @@
-"""Bus benchmark: a 1600-point LaserScan (about 13 KB) between two processes, through amrd's
-``Bus`` and through raw zenoh in the same run, on the same sessions.
+"""Bus benchmark: a 1600-point LaserScan (21 KB on the wire) between two processes, through
+amrd's ``Bus`` and through raw zenoh in the same run, on the same sessions.
 
 * Latency, one way, at 20 Hz (faster than the A3's 15 Hz scans): the publisher (a child process, zenoh client)
   stamps each message with CLOCK_MONOTONIC, which is shared by all processes on Linux; the
   receiver (this process, the peer that listens, like the daemon) subtracts on arrival.
-  - raw:  ``publisher.put(8-byte time + 13 KB)``  ->  zenoh callback reads the 8 bytes.
+  - raw:  ``publisher.put(8-byte time + 21 KB)``  ->  zenoh callback reads the 8 bytes.
   - raw + loop: raw bytes handed to the asyncio loop with ``call_soon_threadsafe``, the
           minimal bridge any asyncio program needs (the layer's own cost is bus vs this).
   - bytes: ``bus.publish_bytes`` -> ``bus.subscribe(topic, None)``: the layer's plumbing alone.
   - bus:  ``bus.publish("bench/bus", LaserScan)`` (msgpack encode)  ->  decode on the zenoh
-          thread, bounded drop-oldest queue, ``await sub.get()`` on the asyncio loop.
-  Raw and bus blocks alternate, so a burst of load from the other engineers on this shared
-  machine hits both alike. Reported: median, p90, p99, max (ms) and the bus/raw ratios.
+          thread, bounded drop-oldest queue, ``async for msg in sub`` on the asyncio loop: the
+          time is taken when the consumer holds the decoded message.
+  The blocks alternate, so a burst of load from the other engineers on this shared machine
+  hits every path alike. Reported: median, p90, p99, max (ms) and the ratios, against raw
+  zenoh (the issue's target) and against raw + loop (the floor of any asyncio delivery).
+* Stages: separate instrumented blocks of the raw + loop, bare msgpack + loop and typed Bus
+  paths stamp each message at the publisher (stamp, after encode, after put) and the receiver
+  (zenoh callback entry, after decode, loop / task resumed, consumer); medians and p99 of each
+  stamp since the publisher's, so one sees where the layer's time goes.
 * Throughput: the publisher sends as fast as it can for a few seconds; messages and MB received
   per second, raw callback vs asyncio consumer (the bus subscription has a 1000-deep queue;
   its drops are reported).
@@ -19,9 +25,12 @@
   (what the bus uses), by the reference codec it falls back to (field-by-field dispatch, the
   pre-compilation implementation) and by bare msgpack on the wire map (the floor: no
   validation, no arrays built). Best of several rounds, so other engineers' load mostly cancels.
+  Cold: one encode + decode every 25 ms, as a 20 Hz topic sees it; on this VM every Python and
+  numpy operation then costs about ten times its warm time (caches refilled after each idle
+  period), which is what the latency figures pay for, not the bytes.
 
 Target (issue 2): the layer adds at most 20 % to median and p99. Figures only, never pass/fail.
-Run: ``python -m bench bus`` or ``python bench/bench_bus.py [--n 200] [--rate 20]``.
+Run: ``python -m bench bus`` or ``python bench/bench_bus.py [--n 200] [--rate 20] [--no-stages]``.
 """
 
 from __future__ import annotations
@@ -427,10 +436,22 @@ def main(argv: list[str] | None = None) -> int:
           "  loop with call_soon_threadsafe (the least any asyncio program must do); Bus, bytes: the layer's\n"
           "  plumbing only (bounded drop-oldest queue, await sub.get(), msg_type=None); Bus, LaserScan: typed\n"
           "  messages, msgpack encode + decode + validation (dtype, shape, finiteness) on top")
-    for label, path, base_name, base in (("LaserScan", bus, "raw", raw), ("LaserScan", bus, "raw+loop", hop),
-                                         ("bytes", byt, "raw+loop", hop)):
-        print(f"ratio {label:>9}/{base_name:<8}: median {path['median'] / base['median']:.2f}   p99 {path['p99'] / base['p99']:.2f}   "
-              f"(target <= 1.20; added median {path['median'] - base['median']:+.3f} ms, p99 {path['p99'] - base['p99']:+.3f} ms)")
+    def ratio(path: dict, base: dict) -> str:
+        return f"{path['median'] / base['median']:5.2f} / {path['p99'] / base['p99']:<5.2f}"
+
+    print("ratios, median / p99:")
+    print(f"  LaserScan  / raw zenoh  {ratio(bus, raw)}  the issue's target: <= 1.20 / 1.20 "
+          f"(added {bus['median'] - raw['median']:+.3f} / {bus['p99'] - raw['p99']:+.3f} ms)")
+    print(f"  raw + loop / raw zenoh  {ratio(hop, raw)}  the floor: handing a sample to asyncio, before any layer")
+    print(f"  LaserScan  / raw + loop {ratio(bus, hop)}  the layer's own cost, typed messages "
+          f"(added {bus['median'] - hop['median']:+.3f} / {bus['p99'] - hop['p99']:+.3f} ms)")
+    print(f"  bytes      / raw + loop {ratio(byt, hop)}  the layer's plumbing alone")
+    met = [name for name, key in (("median", "median"), ("p99", "p99")) if bus[key] <= 1.2 * raw[key]]
+    floor_med = hop["median"] / raw["median"]
+    print(f"target (issue 2, the layer adds <= 20 % to raw zenoh's median and p99): "
+          f"{'met for ' + ' and '.join(met) if met else 'not met'}"
+          + (f"; the asyncio floor alone is {floor_med:.2f}x raw's median, so no asyncio delivery can meet the median target here"
+             if floor_med > 1.2 else ""))
     if r["stages"]:
         print_stages(r["stages"])
     print(f"throughput     raw zenoh {r['raw_tput']:8.0f} msg/s ({r['raw_tput'] * r['size'] / 1e6:6.1f} MB/s)   "

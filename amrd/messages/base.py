@@ -10,8 +10,11 @@ wrong type, a wrong dtype or shape, or NaN/inf where a finite number is required
 
 Speed: a LaserScan travels at 15-20 Hz and is decoded by several services, so the ``@message``
 decorator compiles, once per class, an encoder and a decoder specialised to its fields (plain
-Python generated from the field specs: no per-field dispatch, no per-call dtype work, one
-``isfinite`` per float array). The compiled decoder only *accepts*: it recognises the common,
+Python generated from the field specs: no per-field dispatch, no per-call dtype work; ``decode``
+is one frame from ``unpackb`` to the constructor, 1-D arrays checked inline, float arrays
+screened for NaN/inf by their top bytes before numpy). At sensor rates every call runs with
+cold caches, so what costs is the number of distinct operations, not the bytes (see
+``bench/bench_bus.py``). The compiled decoder only *accepts*: it recognises the common,
 valid shape of each field with the cheapest exact-type tests, and hands anything else to the
 reference decoder below (``_decode_value`` / ``_decode_array``), which either accepts it too
 (an int where a float is expected, an optional None, a missing field with a default) or raises

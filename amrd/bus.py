@@ -216,6 +216,9 @@ class _Waiter:
         self.result()
         return None
 
+    def __repr__(self) -> str:  # shown as what a Task waits for
+        return f"<subscription waiter {('pending', 'done', 'cancelled')[self._state]}>"
+
     # --- completion -------------------------------------------------------------------------
     def _complete(self) -> tuple[Callable[..., Any], Any] | None:
         """Mark done; the caller holds the lock and schedules the returned callback, if any."""

@@ -68,11 +68,15 @@ class ControlError(ValueError):
     """A non-finite or out-of-range input to a control formula."""
 
 
-def _finite(name: str, v) -> float:
+def _number(name: str, v) -> float:
     try:
-        f = float(v)
+        return float(v)
     except (TypeError, ValueError):
         raise ControlError(f"{name} must be a number, got {v!r}") from None
+
+
+def _finite(name: str, v) -> float:
+    f = _number(name, v)
     if not math.isfinite(f):
         raise ControlError(f"{name} must be finite, got {f}")
     return f
@@ -156,10 +160,7 @@ def _check_model(wheel_radius, m, q, dc_min):
 
 
 def _positive_or_inf(name: str, v) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ControlError(f"{name} must be a number, got {v!r}") from None
+    f = _number(name, v)
     if math.isnan(f) or f <= 0:
         raise ControlError(f"{name} must be > 0 (inf for no limit), got {f}")
     return f

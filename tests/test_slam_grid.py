@@ -165,8 +165,8 @@ def test_surface_peaks_where_the_hits_fell_not_on_the_cell_centre():
 
 @pytest.mark.parametrize("surface", [False, True])
 def test_matcher_pass_sums_exactly_what_the_point_by_point_interpolation_gives(surface):
-    """``kernels._sums`` (the staged Gauss-Newton pass) against ``interpolate`` /
-    ``interpolate_at_surface`` per endpoint, summed in endpoint order: bit-identical, including
+    """``kernels._sums`` (the staged Gauss-Newton pass) against ``kernels.interpolate`` (plain /
+    at the surface) per endpoint, summed in endpoint order: bit-identical, including
     endpoints outside the map and endpoints in unknown space."""
     m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9)
     rng = np.random.default_rng(5)
@@ -190,10 +190,7 @@ def test_matcher_pass_sums_exactly_what_the_point_by_point_interpolation_gives(s
     gx = (x + c * q[:, 0] - s * q[:, 1] - g.origin[0]) * inv_res
     gy = (y + s * q[:, 0] + c * q[:, 1] - g.origin[1]) * inv_res
     out = np.empty((n, 3))
-    if surface:
-        kernels.interpolate_at_surface(g.value, g.hit_mean, gx, gy, out)
-    else:
-        kernels.interpolate(g.value, gx, gy, out)
+    kernels.interpolate(g.value, g.hit_mean, surface, gx, gy, out)
     h = np.zeros(6)
     b = np.zeros(3)
     score = resid = 0.0

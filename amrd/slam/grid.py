@@ -61,19 +61,18 @@ class LogOddsGrid:
 
     def interpolate(self, x, y) -> np.ndarray:
         """(M, dM/dx, dM/dy) per world point (gradient per metre); NaN rows outside the map."""
-        gx, gy = self.world_to_cell_f(np.atleast_1d(x), np.atleast_1d(y))
-        out = np.empty((gx.shape[0], 3))
-        kernels.interpolate(self.value, np.ascontiguousarray(gx), np.ascontiguousarray(gy), out)
-        out[:, 1:] /= self.resolution
-        return out
+        return self._interpolate(x, y, False)
 
     def interpolate_at_surface(self, x, y) -> np.ndarray:
         """What the matcher matches against: ``interpolate`` read where the hits fell (each
         cell's mean hit position, see ``kernels._bilinear_at_surface``)."""
+        return self._interpolate(x, y, True)
+
+    def _interpolate(self, x, y, surface: bool) -> np.ndarray:
         gx, gy = self.world_to_cell_f(np.atleast_1d(x), np.atleast_1d(y))
         out = np.empty((gx.shape[0], 3))
-        kernels.interpolate_at_surface(self.value, self.hit_mean, np.ascontiguousarray(gx),
-                                       np.ascontiguousarray(gy), out)
+        kernels.interpolate(self.value, self.hit_mean, surface, np.ascontiguousarray(gx),
+                            np.ascontiguousarray(gy), out)
         out[:, 1:] /= self.resolution
         return out
 

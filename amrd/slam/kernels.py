@@ -1,14 +1,14 @@
 """Compiled kernels of the scan matcher: the whole per-scan path (seed §2.2.1, eq. 2.2-2.7).
 
-Seven kernels, all ``@njit(cache=True, nogil=True)``, shared by every caller:
+Six kernels, all ``@njit(cache=True, nogil=True)``, shared by every caller:
 
 ``scan_to_points``      range filter, spacing filter, de-skew and laser -> base_link transform.
 ``match_levels``        Gauss-Newton of eq. 2.5 on every map level, coarse to fine, in one call.
 ``correlative_search``  brute-force search of a pose window (recovery when Gauss-Newton fails).
 ``update_map``          ray-cast map update of one level with hector's marks (free / occupied);
                         ``update_levels`` runs it on every level in one call.
-``interpolate``         eq. 2.2-2.7 bilinear value and gradient at arbitrary points (tests, tools);
-``interpolate_at_surface``  the same read where the hits fell (what the finest level matches).
+``interpolate``         eq. 2.2-2.7 bilinear value and gradient at arbitrary points, plain or
+                        read where the hits fell (what the finest level matches); tests, tools.
 
 Grid coordinates: a world point (x, y) of a level with origin (ox, oy) and cell size ``res`` sits
 at fractional cell coordinates ``gx = (x - ox) / res`` (column), ``gy = (y - oy) / res`` (row);
@@ -110,25 +110,16 @@ def _bilinear_at_surface(value, hit_mean, gx, gy):
 
 
 @njit(cache=True, nogil=True)
-def interpolate(value, gx, gy, out):
-    """out[i] = (M, dM/dgx, dM/dgy) at (gx[i], gy[i]) in cell units; NaN rows outside the map."""
+def interpolate(value, hit_mean, surface, gx, gy, out):
+    """out[i] = (M, dM/dgx, dM/dgy) at (gx[i], gy[i]) in cell units; NaN rows outside the map.
+
+    ``surface``: read where the hits fell (``_bilinear_at_surface``, what the finest level
+    matches) instead of the plain bilinear read (``_bilinear``, eq. 2.2-2.7)."""
     for i in range(gx.shape[0]):
-        m, dx, dy, _vmax, inside = _bilinear(value, gx[i], gy[i])
-        if inside:
-            out[i, 0] = m
-            out[i, 1] = dx
-            out[i, 2] = dy
+        if surface:
+            m, dx, dy, _vmax, inside = _bilinear_at_surface(value, hit_mean, gx[i], gy[i])
         else:
-            out[i, 0] = np.nan
-            out[i, 1] = np.nan
-            out[i, 2] = np.nan
-
-
-@njit(cache=True, nogil=True)
-def interpolate_at_surface(value, hit_mean, gx, gy, out):
-    """``interpolate`` with the matcher's sub-cell surface correction (``_bilinear_at_surface``)."""
-    for i in range(gx.shape[0]):
-        m, dx, dy, _vmax, inside = _bilinear_at_surface(value, hit_mean, gx[i], gy[i])
+            m, dx, dy, _vmax, inside = _bilinear(value, gx[i], gy[i])
         if inside:
             out[i, 0] = m
             out[i, 1] = dx
@@ -208,7 +199,7 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work,
     surface (``_bilinear_at_surface``) instead of plain cell-centre interpolation (``_bilinear``).
 
     The same arithmetic as those two, per endpoint and in the same order (the result is
-    bit-identical; tests compare it with ``interpolate`` / ``interpolate_at_surface``), but
+    bit-identical; tests compare it with ``interpolate``), but
     staged over all endpoints: the arithmetic stages are branch-free loops the compiler turns
     into SIMD code, only the table look-ups are scalar, and the sums run last, in endpoint
     order. Done point by point, the dependency chain of each endpoint (transform, floor, look-up,

@@ -236,16 +236,15 @@ class ScanMatcher:
         self._time_since_good = 0.0
 
     def warm_up(self) -> None:
-        """Run every kernel once on a throw-away map so compilation (or the cache load) happens
-        now, not on the first real scan."""
+        """Run every kernel of the per-scan path once on a throw-away map so compilation (or the
+        cache load) happens now, not on the first real scan. (``kernels.interpolate`` is for
+        tests and tools: the matcher does not call it.)"""
         tmp = ScanMatcher(dataclasses.replace(self.params, size_cells=64 << (self.params.levels - 1)))
         a = np.linspace(-math.pi, math.pi, 90, endpoint=False).astype(np.float32)
         r = (1.0 + 0.2 * np.cos(3 * a)).astype(np.float32)
         tmp.process(0.0, r, a)
         tmp.process(0.1, r, a)
         g = tmp.map.finest
-        g.interpolate(np.array([0.0]), np.array([0.0]))
-        g.interpolate_at_surface(np.array([0.0]), np.array([0.0]))
         pts = np.ascontiguousarray(tmp._pts[:10])
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, pts.shape[0], 1,
                                    np.zeros(3), 0.1, 0.05, 0.05, 0.1, np.zeros(5))

@@ -14,6 +14,7 @@ import os
 import numpy as np
 
 from ..geometry import between, wrap_angle
+from .logs import read_number_rows
 
 
 @dataclasses.dataclass
@@ -38,22 +39,9 @@ class RelationError:
 
 
 def read_relations(path: str | os.PathLike[str]) -> np.ndarray:
-    """(N, 4) array of t1, t2, x, y, yaw."""
-    p = os.fspath(path)
-    rows = []
-    with open(p, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
-            tok = line.split()
-            if not tok or tok[0].startswith("#"):
-                continue
-            if len(tok) < 8:
-                raise ValueError(f"{p}:{lineno}: a relation has 8 fields (t1 t2 x y z roll pitch yaw), got {len(tok)}")
-            try:
-                v = [float(t) for t in tok[:8]]
-            except ValueError:
-                raise ValueError(f"{p}:{lineno}: not numbers: {line.strip()!r}") from None
-            rows.append([v[0], v[1], v[2], v[3], v[7]])
-    return np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+    """(N, 5) array of t1, t2, x, y, yaw."""
+    rows = read_number_rows(path, 8, exact=False, count_error="a relation has 8 fields (t1 t2 x y z roll pitch yaw), got {n}")
+    return rows[:, [0, 1, 2, 3, 7]]
 
 
 def relation_errors(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray,

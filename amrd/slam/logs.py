@@ -93,6 +93,27 @@ def _is_float(t: str) -> bool:
         return False
 
 
+def read_number_rows(path: str | os.PathLike[str], n_fields: int, *, exact: bool, count_error: str) -> np.ndarray:
+    """The first ``n_fields`` numbers of every line of a whitespace-separated text file, as an
+    (N, n_fields) float64 array (``#`` comments and blank lines skipped): trajectories and the
+    benchmark relations. A line with fewer fields (or, ``exact``, another count) raises
+    ValueError ``path:line: `` + ``count_error`` formatted with ``n`` (the count found)."""
+    p = os.fspath(path)
+    rows = []
+    with open(p, encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, 1):
+            tok = line.split()
+            if not tok or tok[0].startswith("#"):
+                continue
+            if len(tok) < n_fields or (exact and len(tok) != n_fields):
+                raise ValueError(f"{p}:{lineno}: " + count_error.format(n=len(tok)))
+            try:
+                rows.append([float(t) for t in tok[:n_fields]])
+            except ValueError:
+                raise ValueError(f"{p}:{lineno}: not numbers: {line.strip()!r}") from None
+    return np.asarray(rows, dtype=np.float64).reshape(-1, n_fields)
+
+
 def _finite(path, lineno, vals, what):
     for v in vals:
         if not math.isfinite(v):

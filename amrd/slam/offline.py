@@ -14,7 +14,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from .logs import LogScan
+from .logs import LogScan, read_number_rows
 from .matcher import LOST, MatcherParams, ScanMatcher
 
 
@@ -73,18 +73,5 @@ def write_trajectory(path: str | os.PathLike[str], stamps: np.ndarray, poses: np
 
 
 def read_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
-    p = os.fspath(path)
-    rows = []
-    with open(p, encoding="utf-8") as fh:
-        for lineno, line in enumerate(fh, 1):
-            tok = line.split()
-            if not tok or tok[0].startswith("#"):
-                continue
-            if len(tok) != 4:
-                raise ValueError(f"{p}:{lineno}: expected 'timestamp x y theta', got {len(tok)} fields")
-            try:
-                rows.append([float(t) for t in tok])
-            except ValueError:
-                raise ValueError(f"{p}:{lineno}: not numbers: {line.strip()!r}") from None
-    a = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+    a = read_number_rows(path, 4, exact=True, count_error="expected 'timestamp x y theta', got {n} fields")
     return a[:, 0], a[:, 1:]

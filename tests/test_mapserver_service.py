@@ -4,7 +4,6 @@ previous map on every bad file."""
 import asyncio
 import contextlib
 import os
-import socket
 
 import numpy as np
 import pytest
@@ -18,14 +17,10 @@ from amrd.messages.types import OccupancyGridMsg
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.map_server import MapServerService
 
+from conftest import free_tcp_port
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextlib.asynccontextmanager
@@ -50,7 +45,7 @@ async def running(service_cls, config, bus, clock, start_timeout_s: float = 30.0
 
 @contextlib.asynccontextmanager
 async def buses(extra=None):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     d = {"bus": {"listen": [endpoint], "multicast_scouting": False},
          "map_server": {"map_file": SEED_ROOM, "publish_period_s": 0.3}}
     for k, v in (extra or {}).items():
@@ -144,7 +139,7 @@ async def test_the_daemon_undeclares_what_each_nav_service_declared(monkeypatch)
         await real_run(self)
 
     monkeypatch.setattr(PlannerService, "run", crash_once)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config = config_from_dict({
         "services": ["map_server", "amcl", "planner", "controller"],
         "bus": {"listen": [endpoint], "multicast_scouting": False},

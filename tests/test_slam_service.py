@@ -1,43 +1,25 @@
 """scan_matcher over a real zenoh loopback session: virtual odometry, mapping, map/save."""
 
 import asyncio
-import contextlib
 import math
 import os
 
 import numpy as np
 import pytest
 
-from amrd.bus import Bus
 from amrd.clock import Clock
-from amrd.config import config_from_dict
 from amrd.maps import load_map
 from amrd.messages.types import LaserScan, OccupancyGridMsg, Pose
 from amrd.services.scan_matcher import ScanMatcherService
 from amrd.sim.raycast import RayCaster
-from test_mapserver_service import running
-
-from conftest import free_tcp_port
+from test_mapserver_service import buses, running
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
 
 
-@contextlib.asynccontextmanager
-async def buses(slam):
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    config = config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False},
-                               "slam": {"size_cells": 512, **slam},
-                               "robot": {"laser": {"x_m": 0.1, "y_m": 0.0, "theta_rad": 0.0}}})
-    daemon = Bus(config)
-    client = None
-    try:
-        client = Bus.client(endpoint)
-        yield config, daemon, client
-    finally:
-        if client is not None:
-            client.close()
-        daemon.close()
+def slam_buses(slam):
+    return buses({"slam": {"size_cells": 512, **slam}, "robot": {"laser": {"x_m": 0.1, "y_m": 0.0, "theta_rad": 0.0}}})
 
 
 _RNG = np.random.default_rng(21)
@@ -63,7 +45,7 @@ async def wait_for(pred, timeout=10.0):
 
 async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
     caster = RayCaster(load_map(SEED_ROOM).grid)
-    async with buses({"mode": "odometry"}) as (config, bus, client):
+    async with slam_buses({"mode": "odometry"}) as (config, bus, client):
         async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
             odom = client.subscribe("odom", Pose, maxsize=100)
             await asyncio.sleep(0.5)  # let the subscriptions meet
@@ -95,7 +77,7 @@ async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
 
 async def test_mapping_mode_publishes_the_map_and_saves_it(tmp_path):
     caster = RayCaster(load_map(SEED_ROOM).grid)
-    async with buses({"mode": "mapping", "map_publish_period_s": 0.3, "map_dir": str(tmp_path)}) as (config, bus, client):
+    async with slam_buses({"mode": "mapping", "map_publish_period_s": 0.3, "map_dir": str(tmp_path)}) as (config, bus, client):
         async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
             maps = client.subscribe("slam/map", OccupancyGridMsg, maxsize=2)
             poses = client.subscribe("slam/pose", Pose, maxsize=100)

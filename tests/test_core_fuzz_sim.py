@@ -8,13 +8,13 @@ from __future__ import annotations
 import asyncio
 import os
 import random
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import msgpack
+from conftest import stop_process
 
 from amrd.bus import Bus, BusError
 
@@ -94,11 +94,5 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
     finally:
         if client is not None:
             client.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
+        stop_process(proc, 20)
         log.close()

@@ -19,6 +19,8 @@ from pathlib import Path
 
 from amrd.bus import Bus
 
+from conftest import stop_process
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -43,13 +45,7 @@ def daemon_process(config: Path, log_path: Path, **env: str):
     try:
         yield p
     finally:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=5)
+        stop_process(p, 10)
 
 
 def amrctl(endpoint: str, *args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:

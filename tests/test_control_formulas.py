@@ -116,6 +116,8 @@ def test_keeping_the_arc_never_passes_the_commanded_speed_limit():
     for bad in (0.0, -1.0, float("nan"), "fast"):
         with pytest.raises(ControlError, match="speed_limit_mps"):
             duty_cycles(0.08 / R, 0.05 / R, R, M, Q, DCMIN, DCMAX, speed_limit_mps=bad)
+        with pytest.raises(ControlError, match="speed_limit_mps"):  # refused for a stop too
+            duty_cycles(0.0, 0.0, R, M, Q, DCMIN, DCMAX, speed_limit_mps=bad)
 
 
 @given(st.floats(-0.5, 0.5), st.floats(-1.5, 1.5))

@@ -177,6 +177,7 @@ def duty_cycles(omega_r, omega_l, wheel_radius, m, q, dc_min, dc_max, *,
     wr, wl = _finite("omega_r", omega_r), _finite("omega_l", omega_l)
     r, m, q, dc_min = _check_model(wheel_radius, m, q, dc_min)
     dc_max = _finite("dc_max", dc_max)
+    limit = _positive_or_inf("speed_limit_mps", speed_limit_mps) / r  # the fastest wheel it allows
     if not dc_min < dc_max <= 100.0:
         raise ControlError(f"need dc_min < dc_max <= 100, got dc_min={dc_min}, dc_max={dc_max}")
     fastest = max(abs(wr), abs(wl))
@@ -197,7 +198,6 @@ def duty_cycles(omega_r, omega_l, wheel_radius, m, q, dc_min, dc_max, *,
     slowest = min(abs(wr), abs(wl))
     # a slower wheel half-way into the dead band or more: both up together until it moves,
     # unless that passes dc_max or the speed limit (then it is rounded like any other, below)
-    limit = _positive_or_inf("speed_limit_mps", speed_limit_mps) / r
     if 0.5 * w_dead <= slowest < w_dead and fastest * w_dead / slowest <= min(w_top, max(limit, w_dead)):
         s = w_dead / slowest
         wr, wl = wr * s, wl * s

@@ -135,9 +135,10 @@ Options that make it more honest: `--slip PCT`, `--mcu-lag S`, `--latency S`, `-
 ## Why the travel times are longer than the seed's
 
 - The controller commands v = Kv d_e (Kv = 0.3, Table 5.1) with the target T to T + the path
-  spacing (0.25 m) ahead: 0.05-0.21 m/s, mostly under the dead band's 0.138 m/s, where the
-  wheels run at dc_min. The simulated wheels move as eq. 5.9-5.10 say, so the robot averages
-  0.14-0.18 m/s.
+  spacing (`planner.path_spacing_m`, 0.25 m by default) ahead: 0.05-0.21 m/s, mostly under the
+  dead band's 0.138 m/s, where the wheels run at dc_min. The simulated wheels move as eq.
+  5.9-5.10 say, so the robot averages little more than that speed (the table's measured path
+  length over its travel time).
 - The seed's times mean 0.15-0.33 m/s over a path of about this length, faster than eq. 5.9
   gives for those commands: its fit came from 1-s runs from rest (which under-reads the steady
   speed), and its ray-neighbour A* may have put the path points farther apart (the target

@@ -3,14 +3,21 @@
 A FILTER selects the benches whose name (``bus`` for bench_bus.py) contains it. Each bench runs
 in its own subprocess, so a crash, a hang (``--timeout``) or a leaked zenoh session in one bench
 cannot stop the others; the exit code is non-zero when any bench failed.
+
+Timings are taken under one machine-wide lock (``flock`` on ``amrd-bench.lock`` in the system's
+temporary folder, ``AMRD_BENCH_LOCK`` to override), held for each bench, so that benches started
+in parallel (by other checkouts or sessions) run one at a time and do not distort each other.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,9 +32,33 @@ def discover(filters: list[str]) -> list[str]:
     return names
 
 
+def lock_path() -> str:
+    return os.environ.get("AMRD_BENCH_LOCK") or os.path.join(tempfile.gettempdir(), "amrd-bench.lock")
+
+
+@contextlib.contextmanager
+def machine_lock():
+    """Hold the machine-wide benchmark lock (waiting for it, and saying so when it is taken)."""
+    with open(lock_path(), "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for the benchmark lock {lock_path()} (another benchmark is running)", flush=True)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def run_one(name: str, timeout: float) -> tuple[int, float]:
     code = f"import sys; import bench.bench_{name} as m; r = m.main(); sys.exit(r if isinstance(r, int) else 0)"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)}
+    with machine_lock():
+        return _run_locked(name, code, env, timeout)
+
+
+def _run_locked(name: str, code: str, env: dict[str, str], timeout: float) -> tuple[int, float]:
     t0 = time.monotonic()
     try:
         # main() reads sys.argv: give it none of ours.

@@ -153,7 +153,7 @@ def test_config_errors_are_clear():
 
 def test_resolve_data_path_finds_repo_files_from_any_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert Path(resolve_data_path("etc/maps/seed_room.yaml")) == REPO / "etc/maps/seed_room.yaml"
+    assert Path(resolve_data_path("etc/maps/seed_room.yaml")).resolve() == (REPO / "etc/maps/seed_room.yaml").resolve()
     (tmp_path / "etc").mkdir()
     (tmp_path / "etc/mine.yaml").write_text("x")
     assert resolve_data_path("etc/mine.yaml") == "etc/mine.yaml"  # the working directory wins

@@ -28,13 +28,12 @@ import os
 import socket
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 from ..config import AmrdConfig, ConfigError, config_from_dict, load_config
+from ..paths import resolve_data_path
 from .recorder import Recorder, RunRecord
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 SEED_THRESHOLDS = (0.15, 0.25, 0.35, 0.45)
 SEED_START = (0.0, 0.0, 0.0)
 SEED_GOAL = (3.8, 2.8)
@@ -99,12 +98,7 @@ class ExperimentOptions:
             raise ExperimentError("timeouts must be > 0 s")
 
 
-def resolve(path: str) -> str:
-    """A path as given when it exists (or is absolute), else relative to the repository."""
-    p = Path(os.path.expanduser(path))
-    if p.is_absolute() or p.exists():
-        return str(p)
-    return str(REPO_ROOT / p)
+resolve = resolve_data_path
 
 
 def free_tcp_port() -> int:

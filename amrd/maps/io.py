@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..paths import resolve_data_path
 from .grid import OccupancyGrid
 
 MAX_SIDE = 32768
@@ -50,17 +51,7 @@ class MapFile:
         return Path(self.yaml_path).stem
 
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def resolve_map_path(path: str | os.PathLike[str]) -> str:
-    """A configured map path: absolute as given; relative to the working directory when it exists
-    there, else relative to the repository (``etc/maps/...`` works from any directory)."""
-    p = Path(os.path.expanduser(os.fspath(path)))
-    if p.is_absolute() or p.exists():
-        return str(p)
-    q = REPO_ROOT / p
-    return str(q) if q.exists() else str(p)
+resolve_map_path = resolve_data_path  # a map path resolves like every other shipped file
 
 
 def _number(path, key, v) -> float:

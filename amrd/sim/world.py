@@ -26,7 +26,6 @@ import math
 import os
 import shutil
 import tempfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,20 +33,10 @@ import numpy as np
 from ..geometry import compose, wrap_angle
 from ..maps.io import load_map
 from ..messages.types import SimTruth
+from ..paths import resolve_data_path
 from .physics import PhysicsParams, RobotPhysics, integrate_arc
 from .raycast import RayCaster
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-
-
-def resolve_data_path(path: str) -> str:
-    """A config path: absolute as given; relative to the working directory when it exists there,
-    else relative to the repository (``etc/maps/...`` works from any directory)."""
-    p = Path(os.path.expanduser(path))
-    if p.is_absolute() or p.exists():
-        return str(p)
-    q = REPO_ROOT / p
-    return str(q) if q.exists() else str(p)
 
 
 class TruthHistory:

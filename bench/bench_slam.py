@@ -70,13 +70,13 @@ def time_scans(scans, repeats: int = REPEATS, **overrides):
     scans, of those that only matched, of those that also updated the map, the in-run baseline,
     the last matcher and the plain median of each repeat (the spread that load causes)."""
     from amrd.config import AmrdConfig
-    from amrd.slam.matcher import MatcherParams, ScanMatcher
+    from amrd.slam.matcher import ScanMatcher
 
     best = np.full(len(scans), np.inf)
     best_base = np.full(len(scans), np.inf)
     run_medians = []
     for _ in range(repeats):
-        m = ScanMatcher(MatcherParams.from_config(AmrdConfig().slam, **overrides))
+        m = ScanMatcher(AmrdConfig().slam.replaced(**overrides))
         m.warm_up()
         t_all, updated, base = [], [], []
         for stamp, r, a in scans:

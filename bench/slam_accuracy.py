@@ -54,12 +54,11 @@ def _scans():
 def evaluate(use_odom: bool, **overrides):
     from amrd.config import AmrdConfig
     from amrd.slam.evaluation import read_relations, relation_errors
-    from amrd.slam.matcher import MatcherParams
     from amrd.slam.offline import run_offline
 
     scans = _scans()
     t0 = time.perf_counter()
-    res = run_offline(scans, MatcherParams.from_config(AmrdConfig().slam, **overrides), use_odom=use_odom)
+    res = run_offline(scans, AmrdConfig().slam.replaced(**overrides), use_odom=use_odom)
     wall = time.perf_counter() - t0
     err = relation_errors(res.stamps, res.poses, read_relations(ACES / "aces.relations"))
     return res, err.summary(), wall

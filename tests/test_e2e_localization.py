@@ -14,7 +14,7 @@ import pytest
 from amrd.config import load_config
 from amrd.geometry import compose
 from amrd.sim.world import resolve_data_path
-from amrd.slam.matcher import MatcherParams, ScanMatcher
+from amrd.slam.matcher import ScanMatcher
 from sim_support import driver_scans_of_world
 
 
@@ -29,7 +29,7 @@ def resting_scans():
 
 
 def matcher_drift(cfg, scans, use_time_offsets=True):
-    m = ScanMatcher(MatcherParams.from_config(cfg.slam, cfg.robot.laser))
+    m = ScanMatcher(cfg.slam, laser_pose=(cfg.robot.laser.x_m, cfg.robot.laser.y_m, cfg.robot.laser.theta_rad))
     poses = np.array([m.process(s.stamp, s.range, s.angle, s.time_offset if use_time_offsets else None).pose
                       for s in scans[2:]])
     return float(np.hypot(poses[:, 0], poses[:, 1]).max()), float(np.abs(poses[:, 2]).max())

@@ -10,7 +10,8 @@ import pytest
 from amrd.geometry import between, compose, wrap_angle
 from amrd.maps import load_map, save_map
 from amrd.sim.raycast import RayCaster
-from amrd.slam import LOST, MatcherParams, ScanMatcher
+from amrd.config.slam import SlamConfig
+from amrd.slam import LOST, ScanMatcher
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
@@ -32,9 +33,7 @@ def a3_scan(caster, pose, rng, bearings=BEARINGS):
 
 
 def params(**kw):
-    base = dict(size_cells=512)
-    base.update(kw)
-    return MatcherParams(**base)
+    return SlamConfig().replaced(**{"size_cells": 512, **kw})
 
 
 @pytest.mark.parametrize("resolution_m", [0.05, 0.025])  # the default, and a finer map
@@ -218,7 +217,9 @@ def test_bad_input_names_the_problem():
     with pytest.raises(ValueError, match="earlier"):
         m.process(0.5, np.ones(3), np.zeros(3))
     with pytest.raises(ValueError, match="iterations_per_level"):
-        MatcherParams(levels=2, iterations_per_level=(5, 5, 5))
+        SlamConfig(levels=2, iterations_per_level=[5, 5, 5])
+    with pytest.raises(ValueError, match="laser_pose"):
+        ScanMatcher(params(), laser_pose=(0.0, float("nan"), 0.0))
 
 
 def test_odometry_prior_is_used_and_bad_odometry_is_ignored(room):
@@ -266,13 +267,13 @@ def test_corridor_step_stays_at_the_prediction_along_the_unconstrained_direction
     it = np.array([5, 5, 10], dtype=np.int64)
     g = m.map
     kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.01, 0.0, 0.0, 0.1, pose, stats)
+                         3.0, 0.2, 0.01, 0.01, 0.0, 0.1, pose, stats)
     h = stats[:9].reshape(3, 3)[:2, :2]
     ev = np.linalg.eigvalsh(h)
     ratio = ev[0] / ev[1]
     assert ratio < 0.3  # weak along the corridor (only the quantised wall cells and the far ends hold x)
     kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.01, 0.0, 2 * ratio, 0.1, pose, stats)
+                         3.0, 0.2, 0.01, 0.01, 2 * ratio, 0.1, pose, stats)
     held = abs(pose[0] - start[0])
     assert held < 0.005  # (the weak eigenvector is a little off x: the quantised walls)
     assert abs(pose[1]) < 0.5 * start[1] and abs(pose[2]) < math.radians(0.5)  # pulled towards the walls
@@ -280,7 +281,7 @@ def test_corridor_step_stays_at_the_prediction_along_the_unconstrained_direction
     # (here the quantised wall cells of the same scan, which lead back to x = 0; in a real corridor
     # the drift of the map): the test shows which of the two the kernel does, not which is better
     kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0, 4.0, it, 2,
-                         3.0, 0.2, 0.01, 0.01, 0.0, 0.0, 0.1, pose, stats)
+                         3.0, 0.2, 0.01, 0.01, 0.0, 0.1, pose, stats)
     slid = abs(pose[0] - start[0])
     print(f"corridor: along-corridor move {held * 100:.2f} cm with the subspace step, {slid * 100:.2f} cm without")
     assert slid > 3 * held and slid > 0.01
@@ -319,31 +320,3 @@ def test_lost_for_long_resumes_mapping_instead_of_staying_lost(room):
     assert all(never.process(0.3 + 0.1 * k, *other).status == LOST for k in range(20))
 
 
-def test_quality_tolerance_changes_the_judgement_pass_only_never_the_pose(room):
-    """quality_tol_cells > 0 lets the finest level's stats come from its last pass (the pose
-    before a tiny last step) instead of one more pass: the pose must be exactly the same, the
-    stats close to the exact ones."""
-    from amrd.slam import kernels
-
-    rng = np.random.default_rng(8)
-    m = ScanMatcher(params(motion_prediction=False))
-    m.process(0.0, *a3_scan(room, (0.0, 0.0, 0.0), rng))
-    n = m.process(0.1, *a3_scan(room, (0.05, -0.03, 0.04), rng)).n_points
-    pts = np.ascontiguousarray(m._pts)
-    g = m.map
-    it = np.array([8, 5, 10], dtype=np.int64)  # enough finest-level steps for a last step below 0.05 cell
-    start = np.array([0.1, -0.08, 0.0])
-    out = []
-    for quality_tol in (0.0, 0.05):
-        pose, stats = np.zeros(3), np.zeros(kernels.ST_LEN)
-        # tol_cells 0: the finest level always runs to its cap, so its last step is tiny
-        kernels.match_levels(g.values, g.hit_means, g.origin[0], g.origin[1], g.finest.resolution, pts, n, start, 4.0,
-                             4.0, it, 2, 3.0, 0.2, 0.0, 0.003, quality_tol, 0.02, 0.1, pose, stats)
-        out.append((pose, stats))
-    (p0, s0), (p1, s1) = out
-    assert p0.tolist() == p1.tolist() and s0[kernels.ST_ITERS] == s1[kernels.ST_ITERS]
-    assert not np.array_equal(s0, s1)  # the judgement pass was skipped ...
-    assert s1[kernels.ST_SCORE] == pytest.approx(s0[kernels.ST_SCORE], rel=1e-3)  # ... and barely mattered
-    assert s1[kernels.ST_INSIDE] == s0[kernels.ST_INSIDE] and s1[kernels.ST_COV_OK] == s0[kernels.ST_COV_OK] == 1.0
-    np.testing.assert_allclose(s1[kernels.ST_COV:kernels.ST_COV + 9], s0[kernels.ST_COV:kernels.ST_COV + 9], rtol=0.05)
-    assert math.hypot(p0[0] - 0.05, p0[1] + 0.03) < 0.01 and abs(p0[2] - 0.04) < math.radians(0.5)

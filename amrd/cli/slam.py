@@ -22,7 +22,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..config import AmrdConfig, ConfigError, load_config
     from ..slam.logs import LogError, read_log
-    from ..slam.matcher import MatcherParams
     from ..slam.offline import run_offline, write_trajectory
 
     try:
@@ -30,7 +29,6 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"amrd slam: {exc}", file=sys.stderr)
         return 2
-    params = MatcherParams.from_config(cfg.slam)  # the log's own laser mount wins when it has one
 
     def progress(i, m):
         if not args.quiet and i % 500 == 0:
@@ -38,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
                   f"lost {m.lost_scans}", file=sys.stderr)
 
     try:
-        result = run_offline(read_log(args.log, args.max_range), params, use_odom=args.use_odom,
-                             progress=progress, max_scans=args.max_scans)
+        result = run_offline(read_log(args.log, args.max_range), cfg.slam, use_odom=args.use_odom,
+                             progress=progress, max_scans=args.max_scans,
+                             laser_pose=(cfg.robot.laser.x_m, cfg.robot.laser.y_m, cfg.robot.laser.theta_rad))
     except (LogError, ValueError) as exc:
         print(f"amrd slam: {exc}", file=sys.stderr)
         return 1

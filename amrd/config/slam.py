@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
+
+from pydantic import model_validator
 
 from .base import Field, Section
 
@@ -15,7 +17,6 @@ class SlamConfig(Section):
     iterations_per_level: list[int] = Field(default_factory=lambda: [5, 5, 10], description="Gauss-Newton iterations, finest level first")
     convergence_tol_cells: float = Field(0.003, ge=0.0, le=1.0, description="the finest Gauss-Newton level stops when its step moves every endpoint by less than this fraction of a cell")
     coarse_convergence_tol_cells: float = Field(0.003, ge=0.0, le=1.0, description="the same for the coarser levels, in their own cells: they only hand the next level a start, whose optimum lies up to half of its cell away")
-    quality_tol_cells: float = Field(0.0, ge=0.0, le=1.0, description="when the finest level ends at its iteration cap with a last step below this fraction of a cell, the match is judged (quality, covariance) by its last pass, at the pose before that step, instead of one more pass at the final pose; 0 (default): always that extra pass. 0.01 saves about 5 % at 180 beams, but the judgement feeds the motion model, and the ACES robustness panel then moves by chance (two of nine variations got worse)")
     subcell_switch_cells: float = Field(0.1, ge=0.0, le=1.0, description="the finest level switches to matching where the hits fell (per-cell mean hit position) instead of cell centres once a Gauss-Newton step is below this many cells; 0 turns the sub-cell surface off (hector's cell-centre optimum)")
     update_factor_free: float = Field(0.4, gt=0, lt=0.5, description="hector update factor for free cells (probability)")
     update_factor_occupied: float = Field(0.9, gt=0.5, lt=1, description="hector update factor for occupied cells (probability)")
@@ -51,3 +52,23 @@ class SlamConfig(Section):
     velocity_smoothing: float = Field(0.0, ge=0.0, lt=1.0, description="constant-velocity model: weight of the previous velocity estimate (0 = last increment only)")
     lost_velocity_decay: float = Field(0.9, ge=0.0, le=1.0, description="while lost, the constant-velocity model's velocity is multiplied by this every scan")
     recovery_max_points: int = Field(240, ge=10, le=100000, description="endpoints scored by the correlative search (every k-th is taken)")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "SlamConfig":
+        if len(self.iterations_per_level) != self.levels:
+            raise ValueError(f"iterations_per_level has {len(self.iterations_per_level)} entries for "
+                             f"{self.levels} levels; give one per level, finest first")
+        if any(n < 0 for n in self.iterations_per_level):
+            raise ValueError(f"iterations_per_level must be >= 0, got {self.iterations_per_level}")
+        if not self.laser_min_range_m < self.laser_max_range_m:
+            raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be < laser_max_range_m ({self.laser_max_range_m})")
+        if self.size_cells % (1 << (self.levels - 1)):
+            raise ValueError(f"size_cells {self.size_cells} must be divisible by 2**(levels-1) = {1 << (self.levels - 1)}")
+        return self
+
+    def replaced(self, **changes: Any) -> "SlamConfig":
+        """A validated copy with ``changes`` applied (tuples accepted for list fields): how a
+        bench or a test varies one parameter without a second list of defaults."""
+        data = self.model_dump()
+        data.update({k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()})
+        return SlamConfig.model_validate(data)

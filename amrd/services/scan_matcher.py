@@ -22,13 +22,14 @@ import asyncio
 import math
 import os
 import re
+import time
 from typing import Any
 
 from ..maps import save_map
 from ..maps.convert import grid_to_msg
 from ..messages.types import LaserScan, Pose
 from ..service import Service
-from ..slam.matcher import LOST, MatcherParams, ScanMatcher
+from ..slam.matcher import LOST, ScanMatcher
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 _NO_SCAN_TIMEOUT_S = 2.0
@@ -41,8 +42,8 @@ class ScanMatcherService(Service):
         cfg = self.config.slam
         self.mode = cfg.mode
         self.frame = "odom" if self.mode == "odometry" else "map"
-        self.params = MatcherParams.from_config(cfg, self.config.robot.laser)
-        self.matcher = ScanMatcher(self.params)
+        laser = self.config.robot.laser
+        self.matcher = ScanMatcher(cfg, laser_pose=(laser.x_m, laser.y_m, laser.theta_rad))
         # compile (or load from the cache) every kernel before READY, off the event loop
         await asyncio.to_thread(self.matcher.warm_up)
         self._lock = asyncio.Lock()  # one user of the matcher at a time: scans, map export, save
@@ -75,14 +76,14 @@ class ScanMatcherService(Service):
             self.health.error(f"scan in frame {msg.frame_id!r}, expected 'laser'")
             return
         async with self._lock:
-            t0 = self.clock.now()
+            t0 = time.perf_counter()  # wall time: the bus clock may be a scaled sim clock
             try:
                 res = await asyncio.to_thread(self.matcher.process, msg.stamp, msg.range, msg.angle, msg.time_offset)
             except ValueError as exc:  # e.g. a stamp older than the previous scan
                 self.health.inc("scan_errors")
                 self.health.error(f"scan at {msg.stamp}: {exc}")
                 return
-            ms = (self.clock.now() - t0) * 1e3
+            ms = (time.perf_counter() - t0) * 1e3
         m = self.matcher
         self.health.inc("scans")
         self.health.set("match_ms", round(ms, 3))

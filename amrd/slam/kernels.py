@@ -466,7 +466,7 @@ def _judge_stats(stats, res0, prior_w_t, prior_w_r):
 
 @njit(cache=True, nogil=True)
 def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, prior_w_r, iterations, top_level,
-                 max_step_cells, max_step_rad, tol_cells, tol_coarse_cells, quality_tol_cells, degenerate_condition,
+                 max_step_cells, max_step_rad, tol_cells, tol_coarse_cells, degenerate_condition,
                  surface_switch_cells, pose, stats):
     """Gauss-Newton of eq. 2.5 on levels ``top_level`` .. 0 (coarse to fine) in one call; ``pose``
     receives the result (it starts at ``start``). ``values[k]`` is level k's value grid, cell size
@@ -488,10 +488,8 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
 
     ``stats`` (ST_LEN entries) receives the finest level's data-term Hessian and match quality at
     the returned pose (see ST_*, including the covariance); ST_ITERS the steps taken on all levels.
-    When the finest level ends at its iteration cap, the stats of its last pass describe the pose
-    before the last step; if that step moved every endpoint by less than ``quality_tol_cells`` of
-    a cell they are kept (a fraction of a millimetre barely changes the judgement of the match,
-    and the pass at the final pose is saved), otherwise (and always with 0) one more pass is made.
+    When the finest level ends at its iteration cap (or a failed solve), the stats of its last
+    pass describe the pose before the last step, so one more pass is made at the final pose.
 
     ``hit_means[k]`` holds level k's per-cell mean hit positions; the finest level is matched
     against the sub-cell surface (``_bilinear_at_surface``) once a plain step is below
@@ -588,11 +586,10 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
                 surface = True
             elif move < tol:
                 break  # the stats of this pass describe the final pose to within tol_cells
-            fresh = fresh and move < quality_tol_cells
+            fresh = False
         if k == 0 and not fresh:
-            # the finest level's stats must describe the returned pose (iteration cap reached
-            # with a last step above quality_tol_cells, a zero-iteration level, or a failed solve
-            # in the plain phase)
+            # the finest level's stats must describe the returned pose (iteration cap reached,
+            # a zero-iteration level, or a failed solve in the plain phase)
             _sums(value, hit_mean, use_surface, ox, oy, inv_res, n_pts, pose[0], pose[1], pose[2], stats, work, ok)
     stats[ST_ITERS] = steps
     _judge_stats(stats, res0, prior_w_t, prior_w_r)

@@ -34,6 +34,7 @@ import math
 
 import numpy as np
 
+from ..config.slam import SlamConfig
 from ..geometry import between, compose, wrap_angle
 from . import kernels
 from .grid import MultiResolutionMap
@@ -42,99 +43,6 @@ TRACKING = "tracking"
 RECOVERED = "recovered"
 LOST = "lost"
 DEGENERATE = "degenerate"  # matched, but one direction is held by the prediction only
-
-
-@dataclasses.dataclass(frozen=True)
-class MatcherParams:
-    resolution_m: float = 0.05
-    size_cells: int = 2048
-    levels: int = 3
-    iterations_per_level: tuple[int, ...] = (5, 5, 10)  # finest first
-    convergence_tol_cells: float = 0.003  # finest level
-    coarse_convergence_tol_cells: float = 0.003  # coarser levels (they only hand on a start)
-    quality_tol_cells: float = 0.0  # match quality may be read this far (finest cells) from the result; 0: exact
-    subcell_switch_cells: float = 0.1  # finest level matches the sub-cell surface below this step; 0: off
-    update_factor_free: float = 0.4
-    update_factor_occupied: float = 0.9
-    map_update_distance_m: float = 0.1
-    map_update_angle_rad: float = 0.06
-    laser_min_range_m: float = 0.2
-    laser_max_range_m: float = 25.0
-    logodds_limit: float = 10.0
-    scan_min_spacing_m: float = 0.0
-    motion_prediction: bool = True
-    nonholonomic_prediction: bool = True
-    max_speed_mps: float = 1.5
-    max_turn_radps: float = 6.0
-    velocity_condition: float = 0.3
-    lost_remap_s: float = 3.0
-    standstill_turn_check_rad: float = 0.1
-    standstill_jump_m: float = 0.1
-    prior_weight_translation: float = 4.0
-    prior_weight_rotation: float = 4.0
-    min_match_fraction: float = 0.5
-    min_inside_fraction: float = 0.3
-    degenerate_condition: float = 0.02
-    recovery_window_m: float = 0.6
-    recovery_window_rad: float = 0.6
-    recovery_angle_step_rad: float = 0.0175
-    recovery_max_points: int = 240
-    recovery_speed_mps: float = 0.5
-    recovery_turn_radps: float = 1.0
-    recovery_max_window_m: float = 2.0
-    recovery_distance_penalty: float = 0.1
-    recovery_min_match_fraction: float = 0.6
-    velocity_smoothing: float = 0.0
-    lost_velocity_decay: float = 0.9
-    laser_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # base_link -> laser
-
-    def __post_init__(self) -> None:
-        if len(self.iterations_per_level) != self.levels:
-            raise ValueError(f"iterations_per_level has {len(self.iterations_per_level)} entries for "
-                             f"{self.levels} levels; give one per level, finest first")
-        if any(int(n) < 0 for n in self.iterations_per_level):
-            raise ValueError(f"iterations_per_level must be >= 0, got {list(self.iterations_per_level)}")
-        if not (self.subcell_switch_cells >= 0.0 and math.isfinite(self.subcell_switch_cells)):
-            raise ValueError(f"subcell_switch_cells must be a finite number >= 0, got {self.subcell_switch_cells!r}")
-        for name in ("convergence_tol_cells", "coarse_convergence_tol_cells", "quality_tol_cells"):
-            v = getattr(self, name)
-            if not (v >= 0.0 and math.isfinite(v)):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
-        if not self.laser_min_range_m < self.laser_max_range_m:
-            raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be < laser_max_range_m ({self.laser_max_range_m})")
-        if not all(math.isfinite(v) for v in self.laser_pose):
-            raise ValueError(f"laser_pose must be finite, got {self.laser_pose}")
-
-    @classmethod
-    def from_config(cls, slam, laser=None, **overrides) -> "MatcherParams":
-        """From a ``SlamConfig`` (and ``RobotConfig.laser``); keyword overrides win."""
-        kw = dict(
-            resolution_m=slam.resolution_m, size_cells=slam.size_cells, levels=slam.levels,
-            iterations_per_level=tuple(slam.iterations_per_level), convergence_tol_cells=slam.convergence_tol_cells,
-            coarse_convergence_tol_cells=slam.coarse_convergence_tol_cells, quality_tol_cells=slam.quality_tol_cells,
-            subcell_switch_cells=slam.subcell_switch_cells,
-            update_factor_free=slam.update_factor_free, update_factor_occupied=slam.update_factor_occupied,
-            map_update_distance_m=slam.map_update_distance_m, map_update_angle_rad=slam.map_update_angle_rad,
-            laser_min_range_m=slam.laser_min_range_m, laser_max_range_m=slam.laser_max_range_m,
-            logodds_limit=slam.logodds_limit, scan_min_spacing_m=slam.scan_min_spacing_m,
-            motion_prediction=slam.motion_prediction, nonholonomic_prediction=slam.nonholonomic_prediction,
-            max_speed_mps=slam.max_speed_mps, max_turn_radps=slam.max_turn_radps,
-            velocity_condition=slam.velocity_condition, lost_remap_s=slam.lost_remap_s,
-            standstill_turn_check_rad=slam.standstill_turn_check_rad, standstill_jump_m=slam.standstill_jump_m,
-            prior_weight_translation=slam.prior_weight_translation, prior_weight_rotation=slam.prior_weight_rotation,
-            min_match_fraction=slam.min_match_fraction, min_inside_fraction=slam.min_inside_fraction,
-            degenerate_condition=slam.degenerate_condition, recovery_window_m=slam.recovery_window_m,
-            recovery_window_rad=slam.recovery_window_rad, recovery_angle_step_rad=slam.recovery_angle_step_rad,
-            recovery_max_points=slam.recovery_max_points, recovery_speed_mps=slam.recovery_speed_mps,
-            recovery_turn_radps=slam.recovery_turn_radps, recovery_max_window_m=slam.recovery_max_window_m,
-            recovery_distance_penalty=slam.recovery_distance_penalty,
-            recovery_min_match_fraction=slam.recovery_min_match_fraction,
-            velocity_smoothing=slam.velocity_smoothing, lost_velocity_decay=slam.lost_velocity_decay,
-        )
-        if laser is not None:
-            kw["laser_pose"] = (float(laser.x_m), float(laser.y_m), float(laser.theta_rad))
-        kw.update(overrides)
-        return cls(**kw)
 
 
 @dataclasses.dataclass
@@ -196,12 +104,19 @@ def _moved(a, b, dist_m: float, angle_rad: float) -> bool:
 class ScanMatcher:
     """Incremental matcher and mapper. ``process`` takes one scan (laser frame, CCW radians)."""
 
-    def __init__(self, params: MatcherParams | None = None, initial_pose=(0.0, 0.0, 0.0)) -> None:
-        self.params = params or MatcherParams()
+    def __init__(self, params: SlamConfig | None = None, initial_pose=(0.0, 0.0, 0.0),
+                 laser_pose=(0.0, 0.0, 0.0)) -> None:
+        """``params``: the ``slam`` config section (every parameter and its default is defined
+        there once; ``SlamConfig.replaced`` varies one); ``laser_pose``: base_link -> laser
+        (``robot.laser``, or the mount a log carries)."""
+        self.params = params if params is not None else SlamConfig()
         p = self.params
         init = tuple(float(v) for v in initial_pose)
         if not all(math.isfinite(v) for v in init):
             raise ValueError(f"initial pose must be finite, got {initial_pose!r}")
+        self.laser_pose = tuple(float(v) for v in laser_pose)
+        if len(self.laser_pose) != 3 or not all(math.isfinite(v) for v in self.laser_pose):
+            raise ValueError(f"laser_pose must be three finite numbers, got {laser_pose!r}")
         self.map = MultiResolutionMap(p.size_cells, p.resolution_m, p.levels, p_free=p.update_factor_free,
                                       p_occupied=p.update_factor_occupied, center=init[:2],
                                       logodds_limit=p.logodds_limit)
@@ -239,7 +154,7 @@ class ScanMatcher:
         """Run every kernel of the per-scan path once on a throw-away map so compilation (or the
         cache load) happens now, not on the first real scan. (``kernels.interpolate`` is for
         tests and tools: the matcher does not call it.)"""
-        tmp = ScanMatcher(dataclasses.replace(self.params, size_cells=64 << (self.params.levels - 1)))
+        tmp = ScanMatcher(self.params.replaced(size_cells=64 << (self.params.levels - 1)), laser_pose=self.laser_pose)
         a = np.linspace(-math.pi, math.pi, 90, endpoint=False).astype(np.float32)
         r = (1.0 + 0.2 * np.cos(3 * a)).astype(np.float32)
         tmp.process(0.0, r, a)
@@ -288,7 +203,7 @@ class ScanMatcher:
         if self._pts.shape[0] < rng.shape[0]:
             self._pts = np.zeros((rng.shape[0], 2))
             self._trig = np.full((rng.shape[0], 3), np.nan)
-        lx, ly, lth = p.laser_pose
+        lx, ly, lth = self.laser_pose
         n = kernels.scan_to_points(rng, ang, self._trig, tof, p.laser_min_range_m, p.laser_max_range_m, p.scan_min_spacing_m,
                                    lx, ly, lth, deskew[0], deskew[1], deskew[2], self._pts)
         pts = self._pts
@@ -479,7 +394,7 @@ class ScanMatcher:
         kernels.match_levels(self.map.values, self.map.hit_means, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
                              pts, n, prior, p.prior_weight_translation, p.prior_weight_rotation, self._iters,
                              top_level, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells,
-                             p.quality_tol_cells, p.degenerate_condition,
+                             p.degenerate_condition,
                              p.subcell_switch_cells, self._pose_buf,
                              self._stats)
         pose = self._pose_buf
@@ -535,4 +450,4 @@ class ScanMatcher:
         return np.diag([0.25 * k, 0.25 * k, 0.1 * k])
 
 
-__all__ = ["MatcherParams", "MatchResult", "ScanMatcher", "TRACKING", "RECOVERED", "LOST", "DEGENERATE"]
+__all__ = ["MatchResult", "ScanMatcher", "TRACKING", "RECOVERED", "LOST", "DEGENERATE"]

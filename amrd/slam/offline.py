@@ -15,7 +15,8 @@ from typing import Callable, Iterable
 import numpy as np
 
 from .logs import LogScan, read_number_rows
-from .matcher import LOST, MatcherParams, ScanMatcher
+from ..config.slam import SlamConfig
+from .matcher import LOST, ScanMatcher
 
 
 @dataclasses.dataclass
@@ -31,10 +32,11 @@ class OfflineResult:
         return sum(1 for s in self.status if s == LOST)
 
 
-def run_offline(scans: Iterable[LogScan], params: MatcherParams, *, use_odom: bool = False,
+def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool = False,
                 progress: Callable[[int, ScanMatcher], None] | None = None,
-                max_scans: int | None = None) -> OfflineResult:
-    """Match every scan in order. ``use_odom`` feeds the log's odometry as the prediction."""
+                max_scans: int | None = None, laser_pose=(0.0, 0.0, 0.0)) -> OfflineResult:
+    """Match every scan in order. ``use_odom`` feeds the log's odometry as the prediction;
+    ``laser_pose`` is the laser mount when the log does not carry one."""
     it = iter(scans)
     matcher: ScanMatcher | None = None
     stamps: list[float] = []
@@ -45,10 +47,10 @@ def run_offline(scans: Iterable[LogScan], params: MatcherParams, *, use_odom: bo
         if max_scans is not None and i >= max_scans:
             break
         if matcher is None:
-            p = params
+            mount = laser_pose
             if scan.laser_pose is not None and all(math.isfinite(v) for v in scan.laser_pose):
-                p = dataclasses.replace(params, laser_pose=tuple(float(v) for v in scan.laser_pose))
-            matcher = ScanMatcher(p)
+                mount = tuple(float(v) for v in scan.laser_pose)  # the log's own laser mount wins
+            matcher = ScanMatcher(params, laser_pose=mount)
             matcher.warm_up()
         t0 = time.perf_counter()
         res = matcher.process(scan.stamp, scan.ranges, scan.angles, scan.time_offsets,

@@ -15,6 +15,7 @@ import structlog
 
 from amrd.amcl import TOO_OLD, WAIT, AmclError, OdomBuffer
 from amrd.amcl.evaluation import DriftingOdometry, NoisyLidar, drive_route
+from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.geometry import compose
 from amrd.maps import load_map
@@ -134,7 +135,6 @@ async def _drain(sub) -> list:
 
 
 async def test_amcl_service_over_zenoh_loopback():
-    bus_mod = pytest.importorskip("amrd.bus")
     from amrd.clock import Clock
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -143,13 +143,13 @@ async def test_amcl_service_over_zenoh_loopback():
         "amcl": {"seed": 5, "particles_publish_every": 2, "particles_publish_max": 200},
     })
     room = load_map(MAPS / "seed_room.yaml").grid
-    daemon_bus = bus_mod.Bus(config)
+    daemon_bus = Bus(config)
     scope = daemon_bus.scoped("amcl")  # what the daemon hands a service; it undeclares after stop()
     client = None
     task = None
     svc = None
     try:
-        client = bus_mod.Bus.client(endpoint)
+        client = Bus.client(endpoint)
         ctx = ServiceContext(name="amcl", config=config, bus=scope, clock=Clock(),
                              log=structlog.get_logger("amcl"), health=HealthCounters())
         svc = AmclService(ctx)

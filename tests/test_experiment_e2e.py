@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import csv
-import importlib.util
 import math
 import os
 
@@ -14,8 +13,6 @@ import pytest
 from amrd.experiment import report as R
 from amrd.experiment.runner import ExperimentOptions, load_base_config, run_config, run_once
 
-_MISSING = [m for m in ("amrd.daemon", "amrd.sim.world") if importlib.util.find_spec(m) is None]
-pytestmark = pytest.mark.skipif(bool(_MISSING), reason=f"stack not landed: {_MISSING}")
 
 
 @pytest.mark.timeout(120)

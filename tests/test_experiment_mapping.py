@@ -4,7 +4,6 @@ matcher in mapping mode, the map saved through ``map/save`` and compared with th
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import math
 import os
 
@@ -14,8 +13,6 @@ from amrd.experiment import mapping as MP
 from amrd.experiment.runner import load_base_config
 from amrd.maps.io import load_map
 
-_MISSING = [m for m in ("amrd.daemon", "amrd.sim.world", "amrd.services.scan_matcher") if importlib.util.find_spec(m) is None]
-pytestmark = pytest.mark.skipif(bool(_MISSING), reason=f"stack not landed: {_MISSING}")
 
 
 @pytest.mark.parametrize("route", [MP.SEED_ROOM_ROUTE, MP.SHORT_ROUTE])

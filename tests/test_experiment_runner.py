@@ -86,7 +86,6 @@ class _FakeBus:
         self.subs[topic].q.put_nowait(msg)
 
 
-@pytest.mark.skipif(not hasattr(T, "NavStatus"), reason="NavStatus not in amrd.messages.types yet")
 async def test_recorder_keeps_one_run():
     bus = _FakeBus()
     rec = Recorder(bus)

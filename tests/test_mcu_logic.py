@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from amrd.control import controller
 from amrd.geometry import wrap_angle
 from amrd.protocol.fixedpoint import I2C_SEED
 from amrd.protocol.i2c_messages import DataAddress, I2CCodec
@@ -184,7 +185,6 @@ def test_computer_mode_applies_received_duty_cycles_with_a_watchdog():
 
 
 def test_mcu_mode_runs_the_daemon_controller_when_lrb_and_prb():
-    ctl = pytest.importorskip("amrd.control.controller", reason="amrd.control.controller not written yet")
     p = McuParams(control_mode="mcu")
     mcu = McuLogic(p)
     send_pose(mcu, (0.4, 0.2, 0.3))
@@ -195,9 +195,9 @@ def test_mcu_mode_runs_the_daemon_controller_when_lrb_and_prb():
     assert mcu.step(0.1) == (0.0, 0.0)  # raised only by a repeated enable write
     mcu.on_i2c(C.encode_enable(1, 1), 0.1)
     got = mcu.step(0.2)
-    v, w = ctl.control_command((0.4, 0.2, 0.3), (1.5, 1.0), p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps)
-    wr, wl = ctl.wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
-    want = ctl.duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct)
+    v, w = controller.control_command((0.4, 0.2, 0.3), (1.5, 1.0), p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps)
+    wr, wl = controller.wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
+    want = controller.duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct)
     assert got == pytest.approx(tuple(want))
     assert got != (0.0, 0.0)
     mcu.on_i2c(C.encode_enable(1, 0), 0.3)  # PRB dropped at the end of the path
@@ -289,7 +289,6 @@ def test_keyboard_motion_yields_to_computer_mode_driving_but_a_stop_is_always_ob
 
 
 def test_keyboard_motion_yields_to_the_mcu_controller_while_lrb_and_prb():
-    pytest.importorskip("amrd.control.controller", reason="amrd.control.controller not written yet")
     mcu = McuLogic(McuParams(control_mode="mcu"))
     for _ in range(2):
         mcu.on_i2c(C.encode_enable(1, 1), 0.0)
@@ -302,7 +301,6 @@ def test_keyboard_motion_yields_to_the_mcu_controller_while_lrb_and_prb():
 
 
 def test_in_mcu_mode_enable_bits_rise_only_on_a_repeated_write_and_clear_at_once():
-    pytest.importorskip("amrd.control.controller", reason="amrd.control.controller not written yet")
     mcu = McuLogic(McuParams(control_mode="mcu"))
     keyboard_write = C.encode_keyboard(1, 1)
     flipped = bytes([keyboard_write[0] ^ 0x01]) + keyboard_write[1:]

@@ -20,12 +20,21 @@ import asyncio
 import contextlib
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from ..config import AmrdConfig
+from ..clock import Clock
+from ..config import AmrdConfig, config_from_dict
+from ..control.controller import control_command, duty_cycles, heading_error, wheel_speeds
+from ..daemon import Daemon
+from ..log import configure_logging
+from ..maps.io import load_map
+from ..messages.types import Pose, SimTruth, WheelCommand
+from ..sim.world import SimWorld
 from . import metrics as M
+from .setup import ExperimentError, ExperimentOptions, free_tcp_port, resolve, run_config
 
 #: A loop around the seed room's central obstacle (x 1.5-2.7, y 0.9-2.2 in the true map),
 #: starting and ending at the start pose (0, 0). The robot turns in place at the corners, so every
@@ -62,8 +71,6 @@ class MappingOptions:
 
 def route_command(pose_xyt, target_xy, opts: MappingOptions) -> tuple[float, float]:
     """(v, omega) towards the waypoint: turn in place beyond ``turn_in_place_rad``, else eq. 5.4-5.6."""
-    from ..control.controller import control_command, heading_error
-
     x, y, th = pose_xyt
     te = heading_error(th, math.atan2(target_xy[1] - y, target_xy[0] - x))
     if abs(te) > opts.turn_in_place_rad:
@@ -73,31 +80,20 @@ def route_command(pose_xyt, target_xy, opts: MappingOptions) -> tuple[float, flo
 
 
 def mapping_config(base: AmrdConfig, opts: MappingOptions, map_dir: str) -> AmrdConfig:
-    from .runner import free_tcp_port, run_config, ExperimentOptions
-
     eo = ExperimentOptions(seed=opts.seed, time_scale=opts.time_scale,
                            extra={"services": list(MAPPING_SERVICES), "slam.map_dir": map_dir})
     cfg = run_config(base, eo, base.tracker.threshold_m, 0, port=free_tcp_port())
     d = cfg.model_dump(mode="python")
     d["slam"]["mode"] = "mapping"
-    from ..config import config_from_dict
-
     return config_from_dict(d, source="mapping phase")
 
 
 async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Drive the route, save the map, compare it with the true map; returns the figures."""
-    from ..clock import Clock
-    from ..control.controller import duty_cycles, wheel_speeds
-    from ..maps.io import load_map
-    from ..messages.types import Pose, SimTruth, WheelCommand
-    from .runner import ExperimentError, _daemon_bus, _stack, resolve
-
     say = progress or (lambda _s: None)
     out = os.path.abspath(opts.out)
     os.makedirs(out, exist_ok=True)
     cfg = mapping_config(base, opts, out)
-    Daemon, SimWorld = _stack()
     clock = Clock(cfg.sim.time_scale)
     world = SimWorld(cfg, clock)
     extras = world.prepare(cfg)
@@ -110,7 +106,8 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
     subs: list = []
     try:
         await daemon.start()
-        bus = _daemon_bus(daemon)
+        bus = daemon.bus
+        assert bus is not None  # start() opened it or raised
         pose_sub = bus.subscribe("slam/pose", Pose, maxsize=4)
         truth_sub = bus.subscribe("sim/truth", SimTruth, maxsize=100_000)
         subs += [pose_sub, truth_sub]
@@ -184,11 +181,6 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
 def mapping_main(config: AmrdConfig, name: str, out_dir: str | None = None, log_level: str = "warning") -> int:
     """``amrd sim --mapping`` / ``amrd experiment mapping``: run, print the figures; exit status 0
     when at least 90 % of the true occupied cells were mapped (issue 7), 1 otherwise, 2 on error."""
-    import sys
-
-    from ..log import configure_logging
-    from .runner import ExperimentError
-
     configure_logging(log_level, "auto", stream=sys.stderr)
     opts = MappingOptions(out=out_dir or config.slam.map_dir, name=name, seed=config.sim.seed if config.sim else 1,
                           time_scale=config.sim.time_scale if config.sim else 1.0)

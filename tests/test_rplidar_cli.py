@@ -129,3 +129,13 @@ def test_emulate_lidar_prints_its_pty_path_and_serves_a_client(tmp_path):
     while os.path.lexists(link) and time.monotonic() < t_end:
         time.sleep(0.05)
     assert not os.path.lexists(link)  # SIGTERM removes the link
+
+
+def test_emulate_lidar_refuses_a_scene_map_it_cannot_read(tmp_path, capsys):
+    """A map that cannot be read is an error naming it, not a silent fall-back to another scene."""
+    bad = tmp_path / "room.yaml"
+    bad.write_text("image: missing.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    assert amrd_main(["emulate", "lidar", "--map", str(bad)]) == 2
+    assert "missing.pgm" in capsys.readouterr().err
+    assert amrd_main(["emulate", "lidar", "--map", str(tmp_path / "none.yaml")]) == 2
+    assert "none.yaml" in capsys.readouterr().err

@@ -257,7 +257,7 @@ async def test_driver_point_times_match_when_the_emulator_measured_them(mode):
 async def test_driver_scans_of_the_shipped_room_match_the_ray_cast_truth():
     from pathlib import Path
 
-    from amrd.sim.lidar_emulator import map_scene_source
+    from amrd.sim.lidar_scenes import map_scene_source
 
     room = Path(__file__).resolve().parents[1] / "etc" / "maps" / "seed_room.yaml"
     if not room.exists():

@@ -10,7 +10,8 @@ import numpy as np
 from amrd.clock import Clock
 from amrd.config.lidar import LidarConfig
 from amrd.config.sim import SimLidarConfig
-from amrd.sim.lidar_emulator import LidarEmulator, circular_room_source
+from amrd.sim.lidar_emulator import LidarEmulator
+from amrd.sim.lidar_scenes import circular_room_source
 
 ROOM_R = 4.0
 LASER_AT = (0.6, -0.3)

@@ -7,7 +7,7 @@ import argparse
 import importlib
 
 EMULATORS = {
-    "lidar": "amrd.sim.lidar_emulator",
+    "lidar": "amrd.cli.emulate_lidar",
     "mcu": "amrd.sim.mcu_emulator",
 }
 

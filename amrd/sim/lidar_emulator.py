@@ -35,22 +35,17 @@ capsule's first distance, §8.2), so ``scan_source`` may be asked about a time u
 (about 6 ms) after ``clock.now()``. A client whose line speed is not ``baudrate`` (read from the
 pty with TCGETS2) is not understood, as a real A3 would not understand it.
 
-``amrd emulate lidar`` runs one alone and prints its pty path. Its default scene is a fixed laser
-pose (``--pose``, default the map origin) in the shipped ``etc/maps/seed_room.yaml`` ray cast with
-``amrd.sim.raycast``; without that map, or with ``--circle``, a circular room of
-``--room-radius`` metres around the laser.
+``amrd emulate lidar`` (``amrd.cli.emulate_lidar``) runs one alone on a scene of
+``amrd.sim.lidar_scenes``.
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import dataclasses
 import fcntl
 import math
-import os
 import struct
-import sys
 from typing import Callable
 
 import numpy as np
@@ -632,103 +627,3 @@ class LidarEmulator:
                 await streamer
             except (asyncio.CancelledError, Exception):
                 pass
-
-
-# --------------------------------------------------------------------------------------------
-# Scenes for running the emulator alone
-
-
-def circular_room_source(radius_m: float = 4.0, offset: tuple[float, float] = (0.0, 0.0)) -> ScanSource:
-    """Ranges from a point ``offset`` inside a circular wall of ``radius_m`` (analytic truth)."""
-    ox, oy = offset
-    if math.hypot(ox, oy) >= radius_m:
-        raise ValueError("the laser must be inside the room")
-
-    def source(bearings: np.ndarray, t: float) -> np.ndarray:
-        c, s = np.cos(bearings), np.sin(bearings)
-        b = ox * c + oy * s
-        return -b + np.sqrt(b * b - (ox * ox + oy * oy - radius_m * radius_m))
-
-    return source
-
-
-def map_scene_source(map_yaml: str, pose: tuple[float, float, float], max_range_m: float = 25.0) -> ScanSource:
-    """Ray casting against a shipped map from a fixed laser pose (needs ``amrd.sim.raycast``)."""
-    from ..maps.io import load_map
-    from .raycast import RayCaster
-
-    caster = RayCaster(load_map(map_yaml).grid)
-
-    def source(bearings: np.ndarray, t: float) -> np.ndarray:
-        return caster.scan(pose, bearings, max_range_m)
-
-    return source
-
-
-def _default_map() -> str:
-    return os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "etc", "maps", "seed_room.yaml")
-
-
-def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.description = (
-        "Emulated RPLIDAR A3 on a pseudo-terminal. Scene: a fixed laser pose in the shipped map "
-        "etc/maps/seed_room.yaml when it and amrd.sim.raycast are available, else a circular room "
-        "(--room-radius). Open the printed path at 256000 baud with any RPLIDAR client.")
-    parser.add_argument("--link", help="also create this stable symlink to the pty (like a udev /dev/rplidar)")
-    parser.add_argument("--map", default=None, help="map YAML for the scene (default: the shipped seed room)")
-    parser.add_argument("--pose", nargs=3, type=float, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "THETA"),
-                        help="laser pose in the map (m, m, rad); default 0 0 0")
-    parser.add_argument("--circle", action="store_true", help="use the circular room even if a map is available")
-    parser.add_argument("--room-radius", type=float, default=4.0, help="radius of the circular room (m)")
-    parser.add_argument("--scan-rate", type=float, default=None, help="rotation rate (Hz, 5-20)")
-    parser.add_argument("--time-scale", type=float, default=1.0, help="sim seconds per wall second")
-    parser.add_argument("--seed", type=int, default=1, help="random seed of the sensor noise")
-    parser.add_argument("--health", choices=["good", "warning", "error"], default="good", help="reported health")
-
-
-def _scene(args: argparse.Namespace) -> tuple[ScanSource, str]:
-    path = args.map or _default_map()
-    if not args.circle and os.path.exists(path):
-        try:
-            return map_scene_source(path, tuple(args.pose)), f"map {path} at pose {tuple(args.pose)}"
-        except ImportError:
-            pass
-    return circular_room_source(args.room_radius), f"circular room, radius {args.room_radius} m"
-
-
-def cli_main(args: argparse.Namespace) -> int:
-    cfg = SimLidarConfig()
-    if args.scan_rate is not None:
-        try:
-            cfg = SimLidarConfig(**{**cfg.model_dump(), "scan_rate_hz": float(args.scan_rate)})
-        except Exception as exc:
-            print(f"amrd emulate lidar: --scan-rate: {exc}", file=sys.stderr)
-            return 2
-    try:
-        clock = Clock(args.time_scale)
-        source, scene = _scene(args)
-    except (ValueError, OSError) as exc:
-        print(f"amrd emulate lidar: {exc}", file=sys.stderr)
-        return 2
-
-    async def main() -> None:
-        emu = LidarEmulator(cfg, source, clock, seed=args.seed, link=args.link)
-        import signal
-        task = asyncio.current_task()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGHUP):
-            loop.add_signal_handler(sig, task.cancel)  # so the pty link is removed on kill
-        emu.set_health({"good": 0, "warning": 1, "error": 2}[args.health], 0x0 if args.health == "good" else 0x8001)
-        print(emu.path, flush=True)
-        print(f"RPLIDAR {emu.info.model_name} fw {emu.info.firmware_str} emulated on {emu.path} (256000 baud); "
-              f"scene: {scene}; Ctrl-C to stop", file=sys.stderr, flush=True)
-        try:
-            await emu.run()
-        finally:
-            emu.close()
-
-    try:
-        asyncio.run(main())
-    except (KeyboardInterrupt, asyncio.CancelledError):
-        pass
-    return 0

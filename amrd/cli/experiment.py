@@ -58,6 +58,14 @@ def run(args: argparse.Namespace) -> int:
     from ..log import configure_logging
 
     configure_logging(args.log_level, "auto", stream=sys.stderr)
+    if not args.no_plots and args.action != "mapping":
+        from ..experiment.report import ReportDependencyMissing, require_matplotlib
+
+        try:
+            require_matplotlib()
+        except ReportDependencyMissing as exc:
+            print(f"amrd experiment: {exc}", file=sys.stderr)
+            return 2
     try:
         if args.action == "mapping":
             from ..experiment.mapping import mapping_main

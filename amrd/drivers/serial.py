@@ -1,7 +1,7 @@
 """Serial ports behind one small async interface.
 
 Backends:
-  ``PySerialPort``  pyserial-asyncio on a device path: a real UART/USB adapter on the robot, or
+  ``PySerialPort``  pyserial-asyncio-fast on a device path: a real UART/USB adapter on the robot, or
                     the slave side of a pseudo-terminal in simulation (a pty slave is a real tty,
                     so the driver code is the same as on the robot).
   ``LoopbackPort``  an in-memory pair for unit tests of protocol logic.
@@ -47,7 +47,7 @@ class PySerialPort:
     @classmethod
     async def open(cls, port: str, baudrate: int, **kwargs) -> "PySerialPort":
         import serial
-        import serial_asyncio
+        import serial_asyncio_fast as serial_asyncio  # maintained drop-in of pyserial-asyncio
 
         try:
             reader, writer = await serial_asyncio.open_serial_connection(url=port, baudrate=baudrate, **kwargs)

@@ -213,7 +213,25 @@ def write_table(out_dir: str, rows: Sequence[dict[str, Any]], *, title: str = ""
 # --------------------------------------------------------------------------------------------
 # plots
 # --------------------------------------------------------------------------------------------
+class ReportDependencyMissing(RuntimeError):
+    """A figure was asked for but matplotlib (the ``amrd[report]`` extra) is not installed."""
+
+
+MATPLOTLIB_MISSING = ("the report's figures need matplotlib, which the robot does not install: "
+                      "pip install 'amrd[report]' (or pass --no-plots for the tables only)")
+
+
+def require_matplotlib() -> None:
+    """Raise ``ReportDependencyMissing`` when matplotlib cannot be imported (checked before a
+    run, so the operator does not wait for the runs to learn it)."""
+    import importlib.util
+
+    if importlib.util.find_spec("matplotlib") is None:
+        raise ReportDependencyMissing(MATPLOTLIB_MISSING)
+
+
 def _plt():
+    require_matplotlib()
     import matplotlib
 
     matplotlib.use("Agg", force=True)

@@ -17,14 +17,14 @@ import pytest
 
 from amrd.amcl import Amcl, LikelihoodField, warm_up
 from amrd.amcl import kernels as K
-from amrd.amcl.evaluation import (
+from amrd.sim.synthetic import (
     DriftingOdometry,
     NoisyLidar,
     drive_route,
-    inside_ellipse,
     pose_errors,
 )
 from amrd.config.amcl import AmclConfig
+from amrd.experiment.metrics import inside_ellipses
 from amrd.maps import distance as D
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
@@ -75,7 +75,7 @@ def _summary(rows):
     est = np.array([r.pose for _, _, r in rows])
     tru = np.array([t for _, t, _ in rows])
     pos, head = pose_errors(est, tru)
-    inside = np.array([inside_ellipse(r.pose[:2], r.covariance[:2, :2], t[:2]) for _, t, r in rows])
+    inside = inside_ellipses(tru[:, :2] - est[:, :2], np.array([r.covariance[:2, :2] for _, _, r in rows]))
     return pos, head, inside
 
 

@@ -1,6 +1,6 @@
-"""Synthetic drives for evaluating the localizer: true trajectory, drifting odometry, noisy scans.
+"""Synthetic drives for evaluating a localizer: true trajectory, drifting odometry, noisy scans.
 
-Used by the AMCL tests and benchmark. The odometry stands in for the scan matcher used as
+Used by the AMCL tests. The odometry stands in for the scan matcher used as
 virtual odometry (seed §4.2): locally accurate, with a scale error and a slow heading drift
 that accumulate. Scans come from exact ray casting in the true world with RPLIDAR A3-like
 noise (range-proportional, 1 % below 3 m, 2 % to 5 m, 2.5 % beyond) and random dropouts.
@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from ..geometry import compose, wrap_angle
-from ..sim.raycast import RayCaster
+from .raycast import RayCaster
 
 Pose2 = tuple[float, float, float]
 
@@ -101,9 +101,3 @@ def pose_errors(est: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndar
     dth = np.abs(np.mod(e[:, 2] - t[:, 2] + np.pi, 2 * np.pi) - np.pi)
     return pos, dth
 
-
-def inside_ellipse(est_xy: np.ndarray, cov_xy: np.ndarray, truth_xy: np.ndarray, chi2: float = 5.991) -> bool:
-    """Is truth inside the confidence ellipse (default 95 %, chi-square with 2 dof)?"""
-    d = np.asarray(truth_xy, dtype=np.float64) - np.asarray(est_xy, dtype=np.float64)
-    c = np.asarray(cov_xy, dtype=np.float64) + 1e-12 * np.eye(2)
-    return bool(d @ np.linalg.solve(c, d) <= chi2)

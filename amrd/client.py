@@ -27,6 +27,7 @@ from typing import Any, AsyncIterator
 
 from .bus import DEFAULT_ENDPOINT, Bus, BusClosed, BusError, BusTimeout, NotConnected, Subscription
 from .messages import KeyboardCommand, Message, Pose
+from .validation import as_finite
 
 __all__ = ["RobotClient", "BusError", "BusTimeout", "NotConnected", "GoalRefused", "RequestFailed", "DEFAULT_ENDPOINT"]
 
@@ -45,12 +46,9 @@ class GoalRefused(RequestFailed):
 
 
 def _finite(name: str, v: float) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
+    f = as_finite(v)
+    if f is None:
+        raise ValueError(f"{name} must be a finite number, got {v!r}")
     return f
 
 

@@ -14,11 +14,12 @@ import pytest
 import structlog
 
 from amrd.amcl import TOO_OLD, WAIT, AmclError, OdomBuffer
-from amrd.amcl.evaluation import DriftingOdometry, NoisyLidar, drive_route
+from amrd.sim.synthetic import DriftingOdometry, NoisyLidar, drive_route
 from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.geometry import compose
 from amrd.maps import load_map
+from amrd.maps.convert import msg_to_grid
 from amrd.messages.types import (
     LaserScan,
     OccupancyGridMsg,
@@ -27,7 +28,7 @@ from amrd.messages.types import (
     Transform,
 )
 from amrd.service import HealthCounters, ServiceContext
-from amrd.services.amcl import AmclService, grid_from_msg, parse_initial_pose
+from amrd.services.amcl import AmclService, parse_initial_pose
 from amrd.sim.raycast import RayCaster
 
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
@@ -98,10 +99,10 @@ def test_odom_buffer_relative_poses_for_deskewing():
     assert buf.relative_poses(5.0, np.array([5.0])) is None  # reference not covered yet
 
 
-def test_grid_from_msg_refuses_a_broken_map():
+def test_msg_to_grid_refuses_a_broken_map():
     msg = OccupancyGridMsg(stamp=0.0, resolution=0.0, origin_x=0.0, origin_y=0.0, data=np.zeros((3, 3), np.int8))
-    with pytest.raises(AmclError, match="resolution"):
-        grid_from_msg(msg)
+    with pytest.raises(ValueError, match="resolution"):
+        msg_to_grid(msg)
 
 
 # --- the service over zenoh ----------------------------------------------------------------------

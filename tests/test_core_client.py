@@ -63,8 +63,10 @@ async def test_goals_status_and_refusals(robot, endpoint):
         with pytest.raises(RequestFailed, match="unknown op 'status'"):
             await c.goal_status()
         assert (await c.status())["ok"] is True
-        with pytest.raises(ValueError, match="x must be finite"):
+        with pytest.raises(ValueError, match="x must be a finite number"):
             await c.set_goal(float("nan"), 0)
+        with pytest.raises(ValueError, match="y must be a finite number, got '1.0'"):
+            await c.set_goal(0, "1.0")
         with pytest.raises(ValueError, match="plain file name"):
             await c.save_map("../etc/passwd")
 

@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from ..paths import resolve_data_path
+from ..validation import as_finite
 from .grid import OccupancyGrid
 
 MAX_SIDE = 32768
@@ -55,9 +56,10 @@ resolve_map_path = resolve_data_path  # a map path resolves like every other shi
 
 
 def _number(path, key, v) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    f = as_finite(v)
+    if f is None:
         raise MapError(path, f"{key}: must be a finite number, got {v!r}")
-    return float(v)
+    return f
 
 
 def _read_image(yaml_path: str, image_path: str) -> np.ndarray:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 
 from ..geometry import wrap_angle
+from ..validation import as_finite
 
 
 class RampError(ValueError):
@@ -31,9 +32,10 @@ class RampError(ValueError):
 
 
 def _finite(name: str, v: float) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    f = as_finite(v)
+    if f is None:
         raise RampError(f"{name} must be a finite number, got {v!r}")
-    return float(v)
+    return f
 
 
 def tuning_ramp(

@@ -28,19 +28,21 @@ from typing import Any
 import numpy as np
 
 from ..amcl import TOO_OLD, WAIT, Amcl, AmclError, OdomBuffer, UpdateResult, warm_up
+from ..maps.convert import msg_to_grid
 from ..maps.grid import OccupancyGrid
 from ..messages.base import DecodeError
 from ..messages.types import LaserScan, OccupancyGridMsg, ParticleCloud, Pose, Transform
 from ..service import Service
+from ..validation import as_finite
 
 _MAP_QUERY_PERIOD_S = 1.0
 
 
 def _number(req: dict[str, Any], key: str) -> float:
-    v = req.get(key)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise AmclError(f"{key!r} must be a finite number, got {v!r}")
-    return float(v)
+    v = as_finite(req.get(key))
+    if v is None:
+        raise AmclError(f"{key!r} must be a finite number, got {req.get(key)!r}")
+    return v
 
 
 def parse_initial_pose(req: Any, default_cov: np.ndarray) -> tuple[tuple[float, float, float], np.ndarray]:
@@ -66,13 +68,6 @@ def parse_initial_pose(req: Any, default_cov: np.ndarray) -> tuple[tuple[float, 
         if cov.shape != (3, 3):
             raise AmclError(f"cov must be 3x3 or 9 numbers, got shape {cov.shape}")
     return pose, cov
-
-
-def grid_from_msg(msg: OccupancyGridMsg) -> OccupancyGrid:
-    try:
-        return OccupancyGrid(msg.data, msg.resolution, (msg.origin_x, msg.origin_y, msg.origin_yaw))
-    except ValueError as exc:
-        raise AmclError(f"map: {exc}") from None
 
 
 def _same_map(a: OccupancyGrid | None, b: OccupancyGrid) -> bool:
@@ -144,9 +139,9 @@ class AmclService(Service):
 
     async def _use_map(self, msg: OccupancyGridMsg) -> None:
         try:
-            grid = grid_from_msg(msg)
-        except AmclError as exc:
-            self.health.error(str(exc))
+            grid = msg_to_grid(msg)
+        except ValueError as exc:
+            self.health.error(f"map: {exc}")
             return
         if _same_map(self.grid, grid):
             self.health.inc("maps_unchanged")

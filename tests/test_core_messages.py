@@ -131,7 +131,8 @@ MORE_SAMPLES = SAMPLES + [
     ParticleCloud(stamp=1.0, poses=np.arange(30, dtype=np.float32).reshape(10, 3), weights=np.full(10, 0.1, np.float32)),
     OccupancyGridMsg(stamp=0.0, resolution=0.05, origin_x=0, origin_y=0, data=np.zeros((600, 600), np.int8)),  # > copy limit
     Transform(stamp=0.0, parent="map", child="odom", x=0.1, y=0.2, theta=3.0),
-    SimTruth(stamp=0.0, x=0, y=0, theta=0, v=0, omega=0, wheel_omega_right=0, wheel_omega_left=0, collision=True),
+    SimTruth(stamp=0.0, x=0, y=0, theta=0, v=0, omega=0, wheel_omega_right=0, wheel_omega_left=0, collision=True,
+             obstacles=np.array([[0, 2, 1.0, 2.0, 0.5, 0.5, 0.5]])),
 ]
 
 
@@ -256,7 +257,7 @@ array_headers = st.fixed_dictionaries({
 }) | st.dictionaries(st.sampled_from(["dt", "sh", "b", "x"]), st.integers(0, 4), max_size=4)
 
 
-ARRAY_FIELDS = ("angle", "range", "quality", "time_offset", "covariance", "data", "points", "poses", "weights")
+ARRAY_FIELDS = ("angle", "range", "quality", "time_offset", "covariance", "data", "points", "poses", "weights", "obstacles")
 
 
 @st.composite

@@ -41,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="etc/sim.yaml", help="sim config file (default: etc/sim.yaml)")
     parser.add_argument("--goal", nargs="+", type=float, metavar="V",
                         help="X Y [THETA]: drive to this goal in the map frame (m, m, rad) and exit")
+    parser.add_argument("--scenario", metavar="FILE",
+                        help="scenario YAML (`obstacles:` boxes, discs, people) added to the true world only, "
+                             "after the config's sim.obstacles; see etc/scenarios/")
     parser.add_argument("--time-scale", type=float, help="sim seconds per wall second (default: sim.time_scale)")
     parser.add_argument("--map", dest="map_file", help="true world map (ROS map_server YAML); also the robot's map")
     parser.add_argument("--start", nargs=3, type=float, metavar=("X", "Y", "THETA"),
@@ -90,6 +93,11 @@ def build_config(args: argparse.Namespace):
     if config.sim is None:
         raise ConfigError(args.config, ["sim: this is not a sim config (no 'sim' section); use etc/sim.yaml"])
     overrides: list[tuple[str, Any, Any, str]] = []
+    if getattr(args, "scenario", None):
+        from ..sim.obstacles import load_scenario
+
+        loaded = load_scenario(resolve_data_path(args.scenario))  # ConfigError names file, entry, key
+        overrides.append(("--scenario", config.sim, "obstacles", list(config.sim.obstacles) + loaded))
     if args.map_file is not None:
         path = resolve_data_path(args.map_file)
         overrides += [("--map", config.sim, "map_file", path), ("--map", config.map_server, "map_file", path)]

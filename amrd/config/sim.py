@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Annotated, Literal, Union
+
+from pydantic import ConfigDict, field_validator, model_validator
+
 from .base import Field, Section
 
 
@@ -50,6 +54,73 @@ class SimPhysicsConfig(Section):
     wheel_noise_correlation_s: float = Field(0.5, gt=0, description="correlation time of the wheel speed noise (s): an Ornstein-Uhlenbeck process, independent of rate_hz")
     obstacle_threshold: int = Field(50, ge=1, le=100, description="true-map cells with occupancy >= this block the footprint and the laser")
     clearance_margin_m: float = Field(0.5, gt=0, description="clearance to obstacles is measured up to this distance (m), for evaluation")
+    contact_fault_speed_mps: float = Field(0.05, gt=0, description="a contact with a scenario obstacle counts against the robot when the robot moved toward it faster than this (m/s); slower (a person walking into a stopped robot) it is counted separately")
+
+
+class _ObstacleBase(Section):
+    """Common to every obstacle of the true world (map frame, metres, radians, sim seconds from
+    the start of the simulation). Never on the robot's map: only the LiDAR and the physics see it."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+    appear_s: float = Field(0.0, ge=0, description="sim time it appears at (s from the start)")
+    vanish_s: float | None = Field(None, gt=0, description="sim time it disappears at (s from the start); None: never")
+
+    @model_validator(mode="after")
+    def _appear_before_vanish(self):
+        if self.vanish_s is not None and self.vanish_s <= self.appear_s:
+            raise ValueError(f"vanish_s ({self.vanish_s}) must be after appear_s ({self.appear_s})")
+        return self
+
+
+class BoxObstacle(_ObstacleBase):
+    """A box centred at (x, y): ``length`` along its heading ``theta``, ``width`` across it."""
+
+    type: Literal["box"]
+    x: float
+    y: float
+    length: float = Field(gt=0, le=50, description="extent along theta (m)")
+    width: float = Field(gt=0, le=50, description="extent across theta (m)")
+    theta: float = Field(0.0, description="heading of the length axis (rad, CCW from the map's x axis)")
+
+
+class DiscObstacle(_ObstacleBase):
+    """A round obstacle (a bin, a pillar that is not on the map) centred at (x, y)."""
+
+    type: Literal["disc"]
+    x: float
+    y: float
+    radius: float = Field(gt=0, le=25, description="radius (m)")
+
+
+class PersonObstacle(_ObstacleBase):
+    """A person: a disc walking through ``waypoints`` at ``speed_mps`` (standing at the first one
+    until ``start_s``), once (then standing at the last) or in a loop (back to the first)."""
+
+    type: Literal["person"]
+    radius: float = Field(0.25, ge=0.2, le=0.3, description="radius of the body seen at laser height (m)")
+    speed_mps: float = Field(1.2, gt=0, le=3.0, description="walking speed (m/s)")
+    waypoints: list[tuple[float, float]] = Field(min_length=1, description="[[x, y], ...] in the map frame (m)")
+    loop: bool = Field(False, description="walk back to the first waypoint and round again, forever")
+    start_s: float = Field(0.0, ge=0, description="sim time the walk starts at (s from the start)")
+
+    @field_validator("waypoints", mode="before")
+    @classmethod
+    def _pairs(cls, v):
+        # YAML gives lists; strict mode wants tuples: accept [x, y] pairs and say what is wrong otherwise
+        if isinstance(v, list):
+            return [tuple(p) if isinstance(p, list) else p for p in v]
+        return v
+
+
+Obstacle = Annotated[Union[BoxObstacle, DiscObstacle, PersonObstacle], Field(discriminator="type")]
+
+
+class Scenario(Section):
+    """A scenario file (``amrd sim --scenario FILE``): things in the true world that are not on the
+    robot's map."""
+
+    obstacles: list[Obstacle] = Field(default_factory=list)
 
 
 class SimConfig(Section):
@@ -63,3 +134,4 @@ class SimConfig(Section):
     lidar: SimLidarConfig = Field(default_factory=SimLidarConfig)
     mcu: SimMcuConfig = Field(default_factory=SimMcuConfig)
     physics: SimPhysicsConfig = Field(default_factory=SimPhysicsConfig)
+    obstacles: list[Obstacle] = Field(default_factory=list, description="boxes, discs and people in the true world only (the scenario schema; `amrd sim --scenario FILE` adds a file's)")

@@ -195,6 +195,10 @@ class SimTruth(Message):
     wheel_omega_right: float
     wheel_omega_left: float
     collision: bool = False
+    # the scenario's obstacles present now, one row (index, kind 0 box / 1 disc / 2 person, x, y,
+    # theta, length, width; a disc's length and width are its diameter); None without a scenario.
+    # An added optional field: decoders of before ignore it, payloads of before decode to None.
+    obstacles: Annotated[np.ndarray, Array("float64", ndim=2, shape=(None, 7))] | None = None
 
 
 @message("amrd/NavStatus", 1)

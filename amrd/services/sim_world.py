@@ -8,7 +8,8 @@ on (the LiDAR and MCU drivers of the next services open the ptys during their ow
 and from ``run()`` the ground-truth publisher: ``sim/truth`` (SimTruth) at ``sim.publish_truth_hz``,
 for evaluation only -- no navigation service subscribes to it.
 
-Health: sim time, collisions (separate contacts and refused physics steps), the clearance of
+Health: sim time, collisions (contacts against the robot and refused physics steps), every
+contact (``contacts_total``, ``contacts_not_robot``: a person walked into it), the clearance of
 the footprint, the achieved physics rate, the real-time factor (sim seconds per wall second,
 measured) and the process CPU share.
 """
@@ -62,9 +63,11 @@ class SimWorldService(Service):
             if world.physics.collision_events != self._reported_collisions:
                 self._reported_collisions = world.physics.collision_events
                 ev = world.physics.last_collision
-                self.health.error(f"collision at ({ev.x:.3f}, {ev.y:.3f}, {ev.theta:.3f}): footprint on "
-                                  f"{ev.obstacle_cells} obstacle cell(s), {ev.outside_cells} outside the map")
-                self.log.warning("collision", t=ev.t, x=ev.x, y=ev.y, theta=ev.theta,
+                what = (f"scenario obstacle {ev.obstacle} at {ev.closing_speed_mps:.2f} m/s" if ev.obstacle >= 0 else
+                        f"{ev.obstacle_cells} obstacle cell(s), {ev.outside_cells} outside the map")
+                self.health.error(f"collision at ({ev.x:.3f}, {ev.y:.3f}, {ev.theta:.3f}): footprint on {what}")
+                self.log.warning("collision", t=ev.t, x=ev.x, y=ev.y, theta=ev.theta, obstacle=ev.obstacle,
+                                 closing_speed_mps=ev.closing_speed_mps,
                                  obstacle_cells=ev.obstacle_cells, outside_cells=ev.outside_cells)
             wall = time.monotonic() - wall0
             if wall >= 1.0:  # gauges once per wall second
@@ -91,6 +94,8 @@ class SimWorldService(Service):
             self.health.set("pose", [round(st.x, 3), round(st.y, 3), round(st.theta, 3)])
             self.health.set("collisions", world.physics.collision_events)
             self.health.set("collision_steps", world.physics.collisions)
+            self.health.set("contacts_total", world.physics.contacts_total)
+            self.health.set("contacts_not_robot", world.physics.contacts_not_robot)
             self.health.set("clearance_m", round(clearance, 3))
             self.health.set("min_clearance_m", round(world.min_clearance_m, 3))
             self.health.set("distance_m", round(world.physics.distance_m, 3))

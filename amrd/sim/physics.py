@@ -17,6 +17,12 @@ What the MCU's duty cycles do to the true robot, per physics step of length ``dt
    obstacle cells (separating-axis test, exact for the rectangle against each square cell);
    a step that would make it overlap an obstacle, or leave the map, is not taken: the robot
    stops where it was, the wheels stall (speed 0) and the step is reported as a collision.
+6. Obstacles that are not on the map (``amrd.sim.obstacles``: boxes, discs, people) are placed at
+   the step's end time. A step whose motion would make the footprint touch one it did not touch
+   is refused like a wall; a person walking into the robot overlaps it (people do not stop). Each
+   new contact with an obstacle is judged once, when it begins: it counts against the robot when
+   the footprint's point nearest the obstacle was moving toward it faster than
+   ``contact_fault_speed_mps``, otherwise it is counted separately (``contacts_not_robot``).
 
 Frames: the pose is base_link in the true map frame (x, y, theta), theta counter-clockwise.
 """
@@ -32,6 +38,7 @@ from numba import njit
 from ..control.controller import wheel_speed_from_duty_cycle
 from ..geometry import wrap_angle
 from ..maps.grid import OccupancyGrid
+from .obstacles import BOX, ObstacleSet, footprint_shape_distances
 
 # --- compiled kernel: footprint against the obstacle cells ---------------------------------------
 
@@ -147,6 +154,7 @@ class PhysicsParams:
     footprint_rear_m: float = 0.15
     footprint_half_width_m: float = 0.23
     max_step_s: float = 0.005
+    contact_fault_speed_mps: float = 0.05
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -155,7 +163,7 @@ class PhysicsParams:
                 raise ValueError(f"physics parameter {f.name} must be a finite number, got {v!r}")
         for name in ("wheel_radius_m", "axle_length_m", "dc_m", "max_wheel_speed_radps", "motor_time_constant_s",
                      "wheel_noise_correlation_s", "footprint_front_m", "footprint_rear_m",
-                     "footprint_half_width_m", "max_step_s"):
+                     "footprint_half_width_m", "max_step_s", "contact_fault_speed_mps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"physics parameter {name} must be > 0, got {getattr(self, name)!r}")
         if self.wheel_speed_noise_pct < 0 or not (0 <= self.slip_pct < 100):
@@ -182,6 +190,7 @@ class PhysicsParams:
             footprint_rear_m=robot.footprint.rear_m,
             footprint_half_width_m=robot.footprint.half_width_m,
             max_step_s=1.0 / phys.rate_hz,
+            contact_fault_speed_mps=phys.contact_fault_speed_mps,
         )
 
 
@@ -220,12 +229,17 @@ class Contact:
 
 @dataclasses.dataclass(frozen=True)
 class CollisionEvent:
+    """A contact against the robot: with the map (cells) or with scenario obstacle ``obstacle``
+    (its entry index, -1 for the map) at ``closing_speed_mps`` toward it."""
+
     t: float
     x: float
     y: float
     theta: float
     obstacle_cells: int
     outside_cells: int
+    obstacle: int = -1
+    closing_speed_mps: float = 0.0
 
 
 # --- pure kinematics --------------------------------------------------------------------------
@@ -253,6 +267,33 @@ def body_velocity(omega_right: float, omega_left: float, wheel_radius: float, ax
     return 0.5 * (vr + vl), (vr - vl) / axle_length
 
 
+def closing_speed(pose: tuple[float, float, float], v: float, omega: float, point: np.ndarray,
+                  shape: np.ndarray) -> float:
+    """Speed (m/s) at which the footprint's ``point`` moves toward ``shape`` (an
+    ``amrd.sim.obstacles`` row) for body velocities (v, omega) at ``pose``; < 0 moving away."""
+    x, y, th = pose
+    px, py = float(point[0]), float(point[1])
+    cx, cy = float(shape[1]), float(shape[2])
+    if shape[0] == BOX:
+        c, s = math.cos(shape[3]), math.sin(shape[3])
+        u = c * (px - cx) + s * (py - cy)
+        w = -s * (px - cx) + c * (py - cy)
+        u, w = min(max(u, -shape[4]), shape[4]), min(max(w, -shape[5]), shape[5])
+        qx, qy = cx + c * u - s * w, cy + s * u + c * w
+    else:
+        qx, qy = cx, cy
+    nx, ny = qx - px, qy - py
+    norm = math.hypot(nx, ny)
+    if norm < 1e-9:  # the point is inside the shape: toward its centre from the robot's
+        nx, ny = cx - x, cy - y
+        norm = math.hypot(nx, ny)
+        if norm < 1e-9:
+            return abs(v)
+    vx = v * math.cos(th) - omega * (py - y)
+    vy = v * math.sin(th) + omega * (px - x)
+    return (vx * nx + vy * ny) / norm
+
+
 # --- the simulator --------------------------------------------------------------------------
 
 class RobotPhysics:
@@ -267,7 +308,8 @@ class RobotPhysics:
     CONTACT_RELEASE_S = 0.25
 
     def __init__(self, grid: OccupancyGrid, params: PhysicsParams, start: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 *, seed: int = 1, obstacle_threshold: int = 50, t0: float = 0.0) -> None:
+                 *, seed: int = 1, obstacle_threshold: int = 50, t0: float = 0.0,
+                 obstacles: ObstacleSet | None = None) -> None:
         if grid.origin[2] != 0.0:
             raise ValueError("the true map must be axis-aligned (origin yaw 0)")
         if not (1 <= obstacle_threshold <= 100):
@@ -286,6 +328,12 @@ class RobotPhysics:
         self.in_collision = False
         self._free_s = 0.0           # time moved freely since the last refused step
         self.distance_m = 0.0        # true path length travelled
+        self.obstacles = obstacles if obstacles is not None and len(obstacles) else None
+        self.wall_contacts = 0       # separate contacts with the map (all against the robot)
+        self.contacts_robot = 0      # obstacle contacts against the robot (it moved toward it)
+        self.contacts_not_robot = 0  # obstacle contacts that were not (a person walked into it)
+        self.min_obstacle_clearance_m = math.inf
+        self._obstacle_free_s: dict[int, float] = {}  # obstacle index in contact -> time apart since
         self.teleport(start)
 
     # --- queries ----------------------------------------------------------------------------
@@ -369,6 +417,7 @@ class RobotPhysics:
                 self.collisions += 1
                 if not self.in_collision:
                     self.collision_events += 1
+                    self.wall_contacts += 1
                 self.in_collision = True
                 self._free_s = 0.0
                 self.last_collision = CollisionEvent(st.t, nx, ny, nth, c.obstacle_cells, c.outside_cells)
@@ -377,8 +426,61 @@ class RobotPhysics:
             self._free_s += h
             if self._free_s >= self.CONTACT_RELEASE_S:
                 self.in_collision = False
+        if self.obstacles is not None and self._obstacle_step(st.t, (st.x, st.y, st.theta), (nx, ny, nth), v, omega, h):
+            self.collisions += 1
+            st.omega_right = st.omega_left = st.v = st.omega = 0.0
+            return True
         self.distance_m += math.hypot(nx - st.x, ny - st.y)
         st.x, st.y, st.theta = nx, ny, nth
         st.omega_right, st.omega_left = wr_end, wl_end
         st.v, st.omega = v, omega
         return False
+
+    def _obstacle_step(self, t: float, old: tuple[float, float, float], new: tuple[float, float, float],
+                       v: float, omega: float, h: float) -> bool:
+        """Contacts with the obstacles at time t for a step from pose ``old`` to ``new`` (see the
+        module docstring, 6); True when the step must be refused."""
+        obs = self.obstacles
+        shapes = obs.shapes_at(t)
+        idx = obs.present_indices(t)
+        p = self.params
+        dims = (p.footprint_front_m, p.footprint_rear_m, p.footprint_half_width_m)
+        d_old, near_old = footprint_shape_distances(old, *dims, shapes)
+        d_new = d_old if new == old else footprint_shape_distances(new, *dims, shapes)[0]
+        blocking = (d_new <= 0.0) & (d_old > 0.0)
+        refused = bool(blocking.any())
+        touching = (d_old <= 0.0) | blocking if refused else d_new <= 0.0
+        if len(shapes):
+            self.min_obstacle_clearance_m = min(self.min_obstacle_clearance_m,
+                                                float((d_old if refused else d_new).min()))
+        in_contact = set()
+        for j in np.nonzero(touching)[0]:
+            k = int(idx[j])
+            in_contact.add(k)
+            if k in self._obstacle_free_s:
+                self._obstacle_free_s[k] = 0.0
+                continue
+            self._obstacle_free_s[k] = 0.0
+            speed = closing_speed(old, v, omega, near_old[j], shapes[j])
+            if speed > p.contact_fault_speed_mps:
+                self.contacts_robot += 1
+                self.collision_events += 1
+                self.last_collision = CollisionEvent(t, new[0], new[1], new[2], 0, 0, obstacle=k,
+                                                     closing_speed_mps=speed)
+            else:
+                self.contacts_not_robot += 1
+        for k in list(self._obstacle_free_s):
+            if k not in in_contact:
+                self._obstacle_free_s[k] += h
+                if self._obstacle_free_s[k] >= self.CONTACT_RELEASE_S:
+                    del self._obstacle_free_s[k]
+        return refused
+
+    @property
+    def contacts_total(self) -> int:
+        """Every separate contact: with the map, and with obstacles whoever moved."""
+        return self.wall_contacts + self.contacts_robot + self.contacts_not_robot
+
+    @property
+    def in_obstacle_contact(self) -> bool:
+        return bool(self._obstacle_free_s)

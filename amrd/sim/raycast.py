@@ -3,7 +3,8 @@
 Used by the simulated LiDAR (the world answers the emulator's bearings with true ranges) and by
 tests that need synthetic scans. One compiled kernel; a ray that leaves the map or exceeds
 ``max_range`` returns ``inf`` (no return), a ray starting inside an obstacle returns 0.
-The map origin yaw must be 0 (true worlds are generated axis-aligned).
+The map origin yaw must be 0 (true worlds are generated axis-aligned). Obstacles that are not in
+the grid (a scenario's boxes, discs and people) are passed as shapes and hit exactly.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from numba import njit
 
 from ..maps.grid import OccupancyGrid
+from .obstacles import cast_shapes
 
 
 @njit(cache=True, nogil=True)
@@ -87,16 +89,20 @@ class RayCaster:
         self.ox, self.oy = float(grid.origin[0]), float(grid.origin[1])
         self.res = float(grid.resolution)
 
-    def cast(self, x, y, angles, max_range: float = 25.0) -> np.ndarray:
-        """Ranges (m) from (x, y) along world-frame ``angles``; x, y scalars or per-ray arrays."""
+    def cast(self, x, y, angles, max_range: float = 25.0, shapes: np.ndarray | None = None) -> np.ndarray:
+        """Ranges (m) from (x, y) along world-frame ``angles``; x, y scalars or per-ray arrays.
+        ``shapes``: obstacles that are not in the grid (``amrd.sim.obstacles`` rows), hit exactly."""
         a = np.ascontiguousarray(angles, dtype=np.float64).ravel()
         xs = np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=np.float64), a.shape))
         ys = np.ascontiguousarray(np.broadcast_to(np.asarray(y, dtype=np.float64), a.shape))
         out = np.empty(a.shape, dtype=np.float64)
         _cast_rays_kernel(self.occ, self.ox, self.oy, self.res, xs, ys, a, float(max_range), out)
+        if shapes is not None and shapes.shape[0]:
+            cast_shapes(xs, ys, a, shapes, out)
+            out[out > max_range] = np.inf
         return out
 
-    def scan(self, pose, bearings, max_range: float = 25.0) -> np.ndarray:
+    def scan(self, pose, bearings, max_range: float = 25.0, shapes: np.ndarray | None = None) -> np.ndarray:
         """Ranges for bearings (laser frame, CCW) from a laser at ``pose`` = (x, y, theta)."""
         x, y, th = pose
-        return self.cast(x, y, np.asarray(bearings, dtype=np.float64) + th, max_range)
+        return self.cast(x, y, np.asarray(bearings, dtype=np.float64) + th, max_range, shapes)

@@ -8,7 +8,10 @@
     interpolated in the truth history (the robot moves during a revolution),
   - the hardware emulators, built by ``build_devices()``: the RPLIDAR emulator on a pty (fed by
     ``scan_source``), the simulated I2C bus and the MCU emulator on it (UART feedback on a pty),
-  - the truth history (time, pose, wheel speeds, contact) for evaluation only.
+  - the truth history (time, pose, wheel speeds, contact) for evaluation only,
+  - the scenario's obstacles (``config.sim.obstacles``, ``amrd.sim.obstacles``): boxes, discs and
+    walking people in the TRUE world only (never in the robot's map), seen by the ray caster and
+    touched by the physics; their times count from the world's construction.
 
 ``prepare(config)`` points the daemon's drivers at the emulators (``lidar.port``,
 ``mcu.uart.port``, ``mcu.i2c.backend = "sim"``) and returns the extras the daemon hands to its
@@ -34,6 +37,7 @@ from ..geometry import compose, wrap_angle
 from ..maps.io import load_map
 from ..messages.types import SimTruth
 from ..paths import resolve_data_path
+from .obstacles import ObstacleSet
 from .physics import PhysicsParams, RobotPhysics, integrate_arc
 from .raycast import RayCaster
 
@@ -124,8 +128,14 @@ class SimWorld:
             raise ValueError(f"{map_path}: the true map must be axis-aligned (origin yaw 0), got {self.grid.origin[2]}")
         self.params = PhysicsParams.from_config(config)
         start = (sim.start.x_m, sim.start.y_m, sim.start.theta_rad)
+        t0 = clock.now()
+        self.obstacles = ObstacleSet(sim.obstacles, t0=t0)
+        g = self.grid
+        self.obstacles.check_inside(g.origin[0], g.origin[1], g.origin[0] + g.width * g.resolution,
+                                    g.origin[1] + g.height * g.resolution, where="sim.obstacles")
         self.physics = RobotPhysics(self.grid, self.params, start, seed=sim.seed,
-                                    obstacle_threshold=sim.physics.obstacle_threshold, t0=clock.now())
+                                    obstacle_threshold=sim.physics.obstacle_threshold, t0=t0,
+                                    obstacles=self.obstacles)
         self.raycaster = RayCaster(self.grid, occupied_threshold=sim.physics.obstacle_threshold)
         self.laser_mount = (config.robot.laser.x_m, config.robot.laser.y_m, config.robot.laser.theta_rad)
         self.max_range_m = float(sim.lidar.range_max_m)
@@ -261,16 +271,24 @@ class SimWorld:
     def scan_source(self, bearings_rad: np.ndarray, t: float) -> np.ndarray:
         """True ranges (m, inf = no return within range_max_m) along ``bearings_rad`` (laser
         frame, counter-clockwise) from the laser's true pose at time t."""
-        return self.raycaster.scan(self.laser_pose_at(float(t)), bearings_rad, self.max_range_m)
+        t = float(t)
+        shapes = self.obstacles.shapes_at(t) if len(self.obstacles) else None
+        return self.raycaster.scan(self.laser_pose_at(t), bearings_rad, self.max_range_m, shapes)
 
     # --- evaluation -----------------------------------------------------------------------------
     def truth(self) -> SimTruth:
         st = self.physics.state
         return SimTruth(stamp=st.t, x=st.x, y=st.y, theta=st.theta, v=st.v, omega=st.omega,
                         wheel_omega_right=st.omega_right, wheel_omega_left=st.omega_left,
-                        collision=self.physics.in_collision)
+                        collision=self.physics.in_collision or self.physics.in_obstacle_contact,
+                        obstacles=self.obstacles.truth_rows(st.t) if len(self.obstacles) else None)
 
     def summary(self) -> dict[str, Any]:
+        """The run so far: ``collisions`` are the contacts against the robot (with the map, or with
+        an obstacle it moved toward), ``contacts_total`` every contact, ``min_clearance_static_m``
+        the footprint's closest approach to the true map (capped at ``clearance_margin_m``, sampled
+        at the truth rate), ``min_clearance_obstacles_m`` to the scenario's obstacles (every
+        physics step; None when none was ever present)."""
         ph = self.physics
         st = ph.state
         return {
@@ -279,6 +297,11 @@ class SimWorld:
             "distance_m": ph.distance_m,
             "collision_steps": ph.collisions,
             "collisions": ph.collision_events,
+            "contacts_total": ph.contacts_total,
+            "contacts_not_robot": ph.contacts_not_robot,
             "min_clearance_m": self.min_clearance_m,
+            "min_clearance_static_m": self.min_clearance_m,
+            "min_clearance_obstacles_m": (ph.min_obstacle_clearance_m
+                                          if math.isfinite(ph.min_obstacle_clearance_m) else None),
             "teleports": self.teleports,
         }

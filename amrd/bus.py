@@ -77,7 +77,8 @@ class BusClosed(BusError):
     """The subscription or bus was closed."""
 
 
-def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: bool) -> zenoh.Config:
+def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: bool,
+                  bus_config: Any = None, prefix: str = "") -> zenoh.Config:
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
     # A client never listens; peers and routers listen on the configured endpoints only.
@@ -87,6 +88,13 @@ def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: b
     # Gossip would make peers learn each other's addresses through the hub; the daemon is the
     # hub and tools connect to it explicitly, so it is off (and keeps open() at milliseconds).
     cfg.insert_json5("scouting/gossip/enabled", "false")
+    if bus_config is not None:
+        from .security.zenoh_config import access_control, tls_settings
+
+        if bus_config.tls is not None:
+            cfg.insert_json5("transport/link/tls", json.dumps(tls_settings(bus_config.tls, listens=mode != "client")))
+        if bus_config.access.enabled and mode != "client":
+            cfg.insert_json5("access_control", json.dumps(access_control(bus_config.access, prefix)))
     return cfg
 
 
@@ -568,7 +576,8 @@ class Bus:
         self.published = 0
         self._closed = False
         try:
-            self._session = zenoh.open(_zenoh_config(bc.mode, self.listen, self.connect, bc.multicast_scouting))
+            self._session = zenoh.open(_zenoh_config(bc.mode, self.listen, self.connect, bc.multicast_scouting,
+                                                     bc, self.prefix))
         except zenoh.ZError as exc:
             raise self._open_error(str(exc)) from None
 
@@ -577,6 +586,9 @@ class Bus:
         if "Address already in use" in text:
             which = next((e for e in self.listen if e.split("/", 1)[-1] in text), ", ".join(self.listen))
             return EndpointInUse(f"cannot listen on {which}: address already in use (is another amrd running?)")
+        if "Unable to connect" in text and any(e.startswith("tls/") for e in self.connect):
+            return NotConnected(f"cannot reach {', '.join(self.connect)}: {human} (is the daemon listening there, and "
+                                "does it accept this certificate? A daemon with mtls refuses a client without one)")
         if "Unable to connect" in text:
             return NotConnected(f"cannot reach {', '.join(self.connect) or 'any endpoint'}: {human} (is the daemon running and listening there?)")
         return BusError(f"cannot open the zenoh session ({self.mode}): {human}")
@@ -584,13 +596,29 @@ class Bus:
     # --- construction helpers -------------------------------------------------------------
     @classmethod
     def client(cls, endpoint: str = DEFAULT_ENDPOINT, *, robot_id: str = "amr1", key_prefix: str = "amr",
-               query_timeout_s: float = 2.0, clock: "Clock | None" = None) -> "Bus":
-        """A client-mode session connected to the daemon at ``endpoint`` (for tools and remote programs)."""
-        from .config import AmrdConfig, BusConfig
+               query_timeout_s: float = 2.0, clock: "Clock | None" = None, cert_file: str | None = None,
+               key_file: str | None = None, ca_file: str | None = None) -> "Bus":
+        """A client-mode session connected to the daemon at ``endpoint`` (for tools and remote programs).
 
-        cfg = AmrdConfig(robot_id=robot_id, services=[],
-                         bus=BusConfig(mode="client", listen=[], connect=[endpoint], key_prefix=key_prefix,
-                                       query_timeout_s=query_timeout_s))
+        A ``tls/`` endpoint needs ``ca_file`` (the CA that signed the daemon's certificate) and,
+        when the daemon requires mutual TLS, this client's ``cert_file`` and ``key_file``.
+        Raises ``ConfigError`` when the files are missing or do not fit together.
+        """
+        from .config import AmrdConfig, BusConfig, ConfigError
+        from .config.base import ValidationError, format_validation_error
+        from .config.security import TlsConfig
+
+        try:
+            tls = None
+            if ca_file or cert_file or key_file:
+                if not (ca_file and cert_file and key_file):
+                    raise ConfigError("client TLS", ["--ca, --cert and --key go together (the CA, this client's certificate and its key)"])
+                tls = TlsConfig(root_ca_file=ca_file, cert_file=cert_file, key_file=key_file)
+            cfg = AmrdConfig(robot_id=robot_id, services=[],
+                             bus=BusConfig(mode="client", listen=[], connect=[endpoint], key_prefix=key_prefix,
+                                           query_timeout_s=query_timeout_s, tls=tls))
+        except ValidationError as exc:
+            raise ConfigError("client TLS", format_validation_error(exc)) from None
         return cls(cfg, clock=clock)
 
     def __enter__(self) -> "Bus":

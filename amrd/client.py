@@ -54,13 +54,17 @@ def _finite(name: str, v: float) -> float:
 
 class RobotClient:
     def __init__(self, endpoint: str = DEFAULT_ENDPOINT, robot_id: str = "amr1", *, key_prefix: str = "amr",
-                 timeout: float = 2.0) -> None:
+                 timeout: float = 2.0, cert_file: str | None = None, key_file: str | None = None,
+                 ca_file: str | None = None) -> None:
+        """``endpoint`` ``tls/HOST:PORT`` needs ``ca_file`` (the CA of the robot's certificate) and,
+        for a daemon with mutual TLS, this client's ``cert_file``/``key_file`` (``amrd certs issue``)."""
         if not timeout > 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout!r}")
         self.endpoint = endpoint
         self.robot_id = robot_id
         self.key_prefix = key_prefix
         self.timeout = float(timeout)
+        self.tls_files = {"cert_file": cert_file, "key_file": key_file, "ca_file": ca_file}
         self._bus: Bus | None = None
         self._pose_sub: Subscription[Pose] | None = None
 
@@ -70,7 +74,8 @@ class RobotClient:
         if self._bus is None:
             # zenoh.open may wait on a TCP connect to a remote host: keep it off the loop.
             self._bus = await asyncio.to_thread(Bus.client, self.endpoint, robot_id=self.robot_id,
-                                                key_prefix=self.key_prefix, query_timeout_s=self.timeout)
+                                                key_prefix=self.key_prefix, query_timeout_s=self.timeout,
+                                                **self.tls_files)
         return self
 
     async def close(self) -> None:

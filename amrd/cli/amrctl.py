@@ -123,7 +123,8 @@ def split_keys(data: str) -> list[str]:
 # --- commands ----------------------------------------------------------------------------
 
 async def _connect(args: argparse.Namespace) -> RobotClient:
-    client = RobotClient(args.connect, args.robot, key_prefix=args.prefix, timeout=args.timeout)
+    client = RobotClient(args.connect, args.robot, key_prefix=args.prefix, timeout=args.timeout,
+                         cert_file=args.cert, key_file=args.key, ca_file=args.ca)
     attempts = 1 + max(0, args.retries)
     for i in range(attempts):
         try:
@@ -281,6 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
     p.add_argument("--prefix", default="amr", help="key prefix (bus.key_prefix of the daemon)")
     p.add_argument("--timeout", type=float, default=2.0, help="request timeout (s)")
+    p.add_argument("--cert", default=os.environ.get("AMRD_CERT"), metavar="FILE",
+                   help="this client's certificate for a tls/ endpoint (amrd certs issue; default $AMRD_CERT)")
+    p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
+    p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
+                   help="the CA that signed the robot's certificate (default $AMRD_CA)")
     p.add_argument("--retries", type=int, default=3, help="connection retries when the daemon is down")
     p.add_argument("--retry-delay", type=float, default=1.0, help="seconds between connection retries")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)

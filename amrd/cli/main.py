@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "slam": ("amrd.cli.slam", "run the scan matcher offline over a recorded log"),
     "plan": ("amrd.cli.plan", "plan a path on a map file and print it"),
     "experiment": ("amrd.cli.experiment", "reproduce the seed's final test and write a report"),
+    "certs": ("amrd.cli.certs", "certificates for the bus's mutual TLS: init a CA, issue client certificates"),
 }
 
 

@@ -57,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="give up when not localized this many sim seconds after start (default 60)")
     parser.add_argument("--seed", type=int, help="seed of every noise source (default: sim.seed)")
     parser.add_argument("--listen", metavar="ENDPOINT", help="zenoh endpoint the daemon listens on (default: bus.listen)")
+    parser.add_argument("--secure", metavar="DIR",
+                        help="mutual TLS and access control from the certificate folder DIR (amrd certs init/issue): "
+                             "the robot's certificate, the shipped roles, every client issued there; needs --listen tls/...")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
                         help="log level (default: logging.level, or warning with --goal); logs go to stderr")
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the result")
@@ -111,6 +114,17 @@ def build_config(args: argparse.Namespace):
         overrides.append(("--uart-corruption", config.sim.mcu, "uart_corruption_prob", args.uart_corruption))
     if args.mcu_lag is not None:
         overrides.append(("--mcu-lag", config.sim.mcu, "cycle_lag_s", args.mcu_lag))
+    if getattr(args, "secure", None) is not None:
+        from ..security.pki import PkiError, secure_bus_settings
+
+        if args.listen is None or not args.listen.startswith("tls/"):
+            raise ConfigError("command line", ["--secure: give the TLS endpoint to listen on, e.g. --listen tls/0.0.0.0:7447"])
+        try:
+            tls, access = secure_bus_settings(args.secure)
+        except (PkiError, ValidationError) as exc:
+            lines = format_validation_error(exc) if isinstance(exc, ValidationError) else [str(exc)]
+            raise ConfigError("command line", [f"--secure: {line}" for line in lines]) from None
+        overrides += [("--secure", config.bus, "tls", tls), ("--secure", config.bus, "access", access)]
     if args.listen is not None:
         overrides.append(("--listen", config.bus, "listen", [args.listen]))
     if args.log_level is not None:

@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, model_validator
 
 from .base import Field, Section
+from .security import AccessConfig, TlsConfig
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/[^/\s]\S*$")
 
@@ -30,6 +31,8 @@ class BusConfig(Section):
     key_prefix: str = Field("amr", pattern=r"^[A-Za-z0-9_-]+$", description="key expressions are <key_prefix>/<robot_id>/<topic>")
     queue_size: int = Field(8, ge=1, le=100000, description="default bounded queue per subscription (drop oldest)")
     query_timeout_s: float = Field(2.0, gt=0, description="default timeout of bus queries (s)")
+    tls: TlsConfig | None = Field(None, description="certificates of the tls/ endpoints (needed as soon as one is listed)")
+    access: AccessConfig = Field(default_factory=AccessConfig, description="roles and who has them (zenoh access control)")
 
     @model_validator(mode="after")
     def _endpoints_fit_the_mode(self) -> "BusConfig":
@@ -37,6 +40,12 @@ class BusConfig(Section):
             raise ValueError("mode 'client' needs at least one bus.connect endpoint (the daemon's, e.g. tcp/127.0.0.1:7447)")
         if self.mode != "client" and not self.listen and not self.connect and not self.multicast_scouting:
             raise ValueError(f"mode {self.mode!r} with no listen or connect endpoint and scouting off cannot reach anyone")
+        uses_tls = [e for e in self.listen + self.connect if e.startswith(("tls/", "quic/"))]
+        if uses_tls and self.tls is None:
+            raise ValueError(f"{uses_tls[0]} needs bus.tls (root_ca_file, cert_file, key_file); `amrd certs init DIR` makes a set")
+        if self.access.enabled and self.mode != "client":
+            if self.access.clients and (self.tls is None or not self.tls.mtls):
+                raise ValueError("bus.access.clients are matched by their certificate's common name: that needs bus.tls with mtls: true")
         return self
 
 

@@ -1,0 +1,74 @@
+"""Crash-safe file writing: every file amrd or one of its tools writes goes through here.
+
+``atomic_write_bytes(path, data)`` (and ``atomic_write_text``, ``atomic_writer``) write to a
+temporary file in the same folder, ``fsync`` it, ``rename`` it over ``path`` and ``fsync`` the
+folder, so a reader sees either the previous file whole or the new file whole -- never a
+truncated one -- after a crash, a power cut or a full disk (the failed write raises and leaves
+the previous file untouched). Maps, recordings, experiment runs, trajectories, certificates:
+use these, never ``open(path, "w")`` on the destination itself.
+
+A set of files that must change together (a map's YAML and its image) is written image first,
+YAML last: the YAML names the image, so the pair a reader opens is always consistent as long as
+each new image gets a new name or the old one stays valid until the YAML is replaced.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+from typing import IO, Iterator
+
+
+def _fsync_dir(folder: Path) -> None:
+    try:
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return  # some file systems do not open folders; the rename itself is still atomic
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_writer(path: str | os.PathLike[str], mode: str = "wb", *, file_mode: int | None = None,
+                  encoding: str | None = None) -> Iterator[IO]:
+    """``with atomic_writer(p) as fh: fh.write(...)``: ``p`` is replaced only if the block succeeds."""
+    if mode not in ("wb", "w"):
+        raise ValueError(f"atomic_writer mode must be 'w' or 'wb', got {mode!r}")
+    dest = Path(path)
+    folder = dest.parent if str(dest.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, mode, encoding=encoding if mode == "w" else None) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        if file_mode is not None:
+            os.chmod(tmp, file_mode)
+        elif dest.exists():
+            os.chmod(tmp, dest.stat().st_mode & 0o7777)
+        else:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, dest)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(folder)
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, mode: int | None = None) -> None:
+    with atomic_writer(path, "wb", file_mode=mode) as fh:
+        fh.write(data)
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str, *, mode: int | None = None, encoding: str = "utf-8") -> None:
+    with atomic_writer(path, "w", file_mode=mode, encoding=encoding) as fh:
+        fh.write(text)

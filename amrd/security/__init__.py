@@ -1,0 +1,1 @@
+"""Who may talk to the robot: certificates (``pki``) and their zenoh configuration (``zenoh_config``)."""

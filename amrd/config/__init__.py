@@ -12,7 +12,7 @@ import re
 from typing import Any
 
 import yaml
-from pydantic import field_validator
+from pydantic import field_validator, model_validator
 
 from .amcl import AmclConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
@@ -59,6 +59,17 @@ class AmrdConfig(Section):
             raise ValueError(f"service {dup[0]!r} is listed more than once")
         return names
 
+    @model_validator(mode="after")
+    def _limits_within_the_robot(self) -> "AmrdConfig":
+        c, r = self.controller, self.robot
+        if c.max_linear_speed_mps > r.max_linear_speed_mps:
+            raise ValueError(f"controller.max_linear_speed_mps {c.max_linear_speed_mps:g} is above the robot's top speed "
+                             f"robot.max_linear_speed_mps {r.max_linear_speed_mps:g}")
+        if c.max_angular_speed_radps > r.max_angular_speed_radps:
+            raise ValueError(f"controller.max_angular_speed_radps {c.max_angular_speed_radps:g} is above the robot's top turn rate "
+                             f"robot.max_angular_speed_radps {r.max_angular_speed_radps:g}")
+        return self
+
 
 class _ConfigLoader(yaml.SafeLoader):
     """SafeLoader that also reads ``1e-3`` / ``5E+2`` as floats.
@@ -88,7 +99,7 @@ def config_from_dict(data: Any, source: str = "<config>") -> AmrdConfig:
     try:
         return AmrdConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(source, format_validation_error(exc)) from None
+        raise ConfigError(source, format_validation_error(exc, AmrdConfig)) from None
 
 
 def load_config(path: str | os.PathLike[str]) -> AmrdConfig:

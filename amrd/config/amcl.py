@@ -62,8 +62,8 @@ class AmclConfig(Section):
     nonfree_log_penalty: float = Field(
         -13.8, le=0, description="log-weight added to a particle standing in an occupied, unknown or "
         "off-map cell (-13.8 = factor 1e-6; 0 disables)")
-    localized_max_std_xy_m: float = Field(0.15, gt=0, description="localized when the largest position std dev is below (m)")
-    localized_max_std_theta_rad: float = Field(0.1, gt=0, description="... and the heading std dev is below (rad)")
+    localized_max_std_xy_m: float = Field(0.15, gt=0, le=1.0, description="localized when the largest position std dev is below (m)")
+    localized_max_std_theta_rad: float = Field(0.1, gt=0, le=1.0, description="... and the heading std dev is below (rad)")
     localized_min_n_eff: float = Field(20.0, ge=1, description="... and the estimate rests on at least this many effective particles")
     particles_publish_every: int = Field(5, ge=1, description="publish amcl/particles every N filter updates")
     particles_publish_max: int = Field(500, ge=1, description="at most this many particles per amcl/particles message")

@@ -3,17 +3,26 @@ out-of-range values are refused) and every field carries its default and unit.
 
 Naming rule: a field's name ends with its unit (``_m``, ``_s``, ``_hz``, ``_rad``, ``_mps``,
 ``_radps``, ``_pct``) unless it is dimensionless.
+
+Rules for the whole config, here once: no number anywhere may be infinite or NaN
+(``allow_inf_nan=False``: ``stale_pose_s: .inf`` would switch a safety stop off, and ``gt=0``
+lets infinity through), and an unknown key gets the closest known keys of its section as
+"did you mean" suggestions. Safety-relevant values also carry an upper bound in their own
+section (timeouts, speed limits, covariance limits), so that a typo cannot disable them.
 """
 
 from __future__ import annotations
 
+import difflib
+import typing
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: F401  (re-exported)
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, validate_default=True, validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", strict=True, validate_default=True, validate_assignment=True,
+                              allow_inf_nan=False)
 
 
 class ConfigError(ValueError):
@@ -55,8 +64,44 @@ def _fmt_num(v: Any) -> str:
     return str(v)
 
 
-def format_validation_error(exc: ValidationError) -> list[str]:
-    """One line per error: ``tracker.threshold_m: must be > 0, got -1``."""
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models an annotation can hold (``X``, ``X | None``, ``dict[str, X]``, ``list[X]``)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    out: list[type[BaseModel]] = []
+    for arg in typing.get_args(annotation):
+        out += _models_in(arg)
+    return out
+
+
+def _known_keys(root: type[BaseModel] | None, loc: tuple[Any, ...]) -> list[str]:
+    """The field names of the section that holds the key at ``loc`` (an unknown key's siblings)."""
+    if root is None:
+        return []
+    current: list[Any] = [root]
+    for part in loc[:-1]:
+        nxt: list[Any] = []
+        for node in current:
+            if isinstance(node, type) and issubclass(node, BaseModel):
+                field = node.model_fields.get(part) if isinstance(part, str) else None
+                if field is not None:
+                    nxt.append(field.annotation)
+                    continue
+            # a dict value or a list item: the models the container holds
+            nxt += [m for m in _models_in(node)] if not (isinstance(node, type) and issubclass(node, BaseModel)) else []
+        current = nxt
+        if not current:
+            return []
+    keys: list[str] = []
+    for node in current:
+        for model in ([node] if isinstance(node, type) and issubclass(node, BaseModel) else _models_in(node)):
+            keys += list(model.model_fields)
+    return keys
+
+
+def format_validation_error(exc: ValidationError, root: type[BaseModel] | None = None) -> list[str]:
+    """One line per error: ``tracker.threshold_m: must be > 0, got -1``; with ``root`` (the
+    validated model) an unknown key also names the closest known ones."""
     lines = []
     for err in exc.errors():
         path = ""
@@ -76,7 +121,11 @@ def format_validation_error(exc: ValidationError) -> list[str]:
                 msg = err["msg"]
         else:
             msg = err["msg"][0].lower() + err["msg"][1:] if err["msg"] else err["type"]
-        if err["type"] in ("missing", "extra_forbidden"):
+        if err["type"] == "extra_forbidden":
+            key = err["loc"][-1] if err["loc"] else ""
+            close = difflib.get_close_matches(str(key), _known_keys(root, tuple(err["loc"])), n=3, cutoff=0.6)
+            lines.append(f"{path}: {msg}" + (f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""))
+        elif err["type"] == "missing":
             lines.append(f"{path}: {msg}")
         else:
             inp = err.get("input")

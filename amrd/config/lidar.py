@@ -19,7 +19,7 @@ class LidarConfig(Section):
     reconnect_max_s: float = Field(5.0, gt=0, description="reconnect delay cap (s)")
     health_error_resets: int = Field(2, ge=0, description="RESETs tried when the device reports Error before giving up")
     reset_settle_s: float = Field(1.0, gt=0, description="wait after RESET for the banner to pass (s)")
-    read_timeout_s: float = Field(2.0, gt=0, description="no scan bytes for this long means the link is lost (s)")
+    read_timeout_s: float = Field(2.0, gt=0, le=10.0, description="no scan bytes for this long means the link is lost (s)")
     health_retry_s: float = Field(30.0, gt=0, description="after giving up on a device in Error, wait this long before trying again (s)")
     command_timeout_s: float = Field(1.0, gt=0, description="answer timeout of a single request (SDK: 0.5-2 s) (s)")
     stop_settle_s: float = Field(0.05, gt=0, description="wait after STOP before flushing the scan bytes still in flight (s)")

@@ -29,7 +29,7 @@ class PlannerConfig(Section):
     goal_snap_radius_m: float = Field(0.0, ge=0, description="snap a goal inside an obstacle's inflation to the nearest free cell within this radius (0: refuse)")
     path_spacing_m: float = Field(0.25, gt=0, description="spacing of published path points (m)")
     path_republish_s: float = Field(1.0, gt=0, description="republish the active path this often so a restarted controller gets it (s)")
-    max_pose_age_s: float = Field(2.0, gt=0, description="a goal is refused when the newest pose is older than this (s)")
+    max_pose_age_s: float = Field(2.0, gt=0, le=10.0, description="a goal is refused when the newest pose is older than this (s)")
 
 
 class TrackerConfig(Section):
@@ -44,10 +44,10 @@ class ControllerConfig(Section):
     kv: float = Field(0.3, gt=0, description="linear gain Kv (1/s), Table 5.1")
     kw: float = Field(0.55, gt=0, description="angular gain Komega (1/s), Table 5.1")
     rate_hz: float = Field(20.0, gt=0, description="control loop rate (Hz)")
-    max_linear_speed_mps: float = Field(0.5, gt=0, description="commanded linear speed limit (m/s)")
-    max_angular_speed_radps: float = Field(1.5, gt=0, description="commanded turn-rate limit (rad/s)")
-    stale_pose_s: float = Field(0.3, gt=0, description="a pose older than this stops the motors (s)")
-    max_position_std_m: float = Field(0.5, gt=0, description="localization std dev above which the motors stop (m)")
-    max_heading_std_rad: float = Field(0.5, gt=0, description="localization heading std dev above which the motors stop (rad)")
+    max_linear_speed_mps: float = Field(0.5, gt=0, le=3.0, description="commanded linear speed limit (m/s); at most robot.max_linear_speed_mps")
+    max_angular_speed_radps: float = Field(1.5, gt=0, le=10.0, description="commanded turn-rate limit (rad/s); at most robot.max_angular_speed_radps")
+    stale_pose_s: float = Field(0.3, gt=0, le=1.0, description="a pose older than this stops the motors (s); at most 1 s (0.5 m blind at the default limit)")
+    max_position_std_m: float = Field(0.5, gt=0, le=1.0, description="localization std dev above which the motors stop (m)")
+    max_heading_std_rad: float = Field(0.5, gt=0, le=1.0, description="localization heading std dev above which the motors stop (rad)")
     abort_after_untrusted_s: float = Field(30.0, gt=0, description="a goal fails when the pose stays untrusted this long (s)")
     status_rate_hz: float = Field(5.0, gt=0, description="rate of nav/status publications while nothing changes (Hz)")

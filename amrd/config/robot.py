@@ -42,8 +42,8 @@ class Footprint(Section):
 class RobotConfig(Section):
     wheel_radius_m: float = Field(0.08, gt=0, description="wheel radius r (m)")
     axle_length_m: float = Field(0.39, gt=0, description="distance between the wheels d (m)")
-    max_linear_speed_mps: float = Field(1.1, gt=0, description="top linear speed (m/s), seed eq. 3.2")
-    max_angular_speed_radps: float = Field(5.64, gt=0, description="top turn rate (rad/s), seed eq. 3.4")
+    max_linear_speed_mps: float = Field(1.1, gt=0, le=3.0, description="top linear speed (m/s), seed eq. 3.2")
+    max_angular_speed_radps: float = Field(5.64, gt=0, le=20.0, description="top turn rate (rad/s), seed eq. 3.4")
     duty_cycle: DutyCycleModel = Field(default_factory=DutyCycleModel)
     footprint: Footprint = Field(default_factory=Footprint)
     laser: LaserMount = Field(default_factory=LaserMount)

@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("amrd.cli.plan", "plan a path on a map file and print it"),
     "experiment": ("amrd.cli.experiment", "reproduce the seed's final test and write a report"),
     "certs": ("amrd.cli.certs", "certificates for the bus's mutual TLS: init a CA, issue client certificates"),
+    "warmup": ("amrd.cli.warmup", "compile every numba kernel into the cache (once, at install)"),
 }
 
 

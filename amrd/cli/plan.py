@@ -75,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
                               heuristic=args.heuristic or pc.heuristic, ray_count=pc.ray_count,
                               ray_length_cells=pc.ray_length_cells, smooth=not args.no_smooth and pc.smooth,
                               spacing_m=spacing, goal_snap_radius_m=snap, clearance_margin_m=margin)
+        from ..warmup import announce_first_run, groups
+
+        announce_first_run("amrd plan", groups("planner"), lambda t: print(t, file=sys.stderr, flush=True))
         planner.warm_up()
     except ValueError as exc:
         return _fail(str(exc))

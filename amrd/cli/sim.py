@@ -147,6 +147,18 @@ def build_config(args: argparse.Namespace):
     return config
 
 
+def _say_stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _compile_first(config) -> None:
+    """Compile (first run) or load every kernel the sim config's services use, before the daemon
+    starts, so a cold cache is announced instead of minutes of silence."""
+    from ..warmup import GROUPS, announce_first_run
+
+    announce_first_run("amrd sim", GROUPS, _say_stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     from ..config import ConfigError
     from ..maps.io import MapError
@@ -163,6 +175,7 @@ def run(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         print(f"amrd sim: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    _compile_first(config)
     if args.mapping:
         from ..experiment.mapping import mapping_main
 

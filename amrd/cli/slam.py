@@ -30,6 +30,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"amrd slam: {exc}", file=sys.stderr)
         return 2
 
+    from ..warmup import announce_first_run, groups
+
+    if not args.quiet:
+        announce_first_run("amrd slam", groups("scan matcher"), lambda t: print(t, file=sys.stderr, flush=True))
+
     def progress(i, m):
         if not args.quiet and i % 500 == 0:
             print(f"scan {i}: pose ({m.pose[0]:.2f}, {m.pose[1]:.2f}, {m.pose[2]:.2f}) {m.status}, "

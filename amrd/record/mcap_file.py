@@ -1,0 +1,276 @@
+"""Bus recordings in MCAP: the writer (bus payloads in, one MCAP file out) and the reader.
+
+One file carries two kinds of channel:
+
+* a **raw channel** per bus topic (its relative topic, e.g. ``scan``, ``health/amcl``):
+  ``message_encoding`` ``msgpack``, no schema (msgpack is self-describing, and amrd's payloads
+  name their own schema in ``_s``), channel metadata ``amrd.key`` (the full key expression).
+  Each message is the payload exactly as it crossed the bus, ``log_time`` when the recorder
+  received it and ``publish_time`` the message's own ``stamp`` (the publisher's clock) when it has
+  one. Replay reads these.
+* the **ROS 2 views** (``/scan``, ``/map``, ``/tf``, ...; see ``ros2.py``): schema encoding
+  ``ros2msg``, message encoding ``cdr``, for tools without amrd.
+
+Chunks are compressed (zstd or lz4) and indexed; the summary (statistics, chunk and message
+indexes) is written on ``close()``. Chunks are also closed every ``chunk_period_s``, so a
+recorder killed at any moment leaves a file whose complete chunks ``read_bus_messages`` still
+reads (the index and summary are then missing, and it reads the file sequentially).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO, Iterator
+
+from ..messages import DecodeError, decode_any
+from . import ros2
+
+RAW_ENCODING = "msgpack"
+METADATA_NAME = "amrd"
+COMPRESSIONS = ("zstd", "lz4", "none")
+
+
+class RecordingError(RuntimeError):
+    """A recording cannot be written or read (the text says which file and why)."""
+
+
+@dataclass
+class RecorderStats:
+    messages: int = 0  # bus messages written (raw channels)
+    ros_messages: int = 0  # ROS 2 view messages written
+    decode_errors: int = 0  # payloads recorded raw but with no view (not a valid amrd message)
+    conversion_errors: int = 0
+    bytes_in: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+    last_error: str = ""
+
+
+def _compression(name: str) -> Any:
+    from mcap.writer import CompressionType
+
+    try:
+        return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[name]
+    except KeyError:
+        raise RecordingError(f"unknown compression {name!r}; one of {', '.join(COMPRESSIONS)}") from None
+
+
+class McapRecorder:
+    """Writes bus payloads (and their ROS 2 views) to one MCAP file.
+
+    ``write(topic, payload, log_time_ns)`` is synchronous and costs the views' conversion; the
+    caller decides on which thread. An ``OSError`` while writing (a full disk) propagates once as
+    ``RecordingError`` naming the file; the recorder is then closed and refuses further writes.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd", chunk_size_bytes: int = 1 << 20,
+                 chunk_period_s: float = 1.0, ros_views: bool = True, laser_mount: tuple[float, float, float] | None = None,
+                 metadata: dict[str, str] | None = None) -> None:
+        from mcap.writer import Writer
+
+        self.path = Path(path)
+        self.ros_views = ros_views
+        self.laser_mount = laser_mount
+        self.chunk_period_s = float(chunk_period_s)
+        self.stats = RecorderStats()
+        self._raw_channels: dict[str, int] = {}
+        self._ros_channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._static_tf_written = False
+        self._closed = False
+        self._last_flush = time.monotonic()
+        try:
+            self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise RecordingError(f"cannot create {self.path}: {exc.strerror or exc}") from None
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size_bytes, compression=_compression(compression))
+            self._writer.start(profile="ros2", library="amrd")
+            if metadata:
+                self._writer.add_metadata(METADATA_NAME, {str(k): str(v) for k, v in metadata.items()})
+        except OSError as exc:
+            self._fail(exc)
+        except RecordingError:
+            self._file.close()
+            raise
+
+    # --- writing -----------------------------------------------------------------------------
+    def write(self, topic: str, payload: bytes, log_time_ns: int | None = None) -> None:
+        if self._closed:
+            raise RecordingError(f"{self.path}: the recording is closed")
+        log_time_ns = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        msg = None
+        try:
+            msg = decode_any(payload)
+        except DecodeError as exc:
+            self.stats.decode_errors += 1
+            self.stats.last_error = f"{topic}: {exc}"
+        publish_ns = log_time_ns
+        stamp = getattr(msg, "stamp", None)
+        if isinstance(stamp, float) and math.isfinite(stamp) and stamp >= 0:
+            publish_ns = int(round(stamp * 1e9))
+        try:
+            ch = self._raw_channels.get(topic)
+            if ch is None:
+                ch = self._writer.register_channel(topic=topic, message_encoding=RAW_ENCODING, schema_id=0,
+                                                   metadata={"amrd.key": topic})
+                self._raw_channels[topic] = ch
+            self._writer.add_message(ch, log_time=log_time_ns, data=payload, publish_time=publish_ns)
+            self.stats.messages += 1
+            self.stats.bytes_in += len(payload)
+            self.stats.per_topic[topic] = self.stats.per_topic.get(topic, 0) + 1
+            if self.ros_views and msg is not None:
+                self._write_views(topic, msg, log_time_ns, publish_ns)
+            now = time.monotonic()
+            if now - self._last_flush >= self.chunk_period_s:
+                self.flush()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _write_views(self, topic: str, msg: Any, log_time_ns: int, publish_ns: int) -> None:
+        try:
+            views = ros2.ros_views(topic, msg)
+            if views and self.laser_mount is not None and not self._static_tf_written:
+                views.append(ros2.laser_mount_tf(getattr(msg, "stamp", 0.0), *self.laser_mount))
+                self._static_tf_written = True
+            encoded = [(v, ros2.serialize(v.msg)) for v in views]
+        except Exception as exc:  # a conversion bug must not stop the raw recording
+            self.stats.conversion_errors += 1
+            self.stats.last_error = f"{topic}: ROS 2 view failed: {type(exc).__name__}: {exc}"
+            return
+        for view, data in encoded:
+            ch = self._ros_channels.get(view.topic)
+            if ch is None:
+                sid = self._schemas.get(view.typename)
+                if sid is None:
+                    sid = self._writer.register_schema(view.typename, "ros2msg", ros2.msgdef(view.typename).encode())
+                    self._schemas[view.typename] = sid
+                ch = self._writer.register_channel(topic=view.topic, message_encoding="cdr", schema_id=sid)
+                self._ros_channels[view.topic] = ch
+            self._writer.add_message(ch, log_time=log_time_ns, data=data, publish_time=publish_ns)
+            self.stats.ros_messages += 1
+
+    def flush(self) -> None:
+        """End the chunk in progress and push it to the file (readable if the process dies now)."""
+        if self._closed:
+            return
+        try:
+            self._writer.flush()
+        except OSError as exc:
+            self._fail(exc)
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Write the summary (statistics, indexes) and the footer; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+            self._file.close()
+        except OSError as exc:
+            self._closed = False
+            self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        self._closed = True
+        try:
+            self._file.close()
+        except OSError:
+            pass
+        what = "the disk is full" if exc.errno == 28 else (exc.strerror or str(exc))
+        raise RecordingError(f"cannot write {self.path}: {what}; the file keeps what was written before") from None
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def size_bytes(self) -> int:
+        try:
+            return self._file.tell()
+        except (OSError, ValueError):
+            return 0
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+# --- reading ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BusRecord:
+    topic: str
+    payload: bytes
+    log_time_ns: int
+    publish_time_ns: int
+
+
+@dataclass
+class ReadReport:
+    """What ``read_bus_messages`` found: complete or cut short (the recorder was killed)."""
+
+    complete: bool = True
+    problem: str = ""
+
+
+def read_bus_messages(path: str | os.PathLike[str], topics: list[str] | None = None, start_ns: int | None = None,
+                      end_ns: int | None = None, report: ReadReport | None = None) -> Iterator[BusRecord]:
+    """The raw bus messages of a recording in log-time order, optionally only ``topics`` (exact
+    relative topics) within [start_ns, end_ns). A file without its summary (a killed recorder) is
+    read sequentially up to its last complete chunk; ``report`` then says where it stopped."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader, SeekingReader
+
+    report = report if report is not None else ReadReport()
+    path = Path(path)
+    try:
+        f = open(path, "rb")  # noqa: SIM115
+    except OSError as exc:
+        raise RecordingError(f"cannot open {path}: {exc.strerror or exc}") from None
+    with f:
+        try:
+            reader: Any = SeekingReader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise McapError("no summary")
+        except Exception:  # noqa: BLE001 - anything short of a full summary: read sequentially
+            f.seek(0)
+            reader = NonSeekingReader(f)
+            report.complete = False
+        want = set(topics) if topics else None
+
+        def accept(channel: Any) -> bool:
+            return channel.message_encoding == RAW_ENCODING and (want is None or channel.topic in want)
+
+        try:
+            for _schema, channel, message in reader.iter_messages(start_time=start_ns, end_time=end_ns, log_time_order=True):
+                if accept(channel):
+                    yield BusRecord(channel.topic, bytes(message.data), message.log_time, message.publish_time)
+        except (McapError, EOFError, ValueError, struct_error()) as exc:
+            if report.complete:
+                raise RecordingError(f"{path}: damaged recording: {type(exc).__name__}: {exc}") from None
+            report.problem = f"the file ends inside a record ({type(exc).__name__}: {exc}): read up to the last complete chunk"
+
+
+def struct_error() -> type[Exception]:
+    import struct
+
+    return struct.error
+
+
+def recording_topics(path: str | os.PathLike[str]) -> dict[str, int]:
+    """Message count per raw channel, from the summary (a complete file) or by reading it."""
+    counts: dict[str, int] = {}
+    for rec in read_bus_messages(path):
+        counts[rec.topic] = counts.get(rec.topic, 0) + 1
+    return counts
+
+
+__all__ = ["BusRecord", "McapRecorder", "ReadReport", "RecorderStats", "RecordingError", "read_bus_messages",
+           "recording_topics", "COMPRESSIONS", "RAW_ENCODING"]
+

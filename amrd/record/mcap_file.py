@@ -82,6 +82,8 @@ class McapRecorder:
         self._static_tf_written = False
         self._closed = False
         self._last_flush = time.monotonic()
+        if ros_views:
+            ros2.warm_up()
         try:
             self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as exc:
@@ -248,7 +250,10 @@ def read_bus_messages(path: str | os.PathLike[str], topics: list[str] | None = N
             return channel.message_encoding == RAW_ENCODING and (want is None or channel.topic in want)
 
         try:
-            for _schema, channel, message in reader.iter_messages(start_time=start_ns, end_time=end_ns, log_time_order=True):
+            # a file without summary is read in file order (the recorder writes in arrival order):
+            # sorting would read to the end first, and a cut-off file would yield nothing
+            for _schema, channel, message in reader.iter_messages(start_time=start_ns, end_time=end_ns,
+                                                                  log_time_order=report.complete):
                 if accept(channel):
                     yield BusRecord(channel.topic, bytes(message.data), message.log_time, message.publish_time)
         except (McapError, EOFError, ValueError, struct_error()) as exc:

@@ -39,6 +39,15 @@ def msgdef(typename: str) -> str:
     return typestore().generate_msgdef(typename, ros_version=2)[0]
 
 
+def warm_up() -> None:
+    """Load the type store and build every view once (seconds of imports and code generation
+    that must not stall the first recorded messages)."""
+    for typename in TYPENAMES:
+        msgdef(typename)
+    for msg in (tf_message(transform_stamped(0.0, "a", "b", 0.0, 0.0, 0.0)),):
+        serialize(msg)
+
+
 def serialize(msg: Any) -> bytes:
     return bytes(typestore().serialize_cdr(msg, msg.__msgtype__))
 
@@ -245,6 +254,11 @@ CONVERSIONS: dict[str, tuple[type, Converter]] = {
     "tf/map_odom": (t.Transform, _map_odom),
     "tracker/target": (t.TrackerTarget, _one("/tracker/target", "geometry_msgs/msg/PointStamped", point_stamped)),
 }
+
+
+TYPENAMES = ("sensor_msgs/msg/LaserScan", "nav_msgs/msg/OccupancyGrid", "nav_msgs/msg/Path", "nav_msgs/msg/Odometry",
+             "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseArray", "tf2_msgs/msg/TFMessage",
+             "geometry_msgs/msg/PointStamped", "diagnostic_msgs/msg/DiagnosticArray")
 
 
 def ros_views(topic: str, msg: Any) -> list[RosMessage]:

@@ -1,0 +1,349 @@
+"""MCAP recordings: the ROS 2 views read back by `mcap` (with mcap-ros2-support) and `rosbags`,
+the raw channels byte for byte, and `amrd record` as a process (clean stop, SIGKILL, full disk,
+bad topic patterns) against a real zenoh bus."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amrd.bus import Bus
+from amrd.config import config_from_dict
+from amrd.messages import types as t
+from amrd.record import ros2
+from amrd.record.mcap_file import McapRecorder, ReadReport, read_bus_messages
+from conftest import free_tcp_port, stop_process
+
+
+def _scan(stamp: float, n: int = 800, seed: int = 0) -> t.LaserScan:
+    rng = np.random.default_rng(seed)
+    angle = np.sort(rng.uniform(-math.pi, math.pi, n)).astype(np.float32)
+    return t.LaserScan(stamp=stamp, angle=angle, range=rng.uniform(0.3, 6.0, n).astype(np.float32),
+                       quality=np.full(n, 188, np.uint8), time_offset=np.linspace(0, 0.06, n).astype(np.float32),
+                       scan_time=0.066)
+
+
+def sample_messages(stamp0: float = 1000.0) -> list[tuple[str, object]]:
+    grid = np.full((40, 60), -1, np.int8)
+    grid[10:20, 5:50] = 0
+    grid[15, 7] = 100
+    cov = np.diag([0.01, 0.02, 0.003])
+    cov[0, 1] = cov[1, 0] = 0.004
+    out: list[tuple[str, object]] = [
+        ("map", t.OccupancyGridMsg(stamp=stamp0, resolution=0.05, origin_x=-1.0, origin_y=-2.0, origin_yaw=0.3, data=grid, name="room")),
+        ("path", t.Path(stamp=stamp0, points=np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]), goal_id=3, goal_theta=0.5)),
+        ("amcl/particles", t.ParticleCloud(stamp=stamp0, poses=np.array([[0.1, 0.2, 0.3], [1, 2, -3]], np.float32),
+                                           weights=np.array([0.5, 0.5], np.float32))),
+        ("health/amcl", t.Health(stamp=stamp0, service="amcl", state="degraded", last_error="not localized", counters={"updates": 4})),
+        ("cmd/wheels", t.WheelCommand(stamp=stamp0, dc_right=20.0, dc_left=-18.0)),
+    ]
+    for i in range(20):
+        s = stamp0 + i / 15
+        out.append(("scan", _scan(s, seed=i)))
+        out.append(("odom", t.Pose(stamp=s, frame_id="odom", x=0.1 * i, y=0.0, theta=0.01 * i, covariance=cov)))
+        out.append(("tf/map_odom", t.Transform(stamp=s, parent="map", child="odom", x=0.5, y=0.2, theta=0.1)))
+        out.append(("amcl/pose", t.Pose(stamp=s, frame_id="map", x=0.6 + 0.1 * i, y=0.2, theta=0.1, covariance=cov)))
+        out.append(("tracker/target", t.TrackerTarget(stamp=s, x=1.0, y=1.0, index=1, final=False)))
+    return out
+
+
+def write_samples(path: Path, **kw) -> tuple[list[tuple[str, object]], McapRecorder]:
+    msgs = sample_messages()
+    with McapRecorder(path, laser_mount=(0.1, 0.0, 0.0), **kw) as rec:
+        for i, (topic, m) in enumerate(msgs):
+            rec.write(topic, m.encode(), 1_700_000_000_000_000_000 + i * 1_000_000)
+    return msgs, rec
+
+
+ROS_TYPES = {"/scan": "sensor_msgs/msg/LaserScan", "/map": "nav_msgs/msg/OccupancyGrid", "/path": "nav_msgs/msg/Path",
+             "/odom": "nav_msgs/msg/Odometry", "/amcl_pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
+             "/particlecloud": "geometry_msgs/msg/PoseArray", "/tf": "tf2_msgs/msg/TFMessage",
+             "/tf_static": "tf2_msgs/msg/TFMessage", "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+             "/tracker/target": "geometry_msgs/msg/PointStamped"}
+
+
+def mcap_decoded(path: Path) -> dict[str, list]:
+    """Every ROS 2 channel decoded by mcap-ros2-support (from the schema in the file alone)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding == "cdr":
+                assert schema.encoding == "ros2msg" and schema.name == ROS_TYPES[channel.topic]
+        f.seek(0)
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, decoded in reader.iter_decoded_messages(
+                topics=list(ROS_TYPES)):
+            out.setdefault(channel.topic, []).append((message, decoded))
+    return out
+
+
+def rosbags_decoded(path: Path) -> dict[str, list]:
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    out: dict[str, list] = {}
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        conns = [c for c in reader.connections if c.topic.startswith("/")]
+        assert {c.topic: c.msgtype for c in conns} == {k: v for k, v in ROS_TYPES.items() if k in {c.topic for c in conns}}
+        for conn, stamp, raw in reader.messages(connections=conns):
+            out.setdefault(conn.topic, []).append((stamp, reader.deserialize(raw, conn.msgtype)))
+    return out
+
+
+def test_every_ros_view_decodes_in_mcap_and_rosbags_with_ros_conventions(tmp_path):
+    path = tmp_path / "views.mcap"
+    msgs, rec = write_samples(path)
+    assert rec.stats.conversion_errors == 0 and rec.stats.decode_errors == 0
+    by_mcap = mcap_decoded(path)
+    by_rosbags = rosbags_decoded(path)
+    assert set(by_mcap) == set(ROS_TYPES) == set(by_rosbags)
+    counts = {k: len(v) for k, v in by_mcap.items()}
+    assert counts == {k: len(v) for k, v in by_rosbags.items()}
+    assert counts["/scan"] == 20 and counts["/odom"] == 20 and counts["/tf"] == 40 and counts["/tf_static"] == 1
+    # timestamps increase along each channel
+    for topic, items in by_rosbags.items():
+        stamps = [s for s, _ in items]
+        assert stamps == sorted(stamps), topic
+
+    # LaserScan: evenly spaced beams over (-pi, pi]; every measured point is in its nearest bin
+    scan_in = msgs[5][1]
+    ls = by_rosbags["/scan"][0][1]
+    assert ls.header.frame_id == "laser" and ls.header.stamp.sec == 1000 and ls.header.stamp.nanosec == 0
+    n = len(ls.ranges)
+    assert math.isclose(ls.angle_increment * n, 2 * math.pi, rel_tol=1e-6)
+    assert ls.angle_min > -math.pi and math.isclose(ls.angle_max, math.pi, abs_tol=1e-5)
+    assert n >= len(scan_in.angle)
+    bins = np.rint((scan_in.angle.astype(np.float64) - ls.angle_min) / ls.angle_increment).astype(int) % n
+    for b, r in zip(bins, scan_in.range):
+        assert ls.ranges[b] <= r + 1e-6  # the point, or a nearer one sharing the bin
+    hit = np.zeros(n, bool)
+    hit[bins] = True
+    assert np.isinf(ls.ranges[~hit]).all() and np.isfinite(ls.ranges[hit]).all()
+    assert math.isclose(ls.scan_time, 0.066, rel_tol=1e-6)
+
+    # OccupancyGrid: same layout (row 0 at the origin), origin with its yaw as a quaternion
+    g_in = msgs[0][1]
+    og = by_mcap["/map"][0][1]
+    assert (og.info.width, og.info.height) == (60, 40) and math.isclose(og.info.resolution, 0.05, rel_tol=1e-6)  # float32 in ROS
+    assert np.array_equal(np.asarray(og.data, np.int8).reshape(40, 60), g_in.data)
+    assert math.isclose(2 * math.atan2(og.info.origin.orientation.z, og.info.origin.orientation.w), 0.3)
+    assert (og.info.origin.position.x, og.info.origin.position.y) == (-1.0, -2.0)
+
+    # Odometry / PoseWithCovarianceStamped: (x, y, yaw) at indices 0, 1, 5 of the 6x6 covariance
+    od = by_rosbags["/odom"][3][1]
+    assert od.header.frame_id == "odom" and od.child_frame_id == "base_link"
+    cov = np.asarray(od.pose.covariance).reshape(6, 6)
+    assert cov[0, 0] == 0.01 and cov[1, 1] == 0.02 and cov[5, 5] == 0.003 and cov[0, 1] == 0.004 and cov[2, 2] == 0
+    assert math.isclose(2 * math.atan2(od.pose.pose.orientation.z, od.pose.pose.orientation.w), 0.03)
+    ap = by_rosbags["/amcl_pose"][0][1]
+    assert ap.header.frame_id == "map" and math.isclose(ap.pose.pose.position.x, 0.6)
+
+    # TF tree map -> odom -> base_link -> laser
+    edges = set()
+    for _, m in by_rosbags["/tf"] + by_rosbags["/tf_static"]:
+        for tr in m.transforms:
+            edges.add((tr.header.frame_id, tr.child_frame_id))
+    assert edges == {("map", "odom"), ("odom", "base_link"), ("base_link", "laser")}
+    laser = by_rosbags["/tf_static"][0][1].transforms[0].transform.translation
+    assert (laser.x, laser.y) == (0.1, 0.0)
+
+    # Path: a pose per point, heading along the segments, the goal heading at the end
+    p = by_mcap["/path"][0][1]
+    assert [(q.pose.position.x, q.pose.position.y) for q in p.poses] == [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0)]
+    yaws = [2 * math.atan2(q.pose.orientation.z, q.pose.orientation.w) for q in p.poses]
+    assert np.allclose(yaws, [0.0, math.pi / 2, 0.5])
+    pa = by_rosbags["/particlecloud"][0][1]
+    assert len(pa.poses) == 2 and math.isclose(pa.poses[1].position.y, 2.0)
+    diag = by_rosbags["/diagnostics"][0][1].status[0]
+    assert diag.name == "amrd/amcl" and diag.level == 1 and diag.message == "not localized"
+    assert {kv.key: kv.value for kv in diag.values}["updates"] == "4"
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_raw_channels_keep_every_payload_byte_for_byte_with_an_index_and_summary(tmp_path, compression):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "raw.mcap"
+    msgs, _ = write_samples(path, compression=compression)
+    got = list(read_bus_messages(path))
+    assert [(r.topic, r.payload) for r in got] == [(topic, m.encode()) for topic, m in msgs]
+    assert all(r.publish_time_ns == round(m.stamp * 1e9) for r, (_, m) in zip(got, msgs))
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.chunk_indexes and summary.statistics.message_count > len(msgs)
+        assert {ci.compression for ci in summary.chunk_indexes} == {compression}
+        raw = [c for c in summary.channels.values() if c.message_encoding == "msgpack"]
+        assert {c.topic for c in raw} == {topic for topic, _ in msgs} and all(c.schema_id == 0 for c in raw)
+    only = list(read_bus_messages(path, topics=["odom"]))
+    assert len(only) == 20 and {r.topic for r in only} == {"odom"}
+
+
+def test_a_payload_that_is_not_an_amrd_message_is_kept_raw_without_a_view(tmp_path):
+    path = tmp_path / "junk.mcap"
+    with McapRecorder(path) as rec:
+        rec.write("scan", b"\x93\x01\x02", 5)
+        rec.write("scan", _scan(3.0).encode(), 6)
+    assert rec.stats.decode_errors == 1 and "scan" in rec.stats.last_error
+    assert [r.payload for r in read_bus_messages(path)][0] == b"\x93\x01\x02"
+    assert len(rosbags_decoded(path)["/scan"]) == 1
+
+
+def test_a_missing_folder_is_a_clear_error(tmp_path):
+    from amrd.record.mcap_file import RecordingError
+
+    with pytest.raises(RecordingError, match="cannot create .*nowhere"):
+        McapRecorder(tmp_path / "nowhere" / "x.mcap")
+
+
+# --- amrd record as a process --------------------------------------------------------------------
+def _recorder(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--out", str(out), *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def per_topic(items) -> dict[str, list[bytes]]:
+    """Payloads by topic in arrival order (zenoh orders the samples of one key, not across keys)."""
+    out: dict[str, list[bytes]] = {}
+    for topic, payload in items:
+        out.setdefault(topic, []).append(payload)
+    return out
+
+
+def _wait_ready(p: subprocess.Popen, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = p.stderr.readline()
+        if "recording" in line:
+            return
+        if not line and p.poll() is not None:
+            raise AssertionError(f"recorder exited {p.returncode}: {p.stderr.read()}")
+    raise AssertionError("recorder never said it was recording")
+
+
+@contextlib.asynccontextmanager
+async def publisher_bus():
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
+    try:
+        yield endpoint, bus
+    finally:
+        bus.close()
+
+
+async def _publish(bus: Bus, n: int, period_s: float) -> list[tuple[str, bytes]]:
+    sent = []
+    for i in range(n):
+        for topic, m in (("scan", _scan(100.0 + i * period_s, n=300, seed=i)),
+                         ("odom", t.Pose(stamp=100.0 + i * period_s, frame_id="odom", x=0.01 * i, y=0.0, theta=0.0)),
+                         ("health/lidar", t.Health(stamp=100.0 + i * period_s, service="lidar", state="running"))):
+            payload = m.encode()
+            bus.publish_bytes(topic, payload)
+            sent.append((topic, payload))
+        await asyncio.sleep(period_s)
+    return sent
+
+
+@pytest.mark.timeout(60)
+async def test_amrd_record_stops_cleanly_on_sigint_with_every_message_of_the_bus(tmp_path):
+    out = tmp_path / "rec.mcap"
+    async with publisher_bus() as (endpoint, bus):
+        p = _recorder(endpoint, out, "--topics", "scan", "odom", "health/*")
+        try:
+            await asyncio.to_thread(_wait_ready, p)
+            await asyncio.sleep(0.5)  # the subscription reaches the peer
+            sent = await _publish(bus, 40, 0.02)
+            await asyncio.sleep(0.5)
+            p.send_signal(signal.SIGINT)
+            _, err = await asyncio.to_thread(p.communicate, timeout=20)
+        finally:
+            stop_process(p, 5)
+    assert p.returncode == 0, err
+    assert "120 messages" in err and "dropped 0" in err
+    got = [(r.topic, r.payload) for r in read_bus_messages(out)]
+    assert per_topic(got) == per_topic(sent)
+    report = ReadReport()
+    list(read_bus_messages(out, report=report))
+    assert report.complete
+    assert {k: len(v) for k, v in rosbags_decoded(out).items()} == {"/scan": 40, "/odom": 40, "/tf": 40,
+                                                                     "/tf_static": 1, "/diagnostics": 40}
+
+
+@pytest.mark.timeout(60)
+async def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp_path):
+    out = tmp_path / "killed.mcap"
+    async with publisher_bus() as (endpoint, bus):
+        p = _recorder(endpoint, out, "--topics", "scan", "odom", "health/*", "--chunk-period-s", "0.2")
+        try:
+            await asyncio.to_thread(_wait_ready, p)
+            await asyncio.sleep(0.5)
+            sent = await _publish(bus, 60, 0.02)
+            # a chunk is closed every 0.2 s: wait until the file holds all (a loaded machine
+            # may take a while), then kill
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                await asyncio.sleep(0.3)
+                if sum(1 for _ in read_bus_messages(out, report=ReadReport())) >= len(sent):
+                    break
+            p.send_signal(signal.SIGKILL)
+            p.wait(timeout=10)
+        finally:
+            stop_process(p, 5)
+    report = ReadReport()
+    got = [(r.topic, r.payload) for r in read_bus_messages(out, report=report)]
+    assert not report.complete  # no summary: it was killed
+    assert per_topic(got) == per_topic(sent)  # every chunk closed before the kill is there, byte for byte
+    # the ecosystem's sequential reader reads it too
+    from mcap.reader import NonSeekingReader
+
+    with open(out, "rb") as f:
+        n = 0
+        with contextlib.suppress(Exception):
+            for _ in NonSeekingReader(f).iter_messages(log_time_order=False):
+                n += 1
+    assert n >= len(sent)
+
+
+@pytest.mark.timeout(60)
+async def test_a_full_disk_stops_the_recorder_with_a_clear_error(tmp_path):
+    if not Path("/dev/full").exists():
+        pytest.skip("no /dev/full here")
+    async with publisher_bus() as (endpoint, bus):
+        p = _recorder(endpoint, Path("/dev/full"), "--topics", "scan", "--chunk-period-s", "0.2")
+        try:
+            await asyncio.to_thread(_wait_ready, p)
+            await asyncio.sleep(0.3)
+            pub = asyncio.ensure_future(_publish(bus, 100, 0.02))
+            code = await asyncio.to_thread(p.wait, 20)
+            pub.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await pub
+            err = p.stderr.read()
+        finally:
+            stop_process(p, 5)
+    assert code == 1 and "disk is full" in err, err
+
+
+def test_bad_topic_patterns_and_no_daemon_are_refused(tmp_path):
+    out = tmp_path / "x.mcap"
+    for pattern, what in (("scna", "matches no amrd topic"), ("sc*an", "not a zenoh key expression"), ("/scan", "relative key")):
+        p = subprocess.run([sys.executable, "-m", "amrd", "record", "--topics", pattern, "--out", str(out)],
+                           capture_output=True, text=True, timeout=30)
+        assert p.returncode == 2 and what in p.stderr, p.stderr
+    p = subprocess.run([sys.executable, "-m", "amrd", "record", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}",
+                        "--out", str(out)], capture_output=True, text=True, timeout=30)
+    assert p.returncode == 1 and "cannot reach" in p.stderr, p.stderr
+    assert not out.exists()

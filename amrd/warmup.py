@@ -58,6 +58,12 @@ def _warm_up_sim_world() -> None:
     physics.warm_up()
     RayCaster(grid).scan((1.0, 1.0, 0.0), np.linspace(-math.pi, math.pi, 8, endpoint=False), 1.0)
     lidar_emulator_warm_up()
+    # scenario obstacles (a disc and a box): their kernels run only when a scenario has shapes
+    from .sim.obstacles import BOX, DISC, cast_shapes, footprint_shape_distances
+
+    shapes = np.array([[DISC, 2.0, 1.0, 0.0, 0.2, 0.2], [BOX, 1.0, 2.0, 0.3, 0.2, 0.1]])
+    cast_shapes(np.ones(4), np.ones(4), np.linspace(-math.pi, math.pi, 4, endpoint=False), shapes, np.full(4, 5.0))
+    footprint_shape_distances((1.0, 1.0, 0.0), 0.2, 0.2, 0.15, shapes)
 
 
 GROUPS: tuple[KernelGroup, ...] = (
@@ -67,7 +73,8 @@ GROUPS: tuple[KernelGroup, ...] = (
     KernelGroup("AMCL", ("amrd.amcl.kernels", "amrd.amcl.filter", "amrd.maps.distance"), "amrd.amcl.filter:warm_up"),
     KernelGroup("planner", ("amrd.planning.search", "amrd.planning.inflation", "amrd.maps.distance"),
                 "amrd.planning.planner:warm_up_kernels"),
-    KernelGroup("simulated world", ("amrd.sim.physics", "amrd.sim.raycast", "amrd.sim.lidar_emulator", "amrd.protocol.rplidar"),
+    KernelGroup("simulated world", ("amrd.sim.physics", "amrd.sim.raycast", "amrd.sim.obstacles", "amrd.sim.lidar_emulator",
+                                    "amrd.protocol.rplidar"),
                 "amrd.warmup:_warm_up_sim_world"),
 )
 GROUPS_BY_NAME = {g.name: g for g in GROUPS}

@@ -12,6 +12,15 @@ later services depend on earlier ones (the sim world creates the pseudo-terminal
 MCU drivers open). They stop in reverse order, so the motor path (i2c_writer, last) sends its zero
 duty cycles while everything upstream still exists. A service whose first start fails does not
 hold the others back: it is restarted with backoff in the background.
+
+Safe state: a *critical* service (``Service.critical``, overridden by ``supervisor.critical``)
+that ends up ``failed`` stops the motors -- the arbiter's latched stop (``cmd/stop``
+``engage``) when the arbiter runs, otherwise the motor stage itself is stopped (its ``stop()``
+writes zero duty cycles and clears the enables), and when the motor stage is what failed, the
+MCU's own DC watchdog stops the wheels after ``mcu.firmware.command_timeout_s``. The daemon's
+state becomes ``degraded`` (status reply, ``health/daemon``, systemd ``STATUS=``) and, with
+``systemd.stop_watchdog_on_critical_failure``, the WATCHDOG=1 pings stop so that systemd
+restarts the daemon. READY=1 is sent only once every critical service runs.
 """
 
 from __future__ import annotations
@@ -90,6 +99,11 @@ class Daemon:
         self._stopped = False
         self._start_lock = asyncio.Lock()
         self._last_summary = ""
+        self.failed_critical: list[str] = []  # critical services that failed, in order
+        self.motor_stop = ""  # how the safe state stopped the motors
+        self._ready_sent = False
+        self._watchdog_task: asyncio.Task[None] | None = None
+        self._safe_tasks: set[asyncio.Task[None]] = set()
 
     # --- public API -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -104,7 +118,8 @@ class Daemon:
             _log.info("bus open", mode=self.bus.mode, listen=self.bus.listen, connect=self.bus.connect, prefix=self.bus.prefix)
             self._status_q = self.bus.declare_queryable("status", self._handle_status, owner=DAEMON_HEALTH_NAME)
             loop = asyncio.get_running_loop()
-            self._tasks.append(loop.create_task(self.notifier.run_watchdog(), name="sd-watchdog"))
+            self._watchdog_task = loop.create_task(self.notifier.run_watchdog(), name="sd-watchdog")
+            self._tasks.append(self._watchdog_task)
             self._tasks.append(loop.create_task(self._publish_health_forever(), name="health"))
             for name in self.config.services:
                 if self._stop_event.is_set():
@@ -126,14 +141,15 @@ class Daemon:
             if self._stop_event.is_set():  # SIGTERM while starting: no READY=1, stop() follows
                 _log.info("start interrupted by a stop request", started=list(self.runners))
                 return
-            self.state = "running"
-            summary = self._summary()
-            self._last_summary = summary
+            if self.state == "starting":
+                self.state = "running"
             failed = [n for n, r in self.runners.items() if r.state not in ("running", "degraded", "stopped")]
-            # Every start() returned (numba kernels are warm): now systemd may consider us up.
-            self.notifier.ready(status=summary)
+            # Every start() returned (numba kernels are warm): now systemd may consider us up,
+            # unless a critical service is not running yet (then READY=1 waits for it).
+            self._ready_if_critical_run()
             self._publish_health()
-            _log.info("daemon ready", services=list(self.runners), not_running=failed, robot_id=self.config.robot_id)
+            _log.info("daemon started", services=list(self.runners), not_running=failed, robot_id=self.config.robot_id,
+                      ready=self._ready_sent, waiting_for=self._critical_not_running())
 
     async def wait(self) -> None:
         await self._stop_event.wait()
@@ -168,9 +184,9 @@ class Daemon:
                 except Exception:  # one service's failure to stop must not keep the others running
                     _log.exception("stopping a service failed", service=name)
                 _log.info("service stopped", service=name, state=runner.state, took_s=round(time.monotonic() - t0, 3))
-            for t in self._tasks:
+            for t in self._tasks + list(self._safe_tasks):
                 t.cancel()
-            await asyncio.gather(*self._tasks, return_exceptions=True)
+            await asyncio.gather(*self._tasks, *self._safe_tasks, return_exceptions=True)
             self._tasks.clear()
             if self.bus is not None and not self.bus.closed:
                 try:
@@ -218,6 +234,8 @@ class Daemon:
         for topic, st in self.bus.topic_stats().items():
             if st["last_error"]:
                 last = f"{topic}: {st['last_error']}"
+        if self.failed_critical:
+            counters["degraded_reason"] = f"critical {', '.join(self.failed_critical)} failed; {self.motor_stop or 'stopping the motors'}"
         return {"state": self.state, "restarts": 0, "last_error": last, "counters": counters}
 
     # --- internals ------------------------------------------------------------------------
@@ -237,12 +255,84 @@ class Daemon:
                 svc.error = _err
                 return svc
 
-        return ServiceRunner(name, factory, ctx, scope, self.config.supervisor, on_state=self._publish_one)
+        runner = ServiceRunner(name, factory, ctx, scope, self.config.supervisor, on_state=self._publish_one)
+        runner.critical = bool(getattr(factory, "critical", True))  # type: ignore[attr-defined]
+        return runner
 
     def _publish_one(self, runner: ServiceRunner) -> None:
         """A state change (crash, restart, failed) is published at once, not at the next period."""
         if self.bus is not None and not self.bus.closed:
             self.bus.publish(f"health/{runner.name}", runner.health_message(self.clock.now()))
+        if self._stopped or self._stop_event.is_set():
+            return
+        if runner.state == "failed" and self.is_critical(runner.name) and runner.name not in self.failed_critical:
+            task = asyncio.get_running_loop().create_task(self._enter_safe_state(runner), name=f"safe-state:{runner.name}")
+            self._safe_tasks.add(task)
+            task.add_done_callback(self._safe_tasks.discard)
+        elif runner.state == "running" and self.state in ("running", "degraded"):
+            self._ready_if_critical_run()
+
+    # --- safe state -----------------------------------------------------------------------
+    def is_critical(self, name: str) -> bool:
+        override = self.config.supervisor.critical.get(name)
+        if override is not None:
+            return override
+        runner = self.runners.get(name)
+        return bool(getattr(runner, "critical", True)) if runner is not None else True
+
+    def _critical_not_running(self) -> list[str]:
+        return [n for n, r in self.runners.items() if self.is_critical(n) and r.state not in ("running", "degraded", "stopped")]
+
+    def _ready_if_critical_run(self) -> None:
+        if self._ready_sent or self.state not in ("running", "degraded"):
+            return
+        waiting = self._critical_not_running()
+        summary = self._summary()
+        self._last_summary = summary
+        if waiting:
+            self.notifier.status(f"{summary}; READY waits for critical {', '.join(waiting)}")
+            return
+        self._ready_sent = True
+        self.notifier.ready(status=summary)
+        _log.info("daemon ready", robot_id=self.config.robot_id)
+
+    async def _enter_safe_state(self, runner: ServiceRunner) -> None:
+        name = runner.name
+        self.failed_critical.append(name)
+        self.state = "degraded"
+        reason = f"critical service {name} failed: {runner.last_error or 'no error recorded'}"
+        _log.error("safe state: stopping the motors", reason=reason)
+        how = await self._stop_motors(name, reason)
+        self.motor_stop = how
+        if self.config.systemd.stop_watchdog_on_critical_failure and self._watchdog_task is not None:
+            self._watchdog_task.cancel()  # systemd's WatchdogSec= then restarts the daemon
+        summary = self._summary()
+        self._last_summary = summary
+        self.notifier.status(summary)
+        self._publish_health()
+        _log.error("safe state", reason=reason, motors=how,
+                   watchdog="stopped" if self.config.systemd.stop_watchdog_on_critical_failure else "fed")
+
+    async def _stop_motors(self, failed: str, reason: str) -> str:
+        """Stop the wheels by the highest stage that still works; says which."""
+        assert self.bus is not None
+        arbiter = self.runners.get("arbiter")
+        if arbiter is not None and failed != "arbiter" and arbiter.state in ("running", "degraded"):
+            try:
+                reply = await self.bus.query("cmd/stop", {"op": "engage", "reason": reason}, timeout=1.0)
+                if reply.get("ok"):
+                    return "arbiter stop engaged"
+                _log.error("the arbiter refused the stop", reply=reply)
+            except BusError as exc:
+                _log.error("cannot engage the arbiter's stop", error=str(exc))
+        writer = self.runners.get("i2c_writer")
+        if writer is not None and failed != "i2c_writer" and writer.state in ("running", "degraded", "restarting", "starting"):
+            await writer.stop()  # its stop() writes zero duty cycles and clears the enables
+            return "i2c_writer stopped (zero duty cycles)"
+        if writer is None and arbiter is None:
+            return "no motor stage in this daemon"
+        timeout = self.config.mcu.firmware.command_timeout_s
+        return f"motor path down: the MCU's DC watchdog stops the wheels within {timeout:g} s"
 
     def _publish_health(self) -> None:
         if self.bus is None or self.bus.closed:
@@ -262,6 +352,8 @@ class Daemon:
         not_running = [f"{n} {r.state}" for n, r in self.runners.items() if r.state not in ("running", "degraded", "stopped")]
         degraded = [n for n, r in self.runners.items() if r.health_dict()["state"] == "degraded"]
         line = f"running {len(self.runners) - len(not_running)}/{len(self.runners)} services"
+        if self.failed_critical:
+            line = f"degraded: critical {', '.join(self.failed_critical)} failed, {self.motor_stop or 'stopping the motors'}; " + line
         if not_running:
             line += f"; {', '.join(not_running)}"
         if degraded:
@@ -274,7 +366,7 @@ class Daemon:
             await asyncio.sleep(period)
             try:
                 self._publish_health()
-                if self.state == "running":
+                if self.state in ("running", "degraded") and self._ready_sent:
                     summary = self._summary()
                     if summary != self._last_summary:
                         self._last_summary = summary

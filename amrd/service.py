@@ -70,6 +70,11 @@ class Service:
     """Base class. Subclasses set ``kind`` (the registry name) and override the coroutines."""
 
     kind: ClassVar[str] = ""
+    # A critical service that ends up ``failed`` puts the daemon in its safe state (motors
+    # stopped, state ``degraded``); READY=1 waits until every critical service runs. Services
+    # whose loss cannot make motion unsafe (a recorder, a test helper) set this False;
+    # ``supervisor.critical`` in the config overrides it per service.
+    critical: ClassVar[bool] = True
 
     def __init__(self, ctx: ServiceContext) -> None:
         self.ctx = ctx

@@ -63,8 +63,10 @@ class SupervisorConfig(Section):
     health_period_s: float = Field(1.0, gt=0, description="period of health/<name> publications (s)")
     start_timeout_s: float = Field(60.0, gt=0, description="time allowed for one service's start(), numba warm-up included (s); longer counts as a crash")
     stop_timeout_s: float = Field(3.0, gt=0, description="time allowed for one service's stop() (s)")
+    critical: dict[str, bool] = Field(default_factory=dict, description="service name -> critical or not, overriding the service's own declaration (a failed critical service stops the motors)")
 
 
 class SystemdConfig(Section):
     notify: bool = Field(True, description="send READY/WATCHDOG/STOPPING/STATUS when NOTIFY_SOCKET is set (systemd Type=notify)")
     watchdog: bool = Field(True, description="send WATCHDOG=1 from the event loop at half of WATCHDOG_USEC when systemd asks for it")
+    stop_watchdog_on_critical_failure: bool = Field(True, description="a failed critical service also stops the WATCHDOG=1 pings, so systemd restarts the daemon (after the motors were stopped)")

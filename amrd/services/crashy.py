@@ -36,6 +36,7 @@ def _setting(extras: dict[str, Any], key: str, env: str, default: str) -> str:
 
 class CrashyService(Service):
     kind = "crashy"
+    critical = False  # a test helper; tests make it critical with supervisor.critical: {crashy: true}
 
     async def start(self) -> None:
         extras = self.ctx.extras

@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: sim test bench experiment venv clean
+.PHONY: sim test bench lint experiment venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -25,6 +25,12 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[test,bench]'
 	$(BIN)/python -m bench
+
+# ruff (pyflakes, pycodestyle, isort, bugbear, pyupgrade, async rules) on the tree, mypy on amrd/
+lint: $(STAMP)
+	$(BIN)/python -m pip install -q -e '.[test,lint]'
+	$(BIN)/ruff check amrd tests bench
+	$(BIN)/mypy
 
 # The seed's final test (chapter 6) for T = 0.15, 0.25, 0.35, 0.45 m: report in ./experiment
 experiment: $(STAMP)

@@ -58,9 +58,9 @@ class ServiceContext:
     """What a service gets from the daemon."""
 
     name: str
-    config: "AmrdConfig"
-    bus: "Bus"
-    clock: "Clock"
+    config: AmrdConfig
+    bus: Bus
+    clock: Clock
     log: Any  # structlog BoundLogger bound with service=<name>
     health: HealthCounters
     extras: dict[str, Any] = dataclasses.field(default_factory=dict)  # e.g. sim handles (I2C target)

@@ -26,7 +26,8 @@ import collections
 import math
 import time
 import traceback
-from typing import Any, Callable, Coroutine
+from collections.abc import Callable, Coroutine
+from typing import Any
 
 import numpy as np
 import structlog
@@ -60,7 +61,7 @@ def _plain_counter(value: Any) -> Any:
 class ServiceRunner:
     def __init__(self, name: str, factory: Callable[[ServiceContext], Service], ctx: ServiceContext,
                  scope: BusScope, config: SupervisorConfig,
-                 on_state: Callable[["ServiceRunner"], None] | None = None) -> None:
+                 on_state: Callable[[ServiceRunner], None] | None = None) -> None:
         self.name = name
         self.on_state = on_state  # called on every state change (the daemon publishes health at once)
         self.factory = factory

@@ -91,7 +91,7 @@ def bench_update(grid, field, n, repeat, rng):
     odom = (0.0, 0.0, 0.0)
     amcl.update(odom, ranges, bearings)
     times = []
-    for k in range(repeat):
+    for _k in range(repeat):
         odom = (odom[0] + 0.02 * math.cos(odom[2]), odom[1] + 0.02 * math.sin(odom[2]), odom[2] + 0.005)
         t0 = time.perf_counter()
         res = amcl.update(odom, ranges, bearings)
@@ -113,7 +113,7 @@ def bench_update(grid, field, n, repeat, rng):
     weights = np.full(n, 1.0 / n)
     step = odometry_increment((0.0, 0.0, 0.0), (0.02, 0.0, 0.005))
     np_times = []
-    for k in range(max(10, repeat // 5)):
+    for _k in range(max(10, repeat // 5)):
         t0 = time.perf_counter()
         poses, weights, _ = _numpy_update(poses, weights, step, ex, ey, field, cfg, rng)
         np_times.append(time.perf_counter() - t0)

@@ -27,7 +27,7 @@ def _stream(checksum: bool, rounds: int, corrupt: float = 0.0, seed: int = 1) ->
     logic = McuLogic(McuParams())
     rng = random.Random(seed)
     out = bytearray()
-    for k in range(rounds):
+    for _k in range(rounds):
         logic.loc = [rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(-3.1, 3.1)]
         logic.wheel_omega = (rng.uniform(-14, 14), rng.uniform(-14, 14))
         for msg_id in FRAME_SPECS:

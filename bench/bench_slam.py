@@ -126,7 +126,7 @@ def main() -> int:
               f"15 Hz budget used: {100 * p90 / (1000 / 15):.1f} % at p90")
     print(f"  with hector_mapping's map update gate ({HECTOR_GATE['map_update_distance_m']} m / "
           f"{HECTOR_GATE['map_update_angle_rad']} rad), as the hector figures were measured:")
-    for beams, what, scans in cases:
+    for beams, _what, scans in cases:
         if beams not in HECTOR_MS:
             continue
         t_all, t_match, t_upd, _base, m, _runs = time_scans(scans, **HECTOR_GATE)

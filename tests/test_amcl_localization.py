@@ -17,18 +17,18 @@ import pytest
 
 from amrd.amcl import Amcl, LikelihoodField, warm_up
 from amrd.amcl import kernels as K
-from amrd.sim.synthetic import (
-    DriftingOdometry,
-    NoisyLidar,
-    drive_route,
-    pose_errors,
-)
 from amrd.config.amcl import AmclConfig
 from amrd.experiment.metrics import inside_ellipses
 from amrd.maps import distance as D
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
 from amrd.sim.raycast import RayCaster
+from amrd.sim.synthetic import (
+    DriftingOdometry,
+    NoisyLidar,
+    drive_route,
+    pose_errors,
+)
 
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
 MOUNT = (0.10, 0.0, 0.0)  # config.robot.laser default

@@ -14,7 +14,6 @@ import pytest
 import structlog
 
 from amrd.amcl import TOO_OLD, WAIT, AmclError, OdomBuffer
-from amrd.sim.synthetic import DriftingOdometry, NoisyLidar, drive_route
 from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.geometry import compose
@@ -30,6 +29,7 @@ from amrd.messages.types import (
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.amcl import AmclService, parse_initial_pose
 from amrd.sim.raycast import RayCaster
+from amrd.sim.synthetic import DriftingOdometry, NoisyLidar, drive_route
 
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
 DEFAULT_COV = np.diag([0.0625, 0.0625, 0.04])

@@ -9,8 +9,16 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from amrd.config import AmrdConfig
-from amrd.control import (ControlError, body_speeds, control_command, duty_cycles, heading_error, seed_heading_error,
-                          wheel_speed_from_duty_cycle, wheel_speeds)
+from amrd.control import (
+    ControlError,
+    body_speeds,
+    control_command,
+    duty_cycles,
+    heading_error,
+    seed_heading_error,
+    wheel_speed_from_duty_cycle,
+    wheel_speeds,
+)
 from amrd.geometry import wrap_angle
 
 R, D, M, Q, DCMIN, DCMAX = 0.08, 0.39, 37.299, 9.855, 15.0, 50.0

@@ -73,7 +73,7 @@ async def wait_msg(sub, pred, timeout=5.0, what="message"):
             raise AssertionError(f"timed out waiting for {what}")
         try:
             m = await sub.get(timeout=remaining)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise AssertionError(f"timed out waiting for {what}") from None
         if pred(m):
             return m

@@ -324,7 +324,7 @@ async def test_no_message_lost_when_timeouts_race_deliveries(pair):
         while len(got) < n and time.monotonic() < t_end:
             try:
                 got.append((await sub.get(timeout=0.0005 * (1 + len(got) % 4))).x)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 timeouts += 1
     finally:
         sender.join(10)

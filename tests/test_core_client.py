@@ -17,7 +17,6 @@ from amrd.config import AmrdConfig, BusConfig
 from amrd.log import configure_logging, get_logger
 from amrd.messages import KeyboardCommand, LaserScan, Pose
 
-
 STATUS_SERVICES: dict = {}
 
 

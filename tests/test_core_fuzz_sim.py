@@ -14,9 +14,10 @@ import time
 from pathlib import Path
 
 import msgpack
-from conftest import stop_process
 
 from amrd.bus import Bus, BusError
+
+from conftest import stop_process
 
 REPO = Path(__file__).resolve().parent.parent
 PER_TOPIC = 30

@@ -16,7 +16,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from amrd.bus import Bus
 
 from conftest import stop_process
@@ -130,7 +129,7 @@ async def test_random_bytes_on_every_subscribed_topic(tmp_path, endpoint):
             for s in subs:
                 # a wildcard subscription is hit on a concrete key it matches
                 topic = s["topic"].replace("**", "fuzz/deep").replace("*", "fuzz")
-                for i in range(per_topic):
+                for _i in range(per_topic):
                     client.publish_bytes(topic, rng.randbytes(rng.randint(0, 300)))
             t_end = time.monotonic() + 10
             while True:

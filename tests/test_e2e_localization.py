@@ -15,6 +15,7 @@ from amrd.config import load_config
 from amrd.geometry import compose
 from amrd.sim.world import resolve_data_path
 from amrd.slam.matcher import ScanMatcher
+
 from sim_support import driver_scans_of_world
 
 

@@ -14,7 +14,6 @@ from amrd.experiment import report as R
 from amrd.experiment.runner import ExperimentOptions, load_base_config, run_config, run_once
 
 
-
 @pytest.mark.timeout(120)
 async def test_one_threshold_reaches_the_goal_without_collision(tmp_path):
     T = 0.45

@@ -14,7 +14,6 @@ from amrd.experiment.runner import load_base_config
 from amrd.maps.io import load_map
 
 
-
 @pytest.mark.parametrize("route", [MP.SEED_ROOM_ROUTE, MP.SHORT_ROUTE])
 def test_route_clears_every_obstacle_of_the_true_map(route):
     """The robot turns in place on the route, so every route point keeps the footprint's

@@ -4,8 +4,8 @@ bus with seeded faults."""
 import errno
 
 import pytest
-
 import smbus2
+
 from amrd.config import config_from_dict
 from amrd.drivers.i2c import I2CError, SimulatedI2CBus, SMBus2I2CBus, make_i2c_bus
 

@@ -419,7 +419,8 @@ def test_defence_parameters_come_from_the_config_and_are_validated():
 # --- tuning ramp ---------------------------------------------------------------------------------
 
 
-def run_ramp_through_mcu(target, start=(0.0, 0.0, 0.0), params=McuParams(), margin=0.9):
+def run_ramp_through_mcu(target, start=(0.0, 0.0, 0.0), params=None, margin=0.9):
+    params = params if params is not None else McuParams()
     mcu = McuLogic(params)
     mcu.loc = list(start)
     steps = tuning_ramp(target, params.linear_threshold_m, params.angular_threshold_rad, margin, start=start, resolution=I2C_SEED.resolution)

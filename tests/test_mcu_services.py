@@ -153,7 +153,7 @@ async def wait_for(cond, timeout=10.0, what="condition"):
 
     try:
         await asyncio.wait_for(poll(), timeout)
-    except asyncio.TimeoutError:
+    except TimeoutError:
         raise AssertionError(f"timed out waiting for {what}") from None
 
 

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from amrd.maps import OccupancyGrid
-from amrd.planning import GridPlanner
-from amrd.planning import search
+from amrd.planning import GridPlanner, search
 
 SQ2 = math.sqrt(2.0)
 

@@ -40,7 +40,7 @@ class EmulatorThread:
             self._ready.set()
             await self._stop.wait()
 
-    def __enter__(self) -> "EmulatorThread":
+    def __enter__(self) -> EmulatorThread:
         self._thread.start()
         assert self._ready.wait(5), "emulator did not start"
         return self

@@ -13,11 +13,16 @@ import numpy as np
 import pytest
 
 from amrd.clock import Clock
-from amrd.drivers.rplidar import LidarHealthError, LidarModeError, RevolutionAssembler, RPLidarDriver, device_to_laser_angle
+from amrd.drivers.rplidar import (
+    LidarHealthError,
+    LidarModeError,
+    RevolutionAssembler,
+    RPLidarDriver,
+    device_to_laser_angle,
+)
 from amrd.protocol import rplidar as P
 
 from test_rplidar_support import fast_lidar_config, fast_sim_config, noise_sigma_m, room_source, running_emulator
-
 
 # --- revolution assembly (pure) ----------------------------------------------------------
 

@@ -118,7 +118,7 @@ async def _silence(port, seconds: float) -> bytes:
     while (left := end - time.monotonic()) > 0:
         try:
             buf += await asyncio.wait_for(port.read(4096), timeout=left)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             break
     return buf
 

@@ -14,13 +14,6 @@ import time
 
 import numpy as np
 import structlog
-from test_rplidar_support import (
-    fast_lidar_config,
-    fast_sim_config,
-    noise_sigma_m,
-    room_source,
-    running_emulator,
-)
 
 from amrd.bus import Bus
 from amrd.clock import Clock
@@ -31,6 +24,14 @@ from amrd.messages import LaserScan
 from amrd.protocol import rplidar as P
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.lidar import LidarService
+
+from test_rplidar_support import (
+    fast_lidar_config,
+    fast_sim_config,
+    noise_sigma_m,
+    room_source,
+    running_emulator,
+)
 
 
 def _config(endpoint: str, port: str, **lidar):

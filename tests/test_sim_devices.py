@@ -13,6 +13,7 @@ from amrd.drivers.rplidar import RPLidarDriver
 from amrd.geometry import compose
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
+
 from sim_support import driver_scans_of_world
 
 

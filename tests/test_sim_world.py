@@ -113,7 +113,7 @@ def test_driving_into_the_central_obstacle_is_stopped_and_counted():
     world.teleport((0.7, 1.5, 0.0))  # facing the central obstacle's left face at x = 1.5
     world.mcu = FixedDutyCycles(30.0, 30.0)
     assert world.clearance() == pytest.approx(1.5 - 0.7 - 0.38, abs=1e-9)
-    for k in range(1, 301):
+    for _k in range(1, 301):
         world.advance_to(world.time + 0.01)
     assert world.physics.collision_events == 1
     assert world.state.x + 0.38 <= 1.5 and world.clearance() < 0.01

@@ -107,7 +107,7 @@ async def _capture(args: argparse.Namespace) -> int:
         desc = await link.start_scan(mode)
         loop = asyncio.get_running_loop()
         end = loop.time() + args.seconds
-        with open(args.out, "wb") as fh:
+        with open(args.out, "wb") as fh:  # noqa: ASYNC230 - small appends to a local file while the link streams
             # the descriptor exactly as received, then every byte as it arrives
             first = desc.encode() + link.take_buffered()
             fh.write(first)
@@ -115,7 +115,7 @@ async def _capture(args: argparse.Namespace) -> int:
             while (left := end - loop.time()) > 0:
                 try:
                     data = await asyncio.wait_for(link.port.read(8192), timeout=left)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     break
                 fh.write(data)
                 total += len(data)

@@ -85,7 +85,7 @@ async def monitor(args: argparse.Namespace, out=sys.stdout) -> int:
                     return 0
                 try:
                     data = await asyncio.wait_for(port.read(4096), timeout)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     return 0
                 now = time.time()
                 for f in decoder.feed(data):

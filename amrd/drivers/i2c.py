@@ -23,7 +23,8 @@ from __future__ import annotations
 import abc
 import random
 import time
-from typing import Any, Callable, Protocol
+from collections.abc import Callable
+from typing import Any, Protocol
 
 
 class I2CError(OSError):
@@ -81,7 +82,7 @@ class I2CBus(abc.ABC):
     def is_open(self) -> bool:
         return not self._closed
 
-    def __enter__(self) -> "I2CBus":
+    def __enter__(self) -> I2CBus:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -152,7 +153,7 @@ class SimulatedI2CBus(I2CBus):
         self.corrupted_writes = 0
 
     @classmethod
-    def from_sim_config(cls, sim_mcu: Any, seed: int, clock: Callable[[], float]) -> "SimulatedI2CBus":
+    def from_sim_config(cls, sim_mcu: Any, seed: int, clock: Callable[[], float]) -> SimulatedI2CBus:
         """From ``config.sim.mcu`` (i2c_corruption_prob, i2c_drop_prob, i2c_latency_s)."""
         return cls(sim_mcu.i2c_corruption_prob, sim_mcu.i2c_drop_prob, sim_mcu.i2c_latency_s, seed=seed, clock=clock)
 

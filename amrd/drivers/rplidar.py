@@ -24,7 +24,8 @@ import asyncio
 import dataclasses
 import math
 import time
-from typing import AsyncIterator, Awaitable, Callable, Protocol, TypeVar
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -242,7 +243,7 @@ class RPLidarLink:
             raise LidarTimeout(f"{self.port.name}: no answer within {self.timeout_s:g} s")
         try:
             self._rx += await _within(self.port.read(4096), left)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise LidarTimeout(f"{self.port.name}: no answer within {self.timeout_s:g} s") from None
 
     def send(self, packet: bytes) -> None:
@@ -304,7 +305,7 @@ class RPLidarLink:
             return self.take_buffered()
         try:
             return await _within(self.port.read(8192), self.clock.clock_to_wall(timeout_s))
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise LidarTimeout(f"{self.port.name}: no scan data for {timeout_s:g} s") from None
 
     async def flush(self, settle_s: float) -> None:
@@ -333,7 +334,7 @@ class RPLidarLink:
                 break
             try:
                 drained += await _within(self.port.read(4096), left)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 break
         self.port.reset_input()
         return bytes(drained)
@@ -483,7 +484,7 @@ class RPLidarDriver:
                 link.send(P.encode_request(P.Cmd.STOP))
                 link.send(P.request_motor_pwm(0))
                 await _within(port.drain(), 0.5)
-            except (SerialClosed, OSError, asyncio.TimeoutError):
+            except (TimeoutError, SerialClosed, OSError):
                 pass
         port.close()
 

@@ -45,7 +45,7 @@ class PySerialPort:
         self._closed = False
 
     @classmethod
-    async def open(cls, port: str, baudrate: int, **kwargs) -> "PySerialPort":
+    async def open(cls, port: str, baudrate: int, **kwargs) -> PySerialPort:
         import serial
         import serial_asyncio_fast as serial_asyncio  # maintained drop-in of pyserial-asyncio
 

@@ -81,7 +81,7 @@ class RunRecord:
         return npz, js
 
     @classmethod
-    def load(cls, directory: str | os.PathLike[str], name: str) -> "RunRecord":
+    def load(cls, directory: str | os.PathLike[str], name: str) -> RunRecord:
         npz = os.path.join(directory, f"{name}.npz")
         js = os.path.join(directory, f"{name}.json")
         try:

@@ -16,7 +16,8 @@ from __future__ import annotations
 import csv
 import math
 import os
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 

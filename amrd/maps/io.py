@@ -13,7 +13,6 @@ keep their previous map.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from pathlib import Path
 

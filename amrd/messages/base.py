@@ -31,7 +31,8 @@ import struct
 import threading
 import types
 import typing
-from typing import Any, ClassVar, TypeVar, get_args, get_origin, get_type_hints
+from collections.abc import Callable
+from typing import Any, ClassVar, TypeVar, dataclass_transform, get_args, get_origin, get_type_hints
 
 import msgpack
 import numpy as np
@@ -59,7 +60,7 @@ class NonFinite:
     """Marker: ``Annotated[float, NonFinite]`` lets a float field carry NaN/inf."""
 
 
-_REGISTRY: dict[str, type["Message"]] = {}
+_REGISTRY: dict[str, type[Message]] = {}
 # The compiled ``from_wire(obj)`` of every declared class, by schema and by class.
 _DECODER_BY_SCHEMA: dict[str, Any] = {}
 _DECODER_BY_CLASS: dict[type, Any] = {}
@@ -74,9 +75,9 @@ class _FieldSpec:
     kind: str  # float, int, bool, str, bytes, array, message, any, list, dict
     optional: bool
     array: Array | None = None
-    msg_type: type["Message"] | None = None
+    msg_type: type[Message] | None = None
     finite: bool = True
-    elem: "_FieldSpec | None" = None
+    elem: _FieldSpec | None = None
     has_default: bool = False
 
 
@@ -750,8 +751,10 @@ def _compile_codec(cls: type[Message]) -> tuple[Any, Any, Any, Any, str]:
 
 
 
-def message(schema: str, version: int = 1):
-    """Class decorator: make a dataclass message registered under ``schema``/``version``."""
+@dataclass_transform(kw_only_default=True)
+def message(schema: str, version: int = 1) -> Callable[[type[M]], type[M]]:
+    """Class decorator: make a dataclass message registered under ``schema``/``version``
+    (``dataclass_transform`` tells type checkers about the generated keyword-only ``__init__``)."""
 
     def wrap(cls: type[M]) -> type[M]:
         if schema in _REGISTRY and _REGISTRY[schema].__qualname__ != cls.__qualname__:

@@ -28,7 +28,6 @@ import math
 from dataclasses import dataclass
 
 from ..geometry import wrap_angle
-
 from .fixedpoint import FixedPointError, FloatCodec, i2c_codec
 
 MCU_I2C_ADDRESS = 0x08

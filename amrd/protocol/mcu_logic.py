@@ -72,8 +72,9 @@ Pure: no I/O, no asyncio.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 from ..geometry import wrap_angle
 from .fixedpoint import UART_SEED
@@ -152,7 +153,7 @@ class McuParams:
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
 
     @classmethod
-    def from_config(cls, config: "AmrdConfig") -> "McuParams":
+    def from_config(cls, config: AmrdConfig) -> McuParams:
         m, r, c, fw = config.mcu, config.robot, config.controller, config.mcu.firmware
         return cls(
             linear_threshold_m=m.outlier.linear_threshold_m,

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import struct
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 from numba import njit
@@ -124,14 +124,14 @@ class StreamType(enum.Enum):
         return _SAMPLES_PER_PACKET[self]
 
     @classmethod
-    def from_answer_type(cls, ans_type: int) -> "StreamType":
+    def from_answer_type(cls, ans_type: int) -> StreamType:
         for s in cls:
             if s.value == ans_type:
                 return s
         raise RPLidarProtocolError(f"answer type 0x{ans_type:02X} is not a measurement stream this decoder supports (0x81, 0x82, 0x84, 0x85)")
 
     @classmethod
-    def from_name(cls, name: str) -> "StreamType":
+    def from_name(cls, name: str) -> StreamType:
         try:
             return cls[name.upper()]
         except KeyError:
@@ -325,7 +325,7 @@ class Descriptor:
         return bytes(SYNC_DESCRIPTOR) + struct.pack("<IB", self.length | (self.send_mode << 30), self.data_type)
 
     @classmethod
-    def decode(cls, data: bytes) -> "Descriptor":
+    def decode(cls, data: bytes) -> Descriptor:
         if len(data) != DESCRIPTOR_SIZE:
             raise RPLidarProtocolError(f"descriptor must be {DESCRIPTOR_SIZE} bytes, got {len(data)}")
         if data[0] != 0xA5 or data[1] != 0x5A:
@@ -388,7 +388,7 @@ class DeviceInfo:
         return _single(AnsType.DEVINFO, self.encode_payload())
 
     @classmethod
-    def decode_payload(cls, data: bytes) -> "DeviceInfo":
+    def decode_payload(cls, data: bytes) -> DeviceInfo:
         if len(data) != cls.PAYLOAD_SIZE:
             raise RPLidarProtocolError(f"GET_INFO payload must be 20 bytes, got {len(data)}")
         return cls(data[0], data[2], data[1], data[3], bytes(data[4:20]))
@@ -408,7 +408,7 @@ class HealthInfo:
         return _single(AnsType.HEALTH, self.encode_payload())
 
     @classmethod
-    def decode_payload(cls, data: bytes) -> "HealthInfo":
+    def decode_payload(cls, data: bytes) -> HealthInfo:
         if len(data) != 3:
             raise RPLidarProtocolError(f"GET_HEALTH payload must be 3 bytes, got {len(data)}")
         status, code = struct.unpack("<BH", data)  # error code is little-endian (§18.11)
@@ -429,7 +429,7 @@ class SampleRate:
         return _single(AnsType.SAMPLERATE, struct.pack("<HH", self.standard_us, self.express_us))
 
     @classmethod
-    def decode_payload(cls, data: bytes) -> "SampleRate":
+    def decode_payload(cls, data: bytes) -> SampleRate:
         if len(data) != 4:
             raise RPLidarProtocolError(f"GET_SAMPLERATE payload must be 4 bytes, got {len(data)}")
         return cls(*struct.unpack("<HH", data))
@@ -568,11 +568,11 @@ class Measurements:
         return (self.angle_q6.astype(np.int64) << 8) // 90
 
     @classmethod
-    def empty(cls) -> "Measurements":
+    def empty(cls) -> Measurements:
         return cls(_EMPTY_I32, _EMPTY_I32, _EMPTY_U8, _EMPTY_BOOL)
 
     @classmethod
-    def concat(cls, parts: Iterable["Measurements"]) -> "Measurements":
+    def concat(cls, parts: Iterable[Measurements]) -> Measurements:
         parts = [p for p in parts if len(p)]
         if not parts:
             return cls.empty()

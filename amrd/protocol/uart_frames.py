@@ -32,8 +32,9 @@ Pure: no I/O.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 from .fixedpoint import UART_SEED, FixedPointError
 

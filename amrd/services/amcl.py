@@ -21,7 +21,6 @@ odom, scans_too_old, scans_replaced, maps, field_build_ms. Degraded while not lo
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 from typing import Any
 

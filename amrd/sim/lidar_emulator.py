@@ -46,7 +46,7 @@ import dataclasses
 import fcntl
 import math
 import struct
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
@@ -598,7 +598,7 @@ class LidarEmulator:
         try:  # asyncio.timeout, not wait_for: 3.11's wait_for can swallow a cancellation (gh-86296)
             async with asyncio.timeout(self.clock.clock_to_wall(dt)):
                 await self._wake.wait()
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
 
     async def run(self) -> None:

@@ -41,7 +41,8 @@ import random
 import signal
 import sys
 import threading
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 from ..clock import Clock
 from ..drivers.i2c import SimulatedI2CBus

@@ -128,7 +128,7 @@ class PtyDevice:
     def close(self) -> None:
         self.unplug()
 
-    def __enter__(self) -> "PtyDevice":
+    def __enter__(self) -> PtyDevice:
         return self
 
     def __exit__(self, *exc) -> None:

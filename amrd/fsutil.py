@@ -36,7 +36,7 @@ def _fsync_dir(folder: Path) -> None:
 
 @contextlib.contextmanager
 def atomic_writer(path: str | os.PathLike[str], mode: str = "wb", *, file_mode: int | None = None,
-                  encoding: str | None = None) -> Iterator[IO]:
+                  encoding: str | None = None, newline: str | None = None) -> Iterator[IO]:
     """``with atomic_writer(p) as fh: fh.write(...)``: ``p`` is replaced only if the block succeeds."""
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_writer mode must be 'w' or 'wb', got {mode!r}")
@@ -44,7 +44,8 @@ def atomic_writer(path: str | os.PathLike[str], mode: str = "wb", *, file_mode: 
     folder = dest.parent if str(dest.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=folder)
     try:
-        with os.fdopen(fd, mode, encoding=encoding if mode == "w" else None) as fh:
+        text = mode == "w"
+        with os.fdopen(fd, mode, encoding=encoding if text else None, newline=newline if text else None) as fh:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())

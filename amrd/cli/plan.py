@@ -131,4 +131,8 @@ def debug_image(mf, planner, res):
 
 
 def write_debug_image(path: str, mf, planner, res) -> None:
-    debug_image(mf, planner, res).save(path)
+    from amrd.fsutil import atomic_writer
+
+    ext = path.rsplit(".", 1)[-1].lower() if "." in path else "png"
+    with atomic_writer(path) as fh:
+        debug_image(mf, planner, res).save(fh, format={"jpg": "JPEG", "pgm": "PPM", "ppm": "PPM"}.get(ext, ext.upper()))

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ..fsutil import atomic_writer
 from ..messages import types as T
 
 #: the JSON schema of a saved run; bump when fields change meaning
@@ -74,9 +75,10 @@ class RunRecord:
         os.makedirs(directory, exist_ok=True)
         npz = os.path.join(directory, f"{name}.npz")
         js = os.path.join(directory, f"{name}.json")
-        np.savez_compressed(npz, **{k: getattr(self, k) for k in self._ARRAYS})
+        with atomic_writer(npz) as fh:
+            np.savez_compressed(fh, **{k: getattr(self, k) for k in self._ARRAYS})
         doc = {"version": RECORD_VERSION, "meta": self.meta, "figures": self.figures, "status": self.status}
-        with open(js, "w", encoding="utf-8") as fh:
+        with atomic_writer(js, "w", encoding="utf-8") as fh:
             json.dump(_jsonable(doc), fh, indent=1, allow_nan=True)
         return npz, js
 

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ..fsutil import atomic_write_text, atomic_writer
 from . import analysis as A
 from . import metrics as M
 from .recorder import RunRecord
@@ -70,7 +71,7 @@ def _fmt(v: Any, nd: int) -> str:
 
 
 def write_results_csv(path: str, rows: Sequence[dict[str, Any]], columns: Sequence[str] = A.RESULT_COLUMNS) -> None:
-    with open(path, "w", newline="", encoding="utf-8") as fh:
+    with atomic_writer(path, "w", encoding="utf-8", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(columns)
         for r in rows:
@@ -202,9 +203,8 @@ def write_table(out_dir: str, rows: Sequence[dict[str, Any]], *, title: str = ""
               "ellipse share: AMCL poses whose truth lies in their 95 % covariance ellipse (chi-square, 2 dof, 5.991)."]
     lines += [f"- {n}" for n in notes]
     lines += ["", KINDER_NOTE]
-    with open(md_path, "w", encoding="utf-8") as fh:
-        fh.write("\n".join(lines) + "\n")
-    with open(csv_path, "w", newline="", encoding="utf-8") as fh:
+    atomic_write_text(md_path, "\n".join(lines) + "\n")
+    with atomic_writer(csv_path, "w", encoding="utf-8", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(csv_head)
         w.writerows(csv_rows)
@@ -293,7 +293,8 @@ def plot_paths(path: str, rec: RunRecord, grid=None, *, zoom_margin_m: float = 0
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="best", fontsize=8)
         fig.tight_layout()
-        fig.savefig(path)
+        with atomic_writer(path) as fh:
+            fig.savefig(fh, format=os.path.splitext(path)[1].lstrip(".") or "png")
     finally:
         plt.close(fig)
     return path
@@ -322,7 +323,8 @@ def plot_errors(path: str, records: Sequence[RunRecord]) -> str:
         if axes[0, 0].get_legend_handles_labels()[0]:
             axes[0, 0].legend(fontsize=7, ncol=3, loc="upper left")
         fig.tight_layout()
-        fig.savefig(path)
+        with atomic_writer(path) as fh:
+            fig.savefig(fh, format=os.path.splitext(path)[1].lstrip(".") or "png")
     finally:
         plt.close(fig)
     return path

@@ -177,6 +177,8 @@ async def run_experiment(opts: ExperimentOptions, *, progress: Progress | None =
             cfg = run_config(base, opts, T, k, map_yaml=map_yaml)
             say(f"T={T:.2f} run {k}: starting (seed {cfg.sim.seed})")
             rec = await run_once(cfg, opts, T, k, progress=say)
+            # each run is on disk as soon as it finished: a crash later loses no finished run
+            rec.save(runs_dir, f"run_T{rec.meta['T_m']:.2f}_r{rec.meta['run']}")
             records.append(rec)
             say(f"T={T:.2f} run {k}: {rec.meta.get('reason')} ({rec.meta.get('wall_time_s', 0):.0f} s wall)")
     grid = load_map(resolve(map_yaml or base.map_server.map_file)).grid
@@ -185,7 +187,5 @@ async def run_experiment(opts: ExperimentOptions, *, progress: Progress | None =
     if knobs:
         notes.append("Honesty options: " + ", ".join(f"{k} = {v}" for k, v in knobs.items()))
     res = R.write_report(opts.out, records, grid=grid, title=title, notes=notes, plots=opts.plots)
-    for rec in records:
-        rec.save(runs_dir, f"run_T{rec.meta['T_m']:.2f}_r{rec.meta['run']}")
     res["records"] = records
     return res

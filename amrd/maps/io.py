@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..fsutil import atomic_write_text, atomic_writer
 from ..paths import resolve_data_path
 from ..validation import as_finite
 from .grid import OccupancyGrid
@@ -182,7 +183,10 @@ def save_map(grid: OccupancyGrid, yaml_path: str | os.PathLike[str], *, image_fo
     base = ypath[: -len(".yaml")]
     ipath = f"{base}.{image_format}"
     os.makedirs(os.path.dirname(os.path.abspath(ypath)), exist_ok=True)
-    Image.fromarray(image_from_grid(grid), mode="L").save(ipath)
+    # Image first, YAML last, each replaced whole (temp file, fsync, rename): a failed save
+    # (full disk, crash) leaves the previous pair loadable.
+    with atomic_writer(ipath) as fh:
+        Image.fromarray(image_from_grid(grid), mode="L").save(fh, format="PPM" if image_format == "pgm" else "PNG")
     x, y, yaw = grid.origin
     meta = (
         f"image: {os.path.basename(ipath)}\n"
@@ -190,8 +194,5 @@ def save_map(grid: OccupancyGrid, yaml_path: str | os.PathLike[str], *, image_fo
         f"origin: [{x:.6f}, {y:.6f}, {yaw:.6f}]\n"
         "negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\nmode: trinary\n"
     )
-    tmp = ypath + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(meta)
-    os.replace(tmp, ypath)
+    atomic_write_text(ypath, meta)
     return ypath

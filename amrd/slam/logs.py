@@ -32,6 +32,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
+from ..fsutil import atomic_writer
 from ..geometry import between
 
 RECORDING_MAGIC = b"AMRDLOG1"
@@ -215,7 +216,7 @@ def _parse_robotlaser1(p, lineno, tok) -> LogScan:
 def write_recording(path: str | os.PathLike[str], messages: Iterable) -> int:
     """Write LaserScan (and odom Pose) messages as an amrd recording; returns the frame count."""
     n = 0
-    with open(os.fspath(path), "wb") as fh:
+    with atomic_writer(path) as fh:
         fh.write(RECORDING_MAGIC)
         for msg in messages:
             payload = msg.encode()

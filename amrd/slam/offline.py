@@ -14,6 +14,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from ..fsutil import atomic_writer
 from .logs import LogScan, read_number_rows
 from ..config.slam import SlamConfig
 from .matcher import LOST, ScanMatcher
@@ -69,7 +70,7 @@ def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool 
 
 def write_trajectory(path: str | os.PathLike[str], stamps: np.ndarray, poses: np.ndarray) -> None:
     """One line per scan: ``timestamp x y theta``."""
-    with open(os.fspath(path), "w", encoding="utf-8") as fh:
+    with atomic_writer(path, "w", encoding="utf-8") as fh:
         for t, (x, y, th) in zip(stamps, poses):
             fh.write(f"{t:.6f} {x:.6f} {y:.6f} {th:.6f}\n")
 

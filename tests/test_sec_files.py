@@ -1,0 +1,63 @@
+"""Nothing lost on a crash or a full disk: files are replaced whole (temp file, fsync, rename).
+The full disk is real: the writing process runs with RLIMIT_FSIZE, so the kernel refuses the
+write (EFBIG) part-way through, as it would with ENOSPC."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from amrd.fsutil import atomic_write_bytes, atomic_writer
+from amrd.maps.io import load_map
+
+FULL_DISK_SAVE = textwrap.dedent('''
+    import resource, signal, sys
+    import numpy as np
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # a refused write raises EFBIG instead of killing us
+    from amrd.maps.grid import OccupancyGrid
+    from amrd.maps.io import save_map
+    path = sys.argv[1]
+    first = np.zeros((20, 30), np.int8); first[5, 7] = 100
+    save_map(OccupancyGrid(first, 0.05, (0.0, 0.0, 0.0)), path)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))   # the disk fills after 4 kB per file
+    rng = np.random.default_rng(0)
+    bigger = rng.choice(np.array([0, 100, -1], np.int8), size=(300, 400))
+    try:
+        save_map(OccupancyGrid(bigger, 0.05, (1.0, 2.0, 0.0)), path)
+    except OSError as exc:
+        print("refused", exc.errno)
+    else:
+        print("saved")
+''')
+
+
+@pytest.mark.parametrize("fmt", ["pgm", "png"])
+def test_a_map_resave_on_a_full_disk_leaves_the_previous_map_loadable(tmp_path, fmt):
+    path = tmp_path / "office.yaml"
+    script = FULL_DISK_SAVE.replace("save_map(OccupancyGrid(", f"save_map(image_format={fmt!r}, grid=OccupancyGrid(")
+    script = script.replace("(0.0, 0.0, 0.0)), path)", "(0.0, 0.0, 0.0)), yaml_path=path)").replace(
+        "(1.0, 2.0, 0.0)), path)", "(1.0, 2.0, 0.0)), yaml_path=path)")
+    r = subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[0] == "refused", r.stdout  # the write really failed
+    mf = load_map(path)
+    assert mf.grid.data.shape == (20, 30) and mf.grid.data[5, 7] == 100 and mf.grid.origin[:2] == (0.0, 0.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["office.yaml", f"office.{fmt}"])  # no temp file left
+
+
+def test_a_failed_write_keeps_the_old_file_and_a_good_one_replaces_it(tmp_path):
+    f = tmp_path / "runs.json"
+    atomic_write_bytes(f, b"old")
+    with pytest.raises(RuntimeError):
+        with atomic_writer(f) as fh:
+            fh.write(b"half of the new")
+            raise RuntimeError("crash in the middle")
+    assert f.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["runs.json"]
+    f.chmod(0o640)
+    with atomic_writer(f, "w", encoding="utf-8") as fh:
+        fh.write("new")
+    assert f.read_text() == "new" and (f.stat().st_mode & 0o777) == 0o640  # the mode is kept

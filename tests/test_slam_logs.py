@@ -13,7 +13,7 @@ from amrd.geometry import between, compose
 from amrd.maps import load_map
 from amrd.messages.types import LaserScan, Pose
 from amrd.slam.evaluation import read_relations, relation_errors
-from amrd.slam.logs import LogError, carmen_beam_angles, read_carmen, read_log, write_recording
+from amrd.slam.logs import CarmenLog, LogError, TimeOrdered, carmen_beam_angles, read_log, write_recording
 from amrd.slam.offline import read_trajectory
 
 REPO = Path(__file__).resolve().parent.parent
@@ -31,7 +31,7 @@ def test_carmen_flaser_conventions(tmp_path):
     p.write_text("# comment\nPARAM robot_width 0.5\nODOM 0 0 0 0 0 0 1.0 host 0\n"
                  + flaser(ranges, compose((1.0, 2.0, 0.5), (0.1, 0.0, 0.0)), (1.0, 2.0, 0.5), 1.5)
                  + flaser(ranges, compose((1.1, 2.0, 0.5), (0.1, 0.0, 0.0)), (1.1, 2.0, 0.5), 1.7))
-    scans = list(read_carmen(p))
+    scans = list(CarmenLog(p))
     assert len(scans) == 2
     s = scans[0]
     assert s.stamp == 1.5 and s.odom == (1.0, 2.0, 0.5)
@@ -52,7 +52,7 @@ def test_carmen_robotlaser1(tmp_path):
             % (n, " ".join(["2.0"] * (n - 1) + ["30.0"])))
     p = tmp_path / "r.log"
     p.write_text(line)
-    (s,) = list(read_carmen(p))
+    (s,) = list(CarmenLog(p))
     assert s.stamp == 12.5
     np.testing.assert_allclose(s.angles, -1.0 + 0.5 * np.arange(n))
     assert np.isinf(s.ranges[-1]) and s.odom == (0.0, 0.0, 0.3)
@@ -64,14 +64,13 @@ def test_carmen_robotlaser1(tmp_path):
     ("FLASER 3 1.0 2.0\n", "fields"),
     ("FLASER 2 1.0 abc 0 0 0 0 0 0 5.0 h 5.0\n", "'abc' is not a number"),
     ("FLASER 2 1.0 1.0 0 0 nan 0 0 0 5.0 h 5.0\n", "non-finite"),
-    ("FLASER 2 1.0 1.0 0 0 0 0 0 0 5.0 h 5.0\nFLASER 2 1.0 1.0 0 0 0 0 0 0 4.0 h 4.0\n", "back in time"),
     ("ROBOTLASER1 0 0 1 0.5 30 0 0 3 1 1\n", "truncated"),
 ])
 def test_carmen_errors_name_the_file_and_line(tmp_path, text, problem):
     p = tmp_path / "bad.clf"
     p.write_text("# header\n" + text)
     with pytest.raises(LogError, match=problem) as ei:
-        list(read_carmen(p))
+        list(CarmenLog(p))
     assert str(p) in str(ei.value)
     assert ei.value.where in ("2", "3")
     with pytest.raises(LogError, match="does not exist"):

@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
                   f"lost {m.lost_scans}", file=sys.stderr)
 
     try:
-        result = run_offline(read_log(args.log, args.max_range), cfg.slam, use_odom=args.use_odom,
+        scans = read_log(args.log, args.max_range, cfg.slam.log_reorder_window_s)
+        result = run_offline(scans, cfg.slam, use_odom=args.use_odom,
                              progress=progress, max_scans=args.max_scans,
                              laser_pose=(cfg.robot.laser.x_m, cfg.robot.laser.y_m, cfg.robot.laser.theta_rad))
     except (LogError, ValueError) as exc:
@@ -50,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
     write_trajectory(args.out, result.stamps, result.poses)
     m = result.matcher
     t = result.process_s * 1e3
+    print(f"log: {scans.scans} scans in time order; {scans.reordered} put back in order (window "
+          f"{scans.window_s:g} s), {scans.duplicates} exact duplicates dropped")
     print(f"{len(result.stamps)} scans -> {args.out}; lost {m.lost_scans} scans in {m.lost_events} events, "
           f"{m.recoveries} recoveries, {m.map_updates} map updates; per scan median {float(__import__('numpy').median(t)):.3f} ms")
     if args.map_out:

@@ -32,6 +32,7 @@ class SlamConfig(Section):
     nonholonomic_prediction: bool = Field(True, description="constant-velocity model of a differential drive: arcs, no sideways velocity (False: free 2-D velocity)")
     max_speed_mps: float = Field(1.5, gt=0.0, description="constant-velocity model: the speed estimate is clamped to this (m/s); a faster match is an error, not motion")
     max_turn_radps: float = Field(6.0, gt=0.0, description="constant-velocity model: the turn-rate estimate is clamped to this (rad/s)")
+    velocity_baseline_s: float = Field(0.06, ge=0.0, le=2.0, description="constant-velocity model: the velocity is measured over at least this long (the latest pose this far back, or the span is read as this long), so stamps a few ms apart (a real log's middleware bursts) cannot make a tiny time step of a normal increment")
     velocity_condition: float = Field(0.3, ge=0.0, le=1.0, description="constant-velocity model: along a translation direction whose Hessian eigenvalue ratio is below this, the match corrects the velocity only in proportion (0: always fully)")
     lost_remap_s: float = Field(3.0, ge=0.0, description="lost for this long (s): resume mapping from the best estimate (the robot has left the mapped area); 0 never")
     standstill_turn_check_rad: float = Field(0.1, ge=0.0, le=1.0, description="without odometry, from rest: a match that moved the robot more than standstill_jump_m is also tried from turns in place of +-this and twice this (rad); 0 disables")
@@ -51,6 +52,7 @@ class SlamConfig(Section):
     recovery_min_match_fraction: float = Field(0.6, ge=0.0, le=1.0, description="a recovery (a jump) is accepted only when at least this fraction of endpoints then lands on occupied cells")
     velocity_smoothing: float = Field(0.0, ge=0.0, lt=1.0, description="constant-velocity model: weight of the previous velocity estimate (0 = last increment only)")
     lost_velocity_decay: float = Field(0.9, ge=0.0, le=1.0, description="while lost, the constant-velocity model's velocity is multiplied by this every scan")
+    log_reorder_window_s: float = Field(1.0, ge=0.0, le=60.0, description="offline logs: a scan may be stamped up to this much earlier than scans before it in the file and is put back in its place (logs recorded through a middleware hold scans up to 0.6 s out of order); more is an error naming the line")
     recovery_max_points: int = Field(240, ge=10, le=100000, description="endpoints scored by the correlative search (every k-th is taken)")
 
     @model_validator(mode="after")

@@ -1,7 +1,16 @@
-"""Scan log readers: CARMEN logs (the public 2D SLAM benchmark format) and amrd recordings.
+"""Scan logs: one ``ScanSource`` per file format, and the time ordering real logs need.
 
-Both yield ``LogScan`` records in time order. Every reading error raises ``LogError`` naming the
-file and the line (CARMEN) or the frame offset (recordings).
+A ``ScanSource`` yields ``LogScan`` records in FILE order, each naming where it came from
+(``where``: the line of a CARMEN log, ``@offset`` of a recording frame). A new format (an MCAP
+recording, a ROS bag) is one subclass: ``sniff`` recognises the file by its first bytes, and
+``SCAN_SOURCES`` lists the classes ``open_scan_source`` tries in order. Every reading error
+raises ``LogError`` naming the file and the place.
+
+``TimeOrdered`` turns any source into stamp order: logs recorded through a middleware hold
+scans up to about a second out of order and exact duplicates. It reorders within a window
+(``slam.log_reorder_window_s``), drops exact duplicates (same stamp and readings), counts both,
+and refuses a record stamped earlier than a scan it has already handed on (``LogError`` naming
+that record). ``read_log`` = the source for a file, time-ordered.
 
 CARMEN (gzip or plain text, one message per line):
   ``ODOM x y theta tv rv accel ipc_ts host logger_ts``
@@ -23,12 +32,15 @@ that follow). ``write_recording`` writes this format; ``amrd lidar capture`` can
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import gzip
+import heapq
+import itertools
 import math
 import os
 import struct
-from typing import Iterable, Iterator
+from typing import ClassVar, Iterable, Iterator
 
 import numpy as np
 
@@ -56,6 +68,7 @@ class LogScan:
     odom: tuple[float, float, float] | None = None  # robot pose from the log's odometry
     laser_pose: tuple[float, float, float] | None = None  # base_link -> laser, when the log says
     time_offsets: np.ndarray | None = None
+    where: str = ""  # the record's place in its file (line number, or @byte offset)
 
 
 def _open_text(path: str):
@@ -135,37 +148,65 @@ def _no_return(ranges: np.ndarray, max_range: float | None) -> np.ndarray:
     return r
 
 
-def read_carmen(path: str | os.PathLike[str], max_range_m: float | None = None) -> Iterator[LogScan]:
-    """Yield the scans of a CARMEN log. ``max_range_m``: readings at or beyond it are "no
-    return" (FLASER lines do not carry the sensor's range; by default the largest reading seen
-    in the line, when >= 20 m, is taken as the sensor maximum)."""
-    p = os.fspath(path)
-    try:
-        fh = _open_text(p)
-    except FileNotFoundError:
-        raise LogError(p, "0", "log file does not exist") from None
-    except OSError as exc:
-        raise LogError(p, "0", f"cannot read: {exc.strerror}") from None
-    last_stamp = -math.inf
-    with fh:
+class ScanSource(abc.ABC):
+    """A log of laser scans, yielded in file order (``TimeOrdered`` sorts them)."""
+
+    #: short name for messages and ``--format`` style options
+    kind: ClassVar[str] = ""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+
+    @classmethod
+    @abc.abstractmethod
+    def sniff(cls, path: str, head: bytes) -> bool:
+        """Whether the file (its name, its first 16 bytes) is of this format."""
+
+    @abc.abstractmethod
+    def __iter__(self) -> Iterator[LogScan]:
+        """The scans in file order, each with ``where`` set; ``LogError`` on bad content."""
+
+
+class CarmenLog(ScanSource):
+    """A CARMEN log. ``max_range_m``: readings at or beyond it are "no return" (FLASER lines do
+    not carry the sensor's range; by default the largest reading seen in the line, when >= 20 m,
+    is taken as the sensor maximum)."""
+
+    kind = "carmen"
+
+    def __init__(self, path: str | os.PathLike[str], max_range_m: float | None = None) -> None:
+        super().__init__(path)
+        self.max_range_m = max_range_m
+
+    @classmethod
+    def sniff(cls, path: str, head: bytes) -> bool:
+        return True  # plain or gzip text: the fallback, tried last
+
+    def __iter__(self) -> Iterator[LogScan]:
+        p = self.path
         try:
-            for lineno, line in enumerate(fh, 1):
-                tok = line.split()
-                if not tok or tok[0].startswith("#"):
-                    continue
-                kind = tok[0]
-                if kind == "FLASER":
-                    scan = _parse_flaser(p, lineno, tok, max_range_m)
-                elif kind == "ROBOTLASER1":
-                    scan = _parse_robotlaser1(p, lineno, tok)
-                else:
-                    continue  # ODOM, PARAM, other sensors: the scan lines carry their own odometry
-                if scan.stamp < last_stamp:
-                    raise LogError(p, str(lineno), f"timestamp {scan.stamp} goes back in time (previous {last_stamp})")
-                last_stamp = scan.stamp
-                yield scan
-        except (EOFError, gzip.BadGzipFile, OSError) as exc:
-            raise LogError(p, "?", f"corrupt or truncated file: {exc}") from None
+            fh = _open_text(p)
+        except FileNotFoundError:
+            raise LogError(p, "0", "log file does not exist") from None
+        except OSError as exc:
+            raise LogError(p, "0", f"cannot read: {exc.strerror}") from None
+        with fh:
+            try:
+                for lineno, line in enumerate(fh, 1):
+                    tok = line.split()
+                    if not tok or tok[0].startswith("#"):
+                        continue
+                    kind = tok[0]
+                    if kind == "FLASER":
+                        scan = _parse_flaser(p, lineno, tok, self.max_range_m)
+                    elif kind == "ROBOTLASER1":
+                        scan = _parse_robotlaser1(p, lineno, tok)
+                    else:
+                        continue  # ODOM, PARAM, other sensors: the scan lines carry their own odometry
+                    scan.where = str(lineno)
+                    yield scan
+            except (EOFError, gzip.BadGzipFile, OSError) as exc:
+                raise LogError(p, "?", f"corrupt or truncated file: {exc}") from None
 
 
 def _parse_flaser(p, lineno, tok, max_range_m) -> LogScan:
@@ -226,62 +267,152 @@ def write_recording(path: str | os.PathLike[str], messages: Iterable) -> int:
     return n
 
 
-def read_recording(path: str | os.PathLike[str]) -> Iterator[LogScan]:
-    from ..messages.base import DecodeError, decode_any
-    from ..messages.types import LaserScan, Pose
+class AmrdRecording(ScanSource):
+    """An amrd recording (``write_recording``)."""
 
-    p = os.fspath(path)
-    try:
-        fh = open(p, "rb")
-    except FileNotFoundError:
-        raise LogError(p, "0", "recording does not exist") from None
-    except OSError as exc:
-        raise LogError(p, "0", f"cannot read: {exc.strerror}") from None
-    odom = None
-    last = -math.inf
-    with fh:
-        if fh.read(len(RECORDING_MAGIC)) != RECORDING_MAGIC:
-            raise LogError(p, "0", "not an amrd recording (missing AMRDLOG1 header)")
-        frame = 0
-        while True:
-            off = fh.tell()
-            head = fh.read(4)
-            if not head:
-                return
-            if len(head) < 4:
-                raise LogError(p, f"@{off}", "truncated frame header")
-            (size,) = struct.unpack("<I", head)
-            if size == 0 or size > _MAX_FRAME:
-                raise LogError(p, f"@{off}", f"frame {frame}: implausible length {size}")
-            payload = fh.read(size)
-            if len(payload) < size:
-                raise LogError(p, f"@{off}", f"frame {frame}: truncated ({len(payload)} of {size} bytes)")
-            try:
-                msg = decode_any(payload)
-            except DecodeError as exc:
-                raise LogError(p, f"@{off}", f"frame {frame}: {exc}") from None
-            frame += 1
-            if isinstance(msg, Pose):
-                if msg.frame_id == "odom":
-                    odom = (msg.x, msg.y, msg.theta)
+    kind = "amrdlog"
+
+    @classmethod
+    def sniff(cls, path: str, head: bytes) -> bool:
+        return head.startswith(RECORDING_MAGIC)
+
+    def __iter__(self) -> Iterator[LogScan]:
+        from ..messages.base import DecodeError, decode_any
+        from ..messages.types import LaserScan, Pose
+
+        p = self.path
+        try:
+            fh = open(p, "rb")
+        except FileNotFoundError:
+            raise LogError(p, "0", "recording does not exist") from None
+        except OSError as exc:
+            raise LogError(p, "0", f"cannot read: {exc.strerror}") from None
+        odom = None
+        with fh:
+            if fh.read(len(RECORDING_MAGIC)) != RECORDING_MAGIC:
+                raise LogError(p, "0", "not an amrd recording (missing AMRDLOG1 header)")
+            frame = 0
+            while True:
+                off = fh.tell()
+                head = fh.read(4)
+                if not head:
+                    return
+                if len(head) < 4:
+                    raise LogError(p, f"@{off}", "truncated frame header")
+                (size,) = struct.unpack("<I", head)
+                if size == 0 or size > _MAX_FRAME:
+                    raise LogError(p, f"@{off}", f"frame {frame}: implausible length {size}")
+                payload = fh.read(size)
+                if len(payload) < size:
+                    raise LogError(p, f"@{off}", f"frame {frame}: truncated ({len(payload)} of {size} bytes)")
+                try:
+                    msg = decode_any(payload)
+                except DecodeError as exc:
+                    raise LogError(p, f"@{off}", f"frame {frame}: {exc}") from None
+                frame += 1
+                if isinstance(msg, Pose):
+                    if msg.frame_id == "odom":
+                        odom = (msg.x, msg.y, msg.theta)
+                    continue
+                if not isinstance(msg, LaserScan):
+                    continue
+                yield LogScan(float(msg.stamp), msg.range.astype(np.float64), msg.angle.astype(np.float64), odom=odom,
+                              time_offsets=msg.time_offset.astype(np.float64), where=f"@{off}")
+
+
+# --------------------------------------------------------------------------- time order
+class TimeOrdered:
+    """The scans of ``source`` in stamp order. A record may arrive up to ``window_s`` (stamp
+    time) after scans stamped later than it; it is put back in its place (``reordered`` counts
+    such records). A record with the stamp and the readings of one already seen is dropped
+    (``duplicates``). A record stamped earlier than a scan already handed on (more than
+    ``window_s`` out of order) raises ``LogError`` naming both. Records with equal stamps keep
+    their file order. Memory: the scans of one window."""
+
+    def __init__(self, source: Iterable[LogScan], window_s: float, path: str = "") -> None:
+        if not (window_s >= 0.0 and math.isfinite(window_s)):
+            raise ValueError(f"reorder window must be a finite number >= 0 s, got {window_s!r}")
+        self.source = source
+        self.window_s = float(window_s)
+        self.path = path or getattr(source, "path", "")
+        self.reordered = 0
+        self.duplicates = 0
+        self.scans = 0  # handed on
+
+    def __iter__(self) -> Iterator[LogScan]:
+        pending: list[tuple[float, int, LogScan]] = []  # heap by (stamp, file order)
+        seen: dict[tuple[float, bytes], float] = {}  # (stamp, digest of the record) of the last window
+        seq = itertools.count()
+        newest = -math.inf  # largest stamp read so far, and where it was
+        newest_where = ""
+        last_out: LogScan | None = None
+        w = self.window_s
+        for scan in self.source:
+            key = (scan.stamp, _digest(scan))
+            if key in seen:
+                self.duplicates += 1
                 continue
-            if not isinstance(msg, LaserScan):
-                continue
-            if msg.stamp < last:
-                raise LogError(p, f"@{off}", f"frame {frame - 1}: stamp {msg.stamp} goes back in time")
-            last = msg.stamp
-            yield LogScan(float(msg.stamp), msg.range.astype(np.float64), msg.angle.astype(np.float64), odom=odom,
-                          time_offsets=msg.time_offset.astype(np.float64))
+            if last_out is not None and scan.stamp < last_out.stamp:
+                raise LogError(self.path, scan.where or "?",
+                               f"timestamp {scan.stamp:g} is {newest - scan.stamp:.3f} s earlier than the scan at "
+                               f"{newest_where or '?'} (stamp {newest:g}): more out of order than the reorder window "
+                               f"of {w:g} s (slam.log_reorder_window_s)")
+            seen[key] = scan.stamp
+            if scan.stamp < newest:
+                self.reordered += 1
+            else:
+                newest, newest_where = scan.stamp, scan.where
+            heapq.heappush(pending, (scan.stamp, next(seq), scan))
+            while pending and pending[0][0] < newest - w:
+                last_out = heapq.heappop(pending)[2]
+                self.scans += 1
+                yield last_out
+            if len(seen) > 4 * len(pending) + 64:
+                horizon = newest - w
+                seen = {k: t for k, t in seen.items() if t >= horizon}
+        while pending:
+            self.scans += 1
+            yield heapq.heappop(pending)[2]
 
 
-def read_log(path: str | os.PathLike[str], max_range_m: float | None = None) -> Iterator[LogScan]:
-    """Dispatch on content: an amrd recording by its header, otherwise a CARMEN log."""
+def _digest(scan: LogScan) -> bytes:
+    """What makes two records the same scan: readings, beam angles and odometry."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(scan.ranges).tobytes())
+    h.update(np.ascontiguousarray(scan.angles).tobytes())
+    h.update(repr(scan.odom).encode())
+    return h.digest()
+
+
+#: the formats ``open_scan_source`` recognises, tried in order (the CARMEN text fallback last)
+SCAN_SOURCES: list[type[ScanSource]] = [AmrdRecording, CarmenLog]
+
+
+def open_scan_source(path: str | os.PathLike[str], max_range_m: float | None = None) -> ScanSource:
+    """The ``ScanSource`` for a file, recognised by its content."""
     p = os.fspath(path)
     try:
         with open(p, "rb") as fh:
-            head = fh.read(len(RECORDING_MAGIC))
+            head = fh.read(16)
     except FileNotFoundError:
         raise LogError(p, "0", "log file does not exist") from None
-    if head == RECORDING_MAGIC:
-        return read_recording(p)
-    return read_carmen(p, max_range_m)
+    except OSError as exc:
+        raise LogError(p, "0", f"cannot read: {exc.strerror}") from None
+    for cls in SCAN_SOURCES:
+        if cls.sniff(p, head):
+            return CarmenLog(p, max_range_m) if cls is CarmenLog else cls(p)
+    raise LogError(p, "0", "not a scan log of a known format")
+
+
+def read_log(path: str | os.PathLike[str], max_range_m: float | None = None,
+             reorder_window_s: float | None = None) -> TimeOrdered:
+    """The scans of a log file (any ``SCAN_SOURCES`` format) in stamp order; the window
+    defaults to ``slam.log_reorder_window_s``'s default."""
+    if reorder_window_s is None:
+        from ..config.slam import SlamConfig
+
+        reorder_window_s = SlamConfig.model_fields["log_reorder_window_s"].default
+    src = open_scan_source(path, max_range_m)
+    return TimeOrdered(src, reorder_window_s, src.path)

@@ -29,6 +29,7 @@ Pure numerics: numpy + the compiled kernels, no I/O.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 
@@ -149,6 +150,7 @@ class ScanMatcher:
         self.map_updates = 0
         self._consecutive_lost = 0
         self._time_since_good = 0.0
+        self._track: collections.deque[tuple[float, tuple[float, float, float]]] = collections.deque()  # (stamp, pose)
 
     def warm_up(self) -> None:
         """Run every kernel of the per-scan path once on a throw-away map so compilation (or the
@@ -291,16 +293,21 @@ class ScanMatcher:
             self._time_since_good += dt
         else:
             self._time_since_good = 0.0
-        if self.last_stamp is not None and dt > 1e-6 and status not in (LOST, RECOVERED):
+        anchor = self._velocity_anchor(float(stamp))
+        if anchor is not None and status not in (LOST, RECOVERED):
             # (a recovery is a correction of the prediction, not motion: it must not become velocity)
             a = p.velocity_smoothing
-            mx, my, mw = self._measured_velocity(between(self.pose, self._velocity_pose(pred, pose, q)), dt)
+            span = max(float(stamp) - anchor[0], p.velocity_baseline_s)
+            mx, my, mw = self._measured_velocity(between(anchor[1], self._velocity_pose(pred, pose, q)), span)
             vx, vy, vw = self.velocity
             self.velocity = (a * vx + (1.0 - a) * mx, a * vy + (1.0 - a) * my, a * vw + (1.0 - a) * mw)
         elif status == LOST:
             # no measurement: keep extrapolating (a robot rarely stops the moment the matcher
             # loses it) but let the velocity fade so a wrong one cannot run away for long
             self.velocity = tuple(p.lost_velocity_decay * v for v in self.velocity)
+        if status == RECOVERED:
+            self._track.clear()  # the jump is no motion: measure from the recovered pose on
+        self._track.append((float(stamp), pose))
         self.pose = pose
         self.last_stamp = float(stamp)
         if odom is not None:
@@ -317,7 +324,8 @@ class ScanMatcher:
         """Predicted pose and the base velocity used for de-skew."""
         if odom is not None and self.last_odom is not None:
             d = between(self.last_odom, odom)
-            vel = (d[0] / dt, d[1] / dt, d[2] / dt) if dt > 1e-6 else (0.0, 0.0, 0.0)
+            span = max(dt, self.params.velocity_baseline_s)  # a stamp gap of a few ms is clock noise
+            vel = (d[0] / span, d[1] / span, d[2] / span) if span > 1e-6 else (0.0, 0.0, 0.0)
             return compose(self.pose, d), vel
         p = self.params
         if not p.motion_prediction or dt <= 0.0:
@@ -328,6 +336,21 @@ class ScanMatcher:
             half = 0.5 * w * dt
             return compose(self.pose, (vx * dt * math.cos(half), vx * dt * math.sin(half), w * dt)), self.velocity
         return compose(self.pose, (vx * dt, vy * dt, w * dt)), self.velocity
+
+    def _velocity_anchor(self, stamp: float):
+        """The earlier (stamp, pose) the velocity is measured from: the latest at least
+        ``velocity_baseline_s`` before ``stamp``, else the oldest kept (the span is then read as
+        the baseline, which can only under-state the speed). A real log's clock puts scans a
+        few ms apart that were taken a scan period apart (middleware bursts): an increment over
+        such a gap is no velocity (a 4 deg turn "in 9 ms" is 7.7 rad/s), and extrapolated over
+        the next, long gap it leaves the matcher's basin."""
+        tr = self._track
+        if not tr or stamp - tr[-1][0] <= 1e-6:
+            return None
+        horizon = stamp - self.params.velocity_baseline_s
+        while len(tr) > 1 and tr[1][0] <= horizon:
+            tr.popleft()
+        return tr[0]
 
     def _velocity_pose(self, pred, pose, q):
         """The pose the velocity estimate is taken from: the match, except that along a weakly

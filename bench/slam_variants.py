@@ -1,0 +1,121 @@
+"""Variants of a real log that real logs have: re-timed (stamp jitter, middleware bursts,
+swapped neighbours), decimated, with range noise; and the relative-pose error of ``amrd slam``
+on each, against the reference relations of the original clock.
+
+Each variant is a function ``(scans, rng) -> list[LogScan]`` in FILE order, which the offline
+front end puts in time order (``TimeOrdered``, as ``amrd slam`` does), so a variant exercises
+the reader as well as the matcher. ``where`` of every variant record is the index of the
+original scan, so a pose is scored at the original stamp (the relations' clock) whatever stamp
+the variant gave it.
+
+Used by ``bench.slam_accuracy`` (every variant, whole log) and ``tests/test_slam_timing.py``
+(one short case).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+
+from amrd.slam.logs import LogScan, TimeOrdered
+
+BURST_GAP_S = 0.009  # scans of one middleware burst are stamped this far apart
+
+
+def _copy(scans, stamps=None, ranges=None):
+    out = []
+    for i, s in enumerate(scans):
+        out.append(dataclasses.replace(s, stamp=float(stamps[i]) if stamps is not None else s.stamp,
+                                       ranges=ranges[i] if ranges is not None else s.ranges,
+                                       where=s.where if s.where.startswith("#") else f"#{i}"))
+    return out
+
+
+def original(scans, rng):
+    return _copy(scans)
+
+
+def jitter(scans, rng, amplitude_s: float = 0.05):
+    """Every stamp moved by a uniform +-amplitude (neighbours closer than that swap order)."""
+    st = np.array([s.stamp for s in scans]) + rng.uniform(-amplitude_s, amplitude_s, len(scans))
+    return _copy(scans, st)
+
+
+def bursts(scans, rng, max_burst: int = 4):
+    """A middleware that holds scans and hands them on in bursts of 1..max_burst, each stamped
+    on receipt: the burst's last scan's time plus BURST_GAP_S per scan. Gaps become a few ms
+    inside a burst and several scan periods between bursts; no stamp goes back."""
+    st = np.array([s.stamp for s in scans])
+    out = st.copy()
+    i = 0
+    while i < len(st):
+        k = int(rng.integers(1, max_burst + 1))
+        j = min(i + k, len(st))
+        out[i:j] = st[j - 1] + BURST_GAP_S * np.arange(j - i)
+        i = j
+    return _copy(scans, out)
+
+
+def swapped(scans, rng, share: float = 0.1):
+    """A share of neighbouring records swapped in the file, stamps intact (the reader restores
+    their order)."""
+    c = _copy(scans)
+    i = 0
+    while i + 1 < len(c):
+        if rng.uniform() < share:
+            c[i], c[i + 1] = c[i + 1], c[i]
+            i += 2
+        else:
+            i += 1
+    return c
+
+
+def decimate(k: int):
+    def every_kth(scans, rng):
+        return [s for i, s in enumerate(_copy(scans)) if i % k == 0]
+
+    every_kth.__name__ = f"every_{k}"
+    return every_kth
+
+
+def noisy(sigma_m: float):
+    def with_noise(scans, rng):
+        rs = []
+        for s in scans:
+            r = s.ranges + rng.normal(0.0, sigma_m, s.ranges.shape)
+            rs.append(np.where(np.isfinite(s.ranges), np.maximum(r, 0.0), s.ranges))
+        return _copy(scans, ranges=rs)
+
+    with_noise.__name__ = f"noise_{sigma_m * 1000:g}mm"
+    return with_noise
+
+
+#: name -> variant; the targets of issue 13 hold on each of them
+VARIANTS: dict[str, Callable] = {
+    "jitter +-50 ms": jitter,
+    "middleware bursts (9 ms apart)": bursts,
+    "10 % neighbours swapped": swapped,
+    "every 2nd scan": decimate(2),
+    "every 3rd scan": decimate(3),
+    "range noise 1 cm": noisy(0.01),
+}
+
+
+def run_variant(scans, variant, params, relations, *, seed: int = 0, use_odom: bool = False):
+    """(summary of the relation errors, OfflineResult, TimeOrdered) of ``variant`` of ``scans``."""
+    from amrd.slam.evaluation import relation_errors
+    from amrd.slam.offline import run_offline
+
+    rng = np.random.default_rng(seed)
+    recs = variant(scans, rng)
+    ordered = TimeOrdered(recs, params.log_reorder_window_s, "variant")
+    true_stamp = {}
+    for r in recs:
+        true_stamp.setdefault(r.stamp, scans[int(r.where[1:])].stamp)
+    res = run_offline(ordered, params, use_odom=use_odom)
+    stamps = np.array([true_stamp[t] for t in res.stamps])
+    order = np.argsort(stamps, kind="stable")
+    err = relation_errors(stamps[order], res.poses[order], relations)
+    return err.summary(), res, ordered

@@ -73,6 +73,7 @@ GROUPS: tuple[KernelGroup, ...] = (
     KernelGroup("AMCL", ("amrd.amcl.kernels", "amrd.amcl.filter", "amrd.maps.distance"), "amrd.amcl.filter:warm_up"),
     KernelGroup("planner", ("amrd.planning.search", "amrd.planning.inflation", "amrd.maps.distance"),
                 "amrd.planning.planner:warm_up_kernels"),
+    KernelGroup("obstacle layer", ("amrd.costmap.layer",), "amrd.costmap.layer:warm_up"),
     KernelGroup("simulated world", ("amrd.sim.physics", "amrd.sim.raycast", "amrd.sim.obstacles", "amrd.sim.lidar_emulator",
                                     "amrd.protocol.rplidar"),
                 "amrd.warmup:_warm_up_sim_world"),

@@ -13,7 +13,7 @@ from amrd.config import ConfigError, config_from_dict
 from amrd.geometry import compose
 from amrd.messages.types import Pose, SimTruth
 from amrd.paths import DATA_DIR
-from amrd.sim.obstacles import ObstacleSet, footprint_shape_distances, load_scenario
+from amrd.sim.obstacles import ObstacleSet, footprint_shape_distances, load_scenario, scenario_run
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
 from sim_support import driver_scans_of_world
@@ -234,3 +234,18 @@ def test_amrd_sim_scenario_adds_to_the_config_and_refuses_a_bad_file(tmp_path, c
     f.write_text("obstacles:\n  - {type: disc, x: 1, y: 40, radius: 0.3}\n")
     assert main(["sim", "--scenario", str(f), "--goal", "1", "1"]) == 2
     assert "sim.obstacles[0].y: the disc at (1.0, 40.0) reaches outside the map" in capsys.readouterr().err
+def test_every_shipped_scenario_is_valid_on_its_map():
+    files = sorted((DATA_DIR / "scenarios").glob("*.yaml"))
+    assert len(files) >= 6
+    for f in files:
+        specs = load_scenario(f)
+        run = scenario_run(f)  # the run it was written for, from its header comments
+        assert specs and run["goals"] and run["expect"] in ("succeeded", "failed"), f
+        x, y, th = run["start"]
+        cfg = config_from_dict({"sim": {"map_file": run["map"], "start": {"x_m": x, "y_m": y, "theta_rad": th},
+                                        "obstacles": [s.model_dump() for s in specs]}})
+        world = SimWorld(cfg, Clock())
+        # nothing stands on the robot at the start
+        d, _ = footprint_shape_distances(run["start"], 0.38, 0.15, 0.23, world.obstacles.shapes_at(world.time))
+        assert (d > 0.1).all(), (f, d)
+        world.close()

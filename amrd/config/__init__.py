@@ -16,6 +16,7 @@ from pydantic import field_validator, model_validator
 
 from .amcl import AmclConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
+from .costmap import CostmapConfig
 from .core import BusConfig, LoggingConfig, SupervisorConfig, SystemdConfig
 from .lidar import LidarConfig
 from .mcu import McuConfig
@@ -28,7 +29,7 @@ from .slam import SlamConfig
 class AmrdConfig(Section):
     robot_id: str = Field("amr1", pattern=r"^[A-Za-z0-9_-]+$", description="robot name, the second key segment")
     services: list[str] = Field(
-        default_factory=lambda: ["map_server", "lidar", "scan_matcher", "amcl", "planner", "controller", "uart_reader", "i2c_writer"],
+        default_factory=lambda: ["map_server", "lidar", "scan_matcher", "amcl", "costmap", "planner", "controller", "uart_reader", "i2c_writer"],
         description="services to run, in start order (stopped in reverse)",
     )
     bus: BusConfig = Field(default_factory=BusConfig)
@@ -44,6 +45,7 @@ class AmrdConfig(Section):
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
+    costmap: CostmapConfig = Field(default_factory=CostmapConfig)
     sim: SimConfig | None = Field(None, description="present only in simulation")
 
     @field_validator("services")

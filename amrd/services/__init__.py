@@ -15,6 +15,8 @@ REGISTRY: dict[str, str] = {
     "map_server": "amrd.services.map_server:MapServerService",
     "planner": "amrd.services.planner:PlannerService",
     "controller": "amrd.services.controller:ControllerService",
+    # issue 12: the obstacle layer from the scans
+    "costmap": "amrd.services.costmap:CostmapService",
     # simulation (sim config only): the embedded world, LiDAR and MCU emulators
     "sim_world": "amrd.services.sim_world:SimWorldService",
     # test helper: a service that crashes on purpose (supervision tests)

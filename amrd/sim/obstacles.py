@@ -386,3 +386,30 @@ def load_scenario(path: str | os.PathLike[str]) -> list[Any]:
         return list(Scenario.model_validate(data).obstacles)
     except ValidationError as exc:
         raise ConfigError(source, format_validation_error(exc)) from None
+
+
+def scenario_run(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The run a shipped scenario was written for, from its header comment lines (``# map:``,
+    ``# start: X Y THETA``, ``# goals: X,Y X,Y ...``, ``# expect: OUTCOME [REASON]``); keys
+    ``map``, ``start``, ``goals``, ``expect``, ``expect_reason``. The schema itself is the
+    ``obstacles:`` list only: this is the benches' and tests' convention, not part of it."""
+    out: dict[str, Any] = {}
+    with open(os.fspath(path), encoding="utf-8") as fh:
+        for line in fh:
+            if not line.startswith("#"):
+                break
+            key, _, value = line[1:].partition(":")
+            key, value = key.strip(), value.strip()
+            if key == "map":
+                out["map"] = value
+            elif key == "start":
+                out["start"] = tuple(float(v) for v in value.split())
+            elif key == "goals":
+                out["goals"] = [tuple(float(v) for v in g.split(",")) for g in value.split()]
+            elif key == "expect":
+                parts = value.split()
+                out["expect"], out["expect_reason"] = parts[0], (parts[1] if len(parts) > 1 else "")
+    missing = [k for k in ("map", "start", "goals", "expect") if k not in out]
+    if missing:
+        raise ValueError(f"{os.fspath(path)}: header comment lines missing: {', '.join(missing)}")
+    return out

@@ -17,8 +17,8 @@ from __future__ import annotations
 import importlib
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 
 @dataclass(frozen=True)
@@ -68,14 +68,14 @@ def _warm_up_sim_world() -> None:
 
 GROUPS: tuple[KernelGroup, ...] = (
     KernelGroup("distance transform", ("amrd.maps.distance",), "amrd.maps.distance:warm_up"),
-    KernelGroup("RPLIDAR decoder", ("amrd.protocol.rplidar",), "amrd.protocol.rplidar:warm_up"),
+    KernelGroup("RPLIDAR decoder", ("amrd.protocol.rplidar.kernels",), "amrd.protocol.rplidar:warm_up"),
     KernelGroup("scan matcher", ("amrd.slam.kernels", "amrd.slam.grid"), "amrd.warmup:_warm_up_scan_matcher"),
     KernelGroup("AMCL", ("amrd.amcl.kernels", "amrd.amcl.filter", "amrd.maps.distance"), "amrd.amcl.filter:warm_up"),
     KernelGroup("planner", ("amrd.planning.search", "amrd.planning.inflation", "amrd.maps.distance"),
                 "amrd.planning.planner:warm_up_kernels"),
     KernelGroup("obstacle layer", ("amrd.costmap.layer",), "amrd.costmap.layer:warm_up"),
     KernelGroup("simulated world", ("amrd.sim.physics", "amrd.sim.raycast", "amrd.sim.obstacles", "amrd.sim.lidar_emulator",
-                                    "amrd.protocol.rplidar"),
+                                    "amrd.protocol.rplidar.kernels"),
                 "amrd.warmup:_warm_up_sim_world"),
 )
 GROUPS_BY_NAME = {g.name: g for g in GROUPS}

@@ -13,6 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from amrd.protocol import rplidar as P
+from amrd.protocol.rplidar import commands as C
+from amrd.protocol.rplidar import kernels as K
+from amrd.protocol.rplidar import reference as R
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "rplidar"
 
@@ -167,7 +170,7 @@ def test_legacy_capsule_pair_worked_example():
     B = hx("A3 5C C0 03") + hx("A0 0F A0 0F 00") * 16
     assert P.encode_legacy_capsule(640, True, np.full(32, 1000), np.zeros(32, int)) == A
     assert P.encode_legacy_capsule(960, False, np.full(32, 1000), np.zeros(32, int)) == B
-    m = P.decode_legacy_pairs(np.frombuffer(A, np.uint8)[None], np.array([960]))
+    m = R.decode_legacy_pairs(np.frombuffer(A, np.uint8)[None], np.array([960]))
     assert m.angle_q6[[0, 1, 31]].tolist() == [640, 650, 950]
     assert m.angle_z_q14[:4].tolist() == [1820, 1848, 1877, 1905] and int(m.angle_z_q14[31]) == 2702
     assert set(m.dist_q2.tolist()) == {4000} and set(m.quality.tolist()) == {188} and not m.start.any()
@@ -178,11 +181,11 @@ def test_legacy_capsule_pair_worked_example():
     dth[0] = 46
     c = P.encode_legacy_capsule(640, True, dist, dth)
     assert c[4:6] == hx("7E 09") and c[8] & 0x0F == 0xE
-    m = P.decode_legacy_pairs(np.frombuffer(c, np.uint8)[None], np.array([960]))
+    m = R.decode_legacy_pairs(np.frombuffer(c, np.uint8)[None], np.array([960]))
     assert int(m.angle_q6[0]) == 272 and int(m.angle_z_q14[0]) == 773
     # the wrap 355 -> 0: only sample 31 (raw 359.84375 deg) starts the revolution
     w = P.encode_legacy_capsule(355 * 64, False, np.full(32, 1000), np.zeros(32, int))
-    m = P.decode_legacy_pairs(np.frombuffer(w, np.uint8)[None], np.array([0]))
+    m = R.decode_legacy_pairs(np.frombuffer(w, np.uint8)[None], np.array([0]))
     assert np.flatnonzero(m.start).tolist() == [31]
 
 
@@ -192,7 +195,7 @@ def test_ultra_capsule_pair_worked_example():
     cab = np.array([0xFF4055EE, 0x000005EE, 0x7FC02000] + [0x5EE] * 29)
     assert P.encode_ultra_capsule(6400, True, cab) == U1
     assert P.encode_ultra_capsule(124 * 64, False, np.full(32, 0x5EE)) == U2
-    m = P.decode_ultra_pairs(np.frombuffer(U1, np.uint8)[None], np.array([1518]), np.array([124 * 64]))
+    m = R.decode_ultra_pairs(np.frombuffer(U1, np.uint8)[None], np.array([1518]), np.array([124 * 64]))
     assert (m.dist_q2[:9] // 4).tolist() == [3000, 3020, 2988, 3000, 3000, 0, 0, 3008, 0]
     z = m.angle_z_q14.tolist()
     assert (z[0], z[1], z[2], z[5], z[7], z[95]) == (16827, 16873, 16918, 17066, 17146, 21151)
@@ -206,18 +209,18 @@ def test_ultra_capsule_pair_worked_example():
 
 def test_varbitscale_spot_values_and_inverse():
     s = np.array([300, 756, 1000, 1279, 1280, 1518, 1791, 2000, 3327, 3500, 4095])
-    mm, lvl = P.varbitscale_decode(s)
+    mm, lvl = R.varbitscale_decode(s)
     assert mm.tolist() == [300, 1000, 1488, 2046, 2048, 3000, 4092, 5760, 16376, 19136, 28656]
     assert lvl.tolist() == [0, 1, 1, 1, 2, 2, 2, 3, 3, 4, 4]
-    assert P.varbitscale_encode(mm).tolist() == s.tolist()
-    assert int(P.varbitscale_encode(np.array([40000]))[0]) == 4095
+    assert R.varbitscale_encode(mm).tolist() == s.tolist()
+    assert int(R.varbitscale_encode(np.array([40000]))[0]) == 4095
 
 
 def test_ultra_optical_offsets_match_the_table():
     mm = np.array([0, 200, 500, 1000, 2000, 3000, 5000, 10000, 25000])
     want = [7.4994, 1.1575, 5.2569, 6.6566, 7.3281, 7.5519, 7.7757, 7.8876, 7.9995]
-    assert np.allclose(P.ultra_angle_offset_deg(mm), want, atol=1e-4)
-    assert int(P.ultra_angle_offset_q16(np.array([12000]))[0]) == 494920
+    assert np.allclose(R.ultra_angle_offset_deg(mm), want, atol=1e-4)
+    assert int(R.ultra_angle_offset_q16(np.array([12000]))[0]) == 494920
 
 
 def test_capsule_checksum_and_sync_nibbles():
@@ -254,7 +257,7 @@ def requests(draw):
     cmd = draw(u8)
     if not cmd & 0x80:
         return P.Request(cmd)
-    lo, hi = P._PAYLOAD_SIZES.get(cmd, (0, P._MAX_UNKNOWN_PAYLOAD))
+    lo, hi = C._PAYLOAD_SIZES.get(cmd, (0, C._MAX_UNKNOWN_PAYLOAD))
     return P.Request(cmd, draw(st.binary(min_size=lo, max_size=hi)))
 
 
@@ -320,7 +323,7 @@ starts = st.integers(0, P.ANGLE_FULL_Q6 - 1)
 def test_roundtrip_legacy_capsule(w0, w1, dist, dth):
     c = P.encode_legacy_capsule(w0, False, np.array(dist), np.array(dth))
     assert P.capsule_header_ok(c)
-    m = P.decode_legacy_pairs(np.frombuffer(c, np.uint8)[None], np.array([w1]))
+    m = R.decode_legacy_pairs(np.frombuffer(c, np.uint8)[None], np.array([w1]))
     assert (m.dist_q2 // 4).tolist() == dist
     raw, _ = P.capsule_raw_angles_q16(np.array([w0]), np.array([w1]), 32)
     assert m.angle_q6.tolist() == (((raw[0] - (np.array(dth) << 13)) >> 10) % P.ANGLE_FULL_Q6).tolist()
@@ -329,7 +332,7 @@ def test_roundtrip_legacy_capsule(w0, w1, dist, dth):
 @given(w0=starts, w1=starts, dist=st.lists(u16, min_size=40, max_size=40))
 def test_roundtrip_dense_capsule(w0, w1, dist):
     c = P.encode_dense_capsule(w0, False, np.array(dist))
-    m = P.decode_dense_pairs(np.frombuffer(c, np.uint8)[None], np.array([w1]))
+    m = R.decode_dense_pairs(np.frombuffer(c, np.uint8)[None], np.array([w1]))
     assert (m.dist_q2 // 4).tolist() == dist
 
 
@@ -340,13 +343,13 @@ def test_roundtrip_ultra_capsule_within_the_encoding_resolution(w0, w1, dist, nx
     d = np.array(dist)
     enc = P.encode_ultra_cabins(d, nxt)
     c = P.encode_ultra_capsule(w0, False, enc.cabins)
-    first_major = int(P.varbitscale_encode(np.array([nxt]))[0])
-    m = P.decode_ultra_pairs(np.frombuffer(c, np.uint8)[None], np.array([first_major]), np.array([w1]))
+    first_major = int(R.varbitscale_encode(np.array([nxt]))[0])
+    m = R.decode_ultra_pairs(np.frombuffer(c, np.uint8)[None], np.array([first_major]), np.array([w1]))
     got = (m.dist_q2 // 4).astype(np.int64)
     assert got.tolist() == enc.decoded_mm.tolist()  # the encoder knows exactly what a client decodes
     # every sample the encoding can express comes back within half its scale step
     ok = got > 0
-    _, lvl = P.varbitscale_decode(P.varbitscale_encode(d))
+    _, lvl = R.varbitscale_decode(R.varbitscale_encode(d))
     assert np.all(np.abs(got[ok] - d[ok]) <= np.maximum(1 << lvl[ok], 16))
     assert np.all(got[d == 0] == 0)
     # majors are never lost: a non-zero first sample of a cabin is always sent
@@ -367,19 +370,19 @@ def test_compiled_capsule_kernel_equals_the_numpy_reference(fmt, body, w0, w1):
     rows = np.frombuffer(bytes(prev) + bytes(nxt), np.uint8).reshape(2, size)
     got = P.decode_capsule_pairs(fmt, rows, np.array([0]), np.array([1]))
     if fmt is P.StreamType.EXPRESS:
-        ref = P.decode_legacy_pairs(rows[:1], np.array([w1]))
+        ref = R.decode_legacy_pairs(rows[:1], np.array([w1]))
     elif fmt is P.StreamType.DENSE:
-        ref = P.decode_dense_pairs(rows[:1], np.array([w1]))
+        ref = R.decode_dense_pairs(rows[:1], np.array([w1]))
     else:
         major = (int(rows[1, 4]) | (int(rows[1, 5]) << 8)) & 0xFFF
-        ref = P.decode_ultra_pairs(rows[:1], np.array([major]), np.array([w1]))
+        ref = R.decode_ultra_pairs(rows[:1], np.array([major]), np.array([w1]))
     for field in ("angle_q6", "dist_q2", "quality", "start"):
         assert getattr(got, field).tolist() == getattr(ref, field).tolist(), field
 
 
 def test_compiled_optical_offset_equals_the_numpy_one_for_every_distance():
     dq2 = np.arange(-400, 120_000, 7)
-    assert [int(P._ultra_offset1(int(d))) for d in dq2] == P.ultra_angle_offset_q16(dq2).tolist()
+    assert [int(K._ultra_offset1(int(d))) for d in dq2] == R.ultra_angle_offset_q16(dq2).tolist()
     s = np.arange(4096)
-    mm, lvl = P.varbitscale_decode(s)
-    assert [P._vbs_decode1(int(v)) for v in s] == list(zip(mm.tolist(), lvl.tolist()))
+    mm, lvl = R.varbitscale_decode(s)
+    assert [K._vbs_decode1(int(v)) for v in s] == list(zip(mm.tolist(), lvl.tolist()))

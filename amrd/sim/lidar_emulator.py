@@ -1,5 +1,5 @@
 """An emulated RPLIDAR A3 on a pseudo-terminal, speaking the wire protocol of
-``amrd.protocol.rplidar`` (the same module the driver decodes with), so the real driver -- or any
+``amrd.protocol.rplidar`` (the same package the driver decodes with), so the real driver -- or any
 third-party client -- reads it exactly as it would read /dev/ttyUSB0.
 
 What it does as the A3 does (rplidar-protocol.md):

@@ -95,6 +95,14 @@ def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: b
             cfg.insert_json5("transport/link/tls", json.dumps(tls_settings(bus_config.tls, listens=mode != "client")))
         if bus_config.access.enabled and mode != "client":
             cfg.insert_json5("access_control", json.dumps(access_control(bus_config.access, prefix)))
+        limits = bus_config.limits
+        # Zenoh drops a larger message before reassembling it: the memory a peer can make us hold.
+        cfg.insert_json5("transport/link/rx/max_message_size", json.dumps(limits.transport_max_bytes()))
+        if limits.remote_rate_hz and mode != "client":
+            # downsampling runs per remote session (per face), ingress only: a per-client rate limit
+            rules = [{"key_expr": f"{prefix}/{t}", "freq": float(hz)} for t, hz in limits.remote_rate_hz.items()]
+            cfg.insert_json5("downsampling", json.dumps([{"id": "remote-rates", "flows": ["ingress"],
+                                                          "messages": ["put", "delete", "query"], "rules": rules}]))
     return cfg
 
 
@@ -282,6 +290,7 @@ class Subscription(Generic[M]):
         # Only a wildcard subscription needs each sample's key turned back into a topic.
         self._wildcard = any(c in topic for c in "*$?#")
         self._stats = None if self._wildcard else bus._stats_for(topic)
+        self._max_bytes = 0 if self._wildcard else bus.max_bytes_for(topic)
         self._sub = bus._session.declare_subscriber(self.key, zenoh.handlers.Callback(self._on_sample, self._on_drop))
 
     # --- zenoh thread ---------------------------------------------------------------------
@@ -292,6 +301,11 @@ class Subscription(Generic[M]):
                 stats = self.bus._stats_for(topic)
             else:
                 topic, stats = self.topic, self._stats
+            size = len(sample.payload)
+            limit = self._max_bytes if not self._wildcard else self.bus.max_bytes_for(topic)
+            if size > limit:  # before copying or decoding anything
+                self._count_error(topic, stats, f"payload of {size} bytes exceeds the {limit}-byte limit of {topic!r} (bus.limits)")
+                return
             payload = sample.payload.to_bytes()
             decode = self._decode
             if decode is None:
@@ -504,9 +518,12 @@ class Queryable:
         reply: dict[str, Any] = {"ok": False, "error": f"{self.topic}: internal error"}
         try:
             payload = query.payload
-            raw = payload.to_bytes() if payload is not None else b""
+            size = len(payload) if payload is not None else 0
+            limit = self.bus.max_request_bytes
             try:
-                request = unpack_map(raw, f"request to {self.topic!r}")
+                if size > limit:
+                    raise DecodeError(f"request to {self.topic!r} of {size} bytes exceeds the {limit}-byte limit (bus.limits.max_request_bytes)")
+                request = unpack_map(payload.to_bytes() if payload is not None else b"", f"request to {self.topic!r}")
             except DecodeError as exc:
                 self.bad_requests += 1
                 reply = {"ok": False, "error": str(exc)}
@@ -567,6 +584,10 @@ class Bus:
         self.connect = list(bc.connect)
         self.default_queue_size = bc.queue_size
         self.default_query_timeout_s = bc.query_timeout_s
+        self._limits = bc.limits
+        self.max_request_bytes = bc.limits.max_request_bytes
+        self._limit_cache: dict[str, int] = {}
+        self._limit_patterns = [(zenoh.KeyExpr(f"{self.prefix}/{t}"), n) for t, n in bc.limits.topic_max_bytes.items()]
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscriptions: list[Subscription[Any]] = []
         self._queryables: list[Queryable] = []
@@ -691,6 +712,23 @@ class Bus:
                     topic = OTHER_TOPICS
                 s = self._stats.setdefault(topic, _TopicStats())
         return s
+
+    def max_bytes_for(self, topic: str) -> int:
+        """The payload limit of a concrete topic (``bus.limits``): its first matching pattern, else the default."""
+        n = self._limit_cache.get(topic)
+        if n is None:
+            n = self._limits.max_message_bytes
+            try:
+                key = zenoh.KeyExpr(f"{self.prefix}/{topic}")
+                for pattern, limit in self._limit_patterns:
+                    if pattern.includes(key):
+                        n = limit
+                        break
+            except Exception:  # not a key expression of ours: the default limit
+                pass
+            if len(self._limit_cache) < MAX_TRACKED_TOPICS:
+                self._limit_cache[topic] = n
+        return n
 
     def topic_stats(self) -> dict[str, dict[str, Any]]:
         """Per received topic: received, drops, decode_errors, last_error."""

@@ -86,24 +86,23 @@ async def test_map_load_keeps_the_previous_map_on_errors(tmp_path):
     data = np.zeros((10, 12), dtype=np.int8)
     data[4, :] = 100
     good = save_map(OccupancyGrid(data, 0.1, (1.0, 2.0, 0.0)), tmp_path / "corridor")
-    async with buses() as (config, bus, client):
+    async with buses({"slam": {"map_dir": str(tmp_path)}}) as (config, bus, client):
         async with running(MapServerService, config, bus, Clock()) as svc:
-            for name, words, named in [("broken.yaml", "malformed YAML", "broken.yaml"),
-                                       ("noimage.yaml", "does not exist", "nothere.pgm"),
+            for name, words, named in [("broken", "malformed YAML", "broken.yaml"),
+                                       ("noimage", "does not exist", "nothere.pgm"),
                                        ("notimage.yaml", "cannot read image", "fake.pgm"),
-                                       ("absent.yaml", "does not exist", "absent.yaml")]:
-                path = str(tmp_path / name)
-                reply = await client.query("map/load", {"file": path}, timeout=5)
-                assert reply["ok"] is False and reply["file"] == path
+                                       ("absent", "does not exist", "absent.yaml")]:
+                reply = await client.query("map/load", {"name": name}, timeout=5)
+                assert reply["ok"] is False and reply["name"] == name.removesuffix(".yaml")
                 assert words in reply["error"] and named in reply["error"]
                 assert reply["kept"] == "seed_room"
             reply = await client.query("map/load", {}, timeout=5)
-            assert reply["ok"] is False and "file" in reply["error"]
+            assert reply["ok"] is False and "name" in reply["error"]
             still = await client.query("map", {}, timeout=5)
             assert still["name"] == "seed_room"
             assert svc.health.counters["load_failures"] == 4
             sub = client.subscribe("map", OccupancyGridMsg, maxsize=4)
-            reply = await client.query("map/load", {"file": good}, timeout=5)
+            reply = await client.query("map/load", {"name": "corridor"}, timeout=5)
             assert reply["ok"] and reply["name"] == "corridor" and (reply["width"], reply["height"]) == (12, 10)
             for _ in range(10):
                 msg = await sub.get(timeout=5)
@@ -111,6 +110,31 @@ async def test_map_load_keeps_the_previous_map_on_errors(tmp_path):
                     break
             assert np.array_equal(msg.data, data) and (msg.origin_x, msg.origin_y) == (1.0, 2.0)
             sub.close()
+
+
+async def test_map_load_only_by_name_from_the_map_folder(tmp_path):
+    folder = tmp_path / "maps"
+    data = np.zeros((10, 12), dtype=np.int8)
+    outside = save_map(OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0)), tmp_path / "secret")
+    save_map(OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0)), folder / "office")
+    (folder / "escape.yaml").write_text(f"image: {tmp_path / 'secret.pgm'}\nresolution: 0.1\norigin: [0, 0, 0]\n")
+    (folder / "link.yaml").symlink_to(outside)
+    async with buses({"slam": {"map_dir": str(folder)}}) as (config, bus, client):
+        async with running(MapServerService, config, bus, Clock()) as svc:
+            for request, words in [({"file": outside}, "file paths are refused"),
+                                   ({"name": "../secret"}, "needs {'name': NAME}"),
+                                   ({"name": "/etc/passwd"}, "needs {'name': NAME}"),
+                                   ({"name": ".hidden"}, "needs {'name': NAME}"),
+                                   ({"name": 7}, "needs {'name': NAME}"),
+                                   ({"name": "office", "extra": 1}, "unknown keys ['extra']"),
+                                   ({"name": "escape"}, "outside the map folder"),
+                                   ({"name": "link"}, "leaves the map folder")]:
+                reply = await client.query("map/load", request, timeout=5)
+                assert reply["ok"] is False and words in reply["error"], (request, reply)
+            assert (await client.query("map", {}, timeout=5))["name"] == "seed_room"
+            reply = await client.query("map/load", {"name": "office"}, timeout=5)
+            assert reply["ok"] and reply["name"] == "office"
+            assert svc.health.counters["loads"] == 2
 
 
 async def test_bad_map_at_start_is_fatal_with_the_reason(tmp_path):

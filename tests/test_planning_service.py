@@ -117,7 +117,7 @@ async def test_no_path_refusal_and_replan_on_a_new_map(tmp_path):
     opened[24:36, 50] = 0  # a 1.2 m door in the left wall (wider than twice the inflation radius)
     door = save_map(OccupancyGrid(opened, 0.1, (0.0, 0.0, 0.0)), tmp_path / "door")
     clock = Clock()
-    async with buses({"map_server": {"map_file": boxed}}) as (config, bus, client):
+    async with buses({"map_server": {"map_file": boxed}, "slam": {"map_dir": str(tmp_path)}}) as (config, bus, client):
         async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:
             await wait_ready(client, "the map", lambda r: r["has_map"])
             client.publish("pose", pose(clock, 1.0, 3.0))
@@ -126,7 +126,7 @@ async def test_no_path_refusal_and_replan_on_a_new_map(tmp_path):
             assert r["ok"] is False and r["reason"] == "no_path" and "no collision-free path" in r["error"]
             # the door opens: the map server loads the new map, the planner rebuilds; the goal is reachable
             path_sub = client.subscribe("path", Path, maxsize=16)
-            r = await client.query("map/load", {"file": door}, timeout=10)
+            r = await client.query("map/load", {"name": "door"}, timeout=10)
             assert r["ok"]
             await wait_ready(client, "the new map", lambda r: r["map"] == "door")
             client.publish("pose", pose(clock, 1.0, 3.0))
@@ -135,7 +135,7 @@ async def test_no_path_refusal_and_replan_on_a_new_map(tmp_path):
             assert r["ok"], r
             # back to the closed box while the goal is active: replanning fails, the path is dropped
             await next_path(path_sub, r["goal_id"])
-            r2 = await client.query("map/load", {"file": boxed}, timeout=10)
+            r2 = await client.query("map/load", {"name": "boxed"}, timeout=10)
             assert r2["ok"]
             empty = await next_path(path_sub, r["goal_id"])
             while len(empty.points):

@@ -23,6 +23,35 @@ def _check_endpoint(value: str) -> str:
 Endpoint = Annotated[str, AfterValidator(_check_endpoint)]
 
 
+def _default_topic_limits() -> dict[str, int]:
+    # commands are a few dozen bytes; a 4000 x 4000 map is 16 MB; a 16k-point scan about 0.5 MB
+    return {"cmd/**": 4096, "map": 64 << 20, "slam/map": 64 << 20, "costmap/**": 16 << 20, "scan": 4 << 20}
+
+
+class BusLimitsConfig(Section):
+    max_message_bytes: int = Field(1 << 20, ge=1024, le=1 << 30, description="largest payload on a topic without its own limit (bytes); larger ones are dropped before decoding and counted as decode errors")
+    topic_max_bytes: dict[str, int] = Field(default_factory=_default_topic_limits, description="per-topic payload limits (bytes); topic patterns with * and **, the first match wins")
+    max_request_bytes: int = Field(65536, ge=256, le=1 << 24, description="largest query request accepted by a queryable (bytes)")
+    # Off by default: zenoh's downsampling drops what comes too soon, i.e. the *newest* message,
+    # so a teleop release key right after a burst would be lost; the arbiter's own input limit
+    # keeps the newest instead. Useful against floods of queries (goal, map/load) from one client.
+    remote_rate_hz: dict[str, float] = Field(default_factory=dict, description="per remote session: most puts and queries per second on these topics (zenoh downsampling, drops the excess); the daemon's own services are not limited")
+
+    @model_validator(mode="after")
+    def _sane(self) -> "BusLimitsConfig":
+        for topic, n in self.topic_max_bytes.items():
+            if not 64 <= n <= 1 << 30:
+                raise ValueError(f"topic_max_bytes.{topic}: must be 64..{1 << 30} bytes, got {n}")
+        for topic, hz in self.remote_rate_hz.items():
+            if not 0 < hz <= 10000:
+                raise ValueError(f"remote_rate_hz.{topic}: must be > 0 and <= 10000 Hz, got {hz}")
+        return self
+
+    def transport_max_bytes(self) -> int:
+        """The largest message the zenoh transport reassembles at all (rx/max_message_size)."""
+        return max([self.max_message_bytes, self.max_request_bytes, *self.topic_max_bytes.values()]) + 4096
+
+
 class BusConfig(Section):
     mode: Literal["peer", "client", "router"] = Field("peer", description="zenoh session mode; the daemon is the hub (peer), tools connect as clients")
     listen: list[Endpoint] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description="zenoh listen endpoints (loopback only by default; expose remotely with tls/ and an ACL)")
@@ -33,6 +62,7 @@ class BusConfig(Section):
     query_timeout_s: float = Field(2.0, gt=0, description="default timeout of bus queries (s)")
     tls: TlsConfig | None = Field(None, description="certificates of the tls/ endpoints (needed as soon as one is listed)")
     access: AccessConfig = Field(default_factory=AccessConfig, description="roles and who has them (zenoh access control)")
+    limits: BusLimitsConfig = Field(default_factory=BusLimitsConfig, description="message sizes and per-client rates")
 
     @model_validator(mode="after")
     def _endpoints_fit_the_mode(self) -> "BusConfig":

@@ -6,8 +6,11 @@
   service that starts later still gets it.
 * Queryable ``map``: ``{}`` -> ``{"ok": true, "map": <OccupancyGridMsg bytes>, "name", "width",
   "height", "resolution", "origin"}``.
-* Queryable ``map/load``: ``{"file": path}`` -> loads another map; on any ``MapError`` replies
-  ``{"ok": false, "error": "<file>: <problem>", "file": path}`` and keeps serving the previous map.
+* Queryable ``map/load``: ``{"name": NAME}`` -> loads ``NAME.yaml`` from the map folder
+  (``slam.map_dir``, where ``map/save`` writes), by name only: a path, a name that leaves the
+  folder (``..``, a symlink) or a YAML whose image lies outside it is refused. On any
+  ``MapError`` replies ``{"ok": false, "error": "<file>: <problem>", "name": NAME}`` and keeps
+  serving the previous map.
 
 Health: map (name), width, height, resolution_m, loads, load_failures, published.
 """
@@ -15,11 +18,22 @@ Health: map (name), width, height, resolution_m, loads, load_failures, published
 from __future__ import annotations
 
 import asyncio
+import os
+import re
 from typing import Any
 
 from ..maps import MapError, MapFile, load_map, resolve_map_path
 from ..maps.convert import grid_to_msg
 from ..service import Service
+
+
+# A map name: one path segment, no leading dot (no '..', no hidden files), as map/save writes it.
+MAP_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def _inside(folder: str, path: str) -> bool:
+    folder, path = os.path.realpath(folder), os.path.realpath(path)
+    return os.path.commonpath([folder, path]) == folder
 
 
 class MapServerService(Service):
@@ -73,17 +87,27 @@ class MapServerService(Service):
                 "resolution": g.resolution, "origin": list(g.origin)}
 
     async def _on_load_query(self, request: dict[str, Any]) -> dict[str, Any]:
-        path = request.get("file")
-        if not isinstance(path, str) or not path:
-            return {"ok": False, "error": f"map/load needs {{'file': '<map.yaml>'}}, got file={path!r}"}
-        resolved = resolve_map_path(path)
+        folder = self.config.slam.map_dir
+        if "file" in request:
+            return {"ok": False, "error": f"map/load takes {{'name': NAME}}, a map in the map folder ({folder}); file paths are refused"}
+        unknown = sorted(set(request) - {"name"})
+        name = request.get("name")
+        if unknown or not isinstance(name, str) or not MAP_NAME.match(name.removesuffix(".yaml")):
+            return {"ok": False, "error": f"map/load needs {{'name': NAME}} with NAME letters, digits, '_', '-', '.' "
+                                          f"(a map in {folder}), got name={name!r}" + (f", unknown keys {unknown}" if unknown else "")}
+        name = name.removesuffix(".yaml")
+        path = os.path.join(folder, f"{name}.yaml")
         try:
-            mf = await asyncio.to_thread(load_map, resolved)
+            if not _inside(folder, path):
+                raise MapError(path, f"leaves the map folder {folder}")
+            mf = await asyncio.to_thread(load_map, path)
+            if not _inside(folder, mf.image_path):
+                raise MapError(path, f"its image {mf.image_path} is outside the map folder {folder}")
         except MapError as exc:
             self.health.inc("load_failures")
             self.health.error(str(exc))
-            self.log.warning("map_load_failed", file=path, error=str(exc), kept=self.map_file.name)
-            return {"ok": False, "error": str(exc), "file": path, "kept": self.map_file.name}
+            self.log.warning("map_load_failed", name=name, error=str(exc), kept=self.map_file.name)
+            return {"ok": False, "error": str(exc), "name": name, "kept": self.map_file.name}
         self._install(mf)
         self._publish()
         g = mf.grid

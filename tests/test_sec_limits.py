@@ -1,0 +1,68 @@
+"""Bounded resources on real loopback sessions: per-topic payload limits checked before decoding,
+a transport cap that zenoh enforces before reassembly, query request limits, and the opt-in
+per-client rate limit (zenoh downsampling, per remote session)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from amrd.bus import Bus
+from amrd.config import config_from_dict
+from amrd.messages.types import KeyboardCommand
+
+from conftest import free_tcp_port
+
+
+def daemon_bus(port, **limits):
+    return Bus(config_from_dict({"services": [], "bus": {"listen": [f"tcp/127.0.0.1:{port}"], "limits": limits}}))
+
+
+async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
+    port = free_tcp_port()
+    with daemon_bus(port, max_message_bytes=2048, topic_max_bytes={"cmd/**": 256, "map": 100_000}) as robot:
+        keyboard = robot.subscribe("cmd/keyboard", KeyboardCommand)
+        raw_map = robot.subscribe("map", None, maxsize=8)
+        everything = robot.subscribe("**", None, maxsize=64)
+        async def echo(request):
+            return {"ok": True, "n": len(request)}
+        robot.declare_queryable("goal", echo)
+        assert robot.max_bytes_for("cmd/keyboard") == 256 and robot.max_bytes_for("scan") == 2048
+        with Bus.client(f"tcp/127.0.0.1:{port}") as client:
+            await asyncio.sleep(0.3)
+            client.publish_bytes("cmd/keyboard", b"\x00" * 10_000)        # over 256: counted, not decoded
+            client.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
+            client.publish_bytes("map", b"m" * 50_000)                   # within the map's limit
+            client.publish_bytes("map", b"M" * 300_000)                  # over the transport cap: zenoh drops it
+            client.publish_bytes("scan", b"s" * 5_000)                   # over the default
+            await asyncio.sleep(0.5)
+            reply = await client.query("goal", {"x": "y" * 100_000}, timeout=3.0)
+            small = await client.query("goal", {"op": "status"}, timeout=3.0)
+        assert keyboard.received == 1 and keyboard.errors == 1 and "exceeds the 256-byte limit" in keyboard.last_error
+        assert raw_map.received == 1 and raw_map.errors == 0 and len(raw_map.latest()) == 50_000
+        stats = robot.topic_stats()
+        assert stats["scan"]["decode_errors"] == 1 and stats["scan"]["received"] == 0
+        assert everything.received == 2  # the keyboard command and the 50 kB map; the rest refused
+        assert reply["ok"] is False and "exceeds the 65536-byte limit" in reply["error"]
+        assert small == {"ok": True, "n": 1}
+
+
+async def test_an_opt_in_rate_limit_holds_each_client_separately():
+    port = free_tcp_port()
+    with daemon_bus(port, remote_rate_hz={"cmd/**": 20.0}) as robot:
+        got: dict[int, int] = {}
+        sub = robot.subscribe("cmd/keyboard", KeyboardCommand, maxsize=10_000)
+        with Bus.client(f"tcp/127.0.0.1:{port}") as a, Bus.client(f"tcp/127.0.0.1:{port}") as b:
+            await asyncio.sleep(0.3)
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:  # 2 x about 300 per second
+                a.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
+                b.publish("cmd/keyboard", KeyboardCommand(stamp=2.0, linear=1, angular=0))
+                robot.publish("cmd/keyboard", KeyboardCommand(stamp=3.0, linear=1, angular=0))  # the daemon's own
+                await asyncio.sleep(0.003)
+            await asyncio.sleep(0.3)
+        while sub.pending():
+            m = await sub.get(timeout=1.0)
+            got[int(m.stamp)] = got.get(int(m.stamp), 0) + 1
+        assert 10 <= got[1] <= 26 and 10 <= got[2] <= 26, got   # each client at about 20 per second
+        assert got[3] > 100, got                                  # local publishers are not limited

@@ -13,6 +13,7 @@ import math
 import time
 
 import numpy as np
+import pytest
 import structlog
 
 from amrd.bus import Bus
@@ -234,3 +235,22 @@ async def test_a_cancellation_landing_with_a_completed_read_still_stops_the_serv
         assert driver.status.state == "closed" and not ports[-1].is_open
         await asyncio.sleep(0.1)
         assert emu.motor_pwm == 0 and not emu.scanning
+
+
+def test_lidar_driver_is_chosen_by_config():
+    """``lidar.driver`` names the implementation of the LidarDriver interface (python-can style):
+    a registered name or 'package.module:Class'; anything else is refused with the key path."""
+    from amrd.config import ConfigError
+    from amrd.drivers.lidar import LidarDriver, driver_class, open_lidar
+
+    cfg = config_from_dict({})
+    assert cfg.lidar.driver == "rplidar"
+    driver = open_lidar(cfg.lidar, Clock())
+    assert isinstance(driver, RPLidarDriver) and isinstance(driver, LidarDriver)
+    assert driver_class("amrd.drivers.rplidar:RPLidarDriver") is RPLidarDriver
+    with pytest.raises(ConfigError, match="lidar.driver.*unknown driver 'velodyne'"):
+        config_from_dict({"lidar": {"driver": "velodyne"}})
+    with pytest.raises(ValueError, match="cannot import amrd.no_such_module"):
+        driver_class("amrd.no_such_module:Driver")
+    with pytest.raises(ValueError, match="is not a LidarDriver subclass"):
+        driver_class("amrd.clock:Clock")

@@ -1,13 +1,16 @@
-"""RPLIDAR A3 driver settings (rplidar-protocol.md §1, §12)."""
+"""LiDAR settings: the driver (``amrd.drivers.lidar``) and the RPLIDAR A3's (rplidar-protocol.md §1, §12)."""
 
 from __future__ import annotations
 
 from typing import Literal
 
+from pydantic import field_validator
+
 from .base import Field, Section
 
 
 class LidarConfig(Section):
+    driver: str = Field("rplidar", min_length=1, description="LiDAR driver: a name of amrd.drivers.lidar.LIDAR_DRIVERS (rplidar) or 'package.module:Class'")
     port: str = Field("/dev/ttyUSB0", description="serial device of the LiDAR (a pty path in simulation)")
     baudrate: int = Field(256000, gt=0, description="A3: 256000 baud, 8N1")
     scan_mode: str = Field("Sensitivity", description="scan mode name as the device enumerates it (Standard, Express, Boost, Sensitivity, Stability) or 'typical'")
@@ -25,3 +28,13 @@ class LidarConfig(Section):
     stop_settle_s: float = Field(0.05, gt=0, description="wait after STOP before flushing the scan bytes still in flight (s)")
     info_retries: int = Field(3, ge=1, description="GET_INFO attempts when opening the device (it may still be booting)")
     frame_id: Literal["laser"] = "laser"
+
+    @field_validator("driver")
+    @classmethod
+    def _known_driver(cls, v: str) -> str:
+        # the import happens when the service starts; here only the form is checked
+        from ..drivers.lidar import LIDAR_DRIVERS
+
+        if v not in LIDAR_DRIVERS and v.count(":") != 1:
+            raise ValueError(f"unknown driver {v!r}; expected one of {sorted(LIDAR_DRIVERS)} or 'package.module:Class'")
+        return v

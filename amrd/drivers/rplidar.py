@@ -13,19 +13,18 @@ Layers:
                            state), scan-mode enumeration, motor PWM, start the configured mode,
                            stream scans, and reconnect with backoff when the device disappears.
 
-``LidarDriver`` is the small interface the service depends on, so another backend (a simulated
-one that bypasses the wire) could sit behind it; in simulation we use the real driver against the
-emulator's pty, so the code that runs is the code that runs on the robot.
+``RPLidarDriver`` implements ``amrd.drivers.lidar.LidarDriver`` (``lidar.driver: rplidar``, the
+default). In simulation it runs against the emulator's pty, so the code that runs is the code
+that runs on the robot.
 """
 
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Protocol, TypeVar
+from typing import TypeVar
 
 import numpy as np
 
@@ -33,6 +32,14 @@ from ..clock import Clock
 from ..config.lidar import LidarConfig
 from ..messages import LaserScan
 from ..protocol import rplidar as P
+from .lidar import (  # noqa: F401 - the errors are part of this driver's interface too
+    LidarDriver,
+    LidarError,
+    LidarHealthError,
+    LidarModeError,
+    LidarStatus,
+    LidarTimeout,
+)
 from .serial import SerialClosed, SerialPort, open_serial
 
 T = TypeVar("T")
@@ -49,61 +56,6 @@ async def _within(aw: Awaitable[T], timeout_s: float) -> T:
     """
     async with asyncio.timeout(timeout_s):
         return await aw
-
-
-class LidarError(Exception):
-    """Base of the driver's errors."""
-
-
-class LidarTimeout(LidarError):
-    """The device did not answer (or stopped streaming) in time."""
-
-
-class LidarHealthError(LidarError):
-    """The device reports Error (protection stop) and RESET did not clear it."""
-
-
-class LidarModeError(LidarError):
-    """The configured scan mode does not exist on this device (a configuration problem)."""
-
-
-# --------------------------------------------------------------------------------------------
-# Status shared with the service's health
-
-
-@dataclasses.dataclass
-class LidarStatus:
-    state: str = "disconnected"  # disconnected, connecting, resetting, starting, scanning, health_error, mode_error, closed
-    model: str = ""
-    firmware: str = ""
-    hardware: int = -1
-    serial: str = ""
-    health: str = ""
-    health_code: int = 0
-    mode: str = ""
-    revolutions: int = 0
-    points: int = 0
-    good_packets: int = 0
-    bad_packets: int = 0
-    discarded_bytes: int = 0
-    short_revolutions: int = 0
-    reconnects: int = 0  # sessions that resumed scanning after the link was lost
-    link_losses: int = 0  # sessions that ended because the device vanished or went silent
-    open_failures: int = 0  # attempts to open the port that failed (device absent)
-    resets: int = 0
-    rate_hz: float = 0.0
-    last_error: str = ""
-
-    def counters(self) -> dict:
-        return dataclasses.asdict(self)
-
-
-class LidarDriver(Protocol):
-    status: LidarStatus
-
-    def scans(self) -> AsyncIterator[LaserScan]: ...
-
-    async def close(self) -> None: ...
 
 
 # --------------------------------------------------------------------------------------------
@@ -413,10 +365,10 @@ def select_mode(modes: list[P.ScanMode], typical: int, wanted: str) -> P.ScanMod
 PortOpener = Callable[[str, int], Awaitable[SerialPort]]
 
 
-class RPLidarDriver:
+class RPLidarDriver(LidarDriver):
     """Yields one ``LaserScan`` per revolution from ``config.port``, surviving unplug/replug."""
 
-    def __init__(self, config: LidarConfig, clock: Clock, open_port: PortOpener = open_serial, log=None) -> None:
+    def __init__(self, config: LidarConfig, clock: Clock, open_port: PortOpener = open_serial, *, log=None) -> None:
         self.config = config
         self.clock = clock
         self.open_port = open_port
@@ -430,6 +382,10 @@ class RPLidarDriver:
         self._resumed_pending = False
         self._down_reason = ""
         self._last_stamp: float | None = None
+
+    @staticmethod
+    def warm_up() -> None:
+        P.warm_up()
 
     def _log(self, event: str, **kw) -> None:
         if self.log is not None:

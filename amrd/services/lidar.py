@@ -1,9 +1,10 @@
-"""``lidar``: runs the RPLIDAR driver on ``config.lidar.port`` and publishes ``scan`` (LaserScan,
-laser frame, counter-clockwise, valid points only, sorted by angle).
+"""``lidar``: runs the LiDAR driver that ``config.lidar.driver`` names (``amrd.drivers.lidar``;
+the RPLIDAR by default) on ``config.lidar.port`` and publishes ``scan`` (LaserScan, laser frame,
+counter-clockwise, valid points only, sorted by angle).
 
 In simulation the sim world fills ``config.lidar.port`` with the emulator's pty path before the
-services start (``ctx.extras["lidar_port"]``, when present, takes precedence). Any other backend
-implementing ``amrd.drivers.rplidar.LidarDriver`` can be handed in as ``ctx.extras["lidar_driver"]``.
+services start (``ctx.extras["lidar_port"]``, when present, takes precedence). A driver instance
+can also be handed in as ``ctx.extras["lidar_driver"]`` (tests).
 
 Health counters: revolutions, points, bad_packets, good_packets, discarded_bytes,
 short_revolutions, reconnects (sessions resumed after a loss), link_losses, open_failures, resets,
@@ -18,8 +19,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 
-from ..drivers.rplidar import LidarDriver, LidarHealthError, LidarModeError, RPLidarDriver
-from ..protocol import rplidar as rplidar_protocol
+from ..drivers.lidar import LidarDriver, LidarHealthError, LidarModeError, driver_class
 from ..service import Service
 
 
@@ -28,14 +28,15 @@ class LidarService(Service):
     STOP_TIMEOUT_S = 1.0  # the driver's own shutdown gives the STOP/motor-off write 0.5 s
 
     async def start(self) -> None:
-        # compile (or load from the numba cache) the capsule kernel before READY, off the loop
-        await asyncio.to_thread(rplidar_protocol.warm_up)
         cfg = self.config.lidar
+        driver_cls = driver_class(cfg.driver)
+        # compile (or load from the numba cache) the driver's kernels before READY, off the loop
+        await asyncio.to_thread(driver_cls.warm_up)
         port = self.ctx.extras.get("lidar_port") or cfg.port
         if port != cfg.port:
             cfg = cfg.model_copy(update={"port": port})
         self.lidar_config = cfg
-        self.driver: LidarDriver = self.ctx.extras.get("lidar_driver") or RPLidarDriver(cfg, self.clock, log=self.log)
+        self.driver: LidarDriver = self.ctx.extras.get("lidar_driver") or driver_cls(cfg, self.clock, log=self.log)
         self.health.set("port", cfg.port)
         self.health.set("scan_mode_wanted", cfg.scan_mode)
         self._sync()

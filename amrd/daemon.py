@@ -391,9 +391,10 @@ class Daemon:
                 "queryables": self.bus.queryable_stats() if self.bus is not None else []}
 
 
-async def run_daemon(config: AmrdConfig, *, clock: Clock | None = None, extras: dict[str, Any] | None = None) -> int:
+async def run_daemon(config: AmrdConfig, *, clock: Clock | None = None, extras: dict[str, Any] | None = None,
+                     bus: Bus | None = None) -> int:
     """Run until SIGTERM/SIGINT; 0 on a clean stop, 1 when the daemon could not start."""
-    daemon = Daemon(config, clock=clock, extras=extras)
+    daemon = Daemon(config, clock=clock, extras=extras, bus=bus)
     loop = asyncio.get_running_loop()
     installed = []
     for sig in (signal.SIGTERM, signal.SIGINT):

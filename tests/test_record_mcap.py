@@ -68,7 +68,11 @@ ROS_TYPES = {"/scan": "sensor_msgs/msg/LaserScan", "/map": "nav_msgs/msg/Occupan
              "/odom": "nav_msgs/msg/Odometry", "/amcl_pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
              "/particlecloud": "geometry_msgs/msg/PoseArray", "/tf": "tf2_msgs/msg/TFMessage",
              "/tf_static": "tf2_msgs/msg/TFMessage", "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-             "/tracker/target": "geometry_msgs/msg/PointStamped"}
+             "/tracker/target": "geometry_msgs/msg/PointStamped", "/pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
+             "/slam/pose": "geometry_msgs/msg/PoseWithCovarianceStamped", "/slam/map": "nav_msgs/msg/OccupancyGrid",
+             "/costmap/obstacles": "nav_msgs/msg/OccupancyGrid"}
+SAMPLE_VIEWS = {"/scan", "/map", "/path", "/odom", "/amcl_pose", "/particlecloud", "/tf", "/tf_static", "/diagnostics",
+                "/tracker/target"}
 
 
 def mcap_decoded(path: Path) -> dict[str, list]:
@@ -109,7 +113,7 @@ def test_every_ros_view_decodes_in_mcap_and_rosbags_with_ros_conventions(tmp_pat
     assert rec.stats.conversion_errors == 0 and rec.stats.decode_errors == 0
     by_mcap = mcap_decoded(path)
     by_rosbags = rosbags_decoded(path)
-    assert set(by_mcap) == set(ROS_TYPES) == set(by_rosbags)
+    assert set(by_mcap) == SAMPLE_VIEWS == set(by_rosbags)
     counts = {k: len(v) for k, v in by_mcap.items()}
     assert counts == {k: len(v) for k, v in by_rosbags.items()}
     assert counts["/scan"] == 20 and counts["/odom"] == 20 and counts["/tf"] == 40 and counts["/tf_static"] == 1

@@ -15,6 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", choices=list(LEVELS), default=None, help="overrides logging.level of the config")
     parser.add_argument("--log-format", choices=["auto", "json", "console"], default=None,
                         help="overrides logging.format (auto: JSON lines unless stdout is a terminal)")
+    parser.add_argument("--recorded-clock", action="store_true",
+                        help="the daemon's clock follows 'clock' from amrd replay (a daemon without drivers on a recording)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,4 +34,8 @@ def run(args: argparse.Namespace) -> int:
     log.info("amrd starting", config=args.config, robot_id=config.robot_id, services=config.services)
     from amrd.daemon import run_daemon  # after logging: imports the service modules lazily
 
+    if args.recorded_clock:
+        from amrd.record.clock import run_on_recorded_clock
+
+        return asyncio.run(run_on_recorded_clock(config))
     return asyncio.run(run_daemon(config))

@@ -218,3 +218,17 @@ class NavStatus(Message):
     def __post_init__(self) -> None:
         if self.state not in self.STATES:
             raise ValueError(f"NavStatus.state must be one of {', '.join(self.STATES)}, got {self.state!r}")
+
+
+@message("amrd/Clock", 1)
+class ClockTick(Message):
+    """The time of a recording being replayed (topic ``clock``, from ``amrd replay``; ROS's
+    ``/clock``): ``stamp`` is the recorded daemon's clock now, advancing ``rate`` recorded seconds
+    per wall second. A daemon run with ``--recorded-clock`` follows it."""
+
+    stamp: float
+    rate: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.rate > 0:
+            raise ValueError(f"ClockTick.rate must be > 0, got {self.rate!r}")

@@ -1,0 +1,176 @@
+"""Record a simulated drive with ``amrd record`` (a separate process on real zenoh), read it back
+with ``mcap`` and ``rosbags``, then replay its scans with ``amrd replay`` into a second daemon that
+runs only the scan matcher on a ``RecordedClock``: the same virtual-odometry trajectory."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from amrd.messages import decode_any
+from amrd.messages.types import LaserScan, Pose
+from amrd.record.mcap_file import read_bus_messages
+from conftest import free_tcp_port, stop_process
+from test_e2e_sim import sim_args
+from test_record_mcap import _recorder, _wait_ready, mcap_decoded, per_topic, rosbags_decoded
+
+DRIVE_S = 10.0
+
+
+async def _record_sim_drive(out):
+    """The sim daemon on a bus the recorder joined before any service started (so the recording
+    holds every scan the scan matcher saw), driving towards a goal for DRIVE_S seconds. Returns
+    what the test's own subscription of every topic saw, per topic, and the recorder's stderr."""
+    from amrd.bus import Bus
+    from amrd.cli import sim as sim_cli
+    from amrd.clock import Clock
+    from amrd.daemon import Daemon
+    from amrd.sim.world import SimWorld
+
+    args = sim_args(goal=[1.2, 0.4], timeout=DRIVE_S, localization_timeout=20.0)
+    config = sim_cli.build_config(args)
+    endpoint = config.bus.listen[0]
+    clock = Clock(config.sim.time_scale)
+    bus = Bus(config, clock=clock)
+    world = SimWorld(config, clock)
+    seen: list[tuple[str, bytes]] = []
+    everything = bus.subscribe("**", None, maxsize=100000)
+
+    async def watch() -> None:
+        async for topic, payload in everything.items():
+            seen.append((topic, payload))
+
+    watcher = asyncio.ensure_future(watch())
+    p = _recorder(endpoint, out, "--chunk-period-s", "0.5")
+    try:
+        await asyncio.to_thread(_wait_ready, p, 60.0)
+        await asyncio.sleep(0.5)
+        extras = world.prepare(config)
+        daemon = Daemon(config, clock=clock, extras=extras, bus=bus)
+        try:
+            await daemon.start()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(sim_cli.drive_to_goal(daemon.bus, clock, world, args, daemon.health), DRIVE_S + 25)
+        finally:
+            await daemon.stop()
+        await asyncio.sleep(0.5)
+        p.send_signal(signal.SIGINT)
+        _, err = await asyncio.to_thread(p.communicate, timeout=30)
+        assert p.returncode == 0, err
+    finally:
+        stop_process(p, 5)
+        everything.close()
+        await asyncio.gather(watcher, return_exceptions=True)
+        bus.close()
+        world.close()
+    return config, per_topic(seen), err
+
+
+async def _replay_into_scan_matcher(config, path):
+    from amrd.bus import Bus
+    from amrd.config import AmrdConfig
+    from amrd.daemon import Daemon
+    from amrd.record.clock import RecordedClock
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = AmrdConfig.model_validate({"services": ["scan_matcher"], "robot": config.robot.model_dump(),
+                                     "slam": config.slam.model_dump(),
+                                     "bus": {"listen": [endpoint], "multicast_scouting": False}})
+    clock = RecordedClock()
+    bus = Bus(cfg, clock=clock)
+    clock.follow(bus)
+    odom = bus.subscribe("odom", Pose, maxsize=100000)
+    scans = bus.subscribe("scan", LaserScan, maxsize=100000)
+    daemon = Daemon(cfg, clock=clock, bus=bus)
+    ages: list[float] = []  # the daemon's (recorded) clock minus each replayed scan's stamp, on arrival
+
+    async def watch_ages() -> None:
+        async for scan in bus.subscribe("scan", LaserScan, maxsize=1000):
+            ages.append(clock.now() - scan.stamp)
+
+    watcher = asyncio.ensure_future(watch_ages())
+    try:
+        await daemon.start()
+        proc = await asyncio.create_subprocess_exec(
+            __import__("sys").executable, "-m", "amrd", "replay", str(path), "--connect", endpoint, "--topics", "scan",
+            stderr=asyncio.subprocess.PIPE)
+        _, err = await asyncio.wait_for(proc.communicate(), 120)
+        assert proc.returncode == 0, err.decode()
+        await asyncio.sleep(1.0)  # the last matches
+        out = []
+        while odom.pending():
+            out.append(await odom.get(timeout=1))
+        n_scans = scans.received
+        assert clock.ticks > 0
+        lag = float(np.median(ages))
+    finally:
+        watcher.cancel()
+        await daemon.stop()
+        await clock.close()
+        bus.close()
+    return out, n_scans, lag
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay_it(tmp_path):
+    out = tmp_path / "drive.mcap"
+    config, seen, rec_err = await _record_sim_drive(out)
+    recorded = per_topic((r.topic, r.payload) for r in read_bus_messages(out))
+
+    # every bus message is in the file: per topic, a contiguous run of what crossed the bus, and
+    # the whole of it for the topics that started after the recorder (the daemon's every topic)
+    assert set(recorded) == set(seen), set(seen) ^ set(recorded)
+    for topic, payloads in seen.items():
+        assert recorded[topic] == payloads, f"{topic}: {len(recorded[topic])} recorded, {len(payloads)} on the bus"
+    for topic in ("scan", "odom", "amcl/pose", "amcl/particles", "tf/map_odom", "map", "pose", "cmd/wheels"):
+        assert recorded.get(topic), f"nothing recorded on {topic}"
+    assert "dropped 0" in rec_err
+
+    # timestamps increase on every channel; the stamps of the sensor-rate topics strictly
+    by_topic_times: dict[str, list[tuple[int, int]]] = {}
+    for r in read_bus_messages(out):
+        by_topic_times.setdefault(r.topic, []).append((r.log_time_ns, r.publish_time_ns))
+    for topic, times in by_topic_times.items():
+        logs = [lt for lt, _ in times]
+        assert logs == sorted(logs), topic
+    for topic in ("odom", "amcl/pose"):
+        pubs = [pt for _, pt in by_topic_times[topic]]
+        bad = [(i, a, b) for i, (a, b) in enumerate(zip(pubs, pubs[1:])) if not b > a]
+        assert not bad, (topic, len(pubs), bad[:5])
+    # the driver's revolution-start stamps jitter by a few ms (a scan can be stamped before the
+    # previous one's start): the recorder keeps them as they were
+    pubs = [pt for _, pt in by_topic_times["scan"]]
+    steps = np.diff(np.array(pubs, dtype=np.int64)) / 1e9
+    assert steps.min() > -0.1 and pubs[-1] > pubs[0], (steps.min(), np.sort(steps)[:5], len(steps))
+
+    # the ROS 2 views, decoded by both libraries from the file's own schemas
+    by_mcap, by_rosbags = mcap_decoded(out), rosbags_decoded(out)
+    assert set(by_mcap) == set(by_rosbags) >= {"/scan", "/odom", "/tf", "/tf_static", "/map", "/amcl_pose",
+                                                "/particlecloud", "/pose", "/diagnostics"}
+    assert {k: len(v) for k, v in by_mcap.items()} == {k: len(v) for k, v in by_rosbags.items()}
+    assert len(by_rosbags["/scan"]) == len(recorded["scan"]) and len(by_rosbags["/odom"]) == len(recorded["odom"])
+    assert len(by_rosbags["/tf"]) == len(recorded["odom"]) + len(recorded["tf/map_odom"])
+
+    # replay the scans into a scan matcher alone: the same virtual odometry, scan for scan
+    live = [decode_any(b) for b in recorded["odom"]]
+    replayed, n_scans, lag = await _replay_into_scan_matcher(config, out)
+    assert n_scans == len(recorded["scan"])
+    live_by_stamp = {p.stamp: p for p in live}
+    common = [p for p in replayed if p.stamp in live_by_stamp]
+    assert len(common) >= 0.95 * len(live), (len(common), len(live), len(replayed))
+    err = np.array([[p.x - live_by_stamp[p.stamp].x, p.y - live_by_stamp[p.stamp].y,
+                     p.theta - live_by_stamp[p.stamp].theta] for p in common])
+    travelled = np.hypot(np.diff([p.x for p in live]), np.diff([p.y for p in live])).sum()
+    print(f"{len(common)} common scans, travelled {travelled:.2f} m; max |dx, dy, dtheta| {np.abs(err).max(axis=0)}; "
+          f"median age of a replayed scan on the recorded clock {lag:.3f} s")
+    assert travelled > 0.3  # it drove
+    assert np.abs(err).max() < 1e-6, np.abs(err).max(axis=0)
+    # the daemon's clock followed the recording's: a replayed scan is as old as it was live (the
+    # revolution's duration plus the transport), not minutes
+    assert 0.0 <= lag < 0.3, lag

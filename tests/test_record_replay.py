@@ -157,6 +157,18 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     assert len(by_rosbags["/scan"]) == len(recorded["scan"]) and len(by_rosbags["/odom"]) == len(recorded["odom"])
     assert len(by_rosbags["/tf"]) == len(recorded["odom"]) + len(recorded["tf/map_odom"])
 
+    # amrd slam reads the recording offline like a CARMEN log
+    traj = tmp_path / "traj.txt"
+    proc = await asyncio.create_subprocess_exec(__import__("sys").executable, "-m", "amrd", "slam", "--log", str(out),
+                                                "--out", str(traj), "--quiet", stdout=asyncio.subprocess.PIPE,
+                                                stderr=asyncio.subprocess.PIPE)
+    sout, serr = await asyncio.wait_for(proc.communicate(), 120)
+    assert proc.returncode == 0, serr.decode()
+    rows = np.loadtxt(traj)
+    assert len(rows) >= 0.95 * len(recorded["scan"]), sout.decode()
+    last_live = decode_any(recorded["odom"][-1])
+    assert np.hypot(rows[-1, 1] - last_live.x, rows[-1, 2] - last_live.y) < 0.05, (rows[-1], last_live)
+
     # replay the scans into a scan matcher alone: the same virtual odometry, scan for scan
     live = [decode_any(b) for b in recorded["odom"]]
     replayed, n_scans, lag = await _replay_into_scan_matcher(config, out)

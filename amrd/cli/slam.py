@@ -1,5 +1,5 @@
 """``amrd slam --log FILE --out TRAJ.txt [--map-out NAME] [--use-odom]``: the scan matcher
-offline over a CARMEN log or an amrd recording (see ``amrd/slam/logs.py`` for both formats)."""
+offline over a CARMEN log, an amrd recording or an MCAP recording (see ``amrd/slam/logs.py``)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--log", required=True, help="CARMEN log (.clf / .log, gzip or plain) or amrd recording (.amrdlog)")
+    p.add_argument("--log", required=True, help="CARMEN log (.clf / .log, gzip or plain), amrd recording (.amrdlog) or MCAP recording (amrd record)")
     p.add_argument("--out", required=True, help="trajectory file to write: one 'timestamp x y theta' line per scan")
     p.add_argument("--map-out", metavar="NAME", help="also save the map as NAME.pgm + NAME.yaml (ROS map_server)")
     p.add_argument("--use-odom", action="store_true", help="use the log's odometry as the prediction of each match")

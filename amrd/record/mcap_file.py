@@ -262,6 +262,19 @@ def read_bus_messages(path: str | os.PathLike[str], topics: list[str] | None = N
             report.problem = f"the file ends inside a record ({type(exc).__name__}: {exc}): read up to the last complete chunk"
 
 
+def decoded_bus_messages(path: str | os.PathLike[str], topics: list[str] | None = None) -> Iterator[tuple[str, Any]]:
+    """``(where, message)`` for the raw messages of ``topics`` that decode (``where``: the topic
+    and the message's position in it, for error texts); undecodable payloads are skipped."""
+    counts: dict[str, int] = {}
+    for rec in read_bus_messages(path, topics):
+        i = counts[rec.topic] = counts.get(rec.topic, 0) + 1
+        try:
+            msg = decode_any(rec.payload)
+        except DecodeError:
+            continue
+        yield f"{rec.topic}#{i}", msg
+
+
 def struct_error() -> type[Exception]:
     import struct
 

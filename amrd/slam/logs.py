@@ -387,7 +387,34 @@ def _digest(scan: LogScan) -> bytes:
 
 
 #: the formats ``open_scan_source`` recognises, tried in order (the CARMEN text fallback last)
-SCAN_SOURCES: list[type[ScanSource]] = [AmrdRecording, CarmenLog]
+class McapRecording(ScanSource):
+    """An MCAP recording of the bus (``amrd record``, the recorder service): its ``scan`` channel,
+    and ``odom`` poses (frame 'odom') applied to the scans that follow, as in an amrd recording.
+    A recording cut short (a killed recorder) is read to its last complete chunk."""
+
+    kind = "mcap"
+
+    @classmethod
+    def sniff(cls, path: str, head: bytes) -> bool:
+        return head.startswith(b"\x89MCAP0\r\n")
+
+    def __iter__(self) -> Iterator[LogScan]:
+        from ..messages.types import LaserScan, Pose
+        from ..record.mcap_file import RecordingError, decoded_bus_messages
+
+        odom = None
+        try:
+            for where, msg in decoded_bus_messages(self.path, ["scan", "odom"]):
+                if isinstance(msg, Pose) and msg.frame_id == "odom":
+                    odom = (msg.x, msg.y, msg.theta)
+                elif isinstance(msg, LaserScan):
+                    yield LogScan(float(msg.stamp), msg.range.astype(np.float64), msg.angle.astype(np.float64), odom=odom,
+                                  time_offsets=msg.time_offset.astype(np.float64), where=where)
+        except RecordingError as exc:
+            raise LogError(self.path, "0", str(exc)) from None
+
+
+SCAN_SOURCES: list[type[ScanSource]] = [AmrdRecording, McapRecording, CarmenLog]
 
 
 def open_scan_source(path: str | os.PathLike[str], max_range_m: float | None = None) -> ScanSource:

@@ -37,7 +37,6 @@ import zenoh
 from .messages.base import DecodeError, Message
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .clock import Clock
     from .config import AmrdConfig
 
 M = TypeVar("M", bound=Message)
@@ -574,10 +573,9 @@ class Queryable:
 class Bus:
     """One zenoh session per process. See docs/architecture.md for the API contract."""
 
-    def __init__(self, config: "AmrdConfig", *, clock: "Clock | None" = None) -> None:
+    def __init__(self, config: "AmrdConfig") -> None:
         bc = config.bus
         self.config = config
-        self.clock = clock
         self.prefix = f"{bc.key_prefix}/{config.robot_id}"
         self.mode = bc.mode
         self.listen = list(bc.listen) if bc.mode != "client" else []
@@ -617,7 +615,7 @@ class Bus:
     # --- construction helpers -------------------------------------------------------------
     @classmethod
     def client(cls, endpoint: str = DEFAULT_ENDPOINT, *, robot_id: str = "amr1", key_prefix: str = "amr",
-               query_timeout_s: float = 2.0, clock: "Clock | None" = None, cert_file: str | None = None,
+               query_timeout_s: float = 2.0, cert_file: str | None = None,
                key_file: str | None = None, ca_file: str | None = None) -> "Bus":
         """A client-mode session connected to the daemon at ``endpoint`` (for tools and remote programs).
 
@@ -640,7 +638,7 @@ class Bus:
                                            query_timeout_s=query_timeout_s, tls=tls))
         except ValidationError as exc:
             raise ConfigError("client TLS", format_validation_error(exc)) from None
-        return cls(cfg, clock=clock)
+        return cls(cfg)
 
     def __enter__(self) -> "Bus":
         return self

@@ -114,7 +114,7 @@ class Daemon:
             self.started_at = time.monotonic()
             self.notifier.status("starting")
             if self.bus is None:
-                self.bus = Bus(self.config, clock=self.clock)  # raises EndpointInUse / NotConnected
+                self.bus = Bus(self.config)  # raises EndpointInUse / NotConnected
             _log.info("bus open", mode=self.bus.mode, listen=self.bus.listen, connect=self.bus.connect, prefix=self.bus.prefix)
             self._status_q = self.bus.declare_queryable("status", self._handle_status, owner=DAEMON_HEALTH_NAME)
             loop = asyncio.get_running_loop()

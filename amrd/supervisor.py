@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import structlog
 
-from .bus import Bus, BusScope
+from .bus import BusScope
 from .config.core import SupervisorConfig
 from .messages.types import Health
 from .service import HealthCounters, Service, ServiceContext
@@ -75,7 +75,6 @@ class ServiceRunner:
         self.crash_count = 0
         self.last_error = ""
         self.last_error_time = 0.0
-        self.last_traceback = ""
         self.started_at: float | None = None
         self._crash_times: collections.deque[float] = collections.deque()
         self._task: asyncio.Task[None] | None = None
@@ -189,7 +188,6 @@ class ServiceRunner:
             self._crash_times.popleft()
         self.last_error = f"{where}: {type(exc).__name__}: {exc}"
         self.last_error_time = time.time()
-        self.last_traceback = "".join(traceback.format_exception(exc))
         self.log.error("service crashed", where=where, error=f"{type(exc).__name__}: {exc}",
                        exc_info=exc, crashes_in_window=len(self._crash_times), restarts=self.restarts)
         return len(self._crash_times) <= self.cfg.max_restarts
@@ -245,10 +243,6 @@ class ServiceRunner:
                     self.restarts += 1
         finally:
             self._first_attempt.set()
-
-
-def make_scope(bus: Bus, name: str) -> BusScope:
-    return bus.scoped(name)
 
 
 def make_context(name: str, config: Any, scope: BusScope, clock: Any, extras: dict[str, Any]) -> ServiceContext:

@@ -116,9 +116,7 @@ def bench_physics_tick(ticks: int = 4000) -> float:
 
 async def _drive(args) -> dict:
     from amrd.cli import sim as sim_cli
-    from amrd.clock import Clock
-    from amrd.daemon import Daemon
-    from amrd.sim.world import SimWorld
+    from amrd.simulation import drive_to_goal, sim_daemon
 
     ns = argparse.Namespace(config="etc/sim.yaml", goal=[3.8, 2.8], time_scale=args.time_scale, map_file=None,
                             start=None, i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=120.0,
@@ -129,49 +127,34 @@ async def _drive(args) -> dict:
     from amrd.log import configure_logging
 
     configure_logging("warning", "console", stream=sys.stderr)
-    clock = Clock(config.sim.time_scale)
-    world = SimWorld(config, clock)
-    extras = world.prepare(config)
-    daemon = Daemon(config, clock=clock, extras=extras)
-    try:
-        await daemon.start()
+    async with sim_daemon(config) as run:
+        clock = run.clock
         cpu0, wall0, sim0 = time.process_time(), time.monotonic(), clock.now()
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
-        result = await sim_cli.drive_to_goal(daemon.bus, clock, world, ns, daemon.health)
+        result = await drive_to_goal(run, ns.goal, timeout_s=ns.timeout, localize_timeout_s=ns.localization_timeout)
         ru1 = resource.getrusage(resource.RUSAGE_SELF)
         cpu, wall, simt = time.process_time() - cpu0, time.monotonic() - wall0, clock.now() - sim0
-        health = daemon.health()
-    finally:
-        await daemon.stop()
-        world.close()
-    return {"code": result.code, "reason": result.reason, "drive_s": result.sim_time_s, "cpu_s": cpu, "wall_s": wall,
+        health = run.daemon.health()
+        code = sim_cli.exit_code(result, run)
+        distance = run.world.physics.distance_m
+    return {"code": code, "reason": result.reason, "drive_s": result.drive_time_s, "cpu_s": cpu, "wall_s": wall,
             "sim_s": simt, "utime": ru1.ru_utime - ru0.ru_utime, "stime": ru1.ru_stime - ru0.ru_stime,
-            "distance_m": world.physics.distance_m, "health": health}
+            "distance_m": distance, "health": health}
 
 
 async def _share_of(services: list[str], seconds: float) -> float:
     """Process CPU share of one core with only ``services`` running (robot at rest)."""
-    from amrd.clock import Clock
     from amrd.config import load_config
-    from amrd.daemon import Daemon
-    from amrd.sim.world import SimWorld
+    from amrd.simulation import sim_daemon
 
     config = load_config(REPO / "etc/sim.yaml")
     config.services = services
     config.bus.listen = [f"tcp/127.0.0.1:{_free_port()}"]
-    clock = Clock()
-    world = SimWorld(config, clock)
-    extras = world.prepare(config)
-    daemon = Daemon(config, clock=clock, extras=extras)
-    try:
-        await daemon.start()
+    async with sim_daemon(config):
         await asyncio.sleep(1.0)
         cpu0, wall0 = time.process_time(), time.monotonic()
         await asyncio.sleep(seconds)
         return (time.process_time() - cpu0) / (time.monotonic() - wall0)
-    finally:
-        await daemon.stop()
-        world.close()
 
 
 def _free_port() -> int:

@@ -13,7 +13,7 @@ import pytest
 from amrd.clock import Clock
 from amrd.control import control_command, duty_cycles, wheel_speed_from_duty_cycle, wheel_speeds
 from amrd.maps import load_map
-from amrd.messages.types import NavStatus, Path, Pose, TrackerTarget, WheelCommand
+from amrd.messages.types import Path, Pose, TrackerTarget, TrackingStatus, WheelCommand
 from amrd.planning import GridPlanner
 from amrd.services.controller import ControllerService
 
@@ -89,7 +89,7 @@ async def test_computer_mode_commands_safety_and_end_states():
     async with buses() as (config, bus, client):
         wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=64)
         targets = client.subscribe("tracker/target", TrackerTarget, maxsize=64)
-        status = client.subscribe("nav/status", NavStatus, maxsize=64)
+        status = client.subscribe("controller/status", TrackingStatus, maxsize=64)
         async with running(ControllerService, config, bus, clock) as ctl:
             # idle: the motors are held at zero
             m = await wait_msg(wheels, lambda m: True, what="idle zero command")
@@ -166,7 +166,7 @@ async def test_computer_mode_commands_safety_and_end_states():
 async def test_goal_fails_when_the_pose_stays_untrusted():
     clock = Clock(scale=4.0)
     async with buses({"controller": {"abort_after_untrusted_s": 1.0}}) as (config, bus, client):
-        status = client.subscribe("nav/status", NavStatus, maxsize=64)
+        status = client.subscribe("controller/status", TrackingStatus, maxsize=64)
         async with running(ControllerService, config, bus, clock):
             with PoseFeed(client, clock, (0.0, 1.0, 0.0)) as feed:
                 await asyncio.sleep(0.1)
@@ -207,7 +207,7 @@ async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
         planner = GridPlanner.from_config(room.grid, config.planner, config.robot)
         res = planner.plan((0.0, 0.0), (3.8, 2.8))
         wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=1)
-        status = client.subscribe("nav/status", NavStatus, maxsize=64)
+        status = client.subscribe("controller/status", TrackingStatus, maxsize=64)
         state = {"x": 0.0, "y": 0.0, "t": 0.0, "min_clear": math.inf}
 
         async def robot():

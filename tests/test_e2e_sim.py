@@ -95,64 +95,54 @@ def amcl_accuracy(poses, world) -> dict:
 @pytest.mark.timeout(150)
 async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
     from amrd.cli import sim as sim_cli
-    from amrd.clock import Clock
-    from amrd.daemon import Daemon
     from amrd.messages.types import Pose
-    from amrd.sim.world import SimWorld
+    from amrd.simulation import drive_to_goal, sim_daemon
 
     args = sim_args()
     config = sim_cli.build_config(args)
-    clock = Clock(config.sim.time_scale)
-    world = SimWorld(config, clock)
-    try:
-        extras = world.prepare(config)
-        daemon = Daemon(config, clock=clock, extras=extras)
-        amcl_poses: list = []
+    amcl_poses: list = []
+    async with sim_daemon(config) as run:
+        world = run.world
+        amcl_sub = run.bus.subscribe("amcl/pose", Pose, maxsize=4096)  # every update, none dropped
+
+        async def record() -> None:
+            async for p in amcl_sub:
+                amcl_poses.append(p)
+
+        recorder = asyncio.ensure_future(record())
         try:
-            await daemon.start()
-            amcl_sub = daemon.bus.subscribe("amcl/pose", Pose, maxsize=4096)  # every update, none dropped
-
-            async def record() -> None:
-                async for p in amcl_sub:
-                    amcl_poses.append(p)
-
-            recorder = asyncio.ensure_future(record())
-            try:
-                result = await sim_cli.drive_to_goal(daemon.bus, clock, world, args, daemon.health)
-                await clock.sleep(0.3)  # the updates of the last scans still on their way
-            finally:
-                recorder.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await recorder
-                amcl_sub.close()
+            result = await drive_to_goal(run, args.goal, timeout_s=args.timeout, localize_timeout_s=args.localization_timeout)
+            await run.clock.sleep(0.3)  # the updates of the last scans still on their way
         finally:
-            await daemon.stop()
-        paragraph = sim_cli.result_paragraph(result, world, clock, args.goal, config)
-        print(paragraph)
-        accuracy = amcl_accuracy(amcl_poses, world)
-        print(accuracy["text"])
-        assert result.code == sim_cli.EXIT_REACHED, paragraph
-        st = world.state
-        T = config.tracker.threshold_m
-        assert math.hypot(st.x - GOAL[0], st.y - GOAL[1]) <= T, paragraph
-        # the footprint never touched an obstacle: the physics refused no step ...
-        assert world.physics.collisions == 0 and world.physics.collision_events == 0, paragraph
-        # ... and every recorded true pose is clear (independent re-check of the whole run)
-        hist = world.history.array()
-        assert len(hist) > 100 and not hist[:, 6].any()
-        for row in hist[:: max(1, len(hist) // 2000)]:
-            c = world.physics.contact((row[1], row[2], row[3]))
-            assert not c.collides, f"footprint on an obstacle at {tuple(row[1:4])}"
-        assert world.physics.distance_m > math.hypot(*GOAL)  # it went round the obstacle
-        errs = [e for _, e, _ in result.samples if math.isfinite(e)]
-        assert errs and sum(errs) / len(errs) < 0.05, "mean localization error (robot belief vs truth)"
-        # AMCL's accuracy criteria (issue 5) on the same drive
-        assert accuracy["n"] >= 100, accuracy["text"]  # the filter updated all along the route
-        assert accuracy["mean_pos_m"] <= 0.03, accuracy["text"]
-        assert accuracy["mean_heading_deg"] <= 1.0, accuracy["text"]
-        assert accuracy["inside_95"] >= 0.90, accuracy["text"]
-    finally:
-        world.close()
+            recorder.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await recorder
+            amcl_sub.close()
+        paragraph = sim_cli.result_paragraph(result, run, args.goal)
+        code = sim_cli.exit_code(result, run)
+    print(paragraph)
+    accuracy = amcl_accuracy(amcl_poses, world)
+    print(accuracy["text"])
+    assert code == sim_cli.EXIT_REACHED and result.outcome == "succeeded", paragraph
+    st = world.state
+    T = config.tracker.threshold_m
+    assert math.hypot(st.x - GOAL[0], st.y - GOAL[1]) <= T, paragraph
+    # the footprint never touched an obstacle: the physics refused no step ...
+    assert world.physics.collisions == 0 and world.physics.collision_events == 0, paragraph
+    # ... and every recorded true pose is clear (independent re-check of the whole run)
+    hist = world.history.array()
+    assert len(hist) > 100 and not hist[:, 6].any()
+    for row in hist[:: max(1, len(hist) // 2000)]:
+        c = world.physics.contact((row[1], row[2], row[3]))
+        assert not c.collides, f"footprint on an obstacle at {tuple(row[1:4])}"
+    assert world.physics.distance_m > math.hypot(*GOAL)  # it went round the obstacle
+    errs = [e for _, e, _ in result.samples if math.isfinite(e)]
+    assert errs and sum(errs) / len(errs) < 0.05, "mean localization error (robot belief vs truth)"
+    # AMCL's accuracy criteria (issue 5) on the same drive
+    assert accuracy["n"] >= 100, accuracy["text"]  # the filter updated all along the route
+    assert accuracy["mean_pos_m"] <= 0.03, accuracy["text"]
+    assert accuracy["mean_heading_deg"] <= 1.0, accuracy["text"]
+    assert accuracy["inside_95"] >= 0.90, accuracy["text"]
 
 
 @pytest.mark.slow

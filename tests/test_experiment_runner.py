@@ -99,7 +99,7 @@ async def test_recorder_keeps_one_run():
             cov = np.diag([0.01, 0.01, 0.001])
             bus.publish("amcl/pose", T.Pose(stamp=1.0 + k, frame_id="map", x=0.1 * k, y=0.01, theta=0.0, covariance=cov))
             bus.publish("cmd/wheels", T.WheelCommand(stamp=1.0 + k, dc_right=20.0 if 0 < k < 4 else 0.0, dc_left=20.0 if 0 < k < 4 else 0.0))
-        bus.publish("nav/status", T.NavStatus(**_status_kwargs(goal_id=1, state="reached")))
+        bus.publish("nav/status", T.NavStatus(**_status_kwargs(goal_id=1, state="succeeded")))
         rec.set_goal_id(1)
         await asyncio.wait_for(rec.wait_first("nav/status", 1.0), 2.0)
         for _ in range(20):
@@ -111,12 +111,12 @@ async def test_recorder_keeps_one_run():
     assert len(r.truth_t) == 5 and r.collisions == 1
     assert r.amcl_cov.shape == (5, 3, 3) and r.amcl_cov[0, 0, 0] == pytest.approx(0.01)
     assert r.wheels_dc.shape == (5, 2)
-    assert r.status[-1]["state"] == "reached"
+    assert r.status[-1]["state"] == "succeeded"
     assert all(s.closed for s in bus.subs.values())
 
 
 def _status_kwargs(**kw):
     fields = T.NavStatus.__dataclass_fields__ if hasattr(T.NavStatus, "__dataclass_fields__") else {}
-    base = {"stamp": 6.0, "goal_id": 1, "state": "reached", "distance_left_m": 0.0, "speed_mps": 0.0, "reason": ""}
+    base = {"stamp": 6.0, "goal_id": 1, "state": "succeeded", "distance_left_m": 0.0, "reason": ""}
     base.update(kw)
     return {k: v for k, v in base.items() if not fields or k in fields}

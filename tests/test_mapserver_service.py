@@ -165,14 +165,15 @@ async def test_the_daemon_undeclares_what_each_nav_service_declared(monkeypatch)
     monkeypatch.setattr(PlannerService, "run", crash_once)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config = config_from_dict({
-        "services": ["map_server", "amcl", "planner", "controller"],
+        "services": ["map_server", "amcl", "planner", "navigator", "controller"],
         "bus": {"listen": [endpoint], "multicast_scouting": False},
         "map_server": {"map_file": SEED_ROOM},
         "supervisor": {"backoff_initial_s": 0.05, "backoff_max_s": 0.1, "stop_timeout_s": 2.0},
     })
     declared = {"map_server": ({"map", "map/load"}, set()),
                 "amcl": ({"amcl/initial_pose", "amcl/global_localization"}, {"map", "odom", "scan"}),
-                "planner": ({"goal"}, {"map", "pose", "nav/status"}),
+                "planner": ({"plan"}, {"map", "costmap/obstacles"}),
+                "navigator": ({"goal"}, {"pose", "controller/status", "map", "costmap/obstacles"}),
                 "controller": (set(), {"pose", "amcl/pose", "path"})}
 
     def owned(d, name):
@@ -192,7 +193,7 @@ async def test_the_daemon_undeclares_what_each_nav_service_declared(monkeypatch)
             assert owned(d, name) == (sorted(queryables), sorted(subs)), name
         client = Bus.client(endpoint)
         assert (await client.query("goal", {"op": "status"}, timeout=5))["ok"]
-        for name in ("planner", "controller", "amcl", "map_server"):
+        for name in ("navigator", "planner", "controller", "amcl", "map_server"):
             await asyncio.wait_for(d.runners[name].stop(), 10)
             assert owned(d, name) == ([], []), name
             assert not d.bus.closed

@@ -1,75 +1,319 @@
-"""The navigation stack of chapter 5 together over zenoh: map_server -> planner (goal query) ->
-path -> controller -> cmd/wheels -> a simulated unicycle (inverted duty-cycle model) -> pose ->
-controller ... until nav/status says reached; then a second goal from where the robot stopped."""
+"""The navigation stack of chapter 5 together over zenoh, with the navigator owning the goal:
+map_server -> planner (plan) <- navigator (goal, lifecycle) -> path -> controller -> cmd/wheels ->
+a simulated unicycle (inverted duty-cycle model) -> pose -> ...; the obstacle layer
+(``costmap/obstacles``) is hand-made by the test. Every lifecycle transition: success, a second
+goal, preemption, cancel, an obstacle waited for, one planned around, no way round (``blocked``),
+cancel while blocked, a new map, the pose lost."""
 
 import asyncio
 import contextlib
 import math
+from dataclasses import dataclass, field
+
+import numpy as np
 
 from amrd.clock import Clock
-from amrd.messages.types import NavStatus, Pose, WheelCommand
+from amrd.maps import OccupancyGrid, load_map, save_map
+from amrd.maps.convert import grid_to_msg
+from amrd.messages.types import NavFeedback, NavStatus, Pose, WheelCommand
 from amrd.services.controller import ControllerService
 from amrd.services.map_server import MapServerService
+from amrd.services.navigator import NavigatorService
 from amrd.services.planner import PlannerService
 
 from test_control_service import step_robot
-from test_mapserver_service import buses, running
+from test_mapserver_service import SEED_ROOM, buses, running
+
+#: the left passage of the seed room (left wall x -0.6 .. central obstacle x 1.5), where the
+#: static path from (0, 0) to (3.8, 2.8) goes; and the right one (x 2.7 .. right wall x 4.6)
+LEFT_PASSAGE = (-0.6, 1.3, 1.5, 1.6)
+RIGHT_PASSAGE = (2.7, 1.3, 4.6, 1.6)
+ON_THE_LEFT_PATH = (0.45, 1.2, 0.95, 1.5)  # a person-sized thing on the static path
 
 
-async def test_goal_query_to_arrival_through_the_whole_stack():
-    clock = Clock(scale=8.0)
-    async with buses({"planner": {"path_republish_s": 0.5}, "tracker": {"mode": "lookahead"}}) as (config, bus, client):
+def layer(clock, boxes, res=0.05):
+    """An obstacle layer over the room (map frame): 0 free, 100 inside each box."""
+    h, w = 110, 130
+    grid = OccupancyGrid(np.zeros((h, w), dtype=np.int8), res, (-1.0, -1.0, 0.0))
+    xs, ys = grid.cell_to_world(np.arange(h)[:, None] * np.ones((1, w)), np.ones((h, 1)) * np.arange(w)[None, :])
+    for x0, y0, x1, y1 in boxes:
+        grid.data[(xs >= x0) & (xs <= x1) & (ys >= y0) & (ys <= y1)] = 100
+    return grid_to_msg(grid, clock.now(), "obstacles")
+
+
+@dataclass
+class Stack:
+    config: object
+    clock: Clock
+    client: object
+    robot: dict
+    navigator: NavigatorService
+    statuses: list = field(default_factory=list)
+    feedback: list = field(default_factory=list)
+    boxes: list = field(default_factory=list)
+    wheels: object = None
+
+    def states(self, goal_id):
+        return [s.state for s in self.statuses if s.goal_id == goal_id]
+
+    async def until(self, goal_id, states, timeout=60.0, pred=None):
+        """The first status of ``goal_id`` in ``states`` (seen so far or to come)."""
+        async with asyncio.timeout(timeout):
+            while True:
+                for s in self.statuses:
+                    if s.goal_id == goal_id and s.state in states and (pred is None or pred(s)):
+                        return s
+                await asyncio.sleep(0.02)
+
+    async def until_robot(self, pred, timeout=60.0):
+        async with asyncio.timeout(timeout):
+            while not pred(self.robot):
+                await asyncio.sleep(0.02)
+
+    async def goal(self, x, y, **kw):
+        return await self.client.query("goal", {"op": "set", "x": x, "y": y, **kw}, timeout=20)
+
+    def stopped(self):
+        w = self.wheels.latest()
+        return w is None or not w.enabled or (w.dc_right == 0.0 and w.dc_left == 0.0)
+
+
+@contextlib.asynccontextmanager
+async def nav_stack(extra=None, scale=4.0):
+    clock = Clock(scale=scale)
+    cfg = {"tracker": {"mode": "lookahead"},
+           "navigator": {"replan_after_s": 1.0, "retry_period_s": 0.5, "blocked_timeout_s": 2.0, "resume_after_clear_s": 0.3}}
+    for k, v in (extra or {}).items():
+        cfg.setdefault(k, {}).update(v)
+    async with buses(cfg) as (config, bus, client):
         wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=1)
-        status = client.subscribe("nav/status", NavStatus, maxsize=64)
-        robot = {"x": 0.0, "y": 0.0, "t": 0.0}
+        status_sub = client.subscribe("nav/status", NavStatus, maxsize=256)
+        feedback_sub = client.subscribe("nav/feedback", NavFeedback, maxsize=256)
+        robot = {"x": 0.0, "y": 0.0, "t": 0.0, "pose": True, "path": []}
+        boxes: list = []
 
         async def simulate():
             dt = 0.02
             while True:
                 step_robot(robot, wheels.latest(), config.robot, dt)
-                client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"], y=robot["y"], theta=robot["t"]))
+                robot["path"].append((robot["x"], robot["y"]))
+                if robot["pose"]:
+                    client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"], y=robot["y"], theta=robot["t"]))
                 await clock.sleep(dt)
 
-        async def until_end(goal_id, timeout):
+        async def obstacles():
             while True:
-                st = await status.get(timeout=timeout)
-                if st.goal_id == goal_id and st.state in ("reached", "failed", "aborted"):
-                    return st
+                client.publish("costmap/obstacles", layer(clock, list(boxes)))
+                await clock.sleep(0.2)
 
-        sim = asyncio.ensure_future(simulate())
+        tasks = [asyncio.ensure_future(simulate()), asyncio.ensure_future(obstacles())]
+        stack = None
+
+        async def keep_statuses():
+            async for st in status_sub:
+                stack.statuses.append(st)
+
+        async def keep_feedback():
+            async for fb in feedback_sub:
+                stack.feedback.append(fb)
+
         try:
             async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock), \
-                    running(ControllerService, config, bus, clock):
-                for _ in range(100):
-                    st = await client.query("goal", {"op": "status"}, timeout=5)
-                    if st["has_map"] and st["has_pose"]:
-                        break
-                    await asyncio.sleep(0.05)
-                reply = await client.query("goal", {"op": "set", "x": 3.8, "y": 2.8}, timeout=10)
-                assert reply["ok"], reply
-                end = await until_end(reply["goal_id"], 40)
-                assert end.state == "reached", end
-                assert math.hypot(robot["x"] - 3.8, robot["y"] - 2.8) < config.tracker.goal_tolerance_m + 0.05
-                # the planner learns that the goal is done
-                for _ in range(100):
-                    st = await client.query("goal", {"op": "status"}, timeout=5)
-                    if st["state"] == "idle":
-                        break
-                    await asyncio.sleep(0.05)
-                assert st["state"] == "idle"
-                # a second goal plans from where the robot is now, not from the start
-                reply2 = await client.query("goal", {"op": "set", "x": 0.5, "y": 3.0}, timeout=10)
-                assert reply2["ok"] and reply2["goal_id"] == reply["goal_id"] + 1
-                # (the line from the goal reached to (0.5, 3.0) passes above the obstacle: nearly straight)
-                straight = math.hypot(robot["x"] - 0.5, robot["y"] - 3.0)
-                assert straight - 0.05 <= reply2["path_length_m"] <= 1.05 * straight + 0.05
-                r2 = await client.query("goal", {"op": "cancel"}, timeout=5)
-                assert r2["cancelled"]
-                end = await until_end(reply2["goal_id"], 10)
-                assert end.state == "aborted"
+                    running(NavigatorService, config, bus, clock) as nav, running(ControllerService, config, bus, clock):
+                stack = Stack(config, clock, client, robot, nav, boxes=boxes, wheels=wheels)
+                tasks += [asyncio.ensure_future(keep_statuses()), asyncio.ensure_future(keep_feedback())]
+                async with asyncio.timeout(30):
+                    while True:
+                        st = await client.query("goal", {"op": "status"}, timeout=5)
+                        r = await client.query("plan", {"start": [0.0, 0.0], "goal": [0.5, 0.0]}, timeout=5)
+                        if st["has_map"] and st["has_pose"] and r["ok"]:
+                            break
+                        await asyncio.sleep(0.05)
+                yield stack
         finally:
-            sim.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await sim
-            wheels.close()
-            status.close()
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            for sub in (wheels, status_sub, feedback_sub):
+                sub.close()
+
+
+async def test_goal_to_success_feedback_second_goal_preempt_and_cancel():
+    async with nav_stack() as s:
+        reply = await s.goal(3.8, 2.8)
+        assert reply["ok"] and reply["state"] == "driving", reply
+        gid = reply["goal_id"]
+        end = await s.until(gid, ("succeeded", "failed", "cancelled"))
+        assert end.state == "succeeded", end
+        assert s.states(gid) == ["accepted", "planning", "driving", "succeeded"]
+        assert [x.previous for x in s.statuses if x.goal_id == gid] == ["idle", "accepted", "planning", "driving"]
+        assert math.hypot(s.robot["x"] - 3.8, s.robot["y"] - 2.8) < s.config.tracker.goal_tolerance_m + 0.05
+        assert end.elapsed_s > 5 and end.replans == 0
+        # feedback at a steady rate: elapsed grows, the distance left shrinks to about 0
+        fbs = [f for f in s.feedback if f.goal_id == gid]
+        assert len(fbs) >= 0.5 * end.elapsed_s * s.config.navigator.feedback_rate_hz, len(fbs)
+        assert all(b.elapsed_s >= a.elapsed_s for a, b in zip(fbs, fbs[1:]))
+        assert fbs[0].distance_left_m > 5.0 and fbs[-1].distance_left_m < 0.3 and fbs[-1].state == "succeeded"
+        st = await s.client.query("goal", {"op": "status"}, timeout=5)
+        assert st["state"] == "succeeded" and st["goal_id"] == gid and st["replans"] == 0
+        # a second goal plans from where the robot is now; a third preempts it; cancel ends the third
+        r2 = await s.goal(0.5, 3.0)
+        assert r2["ok"] and r2["goal_id"] == gid + 1
+        straight = math.hypot(s.robot["x"] - 0.5, s.robot["y"] - 3.0)
+        assert straight - 0.05 <= r2["path_length_m"] <= 1.05 * straight + 0.05
+        r3 = await s.goal(3.0, 2.8)
+        assert r3["ok"]
+        pre = await s.until(r2["goal_id"], ("cancelled",), timeout=5)
+        assert pre.reason == "preempted"
+        c = await s.client.query("goal", {"op": "cancel"}, timeout=5)
+        assert c == {"ok": True, "cancelled": True, "goal_id": r3["goal_id"]}
+        end3 = await s.until(r3["goal_id"], ("cancelled",), timeout=5)
+        assert end3.reason == "cancelled"
+        await asyncio.sleep(0.5)
+        assert s.stopped()
+        assert (await s.client.query("goal", {"op": "cancel"}, timeout=5))["cancelled"] is False
+        h = s.navigator.health.counters
+        assert h["succeeded"] == 1 and h["cancelled"] == 2 and h["goals"] == 3
+
+
+async def test_refusals_name_the_reason_and_leave_the_active_goal():
+    async with nav_stack() as s:
+        r = await s.goal(3.8, 2.8)
+        assert r["ok"]
+        cases = [
+            ({"x": 40.0, "y": 2.0}, "outside_map", "outside the map"),
+            ({"x": 2.1, "y": 1.55}, "goal_blocked", "inside an obstacle"),
+            ({"x": float("nan"), "y": 1.0}, "not_a_number", "finite"),
+            ({"x": 1.0, "y": 1.0, "theta": float("inf")}, "not_a_number", "theta"),
+            ({"x": "one", "y": 1.0}, "bad_request", "numbers x and y"),
+            ({"x": True, "y": 1.0}, "bad_request", "numbers x and y"),
+        ]
+        for req, reason, words in cases:
+            rr = await s.goal(**req)
+            assert rr["ok"] is False and rr["reason"] == reason and words in rr["error"], (req, rr)
+        for req in ({"op": "fly"}, {}):
+            rr = await s.client.query("goal", req, timeout=5)
+            assert rr["reason"] == "bad_request" and "op must be" in rr["error"]
+        # a goal refused by the planner went accepted -> planning -> failed(reason)
+        refused_ids = {x.goal_id for x in s.statuses if x.state == "failed"}
+        assert len(refused_ids) == 2
+        for gid in refused_ids:
+            assert s.states(gid) == ["accepted", "planning", "failed"]
+        st = await s.client.query("goal", {"op": "status"}, timeout=5)
+        assert st["goal_id"] == r["goal_id"] and st["state"] == "driving"
+        # no fresh pose: refused before a goal id is spent
+        s.robot["pose"] = False
+        await asyncio.sleep(s.config.navigator.max_pose_age_s / s.clock.scale + 0.3)
+        rr = await s.goal(1.0, 1.0)
+        assert rr["reason"] == "stale_pose" and "old" in rr["error"]
+
+
+async def test_an_obstacle_that_leaves_is_waited_for():
+    async with nav_stack({"navigator": {"replan_after_s": 30.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes.append(ON_THE_LEFT_PATH)  # someone steps onto the path ahead
+        blocked = await s.until(gid, ("blocked",), timeout=20)
+        assert blocked.reason == "obstacle" and "ahead on the path" in blocked.detail
+        await asyncio.sleep(0.5)
+        at = (s.robot["x"], s.robot["y"])
+        await asyncio.sleep(1.0)
+        assert s.stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01  # it does not push on
+        assert s.robot["y"] < ON_THE_LEFT_PATH[1] - 0.3
+        s.boxes.clear()  # ... and steps away
+        end = await s.until(gid, ("succeeded", "failed"), timeout=60)
+        assert end.state == "succeeded" and end.replans == 0
+        assert s.states(gid) == ["accepted", "planning", "driving", "blocked", "driving", "succeeded"]
+        st = await s.client.query("goal", {"op": "status"}, timeout=5)
+        assert st["blocked_s"] > 1.0 and s.navigator.health.counters["blocked_events"] == 1
+
+
+async def test_an_obstacle_that_stays_is_planned_around():
+    async with nav_stack() as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes.append(LEFT_PASSAGE)  # a cart closes the left passage
+        end = await s.until(gid, ("succeeded", "failed"), timeout=90)
+        assert end.state == "succeeded" and end.replans == 1, (end, s.states(gid))
+        states = s.states(gid)
+        assert states[:4] == ["accepted", "planning", "driving", "blocked"] and "replanning" in states
+        i = states.index("replanning")
+        assert states[i + 1] == "driving"
+        # round the right side of the central obstacle, never into the box
+        path = np.asarray(s.robot["path"])
+        band = path[(path[:, 1] > 1.3) & (path[:, 1] < 1.6)]
+        assert len(band) and band[:, 0].min() > 2.7
+        assert s.navigator.health.counters["replans"] == 1
+
+
+async def test_no_way_round_fails_blocked_with_the_robot_stopped():
+    async with nav_stack() as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]  # both ways closed
+        end = await s.until(gid, ("succeeded", "failed"), timeout=60)
+        assert end.state == "failed" and end.reason == "blocked" and "no way round" in end.detail, end
+        states = s.states(gid)
+        assert states[:4] == ["accepted", "planning", "driving", "blocked"] and states.count("replanning") >= 2
+        assert all(a != "driving" for a in states[3:])
+        at = (s.robot["x"], s.robot["y"])
+        await asyncio.sleep(0.5)
+        assert s.stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01
+        assert s.robot["y"] < LEFT_PASSAGE[1] - 0.3
+
+
+async def test_cancel_while_blocked():
+    async with nav_stack({"navigator": {"blocked_timeout_s": 60.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]
+        await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path")
+        c = await s.client.query("goal", {"op": "cancel"}, timeout=5)
+        assert c["cancelled"] and c["goal_id"] == gid
+        end = await s.until(gid, ("cancelled",), timeout=5)
+        assert end.previous == "blocked"
+        s.boxes.clear()  # the way opens: a cancelled goal stays cancelled
+        await asyncio.sleep(1.0)
+        assert s.states(gid)[-1] == "cancelled" and s.stopped()
+
+
+async def test_new_map_replans_and_a_map_without_a_way_fails(tmp_path):
+    room = load_map(SEED_ROOM).grid
+    walled = room.data.copy()
+    # close the left passage in the map itself: a wall from the left wall to the central obstacle
+    r0, c0 = room.world_to_cell(-0.6, 1.4)
+    r1, c1 = room.world_to_cell(1.5, 1.5)
+    walled[int(r0):int(r1) + 1, int(c0):int(c1) + 1] = 100
+    left_closed = save_map(OccupancyGrid(walled, room.resolution, room.origin), tmp_path / "left_closed")
+    r2, c2 = room.world_to_cell(2.7, 1.4)
+    r3, c3 = room.world_to_cell(4.6, 1.5)
+    walled[int(r2):int(r3) + 1, int(c2):int(c3) + 1] = 100
+    both_closed = save_map(OccupancyGrid(walled, room.resolution, room.origin), tmp_path / "both_closed")
+    async with nav_stack({"slam": {"map_dir": str(tmp_path)}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.2)
+        assert (await s.client.query("map/load", {"name": "left_closed"}, timeout=10))["ok"]
+        rp = await s.until(gid, ("replanning",), timeout=20)
+        assert rp.reason == "map_changed"
+        await s.until(gid, ("driving",), timeout=20, pred=lambda st: st.previous == "replanning")
+        assert (await s.client.query("map/load", {"name": "both_closed"}, timeout=10))["ok"]
+        end = await s.until(gid, ("failed", "succeeded"), timeout=30)
+        assert end.state == "failed" and end.reason == "no_path" and "map changed" in end.detail, end
+        await asyncio.sleep(0.5)
+        assert s.stopped()
+
+
+async def test_pose_lost_fails_the_goal():
+    async with nav_stack({"controller": {"abort_after_untrusted_s": 1.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.2)
+        s.robot["pose"] = False  # localization gone: the controller holds, then gives up
+        end = await s.until(gid, ("failed", "succeeded"), timeout=20)
+        assert end.state == "failed" and end.reason == "pose_lost" and "untrusted" in end.detail, end
+        assert s.stopped()

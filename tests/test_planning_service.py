@@ -1,5 +1,6 @@
-"""planner service over a real zenoh loopback session (with the map_server): goals accepted from
-the current pose, every refusal reason, cancel, status, replanning on a new map."""
+"""planner service (the ``plan`` server) over a real zenoh loopback session with the map_server:
+paths on the static map, every refusal reason, request validation, the obstacle layer (its
+unmapped obstacles only), a new map."""
 
 import asyncio
 import math
@@ -10,7 +11,7 @@ import pytest
 
 from amrd.clock import Clock
 from amrd.maps import OccupancyGrid, save_map
-from amrd.messages.types import Path, Pose
+from amrd.maps.convert import grid_to_msg
 from amrd.services.map_server import MapServerService
 from amrd.services.planner import PlannerService
 
@@ -19,96 +20,96 @@ from test_mapserver_service import buses, running
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def pose(clock, x, y, th=0.0, age=0.0):
-    return Pose(stamp=clock.now() - age, frame_id="map", x=x, y=y, theta=th)
-
-
-async def wait_ready(client, what, pred, timeout=10.0):
+async def wait_planner(client, timeout=20.0):
+    """Until the planner has a map (a plan query stops answering no_map)."""
     deadline = asyncio.get_running_loop().time() + timeout
     while True:
-        reply = await client.query("goal", {"op": "status"}, timeout=5)
-        if pred(reply):
-            return reply
+        r = await client.query("plan", {"start": [0.0, 0.0], "goal": [0.5, 0.0]}, timeout=10)
+        if r.get("reason") != "no_map":
+            return r
         if asyncio.get_running_loop().time() > deadline:
-            raise AssertionError(f"timed out waiting for {what}: {reply}")
+            raise AssertionError(f"the planner got no map: {r}")
         await asyncio.sleep(0.05)
 
 
-async def next_path(sub, goal_id, timeout=5.0):
-    while True:
-        p = await sub.get(timeout=timeout)
-        if p.goal_id == goal_id:
-            return p
+def layer_with_box(clock, x0, y0, x1, y1, res=0.05):
+    """An obstacle layer (map frame, 4 x 4 m about the room's centre, unknown except the box)."""
+    data = np.full((80, 80), -1, dtype=np.int8)
+    grid = OccupancyGrid(data, res, (0.0, 0.0, 0.0))
+    xs, ys = grid.cell_to_world(np.arange(80)[:, None] * np.ones((1, 80)), np.ones((80, 1)) * np.arange(80)[None, :])
+    data[:] = np.where((xs >= x0) & (xs <= x1) & (ys >= y0) & (ys <= y1), 100, 0)
+    return grid_to_msg(OccupancyGrid(data, res, (0.0, 0.0, 0.0)), clock.now(), "obstacles")
 
 
-async def test_goals_refusals_cancel_and_status():
+async def test_plans_refusals_and_request_validation():
     clock = Clock()
-    async with buses({"planner": {"path_republish_s": 0.2}}) as (config, bus, client):
+    async with buses() as (config, bus, client):
         async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:
-            await wait_ready(client, "the map", lambda r: r["has_map"])
-            path_sub = client.subscribe("path", Path, maxsize=16)
-            # no pose yet
-            r = await client.query("goal", {"op": "set", "x": 3.8, "y": 2.8}, timeout=5)
-            assert r == {"ok": False, "reason": "no_pose", "error": r["error"]} and "no pose" in r["error"]
-            # a stale pose
-            client.publish("pose", pose(clock, 0.0, 0.0, age=10.0))
-            await wait_ready(client, "the pose", lambda r: r["has_pose"])
-            r = await client.query("goal", {"op": "set", "x": 3.8, "y": 2.8}, timeout=5)
-            assert r["reason"] == "stale_pose" and "old" in r["error"]
-            client.publish("pose", pose(clock, 0.0, 0.0))
-            await asyncio.sleep(0.2)
-            # accepted: path from the current pose around the obstacle
-            r = await client.query("goal", {"op": "set", "x": 3.8, "y": 2.8, "theta": 0.5}, timeout=10)
-            assert r["ok"] and r["goal_id"] == 1, r
-            assert r["path_length_m"] > math.hypot(3.8, 2.8) and r["planning_time_s"] < 2.0
-            p = await next_path(path_sub, 1)
-            assert p.frame_id == "map" and p.goal_theta == 0.5
-            assert tuple(p.points[0]) == (0.0, 0.0) and tuple(p.points[-1]) == pytest.approx((3.8, 2.8))
-            assert np.hypot(*np.diff(p.points, axis=0).T).max() <= config.planner.path_spacing_m + 1e-9
-            # refusals, each with its reason; the active goal stays as it was
+            await wait_planner(client)
+            r = await client.query("plan", {"start": [0.0, 0.0], "goal": [3.8, 2.8]}, timeout=10)
+            assert r["ok"] and r["used_obstacles"] is False, r
+            pts = np.asarray(r["points"])
+            assert tuple(pts[0]) == (0.0, 0.0) and tuple(pts[-1]) == pytest.approx((3.8, 2.8))
+            assert np.hypot(*np.diff(pts, axis=0).T).max() <= config.planner.path_spacing_m + 1e-9
+            assert r["path_length_m"] > math.hypot(3.8, 2.8) and r["map"] == "seed_room" and r["map_key"]
             cases = [
-                ({"op": "set", "x": 40.0, "y": 2.0}, "outside_map", "outside the map"),
-                ({"op": "set", "x": 2.1, "y": 1.55}, "goal_blocked", "inside an obstacle"),
-                ({"op": "set", "x": 1.35, "y": 1.55}, "goal_blocked", "inflation"),
-                ({"op": "set", "x": -1.0, "y": 3.5}, "goal_blocked", "unknown space"),
-                ({"op": "set", "x": float("nan"), "y": 1.0}, "not_a_number", "finite"),
-                ({"op": "set", "x": 1.0, "y": 1.0, "theta": float("inf")}, "not_a_number", "theta"),
-                ({"op": "set", "x": "one", "y": 1.0}, "bad_request", "numbers x and y"),
-                ({"op": "set", "x": True, "y": 1.0}, "bad_request", "numbers x and y"),
-                ({"op": "set", "y": 1.0}, "bad_request", "numbers x and y"),
-                ({"op": "fly"}, "bad_request", "op must be"),
-                ({}, "bad_request", "op must be"),
+                ({"start": [0.0, 0.0], "goal": [40.0, 2.0]}, "outside_map", "outside the map"),
+                ({"start": [0.0, 0.0], "goal": [2.1, 1.55]}, "goal_blocked", "inside an obstacle"),
+                ({"start": [0.0, 0.0], "goal": [1.35, 1.55]}, "goal_blocked", "inflation"),
+                ({"start": [0.0, 0.0], "goal": [-1.0, 3.5]}, "goal_blocked", "unknown space"),
+                ({"start": [40.0, 0.0], "goal": [1.0, 1.0]}, "start_outside_map", "outside the map"),
+                ({"start": [0.0, 0.0], "goal": [float("nan"), 1.0]}, "not_a_number", "finite"),
+                ({"start": [0.0, 0.0], "goal": ["one", 1.0]}, "bad_request", "goal.0"),
+                ({"start": [0.0, 0.0], "goal": [True, 1.0]}, "bad_request", "goal.0"),
+                ({"start": [0.0, 0.0], "goal": [1.0]}, "bad_request", "goal"),
+                ({"goal": [1.0, 1.0]}, "bad_request", "start"),
+                ({"start": [0.0, 0.0], "goal": [1.0, 1.0], "use_obstacles": "yes"}, "bad_request", "use_obstacles"),
+                ({"start": [0.0, 0.0], "goal": [1.0, 1.0], "colour": 1}, "bad_request", "colour"),
             ]
+            refused0 = planner.health.counters["refused"]
             for req, reason, words in cases:
-                r = await client.query("goal", req, timeout=5)
+                r = await client.query("plan", req, timeout=5)
                 assert r["ok"] is False and r["reason"] == reason and words in r["error"], (req, r)
-            st = await client.query("goal", {"op": "status"}, timeout=5)
-            assert st["state"] == "active" and st["goal_id"] == 1 and st["goal"] == [3.8, 2.8, 0.5]
-            assert planner.health.counters["refused"] == 2 + len(cases) - 2  # no_pose, stale_pose; bad ops are not goals
-            # the active path is republished for late joiners (same stamp)
-            again = await next_path(path_sub, 1)
-            assert again.stamp == p.stamp
-            # a new goal plans from where the robot is NOW
-            client.publish("pose", pose(clock, 1.0, -0.5, 1.0))
-            await asyncio.sleep(0.2)
-            r = await client.query("goal", {"op": "set", "x": 0.5, "y": 3.0}, timeout=10)
-            assert r["ok"] and r["goal_id"] == 2
-            p2 = await next_path(path_sub, 2)
-            assert tuple(p2.points[0]) == (1.0, -0.5)
-            # cancel: an empty path for goal 2, then idle
-            r = await client.query("goal", {"op": "cancel"}, timeout=5)
-            assert r == {"ok": True, "cancelled": True, "goal_id": 2}
-            empty = await next_path(path_sub, 2)
-            while len(empty.points):
-                empty = await next_path(path_sub, 2)
-            st = await client.query("goal", {"op": "status"}, timeout=5)
-            assert st["state"] == "idle" and st["goal_id"] is None
-            r = await client.query("goal", {"op": "cancel"}, timeout=5)
-            assert r["ok"] and r["cancelled"] is False
-            path_sub.close()
+            assert planner.health.counters["refused"] == refused0 + len(cases)
 
 
-async def test_no_path_refusal_and_replan_on_a_new_map(tmp_path):
+async def test_obstacle_layer_changes_the_path_only_with_use_obstacles():
+    clock = Clock()
+    async with buses() as (config, bus, client):
+        async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:
+            await wait_planner(client)
+            req = {"start": [0.0, 0.0], "goal": [3.8, 2.8], "use_obstacles": True}
+            static = await client.query("plan", req, timeout=10)
+            assert static["ok"] and static["used_obstacles"] is False  # no layer yet: the static map
+            # the static path passes left of the central obstacle (x ~ 1.0): a box there
+            left = layer_with_box(clock, 0.6, 1.0, 1.45, 1.6)
+            client.publish("costmap/obstacles", left)
+            await asyncio.sleep(0.3)
+            r = await client.query("plan", req, timeout=10)
+            assert r["ok"] and r["used_obstacles"] is True, r
+            pts = np.asarray(r["points"])
+            # round the other (right) side: every point between y 1.0 and 1.6 is right of the obstacle
+            band = pts[(pts[:, 1] > 1.0) & (pts[:, 1] < 1.6)]
+            assert len(band) and band[:, 0].min() > 2.7, pts
+            plain = await client.query("plan", dict(req, use_obstacles=False), timeout=10)
+            assert np.allclose(np.asarray(plain["points"]), np.asarray(static["points"]))
+            # the layer sees the walls too (shifted by the pose error): they are the map's, not new
+            walls = layer_with_box(clock, 1.45, 0.85, 2.75, 2.25)  # the central obstacle itself, 5 cm larger
+            client.publish("costmap/obstacles", walls)
+            await asyncio.sleep(0.3)
+            r = await client.query("plan", req, timeout=10)
+            assert r["ok"] and np.allclose(np.asarray(r["points"]), np.asarray(static["points"]))
+            # a stale layer is not planned on
+            old = layer_with_box(clock, 0.6, 1.0, 1.45, 1.6)
+            old.stamp = clock.now() - 10.0
+            client.publish("costmap/obstacles", old)
+            await asyncio.sleep(0.3)
+            r = await client.query("plan", req, timeout=10)
+            assert r["ok"] and r["used_obstacles"] is False and r["obstacle_age_s"] > 5
+            assert planner.health.counters["obstacle_plans"] == 2
+
+
+async def test_no_path_then_a_new_map(tmp_path):
     data = np.zeros((60, 80), dtype=np.int8)
     data[20:40, 50] = data[20:40, 70] = 100  # a closed box x [5.0, 7.0], y [2.0, 4.0]
     data[20, 50:71] = data[39, 50:71] = 100
@@ -119,45 +120,39 @@ async def test_no_path_refusal_and_replan_on_a_new_map(tmp_path):
     clock = Clock()
     async with buses({"map_server": {"map_file": boxed}, "slam": {"map_dir": str(tmp_path)}}) as (config, bus, client):
         async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:
-            await wait_ready(client, "the map", lambda r: r["has_map"])
-            client.publish("pose", pose(clock, 1.0, 3.0))
-            await wait_ready(client, "the pose", lambda r: r["has_pose"])
-            r = await client.query("goal", {"op": "set", "x": 6.0, "y": 3.0}, timeout=10)
+            await wait_planner(client)
+            req = {"start": [1.0, 3.0], "goal": [6.0, 3.0]}
+            r = await client.query("plan", req, timeout=10)
             assert r["ok"] is False and r["reason"] == "no_path" and "no collision-free path" in r["error"]
-            # the door opens: the map server loads the new map, the planner rebuilds; the goal is reachable
-            path_sub = client.subscribe("path", Path, maxsize=16)
-            r = await client.query("map/load", {"name": "door"}, timeout=10)
-            assert r["ok"]
-            await wait_ready(client, "the new map", lambda r: r["map"] == "door")
-            client.publish("pose", pose(clock, 1.0, 3.0))
-            await asyncio.sleep(0.1)
-            r = await client.query("goal", {"op": "set", "x": 6.0, "y": 3.0}, timeout=10)
-            assert r["ok"], r
-            # back to the closed box while the goal is active: replanning fails, the path is dropped
-            await next_path(path_sub, r["goal_id"])
-            r2 = await client.query("map/load", {"name": "boxed"}, timeout=10)
-            assert r2["ok"]
-            empty = await next_path(path_sub, r["goal_id"])
-            while len(empty.points):
-                empty = await next_path(path_sub, r["goal_id"])
-            st = await wait_ready(client, "idle after the failed replan", lambda s: s["state"] == "idle")
-            assert st["map"] == "boxed"
-            assert planner.health.counters["map_builds"] >= 3
-            path_sub.close()
+            key = None
+            assert (await client.query("map/load", {"name": "door"}, timeout=10))["ok"]
+            for _ in range(200):
+                r = await client.query("plan", req, timeout=10)
+                if r["ok"]:
+                    break
+                await asyncio.sleep(0.05)
+            assert r["ok"] and r["map"] == "door", r
+            key = r["map_key"]
+            assert planner.health.counters["map_builds"] == 2
+            assert (await client.query("map/load", {"name": "boxed"}, timeout=10))["ok"]
+            for _ in range(200):
+                r = await client.query("plan", req, timeout=10)
+                if not r["ok"]:
+                    break
+                await asyncio.sleep(0.05)
+            assert r["reason"] == "no_path" and key is not None
 
 
 async def test_goal_in_the_inflation_snapped_when_configured():
     clock = Clock()
     async with buses({"planner": {"goal_snap_radius_m": 0.5}}) as (config, bus, client):
         async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock):
-            await wait_ready(client, "the map", lambda r: r["has_map"])
-            client.publish("pose", pose(clock, 0.0, 0.0))
-            await wait_ready(client, "the pose", lambda r: r["has_pose"])
-            r = await client.query("goal", {"op": "set", "x": 1.35, "y": 1.55}, timeout=10)
+            await wait_planner(client)
+            r = await client.query("plan", {"start": [0.0, 0.0], "goal": [1.35, 1.55]}, timeout=10)
             assert r["ok"] and r["goal_snapped"] is True, r
             gx, gy = r["goal"]
             assert math.hypot(gx - 1.35, gy - 1.55) <= 0.5
             assert gx <= 1.5 - config.robot.footprint.effective_radius_m + 0.05  # out of the obstacle's inflation
             # inside the obstacle itself, farther than 0.5 m from any free cell: still refused
-            r = await client.query("goal", {"op": "set", "x": 2.1, "y": 1.55}, timeout=10)
+            r = await client.query("plan", {"start": [0.0, 0.0], "goal": [2.1, 1.55]}, timeout=10)
             assert r["ok"] is False and r["reason"] == "goal_blocked" and "no free cell within 0.50 m" in r["error"]

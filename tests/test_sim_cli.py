@@ -54,25 +54,42 @@ def test_usage_errors_exit_2(capsys):
     assert "file not found" in capsys.readouterr().err
     assert main(["sim", "--config", "etc/maps/seed_room.yaml"]) == 2  # a YAML that is not a config
     assert main(["sim", "--timeout", "0", "--goal", "1", "1"]) == 2
+    assert main(["sim", "--result-json", "out.json"]) == 2
+    assert "--result-json needs --goal" in capsys.readouterr().err
     assert main(["sim", "--start", "2.0", "1.5", "0", "--goal", "1", "1"]) == 2  # inside the obstacle
     assert "cannot build the simulated world" in capsys.readouterr().err
 
 
-def test_result_paragraph():
+def test_result_paragraph_json_and_exit_code():
+    from amrd.simulation import RESULT_FIELDS, DriveResult, SimRun, result_json
+
     args = parse("--goal", "3.8", "2.8")
     cfg = sim_cli.build_config(args)
     world = SimWorld(cfg, Clock())
     world.teleport((3.7, 2.8, 0.0))
     world.clearance()
-    r = sim_cli.DriveResult(sim_cli.EXIT_REACHED, "reached", goal_id=1, sim_time_s=31.25, planned_length_m=5.47,
-                            samples=[(0.0, 0.02, 0.0), (1.0, 0.04, 0.3)])
-    text = sim_cli.result_paragraph(r, world, Clock(), args.goal, cfg)
+    run = SimRun(cfg, Clock(), world, daemon=None)
+    r = DriveResult("succeeded", goal_id=1, drive_time_s=31.25, planned_length_m=5.47, replans=1, stops=2,
+                    samples=[(0.0, 0.02, 0.0), (1.0, 0.04, 0.3)])
+    text = sim_cli.result_paragraph(r, run, args.goal)
     assert text.startswith("Reached the goal (3.8, 2.8).")
     assert "Drive time 31.2 s" in text or "Drive time 31.3 s" in text
     assert "Final true position (3.700, 2.800), 0.100 m from the goal" in text
     assert "planned 5.47 m" in text and "Localization error mean 3.0 cm, max 4.0 cm, final 4.0 cm" in text
-    assert "Collisions: 0" in text
-    refused = sim_cli.DriveResult(sim_cli.EXIT_REFUSED, "goal refused: inside an obstacle")
-    text = sim_cli.result_paragraph(refused, world, Clock(), [2.0, 1.5], cfg)
-    assert text.startswith("Goal refused (2, 1.5): goal refused: inside an obstacle.")
+    assert "replans 1, collision-monitor stops 2" in text and "Collisions: 0" in text
+    assert sim_cli.exit_code(r, run) == sim_cli.EXIT_REACHED
+    doc = result_json(r, run, args.goal)
+    assert tuple(doc) == RESULT_FIELDS
+    assert doc["outcome"] == "succeeded" and doc["reached"] is True and doc["replans"] == 1 and doc["stops"] == 2
+    assert doc["collisions"] == 0 and doc["drive_time_s"] == 31.25 and doc["min_clearance_static_m"] > 0
+    refused = DriveResult("failed", "goal_blocked", "goal refused: inside an obstacle", refused=True)
+    text = sim_cli.result_paragraph(refused, run, [2.0, 1.5])
+    assert text.startswith("Goal refused (2, 1.5): goal_blocked: goal refused: inside an obstacle.")
+    assert sim_cli.exit_code(refused, run) == sim_cli.EXIT_REFUSED
+    blocked = DriveResult("failed", "blocked", "no way round the obstacle for 30 s", goal_id=2)
+    assert sim_cli.exit_code(blocked, run) == sim_cli.EXIT_FAILED
+    assert result_json(blocked, run, [2.0, 1.5])["reached"] is False
+    assert sim_cli.exit_code(DriveResult("timeout", "timeout", goal_id=3), run) == sim_cli.EXIT_TIMEOUT
+    assert sim_cli.exit_code(DriveResult("failed", "not_localized", refused=True), run) == sim_cli.EXIT_TIMEOUT
+    assert sim_cli.exit_code(DriveResult("succeeded", goal_id=1, collision=True), run) == sim_cli.EXIT_COLLISION
     assert not math.isnan(world.min_clearance_m)

@@ -439,10 +439,7 @@ class Amcl:
         return res
 
     def is_localized(self, cov: np.ndarray) -> bool:
-        c = self.config
-        sxy = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov[:2, :2])))))
-        return (sxy <= c.localized_max_std_xy_m
-                and math.sqrt(max(0.0, float(cov[2, 2]))) <= c.localized_max_std_theta_rad)
+        return covariance_localized(cov, self.config)
 
     def pose_in_map(self, odom_pose: Pose2) -> Pose2:
         """The continuous pose: the latest correction applied to an odometry pose."""
@@ -466,3 +463,15 @@ def warm_up() -> None:
     amcl.global_localization()
     amcl.update((0.1, 0.0, 0.04), ranges, bearings)
     amcl.pf.resample(0.5)  # type: ignore[union-attr]
+
+
+def covariance_localized(cov: np.ndarray, amcl_cfg) -> bool:
+    """The one definition of "localized" (AMCL's own, and what every tool waits for): the largest
+    position std dev (the covariance's major axis) at most ``amcl.localized_max_std_xy_m`` and the
+    heading std dev at most ``amcl.localized_max_std_theta_rad``."""
+    c = np.asarray(cov, dtype=np.float64)
+    if c.shape != (3, 3) or not np.all(np.isfinite(c)):
+        return False
+    sxy = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(c[:2, :2])))))
+    return (sxy <= amcl_cfg.localized_max_std_xy_m
+            and math.sqrt(max(0.0, float(c[2, 2]))) <= amcl_cfg.localized_max_std_theta_rad)

@@ -6,16 +6,20 @@ config's drivers at them; then the daemon (``amrd.daemon.Daemon``) runs the serv
 config -- ``sim_world`` first, then the same drivers and algorithms as on the robot.
 
 Without ``--goal`` it runs until Ctrl-C (drive it with ``amrctl goal X Y`` or ``amrctl teleop``).
-With ``--goal X Y [THETA]`` it waits for localization (the AMCL pose's covariance), sends the
-goal on the bus (query ``goal``), prints progress (distance left, speed, localization error
-against the ground truth ``sim/truth``), and ends with a one-paragraph result. Exit status:
+With ``--goal X Y [THETA]`` it drives there with ``amrd.simulation.drive_to_goal`` (waits until
+AMCL is localized, sends the goal to the navigator, follows ``nav/status``), prints progress
+(state, distance left, speed, localization error against the ground truth), and ends with a
+one-paragraph result; ``--result-json OUT`` also writes the result as one JSON object
+(``amrd.simulation.RESULT_FIELDS``: outcome, reason, reached, drive_time_s, path_length_m,
+collisions, contacts_total, min_clearance_static_m, min_clearance_obstacles_m, replans, stops).
+Exit status:
 
-  0  reached (``nav/status`` reports ``reached``)
-  1  navigation failed or was aborted (the reason is printed)
+  0  succeeded with no collision against the robot
+  1  navigation failed or was cancelled (the reason is printed)
   2  bad command line or configuration
-  3  the goal was refused (the planner's reason is printed)
+  3  the goal was refused (the navigator's or planner's reason is printed)
   4  timeout (``--timeout`` sim seconds from the goal, or no localization in time)
-  5  collision: the true footprint touched an obstacle
+  5  collision: the robot drove into something (also when the goal was then reached)
   130  interrupted (Ctrl-C)
 
 Every duration here is on the daemon's Clock, so ``--time-scale 2`` runs the whole robot twice
@@ -27,11 +31,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
 import math
 import signal
 import sys
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 EXIT_REACHED, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED, EXIT_TIMEOUT, EXIT_COLLISION, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 5, 130
@@ -63,21 +67,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"],
                         help="log level (default: logging.level, or warning with --goal); logs go to stderr")
     parser.add_argument("--quiet", action="store_true", help="no progress lines, only the result")
+    parser.add_argument("--result-json", metavar="OUT",
+                        help="with --goal: write the result as one JSON object to OUT ('-': stdout, after the summary)")
     # mapping phase (seed §4.1), implemented in amrd.experiment.mapping (experiment engineer)
     parser.add_argument("--mapping", action="store_true",
                         help="mapping phase: drive a scripted route with the scan matcher in mapping mode, save the map "
                              "(--map-name, under slam.map_dir) and compare it with the true map")
     parser.add_argument("--map-name", default="built_seed_room", metavar="NAME", help="with --mapping: saved map name")
-
-
-@dataclass
-class DriveResult:
-    code: int
-    reason: str = ""
-    goal_id: int | None = None
-    sim_time_s: float = 0.0
-    planned_length_m: float | None = None
-    samples: list[tuple[float, float, float]] = field(default_factory=list)  # (t, loc error, speed)
 
 
 def _fail(msg: str) -> int:
@@ -167,6 +163,8 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--goal takes X Y [THETA], got {len(args.goal)} number(s)")
     if args.goal is not None and not all(math.isfinite(v) for v in args.goal):
         return _fail(f"--goal must be finite numbers, got {args.goal}")
+    if args.result_json is not None and args.goal is None:
+        return _fail("--result-json needs --goal")
     for opt in ("timeout", "localization_timeout"):
         if not getattr(args, opt) > 0:
             return _fail(f"--{opt.replace('_', '-')} must be > 0, got {getattr(args, opt)}")
@@ -180,233 +178,149 @@ def run(args: argparse.Namespace) -> int:
         from ..experiment.mapping import mapping_main
 
         return mapping_main(config, args.map_name)
-    from ..clock import Clock
     from ..log import configure_logging
-    from ..sim.world import SimWorld
 
     # stdout carries the progress and the result; logs go to stderr, and with --goal only
     # warnings and errors unless asked otherwise
     level = args.log_level or ("warning" if args.goal is not None else config.logging.level)
     configure_logging(level, config.logging.format, stream=sys.stderr)
-    clock = Clock(config.sim.time_scale)
     try:
-        world = SimWorld(config, clock)
-    except (MapError, ValueError) as exc:
-        return _fail(f"cannot build the simulated world: {exc}")
-    try:
-        extras = world.prepare(config)
-        return asyncio.run(_main(config, clock, world, extras, args))
+        return asyncio.run(_main(config, args))
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
-    finally:
-        world.close()
+    except (MapError, ValueError) as exc:
+        return _fail(f"cannot build the simulated world: {exc}")
 
 
-async def _main(config, clock, world, extras, args) -> int:
-    from ..daemon import Daemon
+async def _main(config, args) -> int:
+    from ..simulation import sim_daemon
 
-    daemon = Daemon(config, clock=clock, extras=extras)
     loop = asyncio.get_running_loop()
     interrupted = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, interrupted.set)
     try:
-        await daemon.start()
-        if not args.quiet:
-            print(f"amrd sim: robot {config.robot_id} in {world.map_file.yaml_path} at "
-                  f"({world.state.x:g}, {world.state.y:g}, {world.state.theta:g}), time scale {clock.scale:g}; "
-                  f"bus {', '.join(config.bus.listen)}; LiDAR pty {world.lidar.path}, MCU UART pty {world.mcu.uart_path}"
-                  + ("" if args.goal is not None else "; drive with `amrctl goal X Y` or `amrctl teleop`, Ctrl-C stops"),
-                  flush=True)
-        if args.goal is None:
-            stop = asyncio.ensure_future(daemon.wait())
+        async with sim_daemon(config) as run:
+            world, clock = run.world, run.clock
+            if not args.quiet:
+                print(f"amrd sim: robot {config.robot_id} in {world.map_file.yaml_path} at "
+                      f"({world.state.x:g}, {world.state.y:g}, {world.state.theta:g}), time scale {clock.scale:g}; "
+                      f"bus {', '.join(config.bus.listen)}; LiDAR pty {world.lidar.path}, MCU UART pty {world.mcu.uart_path}"
+                      + ("" if args.goal is not None else "; drive with `amrctl goal X Y` or `amrctl teleop`, Ctrl-C stops"),
+                      flush=True)
+            if args.goal is None:
+                stop = asyncio.ensure_future(run.daemon.wait())
+                intr = asyncio.ensure_future(interrupted.wait())
+                await asyncio.wait({stop, intr}, return_when=asyncio.FIRST_COMPLETED)
+                for f in (stop, intr):
+                    f.cancel()
+                return EXIT_INTERRUPTED if interrupted.is_set() else 0
+            drive = asyncio.ensure_future(_drive(run, args))
             intr = asyncio.ensure_future(interrupted.wait())
-            await asyncio.wait({stop, intr}, return_when=asyncio.FIRST_COMPLETED)
-            for f in (stop, intr):
-                f.cancel()
-            return EXIT_INTERRUPTED if interrupted.is_set() else 0
-        drive = asyncio.ensure_future(drive_to_goal(daemon.bus, clock, world, args, daemon.health))
-        intr = asyncio.ensure_future(interrupted.wait())
-        await asyncio.wait({drive, intr}, return_when=asyncio.FIRST_COMPLETED)
-        intr.cancel()
-        if not drive.done():
-            drive.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await drive
-            print("amrd sim: interrupted", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        result = drive.result()
-        print(result_paragraph(result, world, clock, args.goal, config))
-        return result.code
+            await asyncio.wait({drive, intr}, return_when=asyncio.FIRST_COMPLETED)
+            intr.cancel()
+            if not drive.done():
+                drive.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await drive
+                print("amrd sim: interrupted", file=sys.stderr)
+                return EXIT_INTERRUPTED
+            result = drive.result()
+            summary = result_paragraph(result, run, args.goal)
+            doc = None
+            if args.result_json is not None:
+                from ..simulation import result_json
+
+                doc = result_json(result, run, args.goal)
+            print(summary, flush=True)
+            if doc is not None:
+                text = json.dumps(doc, allow_nan=False)
+                if args.result_json == "-":
+                    print(text, flush=True)
+                else:
+                    try:
+                        with open(args.result_json, "w", encoding="utf-8") as fh:
+                            fh.write(text + "\n")
+                    except OSError as exc:
+                        print(f"amrd sim: cannot write --result-json {args.result_json}: {exc.strerror}", file=sys.stderr)
+            return exit_code(result, run)
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(sig)
-        await daemon.stop()
 
 
-def _position_std(pose) -> float:
-    cov = pose.covariance
-    return math.sqrt(max(0.0, float(cov[0, 0]) + float(cov[1, 1])))
+def exit_code(result, run) -> int:
+    """0 only for a goal that succeeded with no collision against the robot."""
+    if result.collision or run.collisions() > 0:
+        return EXIT_COLLISION
+    if result.refused:
+        return EXIT_TIMEOUT if result.reason == "not_localized" else EXIT_REFUSED
+    return {"succeeded": EXIT_REACHED, "timeout": EXIT_TIMEOUT}.get(result.outcome, EXIT_FAILED)
 
 
-def _failed_service(health) -> str | None:
-    """'name: last error' of the first service the supervisor gave up on, if any."""
-    if health is None:
-        return None
-    for name, h in health().items():
-        if h.get("state") == "failed":
-            return f"service {name} failed: {h.get('last_error') or 'no error text'}"
-    return None
+async def _drive(run, args):
+    from ..simulation import drive_to_goal, loc_error_m
 
-
-async def drive_to_goal(bus, clock, world, args, health=None) -> DriveResult:
-    """Wait for localization, send the goal, follow ``nav/status`` until it ends. ``health`` is
-    the daemon's ``health()`` (in process): a service the supervisor gave up on ends the drive."""
-    from ..bus import BusError
-    from ..messages.types import NavStatus, Pose
-
-    goal = list(args.goal)
     quiet = args.quiet
     tty = sys.stdout.isatty()
-    subs = []
+    last_print = [-math.inf]
+    goal = list(args.goal)
 
-    def sub(topic, typ, maxsize=4):
-        s = bus.subscribe(topic, typ, maxsize=maxsize)
-        subs.append(s)
-        return s
-
-    amcl_sub = sub("amcl/pose", Pose)
-    pose_sub = sub("pose", Pose)
-    status_sub = sub("nav/status", NavStatus, maxsize=32)
-    follower: asyncio.Future | None = None
-    try:
-        # 1. localization: AMCL's estimate confident enough (its own covariance, not the truth)
-        t_start = clock.now()
-        limit = 0.25
-        while True:
-            p = amcl_sub.latest()
-            if p is not None and _position_std(p) < limit:
-                break
-            if clock.now() - t_start > args.localization_timeout:
-                why = "no AMCL pose" if p is None else f"AMCL position std {_position_std(p):.2f} m >= {limit} m"
-                return DriveResult(EXIT_TIMEOUT, f"not localized after {args.localization_timeout:.0f} s ({why})")
-            if world.physics.collision_events:
-                return DriveResult(EXIT_COLLISION, "collision before the goal was sent")
-            failed = _failed_service(health)
-            if failed:
-                return DriveResult(EXIT_FAILED, f"not localized: {failed}")
-            await clock.sleep(0.1)
+    def localized(pose, after_s):
         if not quiet:
-            err = _loc_error(pose_sub.latest() or p, world)
-            print(f"localized after {clock.now() - t_start:.1f} s (localization error {err:.3f} m); "
+            err = loc_error_m(pose, run.world)
+            print(f"localized after {after_s:.1f} s (localization error {err:.3f} m); "
                   f"sending goal ({', '.join(f'{v:g}' for v in goal)})", flush=True)
-        # 2. the goal
-        request: dict[str, Any] = {"op": "set", "x": goal[0], "y": goal[1]}
-        if len(goal) == 3:
-            request["theta"] = goal[2]
-        try:
-            reply = await bus.query("goal", request, timeout=10.0)
-        except (BusError, TimeoutError) as exc:  # the bus names the timeout / missing queryable
-            return DriveResult(EXIT_FAILED, f"goal query failed: {exc}")
-        if not reply.get("ok"):
-            return DriveResult(EXIT_REFUSED, f"goal refused: {reply.get('error', 'no reason given')}")
-        goal_id = reply.get("goal_id")
-        result = DriveResult(EXIT_TIMEOUT, goal_id=goal_id, planned_length_m=reply.get("path_length_m"))
-        t_goal = clock.now()
-        last_print = -math.inf
-        nav = {"state": "active", "distance_left_m": math.hypot(goal[0] - world.state.x, goal[1] - world.state.y),
-               "final": None}
 
-        async def follow_status() -> None:  # every message, so a short-lived 'reached' is not missed
-            async for st in status_sub:
-                if goal_id is not None and st.goal_id != goal_id:
-                    continue
-                nav["state"], nav["distance_left_m"] = st.state, st.distance_left_m
-                if st.state in ("reached", "failed", "aborted"):
-                    nav["final"] = st
-                    return
+    def progress(t, fb, res):
+        if quiet or time.monotonic() - last_print[0] < (0.2 if tty else 1.0):
+            return
+        last_print[0] = time.monotonic()
+        _, err, speed = res.samples[-1] if res.samples else (t, math.nan, 0.0)
+        state = fb.state if fb is not None else "accepted"
+        left = fb.distance_left_m if fb is not None else math.nan
+        line = (f"t={t:6.1f} s  {state:<10}  distance left {left:5.2f} m  "
+                f"speed {speed:4.2f} m/s  localization error {err * 100:5.1f} cm")
+        print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
 
-        follower = asyncio.ensure_future(follow_status())
-        # 3. follow the navigation status
-        while True:
-            now = clock.now()
-            result.sim_time_s = now - t_goal
-            state, dist_left = nav["state"], nav["distance_left_m"]
-            final = nav["final"]
-            if final is not None:
-                if final.state == "reached":
-                    result.code, result.reason = EXIT_REACHED, "reached"
-                else:
-                    result.code, result.reason = EXIT_FAILED, f"navigation {final.state}: {final.reason or 'no reason given'}"
-                return result
-            if follower.done() and follower.exception() is not None:
-                result.code, result.reason = EXIT_FAILED, f"nav/status subscription failed: {follower.exception()}"
-                return result
-            if world.physics.collision_events:
-                ev = world.physics.last_collision
-                result.code = EXIT_COLLISION
-                result.reason = (f"collision at ({ev.x:.2f}, {ev.y:.2f}): the true footprint touched "
-                                 f"{ev.obstacle_cells} obstacle cell(s)")
-                return result
-            failed = _failed_service(health)
-            if failed:
-                result.code, result.reason = EXIT_FAILED, failed
-                return result
-            if result.sim_time_s > args.timeout:
-                result.code, result.reason = EXIT_TIMEOUT, f"timeout: not reached after {args.timeout:.0f} s ({dist_left:.2f} m left)"
-                return result
-            err = _loc_error(pose_sub.latest(), world)
-            speed = abs(world.state.v)
-            result.samples.append((result.sim_time_s, err, speed))
-            if not quiet and time.monotonic() - last_print >= (0.2 if tty else 1.0):
-                last_print = time.monotonic()
-                line = (f"t={result.sim_time_s:6.1f} s  {state:<7}  distance left {dist_left:5.2f} m  "
-                        f"speed {speed:4.2f} m/s  localization error {err * 100:5.1f} cm")
-                print(("\r" + line) if tty else line, end="" if tty else "\n", flush=True)
-            await clock.sleep(0.05)
+    try:
+        return await drive_to_goal(run, goal, timeout_s=args.timeout, localize_timeout_s=args.localization_timeout,
+                                   progress=progress, on_localized=localized)
     finally:
-        if follower is not None:
-            follower.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await follower
         if not quiet and tty:
             print()
-        for s in subs:
-            with contextlib.suppress(Exception):
-                s.close()
 
 
-def _loc_error(pose, world) -> float:
-    """Distance between the robot's belief (``pose``, frame map) and the truth at its stamp."""
-    if pose is None:
-        return math.nan
-    tx, ty, _ = world.pose_at(pose.stamp)
-    return math.hypot(pose.x - tx, pose.y - ty)
-
-
-def result_paragraph(result: DriveResult, world, clock, goal, config) -> str:
+def result_paragraph(result, run, goal) -> str:
+    world, clock, config = run.world, run.clock, run.config
     st = world.state
     err_goal = math.hypot(st.x - goal[0], st.y - goal[1])
     errs = [e for _, e, _ in result.samples if math.isfinite(e)]
     summary = world.summary()
-    head = {EXIT_REACHED: "Reached the goal", EXIT_FAILED: "Navigation failed", EXIT_REFUSED: "Goal refused",
-            EXIT_TIMEOUT: "Timed out", EXIT_COLLISION: "Collision"}.get(result.code, "Ended")
+    code = exit_code(result, run)
+    head = {EXIT_REACHED: "Reached the goal", EXIT_FAILED: f"Navigation {result.outcome}", EXIT_REFUSED: "Goal refused",
+            EXIT_TIMEOUT: "Timed out", EXIT_COLLISION: "Collision"}.get(code, "Ended")
     parts = [f"{head} ({', '.join(f'{v:g}' for v in goal)})"]
-    if result.reason and result.code != EXIT_REACHED:
-        parts[0] += f": {result.reason}"
+    if code != EXIT_REACHED:
+        why = result.detail or result.reason
+        if result.reason and result.detail and result.reason not in result.detail:
+            why = f"{result.reason}: {result.detail}"
+        if why:
+            parts[0] += f": {why}"
     parts[0] += "."
     if result.goal_id is not None:
-        parts.append(f"Drive time {result.sim_time_s:.1f} s (sim time, time scale {clock.scale:g}).")
+        parts.append(f"Drive time {result.drive_time_s:.1f} s (sim time, time scale {clock.scale:g}).")
         parts.append(f"Final true position ({st.x:.3f}, {st.y:.3f}), {err_goal:.3f} m from the goal "
                      f"(tracker threshold {config.tracker.threshold_m:g} m, goal tolerance {config.tracker.goal_tolerance_m:g} m).")
         planned = f", planned {result.planned_length_m:.2f} m" if result.planned_length_m is not None else ""
-        parts.append(f"True path length {summary['distance_m']:.2f} m{planned}.")
+        parts.append(f"True path length {summary['distance_m']:.2f} m{planned}; replans {result.replans}, "
+                     f"collision-monitor stops {result.stops}.")
         if errs:
             parts.append(f"Localization error mean {sum(errs) / len(errs) * 100:.1f} cm, max {max(errs) * 100:.1f} cm, "
                          f"final {errs[-1] * 100:.1f} cm.")
-    clear = summary["min_clearance_m"]
+    clear = summary.get("min_clearance_static_m", summary.get("min_clearance_m", math.inf))
     parts.append(f"Collisions: {summary['collisions']}" +
                  (f", smallest clearance to an obstacle {clear:.3f} m." if math.isfinite(clear) else "."))
     return " ".join(parts)

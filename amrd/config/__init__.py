@@ -21,6 +21,7 @@ from .core import BusConfig, LoggingConfig, SupervisorConfig, SystemdConfig
 from .lidar import LidarConfig
 from .mcu import McuConfig
 from .nav import ControllerConfig, MapServerConfig, PlannerConfig, TrackerConfig
+from .navigator import NavigatorConfig
 from .robot import RobotConfig
 from .sim import SimConfig
 from .slam import SlamConfig
@@ -29,7 +30,7 @@ from .slam import SlamConfig
 class AmrdConfig(Section):
     robot_id: str = Field("amr1", pattern=r"^[A-Za-z0-9_-]+$", description="robot name, the second key segment")
     services: list[str] = Field(
-        default_factory=lambda: ["map_server", "lidar", "scan_matcher", "amcl", "costmap", "planner", "controller", "uart_reader", "i2c_writer"],
+        default_factory=lambda: ["map_server", "lidar", "scan_matcher", "amcl", "costmap", "planner", "navigator", "controller", "uart_reader", "i2c_writer"],
         description="services to run, in start order (stopped in reverse)",
     )
     bus: BusConfig = Field(default_factory=BusConfig)
@@ -43,6 +44,7 @@ class AmrdConfig(Section):
     amcl: AmclConfig = Field(default_factory=AmclConfig)
     map_server: MapServerConfig = Field(default_factory=MapServerConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    navigator: NavigatorConfig = Field(default_factory=NavigatorConfig)
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     costmap: CostmapConfig = Field(default_factory=CostmapConfig)

@@ -28,8 +28,9 @@ class PlannerConfig(Section):
     ray_count: int = Field(16, ge=4, description="ray neighbours: rays per expansion")
     goal_snap_radius_m: float = Field(0.0, ge=0, description="snap a goal inside an obstacle's inflation to the nearest free cell within this radius (0: refuse)")
     path_spacing_m: float = Field(0.25, gt=0, description="spacing of published path points (m)")
-    path_republish_s: float = Field(1.0, gt=0, description="republish the active path this often so a restarted controller gets it (s)")
-    max_pose_age_s: float = Field(2.0, gt=0, le=10.0, description="a goal is refused when the newest pose is older than this (s)")
+    obstacle_occupied_pct: int = Field(65, ge=1, le=100, description="an obstacle-layer cell at or above this occupancy is an obstacle when planning with the layer (%)")
+    mapped_obstacle_tolerance_m: float = Field(0.15, ge=0, description="an obstacle-layer cell this close to a mapped obstacle is that obstacle seen through the pose error, not a new one (m)")
+    max_obstacle_age_s: float = Field(1.0, gt=0, description="an obstacle layer older than this is not planned on (s)")
 
 
 class TrackerConfig(Section):

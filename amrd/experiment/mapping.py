@@ -25,14 +25,12 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from ..clock import Clock
 from ..config import AmrdConfig, config_from_dict
 from ..control.controller import control_command, duty_cycles, heading_error, wheel_speeds
-from ..daemon import Daemon
 from ..log import configure_logging
 from ..maps.io import load_map
 from ..messages.types import Pose, SimTruth, WheelCommand
-from ..sim.world import SimWorld
+from ..simulation import sim_daemon
 from . import metrics as M
 from .setup import ExperimentError, ExperimentOptions, free_tcp_port, resolve, run_config
 
@@ -94,78 +92,69 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
     out = os.path.abspath(opts.out)
     os.makedirs(out, exist_ok=True)
     cfg = mapping_config(base, opts, out)
-    clock = Clock(cfg.sim.time_scale)
-    world = SimWorld(cfg, clock)
-    extras = world.prepare(cfg)
-    daemon = Daemon(cfg, clock=clock, extras=extras)
     robot = cfg.robot
     dcm = robot.duty_cycle
     truth_xy: list[tuple[float, float, float, bool]] = []
     slam_xy: list[tuple[float, float, float]] = []
     wall0 = time.monotonic()
     subs: list = []
-    try:
-        await daemon.start()
-        bus = daemon.bus
-        assert bus is not None  # start() opened it or raised
-        pose_sub = bus.subscribe("slam/pose", Pose, maxsize=4)
-        truth_sub = bus.subscribe("sim/truth", SimTruth, maxsize=100_000)
-        subs += [pose_sub, truth_sub]
-
-        async def keep_truth():
-            async for t in truth_sub:
-                truth_xy.append((t.stamp, t.x, t.y, bool(t.collision)))
-
-        truth_task = asyncio.get_running_loop().create_task(keep_truth())
+    summary: dict[str, Any] = {}
+    async with sim_daemon(cfg) as sim:
+        bus, clock = sim.bus, sim.clock
         try:
-            pose = await pose_sub.get(timeout=opts.pose_timeout_s / cfg.sim.time_scale)
-        except asyncio.TimeoutError:
-            raise ExperimentError(f"mapping: no slam/pose within {opts.pose_timeout_s:.0f} s (is the scan matcher in mapping mode running?)") from None
-        say(f"mapping: driving {len(opts.route)} waypoints")
-        i = 0
-        deadline = clock.now() + opts.timeout_s
-        period = 1.0 / opts.rate_hz
-        while i < len(opts.route):
-            p = pose_sub.latest() or pose
-            pose = p
-            slam_xy.append((p.stamp, p.x, p.y))
-            wx, wy = opts.route[i]
-            if math.hypot(wx - p.x, wy - p.y) < opts.reach_m:
-                i += 1
-                say(f"mapping: waypoint {i}/{len(opts.route)} at ({wx:.2f}, {wy:.2f})")
-                continue
-            if clock.now() > deadline:
-                raise ExperimentError(f"mapping: route not finished in {opts.timeout_s:.0f} s (waypoint {i + 1} of {len(opts.route)})")
-            if truth_xy and truth_xy[-1][3]:
-                raise ExperimentError(f"mapping: the robot hit an obstacle at ({truth_xy[-1][1]:.2f}, {truth_xy[-1][2]:.2f})")
-            v, w = route_command((p.x, p.y, p.theta), (wx, wy), opts)
-            wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
-            dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct,
-                                    speed_limit_mps=opts.max_speed_mps)
-            bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=dcr, dc_left=dcl, enabled=True, reason="mapping route"))
-            await clock.sleep(period)
-        for _ in range(int(opts.rate_hz)):  # stop, and let the last scans in
-            bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=0.0, dc_left=0.0, enabled=True, reason="mapping done"))
-            await clock.sleep(period)
-        await clock.sleep(max(2.0, cfg.slam.map_publish_period_s))
-        reply = await bus.query("map/save", {"name": opts.name}, timeout=10.0)
-        if not reply.get("ok"):
-            raise ExperimentError(f"mapping: map/save refused: {reply.get('error', reply)}")
-        yaml_path = reply.get("yaml") or os.path.join(out, f"{opts.name}.yaml")
-        truth_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await truth_task
-    finally:
-        for s in subs:
+            pose_sub = bus.subscribe("slam/pose", Pose, maxsize=4)
+            truth_sub = bus.subscribe("sim/truth", SimTruth, maxsize=100_000)
+            subs += [pose_sub, truth_sub]
+
+            async def keep_truth():
+                async for t in truth_sub:
+                    truth_xy.append((t.stamp, t.x, t.y, bool(t.collision)))
+
+            truth_task = asyncio.get_running_loop().create_task(keep_truth())
+            try:
+                pose = await pose_sub.get(timeout=opts.pose_timeout_s / cfg.sim.time_scale)
+            except asyncio.TimeoutError:
+                raise ExperimentError(f"mapping: no slam/pose within {opts.pose_timeout_s:.0f} s (is the scan matcher in mapping mode running?)") from None
+            say(f"mapping: driving {len(opts.route)} waypoints")
+            i = 0
+            deadline = clock.now() + opts.timeout_s
+            period = 1.0 / opts.rate_hz
+            while i < len(opts.route):
+                p = pose_sub.latest() or pose
+                pose = p
+                slam_xy.append((p.stamp, p.x, p.y))
+                wx, wy = opts.route[i]
+                if math.hypot(wx - p.x, wy - p.y) < opts.reach_m:
+                    i += 1
+                    say(f"mapping: waypoint {i}/{len(opts.route)} at ({wx:.2f}, {wy:.2f})")
+                    continue
+                if clock.now() > deadline:
+                    raise ExperimentError(f"mapping: route not finished in {opts.timeout_s:.0f} s (waypoint {i + 1} of {len(opts.route)})")
+                if truth_xy and truth_xy[-1][3]:
+                    raise ExperimentError(f"mapping: the robot hit an obstacle at ({truth_xy[-1][1]:.2f}, {truth_xy[-1][2]:.2f})")
+                v, w = route_command((p.x, p.y, p.theta), (wx, wy), opts)
+                wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
+                dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct,
+                                        speed_limit_mps=opts.max_speed_mps)
+                bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=dcr, dc_left=dcl, enabled=True, reason="mapping route"))
+                await clock.sleep(period)
+            for _ in range(int(opts.rate_hz)):  # stop, and let the last scans in
+                bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=0.0, dc_left=0.0, enabled=True, reason="mapping done"))
+                await clock.sleep(period)
+            await clock.sleep(max(2.0, cfg.slam.map_publish_period_s))
+            reply = await bus.query("map/save", {"name": opts.name}, timeout=10.0)
+            if not reply.get("ok"):
+                raise ExperimentError(f"mapping: map/save refused: {reply.get('error', reply)}")
+            yaml_path = reply.get("yaml") or os.path.join(out, f"{opts.name}.yaml")
+            truth_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await truth_task
+        finally:
+            for s in subs:
+                with contextlib.suppress(Exception):
+                    s.close()
             with contextlib.suppress(Exception):
-                s.close()
-        with contextlib.suppress(Exception):
-            await daemon.stop()
-        summary = {}
-        with contextlib.suppress(Exception):
-            summary = world.summary()
-        with contextlib.suppress(Exception):
-            world.close()
+                summary = sim.world.summary()
     true_map = load_map(resolve(cfg.sim.map_file)).grid
     built = load_map(yaml_path).grid
     start = (cfg.sim.start.x_m, cfg.sim.start.y_m, cfg.sim.start.theta_rad)

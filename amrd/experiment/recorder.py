@@ -218,7 +218,8 @@ class Recorder:
         elif topic == "path":
             self.paths.append(msg)
         elif topic == "nav/status":
-            self.status.append({k: getattr(msg, k, None) for k in ("stamp", "goal_id", "state", "distance_left_m", "speed_mps", "reason")})
+            self.status.append({k: getattr(msg, k, None) for k in ("stamp", "goal_id", "state", "previous", "reason", "detail",
+                                                                    "distance_left_m", "elapsed_s", "replans")})
             self._status_event.set()
 
     # -- output ----------------------------------------------------------------------------------
@@ -249,7 +250,7 @@ class Recorder:
         status = [s for s in self.status if self.goal_id is None or s.get("goal_id") == self.goal_id]
         return RunRecord(
             meta=dict(meta or {}, duty_cycle_source="mcu/feedback/dc_motor" if use_mcu_feedback else "cmd/wheels",
-                      replans=max(0, sum(1 for p in self.paths if self.goal_id is None or p.goal_id == self.goal_id) - 1)),
+                      replans=max([int(st.get("replans") or 0) for st in status], default=0)),
             ideal=self.ideal_path(),
             truth_t=_arr([r[0] for r in truth], ()),
             truth_xyt=_arr([r[1:4] for r in truth], 3),

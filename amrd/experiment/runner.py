@@ -1,12 +1,12 @@
 """The seed's final test (§6.2), run in the simulated seed room: ``amrd experiment``.
 
-For each reach threshold T and each run: a fresh ``SimWorld`` and a full in-process ``Daemon``
-(sim world, LiDAR driver, scan matcher as virtual odometry, AMCL, map server, planner, tracker +
-controller, I2C writer, MCU emulator, UART reader) with ``tracker.threshold_m = T`` and
-``tracker.goal_tolerance_m = T`` (the seed stopped within T of the final point); wait until
-the robot is localized, send the goal (3.8, 2.8) from the start (0, 0), record every topic of
-the run (``Recorder``) until the controller reports the goal reached (or failed, a collision, a
-timeout), and save the run. Then the report folder (``report.write_report``).
+For each reach threshold T and each run: ``amrd.simulation.sim_daemon`` (a fresh ``SimWorld``
+and a full in-process ``Daemon``: sim world, LiDAR driver, scan matcher as virtual odometry, AMCL,
+map server, planner, navigator, tracker + controller, I2C writer, MCU emulator, UART reader) with
+``tracker.threshold_m = T`` and ``tracker.goal_tolerance_m = T`` (the seed stopped within T of
+the final point); ``drive_to_goal`` waits until the robot is localized, sends the goal (3.8, 2.8)
+from the start (0, 0) and follows it until the navigator reports its end (or a collision, a
+timeout), while the ``Recorder`` records every topic of the run; then the run is saved. Then the report folder (``report.write_report``).
 
 Repeatability: run ``k`` of every T uses the noise seed ``seed + k`` for the simulator and for
 AMCL, so the T values are compared on the same noise realisation (common random numbers) and the
@@ -21,17 +21,15 @@ and ``--uart-corruption`` (byte corruption probabilities).
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
+import math
 import os
 import time
 from typing import Any, Callable
 
-from ..clock import Clock
 from ..config import AmrdConfig
-from ..daemon import Daemon
 from ..maps.io import load_map
-from ..sim.world import SimWorld
+from ..simulation import drive_to_goal, sim_daemon
 from . import report as R
 from .mapping import MappingOptions, run_mapping
 from .recorder import Recorder, RunRecord
@@ -54,10 +52,6 @@ async def run_once(cfg: AmrdConfig, opts: ExperimentOptions, T: float, run: int,
                    progress: Progress | None = None) -> RunRecord:
     """One run of the final test; never raises for a failed *run* (the record says why)."""
     say = progress or (lambda _s: None)
-    clock = Clock(cfg.sim.time_scale)
-    world = SimWorld(cfg, clock)
-    extras = world.prepare(cfg)
-    daemon = Daemon(cfg, clock=clock, extras=extras)
     meta: dict[str, Any] = {
         "T_m": float(T), "run": int(run), "seed": int(cfg.sim.seed), "goal": list(opts.goal), "start": list(opts.start),
         "control_mode": cfg.mcu.control_mode, "map": opts.map, "map_file": cfg.map_server.map_file,
@@ -68,83 +62,52 @@ async def run_once(cfg: AmrdConfig, opts: ExperimentOptions, T: float, run: int,
     }
     recorder: Recorder | None = None
     wall0 = time.monotonic()
+    world = None
     try:
-        await daemon.start()
-        bus = daemon.bus
-        assert bus is not None  # start() opened it or raised
-        recorder = Recorder(bus)
-        recorder.start()
-        # -- localize: the continuous pose and the first AMCL estimate
-        to = opts.localize_timeout_s / cfg.sim.time_scale
-        try:
-            await recorder.wait_first("pose", to)
-        except asyncio.TimeoutError:
-            meta["reason"] = f"no localization: no 'pose' within {opts.localize_timeout_s:.0f} s"
-            return _finish(recorder, meta, cfg, world, wall0)
-        with contextlib.suppress(asyncio.TimeoutError):
-            await recorder.wait_first("amcl/pose", to)
-        say(f"T={T:.2f} run {run}: localized, sending goal ({opts.goal[0]:.2f}, {opts.goal[1]:.2f})")
-        # -- goal
-        try:
-            reply = await bus.query("goal", {"op": "set", "x": float(opts.goal[0]), "y": float(opts.goal[1])},
-                                    timeout=max(2.0, cfg.bus.query_timeout_s))
-        except Exception as exc:  # noqa: BLE001 - a timeout or refused query ends this run, not the experiment
-            meta["reason"] = f"goal query failed: {exc}"
-            return _finish(recorder, meta, cfg, world, wall0)
-        if not reply.get("ok"):
-            meta["reason"] = f"goal refused: {reply.get('error', reply)}"
-            return _finish(recorder, meta, cfg, world, wall0)
-        if "goal_id" in reply:
-            recorder.set_goal_id(int(reply["goal_id"]))
-        meta["goal_id"] = reply.get("goal_id")
-        meta["goal_sent_stamp"] = clock.now()
-        # -- drive: until the controller reports the end, a collision, or the timeout
-        deadline = clock.now() + opts.run_timeout_s
-        last_report = clock.now()
-        while True:
-            with contextlib.suppress(asyncio.TimeoutError):
-                await recorder.wait_status(0.25 / cfg.sim.time_scale)
-            st = recorder.latest_status()
-            truth = recorder.latest_truth()
-            if st is not None and st.get("state") == "reached":
-                meta["reached"] = True
-                meta["reason"] = "reached"
-                break
-            if st is not None and st.get("state") in ("failed", "aborted"):
-                meta["reason"] = f"navigation {st.get('state')}: {st.get('reason') or ''}".strip()
-                break
-            if truth is not None and truth[4]:
-                meta["reason"] = f"collision at ({truth[1]:.2f}, {truth[2]:.2f})"
-                break
-            if clock.now() > deadline:
-                d = st.get("distance_left_m") if st else None
-                meta["reason"] = f"timeout after {opts.run_timeout_s:.0f} s" + (f", {d:.2f} m left" if d is not None else "")
-                break
-            if clock.now() - last_report >= 5.0:
-                last_report = clock.now()
-                if st is not None and truth is not None:
-                    say(f"T={T:.2f} run {run}: {st.get('state')} {st.get('distance_left_m', float('nan')):.2f} m left, "
-                        f"at ({truth[1]:.2f}, {truth[2]:.2f})")
-        await clock.sleep(opts.settle_s)
-        return _finish(recorder, meta, cfg, world, wall0)
+        async with sim_daemon(cfg) as sim:
+            world = sim.world
+            rec = recorder = Recorder(sim.bus)
+            recorder.start()
+            last_report = [-math.inf]
+
+            def localized(_pose, after_s):
+                say(f"T={T:.2f} run {run}: localized after {after_s:.1f} s, sending goal ({opts.goal[0]:.2f}, {opts.goal[1]:.2f})")
+
+            def accepted(reply):
+                if "goal_id" in reply:
+                    rec.set_goal_id(int(reply["goal_id"]))
+                meta["goal_id"] = reply.get("goal_id")
+                meta["goal_sent_stamp"] = sim.clock.now()
+
+            def report(t, fb, _res):
+                if t - last_report[0] >= 5.0 and fb is not None:
+                    last_report[0] = t
+                    st = sim.world.state
+                    say(f"T={T:.2f} run {run}: {fb.state} {fb.distance_left_m:.2f} m left, at ({st.x:.2f}, {st.y:.2f})")
+
+            try:
+                res = await drive_to_goal(sim, opts.goal, timeout_s=opts.run_timeout_s, localize_timeout_s=opts.localize_timeout_s,
+                                          progress=report, on_localized=localized, on_accepted=accepted, poll_s=0.1)
+                meta["reached"] = res.succeeded
+                meta["outcome"] = res.outcome
+                meta["reason"] = "reached" if res.succeeded else (f"{res.reason}: {res.detail}" if res.detail else res.reason)
+                await sim.clock.sleep(opts.settle_s)
+            finally:
+                with contextlib.suppress(Exception):
+                    await recorder.stop()
+                meta["world"] = world.summary()
     except ExperimentError:
         raise
     except Exception as exc:  # noqa: BLE001 - the run failed; keep what was recorded and say why
         meta["reason"] = f"error: {type(exc).__name__}: {exc}"
-        return _finish(recorder, meta, cfg, world, wall0)
-    finally:
-        if recorder is not None:
-            await recorder.stop()
-        with contextlib.suppress(Exception):
-            await daemon.stop()
-        with contextlib.suppress(Exception):
-            world.close()
+    return _finish(recorder, meta, cfg, world, wall0)
 
 
 def _finish(recorder: Recorder | None, meta: dict[str, Any], cfg: AmrdConfig, world, wall0: float) -> RunRecord:
     meta["wall_time_s"] = time.monotonic() - wall0
-    with contextlib.suppress(Exception):
-        meta["world"] = world.summary()
+    if world is not None and "world" not in meta:
+        with contextlib.suppress(Exception):
+            meta["world"] = world.summary()
     if recorder is None:
         return RunRecord(meta=meta)
     return recorder.record(meta, use_mcu_feedback=cfg.mcu.control_mode == "mcu")

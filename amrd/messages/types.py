@@ -201,10 +201,11 @@ class SimTruth(Message):
     obstacles: Annotated[np.ndarray, Array("float64", ndim=2, shape=(None, 7))] | None = None
 
 
-@message("amrd/NavStatus", 1)
-class NavStatus(Message):
-    """Navigation state of one goal (controller, topic ``nav/status``): ``state`` is idle, active,
-    reached, failed or aborted; ``reason`` says why driving is held or ended (empty otherwise)."""
+@message("amrd/TrackingStatus", 1)
+class TrackingStatus(Message):
+    """The controller's view of the path it tracks (topic ``controller/status``): ``state`` is
+    idle, active, reached, failed or aborted; ``reason`` says why driving is held or ended. Only
+    the navigator turns it into the goal's lifecycle (``nav/status``)."""
 
     stamp: float
     goal_id: int
@@ -217,7 +218,64 @@ class NavStatus(Message):
 
     def __post_init__(self) -> None:
         if self.state not in self.STATES:
-            raise ValueError(f"NavStatus.state must be one of {', '.join(self.STATES)}, got {self.state!r}")
+            raise ValueError(f"TrackingStatus.state must be one of {', '.join(self.STATES)}, got {self.state!r}")
+
+
+#: The goal lifecycle (navigator): ``accepted -> planning -> driving <-> blocked / replanning ->
+#: succeeded | failed(reason) | cancelled``; ``idle`` before the first goal.
+NAV_STATES = ("idle", "accepted", "planning", "driving", "blocked", "replanning", "succeeded", "failed", "cancelled")
+NAV_FINAL_STATES = ("succeeded", "failed", "cancelled")
+
+
+def _check_nav_state(cls: str, state: str) -> None:
+    if state not in NAV_STATES:
+        raise ValueError(f"{cls}.state must be one of {', '.join(NAV_STATES)}, got {state!r}")
+
+
+@message("amrd/NavStatus", 2)
+class NavStatus(Message):
+    """One transition of a goal's lifecycle (navigator, topic ``nav/status``, published at every
+    transition). ``reason`` says why a goal failed (``blocked``, ``no_path``, ``pose_lost``, ...)
+    or why it is held; ``detail`` is the sentence behind it."""
+
+    stamp: float
+    goal_id: int
+    state: str
+    previous: str = ""
+    reason: str = ""
+    detail: str = ""
+    distance_left_m: float = 0.0
+    elapsed_s: float = 0.0
+    replans: int = 0
+
+    STATES = NAV_STATES
+    FINAL = NAV_FINAL_STATES
+
+    def __post_init__(self) -> None:
+        _check_nav_state("NavStatus", self.state)
+        if self.previous:
+            _check_nav_state("NavStatus", self.previous)
+
+    @property
+    def final(self) -> bool:
+        return self.state in NAV_FINAL_STATES
+
+
+@message("amrd/NavFeedback", 1)
+class NavFeedback(Message):
+    """Progress of the active goal (navigator, topic ``nav/feedback``, at ``navigator.feedback_rate_hz``)."""
+
+    stamp: float
+    goal_id: int
+    state: str
+    distance_left_m: float
+    elapsed_s: float
+    speed_mps: float = 0.0
+    replans: int = 0
+    blocked_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_nav_state("NavFeedback", self.state)
 
 
 @message("amrd/Clock", 1)

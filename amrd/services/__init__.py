@@ -14,6 +14,7 @@ REGISTRY: dict[str, str] = {
     # chapter 5: map, planning, tracking and control
     "map_server": "amrd.services.map_server:MapServerService",
     "planner": "amrd.services.planner:PlannerService",
+    "navigator": "amrd.services.navigator:NavigatorService",
     "controller": "amrd.services.controller:ControllerService",
     # issue 12: the obstacle layer from the scans
     "costmap": "amrd.services.costmap:CostmapService",

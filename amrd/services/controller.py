@@ -22,7 +22,8 @@ Every ``1 / controller.rate_hz`` s:
    ``tracker.heading_tolerance_rad`` (the seed's MCU controller only drives to points, so in "mcu"
    mode the heading is not controlled).
 
-``nav/status`` (NavStatus) is published on every state change and at ``controller.status_rate_hz``.
+``controller/status`` (TrackingStatus: the tracking state the navigator builds the goal's lifecycle
+on) is published on every state change and at ``controller.status_rate_hz``.
 ``stop()`` publishes zero duty cycles. Health: cycles, commands, stops, paths, state, trusted.
 """
 
@@ -33,7 +34,7 @@ import math
 from ..clock import Rate
 from ..control import PathTracker, control_command, duty_cycles, heading_error, wheel_speeds
 from ..control.tracker import TrackerError
-from ..messages.types import NavStatus, Path, Pose, TrackerTarget, WheelCommand
+from ..messages.types import Path, Pose, TrackerTarget, TrackingStatus, WheelCommand
 from ..service import Service
 
 
@@ -79,9 +80,9 @@ class ControllerService(Service):
 
     def _publish_status(self) -> None:
         self._last_status = self.clock.now()
-        self.bus.publish("nav/status", NavStatus(stamp=self._last_status, goal_id=self.goal_id, state=self.state,
-                                                 distance_left_m=float(self._distance_left), speed_mps=float(self._speed),
-                                                 reason=self.reason))
+        self.bus.publish("controller/status", TrackingStatus(stamp=self._last_status, goal_id=self.goal_id, state=self.state,
+                                                             distance_left_m=float(self._distance_left), speed_mps=float(self._speed),
+                                                             reason=self.reason))
 
     def trust(self, pose: Pose | None, now: float) -> str:
         """Why the pose cannot be driven on ('' when it can)."""

@@ -1,0 +1,20 @@
+"""The navigator: one owner of a goal's lifecycle, blocked paths and replanning."""
+
+from __future__ import annotations
+
+from .base import Field, Section
+
+
+class NavigatorConfig(Section):
+    rate_hz: float = Field(10.0, gt=0, description="rate of the lifecycle loop: progress, the path-ahead check, the tracking state (Hz)")
+    feedback_rate_hz: float = Field(2.0, gt=0, description="rate of nav/feedback while a goal is active (Hz)")
+    path_republish_s: float = Field(1.0, gt=0, description="republish the active path this often so a restarted controller gets it (s)")
+    max_pose_age_s: float = Field(2.0, gt=0, le=10.0, description="a goal is refused, and no replan starts, when the newest pose is older than this (s)")
+    plan_timeout_s: float = Field(10.0, gt=0, description="longest wait for the planner's reply to one plan query (s)")
+    plan_with_obstacles: bool = Field(True, description="plan on the static map plus the obstacle layer (the layer's unmapped obstacles only); false: the static map alone")
+    blocked_lookahead_m: float = Field(1.0, gt=0, description="check this much of the path ahead of the robot against the obstacle layer (m)")
+    blocked_clearance_m: float | None = Field(None, gt=0, description="a path point closer than this to an unmapped obstacle blocks the path (m); None: the planner's inflation radius less one map cell")
+    replan_after_s: float = Field(3.0, ge=0, description="an obstacle that blocks the path this long is planned around; one that leaves sooner is waited for (s)")
+    resume_after_clear_s: float = Field(0.5, ge=0, description="the path ahead must stay clear this long before a blocked robot drives on (s)")
+    retry_period_s: float = Field(2.0, gt=0, description="with no path round the obstacle: plan again this often (s)")
+    blocked_timeout_s: float = Field(30.0, gt=0, le=60, description="with no path round the obstacle: fail the goal with reason 'blocked' after this long (s)")

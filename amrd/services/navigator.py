@@ -1,0 +1,494 @@
+"""``navigator``: the one owner of a goal -- its lifecycle, blocked paths and replanning.
+
+Lifecycle of a goal (``nav/status``, a ``NavStatus`` at every transition)::
+
+    accepted -> planning -> driving <-> blocked / replanning -> succeeded | failed(reason) | cancelled
+
+Queryable ``goal`` (the request shapes the planner served before):
+
+* ``{"op": "set", "x", "y", "theta"?}``: checks the request and the pose (``pose``, frame ``map``,
+  younger than ``navigator.max_pose_age_s``), then ``accepted -> planning``, asks the planner's
+  ``plan`` queryable from the current pose, and replies once the first plan is known: ``{"ok":
+  true, "goal_id", "path_length_m", "planning_time_s", "points", "goal", "goal_snapped",
+  "start_snapped", "clearance", "state"}`` (state ``driving``), or ``{"ok": false, "reason",
+  "error"}`` (``bad_request``, ``not_a_number``, ``no_pose``, ``stale_pose``, ``no_planner``, or
+  the planner's reason: ``no_map``, ``outside_map``, ``goal_blocked``, ``no_path``, ...). A goal
+  refused after ``accepted`` ends ``failed`` with that reason; the goal that was active before
+  stays active. A new accepted goal ends the previous one ``cancelled`` (reason ``preempted``).
+* ``{"op": "cancel"}``: the active goal ends ``cancelled``; the robot stops.
+* ``{"op": "status"}``: the active (or last) goal's state, reason, distance left, time elapsed,
+  replans, blocked time.
+
+While driving the navigator publishes ``path`` for the controller (republished every
+``navigator.path_republish_s``, so a restarted controller picks it up; an empty path stops the
+controller), follows the controller's ``controller/status`` (``reached`` -> ``succeeded``;
+``failed`` -> ``failed``, reason ``pose_lost`` when the pose stayed untrusted, else
+``controller``), and checks the next ``navigator.blocked_lookahead_m`` of the path against the
+obstacle layer (``costmap/obstacles``; only obstacles the static map does not hold, see
+``amrd.planning.obstacles``):
+
+* something within ``blocked_clearance_m`` of the path ahead -> ``blocked``: the path is
+  withdrawn (the controller stops the wheels) -- the robot never pushes on into an obstacle;
+* the path ahead clear again for ``resume_after_clear_s`` -> ``driving`` on the same path from
+  where the robot is (a person who stepped aside is waited for, not planned around);
+* still blocked after ``replan_after_s`` -> ``replanning`` on the static map plus the obstacle
+  layer -> ``driving`` on the new path; no path round it -> ``blocked`` again, planning again
+  every ``retry_period_s``; no path for ``blocked_timeout_s`` -> ``failed`` (reason ``blocked``).
+
+A new map (``map`` with other content) while a goal is active -> ``replanning`` from the current
+pose (on the new map: the planner's reply names the map it planned on); no path on it -> ``failed``
+with the planner's reason. No fresh pose -> no replan starts (the controller holds the wheels and
+fails the goal when the pose stays untrusted).
+
+``nav/feedback`` (NavFeedback: state, distance left, time elapsed, speed, replans, blocked time)
+at ``navigator.feedback_rate_hz`` while a goal is active. Health: goals, refused, succeeded,
+failed, cancelled, replans, blocked_events, blocked_s, state.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..clock import Rate
+from ..maps.convert import grid_msg_key, msg_to_grid
+from ..messages.types import NAV_FINAL_STATES, NavFeedback, NavStatus, OccupancyGridMsg, Path, Pose, TrackingStatus
+from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blocked
+from ..service import Service
+
+#: Planner refusals that mean "not now" while blocked (the obstacle may still leave).
+_WAITABLE = ("no_path", "goal_blocked", "start_blocked")
+
+
+def _number(v) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    return float(v)
+
+
+@dataclass
+class Goal:
+    goal_id: int
+    x: float
+    y: float
+    theta: float | None
+    accepted_at: float
+    state: str = "idle"
+    reason: str = ""
+    detail: str = ""
+    path: np.ndarray | None = None          # (N, 2) the path being driven (or held)
+    path_msg: Path | None = None
+    path_length_m: float = 0.0
+    progress: int = 0                       # index of the path point nearest the robot, monotone
+    replans: int = 0
+    blocked_since: float | None = None      # start of the current blocked episode
+    no_path_since: float | None = None      # first failed replan of the current episode
+    clear_since: float | None = None        # path ahead clear since (while blocked)
+    next_retry: float = -math.inf
+    blocked_total_s: float = 0.0
+    blocked_events: int = 0
+    speed_mps: float = 0.0
+    ended_at: float | None = None
+    tracking: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def final(self) -> bool:
+        return self.state in NAV_FINAL_STATES
+
+
+class NavigatorService(Service):
+    kind = "navigator"
+
+    async def start(self) -> None:
+        self.goal: Goal | None = None
+        self.goal_id = 0
+        self._map_key: tuple | None = None
+        self._mapped: MappedObstacles | None = None
+        self._last_feedback = -math.inf
+        self._last_republish = -math.inf
+        self._replan_task: asyncio.Task | None = None
+        self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
+        self.tracking_sub = self.bus.subscribe("controller/status", TrackingStatus, maxsize=32)
+        self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
+        self.obstacle_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1)
+        self.bus.declare_queryable("goal", self._on_goal)
+        for key in ("goals", "refused", "succeeded", "failed", "cancelled", "replans", "blocked_events"):
+            self.health.set(key, 0)
+        self.health.set("blocked_s", 0.0)
+        self.health.set("state", "idle")
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def _transition(self, g: Goal, state: str, reason: str = "", detail: str = "") -> None:
+        previous = g.state
+        now = self.clock.now()
+        if g.blocked_since is not None and state not in ("blocked", "replanning"):
+            g.blocked_total_s += now - g.blocked_since
+            self.health.set("blocked_s", round(float(self.health.counters.get("blocked_s", 0.0)) + now - g.blocked_since, 3))
+            g.blocked_since = None
+            g.no_path_since = None
+        g.state, g.reason, g.detail = state, reason, detail
+        if state in NAV_FINAL_STATES:
+            g.ended_at = now
+            self.health.inc(state)
+        if g is self.goal:
+            self.health.set("state", state)
+        self.log.info("nav_state", goal_id=g.goal_id, state=state, previous=previous, reason=reason, detail=detail)
+        self.bus.publish("nav/status", NavStatus(stamp=now, goal_id=g.goal_id, state=state, previous=previous, reason=reason,
+                                                 detail=detail, distance_left_m=float(self._distance_left(g)),
+                                                 elapsed_s=float(now - g.accepted_at), replans=g.replans))
+
+    def _end(self, g: Goal, state: str, reason: str = "", detail: str = "") -> None:
+        if g.final:
+            return
+        if g.path is not None and state != "succeeded":
+            self._withdraw_path(g)
+        self._transition(g, state, reason, detail)
+        self._publish_feedback(g)
+
+    # --- paths ---------------------------------------------------------------------------------
+    def _drive(self, g: Goal, points: np.ndarray) -> None:
+        """Publish ``points`` as the path of goal ``g`` (the controller starts tracking it)."""
+        g.path = np.ascontiguousarray(points, dtype=np.float64)
+        g.progress = 0
+        g.path_length_m = float(np.sum(np.hypot(*np.diff(g.path, axis=0).T))) if len(g.path) > 1 else 0.0
+        g.path_msg = Path(stamp=self.clock.now(), frame_id="map", points=g.path, goal_id=g.goal_id, goal_theta=g.theta)
+        self.bus.publish("path", g.path_msg)
+        self._last_republish = self.clock.now()
+
+    def _withdraw_path(self, g: Goal) -> None:
+        """The empty path: the controller stops and drops the goal's path."""
+        g.path_msg = None
+        self.bus.publish("path", Path(stamp=self.clock.now(), frame_id="map", points=np.zeros((0, 2)), goal_id=g.goal_id))
+
+    def _remaining(self, g: Goal, pose: Pose) -> np.ndarray:
+        """The rest of the held path from where the robot is."""
+        assert g.path is not None
+        rest = g.path[min(g.progress + 1, len(g.path) - 1):]
+        return np.vstack([[pose.x, pose.y], rest])
+
+    def _update_progress(self, g: Goal, pose: Pose) -> None:
+        if g.path is None or len(g.path) == 0:
+            return
+        # the nearest point ahead, within a window so a path passing near itself is not cut short
+        lo = g.progress
+        hi = min(len(g.path), lo + 12)
+        d = np.hypot(g.path[lo:hi, 0] - pose.x, g.path[lo:hi, 1] - pose.y)
+        g.progress = lo + int(np.argmin(d))
+
+    def _distance_left(self, g: Goal) -> float:
+        """Along the path from the robot's projection on it (near the progress index) to the end,
+        plus the robot's distance to that projection."""
+        pose = self.pose_sub.latest()
+        if g.path is None or len(g.path) == 0:
+            if pose is None:
+                return 0.0
+            return math.hypot(g.x - pose.x, g.y - pose.y)
+        p = g.path
+        i = min(g.progress, len(p) - 1)
+        if pose is None or len(p) == 1:
+            return float(np.sum(np.hypot(*np.diff(p[i:], axis=0).T))) if len(p) - i > 1 else 0.0
+        lo, hi = max(0, i - 1), min(len(p) - 1, i + 2)
+        best = (math.inf, 0.0)
+        for k in range(lo, hi):
+            a, b = p[k], p[k + 1]
+            ab = b - a
+            L2 = float(ab @ ab)
+            t = 0.0 if L2 == 0.0 else min(1.0, max(0.0, float((pose.x - a[0]) * ab[0] + (pose.y - a[1]) * ab[1]) / L2))
+            q = a + t * ab
+            d = math.hypot(pose.x - q[0], pose.y - q[1])
+            rest = math.hypot(*(b - q)) + (float(np.sum(np.hypot(*np.diff(p[k + 1:], axis=0).T))) if len(p) - k > 2 else 0.0)
+            if d < best[0]:
+                best = (d, rest)
+        return best[0] + best[1]
+
+    # --- pose, map and obstacles ---------------------------------------------------------------
+    def _fresh_pose(self) -> tuple[Pose | None, str]:
+        pose = self.pose_sub.latest()
+        if pose is None:
+            return None, "no pose in map received yet (is the robot localized?)"
+        if pose.frame_id != "map":
+            return None, f"the newest pose is in frame {pose.frame_id!r}, not 'map'"
+        age = self.clock.now() - pose.stamp
+        if age > self.config.navigator.max_pose_age_s:
+            return None, f"the newest pose is {age:.2f} s old (limit {self.config.navigator.max_pose_age_s} s)"
+        return pose, ""
+
+    async def _take_map(self) -> bool:
+        """Take a new map if one came; True when its content differs from the one we had."""
+        msg = self.map_sub.latest()
+        if msg is None:
+            return False
+        key = grid_msg_key(msg)
+        if key == self._map_key:
+            return False
+        try:
+            grid = msg_to_grid(msg)
+            mapped = await asyncio.to_thread(mapped_obstacles, grid, self.config.planner)
+        except ValueError as exc:
+            self.health.error(f"map {msg.name!r} unusable: {exc}")
+            self._map_key = key
+            return False
+        first = self._map_key is None
+        self._map_key, self._mapped = key, mapped
+        return not first
+
+    def _clearance_m(self) -> float:
+        c = self.config.navigator.blocked_clearance_m
+        if c is not None:
+            return c
+        p, r = self.config.planner, self.config.robot
+        radius = p.inflation_radius_m if p.inflation_radius_m is not None else r.footprint.effective_radius_m
+        res = self._mapped.grid.resolution if self._mapped is not None else 0.05
+        return max(radius - res, res)
+
+    def _unmapped_obstacles(self) -> np.ndarray:
+        msg = self.obstacle_sub.latest()
+        if msg is None or msg.frame_id != "map":
+            return np.zeros((0, 2))
+        if self.clock.now() - msg.stamp > self.config.planner.max_obstacle_age_s:
+            return np.zeros((0, 2))
+        try:
+            pts = obstacle_points(msg_to_grid(msg), occupied_pct=self.config.planner.obstacle_occupied_pct)
+        except ValueError as exc:
+            self.health.error(f"obstacle layer unusable: {exc}")
+            return np.zeros((0, 2))
+        return self._mapped.unmapped(pts) if self._mapped is not None else pts
+
+    def _blocked_ahead(self, g: Goal, pose: Pose, points: np.ndarray | None = None, start: int | None = None):
+        p = g.path if points is None else points
+        if p is None:
+            return None
+        obs = self._unmapped_obstacles()
+        return path_blocked(p, g.progress if start is None else start, obs, clearance_m=self._clearance_m(),
+                            lookahead_m=self.config.navigator.blocked_lookahead_m, robot_xy=(pose.x, pose.y))
+
+    # --- planning ------------------------------------------------------------------------------
+    async def _plan(self, g: Goal, start_xy: tuple[float, float]) -> dict[str, Any]:
+        """The planner's reply (``ok: false`` with a reason when it refused or could not be asked)."""
+        req = {"start": [float(start_xy[0]), float(start_xy[1])], "goal": [g.x, g.y],
+               "use_obstacles": bool(self.config.navigator.plan_with_obstacles), "goal_id": g.goal_id}
+        for _attempt in range(5):
+            try:
+                reply = await self.bus.query("plan", req, timeout=self.config.navigator.plan_timeout_s)
+            except Exception as exc:  # the bus names a timeout or a missing planner
+                return {"ok": False, "reason": "no_planner", "error": f"plan query failed: {exc}"}
+            if not reply.get("ok"):
+                return {"ok": False, "reason": str(reply.get("reason") or "no_path"), "error": str(reply.get("error") or "refused")}
+            key = reply.get("map_key")
+            if self._map_key is None or key is None or _same_key(key, self._map_key):
+                return reply
+            await self.clock.sleep(0.2)  # the planner has not built the newest map yet
+        return reply
+
+    # --- goal queryable --------------------------------------------------------------------------
+    async def _on_goal(self, request: dict[str, Any]) -> dict[str, Any]:
+        op = request.get("op") if isinstance(request, dict) else None
+        if op == "set":
+            reply = await self._set_goal(request)
+            if not reply["ok"]:
+                self.health.inc("refused")
+                self.log.info("goal_refused", reason=reply.get("reason"), error=reply["error"])
+            return reply
+        if op == "cancel":
+            return self._cancel()
+        if op == "status":
+            return self._status()
+        return _refuse("bad_request", f"op must be set, cancel or status, got {op!r}")
+
+    async def _set_goal(self, request: dict[str, Any]) -> dict[str, Any]:
+        x, y = _number(request.get("x")), _number(request.get("y"))
+        if x is None or y is None:
+            return _refuse("bad_request", f"goal needs numbers x and y, got x={request.get('x')!r}, y={request.get('y')!r}")
+        theta = request.get("theta")
+        if theta is not None:
+            theta = _number(theta)
+            if theta is None or not math.isfinite(theta):
+                return _refuse("not_a_number", f"theta must be a finite number or absent, got {request.get('theta')!r}")
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return _refuse("not_a_number", f"goal must be finite, got ({x}, {y})")
+        pose, why = self._fresh_pose()
+        if pose is None:
+            return _refuse("stale_pose" if "old" in why else "no_pose", why)
+        await self._take_map()
+        self.goal_id += 1
+        g = Goal(self.goal_id, x, y, theta, accepted_at=self.clock.now())
+        self.health.inc("goals")
+        self._transition(g, "accepted")
+        self._transition(g, "planning")
+        reply = await self._plan(g, (pose.x, pose.y))
+        if not reply.get("ok"):
+            self._transition(g, "failed", reply["reason"], reply["error"])
+            return _refuse(reply["reason"], reply["error"])
+        previous = self.goal
+        if previous is not None and not previous.final:
+            self._end(previous, "cancelled", "preempted", f"preempted by goal {g.goal_id}")
+        self.goal = g
+        self._drive(g, np.asarray(reply["points"], dtype=np.float64))
+        self._transition(g, "driving")
+        self._publish_feedback(g)
+        self.log.info("goal_accepted", goal_id=g.goal_id, x=x, y=y, length_m=round(float(reply["path_length_m"]), 3),
+                      planning_time_s=round(float(reply["planning_time_s"]), 4), obstacles=reply.get("used_obstacles"))
+        return {"ok": True, "goal_id": g.goal_id, "path_length_m": reply["path_length_m"],
+                "planning_time_s": reply["planning_time_s"], "points": len(reply["points"]), "goal": reply["goal"],
+                "goal_snapped": reply["goal_snapped"], "start_snapped": reply["start_snapped"],
+                "clearance": reply["clearance"], "state": g.state}
+
+    def _cancel(self) -> dict[str, Any]:
+        g = self.goal
+        if g is None or g.final:
+            return {"ok": True, "cancelled": False, "goal_id": None}
+        self._end(g, "cancelled", "cancelled", "cancelled on request")
+        return {"ok": True, "cancelled": True, "goal_id": g.goal_id}
+
+    def _status(self) -> dict[str, Any]:
+        g = self.goal
+        out: dict[str, Any] = {"ok": True, "has_map": self._map_key is not None, "has_pose": self.pose_sub.latest() is not None,
+                               "goal_id": None, "state": "idle"}
+        if g is not None:
+            end = g.ended_at if g.ended_at is not None else self.clock.now()
+            blocked = g.blocked_total_s + (self.clock.now() - g.blocked_since if g.blocked_since is not None else 0.0)
+            out.update(goal_id=g.goal_id, goal=[g.x, g.y, g.theta], state=g.state, reason=g.reason, detail=g.detail,
+                       distance_left_m=self._distance_left(g), elapsed_s=end - g.accepted_at, replans=g.replans,
+                       blocked_s=blocked, path_length_m=g.path_length_m)
+        return out
+
+    def _publish_feedback(self, g: Goal) -> None:
+        now = self.clock.now()
+        self._last_feedback = now
+        blocked = g.blocked_total_s + (now - g.blocked_since if g.blocked_since is not None else 0.0)
+        end = g.ended_at if g.ended_at is not None else now
+        self.bus.publish("nav/feedback", NavFeedback(stamp=now, goal_id=g.goal_id, state=g.state,
+                                                     distance_left_m=float(self._distance_left(g)),
+                                                     elapsed_s=float(end - g.accepted_at), speed_mps=float(g.speed_mps),
+                                                     replans=g.replans, blocked_s=float(blocked)))
+
+    # --- one cycle -------------------------------------------------------------------------------
+    async def _take_tracking(self, g: Goal) -> None:
+        while self.tracking_sub.pending():
+            st = await self.tracking_sub.get(timeout=1.0)
+            if st.goal_id != g.goal_id or g.path_msg is None or st.stamp < g.path_msg.stamp:
+                continue  # another goal's, or from before the path now driven
+            g.speed_mps = float(st.speed_mps)
+            g.tracking = {"state": st.state, "reason": st.reason}
+            if g.state != "driving":
+                continue
+            if st.state == "reached":
+                self._end(g, "succeeded")
+                return
+            if st.state == "failed":
+                reason = "pose_lost" if "untrusted" in st.reason else "controller"
+                self._end(g, "failed", reason, st.reason)
+                return
+
+    async def step(self) -> None:
+        g = self.goal
+        map_changed = await self._take_map()
+        if g is None or g.final:
+            return
+        await self._take_tracking(g)
+        if g.final:
+            return
+        now = self.clock.now()
+        nc = self.config.navigator
+        pose, _why = self._fresh_pose()
+        if pose is not None and g.state in ("driving", "blocked"):
+            self._update_progress(g, pose)
+        if map_changed and g.state in ("driving", "blocked"):
+            await self._replan(g, "map_changed", "the map changed")
+        elif g.state == "driving" and pose is not None:
+            hit = self._blocked_ahead(g, pose)
+            if hit is not None:
+                g.blocked_since, g.clear_since, g.blocked_events = now, None, g.blocked_events + 1
+                g.speed_mps = 0.0
+                self.health.inc("blocked_events")
+                self._withdraw_path(g)
+                self._transition(g, "blocked", "obstacle", f"an obstacle {hit[1]:.2f} m ahead on the path")
+            elif g.path_msg is not None and now - self._last_republish >= nc.path_republish_s:
+                self.bus.publish("path", g.path_msg)
+                self._last_republish = now
+        elif g.state == "blocked" and pose is not None:
+            await self._while_blocked(g, pose, now)
+        if g is self.goal and not g.final and now - self._last_feedback >= 1.0 / nc.feedback_rate_hz:
+            self._publish_feedback(g)
+
+    async def _while_blocked(self, g: Goal, pose: Pose, now: float) -> None:
+        nc = self.config.navigator
+        if self._blocked_ahead(g, pose) is None:
+            g.clear_since = now if g.clear_since is None else g.clear_since
+            if now - g.clear_since >= nc.resume_after_clear_s:
+                self._drive(g, self._remaining(g, pose))
+                self._transition(g, "driving", "", "the path ahead is clear again")
+            return
+        g.clear_since = None
+        assert g.blocked_since is not None
+        if now - g.blocked_since >= nc.replan_after_s and now >= g.next_retry:
+            await self._replan(g, "obstacle", "an obstacle stays on the path")
+
+    async def _replan(self, g: Goal, reason: str, detail: str) -> None:
+        """``replanning`` from the current pose; ``driving`` on the new path, else back to
+        ``blocked`` (an obstacle: wait and retry) or ``failed``."""
+        pose, why = self._fresh_pose()
+        if pose is None:
+            return  # no replan from a pose we do not have; the controller holds the wheels
+        nc = self.config.navigator
+        was_blocked = g.state == "blocked"
+        if g.blocked_since is None and reason == "map_changed":
+            self._withdraw_path(g)  # the old path may cross the new map's walls
+        self._transition(g, "replanning", reason, detail)
+        reply = await self._plan(g, (pose.x, pose.y))
+        if g is not self.goal or g.final or g.state != "replanning":
+            return  # cancelled or preempted meanwhile
+        now = self.clock.now()
+        if reply.get("ok"):
+            points = np.asarray(reply["points"], dtype=np.float64)
+            still = self._blocked_ahead(g, pose, points=points, start=0)
+            if still is None:
+                g.replans += 1
+                self.health.inc("replans")
+                self._drive(g, points)
+                self._transition(g, "driving", "", f"replanned ({reason}): {float(reply['path_length_m']):.2f} m")
+                return
+            reply = {"ok": False, "reason": "no_path", "error": f"the new path is blocked too, {still[1]:.2f} m ahead"}
+        if reason == "map_changed" and not was_blocked:
+            self._end(g, "failed", reply["reason"], f"no path after the map changed: {reply['error']}")
+            return
+        if reply["reason"] not in _WAITABLE:
+            self._end(g, "failed", reply["reason"], reply["error"])
+            return
+        if g.blocked_since is None:
+            g.blocked_since = now
+        g.no_path_since = now if g.no_path_since is None else g.no_path_since
+        if now - g.no_path_since >= nc.blocked_timeout_s:
+            self._end(g, "failed", "blocked", f"no way round the obstacle for {now - g.no_path_since:.0f} s: {reply['error']}")
+            return
+        g.next_retry = now + nc.retry_period_s
+        self._transition(g, "blocked", "no_path", reply["error"])
+
+    async def run(self) -> None:
+        rate = Rate(self.clock, self.config.navigator.rate_hz)
+        while True:
+            await self.step()
+            await rate.wait()
+
+    async def stop(self) -> None:
+        g = getattr(self, "goal", None)
+        if g is None or g.final or self.bus.closed:
+            return
+        with contextlib.suppress(Exception):
+            self._end(g, "failed", "navigator_stopped", "the navigator stopped")
+
+
+def _refuse(reason: str, error: str) -> dict[str, Any]:
+    return {"ok": False, "reason": reason, "error": error}
+
+
+def _same_key(a, b) -> bool:
+    """A map key from a msgpack reply (lists) against ours (tuples)."""
+    def norm(k):
+        return tuple(norm(v) for v in k) if isinstance(k, (list, tuple)) else k
+    return norm(a) == norm(b)

@@ -26,11 +26,11 @@ daemon's Clock (sim seconds).
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import math
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
-from typing import Any, AsyncIterator, Callable
+from typing import Any
 
 from .amcl.filter import covariance_localized
 from .bus import BusError

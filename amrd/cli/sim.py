@@ -240,8 +240,7 @@ async def _main(config, args) -> int:
                     print(text, flush=True)
                 else:
                     try:
-                        with open(args.result_json, "w", encoding="utf-8") as fh:
-                            fh.write(text + "\n")
+                        await asyncio.to_thread(_write_text, args.result_json, text + "\n")
                     except OSError as exc:
                         print(f"amrd sim: cannot write --result-json {args.result_json}: {exc.strerror}", file=sys.stderr)
             return exit_code(result, run)
@@ -249,6 +248,11 @@ async def _main(config, args) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.remove_signal_handler(sig)
+
+
+def _write_text(path: str, text: str) -> None:
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(text)
 
 
 def exit_code(result, run) -> int:

@@ -22,8 +22,9 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from ..config import AmrdConfig, config_from_dict
 from ..control.controller import control_command, duty_cycles, heading_error, wheel_speeds
@@ -113,7 +114,7 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
             truth_task = asyncio.get_running_loop().create_task(keep_truth())
             try:
                 pose = await pose_sub.get(timeout=opts.pose_timeout_s / cfg.sim.time_scale)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 raise ExperimentError(f"mapping: no slam/pose within {opts.pose_timeout_s:.0f} s (is the scan matcher in mapping mode running?)") from None
             say(f"mapping: driving {len(opts.route)} waypoints")
             i = 0

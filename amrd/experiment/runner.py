@@ -25,7 +25,8 @@ import contextlib
 import math
 import os
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ..config import AmrdConfig
 from ..maps.io import load_map

@@ -36,6 +36,8 @@ from amrd.protocol.uart_frames import (
     xor_checksum,
 )
 
+from test_mcu_logic import mcu_params
+
 # --- fixed point: exact edge cases -----------------------------------------------------------
 
 
@@ -245,7 +247,7 @@ def test_i2c_decoder_fuzz_raises_only_its_error():
     c = I2CCodec("seed")
     w = I2CCodec("wide")
     valid = [c.encode_float(DataAddress.LOC_X, 1.23), c.encode_enable(1, 1), c.encode_keyboard(-1, 0)]
-    mcus = [McuLogic(McuParams()), McuLogic(McuParams(angle_rule="seed", encoding="wide"))]
+    mcus = [McuLogic(McuParams()), McuLogic(mcu_params(angle_rule="seed", encoding="wide"))]
     for i in range(10_000):
         if i % 2:
             data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 8)))

@@ -32,6 +32,8 @@ from amrd.control.controller import control_command, duty_cycles, wheel_speeds
 from amrd.protocol.i2c_messages import I2CCodec
 from amrd.protocol.mcu_logic import McuLogic, McuParams
 
+from test_mcu_logic import mcu_params
+
 C = I2CCodec("seed")
 CYCLE_S = 1.0 / 200.0
 CONTROL_S = 1.0 / 20.0
@@ -67,12 +69,12 @@ def daemon_sequence(p: McuParams | None = None) -> tuple[list[tuple[float, bytes
         writes.extend((t + 0.15 * k, w) for k in range(3) for w in C.path_point(*target))
         while math.hypot(target[0] - pose[0], target[1] - pose[1]) > 0.1:
             writes.extend((t, w) for w in C.localization(*pose))
-            v, w = control_command(pose, target, p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps)
+            v, w = control_command(pose, target, p.controller.kv, p.controller.kw, p.controller.max_linear_speed_mps, p.controller.max_angular_speed_radps)
             if i == 2 and abs(math.atan2(target[1] - pose[1], target[0] - pose[0]) - pose[2]) > 0.3:
                 v = 0.0  # this leg starts with a turn in place: opposite duty cycles
-            wr, wl = wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
-            dcr, dcl = duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct,
-                                   speed_limit_mps=p.max_linear_speed_mps)
+            wr, wl = wheel_speeds(v, w, p.robot.wheel_radius_m, p.robot.axle_length_m)
+            dcr, dcl = duty_cycles(wr, wl, p.robot.wheel_radius_m, p.robot.duty_cycle.m, p.robot.duty_cycle.q, p.robot.duty_cycle.dc_min_pct, p.robot.duty_cycle.dc_max_pct,
+                                   speed_limit_mps=p.controller.max_linear_speed_mps)
             dc(t, dcr, dcl)
             if int(t / 1.0) != int((t - CONTROL_S) / 1.0):
                 enable(t, 1, 1)  # the enable echo was corrupted: resent
@@ -126,7 +128,7 @@ def lurch(p: McuParams, writes, sent_dc, clean, model: str, seed: int) -> dict[s
     bad, kb = run_mcu(p, corrupt(writes, model, seed), writes[-1][0] + 0.5)
     foreign = longest = run = 0.0
     j = 0
-    window = int(p.command_timeout_s / CONTROL_S) + 4
+    window = int(p.mcu.firmware.command_timeout_s / CONTROL_S) + 4
     for k, ((r0, l0), (r1, l1)) in enumerate(zip(clean, bad)):
         now = k * CYCLE_S
         if max(abs(r1 - r0), abs(l1 - l0)) > 5.0:
@@ -138,7 +140,7 @@ def lurch(p: McuParams, writes, sent_dc, clean, model: str, seed: int) -> dict[s
             continue  # keyboard motion is counted on its own
         while j < len(sent_dc) and sent_dc[j][0] <= now:
             j += 1
-        recent = [s for s in sent_dc[max(0, j - window):j] if now - s[0] <= p.command_timeout_s + CONTROL_S] or sent_dc[max(0, j - 1):j]
+        recent = [s for s in sent_dc[max(0, j - window):j] if now - s[0] <= p.mcu.firmware.command_timeout_s + CONTROL_S] or sent_dc[max(0, j - 1):j]
         for wheel, v in ((1, r1), (2, l1)):
             if v == 0.0:
                 continue  # stopped (watchdog): never a lurch
@@ -165,7 +167,7 @@ def test_the_sequence_is_the_daemons_cadence_and_drives():
 
 @pytest.mark.parametrize("model", ["bit", "bits", "bytes"])
 def test_corrupted_bytes_move_the_wheels_at_most_by_the_outlier_threshold(model, capsys):
-    seed_fw = worst(McuParams(**SEED_FIRMWARE), model)
+    seed_fw = worst(mcu_params(**SEED_FIRMWARE), model)
     ours = worst(McuParams(), model)
     with capsys.disabled():
         print(f"\n[mcu fuzz {model:5s}] seed firmware: foreign DC {seed_fw['foreign']:5.1f} %, longest deviation "
@@ -173,8 +175,8 @@ def test_corrupted_bytes_move_the_wheels_at_most_by_the_outlier_threshold(model,
               f"{ours['foreign']:5.1f} %, longest deviation {ours['longest'] * 1000:4.0f} ms, keyboard motion {ours['keyboard_s']:.2f} s")
     p = McuParams()
     assert ours["keyboard_s"] == 0.0
-    assert ours["foreign"] <= p.dc_jump_threshold_pct + 1e-6
+    assert ours["foreign"] <= p.mcu.firmware.dc_jump_threshold_pct + 1e-6
     # lost writes delay a true step in both firmwares; the watchdog bounds it
-    assert ours["longest"] <= p.command_timeout_s + 2 * CYCLE_S
+    assert ours["longest"] <= p.mcu.firmware.command_timeout_s + 2 * CYCLE_S
     # the same bytes against the seed's firmware: a lurch larger than any defended one
-    assert seed_fw["foreign"] > 2 * p.dc_jump_threshold_pct or seed_fw["keyboard_s"] > 0.5
+    assert seed_fw["foreign"] > 2 * p.mcu.firmware.dc_jump_threshold_pct or seed_fw["keyboard_s"] > 0.5

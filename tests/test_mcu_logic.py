@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from amrd.config import config_from_dict
 from amrd.control import controller
 from amrd.geometry import wrap_angle
 from amrd.protocol.fixedpoint import I2C_SEED
@@ -16,6 +17,27 @@ from amrd.protocol.ramp import RampError, tuning_ramp
 
 PI = math.pi
 C = I2CCodec("seed")
+
+
+# McuParams from the config with some fields changed, by their names in the config sections
+_PARAM_PATHS = {
+    "angle_rule": "mcu.outlier.angle_rule", "linear_threshold_m": "mcu.outlier.linear_threshold_m",
+    "angular_threshold_rad": "mcu.outlier.angular_threshold_rad", "encoding": "mcu.i2c.encoding",
+    "control_mode": "mcu.control_mode", "dc_min_pct": "robot.duty_cycle.dc_min_pct",
+    "dc_max_pct": "robot.duty_cycle.dc_max_pct",
+}
+
+
+def mcu_params(**fields) -> McuParams:
+    """McuParams with ``fields`` changed; a name not in ``_PARAM_PATHS`` is a firmware field."""
+    tree: dict = {}
+    for name, value in fields.items():
+        *sections, key = _PARAM_PATHS.get(name, f"mcu.firmware.{name}").split(".")
+        node = tree
+        for sec in sections:
+            node = node.setdefault(sec, {})
+        node[key] = value
+    return McuParams.from_config(config_from_dict(tree))
 
 
 def send_pose(mcu, pose, now=0.0, codec=C):
@@ -81,7 +103,7 @@ def test_heading_sticks_near_pi_with_the_seed_rule_and_wide_encoding():
     the exact rule follows (stored wrapped)."""
     wide = I2CCodec("wide")
     for rule, expect_follow in (("seed", False), ("exact", True)):
-        mcu = McuLogic(McuParams(angle_rule=rule, encoding="wide"))
+        mcu = McuLogic(mcu_params(angle_rule=rule, encoding="wide"))
         for th in (1.0, 2.0, 3.0):
             send_pose(mcu, (0.0, 0.0, th), codec=wide)
         # a sender that rounds pi naively (our codec's localization() does not, see below)
@@ -101,7 +123,7 @@ def test_the_codec_keeps_headings_near_pi_inside_the_seed_range():
     assert wide.heading_for_wire(3.0) == 3.0
     assert C.heading_for_wire(math.pi) == math.pi  # 3.14 is inside already
     # so a seed-rule MCU follows the robot across +-pi with the wide encoding
-    mcu = McuLogic(McuParams(angle_rule="seed", encoding="wide"))
+    mcu = McuLogic(mcu_params(angle_rule="seed", encoding="wide"))
     for th in (1.0, 2.0, 3.0, math.pi, -3.1, -3.0):
         for d in wide.localization(0.0, 0.0, th):
             mcu.on_i2c(d, 0.0)
@@ -110,7 +132,7 @@ def test_the_codec_keeps_headings_near_pi_inside_the_seed_range():
 
 
 def test_outlier_thresholds_are_configurable():
-    mcu = McuLogic(McuParams(linear_threshold_m=0.2, angular_threshold_rad=0.3))
+    mcu = McuLogic(mcu_params(linear_threshold_m=0.2, angular_threshold_rad=0.3))
     send_pose(mcu, (0.19, 0.25, 0.29))
     assert mcu.loc == pytest.approx([0.19, 0.0, 0.29])
 
@@ -147,7 +169,7 @@ def keyboard(mcu, linear, angular, now, times=2):
 
 
 def test_keyboard_command_moves_for_one_second_at_predefined_duty_cycles():
-    p = McuParams(keyboard_linear_dc_pct=25.0, keyboard_angular_dc_pct=20.0, keyboard_duration_s=1.0)
+    p = mcu_params(keyboard_linear_dc_pct=25.0, keyboard_angular_dc_pct=20.0, keyboard_duration_s=1.0)
     mcu = McuLogic(p)
     keyboard(mcu, 1, 0, 10.0)
     assert mcu.step(10.5) == (25.0, 25.0)
@@ -169,7 +191,7 @@ def test_keyboard_command_moves_for_one_second_at_predefined_duty_cycles():
 
 
 def test_computer_mode_applies_received_duty_cycles_with_a_watchdog():
-    mcu = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    mcu = McuLogic(mcu_params(control_mode="computer", command_timeout_s=0.5))
     assert mcu.step(0.0) == (0.0, 0.0)
     for _ in range(2):  # a step larger than dc_jump_threshold_pct needs a confirming write
         for d in C.duty_cycles(30.0, -22.5):
@@ -185,7 +207,7 @@ def test_computer_mode_applies_received_duty_cycles_with_a_watchdog():
 
 
 def test_mcu_mode_runs_the_daemon_controller_when_lrb_and_prb():
-    p = McuParams(control_mode="mcu")
+    p = mcu_params(control_mode="mcu")
     mcu = McuLogic(p)
     send_pose(mcu, (0.4, 0.2, 0.3))
     for d in C.path_point(1.5, 1.0):
@@ -195,9 +217,9 @@ def test_mcu_mode_runs_the_daemon_controller_when_lrb_and_prb():
     assert mcu.step(0.1) == (0.0, 0.0)  # raised only by a repeated enable write
     mcu.on_i2c(C.encode_enable(1, 1), 0.1)
     got = mcu.step(0.2)
-    v, w = controller.control_command((0.4, 0.2, 0.3), (1.5, 1.0), p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps)
-    wr, wl = controller.wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
-    want = controller.duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct)
+    v, w = controller.control_command((0.4, 0.2, 0.3), (1.5, 1.0), p.controller.kv, p.controller.kw, p.controller.max_linear_speed_mps, p.controller.max_angular_speed_radps)
+    wr, wl = controller.wheel_speeds(v, w, p.robot.wheel_radius_m, p.robot.axle_length_m)
+    want = controller.duty_cycles(wr, wl, p.robot.wheel_radius_m, p.robot.duty_cycle.m, p.robot.duty_cycle.q, p.robot.duty_cycle.dc_min_pct, p.robot.duty_cycle.dc_max_pct)
     assert got == pytest.approx(tuple(want))
     assert got != (0.0, 0.0)
     mcu.on_i2c(C.encode_enable(1, 0), 0.3)  # PRB dropped at the end of the path
@@ -206,11 +228,11 @@ def test_mcu_mode_runs_the_daemon_controller_when_lrb_and_prb():
 
 def test_params_validation():
     with pytest.raises(ValueError, match="angle_rule"):
-        McuParams(angle_rule="fuzzy")
+        mcu_params(angle_rule="fuzzy")
     with pytest.raises(ValueError, match="control_mode"):
-        McuParams(control_mode="remote")
+        mcu_params(control_mode="remote")
     with pytest.raises(ValueError, match="linear_threshold_m"):
-        McuParams(linear_threshold_m=0.0)
+        mcu_params(linear_threshold_m=0.0)
     with pytest.raises(ValueError, match="unknown UART message id"):
         McuLogic(McuParams()).feedback_values(4)
 
@@ -234,13 +256,13 @@ def test_one_bit_turns_the_enable_write_into_a_keyboard_write_and_that_alone_doe
     assert mcu.step(5.01) == (0.0, 0.0) and not mcu.keyboard_active()
     assert mcu.counters.keyboard_unconfirmed == 1
     # the seed's behaviour, with the confirmation switched off: a second of "forward and left"
-    seed = McuLogic(McuParams(keyboard_confirm=False))
+    seed = McuLogic(mcu_params(keyboard_confirm=False))
     seed.on_i2c(flipped, 5.0)
     assert seed.step(5.01) == (45.0, 5.0) and seed.keyboard_active()
 
 
 def test_a_keyboard_command_needs_two_consecutive_equal_writes_within_the_window():
-    p = McuParams(keyboard_confirm_window_s=0.25)
+    p = mcu_params(keyboard_confirm_window_s=0.25)
     mcu = McuLogic(p)
     mcu.on_i2c(C.encode_keyboard(1, 0), 1.0)
     mcu.on_i2c(C.encode_keyboard(0, 1), 1.0)  # a different command does not confirm the first
@@ -261,7 +283,7 @@ def test_a_keyboard_command_needs_two_consecutive_equal_writes_within_the_window
 
 
 def test_keyboard_motion_yields_to_computer_mode_driving_but_a_stop_is_always_obeyed():
-    mcu = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    mcu = McuLogic(mcu_params(control_mode="computer", command_timeout_s=0.5))
     duty(mcu, 30.0, 30.0, 1.0, times=2)
     assert mcu.step(1.0) == (30.0, 30.0) and mcu.autonomous_engaged(1.0)
     keyboard(mcu, 1, 1, 1.1)  # even confirmed, it does not take the wheels from the controller
@@ -276,20 +298,20 @@ def test_keyboard_motion_yields_to_computer_mode_driving_but_a_stop_is_always_ob
     keyboard(mcu, 1, 0, 2.1)
     assert mcu.step(2.1) == (25.0, 25.0)
     # after the watchdog stopped a silent computer, too
-    mcu2 = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    mcu2 = McuLogic(mcu_params(control_mode="computer", command_timeout_s=0.5))
     duty(mcu2, 30.0, 30.0, 1.0, times=2)
     assert mcu2.step(1.6) == (0.0, 0.0) and not mcu2.autonomous_engaged(1.6)
     keyboard(mcu2, -1, 0, 1.7)
     assert mcu2.step(1.7) == (-25.0, -25.0)
     # switched off: keyboard overrides the controller, as on the seed's MCU
-    mcu3 = McuLogic(McuParams(control_mode="computer", keyboard_yields_to_autonomous=False))
+    mcu3 = McuLogic(mcu_params(control_mode="computer", keyboard_yields_to_autonomous=False))
     duty(mcu3, 30.0, 30.0, 1.0, times=2)
     keyboard(mcu3, 1, 0, 1.1)
     assert mcu3.step(1.1) == (25.0, 25.0)
 
 
 def test_keyboard_motion_yields_to_the_mcu_controller_while_lrb_and_prb():
-    mcu = McuLogic(McuParams(control_mode="mcu"))
+    mcu = McuLogic(mcu_params(control_mode="mcu"))
     for _ in range(2):
         mcu.on_i2c(C.encode_enable(1, 1), 0.0)
     assert mcu.autonomous_engaged(0.0)
@@ -301,7 +323,7 @@ def test_keyboard_motion_yields_to_the_mcu_controller_while_lrb_and_prb():
 
 
 def test_in_mcu_mode_enable_bits_rise_only_on_a_repeated_write_and_clear_at_once():
-    mcu = McuLogic(McuParams(control_mode="mcu"))
+    mcu = McuLogic(mcu_params(control_mode="mcu"))
     keyboard_write = C.encode_keyboard(1, 1)
     flipped = bytes([keyboard_write[0] ^ 0x01]) + keyboard_write[1:]
     assert flipped == C.encode_enable(1, 1)  # a key press that turned into "drive autonomously"
@@ -316,18 +338,18 @@ def test_in_mcu_mode_enable_bits_rise_only_on_a_repeated_write_and_clear_at_once
     assert (mcu.lrb, mcu.prb) == (1, 1)
     mcu.on_i2c(C.encode_enable(1, 0), 1.3)  # clearing a bit is taken at once
     assert (mcu.lrb, mcu.prb) == (1, 0)
-    seed = McuLogic(McuParams(control_mode="mcu", enable_confirm=False))
+    seed = McuLogic(mcu_params(control_mode="mcu", enable_confirm=False))
     seed.on_i2c(flipped, 1.0)
     assert (seed.lrb, seed.prb) == (1, 1)
     # computer mode: the bits only report state, the seed's behaviour is kept
-    comp = McuLogic(McuParams(control_mode="computer"))
+    comp = McuLogic(mcu_params(control_mode="computer"))
     comp.on_i2c(C.encode_enable(1, 1), 1.0)
     assert (comp.lrb, comp.prb) == (1, 1)
 
 
 def test_a_duty_cycle_outlier_is_held_until_the_next_write_confirms_it():
     # (range check off: the outlier filter alone)
-    mcu = McuLogic(McuParams(control_mode="computer", dc_jump_threshold_pct=10.0, dc_confirm_tolerance_pct=3.0, dc_range_check=False))
+    mcu = McuLogic(mcu_params(control_mode="computer", dc_jump_threshold_pct=10.0, dc_confirm_tolerance_pct=3.0, dc_range_check=False))
     duty(mcu, 30.0, 30.0, 0.0)  # a first step from 0 is held ...
     assert mcu.step(0.0) == (0.0, 0.0) and mcu.counters.dc_held == 2
     duty(mcu, 31.0, 30.5, 0.05)  # ... and confirmed by the next, nearly equal, write
@@ -354,14 +376,14 @@ def test_a_duty_cycle_outlier_is_held_until_the_next_write_confirms_it():
     mcu.on_i2c(bytes([0x11]) + C.encode_float(DataAddress.LOC_X, 2.5)[1:], 0.35)
     assert mcu.step(0.35) == (30.0, -30.0)
     # switched off: the seed's behaviour, the outlier drives the wheel until the next write
-    seed = McuLogic(McuParams(control_mode="computer", dc_outlier_rejection=False, dc_range_check=False))
+    seed = McuLogic(mcu_params(control_mode="computer", dc_outlier_rejection=False, dc_range_check=False))
     duty(seed, 35.0, 24.0, 0.0)
     seed.on_i2c(bytes(bad), 0.05)
     assert seed.step(0.05) == (99.0, 24.0)
 
 
 def test_duty_cycles_the_daemon_never_sends_are_dropped():
-    p = McuParams(control_mode="computer", dc_min_pct=15.0, dc_max_pct=50.0)
+    p = mcu_params(control_mode="computer", dc_min_pct=15.0, dc_max_pct=50.0)
     mcu = McuLogic(p)
     duty(mcu, 15.0, -50.0, 0.0, times=2)  # the range's ends are legal
     assert mcu.step(0.0) == (15.0, -50.0)
@@ -370,13 +392,13 @@ def test_duty_cycles_the_daemon_never_sends_are_dropped():
     assert mcu.step(0.05) == (15.0, -50.0) and mcu.counters.invalid_duty_cycle == 16
     duty(mcu, 0.0, 0.0, 0.1)  # zero is a stop: legal, and applied at once
     assert mcu.step(0.1) == (0.0, 0.0)
-    off = McuLogic(McuParams(control_mode="computer", dc_range_check=False))
+    off = McuLogic(mcu_params(control_mode="computer", dc_range_check=False))
     duty(off, 7.0, 7.0, 0.0)
     assert off.step(0.0) == (7.0, 7.0)
 
 
 def test_a_single_zero_stops_its_wheel_at_once():
-    mcu = McuLogic(McuParams(control_mode="computer"))
+    mcu = McuLogic(mcu_params(control_mode="computer"))
     duty(mcu, 30.0, 30.0, 0.0, times=2)
     # the stop's first right-wheel write was lost: the second one alone stops the wheel
     mcu.on_i2c(C.encode_float(DataAddress.DC_LEFT, 0.0), 0.05)
@@ -386,7 +408,7 @@ def test_a_single_zero_stops_its_wheel_at_once():
 
 
 def test_only_applied_duty_cycles_feed_the_watchdog():
-    mcu = McuLogic(McuParams(control_mode="computer", command_timeout_s=0.5))
+    mcu = McuLogic(mcu_params(control_mode="computer", command_timeout_s=0.5))
     duty(mcu, 20.0, 20.0, 0.0, times=2)
     assert mcu.step(0.0) == (20.0, 20.0)
     t = 0.0
@@ -403,18 +425,16 @@ def test_only_applied_duty_cycles_feed_the_watchdog():
 
 
 def test_defence_parameters_come_from_the_config_and_are_validated():
-    from amrd.config import config_from_dict
-
     cfg = config_from_dict({"mcu": {"firmware": {"keyboard_confirm": False, "dc_jump_threshold_pct": 25.0,
                                                 "dc_outlier_rejection": False, "keyboard_yields_to_autonomous": False,
                                                 "dc_range_check": False}}})
     p = McuParams.from_config(cfg)
-    assert (p.keyboard_confirm, p.dc_jump_threshold_pct, p.dc_outlier_rejection, p.keyboard_yields_to_autonomous, p.dc_range_check) == (False, 25.0, False, False, False)
+    assert (p.mcu.firmware.keyboard_confirm, p.mcu.firmware.dc_jump_threshold_pct, p.mcu.firmware.dc_outlier_rejection, p.mcu.firmware.keyboard_yields_to_autonomous, p.mcu.firmware.dc_range_check) == (False, 25.0, False, False, False)
     d = McuParams.from_config(config_from_dict({}))
-    assert d.keyboard_confirm and d.dc_outlier_rejection and d.keyboard_yields_to_autonomous and d.dc_range_check  # on by default
+    assert d.mcu.firmware.keyboard_confirm and d.mcu.firmware.dc_outlier_rejection and d.mcu.firmware.keyboard_yields_to_autonomous and d.mcu.firmware.dc_range_check  # on by default
     for name in ("dc_jump_threshold_pct", "dc_confirm_tolerance_pct", "keyboard_confirm_window_s"):
         with pytest.raises(ValueError, match=name):
-            McuParams(**{name: -1.0})
+            mcu_params(**{name: -1.0})
 
 # --- tuning ramp ---------------------------------------------------------------------------------
 
@@ -423,7 +443,7 @@ def run_ramp_through_mcu(target, start=(0.0, 0.0, 0.0), params=None, margin=0.9)
     params = params if params is not None else McuParams()
     mcu = McuLogic(params)
     mcu.loc = list(start)
-    steps = tuning_ramp(target, params.linear_threshold_m, params.angular_threshold_rad, margin, start=start, resolution=I2C_SEED.resolution)
+    steps = tuning_ramp(target, params.mcu.outlier.linear_threshold_m, params.mcu.outlier.angular_threshold_rad, margin, start=start, resolution=I2C_SEED.resolution)
     for p in steps:
         send_pose(mcu, p)
     return mcu, steps
@@ -441,7 +461,7 @@ def run_ramp_through_mcu(target, start=(0.0, 0.0, 0.0), params=None, margin=0.9)
 )
 @pytest.mark.parametrize("rule", ["exact", "seed"])
 def test_ramp_locks_the_mcu_filter(target, rule):
-    mcu, steps = run_ramp_through_mcu(target, params=McuParams(angle_rule=rule))
+    mcu, steps = run_ramp_through_mcu(target, params=mcu_params(angle_rule=rule))
     assert mcu.loc == pytest.approx([I2C_SEED.quantize(v) for v in target], abs=1e-9)
     assert sum(mcu.counters.rejected.values()) == 0
     assert len(steps) == (0 if target == (0, 0, 0) else len(steps))
@@ -488,7 +508,7 @@ def test_ramp_refuses_impossible_parameters():
 )
 def test_ramp_property_any_start_any_target(target, start, rule, margin):
     start_q = tuple(I2C_SEED.quantize(v) for v in start)
-    mcu, _ = run_ramp_through_mcu(target, start=start_q, params=McuParams(angle_rule=rule), margin=margin)
+    mcu, _ = run_ramp_through_mcu(target, start=start_q, params=mcu_params(angle_rule=rule), margin=margin)
     want = [I2C_SEED.quantize(target[0]), I2C_SEED.quantize(target[1]), I2C_SEED.quantize(wrap_angle(target[2]))]  # -pi is sent as +pi
     assert mcu.loc[0] == pytest.approx(want[0], abs=1e-9)
     assert mcu.loc[1] == pytest.approx(want[1], abs=1e-9)

@@ -72,10 +72,13 @@ Pure: no I/O, no asyncio.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from ..config.mcu import McuConfig
+from ..config.nav import ControllerConfig
+from ..config.robot import RobotConfig
+from ..control.controller import control_command, duty_cycles, wheel_speeds
 from ..geometry import wrap_angle
 from .fixedpoint import UART_SEED
 from .i2c_messages import DataAddress, EnableMessage, FloatMessage, I2CCodec, I2CDecodeError, KeyboardMessage
@@ -111,79 +114,18 @@ def accept_angle_seed(new: float, held: float, threshold: float) -> bool:
 
 @dataclass(frozen=True)
 class McuParams:
-    linear_threshold_m: float = 0.5
-    angular_threshold_rad: float = 1.5
-    angle_rule: str = "exact"
-    encoding: str = "seed"
-    control_mode: str = "computer"
-    keyboard_linear_dc_pct: float = 25.0
-    keyboard_angular_dc_pct: float = 20.0
-    keyboard_duration_s: float = 1.0
-    command_timeout_s: float = 0.5
-    # defences against corrupted I2C bytes (see the module docstring)
-    keyboard_confirm: bool = True
-    keyboard_confirm_window_s: float = 0.25
-    keyboard_yields_to_autonomous: bool = True
-    dc_outlier_rejection: bool = True
-    dc_jump_threshold_pct: float = 10.0
-    dc_confirm_tolerance_pct: float = 3.0
-    dc_range_check: bool = True
-    enable_confirm: bool = True
-    # controller ("mcu" mode): the daemon's parameters
-    kv: float = 0.3
-    kw: float = 0.55
-    max_linear_speed_mps: float = 0.5
-    max_angular_speed_radps: float = 1.5
-    wheel_radius_m: float = 0.08
-    axle_length_m: float = 0.39
-    dc_m: float = 37.299
-    dc_q: float = 9.855
-    dc_min_pct: float = 15.0
-    dc_max_pct: float = 50.0
+    """The MCU program's parameters: the config sections it reads (each parameter is declared
+    once there, with its default, unit and limits): ``mcu`` (control mode, outlier thresholds,
+    I2C encoding, the firmware's defences and keyboard), ``robot`` (wheels, duty-cycle model) and
+    ``controller`` (the daemon's gains and limits, run on the MCU in "mcu" mode)."""
 
-    def __post_init__(self) -> None:
-        if self.angle_rule not in ("exact", "seed"):
-            raise ValueError(f"angle_rule must be 'exact' or 'seed', got {self.angle_rule!r}")
-        if self.control_mode not in ("computer", "mcu"):
-            raise ValueError(f"control_mode must be 'computer' or 'mcu', got {self.control_mode!r}")
-        for name in ("linear_threshold_m", "angular_threshold_rad", "keyboard_duration_s", "command_timeout_s",
-                     "keyboard_confirm_window_s", "dc_jump_threshold_pct", "dc_confirm_tolerance_pct"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    mcu: McuConfig = field(default_factory=McuConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
 
     @classmethod
     def from_config(cls, config: AmrdConfig) -> McuParams:
-        m, r, c, fw = config.mcu, config.robot, config.controller, config.mcu.firmware
-        return cls(
-            linear_threshold_m=m.outlier.linear_threshold_m,
-            angular_threshold_rad=m.outlier.angular_threshold_rad,
-            angle_rule=m.outlier.angle_rule,
-            encoding=m.i2c.encoding,
-            control_mode=m.control_mode,
-            keyboard_linear_dc_pct=fw.keyboard_linear_dc_pct,
-            keyboard_angular_dc_pct=fw.keyboard_angular_dc_pct,
-            keyboard_duration_s=fw.keyboard_duration_s,
-            command_timeout_s=fw.command_timeout_s,
-            keyboard_confirm=fw.keyboard_confirm,
-            keyboard_confirm_window_s=fw.keyboard_confirm_window_s,
-            keyboard_yields_to_autonomous=fw.keyboard_yields_to_autonomous,
-            dc_outlier_rejection=fw.dc_outlier_rejection,
-            dc_jump_threshold_pct=fw.dc_jump_threshold_pct,
-            dc_confirm_tolerance_pct=fw.dc_confirm_tolerance_pct,
-            dc_range_check=fw.dc_range_check,
-            enable_confirm=fw.enable_confirm,
-            kv=c.kv,
-            kw=c.kw,
-            max_linear_speed_mps=c.max_linear_speed_mps,
-            max_angular_speed_radps=c.max_angular_speed_radps,
-            wheel_radius_m=r.wheel_radius_m,
-            axle_length_m=r.axle_length_m,
-            dc_m=r.duty_cycle.m,
-            dc_q=r.duty_cycle.q,
-            dc_min_pct=r.duty_cycle.dc_min_pct,
-            dc_max_pct=r.duty_cycle.dc_max_pct,
-        )
+        return cls(mcu=config.mcu, robot=config.robot, controller=config.controller)
 
 
 @dataclass
@@ -203,20 +145,12 @@ class McuCounters:
     enable_unconfirmed: int = 0  # enable bits not raised: the write was not a repeat ("mcu" mode)
 
 
-def _load_controller() -> tuple[Callable[..., Any], Callable[..., Any], Callable[..., Any]]:
-    try:
-        from ..control.controller import control_command, duty_cycles, wheel_speeds
-    except ImportError as exc:  # pragma: no cover - depends on the control package being present
-        raise RuntimeError(f"'mcu' control mode needs amrd.control.controller: {exc}") from None
-    return control_command, wheel_speeds, duty_cycles
-
-
 class McuLogic:
     """One MCU: feed it I2C writes with ``on_i2c``, advance it with ``step``."""
 
     def __init__(self, params: McuParams) -> None:
         self.p = params
-        self.codec = I2CCodec(params.encoding)
+        self.codec = I2CCodec(params.mcu.i2c.encoding)
         self.counters = McuCounters()
         # unit delays initialised at zero, as on the seed's MCU
         self.loc = [0.0, 0.0, 0.0]
@@ -237,8 +171,7 @@ class McuLogic:
         self.motor_enable = False
         self.dc_out = (0.0, 0.0)  # signed duty cycles applied to the motors
         self._now = 0.0
-        self._accept_theta = accept_angle_exact if params.angle_rule == "exact" else accept_angle_seed
-        self._controller = _load_controller() if params.control_mode == "mcu" else None
+        self._accept_theta = accept_angle_exact if params.mcu.outlier.angle_rule == "exact" else accept_angle_seed
 
     # --- inputs -----------------------------------------------------------------------------
     def on_i2c(self, data: bytes, now: float) -> None:
@@ -264,14 +197,14 @@ class McuLogic:
         p = self.p
         if addr in (DataAddress.LOC_X, DataAddress.LOC_Y):
             i, key = (0, "x") if addr is DataAddress.LOC_X else (1, "y")
-            if accept_linear(v, self.loc[i], p.linear_threshold_m):
+            if accept_linear(v, self.loc[i], p.mcu.outlier.linear_threshold_m):
                 self.loc[i] = v
                 self.counters.accepted[key] += 1
             else:
                 self.counters.rejected[key] += 1
         elif addr is DataAddress.LOC_THETA:
-            if self._accept_theta(v, self.loc[2], p.angular_threshold_rad):
-                self.loc[2] = wrap_angle(v) if p.angle_rule == "exact" else v
+            if self._accept_theta(v, self.loc[2], p.mcu.outlier.angular_threshold_rad):
+                self.loc[2] = wrap_angle(v) if p.mcu.outlier.angle_rule == "exact" else v
                 self.counters.accepted["theta"] += 1
             else:
                 self.counters.rejected["theta"] += 1
@@ -280,7 +213,7 @@ class McuLogic:
         elif addr is DataAddress.PATH_Y:
             self.path[1] = v
         else:  # duty cycles
-            if abs(v) > 100.0 or (p.dc_range_check and v != 0.0 and not p.dc_min_pct <= abs(v) <= p.dc_max_pct):
+            if abs(v) > 100.0 or (p.mcu.firmware.dc_range_check and v != 0.0 and not p.robot.duty_cycle.dc_min_pct <= abs(v) <= p.robot.duty_cycle.dc_max_pct):
                 self.counters.invalid_duty_cycle += 1
                 return
             i = 0 if addr is DataAddress.DC_RIGHT else 1
@@ -291,9 +224,9 @@ class McuLogic:
         p = self.p
         # a zero (stop this wheel) is applied at once: holding it would keep the wheel turning,
         # until the watchdog, when the stop's other write was the corrupted one
-        if p.dc_outlier_rejection and v != 0.0 and abs(v - self.dc_applied[i]) > p.dc_jump_threshold_pct:
+        if p.mcu.firmware.dc_outlier_rejection and v != 0.0 and abs(v - self.dc_applied[i]) > p.mcu.firmware.dc_jump_threshold_pct:
             held = self._dc_held[i]
-            if held is None or abs(v - held) > p.dc_confirm_tolerance_pct:
+            if held is None or abs(v - held) > p.mcu.firmware.dc_confirm_tolerance_pct:
                 self._dc_held[i] = v  # an outlier until the next write says the same
                 self.counters.dc_held += 1
                 return
@@ -308,8 +241,8 @@ class McuLogic:
         # "mcu" mode: LRB = PRB = 1 starts the MCU's own controller, and one flipped bit turns the
         # keyboard write [0x0A, 1, 1] into [0x0B, 1, 1]; a bit is raised only when the previous
         # enable write said the same (the daemon sends each twice), cleared at once
-        confirmed = not (p.enable_confirm and p.control_mode == "mcu") or (
-            previous is not None and previous[0] == (msg.lrb, msg.prb) and now - previous[1] <= p.keyboard_confirm_window_s
+        confirmed = not (p.mcu.firmware.enable_confirm and p.mcu.control_mode == "mcu") or (
+            previous is not None and previous[0] == (msg.lrb, msg.prb) and now - previous[1] <= p.mcu.firmware.keyboard_confirm_window_s
         )
         ok = True
         for name, v in (("lrb", msg.lrb), ("prb", msg.prb)):
@@ -334,25 +267,25 @@ class McuLogic:
             self.keyboard = cmd
             self._keyboard_until = -math.inf
             return
-        if p.keyboard_confirm and not (
-            previous is not None and previous[0] == cmd and now - previous[1] <= p.keyboard_confirm_window_s
+        if p.mcu.firmware.keyboard_confirm and not (
+            previous is not None and previous[0] == cmd and now - previous[1] <= p.mcu.firmware.keyboard_confirm_window_s
         ):
             self.counters.keyboard_unconfirmed += 1
             return
-        if p.keyboard_yields_to_autonomous and self.autonomous_engaged(now):
+        if p.mcu.firmware.keyboard_yields_to_autonomous and self.autonomous_engaged(now):
             self.counters.keyboard_overridden += 1
             return
         self.keyboard = cmd
-        self._keyboard_until = now + p.keyboard_duration_s
+        self._keyboard_until = now + p.mcu.firmware.keyboard_duration_s
 
     def _dc_fresh(self, now: float) -> bool:
-        return all(now - t <= self.p.command_timeout_s for t in self._dc_time)
+        return all(now - t <= self.p.mcu.firmware.command_timeout_s for t in self._dc_time)
 
     def autonomous_engaged(self, now: float | None = None) -> bool:
         """The computer (or the MCU's own controller) is driving: in "computer" mode fresh applied
         duty cycles that are not both zero, in "mcu" mode LRB = PRB = 1."""
         t = self._now if now is None else now
-        if self.p.control_mode == "computer":
+        if self.p.mcu.control_mode == "computer":
             return self._dc_fresh(t) and (self.dc_applied[0] != 0.0 or self.dc_applied[1] != 0.0)
         return self.lrb == 1 and self.prb == 1
 
@@ -372,11 +305,11 @@ class McuLogic:
         enable = False
         if self.keyboard_active(now):
             lin, ang = self.keyboard
-            r = lin * p.keyboard_linear_dc_pct + ang * p.keyboard_angular_dc_pct
-            l = lin * p.keyboard_linear_dc_pct - ang * p.keyboard_angular_dc_pct
+            r = lin * p.mcu.firmware.keyboard_linear_dc_pct + ang * p.mcu.firmware.keyboard_angular_dc_pct
+            l = lin * p.mcu.firmware.keyboard_linear_dc_pct - ang * p.mcu.firmware.keyboard_angular_dc_pct
             dc = (max(-100.0, min(100.0, r)), max(-100.0, min(100.0, l)))
             enable = True
-        elif p.control_mode == "computer":
+        elif p.mcu.control_mode == "computer":
             if self._dc_fresh(now):
                 dc = (self.dc_applied[0], self.dc_applied[1])
                 enable = True
@@ -389,15 +322,14 @@ class McuLogic:
                 self.dc_applied = [0.0, 0.0]
                 self._dc_held = [None, None]
         elif self.lrb == 1 and self.prb == 1:
-            assert self._controller is not None
-            control_command, wheel_speeds, duty_cycles = self._controller
             v, w = control_command(
                 (self.loc[0], self.loc[1], self.loc[2]), (self.path[0], self.path[1]),
-                p.kv, p.kw, p.max_linear_speed_mps, p.max_angular_speed_radps,
+                p.controller.kv, p.controller.kw, p.controller.max_linear_speed_mps, p.controller.max_angular_speed_radps,
             )
-            wr, wl = wheel_speeds(v, w, p.wheel_radius_m, p.axle_length_m)
-            dcr, dcl = duty_cycles(wr, wl, p.wheel_radius_m, p.dc_m, p.dc_q, p.dc_min_pct, p.dc_max_pct,
-                                   speed_limit_mps=p.max_linear_speed_mps)
+            wr, wl = wheel_speeds(v, w, p.robot.wheel_radius_m, p.robot.axle_length_m)
+            dcm = p.robot.duty_cycle
+            dcr, dcl = duty_cycles(wr, wl, p.robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct,
+                                   speed_limit_mps=p.controller.max_linear_speed_mps)
             dc = (float(dcr), float(dcl))
             enable = True
         self.motor_enable = enable

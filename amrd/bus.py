@@ -51,6 +51,9 @@ MAX_INFLIGHT_QUERIES = 64
 # Per-topic receive counters are kept for this many distinct topics, the rest share one entry.
 MAX_TRACKED_TOPICS = 512
 OTHER_TOPICS = "<other topics>"
+# Liveliness token kinds (see Bus.discover): who publishes and who serves each topic.
+PUBLISHER_TOKEN = "@pub"
+SERVER_TOKEN = "@srv"
 # At most one decode-error log line per topic per this many seconds (a fuzzing peer must not
 # flood the journal); the counters stay exact.
 _DECODE_LOG_PERIOD_S = 5.0
@@ -485,6 +488,7 @@ class Queryable:
         # own wildcard key, and zenoh's consolidation would keep only one of them).
         self._concrete = not any(c in self.key for c in "*$?#")
         self._q = bus._session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query))
+        self._token = bus._declare_token(SERVER_TOKEN, topic)
 
     def _on_query(self, query: zenoh.Query) -> None:
         with self._lock:
@@ -561,10 +565,12 @@ class Queryable:
         if self._q is None:
             return
         q, self._q = self._q, None
-        try:
-            q.undeclare()
-        except Exception:
-            pass
+        for entity in (q, self._token):
+            try:
+                if entity is not None:
+                    entity.undeclare()
+            except Exception:
+                pass
         for t in list(self._tasks):
             t.cancel()
         self.bus._forget(self)
@@ -593,6 +599,7 @@ class Bus:
         self._stats_lock = threading.Lock()
         self._callback_errors = 0
         self.published = 0
+        self._tokens: list[Any] = []
         self._closed = False
         try:
             self._session = zenoh.open(_zenoh_config(bc.mode, self.listen, self.connect, bc.multicast_scouting,
@@ -680,7 +687,50 @@ class Bus:
             raise ValueError(f"cannot publish on a wildcard topic {topic!r}")
         pub = self._session.declare_publisher(self.key(topic))
         self._publishers[topic] = pub
+        token = self._declare_token(PUBLISHER_TOKEN, topic)
+        if token is not None:
+            self._tokens.append(token)
         return pub
+
+    # --- discovery ------------------------------------------------------------------------
+    def _declare_token(self, kind: str, topic: str) -> Any:
+        """A liveliness token ``<prefix>/<kind>/<session id>/<topic>`` for as long as this
+        session publishes (or serves) ``topic``: zenoh withdraws it when the session goes away,
+        so ``discover`` sees only live entities. ``@`` chunks are verbatim: no data key
+        expression (``amr/amr1/**``) ever matches them."""
+        try:
+            return self._session.liveliness().declare_token(f"{self.prefix}/{kind}/{self.zid}/{topic}")
+        except Exception as exc:  # discovery is a convenience; never let it break a publisher
+            _log.warning("liveliness_token_failed", topic=topic, kind=kind, error=str(exc))
+            return None
+
+    @property
+    def zid(self) -> str:
+        """This session's zenoh id."""
+        return str(self._session.info.zid())
+
+    async def discover(self, kind: str, pattern: str = "**", timeout: float = 1.0) -> dict[str, set[str]]:
+        """Live publishers (``PUBLISHER_TOKEN``) or servers (``SERVER_TOKEN``) of amrd buses on
+        this prefix whose topic matches ``pattern``: ``{topic: {session ids}}``. Only amrd Bus
+        sessions declare tokens; a plain zenoh program publishing on the prefix is not counted."""
+        self._check_open()
+        if kind not in (PUBLISHER_TOKEN, SERVER_TOKEN):
+            raise ValueError(f"kind must be {PUBLISHER_TOKEN!r} or {SERVER_TOKEN!r}, got {kind!r}")
+        self.key(pattern)  # the same topic checks as everywhere
+        base = f"{self.prefix}/{kind}/"
+
+        def get() -> dict[str, set[str]]:
+            found: dict[str, set[str]] = {}
+            for reply in self._session.liveliness().get(f"{base}*/{pattern}", timeout=timeout):
+                if reply.ok is None:
+                    continue
+                rest = str(reply.ok.key_expr)[len(base):]
+                zid, _, topic = rest.partition("/")
+                if topic:
+                    found.setdefault(topic, set()).add(zid)
+            return found
+
+        return await asyncio.to_thread(get)
 
     # --- subscribe ------------------------------------------------------------------------
     def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *, owner: str = "") -> Subscription[M]:
@@ -859,6 +909,12 @@ class Bus:
             except Exception:
                 pass
         self._publishers.clear()
+        for t in self._tokens:
+            try:
+                t.undeclare()
+            except Exception:
+                pass
+        self._tokens.clear()
         try:
             self._session.close()
         except Exception as exc:  # pragma: no cover - closing must never mask the original error

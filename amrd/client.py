@@ -12,6 +12,9 @@
 
     asyncio.run(main())
 
+Scripts that are not async, and notebooks (where a loop already runs and ``asyncio.run``
+fails), use ``RobotClientSync``: the same methods, blocking.
+
 The client opens a zenoh session in client mode connected to the daemon (the daemon is the hub;
 peers do not relay for each other). Errors are typed: ``NotConnected`` (nothing listens at the
 endpoint), ``BusTimeout`` (no reply in time), ``GoalRefused`` (the planner said no, with why),
@@ -21,15 +24,19 @@ endpoint), ``BusTimeout`` (no reply in time), ``GoalRefused`` (the planner said 
 from __future__ import annotations
 
 import asyncio
+import functools
 import math
+import threading
 import time
-from typing import Any, AsyncIterator
+from dataclasses import dataclass
+from typing import Any, AsyncIterator, Iterator
 
-from .bus import DEFAULT_ENDPOINT, Bus, BusClosed, BusError, BusTimeout, NotConnected, Subscription
+from .bus import (DEFAULT_ENDPOINT, PUBLISHER_TOKEN, SERVER_TOKEN, Bus, BusClosed, BusError, BusTimeout, NotConnected,
+                  Subscription)
 from .messages import KeyboardCommand, Message, Pose
 from .validation import as_finite
 
-__all__ = ["RobotClient", "BusError", "BusTimeout", "NotConnected", "GoalRefused", "RequestFailed", "DEFAULT_ENDPOINT"]
+__all__ = ["RobotClient", "RobotClientSync", "TopicInfo", "BusError", "BusTimeout", "NotConnected", "GoalRefused", "RequestFailed", "DEFAULT_ENDPOINT"]
 
 
 class RequestFailed(BusError):
@@ -50,6 +57,15 @@ def _finite(name: str, v: float) -> float:
     if f is None:
         raise ValueError(f"{name} must be a finite number, got {v!r}")
     return f
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    topic: str
+    type: str          # schema of the last message seen ("" if none in the window)
+    rate_hz: float     # measured over the window
+    messages: int      # received in the window
+    publishers: int    # amrd sessions that declared a publisher on it
 
 
 class RobotClient:
@@ -127,6 +143,94 @@ class RobotClient:
             raise ValueError(f"map name must be a plain file name without '/', got {name!r}")
         return await self.request("map/save", {"name": name}, timeout or max(self.timeout, 10.0))
 
+    async def call(self, service: str, request: dict[str, Any] | None = None, *, timeout: float | None = None) -> dict[str, Any]:
+        """Any queryable (``ros2 service call``): the reply, ``RequestFailed`` on ``ok: false``,
+        ``BusError`` naming the services that do answer when nobody serves ``service``."""
+        if request is not None and not isinstance(request, dict):
+            raise ValueError(f"a request is a JSON object (a dict), got {type(request).__name__}")
+        try:
+            return await self.request(service, request, timeout)
+        except RequestFailed:
+            raise
+        except BusError as exc:
+            if not str(exc).startswith("nobody serves"):
+                raise
+            known = sorted(await self.services())
+            raise BusError(f"{exc}; services: {', '.join(known) or 'none (is the daemon running?)'}") from None
+
+    async def set_initial_pose(self, x: float, y: float, theta: float, *, std_xy_m: float | None = None,
+                               std_theta_rad: float | None = None, timeout: float | None = None) -> dict[str, Any]:
+        """Tell AMCL where the robot is (RViz's "2D Pose Estimate"): particles around (x, y, theta);
+        the standard deviations default to the daemon's ``amcl.initial_pose`` ones."""
+        req: dict[str, Any] = {"x": _finite("x", x), "y": _finite("y", y), "theta": _finite("theta", theta)}
+        if std_xy_m is not None or std_theta_rad is not None:
+            if std_xy_m is None or std_theta_rad is None:
+                raise ValueError("std_xy_m and std_theta_rad go together (the covariance's diagonal)")
+            sxy, sth = _finite("std_xy_m", std_xy_m), _finite("std_theta_rad", std_theta_rad)
+            if sxy <= 0 or sth <= 0:
+                raise ValueError(f"standard deviations must be > 0, got {std_xy_m!r} m and {std_theta_rad!r} rad")
+            req["cov"] = [sxy * sxy, 0.0, 0.0, 0.0, sxy * sxy, 0.0, 0.0, 0.0, sth * sth]
+        return await self.request("amcl/initial_pose", req, timeout)
+
+    async def global_localization(self, *, timeout: float | None = None) -> dict[str, Any]:
+        """Scatter AMCL's particles over the whole free map (the robot does not know where it is)."""
+        return await self.request("amcl/global_localization", {}, timeout)
+
+    async def list_maps(self, *, timeout: float | None = None) -> dict[str, Any]:
+        """``{"current", "maps": [{"name", "file"}]}``: the maps ``load_map`` accepts by name."""
+        return await self.request("map/list", {}, timeout)
+
+    async def load_map(self, name: str, *, timeout: float | None = None) -> dict[str, Any]:
+        """Switch the robot's map to one of ``list_maps`` (by name: the daemon refuses paths)."""
+        if not isinstance(name, str) or not name or "/" in name:
+            raise ValueError(f"a map name is a plain name without '/' (see list_maps), got {name!r}")
+        return await self.request("map/load", {"name": name}, timeout or max(self.timeout, 10.0))
+
+    # --- discovery ------------------------------------------------------------------------
+    async def services(self, pattern: str = "**") -> dict[str, int]:
+        """Topics served by a queryable (``call`` targets): ``{topic: servers}``."""
+        return {t: len(z) for t, z in (await self.bus.discover(SERVER_TOKEN, pattern, timeout=self.timeout)).items()}
+
+    async def publishers(self, pattern: str = "**") -> dict[str, int]:
+        """Topics that amrd sessions publish on: ``{topic: publisher sessions}``."""
+        return {t: len(z) for t, z in (await self.bus.discover(PUBLISHER_TOKEN, pattern, timeout=self.timeout)).items()}
+
+    async def topics(self, window_s: float = 2.0, pattern: str = "**") -> list[TopicInfo]:
+        """Every topic seen in ``window_s`` or declared by a publisher: its type (the schema of
+        the last message; "" if none came), measured rate and publisher count (amrd sessions
+        that declared it; a plain zenoh program publishing raw is seen but counts 0)."""
+        if not window_s > 0:
+            raise ValueError(f"window_s must be > 0, got {window_s!r}")
+        from .messages import DecodeError, decode_any
+
+        sub = self.bus.subscribe(pattern, None, maxsize=100_000)
+        seen: dict[str, list[Any]] = {}  # topic -> [count, first, last, schema]
+        loop = asyncio.get_running_loop()
+        t_end = loop.time() + window_s
+        try:
+            while (left := t_end - loop.time()) > 0:
+                try:
+                    topic, payload = await sub.get_item(timeout=left)
+                except (asyncio.TimeoutError, TimeoutError):
+                    break
+                now = loop.time()
+                e = seen.setdefault(topic, [0, now, now, ""])
+                e[0] += 1
+                e[2] = now
+                try:
+                    e[3] = decode_any(payload)._schema
+                except DecodeError:
+                    e[3] = e[3] or "<malformed>"
+        finally:
+            sub.close()
+        pubs = await self.publishers(pattern)
+        out = []
+        for topic in sorted(set(seen) | set(pubs)):
+            n, first, last, schema = seen.get(topic, [0, 0.0, 0.0, ""])
+            rate = (n - 1) / (last - first) if n >= 2 and last > first else (n / window_s if n else 0.0)
+            out.append(TopicInfo(topic, schema, round(rate, 2), n, pubs.get(topic, 0)))
+        return out
+
     # --- topics ---------------------------------------------------------------------------
     async def pose(self, *, timeout: float | None = None) -> Pose:
         """The newest continuous pose in ``map`` (topic ``pose``); waits for one if none yet."""
@@ -162,3 +266,116 @@ class RobotClient:
         # A remote tool does not share the daemon's clock: wall time is the only common ground.
         msg = KeyboardCommand(stamp=time.time(), linear=int(linear), angular=int(angular))
         self.bus.publish("cmd/keyboard", msg)
+
+
+class RobotClientSync:
+    """The same operations, blocking, for plain scripts and notebooks: a ``RobotClient`` on a
+    private event loop in a background thread, so it also works where a loop already runs
+    (Jupyter, where ``asyncio.run`` raises). Connects in the constructor::
+
+        with RobotClientSync("tcp/127.0.0.1:7447") as robot:
+            robot.set_goal(4.0, 3.2)
+            for pose in robot.subscribe("pose", timeout=5.0):
+                print(pose.x, pose.y)
+
+    Each method is the ``RobotClient`` one of the same name and raises the same errors.
+    """
+
+    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, robot_id: str = "amr1", **kwargs: Any) -> None:
+        self._client = RobotClient(endpoint, robot_id, **kwargs)
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="amrd-client-loop", daemon=True)
+        self._thread.start()
+        try:
+            self._run(self._client.connect())
+        except BaseException:
+            self._stop_loop()
+            raise
+
+    @property
+    def client(self) -> RobotClient:
+        """The asynchronous client underneath (its coroutines run on this object's loop only)."""
+        return self._client
+
+    def _run(self, coro: Any) -> Any:
+        if self._loop.is_closed():
+            coro.close()
+            raise NotConnected("the client is closed")
+        fut = asyncio.run_coroutine_threadsafe(coro, self._loop)
+        try:
+            return fut.result()
+        except BaseException:  # KeyboardInterrupt in a notebook: do not leave the call running
+            fut.cancel()
+            raise
+
+    def _stop_loop(self) -> None:
+        if not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(5.0)
+            self._loop.close()
+
+    def close(self) -> None:
+        if not self._loop.is_closed():
+            try:
+                self._run(self._client.close())
+            finally:
+                self._stop_loop()
+
+    def __enter__(self) -> "RobotClientSync":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # a notebook cell that forgot close() must not leak the session
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def subscribe(self, topic: str, msg_type: type[Message] = Message, *, maxsize: int = 16,
+                  timeout: float | None = None) -> Iterator[Message]:
+        """Decoded messages on ``topic``; ``BusTimeout`` when none comes within ``timeout`` s
+        (None: wait for ever). Breaking out of the loop closes the subscription."""
+
+        async def make() -> Subscription[Any]:
+            return self._client.bus.subscribe(topic, msg_type, maxsize=maxsize)
+
+        async def take(sub: Subscription[Any]) -> Message:
+            try:
+                return await sub.get(timeout=timeout)
+            except (asyncio.TimeoutError, TimeoutError):
+                raise BusTimeout(f"no message on {topic!r} within {timeout:g} s") from None
+
+        sub = self._run(make())
+        try:
+            while True:
+                try:
+                    yield self._run(take(sub))
+                except BusClosed:
+                    return
+        finally:
+            if not self._loop.is_closed():
+                self._loop.call_soon_threadsafe(sub.close)
+
+    def send_keyboard(self, linear: int, angular: int) -> None:
+        async def send() -> None:
+            self._client.send_keyboard(linear, angular)
+
+        self._run(send())
+
+
+def _blocking(name: str) -> Any:
+    method = getattr(RobotClient, name)
+
+    @functools.wraps(method)
+    def call(self: RobotClientSync, *args: Any, **kwargs: Any) -> Any:
+        return self._run(method(self._client, *args, **kwargs))
+
+    return call
+
+
+for _name in ("request", "call", "status", "set_goal", "cancel_goal", "goal_status", "save_map", "pose",
+              "set_initial_pose", "global_localization", "list_maps", "load_map", "services", "publishers", "topics"):
+    setattr(RobotClientSync, _name, _blocking(_name))
+del _name

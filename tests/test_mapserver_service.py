@@ -170,7 +170,7 @@ async def test_the_daemon_undeclares_what_each_nav_service_declared(monkeypatch)
         "map_server": {"map_file": SEED_ROOM},
         "supervisor": {"backoff_initial_s": 0.05, "backoff_max_s": 0.1, "stop_timeout_s": 2.0},
     })
-    declared = {"map_server": ({"map", "map/load"}, set()),
+    declared = {"map_server": ({"map", "map/load", "map/list"}, set()),
                 "amcl": ({"amcl/initial_pose", "amcl/global_localization"}, {"map", "odom", "scan"}),
                 "planner": ({"plan"}, {"map", "costmap/obstacles"}),
                 "navigator": ({"goal"}, {"pose", "controller/status", "map", "costmap/obstacles"}),

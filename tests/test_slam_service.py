@@ -70,9 +70,9 @@ async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
             client.publish("scan", bad)
             await wait_for(lambda: svc.health.counters["scan_errors"] == 1)
             assert "frame" in svc.health.last_error
-            # no map/save in odometry mode
-            with pytest.raises(Exception):
-                await client.query("map/save", {"name": "x"}, timeout=1.0)
+            # map/save in odometry mode: refused, saying why
+            reply = await client.query("map/save", {"name": "x"}, timeout=5.0)
+            assert reply["ok"] is False and "not in mapping mode (slam.mode: odometry)" in reply["error"]
 
 
 async def test_mapping_mode_publishes_the_map_and_saves_it(tmp_path):

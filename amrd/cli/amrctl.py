@@ -2,11 +2,14 @@
 
     amrctl [--connect ENDPOINT] [--robot ID] status
     amrctl tap KEYEXPR [--count N] [--duration S]   one line per message, decoded, with rates
+    amrctl topics [--window S]       key, type, rate, publishers      amrctl call SERVICE [JSON]
     amrctl goal X Y [THETA]          amrctl cancel          amrctl pose
-    amrctl map save NAME             amrctl teleop          (keyboard: wasd / arrows, space stops)
+    amrctl pose set X Y THETA [--std XY THETA]                        amrctl localize --global
+    amrctl map save NAME | load NAME | list                           amrctl teleop
+    amrctl --print-completion bash|zsh|tcsh                           (shell completion, shtab)
 
-Exit codes: 0 done, 1 refused / timed out / unreachable (the error text is printed on stderr),
-2 usage, 3 ``status --check`` found a service that is not running. When the daemon is down, amrctl says so and retries ``--retries`` times.
+Exit codes: see ``EXIT_CODES`` (printed by ``--help``). When the daemon is down, amrctl says so
+at once (``--retries N`` waits for it).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
+import difflib
 import json
 import math
 import os
@@ -22,6 +26,7 @@ import time
 from typing import Any, Sequence
 
 import numpy as np
+import shtab
 
 from amrd.bus import DEFAULT_ENDPOINT, BusError, BusTimeout, NotConnected
 from amrd.client import GoalRefused, RequestFailed, RobotClient
@@ -122,6 +127,15 @@ def split_keys(data: str) -> list[str]:
 
 # --- commands ----------------------------------------------------------------------------
 
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_NOT_RUNNING, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 0, 1, 2, 3, 130, 141
+EXIT_CODES = f"""exit codes:
+  {EXIT_OK}    done
+  {EXIT_FAILED}    refused, timed out, no daemon at the endpoint, fewer messages than --count (the reason on stderr)
+  {EXIT_USAGE}    bad command line (or a JSON request that is not an object)
+  {EXIT_NOT_RUNNING}    status --check: a service is failed, restarting or starting
+  {EXIT_INTERRUPTED}  interrupted (Ctrl-C)
+  {EXIT_BROKEN_PIPE}  the reader of stdout went away (amrctl tap ... | head)"""
+
 async def _connect(args: argparse.Namespace) -> RobotClient:
     client = RobotClient(args.connect, args.robot, key_prefix=args.prefix, timeout=args.timeout,
                          cert_file=args.cert, key_file=args.key, ca_file=args.ca)
@@ -143,10 +157,21 @@ def _print_json(obj: Any) -> None:
 
 def _status_table(reply: dict[str, Any]) -> str:
     lines = [f"robot {reply.get('robot_id')}  daemon {reply.get('state')}  pid {reply.get('pid')}  up {reply.get('uptime_s', 0):.1f} s"]
-    lines.append(f"{'service':<14} {'state':<11} {'restarts':>8}  last error")
+    lines.append(f"{'service':<14} {'state':<11} {'restarts':>8}  reason")
     for name, h in (reply.get("services") or {}).items():
-        lines.append(f"{name:<14} {h.get('state', '?'):<11} {h.get('restarts', 0):>8}  {h.get('last_error', '')}")
+        lines.append(f"{name:<14} {h.get('state', '?'):<11} {h.get('restarts', 0):>8}  {status_reason(h)}")
     return "\n".join(lines)
+
+
+def status_reason(health: dict[str, Any]) -> str:
+    """Why a service is in its state: a degraded one says why it degraded (the counter the
+    service set), a crashed or failed one its last error; a running one its last error, if any."""
+    counters = health.get("counters") or {}
+    degraded = counters.get("degraded_reason") or ""
+    error = health.get("last_error") or ""
+    if health.get("state") == "degraded" and degraded:
+        return str(degraded) if not error or error == degraded else f"{degraded} (last error: {error})"
+    return str(error or degraded)
 
 
 HEALTHY_STATES = ("running", "degraded", "stopped")
@@ -178,6 +203,11 @@ async def cmd_cancel(client: RobotClient, args: argparse.Namespace) -> int:
 
 
 async def cmd_pose(client: RobotClient, args: argparse.Namespace) -> int:
+    if getattr(args, "pose_action", None) == "set":
+        std_xy, std_theta = args.std if args.std is not None else (None, None)
+        reply = await client.set_initial_pose(args.x, args.y, args.theta, std_xy_m=std_xy, std_theta_rad=std_theta)
+        print(json.dumps(reply, default=str))
+        return EXIT_OK
     p = await client.pose(timeout=args.timeout)
     std = [math.sqrt(max(0.0, float(p.covariance[i, i]))) for i in range(3)]
     print(f"x={p.x:.3f} m  y={p.y:.3f} m  theta={p.theta:.3f} rad  ({p.frame_id}, stamp {p.stamp:.3f})  "
@@ -185,9 +215,71 @@ async def cmd_pose(client: RobotClient, args: argparse.Namespace) -> int:
     return 0
 
 
-async def cmd_map_save(client: RobotClient, args: argparse.Namespace) -> int:
-    print(json.dumps(await client.save_map(args.name), default=str))
-    return 0
+async def cmd_map(client: RobotClient, args: argparse.Namespace) -> int:
+    if args.map_action == "save":
+        print(json.dumps(await client.save_map(args.name), default=str))
+    elif args.map_action == "load":
+        print(json.dumps(await client.load_map(args.name), default=str))
+    else:
+        reply = await client.list_maps()
+        if args.json:
+            _print_json(reply)
+        else:
+            for m in reply.get("maps") or []:
+                mark = "*" if m.get("name") == reply.get("current") else " "
+                print(f"{mark} {m.get('name', '?'):<24} {m.get('file', '')}")
+            if not any(m.get("name") == reply.get("current") for m in reply.get("maps") or []):
+                print(f"* {reply.get('current')!s:<24} {reply.get('current_file', '')}  (loaded by path)")
+    return EXIT_OK
+
+
+async def cmd_localize(client: RobotClient, args: argparse.Namespace) -> int:
+    print(json.dumps(await client.global_localization(), default=str))
+    return EXIT_OK
+
+
+async def cmd_topics(client: RobotClient, args: argparse.Namespace) -> int:
+    infos = await client.topics(args.window, args.pattern)
+    if args.json:
+        print(json.dumps([vars(i) if not hasattr(i, "__dataclass_fields__") else
+                          {k: getattr(i, k) for k in i.__dataclass_fields__} for i in infos]))
+        return EXIT_OK
+    width = max([len("topic")] + [len(i.topic) for i in infos])
+    print(f"{'topic':<{width}}  {'type':<24} {'rate':>9}  publishers")
+    for i in infos:
+        rate = f"{i.rate_hz:6.1f} Hz" if i.messages else "  silent "
+        print(f"{i.topic:<{width}}  {i.type or '-':<24} {rate:>9}  {i.publishers}")
+    print(f"(rates measured over {args.window:g} s; publishers: amrd sessions that declared one, a plain zenoh "
+          "program is seen but not counted)", file=sys.stderr)
+    return EXIT_OK
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, (bytes, bytearray)):
+        return f"<{len(value)} bytes>"
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+async def cmd_call(client: RobotClient, args: argparse.Namespace) -> int:
+    print(json.dumps(_jsonable(await client.call(args.service, args.request)), indent=2, default=str))
+    return EXIT_OK
+
+
+def parse_request(text: str | None) -> dict[str, Any] | None:
+    """The JSON request of ``amrctl call``: an object, or ValueError saying what is wrong."""
+    if text is None:
+        return None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"the request is not JSON ({exc.msg} at column {exc.colno}): {text!r}") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"the request must be a JSON object like '{{\"op\": \"status\"}}', got {type(obj).__name__}")
+    return obj
 
 
 async def cmd_tap(client: RobotClient, args: argparse.Namespace) -> int:
@@ -196,15 +288,24 @@ async def cmd_tap(client: RobotClient, args: argparse.Namespace) -> int:
     n = 0
     loop = asyncio.get_running_loop()
     t_end = loop.time() + args.duration if args.duration else None
+    t_warn: float | None = loop.time() + TAP_SILENCE_WARNING_S
     try:
         while args.count is None or n < args.count:
             remaining = None if t_end is None else t_end - loop.time()
             if remaining is not None and remaining <= 0:
                 break
+            wait = remaining
+            if t_warn is not None:
+                wait = max(0.0, t_warn - loop.time()) if wait is None else min(wait, max(0.0, t_warn - loop.time()))
             try:
-                topic, payload = await sub.get_item(timeout=remaining)
+                topic, payload = await sub.get_item(timeout=wait)
             except asyncio.TimeoutError:
+                if t_warn is not None and loop.time() >= t_warn:
+                    t_warn = None
+                    print(await silence_warning(client, args.keyexpr), file=sys.stderr, flush=True)
+                    continue
                 break
+            t_warn = None
             rate = rates.tick(topic, time.monotonic())
             try:
                 msg = decode_any(payload)
@@ -226,6 +327,28 @@ async def cmd_tap(client: RobotClient, args: argparse.Namespace) -> int:
         print(f"amrctl: got {n} of {args.count} messages on {args.keyexpr!r}", file=sys.stderr)
         return 1
     return 0
+
+
+TAP_SILENCE_WARNING_S = 2.0
+
+
+async def silence_warning(client: RobotClient, keyexpr: str) -> str:
+    """What to tell the operator when nothing came on ``keyexpr`` for a while: a typo (no
+    publisher declares it: the topics that exist), or a declared publisher that is silent."""
+    try:
+        declared = await client.publishers(keyexpr)
+        every = await client.publishers("**")
+    except BusError as exc:
+        return f"amrctl: nothing on {keyexpr!r} for {TAP_SILENCE_WARNING_S:g} s (cannot ask who publishes: {exc})"
+    if declared:
+        names = ", ".join(f"{t} ({n})" for t, n in sorted(declared.items()))
+        return (f"amrctl: nothing on {keyexpr!r} for {TAP_SILENCE_WARNING_S:g} s, though declared by: {names} "
+                "(publishing only on change, or stalled: see amrctl status); still listening")
+    close = difflib.get_close_matches(keyexpr, list(every), n=3, cutoff=0.5)
+    hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+    known = ", ".join(sorted(every)[:40]) or "none (is the daemon running?)"
+    return (f"amrctl: nothing on {keyexpr!r} for {TAP_SILENCE_WARNING_S:g} s and no publisher declares it{hint} "
+            f"Topics published now: {known}; still listening")
 
 
 async def cmd_teleop(client: RobotClient, args: argparse.Namespace) -> int:
@@ -272,11 +395,15 @@ async def cmd_teleop(client: RobotClient, args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"status": cmd_status, "goal": cmd_goal, "cancel": cmd_cancel, "pose": cmd_pose,
-            "tap": cmd_tap, "map": cmd_map_save, "teleop": cmd_teleop}
+            "tap": cmd_tap, "map": cmd_map, "teleop": cmd_teleop, "localize": cmd_localize, "topics": cmd_topics,
+            "call": cmd_call}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="amrctl", description="talk to a running amrd over zenoh")
+    p = argparse.ArgumentParser(prog="amrctl", description="talk to a running amrd over zenoh",
+                                epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    shtab.add_argument_to(p, ["--print-completion"], help="print a shell completion script and exit, "
+                          "e.g. amrctl --print-completion bash > /etc/bash_completion.d/amrctl")
     p.add_argument("--connect", "-e", default=os.environ.get("AMRD_CONNECT", DEFAULT_ENDPOINT), metavar="ENDPOINT",
                    help=f"daemon endpoint (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
     p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
@@ -287,7 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
     p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
                    help="the CA that signed the robot's certificate (default $AMRD_CA)")
-    p.add_argument("--retries", type=int, default=3, help="connection retries when the daemon is down")
+    p.add_argument("--retries", type=int, default=0, help="connection retries when the daemon is down (default 0: say so at once)")
+    p.add_argument("--zenoh-log", choices=["error", "warn", "info", "debug", "trace"], default=None, metavar="LEVEL",
+                   help="show zenoh's own log on stderr at LEVEL (error, warn, info, debug, trace); quiet by default")
     p.add_argument("--retry-delay", type=float, default=1.0, help="seconds between connection retries")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     s = sub.add_parser("status", help="every service's state, restarts and last error")
@@ -304,10 +433,32 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("y", type=float)
     s.add_argument("theta", type=float, nargs="?", default=None)
     sub.add_parser("cancel", help="cancel the current goal")
-    sub.add_parser("pose", help="print the current pose in the map frame")
-    s = sub.add_parser("map", help="map commands: 'map save NAME' (scan matcher in mapping mode)")
-    s.add_argument("action", choices=["save"])
-    s.add_argument("name")
+    s = sub.add_parser("pose", help="print the current pose in the map frame; 'pose set X Y THETA' tells AMCL where the robot is")
+    ps = s.add_subparsers(dest="pose_action", metavar="ACTION")
+    t = ps.add_parser("set", help="AMCL initial pose (RViz's 2D Pose Estimate) in the map frame (m, m, rad)")
+    t.add_argument("x", type=float)
+    t.add_argument("y", type=float)
+    t.add_argument("theta", type=float)
+    t.add_argument("--std", type=float, nargs=2, metavar=("XY", "THETA"),
+                   help="standard deviations of the guess (m, rad; default: the daemon's amcl.initial_pose)")
+    s = sub.add_parser("localize", help="'localize --global': AMCL forgets its pose and searches the whole map")
+    s.add_argument("--global", dest="global_", action="store_true", required=True,
+                   help="spread the particles over the whole free map (the robot does not know where it is)")
+    s = sub.add_parser("map", help="map save NAME (mapping mode) | map load NAME | map list")
+    ms = s.add_subparsers(dest="map_action", metavar="ACTION", required=True)
+    t = ms.add_parser("save", help="the scan matcher writes NAME.pgm/NAME.yaml (slam.mode: mapping)")
+    t.add_argument("name")
+    t = ms.add_parser("load", help="the map server switches to map NAME (one of amrctl map list)")
+    t.add_argument("name")
+    t = ms.add_parser("list", help="the maps the map server can load by name (* the current one)")
+    t.add_argument("--json", action="store_true", help="the reply as JSON")
+    s = sub.add_parser("topics", help="every topic: type, rate, publisher count")
+    s.add_argument("pattern", nargs="?", default="**", help="only topics matching this key expression (default **)")
+    s.add_argument("--window", "-w", type=float, default=2.0, help="seconds to measure the rates over (default 2)")
+    s.add_argument("--json", action="store_true", help="a JSON list of {topic, type, rate_hz, messages, publishers}")
+    s = sub.add_parser("call", help="send a request to any service (queryable) and print its reply, as ros2 service call")
+    s.add_argument("service", help="the queryable's topic, e.g. status, goal, cmd/stop, map/list")
+    s.add_argument("request", nargs="?", default=None, help="the request, a JSON object (default {}), e.g. '{\"op\": \"status\"}'")
     s = sub.add_parser("teleop", help="drive with the keyboard (publishes cmd/keyboard)")
     s.add_argument("--rate", type=float, default=10.0, help="command re-send rate (Hz)")
     return p
@@ -315,6 +466,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 async def run_command(args: argparse.Namespace) -> int:
     """Run one parsed command; errors become one line on stderr and exit code 1."""
+    if args.command == "call":
+        try:
+            args.request = parse_request(args.request)
+        except ValueError as exc:
+            print(f"amrctl call: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     try:
         client = await _connect(args)
         try:
@@ -332,15 +489,43 @@ async def run_command(args: argparse.Namespace) -> int:
     return 1
 
 
+def quiet_zenoh_logs(level: str | None) -> None:
+    """zenoh's own (Rust) log reaches stderr only when asked (``--zenoh-log LEVEL``): an operator
+    reads amrctl's one-line errors, not the transport's retries."""
+    import logging
+
+    if level is None:
+        logging.getLogger("zenoh").setLevel(logging.CRITICAL + 1)
+        return
+    import zenoh
+
+    zenoh.init_log_from_env_or(level)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not args.timeout > 0:
         print("amrctl: --timeout must be > 0", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    if args.command == "topics" and not args.window > 0:
+        print("amrctl topics: --window must be > 0", file=sys.stderr)
+        return EXIT_USAGE
+    quiet_zenoh_logs(args.zenoh_log)
     try:
         return asyncio.run(run_command(args))
     except KeyboardInterrupt:
-        return 130
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return stdout_gone()
+
+
+def stdout_gone() -> int:
+    """The reader of stdout went away (``| head``): end quietly, as a Unix tool does on SIGPIPE.
+    stdout is pointed at /dev/null so that the interpreter's final flush does not raise again."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -57,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # amrd mcu monitor | head: the reader left; end as a Unix tool does
+        from .amrctl import stdout_gone
+
+        return stdout_gone()
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -6,11 +6,13 @@
   service that starts later still gets it.
 * Queryable ``map``: ``{}`` -> ``{"ok": true, "map": <OccupancyGridMsg bytes>, "name", "width",
   "height", "resolution", "origin"}``.
-* Queryable ``map/load``: ``{"name": NAME}`` -> loads ``NAME.yaml`` from the map folder
-  (``slam.map_dir``, where ``map/save`` writes), by name only: a path, a name that leaves the
-  folder (``..``, a symlink) or a YAML whose image lies outside it is refused. On any
-  ``MapError`` replies ``{"ok": false, "error": "<file>: <problem>", "name": NAME}`` and keeps
-  serving the previous map.
+* Queryable ``map/load``: ``{"name": NAME}`` -> loads ``NAME.yaml`` from the map folders (first
+  ``slam.map_dir``, where ``map/save`` writes, then the maps shipped in the package), by name
+  only: a path, a name that leaves its folder (``..``, a symlink) or a YAML whose image lies
+  outside it is refused. On any ``MapError`` replies ``{"ok": false, "error": "<file>:
+  <problem>", "name": NAME}`` and keeps serving the previous map.
+* Queryable ``map/list``: ``{}`` -> ``{"ok": true, "current", "current_file", "maps": [{"name",
+  "file"}]}``: every ``NAME.yaml`` ``map/load`` accepts (a saved map shadows a shipped one).
 
 Health: map (name), width, height, resolution_m, loads, load_failures, published.
 """
@@ -20,10 +22,12 @@ from __future__ import annotations
 import asyncio
 import os
 import re
+from pathlib import Path
 from typing import Any
 
 from ..maps import MapError, MapFile, load_map, resolve_map_path
 from ..maps.convert import grid_to_msg
+from ..paths import DATA_DIR
 from ..service import Service
 
 
@@ -53,6 +57,7 @@ class MapServerService(Service):
         # the daemon's bus scope undeclares these when the service stops
         self.bus.declare_queryable("map", self._on_map_query)
         self.bus.declare_queryable("map/load", self._on_load_query)
+        self.bus.declare_queryable("map/list", self._on_list_query)
         self._publish()
 
     def _install(self, mf: MapFile) -> None:
@@ -86,16 +91,41 @@ class MapServerService(Service):
         return {"ok": True, "map": self._msg_bytes, "name": self.map_file.name, "width": g.width, "height": g.height,
                 "resolution": g.resolution, "origin": list(g.origin)}
 
+    def map_dirs(self) -> list[str]:
+        """The map folders, first match wins: the saved maps, then the shipped ones."""
+        return [self.config.slam.map_dir, str(DATA_DIR / "maps")]
+
+    def named_maps(self) -> dict[str, str]:
+        found: dict[str, str] = {}
+        for d in self.map_dirs():
+            if os.path.isdir(d):
+                for f in sorted(Path(d).glob("*.yaml")):
+                    if MAP_NAME.match(f.stem):
+                        found.setdefault(f.stem, os.path.abspath(f))
+        return found
+
+    async def _on_list_query(self, request: dict[str, Any]) -> dict[str, Any]:
+        maps = await asyncio.to_thread(self.named_maps)
+        return {"ok": True, "current": self.map_file.name, "current_file": self.map_file.yaml_path,
+                "maps": [{"name": n, "file": f} for n, f in sorted(maps.items())]}
+
     async def _on_load_query(self, request: dict[str, Any]) -> dict[str, Any]:
-        folder = self.config.slam.map_dir
+        folders = self.map_dirs()
+        folder = " or ".join(folders)
         if "file" in request:
-            return {"ok": False, "error": f"map/load takes {{'name': NAME}}, a map in the map folder ({folder}); file paths are refused"}
+            return {"ok": False, "error": f"map/load takes {{'name': NAME}}, a map in the map folders ({folder}); file paths are refused"}
         unknown = sorted(set(request) - {"name"})
         name = request.get("name")
         if unknown or not isinstance(name, str) or not MAP_NAME.match(name.removesuffix(".yaml")):
             return {"ok": False, "error": f"map/load needs {{'name': NAME}} with NAME letters, digits, '_', '-', '.' "
                                           f"(a map in {folder}), got name={name!r}" + (f", unknown keys {unknown}" if unknown else "")}
         name = name.removesuffix(".yaml")
+        folder = next((d for d in folders if os.path.lexists(os.path.join(d, f"{name}.yaml"))), None)
+        if folder is None:
+            known = ", ".join(sorted(await asyncio.to_thread(self.named_maps))) or "none"
+            self.health.inc("load_failures")
+            return {"ok": False, "error": f"map/load: no map named {name!r} in {' or '.join(folders)}; known: {known}",
+                    "name": name, "kept": self.map_file.name}
         path = os.path.join(folder, f"{name}.yaml")
         try:
             if not _inside(folder, path):

@@ -6,7 +6,7 @@ Modes (``slam.mode``):
   base_link in frame ``odom``, with the matcher's covariance); AMCL uses it as its motion input.
 * ``mapping`` -- builds the map in frame ``map``: every scan publishes ``slam/pose``; the map is
   published on ``slam/map`` (``OccupancyGridMsg``, cropped to the known area) every
-  ``slam.map_publish_period_s``; queryable ``map/save`` ``{"name": NAME}`` writes NAME.pgm +
+  ``slam.map_publish_period_s``; queryable ``map/save`` ``{"name": NAME}`` (mapping mode; refused with the reason in odometry mode) writes NAME.pgm +
   NAME.yaml under ``slam.map_dir`` (ROS map_server format) and replies ``{"ok": true, "yaml":
   path}`` or ``{"ok": false, "error": ...}``.
 
@@ -54,9 +54,9 @@ class ScanMatcherService(Service):
         self.health.set("match_ms", 0.0)
         self.health.set("match_ms_max", 0.0)
         self.sub = self.bus.subscribe("scan", LaserScan, maxsize=2)
-        self._queryables = []
-        if self.mode == "mapping":
-            self._queryables.append(self.bus.declare_queryable("map/save", self._on_save))
+        # map/save is served in both modes, so that in odometry mode the operator hears why
+        # there is nothing to save instead of "nobody serves map/save"
+        self._queryables = [self.bus.declare_queryable("map/save", self._on_save)]
         self._next_map_publish = self.clock.now() + cfg.map_publish_period_s
 
     async def run(self) -> None:
@@ -116,6 +116,9 @@ class ScanMatcherService(Service):
         self.health.inc("maps_published")
 
     async def _on_save(self, request: dict[str, Any]) -> dict[str, Any]:
+        if self.mode != "mapping":
+            return {"ok": False, "error": f"the scan matcher is not in mapping mode (slam.mode: {self.mode}): "
+                                          "it keeps no map to save; run with slam.mode: mapping to build one"}
         name = request.get("name")
         if not isinstance(name, str) or not _NAME.match(name) or name in (".", ".."):
             return {"ok": False, "error": f"map/save needs {{'name': NAME}} with NAME of letters, digits, '_', '-', '.', got {name!r}"}

@@ -123,9 +123,10 @@ class MapServerService(Service):
         folder = next((d for d in folders if os.path.lexists(os.path.join(d, f"{name}.yaml"))), None)
         if folder is None:
             known = ", ".join(sorted(await asyncio.to_thread(self.named_maps))) or "none"
+            error = f"no map named {name!r}: {name}.yaml does not exist in {' or '.join(folders)}; known: {known}"
             self.health.inc("load_failures")
-            return {"ok": False, "error": f"map/load: no map named {name!r} in {' or '.join(folders)}; known: {known}",
-                    "name": name, "kept": self.map_file.name}
+            self.health.error(error)
+            return {"ok": False, "error": error, "name": name, "kept": self.map_file.name}
         path = os.path.join(folder, f"{name}.yaml")
         try:
             if not _inside(folder, path):

@@ -3,6 +3,9 @@
 * stdout is not a terminal (systemd/journald, a pipe, a test): JSON lines with an ISO-8601 UTC
   timestamp, ``level``, ``event``, the bound context (``service=...``) and the traceback as text.
 * stdout is a terminal: structlog's coloured console renderer.
+* the stream is the journal (systemd sets ``JOURNAL_STREAM`` to its device:inode): each line
+  starts with its syslog priority, ``<3>`` error ... ``<7>`` debug (sd-daemon(3)), so
+  ``journalctl -u amrd -p err`` filters; journald strips the prefix, ``-o cat`` still shows JSON.
 
 The standard ``logging`` module (asyncio's "Task exception was never retrieved", libraries) is
 routed through the same renderer so the journal never mixes formats.
@@ -10,13 +13,43 @@ routed through the same renderer so the journal never mixes formats.
 
 from __future__ import annotations
 
+import io
 import logging
+import os
 import sys
 from typing import IO, Any
 
 import structlog
 
 LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
+
+
+# syslog priorities of sd-daemon(3)'s "<N>" line prefix
+SYSLOG_PRIORITY = {"critical": 2, "exception": 3, "error": 3, "warning": 4, "warn": 4, "info": 6, "debug": 7}
+
+
+def stream_is_journal(stream: IO[str]) -> bool:
+    """True when ``stream`` is the journal's stream socket: systemd's ``JOURNAL_STREAM`` names its
+    device and inode (the check systemd.exec(5) asks for: a child with stdout redirected to a
+    file inherits the variable but not the socket)."""
+    value = os.environ.get("JOURNAL_STREAM", "")
+    try:
+        dev, ino = (int(v) for v in value.split(":"))
+        st = os.fstat(stream.fileno())
+    except (ValueError, OSError, AttributeError, io.UnsupportedOperation):
+        return False
+    return (st.st_dev, st.st_ino) == (dev, ino)
+
+
+class JournalPriority:
+    """Wraps the final renderer: ``<N>`` + the rendered line, N from the event's level."""
+
+    def __init__(self, renderer: Any) -> None:
+        self.renderer = renderer
+
+    def __call__(self, logger: Any, method: str, event_dict: dict[str, Any]) -> str:
+        level = str(event_dict.get("level") or method).lower()
+        return f"<{SYSLOG_PRIORITY.get(level, 6)}>{self.renderer(logger, method, event_dict)}"
 
 
 def _renderer(fmt: str, stream: IO[str]) -> Any:
@@ -37,6 +70,8 @@ def configure_logging(level: str = "info", fmt: str = "auto", stream: IO[str] | 
         raise ValueError(f"log level must be one of {', '.join(LEVELS)}, got {level!r}")
     stream = stream or sys.stdout
     renderer, is_json = _renderer(fmt, stream)
+    if stream_is_journal(stream):
+        renderer = JournalPriority(renderer)
     shared: list[Any] = [
         structlog.contextvars.merge_contextvars,
         structlog.stdlib.add_log_level,

@@ -19,11 +19,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the daemon's clock follows 'clock' from amrd replay (a daemon without drivers on a recording)")
 
 
+def needs_simulated_world(config) -> list[str]:
+    """What in ``config`` exists only inside ``amrd sim`` (the world is built there, before the
+    daemon, and handed to the services in-process); empty for a robot config."""
+    why = []
+    if "sim_world" in config.services:
+        why.append("service sim_world runs the simulated world")
+    if config.mcu.i2c.backend == "sim" and "i2c_writer" in config.services:
+        why.append("mcu.i2c.backend: sim (the simulated I2C bus)")
+    return why
+
+
 def run(args: argparse.Namespace) -> int:
+    from amrd.paths import resolve_data_path
+
     try:
-        config = load_config(args.config)
+        config = load_config(resolve_data_path(args.config))
     except ConfigError as exc:
         print(f"amrd: {exc}", file=sys.stderr)
+        return 2
+    sim_only = needs_simulated_world(config)
+    if sim_only:
+        print(f"amrd run: {args.config} needs the simulated world ({'; '.join(sim_only)}): "
+              f"run it with `amrd sim --config {args.config}`", file=sys.stderr)
         return 2
     configure_logging(args.log_level or config.logging.level, args.log_format or config.logging.format)
     import zenoh

@@ -318,6 +318,13 @@ class Daemon:
         assert self.bus is not None
         arbiter = self.runners.get("arbiter")
         if arbiter is not None and failed != "arbiter" and arbiter.state in ("running", "degraded"):
+            engage = getattr(arbiter.instance, "engage_stop", None)
+            if callable(engage):  # in-process: no bus round trip, nothing a remote can delay
+                try:
+                    engage(reason)
+                    return "arbiter stop engaged"
+                except Exception as exc:
+                    _log.error("the arbiter's engage_stop failed", error=f"{type(exc).__name__}: {exc}")
             try:
                 reply = await self.bus.query("cmd/stop", {"op": "engage", "reason": reason}, timeout=1.0)
                 if reply.get("ok"):

@@ -634,6 +634,9 @@ class Bus:
         from .config.base import ValidationError, format_validation_error
         from .config.security import TlsConfig
 
+        if endpoint.startswith(("tls/", "quic/")) and not (ca_file or cert_file or key_file):
+            raise ConfigError("client TLS", [f"{endpoint} needs this client's certificate: --cert FILE --key FILE --ca FILE "
+                                             "(amrctl; cert_file/key_file/ca_file in Python), from amrd certs issue"])
         try:
             tls = None
             if ca_file or cert_file or key_file:

@@ -227,3 +227,27 @@ def test_certs_cli_writes_a_folder_the_sim_can_use(tmp_path):
     with pytest.raises(ConfigError, match="--listen tls/"):
         sim_cli.build_config(parser.parse_args(["--secure", str(d)]))
     assert amrd_main(["certs", "list", str(d)]) == 0
+
+
+async def test_amrctl_and_robot_client_speak_tls_with_a_certificate(certs, capsys):
+    from amrd.cli.amrctl import run_command, build_parser
+    from amrd.client import RobotClient
+    from amrd.daemon import Daemon
+
+    d, _ = certs
+    port = free_tcp_port()
+    daemon = Daemon(secure_config(d, port))
+    await daemon.start()
+    try:
+        files = {"cert_file": str(d / "vic.pem"), "key_file": str(d / "vic.key"), "ca_file": str(d / "ca.pem")}
+        async with RobotClient(f"tls/127.0.0.1:{port}", **files) as robot:
+            assert (await robot.status())["state"] == "running"
+        args = build_parser().parse_args(["--connect", f"tls/127.0.0.1:{port}", "--cert", files["cert_file"], "--key",
+                                          files["key_file"], "--ca", files["ca_file"], "--retries", "0", "status"])
+        assert await run_command(args) == 0
+        assert "robot amr1" in capsys.readouterr().out
+        args = build_parser().parse_args(["--connect", f"tls/127.0.0.1:{port}", "--retries", "0", "status"])
+        assert await run_command(args) == 1
+        assert "--cert FILE --key FILE --ca FILE" in capsys.readouterr().err  # says what is missing
+    finally:
+        await daemon.stop()

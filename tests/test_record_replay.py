@@ -36,7 +36,7 @@ async def _record_sim_drive(out):
     config = sim_cli.build_config(args)
     endpoint = config.bus.listen[0]
     clock = Clock(config.sim.time_scale)
-    bus = Bus(config, clock=clock)
+    bus = Bus(config)
     world = SimWorld(config, clock)
     seen: list[tuple[str, bytes]] = []
     everything = bus.subscribe("**", None, maxsize=100000)
@@ -82,7 +82,7 @@ async def _replay_into_scan_matcher(config, path):
                                      "slam": config.slam.model_dump(),
                                      "bus": {"listen": [endpoint], "multicast_scouting": False}})
     clock = RecordedClock()
-    bus = Bus(cfg, clock=clock)
+    bus = Bus(cfg)
     clock.follow(bus)
     odom = bus.subscribe("odom", Pose, maxsize=100000)
     scans = bus.subscribe("scan", LaserScan, maxsize=100000)

@@ -64,7 +64,7 @@ async def run_on_recorded_clock(config: Any) -> int:
 
     clock = RecordedClock()
     try:
-        bus = Bus(config, clock=clock)
+        bus = Bus(config)
     except BusError as exc:
         get_logger("amrd.run").error("cannot start the daemon", error=str(exc))
         return 1

@@ -871,6 +871,9 @@ class Bus:
             raise BusTimeout(f"no reply to {topic!r} within {timeout:g} s")
         if errors:
             raise BusError(f"{topic}: {errors[0]}")
+        if any(e.startswith(("tls/", "quic/")) for e in self.connect):  # access control answers a denial with silence
+            raise BusError(f"nobody serves {topic!r} on {self.prefix} to this client (is the daemon running that service, "
+                           "and may this certificate's role ask it? see bus.access.roles)")
         raise BusError(f"nobody serves {topic!r} on {self.prefix} (is the daemon running that service?)")
 
     # --- health / lifecycle ---------------------------------------------------------------

@@ -109,7 +109,7 @@ async def test_a_viewer_watches_but_cannot_command(certs):
                 viewer.publish("cmd/wheels", WheelCommand(stamp=1.0, dc_right=50.0, dc_left=50.0))
                 viewer.publish("pose", Pose(stamp=2.0, x=9.0, y=9.0, theta=0.0, frame_id="map"))
                 await asyncio.sleep(0.05)
-            with pytest.raises(BusError):  # denied: nobody answers this client
+            with pytest.raises(BusError, match="may this certificate.s role ask it"):  # denied: no answer
                 await viewer.query("goal", {"op": "set", "x": 1.0, "y": 1.0}, timeout=1.0)
             await settle()
         assert keyboard.received == 0 and wheels.received == 0

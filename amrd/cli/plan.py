@@ -7,7 +7,8 @@ Prints one JSON object: ``ok``, the map, start, goal, ``path_length_m``, ``plann
 ``expanded`` and ``points`` ([[x, y], ...] in the map frame); a refused request prints ``ok:
 false`` with ``reason`` and ``error`` and exits 1. ``--image`` writes the debug picture of the
 seed's Fig. 5.2: free white, obstacles black, unknown grey, the inflation dark grey, the cells the
-search touched green, the path red. Defaults come from the config (``--config``) or the built-in
+search touched green, the path red, the start (blue disc) and goal (magenta cross), a scale bar
+and a legend; cells are scaled up so the map is at least 800 px wide. Defaults come from the config (``--config``) or the built-in
 defaults; the options override them. Exit codes: 0 planned, 1 refused, 2 bad map or options.
 """
 
@@ -89,14 +90,14 @@ def run(args: argparse.Namespace) -> int:
         out.update(ok=False, reason=exc.reason, error=str(exc))
         print(json.dumps(out))
         if args.image:
-            write_debug_image(args.image, mf, planner, None)
+            write_debug_image(args.image, mf, planner, None, args.start, args.goal)
         return 1
     out.update(ok=True, path_length_m=round(res.length_m, 4), planning_time_s=round(res.planning_time_s, 6),
                expanded=res.expanded, goal_snapped=res.goal_snapped, start_snapped=res.start_snapped, clearance=res.clearance,
                points=[[round(float(x), 4), round(float(y), 4)] for x, y in res.points])
     if args.image:
         try:
-            write_debug_image(args.image, mf, planner, res)
+            write_debug_image(args.image, mf, planner, res, args.start, args.goal)
         except OSError as exc:
             return _fail(f"cannot write {args.image}: {exc.strerror or exc}")
         out["image"] = args.image
@@ -104,35 +105,91 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def debug_image(mf, planner, res):
-    """RGB array (top row first) of Fig. 5.2: the map, the inflation, the explored cells, the path."""
+# Fig. 5.2's colours, and the markers drawn over them
+COLOURS = {"free": (255, 255, 255), "unknown": (205, 205, 205), "inflated": (90, 90, 90), "obstacle": (0, 0, 0),
+           "explored": (0, 200, 0), "path": (230, 0, 0), "start": (0, 90, 255), "goal": (255, 0, 200)}
+MIN_IMAGE_WIDTH_PX = 800
+
+
+def _nice_length_m(max_m: float) -> float:
+    """The largest 1, 2 or 5 x 10^k metres not above ``max_m`` (a scale bar's length)."""
+    k = math.floor(math.log10(max_m))
+    for m in (5, 2, 1):
+        if m * 10 ** k <= max_m:
+            return float(m * 10 ** k)
+    return float(10 ** k)
+
+
+def debug_image(mf, planner, res, start=None, goal=None, *, min_width_px: int = MIN_IMAGE_WIDTH_PX):
+    """Fig. 5.2 as an RGB image: the map, the inflation, the explored cells, the path, the start
+    and goal markers, a scale bar and a legend below the map. Each cell is a k x k block, k the
+    smallest integer that makes the map at least ``min_width_px`` wide (1 for big maps)."""
     import numpy as np
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     from ..maps import map_to_image
     from ..planning import INFLATED, OBSTACLE, UNKNOWN
 
     cls = planner.classes[::-1]
     rgb = np.full(cls.shape + (3,), 255, dtype=np.uint8)
-    rgb[cls == UNKNOWN] = (205, 205, 205)
-    rgb[cls == INFLATED] = (90, 90, 90)
-    rgb[cls == OBSTACLE] = (0, 0, 0)
+    rgb[cls == UNKNOWN] = COLOURS["unknown"]
+    rgb[cls == INFLATED] = COLOURS["inflated"]
+    rgb[cls == OBSTACLE] = COLOURS["obstacle"]
     if res is not None and res.explored is not None:
-        rgb[res.explored[::-1]] = (0, 200, 0)
-    im = Image.fromarray(rgb, mode="RGB")
+        rgb[res.explored[::-1]] = COLOURS["explored"]
+    g = mf.grid
+    k = max(1, math.ceil(min_width_px / g.width))
+    rgb = np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)
+    map_h, map_w = rgb.shape[:2]
+    font = ImageFont.load_default(size=max(12, min(28, map_w // 60)))
+    line_h = int(font.size * 1.6)
+    legend = [("free", "free"), ("obstacle", "obstacle"), ("inflated", "inflation (robot radius)"), ("unknown", "unknown"),
+              ("explored", "explored by the search"), ("path", "path"), ("start", "start"), ("goal", "goal")]
+    per_row = 4
+    legend_h = line_h * math.ceil(len(legend) / per_row) + line_h // 2
+    im = Image.new("RGB", (map_w, map_h + legend_h), (255, 255, 255))
+    im.paste(Image.fromarray(rgb, mode="RGB"), (0, 0))
+    draw = ImageDraw.Draw(im)
+
+    def to_px(x: float, y: float) -> tuple[float, float]:
+        r, c = map_to_image(np.array([x]), np.array([y]), resolution=g.resolution, height=g.height, origin=g.origin)
+        return float(c[0]) * k, float(r[0]) * k  # map_to_image: fractional cells, centres at +0.5
+
+    width = max(2, k // 2, map_w // 400)
     if res is not None:
-        g = mf.grid
-        rows, cols = map_to_image(res.points[:, 0], res.points[:, 1], resolution=g.resolution, height=g.height, origin=g.origin)
-        draw = ImageDraw.Draw(im)
-        width = max(1, max(g.shape) // 400)
-        # map_to_image gives fractional pixels with centres at +0.5; PIL addresses pixel centres
-        draw.line([(float(c) - 0.5, float(r) - 0.5) for r, c in zip(rows, cols)], fill=(230, 0, 0), width=width)
+        draw.line([to_px(float(x), float(y)) for x, y in res.points], fill=COLOURS["path"], width=width, joint="curve")
+    radius = max(5, 3 * width)
+    if start is not None:
+        cx, cy = to_px(*start)
+        draw.ellipse([cx - radius, cy - radius, cx + radius, cy + radius], fill=COLOURS["start"], outline=(0, 0, 0))
+    if goal is not None:
+        cx, cy = to_px(*goal)
+        draw.line([cx - radius, cy - radius, cx + radius, cy + radius], fill=COLOURS["goal"], width=max(3, width))
+        draw.line([cx - radius, cy + radius, cx + radius, cy - radius], fill=COLOURS["goal"], width=max(3, width))
+    # scale bar, bottom left of the map, on a white box so that it reads over any cell
+    px_per_m = k / g.resolution
+    bar_m = _nice_length_m(0.25 * map_w / px_per_m)
+    bar_px = int(round(bar_m * px_per_m))
+    label = f"{bar_m:g} m"
+    x0, y1 = line_h // 2, map_h - line_h // 2
+    text_w = draw.textlength(label, font=font)
+    draw.rectangle([x0 - 4, y1 - line_h - 8, x0 + max(bar_px, text_w) + 4, y1 + 4], fill=(255, 255, 255), outline=(0, 0, 0))
+    draw.rectangle([x0, y1 - 6, x0 + bar_px, y1], fill=(0, 0, 0))
+    draw.text((x0, y1 - line_h - 4), label, fill=(0, 0, 0), font=font)
+    # legend below the map
+    cell_w = map_w // per_row
+    for i, (key, text) in enumerate(legend):
+        lx = (i % per_row) * cell_w + line_h // 2
+        ly = map_h + line_h // 4 + (i // per_row) * line_h
+        sw = line_h - 8
+        draw.rectangle([lx, ly + 2, lx + sw, ly + 2 + sw], fill=COLOURS[key], outline=(0, 0, 0))
+        draw.text((lx + sw + 6, ly + 2), text, fill=(0, 0, 0), font=font)
     return im
 
 
-def write_debug_image(path: str, mf, planner, res) -> None:
+def write_debug_image(path: str, mf, planner, res, start=None, goal=None) -> None:
     from amrd.fsutil import atomic_writer
 
     ext = path.rsplit(".", 1)[-1].lower() if "." in path else "png"
     with atomic_writer(path) as fh:
-        debug_image(mf, planner, res).save(fh, format={"jpg": "JPEG", "pgm": "PPM", "ppm": "PPM"}.get(ext, ext.upper()))
+        debug_image(mf, planner, res, start, goal).save(fh, format={"jpg": "JPEG", "pgm": "PPM", "ppm": "PPM"}.get(ext, ext.upper()))

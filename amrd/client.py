@@ -7,6 +7,9 @@
         async with RobotClient("tcp/127.0.0.1:7447", robot_id="amr1") as robot:
             print(await robot.status())
             goal = await robot.set_goal(4.0, 3.2)            # raises GoalRefused with the reason
+            done = await robot.navigate(4.0, 3.2)            # waits: the final NavStatus, or GoalFailed(reason)
+            async for fb in robot.feedback():                # NavFeedback of the active goal until it ends
+                print(fb.state, f"{fb.distance_left_m:.2f} m left")
             async for pose in robot.subscribe("pose"):
                 print(f"{pose.x:.2f} {pose.y:.2f} {pose.theta:.2f}")
 
@@ -17,8 +20,9 @@ fails), use ``RobotClientSync``: the same methods, blocking.
 
 The client opens a zenoh session in client mode connected to the daemon (the daemon is the hub;
 peers do not relay for each other). Errors are typed: ``NotConnected`` (nothing listens at the
-endpoint), ``BusTimeout`` (no reply in time), ``GoalRefused`` (the planner said no, with why),
-``RequestFailed`` (any other ``ok: false`` reply).
+endpoint), ``BusTimeout`` (no reply in time), ``GoalRefused`` (the navigator or planner said no,
+with why), ``GoalFailed`` (an accepted goal ended ``failed`` or ``cancelled``: ``reason`` is the
+navigator's word, e.g. ``blocked``), ``RequestFailed`` (any other ``ok: false`` reply).
 """
 
 from __future__ import annotations
@@ -28,15 +32,18 @@ import functools
 import math
 import threading
 import time
+from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, AsyncIterator, Iterator
+from typing import Any
 
 from .bus import (DEFAULT_ENDPOINT, PUBLISHER_TOKEN, SERVER_TOKEN, Bus, BusClosed, BusError, BusTimeout, NotConnected,
                   Subscription)
 from .messages import KeyboardCommand, Message, Pose
+from .messages.types import NavFeedback, NavStatus
 from .validation import as_finite
 
-__all__ = ["RobotClient", "RobotClientSync", "TopicInfo", "BusError", "BusTimeout", "NotConnected", "GoalRefused", "RequestFailed", "DEFAULT_ENDPOINT"]
+__all__ = ["RobotClient", "RobotClientSync", "TopicInfo", "BusError", "BusTimeout", "NotConnected", "GoalRefused", "GoalFailed",
+           "RequestFailed", "DEFAULT_ENDPOINT"]
 
 
 class RequestFailed(BusError):
@@ -46,6 +53,19 @@ class RequestFailed(BusError):
         self.topic = topic
         self.reply = reply
         super().__init__(f"{topic}: {reply.get('error') or 'refused without a reason'}")
+
+
+class GoalFailed(BusError):
+    """An accepted goal ended ``failed`` or ``cancelled``; ``reason`` is the navigator's word
+    (``blocked``, ``no_path``, ``pose_lost``, ``preempted``, ...), ``status`` the final NavStatus."""
+
+    def __init__(self, status: NavStatus) -> None:
+        self.status = status
+        self.goal_id = status.goal_id
+        self.state = status.state
+        self.reason = status.reason or status.state
+        detail = f": {status.detail}" if status.detail and status.detail != self.reason else ""
+        super().__init__(f"goal {status.goal_id} {status.state}: {self.reason}{detail}")
 
 
 class GoalRefused(RequestFailed):
@@ -125,7 +145,80 @@ class RobotClient:
         req: dict[str, Any] = {"op": "set", "x": _finite("x", x), "y": _finite("y", y)}
         if theta is not None:
             req["theta"] = _finite("theta", theta)
-        return await self.request("goal", req, timeout, GoalRefused)
+        # the reply comes once the first path is planned: allow for a busy planner
+        return await self.request("goal", req, timeout or max(self.timeout, 10.0), GoalRefused)
+
+    async def navigate(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None,
+                       on_feedback: Callable[[NavFeedback], None] | None = None) -> NavStatus:
+        """Send a goal and wait until it ends: the final ``NavStatus`` (state ``succeeded``), or
+        ``GoalFailed`` (failed / cancelled, with the reason), ``GoalRefused`` (never accepted),
+        ``BusTimeout`` after ``timeout`` s (the goal keeps going: cancel it if that is wanted).
+        ``on_feedback`` gets every ``NavFeedback`` of the goal meanwhile."""
+        status_sub = self.bus.subscribe("nav/status", NavStatus, maxsize=256)
+        feedback_sub = self.bus.subscribe("nav/feedback", NavFeedback, maxsize=16) if on_feedback is not None else None
+        try:
+            reply = await self.set_goal(x, y, theta)
+            goal_id = int(reply["goal_id"])
+            try:
+                async with asyncio.timeout(timeout):
+                    final = await self._until_final(goal_id, status_sub, feedback_sub, on_feedback)
+            except TimeoutError:
+                raise BusTimeout(f"goal {goal_id} did not end within {timeout:g} s") from None
+        finally:
+            status_sub.close()
+            if feedback_sub is not None:
+                feedback_sub.close()
+        if final.state != "succeeded":
+            raise GoalFailed(final)
+        return final
+
+    async def _until_final(self, goal_id: int, status_sub: Subscription[NavStatus], feedback_sub, on_feedback) -> NavStatus:
+        last_heard = time.monotonic()
+        while True:
+            if feedback_sub is not None and on_feedback is not None:
+                while feedback_sub.pending():
+                    fb = await feedback_sub.get()
+                    if fb.goal_id == goal_id:
+                        on_feedback(fb)
+            try:
+                st = await status_sub.get(timeout=0.25)
+            except TimeoutError:
+                st = None
+            except BusClosed:
+                raise BusError("the client was closed while waiting for the goal") from None
+            if st is not None:
+                last_heard = time.monotonic()
+                if st.goal_id == goal_id and st.final:
+                    return st
+                continue
+            if time.monotonic() - last_heard > 5.0:
+                # nothing on nav/status for a while (a lost sample, a reconnect): ask
+                last_heard = time.monotonic()
+                s = await self.goal_status()
+                if s.get("goal_id") == goal_id and s.get("state") in NavStatus.FINAL:
+                    return NavStatus(stamp=0.0, goal_id=goal_id, state=s["state"], reason=str(s.get("reason") or ""),
+                                     detail=str(s.get("detail") or ""), elapsed_s=float(s.get("elapsed_s") or 0.0),
+                                     replans=int(s.get("replans") or 0), distance_left_m=float(s.get("distance_left_m") or 0.0))
+                if s.get("goal_id") not in (None, goal_id) and s.get("goal_id", 0) > goal_id:
+                    return NavStatus(stamp=0.0, goal_id=goal_id, state="cancelled", reason="preempted",
+                                     detail=f"goal {s.get('goal_id')} replaced it")
+
+    async def feedback(self, goal_id: int | None = None) -> AsyncIterator[NavFeedback]:
+        """``NavFeedback`` of ``goal_id`` (default: whichever goal is active) until it ends."""
+        sub = self.bus.subscribe("nav/feedback", NavFeedback, maxsize=16)
+        try:
+            while True:
+                try:
+                    fb = await sub.get()
+                except BusClosed:
+                    return
+                if goal_id is not None and fb.goal_id != goal_id:
+                    continue
+                yield fb
+                if fb.state in NavStatus.FINAL:
+                    return
+        finally:
+            sub.close()
 
     async def cancel_goal(self, *, timeout: float | None = None) -> dict[str, Any]:
         return await self.request("goal", {"op": "cancel"}, timeout, GoalRefused)

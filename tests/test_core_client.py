@@ -178,7 +178,7 @@ async def test_amrctl_commands_exit_codes_and_messages(robot, endpoint, capsys):
         return build_parser().parse_args(["--connect", endpoint, "--retries", "0", "--timeout", "0.5", *a])
 
     await asyncio.sleep(0.1)
-    assert await run_command(args("goal", "1", "2", "0.5")) == 0
+    assert await run_command(args("goal", "1", "2", "0.5", "--no-wait")) == 0
     assert json.loads(capsys.readouterr().out) == {"ok": True, "goal_id": 1}
     assert await run_command(args("goal", "12", "0")) == 1
     assert capsys.readouterr().err.strip() == "amrctl: goal refused: goal (12.0, 0.0) is outside the map"

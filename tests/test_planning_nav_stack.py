@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+import pytest
 
 from amrd.clock import Clock
 from amrd.maps import OccupancyGrid, load_map, save_map
@@ -265,6 +266,23 @@ async def test_no_way_round_fails_blocked_with_the_robot_stopped():
         assert s.robot["y"] < LEFT_PASSAGE[1] - 0.3
 
 
+async def test_a_goal_sent_while_the_way_is_closed_waits_blocked():
+    async with nav_stack({"navigator": {"blocked_timeout_s": 3.0}}) as s:
+        s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]
+        await asyncio.sleep(0.3)
+        r = await s.goal(3.8, 2.8)
+        assert r["ok"] and r["state"] == "blocked", r  # a way on the map: taken, and waiting
+        gid = r["goal_id"]
+        st = await s.until(gid, ("blocked",), timeout=5)
+        assert st.reason == "no_path"
+        s.boxes.remove(RIGHT_PASSAGE)  # the right way opens before the timeout
+        end = await s.until(gid, ("succeeded", "failed"), timeout=90)
+        assert end.state == "succeeded", (end, s.states(gid))
+        path = np.asarray(s.robot["path"])
+        band = path[(path[:, 1] > 1.3) & (path[:, 1] < 1.6)]
+        assert len(band) and band[:, 0].min() > 2.7
+
+
 async def test_cancel_while_blocked():
     async with nav_stack({"navigator": {"blocked_timeout_s": 60.0}}) as s:
         r = await s.goal(3.8, 2.8)
@@ -317,3 +335,43 @@ async def test_pose_lost_fails_the_goal():
         end = await s.until(gid, ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "pose_lost" and "untrusted" in end.detail, end
         assert s.stopped()
+
+
+async def test_client_navigate_feedback_and_amrctl_goal(capsys):
+    from amrd.cli.amrctl import build_parser, run_command
+    from amrd.client import GoalFailed, GoalRefused, RobotClient
+
+    async with nav_stack() as s:
+        endpoint = s.config.bus.listen[0]
+        async with RobotClient(endpoint, timeout=5.0) as robot:
+            seen = []
+            done = await robot.navigate(1.0, 0.5, on_feedback=seen.append, timeout=60)
+            assert done.state == "succeeded" and done.elapsed_s > 0
+            assert seen and all(f.goal_id == done.goal_id for f in seen)
+            with pytest.raises(GoalRefused, match="outside the map"):
+                await robot.navigate(40.0, 0.0)
+            # the feedback iterator of a goal that gets blocked for good ends with it
+            task = asyncio.ensure_future(robot.navigate(3.8, 2.8, timeout=60))
+            await s.until_robot(lambda rb: rb["y"] > 0.8)
+            s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]
+            states = [fb.state async for fb in robot.feedback()]
+            assert states[-1] == "failed" and "blocked" in states
+            with pytest.raises(GoalFailed) as ei:
+                await task
+            assert ei.value.reason == "blocked" and ei.value.state == "failed" and "no way round" in str(ei.value)
+        s.boxes.clear()
+
+        def args(*a):
+            return build_parser().parse_args(["--connect", endpoint, "--retries", "0", "--timeout", "5", *a])
+
+        capsys.readouterr()
+        assert await run_command(args("goal", "1.0", "0.5", "--progress", "0.5")) == 0
+        out = capsys.readouterr().out.splitlines()
+        assert out[-1].startswith("goal ") and "succeeded after" in out[-1]
+        assert any("driving" in line and "m left" in line for line in out[:-1]), out
+        assert await run_command(args("goal", "2.1", "1.55")) == 1
+        assert "goal refused: goal (2.100, 1.550) is inside an obstacle" in capsys.readouterr().err
+        s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]
+        assert await run_command(args("goal", "3.8", "2.8")) == 1
+        err = capsys.readouterr().err
+        assert "failed: blocked" in err, err

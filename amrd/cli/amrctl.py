@@ -3,7 +3,8 @@
     amrctl [--connect ENDPOINT] [--robot ID] status
     amrctl tap KEYEXPR [--count N] [--duration S]   one line per message, decoded, with rates
     amrctl topics [--window S]       key, type, rate, publishers      amrctl call SERVICE [JSON]
-    amrctl goal X Y [THETA]          amrctl cancel          amrctl pose
+    amrctl goal X Y [THETA] [--no-wait]   follows the goal: progress lines, exit 0 succeeded, 1 + reason
+    amrctl cancel          amrctl pose
     amrctl pose set X Y THETA [--std XY THETA]                        amrctl localize --global
     amrctl map save NAME | load NAME | list                           amrctl teleop
     amrctl --print-completion bash|zsh|tcsh                           (shell completion, shtab)
@@ -29,7 +30,7 @@ import numpy as np
 import shtab
 
 from amrd.bus import DEFAULT_ENDPOINT, BusError, BusTimeout, NotConnected
-from amrd.client import GoalRefused, RequestFailed, RobotClient
+from amrd.client import GoalFailed, GoalRefused, RequestFailed, RobotClient
 from amrd.messages import DecodeError, Message, decode_any
 
 # --- tap formatting ----------------------------------------------------------------------
@@ -192,8 +193,33 @@ async def cmd_status(client: RobotClient, args: argparse.Namespace) -> int:
 
 
 async def cmd_goal(client: RobotClient, args: argparse.Namespace) -> int:
-    reply = await client.set_goal(args.x, args.y, args.theta)
-    print(json.dumps(reply, default=str))
+    """Send the goal and follow it: a progress line on each state change and every
+    ``--progress`` s, exit 0 when it succeeded, 1 with the reason otherwise. ``--no-wait``: print
+    the navigator's reply and return at once."""
+    if args.no_wait:
+        reply = await client.set_goal(args.x, args.y, args.theta)
+        print(json.dumps(reply, default=str))
+        return 0
+    last = {"state": "", "t": -math.inf}
+
+    def progress(fb) -> None:
+        now = time.monotonic()
+        if fb.state == last["state"] and now - last["t"] < args.progress:
+            return
+        last["state"], last["t"] = fb.state, now
+        extra = f", replans {fb.replans}" if fb.replans else ""
+        extra += f", blocked {fb.blocked_s:.1f} s" if fb.blocked_s > 0 else ""
+        print(f"goal {fb.goal_id}: {fb.state:<10} {fb.distance_left_m:6.2f} m left  {fb.elapsed_s:6.1f} s{extra}", flush=True)
+
+    try:
+        done = await client.navigate(args.x, args.y, args.theta, timeout=args.wait_timeout, on_feedback=progress)
+    except GoalFailed as exc:
+        print(f"amrctl: {exc}", file=sys.stderr)
+        return 1
+    except BusTimeout as exc:
+        print(f"amrctl: {exc} (still running: amrctl cancel stops it)", file=sys.stderr)
+        return 1
+    print(f"goal {done.goal_id}: succeeded after {done.elapsed_s:.1f} s" + (f" ({done.replans} replans)" if done.replans else ""))
     return 0
 
 
@@ -428,10 +454,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--count", "-n", type=int, default=None, help="exit after N messages (exit 1 if fewer arrive)")
     s.add_argument("--duration", "-t", type=float, default=None, help="exit after S seconds")
     s.add_argument("--json", action="store_true", help="one JSON object per line: topic, rate_hz, schema, fields")
-    s = sub.add_parser("goal", help="send a goal X Y [THETA] in the map frame (m, m, rad)")
+    s = sub.add_parser("goal", help="drive to X Y [THETA] in the map frame (m, m, rad), following the progress; "
+                                    "exit 0 on success, 1 with the reason")
     s.add_argument("x", type=float)
     s.add_argument("y", type=float)
     s.add_argument("theta", type=float, nargs="?", default=None)
+    s.add_argument("--no-wait", action="store_true", help="print the navigator's reply and return at once")
+    s.add_argument("--progress", type=float, default=2.0, metavar="S", help="a progress line at least every S s (default 2)")
+    s.add_argument("--wait-timeout", type=float, default=None, metavar="S",
+                   help="give up waiting after S s (exit 1; the goal keeps going)")
     sub.add_parser("cancel", help="cancel the current goal")
     s = sub.add_parser("pose", help="print the current pose in the map frame; 'pose set X Y THETA' tells AMCL where the robot is")
     ps = s.add_subparsers(dest="pose_action", metavar="ACTION")

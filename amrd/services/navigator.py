@@ -14,7 +14,9 @@ Queryable ``goal`` (the request shapes the planner served before):
   "error"}`` (``bad_request``, ``not_a_number``, ``no_pose``, ``stale_pose``, ``no_planner``, or
   the planner's reason: ``no_map``, ``outside_map``, ``goal_blocked``, ``no_path``, ...). A goal
   refused after ``accepted`` ends ``failed`` with that reason; the goal that was active before
-  stays active. A new accepted goal ends the previous one ``cancelled`` (reason ``preempted``).
+  stays active. A goal with a way on the static map but none round what the obstacle layer
+  holds now is taken and starts ``blocked`` (it waits for the way to open like a goal blocked on
+  the way; reply state ``blocked``). A new accepted goal ends the previous one ``cancelled`` (reason ``preempted``).
 * ``{"op": "cancel"}``: the active goal ends ``cancelled``; the robot stops.
 * ``{"op": "status"}``: the active (or last) goal's state, reason, distance left, time elapsed,
   replans, blocked time.
@@ -268,10 +270,12 @@ class NavigatorService(Service):
                             lookahead_m=self.config.navigator.blocked_lookahead_m, robot_xy=(pose.x, pose.y))
 
     # --- planning ------------------------------------------------------------------------------
-    async def _plan(self, g: Goal, start_xy: tuple[float, float]) -> dict[str, Any]:
+    async def _plan(self, g: Goal, start_xy: tuple[float, float], *, use_obstacles: bool | None = None) -> dict[str, Any]:
         """The planner's reply (``ok: false`` with a reason when it refused or could not be asked)."""
+        if use_obstacles is None:
+            use_obstacles = self.config.navigator.plan_with_obstacles
         req = {"start": [float(start_xy[0]), float(start_xy[1])], "goal": [g.x, g.y],
-               "use_obstacles": bool(self.config.navigator.plan_with_obstacles), "goal_id": g.goal_id}
+               "use_obstacles": bool(use_obstacles), "goal_id": g.goal_id}
         for _attempt in range(5):
             try:
                 reply = await self.bus.query("plan", req, timeout=self.config.navigator.plan_timeout_s)
@@ -321,6 +325,13 @@ class NavigatorService(Service):
         self._transition(g, "accepted")
         self._transition(g, "planning")
         reply = await self._plan(g, (pose.x, pose.y))
+        held_by = None
+        if not reply.get("ok") and reply["reason"] in _WAITABLE and self.config.navigator.plan_with_obstacles:
+            # no way round what the LiDAR sees now, but a way on the map: the goal is taken and
+            # waits (blocked) for the way to open, as a goal blocked on the way would
+            static = await self._plan(g, (pose.x, pose.y), use_obstacles=False)
+            if static.get("ok"):
+                held_by, reply = reply, static
         if not reply.get("ok"):
             self._transition(g, "failed", reply["reason"], reply["error"])
             return _refuse(reply["reason"], reply["error"])
@@ -328,8 +339,19 @@ class NavigatorService(Service):
         if previous is not None and not previous.final:
             self._end(previous, "cancelled", "preempted", f"preempted by goal {g.goal_id}")
         self.goal = g
-        self._drive(g, np.asarray(reply["points"], dtype=np.float64))
-        self._transition(g, "driving")
+        if held_by is None:
+            self._drive(g, np.asarray(reply["points"], dtype=np.float64))
+            self._transition(g, "driving")
+        else:
+            now = self.clock.now()
+            g.path = np.asarray(reply["points"], dtype=np.float64)  # held: checked for the way to open
+            g.path_length_m = float(reply["path_length_m"])
+            g.blocked_since = g.no_path_since = now
+            g.next_retry = now + self.config.navigator.retry_period_s
+            g.blocked_events += 1
+            self.health.inc("blocked_events")
+            self._withdraw_path(g)
+            self._transition(g, "blocked", "no_path", held_by["error"])
         self._publish_feedback(g)
         self.log.info("goal_accepted", goal_id=g.goal_id, x=x, y=y, length_m=round(float(reply["path_length_m"]), 3),
                       planning_time_s=round(float(reply["planning_time_s"]), 4), obstacles=reply.get("used_obstacles"))

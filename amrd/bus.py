@@ -337,7 +337,7 @@ class Subscription(Generic[M]):
             pass  # the loop is closed: the process is shutting down
         except Exception as exc:  # zenoh prints and swallows callback errors: count them instead
             self.bus._callback_errors += 1
-            _log.error("subscriber callback failed", topic=self.topic, error=f"{type(exc).__name__}: {exc}")
+            _log.error("bus_callback_failed", topic=self.topic, error=f"{type(exc).__name__}: {exc}")
 
     def _count_error(self, topic: str, stats: _TopicStats, text: str) -> None:
         with self._lock:
@@ -350,7 +350,7 @@ class Subscription(Generic[M]):
             if log_it:
                 stats._last_log = now
         if log_it:
-            _log.warning("malformed payload dropped", topic=topic, owner=self.owner, error=text, decode_errors=stats.decode_errors)
+            _log.warning("bus_payload_dropped", topic=topic, owner=self.owner, error=text, decode_errors=stats.decode_errors)
 
     def _on_drop(self) -> None:
         # Zenoh dropped the subscriber (undeclared or the session closed): end the iterator.
@@ -541,7 +541,7 @@ class Queryable:
                     raise
                 except Exception as exc:
                     self.handler_errors += 1
-                    _log.exception("query handler failed", topic=self.topic, owner=self.owner)
+                    _log.exception("bus_query_handler_failed", topic=self.topic, owner=self.owner)
                     reply = {"ok": False, "error": f"{self.topic}: internal error: {type(exc).__name__}: {exc}"}
             self.served += 1
         except asyncio.CancelledError:
@@ -557,7 +557,7 @@ class Queryable:
                     data = pack_request({"ok": False, "error": f"{self.topic}: reply not serialisable: {exc}"})
                 query.reply(self._reply_key(query), data)
             except Exception as exc:
-                _log.warning("cannot send reply", topic=self.topic, error=str(exc))
+                _log.warning("bus_reply_failed", topic=self.topic, error=str(exc))
             finally:
                 query.drop()
 
@@ -924,7 +924,7 @@ class Bus:
         try:
             self._session.close()
         except Exception as exc:  # pragma: no cover - closing must never mask the original error
-            _log.warning("closing the zenoh session failed", error=str(exc))
+            _log.warning("bus_close_failed", error=str(exc))
 
 
 class BusScope:

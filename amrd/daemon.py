@@ -115,7 +115,7 @@ class Daemon:
             self.notifier.status("starting")
             if self.bus is None:
                 self.bus = Bus(self.config)  # raises EndpointInUse / NotConnected
-            _log.info("bus open", mode=self.bus.mode, listen=self.bus.listen, connect=self.bus.connect, prefix=self.bus.prefix)
+            _log.info("bus_open", mode=self.bus.mode, listen=self.bus.listen, connect=self.bus.connect, prefix=self.bus.prefix)
             self._status_q = self.bus.declare_queryable("status", self._handle_status, owner=DAEMON_HEALTH_NAME)
             loop = asyncio.get_running_loop()
             self._watchdog_task = loop.create_task(self.notifier.run_watchdog(), name="sd-watchdog")
@@ -139,7 +139,7 @@ class Daemon:
                 (_log.info if ok else _log.error)("service started" if ok else "service did not start",
                                                   service=name, state=runner.state)
             if self._stop_event.is_set():  # SIGTERM while starting: no READY=1, stop() follows
-                _log.info("start interrupted by a stop request", started=list(self.runners))
+                _log.info("daemon_start_interrupted", started=list(self.runners))
                 return
             if self.state == "starting":
                 self.state = "running"
@@ -148,7 +148,7 @@ class Daemon:
             # unless a critical service is not running yet (then READY=1 waits for it).
             self._ready_if_critical_run()
             self._publish_health()
-            _log.info("daemon started", services=list(self.runners), not_running=failed, robot_id=self.config.robot_id,
+            _log.info("daemon_started", services=list(self.runners), not_running=failed, robot_id=self.config.robot_id,
                       ready=self._ready_sent, waiting_for=self._critical_not_running())
 
     async def wait(self) -> None:
@@ -157,9 +157,9 @@ class Daemon:
     def request_stop(self, reason: str = "") -> None:
         if not self._stop_event.is_set():
             self.stop_reason = reason or "requested"
-            _log.info("stop requested", reason=self.stop_reason)
+            _log.info("daemon_stop_requested", reason=self.stop_reason)
         else:
-            _log.warning("already stopping", reason=reason,
+            _log.warning("daemon_already_stopping", reason=reason,
                          note=f"each service gets supervisor.stop_timeout_s = {self.config.supervisor.stop_timeout_s:g} s")
         self._stop_event.set()
 
@@ -174,7 +174,7 @@ class Daemon:
         self._stop_event.set()
         self.state = "stopping"
         self.notifier.stopping(status=f"stopping: {self.stop_reason or 'requested'}")
-        _log.info("stopping services", order=list(reversed(self.runners)))
+        _log.info("daemon_stopping", order=list(reversed(self.runners)))
         try:
             for name in reversed(list(self.runners)):
                 runner = self.runners[name]
@@ -182,8 +182,8 @@ class Daemon:
                 try:
                     await runner.stop()
                 except Exception:  # one service's failure to stop must not keep the others running
-                    _log.exception("stopping a service failed", service=name)
-                _log.info("service stopped", service=name, state=runner.state, took_s=round(time.monotonic() - t0, 3))
+                    _log.exception("service_stop_failed", service=name)
+                _log.info("service_stopped", service=name, state=runner.state, took_s=round(time.monotonic() - t0, 3))
             for t in self._tasks + list(self._safe_tasks):
                 t.cancel()
             await asyncio.gather(*self._tasks, *self._safe_tasks, return_exceptions=True)
@@ -202,7 +202,7 @@ class Daemon:
                     self.bus.close()
             self.state = "stopped"
             self.notifier.close()
-        _log.info("daemon stopped", reason=self.stop_reason)
+        _log.info("daemon_stopped", reason=self.stop_reason)
 
     def service(self, name: str) -> Service:
         runner = self.runners.get(name)
@@ -247,7 +247,7 @@ class Daemon:
             cls = load_service_class(name)
             factory: Any = cls
         except Exception as exc:  # the import error is reported as the service's crash
-            _log.error("cannot load service", service=name, error=f"{type(exc).__name__}: {exc}")
+            _log.error("service_load_failed", service=name, error=f"{type(exc).__name__}: {exc}")
             err = exc
 
             def factory(c: ServiceContext, _err: BaseException = err) -> Service:
@@ -294,14 +294,14 @@ class Daemon:
             return
         self._ready_sent = True
         self.notifier.ready(status=summary)
-        _log.info("daemon ready", robot_id=self.config.robot_id)
+        _log.info("daemon_ready", robot_id=self.config.robot_id)
 
     async def _enter_safe_state(self, runner: ServiceRunner) -> None:
         name = runner.name
         self.failed_critical.append(name)
         self.state = "degraded"
         reason = f"critical service {name} failed: {runner.last_error or 'no error recorded'}"
-        _log.error("safe state: stopping the motors", reason=reason)
+        _log.error("safe_state_motors_stopped", reason=reason)
         how = await self._stop_motors(name, reason)
         self.motor_stop = how
         if self.config.systemd.stop_watchdog_on_critical_failure and self._watchdog_task is not None:
@@ -310,7 +310,7 @@ class Daemon:
         self._last_summary = summary
         self.notifier.status(summary)
         self._publish_health()
-        _log.error("safe state", reason=reason, motors=how,
+        _log.error("safe_state", reason=reason, motors=how,
                    watchdog="stopped" if self.config.systemd.stop_watchdog_on_critical_failure else "fed")
 
     async def _stop_motors(self, failed: str, reason: str) -> str:
@@ -324,14 +324,14 @@ class Daemon:
                     engage(reason)
                     return "arbiter stop engaged"
                 except Exception as exc:
-                    _log.error("the arbiter's engage_stop failed", error=f"{type(exc).__name__}: {exc}")
+                    _log.error("safe_state_engage_failed", error=f"{type(exc).__name__}: {exc}")
             try:
                 reply = await self.bus.query("cmd/stop", {"op": "engage", "reason": reason}, timeout=1.0)
                 if reply.get("ok"):
                     return "arbiter stop engaged"
-                _log.error("the arbiter refused the stop", reply=reply)
+                _log.error("safe_state_stop_refused", reply=reply)
             except BusError as exc:
-                _log.error("cannot engage the arbiter's stop", error=str(exc))
+                _log.error("safe_state_stop_failed", error=str(exc))
         writer = self.runners.get("i2c_writer")
         if writer is not None and failed != "i2c_writer" and writer.state in ("running", "degraded", "restarting", "starting"):
             await writer.stop()  # its stop() writes zero duty cycles and clears the enables
@@ -349,7 +349,7 @@ class Daemon:
             try:
                 self.bus.publish(f"health/{name}", runner.health_message(stamp))
             except Exception as exc:  # a bad counter value must not stop health for the others
-                _log.warning("cannot publish health", service=name, error=f"{type(exc).__name__}: {exc}")
+                _log.warning("health_publish_failed", service=name, error=f"{type(exc).__name__}: {exc}")
         d = self.daemon_health()
         self.bus.publish(f"health/{DAEMON_HEALTH_NAME}", Health(stamp=stamp, service=DAEMON_HEALTH_NAME, state=d["state"],
                                                               restarts=0, last_error=d["last_error"], counters=d["counters"]))
@@ -379,7 +379,7 @@ class Daemon:
                         self._last_summary = summary
                         self.notifier.status(summary)
             except Exception as exc:
-                _log.warning("health publication failed", error=f"{type(exc).__name__}: {exc}")
+                _log.warning("health_publish_failed", error=f"{type(exc).__name__}: {exc}")
 
     async def _handle_status(self, request: dict[str, Any]) -> dict[str, Any]:
         unknown = set(request) - {"service"}
@@ -414,7 +414,7 @@ async def run_daemon(config: AmrdConfig, *, clock: Clock | None = None, extras: 
         try:
             await daemon.start()
         except BusError as exc:
-            _log.error("cannot start the daemon", error=str(exc))
+            _log.error("daemon_start_failed", error=str(exc))
             return 1
         await daemon.wait()
         return 0

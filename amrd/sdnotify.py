@@ -39,7 +39,7 @@ class SdNotifier:
         env = os.environ if env is None else env
         name = env.get("NOTIFY_SOCKET", "") if enabled else ""
         if name and not (name.startswith("/") or name.startswith("@")):
-            _log.warning("NOTIFY_SOCKET is neither a path nor an abstract '@' name: ignored", notify_socket=name)
+            _log.warning("sdnotify_bad_socket", notify_socket=name)
             name = ""
         self.socket_name = name
         self._address = _socket_address(name) if name else None
@@ -59,7 +59,7 @@ class SdNotifier:
         try:
             value = int(usec)
         except ValueError:
-            _log.warning("WATCHDOG_USEC is not an integer: watchdog off", watchdog_usec=usec)
+            _log.warning("sdnotify_bad_watchdog_usec", watchdog_usec=usec)
             return None
         if value <= 0:
             return None
@@ -86,7 +86,7 @@ class SdNotifier:
             self._sock.sendto(data, self._address)
         except OSError as exc:
             if not self._failed:
-                _log.warning("cannot notify systemd", notify_socket=self.socket_name, error=str(exc))
+                _log.warning("sdnotify_failed", notify_socket=self.socket_name, error=str(exc))
                 self._failed = True
             return False
         self._failed = False

@@ -101,7 +101,7 @@ class ServiceRunner:
         # Cancelling run plus stop() each get stop_timeout_s; beyond that the task is abandoned.
         done, _ = await asyncio.wait({self._task}, timeout=2 * self.cfg.stop_timeout_s + 1.0)
         if not done:
-            self.log.error("service did not stop in time: abandoned", timeout_s=2 * self.cfg.stop_timeout_s + 1.0)
+            self.log.error("service_stop_abandoned", timeout_s=2 * self.cfg.stop_timeout_s + 1.0)
             self._task.cancel()
             self._set_state("stopped")
         self.scope.close()
@@ -136,14 +136,14 @@ class ServiceRunner:
     def _set_state(self, state: str) -> None:
         changed = state != self.state
         if changed:
-            self.log.info("service state", state=state, previous=self.state, restarts=self.restarts)
+            self.log.info("service_state", state=state, previous=self.state, restarts=self.restarts)
         self.state = state
         self.ctx.health.state = state
         if changed and self.on_state is not None:
             try:
                 self.on_state(self)
             except Exception as exc:  # observers must not break supervision
-                self.log.warning("state observer failed", error=f"{type(exc).__name__}: {exc}")
+                self.log.warning("service_state_observer_failed", error=f"{type(exc).__name__}: {exc}")
 
     async def _step(self, coro: Coroutine[Any, Any, Any], timeout: float | None, what: str) -> Any:
         """Run one lifecycle step as its own task so stop() (or a timeout) can interrupt it."""
@@ -158,9 +158,9 @@ class ServiceRunner:
         task.cancel()
         await asyncio.wait({task}, timeout=self.cfg.stop_timeout_s)
         if not task.done():
-            self.log.error("service ignores cancellation", step=what, timeout_s=self.cfg.stop_timeout_s)
+            self.log.error("service_ignores_cancellation", step=what, timeout_s=self.cfg.stop_timeout_s)
         elif not task.cancelled() and task.exception() is not None and self._stop.done():
-            self.log.warning("service raised while being cancelled", step=what, error=repr(task.exception()))
+            self.log.warning("service_cancel_raised", step=what, error=repr(task.exception()))
         if self._stop.done():
             raise _StopRequested
         raise TimeoutError(f"{what} did not finish within {timeout:g} s")
@@ -171,10 +171,10 @@ class ServiceRunner:
             done, _ = await asyncio.wait({task}, timeout=self.cfg.stop_timeout_s)
             if not done:
                 task.cancel()
-                self.log.error("stop() timed out", timeout_s=self.cfg.stop_timeout_s)
+                self.log.error("service_stop_timeout", timeout_s=self.cfg.stop_timeout_s)
             elif not task.cancelled() and task.exception() is not None:
                 exc = task.exception()
-                self.log.error("stop() failed", error=f"{type(exc).__name__}: {exc}",
+                self.log.error("service_stop_failed", error=f"{type(exc).__name__}: {exc}",
                                traceback="".join(traceback.format_exception(exc)))
         # Whatever the instance declared goes, so the next instance can declare it again.
         self.scope.close()
@@ -188,7 +188,7 @@ class ServiceRunner:
             self._crash_times.popleft()
         self.last_error = f"{where}: {type(exc).__name__}: {exc}"
         self.last_error_time = time.time()
-        self.log.error("service crashed", where=where, error=f"{type(exc).__name__}: {exc}",
+        self.log.error("service_crashed", where=where, error=f"{type(exc).__name__}: {exc}",
                        exc_info=exc, crashes_in_window=len(self._crash_times), restarts=self.restarts)
         return len(self._crash_times) <= self.cfg.max_restarts
 
@@ -215,7 +215,7 @@ class ServiceRunner:
                     self._first_attempt.set()
                     where = "run()"
                     await self._step(inst.run(), None, where)
-                    self.log.info("service finished its run()")
+                    self.log.info("service_finished")
                     await self._stop_instance(inst)
                     self._set_state("stopped")
                     return
@@ -229,13 +229,13 @@ class ServiceRunner:
                     self.started_at = None
                     if not may_restart:
                         self._set_state("failed")
-                        self.log.error("service failed: too many crashes", crashes=len(self._crash_times),
+                        self.log.error("service_failed", crashes=len(self._crash_times),
                                        window_s=self.cfg.window_s, max_restarts=self.cfg.max_restarts)
                         return
                     delay = self._backoff_s()
                     self._set_state("restarting")
                     self._first_attempt.set()
-                    self.log.info("restarting service", delay_s=round(delay, 3))
+                    self.log.info("service_restarting", delay_s=round(delay, 3))
                     done, _ = await asyncio.wait({self._stop}, timeout=delay)
                     if done:
                         self._set_state("stopped")

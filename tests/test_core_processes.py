@@ -90,8 +90,8 @@ def test_daemon_and_amrctl_status_tap_and_sigterm(tmp_path, endpoint):
         assert proc.wait(timeout=10) == 0
     events = log_events(log)
     names = [e["event"] for e in events]
-    assert "daemon ready" in names and names[-1] == "daemon stopped"
-    crash = next(e for e in events if e["event"] == "service crashed")
+    assert "daemon_ready" in names and names[-1] == "daemon_stopped"
+    crash = next(e for e in events if e["event"] == "service_crashed")
     assert "Traceback" in crash["exception"] and "CrashyCrash" in crash["exception"]
 
 

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     # zenoh's own (Rust) log on stderr only when asked: RUST_LOG=zenoh=info amrd run ...
     zenoh.try_init_log_from_env()
     log = get_logger("amrd.run")
-    log.info("amrd starting", config=args.config, robot_id=config.robot_id, services=config.services)
+    log.info("amrd_starting", config=args.config, robot_id=config.robot_id, services=config.services)
     from amrd.daemon import run_daemon  # after logging: imports the service modules lazily
 
     if args.recorded_clock:

@@ -43,7 +43,7 @@ class SimWorldService(Service):
         self.health.set("time_scale", self.clock.scale)
         self.health.set("lidar_port", world.lidar.path)
         self.health.set("uart_port", world.mcu.uart_path)
-        self.log.info("sim_world started", map=world.map_file.yaml_path, lidar=world.lidar.path,
+        self.log.info("sim_world_started", map=world.map_file.yaml_path, lidar=world.lidar.path,
                       uart=world.mcu.uart_path, start=world.state.pose, time_scale=self.clock.scale)
 
     async def _physics_loop(self) -> None:

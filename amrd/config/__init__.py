@@ -107,9 +107,11 @@ def config_from_dict(data: Any, source: str = "<config>") -> AmrdConfig:
 
 
 def load_config(path: str | os.PathLike[str]) -> AmrdConfig:
+    from ..paths import resolve_data_path
+
     source = os.fspath(path)
-    try:
-        with open(source, encoding="utf-8") as fh:
+    try:  # a shipped config (etc/amrd.yaml) is found from any directory; errors name what was given
+        with open(resolve_data_path(source), encoding="utf-8") as fh:
             data = yaml.load(fh, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
     except FileNotFoundError:
         raise ConfigError(source, ["file not found"]) from None

@@ -268,7 +268,8 @@ class Subscription(Generic[M]):
 
     _waiter_type = _Waiter
 
-    def __init__(self, bus: "Bus", topic: str, msg_type: type[M] | None, maxsize: int, owner: str) -> None:
+    def __init__(self, bus: "Bus", topic: str, msg_type: type[M] | None, maxsize: int, owner: str,
+                 origin: str = "any") -> None:
         if maxsize < 1:
             raise ValueError(f"subscription maxsize must be >= 1, got {maxsize}")
         self.bus = bus
@@ -293,7 +294,11 @@ class Subscription(Generic[M]):
         self._wildcard = any(c in topic for c in "*$?#")
         self._stats = None if self._wildcard else bus._stats_for(topic)
         self._max_bytes = 0 if self._wildcard else bus.max_bytes_for(topic)
-        self._sub = bus._session.declare_subscriber(self.key, zenoh.handlers.Callback(self._on_sample, self._on_drop))
+        # "any", "local" (this session's own puts only) or "remote" (other sessions' only)
+        self.origin = origin
+        locality = {"any": zenoh.Locality.ANY, "local": zenoh.Locality.SESSION_LOCAL, "remote": zenoh.Locality.REMOTE}[origin]
+        self._sub = bus._session.declare_subscriber(self.key, zenoh.handlers.Callback(self._on_sample, self._on_drop),
+                                                    allowed_origin=locality)
 
     # --- zenoh thread ---------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -445,7 +450,7 @@ class Subscription(Generic[M]):
     def stats(self) -> dict[str, Any]:
         return {"topic": self.topic, "key": self.key, "owner": self.owner, "received": self.received,
                 "drops": self.drops, "decode_errors": self.errors, "pending": len(self._queue),
-                "decodes": self.msg_type is not None}
+                "decodes": self.msg_type is not None, "origin": self.origin}
 
     @property
     def closed(self) -> bool:
@@ -736,12 +741,23 @@ class Bus:
         return await asyncio.to_thread(get)
 
     # --- subscribe ------------------------------------------------------------------------
-    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *, owner: str = "") -> Subscription[M]:
-        """Subscribe ``topic`` (wildcards allowed) into a bounded queue; must be called on the loop."""
+    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *, owner: str = "",
+                  local_only: bool = False, remote_only: bool = False) -> Subscription[M]:
+        """Subscribe ``topic`` (wildcards allowed) into a bounded queue; must be called on the loop.
+
+        ``local_only``: deliver only what this process's own session publishes (zenoh's
+        ``allowed_origin=Locality.SESSION_LOCAL``): a remote peer's put is never delivered. The
+        daemon's internal stages (``cmd/vel/nav``, ``cmd/vel/arbitrated``, ``cmd/vel/safe``) use
+        it. ``remote_only``: the opposite, only other sessions' puts (``cmd/wheels`` from outside,
+        which the daemon itself also publishes as what it wrote).
+        """
         self._check_open()
         if msg_type is not None and not (isinstance(msg_type, type) and issubclass(msg_type, Message)):
             raise TypeError(f"subscribe({topic!r}): msg_type must be a Message class or None, got {msg_type!r}")
-        sub: Subscription[M] = Subscription(self, topic, msg_type, maxsize or self.default_queue_size, owner)
+        if local_only and remote_only:
+            raise ValueError(f"subscribe({topic!r}): local_only and remote_only exclude each other")
+        origin = "local" if local_only else "remote" if remote_only else "any"
+        sub: Subscription[M] = Subscription(self, topic, msg_type, maxsize or self.default_queue_size, owner, origin)
         self._subscriptions.append(sub)
         return sub
 
@@ -956,8 +972,9 @@ class BusScope:
     def publish_bytes(self, topic: str, payload: bytes) -> None:
         self.bus.publish_bytes(topic, payload)
 
-    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None) -> Subscription[M]:
-        sub = self.bus.subscribe(topic, msg_type, maxsize, owner=self.owner)
+    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *,
+                  local_only: bool = False, remote_only: bool = False) -> Subscription[M]:
+        sub = self.bus.subscribe(topic, msg_type, maxsize, owner=self.owner, local_only=local_only, remote_only=remote_only)
         self._subs.append(sub)
         return sub
 

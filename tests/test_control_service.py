@@ -1,4 +1,4 @@
-"""controller service over a real zenoh loopback session: duty cycles from the seed's formulas,
+"""controller service over a real zenoh loopback session: (v, omega) on cmd/vel/nav from the seed's formulas,
 the safety stop (stale pose, covariance) and recovery, reached / aborted, mcu mode, stop(), and a
 closed loop driving a simulated unicycle along a planned path to the goal."""
 
@@ -13,21 +13,26 @@ import pytest
 from amrd.clock import Clock
 from amrd.control import control_command, duty_cycles, wheel_speed_from_duty_cycle, wheel_speeds
 from amrd.maps import load_map
-from amrd.messages.types import Path, Pose, TrackerTarget, TrackingStatus, WheelCommand
+from amrd.messages.types import Path, Pose, TrackerTarget, TrackingStatus, VelocityCommand, WheelCommand
 from amrd.planning import GridPlanner
 from amrd.services.controller import ControllerService
 
 from test_mapserver_service import buses, running
 
 
-def step_robot(state: dict, cmd: WheelCommand | None, robot, dt: float) -> None:
-    """Advance the true robot ``state`` (x, y, t) by ``dt`` on the wheel command: the duty cycles
-    back to wheel speeds through the inverted duty-cycle model, then the unicycle."""
+def step_robot(state: dict, cmd: VelocityCommand | None, config, dt: float) -> None:
+    """Advance the true robot ``state`` (x, y, t) by ``dt`` on the velocity command: to duty cycles
+    as the i2c_writer converts it, back to wheel speeds through the inverted duty-cycle model,
+    then the unicycle."""
     if cmd is None or not cmd.enabled:
         return
+    robot = config.robot
     dcm = robot.duty_cycle
-    wr = wheel_speed_from_duty_cycle(cmd.dc_right, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
-    wl = wheel_speed_from_duty_cycle(cmd.dc_left, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
+    wr, wl = wheel_speeds(cmd.v_mps, cmd.omega_radps, robot.wheel_radius_m, robot.axle_length_m)
+    dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct,
+                           speed_limit_mps=config.controller.max_linear_speed_mps)
+    wr = wheel_speed_from_duty_cycle(dcr, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
+    wl = wheel_speed_from_duty_cycle(dcl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct)
     v = robot.wheel_radius_m * (wr + wl) / 2
     w = robot.wheel_radius_m * (wr - wl) / robot.axle_length_m
     state["x"] += v * math.cos(state["t"]) * dt
@@ -87,13 +92,13 @@ def straight_path(clock, goal_id=1):
 async def test_computer_mode_commands_safety_and_end_states():
     clock = Clock()
     async with buses() as (config, bus, client):
-        wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=64)
+        wheels = client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=64)
         targets = client.subscribe("tracker/target", TrackerTarget, maxsize=64)
         status = client.subscribe("controller/status", TrackingStatus, maxsize=64)
         async with running(ControllerService, config, bus, clock) as ctl:
             # idle: the motors are held at zero
             m = await wait_msg(wheels, lambda m: True, what="idle zero command")
-            assert (m.dc_right, m.dc_left, m.enabled) == (0.0, 0.0, False) and "no active goal" in m.reason
+            assert (m.v_mps, m.omega_radps, m.enabled, m.source) == (0.0, 0.0, False, "nav") and "no active goal" in m.reason
             with PoseFeed(client, clock, (0.0, 0.8, 0.3)) as feed:
                 await asyncio.sleep(0.2)
                 client.publish("path", straight_path(clock))
@@ -103,15 +108,12 @@ async def test_computer_mode_commands_safety_and_end_states():
                 m = await wait_msg(wheels, lambda m: m.enabled, what="a drive command")
                 c, r = config.controller, config.robot
                 v, w = control_command((0.0, 0.8, 0.3), (0.25, 1.0), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
-                wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
-                dc = r.duty_cycle
-                assert (m.dc_right, m.dc_left) == pytest.approx(duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct,
-                                                                                     speed_limit_mps=c.max_linear_speed_mps))
+                assert (m.v_mps, m.omega_radps, m.goal_id) == (pytest.approx(v), pytest.approx(w), 1)
                 # the pose stops arriving (a lost publisher): zero duty cycles within stale_pose_s + a cycle
                 feed.paused = True
                 t0 = clock.now()
                 m = await wait_msg(wheels, lambda m: not m.enabled, what="stale stop")
-                assert "stale" in m.reason and (m.dc_right, m.dc_left) == (0.0, 0.0)
+                assert "stale" in m.reason and (m.v_mps, m.omega_radps) == (0.0, 0.0)
                 assert clock.now() - t0 <= config.controller.stale_pose_s + 3.0 / config.controller.rate_hz + 0.1
                 assert "stale" in ctl.health.degraded_reason
                 st = await wait_msg(status, lambda s: "holding" in s.reason, what="holding status")
@@ -156,7 +158,7 @@ async def test_computer_mode_commands_safety_and_end_states():
                 await wait_msg(status, lambda s: s.state == "active" and s.goal_id == 1, what="the new goal 1 active")
                 await wait_msg(wheels, lambda m: m.enabled, what="the new goal driving")
         m = await wait_msg(wheels, lambda m: m.reason == "controller stopped", what="stop() command")
-        assert (m.dc_right, m.dc_left, m.enabled) == (0.0, 0.0, False)
+        assert (m.v_mps, m.omega_radps, m.enabled) == (0.0, 0.0, False)
         st = await wait_msg(status, lambda s: s.goal_id == 1 and s.state == "aborted", what="aborted by stop")
         assert st.reason == "controller stopped"
         for s in (wheels, targets, status):
@@ -178,10 +180,11 @@ async def test_goal_fails_when_the_pose_stays_untrusted():
         status.close()
 
 
-async def test_mcu_mode_publishes_targets_only_and_stops_with_a_final_target():
+async def test_mcu_mode_publishes_targets_and_the_mcus_command_and_stops_with_a_final_target():
     clock = Clock()
     async with buses({"mcu": {"control_mode": "mcu"}}) as (config, bus, client):
         wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=64)
+        nav = client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=64)
         targets = client.subscribe("tracker/target", TrackerTarget, maxsize=64)
         async with running(ControllerService, config, bus, clock):
             with PoseFeed(client, clock, (0.0, 1.0, 0.0)) as feed:
@@ -189,13 +192,21 @@ async def test_mcu_mode_publishes_targets_only_and_stops_with_a_final_target():
                 client.publish("path", straight_path(clock))
                 t = await wait_msg(targets, lambda t: t.goal_id == 1 and not t.final, what="a target")
                 assert (t.x, t.y) == pytest.approx((0.25, 1.0))
+                # the command the MCU computes from the same target, for the collision monitor
+                m = await wait_msg(nav, lambda m: m.enabled, what="the MCU's command")
+                c = config.controller
+                v, w = control_command((0.0, 1.0, 0.0), (m_t := (targets.latest().x, targets.latest().y)), c.kv, c.kw,
+                                       c.max_linear_speed_mps, c.max_angular_speed_radps)
+                assert m_t[1] == pytest.approx(1.0) and m.v_mps == pytest.approx(v, abs=0.05) and abs(m.omega_radps) < 1e-9
                 feed.paused = True
                 t = await wait_msg(targets, lambda t: t.final, what="stop target")
                 assert (t.x, t.y) == pytest.approx((0.0, 1.0))  # the robot's own position: PRB -> 0
+                m = await wait_msg(nav, lambda m: not m.enabled, what="the stop")
+                assert "stale" in m.reason
         await asyncio.sleep(0.2)
-        assert wheels.latest() is None  # never a duty cycle in mcu mode
-        wheels.close()
-        targets.close()
+        assert wheels.latest() is None  # never a duty cycle from the controller
+        for s in (wheels, nav, targets):
+            s.close()
 
 
 async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
@@ -206,14 +217,14 @@ async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
     async with buses({"tracker": {"mode": "lookahead"}}) as (config, bus, client):
         planner = GridPlanner.from_config(room.grid, config.planner, config.robot)
         res = planner.plan((0.0, 0.0), (3.8, 2.8))
-        wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=1)
+        wheels = client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=1)
         status = client.subscribe("controller/status", TrackingStatus, maxsize=64)
         state = {"x": 0.0, "y": 0.0, "t": 0.0, "min_clear": math.inf}
 
         async def robot():
             dt = 0.02
             while True:
-                step_robot(state, wheels.latest(), config.robot, dt)
+                step_robot(state, wheels.latest(), config, dt)
                 # clearance from the central obstacle x [1.5, 2.7], y [0.9, 2.2]
                 x, y = state["x"], state["y"]
                 state["min_clear"] = min(state["min_clear"], math.hypot(max(1.5 - x, 0, x - 2.7), max(0.9 - y, 0, y - 2.2)))

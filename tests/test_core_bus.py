@@ -59,6 +59,28 @@ async def test_publish_subscribe_roundtrip_and_latest(pair):
     assert daemon.key("scan") == "amr/amr1/scan" and sub.key == "amr/amr1/scan"
 
 
+async def test_local_only_takes_this_sessions_puts_and_remote_only_the_others(pair):
+    """The motor path's internal stages subscribe local-only: a remote client's put on them is
+    never delivered (zenoh's allowed_origin), while the daemon's own puts are."""
+    daemon, client = pair
+    local = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8, local_only=True)
+    remote = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8, remote_only=True)
+    both = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8)
+    await settle()
+    client.publish("cmd/vel/safe", Pose(stamp=1.0, frame_id="map", x=1.0, y=0.0, theta=0.0))
+    daemon.publish("cmd/vel/safe", Pose(stamp=2.0, frame_id="map", x=2.0, y=0.0, theta=0.0))
+    await until(lambda: both.received == 2)
+    await asyncio.sleep(0.2)  # time for a wrong delivery to show up
+    async def stamps(sub):
+        return [(await sub.get(timeout=1.0)).stamp for _ in range(sub.pending())]
+
+    assert await stamps(local) == [2.0]
+    assert await stamps(remote) == [1.0]
+    assert (local.stats()["origin"], remote.stats()["origin"], both.stats()["origin"]) == ("local", "remote", "any")
+    with pytest.raises(ValueError, match="exclude"):
+        daemon.subscribe("cmd/vel/safe", Pose, local_only=True, remote_only=True)
+
+
 async def test_bounded_queue_drops_oldest_and_counts(pair):
     daemon, client = pair
     sub = daemon.subscribe("pose", Pose, maxsize=3)

@@ -105,7 +105,8 @@ def test_shipped_config_contents():
     assert (robot.lidar.port, robot.mcu.uart.port, robot.mcu.i2c.backend, robot.mcu.i2c.bus) == ("/dev/ttyUSB0", "/dev/ttyTHS1", "smbus2", 1)
     assert robot.sim is None and "sim_world" not in robot.services
     sim = load_config(REPO / "etc" / "sim.yaml")
-    assert sim.services == ["sim_world", "map_server", "lidar", "scan_matcher", "amcl", "costmap", "planner", "navigator", "controller", "uart_reader", "i2c_writer"]
+    assert sim.services == ["sim_world", "map_server", "lidar", "scan_matcher", "amcl", "costmap", "planner", "navigator", "controller",
+                            "arbiter", "collision_monitor", "uart_reader", "i2c_writer"]
     assert sim.mcu.i2c.backend == "sim" and sim.sim is not None
 
 

@@ -77,7 +77,9 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
                 reply = msgpack.unpackb(replies[0].ok.payload.to_bytes())
                 assert isinstance(reply, dict) and reply.get("ok") is False, (q["topic"], reply)
         key = lambda s: (s["owner"], s["topic"])  # noqa: E731
-        want = {key(s): s["decode_errors"] + PER_TOPIC for s in subs}
+        # local-only subscriptions (the motor path's internal stages) never see a remote put
+        want = {key(s): s["decode_errors"] + (0 if s["origin"] == "local" else PER_TOPIC) for s in subs}
+        assert {s["topic"] for s in subs if s["origin"] == "local"} >= {"cmd/vel/nav", "cmd/vel/arbitrated", "cmd/vel/safe"}
         t_end = time.monotonic() + 15
         while True:
             after = await client.query("status", {}, timeout=5)

@@ -1,6 +1,6 @@
 """AMCL's recovery criteria (issue 5) through the whole simulated robot, not on synthetic data:
 LiDAR emulator -> pty -> RPLIDAR driver -> scan matcher (virtual odometry) -> AMCL, the motors
-driven by ``cmd/wheels`` -> i2c_writer -> simulated I2C -> MCU emulator -> physics. The planner
+driven by ``cmd/vel/safe`` -> i2c_writer -> simulated I2C -> MCU emulator -> physics. The planner
 and the controller are left out so the test alone commands the wheels: a turn in place at a pose
 whose footprint clears every obstacle at every heading, so the robot keeps moving (and AMCL
 keeps updating) without a path and without ever touching anything.
@@ -31,7 +31,7 @@ from amrd.clock import Clock
 from amrd.config import load_config
 from amrd.daemon import Daemon
 from amrd.geometry import wrap_angle
-from amrd.messages.types import Pose, WheelCommand
+from amrd.messages.types import Pose, VelocityCommand
 from amrd.sim.world import SimWorld, resolve_data_path
 
 # the robot's services without planner and controller: the test drives the wheels
@@ -40,6 +40,8 @@ SERVICES = ["sim_world", "map_server", "lidar", "scan_matcher", "amcl", "uart_re
 KIDNAP_FROM = (0.5, 0.6, 0.0)
 KIDNAP_TO_XY = (0.7, 2.6)
 TURN_DC_PCT = 18.0  # wheel speed 0.22 m/s by the duty-cycle model, about 1.1 rad/s in place
+# the turn rate the i2c_writer converts back into TURN_DC_PCT on both wheels (eq. 5.7, 5.9)
+TURN_OMEGA_RADPS = 2.0 * (TURN_DC_PCT - 9.855) / 37.299 / 0.39
 SEED = 1
 RECOVERED_M = 0.2
 STAY_UPDATES = 5  # "back" means within RECOVERED_M on this many consecutive updates, not a fly-by
@@ -95,7 +97,8 @@ async def turn(bus, clock, seconds: float, until=None) -> None:
     20 Hz (the MCU stops the motors when commands stop)."""
     t_end = clock.now() + seconds
     while clock.now() < t_end and not (until is not None and until()):
-        bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=TURN_DC_PCT, dc_left=-TURN_DC_PCT))
+        # the last stage's topic, on the daemon's own session (no arbiter or collision monitor runs here)
+        bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=0.0, omega_radps=TURN_OMEGA_RADPS, source="teleop"))
         await clock.sleep(0.05)
 
 

@@ -20,7 +20,7 @@ import structlog
 from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.drivers.i2c import SimulatedI2CBus
-from amrd.messages.types import KeyboardCommand, McuFeedback, Pose, TrackerTarget, WheelCommand
+from amrd.messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand, WheelCommand
 from amrd.protocol.fixedpoint import I2C_SEED
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.i2c_writer import I2CWriterService
@@ -81,7 +81,7 @@ class FakeBus:
             if not s.closed:
                 s._put(payload)
 
-    def subscribe(self, topic, typ, maxsize=2):
+    def subscribe(self, topic, typ, maxsize=2, local_only=False, remote_only=False):
         s = FakeSub(typ, maxsize)
         self.subs[topic].append(s)
         return s
@@ -120,12 +120,15 @@ async def mcu_link(config, bus=None, link=None, with_writer=True, reader_config=
     if writer is not None:
         await writer.start()
         wtask = asyncio.create_task(writer.run())
-    rig = type("Rig", (), dict(clock=clock, i2c=i2c, emu=emu, bus=bus, reader=reader, writer=writer, pose=None))
+    rig = type("Rig", (), dict(clock=clock, i2c=i2c, emu=emu, bus=bus, reader=reader, writer=writer, pose=None, safe=None))
 
     async def feed_pose():  # localization keeps publishing, as AMCL does
         while True:
             if rig.pose is not None:
                 bus.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=rig.pose[0], y=rig.pose[1], theta=rig.pose[2]))
+            if rig.safe is not None:  # the collision monitor's output, as the chain sends it
+                v, w, source = rig.safe
+                bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=v, omega_radps=w, source=source))
             await clock.sleep(0.05)
 
     tasks.append(asyncio.create_task(feed_pose()))
@@ -229,25 +232,28 @@ async def test_writer_ramps_localization_acks_and_drives_in_computer_mode():
         rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=4.25, y=-1.5, index=1, final=False))
         await wait_for(lambda: w.path_ack.state == "acked" and emu.logic.path == [4.25, -1.5], what="path ack")
         await wait_for(lambda: (emu.logic.lrb, emu.logic.prb) == (1, 1) and w.enable_ack.state == "acked", what="enable bits")
-        # computer mode: duty cycles reach the motors (at the control rate: a step from 0 is
-        # applied when the next write confirms it)
-        for _ in range(2):
-            rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=31.5, dc_left=-18.25))
-            await asyncio.sleep(0.05)
-        await wait_for(lambda: emu.motor_command() == (31.5, -18.25), what="duty cycles")
-        # keyboard through the I2C path: ignored while the computer drives, taken once the MCU's
-        # watchdog has stopped the motors (the writer resends until the echo matches)
-        rig.bus.publish("cmd/keyboard", KeyboardCommand(stamp=rig.clock.now(), linear=1, angular=0))
-        await wait_for(lambda: w.keyboard_ack.state == "acked", what="keyboard ack")
-        assert emu.logic.counters.keyboard_overridden >= 1
+        # computer mode: (v, omega) from cmd/vel/safe reach the motors as duty cycles (at the
+        # control rate: a step from 0 is applied when the next write confirms it)
+        drive = VelocityCommand(stamp=rig.clock.now(), v_mps=0.3, omega_radps=-1.0)
+        want = w.duty_cycles_for(drive)
+        assert want[0] != want[1] and min(want) > 0
+        rig.safe = (drive.v_mps, drive.omega_radps, "nav")
+        await wait_for(lambda: emu.motor_command() == pytest.approx(want, abs=0.01), what="duty cycles")
+        written = rig.bus.published["cmd/wheels"][-1]  # what was written, for monitoring
+        assert (written.dc_right, written.dc_left, written.enabled) == (pytest.approx(want[0]), pytest.approx(want[1]), True)
         assert w.health.counters["given_up"] == 0
         # a stop is taken at once, though zero is a step larger than the outlier threshold
-        for _ in range(2):
-            rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=40.0, dc_left=40.0))
-            await asyncio.sleep(0.05)
-        await wait_for(lambda: emu.logic.dc_applied == [40.0, 40.0], what="driving again")  # (the keyboard second may still run)
-        rig.bus.publish("cmd/wheels", WheelCommand(stamp=rig.clock.now(), dc_right=0.0, dc_left=0.0, enabled=False))
+        rig.safe = None
+        rig.bus.publish("cmd/vel/safe", VelocityCommand(stamp=rig.clock.now(), v_mps=0.0, omega_radps=0.0, enabled=False, reason="stop"))
         await wait_for(lambda: emu.logic.dc_applied == [0.0, 0.0], timeout=0.3, what="stop applied at once")
+        # silence upstream: the writer's command timeout writes zero duty cycles
+        rig.safe = (drive.v_mps, drive.omega_radps, "nav")
+        await wait_for(lambda: emu.motor_command() == pytest.approx(want, abs=0.01), what="driving again")
+        rig.safe = None
+        t0 = rig.clock.now()
+        await wait_for(lambda: emu.logic.dc_applied == [0.0, 0.0], what="command timeout")
+        assert rig.clock.now() - t0 < config.mcu.writer.command_timeout_s + 0.3
+        assert w.health.counters["command_timeouts"] >= 1
     # stop(): zero duty cycles and cleared enables, seen by the MCU
     assert emu.logic.dc_received == [0.0, 0.0]
     assert (emu.logic.lrb, emu.logic.prb) == (0, 0)
@@ -422,6 +428,7 @@ async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
     config = make_config(control_mode="mcu")
     async with mcu_link(config) as rig:
         emu = rig.emu
+        rig.safe = (0.2, 0.0, "nav")  # the collision monitor lets the nav command through
         publish_pose(rig, 0.5, -0.5, 0.2)
         rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), x=1.5, y=0.5, index=0, final=True))
         await wait_for(lambda: emu.logic.motor_enable and emu.logic.path == [1.5, 0.5], what="MCU driving")
@@ -431,6 +438,17 @@ async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
         wr, wl = ctl.wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
         want = ctl.duty_cycles(wr, wl, r.wheel_radius_m, r.duty_cycle.m, r.duty_cycle.q, r.duty_cycle.dc_min_pct, r.duty_cycle.dc_max_pct)
         await wait_for(lambda: emu.motor_command() == pytest.approx(tuple(want)), what="the controller's duty cycles")
+        # the collision monitor stops it: PRB drops and the MCU stops; clear again: it drives on
+        rig.safe = None
+        rig.bus.publish("cmd/vel/safe", VelocityCommand(stamp=rig.clock.now(), v_mps=0.0, omega_radps=0.0, enabled=False,
+                                                        reason="collision monitor: stop zone"))
+        await wait_for(lambda: emu.logic.prb == 0 and emu.motor_command() == (0.0, 0.0), what="PRB cleared by the stop")
+        rig.safe = (0.2, 0.0, "nav")
+        await wait_for(lambda: emu.logic.prb == 1 and emu.motor_command() == pytest.approx(tuple(want)), what="PRB set again")
+        # silence from the collision monitor is a stop too
+        rig.safe = None
+        await wait_for(lambda: emu.logic.prb == 0, what="PRB cleared by silence")
+        rig.safe = (0.2, 0.0, "nav")
         # the robot reaches the final point: PRB drops, the MCU stops the motors
         publish_pose(rig, 1.45, 0.48, 0.9)
         await wait_for(lambda: emu.motor_command() == (0.0, 0.0) and emu.logic.prb == 0, what="stopped at the goal")
@@ -479,7 +497,7 @@ def test_acked_value_resend_ack_rearm_and_give_up():
 async def test_writer_cancels_keyboard_motion_it_did_not_ask_for():
     """A corrupted write can land on data address 0x0A with legal bytes; the drive echo shows it
     and the writer stops it long before its second is over."""
-    config = make_config()
+    config = make_config(control_mode="mcu")
     async with mcu_link(config) as rig:
         publish_pose(rig, 0.0, 0.0, 0.0)
         await wait_for(lambda: rig.writer.loc_state == "streaming", what="streaming")
@@ -497,8 +515,8 @@ async def test_writer_cancels_keyboard_motion_it_did_not_ask_for():
         # cancelled, not expired: a command that ran out would leave (1, 0) with the timer over
         assert rig.clock.now() - t0 < 1.0
         assert rig.writer.health.counters["spurious_keyboard"] == 1
-        # a real key press is not cancelled
-        rig.bus.publish("cmd/keyboard", KeyboardCommand(stamp=rig.clock.now(), linear=0, angular=1))
+        # a real key press (teleop, in mcu mode the MCU's keyboard command) is not cancelled
+        rig.safe = (0.0, 0.5, "teleop")
         await wait_for(lambda: rig.writer.keyboard_ack.state == "acked", what="keyboard ack")
         await asyncio.sleep(0.1)
         assert rig.emu.logic.keyboard_active() and rig.writer.health.counters["spurious_keyboard"] == 1

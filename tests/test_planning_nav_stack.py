@@ -1,6 +1,6 @@
 """The navigation stack of chapter 5 together over zenoh, with the navigator owning the goal:
-map_server -> planner (plan) <- navigator (goal, lifecycle) -> path -> controller -> cmd/wheels ->
-a simulated unicycle (inverted duty-cycle model) -> pose -> ...; the obstacle layer
+map_server -> planner (plan) <- navigator (goal, lifecycle) -> path -> controller -> cmd/vel/nav ->
+(duty cycles as the i2c_writer converts them) -> a simulated unicycle (inverted duty-cycle model) -> pose -> ...; the obstacle layer
 (``costmap/obstacles``) is hand-made by the test. Every lifecycle transition: success, a second
 goal, preemption, cancel, an obstacle waited for, one planned around, no way round (``blocked``),
 cancel while blocked, a new map, the pose lost."""
@@ -16,7 +16,7 @@ import pytest
 from amrd.clock import Clock
 from amrd.maps import OccupancyGrid, load_map, save_map
 from amrd.maps.convert import grid_to_msg
-from amrd.messages.types import NavFeedback, NavStatus, Pose, WheelCommand
+from amrd.messages.types import NavFeedback, NavStatus, Pose, VelocityCommand
 from amrd.services.controller import ControllerService
 from amrd.services.map_server import MapServerService
 from amrd.services.navigator import NavigatorService
@@ -76,7 +76,7 @@ class Stack:
 
     def stopped(self):
         w = self.wheels.latest()
-        return w is None or not w.enabled or (w.dc_right == 0.0 and w.dc_left == 0.0)
+        return w is None or not w.enabled or (w.v_mps == 0.0 and w.omega_radps == 0.0)
 
 
 @contextlib.asynccontextmanager
@@ -87,7 +87,7 @@ async def nav_stack(extra=None, scale=4.0):
     for k, v in (extra or {}).items():
         cfg.setdefault(k, {}).update(v)
     async with buses(cfg) as (config, bus, client):
-        wheels = client.subscribe("cmd/wheels", WheelCommand, maxsize=1)
+        wheels = client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=1)
         status_sub = client.subscribe("nav/status", NavStatus, maxsize=256)
         feedback_sub = client.subscribe("nav/feedback", NavFeedback, maxsize=256)
         robot = {"x": 0.0, "y": 0.0, "t": 0.0, "pose": True, "path": []}
@@ -96,7 +96,7 @@ async def nav_stack(extra=None, scale=4.0):
         async def simulate():
             dt = 0.02
             while True:
-                step_robot(robot, wheels.latest(), config.robot, dt)
+                step_robot(robot, wheels.latest(), config, dt)
                 robot["path"].append((robot["x"], robot["y"]))
                 if robot["pose"]:
                     client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"], y=robot["y"], theta=robot["t"]))

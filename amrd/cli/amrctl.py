@@ -490,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("call", help="send a request to any service (queryable) and print its reply, as ros2 service call")
     s.add_argument("service", help="the queryable's topic, e.g. status, goal, cmd/stop, map/list")
     s.add_argument("request", nargs="?", default=None, help="the request, a JSON object (default {}), e.g. '{\"op\": \"status\"}'")
-    s = sub.add_parser("teleop", help="drive with the keyboard (publishes cmd/keyboard)")
+    s = sub.add_parser("teleop", help="drive with the keyboard (publishes cmd/keyboard: the arbiter's teleop input, judged by the collision monitor)")
     s.add_argument("--rate", type=float, default=10.0, help="command re-send rate (Hz)")
     return p
 

@@ -15,7 +15,9 @@ import yaml
 from pydantic import field_validator, model_validator
 
 from .amcl import AmclConfig
+from .arbiter import ArbiterConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
+from .collision_monitor import CollisionMonitorConfig
 from .costmap import CostmapConfig
 from .core import BusConfig, LoggingConfig, SupervisorConfig, SystemdConfig
 from .lidar import LidarConfig
@@ -30,7 +32,8 @@ from .slam import SlamConfig
 class AmrdConfig(Section):
     robot_id: str = Field("amr1", pattern=r"^[A-Za-z0-9_-]+$", description="robot name, the second key segment")
     services: list[str] = Field(
-        default_factory=lambda: ["map_server", "lidar", "scan_matcher", "amcl", "costmap", "planner", "navigator", "controller", "uart_reader", "i2c_writer"],
+        default_factory=lambda: ["map_server", "lidar", "scan_matcher", "amcl", "costmap", "planner", "navigator", "controller", "arbiter",
+                                 "collision_monitor", "uart_reader", "i2c_writer"],
         description="services to run, in start order (stopped in reverse)",
     )
     bus: BusConfig = Field(default_factory=BusConfig)
@@ -48,6 +51,8 @@ class AmrdConfig(Section):
     tracker: TrackerConfig = Field(default_factory=TrackerConfig)
     controller: ControllerConfig = Field(default_factory=ControllerConfig)
     costmap: CostmapConfig = Field(default_factory=CostmapConfig)
+    arbiter: ArbiterConfig = Field(default_factory=ArbiterConfig)
+    collision_monitor: CollisionMonitorConfig = Field(default_factory=CollisionMonitorConfig)
     sim: SimConfig | None = Field(None, description="present only in simulation")
 
     @field_validator("services")

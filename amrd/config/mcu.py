@@ -41,6 +41,7 @@ class I2CWriterConfig(Section):
     echo_window_s: float = Field(5.0, gt=0, description="an echoed localization matching any pose sent within this window counts as locked (covers the MCU lag) (s)")
     target_timeout_s: float = Field(2.0, gt=0, le=5.0, description="PRB drops when no tracker target arrived for this long (s)")
     stale_pose_s: float = Field(1.0, gt=0, le=5.0, description="LRB drops when the newest pose is older than this, so the MCU never steers on a frozen pose (s)")
+    command_timeout_s: float = Field(0.3, gt=0, le=2, description="computer mode: no cmd/vel/safe for this long -> zero duty cycles; mcu mode: PRB drops (s)")
     stop_timeout_s: float = Field(1.0, gt=0, description="on stop, resend zero duty cycles and cleared enables for at most this long until echoed (s)")
     stop_repeats: int = Field(2, ge=1, le=8, description="zero duty cycles (a stop) are written this many times back to back, so the MCU's outlier filter (mcu.firmware.dc_outlier_rejection) applies a stop at once")
     enable_repeats: int = Field(2, ge=1, le=8, description="each enable write is sent this many times back to back (in mcu mode the MCU raises LRB/PRB only on a repeat: mcu.firmware.enable_confirm)")

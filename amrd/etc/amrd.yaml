@@ -7,7 +7,7 @@ robot_id: amr1
 
 # Start order. Services stop in reverse order: i2c_writer (the motor path), last here, stops first
 # and sends zero duty cycles while everything upstream still runs.
-services: [map_server, lidar, scan_matcher, amcl, costmap, planner, navigator, controller, uart_reader, i2c_writer]
+services: [map_server, lidar, scan_matcher, amcl, costmap, planner, navigator, controller, arbiter, collision_monitor, uart_reader, i2c_writer]
 
 bus:
   mode: peer                       # the daemon is the hub; amrctl and remote tools connect as clients

@@ -7,7 +7,7 @@
 # ctx.extras (mcu.i2c.backend: sim). Every other service is the same code as on the robot.
 robot_id: amr1
 
-services: [sim_world, map_server, lidar, scan_matcher, amcl, costmap, planner, navigator, controller, uart_reader, i2c_writer]
+services: [sim_world, map_server, lidar, scan_matcher, amcl, costmap, planner, navigator, controller, arbiter, collision_monitor, uart_reader, i2c_writer]
 
 bus:
   mode: peer

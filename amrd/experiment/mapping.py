@@ -4,8 +4,9 @@ The seed moved the robot by hand, slowly, with hector_mapping running and the ma
 ``map_saver`` at the end. Here a scripted route stands in for the hand: the daemon runs with the
 scan matcher in mapping mode (no map server, AMCL, planner or controller), a route follower
 reads the mapping pose (``slam/pose``, the only localization there is while mapping: no truth
-is used to drive) and sends duty cycles on ``cmd/wheels``, which the I2C writer hands to the MCU
-as in the seed's computer-control set-up. At the end the map is saved through the scan matcher's
+is used to drive) and sends (v, omega) on ``cmd/vel/safe`` (on the daemon's own session: no
+arbiter or collision monitor runs in this phase), which the I2C writer turns into duty cycles for
+the MCU as in the seed's computer-control set-up. At the end the map is saved through the scan matcher's
 ``map/save`` queryable (what ``amrctl map save NAME`` does) and compared with the true map
 (``metrics.map_match``): the built map's frame is the mapping start pose.
 
@@ -27,10 +28,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..config import AmrdConfig, config_from_dict
-from ..control.controller import control_command, duty_cycles, heading_error, wheel_speeds
+from ..control.controller import control_command, heading_error
 from ..log import configure_logging
 from ..maps.io import load_map
-from ..messages.types import Pose, SimTruth, WheelCommand
+from ..messages.types import Pose, SimTruth, VelocityCommand
 from ..simulation import sim_daemon
 from . import metrics as M
 from .setup import ExperimentError, ExperimentOptions, free_tcp_port, resolve, run_config
@@ -84,6 +85,8 @@ def mapping_config(base: AmrdConfig, opts: MappingOptions, map_dir: str) -> Amrd
     cfg = run_config(base, eo, base.tracker.threshold_m, 0, port=free_tcp_port())
     d = cfg.model_dump(mode="python")
     d["slam"]["mode"] = "mapping"
+    # the i2c_writer converts with the controller's speed limit: the route's is the slower one
+    d["controller"]["max_linear_speed_mps"] = float(opts.max_speed_mps)
     return config_from_dict(d, source="mapping phase")
 
 
@@ -93,8 +96,6 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
     out = os.path.abspath(opts.out)
     os.makedirs(out, exist_ok=True)
     cfg = mapping_config(base, opts, out)
-    robot = cfg.robot
-    dcm = robot.duty_cycle
     truth_xy: list[tuple[float, float, float, bool]] = []
     slam_xy: list[tuple[float, float, float]] = []
     wall0 = time.monotonic()
@@ -134,13 +135,10 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
                 if truth_xy and truth_xy[-1][3]:
                     raise ExperimentError(f"mapping: the robot hit an obstacle at ({truth_xy[-1][1]:.2f}, {truth_xy[-1][2]:.2f})")
                 v, w = route_command((p.x, p.y, p.theta), (wx, wy), opts)
-                wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
-                dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dcm.m, dcm.q, dcm.dc_min_pct, dcm.dc_max_pct,
-                                        speed_limit_mps=opts.max_speed_mps)
-                bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=dcr, dc_left=dcl, enabled=True, reason="mapping route"))
+                bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=v, omega_radps=w, source="nav", reason="mapping route"))
                 await clock.sleep(period)
             for _ in range(int(opts.rate_hz)):  # stop, and let the last scans in
-                bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=0.0, dc_left=0.0, enabled=True, reason="mapping done"))
+                bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=0.0, omega_radps=0.0, source="nav", reason="mapping done"))
                 await clock.sleep(period)
             await clock.sleep(max(2.0, cfg.slam.map_publish_period_s))
             reply = await bus.query("map/save", {"name": opts.name}, timeout=10.0)

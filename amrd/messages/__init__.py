@@ -2,6 +2,8 @@
 
 from .base import Array, DecodeError, Message, NonFinite, decode_any, message, registered_schemas
 from .types import (
+    ArbiterState,
+    CollisionState,
     Health,
     KeyboardCommand,
     LaserScan,
@@ -13,6 +15,7 @@ from .types import (
     SimTruth,
     TrackerTarget,
     Transform,
+    VelocityCommand,
     WheelCommand,
 )
 
@@ -20,4 +23,5 @@ __all__ = [
     "Array", "DecodeError", "Message", "NonFinite", "decode_any", "message", "registered_schemas",
     "Health", "KeyboardCommand", "LaserScan", "McuFeedback", "OccupancyGridMsg", "ParticleCloud",
     "Path", "Pose", "SimTruth", "TrackerTarget", "Transform", "WheelCommand",
+    "ArbiterState", "CollisionState", "VelocityCommand",
 ]

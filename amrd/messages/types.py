@@ -7,11 +7,12 @@ radians, counter-clockwise, 0 along the frame's x axis; lengths in metres; frame
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any
 
 import numpy as np
 
-from .base import Array, Message, message
+from .base import Array, Message, NonFinite, message
 
 F32_1D = Annotated[np.ndarray, Array("float32", ndim=1)]
 F64_1D = Annotated[np.ndarray, Array("float64", ndim=1)]
@@ -127,13 +128,81 @@ class TrackerTarget(Message):
 
 @message("amrd/WheelCommand", 1)
 class WheelCommand(Message):
-    """Duty cycles in percent, signed (negative = reverse), per wheel."""
+    """Duty cycles in percent, signed (negative = reverse), per wheel. On ``cmd/wheels`` it is
+    what the i2c_writer wrote (monitoring); a remote ``cmd/wheels`` drives the robot only when
+    ``arbiter.accept_wheel_commands`` is on."""
 
     stamp: float
     dc_right: float
     dc_left: float
     enabled: bool = True
     reason: str = ""
+
+
+@message("amrd/VelocityCommand", 1)
+class VelocityCommand(Message):
+    """A body velocity command on the motor path (as Nav2's ``cmd_vel``): ``v_mps`` forward,
+    ``omega_radps`` counter-clockwise. ``source`` is who asked for it (``nav``, ``teleop``,
+    ``wheels``, ``stop``); ``enabled=False`` is a stop, with ``reason`` saying why. Duty cycles
+    exist only inside the i2c_writer (docs/architecture.md, the command chain)."""
+
+    stamp: float
+    v_mps: float
+    omega_radps: float
+    source: str = "nav"
+    goal_id: int = 0
+    enabled: bool = True
+    reason: str = ""
+
+    SOURCES = ("nav", "teleop", "wheels", "stop")
+
+    def __post_init__(self) -> None:
+        if self.source not in self.SOURCES:
+            raise ValueError(f"VelocityCommand.source must be one of {', '.join(self.SOURCES)}, got {self.source!r}")
+        for name in ("stamp", "v_mps", "omega_radps"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"VelocityCommand.{name} must be finite, got {getattr(self, name)!r}")
+
+
+@message("amrd/ArbiterState", 1)
+class ArbiterState(Message):
+    """What the arbiter passes on (topic ``arbiter/state``): the active source (``nav``,
+    ``teleop``, ``stop`` or ``none``), whether the stop is latched and why."""
+
+    stamp: float
+    source: str
+    stop_latched: bool = False
+    stop_reason: str = ""
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
+
+
+@message("amrd/CollisionState", 1)
+class CollisionState(Message):
+    """The collision monitor's judgement (topic ``collision_monitor/state``): ``state`` clear,
+    slowing or stopped; ``zone`` the zone that acted (``none``, ``slowdown``, ``approach``,
+    ``stop``, ``blind``); the closest scan point in ``base_link`` and its distance from the
+    footprint; ``scale`` applied to the command; ``time_to_collision_s`` along the commanded arc
+    (inf when none within the look-ahead)."""
+
+    stamp: float
+    state: str
+    zone: str = "none"
+    closest_x_m: Annotated[float, NonFinite] = math.nan
+    closest_y_m: Annotated[float, NonFinite] = math.nan
+    closest_distance_m: Annotated[float, NonFinite] = math.inf
+    scale: float = 1.0
+    time_to_collision_s: Annotated[float, NonFinite] = math.inf
+    reason: str = ""
+
+    STATES = ("clear", "slowing", "stopped")
+    ZONES = ("none", "slowdown", "approach", "stop", "blind")
+
+    def __post_init__(self) -> None:
+        if self.state not in self.STATES:
+            raise ValueError(f"CollisionState.state must be one of {', '.join(self.STATES)}, got {self.state!r}")
+        if self.zone not in self.ZONES:
+            raise ValueError(f"CollisionState.zone must be one of {', '.join(self.ZONES)}, got {self.zone!r}")
 
 
 @message("amrd/KeyboardCommand", 1)

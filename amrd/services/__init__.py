@@ -18,6 +18,9 @@ REGISTRY: dict[str, str] = {
     "controller": "amrd.services.controller:ControllerService",
     # issue 12: the obstacle layer from the scans
     "costmap": "amrd.services.costmap:CostmapService",
+    # the motor path after the controller (docs/architecture.md, the command chain)
+    "arbiter": "amrd.services.arbiter:ArbiterService",
+    "collision_monitor": "amrd.services.collision_monitor:CollisionMonitorService",
     # simulation (sim config only): the embedded world, LiDAR and MCU emulators
     "sim_world": "amrd.services.sim_world:SimWorldService",
     # test helper: a service that crashes on purpose (supervision tests)

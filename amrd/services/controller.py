@@ -8,15 +8,16 @@ Every ``1 / controller.rate_hz`` s:
 2. Trust: the pose must exist, be in ``map``, be younger than ``controller.stale_pose_s``, and the
    localization std devs (of the newest ``amcl/pose``, else of ``pose``) within
    ``controller.max_position_std_m`` / ``max_heading_std_rad``. A lost bus peer shows up here too:
-   the pose stops arriving and turns stale within ``stale_pose_s``. Untrusted -> zero duty cycles
-   at once (``WheelCommand(enabled=False, reason)``), ``health.degrade(reason)``; driving resumes by
+   the pose stops arriving and turns stale within ``stale_pose_s``. Untrusted -> a stop
+   at once (``VelocityCommand(enabled=False, reason)``), ``health.degrade(reason)``; driving resumes by
    itself when the pose is trusted again; after ``controller.abort_after_untrusted_s`` the goal fails.
-3. Tracker -> ``tracker/target`` (TrackerTarget). In "computer" mode (``mcu.control_mode``) the
-   controller also computes (v, omega) -> wheel speeds -> duty cycles and publishes ``cmd/wheels``;
-   in "mcu" mode only the target (the i2c_writer sends pose, target and enable bits and the MCU
-   runs the same ``amrd.control.controller`` code). To stop an MCU-driven robot at once the target
+3. Tracker -> ``tracker/target`` (TrackerTarget), and (v, omega) from the control law on
+   ``cmd/vel/nav`` (VelocityCommand) for the arbiter; the i2c_writer turns it into duty cycles at
+   the end of the chain. In "mcu" mode (``mcu.control_mode``) the i2c_writer sends pose, target
+   and enable bits and the MCU runs the same ``amrd.control.controller`` code; the command is
+   still published, so that the collision monitor can judge it. To stop an MCU-driven robot at once the target
    becomes the robot's own position marked final, which the i2c_writer turns into PRB = 0 (§5.5).
-4. At the final point: state ``reached``, zero duty cycles (PRB -> 0). When the goal has a heading
+4. At the final point: state ``reached``, a stop (PRB -> 0). When the goal has a heading
    (``Path.goal_theta``) and the controller drives the wheels ("computer" mode), it first turns in
    place, omega = Kw * wrap(theta_goal - theta) within the limits, until the heading is within
    ``tracker.heading_tolerance_rad`` (the seed's MCU controller only drives to points, so in "mcu"
@@ -24,7 +25,7 @@ Every ``1 / controller.rate_hz`` s:
 
 ``controller/status`` (TrackingStatus: the tracking state the navigator builds the goal's lifecycle
 on) is published on every state change and at ``controller.status_rate_hz``.
-``stop()`` publishes zero duty cycles. Health: cycles, commands, stops, paths, state, trusted.
+``stop()`` publishes a stop. Health: cycles, commands, stops, paths, state, trusted.
 """
 
 from __future__ import annotations
@@ -32,9 +33,9 @@ from __future__ import annotations
 import math
 
 from ..clock import Rate
-from ..control import PathTracker, control_command, duty_cycles, heading_error, wheel_speeds
+from ..control import PathTracker, control_command, heading_error
 from ..control.tracker import TrackerError
-from ..messages.types import Path, Pose, TrackerTarget, TrackingStatus, WheelCommand
+from ..messages.types import Path, Pose, TrackerTarget, TrackingStatus, VelocityCommand
 from ..service import Service
 
 
@@ -65,8 +66,8 @@ class ControllerService(Service):
 
     # --- helpers ---------------------------------------------------------------------------------
     def _publish_stop(self, reason: str) -> None:
-        if self.mode == "computer":
-            self.bus.publish("cmd/wheels", WheelCommand(stamp=self.clock.now(), dc_right=0.0, dc_left=0.0, enabled=False, reason=reason))
+        self.bus.publish("cmd/vel/nav", VelocityCommand(stamp=self.clock.now(), v_mps=0.0, omega_radps=0.0, source="nav",
+                                                        goal_id=self.goal_id, enabled=False, reason=reason))
         self.health.inc("stops")
         self._speed = 0.0
 
@@ -196,19 +197,16 @@ class ControllerService(Service):
             self._set_state("active", "turning to the goal heading")
             self._maybe_status(now)
             return
-        if self.mode == "computer":
-            v, w = control_command(pose.xyt, out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
-            self._drive(now, v, w)
+        # in mcu mode the MCU computes the same command from the same code; it is published so
+        # that the collision monitor can judge it (and clear PRB when it must stop)
+        v, w = control_command(pose.xyt, out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
+        self._drive(now, v, w)
         self._set_state("active")
         self._maybe_status(now)
 
     def _drive(self, now: float, v: float, w: float) -> None:
-        r = self.config.robot
-        wr, wl = wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
-        dc = r.duty_cycle
-        dcr, dcl = duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct,
-                               speed_limit_mps=self.config.controller.max_linear_speed_mps)
-        self.bus.publish("cmd/wheels", WheelCommand(stamp=now, dc_right=dcr, dc_left=dcl, enabled=True))
+        self.bus.publish("cmd/vel/nav", VelocityCommand(stamp=now, v_mps=float(v), omega_radps=float(w), source="nav",
+                                                        goal_id=self.goal_id, enabled=True))
         self.health.inc("commands")
         self._speed = v
 

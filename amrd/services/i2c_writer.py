@@ -6,22 +6,28 @@
   the last ``echo_window_s`` (the MCU may lag seconds behind) is "locked"; no match for
   ``lock_timeout_s`` means the filter lost the robot, and the ramp runs again from the echoed
   value. A pose jump too large for the filter (a relocalization) is ramped to directly.
-* Path point (``tracker/target``), enable bits and keyboard commands (``cmd/keyboard``) are
+* Path point (``tracker/target``), enable bits and keyboard commands (teleop, above) are
   resent every ``ack_timeout_s`` until the UART feedback echoes the sent value, at most
   ``max_retries`` times (§3.4). Each keyboard send is ``keyboard_repeats`` writes back to back
   (the MCU acts on a keyboard command only when it is repeated, see ``amrd.protocol.mcu_logic``). LRB = the localization ramp has completed and the newest pose is
   younger than ``stale_pose_s`` (the seed's MCU kept steering on a frozen pose); PRB = a target arrived
   within ``target_timeout_s``, its echo matched, and it is not the final point already reached
   (§5.5: PRB drops at the end of the path).
-* "computer" control mode: the duty cycles of ``cmd/wheels`` are written as they arrive; a stop
-  (zero duty cycles) ``stop_repeats`` times back to back, so the MCU's duty-cycle outlier filter
-  takes it at once.
+* Input: ``cmd/vel/safe`` (VelocityCommand from the collision monitor, subscribed local-only: no
+  other session can drive the wheels). "computer" control mode: (v, omega) -> wheel speeds ->
+  duty cycles (``duty_cycles_for``: eq. 5.8, 5.10, the dead band, the controller's speed limit),
+  written as they arrive, and published on ``cmd/wheels`` as what was written; a stop (zero duty
+  cycles) ``stop_repeats`` times back to back, so the MCU's duty-cycle outlier filter takes it at
+  once. No ``cmd/vel/safe`` for ``command_timeout_s`` -> zero duty cycles (again every
+  ``command_timeout_s`` while silent). "mcu" mode: PRB is set only while the newest
+  ``cmd/vel/safe`` is a fresh enabled nav command (the collision monitor's stop clears it, the way
+  clear sets it again); teleop goes out as the MCU's keyboard message (the signs of v and omega).
 * ``stop()`` writes zero duty cycles and cleared enable bits, and resends them until echoed or
   ``stop_timeout_s`` passes.
 
 A corrupted write can land on the keyboard data address with legal bytes and start a second of
 motion nobody asked for; when the ``drive`` echo shows keyboard motion that no recent
-``cmd/keyboard`` explains, the writer cancels it with a (0, 0) command.
+teleop command explains, the writer cancels it with a (0, 0) command.
 
 Health: sent, resent, acked, given_up, rearmed (acknowledged channels), spurious_keyboard,
 loc_sent, ramps, ramp_steps, relocks, dc_sent, i2c_errors, locked (bool).
@@ -36,7 +42,8 @@ from typing import Any, Callable
 
 from ..drivers.i2c import I2CBus, I2CError, make_i2c_bus
 from ..geometry import wrap_angle
-from ..messages.types import KeyboardCommand, McuFeedback, Pose, TrackerTarget, WheelCommand
+from ..control.controller import ControlError, duty_cycles, wheel_speeds
+from ..messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand, WheelCommand
 from ..protocol.fixedpoint import UART_SEED, FixedPointError
 from ..protocol.i2c_messages import I2CCodec
 from ..protocol.ramp import tuning_ramp
@@ -123,7 +130,7 @@ class I2CWriterService(Service):
         self.i2c: I2CBus = make_i2c_bus(self.config, self.ctx.extras)
         self._owns_bus = m.i2c.backend != "sim"
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="i2c") if self.i2c.blocking else None
-        for key in ("sent", "resent", "acked", "given_up", "rearmed", "spurious_keyboard", "wrong_frame", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors"):
+        for key in ("sent", "resent", "acked", "given_up", "rearmed", "spurious_keyboard", "wrong_frame", "loc_sent", "ramps", "ramp_steps", "relocks", "dc_sent", "i2c_errors", "command_timeouts"):
             self.health.set(key, 0)
         self.health.set("locked", False)
         cnt = self.health.inc
@@ -134,8 +141,8 @@ class I2CWriterService(Service):
         self.enable_ack.set((0, 0))  # the MCU powers up with both bits cleared; make sure it agrees
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.target_sub = self.bus.subscribe("tracker/target", TrackerTarget, maxsize=1)
-        self.keyboard_sub = self.bus.subscribe("cmd/keyboard", KeyboardCommand, maxsize=8)
-        self.wheels_sub = self.bus.subscribe("cmd/wheels", WheelCommand, maxsize=2) if self.mode == "computer" else None
+        # the end of the command chain: only this process's collision monitor may drive the wheels
+        self.safe_sub = self.bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=2, local_only=True)
         self.fb_subs = {n: self.bus.subscribe(f"mcu/feedback/{n}", McuFeedback, maxsize=4) for n in FEEDBACK_NAMES}
         self.echo: dict[str, McuFeedback] = {}
         # localization state
@@ -148,6 +155,12 @@ class I2CWriterService(Service):
         self._target_time = -math.inf
         self._path_ever_acked = False
         self._keyboard_time = -math.inf
+        self._safe: VelocityCommand | None = None
+        self._safe_at = -math.inf          # arrival of the newest cmd/vel/safe (clock time)
+        self._timed_out = False
+        self._last_zero_at = -math.inf
+        self._teleop_keys = (0, 0)          # mcu mode: the keyboard command teleop holds
+        self._teleop_sent_at = -math.inf
         self._bad_target_stamp = math.nan
         self._bad_pose_stamp = math.nan
         self._pose_msg: Pose | None = None
@@ -244,28 +257,81 @@ class I2CWriterService(Service):
             self._on_feedback(fb)
 
     # --- inputs ------------------------------------------------------------------------------------
-    async def _keyboard_loop(self) -> None:
-        async for cmd in self.keyboard_sub:
-            self.keyboard_ack.set((cmd.linear, cmd.angular), force=True)
-            self._keyboard_time = self.clock.now()
-            await self._service_acks(self.clock.now())
+    def duty_cycles_for(self, cmd: VelocityCommand) -> tuple[float, float]:
+        """(dc_right, dc_left) for a body velocity: eq. 5.8 and 5.10 with the dead band and the
+        controller's speed limit, the one conversion of the command chain."""
+        if not cmd.enabled:
+            return 0.0, 0.0
+        r = self.config.robot
+        dc = r.duty_cycle
+        wr, wl = wheel_speeds(cmd.v_mps, cmd.omega_radps, r.wheel_radius_m, r.axle_length_m)
+        return duty_cycles(wr, wl, r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct,
+                           speed_limit_mps=self.config.controller.max_linear_speed_mps)
 
-    async def _wheels_loop(self) -> None:
-        assert self.wheels_sub is not None
-        async for cmd in self.wheels_sub:
-            dcr, dcl = (cmd.dc_right, cmd.dc_left) if cmd.enabled else (0.0, 0.0)
-            try:
-                msgs = self.codec.duty_cycles(dcr, dcl)
-            except FixedPointError as exc:
-                self.health.error(f"cmd/wheels not sendable: {exc}")
-                continue
-            if dcr == 0.0 and dcl == 0.0:
-                # a stop is repeated at once, so the MCU's outlier filter (a step larger than
-                # mcu.firmware.dc_jump_threshold_pct waits for a confirming write) applies it now
-                # rather than one control period later
-                msgs = msgs * self.w.stop_repeats
-            if await self._write_all(msgs):
-                self.health.inc("dc_sent")
+    async def _write_duty_cycles(self, dcr: float, dcl: float, enabled: bool, reason: str) -> None:
+        try:
+            msgs = self.codec.duty_cycles(dcr, dcl)
+        except FixedPointError as exc:
+            self.health.error(f"duty cycles not sendable: {exc}")
+            return
+        if dcr == 0.0 and dcl == 0.0:
+            # a stop is repeated at once, so the MCU's outlier filter (a step larger than
+            # mcu.firmware.dc_jump_threshold_pct waits for a confirming write) applies it now
+            # rather than one control period later
+            msgs = msgs * self.w.stop_repeats
+        if await self._write_all(msgs):
+            self.health.inc("dc_sent")
+            # what was written, for monitoring and recordings (not a command)
+            self.bus.publish("cmd/wheels", WheelCommand(stamp=self.clock.now(), dc_right=dcr, dc_left=dcl,
+                                                        enabled=enabled, reason=reason))
+
+    async def _safe_loop(self) -> None:
+        async for cmd in self.safe_sub:
+            now = self.clock.now()
+            self._safe, self._safe_at = cmd, now
+            if self._timed_out:
+                self._timed_out = False
+                self.log.info("command_stream_back", source=cmd.source)
+            if self.mode == "computer":
+                try:
+                    dcr, dcl = self.duty_cycles_for(cmd)
+                except ControlError as exc:
+                    self.health.error(f"cmd/vel/safe not convertible: {exc}")
+                    dcr, dcl = 0.0, 0.0
+                await self._write_duty_cycles(dcr, dcl, cmd.enabled, cmd.reason)
+            else:
+                await self._teleop_to_keyboard(cmd, now)
+                self._update_targets(now)
+                await self._service_acks(now)
+
+    async def _teleop_to_keyboard(self, cmd: VelocityCommand, now: float) -> None:
+        """mcu mode: teleop goes out as the MCU's keyboard message (seed §3.1.1): the signs of v
+        and omega, sent on a change and again every half keyboard_duration_s while held (one
+        keyboard command moves the robot for keyboard_duration_s); leaving teleop, or a stop
+        while teleop held it, sends (0, 0)."""
+        teleop = cmd.source in ("teleop", "wheels") and cmd.enabled
+        if teleop:
+            keys = (int(math.copysign(1, cmd.v_mps)) if abs(cmd.v_mps) > 1e-6 else 0,
+                    int(math.copysign(1, cmd.omega_radps)) if abs(cmd.omega_radps) > 1e-6 else 0)
+        else:
+            keys = (0, 0)
+        held = self._teleop_keys != (0, 0)
+        if keys == self._teleop_keys and not (held and now - self._teleop_sent_at >= 0.5 * self.config.mcu.firmware.keyboard_duration_s):
+            return
+        self._teleop_keys, self._teleop_sent_at = keys, now
+        self.keyboard_ack.set(keys, force=True)
+        self._keyboard_time = now
+
+    def _command_timeout(self, now: float) -> bool:
+        """No cmd/vel/safe for command_timeout_s: true (logged once per silence)."""
+        if now - self._safe_at <= self.w.command_timeout_s:
+            return False
+        if not self._timed_out:
+            self._timed_out = True
+            self.health.inc("command_timeouts")
+            if math.isfinite(self._safe_at):
+                self.log.warning("command_timeout", silent_s=round(now - self._safe_at, 3), limit_s=self.w.command_timeout_s)
+        return True
 
     # --- localization -----------------------------------------------------------------------------
     def _start_ramp(self, target: tuple[float, float, float], start: tuple[float, float, float]) -> None:
@@ -370,7 +436,12 @@ class I2CWriterService(Service):
             self._path_ever_acked = False
         # while the next point is being delivered the MCU keeps driving to the previous one (as
         # on the seed's robot) instead of stopping at every path point
-        if t is not None and fresh and self._path_ever_acked:
+        # mcu mode, the collision monitor's verdict: a stop (or silence) clears PRB, the way clear
+        # sets it again (in computer mode the duty cycles themselves carry it)
+        safe = self._safe
+        go = self.mode != "mcu" or (safe is not None and safe.enabled and safe.source == "nav"
+                                    and now - self._safe_at <= self.w.command_timeout_s)
+        if t is not None and fresh and self._path_ever_acked and go:
             prb = 1
             if t.final and pose is not None and math.hypot(pose.x - t.x, pose.y - t.y) < self.config.tracker.goal_tolerance_m:
                 prb = 0  # §5.5: PRB drops once the last path point is reached
@@ -397,9 +468,7 @@ class I2CWriterService(Service):
     # --- lifecycle -----------------------------------------------------------------------------------
     async def run(self) -> None:
         self._tasks = [asyncio.create_task(self._feedback_loop(n)) for n in FEEDBACK_NAMES]
-        self._tasks.append(asyncio.create_task(self._keyboard_loop()))
-        if self.wheels_sub is not None:
-            self._tasks.append(asyncio.create_task(self._wheels_loop()))
+        self._tasks.append(asyncio.create_task(self._safe_loop()))
         loc_period = 1.0 / self.w.localization_rate_hz
         tick = min(loc_period, self.w.ack_timeout_s / 3.0)
         next_loc = self.clock.now()
@@ -412,6 +481,14 @@ class I2CWriterService(Service):
                 if now >= next_loc:
                     await self._localization_tick(now)
                     next_loc = max(next_loc + loc_period, now)  # no catch-up burst after a stall
+                if self._command_timeout(now):
+                    if self.mode == "computer" and now - self._last_zero_at >= self.w.command_timeout_s:
+                        # silence upstream is a stop (the MCU's own DC watchdog is the last line)
+                        self._last_zero_at = now
+                        await self._write_duty_cycles(0.0, 0.0, False, "no cmd/vel/safe")
+                    elif self.mode == "mcu" and self._teleop_keys != (0, 0):
+                        await self._teleop_to_keyboard(VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source="stop",
+                                                                       enabled=False, reason="no cmd/vel/safe"), now)
                 self._update_targets(now)
                 await self._service_acks(now)
                 self._publish_ack_state()
@@ -440,7 +517,7 @@ class I2CWriterService(Service):
         try:
             await self._send_safe_state()
         finally:
-            for sub in [self.pose_sub, self.target_sub, self.keyboard_sub, self.wheels_sub, *self.fb_subs.values()]:
+            for sub in [self.pose_sub, self.target_sub, self.safe_sub, *self.fb_subs.values()]:
                 if sub is not None:
                     sub.close()
             if self._owns_bus:

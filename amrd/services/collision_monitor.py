@@ -1,0 +1,164 @@
+"""``collision_monitor``: the last stage before the wheels (Nav2's collision monitor).
+
+Judges the newest ``cmd/vel/arbitrated`` (local-only) against the newest raw ``scan`` (laser
+points in ``base_link`` through ``robot.laser``) with the robot's footprint (``robot.footprint``)
+and the zones of ``amrd.safety.zones`` (stop, slow-down, approach); the command, scaled or
+zeroed, goes out on ``cmd/vel/safe`` for the i2c_writer. It re-judges on every new command AND
+on every new scan (a scan showing an obstacle in the stop zone zeroes the held command at once,
+without waiting for the next command), and at ``check_rate_hz`` for the blind check: a scan that
+ended more than ``max_scan_age_s`` ago, or none yet, is "blind" -> stop. The monitor trusts
+nothing upstream (not the costmap, not the planner): only the raw scan.
+
+A held command is re-sent only while it is younger than ``mcu.writer.command_timeout_s`` (after
+that a silent arbiter becomes a stop here, as at the i2c_writer).
+
+State ``collision_monitor/state`` (CollisionState: clear / slowing / stopped, the zone, the
+closest point) on every change and at ``state_rate_hz``; the same in health; a log line per
+transition. A stop is ``enabled=False`` with the reason (in mcu mode the i2c_writer clears PRB).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import numpy as np
+
+from ..messages.types import CollisionState, LaserScan, VelocityCommand
+from ..safety.zones import Judgement, ZoneSettings, footprint_rect, judge, scan_to_base
+from ..service import Service
+
+
+class CollisionMonitorService(Service):
+    kind = "collision_monitor"
+
+    async def start(self) -> None:
+        self.c = self.config.collision_monitor
+        fp = self.config.robot.footprint
+        self.footprint = footprint_rect(fp.front_m, fp.rear_m, fp.half_width_m)
+        self.zones = ZoneSettings.from_config(self.c)
+        self.mount = self.config.robot.laser
+        self.cmd_sub = self.bus.subscribe("cmd/vel/arbitrated", VelocityCommand, maxsize=4, local_only=True)
+        self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=1)
+        self._points = np.zeros((0, 2))
+        self._scan_end = -math.inf      # clock time the newest scan's revolution ended
+        self._cmd: VelocityCommand | None = None
+        self._cmd_at = -math.inf
+        self._last_out: tuple | None = None
+        self._state = ""
+        self._zone = ""
+        self._last_state_at = -math.inf
+        self._tasks: list[asyncio.Task[None]] = []
+        for key in ("judged", "published", "scans", "stops", "slowdowns", "blind"):
+            self.health.set(key, 0)
+        self.health.set("state", "stopped")
+        self.health.set("zone", "blind")
+
+    # --- inputs -------------------------------------------------------------------------------------
+    def _on_scan(self, scan: LaserScan) -> None:
+        self.health.inc("scans")
+        if scan.frame_id != "laser":
+            self.health.error(f"scan in frame {scan.frame_id!r} ignored: the monitor needs 'laser' (robot.laser mount)")
+            return
+        m = self.mount
+        self._points = scan_to_base(scan.angle, scan.range, m.x_m, m.y_m, m.theta_rad, scan.range_min, scan.range_max)
+        self._scan_end = scan.stamp + scan.scan_time
+        self._judge(self.clock.now(), new_input=False)
+
+    def _on_cmd(self, cmd: VelocityCommand) -> None:
+        self._cmd, self._cmd_at = cmd, self.clock.now()
+        self._judge(self._cmd_at, new_input=True)
+
+    # --- the judgement ------------------------------------------------------------------------------
+    def _judge(self, now: float, new_input: bool) -> None:
+        if self.bus.closed:
+            return
+        self.health.inc("judged")
+        cmd = self._cmd
+        if cmd is None:
+            return
+        if now - self._cmd_at > self.config.mcu.writer.command_timeout_s:
+            out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
+                                  enabled=False, reason="no command from the arbiter")
+            j = Judgement("stopped", "none", 0.0, (math.nan, math.nan), math.inf, math.inf, out.reason)
+        else:
+            age = now - self._scan_end
+            if age > self.c.max_scan_age_s:
+                why = "no scan yet" if not math.isfinite(age) else f"scan is {age:.2f} s old (limit {self.c.max_scan_age_s} s)"
+                j = Judgement("stopped", "blind", 0.0, (math.nan, math.nan), math.inf, math.inf, f"blind: {why}")
+            elif not cmd.enabled:
+                j = judge(self._points, self.footprint, 0.0, 0.0, self.zones)
+            else:
+                j = judge(self._points, self.footprint, cmd.v_mps, cmd.omega_radps, self.zones)
+            if not cmd.enabled:
+                out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
+                                      enabled=False, reason=cmd.reason)
+            elif j.scale <= 0.0:
+                out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
+                                      enabled=False, reason=f"collision monitor: {j.reason}")
+            else:
+                out = VelocityCommand(stamp=now, v_mps=cmd.v_mps * j.scale, omega_radps=cmd.omega_radps * j.scale,
+                                      source=cmd.source, goal_id=cmd.goal_id, enabled=True, reason=j.reason or cmd.reason)
+        key = (out.source, out.v_mps, out.omega_radps, out.enabled, out.reason)
+        # every command goes on (the i2c_writer's timeout counts on it); a new scan or the timer
+        # only when it changes what is sent
+        if new_input or key != self._last_out:
+            self.bus.publish("cmd/vel/safe", out)
+            self.health.inc("published")
+            self._last_out = key
+        self._report(now, j)
+
+    def _report(self, now: float, j: Judgement) -> None:
+        changed = j.state != self._state or j.zone != self._zone
+        if changed:
+            if j.state == "stopped":
+                self.health.inc("blind" if j.zone == "blind" else "stops")
+            elif j.state == "slowing":
+                self.health.inc("slowdowns")
+            self.log.info("collision_monitor_state", state=j.state, zone=j.zone, was=self._state or "none",
+                          reason=j.reason, closest_m=round(j.closest_distance_m, 3) if math.isfinite(j.closest_distance_m) else None)
+            self._state, self._zone = j.state, j.zone
+            self.health.set("state", j.state)
+            self.health.set("zone", j.zone)
+            if j.zone == "blind":
+                self.health.degrade(j.reason)
+            elif self.health.degraded_reason:
+                self.health.recover()
+        if changed or now - self._last_state_at >= 1.0 / self.c.state_rate_hz:
+            self._last_state_at = now
+            self.health.set("closest_distance_m", round(j.closest_distance_m, 3) if math.isfinite(j.closest_distance_m) else None)
+            self.bus.publish("collision_monitor/state", CollisionState(
+                stamp=now, state=j.state, zone=j.zone, closest_x_m=j.closest_xy[0], closest_y_m=j.closest_xy[1],
+                closest_distance_m=j.closest_distance_m, scale=float(j.scale), time_to_collision_s=j.time_to_collision_s,
+                reason=j.reason))
+
+    # --- lifecycle ----------------------------------------------------------------------------------
+    async def _cmd_loop(self) -> None:
+        async for cmd in self.cmd_sub:
+            self._on_cmd(cmd)
+
+    async def _scan_loop(self) -> None:
+        async for scan in self.scan_sub:
+            self._on_scan(scan)
+
+    async def run(self) -> None:
+        self._tasks = [asyncio.create_task(self._cmd_loop()), asyncio.create_task(self._scan_loop())]
+        period = 1.0 / self.c.check_rate_hz
+        try:
+            while True:
+                for t in self._tasks:
+                    if t.done() and not t.cancelled() and t.exception() is not None:
+                        raise t.exception()  # type: ignore[misc]
+                self._judge(self.clock.now(), new_input=False)
+                await self.clock.sleep(period)
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            self._tasks = []
+
+    async def stop(self) -> None:
+        if not hasattr(self, "cmd_sub") or self.bus.closed:
+            return
+        self.bus.publish("cmd/vel/safe", VelocityCommand(stamp=self.clock.now(), v_mps=0.0, omega_radps=0.0, source="stop",
+                                                         enabled=False, reason="collision monitor stopped"))

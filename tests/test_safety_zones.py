@@ -1,0 +1,114 @@
+"""The collision monitor's geometry on hand-made scans: footprint, stop and slow-down zones shaped
+by the command, approach (time to collision along the commanded arc), min_points."""
+
+import math
+
+import numpy as np
+import pytest
+
+from amrd.config import AmrdConfig
+from amrd.safety import ZoneError, ZoneSettings, arc_poses, footprint_rect, judge, scan_to_base, time_to_collision, zone_rect
+
+CFG = AmrdConfig()
+FP = footprint_rect(CFG.robot.footprint.front_m, CFG.robot.footprint.rear_m, CFG.robot.footprint.half_width_m)
+Z = ZoneSettings.from_config(CFG.collision_monitor)
+
+
+def wall_x(x: float, y0: float = -0.5, y1: float = 0.5, n: int = 21) -> np.ndarray:
+    """Points of a wall across the robot's way at x (base_link)."""
+    return np.column_stack([np.full(n, x), np.linspace(y0, y1, n)])
+
+
+def test_footprint_is_the_seed_rectangle_and_zones_follow_the_motion():
+    assert (FP.x_min, FP.x_max, FP.y_min, FP.y_max) == (-0.15, 0.38, -0.23, 0.23)
+    fwd = zone_rect(FP, 0.3, 0.2, 0.05)
+    back = zone_rect(FP, -0.3, 0.2, 0.05)
+    turn = zone_rect(FP, 0.0, 0.2, 0.05)
+    assert (fwd.x_min, fwd.x_max, fwd.y_max) == pytest.approx((-0.15, 0.58, 0.28))
+    assert (back.x_min, back.x_max) == pytest.approx((-0.35, 0.38))
+    assert (turn.x_min, turn.x_max, turn.y_min) == pytest.approx((-0.20, 0.43, -0.28))
+    pts = np.array([[0.5, 0.0], [0.0, 0.0], [0.0, 0.3], [1.0, 1.0]])
+    assert FP.contains(pts).tolist() == [False, True, False, False]
+    assert FP.distance(pts) == pytest.approx([0.12, 0.0, 0.07, math.hypot(0.62, 0.77)])
+    with pytest.raises(ZoneError, match="front_m"):
+        footprint_rect(-1.0, 0.1, 0.1)
+
+
+def test_scan_points_go_to_base_link_through_the_laser_mount():
+    pts = scan_to_base(np.array([0.0, math.pi / 2, 0.1]), np.array([1.0, 2.0, 30.0]), 0.1, 0.0, 0.0, 0.2, 25.0)
+    assert pts == pytest.approx(np.array([[1.1, 0.0], [0.1, 2.0]]))  # the 30 m reading is beyond range_max
+    turned = scan_to_base(np.array([0.0]), np.array([1.0]), 0.0, 0.05, math.pi)
+    assert turned == pytest.approx(np.array([[-1.0, 0.05]]))
+
+
+def test_empty_scan_and_standing_still_are_clear():
+    assert judge(np.zeros((0, 2)), FP, 0.3, 0.0, Z).state == "clear"
+    # an obstacle touching the robot does not stop a robot that is not asked to move
+    j = judge(wall_x(0.40), FP, 0.0, 0.0, Z)
+    assert (j.state, j.scale) == ("clear", 1.0) and j.closest_distance_m == pytest.approx(0.02)
+
+
+def test_stop_zone_ahead_stops_forward_but_not_reversing_away():
+    pts = wall_x(FP.x_max + Z.stop_ahead_m - 0.05)
+    j = judge(pts, FP, 0.3, 0.0, Z)
+    assert (j.state, j.zone, j.scale) == ("stopped", "stop", 0.0) and "stop zone" in j.reason
+    assert j.closest_xy[0] == pytest.approx(FP.x_max + Z.stop_ahead_m - 0.05)
+    away = judge(pts, FP, -0.3, 0.0, Z)
+    assert away.state == "clear" and away.scale == 1.0
+    # behind the robot when reversing: stops
+    assert judge(wall_x(FP.x_min - 0.05), FP, -0.2, 0.0, Z).zone == "stop"
+
+
+def test_min_points_ignores_a_lone_reading():
+    one = np.array([[FP.x_max + 0.05, 0.0]])
+    assert Z.min_points >= 2 and judge(one, FP, 0.3, 0.0, Z).state == "clear"
+    assert judge(np.repeat(one, Z.min_points, axis=0), FP, 0.3, 0.0, Z).state == "stopped"
+
+
+def test_slowdown_zone_scales_by_the_ratio():
+    pts = wall_x(FP.x_max + Z.stop_ahead_m + 0.1)
+    assert FP.x_max + Z.stop_ahead_m + 0.1 < FP.x_max + Z.slowdown_ahead_m
+    no_approach = ZoneSettings(**{**Z.__dict__, "approach": False})
+    j = judge(pts, FP, 0.05, 0.0, no_approach)
+    assert (j.state, j.zone, j.scale) == ("slowing", "slowdown", Z.slowdown_ratio)
+    # a wall beside the way, outside the side margin, does not slow a robot driving past it
+    side = np.column_stack([np.linspace(-0.5, 1.5, 41), np.full(41, FP.y_max + Z.slowdown_side_m + 0.05)])
+    assert judge(side, FP, 0.3, 0.0, Z).state == "clear"
+
+
+def test_approach_scales_so_the_collision_is_no_sooner_than_time_before_collision():
+    gap = 0.8  # beyond the slow-down zone
+    pts = wall_x(FP.x_max + gap)
+    v = 1.0
+    ttc = time_to_collision(pts, FP, v, 0.0, Z.time_before_collision_s, Z.simulation_time_step_s, Z.min_points)
+    assert gap / v - 1e-9 <= ttc <= gap / v + Z.simulation_time_step_s + 1e-9  # the first step inside
+    j = judge(pts, FP, v, 0.0, Z)
+    assert (j.state, j.zone) == ("slowing", "approach") and j.scale == pytest.approx(ttc / Z.time_before_collision_s)
+    # slower: the collision is further away in time than the threshold -> clear
+    assert judge(pts, FP, 0.5, 0.0, Z).state == "clear"
+    # so fast that it would hit within stop_time_to_collision_s -> stop
+    fast = judge(pts, FP, gap / (0.5 * Z.stop_time_to_collision_s), 0.0, Z)
+    assert (fast.state, fast.zone) == ("stopped", "approach")
+
+
+def test_approach_follows_the_arc_and_the_corners_of_a_turn_in_place():
+    # an obstacle left ahead that the straight line misses, but a left arc reaches
+    pts = np.repeat(np.array([[0.9, 0.55]]), 3, axis=0)
+    assert time_to_collision(pts, FP, 0.5, 0.0, 3.0, 0.05, 2) == math.inf
+    assert time_to_collision(pts, FP, 0.5, 0.6, 3.0, 0.05, 2) < 3.0
+    assert time_to_collision(pts, FP, 0.5, -0.6, 3.0, 0.05, 2) == math.inf
+    # turning in place: a point inside the swept circle (radius 0.446 m) is hit, one outside never
+    inside = np.repeat(np.array([[0.2, 0.36]]), 2, axis=0)
+    outside = np.repeat(np.array([[0.0, 0.47]]), 2, axis=0)
+    assert time_to_collision(inside, FP, 0.0, 1.0, 2.0, 0.02, 2) < 1.0
+    assert time_to_collision(outside, FP, 0.0, 1.0, 10.0, 0.02, 2) == math.inf
+    j = judge(inside, FP, 0.0, 1.0, Z)
+    assert j.state in ("slowing", "stopped") and j.zone == "approach"
+
+
+def test_arc_poses_are_exact_circles():
+    p = arc_poses(0.5, 0.5, np.array([math.pi, 2 * math.pi]))  # a quarter and half a circle of radius 1
+    assert p[0] == pytest.approx([1.0, 1.0, math.pi / 2], abs=1e-12)
+    assert p[1] == pytest.approx([0.0, 2.0, math.pi], abs=1e-12)
+    s = arc_poses(0.5, 0.0, np.array([2.0]))
+    assert s[0] == pytest.approx([1.0, 0.0, 0.0])

@@ -106,7 +106,7 @@ async def test_computer_mode_commands_safety_and_end_states():
                 t = await wait_msg(targets, lambda t: t.goal_id == 1, what="a target")
                 assert t.index == 1 and not t.final and (t.x, t.y) == pytest.approx((0.25, 1.0))
                 m = await wait_msg(wheels, lambda m: m.enabled, what="a drive command")
-                c, r = config.controller, config.robot
+                c = config.controller
                 v, w = control_command((0.0, 0.8, 0.3), (0.25, 1.0), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
                 assert (m.v_mps, m.omega_radps, m.goal_id) == (pytest.approx(v), pytest.approx(w), 1)
                 # the pose stops arriving (a lost publisher): zero duty cycles within stale_pose_s + a cycle

@@ -20,7 +20,7 @@ import structlog
 from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.drivers.i2c import SimulatedI2CBus
-from amrd.messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand, WheelCommand
+from amrd.messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand
 from amrd.protocol.fixedpoint import I2C_SEED
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.i2c_writer import I2CWriterService

@@ -4,7 +4,6 @@ puts on internal topics not delivered, cmd/wheels refused unless configured; the
 and blind stop on hand-made scans."""
 
 import asyncio
-import math
 
 import numpy as np
 import pytest

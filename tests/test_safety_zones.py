@@ -7,7 +7,16 @@ import numpy as np
 import pytest
 
 from amrd.config import AmrdConfig
-from amrd.safety import ZoneError, ZoneSettings, arc_poses, footprint_rect, judge, scan_to_base, time_to_collision, zone_rect
+from amrd.safety import (
+    ZoneError,
+    ZoneSettings,
+    arc_poses,
+    footprint_rect,
+    judge,
+    scan_to_base,
+    time_to_collision,
+    zone_rect,
+)
 
 CFG = AmrdConfig()
 FP = footprint_rect(CFG.robot.footprint.front_m, CFG.robot.footprint.rear_m, CFG.robot.footprint.half_width_m)

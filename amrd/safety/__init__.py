@@ -1,6 +1,17 @@
 """Motor-path safety geometry: footprint, zones, time to collision (pure numerics)."""
 
-from .zones import Judgement, Rect, ZoneError, ZoneSettings, arc_poses, footprint_rect, judge, scan_to_base, time_to_collision, zone_rect
+from .zones import (
+           Judgement,
+           Rect,
+           ZoneError,
+           ZoneSettings,
+           arc_poses,
+           footprint_rect,
+           judge,
+           scan_to_base,
+           time_to_collision,
+           zone_rect,
+)
 
 __all__ = ["Judgement", "Rect", "ZoneError", "ZoneSettings", "arc_poses", "footprint_rect", "judge", "scan_to_base",
            "time_to_collision", "zone_rect"]

@@ -131,7 +131,7 @@ class ZoneSettings:
     stop_time_to_collision_s: float = 0.2
 
     @classmethod
-    def from_config(cls, c) -> "ZoneSettings":
+    def from_config(cls, c) -> ZoneSettings:
         return cls(**{f.name: getattr(c, f.name) for f in dataclasses.fields(cls)})
 
 

@@ -40,9 +40,9 @@ import concurrent.futures
 import math
 from typing import Any, Callable
 
+from ..control.controller import ControlError, duty_cycles, wheel_speeds
 from ..drivers.i2c import I2CBus, I2CError, make_i2c_bus
 from ..geometry import wrap_angle
-from ..control.controller import ControlError, duty_cycles, wheel_speeds
 from ..messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand, WheelCommand
 from ..protocol.fixedpoint import UART_SEED, FixedPointError
 from ..protocol.i2c_messages import I2CCodec

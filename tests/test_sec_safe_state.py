@@ -14,8 +14,11 @@ from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.daemon import Daemon
-from amrd.messages.types import McuFeedback, WheelCommand
+from amrd.messages.types import McuFeedback, VelocityCommand
 from amrd.sim.world import SimWorld
+
+# the speed the i2c_writer turns into 30 % duty cycle on both wheels (eq. 5.9 inverted)
+V_30_PCT_MPS = (30.0 - 9.855) / 37.299
 
 
 class Received:
@@ -145,7 +148,8 @@ async def test_a_critical_failure_stops_wheels_that_are_still_commanded(endpoint
         t_end = clock.now() + 6.0
         t_safe = None
         while clock.now() < t_end:
-            daemon.bus.publish("cmd/wheels", WheelCommand(stamp=clock.now(), dc_right=30.0, dc_left=30.0))
+            # the motor stage's input, on the daemon's own session (30 % on both wheels)
+            daemon.bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=V_30_PCT_MPS, omega_radps=0.0))
             moving_seen |= world.state.v > 0.3
             if t_safe is None and daemon.state == "degraded":
                 t_safe = clock.now()

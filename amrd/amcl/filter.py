@@ -70,6 +70,15 @@ def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, fl
     return sd_rot1, sd_trans, sd_rot2
 
 
+def _map_caster(grid: OccupancyGrid):
+    """A ray caster on the map's occupied cells (ROS occupied_thresh), or None for a rotated map."""
+    from ..sim.raycast import RayCaster  # the one grid ray caster (pure numerics)
+
+    if grid.origin[2] != 0.0:
+        return None
+    return RayCaster(grid, occupied_threshold=FieldParams().occupied_threshold)
+
+
 def beam_endpoints(ranges: np.ndarray, bearings: np.ndarray, *, range_min: float, range_max: float,
                    max_beams: int, mount: Pose2, point_poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Endpoints in base_link of at most ``max_beams`` valid beams, evenly spread over the scan.
@@ -214,6 +223,23 @@ class ParticleFilter:
             noise[:] = 0.0
         K.sample_motion(self.poses, self.n, rot1, trans, rot2, sd[0], sd[1], sd[2], self._noise)
 
+    def beams_to_keep(self, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+        """Nav2's beam skipping: a boolean mask of the beams at least ``laser_beam_skip_threshold``
+        of the particles agree on (endpoint within ``laser_beam_skip_distance_m`` of a mapped
+        obstacle); all beams when more than ``laser_beam_skip_error_threshold`` would go."""
+        c = self.config
+        f = self.field
+        nb = int(ex.shape[0])
+        stride = max(1, -(-self.n // c.laser_beam_skip_max_particles))
+        counts = np.empty(nb, dtype=np.int64)
+        agree = float(f.params.log_pz(np.array(c.laser_beam_skip_distance_m)))
+        m = K.beam_agreement(self.poses, self.n, stride, ex, ey, nb, f.log_pz, f.origin_x, f.origin_y,
+                             f.cos_yaw, f.sin_yaw, f.inv_res, agree, counts)
+        keep = counts >= c.laser_beam_skip_threshold * m
+        if nb and (nb - int(keep.sum())) > c.laser_beam_skip_error_threshold * nb:
+            keep[:] = True
+        return keep
+
     def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float, float]:
         """Measurement update with beam endpoints in base_link.
 
@@ -301,6 +327,8 @@ class UpdateResult:
     beta: float  # likelihood tempering exponent of this update (1: none)
     duration_s: float
     localized: bool
+    beams_skipped: int = 0  # beams left out by beam skipping (laser_beam_skip)
+    readings_short: int = 0  # readings left out as much shorter than the map predicts
 
 
 class Amcl:
@@ -320,6 +348,7 @@ class Amcl:
         self.map_odom: Pose2 = (0.0, 0.0, 0.0)
         self.last_result: UpdateResult | None = None
         self.field_build_s = 0.0
+        self._caster = None  # ray caster on the map, for the short-reading rejection
 
     # --- map and initialisation ------------------------------------------------------------
     def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
@@ -347,6 +376,26 @@ class Amcl:
         else:
             self.pf.field = field
             self.force_update = True
+
+    def reject_short_readings(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, int]:
+        """The ranges with the readings much shorter than the map predicts set to NaN (dropped by
+        ``beam_endpoints``), and their count. The prediction: rays cast in the map from the laser
+        at the odometry-predicted pose (the last correction applied to ``odom_pose``). A map the
+        caster cannot take (rotated origin) or too many short readings: unchanged."""
+        c = self.config
+        r = np.asarray(ranges, dtype=np.float64).ravel()
+        b = np.asarray(bearings, dtype=np.float64).ravel()
+        if self._caster is None or self._caster.grid is not self.field.grid:
+            self._caster = _map_caster(self.field.grid)
+        if self._caster is None or r.shape != b.shape or r.size == 0:
+            return ranges, 0
+        laser = compose(compose(self.map_odom, odom_pose), self.mount)
+        expected = self._caster.scan(laser, b, c.laser_max_range_m)  # inf: nothing within range
+        short = r < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
+        n = int(short.sum())
+        if n == 0 or n > c.laser_short_reading_max_fraction * r.size:
+            return ranges, 0
+        return np.where(short, np.nan, r), n
 
     def _need_map(self) -> ParticleFilter:
         if self.pf is None:
@@ -390,12 +439,21 @@ class Amcl:
             return None
         c = self.config
         t0 = time.perf_counter()
+        short = 0
+        if c.laser_short_reading_rejection and self.last_result is not None and self.last_result.localized:
+            ranges, short = self.reject_short_readings(odom_pose, ranges, bearings)
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
                                 max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
         if self.last_odom is not None:
             pf.predict(*odometry_increment(self.last_odom, odom_pose))
         self.last_odom = odom_pose
         self.force_update = False
+        skipped = 0
+        if c.laser_beam_skip and ex.shape[0] and not pf.dense:
+            keep = pf.beams_to_keep(ex, ey)
+            skipped = int(ex.shape[0] - keep.sum())
+            if skipped:
+                ex, ey = np.ascontiguousarray(ex[keep]), np.ascontiguousarray(ey[keep])
         nb = int(ex.shape[0])
         beta = 1.0
         if nb == 0:  # nothing to weigh: the weights (and N_eff) stay as they were
@@ -434,7 +492,8 @@ class Amcl:
             pose=pose, covariance=cov, map_odom=self.map_odom, odom_pose=odom_pose, particles=pf.n,
             n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
             w_fast=self.w_fast, p_random=p_random, beta=beta, duration_s=time.perf_counter() - t0,
-            localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff)
+            localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff, beams_skipped=skipped,
+            readings_short=short)
         self.last_result = res
         return res
 
@@ -460,6 +519,7 @@ def warm_up() -> None:
     ranges = np.full(32, 0.5, dtype=np.float32)
     amcl.update((0.0, 0.0, 0.0), ranges, bearings)
     amcl.update((0.05, 0.0, 0.02), ranges, bearings)
+    amcl.reject_short_readings((0.05, 0.0, 0.02), ranges, bearings)  # the map's ray caster
     amcl.global_localization()
     amcl.update((0.1, 0.0, 0.04), ranges, bearings)
     amcl.pf.resample(0.5)  # type: ignore[union-attr]

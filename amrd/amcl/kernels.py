@@ -1,6 +1,6 @@
 """Compiled kernels of the particle filter (numba, ``cache=True, nogil=True``).
 
-Four kernels (plus small helpers they call), each run once per filter step. The likelihood
+Five kernels (plus small helpers they call), each run once per filter step. The likelihood
 field's distance transform (once or twice per map) is the shared one of ``amrd.maps.distance``.
 
 ``sample_motion``      odometry motion model (Thrun et al., Probabilistic Robotics, table 5.6)
@@ -9,6 +9,9 @@ field's distance transform (once or twice per map) is the shared one of ``amrd.m
                        particle into the precomputed log-likelihood table, multiplies the weights
                        (in the log domain, so 1000 beams cannot underflow), tempers the
                        likelihood when too few particles would survive, and normalises.
+``beam_agreement``     Nav2's beam skipping (``do_beamskip``): per beam, how many particles put its
+                       endpoint near an obstacle of the map; beams few particles agree on (a person
+                       in front of a wall) are left out of the update.
 ``kld_resample``       systematic (low-variance) resampling with random-particle injection and the
                        KLD-sampling particle count, O(N) with a grid histogram kept in a hash
                        table (ROS amcl resamples with a linear search per sample, O(N^2)).
@@ -165,6 +168,35 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
         beta = lo
         _, sq = _normalise(scratch, n, beta, weights)
     return log_total, sq, beta
+
+
+@njit(cache=True, nogil=True)
+def beam_agreement(poses, n, stride, ex, ey, nb, log_pz, ox, oy, cos_yaw, sin_yaw, inv_res, agree_log_pz, counts):
+    """counts[j] = how many of the particles poses[0:n:stride] put beam j's endpoint (``ex, ey``
+    in base_link) on a cell whose log p(z) is at least ``agree_log_pz`` (the likelihood field at
+    the beam-skip distance: the endpoint is that close to a mapped obstacle). Returns the
+    number of particles counted."""
+    h, w = log_pz.shape
+    fh = float(h)
+    fw = float(w)
+    for j in range(nb):
+        counts[j] = 0
+    m = 0
+    for i in range(0, n, stride):
+        m += 1
+        dx = poses[i, 0] - ox
+        dy = poses[i, 1] - oy
+        gx = (cos_yaw * dx + sin_yaw * dy) * inv_res
+        gy = (-sin_yaw * dx + cos_yaw * dy) * inv_res
+        th = poses[i, 2]
+        c = math.cos(th) * cos_yaw + math.sin(th) * sin_yaw
+        s = math.sin(th) * cos_yaw - math.cos(th) * sin_yaw
+        for j in range(nb):
+            bx = gx + (c * ex[j] - s * ey[j]) * inv_res
+            by = gy + (s * ex[j] + c * ey[j]) * inv_res
+            if bx >= 0.0 and by >= 0.0 and bx < fw and by < fh and log_pz[int(by), int(bx)] >= agree_log_pz:
+                counts[j] += 1
+    return m
 
 
 # --------------------------------------------------------------------------------------------

@@ -41,6 +41,26 @@ class AmclConfig(Section):
     laser_z_rand: float = Field(0.05, ge=0, le=1, description="likelihood-field random weight")
     laser_sigma_hit_m: float = Field(0.2, gt=0, description="std dev of the hit model (m)")
     laser_likelihood_max_dist_m: float = Field(2.0, gt=0, description="distance-field saturation (m)")
+    laser_short_reading_rejection: bool = Field(True, description="while localized, leave out the readings much shorter "
+                                                "than the map predicts from the odometry-predicted pose (a person or a cart "
+                                                "between the robot and the wall): they must not drag the pose")
+    laser_short_reading_margin_m: float = Field(0.3, gt=0, description="a reading is short when it is under the predicted range "
+                                                "minus this margin (m) ...")
+    laser_short_reading_margin_pct: float = Field(5.0, ge=0, le=50, description="... minus this share of the predicted range (%)")
+    laser_short_reading_max_fraction: float = Field(0.6, gt=0, le=1, description="when more than this fraction of the readings "
+                                                    "is short, the prediction is suspect rather than the scan: keep them all")
+    laser_beam_skip: bool = Field(True, description="Nav2's do_beamskip: leave out of an update the beams whose endpoint "
+                                  "few particles put near a mapped obstacle (a person or a cart in front of the wall: "
+                                  "much shorter than the map predicts), so unmapped obstacles do not drag the pose")
+    laser_beam_skip_distance_m: float = Field(0.5, gt=0, description="a particle agrees with a beam when it puts the endpoint "
+                                              "within this distance of a mapped obstacle (Nav2 beam_skip_distance, m)")
+    laser_beam_skip_threshold: float = Field(0.3, gt=0, le=1, description="a beam is skipped when fewer than this fraction "
+                                             "of the particles agree with it (Nav2 beam_skip_threshold)")
+    laser_beam_skip_error_threshold: float = Field(0.9, gt=0, le=1, description="when more than this fraction of the beams "
+                                                   "would be skipped, the filter is probably lost rather than occluded: "
+                                                   "all beams are used (Nav2 beam_skip_error_threshold)")
+    laser_beam_skip_max_particles: int = Field(500, ge=10, description="at most this many particles (evenly strided) vote "
+                                               "on each beam: the vote is a fraction, a sample of the set estimates it")
     odom_alpha1: float = Field(0.2, ge=0, description="rotation noise from rotation")
     odom_alpha2: float = Field(0.2, ge=0, description="rotation noise from translation")
     odom_alpha3: float = Field(0.2, ge=0, description="translation noise from translation")

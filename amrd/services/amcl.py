@@ -14,7 +14,7 @@ Queryables: ``amcl/initial_pose`` ``{"x", "y", "theta", "cov"?}`` (cov 3x3 neste
 default from ``amcl.initial_pose``) and ``amcl/global_localization`` ``{}``; both reply
 ``{"ok": true}`` or ``{"ok": false, "error": ...}``.
 
-Health: updates, particles, n_eff, w_slow, w_fast, p_random, update_ms, localized, scans,
+Health: updates, particles, n_eff, beams_skipped (beam skipping), w_slow, w_fast, p_random, update_ms, localized, scans,
 odom, scans_too_old, scans_replaced, maps, field_build_ms. Degraded while not localized.
 """
 
@@ -240,6 +240,7 @@ class AmclService(Service):
         h.inc("updates")
         h.set("particles", r.particles)
         h.set("n_eff", round(r.n_eff, 1))
+        h.set("beams_skipped", r.beams_skipped)
         h.set("w_slow", r.w_slow)
         h.set("w_fast", r.w_fast)
         h.set("p_random", round(r.p_random, 4))

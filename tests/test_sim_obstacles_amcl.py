@@ -1,0 +1,88 @@
+"""AMCL among people: the shipped five-people scenario walks round the robot's way through the seed
+room and hides a fifth of the walls from the LiDAR. Without the short-reading rejection and the
+beam skipping the filter is dragged off by metres; with them (the defaults) the pose stays
+within a few centimetres, and without people it changes the pose by under 3 mm on average.
+
+Truth: the unicycle drive of ``amrd.sim.synthetic`` up the left side and along the top (the
+planned path to the seed's goal); odometry with its drift; scans ray cast in the true world WITH
+the people (``RayCaster`` shapes at the scan's time), A3 noise, 5 % dropouts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from amrd.amcl import Amcl
+from amrd.config.amcl import AmclConfig
+from amrd.geometry import compose
+from amrd.maps import load_map
+from amrd.paths import DATA_DIR
+from amrd.sim.obstacles import ObstacleSet, load_scenario
+from amrd.sim.raycast import RayCaster
+from amrd.sim.synthetic import DriftingOdometry, drive_route, pose_errors
+
+MOUNT = (0.10, 0.0, 0.0)
+ROUTE = [(0.5, 1.2), (1.0, 2.6), (2.5, 2.8), (3.8, 2.8)]
+BEARINGS = -math.pi + (np.arange(720) + 0.5) * (2 * math.pi / 720)
+RATE_HZ = 10.0
+SETTLED = 10  # updates before the filter has converged from its prior
+
+
+@pytest.fixture(scope="module")
+def room():
+    return load_map(DATA_DIR / "maps" / "seed_room.yaml").grid
+
+
+def drive(room, obstacles: ObstacleSet, seed: int, **amcl):
+    rng = np.random.default_rng(seed)
+    caster = RayCaster(room)
+    a = Amcl(AmclConfig(seed=seed, **amcl), MOUNT, seed=seed)
+    a.set_map(room)
+    odo = DriftingOdometry(rng)
+    truth = drive_route(ROUTE, (0.0, 0.0, 0.0), rate_hz=RATE_HZ)
+    errors, short, skipped, hidden = [], 0, 0, []
+    for k in range(len(truth)):
+        if k:
+            odo.step(tuple(truth[k - 1]), tuple(truth[k]))
+        laser = compose(tuple(truth[k]), MOUNT)
+        shapes = obstacles.shapes_at(k / RATE_HZ)
+        r = caster.scan(laser, BEARINGS, 25.0, shapes)
+        hidden.append(float(np.mean(r < caster.scan(laser, BEARINGS, 25.0) - 0.05)))
+        noisy = r * (1.0 + np.where(r < 3.0, 0.01, 0.02) * rng.standard_normal(r.shape))
+        keep = np.isfinite(noisy) & (noisy >= 0.2) & (rng.random(r.shape) >= 0.05)
+        res = a.update(odo.pose, noisy[keep].astype(np.float32), BEARINGS[keep].astype(np.float32))
+        if res is not None:
+            errors.append(pose_errors(np.array([res.pose]), truth[k:k + 1])[0][0])
+            short += res.readings_short
+            skipped += res.beams_skipped
+    return np.array(errors), short, skipped, float(np.mean(hidden))
+
+
+def test_people_around_the_robot_do_not_drag_the_pose(room):
+    people = ObstacleSet(load_scenario(DATA_DIR / "scenarios" / "seed_five_people_amcl.yaml"))
+    assert len(people) == 5
+    on, short, skipped, hidden = drive(room, people, seed=3)
+    off, _, _, _ = drive(room, people, seed=3, laser_short_reading_rejection=False, laser_beam_skip=False)
+    print(f"\nfive people, {100 * hidden:.0f} % of the beams hidden: error with rejection mean "
+          f"{100 * on[SETTLED:].mean():.1f} cm, p95 {100 * np.percentile(on[SETTLED:], 95):.1f} cm, max "
+          f"{100 * on[SETTLED:].max():.1f} cm ({short} short readings, {skipped} beams skipped); without: mean "
+          f"{100 * off[SETTLED:].mean():.0f} cm, max {100 * off[SETTLED:].max():.0f} cm")
+    assert hidden > 0.1  # the people really hide the walls
+    assert short > 0
+    assert np.percentile(on[SETTLED:], 95) < 0.06 and on[SETTLED:].max() < 0.12
+    assert off[SETTLED:].max() > 0.5  # the control: without it the people drag the pose away
+
+
+def test_without_people_the_rejection_changes_almost_nothing(room):
+    none = ObstacleSet([])
+    on, short, skipped, _ = drive(room, none, seed=4)
+    off, _, _, _ = drive(room, none, seed=4, laser_short_reading_rejection=False, laser_beam_skip=False)
+    # only a few grazing rays at corners, where the predicted pose is a centimetre off, are "short"
+    readings = len(on) * 0.95 * len(BEARINGS)
+    print(f"\nno people: {short} short readings of {readings:.0f} ({100 * short / readings:.2f} %), {skipped} beams "
+          f"skipped; error mean {100 * on[SETTLED:].mean():.2f} cm with, {100 * off[SETTLED:].mean():.2f} cm without")
+    assert short < 0.005 * readings and skipped < 0.01 * len(on) * 60
+    assert on[SETTLED:].mean() < 0.02 and abs(on[SETTLED:].mean() - off[SETTLED:].mean()) < 0.003

@@ -41,7 +41,6 @@ async def test_the_layer_marks_a_box_the_lidar_sees_and_clears_it_when_it_is_gon
     cfg.sim.obstacles = [BOX]  # validated on assignment, like a config file
     clock = Clock()
     world = SimWorld(cfg, clock)
-    t0 = world.time
     try:
         daemon = Daemon(cfg, clock=clock, extras=world.prepare(cfg))
         client = None
@@ -57,9 +56,12 @@ async def test_the_layer_marks_a_box_the_lidar_sees_and_clears_it_when_it_is_gon
                     client.publish("pose", Pose(stamp=scan.stamp, frame_id="map", x=x, y=y, theta=th))
 
             loc = asyncio.ensure_future(localization())
+            await layers.get(timeout=20.0)  # the chain runs (the LiDAR spun up, the layer is published)
+            world.start_scenario()  # from now on: the box for 4 s, then gone
+            t0 = world.obstacles.t0
             seen_box = gone = None
             try:
-                async with asyncio.timeout(20.0):
+                async with asyncio.timeout(30.0):
                     async for msg in layers:
                         rel = msg.stamp - t0
                         if rel < 3.5 and box_cells(msg) >= 5:

@@ -34,6 +34,7 @@ class SimWorldService(Service):
         self.world = world
         world.build_devices()
         world.warm_up()
+        world.start_scenario()
         self._reported_collisions = world.physics.collision_events
         self._tasks: list[asyncio.Task] = []
         loop = asyncio.get_running_loop()

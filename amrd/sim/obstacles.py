@@ -288,6 +288,11 @@ class ObstacleSet:
     def __len__(self) -> int:
         return len(self.specs)
 
+    def restart(self, t0: float) -> None:
+        """Count the scenario's times from Clock time ``t0`` from now on."""
+        self.t0 = float(t0)
+        self._cache_t = math.nan
+
     @property
     def has_moving(self) -> bool:
         return bool(self._walks)

@@ -11,7 +11,8 @@
   - the truth history (time, pose, wheel speeds, contact) for evaluation only,
   - the scenario's obstacles (``config.sim.obstacles``, ``amrd.sim.obstacles``): boxes, discs and
     walking people in the TRUE world only (never in the robot's map), seen by the ray caster and
-    touched by the physics; their times count from the world's construction.
+    touched by the physics; their times count from ``start_scenario()`` (the ``sim_world``
+    service calls it when its physics loop starts), or from the world's construction without.
 
 ``prepare(config)`` points the daemon's drivers at the emulators (``lidar.port``,
 ``mcu.uart.port``, ``mcu.i2c.backend = "sim"``) and returns the extras the daemon hands to its
@@ -192,6 +193,11 @@ class SimWorld:
             self.i2c_bus.close()
         if self._own_pty_dir and self._pty_dir:
             shutil.rmtree(self._pty_dir, ignore_errors=True)
+
+    def start_scenario(self) -> None:
+        """Start the scenario's clock now: ``appear_s``, ``start_s`` ... count from here (the
+        daemon may have spent seconds compiling before the world runs)."""
+        self.obstacles.restart(self.clock.now())
 
     def warm_up(self) -> None:
         """Compile the world's kernels (footprint contact, ray casting) before the loop runs."""

@@ -93,7 +93,7 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg) -> int:
 
     code = 0
     try:
-        await record_bus(bus, patterns, lambda: recorder, stop, on_ready=ready, stats=stats,
+        await record_bus(bus, patterns, recorder, stop, on_ready=ready, stats=stats,
                          flush_period_s=args.chunk_period_s)
         recorder.close()
     except RecordingError as exc:

@@ -19,6 +19,7 @@ from .arbiter import ArbiterConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
 from .collision_monitor import CollisionMonitorConfig
 from .costmap import CostmapConfig
+from .recorder import RecorderConfig
 from .core import BusConfig, LoggingConfig, SupervisorConfig, SystemdConfig
 from .lidar import LidarConfig
 from .mcu import McuConfig
@@ -53,6 +54,7 @@ class AmrdConfig(Section):
     costmap: CostmapConfig = Field(default_factory=CostmapConfig)
     arbiter: ArbiterConfig = Field(default_factory=ArbiterConfig)
     collision_monitor: CollisionMonitorConfig = Field(default_factory=CollisionMonitorConfig)
+    recorder: RecorderConfig = Field(default_factory=RecorderConfig)
     sim: SimConfig | None = Field(None, description="present only in simulation")
 
     @field_validator("services")

@@ -1,71 +1,101 @@
-"""Record from a live bus: raw subscriptions on the topic patterns into an ``McapRecorder``.
+"""Record from a live bus: raw subscriptions on the topic patterns into a sink (an
+``McapRecorder`` or a ``RotatingRecorder``).
 
 Shared by ``amrd record`` (its own process) and the daemon's ``recorder`` service. Messages are
-taken as raw bytes (no decode on zenoh's thread: the recorder decodes once, for the views, when
-it writes) into one bounded queue per pattern, large enough to ride out a slow disk for a few
-seconds; what still overflows is counted as ``drops``.
+taken as raw bytes (no decode on zenoh's thread) and handed to one writer thread, which decodes
+them for the ROS 2 views, serialises and compresses: the event loop only moves bytes, so in the
+daemon the recording stays off the control path (the numerics there release the GIL too). Each
+subscription's queue is large enough to ride out a slow disk for seconds; what still overflows
+is counted as ``drops``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import queue
+import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
-
-from .mcap_file import McapRecorder
+from typing import Any, Callable, Protocol
 
 QUEUE_MESSAGES = 20000
+
+
+class Sink(Protocol):
+    def write(self, topic: str, payload: bytes, log_time_ns: int | None = None) -> None: ...
+    def flush(self) -> None: ...
 
 
 @dataclass
 class LiveStats:
     received: int = 0
     drops: int = 0
+    written: int = 0
 
 
-async def record_bus(bus: Any, patterns: list[str], get_recorder: Callable[[], McapRecorder], stop: asyncio.Event,
+async def record_bus(bus: Any, patterns: list[str], sink: Sink, stop: asyncio.Event,
                      *, on_ready: Callable[[], None] | None = None, stats: LiveStats | None = None,
                      flush_period_s: float = 1.0) -> LiveStats:
-    """Write every message of ``patterns`` to ``get_recorder()`` (called per message, so a caller
-    can rotate files) until ``stop`` is set; then write what the subscriptions already hold and
-    return. A ``RecordingError`` from the recorder (full disk) propagates."""
+    """Write every message of ``patterns`` to ``sink`` until ``stop`` is set; then write what
+    the subscriptions already hold and return. An exception of the sink (``RecordingError``: a
+    full disk) ends the recording and propagates."""
     stats = stats if stats is not None else LiveStats()
+    loop = asyncio.get_running_loop()
+    items: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
+    failed = asyncio.Event()
+    errors: list[BaseException] = []
+
+    def writer() -> None:
+        while True:
+            try:
+                item = items.get(timeout=flush_period_s)
+            except queue.Empty:
+                item = ()  # type: ignore[assignment]  # a quiet bus still gets its last chunk onto the disk
+            try:
+                if item is None:
+                    sink.flush()
+                    return
+                if item == ():
+                    sink.flush()
+                    continue
+                sink.write(*item)
+                stats.written += 1
+            except BaseException as exc:  # noqa: BLE001 - handed to the loop, which raises it
+                errors.append(exc)
+                loop.call_soon_threadsafe(failed.set)
+                return
+
+    thread = threading.Thread(target=writer, name="amrd-recorder-writer", daemon=True)
+    thread.start()
     subs = [bus.subscribe(p, None, maxsize=QUEUE_MESSAGES) for p in patterns]
 
     async def pump(sub: Any) -> None:
         # ends when the subscription is closed and drained
         async for topic, payload in sub.items():
             stats.received += 1
-            get_recorder().write(topic, payload, time.time_ns())
-
-    async def flusher() -> None:  # a quiet bus still gets its last chunk onto the disk
-        while True:
-            await asyncio.sleep(flush_period_s)
-            get_recorder().flush()
+            items.put((topic, payload, time.time_ns()))
 
     tasks = [asyncio.ensure_future(pump(s)) for s in subs]
-    flush_task = asyncio.ensure_future(flusher())
-    stopper = asyncio.ensure_future(stop.wait())
+    waits = [asyncio.ensure_future(stop.wait()), asyncio.ensure_future(failed.wait())]
     if on_ready is not None:
         on_ready()
     try:
-        done, _ = await asyncio.wait({stopper, flush_task, *tasks}, return_when=asyncio.FIRST_COMPLETED)
-        for t in done:
-            if t is not stopper and t.exception() is not None:
-                raise t.exception()  # type: ignore[misc]
+        await asyncio.wait({*waits, *tasks}, return_when=asyncio.FIRST_COMPLETED)
         for s in subs:
             s.close()
-        flush_task.cancel()
         for r in await asyncio.gather(*tasks, return_exceptions=True):
             if isinstance(r, BaseException) and not isinstance(r, asyncio.CancelledError):
                 raise r
     finally:
-        stopper.cancel()
-        flush_task.cancel()
+        for w in waits:
+            w.cancel()
         for s in subs:
             stats.drops += s.drops
             s.close()
         for t in tasks:
             t.cancel()
+        items.put(None)  # the writer ends after what is queued
+        await asyncio.to_thread(thread.join)
+    if errors:
+        raise errors[0]
     return stats

@@ -21,6 +21,8 @@ REGISTRY: dict[str, str] = {
     # the motor path after the controller (docs/architecture.md, the command chain)
     "arbiter": "amrd.services.arbiter:ArbiterService",
     "collision_monitor": "amrd.services.collision_monitor:CollisionMonitorService",
+    # issue 14: the flight recorder (the bus to rotating MCAP files)
+    "recorder": "amrd.services.recorder:RecorderService",
     # simulation (sim config only): the embedded world, LiDAR and MCU emulators
     "sim_world": "amrd.services.sim_world:SimWorldService",
     # test helper: a service that crashes on purpose (supervision tests)

@@ -1,0 +1,129 @@
+"""The flight recorder: RotatingRecorder (rotation by size and age, pruning, the free-space floor)
+and the daemon's ``recorder`` service on a real bus (files read back, health when paused)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from amrd.bus import Bus
+from amrd.config import ConfigError, config_from_dict
+from amrd.daemon import Daemon
+from amrd.messages.types import Health, Pose
+from amrd.record.mcap_file import ReadReport, read_bus_messages
+from amrd.record.rotating import RotatingRecorder
+from conftest import free_tcp_port
+
+
+def _odom(i: int) -> bytes:
+    return Pose(stamp=10.0 + i, frame_id="odom", x=0.01 * i, y=0.0, theta=0.0).encode()
+
+
+class FakeTime:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _all_messages(folder):
+    out = []
+    for f in sorted(folder.glob("*.mcap")):
+        out += [r.payload for r in read_bus_messages(f, report=ReadReport())]
+    return out
+
+
+def test_files_rotate_by_size_and_age_and_the_oldest_are_pruned(tmp_path):
+    now = FakeTime()
+    rec = RotatingRecorder(tmp_path, prefix="t", rotate_size_bytes=4000, rotate_period_s=10.0, max_files=3,
+                           min_free_bytes=0, recorder_kwargs={"chunk_period_s": 0.0, "ros_views": False},
+                           monotonic=now)
+    for i in range(40):  # the chunk is flushed on every write: the size grows per message
+        rec.write("odom", _odom(i), i)
+    by_size = rec.files_opened
+    assert by_size >= 3
+    now.t = 11.0
+    rec.write("odom", _odom(40), 40)  # past rotate_period_s: a new file
+    assert rec.files_opened == by_size + 1
+    rec.close()
+    files = sorted(tmp_path.glob("t_*.mcap"))
+    assert len(files) == 3 and rec.files_deleted == rec.files_opened - 3
+    kept = _all_messages(tmp_path)
+    assert kept and kept == [_odom(i) for i in range(41 - len(kept), 41)]  # the newest, in order
+
+
+def test_below_the_free_space_floor_it_stops_says_why_and_resumes_with_room(tmp_path):
+    now = FakeTime()
+    free = {"bytes": 10 << 30}
+    rec = RotatingRecorder(tmp_path, min_free_bytes=1 << 30, disk_check_period_s=1.0,
+                           recorder_kwargs={"ros_views": False}, free_bytes=lambda p: free["bytes"], monotonic=now)
+    rec.write("odom", _odom(0), 0)
+    assert rec.status()["state"] == "recording" and rec.files_opened == 1
+    free["bytes"] = 100 << 20
+    now.t = 1.5
+    rec.write("odom", _odom(1), 1)
+    st = rec.status()
+    assert st["state"] == "paused" and "below the floor recorder.min_free_mb" in st["reason"] and st["skipped"] == 1
+    assert rec.current is None  # the file was closed: complete, with its summary
+    report = ReadReport()
+    assert [r.payload for r in read_bus_messages(rec.last_file, report=report)] == [_odom(0)] and report.complete
+    free["bytes"] = 10 << 30
+    now.t = 3.0
+    rec.write("odom", _odom(2), 2)
+    assert rec.status()["state"] == "recording" and rec.files_opened == 2
+    rec.close()
+
+
+def test_recorder_config_refuses_a_pattern_matching_nothing():
+    with pytest.raises(ConfigError, match="recorder.topics.*matches no amrd topic"):
+        config_from_dict({"recorder": {"topics": ["scna"]}})
+    with pytest.raises(ConfigError, match="recorder.min_free_mb"):
+        config_from_dict({"recorder": {"min_free_mb": -1}})
+
+
+async def _run_recorder_daemon(tmp_path, **recorder):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = config_from_dict({"services": ["recorder"], "bus": {"listen": [endpoint], "multicast_scouting": False},
+                            "recorder": {"folder": str(tmp_path / "rec"), "topics": ["odom"], "chunk_period_s": 0.2,
+                                         **recorder},
+                            "supervisor": {"health_period_s": 0.2}})
+    daemon = Daemon(cfg)
+    await daemon.start()
+    client = Bus.client(endpoint)
+    health = client.subscribe("health/recorder", Health, maxsize=100)
+    try:
+        await asyncio.sleep(0.5)
+        for i in range(30):
+            client.publish_bytes("odom", _odom(i))
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(1.5)
+        last = None
+        while health.pending():
+            last = await health.get(timeout=1)
+    finally:
+        health.close()
+        client.close()
+        await daemon.stop()
+    return last
+
+
+@pytest.mark.timeout(60)
+async def test_the_recorder_service_records_the_bus_into_its_folder(tmp_path):
+    last = await _run_recorder_daemon(tmp_path)
+    assert last is not None and last.state == "running" and last.counters["messages"] == 30, last
+    files = list((tmp_path / "rec").glob("amrd_*.mcap"))
+    assert len(files) == 1
+    report = ReadReport()
+    assert [r.payload for r in read_bus_messages(files[0], report=report)] == [_odom(i) for i in range(30)]
+    assert report.complete  # closed with its summary when the daemon stopped
+
+
+@pytest.mark.timeout(60)
+async def test_the_recorder_service_is_degraded_below_the_disk_floor(tmp_path):
+    last = await _run_recorder_daemon(tmp_path, min_free_mb=1e12)  # more than any disk has
+    assert last is not None and last.state == "degraded", last
+    assert "below the floor recorder.min_free_mb" in last.counters["degraded_reason"]
+    assert last.counters["skipped"] == 30 and last.counters["messages"] == 0
+    assert not list((tmp_path / "rec").glob("*.mcap"))

@@ -1,0 +1,173 @@
+"""Recording: the writer's cost per message, and the flight recorder's overhead on the daemon.
+
+1. ``McapRecorder.write`` per message (raw channel + ROS 2 view, zstd) for a 1600-point scan, a
+   500- and a 5000-particle cloud, a pose: what the writer thread spends.
+2. The full simulated daemon driving to (3.8, 2.8) in the seed room, 15 Hz scans, without and
+   with the ``recorder`` service (every topic; raw channels only, and with the ROS 2 views), runs
+   alternating (off, raw, views, off, ...) so drift of the shared machine hits both alike. Per run: process CPU per wall second,
+   and the scan-to-wheels latency: for each ``pose`` (stamped with the scan it was computed
+   from), the time from the scan's stamp to the first ``cmd/wheels`` written after that pose
+   arrived -- the first wheel command that can have used the scan. Target: with the recorder,
+   latency and CPU within 5 % of the run without it.
+
+``python -m bench record [--runs N] [--drive-s S]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def bench_writer() -> None:
+    from amrd.messages import types as t
+    from amrd.record.mcap_file import McapRecorder
+
+    rng = np.random.default_rng(1)
+    n = 1600
+    scan = t.LaserScan(stamp=1.0, angle=np.sort(rng.uniform(-math.pi, math.pi, n)).astype(np.float32),
+                       range=rng.uniform(0.3, 8, n).astype(np.float32), quality=np.full(n, 188, np.uint8),
+                       time_offset=np.linspace(0, 0.066, n).astype(np.float32), scan_time=0.066)
+    cases = {"scan 1600 points": ("scan", scan),
+             "particles 500": ("amcl/particles", t.ParticleCloud(stamp=1.0, poses=rng.random((500, 3)).astype(np.float32),
+                                                                 weights=np.ones(500, np.float32))),
+             "particles 5000": ("amcl/particles", t.ParticleCloud(stamp=1.0, poses=rng.random((5000, 3)).astype(np.float32),
+                                                                  weights=np.ones(5000, np.float32))),
+             "pose (odom + /tf)": ("odom", t.Pose(stamp=1.0, frame_id="odom", x=1.0, y=2.0, theta=0.3))}
+    print("== record: McapRecorder.write per message (raw + ROS 2 view, zstd)")
+    with tempfile.TemporaryDirectory() as d:
+        for label, (topic, msg) in cases.items():
+            payload = msg.encode()
+            with McapRecorder(Path(d) / "w.mcap", laser_mount=(0.1, 0.0, 0.0)) as rec:
+                rec.write(topic, payload, 0)
+                k = 10 if "5000" in label else 50
+                t0 = time.perf_counter()
+                for i in range(k):
+                    rec.write(topic, payload, i + 1)
+                dt = (time.perf_counter() - t0) / k
+            raw_only = 0.0
+            with McapRecorder(Path(d) / "r.mcap", ros_views=False) as rec:
+                t0 = time.perf_counter()
+                for i in range(k):
+                    rec.write(topic, payload, i + 1)
+                raw_only = (time.perf_counter() - t0) / k
+            print(f"  {label:<20} {dt * 1e3:8.3f} ms with the view, {raw_only * 1e3:7.3f} ms raw only "
+                  f"({len(payload)} bytes)")
+
+
+async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
+    from amrd.cli import sim as sim_cli
+    from amrd.clock import Clock
+    from amrd.daemon import Daemon
+    from amrd.messages.types import Pose, WheelCommand
+    from amrd.sim.world import SimWorld
+
+    ns = argparse.Namespace(config="etc/sim.yaml", goal=[3.8, 2.8], time_scale=1.0, map_file=None, start=None,
+                            i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=drive_s,
+                            localization_timeout=60.0, seed=None, listen=f"tcp/127.0.0.1:{_free_port()}",
+                            log_level="warning", quiet=True)
+    config = sim_cli.build_config(ns)
+    config.sim.lidar.scan_rate_hz = 15.0
+    if recorder != "off":
+        config.services = config.services + ["recorder"]
+        config.recorder.folder = str(folder)
+        config.recorder.min_free_mb = 0.0
+        config.recorder.ros_views = recorder == "views"
+    clock = Clock(config.sim.time_scale)
+    world = SimWorld(config, clock)
+    extras = world.prepare(config)
+    daemon = Daemon(config, clock=clock, extras=extras)
+    poses: list[tuple[float, float]] = []  # (arrival, scan stamp)
+    wheels: list[float] = []
+    try:
+        await daemon.start()
+        pose_sub = daemon.bus.subscribe("pose", Pose, maxsize=10000)
+        wheel_sub = daemon.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
+
+        async def take_poses() -> None:
+            async for p in pose_sub:
+                poses.append((clock.now(), p.stamp))
+
+        async def take_wheels() -> None:
+            async for _ in wheel_sub:
+                wheels.append(clock.now())
+
+        watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        result = await sim_cli.drive_to_goal(daemon.bus, clock, world, ns, daemon.health)
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        for w in watchers:
+            w.cancel()
+        rec_health = daemon.health().get("recorder", {}).get("counters", {})
+    finally:
+        await daemon.stop()
+        world.close()
+    w = np.array(wheels)
+    lat = []
+    for arrival, stamp in poses:
+        i = np.searchsorted(w, arrival)
+        if i < len(w):
+            lat.append(w[i] - stamp)
+    lat = np.array(lat)
+    return {"code": result.code, "cpu_share": cpu / wall, "lat_med_ms": float(np.median(lat) * 1e3) if len(lat) else math.nan,
+            "lat_p95_ms": float(np.percentile(lat, 95) * 1e3) if len(lat) else math.nan, "n": len(lat),
+            "recorded": rec_health.get("messages"), "file_bytes": rec_health.get("file_bytes")}
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_record")
+    p.add_argument("--runs", type=int, default=2, help="runs of each kind (alternating)")
+    p.add_argument("--drive-s", type=float, default=25.0, help="seconds of driving per run")
+    p.add_argument("--no-daemon", action="store_true", help="only the writer figures")
+    args = p.parse_args(argv if argv is not None else sys.argv[1:])
+    bench_writer()
+    if args.no_daemon:
+        return 0
+    from amrd.log import configure_logging
+
+    configure_logging("warning", "console", stream=sys.stderr)
+    print(f"== record: the simulated daemon driving {args.drive_s:g} s, without and with the recorder service "
+          "(every topic, ROS 2 views), alternating runs")
+    kinds = {"off": "no recorder      ", "raw": "recorder, raw    ", "views": "recorder, +views "}
+    results: dict[str, list[dict]] = {k: [] for k in kinds}
+    with tempfile.TemporaryDirectory() as d:
+        for k in range(args.runs):
+            for kind, label in kinds.items():
+                r = asyncio.run(_drive(kind, args.drive_s, Path(d) / f"{kind}{k}"))
+                results[kind].append(r)
+                extra = f", recorded {r['recorded']} messages, {r['file_bytes'] / 1e6:.1f} MB" if r["recorded"] else ""
+                print(f"  {label}: CPU {r['cpu_share']:.3f} of one core, scan-to-wheels median {r['lat_med_ms']:.1f} ms, "
+                      f"p95 {r['lat_p95_ms']:.1f} ms over {r['n']} scans{extra}", flush=True)
+
+    def mean(rs, key):
+        return float(np.mean([r[key] for r in rs]))
+
+    for key, label in (("cpu_share", "CPU share"), ("lat_med_ms", "latency median"), ("lat_p95_ms", "latency p95")):
+        a = mean(results["off"], key)
+        line = f"  {label:<15} without {a:8.3f}"
+        for kind in ("raw", "views"):
+            b = mean(results[kind], key)
+            line += f"  {kind} {b:8.3f} (ratio {b / a:.3f})"
+        print(line + "  target ratio <= 1.05")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "slam": ("amrd.cli.slam", "run the scan matcher offline over a recorded log"),
     "record": ("amrd.cli.record", "record the bus to an MCAP file (raw messages + ROS 2 views)"),
     "replay": ("amrd.cli.replay", "publish a recording's messages at the recorded pace"),
+    "view": ("amrd.cli.view", "serve a live Foxglove view of the robot (Foxglove WebSocket)"),
     "plan": ("amrd.cli.plan", "plan a path on a map file and print it"),
     "experiment": ("amrd.cli.experiment", "reproduce the seed's final test and write a report"),
     "certs": ("amrd.cli.certs", "certificates for the bus's mutual TLS: init a CA, issue client certificates"),

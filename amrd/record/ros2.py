@@ -118,17 +118,21 @@ def laser_mount_tf(stamp: float, x_m: float, y_m: float, theta_rad: float) -> Ro
 
 
 # --- per-message conversions -----------------------------------------------------------------
-def laser_scan(msg: t.LaserScan) -> Any:
-    angle = np.asarray(msg.angle, dtype=np.float64)
-    rng = np.asarray(msg.range, dtype=np.float32)
+def bin_scan(angle: np.ndarray, rng: np.ndarray, quality: np.ndarray) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """Evenly spaced beams over (-pi, pi] from measured points: ``(angle_min, increment, ranges,
+    intensities)``; one bin per measurement (from the median spacing), the nearer range winning a
+    shared bin, empty bins +inf. Used by the ROS 2 and the Foxglove views."""
+    angle = np.asarray(angle, dtype=np.float64)
+    rng = np.asarray(rng, dtype=np.float32)
     n_points = len(angle)
     if n_points >= 2:
-        spacing = float(np.median(np.diff(angle)))
+        d = np.diff(angle)
+        spacing = float(np.partition(d, len(d) // 2)[len(d) // 2])
         n_bins = int(min(max(round(_TWO_PI / spacing), n_points), 16 * n_points)) if spacing > 0 else n_points
     else:
         n_bins = 360
     inc = _TWO_PI / n_bins
-    angle_min = -math.pi + inc  # bins cover (-pi, pi]
+    angle_min = -math.pi + inc
     ranges = np.full(n_bins, np.inf, dtype=np.float32)
     intensities = np.zeros(n_bins, dtype=np.float32)
     if n_points:
@@ -137,7 +141,13 @@ def laser_scan(msg: t.LaserScan) -> Any:
         # farther first, so the nearer range of a shared bin is written last and wins
         order = np.argsort(-rng, kind="stable")
         ranges[b[order]] = rng[order]
-        intensities[b[order]] = np.asarray(msg.quality, dtype=np.float32)[order]
+        intensities[b[order]] = np.asarray(quality, dtype=np.float32)[order]
+    return angle_min, inc, ranges, intensities
+
+
+def laser_scan(msg: t.LaserScan) -> Any:
+    angle_min, inc, ranges, intensities = bin_scan(msg.angle, msg.range, msg.quality)
+    n_bins = len(ranges)
     scan_time = float(msg.scan_time)
     return _T("sensor_msgs/msg/LaserScan")(
         header=header(msg.stamp, msg.frame_id), angle_min=angle_min, angle_max=angle_min + inc * (n_bins - 1),

@@ -1,0 +1,176 @@
+"""``amrd view`` as a process on a real bus, watched by a real Foxglove WebSocket client (the
+``websockets`` library speaking the SDK's subprotocol ``foxglove.sdk.v1``, the
+Foxglove WebSocket protocol ``foxglove.websocket.v1`` under its current name): every advertised channel is
+subscribed, received and decoded from the schema the server advertised (protobuf descriptors
+through ``google.protobuf``, JSON)."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import math
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from amrd.messages import types as t
+from amrd.record.viewer import covariance_ellipse
+from conftest import free_tcp_port, stop_process
+from test_record_mcap import _scan, publisher_bus
+
+EXPECTED = {"/map", "/scan", "/pose", "/amcl_pose", "/amcl_pose/covariance", "/particlecloud", "/path", "/tracker/target",
+            "/footprint", "/tf", "/log", "/health/amcl", "/mcu/omega_wheels", "/cmd/wheels", "/costmap/obstacles"}
+
+
+def _messages(i: int) -> list[tuple[str, object]]:
+    s = 100.0 + i * 0.1
+    cov = np.diag([0.04, 0.01, 0.01])
+    grid = np.zeros((30, 40), np.int8)
+    grid[5, 6] = 100
+    return [
+        ("map", t.OccupancyGridMsg(stamp=s, resolution=0.05, origin_x=-1.0, origin_y=-1.0, data=grid)),
+        ("costmap/obstacles", t.OccupancyGridMsg(stamp=s, resolution=0.05, origin_x=0.0, origin_y=0.0, data=grid, name="obstacles")),
+        ("scan", _scan(s, n=400, seed=i)),
+        ("pose", t.Pose(stamp=s, frame_id="map", x=1.0, y=2.0, theta=0.5)),
+        ("amcl/pose", t.Pose(stamp=s, frame_id="map", x=1.0, y=2.0, theta=0.5, covariance=cov)),
+        ("amcl/particles", t.ParticleCloud(stamp=s, poses=np.tile(np.array([[1.0, 2.0, 0.5]], np.float32), (5000, 1)),
+                                           weights=np.full(5000, 1 / 5000, np.float32))),
+        ("path", t.Path(stamp=s, points=np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 1.0]]))),
+        ("tracker/target", t.TrackerTarget(stamp=s, x=1.0, y=1.0, index=1, final=False)),
+        ("odom", t.Pose(stamp=s, frame_id="odom", x=0.5, y=0.0, theta=0.1)),
+        ("tf/map_odom", t.Transform(stamp=s, parent="map", child="odom", x=0.5, y=2.0, theta=0.4)),
+        ("health/amcl", t.Health(stamp=s, service="amcl", state="degraded" if i % 20 < 10 else "running",
+                                 counters={"updates": i})),
+        ("mcu/feedback/omega_wheels", t.McuFeedback(stamp=s, name="omega_wheels", msg_id=8,
+                                                    values={"omega_right": 1.5, "omega_left": 1.25})),
+        ("cmd/wheels", t.WheelCommand(stamp=s, dc_right=22.0, dc_left=-18.5)),
+    ]
+
+
+def _proto_class(schema_name: str, schema_b64: str):
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(schema_b64))
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
+
+
+def _wait_line(p: subprocess.Popen, what: str, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        line = p.stderr.readline()
+        if what in line:
+            return
+        if not line and p.poll() is not None:
+            raise AssertionError(f"amrd view exited {p.returncode}: {p.stderr.read()}")
+    raise AssertionError(f"amrd view never said {what!r}")
+
+
+@pytest.mark.timeout(90)
+async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel():
+    import websockets
+
+    port = free_tcp_port()
+    async with publisher_bus() as (endpoint, bus):
+        stop = asyncio.Event()
+
+        async def publish() -> None:
+            i = 0
+            while not stop.is_set():
+                for topic, m in _messages(i):
+                    bus.publish(topic, m)
+                i += 1
+                await asyncio.sleep(0.1)
+
+        pub = asyncio.ensure_future(publish())
+        p = subprocess.Popen([sys.executable, "-m", "amrd", "view", "--connect", endpoint, "--port", str(port)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            await asyncio.to_thread(_wait_line, p, "serving")
+            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"],
+                                          max_size=None) as ws:
+                assert ws.subprotocol == "foxglove.sdk.v1"
+                info = json.loads(await asyncio.wait_for(ws.recv(), 10))
+                assert info["op"] == "serverInfo"
+                channels: dict[int, dict] = {}
+                subscribed: dict[int, int] = {}  # subscription id -> channel id
+                got: dict[str, list] = {}
+                deadline = time.monotonic() + 40
+                while time.monotonic() < deadline and not EXPECTED <= set(got):
+                    try:
+                        frame = await asyncio.wait_for(ws.recv(), 2)
+                    except asyncio.TimeoutError:
+                        continue
+                    if isinstance(frame, str):
+                        msg = json.loads(frame)
+                        if msg["op"] == "advertise":
+                            new = []
+                            for ch in msg["channels"]:
+                                channels[ch["id"]] = ch
+                                sid = len(subscribed) + 1
+                                subscribed[sid] = ch["id"]
+                                new.append({"id": sid, "channelId": ch["id"]})
+                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                        continue
+                    assert frame[0] == 0x01  # messageData
+                    sid, log_time = struct.unpack_from("<IQ", frame, 1)
+                    ch = channels[subscribed[sid]]
+                    payload = frame[13:]
+                    if ch["encoding"] == "protobuf":
+                        assert ch["schemaEncoding"] == "protobuf"
+                        decoded = _proto_class(ch["schemaName"], ch["schema"]).FromString(payload)
+                    else:
+                        assert ch["encoding"] == "json"
+                        decoded = json.loads(payload)
+                    got.setdefault(ch["topic"], []).append(decoded)
+        finally:
+            stop.set()
+            await asyncio.gather(pub, return_exceptions=True)
+            stop_process(p, 10)
+    assert EXPECTED <= set(got), EXPECTED - set(got)
+    assert {c["topic"] for c in channels.values()} >= EXPECTED
+    schemas = {c["topic"]: c["schemaName"] for c in channels.values()}
+    assert schemas["/map"] == "foxglove.Grid" and schemas["/scan"] == "foxglove.LaserScan"
+    assert schemas["/particlecloud"] == "foxglove.PointCloud" and schemas["/tf"] == "foxglove.FrameTransforms"
+    assert schemas["/log"] == "foxglove.Log"
+
+    g = got["/map"][-1]
+    assert g.column_count == 40 and g.row_stride == 40 and len(g.data) == 30 * 40 and g.frame_id == "map"
+    assert math.isclose(g.cell_size.x, 0.05) and g.data[5 * 40 + 6] == 100 and g.pose.position.x == -1.0
+    sc = got["/scan"][-1]
+    assert sc.frame_id == "laser" and len(sc.ranges) >= 400 and sc.start_angle < sc.end_angle
+    scan_in = _scan(0.0, n=400, seed=int(round((sc.timestamp.seconds + sc.timestamp.nanos / 1e9 - 100.0) / 0.1)))
+    inc = (sc.end_angle - sc.start_angle) / (len(sc.ranges) - 1)
+    beams = {int(round((a - sc.start_angle) / inc)) % len(sc.ranges) for a in scan_in.angle.astype(float)}
+    assert np.isfinite(sc.ranges).sum() == len(beams)  # each measured point in its beam (shared beams: the nearer)
+    pc = got["/particlecloud"][-1]
+    assert pc.point_stride == 20 and len(pc.data) == 5000 * 20 and pc.frame_id == "map"
+    xyz = np.frombuffer(pc.data, dtype="<f4").reshape(5000, 5)
+    assert np.allclose(xyz[:, :2], [1.0, 2.0]) and np.allclose(xyz[:, 3], 0.5)
+    frames = {(tr.parent_frame_id, tr.child_frame_id) for m in got["/tf"] for tr in m.transforms}
+    assert frames == {("map", "odom"), ("odom", "base_link"), ("base_link", "laser")}
+    ell = got["/amcl_pose/covariance"][-1].entities[0].lines[0].points
+    pts = np.array([[q.x, q.y] for q in ell])
+    assert np.allclose(pts.max(axis=0) - pts.min(axis=0), [2 * math.sqrt(5.991 * 0.04), 2 * math.sqrt(5.991 * 0.01)], rtol=0.02)
+    fpts = got["/footprint"][-1].entities[0]
+    assert fpts.frame_id == "base_link" and len(fpts.lines[0].points) == 4
+    assert got["/mcu/omega_wheels"][-1]["omega_right"] == 1.5
+    assert got["/cmd/wheels"][-1]["dc_left"] == -18.5
+    assert got["/health/amcl"][-1]["service"] == "amcl"
+    assert any("amcl: degraded" in m.message for m in got["/log"])
+    assert math.isclose(got["/amcl_pose"][-1].pose.orientation.z, math.sin(0.25))
+
+
+def test_covariance_ellipse_is_the_95_percent_contour():
+    cov = np.array([[0.09, 0.0], [0.0, 0.01]])
+    pts = covariance_ellipse(cov, n=360)
+    # every point satisfies p^T C^-1 p = chi2(2 dof, 95 %)
+    m = np.einsum("ni,ij,nj->n", pts, np.linalg.inv(cov), pts)
+    assert np.allclose(m, 5.991)

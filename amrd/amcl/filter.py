@@ -70,6 +70,21 @@ def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, fl
     return sd_rot1, sd_trans, sd_rot2
 
 
+def _candidate_beams(ranges, bearings, point_poses, c: AmclConfig):
+    """At most 2 x ``laser_max_beams`` valid beams, evenly spread (with their point poses): the
+    short-reading test casts a ray per beam, so it looks at the candidates ``beam_endpoints``
+    will choose from, not at the whole scan (720-1600 rays of up to 25 m)."""
+    r = np.asarray(ranges, dtype=np.float64).ravel()
+    b = np.asarray(bearings, dtype=np.float64).ravel()
+    if r.shape != b.shape or (point_poses is not None and np.shape(point_poses) != (r.size, 3)):
+        return ranges, bearings, point_poses  # beam_endpoints names the problem
+    ok = np.isfinite(r) & np.isfinite(b) & (r >= c.laser_min_range_m) & (r < c.laser_max_range_m)
+    idx = np.flatnonzero(ok)
+    if idx.size > 2 * c.laser_max_beams:
+        idx = idx[np.round(np.linspace(0, idx.size - 1, 2 * c.laser_max_beams)).astype(np.int64)]
+    return r[idx], b[idx], (None if point_poses is None else np.asarray(point_poses)[idx])
+
+
 def _map_caster(grid: OccupancyGrid):
     """A ray caster on the map's occupied cells (ROS occupied_thresh), or None for a rotated map."""
     from ..sim.raycast import RayCaster  # the one grid ray caster (pure numerics)
@@ -391,7 +406,8 @@ class Amcl:
             return ranges, 0
         laser = compose(compose(self.map_odom, odom_pose), self.mount)
         expected = self._caster.scan(laser, b, c.laser_max_range_m)  # inf: nothing within range
-        short = r < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
+        with np.errstate(invalid="ignore"):  # inf - inf: nothing predicted, nothing is short
+            short = r < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
         n = int(short.sum())
         if n == 0 or n > c.laser_short_reading_max_fraction * r.size:
             return ranges, 0
@@ -441,6 +457,7 @@ class Amcl:
         t0 = time.perf_counter()
         short = 0
         if c.laser_short_reading_rejection and self.last_result is not None and self.last_result.localized:
+            ranges, bearings, point_poses = _candidate_beams(ranges, bearings, point_poses, c)
             ranges, short = self.reject_short_readings(odom_pose, ranges, bearings)
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
                                 max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)

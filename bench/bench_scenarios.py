@@ -11,7 +11,8 @@ contacts_total, min_clearance_static_m, min_clearance_obstacles_m, replans, stop
 as one line, with the largest localization error against the truth during the drive. A scenario
 passes when every drive has the expected outcome (and reason) and no collision.
 
-Run: ``python -m bench scenarios`` (every file, 5 seeds), or
+Run: ``python -m bench scenarios`` (every file, 5 seeds; ``AMRD_BENCH_SCENARIOS=crossing,head_on``,
+``AMRD_BENCH_SEEDS=N`` and ``AMRD_BENCH_TIME_SCALE=S`` narrow it), or
 ``python bench/bench_scenarios.py [--seeds N] [--time-scale S] [NAME ...]`` (NAME: part of a file name).
 These are long runs (a trip is sim seconds to minutes, at the time scale the machine keeps up with).
 """
@@ -22,6 +23,7 @@ import argparse
 import asyncio
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -99,9 +101,11 @@ def verdict(run: dict, docs: list[dict]) -> tuple[bool, str]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("names", nargs="*", help="part of a scenario file name (default: all)")
-    p.add_argument("--seeds", type=int, default=5)
-    p.add_argument("--time-scale", type=float, default=1.0)
+    env = os.environ
+    p.add_argument("names", nargs="*", default=[n for n in env.get("AMRD_BENCH_SCENARIOS", "").split(",") if n],
+                   help="part of a scenario file name (default: all)")
+    p.add_argument("--seeds", type=int, default=int(env.get("AMRD_BENCH_SEEDS", "5")))
+    p.add_argument("--time-scale", type=float, default=float(env.get("AMRD_BENCH_TIME_SCALE", "1.0")))
     p.add_argument("--timeout", type=float, default=240.0, help="sim seconds per goal")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     from amrd.sim.obstacles import scenario_run

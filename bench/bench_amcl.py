@@ -80,6 +80,38 @@ def _numpy_update(poses, weights, step, ex, ey, field, cfg, rng):
     return poses[idx], np.full(poses.shape[0], 1.0 / poses.shape[0]), (mean_xy, th, cov)
 
 
+def _update_times(grid, field, cfg, repeat):
+    """Per-update times (s) of ``repeat`` updates of a fresh localizer with ``cfg``."""
+    amcl = Amcl(cfg, MOUNT, seed=1)
+    amcl.set_map(grid, field)
+    ranges, bearings = _scan(grid, (50.1, 51.0, 0.3), np.random.default_rng(3))
+    odom = (0.0, 0.0, 0.0)
+    amcl.update(odom, ranges, bearings)
+    times = []
+    for _k in range(repeat):
+        odom = (odom[0] + 0.02 * math.cos(odom[2]), odom[1] + 0.02 * math.sin(odom[2]), odom[2] + 0.005)
+        t0 = time.perf_counter()
+        amcl.update(odom, ranges, bearings)
+        times.append(time.perf_counter() - t0)
+    return np.array(times)
+
+
+def bench_unmapped_obstacle_defences(grid, field, n, repeat):
+    """The same update with the defences against unmapped obstacles (short-reading rejection, beam
+    skipping: issue 12) on and off, interleaved so the machine's load hits both alike."""
+    base = dict(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
+                recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
+                                                              "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2})
+    on, off = [], []
+    for _ in range(4):
+        on.append(_update_times(grid, field, AmclConfig(**base), repeat // 4))
+        off.append(_update_times(grid, field, AmclConfig(**base, laser_short_reading_rejection=False,
+                                                         laser_beam_skip=False), repeat // 4))
+    m_on, m_off = float(np.median(np.concatenate(on))) * 1e3, float(np.median(np.concatenate(off))) * 1e3
+    print(f"  {n:5d} particles, short-reading rejection + beam skipping (the defaults) {m_on:.2f} ms | both off "
+          f"{m_off:.2f} ms | on/off {m_on / m_off:.2f}x (medians, interleaved runs)")
+
+
 def bench_update(grid, field, n, repeat, rng):
     cfg = AmclConfig(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
                      recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
@@ -176,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
     print("  one full update (motion + likelihood field + KLD resampling + cluster estimate):")
     for n in (5000, 2000):
         bench_update(grid, field, n, args.repeat, rng)
+    print("  the defences against unmapped obstacles (people in front of the walls), their cost:")
+    for n in (5000, 2000):
+        bench_unmapped_obstacle_defences(grid, field, n, args.repeat)
     if not args.skip_global:
         cfg = AmclConfig(global_localization_at_start=True, seed=3)
         amcl = Amcl(cfg, MOUNT, seed=3)

@@ -1,0 +1,165 @@
+"""Soak: the simulated daemon driving loops for a long time under garbage and a goal flood.
+
+The daemon (``etc/sim.yaml``: sim world, LiDAR and MCU emulators, every navigation service) runs
+in this process and drives back and forth between two goals in the seed room for
+``--sim-minutes`` of sim time (default 30; ``--time-scale`` speeds the clock up where the machine
+keeps up). Meanwhile another process, a client on the bus, sends garbage: random bytes on the
+daemon's topics, ever new keys, payloads over the topic limits, and a flood of goals that must
+be refused (NaN, strings, off the map, malformed requests). Printed at the start (after the
+first leg, numba warm) and at the end: resident memory, threads (native, zenoh's included), open
+file descriptors, and the sim's own history (the only thing that is meant to grow), plus what
+the daemon counted (decode errors, refused goals).
+
+Run: ``python -m bench soak`` (``AMRD_SOAK_SIM_MINUTES=5 AMRD_SOAK_TIME_SCALE=2 python -m bench soak``
+for a shorter one).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+ATTACKER = textwrap.dedent('''
+    import asyncio, math, random, sys, time
+    from amrd.bus import Bus, BusError
+    async def main(endpoint, seconds):
+        rng = random.Random(7)
+        sent = {"garbage": 0, "new_keys": 0, "oversized": 0, "goals": 0}
+        topics = ["cmd/keyboard", "cmd/vel/teleop", "cmd/wheels", "scan", "pose", "odom", "map", "path",
+                  "tf/map_odom", "health/amcl", "mcu/feedback/loc_x", "amcl/pose"]
+        bad_goals = [{"op": "set", "x": math.nan, "y": 1.0}, {"op": "set", "x": "3", "y": 2.0},
+                     {"op": "set", "x": 1e9, "y": -1e9}, {"op": "set"}, {"op": "fly"}, {"x": 1.0, "y": 2.0}]
+        with Bus.client(endpoint) as bus:
+            t_end = time.monotonic() + seconds
+            i = 0
+            while time.monotonic() < t_end:
+                i += 1
+                bus.publish_bytes(rng.choice(topics), rng.randbytes(rng.randint(0, 300)))
+                sent["garbage"] += 1
+                if i % 5 == 0:
+                    bus.publish_bytes(f"junk/{i}", b"x")
+                    sent["new_keys"] += 1
+                if i % 200 == 0:
+                    bus.publish_bytes(rng.choice(["scan", "cmd/keyboard"]), b"\\0" * (5 << 20))
+                    sent["oversized"] += 1
+                if i % 4 == 0:
+                    try:
+                        await bus.query("goal", rng.choice(bad_goals), timeout=0.5)
+                    except BusError:
+                        pass
+                    sent["goals"] += 1
+                if i % 500 == 0:
+                    print(" ".join(f"{k}={v}" for k, v in sent.items()), flush=True)
+                await asyncio.sleep(0.005)
+    asyncio.run(main(sys.argv[1], float(sys.argv[2])))
+''')
+
+
+def resources(world=None) -> dict[str, float]:
+    status = Path("/proc/self/status").read_text()
+    fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
+    return {"rss_mb": int(fields["VmRSS"].split()[0]) / 1024.0, "threads": int(fields["Threads"]),
+            "fds": len(os.listdir("/proc/self/fd")), "hist_mb": history_mb(world) if world is not None else float("nan")}
+
+
+def history_mb(world) -> float:
+    """Bytes the sim's truth history holds (capped at sim.truth_history_s; it grows up to that)."""
+    data = getattr(world.history, "_data", None)
+    return float("nan") if data is None else data.nbytes / 1e6
+
+
+async def soak(args: argparse.Namespace) -> dict:
+    from amrd.cli import sim as sim_cli
+    from amrd.log import configure_logging
+    from amrd.simulation import drive_to_goal, sim_daemon
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    parser = argparse.ArgumentParser()
+    sim_cli.add_arguments(parser)  # the sim config exactly as `amrd sim --listen E --time-scale S` builds it
+    ns = parser.parse_args(["--listen", endpoint, "--time-scale", str(args.time_scale)])
+    config = sim_cli.build_config(ns)
+    configure_logging("error", "console", stream=sys.stderr)
+    legs = [(3.8, 2.8), (config.sim.start.x_m, config.sim.start.y_m)]
+    outcomes: dict[str, int] = {}
+    attacker = None
+    async with sim_daemon(config) as run:
+        clock, world, daemon = run.clock, run.world, run.daemon
+        try:
+            first = await drive_to_goal(run, legs[0], timeout_s=240.0)  # warm-up leg (numba, localization)
+            outcomes[f"warm-up {first.outcome}"] = 1
+            wall_budget = args.sim_minutes * 60.0 / max(args.time_scale, 1e-9) * 3 + 120
+            env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+            attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget)], env=env,
+                                        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            await clock.sleep(3.0 * args.time_scale)  # the attacker's session is up: its link counts at the start
+            start, sim0, wall0 = resources(world), clock.now(), time.monotonic()
+            hist0 = history_mb(world)
+            samples = [(0.0, start)]
+            k = 1
+            while clock.now() - sim0 < args.sim_minutes * 60.0 and time.monotonic() - wall0 < wall_budget:
+                r = await drive_to_goal(run, legs[k % 2], timeout_s=240.0)
+                key = r.outcome if r.outcome == "succeeded" else f"{r.outcome} ({r.reason})"
+                outcomes[key] = outcomes.get(key, 0) + 1
+                samples.append(((clock.now() - sim0) / 60.0, resources(world)))
+                k += 1
+            end, sim_s, wall_s = resources(world), clock.now() - sim0, time.monotonic() - wall0
+            hist1 = history_mb(world)
+            status = daemon.daemon_health()["counters"]
+            health = daemon.health()
+        finally:
+            if attacker is not None:
+                attacker.terminate()
+    sent = ""
+    if attacker is not None:
+        try:
+            lines = attacker.communicate(timeout=10)[0].strip().splitlines()
+            sent = lines[-1] if lines else ""
+        except subprocess.TimeoutExpired:
+            attacker.kill()
+    return {"start": start, "end": end, "sim_s": sim_s, "wall_s": wall_s, "outcomes": outcomes, "sent": sent,
+            "samples": samples, "hist": (hist0, hist1), "counters": status, "health": health}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_soak")
+    # python -m bench runs main() without arguments: the environment sets a shorter soak
+    p.add_argument("--sim-minutes", type=float, default=float(os.environ.get("AMRD_SOAK_SIM_MINUTES", "30")))
+    p.add_argument("--time-scale", type=float, default=float(os.environ.get("AMRD_SOAK_TIME_SCALE", "2")))
+    args = p.parse_args(argv if argv is not None else [])
+    print(f"== soak: the simulated daemon driving loops for {args.sim_minutes:g} sim minutes at time scale "
+          f"{args.time_scale:g}, with garbage and a goal flood from another process")
+    r = asyncio.run(soak(args))
+    s, e = r["start"], r["end"]
+    print(f"  ran {r['sim_s'] / 60:.1f} sim min in {r['wall_s'] / 60:.1f} wall min; legs: "
+          + ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items())))
+    print(f"  attacker sent: {r['sent'] or '(no report)'}")
+    decode = sum(v for k, v in r["counters"].items() if k.endswith(".decode_errors") and isinstance(v, int))
+    print(f"  daemon counted {decode} malformed or oversized payloads; services: "
+          + ", ".join(f"{n} {h['state']}/{h['restarts']}r" for n, h in r["health"].items()))
+    print(f"  resident memory {s['rss_mb']:.1f} MB -> {e['rss_mb']:.1f} MB ({e['rss_mb'] - s['rss_mb']:+.1f} MB); "
+          f"sim history {r['hist'][0]:.1f} -> {r['hist'][1]:.1f} MB ({r['hist'][1] - r['hist'][0]:+.1f} MB)")
+    print(f"  threads {s['threads']} -> {e['threads']}; open file descriptors {s['fds']} -> {e['fds']}")
+    step = max(1, len(r["samples"]) // 8)
+    print("  over time (sim min: RSS MB, of it sim history MB / threads / fds): " + "  ".join(
+        f"{t:.1f}: {x['rss_mb']:.0f},{x['hist_mb']:.1f}/{x['threads']}/{x['fds']}" for t, x in r["samples"][::step] + r["samples"][-1:]))
+    return 0
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

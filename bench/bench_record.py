@@ -103,7 +103,9 @@ async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
 
         watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
         cpu0, wall0 = time.process_time(), time.monotonic()
-        result = await sim_cli.drive_to_goal(daemon.bus, clock, world, ns, daemon.health)
+        from amrd.simulation import SimRun, drive_to_goal
+
+        result = await drive_to_goal(SimRun(config, clock, world, daemon), ns.goal, timeout_s=drive_s, localize_timeout_s=60.0)
         cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
         for w in watchers:
             w.cancel()
@@ -118,7 +120,7 @@ async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
         if i < len(w):
             lat.append(w[i] - stamp)
     lat = np.array(lat)
-    return {"code": result.code, "cpu_share": cpu / wall, "lat_med_ms": float(np.median(lat) * 1e3) if len(lat) else math.nan,
+    return {"code": result.outcome, "cpu_share": cpu / wall, "lat_med_ms": float(np.median(lat) * 1e3) if len(lat) else math.nan,
             "lat_p95_ms": float(np.percentile(lat, 95) * 1e3) if len(lat) else math.nan, "n": len(lat),
             "recorded": rec_health.get("messages"), "file_bytes": rec_health.get("file_bytes")}
 

@@ -31,6 +31,7 @@ async def _record_sim_drive(out):
     from amrd.clock import Clock
     from amrd.daemon import Daemon
     from amrd.sim.world import SimWorld
+    from amrd.simulation import NotLocalized, SimRun, drive_to_goal
 
     args = sim_args(goal=[1.2, 0.4], timeout=DRIVE_S, localization_timeout=20.0)
     config = sim_cli.build_config(args)
@@ -54,8 +55,9 @@ async def _record_sim_drive(out):
         daemon = Daemon(config, clock=clock, extras=extras, bus=bus)
         try:
             await daemon.start()
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(sim_cli.drive_to_goal(daemon.bus, clock, world, args, daemon.health), DRIVE_S + 25)
+            with contextlib.suppress(asyncio.TimeoutError, NotLocalized):
+                await asyncio.wait_for(drive_to_goal(SimRun(config, clock, world, daemon), args.goal, timeout_s=DRIVE_S,
+                                                     localize_timeout_s=20.0), DRIVE_S + 25)
         finally:
             await daemon.stop()
         await asyncio.sleep(0.5)

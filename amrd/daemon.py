@@ -313,6 +313,16 @@ class Daemon:
         _log.error("safe_state", reason=reason, motors=how,
                    watchdog="stopped" if self.config.systemd.stop_watchdog_on_critical_failure else "fed")
 
+    def _hold_safe_state(self) -> None:
+        """While degraded the arbiter's stop stays latched: a release on cmd/stop is undone."""
+        if not self.failed_critical or not self.motor_stop.startswith("arbiter"):
+            return
+        arbiter = self.runners.get("arbiter")
+        inst = arbiter.instance if arbiter is not None else None
+        if inst is not None and getattr(inst, "stop_latched", True) is False and callable(getattr(inst, "engage_stop", None)):
+            _log.warning("safe state: the arbiter's stop was released while degraded; engaged again")
+            inst.engage_stop(f"critical {', '.join(self.failed_critical)} failed")
+
     async def _stop_motors(self, failed: str, reason: str) -> str:
         """Stop the wheels by the highest stage that still works; says which."""
         assert self.bus is not None
@@ -372,6 +382,7 @@ class Daemon:
         while True:
             await asyncio.sleep(period)
             try:
+                self._hold_safe_state()
                 self._publish_health()
                 if self.state in ("running", "degraded") and self._ready_sent:
                     summary = self._summary()

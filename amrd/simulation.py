@@ -11,7 +11,7 @@ and closes the world, whatever happened inside.
 
 ``drive_to_goal(run, goal)``:
 
-1. waits until the robot is *localized*: the newest ``amcl/pose`` passes
+1. waits until the robot is *localized*: the newest ``pose`` (AMCL's covariance) passes
    ``amrd.amcl.filter.covariance_localized`` (AMCL's own rule: ``amcl.localized_max_std_xy_m``,
    ``amcl.localized_max_std_theta_rad``) -- the one definition every caller uses;
 2. sends the goal on the ``goal`` queryable (the navigator);
@@ -108,17 +108,21 @@ def position_std_m(pose: Pose) -> float:
 
 
 async def wait_localized(run: SimRun, timeout_s: float) -> Pose:
-    """The first ``amcl/pose`` that is localized; ``NotLocalized`` after ``timeout_s`` sim seconds
-    (or at once on a collision or a failed service)."""
-    sub = run.bus.subscribe("amcl/pose", Pose, maxsize=1)
+    """The first localized pose: ``pose`` (AMCL's continuous pose in ``map``, at the odometry rate,
+    with the covariance of AMCL's newest update; ``amcl/pose`` itself comes only when the filter
+    updates, which a robot at rest may not make it do). ``NotLocalized`` after ``timeout_s`` sim
+    seconds, or at once on a collision or a failed service."""
+    sub = run.bus.subscribe("pose", Pose, maxsize=1)
     try:
         t0 = run.clock.now()
         while True:
             p = sub.latest()
+            if p is not None and p.frame_id != "map":
+                p = None
             if is_localized(p, run.config.amcl):
                 return p
             if run.clock.now() - t0 > timeout_s:
-                why = "no AMCL pose" if p is None else (f"AMCL position std {position_std_m(p):.2f} m, heading std "
+                why = "no pose in map" if p is None else (f"AMCL position std {position_std_m(p):.2f} m, heading std "
                                                         f"{math.sqrt(max(0.0, float(p.covariance[2, 2]))):.2f} rad")
                 raise NotLocalized(f"not localized after {timeout_s:.0f} s ({why}; limits "
                                    f"{run.config.amcl.localized_max_std_xy_m} m, {run.config.amcl.localized_max_std_theta_rad} rad)")

@@ -251,3 +251,37 @@ async def test_amrctl_and_robot_client_speak_tls_with_a_certificate(certs, capsy
         assert "--cert FILE --key FILE --ca FILE" in capsys.readouterr().err  # says what is missing
     finally:
         await daemon.stop()
+
+
+async def test_the_simulated_robot_moves_for_an_operators_teleop_and_not_for_a_viewers(tmp_path):
+    """`amrd sim --secure DIR --listen tls/...`: the whole simulated robot behind mutual TLS and
+    the shipped roles; the same forward key from a viewer leaves it still, from an operator it drives."""
+    import argparse
+
+    from amrd.cli import sim as sim_cli
+    from amrd.simulation import sim_daemon
+
+    d = tmp_path / "pki"
+    pki.init_ca(d)
+    pki.issue(d, "vic", "viewer")
+    pki.issue(d, "olga", "operator")
+    port = free_tcp_port()
+    parser = argparse.ArgumentParser()
+    sim_cli.add_arguments(parser)
+    config = sim_cli.build_config(parser.parse_args(["--secure", str(d), "--listen", f"tls/127.0.0.1:{port}"]))
+
+    async def drive(name, seconds):
+        with client(d, port, name) as c:
+            await asyncio.sleep(0.3)
+            t_end = run.clock.now() + seconds
+            while run.clock.now() < t_end:
+                c.publish("cmd/keyboard", KeyboardCommand(stamp=run.clock.now(), linear=1, angular=0))
+                await run.clock.sleep(0.1)
+        await run.clock.sleep(1.5)  # dead man and the MCU's timeout: at rest again
+
+    async with sim_daemon(config) as run:
+        x0, y0 = run.world.state.x, run.world.state.y
+        await drive("vic", 2.0)
+        assert abs(run.world.state.x - x0) + abs(run.world.state.y - y0) < 0.005  # the viewer moved nothing
+        await drive("olga", 2.0)
+        assert abs(run.world.state.x - x0) + abs(run.world.state.y - y0) > 0.1   # the operator drives

@@ -276,7 +276,7 @@ class Subscription(Generic[M]):
         self.topic = topic
         self.key = bus.key(topic)
         self.msg_type = msg_type
-        # The class's compiled decode, looked up once (a classmethod is re-bound on every access).
+        # The class's decode, looked up once (a classmethod is re-bound on every access).
         self._decode = None if msg_type is None else msg_type.decode
         self.maxsize = maxsize
         self.owner = owner
@@ -424,21 +424,10 @@ class Subscription(Generic[M]):
         return self
 
     async def __anext__(self) -> M:
-        # get_item() without a timeout, inlined: one coroutine frame fewer to resume per message.
-        while True:
-            with self._lock:
-                if self._queue:
-                    return self._queue.popleft()[1]
-                closed = self._closed
-            if closed:
-                raise StopAsyncIteration
-            if self._waiter is not None and not self._waiter.done():
-                raise BusError(f"subscription to {self.topic!r} already has a reader waiting")
-            waiter = self._waiter = self._waiter_type(self._loop, self._lock)
-            try:
-                await waiter
-            finally:
-                self._waiter = None
+        try:
+            return (await self.get_item())[1]
+        except BusClosed:
+            raise StopAsyncIteration from None
 
     async def items(self) -> AsyncIterator[tuple[str, M]]:
         while True:

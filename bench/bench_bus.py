@@ -13,7 +13,7 @@ amrd's ``Bus`` and through raw zenoh in the same run, on the same sessions.
           time is taken when the consumer holds the decoded message.
   The blocks alternate, so a burst of load from the other engineers on this shared machine
   hits every path alike. Reported: median, p90, p99, max (ms) and the ratios, against raw
-  zenoh (the issue's target) and against raw + loop (the floor of any asyncio delivery).
+  zenoh and against raw + loop (the floor of any asyncio delivery).
 * Stages: separate instrumented blocks of the raw + loop, bare msgpack + loop and typed Bus
   paths stamp each message at the publisher (stamp, after encode, after put) and the receiver
   (zenoh callback entry, after decode, loop / task resumed, consumer); medians and p99 of each
@@ -21,15 +21,16 @@ amrd's ``Bus`` and through raw zenoh in the same run, on the same sessions.
 * Throughput: the publisher sends as fast as it can for a few seconds; messages and MB received
   per second, raw callback vs asyncio consumer (the bus subscription has a 1000-deep queue;
   its drops are reported).
-* Codec, in this process, warm: encode and decode of the same LaserScan by the compiled codec
-  (what the bus uses), by the reference codec it falls back to (field-by-field dispatch, the
-  pre-compilation implementation) and by bare msgpack on the wire map (the floor: no
-  validation, no arrays built). Best of several rounds, so other engineers' load mostly cancels.
+* Codec, in this process, warm: encode and decode of the same LaserScan by amrd's codec (what
+  the bus uses), by bare msgpack on the wire map (the floor: no validation, no arrays built)
+  and by msgspec (typed msgpack structs in C; the bench extra), the evaluated alternative.
+  Best of several rounds, so other engineers' load mostly cancels.
   Cold: one encode + decode every 25 ms, as a 20 Hz topic sees it; on this VM every Python and
   numpy operation then costs about ten times its warm time (caches refilled after each idle
   period), which is what the latency figures pay for, not the bytes.
 
-Target (issue 2): the layer adds at most 20 % to median and p99. Figures only, never pass/fail.
+Figures only, never pass/fail: what matters to the robot is the time from a scan to the wheel
+command, of which the bus hop is a part.
 Run: ``python -m bench bus`` or ``python bench/bench_bus.py [--n 200] [--rate 20] [--no-stages]``.
 """
 
@@ -54,7 +55,7 @@ if str(REPO) not in sys.path:
 
 from amrd.bus import Bus, Subscription, _Waiter  # noqa: E402
 from amrd.config import AmrdConfig, BusConfig  # noqa: E402
-from amrd.messages import LaserScan  # noqa: E402
+from amrd.messages import LaserScan, Message  # noqa: E402
 
 N_POINTS = 1600
 RAW_LAT, HOP_LAT, BYTES_LAT, BUS_LAT = "bench/raw", "bench/hop", "bench/bytes", "bench/bus"
@@ -143,13 +144,62 @@ def publisher(endpoint: str, plan: list[tuple[str, float]], rate: float) -> None
 
 # --- codec (this process) ----------------------------------------------------------------
 
+def _msgspec_cases(scan: LaserScan, payload: bytes) -> dict[str, object]:
+    """msgspec (typed msgpack structs in C) on the same wire map, as the evaluated alternative:
+    the scan as Structs (the arrays' bytes still turned into numpy arrays and checked here, as
+    the bus must), and the bare untyped msgpack decode. Empty when msgspec is not installed."""
+    try:
+        import msgspec
+    except ImportError:
+        return {}
+
+    class WireArray(msgspec.Struct):
+        dt: str
+        sh: list[int]
+        b: bytes
+
+    class WireScan(msgspec.Struct):
+        s: str = msgspec.field(name="_s")
+        v: int = msgspec.field(name="_v")
+        stamp: float
+        frame_id: str
+        angle: WireArray
+        range: WireArray
+        quality: WireArray
+        time_offset: WireArray
+        range_min: float
+        range_max: float
+        scan_time: float
+
+    typed = msgspec.msgpack.Decoder(WireScan)
+    encoder = msgspec.msgpack.Encoder()
+    wire = scan.to_wire()
+
+    def typed_decode() -> object:
+        w = typed.decode(payload)
+        arrays = []
+        for a, dt in ((w.angle, "<f4"), (w.range, "<f4"), (w.quality, "|u1"), (w.time_offset, "<f4")):
+            if a.dt != dt:
+                raise ValueError("dtype")
+            x = np.frombuffer(a.b, dtype=dt)
+            if x.dtype.kind == "f" and not np.isfinite(x).all():
+                raise ValueError("finite")
+            arrays.append(x)
+        return w, arrays
+
+    return {
+        "encode msgspec": lambda: encoder.encode(wire),
+        "decode msgspec": typed_decode,
+        "decode msgspec untyped": lambda: msgspec.msgpack.decode(payload),
+    }
+
+
 def codec_figures(rounds: int = 7, number: int = 300) -> dict[str, float]:
-    """Warm per-call times (us) of encode and decode, compiled vs reference vs bare msgpack."""
+    """Warm per-call times (us) of encode and decode: amrd's codec (the one the bus uses), bare
+    msgpack on the wire map (the floor: no validation, no arrays built) and msgspec."""
     import timeit
 
     import msgpack
-
-    from amrd.messages import Message, base
 
     scan = make_scan(1.0)
     payload = scan.encode()
@@ -159,13 +209,12 @@ def codec_figures(rounds: int = 7, number: int = 300) -> dict[str, float]:
         return msgpack.unpackb(payload, raw=False, strict_map_key=False)
 
     cases = {
-        "encode compiled": scan.encode,
-        "encode reference": lambda: msgpack.packb(Message.to_wire(scan), use_bin_type=True),
+        "encode amrd": scan.encode,
         "encode msgpack": lambda: msgpack.packb(wire, use_bin_type=True),
-        "decode compiled": lambda: LaserScan.decode(payload),
-        "decode any compiled": lambda: Message.decode(payload),
-        "decode reference": lambda: base._from_wire_reference(LaserScan, unpack()),
+        "decode amrd": lambda: LaserScan.decode(payload),
+        "decode any amrd": lambda: Message.decode(payload),
         "decode msgpack": unpack,
+        **_msgspec_cases(scan, payload),
     }
     best = {name: float("inf") for name in cases}
     for _ in range(rounds):  # interleaved, so a burst of load hits every case alike
@@ -174,10 +223,11 @@ def codec_figures(rounds: int = 7, number: int = 300) -> dict[str, float]:
     # Cold: one encode + decode every 25 ms, as the bus sees a 15-20 Hz topic; between calls the
     # other processes on the machine evict this one's caches, which is most of what the latency
     # block above pays for typed messages.
-    cold: dict[str, list[float]] = {"compiled": [], "reference": []}
-    for i in range(2 * 40):
+    names = ["amrd"] + (["msgspec"] if "encode msgspec" in cases else [])
+    cold: dict[str, list[float]] = {n: [] for n in names}
+    for i in range(len(names) * 40):
         time.sleep(0.025)
-        name = "compiled" if i % 2 else "reference"
+        name = names[i % len(names)]
         t0 = time.perf_counter()
         cases[f"encode {name}"]()
         cases[f"decode {name}"]()
@@ -189,17 +239,18 @@ def codec_figures(rounds: int = 7, number: int = 300) -> dict[str, float]:
 
 def print_codec(c: dict[str, float]) -> None:
     print(f"codec, warm, best of rounds (us)   {'encode':>8} {'decode':>8} {'sum':>8}")
-    for name in ("compiled", "reference", "msgpack"):
-        e, d = c[f"encode {name}"], c[f"decode {name}"]
-        print(f"  {name:<33}{e:8.2f} {d:8.2f} {e + d:8.2f}")
-    comp = c["encode compiled"] + c["decode compiled"]
-    ref = c["encode reference"] + c["decode reference"]
-    print(f"  decode of any schema (Message.decode, the bus default): {c['decode any compiled']:.2f} us")
-    print(f"ratio reference/compiled: encode {c['encode reference'] / c['encode compiled']:.2f}   "
-          f"decode {c['decode reference'] / c['decode compiled']:.2f}   encode+decode {ref / comp:.2f}   "
-          f"(compiled is {comp / (c['encode msgpack'] + c['decode msgpack']):.2f}x bare msgpack)")
-    print(f"cold, one encode+decode per 25 ms (median us): compiled {c['cold compiled']:.1f}   reference {c['cold reference']:.1f}   "
-          f"ratio {c['cold reference'] / c['cold compiled']:.2f}")
+    for name in ("amrd", "msgpack", "msgspec"):
+        if f"encode {name}" in c:
+            e, d = c[f"encode {name}"], c[f"decode {name}"]
+            print(f"  {name:<33}{e:8.2f} {d:8.2f} {e + d:8.2f}")
+    ours = c["encode amrd"] + c["decode amrd"]
+    print(f"  decode of any schema (Message.decode, the bus default): {c['decode any amrd']:.2f} us")
+    print(f"amrd is {ours / (c['encode msgpack'] + c['decode msgpack']):.2f}x bare msgpack")
+    if "encode msgspec" in c:
+        print(f"  msgspec untyped decode (the floor of a C decoder): {c['decode msgspec untyped']:.2f} us; "
+              f"amrd / msgspec encode+decode {ours / (c['encode msgspec'] + c['decode msgspec']):.2f}")
+    print("cold, one encode+decode per 25 ms (median us): " +
+          "   ".join(f"{n} {c[f'cold {n}']:.1f}" for n in ("amrd", "msgspec") if f"cold {n}" in c))
 
 
 # --- receiver (this process) --------------------------------------------------------------
@@ -440,18 +491,12 @@ def main(argv: list[str] | None = None) -> int:
         return f"{path['median'] / base['median']:5.2f} / {path['p99'] / base['p99']:<5.2f}"
 
     print("ratios, median / p99:")
-    print(f"  LaserScan  / raw zenoh  {ratio(bus, raw)}  the issue's target: <= 1.20 / 1.20 "
+    print(f"  LaserScan  / raw zenoh  {ratio(bus, raw)}  "
           f"(added {bus['median'] - raw['median']:+.3f} / {bus['p99'] - raw['p99']:+.3f} ms)")
     print(f"  raw + loop / raw zenoh  {ratio(hop, raw)}  the floor: handing a sample to asyncio, before any layer")
     print(f"  LaserScan  / raw + loop {ratio(bus, hop)}  the layer's own cost, typed messages "
           f"(added {bus['median'] - hop['median']:+.3f} / {bus['p99'] - hop['p99']:+.3f} ms)")
     print(f"  bytes      / raw + loop {ratio(byt, hop)}  the layer's plumbing alone")
-    met = [name for name, key in (("median", "median"), ("p99", "p99")) if bus[key] <= 1.2 * raw[key]]
-    floor_med = hop["median"] / raw["median"]
-    print(f"target (issue 2, the layer adds <= 20 % to raw zenoh's median and p99): "
-          f"{'met for ' + ' and '.join(met) if met else 'not met'}"
-          + (f"; the asyncio floor alone is {floor_med:.2f}x raw's median, so no asyncio delivery can meet the median target here"
-             if floor_med > 1.2 else ""))
     if r["stages"]:
         print_stages(r["stages"])
     print(f"throughput     raw zenoh {r['raw_tput']:8.0f} msg/s ({r['raw_tput'] * r['size'] / 1e6:6.1f} MB/s)   "

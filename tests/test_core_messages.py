@@ -120,7 +120,7 @@ def test_mutated_fields_raise_decode_error_only(msg, field, value):
         pass
 
 
-# --- compiled codecs: same bytes and same verdicts as the reference ------------------------------
+# --- one encoder, one decoder: fixed wire bytes, the same verdict through every entry point --------
 
 
 MORE_SAMPLES = SAMPLES + [
@@ -137,15 +137,47 @@ MORE_SAMPLES = SAMPLES + [
 
 
 def reference_wire(msg: Message) -> dict:
-    return Message.to_wire(msg)  # the uncompiled reference encoder
+    return msg.to_wire()
 
 
 @pytest.mark.parametrize("msg", MORE_SAMPLES, ids=lambda m: type(m).__name__)
-def test_compiled_encoder_is_byte_compatible(msg):
-    assert msg.to_wire().keys() == reference_wire(msg).keys()
+def test_encode_is_msgpack_of_the_wire_map_and_round_trips_to_the_same_bytes(msg):
     assert msg.encode() == msgpack.packb(reference_wire(msg), use_bin_type=True)
     back = type(msg).decode(msg.encode())
     assert back.encode() == msg.encode()
+
+
+# sha256 (first 16 bytes) of the encoding of each message below, as the codec has written it since
+# the recordings began: recordings and remote clients read these bytes, so they must not change.
+WIRE_SHA256 = {
+    "scan1600": "5aa4a56edaff28dd7624effa1ced09fa",
+    "scan0": "81de78ce303910ca9dd3f10e6088cb97",
+    "pose": "f8b8df0dc0cdc19d1caf574205ac0b9d",
+    "path": "8668f91a02e5465867b1193d42880c58",
+    "health": "b48365b2075a28609bdfa1d0c854d4ff",
+    "grid": "6ba9b8ca87593c5b40d9312e29f7961a",
+    "particles": "0f11d9fbd3db78a8c2fac80163bbed19",
+    "keyboard": "d1af01d27ef4688ffb1fd29230d8fea0",
+    "transform": "b5eedca80dd7b795ce5fc09c796f590e",
+}
+
+
+def test_wire_bytes_are_unchanged():
+    import hashlib
+
+    msgs = {
+        "scan1600": scan(1600), "scan0": scan(0),
+        "pose": Pose(stamp=3, frame_id="odom", x=1, y=2, theta=0),
+        "path": Path(stamp=0.0, points=np.array([[0.0, 0.0], [1.0, 2.0]]), goal_theta=None),
+        "health": Health(stamp=0.0, service="lidar", state="running", counters={"scans": 3, "rate_hz": 14.9}),
+        "grid": OccupancyGridMsg(stamp=0.0, resolution=0.05, origin_x=0, origin_y=0, data=np.zeros((600, 600), np.int8)),
+        "particles": ParticleCloud(stamp=1.0, poses=np.arange(30, dtype=np.float32).reshape(10, 3),
+                                   weights=np.full(10, 0.1, np.float32)),
+        "keyboard": KeyboardCommand(stamp=0.0, linear=1, angular=-1),
+        "transform": Transform(stamp=0.0, parent="map", child="odom", x=0.1, y=0.2, theta=3.0),
+    }
+    got = {k: hashlib.sha256(m.encode()).hexdigest()[:32] for k, m in msgs.items()}
+    assert got == WIRE_SHA256
 
 
 def test_encoder_converts_like_the_reference():
@@ -158,7 +190,7 @@ def test_encoder_converts_like_the_reference():
     assert back.range_min == 0.0 and type(back.range_min) is float and back.scan_time == 1.0
 
 
-def test_encoder_fast_path_falls_back_for_strided_and_foreign_arrays():
+def test_encoder_converts_strided_and_foreign_arrays():
     base = scan(8)
     cases = {"strided float32": np.arange(16, dtype=np.float32)[::2],  # right dtype, not contiguous
              "decoded view": LaserScan.decode(base.encode()).angle,  # read-only, the wire dtype object
@@ -218,7 +250,7 @@ def test_defaults_and_dict_subclass_and_undeclared_subclass():
     assert Health.decode(msgpack.packb(h)).counters == {}
     assert LaserScan.from_wire(collections.OrderedDict(wire(scan(4)))).stamp == 1.5
 
-    class Louder(LaserScan):  # not declared with @message: decodes through the reference
+    class Louder(LaserScan):  # not declared with @message: decodes as its base's schema
         pass
 
     assert type(Louder.from_wire(wire(scan(4)))) is Louder
@@ -290,16 +322,19 @@ WITH_ARRAYS.append(OccupancyGridMsg(stamp=0.0, resolution=0.1, origin_x=0, origi
 
 @settings(max_examples=300, deadline=None)
 @given(st.sampled_from(WITH_ARRAYS), st.data())
-def test_compiled_array_decoding_agrees_with_the_reference(msg, data):
+def test_near_miss_arrays_get_one_verdict_from_every_decoder(msg, data):
     w = wire(msg)
     fields = [f for f in ARRAY_FIELDS if f in w]
     for field in data.draw(st.lists(st.sampled_from(fields), min_size=1, max_size=2, unique=True)):
         w[field] = data.draw(near_miss_array(w[field]) if isinstance(w[field], dict) else st.none())
     payload = msgpack.packb(w, use_bin_type=True)
-    for cls in (type(msg), Message):
-        fast = _verdict(lambda cls=cls: cls.decode(payload))
-        ref = _verdict(lambda cls=cls: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
-        assert _same(fast, ref), (cls, fast, ref)
+    typed = _verdict(lambda: type(msg).decode(payload))
+    for other in (_verdict(lambda: Message.decode(payload)),
+                  _verdict(lambda: type(msg).from_wire(msgpack.unpackb(payload, raw=False, strict_map_key=False)))):
+        assert _same(typed, other), (typed, other)
+
+
+_DROP = object()  # a mutation that removes the field
 
 
 @settings(max_examples=300, deadline=None)
@@ -307,39 +342,20 @@ def test_compiled_array_decoding_agrees_with_the_reference(msg, data):
        st.lists(st.tuples(st.sampled_from(["stamp", "angle", "range", "quality", "time_offset", "x", "covariance", "data", "points",
                                            "counters", "linear", "goal_theta", "frame_id", "_v", "_s", "poses", "weights",
                                            "collision", "range_min"]),
-                          st.one_of(msgpack_values, array_headers, st.just(_base._MISSING))), min_size=1, max_size=3))
-def test_compiled_decoder_agrees_with_the_reference(msg, mutations):
+                          st.one_of(msgpack_values, array_headers, st.just(_DROP))), min_size=1, max_size=3))
+def test_mutated_maps_get_one_verdict_from_every_decoder(msg, mutations):
     w = wire(msg)
     for field, value in mutations:
-        if value is _base._MISSING:
+        if value is _DROP:
             w.pop(field, None)
         else:
             w[field] = value
     payload = msgpack.packb(w, use_bin_type=True)
     obj = msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    for cls in (type(msg), Message):
-        fast = _verdict(lambda cls=cls: cls.decode(payload))
-        ref = _verdict(lambda cls=cls: _base._from_wire_reference(cls, msgpack.unpackb(payload, raw=False, strict_map_key=False)))
-        assert _same(fast, ref), (cls, mutations, fast, ref)
-    assert _same(_verdict(lambda: type(msg).from_wire(obj)), _verdict(lambda: _base._from_wire_reference(type(msg), obj)))
-
-
-@settings(max_examples=150, deadline=None)
-@given(n=st.sampled_from([0, 1, 15, 16, 63, 64, 255, 256, 4096, 16384, 70000]),
-       stamp=st.floats() | st.integers(-2**63, 2**63 - 1) | st.booleans(),
-       frame=st.text(max_size=300), scan_time=st.floats(allow_nan=False) | st.integers(0, 10))
-def test_compiled_encode_matches_packb_of_the_reference(n, stamp, frame, scan_time):
-    rng = np.random.default_rng(n)
-    msg = LaserScan(stamp=stamp, frame_id=frame, angle=rng.standard_normal(n).astype(np.float32), range=np.ones(n, np.float32),
-                    quality=rng.integers(0, 255, n).astype(np.uint8), time_offset=np.zeros(n, np.float32), scan_time=scan_time)
-    assert msg.encode() == msgpack.packb(reference_wire(msg), use_bin_type=True)
-    # 2-D arrays with header sizes around the bin 8/16/32 boundaries, an optional None, a dict
-    k = max(n // 2, 1)
-    path = Path(stamp=0.5, points=rng.standard_normal((k, 2)), goal_theta=None if n % 2 else float(n))
-    grid = OccupancyGridMsg(stamp=1.0, resolution=0.05, origin_x=0.0, origin_y=0.0, data=np.zeros((k, 3), np.int8), name=frame)
-    health = Health(stamp=2.0, service=frame, state="running", counters={"n": n, frame: [stamp, None]})
-    for m in (path, grid, health):
-        assert m.encode() == msgpack.packb(reference_wire(m), use_bin_type=True), type(m).__name__
+    typed = _verdict(lambda: type(msg).decode(payload))
+    if typed[0] == "ok" or "wrong schema" not in typed[1]:
+        assert _same(typed, _verdict(lambda: Message.decode(payload))), (mutations, typed)
+    assert _same(typed, _verdict(lambda: type(msg).from_wire(obj))), (mutations, typed)
 
 
 @_base.message("test/Float64Vector", 1)
@@ -349,7 +365,7 @@ class _Float64Vector(Message):  # a 1-D float64 field: no shared message has one
 
 def _bits_array(draw, dtype: str, n: int) -> np.ndarray:
     """An array of arbitrary bit patterns, with the float specials and the near-specials (top
-    byte 0x7f/0xff but finite, e.g. 2**127) the fast finiteness screen keys on."""
+    byte 0x7f/0xff but finite, e.g. 2**127)."""
     u = np.dtype(dtype.replace("f", "u"))
     bits = np.frombuffer(draw(st.binary(min_size=n * u.itemsize, max_size=n * u.itemsize)), u).copy()
     f = np.dtype(dtype)
@@ -368,8 +384,8 @@ def _bits_array(draw, dtype: str, n: int) -> np.ndarray:
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.data(), st.sampled_from([0, 1, 7, 1600, 16385]))  # 16385 float32: past the top-byte screen's size limit
-def test_finiteness_screen_agrees_with_numpy_on_any_bit_pattern(data, n):
+@given(st.data(), st.sampled_from([0, 1, 7, 1600, 16385]))
+def test_finiteness_check_agrees_with_numpy_on_any_bit_pattern(data, n):
     s = wire(scan(n))
     field = data.draw(st.sampled_from(["angle", "range", "time_offset"]))
     a = _bits_array(data.draw, "<f4", n)

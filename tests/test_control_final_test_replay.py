@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from amrd.config import config_from_dict
-from amrd.control import PathTracker, control_command, duty_cycles, wheel_speeds
+from amrd.control import LawInput, PathTracker, duty_cycles, make_law, wheel_speeds
+from amrd.control.laws import nearest_obstacle_distance, occupied_cells
 from amrd.experiment import metrics as M
 from amrd.maps import load_map
 from amrd.planning import GridPlanner
@@ -27,15 +28,20 @@ from amrd.sim.physics import PhysicsParams, RobotPhysics
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_MI_RMSE = {0.15: 0.079, 0.25: 0.119, 0.35: 0.135, 0.45: 0.167}
+SEED_TRAVEL_S = {0.15: 37.6, 0.25: 26.6, 0.35: 19.4, 0.45: 16.9}
 GOAL = (3.8, 2.8)
 
 
 def replay(cfg, grid, points, T, seed=1, max_s=120.0):
-    """Drive the path at T; (reached, collisions, M-I RMSE, travel time)."""
+    """Drive the path at T with ``cfg.controller.law``; (reached, collisions, M-I RMSE, travel
+    time). The obstacle layer the RPP law reads is the room's walls (what the scans would mark)."""
     robot, dc, c = cfg.robot, cfg.robot.duty_cycle, cfg.controller
     phys = RobotPhysics(grid, PhysicsParams.from_config(cfg), (0.0, 0.0, 0.0), seed=seed)
     tracker = PathTracker(T, goal_tolerance_m=T)  # the seed stopped within T of the final point
     tracker.set_path(points)
+    law = make_law(c, cfg.tracker.model_copy(update={"threshold_m": T}))
+    law.reset(points)
+    walls = occupied_cells(grid.data, grid.resolution, grid.origin, 65)
     dt = 1.0 / c.rate_hz
     truth, moving = [phys.state.pose[:2]], []
     for k in range(int(max_s / dt)):
@@ -43,8 +49,8 @@ def replay(cfg, grid, points, T, seed=1, max_s=120.0):
         out = tracker.update(x, y)
         if out.reached:
             break
-        v, w = control_command((x, y, th), out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
-        wr, wl = wheel_speeds(v, w, robot.wheel_radius_m, robot.axle_length_m)
+        cmd = law.command(LawInput((x, y, th), out.target, out.distance_left_m, nearest_obstacle_distance(walls, x, y)))
+        wr, wl = wheel_speeds(cmd.v_mps, cmd.omega_radps, robot.wheel_radius_m, robot.axle_length_m)
         dcr, dcl = duty_cycles(wr, wl, robot.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, dc.dc_max_pct,
                                speed_limit_mps=c.max_linear_speed_mps)
         if dcr or dcl:
@@ -81,3 +87,19 @@ def test_travel_time_falls_with_T(final_test):
     times = [final_test[T][3] for T in sorted(final_test)]
     assert all(b < a for a, b in pairwise(times)), times
     assert math.isfinite(times[0]) and times[0] < 120.0
+
+
+@pytest.fixture(scope="module")
+def final_test_rpp():
+    cfg = config_from_dict({"sim": {}, "mcu": {"i2c": {"backend": "sim"}}, "controller": {"law": "rpp"}})
+    grid = load_map(os.path.join(REPO, "etc", "maps", "seed_room.yaml")).grid
+    points = GridPlanner.from_config(grid, cfg.planner, cfg.robot).plan((0.0, 0.0), GOAL).points
+    return {T: replay(cfg, grid, points, T) for T in SEED_MI_RMSE}
+
+
+def test_regulated_pure_pursuit_beats_the_seed_on_rmse_and_travel_time_at_every_T(final_test_rpp):
+    """Issue 12's target for the second law, on the true pose (the daemon's run: amrd experiment --controller rpp)."""
+    for T, (reached, collisions, rmse, travel_s) in final_test_rpp.items():
+        assert reached and collisions == 0, (T, reached, collisions)
+        assert rmse < SEED_MI_RMSE[T], (T, rmse)
+        assert travel_s < SEED_TRAVEL_S[T], (T, travel_s)

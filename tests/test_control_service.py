@@ -249,3 +249,33 @@ async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
         assert abs(math.remainder(state["t"] - (-2.0), 2 * math.pi)) <= config.tracker.heading_tolerance_rad + 0.05
         wheels.close()
         status.close()
+
+
+async def test_rpp_law_drives_at_its_speed_and_slows_near_an_obstacle_of_the_layer():
+    """controller.law: rpp over zenoh: cmd/vel/nav at the regulated speed, slower once
+    costmap/obstacles holds an obstacle near the robot."""
+    from amrd.messages.types import OccupancyGridMsg
+
+    clock = Clock()
+    async with buses({"controller": {"law": "rpp"}, "tracker": {"threshold_m": 0.35}}) as (config, bus, client):
+        nav = client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=64)
+        r = config.controller.rpp
+        free = min(r.desired_linear_speed_mps, 0.35 / r.min_lookahead_time_s)
+        async with running(ControllerService, config, bus, clock) as ctl:
+            assert ctl.health.counters["law"] == "rpp"
+            with PoseFeed(client, clock, (0.0, 1.0, 0.0)):
+                await asyncio.sleep(0.2)
+                client.publish("path", straight_path(clock))
+                m = await wait_msg(nav, lambda m: m.enabled, what="rpp drive")
+                assert m.v_mps == pytest.approx(free) and abs(m.omega_radps) < 1e-9
+                # a box 0.3 m beside the robot in the obstacle layer (map frame, 5 cm cells)
+                data = np.zeros((40, 40), dtype=np.int8)
+                data[25, 20] = 100  # cell centre (0.025 + 0.0, 1.275): 0.275 m from the robot
+                for _ in range(3):
+                    client.publish("costmap/obstacles", OccupancyGridMsg(stamp=clock.now(), resolution=0.05, origin_x=-1.0,
+                                                                          origin_y=0.0, data=data, name="obstacles"))
+                    await asyncio.sleep(0.1)
+                m = await wait_msg(nav, lambda m: m.enabled and m.v_mps < free - 0.05, what="slower near the obstacle")
+                d = math.hypot(-1.0 + 20.5 * 0.05, 25.5 * 0.05 - 1.0)
+                assert m.v_mps == pytest.approx(max(free * d / r.cost_scaling_dist_m, r.min_speed_mps), abs=0.02)
+        nav.close()

@@ -1,7 +1,7 @@
 """``amrd experiment``: the seed's final test (chapter 6) in the simulated seed room, and its report.
 
     amrd experiment [--thresholds 0.15 0.25 0.35 0.45] [--runs N] [--seed S] [--out DIR]
-                    [--map true|built] [--built-map YAML] [--control-mode computer|mcu]
+                    [--map true|built] [--built-map YAML] [--control-mode computer|mcu] [--controller seed_p|rpp]
                     [--time-scale S] [--i2c-corruption P] [--uart-corruption P] [--mcu-lag S]
                     [--latency S] [--slip PCT] [--blind-sector RAD] [--config etc/sim.yaml]
     amrd experiment mapping [--out DIR] [--name NAME] [--seed S] [--time-scale S]
@@ -34,6 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--built-map", default="", metavar="YAML", help="with --map built: use this saved map instead of mapping first")
     p.add_argument("--control-mode", choices=("computer", "mcu"), default="computer",
                    help="computer: the daemon sends duty cycles (the seed's final set-up); mcu: the MCU runs the control")
+    p.add_argument("--controller", choices=("seed_p", "rpp"), default="seed_p",
+                   help="control law: seed_p, the seed's P-controller (default); rpp, regulated pure pursuit with look-ahead T")
     p.add_argument("--time-scale", type=float, default=1.0, help="sim seconds per wall second (default 1)")
     p.add_argument("--i2c-corruption", type=float, default=None, metavar="P", help="probability each I2C byte is corrupted")
     p.add_argument("--uart-corruption", type=float, default=None, metavar="P", help="probability each UART byte is corrupted")
@@ -77,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
             return mapping_main(base, args.name, args.out)
         opts = ExperimentOptions(
             thresholds=tuple(args.thresholds), runs=args.runs, seed=args.seed, out=args.out, config=args.config,
-            map=args.map, built_map=args.built_map, control_mode=args.control_mode, time_scale=args.time_scale,
+            map=args.map, built_map=args.built_map, control_mode=args.control_mode, controller=args.controller, time_scale=args.time_scale,
             i2c_corruption=args.i2c_corruption, uart_corruption=args.uart_corruption, mcu_lag=args.mcu_lag,
             latency=args.latency, slip=args.slip, blind_sector=args.blind_sector, run_timeout_s=args.timeout, plots=not args.no_plots,
         )

@@ -79,6 +79,9 @@ class AmrdConfig(Section):
         if c.max_angular_speed_radps > r.max_angular_speed_radps:
             raise ValueError(f"controller.max_angular_speed_radps {c.max_angular_speed_radps:g} is above the robot's top turn rate "
                              f"robot.max_angular_speed_radps {r.max_angular_speed_radps:g}")
+        if self.mcu.control_mode == "mcu" and c.law != "seed_p":
+            raise ValueError(f"controller.law {c.law!r} needs mcu.control_mode 'computer': in 'mcu' mode the MCU runs the seed's "
+                             "controller (seed_p) itself")
         return self
 
 

@@ -41,7 +41,28 @@ class TrackerConfig(Section):
     heading_tolerance_rad: float = Field(0.15, gt=0, description="with a goal theta: turn in place at the final point until the heading is within this (rad); computer mode only")
 
 
+class RppConfig(Section):
+    """Nav2's regulated pure pursuit (``controller.law: rpp``), its parameters by the same names."""
+
+    lookahead_m: float | None = Field(None, gt=0, le=3.0, description="look-ahead distance L (m); None: tracker.threshold_m, the final test's T")
+    desired_linear_speed_mps: float = Field(0.45, gt=0, le=3.0, description="cruising speed before regulation (m/s); the controller's max_linear_speed_mps still bounds it")
+    min_radius_m: float = Field(0.9, gt=0, description="curvature regulation: a turn radius below this scales the speed by radius / min_radius_m (Nav2 regulated_linear_scaling_min_radius)")
+    min_speed_mps: float = Field(0.15, ge=0, description="the regulations never go below this (Nav2 regulated_linear_scaling_min_speed; the duty-cycle dead band starts at 0.138 m/s)")
+    cost_scaling_dist_m: float = Field(0.6, gt=0, description="obstacle regulation: an obstacle of costmap/obstacles closer than this scales the speed by gain * d / cost_scaling_dist_m (m)")
+    cost_scaling_gain: float = Field(1.0, gt=0, le=1.0, description="obstacle regulation gain (Nav2 cost_scaling_gain)")
+    approach_scaling_dist_m: float = Field(0.6, gt=0, description="approach: within this of the path's end the speed scales with the distance left (m)")
+    min_approach_speed_mps: float = Field(0.05, gt=0, description="approach: never slower than this (m/s)")
+    rotate_to_heading: bool = Field(True, description="turn in place to a carrot more than rotate_min_angle_rad off the heading")
+    rotate_min_angle_rad: float = Field(0.785, gt=0, le=3.1416, description="turn in place beyond this heading error to the carrot (rad)")
+    rotate_speed_radps: float = Field(1.0, gt=0, description="turn rate in place (rad/s); the controller's max_angular_speed_radps still bounds it")
+    min_lookahead_time_s: float = Field(0.5, gt=0, le=5.0, description="the speed is at most lookahead / this: the carrot stays this far ahead in time, more than the robot's lag (Nav2 lookahead_time) (s)")
+    obstacle_threshold: int = Field(65, ge=1, le=100, description="a cell of costmap/obstacles at or above this occupancy (%) is an obstacle for the regulation")
+    max_costmap_age_s: float = Field(2.0, gt=0, description="an obstacle layer older than this is not used (the regulation then assumes none; the collision monitor still acts) (s)")
+
+
 class ControllerConfig(Section):
+    law: Literal["seed_p", "rpp"] = Field("seed_p", description="control law: seed_p, the seed's P-controller (§5.6, the final test's); rpp, Nav2's regulated pure pursuit")
+    rpp: RppConfig = Field(default_factory=RppConfig)
     kv: float = Field(0.3, gt=0, description="linear gain Kv (1/s), Table 5.1")
     kw: float = Field(0.55, gt=0, description="angular gain Komega (1/s), Table 5.1")
     rate_hz: float = Field(20.0, gt=0, description="control loop rate (Hz)")

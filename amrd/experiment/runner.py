@@ -55,7 +55,7 @@ async def run_once(cfg: AmrdConfig, opts: ExperimentOptions, T: float, run: int,
     say = progress or (lambda _s: None)
     meta: dict[str, Any] = {
         "T_m": float(T), "run": int(run), "seed": int(cfg.sim.seed), "goal": list(opts.goal), "start": list(opts.start),
-        "control_mode": cfg.mcu.control_mode, "map": opts.map, "map_file": cfg.map_server.map_file,
+        "control_mode": cfg.mcu.control_mode, "controller": cfg.controller.law, "map": opts.map, "map_file": cfg.map_server.map_file,
         "true_map_file": cfg.sim.map_file, "time_scale": cfg.sim.time_scale, "reached": False, "reason": "",
         "knobs": {"i2c_corruption_prob": cfg.sim.mcu.i2c_corruption_prob, "uart_corruption_prob": cfg.sim.mcu.uart_corruption_prob,
                   "mcu_cycle_lag_s": cfg.sim.mcu.cycle_lag_s, "i2c_latency_s": cfg.sim.mcu.i2c_latency_s,
@@ -146,7 +146,8 @@ async def run_experiment(opts: ExperimentOptions, *, progress: Progress | None =
             records.append(rec)
             say(f"T={T:.2f} run {k}: {rec.meta.get('reason')} ({rec.meta.get('wall_time_s', 0):.0f} s wall)")
     grid = load_map(resolve(map_yaml or base.map_server.map_file)).grid
-    title = f"Final test reproduced (seed Table 6.3): {'built' if map_yaml else 'true'} map, {opts.control_mode} control, {opts.runs} run(s) per T"
+    law = "seed P-controller" if opts.controller == "seed_p" else "regulated pure pursuit (look-ahead T)"
+    title = f"Final test reproduced (seed Table 6.3): {'built' if map_yaml else 'true'} map, {opts.control_mode} control, {law}, {opts.runs} run(s) per T"
     knobs = {k: getattr(opts, k) for k in ("i2c_corruption", "uart_corruption", "mcu_lag", "latency", "slip", "blind_sector") if getattr(opts, k) is not None}
     if knobs:
         notes.append("Honesty options: " + ", ".join(f"{k} = {v}" for k, v in knobs.items()))

@@ -32,6 +32,7 @@ class ExperimentOptions:
     map: str = "true"                      # "true": the simulator's map; "built": the mapping phase's
     built_map: str = ""                    # YAML of a built map (empty with --map built: run the mapping phase)
     control_mode: str = "computer"
+    controller: str = "seed_p"             # controller.law: seed_p (the seed's), rpp (regulated pure pursuit)
     time_scale: float = 1.0
     i2c_corruption: float | None = None
     uart_corruption: float | None = None
@@ -57,6 +58,10 @@ class ExperimentOptions:
             raise ExperimentError(f"--runs: must be >= 1, got {self.runs}")
         if self.map not in ("true", "built"):
             raise ExperimentError(f"--map: must be 'true' or 'built', got {self.map!r}")
+        if self.controller not in ("seed_p", "rpp"):
+            raise ExperimentError(f"--controller: must be 'seed_p' or 'rpp', got {self.controller!r}")
+        if self.controller != "seed_p" and self.control_mode == "mcu":
+            raise ExperimentError("--controller rpp needs --control-mode computer (the MCU runs the seed's controller)")
         if self.control_mode not in ("computer", "mcu"):
             raise ExperimentError(f"--control-mode: must be 'computer' or 'mcu', got {self.control_mode!r}")
         if not (0 < self.time_scale <= 20):
@@ -129,6 +134,8 @@ def run_config(base: AmrdConfig, opts: ExperimentOptions, T: float, run: int, *,
     set_dotted(d, "amcl.initial_pose.y_m", float(opts.start[1]))
     set_dotted(d, "amcl.initial_pose.theta_rad", float(opts.start[2]))
     set_dotted(d, "mcu.control_mode", opts.control_mode)
+    # the law's look-ahead is T (controller.rpp.lookahead_m None: tracker.threshold_m)
+    set_dotted(d, "controller.law", opts.controller)
     set_dotted(d, "slam.mode", "odometry")
     if opts.i2c_corruption is not None:
         set_dotted(d, "sim.mcu.i2c_corruption_prob", float(opts.i2c_corruption))

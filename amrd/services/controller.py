@@ -33,9 +33,10 @@ from __future__ import annotations
 import math
 
 from ..clock import Rate
-from ..control import PathTracker, control_command, heading_error
+from ..control import PathTracker, heading_error
+from ..control.laws import LawInput, make_law, nearest_obstacle_distance, occupied_cells
 from ..control.tracker import TrackerError
-from ..messages.types import Path, Pose, TrackerTarget, TrackingStatus, VelocityCommand
+from ..messages.types import OccupancyGridMsg, Path, Pose, TrackerTarget, TrackingStatus, VelocityCommand
 from ..service import Service
 
 
@@ -45,6 +46,12 @@ class ControllerService(Service):
     async def start(self) -> None:
         self.mode = self.config.mcu.control_mode
         self.tracker = PathTracker.from_config(self.config.tracker)
+        self.law = make_law(self.config.controller, self.config.tracker)
+        self.health.set("law", self.law.name)
+        # the RPP law slows down near obstacles of the obstacle layer
+        self.costmap_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1) if self.law.name == "rpp" else None
+        self._costmap_key: tuple | None = None
+        self._obstacle_cells = None
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.amcl_sub = self.bus.subscribe("amcl/pose", Pose, maxsize=1)
         self.path_sub = self.bus.subscribe("path", Path, maxsize=8)
@@ -128,6 +135,7 @@ class ControllerService(Service):
             # of a goal already reached just ends again at once)
             try:
                 self.tracker.set_path(msg.points)
+                self.law.reset(self.tracker.points)
             except TrackerError as exc:
                 self.health.error(f"path for goal {msg.goal_id} unusable: {exc}")
                 continue
@@ -197,12 +205,27 @@ class ControllerService(Service):
             self._set_state("active", "turning to the goal heading")
             self._maybe_status(now)
             return
-        # in mcu mode the MCU computes the same command from the same code; it is published so
-        # that the collision monitor can judge it (and clear PRB when it must stop)
-        v, w = control_command(pose.xyt, out.target, c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
-        self._drive(now, v, w)
+        # in mcu mode the MCU computes the same command from the same code (seed_p); it is published
+        # so that the collision monitor can judge it (and clear PRB when it must stop)
+        cmd = self.law.command(LawInput(pose.xyt, out.target, out.distance_left_m, self._obstacle_distance(pose, now)))
+        self._drive(now, cmd.v_mps, cmd.omega_radps)
         self._set_state("active")
         self._maybe_status(now)
+
+    def _obstacle_distance(self, pose: Pose, now: float) -> float:
+        """Distance from the robot to the nearest obstacle of a fresh obstacle layer (inf: none known)."""
+        if self.costmap_sub is None:
+            return math.inf
+        msg = self.costmap_sub.latest()
+        r = self.config.controller.rpp
+        if msg is None or msg.frame_id != "map" or now - msg.stamp > r.max_costmap_age_s:
+            return math.inf
+        key = (msg.stamp, msg.origin_x, msg.origin_y)
+        if key != self._costmap_key:
+            self._costmap_key = key
+            self._obstacle_cells = occupied_cells(msg.data, msg.resolution, (msg.origin_x, msg.origin_y, msg.origin_yaw),
+                                                  r.obstacle_threshold)
+        return nearest_obstacle_distance(self._obstacle_cells, pose.x, pose.y)
 
     def _drive(self, now: float, v: float, w: float) -> None:
         self.bus.publish("cmd/vel/nav", VelocityCommand(stamp=now, v_mps=float(v), omega_radps=float(w), source="nav",

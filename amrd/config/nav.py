@@ -13,6 +13,7 @@ class MapServerConfig(Section):
 
 
 class PlannerConfig(Section):
+    plugin: Literal["grid"] = Field("grid", description="global planner (amrd.planning.PLANNERS): grid = inflation + grid search + smoothing on the map's cells")
     inflation: Literal["round", "seed_square"] = Field("round", description="round: by the robot radius from a distance transform; seed_square: B cells in a square (§5.1)")
     boundary_cells: int = Field(5, ge=0, description="seed_square boundary increase B (cells)")
     inflation_radius_m: float | None = Field(None, description="round inflation radius (m); None: robot.footprint.effective_radius_m")

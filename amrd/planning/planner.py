@@ -35,6 +35,8 @@ import numpy as np
 from ..maps.grid import OccupancyGrid
 from . import inflation as infl
 from . import search
+from .interface import GlobalPlanner
+from .searches import GridSearch, Scratch, make_search
 
 
 class PlanningError(ValueError):
@@ -75,7 +77,7 @@ def _finite_xy(name: str, xy) -> tuple[float, float]:
     return x, y
 
 
-class GridPlanner:
+class GridPlanner(GlobalPlanner):
     """Plans on one map. Thread-safe (one query at a time; the scratch arrays are shared)."""
 
     def __init__(self, grid: OccupancyGrid, *, inflation: str = "round", boundary_cells: int = 5,
@@ -89,10 +91,7 @@ class GridPlanner:
             raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
         if algorithm not in ("jps", "astar"):
             raise ValueError(f"algorithm must be jps or astar, got {algorithm!r}")
-        if neighbours not in ("8", "rays"):
-            raise ValueError(f"neighbours must be '8' or 'rays', got {neighbours!r}")
-        if heuristic not in ("euclidean", "octile"):
-            raise ValueError(f"heuristic must be euclidean or octile, got {heuristic!r}")
+        self.grid_search = make_search(algorithm, neighbours, heuristic, ray_count=ray_count, ray_length_cells=ray_length_cells)
         if not (spacing_m > 0 and math.isfinite(spacing_m)):
             raise ValueError(f"spacing_m must be a finite number > 0, got {spacing_m!r}")
         if not (goal_snap_radius_m >= 0 and math.isfinite(goal_snap_radius_m)):
@@ -105,7 +104,6 @@ class GridPlanner:
         self.grid = grid
         self.algorithm = "astar" if neighbours == "rays" else algorithm
         self.neighbours = neighbours
-        self.heuristic = search.H_OCTILE if heuristic == "octile" else search.H_EUCLIDEAN
         self.smooth = bool(smooth)
         self.spacing_m = float(spacing_m)
         self.goal_snap_cells = goal_snap_radius_m / grid.resolution
@@ -128,27 +126,14 @@ class GridPlanner:
         h, w = grid.shape
         if max(h, w) + 2 > np.iinfo(np.int16).max:
             raise ValueError(f"grid {h}x{w} is too large for the jump tables (at most 32765 cells a side)")
-        self.base = _Layer(self.classes, self.algorithm)
+        self.base = _Layer(self.classes, self.grid_search)
         self.free = self.base.free
-        self.comfort: _Layer | None = None if grown is None else _Layer(grown, self.algorithm)
-        n = (h + 2) * (w + 2)
-        self._stamp = np.zeros(n, dtype=np.int32)
-        self._g = np.zeros(n, dtype=np.float64)
-        self._parent = np.zeros(n, dtype=np.int32)
-        self._explored = np.zeros(n, dtype=np.uint8)
-        self._query = 0
+        self.comfort: _Layer | None = None if grown is None else _Layer(grown, self.grid_search)
+        self._scratch = Scratch.for_cells((h + 2) * (w + 2))
         self._lock = threading.Lock()
-        if neighbours == "rays":
-            _d, self._ray_cells, self._ray_len, self._ray_mark = search.ray_tables(ray_count, ray_length_cells)
-            self._ray_dirs = _d
-        else:
-            self._ray_dirs = np.zeros((0, 2), dtype=np.int64)
-            self._ray_cells = np.zeros((0, 1, 2), dtype=np.int64)
-            self._ray_len = np.zeros(0, dtype=np.int64)
-            self._ray_mark = np.zeros((0, 1), dtype=np.int64)
 
     @classmethod
-    def from_config(cls, grid: OccupancyGrid, planner_cfg, robot_cfg, image: np.ndarray | None = None) -> "GridPlanner":
+    def from_config(cls, grid: OccupancyGrid, planner_cfg, robot_cfg, image: np.ndarray | None = None) -> GridPlanner:
         radius = planner_cfg.inflation_radius_m if planner_cfg.inflation_radius_m is not None else robot_cfg.footprint.effective_radius_m
         return cls(grid, inflation=planner_cfg.inflation, boundary_cells=planner_cfg.boundary_cells,
                    inflation_radius_m=radius, free_threshold_byte=planner_cfg.free_threshold_byte,
@@ -263,7 +248,7 @@ class GridPlanner:
         cost += math.hypot(cs[0] - start_cell[0], cs[1] - start_cell[1]) + math.hypot(cg[0] - goal_cell[0], cg[1] - goal_cell[1])
         return full, cost, expanded, explored, vertices
 
-    def _nearest_joinable(self, layer: "_Layer", cell, radius_cells: float):
+    def _nearest_joinable(self, layer: _Layer, cell, radius_cells: float):
         """``cell`` if it is free in ``layer``, else the nearest free cell of ``layer`` within the
         radius whose straight segment to ``cell`` is free in the bare inflation."""
         if layer.classes[cell] == infl.FREE:
@@ -290,31 +275,26 @@ class GridPlanner:
         cells, cost, expanded, _ = self._search(self.base, start_cell, goal_cell, record)
         return cells, cost, expanded
 
-    def _search(self, layer: "_Layer", start_cell, goal_cell, record):
+    def _search(self, layer: _Layer, start_cell, goal_cell, record):
         w = layer.free.shape[1]
         s = (start_cell[0] + 1) * w + start_cell[1] + 1
         g = (goal_cell[0] + 1) * w + goal_cell[1] + 1
+        sc = self._scratch
         with self._lock:
-            self._query += 1
-            if 2 * self._query + 1 >= np.iinfo(np.int32).max:
-                self._stamp[:] = 0
-                self._query = 1
+            sc.query += 1
+            if 2 * sc.query + 1 >= np.iinfo(np.int32).max:
+                sc.stamp[:] = 0
+                sc.query = 1
             if record:
-                self._explored[:] = 0
-            if self.algorithm == "jps":
-                cost, expanded = search.jps(layer.free, layer.jt, s, g, self.heuristic, self._stamp, self._g, self._parent,
-                                            self._query, self._explored, record)
-            else:
-                cost, expanded = search.astar(layer.free, s, g, self.heuristic, self._stamp, self._g, self._parent,
-                                              self._query, self._explored, record, self._ray_dirs, self._ray_cells,
-                                              self._ray_len, self._ray_mark)
+                sc.explored[:] = 0
+            cost, expanded = self.grid_search.run(layer.free, layer.prepared, s, g, sc, record)
             explored = None
             if record:
                 h, ww = self.grid.shape
-                explored = self._explored.reshape(h + 2, ww + 2)[1:-1, 1:-1].astype(bool)
+                explored = sc.explored.reshape(h + 2, ww + 2)[1:-1, 1:-1].astype(bool)
             if cost < 0:
                 return None, math.inf, int(expanded), explored
-            cells = search.reconstruct(self._parent, g, w) - 1
+            cells = search.reconstruct(sc.parent, g, w) - 1
         return cells, float(cost), int(expanded), explored
 
     def warm_up(self) -> None:
@@ -322,15 +302,27 @@ class GridPlanner:
         warm_up_kernels()
 
 
+#: The global planners by ``planner.plugin`` name.
+PLANNERS: dict[str, type[GlobalPlanner]] = {"grid": GridPlanner}
+
+
+def make_planner(grid: OccupancyGrid, planner_cfg, robot_cfg) -> GlobalPlanner:
+    """The planner ``planner_cfg.plugin`` names, for ``grid``."""
+    cls = PLANNERS.get(planner_cfg.plugin)
+    if cls is None:
+        raise ValueError(f"planner.plugin must be one of {', '.join(sorted(PLANNERS))}, got {planner_cfg.plugin!r}")
+    return cls.from_config(grid, planner_cfg, robot_cfg)
+
+
 class _Layer:
     """One traversability grid for the search: cost classes, the padded free grid, jump tables."""
 
-    def __init__(self, classes: np.ndarray, algorithm: str) -> None:
+    def __init__(self, classes: np.ndarray, grid_search: GridSearch) -> None:
         h, w = classes.shape
         self.classes = classes
         self.free = np.zeros((h + 2, w + 2), dtype=np.uint8)
         self.free[1:-1, 1:-1] = classes == infl.FREE
-        self.jt = search.jump_tables(self.free) if algorithm == "jps" else np.zeros((4, 0), dtype=np.int16)
+        self.prepared = grid_search.prepare(self.free)
 
 
 def _corners(cells: np.ndarray) -> np.ndarray:

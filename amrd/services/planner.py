@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, StrictBool, StrictFloat, StrictInt, 
 
 from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.types import OccupancyGridMsg
-from ..planning import GridPlanner, PlanningError, warm_up_kernels
+from ..planning import GlobalPlanner, PlanningError, make_planner, warm_up_kernels
 from ..planning.obstacles import mapped_obstacles, stamp_obstacles
 from ..service import Service
 
@@ -88,7 +88,7 @@ class PlannerService(Service):
 
     async def start(self) -> None:
         await asyncio.to_thread(warm_up_kernels)
-        self.planner: GridPlanner | None = None
+        self.planner: GlobalPlanner | None = None
         self._map_key: tuple | None = None
         self._map_name = ""
         self._plan_lock = asyncio.Lock()
@@ -120,7 +120,7 @@ class PlannerService(Service):
             return
         try:
             grid = msg_to_grid(msg)
-            planner = await asyncio.to_thread(GridPlanner.from_config, grid, self.config.planner, self.config.robot)
+            planner = await asyncio.to_thread(make_planner, grid, self.config.planner, self.config.robot)
             mapped = await asyncio.to_thread(mapped_obstacles, grid, self.config.planner)
         except (ValueError, TypeError) as exc:
             self.health.error(f"map {msg.name!r} rejected: {exc}")
@@ -176,7 +176,7 @@ class PlannerService(Service):
                 if layer is not None:
                     combined = stamp_obstacles(static.grid, layer, occupied_pct=self.config.planner.obstacle_occupied_pct,
                                                 mapped=mapped)
-                    planner = GridPlanner.from_config(combined, self.config.planner, self.config.robot)
+                    planner = make_planner(combined, self.config.planner, self.config.robot)
                 res = planner.plan(req.start, req.goal)
                 res.planning_time_s = time.perf_counter() - t0  # with the layer's combination
                 return res

@@ -29,15 +29,23 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import math
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from .bus import (DEFAULT_ENDPOINT, PUBLISHER_TOKEN, SERVER_TOKEN, Bus, BusClosed, BusError, BusTimeout, NotConnected,
-                  Subscription)
+from .bus import (
+    DEFAULT_ENDPOINT,
+    PUBLISHER_TOKEN,
+    SERVER_TOKEN,
+    Bus,
+    BusClosed,
+    BusError,
+    BusTimeout,
+    NotConnected,
+    Subscription,
+)
 from .messages import KeyboardCommand, Message, Pose
 from .messages.types import NavFeedback, NavStatus
 from .validation import as_finite
@@ -105,7 +113,7 @@ class RobotClient:
         self._pose_sub: Subscription[Pose] | None = None
 
     # --- connection -----------------------------------------------------------------------
-    async def connect(self) -> "RobotClient":
+    async def connect(self) -> RobotClient:
         """Open the session; ``NotConnected`` at once when nothing listens at the endpoint."""
         if self._bus is None:
             # zenoh.open may wait on a TCP connect to a remote host: keep it off the loop.
@@ -120,7 +128,7 @@ class RobotClient:
             self._pose_sub = None
             bus.close()
 
-    async def __aenter__(self) -> "RobotClient":
+    async def __aenter__(self) -> RobotClient:
         return await self.connect()
 
     async def __aexit__(self, *exc: Any) -> None:
@@ -304,7 +312,7 @@ class RobotClient:
             while (left := t_end - loop.time()) > 0:
                 try:
                     topic, payload = await sub.get_item(timeout=left)
-                except (asyncio.TimeoutError, TimeoutError):
+                except TimeoutError:
                     break
                 now = loop.time()
                 e = seen.setdefault(topic, [0, now, now, ""])
@@ -335,7 +343,7 @@ class RobotClient:
         t = timeout or self.timeout
         try:
             return await self._pose_sub.get(timeout=t)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise BusTimeout(f"no pose received on 'pose' within {t:g} s (is amcl running and localized?)") from None
 
     async def subscribe(self, topic: str, msg_type: type[Message] = Message, *, maxsize: int = 16) -> AsyncIterator[Message]:
@@ -414,7 +422,7 @@ class RobotClientSync:
             finally:
                 self._stop_loop()
 
-    def __enter__(self) -> "RobotClientSync":
+    def __enter__(self) -> RobotClientSync:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -437,7 +445,7 @@ class RobotClientSync:
         async def take(sub: Subscription[Any]) -> Message:
             try:
                 return await sub.get(timeout=timeout)
-            except (asyncio.TimeoutError, TimeoutError):
+            except TimeoutError:
                 raise BusTimeout(f"no message on {topic!r} within {timeout:g} s") from None
 
         sub = self._run(make())

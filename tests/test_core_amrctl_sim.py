@@ -12,14 +12,13 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
-from amrd.client import RequestFailed, RobotClient, RobotClientSync
 from amrd.bus import BusError, BusTimeout, NotConnected
 from amrd.cli.amrctl import main as amrctl_main
 from amrd.cli.amrctl import parse_request, status_reason
+from amrd.client import RequestFailed, RobotClient, RobotClientSync
 
 from conftest import REPO, free_tcp_port, stop_process
 

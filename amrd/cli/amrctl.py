@@ -24,7 +24,8 @@ import math
 import os
 import sys
 import time
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import shtab
@@ -325,7 +326,7 @@ async def cmd_tap(client: RobotClient, args: argparse.Namespace) -> int:
                 wait = max(0.0, t_warn - loop.time()) if wait is None else min(wait, max(0.0, t_warn - loop.time()))
             try:
                 topic, payload = await sub.get_item(timeout=wait)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 if t_warn is not None and loop.time() >= t_warn:
                     t_warn = None
                     print(await silence_warning(client, args.keyexpr), file=sys.stderr, flush=True)
@@ -406,7 +407,7 @@ async def cmd_teleop(client: RobotClient, args: argparse.Namespace) -> int:
             client.send_keyboard(*state)
             try:
                 key = await asyncio.wait_for(keys.get(), period)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 continue
             new = apply_key(state, key)
             if new != state and new is not None:

@@ -102,14 +102,17 @@ def bench_unmapped_obstacle_defences(grid, field, n, repeat):
     base = dict(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
                 recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
                                                               "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2})
-    on, off = [], []
+    variants = {"defaults (short-reading rejection)": {},
+                "+ beam skipping": dict(laser_beam_skip=True),
+                "both off": dict(laser_short_reading_rejection=False, laser_beam_skip=False)}
+    times: dict[str, list] = {k: [] for k in variants}
     for _ in range(4):
-        on.append(_update_times(grid, field, AmclConfig(**base), repeat // 4))
-        off.append(_update_times(grid, field, AmclConfig(**base, laser_short_reading_rejection=False,
-                                                         laser_beam_skip=False), repeat // 4))
-    m_on, m_off = float(np.median(np.concatenate(on))) * 1e3, float(np.median(np.concatenate(off))) * 1e3
-    print(f"  {n:5d} particles, short-reading rejection + beam skipping (the defaults) {m_on:.2f} ms | both off "
-          f"{m_off:.2f} ms | on/off {m_on / m_off:.2f}x (medians, interleaved runs)")
+        for name, kw in variants.items():
+            times[name].append(_update_times(grid, field, AmclConfig(**base, **kw), repeat // 4))
+    med = {k: float(np.median(np.concatenate(v))) * 1e3 for k, v in times.items()}
+    off = med["both off"]
+    print(f"  {n:5d} particles: " + " | ".join(f"{k} {v:.2f} ms ({v / off:.2f}x)" for k, v in med.items())
+          + " (medians, interleaved runs)")
 
 
 def bench_update(grid, field, n, repeat, rng):

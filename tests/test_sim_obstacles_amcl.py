@@ -1,7 +1,7 @@
 """AMCL among people: the shipped five-people scenario walks round the robot's way through the seed
-room and hides a fifth of the walls from the LiDAR. Without the short-reading rejection and the
-beam skipping the filter is dragged off by metres; with them (the defaults) the pose stays
-within a few centimetres, and without people it changes the pose by under 3 mm on average.
+room and hides a fifth of the walls from the LiDAR. Without the short-reading rejection (and the
+beam skipping, off by default) the filter is dragged off by metres; with the defaults the pose
+stays within a few centimetres, and without people it changes the pose by under 3 mm on average.
 
 Truth: the unicycle drive of ``amrd.sim.synthetic`` up the left side and along the top (the
 planned path to the seed's goal); odometry with its drift; scans ray cast in the true world WITH
@@ -81,8 +81,8 @@ def test_without_people_the_rejection_changes_almost_nothing(room):
     on, short, skipped, _ = drive(room, none, seed=4)
     off, _, _, _ = drive(room, none, seed=4, laser_short_reading_rejection=False, laser_beam_skip=False)
     # only a few grazing rays at corners, where the predicted pose is a centimetre off, are "short"
-    readings = len(on) * 0.95 * len(BEARINGS)
+    readings = len(on) * 2 * AmclConfig().laser_max_beams  # the candidates the test casts rays for
     print(f"\nno people: {short} short readings of {readings:.0f} ({100 * short / readings:.2f} %), {skipped} beams "
           f"skipped; error mean {100 * on[SETTLED:].mean():.2f} cm with, {100 * off[SETTLED:].mean():.2f} cm without")
-    assert short < 0.005 * readings and skipped < 0.01 * len(on) * 60
+    assert short < 0.01 * readings and skipped == 0
     assert on[SETTLED:].mean() < 0.02 and abs(on[SETTLED:].mean() - off[SETTLED:].mean()) < 0.003

@@ -49,9 +49,12 @@ class AmclConfig(Section):
     laser_short_reading_margin_pct: float = Field(5.0, ge=0, le=50, description="... minus this share of the predicted range (%)")
     laser_short_reading_max_fraction: float = Field(0.6, gt=0, le=1, description="when more than this fraction of the readings "
                                                     "is short, the prediction is suspect rather than the scan: keep them all")
-    laser_beam_skip: bool = Field(True, description="Nav2's do_beamskip: leave out of an update the beams whose endpoint "
-                                  "few particles put near a mapped obstacle (a person or a cart in front of the wall: "
-                                  "much shorter than the map predicts), so unmapped obstacles do not drag the pose")
+    laser_beam_skip: bool = Field(False, description="Nav2's do_beamskip: leave out of an update the beams whose endpoint "
+                                  "few particles put near a mapped obstacle (a person or a cart in front of the wall). "
+                                  "Off by default as in Nav2: with the short-reading rejection on it adds little "
+                                  "(five people in the seed room: 1.9 against 2.0 cm mean error) at the cost of a "
+                                  "vote over up to laser_beam_skip_max_particles particles per update; alone it "
+                                  "leaves 15 cm")
     laser_beam_skip_distance_m: float = Field(0.5, gt=0, description="a particle agrees with a beam when it puts the endpoint "
                                               "within this distance of a mapped obstacle (Nav2 beam_skip_distance, m)")
     laser_beam_skip_threshold: float = Field(0.3, gt=0, le=1, description="a beam is skipped when fewer than this fraction "

@@ -304,7 +304,7 @@ class RobotClient:
             raise ValueError(f"window_s must be > 0, got {window_s!r}")
         from .messages import DecodeError, decode_any
 
-        sub = self.bus.subscribe(pattern, None, maxsize=100_000)
+        sub: Subscription[Any] = self.bus.subscribe(pattern, None, maxsize=100_000)
         seen: dict[str, list[Any]] = {}  # topic -> [count, first, last, schema]
         loop = asyncio.get_running_loop()
         t_end = loop.time() + window_s

@@ -141,8 +141,9 @@ def debug_image(mf, planner, res, start=None, goal=None, *, min_width_px: int = 
     k = max(1, math.ceil(min_width_px / g.width))
     rgb = np.repeat(np.repeat(rgb, k, axis=0), k, axis=1)
     map_h, map_w = rgb.shape[:2]
-    font = ImageFont.load_default(size=max(12, min(28, map_w // 60)))
-    line_h = int(font.size * 1.6)
+    font_px = max(12, min(28, map_w // 60))
+    font = ImageFont.load_default(size=font_px)
+    line_h = int(font_px * 1.6)
     legend = [("free", "free"), ("obstacle", "obstacle"), ("inflated", "inflation (robot radius)"), ("unknown", "unknown"),
               ("explored", "explored by the search"), ("path", "path"), ("start", "start"), ("goal", "goal")]
     per_row = 4

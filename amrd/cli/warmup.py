@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     import numba.core.config as numba_config
 
-    cache = numba_config.CACHE_DIR or "__pycache__ beside each module"
+    cache = getattr(numba_config, "CACHE_DIR", "") or "__pycache__ beside each module"
     print(f"amrd warmup: {len(selected)} kernel groups into the numba cache ({cache})", flush=True)
 
     def line(i, n, g, r):

@@ -42,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         results = warm_up(selected, line)
+    except BrokenPipeError:
+        raise  # `amrd warmup | head`: amrd's main ends quietly
     except Exception as exc:  # a kernel that does not compile is a bug: name where
         print(f"amrd warmup: failed: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1

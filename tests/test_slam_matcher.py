@@ -320,3 +320,23 @@ def test_lost_for_long_resumes_mapping_instead_of_staying_lost(room):
     assert all(never.process(0.3 + 0.1 * k, *other).status == LOST for k in range(20))
 
 
+
+
+def test_match_support_sorts_endpoints_by_what_the_map_can_say():
+    """On walls, contradicted (in mapped free space, or behind a known wall the beam would have
+    crossed) and unseen (no ray has been there)."""
+    from amrd.slam import kernels
+
+    value = np.zeros((100, 100), dtype=np.float32)
+    marks = np.zeros((100, 100), dtype=np.int32)
+    marks[40:60, 10:50] = 1  # observed free floor, x 0.5 .. 2.5 m, y 2 .. 3 m (0.05 m cells)
+    value[40:60, 50] = 0.9  # a wall at x = 2.5 m
+    marks[40:60, 50] = 1
+    pts = np.array([[2.0, 0.0],  # on the wall (laser at x = 0.5 m, y = 2.5 m)
+                    [1.0, 0.0],  # in the observed free floor: contradicted
+                    [3.5, 0.0],  # 1 m behind the wall, its beam crosses it: contradicted
+                    [0.0, 1.5],  # off to the side, nothing observed: unseen
+                    [9.0, 0.0]])  # outside the grid: unseen
+    out = np.zeros(3)
+    kernels.match_support(value, marks, 0.0, 0.0, 0.05, pts, len(pts), 0.5, 2.5, 0.0, 0.0, 0.0, out)
+    assert out.tolist() == [1.0, 2.0, 2.0]

@@ -596,6 +596,65 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
 
 
 @njit(cache=True, nogil=True)
+def match_support(value, marks, ox, oy, res, pts, n_pts, x, y, th, lx, ly, out):
+    """How much of a scan at pose (x, y, th) the map can judge: ``out`` = (endpoints touching
+    a cell believed occupied (one of the four bilinear neighbours > 0.5, as ST_MATCHED counts),
+    endpoints the map contradicts, endpoints in space never observed or outside the grid (no
+    evidence either way: new ground, far walls mapped only where earlier rays hit them)).
+    An endpoint is contradicted when its four neighbours include a cell ever observed (mapped
+    space the pose says is empty) or when its beam, from the laser at (lx, ly) (base_link
+    frame), crosses a cell believed occupied more than two cells before it (the beam would
+    have passed through a known wall). The grids are one level's ``value`` and ``marks`` (0:
+    never updated)."""
+    h, w = value.shape
+    c = math.cos(th)
+    s = math.sin(th)
+    inv = 1.0 / res
+    sx = (x + c * lx - s * ly - ox) * inv  # laser origin, cell units
+    sy = (y + s * lx + c * ly - oy) * inv
+    matched = 0
+    against = 0
+    unseen = 0
+    for i in range(n_pts):
+        ex = (x + c * pts[i, 0] - s * pts[i, 1] - ox) * inv
+        ey = (y + s * pts[i, 0] + c * pts[i, 1] - oy) * inv
+        c0 = int(math.floor(ex - 0.5))
+        r0 = int(math.floor(ey - 0.5))
+        if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
+            unseen += 1
+            continue
+        if (value[r0, c0] > 0.5 or value[r0, c0 + 1] > 0.5 or value[r0 + 1, c0] > 0.5
+                or value[r0 + 1, c0 + 1] > 0.5):
+            matched += 1
+            continue
+        if marks[r0, c0] > 0 or marks[r0, c0 + 1] > 0 or marks[r0 + 1, c0] > 0 or marks[r0 + 1, c0 + 1] > 0:
+            against += 1
+            continue
+        # the beam, sampled every half cell, up to two cells short of the endpoint
+        dx = ex - sx
+        dy = ey - sy
+        length = math.sqrt(dx * dx + dy * dy)
+        steps = int(2.0 * (length - 2.0))
+        blocked = False
+        for k in range(1, steps):
+            f = 0.5 * k / length
+            cc = int(math.floor(sx + f * dx))
+            rr = int(math.floor(sy + f * dy))
+            if cc < 0 or rr < 0 or cc >= w or rr >= h:
+                continue
+            if value[rr, cc] > 0.5:
+                blocked = True
+                break
+        if blocked:
+            against += 1
+        else:
+            unseen += 1
+    out[0] = matched
+    out[1] = against
+    out[2] = unseen
+
+
+@njit(cache=True, nogil=True)
 def correlative_search(value, ox, oy, res, pts, n_pts, stride, center, lin_window, ang_window,
                        ang_step, distance_penalty, out):
     """Exhaustive search of translations (one-cell steps within +-lin_window) and rotations

@@ -127,6 +127,7 @@ class ScanMatcher:
         self._pose_buf = np.zeros(3)
         self._prior_buf = np.zeros(3)
         self._corr_out = np.zeros(5)
+        self._support = np.zeros(3)
         self._pts = np.zeros((0, 2))
         self._trig = np.full((0, 3), np.nan)  # beam (angle, cos, sin) cache of scan_to_points
         self._zeros = np.zeros(0)
@@ -150,6 +151,10 @@ class ScanMatcher:
         self.map_updates = 0
         self._consecutive_lost = 0
         self._time_since_good = 0.0
+        self._step = (0.0, 0.0, 0.0)  # last matched increment (base frame): the per-scan model
+        self._pred_per_s = self._pred_per_scan = self.pose
+        self._clock_err = [0.0, 0.0]  # recent squared prediction error: per second, per scan
+        self.per_scan_prediction = False
         self._track: collections.deque[tuple[float, tuple[float, float, float]]] = collections.deque()  # (stamp, pose)
 
     def warm_up(self) -> None:
@@ -165,6 +170,8 @@ class ScanMatcher:
         pts = np.ascontiguousarray(tmp._pts[:10])
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, pts.shape[0], 1,
                                    np.zeros(3), 0.1, 0.05, 0.05, 0.1, np.zeros(5))
+        kernels.match_support(g.value, g.marks, g.origin[0], g.origin[1], g.resolution, pts, pts.shape[0],
+                              0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(3))
 
     # ------------------------------------------------------------------ main entry
     def process(self, stamp: float, ranges, angles, time_offsets=None, odom=None) -> MatchResult:
@@ -239,13 +246,12 @@ class ScanMatcher:
                     pose_b, q_b = self._refine(compose(self.pose, (0.0, 0.0, dth)), pts, n, self.params.levels - 1)
                     if q_b.score > 1.01 * q.score:
                         pose, q = pose_b, q_b
-            status = self._judge(q)
+            status = self._judge(q, pose, pts, n)
             if status == LOST and n > 0:
                 recovery_tried = True
                 pose2, q2 = self._recover(pred, pts, n, dt)
-                s2 = self._judge(q2)
                 # a recovery jumps: accept it only when it is clearly right
-                if s2 != LOST and q2.matched >= p.recovery_min_match_fraction:
+                if self._judge(q2, pose2, pts, n, p.recovery_min_match_fraction) != LOST:
                     pose, q, status = pose2, q2, RECOVERED
             remap = False
             if status == LOST and n > 0 and p.lost_remap_s > 0.0 and self._time_since_good + dt >= p.lost_remap_s:
@@ -294,6 +300,17 @@ class ScanMatcher:
         else:
             self._time_since_good = 0.0
         anchor = self._velocity_anchor(float(stamp))
+        if status not in (LOST, RECOVERED) and odom is None and self.scans > 0 and p.motion_prediction:
+            self._judge_clock(pose)
+            # nonholonomic: an arc, as in _measured_velocity (no sideways step)
+            d = between(self.pose, self._velocity_pose(pred, pose, q))
+            if p.nonholonomic_prediction:
+                half = 0.5 * d[2]
+                fwd = d[0] * math.cos(half) + d[1] * math.sin(half)
+                d = (fwd * math.cos(half), fwd * math.sin(half), d[2])
+            self._step = d
+        elif status == LOST:
+            self._step = tuple(p.lost_velocity_decay * v for v in self._step)
         if anchor is not None and status not in (LOST, RECOVERED):
             # (a recovery is a correction of the prediction, not motion: it must not become velocity)
             a = p.velocity_smoothing
@@ -328,14 +345,38 @@ class ScanMatcher:
             vel = (d[0] / span, d[1] / span, d[2] / span) if span > 1e-6 else (0.0, 0.0, 0.0)
             return compose(self.pose, d), vel
         p = self.params
-        if not p.motion_prediction or dt <= 0.0:
+        if not p.motion_prediction:
             return self.pose, (0.0, 0.0, 0.0)
-        vx, vy, w = self.velocity
-        if p.nonholonomic_prediction:
-            # a differential drive moves along an arc: the chord points along the mid heading
-            half = 0.5 * w * dt
-            return compose(self.pose, (vx * dt * math.cos(half), vx * dt * math.sin(half), w * dt)), self.velocity
-        return compose(self.pose, (vx * dt, vy * dt, w * dt)), self.velocity
+        self._pred_per_scan = compose(self.pose, self._step)
+        if dt <= 0.0:
+            self._pred_per_s = self.pose
+        else:
+            vx, vy, w = self.velocity
+            if p.nonholonomic_prediction:
+                # a differential drive moves along an arc: the chord points along the mid heading
+                half = 0.5 * w * dt
+                self._pred_per_s = compose(self.pose, (vx * dt * math.cos(half), vx * dt * math.sin(half), w * dt))
+            else:
+                self._pred_per_s = compose(self.pose, (vx * dt, vy * dt, w * dt))
+        return (self._pred_per_scan if self.per_scan_prediction else self._pred_per_s), self.velocity
+
+    def _judge_clock(self, pose) -> None:
+        """Which constant-velocity model the log's clock supports: per second (motion in
+        proportion to the stamp gaps: a sensor whose scans are stamped when taken, a logger that
+        drops some) or per scan (the last increment again: stamps taken on receipt, in bursts,
+        where the gaps say little about the motion). Each model's recent squared prediction
+        error (translation + 1 m x rotation) is tracked; the per-scan model takes over when its
+        error is below ``per_scan_prediction_ratio`` of the other's and keeps the lead while it
+        stays the smaller."""
+        ratio = self.params.per_scan_prediction_ratio
+        if ratio <= 0.0:
+            return
+        a = 0.1
+        for k, pr in ((0, self._pred_per_s), (1, self._pred_per_scan)):
+            e2 = (pose[0] - pr[0]) ** 2 + (pose[1] - pr[1]) ** 2 + wrap_angle(pose[2] - pr[2]) ** 2
+            self._clock_err[k] = (1.0 - a) * self._clock_err[k] + a * e2
+        e_s, e_scan = self._clock_err
+        self.per_scan_prediction = e_scan < (e_s if self.per_scan_prediction else ratio * e_s)
 
     def _velocity_anchor(self, stamp: float):
         """The earlier (stamp, pose) the velocity is measured from: the latest at least
@@ -424,10 +465,27 @@ class ScanMatcher:
         x, y, th = pose.tolist()
         return (x, y, th), _Quality(self._stats, n)
 
-    def _judge(self, q: _Quality) -> str:
+    def _judge(self, q: _Quality, pose, pts, n: int, min_fraction: float | None = None) -> str:
+        """Lost, degenerate or tracking. A match is judged against what the map can explain:
+        when most endpoints fall inside the grid and on occupied cells it is good; otherwise
+        the endpoints are sorted (``kernels.match_support``) into those on occupied cells,
+        those the map contradicts (in mapped space the pose says is empty, or behind a known
+        wall their beam would have crossed) and those in space never observed (no evidence:
+        new ground, or far walls mapped only where earlier rays hit them, as in a hall); the match is good when at least ``min_matched_points``
+        endpoints are on walls and they are ``min_fraction`` (``min_match_fraction``) of the
+        endpoints with evidence."""
         p = self.params
-        if q.n_inside < 3 or q.info <= 1e-9 or q.inside < p.min_inside_fraction or q.matched < p.min_match_fraction:
+        frac = p.min_match_fraction if min_fraction is None else min_fraction
+        if q.n_inside < 3 or q.info <= 1e-9:
             return LOST
+        if not (q.inside >= p.min_inside_fraction and q.matched >= frac):
+            g = self.map.finest
+            sup = self._support
+            kernels.match_support(g.value, g.marks, g.origin[0], g.origin[1], g.resolution, pts, n,
+                                  pose[0], pose[1], pose[2], self.laser_pose[0], self.laser_pose[1], sup)
+            on, against = sup[0], sup[1]
+            if on < p.min_matched_points or on < max(frac, p.min_mapped_match_fraction) * (on + against):
+                return LOST
         if q.condition < p.degenerate_condition:
             return DEGENERATE
         return TRACKING
@@ -443,9 +501,32 @@ class ScanMatcher:
         lin = min(p.recovery_window_m + p.recovery_speed_mps * t_lost, p.recovery_max_window_m)
         ang = min(p.recovery_window_rad + p.recovery_turn_radps * t_lost, math.pi)
         stride = max(1, n // p.recovery_max_points)
+        # cost = poses x points, kept within recovery_max_lookups: a wide window (lost for long)
+        # is searched on a coarser level (cells and angle steps twice as large, an eighth of the
+        # poses; Gauss-Newton then refines from that level down), and only beyond the top
+        # level with fewer endpoints and finally a smaller window
+        step = p.recovery_angle_step_rad
+        points = (n + stride - 1) // stride
+
+        def lookups(res, step):
+            cells = 2.0 * lin / res + 1.0
+            return cells * cells * (2.0 * ang / step + 1.0) * points
+
+        while lookups(g.resolution, step) > p.recovery_max_lookups and k + 1 < p.levels:
+            k += 1
+            g = self.map.levels[k]
+            step *= 2.0
+        if lookups(g.resolution, step) > p.recovery_max_lookups:
+            points = max(60, int(points * p.recovery_max_lookups / lookups(g.resolution, step)))
+            stride = max(stride, -(-n // points))
+            points = (n + stride - 1) // stride
+            over = lookups(g.resolution, step) / p.recovery_max_lookups
+            if over > 1.0:
+                lin = max(lin / over ** (1.0 / 3.0), g.resolution)
+                ang = max(ang / over ** (1.0 / 3.0), step)
         c = np.asarray(pred, dtype=np.float64)
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, n, stride, c,
-                                   lin, ang, p.recovery_angle_step_rad, p.recovery_distance_penalty, self._corr_out)
+                                   lin, ang, step, p.recovery_distance_penalty, self._corr_out)
         start = (float(self._corr_out[0]), float(self._corr_out[1]), float(self._corr_out[2]))
         return self._refine(start, pts, n, k)
 

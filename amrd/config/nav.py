@@ -73,4 +73,4 @@ class ControllerConfig(Section):
     max_position_std_m: float = Field(0.5, gt=0, le=1.0, description="localization std dev above which the motors stop (m)")
     max_heading_std_rad: float = Field(0.5, gt=0, le=1.0, description="localization heading std dev above which the motors stop (rad)")
     abort_after_untrusted_s: float = Field(30.0, gt=0, description="a goal fails when the pose stays untrusted this long (s)")
-    status_rate_hz: float = Field(5.0, gt=0, description="rate of nav/status publications while nothing changes (Hz)")
+    status_rate_hz: float = Field(5.0, gt=0, description="rate of controller/status publications while nothing changes (Hz)")

@@ -351,7 +351,7 @@ class Amcl:
 
     def __init__(self, config: AmclConfig, laser_mount: Pose2 = (0.0, 0.0, 0.0), *, seed: int | None = None) -> None:
         self.config = config
-        self.mount = tuple(float(v) for v in laser_mount)
+        self.mount = (float(laser_mount[0]), float(laser_mount[1]), float(laser_mount[2]))
         self._seed_seq = np.random.SeedSequence(seed)
         self.field: LikelihoodField | None = None
         self.pf: ParticleFilter | None = None
@@ -400,6 +400,7 @@ class Amcl:
         c = self.config
         r = np.asarray(ranges, dtype=np.float64).ravel()
         b = np.asarray(bearings, dtype=np.float64).ravel()
+        assert self.field is not None  # set_map() came first
         if self._caster is None or self._caster.grid is not self.field.grid:
             self._caster = _map_caster(self.field.grid)
         if self._caster is None or r.shape != b.shape or r.size == 0:

@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
             from ..experiment.runner import load_base_config
 
             base = load_base_config(args.config)
+            assert base.sim is not None  # load_base_config refuses a config without one
             base.sim.seed = args.seed
             base.sim.time_scale = args.time_scale
             return mapping_main(base, args.name, args.out)

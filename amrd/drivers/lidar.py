@@ -21,7 +21,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import importlib
-from collections.abc import AsyncIterator
+from collections.abc import AsyncGenerator
 from typing import Any
 
 from ..clock import Clock
@@ -83,10 +83,14 @@ class LidarDriver(abc.ABC):
     """One LiDAR device. ``scans()`` is an async generator; closing it (or ``close()``) stops
     the device (motor off) and releases the port."""
 
-    status: LidarStatus
+    def __init__(self, config: LidarConfig, clock: Clock, *, log: Any = None) -> None:
+        self.config = config
+        self.clock = clock
+        self.log = log
+        self.status = LidarStatus()
 
     @abc.abstractmethod
-    def scans(self) -> AsyncIterator[LaserScan]:
+    def scans(self) -> AsyncGenerator[LaserScan, None]:
         """Run the device and yield one scan per revolution until closed."""
 
     @abc.abstractmethod

@@ -23,7 +23,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncGenerator, AsyncIterator, Awaitable, Callable
 from typing import TypeVar
 
 import numpy as np
@@ -175,7 +175,7 @@ class RevolutionAssembler:
 # --------------------------------------------------------------------------------------------
 # Request / answer over one port
 
-_EXPECTED_LEN = {P.AnsType.DEVINFO: 20, P.AnsType.HEALTH: 3, P.AnsType.SAMPLERATE: 4}
+_EXPECTED_LEN: dict[int, int] = {P.AnsType.DEVINFO: 20, P.AnsType.HEALTH: 3, P.AnsType.SAMPLERATE: 4}
 
 
 class RPLidarLink:
@@ -369,11 +369,8 @@ class RPLidarDriver(LidarDriver):
     """Yields one ``LaserScan`` per revolution from ``config.port``, surviving unplug/replug."""
 
     def __init__(self, config: LidarConfig, clock: Clock, open_port: PortOpener = open_serial, *, log=None) -> None:
-        self.config = config
-        self.clock = clock
+        super().__init__(config, clock, log=log)
         self.open_port = open_port
-        self.log = log
-        self.status = LidarStatus()
         self.info: P.DeviceInfo | None = None
         self.modes: list[P.ScanMode] = []
         self.mode: P.ScanMode | None = None
@@ -391,7 +388,7 @@ class RPLidarDriver(LidarDriver):
         if self.log is not None:
             self.log.info(event, **kw)
 
-    async def scans(self) -> AsyncIterator[LaserScan]:
+    async def scans(self) -> AsyncGenerator[LaserScan, None]:
         """Run the device and yield scans. Link loss -> reconnect with backoff (forever); a device
         that stays in Error, or a scan mode it does not have, raises (the service reports it)."""
         cfg = self.config

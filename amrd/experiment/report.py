@@ -99,9 +99,10 @@ def trend_checks(rows: Sequence[dict[str, Any]]) -> dict[str, bool | None]:
     mi = [A.summarize(groups[T], "rmse_measured_ideal_m")[0] for T in Ts]
     tt = [A.summarize(groups[T], "travel_time_s")[0] for T in Ts]
     seeds = [_seed(T) for T in Ts]
+    known = [s for s in seeds if s is not None]
     below = None
-    if all(s is not None for s in seeds) and Ts:
-        below = all(math.isfinite(v) and v < s["rmse_measured_ideal_m"] for v, s in zip(mi, seeds))
+    if Ts and len(known) == len(seeds):
+        below = all(math.isfinite(v) and v < s["rmse_measured_ideal_m"] for v, s in zip(mi, known))
     mono = None
     if len(Ts) >= 2 and all(math.isfinite(v) for v in mi + tt):
         mono = all(b >= a for a, b in zip(mi, mi[1:])) and all(b < a for a, b in zip(tt, tt[1:]))

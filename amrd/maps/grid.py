@@ -86,7 +86,7 @@ class OccupancyGrid:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.data.shape  # type: ignore[return-value]
+        return self.data.shape
 
     # --- world <-> cell ---------------------------------------------------------------------
     def world_to_cell_f(self, x, y):

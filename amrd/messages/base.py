@@ -117,7 +117,7 @@ class Message:
         return out
 
     def encode(self) -> bytes:
-        return msgpack.packb(self.to_wire(), use_bin_type=True)  # type: ignore[no-any-return]
+        return msgpack.packb(self.to_wire(), use_bin_type=True)
 
     # --- decoding ---------------------------------------------------------------------------
     @classmethod
@@ -203,10 +203,11 @@ def _encode_value(f: _FieldSpec, v: Any) -> Any:
     if v is None:
         return None
     if f.kind == "array":
-        want = _wire_dtype(f.array.dtype)  # type: ignore[union-attr]
-        a = v if (type(v) is np.ndarray and v.dtype == want and v.flags.c_contiguous) else np.ascontiguousarray(v, dtype=want)
+        assert f.array is not None
+        want = _wire_dtype(f.array.dtype)
+        a: np.ndarray = v if (type(v) is np.ndarray and v.dtype == want and v.flags.c_contiguous) else np.ascontiguousarray(v, dtype=want)
         # memoryview: msgpack copies the buffer once into its output, no intermediate bytes
-        return {"dt": want.str, "sh": list(a.shape), "b": memoryview(a).cast("B") if a.size else b""}
+        return {"dt": want.str, "sh": list(a.shape), "b": a.data.cast("B") if a.size else b""}
     if f.kind == "float":
         return float(v)
     if f.kind == "int":
@@ -319,15 +320,15 @@ def message(schema: str, version: int = 1) -> Callable[[type[M]], type[M]]:
     def wrap(cls: type[M]) -> type[M]:
         if schema in _REGISTRY and _REGISTRY[schema].__qualname__ != cls.__qualname__:
             raise TypeError(f"schema {schema!r} already registered by {_REGISTRY[schema]!r}")
-        dc = dataclasses.dataclass(kw_only=True)(cls)
+        dc: Any = dataclasses.dataclass(kw_only=True)(cls)
         hints = get_type_hints(dc, include_extras=True)
         specs = []
         for fld in dataclasses.fields(dc):
             has_default = fld.default is not dataclasses.MISSING or fld.default_factory is not dataclasses.MISSING
             specs.append(_spec_for(fld.name, hints[fld.name], has_default))
-        dc._schema = schema  # type: ignore[attr-defined]
-        dc._version = version  # type: ignore[attr-defined]
-        dc._fields = tuple(specs)  # type: ignore[attr-defined]
+        dc._schema = schema
+        dc._version = version
+        dc._fields = tuple(specs)
         _REGISTRY[schema] = dc
         return dc
 

@@ -297,6 +297,7 @@ class PacketGenerator:
 
     def _encode(self, cap: _Capsule, nxt: _Capsule) -> bytes:
         if self.stream is P.StreamType.EXPRESS:
+            assert cap.dtheta_q3 is not None  # set for every legacy capsule
             return P.encode_legacy_capsule(cap.start_q6, cap.new_stream, cap.dist_mm, cap.dtheta_q3)
         enc = P.encode_ultra_cabins(cap.dist_mm, int(nxt.dist_mm[0]))
         return P.encode_ultra_capsule(cap.start_q6, cap.new_stream, enc.cabins)
@@ -528,9 +529,9 @@ class LidarEmulator:
                 self._motor_pwm = pwm
                 self._wake.set()
             elif cmd in (P.Cmd.SCAN, P.Cmd.FORCE_SCAN):
-                std = next((m for m in self.modes if m.answer_type == P.AnsType.MEASUREMENT), None)
-                if std is not None:
-                    self._start_scan(std, force=cmd == P.Cmd.FORCE_SCAN)
+                standard = next((m for m in self.modes if m.answer_type == P.AnsType.MEASUREMENT), None)
+                if standard is not None:
+                    self._start_scan(standard, force=cmd == P.Cmd.FORCE_SCAN)
             elif cmd == P.Cmd.EXPRESS_SCAN:
                 wm = req.express_mode()
                 wm = 1 if wm == 0 else wm  # 0 = legacy request of SDK 1.x, same as Express (§4.1)

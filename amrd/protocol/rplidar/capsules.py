@@ -14,7 +14,7 @@ from .kernels import _capsule_pairs_kernel, _encode_ultra_kernel, _ultra_offsets
 from .measurements import Measurements
 
 
-def _capsule_checksum(body: bytes | np.ndarray) -> int:
+def _capsule_checksum(body: bytes | bytearray | memoryview | np.ndarray) -> int:
     return int(np.bitwise_xor.reduce(np.frombuffer(bytes(body), dtype=np.uint8))) if len(body) else 0
 
 

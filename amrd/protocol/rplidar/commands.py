@@ -99,7 +99,7 @@ class Request:
 
 
 # Payload sizes clients send (§4, §4.4: GET_LIDAR_CONF comes as 4, 6 or 36 bytes).
-_PAYLOAD_SIZES = {
+_PAYLOAD_SIZES: dict[int, tuple[int, int]] = {
     Cmd.EXPRESS_SCAN: (5, 5), Cmd.GET_LIDAR_CONF: (4, 36), Cmd.SET_LIDAR_CONF: (4, 64), Cmd.SET_MOTOR_PWM: (2, 2),
     Cmd.GET_ACC_BOARD_FLAG: (4, 4), Cmd.HQ_MOTOR_SPEED_CTRL: (2, 2), Cmd.HQ_SCAN: (33, 33), Cmd.NEW_BAUDRATE_CONFIRM: (8, 8),
 }

@@ -69,8 +69,8 @@ class CapsuleDecoder:
             nxt = np.frombuffer(bytes(buf[pos + 2:n]), dtype=np.uint8)
             cand = np.flatnonzero(((arr & 0xF0) == 0xA0) & ((nxt & 0xF0) == 0x50)) + pos + 1
             found = -1
-            for c in cand:
-                c = int(c)
+            for ci in cand:
+                c = int(ci)
                 if n - c < size:
                     found = c  # cannot check yet: keep from here
                     break
@@ -93,8 +93,9 @@ class CapsuleDecoder:
     def _decode(self, packets: list[bytes], breaks: list[bool]) -> Measurements:
         if not packets:
             return Measurements.empty()
-        have_prev = self._prev is not None
-        blob = (self._prev if have_prev else b"") + b"".join(packets)
+        prev = self._prev
+        have_prev = prev is not None
+        blob = (prev if prev is not None else b"") + b"".join(packets)
         rows = np.frombuffer(blob, dtype=np.uint8).reshape(-1, self.size)
         first = 1 if have_prev else 0
         restart = (rows[first:, 3] & 0x80) != 0

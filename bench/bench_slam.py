@@ -1,6 +1,6 @@
 """Time per scan of the scan matcher (matching + map update), log parsing excluded.
 
-180 beams: the real ACES log (first 2000 scans); 360 and 1600 beams: a scripted drive through
+180 beams: the real ACES log (all 7374 scans); 360 and 1600 beams: a scripted drive through
 the seed room (RayCaster scans with A3-like noise, 15 Hz), the default config throughout.
 Figures: median and p90 of ``ScanMatcher.process`` per scan (each scan's fastest of
 ``REPEATS`` deterministic runs, against the load of a shared machine; the plain medians of
@@ -60,7 +60,7 @@ def aces_scans(n: int):
         if i >= n:
             break
         out.append((s.stamp, s.ranges, s.angles))
-    return out
+    return out  # (the first n scans of the log)
 
 
 def time_scans(scans, repeats: int = REPEATS, **overrides):
@@ -102,7 +102,7 @@ def main() -> int:
     rng = np.random.default_rng(0)
     cases = []
     if ACES.exists():
-        cases.append((180, "ACES log, first 2000 scans", aces_scans(2000)))
+        cases.append((180, "ACES log, whole", aces_scans(10 ** 9)))
     else:
         print(f"bench_slam: {ACES} not found; 180 beams from the synthetic drive instead")
         cases.append((180, "seed-room drive", synthetic_scans(180, rng)))
@@ -114,10 +114,12 @@ def main() -> int:
         t_all, t_match, t_upd, base, m, runs = time_scans(scans)
         hector = HECTOR_MS.get(beams, HECTOR_MS[360] * beams / 360.0)
         medians[beams] = float(np.median(t_all))
-        med, p90 = float(np.median(t_all)), float(np.percentile(t_all, 90))
+        med, p90, p99 = (float(np.median(t_all)), float(np.percentile(t_all, 90)),
+                         float(np.percentile(t_all, 99)))
         mm = float(np.median(t_match)) if t_match.size else float("nan")
         mu = float(np.median(t_upd)) if t_upd.size else float("nan")
         print(f"  {beams:5d} beams ({what}, {len(scans)} scans): median {med:.3f}  p90 {p90:.3f}  "
+              f"p99 {p99:.3f} (issue 13: < 5 ms, x{p99 / 5.0:.2f})  "
               f"| match only {mm:.3f} ({t_match.size})  with map update {mu:.3f} ({t_upd.size})  "
               f"| lost {m.lost_scans}, recoveries {m.recoveries} | run medians {' '.join(f'{v:.3f}' for v in runs)}")
         print(f"        vs hector C++ {hector:.3f} ms{'' if beams in HECTOR_MS else ' (per-beam scaled)'}: "

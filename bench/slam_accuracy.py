@@ -3,7 +3,8 @@
 ``python -m bench.slam_accuracy`` runs the offline front end (the same ``ScanMatcher`` as the
 service, default config) over ``<repo>/../shared/data/slam/aces/aces.clf.gz`` without odometry and
 with ``--use-odom``, and prints translational / rotational mean +- std over all relations (and of
-their squares), next to the published baselines of ``shared/data/slam/README.md``.
+their squares), next to the published baselines of ``shared/data/slam/README.md``; then issue
+13's targets on the re-timed, decimated and noisy variants (``bench.slam_variants``).
 """
 
 from __future__ import annotations
@@ -64,6 +65,41 @@ def evaluate(use_odom: bool, **overrides):
     return res, err.summary(), wall
 
 
+CARTOGRAPHER_M = 0.0375  # issue 13's anchors
+GMAPPING_M = 0.060
+P99_TARGET_MS = 5.0
+
+
+def targets(rows) -> None:
+    """Issue 13's targets as ratios: every re-timed / decimated / noisy variant of ACES (no
+    odometry) against GMapping, the log with odometry against the odometry alone, p99 per scan."""
+    import numpy as np
+
+    from amrd.config import AmrdConfig
+    from amrd.slam.evaluation import read_relations, relation_errors
+
+    try:
+        from bench import slam_variants
+    except ImportError:  # run as a script from bench/
+        import slam_variants  # type: ignore[no-redef]
+    scans = _scans()
+    rel = read_relations(ACES / "aces.relations")
+    cfg = AmrdConfig().slam
+    print("  issue 13 targets (no odometry unless said; ratio < 1 meets the target):")
+    print(f"    ACES / Cartographer {CARTOGRAPHER_M} m: x{rows[0][1]['trans_mean_m'] / CARTOGRAPHER_M:.2f}")
+    for name, variant in slam_variants.VARIANTS.items():
+        s, res, o = slam_variants.run_variant(scans, variant, cfg, rel)
+        m = res.matcher
+        p99 = float(np.percentile(res.process_s, 99) * 1e3)
+        print(f"    {name:32s} trans {s['trans_mean_m']:.4f} m / GMapping {GMAPPING_M}: x{s['trans_mean_m'] / GMAPPING_M:.2f}; "
+              f"lost {m.lost_scans} scans in {m.lost_events} events, {m.recoveries} recoveries; {o.reordered} reordered, "
+              f"{o.duplicates} duplicates; p99 {p99:.2f} ms (one run, machine load included)")
+    odo = np.array([sc.odom for sc in scans])
+    e_odo = relation_errors(np.array([sc.stamp for sc in scans]), odo, rel).summary()
+    print(f"    with odometry {rows[1][1]['trans_mean_m']:.4f} m / odometry alone {e_odo['trans_mean_m']:.4f} m: "
+          f"x{rows[1][1]['trans_mean_m'] / e_odo['trans_mean_m']:.2f}")
+
+
 def main() -> int:
     if not (ACES / "aces.clf.gz").exists():
         print(f"slam_accuracy: ACES log not found under {ACES} (shared/ must sit beside the repo)")
@@ -92,6 +128,7 @@ def main() -> int:
     good = sum(1 for v in means if v < 0.173)
     print(f"    {good} of {len(means)} settings beat the scan-matching-only baseline (0.173 m); worst mean {max(means):.4f} m, "
           f"median {sorted(means)[len(means) // 2]:.4f} m")
+    targets(rows)
     print("  published translational error on ACES (m, mean +- std):")
     best = rows[0][1]["trans_mean_m"]
     for name, mean, std in BASELINES:

@@ -6,7 +6,7 @@ kernel, minutes in all on a Jetson) and writes the machine code to the cache
 milliseconds. ``warm_up(groups, progress)`` runs each group's own warm-up function (the one its
 service calls in ``start()``) and reports, per group, how many kernel signatures were compiled
 and how many came from the cache. ``announce_first_run`` warms up the groups a command needs and says "compiling ... (first run
-only)" while one takes longer than a cache load can.
+only)" as soon as numba starts compiling one (a cache load, however slow, says nothing).
 
 A group is a name, the modules that define its kernels and the warm-up to call; the daemon's
 services, ``amrd plan`` and ``amrd slam`` warm up the same groups.
@@ -14,11 +14,13 @@ services, ``amrd plan`` and ``amrd slam`` warm up the same groups.
 
 from __future__ import annotations
 
+import functools
 import importlib
-import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+
+from numba.core import event as numba_event
 
 
 @dataclass(frozen=True)
@@ -79,9 +81,6 @@ GROUPS: tuple[KernelGroup, ...] = (
                 "amrd.warmup:_warm_up_sim_world"),
 )
 GROUPS_BY_NAME = {g.name: g for g in GROUPS}
-# A cached group loads in well under this (0.1-0.5 s on a busy 2-core machine); compiling one
-# takes seconds (4 s for the smallest group here, minutes in all on a Jetson).
-FIRST_RUN_NOTICE_AFTER_S = 1.5
 
 
 def groups(*names: str) -> tuple[KernelGroup, ...]:
@@ -104,6 +103,22 @@ def _dispatchers(modules: Sequence[str]) -> list:
                     seen.add(id(obj))
                     out.append(obj)
     return out
+
+
+class CompileNotice(numba_event.Listener):
+    """A numba event listener that calls ``on_first`` when the first kernel starts compiling."""
+
+    def __init__(self, on_first: Callable[[], None]) -> None:
+        self.on_first = on_first
+        self.fired = False
+
+    def on_start(self, event: object) -> None:
+        if not self.fired:
+            self.fired = True
+            self.on_first()
+
+    def on_end(self, event: object) -> None:
+        pass
 
 
 @dataclass(frozen=True)
@@ -148,30 +163,19 @@ def describe(r: WarmUpResult) -> str:
     return f"{r.name}: {r.seconds:.1f} s ({r.compiled} compiled, {r.from_cache} from the cache)"
 
 
-def announce_first_run(prog: str, selected: Sequence[KernelGroup], write: Callable[[str], None],
-                       *, after_s: float = FIRST_RUN_NOTICE_AFTER_S) -> list[WarmUpResult]:
+def announce_first_run(prog: str, selected: Sequence[KernelGroup], write: Callable[[str], None]) -> list[WarmUpResult]:
     """For commands that compile as they start (``amrd sim``, ``plan``, ``slam``): run the
-    groups' warm-ups now; a group still busy after ``after_s`` is compiling (a cached one loads
-    in milliseconds), so say so while it compiles and give its time when it is done. With a warm
-    cache nothing is written."""
+    groups' warm-ups now, and when numba starts compiling one (its "numba:compile" event fires on
+    a cache miss only, never on a cache load however slow the machine) say so at once, then give
+    the group's time when it is done. With a warm cache nothing is written."""
     results = []
     n = len(selected)
     for i, g in enumerate(selected, 1):
-        _dispatchers(g.modules)  # import first: importing numba and the modules is not compiling
-        announced = threading.Event()
-
-        def notice(i=i, g=g, announced=announced) -> None:
-            announced.set()
-            write(f"{prog}: compiling the {g.name} kernels [{i}/{n}] (first run only; `amrd warmup` does it at install) ...")
-
-        timer = threading.Timer(after_s, notice)
-        timer.daemon = True
-        timer.start()
-        try:
+        line = f"{prog}: compiling the {g.name} kernels [{i}/{n}] (first run only; `amrd warmup` does it at install) ..."
+        notice = CompileNotice(functools.partial(write, line))
+        with numba_event.install_listener("numba:compile", notice):
             r = warm_up((g,))[0]
-        finally:
-            timer.cancel()
         results.append(r)
-        if announced.is_set():
+        if notice.fired:
             write(f"{prog}: compiled {describe(r)}")
     return results

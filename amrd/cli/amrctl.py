@@ -373,7 +373,7 @@ async def silence_warning(client: RobotClient, keyexpr: str) -> str:
                 "(publishing only on change, or stalled: see amrctl status); still listening")
     close = difflib.get_close_matches(keyexpr, list(every), n=3, cutoff=0.5)
     hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-    known = ", ".join(sorted(every)[:40]) or "none (is the daemon running?)"
+    known = ", ".join(sorted(every)[:40]) or "none (is the daemon running, and does its bus.access allow liveliness?)"
     return (f"amrctl: nothing on {keyexpr!r} for {TAP_SILENCE_WARNING_S:g} s and no publisher declares it{hint} "
             f"Topics published now: {known}; still listening")
 

@@ -12,7 +12,7 @@ as one line, with the largest localization error against the truth during the dr
 passes when every drive has the expected outcome (and reason) and no collision.
 
 Run: ``python -m bench scenarios`` (every file, 5 seeds; ``AMRD_BENCH_SCENARIOS=crossing,head_on``,
-``AMRD_BENCH_SEEDS=N`` and ``AMRD_BENCH_TIME_SCALE=S`` narrow it), or
+``AMRD_BENCH_SEEDS=N``, ``AMRD_BENCH_FIRST_SEED=K`` and ``AMRD_BENCH_TIME_SCALE=S`` narrow it), or
 ``python bench/bench_scenarios.py [--seeds N] [--time-scale S] [NAME ...]`` (NAME: part of a file name).
 These are long runs (a trip is sim seconds to minutes, at the time scale the machine keeps up with).
 """
@@ -105,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("names", nargs="*", default=[n for n in env.get("AMRD_BENCH_SCENARIOS", "").split(",") if n],
                    help="part of a scenario file name (default: all)")
     p.add_argument("--seeds", type=int, default=int(env.get("AMRD_BENCH_SEEDS", "5")))
+    p.add_argument("--first-seed", type=int, default=int(env.get("AMRD_BENCH_FIRST_SEED", "1")))
     p.add_argument("--time-scale", type=float, default=float(env.get("AMRD_BENCH_TIME_SCALE", "1.0")))
     p.add_argument("--timeout", type=float, default=240.0, help="sim seconds per goal")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
@@ -117,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         run = scenario_run(f)
         docs = []
         t0 = time.monotonic()
-        for seed in range(1, args.seeds + 1):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             try:
                 got = asyncio.run(run_scenario(f, seed, args.time_scale, args.timeout))
             except Exception as exc:  # a crash of one run is a failed run, not the end of the bench

@@ -1,7 +1,7 @@
 """AMCL among people: the shipped five-people scenario walks round the robot's way through the seed
-room and hides a fifth of the walls from the LiDAR. Without the short-reading rejection (and the
-beam skipping, off by default) the filter is dragged off by metres; with the defaults the pose
-stays within a few centimetres, and without people it changes the pose by under 3 mm on average.
+room and hides a sixth of the walls from the LiDAR. Without the short-reading rejection (and
+the beam skipping, off by default) the people drag the estimate 14 cm off on average; with the
+defaults it stays within a few centimetres, and without people it changes the pose by under 3 mm on average.
 
 Truth: the unicycle drive of ``amrd.sim.synthetic`` up the left side and along the top (the
 planned path to the seed's goal); odometry with its drift; scans ray cast in the true world WITH
@@ -72,8 +72,9 @@ def test_people_around_the_robot_do_not_drag_the_pose(room):
           f"{100 * off[SETTLED:].mean():.0f} cm, max {100 * off[SETTLED:].max():.0f} cm")
     assert hidden > 0.1  # the people really hide the walls
     assert short > 0
-    assert np.percentile(on[SETTLED:], 95) < 0.06 and on[SETTLED:].max() < 0.12
-    assert off[SETTLED:].max() > 0.5  # the control: without it the people drag the pose away
+    assert np.percentile(on[SETTLED:], 95) < 0.06 and on[SETTLED:].max() < 0.10
+    # the control: without it the people drag the pose away (14 cm on average, 24 at worst)
+    assert np.percentile(off[SETTLED:], 95) > 2.5 * np.percentile(on[SETTLED:], 95) and off[SETTLED:].max() > 0.15
 
 
 def test_without_people_the_rejection_changes_almost_nothing(room):

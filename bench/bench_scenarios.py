@@ -9,7 +9,8 @@ the expected outcome (``succeeded``, or ``failed REASON``). For every seed and g
 JSON (``result_json``: outcome, reason, reached, drive_time_s, path_length_m, collisions,
 contacts_total, min_clearance_static_m, min_clearance_obstacles_m, replans, stops) is printed
 as one line, with the largest localization error against the truth during the drive. A scenario
-passes when every drive has the expected outcome (and reason) and no collision.
+passes when every drive has the expected outcome (and reason), no collision, the true robot at
+the goal when it succeeded, and (``# loc_tolerance_m:``) the localization error within tolerance.
 
 Run: ``python -m bench scenarios`` (every file, 5 seeds; ``AMRD_BENCH_SCENARIOS=crossing,head_on``,
 ``AMRD_BENCH_SEEDS=N``, ``AMRD_BENCH_FIRST_SEED=K`` and ``AMRD_BENCH_TIME_SCALE=S`` narrow it), or
@@ -94,6 +95,11 @@ def verdict(run: dict, docs: list[dict]) -> tuple[bool, str]:
             bad.append(f"seed {d['seed']} goal {d['goal']}: {d['collisions']} collision(s)")
         if d["outcome"] != want or (want_reason and d["reason"] != want_reason):
             bad.append(f"seed {d['seed']} goal {d['goal']}: {d['outcome']} {d['reason']}".rstrip())
+        elif want == "succeeded" and not d.get("reached"):
+            bad.append(f"seed {d['seed']} goal {d['goal']}: succeeded but the true robot is not at the goal")
+        tol = run.get("loc_tolerance_m")
+        if tol is not None and (d.get("max_loc_error_m") is None or d["max_loc_error_m"] > tol):
+            bad.append(f"seed {d['seed']} goal {d['goal']}: localization error {d.get('max_loc_error_m')} m > {tol} m")
     if len(docs) < len(run["goals"]):
         bad.append(f"only {len(docs)} of {len(run['goals'])} goals driven")
     return not bad, "; ".join(bad)

@@ -395,10 +395,11 @@ def load_scenario(path: str | os.PathLike[str]) -> list[Any]:
 
 def scenario_run(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The run a shipped scenario was written for, from its header comment lines (``# map:``,
-    ``# start: X Y THETA``, ``# goals: X,Y X,Y ...``, ``# expect: OUTCOME [REASON]``); keys
-    ``map``, ``start``, ``goals``, ``expect``, ``expect_reason``. The schema itself is the
+    ``# start: X Y THETA``, ``# goals: X,Y X,Y ...``, ``# expect: OUTCOME [REASON]``, optional
+    ``# loc_tolerance_m: D``); keys ``map``, ``start``, ``goals``, ``expect``, ``expect_reason``,
+    ``loc_tolerance_m`` (None when not given). The schema itself is the
     ``obstacles:`` list only: this is the benches' and tests' convention, not part of it."""
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"loc_tolerance_m": None}
     with open(os.fspath(path), encoding="utf-8") as fh:
         for line in fh:
             if not line.startswith("#"):
@@ -411,6 +412,8 @@ def scenario_run(path: str | os.PathLike[str]) -> dict[str, Any]:
                 out["start"] = tuple(float(v) for v in value.split())
             elif key == "goals":
                 out["goals"] = [tuple(float(v) for v in g.split(",")) for g in value.split()]
+            elif key == "loc_tolerance_m":
+                out["loc_tolerance_m"] = float(value)
             elif key == "expect":
                 parts = value.split()
                 out["expect"], out["expect_reason"] = parts[0], (parts[1] if len(parts) > 1 else "")

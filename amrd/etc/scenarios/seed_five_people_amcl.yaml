@@ -2,6 +2,7 @@
 # start: 0 0 0
 # goals: 3.8,2.8
 # expect: succeeded
+# loc_tolerance_m: 0.25
 # Start (0, 0, 0), goal (3.8, 2.8). Five people walk loops round and across the robot's way (in
 # front of the start, up the left side, along the top wall, below and right of the central
 # obstacle), hiding large parts of the walls from the LiDAR (beams much shorter than the map

@@ -5,8 +5,8 @@ Key expressions are ``<bus.key_prefix>/<robot_id>/<topic>``; services use relati
 
 * Zenoh callbacks run on zenoh's own threads. A subscription decodes on that thread, appends to
   a bounded deque that drops the oldest entry (counting the drop) and, when a reader waits,
-  schedules that reader's task wake-up with ``loop.call_soon_threadsafe`` (see ``_Waiter``) --
-  at most one pending wake-up per subscription, so a stalled loop cannot pile up an unbounded
+  completes that reader's future with ``loop.call_soon_threadsafe`` -- at most one pending
+  wake-up per subscription, so a stalled loop cannot pile up an unbounded
   backlog of callbacks (an unbounded queue let latency climb to about a second under overload).
 * Malformed payloads raise ``DecodeError`` on the zenoh thread; they are counted per topic,
   logged (rate limited) and skipped. Nothing a remote peer sends can raise into a service.
@@ -148,115 +148,6 @@ class _TopicStats:
         return {"received": self.received, "drops": self.drops, "decode_errors": self.decode_errors, "last_error": self.last_error}
 
 
-_PENDING, _DONE, _CANCELLED = 0, 1, 2
-
-
-class _Waiter:
-    """What a reader awaits while its subscription's queue is empty: a Future-like object (it
-    has ``_asyncio_future_blocking``, so ``asyncio.isfuture`` accepts it and a Task awaits it
-    as it awaits a Future) that the zenoh thread completes by scheduling the awaiting task's
-    own wake-up with ``call_soon_threadsafe``.
-
-    Why not an ``asyncio.Future``: completing one from another thread takes a loop callback
-    that calls ``set_result``, and a Future runs its done-callbacks (the task's wake-up) with
-    ``call_soon``, i.e. one loop iteration later: two iterations per message, each paying cold
-    caches at sensor rates (about 0.1 ms here, see bench_bus). Here the task resumes in the
-    iteration that the self-pipe write woke. Every state change happens under the
-    subscription's lock, so the task's callback is scheduled exactly once, whichever of the
-    zenoh thread (a message, ``_complete``), the loop (close, ``set_result``) or a cancellation
-    (``cancel``, e.g. ``asyncio.timeout``) gets there first.
-    """
-
-    __slots__ = ("_asyncio_future_blocking", "_loop", "_lock", "_state", "_callback", "_context", "_cancel_msg")
-
-    def __init__(self, loop: asyncio.AbstractEventLoop, lock: threading.Lock) -> None:
-        self._asyncio_future_blocking = False
-        self._loop = loop
-        self._lock = lock
-        self._state = _PENDING
-        self._callback: Callable[..., Any] | None = None
-        self._context: Any = None
-        self._cancel_msg: Any = None
-
-    # --- the protocol a Task uses -----------------------------------------------------------
-    def __await__(self) -> Any:
-        if self._state == _PENDING:
-            self._asyncio_future_blocking = True
-            yield self  # the Task calls add_done_callback, then waits for that callback
-        return self.result()
-
-    __iter__ = __await__
-
-    def get_loop(self) -> asyncio.AbstractEventLoop:
-        return self._loop
-
-    def add_done_callback(self, fn: Callable[..., Any], *, context: Any = None) -> None:
-        with self._lock:
-            if self._state == _PENDING:
-                if self._callback is not None:
-                    raise RuntimeError("a subscription waiter wakes one task")
-                self._callback, self._context = fn, context
-                return
-        self._loop.call_soon(fn, self, context=context)  # completed before the task registered
-
-    def remove_done_callback(self, fn: Callable[..., Any]) -> int:
-        with self._lock:
-            if self._callback is not None and self._callback == fn:
-                self._callback = self._context = None
-                return 1
-        return 0
-
-    def cancel(self, msg: Any = None) -> bool:
-        with self._lock:
-            if self._state != _PENDING:
-                return False
-            self._state, self._cancel_msg = _CANCELLED, msg
-            fn, ctx = self._callback, self._context
-            self._callback = self._context = None
-        if fn is not None:
-            self._loop.call_soon(fn, self, context=ctx)
-        return True
-
-    def done(self) -> bool:
-        return self._state != _PENDING
-
-    def cancelled(self) -> bool:
-        return self._state == _CANCELLED
-
-    def result(self) -> None:
-        if self._state == _CANCELLED:
-            raise asyncio.CancelledError(self._cancel_msg) if self._cancel_msg is not None else asyncio.CancelledError()
-        if self._state == _PENDING:
-            raise asyncio.InvalidStateError("the subscription waiter is not done")
-        return None
-
-    def exception(self) -> BaseException | None:
-        self.result()
-        return None
-
-    def __repr__(self) -> str:  # shown as what a Task waits for
-        return f"<subscription waiter {('pending', 'done', 'cancelled')[self._state]}>"
-
-    # --- completion -------------------------------------------------------------------------
-    def _complete(self) -> tuple[Callable[..., Any], Any] | None:
-        """Mark done; the caller holds the lock and schedules the returned callback, if any."""
-        if self._state != _PENDING:
-            return None
-        self._state = _DONE
-        fn, ctx = self._callback, self._context
-        self._callback = self._context = None
-        return None if fn is None else (fn, ctx)
-
-    def set_result(self, _result: None = None) -> None:
-        """Complete from the loop thread (close; the Future API)."""
-        with self._lock:
-            if self._state != _PENDING:
-                raise asyncio.InvalidStateError("the subscription waiter is already done")
-            wake = self._complete()
-        if wake is not None:
-            self._loop.call_soon(wake[0], self, context=wake[1])
-
-
 class Subscription(Generic[M]):
     """A subscription feeding a bounded queue that drops the oldest item.
 
@@ -265,8 +156,6 @@ class Subscription(Generic[M]):
     ``get_item``/``items()`` return ``(topic, message)`` with the relative topic of the sample
     (useful with wildcards such as ``health/*``).
     """
-
-    _waiter_type = _Waiter
 
     def __init__(self, bus: "Bus", topic: str, msg_type: type[M] | None, maxsize: int, owner: str,
                  origin: str = "any") -> None:
@@ -288,7 +177,10 @@ class Subscription(Generic[M]):
         self._lock = threading.Lock()
         self._latest: Any = None
         self._loop = asyncio.get_running_loop()
-        self._waiter: _Waiter | None = None
+        # The future the one waiting reader awaits; taken (set to None) by whoever schedules its
+        # completion, so a burst of samples schedules one loop callback, not one per sample.
+        self._waiter: asyncio.Future[None] | None = None
+        self._reading = False
         self._closed = False
         # Only a wildcard subscription needs each sample's key turned back into a topic.
         self._wildcard = any(c in topic for c in "*$?#")
@@ -334,10 +226,9 @@ class Subscription(Generic[M]):
                     stats.drops += 1
                 self._queue.append((topic, item))
                 self._latest = item
-                w = self._waiter
-                wake = None if w is None else w._complete()
-            if wake is not None:  # the reader's task resumes straight from this loop callback
-                self._loop.call_soon_threadsafe(wake[0], w, context=wake[1])
+                w, self._waiter = self._waiter, None
+            if w is not None:
+                self._loop.call_soon_threadsafe(self._release, w)
         except RuntimeError:
             pass  # the loop is closed: the process is shutting down
         except Exception as exc:  # zenoh prints and swallows callback errors: count them instead
@@ -365,14 +256,16 @@ class Subscription(Generic[M]):
             pass
 
     # --- loop thread ----------------------------------------------------------------------
+    def _release(self, waiter: asyncio.Future[None]) -> None:
+        if not waiter.done():  # a reader that timed out or was cancelled has moved on
+            waiter.set_result(None)
+
     def _wake(self) -> None:
         """Wake a waiting reader so it looks at the queue and the closed flag again."""
-        w = self._waiter
+        with self._lock:
+            w, self._waiter = self._waiter, None
         if w is not None:
-            with self._lock:
-                wake = w._complete()
-            if wake is not None:
-                self._loop.call_soon(wake[0], w, context=wake[1])
+            self._release(w)
 
     def _mark_closed(self) -> None:
         self._closed = True
@@ -393,11 +286,13 @@ class Subscription(Generic[M]):
                 if self._queue:
                     return self._queue.popleft()
                 closed = self._closed
+                if not closed:
+                    if self._reading:
+                        raise BusError(f"subscription to {self.topic!r} already has a reader waiting")
+                    waiter = self._waiter = self._loop.create_future()
+                    self._reading = True
             if closed:
                 raise BusClosed(f"subscription to {self.topic!r} is closed")
-            if self._waiter is not None and not self._waiter.done():
-                raise BusError(f"subscription to {self.topic!r} already has a reader waiting")
-            waiter = self._waiter = self._waiter_type(self._loop, self._lock)
             try:
                 if deadline is None:
                     await waiter
@@ -414,7 +309,10 @@ class Subscription(Generic[M]):
                     except asyncio.TimeoutError:
                         raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s") from None
             finally:
-                self._waiter = None
+                with self._lock:
+                    self._reading = False
+                    if self._waiter is waiter:
+                        self._waiter = None
 
     async def get(self, timeout: float | None = None) -> M:
         """Next message; ``asyncio.TimeoutError`` after ``timeout`` s."""

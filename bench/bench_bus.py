@@ -53,7 +53,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from amrd.bus import Bus, Subscription, _Waiter  # noqa: E402
+from amrd.bus import Bus, Subscription  # noqa: E402
 from amrd.config import AmrdConfig, BusConfig  # noqa: E402
 from amrd.messages import LaserScan, Message  # noqa: E402
 
@@ -274,27 +274,24 @@ class _StagedDecode:
 
 
 class _StagedSubscription(Subscription):
-    """A Bus subscription that stamps zenoh-callback entry, decode end and the moment the
-    waiting reader's task resumes on the loop (its waiter's ``result()``; bench only)."""
+    """A Bus subscription that stamps zenoh-callback entry, decode end and the moment the loop
+    runs the callback that completes the waiting reader's future (bench only)."""
 
     def __init__(self, bus: Bus, topic: str, maxsize: int) -> None:
         self.records: dict[float, list[float]] = {}
-        wakes: list[float] = []
-        self.wakes = wakes
+        self.wakes: list[float] = []
         self.staged_decode = _StagedDecode(self.records)
 
-        class StagedWaiter(_Waiter):
-            def result(self) -> None:
-                wakes.append(time.monotonic())
-                return super().result()
-
-        self._waiter_type = StagedWaiter
         super().__init__(bus, topic, LaserScan, maxsize, "bench")
         self._decode = self.staged_decode.decode  # the subscription decodes through this
 
     def _on_sample(self, sample) -> None:
         self.staged_decode.entry = time.monotonic()
         super()._on_sample(sample)
+
+    def _release(self, waiter) -> None:
+        self.wakes.append(time.monotonic())
+        super()._release(waiter)
 
 
 def stage_table(records: list[list[float]]) -> dict[str, dict[str, float]]:
@@ -457,7 +454,8 @@ def print_stages(stages: dict[str, dict[str, dict[str, float]]]) -> None:
         print(f"  {labels[kind]:<13}" + "".join(f"{c:>14}" for c in cells))
     print("  encoded/put: publisher (encode = struct stamp, msgpack.packb of the wire map, LaserScan.encode);\n"
           "  callback: entry of zenoh's callback; decoded: after payload.to_bytes() (+ unpackb, + LaserScan.decode);\n"
-          "  loop: the callback handed over by call_soon_threadsafe runs on the loop (Bus: the reader's task resumes);\n"
+          "  loop: the callback handed over by call_soon_threadsafe runs on the loop (Bus: it completes the reader's future;\n"
+          "  the task resumes in the next loop iteration);\n"
           "  consumer: the message in user code")
 
 

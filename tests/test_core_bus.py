@@ -281,44 +281,46 @@ async def test_scope_undeclares_what_a_service_declared_and_keeps_counters(pair)
     assert scope.counters()["bus.pose.decode_errors"] == 1
 
 
-async def test_reader_waiter_is_future_like_and_completes_exactly_once():
-    from amrd.bus import _Waiter
+async def test_a_burst_wakes_a_waiting_reader_once_and_a_cancelled_reader_loses_nothing(pair):
+    """The zenoh thread schedules at most one loop callback per waiting reader, however many
+    samples arrive before the loop runs it (a stalled loop cannot pile up callbacks), and a
+    reader cancelled while waiting leaves the next message in the queue."""
+    daemon, client = pair
+    sub = daemon.subscribe("pose", Pose, maxsize=100)
+    await settle()
+    releases = []
+    release = sub._release
+    sub._release = lambda w: (releases.append(w), release(w))  # what call_soon_threadsafe runs
+    reader = asyncio.ensure_future(sub.get(timeout=3))
+    await asyncio.sleep(0)
+    assert isinstance(sub._waiter, asyncio.Future)
+    payload = Pose(stamp=0.0, frame_id="map", x=1.0, y=0.0, theta=0.0).encode()
 
-    loop = asyncio.get_running_loop()
-    lock = threading.Lock()
-    # completed (by the zenoh thread) before the task registered its wake-up: await returns at once
-    w = _Waiter(loop, lock)
-    assert asyncio.isfuture(w) and not w.done()
-    with lock:
-        assert w._complete() is None  # no task registered yet: nothing to schedule
-        assert w._complete() is None  # already done: never twice
-    assert await asyncio.wait_for(asyncio.ensure_future(_await(w)), 1) is None
-    assert not w.cancel() and w.done() and not w.cancelled()
-    # a waiting task is resumed by the callback _complete hands out (what call_soon_threadsafe runs)
-    w = _Waiter(loop, lock)
-    task = asyncio.ensure_future(_await(w))
+    class Payload:
+        def __len__(self) -> int:
+            return len(payload)
+
+        def to_bytes(self) -> bytes:
+            return payload
+
+    class Sample:  # the part of zenoh's Sample the callback reads
+        key_expr = sub.key
+
+    Sample.payload = Payload()
+    burst = threading.Thread(target=lambda: [sub._on_sample(Sample) for _ in range(20)])
+    burst.start()
+    burst.join()
+    assert (await asyncio.wait_for(reader, 3)).x == 1.0
+    assert len(releases) == 1 and sub.pending() == 19
+    for _ in range(19):
+        await sub.get(timeout=1)
+    waiting = asyncio.ensure_future(sub.get())
     await asyncio.sleep(0)
-    with lock:
-        fn, ctx = w._complete()
-        assert w._complete() is None
-    loop.call_soon_threadsafe(fn, w, context=ctx)
-    assert await asyncio.wait_for(task, 1) is None
-    # a cancellation before the message: the task gets CancelledError, a later message is not delivered to it
-    w = _Waiter(loop, lock)
-    task = asyncio.ensure_future(_await(w))
-    await asyncio.sleep(0)
-    task.cancel("stop")
+    waiting.cancel()
     with pytest.raises(asyncio.CancelledError):
-        await asyncio.wait_for(task, 1)
-    assert w.cancelled()
-    with lock:
-        assert w._complete() is None
-    with pytest.raises(asyncio.InvalidStateError):
-        _Waiter(loop, lock).result()
-
-
-async def _await(w):
-    return await w
+        await waiting
+    sub._on_sample(Sample)  # arrives after the cancellation: queued for the next reader
+    assert sub.pending() == 1 and (await sub.get(timeout=1)).x == 1.0
 
 
 async def test_no_message_lost_when_timeouts_race_deliveries(pair):

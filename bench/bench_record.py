@@ -66,10 +66,8 @@ def bench_writer() -> None:
 
 async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
     from amrd.cli import sim as sim_cli
-    from amrd.clock import Clock
-    from amrd.daemon import Daemon
     from amrd.messages.types import Pose, WheelCommand
-    from amrd.sim.world import SimWorld
+    from amrd.simulation import drive_to_goal, sim_daemon
 
     ns = argparse.Namespace(config="etc/sim.yaml", goal=[3.8, 2.8], time_scale=1.0, map_file=None, start=None,
                             i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=drive_s,
@@ -82,16 +80,12 @@ async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
         config.recorder.folder = str(folder)
         config.recorder.min_free_mb = 0.0
         config.recorder.ros_views = recorder == "views"
-    clock = Clock(config.sim.time_scale)
-    world = SimWorld(config, clock)
-    extras = world.prepare(config)
-    daemon = Daemon(config, clock=clock, extras=extras)
     poses: list[tuple[float, float]] = []  # (arrival, scan stamp)
     wheels: list[float] = []
-    try:
-        await daemon.start()
-        pose_sub = daemon.bus.subscribe("pose", Pose, maxsize=10000)
-        wheel_sub = daemon.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
+    async with sim_daemon(config) as run:
+        clock, daemon = run.clock, run.daemon
+        pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
+        wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
 
         async def take_poses() -> None:
             async for p in pose_sub:
@@ -103,16 +97,11 @@ async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
 
         watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
         cpu0, wall0 = time.process_time(), time.monotonic()
-        from amrd.simulation import SimRun, drive_to_goal
-
-        result = await drive_to_goal(SimRun(config, clock, world, daemon), ns.goal, timeout_s=drive_s, localize_timeout_s=60.0)
+        result = await drive_to_goal(run, ns.goal, timeout_s=drive_s, localize_timeout_s=60.0)
         cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
         for w in watchers:
             w.cancel()
         rec_health = daemon.health().get("recorder", {}).get("counters", {})
-    finally:
-        await daemon.stop()
-        world.close()
     w = np.array(wheels)
     lat = []
     for arrival, stamp in poses:

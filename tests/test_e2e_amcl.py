@@ -27,12 +27,11 @@ import socket
 
 import pytest
 
-from amrd.clock import Clock
 from amrd.config import load_config
-from amrd.daemon import Daemon
 from amrd.geometry import wrap_angle
 from amrd.messages.types import Pose, VelocityCommand
-from amrd.sim.world import SimWorld, resolve_data_path
+from amrd.paths import resolve_data_path
+from amrd.simulation import sim_daemon
 
 # the robot's services without planner and controller: the test drives the wheels
 SERVICES = ["sim_world", "map_server", "lidar", "scan_matcher", "amcl", "uart_reader", "i2c_writer"]
@@ -107,21 +106,12 @@ async def run_in_sim(start, prior, scenario, config_hook=None):
     cfg = sim_config(port, start, prior)
     if config_hook is not None:
         config_hook(cfg)
-    clock = Clock(cfg.sim.time_scale)
-    world = SimWorld(cfg, clock)
-    try:
-        daemon = Daemon(cfg, clock=clock, extras=world.prepare(cfg))
+    async with sim_daemon(cfg) as run:
+        rec = AmclRecorder(run.bus, run.world)
         try:
-            await daemon.start()
-            rec = AmclRecorder(daemon.bus, world)
-            try:
-                return await scenario(daemon, clock, world, rec)
-            finally:
-                await rec.close()
+            return await scenario(run.daemon, run.clock, run.world, rec)
         finally:
-            await daemon.stop()
-    finally:
-        world.close()
+            await rec.close()
 
 
 def _free_port() -> int:

@@ -13,7 +13,8 @@ passes when every drive has the expected outcome (and reason), no collision, the
 the goal when it succeeded, and (``# loc_tolerance_m:``) the localization error within tolerance.
 
 Run: ``python -m bench scenarios`` (every file, 5 seeds; ``AMRD_BENCH_SCENARIOS=crossing,head_on``,
-``AMRD_BENCH_SEEDS=N``, ``AMRD_BENCH_FIRST_SEED=K`` and ``AMRD_BENCH_TIME_SCALE=S`` narrow it), or
+``AMRD_BENCH_SEEDS=N``, ``AMRD_BENCH_FIRST_SEED=K``, ``AMRD_BENCH_TIME_SCALE=S``,
+``AMRD_BENCH_GOAL_TIMEOUT_S=T`` and ``AMRD_BENCH_MAX_GOALS=G`` narrow it), or
 ``python bench/bench_scenarios.py [--seeds N] [--time-scale S] [NAME ...]`` (NAME: part of a file name).
 These are long runs (a trip is sim seconds to minutes, at the time scale the machine keeps up with).
 """
@@ -64,7 +65,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-async def run_scenario(path: Path, seed: int, time_scale: float, timeout_s: float, inspect=None) -> list[dict]:
+async def run_scenario(path: Path, seed: int, time_scale: float, timeout_s: float, inspect=None,
+                       max_goals: int = 0) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
     ``goal``, ``seed``, ``max_loc_error_m``). The world's figures (collisions, clearances, path
     length) count from the start of the daemon, over the trips so far. ``inspect(sim, goal,
@@ -74,7 +76,7 @@ async def run_scenario(path: Path, seed: int, time_scale: float, timeout_s: floa
     cfg, run = scenario_config(path, seed, time_scale)
     out = []
     async with sim_daemon(cfg) as sim:
-        for goal in run["goals"]:
+        for goal in run["goals"][: max_goals or None]:
             res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0)
             doc = result_json(res, sim, goal)
             errs = [e for _t, e, _v in res.samples if math.isfinite(e)]
@@ -113,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=int(env.get("AMRD_BENCH_SEEDS", "5")))
     p.add_argument("--first-seed", type=int, default=int(env.get("AMRD_BENCH_FIRST_SEED", "1")))
     p.add_argument("--time-scale", type=float, default=float(env.get("AMRD_BENCH_TIME_SCALE", "1.0")))
-    p.add_argument("--timeout", type=float, default=240.0, help="sim seconds per goal")
+    p.add_argument("--timeout", type=float, default=float(env.get("AMRD_BENCH_GOAL_TIMEOUT_S", "240")),
+                   help="sim seconds per goal")
+    p.add_argument("--max-goals", type=int, default=int(env.get("AMRD_BENCH_MAX_GOALS", "0")),
+                   help="drive at most this many of a scenario's goals (0: all)")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     from amrd.sim.obstacles import scenario_run
 
@@ -126,13 +131,15 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             try:
-                got = asyncio.run(run_scenario(f, seed, args.time_scale, args.timeout))
+                got = asyncio.run(run_scenario(f, seed, args.time_scale, args.timeout, max_goals=args.max_goals))
             except Exception as exc:  # a crash of one run is a failed run, not the end of the bench
                 got = [{"outcome": "error", "reason": type(exc).__name__, "detail": str(exc)[:200], "goal": None,
                         "seed": seed, "collisions": 0}]
             for d in got:
                 print(f"  {f.stem} {json.dumps(d, separators=(',', ':'))}", flush=True)
             docs += got
+        if args.max_goals:
+            run = {**run, "goals": run["goals"][: args.max_goals]}
         ok, why = verdict(run, docs)
         drives = [d for d in docs if d.get("outcome") != "error"]
         summary.append((f.stem, ok, why, drives, time.monotonic() - t0))

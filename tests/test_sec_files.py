@@ -8,7 +8,6 @@ import subprocess
 import sys
 import textwrap
 
-import numpy as np
 import pytest
 
 from amrd.fsutil import atomic_write_bytes, atomic_writer

@@ -12,7 +12,7 @@ import sys
 import pytest
 import zenoh
 
-from amrd.bus import Bus, BusError, BusTimeout, NotConnected
+from amrd.bus import Bus, BusError, NotConnected
 from amrd.config import ConfigError, config_from_dict
 from amrd.messages.types import KeyboardCommand, Pose, WheelCommand
 from amrd.security import pki
@@ -194,7 +194,7 @@ def test_an_expired_certificate_is_reported(certs, tmp_path):
 
     d, _ = certs
     problems = pki.check_tls_files(str(d / "ca.pem"), str(d / "olga.pem"), str(d / "olga.key"),
-                                   now=dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=pki.CERT_DAYS + 1))
+                                   now=dt.datetime.now(dt.UTC) + dt.timedelta(days=pki.CERT_DAYS + 1))
     assert len(problems) == 1 and "expired on" in problems[0] and "cert_file" in problems[0]
 
 
@@ -215,9 +215,10 @@ def test_certs_cli_writes_a_folder_the_sim_can_use(tmp_path):
     tls, access = pki.secure_bus_settings(d)
     assert access.enabled and access.clients == {"olga": "operator"} and tls.mtls
 
-    from amrd.cli.main import main as amrd_main
-    from amrd.cli import sim as sim_cli
     import argparse
+
+    from amrd.cli import sim as sim_cli
+    from amrd.cli.main import main as amrd_main
 
     parser = argparse.ArgumentParser()
     sim_cli.add_arguments(parser)
@@ -230,7 +231,7 @@ def test_certs_cli_writes_a_folder_the_sim_can_use(tmp_path):
 
 
 async def test_amrctl_and_robot_client_speak_tls_with_a_certificate(certs, capsys):
-    from amrd.cli.amrctl import run_command, build_parser
+    from amrd.cli.amrctl import build_parser, run_command
     from amrd.client import RobotClient
     from amrd.daemon import Daemon
 
@@ -285,3 +286,18 @@ async def test_the_simulated_robot_moves_for_an_operators_teleop_and_not_for_a_v
         assert abs(run.world.state.x - x0) + abs(run.world.state.y - y0) < 0.005  # the viewer moved nothing
         await drive("olga", 2.0)
         assert abs(run.world.state.x - x0) + abs(run.world.state.y - y0) > 0.1   # the operator drives
+
+
+async def test_a_viewer_discovers_the_daemons_publishers_but_cannot_pose_as_one(certs):
+    from amrd.bus import PUBLISHER_TOKEN
+
+    d, _ = certs
+    port = free_tcp_port()
+    with Bus(secure_config(d, port)) as robot:
+        robot.publish("pose", Pose(stamp=1.0, x=1.0, y=2.0, theta=0.0, frame_id="map"))
+        with client(d, port, "vic") as viewer, client(d, port, "olga") as op:
+            op.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=0, angular=0))  # declares its token
+            await settle()
+            seen = await viewer.discover(PUBLISHER_TOKEN, "**", timeout=1.0)
+            assert robot.zid in seen.get("pose", set())
+            assert "cmd/keyboard" not in seen  # the operator's token was not accepted by the daemon

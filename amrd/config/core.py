@@ -38,7 +38,7 @@ class BusLimitsConfig(Section):
     remote_rate_hz: dict[str, float] = Field(default_factory=dict, description="per remote session: most puts and queries per second on these topics (zenoh downsampling, drops the excess); the daemon's own services are not limited")
 
     @model_validator(mode="after")
-    def _sane(self) -> "BusLimitsConfig":
+    def _sane(self) -> BusLimitsConfig:
         for topic, n in self.topic_max_bytes.items():
             if not 64 <= n <= 1 << 30:
                 raise ValueError(f"topic_max_bytes.{topic}: must be 64..{1 << 30} bytes, got {n}")
@@ -65,7 +65,7 @@ class BusConfig(Section):
     limits: BusLimitsConfig = Field(default_factory=BusLimitsConfig, description="message sizes and per-client rates")
 
     @model_validator(mode="after")
-    def _endpoints_fit_the_mode(self) -> "BusConfig":
+    def _endpoints_fit_the_mode(self) -> BusConfig:
         if self.mode == "client" and not self.connect:
             raise ValueError("mode 'client' needs at least one bus.connect endpoint (the daemon's, e.g. tcp/127.0.0.1:7447)")
         if self.mode != "client" and not self.listen and not self.connect and not self.multicast_scouting:

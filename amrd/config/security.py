@@ -28,7 +28,7 @@ class TlsConfig(Section):
     verify_name_on_connect: bool = Field(True, description="a client checks that the daemon's certificate names the host it connects to")
 
     @model_validator(mode="after")
-    def _files_are_usable(self) -> "TlsConfig":
+    def _files_are_usable(self) -> TlsConfig:
         from amrd.security.pki import check_tls_files
 
         problems = check_tls_files(self.root_ca_file, self.cert_file, self.key_file)
@@ -43,7 +43,7 @@ class RoleConfig(Section):
     query: list[str] = Field(default_factory=list, description="queryables the role may ask (and get the reply of)")
 
     @model_validator(mode="after")
-    def _topics_are_key_expressions(self) -> "RoleConfig":
+    def _topics_are_key_expressions(self) -> RoleConfig:
         import zenoh
 
         for action in ("subscribe", "put", "query"):
@@ -59,7 +59,7 @@ class RoleConfig(Section):
 
 def _default_roles() -> dict[str, RoleConfig]:
     watch = ["**"]
-    read = ["status", "map"]
+    read = ["status", "map", "map/list"]
     drive_q = ["goal", "cmd/stop", "amcl/initial_pose", "amcl/global_localization"]
     drive_p = ["cmd/keyboard", "cmd/vel/teleop"]
     return {
@@ -76,7 +76,7 @@ class AccessConfig(Section):
     local_role: str | None = Field(None, description="role of sessions on the loopback interface (an SSH tunnel, amrctl on the robot); none: denied")
 
     @model_validator(mode="after")
-    def _roles_are_consistent(self) -> "AccessConfig":
+    def _roles_are_consistent(self) -> AccessConfig:
         import zenoh
 
         for cn, role in self.clients.items():
@@ -84,8 +84,8 @@ class AccessConfig(Section):
                 raise ValueError(f"clients.{cn}: role {role!r} is not defined; roles: {', '.join(sorted(self.roles))}")
         if self.local_role is not None and self.local_role not in self.roles:
             raise ValueError(f"local_role: role {self.local_role!r} is not defined; roles: {', '.join(sorted(self.roles))}")
-        for name, role in self.roles.items():
-            for topic in role.put:
+        for name, rights in self.roles.items():
+            for topic in rights.put:
                 for owned in DAEMON_OWNED_TOPICS:
                     if zenoh.KeyExpr(f"x/{topic}").intersects(zenoh.KeyExpr(f"x/{owned}")):
                         raise ValueError(f"roles.{name}.put: {topic!r} covers {owned!r}, which only the daemon publishes")

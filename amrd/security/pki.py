@@ -53,7 +53,7 @@ class CertInfo:
 
 
 def _now() -> _dt.datetime:
-    return _dt.datetime.now(_dt.timezone.utc)
+    return _dt.datetime.now(_dt.UTC)
 
 
 def _new_key() -> ec.EllipticCurvePrivateKey:
@@ -139,7 +139,7 @@ def init_ca(folder: str | os.PathLike[str], *, hosts: list[str] | None = None, f
 def _load_ca(folder: Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
     ca = load_certificate(folder / f"{CA_NAME}.pem")
     key = load_private_key(folder / f"{CA_NAME}.key")
-    if not isinstance(key, ec.EllipticCurvePrivateKey) or key.public_key().public_numbers() != ca.public_key().public_numbers():
+    if not isinstance(key, ec.EllipticCurvePrivateKey) or _spki(key.public_key()) != _spki(ca.public_key()):
         raise PkiError(f"{folder / (CA_NAME + '.key')} is not the key of {folder / (CA_NAME + '.pem')}")
     return ca, key
 
@@ -198,6 +198,10 @@ def describe(path: str | os.PathLike[str]) -> CertInfo:
                     cert.not_valid_after_utc, is_ca)
 
 
+def _spki(public_key: object) -> bytes:
+    return public_key.public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo)  # type: ignore[attr-defined]
+
+
 def _signed_by(cert: x509.Certificate, ca: x509.Certificate) -> bool:
     try:
         cert.verify_directly_issued_by(ca)
@@ -214,20 +218,21 @@ def check_tls_files(ca_file: str, cert_file: str, key_file: str, *, now: _dt.dat
     """
     now = now or _now()
     problems: list[str] = []
-    ca = cert = key = None
-    for label, path, loader in (("root_ca_file", ca_file, load_certificate), ("cert_file", cert_file, load_certificate),
-                                ("key_file", key_file, load_private_key)):
-        try:
-            obj = loader(path)
-        except PkiError as exc:
-            problems.append(f"{label}: {exc}")
-            continue
-        if label == "root_ca_file":
-            ca = obj
-        elif label == "cert_file":
-            cert = obj
-        else:
-            key = obj
+    ca: x509.Certificate | None = None
+    cert: x509.Certificate | None = None
+    key: object = None
+    try:
+        ca = load_certificate(ca_file)
+    except PkiError as exc:
+        problems.append(f"root_ca_file: {exc}")
+    try:
+        cert = load_certificate(cert_file)
+    except PkiError as exc:
+        problems.append(f"cert_file: {exc}")
+    try:
+        key = load_private_key(key_file)
+    except PkiError as exc:
+        problems.append(f"key_file: {exc}")
     for label, c in (("root_ca_file", ca), ("cert_file", cert)):
         if c is None:
             continue
@@ -237,8 +242,7 @@ def check_tls_files(ca_file: str, cert_file: str, key_file: str, *, now: _dt.dat
             problems.append(f"{label}: {c.subject.rfc4514_string()} is not valid before {c.not_valid_before_utc:%Y-%m-%d %H:%M} UTC")
     if cert is not None and key is not None:
         pub = getattr(key, "public_key", None)
-        if pub is None or pub().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo) \
-                != cert.public_key().public_bytes(serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo):
+        if pub is None or _spki(pub()) != _spki(cert.public_key()):
             problems.append(f"key_file: {key_file} is not the private key of {cert_file}")
     if cert is not None and ca is not None and not _signed_by(cert, ca):
         problems.append(f"cert_file: {cert_file} is not signed by the CA in {ca_file}")

@@ -51,6 +51,15 @@ def _rules_for(role_name: str, role: RoleConfig, prefix: str) -> list[dict[str, 
     add("query", ["query"], "ingress", role.query)
     add("reply", ["reply"], "egress", role.query)
     add("query-routes", ["declare_queryable"], "egress", role.query)
+    if role.subscribe:
+        # discovery (amrctl topics): the daemon's liveliness tokens under <prefix>/@pub and @srv
+        # (verbatim chunks: a '**' never covers them); a client's own tokens stay refused, so no
+        # one can pose as a publisher of the daemon's topics.
+        tokens = [f"{prefix}/@pub/**", f"{prefix}/@srv/**"]
+        rules.append({"id": f"{role_name}/discover", "messages": ["liveliness_query", "declare_liveliness_subscriber"],
+                      "flows": ["ingress"], "permission": "allow", "key_exprs": tokens})
+        rules.append({"id": f"{role_name}/discover-replies", "messages": ["reply", "liveliness_token"],
+                      "flows": ["egress"], "permission": "allow", "key_exprs": tokens})
     return rules
 
 

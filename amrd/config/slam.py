@@ -12,7 +12,7 @@ from .base import Field, Section
 class SlamConfig(Section):
     mode: Literal["odometry", "mapping"] = Field("odometry", description="odometry: publish base_link in 'odom' (virtual odometry); mapping: build and publish the map in 'map'")
     resolution_m: float = Field(0.05, gt=0, description="finest map cell size (m)")
-    size_cells: int = Field(2048, ge=64, le=8192, description="map side length at the finest level (cells)")
+    size_cells: int = Field(2048, ge=64, le=8192, description="side of the map window the matcher works in, at the finest level (cells); the map itself grows without limit (map_recentre_margin_m)")
     levels: int = Field(3, ge=1, le=6, description="multi-resolution levels (1x, 2x, 4x, ...)")
     iterations_per_level: list[int] = Field(default_factory=lambda: [5, 5, 10], description="Gauss-Newton iterations, finest level first")
     convergence_tol_cells: float = Field(0.003, ge=0.0, le=1.0, description="the finest Gauss-Newton level stops when its step moves every endpoint by less than this fraction of a cell")
@@ -20,6 +20,7 @@ class SlamConfig(Section):
     subcell_switch_cells: float = Field(0.1, ge=0.0, le=1.0, description="the finest level switches to matching where the hits fell (per-cell mean hit position) instead of cell centres once a Gauss-Newton step is below this many cells; 0 turns the sub-cell surface off (hector's cell-centre optimum)")
     update_factor_free: float = Field(0.4, gt=0, lt=0.5, description="hector update factor for free cells (probability)")
     update_factor_occupied: float = Field(0.9, gt=0.5, lt=1, description="hector update factor for occupied cells (probability)")
+    map_recentre_margin_m: float = Field(10.0, gt=0.0, description="the map has no size limit: its grids are a window of size_cells round the robot, moved (centred on it) when the robot comes this close to an edge; what the window leaves is kept for the saved and published map")
     map_update_distance_m: float = Field(0.1, ge=0, description="update the map after this much travel (m)")
     map_update_angle_rad: float = Field(0.06, ge=0, description="update the map after this much rotation (rad)")
     laser_min_range_m: float = Field(0.2, ge=0, description="ignore returns nearer than this (m)")
@@ -68,6 +69,9 @@ class SlamConfig(Section):
             raise ValueError(f"iterations_per_level must be >= 0, got {self.iterations_per_level}")
         if not self.laser_min_range_m < self.laser_max_range_m:
             raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be < laser_max_range_m ({self.laser_max_range_m})")
+        if not self.map_recentre_margin_m < 0.5 * self.size_cells * self.resolution_m:
+            raise ValueError(f"map_recentre_margin_m ({self.map_recentre_margin_m}) must be less than half the map window "
+                             f"(size_cells x resolution_m / 2 = {0.5 * self.size_cells * self.resolution_m:g} m)")
         if self.size_cells % (1 << (self.levels - 1)):
             raise ValueError(f"size_cells {self.size_cells} must be divisible by 2**(levels-1) = {1 << (self.levels - 1)}")
         return self

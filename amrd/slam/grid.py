@@ -134,6 +134,7 @@ class MultiResolutionMap:
         self._marks = tuple(g.marks for g in self.levels)
         self.hit_means = tuple(g.hit_mean for g in self.levels)
         self.surface_levels = SURFACE_LEVELS
+        self.pieces: list[MapPiece] = []  # what the window left behind (``recentre``)
 
     @property
     def finest(self) -> LogOddsGrid:
@@ -157,6 +158,118 @@ class MultiResolutionMap:
             g.reset()
         self._scan_mark = 0
         self.updates = 0
+        self.pieces: list[MapPiece] = []
+
+    @property
+    def center(self) -> tuple[float, float]:
+        half = 0.5 * self.finest.size * self.finest.resolution
+        return (self.origin[0] + half, self.origin[1] + half)
+
+    def recentre(self, center: tuple[float, float]) -> None:
+        """Move the window of the grids so it is centred near ``center``: what lies in both the
+        old and the new window is kept in place (every level, every array, the same objects),
+        the rest of the finest level's log-odds is kept as a ``MapPiece`` in ``pieces`` (for the
+        whole map, ``to_occupancy_grid``) and the window's new part starts unknown. The shift is
+        a whole number of the coarsest level's cells, so no level is resampled: the matcher
+        sees the same local map. Memory: the window plus the pieces, each cropped to the cells
+        it knows (proportional to the area seen)."""
+        top = self.levels[-1].resolution
+        sx = int(round((center[0] - self.center[0]) / top))
+        sy = int(round((center[1] - self.center[1]) / top))
+        if sx == 0 and sy == 0:
+            return
+        f = self.finest
+        k = 1 << (len(self.levels) - 1)
+        piece = MapPiece.outside(f, sx * k, sy * k)
+        if piece is not None:
+            self.pieces.append(piece)
+        for i, g in enumerate(self.levels):
+            c = (sx * k) >> i  # the shift in this level's cells
+            r = (sy * k) >> i
+            for arr in (g.logodds, g.value, g.marks, g.hit_mean):
+                _shift(arr, r, c)
+        self.origin = (self.origin[0] + sx * top, self.origin[1] + sy * top)
+        for g in self.levels:
+            g.origin = self.origin
 
     def to_occupancy_grid(self, crop: bool = True) -> OccupancyGrid:
-        return self.finest.to_occupancy_grid(crop=crop)
+        """The whole map: the window and every piece it left behind, one grid (log-odds summed
+        where they overlap, then as ``LogOddsGrid.to_occupancy_grid``)."""
+        if not self.pieces:
+            return self.finest.to_occupancy_grid(crop=crop)
+        f = self.finest
+        here = MapPiece.outside(f, f.size, f.size)  # the whole window, cropped
+        pieces = self.pieces + ([here] if here is not None else [])
+        res = f.resolution
+        x0 = min(pc.origin[0] for pc in pieces)
+        y0 = min(pc.origin[1] for pc in pieces)
+        cols = max(int(round((pc.origin[0] - x0) / res)) + pc.logodds.shape[1] for pc in pieces)
+        rows = max(int(round((pc.origin[1] - y0) / res)) + pc.logodds.shape[0] for pc in pieces)
+        data = np.full((rows, cols), -1, dtype=np.int8)
+        band = 1024  # rows summed at a time: memory for the sum stays one band, not the building
+        for r0 in range(0, rows, band):
+            r1 = min(r0 + band, rows)
+            acc = np.zeros((r1 - r0, cols), dtype=np.float32)
+            known = np.zeros((r1 - r0, cols), dtype=bool)
+            for pc in pieces:
+                pr = int(round((pc.origin[1] - y0) / res))
+                pcol = int(round((pc.origin[0] - x0) / res))
+                a, b = max(r0, pr), min(r1, pr + pc.logodds.shape[0])
+                if a >= b:
+                    continue
+                sl = (slice(a - r0, b - r0), slice(pcol, pcol + pc.logodds.shape[1]))
+                acc[sl] += pc.logodds[a - pr:b - pr]
+                known[sl] |= pc.known[a - pr:b - pr]
+            out = data[r0:r1]
+            out[known & (acc > 0.0)] = 100
+            out[known & (acc <= 0.0)] = 0
+        return OccupancyGrid(data, res, (x0, y0, 0.0))
+
+
+class MapPiece:
+    """A part of the finest level the window has left: log-odds and the known mask, cropped
+    to the known cells, lower-left corner at ``origin``."""
+
+    __slots__ = ("origin", "logodds", "known")
+
+    def __init__(self, origin: tuple[float, float], logodds: np.ndarray, known: np.ndarray) -> None:
+        self.origin = origin
+        self.logodds = logodds
+        self.known = known
+
+    @property
+    def nbytes(self) -> int:
+        return self.logodds.nbytes + self.known.nbytes
+
+    @classmethod
+    def outside(cls, g: LogOddsGrid, shift_cols: int, shift_rows: int) -> "MapPiece | None":
+        """What of ``g`` falls outside its window moved by (shift_cols, shift_rows) cells
+        (a shift of the full size or more: all of it), cropped to known cells; None if none."""
+        known = g.known_mask()
+        n = g.size
+        keep = np.zeros_like(known)  # the cells the moved window still covers
+        c0, c1 = max(shift_cols, 0), min(n + shift_cols, n)
+        r0, r1 = max(shift_rows, 0), min(n + shift_rows, n)
+        if c0 < c1 and r0 < r1:
+            keep[r0:r1, c0:c1] = True
+        left = known & ~keep
+        if not left.any():
+            return None
+        rows = np.flatnonzero(left.any(axis=1))
+        cols = np.flatnonzero(left.any(axis=0))
+        ra, rb, ca, cb = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        lo = np.where(left[ra:rb, ca:cb], g.logodds[ra:rb, ca:cb], 0.0).astype(np.float32)
+        return cls((g.origin[0] + ca * g.resolution, g.origin[1] + ra * g.resolution), lo,
+                   np.ascontiguousarray(left[ra:rb, ca:cb]))
+
+
+def _shift(arr: np.ndarray, rows: int, cols: int) -> None:
+    """In place: arr[r, c] <- arr[r + rows, c + cols] (the window moves by +rows, +cols), zeros
+    where the old array has nothing."""
+    h, w = arr.shape[0], arr.shape[1]
+    if abs(rows) >= h or abs(cols) >= w:
+        arr[...] = 0
+        return
+    src = arr[max(rows, 0):h + min(rows, 0), max(cols, 0):w + min(cols, 0)].copy()
+    arr[...] = 0
+    arr[max(-rows, 0):h + min(-rows, 0), max(-cols, 0):w + min(-cols, 0)] = src

@@ -149,6 +149,7 @@ class ScanMatcher:
         self.recoveries = 0
         self.remaps = 0  # lost for lost_remap_s: mapping resumed from the best estimate
         self.map_updates = 0
+        self.recentres = 0  # the map window moved (_keep_inside)
         self._consecutive_lost = 0
         self._time_since_good = 0.0
         self._step = (0.0, 0.0, 0.0)  # last matched increment (base frame): the per-scan model
@@ -161,7 +162,8 @@ class ScanMatcher:
         """Run every kernel of the per-scan path once on a throw-away map so compilation (or the
         cache load) happens now, not on the first real scan. (``kernels.interpolate`` is for
         tests and tools: the matcher does not call it.)"""
-        tmp = ScanMatcher(self.params.replaced(size_cells=64 << (self.params.levels - 1)), laser_pose=self.laser_pose)
+        tmp = ScanMatcher(self.params.replaced(size_cells=64 << (self.params.levels - 1), map_recentre_margin_m=1.0),
+                          laser_pose=self.laser_pose)
         a = np.linspace(-math.pi, math.pi, 90, endpoint=False).astype(np.float32)
         r = (1.0 + 0.2 * np.cos(3 * a)).astype(np.float32)
         tmp.process(0.0, r, a)
@@ -289,6 +291,7 @@ class ScanMatcher:
 
         updated = False
         if status != LOST and n > 0 and self._needs_update(pose):
+            self._keep_inside(pose)
             self.map.update(np.asarray(pose), (lx, ly), pts, n)
             self.last_update_pose = pose
             self.map_updates += 1
@@ -529,6 +532,16 @@ class ScanMatcher:
                                    lin, ang, step, p.recovery_distance_penalty, self._corr_out)
         start = (float(self._corr_out[0]), float(self._corr_out[1]), float(self._corr_out[2]))
         return self._refine(start, pts, n, k)
+
+    def _keep_inside(self, pose) -> None:
+        """The map has no size limit: its grids are a window of ``size_cells`` round the robot,
+        moved (``MultiResolutionMap.recentre``) once the robot comes within
+        ``map_recentre_margin_m`` of an edge; what it leaves is kept for the whole map."""
+        cx, cy = self.map.center
+        half = 0.5 * self.map.finest.size * self.map.finest.resolution
+        if max(abs(pose[0] - cx), abs(pose[1] - cy)) > half - self.params.map_recentre_margin_m:
+            self.map.recentre((pose[0], pose[1]))
+            self.recentres += 1
 
     def _standing(self) -> bool:
         """The constant-velocity model says the robot is at rest."""

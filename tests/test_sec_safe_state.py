@@ -161,3 +161,23 @@ async def test_a_critical_failure_stops_wheels_that_are_still_commanded(endpoint
     finally:
         await daemon.stop()
         world.close()
+
+
+async def test_a_critical_failure_latches_the_arbiters_stop_and_keeps_it_latched(endpoint):
+    cfg = config_from_dict({"services": ["arbiter", "crashy"], "bus": {"listen": [endpoint]},
+                            "supervisor": supervisor(critical={"crashy": True})})
+    d = Daemon(cfg, extras={"crashy": {"crash_after_s": 0.3}})
+    try:
+        await asyncio.wait_for(d.start(), 20)
+        arbiter = d.service("arbiter")
+        assert arbiter.stop_latched is False
+        await wait_until(lambda: d.motor_stop, 10, "the safe state")
+        assert d.motor_stop == "arbiter stop engaged" and arbiter.stop_latched
+        assert "critical service crashy failed" in arbiter.stop_reason
+        assert d.health()["arbiter"]["state"] in ("running", "degraded")  # it holds the stop; nothing is torn down
+        with Bus.client(endpoint) as client:  # an operator releases it: the daemon engages it again
+            reply = await client.query("cmd/stop", {"op": "release"}, timeout=3.0)
+            assert reply["ok"] and reply["stop_latched"] is False
+            await wait_until(lambda: arbiter.stop_latched, 3, "the stop engaged again")
+    finally:
+        await asyncio.wait_for(d.stop(), 10)

@@ -1,15 +1,19 @@
 """The motor path in the simulated world, with the robot's own services and the real emulated
-LiDAR: a teleoperator's keyboard from a remote client goes arbiter -> collision monitor ->
-i2c_writer -> MCU, and the robot does not drive into the obstacle in front of it."""
+LiDAR: a teleoperator's commands from a remote client go arbiter -> collision monitor ->
+i2c_writer -> MCU; the robot does not drive into the obstacle in front of it, and stops short of
+one that appears ahead while it drives at its top speed."""
 
 import asyncio
 import math
+
+import numpy as np
+import pytest
 
 from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.daemon import Daemon
-from amrd.messages.types import CollisionState, KeyboardCommand
+from amrd.messages.types import CollisionState, KeyboardCommand, VelocityCommand
 from amrd.sim.world import SimWorld
 
 # the seed room's central obstacle spans y >= 0.9 at x in [1.5, 2.7]: facing it from below
@@ -60,6 +64,59 @@ async def test_teleop_cannot_drive_into_an_obstacle(endpoint):
                 seen.append(await states.get(timeout=1))
             assert any(s.state == "stopped" and s.zone in ("stop", "approach") for s in seen + [states.latest()])
             assert daemon.service("collision_monitor").health.counters["stops"] >= 1
+        finally:
+            client.close()
+    finally:
+        await daemon.stop()
+        world.close()
+
+
+async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_least_0_15_m_short(endpoint):
+    """Issue 12's stopping distance: teleop at the speed limit straight down the seed room
+    (y = 0 is free from x = -0.5 to 4.5 m), a box appears 1.0 m ahead of the robot's front: the
+    robot stops at least 0.15 m short of it, without touching it."""
+    appear_after_s = 2.5
+    v_max = 0.5
+    front = 0.38
+    # where the front will be after appear_after_s at v_max (minus the motor lag's run-up) + 1.0 m
+    box_near_x = 0.0 + front + v_max * (appear_after_s - 0.25) + 1.0
+    config = config_from_dict({
+        "services": ["sim_world", "lidar", "arbiter", "collision_monitor", "uart_reader", "i2c_writer"],
+        "bus": {"listen": [endpoint], "multicast_scouting": False},
+        "mcu": {"control_mode": "computer", "i2c": {"backend": "sim"}},
+        "controller": {"max_linear_speed_mps": v_max},
+        "sim": {"start": {"x_m": 0.0, "y_m": 0.0, "theta_rad": 0.0}, "lidar": {"scan_rate_hz": 15.0},
+                "obstacles": [{"type": "box", "x": box_near_x + 0.15, "y": 0.0, "length": 0.3, "width": 0.6, "theta": 0.0,
+                               "appear_s": appear_after_s}]},
+    })
+    assert config.robot.footprint.front_m == front
+    clock = Clock()
+    world = SimWorld(config, clock)
+    daemon = Daemon(config, clock=clock, extras=world.prepare(config))
+    try:
+        await daemon.start()
+        client = Bus.client(endpoint)
+        try:
+            states = client.subscribe("collision_monitor/state", CollisionState, maxsize=256)
+            async with asyncio.timeout(20):
+                while (await states.get(timeout=10)).zone == "blind":
+                    pass
+            world.start_scenario()
+            t0 = clock.now()
+            track = []  # (time since the scenario started, x, v) of the true robot
+            while clock.now() - t0 < appear_after_s + 4.0:
+                client.publish("cmd/vel/teleop", VelocityCommand(stamp=0.0, v_mps=1.0, omega_radps=0.0, source="teleop"))
+                track.append((clock.now() - t0, world.state.x, world.state.v))
+                await asyncio.sleep(0.05)
+            t, x, v = (np.array(c) for c in zip(*track))
+            gap_at_appearance = box_near_x - (float(np.interp(appear_after_s, t, x)) + front)
+            top_speed = float(np.interp(appear_after_s, t, v))
+            gap = box_near_x - (world.state.x + front)
+            print(f"at appearance: {gap_at_appearance:.2f} m ahead at {top_speed:.2f} m/s; stopped {gap:.2f} m short")
+            assert top_speed == pytest.approx(v_max, abs=0.05)  # the arbiter held 1.0 m/s to the limit
+            assert 0.9 <= gap_at_appearance <= 1.1
+            assert abs(world.state.v) < 0.02 and gap >= 0.15
+            assert world.physics.collision_events == 0
         finally:
             client.close()
     finally:

@@ -17,7 +17,7 @@ class CollisionMonitorConfig(Section):
     max_scan_age_s: float = Field(0.3, gt=0, le=2, description="a scan whose end is older than this makes the monitor blind: stop (s)")
     check_rate_hz: float = Field(20.0, gt=0, le=200, description="the blind check and the re-judging of the held command run at least this often (Hz)")
     min_points: int = Field(2, ge=1, le=50, description="scan points inside a zone needed for it to act (fewer: noise)")
-    stop_ahead_m: float = Field(0.22, ge=0, le=2, description="stop zone: beyond the footprint's front (rear when reversing) (m)")
+    stop_ahead_m: float = Field(0.28, ge=0, le=2, description="stop zone: beyond the footprint's front (rear when reversing) (m); the robot stops this far short of an obstacle, less what it travels while stopping")
     stop_side_m: float = Field(0.03, ge=0, le=1, description="stop zone: beyond the footprint's sides (m)")
     slowdown_ahead_m: float = Field(0.5, ge=0, le=5, description="slow-down zone: beyond the footprint's front (rear when reversing) (m)")
     slowdown_side_m: float = Field(0.08, ge=0, le=2, description="slow-down zone: beyond the footprint's sides (m)")

@@ -120,7 +120,7 @@ class ZoneSettings:
     """The collision monitor's zones (``collision_monitor`` config section, same names)."""
 
     min_points: int = 2
-    stop_ahead_m: float = 0.22
+    stop_ahead_m: float = 0.28
     stop_side_m: float = 0.03
     slowdown_ahead_m: float = 0.5
     slowdown_side_m: float = 0.08

@@ -28,7 +28,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import shtab
 
 from amrd.bus import DEFAULT_ENDPOINT, BusError, BusTimeout, NotConnected
 from amrd.client import GoalFailed, GoalRefused, RequestFailed, RobotClient
@@ -426,11 +425,24 @@ COMMANDS = {"status": cmd_status, "goal": cmd_goal, "cancel": cmd_cancel, "pose"
             "call": cmd_call}
 
 
+class PrintCompletion(argparse.Action):
+    """``--print-completion SHELL``: shtab's script for this parser (imported only then: amrctl
+    starts for every command, completion is asked for once)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        import shtab
+
+        print(shtab.complete(parser, shell=values))
+        parser.exit(0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="amrctl", description="talk to a running amrd over zenoh",
                                 epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
-    shtab.add_argument_to(p, ["--print-completion"], help="print a shell completion script and exit, "
-                          "e.g. amrctl --print-completion bash > /etc/bash_completion.d/amrctl")
+    p.add_argument("--print-completion", choices=["bash", "zsh", "tcsh"], action=PrintCompletion, metavar="SHELL",
+                   help="print a shell completion script (bash, zsh, tcsh) and exit, "
+                        "e.g. amrctl --print-completion bash > /etc/bash_completion.d/amrctl")
     p.add_argument("--connect", "-e", default=os.environ.get("AMRD_CONNECT", DEFAULT_ENDPOINT), metavar="ENDPOINT",
                    help=f"daemon endpoint (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
     p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")

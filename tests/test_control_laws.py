@@ -15,6 +15,7 @@ STRAIGHT = np.column_stack([np.linspace(0.0, 4.0, 17), np.zeros(17)])
 
 
 def rpp(**kw):
+    kw.setdefault("desired_linear_speed_mps", 0.45)  # under max_v: the regulations show
     law = RegulatedPurePursuit(RppParams(**kw), max_v=0.5, max_w=1.5)
     law.reset(STRAIGHT)
     return law

@@ -46,7 +46,7 @@ class RppConfig(Section):
     """Nav2's regulated pure pursuit (``controller.law: rpp``), its parameters by the same names."""
 
     lookahead_m: float | None = Field(None, gt=0, le=3.0, description="look-ahead distance L (m); None: tracker.threshold_m, the final test's T")
-    desired_linear_speed_mps: float = Field(0.45, gt=0, le=3.0, description="cruising speed before regulation (m/s); the controller's max_linear_speed_mps still bounds it")
+    desired_linear_speed_mps: float = Field(0.5, gt=0, le=3.0, description="cruising speed before regulation (m/s, Nav2 desired_linear_vel); the controller's max_linear_speed_mps still bounds it")
     min_radius_m: float = Field(0.9, gt=0, description="curvature regulation: a turn radius below this scales the speed by radius / min_radius_m (Nav2 regulated_linear_scaling_min_radius)")
     min_speed_mps: float = Field(0.15, ge=0, description="the regulations never go below this (Nav2 regulated_linear_scaling_min_speed; the duty-cycle dead band starts at 0.138 m/s)")
     cost_scaling_dist_m: float = Field(0.6, gt=0, description="obstacle regulation: an obstacle of costmap/obstacles closer than this scales the speed by gain * d / cost_scaling_dist_m (m)")

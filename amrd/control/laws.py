@@ -90,7 +90,7 @@ class RppParams:
     """``controller.rpp`` (same names); ``lookahead_m`` resolved (the config's None is T)."""
 
     lookahead_m: float = 0.25
-    desired_linear_speed_mps: float = 0.45
+    desired_linear_speed_mps: float = 0.5
     min_radius_m: float = 0.9
     min_speed_mps: float = 0.15
     cost_scaling_dist_m: float = 0.6

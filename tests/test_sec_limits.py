@@ -35,7 +35,10 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
             client.publish_bytes("map", b"m" * 50_000)                   # within the map's limit
             client.publish_bytes("map", b"M" * 300_000)                  # over the transport cap: zenoh drops it
             client.publish_bytes("scan", b"s" * 5_000)                   # over the default
-            await asyncio.sleep(0.5)
+            async with asyncio.timeout(10):  # the machine may be loaded: wait for what must arrive
+                while not (keyboard.received and raw_map.received and robot.topic_stats().get("scan", {}).get("decode_errors")):
+                    await asyncio.sleep(0.05)
+            await asyncio.sleep(0.3)
             reply = await client.query("goal", {"x": "y" * 100_000}, timeout=3.0)
             small = await client.query("goal", {"op": "status"}, timeout=3.0)
         assert keyboard.received == 1 and keyboard.errors == 1 and "exceeds the 256-byte limit" in keyboard.last_error

@@ -33,7 +33,7 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
             client.publish_bytes("cmd/keyboard", b"\x00" * 10_000)        # over 256: counted, not decoded
             client.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
             client.publish_bytes("map", b"m" * 50_000)                   # within the map's limit
-            client.publish_bytes("map", b"M" * 300_000)                  # over the transport cap: zenoh drops it
+            client.publish_bytes("map", b"M" * 300_000)                  # over the map's limit and the transport cap
             client.publish_bytes("scan", b"s" * 5_000)                   # over the default
             async with asyncio.timeout(10):  # the machine may be loaded: wait for what must arrive
                 while not (keyboard.received and raw_map.received and robot.topic_stats().get("scan", {}).get("decode_errors")):
@@ -42,7 +42,9 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
             reply = await client.query("goal", {"x": "y" * 100_000}, timeout=3.0)
             small = await client.query("goal", {"op": "status"}, timeout=3.0)
         assert keyboard.received == 1 and keyboard.errors == 1 and "exceeds the 256-byte limit" in keyboard.last_error
-        assert raw_map.received == 1 and raw_map.errors == 0 and len(raw_map.latest()) == 50_000
+        # the 300 kB map is never delivered: zenoh's transport cap drops it, or (it does not always
+        # before the transport's first fragments are in) the topic limit counts it
+        assert raw_map.received == 1 and raw_map.errors <= 1 and len(raw_map.latest()) == 50_000
         stats = robot.topic_stats()
         assert stats["scan"]["decode_errors"] == 1 and stats["scan"]["received"] == 0
         assert everything.received == 2  # the keyboard command and the 50 kB map; the rest refused

@@ -97,6 +97,7 @@ class PathTracker:
 
     def _update_seed(self, x: float, y: float) -> TrackerOutput:
         p = self.points
+        assert p is not None  # update() returned before calling this without a path
         last = len(p) - 1
         while self.index < last and math.hypot(p[self.index, 0] - x, p[self.index, 1] - y) < self.threshold_m:
             self.index += 1
@@ -107,6 +108,7 @@ class PathTracker:
 
     def _update_lookahead(self, x: float, y: float) -> TrackerOutput:
         p = self.points
+        assert p is not None  # update() returned before calling this without a path
         last = len(p) - 1
         total = float(self._cum[last])
         if last == 0:

@@ -68,7 +68,7 @@ async def replay(bus: Any, path: str | Path, *, rate: float = 1.0, start_s: floa
     position = {"wall0": time.monotonic(), "log0": start_ns}
 
     def now_log_ns() -> int:
-        return position["log0"] + int((time.monotonic() - position["wall0"]) * rate * 1e9)
+        return int(position["log0"] + (time.monotonic() - position["wall0"]) * rate * 1e9)
 
     async def clock_pump() -> None:
         while True:

@@ -111,15 +111,15 @@ class MapServerService(Service):
 
     async def _on_load_query(self, request: dict[str, Any]) -> dict[str, Any]:
         folders = self.map_dirs()
-        folder = " or ".join(folders)
+        where = " or ".join(folders)
         if "file" in request:
-            return {"ok": False, "error": f"map/load takes {{'name': NAME}}, a map in the map folders ({folder}); file paths are refused"}
+            return {"ok": False, "error": f"map/load takes {{'name': NAME}}, a map in the map folders ({where}); file paths are refused"}
         unknown = sorted(set(request) - {"name"})
-        name = request.get("name")
-        if unknown or not isinstance(name, str) or not MAP_NAME.match(name.removesuffix(".yaml")):
+        requested = request.get("name")
+        if unknown or not isinstance(requested, str) or not MAP_NAME.match(requested.removesuffix(".yaml")):
             return {"ok": False, "error": f"map/load needs {{'name': NAME}} with NAME letters, digits, '_', '-', '.' "
-                                          f"(a map in {folder}), got name={name!r}" + (f", unknown keys {unknown}" if unknown else "")}
-        name = name.removesuffix(".yaml")
+                                          f"(a map in {where}), got name={requested!r}" + (f", unknown keys {unknown}" if unknown else "")}
+        name = requested.removesuffix(".yaml")
         folder = next((d for d in folders if os.path.lexists(os.path.join(d, f"{name}.yaml"))), None)
         if folder is None:
             known = ", ".join(sorted(await asyncio.to_thread(self.named_maps))) or "none"

@@ -441,6 +441,7 @@ class RobotPhysics:
         """Contacts with the obstacles at time t for a step from pose ``old`` to ``new`` (see the
         module docstring, 6); True when the step must be refused."""
         obs = self.obstacles
+        assert obs is not None  # called only with a scenario's obstacles
         shapes = obs.shapes_at(t)
         idx = obs.present_indices(t)
         p = self.params

@@ -10,7 +10,10 @@
    arrived -- the first wheel command that can have used the scan. Target: with the recorder,
    latency and CPU within 5 % of the run without it.
 
-``python -m bench record [--runs N] [--drive-s S]``
+3. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
+   to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
+
+``python -m bench record [--runs N] [--drive-s S] [--no-daemon]``
 """
 
 from __future__ import annotations
@@ -114,6 +117,88 @@ async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
             "recorded": rec_health.get("messages"), "file_bytes": rec_health.get("file_bytes")}
 
 
+def _proc_cpu_s(pid: int) -> float:
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+async def _view_cpu(seconds: float) -> dict:
+    """``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
+    (plus poses, transforms) to a websockets client subscribed to every channel."""
+    import json
+    import subprocess
+
+    import websockets
+
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+    from amrd.messages import types as t
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    port = _free_port()
+    bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
+    rng = np.random.default_rng(2)
+    n = 1600
+    angle = np.sort(rng.uniform(-math.pi, math.pi, n)).astype(np.float32)
+    proc = subprocess.Popen([sys.executable, "-m", "amrd", "view", "--connect", endpoint, "--port", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    received = {"n": 0, "bytes": 0}
+    try:
+        while "serving" not in (proc.stderr.readline() or "serving"):
+            pass
+        stop = asyncio.Event()
+
+        async def publish() -> None:
+            k = 0
+            while not stop.is_set():
+                s = time.time()
+                bus.publish("scan", t.LaserScan(stamp=s, angle=angle, range=rng.uniform(0.3, 8, n).astype(np.float32),
+                                                quality=np.full(n, 188, np.uint8), time_offset=np.zeros(n, np.float32)))
+                bus.publish("pose", t.Pose(stamp=s, frame_id="map", x=1.0, y=1.0, theta=0.1))
+                bus.publish("odom", t.Pose(stamp=s, frame_id="odom", x=1.0, y=1.0, theta=0.1))
+                if k % 3 == 0:
+                    bus.publish("amcl/particles", t.ParticleCloud(stamp=s, poses=rng.random((5000, 3)).astype(np.float32),
+                                                                  weights=np.full(5000, 2e-4, np.float32)))
+                    bus.publish("amcl/pose", t.Pose(stamp=s, frame_id="map", x=1.0, y=1.0, theta=0.1, covariance=np.eye(3) * 0.01))
+                k += 1
+                await asyncio.sleep(1 / 15)
+
+        async def view() -> None:
+            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+                sid = 0
+                while not stop.is_set():
+                    try:
+                        frame = await asyncio.wait_for(ws.recv(), 0.5)
+                    except asyncio.TimeoutError:
+                        continue
+                    if isinstance(frame, str):
+                        msg = json.loads(frame)
+                        if msg.get("op") == "advertise":
+                            subs = []
+                            for ch in msg["channels"]:
+                                sid += 1
+                                subs.append({"id": sid, "channelId": ch["id"]})
+                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    else:
+                        received["n"] += 1
+                        received["bytes"] += len(frame)
+
+        tasks = [asyncio.ensure_future(publish()), asyncio.ensure_future(view())]
+        await asyncio.sleep(3.0)  # warm: channels advertised, subscribed, streaming
+        n0, c0, w0 = received["n"], _proc_cpu_s(proc.pid), time.monotonic()
+        await asyncio.sleep(seconds)
+        cpu, wall, n_msgs = _proc_cpu_s(proc.pid) - c0, time.monotonic() - w0, received["n"] - n0
+        stop.set()
+        await asyncio.gather(*tasks, return_exceptions=True)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        bus.close()
+    return {"cpu_share": cpu / wall, "msgs_per_s": n_msgs / wall, "mb_per_s": received["bytes"] / wall / 1e6}
+
+
 def _free_port() -> int:
     import socket
 
@@ -129,6 +214,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-daemon", action="store_true", help="only the writer figures")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])
     bench_writer()
+    print("== view: amrd view streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz to one Foxglove client")
+    v = asyncio.run(_view_cpu(15.0))
+    print(f"  bridge process CPU {v['cpu_share']:.3f} of one core (target < 0.10); {v['msgs_per_s']:.1f} messages/s, "
+          f"{v['mb_per_s']:.2f} MB/s to the client")
     if args.no_daemon:
         return 0
     from amrd.log import configure_logging

@@ -5,6 +5,7 @@ runs only the scan matcher on a ``RecordedClock``: the same virtual-odometry tra
 from __future__ import annotations
 
 import asyncio
+import math
 import contextlib
 import signal
 import time
@@ -141,15 +142,13 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     for topic, times in by_topic_times.items():
         logs = [lt for lt, _ in times]
         assert logs == sorted(logs), topic
-    for topic in ("odom", "amcl/pose"):
-        pubs = [pt for _, pt in by_topic_times[topic]]
-        bad = [(i, a, b) for i, (a, b) in enumerate(zip(pubs, pubs[1:])) if not b > a]
-        assert not bad, (topic, len(pubs), bad[:5])
-    # the driver's revolution-start stamps jitter by a few ms (a scan can be stamped before the
-    # previous one's start): the recorder keeps them as they were
-    pubs = [pt for _, pt in by_topic_times["scan"]]
-    steps = np.diff(np.array(pubs, dtype=np.int64)) / 1e9
-    assert steps.min() > -0.1 and pubs[-1] > pubs[0], (steps.min(), np.sort(steps)[:5], len(steps))
+    # the publishers' own stamps (publish_time) as they were: they advance along each sensor-rate
+    # topic; a stamp may come a little before the previous one (the LiDAR driver's revolution
+    # start jitters with the load, AMCL's pose carries its scan's stamp), never by more than a scan
+    for topic in ("scan", "odom", "amcl/pose", "pose"):
+        pubs = np.array([pt for _, pt in by_topic_times[topic]], dtype=np.int64)
+        steps = np.diff(pubs) / 1e9
+        assert pubs[-1] > pubs[0] and steps.min() > -0.1, (topic, steps.min(), int((steps <= 0).sum()), len(steps))
 
     # the ROS 2 views, decoded by both libraries from the file's own schemas
     by_mcap, by_rosbags = mcap_decoded(out), rosbags_decoded(out)
@@ -159,17 +158,20 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     assert len(by_rosbags["/scan"]) == len(recorded["scan"]) and len(by_rosbags["/odom"]) == len(recorded["odom"])
     assert len(by_rosbags["/tf"]) == len(recorded["odom"]) + len(recorded["tf/map_odom"])
 
-    # amrd slam reads the recording offline like a CARMEN log
-    traj = tmp_path / "traj.txt"
+    # amrd slam reads the recording offline like a CARMEN log; its trajectory in TUM format
+    traj = tmp_path / "traj.tum"
     proc = await asyncio.create_subprocess_exec(__import__("sys").executable, "-m", "amrd", "slam", "--log", str(out),
-                                                "--out", str(traj), "--quiet", stdout=asyncio.subprocess.PIPE,
+                                                "--out", str(traj), "--format", "tum", "--quiet", stdout=asyncio.subprocess.PIPE,
                                                 stderr=asyncio.subprocess.PIPE)
     sout, serr = await asyncio.wait_for(proc.communicate(), 120)
     assert proc.returncode == 0, serr.decode()
     rows = np.loadtxt(traj)
-    assert len(rows) >= 0.95 * len(recorded["scan"]), sout.decode()
+    assert rows.shape[1] == 8 and len(rows) >= 0.95 * len(recorded["scan"]), sout.decode()
+    assert np.allclose(np.linalg.norm(rows[:, 4:8], axis=1), 1.0) and not rows[:, [3, 4, 5]].any()  # planar
     last_live = decode_any(recorded["odom"][-1])
     assert np.hypot(rows[-1, 1] - last_live.x, rows[-1, 2] - last_live.y) < 0.05, (rows[-1], last_live)
+    yaw = 2 * np.arctan2(rows[-1, 6], rows[-1, 7])
+    assert abs(np.angle(np.exp(1j * (yaw - last_live.theta)))) < 0.05
 
     # replay the scans into a scan matcher alone: the same virtual odometry, scan for scan
     live = [decode_any(b) for b in recorded["odom"]]
@@ -181,10 +183,23 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     err = np.array([[p.x - live_by_stamp[p.stamp].x, p.y - live_by_stamp[p.stamp].y,
                      p.theta - live_by_stamp[p.stamp].theta] for p in common])
     travelled = np.hypot(np.diff([p.x for p in live]), np.diff([p.y for p in live])).sum()
-    print(f"{len(common)} common scans, travelled {travelled:.2f} m; max |dx, dy, dtheta| {np.abs(err).max(axis=0)}; "
-          f"median age of a replayed scan on the recorded clock {lag:.3f} s")
+    # A matcher that falls behind drops the oldest scan (queue of 2): up to the first scan one
+    # of the two runs skipped, both saw the same scans and must agree to floating point; after
+    # it they matched different scan sequences, and agree to a few millimetres.
+    scan_stamps = [decode_any(b).stamp for b in recorded["scan"]]
+    replayed_stamps = {p.stamp for p in replayed}
+    skipped = [s for s in scan_stamps if s not in live_by_stamp or s not in replayed_stamps]
+    first_skip = min(skipped) if skipped else math.inf
+    same_input = np.array([p.stamp < first_skip for p in common])
+    print(f"{len(common)} common scans of {len(scan_stamps)}, travelled {travelled:.2f} m; scans skipped by either "
+          f"matcher {len(skipped)}; max |dx, dy, dtheta| before the first skip {np.abs(err[same_input]).max(axis=0)}, "
+          f"after {np.abs(err[~same_input]).max(axis=0) if (~same_input).any() else '-'}; median age of a replayed scan "
+          f"on the recorded clock {lag:.3f} s")
     assert travelled > 0.3  # it drove
-    assert np.abs(err).max() < 1e-6, np.abs(err).max(axis=0)
+    assert same_input.sum() >= 3
+    assert np.abs(err[same_input]).max() < 1e-6, np.abs(err[same_input]).max(axis=0)
+    if (~same_input).any():
+        assert np.abs(err[~same_input][:, :2]).max() < 0.01 and np.abs(err[~same_input][:, 2]).max() < 0.01
     # the daemon's clock followed the recording's: a replayed scan is as old as it was live (the
     # revolution's duration plus the transport), not minutes
     assert 0.0 <= lag < 0.3, lag

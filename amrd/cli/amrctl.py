@@ -420,9 +420,37 @@ async def cmd_teleop(client: RobotClient, args: argparse.Namespace) -> int:
     return 0
 
 
+async def cmd_snapshot(client: RobotClient, args: argparse.Namespace) -> int:
+    """map, scan, pose, path and particles in one PNG (amrd.record.snapshot)."""
+    try:
+        from amrd.record.snapshot import collect, render
+    except ImportError as exc:  # matplotlib is the 'report' extra
+        print(f"amrctl snapshot: needs matplotlib ({exc}): pip install 'amrd[report]'", file=sys.stderr)
+        return 1
+    from amrd.config import AmrdConfig, ConfigError, load_config
+    from amrd.fsutil import atomic_write_bytes
+
+    try:
+        robot = load_config(args.config).robot if args.config else AmrdConfig().robot
+    except ConfigError as exc:
+        print(f"amrctl snapshot: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+    msgs = await collect(client.bus, wait_s=args.wait)
+    if "map" not in msgs and "pose" not in msgs:
+        print(f"amrctl snapshot: no map and no pose within {args.wait:g} s (is a map server and amcl running?)", file=sys.stderr)
+        return 1
+    fp, laser = robot.footprint, robot.laser
+    png = render(msgs, footprint=(fp.front_m, fp.rear_m, fp.half_width_m), laser_mount=(laser.x_m, laser.y_m, laser.theta_rad),
+                 title=f"{args.robot}: " + ", ".join(sorted(msgs)))
+    atomic_write_bytes(args.out, png)
+    print(f"{args.out}: {', '.join(sorted(msgs))}")
+    return 0
+
+
 COMMANDS = {"status": cmd_status, "goal": cmd_goal, "cancel": cmd_cancel, "pose": cmd_pose,
             "tap": cmd_tap, "map": cmd_map, "teleop": cmd_teleop, "localize": cmd_localize, "topics": cmd_topics,
-            "call": cmd_call}
+            "call": cmd_call, "snapshot": cmd_snapshot}
 
 
 class PrintCompletion(argparse.Action):
@@ -503,6 +531,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("call", help="send a request to any service (queryable) and print its reply, as ros2 service call")
     s.add_argument("service", help="the queryable's topic, e.g. status, goal, cmd/stop, map/list")
     s.add_argument("request", nargs="?", default=None, help="the request, a JSON object (default {}), e.g. '{\"op\": \"status\"}'")
+    s = sub.add_parser("snapshot", help="draw the map, scan, pose, path and particles into OUT.png (matplotlib)")
+    s.add_argument("out", metavar="OUT.png")
+    s.add_argument("--wait", type=float, default=3.0, help="seconds to gather the newest messages (default 3)")
+    s.add_argument("--config", help="daemon config for the footprint and laser mount (defaults otherwise)")
     s = sub.add_parser("teleop", help="drive with the keyboard (publishes cmd/keyboard: the arbiter's teleop input, judged by the collision monitor)")
     s.add_argument("--rate", type=float, default=10.0, help="command re-send rate (Hz)")
     return p

@@ -9,7 +9,9 @@ import sys
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log", required=True, help="CARMEN log (.clf / .log, gzip or plain), amrd recording (.amrdlog) or MCAP recording (amrd record)")
-    p.add_argument("--out", required=True, help="trajectory file to write: one 'timestamp x y theta' line per scan")
+    p.add_argument("--out", required=True, help="trajectory file to write: one line per scan (see --format)")
+    p.add_argument("--format", choices=("amrd", "tum"), default="amrd",
+                   help="amrd: 'timestamp x y theta'; tum: 'timestamp tx ty tz qx qy qz qw' (TUM RGB-D, read by evo)")
     p.add_argument("--map-out", metavar="NAME", help="also save the map as NAME.pgm + NAME.yaml (ROS map_server)")
     p.add_argument("--use-odom", action="store_true", help="use the log's odometry as the prediction of each match")
     p.add_argument("--config", help="amrd config file (its slam and robot.laser sections); defaults otherwise")
@@ -22,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..config import AmrdConfig, ConfigError, load_config
     from ..slam.logs import LogError, read_log
-    from ..slam.offline import run_offline, write_trajectory
+    from ..slam.offline import run_offline, write_trajectory, write_trajectory_tum
 
     try:
         cfg = load_config(args.config) if args.config else AmrdConfig()
@@ -48,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     except (LogError, ValueError) as exc:
         print(f"amrd slam: {exc}", file=sys.stderr)
         return 1
-    write_trajectory(args.out, result.stamps, result.poses)
+    (write_trajectory_tum if args.format == "tum" else write_trajectory)(args.out, result.stamps, result.poses)
     m = result.matcher
     t = result.process_s * 1e3
     print(f"log: {scans.scans} scans in time order; {scans.reordered} put back in order (window "

@@ -75,6 +75,14 @@ def write_trajectory(path: str | os.PathLike[str], stamps: np.ndarray, poses: np
             fh.write(f"{t:.6f} {x:.6f} {y:.6f} {th:.6f}\n")
 
 
+def write_trajectory_tum(path: str | os.PathLike[str], stamps: np.ndarray, poses: np.ndarray) -> None:
+    """TUM RGB-D format (what ``evo`` reads): ``timestamp tx ty tz qx qy qz qw`` per scan, the
+    planar pose with z = 0 and the yaw as a rotation about z."""
+    with atomic_writer(path, "w", encoding="utf-8") as fh:
+        for t, (x, y, th) in zip(stamps, poses):
+            fh.write(f"{t:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {np.sin(th / 2):.9f} {np.cos(th / 2):.9f}\n")
+
+
 def read_trajectory(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
     a = read_number_rows(path, 4, exact=True, count_error="expected 'timestamp x y theta', got {n} fields")
     return a[:, 0], a[:, 1:]

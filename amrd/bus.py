@@ -28,7 +28,8 @@ import collections
 import json
 import threading
 import time
-from typing import TYPE_CHECKING, Any, AsyncIterator, Awaitable, Callable, Generic, TypeVar
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import msgpack
 import structlog
@@ -157,7 +158,7 @@ class Subscription(Generic[M]):
     (useful with wildcards such as ``health/*``).
     """
 
-    def __init__(self, bus: "Bus", topic: str, msg_type: type[M] | None, maxsize: int, owner: str,
+    def __init__(self, bus: Bus, topic: str, msg_type: type[M] | None, maxsize: int, owner: str,
                  origin: str = "any") -> None:
         if maxsize < 1:
             raise ValueError(f"subscription maxsize must be >= 1, got {maxsize}")
@@ -189,8 +190,8 @@ class Subscription(Generic[M]):
         # "any", "local" (this session's own puts only) or "remote" (other sessions' only)
         self.origin = origin
         locality = {"any": zenoh.Locality.ANY, "local": zenoh.Locality.SESSION_LOCAL, "remote": zenoh.Locality.REMOTE}[origin]
-        self._sub = bus._session.declare_subscriber(self.key, zenoh.handlers.Callback(self._on_sample, self._on_drop),
-                                                    allowed_origin=locality)
+        self._sub: zenoh.Subscriber[None] | None = bus._session.declare_subscriber(
+            self.key, zenoh.handlers.Callback(self._on_sample, self._on_drop), allowed_origin=locality)
 
     # --- zenoh thread ---------------------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -199,6 +200,7 @@ class Subscription(Generic[M]):
                 topic = self.bus.relative(str(sample.key_expr))
                 stats = self.bus._stats_for(topic)
             else:
+                assert self._stats is not None  # set for every non-wildcard subscription
                 topic, stats = self.topic, self._stats
             size = len(sample.payload)
             limit = self._max_bytes if not self._wildcard else self.bus.max_bytes_for(topic)
@@ -299,15 +301,15 @@ class Subscription(Generic[M]):
                 else:
                     remaining = deadline - self._loop.time()
                     if remaining <= 0:
-                        raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s")
+                        raise TimeoutError(f"no message on {self.topic!r} within {timeout} s")
                     # asyncio.timeout, not wait_for: on Python 3.11 wait_for swallows a
                     # cancellation that arrives together with a message (CPython gh-86296), and
                     # the service then ignores its stop until the supervisor's timeout.
                     try:
                         async with asyncio.timeout(remaining):
                             await waiter
-                    except asyncio.TimeoutError:
-                        raise asyncio.TimeoutError(f"no message on {self.topic!r} within {timeout} s") from None
+                    except TimeoutError:
+                        raise TimeoutError(f"no message on {self.topic!r} within {timeout} s") from None
             finally:
                 with self._lock:
                     self._reading = False
@@ -318,7 +320,7 @@ class Subscription(Generic[M]):
         """Next message; ``asyncio.TimeoutError`` after ``timeout`` s."""
         return (await self.get_item(timeout))[1]
 
-    def __aiter__(self) -> "Subscription[M]":
+    def __aiter__(self) -> Subscription[M]:
         return self
 
     async def __anext__(self) -> M:
@@ -361,7 +363,7 @@ class Subscription(Generic[M]):
 class Queryable:
     """A queryable whose async handler runs on the event loop."""
 
-    def __init__(self, bus: "Bus", topic: str, handler: QueryHandler, owner: str) -> None:
+    def __init__(self, bus: Bus, topic: str, handler: QueryHandler, owner: str) -> None:
         if not asyncio.iscoroutinefunction(handler):
             raise TypeError(f"queryable {topic!r}: handler must be an async function (request dict -> reply dict)")
         self.bus = bus
@@ -379,7 +381,7 @@ class Queryable:
         # Reply on the concrete key (a wildcard query would otherwise get every reply under its
         # own wildcard key, and zenoh's consolidation would keep only one of them).
         self._concrete = not any(c in self.key for c in "*$?#")
-        self._q = bus._session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query))
+        self._q: zenoh.Queryable[None] | None = bus._session.declare_queryable(self.key, zenoh.handlers.Callback(self._on_query))
         self._token = bus._declare_token(SERVER_TOKEN, topic)
 
     def _on_query(self, query: zenoh.Query) -> None:
@@ -471,7 +473,7 @@ class Queryable:
 class Bus:
     """One zenoh session per process. See docs/architecture.md for the API contract."""
 
-    def __init__(self, config: "AmrdConfig") -> None:
+    def __init__(self, config: AmrdConfig) -> None:
         bc = config.bus
         self.config = config
         self.prefix = f"{bc.key_prefix}/{config.robot_id}"
@@ -515,7 +517,7 @@ class Bus:
     @classmethod
     def client(cls, endpoint: str = DEFAULT_ENDPOINT, *, robot_id: str = "amr1", key_prefix: str = "amr",
                query_timeout_s: float = 2.0, cert_file: str | None = None,
-               key_file: str | None = None, ca_file: str | None = None) -> "Bus":
+               key_file: str | None = None, ca_file: str | None = None) -> Bus:
         """A client-mode session connected to the daemon at ``endpoint`` (for tools and remote programs).
 
         A ``tls/`` endpoint needs ``ca_file`` (the CA that signed the daemon's certificate) and,
@@ -542,7 +544,7 @@ class Bus:
             raise ConfigError("client TLS", format_validation_error(exc)) from None
         return cls(cfg)
 
-    def __enter__(self) -> "Bus":
+    def __enter__(self) -> Bus:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -628,7 +630,7 @@ class Bus:
         return await asyncio.to_thread(get)
 
     # --- subscribe ------------------------------------------------------------------------
-    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *, owner: str = "",
+    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *, owner: str = "",  # type: ignore[assignment]  # mypy#3737
                   local_only: bool = False, remote_only: bool = False) -> Subscription[M]:
         """Subscribe ``topic`` (wildcards allowed) into a bounded queue; must be called on the loop.
 
@@ -741,6 +743,7 @@ class Bus:
 
         def on_reply(reply: zenoh.Reply) -> None:  # zenoh thread
             try:
+                item: tuple[str, bytes, str | None]
                 if reply.ok is not None:
                     item = (str(reply.ok.key_expr), reply.ok.payload.to_bytes(), None)
                 else:
@@ -752,7 +755,7 @@ class Bus:
 
         def on_done() -> None:  # zenoh thread: every reply was delivered (or the timeout hit)
             try:
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+                loop.call_soon_threadsafe(lambda: None if done.done() else done.set_result(None))
             except RuntimeError:
                 pass
 
@@ -765,7 +768,7 @@ class Bus:
             # Zenoh enforces the timeout itself; the margin only guards against a lost callback.
             async with asyncio.timeout(timeout + 1.0):
                 await asyncio.shield(done)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass
         # Replies queued by call_soon_threadsafe before ``done`` are already applied (FIFO).
         if replies:
@@ -800,7 +803,7 @@ class Bus:
     def closed(self) -> bool:
         return self._closed
 
-    def scoped(self, owner: str) -> "BusScope":
+    def scoped(self, owner: str) -> BusScope:
         return BusScope(self, owner)
 
     def close(self) -> None:
@@ -859,7 +862,7 @@ class BusScope:
     def publish_bytes(self, topic: str, payload: bytes) -> None:
         self.bus.publish_bytes(topic, payload)
 
-    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *,
+    def subscribe(self, topic: str, msg_type: type[M] | None = Message, maxsize: int | None = None, *,  # type: ignore[assignment]  # mypy#3737
                   local_only: bool = False, remote_only: bool = False) -> Subscription[M]:
         sub = self.bus.subscribe(topic, msg_type, maxsize, owner=self.owner, local_only=local_only, remote_only=remote_only)
         self._subs.append(sub)

@@ -318,7 +318,7 @@ class Daemon:
         if not self.failed_critical or not self.motor_stop.startswith("arbiter"):
             return
         arbiter = self.runners.get("arbiter")
-        inst = arbiter.instance if arbiter is not None else None
+        inst: Any = arbiter.instance if arbiter is not None else None
         if inst is not None and getattr(inst, "stop_latched", True) is False and callable(getattr(inst, "engage_stop", None)):
             _log.warning("safe state: the arbiter's stop was released while degraded; engaged again")
             inst.engage_stop(f"critical {', '.join(self.failed_critical)} failed")

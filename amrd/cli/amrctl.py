@@ -200,7 +200,7 @@ async def cmd_goal(client: RobotClient, args: argparse.Namespace) -> int:
         reply = await client.set_goal(args.x, args.y, args.theta)
         print(json.dumps(reply, default=str))
         return 0
-    last = {"state": "", "t": -math.inf}
+    last: dict[str, Any] = {"state": "", "t": -math.inf}
 
     def progress(fb) -> None:
         now = time.monotonic()

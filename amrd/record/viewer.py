@@ -137,7 +137,9 @@ def particle_cloud(msg: t.ParticleCloud) -> Any:
     pts["x"], pts["y"], pts["yaw"] = msg.poses[:, 0], msg.poses[:, 1], msg.poses[:, 2]
     pts["weight"] = msg.weights
     f32 = fm.PackedElementFieldNumericType.Float32
-    fields = [fm.PackedElementField(name=name, offset=PARTICLE_DTYPE.fields[name][1], type=f32) for name in PARTICLE_DTYPE.names]
+    layout = PARTICLE_DTYPE.fields
+    assert layout is not None and PARTICLE_DTYPE.names is not None  # a structured dtype
+    fields = [fm.PackedElementField(name=name, offset=layout[name][1], type=f32) for name in PARTICLE_DTYPE.names]
     return fm.PointCloud(timestamp=timestamp(msg.stamp), frame_id=msg.frame_id, pose=fpose(0.0, 0.0, 0.0),
                          point_stride=PARTICLE_DTYPE.itemsize, fields=fields, data=pts.tobytes())
 

@@ -59,7 +59,7 @@ class CostmapService(Service):
         while True:
             try:
                 scan = await self.scan_sub.get(timeout=_NO_INPUT_S)
-            except (asyncio.TimeoutError, TimeoutError):
+            except TimeoutError:
                 self.health.degrade("no scans received")
                 continue
             self.health.inc("scans")
@@ -74,7 +74,7 @@ class CostmapService(Service):
         while True:
             try:
                 pose = await self.pose_sub.get(timeout=_NO_INPUT_S)
-            except (asyncio.TimeoutError, TimeoutError):
+            except TimeoutError:
                 self.health.degrade("no pose received")
                 continue
             if pose.frame_id != "map":
@@ -98,7 +98,7 @@ class CostmapService(Service):
                 self.health.inc("scans_without_pose")
                 continue
             self.pending.popleft()
-            if pose == TOO_OLD:
+            if pose == TOO_OLD or isinstance(pose, str):
                 self.health.inc("scans_too_old")
                 continue
             t0 = time.perf_counter()  # wall time: the Clock may be a scaled sim clock

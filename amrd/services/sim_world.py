@@ -49,6 +49,7 @@ class SimWorldService(Service):
 
     async def _physics_loop(self) -> None:
         world = self.world
+        assert self.config.sim is not None  # the sim world runs only with a sim section
         rate = Rate(self.clock, self.config.sim.physics.rate_hz)
         ticks = 0
         wall0, sim0 = time.monotonic(), self.clock.now()
@@ -82,6 +83,7 @@ class SimWorldService(Service):
 
     async def run(self) -> None:
         world = self.world
+        assert self.config.sim is not None
         rate = Rate(self.clock, self.config.sim.publish_truth_hz)
         while True:
             for task in self._tasks:

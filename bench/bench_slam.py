@@ -141,10 +141,13 @@ def main() -> int:
                       f"(target {TARGET_FACTOR * HECTOR_MS[b]:.3f} ms{', the stated one' if b == 360 else ''})"
                       for b in sorted(HECTOR_MS)))
     try:
-        from bench import slam_accuracy
+        from bench import slam_accuracy, slam_hospital
     except ImportError:  # run as a script from bench/
         import slam_accuracy  # type: ignore[no-redef]
-    return slam_accuracy.main()
+        import slam_hospital  # type: ignore[no-redef]
+    rc = slam_accuracy.main()
+    slam_hospital.run()
+    return rc
 
 
 if __name__ == "__main__":

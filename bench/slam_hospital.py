@@ -1,0 +1,143 @@
+"""Offline mapping of the shipped hospital floor (``etc/maps/hospital_floor.yaml``, 102 m
+square): a loop route planned through random free points (the planner, 0.6 m inflation), a
+differential drive along it (0.5 m/s, turns in place at 1 rad/s, 10 Hz), 720-beam A3-like
+ray-cast scans (5 mm + 0.5 % noise, 2 % dropouts, 25 m), the matcher with the default config,
+without odometry and with odometry of 2 % scale error. Printed: lost scans, the worst and
+final position error, time per scan, and the map against the true one (built occupied cells
+within one cell of a true wall; seen true walls within one cell of a built one), the figures
+the sim mapping phase reports for the seed room (100 % / 82.7 %).
+
+A stand-in for ``amrd sim --mapping`` on the hospital floor (the daemon drives the seed room's
+route only): the same matcher, without the bus. ``python -m bench.slam_hospital [SEED] [WAYPOINTS]``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _dilate(a: np.ndarray, iterations: int = 1) -> np.ndarray:
+    a = a.copy()
+    for _ in range(iterations):
+        b = a.copy()
+        b[1:] |= a[:-1]
+        b[:-1] |= a[1:]
+        c = b.copy()
+        c[:, 1:] |= b[:, :-1]
+        c[:, :-1] |= b[:, 1:]
+        a = c
+    return a
+
+
+def route(grid, rng, waypoints: int):
+    from amrd.planning.planner import GridPlanner, PlanningError
+
+    planner = GridPlanner(grid, inflation_radius_m=0.6)
+    free = np.argwhere(grid.data == 0)
+    wps = [((c + 0.5) * grid.resolution + grid.origin[0], (r + 0.5) * grid.resolution + grid.origin[1])
+           for r, c in free[rng.integers(len(free), size=waypoints)]]
+    legs, cur = [], wps[0]
+    for w in wps[1:] + [wps[0]]:
+        try:
+            legs.append(planner.plan(cur, w).points)
+        except PlanningError:
+            continue
+        cur = w
+    return np.vstack(legs)
+
+
+def drive(path, v=0.5, w_max=1.0, dt=0.1):
+    from amrd.geometry import wrap_angle
+
+    x, y = path[0]
+    th = math.atan2(path[1, 1] - y, path[1, 0] - x)
+    poses = []
+    for px, py in path[1:]:
+        while True:
+            d = math.hypot(px - x, py - y)
+            if d < 1e-6:
+                break
+            e = wrap_angle(math.atan2(py - y, px - x) - th)
+            th = wrap_angle(th + max(-w_max * dt, min(w_max * dt, e)))
+            if abs(e) > 0.3:  # turn in place first
+                poses.append((x, y, th))
+                continue
+            step = min(v * dt, d)
+            x, y = x + step * math.cos(th), y + step * math.sin(th)
+            poses.append((x, y, th))
+            if step < v * dt:
+                break
+    return poses
+
+
+def map_scores(built, truth):
+    g = truth
+    occ = np.argwhere(built.data == 100)
+    c = ((built.origin[0] + (occ[:, 1] + 0.5) * built.resolution - g.origin[0]) / g.resolution).astype(int)
+    r = ((built.origin[1] + (occ[:, 0] + 0.5) * built.resolution - g.origin[1]) / g.resolution).astype(int)
+    inb = (c >= 0) & (r >= 0) & (c < g.width) & (r < g.height)
+    true_occ = g.data == 100
+    precision = float(np.mean(_dilate(true_occ)[r[inb], c[inb]])) if inb.any() else 0.0
+    built_occ = np.zeros(g.data.shape, bool)
+    built_occ[r[inb], c[inb]] = True
+    kn = np.argwhere(built.data >= 0)
+    kc = ((built.origin[0] + (kn[:, 1] + 0.5) * built.resolution - g.origin[0]) / g.resolution).astype(int)
+    kr = ((built.origin[1] + (kn[:, 0] + 0.5) * built.resolution - g.origin[1]) / g.resolution).astype(int)
+    ki = (kc >= 0) & (kr >= 0) & (kc < g.width) & (kr < g.height)
+    known = np.zeros(g.data.shape, bool)
+    known[kr[ki], kc[ki]] = True
+    seen = true_occ & _dilate(known, 2)
+    recall = float(np.mean(_dilate(built_occ)[seen])) if seen.any() else 0.0
+    return precision, recall
+
+
+def run(seed: int = 0, waypoints: int = 8) -> None:
+    from amrd.config import AmrdConfig
+    from amrd.geometry import between, compose
+    from amrd.maps import load_map
+    from amrd.sim.raycast import RayCaster
+    from amrd.slam import ScanMatcher
+
+    grid = load_map(REPO / "etc" / "maps" / "hospital_floor.yaml").grid
+    rng = np.random.default_rng(seed)
+    path = route(grid, rng, waypoints)
+    poses = drive(path)
+    length = float(np.sum(np.hypot(*np.diff(path, axis=0).T)))
+    caster = RayCaster(grid)
+    bear = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    print(f"hospital floor, offline mapping: seed {seed}, loop route of {length:.0f} m through {waypoints} "
+          f"random points, {len(poses)} scans at 10 Hz")
+    for use_odom in (False, True):
+        noise = np.random.default_rng(seed + 1)
+        m = ScanMatcher(AmrdConfig().slam, initial_pose=poses[0])
+        m.warm_up()
+        times, worst, odom = [], 0.0, poses[0]
+        for k, p in enumerate(poses):
+            r = caster.scan(p, bear, 25.0)
+            r = r + noise.normal(0.0, 0.005 + 0.005 * np.where(np.isfinite(r), r, 0.0), r.shape)
+            keep = np.isfinite(r) & (noise.uniform(size=r.shape) > 0.02)
+            if k:
+                d = between(poses[k - 1], p)
+                odom = compose(odom, (1.02 * d[0], d[1], d[2]))
+            t0 = time.perf_counter()
+            res = m.process(0.1 * k, r[keep], bear[keep], odom=odom if use_odom else None)
+            times.append(time.perf_counter() - t0)
+            worst = max(worst, math.hypot(res.pose[0] - p[0], res.pose[1] - p[1]))
+        t = np.array(times) * 1e3
+        prec, rec = map_scores(m.map.to_occupancy_grid(), grid)
+        print(f"  {'odometry (2 % scale error)' if use_odom else 'no odometry':27s} lost {m.lost_scans} scans, "
+              f"{m.recoveries} recoveries, {m.recentres} window moves; position error worst {worst:.2f} m, "
+              f"final {math.hypot(res.pose[0] - p[0], res.pose[1] - p[1]):.2f} m; per scan median {np.median(t):.3f} "
+              f"p99 {np.percentile(t, 99):.2f} ms; map: {prec * 100:.1f} % of built walls on true walls, "
+              f"{rec * 100:.1f} % of seen true walls built (seed room: 82.7 % / 100 %)")
+
+
+if __name__ == "__main__":
+    run(int(sys.argv[1]) if len(sys.argv) > 1 else 0, int(sys.argv[2]) if len(sys.argv) > 2 else 8)

@@ -90,7 +90,9 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
                                "appear_s": appear_after_s}]},
     })
     assert config.robot.footprint.front_m == front
-    clock = Clock()
+    # half real time: the world, the LiDAR emulator and the daemon share this process, and a stall
+    # of its loop on a loaded machine is blind travel (the world catches up at the last duty cycle)
+    clock = Clock(0.5)
     world = SimWorld(config, clock)
     daemon = Daemon(config, clock=clock, extras=world.prepare(config))
     try:
@@ -98,8 +100,8 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
         client = Bus.client(endpoint)
         try:
             states = client.subscribe("collision_monitor/state", CollisionState, maxsize=256)
-            async with asyncio.timeout(20):
-                while (await states.get(timeout=10)).zone == "blind":
+            async with asyncio.timeout(40):
+                while (await states.get(timeout=20)).zone == "blind":
                     pass
             world.start_scenario()
             t0 = clock.now()
@@ -107,7 +109,7 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
             while clock.now() - t0 < appear_after_s + 4.0:
                 client.publish("cmd/vel/teleop", VelocityCommand(stamp=0.0, v_mps=1.0, omega_radps=0.0, source="teleop"))
                 track.append((clock.now() - t0, world.state.x, world.state.v))
-                await asyncio.sleep(0.05)
+                await clock.sleep(0.05)
             t, x, v = (np.array(c) for c in zip(*track))
             gap_at_appearance = box_near_x - (float(np.interp(appear_after_s, t, x)) + front)
             top_speed = float(np.interp(appear_after_s, t, v))

@@ -76,6 +76,13 @@ class CollisionMonitorService(Service):
         self.health.inc("judged")
         cmd = self._cmd
         if cmd is None:
+            # nothing to pass on yet; the state still says what the monitor sees (or that it is blind)
+            age = now - self._scan_end
+            if age > self.c.max_scan_age_s:
+                why = "no scan yet" if not math.isfinite(age) else f"scan is {age:.2f} s old (limit {self.c.max_scan_age_s} s)"
+                self._report(now, Judgement("stopped", "blind", 0.0, (math.nan, math.nan), math.inf, math.inf, f"blind: {why}"))
+            else:
+                self._report(now, judge(self._points, self.footprint, 0.0, 0.0, self.zones))
             return
         if now - self._cmd_at > self.config.mcu.writer.command_timeout_s:
             out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,

@@ -44,17 +44,28 @@ def test_only_unmapped_obstacles_are_stamped():
         MappedObstacles(static, tolerance_m=float("nan"))
 
 
-def test_path_blocked_looks_only_ahead_and_within_the_clearance():
+FOOTPRINT = (0.38, 0.15, 0.23)  # front, rear, half width (the seed robot)
+
+
+def test_path_blocked_is_the_footprint_along_the_path_ahead():
     path = np.column_stack([np.linspace(0.0, 3.0, 13), np.zeros(13)])  # 0.25 m spacing along x
-    obs = np.array([[2.0, 0.3]])
-    assert path_blocked(path, 0, obs, clearance_m=0.4, lookahead_m=1.0, robot_xy=(0.0, 0.0)) is None  # too far ahead
-    idx, along = path_blocked(path, 0, obs, clearance_m=0.4, lookahead_m=2.5, robot_xy=(0.0, 0.0))
-    assert idx == 7 and along == pytest.approx(1.75)  # x = 1.75 is the first point within 0.4 m
-    assert path_blocked(path, 0, obs, clearance_m=0.25, lookahead_m=2.5) is None
-    assert path_blocked(path, 10, obs, clearance_m=0.4, lookahead_m=2.5) is None  # already past it
-    assert path_blocked(path, 0, np.zeros((0, 2)), clearance_m=0.4, lookahead_m=2.5) is None
+    obs = np.array([[2.0, 0.2]])  # 0.2 m left of the path: inside the 0.23 m half width
+    kw = {"footprint": FOOTPRINT, "margin_m": 0.05}
+    assert path_blocked(path, 0, obs, lookahead_m=1.0, robot_xy=(0.0, 0.0), **kw) is None  # beyond the look-ahead
+    idx, along = path_blocked(path, 0, obs, lookahead_m=2.5, robot_xy=(0.0, 0.0), **kw)
+    assert idx == 7 and along == pytest.approx(1.75)  # x = 1.75: the front (0.38 + 0.05) reaches x = 2.18
+    # alongside at the planner's clearance (0.44 m off the path) is not blocked
+    assert path_blocked(path, 0, np.array([[2.0, 0.44]]), lookahead_m=2.5, **kw) is None
+    assert path_blocked(path, 10, obs, lookahead_m=2.5, **kw) is None  # already past it
+    assert path_blocked(path, 0, np.zeros((0, 2)), lookahead_m=2.5, **kw) is None
+    # what is behind the robot does not block it; at a later pose the rear counts
+    assert path_blocked(path, 4, np.array([[0.9, 0.0]]), lookahead_m=2.5, robot_xy=(1.0, 0.0), **kw) is None
+    # the heading follows the path: on a path turning up, a point left of the old heading is ahead
+    bend = np.array([[0.0, 0.0], [0.25, 0.0], [0.5, 0.0], [0.5, 0.25], [0.5, 0.5], [0.5, 0.75]])
+    hit = path_blocked(bend, 0, np.array([[0.5, 1.1]]), lookahead_m=2.0, **kw)
+    assert hit is not None and hit[0] == 5  # (0.5, 0.75) heading up: its front reaches y 1.18
     # the distance counts from the robot to the path point it is at
-    idx, along = path_blocked(path, 4, obs, clearance_m=0.4, lookahead_m=2.5, robot_xy=(1.0, -0.3))
+    idx, along = path_blocked(path, 4, obs, lookahead_m=2.5, robot_xy=(1.0, -0.3), **kw)
     assert idx == 7 and along == pytest.approx(0.3 + 0.75)
 
 

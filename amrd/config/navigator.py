@@ -13,7 +13,7 @@ class NavigatorConfig(Section):
     plan_timeout_s: float = Field(10.0, gt=0, description="longest wait for the planner's reply to one plan query (s)")
     plan_with_obstacles: bool = Field(True, description="plan on the static map plus the obstacle layer (the layer's unmapped obstacles only); false: the static map alone")
     blocked_lookahead_m: float = Field(1.0, gt=0, description="check this much of the path ahead of the robot against the obstacle layer (m)")
-    blocked_clearance_m: float | None = Field(None, gt=0, description="a path point closer than this to an unmapped obstacle blocks the path (m); None: the planner's inflation radius less one map cell")
+    blocked_margin_m: float = Field(0.05, ge=0, le=1.0, description="the path ahead is blocked where the robot's footprint (robot.footprint), grown by this, would hold an unmapped obstacle (m)")
     replan_after_s: float = Field(3.0, ge=0, description="an obstacle that blocks the path this long is planned around; one that leaves sooner is waited for (s)")
     resume_after_clear_s: float = Field(0.5, ge=0, description="the path ahead must stay clear this long before a blocked robot drives on (s)")
     retry_period_s: float = Field(2.0, gt=0, description="with no path round the obstacle: plan again this often (s)")

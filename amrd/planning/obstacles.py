@@ -13,9 +13,11 @@ estimate a few centimetres off. Stamping those too would thicken every wall by t
 error and could close a door the static plan fits through. ``MappedObstacles`` is that test,
 built once per map.
 
-``path_blocked`` answers the navigator's question "is the path ahead free?": the first path point
-within ``clearance_m`` of an occupied layer cell, looking at most ``lookahead_m`` along the path
-from a given index. Pure numpy: no I/O, no bus.
+``path_blocked`` answers the navigator's question "is the path ahead free?": the first path pose
+(the point, heading along the path) where the robot's rectangular footprint, grown by a margin,
+would hold an occupied layer cell, looking at most ``lookahead_m`` along the path from a given
+index -- the footprint, not the planner's circumscribed inflation, so a robot passing alongside
+an obstacle at the planned clearance is not "blocked". Pure numpy: no I/O, no bus.
 """
 
 from __future__ import annotations
@@ -94,33 +96,50 @@ def stamp_obstacles(static: OccupancyGrid, layer: OccupancyGrid, *, occupied_pct
     return OccupancyGrid(data, static.resolution, static.origin)
 
 
-def path_blocked(points: np.ndarray, start_index: int, obstacles_xy: np.ndarray, *, clearance_m: float,
-                 lookahead_m: float, robot_xy: tuple[float, float] | None = None) -> tuple[int, float] | None:
+def path_blocked(points: np.ndarray, start_index: int, obstacles_xy: np.ndarray, *, footprint: tuple[float, float, float],
+                 margin_m: float, lookahead_m: float, robot_xy: tuple[float, float] | None = None) -> tuple[int, float] | None:
     """The first point of ``points[start_index:]`` (within ``lookahead_m`` of path length, counted
-    from ``robot_xy`` when given) that lies within ``clearance_m`` of an obstacle point, as
-    ``(index, distance along the path to it in m)``; None when the stretch is free."""
+    from ``robot_xy`` when given) where the robot's rectangle ``footprint`` = (front, rear,
+    half_width) about base_link, grown by ``margin_m`` and heading along the path, would hold an
+    obstacle point, as ``(index, distance along the path to it in m)``; None when the stretch is
+    free. At the first point only the part ahead of base_link counts (what is behind the robot
+    does not block it from going on)."""
     p = np.asarray(points, dtype=np.float64)
+    obstacles_xy = np.asarray(obstacles_xy, dtype=np.float64).reshape(-1, 2)
     if len(p) == 0 or len(obstacles_xy) == 0:
         return None
+    front, rear, half = (float(v) + margin_m for v in footprint)
     i0 = min(max(int(start_index), 0), len(p) - 1)
     ahead = p[i0:]
-    seg = np.hypot(*np.diff(ahead, axis=0).T) if len(ahead) > 1 else np.zeros(0)
+    d = np.diff(ahead, axis=0)
+    seg = np.hypot(d[:, 0], d[:, 1]) if len(ahead) > 1 else np.zeros(0)
     along = np.concatenate([[0.0], np.cumsum(seg)])
     if robot_xy is not None:
         along = along + math.hypot(ahead[0, 0] - robot_xy[0], ahead[0, 1] - robot_xy[1])
     keep = along <= lookahead_m
     if not keep.any():
         return None
-    ahead, along = ahead[keep], along[keep]
-    # only the obstacles near the stretch matter (the layer holds a few thousand cells at most)
-    lo = ahead.min(axis=0) - clearance_m
-    hi = ahead.max(axis=0) + clearance_m
+    # the heading at each point: along the segment leaving it (the last one: the segment into it)
+    if len(d):
+        heading = np.arctan2(np.append(d[:, 1], d[-1, 1]), np.append(d[:, 0], d[-1, 0]))
+    else:
+        heading = np.zeros(1)
+    ahead, along, heading = ahead[keep], along[keep], heading[keep]
+    reach = max(front, rear, half) * math.sqrt(2.0)
+    lo, hi = ahead.min(axis=0) - reach, ahead.max(axis=0) + reach
     obs = obstacles_xy[np.all((obstacles_xy >= lo) & (obstacles_xy <= hi), axis=1)]
     if len(obs) == 0:
         return None
-    d2 = ((ahead[:, None, :] - obs[None, :, :]) ** 2).sum(axis=2).min(axis=1)
-    hit = np.nonzero(d2 <= clearance_m * clearance_m)[0]
+    dx = obs[None, :, 0] - ahead[:, None, 0]
+    dy = obs[None, :, 1] - ahead[:, None, 1]
+    c, s_ = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    u = c * dx + s_ * dy           # forward in the pose's frame
+    v = -s_ * dx + c * dy          # left
+    back = np.full((len(ahead), 1), -rear)
+    back[0] = 0.0
+    inside = (u <= front) & (u >= back) & (np.abs(v) <= half)
+    hit = np.nonzero(inside.any(axis=1))[0]
     if len(hit) == 0:
         return None
     k = int(hit[0])
-    return i0 + int(np.nonzero(keep)[0][k]), float(along[k])
+    return i0 + k, float(along[k])

@@ -29,7 +29,8 @@ controller), follows the controller's ``controller/status`` (``reached`` -> ``su
 obstacle layer (``costmap/obstacles``; only obstacles the static map does not hold, see
 ``amrd.planning.obstacles``):
 
-* something within ``blocked_clearance_m`` of the path ahead -> ``blocked``: the path is
+* something where the robot's footprint (grown by ``blocked_margin_m``) would be on the path
+  ahead -> ``blocked``: the path is
   withdrawn (the controller stops the wheels) -- the robot never pushes on into an obstacle;
 * the path ahead clear again for ``resume_after_clear_s`` -> ``driving`` on the same path from
   where the robot is (a person who stepped aside is waited for, not planned around);
@@ -113,7 +114,7 @@ class NavigatorService(Service):
         self._mapped: MappedObstacles | None = None
         self._last_feedback = -math.inf
         self._last_republish = -math.inf
-        self._replan_task: asyncio.Task | None = None
+        self._unmapped_cache: tuple[tuple[int, int] | None, np.ndarray] = (None, np.zeros((0, 2)))
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.tracking_sub = self.bus.subscribe("controller/status", TrackingStatus, maxsize=32)
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
@@ -239,34 +240,32 @@ class NavigatorService(Service):
         self._map_key, self._mapped = key, mapped
         return not first
 
-    def _clearance_m(self) -> float:
-        c = self.config.navigator.blocked_clearance_m
-        if c is not None:
-            return c
-        p, r = self.config.planner, self.config.robot
-        radius = p.inflation_radius_m if p.inflation_radius_m is not None else r.footprint.effective_radius_m
-        res = self._mapped.grid.resolution if self._mapped is not None else 0.05
-        return max(radius - res, res)
-
     def _unmapped_obstacles(self) -> np.ndarray:
         msg = self.obstacle_sub.latest()
         if msg is None or msg.frame_id != "map":
             return np.zeros((0, 2))
         if self.clock.now() - msg.stamp > self.config.planner.max_obstacle_age_s:
             return np.zeros((0, 2))
+        key = (id(msg), id(self._mapped))
+        if self._unmapped_cache[0] == key:  # one layer is checked at every cycle until the next comes
+            return self._unmapped_cache[1]
         try:
             pts = obstacle_points(msg_to_grid(msg), occupied_pct=self.config.planner.obstacle_occupied_pct)
         except ValueError as exc:
             self.health.error(f"obstacle layer unusable: {exc}")
             return np.zeros((0, 2))
-        return self._mapped.unmapped(pts) if self._mapped is not None else pts
+        pts = self._mapped.unmapped(pts) if self._mapped is not None else pts
+        self._unmapped_cache = (key, pts)
+        return pts
 
     def _blocked_ahead(self, g: Goal, pose: Pose, points: np.ndarray | None = None, start: int | None = None):
         p = g.path if points is None else points
         if p is None:
             return None
         obs = self._unmapped_obstacles()
-        return path_blocked(p, g.progress if start is None else start, obs, clearance_m=self._clearance_m(),
+        fp = self.config.robot.footprint
+        return path_blocked(p, g.progress if start is None else start, obs, footprint=(fp.front_m, fp.rear_m, fp.half_width_m),
+                            margin_m=self.config.navigator.blocked_margin_m,
                             lookahead_m=self.config.navigator.blocked_lookahead_m, robot_xy=(pose.x, pose.y))
 
     # --- planning ------------------------------------------------------------------------------

@@ -63,15 +63,10 @@ from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.types import NAV_FINAL_STATES, NavFeedback, NavStatus, OccupancyGridMsg, Path, Pose, TrackingStatus
 from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blocked
 from ..service import Service
+from ..validation import as_number
 
 #: Planner refusals that mean "not now" while blocked (the obstacle may still leave).
 _WAITABLE = ("no_path", "goal_blocked", "start_blocked")
-
-
-def _number(v) -> float | None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return None
-    return float(v)
 
 
 @dataclass
@@ -304,12 +299,12 @@ class NavigatorService(Service):
         return _refuse("bad_request", f"op must be set, cancel or status, got {op!r}")
 
     async def _set_goal(self, request: dict[str, Any]) -> dict[str, Any]:
-        x, y = _number(request.get("x")), _number(request.get("y"))
+        x, y = as_number(request.get("x")), as_number(request.get("y"))
         if x is None or y is None:
             return _refuse("bad_request", f"goal needs numbers x and y, got x={request.get('x')!r}, y={request.get('y')!r}")
         theta = request.get("theta")
         if theta is not None:
-            theta = _number(theta)
+            theta = as_number(theta)
             if theta is None or not math.isfinite(theta):
                 return _refuse("not_a_number", f"theta must be a finite number or absent, got {request.get('theta')!r}")
         if not (math.isfinite(x) and math.isfinite(y)):

@@ -476,7 +476,8 @@ def _blocking(name: str) -> Any:
     return call
 
 
-for _name in ("request", "call", "status", "set_goal", "cancel_goal", "goal_status", "save_map", "pose",
+# (navigate's on_feedback runs on the client's loop thread)
+for _name in ("request", "call", "status", "set_goal", "navigate", "cancel_goal", "goal_status", "save_map", "pose",
               "set_initial_pose", "global_localization", "list_maps", "load_map", "services", "publishers", "topics"):
     setattr(RobotClientSync, _name, _blocking(_name))
 del _name

@@ -22,7 +22,7 @@ from amrd.client import RequestFailed, RobotClient, RobotClientSync
 
 from conftest import REPO, free_tcp_port, stop_process
 
-START = (1.0, 1.0, 0.0)  # etc/sim.yaml's sim.start
+START = (0.0, 0.0, 0.0)  # etc/sim.yaml's sim.start: the pose set is the true one
 
 
 @pytest.fixture(scope="module")

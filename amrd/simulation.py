@@ -18,7 +18,7 @@ and closes the world, whatever happened inside.
 3. follows ``nav/status`` until the goal ends (``succeeded`` / ``failed`` / ``cancelled``), a
    collision against the robot in the true world, a service the supervisor gave up on, or the
    timeout (then it cancels the goal, so the robot stops). ``collision_monitor/state`` transitions
-   into ``stopped`` are counted as ``stops``.
+   into one of its own stops (stop zone, approach, blind: ``MONITOR_STOPS``) are counted as ``stops``.
 
 Only this evaluation code reads the world; the services never do. Every duration is on the
 daemon's Clock (sim seconds).
@@ -43,6 +43,10 @@ RESULT_FIELDS = ("outcome", "reason", "reached", "drive_time_s", "path_length_m"
                  "min_clearance_static_m", "min_clearance_obstacles_m", "replans", "stops")
 
 OUTCOMES = ("succeeded", "failed", "cancelled", "timeout")
+
+#: ``collision_monitor/state`` (state/zone) that are the monitor stopping the robot itself; a
+#: ``stopped/none`` only passes on a stop that came from upstream (no goal, pose untrusted, ...).
+MONITOR_STOPS = ("stopped/stop", "stopped/approach", "stopped/blind")
 
 
 class NotLocalized(RuntimeError):
@@ -147,7 +151,7 @@ class DriveResult:
     localize_time_s: float = 0.0
     planned_length_m: float | None = None
     replans: int = 0
-    stops: int = 0                     # collision-monitor transitions into "stopped"
+    stops: int = 0                     # the collision monitor's own stops (MONITOR_STOPS)
     collision: bool = False
     statuses: list[NavStatus] = field(default_factory=list)
     samples: list[tuple[float, float, float]] = field(default_factory=list)  # (t, loc error, true speed)
@@ -224,8 +228,9 @@ async def drive_to_goal(run: SimRun, goal, *, timeout_s: float = 300.0, localize
                     break
             while monitor_sub.pending():
                 m = await monitor_sub.get(timeout=1.0)
-                state = str(getattr(m, "state", ""))
-                if state == "stopped" and monitor_state != "stopped":
+                # the monitor's own stops (a zone, approach, blind), not its passing on a stop command
+                state = f"{getattr(m, 'state', '')}/{getattr(m, 'zone', '')}"
+                if state in MONITOR_STOPS and state != monitor_state:
                     res.stops += 1
                 monitor_state = state
             if final is not None:

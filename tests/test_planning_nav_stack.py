@@ -306,11 +306,11 @@ async def test_new_map_replans_and_a_map_without_a_way_fails(tmp_path):
     r0, c0 = room.world_to_cell(-0.6, 1.4)
     r1, c1 = room.world_to_cell(1.5, 1.5)
     walled[int(r0):int(r1) + 1, int(c0):int(c1) + 1] = 100
-    left_closed = save_map(OccupancyGrid(walled, room.resolution, room.origin), tmp_path / "left_closed")
+    save_map(OccupancyGrid(walled, room.resolution, room.origin), tmp_path / "left_closed")
     r2, c2 = room.world_to_cell(2.7, 1.4)
     r3, c3 = room.world_to_cell(4.6, 1.5)
     walled[int(r2):int(r3) + 1, int(c2):int(c3) + 1] = 100
-    both_closed = save_map(OccupancyGrid(walled, room.resolution, room.origin), tmp_path / "both_closed")
+    save_map(OccupancyGrid(walled, room.resolution, room.origin), tmp_path / "both_closed")
     async with nav_stack({"slam": {"map_dir": str(tmp_path)}}) as s:
         r = await s.goal(3.8, 2.8)
         gid = r["goal_id"]

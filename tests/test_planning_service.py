@@ -116,7 +116,7 @@ async def test_no_path_then_a_new_map(tmp_path):
     boxed = save_map(OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0)), tmp_path / "boxed")
     opened = data.copy()
     opened[24:36, 50] = 0  # a 1.2 m door in the left wall (wider than twice the inflation radius)
-    door = save_map(OccupancyGrid(opened, 0.1, (0.0, 0.0, 0.0)), tmp_path / "door")
+    save_map(OccupancyGrid(opened, 0.1, (0.0, 0.0, 0.0)), tmp_path / "door")
     clock = Clock()
     async with buses({"map_server": {"map_file": boxed}, "slam": {"map_dir": str(tmp_path)}}) as (config, bus, client):
         async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:

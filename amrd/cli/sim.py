@@ -91,7 +91,7 @@ def build_config(args: argparse.Namespace):
     config = load_config(resolve_data_path(args.config))
     if config.sim is None:
         raise ConfigError(args.config, ["sim: this is not a sim config (no 'sim' section); use etc/sim.yaml"])
-    overrides: list[tuple[str, Any, Any, str]] = []
+    overrides: list[tuple[str, Any, str, Any]] = []  # (option, section, field, value)
     if getattr(args, "scenario", None):
         from ..sim.obstacles import load_scenario
 

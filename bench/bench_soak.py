@@ -10,8 +10,9 @@ first leg, numba warm) and at the end: resident memory, threads (native, zenoh's
 file descriptors, and the sim's own history (the only thing that is meant to grow), plus what
 the daemon counted (decode errors, refused goals).
 
-Run: ``python -m bench soak`` (``AMRD_SOAK_SIM_MINUTES=5 AMRD_SOAK_TIME_SCALE=2 python -m bench soak``
-for a shorter one).
+Run: ``python -m bench soak --timeout 2400`` (30 sim minutes at time scale 2 take about 16 wall
+minutes, more than the runner's default 900 s); ``AMRD_SOAK_SIM_MINUTES=5 AMRD_SOAK_TIME_SCALE=2
+python -m bench soak`` for a shorter one.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ keeps updating) without a path and without ever touching anything.
    truth, and stays there, in under 10 s of driving. Through the pipeline the scan matcher is
    kidnapped too: it loses track, its odometry fades to rest (few AMCL updates), and 2-3 s later
    it relocalizes in its own map of the room with an odometry jump that carries AMCL along. The
-   control -- recovery off -- shows AMCL alone stays lost until that jump.
+   control -- recovery off, and a scan matcher that cannot jump back -- shows AMCL stays lost.
 2. Global localization: AMCL starts with a wrong prior; after the ``amcl/global_localization``
    query it has converged (error below 0.2 m, and staying there) within 20 filter updates.
 
@@ -148,10 +148,12 @@ class OdomJumps:
         self._sub.close()
 
 
-async def kidnap(recovery: bool):
+async def kidnap(recovery: bool, odometry_relocalizes: bool = True):
     """Localize while turning at KIDNAP_FROM, teleport the true robot by 2 m and 90 deg, keep
     turning for 12 s. Returns (jump m, AMCL rows after the kidnapping with times from it, time of
-    the first odometry relocalization jump after it)."""
+    the first odometry relocalization jump after it). ``odometry_relocalizes=False`` narrows the
+    scan matcher's recovery search to a few centimetres and turns off its re-mapping from the
+    best estimate (``slam.lost_remap_s = 0``), so it cannot jump back to the truth."""
 
     async def scenario(daemon, clock, world, rec):
         bus = daemon.bus
@@ -180,6 +182,12 @@ async def kidnap(recovery: bool):
     def config_hook(cfg):
         if not recovery:
             cfg.amcl.recovery_alpha_slow = cfg.amcl.recovery_alpha_fast = 0.0
+        if not odometry_relocalizes:
+            s = cfg.slam
+            s.recovery_window_m = s.recovery_max_window_m = 0.05
+            s.recovery_window_rad = 0.05
+            s.recovery_speed_mps = s.recovery_turn_radps = 0.0
+            s.lost_remap_s = 0.0  # never resume mapping from an estimate (which may jump as well)
 
     return await run_in_sim(KIDNAP_FROM, KIDNAP_FROM, scenario, config_hook)
 
@@ -214,17 +222,17 @@ async def test_kidnapped_robot_is_found_again_within_10_s_of_driving():
 
 @pytest.mark.slow
 @pytest.mark.timeout(90)
-async def test_kidnapped_robot_without_recovery_stays_lost_until_the_odometry_relocalizes():
+async def test_kidnapped_robot_without_recovery_stays_lost_while_the_odometry_does_not_relocalize():
     """The control of the test above: with alpha_slow = alpha_fast = 0 no random particles are
-    drawn, and AMCL stays lost until the scan matcher's relocalization jump carries it."""
-    jump, after, t_odom_jump = await kidnap(recovery=False)
-    before_jump = [e for t, e, _ in after if t < t_odom_jump]
-    print(f"kidnapped by {jump:.2f} m and 90 deg, recovery off: {len(before_jump)} updates before the scan matcher "
-          f"relocalized (after {t_odom_jump:.2f} s), smallest error then "
-          f"{min(before_jump) if before_jump else math.nan:.2f} m; errors {_summary(after)}")
-    if len(before_jump) < 3:
-        pytest.skip(f"the scan matcher relocalized after {t_odom_jump:.2f} s, before AMCL's third update: no control")
-    assert min(before_jump) > RECOVERED_M, "AMCL found the kidnapped robot without recovery particles"
+    drawn and, with the scan matcher unable to jump back to the truth, nothing carries AMCL
+    there: it stays lost for the whole 12 s."""
+    jump, after, t_odom_jump = await kidnap(recovery=False, odometry_relocalizes=False)
+    errs = [e for _, e, _ in after]
+    print(f"kidnapped by {jump:.2f} m and 90 deg, recovery off, no odometry relocalization: {len(errs)} updates, "
+          f"smallest error {min(errs) if errs else math.nan:.2f} m; errors {_summary(after)}")
+    assert t_odom_jump == math.inf, f"the scan matcher relocalized after {t_odom_jump:.2f} s although it could not search that far"
+    assert len(errs) >= 3, "too few AMCL updates after the kidnapping to show anything"
+    assert min(errs) > RECOVERED_M, "AMCL found the kidnapped robot without recovery particles"
 
 
 @pytest.mark.slow

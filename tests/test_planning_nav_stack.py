@@ -375,3 +375,16 @@ async def test_client_navigate_feedback_and_amrctl_goal(capsys):
         assert await run_command(args("goal", "3.8", "2.8")) == 1
         err = capsys.readouterr().err
         assert "failed: blocked" in err, err
+
+
+async def test_pose_lost_while_blocked_fails_the_goal():
+    async with nav_stack({"navigator": {"replan_after_s": 30.0, "blocked_timeout_s": 2.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes.append(ON_THE_LEFT_PATH)
+        await s.until(gid, ("blocked",), timeout=20)
+        s.robot["pose"] = False  # held, path withdrawn: the navigator itself watches the pose
+        end = await s.until(gid, ("failed", "succeeded"), timeout=20)
+        assert end.state == "failed" and end.reason == "pose_lost" and "no fresh pose" in end.detail, end
+        assert s.stopped()

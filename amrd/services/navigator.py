@@ -429,6 +429,9 @@ class NavigatorService(Service):
                 self._last_republish = now
         elif g.state == "blocked" and pose is not None:
             await self._while_blocked(g, pose, now)
+        elif g.state == "blocked" and g.blocked_since is not None and now - g.blocked_since > nc.blocked_timeout_s:
+            # held with the path withdrawn, so the controller is not watching the pose: we do
+            self._end(g, "failed", "pose_lost", f"blocked with no fresh pose for {now - g.blocked_since:.0f} s: {_why}")
         if g is self.goal and not g.final and now - self._last_feedback >= 1.0 / nc.feedback_rate_hz:
             self._publish_feedback(g)
 

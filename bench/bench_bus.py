@@ -153,25 +153,14 @@ def _msgspec_cases(scan: LaserScan, payload: bytes) -> dict[str, object]:
     except ImportError:
         return {}
 
-    class WireArray(msgspec.Struct):
-        dt: str
-        sh: list[int]
-        b: bytes
-
-    class WireScan(msgspec.Struct):
-        s: str = msgspec.field(name="_s")
-        v: int = msgspec.field(name="_v")
-        stamp: float
-        frame_id: str
-        angle: WireArray
-        range: WireArray
-        quality: WireArray
-        time_offset: WireArray
-        range_min: float
-        range_max: float
-        scan_time: float
-
-    typed = msgspec.msgpack.Decoder(WireScan)
+    # defstruct, not class statements: this module's annotations are strings (``from __future__
+    # import annotations``), which msgspec cannot resolve for classes local to a function
+    wire_array = msgspec.defstruct("WireArray", [("dt", str), ("sh", list[int]), ("b", bytes)])
+    wire_scan = msgspec.defstruct("WireScan", [("s", str), ("v", int), ("stamp", float), ("frame_id", str),
+                                               ("angle", wire_array), ("range", wire_array), ("quality", wire_array),
+                                               ("time_offset", wire_array), ("range_min", float), ("range_max", float),
+                                               ("scan_time", float)], rename={"s": "_s", "v": "_v"})
+    typed = msgspec.msgpack.Decoder(wire_scan)
     encoder = msgspec.msgpack.Encoder()
     wire = scan.to_wire()
 

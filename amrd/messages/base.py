@@ -217,6 +217,12 @@ def _encode_value(f: _FieldSpec, v: Any) -> Any:
     return v
 
 
+# Field kinds whose wire value must be of exactly this Python type (a bool is not an int here).
+_EXACT_KINDS: dict[str, tuple[type, str]] = {
+    "int": (int, "an integer"), "bool": (bool, "a boolean"), "str": (str, "a string"), "dict": (dict, "a map"),
+}
+
+
 def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
     # Error texts name "<schema>.<field>"; they are built only when raised (this is per field
     # of every received message).
@@ -232,21 +238,11 @@ def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
         if f.finite and not math.isfinite(v):
             raise DecodeError(f"{schema}.{f.name}: must be finite, got {v}")
         return v
-    if k == "int":
-        if type(v) is not int:
-            raise DecodeError(f"{schema}.{f.name}: expected an integer, got {type(v).__name__}")
-        return v
-    if k == "bool":
-        if type(v) is not bool:
-            raise DecodeError(f"{schema}.{f.name}: expected a boolean, got {type(v).__name__}")
-        return v
-    if k == "str":
-        if type(v) is not str:
-            raise DecodeError(f"{schema}.{f.name}: expected a string, got {type(v).__name__}")
-        return v
-    if k == "dict":
-        if type(v) is not dict:
-            raise DecodeError(f"{schema}.{f.name}: expected a map, got {type(v).__name__}")
+    exact = _EXACT_KINDS.get(k)
+    if exact is not None:
+        t, what = exact
+        if type(v) is not t:
+            raise DecodeError(f"{schema}.{f.name}: expected {what}, got {type(v).__name__}")
         return v
     if k == "array":
         return _decode_array(schema, f.name, f.array, v)  # type: ignore[arg-type]

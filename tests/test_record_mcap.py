@@ -94,13 +94,28 @@ def mcap_decoded(path: Path) -> dict[str, list]:
     return out
 
 
+def json_decoded(path: Path) -> dict[str, list]:
+    """The JSON channels (the numbers Foxglove plots), decoded by json."""
+    import json
+
+    from mcap.reader import make_reader
+
+    out: dict[str, list] = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding == "json":
+                assert schema is None and channel.topic.startswith("/")
+                out.setdefault(channel.topic, []).append(json.loads(message.data))
+    return out
+
+
 def rosbags_decoded(path: Path) -> dict[str, list]:
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     out: dict[str, list] = {}
     with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-        conns = [c for c in reader.connections if c.topic.startswith("/")]
+        conns = [c for c in reader.connections if c.ext.serialization_format == "cdr"]
         assert {c.topic: c.msgtype for c in conns} == {k: v for k, v in ROS_TYPES.items() if k in {c.topic for c in conns}}
         for conn, stamp, raw in reader.messages(connections=conns):
             out.setdefault(conn.topic, []).append((stamp, reader.deserialize(raw, conn.msgtype)))
@@ -171,6 +186,7 @@ def test_every_ros_view_decodes_in_mcap_and_rosbags_with_ros_conventions(tmp_pat
     assert np.allclose(yaws, [0.0, math.pi / 2, 0.5])
     pa = by_rosbags["/particlecloud"][0][1]
     assert len(pa.poses) == 2 and math.isclose(pa.poses[1].position.y, 2.0)
+    assert json_decoded(path) == {"/cmd/wheels": [{"stamp": 1000.0, "dc_right": 20.0, "dc_left": -18.0, "enabled": True, "reason": ""}]}
     diag = by_rosbags["/diagnostics"][0][1].status[0]
     assert diag.name == "amrd/amcl" and diag.level == 1 and diag.message == "not localized"
     assert {kv.key: kv.value for kv in diag.values}["updates"] == "4"

@@ -18,7 +18,7 @@ from amrd.messages.types import LaserScan, Pose
 from amrd.record.mcap_file import read_bus_messages
 from conftest import free_tcp_port, stop_process
 from test_e2e_sim import sim_args
-from test_record_mcap import _recorder, _wait_ready, mcap_decoded, per_topic, rosbags_decoded
+from test_record_mcap import _recorder, _wait_ready, json_decoded, mcap_decoded, per_topic, rosbags_decoded
 
 DRIVE_S = 10.0
 
@@ -157,6 +157,10 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     assert {k: len(v) for k, v in by_mcap.items()} == {k: len(v) for k, v in by_rosbags.items()}
     assert len(by_rosbags["/scan"]) == len(recorded["scan"]) and len(by_rosbags["/odom"]) == len(recorded["odom"])
     assert len(by_rosbags["/tf"]) == len(recorded["odom"]) + len(recorded["tf/map_odom"])
+    # the JSON views Foxglove plots (duty cycles, wheel speeds), one per bus message
+    js = json_decoded(out)
+    assert len(js["/cmd/wheels"]) == len(recorded["cmd/wheels"]) and {"dc_right", "dc_left"} <= set(js["/cmd/wheels"][0])
+    assert len(js["/mcu/omega_wheels"]) == len(recorded["mcu/feedback/omega_wheels"])
 
     # amrd slam reads the recording offline like a CARMEN log; its trajectory in TUM format
     traj = tmp_path / "traj.tum"

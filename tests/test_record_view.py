@@ -174,3 +174,21 @@ def test_covariance_ellipse_is_the_95_percent_contour():
     # every point satisfies p^T C^-1 p = chi2(2 dof, 95 %)
     m = np.einsum("ni,ij,nj->n", pts, np.linalg.inv(cov), pts)
     assert np.allclose(m, 5.991)
+
+
+def test_the_shipped_layout_shows_only_channels_the_bridge_and_recordings_have():
+    from pathlib import Path
+
+    layout = json.loads((Path(__file__).resolve().parent.parent / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    topics = set(panels["3D!amrd"]["topics"])
+    for key in ("Plot!duty", "Plot!speed"):
+        topics |= {p["value"].split(".", 1)[0] for p in panels[key]["paths"]}
+    topics.add(panels["RosOut!log"]["topicToRender"])
+    mcu = {f"/mcu/{n}" for n in ("dc_motor", "omega_wheels")}
+    assert topics <= EXPECTED | mcu, topics - EXPECTED - mcu
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)

@@ -20,6 +20,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"daemon endpoint (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
     p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
     p.add_argument("--prefix", default="amr", help="key prefix (bus.key_prefix of the daemon)")
+    p.add_argument("--cert", default=os.environ.get("AMRD_CERT"), metavar="FILE",
+                   help="this client's certificate for a tls/ endpoint (amrd certs issue; default $AMRD_CERT)")
+    p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
+    p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
+                   help="the CA that signed the robot's certificate (default $AMRD_CA)")
     p.add_argument("--topics", nargs="+", default=["**"], metavar="PATTERN",
                    help="relative topics to record, zenoh wildcards allowed ('health/*', 'mcu/**'); default everything")
     p.add_argument("--allow-unknown", action="store_true", help="accept a topic pattern that matches no amrd topic")
@@ -63,7 +68,8 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg) -> int:
     from ..record.mcap_file import McapRecorder, RecordingError
 
     try:
-        bus = Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix)
+        bus = Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
+                         key_file=args.key, ca_file=args.ca)
     except BusError as exc:
         print(f"amrd record: {exc}", file=sys.stderr)
         return 1

@@ -19,6 +19,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"daemon endpoint (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
     p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
     p.add_argument("--prefix", default="amr", help="key prefix (bus.key_prefix of the daemon)")
+    p.add_argument("--cert", default=os.environ.get("AMRD_CERT"), metavar="FILE",
+                   help="this client's certificate for a tls/ endpoint (amrd certs issue; default $AMRD_CERT)")
+    p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
+    p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
+                   help="the CA that signed the robot's certificate (default $AMRD_CA)")
     p.add_argument("--host", default="127.0.0.1", help="address the WebSocket server listens on (0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765, Foxglove's)")
     p.add_argument("--config", help="daemon config for the footprint and the laser mount (defaults otherwise)")
@@ -41,7 +46,8 @@ async def _view(args: argparse.Namespace, cfg) -> int:
     from ..record.viewer import FoxgloveBridge
 
     try:
-        bus = Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix)
+        bus = Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
+                         key_file=args.key, ca_file=args.ca)
     except BusError as exc:
         print(f"amrd view: {exc}", file=sys.stderr)
         return 1

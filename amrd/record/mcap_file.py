@@ -19,6 +19,7 @@ reads (the index and summary are then missing, and it reads the file sequentiall
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -143,6 +144,13 @@ class McapRecorder:
             self.stats.conversion_errors += 1
             self.stats.last_error = f"{topic}: ROS 2 view failed: {type(exc).__name__}: {exc}"
             return
+        for name, doc in json_views(topic, msg):
+            ch = self._ros_channels.get(name)
+            if ch is None:
+                ch = self._writer.register_channel(topic=name, message_encoding="json", schema_id=0)
+                self._ros_channels[name] = ch
+            self._writer.add_message(ch, log_time=log_time_ns, data=doc, publish_time=publish_ns)
+            self.stats.ros_messages += 1
         for view, data in encoded:
             ch = self._ros_channels.get(view.topic)
             if ch is None:
@@ -201,6 +209,21 @@ class McapRecorder:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def json_views(topic: str, msg: Any) -> list[tuple[str, bytes]]:
+    """The numbers Foxglove plots (wheel duty cycles, MCU feedback, navigation state) as JSON
+    channels named as in ``amrd view`` (``/cmd/wheels``, ``/mcu/<name>``, ``/nav/status``), so one
+    layout serves the live view and the recordings."""
+    from ..messages import types as t
+
+    if topic.startswith("mcu/feedback/") and isinstance(msg, t.McuFeedback):
+        return [(f"/mcu/{msg.name}", json.dumps({"stamp": msg.stamp, **msg.values}).encode())]
+    if topic in ("cmd/wheels", "nav/status") and isinstance(msg, t.Message):
+        d = msg.to_dict()
+        d.pop("schema", None)
+        return [("/" + topic, json.dumps(d).encode())]
+    return []
 
 
 # --- reading ------------------------------------------------------------------------------------

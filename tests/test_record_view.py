@@ -164,7 +164,9 @@ async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel(
     assert got["/mcu/omega_wheels"][-1]["omega_right"] == 1.5
     assert got["/cmd/wheels"][-1]["dc_left"] == -18.5
     assert got["/health/amcl"][-1]["service"] == "amcl"
-    assert any("amcl: degraded" in m.message for m in got["/log"])
+    # health/amcl flips between degraded and running every second: each flip is a log line
+    assert any(m.message in ("amcl: degraded", "amcl: running") and m.name == "amcl" for m in got["/log"]), got["/log"]
+    assert all(m.level == (3 if "degraded" in m.message else 2) for m in got["/log"])  # Warning, Info
     assert math.isclose(got["/amcl_pose"][-1].pose.orientation.z, math.sin(0.25))
 
 

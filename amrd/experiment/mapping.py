@@ -96,6 +96,7 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
     out = os.path.abspath(opts.out)
     os.makedirs(out, exist_ok=True)
     cfg = mapping_config(base, opts, out)
+    assert cfg.sim is not None  # the mapping phase runs in simulation (load_base_config checked)
     truth_xy: list[tuple[float, float, float, bool]] = []
     slam_xy: list[tuple[float, float, float]] = []
     wall0 = time.monotonic()

@@ -52,6 +52,7 @@ Progress = Callable[[str], None]
 async def run_once(cfg: AmrdConfig, opts: ExperimentOptions, T: float, run: int, *,
                    progress: Progress | None = None) -> RunRecord:
     """One run of the final test; never raises for a failed *run* (the record says why)."""
+    assert cfg.sim is not None  # run_config() builds it from a simulation config
     say = progress or (lambda _s: None)
     meta: dict[str, Any] = {
         "T_m": float(T), "run": int(run), "seed": int(cfg.sim.seed), "goal": list(opts.goal), "start": list(opts.start),
@@ -139,7 +140,7 @@ async def run_experiment(opts: ExperimentOptions, *, progress: Progress | None =
     for T in opts.thresholds:
         for k in range(opts.runs):
             cfg = run_config(base, opts, T, k, map_yaml=map_yaml)
-            say(f"T={T:.2f} run {k}: starting (seed {cfg.sim.seed})")
+            say(f"T={T:.2f} run {k}: starting (seed {cfg.sim.seed if cfg.sim else '-'})")
             rec = await run_once(cfg, opts, T, k, progress=say)
             # each run is on disk as soon as it finished: a crash later loses no finished run
             rec.save(runs_dir, f"run_T{rec.meta['T_m']:.2f}_r{rec.meta['run']}")

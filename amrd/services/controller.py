@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from ..clock import Rate
 from ..control import PathTracker, heading_error
 from ..control.laws import LawInput, make_law, nearest_obstacle_distance, occupied_cells
@@ -51,7 +53,7 @@ class ControllerService(Service):
         # the RPP law slows down near obstacles of the obstacle layer
         self.costmap_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1) if self.law.name == "rpp" else None
         self._costmap_key: tuple | None = None
-        self._obstacle_cells = None
+        self._obstacle_cells: np.ndarray | None = None
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.amcl_sub = self.bus.subscribe("amcl/pose", Pose, maxsize=1)
         self.path_sub = self.bus.subscribe("path", Path, maxsize=8)
@@ -135,6 +137,7 @@ class ControllerService(Service):
             # of a goal already reached just ends again at once)
             try:
                 self.tracker.set_path(msg.points)
+                assert self.tracker.points is not None  # set_path() raised or set it
                 self.law.reset(self.tracker.points)
             except TrackerError as exc:
                 self.health.error(f"path for goal {msg.goal_id} unusable: {exc}")
@@ -179,6 +182,7 @@ class ControllerService(Service):
                 self._set_state("active", f"holding: {why}")
             self._maybe_status(now)
             return
+        assert pose is not None  # trust() refuses a missing pose
         if self._untrusted_since is not None:
             self.log.info("pose_trusted_again", goal_id=self.goal_id, after_s=round(now - self._untrusted_since, 3))
             self._untrusted_since = None
@@ -225,6 +229,8 @@ class ControllerService(Service):
             self._costmap_key = key
             self._obstacle_cells = occupied_cells(msg.data, msg.resolution, (msg.origin_x, msg.origin_y, msg.origin_yaw),
                                                   r.obstacle_threshold)
+        if self._obstacle_cells is None:
+            return math.inf
         return nearest_obstacle_distance(self._obstacle_cells, pose.x, pose.y)
 
     def _drive(self, now: float, v: float, w: float) -> None:

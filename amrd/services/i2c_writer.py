@@ -38,7 +38,8 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from ..control.controller import ControlError, duty_cycles, wheel_speeds
 from ..drivers.i2c import I2CBus, I2CError, make_i2c_bus
@@ -517,7 +518,8 @@ class I2CWriterService(Service):
         try:
             await self._send_safe_state()
         finally:
-            for sub in [self.pose_sub, self.target_sub, self.safe_sub, *self.fb_subs.values()]:
+            subs: list[Any] = [self.pose_sub, self.target_sub, self.safe_sub, *self.fb_subs.values()]
+            for sub in subs:
                 if sub is not None:
                     sub.close()
             if self._owns_bus:
@@ -543,7 +545,7 @@ class I2CWriterService(Service):
                     del self.echo[name]
             en, dr, dl = self.echo.get("enable"), self._fb_value("dc_right"), self._fb_value("dc_left")
             have_echo = en is not None
-            if have_echo and not en.values.get("lrb") and not en.values.get("prb") and (self.mode != "computer" or (dr == 0.0 and dl == 0.0)):
+            if en is not None and not en.values.get("lrb") and not en.values.get("prb") and (self.mode != "computer" or (dr == 0.0 and dl == 0.0)):
                 break
             if self.clock.now() >= deadline or (not have_echo and sends >= 3):
                 self.log.warning("mcu_stop_unconfirmed", sends=sends, echo=have_echo)

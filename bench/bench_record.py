@@ -112,7 +112,7 @@ async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
         if i < len(w):
             lat.append(w[i] - stamp)
     lat = np.array(lat)
-    return {"code": result.outcome, "cpu_share": cpu / wall, "lat_med_ms": float(np.median(lat) * 1e3) if len(lat) else math.nan,
+    return {"code": result.outcome, "cpu_share": cpu / wall, "cpu_ms_per_scan": cpu * 1e3 / max(1, len(lat)), "lat_med_ms": float(np.median(lat) * 1e3) if len(lat) else math.nan,
             "lat_p95_ms": float(np.percentile(lat, 95) * 1e3) if len(lat) else math.nan, "n": len(lat),
             "recorded": rec_health.get("messages"), "file_bytes": rec_health.get("file_bytes")}
 
@@ -239,7 +239,10 @@ def main(argv: list[str] | None = None) -> int:
     def mean(rs, key):
         return float(np.mean([r[key] for r in rs]))
 
-    for key, label in (("cpu_share", "CPU share"), ("lat_med_ms", "latency median"), ("lat_p95_ms", "latency p95")):
+    # CPU per scan that reached the wheels normalises runs in which the robot got different
+    # amounts of work done (a loaded machine delays localization, and the drive with it)
+    for key, label in (("cpu_share", "CPU share"), ("cpu_ms_per_scan", "CPU ms per scan"), ("lat_med_ms", "latency median"),
+                       ("lat_p95_ms", "latency p95")):
         a = mean(results["off"], key)
         line = f"  {label:<15} without {a:8.3f}"
         for kind in ("raw", "views"):

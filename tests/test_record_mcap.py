@@ -367,3 +367,49 @@ def test_bad_topic_patterns_and_no_daemon_are_refused(tmp_path):
                         "--out", str(out)], capture_output=True, text=True, timeout=30)
     assert p.returncode == 1 and "cannot reach" in p.stderr, p.stderr
     assert not out.exists()
+
+
+@pytest.mark.timeout(60)
+async def test_replay_keeps_the_recorded_pace_scaled_by_rate_with_start_end_and_the_clock(tmp_path):
+    from amrd.messages.types import ClockTick
+    from amrd.record.replay import replay
+
+    path = tmp_path / "paced.mcap"
+    t0 = 1_800_000_000_000_000_000
+    with McapRecorder(path, ros_views=False) as rec:
+        for i in range(40):  # 40 poses 50 ms apart, stamped 2 ms before they arrived
+            m = t.Pose(stamp=(t0 + i * 50_000_000) / 1e9 - 0.002, frame_id="odom", x=float(i), y=0.0, theta=0.0)
+            rec.write("odom", m.encode(), t0 + i * 50_000_000)
+            rec.write("health/lidar", t.Health(stamp=(t0 + i * 50_000_000) / 1e9, service="lidar", state="running").encode(),
+                      t0 + i * 50_000_000 + 1_000_000)
+    async with publisher_bus() as (endpoint, bus):
+        client = Bus.client(endpoint)
+        try:
+            odom = client.subscribe("odom", t.Pose, maxsize=1000)
+            health = client.subscribe("health/*", t.Health, maxsize=1000)
+            clock = client.subscribe("clock", ClockTick, maxsize=1000)
+            await asyncio.sleep(0.3)
+            arrivals = []
+
+            async def take() -> None:
+                async for p in odom:
+                    arrivals.append((time.monotonic(), p.x))
+
+            taker = asyncio.ensure_future(take())
+            stats = await replay(bus, path, rate=2.0, start_s=0.5, end_s=1.5, topics=["odom"])
+            await asyncio.sleep(0.3)
+            taker.cancel()
+            ticks = []
+            while clock.pending():
+                ticks.append(await clock.get(timeout=1))
+        finally:
+            client.close()
+    xs = [x for _, x in arrivals]
+    assert xs == [float(i) for i in range(10, 30)]  # 0.5 s .. 1.5 s of the recording, odom only
+    assert health.received == 0 and stats.published == 20
+    span = arrivals[-1][0] - arrivals[0][0]
+    assert 0.8 * 0.95 / 2 < span < 0.95 / 2 * 1.5  # 19 gaps of 50 ms at rate 2
+    assert ticks and all(k.rate == 2.0 for k in ticks)
+    # the clock is the recording's: stamps + the 2 ms the least delayed message took
+    assert t0 / 1e9 + 0.5 - 0.05 <= ticks[0].stamp <= t0 / 1e9 + 1.5
+    assert all(b.stamp >= a.stamp for a, b in zip(ticks, ticks[1:]))

@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -275,11 +276,11 @@ def read_bus_messages(path: str | os.PathLike[str], topics: list[str] | None = N
         try:
             # a file without summary is read in file order (the recorder writes in arrival order):
             # sorting would read to the end first, and a cut-off file would yield nothing
-            for _schema, channel, message in reader.iter_messages(start_time=start_ns, end_time=end_ns,
+            for _schema, channel, message in reader.iter_messages(starting_at=start_ns, ending_before=end_ns,
                                                                   log_time_order=report.complete):
                 if accept(channel):
                     yield BusRecord(channel.topic, bytes(message.data), message.log_time, message.publish_time)
-        except (McapError, EOFError, ValueError, struct_error()) as exc:
+        except (McapError, EOFError, ValueError, struct.error) as exc:
             if report.complete:
                 raise RecordingError(f"{path}: damaged recording: {type(exc).__name__}: {exc}") from None
             report.problem = f"the file ends inside a record ({type(exc).__name__}: {exc}): read up to the last complete chunk"
@@ -298,14 +299,21 @@ def decoded_bus_messages(path: str | os.PathLike[str], topics: list[str] | None 
         yield f"{rec.topic}#{i}", msg
 
 
-def struct_error() -> type[Exception]:
-    import struct
-
-    return struct.error
-
-
 def recording_topics(path: str | os.PathLike[str]) -> dict[str, int]:
     """Message count per raw channel, from the summary (a complete file) or by reading it."""
+    from mcap.reader import SeekingReader
+
+    try:
+        with open(path, "rb") as f:
+            summary = SeekingReader(f).get_summary()
+        if summary is not None and summary.statistics is not None:
+            per_channel = summary.statistics.channel_message_counts
+            return {c.topic: per_channel.get(cid, 0) for cid, c in summary.channels.items()
+                    if c.message_encoding == RAW_ENCODING}
+    except OSError as exc:
+        raise RecordingError(f"cannot open {path}: {exc.strerror or exc}") from None
+    except Exception:  # noqa: BLE001 - no usable summary (a killed recorder): count by reading
+        pass
     counts: dict[str, int] = {}
     for rec in read_bus_messages(path):
         counts[rec.topic] = counts.get(rec.topic, 0) + 1

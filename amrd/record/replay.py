@@ -35,19 +35,38 @@ class ReplayStats:
 
 
 def recording_span(path: str | Path) -> tuple[int, int, float]:
-    """(first log time, last log time, clock offset in seconds) of the raw channels."""
+    """(first log time, last log time, clock offset in seconds) of the raw channels; only the
+    first seconds are read when the file has its summary."""
+    last_from_summary = _summary_end_ns(path)
     first = last = None
     offset = None
     for rec in read_bus_messages(path, report=ReadReport()):
         if first is None:
             first = rec.log_time_ns
         last = rec.log_time_ns
-        if rec.log_time_ns - first <= OFFSET_WINDOW_NS and rec.publish_time_ns != rec.log_time_ns:
+        if rec.log_time_ns - first > OFFSET_WINDOW_NS:
+            if last_from_summary is not None:
+                break
+            continue
+        if rec.publish_time_ns != rec.log_time_ns:
             d = (rec.publish_time_ns - rec.log_time_ns) / 1e9
             offset = d if offset is None else max(offset, d)
     if first is None or last is None:
         raise RecordingError(f"{path}: no bus messages in the recording")
+    if last_from_summary is not None:
+        last = max(last, last_from_summary)
     return first, last, 0.0 if offset is None else offset
+
+
+def _summary_end_ns(path: str | Path) -> int | None:
+    from mcap.reader import SeekingReader
+
+    try:
+        with open(path, "rb") as f:
+            summary = SeekingReader(f).get_summary()
+        return None if summary is None or summary.statistics is None else int(summary.statistics.message_end_time)
+    except Exception:  # noqa: BLE001 - no summary (a killed recorder): the caller reads it all
+        return None
 
 
 async def replay(bus: Any, path: str | Path, *, rate: float = 1.0, start_s: float | None = None,

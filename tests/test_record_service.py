@@ -127,3 +127,43 @@ async def test_the_recorder_service_is_degraded_below_the_disk_floor(tmp_path):
     assert "below the floor recorder.min_free_mb" in last.counters["degraded_reason"]
     assert last.counters["skipped"] == 30 and last.counters["messages"] == 0
     assert not list((tmp_path / "rec").glob("*.mcap"))
+
+
+@pytest.mark.timeout(60)
+async def test_amrd_run_with_the_recorded_clock_stamps_in_the_recordings_time(tmp_path):
+    import subprocess
+    import sys
+
+    from amrd.messages.types import ClockTick
+    from conftest import stop_process
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = tmp_path / "algo.yaml"
+    cfg.write_text(f"services: []\nbus: {{listen: ['{endpoint}'], multicast_scouting: false}}\n"
+                   "supervisor: {health_period_s: 0.2}\nsystemd: {notify: false, watchdog: false}\n")
+    p = subprocess.Popen([sys.executable, "-m", "amrd", "run", "--config", str(cfg), "--recorded-clock"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        client = None
+        for _ in range(100):
+            try:
+                client = Bus.client(endpoint)
+                break
+            except Exception:  # noqa: BLE001 - the daemon is still starting
+                await asyncio.sleep(0.2)
+        assert client is not None, p.stderr.read() if p.poll() is not None else "daemon not reachable"
+        try:
+            health = client.subscribe("health/daemon", Health, maxsize=100)
+            recorded_t = 1_000_000.0  # a recording's time, far from now
+            stamps = []
+            for i in range(30):
+                client.publish("clock", ClockTick(stamp=recorded_t + i * 0.1, rate=1.0))
+                await asyncio.sleep(0.1)
+                while health.pending():
+                    stamps.append((await health.get(timeout=1)).stamp)
+        finally:
+            client.close()
+    finally:
+        stop_process(p, 10)
+    following = [s for s in stamps if recorded_t <= s <= recorded_t + 4.0]
+    assert len(following) >= 3, stamps  # the daemon's clock is the recording's

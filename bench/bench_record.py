@@ -171,7 +171,7 @@ async def _view_cpu(seconds: float) -> dict:
                 while not stop.is_set():
                     try:
                         frame = await asyncio.wait_for(ws.recv(), 0.5)
-                    except asyncio.TimeoutError:
+                    except TimeoutError:
                         continue
                     if isinstance(frame, str):
                         msg = json.loads(frame)

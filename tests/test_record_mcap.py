@@ -19,8 +19,8 @@ import pytest
 from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.messages import types as t
-from amrd.record import ros2
 from amrd.record.mcap_file import McapRecorder, ReadReport, read_bus_messages
+
 from conftest import free_tcp_port, stop_process
 
 
@@ -83,7 +83,7 @@ def mcap_decoded(path: Path) -> dict[str, list]:
     out: dict[str, list] = {}
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for schema, channel, message in reader.iter_messages():
+        for schema, channel, _message in reader.iter_messages():
             if channel.message_encoding == "cdr":
                 assert schema.encoding == "ros2msg" and schema.name == ROS_TYPES[channel.topic]
         f.seek(0)

@@ -5,10 +5,9 @@ runs only the scan matcher on a ``RecordedClock``: the same virtual-odometry tra
 from __future__ import annotations
 
 import asyncio
-import math
 import contextlib
+import math
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -16,6 +15,7 @@ import pytest
 from amrd.messages import decode_any
 from amrd.messages.types import LaserScan, Pose
 from amrd.record.mcap_file import read_bus_messages
+
 from conftest import free_tcp_port, stop_process
 from test_e2e_sim import sim_args
 from test_record_mcap import _recorder, _wait_ready, json_decoded, mcap_decoded, per_topic, rosbags_decoded

@@ -13,6 +13,7 @@ from amrd.daemon import Daemon
 from amrd.messages.types import Health, Pose
 from amrd.record.mcap_file import ReadReport, read_bus_messages
 from amrd.record.rotating import RotatingRecorder
+
 from conftest import free_tcp_port
 
 
@@ -135,6 +136,7 @@ async def test_amrd_run_with_the_recorded_clock_stamps_in_the_recordings_time(tm
     import sys
 
     from amrd.messages.types import ClockTick
+
     from conftest import stop_process
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"

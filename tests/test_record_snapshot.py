@@ -13,8 +13,9 @@ import pytest
 from PIL import Image
 
 from amrd.record.snapshot import render
-from test_record_view import _messages
+
 from test_record_mcap import publisher_bus
+from test_record_view import _messages
 
 
 def test_render_draws_every_layer_into_a_png():

@@ -20,6 +20,7 @@ import pytest
 
 from amrd.messages import types as t
 from amrd.record.viewer import covariance_ellipse
+
 from conftest import free_tcp_port, stop_process
 from test_record_mcap import _scan, publisher_bus
 
@@ -106,7 +107,7 @@ async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel(
                 while time.monotonic() < deadline and not EXPECTED <= set(got):
                     try:
                         frame = await asyncio.wait_for(ws.recv(), 2)
-                    except asyncio.TimeoutError:
+                    except TimeoutError:
                         continue
                     if isinstance(frame, str):
                         msg = json.loads(frame)

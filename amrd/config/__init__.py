@@ -19,12 +19,12 @@ from .arbiter import ArbiterConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
 from .collision_monitor import CollisionMonitorConfig
 from .costmap import CostmapConfig
-from .recorder import RecorderConfig
 from .core import BusConfig, LoggingConfig, SupervisorConfig, SystemdConfig
 from .lidar import LidarConfig
 from .mcu import McuConfig
 from .nav import ControllerConfig, MapServerConfig, PlannerConfig, TrackerConfig
 from .navigator import NavigatorConfig
+from .recorder import RecorderConfig
 from .robot import RobotConfig
 from .sim import SimConfig
 from .slam import SlamConfig

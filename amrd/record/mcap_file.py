@@ -24,9 +24,10 @@ import math
 import os
 import struct
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Iterator
+from typing import Any, BinaryIO
 
 from ..messages import DecodeError, decode_any
 from . import ros2
@@ -205,7 +206,7 @@ class McapRecorder:
         except (OSError, ValueError):
             return 0
 
-    def __enter__(self) -> "McapRecorder":
+    def __enter__(self) -> McapRecorder:
         return self
 
     def __exit__(self, *exc: Any) -> None:

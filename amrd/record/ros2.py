@@ -15,9 +15,10 @@ and empty bins are +inf ("no return", REP 117). The exact points stay in the raw
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
-from typing import Any, Callable
+from functools import cache, lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +34,7 @@ def typestore() -> Any:
     return get_typestore(Stores.ROS2_HUMBLE)
 
 
-@lru_cache(maxsize=None)
+@cache
 def msgdef(typename: str) -> str:
     """The ``ros2msg`` text of ``typename`` with its dependencies (MCAP's ros2 profile)."""
     return typestore().generate_msgdef(typename, ros_version=2)[0]

@@ -12,8 +12,9 @@ import os
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from .mcap_file import McapRecorder, RecordingError
 

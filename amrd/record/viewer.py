@@ -32,6 +32,7 @@ import time
 from typing import Any
 
 import numpy as np
+from foxglove.websocket import ServerListener
 
 from ..messages import types as t
 from . import ros2
@@ -158,7 +159,7 @@ def json_view(msg: Any) -> dict[str, Any]:
 
 
 # --- the bridge -----------------------------------------------------------------------------------
-class _Subscribed:
+class _Subscribed(ServerListener):
     """Which channels have a viewer (the SDK's ServerListener, called from its threads)."""
 
     def __init__(self) -> None:
@@ -195,7 +196,7 @@ class FoxgloveBridge:
                                             context=self.context, message_backlog_size=message_backlog_size)
         self.port = self.server.port
         ctx = self.context
-        self.ch = {
+        self.ch: dict[str, Any] = {
             "/map": fc.GridChannel("/map", context=ctx), "/costmap/obstacles": fc.GridChannel("/costmap/obstacles", context=ctx),
             "/scan": fc.LaserScanChannel("/scan", context=ctx), "/pose": fc.PoseInFrameChannel("/pose", context=ctx),
             "/amcl_pose": fc.PoseInFrameChannel("/amcl_pose", context=ctx),

@@ -15,11 +15,11 @@ Used by ``bench.slam_accuracy`` (every variant, whole log) and ``tests/test_slam
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
-from amrd.slam.logs import LogScan, TimeOrdered
+from amrd.slam.logs import TimeOrdered
 
 BURST_GAP_S = 0.009  # scans of one middleware burst are stamped this far apart
 

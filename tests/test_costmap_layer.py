@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from amrd.costmap import FREE, OCCUPIED, UNKNOWN, ObstacleLayer
-from amrd.sim.raycast import RayCaster
 from amrd.maps.io import load_map
+from amrd.sim.raycast import RayCaster
 
 MOUNT = (0.10, 0.0, 0.0)
 BEARINGS = np.linspace(-math.pi, math.pi, 1600, endpoint=False)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 
 import numpy as np
 
@@ -18,6 +17,7 @@ from amrd.config import load_config
 from amrd.daemon import Daemon
 from amrd.messages.types import LaserScan, OccupancyGridMsg, Pose
 from amrd.sim.world import SimWorld, resolve_data_path
+
 from conftest import free_tcp_port
 
 BOX = {"type": "box", "x": 1.6, "y": 0.0, "length": 0.2, "width": 0.6, "vanish_s": 4.0}

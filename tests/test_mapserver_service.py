@@ -85,7 +85,7 @@ async def test_map_load_keeps_the_previous_map_on_errors(tmp_path):
     (tmp_path / "notimage.yaml").write_text("image: fake.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
     data = np.zeros((10, 12), dtype=np.int8)
     data[4, :] = 100
-    good = save_map(OccupancyGrid(data, 0.1, (1.0, 2.0, 0.0)), tmp_path / "corridor")
+    save_map(OccupancyGrid(data, 0.1, (1.0, 2.0, 0.0)), tmp_path / "corridor")
     async with buses({"slam": {"map_dir": str(tmp_path)}}) as (config, bus, client):
         async with running(MapServerService, config, bus, Clock()) as svc:
             for name, words, named in [("broken", "malformed YAML", "broken.yaml"),

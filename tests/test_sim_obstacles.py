@@ -2,7 +2,6 @@
 the real emulator and driver, the physics' contacts and the fault rule, sim/truth carrying them."""
 
 import math
-from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -16,6 +15,7 @@ from amrd.paths import DATA_DIR
 from amrd.sim.obstacles import ObstacleSet, footprint_shape_distances, load_scenario, scenario_run
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
+
 from sim_support import driver_scans_of_world
 
 BOX_AHEAD = {"type": "box", "x": 2.0, "y": 0.0, "length": 0.4, "width": 1.0}

@@ -2,7 +2,6 @@
 
 import gzip
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,7 @@ from amrd.geometry import between, compose
 from amrd.maps import load_map
 from amrd.messages.types import LaserScan, Pose
 from amrd.slam.evaluation import read_relations, relation_errors
-from amrd.slam.logs import CarmenLog, LogError, TimeOrdered, carmen_beam_angles, read_log, write_recording
+from amrd.slam.logs import CarmenLog, LogError, carmen_beam_angles, read_log, write_recording
 from amrd.slam.offline import read_trajectory
 
 REPO = Path(__file__).resolve().parent.parent

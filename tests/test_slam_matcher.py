@@ -7,10 +7,10 @@ import os
 import numpy as np
 import pytest
 
-from amrd.geometry import between, compose, wrap_angle
+from amrd.config.slam import SlamConfig
+from amrd.geometry import compose, wrap_angle
 from amrd.maps import load_map, save_map
 from amrd.sim.raycast import RayCaster
-from amrd.config.slam import SlamConfig
 from amrd.slam import LOST, ScanMatcher
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

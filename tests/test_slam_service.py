@@ -12,6 +12,7 @@ from amrd.maps import load_map
 from amrd.messages.types import LaserScan, OccupancyGridMsg, Pose
 from amrd.services.scan_matcher import ScanMatcherService
 from amrd.sim.raycast import RayCaster
+
 from test_mapserver_service import buses, running
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

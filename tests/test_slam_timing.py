@@ -99,8 +99,8 @@ def test_re_timed_aces_keeps_its_trajectory_error():
     """The start of ACES with every stamp jittered by +-50 ms (neighbours swap order): the
     relative-pose error stays that of the original clock, within noise. The whole log and the
     other variants: ``python -m bench slam``."""
-    from bench.slam_variants import jitter, original, run_variant
     from amrd.slam.evaluation import read_relations
+    from bench.slam_variants import jitter, original, run_variant
 
     scans = []
     for s in read_log(ACES / "aces.clf.gz"):

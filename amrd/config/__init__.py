@@ -18,8 +18,8 @@ from .amcl import AmclConfig
 from .arbiter import ArbiterConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
 from .collision_monitor import CollisionMonitorConfig
-from .costmap import CostmapConfig
 from .core import BusConfig, LoggingConfig, SupervisorConfig, SystemdConfig
+from .costmap import CostmapConfig
 from .lidar import LidarConfig
 from .mcu import McuConfig
 from .nav import ControllerConfig, MapServerConfig, PlannerConfig, TrackerConfig
@@ -71,7 +71,7 @@ class AmrdConfig(Section):
         return names
 
     @model_validator(mode="after")
-    def _limits_within_the_robot(self) -> "AmrdConfig":
+    def _limits_within_the_robot(self) -> AmrdConfig:
         c, r = self.controller, self.robot
         if c.max_linear_speed_mps > r.max_linear_speed_mps:
             raise ValueError(f"controller.max_linear_speed_mps {c.max_linear_speed_mps:g} is above the robot's top speed "

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import ConfigDict, field_validator, model_validator
 
@@ -113,7 +113,7 @@ class PersonObstacle(_ObstacleBase):
         return v
 
 
-Obstacle = Annotated[Union[BoxObstacle, DiscObstacle, PersonObstacle], Field(discriminator="type")]
+Obstacle = Annotated[BoxObstacle | DiscObstacle | PersonObstacle, Field(discriminator="type")]
 
 
 class Scenario(Section):

@@ -61,7 +61,7 @@ class SlamConfig(Section):
     recovery_max_points: int = Field(240, ge=10, le=100000, description="endpoints scored by the correlative search (every k-th is taken)")
 
     @model_validator(mode="after")
-    def _consistent(self) -> "SlamConfig":
+    def _consistent(self) -> SlamConfig:
         if len(self.iterations_per_level) != self.levels:
             raise ValueError(f"iterations_per_level has {len(self.iterations_per_level)} entries for "
                              f"{self.levels} levels; give one per level, finest first")
@@ -76,7 +76,7 @@ class SlamConfig(Section):
             raise ValueError(f"size_cells {self.size_cells} must be divisible by 2**(levels-1) = {1 << (self.levels - 1)}")
         return self
 
-    def replaced(self, **changes: Any) -> "SlamConfig":
+    def replaced(self, **changes: Any) -> SlamConfig:
         """A validated copy with ``changes`` applied (tuples accepted for list fields): how a
         bench or a test varies one parameter without a second list of defaults."""
         data = self.model_dump()

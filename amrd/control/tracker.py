@@ -50,7 +50,7 @@ class PathTracker:
         self.clear()
 
     @classmethod
-    def from_config(cls, tracker_cfg) -> "PathTracker":
+    def from_config(cls, tracker_cfg) -> PathTracker:
         return cls(tracker_cfg.threshold_m, mode=tracker_cfg.mode, lookahead_m=tracker_cfg.lookahead_m,
                    goal_tolerance_m=tracker_cfg.goal_tolerance_m)
 

@@ -20,7 +20,7 @@ the marking and the footprint for a whole scan, from its angles and ranges.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from numba import njit

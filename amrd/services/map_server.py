@@ -30,7 +30,6 @@ from ..maps.convert import grid_to_msg
 from ..paths import DATA_DIR
 from ..service import Service
 
-
 # A map name: one path segment, no leading dot (no '..', no hidden files), as map/save writes it.
 MAP_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 

@@ -63,7 +63,7 @@ class ScanMatcherService(Service):
         while True:
             try:
                 msg = await self.sub.get(timeout=_NO_SCAN_TIMEOUT_S)
-            except (asyncio.TimeoutError, TimeoutError):
+            except TimeoutError:
                 self.health.degrade("no scans received")
                 await self._maybe_publish_map()
                 continue

@@ -43,7 +43,6 @@ from .physics import PhysicsParams, RobotPhysics, integrate_arc
 from .raycast import RayCaster
 
 
-
 class TruthHistory:
     """Ground truth samples (t, x, y, theta, omega_right, omega_left, clearance flag) at the physics
     rate, kept for ``max_samples``; ``pose_at(t)`` interpolates between samples."""

@@ -3,7 +3,7 @@ Gauss-Newton matcher with failure detection and correlative recovery, log reader
 offline front end. Pure numerics and file readers: no bus, no asyncio."""
 
 from .grid import LogOddsGrid, MultiResolutionMap
-from .matcher import LOST, RECOVERED, TRACKING, DEGENERATE, MatchResult, ScanMatcher
+from .matcher import DEGENERATE, LOST, RECOVERED, TRACKING, MatchResult, ScanMatcher
 
 __all__ = ["LogOddsGrid", "MultiResolutionMap", "MatchResult", "ScanMatcher",
            "TRACKING", "RECOVERED", "DEGENERATE", "LOST"]

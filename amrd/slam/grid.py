@@ -242,7 +242,7 @@ class MapPiece:
         return self.logodds.nbytes + self.known.nbytes
 
     @classmethod
-    def outside(cls, g: LogOddsGrid, shift_cols: int, shift_rows: int) -> "MapPiece | None":
+    def outside(cls, g: LogOddsGrid, shift_cols: int, shift_rows: int) -> MapPiece | None:
         """What of ``g`` falls outside its window moved by (shift_cols, shift_rows) cells
         (a shift of the full size or more: all of it), cropped to known cells; None if none."""
         known = g.known_mask()

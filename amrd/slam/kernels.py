@@ -524,7 +524,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
         # surface takes over once a step is below surface_switch_cells (it moves the optimum by
         # at most half a cell, and its gradient is only exact close to a surface); <= 0: never
         surface = False
-        for it in range(n_iter):
+        for _it in range(n_iter):
             x = pose[0]
             y = pose[1]
             th = pose[2]

@@ -40,7 +40,8 @@ import itertools
 import math
 import os
 import struct
-from typing import ClassVar, Iterable, Iterator
+from collections.abc import Iterable, Iterator
+from typing import ClassVar
 
 import numpy as np
 
@@ -76,7 +77,7 @@ def _open_text(path: str):
         head = fh.read(2)
     if head == b"\x1f\x8b":
         return gzip.open(path, "rt", encoding="utf-8", errors="replace")
-    return open(path, "rt", encoding="utf-8", errors="replace")
+    return open(path, encoding="utf-8", errors="replace")
 
 
 def carmen_beam_angles(n: int) -> np.ndarray:

@@ -10,13 +10,13 @@ import dataclasses
 import math
 import os
 import time
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from ..config.slam import SlamConfig
 from ..fsutil import atomic_writer
 from .logs import LogScan, read_number_rows
-from ..config.slam import SlamConfig
 from .matcher import LOST, ScanMatcher
 
 

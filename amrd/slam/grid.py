@@ -158,7 +158,7 @@ class MultiResolutionMap:
             g.reset()
         self._scan_mark = 0
         self.updates = 0
-        self.pieces: list[MapPiece] = []
+        self.pieces = []
 
     @property
     def center(self) -> tuple[float, float]:

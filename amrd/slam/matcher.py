@@ -94,6 +94,14 @@ class _Quality:
         return np.array(st[kernels.ST_COV:kernels.ST_COV + 9]).reshape(3, 3)
 
 
+def _xyt(values) -> tuple[float, float, float]:
+    """Three numbers as an (x, y, theta) tuple of floats; ValueError naming what came instead."""
+    v = tuple(values)
+    if len(v) != 3:
+        raise ValueError(f"expected three numbers (x, y, theta), got {v!r}")
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def _finite3(p) -> bool:
     return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
@@ -112,14 +120,15 @@ class ScanMatcher:
         (``robot.laser``, or the mount a log carries)."""
         self.params = params if params is not None else SlamConfig()
         p = self.params
-        init = tuple(float(v) for v in initial_pose)
+        init = _xyt(initial_pose)
         if not all(math.isfinite(v) for v in init):
             raise ValueError(f"initial pose must be finite, got {initial_pose!r}")
-        self.laser_pose = tuple(float(v) for v in laser_pose)
-        if len(self.laser_pose) != 3 or not all(math.isfinite(v) for v in self.laser_pose):
+        mount = tuple(float(v) for v in laser_pose)
+        if len(mount) != 3 or not all(math.isfinite(v) for v in mount):
             raise ValueError(f"laser_pose must be three finite numbers, got {laser_pose!r}")
+        self.laser_pose = _xyt(mount)
         self.map = MultiResolutionMap(p.size_cells, p.resolution_m, p.levels, p_free=p.update_factor_free,
-                                      p_occupied=p.update_factor_occupied, center=init[:2],
+                                      p_occupied=p.update_factor_occupied, center=(init[0], init[1]),
                                       logodds_limit=p.logodds_limit)
         self._initial = init
         self._stats = np.zeros(kernels.ST_LEN)
@@ -137,7 +146,7 @@ class ScanMatcher:
     def reset(self, pose=(0.0, 0.0, 0.0)) -> None:
         """Forget the map and the motion; start again at ``pose``."""
         self.map.reset()
-        self.pose = tuple(float(v) for v in pose)
+        self.pose = _xyt(pose)
         self.velocity = (0.0, 0.0, 0.0)  # base frame, per second
         self.last_stamp: float | None = None
         self.last_odom: tuple[float, float, float] | None = None
@@ -200,6 +209,8 @@ class ScanMatcher:
             odom = tuple(float(v) for v in odom)
             if len(odom) != 3 or not all(math.isfinite(v) for v in odom):
                 odom = None  # unusable odometry: fall back on the motion model for this scan
+            else:
+                odom = _xyt(odom)
 
         dt = 0.0 if self.last_stamp is None else stamp - self.last_stamp
         if dt < 0.0:
@@ -232,8 +243,8 @@ class ScanMatcher:
                 # Without odometry the constant-velocity model overshoots when a turn stops or
                 # reverses, and its own error feeds the next prediction (an oscillation). Also
                 # start from half the predicted motion and keep the clearly better match.
-                half = compose(self.pose, tuple(0.5 * v for v in between(self.pose, pred)))
-                pose_b, q_b = self._refine(half, pts, n, self.params.levels - 1)
+                halfway = compose(self.pose, _xyt(0.5 * v for v in between(self.pose, pred)))
+                pose_b, q_b = self._refine(halfway, pts, n, self.params.levels - 1)
                 if q_b.score > 1.02 * q.score:
                     pose, q = pose_b, q_b
             if (odom is None and p.standstill_turn_check_rad > 0.0 and self._standing()
@@ -313,7 +324,7 @@ class ScanMatcher:
                 d = (fwd * math.cos(half), fwd * math.sin(half), d[2])
             self._step = d
         elif status == LOST:
-            self._step = tuple(p.lost_velocity_decay * v for v in self._step)
+            self._step = _xyt(p.lost_velocity_decay * v for v in self._step)
         if anchor is not None and status not in (LOST, RECOVERED):
             # (a recovery is a correction of the prediction, not motion: it must not become velocity)
             a = p.velocity_smoothing
@@ -324,7 +335,7 @@ class ScanMatcher:
         elif status == LOST:
             # no measurement: keep extrapolating (a robot rarely stops the moment the matcher
             # loses it) but let the velocity fade so a wrong one cannot run away for long
-            self.velocity = tuple(p.lost_velocity_decay * v for v in self.velocity)
+            self.velocity = _xyt(p.lost_velocity_decay * v for v in self.velocity)
         if status == RECOVERED:
             self._track.clear()  # the jump is no motion: measure from the recovered pose on
         self._track.append((float(stamp), pose))

@@ -129,6 +129,9 @@ async def measure() -> dict:
 
 
 def main() -> int:
+    from amrd.log import configure_logging
+
+    configure_logging("warning", "console", stream=sys.stderr)
     t = time.monotonic()
     r = asyncio.run(measure())
     lat = sorted(r["latencies"])

@@ -454,46 +454,6 @@ async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
         await wait_for(lambda: emu.motor_command() == (0.0, 0.0) and emu.logic.prb == 0, what="stopped at the goal")
 
 
-# --- the resend-until-echo state machine alone ----------------------------------------------------
-
-
-def test_acked_value_resend_ack_rearm_and_give_up():
-    from amrd.services.i2c_writer import AckedValue
-
-    counts = collections.Counter()
-    a = AckedValue("path", timeout=0.1, max_retries=3, counters=lambda k: counts.update([k]))
-    assert a.set((1.0, 2.0)) and a.due(0.0)
-    a.mark_sent(0.0)
-    assert not a.due(0.05) and a.due(0.1)
-    a.mark_sent(0.1)
-    a.echo(False, 0.12)
-    assert a.state == "pending"
-    a.echo(True, 0.15)
-    assert a.state == "acked" and counts == {"sent": 1, "resent": 1, "acked": 1}
-    assert not a.set((1.0, 2.0))  # the same value again is not re-sent
-    a.echo(False, 0.18)  # the MCU's copy changed afterwards (a corrupted write on this address)
-    assert a.state == "pending" and counts["rearmed"] == 1 and a.due(0.2)
-    for t in (0.2, 0.3, 0.4, 0.5):
-        a.mark_sent(t)
-    assert a.state == "given_up" and counts["given_up"] == 1 and not a.due(1.0)
-    a.echo(False, 0.6)  # too soon after giving up: stays given up
-    assert a.state == "given_up"
-    a.echo(False, 0.81)  # a round's length later the MCU still disagrees: one more round
-    assert a.state == "pending" and counts["rearmed"] == 2
-    a.mark_sent(0.81)
-    a.echo(True, 0.9)
-    assert a.state == "acked"
-    k = AckedValue("keyboard", 0.1, 3, lambda key: counts.update([key]), rearm=False)
-    k.set((1, 0), force=True)
-    k.echo(True, 0.0, need_send=True)
-    assert k.state == "pending"  # an echo from before our write does not count
-    k.mark_sent(0.0)
-    k.echo(True, 0.05, need_send=True)
-    k.echo(False, 1.2)  # the motion ended after its second: no resend
-    assert k.state == "acked"
-    assert k.set((1, 0), force=True) and k.state == "pending"  # a new key press is a new command
-
-
 async def test_writer_cancels_keyboard_motion_it_did_not_ask_for():
     """A corrupted write can land on data address 0x0A with legal bytes; the drive echo shows it
     and the writer stops it long before its second is over."""

@@ -38,85 +38,19 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import math
-from collections.abc import Callable
 from typing import Any
 
 from ..control.controller import ControlError, duty_cycles, wheel_speeds
 from ..drivers.i2c import I2CBus, I2CError, make_i2c_bus
 from ..geometry import wrap_angle
 from ..messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand, WheelCommand
-from ..protocol.fixedpoint import UART_SEED, FixedPointError
+from ..protocol.fixedpoint import FixedPointError
+from ..protocol.i2c_delivery import AckedValue, drive_echo_matches, echo_matches_recent, jump_too_large, uart_echo_of
 from ..protocol.i2c_messages import I2CCodec
 from ..protocol.ramp import tuning_ramp
 from ..service import Service
 
 FEEDBACK_NAMES = ("loc_x", "loc_y", "loc_theta", "path_x", "path_y", "drive", "enable", "dc_right", "dc_left")
-
-
-class AckedValue:
-    """One value that must reach the MCU: sent, then resent every ``timeout`` until the echo
-    equals it, at most ``max_retries`` resends; then given up (counted, health degraded) until a
-    new value, or until a mismatching echo arrives after a pause as long as the round."""
-
-    def __init__(self, name: str, timeout: float, max_retries: int, counters: Callable[[str], None], rearm: bool = True) -> None:
-        self.name = name
-        self.rearm = rearm  # an echo that stops matching after the ack sends the value again
-        self.timeout = timeout
-        self.max_retries = max_retries
-        self._count = counters
-        self.desired: Any = None
-        self.state = "idle"  # idle, pending, acked, given_up
-        self.retries = 0
-        self.last_sent: float | None = None
-        self.first_sent: float | None = None
-
-    def set(self, value: Any, force: bool = False) -> bool:
-        """A new value to deliver; ``force`` restarts delivery of an equal value (keyboard)."""
-        if value == self.desired and not force and self.state != "idle":
-            return False
-        self.desired = value
-        self.state = "pending"
-        self.retries = 0
-        self.last_sent = self.first_sent = None
-        return True
-
-    def due(self, now: float) -> bool:
-        return self.state == "pending" and (self.last_sent is None or now - self.last_sent >= self.timeout)
-
-    def mark_sent(self, now: float) -> None:
-        if self.last_sent is None:
-            self.first_sent = now
-            self._count("sent")
-        else:
-            self.retries += 1
-            self._count("resent")
-        self.last_sent = now
-        if self.retries >= self.max_retries:
-            self.state = "given_up"
-            self._count("given_up")
-
-    def echo(self, matches: bool, now: float, need_send: bool = False) -> None:
-        """Call on every echo; ``need_send``: only an echo after our first write counts."""
-        if self.state in ("pending", "given_up") and matches and (not need_send or self.first_sent is not None):
-            self.state = "acked"
-            self._count("acked")
-        elif not matches and self.rearm and (
-            self.state == "acked"
-            # the MCU's copy changed after it had the right value (a corrupted write landed on
-            # this data address): deliver it again
-            or (self.state == "given_up" and self.last_sent is not None and now - self.last_sent >= self.max_retries * self.timeout)
-            # given up, but the MCU is talking again (e.g. the UART came back): try another
-            # round after a pause as long as the round itself
-        ):
-            self.state = "pending"
-            self.retries = 0
-            self.last_sent = None
-            self._count("rearmed")
-
-
-def _uart_echo_of(codec_quantize: Callable[[float], float], v: float) -> float:
-    """The value the MCU echoes for ``v`` sent over I2C (I2C rounding, then UART rounding)."""
-    return UART_SEED.quantize(codec_quantize(v))
 
 
 class I2CWriterService(Service):
@@ -210,7 +144,7 @@ class I2CWriterService(Service):
             self.enable_ack.echo((int(bool(lrb)), int(bool(prb))) == self.enable_ack.desired, now)
         elif fb.name == "drive":
             if self.keyboard_ack.desired is not None:
-                self.keyboard_ack.echo(self._drive_matches(fb.values, self.keyboard_ack.desired), now, need_send=True)
+                self.keyboard_ack.echo(drive_echo_matches(fb.values, self.keyboard_ack.desired), now, need_send=True)
             if fb.values.get("keyboard_enable") and self._keyboard_motion_unexpected(now):
                 # A corrupted write that landed on data address 0x0A with legal bytes starts a
                 # second of keyboard motion nobody asked for: cancel it at once.
@@ -220,7 +154,8 @@ class I2CWriterService(Service):
                 self._keyboard_time = now
         elif fb.name.startswith("loc_"):
             echo = self._echo_pose()
-            if echo is not None and self._matches_recent(echo, now):
+            if echo is not None and echo_matches_recent(echo, self._sent_history, now, self.w.echo_window_s,
+                                                         self.w.lock_tolerance_m, self.w.lock_tolerance_rad):
                 self._last_match = now
 
     def _keyboard_motion_unexpected(self, now: float) -> bool:
@@ -231,27 +166,6 @@ class I2CWriterService(Service):
             return self.keyboard_ack.state == "acked"  # the MCU had stopped, and moves again
         # a real command's echo can come late (MCU lag), but not later than this
         return now - self._keyboard_time > self.config.mcu.firmware.keyboard_duration_s + self.w.echo_window_s
-
-    @staticmethod
-    def _drive_matches(values: dict[str, Any], cmd: tuple[int, int]) -> bool:
-        lin, ang = cmd
-        want = {
-            "keyboard_enable": lin != 0 or ang != 0,
-            "forward": lin == 1,
-            "reverse": lin == -1,
-            "left": ang == 1,
-            "right": ang == -1,
-        }
-        return all(bool(values.get(k)) == v for k, v in want.items())
-
-    def _matches_recent(self, echo: tuple[float, float, float], now: float) -> bool:
-        tol_m, tol_r = self.w.lock_tolerance_m, self.w.lock_tolerance_rad
-        for t, p in reversed(self._sent_history):
-            if now - t > self.w.echo_window_s:
-                break
-            if abs(echo[0] - p[0]) <= tol_m and abs(echo[1] - p[1]) <= tol_m and abs(wrap_angle(echo[2] - p[2])) <= tol_r:
-                return True
-        return False
 
     async def _feedback_loop(self, name: str) -> None:
         async for fb in self.fb_subs[name]:
@@ -344,17 +258,6 @@ class I2CWriterService(Service):
         self.health.set("locked", False)
         self._sent_history.append((self.clock.now(), start))
 
-    def _jump_too_large(self, pose: tuple[float, float, float]) -> bool:
-        if self._last_sent_pose is None:
-            return True
-        o, mg = self.config.mcu.outlier, self.w.ramp_margin
-        lx, ly, lt = self._last_sent_pose
-        return (
-            abs(pose[0] - lx) >= mg * o.linear_threshold_m
-            or abs(pose[1] - ly) >= mg * o.linear_threshold_m
-            or abs(wrap_angle(pose[2] - lt)) >= mg * o.angular_threshold_rad
-        )
-
     async def _send_pose(self, pose: tuple[float, float, float], now: float) -> None:
         try:
             msgs = self.codec.localization(*pose)
@@ -393,7 +296,9 @@ class I2CWriterService(Service):
             self._last_match = now
             self.health.set("locked", True)
         # streaming
-        if self._last_sent_pose is not None and self._jump_too_large(pose):
+        o = self.config.mcu.outlier
+        if self._last_sent_pose is not None and jump_too_large(self._last_sent_pose, pose, o.linear_threshold_m,
+                                                               o.angular_threshold_rad, self.w.ramp_margin):
             self._start_ramp(pose, self._last_sent_pose)
             if self._ramp:
                 await self._send_pose(self._ramp.pop(0), now)
@@ -421,7 +326,7 @@ class I2CWriterService(Service):
             self._target_time = now
             q = self.codec.floats.quantize
             try:
-                self.path_ack.set((_uart_echo_of(q, msg.x), _uart_echo_of(q, msg.y)))
+                self.path_ack.set((uart_echo_of(q, msg.x), uart_echo_of(q, msg.y)))
                 self._target_xy = (msg.x, msg.y)
             except FixedPointError as exc:
                 self.health.error(f"tracker target not sendable: {exc}")

@@ -195,3 +195,54 @@ def test_the_shipped_layout_shows_only_channels_the_bridge_and_recordings_have()
         return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
 
     assert sorted(leaves(layout["layout"])) == sorted(panels)
+
+
+@pytest.mark.timeout(60)
+async def test_the_viewer_service_serves_the_daemons_bus():
+    import websockets
+
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+    from amrd.daemon import Daemon
+
+    endpoint, port = f"tcp/127.0.0.1:{free_tcp_port()}", free_tcp_port()
+    daemon = Daemon(config_from_dict({"services": ["viewer"], "viewer": {"port": port},
+                                      "bus": {"listen": [endpoint], "multicast_scouting": False}}))
+    await daemon.start()
+    client = Bus.client(endpoint)
+    got: dict[str, object] = {}
+    try:
+        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
+            channels: dict[int, dict] = {}
+            subs: dict[int, int] = {}
+            deadline = time.monotonic() + 20
+            i = 0
+            while time.monotonic() < deadline and not {"/scan", "/footprint"} <= set(got):
+                client.publish("scan", _scan(200.0 + i * 0.1, n=300, seed=i))
+                i += 1
+                try:
+                    frame = await asyncio.wait_for(ws.recv(), 0.2)
+                except TimeoutError:
+                    continue
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] == "advertise":
+                        new = []
+                        for ch in msg["channels"]:
+                            channels[ch["id"]] = ch
+                            subs[len(subs) + 1] = ch["id"]
+                            new.append({"id": len(subs), "channelId": ch["id"]})
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    continue
+                sid, _ = struct.unpack_from("<IQ", frame, 1)
+                ch = channels[subs[sid]]
+                if ch["encoding"] == "protobuf":
+                    got[ch["topic"]] = _proto_class(ch["schemaName"], ch["schema"]).FromString(frame[13:])
+                else:
+                    got[ch["topic"]] = json.loads(frame[13:])
+        health = daemon.health()["viewer"]
+    finally:
+        client.close()
+        await daemon.stop()
+    assert {"/scan", "/footprint"} <= set(got), set(got)
+    assert got["/scan"].frame_id == "laser" and health["state"] == "running"

@@ -25,6 +25,7 @@ from .mcu import McuConfig
 from .nav import ControllerConfig, MapServerConfig, PlannerConfig, TrackerConfig
 from .navigator import NavigatorConfig
 from .recorder import RecorderConfig
+from .viewer import ViewerConfig
 from .robot import RobotConfig
 from .sim import SimConfig
 from .slam import SlamConfig
@@ -55,6 +56,7 @@ class AmrdConfig(Section):
     arbiter: ArbiterConfig = Field(default_factory=ArbiterConfig)
     collision_monitor: CollisionMonitorConfig = Field(default_factory=CollisionMonitorConfig)
     recorder: RecorderConfig = Field(default_factory=RecorderConfig)
+    viewer: ViewerConfig = Field(default_factory=ViewerConfig)
     sim: SimConfig | None = Field(None, description="present only in simulation")
 
     @field_validator("services")

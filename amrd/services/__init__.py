@@ -23,6 +23,7 @@ REGISTRY: dict[str, str] = {
     "collision_monitor": "amrd.services.collision_monitor:CollisionMonitorService",
     # issue 14: the flight recorder (the bus to rotating MCAP files)
     "recorder": "amrd.services.recorder:RecorderService",
+    "viewer": "amrd.services.viewer:ViewerService",
     # simulation (sim config only): the embedded world, LiDAR and MCU emulators
     "sim_world": "amrd.services.sim_world:SimWorldService",
     # test helper: a service that crashes on purpose (supervision tests)

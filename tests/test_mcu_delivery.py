@@ -5,7 +5,15 @@ import collections
 import math
 
 from amrd.protocol.fixedpoint import I2C_SEED, UART_SEED
-from amrd.protocol.i2c_delivery import AckedValue, drive_echo_matches, echo_matches_recent, jump_too_large, uart_echo_of
+from amrd.protocol.i2c_delivery import (
+    AckedValue,
+    LocalizationLock,
+    drive_echo_matches,
+    echo_matches_recent,
+    jump_too_large,
+    uart_echo_of,
+)
+from amrd.protocol.ramp import tuning_ramp
 
 # --- the resend-until-echo state machine alone ----------------------------------------------------
 
@@ -73,3 +81,48 @@ def test_jump_too_large_for_the_outlier_filter_with_the_margin():
     assert jump_too_large(last, (1.46, 1.0, math.pi - 0.1), 0.5, 1.5, 0.9)  # 0.46 >= 0.9 x 0.5
     assert not jump_too_large(last, (1.0, 1.0, -math.pi + 0.1), 0.5, 1.5, 0.9)  # 0.2 rad across pi
     assert jump_too_large(last, (1.0, 1.0, 1.6), 0.5, 1.5, 0.9)
+
+
+def _lock(**kw):
+    args = {"linear_threshold_m": 0.5, "angular_threshold_rad": 1.5, "margin": 0.9, "resolution": 0.01, "repeats": 2,
+            "echo_window_s": 1.0, "tolerance_m": 0.02, "tolerance_rad": 0.03, "lock_timeout_s": 2.0}
+    return LocalizationLock(**{**args, **kw})
+
+
+def _drain_ramp(lock, pose, now):
+    steps = []
+    while True:
+        to_send, events = lock.step(pose, now, None)
+        lock.sent(to_send, now)
+        if "ramp_step" not in events:
+            return steps, to_send, events
+        steps.append(to_send)
+
+
+def test_lock_ramps_from_the_mcu_value_then_streams():
+    lock = _lock()
+    target = (2.0, 0.0, 0.0)
+    first, events = lock.step(target, 0.0, None)  # no echo yet: the MCU holds zero (power-up)
+    assert events == ["ramp", "ramp_step"] and lock.state == "ramping"
+    lock.sent(first, 0.0)
+    want = tuning_ramp(target, 0.5, 1.5, 0.9, start=(0.0, 0.0, 0.0), resolution=0.01)
+    steps, last, events = _drain_ramp(lock, target, 0.1)
+    assert [first, *steps] == [p for p in want for _ in range(2)]  # each step twice
+    assert events == ["locked"] and last == target and lock.state == "streaming"
+    assert lock.step((2.1, 0.0, 0.0), 0.2, None) == ((2.1, 0.0, 0.0), [])  # a small step streams as is
+
+
+def test_lock_ramps_again_on_a_jump_and_on_a_lost_echo():
+    lock = _lock(repeats=1)
+    _drain_ramp(lock, (0.3, 0.0, 0.0), 0.0)
+    assert lock.state == "streaming"
+    to_send, events = lock.step((3.0, 0.0, 0.0), 0.5, None)  # a relocalization: too far for the filter
+    assert events == ["ramp", "ramp_step"] and to_send != (3.0, 0.0, 0.0)
+    _drain_ramp(lock, (3.0, 0.0, 0.0), 0.6)
+    lock.sent((3.0, 0.0, 0.0), 1.0)
+    assert lock.on_echo((3.0, 0.01, 0.0), 1.5)  # within the window and the tolerance: locked
+    assert lock.step((3.0, 0.0, 0.0), 3.0, (3.0, 0.01, 0.0))[1] == []  # 1.5 s since the match
+    assert not lock.on_echo((1.0, 0.0, 0.0), 3.6)  # the MCU holds something else
+    to_send, events = lock.step((3.0, 0.0, 0.0), 3.6, (1.0, 0.0, 0.0))  # 2.1 s without a match
+    assert events == ["lock_lost", "ramp"] and to_send == (3.0, 0.0, 0.0) and lock.state == "ramping"
+    assert lock.ramp[0] != (3.0, 0.0, 0.0)  # the next writes walk the filter from the echoed value

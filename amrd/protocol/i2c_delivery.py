@@ -9,6 +9,8 @@ pure state and predicates, no I/O, used by the ``i2c_writer`` service.
   echo window (the MCU may lag seconds behind).
 * ``jump_too_large``: a pose the MCU's outlier filter would reject after the last one sent (the
   writer then ramps to it, ``amrd.protocol.ramp``).
+* ``LocalizationLock``: the localization stream as a state machine (waiting_pose -> ramping ->
+  streaming, back to ramping on a jump or a lost lock), telling the writer which pose to send.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from typing import Any
 
 from ..geometry import wrap_angle
 from .fixedpoint import UART_SEED
+from .ramp import tuning_ramp
 
 Pose2 = tuple[float, float, float]
 
@@ -124,3 +127,70 @@ def jump_too_large(last_sent: Pose2, pose: Pose2, linear_threshold_m: float, ang
         or abs(pose[1] - ly) >= margin * linear_threshold_m
         or abs(wrap_angle(pose[2] - lt)) >= margin * angular_threshold_rad
     )
+
+
+class LocalizationLock:
+    """The MCU's localization kept locked on the robot's pose (§3.3). ``step(pose, now, echo)``
+    gives the pose to write next and what happened (``events``): from ``waiting_pose`` a tuning
+    ramp from the MCU's echoed value (zero at power-up) to the pose (``ramping``, each step
+    ``repeats`` times), then the pose itself at every step (``streaming``); a pose jump too large
+    for the MCU's outlier filter, or no echo matching a recent pose for ``lock_timeout_s``, ramps
+    again. ``sent(pose, now)`` records what was written; ``on_echo(echo, now)`` every echo."""
+
+    def __init__(self, linear_threshold_m: float, angular_threshold_rad: float, margin: float, resolution: float,
+                 repeats: int, echo_window_s: float, tolerance_m: float, tolerance_rad: float, lock_timeout_s: float) -> None:
+        self.linear_threshold_m, self.angular_threshold_rad, self.margin = linear_threshold_m, angular_threshold_rad, margin
+        self.resolution, self.repeats = resolution, repeats
+        self.echo_window_s, self.tolerance_m, self.tolerance_rad = echo_window_s, tolerance_m, tolerance_rad
+        self.lock_timeout_s = lock_timeout_s
+        self.state = "waiting_pose"  # waiting_pose, ramping, streaming
+        self.ramp: list[Pose2] = []
+        self.history: list[tuple[float, Pose2]] = []  # (time, pose) written, oldest first
+        self.last_sent: Pose2 | None = None
+        self.last_match = 0.0
+
+    def _start_ramp(self, target: Pose2, start: Pose2, now: float) -> None:
+        steps = tuning_ramp(target, self.linear_threshold_m, self.angular_threshold_rad, self.margin, start=start,
+                            resolution=self.resolution)
+        self.ramp = [p for p in steps for _ in range(self.repeats)]
+        self.state = "ramping"
+        self.history.append((now, start))
+
+    def on_echo(self, echo: Pose2, now: float) -> bool:
+        """An echo of the MCU's pose; True (and the lock refreshed) when it matches a recent write."""
+        if echo_matches_recent(echo, self.history, now, self.echo_window_s, self.tolerance_m, self.tolerance_rad):
+            self.last_match = now
+            return True
+        return False
+
+    def sent(self, pose: Pose2, now: float) -> None:
+        self.last_sent = pose
+        self.history.append((now, pose))
+        horizon = now - self.echo_window_s - 1.0
+        if self.history and self.history[0][0] < horizon:
+            self.history = [(t, p) for t, p in self.history if t >= horizon]
+
+    def step(self, pose: Pose2, now: float, echo: Pose2 | None) -> tuple[Pose2, list[str]]:
+        """(the pose to write now, events): ``ramp`` (a ramp started), ``ramp_step`` (the pose is a
+        ramp step), ``locked`` (the ramp is done), ``lock_lost`` (no matching echo for
+        ``lock_timeout_s``: a ramp from the echo starts with the next step)."""
+        events: list[str] = []
+        if self.state == "waiting_pose":
+            self._start_ramp(pose, echo if echo is not None else (0.0, 0.0, 0.0), now)
+            events.append("ramp")
+        if self.state == "ramping":
+            if self.ramp:
+                return self.ramp.pop(0), events + ["ramp_step"]
+            self.state = "streaming"
+            self.last_match = now
+            events.append("locked")
+        if self.last_sent is not None and jump_too_large(self.last_sent, pose, self.linear_threshold_m,
+                                                         self.angular_threshold_rad, self.margin):
+            self._start_ramp(pose, self.last_sent, now)
+            events.append("ramp")
+            if self.ramp:
+                return self.ramp.pop(0), events + ["ramp_step"]
+        if echo is not None and now - self.last_match > self.lock_timeout_s:
+            self._start_ramp(pose, echo, now)
+            events += ["lock_lost", "ramp"]
+        return pose, events

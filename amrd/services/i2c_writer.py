@@ -45,9 +45,8 @@ from ..drivers.i2c import I2CBus, I2CError, make_i2c_bus
 from ..geometry import wrap_angle
 from ..messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand, WheelCommand
 from ..protocol.fixedpoint import FixedPointError
-from ..protocol.i2c_delivery import AckedValue, drive_echo_matches, echo_matches_recent, jump_too_large, uart_echo_of
+from ..protocol.i2c_delivery import AckedValue, LocalizationLock, drive_echo_matches, uart_echo_of
 from ..protocol.i2c_messages import I2CCodec
-from ..protocol.ramp import tuning_ramp
 from ..service import Service
 
 FEEDBACK_NAMES = ("loc_x", "loc_y", "loc_theta", "path_x", "path_y", "drive", "enable", "dc_right", "dc_left")
@@ -80,12 +79,10 @@ class I2CWriterService(Service):
         self.safe_sub = self.bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=2, local_only=True)
         self.fb_subs = {n: self.bus.subscribe(f"mcu/feedback/{n}", McuFeedback, maxsize=4) for n in FEEDBACK_NAMES}
         self.echo: dict[str, McuFeedback] = {}
-        # localization state
-        self.loc_state = "waiting_pose"  # waiting_pose, ramping, streaming
-        self._ramp: list[tuple[float, float, float]] = []
-        self._sent_history: list[tuple[float, tuple[float, float, float]]] = []
-        self._last_sent_pose: tuple[float, float, float] | None = None
-        self._last_match = 0.0
+        o = self.config.mcu.outlier
+        self.lock = LocalizationLock(o.linear_threshold_m, o.angular_threshold_rad, self.w.ramp_margin,
+                                     self.codec.floats.resolution, self.w.ramp_repeats, self.w.echo_window_s,
+                                     self.w.lock_tolerance_m, self.w.lock_tolerance_rad, self.w.lock_timeout_s)
         self._target: TrackerTarget | None = None
         self._target_time = -math.inf
         self._path_ever_acked = False
@@ -154,9 +151,8 @@ class I2CWriterService(Service):
                 self._keyboard_time = now
         elif fb.name.startswith("loc_"):
             echo = self._echo_pose()
-            if echo is not None and echo_matches_recent(echo, self._sent_history, now, self.w.echo_window_s,
-                                                         self.w.lock_tolerance_m, self.w.lock_tolerance_rad):
-                self._last_match = now
+            if echo is not None:
+                self.lock.on_echo(echo, now)
 
     def _keyboard_motion_unexpected(self, now: float) -> bool:
         desired = self.keyboard_ack.desired
@@ -249,14 +245,10 @@ class I2CWriterService(Service):
         return True
 
     # --- localization -----------------------------------------------------------------------------
-    def _start_ramp(self, target: tuple[float, float, float], start: tuple[float, float, float]) -> None:
-        o = self.config.mcu.outlier
-        self._ramp = tuning_ramp(target, o.linear_threshold_m, o.angular_threshold_rad, self.w.ramp_margin, start=start, resolution=self.codec.floats.resolution)
-        self._ramp = [p for p in self._ramp for _ in range(self.w.ramp_repeats)]
-        self.loc_state = "ramping"
-        self.health.inc("ramps")
-        self.health.set("locked", False)
-        self._sent_history.append((self.clock.now(), start))
+    @property
+    def loc_state(self) -> str:
+        """waiting_pose, ramping or streaming (``LocalizationLock``)."""
+        return self.lock.state
 
     async def _send_pose(self, pose: tuple[float, float, float], now: float) -> None:
         try:
@@ -266,11 +258,7 @@ class I2CWriterService(Service):
             return
         if await self._write_all(msgs):
             self.health.inc("loc_sent")
-        self._last_sent_pose = pose
-        self._sent_history.append((now, pose))
-        horizon = now - self.w.echo_window_s - 1.0
-        if self._sent_history and self._sent_history[0][0] < horizon:
-            self._sent_history = [(t, p) for t, p in self._sent_history if t >= horizon]
+        self.lock.sent(pose, now)
 
     async def _localization_tick(self, now: float) -> None:
         msg = self.pose_sub.latest()
@@ -284,33 +272,20 @@ class I2CWriterService(Service):
             return
         self._pose_msg = msg
         pose = (msg.x, msg.y, wrap_angle(msg.theta))
-        if self.loc_state == "waiting_pose":
-            echo = self._echo_pose()
-            self._start_ramp(pose, echo if echo is not None else (0.0, 0.0, 0.0))
-        if self.loc_state == "ramping":
-            if self._ramp:
-                await self._send_pose(self._ramp.pop(0), now)
+        echo = self._echo_pose()
+        to_send, events = self.lock.step(pose, now, echo)
+        for event in events:
+            if event == "ramp":
+                self.health.inc("ramps")
+                self.health.set("locked", False)
+            elif event == "ramp_step":
                 self.health.inc("ramp_steps")
-                return
-            self.loc_state = "streaming"
-            self._last_match = now
-            self.health.set("locked", True)
-        # streaming
-        o = self.config.mcu.outlier
-        if self._last_sent_pose is not None and jump_too_large(self._last_sent_pose, pose, o.linear_threshold_m,
-                                                               o.angular_threshold_rad, self.w.ramp_margin):
-            self._start_ramp(pose, self._last_sent_pose)
-            if self._ramp:
-                await self._send_pose(self._ramp.pop(0), now)
-                self.health.inc("ramp_steps")
-                return
-        await self._send_pose(pose, now)
-        if self._echo_pose() is not None and now - self._last_match > self.w.lock_timeout_s:
-            echo = self._echo_pose()
-            assert echo is not None
-            self.log.warning("mcu_lock_lost", echo=echo, pose=pose)
-            self.health.inc("relocks")
-            self._start_ramp(pose, echo)
+            elif event == "locked":
+                self.health.set("locked", True)
+            elif event == "lock_lost":
+                self.log.warning("mcu_lock_lost", echo=echo, pose=pose)
+                self.health.inc("relocks")
+        await self._send_pose(to_send, now)
 
     # --- acknowledged channels -----------------------------------------------------------------------
     def _update_targets(self, now: float) -> None:

@@ -96,7 +96,8 @@ async def nav_stack(extra=None, scale=4.0):
         async def simulate():
             dt = 0.02
             while True:
-                step_robot(robot, wheels.latest(), config, dt)
+                if not robot.get("frozen"):
+                    step_robot(robot, wheels.latest(), config, dt)
                 robot["path"].append((robot["x"], robot["y"]))
                 if robot["pose"]:
                     client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"], y=robot["y"], theta=robot["t"]))
@@ -387,4 +388,14 @@ async def test_pose_lost_while_blocked_fails_the_goal():
         s.robot["pose"] = False  # held, path withdrawn: the navigator itself watches the pose
         end = await s.until(gid, ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "pose_lost" and "no fresh pose" in end.detail, end
+        assert s.stopped()
+
+
+async def test_driving_without_progress_fails_the_goal():
+    """Something the navigator does not see holds the robot (here: its wheels do nothing)."""
+    async with nav_stack({"navigator": {"progress_timeout_s": 2.0}}) as s:
+        s.robot["frozen"] = True
+        r = await s.goal(3.8, 2.8)
+        end = await s.until(r["goal_id"], ("failed", "succeeded"), timeout=20)
+        assert end.state == "failed" and end.reason == "no_progress" and "nearer" in end.detail, end
         assert s.stopped()

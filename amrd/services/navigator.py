@@ -38,6 +38,10 @@ obstacle layer (``costmap/obstacles``; only obstacles the static map does not ho
   layer -> ``driving`` on the new path; no path round it -> ``blocked`` again, planning again
   every ``retry_period_s``; no path for ``blocked_timeout_s`` -> ``failed`` (reason ``blocked``).
 
+Driving without the distance left shrinking by ``progress_min_m`` for ``progress_timeout_s``
+(the robot held by something the navigator does not see, e.g. the collision monitor's stop
+zone) -> ``failed`` (reason ``no_progress``), so a goal never hangs.
+
 A new map (``map`` with other content) while a goal is active -> ``replanning`` from the current
 pose (on the new map: the planner's reply names the map it planned on); no path on it -> ``failed``
 with the planner's reason. No fresh pose -> no replan starts (the controller holds the wheels and
@@ -91,6 +95,8 @@ class Goal:
     blocked_total_s: float = 0.0
     blocked_events: int = 0
     speed_mps: float = 0.0
+    progress_at: float = 0.0                # when the distance left last shrank by progress_min_m
+    progress_left_m: float = math.inf       # the distance left then
     ended_at: float | None = None
     tracking: dict[str, Any] = field(default_factory=dict)
 
@@ -155,6 +161,7 @@ class NavigatorService(Service):
         g.progress = 0
         g.path_length_m = float(np.sum(np.hypot(*np.diff(g.path, axis=0).T))) if len(g.path) > 1 else 0.0
         g.path_msg = Path(stamp=self.clock.now(), frame_id="map", points=g.path, goal_id=g.goal_id, goal_theta=g.theta)
+        g.progress_at, g.progress_left_m = self.clock.now(), math.inf  # a new path: its progress counts from now
         self.bus.publish("path", g.path_msg)
         self._last_republish = self.clock.now()
 
@@ -416,6 +423,9 @@ class NavigatorService(Service):
             self._update_progress(g, pose)
         if map_changed and g.state in ("driving", "blocked"):
             await self._replan(g, "map_changed", "the map changed")
+        if g.state == "driving" and not self._progressing(g, now):
+            self._end(g, "failed", "no_progress", f"driving without getting {nc.progress_min_m:g} m nearer in "
+                      f"{nc.progress_timeout_s:g} s ({g.tracking.get('reason') or 'no reason from the controller'})")
         elif g.state == "driving" and pose is not None:
             hit = self._blocked_ahead(g, pose)
             if hit is not None:
@@ -434,6 +444,17 @@ class NavigatorService(Service):
             self._end(g, "failed", "pose_lost", f"blocked with no fresh pose for {now - g.blocked_since:.0f} s: {_why}")
         if g is self.goal and not g.final and now - self._last_feedback >= 1.0 / nc.feedback_rate_hz:
             self._publish_feedback(g)
+
+    def _progressing(self, g: Goal, now: float) -> bool:
+        """Nav2's progress checker: False once the distance left has not shrunk by
+        ``progress_min_m`` for ``progress_timeout_s`` of driving."""
+        nc = self.config.navigator
+        left = self._distance_left(g)
+        # the controller holding (pose untrusted: it fails the goal itself) or turning to the
+        # goal heading is not a lack of progress
+        if left <= g.progress_left_m - nc.progress_min_m or g.tracking.get("reason"):
+            g.progress_at, g.progress_left_m = now, left
+        return now - g.progress_at <= nc.progress_timeout_s
 
     async def _while_blocked(self, g: Goal, pose: Pose, now: float) -> None:
         nc = self.config.navigator

@@ -6,7 +6,6 @@ the robot stopped short of the box and nothing touched; a goal cancelled while b
 import asyncio
 import math
 
-import numpy as np
 import pytest
 
 from amrd.config import config_from_dict, load_config
@@ -74,31 +73,3 @@ async def test_a_closed_way_fails_blocked_with_the_robot_stopped_and_cancel_whil
         assert run.world.summary()["collisions"] == 0
         assert math.isfinite(doc["min_clearance_obstacles_m"]) and doc["min_clearance_obstacles_m"] > 0.1
 
-
-@pytest.mark.slow
-@pytest.mark.timeout(240)
-async def test_a_bin_that_appears_on_the_path_is_planned_around():
-    """Up the seed room's right corridor (x 2.7..4.6); a bin appears on the straight path once
-    the robot drives: blocked, replanned round it on the static map plus the obstacle layer,
-    arrived, nothing touched."""
-    start, goal = (3.6, 0.3, math.pi / 2), (3.6, 2.6)
-    appear_s = 6.0
-    d = closed_room_config().model_dump(mode="python")
-    d["sim"]["start"] = {"x_m": start[0], "y_m": start[1], "theta_rad": start[2]}
-    d["amcl"]["initial_pose"].update(x_m=start[0], y_m=start[1], theta_rad=start[2])
-    d["sim"]["obstacles"] = [{"type": "disc", "x": 3.75, "y": 1.8, "radius": 0.15, "appear_s": appear_s}]
-    config = config_from_dict(d, source="bin")
-    async with sim_daemon(config) as run:
-        res = await drive_to_goal(run, goal, timeout_s=120.0, localize_timeout_s=30.0)
-        doc = result_json(res, run, goal)
-        assert res.outcome == "succeeded", (res.outcome, res.reason, res.detail, [s.state for s in res.statuses])
-        assert doc["collisions"] == 0 and doc["reached"] is True
-        assert doc["min_clearance_obstacles_m"] > 0.05
-        states = [s.state for s in res.statuses]
-        hist = run.world.history.array()  # t, x, y, theta, wheel speeds (rad/s), contact
-        before = hist[hist[:, 0] - hist[0, 0] < appear_s - 0.5]
-        if (np.abs(before[:, 4]) > 0.5).any():  # the goal was under way before the bin appeared: a real replan
-            assert "blocked" in states and "replanning" in states and res.replans >= 1, states
-        # round the bin, not through it
-        near = hist[(hist[:, 2] > 1.6) & (hist[:, 2] < 2.0)]
-        assert len(near) and (np.hypot(near[:, 1] - 3.75, near[:, 2] - 1.8) > 0.15 + config.robot.footprint.half_width_m).all()

@@ -17,8 +17,10 @@ import tempfile
 import pytest
 import structlog
 
+from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
+from amrd.control import controller
 from amrd.drivers.i2c import SimulatedI2CBus
 from amrd.messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand
 from amrd.protocol.fixedpoint import I2C_SEED
@@ -382,7 +384,6 @@ def _free_port():
 
 
 async def test_mcu_link_over_zenoh_loopback():
-    bus_mod = pytest.importorskip("amrd.bus")
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     config = config_from_dict(
         {
@@ -391,10 +392,10 @@ async def test_mcu_link_over_zenoh_loopback():
             "bus": {"listen": [endpoint], "multicast_scouting": False},
         }
     )
-    daemon_bus = bus_mod.Bus(config)
+    daemon_bus = Bus(config)
     client = None
     try:
-        client = bus_mod.Bus.client(endpoint)
+        client = Bus.client(endpoint)
         enable_sub = client.subscribe("mcu/feedback/enable", McuFeedback, maxsize=50)
         async with mcu_link(config, bus=daemon_bus) as rig:
             emu, w = rig.emu, rig.writer
@@ -424,7 +425,6 @@ async def test_mcu_link_over_zenoh_loopback():
 
 
 async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
-    ctl = pytest.importorskip("amrd.control.controller")
     config = make_config(control_mode="mcu")
     async with mcu_link(config) as rig:
         emu = rig.emu
@@ -434,9 +434,9 @@ async def test_mcu_mode_the_emulated_mcu_runs_the_daemon_controller():
         await wait_for(lambda: emu.logic.motor_enable and emu.logic.path == [1.5, 0.5], what="MCU driving")
         await wait_for(lambda: emu.logic.loc == pytest.approx([0.5, -0.5, 0.2]), what="MCU pose")
         c, r = config.controller, config.robot
-        v, w = ctl.control_command((0.5, -0.5, 0.2), (1.5, 0.5), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
-        wr, wl = ctl.wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
-        want = ctl.duty_cycles(wr, wl, r.wheel_radius_m, r.duty_cycle.m, r.duty_cycle.q, r.duty_cycle.dc_min_pct, r.duty_cycle.dc_max_pct)
+        v, w = controller.control_command((0.5, -0.5, 0.2), (1.5, 0.5), c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
+        wr, wl = controller.wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m)
+        want = controller.duty_cycles(wr, wl, r.wheel_radius_m, r.duty_cycle.m, r.duty_cycle.q, r.duty_cycle.dc_min_pct, r.duty_cycle.dc_max_pct)
         await wait_for(lambda: emu.motor_command() == pytest.approx(tuple(want)), what="the controller's duty cycles")
         # the collision monitor stops it: PRB drops and the MCU stops; clear again: it drives on
         rig.safe = None

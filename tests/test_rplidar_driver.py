@@ -262,11 +262,10 @@ async def test_driver_point_times_match_when_the_emulator_measured_them(mode):
 async def test_driver_scans_of_the_shipped_room_match_the_ray_cast_truth():
     from pathlib import Path
 
+    from amrd.paths import resolve_data_path
     from amrd.sim.lidar_scenes import map_scene_source
 
-    room = Path(__file__).resolve().parents[1] / "etc" / "maps" / "seed_room.yaml"
-    if not room.exists():
-        pytest.skip("the shipped seed room map is not in this checkout")
+    room = Path(resolve_data_path("etc/maps/seed_room.yaml"))  # shipped in the package
     pose = (0.4, 0.3, 0.7)  # a yawed laser: a sign error in the angle convention cannot hide
     truth_of = map_scene_source(str(room), pose)
     cfg = fast_sim_config(dropout_prob=0.0)

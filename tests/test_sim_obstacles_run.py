@@ -11,9 +11,6 @@ from pathlib import Path
 
 import pytest
 
-# the navigator and amrd.simulation (issue 12, navigation part) drive it; until they are there
-# this test has nothing to run
-pytest.importorskip("amrd.simulation")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.bench_scenarios import SCENARIOS, run_scenario  # noqa: E402
 

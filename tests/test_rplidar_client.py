@@ -9,12 +9,11 @@ import asyncio
 
 import numpy as np
 import pytest
+import rplidar  # the third-party client (test extra): a missing one is an error, not a skip
 
 from amrd.protocol import rplidar as P
 
 from test_rplidar_support import fast_sim_config, noise_sigma_m, room_source, running_emulator
-
-rplidar = pytest.importorskip("rplidar")
 
 
 @pytest.fixture

@@ -25,10 +25,10 @@ from .mcu import McuConfig
 from .nav import ControllerConfig, MapServerConfig, PlannerConfig, TrackerConfig
 from .navigator import NavigatorConfig
 from .recorder import RecorderConfig
-from .viewer import ViewerConfig
 from .robot import RobotConfig
 from .sim import SimConfig
 from .slam import SlamConfig
+from .viewer import ViewerConfig
 
 
 class AmrdConfig(Section):

@@ -78,6 +78,11 @@ async def run_scenario(path: Path, seed: int, time_scale: float, timeout_s: floa
     async with sim_daemon(cfg) as sim:
         for goal in run["goals"][: max_goals or None]:
             res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0)
+            t_wait = sim.clock.now()
+            # a large map (the hospital floor) takes the planner seconds to take in: ask again
+            while res.refused and res.reason == "no_map" and sim.clock.now() - t_wait < 60.0:
+                await sim.clock.sleep(2.0)
+                res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0)
             doc = result_json(res, sim, goal)
             errs = [e for _t, e, _v in res.samples if math.isfinite(e)]
             doc.update(goal=list(goal), seed=seed, max_loc_error_m=round(max(errs), 3) if errs else None)

@@ -33,18 +33,9 @@ import math
 from typing import Any
 
 from ..control.controller import body_speeds, wheel_speed_from_duty_cycle
+from ..control.laws import limit_arc
 from ..messages.types import ArbiterState, KeyboardCommand, VelocityCommand, WheelCommand
 from ..service import Service
-
-
-def limit_velocity(v: float, w: float, max_v: float, max_w: float) -> tuple[float, float]:
-    """(v, omega) within |v| <= max_v and |omega| <= max_w, both scaled by one factor (same arc)."""
-    s = 1.0
-    if abs(v) > max_v:
-        s = min(s, max_v / abs(v))
-    if abs(w) > max_w:
-        s = min(s, max_w / abs(w))
-    return v * s, w * s
 
 
 class ArbiterService(Service):
@@ -173,14 +164,14 @@ class ArbiterService(Service):
                                            reason=f"stop latched: {self.stop_reason}")
         if self._teleop is not None and now - self._teleop_at <= self.a.teleop_timeout_s:
             t = self._teleop
-            v, w = limit_velocity(t.v_mps, t.omega_radps, c.max_linear_speed_mps, c.max_angular_speed_radps)
+            v, w = limit_arc(t.v_mps, t.omega_radps, c.max_linear_speed_mps, c.max_angular_speed_radps)
             return "teleop", VelocityCommand(stamp=now, v_mps=v, omega_radps=w, source=t.source, enabled=True, reason=t.reason)
         if self._nav is not None and now - self._nav_at <= self.a.nav_timeout_s:
             n = self._nav
             if not n.enabled:
                 return "nav", VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source="nav", goal_id=n.goal_id,
                                               enabled=False, reason=n.reason)
-            v, w = limit_velocity(n.v_mps, n.omega_radps, c.max_linear_speed_mps, c.max_angular_speed_radps)
+            v, w = limit_arc(n.v_mps, n.omega_radps, c.max_linear_speed_mps, c.max_angular_speed_radps)
             return "nav", VelocityCommand(stamp=now, v_mps=v, omega_radps=w, source="nav", goal_id=n.goal_id, enabled=True,
                                           reason=n.reason)
         return "none", VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source="nav", enabled=False,

@@ -8,15 +8,17 @@ import numpy as np
 import pytest
 
 from amrd.config import ConfigError, config_from_dict
+from amrd.config.nav import RppConfig
 from amrd.control import LawInput, RegulatedPurePursuit, SeedP, control_command, make_law
-from amrd.control.laws import RppParams, nearest_obstacle_distance, occupied_cells, path_carrot
+from amrd.control.laws import nearest_obstacle_distance, occupied_cells, path_carrot
 
 STRAIGHT = np.column_stack([np.linspace(0.0, 4.0, 17), np.zeros(17)])
 
 
 def rpp(**kw):
     kw.setdefault("desired_linear_speed_mps", 0.45)  # under max_v: the regulations show
-    law = RegulatedPurePursuit(RppParams(**kw), max_v=0.5, max_w=1.5)
+    kw.setdefault("lookahead_m", 0.25)
+    law = RegulatedPurePursuit(RppConfig(**kw), max_v=0.5, max_w=1.5)
     law.reset(STRAIGHT)
     return law
 
@@ -96,7 +98,7 @@ def test_a_carrot_behind_is_turned_to_in_place_and_limits_keep_the_arc():
     out = law.command(LawInput((1.0, 0.0, 1.2), (0, 0), 3.0))  # 1.2 rad left of the carrot: turn right
     assert out.v_mps == 0.0 and out.omega_radps == pytest.approx(-1.0)
     # a tight arc at speed: omega above max_w scales v too (same curvature)
-    law = RegulatedPurePursuit(RppParams(lookahead_m=0.3, min_radius_m=0.01, min_speed_mps=0.0), max_v=0.5, max_w=0.5)
+    law = RegulatedPurePursuit(RppConfig(lookahead_m=0.3, min_radius_m=0.01, min_speed_mps=0.0), max_v=0.5, max_w=0.5)
     law.reset(STRAIGHT)
     out = law.command(LawInput((1.0, 0.12, 0.0), (0, 0), 3.0))
     assert abs(out.omega_radps) == pytest.approx(0.5) and out.omega_radps / out.v_mps == pytest.approx(2 * -0.12 / 0.3 ** 2, rel=1e-6)

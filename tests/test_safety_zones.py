@@ -9,7 +9,6 @@ import pytest
 from amrd.config import AmrdConfig
 from amrd.safety import (
     ZoneError,
-    ZoneSettings,
     arc_poses,
     footprint_rect,
     judge,
@@ -20,7 +19,7 @@ from amrd.safety import (
 
 CFG = AmrdConfig()
 FP = footprint_rect(CFG.robot.footprint.front_m, CFG.robot.footprint.rear_m, CFG.robot.footprint.half_width_m)
-Z = ZoneSettings.from_config(CFG.collision_monitor)
+Z = CFG.collision_monitor
 
 
 def wall_x(x: float, y0: float = -0.5, y1: float = 0.5, n: int = 21) -> np.ndarray:
@@ -77,7 +76,7 @@ def test_min_points_ignores_a_lone_reading():
 def test_slowdown_zone_scales_by_the_ratio():
     pts = wall_x(FP.x_max + Z.stop_ahead_m + 0.1)
     assert FP.x_max + Z.stop_ahead_m + 0.1 < FP.x_max + Z.slowdown_ahead_m
-    no_approach = ZoneSettings(**{**Z.__dict__, "approach": False})
+    no_approach = Z.model_copy(update={"approach": False})
     j = judge(pts, FP, 0.05, 0.0, no_approach)
     assert (j.state, j.zone, j.scale) == ("slowing", "slowdown", Z.slowdown_ratio)
     # a wall beside the way, outside the side margin, does not slow a robot driving past it

@@ -33,6 +33,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ..config.nav import RppConfig
 from .controller import ControlError, control_command
 
 
@@ -85,24 +86,6 @@ class SeedP(ControlLaw):
         return LawOutput(v, w, inp.target)
 
 
-@dataclasses.dataclass(frozen=True)
-class RppParams:
-    """``controller.rpp`` (same names); ``lookahead_m`` resolved (the config's None is T)."""
-
-    lookahead_m: float = 0.25
-    desired_linear_speed_mps: float = 0.5
-    min_radius_m: float = 0.9
-    min_speed_mps: float = 0.15
-    cost_scaling_dist_m: float = 0.6
-    cost_scaling_gain: float = 1.0
-    approach_scaling_dist_m: float = 0.6
-    min_approach_speed_mps: float = 0.05
-    rotate_to_heading: bool = True
-    rotate_min_angle_rad: float = 0.785
-    rotate_speed_radps: float = 1.0
-    min_lookahead_time_s: float = 0.5
-
-
 def path_carrot(points: np.ndarray, cum: np.ndarray, x: float, y: float, lookahead: float,
                 seg0: int, window_m: float) -> tuple[tuple[float, float], int]:
     """(carrot, segment of the robot's projection): the robot is projected onto the segments from
@@ -151,13 +134,17 @@ def path_carrot(points: np.ndarray, cum: np.ndarray, x: float, y: float, lookahe
 class RegulatedPurePursuit(ControlLaw):
     name = "rpp"
 
-    def __init__(self, params: RppParams, max_v: float, max_w: float) -> None:
+    def __init__(self, params: RppConfig, max_v: float, max_w: float) -> None:
+        """``params`` is the ``controller.rpp`` section with ``lookahead_m`` resolved (``make_law``)."""
+        if params.lookahead_m is None:
+            raise ControlError("rpp lookahead_m must be resolved to a distance (make_law takes the tracker's T for None)")
         for name in ("lookahead_m", "desired_linear_speed_mps", "min_radius_m", "cost_scaling_dist_m",
                      "approach_scaling_dist_m", "rotate_speed_radps"):
             v = getattr(params, name)
             if not (math.isfinite(v) and v > 0):
                 raise ControlError(f"rpp {name} must be a finite number > 0, got {v!r}")
         self.p = params
+        self.lookahead_m: float = params.lookahead_m
         self.max_v, self.max_w = max_v, max_w
         self.points: np.ndarray | None = None
         self._cum = np.zeros(1)
@@ -175,7 +162,7 @@ class RegulatedPurePursuit(ControlLaw):
         p = self.p
         # the carrot at least min_lookahead_time_s ahead: a short look-ahead at speed leaves less
         # time than the robot's lag (motor, localization, control period) and the path is overshot
-        v = min(p.desired_linear_speed_mps, p.lookahead_m / p.min_lookahead_time_s)
+        v = min(p.desired_linear_speed_mps, self.lookahead_m / p.min_lookahead_time_s)
         v_curv = v
         if abs(kappa) > 1e-9 and 1.0 / abs(kappa) < p.min_radius_m:
             v_curv = v * (1.0 / abs(kappa)) / p.min_radius_m
@@ -193,7 +180,7 @@ class RegulatedPurePursuit(ControlLaw):
         x, y, th = inp.pose
         if not all(math.isfinite(v) for v in (x, y, th)):
             raise ControlError(f"rpp: pose must be finite, got {inp.pose!r}")
-        L = self.p.lookahead_m
+        L = self.lookahead_m
         carrot, self._seg = path_carrot(self.points, self._cum, x, y, L, self._seg, 2.0 * L + 1.0)
         dx, dy = carrot[0] - x, carrot[1] - y
         c, s = math.cos(th), math.sin(th)
@@ -221,8 +208,7 @@ def make_law(controller_cfg, tracker_cfg) -> ControlLaw:
         return SeedP(c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
     if c.law == "rpp":
         r = c.rpp
-        fields = {f.name: getattr(r, f.name) for f in dataclasses.fields(RppParams) if f.name != "lookahead_m"}
-        params = RppParams(lookahead_m=float(r.lookahead_m if r.lookahead_m is not None else tracker_cfg.threshold_m), **fields)
+        params = r.model_copy(update={"lookahead_m": float(r.lookahead_m if r.lookahead_m is not None else tracker_cfg.threshold_m)})
         return RegulatedPurePursuit(params, c.max_linear_speed_mps, c.max_angular_speed_radps)
     raise ControlError(f"unknown control law {c.law!r}; known: seed_p, rpp")
 

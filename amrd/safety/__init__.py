@@ -4,7 +4,6 @@ from .zones import (
            Judgement,
            Rect,
            ZoneError,
-           ZoneSettings,
            arc_poses,
            footprint_rect,
            judge,
@@ -13,5 +12,5 @@ from .zones import (
            zone_rect,
 )
 
-__all__ = ["Judgement", "Rect", "ZoneError", "ZoneSettings", "arc_poses", "footprint_rect", "judge", "scan_to_base",
+__all__ = ["Judgement", "Rect", "ZoneError", "arc_poses", "footprint_rect", "judge", "scan_to_base",
            "time_to_collision", "zone_rect"]

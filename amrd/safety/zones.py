@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from ..config.collision_monitor import CollisionMonitorConfig
+
 
 class ZoneError(ValueError):
     """A malformed footprint, zone or point array."""
@@ -116,26 +118,6 @@ def time_to_collision(pts: np.ndarray, footprint: Rect, v: float, w: float, hori
 
 
 @dataclasses.dataclass(frozen=True)
-class ZoneSettings:
-    """The collision monitor's zones (``collision_monitor`` config section, same names)."""
-
-    min_points: int = 2
-    stop_ahead_m: float = 0.28
-    stop_side_m: float = 0.03
-    slowdown_ahead_m: float = 0.5
-    slowdown_side_m: float = 0.08
-    slowdown_ratio: float = 0.5
-    approach: bool = True
-    time_before_collision_s: float = 1.0
-    simulation_time_step_s: float = 0.05
-    stop_time_to_collision_s: float = 0.2
-
-    @classmethod
-    def from_config(cls, c) -> ZoneSettings:
-        return cls(**{f.name: getattr(c, f.name) for f in dataclasses.fields(cls)})
-
-
-@dataclasses.dataclass(frozen=True)
 class Judgement:
     """What the monitor does with one command: ``scale`` 0 is a stop."""
 
@@ -148,8 +130,9 @@ class Judgement:
     reason: str
 
 
-def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: ZoneSettings) -> Judgement:
-    """The scale for command (v, omega) given the scan points ``pts`` (base_link): stop zone ->
+def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMonitorConfig) -> Judgement:
+    """The scale for command (v, omega) given the scan points ``pts`` (base_link) and the zones of
+    the ``collision_monitor`` section ``z``: stop zone ->
     0; approach under ``stop_time_to_collision_s`` -> 0, under ``time_before_collision_s`` ->
     ttc / time_before_collision_s; slow-down zone -> ``slowdown_ratio``; the smallest wins."""
     if len(pts):

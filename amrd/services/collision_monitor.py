@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from ..messages.types import CollisionState, LaserScan, VelocityCommand
-from ..safety.zones import Judgement, ZoneSettings, footprint_rect, judge, scan_to_base
+from ..safety.zones import Judgement, footprint_rect, judge, scan_to_base
 from ..service import Service
 
 
@@ -36,7 +36,7 @@ class CollisionMonitorService(Service):
         self.c = self.config.collision_monitor
         fp = self.config.robot.footprint
         self.footprint = footprint_rect(fp.front_m, fp.rear_m, fp.half_width_m)
-        self.zones = ZoneSettings.from_config(self.c)
+        self.zones = self.c
         self.mount = self.config.robot.laser
         self.cmd_sub = self.bus.subscribe("cmd/vel/arbitrated", VelocityCommand, maxsize=4, local_only=True)
         self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=1)

@@ -9,7 +9,7 @@ import pytest
 
 from amrd.clock import Clock
 from amrd.maps import load_map
-from amrd.messages.types import LaserScan, OccupancyGridMsg, Pose
+from amrd.messages.types import LaserScan, McuFeedback, OccupancyGridMsg, Pose
 from amrd.services.scan_matcher import ScanMatcherService
 from amrd.sim.raycast import RayCaster
 
@@ -104,3 +104,50 @@ async def test_mapping_mode_publishes_the_map_and_saves_it(tmp_path):
             r, c = loaded.world_to_cell(0.3, 0.0)
             assert loaded.data[r, c] == 0  # driven through: free
             assert svc.health.counters["maps_saved"] == 1 and svc.health.counters["maps_published"] >= 1
+
+
+def wheel_feedback(stamp, v, w, r=0.08, d=0.39):
+    """Message 12 as the uart_reader publishes it: wheel speeds (rad/s) for body (v, omega)."""
+    return McuFeedback(stamp=stamp, name="omega_wheels", msg_id=12,
+                       values={"omega_right": (v + 0.5 * d * w) / r, "omega_left": (v - 0.5 * d * w) / r})
+
+
+async def test_wheel_odometry_is_the_prediction_of_the_live_matcher():
+    """A robot at rest that starts turning in place at 3 rad/s (0.2 rad between scans, from a
+    standstill: the constant-velocity model predicts no turn). The wheel speeds reach the
+    matcher as its odometry (every sample integrated, every scan with an odometry pose): no
+    recovery, and the pose follows."""
+    caster = RayCaster(load_map(SEED_ROOM).grid)
+    async with slam_buses({"mode": "odometry", "use_wheel_odometry": True}) as (config, bus, client):
+        async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
+            await asyncio.sleep(0.5)
+            t0, w, sent, th = 50.0, 3.0, 0, 0.0
+            truth = []
+            for k in range(18):
+                stamp = t0 + k / 15
+                turning = k >= 6
+                th = (stamp - (t0 + 5 / 15)) * w if turning else 0.0
+                # the feedback up to the scan's stamp (50 Hz), then the scan
+                while t0 - 0.2 + sent / 50 <= stamp + 1e-9:
+                    ts = t0 - 0.2 + sent / 50
+                    client.publish("mcu/feedback/omega_wheels",
+                                   wheel_feedback(ts, 0.0, w if ts >= t0 + 5 / 15 else 0.0))
+                    sent += 1
+                await wait_for(lambda: svc.odom_sub.received >= sent)
+                truth.append((0.0, 0.0, th))
+                client.publish("scan", scan_msg(caster, truth[-1], stamp))
+                await wait_for(lambda: svc.health.counters["scans"] >= k + 1)
+            h = svc.health.counters
+            assert h["odom_samples"] == sent and h["odom_missing"] == 0 and h["odom_errors"] == 0
+            assert h["recoveries"] == 0 and h["lost_scans"] == 0
+            assert svc.matcher.last_odom is not None and abs(svc.matcher.last_odom[2] - truth[-1][2]) < 0.02
+            x, y, theta = svc.matcher.pose
+            assert math.hypot(x, y) < 0.03 and abs(math.remainder(theta - truth[-1][2], math.tau)) < math.radians(1.0)
+            # garbage in the feedback is counted and named; the service goes on
+            client.publish("mcu/feedback/omega_wheels", McuFeedback(stamp=stamp + 0.01, name="omega_wheels", msg_id=12,
+                                                                     values={"omega_right": float("nan")}))
+            # the feed stops: the next scans (0.5 s later) have no odometry and use the motion model
+            client.publish("scan", scan_msg(caster, truth[-1], stamp + 0.5))
+            await wait_for(lambda: svc.health.counters["scans"] == 19)
+            assert h["odom_errors"] == 1 and "omega_wheels" in svc.health.last_error
+            assert h["odom_missing"] == 1 and svc.matcher.last_odom is None

@@ -12,8 +12,16 @@ Modes (``slam.mode``):
 
 The numerics run in a worker thread (the kernels release the GIL), one scan at a time; when the
 matcher falls behind, the bounded subscription drops the oldest scans and the drop is counted.
+With ``slam.use_wheel_odometry`` the matcher predicts each pose from the MCU's wheel speeds
+(``mcu/feedback/omega_wheels``, integrated by ``amrd.slam.odometry.WheelOdometry`` with
+``robot.wheel_radius_m`` / ``robot.axle_length_m``) instead of its constant-velocity model, and
+de-skews the scan with them; a scan with no wheel speeds around its stamp (none yet, a gap in
+the feedback, a stale feed) falls back on the motion model for that scan and is counted
+(``odom_missing``); a feedback sample that cannot be used is counted (``odom_errors``).
+
 Health: scans, match_ms (last), match_ms_max, lost_scans, lost_events, recoveries, map_updates,
-state (tracking / lost), scan_errors, dropped; degraded while lost or without scans.
+state (tracking / lost), scan_errors, dropped, odom_samples, odom_missing, odom_errors (the
+last three with wheel odometry); degraded while lost or without scans.
 """
 
 from __future__ import annotations
@@ -27,9 +35,10 @@ from typing import Any
 
 from ..maps import save_map
 from ..maps.convert import grid_to_msg
-from ..messages.types import LaserScan, Pose
+from ..messages.types import LaserScan, McuFeedback, Pose
 from ..service import Service
 from ..slam.matcher import LOST, ScanMatcher
+from ..slam.odometry import OdometryError, WheelOdometry
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 _NO_SCAN_TIMEOUT_S = 2.0
@@ -58,6 +67,17 @@ class ScanMatcherService(Service):
         # there is nothing to save instead of "nobody serves map/save"
         self._queryables = [self.bus.declare_queryable("map/save", self._on_save)]
         self._next_map_publish = self.clock.now() + cfg.map_publish_period_s
+        self.odometry: WheelOdometry | None = None
+        self.odom_sub = None
+        self._odom_segment: int | None = None
+        if cfg.use_wheel_odometry:
+            robot = self.config.robot
+            self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=cfg.odometry_max_gap_s,
+                                          max_extrapolation_s=cfg.odometry_max_extrapolation_s)
+            # drained before each scan: 50 Hz feedback, so this holds seconds of it
+            self.odom_sub = self.bus.subscribe("mcu/feedback/omega_wheels", McuFeedback, maxsize=256)
+            for key in ("odom_samples", "odom_missing", "odom_errors"):
+                self.health.set(key, 0)
 
     async def run(self) -> None:
         while True:
@@ -75,10 +95,12 @@ class ScanMatcherService(Service):
             self.health.inc("scan_errors")
             self.health.error(f"scan in frame {msg.frame_id!r}, expected 'laser'")
             return
+        odom = await self._odom_at(msg.stamp)
         async with self._lock:
             t0 = time.perf_counter()  # wall time: the bus clock may be a scaled sim clock
             try:
-                res = await asyncio.to_thread(self.matcher.process, msg.stamp, msg.range, msg.angle, msg.time_offset)
+                res = await asyncio.to_thread(self.matcher.process, msg.stamp, msg.range, msg.angle, msg.time_offset,
+                                              odom)
             except ValueError as exc:  # e.g. a stamp older than the previous scan
                 self.health.inc("scan_errors")
                 self.health.error(f"scan at {msg.stamp}: {exc}")
@@ -103,6 +125,36 @@ class ScanMatcherService(Service):
         pose = Pose(stamp=float(msg.stamp), frame_id=self.frame, child_frame_id="base_link", x=float(x), y=float(y),
                     theta=float(th), covariance=res.covariance)
         self.bus.publish("odom" if self.mode == "odometry" else "slam/pose", pose)
+
+    async def _odom_at(self, stamp: float) -> tuple[float, float, float] | None:
+        """The wheel-odometry pose at a scan's stamp (after taking in every wheel-speed sample
+        received so far), or None: no wheel odometry configured, none around this stamp, or a
+        new segment (a gap in the feedback: the increment from the previous scan is unknown, and
+        None makes the matcher forget its previous odometry pose)."""
+        odo, sub = self.odometry, self.odom_sub
+        if odo is None or sub is None:
+            return None
+        while sub.pending():
+            fb = await sub.get(timeout=0.0)
+            try:
+                odo.add(fb.stamp, fb.values.get("omega_right"), fb.values.get("omega_left"))
+            except OdometryError as exc:
+                self.health.inc("odom_errors")
+                self.health.error(f"mcu/feedback/omega_wheels: {exc}")
+                continue
+            self.health.inc("odom_samples")
+        got = odo.pose_at(float(stamp))
+        if got is None:
+            self.health.inc("odom_missing")
+            self._odom_segment = None
+            return None
+        segment, pose = got
+        if segment != self._odom_segment:
+            self._odom_segment = segment
+            if self.matcher.last_odom is not None:
+                self.health.inc("odom_missing")
+                return None
+        return pose
 
     async def _maybe_publish_map(self) -> None:
         if self.mode != "mapping" or self.clock.now() < self._next_map_publish:

@@ -341,8 +341,9 @@ class ScanMatcher:
         self._track.append((float(stamp), pose))
         self.pose = pose
         self.last_stamp = float(stamp)
-        if odom is not None:
-            self.last_odom = odom
+        # a scan without odometry breaks the chain of increments: the next one has nothing to
+        # start from (an increment over two scans composed onto the latest pose counts one twice)
+        self.last_odom = odom
         self.status = status
         self.scans += 1
         inside = q.inside if q is not None else 1.0

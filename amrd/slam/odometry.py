@@ -1,0 +1,104 @@
+"""Wheel odometry for the live scan matcher: the MCU's wheel speeds integrated into a pose.
+
+The MCU reports its wheel speeds (``mcu/feedback/omega_wheels``, seed Table 3.2 message 12:
+``omega_right``, ``omega_left`` in rad/s) at the UART feedback rate. ``WheelOdometry`` integrates
+them with the differential-drive kinematics (seed eq. 5.7-5.8: v = r (wR + wL) / 2,
+omega = r (wR - wL) / d), each interval with the mean of its two end samples and along an arc, and
+answers the pose at a scan's stamp (``pose_at``), interpolated between samples or extrapolated
+a little past the last one. The matcher only uses increments between two scans, so the frame of
+the integrated pose is arbitrary; a gap in the feedback longer than ``max_gap_s`` starts a new
+``segment`` (the motion across the gap is unknown, and an increment across it would be a guess),
+and ``pose_at`` says which segment a pose belongs to.
+
+Pure numerics: no I/O, no bus; the ``scan_matcher`` service feeds it.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from typing import Any
+
+
+class OdometryError(ValueError):
+    """A wheel-speed sample that cannot be used (names what was wrong)."""
+
+
+class WheelOdometry:
+    def __init__(self, wheel_radius_m: float, axle_length_m: float, *, max_gap_s: float = 0.5,
+                 max_extrapolation_s: float = 0.1, history_s: float = 3.0) -> None:
+        if not (wheel_radius_m > 0.0 and axle_length_m > 0.0):
+            raise ValueError(f"wheel radius and axle length must be > 0, got {wheel_radius_m}, {axle_length_m}")
+        self.r = float(wheel_radius_m)
+        self.d = float(axle_length_m)
+        self.max_gap_s = float(max_gap_s)
+        self.max_extrapolation_s = float(max_extrapolation_s)
+        self.history_s = float(history_s)
+        self.segment = 0
+        self.samples = 0
+        self.out_of_order = 0
+        self.gaps = 0
+        # (stamp, x, y, theta, v, omega): the integrated pose at each sample and the body speed there
+        self._hist: collections.deque[tuple[float, float, float, float, float, float]] = collections.deque()
+
+    def add(self, stamp: float, omega_right: Any, omega_left: Any) -> None:
+        """One wheel-speed sample. Raises ``OdometryError`` for non-finite values; a sample older
+        than the last one is counted (``out_of_order``) and ignored."""
+        vals = (stamp, omega_right, omega_left)
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in vals):
+            raise OdometryError(f"wheel speeds need finite numbers (stamp, omega_right, omega_left), got {vals!r}")
+        t, wr, wl = float(stamp), float(omega_right), float(omega_left)
+        v = 0.5 * self.r * (wr + wl)
+        w = self.r * (wr - wl) / self.d
+        h = self._hist
+        if h and t <= h[-1][0]:
+            self.out_of_order += 1
+            return
+        self.samples += 1
+        if not h or t - h[-1][0] > self.max_gap_s:
+            if h:
+                self.gaps += 1
+                self.segment += 1
+                h.clear()
+            h.append((t, 0.0, 0.0, 0.0, v, w))
+            return
+        t0, x, y, th, v0, w0 = h[-1]
+        x, y, th = _arc(x, y, th, 0.5 * (v0 + v), 0.5 * (w0 + w), t - t0)
+        h.append((t, x, y, th, v, w))
+        while len(h) > 2 and h[-1][0] - h[1][0] > self.history_s:
+            h.popleft()
+
+    def pose_at(self, stamp: float) -> tuple[int, tuple[float, float, float]] | None:
+        """(segment, pose) at ``stamp``: interpolated between the samples around it, or carried on
+        with the last sample's speeds up to ``max_extrapolation_s`` after it; None when ``stamp``
+        is before the kept history or too far after the last sample (no odometry for it)."""
+        h = self._hist
+        if not h or not math.isfinite(stamp):
+            return None
+        last = h[-1]
+        if stamp >= last[0]:
+            if stamp - last[0] > self.max_extrapolation_s:
+                return None
+            return self.segment, _arc(last[1], last[2], last[3], last[4], last[5], stamp - last[0])
+        if stamp < h[0][0]:
+            return None
+        # the newest sample at or before stamp (the deque is short: a few seconds at 50 Hz)
+        i = len(h) - 2
+        while h[i][0] > stamp:
+            i -= 1
+        a, b = h[i], h[i + 1]
+        # the same arc the integration took over this interval, cut at stamp
+        return self.segment, _arc(a[1], a[2], a[3], 0.5 * (a[4] + b[4]), 0.5 * (a[5] + b[5]), stamp - a[0])
+
+
+def _arc(x: float, y: float, th: float, v: float, w: float, dt: float) -> tuple[float, float, float]:
+    """Pose after driving (v, omega) for dt from (x, y, th): the chord along the mid heading."""
+    dth = w * dt
+    s = v * dt
+    if abs(dth) > 1e-9:
+        s *= math.sin(0.5 * dth) / (0.5 * dth)  # chord of the arc
+    mid = th + 0.5 * dth
+    return x + s * math.cos(mid), y + s * math.sin(mid), math.atan2(math.sin(th + dth), math.cos(th + dth))
+
+
+__all__ = ["OdometryError", "WheelOdometry"]

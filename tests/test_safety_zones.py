@@ -110,8 +110,11 @@ def test_approach_follows_the_arc_and_the_corners_of_a_turn_in_place():
     outside = np.repeat(np.array([[0.0, 0.47]]), 2, axis=0)
     assert time_to_collision(inside, FP, 0.0, 1.0, 2.0, 0.02, 2) < 1.0
     assert time_to_collision(outside, FP, 0.0, 1.0, 10.0, 0.02, 2) == math.inf
+    # the turning footprint's front corner sweeps it: the turn is stopped; turning the other way
+    # the corners swing away from it
     j = judge(inside, FP, 0.0, 1.0, Z)
-    assert j.state in ("slowing", "stopped") and j.zone == "approach"
+    assert (j.state, j.zone) == ("stopped", "stop")
+    assert judge(inside, FP, 0.0, -1.0, Z).state == "clear"
 
 
 def test_arc_poses_are_exact_circles():
@@ -120,3 +123,54 @@ def test_arc_poses_are_exact_circles():
     assert p[1] == pytest.approx([0.0, 2.0, math.pi], abs=1e-12)
     s = arc_poses(0.5, 0.0, np.array([2.0]))
     assert s[0] == pytest.approx([1.0, 0.0, 0.0])
+
+
+def test_the_zone_is_the_commanded_sweep_so_a_robot_near_a_wall_can_turn_or_back_away():
+    # a wall 0.11 m ahead of the front, inside the stop zone of a forward command
+    wall = wall_x(FP.x_max + 0.11)
+    assert judge(wall, FP, 0.1, 0.0, Z).zone == "stop"
+    # a forward arc still sweeps the front into it
+    assert judge(wall, FP, 0.1, -0.8, Z).zone == "stop"
+    # turning in place: the corners (0.444 m out) never reach it -> allowed (slowed at most)
+    for w in (0.8, -0.8):
+        j = judge(wall, FP, 0.0, w, Z)
+        assert j.scale > 0.0 and j.zone != "stop", j
+    # backing away from it: clear
+    assert judge(wall, FP, -0.1, 0.0, Z).state == "clear"
+    # a wall beside, 0.08 m off the left side: turning towards it swings the front corner in,
+    # turning away swings the front corner off (the rear corner, 0.275 m out, stays clear)
+    side = np.column_stack([np.linspace(-0.6, 0.9, 61), np.full(61, FP.y_max + 0.08)])
+    assert judge(side, FP, 0.0, 0.8, Z).zone == "stop"
+    assert judge(side, FP, 0.0, -0.8, Z).zone != "stop"
+    # 0.02 m off the side the rear corner swings into it either way: no turn at all
+    tight = np.column_stack([np.linspace(-0.6, 0.9, 61), np.full(61, FP.y_max + 0.02)])
+    assert judge(tight, FP, 0.0, -0.8, Z).zone == "stop" and judge(tight, FP, 0.0, 0.8, Z).zone == "stop"
+
+
+def test_an_obstacle_the_command_moves_away_from_is_not_in_its_zone():
+    # touching the front (1 cm inside the footprint, e.g. a person stepped into the robot):
+    # forward is stopped, backing off is allowed
+    touching = wall_x(FP.x_max - 0.01, -0.1, 0.1)
+    assert judge(touching, FP, 0.1, 0.0, Z).zone == "stop"
+    assert judge(touching, FP, -0.1, 0.0, Z).state == "clear"
+    # just behind the rear: driving forward leaves it, reversing is stopped
+    behind = wall_x(FP.x_min - 0.02)
+    assert judge(behind, FP, 0.3, 0.0, Z).state == "clear"
+    assert judge(behind, FP, -0.1, 0.0, Z).zone == "stop"
+
+
+def test_straight_zone_is_the_extended_footprint():
+    # straight ahead the sweep holds what Nav2's polygon (zone_rect) holds, ahead of the robot
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-0.5, 1.2, 4000), rng.uniform(-0.6, 0.6, 4000)])
+    from amrd.safety import in_swept_zone
+    for ahead, side in ((Z.stop_ahead_m, Z.stop_side_m), (Z.slowdown_ahead_m, Z.slowdown_side_m)):
+        rect = zone_rect(FP, 0.2, ahead, side)
+        swept = in_swept_zone(pts, FP, 0.2, 0.0, ahead, side)
+        ahead_of_front = pts[:, 0] > FP.x_max + 1e-3
+        # ahead of the front: the same points, up to the sweep's rounded outer corners
+        in_rect = rect.contains(pts) & ahead_of_front
+        assert np.all(in_rect[swept & ahead_of_front])
+        corner = (pts[:, 0] > FP.x_max + ahead - side) & (np.abs(pts[:, 1]) > FP.y_max)
+        m = ahead_of_front & ~corner
+        assert np.array_equal(swept[m], in_rect[m])

@@ -6,11 +6,12 @@ from .zones import (
            ZoneError,
            arc_poses,
            footprint_rect,
+           in_swept_zone,
            judge,
            scan_to_base,
            time_to_collision,
            zone_rect,
 )
 
-__all__ = ["Judgement", "Rect", "ZoneError", "arc_poses", "footprint_rect", "judge", "scan_to_base",
+__all__ = ["Judgement", "Rect", "ZoneError", "arc_poses", "footprint_rect", "in_swept_zone", "judge", "scan_to_base",
            "time_to_collision", "zone_rect"]

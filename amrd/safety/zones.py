@@ -3,14 +3,19 @@
 Everything is in ``base_link``: x forward, y left, metres. The footprint is the seed robot's
 rectangle ``x in [-rear, front], y in [-half_width, half_width]`` (``robot.footprint``).
 
-Zones (Nav2 collision_monitor's stop and slow-down polygons, shaped by the command): the
-footprint extended by ``ahead`` in the direction of travel (the front for v > 0, the rear for
-v < 0) and by ``side`` on both sides; turning in place, the footprint grown by ``side`` all round.
-A zone acts when at least ``min_points`` scan points lie inside it.
+Zones (Nav2 collision_monitor's stop and slow-down polygons, shaped by the command): what the
+footprint sweeps when it moves along the commanded arc (constant v and omega) until its
+fastest-moving point has travelled ``ahead - side``, grown by ``side`` all round; straight ahead
+that is the footprint extended by ``ahead`` in the direction of travel and by ``side`` on both
+sides (Nav2's polygon), turning in place it is the turning footprint's sweep. A scan point is in
+a zone only when the motion brings the footprint nearer to it (its signed distance from the
+moved footprint falls below the present one): an obstacle the command moves away from (behind a
+robot driving forward, beside a robot turning away from it, touching a robot that backs off) is
+not what that command can hit. A zone acts when at least ``min_points`` scan points are in it.
 
-Approach (Nav2's ``approach`` action): the footprint is moved along the commanded arc (constant v
-and omega) in steps of ``dt`` up to ``horizon``; the time to collision is the first step at which
-``min_points`` points are inside it (``inf`` when none within the horizon).
+Approach (Nav2's ``approach`` action): the footprint is moved along the commanded arc in steps of
+``dt`` up to ``horizon``; the time to collision is the first step at which ``min_points`` points
+(outside the footprint now) are inside it (``inf`` when none within the horizon).
 """
 
 from __future__ import annotations
@@ -47,6 +52,17 @@ class Rect:
         dy = np.maximum(np.maximum(self.y_min - pts[:, 1], pts[:, 1] - self.y_max), 0.0)
         return np.hypot(dx, dy)
 
+    def signed_distance(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Signed distance of the points (x, y), any shape, from the rectangle's boundary:
+        positive outside, minus the depth inside."""
+        dx = np.maximum(self.x_min - x, x - self.x_max)
+        dy = np.maximum(self.y_min - y, y - self.y_max)
+        return np.hypot(np.maximum(dx, 0.0), np.maximum(dy, 0.0)) + np.minimum(np.maximum(dx, dy), 0.0)
+
+    @property
+    def corners(self) -> np.ndarray:
+        return np.array([[self.x_min, self.y_min], [self.x_min, self.y_max], [self.x_max, self.y_min], [self.x_max, self.y_max]])
+
 
 def footprint_rect(front_m: float, rear_m: float, half_width_m: float) -> Rect:
     for name, v in (("front_m", front_m), ("rear_m", rear_m), ("half_width_m", half_width_m)):
@@ -56,7 +72,9 @@ def footprint_rect(front_m: float, rear_m: float, half_width_m: float) -> Rect:
 
 
 def zone_rect(footprint: Rect, v: float, ahead_m: float, side_m: float) -> Rect:
-    """The footprint extended by ``ahead_m`` towards the motion (sign of v) and ``side_m`` sideways."""
+    """The footprint extended by ``ahead_m`` towards the motion (sign of v) and ``side_m`` sideways:
+    the zone of a straight command (``in_swept_zone`` with omega = 0 holds the same points, less
+    those the motion leaves behind)."""
     if not (ahead_m >= 0 and side_m >= 0):
         raise ZoneError(f"zone margins must be >= 0, got ahead {ahead_m}, side {side_m}")
     f = footprint
@@ -90,6 +108,46 @@ def arc_poses(v: float, w: float, times: np.ndarray) -> np.ndarray:
     return np.column_stack((r * np.sin(th), r * (1.0 - np.cos(th)), th))
 
 
+#: Largest travel of any footprint point between two poses of a swept zone (m). Below the
+#: smallest margin that makes sense (a few cm), so no point on the way falls between two poses.
+SWEEP_STEP_M = 0.02
+
+
+def _moved_signed_distance(pts: np.ndarray, footprint: Rect, poses: np.ndarray) -> np.ndarray:
+    """(T, N) signed distance of each point from the footprint at each pose (x, y, theta)."""
+    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+    dx = pts[None, :, 0] - poses[:, 0:1]
+    dy = pts[None, :, 1] - poses[:, 1:2]
+    return footprint.signed_distance(c * dx + s * dy, -s * dx + c * dy)
+
+
+def in_swept_zone(pts: np.ndarray, footprint: Rect, v: float, w: float, ahead_m: float, side_m: float,
+                  step_m: float = SWEEP_STEP_M) -> np.ndarray:
+    """Mask of the (N, 2) points in the zone of command (v, omega): the footprint moved along the
+    arc until its fastest point has travelled ``ahead_m - side_m`` comes within ``side_m`` of
+    the point, and nearer to it than the footprint is now. No motion: no point."""
+    if not (ahead_m >= 0 and side_m >= 0):
+        raise ZoneError(f"zone margins must be >= 0, got ahead {ahead_m}, side {side_m}")
+    mask = np.zeros(len(pts), dtype=bool)
+    corners = footprint.corners
+    # a point (x, y) of the body moves at (v - omega y, omega x); the fastest is a corner
+    speed = float(np.max(np.hypot(v - w * corners[:, 1], w * corners[:, 0])))
+    if speed < 1e-9 or len(pts) == 0:
+        return mask
+    reach = max(ahead_m - side_m, 0.0)
+    travel = reach if reach > 0 else step_m  # no reach: one step only tells which way it closes in
+    radius = float(np.max(np.hypot(corners[:, 0], corners[:, 1])))
+    near = np.nonzero(np.hypot(pts[:, 0], pts[:, 1]) <= radius + travel + side_m)[0]
+    if len(near) == 0:
+        return mask
+    n = max(1, int(math.ceil(travel / step_m - 1e-9)))
+    poses = arc_poses(v, w, (travel / speed) * np.arange(0, n + 1) / n)
+    d = _moved_signed_distance(pts[near], footprint, poses)
+    now, closest = d[0], d[1:].min(axis=0)
+    mask[near] = ((closest if reach > 0 else now) <= side_m) & (closest < now - 1e-12)
+    return mask
+
+
 def time_to_collision(pts: np.ndarray, footprint: Rect, v: float, w: float, horizon_s: float, dt_s: float,
                       min_points: int = 1) -> float:
     """First time (s, a multiple of ``dt_s``) at which the footprint moved along the arc (v, omega)
@@ -101,18 +159,15 @@ def time_to_collision(pts: np.ndarray, footprint: Rect, v: float, w: float, hori
     # only points the footprint can reach within the horizon matter
     reach = abs(v) * horizon_s + math.hypot(max(-footprint.x_min, footprint.x_max), max(-footprint.y_min, footprint.y_max))
     near = pts[np.hypot(pts[:, 0], pts[:, 1]) <= reach]
+    # a point inside the footprint now is a contact, not a collision ahead: the stop zone judges
+    # whether the command drives into it or away
+    near = near[footprint.distance(near) > 0.0]
     if len(near) < min_points:
         return math.inf
     n = max(1, int(math.ceil(horizon_s / dt_s - 1e-9)))
     times = dt_s * np.arange(1, n + 1)
     poses = arc_poses(v, w, times)
-    # each point in the robot's frame at each pose: R(-theta) (p - t)
-    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-    dx = near[None, :, 0] - poses[:, 0:1]
-    dy = near[None, :, 1] - poses[:, 1:2]
-    lx = c * dx + s * dy
-    ly = -s * dx + c * dy
-    inside = (lx >= footprint.x_min) & (lx <= footprint.x_max) & (ly >= footprint.y_min) & (ly <= footprint.y_max)
+    inside = _moved_signed_distance(near, footprint, poses) <= 0.0
     hits = np.nonzero(inside.sum(axis=1) >= min_points)[0]
     return math.inf if len(hits) == 0 else float(times[hits[0]])
 
@@ -144,8 +199,7 @@ def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMoni
     moving = abs(v) > 1e-9 or abs(w) > 1e-9
     if not moving:
         return Judgement("clear", "none", 1.0, closest, dmin, math.inf, "")
-    stop = zone_rect(footprint, v, z.stop_ahead_m, z.stop_side_m)
-    n_stop = int(stop.contains(pts).sum()) if len(pts) else 0
+    n_stop = int(in_swept_zone(pts, footprint, v, w, z.stop_ahead_m, z.stop_side_m).sum())
     if n_stop >= z.min_points:
         return Judgement("stopped", "stop", 0.0, closest, dmin, 0.0,
                          f"{n_stop} scan points in the stop zone, closest {dmin:.2f} m from the footprint")
@@ -157,8 +211,7 @@ def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMoni
     scale, zone, reason = 1.0, "none", ""
     if ttc < z.time_before_collision_s:
         scale, zone, reason = ttc / z.time_before_collision_s, "approach", f"collision in {ttc:.2f} s along the commanded arc"
-    slow = zone_rect(footprint, v, z.slowdown_ahead_m, z.slowdown_side_m)
-    n_slow = int(slow.contains(pts).sum()) if len(pts) else 0
+    n_slow = int(in_swept_zone(pts, footprint, v, w, z.slowdown_ahead_m, z.slowdown_side_m).sum())
     if n_slow >= z.min_points and z.slowdown_ratio < scale:
         scale, zone, reason = z.slowdown_ratio, "slowdown", f"{n_slow} scan points in the slow-down zone"
     return Judgement("clear" if scale >= 1.0 else "slowing", zone, scale, closest, dmin, ttc, reason)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import resource
 import signal
 import subprocess
 import sys
@@ -230,9 +231,14 @@ def test_a_missing_folder_is_a_clear_error(tmp_path):
 
 
 # --- amrd record as a process --------------------------------------------------------------------
-def _recorder(endpoint: str, out: Path, *extra: str) -> subprocess.Popen:
+def _recorder(endpoint: str, out: Path, *extra: str, file_size_limit: int | None = None) -> subprocess.Popen:
+    def limit_file_size() -> None:  # a full disk, for real: the kernel refuses writes past the limit (EFBIG)
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # stays ignored across exec
+        resource.setrlimit(resource.RLIMIT_FSIZE, (file_size_limit, file_size_limit))
+
     return subprocess.Popen([sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--out", str(out), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=limit_file_size if file_size_limit is not None else None)
 
 
 def per_topic(items) -> dict[str, list[bytes]]:
@@ -293,6 +299,7 @@ async def test_amrd_record_stops_cleanly_on_sigint_with_every_message_of_the_bus
             stop_process(p, 5)
     assert p.returncode == 0, err
     assert "120 messages" in err and "dropped 0" in err
+    assert [f.name for f in tmp_path.iterdir()] == ["rec.mcap"]  # the .part was renamed when closed
     got = [(r.topic, r.payload) for r in read_bus_messages(out)]
     assert per_topic(got) == per_topic(sent)
     report = ReadReport()
@@ -305,6 +312,7 @@ async def test_amrd_record_stops_cleanly_on_sigint_with_every_message_of_the_bus
 @pytest.mark.timeout(60)
 async def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp_path):
     out = tmp_path / "killed.mcap"
+    part = tmp_path / "killed.mcap.part"  # what a recording is called until it is closed cleanly
     async with publisher_bus() as (endpoint, bus):
         p = _recorder(endpoint, out, "--topics", "scan", "odom", "health/*", "--chunk-period-s", "0.2")
         try:
@@ -316,20 +324,21 @@ async def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline:
                 await asyncio.sleep(0.3)
-                if sum(1 for _ in read_bus_messages(out, report=ReadReport())) >= len(sent):
+                if sum(1 for _ in read_bus_messages(part, report=ReadReport())) >= len(sent):
                     break
             p.send_signal(signal.SIGKILL)
             p.wait(timeout=10)
         finally:
             stop_process(p, 5)
+    assert not out.exists()  # a name without .part is only ever a complete recording
     report = ReadReport()
-    got = [(r.topic, r.payload) for r in read_bus_messages(out, report=report)]
+    got = [(r.topic, r.payload) for r in read_bus_messages(part, report=report)]
     assert not report.complete  # no summary: it was killed
     assert per_topic(got) == per_topic(sent)  # every chunk closed before the kill is there, byte for byte
     # the ecosystem's sequential reader reads it too
     from mcap.reader import NonSeekingReader
 
-    with open(out, "rb") as f:
+    with open(part, "rb") as f:
         n = 0
         with contextlib.suppress(Exception):
             for _ in NonSeekingReader(f).iter_messages(log_time_order=False):
@@ -338,23 +347,28 @@ async def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp
 
 
 @pytest.mark.timeout(60)
-async def test_a_full_disk_stops_the_recorder_with_a_clear_error(tmp_path):
-    if not Path("/dev/full").exists():
-        pytest.skip("no /dev/full here")
+async def test_a_full_disk_stops_the_recorder_with_a_clear_error_and_keeps_what_it_wrote(tmp_path):
+    out = tmp_path / "full.mcap"
+    part = tmp_path / "full.mcap.part"
     async with publisher_bus() as (endpoint, bus):
-        p = _recorder(endpoint, Path("/dev/full"), "--topics", "scan", "--chunk-period-s", "0.2")
+        p = _recorder(endpoint, out, "--topics", "scan", "odom", "--chunk-period-s", "0.2", file_size_limit=64 << 10)
         try:
             await asyncio.to_thread(_wait_ready, p)
             await asyncio.sleep(0.3)
-            pub = asyncio.ensure_future(_publish(bus, 100, 0.02))
-            code = await asyncio.to_thread(p.wait, 20)
+            pub = asyncio.ensure_future(_publish(bus, 400, 0.02))
+            code = await asyncio.to_thread(p.wait, 30)
             pub.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await pub
             err = p.stderr.read()
         finally:
             stop_process(p, 5)
-    assert code == 1 and "disk is full" in err, err
+    assert code == 1 and "disk is full" in err and str(part) in err, err
+    assert not out.exists() and part.stat().st_size <= 64 << 10
+    report = ReadReport()
+    got = [r for r in read_bus_messages(part, report=report)]
+    assert not report.complete and len(got) >= 10  # the chunks written before the disk filled
+    assert {r.topic for r in got} == {"scan", "odom"}
 
 
 def test_bad_topic_patterns_and_no_daemon_are_refused(tmp_path):

@@ -67,6 +67,7 @@ def test_capture_then_decode_round_trip(tmp_path, capsys):
     out = tmp_path / "scan.bin"
     with EmulatorThread() as emu:
         assert amrd_main(["lidar", "capture", "--port", emu.path, "--seconds", "0.5", "--out", str(out), "--mode", "Express"]) == 0
+    assert [f.name for f in tmp_path.iterdir()] == ["scan.bin"]  # OUT.part renamed at the clean end
     raw = out.read_bytes()
     assert raw[:7] == bytes.fromhex("A55A5400004082") and len(raw) > 5000
     capsys.readouterr()

@@ -10,7 +10,7 @@ import textwrap
 
 import pytest
 
-from amrd.fsutil import atomic_write_bytes, atomic_writer
+from amrd.fsutil import PartFile, atomic_write_bytes, atomic_writer
 from amrd.maps.io import load_map
 
 FULL_DISK_SAVE = textwrap.dedent('''
@@ -60,3 +60,19 @@ def test_a_failed_write_keeps_the_old_file_and_a_good_one_replaces_it(tmp_path):
     with atomic_writer(f, "w", encoding="utf-8") as fh:
         fh.write("new")
     assert f.read_text() == "new" and (f.stat().st_mode & 0o777) == 0o640  # the mode is kept
+
+
+def test_a_stream_is_named_part_until_it_is_closed_cleanly(tmp_path):
+    f = tmp_path / "drive.mcap"
+    f.write_bytes(b"the previous recording")
+    cut = PartFile(f)
+    cut.file.write(b"half a recording")
+    cut.file.flush()
+    assert f.read_bytes() == b"the previous recording" and (tmp_path / "drive.mcap.part").read_bytes() == b"half a recording"
+    cut.abandon()  # a failed write or a kill: the .part stays, the old file too
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["drive.mcap", "drive.mcap.part"]
+    with pytest.raises(ValueError, match="abandoned"):
+        cut.close()
+    with PartFile(f) as whole:
+        whole.file.write(b"a whole recording")
+    assert f.read_bytes() == b"a whole recording" and [p.name for p in tmp_path.iterdir()] == ["drive.mcap"]

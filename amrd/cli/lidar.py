@@ -22,6 +22,7 @@ import sys
 from ..clock import Clock
 from ..drivers.rplidar import LidarError, RPLidarLink, select_mode
 from ..drivers.serial import SerialClosed, open_serial
+from ..fsutil import PartFile, part_path
 from ..protocol import rplidar as P
 
 
@@ -33,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("capture", help="record the raw bytes of a scan")
     _port_args(p)
     p.add_argument("--seconds", type=float, required=True, help="how long to record (s)")
-    p.add_argument("--out", required=True, help="output file (raw bytes: descriptor, then the stream)")
+    p.add_argument("--out", required=True, help="output file (raw bytes: descriptor, then the stream); FILE.part until the capture ends")
     p.add_argument("--mode", default="typical", help="scan mode name as the device lists it, or 'typical'")
     p.add_argument("--pwm", type=int, default=660, help="motor PWM (0..1023)")
     p = sub.add_parser("decode", help="decode a captured file to JSON lines")
@@ -98,7 +99,18 @@ async def _capture(args: argparse.Namespace) -> int:
         return _fail(f"--seconds must be > 0, got {args.seconds}")
     if not 0 <= args.pwm <= 1023:
         return _fail(f"--pwm must be 0..1023, got {args.pwm}")
-    link, info = await _open(args)
+    try:
+        # streamed to OUT.part (flushed as it arrives, so a kill keeps every byte read), renamed
+        # to OUT when the capture ends cleanly
+        out = PartFile(args.out)
+    except OSError as exc:
+        return _fail(f"cannot create {part_path(args.out)}: {exc.strerror or exc}")
+    try:
+        link, info = await _open(args)
+    except BaseException:
+        out.abandon()
+        out.part_path.unlink(missing_ok=True)  # nothing was captured: no file
+        raise
     total = 0
     try:
         modes, typical = await link.scan_modes(info)
@@ -107,21 +119,27 @@ async def _capture(args: argparse.Namespace) -> int:
         desc = await link.start_scan(mode)
         loop = asyncio.get_running_loop()
         end = loop.time() + args.seconds
-        with open(args.out, "wb") as fh:  # noqa: ASYNC230 - small appends to a local file while the link streams
+        try:
             # the descriptor exactly as received, then every byte as it arrives
             first = desc.encode() + link.take_buffered()
-            fh.write(first)
+            out.file.write(first)
             total = len(first)
             while (left := end - loop.time()) > 0:
                 try:
                     data = await asyncio.wait_for(link.port.read(8192), timeout=left)
                 except TimeoutError:
                     break
-                fh.write(data)
+                out.file.write(data)
+                out.file.flush()
                 total += len(data)
-        await link.stop()
-        await link.set_motor_pwm(0)
+            out.close()
+        except OSError as exc:
+            return _fail(f"cannot write {out.part_path}: {exc.strerror or exc}; it keeps the {total} bytes captured before")
+        finally:
+            await link.stop()
+            await link.set_motor_pwm(0)
     finally:
+        out.abandon()  # after a clean close() this does nothing; otherwise the .part stays
         link.port.close()
     print(f"captured {total} bytes of {mode.name} (answer 0x{mode.answer_type:02X}) in {args.seconds:g} s to {args.out}", file=sys.stderr)
     return 0

@@ -1,7 +1,9 @@
 """``amrd record [--connect EP] [--robot ID] [--topics PATTERN ...] --out FILE.mcap``: record the
 bus to MCAP (raw msgpack channels for an exact replay, plus ROS 2 views; see
 ``amrd/record/mcap_file.py``), as ``ros2 bag record`` does. SIGINT or SIGTERM ends it cleanly
-(summary and index written). Exit codes: 0 done, 1 cannot connect or cannot write (full disk),
+(summary and index written). The file is written as ``FILE.mcap.part`` and renamed to
+``FILE.mcap`` on that clean stop; a killed recorder or a full disk leaves the ``.part``, readable up
+to its last chunk (``amrd replay``, ``mcap``'s reader). Exit codes: 0 done, 1 cannot connect or cannot write (full disk),
 2 bad arguments (a topic pattern that matches nothing, a bad config)."""
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--topics", nargs="+", default=["**"], metavar="PATTERN",
                    help="relative topics to record, zenoh wildcards allowed ('health/*', 'mcu/**'); default everything")
     p.add_argument("--allow-unknown", action="store_true", help="accept a topic pattern that matches no amrd topic")
-    p.add_argument("--out", "-o", required=True, help="MCAP file to write")
+    p.add_argument("--out", "-o", required=True, help="MCAP file to write (FILE.part until the recording is stopped cleanly)")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd", help="chunk compression (default zstd)")
     p.add_argument("--chunk-size-kib", type=int, default=1024, help="uncompressed chunk size (KiB)")
     p.add_argument("--chunk-period-s", type=float, default=1.0,
@@ -95,7 +97,7 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg) -> int:
     def ready() -> None:
         if not args.quiet:
             print(f"amrd record: recording {' '.join(patterns)} of {args.prefix}/{args.robot} at {args.connect} "
-                  f"-> {args.out} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+                  f"-> {recorder.file_path} (Ctrl-C to stop)", file=sys.stderr, flush=True)
 
     code = 0
     try:
@@ -110,7 +112,7 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg) -> int:
     s = recorder.stats
     if not args.quiet or code:
         topics = ", ".join(f"{t} {n}" for t, n in sorted(s.per_topic.items()))
-        print(f"amrd record: {s.messages} messages ({s.ros_messages} ROS 2 view messages) -> {args.out}; "
+        print(f"amrd record: {s.messages} messages ({s.ros_messages} ROS 2 view messages) -> {recorder.file_path}; "
               f"dropped {stats.drops}, undecodable {s.decode_errors}, view errors {s.conversion_errors}"
               + (f"; {topics}" if topics else "") + (f"; last error: {s.last_error}" if s.last_error else ""),
               file=sys.stderr)

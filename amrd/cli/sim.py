@@ -251,8 +251,9 @@ async def _main(config, args) -> int:
 
 
 def _write_text(path: str, text: str) -> None:
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(text)
+    from ..fsutil import atomic_write_text
+
+    atomic_write_text(path, text)
 
 
 def exit_code(result, run) -> int:

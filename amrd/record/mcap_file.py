@@ -15,10 +15,15 @@ Chunks are compressed (zstd or lz4) and indexed; the summary (statistics, chunk 
 indexes) is written on ``close()``. Chunks are also closed every ``chunk_period_s``, so a
 recorder killed at any moment leaves a file whose complete chunks ``read_bus_messages`` still
 reads (the index and summary are then missing, and it reads the file sequentially).
+
+The file is written as ``NAME.mcap.part`` and renamed to ``NAME.mcap`` when ``close()`` has
+written the summary (``amrd.fsutil.PartFile``): a ``.mcap`` is always complete, a ``.mcap.part``
+is one that was cut off (killed, full disk) and still reads up to its last chunk.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -29,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from ..fsutil import PartFile, part_path
 from ..messages import DecodeError, decode_any
 from . import ros2
 
@@ -88,9 +94,11 @@ class McapRecorder:
         if ros_views:
             ros2.warm_up()
         try:
-            self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            # streamed to NAME.part, renamed to NAME by a clean close(): a NAME.mcap is always whole
+            self._part = PartFile(self.path)
         except OSError as exc:
-            raise RecordingError(f"cannot create {self.path}: {exc.strerror or exc}") from None
+            raise RecordingError(f"cannot create {part_path(self.path)}: {exc.strerror or exc}") from None
+        self._file: BinaryIO = self._part.file
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size_bytes, compression=_compression(compression))
             self._writer.start(profile="ros2", library="amrd")
@@ -99,7 +107,7 @@ class McapRecorder:
         except OSError as exc:
             self._fail(exc)
         except RecordingError:
-            self._file.close()
+            self._part.abandon()
             raise
 
     # --- writing -----------------------------------------------------------------------------
@@ -182,19 +190,22 @@ class McapRecorder:
         self._closed = True
         try:
             self._writer.finish()
-            self._file.close()
+            self._part.close()
         except OSError as exc:
-            self._closed = False
             self._fail(exc)
 
     def _fail(self, exc: OSError) -> None:
         self._closed = True
-        try:
-            self._file.close()
-        except OSError:
-            pass
-        what = "the disk is full" if exc.errno == 28 else (exc.strerror or str(exc))
-        raise RecordingError(f"cannot write {self.path}: {what}; the file keeps what was written before") from None
+        self._part.abandon()
+        what = {errno.ENOSPC: "the disk is full", errno.EFBIG: "the file size limit is reached (the disk is full)"}.get(
+            exc.errno or 0, exc.strerror or str(exc))
+        raise RecordingError(f"cannot write {self._part.part_path}: {what}; it keeps what was written before "
+                             "(readable up to its last complete chunk)") from None
+
+    @property
+    def file_path(self) -> Path:
+        """The file on disk now: ``NAME.part`` while recording or after a failure, ``NAME`` once closed."""
+        return self.path if self._part.committed else self._part.part_path
 
     @property
     def closed(self) -> bool:

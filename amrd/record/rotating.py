@@ -3,7 +3,8 @@ the oldest deleted beyond a count, and no recording while the disk's free space 
 
 Synchronous (the recording loop's writer thread calls it). It never raises on a full disk or a
 failed write: it closes the file it was writing (whose chunks stay readable), pauses, and says why
-in ``status()``; the next disk check that finds room again starts a new file.
+in ``status()``; the next disk check that finds room again starts a new file. The file being
+written is ``NAME.mcap.part`` until it is rotated or closed (see ``McapRecorder``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from ..fsutil import PART_SUFFIX, part_path
 from .mcap_file import McapRecorder, RecordingError
 
 
@@ -124,7 +126,7 @@ class RotatingRecorder:
             name = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
             path = self.folder / f"{self.prefix}_{name}.mcap"
             n = 1
-            while path.exists():
+            while path.exists() or part_path(path).exists():
                 n += 1
                 path = self.folder / f"{self.prefix}_{name}_{n}.mcap"
             try:
@@ -150,9 +152,11 @@ class RotatingRecorder:
     def _prune(self) -> None:
         if self.max_files <= 0:
             return
-        files = sorted(self.folder.glob(f"{self.prefix}_*.mcap"), key=lambda p: (p.stat().st_mtime, p.name))
+        # a .mcap.part (cut off by a crash or a full disk) is a recording too: it counts and ages out
+        files = sorted([*self.folder.glob(f"{self.prefix}_*.mcap"), *self.folder.glob(f"{self.prefix}_*.mcap{PART_SUFFIX}")],
+                       key=lambda p: (p.stat().st_mtime, p.name))
         for old in files[: max(0, len(files) - self.max_files)]:
-            if self.current is not None and old == self.current.path:
+            if self.current is not None and old in (self.current.path, part_path(self.current.path)):
                 continue
             try:
                 old.unlink()

@@ -24,6 +24,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import tracemalloc
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -102,6 +103,7 @@ async def soak(args: argparse.Namespace) -> dict:
                                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
             await clock.sleep(3.0 * args.time_scale)  # the attacker's session is up: its link counts at the start
             start, sim0, wall0 = resources(world), clock.now(), time.monotonic()
+            snap0 = tracemalloc.take_snapshot() if tracemalloc.is_tracing() else None
             hist0 = history_mb(world)
             samples = [(0.0, start)]
             k = 1
@@ -113,6 +115,7 @@ async def soak(args: argparse.Namespace) -> dict:
                 k += 1
             end, sim_s, wall_s = resources(world), clock.now() - sim0, time.monotonic() - wall0
             hist1 = history_mb(world)
+            growth = _top_growth(snap0, tracemalloc.take_snapshot()) if snap0 is not None else []
             status = daemon.daemon_health()["counters"]
             health = daemon.health()
         finally:
@@ -126,7 +129,19 @@ async def soak(args: argparse.Namespace) -> dict:
         except subprocess.TimeoutExpired:
             attacker.kill()
     return {"start": start, "end": end, "sim_s": sim_s, "wall_s": wall_s, "outcomes": outcomes, "sent": sent,
-            "samples": samples, "hist": (hist0, hist1), "counters": status, "health": health}
+            "samples": samples, "hist": (hist0, hist1), "counters": status, "health": health,
+            "growth": growth}
+
+
+def _top_growth(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, n: int = 12) -> list[str]:
+    """The allocation sites (by call stack) whose live Python memory grew most between two snapshots."""
+    skip = [tracemalloc.Filter(False, tracemalloc.__file__), tracemalloc.Filter(False, "<frozen importlib._bootstrap*>")]
+    diffs = after.filter_traces(skip).compare_to(before.filter_traces(skip), "traceback")
+    out = []
+    for d in diffs[:n]:
+        where = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in list(d.traceback)[::-1][:5])
+        out.append(f"{d.size_diff / 1e6:+.2f} MB ({d.count_diff:+d} blocks) {where}")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,7 +149,11 @@ def main(argv: list[str] | None = None) -> int:
     # python -m bench runs main() without arguments: the environment sets a shorter soak
     p.add_argument("--sim-minutes", type=float, default=float(os.environ.get("AMRD_SOAK_SIM_MINUTES", "30")))
     p.add_argument("--time-scale", type=float, default=float(os.environ.get("AMRD_SOAK_TIME_SCALE", "2")))
+    p.add_argument("--tracemalloc", type=int, default=int(os.environ.get("AMRD_SOAK_TRACEMALLOC", "0")),
+                   help="trace Python allocations with this many frames and print the sites that grew (slow)")
     args = p.parse_args(argv if argv is not None else [])
+    if args.tracemalloc:
+        tracemalloc.start(args.tracemalloc)
     print(f"== soak: the simulated daemon driving loops for {args.sim_minutes:g} sim minutes at time scale "
           f"{args.time_scale:g}, with garbage and a goal flood from another process")
     r = asyncio.run(soak(args))
@@ -151,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     step = max(1, len(r["samples"]) // 8)
     print("  over time (sim min: RSS MB, of it sim history MB / threads / fds): " + "  ".join(
         f"{t:.1f}: {x['rss_mb']:.0f},{x['hist_mb']:.1f}/{x['threads']}/{x['fds']}" for t, x in r["samples"][::step] + r["samples"][-1:]))
+    for line in r["growth"]:
+        print(f"  grew: {line}")
     return 0
 
 

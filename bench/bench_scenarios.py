@@ -12,9 +12,16 @@ as one line, with the largest localization error against the truth during the dr
 passes when every drive has the expected outcome (and reason), no collision, the true robot at
 the goal when it succeeded, and (``# loc_tolerance_m:``) the localization error within tolerance.
 
-Run: ``python -m bench scenarios`` (every file, 5 seeds; ``AMRD_BENCH_SCENARIOS=crossing,head_on``,
-``AMRD_BENCH_SEEDS=N``, ``AMRD_BENCH_FIRST_SEED=K``, ``AMRD_BENCH_TIME_SCALE=S``,
-``AMRD_BENCH_GOAL_TIMEOUT_S=T`` and ``AMRD_BENCH_MAX_GOALS=G`` narrow it), or
+A scenario's header may also give ``# time_scale: S`` (the sim time scale it runs at unless
+``--time-scale`` says otherwise) and ``# set: KEY=VALUE ...`` (config overrides, e.g. the hospital
+floor's ``controller.law=rpp``). Every drive also reports whether the world kept up with the time
+scale (``max_step_gap_s``, ``min_real_time_factor`` from ``health/sim_world``); the summary is one
+Markdown table row per scenario (seeds, outcomes, collisions, contacts, clearances, replans,
+stops, drive times, the largest localization error, the largest physics step gap, late drives).
+
+Run: ``python -m bench scenarios --timeout 7200`` (every file, 5 seeds;
+``AMRD_BENCH_SCENARIOS=crossing,head_on``, ``AMRD_BENCH_SEEDS=N``, ``AMRD_BENCH_FIRST_SEED=K``,
+``AMRD_BENCH_TIME_SCALE=S``, ``AMRD_BENCH_GOAL_TIMEOUT_S=T`` and ``AMRD_BENCH_MAX_GOALS=G`` narrow it), or
 ``python bench/bench_scenarios.py [--seeds N] [--time-scale S] [NAME ...]`` (NAME: part of a file name).
 These are long runs (a trip is sim seconds to minutes, at the time scale the machine keeps up with).
 """
@@ -34,13 +41,23 @@ REPO = Path(__file__).resolve().parent.parent
 SCENARIOS = REPO / "etc" / "scenarios"
 
 
-def scenario_config(path: Path, seed: int, time_scale: float):
-    from amrd.config import load_config
+def scenario_config(path: Path, seed: int, time_scale: float | None = None):
+    """The daemon's config for one run of a scenario and its run (``scenario_run``); a
+    ``time_scale`` of None takes the scenario's own (``# time_scale:``, else 1)."""
+    from amrd.config import config_from_dict, load_config
+    from amrd.experiment.setup import set_dotted
     from amrd.paths import resolve_data_path
     from amrd.sim.obstacles import load_scenario, scenario_run
 
     run = scenario_run(path)
+    if time_scale is None:
+        time_scale = run["time_scale"] or 1.0
     cfg = load_config(resolve_data_path("etc/sim.yaml"))
+    if run["overrides"]:
+        d = cfg.model_dump(mode="python")
+        for key, value in run["overrides"].items():
+            set_dotted(d, key, value)
+        cfg = config_from_dict(d, source=f"{path.name} '# set:' overrides")
     cfg.logging.level = "error"
     cfg.bus.listen = [f"tcp/127.0.0.1:{_free_port()}"]
     cfg.sim.map_file = cfg.map_server.map_file = resolve_data_path(run["map"])
@@ -65,27 +82,62 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-async def run_scenario(path: Path, seed: int, time_scale: float, timeout_s: float, inspect=None,
+#: A physics step gap (sim seconds) beyond this means the world or the daemon fell behind the
+#: time scale: the robot travels on its last command while nothing is sensed (20 physics steps,
+#: 1.5 scan periods).
+LATE_STEP_GAP_S = 0.1
+
+
+class KeepUp:
+    """The sim world's own gauges (``health/sim_world``: ``max_step_gap_s``, ``real_time_factor``,
+    reset every wall second), sampled during a drive: did the world keep up with the time scale."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+        self.max_step_gap_s = 0.0
+        self.min_real_time_factor = math.inf
+        self._next = 0.0
+
+    def sample(self, t: float, *_args) -> None:
+        if t < self._next:
+            return
+        self._next = t + 0.5
+        c = self.sim.daemon.health().get("sim_world", {}).get("counters", {})
+        gap, rtf = c.get("max_step_gap_s"), c.get("real_time_factor")
+        if isinstance(gap, (int, float)):
+            self.max_step_gap_s = max(self.max_step_gap_s, float(gap))
+        if isinstance(rtf, (int, float)) and rtf > 0:
+            self.min_real_time_factor = min(self.min_real_time_factor, float(rtf))
+
+
+async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_s: float, inspect=None,
                        max_goals: int = 0) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
-    ``goal``, ``seed``, ``max_loc_error_m``). The world's figures (collisions, clearances, path
-    length) count from the start of the daemon, over the trips so far. ``inspect(sim, goal,
-    result)``, optional, is called after each drive (tests read the truth there)."""
+    ``goal``, ``seed``, ``time_scale``, ``max_loc_error_m``, and the world's keep-up figures
+    ``max_step_gap_s`` / ``min_real_time_factor``). The world's figures (collisions, clearances,
+    path length) count from the start of the daemon, over the trips so far. ``inspect(sim, goal,
+    result)``, optional, is called after each drive (tests read the truth there). ``time_scale``
+    None: the scenario's own."""
     from amrd.simulation import drive_to_goal, result_json, sim_daemon
 
     cfg, run = scenario_config(path, seed, time_scale)
     out = []
     async with sim_daemon(cfg) as sim:
         for goal in run["goals"][: max_goals or None]:
-            res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0)
+            keep = KeepUp(sim)
+            res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=keep.sample)
             t_wait = sim.clock.now()
             # a large map (the hospital floor) takes the planner seconds to take in: ask again
             while res.refused and res.reason == "no_map" and sim.clock.now() - t_wait < 60.0:
                 await sim.clock.sleep(2.0)
-                res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0)
+                res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=keep.sample)
             doc = result_json(res, sim, goal)
             errs = [e for _t, e, _v in res.samples if math.isfinite(e)]
-            doc.update(goal=list(goal), seed=seed, max_loc_error_m=round(max(errs), 3) if errs else None)
+            doc.update(goal=list(goal), seed=seed, time_scale=cfg.sim.time_scale,
+                       max_loc_error_m=round(max(errs), 3) if errs else None,
+                       max_step_gap_s=round(keep.max_step_gap_s, 3),
+                       min_real_time_factor=(round(keep.min_real_time_factor, 3)
+                                             if math.isfinite(keep.min_real_time_factor) else None))
             out.append(doc)
             if inspect is not None:
                 inspect(sim, goal, res)
@@ -112,6 +164,65 @@ def verdict(run: dict, docs: list[dict]) -> tuple[bool, str]:
     return not bad, "; ".join(bad)
 
 
+def _fmt(v, spec: str = ".3f") -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def scenario_row(name: str, ok: bool, docs: list[dict], seeds: int, time_scale: float, wall_s: float) -> dict:
+    """One scenario's line of the summary table, from its drives' result dicts."""
+    drives = [d for d in docs if d.get("outcome") != "error"]
+
+    def vals(key):
+        return [d[key] for d in drives if isinstance(d.get(key), (int, float)) and not isinstance(d.get(key), bool)]
+
+    outcomes: dict[str, int] = {}
+    for d in docs:
+        word = d["outcome"] + (f" {d['reason']}" if d.get("reason") and d["reason"] != d["outcome"] else "")
+        outcomes[word] = outcomes.get(word, 0) + 1
+    times = vals("drive_time_s")
+    late = sum(1 for g in vals("max_step_gap_s") if g > LATE_STEP_GAP_S)
+    return {
+        "scenario": name, "verdict": "PASS" if ok else "FAIL", "seeds": seeds, "time_scale": time_scale,
+        "drives": len(docs), "outcomes": ", ".join(f"{k} {n}" for k, n in sorted(outcomes.items())),
+        # the world's counts are cumulative over a seed's trips: its last drive holds the seed's total
+        "collisions": sum(_last_per_seed(drives, "collisions")),
+        "contacts": sum(_last_per_seed(drives, "contacts_total")),
+        "min_clear_static_m": min(vals("min_clearance_static_m"), default=None),
+        "min_clear_obst_m": min(vals("min_clearance_obstacles_m"), default=None),
+        "replans": sum(vals("replans")), "stops": sum(vals("stops")),
+        "drive_s_mean": sum(times) / len(times) if times else None, "drive_s_max": max(times, default=None),
+        "loc_err_max_m": max(vals("max_loc_error_m"), default=None),
+        "step_gap_max_s": max(vals("max_step_gap_s"), default=None), "late_drives": late, "wall_s": wall_s,
+    }
+
+
+def _last_per_seed(drives: list[dict], key: str) -> list[int]:
+    last: dict[int, int] = {}
+    for d in drives:
+        if isinstance(d.get(key), int):
+            last[d["seed"]] = d[key]
+    return list(last.values())
+
+
+TABLE_COLUMNS = ("scenario", "verdict", "seeds", "time_scale", "outcomes", "collisions", "contacts",
+                 "min_clear_static_m", "min_clear_obst_m", "replans", "stops", "drive_s_mean", "drive_s_max",
+                 "loc_err_max_m", "step_gap_max_s", "late_drives", "wall_s")
+
+
+def print_table(rows: list[dict]) -> None:
+    """The summary as a Markdown table (one row per scenario)."""
+    def cell(k, v):
+        if isinstance(v, float):
+            return _fmt(v, ".0f" if k == "wall_s" else ".1f" if k.startswith("drive_s") else
+                        "g" if k == "time_scale" else ".3f")
+        return "-" if v is None else str(v)
+
+    print("| " + " | ".join(TABLE_COLUMNS) + " |")
+    print("|" + "---|" * len(TABLE_COLUMNS))
+    for r in rows:
+        print("| " + " | ".join(cell(k, r[k]) for k in TABLE_COLUMNS) + " |")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     env = os.environ
@@ -119,7 +230,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="part of a scenario file name (default: all)")
     p.add_argument("--seeds", type=int, default=int(env.get("AMRD_BENCH_SEEDS", "5")))
     p.add_argument("--first-seed", type=int, default=int(env.get("AMRD_BENCH_FIRST_SEED", "1")))
-    p.add_argument("--time-scale", type=float, default=float(env.get("AMRD_BENCH_TIME_SCALE", "1.0")))
+    scale_env = env.get("AMRD_BENCH_TIME_SCALE")
+    p.add_argument("--time-scale", type=float, default=float(scale_env) if scale_env else None,
+                   help="sim time scale for every scenario (default: each scenario's '# time_scale:', else 1)")
     p.add_argument("--timeout", type=float, default=float(env.get("AMRD_BENCH_GOAL_TIMEOUT_S", "240")),
                    help="sim seconds per goal")
     p.add_argument("--max-goals", type=int, default=int(env.get("AMRD_BENCH_MAX_GOALS", "0")),
@@ -128,15 +241,17 @@ def main(argv: list[str] | None = None) -> int:
     from amrd.sim.obstacles import scenario_run
 
     files = sorted(f for f in SCENARIOS.glob("*.yaml") if not args.names or any(n in f.name for n in args.names))
-    print(f"scenarios: {len(files)} file(s), {args.seeds} seed(s) each, time scale {args.time_scale:g}")
+    print(f"scenarios: {len(files)} file(s), {args.seeds} seed(s) each, time scale "
+          f"{'per scenario' if args.time_scale is None else format(args.time_scale, 'g')}")
     summary = []
     for f in files:
         run = scenario_run(f)
+        scale = args.time_scale if args.time_scale is not None else (run["time_scale"] or 1.0)
         docs = []
         t0 = time.monotonic()
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             try:
-                got = asyncio.run(run_scenario(f, seed, args.time_scale, args.timeout, max_goals=args.max_goals))
+                got = asyncio.run(run_scenario(f, seed, scale, args.timeout, max_goals=args.max_goals))
             except Exception as exc:  # a crash of one run is a failed run, not the end of the bench
                 got = [{"outcome": "error", "reason": type(exc).__name__, "detail": str(exc)[:200], "goal": None,
                         "seed": seed, "collisions": 0}]
@@ -146,19 +261,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.max_goals:
             run = {**run, "goals": run["goals"][: args.max_goals]}
         ok, why = verdict(run, docs)
-        drives = [d for d in docs if d.get("outcome") != "error"]
-        summary.append((f.stem, ok, why, drives, time.monotonic() - t0))
-    print("summary (expected outcome and no collision on every drive):")
-    for name, ok, why, drives, wall in summary:
-        def agg(key, fn):
-            vals = [d[key] for d in drives if isinstance(d.get(key), (int, float))]
-            return fn(vals) if vals else float("nan")
-        print(f"  {name:28s} {'PASS' if ok else 'FAIL'}  drives {len(drives)}, collisions {agg('collisions', sum)}, "
-              f"contacts {agg('contacts_total', sum)}, min clearance static {agg('min_clearance_static_m', min):.3f} m / "
-              f"obstacles {agg('min_clearance_obstacles_m', min):.3f} m, replans {agg('replans', sum)}, "
-              f"stops {agg('stops', sum)}, mean drive {agg('drive_time_s', lambda v: sum(v) / len(v)):.1f} s, "
-              f"max loc error {agg('max_loc_error_m', max):.3f} m, wall {wall:.0f} s" + (f"\n      {why}" if why else ""))
-    return 0 if all(ok for _n, ok, _w, _d, _t in summary) else 1
+        summary.append((scenario_row(f.stem, ok, docs, args.seeds, scale, time.monotonic() - t0), why))
+    print(f"summary (expected outcome and no collision on every drive; a late drive had a physics step gap "
+          f"over {LATE_STEP_GAP_S} sim s: the world fell behind the time scale):")
+    print_table([r for r, _w in summary])
+    for r, why in summary:
+        if why:
+            print(f"  {r['scenario']}: {why}")
+    return 0 if all(r["verdict"] == "PASS" for r, _w in summary) else 1
 
 
 if __name__ == "__main__":

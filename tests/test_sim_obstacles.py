@@ -249,3 +249,29 @@ def test_every_shipped_scenario_is_valid_on_its_map():
         d, _ = footprint_shape_distances(run["start"], 0.38, 0.15, 0.23, world.obstacles.shapes_at(world.time))
         assert (d > 0.1).all(), (f, d)
         world.close()
+
+
+def test_a_scenario_header_gives_its_time_scale_and_config_overrides(tmp_path):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from bench.bench_scenarios import scenario_config
+
+    f = tmp_path / "s.yaml"
+    f.write_text("# map: etc/maps/seed_room.yaml\n# start: 0 0 0\n# goals: 1,1\n# expect: succeeded\n"
+                 "# time_scale: 2\n# set: controller.law=rpp controller.rpp.lookahead_m=0.6\n"
+                 "obstacles:\n  - {type: disc, x: 2, y: 1.5, radius: 0.3}\n")
+    run = scenario_run(f)
+    assert run["time_scale"] == 2.0
+    assert run["overrides"] == {"controller.law": "rpp", "controller.rpp.lookahead_m": 0.6}
+    cfg, _ = scenario_config(f, seed=3, time_scale=None)
+    assert cfg.sim.time_scale == 2.0 and cfg.controller.law == "rpp" and cfg.controller.rpp.lookahead_m == 0.6
+    assert cfg.sim.seed == cfg.amcl.seed == 3
+    assert scenario_config(f, seed=3, time_scale=1.0)[0].sim.time_scale == 1.0
+    f.write_text(f.read_text().replace("controller.law=rpp", "controller.law"))
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        scenario_run(f)
+    f.write_text(f.read_text().replace("controller.law ", "controller.lawz=rpp "))
+    with pytest.raises(Exception, match="lawz"):
+        scenario_config(f, seed=1)

@@ -397,10 +397,15 @@ def load_scenario(path: str | os.PathLike[str]) -> list[Any]:
 def scenario_run(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The run a shipped scenario was written for, from its header comment lines (``# map:``,
     ``# start: X Y THETA``, ``# goals: X,Y X,Y ...``, ``# expect: OUTCOME [REASON]``, optional
-    ``# loc_tolerance_m: D``); keys ``map``, ``start``, ``goals``, ``expect``, ``expect_reason``,
-    ``loc_tolerance_m`` (None when not given). The schema itself is the
-    ``obstacles:`` list only: this is the benches' and tests' convention, not part of it."""
-    out: dict[str, Any] = {"loc_tolerance_m": None}
+    ``# loc_tolerance_m: D``, ``# time_scale: S`` (the fastest sim time scale the scenario is run
+    at by default: the daemon and the world keep up with it on a 2-core machine) and
+    ``# set: KEY=VALUE ...`` (dotted config overrides, values in YAML, e.g. ``controller.law=rpp``));
+    keys ``map``, ``start``, ``goals``, ``expect``, ``expect_reason``, ``loc_tolerance_m`` and
+    ``time_scale`` (None when not given), ``overrides`` (dotted key -> value). The schema itself
+    is the ``obstacles:`` list only: this is the benches' and tests' convention, not part of it."""
+    import yaml
+
+    out: dict[str, Any] = {"loc_tolerance_m": None, "time_scale": None, "overrides": {}}
     with open(os.fspath(path), encoding="utf-8") as fh:
         for line in fh:
             if not line.startswith("#"):
@@ -415,6 +420,14 @@ def scenario_run(path: str | os.PathLike[str]) -> dict[str, Any]:
                 out["goals"] = [tuple(float(v) for v in g.split(",")) for g in value.split()]
             elif key == "loc_tolerance_m":
                 out["loc_tolerance_m"] = float(value)
+            elif key == "time_scale":
+                out["time_scale"] = float(value)
+            elif key == "set":
+                for item in value.split():
+                    dotted, eq, raw = item.partition("=")
+                    if not eq or not dotted or not raw:
+                        raise ValueError(f"{os.fspath(path)}: '# set:' takes KEY=VALUE items, got {item!r}")
+                    out["overrides"][dotted] = yaml.safe_load(raw)
             elif key == "expect":
                 parts = value.split()
                 out["expect"], out["expect_reason"] = parts[0], (parts[1] if len(parts) > 1 else "")

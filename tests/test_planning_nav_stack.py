@@ -16,7 +16,7 @@ import pytest
 from amrd.clock import Clock
 from amrd.maps import OccupancyGrid, load_map, save_map
 from amrd.maps.convert import grid_to_msg
-from amrd.messages.types import NavFeedback, NavStatus, Pose, VelocityCommand
+from amrd.messages.types import CollisionState, NavFeedback, NavStatus, Pose, VelocityCommand
 from amrd.services.controller import ControllerService
 from amrd.services.map_server import MapServerService
 from amrd.services.navigator import NavigatorService
@@ -399,3 +399,64 @@ async def test_driving_without_progress_fails_the_goal():
         end = await s.until(r["goal_id"], ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "no_progress" and "nearer" in end.detail, end
         assert s.stopped()
+
+
+async def _hold(s, stop):
+    """The collision monitor's state as the monitor publishes it (5 Hz): while ``stop["on"]``,
+    the robot does not move and the state says the stop zone holds the goal's commands."""
+    while True:
+        held = stop["on"]
+        s.robot["frozen"] = held
+        w = s.wheels.latest()
+        s.client.publish("collision_monitor/state", CollisionState(
+            stamp=s.clock.now(), state="stopped" if held else "clear", zone="stop" if held else "none",
+            closest_distance_m=0.1, reason="5 scan points in the stop zone" if held else "",
+            source="nav", goal_id=stop.get("goal_id", 0) if w is None or w.enabled else 0))
+        await s.clock.sleep(0.2)
+
+
+async def test_a_long_monitor_stop_is_blocked_then_replanned_then_failed_blocked():
+    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "replan_after_s": 0.5, "blocked_timeout_s": 4.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        stop = {"on": False, "goal_id": gid}
+        task = asyncio.ensure_future(_hold(s, stop))
+        try:
+            await s.until_robot(lambda rb: rb["y"] > 0.3)
+            stop["on"] = True  # the monitor stops every command: a wall in the way the layer does not hold
+            held = await s.until(gid, ("blocked",), timeout=20)
+            assert held.reason == "held" and "stop zone" in held.detail
+            assert held.elapsed_s > 0 and s.navigator.health.counters["held_events"] == 1
+            end = await s.until(gid, ("succeeded", "failed"), timeout=30)
+            assert end.state == "failed" and end.reason == "blocked" and "collision monitor" in end.detail, end
+            states = s.states(gid)
+            # each hold: blocked, a replan from where the robot is, driving the new path, held again
+            assert states[:4] == ["accepted", "planning", "driving", "blocked"]
+            assert states.count("replanning") >= 2 and states[4:6] == ["replanning", "driving"], states
+            assert s.stopped()
+        finally:
+            task.cancel()
+
+
+async def test_a_monitor_stop_that_ends_drives_on_to_the_goal():
+    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "replan_after_s": 0.5, "blocked_timeout_s": 30.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        stop = {"on": False, "goal_id": gid}
+        task = asyncio.ensure_future(_hold(s, stop))
+        try:
+            await s.until_robot(lambda rb: rb["y"] > 0.3)
+            # a stop shorter than held_stop_blocked_s (someone stepping through the stop zone) is waited out
+            stop["on"] = True
+            await s.clock.sleep(0.5)
+            stop["on"] = False
+            await s.clock.sleep(1.0)
+            assert s.states(gid) == ["accepted", "planning", "driving"]
+            stop["on"] = True
+            await s.until(gid, ("blocked",), timeout=20)
+            stop["on"] = False
+            end = await s.until(gid, ("succeeded", "failed"), timeout=90)
+            assert end.state == "succeeded" and end.replans >= 1, (end, s.states(gid))
+            assert s.states(gid).count("blocked") == 1
+        finally:
+            task.cancel()

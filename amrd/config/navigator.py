@@ -16,6 +16,7 @@ class NavigatorConfig(Section):
     blocked_margin_m: float = Field(0.05, ge=0, le=1.0, description="the path ahead is blocked where the robot's footprint (robot.footprint), grown by this, would hold an unmapped obstacle (m)")
     replan_after_s: float = Field(3.0, ge=0, description="an obstacle that blocks the path this long is planned around; one that leaves sooner is waited for (s)")
     resume_after_clear_s: float = Field(0.5, ge=0, description="the path ahead must stay clear this long before a blocked robot drives on (s)")
+    held_stop_blocked_s: float = Field(2.0, gt=0, le=60, description="the collision monitor stopping this goal's commands (its stop zone or approach, collision_monitor/state) this long makes the goal blocked: wait replan_after_s, replan from where the robot is, fail 'blocked' when held for blocked_timeout_s without leaving the place (blocked_lookahead_m) (s)")
     retry_period_s: float = Field(2.0, gt=0, description="with no path round the obstacle: plan again this often (s)")
     progress_timeout_s: float = Field(20.0, gt=0, le=300, description="driving with the distance left shrinking by less than progress_min_m for this long fails the goal 'no_progress' (Nav2's progress checker) (s)")
     progress_min_m: float = Field(0.1, gt=0, description="the progress that counts for progress_timeout_s (m)")

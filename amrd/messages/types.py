@@ -183,7 +183,8 @@ class CollisionState(Message):
     slowing or stopped; ``zone`` the zone that acted (``none``, ``slowdown``, ``approach``,
     ``stop``, ``blind``); the closest scan point in ``base_link`` and its distance from the
     footprint; ``scale`` applied to the command; ``time_to_collision_s`` along the commanded arc
-    (inf when none within the look-ahead)."""
+    (inf when none within the look-ahead); ``source`` and ``goal_id`` of the command judged (the
+    navigator learns from them that the monitor holds its goal)."""
 
     stamp: float
     state: str
@@ -194,6 +195,8 @@ class CollisionState(Message):
     scale: float = 1.0
     time_to_collision_s: Annotated[float, NonFinite] = math.inf
     reason: str = ""
+    source: str = ""
+    goal_id: int = 0
 
     STATES = ("clear", "slowing", "stopped")
     ZONES = ("none", "slowdown", "approach", "stop", "blind")

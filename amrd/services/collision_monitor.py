@@ -116,6 +116,7 @@ class CollisionMonitorService(Service):
         self._report(now, j)
 
     def _report(self, now: float, j: Judgement) -> None:
+        cmd = self._cmd
         changed = j.state != self._state or j.zone != self._zone
         if changed:
             if j.state == "stopped":
@@ -137,7 +138,7 @@ class CollisionMonitorService(Service):
             self.bus.publish("collision_monitor/state", CollisionState(
                 stamp=now, state=j.state, zone=j.zone, closest_x_m=j.closest_xy[0], closest_y_m=j.closest_xy[1],
                 closest_distance_m=j.closest_distance_m, scale=float(j.scale), time_to_collision_s=j.time_to_collision_s,
-                reason=j.reason))
+                reason=j.reason, source=cmd.source if cmd is not None else "", goal_id=int(cmd.goal_id or 0) if cmd is not None else 0))
 
     # --- lifecycle ----------------------------------------------------------------------------------
     async def _cmd_loop(self) -> None:

@@ -38,9 +38,17 @@ obstacle layer (``costmap/obstacles``; only obstacles the static map does not ho
   layer -> ``driving`` on the new path; no path round it -> ``blocked`` again, planning again
   every ``retry_period_s``; no path for ``blocked_timeout_s`` -> ``failed`` (reason ``blocked``).
 
+The collision monitor (``collision_monitor/state``) stopping this goal's commands (its stop zone
+or approach: what the robot would sweep is taken, e.g. a wall the path leads too close to, or
+something the obstacle layer does not hold) for ``held_stop_blocked_s`` -> ``blocked`` (reason
+``held``): the path is withdrawn, after ``replan_after_s`` it replans from where the robot is
+(static map plus the obstacle layer) and drives on; held again and again without leaving the
+place (``blocked_lookahead_m`` from where the first hold began) for ``blocked_timeout_s`` ->
+``failed`` (reason ``blocked``).
+
 Driving without the distance left shrinking by ``progress_min_m`` for ``progress_timeout_s``
-(the robot held by something the navigator does not see, e.g. the collision monitor's stop
-zone) -> ``failed`` (reason ``no_progress``), so a goal never hangs.
+(the robot held by something the navigator does not see) -> ``failed`` (reason
+``no_progress``), so a goal never hangs.
 
 A new map (``map`` with other content) while a goal is active -> ``replanning`` from the current
 pose (on the new map: the planner's reply names the map it planned on); no path on it -> ``failed``
@@ -64,7 +72,16 @@ import numpy as np
 
 from ..clock import Rate
 from ..maps.convert import grid_msg_key, msg_to_grid
-from ..messages.types import NAV_FINAL_STATES, NavFeedback, NavStatus, OccupancyGridMsg, Path, Pose, TrackingStatus
+from ..messages.types import (
+    NAV_FINAL_STATES,
+    CollisionState,
+    NavFeedback,
+    NavStatus,
+    OccupancyGridMsg,
+    Path,
+    Pose,
+    TrackingStatus,
+)
 from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blocked
 from ..service import Service
 from ..validation import as_number
@@ -98,6 +115,10 @@ class Goal:
     progress_at: float = 0.0                # when the distance left last shrank by progress_min_m
     progress_left_m: float = math.inf       # the distance left then
     ended_at: float | None = None
+    held_since: float | None = None         # the collision monitor has stopped this goal's commands since
+    held: bool = False                      # the current blocked episode is the monitor's hold
+    hold_began_at: float | None = None      # first hold of the series (cleared once the robot leaves the place)
+    hold_began_xy: tuple[float, float] = (math.nan, math.nan)
     tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -120,8 +141,9 @@ class NavigatorService(Service):
         self.tracking_sub = self.bus.subscribe("controller/status", TrackingStatus, maxsize=32)
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.obstacle_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1)
+        self.monitor_sub = self.bus.subscribe("collision_monitor/state", CollisionState, maxsize=1)
         self.bus.declare_queryable("goal", self._on_goal)
-        for key in ("goals", "refused", "succeeded", "failed", "cancelled", "replans", "blocked_events"):
+        for key in ("goals", "refused", "succeeded", "failed", "cancelled", "replans", "blocked_events", "held_events"):
             self.health.set(key, 0)
         self.health.set("blocked_s", 0.0)
         self.health.set("state", "idle")
@@ -157,6 +179,7 @@ class NavigatorService(Service):
     # --- paths ---------------------------------------------------------------------------------
     def _drive(self, g: Goal, points: np.ndarray) -> None:
         """Publish ``points`` as the path of goal ``g`` (the controller starts tracking it)."""
+        g.held, g.held_since = False, None
         g.path = np.ascontiguousarray(points, dtype=np.float64)
         g.progress = 0
         g.path_length_m = float(np.sum(np.hypot(*np.diff(g.path, axis=0).T))) if len(g.path) > 1 else 0.0
@@ -426,6 +449,20 @@ class NavigatorService(Service):
         if g.state == "driving" and not self._progressing(g, now):
             self._end(g, "failed", "no_progress", f"driving without getting {nc.progress_min_m:g} m nearer in "
                       f"{nc.progress_timeout_s:g} s ({g.tracking.get('reason') or 'no reason from the controller'})")
+        elif g.state == "driving" and pose is not None and self._held_too_long(g, pose, now):
+            assert g.hold_began_at is not None
+            if now - g.hold_began_at >= nc.blocked_timeout_s:
+                self._end(g, "failed", "blocked", f"held by the collision monitor for {now - g.hold_began_at:.0f} s without getting "
+                          f"away: {self._hold_reason()}")
+            else:
+                g.blocked_since, g.clear_since, g.blocked_events, g.held = now, None, g.blocked_events + 1, True
+                g.next_retry = now + nc.replan_after_s
+                g.speed_mps = 0.0
+                self.health.inc("blocked_events")
+                self.health.inc("held_events")
+                self._withdraw_path(g)
+                self._transition(g, "blocked", "held", f"the collision monitor held the commands for {now - (g.held_since or now):.1f} s: "
+                                 f"{self._hold_reason()}")
         elif g.state == "driving" and pose is not None:
             hit = self._blocked_ahead(g, pose)
             if hit is not None:
@@ -456,8 +493,37 @@ class NavigatorService(Service):
             g.progress_at, g.progress_left_m = now, left
         return now - g.progress_at <= nc.progress_timeout_s
 
+    def _hold_reason(self) -> str:
+        m = self.monitor_sub.latest()
+        return m.reason if m is not None and m.reason else "stopped"
+
+    def _held_too_long(self, g: Goal, pose: Pose, now: float) -> bool:
+        """The collision monitor has stopped this goal's commands (stop zone or approach) for
+        ``held_stop_blocked_s``; keeps the series of holds (``hold_began_*``) until the robot
+        has left the place where it began."""
+        nc = self.config.navigator
+        if g.hold_began_at is not None and math.hypot(pose.x - g.hold_began_xy[0], pose.y - g.hold_began_xy[1]) > nc.blocked_lookahead_m:
+            g.hold_began_at = None
+        m = self.monitor_sub.latest()
+        holding = (m is not None and m.state == "stopped" and m.zone in ("stop", "approach") and m.source == "nav"
+                   and m.goal_id == g.goal_id and now - m.stamp <= max(1.0, nc.held_stop_blocked_s))
+        if not holding:
+            g.held_since = None
+            return False
+        if g.held_since is None:
+            g.held_since = now
+        if g.hold_began_at is None:
+            g.hold_began_at, g.hold_began_xy = now, (pose.x, pose.y)
+        return now - g.held_since >= nc.held_stop_blocked_s
+
     async def _while_blocked(self, g: Goal, pose: Pose, now: float) -> None:
         nc = self.config.navigator
+        if g.held:
+            # the monitor's hold: its stop is not visible while the path is withdrawn (nothing to
+            # judge), so the robot waits replan_after_s and plans again from where it is
+            if now >= g.next_retry:
+                await self._replan(g, "held", "held by the collision monitor")
+            return
         if self._blocked_ahead(g, pose) is None:
             g.clear_since = now if g.clear_since is None else g.clear_since
             if now - g.clear_since >= nc.resume_after_clear_s:

@@ -293,3 +293,19 @@ def test_bad_inputs_raise_control_error_naming_the_value(call):
     with pytest.raises(ControlError) as exc:
         call()
     assert any(w in str(exc.value) for w in ("must be", "need"))
+
+
+def test_keyboard_velocity_is_what_the_mcu_keyboard_duty_cycles_drive():
+    from amrd.control import duty_cycles, keyboard_duty_cycles, keyboard_keys, keyboard_velocity, wheel_speeds
+    c = AmrdConfig()
+    r, dc, fw = c.robot, c.robot.duty_cycle, c.mcu.firmware
+    assert keyboard_keys(0.25, -0.8) == (1, -1) and keyboard_keys(0.0, 1e-9) == (0, 0) and keyboard_keys(-0.1, 0.0) == (-1, 0)
+    for keys in itertools.product((-1, 0, 1), repeat=2):
+        v, w = keyboard_velocity(*keys, r, fw)
+        want = keyboard_duty_cycles(*keys, fw.keyboard_linear_dc_pct, fw.keyboard_angular_dc_pct)
+        # back through the forward model: the same duty cycles (a wheel in the dead band stands still)
+        got = duty_cycles(*wheel_speeds(v, w, r.wheel_radius_m, r.axle_length_m), r.wheel_radius_m, dc.m, dc.q, dc.dc_min_pct, 100.0)
+        for g, d in zip(got, want, strict=True):
+            assert g == pytest.approx(d if abs(d) >= dc.dc_min_pct else 0.0, abs=1e-9), (keys, got, want)
+    # the seed platform's forward key: (25 % - q) / m, well above the arbiter's 0.25 m/s
+    assert keyboard_velocity(1, 0, r, fw)[0] == pytest.approx((25.0 - dc.q) / dc.m)

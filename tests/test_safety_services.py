@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from amrd.clock import Clock
+from amrd.control import keyboard_velocity
 from amrd.messages.types import ArbiterState, CollisionState, KeyboardCommand, LaserScan, VelocityCommand, WheelCommand
 from amrd.services.arbiter import ArbiterService
 from amrd.services.collision_monitor import CollisionMonitorService
@@ -198,3 +199,43 @@ async def test_collision_monitor_zones_and_blind_stop_on_hand_made_scans():
                 cmds.cancel()
         safe.close()
         state.close()
+
+
+async def test_mcu_mode_teleop_is_judged_at_the_speed_the_mcu_drives():
+    """In mcu mode teleop reaches the MCU as keyboard keys and the MCU drives its own duty
+    cycles (about 0.41 m/s, not the arbiter's 0.25 m/s): that is the speed judged."""
+    clock = Clock()
+    cm_cfg = {"time_before_collision_s": 2.0}
+    async with buses({"mcu": {"control_mode": "mcu"}, "collision_monitor": cm_cfg}) as (config, bus, client):
+        v_mcu, _ = keyboard_velocity(1, 0, config.robot, config.mcu.firmware)
+        assert v_mcu == pytest.approx(0.406, abs=0.005) and config.arbiter.teleop_linear_mps == 0.25
+        # a wall 0.55 m ahead: beyond the slow-down zone; 2.2 s away at 0.25 m/s, 1.35 s at the MCU's speed
+        gap = 0.55
+        assert gap > config.collision_monitor.slowdown_ahead_m
+        wall = np.column_stack([np.full(9, config.robot.footprint.front_m + gap), np.linspace(-0.2, 0.2, 9)])
+        safe = bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=256)
+        cmd = {"source": "nav"}
+        async with running(CollisionMonitorService, config, bus, clock):
+            scans = asyncio.ensure_future(feed(client, clock, lambda: ("scan", scan_of(wall, clock.now() - 1 / 15)), 1 / 15))
+            cmds = asyncio.ensure_future(feed(bus, clock, lambda: ("cmd/vel/arbitrated", VelocityCommand(
+                stamp=clock.now(), v_mps=0.25, omega_radps=0.0, source=cmd["source"], enabled=True)), 0.05))
+            try:
+                # the MCU's own controller drives the command as given: 0.25 m/s is clear
+                m = await wait_msg(safe, lambda m: m.source == "nav" and m.enabled, what="nav passes")
+                assert m.v_mps == pytest.approx(0.25)
+                # teleop: the keyboard drives 0.41 m/s, the wall is then under time_before_collision_s,
+                # and a keyboard speed cannot be scaled: stop
+                cmd["source"] = "teleop"
+                m = await wait_msg(safe, lambda m: m.source == "teleop", what="teleop judged")
+                assert not m.enabled and "keyboard speed" in m.reason and "collision in" in m.reason, m
+                # turning in place on the keyboard (1.39 rad/s) sweeps nothing near: passes
+                cmd["source"], cmd_w = "teleop", 0.8
+                cmds.cancel()
+                cmds = asyncio.ensure_future(feed(bus, clock, lambda: ("cmd/vel/arbitrated", VelocityCommand(
+                    stamp=clock.now(), v_mps=0.0, omega_radps=cmd_w, source="teleop", enabled=True)), 0.05))
+                m = await wait_msg(safe, lambda m: m.source == "teleop" and m.enabled, what="turn passes")
+                assert m.omega_radps == pytest.approx(cmd_w)
+            finally:
+                scans.cancel()
+                cmds.cancel()
+        safe.close()

@@ -7,6 +7,9 @@ from .controller import (
                          control_command,
                          duty_cycles,
                          heading_error,
+                         keyboard_duty_cycles,
+                         keyboard_keys,
+                         keyboard_velocity,
                          seed_heading_error,
                          wheel_speed_from_duty_cycle,
                          wheel_speeds,
@@ -14,6 +17,7 @@ from .controller import (
 from .laws import ControlLaw, LawInput, LawOutput, RegulatedPurePursuit, SeedP, make_law
 from .tracker import PathTracker, TrackerError, TrackerOutput
 
-__all__ = ["ControlError", "body_speeds", "control_command", "duty_cycles", "heading_error", "seed_heading_error",
+__all__ = ["ControlError", "body_speeds", "control_command", "duty_cycles", "heading_error", "keyboard_duty_cycles",
+           "keyboard_keys", "keyboard_velocity", "seed_heading_error",
            "wheel_speed_from_duty_cycle", "wheel_speeds", "PathTracker", "TrackerError", "TrackerOutput",
            "ControlLaw", "LawInput", "LawOutput", "RegulatedPurePursuit", "SeedP", "make_law"]

@@ -224,3 +224,29 @@ def wheel_speed_from_duty_cycle(dc, wheel_radius, m, q, dc_min) -> float:
     if abs(dc) < dc_min or abs(dc) <= q:
         return 0.0
     return math.copysign((abs(dc) - q) / (m * r), dc)
+
+
+def keyboard_keys(v, omega) -> tuple[int, int]:
+    """The MCU's keyboard message for a teleop command (seed §3.1.1): the signs of v and omega
+    (-1, 0, 1); the MCU drives its own fixed duty cycles for them (``keyboard_duty_cycles``)."""
+    v, omega = _finite("v", v), _finite("omega", omega)
+    return (int(math.copysign(1, v)) if abs(v) > 1e-6 else 0, int(math.copysign(1, omega)) if abs(omega) > 1e-6 else 0)
+
+
+def keyboard_duty_cycles(linear: int, angular: int, linear_dc_pct: float, angular_dc_pct: float) -> tuple[float, float]:
+    """(DCr, DCl) the MCU applies for keyboard keys (linear, angular): the linear duty cycle on both
+    wheels, the angular one added on the right and taken from the left, within +-100 %."""
+    r = linear * linear_dc_pct + angular * angular_dc_pct
+    left = linear * linear_dc_pct - angular * angular_dc_pct
+    return max(-100.0, min(100.0, r)), max(-100.0, min(100.0, left))
+
+
+def keyboard_velocity(linear: int, angular: int, robot, firmware) -> tuple[float, float]:
+    """(v, omega) the robot really drives for keyboard keys: the MCU's keyboard duty cycles
+    (``firmware``: ``mcu.firmware``) through the inverse duty-cycle model of ``robot`` (dead band
+    included). The seed platform's forward key is about 0.41 m/s, a turn key about 1.39 rad/s."""
+    dcr, dcl = keyboard_duty_cycles(linear, angular, firmware.keyboard_linear_dc_pct, firmware.keyboard_angular_dc_pct)
+    m = robot.duty_cycle
+    wr = wheel_speed_from_duty_cycle(dcr, robot.wheel_radius_m, m.m, m.q, m.dc_min_pct)
+    wl = wheel_speed_from_duty_cycle(dcl, robot.wheel_radius_m, m.m, m.q, m.dc_min_pct)
+    return body_speeds(wr, wl, robot.wheel_radius_m, robot.axle_length_m)

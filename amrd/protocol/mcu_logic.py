@@ -78,7 +78,7 @@ from typing import TYPE_CHECKING, Any
 from ..config.mcu import McuConfig
 from ..config.nav import ControllerConfig
 from ..config.robot import RobotConfig
-from ..control.controller import control_command, duty_cycles, wheel_speeds
+from ..control.controller import control_command, duty_cycles, keyboard_duty_cycles, wheel_speeds
 from ..geometry import wrap_angle
 from .fixedpoint import UART_SEED
 from .i2c_messages import DataAddress, EnableMessage, FloatMessage, I2CCodec, I2CDecodeError, KeyboardMessage
@@ -305,9 +305,7 @@ class McuLogic:
         enable = False
         if self.keyboard_active(now):
             lin, ang = self.keyboard
-            r = lin * p.mcu.firmware.keyboard_linear_dc_pct + ang * p.mcu.firmware.keyboard_angular_dc_pct
-            l = lin * p.mcu.firmware.keyboard_linear_dc_pct - ang * p.mcu.firmware.keyboard_angular_dc_pct
-            dc = (max(-100.0, min(100.0, r)), max(-100.0, min(100.0, l)))
+            dc = keyboard_duty_cycles(lin, ang, p.mcu.firmware.keyboard_linear_dc_pct, p.mcu.firmware.keyboard_angular_dc_pct)
             enable = True
         elif p.mcu.control_mode == "computer":
             if self._dc_fresh(now):

@@ -12,6 +12,12 @@ nothing upstream (not the costmap, not the planner): only the raw scan.
 A held command is re-sent only while it is younger than ``mcu.writer.command_timeout_s`` (after
 that a silent arbiter becomes a stop here, as at the i2c_writer).
 
+In ``mcu`` mode teleop reaches the MCU as keyboard keys (the signs of v and omega) and the MCU
+drives its own keyboard duty cycles (``mcu.firmware.keyboard_*_dc_pct``, about 0.41 m/s forward on
+the seed platform, not the arbiter's ``teleop_linear_mps``): such a command is judged at the
+speed the MCU will drive (``amrd.control.controller.keyboard_velocity``), and since that speed
+cannot be scaled, a slow-down or approach scale is a stop.
+
 State ``collision_monitor/state`` (CollisionState: clear / slowing / stopped, the zone, the
 closest point) on every change and at ``state_rate_hz``; the same in health; a log line per
 transition. A stop is ``enabled=False`` with the reason (in mcu mode the i2c_writer clears PRB).
@@ -20,10 +26,12 @@ transition. A stop is ``enabled=False`` with the reason (in mcu mode the i2c_wri
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 
 import numpy as np
 
+from ..control.controller import keyboard_keys, keyboard_velocity
 from ..messages.types import CollisionState, LaserScan, VelocityCommand
 from ..safety.zones import Judgement, footprint_rect, judge, scan_to_base
 from ..service import Service
@@ -95,6 +103,14 @@ class CollisionMonitorService(Service):
                 j = Judgement("stopped", "blind", 0.0, (math.nan, math.nan), math.inf, math.inf, f"blind: {why}")
             elif not cmd.enabled:
                 j = judge(self._points, self.footprint, 0.0, 0.0, self.zones)
+            elif self._keyboard_driven(cmd):
+                # the MCU drives its own keyboard duty cycles for the signs of the command: judge
+                # that motion; it cannot be slowed, so a slow-down is a stop
+                v, w = keyboard_velocity(*keyboard_keys(cmd.v_mps, cmd.omega_radps), self.config.robot, self.config.mcu.firmware)
+                j = judge(self._points, self.footprint, v, w, self.zones)
+                if 0.0 < j.scale < 1.0:
+                    j = dataclasses.replace(j, state="stopped", scale=0.0,
+                                            reason=f"{j.reason} (the MCU's keyboard speed {abs(v):.2f} m/s, {abs(w):.2f} rad/s cannot be slowed)")
             else:
                 j = judge(self._points, self.footprint, cmd.v_mps, cmd.omega_radps, self.zones)
             if not cmd.enabled:
@@ -114,6 +130,10 @@ class CollisionMonitorService(Service):
             self.health.inc("published")
             self._last_out = key
         self._report(now, j)
+
+    def _keyboard_driven(self, cmd: VelocityCommand) -> bool:
+        """mcu mode: teleop goes to the MCU as keyboard keys (the i2c_writer), not as a speed."""
+        return self.config.mcu.control_mode == "mcu" and cmd.source in ("teleop", "wheels")
 
     def _report(self, now: float, j: Judgement) -> None:
         cmd = self._cmd

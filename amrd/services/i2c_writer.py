@@ -40,7 +40,7 @@ import concurrent.futures
 import math
 from typing import Any
 
-from ..control.controller import ControlError, duty_cycles, wheel_speeds
+from ..control.controller import ControlError, duty_cycles, keyboard_keys, wheel_speeds
 from ..drivers.i2c import I2CBus, I2CError, make_i2c_bus
 from ..geometry import wrap_angle
 from ..messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand, WheelCommand
@@ -221,11 +221,7 @@ class I2CWriterService(Service):
         keyboard command moves the robot for keyboard_duration_s); leaving teleop, or a stop
         while teleop held it, sends (0, 0)."""
         teleop = cmd.source in ("teleop", "wheels") and cmd.enabled
-        if teleop:
-            keys = (int(math.copysign(1, cmd.v_mps)) if abs(cmd.v_mps) > 1e-6 else 0,
-                    int(math.copysign(1, cmd.omega_radps)) if abs(cmd.omega_radps) > 1e-6 else 0)
-        else:
-            keys = (0, 0)
+        keys = keyboard_keys(cmd.v_mps, cmd.omega_radps) if teleop else (0, 0)
         held = self._teleop_keys != (0, 0)
         if keys == self._teleop_keys and not (held and now - self._teleop_sent_at >= 0.5 * self.config.mcu.firmware.keyboard_duration_s):
             return

@@ -21,6 +21,7 @@ hector's gate are printed after it, as the like-for-like comparison.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-ACES = REPO.parent / "shared" / "data" / "slam" / "aces" / "aces.clf.gz"
+ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces" / "aces.clf.gz"
 HECTOR_MS = {180: 0.04, 360: 0.085}
 HECTOR_GATE = dict(map_update_distance_m=0.4, map_update_angle_rad=0.9)  # hector_mapping's node defaults
 TARGET_FACTOR = 2.0  # issue 8: within 2x of hector per beam

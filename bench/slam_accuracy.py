@@ -9,12 +9,14 @@ their squares), next to the published baselines of ``shared/data/slam/README.md`
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-ACES = REPO.parent / "shared" / "data" / "slam" / "aces"
+# the public logs sit in shared/ beside the repository; AMRD_SLAM_DATA names another folder (a worktree)
+ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces"
 
 # shared/data/slam/README.md (translational, m, mean +- std)
 BASELINES = [

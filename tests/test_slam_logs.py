@@ -2,6 +2,7 @@
 
 import gzip
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from amrd.slam.logs import CarmenLog, LogError, carmen_beam_angles, read_log, wr
 from amrd.slam.offline import read_trajectory
 
 REPO = Path(__file__).resolve().parent.parent
-ACES = REPO.parent / "shared" / "data" / "slam" / "aces"
+ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces"
 
 
 def flaser(ranges, laser, robot, ts):

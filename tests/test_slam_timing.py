@@ -1,6 +1,7 @@
 """Real-log timing: records out of order and duplicated, irregular clocks (bursts, jitter)."""
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from amrd.slam import LOST, ScanMatcher
 from amrd.slam.logs import LogError, LogScan, TimeOrdered, read_log
 
 REPO = Path(__file__).resolve().parent.parent
-ACES = REPO.parent / "shared" / "data" / "slam" / "aces"
+ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces"
 
 
 def rec(stamp, where, value=1.0):

@@ -12,6 +12,9 @@ Per scan (``ScanMatcher.process``):
      is taken in the constrained subspace only; once the finest level's step is below
      ``subcell_switch_cells`` it matches the sub-cell surface (each cell's mean hit position)
      instead of cell centres, so the optimum lies on the walls, not up to half a cell off;
+  3b. a poor first match (few mapped endpoints on walls: the prediction was off, as on a
+     decimated or burst-timed log) is also started from the best pose of a small correlative
+     search round the prediction on the coarsest level; the clearly better match is kept;
   4. judge the match at the finest level: fraction of endpoints inside the known map, fraction on
      occupied cells, Hessian conditioning; a bad match triggers a correlative search of a pose
      window around the prediction on a coarse level, refined again by Gauss-Newton; if that is
@@ -259,6 +262,10 @@ class ScanMatcher:
                     pose_b, q_b = self._refine(compose(self.pose, (0.0, 0.0, dth)), pts, n, self.params.levels - 1)
                     if q_b.score > 1.01 * q.score:
                         pose, q = pose_b, q_b
+            if p.presearch_below_match_fraction > 0.0 and n > 0 and q.matched < p.presearch_below_match_fraction:
+                pose_c, q_c = self._presearch(pred, pts, n, dt)
+                if q_c.score > 1.02 * q.score:
+                    pose, q = pose_c, q_c
             status = self._judge(q, pose, pts, n)
             if status == LOST and n > 0:
                 recovery_tried = True
@@ -542,6 +549,22 @@ class ScanMatcher:
         c = np.asarray(pred, dtype=np.float64)
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, n, stride, c,
                                    lin, ang, step, p.recovery_distance_penalty, self._corr_out)
+        start = (float(self._corr_out[0]), float(self._corr_out[1]), float(self._corr_out[2]))
+        return self._refine(start, pts, n, k)
+
+    def _presearch(self, pred, pts, n, dt):
+        """A poor first match: a small correlative search round the prediction on the coarsest
+        level (the window grows with the time since the last scan: the prediction's error does),
+        then Gauss-Newton from its best pose down to the finest level."""
+        p = self.params
+        k = p.levels - 1
+        g = self.map.levels[k]
+        lin = min(p.presearch_window_m + p.presearch_speed_mps * dt, p.recovery_max_window_m)
+        ang = min(p.presearch_window_rad + p.presearch_turn_radps * dt, math.pi)
+        stride = max(1, n // p.recovery_max_points)
+        c = np.asarray(pred, dtype=np.float64)
+        kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, n, stride, c,
+                                   lin, ang, p.presearch_angle_step_rad, p.recovery_distance_penalty, self._corr_out)
         start = (float(self._corr_out[0]), float(self._corr_out[1]), float(self._corr_out[2]))
         return self._refine(start, pts, n, k)
 

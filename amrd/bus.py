@@ -41,7 +41,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from .config import AmrdConfig
 
 M = TypeVar("M", bound=Message)
-QueryHandler = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
+#: An async handler: the request (a typed ``Message`` when the queryable declares its request
+#: type, the raw map otherwise) -> the reply map.
+QueryHandler = Callable[[Any], Awaitable[dict[str, Any]]]
 
 _log = structlog.get_logger("amrd.bus")
 
@@ -363,7 +365,8 @@ class Subscription(Generic[M]):
 class Queryable:
     """A queryable whose async handler runs on the event loop."""
 
-    def __init__(self, bus: Bus, topic: str, handler: QueryHandler, owner: str) -> None:
+    def __init__(self, bus: Bus, topic: str, handler: QueryHandler, owner: str,
+                 request: type[Message] | None = None) -> None:
         if not asyncio.iscoroutinefunction(handler):
             raise TypeError(f"queryable {topic!r}: handler must be an async function (request dict -> reply dict)")
         self.bus = bus
@@ -371,6 +374,7 @@ class Queryable:
         self.key = bus.key(topic)
         self.handler = handler
         self.owner = owner
+        self.request_type = request
         self.served = 0
         self.bad_requests = 0
         self.handler_errors = 0
@@ -420,10 +424,12 @@ class Queryable:
             try:
                 if size > limit:
                     raise DecodeError(f"request to {self.topic!r} of {size} bytes exceeds the {limit}-byte limit (bus.limits.max_request_bytes)")
-                request = unpack_map(payload.to_bytes() if payload is not None else b"", f"request to {self.topic!r}")
+                request: Any = unpack_map(payload.to_bytes() if payload is not None else b"", f"request to {self.topic!r}")
+                if self.request_type is not None:
+                    request = self.request_type.from_wire(request)
             except DecodeError as exc:
                 self.bad_requests += 1
-                reply = {"ok": False, "error": str(exc)}
+                reply = {"ok": False, "reason": exc.reason, "error": f"{self.topic}: {exc}"}
             else:
                 try:
                     reply = await self.handler(request)
@@ -692,9 +698,13 @@ class Bus:
             return {t: s.as_dict() for t, s in sorted(self._stats.items())}
 
     # --- queries --------------------------------------------------------------------------
-    def declare_queryable(self, topic: str, handler: QueryHandler, *, owner: str = "") -> Queryable:
+    def declare_queryable(self, topic: str, handler: QueryHandler, *, request: type[Message] | None = None,
+                          owner: str = "") -> Queryable:
+        """Serve ``topic``: ``handler`` gets each request decoded as ``request`` (a message of
+        ``amrd.messages.queries``; a malformed one is answered here, naming the field) or, with
+        None, the raw map (tools and tests)."""
         self._check_open()
-        q = Queryable(self, topic, handler, owner)
+        q = Queryable(self, topic, handler, owner, request)
         self._queryables.append(q)
         return q
 
@@ -705,8 +715,9 @@ class Bus:
         return [{"topic": q.topic, "owner": q.owner, "served": q.served, "bad_requests": q.bad_requests,
                  "handler_errors": q.handler_errors} for q in self._queryables]
 
-    async def query(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None) -> dict[str, Any]:
-        """Send ``request`` to the queryable on ``topic``; the first reply as a dict.
+    async def query(self, topic: str, request: Message | dict[str, Any] | None = None, timeout: float | None = None) -> dict[str, Any]:
+        """Send ``request`` (a request message, or a plain map) to the queryable on ``topic``;
+        the first reply as a dict.
 
         Raises ``BusTimeout`` when nothing replied in time and ``BusError`` when nobody serves
         the topic or the reply is an error / not a map. An ``{"ok": false}`` reply is returned
@@ -715,12 +726,14 @@ class Bus:
         replies = await self.query_all(topic, request, timeout, first_only=True)
         return replies[0][1]
 
-    async def query_all(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None,
+    async def query_all(self, topic: str, request: Message | dict[str, Any] | None = None, timeout: float | None = None,
                         *, first_only: bool = False) -> list[tuple[str, dict[str, Any]]]:
         """Every reply as ``(topic, dict)`` (wildcard queries); same errors as ``query``."""
         self._check_open()
+        if isinstance(request, Message):
+            request = request.to_wire()
         if request is not None and not isinstance(request, dict):
-            raise TypeError(f"query({topic!r}): request must be a dict, got {type(request).__name__}")
+            raise TypeError(f"query({topic!r}): request must be a message or a dict, got {type(request).__name__}")
         timeout = self.default_query_timeout_s if timeout is None else float(timeout)
         if not timeout > 0:
             raise ValueError(f"query timeout must be > 0 s, got {timeout}")
@@ -868,15 +881,15 @@ class BusScope:
         self._subs.append(sub)
         return sub
 
-    def declare_queryable(self, topic: str, handler: QueryHandler) -> Queryable:
-        q = self.bus.declare_queryable(topic, handler, owner=self.owner)
+    def declare_queryable(self, topic: str, handler: QueryHandler, *, request: type[Message] | None = None) -> Queryable:
+        q = self.bus.declare_queryable(topic, handler, request=request, owner=self.owner)
         self._queryables.append(q)
         return q
 
-    async def query(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None) -> dict[str, Any]:
+    async def query(self, topic: str, request: Message | dict[str, Any] | None = None, timeout: float | None = None) -> dict[str, Any]:
         return await self.bus.query(topic, request, timeout)
 
-    async def query_all(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None) -> list[tuple[str, dict[str, Any]]]:
+    async def query_all(self, topic: str, request: Message | dict[str, Any] | None = None, timeout: float | None = None) -> list[tuple[str, dict[str, Any]]]:
         return await self.bus.query_all(topic, request, timeout)
 
     # supervision ---------------------------------------------------------------------------

@@ -47,6 +47,15 @@ from .bus import (
     Subscription,
 )
 from .messages import KeyboardCommand, Message, Pose
+from .messages.queries import (
+    GlobalLocalizationRequest,
+    GoalRequest,
+    InitialPoseRequest,
+    MapListRequest,
+    MapLoadRequest,
+    MapSaveRequest,
+    StatusRequest,
+)
 from .messages.types import NavFeedback, NavStatus
 from .validation import as_finite
 
@@ -141,18 +150,18 @@ class RobotClient:
         return self._bus
 
     # --- requests -------------------------------------------------------------------------
-    async def request(self, topic: str, request: dict[str, Any] | None = None, timeout: float | None = None,
+    async def request(self, topic: str, request: Message | dict[str, Any] | None = None, timeout: float | None = None,
                       refused: type[RequestFailed] = RequestFailed) -> dict[str, Any]:
-        reply = await self.bus.query(topic, request or {}, timeout=timeout or self.timeout)
+        """Ask ``topic`` with ``request`` (a message of ``amrd.messages.queries``, or a plain map);
+        the reply map, or ``refused`` on ``ok: false``."""
+        reply = await self.bus.query(topic, request if request is not None else {}, timeout=timeout or self.timeout)
         if reply.get("ok") is not True:
             raise refused(topic, reply)
         return reply
 
     async def set_goal(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None) -> dict[str, Any]:
         """Send a goal in the map frame; the reply (goal id, path length, ...) or ``GoalRefused``."""
-        req: dict[str, Any] = {"op": "set", "x": _finite("x", x), "y": _finite("y", y)}
-        if theta is not None:
-            req["theta"] = _finite("theta", theta)
+        req = GoalRequest(op="set", x=_finite("x", x), y=_finite("y", y), theta=None if theta is None else _finite("theta", theta))
         # the reply comes once the first path is planned: allow for a busy planner
         return await self.request("goal", req, timeout or max(self.timeout, 10.0), GoalRefused)
 
@@ -229,20 +238,20 @@ class RobotClient:
             sub.close()
 
     async def cancel_goal(self, *, timeout: float | None = None) -> dict[str, Any]:
-        return await self.request("goal", {"op": "cancel"}, timeout, GoalRefused)
+        return await self.request("goal", GoalRequest(op="cancel"), timeout, GoalRefused)
 
     async def goal_status(self, *, timeout: float | None = None) -> dict[str, Any]:
-        return await self.request("goal", {"op": "status"}, timeout)
+        return await self.request("goal", GoalRequest(op="status"), timeout)
 
     async def status(self, service: str | None = None, *, timeout: float | None = None) -> dict[str, Any]:
         """The daemon's ``status``: every service's state, restarts, last error and counters."""
-        return await self.request("status", {"service": service} if service else {}, timeout)
+        return await self.request("status", StatusRequest(service=service or None), timeout)
 
     async def save_map(self, name: str, *, timeout: float | None = None) -> dict[str, Any]:
         """Ask the scan matcher (mapping mode) to write NAME.pgm/NAME.yaml."""
-        if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
-            raise ValueError(f"map name must be a plain file name without '/', got {name!r}")
-        return await self.request("map/save", {"name": name}, timeout or max(self.timeout, 10.0))
+        if not isinstance(name, str):
+            raise ValueError(f"a map name is a string, got {name!r}")
+        return await self.request("map/save", MapSaveRequest(name=name), timeout or max(self.timeout, 10.0))
 
     async def call(self, service: str, request: dict[str, Any] | None = None, *, timeout: float | None = None) -> dict[str, Any]:
         """Any queryable (``ros2 service call``): the reply, ``RequestFailed`` on ``ok: false``,
@@ -263,29 +272,30 @@ class RobotClient:
                                std_theta_rad: float | None = None, timeout: float | None = None) -> dict[str, Any]:
         """Tell AMCL where the robot is (RViz's "2D Pose Estimate"): particles around (x, y, theta);
         the standard deviations default to the daemon's ``amcl.initial_pose`` ones."""
-        req: dict[str, Any] = {"x": _finite("x", x), "y": _finite("y", y), "theta": _finite("theta", theta)}
+        cov: tuple[float, ...] | None = None
         if std_xy_m is not None or std_theta_rad is not None:
             if std_xy_m is None or std_theta_rad is None:
                 raise ValueError("std_xy_m and std_theta_rad go together (the covariance's diagonal)")
             sxy, sth = _finite("std_xy_m", std_xy_m), _finite("std_theta_rad", std_theta_rad)
             if sxy <= 0 or sth <= 0:
                 raise ValueError(f"standard deviations must be > 0, got {std_xy_m!r} m and {std_theta_rad!r} rad")
-            req["cov"] = [sxy * sxy, 0.0, 0.0, 0.0, sxy * sxy, 0.0, 0.0, 0.0, sth * sth]
+            cov = (sxy * sxy, 0.0, 0.0, 0.0, sxy * sxy, 0.0, 0.0, 0.0, sth * sth)
+        req = InitialPoseRequest(x=_finite("x", x), y=_finite("y", y), theta=_finite("theta", theta), cov=cov)
         return await self.request("amcl/initial_pose", req, timeout)
 
     async def global_localization(self, *, timeout: float | None = None) -> dict[str, Any]:
         """Scatter AMCL's particles over the whole free map (the robot does not know where it is)."""
-        return await self.request("amcl/global_localization", {}, timeout)
+        return await self.request("amcl/global_localization", GlobalLocalizationRequest(), timeout)
 
     async def list_maps(self, *, timeout: float | None = None) -> dict[str, Any]:
         """``{"current", "maps": [{"name", "file"}]}``: the maps ``load_map`` accepts by name."""
-        return await self.request("map/list", {}, timeout)
+        return await self.request("map/list", MapListRequest(), timeout)
 
     async def load_map(self, name: str, *, timeout: float | None = None) -> dict[str, Any]:
         """Switch the robot's map to one of ``list_maps`` (by name: the daemon refuses paths)."""
-        if not isinstance(name, str) or not name or "/" in name:
-            raise ValueError(f"a map name is a plain name without '/' (see list_maps), got {name!r}")
-        return await self.request("map/load", {"name": name}, timeout or max(self.timeout, 10.0))
+        if not isinstance(name, str):
+            raise ValueError(f"a map name is a string (see list_maps), got {name!r}")
+        return await self.request("map/load", MapLoadRequest(name=name), timeout or max(self.timeout, 10.0))
 
     # --- discovery ------------------------------------------------------------------------
     async def services(self, pattern: str = "**") -> dict[str, int]:

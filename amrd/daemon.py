@@ -37,6 +37,7 @@ import structlog
 from .bus import Bus, BusError, Queryable
 from .clock import Clock
 from .config import AmrdConfig
+from .messages.queries import StatusRequest, StopRequest
 from .messages.types import Health
 from .sdnotify import SdNotifier
 from .service import Service, ServiceContext
@@ -116,7 +117,7 @@ class Daemon:
             if self.bus is None:
                 self.bus = Bus(self.config)  # raises EndpointInUse / NotConnected
             _log.info("bus_open", mode=self.bus.mode, listen=self.bus.listen, connect=self.bus.connect, prefix=self.bus.prefix)
-            self._status_q = self.bus.declare_queryable("status", self._handle_status, owner=DAEMON_HEALTH_NAME)
+            self._status_q = self.bus.declare_queryable("status", self._handle_status, request=StatusRequest, owner=DAEMON_HEALTH_NAME)
             loop = asyncio.get_running_loop()
             self._watchdog_task = loop.create_task(self.notifier.run_watchdog(), name="sd-watchdog")
             self._tasks.append(self._watchdog_task)
@@ -336,7 +337,7 @@ class Daemon:
                 except Exception as exc:
                     _log.error("safe_state_engage_failed", error=f"{type(exc).__name__}: {exc}")
             try:
-                reply = await self.bus.query("cmd/stop", {"op": "engage", "reason": reason}, timeout=1.0)
+                reply = await self.bus.query("cmd/stop", StopRequest(op="engage", reason=reason), timeout=1.0)
                 if reply.get("ok"):
                     return "arbiter stop engaged"
                 _log.error("safe_state_stop_refused", reply=reply)
@@ -392,13 +393,10 @@ class Daemon:
             except Exception as exc:
                 _log.warning("health_publish_failed", error=f"{type(exc).__name__}: {exc}")
 
-    async def _handle_status(self, request: dict[str, Any]) -> dict[str, Any]:
-        unknown = set(request) - {"service"}
-        if unknown:
-            return {"ok": False, "error": f"status: unknown request keys {sorted(unknown)}; accepted: 'service' (optional)"}
+    async def _handle_status(self, request: StatusRequest) -> dict[str, Any]:
         services = self.health()
-        if "service" in request:
-            name = request["service"]
+        if request.service is not None:
+            name = request.service
             if name not in services:
                 return {"ok": False, "error": f"status: no service {name!r}; running: {', '.join(services) or 'none'}"}
             services = {name: services[name]}

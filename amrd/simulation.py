@@ -36,6 +36,7 @@ from .amcl.filter import covariance_localized
 from .bus import BusError
 from .clock import Clock
 from .messages.base import Message
+from .messages.queries import GoalRequest
 from .messages.types import NavFeedback, NavStatus, Pose
 
 #: The result JSON's keys, in order (issue 12): ``result_json`` gives exactly these.
@@ -196,9 +197,7 @@ async def drive_to_goal(run: SimRun, goal, *, timeout_s: float = 300.0, localize
     pose_sub = bus.subscribe("pose", Pose, maxsize=1)
     subs = [status_sub, feedback_sub, monitor_sub, pose_sub]
     try:
-        request: dict[str, Any] = {"op": "set", "x": goal[0], "y": goal[1]}
-        if len(goal) == 3:
-            request["theta"] = goal[2]
+        request = GoalRequest(op="set", x=goal[0], y=goal[1], theta=goal[2] if len(goal) == 3 else None)
         try:
             reply = await bus.query("goal", request, timeout=max(10.0, run.config.navigator.plan_timeout_s + 5.0))
         except (BusError, TimeoutError) as exc:  # the bus names the timeout / missing queryable
@@ -269,7 +268,7 @@ async def drive_to_goal(run: SimRun, goal, *, timeout_s: float = 300.0, localize
 
 async def _cancel_quietly(bus) -> None:
     with contextlib.suppress(Exception):
-        await bus.query("goal", {"op": "cancel"}, timeout=2.0)
+        await bus.query("goal", GoalRequest(op="cancel"), timeout=2.0)
 
 
 #: How far the true final position may lie from the goal, beyond the goal tolerance, for the

@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import structlog
 
-from amrd.amcl import TOO_OLD, WAIT, AmclError, OdomBuffer
+from amrd.amcl import TOO_OLD, WAIT, OdomBuffer
 from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.geometry import compose
 from amrd.maps import load_map
 from amrd.maps.convert import msg_to_grid
+from amrd.messages import DecodeError, InitialPoseRequest
 from amrd.messages.types import (
     LaserScan,
     OccupancyGridMsg,
@@ -27,7 +28,7 @@ from amrd.messages.types import (
     Transform,
 )
 from amrd.service import HealthCounters, ServiceContext
-from amrd.services.amcl import AmclService, parse_initial_pose
+from amrd.services.amcl import AmclService
 from amrd.sim.raycast import RayCaster
 from amrd.sim.synthetic import DriftingOdometry, NoisyLidar, drive_route
 
@@ -36,29 +37,26 @@ DEFAULT_COV = np.diag([0.0625, 0.0625, 0.04])
 
 
 # --- pure parts -----------------------------------------------------------------------------------
-def test_parse_initial_pose_accepts_good_requests():
-    pose, cov = parse_initial_pose({"x": 1, "y": 2.5, "theta": -0.3}, DEFAULT_COV)
-    assert pose == (1.0, 2.5, -0.3) and cov is DEFAULT_COV
-    _, cov = parse_initial_pose({"x": 1, "y": 2, "theta": 0, "cov": [0.1, 0, 0, 0, 0.1, 0, 0, 0, 0.05]}, DEFAULT_COV)
-    assert cov.shape == (3, 3) and cov[2, 2] == 0.05
-    _, cov = parse_initial_pose({"x": 1, "y": 2, "theta": 0, "cov": [[0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.05]]}, DEFAULT_COV)
-    assert cov[0, 0] == 0.1
+def test_initial_pose_request_accepts_good_requests():
+    req = InitialPoseRequest.from_wire({"x": 1, "y": 2.5, "theta": -0.3})
+    assert (req.x, req.y, req.theta, req.cov) == (1.0, 2.5, -0.3, None)
+    req = InitialPoseRequest.from_wire({"x": 1, "y": 2, "theta": 0, "cov": [0.1, 0, 0, 0, 0.1, 0, 0, 0, 0.05]})
+    assert req.cov is not None and req.cov[8] == 0.05
 
 
 @pytest.mark.parametrize("req,msg", [
-    ([1, 2, 3], "must be a map"),
-    ({"x": 1, "y": 2}, "missing 'theta'"),
-    ({"x": "1", "y": 2, "theta": 0}, "'x' must be a finite number"),
-    ({"x": True, "y": 2, "theta": 0}, "'x' must be a finite number"),
-    ({"x": 1, "y": float("nan"), "theta": 0}, "'y' must be a finite number"),
+    ({"x": 1, "y": 2}, "missing field 'theta'"),
+    ({"x": "1", "y": 2, "theta": 0}, "x: expected a number, got str"),
+    ({"x": True, "y": 2, "theta": 0}, "x: expected a number, got bool"),
+    ({"x": 1, "y": float("nan"), "theta": 0}, "y: must be finite"),
     ({"x": 1, "y": 2, "theta": 0, "z": 0}, "unknown key"),
-    ({"x": 1, "y": 2, "theta": 0, "cov": [1, 2]}, "cov must be 3x3"),
-    ({"x": 1, "y": 2, "theta": 0, "cov": "big"}, "cov must be"),
-    ({"x": 1, "y": 2, "theta": 0, "cov": [[1, 2], [3]]}, "cov must be"),
+    ({"x": 1, "y": 2, "theta": 0, "cov": [1, 2]}, "cov must be 9 numbers"),
+    ({"x": 1, "y": 2, "theta": 0, "cov": "big"}, "cov: expected a list of numbers"),
+    ({"x": 1, "y": 2, "theta": 0, "cov": [[1, 2], [3]]}, "cov.0: expected a number"),
 ])
-def test_parse_initial_pose_names_what_is_wrong(req, msg):
-    with pytest.raises(AmclError, match=msg):
-        parse_initial_pose(req, DEFAULT_COV)
+def test_initial_pose_request_names_what_is_wrong(req, msg):
+    with pytest.raises(DecodeError, match=msg):
+        InitialPoseRequest.from_wire(req)
 
 
 def test_odom_buffer_interpolates_and_says_when_to_wait():
@@ -173,12 +171,12 @@ async def test_amcl_service_over_zenoh_loopback():
         assert svc.health.counters["field_build_ms"] > 0
 
         # malformed requests get ok: false naming the problem, never an exception
-        for req, frag in [({"x": "a", "y": 0, "theta": 0}, "'x'"), ({"x": 0}, "missing"),
+        for req, frag in [({"x": "a", "y": 0, "theta": 0}, "InitialPoseRequest.x"), ({"x": 0}, "missing"),
                           ({"x": 0, "y": 0, "theta": 0, "cov": [1]}, "cov")]:
             reply = await client.query("amcl/initial_pose", req, timeout=5)
             assert reply["ok"] is False and frag in reply["error"]
         reply = await client.query("amcl/global_localization", {"now": True}, timeout=5)
-        assert reply["ok"] is False and "empty request" in reply["error"]
+        assert reply["ok"] is False and "an empty request" in reply["error"] and reply["reason"] == "bad_request"
 
         rng = np.random.default_rng(9)
         odo = DriftingOdometry(rng)
@@ -231,7 +229,7 @@ async def test_amcl_service_over_zenoh_loopback():
 
         # kidnap the filter with a wrong initial pose, then ask for global localization
         reply = await client.query("amcl/initial_pose", {"x": 0.5, "y": 3.0, "theta": 2.0,
-                                                         "cov": [[0.01, 0, 0], [0, 0.01, 0], [0, 0, 0.01]]}, timeout=5)
+                                                         "cov": [0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01]}, timeout=5)
         assert reply == {"ok": True}
         await drive(60, 64)
         await asyncio.sleep(0.2)

@@ -262,3 +262,35 @@ def test_mcu_monitor_into_a_closed_pipe_ends_without_a_traceback(tmp_path):
         assert rc == 141 and "Traceback" not in err and "BrokenPipeError" not in err, err
     finally:
         stop_process(emu, 10)
+
+
+MALFORMED = {  # one malformed request per queryable of the daemon, and what its error must name
+    "goal": ({"op": "set", "x": "one", "y": 0.0}, "bad_request", "amrd/GoalRequest.x: expected a number"),
+    "plan": ({"start": [0.0, 0.0], "goal": [1.0]}, "bad_request", "amrd/PlanRequest.goal: expected 2 numbers"),
+    "map": ({"bogus": 1}, "bad_request", "amrd/MapRequest: unknown key(s) ['bogus']"),
+    "map/list": ({"bogus": 1}, "bad_request", "amrd/MapListRequest: unknown key(s) ['bogus']"),
+    "map/load": ({"name": 7}, "bad_request", "amrd/MapLoadRequest.name: expected a string"),
+    "map/save": ({"name": "../escape"}, "bad_request", "never a path"),
+    "amcl/initial_pose": ({"x": 0.0, "y": 0.0, "theta": float("nan")}, "not_a_number", "amrd/InitialPoseRequest.theta: must be finite"),
+    "amcl/global_localization": ({"now": True}, "bad_request", "an empty request"),
+    "cmd/stop": ({"op": "halt"}, "bad_request", "amrd/StopRequest: op must be status, engage, release"),
+    "status": ({"service": 3}, "bad_request", "amrd/StatusRequest.service: expected a string"),
+}
+
+
+async def test_a_malformed_request_to_each_queryable_gets_an_error_naming_the_field(daemon):
+    from amrd.messages import QUERIES
+
+    endpoint, _ = daemon
+    assert set(MALFORMED) == set(QUERIES)
+    async with RobotClient(endpoint, timeout=5.0) as robot:
+        assert set(QUERIES) <= set(await robot.services())
+        for topic, (request, reason, words) in MALFORMED.items():
+            reply = await robot.bus.query(topic, request, timeout=5.0)
+            assert reply["ok"] is False and reply["reason"] == reason and reply["error"].startswith(f"{topic}: "), (topic, reply)
+            assert words in reply["error"], (topic, reply)
+        status = await robot.status()  # the daemon kept running, and counted each one
+        assert status["state"] == "running"
+        counted = {q["topic"]: q["bad_requests"] for q in status["queryables"]}
+        assert all(counted.get(t, 0) >= 1 for t in QUERIES), counted
+        assert (await robot.call("cmd/stop", {"op": "status"}))["stop_latched"] is False

@@ -15,7 +15,7 @@ from amrd.cli.amrctl import RateMeter, apply_key, format_message, split_keys, su
 from amrd.client import GoalRefused, RequestFailed, RobotClient
 from amrd.config import AmrdConfig, BusConfig
 from amrd.log import configure_logging, get_logger
-from amrd.messages import KeyboardCommand, LaserScan, Pose
+from amrd.messages import GoalRequest, KeyboardCommand, LaserScan, Pose, StatusRequest
 
 STATUS_SERVICES: dict = {}
 
@@ -26,21 +26,21 @@ async def robot(endpoint):
     hub = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
     goals = []
 
-    async def goal(req):
-        if req.get("op") == "set":
-            if req["x"] > 10:
-                return {"ok": False, "error": f"goal ({req['x']}, {req['y']}) is outside the map"}
+    async def goal(req: GoalRequest):
+        if req.op == "set":
+            if req.x > 10:
+                return {"ok": False, "error": f"goal ({req.x}, {req.y}) is outside the map"}
             goals.append(req)
             return {"ok": True, "goal_id": len(goals)}
-        if req.get("op") == "cancel":
+        if req.op == "cancel":
             return {"ok": True, "cancelled": bool(goals)}
-        return {"ok": False, "error": f"unknown op {req.get('op')!r}"}
+        return {"ok": False, "error": f"unknown op {req.op!r}"}
 
     async def status(req):
         return {"ok": True, "robot_id": "amr1", "state": "running", "services": dict(STATUS_SERVICES)}
 
-    hub.declare_queryable("goal", goal)
-    hub.declare_queryable("status", status)
+    hub.declare_queryable("goal", goal, request=GoalRequest)
+    hub.declare_queryable("status", status, request=StatusRequest)
     try:
         yield hub, goals
     finally:
@@ -52,9 +52,9 @@ async def test_goals_status_and_refusals(robot, endpoint):
     async with RobotClient(endpoint, timeout=2.0) as c:
         await asyncio.sleep(0.1)
         assert await c.set_goal(1.0, 2.0, 0.5) == {"ok": True, "goal_id": 1}
-        assert goals == [{"op": "set", "x": 1.0, "y": 2.0, "theta": 0.5}]
+        assert goals == [GoalRequest(op="set", x=1.0, y=2.0, theta=0.5)]
         await c.set_goal(1, 2)
-        assert "theta" not in goals[-1]
+        assert goals[-1].theta is None
         with pytest.raises(GoalRefused, match=r"goal: goal \(11.0, 0.0\) is outside the map") as ei:
             await c.set_goal(11, 0)
         assert ei.value.reply["ok"] is False
@@ -66,7 +66,7 @@ async def test_goals_status_and_refusals(robot, endpoint):
             await c.set_goal(float("nan"), 0)
         with pytest.raises(ValueError, match="y must be a finite number, got '1.0'"):
             await c.set_goal(0, "1.0")
-        with pytest.raises(ValueError, match="plain file name"):
+        with pytest.raises(ValueError, match="never a path"):
             await c.save_map("../etc/passwd")
 
 

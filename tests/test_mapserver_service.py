@@ -121,12 +121,12 @@ async def test_map_load_only_by_name_from_the_map_folder(tmp_path):
     (folder / "link.yaml").symlink_to(outside)
     async with buses({"slam": {"map_dir": str(folder)}}) as (config, bus, client):
         async with running(MapServerService, config, bus, Clock()) as svc:
-            for request, words in [({"file": outside}, "file paths are refused"),
-                                   ({"name": "../secret"}, "needs {'name': NAME}"),
-                                   ({"name": "/etc/passwd"}, "needs {'name': NAME}"),
-                                   ({"name": ".hidden"}, "needs {'name': NAME}"),
-                                   ({"name": 7}, "needs {'name': NAME}"),
-                                   ({"name": "office", "extra": 1}, "unknown keys ['extra']"),
+            for request, words in [({"file": outside}, "unknown key(s) ['file']; accepted: name"),
+                                   ({"name": "../secret"}, "never a path"),
+                                   ({"name": "/etc/passwd"}, "never a path"),
+                                   ({"name": ".hidden"}, "never a path"),
+                                   ({"name": 7}, "MapLoadRequest.name: expected a string"),
+                                   ({"name": "office", "extra": 1}, "unknown key(s) ['extra']"),
                                    ({"name": "escape"}, "outside the map folder"),
                                    ({"name": "link"}, "leaves the map folder")]:
                 reply = await client.query("map/load", request, timeout=5)

@@ -187,15 +187,17 @@ async def test_refusals_name_the_reason_and_leave_the_active_goal():
             ({"x": 2.1, "y": 1.55}, "goal_blocked", "inside an obstacle"),
             ({"x": float("nan"), "y": 1.0}, "not_a_number", "finite"),
             ({"x": 1.0, "y": 1.0, "theta": float("inf")}, "not_a_number", "theta"),
-            ({"x": "one", "y": 1.0}, "bad_request", "numbers x and y"),
-            ({"x": True, "y": 1.0}, "bad_request", "numbers x and y"),
+            ({"x": "one", "y": 1.0}, "bad_request", "GoalRequest.x: expected a number"),
+            ({"x": True, "y": 1.0}, "bad_request", "GoalRequest.x: expected a number"),
         ]
         for req, reason, words in cases:
             rr = await s.goal(**req)
             assert rr["ok"] is False and rr["reason"] == reason and words in rr["error"], (req, rr)
-        for req in ({"op": "fly"}, {}):
+        for req, words in (({"op": "fly"}, "op must be set, cancel, status"), ({}, "missing field 'op'"),
+                           ({"op": "set", "x": 1.0}, "a goal needs numbers x and y"),
+                           ({"op": "set", "x": 1.0, "y": 1.0, "speed": 2}, "unknown key(s) ['speed']")):
             rr = await s.client.query("goal", req, timeout=5)
-            assert rr["reason"] == "bad_request" and "op must be" in rr["error"]
+            assert rr["ok"] is False and rr["reason"] == "bad_request" and words in rr["error"], (req, rr)
         # a goal refused by the planner went accepted -> planning -> failed(reason)
         refused_ids = {x.goal_id for x in s.statuses if x.state == "failed"}
         assert len(refused_ids) == 2

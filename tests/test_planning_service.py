@@ -67,10 +67,13 @@ async def test_plans_refusals_and_request_validation():
                 ({"start": [0.0, 0.0], "goal": [1.0, 1.0], "colour": 1}, "bad_request", "colour"),
             ]
             refused0 = planner.health.counters["refused"]
+            (plan_q,) = [q for q in bus.queryables() if q.topic == "plan"]
             for req, reason, words in cases:
                 r = await client.query("plan", req, timeout=5)
                 assert r["ok"] is False and r["reason"] == reason and words in r["error"], (req, r)
-            assert planner.health.counters["refused"] == refused0 + len(cases)
+            # the last 7 are malformed: the bus answers them (PlanRequest) before the planner runs
+            assert planner.health.counters["refused"] == refused0 + len(cases) - 7
+            assert plan_q.bad_requests == 7
 
 
 async def test_obstacle_layer_changes_the_path_only_with_use_obstacles():

@@ -31,6 +31,7 @@ from ..config import AmrdConfig, config_from_dict
 from ..control.controller import control_command, heading_error
 from ..log import configure_logging
 from ..maps.io import load_map
+from ..messages.queries import MapSaveRequest
 from ..messages.types import Pose, SimTruth, VelocityCommand
 from ..simulation import sim_daemon
 from . import metrics as M
@@ -142,7 +143,7 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
                 bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=0.0, omega_radps=0.0, source="nav", reason="mapping done"))
                 await clock.sleep(period)
             await clock.sleep(max(2.0, cfg.slam.map_publish_period_s))
-            reply = await bus.query("map/save", {"name": opts.name}, timeout=10.0)
+            reply = await bus.query("map/save", MapSaveRequest(name=opts.name), timeout=10.0)
             if not reply.get("ok"):
                 raise ExperimentError(f"mapping: map/save refused: {reply.get('error', reply)}")
             yaml_path = reply.get("yaml") or os.path.join(out, f"{opts.name}.yaml")

@@ -1,6 +1,19 @@
 """Typed bus messages (msgpack). ``DecodeError`` is the single error type for bad payloads."""
 
 from .base import Array, DecodeError, Message, NonFinite, decode_any, message, registered_schemas
+from .queries import (
+    QUERIES,
+    GlobalLocalizationRequest,
+    GoalRequest,
+    InitialPoseRequest,
+    MapListRequest,
+    MapLoadRequest,
+    MapRequest,
+    MapSaveRequest,
+    PlanRequest,
+    StatusRequest,
+    StopRequest,
+)
 from .types import (
     ArbiterState,
     CollisionState,
@@ -24,4 +37,6 @@ __all__ = [
     "Health", "KeyboardCommand", "LaserScan", "McuFeedback", "OccupancyGridMsg", "ParticleCloud",
     "Path", "Pose", "SimTruth", "TrackerTarget", "Transform", "WheelCommand",
     "ArbiterState", "CollisionState", "VelocityCommand",
+    "QUERIES", "GlobalLocalizationRequest", "GoalRequest", "InitialPoseRequest", "MapListRequest", "MapLoadRequest",
+    "MapRequest", "MapSaveRequest", "PlanRequest", "StatusRequest", "StopRequest",
 ]

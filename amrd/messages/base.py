@@ -5,8 +5,14 @@ msgpack map ``{"_s": schema, "_v": version, <field>: <value>, ...}``; numpy arra
 ``{"dt": "<f4", "sh": [n, ...], "b": <raw little-endian bytes>}``.
 
 Field types: ``float`` (finite unless ``Annotated[float, NonFinite]``), ``int``, ``bool``, ``str``,
-``dict[str, Any]``, numpy arrays (``Annotated[np.ndarray, Array(...)]``), each optionally
-``| None``.
+``dict[str, Any]``, numpy arrays (``Annotated[np.ndarray, Array(...)]``), short tuples of finite
+floats (``tuple[float, float]``, ``tuple[float, ...]``: a msgpack list, as a JSON client writes a
+point), each optionally ``| None``.
+
+Query requests (``@message(schema, version, request=True)``, ``amrd/messages/queries.py``) use the
+same encoder and decoder with two differences: the ``_s``/``_v`` header may be absent (a plain map
+from ``amrctl call`` or an older client is read as this schema), and a key that is no field is an
+error (a typo must not be silently ignored by the service that acts on it).
 
 Decoding never trusts the payload: random bytes, a wrong schema or version, a missing field, a
 wrong type, a wrong dtype or shape, or NaN/inf where a finite number is required all raise
@@ -32,7 +38,13 @@ import numpy as np
 
 
 class DecodeError(ValueError):
-    """A payload that is not a valid message of the expected schema."""
+    """A payload that is not a valid message of the expected schema. ``reason`` is the word a
+    queryable's error reply carries: ``not_a_number`` for NaN/inf where a finite number is
+    required, ``bad_request`` for everything else."""
+
+    def __init__(self, message: str, reason: str = "bad_request") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,11 +74,12 @@ M = TypeVar("M", bound="Message")
 @dataclasses.dataclass(frozen=True)
 class _FieldSpec:
     name: str
-    kind: str  # float, int, bool, str, dict, array
+    kind: str  # float, int, bool, str, dict, array, floats
     optional: bool
     array: Array | None = None
     finite: bool = True
     has_default: bool = False
+    length: int | None = None  # floats: the tuple's fixed length (None: any)
 
 
 def _spec_for(name: str, tp: Any, has_default: bool) -> _FieldSpec:
@@ -96,6 +109,13 @@ def _spec_for(name: str, tp: Any, has_default: bool) -> _FieldSpec:
         return _FieldSpec(name, "array", optional, array=arr, has_default=has_default)
     if origin is dict or tp is dict:
         return _FieldSpec(name, "dict", optional, has_default=has_default)
+    if origin is tuple:
+        items = get_args(tp)
+        if items and all(a is float for a in items):
+            return _FieldSpec(name, "floats", optional, has_default=has_default, length=len(items))
+        if len(items) == 2 and items[0] is float and items[1] is Ellipsis:
+            return _FieldSpec(name, "floats", optional, has_default=has_default)
+        raise TypeError(f"field {name}: only tuples of floats are supported, got {tp!r}")
     for kind, t in (("bool", bool), ("int", int), ("float", float), ("str", str)):
         if tp is t:
             return _FieldSpec(name, kind, optional, finite=finite, has_default=has_default)
@@ -108,6 +128,8 @@ class Message:
     _schema: ClassVar[str] = ""
     _version: ClassVar[int] = 0
     _fields: ClassVar[tuple[_FieldSpec, ...]] = ()
+    _request: ClassVar[bool] = False
+    _field_names: ClassVar[tuple[str, ...]] = ()
 
     # --- encoding ---------------------------------------------------------------------------
     def to_wire(self) -> dict[str, Any]:
@@ -137,6 +159,11 @@ class Message:
         """The message a wire map holds (``Message.from_wire``: any registered schema), after
         every check, field by field in declaration order; ``DecodeError`` naming what is wrong."""
         target = _check_header(cls, obj)
+        if target._request:
+            unknown = sorted(str(k) for k in obj if k not in target._field_names and k not in ("_s", "_v"))
+            if unknown:
+                raise DecodeError(f"{target._schema}: unknown key(s) {unknown}; accepted: "
+                                  f"{', '.join(target._field_names) or 'none (an empty request)'}")
         kwargs: dict[str, Any] = {}
         for f in target._fields:
             if f.name not in obj:
@@ -171,6 +198,8 @@ def _check_header(cls: type[Message], obj: Any) -> type[Message]:
     if not isinstance(obj, dict):
         raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
     schema = obj.get("_s")
+    if schema is None and cls._request:
+        return cls  # a plain map asking this queryable (amrctl call, older clients)
     if not isinstance(schema, str):
         raise DecodeError("missing schema name '_s'")
     target: type[Message]
@@ -210,6 +239,8 @@ def _encode_value(f: _FieldSpec, v: Any) -> Any:
         return {"dt": want.str, "sh": list(a.shape), "b": a.data.cast("B") if a.size else b""}
     if f.kind == "float":
         return float(v)
+    if f.kind == "floats":
+        return [float(x) for x in v]
     if f.kind == "int":
         return int(v)
     if isinstance(v, np.generic):
@@ -236,8 +267,10 @@ def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
             raise DecodeError(f"{schema}.{f.name}: expected a number, got {type(v).__name__}")
         v = float(v)
         if f.finite and not math.isfinite(v):
-            raise DecodeError(f"{schema}.{f.name}: must be finite, got {v}")
+            raise DecodeError(f"{schema}.{f.name}: must be finite, got {v}", "not_a_number")
         return v
+    if k == "floats":
+        return _decode_floats(schema, f, v)
     exact = _EXACT_KINDS.get(k)
     if exact is not None:
         t, what = exact
@@ -247,6 +280,23 @@ def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
     if k == "array":
         return _decode_array(schema, f.name, f.array, v)  # type: ignore[arg-type]
     return v
+
+
+def _decode_floats(schema: str, f: _FieldSpec, v: Any) -> tuple[float, ...]:
+    if type(v) not in (list, tuple):
+        raise DecodeError(f"{schema}.{f.name}: expected a list of numbers, got {type(v).__name__}")
+    if f.length is not None and len(v) != f.length:
+        raise DecodeError(f"{schema}.{f.name}: expected {f.length} numbers, got {len(v)}")
+    if len(v) > 1024:
+        raise DecodeError(f"{schema}.{f.name}: {len(v)} numbers is more than a short tuple holds (1024)")
+    out = []
+    for i, x in enumerate(v):
+        if type(x) not in (float, int):
+            raise DecodeError(f"{schema}.{f.name}.{i}: expected a number, got {type(x).__name__}")
+        if not math.isfinite(x):
+            raise DecodeError(f"{schema}.{f.name}.{i}: must be finite, got {x}", "not_a_number")
+        out.append(float(x))
+    return tuple(out)
 
 
 _DTYPES: dict[str, np.dtype] = {}
@@ -309,9 +359,10 @@ def _decode_array(schema: str, name: str, spec: Array, v: Any) -> np.ndarray:
 
 
 @dataclass_transform(kw_only_default=True)
-def message(schema: str, version: int = 1) -> Callable[[type[M]], type[M]]:
+def message(schema: str, version: int = 1, *, request: bool = False) -> Callable[[type[M]], type[M]]:
     """Class decorator: make a dataclass message registered under ``schema``/``version``
-    (``dataclass_transform`` tells type checkers about the generated keyword-only ``__init__``)."""
+    (``dataclass_transform`` tells type checkers about the generated keyword-only ``__init__``).
+    ``request``: a query request (header optional, unknown keys refused; see the module doc)."""
 
     def wrap(cls: type[M]) -> type[M]:
         if schema in _REGISTRY and _REGISTRY[schema].__qualname__ != cls.__qualname__:
@@ -325,6 +376,8 @@ def message(schema: str, version: int = 1) -> Callable[[type[M]], type[M]]:
         dc._schema = schema
         dc._version = version
         dc._fields = tuple(specs)
+        dc._request = request
+        dc._field_names = tuple(f.name for f in specs)
         _REGISTRY[schema] = dc
         return dc
 

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..messages import types as t
+from ..messages.queries import MapRequest
 
 TOPICS = {"map": t.OccupancyGridMsg, "costmap/obstacles": t.OccupancyGridMsg, "scan": t.LaserScan, "pose": t.Pose,
           "amcl/pose": t.Pose, "amcl/particles": t.ParticleCloud, "path": t.Path, "tracker/target": t.TrackerTarget}
@@ -55,7 +56,7 @@ async def _query_map(bus: Any, timeout_s: float) -> Any:
     from ..bus import BusError
 
     try:
-        reply = await bus.query("map", {}, timeout=timeout_s)
+        reply = await bus.query("map", MapRequest(), timeout=timeout_s)
     except (BusError, TimeoutError):
         return None
     raw = reply.get("map") if isinstance(reply, dict) else None

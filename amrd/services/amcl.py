@@ -30,43 +30,11 @@ from ..amcl import TOO_OLD, WAIT, Amcl, AmclError, OdomBuffer, UpdateResult, war
 from ..maps.convert import msg_to_grid
 from ..maps.grid import OccupancyGrid
 from ..messages.base import DecodeError
+from ..messages.queries import GlobalLocalizationRequest, InitialPoseRequest, MapRequest
 from ..messages.types import LaserScan, OccupancyGridMsg, ParticleCloud, Pose, Transform
 from ..service import Service
-from ..validation import as_finite
 
 _MAP_QUERY_PERIOD_S = 1.0
-
-
-def _number(req: dict[str, Any], key: str) -> float:
-    v = as_finite(req.get(key))
-    if v is None:
-        raise AmclError(f"{key!r} must be a finite number, got {req.get(key)!r}")
-    return v
-
-
-def parse_initial_pose(req: Any, default_cov: np.ndarray) -> tuple[tuple[float, float, float], np.ndarray]:
-    """Validate an ``amcl/initial_pose`` request; raises AmclError naming the problem."""
-    if not isinstance(req, dict):
-        raise AmclError(f"request must be a map, got {type(req).__name__}")
-    unknown = sorted(set(req) - {"x", "y", "theta", "cov"})
-    if unknown:
-        raise AmclError(f"unknown key(s) {unknown}; expected x, y, theta and optionally cov")
-    for key in ("x", "y", "theta"):
-        if key not in req:
-            raise AmclError(f"missing {key!r}")
-    pose = (_number(req, "x"), _number(req, "y"), _number(req, "theta"))
-    cov = default_cov
-    if req.get("cov") is not None:
-        raw = req["cov"]
-        try:
-            cov = np.array(raw, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise AmclError(f"cov must be a 3x3 or 9-element list of numbers, got {raw!r}") from None
-        if cov.shape == (9,):
-            cov = cov.reshape(3, 3)
-        if cov.shape != (3, 3):
-            raise AmclError(f"cov must be 3x3 or 9 numbers, got shape {cov.shape}")
-    return pose, cov
 
 
 def _same_map(a: OccupancyGrid | None, b: OccupancyGrid) -> bool:
@@ -100,8 +68,8 @@ class AmclService(Service):
         self.odom_sub = self.bus.subscribe("odom", Pose, maxsize=64)
         self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=2)
         # the daemon's bus scope undeclares these (and the subscriptions) when the service stops
-        self.bus.declare_queryable("amcl/initial_pose", self._on_initial_pose)
-        self.bus.declare_queryable("amcl/global_localization", self._on_global_localization)
+        self.bus.declare_queryable("amcl/initial_pose", self._on_initial_pose, request=InitialPoseRequest)
+        self.bus.declare_queryable("amcl/global_localization", self._on_global_localization, request=GlobalLocalizationRequest)
         for key in ("updates", "scans", "odom", "scans_too_old", "scans_replaced", "maps", "particles"):
             self.health.set(key, 0)
         self.health.set("localized", False)
@@ -121,7 +89,7 @@ class AmclService(Service):
         arrives by either path (the reply carries the encoded message under ``map``)."""
         while not self._map_event.is_set():
             try:
-                reply = await self.bus.query("map", {}, timeout=_MAP_QUERY_PERIOD_S)
+                reply = await self.bus.query("map", MapRequest(), timeout=_MAP_QUERY_PERIOD_S)
                 payload = reply.get("map") if isinstance(reply, dict) and reply.get("ok", True) else None
                 if isinstance(payload, (bytes, bytearray)):
                     await self._use_map(OccupancyGridMsg.decode(payload))
@@ -254,9 +222,10 @@ class AmclService(Service):
             h.degrade("not localized (covariance above the threshold)")
 
     # --- queryables -----------------------------------------------------------------------------
-    async def _on_initial_pose(self, request: dict[str, Any]) -> dict[str, Any]:
+    async def _on_initial_pose(self, request: InitialPoseRequest) -> dict[str, Any]:
+        pose = (request.x, request.y, request.theta)
+        cov = self.default_cov if request.cov is None else np.array(request.cov, dtype=np.float64).reshape(3, 3)
         try:
-            pose, cov = parse_initial_pose(request, self.default_cov)
             async with self._filter_lock:
                 self.amcl.set_initial_pose(pose, cov)
         except AmclError as exc:
@@ -265,9 +234,7 @@ class AmclService(Service):
         self.log.info("amcl_initial_pose", x=pose[0], y=pose[1], theta=pose[2])
         return {"ok": True}
 
-    async def _on_global_localization(self, request: dict[str, Any]) -> dict[str, Any]:
-        if not isinstance(request, dict) or request:
-            return {"ok": False, "error": f"global_localization takes an empty request, got {request!r}"}
+    async def _on_global_localization(self, request: GlobalLocalizationRequest) -> dict[str, Any]:
         try:
             async with self._filter_lock:
                 self.amcl.global_localization()

@@ -34,6 +34,7 @@ from typing import Any
 
 from ..control.controller import body_speeds, wheel_speed_from_duty_cycle
 from ..control.laws import limit_arc
+from ..messages.queries import StopRequest
 from ..messages.types import ArbiterState, KeyboardCommand, VelocityCommand, WheelCommand
 from ..service import Service
 
@@ -51,7 +52,7 @@ class ArbiterService(Service):
         # the daemon itself publishes cmd/wheels (what the i2c_writer wrote): take only other sessions'
         self.wheels_sub = (self.bus.subscribe("cmd/wheels", WheelCommand, maxsize=1, remote_only=True)
                            if a.accept_wheel_commands else None)
-        self.stop_q = self.bus.declare_queryable("cmd/stop", self._on_stop_query)
+        self.stop_q = self.bus.declare_queryable("cmd/stop", self._on_stop_query, request=StopRequest)
         self.stop_latched = False
         self.stop_reason = ""
         # newest accepted command per source, with its arrival time on the daemon's clock
@@ -86,14 +87,11 @@ class ArbiterService(Service):
         self.stop_latched, self.stop_reason = False, ""
         self._decide(self.clock.now(), force=True)
 
-    async def _on_stop_query(self, req: dict[str, Any]) -> dict[str, Any]:
-        op = req.get("op", "status")
-        if op == "engage":
-            self.engage_stop(str(req.get("reason") or "stop requested on cmd/stop"))
-        elif op == "release":
+    async def _on_stop_query(self, req: StopRequest) -> dict[str, Any]:
+        if req.op == "engage":
+            self.engage_stop(req.reason or "stop requested on cmd/stop")
+        elif req.op == "release":
             self.release_stop()
-        elif op != "status":
-            return {"ok": False, "error": f"cmd/stop: unknown op {op!r}; use engage, release or status"}
         return {"ok": True, "stop_latched": self.stop_latched, "reason": self.stop_reason, "source": self._source}
 
     # --- inputs -----------------------------------------------------------------------------------

@@ -21,17 +21,14 @@ from __future__ import annotations
 
 import asyncio
 import os
-import re
 from pathlib import Path
 from typing import Any
 
 from ..maps import MapError, MapFile, load_map, resolve_map_path
 from ..maps.convert import grid_to_msg
+from ..messages.queries import MAP_NAME, MapListRequest, MapLoadRequest, MapRequest
 from ..paths import DATA_DIR
 from ..service import Service
-
-# A map name: one path segment, no leading dot (no '..', no hidden files), as map/save writes it.
-MAP_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 def _inside(folder: str, path: str) -> bool:
@@ -54,9 +51,9 @@ class MapServerService(Service):
             raise RuntimeError(f"map_server cannot load its map: {exc}") from None
         self._install(mf)
         # the daemon's bus scope undeclares these when the service stops
-        self.bus.declare_queryable("map", self._on_map_query)
-        self.bus.declare_queryable("map/load", self._on_load_query)
-        self.bus.declare_queryable("map/list", self._on_list_query)
+        self.bus.declare_queryable("map", self._on_map_query, request=MapRequest)
+        self.bus.declare_queryable("map/load", self._on_load_query, request=MapLoadRequest)
+        self.bus.declare_queryable("map/list", self._on_list_query, request=MapListRequest)
         self._publish()
 
     def _install(self, mf: MapFile) -> None:
@@ -85,7 +82,7 @@ class MapServerService(Service):
             await self.clock.sleep(self.period_s)
             self._publish()
 
-    async def _on_map_query(self, request: dict[str, Any]) -> dict[str, Any]:
+    async def _on_map_query(self, request: MapRequest) -> dict[str, Any]:
         g = self.map_file.grid
         return {"ok": True, "map": self._msg_bytes, "name": self.map_file.name, "width": g.width, "height": g.height,
                 "resolution": g.resolution, "origin": list(g.origin)}
@@ -103,22 +100,14 @@ class MapServerService(Service):
                         found.setdefault(f.stem, os.path.abspath(f))
         return found
 
-    async def _on_list_query(self, request: dict[str, Any]) -> dict[str, Any]:
+    async def _on_list_query(self, request: MapListRequest) -> dict[str, Any]:
         maps = await asyncio.to_thread(self.named_maps)
         return {"ok": True, "current": self.map_file.name, "current_file": self.map_file.yaml_path,
                 "maps": [{"name": n, "file": f} for n, f in sorted(maps.items())]}
 
-    async def _on_load_query(self, request: dict[str, Any]) -> dict[str, Any]:
+    async def _on_load_query(self, request: MapLoadRequest) -> dict[str, Any]:
         folders = self.map_dirs()
-        where = " or ".join(folders)
-        if "file" in request:
-            return {"ok": False, "error": f"map/load takes {{'name': NAME}}, a map in the map folders ({where}); file paths are refused"}
-        unknown = sorted(set(request) - {"name"})
-        requested = request.get("name")
-        if unknown or not isinstance(requested, str) or not MAP_NAME.match(requested.removesuffix(".yaml")):
-            return {"ok": False, "error": f"map/load needs {{'name': NAME}} with NAME letters, digits, '_', '-', '.' "
-                                          f"(a map in {where}), got name={requested!r}" + (f", unknown keys {unknown}" if unknown else "")}
-        name = requested.removesuffix(".yaml")
+        name = request.name
         folder = next((d for d in folders if os.path.lexists(os.path.join(d, f"{name}.yaml"))), None)
         if folder is None:
             known = ", ".join(sorted(await asyncio.to_thread(self.named_maps))) or "none"

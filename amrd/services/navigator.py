@@ -72,6 +72,7 @@ import numpy as np
 
 from ..clock import Rate
 from ..maps.convert import grid_msg_key, msg_to_grid
+from ..messages.queries import GoalRequest, PlanRequest
 from ..messages.types import (
     NAV_FINAL_STATES,
     CollisionState,
@@ -84,7 +85,6 @@ from ..messages.types import (
 )
 from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blocked
 from ..service import Service
-from ..validation import as_number
 
 #: Planner refusals that mean "not now" while blocked (the obstacle may still leave).
 _WAITABLE = ("no_path", "goal_blocked", "start_blocked")
@@ -142,7 +142,7 @@ class NavigatorService(Service):
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.obstacle_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1)
         self.monitor_sub = self.bus.subscribe("collision_monitor/state", CollisionState, maxsize=1)
-        self.bus.declare_queryable("goal", self._on_goal)
+        self.bus.declare_queryable("goal", self._on_goal, request=GoalRequest)
         for key in ("goals", "refused", "succeeded", "failed", "cancelled", "replans", "blocked_events", "held_events"):
             self.health.set(key, 0)
         self.health.set("blocked_s", 0.0)
@@ -298,8 +298,8 @@ class NavigatorService(Service):
         """The planner's reply (``ok: false`` with a reason when it refused or could not be asked)."""
         if use_obstacles is None:
             use_obstacles = self.config.navigator.plan_with_obstacles
-        req = {"start": [float(start_xy[0]), float(start_xy[1])], "goal": [g.x, g.y],
-               "use_obstacles": bool(use_obstacles), "goal_id": g.goal_id}
+        req = PlanRequest(start=(float(start_xy[0]), float(start_xy[1])), goal=(g.x, g.y),
+                          use_obstacles=bool(use_obstacles), goal_id=g.goal_id)
         for _attempt in range(5):
             try:
                 reply = await self.bus.query("plan", req, timeout=self.config.navigator.plan_timeout_s)
@@ -314,31 +314,20 @@ class NavigatorService(Service):
         return reply
 
     # --- goal queryable --------------------------------------------------------------------------
-    async def _on_goal(self, request: dict[str, Any]) -> dict[str, Any]:
-        op = request.get("op") if isinstance(request, dict) else None
-        if op == "set":
+    async def _on_goal(self, request: GoalRequest) -> dict[str, Any]:
+        if request.op == "set":
             reply = await self._set_goal(request)
             if not reply["ok"]:
                 self.health.inc("refused")
                 self.log.info("goal_refused", reason=reply.get("reason"), error=reply["error"])
             return reply
-        if op == "cancel":
+        if request.op == "cancel":
             return self._cancel()
-        if op == "status":
-            return self._status()
-        return _refuse("bad_request", f"op must be set, cancel or status, got {op!r}")
+        return self._status()
 
-    async def _set_goal(self, request: dict[str, Any]) -> dict[str, Any]:
-        x, y = as_number(request.get("x")), as_number(request.get("y"))
-        if x is None or y is None:
-            return _refuse("bad_request", f"goal needs numbers x and y, got x={request.get('x')!r}, y={request.get('y')!r}")
-        theta = request.get("theta")
-        if theta is not None:
-            theta = as_number(theta)
-            if theta is None or not math.isfinite(theta):
-                return _refuse("not_a_number", f"theta must be a finite number or absent, got {request.get('theta')!r}")
-        if not (math.isfinite(x) and math.isfinite(y)):
-            return _refuse("not_a_number", f"goal must be finite, got ({x}, {y})")
+    async def _set_goal(self, request: GoalRequest) -> dict[str, Any]:
+        assert request.x is not None and request.y is not None  # GoalRequest checks a set has both
+        x, y, theta = request.x, request.y, request.theta
         pose, why = self._fresh_pose()
         if pose is None:
             return _refuse("stale_pose" if "old" in why else "no_pose", why)

@@ -5,7 +5,7 @@ Subscribes ``map`` (OccupancyGridMsg; a map equal to the current one is not rebu
 ``costmap/obstacles`` (the obstacle layer, OccupancyGridMsg in ``map``). At start it also asks
 the ``map`` queryable once, so it does not wait for the next publication.
 
-Queryable ``plan`` (request validated by ``PlanRequest``):
+Queryable ``plan`` (request ``amrd.messages.queries.PlanRequest``):
 
 * ``{"start": [x, y], "goal": [x, y], "use_obstacles": bool, "goal_id"?: int}`` -> ``{"ok": true,
   "points": [[x, y], ...], "path_length_m", "planning_time_s", "goal": [x, y], "goal_snapped",
@@ -28,53 +28,15 @@ serving. Health: maps, map_builds, plans, refused, obstacle_plans, planning_time
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator
-
 from ..maps.convert import grid_msg_key, msg_to_grid
+from ..messages.queries import MapRequest, PlanRequest
 from ..messages.types import OccupancyGridMsg
 from ..planning import GlobalPlanner, PlanningError, make_planner, warm_up_kernels
 from ..planning.obstacles import mapped_obstacles, stamp_obstacles
 from ..service import Service
-
-Number = StrictFloat | StrictInt
-
-
-class PlanRequest(BaseModel):
-    """A ``plan`` query: from ``start`` to ``goal`` (map frame, m), on the static map or on the
-    static map plus the obstacle layer."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    start: tuple[Number, Number]
-    goal: tuple[Number, Number]
-    use_obstacles: StrictBool = False
-    goal_id: StrictInt | None = None
-
-    @field_validator("start", "goal", mode="before")
-    @classmethod
-    def _pair(cls, v: Any) -> Any:
-        # msgpack gives lists; a tuple field in strict mode wants a tuple
-        return tuple(v) if isinstance(v, list) else v
-
-
-def parse_plan_request(request: Any) -> PlanRequest:
-    """The validated request, or ``PlanningRefused`` naming the key that is wrong."""
-    if not isinstance(request, dict):
-        raise PlanRefused("bad_request", f"a plan request is a map, got {type(request).__name__}")
-    try:
-        req = PlanRequest.model_validate(request)
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        where = ".".join(str(p) for p in err["loc"]) or "<request>"
-        raise PlanRefused("bad_request", f"plan request: {where}: {err['msg']}") from None
-    for name, xy in (("start", req.start), ("goal", req.goal)):
-        if not all(math.isfinite(v) for v in xy):
-            raise PlanRefused("not_a_number", f"{name} must be finite, got ({xy[0]}, {xy[1]})")
-    return req
 
 
 class PlanRefused(Exception):
@@ -95,7 +57,7 @@ class PlannerService(Service):
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.obstacle_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1)
         # the daemon's bus scope undeclares this and the subscriptions when the service stops
-        self.bus.declare_queryable("plan", self._on_plan)
+        self.bus.declare_queryable("plan", self._on_plan, request=PlanRequest)
         for key in ("maps", "map_builds", "plans", "refused", "obstacle_plans"):
             self.health.set(key, 0)
         self.health.set("state", "no_map")
@@ -103,7 +65,7 @@ class PlannerService(Service):
     # --- map -----------------------------------------------------------------------------------
     async def _ask_map_once(self) -> None:
         try:
-            reply = await self.bus.query("map", {}, timeout=2.0)
+            reply = await self.bus.query("map", MapRequest(), timeout=2.0)
         except Exception as exc:  # nobody serves it yet: the periodic publication will come
             self.log.info("map_query_failed", error=str(exc))
             return
@@ -137,9 +99,9 @@ class PlannerService(Service):
             self.log.info("map_ready", name=msg.name, shape=list(msg.data.shape))
 
     # --- plan ----------------------------------------------------------------------------------
-    async def _on_plan(self, request: dict[str, Any]) -> dict[str, Any]:
+    async def _on_plan(self, request: PlanRequest) -> dict[str, Any]:
         try:
-            reply = await self._plan(parse_plan_request(request))
+            reply = await self._plan(request)
         except PlanRefused as exc:
             reply = {"ok": False, "reason": exc.reason, "error": str(exc)}
         if not reply["ok"]:

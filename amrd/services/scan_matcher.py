@@ -29,18 +29,17 @@ from __future__ import annotations
 import asyncio
 import math
 import os
-import re
 import time
 from typing import Any
 
 from ..maps import save_map
 from ..maps.convert import grid_to_msg
+from ..messages.queries import MapSaveRequest
 from ..messages.types import LaserScan, McuFeedback, Pose
 from ..service import Service
 from ..slam.matcher import LOST, ScanMatcher
 from ..slam.odometry import OdometryError, WheelOdometry
 
-_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 _NO_SCAN_TIMEOUT_S = 2.0
 
 
@@ -65,7 +64,7 @@ class ScanMatcherService(Service):
         self.sub = self.bus.subscribe("scan", LaserScan, maxsize=2)
         # map/save is served in both modes, so that in odometry mode the operator hears why
         # there is nothing to save instead of "nobody serves map/save"
-        self._queryables = [self.bus.declare_queryable("map/save", self._on_save)]
+        self._queryables = [self.bus.declare_queryable("map/save", self._on_save, request=MapSaveRequest)]
         self._next_map_publish = self.clock.now() + cfg.map_publish_period_s
         self.odometry: WheelOdometry | None = None
         self.odom_sub = None
@@ -167,13 +166,11 @@ class ScanMatcherService(Service):
         self.bus.publish("slam/map", grid_to_msg(grid, self.clock.now(), "slam"))
         self.health.inc("maps_published")
 
-    async def _on_save(self, request: dict[str, Any]) -> dict[str, Any]:
+    async def _on_save(self, request: MapSaveRequest) -> dict[str, Any]:
         if self.mode != "mapping":
             return {"ok": False, "error": f"the scan matcher is not in mapping mode (slam.mode: {self.mode}): "
                                           "it keeps no map to save; run with slam.mode: mapping to build one"}
-        name = request.get("name")
-        if not isinstance(name, str) or not _NAME.match(name) or name in (".", ".."):
-            return {"ok": False, "error": f"map/save needs {{'name': NAME}} with NAME of letters, digits, '_', '-', '.', got {name!r}"}
+        name = request.name
         if self.matcher.map.updates == 0:
             return {"ok": False, "error": "no map yet: no scan has been inserted"}
         path = os.path.join(self.config.slam.map_dir, name)

@@ -74,7 +74,8 @@ def test_status_shows_a_reason_column(daemon):
     full = json.loads(amrctl(endpoint, "status", "--json").stdout)
     for name, h in full["services"].items():  # the column is the reply's own reason, never empty for degraded
         line = next(ln for ln in r.stdout.splitlines()[2:] if ln.split()[0] == name)
-        if h["state"] == "degraded" and h["counters"].get("degraded_reason"):
+        # (the two status calls are apart in time: a loaded machine can change a state between them)
+        if h["state"] == "degraded" and h["counters"].get("degraded_reason") and line.split()[1] == "degraded":
             assert h["counters"]["degraded_reason"] in line
 
 

@@ -211,7 +211,7 @@ async def test_health_topics_and_status_queryable(registry, endpoint):
         bad = await client.query("status", {"service": "nope"}, timeout=2)
         assert bad == {"ok": False, "error": "status: no service 'nope'; running: crashy, rec_a"}
         worse = await client.query("status", {"verbose": 1}, timeout=2)
-        assert worse["ok"] is False and "unknown request keys ['verbose']" in worse["error"]
+        assert worse["ok"] is False and "unknown key(s) ['verbose']" in worse["error"]
     finally:
         if client is not None:
             client.close()

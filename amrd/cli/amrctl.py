@@ -29,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from amrd.bus import DEFAULT_ENDPOINT, BusError, BusTimeout, NotConnected
+from amrd.bus import BusError, BusTimeout, NotConnected
+from amrd.cli.client_args import add_client_arguments
 from amrd.client import GoalFailed, GoalRefused, RequestFailed, RobotClient
 from amrd.messages import DecodeError, Message, decode_any
 
@@ -471,16 +472,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--print-completion", choices=["bash", "zsh", "tcsh"], action=PrintCompletion, metavar="SHELL",
                    help="print a shell completion script (bash, zsh, tcsh) and exit, "
                         "e.g. amrctl --print-completion bash > /etc/bash_completion.d/amrctl")
-    p.add_argument("--connect", "-e", default=os.environ.get("AMRD_CONNECT", DEFAULT_ENDPOINT), metavar="ENDPOINT",
-                   help=f"daemon endpoint (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
-    p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
-    p.add_argument("--prefix", default="amr", help="key prefix (bus.key_prefix of the daemon)")
+    add_client_arguments(p)
     p.add_argument("--timeout", type=float, default=2.0, help="request timeout (s)")
-    p.add_argument("--cert", default=os.environ.get("AMRD_CERT"), metavar="FILE",
-                   help="this client's certificate for a tls/ endpoint (amrd certs issue; default $AMRD_CERT)")
-    p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
-    p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
-                   help="the CA that signed the robot's certificate (default $AMRD_CA)")
     p.add_argument("--retries", type=int, default=0, help="connection retries when the daemon is down (default 0: say so at once)")
     p.add_argument("--zenoh-log", choices=["error", "warn", "info", "debug", "trace"], default=None, metavar="LEVEL",
                    help="show zenoh's own log on stderr at LEVEL (error, warn, info, debug, trace); quiet by default")

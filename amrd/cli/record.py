@@ -10,23 +10,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
-import signal
 import sys
 
-from ..bus import DEFAULT_ENDPOINT
+from .client_args import add_client_arguments, open_client_bus, stop_on_signals
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", "-e", default=os.environ.get("AMRD_CONNECT", DEFAULT_ENDPOINT), metavar="ENDPOINT",
-                   help=f"daemon endpoint (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
-    p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
-    p.add_argument("--prefix", default="amr", help="key prefix (bus.key_prefix of the daemon)")
-    p.add_argument("--cert", default=os.environ.get("AMRD_CERT"), metavar="FILE",
-                   help="this client's certificate for a tls/ endpoint (amrd certs issue; default $AMRD_CERT)")
-    p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
-    p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
-                   help="the CA that signed the robot's certificate (default $AMRD_CA)")
+    add_client_arguments(p)
     p.add_argument("--topics", nargs="+", default=["**"], metavar="PATTERN",
                    help="relative topics to record, zenoh wildcards allowed ('health/*', 'mcu/**'); default everything")
     p.add_argument("--allow-unknown", action="store_true", help="accept a topic pattern that matches no amrd topic")
@@ -65,20 +55,17 @@ def run(args: argparse.Namespace) -> int:
 async def _record(args: argparse.Namespace, patterns: list[str], cfg) -> int:
     import amrd
 
-    from ..bus import Bus, BusError
+    from ..bus import BusError
     from ..record.live import LiveStats, record_bus
     from ..record.mcap_file import McapRecorder, RecordingError
 
     try:
-        bus = Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
-                         key_file=args.key, ca_file=args.ca)
+        bus = open_client_bus(args)
     except BusError as exc:
         print(f"amrd record: {exc}", file=sys.stderr)
         return 1
-    stop = asyncio.Event()
+    stop = stop_on_signals()
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
     if args.duration_s is not None:
         loop.call_later(args.duration_s, stop.set)
     mount = cfg.robot.laser

@@ -8,24 +8,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
-import signal
 import sys
 
-from ..bus import DEFAULT_ENDPOINT
+from .client_args import add_client_arguments, open_client_bus, stop_on_signals
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="MCAP recording made by amrd record (or the recorder service)")
-    p.add_argument("--connect", "-e", default=os.environ.get("AMRD_CONNECT", DEFAULT_ENDPOINT), metavar="ENDPOINT",
-                   help=f"daemon endpoint to publish to (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
-    p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
-    p.add_argument("--prefix", default="amr", help="key prefix (bus.key_prefix of the daemon)")
-    p.add_argument("--cert", default=os.environ.get("AMRD_CERT"), metavar="FILE",
-                   help="this client's certificate for a tls/ endpoint (amrd certs issue; default $AMRD_CERT)")
-    p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
-    p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
-                   help="the CA that signed the robot's certificate (default $AMRD_CA)")
+    add_client_arguments(p, connect_help="daemon endpoint to publish to")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed (2 = twice as fast)")
     p.add_argument("--start", type=float, default=None, metavar="S", help="begin S seconds into the recording")
     p.add_argument("--end", type=float, default=None, metavar="S", help="end S seconds into the recording")
@@ -62,20 +52,16 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _replay(args: argparse.Namespace) -> int:
-    from ..bus import Bus, BusError
+    from ..bus import BusError
     from ..record.mcap_file import RecordingError
     from ..record.replay import replay
 
     try:
-        bus = Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
-                         key_file=args.key, ca_file=args.ca)
+        bus = open_client_bus(args)
     except BusError as exc:
         print(f"amrd replay: {exc}", file=sys.stderr)
         return 1
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+    stop = stop_on_signals()
 
     def started(span_s: float) -> None:
         if not args.quiet:

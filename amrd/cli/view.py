@@ -7,23 +7,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
-import signal
 import sys
 
-from ..bus import DEFAULT_ENDPOINT
+from .client_args import add_client_arguments, open_client_bus, stop_on_signals
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", "-e", default=os.environ.get("AMRD_CONNECT", DEFAULT_ENDPOINT), metavar="ENDPOINT",
-                   help=f"daemon endpoint (default $AMRD_CONNECT or {DEFAULT_ENDPOINT})")
-    p.add_argument("--robot", "-r", default=os.environ.get("AMRD_ROBOT", "amr1"), metavar="ID", help="robot id (default amr1)")
-    p.add_argument("--prefix", default="amr", help="key prefix (bus.key_prefix of the daemon)")
-    p.add_argument("--cert", default=os.environ.get("AMRD_CERT"), metavar="FILE",
-                   help="this client's certificate for a tls/ endpoint (amrd certs issue; default $AMRD_CERT)")
-    p.add_argument("--key", default=os.environ.get("AMRD_KEY"), metavar="FILE", help="its private key (default $AMRD_KEY)")
-    p.add_argument("--ca", default=os.environ.get("AMRD_CA"), metavar="FILE",
-                   help="the CA that signed the robot's certificate (default $AMRD_CA)")
+    add_client_arguments(p)
     p.add_argument("--host", default="127.0.0.1", help="address the WebSocket server listens on (0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765, Foxglove's)")
     p.add_argument("--config", help="daemon config for the footprint and the laser mount (defaults otherwise)")
@@ -42,12 +32,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _view(args: argparse.Namespace, cfg) -> int:
-    from ..bus import Bus, BusError
+    from ..bus import BusError
     from ..record.viewer import FoxgloveBridge
 
     try:
-        bus = Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
-                         key_file=args.key, ca_file=args.ca)
+        bus = open_client_bus(args)
     except BusError as exc:
         print(f"amrd view: {exc}", file=sys.stderr)
         return 1
@@ -59,10 +48,7 @@ async def _view(args: argparse.Namespace, cfg) -> int:
         bus.close()
         print(f"amrd view: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
         return 1
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+    stop = stop_on_signals()
     if not args.quiet:
         print(f"amrd view: serving {args.prefix}/{args.robot} at {args.connect} on ws://{args.host}:{bridge.port} "
               "(Foxglove WebSocket; Ctrl-C to stop)", file=sys.stderr, flush=True)

@@ -13,8 +13,10 @@ algorithm modules.
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import time
+from collections.abc import Coroutine
 from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -84,6 +86,27 @@ class Service:
         self.clock = ctx.clock
         self.log = ctx.log
         self.health = ctx.health
+        self._helpers: list[asyncio.Task[None]] = []
+
+    # --- helper tasks: loops a service's run() keeps going beside its own ---------------------
+    def spawn(self, coro: Coroutine[Any, Any, None]) -> asyncio.Task[None]:
+        """Run ``coro`` beside ``run()``; ``check_helpers`` raises its error, ``cancel_helpers``
+        ends it (call it in ``run()``'s ``finally``)."""
+        task = asyncio.create_task(coro)
+        self._helpers.append(task)
+        return task
+
+    def check_helpers(self) -> None:
+        """Raise the error of a helper that failed, so the supervisor restarts the service."""
+        for t in self._helpers:
+            if t.done() and not t.cancelled() and t.exception() is not None:
+                raise t.exception()  # type: ignore[misc]
+
+    async def cancel_helpers(self) -> None:
+        for t in self._helpers:
+            t.cancel()
+        await asyncio.gather(*self._helpers, return_exceptions=True)
+        self._helpers = []
 
     async def start(self) -> None:
         return None

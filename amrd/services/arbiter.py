@@ -28,7 +28,6 @@ per-source counters.
 
 from __future__ import annotations
 
-import asyncio
 import math
 from typing import Any
 
@@ -64,7 +63,6 @@ class ArbiterService(Service):
         self._last_out_at = -math.inf
         self._source = "none"
         self._last_state_at = -math.inf
-        self._tasks: list[asyncio.Task[None]] = []
         for key in ("published", "nav_in", "teleop_in", "keyboard_in", "wheels_in", "refused", "stops_engaged"):
             self.health.set(key, 0)
         self.health.set("source", self._source)
@@ -210,21 +208,17 @@ class ArbiterService(Service):
         inputs = [(self.nav_sub, self._on_nav), (self.teleop_sub, self._on_teleop), (self.keyboard_sub, self._on_keyboard)]
         if self.wheels_sub is not None:
             inputs.append((self.wheels_sub, self._on_wheels))
-        self._tasks = [asyncio.create_task(self._input_loop(s, h)) for s, h in inputs]
+        for s, h in inputs:
+            self.spawn(self._input_loop(s, h))
         # timeouts (dead man, a silent controller) are noticed within one tick
         tick = min(1.0 / self.a.rate_hz, 0.05)
         try:
             while True:
-                for t in self._tasks:
-                    if t.done() and not t.cancelled() and t.exception() is not None:
-                        raise t.exception()  # type: ignore[misc]
+                self.check_helpers()
                 self._decide(self.clock.now())
                 await self.clock.sleep(tick)
         finally:
-            for t in self._tasks:
-                t.cancel()
-            await asyncio.gather(*self._tasks, return_exceptions=True)
-            self._tasks = []
+            await self.cancel_helpers()
 
     async def stop(self) -> None:
         if not hasattr(self, "nav_sub") or self.bus.closed:

@@ -25,7 +25,6 @@ transition. A stop is ``enabled=False`` with the reason (in mcu mode the i2c_wri
 
 from __future__ import annotations
 
-import asyncio
 import dataclasses
 import math
 
@@ -56,7 +55,6 @@ class CollisionMonitorService(Service):
         self._state = ""
         self._zone = ""
         self._last_state_at = -math.inf
-        self._tasks: list[asyncio.Task[None]] = []
         for key in ("judged", "published", "scans", "stops", "slowdowns", "blind"):
             self.health.set(key, 0)
         self.health.set("state", "stopped")
@@ -170,20 +168,16 @@ class CollisionMonitorService(Service):
             self._on_scan(scan)
 
     async def run(self) -> None:
-        self._tasks = [asyncio.create_task(self._cmd_loop()), asyncio.create_task(self._scan_loop())]
+        self.spawn(self._cmd_loop())
+        self.spawn(self._scan_loop())
         period = 1.0 / self.c.check_rate_hz
         try:
             while True:
-                for t in self._tasks:
-                    if t.done() and not t.cancelled() and t.exception() is not None:
-                        raise t.exception()  # type: ignore[misc]
+                self.check_helpers()
                 self._judge(self.clock.now(), new_input=False)
                 await self.clock.sleep(period)
         finally:
-            for t in self._tasks:
-                t.cancel()
-            await asyncio.gather(*self._tasks, return_exceptions=True)
-            self._tasks = []
+            await self.cancel_helpers()
 
     async def stop(self) -> None:
         if not hasattr(self, "cmd_sub") or self.bus.closed:

@@ -96,7 +96,6 @@ class I2CWriterService(Service):
         self._bad_target_stamp = math.nan
         self._bad_pose_stamp = math.nan
         self._pose_msg: Pose | None = None
-        self._tasks: list[asyncio.Task[None]] = []
 
     # --- I2C writes -----------------------------------------------------------------------------
     async def _write(self, data: bytes) -> bool:
@@ -344,17 +343,16 @@ class I2CWriterService(Service):
 
     # --- lifecycle -----------------------------------------------------------------------------------
     async def run(self) -> None:
-        self._tasks = [asyncio.create_task(self._feedback_loop(n)) for n in FEEDBACK_NAMES]
-        self._tasks.append(asyncio.create_task(self._safe_loop()))
+        for n in FEEDBACK_NAMES:
+            self.spawn(self._feedback_loop(n))
+        self.spawn(self._safe_loop())
         loc_period = 1.0 / self.w.localization_rate_hz
         tick = min(loc_period, self.w.ack_timeout_s / 3.0)
         next_loc = self.clock.now()
         try:
             while True:
                 now = self.clock.now()
-                for t in self._tasks:
-                    if t.done() and not t.cancelled() and t.exception() is not None:
-                        raise t.exception()  # type: ignore[misc]
+                self.check_helpers()
                 if now >= next_loc:
                     await self._localization_tick(now)
                     next_loc = max(next_loc + loc_period, now)  # no catch-up burst after a stall
@@ -371,10 +369,7 @@ class I2CWriterService(Service):
                 self._publish_ack_state()
                 await self.clock.sleep(tick)
         finally:
-            for t in self._tasks:
-                t.cancel()
-            await asyncio.gather(*self._tasks, return_exceptions=True)
-            self._tasks = []
+            await self.cancel_helpers()
 
     def _publish_ack_state(self) -> None:
         given_up = []

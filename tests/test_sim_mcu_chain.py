@@ -8,11 +8,9 @@ import math
 
 import pytest
 
-from amrd.clock import Clock
 from amrd.config import config_from_dict
-from amrd.daemon import Daemon
 from amrd.messages.types import McuFeedback, VelocityCommand, WheelCommand
-from amrd.sim.world import SimWorld
+from amrd.simulation import sim_daemon
 
 
 def mcu_chain(endpoint, mode="computer"):
@@ -23,20 +21,18 @@ def mcu_chain(endpoint, mode="computer"):
         "mcu": {"control_mode": mode, "i2c": {"backend": "sim"}},
         "sim": {"physics": {"wheel_speed_noise_pct": 0.0}},
     })
-    clock = Clock()
-    world = SimWorld(config, clock)
-    return config, clock, world, Daemon(config, clock=clock, extras=world.prepare(config))
+    return config
 
 
 async def test_velocity_commands_move_the_true_robot_through_the_mcu_link(endpoint):
     """cmd/vel/safe (the collision monitor's output, published here on the daemon's own session)
     -> duty cycles -> I2C -> MCU -> physics; cmd/wheels reports what was written."""
-    config, clock, world, daemon = mcu_chain(endpoint)
+    config = mcu_chain(endpoint)
     dc = 30.0
     v_expected = (dc - config.robot.duty_cycle.q) / config.robot.duty_cycle.m  # eq. 5.9 inverted: 0.54 m/s
     w_turn = 2 * v_expected / config.robot.axle_length_m
-    try:
-        await daemon.start()
+    async with sim_daemon(config) as run:
+        clock, world, daemon = run.clock, run.world, run.daemon
         feedback = daemon.bus.subscribe("mcu/feedback/**", McuFeedback, maxsize=64)
         written = daemon.bus.subscribe("cmd/wheels", WheelCommand, maxsize=64)
         await asyncio.wait_for(feedback.get(), 10.0)  # the MCU's UART stream reaches uart_reader
@@ -74,9 +70,6 @@ async def test_velocity_commands_move_the_true_robot_through_the_mcu_link(endpoi
         assert world.physics.collision_events == 0
         feedback.close()
         written.close()
-    finally:
-        await daemon.stop()
-        world.close()
     # stop() of i2c_writer left the motors at zero duty cycles
     assert world.mcu.motor_command() == (0.0, 0.0)
 
@@ -85,12 +78,12 @@ async def test_teleop_in_mcu_mode_goes_out_as_the_mcus_keyboard_command(endpoint
     """In mcu mode teleop reaches the MCU as its keyboard message (seed §3.1.1): a forward teleop
     command drives at the firmware's keyboard duty cycle, re-sent while held (one keyboard
     command lasts keyboard_duration_s), and the end of teleop sends (0, 0) at once."""
-    config, clock, world, daemon = mcu_chain(endpoint, mode="mcu")
+    config = mcu_chain(endpoint, mode="mcu")
     fw, dcm = config.mcu.firmware, config.robot.duty_cycle
     v = (fw.keyboard_linear_dc_pct - dcm.q) / dcm.m  # 0.41 m/s at 25 %
     hold_s = 2.0
-    try:
-        await daemon.start()
+    async with sim_daemon(config) as run:
+        clock, world, daemon = run.clock, run.world, run.daemon
         feedback = daemon.bus.subscribe("mcu/feedback/**", McuFeedback, maxsize=64)
         await asyncio.wait_for(feedback.get(), 10.0)
         feedback.close()
@@ -113,6 +106,3 @@ async def test_teleop_in_mcu_mode_goes_out_as_the_mcus_keyboard_command(endpoint
         assert abs(world.state.v) < 1e-3
         assert world.state.x == pytest.approx(v * (hold_s - (moving_at - (t_end - hold_s))), rel=0.3)
         assert abs(world.state.y) < 1e-6 and world.physics.collision_events == 0
-    finally:
-        await daemon.stop()
-        world.close()

@@ -10,7 +10,7 @@ from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.daemon import Daemon
 from amrd.messages.types import SimTruth
-from amrd.sim.world import SimWorld
+from amrd.simulation import sim_daemon
 
 
 def sim_only_config(endpoint: str, **sim):
@@ -23,13 +23,9 @@ def sim_only_config(endpoint: str, **sim):
 
 
 async def test_sim_world_publishes_truth_and_health(endpoint):
-    config = sim_only_config(endpoint)
-    clock = Clock(2.0)  # sim time runs at twice the wall rate
-    world = SimWorld(config, clock)
-    extras = world.prepare(config)
-    daemon = Daemon(config, clock=clock, extras=extras)
-    try:
-        await daemon.start()
+    config = sim_only_config(endpoint, time_scale=2.0)  # sim time runs at twice the wall rate
+    async with sim_daemon(config) as run:
+        world, clock, daemon = run.world, run.clock, run.daemon
         sub = daemon.bus.subscribe("sim/truth", SimTruth, maxsize=64)
         first = await asyncio.wait_for(sub.get(), 5.0)
         assert (first.x, first.y, first.theta) == pytest.approx((0.5, 0.2, 0.3))
@@ -53,9 +49,6 @@ async def test_sim_world_publishes_truth_and_health(endpoint):
         assert 1.5 < counters["real_time_factor"] < 2.5
         assert counters["physics_rate_hz"] > 50
         sub.close()
-    finally:
-        await daemon.stop()
-        world.close()
 
 
 async def test_sim_world_without_a_world_fails_with_a_clear_error(endpoint):

@@ -36,24 +36,30 @@ def room():
     return load_map(DATA_DIR / "maps" / "seed_room.yaml").grid
 
 
-def drive(room, obstacles: ObstacleSet, seed: int, **amcl):
+def drive(room, obstacles: ObstacleSet, seed: int, jumps=None, **amcl):
+    """AMCL along ROUTE; ``jumps`` {step: (dx, dy, dtheta)}: the odometry frame jumps by that at
+    the step and stays jumped (a scan matcher's recovery or a match dragged by people walking past)."""
     rng = np.random.default_rng(seed)
     caster = RayCaster(room)
-    a = Amcl(AmclConfig(seed=seed, **amcl), MOUNT, seed=seed)
+    a = Amcl(AmclConfig(seed=seed, **amcl), MOUNT, seed=seed, max_speed=(1.1, 5.64))
     a.set_map(room)
     odo = DriftingOdometry(rng)
     truth = drive_route(ROUTE, (0.0, 0.0, 0.0), rate_hz=RATE_HZ)
     errors, short, skipped, hidden = [], 0, 0, []
+    frame = (0.0, 0.0, 0.0)
     for k in range(len(truth)):
         if k:
             odo.step(tuple(truth[k - 1]), tuple(truth[k]))
+        if jumps and k in jumps:
+            frame = compose(jumps[k], frame)
         laser = compose(tuple(truth[k]), MOUNT)
         shapes = obstacles.shapes_at(k / RATE_HZ)
         r = caster.scan(laser, BEARINGS, 25.0, shapes)
         hidden.append(float(np.mean(r < caster.scan(laser, BEARINGS, 25.0) - 0.05)))
         noisy = r * (1.0 + np.where(r < 3.0, 0.01, 0.02) * rng.standard_normal(r.shape))
         keep = np.isfinite(noisy) & (noisy >= 0.2) & (rng.random(r.shape) >= 0.05)
-        res = a.update(odo.pose, noisy[keep].astype(np.float32), BEARINGS[keep].astype(np.float32))
+        res = a.update(compose(frame, odo.pose), noisy[keep].astype(np.float32), BEARINGS[keep].astype(np.float32),
+                       stamp=k / RATE_HZ)
         if res is not None:
             errors.append(pose_errors(np.array([res.pose]), truth[k:k + 1])[0][0])
             short += res.readings_short
@@ -87,3 +93,19 @@ def test_without_people_the_rejection_changes_almost_nothing(room):
           f"skipped; error mean {100 * on[SETTLED:].mean():.2f} cm with, {100 * off[SETTLED:].mean():.2f} cm without")
     assert short < 0.01 * readings and skipped == 0
     assert on[SETTLED:].mean() < 0.02 and abs(on[SETTLED:].mean() - off[SETTLED:].mean()) < 0.003
+
+
+def test_a_jump_of_the_virtual_odometry_is_not_taken_for_motion(room):
+    """The scan matcher's odometry jumps (a recovery, a match dragged by people walking past) by
+    0.35-0.5 m and up to 0.25 rad in one scan period, which the robot (1.1 m/s, 5.64 rad/s) cannot
+    do: AMCL keeps the particles where they were, spread by what the robot could have done, and
+    the pose stays within 5 cm; taken as motion, each jump carries the pose up to 10 cm away."""
+    people = ObstacleSet(load_scenario(DATA_DIR / "scenarios" / "seed_five_people_amcl.yaml"))
+    jumps = {25: (0.4, -0.15, 0.2), 48: (-0.35, 0.0, -0.25), 70: (0.1, 0.45, 0.1)}
+    on, _, _, _ = drive(room, people, seed=5, jumps=jumps)
+    off, _, _, _ = drive(room, people, seed=5, jumps=jumps, odom_jump_check=False)
+    print(f"\nodometry jumps: error with the check mean {100 * on[SETTLED:].mean():.1f} cm, max "
+          f"{100 * on[SETTLED:].max():.1f} cm; without: mean {100 * off[SETTLED:].mean():.1f} cm, max "
+          f"{100 * off[SETTLED:].max():.0f} cm")
+    assert on[SETTLED:].max() < 0.06 and np.percentile(on[SETTLED:], 95) < 0.04
+    assert off[SETTLED:].max() > 0.08  # 10 cm: each jump carries the estimate until the walls pull it back

@@ -238,6 +238,14 @@ class ParticleFilter:
             noise[:] = 0.0
         K.sample_motion(self.poses, self.n, rot1, trans, rot2, sd[0], sd[1], sd[2], self._noise)
 
+    def diffuse(self, sd_xy: float, sd_theta: float) -> None:
+        """Spread every particle by independent Gaussian noise (x, y: ``sd_xy``; heading:
+        ``sd_theta``): the motion is unknown within those bounds (an odometry jump)."""
+        n = self.n
+        p = self.poses[:n]
+        p[:, :2] += self.rng.normal(0.0, sd_xy, (n, 2))
+        p[:, 2] = np.mod(p[:, 2] + self.rng.normal(0.0, sd_theta, n) + np.pi, 2 * np.pi) - np.pi
+
     def beams_to_keep(self, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
         """Nav2's beam skipping: a boolean mask of the beams at least ``laser_beam_skip_threshold``
         of the particles agree on (endpoint within ``laser_beam_skip_distance_m`` of a mapped
@@ -344,14 +352,21 @@ class UpdateResult:
     localized: bool
     beams_skipped: int = 0  # beams left out by beam skipping (laser_beam_skip)
     readings_short: int = 0  # readings left out as much shorter than the map predicts
+    odom_jump: bool = False  # the odometry increment was faster than the robot can move (odom_jump_check)
 
 
 class Amcl:
     """The localizer: gating, recovery averages, resampling policy, the map -> odom correction."""
 
-    def __init__(self, config: AmclConfig, laser_mount: Pose2 = (0.0, 0.0, 0.0), *, seed: int | None = None) -> None:
+    def __init__(self, config: AmclConfig, laser_mount: Pose2 = (0.0, 0.0, 0.0), *, seed: int | None = None,
+                 max_speed: tuple[float, float] | None = None) -> None:
+        """``max_speed``: the robot's top (linear m/s, angular rad/s) speeds, for the odometry jump
+        check (``odom_jump_check``; None: no check)."""
         self.config = config
         self.mount = (float(laser_mount[0]), float(laser_mount[1]), float(laser_mount[2]))
+        self.max_speed = max_speed
+        self.last_stamp: float | None = None
+        self.odom_jumps = 0
         self._seed_seq = np.random.SeedSequence(seed)
         self.field: LikelihoodField | None = None
         self.pf: ParticleFilter | None = None
@@ -430,6 +445,22 @@ class Amcl:
         self._need_map().set_uniform()
         self._reset_filter_state()
 
+    def odom_jump(self, odom_pose: Pose2, stamp: float | None) -> tuple[float, float] | None:
+        """When the increment from the last update's odometry pose to ``odom_pose`` is faster than
+        the robot can move (``odom_jump_check``): the bounds (m, rad) of what it could have done
+        meanwhile; else None."""
+        c = self.config
+        if (not c.odom_jump_check or self.max_speed is None or stamp is None or self.last_stamp is None
+                or self.last_odom is None):
+            return None
+        dt = max(0.0, stamp - self.last_stamp)
+        d = compose(inverse(self.last_odom), odom_pose)
+        reach_m = self.max_speed[0] * dt + c.odom_jump_margin_m
+        reach_rad = min(math.pi, self.max_speed[1] * dt + c.odom_jump_margin_rad)
+        if math.hypot(d[0], d[1]) <= reach_m and abs(wrap_angle(d[2])) <= reach_rad:
+            return None
+        return reach_m, reach_rad
+
     def _reset_filter_state(self) -> None:
         self.w_slow = self.w_fast = 0.0
         self.force_update = True
@@ -445,9 +476,10 @@ class Amcl:
         return math.hypot(d[0], d[1]) > self.config.update_min_d_m or abs(d[2]) > self.config.update_min_a_rad
 
     def update(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray,
-               point_poses: np.ndarray | None = None) -> UpdateResult | None:
+               point_poses: np.ndarray | None = None, stamp: float | None = None) -> UpdateResult | None:
         """One scan with the odometry pose of its stamp; None when the robot has not moved enough.
-        ``point_poses``: optional de-skewing motion, see ``beam_endpoints``."""
+        ``point_poses``: optional de-skewing motion, see ``beam_endpoints``. ``stamp`` (s): the
+        scan's, for the odometry jump check."""
         pf = self._need_map()
         if len(odom_pose) != 3 or not all(math.isfinite(float(v)) for v in odom_pose):
             raise AmclError(f"odometry pose must be three finite numbers, got {odom_pose!r}")
@@ -456,15 +488,29 @@ class Amcl:
             return None
         c = self.config
         t0 = time.perf_counter()
+        jump = self.odom_jump(odom_pose, stamp)
+        if jump is not None:
+            # the robot is where the last update put it, give or take what it could do meanwhile:
+            # the correction takes the jump in, so that compose(map_odom, odom_pose) is unchanged
+            self.map_odom = compose(compose(self.map_odom, self.last_odom), inverse(odom_pose))  # type: ignore[arg-type]
+            self.last_odom = odom_pose
+            self.odom_jumps += 1
         short = 0
-        if c.laser_short_reading_rejection and self.last_result is not None and self.last_result.localized:
+        # the prediction is trusted when the particles agree (the covariance), whatever their
+        # effective count: a sharp likelihood makes N_eff small on a well-placed cloud, and
+        # turning the rejection off then lets the people in front of the walls drag it
+        if (c.laser_short_reading_rejection and self.last_result is not None
+                and self.is_localized(self.last_result.covariance)):
             ranges, bearings, point_poses = _candidate_beams(ranges, bearings, point_poses, c)
             ranges, short = self.reject_short_readings(odom_pose, ranges, bearings)
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
                                 max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
-        if self.last_odom is not None:
+        if jump is not None:
+            pf.diffuse(0.5 * jump[0], 0.5 * jump[1])
+        elif self.last_odom is not None:
             pf.predict(*odometry_increment(self.last_odom, odom_pose))
         self.last_odom = odom_pose
+        self.last_stamp = stamp
         self.force_update = False
         skipped = 0
         if c.laser_beam_skip and ex.shape[0] and not pf.dense:
@@ -511,7 +557,7 @@ class Amcl:
             n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
             w_fast=self.w_fast, p_random=p_random, beta=beta, duration_s=time.perf_counter() - t0,
             localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff, beams_skipped=skipped,
-            readings_short=short)
+            readings_short=short, odom_jump=jump is not None)
         self.last_result = res
         return res
 

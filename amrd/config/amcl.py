@@ -64,6 +64,15 @@ class AmclConfig(Section):
                                                    "all beams are used (Nav2 beam_skip_error_threshold)")
     laser_beam_skip_max_particles: int = Field(500, ge=10, description="at most this many particles (evenly strided) vote "
                                                "on each beam: the vote is a fraction, a sample of the set estimates it")
+    odom_jump_check: bool = Field(True, description="an odometry increment faster than the robot can move "
+                                  "(robot.max_linear_speed_mps and max_angular_speed_radps over the time between the "
+                                  "two poses, plus the margins below) is a jump of the virtual odometry (a scan-matcher "
+                                  "recovery, a match dragged by people walking past), not motion: the particles stay "
+                                  "where they were, spread by what the robot could have done meanwhile")
+    odom_jump_margin_m: float = Field(0.05, ge=0, description="... translation the odometry may exceed the robot's "
+                                      "top speed by before it is a jump (match jitter, stamp jitter) (m)")
+    odom_jump_margin_rad: float = Field(0.1, ge=0, description="... rotation the odometry may exceed the robot's top "
+                                        "turn rate by before it is a jump (rad)")
     odom_alpha1: float = Field(0.2, ge=0, description="rotation noise from rotation")
     odom_alpha2: float = Field(0.2, ge=0, description="rotation noise from translation")
     odom_alpha3: float = Field(0.2, ge=0, description="translation noise from translation")

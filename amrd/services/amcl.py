@@ -14,7 +14,8 @@ Queryables: ``amcl/initial_pose`` ``{"x", "y", "theta", "cov"?}`` (cov 3x3 neste
 default from ``amcl.initial_pose``) and ``amcl/global_localization`` ``{}``; both reply
 ``{"ok": true}`` or ``{"ok": false, "error": ...}``.
 
-Health: updates, particles, n_eff, beams_skipped (beam skipping), w_slow, w_fast, p_random, update_ms, localized, scans,
+Health: updates, particles, n_eff, beams_skipped (beam skipping), readings_short, odom_jumps (odometry
+increments faster than the robot can move, taken as jumps of the virtual odometry), w_slow, w_fast, p_random, update_ms, localized, scans,
 odom, scans_too_old, scans_replaced, maps, field_build_ms. Degraded while not localized.
 """
 
@@ -51,7 +52,9 @@ class AmclService(Service):
         t0 = time.perf_counter()
         await asyncio.to_thread(warm_up)
         self.health.set("warm_up_ms", round(1e3 * (time.perf_counter() - t0), 1))
-        self.amcl = Amcl(cfg, (mount.x_m, mount.y_m, mount.theta_rad), seed=cfg.seed)
+        robot = self.config.robot
+        self.amcl = Amcl(cfg, (mount.x_m, mount.y_m, mount.theta_rad), seed=cfg.seed,
+                         max_speed=(robot.max_linear_speed_mps, robot.max_angular_speed_radps))
         ip = cfg.initial_pose
         self.default_cov = np.diag([ip.sigma_xy_m ** 2, ip.sigma_xy_m ** 2, ip.sigma_theta_rad ** 2])
         self.odom = OdomBuffer()
@@ -183,7 +186,8 @@ class AmclService(Service):
                     self.health.inc("scans_deskewed" if point_poses is not None else "scans_not_deskewed")
                 async with self._filter_lock:
                     try:
-                        result = await asyncio.to_thread(self.amcl.update, odom, scan.range, scan.angle, point_poses)
+                        result = await asyncio.to_thread(self.amcl.update, odom, scan.range, scan.angle, point_poses,
+                                                         scan.stamp)
                     except AmclError as exc:
                         self.health.error(f"scan: {exc}")
                         continue
@@ -215,6 +219,8 @@ class AmclService(Service):
         h.set("update_ms", round(1e3 * r.duration_s, 3))
         h.set("clusters", r.clusters)
         h.set("beams", r.beams)
+        h.set("readings_short", r.readings_short)
+        h.set("odom_jumps", self.amcl.odom_jumps)
         h.set("localized", r.localized)
         if r.localized:
             h.recover()

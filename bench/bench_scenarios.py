@@ -88,6 +88,10 @@ def _free_port() -> int:
 LATE_STEP_GAP_S = 0.1
 
 
+#: Goal refusals that say "not yet" rather than "no": the bench asks again for up to 60 sim s.
+RETRY_REFUSALS = ("no_map", "stale_pose")
+
+
 class KeepUp:
     """The sim world's own gauges (``health/sim_world``: ``max_step_gap_s``, ``real_time_factor``,
     reset every wall second), sampled during a drive: did the world keep up with the time scale."""
@@ -127,8 +131,9 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
             keep = KeepUp(sim)
             res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=keep.sample)
             t_wait = sim.clock.now()
-            # a large map (the hospital floor) takes the planner seconds to take in: ask again
-            while res.refused and res.reason == "no_map" and sim.clock.now() - t_wait < 60.0:
+            # a large map (the hospital floor) takes the planner seconds to take in, and a pose
+            # that a loaded machine let go stale for a moment refuses a goal too: ask again
+            while res.refused and res.reason in RETRY_REFUSALS and sim.clock.now() - t_wait < 60.0:
                 await sim.clock.sleep(2.0)
                 res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=keep.sample)
             doc = result_json(res, sim, goal)

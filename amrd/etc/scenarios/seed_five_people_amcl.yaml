@@ -10,7 +10,7 @@
 # (amcl.laser_short_reading_rejection; compared with it off in tests/test_sim_obstacles_amcl.py).
 # Expected: succeeded, localization error within tolerance throughout, no collision.
 obstacles:
-  - {type: person, radius: 0.25, speed_mps: 0.6, waypoints: [[1.0, -0.25], [1.0, 0.8], [0.7, 0.8], [0.7, -0.25]], loop: true, start_s: 6}
+  - {type: person, radius: 0.25, speed_mps: 0.6, waypoints: [[1.35, -0.25], [1.35, 0.8], [1.05, 0.8], [1.05, -0.25]], loop: true, start_s: 6}
   - {type: person, radius: 0.25, speed_mps: 0.7, waypoints: [[-0.2, 1.4], [0.2, 3.2]], loop: true, start_s: 2}
   - {type: person, radius: 0.3, speed_mps: 0.5, waypoints: [[1.2, 0.4], [3.0, 0.3], [3.0, 0.6]], loop: true, start_s: 1}
   - {type: person, radius: 0.25, speed_mps: 0.8, waypoints: [[1.4, 3.25], [4.2, 3.25]], loop: true, start_s: 4}

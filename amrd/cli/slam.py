@@ -14,6 +14,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="amrd: 'timestamp x y theta'; tum: 'timestamp tx ty tz qx qy qz qw' (TUM RGB-D, read by evo)")
     p.add_argument("--map-out", metavar="NAME", help="also save the map as NAME.pgm + NAME.yaml (ROS map_server)")
     p.add_argument("--use-odom", action="store_true", help="use the log's odometry as the prediction of each match")
+    p.add_argument("--loop-closure", action=argparse.BooleanOptionalAction, default=None,
+                   help="pose graph, loop search and optimisation behind the matcher; the trajectory and the map "
+                        "from the optimised poses (default: slam.loop_closure.enabled)")
     p.add_argument("--config", help="amrd config file (its slam and robot.laser sections); defaults otherwise")
     p.add_argument("--max-range", type=float, default=None, help="readings at or beyond this (m) are 'no return' (CARMEN FLASER)")
     p.add_argument("--max-scans", type=int, default=None, help="stop after this many scans")
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         scans = read_log(args.log, args.max_range, cfg.slam.log_reorder_window_s)
         result = run_offline(scans, cfg.slam, use_odom=args.use_odom,
                              progress=progress, max_scans=args.max_scans,
-                             laser_pose=(cfg.robot.laser.x_m, cfg.robot.laser.y_m, cfg.robot.laser.theta_rad))
+                             laser_pose=(cfg.robot.laser.x_m, cfg.robot.laser.y_m, cfg.robot.laser.theta_rad),
+                             loop_closure=args.loop_closure)
     except (LogError, ValueError) as exc:
         print(f"amrd slam: {exc}", file=sys.stderr)
         return 1
@@ -57,11 +61,18 @@ def run(args: argparse.Namespace) -> int:
           f"{scans.window_s:g} s), {scans.duplicates} exact duplicates dropped")
     print(f"{len(result.stamps)} scans -> {args.out}; lost {m.lost_scans} scans in {m.lost_events} events, "
           f"{m.recoveries} recoveries, {m.map_updates} map updates; per scan median {float(__import__('numpy').median(t)):.3f} ms")
+    lc = result.loop_closer
+    if lc is not None:
+        print(f"loop closure: {lc.graph.nodes} key poses, {len(lc.submaps)} submaps; {lc.candidates} loop searches, "
+              f"{lc.accepted_loops} loops accepted, {lc.rejected_loops} dropped by the optimisation as inconsistent; "
+              f"{len(lc.optimisations)} optimisations in {lc.optimise_s:.2f} s; loop closure {result.loop_s:.2f} s in all, "
+              f"matcher {float(result.process_s.sum()):.2f} s")
     if args.map_out:
         from ..maps import save_map
 
-        path = save_map(m.map.to_occupancy_grid(), args.map_out)
-        print(f"map -> {path}")
+        grid = lc.render().to_occupancy_grid() if lc is not None and lc.graph.loop_edges else m.map.to_occupancy_grid()
+        path = save_map(grid, args.map_out)
+        print(f"map -> {path}{' (drawn from the optimised poses)' if lc is not None and lc.graph.loop_edges else ''}")
     if args.relations:
         from ..slam.evaluation import read_relations, relation_errors
 

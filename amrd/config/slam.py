@@ -7,6 +7,7 @@ from typing import Any, Literal
 from pydantic import model_validator
 
 from .base import Field, Section
+from .slam_loop import LoopClosureConfig
 
 
 class SlamConfig(Section):
@@ -67,6 +68,7 @@ class SlamConfig(Section):
     lost_velocity_decay: float = Field(0.9, ge=0.0, le=1.0, description="while lost, the constant-velocity model's velocity is multiplied by this every scan")
     log_reorder_window_s: float = Field(1.0, ge=0.0, le=60.0, description="offline logs: a scan may be stamped up to this much earlier than scans before it in the file and is put back in its place (logs recorded through a middleware hold scans up to 0.6 s out of order); more is an error naming the line")
     recovery_max_lookups: float = Field(8e6, ge=1e4, description="largest recovery search (poses x endpoints scored; about 2.5 ns each here): a wider window is searched on a coarser level, then with fewer endpoints, then narrower. Without it a window grown by a long loss (2 m, pi) cost up to 0.7 s per scan")
+    loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig, description="pose graph and loop closure over the matcher's poses")
     recovery_max_points: int = Field(240, ge=10, le=100000, description="endpoints scored by the correlative search (every k-th is taken)")
 
     @model_validator(mode="after")

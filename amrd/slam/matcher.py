@@ -141,6 +141,7 @@ class ScanMatcher:
         self._corr_out = np.zeros(5)
         self._support = np.zeros(3)
         self._pts = np.zeros((0, 2))
+        self._n_points = 0
         self._trig = np.full((0, 3), np.nan)  # beam (angle, cos, sin) cache of scan_to_points
         self._zeros = np.zeros(0)
         self.reset(init)
@@ -169,6 +170,12 @@ class ScanMatcher:
         self._clock_err = [0.0, 0.0]  # recent squared prediction error: per second, per scan
         self.per_scan_prediction = False
         self._track: collections.deque[tuple[float, tuple[float, float, float]]] = collections.deque()  # (stamp, pose)
+
+    @property
+    def points(self) -> np.ndarray:
+        """The last scan's endpoints as matched (base_link, filtered; a view, valid until the next
+        ``process``): what a back end (loop closure) keeps of a scan."""
+        return self._pts[: self._n_points]
 
     def warm_up(self) -> None:
         """Run every kernel of the per-scan path once on a throw-away map so compilation (or the
@@ -232,6 +239,7 @@ class ScanMatcher:
         n = kernels.scan_to_points(rng, ang, self._trig, tof, p.laser_min_range_m, p.laser_max_range_m, p.scan_min_spacing_m,
                                    lx, ly, lth, deskew[0], deskew[1], deskew[2], self._pts)
         pts = self._pts
+        self._n_points = n
 
         first = self.map.updates == 0
         recovery_tried = False

@@ -17,6 +17,7 @@ import numpy as np
 from ..config.slam import SlamConfig
 from ..fsutil import atomic_writer
 from .logs import LogScan, read_number_rows
+from .loopclosure import LoopCloser
 from .matcher import LOST, ScanMatcher
 
 
@@ -27,6 +28,9 @@ class OfflineResult:
     status: list[str]
     process_s: np.ndarray  # (N,) wall time of each ScanMatcher.process call
     matcher: ScanMatcher
+    frontend_poses: np.ndarray | None = None  # (N, 3) before loop closure (``poses`` is after), None without it
+    loop_closer: LoopCloser | None = None
+    loop_s: float = 0.0  # wall time of the loop closure (key poses, submaps, searches, optimisation)
 
     @property
     def lost_scans(self) -> int:
@@ -35,9 +39,16 @@ class OfflineResult:
 
 def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool = False,
                 progress: Callable[[int, ScanMatcher], None] | None = None,
-                max_scans: int | None = None, laser_pose=(0.0, 0.0, 0.0)) -> OfflineResult:
+                max_scans: int | None = None, laser_pose=(0.0, 0.0, 0.0),
+                loop_closure: bool | None = None) -> OfflineResult:
     """Match every scan in order. ``use_odom`` feeds the log's odometry as the prediction;
-    ``laser_pose`` is the laser mount when the log does not carry one."""
+    ``laser_pose`` is the laser mount when the log does not carry one; ``loop_closure`` (None:
+    ``params.loop_closure.enabled``) runs the back end behind the matcher and returns the
+    optimised poses (``frontend_poses`` keeps the matcher's)."""
+    if loop_closure is None:
+        loop_closure = params.loop_closure.enabled
+    closer: LoopCloser | None = None
+    loop_s = 0.0
     it = iter(scans)
     matcher: ScanMatcher | None = None
     stamps: list[float] = []
@@ -53,10 +64,17 @@ def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool 
                 mount = tuple(float(v) for v in scan.laser_pose)  # the log's own laser mount wins
             matcher = ScanMatcher(params, laser_pose=mount)
             matcher.warm_up()
+            if loop_closure:
+                closer = LoopCloser(params, laser_pose=mount)
+                closer.warm_up()
         t0 = time.perf_counter()
         res = matcher.process(scan.stamp, scan.ranges, scan.angles, scan.time_offsets,
                               odom=scan.odom if use_odom else None)
-        times.append(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        times.append(t1 - t0)
+        if closer is not None:
+            closer.add(scan.stamp, res.pose, res.covariance, matcher.points, res.status)
+            loop_s += time.perf_counter() - t1
         stamps.append(scan.stamp)
         poses.append(res.pose)
         status.append(res.status)
@@ -64,8 +82,15 @@ def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool 
             progress(i, matcher)
     if matcher is None:
         raise ValueError("the log holds no laser scans")
-    return OfflineResult(np.asarray(stamps), np.asarray(poses, dtype=np.float64).reshape(-1, 3), status,
-                         np.asarray(times), matcher)
+    st = np.asarray(stamps)
+    fe = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+    if closer is None:
+        return OfflineResult(st, fe, status, np.asarray(times), matcher)
+    t1 = time.perf_counter()
+    closer.finish()
+    out = closer.corrected(st, fe)
+    loop_s += time.perf_counter() - t1
+    return OfflineResult(st, out, status, np.asarray(times), matcher, fe, closer, loop_s)
 
 
 def write_trajectory(path: str | os.PathLike[str], stamps: np.ndarray, poses: np.ndarray) -> None:

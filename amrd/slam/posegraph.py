@@ -60,6 +60,7 @@ class PoseGraph:
         self._z: list[tuple[float, float, float]] = []
         self._sqrt_info: list[np.ndarray] = []
         self._kind: list[int] = []
+        self._dropped: set[int] = set()  # loop edges an optimisation found inconsistent
 
     @property
     def nodes(self) -> int:
@@ -71,7 +72,13 @@ class PoseGraph:
 
     @property
     def loop_edges(self) -> int:
-        return sum(1 for k in self._kind if k == EDGE_LOOP)
+        """Loop edges in use (not dropped)."""
+        return sum(1 for k in self._kind if k == EDGE_LOOP) - len(self._dropped)
+
+    @property
+    def dropped(self) -> list[int]:
+        """Loop edges dropped as inconsistent by earlier optimisations (they stay out)."""
+        return sorted(self._dropped)
 
     def add_node(self, pose) -> int:
         p = tuple(float(v) for v in pose)
@@ -104,6 +111,13 @@ class PoseGraph:
         self._kind.append(int(kind))
         return len(self._ij) - 1
 
+    def set_pose(self, k: int, pose) -> None:
+        """Move one node's estimate (the start of the next optimisation)."""
+        p = tuple(float(v) for v in pose)
+        if len(p) != 3 or not all(math.isfinite(v) for v in p) or not 0 <= k < len(self._poses):
+            raise ValueError(f"set_pose: node {k} of {len(self._poses)}, pose {pose!r}")
+        self._poses[k] = (p[0], p[1], p[2])
+
     def set_poses(self, poses) -> None:
         p = np.asarray(poses, dtype=np.float64)
         if p.shape != (len(self._poses), 3) or not np.all(np.isfinite(p)):
@@ -119,8 +133,16 @@ class PoseGraph:
                 np.asarray(self._kind, dtype=np.int64))
 
     def optimise(self, **kw) -> OptimiseResult:
+        """``optimise`` over the edges in use; the poses become the result, and loop edges it
+        drops stay out of later optimisations (``OptimiseResult.rejected`` holds edge indices
+        of this graph)."""
         poses, ij, z, sqrt_info, kind = self.arrays()
-        res = optimise(poses, ij, z, sqrt_info, kind, **kw)
+        keep = np.ones(ij.shape[0], dtype=bool)
+        keep[list(self._dropped)] = False
+        idx = np.flatnonzero(keep)
+        res = optimise(poses, ij[idx], z[idx], sqrt_info[idx], kind[idx], **kw)
+        res.rejected = idx[res.rejected]
+        self._dropped.update(int(i) for i in res.rejected)
         self.set_poses(res.poses)
         return res
 
@@ -217,7 +239,10 @@ def optimise(poses, ij, z, sqrt_info, kind=None, *, loss: str = "cauchy", loss_s
                 break
             active[worst] = False
             rejected.append(worst)
-        if loss != "linear":
+        _c, r = _cost(x, ij, z, L, active)
+        loop_r2 = np.sum(r * r, axis=1)[kind[active] == EDGE_LOOP]
+        # every loop within the loss's quadratic zone: the robust solve would return this one
+        if loss != "linear" and loop_r2.size and float(loop_r2.max()) > loss_scale * loss_scale:
             x, nfev = solve(x, ij[active], z[active], L[active], kind[active] == EDGE_LOOP, free, loss, loss_scale,
                             max_evaluations)
             solves += 1
@@ -328,6 +353,9 @@ def _solve_gtsam(x, ij, z, L, robust, free, loss, loss_scale, max_iterations):
         graph.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(zz[0], zz[1], zz[2]), noise))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(int(max_iterations))
+    # stop once an iteration gains less than 0.1 % of the error: the poses then move by far
+    # less than a cell (GTSAM's default, 1e-5, spends most iterations on nothing visible)
+    params.setRelativeErrorTol(1e-3)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, init, params)
     res = opt.optimize()
     out = np.array([[res.atPose2(k).x(), res.atPose2(k).y(), res.atPose2(k).theta()] for k in range(n)])

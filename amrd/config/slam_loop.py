@@ -1,0 +1,39 @@
+"""Loop closure of the scan matcher (the ``slam.loop_closure`` section): key poses, submaps,
+the branch-and-bound loop search and the pose graph (``amrd/slam/loopclosure.py``)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from .base import Field, Section
+
+
+class LoopClosureConfig(Section):
+    enabled: bool = Field(False, description="build a pose graph, search loops and optimise (amrd slam: --loop-closure / --no-loop-closure override it); off by default: on ACES it lowers the relative error 0.0453 -> 0.0423 m but adds more than the 20 % of time it may (bench slam_loop)")
+    node_distance_m: float = Field(0.3, gt=0.0, le=10.0, description="a key pose (graph node) every this much travel")
+    node_angle_rad: float = Field(0.3, gt=0.0, le=3.1416, description="or every this much rotation")
+    submap_nodes: int = Field(30, ge=2, le=10000, description="key poses whose scans make one submap (the grid a later scan is searched in)")
+    submap_size_cells: int = Field(1024, ge=64, le=8192, description="side of a submap's grid while it is built, round its first key pose (cells of slam.resolution_m); kept cropped to what it saw")
+    submap_max_range_m: float = Field(15.0, gt=0.0, description="endpoints farther than this from the laser do not go into submaps (far walls are seen from few poses and blur)")
+    search_every_nodes: int = Field(3, ge=1, le=1000, description="a loop search for every this many key poses")
+    search_max_submaps: int = Field(3, ge=1, le=100, description="submaps searched per loop search, the nearest first")
+    min_separation_submaps: int = Field(2, ge=1, le=1000, description="the newest submaps are not searched (the front end already matches against them)")
+    window_min_m: float = Field(1.0, gt=0.0, le=50.0, description="half-width of a loop search in translation, at least (m)")
+    window_max_m: float = Field(6.0, gt=0.0, le=100.0, description="and at most (m)")
+    window_min_rad: float = Field(0.25, gt=0.0, le=3.1416, description="half-width of a loop search in rotation, at least (rad)")
+    window_max_rad: float = Field(0.8, gt=0.0, le=3.1416, description="and at most (rad)")
+    window_sigmas: float = Field(3.0, gt=0.0, le=10.0, description="the window is this many standard deviations of the drift accumulated since the submap (or the last closure, if later)")
+    branch_depth: int = Field(6, ge=1, le=10, description="levels of the max-pooled grid stack of the branch-and-bound search (the coarsest cell covers 2**(depth-1) cells)")
+    min_score: float = Field(0.6, gt=0.0, le=1.0, description="a loop candidate's mean cell probability under its endpoints must reach this")
+    min_refined_match_fraction: float = Field(0.7, gt=0.0, le=1.0, description="after Gauss-Newton refinement, at least this share of the endpoints in the submap must touch occupied cells")
+    min_points: int = Field(40, ge=3, le=100000, description="a scan with fewer endpoints in range is not searched")
+    odometry_sigma_m: float = Field(0.02, gt=0.0, le=10.0, description="standard deviation of a front-end step between key poses, translation, on top of the match's own (m)")
+    odometry_sigma_per_m: float = Field(0.03, ge=0.0, le=10.0, description="and per metre travelled")
+    odometry_sigma_rad: float = Field(0.005, gt=0.0, le=3.0, description="standard deviation of a front-end step, rotation (rad)")
+    odometry_sigma_rad_per_m: float = Field(0.01, ge=0.0, le=3.0, description="and per metre travelled (rad/m)")
+    loop_sigma_m: float = Field(0.05, gt=0.0, le=10.0, description="standard deviation of a loop constraint, translation (m): about a cell, what the search's grid resolves")
+    loop_sigma_rad: float = Field(0.01, gt=0.0, le=3.0, description="standard deviation of a loop constraint, rotation (rad)")
+    robust_loss: Literal["cauchy", "huber", "linear"] = Field("cauchy", description="robust loss of the final solve on loop edges (see amrd/slam/posegraph.py)")
+    robust_loss_scale: float = Field(3.0, gt=0.0, le=100.0, description="its scale, in standard deviations")
+    reject_chi2: float = Field(16.27, ge=0.0, le=1e6, description="a loop edge whose squared whitened error after least squares exceeds this is dropped (16.27: chi-square 99.9 %, 3 dof; 0: never)")
+    optimise_every_loops: int = Field(20, ge=1, le=10000, description="optimise after this many new accepted loops (and at the end of a log)")

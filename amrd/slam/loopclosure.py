@@ -1,0 +1,360 @@
+"""Loop closure behind the scan matcher: key poses, submaps, loop search, pose graph.
+
+``LoopCloser`` takes what the front end (``ScanMatcher``) produces per scan, its pose,
+covariance, status and endpoints, and:
+  1. keeps a key pose (a graph node) every ``node_distance_m`` / ``node_angle_rad``, with an
+     edge from the previous one: the front end's relative pose, its covariance the match's own
+     (large along a corridor, after a loss) plus a floor that grows with the distance
+     travelled (a front end's drift is not in its per-scan covariance);
+  2. renders the scans of every ``submap_nodes`` key poses into a submap (a log-odds grid, hector's
+     update, kept cropped as probabilities), fixed in the frame of its first key pose;
+  3. every ``search_every_nodes`` key poses, searches the newest one's scan in the nearest
+     older submaps (``loopsearch``: branch and bound, exact over the window) within a window of
+     ``window_sigmas`` standard deviations of the drift accumulated since that submap (or the
+     last closure, if later); a candidate must reach ``min_score``, and after Gauss-Newton on
+     the submap (the front end's kernel, one level) ``min_refined_match_fraction`` of its
+     endpoints must lie on occupied cells; it becomes a loop edge submap anchor -> key pose;
+  4. optimises the graph (``posegraph.optimise``) every ``optimise_every_loops`` accepted
+     loops and at ``finish``; until then an accepted loop moves only the newest key pose to
+     where the loop puts it (the next ones follow it by the front end's motion), so the next
+     searches start from the closed loop, not from the drift it found.
+``corrected`` maps every scan's front-end pose through the optimised key pose before it, and
+``render`` draws the map again from the optimised key poses. Pure numerics, no I/O, no threads:
+the service runs ``optimise`` in a worker (see ``services/scan_matcher.py``).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from ..config.slam import SlamConfig
+from ..geometry import between, compose
+from . import kernels, loopsearch
+from .grid import MultiResolutionMap, logodds
+from .matcher import LOST, RECOVERED
+from .posegraph import EDGE_LOOP, EDGE_ODOMETRY, OptimiseResult, PoseGraph, rotate_covariance
+
+STACK_CACHE = 8  # submaps whose max-pooled stacks are kept (a loop search revisits the same few)
+
+
+@dataclasses.dataclass
+class Submap:
+    index: int
+    first_node: int
+    anchor: tuple[float, float, float]  # the first key pose, as it was when the submap was drawn
+    nodes: int = 0
+    drawing: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # while drawn: log-odds, value, marks, hit means
+    value: np.ndarray | None = None  # finished: probabilities (0 where free or unknown), cropped
+    hit_mean: np.ndarray | None = None  # finished: per cell the mean hit position (the matcher's sub-cell surface)
+    origin: tuple[float, float] = (0.0, 0.0)  # lower-left corner of cell (0, 0) of the grid
+    centre: tuple[float, float] = (0.0, 0.0)  # mean of its key poses (anchor frame of the map)
+    radius_m: float = 0.0  # farthest key pose from the centre
+
+    @property
+    def finished(self) -> bool:
+        return self.value is not None
+
+
+@dataclasses.dataclass
+class LoopEvent:
+    node: int
+    submap: int
+    score: float
+    refined_fraction: float
+    pose: tuple[float, float, float]  # the key pose in the submap's frame, refined
+    accepted: bool
+    search_ms: float
+
+
+class LoopCloser:
+    def __init__(self, slam: SlamConfig, laser_pose=(0.0, 0.0, 0.0)) -> None:
+        self.slam = slam
+        self.cfg = slam.loop_closure
+        self.laser_pose = tuple(float(v) for v in laser_pose)
+        self.graph = PoseGraph()
+        self.frontend: list[tuple[float, float, float]] = []  # per node, the front end's pose
+        self.estimate: list[tuple[float, float, float]] = []  # per node, the graph's pose
+        self.node_stamps: list[float] = []
+        self.points: list[np.ndarray] = []  # per node: endpoints in base_link (float32)
+        self._cum_var = [(0.0, 0.0)]  # per node: summed translation / rotation variance of the chain
+        self.submaps: list[Submap] = []
+        self._stacks: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+        self._since_node_cov: np.ndarray | None = None
+        self._nodes_since_search = 0
+        self._last_closure_node = -1  # the newest key pose an optimisation closed a loop at
+        self._newest_loop_node = -1
+        self._pending_loops = 0
+        self.events: list[LoopEvent] = []
+        self.optimisations: list[OptimiseResult] = []
+        self.search_s = 0.0
+        self.searches = 0
+        self.candidates = 0
+        self._l_free = logodds(slam.update_factor_free)
+        self._l_occ = logodds(slam.update_factor_occupied)
+        self._stats = np.zeros(kernels.ST_LEN)
+        self._pose_buf = np.zeros(3)
+        self._iters = np.array([20], dtype=np.int64)
+        self._mark = 0
+
+    # ------------------------------------------------------------------ figures
+    @property
+    def accepted_loops(self) -> int:
+        return sum(1 for e in self.events if e.accepted)
+
+    @property
+    def rejected_loops(self) -> int:
+        """Accepted loops the optimisation dropped as inconsistent with the rest."""
+        return len(self.graph.dropped)
+
+    @property
+    def optimise_s(self) -> float:
+        return sum(r.seconds for r in self.optimisations)
+
+    def warm_up(self) -> None:
+        """Compile (or load) the loop search's kernels now, not on the first search."""
+        loopsearch.warm_up()
+
+    # ------------------------------------------------------------------ per scan
+    def add(self, stamp: float, pose, covariance, points: np.ndarray, status: str) -> bool:
+        """One front-end result; True when it became a key pose."""
+        cov = np.asarray(covariance, dtype=np.float64).reshape(3, 3)
+        if status in (LOST, RECOVERED):
+            # no key pose from a lost scan; what the loss cost goes into the next edge
+            c = cov if self._since_node_cov is None else np.maximum(self._since_node_cov, cov)
+            self._since_node_cov = c
+            if status == LOST:
+                return False
+        pose = (float(pose[0]), float(pose[1]), float(pose[2]))
+        if self.frontend:
+            d = between(self.frontend[-1], pose)
+            if math.hypot(d[0], d[1]) < self.cfg.node_distance_m and abs(d[2]) < self.cfg.node_angle_rad:
+                return False
+        self._add_node(float(stamp), pose, cov, points)
+        return True
+
+    def _add_node(self, stamp, pose, cov, points) -> None:
+        c = self.cfg
+        pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        k = len(self.frontend)
+        if k == 0:
+            est = pose
+        else:
+            prev = self.frontend[-1]
+            z = between(prev, pose)
+            dist = math.hypot(z[0], z[1])
+            st = c.odometry_sigma_m + c.odometry_sigma_per_m * dist
+            sr = c.odometry_sigma_rad + c.odometry_sigma_rad_per_m * dist
+            model = np.diag([st * st, st * st, sr * sr])
+            match = cov if self._since_node_cov is None else np.maximum(cov, self._since_node_cov)
+            edge_cov = model + rotate_covariance(match, prev[2])  # positive definite: the model is
+            est = compose(self.estimate[-1], z)
+            self.graph.add_node(est)
+            self.graph.add_edge(k - 1, k, z, np.linalg.inv(0.5 * (edge_cov + edge_cov.T)), EDGE_ODOMETRY)
+            vt, vr = self._cum_var[-1]
+            self._cum_var.append((vt + float(edge_cov[0, 0] + edge_cov[1, 1]) * 0.5, vr + float(edge_cov[2, 2])))
+        if k == 0:
+            self.graph.add_node(est)
+        self._since_node_cov = None
+        self.frontend.append(pose)
+        self.estimate.append(est)
+        self.node_stamps.append(stamp)
+        self.points.append(pts.astype(np.float32))
+        self._insert(k, est, pts)
+        self._nodes_since_search += 1
+        if self._nodes_since_search >= c.search_every_nodes:
+            self._nodes_since_search = 0
+            self._search(k)
+        if self._pending_loops >= c.optimise_every_loops:
+            self.optimise()
+
+    # ------------------------------------------------------------------ submaps
+    def _insert(self, k: int, est, pts: np.ndarray) -> None:
+        c = self.cfg
+        sm = self.submaps[-1] if self.submaps and not self.submaps[-1].finished else None
+        res = self.slam.resolution_m
+        if sm is None:
+            sm = Submap(len(self.submaps), k, est)
+            half = 0.5 * c.submap_size_cells * res
+            n = c.submap_size_cells
+            sm.drawing = (np.zeros((n, n), np.float32), np.zeros((n, n), np.float32), np.zeros((n, n), np.int32),
+                          np.zeros((n, n, 3), np.float32))
+            sm.origin = (est[0] - half, est[1] - half)
+            self.submaps.append(sm)
+        assert sm.drawing is not None
+        lo, value, marks, hit_mean = sm.drawing
+        lx, ly = self.laser_pose[0], self.laser_pose[1]
+        r = np.hypot(pts[:, 0] - lx, pts[:, 1] - ly)
+        near = np.ascontiguousarray(pts[r <= c.submap_max_range_m])
+        self._mark += 2
+        # hector's update with the per-cell hit means: the refinement matches the sub-cell
+        # surface as the front end does (on cell centres a loop is up to half a cell off)
+        kernels.update_map(lo, value, marks, hit_mean, True, self._mark - 1, self._mark, sm.origin[0], sm.origin[1],
+                           res, np.asarray(est, dtype=np.float64), lx, ly, near, near.shape[0],
+                           self._l_free, self._l_occ, -self.slam.logodds_limit, self.slam.logodds_limit)
+        sm.nodes += 1
+        if sm.nodes >= c.submap_nodes:
+            self._finish_submap(sm)
+
+    def _finish_submap(self, sm: Submap) -> None:
+        assert sm.drawing is not None
+        _lo, value, marks, hit_mean = sm.drawing
+        res = self.slam.resolution_m
+        known = marks > 0
+        if known.any():
+            rows = np.flatnonzero(known.any(axis=1))
+            cols = np.flatnonzero(known.any(axis=0))
+            r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        else:
+            r0, r1, c0, c1 = 0, 1, 0, 1
+        sm.value = np.ascontiguousarray(value[r0:r1, c0:c1])
+        sm.hit_mean = np.ascontiguousarray(hit_mean[r0:r1, c0:c1])
+        sm.origin = (sm.origin[0] + c0 * res, sm.origin[1] + r0 * res)
+        xy = np.array([self.estimate[i][:2] for i in range(sm.first_node, sm.first_node + sm.nodes)])
+        ctr = xy.mean(axis=0)
+        sm.centre = (float(ctr[0]), float(ctr[1]))
+        sm.radius_m = float(np.max(np.hypot(xy[:, 0] - ctr[0], xy[:, 1] - ctr[1])))
+        sm.drawing = None
+
+    def _stack(self, sm: Submap) -> np.ndarray:
+        st = self._stacks.get(sm.index)
+        if st is None:
+            assert sm.value is not None
+            st = loopsearch.build_stack(sm.value, self.cfg.branch_depth)
+            self._stacks[sm.index] = st
+            while len(self._stacks) > STACK_CACHE:
+                self._stacks.popitem(last=False)
+        else:
+            self._stacks.move_to_end(sm.index)
+        return st
+
+    # ------------------------------------------------------------------ loop search
+    def _search(self, q: int) -> None:
+        c = self.cfg
+        pts = self.points[q]
+        lx, ly = self.laser_pose[0], self.laser_pose[1]
+        r = np.hypot(pts[:, 0] - lx, pts[:, 1] - ly)
+        pts = np.ascontiguousarray(pts[r <= c.submap_max_range_m], dtype=np.float64)
+        if pts.shape[0] < c.min_points:
+            return
+        newest = len(self.submaps) - (0 if self.submaps and self.submaps[-1].finished else 1)
+        cands = []
+        est_q = self.estimate[q]
+        for sm in self.submaps[: max(0, newest - c.min_separation_submaps + 1)]:
+            if not sm.finished:
+                continue
+            # the key pose in the submap's frame, by the graph's current estimate
+            pred = compose(sm.anchor, between(self.estimate[sm.first_node], est_q))
+            vt, vr = self._drift_variance(sm.first_node, q)
+            lin = min(max(c.window_sigmas * math.sqrt(vt), c.window_min_m), c.window_max_m)
+            ang = min(max(c.window_sigmas * math.sqrt(vr), c.window_min_rad), c.window_max_rad)
+            dist = math.hypot(pred[0] - sm.centre[0], pred[1] - sm.centre[1])
+            if dist <= sm.radius_m + lin:
+                cands.append((dist, sm, pred, lin, ang))
+        if not cands:
+            return
+        cands.sort(key=lambda t: t[0])
+        self.searches += 1
+        for _d, sm, pred, lin, ang in cands[: c.search_max_submaps]:
+            t0 = time.perf_counter()
+            self.candidates += 1
+            found, score, _nodes = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, pts, pred, lin, ang,
+                                                     c.min_score)
+            accepted = False
+            frac = 0.0
+            refined = found
+            if score >= c.min_score:
+                refined, frac = self._refine(sm, found, pts)
+                accepted = frac >= c.min_refined_match_fraction and math.hypot(refined[0] - found[0], refined[1] - found[1]) <= 2.0 * self.slam.resolution_m * (1 << (c.branch_depth - 1))
+            dt = time.perf_counter() - t0
+            self.search_s += dt
+            self.events.append(LoopEvent(q, sm.index, score, frac, refined, accepted, dt * 1e3))
+            if accepted:
+                z = between(sm.anchor, refined)
+                info = np.diag([1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_rad ** 2])
+                self.graph.add_edge(sm.first_node, q, z, info, EDGE_LOOP)
+                self._pending_loops += 1
+                self._newest_loop_node = q
+                # until the next optimisation spreads the correction over the graph, put the
+                # newest key pose where the loop says (later key poses follow from it), so the
+                # next searches are predicted from the closed loop rather than the old drift
+                snapped = compose(self.estimate[sm.first_node], z)
+                self.estimate[q] = snapped
+                self.graph.set_pose(q, snapped)
+                self._last_closure_node = q
+                break
+
+    def _drift_variance(self, since: int, q: int) -> tuple[float, float]:
+        a = self._cum_var[q]
+        b = self._cum_var[max(since, self._last_closure_node, 0)]
+        return max(a[0] - b[0], 0.0), max(a[1] - b[1], 0.0)
+
+    def _refine(self, sm: Submap, start, pts):
+        """Gauss-Newton on the submap's grid (the front end's kernel, one level, ending on the
+        sub-cell surface); (pose, share of the endpoints inside the submap on occupied cells)."""
+        p = self.slam
+        assert sm.value is not None and sm.hit_mean is not None
+        kernels.match_levels((sm.value,), (sm.hit_mean,), sm.origin[0], sm.origin[1], p.resolution_m, pts, pts.shape[0],
+                             np.asarray(start, dtype=np.float64), p.prior_weight_translation, p.prior_weight_rotation, self._iters,
+                             0, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells, p.degenerate_condition,
+                             p.subcell_switch_cells, self._pose_buf, self._stats)
+        inside = self._stats[kernels.ST_INSIDE]
+        frac = float(self._stats[kernels.ST_MATCHED] / inside) if inside > 0 else 0.0
+        x, y, th = self._pose_buf.tolist()
+        return (x, y, th), frac
+
+    # ------------------------------------------------------------------ optimisation
+    def optimise(self) -> OptimiseResult | None:
+        """Optimise the graph now; the key poses' estimates follow."""
+        self._pending_loops = 0
+        if self.graph.loop_edges == 0:
+            return None
+        c = self.cfg
+        res = self.graph.optimise(loss=c.robust_loss, loss_scale=c.robust_loss_scale, reject_chi2=c.reject_chi2)
+        self.estimate = [(float(a), float(b), float(t)) for a, b, t in res.poses]
+        self._last_closure_node = self._newest_loop_node
+        self.optimisations.append(res)
+        return res
+
+    def finish(self) -> OptimiseResult | None:
+        """The end of a log: optimise if any loop came since the last optimisation."""
+        if self._pending_loops or (self.graph.loop_edges and not self.optimisations):
+            return self.optimise()
+        return None
+
+    def corrected(self, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """Every scan's front-end pose moved with the optimised key pose at or before it."""
+        out = np.array(poses, dtype=np.float64).reshape(-1, 3)
+        if not self.frontend:
+            return out
+        ns = np.asarray(self.node_stamps)
+        k = np.searchsorted(ns, np.asarray(stamps, dtype=np.float64), side="right") - 1
+        for i in range(out.shape[0]):
+            j = int(k[i])
+            if j < 0:
+                continue
+            out[i] = compose(self.estimate[j], between(self.frontend[j], tuple(out[i])))
+        return out
+
+    def render(self) -> MultiResolutionMap:
+        """The map drawn again from the optimised key poses (the front end's window and its
+        pieces, so it has no size limit)."""
+        p = self.slam
+        first = self.estimate[0] if self.estimate else (0.0, 0.0, 0.0)
+        m = MultiResolutionMap(p.size_cells, p.resolution_m, 1, p_free=p.update_factor_free, p_occupied=p.update_factor_occupied,
+                               center=(first[0], first[1]), logodds_limit=p.logodds_limit)
+        half = 0.5 * p.size_cells * p.resolution_m
+        for est, pts in zip(self.estimate, self.points):
+            cx, cy = m.center
+            if max(abs(est[0] - cx), abs(est[1] - cy)) > half - p.map_recentre_margin_m:
+                m.recentre((est[0], est[1]))
+            q = np.ascontiguousarray(pts, dtype=np.float64)
+            m.update(np.asarray(est), (self.laser_pose[0], self.laser_pose[1]), q, q.shape[0])
+        return m
+
+
+__all__ = ["LoopCloser", "LoopEvent", "Submap"]

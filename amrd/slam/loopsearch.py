@@ -1,0 +1,242 @@
+"""Exact correlative loop search: branch and bound over a stack of max-pooled grids.
+
+Cartographer's FastCorrelativeScanMatcher (Hess et al. 2016, section V), in two kernels:
+``max_pool_stack`` precomputes, for heights h = 0 .. depth-1, the grid whose cell (r, c) holds
+the largest value of the 2**h x 2**h block of the submap starting there, and
+``branch_and_bound`` finds the pose in a window (whole cells of translation, rotation steps so
+that the farthest endpoint moves at most one cell) that maximises the mean cell value under the
+scan's endpoints. A node of the search is a rotation and a 2**h x 2**h block of translations;
+its score on height h's grid bounds the score of every translation in the block from above,
+so a block that cannot beat the best leaf so far is cut, and the result is the one an
+exhaustive search of the same window would find. Pure numba, arrays in and out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+def stack_padding(depth: int) -> int:
+    """Cells of padding before row / column 0 of every grid of a stack of ``depth`` heights."""
+    return (1 << (depth - 1)) - 1
+
+
+@njit(cache=True, nogil=True)
+def max_pool_stack(value, depth, out):
+    """``out`` (depth, H + pad, W + pad) float32, pad = stack_padding(depth): out[h, R, C] is
+    the largest value[r, c] over r in R - pad .. R - pad + 2**h - 1 (and likewise c), cells
+    outside ``value`` counting 0."""
+    h_, w_ = value.shape
+    pad = (1 << (depth - 1)) - 1
+    H = out.shape[1]
+    W = out.shape[2]
+    out[0, :, :] = 0.0
+    for r in range(h_):
+        for c in range(w_):
+            out[0, r + pad, c + pad] = value[r, c]
+    for h in range(1, depth):
+        s = 1 << (h - 1)
+        for R in range(H):
+            R2 = R + s
+            for C in range(W):
+                C2 = C + s
+                m = out[h - 1, R, C]
+                if C2 < W:
+                    v = out[h - 1, R, C2]
+                    if v > m:
+                        m = v
+                if R2 < H:
+                    v = out[h - 1, R2, C]
+                    if v > m:
+                        m = v
+                    if C2 < W:
+                        v = out[h - 1, R2, C2]
+                        if v > m:
+                            m = v
+                out[h, R, C] = m
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _score(stack, h, cells, a, m, dc, dr, pad):
+    H = stack.shape[1]
+    W = stack.shape[2]
+    total = 0.0
+    for k in range(m):
+        R = cells[a, k, 1] + dr + pad
+        C = cells[a, k, 0] + dc + pad
+        if 0 <= R < H and 0 <= C < W:
+            total += stack[h, R, C]
+    return total / m
+
+
+@njit(cache=True, nogil=True)
+def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_step, min_score, out):
+    """Best pose within +-``n_lin`` cells and +-``n_ang`` steps of ``ang_step`` round
+    ``center`` (x, y, theta of the scan's frame in the grid's world frame; ``pts`` (n, 2) the
+    endpoints in that frame); ``stack`` from ``max_pool_stack`` of the grid whose cell (0, 0)
+    has its lower-left corner at (ox, oy), cells of ``res``. ``out`` = (x, y, theta, score,
+    nodes scored); the score is the mean cell value under the endpoints at the finest height,
+    -1 when nothing reached ``min_score``."""
+    depth = stack.shape[0]
+    pad = (1 << (depth - 1)) - 1
+    n_rot = 2 * n_ang + 1
+    m = n_pts
+    cells = np.empty((n_rot, max(m, 1), 2), dtype=np.int64)
+    inv_res = 1.0 / res
+    for a in range(n_rot):
+        th = center[2] + (a - n_ang) * ang_step
+        c = math.cos(th)
+        s = math.sin(th)
+        for k in range(m):
+            qx = pts[k, 0]
+            qy = pts[k, 1]
+            cells[a, k, 0] = int(math.floor((center[0] + c * qx - s * qy - ox) * inv_res))
+            cells[a, k, 1] = int(math.floor((center[1] + s * qx + c * qy - oy) * inv_res))
+    top = depth - 1
+    step = 1 << top
+    per_axis = (2 * n_lin) // step + 1
+    n_root = n_rot * per_axis * per_axis
+    root_a = np.empty(n_root, dtype=np.int64)
+    root_c = np.empty(n_root, dtype=np.int64)
+    root_r = np.empty(n_root, dtype=np.int64)
+    root_s = np.empty(n_root)
+    k = 0
+    for a in range(n_rot):
+        for i in range(per_axis):
+            for j in range(per_axis):
+                dc = -n_lin + i * step
+                dr = -n_lin + j * step
+                root_a[k] = a
+                root_c[k] = dc
+                root_r[k] = dr
+                root_s[k] = _score(stack, top, cells, a, m, dc, dr, pad) if m > 0 else 0.0
+                k += 1
+    order = np.argsort(-root_s)
+    best = min_score
+    bx = -1e300
+    by = 0.0
+    bt = 0.0
+    found = False
+    scored = n_root
+    # depth-first, best child first; each entry (a, dc, dr, h, score)
+    cap = 4 * depth + 8
+    st_a = np.empty(cap, dtype=np.int64)
+    st_c = np.empty(cap, dtype=np.int64)
+    st_r = np.empty(cap, dtype=np.int64)
+    st_h = np.empty(cap, dtype=np.int64)
+    st_s = np.empty(cap)
+    ch_c = np.empty(4, dtype=np.int64)
+    ch_r = np.empty(4, dtype=np.int64)
+    ch_s = np.empty(4)
+    for q in range(n_root):
+        i = order[q]
+        if root_s[i] <= best:
+            break  # sorted: no later root can do better
+        sp = 0
+        st_a[0] = root_a[i]
+        st_c[0] = root_c[i]
+        st_r[0] = root_r[i]
+        st_h[0] = top
+        st_s[0] = root_s[i]
+        sp = 1
+        while sp > 0:
+            sp -= 1
+            a = st_a[sp]
+            dc = st_c[sp]
+            dr = st_r[sp]
+            h = st_h[sp]
+            sc = st_s[sp]
+            if sc <= best:
+                continue
+            if h == 0:
+                best = sc
+                bx = center[0] + dc * res
+                by = center[1] + dr * res
+                bt = center[2] + (a - n_ang) * ang_step
+                found = True
+                continue
+            half = 1 << (h - 1)
+            nc = 0
+            for ii in range(2):
+                cc = dc + ii * half
+                if cc > n_lin:
+                    continue
+                for jj in range(2):
+                    rr = dr + jj * half
+                    if rr > n_lin:
+                        continue
+                    ch_c[nc] = cc
+                    ch_r[nc] = rr
+                    ch_s[nc] = _score(stack, h - 1, cells, a, m, cc, rr, pad)
+                    nc += 1
+            scored += nc
+            # push the worst first, so the best child is popped next
+            for _t in range(nc):
+                lo = 0
+                for u in range(1, nc):
+                    if ch_s[u] < ch_s[lo]:
+                        lo = u
+                if ch_s[lo] > best:
+                    st_a[sp] = a
+                    st_c[sp] = ch_c[lo]
+                    st_r[sp] = ch_r[lo]
+                    st_h[sp] = h - 1
+                    st_s[sp] = ch_s[lo]
+                    sp += 1
+                ch_s[lo] = 1e300  # taken
+    if found:
+        out[0] = bx
+        out[1] = by
+        out[2] = math.atan2(math.sin(bt), math.cos(bt))
+        out[3] = best
+    else:
+        out[0] = center[0]
+        out[1] = center[1]
+        out[2] = center[2]
+        out[3] = -1.0
+    out[4] = scored
+
+
+def angular_step(pts: np.ndarray, resolution: float, quantile: float = 0.9) -> float:
+    """Rotation step that moves an endpoint at the ``quantile`` of the ranges by at most one
+    cell (Hess et al. eq. 7 take the farthest; the few beyond then move by a little more than
+    a cell, which the Gauss-Newton refinement takes up, and the search costs half as much on
+    scans with a few long returns)."""
+    d = float(np.quantile(np.hypot(pts[:, 0], pts[:, 1]), quantile)) if len(pts) else 1.0
+    d = max(d, resolution)
+    return math.acos(max(-1.0, 1.0 - resolution * resolution / (2.0 * d * d)))
+
+
+def search(stack: np.ndarray, origin: tuple[float, float], resolution: float, pts: np.ndarray,
+           center, lin_window_m: float, ang_window_rad: float, min_score: float):
+    """(pose, score, nodes scored) of ``branch_and_bound`` over a metric window; score -1 when
+    no pose reached ``min_score``."""
+    p = np.ascontiguousarray(pts, dtype=np.float64)
+    step = angular_step(p, resolution)
+    n_lin = max(0, int(math.ceil(lin_window_m / resolution)))
+    n_ang = max(0, int(math.ceil(ang_window_rad / step)))
+    out = np.zeros(5)
+    branch_and_bound(stack, float(origin[0]), float(origin[1]), float(resolution), p, p.shape[0],
+                     np.asarray(center, dtype=np.float64), n_lin, n_ang, step, float(min_score), out)
+    return (float(out[0]), float(out[1]), float(out[2])), float(out[3]), int(out[4])
+
+
+def build_stack(value: np.ndarray, depth: int) -> np.ndarray:
+    pad = stack_padding(depth)
+    v = np.ascontiguousarray(value, dtype=np.float32)
+    out = np.empty((depth, v.shape[0] + pad, v.shape[1] + pad), dtype=np.float32)
+    max_pool_stack(v, depth, out)
+    return out
+
+
+def warm_up() -> None:
+    v = np.zeros((16, 16), dtype=np.float32)
+    v[4, :] = 1.0
+    st = build_stack(v, 3)
+    search(st, (0.0, 0.0), 0.1, np.array([[0.5, 0.0], [0.0, 0.5]]), (0.3, 0.3, 0.0), 0.2, 0.05, 0.1)
+
+
+__all__ = ["max_pool_stack", "branch_and_bound", "build_stack", "search", "angular_step", "stack_padding"]

@@ -1,0 +1,192 @@
+"""Loop closure behind the front end (amrd/slam/loopclosure.py) on the seed room: a front end
+that drifts (its poses bent on purpose; the scans are ray-cast at the true poses) is pulled
+back when the robot comes round again; an injected false loop is dropped and moves nothing;
+the offline run with loop closure on a real matcher."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+
+from amrd.config.slam import SlamConfig
+from amrd.geometry import between, compose
+from amrd.maps import load_map
+from amrd.sim.raycast import RayCaster
+from amrd.slam.logs import LogScan
+from amrd.slam.loopclosure import LoopCloser
+from amrd.slam.matcher import TRACKING
+from amrd.slam.offline import run_offline
+from amrd.slam.posegraph import EDGE_LOOP
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
+BEARINGS = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return RayCaster(load_map(SEED_ROOM).grid)
+
+
+def laps(n_laps: int, v=0.4, w=1.2, rate_hz=10.0):
+    """Laps round the seed room's central obstacle (straight legs, turns in place)."""
+    corners = [(3.8, 0.0), (3.8, 2.9), (0.6, 2.9), (0.6, 0.0)] * n_laps
+    poses = [(0.6, 0.0, 0.0)]
+    x, y, th = poses[0]
+    dt = 1.0 / rate_hz
+    for x1, y1 in corners:
+        goal = math.atan2(y1 - y, x1 - x)
+        while abs(math.remainder(goal - th, 2 * math.pi)) > 1e-9:
+            d = math.remainder(goal - th, 2 * math.pi)
+            th = math.remainder(th + max(-w * dt, min(w * dt, d)), 2 * math.pi)
+            poses.append((x, y, th))
+        n = int(math.ceil(math.hypot(x1 - x, y1 - y) / (v * dt)))
+        x0, y0 = x, y
+        for k in range(1, n + 1):
+            x, y = x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n
+            poses.append((x, y, th))
+    return poses
+
+
+def scan(caster, pose, rng):
+    r = caster.scan(pose, BEARINGS, 25.0)
+    r = r + rng.normal(0.0, 0.005, r.shape)
+    ok = np.isfinite(r)
+    return r[ok], BEARINGS[ok]
+
+
+def config(**loop):
+    # small submaps for a small room: a loop is searched once two submaps lie behind the robot
+    return SlamConfig().replaced(size_cells=512, loop_closure={**SlamConfig().loop_closure.model_dump(),
+                                                               "submap_nodes": 10, "optimise_every_loops": 5, **loop})
+
+
+def drifted(truth, heading_drift_per_m=0.03, scale=1.02):
+    """The front end's poses with a heading drift and a scale error that grow as it travels."""
+    out = [truth[0]]
+    for a, b in zip(truth[:-1], truth[1:]):
+        d = between(a, b)
+        dist = math.hypot(d[0], d[1])
+        out.append(compose(out[-1], (d[0] * scale, d[1] * scale, d[2] + heading_drift_per_m * dist)))
+    return out
+
+
+def feed(closer, truth, fe, caster, rng):
+    for i, (p, q) in enumerate(zip(truth, fe)):
+        r, a = scan(caster, p, rng)
+        pts = np.column_stack([r * np.cos(a), r * np.sin(a)])
+        closer.add(0.1 * i, q, np.diag([1e-4, 1e-4, 1e-5]), pts, TRACKING)
+
+
+def errors(poses, truth):
+    p, t = np.asarray(poses), np.asarray(truth)
+    return np.hypot(p[:, 0] - t[:, 0], p[:, 1] - t[:, 1])
+
+
+def test_a_drifting_front_end_is_pulled_back_round_the_loop(room):
+    rng = np.random.default_rng(3)
+    truth = laps(3)
+    fe = drifted(truth)
+    closer = LoopCloser(config())
+    closer.warm_up()
+    feed(closer, truth, fe, room, rng)
+    closer.finish()
+    stamps = 0.1 * np.arange(len(truth))
+    out = closer.corrected(stamps, np.asarray(fe))
+    before, after = errors(fe, truth), errors(out, truth)
+    print(f"loops: {closer.candidates} searched, {closer.accepted_loops} accepted, {closer.rejected_loops} dropped; "
+          f"position error worst {before.max():.2f} -> {after.max():.2f} m, final {before[-1]:.2f} -> {after[-1]:.2f} m")
+    assert before.max() > 1.0  # the front end's drift is real
+    assert closer.accepted_loops >= 3
+    assert after.max() < 0.3 * before.max()
+    assert after[-1] < 0.15
+    # the map drawn again from the optimised key poses: the room's walls where they are
+    grid = closer.render().to_occupancy_grid()
+    truth_grid = load_map(SEED_ROOM).grid
+    occ = np.argwhere(grid.data == 100)
+    wx = grid.origin[0] + (occ[:, 1] + 0.5) * grid.resolution
+    wy = grid.origin[1] + (occ[:, 0] + 0.5) * grid.resolution
+    c = ((wx - truth_grid.origin[0]) / truth_grid.resolution).astype(int)
+    rr = ((wy - truth_grid.origin[1]) / truth_grid.resolution).astype(int)
+    near = np.zeros(len(c), bool)
+    for dr in (-2, -1, 0, 1, 2):
+        for dc in (-2, -1, 0, 1, 2):
+            cc, r2 = np.clip(c + dc, 0, truth_grid.width - 1), np.clip(rr + dr, 0, truth_grid.height - 1)
+            near |= truth_grid.data[r2, cc] == 100
+    assert near.mean() > 0.9
+
+
+def test_an_injected_false_loop_is_dropped_and_bends_nothing(room):
+    rng = np.random.default_rng(4)
+    truth = laps(3)
+    fe = drifted(truth)
+    closer = LoopCloser(config())
+    feed(closer, truth, fe, room, rng)
+    closer.finish()
+    clean = np.asarray(closer.estimate)
+    # a loop 1.5 m and 0.3 rad off between two key poses a lap apart
+    n = closer.graph.nodes
+    i, j = n // 4, n // 4 + n // 3
+    z = compose(between(closer.estimate[i], closer.estimate[j]), (1.5, 0.0, 0.3))
+    info = np.diag([1 / 0.05 ** 2, 1 / 0.05 ** 2, 1 / 0.01 ** 2])
+    bad = closer.graph.add_edge(i, j, z, info, EDGE_LOOP)
+    closer.optimise()
+    assert bad in closer.graph.dropped
+    moved = np.hypot(*(np.asarray(closer.estimate)[:, :2] - clean[:, :2]).T)
+    assert moved.max() < 0.02
+
+
+def test_offline_run_with_loop_closure_returns_optimised_poses(room):
+    rng = np.random.default_rng(5)
+    truth = laps(2)
+    scans = []
+    for i, p in enumerate(truth):
+        r, a = scan(room, p, rng)
+        scans.append(LogScan(0.1 * i, r, a, where=f"#{i}"))
+    res = run_offline(scans, config(), loop_closure=True)
+    assert res.loop_closer is not None and res.frontend_poses is not None
+    assert res.poses.shape == res.frontend_poses.shape == (len(truth), 3)
+    assert np.all(np.isfinite(res.poses))
+    assert res.loop_closer.graph.nodes > 20 and res.loop_s > 0.0
+    # the front end is already right here: loop closure must not make it worse
+    rel = lambda p: np.asarray([between(tuple(p[0]), tuple(q)) for q in p])  # noqa: E731
+    t = rel(np.asarray(truth))
+    assert errors(rel(res.poses), t).max() <= errors(rel(res.frontend_poses), t).max() + 0.02
+    off = run_offline(scans, config(), loop_closure=False)
+    assert off.loop_closer is None and off.frontend_poses is None
+
+
+def test_amrd_slam_loop_closure_cli_on_a_robotlaser_log(room, tmp_path, capsys):
+    """``amrd slam --loop-closure`` on a CARMEN ROBOTLASER1 log (180 beams over 180 degrees, the
+    hospital log's kind) of two laps: it prints what the back end did and writes the trajectory
+    and the map drawn from the optimised poses, read back by the map reader."""
+    from amrd.cli.main import main as amrd_main
+    from amrd.slam.offline import read_trajectory
+
+    rng = np.random.default_rng(6)
+    truth = laps(2)
+    bear = np.radians(np.arange(180) - 90.0)
+    lines = []
+    for i, p in enumerate(truth):
+        r = room.scan(p, bear, 25.0)
+        r = np.where(np.isfinite(r), r + rng.normal(0.0, 0.005, r.shape), 81.9)
+        odom = " ".join(f"{v:.6f}" for v in p)
+        lines.append(f"ROBOTLASER1 0 {-math.pi / 2:.6f} {math.pi:.6f} {math.radians(1):.6f} 81.9 0.01 0 180 "
+                     + " ".join(f"{v:.3f}" for v in r) + f" 0 {odom} {odom} 0 0 0 0 0 {0.1 * i:.3f} host {0.1 * i:.3f}")
+    log = tmp_path / "laps.log"
+    log.write_text("\n".join(lines) + "\n")
+    cfg = tmp_path / "amrd.yaml"
+    cfg.write_text("slam:\n  size_cells: 512\n  loop_closure:\n    submap_nodes: 10\n    optimise_every_loops: 5\n")
+    out = tmp_path / "traj.txt"
+    rc = amrd_main(["slam", "--log", str(log), "--out", str(out), "--config", str(cfg), "--loop-closure",
+                    "--map-out", str(tmp_path / "laps"), "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "loop closure:" in text and "loops accepted" in text and "optimisations in" in text
+    stamps, poses = read_trajectory(out)
+    assert len(stamps) == len(truth) and np.isfinite(poses).all()
+    grid = load_map(tmp_path / "laps.yaml").grid
+    assert (grid.data == 100).sum() > 200

@@ -1,0 +1,65 @@
+"""The branch-and-bound loop search (amrd/slam/loopsearch.py): the same pose and score as an
+exhaustive search of the same window, and a scan found where it was taken in a ray-cast room."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from amrd.slam import loopsearch
+
+
+def exhaustive(value, origin, res, pts, center, n_lin, n_ang, step):
+    best = (-1.0, None)
+    for a in range(-n_ang, n_ang + 1):
+        th = center[2] + a * step
+        c, s = math.cos(th), math.sin(th)
+        col = np.floor((center[0] + c * pts[:, 0] - s * pts[:, 1] - origin[0]) / res).astype(int)
+        row = np.floor((center[1] + s * pts[:, 0] + c * pts[:, 1] - origin[1]) / res).astype(int)
+        for dr in range(-n_lin, n_lin + 1):
+            for dc in range(-n_lin, n_lin + 1):
+                r, cc = row + dr, col + dc
+                ok = (r >= 0) & (cc >= 0) & (r < value.shape[0]) & (cc < value.shape[1])
+                sc = float(np.where(ok, value[np.clip(r, 0, value.shape[0] - 1), np.clip(cc, 0, value.shape[1] - 1)], 0.0).sum()) / len(pts)
+                if sc > best[0] + 1e-12:
+                    best = (sc, (dc, dr, a))
+    return best
+
+
+def test_branch_and_bound_is_exact():
+    rng = np.random.default_rng(0)
+    res = 0.1
+    for trial in range(4):
+        value = (rng.uniform(size=(60, 70)) ** 4).astype(np.float32)
+        pts = rng.uniform(-2.0, 2.0, (25, 2))
+        center = (3.0 + rng.uniform(), 3.0 + rng.uniform(), rng.uniform(-1, 1))
+        depth = 1 + trial  # 1 .. 4 heights, including a stack of the grid alone
+        stack = loopsearch.build_stack(value, depth)
+        step = 0.05
+        n_lin, n_ang = 7, 2
+        out = np.zeros(5)
+        loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, len(pts), np.array(center), n_lin, n_ang, step, 0.0, out)
+        sc, (dc, dr, a) = exhaustive(value, (0.0, 0.0), res, pts, center, n_lin, n_ang, step)
+        assert out[3] == np.float32(sc) or abs(out[3] - sc) < 1e-6
+        assert abs(out[0] - (center[0] + dc * res)) < 1e-9 and abs(out[1] - (center[1] + dr * res)) < 1e-9
+        assert abs(math.remainder(out[2] - (center[2] + a * step), 2 * math.pi)) < 1e-9
+
+
+def test_max_pool_stack_bounds_every_block():
+    rng = np.random.default_rng(1)
+    v = rng.uniform(size=(9, 11)).astype(np.float32)
+    st = loopsearch.build_stack(v, 3)
+    pad = loopsearch.stack_padding(3)
+    for h in range(3):
+        w = 1 << h
+        for r in range(-pad, 9):
+            for c in range(-pad, 11):
+                blk = v[max(r, 0):max(r + w, 0), max(c, 0):max(c + w, 0)]
+                assert st[h, r + pad, c + pad] == (blk.max() if blk.size else 0.0)
+
+
+def test_min_score_not_reached_reports_nothing():
+    st = loopsearch.build_stack(np.zeros((20, 20), dtype=np.float32), 3)
+    pose, score, _n = loopsearch.search(st, (0.0, 0.0), 0.1, np.array([[0.3, 0.0], [0.0, 0.3]]), (1.0, 1.0, 0.0), 0.5, 0.1, 0.5)
+    assert score == -1.0 and pose == (1.0, 1.0, 0.0)

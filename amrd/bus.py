@@ -13,6 +13,14 @@ Key expressions are ``<bus.key_prefix>/<robot_id>/<topic>``; services use relati
 * Queryable handlers are coroutines run on the loop; the reply is sent when the ``Query`` is
   dropped, which we do explicitly in a ``finally`` so a crashing handler still answers.
 * Queries are zenoh ``get``s whose replies are handed to an asyncio future.
+* Per-source rate limit (``bus.limits.source_rate_hz``, on by default for the teleop and wheel
+  command topics): a typed subscription of the daemon on such a topic takes at most that many
+  messages a second from each publisher (keyed by the sample's zenoh source id, which amrd's
+  clients set; samples without one share one entry). What comes sooner is not dropped but held,
+  newer replacing older, and delivered when the period ends: the last command of a burst (a
+  teleop release, a zero velocity) always arrives, at most one period late, and a flood costs
+  neither decoding nor the queue. Raw subscriptions (the recorder), tools and the daemon's own
+  puts are not limited.
 
 Zenoh facts that shape this module (measured on this kind of machine, see design.md): a session
 that is not closed keeps a background thread alive and hangs the process at exit, so ``Bus`` is
@@ -54,6 +62,10 @@ MAX_INFLIGHT_QUERIES = 64
 # Per-topic receive counters are kept for this many distinct topics, the rest share one entry.
 MAX_TRACKED_TOPICS = 512
 OTHER_TOPICS = "<other topics>"
+# Per-source rate limits keep state for this many publishers per subscription; the rest (and
+# samples that carry no source id) share one entry, so ever new source ids cannot grow it.
+MAX_TRACKED_SOURCES = 64
+SHARED_SOURCE = "<other sources>"
 # Liveliness token kinds (see Bus.discover): who publishes and who serves each topic.
 PUBLISHER_TOKEN = "@pub"
 SERVER_TOKEN = "@srv"
@@ -151,6 +163,22 @@ class _TopicStats:
         return {"received": self.received, "drops": self.drops, "decode_errors": self.decode_errors, "last_error": self.last_error}
 
 
+class _SourceSlot:
+    """Rate-limit state of one publisher on one subscription."""
+
+    __slots__ = ("last_s", "pending", "armed")
+
+    def __init__(self) -> None:
+        self.last_s = -1e18  # when its last message was taken (monotonic s)
+        self.pending: tuple[str, _TopicStats, bytes] | None = None  # the newest held back
+        self.armed = False  # a delivery of ``pending`` is scheduled on the loop
+
+
+def _source_of(sample: zenoh.Sample) -> str:
+    info = sample.source_info
+    return SHARED_SOURCE if info is None else str(info.source_id.zid)
+
+
 class Subscription(Generic[M]):
     """A subscription feeding a bounded queue that drops the oldest item.
 
@@ -189,6 +217,13 @@ class Subscription(Generic[M]):
         self._wildcard = any(c in topic for c in "*$?#")
         self._stats = None if self._wildcard else bus._stats_for(topic)
         self._max_bytes = 0 if self._wildcard else bus.max_bytes_for(topic)
+        # Per-source rate limit: the daemon's typed subscriptions on concrete topics that
+        # bus.limits.source_rate_hz names (a tool or a raw recording sees every message).
+        hz = 0.0 if (self._wildcard or msg_type is None or origin == "local" or bus.mode == "client") else bus.source_rate_for(topic)
+        self.source_period_s = 1.0 / hz if hz > 0 else 0.0
+        self._own_source = bus.zid if hz > 0 else ""
+        self._sources: dict[str, _SourceSlot] = {}
+        self.coalesced = 0  # messages replaced by a newer one of the same source before delivery
         # "any", "local" (this session's own puts only) or "remote" (other sessions' only)
         self.origin = origin
         locality = {"any": zenoh.Locality.ANY, "local": zenoh.Locality.SESSION_LOCAL, "remote": zenoh.Locality.REMOTE}[origin]
@@ -210,34 +245,83 @@ class Subscription(Generic[M]):
                 self._count_error(topic, stats, f"payload of {size} bytes exceeds the {limit}-byte limit of {topic!r} (bus.limits)")
                 return
             payload = sample.payload.to_bytes()
-            decode = self._decode
-            if decode is None:
-                item: Any = payload
-            else:
-                try:
-                    item = decode(payload)
-                except DecodeError as exc:
-                    self._count_error(topic, stats, str(exc))
-                    return
-            with self._lock:
-                if self._closed:
-                    return
-                self.received += 1
-                stats.received += 1
-                if len(self._queue) >= self.maxsize:
-                    self._queue.popleft()
-                    self.drops += 1
-                    stats.drops += 1
-                self._queue.append((topic, item))
-                self._latest = item
-                w, self._waiter = self._waiter, None
-            if w is not None:
-                self._loop.call_soon_threadsafe(self._release, w)
+            if self.source_period_s > 0 and not self._admit(_source_of(sample), topic, stats, payload):
+                return  # held back: delivered when its source's period ends
+            self._deliver(topic, stats, payload)
         except RuntimeError:
             pass  # the loop is closed: the process is shutting down
         except Exception as exc:  # zenoh prints and swallows callback errors: count them instead
             self.bus._callback_errors += 1
             _log.error("bus_callback_failed", topic=self.topic, error=f"{type(exc).__name__}: {exc}")
+
+    def _deliver(self, topic: str, stats: _TopicStats, payload: bytes) -> None:
+        """Decode and queue one payload (on the zenoh thread, or on the loop for a held-back one)."""
+        decode = self._decode
+        if decode is None:
+            item: Any = payload
+        else:
+            try:
+                item = decode(payload)
+            except DecodeError as exc:
+                self._count_error(topic, stats, str(exc))
+                return
+        with self._lock:
+            if self._closed:
+                return
+            self.received += 1
+            stats.received += 1
+            if len(self._queue) >= self.maxsize:
+                self._queue.popleft()
+                self.drops += 1
+                stats.drops += 1
+            self._queue.append((topic, item))
+            self._latest = item
+            w, self._waiter = self._waiter, None
+        if w is not None:
+            self._loop.call_soon_threadsafe(self._release, w)
+
+    def _admit(self, source: str, topic: str, stats: _TopicStats, payload: bytes) -> bool:
+        """True: deliver now. False: held as its source's newest, delivered at the period's end."""
+        now = time.monotonic()
+        if source == self._own_source:
+            return True  # this process's own puts are not limited
+        with self._lock:
+            slot = self._sources.get(source)
+            if slot is None:
+                if len(self._sources) >= MAX_TRACKED_SOURCES:
+                    self._forget_idle_sources(now)
+                if len(self._sources) >= MAX_TRACKED_SOURCES:
+                    source = SHARED_SOURCE
+                slot = self._sources.setdefault(source, _SourceSlot())
+            wait = slot.last_s + self.source_period_s - now
+            if wait <= 0 and slot.pending is None:
+                slot.last_s = now
+                return True
+            if slot.pending is not None:
+                self.coalesced += 1
+            slot.pending = (topic, stats, payload)
+            if slot.armed:
+                return False
+            slot.armed = True
+        self._loop.call_soon_threadsafe(self._loop.call_later, max(wait, 0.0), self._release_held, source)
+        return False
+
+    def _forget_idle_sources(self, now: float) -> None:
+        idle = [k for k, v in self._sources.items() if v.pending is None and now - v.last_s > self.source_period_s]
+        for k in idle:
+            del self._sources[k]
+
+    # --- loop thread (held-back messages) ---------------------------------------------------
+    def _release_held(self, source: str) -> None:
+        with self._lock:
+            slot = self._sources.get(source)
+            if slot is None:
+                return
+            held, slot.pending, slot.armed = slot.pending, None, False
+            if held is not None:
+                slot.last_s = time.monotonic()
+        if held is not None:
+            self._deliver(*held)
 
     def _count_error(self, topic: str, stats: _TopicStats, text: str) -> None:
         with self._lock:
@@ -341,7 +425,9 @@ class Subscription(Generic[M]):
     def stats(self) -> dict[str, Any]:
         return {"topic": self.topic, "key": self.key, "owner": self.owner, "received": self.received,
                 "drops": self.drops, "decode_errors": self.errors, "pending": len(self._queue),
-                "decodes": self.msg_type is not None, "origin": self.origin}
+                "decodes": self.msg_type is not None, "origin": self.origin,
+                **({"per_source_hz": round(1.0 / self.source_period_s, 3), "coalesced": self.coalesced,
+                    "sources": len(self._sources)} if self.source_period_s > 0 else {})}
 
     @property
     def closed(self) -> bool:
@@ -492,6 +578,12 @@ class Bus:
         self.max_request_bytes = bc.limits.max_request_bytes
         self._limit_cache: dict[str, int] = {}
         self._limit_patterns = [(zenoh.KeyExpr(f"{self.prefix}/{t}"), n) for t, n in bc.limits.topic_max_bytes.items()]
+        self._source_rate_patterns = [(zenoh.KeyExpr(f"{self.prefix}/{t}"), hz) for t, hz in bc.limits.source_rate_hz.items()]
+        # A client names itself on every put (zenoh source info: its publisher id and a sequence
+        # number), so the daemon's per-source rate limit tells clients apart; the daemon names
+        # itself only on the rate-limited topics (its own puts there are never limited).
+        self._tagged: set[str] = set()
+        self._source_sn: dict[str, int] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscriptions: list[Subscription[Any]] = []
         self._queryables: list[Queryable] = []
@@ -575,21 +667,33 @@ class Bus:
             raise TypeError(f"publish({topic!r}): expected a Message, got {type(msg).__name__}")
         # publish_bytes inlined (one frame fewer on the publisher's path, see bench_bus).
         pub = self._publishers.get(topic) or self._declare_publisher(topic)
-        pub.put(msg.encode())
+        if topic in self._tagged:
+            self._put_tagged(topic, pub, msg.encode())
+        else:
+            pub.put(msg.encode())
         self.published += 1
 
     def publish_bytes(self, topic: str, payload: bytes) -> None:
         """Send raw bytes (tests and tools; services publish typed messages)."""
         self._check_open()
         pub = self._publishers.get(topic) or self._declare_publisher(topic)
-        pub.put(payload)
+        if topic in self._tagged:
+            self._put_tagged(topic, pub, payload)
+        else:
+            pub.put(payload)
         self.published += 1
+
+    def _put_tagged(self, topic: str, pub: zenoh.Publisher, payload: bytes) -> None:
+        sn = self._source_sn[topic] = (self._source_sn.get(topic, 0) + 1) & 0xFFFFFFFF
+        pub.put(payload, source_info=zenoh.SourceInfo(pub.id, sn))
 
     def _declare_publisher(self, topic: str) -> zenoh.Publisher:
         if any(c in topic for c in "*$?#"):
             raise ValueError(f"cannot publish on a wildcard topic {topic!r}")
         pub = self._session.declare_publisher(self.key(topic))
         self._publishers[topic] = pub
+        if self.mode == "client" or self.source_rate_for(topic) > 0:
+            self._tagged.add(topic)
         token = self._declare_token(PUBLISHER_TOKEN, topic)
         if token is not None:
             self._tokens.append(token)
@@ -691,6 +795,14 @@ class Bus:
             if len(self._limit_cache) < MAX_TRACKED_TOPICS:
                 self._limit_cache[topic] = n
         return n
+
+    def source_rate_for(self, topic: str) -> float:
+        """Messages per second per source a daemon subscription takes on ``topic`` (0: no limit)."""
+        try:
+            key = zenoh.KeyExpr(f"{self.prefix}/{topic}")
+        except Exception:
+            return 0.0
+        return next((float(hz) for pattern, hz in self._source_rate_patterns if pattern.includes(key)), 0.0)
 
     def topic_stats(self) -> dict[str, dict[str, Any]]:
         """Per received topic: received, drops, decode_errors, last_error."""

@@ -99,3 +99,22 @@ def test_unknown_keys_get_did_you_mean():
     with pytest.raises(ConfigError) as info:
         config_from_dict({"zzzz": 1})
     assert info.value.errors == ["zzzz: unknown key"]
+
+
+def test_roles_in_config_are_merged_with_the_shipped_ones_by_name():
+    from amrd.security.zenoh_config import access_control
+
+    shipped = AmrdConfig().bus.access.roles
+    cfg = config_from_dict({"bus": {"access": {"enabled": True, "local_role": "maintenance",
+                                               "roles": {"operator": {"subscribe": ["status"], "put": ["cmd/keyboard"]},
+                                                         "maintenance": {"query": ["status", "map/save"]},
+                                                         "admin": None}}}})
+    roles = cfg.bus.access.roles
+    assert sorted(roles) == ["maintenance", "operator", "viewer"]  # a new one added, admin removed
+    assert roles["viewer"] == shipped["viewer"]  # not named: kept as shipped
+    assert roles["operator"].put == ["cmd/keyboard"] and roles["operator"].query == []  # named: replaced whole
+    acl = access_control(cfg.bus.access, "amr/amr1")
+    assert [p["id"] for p in acl["policies"]] == ["policy:maintenance"]  # the added role reaches zenoh's ACL
+    assert any("amr/amr1/map/save" in r["key_exprs"] for r in acl["rules"])
+    with pytest.raises(ConfigError, match="role 'admin' is not defined"):
+        config_from_dict({"bus": {"access": {"local_role": "admin", "roles": {"admin": None}}}})

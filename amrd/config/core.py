@@ -28,13 +28,19 @@ def _default_topic_limits() -> dict[str, int]:
     return {"cmd/**": 4096, "map": 64 << 20, "slam/map": 64 << 20, "costmap/**": 16 << 20, "scan": 4 << 20}
 
 
+def _default_source_rates() -> dict[str, float]:
+    # a teleop stick or keyboard sends 10-30 Hz; the arbiter takes 50 Hz per topic at most
+    return {"cmd/keyboard": 50.0, "cmd/vel/teleop": 50.0, "cmd/wheels": 50.0}
+
+
 class BusLimitsConfig(Section):
     max_message_bytes: int = Field(1 << 20, ge=1024, le=1 << 30, description="largest payload on a topic without its own limit (bytes); larger ones are dropped before decoding and counted as decode errors")
     topic_max_bytes: dict[str, int] = Field(default_factory=_default_topic_limits, description="per-topic payload limits (bytes); topic patterns with * and **, the first match wins")
     max_request_bytes: int = Field(65536, ge=256, le=1 << 24, description="largest query request accepted by a queryable (bytes)")
+    source_rate_hz: dict[str, float] = Field(default_factory=_default_source_rates, description="per publisher: most messages per second the daemon's services take on these topics (patterns with * and **, the first match wins); faster ones are held and coalesced to the newest, never dropped last (Hz); {} switches it off")
     # Off by default: zenoh's downsampling drops what comes too soon, i.e. the *newest* message,
-    # so a teleop release key right after a burst would be lost; the arbiter's own input limit
-    # keeps the newest instead. Useful against floods of queries (goal, map/load) from one client.
+    # so a teleop release key right after a burst would be lost (source_rate_hz keeps the newest
+    # instead). Useful against floods of queries (goal, map/load) from one client.
     remote_rate_hz: dict[str, float] = Field(default_factory=dict, description="per remote session: most puts and queries per second on these topics (zenoh downsampling, drops the excess); the daemon's own services are not limited")
 
     @model_validator(mode="after")
@@ -42,9 +48,12 @@ class BusLimitsConfig(Section):
         for topic, n in self.topic_max_bytes.items():
             if not 64 <= n <= 1 << 30:
                 raise ValueError(f"topic_max_bytes.{topic}: must be 64..{1 << 30} bytes, got {n}")
-        for topic, hz in self.remote_rate_hz.items():
-            if not 0 < hz <= 10000:
-                raise ValueError(f"remote_rate_hz.{topic}: must be > 0 and <= 10000 Hz, got {hz}")
+        for name, rates in (("remote_rate_hz", self.remote_rate_hz), ("source_rate_hz", self.source_rate_hz)):
+            for topic, hz in rates.items():
+                if not 0 < hz <= 10000:
+                    raise ValueError(f"{name}.{topic}: must be > 0 and <= 10000 Hz, got {hz}")
+                if not topic or topic.startswith("/") or topic.endswith("/"):
+                    raise ValueError(f"{name}: {topic!r} is not a relative topic such as 'cmd/keyboard'")
         return self
 
     def transport_max_bytes(self) -> int:

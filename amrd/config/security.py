@@ -9,7 +9,7 @@ members are certificate common names. Topics in roles are relative (``cmd/keyboa
 
 from __future__ import annotations
 
-from pydantic import model_validator
+from pydantic import field_validator, model_validator
 
 from .base import Field, Section
 
@@ -71,9 +71,20 @@ def _default_roles() -> dict[str, RoleConfig]:
 
 class AccessConfig(Section):
     enabled: bool = Field(False, description="enforce the roles below on every remote session (zenoh access_control, deny by default)")
-    roles: dict[str, RoleConfig] = Field(default_factory=_default_roles, description="role name -> what it may do; shipped: viewer, operator, admin")
+    roles: dict[str, RoleConfig] = Field(default_factory=_default_roles, description="role name -> what it may do; merged with the shipped viewer, operator, admin by name: a role given replaces that role, null removes it")
     clients: dict[str, str] = Field(default_factory=dict, description="certificate common name -> role (amrd certs issue writes the role into the certificate)")
     local_role: str | None = Field(None, description="role of sessions on the loopback interface (an SSH tunnel, amrctl on the robot); none: denied")
+
+    @field_validator("roles", mode="before")
+    @classmethod
+    def _merge_with_shipped_roles(cls, value: object) -> object:
+        # A config that adds a "maintenance" role keeps viewer/operator/admin; one that redefines
+        # "operator" replaces only that one; "admin: null" removes a shipped role.
+        if not isinstance(value, dict):
+            return value
+        merged: dict[object, object] = {name: role.model_dump() for name, role in _default_roles().items()}
+        merged.update(value)
+        return {name: role for name, role in merged.items() if role is not None}
 
     @model_validator(mode="after")
     def _roles_are_consistent(self) -> AccessConfig:

@@ -97,6 +97,7 @@ async def soak(args: argparse.Namespace) -> dict:
         try:
             first = await drive_to_goal(run, legs[0], timeout_s=240.0)  # warm-up leg (numba, localization)
             outcomes[f"warm-up {first.outcome}"] = 1
+            print(f"  warm-up leg {first.outcome} at sim {clock.now() / 60:.1f} min", flush=True)
             wall_budget = args.sim_minutes * 60.0 / max(args.time_scale, 1e-9) * 3 + 120
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
             attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget)], env=env,
@@ -112,6 +113,10 @@ async def soak(args: argparse.Namespace) -> dict:
                 key = r.outcome if r.outcome == "succeeded" else f"{r.outcome} ({r.reason})"
                 outcomes[key] = outcomes.get(key, 0) + 1
                 samples.append(((clock.now() - sim0) / 60.0, resources(world)))
+                t_min, x = samples[-1]
+                # one line per leg: a soak cut short by the runner's timeout still shows its trend
+                print(f"  leg {k} {key}: sim {t_min:.1f} min, RSS {x['rss_mb']:.1f} MB (history {x['hist_mb']:.1f}), "
+                      f"threads {x['threads']}, fds {x['fds']}", flush=True)
                 k += 1
             end, sim_s, wall_s = resources(world), clock.now() - sim0, time.monotonic() - wall0
             hist1 = history_mb(world)
@@ -121,16 +126,21 @@ async def soak(args: argparse.Namespace) -> dict:
         finally:
             if attacker is not None:
                 attacker.terminate()
-    sent = ""
-    if attacker is not None:
-        try:
-            lines = attacker.communicate(timeout=10)[0].strip().splitlines()
-            sent = lines[-1] if lines else ""
-        except subprocess.TimeoutExpired:
-            attacker.kill()
+        sent = ""
+        after = None
+        if attacker is not None:
+            try:
+                lines = (await asyncio.to_thread(attacker.communicate, timeout=10))[0].strip().splitlines()
+                sent = lines[-1] if lines else ""
+            except subprocess.TimeoutExpired:
+                attacker.kill()
+            # zenoh keeps a few kB per key a live session declared (its publishers and liveliness
+            # tokens) until that session ends: memory once the attacker has gone, the daemon still driving
+            await clock.sleep(5.0 * args.time_scale)
+            after = resources(world)
     return {"start": start, "end": end, "sim_s": sim_s, "wall_s": wall_s, "outcomes": outcomes, "sent": sent,
             "samples": samples, "hist": (hist0, hist1), "counters": status, "health": health,
-            "growth": growth}
+            "growth": growth, "after": after}
 
 
 def _top_growth(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, n: int = 12) -> list[str]:
@@ -167,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  resident memory {s['rss_mb']:.1f} MB -> {e['rss_mb']:.1f} MB ({e['rss_mb'] - s['rss_mb']:+.1f} MB); "
           f"sim history {r['hist'][0]:.1f} -> {r['hist'][1]:.1f} MB ({r['hist'][1] - r['hist'][0]:+.1f} MB)")
     print(f"  threads {s['threads']} -> {e['threads']}; open file descriptors {s['fds']} -> {e['fds']}")
+    if r["after"] is not None:
+        a = r["after"]
+        print(f"  5 s after the attacker's session closed: RSS {a['rss_mb']:.1f} MB, threads {a['threads']}, fds {a['fds']}")
     step = max(1, len(r["samples"]) // 8)
     print("  over time (sim min: RSS MB, of it sim history MB / threads / fds): " + "  ".join(
         f"{t:.1f}: {x['rss_mb']:.0f},{x['hist_mb']:.1f}/{x['threads']}/{x['fds']}" for t, x in r["samples"][::step] + r["samples"][-1:]))

@@ -115,6 +115,18 @@ def load_base_config(path: str) -> AmrdConfig:
     return cfg
 
 
+#: The experiment's fault options (``ExperimentOptions`` attribute, None: the config's) and the
+#: sim config key each sets.
+_FAULT_OPTIONS = (
+    ("i2c_corruption", "sim.mcu.i2c_corruption_prob"),
+    ("uart_corruption", "sim.mcu.uart_corruption_prob"),
+    ("mcu_lag", "sim.mcu.cycle_lag_s"),
+    ("latency", "sim.mcu.i2c_latency_s"),
+    ("slip", "sim.physics.slip_pct"),
+    ("blind_sector", "sim.lidar.blind_sector_width_rad"),
+)
+
+
 def run_config(base: AmrdConfig, opts: ExperimentOptions, T: float, run: int, *, map_yaml: str | None = None,
                port: int | None = None) -> AmrdConfig:
     """The config of one run: the base with T, the seeds, the honesty knobs and a private bus port."""
@@ -137,18 +149,10 @@ def run_config(base: AmrdConfig, opts: ExperimentOptions, T: float, run: int, *,
     # the law's look-ahead is T (controller.rpp.lookahead_m None: tracker.threshold_m)
     set_dotted(d, "controller.law", opts.controller)
     set_dotted(d, "slam.mode", "odometry")
-    if opts.i2c_corruption is not None:
-        set_dotted(d, "sim.mcu.i2c_corruption_prob", float(opts.i2c_corruption))
-    if opts.uart_corruption is not None:
-        set_dotted(d, "sim.mcu.uart_corruption_prob", float(opts.uart_corruption))
-    if opts.mcu_lag is not None:
-        set_dotted(d, "sim.mcu.cycle_lag_s", float(opts.mcu_lag))
-    if opts.latency is not None:
-        set_dotted(d, "sim.mcu.i2c_latency_s", float(opts.latency))
-    if opts.slip is not None:
-        set_dotted(d, "sim.physics.slip_pct", float(opts.slip))
-    if opts.blind_sector is not None:
-        set_dotted(d, "sim.lidar.blind_sector_width_rad", float(opts.blind_sector))
+    for option, key in _FAULT_OPTIONS:
+        value = getattr(opts, option)
+        if value is not None:
+            set_dotted(d, key, float(value))
     if map_yaml:
         set_dotted(d, "map_server.map_file", map_yaml)
     port = free_tcp_port() if port is None else port

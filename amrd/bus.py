@@ -50,8 +50,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 M = TypeVar("M", bound=Message)
 #: An async handler: the request (a typed ``Message`` when the queryable declares its request
-#: type, the raw map otherwise) -> the reply map.
-QueryHandler = Callable[[Any], Awaitable[dict[str, Any]]]
+#: type, the raw map otherwise) -> its reply message (sent as ``to_wire()`` with ``ok: true``)
+#: or a reply map (a refusal ``{"ok": false, "error": ...}``).
+QueryHandler = Callable[[Any], Awaitable["Message | dict[str, Any]"]]
 
 _log = structlog.get_logger("amrd.bus")
 
@@ -518,10 +519,13 @@ class Queryable:
                 reply = {"ok": False, "reason": exc.reason, "error": f"{self.topic}: {exc}"}
             else:
                 try:
-                    reply = await self.handler(request)
-                    if not isinstance(reply, dict):
-                        raise TypeError(f"handler returned {type(reply).__name__}, not a dict")
-                    reply.setdefault("ok", True)
+                    answer = await self.handler(request)
+                    if isinstance(answer, Message):
+                        answer = answer.to_wire()
+                    if not isinstance(answer, dict):
+                        raise TypeError(f"handler returned {type(answer).__name__}, not a reply message or a dict")
+                    answer.setdefault("ok", True)
+                    reply = answer
                 except asyncio.CancelledError:
                     reply = {"ok": False, "error": f"{self.topic}: service stopped while handling the request"}
                     raise

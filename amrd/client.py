@@ -29,11 +29,12 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import math
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 from .bus import (
     DEFAULT_ENDPOINT,
@@ -47,17 +48,26 @@ from .bus import (
     Subscription,
 )
 from .messages import KeyboardCommand, Message, Pose
+from .messages.base import DecodeError
 from .messages.queries import (
+    Done,
     GlobalLocalizationRequest,
+    GoalReply,
     GoalRequest,
     InitialPoseRequest,
+    MapListReply,
     MapListRequest,
+    MapLoadReply,
     MapLoadRequest,
+    MapSaveReply,
     MapSaveRequest,
+    StatusReply,
     StatusRequest,
 )
 from .messages.types import NavFeedback, NavStatus
 from .validation import as_finite
+
+R = TypeVar("R", bound=Message)
 
 __all__ = ["RobotClient", "RobotClientSync", "TopicInfo", "BusError", "BusTimeout", "NotConnected", "GoalRefused", "GoalFailed",
            "RequestFailed", "DEFAULT_ENDPOINT"]
@@ -159,11 +169,21 @@ class RobotClient:
             raise refused(topic, reply)
         return reply
 
-    async def set_goal(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None) -> dict[str, Any]:
+    async def _ask(self, topic: str, request: Message, reply_type: type[R], timeout: float | None = None,
+                   refused: type[RequestFailed] = RequestFailed) -> R:
+        """``request`` the typed way: the reply decoded as ``reply_type`` (``BusError`` naming
+        the field when the daemon's reply does not fit it)."""
+        reply = await self.request(topic, request, timeout, refused)
+        try:
+            return reply_type.from_wire(reply)
+        except DecodeError as exc:
+            raise BusError(f"{topic}: the reply is malformed: {exc}") from None
+
+    async def set_goal(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None) -> GoalReply:
         """Send a goal in the map frame; the reply (goal id, path length, ...) or ``GoalRefused``."""
         req = GoalRequest(op="set", x=_finite("x", x), y=_finite("y", y), theta=None if theta is None else _finite("theta", theta))
         # the reply comes once the first path is planned: allow for a busy planner
-        return await self.request("goal", req, timeout or max(self.timeout, 10.0), GoalRefused)
+        return await self._ask("goal", req, GoalReply, timeout or max(self.timeout, 10.0), GoalRefused)
 
     async def navigate(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None,
                        on_feedback: Callable[[NavFeedback], None] | None = None) -> NavStatus:
@@ -175,7 +195,7 @@ class RobotClient:
         feedback_sub = self.bus.subscribe("nav/feedback", NavFeedback, maxsize=16) if on_feedback is not None else None
         try:
             reply = await self.set_goal(x, y, theta)
-            goal_id = int(reply["goal_id"])
+            goal_id = int(reply.goal_id or 0)
             try:
                 async with asyncio.timeout(timeout):
                     final = await self._until_final(goal_id, status_sub, feedback_sub, on_feedback)
@@ -212,13 +232,13 @@ class RobotClient:
                 # nothing on nav/status for a while (a lost sample, a reconnect): ask
                 last_heard = time.monotonic()
                 s = await self.goal_status()
-                if s.get("goal_id") == goal_id and s.get("state") in NavStatus.FINAL:
-                    return NavStatus(stamp=0.0, goal_id=goal_id, state=s["state"], reason=str(s.get("reason") or ""),
-                                     detail=str(s.get("detail") or ""), elapsed_s=float(s.get("elapsed_s") or 0.0),
-                                     replans=int(s.get("replans") or 0), distance_left_m=float(s.get("distance_left_m") or 0.0))
-                if s.get("goal_id") not in (None, goal_id) and s.get("goal_id", 0) > goal_id:
+                if s.goal_id == goal_id and s.state in NavStatus.FINAL:
+                    return NavStatus(stamp=0.0, goal_id=goal_id, state=s.state, reason=s.reason or "", detail=s.detail or "",
+                                     elapsed_s=s.elapsed_s or 0.0, replans=s.replans or 0,
+                                     distance_left_m=s.distance_left_m if s.distance_left_m is not None and math.isfinite(s.distance_left_m) else 0.0)
+                if s.goal_id is not None and s.goal_id > goal_id:
                     return NavStatus(stamp=0.0, goal_id=goal_id, state="cancelled", reason="preempted",
-                                     detail=f"goal {s.get('goal_id')} replaced it")
+                                     detail=f"goal {s.goal_id} replaced it")
 
     async def feedback(self, goal_id: int | None = None) -> AsyncIterator[NavFeedback]:
         """``NavFeedback`` of ``goal_id`` (default: whichever goal is active) until it ends."""
@@ -237,21 +257,21 @@ class RobotClient:
         finally:
             sub.close()
 
-    async def cancel_goal(self, *, timeout: float | None = None) -> dict[str, Any]:
-        return await self.request("goal", GoalRequest(op="cancel"), timeout, GoalRefused)
+    async def cancel_goal(self, *, timeout: float | None = None) -> GoalReply:
+        return await self._ask("goal", GoalRequest(op="cancel"), GoalReply, timeout, GoalRefused)
 
-    async def goal_status(self, *, timeout: float | None = None) -> dict[str, Any]:
-        return await self.request("goal", GoalRequest(op="status"), timeout)
+    async def goal_status(self, *, timeout: float | None = None) -> GoalReply:
+        return await self._ask("goal", GoalRequest(op="status"), GoalReply, timeout)
 
-    async def status(self, service: str | None = None, *, timeout: float | None = None) -> dict[str, Any]:
+    async def status(self, service: str | None = None, *, timeout: float | None = None) -> StatusReply:
         """The daemon's ``status``: every service's state, restarts, last error and counters."""
-        return await self.request("status", StatusRequest(service=service or None), timeout)
+        return await self._ask("status", StatusRequest(service=service or None), StatusReply, timeout)
 
-    async def save_map(self, name: str, *, timeout: float | None = None) -> dict[str, Any]:
+    async def save_map(self, name: str, *, timeout: float | None = None) -> MapSaveReply:
         """Ask the scan matcher (mapping mode) to write NAME.pgm/NAME.yaml."""
         if not isinstance(name, str):
             raise ValueError(f"a map name is a string, got {name!r}")
-        return await self.request("map/save", MapSaveRequest(name=name), timeout or max(self.timeout, 10.0))
+        return await self._ask("map/save", MapSaveRequest(name=name), MapSaveReply, timeout or max(self.timeout, 10.0))
 
     async def call(self, service: str, request: dict[str, Any] | None = None, *, timeout: float | None = None) -> dict[str, Any]:
         """Any queryable (``ros2 service call``): the reply, ``RequestFailed`` on ``ok: false``,
@@ -269,7 +289,7 @@ class RobotClient:
             raise BusError(f"{exc}; services: {', '.join(known) or 'none (is the daemon running?)'}") from None
 
     async def set_initial_pose(self, x: float, y: float, theta: float, *, std_xy_m: float | None = None,
-                               std_theta_rad: float | None = None, timeout: float | None = None) -> dict[str, Any]:
+                               std_theta_rad: float | None = None, timeout: float | None = None) -> Done:
         """Tell AMCL where the robot is (RViz's "2D Pose Estimate"): particles around (x, y, theta);
         the standard deviations default to the daemon's ``amcl.initial_pose`` ones."""
         cov: tuple[float, ...] | None = None
@@ -281,21 +301,21 @@ class RobotClient:
                 raise ValueError(f"standard deviations must be > 0, got {std_xy_m!r} m and {std_theta_rad!r} rad")
             cov = (sxy * sxy, 0.0, 0.0, 0.0, sxy * sxy, 0.0, 0.0, 0.0, sth * sth)
         req = InitialPoseRequest(x=_finite("x", x), y=_finite("y", y), theta=_finite("theta", theta), cov=cov)
-        return await self.request("amcl/initial_pose", req, timeout)
+        return await self._ask("amcl/initial_pose", req, Done, timeout)
 
-    async def global_localization(self, *, timeout: float | None = None) -> dict[str, Any]:
+    async def global_localization(self, *, timeout: float | None = None) -> Done:
         """Scatter AMCL's particles over the whole free map (the robot does not know where it is)."""
-        return await self.request("amcl/global_localization", GlobalLocalizationRequest(), timeout)
+        return await self._ask("amcl/global_localization", GlobalLocalizationRequest(), Done, timeout)
 
-    async def list_maps(self, *, timeout: float | None = None) -> dict[str, Any]:
-        """``{"current", "maps": [{"name", "file"}]}``: the maps ``load_map`` accepts by name."""
-        return await self.request("map/list", MapListRequest(), timeout)
+    async def list_maps(self, *, timeout: float | None = None) -> MapListReply:
+        """``current`` and ``maps`` (rows ``{"name", "file"}``): the maps ``load_map`` accepts by name."""
+        return await self._ask("map/list", MapListRequest(), MapListReply, timeout)
 
-    async def load_map(self, name: str, *, timeout: float | None = None) -> dict[str, Any]:
+    async def load_map(self, name: str, *, timeout: float | None = None) -> MapLoadReply:
         """Switch the robot's map to one of ``list_maps`` (by name: the daemon refuses paths)."""
         if not isinstance(name, str):
             raise ValueError(f"a map name is a string (see list_maps), got {name!r}")
-        return await self.request("map/load", MapLoadRequest(name=name), timeout or max(self.timeout, 10.0))
+        return await self._ask("map/load", MapLoadRequest(name=name), MapLoadReply, timeout or max(self.timeout, 10.0))
 
     # --- discovery ------------------------------------------------------------------------
     async def services(self, pattern: str = "**") -> dict[str, int]:

@@ -230,13 +230,13 @@ async def test_amcl_service_over_zenoh_loopback():
         # kidnap the filter with a wrong initial pose, then ask for global localization
         reply = await client.query("amcl/initial_pose", {"x": 0.5, "y": 3.0, "theta": 2.0,
                                                          "cov": [0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01]}, timeout=5)
-        assert reply == {"ok": True}
+        assert reply["ok"] is True and reply["_s"] == "amrd/Done"
         await drive(60, 64)
         await asyncio.sleep(0.2)
         wrong = (await _drain(amcl_pose))[-1]
         assert math.hypot(wrong.x - 0.5, wrong.y - 3.0) < 0.5  # it believed the operator
         reply = await client.query("amcl/global_localization", {}, timeout=10)
-        assert reply == {"ok": True}
+        assert reply["ok"] is True, reply
         await drive(64, 100)
         await asyncio.sleep(0.3)
         back = (await _drain(amcl_pose))[-1]

@@ -181,9 +181,9 @@ def test_tap_into_a_closed_pipe_ends_without_a_traceback(daemon):
 async def test_python_client_the_same_operations(daemon):
     endpoint, _ = daemon
     async with RobotClient(endpoint, timeout=5.0) as robot:
-        assert (await robot.set_initial_pose(*START))["ok"] is True
+        await robot.set_initial_pose(*START)  # Done, or RequestFailed
         maps = await robot.list_maps()
-        assert maps["current"] == "seed_room" and "hospital_floor" in {m["name"] for m in maps["maps"]}
+        assert maps.current == "seed_room" and "hospital_floor" in {m["name"] for m in maps.maps}
         services = await robot.services()
         assert {"status", "goal", "map/load", "map/list", "amcl/initial_pose"} <= set(services)
         with pytest.raises(RequestFailed, match="not in mapping mode"):
@@ -201,7 +201,7 @@ async def test_sync_client_works_inside_a_running_loop(daemon):
     endpoint, _ = daemon
     asyncio.get_running_loop()
     with RobotClientSync(endpoint, timeout=5.0) as robot:
-        assert robot.status()["robot_id"] == "amr1"
+        assert robot.status().robot_id == "amr1"
         assert robot.call("goal", {"op": "status"})["ok"] is True
         scans = []
         for scan in robot.subscribe("scan", timeout=5.0):
@@ -291,7 +291,13 @@ async def test_a_malformed_request_to_each_queryable_gets_an_error_naming_the_fi
             assert reply["ok"] is False and reply["reason"] == reason and reply["error"].startswith(f"{topic}: "), (topic, reply)
             assert words in reply["error"], (topic, reply)
         status = await robot.status()  # the daemon kept running, and counted each one
-        assert status["state"] == "running"
-        counted = {q["topic"]: q["bad_requests"] for q in status["queryables"]}
+        assert status.state == "running"
+        counted = {q["topic"]: q["bad_requests"] for q in status.queryables}
         assert all(counted.get(t, 0) >= 1 for t in QUERIES), counted
         assert (await robot.call("cmd/stop", {"op": "status"}))["stop_latched"] is False
+        # what a read-only request gets back decodes as the queryable's reply type
+        for topic, request in (("status", {}), ("map", {}), ("map/list", {}), ("cmd/stop", {"op": "status"}),
+                               ("goal", {"op": "status"})):
+            reply = await robot.call(topic, request)
+            typed = QUERIES[topic][1].from_wire(reply)
+            assert reply["_s"] == typed._schema, (topic, reply)

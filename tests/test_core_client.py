@@ -15,7 +15,7 @@ from amrd.cli.amrctl import RateMeter, apply_key, format_message, split_keys, su
 from amrd.client import GoalRefused, RequestFailed, RobotClient
 from amrd.config import AmrdConfig, BusConfig
 from amrd.log import configure_logging, get_logger
-from amrd.messages import GoalRequest, KeyboardCommand, LaserScan, Pose, StatusRequest
+from amrd.messages import GoalRequest, KeyboardCommand, LaserScan, Pose, StatusReply, StatusRequest
 
 STATUS_SERVICES: dict = {}
 
@@ -37,7 +37,8 @@ async def robot(endpoint):
         return {"ok": False, "error": f"unknown op {req.op!r}"}
 
     async def status(req):
-        return {"ok": True, "robot_id": "amr1", "state": "running", "services": dict(STATUS_SERVICES)}
+        return StatusReply(robot_id="amr1", pid=1, state="running", uptime_s=1.0, services=dict(STATUS_SERVICES), daemon={},
+                           subscriptions=[], queryables=[])
 
     hub.declare_queryable("goal", goal, request=GoalRequest)
     hub.declare_queryable("status", status, request=StatusRequest)
@@ -51,17 +52,17 @@ async def test_goals_status_and_refusals(robot, endpoint):
     hub, goals = robot
     async with RobotClient(endpoint, timeout=2.0) as c:
         await asyncio.sleep(0.1)
-        assert await c.set_goal(1.0, 2.0, 0.5) == {"ok": True, "goal_id": 1}
+        assert (await c.set_goal(1.0, 2.0, 0.5)).goal_id == 1
         assert goals == [GoalRequest(op="set", x=1.0, y=2.0, theta=0.5)]
         await c.set_goal(1, 2)
         assert goals[-1].theta is None
         with pytest.raises(GoalRefused, match=r"goal: goal \(11.0, 0.0\) is outside the map") as ei:
             await c.set_goal(11, 0)
         assert ei.value.reply["ok"] is False
-        assert (await c.cancel_goal())["cancelled"] is True
+        assert (await c.cancel_goal()).cancelled is True
         with pytest.raises(RequestFailed, match="unknown op 'status'"):
             await c.goal_status()
-        assert (await c.status())["ok"] is True
+        assert (await c.status()).state == "running"
         with pytest.raises(ValueError, match="x must be a finite number"):
             await c.set_goal(float("nan"), 0)
         with pytest.raises(ValueError, match="y must be a finite number, got '1.0'"):
@@ -179,7 +180,8 @@ async def test_amrctl_commands_exit_codes_and_messages(robot, endpoint, capsys):
 
     await asyncio.sleep(0.1)
     assert await run_command(args("goal", "1", "2", "0.5", "--no-wait")) == 0
-    assert json.loads(capsys.readouterr().out) == {"ok": True, "goal_id": 1}
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["ok"] is True and printed["goal_id"] == 1
     assert await run_command(args("goal", "12", "0")) == 1
     assert capsys.readouterr().err.strip() == "amrctl: goal refused: goal (12.0, 0.0) is outside the map"
     assert await run_command(args("pose")) == 1

@@ -246,7 +246,7 @@ async def test_global_localization_from_a_wrong_prior_converges_within_20_update
         await asyncio.wait_for(turn(bus, clock, 20.0, until=lambda: len(rec.rows) >= 3), 30.0)
         assert min(e for _, e, _ in rec.rows) > 1.0, "the wrong prior was not wrong"
         reply = await bus.query("amcl/global_localization", {}, timeout=10.0)
-        assert reply == {"ok": True}, reply
+        assert reply["ok"] is True, reply
         t_query = clock.now()
         n0 = len(rec.rows)
         await asyncio.wait_for(turn(bus, clock, 15.0, until=lambda: len(rec.rows) >= n0 + 30), 30.0)

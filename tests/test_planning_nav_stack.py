@@ -168,7 +168,7 @@ async def test_goal_to_success_feedback_second_goal_preempt_and_cancel():
         pre = await s.until(r2["goal_id"], ("cancelled",), timeout=5)
         assert pre.reason == "preempted"
         c = await s.client.query("goal", {"op": "cancel"}, timeout=5)
-        assert c == {"ok": True, "cancelled": True, "goal_id": r3["goal_id"]}
+        assert (c["ok"], c["cancelled"], c["goal_id"]) == (True, True, r3["goal_id"]), c
         end3 = await s.until(r3["goal_id"], ("cancelled",), timeout=5)
         assert end3.reason == "cancelled"
         await asyncio.sleep(0.5)

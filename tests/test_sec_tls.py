@@ -242,7 +242,7 @@ async def test_amrctl_and_robot_client_speak_tls_with_a_certificate(certs, capsy
     try:
         files = {"cert_file": str(d / "vic.pem"), "key_file": str(d / "vic.key"), "ca_file": str(d / "ca.pem")}
         async with RobotClient(f"tls/127.0.0.1:{port}", **files) as robot:
-            assert (await robot.status())["state"] == "running"
+            assert (await robot.status()).state == "running"
         args = build_parser().parse_args(["--connect", f"tls/127.0.0.1:{port}", "--cert", files["cert_file"], "--key",
                                           files["key_file"], "--ca", files["ca_file"], "--retries", "0", "status"])
         assert await run_command(args) == 0

@@ -153,6 +153,13 @@ async def _connect(args: argparse.Namespace) -> RobotClient:
     raise AssertionError("unreachable")  # pragma: no cover
 
 
+def reply_map(reply: Message) -> dict[str, Any]:
+    """A typed reply as the map it came as (``ok`` and its fields), for printing as JSON."""
+    fields = reply.to_dict()
+    fields.pop("schema", None)
+    return {"ok": True, **fields}
+
+
 def _print_json(obj: Any) -> None:
     print(json.dumps(obj, indent=2, sort_keys=False, default=str))
 
@@ -180,7 +187,7 @@ HEALTHY_STATES = ("running", "degraded", "stopped")
 
 
 async def cmd_status(client: RobotClient, args: argparse.Namespace) -> int:
-    reply = await client.status(args.service)
+    reply = reply_map(await client.status(args.service))
     if args.json:
         _print_json(reply)
     else:
@@ -198,7 +205,7 @@ async def cmd_goal(client: RobotClient, args: argparse.Namespace) -> int:
     ``--progress`` s, exit 0 when it succeeded, 1 with the reason otherwise. ``--no-wait``: print
     the navigator's reply and return at once."""
     if args.no_wait:
-        reply = await client.set_goal(args.x, args.y, args.theta)
+        reply = reply_map(await client.set_goal(args.x, args.y, args.theta))
         print(json.dumps(reply, default=str))
         return 0
     last: dict[str, Any] = {"state": "", "t": -math.inf}
@@ -225,14 +232,14 @@ async def cmd_goal(client: RobotClient, args: argparse.Namespace) -> int:
 
 
 async def cmd_cancel(client: RobotClient, args: argparse.Namespace) -> int:
-    print(json.dumps(await client.cancel_goal(), default=str))
+    print(json.dumps(reply_map(await client.cancel_goal()), default=str))
     return 0
 
 
 async def cmd_pose(client: RobotClient, args: argparse.Namespace) -> int:
     if getattr(args, "pose_action", None) == "set":
         std_xy, std_theta = args.std if args.std is not None else (None, None)
-        reply = await client.set_initial_pose(args.x, args.y, args.theta, std_xy_m=std_xy, std_theta_rad=std_theta)
+        reply = reply_map(await client.set_initial_pose(args.x, args.y, args.theta, std_xy_m=std_xy, std_theta_rad=std_theta))
         print(json.dumps(reply, default=str))
         return EXIT_OK
     p = await client.pose(timeout=args.timeout)
@@ -244,11 +251,11 @@ async def cmd_pose(client: RobotClient, args: argparse.Namespace) -> int:
 
 async def cmd_map(client: RobotClient, args: argparse.Namespace) -> int:
     if args.map_action == "save":
-        print(json.dumps(await client.save_map(args.name), default=str))
+        print(json.dumps(reply_map(await client.save_map(args.name)), default=str))
     elif args.map_action == "load":
-        print(json.dumps(await client.load_map(args.name), default=str))
+        print(json.dumps(reply_map(await client.load_map(args.name)), default=str))
     else:
-        reply = await client.list_maps()
+        reply = reply_map(await client.list_maps())
         if args.json:
             _print_json(reply)
         else:
@@ -261,7 +268,7 @@ async def cmd_map(client: RobotClient, args: argparse.Namespace) -> int:
 
 
 async def cmd_localize(client: RobotClient, args: argparse.Namespace) -> int:
-    print(json.dumps(await client.global_localization(), default=str))
+    print(json.dumps(reply_map(await client.global_localization()), default=str))
     return EXIT_OK
 
 

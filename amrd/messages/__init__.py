@@ -3,15 +3,24 @@
 from .base import Array, DecodeError, Message, NonFinite, decode_any, message, registered_schemas
 from .queries import (
     QUERIES,
+    Done,
     GlobalLocalizationRequest,
+    GoalReply,
     GoalRequest,
     InitialPoseRequest,
+    MapListReply,
     MapListRequest,
+    MapLoadReply,
     MapLoadRequest,
+    MapReply,
     MapRequest,
+    MapSaveReply,
     MapSaveRequest,
+    PlanReply,
     PlanRequest,
+    StatusReply,
     StatusRequest,
+    StopReply,
     StopRequest,
 )
 from .types import (
@@ -39,4 +48,5 @@ __all__ = [
     "ArbiterState", "CollisionState", "VelocityCommand",
     "QUERIES", "GlobalLocalizationRequest", "GoalRequest", "InitialPoseRequest", "MapListRequest", "MapLoadRequest",
     "MapRequest", "MapSaveRequest", "PlanRequest", "StatusRequest", "StopRequest",
+    "Done", "GoalReply", "MapListReply", "MapLoadReply", "MapReply", "MapSaveReply", "PlanReply", "StatusReply", "StopReply",
 ]

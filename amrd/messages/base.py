@@ -7,12 +7,15 @@ msgpack map ``{"_s": schema, "_v": version, <field>: <value>, ...}``; numpy arra
 Field types: ``float`` (finite unless ``Annotated[float, NonFinite]``), ``int``, ``bool``, ``str``,
 ``dict[str, Any]``, numpy arrays (``Annotated[np.ndarray, Array(...)]``), short tuples of finite
 floats (``tuple[float, float]``, ``tuple[float, ...]``: a msgpack list, as a JSON client writes a
-point), each optionally ``| None``.
+point), and, in query replies, ``bytes`` and ``list[Any]`` (a msgpack list of plain values, as
+JSON has: a reply's table rows); each optionally ``| None``.
 
 Query requests (``@message(schema, version, request=True)``, ``amrd/messages/queries.py``) use the
 same encoder and decoder with two differences: the ``_s``/``_v`` header may be absent (a plain map
 from ``amrctl call`` or an older client is read as this schema), and a key that is no field is an
-error (a typo must not be silently ignored by the service that acts on it).
+error (a typo must not be silently ignored by the service that acts on it). Query replies
+(``reply=True``) have the optional header too, and ignore keys they do not know (``ok``, and
+fields a newer daemon added).
 
 Decoding never trusts the payload: random bytes, a wrong schema or version, a missing field, a
 wrong type, a wrong dtype or shape, or NaN/inf where a finite number is required all raise
@@ -74,7 +77,7 @@ M = TypeVar("M", bound="Message")
 @dataclasses.dataclass(frozen=True)
 class _FieldSpec:
     name: str
-    kind: str  # float, int, bool, str, dict, array, floats
+    kind: str  # float, int, bool, str, dict, array, floats, bytes, list
     optional: bool
     array: Array | None = None
     finite: bool = True
@@ -109,6 +112,10 @@ def _spec_for(name: str, tp: Any, has_default: bool) -> _FieldSpec:
         return _FieldSpec(name, "array", optional, array=arr, has_default=has_default)
     if origin is dict or tp is dict:
         return _FieldSpec(name, "dict", optional, has_default=has_default)
+    if origin is list or tp is list:
+        return _FieldSpec(name, "list", optional, has_default=has_default)
+    if tp is bytes:
+        return _FieldSpec(name, "bytes", optional, has_default=has_default)
     if origin is tuple:
         items = get_args(tp)
         if items and all(a is float for a in items):
@@ -119,7 +126,7 @@ def _spec_for(name: str, tp: Any, has_default: bool) -> _FieldSpec:
     for kind, t in (("bool", bool), ("int", int), ("float", float), ("str", str)):
         if tp is t:
             return _FieldSpec(name, kind, optional, finite=finite, has_default=has_default)
-    raise TypeError(f"field {name}: unsupported type {tp!r} (float, int, bool, str, dict, arrays)")
+    raise TypeError(f"field {name}: unsupported type {tp!r} (float, int, bool, str, dict, list, bytes, arrays, float tuples)")
 
 
 class Message:
@@ -129,6 +136,7 @@ class Message:
     _version: ClassVar[int] = 0
     _fields: ClassVar[tuple[_FieldSpec, ...]] = ()
     _request: ClassVar[bool] = False
+    _reply: ClassVar[bool] = False
     _field_names: ClassVar[tuple[str, ...]] = ()
 
     # --- encoding ---------------------------------------------------------------------------
@@ -198,7 +206,7 @@ def _check_header(cls: type[Message], obj: Any) -> type[Message]:
     if not isinstance(obj, dict):
         raise DecodeError(f"expected a msgpack map, got {type(obj).__name__}")
     schema = obj.get("_s")
-    if schema is None and cls._request:
+    if schema is None and (cls._request or cls._reply):
         return cls  # a plain map asking this queryable (amrctl call, older clients)
     if not isinstance(schema, str):
         raise DecodeError("missing schema name '_s'")
@@ -251,6 +259,7 @@ def _encode_value(f: _FieldSpec, v: Any) -> Any:
 # Field kinds whose wire value must be of exactly this Python type (a bool is not an int here).
 _EXACT_KINDS: dict[str, tuple[type, str]] = {
     "int": (int, "an integer"), "bool": (bool, "a boolean"), "str": (str, "a string"), "dict": (dict, "a map"),
+    "list": (list, "a list"), "bytes": (bytes, "bytes"),
 }
 
 
@@ -359,10 +368,11 @@ def _decode_array(schema: str, name: str, spec: Array, v: Any) -> np.ndarray:
 
 
 @dataclass_transform(kw_only_default=True)
-def message(schema: str, version: int = 1, *, request: bool = False) -> Callable[[type[M]], type[M]]:
+def message(schema: str, version: int = 1, *, request: bool = False, reply: bool = False) -> Callable[[type[M]], type[M]]:
     """Class decorator: make a dataclass message registered under ``schema``/``version``
     (``dataclass_transform`` tells type checkers about the generated keyword-only ``__init__``).
-    ``request``: a query request (header optional, unknown keys refused; see the module doc)."""
+    ``request``: a query request (header optional, unknown keys refused); ``reply``: a query
+    reply (header optional, unknown keys ignored); see the module doc."""
 
     def wrap(cls: type[M]) -> type[M]:
         if schema in _REGISTRY and _REGISTRY[schema].__qualname__ != cls.__qualname__:
@@ -377,6 +387,7 @@ def message(schema: str, version: int = 1, *, request: bool = False) -> Callable
         dc._version = version
         dc._fields = tuple(specs)
         dc._request = request
+        dc._reply = reply
         dc._field_names = tuple(f.name for f in specs)
         _REGISTRY[schema] = dc
         return dc

@@ -1,4 +1,4 @@
-"""The requests of the daemon's queryables (``ros2 service`` requests), one message each.
+"""The requests and replies of the daemon's queryables (``ros2 service`` types), a message each.
 
 A queryable is declared with its request type (``bus.declare_queryable(topic, handler,
 request=GoalRequest)``): the bus decodes every request with the message codec before the handler
@@ -9,17 +9,24 @@ runs, so a handler gets a checked, typed request, and a malformed one is answere
 Wire: a typed client sends ``request.to_wire()`` (with the ``_s``/``_v`` header); a plain map
 without the header (``amrctl call goal '{"op": "status"}'``, scripts, clients from before these
 types) is read as the queryable's request, so old clients keep working. Unknown keys are refused.
-Replies are msgpack maps with ``ok`` (and ``error``, ``reason`` when ``ok`` is false).
+Replies: a handler returns its reply message; the bus sends ``reply.to_wire()`` with ``"ok":
+true`` (the same keys and values as the plain maps of before, so old clients read them as they
+did). A refusal is the plain map ``{"ok": false, "reason"?, "error", ...}`` of every queryable.
+``amrd.client`` decodes a reply with its type (header optional, unknown keys ignored, so a newer
+daemon's added field does not break an older client).
 
-``QUERIES`` lists every queryable of the daemon with its request type: a new queryable adds its
-request message here and passes it to ``declare_queryable``.
+``QUERIES`` lists every queryable of the daemon with its request and reply types: a new
+queryable adds both here and passes the request type to ``declare_queryable``.
 """
 
 from __future__ import annotations
 
 import re
+from typing import Annotated, Any
 
-from .base import Message, message
+import numpy as np
+
+from .base import Message, NonFinite, message
 
 #: ``goal`` operations, ``cmd/stop`` operations
 GOAL_OPS = ("set", "cancel", "status")
@@ -136,16 +143,140 @@ class StatusRequest(Message):
     service: str | None = None
 
 
-#: Every queryable of the daemon and its request (the server named in each docstring).
-QUERIES: dict[str, type[Message]] = {
-    "goal": GoalRequest,
-    "plan": PlanRequest,
-    "map": MapRequest,
-    "map/list": MapListRequest,
-    "map/load": MapLoadRequest,
-    "map/save": MapSaveRequest,
-    "amcl/initial_pose": InitialPoseRequest,
-    "amcl/global_localization": GlobalLocalizationRequest,
-    "cmd/stop": StopRequest,
-    "status": StatusRequest,
+# --- replies -----------------------------------------------------------------------------------
+
+@message("amrd/GoalReply", 1, reply=True)
+class GoalReply(Message):
+    """``goal``: to ``set`` the goal's id, its first plan (``points`` is the count), ``state``; to
+    ``cancel`` whether a goal was ``cancelled``; to ``status`` the newest goal (``goal`` is [x, y,
+    theta or None]; ``goal_id`` None before the first), ``has_map``, ``has_pose``."""
+
+    goal_id: int | None = None
+    state: str = "idle"
+    goal: list[Any] | None = None
+    path_length_m: float | None = None
+    planning_time_s: float | None = None
+    points: int | None = None
+    goal_snapped: bool | None = None
+    start_snapped: bool | None = None
+    clearance: str | None = None
+    cancelled: bool | None = None
+    has_map: bool | None = None
+    has_pose: bool | None = None
+    reason: str | None = None
+    detail: str | None = None
+    distance_left_m: Annotated[float, NonFinite] | None = None
+    elapsed_s: float | None = None
+    replans: int | None = None
+    blocked_s: float | None = None
+
+
+@message("amrd/PlanReply", 1, reply=True)
+class PlanReply(Message):
+    """``plan``: the path (``points`` N x 2, map frame) from the snapped start to ``goal``, on
+    ``map`` (``map_key``: ``amrd.maps.convert.grid_msg_key``, so a caller can tell an older map's
+    path), with the obstacle layer when ``used_obstacles`` (``obstacle_age_s`` old)."""
+
+    points: list[Any]
+    path_length_m: float
+    planning_time_s: float
+    goal: tuple[float, float]
+    goal_snapped: bool
+    start_snapped: bool
+    clearance: str
+    used_obstacles: bool
+    obstacle_age_s: float | None = None
+    map: str = ""
+    map_key: list[Any] | None = None
+
+    def points_array(self) -> np.ndarray:
+        return np.asarray(self.points, dtype=np.float64).reshape(-1, 2)
+
+
+@message("amrd/MapReply", 1, reply=True)
+class MapReply(Message):
+    """``map``: the served map, its encoded ``OccupancyGrid`` message under ``map``."""
+
+    map: bytes
+    name: str
+    width: int
+    height: int
+    resolution: float
+    origin: tuple[float, float, float]
+
+
+@message("amrd/MapListReply", 1, reply=True)
+class MapListReply(Message):
+    """``map/list``: the current map and the loadable ones, rows ``{"name", "file"}``."""
+
+    current: str
+    current_file: str
+    maps: list[Any]
+
+
+@message("amrd/MapLoadReply", 1, reply=True)
+class MapLoadReply(Message):
+    """``map/load``: the map now served."""
+
+    name: str
+    file: str
+    width: int
+    height: int
+    resolution: float
+    origin: tuple[float, float, float]
+
+
+@message("amrd/MapSaveReply", 1, reply=True)
+class MapSaveReply(Message):
+    """``map/save``: the YAML file written (its image beside it) and the grid's size."""
+
+    yaml: str
+    width: int
+    height: int
+    resolution: float
+    origin: tuple[float, float, float]
+
+
+@message("amrd/Done", 1, reply=True)
+class Done(Message):
+    """The reply of a request that has nothing to report but its success (``amcl/initial_pose``,
+    ``amcl/global_localization``)."""
+
+
+@message("amrd/StopReply", 1, reply=True)
+class StopReply(Message):
+    """``cmd/stop``: whether the stop is latched, why, and the arbiter's active source."""
+
+    stop_latched: bool
+    reason: str
+    source: str
+
+
+@message("amrd/StatusReply", 1, reply=True)
+class StatusReply(Message):
+    """``status``: the daemon's state and every (or the asked) service's health, with the bus's
+    subscription and queryable counters."""
+
+    robot_id: str
+    pid: int
+    state: str
+    uptime_s: float
+    services: dict[str, Any]
+    daemon: dict[str, Any]
+    subscriptions: list[Any]
+    queryables: list[Any]
+
+
+#: Every queryable of the daemon: its request and reply types (the server named in each docstring).
+QUERIES: dict[str, tuple[type[Message], type[Message]]] = {
+    "goal": (GoalRequest, GoalReply),
+    "plan": (PlanRequest, PlanReply),
+    "map": (MapRequest, MapReply),
+    "map/list": (MapListRequest, MapListReply),
+    "map/load": (MapLoadRequest, MapLoadReply),
+    "map/save": (MapSaveRequest, MapSaveReply),
+    "amcl/initial_pose": (InitialPoseRequest, Done),
+    "amcl/global_localization": (GlobalLocalizationRequest, Done),
+    "cmd/stop": (StopRequest, StopReply),
+    "status": (StatusRequest, StatusReply),
 }

@@ -31,7 +31,7 @@ from ..amcl import TOO_OLD, WAIT, Amcl, AmclError, OdomBuffer, UpdateResult, war
 from ..maps.convert import msg_to_grid
 from ..maps.grid import OccupancyGrid
 from ..messages.base import DecodeError
-from ..messages.queries import GlobalLocalizationRequest, InitialPoseRequest, MapRequest
+from ..messages.queries import Done, GlobalLocalizationRequest, InitialPoseRequest, MapReply, MapRequest
 from ..messages.types import LaserScan, OccupancyGridMsg, ParticleCloud, Pose, Transform
 from ..service import Service
 
@@ -93,9 +93,8 @@ class AmclService(Service):
         while not self._map_event.is_set():
             try:
                 reply = await self.bus.query("map", MapRequest(), timeout=_MAP_QUERY_PERIOD_S)
-                payload = reply.get("map") if isinstance(reply, dict) and reply.get("ok", True) else None
-                if isinstance(payload, (bytes, bytearray)):
-                    await self._use_map(OccupancyGridMsg.decode(payload))
+                if reply.get("ok"):
+                    await self._use_map(OccupancyGridMsg.decode(MapReply.from_wire(reply).map))
             except (TimeoutError, DecodeError) as exc:
                 self.health.error(f"map query: {exc}")
             except Exception as exc:  # nobody serves "map" yet, a BusError: keep listening
@@ -228,7 +227,7 @@ class AmclService(Service):
             h.degrade("not localized (covariance above the threshold)")
 
     # --- queryables -----------------------------------------------------------------------------
-    async def _on_initial_pose(self, request: InitialPoseRequest) -> dict[str, Any]:
+    async def _on_initial_pose(self, request: InitialPoseRequest) -> Done | dict[str, Any]:
         pose = (request.x, request.y, request.theta)
         cov = self.default_cov if request.cov is None else np.array(request.cov, dtype=np.float64).reshape(3, 3)
         try:
@@ -238,9 +237,9 @@ class AmclService(Service):
             return {"ok": False, "error": str(exc)}
         self.health.inc("initial_poses")
         self.log.info("amcl_initial_pose", x=pose[0], y=pose[1], theta=pose[2])
-        return {"ok": True}
+        return Done()
 
-    async def _on_global_localization(self, request: GlobalLocalizationRequest) -> dict[str, Any]:
+    async def _on_global_localization(self, request: GlobalLocalizationRequest) -> Done | dict[str, Any]:
         try:
             async with self._filter_lock:
                 self.amcl.global_localization()
@@ -248,4 +247,4 @@ class AmclService(Service):
             return {"ok": False, "error": str(exc)}
         self.health.inc("global_localizations")
         self.log.info("amcl_global_localization", particles=self.amcl.pf.n if self.amcl.pf else 0)
-        return {"ok": True}
+        return Done()

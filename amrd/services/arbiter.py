@@ -29,11 +29,10 @@ per-source counters.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 from ..control.controller import body_speeds, wheel_speed_from_duty_cycle
 from ..control.laws import limit_arc
-from ..messages.queries import StopRequest
+from ..messages.queries import StopReply, StopRequest
 from ..messages.types import ArbiterState, KeyboardCommand, VelocityCommand, WheelCommand
 from ..service import Service
 
@@ -85,12 +84,12 @@ class ArbiterService(Service):
         self.stop_latched, self.stop_reason = False, ""
         self._decide(self.clock.now(), force=True)
 
-    async def _on_stop_query(self, req: StopRequest) -> dict[str, Any]:
+    async def _on_stop_query(self, req: StopRequest) -> StopReply:
         if req.op == "engage":
             self.engage_stop(req.reason or "stop requested on cmd/stop")
         elif req.op == "release":
             self.release_stop()
-        return {"ok": True, "stop_latched": self.stop_latched, "reason": self.stop_reason, "source": self._source}
+        return StopReply(stop_latched=self.stop_latched, reason=self.stop_reason, source=self._source)
 
     # --- inputs -----------------------------------------------------------------------------------
     def _accept_teleop(self, v: float, w: float, source: str, reason: str = "") -> None:

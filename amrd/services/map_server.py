@@ -26,9 +26,21 @@ from typing import Any
 
 from ..maps import MapError, MapFile, load_map, resolve_map_path
 from ..maps.convert import grid_to_msg
-from ..messages.queries import MAP_NAME, MapListRequest, MapLoadRequest, MapRequest
+from ..messages.queries import (
+    MAP_NAME,
+    MapListReply,
+    MapListRequest,
+    MapLoadReply,
+    MapLoadRequest,
+    MapReply,
+    MapRequest,
+)
 from ..paths import DATA_DIR
 from ..service import Service
+
+
+def _origin(origin) -> tuple[float, float, float]:
+    return (float(origin[0]), float(origin[1]), float(origin[2]))
 
 
 def _inside(folder: str, path: str) -> bool:
@@ -82,10 +94,10 @@ class MapServerService(Service):
             await self.clock.sleep(self.period_s)
             self._publish()
 
-    async def _on_map_query(self, request: MapRequest) -> dict[str, Any]:
+    async def _on_map_query(self, request: MapRequest) -> MapReply:
         g = self.map_file.grid
-        return {"ok": True, "map": self._msg_bytes, "name": self.map_file.name, "width": g.width, "height": g.height,
-                "resolution": g.resolution, "origin": list(g.origin)}
+        return MapReply(map=self._msg_bytes, name=self.map_file.name, width=g.width, height=g.height,
+                        resolution=float(g.resolution), origin=_origin(g.origin))
 
     def map_dirs(self) -> list[str]:
         """The map folders, first match wins: the saved maps, then the shipped ones."""
@@ -100,12 +112,12 @@ class MapServerService(Service):
                         found.setdefault(f.stem, os.path.abspath(f))
         return found
 
-    async def _on_list_query(self, request: MapListRequest) -> dict[str, Any]:
+    async def _on_list_query(self, request: MapListRequest) -> MapListReply:
         maps = await asyncio.to_thread(self.named_maps)
-        return {"ok": True, "current": self.map_file.name, "current_file": self.map_file.yaml_path,
-                "maps": [{"name": n, "file": f} for n, f in sorted(maps.items())]}
+        return MapListReply(current=self.map_file.name, current_file=self.map_file.yaml_path,
+                            maps=[{"name": n, "file": f} for n, f in sorted(maps.items())])
 
-    async def _on_load_query(self, request: MapLoadRequest) -> dict[str, Any]:
+    async def _on_load_query(self, request: MapLoadRequest) -> MapLoadReply | dict[str, Any]:
         folders = self.map_dirs()
         name = request.name
         folder = next((d for d in folders if os.path.lexists(os.path.join(d, f"{name}.yaml"))), None)
@@ -130,5 +142,5 @@ class MapServerService(Service):
         self._install(mf)
         self._publish()
         g = mf.grid
-        return {"ok": True, "name": mf.name, "file": mf.yaml_path, "width": g.width, "height": g.height,
-                "resolution": g.resolution, "origin": list(g.origin)}
+        return MapLoadReply(name=mf.name, file=mf.yaml_path, width=g.width, height=g.height,
+                            resolution=float(g.resolution), origin=_origin(g.origin))

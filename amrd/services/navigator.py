@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -72,7 +73,8 @@ import numpy as np
 
 from ..clock import Rate
 from ..maps.convert import grid_msg_key, msg_to_grid
-from ..messages.queries import GoalRequest, PlanRequest
+from ..messages.base import DecodeError
+from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest
 from ..messages.types import (
     NAV_FINAL_STATES,
     CollisionState,
@@ -307,6 +309,10 @@ class NavigatorService(Service):
                 return {"ok": False, "reason": "no_planner", "error": f"plan query failed: {exc}"}
             if not reply.get("ok"):
                 return {"ok": False, "reason": str(reply.get("reason") or "no_path"), "error": str(reply.get("error") or "refused")}
+            try:
+                PlanReply.from_wire(reply)
+            except DecodeError as exc:
+                return {"ok": False, "reason": "no_planner", "error": f"the planner's reply is malformed: {exc}"}
             key = reply.get("map_key")
             if self._map_key is None or key is None or _same_key(key, self._map_key):
                 return reply
@@ -314,10 +320,10 @@ class NavigatorService(Service):
         return reply
 
     # --- goal queryable --------------------------------------------------------------------------
-    async def _on_goal(self, request: GoalRequest) -> dict[str, Any]:
+    async def _on_goal(self, request: GoalRequest) -> GoalReply | dict[str, Any]:
         if request.op == "set":
             reply = await self._set_goal(request)
-            if not reply["ok"]:
+            if isinstance(reply, dict):  # a refusal
                 self.health.inc("refused")
                 self.log.info("goal_refused", reason=reply.get("reason"), error=reply["error"])
             return reply
@@ -325,7 +331,7 @@ class NavigatorService(Service):
             return self._cancel()
         return self._status()
 
-    async def _set_goal(self, request: GoalRequest) -> dict[str, Any]:
+    async def _set_goal(self, request: GoalRequest) -> GoalReply | dict[str, Any]:
         assert request.x is not None and request.y is not None  # GoalRequest checks a set has both
         x, y, theta = request.x, request.y, request.theta
         pose, why = self._fresh_pose()
@@ -368,28 +374,28 @@ class NavigatorService(Service):
         self._publish_feedback(g)
         self.log.info("goal_accepted", goal_id=g.goal_id, x=x, y=y, length_m=round(float(reply["path_length_m"]), 3),
                       planning_time_s=round(float(reply["planning_time_s"]), 4), obstacles=reply.get("used_obstacles"))
-        return {"ok": True, "goal_id": g.goal_id, "path_length_m": reply["path_length_m"],
-                "planning_time_s": reply["planning_time_s"], "points": len(reply["points"]), "goal": reply["goal"],
-                "goal_snapped": reply["goal_snapped"], "start_snapped": reply["start_snapped"],
-                "clearance": reply["clearance"], "state": g.state}
+        return GoalReply(goal_id=g.goal_id, path_length_m=float(reply["path_length_m"]),
+                         planning_time_s=float(reply["planning_time_s"]), points=len(reply["points"]), goal=list(reply["goal"]),
+                         goal_snapped=bool(reply["goal_snapped"]), start_snapped=bool(reply["start_snapped"]),
+                         clearance=str(reply["clearance"]), state=g.state)
 
-    def _cancel(self) -> dict[str, Any]:
+    def _cancel(self) -> GoalReply:
         g = self.goal
         if g is None or g.final:
-            return {"ok": True, "cancelled": False, "goal_id": None}
+            return GoalReply(cancelled=False, goal_id=None, state=g.state if g is not None else "idle")
         self._end(g, "cancelled", "cancelled", "cancelled on request")
-        return {"ok": True, "cancelled": True, "goal_id": g.goal_id}
+        return GoalReply(cancelled=True, goal_id=g.goal_id, state=g.state)
 
-    def _status(self) -> dict[str, Any]:
+    def _status(self) -> GoalReply:
         g = self.goal
-        out: dict[str, Any] = {"ok": True, "has_map": self._map_key is not None, "has_pose": self.pose_sub.latest() is not None,
-                               "goal_id": None, "state": "idle"}
+        out = GoalReply(has_map=self._map_key is not None, has_pose=self.pose_sub.latest() is not None, goal_id=None, state="idle")
         if g is not None:
             end = g.ended_at if g.ended_at is not None else self.clock.now()
             blocked = g.blocked_total_s + (self.clock.now() - g.blocked_since if g.blocked_since is not None else 0.0)
-            out.update(goal_id=g.goal_id, goal=[g.x, g.y, g.theta], state=g.state, reason=g.reason, detail=g.detail,
-                       distance_left_m=self._distance_left(g), elapsed_s=end - g.accepted_at, replans=g.replans,
-                       blocked_s=blocked, path_length_m=g.path_length_m)
+            out = dataclasses.replace(out, goal_id=g.goal_id, goal=[g.x, g.y, g.theta], state=g.state, reason=g.reason,
+                                      detail=g.detail, distance_left_m=float(self._distance_left(g)),
+                                      elapsed_s=float(end - g.accepted_at), replans=g.replans, blocked_s=float(blocked),
+                                      path_length_m=float(g.path_length_m))
         return out
 
     def _publish_feedback(self, g: Goal) -> None:

@@ -32,7 +32,7 @@ import time
 from typing import Any
 
 from ..maps.convert import grid_msg_key, msg_to_grid
-from ..messages.queries import MapRequest, PlanRequest
+from ..messages.queries import MapReply, MapRequest, PlanReply, PlanRequest
 from ..messages.types import OccupancyGridMsg
 from ..planning import GlobalPlanner, PlanningError, make_planner, warm_up_kernels
 from ..planning.obstacles import mapped_obstacles, stamp_obstacles
@@ -69,9 +69,9 @@ class PlannerService(Service):
         except Exception as exc:  # nobody serves it yet: the periodic publication will come
             self.log.info("map_query_failed", error=str(exc))
             return
-        if reply.get("ok") and isinstance(reply.get("map"), (bytes, bytearray)):
+        if reply.get("ok"):
             try:
-                await self._on_map(OccupancyGridMsg.decode(bytes(reply["map"])))
+                await self._on_map(OccupancyGridMsg.decode(MapReply.from_wire(reply).map))
             except Exception as exc:
                 self.health.error(f"map reply unusable: {exc}")
 
@@ -99,15 +99,13 @@ class PlannerService(Service):
             self.log.info("map_ready", name=msg.name, shape=list(msg.data.shape))
 
     # --- plan ----------------------------------------------------------------------------------
-    async def _on_plan(self, request: PlanRequest) -> dict[str, Any]:
+    async def _on_plan(self, request: PlanRequest) -> PlanReply | dict[str, Any]:
         try:
-            reply = await self._plan(request)
+            return await self._plan(request)
         except PlanRefused as exc:
-            reply = {"ok": False, "reason": exc.reason, "error": str(exc)}
-        if not reply["ok"]:
             self.health.inc("refused")
-            self.log.info("plan_refused", reason=reply["reason"], error=reply["error"])
-        return reply
+            self.log.info("plan_refused", reason=exc.reason, error=str(exc))
+            return {"ok": False, "reason": exc.reason, "error": str(exc)}
 
     def _obstacle_layer(self):
         """(grid, age in s) of the newest obstacle layer, or (None, age or None) when there is
@@ -124,7 +122,7 @@ class PlannerService(Service):
             self.health.error(f"obstacle layer unusable: {exc}")
             return None, age
 
-    async def _plan(self, req: PlanRequest) -> dict[str, Any]:
+    async def _plan(self, req: PlanRequest) -> PlanReply:
         if self.planner is None:
             raise PlanRefused("no_map", "no map received yet (is map_server running?)")
         layer, age = self._obstacle_layer() if req.use_obstacles else (None, None)
@@ -154,11 +152,11 @@ class PlannerService(Service):
         self.health.set("path_length_m", round(res.length_m, 3))
         self.log.info("planned", goal_id=req.goal_id, length_m=round(res.length_m, 3), obstacles=layer is not None,
                       planning_time_s=round(res.planning_time_s, 4))
-        return {"ok": True, "points": res.points.tolist(), "path_length_m": res.length_m,
-                "planning_time_s": res.planning_time_s, "goal": [res.goal_xy[0], res.goal_xy[1]],
-                "goal_snapped": res.goal_snapped, "start_snapped": res.start_snapped, "clearance": res.clearance,
-                "used_obstacles": layer is not None, "obstacle_age_s": age, "map": map_name,
-                "map_key": list(map_key) if map_key is not None else None}
+        return PlanReply(points=res.points.tolist(), path_length_m=float(res.length_m),
+                         planning_time_s=float(res.planning_time_s), goal=(float(res.goal_xy[0]), float(res.goal_xy[1])),
+                         goal_snapped=bool(res.goal_snapped), start_snapped=bool(res.start_snapped), clearance=res.clearance,
+                         used_obstacles=layer is not None, obstacle_age_s=None if age is None else float(age), map=map_name,
+                         map_key=list(map_key) if map_key is not None else None)
 
     # --- loop ----------------------------------------------------------------------------------
     async def run(self) -> None:

@@ -34,7 +34,7 @@ from typing import Any
 
 from ..maps import save_map
 from ..maps.convert import grid_to_msg
-from ..messages.queries import MapSaveRequest
+from ..messages.queries import MapSaveReply, MapSaveRequest
 from ..messages.types import LaserScan, McuFeedback, Pose
 from ..service import Service
 from ..slam.matcher import LOST, ScanMatcher
@@ -166,7 +166,7 @@ class ScanMatcherService(Service):
         self.bus.publish("slam/map", grid_to_msg(grid, self.clock.now(), "slam"))
         self.health.inc("maps_published")
 
-    async def _on_save(self, request: MapSaveRequest) -> dict[str, Any]:
+    async def _on_save(self, request: MapSaveRequest) -> MapSaveReply | dict[str, Any]:
         if self.mode != "mapping":
             return {"ok": False, "error": f"the scan matcher is not in mapping mode (slam.mode: {self.mode}): "
                                           "it keeps no map to save; run with slam.mode: mapping to build one"}
@@ -183,8 +183,9 @@ class ScanMatcherService(Service):
             return {"ok": False, "error": f"cannot write {path}: {exc}"}
         self.health.inc("maps_saved")
         self.log.info("map_saved", yaml=yaml_path, width=grid.width, height=grid.height)
-        return {"ok": True, "yaml": os.path.abspath(yaml_path), "width": grid.width, "height": grid.height,
-                "resolution": grid.resolution, "origin": [v if math.isfinite(v) else 0.0 for v in grid.origin]}
+        ox, oy, oyaw = (float(v) if math.isfinite(v) else 0.0 for v in grid.origin)
+        return MapSaveReply(yaml=os.path.abspath(yaml_path), width=grid.width, height=grid.height,
+                            resolution=float(grid.resolution), origin=(ox, oy, oyaw))
 
     async def stop(self) -> None:
         for q in getattr(self, "_queryables", []):

@@ -272,3 +272,13 @@ async def test_a_client_at_the_wrong_baud_rate_gets_no_answer():
             assert emu.stats.wrong_baud_chunks >= 1 and emu.stats.requests == 0
         finally:
             port.close()
+
+
+async def test_a_cancelled_emulator_leaves_no_pending_read():
+    """Cancelling run() (a daemon's stop) ends its pending pty read too: nothing is left for the
+    loop to destroy at exit."""
+    async with running_emulator():
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(0)
+    left = [t for t in asyncio.all_tasks() if "PtyDevice.read" in repr(t.get_coro())]
+    assert left == []

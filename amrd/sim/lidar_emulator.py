@@ -606,6 +606,7 @@ class LidarEmulator:
         """Serve requests and stream scans until cancelled or closed."""
         self.pty.attach()
         streamer = asyncio.create_task(self._stream_loop(), name="lidar-emulator-stream")
+        reader: asyncio.Future[bytes] | None = None
         try:
             while not self._closed:
                 reader = asyncio.ensure_future(self.pty.read())
@@ -623,6 +624,10 @@ class LidarEmulator:
                 for req in self.parser.feed(data):
                     self.handle(req)
         finally:
+            # a cancelled run() must not leave the pending read behind ("Task was destroyed but
+            # it is pending" for PtyDevice.read when the loop closes)
+            if reader is not None and not reader.done():
+                reader.cancel()
             streamer.cancel()
             try:
                 await streamer

@@ -399,3 +399,20 @@ def test_finiteness_check_agrees_with_numpy_on_any_bit_pattern(data, n):
     v = _bits_array(data.draw, "<f8", min(n, 9000))
     got = _verdict(lambda: _Float64Vector.decode(_Float64Vector(values=v).encode()))
     assert got[0] == ("ok" if np.isfinite(v).all() else "error"), got
+
+
+def test_an_old_version_with_an_upgrade_still_decodes():
+    """NavStatus v1 (the controller's tracking state, in recordings from before the navigator)
+    decodes as v2 with its state mapped; what does not upgrade, or an unknown version, is refused."""
+    from amrd.messages.types import NavStatus
+
+    old = msgpack.packb({"_s": "amrd/NavStatus", "_v": 1, "stamp": 3.5, "goal_id": 2, "state": "reached",
+                         "distance_left_m": 0.1, "speed_mps": 0.2, "reason": ""})
+    st = NavStatus.decode(old)
+    assert (st.stamp, st.goal_id, st.state, st.distance_left_m) == (3.5, 2, "succeeded", 0.1) and st.final
+    assert Message.decode(old) == st
+    bad = msgpack.packb({"_s": "amrd/NavStatus", "_v": 1, "stamp": 3.5, "goal_id": 2, "state": "flying"})
+    with pytest.raises(DecodeError, match="version 1 payload does not upgrade: state 'flying'"):
+        NavStatus.decode(bad)
+    with pytest.raises(DecodeError, match="unsupported version 3"):
+        NavStatus.decode(msgpack.packb({"_s": "amrd/NavStatus", "_v": 3, "stamp": 1.0, "goal_id": 1, "state": "idle"}))

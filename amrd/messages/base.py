@@ -137,6 +137,7 @@ class Message:
     _fields: ClassVar[tuple[_FieldSpec, ...]] = ()
     _request: ClassVar[bool] = False
     _reply: ClassVar[bool] = False
+    _upgrades: ClassVar[dict[int, Callable[[dict[str, Any]], dict[str, Any]]]] = {}
     _field_names: ClassVar[tuple[str, ...]] = ()
 
     # --- encoding ---------------------------------------------------------------------------
@@ -167,6 +168,11 @@ class Message:
         """The message a wire map holds (``Message.from_wire``: any registered schema), after
         every check, field by field in declaration order; ``DecodeError`` naming what is wrong."""
         target = _check_header(cls, obj)
+        if target._upgrades and (version := obj.get("_v")) != target._version and type(version) is int:
+            try:
+                obj = target._upgrades[version](obj)
+            except Exception as exc:
+                raise DecodeError(f"{target._schema}: version {version} payload does not upgrade: {exc}") from None
         if target._request:
             unknown = sorted(str(k) for k in obj if k not in target._field_names and k not in ("_s", "_v"))
             if unknown:
@@ -222,6 +228,8 @@ def _check_header(cls: type[Message], obj: Any) -> type[Message]:
         target = cls
     version = obj.get("_v")
     if type(version) is not int or version != target._version:
+        if type(version) is int and version in target._upgrades:
+            return target  # from_wire upgrades the map first
         raise DecodeError(f"{target._schema}: unsupported version {version!r} (expected {target._version})")
     return target
 
@@ -368,11 +376,14 @@ def _decode_array(schema: str, name: str, spec: Array, v: Any) -> np.ndarray:
 
 
 @dataclass_transform(kw_only_default=True)
-def message(schema: str, version: int = 1, *, request: bool = False, reply: bool = False) -> Callable[[type[M]], type[M]]:
+def message(schema: str, version: int = 1, *, request: bool = False, reply: bool = False,
+            upgrades: dict[int, Callable[[dict[str, Any]], dict[str, Any]]] | None = None) -> Callable[[type[M]], type[M]]:
     """Class decorator: make a dataclass message registered under ``schema``/``version``
     (``dataclass_transform`` tells type checkers about the generated keyword-only ``__init__``).
     ``request``: a query request (header optional, unknown keys refused); ``reply``: a query
-    reply (header optional, unknown keys ignored); see the module doc."""
+    reply (header optional, unknown keys ignored); see the module doc. ``upgrades``: for an older
+    version N of the schema, the function that turns its wire map into this version's (old
+    recordings keep decoding)."""
 
     def wrap(cls: type[M]) -> type[M]:
         if schema in _REGISTRY and _REGISTRY[schema].__qualname__ != cls.__qualname__:
@@ -388,6 +399,7 @@ def message(schema: str, version: int = 1, *, request: bool = False, reply: bool
         dc._fields = tuple(specs)
         dc._request = request
         dc._reply = reply
+        dc._upgrades = dict(upgrades or {})
         dc._field_names = tuple(f.name for f in specs)
         _REGISTRY[schema] = dc
         return dc

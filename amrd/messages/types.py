@@ -304,7 +304,22 @@ def _check_nav_state(cls: str, state: str) -> None:
         raise ValueError(f"{cls}.state must be one of {', '.join(NAV_STATES)}, got {state!r}")
 
 
-@message("amrd/NavStatus", 2)
+#: NavStatus version 1 was the controller's tracking state (TrackingStatus's states today)
+_V1_NAV_STATES = {"idle": "idle", "active": "driving", "reached": "succeeded", "failed": "failed", "aborted": "cancelled"}
+
+
+def _nav_status_from_v1(obj: dict[str, Any]) -> dict[str, Any]:
+    """A recorded NavStatus v1 (before the navigator owned the goal) as v2: its tracking state as
+    the lifecycle state, ``speed_mps`` dropped."""
+    state = obj["state"]
+    if state not in _V1_NAV_STATES:
+        raise ValueError(f"state {state!r} is none of the version 1 states {', '.join(_V1_NAV_STATES)}")
+    return {"_s": obj["_s"], "_v": 2, "stamp": obj.get("stamp"), "goal_id": obj.get("goal_id"),
+            "state": _V1_NAV_STATES[state], "reason": obj.get("reason", ""),
+            "distance_left_m": obj.get("distance_left_m", 0.0)}
+
+
+@message("amrd/NavStatus", 2, upgrades={1: _nav_status_from_v1})
 class NavStatus(Message):
     """One transition of a goal's lifecycle (navigator, topic ``nav/status``, published at every
     transition). ``reason`` says why a goal failed (``blocked``, ``no_path``, ``pose_lost``, ...)

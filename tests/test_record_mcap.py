@@ -427,3 +427,16 @@ async def test_replay_keeps_the_recorded_pace_scaled_by_rate_with_start_end_and_
     # the clock is the recording's: stamps + the 2 ms the least delayed message took
     assert t0 / 1e9 + 0.5 - 0.05 <= ticks[0].stamp <= t0 / 1e9 + 1.5
     assert all(b.stamp >= a.stamp for a, b in zip(ticks, ticks[1:]))
+
+
+@pytest.mark.parametrize(("n", "frame"), [(5000, "map"), (0, "map"), (3, "odom_x"), (1, "")])
+def test_the_particle_view_is_the_bytes_rosbags_writes(n, frame):
+    from amrd.record import ros2
+
+    rng = np.random.default_rng(n)
+    msg = t.ParticleCloud(stamp=12.3456789, frame_id=frame, poses=(rng.random((n, 3)) * 10 - 3).astype(np.float32),
+                          weights=np.ones(n, np.float32))
+    data = ros2.pose_array_cdr(msg)
+    assert data == ros2.serialize(ros2.pose_array(msg))
+    back = ros2.deserialize(data, "geometry_msgs/msg/PoseArray")
+    assert len(back.poses) == n and back.header.frame_id == frame

@@ -149,7 +149,7 @@ class McapRecorder:
             if views and self.laser_mount is not None and not self._static_tf_written:
                 views.append(ros2.laser_mount_tf(getattr(msg, "stamp", 0.0), *self.laser_mount))
                 self._static_tf_written = True
-            encoded = [(v, ros2.serialize(v.msg)) for v in views]
+            encoded = [(v, ros2.cdr_of(v)) for v in views]
         except Exception as exc:  # a conversion bug must not stop the raw recording
             self.stats.conversion_errors += 1
             self.stats.last_error = f"{topic}: ROS 2 view failed: {type(exc).__name__}: {exc}"

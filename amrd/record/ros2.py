@@ -15,6 +15,7 @@ and empty bins are +inf ("no return", REP 117). The exact points stay in the raw
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache, lru_cache
@@ -53,6 +54,10 @@ def serialize(msg: Any) -> bytes:
     return bytes(typestore().serialize_cdr(msg, msg.__msgtype__))
 
 
+def cdr_of(view: RosMessage) -> bytes:
+    return view.cdr if view.cdr is not None else serialize(view.msg)
+
+
 def deserialize(data: bytes, typename: str) -> Any:
     return typestore().deserialize_cdr(data, typename)
 
@@ -64,6 +69,7 @@ class RosMessage:
     topic: str
     typename: str
     msg: Any
+    cdr: bytes | None = None  # already serialized (then ``msg`` may be None)
 
 
 # --- builders of the common parts ------------------------------------------------------------
@@ -196,6 +202,26 @@ def odometry(msg: t.Pose) -> Any:
                                        pose=pwc, twist=twist)
 
 
+def pose_array_cdr(msg: t.ParticleCloud) -> bytes:
+    """``geometry_msgs/msg/PoseArray`` in CDR, the bytes ``serialize(pose_array(msg))`` gives,
+    built with numpy: a pose array is a header and one run of float64s (7 per pose, 8-aligned),
+    and building 5000 rosbags objects to say that cost ~100 ms a cloud. Checked byte for byte
+    against rosbags' serializer (tests/test_record_mcap.py)."""
+    p = np.asarray(msg.poses, dtype=np.float64).reshape(-1, 3)
+    stamp = ros_time(msg.stamp)
+    frame = msg.frame_id.encode() + b"\0"
+    out = bytearray(b"\x00\x01\x00\x00")  # encapsulation: CDR little-endian
+    out += struct.pack("<iII", stamp.sec, stamp.nanosec, len(frame)) + frame
+    out += b"\0" * (-(len(out) - 4) % 4)  # alignment counts from after the encapsulation header
+    out += struct.pack("<I", len(p))
+    if len(p):
+        out += b"\0" * (-(len(out) - 4) % 8)
+        half = p[:, 2] / 2.0
+        zero = np.zeros(len(p))
+        out += np.column_stack((p[:, 0], p[:, 1], zero, zero, zero, np.sin(half), np.cos(half))).astype("<f8").tobytes()
+    return bytes(out)
+
+
 def pose_array(msg: t.ParticleCloud) -> Any:
     # 5000 particles are 15000 rosbags objects: the quaternions are computed at once and the
     # classes looked up once (a third of the cost of calling pose() per particle).
@@ -250,6 +276,10 @@ def _health(_topic: str, msg: t.Health) -> list[RosMessage]:
     return [RosMessage("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", diagnostics(msg))]
 
 
+def _particles(_topic: str, msg: t.ParticleCloud) -> list[RosMessage]:
+    return [RosMessage("/particlecloud", "geometry_msgs/msg/PoseArray", None, cdr=pose_array_cdr(msg))]
+
+
 # bus topic -> (expected amrd type, converter)
 CONVERSIONS: dict[str, tuple[type, Converter]] = {
     "scan": (t.LaserScan, _one("/scan", "sensor_msgs/msg/LaserScan", laser_scan)),
@@ -261,7 +291,7 @@ CONVERSIONS: dict[str, tuple[type, Converter]] = {
     "amcl/pose": (t.Pose, _one("/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", pose_with_covariance_stamped)),
     "pose": (t.Pose, _one("/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", pose_with_covariance_stamped)),
     "slam/pose": (t.Pose, _one("/slam/pose", "geometry_msgs/msg/PoseWithCovarianceStamped", pose_with_covariance_stamped)),
-    "amcl/particles": (t.ParticleCloud, _one("/particlecloud", "geometry_msgs/msg/PoseArray", pose_array)),
+    "amcl/particles": (t.ParticleCloud, _particles),
     "tf/map_odom": (t.Transform, _map_odom),
     "tracker/target": (t.TrackerTarget, _one("/tracker/target", "geometry_msgs/msg/PointStamped", point_stamped)),
 }

@@ -367,7 +367,11 @@ def _bits_array(draw, dtype: str, n: int) -> np.ndarray:
     """An array of arbitrary bit patterns, with the float specials and the near-specials (top
     byte 0x7f/0xff but finite, e.g. 2**127)."""
     u = np.dtype(dtype.replace("f", "u"))
-    bits = np.frombuffer(draw(st.binary(min_size=n * u.itemsize, max_size=n * u.itemsize)), u).copy()
+    # hypothesis draws the seed, numpy the bytes: drawing the 64 kB of a 16385-point scan with
+    # st.binary made this test three times as long (38 s against 13 s, loaded machine), and at
+    # that size hypothesis shrinks no better than random bytes; the specials below are the edge cases
+    rng = np.random.default_rng(draw(st.integers(0, 2**64 - 1)))
+    bits = np.frombuffer(rng.bytes(n * u.itemsize), u).copy()
     f = np.dtype(dtype)
     specials = np.array([np.nan, -np.nan, np.inf, -np.inf, 2.0**127, -(2.0**127), np.finfo(f).max, np.finfo(f).min,
                          2.0**127 * 1.5, 0.0, -0.0, 1.0], dtype=f).view(u)

@@ -293,12 +293,17 @@ def plot_paths(path: str, rec: RunRecord, grid=None, *, zoom_margin_m: float = 0
         ax.grid(True, lw=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="best", fontsize=8)
-        fig.tight_layout()
-        with atomic_writer(path) as fh:
-            fig.savefig(fh, format=os.path.splitext(path)[1].lstrip(".") or "png")
+        _save(fig, path)
     finally:
         plt.close(fig)
     return path
+
+
+def _save(fig, path: str) -> None:
+    """The figure laid out and written whole to ``path`` (its format from the file's extension)."""
+    fig.tight_layout()
+    with atomic_writer(path) as fh:
+        fig.savefig(fh, format=os.path.splitext(path)[1].lstrip(".") or "png")
 
 
 def plot_errors(path: str, records: Sequence[RunRecord]) -> str:
@@ -323,9 +328,7 @@ def plot_errors(path: str, records: Sequence[RunRecord]) -> str:
         axes[-1, 0].set_xlabel("ideal path point")
         if axes[0, 0].get_legend_handles_labels()[0]:
             axes[0, 0].legend(fontsize=7, ncol=3, loc="upper left")
-        fig.tight_layout()
-        with atomic_writer(path) as fh:
-            fig.savefig(fh, format=os.path.splitext(path)[1].lstrip(".") or "png")
+        _save(fig, path)
     finally:
         plt.close(fig)
     return path

@@ -98,7 +98,8 @@ def map_scores(built, truth):
     return precision, recall
 
 
-def run(seed: int = 0, waypoints: int = 8) -> None:
+def run(seed: int = 0, waypoints: int = 8, loop_closure: tuple[bool, ...] = (False,)) -> None:
+    """``loop_closure``: run each case without (False) and / or with (True) the back end."""
     from amrd.config import AmrdConfig
     from amrd.geometry import between, compose
     from amrd.maps import load_map
@@ -114,11 +115,19 @@ def run(seed: int = 0, waypoints: int = 8) -> None:
     bear = np.linspace(-math.pi, math.pi, 720, endpoint=False)
     print(f"hospital floor, offline mapping: seed {seed}, loop route of {length:.0f} m through {waypoints} "
           f"random points, {len(poses)} scans at 10 Hz")
-    for use_odom in (False, True):
+    from amrd.slam.loopclosure import LoopCloser
+
+    for use_odom, with_loops in [(o, lc) for o in (False, True) for lc in loop_closure]:
         noise = np.random.default_rng(seed + 1)
-        m = ScanMatcher(AmrdConfig().slam, initial_pose=poses[0])
+        cfg = AmrdConfig().slam
+        m = ScanMatcher(cfg, initial_pose=poses[0])
         m.warm_up()
+        closer = LoopCloser(cfg) if with_loops else None
+        if closer is not None:
+            closer.warm_up()
         times, worst, odom = [], 0.0, poses[0]
+        loop_s = 0.0
+        fe_poses = []
         for k, p in enumerate(poses):
             r = caster.scan(p, bear, 25.0)
             r = r + noise.normal(0.0, 0.005 + 0.005 * np.where(np.isfinite(r), r, 0.0), r.shape)
@@ -128,16 +137,38 @@ def run(seed: int = 0, waypoints: int = 8) -> None:
                 odom = compose(odom, (1.02 * d[0], d[1], d[2]))
             t0 = time.perf_counter()
             res = m.process(0.1 * k, r[keep], bear[keep], odom=odom if use_odom else None)
-            times.append(time.perf_counter() - t0)
-            worst = max(worst, math.hypot(res.pose[0] - p[0], res.pose[1] - p[1]))
+            t1 = time.perf_counter()
+            times.append(t1 - t0)
+            fe_poses.append(res.pose)
+            if closer is not None:
+                closer.add(0.1 * k, res.pose, res.covariance, m.points, res.status)
+                loop_s += time.perf_counter() - t1
         t = np.array(times) * 1e3
-        prec, rec = map_scores(m.map.to_occupancy_grid(), grid)
-        print(f"  {'odometry (2 % scale error)' if use_odom else 'no odometry':27s} lost {m.lost_scans} scans, "
+        est = np.asarray(fe_poses)
+        built = m.map
+        label = 'odometry (2 % scale error)' if use_odom else 'no odometry'
+        if closer is not None:
+            t1 = time.perf_counter()
+            closer.finish()
+            est = closer.corrected(0.1 * np.arange(len(poses)), est)
+            loop_s += time.perf_counter() - t1
+            if closer.graph.loop_edges:
+                built = closer.render()
+            label += ", loop closure"
+        err = np.hypot(est[:, 0] - np.asarray(poses)[:, 0], est[:, 1] - np.asarray(poses)[:, 1])
+        worst = float(err.max())
+        prec, rec = map_scores(built.to_occupancy_grid(), grid)
+        print(f"  {label:41s} lost {m.lost_scans} scans, "
               f"{m.recoveries} recoveries, {m.recentres} window moves; position error worst {worst:.2f} m, "
-              f"final {math.hypot(res.pose[0] - p[0], res.pose[1] - p[1]):.2f} m; per scan median {np.median(t):.3f} "
+              f"final {float(err[-1]):.2f} m; per scan median {np.median(t):.3f} "
               f"p99 {np.percentile(t, 99):.2f} ms; map: {prec * 100:.1f} % of built walls on true walls, "
               f"{rec * 100:.1f} % of seen true walls built (seed room: 82.7 % / 100 %)")
+        if closer is not None:
+            print(f"  {'':41s} loop closure: {closer.graph.nodes} key poses, {closer.candidates} searches, "
+                  f"{closer.accepted_loops} loops accepted, {closer.rejected_loops} dropped, {len(closer.optimisations)} "
+                  f"optimisations {closer.optimise_s:.2f} s; {loop_s:.1f} s in all = +{100 * loop_s / max(t.sum() / 1e3, 1e-9):.0f} % "
+                  f"of the matcher's {t.sum() / 1e3:.1f} s")
 
 
 if __name__ == "__main__":
-    run(int(sys.argv[1]) if len(sys.argv) > 1 else 0, int(sys.argv[2]) if len(sys.argv) > 2 else 8)
+    run(int(sys.argv[1]) if len(sys.argv) > 1 else 0, int(sys.argv[2]) if len(sys.argv) > 2 else 8, (False, True))

@@ -190,3 +190,48 @@ def test_amrd_slam_loop_closure_cli_on_a_robotlaser_log(room, tmp_path, capsys):
     assert len(stamps) == len(truth) and np.isfinite(poses).all()
     grid = load_map(tmp_path / "laps.yaml").grid
     assert (grid.data == 100).sum() > 200
+
+
+async def test_the_live_scan_matcher_closes_loops_off_the_scan_path(room, tmp_path):
+    """Mapping mode with loop closure over a real zenoh session: the back end runs on its own
+    thread (the scan path only queues), loops are found and optimised, the pose is published in
+    the optimised frame and the published and saved map is the one drawn from the graph."""
+    import asyncio
+
+    from amrd.clock import Clock
+    from amrd.messages.types import OccupancyGridMsg, Pose
+    from amrd.services.scan_matcher import ScanMatcherService
+
+    from test_mapserver_service import running
+    from test_slam_service import scan_msg, slam_buses, wait_for
+
+    loop = {**SlamConfig().loop_closure.model_dump(), "enabled": True, "submap_nodes": 4, "node_distance_m": 0.2,
+            "optimise_every_loops": 1}
+    async with slam_buses({"mode": "mapping", "map_publish_period_s": 0.3, "map_dir": str(tmp_path),
+                           "loop_closure": loop}) as (config, bus, client):
+        async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
+            assert svc.loops is not None
+            poses = client.subscribe("slam/pose", Pose, maxsize=500)
+            maps = client.subscribe("slam/map", OccupancyGridMsg, maxsize=2)
+            await asyncio.sleep(0.5)
+            truth = laps(1, v=1.5, w=2.0, rate_hz=15.0)
+            truth = truth[: len(truth) // 2]  # half a lap: in this room every submap sees all of it
+            for k, p in enumerate(truth):
+                client.publish("scan", scan_msg(room, (p[0] - 0.6, p[1], p[2]), 10.0 + k / 15, n=360))
+                await wait_for(lambda: svc.health.counters["scans"] >= k + 1)
+            await wait_for(lambda: svc.loops.backlog == 0 and svc.health.counters.get("optimisations", 0) >= 1, timeout=20)
+            h = svc.health.counters
+            assert h["key_poses"] > 15 and h["loops_accepted"] >= 1 and h["loop_errors"] == 0
+            assert h["state"] == "tracking"
+            last = None
+            while poses.pending():
+                last = await poses.get(timeout=1)
+            assert last is not None and last.frame_id == "map"
+            end = (truth[-1][0] - 0.6, truth[-1][1])
+            assert math.hypot(last.x - end[0], last.y - end[1]) < 0.1
+            assert svc.loops.grid() is not None
+            msg = await maps.get(timeout=5)
+            assert (msg.data == 100).any()
+            reply = await client.query("map/save", {"name": "looped"}, timeout=10)
+            assert reply["ok"] is True, reply
+            assert (load_map(reply["yaml"]).grid.data == 100).sum() > 100

@@ -19,6 +19,12 @@ de-skews the scan with them; a scan with no wheel speeds around its stamp (none 
 the feedback, a stale feed) falls back on the motion model for that scan and is counted
 (``odom_missing``); a feedback sample that cannot be used is counted (``odom_errors``).
 
+With ``slam.loop_closure.enabled`` in mapping mode, every result also goes to a
+``BackgroundLoopCloser`` (``amrd/slam/loopclosure.py``): key poses, submaps, loop search and
+the pose graph on a thread of their own, so the scan path only queues; ``slam/pose`` is then
+the matcher's pose moved by the newest correction of the graph, and ``slam/map`` and
+``map/save`` use the map drawn from the optimised key poses once a loop has been closed.
+
 Health: scans, match_ms (last), match_ms_max, lost_scans, lost_events, recoveries, map_updates,
 state (tracking / lost), scan_errors, dropped, odom_samples, odom_missing, odom_errors (the
 last three with wheel odometry); degraded while lost or without scans.
@@ -37,6 +43,7 @@ from ..maps.convert import grid_to_msg
 from ..messages.queries import MapSaveReply, MapSaveRequest
 from ..messages.types import LaserScan, McuFeedback, Pose
 from ..service import Service
+from ..slam.loopclosure import BackgroundLoopCloser
 from ..slam.matcher import LOST, ScanMatcher
 from ..slam.odometry import OdometryError, WheelOdometry
 
@@ -54,6 +61,10 @@ class ScanMatcherService(Service):
         self.matcher = ScanMatcher(cfg, laser_pose=(laser.x_m, laser.y_m, laser.theta_rad))
         # compile (or load from the cache) every kernel before READY, off the event loop
         await asyncio.to_thread(self.matcher.warm_up)
+        self.loops: BackgroundLoopCloser | None = None
+        if self.mode == "mapping" and cfg.loop_closure.enabled:
+            self.loops = BackgroundLoopCloser(cfg, laser_pose=(laser.x_m, laser.y_m, laser.theta_rad))
+            await asyncio.to_thread(self.loops.warm_up)
         self._lock = asyncio.Lock()  # one user of the matcher at a time: scans, map export, save
         for key in ("scans", "lost_scans", "lost_events", "recoveries", "map_updates", "scan_errors", "maps_published", "maps_saved"):
             self.health.set(key, 0)
@@ -121,6 +132,13 @@ class ScanMatcherService(Service):
         else:
             self.health.recover()
         x, y, th = res.pose
+        if self.loops is not None:
+            self.loops.submit(msg.stamp, res.pose, res.covariance, m.points, res.status)  # copies; never waits
+            x, y, th = self.loops.correct(res.pose)
+            for key, value in self.loops.figures().items():
+                self.health.set(key, value)
+            if self.loops.errors:
+                self.health.error(f"loop closure: {self.loops.last_error}")
         pose = Pose(stamp=float(msg.stamp), frame_id=self.frame, child_frame_id="base_link", x=float(x), y=float(y),
                     theta=float(th), covariance=res.covariance)
         self.bus.publish("odom" if self.mode == "odometry" else "slam/pose", pose)
@@ -161,10 +179,19 @@ class ScanMatcherService(Service):
         self._next_map_publish = self.clock.now() + self.config.slam.map_publish_period_s
         if self.matcher.map.updates == 0:
             return
-        async with self._lock:
-            grid = await asyncio.to_thread(self.matcher.map.to_occupancy_grid)
+        grid = await self._current_map()
         self.bus.publish("slam/map", grid_to_msg(grid, self.clock.now(), "slam"))
         self.health.inc("maps_published")
+
+    async def _current_map(self):
+        """The map drawn from the loop closure's optimised key poses when there is one, else
+        the matcher's own."""
+        if self.loops is not None:
+            grid = await asyncio.to_thread(self.loops.grid)
+            if grid is not None:
+                return grid
+        async with self._lock:
+            return await asyncio.to_thread(self.matcher.map.to_occupancy_grid)
 
     async def _on_save(self, request: MapSaveRequest) -> MapSaveReply | dict[str, Any]:
         if self.mode != "mapping":
@@ -174,8 +201,7 @@ class ScanMatcherService(Service):
         if self.matcher.map.updates == 0:
             return {"ok": False, "error": "no map yet: no scan has been inserted"}
         path = os.path.join(self.config.slam.map_dir, name)
-        async with self._lock:
-            grid = await asyncio.to_thread(self.matcher.map.to_occupancy_grid)
+        grid = await self._current_map()
         try:
             yaml_path = await asyncio.to_thread(save_map, grid, path)
         except (OSError, ValueError) as exc:
@@ -188,6 +214,9 @@ class ScanMatcherService(Service):
                             resolution=float(grid.resolution), origin=(ox, oy, oyaw))
 
     async def stop(self) -> None:
+        loops = getattr(self, "loops", None)
+        if loops is not None:
+            await asyncio.to_thread(loops.close)
         for q in getattr(self, "_queryables", []):
             try:
                 q.close()

@@ -347,14 +347,104 @@ class LoopCloser:
         first = self.estimate[0] if self.estimate else (0.0, 0.0, 0.0)
         m = MultiResolutionMap(p.size_cells, p.resolution_m, 1, p_free=p.update_factor_free, p_occupied=p.update_factor_occupied,
                                center=(first[0], first[1]), logodds_limit=p.logodds_limit)
-        half = 0.5 * p.size_cells * p.resolution_m
         for est, pts in zip(self.estimate, self.points):
-            cx, cy = m.center
-            if max(abs(est[0] - cx), abs(est[1] - cy)) > half - p.map_recentre_margin_m:
-                m.recentre((est[0], est[1]))
-            q = np.ascontiguousarray(pts, dtype=np.float64)
-            m.update(np.asarray(est), (self.laser_pose[0], self.laser_pose[1]), q, q.shape[0])
+            self.draw(m, est, np.ascontiguousarray(pts, dtype=np.float64))
         return m
 
+    def draw(self, m: MultiResolutionMap, est, pts: np.ndarray) -> None:
+        """One key pose's scan into ``m`` at ``est``, its window moved first when the pose comes
+        near an edge (as the front end's ``_keep_inside``)."""
+        p = self.slam
+        half = 0.5 * m.finest.size * m.finest.resolution
+        cx, cy = m.center
+        if max(abs(est[0] - cx), abs(est[1] - cy)) > half - p.map_recentre_margin_m:
+            m.recentre((est[0], est[1]))
+        m.update(np.asarray(est, dtype=np.float64), (self.laser_pose[0], self.laser_pose[1]), pts, pts.shape[0])
 
-__all__ = ["LoopCloser", "LoopEvent", "Submap"]
+
+
+
+class BackgroundLoopCloser:
+    """A ``LoopCloser`` on its own thread, for the live scan matcher: ``submit`` only queues a
+    front-end result (it never waits for a search or an optimisation), the thread feeds them
+    to the closer in order, keeps a map drawn from the optimised key poses (drawn again after
+    every optimisation, extended by every key pose in between) and the newest correction
+    (front end -> optimised map frame). The kernels and GTSAM release the GIL, so the scan
+    path keeps its core. Reads (``correct``, ``grid``, ``figures``) take a short lock."""
+
+    def __init__(self, slam: SlamConfig, laser_pose=(0.0, 0.0, 0.0)) -> None:
+        import queue
+        import threading
+
+        self.closer = LoopCloser(slam, laser_pose)
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._correction = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))  # (front-end pose, optimised pose) of one key pose
+        self._map: MultiResolutionMap | None = None
+        self._drawn = 0  # key poses in _map
+        self._optimisations = 0
+        self.errors = 0
+        self.last_error = ""
+        self._thread = threading.Thread(target=self._work, name="loop-closure", daemon=True)
+        self._thread.start()
+
+    def warm_up(self) -> None:
+        self.closer.warm_up()
+
+    def submit(self, stamp: float, pose, covariance, points: np.ndarray, status: str) -> None:
+        self._queue.put((float(stamp), tuple(pose), np.array(covariance), np.array(points, dtype=np.float32), status))
+
+    @property
+    def backlog(self) -> int:
+        return self._queue.qsize()
+
+    def _work(self) -> None:
+        c = self.closer
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            try:
+                with self._lock:
+                    if not c.add(*item):
+                        continue
+                    k = len(c.estimate) - 1
+                    self._correction = (c.frontend[k], c.estimate[k])
+                    if len(c.optimisations) != self._optimisations:
+                        self._optimisations = len(c.optimisations)
+                        self._map = c.render()
+                        self._drawn = len(c.estimate)
+                    elif self._map is not None:
+                        for j in range(self._drawn, len(c.estimate)):
+                            q = np.ascontiguousarray(c.points[j], dtype=np.float64)
+                            est = c.estimate[j]
+                            c.draw(self._map, est, q)
+                        self._drawn = len(c.estimate)
+            except Exception as exc:  # a bug must not kill the thread silently: counted, reported
+                self.errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
+
+    def correct(self, pose) -> tuple[float, float, float]:
+        """A front-end pose in the optimised map's frame."""
+        fe, est = self._correction
+        return compose(est, between(fe, (float(pose[0]), float(pose[1]), float(pose[2]))))
+
+    def grid(self):
+        """The map drawn from the optimised key poses (an ``OccupancyGrid``), or None before the
+        first optimisation."""
+        with self._lock:
+            return None if self._map is None else self._map.to_occupancy_grid()
+
+    def figures(self) -> dict[str, float]:
+        c = self.closer
+        return {"key_poses": len(c.estimate), "loop_searches": c.candidates, "loops_accepted": c.accepted_loops,
+                "loops_dropped": c.rejected_loops, "optimisations": len(c.optimisations),
+                "optimise_ms": round(c.optimisations[-1].seconds * 1e3, 1) if c.optimisations else 0.0,
+                "loop_backlog": self.backlog, "loop_errors": self.errors}
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+
+__all__ = ["LoopCloser", "BackgroundLoopCloser", "LoopEvent", "Submap"]

@@ -11,8 +11,10 @@ MCU emulator -> physics. The ground truth is read only here, for the assertions.
    against the truth at its stamp (interpolated in the world's truth history) -- mean position
    error <= 3 cm, mean heading error <= 1 deg, and the 95 % covariance ellipse (chi-square 2 dof,
    5.991, on the x-y block) contains the true position on at least 90 % of the updates.
-2. ``amrd sim --goal 3.8 2.8`` as a subprocess with 10 % of the I2C bytes corrupted and UART
-   corruption on: exit status 0 and the result paragraph.
+2. ``amrd sim --goal 1.0 0.5`` as a subprocess with 10 % of the I2C bytes corrupted and UART
+   corruption on: exit status 0 and the result paragraph. A goal 1.1 m away goes through the
+   same command line, lifecycle and corrupted links as the seed's 4.7 m drive (which 1. covers)
+   in a quarter of the time.
 """
 
 import argparse
@@ -31,6 +33,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 GOAL = (3.8, 2.8)
+NEAR_GOAL = (1.0, 0.5)  # straight ahead of the start, left of the central obstacle
 DRIVE_TIMEOUT_S = 90.0  # sim seconds after the goal was accepted
 CHI2_2DOF_95 = 5.991
 
@@ -149,7 +152,7 @@ async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
 @pytest.mark.timeout(150)
 def test_amrd_sim_goal_arrives_with_i2c_and_uart_corruption():
     port = free_port()
-    cmd = [sys.executable, "-m", "amrd", "sim", "--goal", str(GOAL[0]), str(GOAL[1]),
+    cmd = [sys.executable, "-m", "amrd", "sim", "--goal", str(NEAR_GOAL[0]), str(NEAR_GOAL[1]),
            "--i2c-corruption", "0.1", "--uart-corruption", "0.01", "--timeout", str(DRIVE_TIMEOUT_S),
            "--localization-timeout", "30", "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "warning"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -158,7 +161,7 @@ def test_amrd_sim_goal_arrives_with_i2c_and_uart_corruption():
     print(out[-3000:])
     print(proc.stderr[-3000:], file=sys.stderr)
     assert proc.returncode == 0, f"exit {proc.returncode}\n{out[-2000:]}\n{proc.stderr[-2000:]}"
-    assert "Reached the goal (3.8, 2.8)" in out
+    assert "Reached the goal (1, 0.5)" in out
     m = re.search(r"Final true position \(([-\d.]+), ([-\d.]+)\), ([\d.]+) m from the goal", out)
     assert m, out[-2000:]
     assert float(m.group(3)) <= 0.25

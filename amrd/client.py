@@ -65,7 +65,7 @@ from .messages.queries import (
     StatusRequest,
 )
 from .messages.types import NavFeedback, NavStatus
-from .validation import as_finite
+from .validation import require_finite
 
 R = TypeVar("R", bound=Message)
 
@@ -99,11 +99,7 @@ class GoalRefused(RequestFailed):
     """The planner refused the goal (off the map, in an obstacle, no path, not localized ...)."""
 
 
-def _finite(name: str, v: float) -> float:
-    f = as_finite(v)
-    if f is None:
-        raise ValueError(f"{name} must be a finite number, got {v!r}")
-    return f
+_finite = require_finite
 
 
 @dataclass(frozen=True)

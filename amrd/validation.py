@@ -19,3 +19,11 @@ def as_finite(v: object) -> float | None:
     """``v`` as a float when it is a finite real number, else None."""
     f = as_number(v)
     return f if f is not None and math.isfinite(f) else None
+
+
+def require_finite(name: str, v: object, error: type[Exception] = ValueError) -> float:
+    """``v`` as a float, or ``error`` saying that ``name`` must be a finite number."""
+    f = as_finite(v)
+    if f is None:
+        raise error(f"{name} must be a finite number, got {v!r}")
+    return f

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 
 from ..geometry import wrap_angle
-from ..validation import as_finite
+from ..validation import require_finite
 
 
 class RampError(ValueError):
@@ -32,10 +32,7 @@ class RampError(ValueError):
 
 
 def _finite(name: str, v: float) -> float:
-    f = as_finite(v)
-    if f is None:
-        raise RampError(f"{name} must be a finite number, got {v!r}")
-    return f
+    return require_finite(name, v, RampError)
 
 
 def tuning_ramp(

@@ -153,6 +153,17 @@ async def _connect(args: argparse.Namespace) -> RobotClient:
     raise AssertionError("unreachable")  # pragma: no cover
 
 
+def _queries_help() -> str:
+    """The daemon's queryables and their request fields (``amrd.messages.queries.QUERIES``)."""
+    from amrd.messages import QUERIES
+
+    lines = ["the daemon's services and their request fields (? optional):"]
+    for topic, (request, _reply) in QUERIES.items():
+        fields = ", ".join(f.name + ("?" if f.has_default else "") for f in request._fields) or "(none)"
+        lines.append(f"  {topic:<26} {fields}")
+    return "\n".join(lines)
+
+
 def reply_map(reply: Message) -> dict[str, Any]:
     """A typed reply as the map it came as (``ok`` and its fields), for printing as JSON."""
     fields = reply.to_dict()
@@ -528,7 +539,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("pattern", nargs="?", default="**", help="only topics matching this key expression (default **)")
     s.add_argument("--window", "-w", type=float, default=2.0, help="seconds to measure the rates over (default 2)")
     s.add_argument("--json", action="store_true", help="a JSON list of {topic, type, rate_hz, messages, publishers}")
-    s = sub.add_parser("call", help="send a request to any service (queryable) and print its reply, as ros2 service call")
+    s = sub.add_parser("call", help="send a request to any service (queryable) and print its reply, as ros2 service call",
+                       epilog=_queries_help(), formatter_class=argparse.RawDescriptionHelpFormatter)
     s.add_argument("service", help="the queryable's topic, e.g. status, goal, cmd/stop, map/list")
     s.add_argument("request", nargs="?", default=None, help="the request, a JSON object (default {}), e.g. '{\"op\": \"status\"}'")
     s = sub.add_parser("snapshot", help="draw the map, scan, pose, path and particles into OUT.png (matplotlib)")

@@ -514,7 +514,13 @@ class ScanMatcher:
             kernels.match_support(g.value, g.marks, g.origin[0], g.origin[1], g.resolution, pts, n,
                                   pose[0], pose[1], pose[2], self.laser_pose[0], self.laser_pose[1], sup)
             on, against = sup[0], sup[1]
-            if on < p.min_matched_points or on < max(frac, p.min_mapped_match_fraction) * (on + against):
+            # A map of one or two scans holds far walls as dots a beam apart, and a right pose
+            # puts many endpoints between them, in cells a grazing ray marked free; a lost scan
+            # is not inserted, so the map would stay that young: until it holds
+            # judge_after_map_updates scans, the endpoints with evidence need only the plain
+            # share on walls.
+            mapped_frac = frac if self.map.updates < p.judge_after_map_updates else max(frac, p.min_mapped_match_fraction)
+            if on < p.min_matched_points or on < mapped_frac * (on + against):
                 return LOST
         if q.condition < p.degenerate_condition:
             return DEGENERATE

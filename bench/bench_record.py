@@ -2,18 +2,23 @@
 
 1. ``McapRecorder.write`` per message (raw channel + ROS 2 view, zstd) for a 1600-point scan, a
    500- and a 5000-particle cloud, a pose: what the writer thread spends.
-2. The full simulated daemon driving to (3.8, 2.8) in the seed room, 15 Hz scans, without and
-   with the ``recorder`` service (every topic; raw channels only, and with the ROS 2 views), runs
-   alternating (off, raw, views, off, ...) so drift of the shared machine hits both alike. Per run: process CPU per wall second,
-   and the scan-to-wheels latency: for each ``pose`` (stamped with the scan it was computed
-   from), the time from the scan's stamp to the first ``cmd/wheels`` written after that pose
-   arrived -- the first wheel command that can have used the scan. Target: with the recorder,
-   latency and CPU within 5 % of the run without it.
+2. The full simulated daemon (15 Hz scans) driving legs back and forth in the seed room until
+   it has processed ``--scans`` scans while driving (the same number in every run), without a
+   recorder, with ``amrd record`` (every topic, ROS 2 views; its own process, as ``ros2 bag
+   record``) and with the daemon's ``recorder`` service (views on; its writer thread inside the
+   daemon), repetitions interleaved (A B C, C B A, ...) so drift of the shared machine hits all
+   alike. Per run, over exactly those scans: this process's CPU per scan (the daemon, the sim
+   world and the emulators), the recorder's own CPU per scan (its process, or its writer
+   thread), and the scan-to-wheels latency: for each ``pose`` (stamped with the scan it was
+   computed from), the time from the scan's stamp to the first ``cmd/wheels`` written after that
+   pose arrived -- the first wheel command that can have used the scan. Target: the daemon's
+   latency and CPU per scan within 5 % of the run without a recorder.
 
 3. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
    to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
 
-``python -m bench record [--runs N] [--drive-s S] [--no-daemon]``
+``python -m bench record [--runs N] [--scans N] [--no-daemon]`` (``python -m bench record`` runs
+the defaults: 3 repetitions of 200 scans, about 10 minutes)
 """
 
 from __future__ import annotations
@@ -67,54 +72,122 @@ def bench_writer() -> None:
                   f"({len(payload)} bytes)")
 
 
-async def _drive(recorder: str, drive_s: float, folder: Path) -> dict:
+LEGS = [(3.8, 2.8), None]  # None: back to the start
+
+
+def _thread_cpu_s(name: str) -> float:
+    """CPU seconds of this process's thread called ``name`` (0 when there is none)."""
+    import threading
+
+    for th in threading.enumerate():
+        if th.name == name and th.native_id is not None:
+            try:
+                fields = Path(f"/proc/self/task/{th.native_id}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                return 0.0
+            import os
+
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return 0.0
+
+
+async def _drive(kind: str, scans: int, folder: Path) -> dict:
+    """One run: the simulated daemon driving legs back and forth until ``scans`` scans were
+    processed while driving. ``kind``: ``off``; ``process`` (``amrd record`` of every topic with
+    the ROS 2 views, its own process, as ``ros2 bag record``); ``service`` (the daemon's
+    ``recorder`` service, views on, on the daemon's own writer thread). Figures over exactly
+    ``scans`` scans: this process's CPU per scan (the daemon, the sim world and the emulators:
+    what the robot's computer spends), the recorder's own CPU per scan (its process, or its
+    writer thread inside the daemon), and the scan-to-wheels latency."""
+    import subprocess
+
     from amrd.cli import sim as sim_cli
     from amrd.messages.types import Pose, WheelCommand
     from amrd.simulation import drive_to_goal, sim_daemon
 
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     ns = argparse.Namespace(config="etc/sim.yaml", goal=[3.8, 2.8], time_scale=1.0, map_file=None, start=None,
-                            i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=drive_s,
-                            localization_timeout=60.0, seed=None, listen=f"tcp/127.0.0.1:{_free_port()}",
-                            log_level="warning", quiet=True)
+                            i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=120.0,
+                            localization_timeout=60.0, seed=None, listen=endpoint, log_level="warning", quiet=True)
     config = sim_cli.build_config(ns)
     config.sim.lidar.scan_rate_hz = 15.0
-    if recorder != "off":
+    if kind == "service":
         config.services = config.services + ["recorder"]
         config.recorder.folder = str(folder)
         config.recorder.min_free_mb = 0.0
-        config.recorder.ros_views = recorder == "views"
-    poses: list[tuple[float, float]] = []  # (arrival, scan stamp)
+        config.recorder.ros_views = True
+    start_xy = (config.sim.start.x_m, config.sim.start.y_m)
+    # per scan taken while driving: (leg, pose arrival, scan stamp, this process's CPU, the recorder's CPU)
+    samples: list[tuple[int, float, float, float, float]] = []
     wheels: list[float] = []
+    leg = {"n": -1, "driving": False}
+    proc = None
     async with sim_daemon(config) as run:
-        clock, daemon = run.clock, run.daemon
-        pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
-        wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
+        clock = run.clock
+        try:
+            if kind == "process":
+                folder.mkdir(parents=True, exist_ok=True)
+                proc = subprocess.Popen([sys.executable, "-m", "amrd", "record", "--connect", endpoint,
+                                         "--out", str(folder / "rec.mcap")], stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.PIPE, text=True)
+                await asyncio.to_thread(proc.stderr.readline)  # "recording ..." once subscribed
+            pid = proc.pid if proc is not None else 0
 
-        async def take_poses() -> None:
-            async for p in pose_sub:
-                poses.append((clock.now(), p.stamp))
+            def recorder_cpu() -> float:
+                if kind == "process":
+                    return _proc_cpu_s(pid)
+                return _thread_cpu_s("amrd-recorder-writer") if kind == "service" else 0.0
 
-        async def take_wheels() -> None:
-            async for _ in wheel_sub:
-                wheels.append(clock.now())
+            pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
+            wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
 
-        watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
-        cpu0, wall0 = time.process_time(), time.monotonic()
-        result = await drive_to_goal(run, ns.goal, timeout_s=drive_s, localize_timeout_s=60.0)
-        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
-        for w in watchers:
-            w.cancel()
-        rec_health = daemon.health().get("recorder", {}).get("counters", {})
-    w = np.array(wheels)
+            async def take_poses() -> None:
+                async for p in pose_sub:
+                    if leg["driving"]:
+                        samples.append((leg["n"], clock.now(), p.stamp, time.process_time(), recorder_cpu()))
+
+            async def take_wheels() -> None:
+                async for _ in wheel_sub:
+                    wheels.append(clock.now())
+
+            def accepted(_reply) -> None:
+                leg["n"] += 1
+                leg["driving"] = True
+
+            watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
+            outcomes = []
+            for k in range(12):
+                if len(samples) > scans + 2 * (k + 1):
+                    break
+                r = await drive_to_goal(run, LEGS[k % 2] or start_xy, timeout_s=120.0, localize_timeout_s=60.0,
+                                        on_accepted=accepted)
+                leg["driving"] = False
+                outcomes.append(r.outcome)
+            for w in watchers:
+                w.cancel()
+        finally:
+            if proc is not None:
+                proc.terminate()
+                await asyncio.to_thread(proc.wait, 20)
+    # exactly `scans` intervals between consecutive scans of one leg
+    cpu = rec_cpu = 0.0
+    used = 0
     lat = []
-    for arrival, stamp in poses:
-        i = np.searchsorted(w, arrival)
+    w = np.array(wheels)
+    for a, b in zip(samples, samples[1:], strict=False):
+        if used >= scans or a[0] != b[0]:
+            continue
+        used += 1
+        cpu += b[3] - a[3]
+        rec_cpu += b[4] - a[4]
+        i = np.searchsorted(w, b[1])
         if i < len(w):
-            lat.append(w[i] - stamp)
-    lat = np.array(lat)
-    return {"code": result.outcome, "cpu_share": cpu / wall, "cpu_ms_per_scan": cpu * 1e3 / max(1, len(lat)), "lat_med_ms": float(np.median(lat) * 1e3) if len(lat) else math.nan,
-            "lat_p95_ms": float(np.percentile(lat, 95) * 1e3) if len(lat) else math.nan, "n": len(lat),
-            "recorded": rec_health.get("messages"), "file_bytes": rec_health.get("file_bytes")}
+            lat.append(w[i] - b[2])
+    lat_a = np.array(lat)
+    return {"outcomes": outcomes, "scans": used, "cpu_ms_per_scan": cpu * 1e3 / max(used, 1),
+            "rec_ms_per_scan": rec_cpu * 1e3 / max(used, 1),
+            "lat_med_ms": float(np.median(lat_a) * 1e3) if len(lat_a) else math.nan,
+            "lat_p95_ms": float(np.percentile(lat_a, 95) * 1e3) if len(lat_a) else math.nan}
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -209,8 +282,8 @@ def _free_port() -> int:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record")
-    p.add_argument("--runs", type=int, default=2, help="runs of each kind (alternating)")
-    p.add_argument("--drive-s", type=float, default=25.0, help="seconds of driving per run")
+    p.add_argument("--runs", type=int, default=3, help="repetitions of each kind (interleaved)")
+    p.add_argument("--scans", type=int, default=200, help="scans processed while driving, per run")
     p.add_argument("--no-daemon", action="store_true", help="only the writer figures")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])
     bench_writer()
@@ -223,32 +296,35 @@ def main(argv: list[str] | None = None) -> int:
     from amrd.log import configure_logging
 
     configure_logging("warning", "console", stream=sys.stderr)
-    print(f"== record: the simulated daemon driving {args.drive_s:g} s, without and with the recorder service "
-          "(every topic, ROS 2 views), alternating runs")
-    kinds = {"off": "no recorder      ", "raw": "recorder, raw    ", "views": "recorder, +views "}
+    print(f"== record: the simulated daemon driving legs for {args.scans} scans (15 Hz), without a recorder, with "
+          "`amrd record` (its own process, every topic, ROS 2 views) and with the daemon's recorder service; "
+          f"{args.runs} interleaved repetitions")
+    kinds = {"off": "no recorder        ", "process": "amrd record process", "service": "recorder service   "}
     results: dict[str, list[dict]] = {k: [] for k in kinds}
     with tempfile.TemporaryDirectory() as d:
         for k in range(args.runs):
-            for kind, label in kinds.items():
-                r = asyncio.run(_drive(kind, args.drive_s, Path(d) / f"{kind}{k}"))
+            order = list(kinds) if k % 2 == 0 else list(kinds)[::-1]  # A B C C B A ...: drift hits all alike
+            for kind in order:
+                r = asyncio.run(_drive(kind, args.scans, Path(d) / f"{kind}{k}"))
                 results[kind].append(r)
-                extra = f", recorded {r['recorded']} messages, {r['file_bytes'] / 1e6:.1f} MB" if r["recorded"] else ""
-                print(f"  {label}: CPU {r['cpu_share']:.3f} of one core, scan-to-wheels median {r['lat_med_ms']:.1f} ms, "
-                      f"p95 {r['lat_p95_ms']:.1f} ms over {r['n']} scans{extra}", flush=True)
+                rec = f", recorder {r['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else ""
+                print(f"  {kinds[kind]}: daemon {r['cpu_ms_per_scan']:.2f} ms CPU/scan{rec}, scan-to-wheels median "
+                      f"{r['lat_med_ms']:.1f} ms, p95 {r['lat_p95_ms']:.1f} ms over {r['scans']} scans "
+                      f"({', '.join(r['outcomes'])})", flush=True)
 
-    def mean(rs, key):
-        return float(np.mean([r[key] for r in rs]))
+    def median(rs, key):
+        return float(np.median([r[key] for r in rs]))
 
-    # CPU per scan that reached the wheels normalises runs in which the robot got different
-    # amounts of work done (a loaded machine delays localization, and the drive with it)
-    for key, label in (("cpu_share", "CPU share"), ("cpu_ms_per_scan", "CPU ms per scan"), ("lat_med_ms", "latency median"),
-                       ("lat_p95_ms", "latency p95")):
-        a = mean(results["off"], key)
-        line = f"  {label:<15} without {a:8.3f}"
-        for kind in ("raw", "views"):
-            b = mean(results[kind], key)
-            line += f"  {kind} {b:8.3f} (ratio {b / a:.3f})"
-        print(line + "  target ratio <= 1.05")
+    for key, label in (("cpu_ms_per_scan", "daemon CPU ms/scan"), ("lat_med_ms", "latency median ms"),
+                       ("lat_p95_ms", "latency p95 ms")):
+        a = median(results["off"], key)
+        line = f"  {label:<19} without {a:7.2f}"
+        for kind in ("process", "service"):
+            b = median(results[kind], key)
+            line += f"  {kind} {b:7.2f} (ratio {b / a:.3f})"
+        print(line + "  (target ratio <= 1.05; medians of the repetitions)")
+    for kind in ("process", "service"):
+        print(f"  the recorder's own CPU ({kind}): {median(results[kind], 'rec_ms_per_scan'):.2f} ms per scan")
     return 0
 
 

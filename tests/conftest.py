@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import signal
 import socket
 import subprocess
@@ -54,3 +56,44 @@ def repo_root() -> Path:
 @pytest.fixture
 def python_exe() -> str:
     return sys.executable
+
+
+class LoopLag:
+    """How late this event loop runs its callbacks while a test measures timing: a heartbeat
+    asks to sleep ``period_s`` and records how much later it woke. A device emulator and its
+    driver sharing the loop are each late by that much, so a timing bound of a test is the
+    physics' bound plus what the machine's load added (measured, not guessed)::
+
+        async with LoopLag() as lag:
+            ...
+        assert err < 0.002 + 2 * lag.quantile(0.5)
+    """
+
+    def __init__(self, period_s: float = 0.002) -> None:
+        self.period_s = period_s
+        self.lateness_s: list[float] = []
+        self._task: asyncio.Task | None = None
+
+    async def _beat(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            t0 = loop.time()
+            await asyncio.sleep(self.period_s)
+            self.lateness_s.append(max(0.0, loop.time() - t0 - self.period_s))
+
+    async def __aenter__(self) -> LoopLag:
+        self._task = asyncio.get_running_loop().create_task(self._beat())
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        assert self._task is not None
+        self._task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._task
+
+    def quantile(self, q: float) -> float:
+        """The q-quantile of the lateness so far (0 before the first beat)."""
+        if not self.lateness_s:
+            return 0.0
+        xs = sorted(self.lateness_s)
+        return xs[min(len(xs) - 1, int(q * len(xs)))]

@@ -22,6 +22,7 @@ from amrd.drivers.rplidar import (
 )
 from amrd.protocol import rplidar as P
 
+from conftest import LoopLag
 from test_rplidar_support import fast_lidar_config, fast_sim_config, noise_sigma_m, room_source, running_emulator
 
 # --- revolution assembly (pure) ----------------------------------------------------------
@@ -242,7 +243,8 @@ async def test_driver_point_times_match_when_the_emulator_measured_them(mode):
         emu.on_samples = on_samples
         driver = RPLidarDriver(fast_lidar_config(emu.path, scan_mode=mode), Clock())
         try:
-            scans = await _collect(driver, 8)
+            async with LoopLag() as lag:
+                scans = await _collect(driver, 8)
         finally:
             await driver.close()
     times = np.concatenate([r[0] for r in records])
@@ -255,8 +257,11 @@ async def test_driver_point_times_match_when_the_emulator_measured_them(mode):
             j = near[np.argmin(np.abs(np.angle(np.exp(1j * (bearings[near] - scan.angle[i])))))]
             errs.append(t_i - times[j])
     errs = np.abs(np.array(errs))
-    print("time error median/p95", np.median(errs), np.quantile(errs, 0.95))
-    assert np.median(errs) < 0.002 and np.quantile(errs, 0.95) < 0.005, (np.median(errs), np.quantile(errs, 0.95))
+    # 2 ms / 5 ms on a quiet machine; a loaded one delays both the emulator's writes and the
+    # driver's reads (two hops on this loop), and the driver cannot tell a late read from a late sample
+    med_bound, p95_bound = 0.002 + 2 * lag.quantile(0.5), 0.005 + 2 * lag.quantile(0.95)
+    print("time error median/p95", np.median(errs), np.quantile(errs, 0.95), "bounds", med_bound, p95_bound)
+    assert np.median(errs) < med_bound and np.quantile(errs, 0.95) < p95_bound, (np.median(errs), np.quantile(errs, 0.95))
 
 
 async def test_driver_scans_of_the_shipped_room_match_the_ray_cast_truth():

@@ -7,6 +7,7 @@ import argparse
 import asyncio
 import os
 import signal
+import sys
 from typing import TYPE_CHECKING
 
 from ..bus import DEFAULT_ENDPOINT
@@ -29,13 +30,17 @@ def add_client_arguments(p: argparse.ArgumentParser, *, connect_help: str = "dae
                    help="the CA that signed the robot's certificate (default $AMRD_CA)")
 
 
-def open_client_bus(args: argparse.Namespace) -> Bus:
-    """A client session from the options of ``add_client_arguments``; ``BusError`` (``NotConnected``
-    when nothing listens) goes to the caller, which says it in its own name."""
-    from ..bus import Bus
+def open_client_bus(args: argparse.Namespace, prog: str) -> Bus | None:
+    """A client session from the options of ``add_client_arguments``; None when it cannot be
+    opened (nothing listens, a bad certificate), after saying why on stderr as ``prog``."""
+    from ..bus import Bus, BusError
 
-    return Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
-                      key_file=args.key, ca_file=args.ca)
+    try:
+        return Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
+                          key_file=args.key, ca_file=args.ca)
+    except BusError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return None
 
 
 def stop_on_signals() -> asyncio.Event:

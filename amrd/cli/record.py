@@ -55,14 +55,11 @@ def run(args: argparse.Namespace) -> int:
 async def _record(args: argparse.Namespace, patterns: list[str], cfg) -> int:
     import amrd
 
-    from ..bus import BusError
     from ..record.live import LiveStats, record_bus
     from ..record.mcap_file import McapRecorder, RecordingError
 
-    try:
-        bus = open_client_bus(args)
-    except BusError as exc:
-        print(f"amrd record: {exc}", file=sys.stderr)
+    bus = open_client_bus(args, "amrd record")
+    if bus is None:
         return 1
     stop = stop_on_signals()
     loop = asyncio.get_running_loop()

@@ -52,14 +52,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _replay(args: argparse.Namespace) -> int:
-    from ..bus import BusError
     from ..record.mcap_file import RecordingError
     from ..record.replay import replay
 
-    try:
-        bus = open_client_bus(args)
-    except BusError as exc:
-        print(f"amrd replay: {exc}", file=sys.stderr)
+    bus = open_client_bus(args, "amrd replay")
+    if bus is None:
         return 1
     stop = stop_on_signals()
 

@@ -32,13 +32,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 async def _view(args: argparse.Namespace, cfg) -> int:
-    from ..bus import BusError
     from ..record.viewer import FoxgloveBridge
 
-    try:
-        bus = open_client_bus(args)
-    except BusError as exc:
-        print(f"amrd view: {exc}", file=sys.stderr)
+    bus = open_client_bus(args, "amrd view")
+    if bus is None:
         return 1
     fp, laser = cfg.robot.footprint, cfg.robot.laser
     try:

@@ -61,7 +61,7 @@ def scan(caster, pose, rng):
 def config(**loop):
     # small submaps for a small room: a loop is searched once two submaps lie behind the robot
     return SlamConfig().replaced(size_cells=512, loop_closure={**SlamConfig().loop_closure.model_dump(),
-                                                               "submap_nodes": 10, "optimise_every_loops": 5, **loop})
+                                                               "submap_nodes": 10, "optimise_every_loops": 1, **loop})
 
 
 def drifted(truth, heading_drift_per_m=0.03, scale=1.02):
@@ -179,7 +179,7 @@ def test_amrd_slam_loop_closure_cli_on_a_robotlaser_log(room, tmp_path, capsys):
     log = tmp_path / "laps.log"
     log.write_text("\n".join(lines) + "\n")
     cfg = tmp_path / "amrd.yaml"
-    cfg.write_text("slam:\n  size_cells: 512\n  loop_closure:\n    submap_nodes: 10\n    optimise_every_loops: 5\n")
+    cfg.write_text("slam:\n  size_cells: 512\n  loop_closure:\n    submap_nodes: 10\n    optimise_every_loops: 1\n")
     out = tmp_path / "traj.txt"
     rc = amrd_main(["slam", "--log", str(log), "--out", str(out), "--config", str(cfg), "--loop-closure",
                     "--map-out", str(tmp_path / "laps"), "--quiet"])

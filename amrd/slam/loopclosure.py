@@ -15,9 +15,9 @@ covariance, status and endpoints, and:
      the submap (the front end's kernel, one level) ``min_refined_match_fraction`` of its
      endpoints must lie on occupied cells; it becomes a loop edge submap anchor -> key pose;
   4. optimises the graph (``posegraph.optimise``) every ``optimise_every_loops`` accepted
-     loops and at ``finish``; until then an accepted loop moves only the newest key pose to
-     where the loop puts it (the next ones follow it by the front end's motion), so the next
-     searches start from the closed loop, not from the drift it found.
+     loops and at ``finish``; key poses added later are placed by the front end's motion from
+     the newest optimised one. (Moving the newest key pose to where an accepted loop puts it,
+     before the optimisation, made ACES worse: 0.0422 -> 0.0530 m.)
 ``corrected`` maps every scan's front-end pose through the optimised key pose before it, and
 ``render`` draws the map again from the optimised key poses. Pure numerics, no I/O, no threads:
 the service runs ``optimise`` in a worker (see ``services/scan_matcher.py``).
@@ -279,13 +279,6 @@ class LoopCloser:
                 self.graph.add_edge(sm.first_node, q, z, info, EDGE_LOOP)
                 self._pending_loops += 1
                 self._newest_loop_node = q
-                # until the next optimisation spreads the correction over the graph, put the
-                # newest key pose where the loop says (later key poses follow from it), so the
-                # next searches are predicted from the closed loop rather than the old drift
-                snapped = compose(self.estimate[sm.first_node], z)
-                self.estimate[q] = snapped
-                self.graph.set_pose(q, snapped)
-                self._last_closure_node = q
                 break
 
     def _drift_variance(self, since: int, q: int) -> tuple[float, float]:
@@ -333,11 +326,20 @@ class LoopCloser:
             return out
         ns = np.asarray(self.node_stamps)
         k = np.searchsorted(ns, np.asarray(stamps, dtype=np.float64), side="right") - 1
-        for i in range(out.shape[0]):
-            j = int(k[i])
-            if j < 0:
-                continue
-            out[i] = compose(self.estimate[j], between(self.frontend[j], tuple(out[i])))
+        sel = k >= 0
+        fe = np.asarray(self.frontend)[k[sel]]
+        est = np.asarray(self.estimate)[k[sel]]
+        p = out[sel]
+        # between(fe, p), then compose(est, .), vectorised
+        c, s = np.cos(fe[:, 2]), np.sin(fe[:, 2])
+        dx, dy = p[:, 0] - fe[:, 0], p[:, 1] - fe[:, 1]
+        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        c, s = np.cos(est[:, 2]), np.sin(est[:, 2])
+        q = np.empty_like(p)
+        q[:, 0] = est[:, 0] + c * lx - s * ly
+        q[:, 1] = est[:, 1] + s * lx + c * ly
+        q[:, 2] = np.mod(est[:, 2] + p[:, 2] - fe[:, 2] + np.pi, 2.0 * np.pi) - np.pi
+        out[sel] = q
         return out
 
     def render(self) -> MultiResolutionMap:

@@ -111,13 +111,6 @@ class PoseGraph:
         self._kind.append(int(kind))
         return len(self._ij) - 1
 
-    def set_pose(self, k: int, pose) -> None:
-        """Move one node's estimate (the start of the next optimisation)."""
-        p = tuple(float(v) for v in pose)
-        if len(p) != 3 or not all(math.isfinite(v) for v in p) or not 0 <= k < len(self._poses):
-            raise ValueError(f"set_pose: node {k} of {len(self._poses)}, pose {pose!r}")
-        self._poses[k] = (p[0], p[1], p[2])
-
     def set_poses(self, poses) -> None:
         p = np.asarray(poses, dtype=np.float64)
         if p.shape != (len(self._poses), 3) or not np.all(np.isfinite(p)):

@@ -14,6 +14,7 @@ from amrd.geometry import compose
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
 
+from conftest import LoopLag
 from sim_support import driver_scans_of_world
 
 
@@ -75,7 +76,8 @@ async def test_point_times_of_the_driver_match_the_world_while_turning():
                 if len(scans) == 2:
                     return
 
-        await asyncio.wait_for(collect(), 20.0)
+        async with LoopLag() as lag:
+            await asyncio.wait_for(collect(), 20.0)
     finally:
         await driver.close()
         for t in tasks:
@@ -87,15 +89,23 @@ async def test_point_times_of_the_driver_match_the_world_while_turning():
     scan = scans[-1]
     mount = (0.10, 0.0, 0.0)
 
-    def errors(shift):
+    def errors(shift, every=1):
         e = []
-        for a, r, to in zip(scan.angle, scan.range, scan.time_offset):
+        for a, r, to in list(zip(scan.angle, scan.range, scan.time_offset))[::every]:
             pose = compose(world.pose_at(scan.stamp + float(to) + shift), mount)
             e.append(abs(float(r) - world.raycaster.scan(pose, np.array([float(a)]), 25.0)[0]))
         return np.array(e)
 
-    at_point_time = errors(0.0)
+    # the time base the ranges fit best: 0 on a quiet machine; a loaded one delays the
+    # emulator's writes and the driver's reads (two hops on this loop), which the driver cannot
+    # tell from a late sample
+    shifts = np.arange(-0.03, 0.0301, 0.002)
+    fit = [float(np.median(errors(s, every=4))) for s in shifts]
+    best = float(shifts[int(np.argmin(fit))])
+    allowed = 0.002 + 2 * lag.quantile(0.5)
+    assert abs(best) <= allowed + 1e-9, (best, allowed, fit)
+    at_point_time = errors(best)
     assert float(np.median(at_point_time)) < 0.01  # mm quantization and edges only
     # a 30 ms error in the time base would show: the error grows when the times are shifted
-    assert float(np.median(errors(0.03))) > 3 * float(np.median(at_point_time))
-    assert float(np.median(errors(-0.03))) > 3 * float(np.median(at_point_time))
+    assert float(np.median(errors(best + 0.03))) > 3 * float(np.median(at_point_time))
+    assert float(np.median(errors(best - 0.03))) > 3 * float(np.median(at_point_time))

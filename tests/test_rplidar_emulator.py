@@ -189,11 +189,21 @@ async def test_time_scale_speeds_the_device_up_with_the_clock():
             port.write(P.request_motor_pwm(660))
             await _ask(port, P.request_express_scan(3), 7)
             await asyncio.sleep(0.1)
-            port.reset_input()  # count only what arrives from now on
-            t0 = time.monotonic()
-            data = await _silence(port, 0.6)
-            rate = len(data) / (time.monotonic() - t0)
-            assert abs(rate / (2 * 132 / (96 * 63e-6)) - 1) < 0.15, rate
+            # A window in which the loaded machine stalled the emulator beyond its max_lag_s (it
+            # skips ahead, counted) or the reader (the pty overflowed, counted) measures the
+            # machine, not the device: the next window is taken, up to five
+            rates = []
+            for _ in range(5):
+                skips, lost = emu.stats.lag_skips, emu.stats.bytes_lost
+                port.reset_input()  # count only what arrives from now on
+                t0 = time.monotonic()
+                data = await _silence(port, 0.6)
+                rates.append(len(data) / (time.monotonic() - t0))
+                if emu.stats.lag_skips == skips and emu.stats.bytes_lost == lost:
+                    break
+            else:
+                pytest.fail(f"the emulator stalled in every window: {emu.stats}")
+            assert abs(rates[-1] / (2 * 132 / (96 * 63e-6)) - 1) < 0.15, rates
         finally:
             port.close()
 
@@ -205,8 +215,11 @@ async def test_a_reader_that_stops_reading_loses_data_like_a_real_link():
         host = serial.Serial(emu.path, 256000, timeout=0)  # a host that opens the port and never reads
         try:
             host.write(P.request_motor_pwm(660) + P.encode_request(P.Cmd.SCAN))
-            await asyncio.sleep(1.4)  # ~28 kB of nodes produced; the pty holds ~18 kB
-            assert emu.stats.bytes_lost > 0
+            # ~20 kB of nodes a second; the pty holds ~18 kB: loss within ~1 s, later when a
+            # loaded machine makes the emulator skip ahead; never would be a link that queues
+            async with asyncio.timeout(10):
+                while emu.stats.bytes_lost == 0:
+                    await asyncio.sleep(0.05)
             got = bytearray()
             end = time.monotonic() + 0.6
             while time.monotonic() < end:  # the host reads again: what it finds resynchronises

@@ -57,7 +57,7 @@ fails the goal when the pose stays untrusted).
 
 ``nav/feedback`` (NavFeedback: state, distance left, time elapsed, speed, replans, blocked time)
 at ``navigator.feedback_rate_hz`` while a goal is active. Health: goals, refused, succeeded,
-failed, cancelled, replans, blocked_events, blocked_s, state.
+failed, cancelled, replans, blocked_events, held_events (blocked by the monitor's hold), blocked_s, state.
 """
 
 from __future__ import annotations

@@ -109,3 +109,30 @@ def test_a_jump_of_the_virtual_odometry_is_not_taken_for_motion(room):
           f"{100 * off[SETTLED:].max():.0f} cm")
     assert on[SETTLED:].max() < 0.06 and np.percentile(on[SETTLED:], 95) < 0.04
     assert off[SETTLED:].max() > 0.08  # 10 cm: each jump carries the estimate until the walls pull it back
+
+
+def test_the_rejection_follows_the_covariance_not_the_effective_particle_count(room, tmp_path):
+    """A sharp likelihood leaves few effective particles on a well-placed cloud ("not localized"
+    by N_eff): the short readings of a person in front of the robot are still left out, because
+    the particles agree on the pose (the covariance); with a spread-out cloud they are kept."""
+    import dataclasses
+
+    caster = RayCaster(room)
+    a = Amcl(AmclConfig(seed=1), MOUNT, seed=1, max_speed=(1.1, 5.64))
+    a.set_map(room)
+    pose = (0.5, 0.5, 0.0)
+    f = tmp_path / "person.yaml"
+    f.write_text("obstacles:\n  - {type: disc, x: 1.3, y: 0.5, radius: 0.25}\n")
+    person = ObstacleSet(load_scenario(f))
+    scan = caster.scan(compose(pose, MOUNT), BEARINGS, 25.0, person.shapes_at(0.0)).astype(np.float32)
+    bearings = BEARINGS.astype(np.float32)
+    a.set_initial_pose(pose, np.diag([1e-4, 1e-4, 1e-5]))
+    for k in range(3):
+        res = a.update((0.02 * k, 0.0, 0.0), scan, bearings, stamp=0.1 * k)
+    assert a.is_localized(res.covariance)
+    a.last_result = dataclasses.replace(res, localized=False, n_eff=2.0)
+    res = a.update((0.06, 0.0, 0.0), scan, bearings, stamp=0.3)
+    assert res.readings_short > 0
+    a.last_result = dataclasses.replace(res, covariance=np.diag([0.5, 0.5, 0.3]))
+    assert a.update((0.08, 0.0, 0.0), scan, bearings, stamp=0.4).readings_short == 0
+

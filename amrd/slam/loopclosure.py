@@ -39,7 +39,7 @@ from .grid import MultiResolutionMap, logodds
 from .matcher import LOST, RECOVERED
 from .posegraph import EDGE_LOOP, EDGE_ODOMETRY, OptimiseResult, PoseGraph, rotate_covariance
 
-STACK_CACHE = 8  # submaps whose max-pooled stacks are kept (a loop search revisits the same few)
+STACK_CACHE = 8  # submaps kept unpacked with their max-pooled stacks (a loop search revisits the same few)
 
 
 @dataclasses.dataclass
@@ -49,15 +49,30 @@ class Submap:
     anchor: tuple[float, float, float]  # the first key pose, as it was when the submap was drawn
     nodes: int = 0
     drawing: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # while drawn: log-odds, value, marks, hit means
-    value: np.ndarray | None = None  # finished: probabilities (0 where free or unknown), cropped
-    hit_mean: np.ndarray | None = None  # finished: per cell the mean hit position (the matcher's sub-cell surface)
+    # finished, cropped and packed (3 bytes a cell instead of 16: a building's log holds hundreds
+    # of submaps): probability x 255 (0 where free or unknown), and the mean hit position
+    # relative to the cell centre (the matcher's sub-cell surface) x 254, in cells
+    value_u8: np.ndarray | None = None
+    hit_i8: np.ndarray | None = None
     origin: tuple[float, float] = (0.0, 0.0)  # lower-left corner of cell (0, 0) of the grid
     centre: tuple[float, float] = (0.0, 0.0)  # mean of its key poses (anchor frame of the map)
     radius_m: float = 0.0  # farthest key pose from the centre
 
     @property
     def finished(self) -> bool:
-        return self.value is not None
+        return self.value_u8 is not None
+
+    @property
+    def nbytes(self) -> int:
+        return 0 if self.value_u8 is None or self.hit_i8 is None else self.value_u8.nbytes + self.hit_i8.nbytes
+
+    def unpacked(self) -> tuple[np.ndarray, np.ndarray]:
+        """(value float32 (H, W), hit_mean float32 (H, W, 3)) as the matcher's kernels read them."""
+        assert self.value_u8 is not None and self.hit_i8 is not None
+        value = self.value_u8.astype(np.float32) * np.float32(1.0 / 255.0)
+        hit = np.zeros(self.value_u8.shape + (3,), dtype=np.float32)
+        hit[:, :, :2] = self.hit_i8.astype(np.float32) * np.float32(1.0 / 254.0)
+        return value, hit
 
 
 @dataclasses.dataclass
@@ -83,7 +98,8 @@ class LoopCloser:
         self.points: list[np.ndarray] = []  # per node: endpoints in base_link (float32)
         self._cum_var = [(0.0, 0.0)]  # per node: summed translation / rotation variance of the chain
         self.submaps: list[Submap] = []
-        self._stacks: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+        # submap index -> (value, hit_mean, max-pooled stack), the most recently searched last
+        self._unpacked: collections.OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = collections.OrderedDict()
         self._since_node_cov: np.ndarray | None = None
         self._nodes_since_search = 0
         self._last_closure_node = -1  # the newest key pose an optimisation closed a loop at
@@ -211,8 +227,8 @@ class LoopCloser:
             r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
         else:
             r0, r1, c0, c1 = 0, 1, 0, 1
-        sm.value = np.ascontiguousarray(value[r0:r1, c0:c1])
-        sm.hit_mean = np.ascontiguousarray(hit_mean[r0:r1, c0:c1])
+        sm.value_u8 = np.ascontiguousarray(np.rint(value[r0:r1, c0:c1] * 255.0).astype(np.uint8))
+        sm.hit_i8 = np.ascontiguousarray(np.rint(np.clip(hit_mean[r0:r1, c0:c1, :2], -0.5, 0.5) * 254.0).astype(np.int8))
         sm.origin = (sm.origin[0] + c0 * res, sm.origin[1] + r0 * res)
         xy = np.array([self.estimate[i][:2] for i in range(sm.first_node, sm.first_node + sm.nodes)])
         ctr = xy.mean(axis=0)
@@ -220,17 +236,17 @@ class LoopCloser:
         sm.radius_m = float(np.max(np.hypot(xy[:, 0] - ctr[0], xy[:, 1] - ctr[1])))
         sm.drawing = None
 
-    def _stack(self, sm: Submap) -> np.ndarray:
-        st = self._stacks.get(sm.index)
-        if st is None:
-            assert sm.value is not None
-            st = loopsearch.build_stack(sm.value, self.cfg.branch_depth)
-            self._stacks[sm.index] = st
-            while len(self._stacks) > STACK_CACHE:
-                self._stacks.popitem(last=False)
+    def _grids(self, sm: Submap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        got = self._unpacked.get(sm.index)
+        if got is None:
+            value, hit = sm.unpacked()
+            got = (value, hit, loopsearch.build_stack(value, self.cfg.branch_depth))
+            self._unpacked[sm.index] = got
+            while len(self._unpacked) > STACK_CACHE:
+                self._unpacked.popitem(last=False)
         else:
-            self._stacks.move_to_end(sm.index)
-        return st
+            self._unpacked.move_to_end(sm.index)
+        return got
 
     # ------------------------------------------------------------------ loop search
     def _search(self, q: int) -> None:
@@ -262,13 +278,14 @@ class LoopCloser:
         for _d, sm, pred, lin, ang in cands[: c.search_max_submaps]:
             t0 = time.perf_counter()
             self.candidates += 1
-            found, score, _nodes = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, pts, pred, lin, ang,
+            value, hit, stack = self._grids(sm)
+            found, score, _nodes = loopsearch.search(stack, sm.origin, self.slam.resolution_m, pts, pred, lin, ang,
                                                      c.min_score)
             accepted = False
             frac = 0.0
             refined = found
             if score >= c.min_score:
-                refined, frac = self._refine(sm, found, pts)
+                refined, frac = self._refine(sm, value, hit, found, pts)
                 accepted = frac >= c.min_refined_match_fraction and math.hypot(refined[0] - found[0], refined[1] - found[1]) <= 2.0 * self.slam.resolution_m * (1 << (c.branch_depth - 1))
             dt = time.perf_counter() - t0
             self.search_s += dt
@@ -286,12 +303,11 @@ class LoopCloser:
         b = self._cum_var[max(since, self._last_closure_node, 0)]
         return max(a[0] - b[0], 0.0), max(a[1] - b[1], 0.0)
 
-    def _refine(self, sm: Submap, start, pts):
+    def _refine(self, sm: Submap, value: np.ndarray, hit: np.ndarray, start, pts):
         """Gauss-Newton on the submap's grid (the front end's kernel, one level, ending on the
         sub-cell surface); (pose, share of the endpoints inside the submap on occupied cells)."""
         p = self.slam
-        assert sm.value is not None and sm.hit_mean is not None
-        kernels.match_levels((sm.value,), (sm.hit_mean,), sm.origin[0], sm.origin[1], p.resolution_m, pts, pts.shape[0],
+        kernels.match_levels((value,), (hit,), sm.origin[0], sm.origin[1], p.resolution_m, pts, pts.shape[0],
                              np.asarray(start, dtype=np.float64), p.prior_weight_translation, p.prior_weight_rotation, self._iters,
                              0, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells, p.degenerate_condition,
                              p.subcell_switch_cells, self._pose_buf, self._stats)

@@ -97,7 +97,7 @@ async def soak(args: argparse.Namespace) -> dict:
         try:
             first = await drive_to_goal(run, legs[0], timeout_s=240.0)  # warm-up leg (numba, localization)
             outcomes[f"warm-up {first.outcome}"] = 1
-            print(f"  warm-up leg {first.outcome} at sim {clock.now() / 60:.1f} min", flush=True)
+            print(f"  warm-up leg {first.outcome}", flush=True)
             wall_budget = args.sim_minutes * 60.0 / max(args.time_scale, 1e-9) * 3 + 120
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
             attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget)], env=env,

@@ -78,16 +78,35 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
                 assert isinstance(reply, dict) and reply.get("ok") is False, (q["topic"], reply)
         key = lambda s: (s["owner"], s["topic"])  # noqa: E731
         # local-only subscriptions (the motor path's internal stages) never see a remote put
-        want = {key(s): s["decode_errors"] + (0 if s["origin"] == "local" else PER_TOPIC) for s in subs}
         assert {s["topic"] for s in subs if s["origin"] == "local"} >= {"cmd/vel/nav", "cmd/vel/arbitrated", "cmd/vel/safe"}
+        limited = {key(s) for s in subs if "per_source_hz" in s}
+        assert {k[1] for k in limited} >= {"cmd/keyboard", "cmd/vel/teleop"}  # bus.limits.source_rate_hz, on by default
+        first = {key(s): s for s in subs}
+
+        def wanted(after_subs):
+            # each garbage payload is decoded (and refused) once, except those a rate-limited
+            # subscription coalesced away before decoding: never all of them (the last one is kept)
+            out = {}
+            for s in after_subs:
+                k = key(s)
+                if k not in first:
+                    continue
+                b = first[k]
+                sent = 0 if s["origin"] == "local" else PER_TOPIC
+                skipped = s.get("coalesced", 0) - b.get("coalesced", 0)
+                assert skipped < max(sent, 1), (k, skipped)
+                out[k] = b["decode_errors"] + sent - skipped
+            return out
+
         t_end = time.monotonic() + 15
         while True:
             after = await client.query("status", {}, timeout=5)
+            want = wanted(after["subscriptions"])
             got = {key(s): s["decode_errors"] for s in after["subscriptions"] if key(s) in want}
             if all(got.get(k, 0) >= v for k, v in want.items()) or time.monotonic() > t_end:
                 break
             await asyncio.sleep(0.2)
-        assert got == want
+        assert got == want and set(want) == set(first)
         assert proc.poll() is None
         assert after["state"] == "running"
         for name, h in before["services"].items():

@@ -4,6 +4,7 @@ and the daemon's ``recorder`` service on a real bus (files read back, health whe
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
 
 import pytest
 
@@ -62,12 +63,14 @@ def test_below_the_free_space_floor_it_stops_says_why_and_resumes_with_room(tmp_
                            recorder_kwargs={"ros_views": False}, free_bytes=lambda p: free["bytes"], monotonic=now)
     rec.write("odom", _odom(0), 0)
     assert rec.status()["state"] == "recording" and rec.files_opened == 1
+    assert rec.status()["file"].endswith(".mcap.part")  # the file on disk while it is being written
     free["bytes"] = 100 << 20
     now.t = 1.5
     rec.write("odom", _odom(1), 1)
     st = rec.status()
     assert st["state"] == "paused" and "below the floor recorder.min_free_mb" in st["reason"] and st["skipped"] == 1
     assert rec.current is None  # the file was closed: complete, with its summary
+    assert st["file"] == rec.last_file and rec.last_file.endswith(".mcap") and Path(rec.last_file).exists()
     report = ReadReport()
     assert [r.payload for r in read_bus_messages(rec.last_file, report=report)] == [_odom(0)] and report.complete
     free["bytes"] = 10 << 30

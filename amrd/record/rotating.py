@@ -86,7 +86,7 @@ class RotatingRecorder:
     def status(self) -> dict[str, Any]:
         with self._lock:
             return {"state": "paused" if self.paused_reason else "recording", "reason": self.paused_reason,
-                    "file": self.last_file, "file_bytes": self.current.size_bytes() if self.current else 0,
+                    "file": str(self.current.file_path) if self.current else self.last_file, "file_bytes": self.current.size_bytes() if self.current else 0,
                     "files_opened": self.files_opened, "files_deleted": self.files_deleted, "messages": self.messages,
                     "skipped": self.skipped, "write_errors": self.write_errors,
                     "free_mb": round(self.free_bytes / 1e6, 1) if self.free_bytes >= 0 else None}

@@ -25,6 +25,15 @@ One encoder (``to_wire`` then msgpack) and one decoder (msgpack, then ``from_wir
 field). A 1600-point LaserScan costs tens of microseconds either way (``python -m bench bus``),
 well under a millisecond per scan at 15-20 Hz; arrays are neither copied on encode (msgpack reads
 their buffer) nor on decode (read-only views of the payload).
+
+Why not msgspec (typed msgpack structs in C: the same bytes, 3.4 us encode / 12.8 us typed
+decode of a warm LaserScan in ``python -m bench bus``), weighed again once the query requests
+and replies were typed: a ``msgspec.Struct`` could declare topics and queries alike, but what a
+declaration here carries beyond types would become checks after msgspec's decode -- finite
+floats and arrays, dtype and shape, errors naming ``<schema>.<field>`` with a reason, a header
+that a request may omit, unknown keys refused in requests and ignored in replies, version
+upgrades -- so the dataclass would stay the declaration and msgspec a second layer under it,
+for tens of microseconds per scan.
 """
 
 from __future__ import annotations

@@ -54,7 +54,10 @@ def amrctl(endpoint: str, *args: str) -> subprocess.CompletedProcess[str]:
     """amrctl's main() in this process (a subprocess per command would spend a second each
     importing numpy and zenoh); the pipe and --help tests below run the real executable."""
     out, err = io.StringIO(), io.StringIO()
-    argv = ["--connect", endpoint, *args]
+    # the replies are under test, not amrctl's 2 s default, which a loaded 2-core machine's sim
+    # daemon (every service of the robot in one process) can miss
+    timeout = [] if "--timeout" in args else ["--timeout", "10"]
+    argv = ["--connect", endpoint, *timeout, *args]
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
             rc = amrctl_main(argv)
@@ -99,7 +102,7 @@ def test_pose_set_global_localization_and_pose(daemon):
     assert r.returncode == 1 and "standard deviations must be > 0" in r.stderr
     r = amrctl(endpoint, "localize")
     assert r.returncode == 2 and "--global" in r.stderr
-    r = amrctl(endpoint, "--timeout", "10", "pose")
+    r = amrctl(endpoint, "pose")
     assert r.returncode == 0 and r.stdout.startswith("x="), r.stderr
 
 

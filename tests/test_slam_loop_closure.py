@@ -86,7 +86,9 @@ def errors(poses, truth):
     return np.hypot(p[:, 0] - t[:, 0], p[:, 1] - t[:, 1])
 
 
-def test_a_drifting_front_end_is_pulled_back_round_the_loop(room):
+@pytest.fixture(scope="module")
+def looped(room):
+    """Three laps of a drifting front end through the loop closer: (truth, front end, closer)."""
     rng = np.random.default_rng(3)
     truth = laps(3)
     fe = drifted(truth)
@@ -94,6 +96,11 @@ def test_a_drifting_front_end_is_pulled_back_round_the_loop(room):
     closer.warm_up()
     feed(closer, truth, fe, room, rng)
     closer.finish()
+    return truth, fe, closer
+
+
+def test_a_drifting_front_end_is_pulled_back_round_the_loop(looped):
+    truth, fe, closer = looped
     stamps = 0.1 * np.arange(len(truth))
     out = closer.corrected(stamps, np.asarray(fe))
     before, after = errors(fe, truth), errors(out, truth)
@@ -119,13 +126,10 @@ def test_a_drifting_front_end_is_pulled_back_round_the_loop(room):
     assert near.mean() > 0.9
 
 
-def test_an_injected_false_loop_is_dropped_and_bends_nothing(room):
-    rng = np.random.default_rng(4)
-    truth = laps(3)
-    fe = drifted(truth)
-    closer = LoopCloser(config())
-    feed(closer, truth, fe, room, rng)
-    closer.finish()
+def test_an_injected_false_loop_is_dropped_and_bends_nothing(looped):
+    import copy
+
+    closer = copy.deepcopy(looped[2])
     clean = np.asarray(closer.estimate)
     # a loop 1.5 m and 0.3 rad off between two key poses a lap apart
     n = closer.graph.nodes

@@ -249,7 +249,10 @@ class ScanMatcher:
             status = TRACKING if n > 0 else LOST
             q = None
         else:
-            pose, q = self._refine(pred, pts, n, self.params.levels - 1)
+            # with odometry the prediction is a measurement, and along a corridor, where the scan
+            # hardly constrains the motion, good odometry should hold it (its own weight)
+            w_t = p.odometry_prior_weight_translation if (odom is not None and self.last_odom is not None) else None
+            pose, q = self._refine(pred, pts, n, self.params.levels - 1, w_t)
             if odom is None and abs(wrap_angle(pred[2] - self.pose[2])) > 0.05:
                 # Without odometry the constant-velocity model overshoots when a turn stops or
                 # reverses, and its own error feeds the next prediction (an oscillation). Also
@@ -340,6 +343,11 @@ class ScanMatcher:
             self._step = d
         elif status == LOST:
             self._step = _xyt(p.lost_velocity_decay * v for v in self._step)
+        elif status == RECOVERED:
+            # the step that led into the loss was the wrong one (ACES every 3rd scan: a 72 deg
+            # turn repeated by the per-scan model after the turn had stopped); kept, every later
+            # scan would start that far off and need the recovery search again
+            self._step = (0.0, 0.0, 0.0)
         if anchor is not None and status not in (LOST, RECOVERED):
             # (a recovery is a correction of the prediction, not motion: it must not become velocity)
             a = p.velocity_smoothing
@@ -479,14 +487,16 @@ class ScanMatcher:
         w = min(max(w, -p.max_turn_radps), p.max_turn_radps)
         return vx, vy, w
 
-    def _refine(self, start, pts, n, top_level):
-        """Gauss-Newton from ``start`` on levels top_level .. 0 (one compiled call); returns
-        (pose, quality at level 0)."""
+    def _refine(self, start, pts, n, top_level, prior_weight_translation=None):
+        """Gauss-Newton from ``start`` on levels top_level .. 0 (one compiled call), with the
+        prior at ``start`` (translation weight ``prior_weight_translation``, default the
+        config's); returns (pose, quality at level 0)."""
         p = self.params
         prior = self._prior_buf
         prior[0], prior[1], prior[2] = start
         kernels.match_levels(self.map.values, self.map.hit_means, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
-                             pts, n, prior, p.prior_weight_translation, p.prior_weight_rotation, self._iters,
+                             pts, n, prior, p.prior_weight_translation if prior_weight_translation is None else prior_weight_translation,
+                             p.prior_weight_rotation, self._iters,
                              top_level, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells,
                              p.degenerate_condition,
                              p.subcell_switch_cells, self._pose_buf,

@@ -105,7 +105,8 @@ async def nav_stack(extra=None, scale=4.0):
 
         async def obstacles():
             while True:
-                client.publish("costmap/obstacles", layer(clock, list(boxes)))
+                if "silent" not in boxes:  # the test stops the layer
+                    client.publish("costmap/obstacles", layer(clock, list(boxes)))
                 await clock.sleep(0.2)
 
         tasks = [asyncio.ensure_future(simulate()), asyncio.ensure_future(obstacles())]
@@ -462,3 +463,43 @@ async def test_a_monitor_stop_that_ends_drives_on_to_the_goal():
             assert s.states(gid).count("blocked") == 1
         finally:
             task.cancel()
+
+
+async def test_a_way_that_opens_and_closes_again_still_fails_blocked():
+    """The edge of an obstacle seen now and then (or someone pacing in the way): each short
+    opening must not restart the wait, or the robot creeps on and never fails."""
+    async with nav_stack() as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+
+        async def flicker():
+            while True:
+                s.boxes[:] = [LEFT_PASSAGE, RIGHT_PASSAGE]
+                await s.clock.sleep(1.5)   # longer than replan_after_s: a replan finds no way
+                s.boxes.clear()
+                await s.clock.sleep(0.6)   # longer than resume_after_clear_s: it drives on
+
+        task = asyncio.ensure_future(flicker())
+        try:
+            end = await s.until(gid, ("succeeded", "failed"), timeout=60)
+        finally:
+            task.cancel()
+        assert end.state == "failed" and end.reason == "blocked", (end, s.states(gid))
+        states = s.states(gid)
+        assert states.count("driving") >= 2  # the way did open between
+        assert s.robot["y"] < LEFT_PASSAGE[1] - 0.3  # never into the closed passage
+
+
+async def test_a_stale_obstacle_layer_is_not_a_clear_way():
+    async with nav_stack({"navigator": {"replan_after_s": 30.0, "blocked_timeout_s": 3.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes.append(ON_THE_LEFT_PATH)
+        await s.until(gid, ("blocked",), timeout=20)
+        s.boxes.clear()
+        s.boxes.append("silent")  # the layer stops coming (layer() is never called with it)
+        end = await s.until(gid, ("succeeded", "failed"), timeout=20)
+        assert end.state == "failed" and end.reason == "blocked" and "no fresh obstacle layer" in end.detail, end
+        assert "driving" not in s.states(gid)[3:]

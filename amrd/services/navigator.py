@@ -37,6 +37,10 @@ obstacle layer (``costmap/obstacles``; only obstacles the static map does not ho
 * still blocked after ``replan_after_s`` -> ``replanning`` on the static map plus the obstacle
   layer -> ``driving`` on the new path; no path round it -> ``blocked`` again, planning again
   every ``retry_period_s``; no path for ``blocked_timeout_s`` -> ``failed`` (reason ``blocked``).
+  That time counts from the first failed plan until the robot has got ``blocked_lookahead_m``
+  away from where it was then, so a way that opens and closes again (the flickering edge of an
+  obstacle, someone pacing in the way) does not restart it; a stale obstacle layer is not a
+  clear way (the robot stays blocked).
 
 The collision monitor (``collision_monitor/state``) stopping this goal's commands (its stop zone
 or approach: what the robot would sweep is taken, e.g. a wall the path leads too close to, or
@@ -108,7 +112,9 @@ class Goal:
     progress: int = 0                       # index of the path point nearest the robot, monotone
     replans: int = 0
     blocked_since: float | None = None      # start of the current blocked episode
-    no_path_since: float | None = None      # first failed replan of the current episode
+    no_path_since: float | None = None      # first failed replan of the current episode: kept while the
+                                            # way opens and closes again, until the robot gets past
+    no_path_xy: tuple[float, float] = (math.nan, math.nan)  # where the robot was then
     clear_since: float | None = None        # path ahead clear since (while blocked)
     next_retry: float = -math.inf
     blocked_total_s: float = 0.0
@@ -158,7 +164,6 @@ class NavigatorService(Service):
             g.blocked_total_s += now - g.blocked_since
             self.health.set("blocked_s", round(float(self.health.counters.get("blocked_s", 0.0)) + now - g.blocked_since, 3))
             g.blocked_since = None
-            g.no_path_since = None
         g.state, g.reason, g.detail = state, reason, detail
         if state in NAV_FINAL_STATES:
             g.ended_at = now
@@ -267,6 +272,11 @@ class NavigatorService(Service):
         self._map_key, self._mapped = key, mapped
         return not first
 
+    def _layer_fresh(self) -> bool:
+        """An obstacle layer in ``map`` younger than ``planner.max_obstacle_age_s`` is at hand."""
+        msg = self.obstacle_sub.latest()
+        return msg is not None and msg.frame_id == "map" and self.clock.now() - msg.stamp <= self.config.planner.max_obstacle_age_s
+
     def _unmapped_obstacles(self) -> np.ndarray:
         msg = self.obstacle_sub.latest()
         if msg is None or msg.frame_id != "map":
@@ -366,6 +376,7 @@ class NavigatorService(Service):
             g.path = np.asarray(reply["points"], dtype=np.float64)  # held: checked for the way to open
             g.path_length_m = float(reply["path_length_m"])
             g.blocked_since = g.no_path_since = now
+            g.no_path_xy = (pose.x, pose.y)
             g.next_retry = now + self.config.navigator.retry_period_s
             g.blocked_events += 1
             self.health.inc("blocked_events")
@@ -459,8 +470,15 @@ class NavigatorService(Service):
                 self._transition(g, "blocked", "held", f"the collision monitor held the commands for {now - (g.held_since or now):.1f} s: "
                                  f"{self._hold_reason()}")
         elif g.state == "driving" and pose is not None:
+            if g.no_path_since is not None and math.hypot(pose.x - g.no_path_xy[0], pose.y - g.no_path_xy[1]) > nc.blocked_lookahead_m:
+                g.no_path_since = None  # the way did open: the robot got past where it found none
             hit = self._blocked_ahead(g, pose)
-            if hit is not None:
+            if hit is not None and g.no_path_since is not None and now - g.no_path_since >= nc.blocked_timeout_s:
+                # the way opened and closed again (a flickering edge, someone pacing) without the
+                # robot getting past: as long without a way round as a blocked robot waits
+                self._end(g, "failed", "blocked", f"no way round the obstacle for {now - g.no_path_since:.0f} s "
+                          f"(the way ahead opened and closed again): an obstacle {hit[1]:.2f} m ahead on the path")
+            elif hit is not None:
                 g.blocked_since, g.clear_since, g.blocked_events = now, None, g.blocked_events + 1
                 g.speed_mps = 0.0
                 self.health.inc("blocked_events")
@@ -519,6 +537,13 @@ class NavigatorService(Service):
             if now >= g.next_retry:
                 await self._replan(g, "held", "held by the collision monitor")
             return
+        if not self._layer_fresh():
+            # no fresh obstacle layer: "nothing ahead" would be blindness, not a clear way
+            g.clear_since = None
+            assert g.blocked_since is not None
+            if now - g.blocked_since >= nc.blocked_timeout_s:
+                self._end(g, "failed", "blocked", f"blocked with no fresh obstacle layer for {now - g.blocked_since:.0f} s")
+            return
         if self._blocked_ahead(g, pose) is None:
             g.clear_since = now if g.clear_since is None else g.clear_since
             if now - g.clear_since >= nc.resume_after_clear_s:
@@ -563,7 +588,8 @@ class NavigatorService(Service):
             return
         if g.blocked_since is None:
             g.blocked_since = now
-        g.no_path_since = now if g.no_path_since is None else g.no_path_since
+        if g.no_path_since is None:
+            g.no_path_since, g.no_path_xy = now, (pose.x, pose.y)
         if now - g.no_path_since >= nc.blocked_timeout_s:
             self._end(g, "failed", "blocked", f"no way round the obstacle for {now - g.no_path_since:.0f} s: {reply['error']}")
             return

@@ -65,6 +65,43 @@ ATTACKER = textwrap.dedent('''
 ''')
 
 
+KEY_CLIENT = textwrap.dedent('''
+    import sys, time
+    from amrd.bus import Bus
+    with Bus.client(sys.argv[1]) as bus:
+        for i in range(int(sys.argv[2])):
+            if sys.argv[3] == "declared":
+                bus.publish_bytes(f"junk/{i}", b"x")   # a declared publisher (and liveliness token) per key
+            else:
+                bus._session.put(f"{bus.prefix}/junk/{i}", b"x")   # a bare put
+            time.sleep(0.0005)
+        print("done", flush=True)
+        sys.stdin.readline()   # keep the session open until measured
+''')
+
+
+async def key_cost(n: int = 4000) -> dict[str, float]:
+    """The daemon-side memory (RSS of this process, a fresh one) that one client's ``n`` distinct
+    keys cost while its session is open: declared publishers vs bare puts."""
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    out = {}
+    with Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}})):
+        await asyncio.sleep(0.5)
+        for how in ("put", "declared"):
+            r0 = resources()["rss_mb"]
+            p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), how], env=env, text=True,
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            await asyncio.to_thread(p.stdout.readline)
+            await asyncio.sleep(1.0)
+            out[how] = (resources()["rss_mb"] - r0) * 1024 / n
+            p.communicate("\n", timeout=20)
+    return out
+
+
 def resources(world=None) -> dict[str, float]:
     status = Path("/proc/self/status").read_text()
     fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
@@ -166,6 +203,9 @@ def main(argv: list[str] | None = None) -> int:
         tracemalloc.start(args.tracemalloc)
     print(f"== soak: the simulated daemon driving loops for {args.sim_minutes:g} sim minutes at time scale "
           f"{args.time_scale:g}, with garbage and a goal flood from another process")
+    kc = asyncio.run(key_cost())
+    print(f"  zenoh state per distinct key a live client session uses, daemon side: {kc['declared']:.1f} kB "
+          f"with a declared publisher (what amrd's Bus does), {kc['put']:.1f} kB for a bare put")
     r = asyncio.run(soak(args))
     s, e = r["start"], r["end"]
     print(f"  ran {r['sim_s'] / 60:.1f} sim min in {r['wall_s'] / 60:.1f} wall min; legs: "

@@ -233,7 +233,7 @@ async def test_the_live_scan_matcher_closes_loops_off_the_scan_path(room, tmp_pa
             assert last is not None and last.frame_id == "map"
             end = (truth[-1][0] - 0.6, truth[-1][1])
             assert math.hypot(last.x - end[0], last.y - end[1]) < 0.1
-            assert svc.loops.grid() is not None
+            await wait_for(lambda: svc.loops.grid() is not None)
             msg = await maps.get(timeout=5)
             assert (msg.data == 100).any()
             reply = await client.query("map/save", {"name": "looped"}, timeout=10)

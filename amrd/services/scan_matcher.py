@@ -187,7 +187,7 @@ class ScanMatcherService(Service):
         """The map drawn from the loop closure's optimised key poses when there is one, else
         the matcher's own."""
         if self.loops is not None:
-            grid = await asyncio.to_thread(self.loops.grid)
+            grid = self.loops.grid()  # the newest snapshot: never waits for the loop closure's thread
             if grid is not None:
                 return grid
         async with self._lock:

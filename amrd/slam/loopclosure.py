@@ -34,6 +34,7 @@ import numpy as np
 
 from ..config.slam import SlamConfig
 from ..geometry import between, compose
+from ..maps.grid import OccupancyGrid
 from . import kernels, loopsearch
 from .grid import MultiResolutionMap, logodds
 from .matcher import LOST, RECOVERED
@@ -387,8 +388,10 @@ class BackgroundLoopCloser:
     front-end result (it never waits for a search or an optimisation), the thread feeds them
     to the closer in order, keeps a map drawn from the optimised key poses (drawn again after
     every optimisation, extended by every key pose in between) and the newest correction
-    (front end -> optimised map frame). The kernels and GTSAM release the GIL, so the scan
-    path keeps its core. Reads (``correct``, ``grid``, ``figures``) take a short lock."""
+    (front end -> optimised map frame). Only the thread touches the closer; readers get
+    snapshots it leaves (``correct``, ``grid``, ``figures`` never wait for it, so a publication
+    cannot hold the scan path for the length of an optimisation). The kernels and GTSAM
+    release the GIL, so the scan path keeps its core."""
 
     def __init__(self, slam: SlamConfig, laser_pose=(0.0, 0.0, 0.0)) -> None:
         import queue
@@ -396,13 +399,17 @@ class BackgroundLoopCloser:
 
         self.closer = LoopCloser(slam, laser_pose)
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._lock = threading.Lock()
+        self._empty = queue.Empty
         self._correction = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))  # (front-end pose, optimised pose) of one key pose
         self._map: MultiResolutionMap | None = None
         self._drawn = 0  # key poses in _map
         self._optimisations = 0
+        self._want_grid = threading.Event()
+        self._grid: OccupancyGrid | None = None  # the newest grid of _map, made when asked for
+        self._figures: dict[str, float] = {}
         self.errors = 0
         self.last_error = ""
+        self._snapshot()
         self._thread = threading.Thread(target=self._work, name="loop-closure", daemon=True)
         self._thread.start()
 
@@ -417,48 +424,60 @@ class BackgroundLoopCloser:
         return self._queue.qsize()
 
     def _work(self) -> None:
-        c = self.closer
         while True:
-            item = self._queue.get()
+            try:
+                item = self._queue.get(timeout=0.1)
+            except self._empty:
+                item = ()
             if item is None:
                 return
             try:
-                with self._lock:
-                    if not c.add(*item):
-                        continue
-                    k = len(c.estimate) - 1
-                    self._correction = (c.frontend[k], c.estimate[k])
-                    if len(c.optimisations) != self._optimisations:
-                        self._optimisations = len(c.optimisations)
-                        self._map = c.render()
-                        self._drawn = len(c.estimate)
-                    elif self._map is not None:
-                        for j in range(self._drawn, len(c.estimate)):
-                            q = np.ascontiguousarray(c.points[j], dtype=np.float64)
-                            est = c.estimate[j]
-                            c.draw(self._map, est, q)
-                        self._drawn = len(c.estimate)
+                if item:
+                    self._step(item)
+                if self._want_grid.is_set() and self._map is not None:
+                    self._want_grid.clear()
+                    self._grid = self._map.to_occupancy_grid()
             except Exception as exc:  # a bug must not kill the thread silently: counted, reported
                 self.errors += 1
                 self.last_error = f"{type(exc).__name__}: {exc}"
+            self._snapshot()
+
+    def _step(self, item) -> None:
+        c = self.closer
+        if not c.add(*item):
+            return
+        k = len(c.estimate) - 1
+        self._correction = (c.frontend[k], c.estimate[k])
+        if len(c.optimisations) != self._optimisations:
+            self._optimisations = len(c.optimisations)
+            self._map = c.render()
+            self._drawn = len(c.estimate)
+            self._want_grid.set()
+        elif self._map is not None:
+            for j in range(self._drawn, len(c.estimate)):
+                c.draw(self._map, c.estimate[j], np.ascontiguousarray(c.points[j], dtype=np.float64))
+            self._drawn = len(c.estimate)
+
+    def _snapshot(self) -> None:
+        c = self.closer
+        self._figures = {"key_poses": len(c.estimate), "loop_searches": c.candidates, "loops_accepted": c.accepted_loops,
+                         "loops_dropped": c.rejected_loops, "optimisations": len(c.optimisations),
+                         "optimise_ms": round(c.optimisations[-1].seconds * 1e3, 1) if c.optimisations else 0.0,
+                         "loop_backlog": self.backlog, "loop_errors": self.errors}
 
     def correct(self, pose) -> tuple[float, float, float]:
         """A front-end pose in the optimised map's frame."""
         fe, est = self._correction
         return compose(est, between(fe, (float(pose[0]), float(pose[1]), float(pose[2]))))
 
-    def grid(self):
-        """The map drawn from the optimised key poses (an ``OccupancyGrid``), or None before the
-        first optimisation."""
-        with self._lock:
-            return None if self._map is None else self._map.to_occupancy_grid()
+    def grid(self) -> OccupancyGrid | None:
+        """The newest map drawn from the optimised key poses (an ``OccupancyGrid``; None before
+        the first optimisation). Asks the thread for a fresh one, which the next call gets."""
+        self._want_grid.set()
+        return self._grid
 
     def figures(self) -> dict[str, float]:
-        c = self.closer
-        return {"key_poses": len(c.estimate), "loop_searches": c.candidates, "loops_accepted": c.accepted_loops,
-                "loops_dropped": c.rejected_loops, "optimisations": len(c.optimisations),
-                "optimise_ms": round(c.optimisations[-1].seconds * 1e3, 1) if c.optimisations else 0.0,
-                "loop_backlog": self.backlog, "loop_errors": self.errors}
+        return dict(self._figures)
 
     def close(self, timeout_s: float = 5.0) -> None:
         self._queue.put(None)

@@ -19,8 +19,11 @@ venv: $(STAMP)
 sim: $(STAMP)
 	$(BIN)/amrd sim --goal 3.8 2.8
 
+# pytest exits 5 when it collected no test: a failure too, said as such (make itself exits 2 on
+# any failed recipe, so a caller cannot tell the codes apart)
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected: failing" >&2; fi; exit $$rc
 
 bench: $(STAMP)
 	$(BIN)/python -m pip install -q -e '.[test,bench]'

@@ -50,6 +50,7 @@ class Submap:
     anchor: tuple[float, float, float]  # the first key pose, as it was when the submap was drawn
     nodes: int = 0
     drawing: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # while drawn: log-odds, value, marks, hit means
+    bbox: tuple[int, int, int, int] = (1 << 30, -1, 1 << 30, -1)  # while drawn: rows r0..r1, columns c0..c1 the rays reached
     # finished, cropped and packed (3 bytes a cell instead of 16: a building's log holds hundreds
     # of submaps): probability x 255 (0 where free or unknown), and the mean hit position
     # relative to the cell centre (the matcher's sub-cell surface) x 254, in cells
@@ -207,6 +208,15 @@ class LoopCloser:
         lx, ly = self.laser_pose[0], self.laser_pose[1]
         r = np.hypot(pts[:, 0] - lx, pts[:, 1] - ly)
         near = np.ascontiguousarray(pts[r <= c.submap_max_range_m])
+        # the cells the rays can touch lie in the box of the laser and the endpoints: the crop
+        # at the end needs no pass over the whole grid
+        cs, sn = math.cos(est[2]), math.sin(est[2])
+        xs = np.append(est[0] + cs * near[:, 0] - sn * near[:, 1], est[0] + cs * lx - sn * ly)
+        ys = np.append(est[1] + sn * near[:, 0] + cs * near[:, 1], est[1] + sn * lx + cs * ly)
+        n_cells = lo.shape[0]
+        b = sm.bbox
+        sm.bbox = (min(b[0], max(int((ys.min() - sm.origin[1]) / res) - 1, 0)), max(b[1], min(int((ys.max() - sm.origin[1]) / res) + 2, n_cells)),
+                   min(b[2], max(int((xs.min() - sm.origin[0]) / res) - 1, 0)), max(b[3], min(int((xs.max() - sm.origin[0]) / res) + 2, n_cells)))
         self._mark += 2
         # hector's update with the per-cell hit means: the refinement matches the sub-cell
         # surface as the front end does (on cell centres a loop is up to half a cell off)
@@ -219,14 +229,10 @@ class LoopCloser:
 
     def _finish_submap(self, sm: Submap) -> None:
         assert sm.drawing is not None
-        _lo, value, marks, hit_mean = sm.drawing
+        _lo, value, _marks, hit_mean = sm.drawing
         res = self.slam.resolution_m
-        known = marks > 0
-        if known.any():
-            rows = np.flatnonzero(known.any(axis=1))
-            cols = np.flatnonzero(known.any(axis=0))
-            r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
-        else:
+        r0, r1, c0, c1 = sm.bbox
+        if r1 <= r0 or c1 <= c0:
             r0, r1, c0, c1 = 0, 1, 0, 1
         sm.value_u8 = np.ascontiguousarray(np.rint(value[r0:r1, c0:c1] * 255.0).astype(np.uint8))
         sm.hit_i8 = np.ascontiguousarray(np.rint(np.clip(hit_mean[r0:r1, c0:c1, :2], -0.5, 0.5) * 254.0).astype(np.int8))

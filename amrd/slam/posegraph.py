@@ -191,7 +191,7 @@ def optimise(poses, ij, z, sqrt_info, kind=None, *, loss: str = "cauchy", loss_s
         raise ValueError(f"unknown pose graph backend {backend!r}; known: {', '.join(_BACKENDS)}")
     if loss not in _LOSSES:
         raise ValueError(f"unknown robust loss {loss!r}; known: {', '.join(_LOSSES)}")
-    solve = _BACKENDS[backend]
+    make_solver = _BACKENDS[backend]
     t0 = time.perf_counter()
     x0 = np.array(poses, dtype=np.float64).reshape(-1, 3)
     n = x0.shape[0]
@@ -217,8 +217,9 @@ def optimise(poses, ij, z, sqrt_info, kind=None, *, loss: str = "cauchy", loss_s
     x = x0.copy()
     solves = evaluations = 0
     if ij.size and free.any():
+        solve = make_solver(ij, z, L, free)
         while True:
-            x, nfev = solve(x, ij[active], z[active], L[active], None, free, "linear", 1.0, max_evaluations)
+            x, nfev = solve(x, active, None, "linear", 1.0, max_evaluations)
             solves += 1
             evaluations += nfev
             if reject_chi2 <= 0.0 or len(rejected) >= max_rejections:
@@ -236,8 +237,7 @@ def optimise(poses, ij, z, sqrt_info, kind=None, *, loss: str = "cauchy", loss_s
         loop_r2 = np.sum(r * r, axis=1)[kind[active] == EDGE_LOOP]
         # every loop within the loss's quadratic zone: the robust solve would return this one
         if loss != "linear" and loop_r2.size and float(loop_r2.max()) > loss_scale * loss_scale:
-            x, nfev = solve(x, ij[active], z[active], L[active], kind[active] == EDGE_LOOP, free, loss, loss_scale,
-                            max_evaluations)
+            x, nfev = solve(x, active, kind == EDGE_LOOP, loss, loss_scale, max_evaluations)
             solves += 1
             evaluations += nfev
     return OptimiseResult(x, cost_before, _cost(x, ij, z, L, active)[0], np.asarray(rejected, dtype=np.int64),
@@ -323,36 +323,79 @@ def _solve_scipy(x, ij, z, L, robust, free, loss, loss_scale, max_evaluations):
     return out, int(sol.nfev)
 
 
-def _solve_gtsam(x, ij, z, L, robust, free, loss, loss_scale, max_iterations):
-    """One Levenberg-Marquardt solve in GTSAM (``BetweenFactorPose2`` per edge, the robust loss
-    on the edges ``robust`` selects (all when None), a tight prior on every node that is not
-    free); (poses, iterations)."""
-    import gtsam
+class _GtsamSolver:
+    """Levenberg-Marquardt in GTSAM over one graph built once (``BetweenFactorPose2`` per edge,
+    a tight prior on every node that is not free); each solve only removes the edges no longer
+    active and swaps the noise model of those whose robust loss changed, so the stages of
+    ``optimise`` do not pay for building the factors again."""
 
-    n = x.shape[0]
-    graph = gtsam.NonlinearFactorGraph()
-    init = gtsam.Values()
-    for k in range(n):
-        init.insert(k, gtsam.Pose2(float(x[k, 0]), float(x[k, 1]), float(x[k, 2])))
-    held = gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)
-    for k in np.flatnonzero(~free.reshape(-1, 3).any(axis=1)):
-        graph.add(gtsam.PriorFactorPose2(int(k), gtsam.Pose2(float(x[k, 0]), float(x[k, 1]), float(x[k, 2])), held))
-    m_est = None if loss == "linear" else _LOSSES[loss](loss_scale)
-    sel = np.ones(ij.shape[0], dtype=bool) if robust is None else np.asarray(robust, dtype=bool)
-    for (i, j), zz, LL, r in zip(ij.tolist(), z.tolist(), L, sel.tolist()):
-        noise = gtsam.noiseModel.Gaussian.SqrtInformation(np.ascontiguousarray(LL))
-        if m_est is not None and r:
-            noise = gtsam.noiseModel.Robust.Create(m_est, noise)
-        graph.add(gtsam.BetweenFactorPose2(i, j, gtsam.Pose2(zz[0], zz[1], zz[2]), noise))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(int(max_iterations))
-    # stop once an iteration gains less than 0.1 % of the error: the poses then move by far
-    # less than a cell (GTSAM's default, 1e-5, spends most iterations on nothing visible)
-    params.setRelativeErrorTol(1e-3)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, init, params)
-    res = opt.optimize()
-    out = np.array([[res.atPose2(k).x(), res.atPose2(k).y(), res.atPose2(k).theta()] for k in range(n)])
-    return out, int(opt.iterations())
+    def __init__(self, ij, z, L, free) -> None:
+        import gtsam
+
+        self._gtsam = gtsam
+        self.ij, self.z = ij.tolist(), z.tolist()
+        self.noise = [gtsam.noiseModel.Gaussian.SqrtInformation(np.ascontiguousarray(LL)) for LL in L]
+        self.free = free
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.first = 0
+        self.held = np.flatnonzero(~free.reshape(-1, 3).any(axis=1))
+        for _k in self.held:
+            self.graph.add(gtsam.PriorFactorPose2(int(_k), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)))
+            self.first += 1
+        for e in range(len(self.ij)):
+            self.graph.add(self._factor(e, None))
+        self.active = np.ones(len(self.ij), dtype=bool)
+        self.robust = np.zeros(len(self.ij), dtype=bool)
+        self.loss = ("linear", 0.0)
+
+    def _factor(self, e, m_est):
+        g = self._gtsam
+        i, j = self.ij[e]
+        zz = self.z[e]
+        noise = self.noise[e] if m_est is None else g.noiseModel.Robust.Create(m_est, self.noise[e])
+        return g.BetweenFactorPose2(i, j, g.Pose2(zz[0], zz[1], zz[2]), noise)
+
+    def __call__(self, x, active, robust, loss, loss_scale, max_iterations):
+        """(poses, iterations) of one solve from ``x`` over the ``active`` edges, the robust
+        ``loss`` on those ``robust`` selects (all when None)."""
+        g = self._gtsam
+        n = x.shape[0]
+        for k, node in enumerate(self.held):  # the held nodes stay where x has them
+            self.graph.replace(k, g.PriorFactorPose2(int(node), g.Pose2(*(float(v) for v in x[node])),
+                                                     g.noiseModel.Isotropic.Sigma(3, 1e-9)))
+        want = np.zeros(len(self.ij), dtype=bool) if loss == "linear" else (
+            np.ones(len(self.ij), dtype=bool) if robust is None else np.asarray(robust, dtype=bool))
+        m_est = None if loss == "linear" else _LOSSES[loss](loss_scale)
+        if (loss, loss_scale) != self.loss:
+            redo = want | self.robust  # a changed loss changes every robust factor
+        else:
+            redo = want != self.robust
+        self.loss = (loss, loss_scale)
+        for e in np.flatnonzero(self.active & ~active):
+            self.graph.remove(self.first + int(e))
+        for e in np.flatnonzero(active & redo):
+            self.graph.replace(self.first + int(e), self._factor(int(e), m_est if want[e] else None))
+        self.active = active.copy()
+        self.robust = want & active
+        init = g.Values()
+        for k in range(n):
+            init.insert(k, g.Pose2(float(x[k, 0]), float(x[k, 1]), float(x[k, 2])))
+        params = g.LevenbergMarquardtParams()
+        params.setMaxIterations(int(max_iterations))
+        # stop once an iteration gains less than 0.1 % of the error: the poses then move by far
+        # less than a cell (GTSAM's default, 1e-5, spends most iterations on nothing visible)
+        params.setRelativeErrorTol(1e-3)
+        opt = g.LevenbergMarquardtOptimizer(self.graph, init, params)
+        res = opt.optimize()
+        out = np.array([[res.atPose2(k).x(), res.atPose2(k).y(), res.atPose2(k).theta()] for k in range(n)])
+        return out, int(opt.iterations())
+
+
+def _scipy_solver(ij, z, L, free):
+    def solve(x, active, robust, loss, loss_scale, max_evaluations):
+        sel = None if robust is None else np.asarray(robust, dtype=bool)[active]
+        return _solve_scipy(x, ij[active], z[active], L[active], sel, free, loss, loss_scale, max_evaluations)
+    return solve
 
 
 def _gtsam_loss(name):
@@ -363,7 +406,7 @@ def _gtsam_loss(name):
     return make
 
 
-_BACKENDS = {"gtsam": _solve_gtsam, "scipy": _solve_scipy}
+_BACKENDS = {"gtsam": _GtsamSolver, "scipy": _scipy_solver}
 _LOSSES = {"linear": None, "huber": _gtsam_loss("Huber"), "cauchy": _gtsam_loss("Cauchy")}
 
 

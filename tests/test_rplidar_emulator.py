@@ -16,6 +16,7 @@ from amrd.drivers.serial import open_serial
 from amrd.protocol import rplidar as P
 from amrd.sim.lidar_emulator import A3_MODES, PacketGenerator, SensorModel, device_deg_to_laser_rad
 
+from conftest import LoopLag
 from test_rplidar_support import fast_sim_config, noise_sigma_m, room_source, running_emulator
 
 
@@ -191,19 +192,25 @@ async def test_time_scale_speeds_the_device_up_with_the_clock():
             await asyncio.sleep(0.1)
             # A window in which the loaded machine stalled the emulator beyond its max_lag_s (it
             # skips ahead, counted) or the reader (the pty overflowed, counted) measures the
-            # machine, not the device: the next window is taken, up to five
-            rates = []
+            # machine, not the device. Within a window the emulator's writes and the reader may
+            # each be late by the loop's lateness, so the bound grows by twice its worst over the
+            # window; a window where that leaves the bound near the factor 2 under test (a device
+            # on the wall clock is off by 0.5) is not taken either: the next one is, up to five
+            rates, tol = [], 0.0
             for _ in range(5):
                 skips, lost = emu.stats.lag_skips, emu.stats.bytes_lost
                 port.reset_input()  # count only what arrives from now on
                 t0 = time.monotonic()
-                data = await _silence(port, 0.6)
-                rates.append(len(data) / (time.monotonic() - t0))
-                if emu.stats.lag_skips == skips and emu.stats.bytes_lost == lost:
+                async with LoopLag() as lag:
+                    data = await _silence(port, 1.5)
+                window = time.monotonic() - t0
+                rates.append(len(data) / window)
+                tol = 0.15 + 2 * lag.quantile(1.0) / window
+                if emu.stats.lag_skips == skips and emu.stats.bytes_lost == lost and tol < 0.3:
                     break
             else:
-                pytest.fail(f"the emulator stalled in every window: {emu.stats}")
-            assert abs(rates[-1] / (2 * 132 / (96 * 63e-6)) - 1) < 0.15, rates
+                pytest.fail(f"no window the machine left measurable: {emu.stats}, bound {tol:.2f}")
+            assert abs(rates[-1] / (2 * 132 / (96 * 63e-6)) - 1) < tol, (rates, tol)
         finally:
             port.close()
 

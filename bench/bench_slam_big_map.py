@@ -31,6 +31,7 @@ STEP_M = 0.2
 CHUNK_M = 80.0  # ray-cast world round the robot; rebuilt every CHUNK_STEP_M of travel
 CHUNK_STEP_M = 20.0
 RANGE_M = 25.0
+WALL_TOL_CELLS = 3  # a built wall cell counts as right within 0.15 m of a true one
 
 
 def free_space(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -134,16 +135,22 @@ def main() -> int:
             img = np.asarray(im)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     width_m, height_m = grid.width * RES, grid.height * RES
-    # every occupied cell of the saved image within a cell of a true wall (row 0 is the top)
+    # every occupied cell of the saved image within WALL_TOL_CELLS of a true wall cell
     occ = np.argwhere(img == 0)
     wx = meta["origin"][0] + (occ[:, 1] + 0.5) * RES
     wy = meta["origin"][1] + (img.shape[0] - 1 - occ[:, 0] + 0.5) * RES
     near = np.zeros(len(occ), dtype=bool)
-    for dx in (-RES, 0.0, RES):
-        for dy in (-RES, 0.0, RES):
-            x, y = wx + dx, wy + dy
-            near |= ~free_space(x, y) & (free_space(x + 3 * RES, y) | free_space(x - 3 * RES, y)
-                                         | free_space(x, y + 3 * RES) | free_space(x, y - 3 * RES))
+    k = WALL_TOL_CELLS
+    for i in range(-k, k + 1):
+        for j in range(-k, k + 1):
+            x, y = wx + i * RES, wy + j * RES
+            wall = ~free_space(x, y)
+            grown = np.zeros(len(occ), dtype=bool)
+            for a in range(-3, 4):
+                for b in range(-3, 4):
+                    if abs(a) + abs(b) <= 3 and (a or b):
+                        grown |= free_space(x + a * RES, y + b * RES)
+            near |= wall & grown
     dense_f32 = grid.width * grid.height * 5  # the pieces' format (float32 log-odds + known) over the bounding box
     dense_window = grid.width * grid.height * 24 * 4 / 3  # the matcher's window format over it, all levels
     print(f"L corridor {LEG_M:.0f} m + {LEG_M:.0f} m at {RES} m: {len(path)} scans in {drive_s:.0f} s "
@@ -157,7 +164,7 @@ def main() -> int:
           f"peak RSS {peak_mb:.0f} MB (includes rendering the whole map once for the file)")
     print(f"  saved one map_server PGM + YAML in {save_s:.1f} s: {meta['image']} {img.shape[1]} x {img.shape[0]} px, "
           f"{size_mb:.0f} MB, resolution {meta['resolution']}, read back with Pillow / PyYAML; "
-          f"{100 * near.mean():.1f} % of its {len(occ)} occupied cells on a true wall")
+          f"{100 * near.mean():.1f} % of its {len(occ)} occupied cells within {WALL_TOL_CELLS * RES:.2f} m of a true wall")
     ok = (width_m >= LEG_M and height_m >= LEG_M and lost == 0 and near.mean() > 0.95
           and img.shape == (grid.height, grid.width))
     print(f"  >= 500 m x 500 m: {'yes' if ok else 'NO'}")

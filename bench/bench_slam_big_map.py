@@ -94,6 +94,7 @@ def main() -> int:
     from amrd.sim.raycast import RayCaster
     from amrd.slam import LOST, ScanMatcher
 
+    Image.MAX_IMAGE_PIXELS = None  # a 500 m x 500 m map is 10^8 pixels, over Pillow's decompression-bomb warning
     cfg = AmrdConfig().slam
     path = route()
     bear = np.radians(np.arange(-180.0, 180.0, 1.0))

@@ -68,11 +68,13 @@ def main(argv: list[str] | None = None) -> int:
             times["venv"] = time.monotonic() - t0
             print(f"{'venv':<28} {times['venv']:7.1f} s", flush=True)
             bin_dir = root / "venv" / "bin"
+            # without PYTHONPATH (the bench runner's points at this checkout, whose amrd.egg-info
+            # pip would take for amrd already installed)
+            env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "PYTHONPATH", "NUMBA_CACHE_DIR")}
             step("pip install (dependencies)", [str(bin_dir / "python"), "-m", "pip", "install", "-q", str(wheel)],
-                 cwd=root, timeout=900, times=times)
+                 cwd=root, timeout=900, env=env, times=times)
             elsewhere = root / "elsewhere"
             elsewhere.mkdir()
-            env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "PYTHONPATH", "NUMBA_CACHE_DIR")}
             r = step("amrd warmup (cold)", [str(bin_dir / "amrd"), "warmup"], cwd=elsewhere, timeout=1800, env=env, times=times)
             compiled = [int(n) for n in re.findall(r"\((\d+) compiled", r.stdout)]
             if len(compiled) < 6 or sum(compiled) == 0:

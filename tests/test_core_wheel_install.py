@@ -130,7 +130,7 @@ def fresh_venv(env_dir: Path, wheel: Path, deps: Path) -> Path:
     venv.EnvBuilder(with_pip=False).create(env_dir)
     bin_dir = env_dir / "bin"
     r = _run([sys.executable, "-m", "pip", "--python", str(bin_dir / "python"), "install", "--no-deps", "-q", str(wheel)],
-             cwd=env_dir.parent, timeout=300)
+             cwd=env_dir.parent, timeout=300, env=clean_env())
     assert r.returncode == 0, r.stdout + r.stderr
     r = _run([str(bin_dir / "python"), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"], cwd=env_dir, timeout=60)
     (Path(r.stdout.strip()) / "amrd-dependencies.pth").write_text(f"{deps}\n")

@@ -293,9 +293,10 @@ class TrackingStatus(Message):
             raise ValueError(f"TrackingStatus.state must be one of {', '.join(self.STATES)}, got {self.state!r}")
 
 
-#: The goal lifecycle (navigator): ``accepted -> planning -> driving <-> blocked / replanning ->
+#: The goal lifecycle (navigator): ``accepted -> planning -> driving <-> blocked / replanning / recovering ->
 #: succeeded | failed(reason) | cancelled``; ``idle`` before the first goal.
-NAV_STATES = ("idle", "accepted", "planning", "driving", "blocked", "replanning", "succeeded", "failed", "cancelled")
+NAV_STATES = ("idle", "accepted", "planning", "driving", "blocked", "replanning", "recovering", "succeeded", "failed",
+              "cancelled")
 NAV_FINAL_STATES = ("succeeded", "failed", "cancelled")
 
 

@@ -25,6 +25,8 @@ Every ``1 / controller.rate_hz`` s:
 
 ``controller/status`` (TrackingStatus: the tracking state the navigator builds the goal's lifecycle
 on) is published on every state change and at ``controller.status_rate_hz``.
+While idle it sends a stop every 0.5 s, except while the navigator runs a recovery (``nav/status``
+``recovering``: the navigator commands ``cmd/vel/nav`` itself then).
 ``stop()`` publishes a stop. Health: cycles, commands, stops, paths, state, trusted.
 """
 
@@ -38,7 +40,7 @@ from ..clock import Rate
 from ..control import PathTracker, heading_error
 from ..control.laws import LawInput, make_law, nearest_obstacle_distance, occupied_cells
 from ..control.tracker import TrackerError
-from ..messages.types import OccupancyGridMsg, Path, Pose, TrackerTarget, TrackingStatus, VelocityCommand
+from ..messages.types import NavStatus, OccupancyGridMsg, Path, Pose, TrackerTarget, TrackingStatus, VelocityCommand
 from ..service import Service
 
 
@@ -57,6 +59,8 @@ class ControllerService(Service):
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.amcl_sub = self.bus.subscribe("amcl/pose", Pose, maxsize=1)
         self.path_sub = self.bus.subscribe("path", Path, maxsize=8)
+        # while the navigator runs a recovery it commands cmd/vel/nav itself: no idle stops then
+        self.nav_status_sub = self.bus.subscribe("nav/status", NavStatus, maxsize=1, local_only=True)
         self.goal_id = 0
         self.state = "idle"
         self.reason = ""
@@ -158,7 +162,8 @@ class ControllerService(Service):
             return
         if self.state != "active":
             # keep the motors stopped while idle (the writer may have restarted since)
-            if now - self._last_idle_stop >= 0.5:
+            nav = self.nav_status_sub.latest()
+            if now - self._last_idle_stop >= 0.5 and (nav is None or nav.state != "recovering"):
                 self._last_idle_stop = now
                 self._publish_stop(f"no active goal ({self.state})")
             self._maybe_status(now)

@@ -2,7 +2,7 @@
 
 Lifecycle of a goal (``nav/status``, a ``NavStatus`` at every transition)::
 
-    accepted -> planning -> driving <-> blocked / replanning -> succeeded | failed(reason) | cancelled
+    accepted -> planning -> driving <-> blocked / replanning / recovering -> succeeded | failed(reason) | cancelled
 
 Queryable ``goal`` (the request shapes the planner served before):
 
@@ -50,6 +50,17 @@ something the obstacle layer does not hold) for ``held_stop_blocked_s`` -> ``blo
 place (``blocked_lookahead_m`` from where the first hold began) for ``blocked_timeout_s`` ->
 ``failed`` (reason ``blocked``).
 
+Before a hold makes the goal ``blocked``: a recovery (``amrd.navigation.recovery``), state
+``recovering`` (reason ``spin`` or ``backup``): the path is withdrawn and the navigator publishes
+``cmd/vel/nav`` itself (source ``nav``, this goal's id, reason ``recovery: ...``): a turn in place
+toward the path's heading, else backing up ``recovery_backup_distance_m``, each only when the
+collision monitor's zones on the newest ``scan`` would pass it (re-judged at every command; a scan
+older than ``collision_monitor.max_scan_age_s`` pauses it), ended by the monitor stopping it for
+half of ``held_stop_blocked_s`` or after ``recovery_timeout_s``; then ``replanning`` from where the
+robot is. At most ``recovery_max_attempts`` per place (the count restarts once the robot got
+``blocked_lookahead_m`` away); none in ``mcu`` mode (the MCU drives to points only). No recovery
+the monitor would pass, or none left -> the held ``blocked`` above.
+
 Driving without the distance left shrinking by ``progress_min_m`` for ``progress_timeout_s``
 (the robot held by something the navigator does not see) -> ``failed`` (reason
 ``no_progress``), so a goal never hangs.
@@ -61,7 +72,8 @@ fails the goal when the pose stays untrusted).
 
 ``nav/feedback`` (NavFeedback: state, distance left, time elapsed, speed, replans, blocked time)
 at ``navigator.feedback_rate_hz`` while a goal is active. Health: goals, refused, succeeded,
-failed, cancelled, replans, blocked_events, held_events (blocked by the monitor's hold), blocked_s, state.
+failed, cancelled, replans, blocked_events, held_events (blocked by the monitor's hold), recoveries,
+recoveries_refused, blocked_s, state.
 """
 
 from __future__ import annotations
@@ -82,14 +94,18 @@ from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest
 from ..messages.types import (
     NAV_FINAL_STATES,
     CollisionState,
+    LaserScan,
     NavFeedback,
     NavStatus,
     OccupancyGridMsg,
     Path,
     Pose,
     TrackingStatus,
+    VelocityCommand,
 )
+from ..navigation.recovery import RecoveryBehaviour, choose_recovery, path_heading
 from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blocked
+from ..safety.zones import footprint_rect, scan_to_base
 from ..service import Service
 
 #: Planner refusals that mean "not now" while blocked (the obstacle may still leave).
@@ -127,6 +143,10 @@ class Goal:
     held: bool = False                      # the current blocked episode is the monitor's hold
     hold_began_at: float | None = None      # first hold of the series (cleared once the robot leaves the place)
     hold_began_xy: tuple[float, float] = (math.nan, math.nan)
+    recoveries: int = 0                     # recoveries started in the current series of holds
+    recovery: RecoveryBehaviour | None = None  # the one running (state recovering)
+    recovery_started: float = 0.0
+    recovery_held_since: float | None = None  # the monitor has stopped the recovery's commands since
     tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -150,8 +170,12 @@ class NavigatorService(Service):
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.obstacle_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1)
         self.monitor_sub = self.bus.subscribe("collision_monitor/state", CollisionState, maxsize=1)
+        self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=1)
+        fp = self.config.robot.footprint
+        self.footprint = footprint_rect(fp.front_m, fp.rear_m, fp.half_width_m)
         self.bus.declare_queryable("goal", self._on_goal, request=GoalRequest)
-        for key in ("goals", "refused", "succeeded", "failed", "cancelled", "replans", "blocked_events", "held_events"):
+        for key in ("goals", "refused", "succeeded", "failed", "cancelled", "replans", "blocked_events", "held_events",
+                    "recoveries", "recoveries_refused"):
             self.health.set(key, 0)
         self.health.set("blocked_s", 0.0)
         self.health.set("state", "idle")
@@ -165,6 +189,9 @@ class NavigatorService(Service):
             self.health.set("blocked_s", round(float(self.health.counters.get("blocked_s", 0.0)) + now - g.blocked_since, 3))
             g.blocked_since = None
         g.state, g.reason, g.detail = state, reason, detail
+        if previous == "recovering":
+            g.recovery = None
+            self._publish_recovery_command(g, 0.0, 0.0, "")  # the recovery's last command was a motion
         if state in NAV_FINAL_STATES:
             g.ended_at = now
             self.health.inc(state)
@@ -460,6 +487,8 @@ class NavigatorService(Service):
             if now - g.hold_began_at >= nc.blocked_timeout_s:
                 self._end(g, "failed", "blocked", f"held by the collision monitor for {now - g.hold_began_at:.0f} s without getting "
                           f"away: {self._hold_reason()}")
+            elif self._start_recovery(g, pose, now):
+                pass
             else:
                 g.blocked_since, g.clear_since, g.blocked_events, g.held = now, None, g.blocked_events + 1, True
                 g.next_retry = now + nc.replan_after_s
@@ -489,6 +518,8 @@ class NavigatorService(Service):
                 self._last_republish = now
         elif g.state == "blocked" and pose is not None:
             await self._while_blocked(g, pose, now)
+        elif g.state == "recovering":
+            await self._while_recovering(g, pose, now)
         elif g.state == "blocked" and g.blocked_since is not None and now - g.blocked_since > nc.blocked_timeout_s:
             # held with the path withdrawn, so the controller is not watching the pose: we do
             self._end(g, "failed", "pose_lost", f"blocked with no fresh pose for {now - g.blocked_since:.0f} s: {_why}")
@@ -516,7 +547,7 @@ class NavigatorService(Service):
         has left the place where it began."""
         nc = self.config.navigator
         if g.hold_began_at is not None and math.hypot(pose.x - g.hold_began_xy[0], pose.y - g.hold_began_xy[1]) > nc.blocked_lookahead_m:
-            g.hold_began_at = None
+            g.hold_began_at, g.recoveries = None, 0
         m = self.monitor_sub.latest()
         holding = (m is not None and m.state == "stopped" and m.zone in ("stop", "approach") and m.source == "nav"
                    and m.goal_id == g.goal_id and now - m.stamp <= max(1.0, nc.held_stop_blocked_s))
@@ -554,6 +585,98 @@ class NavigatorService(Service):
         assert g.blocked_since is not None
         if now - g.blocked_since >= nc.replan_after_s and now >= g.next_retry:
             await self._replan(g, "obstacle", "an obstacle stays on the path")
+
+    # --- recovery (amrd.navigation.recovery) ----------------------------------------------------
+    def _scan_points(self, now: float) -> tuple[np.ndarray | None, str]:
+        """The newest scan's points in base_link, if it is as fresh as the collision monitor needs."""
+        scan = self.scan_sub.latest()
+        if scan is None:
+            return None, "no scan received"
+        if scan.frame_id != "laser":
+            return None, f"the newest scan is in frame {scan.frame_id!r}, not 'laser'"
+        age = now - (scan.stamp + scan.scan_time)
+        if age > self.config.collision_monitor.max_scan_age_s:
+            return None, f"the newest scan is {age:.2f} s old"
+        m = self.config.robot.laser
+        return scan_to_base(scan.angle, scan.range, m.x_m, m.y_m, m.theta_rad, scan.range_min, scan.range_max), ""
+
+    def _start_recovery(self, g: Goal, pose: Pose, now: float) -> bool:
+        """Held by the monitor: start a recovery (turn toward the path, else back up) when one is
+        left and the monitor would pass it; False sends the goal on to the held ``blocked``."""
+        nc = self.config.navigator
+        if g.recoveries >= nc.recovery_max_attempts or self.config.mcu.control_mode != "computer":
+            return False  # (in mcu mode the MCU drives to points only: no turn in place, no reversing)
+        points, why = self._scan_points(now)
+        behaviour = None
+        if points is not None:
+            t = self.config.tracker
+            lookahead = t.threshold_m if t.mode == "seed" else t.lookahead_m
+            heading = path_heading((pose.x, pose.y), g.path[g.progress:], lookahead) if g.path is not None else None
+            behaviour, why = choose_recovery(pose.xyt, heading, points, self.footprint, self.config.collision_monitor,
+                                             spin_speed_radps=nc.recovery_spin_speed_radps,
+                                             heading_tolerance_rad=nc.recovery_heading_tolerance_rad,
+                                             backup_distance_m=nc.recovery_backup_distance_m,
+                                             backup_speed_mps=nc.recovery_backup_speed_mps)
+        if behaviour is None:
+            self.health.inc("recoveries_refused")
+            self.log.info("recovery_refused", goal_id=g.goal_id, reason=why)
+            return False
+        g.recoveries += 1
+        g.recovery, g.recovery_started, g.recovery_held_since = behaviour, now, None
+        g.held, g.held_since, g.speed_mps = False, None, 0.0
+        self.health.inc("recoveries")
+        self._withdraw_path(g)
+        self._transition(g, "recovering", behaviour.name, f"recovery {g.recoveries} of {nc.recovery_max_attempts}: "
+                         f"held by the collision monitor ({self._hold_reason()})")
+        self._publish_recovery_command(g, *behaviour.velocity(), behaviour.name)
+        return True
+
+    def _publish_recovery_command(self, g: Goal, v: float, w: float, name: str) -> None:
+        moving = v != 0.0 or w != 0.0
+        self.bus.publish("cmd/vel/nav", VelocityCommand(stamp=self.clock.now(), v_mps=float(v), omega_radps=float(w), source="nav",
+                                                        goal_id=g.goal_id, enabled=moving,
+                                                        reason=f"recovery: {name}" if moving else "recovery over"))
+
+    async def _while_recovering(self, g: Goal, pose: Pose | None, now: float) -> None:
+        """One step of the running recovery: its next command, or, once it is done (or must stop
+        short), a replan from where the robot is."""
+        nc = self.config.navigator
+        b = g.recovery
+        if b is None:  # over, the replan could not start (no fresh pose)
+            if now - g.recovery_started > nc.blocked_timeout_s:
+                self._end(g, "failed", "pose_lost", "recovering with no fresh pose")
+            elif pose is not None:
+                await self._replan(g, "recovery", "after the recovery")
+            return
+        points, why = self._scan_points(now)
+        out: tuple[float, float] | str | None
+        if pose is None:
+            out = "no fresh pose"
+        elif now - g.recovery_started > nc.recovery_timeout_s:
+            out = f"not done in {nc.recovery_timeout_s:g} s" + (f" ({why})" if points is None else "")
+        elif points is None:
+            # a late scan (as the monitor, blind: stop) pauses the behaviour; its timeout bounds the wait
+            self._publish_recovery_command(g, 0.0, 0.0, b.name)
+            return
+        else:
+            out = b.command(pose.xyt, points, self.footprint, self.config.collision_monitor)
+        m = self.monitor_sub.latest()
+        if (m is not None and m.state == "stopped" and m.source == "nav" and m.goal_id == g.goal_id
+                and m.stamp > g.recovery_started + 0.2):
+            g.recovery_held_since = now if g.recovery_held_since is None else g.recovery_held_since
+            if isinstance(out, tuple) and now - g.recovery_held_since >= 0.5 * nc.held_stop_blocked_s:
+                out = f"the collision monitor stops it: {m.reason}"
+        else:
+            g.recovery_held_since = None
+        if isinstance(out, tuple):
+            self._publish_recovery_command(g, out[0], out[1], b.name)
+            return
+        self._publish_recovery_command(g, 0.0, 0.0, b.name)
+        g.recovery = None
+        detail = f"{b.name} done" if out is None else f"{b.name} stopped short: {out}"
+        self.log.info("recovery_over", goal_id=g.goal_id, behaviour=b.name, detail=detail)
+        if pose is not None:
+            await self._replan(g, "recovery", detail)
 
     async def _replan(self, g: Goal, reason: str, detail: str) -> None:
         """``replanning`` from the current pose; ``driving`` on the new path, else back to

@@ -1,0 +1,157 @@
+"""Recovery behaviours (amrd.navigation.recovery) judged with the collision monitor's own zones:
+a turn in place that the turning footprint can make is chosen over backing up; backing up when
+the turn would sweep into something; nothing when front and rear are both taken."""
+
+import math
+
+import numpy as np
+
+from amrd.config.collision_monitor import CollisionMonitorConfig
+from amrd.navigation.recovery import BackUp, Spin, choose_recovery, path_heading
+from amrd.safety.zones import footprint_rect
+
+FP = footprint_rect(0.38, 0.15, 0.23)  # the seed robot
+ZONES = CollisionMonitorConfig()
+KW = {"spin_speed_radps": 0.8, "heading_tolerance_rad": 0.2, "backup_distance_m": 0.25, "backup_speed_mps": 0.15}
+
+
+def wall_x(x, y0=-1.5, y1=1.5):
+    y = np.arange(y0, y1, 0.01)
+    return np.column_stack((np.full_like(y, x), y))
+
+
+def wall_y(y, x0=-1.5, x1=1.5):
+    x = np.arange(x0, x1, 0.01)
+    return np.column_stack((x, np.full_like(x, y)))
+
+
+def test_facing_a_wall_the_robot_turns_toward_the_path_behind_it():
+    pts = wall_x(0.48)  # 0.10 m ahead of the front; the turning corners reach 0.445 m
+    b, why = choose_recovery((0.0, 0.0, 0.0), math.radians(150), pts, FP, ZONES, **KW)
+    assert isinstance(b, Spin) and why == "" and b.velocity() == (0.0, 0.8)  # the short way: left
+    b, _ = choose_recovery((0.0, 0.0, 0.0), math.radians(-150), pts, FP, ZONES, **KW)
+    assert isinstance(b, Spin) and b.velocity() == (0.0, -0.8)
+
+
+def test_the_spin_ends_at_the_heading_and_a_late_pose_past_it_ends_it_too():
+    s = Spin((0.0, 0.0, 0.0), 1.0, 1.0, 0.8, 0.2)
+    assert not s.done((0.0, 0.0, 0.5))
+    assert s.done((0.0, 0.0, 0.85))
+    s = Spin((0.0, 0.0, 0.0), 1.0, 1.0, 0.8, 0.2)
+    assert s.done((0.0, 0.0, 1.4))  # overshot between two poses
+
+
+def test_in_a_narrow_place_the_robot_backs_up_instead_of_turning():
+    pts = np.vstack([wall_x(0.48), wall_y(0.33, -0.1, 0.45), wall_y(-0.33, -0.1, 0.45)])  # walls ahead and on both sides
+    b, why = choose_recovery((1.0, 2.0, 0.5), 0.5 + math.pi, pts, FP, ZONES, **KW)
+    assert isinstance(b, BackUp) and why == "" and b.velocity() == (-0.15, 0.0)
+    assert not b.done((1.0 - 0.2 * math.cos(0.5), 2.0 - 0.2 * math.sin(0.5), 0.5))
+    assert b.done((1.0 - 0.26 * math.cos(0.5), 2.0 - 0.26 * math.sin(0.5), 0.5))
+    # on the path's heading already (the forward arcs were held anyway): back up, no turn
+    b, _ = choose_recovery((0.0, 0.0, 0.0), 0.1, wall_x(0.48), FP, ZONES, **KW)
+    assert isinstance(b, BackUp)
+
+
+def test_front_and_rear_taken_no_recovery_and_the_reasons_named():
+    pts = np.vstack([wall_x(0.48), wall_x(-0.25), wall_y(0.33, -0.3, 0.45), wall_y(-0.33, -0.3, 0.45)])
+    b, why = choose_recovery((0.0, 0.0, 0.0), math.pi, pts, FP, ZONES, **KW)
+    assert b is None
+    assert "spin" in why and "backup" in why and "stop zone" in why, why
+    # moving away from what is ahead is never refused because of it
+    b, _ = choose_recovery((0.0, 0.0, 0.0), None, np.vstack([wall_x(0.40), wall_x(0.39)]), FP, ZONES, **KW)
+    assert isinstance(b, BackUp)
+
+
+def test_path_heading_looks_past_the_points_the_robot_stands_on():
+    path = np.array([[0.0, 0.0], [0.1, 0.0], [0.1, 1.0], [0.1, 2.0]])
+    assert math.isclose(path_heading((0.0, 0.0), path, 0.25), math.atan2(1.0, 0.1))
+    assert path_heading((0.0, 0.0), np.array([[0.0, 0.0]]), 0.25) is None
+    assert path_heading((0.0, 0.0), np.zeros((0, 2)), 0.25) is None
+
+
+# --- the navigator's recovery over zenoh (the planning stack of test_planning_nav_stack) -------
+import asyncio  # noqa: E402
+
+from amrd.messages.types import LaserScan, VelocityCommand  # noqa: E402
+
+from test_planning_nav_stack import _hold, nav_stack  # noqa: E402
+
+#: the seed room's left and bottom walls near the start (0, 0): interior x >= -0.5, y >= -0.5
+ROOM_CORNER = np.vstack([wall_x(-0.5, -0.5, 1.5), wall_y(-0.5, -0.5, 1.5)])
+
+
+async def _scan(s, world_pts, stop):
+    """A LaserScan of the fixed ``world_pts`` (map frame) from the robot's pose, 10 Hz."""
+    m = s.config.robot.laser
+    while not stop.get("done"):
+        x, y, t = s.robot["x"], s.robot["y"], s.robot["t"]
+        lx, ly = x + m.x_m * math.cos(t), y + m.x_m * math.sin(t)
+        dx, dy = world_pts[:, 0] - lx, world_pts[:, 1] - ly
+        ang = np.arctan2(dy, dx) - t - m.theta_rad
+        ang = np.arctan2(np.sin(ang), np.cos(ang))
+        order = np.argsort(ang)
+        n = len(order)
+        s.client.publish("scan", LaserScan(stamp=s.clock.now(), angle=ang[order].astype(np.float32),
+                                           range=np.hypot(dx, dy)[order].astype(np.float32), quality=np.full(n, 188, np.uint8),
+                                           time_offset=np.zeros(n, np.float32), range_min=0.05, scan_time=0.0))
+        await s.clock.sleep(0.1)
+
+
+async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_arrives():
+    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "blocked_timeout_s": 30.0}}) as s:
+        s.robot["t"] = math.pi  # arrived at (0, 0) facing the left wall, 0.12 m from the front
+        await asyncio.sleep(0.3)
+        cmds = s.client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=64)
+        spins: list = []
+
+        async def keep_recovery_commands():
+            async for c in cmds:
+                if c.reason.startswith("recovery"):
+                    spins.append(c)
+
+        stop = {"on": True, "goal_id": 0}
+        tasks = [asyncio.ensure_future(_scan(s, ROOM_CORNER, stop)), asyncio.ensure_future(_hold(s, stop)),
+                 asyncio.ensure_future(keep_recovery_commands())]
+        try:
+            r = await s.goal(0.6, 1.0)  # behind the robot
+            gid = stop["goal_id"] = r["goal_id"]
+            rec = await s.until(gid, ("recovering",), timeout=20)
+            assert rec.reason == "spin" and "held by the collision monitor" in rec.detail, rec
+            stop["on"] = False  # facing the path, the forward arcs pass
+            end = await s.until(gid, ("succeeded", "failed"), timeout=60)
+            assert end.state == "succeeded", (end, s.states(gid))
+            states = s.states(gid)
+            assert states[:6] == ["accepted", "planning", "driving", "recovering", "replanning", "driving"], states
+            assert "blocked" not in states
+            moving = [c for c in spins if c.enabled]
+            assert moving and all(c.v_mps == 0.0 and c.omega_radps < 0 and c.goal_id == gid for c in moving)
+            # (clockwise, the short way: the path leaves up the room's left side, +y, a quarter turn from facing -x)
+            assert not spins[-1].enabled  # the recovery ends with a stop
+            h = s.navigator.health.counters
+            assert h["recoveries"] == 1 and h["held_events"] == 0
+        finally:
+            stop["done"] = True
+            for t in tasks:
+                t.cancel()
+
+
+async def test_front_and_rear_taken_the_hold_goes_blocked_and_fails_as_before():
+    boxed = np.vstack([ROOM_CORNER, wall_x(0.25, -0.4, 0.4), wall_y(0.33, -0.5, 0.3), wall_y(-0.33, -0.5, 0.3)])
+    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "replan_after_s": 0.5, "blocked_timeout_s": 4.0}}) as s:
+        s.robot["t"] = math.pi
+        await asyncio.sleep(0.3)
+        stop = {"on": True, "goal_id": 0}
+        tasks = [asyncio.ensure_future(_scan(s, boxed, stop)), asyncio.ensure_future(_hold(s, stop))]
+        try:
+            r = await s.goal(3.8, 2.8)
+            gid = stop["goal_id"] = r["goal_id"]
+            end = await s.until(gid, ("succeeded", "failed"), timeout=30)
+            assert end.state == "failed" and end.reason == "blocked" and "collision monitor" in end.detail, end
+            assert "recovering" not in s.states(gid)
+            h = s.navigator.health.counters
+            assert h["recoveries"] == 0 and h["recoveries_refused"] >= 1 and h["held_events"] >= 1
+            assert s.stopped()
+        finally:
+            stop["done"] = True
+            for t in tasks:
+                t.cancel()

@@ -81,6 +81,32 @@ def test_assembler_follows_the_device_sample_clock_through_reception_jitter():
     assert err[-1] < 0.002
 
 
+def test_assembler_stamps_never_go_back_after_a_reader_stall():
+    """A reader stalled for 80 ms (a loaded machine) takes the first batch after it for a gap in
+    the data and stamps it late; the batches buffered behind it arrive at once. Stamps and point
+    times must still increase (the scan matcher refuses a scan older than the previous one), and
+    the estimate must come back to the device clock."""
+    T = 0.0005
+    asm = RevolutionAssembler(T, 0.1, 30.0)
+    n = 100
+    scans, times = [], []
+    for i in range(60):
+        k = np.arange(n) + i * n
+        t_rx = (k[-1] + 1) * T
+        if i == 20:
+            t_rx += 0.08  # the stall: this batch is read 80 ms late
+        elif 20 < i < 36:
+            t_rx = max(t_rx, (20 * n + n) * T + 0.08 + (i - 20) * 1e-4)  # the backlog, read at once
+        for sc in asm.push(_meas(k * 3.6 % 360, np.full(n, 1000), start=k % 100 == 0), t_rx=t_rx):
+            scans.append(sc)
+            times.append(sc.stamp + sc.time_offset.astype(np.float64))
+    stamps = np.array([s.stamp for s in scans])
+    assert np.all(np.diff(stamps) > 0), np.diff(stamps).min()
+    assert all(a.max() < b.min() for a, b in zip(times[:-1], times[1:]))  # (points are in angle order)
+    true_last = ((len(stamps) - 1) * 100 + 1) * T
+    assert abs(stamps[-1] - true_last) < 0.002  # back on the device clock once the backlog is read
+
+
 # --- the driver against the emulator on a pty ---------------------------------------------
 
 async def _collect(driver: RPLidarDriver, n: int, timeout: float = 10.0) -> list:

@@ -110,12 +110,22 @@ class RevolutionAssembler:
 
     def _times(self, n: int, t_rx: float) -> np.ndarray:
         t_est = t_rx - self.latency_s
-        if self._t_last is not None:
-            cont = self._t_last + n * self.T
+        t_prev = self._t_last
+        if t_prev is not None:
+            cont = t_prev + n * self.T
             if t_est - cont < 0.05:  # continuity holds (no gap of more than 50 ms)
                 t_est = min(t_est, cont)
+            t_est = max(t_est, t_prev + n * 1e-6)
         self._t_last = t_est
-        return t_est - (n - 1 - np.arange(n)) * self.T
+        times = t_est - (n - 1 - np.arange(n)) * self.T
+        if t_prev is not None and times[0] <= t_prev:
+            # A reader stalled over 50 ms took its first batch after the stall for a gap in the data
+            # and stamped it late; the backlog behind it arrives at once, with a reception bound
+            # before that stamp. Time must not run backwards (the scan matcher refuses an older
+            # scan), so this batch is spread between the last stamped sample and the bound: the
+            # estimate is back on the bound at once and the backlog's point times are approximate.
+            times = t_prev + (t_est - t_prev) * (np.arange(n) + 1) / n
+        return times
 
     def push(self, m: P.Measurements, t_rx: float) -> list[LaserScan]:
         n = len(m)

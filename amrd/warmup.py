@@ -72,6 +72,7 @@ GROUPS: tuple[KernelGroup, ...] = (
     KernelGroup("distance transform", ("amrd.maps.distance",), "amrd.maps.distance:warm_up"),
     KernelGroup("RPLIDAR decoder", ("amrd.protocol.rplidar.kernels",), "amrd.protocol.rplidar:warm_up"),
     KernelGroup("scan matcher", ("amrd.slam.kernels", "amrd.slam.grid"), "amrd.warmup:_warm_up_scan_matcher"),
+    KernelGroup("loop closure", ("amrd.slam.loopsearch",), "amrd.slam.loopsearch:warm_up"),
     KernelGroup("AMCL", ("amrd.amcl.kernels", "amrd.amcl.filter", "amrd.maps.distance", "amrd.sim.raycast"), "amrd.amcl.filter:warm_up"),
     KernelGroup("planner", ("amrd.planning.search", "amrd.planning.inflation", "amrd.maps.distance"),
                 "amrd.planning.planner:warm_up_kernels"),

@@ -38,7 +38,9 @@ def run(args: argparse.Namespace) -> int:
     from ..warmup import announce_first_run, groups
 
     if not args.quiet:
-        announce_first_run("amrd slam", groups("scan matcher"), lambda t: print(t, file=sys.stderr, flush=True))
+        loops = cfg.slam.loop_closure.enabled if args.loop_closure is None else args.loop_closure
+        kernel_groups = groups("scan matcher", "loop closure") if loops else groups("scan matcher")
+        announce_first_run("amrd slam", kernel_groups, lambda t: print(t, file=sys.stderr, flush=True))
 
     def progress(i, m):
         if not args.quiet and i % 500 == 0:

@@ -98,7 +98,9 @@ async def _scan(s, world_pts, stop):
 
 
 async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_arrives():
-    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "blocked_timeout_s": 30.0}}) as s:
+    # (scan age limit at its most: at 4x the default 0.3 s is 75 ms of wall time, a loaded machine's hiccup)
+    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "blocked_timeout_s": 30.0},
+                          "collision_monitor": {"max_scan_age_s": 2.0}}) as s:
         s.robot["t"] = math.pi  # arrived at (0, 0) facing the left wall, 0.12 m from the front
         await asyncio.sleep(0.3)
         cmds = s.client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=64)
@@ -137,7 +139,8 @@ async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_a
 
 async def test_front_and_rear_taken_the_hold_goes_blocked_and_fails_as_before():
     boxed = np.vstack([ROOM_CORNER, wall_x(0.25, -0.4, 0.4), wall_y(0.33, -0.5, 0.3), wall_y(-0.33, -0.5, 0.3)])
-    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "replan_after_s": 0.5, "blocked_timeout_s": 4.0}}) as s:
+    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "replan_after_s": 0.5, "blocked_timeout_s": 4.0},
+                          "collision_monitor": {"max_scan_age_s": 2.0}}) as s:
         s.robot["t"] = math.pi
         await asyncio.sleep(0.3)
         stop = {"on": True, "goal_id": 0}

@@ -173,7 +173,19 @@ def loc_error_m(pose: Pose | None, world) -> float:
     return math.hypot(pose.x - tx, pose.y - ty)
 
 
-async def drive_to_goal(run: SimRun, goal, *, timeout_s: float = 300.0, localize_timeout_s: float = 60.0,
+DEFAULT_TIMEOUT_S = 300.0
+SLOWEST_EXPECTED_MPS = 0.05  # under half the seed law's pace on the final test (about 0.12 m/s)
+
+
+def drive_timeout_s(planned_length_m: float | None) -> float:
+    """The default give-up time of a drive: 300 s, or the planned path at 0.05 m/s when longer. It
+    is a backstop: the navigator's progress check already fails a robot that stops getting nearer."""
+    if planned_length_m is None or not math.isfinite(planned_length_m):
+        return DEFAULT_TIMEOUT_S
+    return max(DEFAULT_TIMEOUT_S, float(planned_length_m) / SLOWEST_EXPECTED_MPS)
+
+
+async def drive_to_goal(run: SimRun, goal, *, timeout_s: float | None = None, localize_timeout_s: float = 60.0,
                         progress: Progress | None = None, on_localized: Callable[[Pose, float], None] | None = None,
                         on_accepted: Callable[[dict[str, Any]], None] | None = None, poll_s: float = 0.05) -> DriveResult:
     """Localize, send ``goal`` ((x, y) or (x, y, theta)), follow it to its end. Never raises for a
@@ -209,6 +221,8 @@ async def drive_to_goal(run: SimRun, goal, *, timeout_s: float = 300.0, localize
             on_accepted(reply)
         goal_id = reply.get("goal_id")
         res = DriveResult("timeout", goal_id=goal_id, planned_length_m=reply.get("path_length_m"), localize_time_s=localize_time)
+        if timeout_s is None:
+            timeout_s = drive_timeout_s(res.planned_length_m)
         t_goal = clock.now()
         collisions0 = run.collisions()
         monitor_state = ""

@@ -114,7 +114,7 @@ class KeepUp:
             self.min_real_time_factor = min(self.min_real_time_factor, float(rtf))
 
 
-async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_s: float, inspect=None,
+async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_s: float | None, inspect=None,
                        max_goals: int = 0) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
     ``goal``, ``seed``, ``time_scale``, ``max_loc_error_m``, and the world's keep-up figures
@@ -238,8 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     scale_env = env.get("AMRD_BENCH_TIME_SCALE")
     p.add_argument("--time-scale", type=float, default=float(scale_env) if scale_env else None,
                    help="sim time scale for every scenario (default: each scenario's '# time_scale:', else 1)")
-    p.add_argument("--timeout", type=float, default=float(env.get("AMRD_BENCH_GOAL_TIMEOUT_S", "240")),
-                   help="sim seconds per goal")
+    timeout_env = env.get("AMRD_BENCH_GOAL_TIMEOUT_S")
+    p.add_argument("--timeout", type=float, default=float(timeout_env) if timeout_env else None,
+                   help="sim seconds per goal (default: amrd sim's, 300 s or the planned path at 0.05 m/s)")
     p.add_argument("--max-goals", type=int, default=int(env.get("AMRD_BENCH_MAX_GOALS", "0")),
                    help="drive at most this many of a scenario's goals (0: all)")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)

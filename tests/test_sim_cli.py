@@ -93,3 +93,12 @@ def test_result_paragraph_json_and_exit_code():
     assert sim_cli.exit_code(DriveResult("failed", "not_localized", refused=True), run) == sim_cli.EXIT_TIMEOUT
     assert sim_cli.exit_code(DriveResult("succeeded", goal_id=1, collision=True), run) == sim_cli.EXIT_COLLISION
     assert not math.isnan(world.min_clearance_m)
+
+
+def test_the_default_drive_timeout_grows_with_the_planned_path():
+    from amrd.simulation import drive_timeout_s
+
+    assert drive_timeout_s(None) == 300.0 and drive_timeout_s(float("nan")) == 300.0
+    assert drive_timeout_s(4.7) == 300.0                      # the seed room's trip
+    assert drive_timeout_s(37.0) == pytest.approx(740.0)      # a hospital corridor at 0.05 m/s
+    assert parse().timeout is None and parse("--timeout", "60").timeout == 60.0

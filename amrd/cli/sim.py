@@ -55,8 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--i2c-corruption", type=float, metavar="P", help="probability each I2C byte is corrupted")
     parser.add_argument("--uart-corruption", type=float, metavar="P", help="probability each UART byte is corrupted")
     parser.add_argument("--mcu-lag", type=float, metavar="S", help="MCU processing lag (s)")
-    parser.add_argument("--timeout", type=float, default=300.0, metavar="S",
-                        help="give up this many sim seconds after the goal was accepted (default 300)")
+    parser.add_argument("--timeout", type=float, default=None, metavar="S",
+                        help="give up this many sim seconds after the goal was accepted (default: 300, or the planned "
+                             "path at 0.05 m/s when that is longer: a long trip on a big floor is not cut short; the "
+                             "navigator's progress check fails a robot that stops getting nearer)")
     parser.add_argument("--localization-timeout", type=float, default=60.0, metavar="S",
                         help="give up when not localized this many sim seconds after start (default 60)")
     parser.add_argument("--seed", type=int, help="seed of every noise source (default: sim.seed)")
@@ -166,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     if args.result_json is not None and args.goal is None:
         return _fail("--result-json needs --goal")
     for opt in ("timeout", "localization_timeout"):
-        if not getattr(args, opt) > 0:
+        if getattr(args, opt) is not None and not getattr(args, opt) > 0:
             return _fail(f"--{opt.replace('_', '-')} must be > 0, got {getattr(args, opt)}")
     try:
         config = build_config(args)

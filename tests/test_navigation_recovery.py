@@ -2,13 +2,22 @@
 a turn in place that the turning footprint can make is chosen over backing up; backing up when
 the turn would sweep into something; nothing when front and rear are both taken."""
 
+import asyncio
 import math
 
 import numpy as np
+import pytest
 
+from amrd.config import config_from_dict, load_config
 from amrd.config.collision_monitor import CollisionMonitorConfig
+from amrd.messages.types import LaserScan, VelocityCommand
 from amrd.navigation.recovery import BackUp, Spin, choose_recovery, path_heading
+from amrd.paths import resolve_data_path
 from amrd.safety.zones import footprint_rect
+from amrd.simulation import drive_to_goal, sim_daemon
+
+from conftest import free_tcp_port
+from test_planning_nav_stack import _hold, nav_stack
 
 FP = footprint_rect(0.38, 0.15, 0.23)  # the seed robot
 ZONES = CollisionMonitorConfig()
@@ -70,11 +79,6 @@ def test_path_heading_looks_past_the_points_the_robot_stands_on():
 
 
 # --- the navigator's recovery over zenoh (the planning stack of test_planning_nav_stack) -------
-import asyncio  # noqa: E402
-
-from amrd.messages.types import LaserScan, VelocityCommand  # noqa: E402
-
-from test_planning_nav_stack import _hold, nav_stack  # noqa: E402
 
 #: the seed room's left and bottom walls near the start (0, 0): interior x >= -0.5, y >= -0.5
 ROOM_CORNER = np.vstack([wall_x(-0.5, -0.5, 1.5), wall_y(-0.5, -0.5, 1.5)])
@@ -153,8 +157,34 @@ async def test_front_and_rear_taken_the_hold_goes_blocked_and_fails_as_before():
             assert "recovering" not in s.states(gid)
             h = s.navigator.health.counters
             assert h["recoveries"] == 0 and h["recoveries_refused"] >= 1 and h["held_events"] >= 1
-            assert s.stopped()
+            async with asyncio.timeout(2):  # the controller's stop follows the withdrawn path within a cycle
+                while not s.stopped():
+                    await asyncio.sleep(0.02)
         finally:
             stop["done"] = True
             for t in tasks:
                 t.cancel()
+
+
+# --- the whole daemon in the simulated world: the real collision monitor has the last word ------
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+async def test_in_the_sim_a_robot_facing_a_wall_recovers_and_reaches_the_goal_behind_it():
+    start = (0.0, 0.0, math.pi)  # the seed room's left wall 0.12 m ahead of the front
+    d = load_config(resolve_data_path("etc/sim.yaml")).model_dump(mode="python")
+    d["bus"]["listen"] = [f"tcp/127.0.0.1:{free_tcp_port()}"]
+    d["sim"]["start"] = {"x_m": start[0], "y_m": start[1], "theta_rad": start[2]}
+    d["amcl"]["initial_pose"].update(x_m=start[0], y_m=start[1], theta_rad=start[2])
+    config = config_from_dict(d, source="facing the wall")
+    async with sim_daemon(config) as run:
+        res = await drive_to_goal(run, (1.0, 0.0), timeout_s=60.0, localize_timeout_s=30.0)
+        states = [s.state for s in res.statuses]
+        assert res.outcome == "succeeded", (res.outcome, res.reason, res.detail, states)
+        # (a blocked on the obstacle layer at the start is the layer's first view of the wall next
+        # to the robot, waited out; the hold is the monitor's)
+        i = states.index("recovering")
+        assert states[i - 1] == "driving" and states[i + 1:i + 3] == ["replanning", "driving"], states
+        assert any(s.state == "recovering" and s.reason == "spin" for s in res.statuses)
+        assert run.world.summary()["contacts_total"] == 0

@@ -188,3 +188,28 @@ async def test_in_the_sim_a_robot_facing_a_wall_recovers_and_reaches_the_goal_be
         assert states[i - 1] == "driving" and states[i + 1:i + 3] == ["replanning", "driving"], states
         assert any(s.state == "recovering" and s.reason == "spin" for s in res.statuses)
         assert run.world.summary()["contacts_total"] == 0
+
+
+async def test_a_turn_that_closes_in_on_something_as_it_goes_backs_up_instead():
+    # a post just off the front edge: the turn's first sweep moves away from it, the far front
+    # corner reaches it after about 0.8 rad
+    post = np.array([[-0.403, 0.149], [-0.405, 0.156], [-0.401, 0.142]])
+    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "blocked_timeout_s": 30.0},
+                          "collision_monitor": {"max_scan_age_s": 2.0}}) as s:
+        s.robot["t"] = math.pi
+        await asyncio.sleep(0.3)
+        stop = {"on": True, "goal_id": 0}
+        tasks = [asyncio.ensure_future(_scan(s, np.vstack([ROOM_CORNER, post]), stop)), asyncio.ensure_future(_hold(s, stop))]
+        try:
+            r = await s.goal(0.6, 1.0)
+            gid = stop["goal_id"] = r["goal_id"]
+            await s.until(gid, ("recovering",), timeout=20)
+            stop["on"] = False
+            back = await s.until(gid, ("recovering",), timeout=20, pred=lambda st: st.reason == "backup")
+            assert back.previous == "recovering" and "spin stopped short" in back.detail, back
+            end = await s.until(gid, ("succeeded", "failed"), timeout=60)
+            assert end.state == "succeeded", (end, s.states(gid))
+        finally:
+            stop["done"] = True
+            for t in tasks:
+                t.cancel()

@@ -55,7 +55,8 @@ Before a hold makes the goal ``blocked``: a recovery (``amrd.navigation.recovery
 ``cmd/vel/nav`` itself (source ``nav``, this goal's id, reason ``recovery: ...``): a turn in place
 toward the path's heading, else backing up ``recovery_backup_distance_m``, each only when the
 collision monitor's zones on the newest ``scan`` would pass it (re-judged at every command; a scan
-older than ``collision_monitor.max_scan_age_s`` pauses it), ended by the monitor stopping it for
+older than ``collision_monitor.max_scan_age_s`` pauses it; a spin stopped short by the zones goes on
+to backing up when the rear is clear), ended by the monitor stopping it for
 half of ``held_stop_blocked_s`` or after ``recovery_timeout_s``; then ``replanning`` from where the
 robot is. At most ``recovery_max_attempts`` per place (the count restarts once the robot got
 ``blocked_lookahead_m`` away); none in ``mcu`` mode (the MCU drives to points only). No recovery
@@ -103,7 +104,7 @@ from ..messages.types import (
     TrackingStatus,
     VelocityCommand,
 )
-from ..navigation.recovery import RecoveryBehaviour, choose_recovery, path_heading
+from ..navigation.recovery import BackUp, RecoveryBehaviour, Spin, choose_recovery, path_heading
 from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blocked
 from ..safety.zones import footprint_rect, scan_to_base
 from ..service import Service
@@ -674,6 +675,14 @@ class NavigatorService(Service):
         self._publish_recovery_command(g, 0.0, 0.0, b.name)
         g.recovery = None
         detail = f"{b.name} done" if out is None else f"{b.name} stopped short: {out}"
+        if isinstance(b, Spin) and isinstance(out, str) and pose is not None and points is not None:
+            # the turn closed in on something as it went (Nav2's sequence: spin, then back up)
+            backup = BackUp(pose.xyt, nc.recovery_backup_distance_m, nc.recovery_backup_speed_mps)
+            if not backup.refusal(points, self.footprint, self.config.collision_monitor):
+                self._transition(g, "recovering", backup.name, detail)
+                g.recovery, g.recovery_started, g.recovery_held_since = backup, now, None
+                self._publish_recovery_command(g, *backup.velocity(), backup.name)
+                return
         self.log.info("recovery_over", goal_id=g.goal_id, behaviour=b.name, detail=detail)
         if pose is not None:
             await self._replan(g, "recovery", detail)

@@ -33,10 +33,15 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
             client.publish_bytes("cmd/keyboard", b"\x00" * 10_000)        # over 256: counted, not decoded
             client.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
             client.publish_bytes("map", b"m" * 50_000)                   # within the map's limit
+            # (sent once the 50 kB map is in: zenoh may drop a fragmented message still in flight
+            # when the link refuses an oversized one behind it; 1 in 6 runs lost the 50 kB map)
+            async with asyncio.timeout(10):
+                while not raw_map.received:
+                    await asyncio.sleep(0.05)
             client.publish_bytes("map", b"M" * 300_000)                  # over the map's limit and the transport cap
             client.publish_bytes("scan", b"s" * 5_000)                   # over the default
             async with asyncio.timeout(10):  # the machine may be loaded: wait for what must arrive
-                while not (keyboard.received and raw_map.received and robot.topic_stats().get("scan", {}).get("decode_errors")):
+                while not (keyboard.received and robot.topic_stats().get("scan", {}).get("decode_errors")):
                     await asyncio.sleep(0.05)
             await asyncio.sleep(0.3)
             reply = await client.query("goal", {"x": "y" * 100_000}, timeout=3.0)

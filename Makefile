@@ -20,9 +20,12 @@ sim: $(STAMP)
 	$(BIN)/amrd sim --goal 3.8 2.8
 
 # pytest exits 5 when it collected no test: a failure too, said as such (make itself exits 2 on
-# any failed recipe, so a caller cannot tell the codes apart)
+# any failed recipe, so a caller cannot tell the codes apart).
+# Two workers (pytest-xdist): most of the suite is real-time simulation that leaves a core idle;
+# on this 2-core machine 7 min 30 s against 12 min 41 s with one (TEST_WORKERS=0: one process).
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q; rc=$$?; \
+	$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS)); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected: failing" >&2; fi; exit $$rc
 
 bench: $(STAMP)

@@ -78,6 +78,14 @@ class Stack:
         w = self.wheels.latest()
         return w is None or not w.enabled or (w.v_mps == 0.0 and w.omega_radps == 0.0)
 
+    async def until_stopped(self, timeout: float = 2.0) -> bool:
+        """The wheels' stop follows a goal's end by a controller cycle and two bus hops (the path
+        is withdrawn, then the controller stops): wait for it, within ``timeout`` wall seconds."""
+        async with asyncio.timeout(timeout):
+            while not self.stopped():
+                await asyncio.sleep(0.02)
+        return True
+
 
 @contextlib.asynccontextmanager
 async def nav_stack(extra=None, scale=4.0):
@@ -173,7 +181,7 @@ async def test_goal_to_success_feedback_second_goal_preempt_and_cancel():
         end3 = await s.until(r3["goal_id"], ("cancelled",), timeout=5)
         assert end3.reason == "cancelled"
         await asyncio.sleep(0.5)
-        assert s.stopped()
+        assert await s.until_stopped()
         assert (await s.client.query("goal", {"op": "cancel"}, timeout=5))["cancelled"] is False
         h = s.navigator.health.counters
         assert h["succeeded"] == 1 and h["cancelled"] == 2 and h["goals"] == 3
@@ -224,7 +232,7 @@ async def test_an_obstacle_that_leaves_is_waited_for():
         await asyncio.sleep(0.5)
         at = (s.robot["x"], s.robot["y"])
         await asyncio.sleep(1.0)
-        assert s.stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01  # it does not push on
+        assert await s.until_stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01  # it does not push on
         assert s.robot["y"] < ON_THE_LEFT_PATH[1] - 0.3
         s.boxes.clear()  # ... and steps away
         end = await s.until(gid, ("succeeded", "failed"), timeout=60)
@@ -266,7 +274,7 @@ async def test_no_way_round_fails_blocked_with_the_robot_stopped():
         assert all(a != "driving" for a in states[3:])
         at = (s.robot["x"], s.robot["y"])
         await asyncio.sleep(0.5)
-        assert s.stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01
+        assert await s.until_stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01
         assert s.robot["y"] < LEFT_PASSAGE[1] - 0.3
 
 
@@ -300,7 +308,7 @@ async def test_cancel_while_blocked():
         assert end.previous == "blocked"
         s.boxes.clear()  # the way opens: a cancelled goal stays cancelled
         await asyncio.sleep(1.0)
-        assert s.states(gid)[-1] == "cancelled" and s.stopped()
+        assert s.states(gid)[-1] == "cancelled" and await s.until_stopped()
 
 
 async def test_new_map_replans_and_a_map_without_a_way_fails(tmp_path):
@@ -327,7 +335,7 @@ async def test_new_map_replans_and_a_map_without_a_way_fails(tmp_path):
         end = await s.until(gid, ("failed", "succeeded"), timeout=30)
         assert end.state == "failed" and end.reason == "no_path" and "map changed" in end.detail, end
         await asyncio.sleep(0.5)
-        assert s.stopped()
+        assert await s.until_stopped()
 
 
 async def test_pose_lost_fails_the_goal():
@@ -338,7 +346,7 @@ async def test_pose_lost_fails_the_goal():
         s.robot["pose"] = False  # localization gone: the controller holds, then gives up
         end = await s.until(gid, ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "pose_lost" and "untrusted" in end.detail, end
-        assert s.stopped()
+        assert await s.until_stopped()
 
 
 async def test_client_navigate_feedback_and_amrctl_goal(capsys):
@@ -391,7 +399,7 @@ async def test_pose_lost_while_blocked_fails_the_goal():
         s.robot["pose"] = False  # held, path withdrawn: the navigator itself watches the pose
         end = await s.until(gid, ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "pose_lost" and "no fresh pose" in end.detail, end
-        assert s.stopped()
+        assert await s.until_stopped()
 
 
 async def test_driving_without_progress_fails_the_goal():
@@ -401,7 +409,7 @@ async def test_driving_without_progress_fails_the_goal():
         r = await s.goal(3.8, 2.8)
         end = await s.until(r["goal_id"], ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "no_progress" and "nearer" in end.detail, end
-        assert s.stopped()
+        assert await s.until_stopped()
 
 
 async def _hold(s, stop):
@@ -436,7 +444,7 @@ async def test_a_long_monitor_stop_is_blocked_then_replanned_then_failed_blocked
             # each hold: blocked, a replan from where the robot is, driving the new path, held again
             assert states[:4] == ["accepted", "planning", "driving", "blocked"]
             assert states.count("replanning") >= 2 and states[4:6] == ["replanning", "driving"], states
-            assert s.stopped()
+            assert await s.until_stopped()
         finally:
             task.cancel()
 

@@ -146,6 +146,8 @@ async def test_wheel_odometry_is_the_prediction_of_the_live_matcher():
             # garbage in the feedback is counted and named; the service goes on
             client.publish("mcu/feedback/omega_wheels", McuFeedback(stamp=stamp + 0.01, name="omega_wheels", msg_id=12,
                                                                      values={"omega_right": float("nan")}))
+            sent += 1
+            await wait_for(lambda: svc.odom_sub.received >= sent)  # in before the scan (two keys: no order between them)
             # the feed stops: the next scans (0.5 s later) have no odometry and use the motion model
             client.publish("scan", scan_msg(caster, truth[-1], stamp + 0.5))
             await wait_for(lambda: svc.health.counters["scans"] == 19)

@@ -77,8 +77,9 @@ class RevolutionAssembler:
     earlier (its wire time; capsule formats also hold a capsule back until its successor
     arrives); samples are ``sample_period_s`` apart. Reception
     times jitter with OS buffering, so the estimate follows the device's sample clock (previous
-    batch + N periods) and only falls back to the reception time when that would be later than
-    it (a lost stretch of data, or a device clock running fast).
+    batch + N periods), bounded by the reception time, and jumps to the reception time after a
+    gap of more than 50 ms (a lost stretch of data, or a device clock running fast). Sample times
+    only ever increase (see ``_times`` for a reader stall followed by its backlog).
     """
 
     MAX_SAMPLES = 200_000  # a revolution without a start flag for this long is dropped

@@ -106,6 +106,11 @@ def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: b
     # Gossip would make peers learn each other's addresses through the hub; the daemon is the
     # hub and tools connect to it explicitly, so it is off (and keeps open() at milliseconds).
     cfg.insert_json5("scouting/gossip/enabled", "false")
+    # Zenoh maps the shared-memory pool (16 MB) and metadata segment (1.2 MB) of every local
+    # session that sends it a message over 3 kB, and keeps both after that session has gone
+    # (zenoh#2787): a client restarted in a loop would grow the daemon by 17 MB each time. The
+    # bus's messages are small (a scan is 10 kB), so they go over the socket unless configured.
+    cfg.insert_json5("transport/shared_memory/enabled", json.dumps(bool(bus_config is not None and bus_config.shared_memory)))
     if bus_config is not None:
         from .security.zenoh_config import access_control, tls_settings
 

@@ -5,7 +5,11 @@ per-client rate limit (zenoh downsampling, per remote session)."""
 from __future__ import annotations
 
 import asyncio
+import subprocess
+import sys
+import textwrap
 import time
+from pathlib import Path
 
 from amrd.bus import Bus
 from amrd.config import config_from_dict
@@ -76,3 +80,35 @@ async def test_an_opt_in_rate_limit_holds_each_client_separately():
             got[int(m.stamp)] = got.get(int(m.stamp), 0) + 1
         assert 10 <= got[1] <= 26 and 10 <= got[2] <= 26, got   # each client at about 20 per second
         assert got[3] > 100, got                                  # local publishers are not limited
+
+
+LARGE_SENDER = textwrap.dedent('''
+    import sys, time
+    from amrd.bus import Bus
+    with Bus.client(sys.argv[1]) as bus:
+        time.sleep(0.3)
+        for _ in range(3):
+            bus.publish_bytes("map", b"m" * 1_000_000)   # far over zenoh's 3 kB shared-memory threshold
+            time.sleep(0.1)
+        time.sleep(0.5)
+''')
+
+
+def _shared_memory_mappings() -> list[str]:
+    return [line.split()[-1] for line in Path("/proc/self/maps").read_text().splitlines() if line.rstrip().endswith(".zenoh")]
+
+
+async def test_a_local_clients_large_messages_do_not_pin_its_shared_memory_in_the_daemon():
+    # zenoh maps a sending local session's 16 MB pool and keeps it after that session is gone
+    # (zenoh#2787): with shared memory off the message comes over the socket and nothing is kept
+    port = free_tcp_port()
+    with daemon_bus(port, topic_max_bytes={"map": 2_000_000}) as robot:
+        raw_map = robot.subscribe("map", None, maxsize=8)
+        r = await asyncio.to_thread(subprocess.run, [sys.executable, "-c", LARGE_SENDER, f"tcp/127.0.0.1:{port}"],
+                                    capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        async with asyncio.timeout(10):
+            while raw_map.received < 1:
+                await asyncio.sleep(0.05)
+        assert len(raw_map.latest()) == 1_000_000
+        assert _shared_memory_mappings() == []

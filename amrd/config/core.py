@@ -72,6 +72,8 @@ class BusConfig(Section):
     tls: TlsConfig | None = Field(None, description="certificates of the tls/ endpoints (needed as soon as one is listed)")
     access: AccessConfig = Field(default_factory=AccessConfig, description="roles and who has them (zenoh access control)")
     limits: BusLimitsConfig = Field(default_factory=BusLimitsConfig, description="message sizes and per-client rates")
+    shared_memory: bool = Field(False, description="zenoh shared memory between sessions on this host (off: a local client's large "
+                                "messages go over the socket; on, the daemon maps each sending client's 16 MB pool and keeps it after that client is gone)")
 
     @model_validator(mode="after")
     def _endpoints_fit_the_mode(self) -> BusConfig:

@@ -19,10 +19,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
+import ctypes
+import gc
 import os
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 import tracemalloc
 from pathlib import Path
@@ -58,7 +62,7 @@ ATTACKER = textwrap.dedent('''
                     except BusError:
                         pass
                     sent["goals"] += 1
-                if i % 500 == 0:
+                if i % 50 == 0:
                     print(" ".join(f"{k}={v}" for k, v in sent.items()), flush=True)
                 await asyncio.sleep(0.005)
     asyncio.run(main(sys.argv[1], float(sys.argv[2])))
@@ -102,17 +106,98 @@ async def key_cost(n: int = 4000) -> dict[str, float]:
     return out
 
 
+LARGE_CLIENT = textwrap.dedent('''
+    import sys, time
+    from amrd.bus import Bus
+    with Bus.client(sys.argv[1]) as bus:
+        time.sleep(0.3)
+        bus.publish_bytes("scan", b"\\0" * (5 << 20))   # over the scan limit: dropped, but it had to arrive
+        time.sleep(0.5)
+''')
+
+
+async def client_restart_cost(n: int = 4) -> float:
+    """Resident memory (MB) the daemon keeps per local client process that sent it one large
+    message and exited (zenoh's shared memory, when on, maps each such client's pool for good)."""
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    with Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}})) as bus:
+        sub = bus.subscribe("scan", None, maxsize=1)
+        await asyncio.sleep(0.5)
+        await asyncio.to_thread(subprocess.run, [sys.executable, "-c", LARGE_CLIENT, endpoint], env=env, timeout=60)
+        r0 = resources()["rss_mb"]  # after a first client: the daemon's own lazily made state is in
+        for _ in range(n):
+            await asyncio.to_thread(subprocess.run, [sys.executable, "-c", LARGE_CLIENT, endpoint], env=env, timeout=60)
+        await asyncio.sleep(0.5)
+        sub.close()
+        return (resources()["rss_mb"] - r0) / n
+
+
 def resources(world=None) -> dict[str, float]:
+    """Resident memory, threads, fds, the sim's history and the allocator's view (MB): ``malloc_mb``
+    is what glibc's malloc has handed out and not had back (Python's large objects, numpy's arrays,
+    zenoh's and numba's native state), ``malloc_free_mb`` what it holds free without returning it
+    to the system; ``py_mb`` the Python allocations tracemalloc sees (NaN when not tracing)."""
     status = Path("/proc/self/status").read_text()
     fields = dict(line.split(":", 1) for line in status.splitlines() if ":" in line)
-    return {"rss_mb": int(fields["VmRSS"].split()[0]) / 1024.0, "threads": int(fields["Threads"]),
-            "fds": len(os.listdir("/proc/self/fd")), "hist_mb": history_mb(world) if world is not None else float("nan")}
+    out = {"rss_mb": int(fields["VmRSS"].split()[0]) / 1024.0, "threads": int(fields["Threads"]),
+           "fds": len(os.listdir("/proc/self/fd")), "hist_mb": history_mb(world) if world is not None else float("nan"),
+           "py_mb": tracemalloc.get_traced_memory()[0] / 1e6 if tracemalloc.is_tracing() else float("nan")}
+    out.update(malloc_stats())
+    return out
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def malloc_stats() -> dict[str, float]:
+    """glibc's ``mallinfo2`` summed over every arena (NaN on another C library)."""
+    try:
+        fn = ctypes.CDLL(None).mallinfo2
+    except (OSError, AttributeError):
+        return {"malloc_mb": float("nan"), "malloc_free_mb": float("nan")}
+    fn.restype = _MallInfo2
+    m = fn()
+    return {"malloc_mb": (m.uordblks + m.hblkhd) / 1e6, "malloc_free_mb": m.fordblks / 1e6}
+
+
+def object_counts() -> collections.Counter[str]:
+    """Live objects the garbage collector tracks, by type (cheap enough for three looks per soak)."""
+    gc.collect()
+    return collections.Counter(type(o).__qualname__ for o in gc.get_objects())
 
 
 def history_mb(world) -> float:
     """Bytes the sim's truth history holds (capped at sim.truth_history_s; it grows up to that)."""
     data = getattr(world.history, "_data", None)
     return float("nan") if data is None else data.nbytes / 1e6
+
+
+class AttackerLog:
+    """The attacker's running counts (it prints them every 50 rounds), read on a thread."""
+
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.last: dict[str, int] = {}
+        self.line = ""
+        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread.start()
+
+    def _read(self, proc: subprocess.Popen) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            try:
+                counts = {k: int(v) for k, v in (kv.split("=", 1) for kv in line.split())}
+            except ValueError:
+                continue
+            self.last, self.line = counts, line.strip()
+
+    def join(self, timeout: float) -> None:
+        self._thread.join(timeout)
 
 
 async def soak(args: argparse.Namespace) -> dict:
@@ -128,7 +213,14 @@ async def soak(args: argparse.Namespace) -> dict:
     configure_logging("error", "console", stream=sys.stderr)
     legs = [(3.8, 2.8), (config.sim.start.x_m, config.sim.start.y_m)]
     outcomes: dict[str, int] = {}
-    attacker = None
+    attacker = log = None
+    looks: list[dict] = []  # start, middle, end: resources, the attacker's counts, objects, a tracemalloc snapshot
+
+    def look(name: str, world) -> None:
+        looks.append({"name": name, "res": resources(world), "sent": dict(log.last) if log else {},
+                      "objects": object_counts(),
+                      "snap": tracemalloc.take_snapshot() if tracemalloc.is_tracing() else None})
+
     async with sim_daemon(config) as run:
         clock, world, daemon = run.clock, run.world, run.daemon
         try:
@@ -139,10 +231,10 @@ async def soak(args: argparse.Namespace) -> dict:
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
             attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget)], env=env,
                                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            log = AttackerLog(attacker)
             await clock.sleep(3.0 * args.time_scale)  # the attacker's session is up: its link counts at the start
-            start, sim0, wall0 = resources(world), clock.now(), time.monotonic()
-            snap0 = tracemalloc.take_snapshot() if tracemalloc.is_tracing() else None
-            hist0 = history_mb(world)
+            look("start", world)
+            start, sim0, wall0 = looks[0]["res"], clock.now(), time.monotonic()
             samples = [(0.0, start)]
             k = 1
             while clock.now() - sim0 < args.sim_minutes * 60.0 and time.monotonic() - wall0 < wall_budget:
@@ -152,32 +244,46 @@ async def soak(args: argparse.Namespace) -> dict:
                 samples.append(((clock.now() - sim0) / 60.0, resources(world)))
                 t_min, x = samples[-1]
                 # one line per leg: a soak cut short by the runner's timeout still shows its trend
-                print(f"  leg {k} {key}: sim {t_min:.1f} min, RSS {x['rss_mb']:.1f} MB (history {x['hist_mb']:.1f}), "
-                      f"threads {x['threads']}, fds {x['fds']}", flush=True)
+                print(f"  leg {k} {key}: sim {t_min:.1f} min, RSS {x['rss_mb']:.1f} MB (history {x['hist_mb']:.1f}, "
+                      f"malloc {x['malloc_mb']:.1f} + {x['malloc_free_mb']:.1f} free), threads {x['threads']}, fds {x['fds']}",
+                      flush=True)
+                if len(looks) == 1 and t_min >= args.sim_minutes / 2:
+                    look("middle", world)
                 k += 1
-            end, sim_s, wall_s = resources(world), clock.now() - sim0, time.monotonic() - wall0
-            hist1 = history_mb(world)
-            growth = _top_growth(snap0, tracemalloc.take_snapshot()) if snap0 is not None else []
+            look("end", world)
+            end, sim_s, wall_s = looks[-1]["res"], clock.now() - sim0, time.monotonic() - wall0
             status = daemon.daemon_health()["counters"]
             health = daemon.health()
         finally:
             if attacker is not None:
                 attacker.terminate()
-        sent = ""
         after = None
         if attacker is not None:
             try:
-                lines = (await asyncio.to_thread(attacker.communicate, timeout=10))[0].strip().splitlines()
-                sent = lines[-1] if lines else ""
+                await asyncio.to_thread(attacker.wait, 10)
             except subprocess.TimeoutExpired:
                 attacker.kill()
+            log.join(5.0)
             # zenoh keeps a few kB per key a live session declared (its publishers and liveliness
             # tokens) until that session ends: memory once the attacker has gone, the daemon still driving
             await clock.sleep(5.0 * args.time_scale)
             after = resources(world)
-    return {"start": start, "end": end, "sim_s": sim_s, "wall_s": wall_s, "outcomes": outcomes, "sent": sent,
-            "samples": samples, "hist": (hist0, hist1), "counters": status, "health": health,
-            "growth": growth, "after": after}
+    return {"start": start, "end": end, "sim_s": sim_s, "wall_s": wall_s, "outcomes": outcomes,
+            "sent": log.line if log else "", "samples": samples, "counters": status, "health": health,
+            "looks": looks, "after": after}
+
+
+def split_growth(looks: list[dict], kb_per_key: float) -> dict[str, float]:
+    """Resident memory growth from the first look to the last, split into the sim's history,
+    zenoh's state for the keys the attacker declared in between (``kb_per_key`` each, measured by
+    ``key_cost``) and the rest (MB)."""
+    a, b = looks[0], looks[-1]
+    rss = b["res"]["rss_mb"] - a["res"]["rss_mb"]
+    hist = b["res"]["hist_mb"] - a["res"]["hist_mb"]
+    keys = b["sent"].get("new_keys", 0) - a["sent"].get("new_keys", 0)
+    zenoh_keys = keys * kb_per_key / 1024.0
+    return {"rss": rss, "hist": hist, "keys": keys, "zenoh_keys": zenoh_keys, "rest": rss - hist - zenoh_keys,
+            "malloc": b["res"]["malloc_mb"] - a["res"]["malloc_mb"]}
 
 
 def _top_growth(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, n: int = 12) -> list[str]:
@@ -198,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--time-scale", type=float, default=float(os.environ.get("AMRD_SOAK_TIME_SCALE", "2")))
     p.add_argument("--tracemalloc", type=int, default=int(os.environ.get("AMRD_SOAK_TRACEMALLOC", "0")),
                    help="trace Python allocations with this many frames and print the sites that grew (slow)")
+    p.add_argument("--rest-limit-mb", type=float, default=float(os.environ.get("AMRD_SOAK_REST_LIMIT_MB", "8")),
+                   help="fail when resident memory grew by more than this beyond the sim's history and zenoh's key state")
     args = p.parse_args(argv if argv is not None else [])
     if args.tracemalloc:
         tracemalloc.start(args.tracemalloc)
@@ -206,6 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     kc = asyncio.run(key_cost())
     print(f"  zenoh state per distinct key a live client session uses, daemon side: {kc['declared']:.1f} kB "
           f"with a declared publisher (what amrd's Bus does), {kc['put']:.1f} kB for a bare put")
+    print(f"  kept by the daemon per local client process that sent a 5 MB message and exited: {asyncio.run(client_restart_cost()):.1f} MB")
     r = asyncio.run(soak(args))
     s, e = r["start"], r["end"]
     print(f"  ran {r['sim_s'] / 60:.1f} sim min in {r['wall_s'] / 60:.1f} wall min; legs: "
@@ -214,18 +323,32 @@ def main(argv: list[str] | None = None) -> int:
     decode = sum(v for k, v in r["counters"].items() if k.endswith(".decode_errors") and isinstance(v, int))
     print(f"  daemon counted {decode} malformed or oversized payloads; services: "
           + ", ".join(f"{n} {h['state']}/{h['restarts']}r" for n, h in r["health"].items()))
-    print(f"  resident memory {s['rss_mb']:.1f} MB -> {e['rss_mb']:.1f} MB ({e['rss_mb'] - s['rss_mb']:+.1f} MB); "
-          f"sim history {r['hist'][0]:.1f} -> {r['hist'][1]:.1f} MB ({r['hist'][1] - r['hist'][0]:+.1f} MB)")
     print(f"  threads {s['threads']} -> {e['threads']}; open file descriptors {s['fds']} -> {e['fds']}")
+    for x in r["looks"]:
+        m = x["res"]
+        print(f"  {x['name']:>6}: RSS {m['rss_mb']:.1f} MB, sim history {m['hist_mb']:.1f} MB, malloc in use "
+              f"{m['malloc_mb']:.1f} MB (+{m['malloc_free_mb']:.1f} free, kept), Python traced {m['py_mb']:.1f} MB, "
+              f"attacker's new keys {x['sent'].get('new_keys', 0)}")
     if r["after"] is not None:
         a = r["after"]
-        print(f"  5 s after the attacker's session closed: RSS {a['rss_mb']:.1f} MB, threads {a['threads']}, fds {a['fds']}")
+        print(f"  5 s after the attacker's session closed: RSS {a['rss_mb']:.1f} MB, malloc in use {a['malloc_mb']:.1f} MB "
+              f"(+{a['malloc_free_mb']:.1f} free), threads {a['threads']}, fds {a['fds']}")
     step = max(1, len(r["samples"]) // 8)
     print("  over time (sim min: RSS MB, of it sim history MB / threads / fds): " + "  ".join(
         f"{t:.1f}: {x['rss_mb']:.0f},{x['hist_mb']:.1f}/{x['threads']}/{x['fds']}" for t, x in r["samples"][::step] + r["samples"][-1:]))
-    for line in r["growth"]:
-        print(f"  grew: {line}")
-    return 0
+    for before, after in zip(r["looks"], r["looks"][1:]):
+        grown = [(n, c - before["objects"].get(n, 0)) for n, c in after["objects"].items()]
+        grown = sorted((g for g in grown if g[1] > 0), key=lambda g: -g[1])[:8]
+        print(f"  objects grown {before['name']} -> {after['name']}: " + (", ".join(f"{n} +{c}" for n, c in grown) or "none"))
+        if before["snap"] is not None and after["snap"] is not None:
+            for line in _top_growth(before["snap"], after["snap"], n=8):
+                print(f"    grew: {line}")
+    g = split_growth(r["looks"], kc["declared"])
+    ok = g["rest"] <= args.rest_limit_mb
+    print(f"  growth {r['looks'][0]['name']} -> {r['looks'][-1]['name']}: RSS {g['rss']:+.1f} MB = sim history {g['hist']:+.1f} MB "
+          f"+ zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']} keys x {kc['declared']:.1f} kB) + the rest {g['rest']:+.1f} MB "
+          f"(malloc in use {g['malloc']:+.1f} MB): {'PASS' if ok else 'FAIL'} (the rest <= {args.rest_limit_mb:g} MB)")
+    return 0 if ok else 1
 
 
 def _free_port() -> int:

@@ -44,14 +44,16 @@ import structlog
 import zenoh
 
 from .messages.base import DecodeError, Message
+from .messages.queries import Refusal
 
 if TYPE_CHECKING:  # pragma: no cover
     from .config import AmrdConfig
 
 M = TypeVar("M", bound=Message)
 #: An async handler: the request (a typed ``Message`` when the queryable declares its request
-#: type, the raw map otherwise) -> its reply message (sent as ``to_wire()`` with ``ok: true``)
-#: or a reply map (a refusal ``{"ok": false, "error": ...}``).
+#: type, the raw map otherwise) -> its reply message (sent as ``to_wire()`` with ``ok: true``),
+#: a ``Refusal`` (sent with ``ok: false``), or a plain reply map (tools and tests; a plain
+#: ``ok: false`` map is sent as the ``Refusal`` it holds).
 QueryHandler = Callable[[Any], Awaitable["Message | dict[str, Any]"]]
 
 _log = structlog.get_logger("amrd.bus")
@@ -486,19 +488,19 @@ class Queryable:
             if not busy:
                 self._inflight += 1
         if busy:
-            self._reply_now(query, {"ok": False, "error": f"{self.topic}: too many requests in flight, retry"})
+            self._reply_now(query, Refusal(error=f"{self.topic}: too many requests in flight, retry", reason="busy"))
             return
         try:
             self._loop.call_soon_threadsafe(self._spawn, query)
         except RuntimeError:  # loop closed: answer from here so the caller is not left waiting
-            self._reply_now(query, {"ok": False, "error": f"{self.topic}: daemon is shutting down"})
+            self._reply_now(query, Refusal(error=f"{self.topic}: daemon is shutting down", reason="shutting_down"))
 
     def _reply_key(self, query: zenoh.Query) -> Any:
         return self.key if self._concrete else query.key_expr
 
-    def _reply_now(self, query: zenoh.Query, reply: dict[str, Any]) -> None:
+    def _reply_now(self, query: zenoh.Query, refusal: Refusal) -> None:
         try:
-            query.reply(self._reply_key(query), pack_request(reply))
+            query.reply(self._reply_key(query), pack_request(refusal.to_reply()))
         finally:
             query.drop()
 
@@ -508,7 +510,7 @@ class Queryable:
         task.add_done_callback(self._tasks.discard)
 
     async def _serve(self, query: zenoh.Query) -> None:
-        reply: dict[str, Any] = {"ok": False, "error": f"{self.topic}: internal error"}
+        reply: dict[str, Any] = Refusal(error=f"{self.topic}: internal error", reason="internal_error").to_reply()
         try:
             payload = query.payload
             size = len(payload) if payload is not None else 0
@@ -521,26 +523,21 @@ class Queryable:
                     request = self.request_type.from_wire(request)
             except DecodeError as exc:
                 self.bad_requests += 1
-                reply = {"ok": False, "reason": exc.reason, "error": f"{self.topic}: {exc}"}
+                reply = Refusal(error=f"{self.topic}: {exc}", reason=exc.reason, field=exc.field).to_reply()
             else:
                 try:
-                    answer = await self.handler(request)
-                    if isinstance(answer, Message):
-                        answer = answer.to_wire()
-                    if not isinstance(answer, dict):
-                        raise TypeError(f"handler returned {type(answer).__name__}, not a reply message or a dict")
-                    answer.setdefault("ok", True)
-                    reply = answer
+                    reply = _reply_map(await self.handler(request))
                 except asyncio.CancelledError:
-                    reply = {"ok": False, "error": f"{self.topic}: service stopped while handling the request"}
+                    reply = self._stopped()
                     raise
                 except Exception as exc:
                     self.handler_errors += 1
                     _log.exception("bus_query_handler_failed", topic=self.topic, owner=self.owner)
-                    reply = {"ok": False, "error": f"{self.topic}: internal error: {type(exc).__name__}: {exc}"}
+                    reply = Refusal(error=f"{self.topic}: internal error: {type(exc).__name__}: {exc}",
+                                    reason="internal_error").to_reply()
             self.served += 1
         except asyncio.CancelledError:
-            reply = {"ok": False, "error": f"{self.topic}: service stopped while handling the request"}
+            reply = self._stopped()
             raise
         finally:
             with self._lock:
@@ -549,12 +546,15 @@ class Queryable:
                 try:
                     data = pack_request(reply)
                 except Exception as exc:
-                    data = pack_request({"ok": False, "error": f"{self.topic}: reply not serialisable: {exc}"})
+                    data = pack_request(Refusal(error=f"{self.topic}: reply not serialisable: {exc}", reason="internal_error").to_reply())
                 query.reply(self._reply_key(query), data)
             except Exception as exc:
                 _log.warning("bus_reply_failed", topic=self.topic, error=str(exc))
             finally:
                 query.drop()
+
+    def _stopped(self) -> dict[str, Any]:
+        return Refusal(error=f"{self.topic}: service stopped while handling the request", reason="stopped").to_reply()
 
     def close(self) -> None:
         if self._q is None:
@@ -569,6 +569,20 @@ class Queryable:
         for t in list(self._tasks):
             t.cancel()
         self.bus._forget(self)
+
+
+def _reply_map(answer: Any) -> dict[str, Any]:
+    """The wire map of what a handler returned: a reply message with ``ok: true``, a ``Refusal``
+    with ``ok: false``; a plain map as it is, unless it is a refusal (then the ``Refusal`` it holds)."""
+    if isinstance(answer, Refusal):
+        return answer.to_reply()
+    if isinstance(answer, Message):
+        return {**answer.to_wire(), "ok": True}
+    if not isinstance(answer, dict):
+        raise TypeError(f"handler returned {type(answer).__name__}, not a reply message or a dict")
+    if answer.get("ok", True) is not True:
+        return Refusal.of(answer).to_reply()
+    return {**answer, "ok": True}
 
 
 class Bus:

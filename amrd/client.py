@@ -22,7 +22,8 @@ The client opens a zenoh session in client mode connected to the daemon (the dae
 peers do not relay for each other). Errors are typed: ``NotConnected`` (nothing listens at the
 endpoint), ``BusTimeout`` (no reply in time), ``GoalRefused`` (the navigator or planner said no,
 with why), ``GoalFailed`` (an accepted goal ended ``failed`` or ``cancelled``: ``reason`` is the
-navigator's word, e.g. ``blocked``), ``RequestFailed`` (any other ``ok: false`` reply).
+navigator's word, e.g. ``blocked``), ``RequestFailed`` (any other ``ok: false`` reply: its typed
+``Refusal`` as ``.refusal``, with ``.reason``, the request ``.field`` at fault and ``.detail``).
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ from .messages.queries import (
     MapLoadRequest,
     MapSaveReply,
     MapSaveRequest,
+    Refusal,
     StatusReply,
     StatusRequest,
 )
@@ -74,12 +76,19 @@ __all__ = ["RobotClient", "RobotClientSync", "TopicInfo", "BusError", "BusTimeou
 
 
 class RequestFailed(BusError):
-    """The daemon answered ``{"ok": false, "error": ...}``; ``reply`` holds the whole answer."""
+    """The daemon refused: ``refusal`` is its ``Refusal`` (``reason`` the word to branch on,
+    ``field`` the request field at fault or None, ``detail`` the server's extras), ``reply``
+    the wire map it came in."""
 
     def __init__(self, topic: str, reply: dict[str, Any]) -> None:
         self.topic = topic
         self.reply = reply
-        super().__init__(f"{topic}: {reply.get('error') or 'refused without a reason'}")
+        self.refusal = Refusal.of(reply)
+        self.reason = self.refusal.reason
+        self.field = self.refusal.field
+        self.detail = self.refusal.detail or {}
+        error = self.refusal.error
+        super().__init__(error if error.startswith(f"{topic}: ") else f"{topic}: {error}")
 
 
 class GoalFailed(BusError):

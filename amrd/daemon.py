@@ -37,7 +37,7 @@ import structlog
 from .bus import Bus, BusError, Queryable
 from .clock import Clock
 from .config import AmrdConfig
-from .messages.queries import StatusReply, StatusRequest, StopRequest
+from .messages.queries import Refusal, StatusReply, StatusRequest, StopRequest
 from .messages.types import Health
 from .sdnotify import SdNotifier
 from .service import Service, ServiceContext
@@ -393,12 +393,13 @@ class Daemon:
             except Exception as exc:
                 _log.warning("health_publish_failed", error=f"{type(exc).__name__}: {exc}")
 
-    async def _handle_status(self, request: StatusRequest) -> StatusReply | dict[str, Any]:
+    async def _handle_status(self, request: StatusRequest) -> StatusReply | Refusal:
         services = self.health()
         if request.service is not None:
             name = request.service
             if name not in services:
-                return {"ok": False, "error": f"status: no service {name!r}; running: {', '.join(services) or 'none'}"}
+                return Refusal(error=f"status: no service {name!r}; running: {', '.join(services) or 'none'}",
+                               reason="no_such_service", field="service")
             services = {name: services[name]}
         return StatusReply(robot_id=self.config.robot_id, pid=os.getpid(), state=self.state,
                            uptime_s=round(time.monotonic() - (self.started_at or time.monotonic()), 3),

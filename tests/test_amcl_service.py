@@ -19,7 +19,7 @@ from amrd.config import config_from_dict
 from amrd.geometry import compose
 from amrd.maps import load_map
 from amrd.maps.convert import msg_to_grid
-from amrd.messages import DecodeError, InitialPoseRequest
+from amrd.messages import DecodeError, InitialPoseRequest, Refusal
 from amrd.messages.types import (
     LaserScan,
     OccupancyGridMsg,
@@ -162,7 +162,7 @@ async def test_amcl_service_over_zenoh_loopback():
 
         # before any map: a well-formed initial pose is refused with a reason
         reply = await client.query("amcl/initial_pose", {"x": 0.0, "y": 0.0, "theta": 0.0}, timeout=5)
-        assert reply == {"ok": False, "error": "no map yet"}
+        assert reply["ok"] is False and Refusal.from_wire(reply) == Refusal(error="no map yet", reason="amcl_error")
 
         async def publish_map(msg, key, n):
             await _until(lambda: (client.publish("map", msg), svc.health.counters.get(key, 0) >= n)[1], 20, key, 0.2)

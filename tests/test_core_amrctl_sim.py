@@ -19,6 +19,7 @@ from amrd.bus import BusError, BusTimeout, NotConnected
 from amrd.cli.amrctl import main as amrctl_main
 from amrd.cli.amrctl import parse_request, status_reason
 from amrd.client import RequestFailed, RobotClient, RobotClientSync
+from amrd.messages.queries import Refusal
 
 from conftest import REPO, free_tcp_port, stop_process
 
@@ -268,17 +269,18 @@ def test_mcu_monitor_into_a_closed_pipe_ends_without_a_traceback(tmp_path):
         stop_process(emu, 10)
 
 
-MALFORMED = {  # one malformed request per queryable of the daemon, and what its error must name
-    "goal": ({"op": "set", "x": "one", "y": 0.0}, "bad_request", "amrd/GoalRequest.x: expected a number"),
-    "plan": ({"start": [0.0, 0.0], "goal": [1.0]}, "bad_request", "amrd/PlanRequest.goal: expected 2 numbers"),
-    "map": ({"bogus": 1}, "bad_request", "amrd/MapRequest: unknown key(s) ['bogus']"),
-    "map/list": ({"bogus": 1}, "bad_request", "amrd/MapListRequest: unknown key(s) ['bogus']"),
-    "map/load": ({"name": 7}, "bad_request", "amrd/MapLoadRequest.name: expected a string"),
-    "map/save": ({"name": "../escape"}, "bad_request", "never a path"),
-    "amcl/initial_pose": ({"x": 0.0, "y": 0.0, "theta": float("nan")}, "not_a_number", "amrd/InitialPoseRequest.theta: must be finite"),
-    "amcl/global_localization": ({"now": True}, "bad_request", "an empty request"),
-    "cmd/stop": ({"op": "halt"}, "bad_request", "amrd/StopRequest: op must be status, engage, release"),
-    "status": ({"service": 3}, "bad_request", "amrd/StatusRequest.service: expected a string"),
+MALFORMED = {  # one malformed request per queryable of the daemon: the refusal's reason, field and words
+    "goal": ({"op": "set", "x": "one", "y": 0.0}, "bad_request", "x", "amrd/GoalRequest.x: expected a number"),
+    "plan": ({"start": [0.0, 0.0], "goal": [1.0]}, "bad_request", "goal", "amrd/PlanRequest.goal: expected 2 numbers"),
+    "map": ({"bogus": 1}, "bad_request", "bogus", "amrd/MapRequest: unknown key(s) ['bogus']"),
+    "map/list": ({"bogus": 1}, "bad_request", "bogus", "amrd/MapListRequest: unknown key(s) ['bogus']"),
+    "map/load": ({"name": 7}, "bad_request", "name", "amrd/MapLoadRequest.name: expected a string"),
+    "map/save": ({"name": "../escape"}, "bad_request", "name", "amrd/MapSaveRequest.name: name must be"),
+    "amcl/initial_pose": ({"x": 0.0, "y": 0.0, "theta": float("nan")}, "not_a_number", "theta",
+                          "amrd/InitialPoseRequest.theta: must be finite"),
+    "amcl/global_localization": ({"now": True}, "bad_request", "now", "an empty request"),
+    "cmd/stop": ({"op": "halt"}, "bad_request", "op", "amrd/StopRequest.op: op must be status, engage, release"),
+    "status": ({"service": 3}, "bad_request", "service", "amrd/StatusRequest.service: expected a string"),
 }
 
 
@@ -289,10 +291,14 @@ async def test_a_malformed_request_to_each_queryable_gets_an_error_naming_the_fi
     assert set(MALFORMED) == set(QUERIES)
     async with RobotClient(endpoint, timeout=5.0) as robot:
         assert set(QUERIES) <= set(await robot.services())
-        for topic, (request, reason, words) in MALFORMED.items():
-            reply = await robot.bus.query(topic, request, timeout=5.0)
-            assert reply["ok"] is False and reply["reason"] == reason and reply["error"].startswith(f"{topic}: "), (topic, reply)
-            assert words in reply["error"], (topic, reply)
+        for topic, (request, reason, field, words) in MALFORMED.items():
+            with pytest.raises(RequestFailed) as refused:
+                await robot.call(topic, request)
+            reply, refusal = refused.value.reply, refused.value.refusal
+            assert reply["ok"] is False and reply["_s"] == Refusal._schema, (topic, reply)  # typed on the wire
+            assert (refusal.reason, refusal.field) == (reason, field), (topic, refusal)
+            assert refusal.error.startswith(f"{topic}: ") and words in refusal.error, (topic, refusal)
+            assert str(refused.value) == refusal.error  # the topic said once
         status = await robot.status()  # the daemon kept running, and counted each one
         assert status.state == "running"
         counted = {q["topic"]: q["bad_requests"] for q in status.queryables}

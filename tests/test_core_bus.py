@@ -13,7 +13,7 @@ import pytest
 
 from amrd.bus import Bus, BusClosed, BusError, BusTimeout, EndpointInUse, NotConnected
 from amrd.config import AmrdConfig, BusConfig
-from amrd.messages import LaserScan, Message, Pose
+from amrd.messages import LaserScan, Message, Pose, Refusal
 
 
 def scan(n: int = 1600, stamp: float = 1.0) -> LaserScan:
@@ -160,9 +160,12 @@ async def test_queryable_roundtrip_errors_and_malformed_requests(pair):
     daemon.declare_queryable("broken", broken)
     await settle()
     assert await client.query("goal", {"op": "set", "x": 1.5}) == {"ok": True, "x": 3.0}
-    assert await client.query("goal", {"op": "jump"}) == {"ok": False, "error": "unknown op 'jump'"}
+    # a refusal, plain or typed, goes on the wire as the typed Refusal
+    jump = await client.query("goal", {"op": "jump"})
+    assert jump["ok"] is False and Refusal.from_wire(jump) == Refusal(error="unknown op 'jump'")
     reply = await client.query("broken", {})
-    assert reply == {"ok": False, "error": "broken: internal error: RuntimeError: kaput"}
+    assert reply["ok"] is False and Refusal.from_wire(reply) == Refusal(error="broken: internal error: RuntimeError: kaput",
+                                                                        reason="internal_error")
     # malformed requests (raw bytes through zenoh directly) get an ok:false reply, not a crash
     for payload, why in ((b"\xc1\xc1garbage", "not msgpack"), (msgpack.packb([1, 2]), "must be a msgpack map")):
         # a blocking get: off the loop, since the queryable's handler runs on this loop

@@ -15,7 +15,7 @@ from amrd.cli.amrctl import RateMeter, apply_key, format_message, split_keys, su
 from amrd.client import GoalRefused, RequestFailed, RobotClient
 from amrd.config import AmrdConfig, BusConfig
 from amrd.log import configure_logging, get_logger
-from amrd.messages import GoalRequest, KeyboardCommand, LaserScan, Pose, StatusReply, StatusRequest
+from amrd.messages import GoalRequest, KeyboardCommand, LaserScan, Pose, Refusal, StatusReply, StatusRequest
 
 STATUS_SERVICES: dict = {}
 
@@ -29,12 +29,12 @@ async def robot(endpoint):
     async def goal(req: GoalRequest):
         if req.op == "set":
             if req.x > 10:
-                return {"ok": False, "error": f"goal ({req.x}, {req.y}) is outside the map"}
+                return Refusal(error=f"goal ({req.x}, {req.y}) is outside the map", reason="off_map")
             goals.append(req)
             return {"ok": True, "goal_id": len(goals)}
         if req.op == "cancel":
             return {"ok": True, "cancelled": bool(goals)}
-        return {"ok": False, "error": f"unknown op {req.op!r}"}
+        return {"ok": False, "error": f"unknown op {req.op!r}", "op": req.op}  # a plain refusal map
 
     async def status(req):
         return StatusReply(robot_id="amr1", pid=1, state="running", uptime_s=1.0, services=dict(STATUS_SERVICES), daemon={},
@@ -58,10 +58,15 @@ async def test_goals_status_and_refusals(robot, endpoint):
         assert goals[-1].theta is None
         with pytest.raises(GoalRefused, match=r"goal: goal \(11.0, 0.0\) is outside the map") as ei:
             await c.set_goal(11, 0)
-        assert ei.value.reply["ok"] is False
+        assert ei.value.reply["ok"] is False and ei.value.reply["_s"] == "amrd/Refusal"
+        assert ei.value.refusal == Refusal(error="goal (11.0, 0.0) is outside the map", reason="off_map")
+        assert (ei.value.reason, ei.value.field) == ("off_map", None)
         assert (await c.cancel_goal()).cancelled is True
-        with pytest.raises(RequestFailed, match="unknown op 'status'"):
+        with pytest.raises(RequestFailed, match="unknown op 'status'") as failed:
             await c.goal_status()
+        # a handler's plain refusal map leaves the bus as the typed Refusal it holds
+        assert failed.value.reply["_s"] == "amrd/Refusal"
+        assert (failed.value.reason, failed.value.detail) == ("refused", {"op": "status"})
         assert (await c.status()).state == "running"
         with pytest.raises(ValueError, match="x must be a finite number"):
             await c.set_goal(float("nan"), 0)
@@ -183,7 +188,7 @@ async def test_amrctl_commands_exit_codes_and_messages(robot, endpoint, capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed["ok"] is True and printed["goal_id"] == 1
     assert await run_command(args("goal", "12", "0")) == 1
-    assert capsys.readouterr().err.strip() == "amrctl: goal refused: goal (12.0, 0.0) is outside the map"
+    assert capsys.readouterr().err.strip() == "amrctl: goal refused: goal (12.0, 0.0) is outside the map (reason: off_map)"
     assert await run_command(args("pose")) == 1
     assert "amrctl: timed out: no pose received on 'pose' within 0.5 s" in capsys.readouterr().err
     assert await run_command(args("map", "save", "office")) == 1

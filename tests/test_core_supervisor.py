@@ -11,7 +11,7 @@ import pytest
 from amrd.bus import Bus
 from amrd.config import AmrdConfig, BusConfig, SupervisorConfig
 from amrd.daemon import Daemon
-from amrd.messages import Health
+from amrd.messages import Health, Refusal
 from amrd.service import Service
 from amrd.services import REGISTRY
 
@@ -209,7 +209,8 @@ async def test_health_topics_and_status_queryable(registry, endpoint):
         one = await client.query("status", {"service": "rec_a"}, timeout=2)
         assert set(one["services"]) == {"rec_a"}
         bad = await client.query("status", {"service": "nope"}, timeout=2)
-        assert bad == {"ok": False, "error": "status: no service 'nope'; running: crashy, rec_a"}
+        assert bad["ok"] is False and Refusal.from_wire(bad) == Refusal(
+            error="status: no service 'nope'; running: crashy, rec_a", reason="no_such_service", field="service")
         worse = await client.query("status", {"verbose": 1}, timeout=2)
         assert worse["ok"] is False and "unknown key(s) ['verbose']" in worse["error"]
     finally:

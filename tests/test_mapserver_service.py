@@ -13,6 +13,7 @@ from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
 from amrd.maps import OccupancyGrid, load_map, save_map
+from amrd.messages.queries import Refusal
 from amrd.messages.types import OccupancyGridMsg
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.map_server import MapServerService
@@ -93,9 +94,10 @@ async def test_map_load_keeps_the_previous_map_on_errors(tmp_path):
                                        ("notimage.yaml", "cannot read image", "fake.pgm"),
                                        ("absent", "does not exist", "absent.yaml")]:
                 reply = await client.query("map/load", {"name": name}, timeout=5)
-                assert reply["ok"] is False and reply["name"] == name.removesuffix(".yaml")
-                assert words in reply["error"] and named in reply["error"]
-                assert reply["kept"] == "seed_room"
+                refusal = Refusal.from_wire(reply)  # the typed refusal, the map still served named
+                assert reply["ok"] is False and refusal.reason == ("no_such_map" if name == "absent" else "bad_map")
+                assert words in refusal.error and named in refusal.error
+                assert refusal.detail == {"kept": "seed_room"}
             reply = await client.query("map/load", {}, timeout=5)
             assert reply["ok"] is False and "name" in reply["error"]
             still = await client.query("map", {}, timeout=5)

@@ -567,14 +567,19 @@ async def run_command(args: argparse.Namespace) -> int:
         finally:
             await client.close()
     except GoalRefused as exc:
-        print(f"amrctl: goal refused: {exc.reply.get('error') or exc}", file=sys.stderr)
+        print(f"amrctl: goal refused: {exc.refusal.error} ({_why(exc)})", file=sys.stderr)
     except RequestFailed as exc:
-        print(f"amrctl: refused: {exc}", file=sys.stderr)
+        print(f"amrctl: refused: {exc} ({_why(exc)})", file=sys.stderr)
     except BusTimeout as exc:
         print(f"amrctl: timed out: {exc}", file=sys.stderr)
     except (BusError, ValueError) as exc:  # NotConnected included: the text says what to check
         print(f"amrctl: {exc}", file=sys.stderr)
     return 1
+
+
+def _why(exc: RequestFailed) -> str:
+    """A refusal's reason word, and the request field it names."""
+    return f"reason: {exc.reason}" if exc.field is None else f"reason: {exc.reason}, field: {exc.field}"
 
 
 def quiet_zenoh_logs(level: str | None) -> None:

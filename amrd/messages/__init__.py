@@ -18,6 +18,7 @@ from .queries import (
     MapSaveRequest,
     PlanReply,
     PlanRequest,
+    Refusal,
     StatusReply,
     StatusRequest,
     StopReply,
@@ -48,5 +49,5 @@ __all__ = [
     "ArbiterState", "CollisionState", "VelocityCommand",
     "QUERIES", "GlobalLocalizationRequest", "GoalRequest", "InitialPoseRequest", "MapListRequest", "MapLoadRequest",
     "MapRequest", "MapSaveRequest", "PlanRequest", "StatusRequest", "StopRequest",
-    "Done", "GoalReply", "MapListReply", "MapLoadReply", "MapReply", "MapSaveReply", "PlanReply", "StatusReply", "StopReply",
+    "Done", "GoalReply", "MapListReply", "MapLoadReply", "MapReply", "MapSaveReply", "PlanReply", "Refusal", "StatusReply", "StopReply",
 ]

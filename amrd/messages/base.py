@@ -52,11 +52,13 @@ import numpy as np
 class DecodeError(ValueError):
     """A payload that is not a valid message of the expected schema. ``reason`` is the word a
     queryable's error reply carries: ``not_a_number`` for NaN/inf where a finite number is
-    required, ``bad_request`` for everything else."""
+    required, ``bad_request`` for everything else. ``field`` names the field at fault (None when
+    the whole payload is)."""
 
-    def __init__(self, message: str, reason: str = "bad_request") -> None:
+    def __init__(self, message: str, reason: str = "bad_request", field: str | None = None) -> None:
         super().__init__(message)
         self.reason = reason
+        self.field = field
 
 
 @dataclasses.dataclass(frozen=True)
@@ -186,18 +188,19 @@ class Message:
             unknown = sorted(str(k) for k in obj if k not in target._field_names and k not in ("_s", "_v"))
             if unknown:
                 raise DecodeError(f"{target._schema}: unknown key(s) {unknown}; accepted: "
-                                  f"{', '.join(target._field_names) or 'none (an empty request)'}")
+                                  f"{', '.join(target._field_names) or 'none (an empty request)'}", field=unknown[0])
         kwargs: dict[str, Any] = {}
         for f in target._fields:
             if f.name not in obj:
                 if f.has_default:
                     continue
-                raise DecodeError(f"{target._schema}: missing field {f.name!r}")
+                raise DecodeError(f"{target._schema}: missing field {f.name!r}", field=f.name)
             kwargs[f.name] = _decode_value(target._schema, f, obj[f.name])
         try:
             return target(**kwargs)  # type: ignore[return-value]
-        except DecodeError:
-            raise
+        except DecodeError as exc:  # __post_init__ naming its field (FieldError)
+            raise DecodeError(f"{target._schema}.{exc.field}: {exc}" if exc.field else f"{target._schema}: {exc}",
+                              exc.reason, exc.field) from None
         except Exception as exc:  # __post_init__ validation
             raise DecodeError(f"{target._schema}: {exc}") from None
 
@@ -286,14 +289,14 @@ def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
     if v is None:
         if f.optional:
             return None
-        raise DecodeError(f"{schema}.{f.name}: null where a value is required")
+        raise DecodeError(f"{schema}.{f.name}: null where a value is required", field=f.name)
     k = f.kind
     if k == "float":
         if type(v) not in (float, int):
-            raise DecodeError(f"{schema}.{f.name}: expected a number, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected a number, got {type(v).__name__}", field=f.name)
         v = float(v)
         if f.finite and not math.isfinite(v):
-            raise DecodeError(f"{schema}.{f.name}: must be finite, got {v}", "not_a_number")
+            raise DecodeError(f"{schema}.{f.name}: must be finite, got {v}", "not_a_number", field=f.name)
         return v
     if k == "floats":
         return _decode_floats(schema, f, v)
@@ -301,7 +304,7 @@ def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
     if exact is not None:
         t, what = exact
         if type(v) is not t:
-            raise DecodeError(f"{schema}.{f.name}: expected {what}, got {type(v).__name__}")
+            raise DecodeError(f"{schema}.{f.name}: expected {what}, got {type(v).__name__}", field=f.name)
         return v
     if k == "array":
         return _decode_array(schema, f.name, f.array, v)  # type: ignore[arg-type]
@@ -310,17 +313,17 @@ def _decode_value(schema: str, f: _FieldSpec, v: Any) -> Any:
 
 def _decode_floats(schema: str, f: _FieldSpec, v: Any) -> tuple[float, ...]:
     if type(v) not in (list, tuple):
-        raise DecodeError(f"{schema}.{f.name}: expected a list of numbers, got {type(v).__name__}")
+        raise DecodeError(f"{schema}.{f.name}: expected a list of numbers, got {type(v).__name__}", field=f.name)
     if f.length is not None and len(v) != f.length:
-        raise DecodeError(f"{schema}.{f.name}: expected {f.length} numbers, got {len(v)}")
+        raise DecodeError(f"{schema}.{f.name}: expected {f.length} numbers, got {len(v)}", field=f.name)
     if len(v) > 1024:
-        raise DecodeError(f"{schema}.{f.name}: {len(v)} numbers is more than a short tuple holds (1024)")
+        raise DecodeError(f"{schema}.{f.name}: {len(v)} numbers is more than a short tuple holds (1024)", field=f.name)
     out = []
     for i, x in enumerate(v):
         if type(x) not in (float, int):
-            raise DecodeError(f"{schema}.{f.name}.{i}: expected a number, got {type(x).__name__}")
+            raise DecodeError(f"{schema}.{f.name}.{i}: expected a number, got {type(x).__name__}", field=f.name)
         if not math.isfinite(x):
-            raise DecodeError(f"{schema}.{f.name}.{i}: must be finite, got {x}", "not_a_number")
+            raise DecodeError(f"{schema}.{f.name}.{i}: must be finite, got {x}", "not_a_number", field=f.name)
         out.append(float(x))
     return tuple(out)
 
@@ -349,10 +352,10 @@ def _decode_array(schema: str, name: str, spec: Array, v: Any) -> np.ndarray:
     # This runs for every array of every message received (four per LaserScan): it is written
     # for speed (cached dtypes, no numpy reductions on shapes), without relaxing any check.
     if type(v) is not dict or len(v) != 3 or v.keys() != _ARRAY_KEYS:
-        raise DecodeError(f"{schema}.{name}: expected an array map with dt, sh, b")
+        raise DecodeError(f"{schema}.{name}: expected an array map with dt, sh, b", field=name)
     dt, sh, b = v["dt"], v["sh"], v["b"]
     if type(dt) is not str or type(b) is not bytes or type(sh) is not list:
-        raise DecodeError(f"{schema}.{name}: malformed array header")
+        raise DecodeError(f"{schema}.{name}: malformed array header", field=name)
     want = _wire_dtype(spec.dtype)
     if dt != want.str:
         try:
@@ -361,24 +364,24 @@ def _decode_array(schema: str, name: str, spec: Array, v: Any) -> np.ndarray:
             got = None
         if got is None or np.dtype(dt) != want:
             raise DecodeError(f"{schema}.{name}: expected dtype {want.str}, got {dt!r}" if got is None else
-                              f"{schema}.{name}: expected dtype {want.str}, got {np.dtype(dt).str}")
+                              f"{schema}.{name}: expected dtype {want.str}, got {np.dtype(dt).str}", field=name)
     n = 1
     for d in sh:
         if type(d) is not int or not 0 <= d < 2**31:
-            raise DecodeError(f"{schema}.{name}: bad shape {sh!r}")
+            raise DecodeError(f"{schema}.{name}: bad shape {sh!r}", field=name)
         n *= d
     if spec.ndim is not None and len(sh) != spec.ndim:
-        raise DecodeError(f"{schema}.{name}: expected {spec.ndim} dimensions, got shape {tuple(sh)}")
+        raise DecodeError(f"{schema}.{name}: expected {spec.ndim} dimensions, got shape {tuple(sh)}", field=name)
     if spec.shape is not None:
         if len(sh) != len(spec.shape) or any(e is not None and e != d for e, d in zip(spec.shape, sh)):
-            raise DecodeError(f"{schema}.{name}: expected shape {spec.shape}, got {tuple(sh)}")
+            raise DecodeError(f"{schema}.{name}: expected shape {spec.shape}, got {tuple(sh)}", field=name)
     if n * want.itemsize != len(b):
-        raise DecodeError(f"{schema}.{name}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}")
+        raise DecodeError(f"{schema}.{name}: {len(b)} bytes do not hold shape {tuple(sh)} of {want.str}", field=name)
     a = np.frombuffer(b, dtype=want)
     if len(sh) != 1:
         a = a.reshape(sh)
     if spec.finite and want.kind == "f" and n and not _all_finite(a):
-        raise DecodeError(f"{schema}.{name}: array must be finite")
+        raise DecodeError(f"{schema}.{name}: array must be finite", field=name)
     if not want.isnative:  # big-endian hosts only
         a = a.astype(want.newbyteorder("="))
     return a

@@ -3,15 +3,16 @@
 A queryable is declared with its request type (``bus.declare_queryable(topic, handler,
 request=GoalRequest)``): the bus decodes every request with the message codec before the handler
 runs, so a handler gets a checked, typed request, and a malformed one is answered by the bus with
-``{"ok": false, "reason": "bad_request" | "not_a_number", "error": "<topic>: <schema>.<field>:
-..."}`` naming the field. The service keeps running; the bus counts it in ``bad_requests``.
+a ``Refusal`` (``reason`` ``bad_request`` | ``not_a_number``, ``field`` the request field, ``error``
+``"<topic>: <schema>.<field>: ..."``). The service keeps running; the bus counts it in ``bad_requests``.
 
 Wire: a typed client sends ``request.to_wire()`` (with the ``_s``/``_v`` header); a plain map
 without the header (``amrctl call goal '{"op": "status"}'``, scripts, clients from before these
 types) is read as the queryable's request, so old clients keep working. Unknown keys are refused.
 Replies: a handler returns its reply message; the bus sends ``reply.to_wire()`` with ``"ok":
 true`` (the same keys and values as the plain maps of before, so old clients read them as they
-did). A refusal is the plain map ``{"ok": false, "reason"?, "error", ...}`` of every queryable.
+did). A refusal is one typed message for every queryable, ``Refusal`` (``"ok": false``, ``error``,
+``reason``, the request ``field`` at fault, ``detail``).
 ``amrd.client`` decodes a reply with its type (header optional, unknown keys ignored, so a newer
 daemon's added field does not break an older client).
 
@@ -26,7 +27,7 @@ from typing import Annotated, Any
 
 import numpy as np
 
-from .base import Message, NonFinite, message
+from .base import DecodeError, Message, NonFinite, message
 
 #: ``goal`` operations, ``cmd/stop`` operations
 GOAL_OPS = ("set", "cancel", "status")
@@ -37,9 +38,14 @@ STOP_OPS = ("status", "engage", "release")
 MAP_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
+def _field_error(field: str, text: str) -> DecodeError:
+    """A request's own check that failed, naming its field (``from_wire`` adds the schema)."""
+    return DecodeError(text, field=field)
+
+
 def _check_map_name(name: str) -> None:
     if not MAP_NAME.match(name):
-        raise ValueError(f"name must be 1-64 letters, digits, '_', '-', '.' starting with a letter or digit "
+        raise _field_error("name", f"name must be 1-64 letters, digits, '_', '-', '.' starting with a letter or digit "
                          f"(a map of the map folders, never a path), got {name!r}")
 
 
@@ -55,9 +61,9 @@ class GoalRequest(Message):
 
     def __post_init__(self) -> None:
         if self.op not in GOAL_OPS:
-            raise ValueError(f"op must be {', '.join(GOAL_OPS)}, got {self.op!r}")
+            raise _field_error("op", f"op must be {', '.join(GOAL_OPS)}, got {self.op!r}")
         if self.op == "set" and (self.x is None or self.y is None):
-            raise ValueError(f"a goal needs numbers x and y, got x={self.x!r}, y={self.y!r}")
+            raise _field_error("x" if self.x is None else "y", f"a goal needs numbers x and y, got x={self.x!r}, y={self.y!r}")
 
 
 @message("amrd/PlanRequest", 1, request=True)
@@ -115,7 +121,7 @@ class InitialPoseRequest(Message):
 
     def __post_init__(self) -> None:
         if self.cov is not None and len(self.cov) != 9:
-            raise ValueError(f"cov must be 9 numbers (3x3 row-major), got {len(self.cov)}")
+            raise _field_error("cov", f"cov must be 9 numbers (3x3 row-major), got {len(self.cov)}")
 
 
 @message("amrd/GlobalLocalizationRequest", 1, request=True)
@@ -133,7 +139,7 @@ class StopRequest(Message):
 
     def __post_init__(self) -> None:
         if self.op not in STOP_OPS:
-            raise ValueError(f"op must be {', '.join(STOP_OPS)}, got {self.op!r}")
+            raise _field_error("op", f"op must be {', '.join(STOP_OPS)}, got {self.op!r}")
 
 
 @message("amrd/StatusRequest", 1, request=True)
@@ -265,6 +271,46 @@ class StatusReply(Message):
     daemon: dict[str, Any]
     subscriptions: list[Any]
     queryables: list[Any]
+
+
+@message("amrd/Refusal", 1, reply=True)
+class Refusal(Message):
+    """Every queryable's "no": sent with ``"ok": false`` instead of the queryable's reply.
+
+    ``error`` is the one line for a person; ``reason`` the word a program branches on:
+    ``bad_request`` / ``not_a_number`` (the request did not decode: ``field`` names the request
+    field at fault), ``busy``, ``shutting_down``, ``stopped``, ``internal_error`` (the bus), or
+    the server's own (the planner's ``off_map``, ``in_obstacle``, ``no_path``, ...; the
+    navigator's ``no_pose``, ``stale_pose``, ``no_planner``; ``not_mapping``, ``no_map``,
+    ``write_failed``, ``no_such_map``, ``bad_map``, ``no_such_service``, ``amcl_error``).
+    ``detail`` holds what else the server says (``map/load``: ``kept``, the map still served).
+    ``amrd.client`` raises it as ``RequestFailed`` (``.refusal``, ``.reason``, ``.field``)."""
+
+    error: str
+    reason: str = "refused"
+    field: str | None = None
+    detail: dict[str, Any] | None = None
+
+    @classmethod
+    def of(cls, reply: dict[str, Any]) -> Refusal:
+        """The refusal an ``ok: false`` reply map holds: decoded when it carries the header, else
+        (a plain map of an untyped handler or an older daemon) its ``error``/``reason``/``field``
+        with every other key under ``detail``; never raises."""
+        if reply.get("_s") == cls._schema:
+            try:
+                return cls.from_wire(reply)
+            except DecodeError as exc:
+                return cls(error=f"a malformed refusal: {exc}", reason="malformed_refusal")
+        extra = {k: v for k, v in reply.items() if k not in ("ok", "error", "reason", "field", "detail", "_s", "_v")}
+        given = reply.get("detail")
+        detail: dict[str, Any] = given if isinstance(given, dict) else {}
+        field = reply.get("field")
+        return cls(error=str(reply.get("error") or "refused without a reason"), reason=str(reply.get("reason") or "refused"),
+                   field=field if isinstance(field, str) else None, detail={**detail, **extra} or None)
+
+    def to_reply(self) -> dict[str, Any]:
+        """The wire map a queryable sends: this refusal with ``"ok": false``."""
+        return {**self.to_wire(), "ok": False}
 
 
 #: Every queryable of the daemon: its request and reply types (the server named in each docstring).

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Any
 
 import numpy as np
 
@@ -31,7 +30,7 @@ from ..amcl import TOO_OLD, WAIT, Amcl, AmclError, OdomBuffer, UpdateResult, war
 from ..maps.convert import msg_to_grid
 from ..maps.grid import OccupancyGrid
 from ..messages.base import DecodeError
-from ..messages.queries import Done, GlobalLocalizationRequest, InitialPoseRequest, MapReply, MapRequest
+from ..messages.queries import Done, GlobalLocalizationRequest, InitialPoseRequest, MapReply, MapRequest, Refusal
 from ..messages.types import LaserScan, OccupancyGridMsg, ParticleCloud, Pose, Transform
 from ..service import Service
 
@@ -227,24 +226,24 @@ class AmclService(Service):
             h.degrade("not localized (covariance above the threshold)")
 
     # --- queryables -----------------------------------------------------------------------------
-    async def _on_initial_pose(self, request: InitialPoseRequest) -> Done | dict[str, Any]:
+    async def _on_initial_pose(self, request: InitialPoseRequest) -> Done | Refusal:
         pose = (request.x, request.y, request.theta)
         cov = self.default_cov if request.cov is None else np.array(request.cov, dtype=np.float64).reshape(3, 3)
         try:
             async with self._filter_lock:
                 self.amcl.set_initial_pose(pose, cov)
         except AmclError as exc:
-            return {"ok": False, "error": str(exc)}
+            return Refusal(error=str(exc), reason="amcl_error")
         self.health.inc("initial_poses")
         self.log.info("amcl_initial_pose", x=pose[0], y=pose[1], theta=pose[2])
         return Done()
 
-    async def _on_global_localization(self, request: GlobalLocalizationRequest) -> Done | dict[str, Any]:
+    async def _on_global_localization(self, request: GlobalLocalizationRequest) -> Done | Refusal:
         try:
             async with self._filter_lock:
                 self.amcl.global_localization()
         except AmclError as exc:
-            return {"ok": False, "error": str(exc)}
+            return Refusal(error=str(exc), reason="amcl_error")
         self.health.inc("global_localizations")
         self.log.info("amcl_global_localization", particles=self.amcl.pf.n if self.amcl.pf else 0)
         return Done()

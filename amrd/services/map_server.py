@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import os
 from pathlib import Path
-from typing import Any
 
 from ..maps import MapError, MapFile, load_map, resolve_map_path
 from ..maps.convert import grid_to_msg
@@ -34,6 +33,7 @@ from ..messages.queries import (
     MapLoadRequest,
     MapReply,
     MapRequest,
+    Refusal,
 )
 from ..paths import DATA_DIR
 from ..service import Service
@@ -117,7 +117,7 @@ class MapServerService(Service):
         return MapListReply(current=self.map_file.name, current_file=self.map_file.yaml_path,
                             maps=[{"name": n, "file": f} for n, f in sorted(maps.items())])
 
-    async def _on_load_query(self, request: MapLoadRequest) -> MapLoadReply | dict[str, Any]:
+    async def _on_load_query(self, request: MapLoadRequest) -> MapLoadReply | Refusal:
         folders = self.map_dirs()
         name = request.name
         folder = next((d for d in folders if os.path.lexists(os.path.join(d, f"{name}.yaml"))), None)
@@ -126,7 +126,7 @@ class MapServerService(Service):
             error = f"no map named {name!r}: {name}.yaml does not exist in {' or '.join(folders)}; known: {known}"
             self.health.inc("load_failures")
             self.health.error(error)
-            return {"ok": False, "error": error, "name": name, "kept": self.map_file.name}
+            return Refusal(error=error, reason="no_such_map", detail={"kept": self.map_file.name})
         path = os.path.join(folder, f"{name}.yaml")
         try:
             if not _inside(folder, path):
@@ -138,7 +138,7 @@ class MapServerService(Service):
             self.health.inc("load_failures")
             self.health.error(str(exc))
             self.log.warning("map_load_failed", name=name, error=str(exc), kept=self.map_file.name)
-            return {"ok": False, "error": str(exc), "name": name, "kept": self.map_file.name}
+            return Refusal(error=str(exc), reason="bad_map", detail={"kept": self.map_file.name})
         self._install(mf)
         self._publish()
         g = mf.grid

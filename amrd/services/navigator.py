@@ -91,7 +91,7 @@ import numpy as np
 from ..clock import Rate
 from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.base import DecodeError
-from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest
+from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest, Refusal
 from ..messages.types import (
     NAV_FINAL_STATES,
     CollisionState,
@@ -358,18 +358,18 @@ class NavigatorService(Service):
         return reply
 
     # --- goal queryable --------------------------------------------------------------------------
-    async def _on_goal(self, request: GoalRequest) -> GoalReply | dict[str, Any]:
+    async def _on_goal(self, request: GoalRequest) -> GoalReply | Refusal:
         if request.op == "set":
             reply = await self._set_goal(request)
-            if isinstance(reply, dict):  # a refusal
+            if isinstance(reply, Refusal):
                 self.health.inc("refused")
-                self.log.info("goal_refused", reason=reply.get("reason"), error=reply["error"])
+                self.log.info("goal_refused", reason=reply.reason, error=reply.error)
             return reply
         if request.op == "cancel":
             return self._cancel()
         return self._status()
 
-    async def _set_goal(self, request: GoalRequest) -> GoalReply | dict[str, Any]:
+    async def _set_goal(self, request: GoalRequest) -> GoalReply | Refusal:
         assert request.x is not None and request.y is not None  # GoalRequest checks a set has both
         x, y, theta = request.x, request.y, request.theta
         pose, why = self._fresh_pose()
@@ -742,8 +742,8 @@ class NavigatorService(Service):
             self._end(g, "failed", "navigator_stopped", "the navigator stopped")
 
 
-def _refuse(reason: str, error: str) -> dict[str, Any]:
-    return {"ok": False, "reason": reason, "error": error}
+def _refuse(reason: str, error: str) -> Refusal:
+    return Refusal(error=error, reason=reason)
 
 
 def _same_key(a, b) -> bool:

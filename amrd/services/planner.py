@@ -29,10 +29,9 @@ from __future__ import annotations
 
 import asyncio
 import time
-from typing import Any
 
 from ..maps.convert import grid_msg_key, msg_to_grid
-from ..messages.queries import MapReply, MapRequest, PlanReply, PlanRequest
+from ..messages.queries import MapReply, MapRequest, PlanReply, PlanRequest, Refusal
 from ..messages.types import OccupancyGridMsg
 from ..planning import GlobalPlanner, PlanningError, make_planner, warm_up_kernels
 from ..planning.obstacles import mapped_obstacles, stamp_obstacles
@@ -99,13 +98,13 @@ class PlannerService(Service):
             self.log.info("map_ready", name=msg.name, shape=list(msg.data.shape))
 
     # --- plan ----------------------------------------------------------------------------------
-    async def _on_plan(self, request: PlanRequest) -> PlanReply | dict[str, Any]:
+    async def _on_plan(self, request: PlanRequest) -> PlanReply | Refusal:
         try:
             return await self._plan(request)
         except PlanRefused as exc:
             self.health.inc("refused")
             self.log.info("plan_refused", reason=exc.reason, error=str(exc))
-            return {"ok": False, "reason": exc.reason, "error": str(exc)}
+            return Refusal(error=str(exc), reason=exc.reason)
 
     def _obstacle_layer(self):
         """(grid, age in s) of the newest obstacle layer, or (None, age or None) when there is

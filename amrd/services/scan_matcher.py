@@ -36,11 +36,10 @@ import asyncio
 import math
 import os
 import time
-from typing import Any
 
 from ..maps import save_map
 from ..maps.convert import grid_to_msg
-from ..messages.queries import MapSaveReply, MapSaveRequest
+from ..messages.queries import MapSaveReply, MapSaveRequest, Refusal
 from ..messages.types import LaserScan, McuFeedback, Pose
 from ..service import Service
 from ..slam.loopclosure import BackgroundLoopCloser
@@ -193,20 +192,20 @@ class ScanMatcherService(Service):
         async with self._lock:
             return await asyncio.to_thread(self.matcher.map.to_occupancy_grid)
 
-    async def _on_save(self, request: MapSaveRequest) -> MapSaveReply | dict[str, Any]:
+    async def _on_save(self, request: MapSaveRequest) -> MapSaveReply | Refusal:
         if self.mode != "mapping":
-            return {"ok": False, "error": f"the scan matcher is not in mapping mode (slam.mode: {self.mode}): "
-                                          "it keeps no map to save; run with slam.mode: mapping to build one"}
+            return Refusal(error=f"the scan matcher is not in mapping mode (slam.mode: {self.mode}): "
+                                 "it keeps no map to save; run with slam.mode: mapping to build one", reason="not_mapping")
         name = request.name
         if self.matcher.map.updates == 0:
-            return {"ok": False, "error": "no map yet: no scan has been inserted"}
+            return Refusal(error="no map yet: no scan has been inserted", reason="no_map")
         path = os.path.join(self.config.slam.map_dir, name)
         grid = await self._current_map()
         try:
             yaml_path = await asyncio.to_thread(save_map, grid, path)
         except (OSError, ValueError) as exc:
             self.health.error(f"map/save {name}: {exc}")
-            return {"ok": False, "error": f"cannot write {path}: {exc}"}
+            return Refusal(error=f"cannot write {path}: {exc}", reason="write_failed")
         self.health.inc("maps_saved")
         self.log.info("map_saved", yaml=yaml_path, width=grid.width, height=grid.height)
         ox, oy, oyaw = (float(v) if math.isfinite(v) else 0.0 for v in grid.origin)

@@ -102,6 +102,33 @@ async def test_lidar_service_publishes_scans_to_a_remote_subscriber_and_reports_
             bus.close()
 
 
+async def test_a_lidar_that_falls_silent_degrades_the_service_and_comes_back(endpoint):
+    """The port stays open but no byte arrives (a broken TX line, a hung sensor): no scan is
+    published, so the stages downstream stop on their own timeouts; the service says why and
+    takes the device back once it talks again, without a restart."""
+    async with running_emulator() as emu:
+        config = _config(endpoint, emu.path)
+        bus = Bus(config)
+        try:
+            scans = bus.subscribe("scan", LaserScan, maxsize=100)
+            async with lidar_service(config, bus, Clock()) as svc:
+                await _until(lambda: scans.received >= 2, 8, "scans")
+                write, dropped = emu.pty.write, []
+                emu.pty.write = lambda data: dropped.append(len(data)) or len(data)  # the bytes never arrive
+                try:
+                    await _until(lambda: "no scan data" in svc.health.degraded_reason, 1.0 + config.lidar.read_timeout_s + 2, "degraded health")
+                    n = scans.received
+                    await asyncio.sleep(0.5)
+                    assert scans.received == n  # silent device, no scan
+                    assert svc.health.degraded_reason.startswith("lidar disconnected")
+                finally:
+                    emu.pty.write = write
+                await _until(lambda: svc.health.degraded_reason == "" and scans.received >= n + 2, 8, "recovery")
+                assert svc.health.counters["link_losses"] >= 1 and sum(dropped) > 0
+        finally:
+            bus.close()
+
+
 async def test_lidar_service_degrades_with_a_clear_reason_when_the_device_stays_in_error(endpoint):
     async with running_emulator() as emu:
         emu.set_health(P.HealthStatus.ERROR, 0x8003, clears_on_reset=False)

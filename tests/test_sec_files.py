@@ -76,3 +76,21 @@ def test_a_stream_is_named_part_until_it_is_closed_cleanly(tmp_path):
     with PartFile(f) as whole:
         whole.file.write(b"a whole recording")
     assert f.read_bytes() == b"a whole recording" and [p.name for p in tmp_path.iterdir()] == ["drive.mcap"]
+
+
+async def test_an_experiment_killed_mid_way_keeps_its_finished_runs_on_disk(tmp_path, monkeypatch):
+    import amrd.experiment.runner as runner
+    from amrd.experiment.recorder import RunRecord
+
+    async def run_once(cfg, opts, T, run, **kw):  # a sim run stands in: the runner's writes are under test
+        if run == 1:
+            raise MemoryError("the process dies in the second run")
+        return RunRecord(meta={"T_m": T, "run": run, "reason": "reached", "reached": True})
+
+    monkeypatch.setattr(runner, "run_once", run_once)
+    opts = runner.ExperimentOptions(thresholds=(0.25,), runs=3, out=str(tmp_path))
+    with pytest.raises(MemoryError):
+        await runner.run_experiment(opts)
+    kept = RunRecord.load(tmp_path / "runs", "run_T0.25_r0")
+    assert kept.meta["run"] == 0 and kept.meta["reason"] == "reached"
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["run_T0.25_r0.json", "run_T0.25_r0.npz"]

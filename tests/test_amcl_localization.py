@@ -262,3 +262,47 @@ def test_deskewing_the_scan_while_turning(room):
           f"{math.degrees(fixed[:, 1].mean()):.2f} deg")
     assert fixed[:, 0].mean() < 0.03 and math.degrees(fixed[:, 1].mean()) < 1.0
     assert fixed[:, 1].mean() < 0.5 * plain[:, 1].mean()
+
+
+def _twin_rooms() -> OccupancyGrid:
+    """Two identical 4 m x 3 m rooms (same cabinet in the same corner), 6 m apart: a scan fits
+    a pose in one exactly as well as the same pose in the other (a repetitive floor)."""
+    res = 0.05
+    data = np.full((80, 300), 100, np.int8)
+    for x0 in (0.5, 10.5):
+        c0, r0 = int(round(x0 / res)), int(round(0.5 / res))
+        data[r0:r0 + 60, c0:c0 + 80] = 0  # 4 m x 3 m of floor inside the walls
+        data[r0 + 40:r0 + 52, c0 + 10:c0 + 22] = 100  # a 0.6 m cabinet near one corner
+    return OccupancyGrid(data, res)
+
+
+@pytest.mark.parametrize("far_share,expect", [(0.6, "held"), (0.97, "taken")])
+def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_share, expect):
+    """The heaviest cluster in the twin room, 10 m from the tracked pose: with 60 % of the weight
+    (the scan cannot tell the rooms apart) the estimate stays where the robot is tracked; with
+    97 % (the tracked cluster nearly gone) it moves there, as a relocation must."""
+    grid = _twin_rooms()
+    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
+    amcl = Amcl(cfg, MOUNT, seed=71)
+    amcl.set_map(grid)
+    truth = (2.0, 1.6, 0.3)
+    amcl.set_initial_pose(truth, np.diag([0.05 ** 2, 0.05 ** 2, 0.03 ** 2]))
+    lidar = NoisyLidar(RayCaster(grid), np.random.default_rng(71), mount=MOUNT)
+    odom = (0.0, 0.0, 0.0)
+    first = amcl.update(odom, *lidar.scan(truth))
+    assert first is not None and first.localized and first.jump == ""
+    pf = amcl.pf
+    n = pf.n
+    k = int(round(far_share * n))
+    pf.poses[:k, 0] += 10.0  # the same poses in the twin room
+    pf.weights[:n] = 1.0 / n
+    amcl.force_update = True
+    res = amcl.update(odom, *lidar.scan(truth))
+    assert res is not None and res.jump == expect
+    assert res.jump_m == pytest.approx(10.0, abs=0.3)
+    est_x = res.pose[0]
+    if expect == "held":
+        assert abs(est_x - truth[0]) < 0.1 and amcl.jumps_held == 1 and amcl.jumps_taken == 0
+        assert res.jump_weight < cfg.global_jump_min_weight
+    else:
+        assert abs(est_x - truth[0] - 10.0) < 0.1 and amcl.jumps_taken == 1

@@ -163,6 +163,12 @@ async def test_amcl_service_over_zenoh_loopback():
         # before any map: a well-formed initial pose is refused with a reason
         reply = await client.query("amcl/initial_pose", {"x": 0.0, "y": 0.0, "theta": 0.0}, timeout=5)
         assert reply["ok"] is False and Refusal.from_wire(reply) == Refusal(error="no map yet", reason="amcl_error")
+        # odometry before any estimate: no pose in map (the identity correction would put the
+        # robot at the odometry origin, with a zero covariance a planner would trust)
+        await _until(lambda: (client.publish("odom", Pose(stamp=999.0, frame_id="odom", x=0.0, y=0.0, theta=0.0)),
+                              svc.health.counters.get("odom_before_estimate", 0) >= 1)[1], 20, "odom_before_estimate", 0.2)
+        await asyncio.sleep(0.2)
+        assert not pose.pending()
 
         async def publish_map(msg, key, n):
             await _until(lambda: (client.publish("map", msg), svc.health.counters.get(key, 0) >= n)[1], 20, key, 0.2)

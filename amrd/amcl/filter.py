@@ -329,6 +329,30 @@ class ParticleFilter:
                                     self.config.roughening_k, self._rough_sd)
         return mean, cov, int(ncl), float(w)
 
+    def cluster_at(self, x: float, y: float, radius_m: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(mean, covariance, weight) of the cluster of the particle nearest (x, y), from the
+        labels of the last ``estimate()``; None when no particle is within ``radius_m``."""
+        n = self.n
+        if n == 0 or self.dense:
+            return None
+        p, w = self.poses[:n], self.weights[:n]
+        d2 = (p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2
+        i = int(np.argmin(d2))
+        if d2[i] > radius_m * radius_m:
+            return None
+        members = self._label[:n] == self._label[i]
+        pm, wm = p[members], w[members]
+        total = float(wm.sum())
+        if not total > 0.0:
+            return None
+        wn = wm / total
+        th = math.atan2(float(wn @ np.sin(pm[:, 2])), float(wn @ np.cos(pm[:, 2])))
+        mean = np.array([float(wn @ pm[:, 0]), float(wn @ pm[:, 1]), th])
+        d = pm - mean
+        d[:, 2] = np.mod(d[:, 2] + np.pi, 2 * np.pi) - np.pi
+        cov = (d * wn[:, None]).T @ d
+        return mean, cov, total
+
     def particles(self) -> tuple[np.ndarray, np.ndarray]:
         return self.poses[: self.n], self.weights[: self.n]
 
@@ -353,6 +377,11 @@ class UpdateResult:
     beams_skipped: int = 0  # beams left out by beam skipping (laser_beam_skip)
     readings_short: int = 0  # readings left out as much shorter than the map predicts
     odom_jump: bool = False  # the odometry increment was faster than the robot can move (odom_jump_check)
+    # the heaviest cluster lay farther than global_jump_distance_m from the tracked pose: "held"
+    # (too little weight: the tracked cluster stayed the estimate), "taken" (the estimate jumped)
+    jump: str = ""
+    jump_m: float = 0.0  # how far the heaviest cluster lay from the tracked pose (m)
+    jump_weight: float = 0.0  # the heaviest cluster's share of the weight
 
 
 class Amcl:
@@ -367,6 +396,8 @@ class Amcl:
         self.max_speed = max_speed
         self.last_stamp: float | None = None
         self.odom_jumps = 0
+        self.jumps_held = 0
+        self.jumps_taken = 0
         self._seed_seq = np.random.SeedSequence(seed)
         self.field: LikelihoodField | None = None
         self.pf: ParticleFilter | None = None
@@ -463,6 +494,7 @@ class Amcl:
 
     def _reset_filter_state(self) -> None:
         self.w_slow = self.w_fast = 0.0
+        self.last_result = None  # a new belief: nothing tracked to hold on to, nothing to reject by
         self.force_update = True
         if self.last_odom is not None and not self.pf.dense:  # type: ignore[union-attr]
             mean, _, _, _ = self.pf.estimate()  # type: ignore[union-attr]
@@ -489,12 +521,15 @@ class Amcl:
         c = self.config
         t0 = time.perf_counter()
         jump = self.odom_jump(odom_pose, stamp)
+        odom_jumped = jump is not None
         if jump is not None:
             # the robot is where the last update put it, give or take what it could do meanwhile:
             # the correction takes the jump in, so that compose(map_odom, odom_pose) is unchanged
             self.map_odom = compose(compose(self.map_odom, self.last_odom), inverse(odom_pose))  # type: ignore[arg-type]
             self.last_odom = odom_pose
             self.odom_jumps += 1
+        # where the last estimate is now by the odometry: the tracked pose a jump is measured from
+        tracked = compose(self.map_odom, odom_pose)
         short = 0
         # the prediction is trusted when the particles agree (the covariance), whatever their
         # effective count: a sharp likelihood makes N_eff small on a well-placed cloud, and
@@ -537,15 +572,30 @@ class Amcl:
         self.updates += 1
         p_random = 0.0
         if c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0 and self.w_slow > 0.0:
-            p_random = max(0.0, 1.0 - self.w_fast / self.w_slow)
+            p_random = min(c.recovery_max_random_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
         resampled = False
+        cluster_jump, jump_m, jump_w = "", 0.0, 0.0
         if pf.dense:  # a global spread: resample it down to [min, max] first, then estimate
             pf.resample(0.0)
             resampled = True
             mean, cov, ncl, _ = pf.estimate()
         else:
             # the estimate comes from the weighted set (lower variance than after resampling)
-            mean, cov, ncl, _ = pf.estimate()
+            mean, cov, ncl, jump_w = pf.estimate()
+            jump_m = math.hypot(float(mean[0]) - tracked[0], float(mean[1]) - tracked[1])
+            if (jump_m > c.global_jump_distance_m and self.last_result is not None
+                    and self.last_result.localized):
+                # a far cluster outweighs the tracked one: on a repetitive floor a look-alike
+                # corridor fits the scan as well as the true one, so only a clear majority of
+                # the weight (or the tracked cluster gone) moves the estimate there
+                here = pf.cluster_at(tracked[0], tracked[1], c.global_jump_distance_m)
+                if here is not None and jump_w < c.global_jump_min_weight:
+                    mean, cov, _ = here
+                    cluster_jump = "held"
+                    self.jumps_held += 1
+                else:
+                    cluster_jump = "taken"
+                    self.jumps_taken += 1
             if nb > 0 and self.updates % c.resample_interval == 0:
                 if (not c.selective_resampling) or n_eff < 0.5 * pf.n or p_random > 0.0:
                     pf.resample(p_random)
@@ -557,7 +607,7 @@ class Amcl:
             n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
             w_fast=self.w_fast, p_random=p_random, beta=beta, duration_s=time.perf_counter() - t0,
             localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff, beams_skipped=skipped,
-            readings_short=short, odom_jump=jump is not None)
+            readings_short=short, odom_jump=odom_jumped, jump=cluster_jump, jump_m=jump_m, jump_weight=jump_w)
         self.last_result = res
         return res
 

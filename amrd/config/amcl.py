@@ -31,6 +31,17 @@ class AmclConfig(Section):
     selective_resampling: bool = Field(True, description="resample only when N_eff < N/2")
     recovery_alpha_slow: float = Field(0.001, ge=0, le=1, description="long-term likelihood average rate (0 disables recovery)")
     recovery_alpha_fast: float = Field(0.1, ge=0, le=1, description="short-term likelihood average rate (0 disables recovery)")
+    recovery_max_random_fraction: float = Field(
+        0.25, gt=0, le=1, description="at most this share of a resampling's particles is random (Nav2's "
+        "1 - w_fast / w_slow, bounded): a lost filter still spreads within a few updates, one bad scan never "
+        "replaces most of a good cluster")
+    global_jump_distance_m: float = Field(
+        1.0, gt=0, description="an estimate farther than this from where the odometry moved the last one is a "
+        "jump (m) ...")
+    global_jump_min_weight: float = Field(
+        0.9, gt=0, le=1, description="... and is taken only when its cluster holds at least this share of the "
+        "particle weight, or no particle is left near the tracked pose; else the cluster at the tracked pose "
+        "stays the estimate (a robot on a repetitive floor must not teleport on an even split)")
     laser_model: Literal["likelihood_field"] = "likelihood_field"
     laser_deskew: bool = Field(True, description="undo the robot's motion during a revolution (LaserScan.time_offset "
                                "and the odometry) before weighing")

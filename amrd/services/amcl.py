@@ -15,8 +15,11 @@ default from ``amcl.initial_pose``) and ``amcl/global_localization`` ``{}``; bot
 ``{"ok": true}`` or ``{"ok": false, "error": ...}``.
 
 Health: updates, particles, n_eff, beams_skipped (beam skipping), readings_short, odom_jumps (odometry
-increments faster than the robot can move, taken as jumps of the virtual odometry), w_slow, w_fast, p_random, update_ms, localized, scans,
-odom, scans_too_old, scans_replaced, maps, field_build_ms. Degraded while not localized.
+increments faster than the robot can move, taken as jumps of the virtual odometry), jumps_held /
+jumps_taken (the heaviest cluster away from the tracked pose: kept to the tracked one, or moved;
+each logged as ``amcl_jump`` with what the filter saw), w_slow, w_fast, p_random, update_ms, localized, scans,
+odom, odom_before_estimate (no ``pose`` published before the first estimate), scans_too_old,
+scans_replaced, maps, field_build_ms. Degraded while not localized.
 """
 
 from __future__ import annotations
@@ -61,6 +64,9 @@ class AmclService(Service):
         self.pending_scan: LaserScan | None = None
         self.last_cov = np.zeros((3, 3))
         self._map_event = asyncio.Event()
+        # the map arrives by two paths (subscription and query) at about the same moment: one
+        # build at a time, and a map already built (or being built) is not built again
+        self._map_lock = asyncio.Lock()
         # the filter runs in a worker thread (its kernels release the GIL: a dense global update
         # of a large floor takes seconds and must not stall the daemon's loop); the lock keeps
         # the queryables and map changes from touching the particles meanwhile
@@ -111,15 +117,16 @@ class AmclService(Service):
         except ValueError as exc:
             self.health.error(f"map: {exc}")
             return
-        if _same_map(self.grid, grid):
-            self.health.inc("maps_unchanged")
-            return
-        t0 = time.perf_counter()
-        field = await asyncio.to_thread(self.amcl.build_field, grid)  # nogil kernel, loop stays live
-        async with self._filter_lock:
-            self.amcl.field_build_s = time.perf_counter() - t0
-            self.amcl.set_map(grid, field)
-        self.grid = grid
+        async with self._map_lock:
+            if _same_map(self.grid, grid):
+                self.health.inc("maps_unchanged")
+                return
+            t0 = time.perf_counter()
+            field = await asyncio.to_thread(self.amcl.build_field, grid)  # nogil kernel, loop stays live
+            async with self._filter_lock:
+                self.amcl.field_build_s = time.perf_counter() - t0
+                self.amcl.set_map(grid, field)
+            self.grid = grid
         self._map_event.set()
         self.health.inc("maps")
         self.health.set("map", msg.name or f"{grid.width}x{grid.height}@{grid.resolution}")
@@ -138,6 +145,13 @@ class AmclService(Service):
                 continue
             if not self.odom.add(msg.stamp, msg.xyt):
                 self.health.inc("odom_out_of_order")
+                continue
+            if self.amcl.last_result is None:
+                # no estimate yet (no map, or no scan weighed on it): the correction is still the
+                # identity, and the odometry pose published as a pose in map would put the robot
+                # at the odometry origin with a zero covariance, which a planner would trust
+                self.health.inc("odom_before_estimate")
+                self._try_pending_scan()
                 continue
             x, y, th = self.amcl.pose_in_map(msg.xyt)
             self.bus.publish("pose", Pose(stamp=msg.stamp, frame_id="map", child_frame_id="base_link",
@@ -219,6 +233,16 @@ class AmclService(Service):
         h.set("beams", r.beams)
         h.set("readings_short", r.readings_short)
         h.set("odom_jumps", self.amcl.odom_jumps)
+        h.set("jumps_held", self.amcl.jumps_held)
+        h.set("jumps_taken", self.amcl.jumps_taken)
+        if r.jump:
+            # what the filter saw when its heaviest cluster left the tracked pose: the evidence
+            # to judge a relocation by (or a look-alike place it refused to move to)
+            self.log.warning("amcl_jump", outcome=r.jump, distance_m=round(r.jump_m, 2),
+                             cluster_weight=round(r.jump_weight, 3), x=round(x, 3), y=round(y, 3),
+                             theta=round(th, 3), n_eff=round(r.n_eff, 1), particles=r.particles,
+                             clusters=r.clusters, p_random=round(r.p_random, 4), beams=r.beams,
+                             readings_short=r.readings_short, w_slow=r.w_slow, w_fast=r.w_fast)
         h.set("localized", r.localized)
         if r.localized:
             h.recover()

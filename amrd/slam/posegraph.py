@@ -347,6 +347,7 @@ class _GtsamSolver:
         self.active = np.ones(len(self.ij), dtype=bool)
         self.robust = np.zeros(len(self.ij), dtype=bool)
         self.loss = ("linear", 0.0)
+        self._last = None  # (poses, Values) of the newest solve
 
     def _factor(self, e, m_est):
         g = self._gtsam
@@ -377,9 +378,12 @@ class _GtsamSolver:
             self.graph.replace(self.first + int(e), self._factor(int(e), m_est if want[e] else None))
         self.active = active.copy()
         self.robust = want & active
-        init = g.Values()
-        for k in range(n):
-            init.insert(k, g.Pose2(float(x[k, 0]), float(x[k, 1]), float(x[k, 2])))
+        if self._last is not None and self._last[0] is x:
+            init = self._last[1]  # the previous solve's result: no second copy of it node by node
+        else:
+            init = g.Values()
+            for k in range(n):
+                init.insert(k, g.Pose2(float(x[k, 0]), float(x[k, 1]), float(x[k, 2])))
         params = g.LevenbergMarquardtParams()
         params.setMaxIterations(int(max_iterations))
         # stop once an iteration gains less than 0.1 % of the error: the poses then move by far
@@ -387,7 +391,10 @@ class _GtsamSolver:
         params.setRelativeErrorTol(1e-3)
         opt = g.LevenbergMarquardtOptimizer(self.graph, init, params)
         res = opt.optimize()
-        out = np.array([[res.atPose2(k).x(), res.atPose2(k).y(), res.atPose2(k).theta()] for k in range(n)])
+        out = np.ascontiguousarray(g.utilities.extractPose2(res), dtype=np.float64)  # (n, 3) in key order
+        if out.shape != (n, 3):
+            raise RuntimeError(f"the solve returned {out.shape[0]} poses for {n} nodes")
+        self._last = (out, res)
         return out, int(opt.iterations())
 
 

@@ -16,7 +16,7 @@ from amrd.geometry import between, compose
 from amrd.maps import load_map
 from amrd.sim.raycast import RayCaster
 from amrd.slam.logs import LogScan
-from amrd.slam.loopclosure import LoopCloser
+from amrd.slam.loopclosure import LoopCloser, LoopEvent
 from amrd.slam.matcher import TRACKING
 from amrd.slam.offline import run_offline
 from amrd.slam.posegraph import EDGE_LOOP
@@ -141,6 +141,43 @@ def test_an_injected_false_loop_is_dropped_and_bends_nothing(looped):
     assert bad in closer.graph.dropped
     moved = np.hypot(*(np.asarray(closer.estimate)[:, :2] - clean[:, :2]).T)
     assert moved.max() < 0.02
+
+
+def test_a_lone_loop_enters_the_graph_only_when_a_second_one_agrees_or_its_score_is_strong(looped):
+    """A false loop 3 m off next to true ones: the optimisation's chi-square test cannot tell
+    which of two loops is false, so a loop waits for a second that closes a consistent cycle
+    with it, or needs a strong score alone."""
+    import copy
+
+    truth, _fe, base = looped
+    closer = copy.deepcopy(base)
+    closer._candidates.clear()
+    t = [truth[int(round(s / 0.1))] for s in closer.node_stamps]
+    n = len(t)
+    q1 = n - 12
+    sm = min(closer.submaps[: len(closer.submaps) // 2],
+             key=lambda s: math.hypot(t[s.first_node][0] - t[q1][0], t[s.first_node][1] - t[q1][1]))
+
+    def event(q, offset, score):
+        # the key pose where it is in the submap's frame, moved by offset (in its own frame)
+        pose = compose(sm.anchor, compose(between(t[sm.first_node], t[q]), offset))
+        return LoopEvent(q, sm.index, score, 0.9, pose, False, 0.0)
+
+    loops = closer.graph.loop_edges
+    false = event(q1, (3.0, 0.0, 0.0), 0.7)
+    assert not closer.propose(false) and closer.graph.loop_edges == loops  # alone, not strong: it waits
+    first_true = event(q1 + 3, (0.0, 0.0, 0.0), 0.7)
+    assert not closer.propose(first_true) and closer.graph.loop_edges == loops  # the false one disagrees
+    second_true = event(q1 + 6, (0.0, 0.0, 0.0), 0.7)
+    assert closer.propose(second_true)  # agrees with the first true one: both go in, the false one does not
+    assert closer.graph.loop_edges == loops + 2
+    assert first_true.accepted and second_true.accepted and not false.accepted
+    closer._candidates.clear()
+    strong_false = event(n - 1, (3.0, 0.0, 0.0), closer.cfg.lone_loop_min_score)
+    assert closer.propose(strong_false) and strong_false.accepted  # strong enough alone (the optimisation judges it)
+    waiting = event(n - 4, (0.0, 0.0, 0.0), 0.75)
+    assert not closer.propose(waiting)  # a true loop the strong false one contradicts
+    assert closer.graph.loop_edges == loops + 3
 
 
 def test_offline_run_with_loop_closure_returns_optimised_poses(room):

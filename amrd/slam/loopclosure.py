@@ -84,8 +84,9 @@ class LoopEvent:
     score: float
     refined_fraction: float
     pose: tuple[float, float, float]  # the key pose in the submap's frame, refined
-    accepted: bool
+    accepted: bool  # in the graph (confirmed by a second loop, or strong enough alone)
     search_ms: float
+    matched: bool = True  # passed the match tests (min_score, min_refined_match_fraction)
 
 
 class LoopCloser:
@@ -108,6 +109,7 @@ class LoopCloser:
         self._newest_loop_node = -1
         self._pending_loops = 0
         self.events: list[LoopEvent] = []
+        self._candidates: list[LoopEvent] = []  # matched loops of the last confirm_window_nodes key poses
         self.optimisations: list[OptimiseResult] = []
         self.search_s = 0.0
         self.searches = 0
@@ -118,6 +120,7 @@ class LoopCloser:
         self._pose_buf = np.zeros(3)
         self._iters = np.array([20], dtype=np.int64)
         self._mark = 0
+        self._buffers: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # the submap being drawn
 
     # ------------------------------------------------------------------ figures
     @property
@@ -134,8 +137,16 @@ class LoopCloser:
         return sum(r.seconds for r in self.optimisations)
 
     def warm_up(self) -> None:
-        """Compile (or load) the loop search's kernels now, not on the first search."""
+        """Compile (or load) the loop search's and the refinement's kernels and import the
+        solver now, not on the first loop (cold, the refinement's compilation took 25 s, the
+        solver's import about 1 s)."""
+        import gtsam  # noqa: F401  (the solver of posegraph.optimise)
+
         loopsearch.warm_up()
+        sm = Submap(-1, 0, (0.0, 0.0, 0.0), value_u8=np.zeros((16, 16), np.uint8), hit_i8=np.zeros((16, 16, 2), np.int8))
+        value, hit = sm.unpacked()
+        value[8, :] = 1.0
+        self._refine(sm, value, hit, (0.4, 0.3, 0.0), np.array([[0.0, 0.1], [0.1, 0.1], [0.2, 0.1]]))
 
     # ------------------------------------------------------------------ per scan
     def add(self, stamp: float, pose, covariance, points: np.ndarray, status: str) -> bool:
@@ -149,8 +160,11 @@ class LoopCloser:
                 return False
         pose = (float(pose[0]), float(pose[1]), float(pose[2]))
         if self.frontend:
-            d = between(self.frontend[-1], pose)
-            if math.hypot(d[0], d[1]) < self.cfg.node_distance_m and abs(d[2]) < self.cfg.node_angle_rad:
+            # (the distance and turn from the last key pose, without composing poses: this runs
+            # for every scan)
+            last = self.frontend[-1]
+            if (math.hypot(pose[0] - last[0], pose[1] - last[1]) < self.cfg.node_distance_m
+                    and abs(math.remainder(pose[2] - last[2], math.tau)) < self.cfg.node_angle_rad):
                 return False
         self._add_node(float(stamp), pose, cov, points)
         return True
@@ -198,9 +212,11 @@ class LoopCloser:
         if sm is None:
             sm = Submap(len(self.submaps), k, est)
             half = 0.5 * c.submap_size_cells * res
-            n = c.submap_size_cells
-            sm.drawing = (np.zeros((n, n), np.float32), np.zeros((n, n), np.float32), np.zeros((n, n), np.int32),
-                          np.zeros((n, n, 3), np.float32))
+            if self._buffers is None:
+                n = c.submap_size_cells
+                self._buffers = (np.zeros((n, n), np.float32), np.zeros((n, n), np.float32), np.zeros((n, n), np.int32),
+                                 np.zeros((n, n, 3), np.float32))
+            sm.drawing = self._buffers
             sm.origin = (est[0] - half, est[1] - half)
             self.submaps.append(sm)
         assert sm.drawing is not None
@@ -237,6 +253,10 @@ class LoopCloser:
         sm.value_u8 = np.ascontiguousarray(np.rint(value[r0:r1, c0:c1] * 255.0).astype(np.uint8))
         sm.hit_i8 = np.ascontiguousarray(np.rint(np.clip(hit_mean[r0:r1, c0:c1, :2], -0.5, 0.5) * 254.0).astype(np.int8))
         sm.origin = (sm.origin[0] + c0 * res, sm.origin[1] + r0 * res)
+        # one submap is drawn at a time: the next one draws on the same grids, cleared where
+        # this one's rays reached (a fresh 1024^2 set per submap cost more than drawing into it)
+        for a in sm.drawing:
+            a[r0:r1, c0:c1] = 0
         xy = np.array([self.estimate[i][:2] for i in range(sm.first_node, sm.first_node + sm.nodes)])
         ctr = xy.mean(axis=0)
         sm.centre = (float(ctr[0]), float(ctr[1]))
@@ -247,7 +267,8 @@ class LoopCloser:
         got = self._unpacked.get(sm.index)
         if got is None:
             value, hit = sm.unpacked()
-            got = (value, hit, loopsearch.build_stack(value, self.cfg.branch_depth))
+            assert sm.value_u8 is not None
+            got = (value, hit, loopsearch.build_stack(sm.value_u8, self.cfg.branch_depth))
             self._unpacked[sm.index] = got
             while len(self._unpacked) > STACK_CACHE:
                 self._unpacked.popitem(last=False)
@@ -265,50 +286,106 @@ class LoopCloser:
         if pts.shape[0] < c.min_points:
             return
         newest = len(self.submaps) - (0 if self.submaps and self.submaps[-1].finished else 1)
-        cands = []
-        est_q = self.estimate[q]
-        for sm in self.submaps[: max(0, newest - c.min_separation_submaps + 1)]:
-            if not sm.finished:
-                continue
-            # the key pose in the submap's frame, by the graph's current estimate
-            pred = compose(sm.anchor, between(self.estimate[sm.first_node], est_q))
-            vt, vr = self._drift_variance(sm.first_node, q)
-            lin = min(max(c.window_sigmas * math.sqrt(vt), c.window_min_m), c.window_max_m)
-            ang = min(max(c.window_sigmas * math.sqrt(vr), c.window_min_rad), c.window_max_rad)
-            dist = math.hypot(pred[0] - sm.centre[0], pred[1] - sm.centre[1])
-            if dist <= sm.radius_m + lin:
-                cands.append((dist, sm, pred, lin, ang))
-        if not cands:
+        older = [sm for sm in self.submaps[: max(0, newest - c.min_separation_submaps + 1)] if sm.finished]
+        if not older:
             return
-        cands.sort(key=lambda t: t[0])
+        # every older submap at once (this runs every few key poses against all of them): the
+        # key pose in the submap's frame by the graph's current estimate, compose(anchor,
+        # between(first key pose, key pose)), and the window from the drift since then
+        first = np.array([sm.first_node for sm in older])
+        anchor = np.array([sm.anchor for sm in older])
+        est_first = np.array([self.estimate[i] for i in first])
+        ex, ey, et = self.estimate[q]
+        cf, sf = np.cos(est_first[:, 2]), np.sin(est_first[:, 2])
+        dx, dy = ex - est_first[:, 0], ey - est_first[:, 1]
+        bx, by, bt = cf * dx + sf * dy, -sf * dx + cf * dy, et - est_first[:, 2]
+        ca, sa = np.cos(anchor[:, 2]), np.sin(anchor[:, 2])
+        px, py = anchor[:, 0] + ca * bx - sa * by, anchor[:, 1] + sa * bx + ca * by
+        pt = np.mod(anchor[:, 2] + bt + math.pi, math.tau) - math.pi
+        cum = np.asarray(self._cum_var[q]) - np.asarray([self._cum_var[max(int(i), self._last_closure_node, 0)] for i in first])
+        lin = np.minimum(np.maximum(c.window_sigmas * np.sqrt(np.maximum(cum[:, 0], 0.0)), c.window_min_m), c.window_max_m)
+        ang = np.minimum(np.maximum(c.window_sigmas * np.sqrt(np.maximum(cum[:, 1], 0.0)), c.window_min_rad), c.window_max_rad)
+        centre = np.array([sm.centre for sm in older])
+        radius = np.array([sm.radius_m for sm in older])
+        dist = np.hypot(px - centre[:, 0], py - centre[:, 1])
+        near = np.flatnonzero(dist <= radius + lin)
+        if near.size == 0:
+            return
+        near = near[np.argsort(dist[near], kind="stable")]
         self.searches += 1
-        for _d, sm, pred, lin, ang in cands[: c.search_max_submaps]:
+        for i in near[: c.search_max_submaps]:
+            sm = older[int(i)]
+            pred = (float(px[i]), float(py[i]), float(pt[i]))
+            lin_i, ang_i = float(lin[i]), float(ang[i])
             t0 = time.perf_counter()
             self.candidates += 1
             value, hit, stack = self._grids(sm)
-            found, score, _nodes = loopsearch.search(stack, sm.origin, self.slam.resolution_m, pts, pred, lin, ang,
+            found, score, _nodes = loopsearch.search(stack, sm.origin, self.slam.resolution_m, pts, pred, lin_i, ang_i,
                                                      c.min_score)
-            accepted = False
+            matched = False
             frac = 0.0
             refined = found
             if score >= c.min_score:
                 refined, frac = self._refine(sm, value, hit, found, pts)
-                accepted = frac >= c.min_refined_match_fraction and math.hypot(refined[0] - found[0], refined[1] - found[1]) <= 2.0 * self.slam.resolution_m * (1 << (c.branch_depth - 1))
+                matched = frac >= c.min_refined_match_fraction and math.hypot(refined[0] - found[0], refined[1] - found[1]) <= 2.0 * self.slam.resolution_m * (1 << (c.branch_depth - 1))
             dt = time.perf_counter() - t0
             self.search_s += dt
-            self.events.append(LoopEvent(q, sm.index, score, frac, refined, accepted, dt * 1e3))
-            if accepted:
-                z = between(sm.anchor, refined)
-                info = np.diag([1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_rad ** 2])
-                self.graph.add_edge(sm.first_node, q, z, info, EDGE_LOOP)
-                self._pending_loops += 1
-                self._newest_loop_node = q
+            event = LoopEvent(q, sm.index, score, frac, refined, False, dt * 1e3, matched)
+            self.events.append(event)
+            if matched:
+                self.propose(event)
                 break
 
-    def _drift_variance(self, since: int, q: int) -> tuple[float, float]:
-        a = self._cum_var[q]
-        b = self._cum_var[max(since, self._last_closure_node, 0)]
-        return max(a[0] - b[0], 0.0), max(a[1] - b[1], 0.0)
+    def propose(self, event: LoopEvent) -> bool:
+        """A loop that passed the match tests (``event.matched``): into the graph when a second
+        loop from the last ``confirm_window_nodes`` key poses agrees with it (the two loops and
+        the chains between their key poses and between their submaps close a cycle within
+        ``confirm_chi2``), or alone when its score reaches ``lone_loop_min_score``; otherwise it
+        waits for such a second loop, and is forgotten once it is that many key poses old.
+        One false loop then cannot enter the graph on its own: the optimisation's chi-square
+        test drops a loop the others contradict, but a graph with one true loop cannot say
+        which of two is false. True if the loop entered the graph now."""
+        c = self.cfg
+        q = event.node
+        self._candidates = [e for e in self._candidates if q - e.node <= c.confirm_window_nodes]
+        agree = [e for e in self._candidates if e.node != q and self._consistent(e, event)]
+        self._candidates.append(event)
+        if not agree and event.score < c.lone_loop_min_score:
+            return False
+        for e in agree + [event]:
+            if not e.accepted:
+                self._add_loop(e)
+        return True
+
+    def _add_loop(self, e: LoopEvent) -> None:
+        c = self.cfg
+        sm = self.submaps[e.submap]
+        info = np.diag([1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_rad ** 2])
+        self.graph.add_edge(sm.first_node, e.node, between(sm.anchor, e.pose), info, EDGE_LOOP)
+        e.accepted = True
+        self._pending_loops += 1
+        self._newest_loop_node = max(self._newest_loop_node, e.node)
+
+    def _consistent(self, a: LoopEvent, b: LoopEvent) -> bool:
+        """Whether loops ``a`` and ``b`` agree: where they put b's key pose relative to a's
+        against where the graph has it, whitened by the drift variance of the chain between
+        the two key poses, of the chain between the two submaps' first key poses and of the
+        two loops."""
+        c = self.cfg
+        sa, sb = self.submaps[a.submap], self.submaps[b.submap]
+        # each loop puts its key pose at first key pose (graph) o (anchor -> key pose (loop))
+        pa = compose(self.estimate[sa.first_node], between(sa.anchor, a.pose))
+        pb = compose(self.estimate[sb.first_node], between(sb.anchor, b.pose))
+        by_loops = between(pa, pb)
+        by_graph = between(self.estimate[a.node], self.estimate[b.node])
+        ex, ey = by_loops[0] - by_graph[0], by_loops[1] - by_graph[1]
+        er = math.remainder(by_loops[2] - by_graph[2], math.tau)
+        cum = self._cum_var
+        vt = (abs(cum[b.node][0] - cum[a.node][0]) + abs(cum[sb.first_node][0] - cum[sa.first_node][0])
+              + 2.0 * c.loop_sigma_m ** 2)
+        vr = (abs(cum[b.node][1] - cum[a.node][1]) + abs(cum[sb.first_node][1] - cum[sa.first_node][1])
+              + 2.0 * c.loop_sigma_rad ** 2)
+        return (ex * ex + ey * ey) / vt + er * er / vr <= c.confirm_chi2
 
     def _refine(self, sm: Submap, value: np.ndarray, hit: np.ndarray, start, pts):
         """Gauss-Newton on the submap's grid (the front end's kernel, one level, ending on the

@@ -231,8 +231,8 @@ U8_SCALE = 255.0  # a uint8 grid holds probability x 255 (the packed submaps of 
 
 def build_stack(value: np.ndarray, depth: int) -> np.ndarray:
     """The max-pooled stack of ``value``: uint8 (probability x ``U8_SCALE``) stays uint8, a
-    quarter of float32's memory, which the search's scattered lookups run through (ACES: the
-    search and the stack took about a third less time than on float32), else float32."""
+    quarter of float32's memory (ACES: the 15 stacks built in 0.05 s of CPU instead of 0.12 s;
+    the search's own time unchanged), else float32."""
     pad = stack_padding(depth)
     dtype = np.uint8 if value.dtype == np.uint8 else np.float32
     v = np.ascontiguousarray(value, dtype=dtype)

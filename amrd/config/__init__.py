@@ -118,13 +118,12 @@ def config_from_dict(data: Any, source: str = "<config>") -> AmrdConfig:
         raise ConfigError(source, format_validation_error(exc, AmrdConfig)) from None
 
 
-def load_config(path: str | os.PathLike[str]) -> AmrdConfig:
-    from ..paths import resolve_data_path
-
-    source = os.fspath(path)
-    try:  # a shipped config (etc/amrd.yaml) is found from any directory; errors name what was given
-        with open(resolve_data_path(source), encoding="utf-8") as fh:
-            data = yaml.load(fh, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
+def read_yaml(path: str | os.PathLike[str], source: str) -> Any:
+    """The YAML document at ``path`` (config and scenario files: YAML 1.2 booleans, no Python
+    tags); ``ConfigError`` naming ``source`` when it cannot be read or parsed."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return yaml.load(fh, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
     except FileNotFoundError:
         raise ConfigError(source, ["file not found"]) from None
     except OSError as exc:
@@ -133,7 +132,14 @@ def load_config(path: str | os.PathLike[str]) -> AmrdConfig:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise ConfigError(source, [f"malformed YAML{where}: {getattr(exc, 'problem', exc)}"]) from None
-    return config_from_dict(data, source)
+
+
+def load_config(path: str | os.PathLike[str]) -> AmrdConfig:
+    from ..paths import resolve_data_path
+
+    source = os.fspath(path)
+    # a shipped config (etc/amrd.yaml) is found from any directory; errors name what was given
+    return config_from_dict(read_yaml(resolve_data_path(source), source), source)
 
 
 def dump_config(config: AmrdConfig) -> str:

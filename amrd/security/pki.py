@@ -158,14 +158,18 @@ def issue(folder: str | os.PathLike[str], name: str, role: str, *, days: int = C
     return list(_write_pair(folder, name, cert, key))
 
 
-def load_certificate(path: str | os.PathLike[str]) -> x509.Certificate:
-    path = Path(path)
+def _read(path: Path) -> bytes:
     try:
-        data = path.read_bytes()
+        return path.read_bytes()
     except FileNotFoundError:
         raise PkiError(f"{path}: file not found") from None
     except OSError as exc:
         raise PkiError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def load_certificate(path: str | os.PathLike[str]) -> x509.Certificate:
+    path = Path(path)
+    data = _read(path)
     try:
         return x509.load_pem_x509_certificate(data)
     except ValueError as exc:
@@ -174,12 +178,7 @@ def load_certificate(path: str | os.PathLike[str]) -> x509.Certificate:
 
 def load_private_key(path: str | os.PathLike[str]) -> object:
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise PkiError(f"{path}: file not found") from None
-    except OSError as exc:
-        raise PkiError(f"{path}: cannot read: {exc.strerror}") from None
+    data = _read(path)
     try:
         return serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as exc:

@@ -368,24 +368,12 @@ class ObstacleSet:
 def load_scenario(path: str | os.PathLike[str]) -> list[Any]:
     """The obstacle entries of a scenario file (YAML, one key ``obstacles:``), validated like
     the config: ``ConfigError`` naming the file, the entry index and the key."""
-    import yaml
-
-    from ..config import ConfigError, _ConfigLoader
+    from ..config import ConfigError, read_yaml
     from ..config.base import ValidationError, format_validation_error
     from ..config.sim import Scenario
 
     source = os.fspath(path)
-    try:
-        with open(source, encoding="utf-8") as fh:
-            data = yaml.load(fh, Loader=_ConfigLoader)  # noqa: S506 - a SafeLoader subclass
-    except FileNotFoundError:
-        raise ConfigError(source, ["file not found"]) from None
-    except OSError as exc:
-        raise ConfigError(source, [f"cannot read: {exc.strerror}"]) from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ConfigError(source, [f"malformed YAML{where}: {getattr(exc, 'problem', exc)}"]) from None
+    data = read_yaml(source, source)
     if not isinstance(data, dict):
         raise ConfigError(source, [f"<root>: must be a mapping with the key 'obstacles', got {type(data).__name__}"])
     try:

@@ -240,7 +240,8 @@ class AmclService(Service):
             # to judge a relocation by (or a look-alike place it refused to move to)
             self.log.warning("amcl_jump", outcome=r.jump, distance_m=round(r.jump_m, 2),
                              cluster_weight=round(r.jump_weight, 3), x=round(x, 3), y=round(y, 3),
-                             theta=round(th, 3), n_eff=round(r.n_eff, 1), particles=r.particles,
+                             theta=round(th, 3), std_xy_m=round(float(np.sqrt(max(r.covariance[0, 0], r.covariance[1, 1], 0.0))), 3),
+                             n_eff=round(r.n_eff, 1), particles=r.particles,
                              clusters=r.clusters, p_random=round(r.p_random, 4), beams=r.beams,
                              readings_short=r.readings_short, w_slow=r.w_slow, w_fast=r.w_fast)
         h.set("localized", r.localized)

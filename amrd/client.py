@@ -49,23 +49,8 @@ from .bus import (
     Subscription,
 )
 from .messages import KeyboardCommand, Message, Pose
+from .messages import queries as q
 from .messages.base import DecodeError
-from .messages.queries import (
-    Done,
-    GlobalLocalizationRequest,
-    GoalReply,
-    GoalRequest,
-    InitialPoseRequest,
-    MapListReply,
-    MapListRequest,
-    MapLoadReply,
-    MapLoadRequest,
-    MapSaveReply,
-    MapSaveRequest,
-    Refusal,
-    StatusReply,
-    StatusRequest,
-)
 from .messages.types import NavFeedback, NavStatus
 from .validation import require_finite
 
@@ -83,7 +68,7 @@ class RequestFailed(BusError):
     def __init__(self, topic: str, reply: dict[str, Any]) -> None:
         self.topic = topic
         self.reply = reply
-        self.refusal = Refusal.of(reply)
+        self.refusal = q.Refusal.of(reply)
         self.reason = self.refusal.reason
         self.field = self.refusal.field
         self.detail = self.refusal.detail or {}
@@ -184,11 +169,11 @@ class RobotClient:
         except DecodeError as exc:
             raise BusError(f"{topic}: the reply is malformed: {exc}") from None
 
-    async def set_goal(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None) -> GoalReply:
+    async def set_goal(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None) -> q.GoalReply:
         """Send a goal in the map frame; the reply (goal id, path length, ...) or ``GoalRefused``."""
-        req = GoalRequest(op="set", x=_finite("x", x), y=_finite("y", y), theta=None if theta is None else _finite("theta", theta))
+        req = q.GoalRequest(op="set", x=_finite("x", x), y=_finite("y", y), theta=None if theta is None else _finite("theta", theta))
         # the reply comes once the first path is planned: allow for a busy planner
-        return await self._ask("goal", req, GoalReply, timeout or max(self.timeout, 10.0), GoalRefused)
+        return await self._ask("goal", req, q.GoalReply, timeout or max(self.timeout, 10.0), GoalRefused)
 
     async def navigate(self, x: float, y: float, theta: float | None = None, *, timeout: float | None = None,
                        on_feedback: Callable[[NavFeedback], None] | None = None) -> NavStatus:
@@ -262,21 +247,21 @@ class RobotClient:
         finally:
             sub.close()
 
-    async def cancel_goal(self, *, timeout: float | None = None) -> GoalReply:
-        return await self._ask("goal", GoalRequest(op="cancel"), GoalReply, timeout, GoalRefused)
+    async def cancel_goal(self, *, timeout: float | None = None) -> q.GoalReply:
+        return await self._ask("goal", q.GoalRequest(op="cancel"), q.GoalReply, timeout, GoalRefused)
 
-    async def goal_status(self, *, timeout: float | None = None) -> GoalReply:
-        return await self._ask("goal", GoalRequest(op="status"), GoalReply, timeout)
+    async def goal_status(self, *, timeout: float | None = None) -> q.GoalReply:
+        return await self._ask("goal", q.GoalRequest(op="status"), q.GoalReply, timeout)
 
-    async def status(self, service: str | None = None, *, timeout: float | None = None) -> StatusReply:
+    async def status(self, service: str | None = None, *, timeout: float | None = None) -> q.StatusReply:
         """The daemon's ``status``: every service's state, restarts, last error and counters."""
-        return await self._ask("status", StatusRequest(service=service or None), StatusReply, timeout)
+        return await self._ask("status", q.StatusRequest(service=service or None), q.StatusReply, timeout)
 
-    async def save_map(self, name: str, *, timeout: float | None = None) -> MapSaveReply:
+    async def save_map(self, name: str, *, timeout: float | None = None) -> q.MapSaveReply:
         """Ask the scan matcher (mapping mode) to write NAME.pgm/NAME.yaml."""
         if not isinstance(name, str):
             raise ValueError(f"a map name is a string, got {name!r}")
-        return await self._ask("map/save", MapSaveRequest(name=name), MapSaveReply, timeout or max(self.timeout, 10.0))
+        return await self._ask("map/save", q.MapSaveRequest(name=name), q.MapSaveReply, timeout or max(self.timeout, 10.0))
 
     async def call(self, service: str, request: dict[str, Any] | None = None, *, timeout: float | None = None) -> dict[str, Any]:
         """Any queryable (``ros2 service call``): the reply, ``RequestFailed`` on ``ok: false``,
@@ -294,7 +279,7 @@ class RobotClient:
             raise BusError(f"{exc}; services: {', '.join(known) or 'none (is the daemon running?)'}") from None
 
     async def set_initial_pose(self, x: float, y: float, theta: float, *, std_xy_m: float | None = None,
-                               std_theta_rad: float | None = None, timeout: float | None = None) -> Done:
+                               std_theta_rad: float | None = None, timeout: float | None = None) -> q.Done:
         """Tell AMCL where the robot is (RViz's "2D Pose Estimate"): particles around (x, y, theta);
         the standard deviations default to the daemon's ``amcl.initial_pose`` ones."""
         cov: tuple[float, ...] | None = None
@@ -305,22 +290,22 @@ class RobotClient:
             if sxy <= 0 or sth <= 0:
                 raise ValueError(f"standard deviations must be > 0, got {std_xy_m!r} m and {std_theta_rad!r} rad")
             cov = (sxy * sxy, 0.0, 0.0, 0.0, sxy * sxy, 0.0, 0.0, 0.0, sth * sth)
-        req = InitialPoseRequest(x=_finite("x", x), y=_finite("y", y), theta=_finite("theta", theta), cov=cov)
-        return await self._ask("amcl/initial_pose", req, Done, timeout)
+        req = q.InitialPoseRequest(x=_finite("x", x), y=_finite("y", y), theta=_finite("theta", theta), cov=cov)
+        return await self._ask("amcl/initial_pose", req, q.Done, timeout)
 
-    async def global_localization(self, *, timeout: float | None = None) -> Done:
+    async def global_localization(self, *, timeout: float | None = None) -> q.Done:
         """Scatter AMCL's particles over the whole free map (the robot does not know where it is)."""
-        return await self._ask("amcl/global_localization", GlobalLocalizationRequest(), Done, timeout)
+        return await self._ask("amcl/global_localization", q.GlobalLocalizationRequest(), q.Done, timeout)
 
-    async def list_maps(self, *, timeout: float | None = None) -> MapListReply:
+    async def list_maps(self, *, timeout: float | None = None) -> q.MapListReply:
         """``current`` and ``maps`` (rows ``{"name", "file"}``): the maps ``load_map`` accepts by name."""
-        return await self._ask("map/list", MapListRequest(), MapListReply, timeout)
+        return await self._ask("map/list", q.MapListRequest(), q.MapListReply, timeout)
 
-    async def load_map(self, name: str, *, timeout: float | None = None) -> MapLoadReply:
+    async def load_map(self, name: str, *, timeout: float | None = None) -> q.MapLoadReply:
         """Switch the robot's map to one of ``list_maps`` (by name: the daemon refuses paths)."""
         if not isinstance(name, str):
             raise ValueError(f"a map name is a string (see list_maps), got {name!r}")
-        return await self._ask("map/load", MapLoadRequest(name=name), MapLoadReply, timeout or max(self.timeout, 10.0))
+        return await self._ask("map/load", q.MapLoadRequest(name=name), q.MapLoadReply, timeout or max(self.timeout, 10.0))
 
     # --- discovery ------------------------------------------------------------------------
     async def services(self, pattern: str = "**") -> dict[str, int]:

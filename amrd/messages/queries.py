@@ -22,6 +22,7 @@ queryable adds both here and passes the request type to ``declare_queryable``.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from typing import Annotated, Any
 
@@ -199,16 +200,23 @@ class PlanReply(Message):
         return np.asarray(self.points, dtype=np.float64).reshape(-1, 2)
 
 
-@message("amrd/MapReply", 1, reply=True)
-class MapReply(Message):
-    """``map``: the served map, its encoded ``OccupancyGrid`` message under ``map``."""
+@dataclasses.dataclass(kw_only=True)
+class _GridGeometry(Message):
+    """The fields every map reply shares: the grid's size (cells), resolution (m per cell) and
+    origin (x, y, yaw of cell (0, 0) in the map frame)."""
 
-    map: bytes
-    name: str
     width: int
     height: int
     resolution: float
     origin: tuple[float, float, float]
+
+
+@message("amrd/MapReply", 1, reply=True)
+class MapReply(_GridGeometry):
+    """``map``: the served map, its encoded ``OccupancyGrid`` message under ``map``."""
+
+    map: bytes
+    name: str
 
 
 @message("amrd/MapListReply", 1, reply=True)
@@ -221,26 +229,18 @@ class MapListReply(Message):
 
 
 @message("amrd/MapLoadReply", 1, reply=True)
-class MapLoadReply(Message):
+class MapLoadReply(_GridGeometry):
     """``map/load``: the map now served."""
 
     name: str
     file: str
-    width: int
-    height: int
-    resolution: float
-    origin: tuple[float, float, float]
 
 
 @message("amrd/MapSaveReply", 1, reply=True)
-class MapSaveReply(Message):
+class MapSaveReply(_GridGeometry):
     """``map/save``: the YAML file written (its image beside it) and the grid's size."""
 
     yaml: str
-    width: int
-    height: int
-    resolution: float
-    origin: tuple[float, float, float]
 
 
 @message("amrd/Done", 1, reply=True)

@@ -25,16 +25,7 @@ from pathlib import Path
 
 from ..maps import MapError, MapFile, load_map, resolve_map_path
 from ..maps.convert import grid_to_msg
-from ..messages.queries import (
-    MAP_NAME,
-    MapListReply,
-    MapListRequest,
-    MapLoadReply,
-    MapLoadRequest,
-    MapReply,
-    MapRequest,
-    Refusal,
-)
+from ..messages import queries as q
 from ..paths import DATA_DIR
 from ..service import Service
 
@@ -63,9 +54,9 @@ class MapServerService(Service):
             raise RuntimeError(f"map_server cannot load its map: {exc}") from None
         self._install(mf)
         # the daemon's bus scope undeclares these when the service stops
-        self.bus.declare_queryable("map", self._on_map_query, request=MapRequest)
-        self.bus.declare_queryable("map/load", self._on_load_query, request=MapLoadRequest)
-        self.bus.declare_queryable("map/list", self._on_list_query, request=MapListRequest)
+        self.bus.declare_queryable("map", self._on_map_query, request=q.MapRequest)
+        self.bus.declare_queryable("map/load", self._on_load_query, request=q.MapLoadRequest)
+        self.bus.declare_queryable("map/list", self._on_list_query, request=q.MapListRequest)
         self._publish()
 
     def _install(self, mf: MapFile) -> None:
@@ -94,9 +85,9 @@ class MapServerService(Service):
             await self.clock.sleep(self.period_s)
             self._publish()
 
-    async def _on_map_query(self, request: MapRequest) -> MapReply:
+    async def _on_map_query(self, request: q.MapRequest) -> q.MapReply:
         g = self.map_file.grid
-        return MapReply(map=self._msg_bytes, name=self.map_file.name, width=g.width, height=g.height,
+        return q.MapReply(map=self._msg_bytes, name=self.map_file.name, width=g.width, height=g.height,
                         resolution=float(g.resolution), origin=_origin(g.origin))
 
     def map_dirs(self) -> list[str]:
@@ -108,16 +99,16 @@ class MapServerService(Service):
         for d in self.map_dirs():
             if os.path.isdir(d):
                 for f in sorted(Path(d).glob("*.yaml")):
-                    if MAP_NAME.match(f.stem):
+                    if q.MAP_NAME.match(f.stem):
                         found.setdefault(f.stem, os.path.abspath(f))
         return found
 
-    async def _on_list_query(self, request: MapListRequest) -> MapListReply:
+    async def _on_list_query(self, request: q.MapListRequest) -> q.MapListReply:
         maps = await asyncio.to_thread(self.named_maps)
-        return MapListReply(current=self.map_file.name, current_file=self.map_file.yaml_path,
+        return q.MapListReply(current=self.map_file.name, current_file=self.map_file.yaml_path,
                             maps=[{"name": n, "file": f} for n, f in sorted(maps.items())])
 
-    async def _on_load_query(self, request: MapLoadRequest) -> MapLoadReply | Refusal:
+    async def _on_load_query(self, request: q.MapLoadRequest) -> q.MapLoadReply | q.Refusal:
         folders = self.map_dirs()
         name = request.name
         folder = next((d for d in folders if os.path.lexists(os.path.join(d, f"{name}.yaml"))), None)
@@ -126,7 +117,7 @@ class MapServerService(Service):
             error = f"no map named {name!r}: {name}.yaml does not exist in {' or '.join(folders)}; known: {known}"
             self.health.inc("load_failures")
             self.health.error(error)
-            return Refusal(error=error, reason="no_such_map", detail={"kept": self.map_file.name})
+            return q.Refusal(error=error, reason="no_such_map", detail={"kept": self.map_file.name})
         path = os.path.join(folder, f"{name}.yaml")
         try:
             if not _inside(folder, path):
@@ -138,9 +129,9 @@ class MapServerService(Service):
             self.health.inc("load_failures")
             self.health.error(str(exc))
             self.log.warning("map_load_failed", name=name, error=str(exc), kept=self.map_file.name)
-            return Refusal(error=str(exc), reason="bad_map", detail={"kept": self.map_file.name})
+            return q.Refusal(error=str(exc), reason="bad_map", detail={"kept": self.map_file.name})
         self._install(mf)
         self._publish()
         g = mf.grid
-        return MapLoadReply(name=mf.name, file=mf.yaml_path, width=g.width, height=g.height,
+        return q.MapLoadReply(name=mf.name, file=mf.yaml_path, width=g.width, height=g.height,
                             resolution=float(g.resolution), origin=_origin(g.origin))

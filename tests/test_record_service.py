@@ -1,9 +1,14 @@
 """The flight recorder: RotatingRecorder (rotation by size and age, pruning, the free-space floor)
-and the daemon's ``recorder`` service on a real bus (files read back, health when paused)."""
+and the daemon's ``recorder`` service on a real bus (its ``amrd record`` child process, files read
+back, health when paused, a killed child restarted, a child that outlives its parent stops)."""
 
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -117,6 +122,7 @@ async def _run_recorder_daemon(tmp_path, **recorder):
 async def test_the_recorder_service_records_the_bus_into_its_folder(tmp_path):
     last = await _run_recorder_daemon(tmp_path)
     assert last is not None and last.state == "running" and last.counters["messages"] == 30, last
+    assert last.counters["pid"] != os.getpid()  # recorded by the child process, not on the daemon's GIL
     files = list((tmp_path / "rec").glob("amrd_*.mcap"))
     assert len(files) == 1
     report = ReadReport()
@@ -172,3 +178,108 @@ async def test_amrd_run_with_the_recorded_clock_stamps_in_the_recordings_time(tm
         stop_process(p, 10)
     following = [s for s in stamps if recorded_t <= s <= recorded_t + 4.0]
     assert len(following) >= 3, stamps  # the daemon's clock is the recording's
+
+
+async def _health_where(sub, predicate, timeout_s: float) -> Health:
+    async with asyncio.timeout(timeout_s):
+        while True:
+            h = await sub.get()
+            if predicate(h):
+                return h
+
+
+@pytest.mark.timeout(90)
+async def test_a_killed_recorder_process_is_restarted_and_its_file_stays_readable(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = config_from_dict({"services": ["recorder"], "bus": {"listen": [endpoint], "multicast_scouting": False},
+                            "recorder": {"folder": str(tmp_path / "rec"), "topics": ["odom"], "chunk_period_s": 0.2,
+                                         "ros_views": False},
+                            "supervisor": {"health_period_s": 0.2, "backoff_initial_s": 0.1}})
+    daemon = Daemon(cfg)
+    await daemon.start()
+    client = Bus.client(endpoint)
+    health = client.subscribe("health/recorder", Health, maxsize=1000)
+    try:
+        first = await _health_where(health, lambda h: h.counters.get("pid"), 20)
+        await asyncio.sleep(0.5)
+        for i in range(10):
+            client.publish_bytes("odom", _odom(i))
+        await _health_where(health, lambda h: h.counters.get("messages") == 10, 20)
+        await asyncio.sleep(0.5)  # past a chunk period: the chunk is on the disk
+        os.kill(first.counters["pid"], signal.SIGKILL)
+        again = await _health_where(health, lambda h: h.state == "running" and h.counters.get("pid") not in
+                                    (None, first.counters["pid"]), 40)
+        assert again.restarts >= 1 and "exited while recording (code -9)" in again.last_error
+        await asyncio.sleep(0.5)
+        for i in range(10, 20):
+            client.publish_bytes("odom", _odom(i))
+        await _health_where(health, lambda h: h.counters.get("messages") == 10, 20)
+    finally:
+        health.close()
+        client.close()
+        await daemon.stop()
+    folder = tmp_path / "rec"
+    cut = list(folder.glob("amrd_*.mcap.part"))  # the killed child's file, cut off but readable
+    assert len(cut) == 1
+    assert [r.payload for r in read_bus_messages(cut[0], report=ReadReport())] == [_odom(i) for i in range(10)]
+    assert _all_messages(folder) == [_odom(i) for i in range(10, 20)]  # the restarted child's, closed cleanly
+
+
+@pytest.mark.timeout(60)
+def test_a_recorder_that_loses_its_parent_stops_cleanly(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    daemon_bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
+    record = [sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--folder", str(tmp_path / "rec"),
+              "--min-free-mb", "0", "--no-ros-views", "--stop-with-parent", "--status-period-s", "0.2", "--quiet"]
+    # a parent shell that starts the recorder and is then killed (SIGKILL: no chance to pass anything on)
+    parent = subprocess.Popen(["sh", "-c", 'exec 3>&1; "$@" >/dev/null & echo $!; wait', "sh", *record],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        deadline = 30.0
+        while not list((tmp_path / "rec").glob("*.part")) and deadline > 0:  # recording: its file is open
+            daemon_bus.publish_bytes("odom", _odom(0))
+            deadline -= 0.1
+            subprocess.run(["sleep", "0.1"])
+        parent.kill()
+        parent.wait(10)
+        for _ in range(150):
+            if not Path(f"/proc/{child}").exists() or "Z" in Path(f"/proc/{child}/stat").read_text().split()[2]:
+                break
+            subprocess.run(["sleep", "0.1"])
+        else:
+            os.kill(child, signal.SIGKILL)
+            raise AssertionError("the recorder outlived its parent")
+    finally:
+        daemon_bus.close()
+    assert len(list((tmp_path / "rec").glob("amrd_*.mcap"))) == 1  # closed cleanly, with its summary
+    assert not list((tmp_path / "rec").glob("*.part"))
+
+
+def test_the_recorder_process_connects_to_the_daemons_loopback_endpoint():
+    from amrd.services.recorder import RecorderSetupError, loopback_endpoint, recorder_command
+
+    def bus(**kw):
+        return config_from_dict({"bus": {"multicast_scouting": False, **kw}}).bus
+
+    assert loopback_endpoint(bus(listen=["tcp/0.0.0.0:7447"])) == "tcp/127.0.0.1:7447"
+    assert loopback_endpoint(bus(listen=["tcp/[::]:7447"])) == "tcp/[::1]:7447"
+    assert loopback_endpoint(bus(listen=["udp/127.0.0.1:1", "tcp/127.0.0.1:7448"])) == "tcp/127.0.0.1:7448"
+    with pytest.raises(RecorderSetupError, match="no tcp/ or unixsock-stream/ endpoint.*udp/127.0.0.1:1"):
+        loopback_endpoint(bus(listen=["udp/127.0.0.1:1"]))
+    cmd = recorder_command(config_from_dict({"recorder": {"topics": ["scan", "odom"], "ros_views": False, "nice": 5}}))
+    assert cmd[1:4] == ["-m", "amrd", "record"] and cmd[cmd.index("--topics") + 1:cmd.index("--topics") + 3] == ["scan", "odom"]
+    assert cmd[cmd.index("--nice") + 1] == "5" and "--no-ros-views" in cmd and "--stop-with-parent" in cmd
+
+
+async def test_the_recorder_refuses_an_access_policy_that_would_leave_it_deaf(tmp_path):
+    from amrd.service import HealthCounters, ServiceContext
+    from amrd.services.recorder import RecorderService, RecorderSetupError
+
+    cfg = config_from_dict({"services": ["recorder"], "recorder": {"topics": ["scan", "odom"]},
+                            "bus": {"listen": ["tcp/127.0.0.1:7447"], "multicast_scouting": False,
+                                    "access": {"enabled": True, "local_role": "viewer",
+                                               "roles": {"viewer": {"subscribe": ["scan"]}}}}})
+    svc = RecorderService(ServiceContext("recorder", cfg, None, None, None, HealthCounters()))  # type: ignore[arg-type]
+    with pytest.raises(RecorderSetupError, match="topic 'odom' is not in the subscribe list of bus.access.local_role 'viewer'"):
+        await svc.start()

@@ -23,6 +23,7 @@ class RecorderConfig(Section):
     min_free_mb: float = Field(500.0, ge=0, description="stop recording (health degraded) while the folder's disk has less free space (MB)")
     disk_check_period_s: float = Field(2.0, gt=0, le=60, description="how often the free space is checked (s)")
     ros_views: bool = Field(True, description="also write the ROS 2 views (/scan, /map, /tf, ...) beside the raw channels")
+    nice: int = Field(10, ge=0, le=19, description="CPU priority of the recorder process below the daemon's (nice increment): under load the control path gets the CPU first")
 
     @field_validator("topics")
     @classmethod

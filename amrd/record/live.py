@@ -1,12 +1,11 @@
 """Record from a live bus: raw subscriptions on the topic patterns into a sink (an
-``McapRecorder`` or a ``RotatingRecorder``).
+``McapRecorder`` or a ``RotatingRecorder``), for ``amrd record`` (its own process; the daemon's
+``recorder`` service runs it as a child process, so the recording never shares the daemon's GIL).
 
-Shared by ``amrd record`` (its own process) and the daemon's ``recorder`` service. Messages are
-taken as raw bytes (no decode on zenoh's thread) and handed to one writer thread, which decodes
-them for the ROS 2 views, serialises and compresses: the event loop only moves bytes, so in the
-daemon the recording stays off the control path (the numerics there release the GIL too). Each
-subscription's queue is large enough to ride out a slow disk for seconds; what still overflows
-is counted as ``drops``.
+Messages are taken as raw bytes (no decode on zenoh's thread) and handed to one writer thread,
+which decodes them for the ROS 2 views, serialises and compresses: the event loop only moves
+bytes. Each subscription's queue is large enough to ride out a slow disk for seconds; what still
+overflows is counted as ``drops``.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 QUEUE_MESSAGES = 20000
@@ -30,8 +29,13 @@ class Sink(Protocol):
 @dataclass
 class LiveStats:
     received: int = 0
-    drops: int = 0
+    drops: int = 0  # overflows of the subscriptions already closed
     written: int = 0
+    subscriptions: list[Any] = field(default_factory=list)  # the open ones
+
+    def pending_drops(self) -> int:
+        """Overflows so far of the subscriptions still open."""
+        return sum(s.drops for s in self.subscriptions)
 
 
 async def record_bus(bus: Any, patterns: list[str], sink: Sink, stop: asyncio.Event,
@@ -69,6 +73,7 @@ async def record_bus(bus: Any, patterns: list[str], sink: Sink, stop: asyncio.Ev
     thread = threading.Thread(target=writer, name="amrd-recorder-writer", daemon=True)
     thread.start()
     subs = [bus.subscribe(p, None, maxsize=QUEUE_MESSAGES) for p in patterns]
+    stats.subscriptions = subs
 
     async def pump(sub: Any) -> None:
         # ends when the subscription is closed and drained
@@ -90,6 +95,7 @@ async def record_bus(bus: Any, patterns: list[str], sink: Sink, stop: asyncio.Ev
     finally:
         for w in waits:
             w.cancel()
+        stats.subscriptions = []
         for s in subs:
             stats.drops += s.drops
             s.close()

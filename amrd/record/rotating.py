@@ -25,8 +25,10 @@ class RotatingRecorder:
     def __init__(self, folder: str | os.PathLike[str], *, prefix: str = "amrd", rotate_size_bytes: int = 256 << 20,
                  rotate_period_s: float = 600.0, max_files: int = 0, min_free_bytes: int = 500 << 20,
                  disk_check_period_s: float = 2.0, recorder_kwargs: dict[str, Any] | None = None,
-                 free_bytes: Callable[[Path], int] | None = None, monotonic: Callable[[], float] = time.monotonic) -> None:
+                 free_bytes: Callable[[Path], int] | None = None, monotonic: Callable[[], float] = time.monotonic,
+                 floor_setting: str = "recorder.min_free_mb") -> None:
         self.folder = Path(folder)
+        self.floor_setting = floor_setting  # how the floor is named in the paused reason (config key or option)
         self.prefix = prefix
         self.rotate_size_bytes = int(rotate_size_bytes)
         self.rotate_period_s = float(rotate_period_s)
@@ -104,7 +106,7 @@ class RotatingRecorder:
             return
         if self.free_bytes < self.min_free_bytes:
             self._pause(f"free disk space {self.free_bytes / 1e6:.0f} MB in {self.folder} is below the floor "
-                        f"recorder.min_free_mb = {self.min_free_bytes / 1e6:.0f} MB: recording stopped")
+                        f"{self.floor_setting} = {self.min_free_bytes / 1e6:.0f} MB: recording stopped")
         elif self.paused_reason:
             self.paused_reason = ""  # room again: the next message opens a new file
 

@@ -1,10 +1,16 @@
-"""WheelOdometry: the MCU's wheel speeds integrated into the pose the live matcher predicts from."""
+"""WheelOdometry: the MCU's wheel speeds integrated into the pose the live matcher predicts from; OdometryTrust: where the odometry holds a weak match direction (a corridor)."""
 
 import math
 
+import numpy as np
 import pytest
 
-from amrd.slam.odometry import OdometryError, WheelOdometry
+from amrd.config.slam import SlamConfig
+from amrd.geometry import between, compose
+from amrd.maps.grid import OccupancyGrid
+from amrd.sim.raycast import RayCaster
+from amrd.slam import ScanMatcher
+from amrd.slam.odometry import OdometryError, OdometryTrust, WheelOdometry
 
 R, D = 0.08, 0.39
 
@@ -42,3 +48,73 @@ def test_a_gap_starts_a_new_segment_and_bad_samples_are_refused():
             odo.add(*bad)
     with pytest.raises(ValueError, match="wheel radius"):
         WheelOdometry(0.0, D)
+
+
+# ---------------------------------------------------------------- odometry against the match
+
+def test_odometry_trust_learns_how_good_the_odometry_is_from_well_conditioned_matches():
+    rng = np.random.default_rng(2)
+    good, poor = OdometryTrust(0.0025), OdometryTrust(0.0025)
+    floor, ceiling = 0.02, 0.3
+    assert good.degenerate_condition((0.05, 0.0, 0.0), floor, ceiling) == floor  # nothing learned yet: the match's own
+    for _ in range(200):
+        step = (0.05, 0.0, 0.0)
+        good.update((0.051, 0.0, 0.0), (0.05 + rng.normal(0, 3e-4), rng.normal(0, 3e-4), 0.0), 0.6)  # 2 % scale error
+        poor.update((0.05 * (1 + rng.normal(0, 0.25)), rng.normal(0, 0.01), 0.0), step, 0.6)  # ACES-like: ~25 % a step
+        good.update((0.051, 0.0, 0.0), (0.3, 0.0, 0.0), 0.1)  # a weakly conditioned match teaches nothing
+        good.update((0.001, 0.0, 0.0), (0.3, 0.0, 0.0), 0.9)  # nor does a step too short to measure
+    assert good.samples == poor.samples == 200
+    assert 0.01 < math.sqrt(good.var_per_m2) < 0.03 and 0.15 < math.sqrt(poor.var_per_m2) < 0.4
+    assert good.degenerate_condition((0.05, 0.0, 0.0), floor, ceiling) == ceiling
+    assert poor.degenerate_condition((0.05, 0.0, 0.0), floor, ceiling) < 0.2
+    # a longer step has a larger odometry variance: the match holds more of it
+    assert poor.degenerate_condition((0.2, 0.0, 0.0), floor, ceiling) == floor
+    with pytest.raises(ValueError, match="match_sigma_m"):
+        OdometryTrust(0.0)
+
+
+def _corridor_world(length_m):
+    """A 6 m x 6 m room (its corners constrain every direction), then a plain 2 m wide corridor
+    with a door recess every 10 m."""
+    res = 0.05
+    data = np.full((int(8.0 / res), int((length_m + 8.0) / res)), 100, np.int8)
+    data[int(1.0 / res):int(7.0 / res), int(1.0 / res):int(7.0 / res)] = 0
+    data[int(3.0 / res):int(5.0 / res), int(7.0 / res):int((7.0 + length_m) / res)] = 0
+    for x in np.arange(12.0, 5.0 + length_m, 10.0):
+        data[int(5.0 / res):int(5.3 / res), int(x / res):int((x + 1.0) / res)] = 0
+    return OccupancyGrid(data, res, (0.0, 0.0, 0.0))
+
+
+def test_with_good_odometry_the_match_does_not_slide_along_a_corridor():
+    """A turn in a room (the odometry's error learned there), then down a corridor at 0.5 m/s, its
+    end out of the laser's 12 m, with
+    odometry of 2 % scale error: the match alone slides along the corridor far beyond the
+    odometry's own error; with the odometry holding the corridor's weak direction it ends within
+    the odometry's error, and better."""
+    caster = RayCaster(_corridor_world(30.0))
+    bear = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    rng = np.random.default_rng(1)
+    truth = [(2.0, 4.0, math.remainder(2.0 * math.pi * k / 60, math.tau)) for k in range(60)]
+    while truth[-1][0] < 30.0:
+        truth.append((truth[-1][0] + 0.05, 4.0, 0.0))
+    odom = [truth[0]]
+    for a, b in zip(truth[:-1], truth[1:]):
+        d = between(a, b)
+        odom.append(compose(odom[-1], (1.02 * d[0], d[1], d[2])))
+    scans = []
+    for p in truth:
+        r = caster.scan(p, bear, 12.0) + rng.normal(0.0, 0.005, bear.shape)  # the corridor's end out of range
+        ok = np.isfinite(r)
+        scans.append((r[ok], bear[ok]))
+    odom_error = math.hypot(odom[-1][0] - truth[-1][0], odom[-1][1] - truth[-1][1])
+    final = {}
+    for sigma in (0.0, SlamConfig().odometry_match_sigma_m):
+        m = ScanMatcher(SlamConfig().replaced(size_cells=1024, odometry_match_sigma_m=sigma), initial_pose=truth[0])
+        for k, (r, a) in enumerate(scans):
+            pose = m.process(0.1 * k, r, a, odom=odom[k]).pose
+        final[sigma] = math.hypot(pose[0] - truth[-1][0], pose[1] - truth[-1][1])
+        assert m.lost_scans == 0
+    slid, held = final[0.0], final[SlamConfig().odometry_match_sigma_m]
+    print(f"corridor, 2 % odometry: odometry alone {odom_error:.2f} m, match without the odometry's hold {slid:.2f} m, with it {held:.2f} m")
+    assert slid > 2.0 * odom_error  # the slide is real
+    assert held < 0.5 * odom_error

@@ -42,6 +42,9 @@ class SlamConfig(Section):
     standstill_jump_m: float = Field(0.1, gt=0.0, description="see standstill_turn_check_rad (m)")
     prior_weight_translation: float = Field(4.0, ge=0.0, description="weight of the prediction in Gauss-Newton, translation (1/m^2); holds unconstrained directions")
     odometry_prior_weight_translation: float = Field(4.0, ge=0.0, description="weight of the prediction in Gauss-Newton, translation (1/m^2), when the prediction is an odometry increment (a measurement, not an extrapolation): along a corridor the scan hardly constrains the motion and good odometry should hold it (hospital floor, 2 % odometry: 1000 keeps the error near 1 m where 4 lets the match slide 10.8 m; ACES, poor odometry: 1000 gives 0.0421 m against 0.0381 m at 4); the rotation keeps prior_weight_rotation")
+    odometry_match_sigma_m: float = Field(0.0025, ge=0.0, le=1.0, description="with odometry: the match's precision along the direction its scan constrains best (m); along a direction with condition c its variance is this^2 / c, and where that exceeds the odometry's variance, learned from the log (slam/odometry.py OdometryTrust), the pose is held at the odometry's prediction along it (a corridor); 0: never, the match's own degenerate_condition only")
+    odometry_max_degenerate_condition: float = Field(0.3, ge=0.0, le=1.0, description="with odometry: the condition below which the odometry may hold a direction is at most this (however good the odometry, a scan this well conditioned is matched in full)")
+    odometry_learn_condition: float = Field(0.4, ge=0.0, le=1.0, description="with odometry: the odometry's variance is learned from matches at least this well conditioned (above odometry_max_degenerate_condition, so a held direction never teaches it)")
     prior_weight_rotation: float = Field(4.0, ge=0.0, description="weight of the prediction in Gauss-Newton, rotation (1/rad^2)")
     min_match_fraction: float = Field(0.5, ge=0.0, le=1.0, description="a match is bad when fewer endpoints than this fraction touch a cell believed occupied")
     min_matched_points: int = Field(20, ge=3, le=100000, description="a match that falls short of min_match_fraction / min_inside_fraction is still good when at least this many endpoints touch occupied cells and they are min_match_fraction of the endpoints in mapped space (a hall with far walls: most endpoints land where no ray has been)")
@@ -85,6 +88,9 @@ class SlamConfig(Section):
         if not self.map_recentre_margin_m < 0.5 * self.size_cells * self.resolution_m:
             raise ValueError(f"map_recentre_margin_m ({self.map_recentre_margin_m}) must be less than half the map window "
                              f"(size_cells x resolution_m / 2 = {0.5 * self.size_cells * self.resolution_m:g} m)")
+        if self.odometry_match_sigma_m > 0.0 and not self.odometry_learn_condition > self.odometry_max_degenerate_condition:
+            raise ValueError(f"odometry_learn_condition ({self.odometry_learn_condition}) must be above odometry_max_degenerate_condition "
+                             f"({self.odometry_max_degenerate_condition}): a direction the odometry held would teach it its own increment")
         if self.size_cells % (1 << (self.levels - 1)):
             raise ValueError(f"size_cells {self.size_cells} must be divisible by 2**(levels-1) = {1 << (self.levels - 1)}")
         return self

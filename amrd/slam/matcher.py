@@ -42,6 +42,7 @@ from ..config.slam import SlamConfig
 from ..geometry import between, compose, wrap_angle
 from . import kernels
 from .grid import MultiResolutionMap
+from .odometry import OdometryTrust
 
 TRACKING = "tracking"
 RECOVERED = "recovered"
@@ -154,6 +155,11 @@ class ScanMatcher:
         self.velocity = (0.0, 0.0, 0.0)  # base frame, per second
         self.last_stamp: float | None = None
         self.last_odom: tuple[float, float, float] | None = None
+        # learned from the log: where the odometry holds a weak match direction
+        p = self.params
+        self.odometry_trust = (OdometryTrust(p.odometry_match_sigma_m, learn_condition=p.odometry_learn_condition)
+                               if p.odometry_match_sigma_m > 0.0 else None)
+        self._degenerate_condition = p.degenerate_condition  # this scan's (see process)
         self.last_update_pose: tuple[float, float, float] | None = None
         self.status = TRACKING
         self.scans = 0
@@ -231,6 +237,13 @@ class ScanMatcher:
         # scan biases the pose, the pose makes the next velocity) and diverged in the simulator
         # at 15 Hz. Without odometry the pose refers to the sweep as a whole.
         deskew = vel if (odom is not None and self.last_odom is not None) else (0.0, 0.0, 0.0)
+        # with odometry, along a direction the scan constrains less than the odometry does (a
+        # corridor) the pose is held at the odometry's prediction (OdometryTrust)
+        odom_step = between(self.last_odom, odom) if (odom is not None and self.last_odom is not None) else None
+        self._degenerate_condition = p.degenerate_condition
+        if odom_step is not None and self.odometry_trust is not None:
+            self._degenerate_condition = self.odometry_trust.degenerate_condition(
+                odom_step, p.degenerate_condition, p.odometry_max_degenerate_condition)
 
         if self._pts.shape[0] < rng.shape[0]:
             self._pts = np.zeros((rng.shape[0], 2))
@@ -302,6 +315,8 @@ class ScanMatcher:
             else:
                 cov = self._covariance(q)
 
+        if odom_step is not None and self.odometry_trust is not None and q is not None and status in (TRACKING, DEGENERATE):
+            self.odometry_trust.update(odom_step, between(self.pose, pose), q.condition)
         if not _finite3(pose):  # cannot happen by construction; never leak it
             pose, status = pred, LOST
         if not _finite3(pose):
@@ -498,7 +513,7 @@ class ScanMatcher:
                              pts, n, prior, p.prior_weight_translation if prior_weight_translation is None else prior_weight_translation,
                              p.prior_weight_rotation, self._iters,
                              top_level, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells,
-                             p.degenerate_condition,
+                             self._degenerate_condition,
                              p.subcell_switch_cells, self._pose_buf,
                              self._stats)
         pose = self._pose_buf

@@ -101,4 +101,64 @@ def _arc(x: float, y: float, th: float, v: float, w: float, dt: float) -> tuple[
     return x + s * math.cos(mid), y + s * math.sin(mid), math.atan2(math.sin(th + dth), math.cos(th + dth))
 
 
-__all__ = ["OdometryError", "WheelOdometry"]
+
+
+class OdometryTrust:
+    """How far to trust odometry increments against the scan match, learned from the log itself.
+
+    A scan match is precise along the directions its scan constrains and weak along the others
+    (a corridor: along it). With the condition c of the match's translation Hessian (its weak
+    eigenvalue over its strong one), the match's variance along the weak direction is about
+    ``match_sigma_m**2 / c``, ``match_sigma_m`` its precision along the strong one. The
+    odometry's variance per step is learned here: the squared difference between the
+    odometry's increment and the match's, in the robot frame, per metre of the step squared,
+    from matches that constrain every direction (condition at least ``learn_condition``: only
+    then is the match's increment the better of the two everywhere), as a running mean over
+    about ``window`` such steps, starting from ``prior_per_m`` until ``window`` steps are in.
+    ``degenerate_condition`` says below which condition the odometry is the better along the
+    weak direction, so that the matcher holds the pose there at the odometry's prediction
+    (the kernel's degenerate step): ``match_sigma_m**2`` over the odometry's variance for this
+    step, within [``floor``, ``ceiling``]. Good odometry (a simulated 2 % scale error) so holds
+    a corridor that the match would slide along; poor odometry (ACES: a step's increment off by
+    about 15 % along the motion) leaves the threshold at the floor, the match's own.
+    Pure numerics, no I/O.
+    """
+
+    def __init__(self, match_sigma_m: float, *, prior_per_m: float = 0.5, learn_condition: float = 0.3,
+                 window: int = 50, min_step_m: float = 0.005) -> None:
+        if not (match_sigma_m > 0.0 and prior_per_m > 0.0 and window >= 1 and min_step_m > 0.0):
+            raise ValueError(f"odometry trust: match_sigma_m, prior_per_m, min_step_m must be > 0 and window >= 1, "
+                             f"got {match_sigma_m}, {prior_per_m}, {min_step_m}, {window}")
+        self.match_var = float(match_sigma_m) ** 2
+        self.var_per_m2 = float(prior_per_m) ** 2  # the odometry's variance per step / (step length)^2
+        self.learn_condition = float(learn_condition)
+        self.window = int(window)
+        self.min_step_m = float(min_step_m)
+        self.samples = 0
+
+    def update(self, odom_step, match_step, condition: float) -> None:
+        """One scan's odometry increment and the match's (robot frame, x, y, theta) and the
+        match's condition."""
+        d = math.hypot(odom_step[0], odom_step[1])
+        if condition < self.learn_condition or d < self.min_step_m:
+            return
+        e2 = 0.5 * ((odom_step[0] - match_step[0]) ** 2 + (odom_step[1] - match_step[1]) ** 2) / (d * d)
+        if not math.isfinite(e2):
+            return
+        self.samples += 1
+        a = 1.0 / min(self.samples, self.window)
+        self.var_per_m2 += a * (e2 - self.var_per_m2)
+
+    def variance(self, step_m: float) -> float:
+        """The odometry's variance (m^2, per axis) of a step this long, learned."""
+        return self.var_per_m2 * max(step_m, self.min_step_m) ** 2
+
+    def degenerate_condition(self, odom_step, floor: float, ceiling: float) -> float:
+        """Below this condition the odometry holds the weak direction of this step's match."""
+        if self.samples < self.window:
+            return floor
+        c = self.match_var / max(self.variance(math.hypot(odom_step[0], odom_step[1])), 1e-12)
+        return min(max(c, floor), ceiling)
+
+
+__all__ = ["OdometryError", "WheelOdometry", "OdometryTrust"]

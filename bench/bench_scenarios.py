@@ -118,7 +118,8 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
                        max_goals: int = 0) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
     ``goal``, ``seed``, ``time_scale``, ``max_loc_error_m``, AMCL's cluster jumps so far
-    ``amcl_jumps_held`` / ``amcl_jumps_taken``, and the world's keep-up figures
+    ``amcl_jumps_held`` / ``amcl_jumps_taken``, the true robot's distance to the goal at the end
+    ``true_goal_distance_m``, and the world's keep-up figures
     ``max_step_gap_s`` / ``min_real_time_factor``). The world's figures (collisions, clearances,
     path length) count from the start of the daemon, over the trips so far. ``inspect(sim, goal,
     result)``, optional, is called after each drive (tests read the truth there). ``time_scale``
@@ -142,6 +143,9 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
             # AMCL's relocations so far (cumulative over the trips): held to the tracked pose / taken
             amcl = sim.daemon.health().get("amcl", {}).get("counters", {})
             doc.update(amcl_jumps_held=amcl.get("jumps_held"), amcl_jumps_taken=amcl.get("jumps_taken"))
+            # where the true robot ended, against the goal tolerance: short by the law, or by the belief
+            st = sim.world.state
+            doc.update(true_goal_distance_m=round(math.hypot(st.x - goal[0], st.y - goal[1]), 3))
             doc.update(goal=list(goal), seed=seed, time_scale=cfg.sim.time_scale,
                        max_loc_error_m=round(max(errs), 3) if errs else None,
                        max_step_gap_s=round(keep.max_step_gap_s, 3),

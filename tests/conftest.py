@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,16 @@ def free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+async def wait_until(pred, timeout_s: float, what: str = "the condition", poll_s: float = 0.02) -> None:
+    """Poll ``pred()`` on the event loop until it is true; ``AssertionError`` naming ``what``
+    after ``timeout_s`` (the one wait loop of the tests: a bound on everything that waits)."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        await asyncio.sleep(poll_s)
+
+
 def stop_process(p: subprocess.Popen, timeout_s: float) -> None:
     """Stop a daemon the test started, as systemd would: SIGTERM, then SIGKILL after timeout_s."""
     if p.poll() is None:
@@ -38,14 +49,9 @@ def stop_process(p: subprocess.Popen, timeout_s: float) -> None:
 
 
 @pytest.fixture
-def free_port() -> int:
-    return free_tcp_port()
-
-
-@pytest.fixture
-def endpoint(free_port: int) -> str:
+def endpoint() -> str:
     """A fresh loopback zenoh endpoint for one test."""
-    return f"tcp/127.0.0.1:{free_port}"
+    return f"tcp/127.0.0.1:{free_tcp_port()}"
 
 
 @pytest.fixture

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,8 @@ from amrd.service import HealthCounters, ServiceContext
 from amrd.services.amcl import AmclService
 from amrd.sim.raycast import RayCaster
 from amrd.sim.synthetic import DriftingOdometry, NoisyLidar, drive_route
+
+from conftest import free_tcp_port, wait_until
 
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
 DEFAULT_COV = np.diag([0.0625, 0.0625, 0.04])
@@ -104,25 +105,9 @@ def test_msg_to_grid_refuses_a_broken_map():
 
 
 # --- the service over zenoh ----------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _map_msg(grid, name="seed_room") -> OccupancyGridMsg:
     return OccupancyGridMsg(stamp=0.0, frame_id="map", resolution=grid.resolution, origin_x=grid.origin[0],
                             origin_y=grid.origin[1], origin_yaw=grid.origin[2], data=grid.data, name=name)
-
-
-async def _until(pred, timeout: float, what: str, poll: float = 0.02) -> None:
-    async def loop():
-        while not pred():
-            await asyncio.sleep(poll)
-    try:
-        await asyncio.wait_for(loop(), timeout)
-    except TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
 
 
 async def _drain(sub) -> list:
@@ -136,7 +121,7 @@ async def _drain(sub) -> list:
 async def test_amcl_service_over_zenoh_loopback():
     from amrd.clock import Clock
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config = config_from_dict({
         "bus": {"listen": [endpoint], "multicast_scouting": False},
         "amcl": {"seed": 5, "particles_publish_every": 2, "particles_publish_max": 200},
@@ -165,13 +150,13 @@ async def test_amcl_service_over_zenoh_loopback():
         assert reply["ok"] is False and Refusal.from_wire(reply) == Refusal(error="no map yet", reason="amcl_error")
         # odometry before any estimate: no pose in map (the identity correction would put the
         # robot at the odometry origin, with a zero covariance a planner would trust)
-        await _until(lambda: (client.publish("odom", Pose(stamp=999.0, frame_id="odom", x=0.0, y=0.0, theta=0.0)),
+        await wait_until(lambda: (client.publish("odom", Pose(stamp=999.0, frame_id="odom", x=0.0, y=0.0, theta=0.0)),
                               svc.health.counters.get("odom_before_estimate", 0) >= 1)[1], 20, "odom_before_estimate", 0.2)
         await asyncio.sleep(0.2)
         assert not pose.pending()
 
         async def publish_map(msg, key, n):
-            await _until(lambda: (client.publish("map", msg), svc.health.counters.get(key, 0) >= n)[1], 20, key, 0.2)
+            await wait_until(lambda: (client.publish("map", msg), svc.health.counters.get(key, 0) >= n)[1], 20, key, 0.2)
 
         await publish_map(_map_msg(room), "maps", 1)
         assert svc.health.counters["field_build_ms"] > 0
@@ -204,11 +189,11 @@ async def test_amcl_service_over_zenoh_loopback():
                 client.publish("odom", Pose(stamp=stamp, frame_id="odom", x=odo.pose[0], y=odo.pose[1], theta=odo.pose[2]))
                 odom_at[round(stamp, 3)] = odo.pose
                 truth_at[round(stamp, 3)] = truth[k]
-                await _until(lambda s=stamp: svc.odom.newest is not None and svc.odom.newest[0] >= s - 1e-9, 10, "odom")
+                await wait_until(lambda s=stamp: svc.odom.newest is not None and svc.odom.newest[0] >= s - 1e-9, 10, "odom")
                 await asyncio.sleep(0.01)
 
         await drive(0, 60)
-        await _until(lambda: svc.health.counters.get("updates", 0) >= 50, 20, "filter updates")
+        await wait_until(lambda: svc.health.counters.get("updates", 0) >= 50, 20, "filter updates")
         poses = await _drain(amcl_pose)
         tfs = await _drain(tf)
         conts = await _drain(pose)

@@ -15,6 +15,8 @@ from amrd.bus import Bus, BusClosed, BusError, BusTimeout, EndpointInUse, NotCon
 from amrd.config import AmrdConfig, BusConfig
 from amrd.messages import LaserScan, Message, Pose, Refusal
 
+from conftest import wait_until
+
 
 def scan(n: int = 1600, stamp: float = 1.0) -> LaserScan:
     a = np.linspace(-np.pi, np.pi, n, endpoint=False, dtype=np.float32)
@@ -37,13 +39,6 @@ async def pair(endpoint):
 
 async def settle() -> None:
     await asyncio.sleep(0.15)  # declarations propagate to the other session
-
-
-async def until(pred, timeout: float = 3.0) -> None:
-    t_end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < t_end, "condition not reached in time"
-        await asyncio.sleep(0.01)
 
 
 async def test_publish_subscribe_roundtrip_and_latest(pair):
@@ -69,7 +64,7 @@ async def test_local_only_takes_this_sessions_puts_and_remote_only_the_others(pa
     await settle()
     client.publish("cmd/vel/safe", Pose(stamp=1.0, frame_id="map", x=1.0, y=0.0, theta=0.0))
     daemon.publish("cmd/vel/safe", Pose(stamp=2.0, frame_id="map", x=2.0, y=0.0, theta=0.0))
-    await until(lambda: both.received == 2)
+    await wait_until(lambda: both.received == 2, 3.0)
     await asyncio.sleep(0.2)  # time for a wrong delivery to show up
     async def stamps(sub):
         return [(await sub.get(timeout=1.0)).stamp for _ in range(sub.pending())]
@@ -87,7 +82,7 @@ async def test_bounded_queue_drops_oldest_and_counts(pair):
     await settle()
     for i in range(10):
         client.publish("pose", Pose(stamp=float(i), frame_id="map", x=float(i), y=0.0, theta=0.0))
-    await until(lambda: sub.received == 10)
+    await wait_until(lambda: sub.received == 10, 3.0)
     assert sub.drops == 7 and sub.pending() == 3
     assert [(await sub.get(timeout=1)).x for _ in range(3)] == [7.0, 8.0, 9.0]  # the newest survive
     assert sub.latest().x == 9.0
@@ -129,7 +124,7 @@ async def test_async_iteration_ends_on_close(pair):
     await settle()
     for i in range(3):
         client.publish("pose", Pose(stamp=0, frame_id="map", x=float(i), y=0, theta=0))
-    await until(lambda: sub.received == 3)
+    await wait_until(lambda: sub.received == 3, 3.0)
     got = []
 
     async def consume():
@@ -241,7 +236,7 @@ async def test_per_topic_stats_are_bounded(pair, monkeypatch):
     await settle()
     for i in range(6):
         client.publish_bytes(f"fuzz/t{i}", b"\xc1")
-    await until(lambda: sub.errors == 6)
+    await wait_until(lambda: sub.errors == 6, 3.0)
     stats = daemon.topic_stats()
     assert len(stats) == 4 and stats[bus_mod.OTHER_TOPICS]["decode_errors"] == 3
 
@@ -273,7 +268,7 @@ async def test_scope_undeclares_what_a_service_declared_and_keeps_counters(pair)
     await settle()
     client.publish_bytes("pose", b"\xc1")
     client.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))
-    await until(lambda: sub.received == 1 and sub.errors == 1)
+    await wait_until(lambda: sub.received == 1 and sub.errors == 1, 3.0)
     assert scope.counters() == {"bus.pose.received": 1, "bus.pose.drops": 0, "bus.pose.decode_errors": 1}
     assert scope.closed is False and scope.prefix == "amr/amr1"  # unscoped attributes are the bus's
     scope.close()
@@ -371,7 +366,7 @@ async def test_drop_oldest_while_a_reader_waits_and_close_wakes_it(pair):
     assert (await asyncio.wait_for(reader, 3)).x == 1.0
     for i in range(5):  # nobody reading: the two newest stay
         client.publish("pose", Pose(stamp=0.0, frame_id="map", x=float(10 + i), y=0.0, theta=0.0))
-    await until(lambda: sub.received == 6)
+    await wait_until(lambda: sub.received == 6, 3.0)
     assert sub.drops == 3 and [(await sub.get(timeout=1)).x for _ in range(2)] == [13.0, 14.0]
     second = asyncio.ensure_future(sub.get())
     await asyncio.sleep(0)

@@ -15,6 +15,8 @@ from amrd.messages import Health, Refusal
 from amrd.service import Service
 from amrd.services import REGISTRY
 
+from conftest import wait_until
+
 EVENTS: list[tuple[str, str]] = []
 
 
@@ -68,14 +70,6 @@ def make_config(endpoint: str, services: list[str], **sup) -> AmrdConfig:
                   health_period_s=0.1, stop_timeout_s=0.5)
     params.update(sup)
     return AmrdConfig(services=services, bus=BusConfig(listen=[endpoint]), supervisor=SupervisorConfig(**params))
-
-
-async def wait_until(pred, timeout: float, what: str) -> None:
-    t_end = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > t_end:
-            raise AssertionError(f"timed out waiting for {what}")
-        await asyncio.sleep(0.02)
 
 
 async def test_start_order_reverse_stop_and_scope_cleanup(registry, endpoint):

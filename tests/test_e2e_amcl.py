@@ -23,7 +23,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import socket
 
 import pytest
 
@@ -32,6 +31,8 @@ from amrd.geometry import wrap_angle
 from amrd.messages.types import Pose, VelocityCommand
 from amrd.paths import resolve_data_path
 from amrd.simulation import sim_daemon
+
+from conftest import free_tcp_port
 
 # the robot's services without planner and controller: the test drives the wheels
 SERVICES = ["sim_world", "map_server", "lidar", "scan_matcher", "amcl", "uart_reader", "i2c_writer"]
@@ -102,7 +103,7 @@ async def turn(bus, clock, seconds: float, until=None) -> None:
 
 
 async def run_in_sim(start, prior, scenario, config_hook=None):
-    port = _free_port()
+    port = free_tcp_port()
     cfg = sim_config(port, start, prior)
     if config_hook is not None:
         config_hook(cfg)
@@ -112,12 +113,6 @@ async def run_in_sim(start, prior, scenario, config_hook=None):
             return await scenario(run.daemon, run.clock, run.world, rec)
         finally:
             await rec.close()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class OdomJumps:

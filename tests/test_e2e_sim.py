@@ -23,13 +23,14 @@ import contextlib
 import math
 import os
 import re
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[1]
 GOAL = (3.8, 2.8)
@@ -38,16 +39,10 @@ DRIVE_TIMEOUT_S = 90.0  # sim seconds after the goal was accepted
 CHI2_2DOF_95 = 5.991
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def sim_args(**kw) -> argparse.Namespace:
     ns = argparse.Namespace(config="etc/sim.yaml", goal=list(GOAL), time_scale=None, map_file=None, start=None,
                             i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=DRIVE_TIMEOUT_S,
-                            localization_timeout=30.0, seed=None, listen=f"tcp/127.0.0.1:{free_port()}",
+                            localization_timeout=30.0, seed=None, listen=f"tcp/127.0.0.1:{free_tcp_port()}",
                             log_level="warning", quiet=True)
     for k, v in kw.items():
         setattr(ns, k, v)
@@ -151,7 +146,7 @@ async def test_daemon_in_sim_drives_to_the_goal_without_touching_an_obstacle():
 @pytest.mark.slow
 @pytest.mark.timeout(150)
 def test_amrd_sim_goal_arrives_with_i2c_and_uart_corruption():
-    port = free_port()
+    port = free_tcp_port()
     cmd = [sys.executable, "-m", "amrd", "sim", "--goal", str(NEAR_GOAL[0]), str(NEAR_GOAL[1]),
            "--i2c-corruption", "0.1", "--uart-corruption", "0.01", "--timeout", str(DRIVE_TIMEOUT_S),
            "--localization-timeout", "30", "--listen", f"tcp/127.0.0.1:{port}", "--log-level", "warning"]

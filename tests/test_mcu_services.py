@@ -29,6 +29,8 @@ from amrd.services.i2c_writer import I2CWriterService
 from amrd.services.uart_reader import UartReaderService
 from amrd.sim.mcu_emulator import McuEmulator
 
+from conftest import free_tcp_port
+
 TIME_SCALE = 4.0  # sim seconds per wall second: the whole link runs faster than real time
 
 
@@ -375,16 +377,8 @@ async def test_writer_ramps_across_a_relocalization_jump():
 # --- the same link over a real zenoh session ------------------------------------------------------
 
 
-def _free_port():
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 async def test_mcu_link_over_zenoh_loopback():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     config = config_from_dict(
         {
             "mcu": {"i2c": {"backend": "sim"}},

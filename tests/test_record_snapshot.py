@@ -14,6 +14,7 @@ from PIL import Image
 
 from amrd.record.snapshot import render
 
+from conftest import free_tcp_port
 from test_record_mcap import publisher_bus
 from test_record_view import _messages
 
@@ -57,8 +58,8 @@ async def test_amrctl_snapshot_of_a_live_bus(tmp_path):
     assert img.shape[0] > 300 and len(np.unique(img.reshape(-1, 3), axis=0)) > 20  # a picture, not a blank page
 
 
-def test_snapshot_without_a_daemon_says_so(tmp_path, free_port):
-    p = subprocess.run([sys.executable, "-m", "amrd.cli.amrctl", "--connect", f"tcp/127.0.0.1:{free_port}",
+def test_snapshot_without_a_daemon_says_so(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "amrd.cli.amrctl", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}",
                         "snapshot", str(tmp_path / "x.png")], capture_output=True, text=True, timeout=30)
     assert p.returncode != 0 and p.stderr.strip()
     assert not (tmp_path / "x.png").exists()

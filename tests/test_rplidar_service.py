@@ -26,6 +26,7 @@ from amrd.protocol import rplidar as P
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.lidar import LidarService
 
+from conftest import wait_until
 from test_rplidar_support import (
     fast_lidar_config,
     fast_sim_config,
@@ -52,13 +53,6 @@ async def lidar_service(config, bus, clock):
         task.cancel()
         await asyncio.wait({task}, timeout=3)
         await svc.stop()
-
-
-async def _until(pred, timeout: float, what: str) -> None:
-    end = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < end, f"timed out waiting for {what}"
-        await asyncio.sleep(0.02)
 
 
 async def test_lidar_service_publishes_scans_to_a_remote_subscriber_and_reports_health(endpoint):
@@ -90,9 +84,9 @@ async def test_lidar_service_publishes_scans_to_a_remote_subscriber_and_reports_
                 assert svc.health.degraded_reason == ""
                 # pull the device: health degrades, then recovers when it is back
                 emu.unplug()
-                await _until(lambda: svc.health.degraded_reason.startswith("lidar disconnected"), 3, "degraded health")
+                await wait_until(lambda: svc.health.degraded_reason.startswith("lidar disconnected"), 3, "degraded health")
                 emu.replug()
-                await _until(lambda: svc.health.degraded_reason == "" and svc.health.counters["reconnects"] == 1, 6, "recovery")
+                await wait_until(lambda: svc.health.degraded_reason == "" and svc.health.counters["reconnects"] == 1, 6, "recovery")
                 assert svc.health.counters["link_losses"] >= 1
             await asyncio.sleep(0.1)  # the emulator reads what the service sent on its way out
             assert emu.motor_pwm == 0 and not emu.scanning  # stopping the service stopped the device
@@ -112,18 +106,18 @@ async def test_a_lidar_that_falls_silent_degrades_the_service_and_comes_back(end
         try:
             scans = bus.subscribe("scan", LaserScan, maxsize=100)
             async with lidar_service(config, bus, Clock()) as svc:
-                await _until(lambda: scans.received >= 2, 8, "scans")
+                await wait_until(lambda: scans.received >= 2, 8, "scans")
                 write, dropped = emu.pty.write, []
                 emu.pty.write = lambda data: dropped.append(len(data)) or len(data)  # the bytes never arrive
                 try:
-                    await _until(lambda: "no scan data" in svc.health.degraded_reason, 1.0 + config.lidar.read_timeout_s + 2, "degraded health")
+                    await wait_until(lambda: "no scan data" in svc.health.degraded_reason, 1.0 + config.lidar.read_timeout_s + 2, "degraded health")
                     n = scans.received
                     await asyncio.sleep(0.5)
                     assert scans.received == n  # silent device, no scan
                     assert svc.health.degraded_reason.startswith("lidar disconnected")
                 finally:
                     emu.pty.write = write
-                await _until(lambda: svc.health.degraded_reason == "" and scans.received >= n + 2, 8, "recovery")
+                await wait_until(lambda: svc.health.degraded_reason == "" and scans.received >= n + 2, 8, "recovery")
                 assert svc.health.counters["link_losses"] >= 1 and sum(dropped) > 0
         finally:
             bus.close()
@@ -136,7 +130,7 @@ async def test_lidar_service_degrades_with_a_clear_reason_when_the_device_stays_
         bus = Bus(config)
         try:
             async with lidar_service(config, bus, Clock()) as svc:
-                await _until(lambda: svc.health.degraded_reason != "", 5, "degraded health")
+                await wait_until(lambda: svc.health.degraded_reason != "", 5, "degraded health")
                 assert "device unhealthy" in svc.health.degraded_reason and "0x8003" in svc.health.degraded_reason
                 assert svc.health.counters["state"] == "health_error" and svc.health.counters["health"] == "Error"
                 assert svc.health.last_error == svc.health.degraded_reason
@@ -251,10 +245,10 @@ async def test_a_cancellation_landing_with_a_completed_read_still_stops_the_serv
         svc = _bare_service(config, bus, clock, lidar_driver=driver)
         await svc.start()
         task = asyncio.get_running_loop().create_task(svc.run())
-        await _until(lambda: bus.scans >= 2, 5, "scans")
+        await wait_until(lambda: bus.scans >= 2, 5, "scans")
         t0 = time.monotonic()
         ports[-1].arm(task)
-        await _until(lambda: ports[-1].fired, 2, "a completed read")
+        await wait_until(lambda: ports[-1].fired, 2, "a completed read")
         done, _ = await asyncio.wait({task}, timeout=STOP_LIMIT_S)
         assert done and task.cancelled(), "run() went on scanning after a cancellation that came with data"
         await asyncio.wait_for(svc.stop(), timeout=3.0)

@@ -17,6 +17,8 @@ from amrd.daemon import Daemon
 from amrd.messages.types import McuFeedback, VelocityCommand
 from amrd.sim.world import SimWorld
 
+from conftest import wait_until
+
 # the speed the i2c_writer turns into 30 % duty cycle on both wheels (eq. 5.9 inverted)
 V_30_PCT_MPS = (30.0 - 9.855) / 37.299
 
@@ -57,12 +59,6 @@ def drain(rx):
     rx.read()
     out, rx.got = rx.got, []
     return out
-
-
-async def wait_until(pred, timeout_s, what):
-    async with asyncio.timeout(timeout_s):
-        while not pred():
-            await asyncio.sleep(0.02)
 
 
 def supervisor(**extra):

@@ -9,6 +9,8 @@
   3. every variant of ACES (``bench/slam_variants.py``) with loop closure: against GMapping's
      0.060 m, next to the same variant without it;
   4. the hospital floor route (``bench/slam_hospital.py``) with and without loop closure.
+``BENCH_SLAM_LOOP_VARIANTS=0`` leaves out 3. Times are wall and CPU (the process's, over the
+matcher's calls and over the loop closure's): on a loaded machine the CPU ratio is the steadier.
 The logs are looked for in ``<repo>/../shared/data/slam`` (``AMRD_SLAM_DATA`` overrides it).
 Timings are one run on a shared machine (the bench lock keeps other benches off it, not other
 work); the ratio to the matcher's time in the same run is the figure to read.
@@ -92,7 +94,8 @@ def aces(variants: bool = True) -> None:
         c = res.loop_closer
         if c is not None:
             line += (f"; loop closure {res.loop_s:.2f} s = +{100 * res.loop_s / match_s:.0f} % (target +{100 * TIME_TARGET:.0f} %: "
-                     f"x{res.loop_s / match_s / TIME_TARGET:.1f}) of which optimisation {c.optimise_s:.2f} s "
+                     f"x{res.loop_s / match_s / TIME_TARGET:.1f}), CPU {res.loop_cpu_s:.2f} s against the matcher's "
+                     f"{res.match_cpu_s:.2f} s = +{100 * res.loop_cpu_s / max(res.match_cpu_s, 1e-9):.0f} %; of which optimisation {c.optimise_s:.2f} s "
                      f"({len(c.optimisations)}), search {c.search_s:.2f} s ({c.candidates}); {c.graph.nodes} key poses, "
                      f"{c.accepted_loops} loops accepted, {c.rejected_loops} dropped")
         print(line, flush=True)
@@ -120,7 +123,8 @@ def aces(variants: bool = True) -> None:
 def main() -> int:
     print("loop closure: pose graph, branch-and-bound loop search, robust optimisation")
     solver_comparison()
-    aces()
+    # BENCH_SLAM_LOOP_VARIANTS=0: ACES itself only (the variants take most of the bench's time)
+    aces(variants=os.environ.get("BENCH_SLAM_LOOP_VARIANTS", "1") != "0")
     try:
         from bench import slam_hospital
     except ImportError:  # run as a script from bench/

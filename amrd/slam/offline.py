@@ -31,6 +31,10 @@ class OfflineResult:
     frontend_poses: np.ndarray | None = None  # (N, 3) before loop closure (``poses`` is after), None without it
     loop_closer: LoopCloser | None = None
     loop_s: float = 0.0  # wall time of the loop closure (key poses, submaps, searches, optimisation)
+    # CPU time of the process over the matcher's calls and over the loop closure's: on a
+    # loaded machine the steadier figure of what each costs
+    match_cpu_s: float = 0.0
+    loop_cpu_s: float = 0.0
 
     @property
     def lost_scans(self) -> int:
@@ -49,6 +53,7 @@ def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool 
         loop_closure = params.loop_closure.enabled
     closer: LoopCloser | None = None
     loop_s = 0.0
+    match_cpu = loop_cpu = 0.0
     it = iter(scans)
     matcher: ScanMatcher | None = None
     stamps: list[float] = []
@@ -67,14 +72,18 @@ def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool 
             if loop_closure:
                 closer = LoopCloser(params, laser_pose=mount)
                 closer.warm_up()
+        c0 = time.process_time()
         t0 = time.perf_counter()
         res = matcher.process(scan.stamp, scan.ranges, scan.angles, scan.time_offsets,
                               odom=scan.odom if use_odom else None)
         t1 = time.perf_counter()
+        c1 = time.process_time()
+        match_cpu += c1 - c0
         times.append(t1 - t0)
         if closer is not None:
             closer.add(scan.stamp, res.pose, res.covariance, matcher.points, res.status)
             loop_s += time.perf_counter() - t1
+            loop_cpu += time.process_time() - c1
         stamps.append(scan.stamp)
         poses.append(res.pose)
         status.append(res.status)
@@ -85,12 +94,14 @@ def run_offline(scans: Iterable[LogScan], params: SlamConfig, *, use_odom: bool 
     st = np.asarray(stamps)
     fe = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
     if closer is None:
-        return OfflineResult(st, fe, status, np.asarray(times), matcher)
+        return OfflineResult(st, fe, status, np.asarray(times), matcher, match_cpu_s=match_cpu)
     t1 = time.perf_counter()
+    c1 = time.process_time()
     closer.finish()
     out = closer.corrected(st, fe)
     loop_s += time.perf_counter() - t1
-    return OfflineResult(st, out, status, np.asarray(times), matcher, fe, closer, loop_s)
+    loop_cpu += time.process_time() - c1
+    return OfflineResult(st, out, status, np.asarray(times), matcher, fe, closer, loop_s, match_cpu, loop_cpu)
 
 
 def write_trajectory(path: str | os.PathLike[str], stamps: np.ndarray, poses: np.ndarray) -> None:

@@ -14,9 +14,9 @@ import numpy as np
 from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import load_config
-from amrd.daemon import Daemon
 from amrd.messages.types import LaserScan, OccupancyGridMsg, Pose
-from amrd.sim.world import SimWorld, resolve_data_path
+from amrd.sim.world import resolve_data_path
+from amrd.simulation import sim_daemon
 
 from conftest import free_tcp_port
 
@@ -39,13 +39,10 @@ async def test_the_layer_marks_a_box_the_lidar_sees_and_clears_it_when_it_is_gon
     cfg.logging.level = "warning"
     cfg.costmap.publish_rate_hz = 10.0
     cfg.sim.obstacles = [BOX]  # validated on assignment, like a config file
-    clock = Clock()
-    world = SimWorld(cfg, clock)
-    try:
-        daemon = Daemon(cfg, clock=clock, extras=world.prepare(cfg))
+    async with sim_daemon(cfg, clock=Clock()) as run:
+        world, daemon = run.world, run.daemon
         client = None
         try:
-            await daemon.start()
             client = Bus.client(f"tcp/127.0.0.1:{port}")
             scans = client.subscribe("scan", LaserScan, maxsize=8)
             layers = client.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=64)
@@ -87,6 +84,3 @@ async def test_the_layer_marks_a_box_the_lidar_sees_and_clears_it_when_it_is_gon
         finally:
             if client is not None:
                 client.close()
-            await daemon.stop()
-    finally:
-        world.close()

@@ -16,7 +16,7 @@ from amrd.geometry import compose
 from amrd.sim.world import resolve_data_path
 from amrd.slam.matcher import ScanMatcher
 
-from sim_support import driver_scans_of_world
+from world_lidar_support import driver_scans_of_world
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,8 @@ import pytest
 from amrd.bus import Bus
 from amrd.clock import Clock
 from amrd.config import config_from_dict
-from amrd.daemon import Daemon
 from amrd.messages.types import CollisionState, KeyboardCommand, VelocityCommand
-from amrd.sim.world import SimWorld
+from amrd.simulation import sim_daemon
 
 # the seed room's central obstacle spans y >= 0.9 at x in [1.5, 2.7]: facing it from below
 START = (2.1, 0.0, math.pi / 2)
@@ -28,16 +27,14 @@ def teleop_robot(endpoint):
         "mcu": {"control_mode": "computer", "i2c": {"backend": "sim"}},
         "sim": {"start": {"x_m": START[0], "y_m": START[1], "theta_rad": START[2]}, "lidar": {"scan_rate_hz": 15.0}},
     })
-    clock = Clock()
-    world = SimWorld(config, clock)
-    return config, clock, world, Daemon(config, clock=clock, extras=world.prepare(config))
+    return config
 
 
 async def test_teleop_cannot_drive_into_an_obstacle(endpoint):
-    config, clock, world, daemon = teleop_robot(endpoint)
+    config = teleop_robot(endpoint)
     front = config.robot.footprint.front_m
-    try:
-        await daemon.start()
+    async with sim_daemon(config, clock=Clock()) as run:
+        clock, world, daemon = run.clock, run.world, run.daemon
         client = Bus.client(endpoint)
         try:
             states = client.subscribe("collision_monitor/state", CollisionState, maxsize=256)
@@ -66,9 +63,6 @@ async def test_teleop_cannot_drive_into_an_obstacle(endpoint):
             assert daemon.service("collision_monitor").health.counters["stops"] >= 1
         finally:
             client.close()
-    finally:
-        await daemon.stop()
-        world.close()
 
 
 async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_least_0_15_m_short(endpoint):
@@ -92,11 +86,8 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
     assert config.robot.footprint.front_m == front
     # half real time: the world, the LiDAR emulator and the daemon share this process, and a stall
     # of its loop on a loaded machine is blind travel (the world catches up at the last duty cycle)
-    clock = Clock(0.5)
-    world = SimWorld(config, clock)
-    daemon = Daemon(config, clock=clock, extras=world.prepare(config))
-    try:
-        await daemon.start()
+    async with sim_daemon(config, clock=Clock(0.5)) as run:
+        clock, world = run.clock, run.world
         client = Bus.client(endpoint)
         try:
             states = client.subscribe("collision_monitor/state", CollisionState, maxsize=256)
@@ -121,6 +112,3 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
             assert world.physics.collision_events == 0
         finally:
             client.close()
-    finally:
-        await daemon.stop()
-        world.close()

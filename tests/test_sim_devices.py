@@ -15,7 +15,7 @@ from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
 
 from conftest import LoopLag
-from sim_support import driver_scans_of_world
+from world_lidar_support import driver_scans_of_world
 
 
 async def test_driver_scans_of_the_world_match_the_true_ranges():

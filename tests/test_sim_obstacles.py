@@ -16,7 +16,7 @@ from amrd.sim.obstacles import ObstacleSet, footprint_shape_distances, load_scen
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
 
-from sim_support import driver_scans_of_world
+from world_lidar_support import driver_scans_of_world
 
 BOX_AHEAD = {"type": "box", "x": 2.0, "y": 0.0, "length": 0.4, "width": 1.0}
 

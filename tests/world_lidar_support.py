@@ -1,5 +1,12 @@
-"""Test helper shared by the sim and end-to-end tests (imported by rootdir-relative name, as
-pytest's rootdir importing puts tests/ on sys.path)."""
+"""The simulated world's LiDAR emulator on its pty and the real RPLIDAR driver reading it, with
+no daemon: for tests of what the driver receives from the world (scan geometry against the true
+map, scenario obstacles in the scan, scans for an offline localizer).
+
+Not a second way to run the robot: a test that runs the daemon in the simulated world and
+drives it uses ``amrd.simulation.sim_daemon()`` / ``drive_to_goal()``, as ``amrd sim``, the
+experiment and the benches do. This one leaves out the bus and every service because what is
+under test is the emulator-to-driver byte path alone (imported by rootdir-relative name: pytest
+puts tests/ on sys.path)."""
 
 from __future__ import annotations
 

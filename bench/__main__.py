@@ -1,6 +1,7 @@
 """Discover and run every ``bench/bench_*.py``: ``python -m bench [FILTER ...]``.
 
-A FILTER selects the benches whose name (``bus`` for bench_bus.py) contains it. Each bench runs
+A FILTER selects the benches whose name (``bus`` for bench_bus.py) contains it, or the one
+bench it names exactly. Each bench runs
 in its own subprocess, so a crash, a hang (``--timeout``) or a leaked zenoh session in one bench
 cannot stop the others; the exit code is non-zero when any bench failed.
 
@@ -28,7 +29,8 @@ REPO = HERE.parent
 def discover(filters: list[str]) -> list[str]:
     names = sorted(p.stem[len("bench_"):] for p in HERE.glob("bench_*.py"))
     if filters:
-        names = [n for n in names if any(f in n for f in filters)]
+        # a filter that names a bench exactly selects that one only (``slam``, not ``slam_loop``)
+        names = [n for n in names if any(f == n or (f in n and f not in names) for f in filters)]
     return names
 
 

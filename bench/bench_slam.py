@@ -5,10 +5,12 @@ the seed room (RayCaster scans with A3-like noise, 15 Hz), the default config th
 Figures: median and p90 of ``ScanMatcher.process`` per scan (each scan's fastest of
 ``REPEATS`` deterministic runs, against the load of a shared machine; the plain medians of
 the runs are printed too), split into scans that only match and scans that also update the map
-(every 0.1 m / 0.06 rad), and ratios against hector_slam's
+(every 0.1 m / 0.06 rad), the pre-search's share (the same scans with it off), and ratios
+against hector_slam's
 C++ figures measured on this machine (0.04 ms / 180 beams, 0.085 ms / 360 beams, median;
 1600 beams: scaled per beam from 360). The in-run baseline is a numpy transform of the same
-endpoints (machine load moves both), printed as a ratio too. Accuracy: ``bench.slam_accuracy``.
+endpoints (machine load moves both), printed as a ratio too. Accuracy (an outcome, run outside
+the benchmark lock): ``python -m bench.slam_accuracy``, ``python -m bench.slam_variants``.
 
 The hector figures were measured with hector_mapping's node defaults, whose map update gate is
 0.4 m / 0.9 rad (``map_update_distance_thresh`` / ``map_update_angle_thresh``), so it updates
@@ -31,6 +33,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces" / "aces.clf.gz"
 HECTOR_MS = {180: 0.04, 360: 0.085}
+HECTOR_ACES_MS = 0.053  # issue 13's figure of hector_slam on the ACES scans
 HECTOR_GATE = dict(map_update_distance_m=0.4, map_update_angle_rad=0.9)  # hector_mapping's node defaults
 TARGET_FACTOR = 2.0  # issue 8: within 2x of hector per beam
 REPEATS = 3  # each case is run this often; each scan's fastest time is kept
@@ -141,14 +144,38 @@ def main() -> int:
           + ", ".join(f"x{medians[b] / (TARGET_FACTOR * HECTOR_MS[b]):.2f} at {b} beams "
                       f"(target {TARGET_FACTOR * HECTOR_MS[b]:.3f} ms{', the stated one' if b == 360 else ''})"
                       for b in sorted(HECTOR_MS)))
+    if cases[0][1].startswith("ACES"):
+        print(f"  issue 13 target on ACES: median within 2x of hector_slam on the same scans (issue 13 anchor "
+              f"{HECTOR_ACES_MS} ms, so <= {2 * HECTOR_ACES_MS:.3f} ms): x{medians[180] / (2 * HECTOR_ACES_MS):.2f}")
+        presearch_share(cases[0][2])
+    # accuracy is an outcome, not a timing: it runs outside the benchmark lock
+    print("  accuracy: python -m bench.slam_accuracy (ACES, robustness), python -m bench.slam_variants "
+          "(every variant x seed), python -m bench.slam_hospital")
+    return 0
+
+
+def presearch_share(scans) -> None:
+    """What the pre-search (``slam.presearch_*``) costs: the same scans with it off, and the
+    share of scans it runs on (it starts a second match when the first is poor)."""
+    from amrd.slam import matcher as matcher_mod
+
+    calls = [0]
+    orig = matcher_mod.ScanMatcher._presearch
+
+    def counted(self, *a):
+        calls[0] += 1
+        return orig(self, *a)
+
+    matcher_mod.ScanMatcher._presearch = counted  # type: ignore[method-assign]
     try:
-        from bench import slam_accuracy, slam_hospital
-    except ImportError:  # run as a script from bench/
-        import slam_accuracy  # type: ignore[no-redef]
-        import slam_hospital  # type: ignore[no-redef]
-    rc = slam_accuracy.main()
-    slam_hospital.run()
-    return rc
+        on, *_ = time_scans(scans)
+    finally:
+        matcher_mod.ScanMatcher._presearch = orig  # type: ignore[method-assign]
+    off, *_ = time_scans(scans, presearch_below_match_fraction=0.0)
+    share = calls[0] / (REPEATS * len(scans))
+    print(f"  pre-search: runs on {100 * share:.1f} % of the ACES scans; median {np.median(on):.3f} ms with it, "
+          f"{np.median(off):.3f} ms without (x{np.median(on) / np.median(off):.2f}); p99 {np.percentile(on, 99):.3f} / "
+          f"{np.percentile(off, 99):.3f} ms; total {on.sum() / 1e3:.2f} / {off.sum() / 1e3:.2f} s for the log")
 
 
 if __name__ == "__main__":

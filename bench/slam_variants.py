@@ -73,8 +73,12 @@ def swapped(scans, rng, share: float = 0.1):
 
 
 def decimate(k: int):
-    def every_kth(scans, rng):
-        return [s for i, s in enumerate(_copy(scans)) if i % k == 0]
+    """Every k-th scan from ``phase`` (``run_variant`` passes seed % k, so seeds 0..k-1 cover
+    every phase: each is another log, a turn's decisive scan falls in one and not another)."""
+    def every_kth(scans, rng, phase: int = 0):
+        return [s for i, s in enumerate(_copy(scans)) if i % k == phase % k]
+
+    every_kth.phases = k  # type: ignore[attr-defined]
 
     every_kth.__name__ = f"every_{k}"
     return every_kth
@@ -109,7 +113,8 @@ def run_variant(scans, variant, params, relations, *, seed: int = 0, use_odom: b
     from amrd.slam.offline import run_offline
 
     rng = np.random.default_rng(seed)
-    recs = variant(scans, rng)
+    phases = getattr(variant, "phases", 0)
+    recs = variant(scans, rng, phase=seed % phases) if phases else variant(scans, rng)
     ordered = TimeOrdered(recs, params.log_reorder_window_s, "variant")
     true_stamp = {}
     for r in recs:
@@ -119,3 +124,55 @@ def run_variant(scans, variant, params, relations, *, seed: int = 0, use_odom: b
     order = np.argsort(stamps, kind="stable")
     err = relation_errors(stamps[order], res.poses[order], relations)
     return err.summary(), res, ordered
+
+
+SEEDS = (0, 1, 2)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m bench.slam_variants [SEED ...]``: every variant of ACES x seed (decimation: seed
+    % k is the phase), no odometry, default config; one line per run and the worst per variant.
+    Outcome figures, not timings: run it outside the benchmark lock (``nice``)."""
+    import sys
+
+    from amrd.config import AmrdConfig
+    from amrd.slam.evaluation import read_relations
+
+    try:
+        from bench import slam_accuracy
+    except ImportError:  # run as a script from bench/
+        import slam_accuracy  # type: ignore[no-redef]
+    args = sys.argv[1:] if argv is None else argv
+    seeds = tuple(int(a) for a in args) or SEEDS
+    if not (slam_accuracy.ACES / "aces.clf.gz").exists():
+        print(f"slam_variants: ACES log not found under {slam_accuracy.ACES}")
+        return 1
+    scans = slam_accuracy._scans()
+    rel = read_relations(slam_accuracy.ACES / "aces.relations")
+    cfg = AmrdConfig().slam
+    under = runs = 0
+    print(f"ACES variants, no odometry: relative-pose error (m) against GMapping's {slam_accuracy.GMAPPING_M} m; "
+          "lost = lost scans / events")
+    for name, variant in VARIANTS.items():
+        phases = getattr(variant, "phases", 0)
+        worst = 0.0
+        for seed in seeds:
+            if phases and seed >= phases and seed % phases in [s % phases for s in seeds if s < seed]:
+                continue  # the same phase again: the same log
+            s, res, _o = run_variant(scans, variant, cfg, rel, seed=seed)
+            m = res.matcher
+            ok = s["trans_mean_m"] < slam_accuracy.GMAPPING_M and m.lost_events == 0
+            under += ok
+            runs += 1
+            worst = max(worst, s["trans_mean_m"])
+            print(f"  {name:32s} {'phase' if phases else 'seed'} {seed % phases if phases else seed}: "
+                  f"{s['trans_mean_m']:.4f} m  rot {s['rot_mean_deg']:.3f} deg  lost {m.lost_scans}/{m.lost_events}  "
+                  f"recoveries {m.recoveries}  {'ok' if ok else 'MISSED'}",
+                  flush=True)
+        print(f"  {name:32s} worst {worst:.4f} m (x{worst / slam_accuracy.GMAPPING_M:.2f} of GMapping)")
+    print(f"  {under} of {runs} runs under GMapping's {slam_accuracy.GMAPPING_M} m with no lost event")
+    return 0 if under == runs else 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

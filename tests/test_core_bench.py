@@ -17,6 +17,8 @@ def test_discovers_every_bench_module_and_filters():
     assert names == sorted(p.stem[len("bench_"):] for p in (REPO / "bench").glob("bench_*.py"))
     assert discover(["bu"]) == [n for n in names if "bu" in n]
     assert discover(["no-such-bench"]) == []
+    # a filter that names a bench exactly selects that one, not every bench containing it
+    assert discover(["slam"]) == ["slam"] and "slam_loop" in discover(["sla"]) and "slam" in discover(["sla"])
 
 
 def test_unknown_filter_is_an_error(capsys):

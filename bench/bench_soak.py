@@ -84,25 +84,32 @@ KEY_CLIENT = textwrap.dedent('''
 ''')
 
 
-async def key_cost(n: int = 4000) -> dict[str, float]:
+async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
     """The daemon-side memory (RSS of this process, a fresh one) that one client's ``n`` distinct
-    keys cost while its session is open: declared publishers vs bare puts."""
+    keys cost while its session is open, kB per key: declared publishers vs bare puts, and what
+    is left once the session has closed. ``access``: with access control on (the loopback session
+    an operator, whose role allows none of these keys)."""
     from amrd.bus import Bus
     from amrd.config import config_from_dict
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    bus_config: dict = {"listen": [endpoint], "multicast_scouting": False}
+    if access:
+        bus_config["access"] = {"enabled": True, "local_role": "operator"}
     out = {}
-    with Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}})):
+    with Bus(config_from_dict({"bus": bus_config})):
         await asyncio.sleep(0.5)
         for how in ("put", "declared"):
-            r0 = resources()["rss_mb"]
+            r0 = resources()
             p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), how], env=env, text=True,
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
             await asyncio.to_thread(p.stdout.readline)
             await asyncio.sleep(1.0)
-            out[how] = (resources()["rss_mb"] - r0) * 1024 / n
+            out[how] = (resources()["rss_mb"] - r0["rss_mb"]) * 1024 / n
             p.communicate("\n", timeout=20)
+            await asyncio.sleep(1.0)  # the session has closed: what zenoh still holds (malloc in use; RSS keeps freed pages)
+            out[f"{how}_after"] = (resources()["malloc_mb"] - r0["malloc_mb"]) * 1e6 / 1024 / n
     return out
 
 
@@ -298,6 +305,8 @@ def _top_growth(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, n: in
 
 
 def main(argv: list[str] | None = None) -> int:
+    from amrd.log import configure_logging
+
     p = argparse.ArgumentParser(prog="bench_soak")
     # python -m bench runs main() without arguments: the environment sets a shorter soak
     p.add_argument("--sim-minutes", type=float, default=float(os.environ.get("AMRD_SOAK_SIM_MINUTES", "30")))
@@ -311,9 +320,13 @@ def main(argv: list[str] | None = None) -> int:
         tracemalloc.start(args.tracemalloc)
     print(f"== soak: the simulated daemon driving loops for {args.sim_minutes:g} sim minutes at time scale "
           f"{args.time_scale:g}, with garbage and a goal flood from another process")
+    configure_logging("error", "console", stream=sys.stderr)
     kc = asyncio.run(key_cost())
+    ka = asyncio.run(key_cost(access=True))
     print(f"  zenoh state per distinct key a live client session uses, daemon side: {kc['declared']:.1f} kB "
-          f"with a declared publisher (what amrd's Bus does), {kc['put']:.1f} kB for a bare put")
+          f"with a declared publisher (what amrd's Bus does), {kc['put']:.1f} kB for a bare put; with access control "
+          f"on and the keys outside the client's role: {ka['declared']:.1f} / {ka['put']:.1f} kB; once the session "
+          f"has closed: {kc['declared_after']:.2f} / {kc['put_after']:.2f} kB")
     print(f"  kept by the daemon per local client process that sent a 5 MB message and exited: {asyncio.run(client_restart_cost()):.1f} MB")
     r = asyncio.run(soak(args))
     s, e = r["start"], r["end"]

@@ -100,14 +100,18 @@ async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
     out = {}
     with Bus(config_from_dict({"bus": bus_config})):
         await asyncio.sleep(0.5)
-        for how in ("put", "declared"):
+        for how in ("put", "declared", "killed"):
             r0 = resources()
-            p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), how], env=env, text=True,
-                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), "put" if how == "put" else "declared"], env=env,
+                                 text=True, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
             await asyncio.to_thread(p.stdout.readline)
             await asyncio.sleep(1.0)
             out[how] = (resources()["rss_mb"] - r0["rss_mb"]) * 1024 / n
-            p.communicate("\n", timeout=20)
+            if how == "killed":  # SIGKILL: the session ends without undeclaring anything
+                p.kill()
+                p.wait(timeout=20)
+            else:
+                p.communicate("\n", timeout=20)
             await asyncio.sleep(1.0)  # the session has closed: what zenoh still holds (malloc in use; RSS keeps freed pages)
             out[f"{how}_after"] = (resources()["malloc_mb"] - r0["malloc_mb"]) * 1e6 / 1024 / n
     return out
@@ -326,7 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  zenoh state per distinct key a live client session uses, daemon side: {kc['declared']:.1f} kB "
           f"with a declared publisher (what amrd's Bus does), {kc['put']:.1f} kB for a bare put; with access control "
           f"on and the keys outside the client's role: {ka['declared']:.1f} / {ka['put']:.1f} kB; once the session "
-          f"has closed: {kc['declared_after']:.2f} / {kc['put_after']:.2f} kB")
+          f"has closed: {kc['declared_after']:.2f} / {kc['put_after']:.2f} kB, after it was killed (SIGKILL): "
+          f"{kc['killed_after']:.2f} kB per declared key")
     print(f"  kept by the daemon per local client process that sent a 5 MB message and exited: {asyncio.run(client_restart_cost()):.1f} MB")
     r = asyncio.run(soak(args))
     s, e = r["start"], r["end"]

@@ -34,7 +34,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 ATTACKER = textwrap.dedent('''
-    import asyncio, math, random, sys, time
+    import asyncio, math, random, signal, sys, time
     from amrd.bus import Bus, BusError
     async def main(endpoint, seconds):
         rng = random.Random(7)
@@ -65,6 +65,8 @@ ATTACKER = textwrap.dedent('''
                 if i % 50 == 0:
                     print(" ".join(f"{k}={v}" for k, v in sent.items()), flush=True)
                 await asyncio.sleep(0.005)
+    # terminate() ends the session cleanly (a killed one leaves zenoh state behind: key_cost measures that)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     asyncio.run(main(sys.argv[1], float(sys.argv[2])))
 ''')
 

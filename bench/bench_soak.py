@@ -238,8 +238,9 @@ async def soak(args: argparse.Namespace) -> dict:
         clock, world, daemon = run.clock, run.world, run.daemon
         try:
             first = await drive_to_goal(run, legs[0], timeout_s=240.0)  # warm-up leg (numba, localization)
-            outcomes[f"warm-up {first.outcome}"] = 1
-            print(f"  warm-up leg {first.outcome}", flush=True)
+            first_key = first.outcome if first.outcome == "succeeded" else f"{first.outcome} ({first.reason})"
+            outcomes[f"warm-up {first_key}"] = 1
+            print(f"  warm-up leg {first_key}", flush=True)
             wall_budget = args.sim_minutes * 60.0 / max(args.time_scale, 1e-9) * 3 + 120
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
             attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget)], env=env,

@@ -10,13 +10,12 @@ import math
 
 import numpy as np
 import pytest
+from world_lidar_support import driver_scans_of_world
 
 from amrd.config import load_config
 from amrd.geometry import compose
 from amrd.sim.world import resolve_data_path
 from amrd.slam.matcher import ScanMatcher
-
-from world_lidar_support import driver_scans_of_world
 
 
 @pytest.fixture(scope="module")

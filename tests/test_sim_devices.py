@@ -6,6 +6,7 @@ import contextlib
 import math
 
 import numpy as np
+from world_lidar_support import driver_scans_of_world
 
 from amrd.clock import Clock
 from amrd.config import config_from_dict
@@ -15,7 +16,6 @@ from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
 
 from conftest import LoopLag
-from world_lidar_support import driver_scans_of_world
 
 
 async def test_driver_scans_of_the_world_match_the_true_ranges():

@@ -6,6 +6,7 @@ import math
 import msgpack
 import numpy as np
 import pytest
+from world_lidar_support import driver_scans_of_world
 
 from amrd.clock import Clock
 from amrd.config import ConfigError, config_from_dict
@@ -15,8 +16,6 @@ from amrd.paths import DATA_DIR
 from amrd.sim.obstacles import ObstacleSet, footprint_shape_distances, load_scenario, scenario_run
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
-
-from world_lidar_support import driver_scans_of_world
 
 BOX_AHEAD = {"type": "box", "x": 2.0, "y": 0.0, "length": 0.4, "width": 1.0}
 

@@ -14,6 +14,7 @@ bus:
   listen: [tcp/127.0.0.1:7447]     # loopback only. For a laptop on the robot's network use tls/0.0.0.0:7447 + an ACL (README)
   connect: []
   multicast_scouting: false
+  shared_memory: false             # zenoh keeps each local client's 16 MB pool for good once used (README, soak)
 
 logging:
   level: info                      # `amrd run --log-level debug` overrides it

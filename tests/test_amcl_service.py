@@ -254,3 +254,32 @@ async def test_amcl_service_over_zenoh_loopback():
         if client is not None:
             client.close()
         daemon_bus.close()
+
+
+async def test_the_same_map_arriving_twice_at_once_is_built_once():
+    """The map comes by subscription and by the map query at about the same moment: one field
+    build, the second arrival counted as unchanged (two overlapping builds took 2.3 + 3.6 s on
+    the hospital floor under load, against 0.83 s for one)."""
+    from amrd.clock import Clock
+
+    config = config_from_dict({"bus": {"listen": [f"tcp/127.0.0.1:{free_tcp_port()}"], "multicast_scouting": False},
+                               "amcl": {"seed": 5}})
+    room = load_map(MAPS / "seed_room.yaml").grid
+    daemon_bus = Bus(config)
+    scope = daemon_bus.scoped("amcl")
+    try:
+        ctx = ServiceContext(name="amcl", config=config, bus=scope, clock=Clock(),
+                             log=structlog.get_logger("amcl"), health=HealthCounters())
+        svc = AmclService(ctx)
+        await asyncio.wait_for(svc.start(), 60)
+        builds = []
+        build = svc.amcl.build_field
+        svc.amcl.build_field = lambda grid: (builds.append(grid), build(grid))[1]  # type: ignore[method-assign]
+        async with asyncio.timeout(60):
+            await asyncio.gather(svc._use_map(_map_msg(room)), svc._use_map(_map_msg(room)))
+        assert len(builds) == 1
+        assert svc.health.counters["maps"] == 1 and svc.health.counters["maps_unchanged"] == 1
+        await svc.stop()
+    finally:
+        scope.close()
+        daemon_bus.close()

@@ -42,6 +42,14 @@ from .obstacles import BOX, ObstacleSet, footprint_shape_distances
 
 # --- compiled kernel: footprint against the obstacle cells ---------------------------------------
 
+@njit(cache=True, nogil=True, inline="always")
+def _in_body_frame(qx, qy, x, y, c, s):
+    """World point (qx, qy) in the frame of a body at (x, y) heading (cos, sin) = (c, s)."""
+    dx = qx - x
+    dy = qy - y
+    return c * dx + s * dy, -s * dx + c * dy
+
+
 @njit(cache=True, nogil=True)
 def _footprint_contact_kernel(occ, ox, oy, res, x, y, theta, front, rear, half_width, margin):
     """Overlap and clearance of the footprint rectangle at pose (x, y, theta).
@@ -99,10 +107,7 @@ def _footprint_contact_kernel(occ, ox, oy, res, x, y, theta, front, rear, half_w
                 pmax_v = -1e300
                 for qx in (x0, x1):
                     for qy in (y0, y1):
-                        dx = qx - x
-                        dy = qy - y
-                        u = c * dx + s * dy
-                        v = -s * dx + c * dy
+                        u, v = _in_body_frame(qx, qy, x, y, c, s)
                         pmin_u = min(pmin_u, u)
                         pmax_u = max(pmax_u, u)
                         pmin_v = min(pmin_v, v)
@@ -121,10 +126,7 @@ def _footprint_contact_kernel(occ, ox, oy, res, x, y, theta, front, rear, half_w
             d = 1e300
             for qx in (x0, x1):
                 for qy in (y0, y1):
-                    dx = qx - x
-                    dy = qy - y
-                    u = c * dx + s * dy
-                    v = -s * dx + c * dy
+                    u, v = _in_body_frame(qx, qy, x, y, c, s)
                     eu = max(-rear - u, 0.0, u - front)
                     ev = max(-half_width - v, 0.0, v - half_width)
                     d = min(d, math.sqrt(eu * eu + ev * ev))

@@ -18,6 +18,20 @@ from ..maps.grid import OccupancyGrid
 from .obstacles import cast_shapes
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _axis_start(d, cell, g):
+    """One axis of the traversal for a ray of direction cosine ``d`` from grid coordinate ``g``
+    in cell ``cell``: the cell step (+1, -1, 0), the ray length per cell crossed and the length
+    to the first cell boundary (in cells; inf along an axis the ray does not move on)."""
+    if d > 0.0:
+        td = 1.0 / d
+        return 1, td, (cell + 1.0 - g) * td
+    if d < 0.0:
+        td = -1.0 / d
+        return -1, td, (g - cell) * td
+    return 0, np.inf, np.inf
+
+
 @njit(cache=True, nogil=True)
 def _cast_rays_kernel(occ, ox, oy, res, xs, ys, angles, max_range, out):
     h, w = occ.shape
@@ -33,32 +47,8 @@ def _cast_rays_kernel(occ, ox, oy, res, xs, ys, angles, max_range, out):
         if occ[row, col]:
             out[i] = 0.0
             continue
-        dx = math.cos(angles[i])
-        dy = math.sin(angles[i])
-        if dx > 0.0:
-            stepx = 1
-            tdx = 1.0 / dx
-            tmx = (col + 1.0 - gx) * tdx
-        elif dx < 0.0:
-            stepx = -1
-            tdx = -1.0 / dx
-            tmx = (gx - col) * tdx
-        else:
-            stepx = 0
-            tdx = np.inf
-            tmx = np.inf
-        if dy > 0.0:
-            stepy = 1
-            tdy = 1.0 / dy
-            tmy = (row + 1.0 - gy) * tdy
-        elif dy < 0.0:
-            stepy = -1
-            tdy = -1.0 / dy
-            tmy = (gy - row) * tdy
-        else:
-            stepy = 0
-            tdy = np.inf
-            tmy = np.inf
+        stepx, tdx, tmx = _axis_start(math.cos(angles[i]), col, gx)
+        stepy, tdy, tmy = _axis_start(math.sin(angles[i]), row, gy)
         result = np.inf
         while True:
             if tmx < tmy:

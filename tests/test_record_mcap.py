@@ -270,6 +270,28 @@ async def publisher_bus():
         bus.close()
 
 
+@contextlib.asynccontextmanager
+async def publishing(bus: Bus, messages, period_s: float = 0.1):
+    """Publish ``messages(i)`` ((topic, message) pairs) for i = 0, 1, ... every ``period_s``
+    while the block runs (a live bus for a tool under test to read)."""
+    stop = asyncio.Event()
+
+    async def loop() -> None:
+        i = 0
+        while not stop.is_set():
+            for topic, m in messages(i):
+                bus.publish(topic, m)
+            i += 1
+            await asyncio.sleep(period_s)
+
+    task = asyncio.ensure_future(loop())
+    try:
+        yield
+    finally:
+        stop.set()
+        await asyncio.gather(task, return_exceptions=True)
+
+
 async def _publish(bus: Bus, n: int, period_s: float) -> list[tuple[str, bytes]]:
     sent = []
     for i in range(n):

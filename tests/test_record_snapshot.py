@@ -15,7 +15,7 @@ from PIL import Image
 from amrd.record.snapshot import render
 
 from conftest import free_tcp_port
-from test_record_mcap import publisher_bus
+from test_record_mcap import publisher_bus, publishing
 from test_record_view import _messages
 
 
@@ -31,26 +31,11 @@ def test_render_draws_every_layer_into_a_png():
 @pytest.mark.timeout(60)
 async def test_amrctl_snapshot_of_a_live_bus(tmp_path):
     out = tmp_path / "snap.png"
-    async with publisher_bus() as (endpoint, bus):
-        stop = asyncio.Event()
-
-        async def publish() -> None:
-            i = 0
-            while not stop.is_set():
-                for topic, m in _messages(i):
-                    bus.publish(topic, m)
-                i += 1
-                await asyncio.sleep(0.1)
-
-        pub = asyncio.ensure_future(publish())
-        try:
-            proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "amrd.cli.amrctl", "--connect", endpoint,
-                                                        "snapshot", str(out), "--wait", "2",
-                                                        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
-            sout, serr = await asyncio.wait_for(proc.communicate(), 45)
-        finally:
-            stop.set()
-            await asyncio.gather(pub, return_exceptions=True)
+    async with publisher_bus() as (endpoint, bus), publishing(bus, _messages):
+        proc = await asyncio.create_subprocess_exec(sys.executable, "-m", "amrd.cli.amrctl", "--connect", endpoint,
+                                                    "snapshot", str(out), "--wait", "2",
+                                                    stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+        sout, serr = await asyncio.wait_for(proc.communicate(), 45)
     assert proc.returncode == 0, serr.decode()
     for topic in ("map", "scan", "pose", "amcl/particles", "path"):
         assert topic in sout.decode()

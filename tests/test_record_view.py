@@ -22,7 +22,7 @@ from amrd.messages import types as t
 from amrd.record.viewer import covariance_ellipse
 
 from conftest import free_tcp_port, stop_process
-from test_record_mcap import _scan, publisher_bus
+from test_record_mcap import _scan, publisher_bus, publishing
 
 EXPECTED = {"/map", "/scan", "/pose", "/amcl_pose", "/amcl_pose/covariance", "/particlecloud", "/path", "/tracker/target",
             "/footprint", "/tf", "/log", "/health/amcl", "/mcu/omega_wheels", "/cmd/wheels", "/costmap/obstacles"}
@@ -79,18 +79,7 @@ async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel(
     import websockets
 
     port = free_tcp_port()
-    async with publisher_bus() as (endpoint, bus):
-        stop = asyncio.Event()
-
-        async def publish() -> None:
-            i = 0
-            while not stop.is_set():
-                for topic, m in _messages(i):
-                    bus.publish(topic, m)
-                i += 1
-                await asyncio.sleep(0.1)
-
-        pub = asyncio.ensure_future(publish())
+    async with publisher_bus() as (endpoint, bus), publishing(bus, _messages):
         p = subprocess.Popen([sys.executable, "-m", "amrd", "view", "--connect", endpoint, "--port", str(port)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
@@ -132,8 +121,6 @@ async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel(
                         decoded = json.loads(payload)
                     got.setdefault(ch["topic"], []).append(decoded)
         finally:
-            stop.set()
-            await asyncio.gather(pub, return_exceptions=True)
             stop_process(p, 10)
     assert EXPECTED <= set(got), EXPECTED - set(got)
     assert {c["topic"] for c in channels.values()} >= EXPECTED

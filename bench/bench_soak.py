@@ -240,7 +240,7 @@ async def soak(args: argparse.Namespace) -> dict:
             first = await drive_to_goal(run, legs[0], timeout_s=240.0)  # warm-up leg (numba, localization)
             first_key = first.outcome if first.outcome == "succeeded" else f"{first.outcome} ({first.reason})"
             outcomes[f"warm-up {first_key}"] = 1
-            print(f"  warm-up leg {first_key}", flush=True)
+            print(f"  warm-up leg {first_key}" + (f": {first.detail}" if first.detail else ""), flush=True)
             wall_budget = args.sim_minutes * 60.0 / max(args.time_scale, 1e-9) * 3 + 120
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
             attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget)], env=env,
@@ -257,6 +257,9 @@ async def soak(args: argparse.Namespace) -> dict:
                 outcomes[key] = outcomes.get(key, 0) + 1
                 samples.append(((clock.now() - sim0) / 60.0, resources(world)))
                 t_min, x = samples[-1]
+                if r.outcome != "succeeded":
+                    print(f"    why: {r.detail or '-'} (true pose {world.state.x:.2f}, {world.state.y:.2f}; monitor stops {r.stops})",
+                          flush=True)
                 # one line per leg: a soak cut short by the runner's timeout still shows its trend
                 print(f"  leg {k} {key}: sim {t_min:.1f} min, RSS {x['rss_mb']:.1f} MB (history {x['hist_mb']:.1f}, "
                       f"malloc {x['malloc_mb']:.1f} + {x['malloc_free_mb']:.1f} free), threads {x['threads']}, fds {x['fds']}",

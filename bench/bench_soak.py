@@ -5,10 +5,14 @@ in this process and drives back and forth between two goals in the seed room for
 ``--sim-minutes`` of sim time (default 30; ``--time-scale`` speeds the clock up where the machine
 keeps up). Meanwhile another process, a client on the bus, sends garbage: random bytes on the
 daemon's topics, ever new keys, payloads over the topic limits, and a flood of goals that must
-be refused (NaN, strings, off the map, malformed requests). Printed at the start (after the
-first leg, numba warm) and at the end: resident memory, threads (native, zenoh's included), open
-file descriptors, and the sim's own history (the only thing that is meant to grow), plus what
-the daemon counted (decode errors, refused goals).
+be refused (NaN, strings, off the map, malformed requests). First, on fresh sessions, what zenoh
+keeps per key a client declares (open, closed, killed, with access control) and what the daemon
+keeps per local client process that sent a large message. Then, at the start (after the first
+leg, numba warm), the middle and the end: resident memory, glibc malloc in use and kept free,
+live objects by type (and tracemalloc's sites with ``--tracemalloc``), threads (zenoh's
+included), open file descriptors and the sim's own history; per leg its outcome. The growth from
+start to end is split into the sim's history, zenoh's state for the keys the attacker declared
+in between, and the rest, which must stay under ``--rest-limit-mb`` (exit code 1 otherwise).
 
 Run: ``python -m bench soak --timeout 2400`` (30 sim minutes at time scale 2 take about 16 wall
 minutes, more than the runner's default 900 s); ``AMRD_SOAK_SIM_MINUTES=5 AMRD_SOAK_TIME_SCALE=2

@@ -26,6 +26,7 @@ class LoopClosureConfig(Section):
     branch_depth: int = Field(6, ge=1, le=10, description="levels of the max-pooled grid stack of the branch-and-bound search (the coarsest cell covers 2**(depth-1) cells)")
     min_score: float = Field(0.6, gt=0.0, le=1.0, description="a loop candidate's mean cell probability under its endpoints must reach this")
     min_refined_match_fraction: float = Field(0.7, gt=0.0, le=1.0, description="after Gauss-Newton refinement, at least this share of the endpoints in the submap must touch occupied cells")
+    min_condition: float = Field(0.1, ge=0.0, le=1.0, description="the refined loop's translation Hessian must have an eigenvalue ratio of at least this (a scan in a corridor fits a submap of it anywhere along it)")
     lone_loop_min_score: float = Field(0.8, gt=0.0, le=1.0, description="a loop that no second loop confirms enters the graph only with this score (a graph with one true loop cannot tell a false one from it)")
     confirm_window_nodes: int = Field(30, ge=1, le=10000, description="a loop waits this many key poses for a second loop that agrees with it")
     confirm_chi2: float = Field(11.34, gt=0.0, le=1e6, description="two loops agree when the cycle they close with the chains between their key poses and between their submaps has a squared whitened error below this (11.34: chi-square 99 %, 3 dof)")

@@ -120,6 +120,7 @@ class LoopCloser:
         self._pose_buf = np.zeros(3)
         self._iters = np.array([20], dtype=np.int64)
         self._mark = 0
+        self._refined_condition = 0.0  # of the newest refinement: the Hessian's eigenvalue ratio
         self._buffers: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # the submap being drawn
 
     # ------------------------------------------------------------------ figures
@@ -327,7 +328,10 @@ class LoopCloser:
             refined = found
             if score >= c.min_score:
                 refined, frac = self._refine(sm, value, hit, found, pts)
-                matched = frac >= c.min_refined_match_fraction and math.hypot(refined[0] - found[0], refined[1] - found[1]) <= 2.0 * self.slam.resolution_m * (1 << (c.branch_depth - 1))
+                # a scan in a corridor fits the submap anywhere along it: such a loop says nothing
+                # there, and its best fit is wherever the noise put it
+                matched = (frac >= c.min_refined_match_fraction and self._refined_condition >= c.min_condition
+                           and math.hypot(refined[0] - found[0], refined[1] - found[1]) <= 2.0 * self.slam.resolution_m * (1 << (c.branch_depth - 1)))
             dt = time.perf_counter() - t0
             self.search_s += dt
             event = LoopEvent(q, sm.index, score, frac, refined, False, dt * 1e3, matched)
@@ -397,6 +401,7 @@ class LoopCloser:
                              p.subcell_switch_cells, self._pose_buf, self._stats)
         inside = self._stats[kernels.ST_INSIDE]
         frac = float(self._stats[kernels.ST_MATCHED] / inside) if inside > 0 else 0.0
+        self._refined_condition = float(self._stats[kernels.ST_COND])
         x, y, th = self._pose_buf.tolist()
         return (x, y, th), frac
 

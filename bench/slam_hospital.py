@@ -1,5 +1,6 @@
 """Offline mapping of the shipped hospital floor (``etc/maps/hospital_floor.yaml``, 102 m
-square): a loop route planned through random free points (the planner, 0.6 m inflation), a
+square): a closed route planned through random free points, back to the first (``route``; the
+planner, 0.6 m inflation; seed 1: 327 m, 6864 scans), a
 differential drive along it (0.5 m/s, turns in place at 1 rad/s, 10 Hz), 720-beam A3-like
 ray-cast scans (5 mm + 0.5 % noise, 2 % dropouts, 25 m), the matcher with the default config,
 without odometry and with odometry of 2 % scale error. Printed: lost scans, the worst and
@@ -36,20 +37,46 @@ def _dilate(a: np.ndarray, iterations: int = 1) -> np.ndarray:
     return a
 
 
-def route(grid, rng, waypoints: int):
+def route(grid, rng, waypoints: int, max_tries: int = 400):
+    """A closed route: ``waypoints`` random free points, each reachable from the one before and
+    with a way back to the first, then back to the first (the planner refuses a goal inside its
+    inflation that it accepts as a start, so a point is kept only as a goal it reached)."""
     from amrd.planning.planner import GridPlanner, PlanningError
 
     planner = GridPlanner(grid, inflation_radius_m=0.6)
     free = np.argwhere(grid.data == 0)
-    wps = [((c + 0.5) * grid.resolution + grid.origin[0], (r + 0.5) * grid.resolution + grid.origin[1])
-           for r, c in free[rng.integers(len(free), size=waypoints)]]
-    legs, cur = [], wps[0]
-    for w in wps[1:] + [wps[0]]:
+
+    def sample():
+        r, c = free[rng.integers(len(free))]
+        return ((c + 0.5) * grid.resolution + grid.origin[0], (r + 0.5) * grid.resolution + grid.origin[1])
+
+    def plan(a, b):
         try:
-            legs.append(planner.plan(cur, w).points)
+            return planner.plan(a, b).points
         except PlanningError:
+            return None
+
+    start = None
+    for _ in range(max_tries):  # the start must be a goal the planner reaches: the route ends there
+        s, t = sample(), sample()
+        if plan(t, s) is not None:
+            start = s
+            break
+    if start is None:
+        raise RuntimeError(f"no start the planner reaches in {max_tries} tries")
+    legs, cur, kept = [], start, 1
+    for _ in range(max_tries):
+        if kept >= waypoints:
+            break
+        w = sample()
+        leg = plan(cur, w)
+        if leg is None or plan(w, start) is None:
             continue
-        cur = w
+        legs.append(leg)
+        cur, kept = w, kept + 1
+    back = plan(cur, start)
+    assert back is not None  # every kept point has a way back
+    legs.append(back)
     return np.vstack(legs)
 
 
@@ -98,7 +125,7 @@ def map_scores(built, truth):
     return precision, recall
 
 
-def run(seed: int = 0, waypoints: int = 8, loop_closure: tuple[bool, ...] = (False,)) -> None:
+def run(seed: int = 1, waypoints: int = 8, loop_closure: tuple[bool, ...] = (False,)) -> None:
     """``loop_closure``: run each case without (False) and / or with (True) the back end."""
     from amrd.config import AmrdConfig
     from amrd.geometry import between, compose
@@ -171,4 +198,4 @@ def run(seed: int = 0, waypoints: int = 8, loop_closure: tuple[bool, ...] = (Fal
 
 
 if __name__ == "__main__":
-    run(int(sys.argv[1]) if len(sys.argv) > 1 else 0, int(sys.argv[2]) if len(sys.argv) > 2 else 8, (False, True))
+    run(int(sys.argv[1]) if len(sys.argv) > 1 else 1, int(sys.argv[2]) if len(sys.argv) > 2 else 8, (False, True))

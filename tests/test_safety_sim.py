@@ -44,8 +44,9 @@ async def test_teleop_cannot_drive_into_an_obstacle(endpoint):
                     s = await states.get(timeout=10)
                     if s.zone != "blind":
                         break
-            # hold the forward key (the operator drives straight at the obstacle) for 6 s
-            t_end = clock.now() + 6.0
+            # hold the forward key (the operator drives straight at the obstacle) for 8 s: the
+            # slow-down and approach scaling make the last stretch a creep
+            t_end = clock.now() + 8.0
             moved = False
             while clock.now() < t_end:
                 client.publish("cmd/keyboard", KeyboardCommand(stamp=0.0, linear=1, angular=0))

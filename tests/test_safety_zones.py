@@ -58,7 +58,7 @@ def test_empty_scan_and_standing_still_are_clear():
 
 def test_stop_zone_ahead_stops_forward_but_not_reversing_away():
     pts = wall_x(FP.x_max + Z.stop_ahead_m - 0.05)
-    j = judge(pts, FP, 0.3, 0.0, Z)
+    j = judge(pts, FP, 0.5, 0.0, Z)  # the controller's top speed: the full reach
     assert (j.state, j.zone, j.scale) == ("stopped", "stop", 0.0) and "stop zone" in j.reason
     assert j.closest_xy[0] == pytest.approx(FP.x_max + Z.stop_ahead_m - 0.05)
     away = judge(pts, FP, -0.3, 0.0, Z)
@@ -174,3 +174,99 @@ def test_straight_zone_is_the_extended_footprint():
         corner = (pts[:, 0] > FP.x_max + ahead - side) & (np.abs(pts[:, 1]) > FP.y_max)
         m = ahead_of_front & ~corner
         assert np.array_equal(swept[m], in_rect[m])
+
+
+def test_the_stop_reach_grows_with_the_commanded_speed_from_the_dead_band_up():
+    from amrd.control.controller import dead_band_speed_mps
+    from amrd.safety import stop_reach_m
+
+    floor = dead_band_speed_mps(CFG.robot)
+    assert floor == pytest.approx(0.138, abs=1e-3)
+    # a request under the dead band drives at it: judged at it
+    assert stop_reach_m(0.05, Z, floor) == pytest.approx(Z.stop_ahead_min_m + floor * Z.reaction_time_s)
+    assert stop_reach_m(0.0, Z, floor) == pytest.approx(Z.stop_ahead_min_m)
+    # at the controller's top speed (0.5 m/s) and beyond: the full zone
+    assert stop_reach_m(0.5, Z, floor) == pytest.approx(Z.stop_ahead_m)
+    assert stop_reach_m(1.1, Z, floor) == Z.stop_ahead_m
+    # a wall 0.2 m ahead of the front: a robot creeping at the dead band's speed (to a goal 0.44 m
+    # from the wall) gets on, one at cruising speed is stopped
+    wall = wall_x(FP.x_max + 0.20)
+    assert judge(wall, FP, 0.05, 0.0, Z, floor_speed_mps=floor).zone != "stop"
+    assert judge(wall, FP, 0.4, 0.0, Z, floor_speed_mps=floor).zone == "stop"
+
+
+def _disc(cx: float, cy: float, r: float = 0.25, n: int = 40) -> np.ndarray:
+    """The half of a disc (a person) that faces the robot's origin, as scan points."""
+    a0 = math.atan2(-cy, -cx)
+    a = a0 + np.linspace(-math.pi / 2, math.pi / 2, n)
+    return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)])
+
+
+from amrd.safety import fastest_point_speed, stop_reach_m  # noqa: E402
+
+
+def _closing():
+    from amrd.safety import ClosingPoints, ClosingSettings
+
+    return ClosingPoints(FP, ClosingSettings.from_config(Z))
+
+
+@pytest.mark.parametrize("speed", [0.5, 0.8, 1.2])
+@pytest.mark.parametrize("side", ["left", "front_left", "back"])
+def test_a_person_walking_at_the_robot_is_judged_where_it_will_be(speed, side):
+    """A person at 0.5-1.2 m/s walking at the side, ahead-left or the back of a robot that creeps
+    forward (0.1 m/s) or turns: the zones of a few centimetres do not hold them yet, the closing
+    points do, for every motion toward them; the same person standing is not closing in."""
+    # where the person's centre is at the last scan: as far from the footprint as it walks in
+    # 0.85 of the reaction time (it touches the robot before the wheels could stop), and its heading
+    gap = 0.85 * speed * Z.reaction_time_s
+    end, heading = {"left": ((0.1, 0.23 + 0.25 + gap), -math.pi / 2),
+                    "front_left": ((0.38 + (0.25 + gap) / math.sqrt(2), 0.23 + (0.25 + gap) / math.sqrt(2)), -3 * math.pi / 4),
+                    "back": ((-0.15 - 0.25 - gap, 0.0), 0.0)}[side]
+    dt, v_robot = 1.0 / 15.0, 0.1
+    start = (end[0] - 3 * dt * speed * math.cos(heading) + 3 * dt * v_robot, end[1] - 3 * dt * speed * math.sin(heading))
+    cp = _closing()
+    still = _closing()
+    pred = np.zeros((0, 2))
+    for k in range(4):
+        t = k * dt
+        # the robot drives forward at v_robot: base_link points of a person walking in the world
+        robot_x = v_robot * t
+        cx = start[0] + speed * t * math.cos(heading) - robot_x
+        cy = start[1] + speed * t * math.sin(heading)
+        pts = _disc(cx, cy)
+        pred = cp.update(t, pts, (robot_x, 0.0, 0.0))
+        still.update(t, _disc(start[0] - robot_x, start[1]), (robot_x, 0.0, 0.0))
+    # still outside the side / rear margins now
+    assert FP.distance(pts).min() > Z.stop_side_m
+    assert len(pred) >= Z.min_points and cp.speed_mps == pytest.approx(speed, rel=0.35)
+    assert still.closing == 0
+    toward = {"left": (0.0, 0.8), "front_left": (0.1, 0.0), "back": (-0.1, 0.0)}[side]
+    if gap > stop_reach_m(fastest_point_speed(FP, *toward), Z):
+        assert judge(pts, FP, *toward, Z).zone != "stop"               # the present scan alone
+    j = judge(pts, FP, *toward, Z, closing=pred)
+    assert (j.state, j.zone) == ("stopped", "stop") and "closing in" in j.reason
+    # a motion that does not close in on where they will be is not stopped by them (driving on
+    # past the one beside: it walks into a robot that does not move toward it)
+    away = {"left": (0.1, 0.0), "front_left": (-0.1, 0.0), "back": (0.1, 0.0)}[side]
+    assert judge(pts, FP, *away, Z, closing=pred).zone != "stop"
+
+
+def test_walls_and_a_person_walking_past_are_not_closing_in_and_noise_is_not_motion():
+    rng = np.random.default_rng(5)
+    cp = _closing()
+    dt, v_robot = 1.0 / 15.0, 0.3
+    for k in range(8):
+        t = k * dt
+        robot_x = v_robot * t
+        # a corridor wall 0.15 m off the left side and a wall ahead, seen with 1 % range noise,
+        # and a person walking parallel to the robot 0.3 m off its right side
+        wall = np.column_stack([np.linspace(-1.0, 2.0, 300) - robot_x, np.full(300, 0.23 + 0.15)])
+        ahead = np.column_stack([np.full(100, 2.0 - robot_x), np.linspace(-1.0, 1.0, 100)])
+        pts = np.concatenate((wall, ahead, _disc(0.5 + 0.9 * t - robot_x, -0.23 - 0.3 - 0.25)))
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        pts = pts * (1.0 + 0.01 * rng.standard_normal(len(pts)))[:, None] * (r > 0)[:, None]
+        pred = cp.update(t, pts, (robot_x, 0.0, 0.0))
+        assert len(pred) < Z.min_points, (k, pred)
+    # the odometry frame restarting (time going back) forgets the history
+    assert len(cp.update(0.0, pts, (0.0, 0.0, 0.0))) == 0

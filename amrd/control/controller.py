@@ -250,3 +250,10 @@ def keyboard_velocity(linear: int, angular: int, robot, firmware) -> tuple[float
     wr = wheel_speed_from_duty_cycle(dcr, robot.wheel_radius_m, m.m, m.q, m.dc_min_pct)
     wl = wheel_speed_from_duty_cycle(dcl, robot.wheel_radius_m, m.m, m.q, m.dc_min_pct)
     return body_speeds(wr, wl, robot.wheel_radius_m, robot.axle_length_m)
+
+
+def dead_band_speed_mps(robot) -> float:
+    """The slowest ground speed a wheel runs at (m/s): the duty cycle's dc_min through the model of
+    ``robot`` (``robot.duty_cycle``); a slower request is sped up to it (``duty_cycles``)."""
+    dc = robot.duty_cycle
+    return max(0.0, (dc.dc_min_pct - dc.q) / dc.m)

@@ -13,6 +13,10 @@ moved footprint falls below the present one): an obstacle the command moves away
 robot driving forward, beside a robot turning away from it, touching a robot that backs off) is
 not what that command can hit. A zone acts when at least ``min_points`` scan points are in it.
 
+The stop zone's reach grows with the command's speed (``stop_reach_m``): what the robot keeps
+free at standstill speed plus what it travels before its wheels are at rest, so a robot creeping
+to a goal near a wall is not held by the reach it needs at full speed.
+
 Approach (Nav2's ``approach`` action): the footprint is moved along the commanded arc in steps of
 ``dt`` up to ``horizon``; the time to collision is the first step at which ``min_points`` points
 (outside the footprint now) are inside it (``inf`` when none within the horizon).
@@ -121,6 +125,11 @@ def _moved_signed_distance(pts: np.ndarray, footprint: Rect, poses: np.ndarray) 
     return footprint.signed_distance(c * dx + s * dy, -s * dx + c * dy)
 
 
+def moved_signed_distance(pts: np.ndarray, footprint: Rect, poses: np.ndarray) -> np.ndarray:
+    """(T, N) signed distance of each (N, 2) point from the footprint moved to each (T, 3) pose."""
+    return _moved_signed_distance(pts, footprint, poses)
+
+
 def in_swept_zone(pts: np.ndarray, footprint: Rect, v: float, w: float, ahead_m: float, side_m: float,
                   step_m: float = SWEEP_STEP_M) -> np.ndarray:
     """Mask of the (N, 2) points in the zone of command (v, omega): the footprint moved along the
@@ -185,11 +194,29 @@ class Judgement:
     reason: str
 
 
-def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMonitorConfig) -> Judgement:
+def fastest_point_speed(footprint: Rect, v: float, w: float) -> float:
+    """Speed (m/s) of the footprint's fastest point (a corner) under (v, omega)."""
+    c = footprint.corners
+    return float(np.max(np.hypot(v - w * c[:, 1], w * c[:, 0])))
+
+
+def stop_reach_m(speed_mps: float, z: CollisionMonitorConfig, floor_speed_mps: float = 0.0) -> float:
+    """The stop zone's reach for a command whose fastest footprint point moves at ``speed_mps``:
+    ``stop_ahead_min_m`` plus what the robot travels in ``reaction_time_s`` at that speed (never
+    below ``floor_speed_mps``, the duty-cycle dead band's, when it moves at all), at most
+    ``stop_ahead_m`` (Nav2's velocity polygons, as one rule instead of a table)."""
+    s = max(abs(speed_mps), floor_speed_mps) if abs(speed_mps) > 1e-9 else 0.0
+    return min(z.stop_ahead_m, z.stop_ahead_min_m + s * z.reaction_time_s)
+
+
+def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMonitorConfig, *,
+          closing: np.ndarray | None = None, floor_speed_mps: float = 0.0) -> Judgement:
     """The scale for command (v, omega) given the scan points ``pts`` (base_link) and the zones of
-    the ``collision_monitor`` section ``z``: stop zone ->
-    0; approach under ``stop_time_to_collision_s`` -> 0, under ``time_before_collision_s`` ->
-    ttc / time_before_collision_s; slow-down zone -> ``slowdown_ratio``; the smallest wins."""
+    the ``collision_monitor`` section ``z``: stop zone (its reach from the command's speed,
+    ``stop_reach_m``) -> 0; approach under ``stop_time_to_collision_s`` -> 0, under
+    ``time_before_collision_s`` -> ttc / time_before_collision_s; slow-down zone ->
+    ``slowdown_ratio``; the smallest wins. ``closing``: the predicted points of those closing in
+    (``amrd.safety.closing``), judged in the stop and slow-down zones with ``pts``."""
     if len(pts):
         d = footprint.distance(pts)
         i = int(np.argmin(d))
@@ -199,10 +226,17 @@ def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMoni
     moving = abs(v) > 1e-9 or abs(w) > 1e-9
     if not moving:
         return Judgement("clear", "none", 1.0, closest, dmin, math.inf, "")
-    n_stop = int(in_swept_zone(pts, footprint, v, w, z.stop_ahead_m, z.stop_side_m).sum())
+    zone_pts = pts if closing is None or len(closing) == 0 else np.concatenate((pts, closing))
+    n_pred = 0 if closing is None else len(closing)
+    reach = stop_reach_m(fastest_point_speed(footprint, v, w), z, floor_speed_mps)
+    in_stop = in_swept_zone(zone_pts, footprint, v, w, reach, z.stop_side_m)
+    n_stop = int(in_stop.sum())
     if n_stop >= z.min_points:
-        return Judgement("stopped", "stop", 0.0, closest, dmin, 0.0,
-                         f"{n_stop} scan points in the stop zone, closest {dmin:.2f} m from the footprint")
+        n_close = int(in_stop[len(pts):].sum()) if n_pred else 0
+        why = f"{n_stop} scan points in the stop zone ({reach:.2f} m ahead), closest {dmin:.2f} m from the footprint"
+        if n_close:
+            why += f"; {n_close} of them where points closing in will be in {z.reaction_time_s:g} s"
+        return Judgement("stopped", "stop", 0.0, closest, dmin, 0.0, why)
     ttc = math.inf
     if z.approach:
         ttc = time_to_collision(pts, footprint, v, w, z.time_before_collision_s, z.simulation_time_step_s, z.min_points)
@@ -211,7 +245,7 @@ def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMoni
     scale, zone, reason = 1.0, "none", ""
     if ttc < z.time_before_collision_s:
         scale, zone, reason = ttc / z.time_before_collision_s, "approach", f"collision in {ttc:.2f} s along the commanded arc"
-    n_slow = int(in_swept_zone(pts, footprint, v, w, z.slowdown_ahead_m, z.slowdown_side_m).sum())
+    n_slow = int(in_swept_zone(zone_pts, footprint, v, w, z.slowdown_ahead_m, z.slowdown_side_m).sum())
     if n_slow >= z.min_points and z.slowdown_ratio < scale:
         scale, zone, reason = z.slowdown_ratio, "slowdown", f"{n_slow} scan points in the slow-down zone"
     return Judgement("clear" if scale >= 1.0 else "slowing", zone, scale, closest, dmin, ttc, reason)

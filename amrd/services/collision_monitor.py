@@ -18,6 +18,13 @@ the seed platform, not the arbiter's ``teleop_linear_mps``): such a command is j
 speed the MCU will drive (``amrd.control.controller.keyboard_velocity``), and since that speed
 cannot be scaled, a slow-down or approach scale is a stop.
 
+People walking at the robot (``collision_monitor.closing``, ``amrd.safety.closing``): each scan is
+compared with one ``closing_baseline_s`` older in the wheel odometry's frame
+(``mcu/feedback/omega_wheels`` integrated by ``amrd.slam.odometry.WheelOdometry``; without it the
+commands sent are integrated instead), and the points closing in are judged also where they will
+be after ``reaction_time_s``. The stop zone's reach follows the command's speed, floored at the
+duty-cycle dead band's (``amrd.safety.zones.stop_reach_m``): the speed the wheels really run.
+
 State ``collision_monitor/state`` (CollisionState: clear / slowing / stopped, the zone, the
 closest point) on every change and at ``state_rate_hz``; the same in health; a log line per
 transition. A stop is ``enabled=False`` with the reason (in mcu mode the i2c_writer clears PRB).
@@ -30,10 +37,12 @@ import math
 
 import numpy as np
 
-from ..control.controller import keyboard_keys, keyboard_velocity
-from ..messages.types import CollisionState, LaserScan, VelocityCommand
-from ..safety.zones import Judgement, footprint_rect, judge, scan_to_base
+from ..control.controller import dead_band_speed_mps, keyboard_keys, keyboard_velocity
+from ..messages.types import CollisionState, LaserScan, McuFeedback, VelocityCommand
+from ..safety.closing import ClosingPoints, ClosingSettings
+from ..safety.zones import Judgement, arc_poses, footprint_rect, judge, scan_to_base
 from ..service import Service
+from ..slam.odometry import OdometryError, WheelOdometry
 
 
 class CollisionMonitorService(Service):
@@ -48,6 +57,17 @@ class CollisionMonitorService(Service):
         self.cmd_sub = self.bus.subscribe("cmd/vel/arbitrated", VelocityCommand, maxsize=4, local_only=True)
         self.scan_sub = self.bus.subscribe("scan", LaserScan, maxsize=1)
         self._points = np.zeros((0, 2))
+        self._closing_pts = np.zeros((0, 2))   # predicted points of those closing in (base_link)
+        self.floor_speed = dead_band_speed_mps(self.config.robot)
+        self.closing = ClosingPoints(self.footprint, ClosingSettings.from_config(self.c)) if self.c.closing else None
+        robot = self.config.robot
+        self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=0.5, max_extrapolation_s=0.1)
+        self.odom_sub = self.bus.subscribe("mcu/feedback/omega_wheels", McuFeedback, maxsize=256) if self.closing else None
+        self._odom_segment: int | None = None
+        # the commands sent, integrated: the robot's own motion when there is no wheel odometry
+        self._dr_pose = (0.0, 0.0, 0.0)
+        self._dr_at: float | None = None
+        self._sent = (0.0, 0.0)
         self._scan_end = -math.inf      # clock time the newest scan's revolution ended
         self._cmd: VelocityCommand | None = None
         self._cmd_at = -math.inf
@@ -55,7 +75,7 @@ class CollisionMonitorService(Service):
         self._state = ""
         self._zone = ""
         self._last_state_at = -math.inf
-        for key in ("judged", "published", "scans", "stops", "slowdowns", "blind"):
+        for key in ("judged", "published", "scans", "stops", "slowdowns", "blind", "closing_scans", "odom_errors"):
             self.health.set(key, 0)
         self.health.set("state", "stopped")
         self.health.set("zone", "blind")
@@ -69,7 +89,35 @@ class CollisionMonitorService(Service):
         m = self.mount
         self._points = scan_to_base(scan.angle, scan.range, m.x_m, m.y_m, m.theta_rad, scan.range_min, scan.range_max)
         self._scan_end = scan.stamp + scan.scan_time
+        if self.closing is not None:
+            mid = scan.stamp + 0.5 * scan.scan_time
+            pose, frame = self._own_pose(mid)
+            if frame != self._odom_segment:
+                self.closing.reset()  # another frame (wheel odometry came or went, a gap): start over
+                self._odom_segment = frame
+            self._closing_pts = self.closing.update(mid, self._points, pose)
+            if len(self._closing_pts):
+                self.health.inc("closing_scans")
+            self.health.set("closing_points", self.closing.closing)
         self._judge(self.clock.now(), new_input=False)
+
+    def _own_pose(self, stamp: float) -> tuple[tuple[float, float, float], int]:
+        """The robot's pose at ``stamp`` in a frame fixed to the ground, and that frame's number:
+        the wheel odometry (frames 0, 1, ...), else the sent commands integrated (frame -1)."""
+        got = self.odometry.pose_at(stamp)
+        if got is not None:
+            return got[1], got[0]
+        self._advance_dead_reckoning(stamp)
+        return self._dr_pose, -1
+
+    def _advance_dead_reckoning(self, now: float) -> None:
+        if self._dr_at is not None and now > self._dr_at:
+            x, y, th = self._dr_pose
+            (dx, dy, dth), = arc_poses(self._sent[0], self._sent[1], np.array([now - self._dr_at]))
+            c, s = math.cos(th), math.sin(th)
+            self._dr_pose = (x + c * dx - s * dy, y + s * dx + c * dy, th + dth)
+        if self._dr_at is None or now > self._dr_at:
+            self._dr_at = now
 
     def _on_cmd(self, cmd: VelocityCommand) -> None:
         self._cmd, self._cmd_at = cmd, self.clock.now()
@@ -105,12 +153,14 @@ class CollisionMonitorService(Service):
                 # the MCU drives its own keyboard duty cycles for the signs of the command: judge
                 # that motion; it cannot be slowed, so a slow-down is a stop
                 v, w = keyboard_velocity(*keyboard_keys(cmd.v_mps, cmd.omega_radps), self.config.robot, self.config.mcu.firmware)
-                j = judge(self._points, self.footprint, v, w, self.zones)
+                j = judge(self._points, self.footprint, v, w, self.zones, closing=self._closing_pts,
+                          floor_speed_mps=self.floor_speed)
                 if 0.0 < j.scale < 1.0:
                     j = dataclasses.replace(j, state="stopped", scale=0.0,
                                             reason=f"{j.reason} (the MCU's keyboard speed {abs(v):.2f} m/s, {abs(w):.2f} rad/s cannot be slowed)")
             else:
-                j = judge(self._points, self.footprint, cmd.v_mps, cmd.omega_radps, self.zones)
+                j = judge(self._points, self.footprint, cmd.v_mps, cmd.omega_radps, self.zones, closing=self._closing_pts,
+                          floor_speed_mps=self.floor_speed)
             if not cmd.enabled:
                 out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
                                       enabled=False, reason=cmd.reason)
@@ -124,6 +174,8 @@ class CollisionMonitorService(Service):
         # every command goes on (the i2c_writer's timeout counts on it); a new scan or the timer
         # only when it changes what is sent
         if new_input or key != self._last_out:
+            self._advance_dead_reckoning(now)
+            self._sent = (out.v_mps, out.omega_radps) if out.enabled else (0.0, 0.0)
             self.bus.publish("cmd/vel/safe", out)
             self.health.inc("published")
             self._last_out = key
@@ -163,6 +215,15 @@ class CollisionMonitorService(Service):
         async for cmd in self.cmd_sub:
             self._on_cmd(cmd)
 
+    async def _odom_loop(self) -> None:
+        assert self.odom_sub is not None
+        async for fb in self.odom_sub:
+            try:
+                self.odometry.add(fb.stamp, fb.values.get("omega_right"), fb.values.get("omega_left"))
+            except OdometryError as exc:
+                self.health.inc("odom_errors")
+                self.health.error(f"mcu/feedback/omega_wheels: {exc}")
+
     async def _scan_loop(self) -> None:
         async for scan in self.scan_sub:
             self._on_scan(scan)
@@ -170,6 +231,8 @@ class CollisionMonitorService(Service):
     async def run(self) -> None:
         self.spawn(self._cmd_loop())
         self.spawn(self._scan_loop())
+        if self.odom_sub is not None:
+            self.spawn(self._odom_loop())
         period = 1.0 / self.c.check_rate_hz
         try:
             while True:

@@ -1,0 +1,148 @@
+"""Scan points that close in on the robot by their own motion (pure numpy and scipy, no I/O).
+
+The zones judge where the scan points are now; a person walking at the robot's side at 1 m/s is
+0.3 m nearer by the time the wheels have stopped (a revolution, the chain's latency, the motors'
+lag: ``collision_monitor.reaction_time_s``), so a zone a few centimetres wide cannot react to
+them. ``ClosingPoints`` compares each scan with the newest one at least ``closing_baseline_s``
+older, both placed in the odometry frame (the robot's own motion taken out). The points near
+the robot are cut into objects where consecutive points of the scan are more than
+``closing_cluster_gap_m`` apart; an object no larger than ``closing_max_size_m`` (a person, a
+cart; not a wall) is paired with the old scan's object whose centroid is nearest, and one whose
+centroid moved between ``closing_min_speed_mps`` and ``closing_max_speed_mps``, by more than
+``closing_min_shift_m`` (the range noise), and that came nearer to the footprint, is closing
+in. Its points are predicted where they will be after the reaction time: moved along the
+object's motion, but no further than its present distance from the footprint (touching it).
+The monitor judges its stop and slow-down zones on those predicted points too, so a command
+that drives toward where a person will be stops now (Nav2's collision monitor judges the present
+scan only; its approach mode models the robot's motion, not the obstacle's).
+
+Why whole objects and not point pairs: a point's nearest neighbour in the old scan only shows
+the motion across the surface (the aperture problem), so a person walking past the robot would
+seem to come at it. Walls are longer than ``closing_max_size_m`` and never paired; an object
+that jumps farther than a person moves (a new object, an occlusion) is ignored, as is one that
+moves away.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+
+import numpy as np
+
+from .zones import Rect
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosingSettings:
+    """The ``collision_monitor`` fields ``ClosingPoints`` uses (see the config for their meaning)."""
+
+    baseline_s: float
+    max_baseline_s: float
+    min_speed_mps: float
+    max_speed_mps: float
+    min_shift_m: float
+    range_m: float
+    cluster_gap_m: float
+    max_size_m: float
+    horizon_s: float
+
+    @classmethod
+    def from_config(cls, c) -> ClosingSettings:
+        return cls(baseline_s=c.closing_baseline_s, max_baseline_s=c.closing_max_baseline_s,
+                   min_speed_mps=c.closing_min_speed_mps, max_speed_mps=c.closing_max_speed_mps,
+                   min_shift_m=c.closing_min_shift_m, range_m=c.closing_range_m, cluster_gap_m=c.closing_cluster_gap_m,
+                   max_size_m=c.closing_max_size_m, horizon_s=c.reaction_time_s)
+
+
+def _to_frame(pts: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    """Points of base_link at ``pose`` (x, y, theta in the odometry frame) in that frame."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.column_stack((pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]))
+
+
+def objects(pts: np.ndarray, gap_m: float, max_size_m: float, min_points: int = 3) -> list[np.ndarray]:
+    """Index arrays of the runs of consecutive ``pts`` (scan order) no more than ``gap_m`` apart,
+    of at least ``min_points`` points and no larger (bounding box diagonal) than ``max_size_m``."""
+    if len(pts) < min_points:
+        return []
+    step = np.hypot(np.diff(pts[:, 0]), np.diff(pts[:, 1]))
+    cuts = np.concatenate(([0], np.nonzero(step > gap_m)[0] + 1, [len(pts)]))
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        if b - a < min_points:
+            continue
+        seg = pts[a:b]
+        if math.hypot(float(np.ptp(seg[:, 0])), float(np.ptp(seg[:, 1]))) <= max_size_m:
+            out.append(np.arange(a, b))
+    return out
+
+
+class ClosingPoints:
+    """Follows the objects near the robot from scan to scan and tells, for the newest scan, where
+    the points of those closing in on the footprint will be after ``horizon_s``."""
+
+    def __init__(self, footprint: Rect, settings: ClosingSettings) -> None:
+        self.footprint = footprint
+        self.s = settings
+        # (stamp, [(centroid in the odometry frame, its points in that frame)])
+        self._hist: collections.deque[tuple[float, list[tuple[np.ndarray, np.ndarray]]]] = collections.deque()
+        self.closing = 0          # points closing in on the newest scan
+        self.speed_mps = 0.0      # the fastest object closing in
+
+    def reset(self) -> None:
+        """Forget the scans (the odometry frame changed: a gap in the wheel speeds)."""
+        self._hist.clear()
+        self.closing, self.speed_mps = 0, 0.0
+
+    def update(self, stamp: float, pts: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+        """The scan at ``stamp`` (points in base_link, in scan order) taken with the robot at
+        ``pose`` (odometry frame); returns the (M, 2) predicted base_link points of the objects
+        closing in (M may be 0)."""
+        s = self.s
+        h = self._hist
+        if h and stamp <= h[-1][0]:
+            self.reset()  # time went backwards (a restarted source): nothing to compare with
+        near = pts[self.footprint.distance(pts) <= s.range_m] if len(pts) else pts
+        world = _to_frame(near, pose) if len(near) else np.zeros((0, 2))
+        objs = objects(near, s.cluster_gap_m, s.max_size_m)
+        now = [(world[i].mean(axis=0), world[i]) for i in objs]
+        ref = None
+        for t, old in reversed(h):
+            if stamp - t >= s.baseline_s:
+                ref = (t, old) if stamp - t <= s.max_baseline_s else None
+                break
+        h.append((stamp, now))
+        while len(h) > 1 and stamp - h[1][0] >= s.baseline_s:
+            h.popleft()  # the second one is already old enough to compare with
+        self.closing, self.speed_mps = 0, 0.0
+        if ref is None or not now or not ref[1]:
+            return np.zeros((0, 2))
+        dt = stamp - ref[0]
+        old_centroids = np.array([c for c, _ in ref[1]])
+        c, sn = math.cos(pose[2]), math.sin(pose[2])
+        origin = np.array([pose[0], pose[1]])
+
+        def to_base(p: np.ndarray) -> np.ndarray:
+            rel = p - origin
+            return np.column_stack((c * rel[:, 0] + sn * rel[:, 1], -sn * rel[:, 0] + c * rel[:, 1]))
+
+        out = []
+        for (centroid, _), idx in zip(now, objs):
+            d = np.hypot(old_centroids[:, 0] - centroid[0], old_centroids[:, 1] - centroid[1])
+            j = int(np.argmin(d))
+            shift, speed = float(d[j]), float(d[j]) / dt
+            if shift < s.min_shift_m or not (s.min_speed_mps <= speed <= s.max_speed_mps):
+                continue
+            d_now = float(self.footprint.distance(near[idx]).min())
+            d_old = float(self.footprint.distance(to_base(ref[1][j][1])).min())
+            if (d_old - d_now) / dt < 0.5 * s.min_speed_mps:
+                continue  # moving, but not at the robot (walking past, or away)
+            move = centroid - old_centroids[j]
+            unit = np.array([c * move[0] + sn * move[1], -sn * move[0] + c * move[1]]) / shift
+            travel = min(speed * s.horizon_s, d_now)
+            out.append(near[idx] + unit * travel)
+            self.closing += len(idx)
+            self.speed_mps = max(self.speed_mps, speed)
+        return np.concatenate(out) if out else np.zeros((0, 2))

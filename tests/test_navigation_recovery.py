@@ -190,12 +190,41 @@ async def test_in_the_sim_a_robot_facing_a_wall_recovers_and_reaches_the_goal_be
         assert run.world.summary()["contacts_total"] == 0
 
 
-async def test_a_turn_that_closes_in_on_something_as_it_goes_backs_up_instead():
-    # a post just off the front edge: the turn's first sweep moves away from it, the far front
-    # corner reaches it after about 0.8 rad
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+async def test_in_the_sim_a_goal_just_clear_of_a_wall_straight_ahead_is_reached_not_held():
+    """The planner accepts a goal 0.46 m from the seed room's left wall (its inflation is the
+    footprint's radius, 0.445 m); approached head-on, the front is 0.08 m from the wall at the goal.
+    The stop zone's reach follows the speed (at the dead band's 0.138 m/s: 0.16 m), so the robot
+    creeps in and arrives instead of being held 0.28 m short (as it was with a fixed reach)."""
+    start = (1.2, 0.0, math.pi)
+    d = load_config(resolve_data_path("etc/sim.yaml")).model_dump(mode="python")
+    d["bus"]["listen"] = [f"tcp/127.0.0.1:{free_tcp_port()}"]
+    d["sim"]["start"] = {"x_m": start[0], "y_m": start[1], "theta_rad": start[2]}
+    d["amcl"]["initial_pose"].update(x_m=start[0], y_m=start[1], theta_rad=start[2])
+    config = config_from_dict(d, source="a goal near the wall")
+    goal = (-0.5 + 0.46, 0.0)
+    async with sim_daemon(config) as run:
+        res = await drive_to_goal(run, goal, timeout_s=60.0, localize_timeout_s=30.0)
+        states = [s.state for s in res.statuses]
+        assert res.outcome == "succeeded", (res.outcome, res.reason, res.detail, states)
+        assert "blocked" not in states and "recovering" not in states, states
+        truth = run.world.state
+        assert math.hypot(truth.x - goal[0], truth.y - goal[1]) < config.tracker.goal_tolerance_m + 0.05
+        assert run.world.summary()["collisions"] == 0
+
+
+@pytest.mark.parametrize("whole_turn_checked", [True, False])
+async def test_a_turn_that_closes_in_on_something_as_it_goes_backs_up_instead(whole_turn_checked):
+    """A post just off the front edge: the turn's first sweep moves away from it, the far front
+    corner reaches it after about 0.8 rad. Judged over the whole turn (the default) the spin is not
+    started and the robot backs up at once; with that check off (clearance 0) the monitor stops
+    the spin short and the recovery goes on to back up."""
     post = np.array([[-0.403, 0.149], [-0.405, 0.156], [-0.401, 0.142]])
-    async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "blocked_timeout_s": 30.0},
-                          "collision_monitor": {"max_scan_age_s": 2.0}}) as s:
+    nav = {"held_stop_blocked_s": 1.0, "blocked_timeout_s": 30.0}
+    if not whole_turn_checked:
+        nav["recovery_spin_clearance_m"] = 0.0
+    async with nav_stack({"navigator": nav, "collision_monitor": {"max_scan_age_s": 2.0}}) as s:
         s.robot["t"] = math.pi
         await asyncio.sleep(0.3)
         stop = {"on": True, "goal_id": 0}
@@ -206,10 +235,31 @@ async def test_a_turn_that_closes_in_on_something_as_it_goes_backs_up_instead():
             await s.until(gid, ("recovering",), timeout=20)
             stop["on"] = False
             back = await s.until(gid, ("recovering",), timeout=20, pred=lambda st: st.reason == "backup")
-            assert back.previous == "recovering" and "spin stopped short" in back.detail, back
+            if whole_turn_checked:
+                assert back.previous == "driving", back
+                assert "spin" not in [st.reason for st in s.statuses if st.goal_id == gid and st.state == "recovering"]
+            else:
+                assert back.previous == "recovering" and "spin stopped short" in back.detail, back
             end = await s.until(gid, ("succeeded", "failed"), timeout=60)
             assert end.state == "succeeded", (end, s.states(gid))
         finally:
             stop["done"] = True
             for t in tasks:
                 t.cancel()
+
+
+def test_a_turn_that_would_pass_closer_than_the_clearance_is_refused_before_it_starts():
+    # a post 0.47 m from the centre, up-left behind: the monitor's reach of a left turn does not
+    # get there (its first 0.2 m of corner travel), the front-left corner does after ~90 deg, 0.025 m
+    # off it; turning right no corner comes near it
+    post = np.repeat(np.array([[0.47 * math.cos(math.radians(120)), 0.47 * math.sin(math.radians(120))]]), 3, axis=0)
+    b, why = choose_recovery((0.0, 0.0, 0.0), math.pi - 0.01, post, FP, ZONES, **KW)
+    assert isinstance(b, Spin) and b.velocity() == (0.0, 0.8)  # the monitor's reach alone: left, the short way
+    b, why = choose_recovery((0.0, 0.0, 0.0), math.pi - 0.01, post, FP, ZONES, spin_clearance_m=0.04, **KW)
+    assert isinstance(b, Spin) and b.velocity() == (0.0, -0.8), why
+    # both ways taken (a second post mirrored): no turn; with backing up not allowed, nothing
+    both = np.vstack([post, post * np.array([1.0, -1.0])])
+    b, why = choose_recovery((0.0, 0.0, 0.0), math.pi - 0.01, both, FP, ZONES, spin_clearance_m=0.04, allow_backup=False, **KW)
+    assert b is None and "passes 0.0" in why and "clearance 0.04" in why, why
+    b, _ = choose_recovery((0.0, 0.0, 0.0), math.pi - 0.01, both, FP, ZONES, spin_clearance_m=0.04, **KW)
+    assert isinstance(b, BackUp)

@@ -26,4 +26,6 @@ class NavigatorConfig(Section):
     recovery_heading_tolerance_rad: float = Field(0.2, gt=0, le=1.5, description="recovery: a turn in place ends this close to the path's heading; a robot already this close backs up instead (rad)")
     recovery_backup_distance_m: float = Field(0.25, gt=0, le=1.0, description="recovery: how far to back up when the turn is not free (m)")
     recovery_backup_speed_mps: float = Field(0.15, gt=0, le=0.5, description="recovery: backing-up speed (m/s)")
+    recovery_spin_after_held_s: float = Field(0.5, gt=0, le=60, description="recovery: a hold this long starts the turn in place toward the path when the robot faces away from it by more than recovery_heading_tolerance_rad (the controller would have to turn there anyway); backing up waits for held_stop_blocked_s, so that someone crossing can pass first (s)")
+    recovery_spin_clearance_m: float = Field(0.04, ge=0, le=0.5, description="recovery: a turn in place is only started when the footprint keeps this far from the scan points it closes in on over the whole turn, not only the monitor's reach (which would stop it half-way): the stop zone's side margin (0.03 m) plus twice the range noise at 0.5 m (1 % of range) (m)")
     recovery_timeout_s: float = Field(10.0, gt=0, le=60, description="recovery: one behaviour that has not finished in this long ends (s)")

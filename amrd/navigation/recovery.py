@@ -22,7 +22,7 @@ import numpy as np
 
 from ..config.collision_monitor import CollisionMonitorConfig
 from ..geometry import wrap_angle
-from ..safety.zones import Rect, judge
+from ..safety.zones import SWEEP_STEP_M, Rect, judge, moved_signed_distance
 
 
 def monitor_passes(points: np.ndarray, footprint: Rect, v: float, w: float, zones: CollisionMonitorConfig) -> tuple[bool, str]:
@@ -64,16 +64,47 @@ class RecoveryBehaviour(ABC):
 
 
 class Spin(RecoveryBehaviour):
-    """Turn in place to ``heading`` (map frame) at ``speed_radps`` in the direction ``sign``."""
+    """Turn in place to ``heading`` (map frame) at ``speed_radps`` in the direction ``sign``. Before
+    it starts, the whole turn is judged, not only the stretch the monitor's zone reaches: a turn
+    whose footprint would come within ``clearance_m`` of a point it closes in on, anywhere on the
+    way to the heading, is refused (the monitor would stop it half-way, against the wall)."""
 
     name = "spin"
 
-    def __init__(self, start_pose, heading: float, sign: float, speed_radps: float, tolerance_rad: float):
+    def __init__(self, start_pose, heading: float, sign: float, speed_radps: float, tolerance_rad: float,
+                 clearance_m: float = 0.0):
         super().__init__(start_pose)
         self.heading, self.sign = heading, 1.0 if sign >= 0 else -1.0
         self.speed_radps, self.tolerance_rad = speed_radps, tolerance_rad
+        self.clearance_m = clearance_m
         self.turned = 0.0
         self._last = start_pose[2]
+
+    def turn_rad(self) -> float:
+        """The angle (>= 0) left to turn from the last heading seen (``done``), in the spin's direction."""
+        err = wrap_angle(self.heading - self._last)
+        return (err if self.sign > 0 else -err) % (2 * math.pi)
+
+    def refusal(self, points: np.ndarray, footprint: Rect, zones: CollisionMonitorConfig) -> str:
+        why = super().refusal(points, footprint, zones)
+        if why or self.clearance_m <= 0 or len(points) == 0:
+            return why
+        c = footprint.corners
+        radius = float(np.max(np.hypot(c[:, 0], c[:, 1])))
+        near = points[np.hypot(points[:, 0], points[:, 1]) <= radius + self.clearance_m]
+        turn = max(self.turn_rad() - self.tolerance_rad, 0.0)
+        if len(near) == 0 or turn <= 0:
+            return ""
+        n = max(1, int(math.ceil(turn * radius / SWEEP_STEP_M)))
+        angles = self.sign * turn * np.arange(0, n + 1) / n
+        poses = np.column_stack((np.zeros(n + 1), np.zeros(n + 1), angles))
+        d = moved_signed_distance(near, footprint, poses)
+        closest = d[1:].min(axis=0)
+        hit = (closest < self.clearance_m) & (closest < d[0] - 1e-12)
+        if int(hit.sum()) < zones.min_points:
+            return ""
+        return (f"{self.name}: the turn of {math.degrees(turn):.0f} deg passes {float(closest[hit].min()):.3f} m from "
+                f"{int(hit.sum())} scan points (clearance {self.clearance_m:g} m)")
 
     def velocity(self) -> tuple[float, float]:
         return 0.0, self.sign * self.speed_radps
@@ -117,19 +148,23 @@ def path_heading(pose_xy: tuple[float, float], path: np.ndarray, lookahead_m: fl
 
 def choose_recovery(pose: tuple[float, float, float], heading: float | None, points: np.ndarray, footprint: Rect,
                     zones: CollisionMonitorConfig, *, spin_speed_radps: float, heading_tolerance_rad: float,
-                    backup_distance_m: float, backup_speed_mps: float) -> tuple[RecoveryBehaviour | None, str]:
+                    backup_distance_m: float, backup_speed_mps: float, spin_clearance_m: float = 0.0,
+                    allow_backup: bool = True) -> tuple[RecoveryBehaviour | None, str]:
     """The first recovery the monitor would let move: a spin toward ``heading`` the short way,
-    else the long way, else backing up; ``(None, why)`` when none may (front and rear taken)."""
+    else the long way (each turn clear by ``spin_clearance_m`` all the way), else backing up
+    (when ``allow_backup``); ``(None, why)`` when none may (front and rear taken)."""
     refusals = []
     if heading is not None:
         err = wrap_angle(heading - pose[2])
         if abs(err) > heading_tolerance_rad:
             for sign in (math.copysign(1.0, err), -math.copysign(1.0, err)):
-                spin = Spin(pose, heading, sign, spin_speed_radps, heading_tolerance_rad)
+                spin = Spin(pose, heading, sign, spin_speed_radps, heading_tolerance_rad, spin_clearance_m)
                 why = spin.refusal(points, footprint, zones)
                 if not why:
                     return spin, ""
                 refusals.append(f"{'left' if sign > 0 else 'right'} {why}")
+    if not allow_backup:
+        return None, "; ".join(refusals) or "no turn needed"
     backup = BackUp(pose, backup_distance_m, backup_speed_mps)
     why = backup.refusal(points, footprint, zones)
     if not why:

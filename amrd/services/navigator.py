@@ -58,7 +58,11 @@ collision monitor's zones on the newest ``scan`` would pass it (re-judged at eve
 older than ``collision_monitor.max_scan_age_s`` pauses it; a spin stopped short by the zones goes on
 to backing up when the rear is clear), ended by the monitor stopping it for
 half of ``held_stop_blocked_s`` or after ``recovery_timeout_s``; then ``replanning`` from where the
-robot is. At most ``recovery_max_attempts`` per place (the count restarts once the robot got
+robot is. The turn in place starts already after ``recovery_spin_after_held_s`` of a hold when the
+robot faces away from the path (by more than ``recovery_heading_tolerance_rad``; e.g. a leg that
+starts facing the wall it arrived at), and only when the whole turn keeps
+``recovery_spin_clearance_m`` from the scan; backing up waits for ``held_stop_blocked_s`` (someone
+crossing in front passes first). At most ``recovery_max_attempts`` per place (the count restarts once the robot got
 ``blocked_lookahead_m`` away); none in ``mcu`` mode (the MCU drives to points only). No recovery
 the monitor would pass, or none left -> the held ``blocked`` above.
 
@@ -148,6 +152,7 @@ class Goal:
     recovery: RecoveryBehaviour | None = None  # the one running (state recovering)
     recovery_started: float = 0.0
     recovery_held_since: float | None = None  # the monitor has stopped the recovery's commands since
+    spin_tried_at: float | None = None      # the hold (its held_since) the early turn was tried for
     tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -483,7 +488,12 @@ class NavigatorService(Service):
         if g.state == "driving" and not self._progressing(g, now):
             self._end(g, "failed", "no_progress", f"driving without getting {nc.progress_min_m:g} m nearer in "
                       f"{nc.progress_timeout_s:g} s ({g.tracking.get('reason') or 'no reason from the controller'})")
-        elif g.state == "driving" and pose is not None and self._held_too_long(g, pose, now):
+        elif g.state == "driving" and pose is not None and (held_for := self._held_for(g, pose, now)) < nc.held_stop_blocked_s \
+                and held_for >= nc.recovery_spin_after_held_s and g.spin_tried_at != g.held_since:
+            # a short hold facing away from the path: the turn in place the controller needs anyway
+            g.spin_tried_at = g.held_since
+            self._start_recovery(g, pose, now, allow_backup=False)
+        elif g.state == "driving" and pose is not None and self._held_for(g, pose, now) >= nc.held_stop_blocked_s:
             assert g.hold_began_at is not None
             if now - g.hold_began_at >= nc.blocked_timeout_s:
                 self._end(g, "failed", "blocked", f"held by the collision monitor for {now - g.hold_began_at:.0f} s without getting "
@@ -542,10 +552,10 @@ class NavigatorService(Service):
         m = self.monitor_sub.latest()
         return m.reason if m is not None and m.reason else "stopped"
 
-    def _held_too_long(self, g: Goal, pose: Pose, now: float) -> bool:
-        """The collision monitor has stopped this goal's commands (stop zone or approach) for
-        ``held_stop_blocked_s``; keeps the series of holds (``hold_began_*``) until the robot
-        has left the place where it began."""
+    def _held_for(self, g: Goal, pose: Pose, now: float) -> float:
+        """How long the collision monitor has stopped this goal's commands (stop zone or
+        approach), 0 when it does not; keeps the series of holds (``hold_began_*``) until the
+        robot has left the place where it began."""
         nc = self.config.navigator
         if g.hold_began_at is not None and math.hypot(pose.x - g.hold_began_xy[0], pose.y - g.hold_began_xy[1]) > nc.blocked_lookahead_m:
             g.hold_began_at, g.recoveries = None, 0
@@ -554,12 +564,12 @@ class NavigatorService(Service):
                    and m.goal_id == g.goal_id and now - m.stamp <= max(1.0, nc.held_stop_blocked_s))
         if not holding:
             g.held_since = None
-            return False
+            return 0.0
         if g.held_since is None:
             g.held_since = now
         if g.hold_began_at is None:
             g.hold_began_at, g.hold_began_xy = now, (pose.x, pose.y)
-        return now - g.held_since >= nc.held_stop_blocked_s
+        return now - g.held_since
 
     async def _while_blocked(self, g: Goal, pose: Pose, now: float) -> None:
         nc = self.config.navigator
@@ -601,9 +611,10 @@ class NavigatorService(Service):
         m = self.config.robot.laser
         return scan_to_base(scan.angle, scan.range, m.x_m, m.y_m, m.theta_rad, scan.range_min, scan.range_max), ""
 
-    def _start_recovery(self, g: Goal, pose: Pose, now: float) -> bool:
-        """Held by the monitor: start a recovery (turn toward the path, else back up) when one is
-        left and the monitor would pass it; False sends the goal on to the held ``blocked``."""
+    def _start_recovery(self, g: Goal, pose: Pose, now: float, allow_backup: bool = True) -> bool:
+        """Held by the monitor: start a recovery (turn toward the path, else back up unless not
+        ``allow_backup``) when one is left and the monitor would pass it; False sends the goal on
+        to the held ``blocked`` (or, for the early turn, keeps waiting)."""
         nc = self.config.navigator
         if g.recoveries >= nc.recovery_max_attempts or self.config.mcu.control_mode != "computer":
             return False  # (in mcu mode the MCU drives to points only: no turn in place, no reversing)
@@ -617,7 +628,10 @@ class NavigatorService(Service):
                                              spin_speed_radps=nc.recovery_spin_speed_radps,
                                              heading_tolerance_rad=nc.recovery_heading_tolerance_rad,
                                              backup_distance_m=nc.recovery_backup_distance_m,
-                                             backup_speed_mps=nc.recovery_backup_speed_mps)
+                                             backup_speed_mps=nc.recovery_backup_speed_mps,
+                                             spin_clearance_m=nc.recovery_spin_clearance_m, allow_backup=allow_backup)
+        if behaviour is None and not allow_backup:
+            return False  # no turn needed or none free: the hold goes on to held_stop_blocked_s
         if behaviour is None:
             self.health.inc("recoveries_refused")
             self.log.info("recovery_refused", goal_id=g.goal_id, reason=why)

@@ -52,7 +52,7 @@ class RppConfig(Section):
     cost_scaling_dist_m: float = Field(0.6, gt=0, description="obstacle regulation: an obstacle of costmap/obstacles closer than this scales the speed by gain * d / cost_scaling_dist_m (m)")
     cost_scaling_gain: float = Field(1.0, gt=0, le=1.0, description="obstacle regulation gain (Nav2 cost_scaling_gain)")
     approach_scaling_dist_m: float = Field(0.6, gt=0, description="approach: within this of the path's end the speed scales with the distance left (m)")
-    min_approach_speed_mps: float = Field(0.05, gt=0, description="approach: never slower than this (m/s)")
+    min_approach_speed_mps: float = Field(0.15, gt=0, description="approach: never slower than this (m/s; Nav2 min_approach_linear_velocity): above the duty-cycle dead band (0.138 m/s), which would speed a slower request up to it anyway")
     rotate_to_heading: bool = Field(True, description="turn in place to a carrot more than rotate_min_angle_rad off the heading")
     rotate_min_angle_rad: float = Field(0.785, gt=0, le=3.1416, description="turn in place beyond this heading error to the carrot (rad)")
     rotate_speed_radps: float = Field(1.0, gt=0, description="turn rate in place (rad/s); the controller's max_angular_speed_radps still bounds it")

@@ -270,3 +270,20 @@ def test_walls_and_a_person_walking_past_are_not_closing_in_and_noise_is_not_mot
         assert len(pred) < Z.min_points, (k, pred)
     # the odometry frame restarting (time going back) forgets the history
     assert len(cp.update(0.0, pts, (0.0, 0.0, 0.0))) == 0
+
+
+def test_walls_cut_by_the_followed_range_are_not_objects_that_move():
+    """Driving along a corridor and past a wall's corner: a wall longer than an object, seen
+    partly inside closing_range_m, must not become a small object whose centroid slides."""
+    cp = _closing()
+    dt, v_robot = 1.0 / 15.0, 0.3
+    for k in range(30):
+        t = k * dt
+        robot_x = v_robot * t
+        # a wall 0.4 m off the left side from x = -3 to 1 (its end comes into and leaves the range)
+        # and a wall across ahead at x = 2.5 from y = 0.4 up: the corner, in scan order
+        side = np.column_stack([np.linspace(1.0, -3.0, 400) - robot_x, np.full(400, 0.23 + 0.4)])
+        ahead = np.column_stack([np.full(200, 2.5 - robot_x), np.linspace(-2.0, 0.63, 200)])
+        pts = np.concatenate((ahead, side))
+        pred = cp.update(t, pts, (robot_x, 0.0, 0.0))
+        assert len(pred) == 0, (k, pred)

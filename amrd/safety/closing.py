@@ -68,15 +68,12 @@ def objects(pts: np.ndarray, gap_m: float, max_size_m: float, min_points: int = 
     if len(pts) < min_points:
         return []
     step = np.hypot(np.diff(pts[:, 0]), np.diff(pts[:, 1]))
-    cuts = np.concatenate(([0], np.nonzero(step > gap_m)[0] + 1, [len(pts)]))
-    out = []
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        if b - a < min_points:
-            continue
-        seg = pts[a:b]
-        if math.hypot(float(np.ptp(seg[:, 0])), float(np.ptp(seg[:, 1]))) <= max_size_m:
-            out.append(np.arange(a, b))
-    return out
+    starts = np.concatenate(([0], np.nonzero(step > gap_m)[0] + 1))
+    ends = np.concatenate((starts[1:], [len(pts)]))
+    size = np.hypot(np.maximum.reduceat(pts[:, 0], starts) - np.minimum.reduceat(pts[:, 0], starts),
+                    np.maximum.reduceat(pts[:, 1], starts) - np.minimum.reduceat(pts[:, 1], starts))
+    keep = np.nonzero((ends - starts >= min_points) & (size <= max_size_m))[0]
+    return [np.arange(starts[k], ends[k]) for k in keep]
 
 
 class ClosingPoints:
@@ -104,9 +101,12 @@ class ClosingPoints:
         h = self._hist
         if h and stamp <= h[-1][0]:
             self.reset()  # time went backwards (a restarted source): nothing to compare with
-        near = pts[self.footprint.distance(pts) <= s.range_m] if len(pts) else pts
-        world = _to_frame(near, pose) if len(near) else np.zeros((0, 2))
-        objs = objects(near, s.cluster_gap_m, s.max_size_m)
+        # objects are cut from the whole scan, and only then kept when near: a wall cut at the
+        # range limit would be a small object whose centroid slides as the robot drives
+        objs = objects(pts, s.cluster_gap_m, s.max_size_m)
+        dist = self.footprint.distance(pts) if len(pts) else np.zeros(0)
+        objs = [i for i in objs if float(dist[i].min()) <= s.range_m]
+        world = _to_frame(pts, pose) if len(pts) else np.zeros((0, 2))
         now = [(world[i].mean(axis=0), world[i]) for i in objs]
         ref = None
         for t, old in reversed(h):
@@ -135,14 +135,14 @@ class ClosingPoints:
             shift, speed = float(d[j]), float(d[j]) / dt
             if shift < s.min_shift_m or not (s.min_speed_mps <= speed <= s.max_speed_mps):
                 continue
-            d_now = float(self.footprint.distance(near[idx]).min())
+            d_now = float(dist[idx].min())
             d_old = float(self.footprint.distance(to_base(ref[1][j][1])).min())
             if (d_old - d_now) / dt < 0.5 * s.min_speed_mps:
                 continue  # moving, but not at the robot (walking past, or away)
             move = centroid - old_centroids[j]
             unit = np.array([c * move[0] + sn * move[1], -sn * move[0] + c * move[1]]) / shift
             travel = min(speed * s.horizon_s, d_now)
-            out.append(near[idx] + unit * travel)
+            out.append(pts[idx] + unit * travel)
             self.closing += len(idx)
             self.speed_mps = max(self.speed_mps, speed)
         return np.concatenate(out) if out else np.zeros((0, 2))

@@ -193,22 +193,25 @@ async def test_in_the_sim_a_robot_facing_a_wall_recovers_and_reaches_the_goal_be
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 async def test_in_the_sim_a_goal_just_clear_of_a_wall_straight_ahead_is_reached_not_held():
-    """The planner accepts a goal 0.46 m from the seed room's left wall (its inflation is the
-    footprint's radius, 0.445 m); approached head-on, the front is 0.08 m from the wall at the goal.
-    The stop zone's reach follows the speed (at the dead band's 0.138 m/s: 0.16 m), so the robot
-    creeps in and arrives instead of being held 0.28 m short (as it was with a fixed reach)."""
+    """The planner accepts a goal 0.45 m from the seed room's left wall (its inflation is the
+    footprint's radius, 0.444 m); approached head-on, the front is 0.07 m from the wall at the goal
+    and 0.22 m at the goal tolerance. The stop zone's reach follows the speed (at the dead band's
+    0.138 m/s: 0.16 m), so the robot creeps in and arrives without a hold or a recovery."""
     start = (1.2, 0.0, math.pi)
     d = load_config(resolve_data_path("etc/sim.yaml")).model_dump(mode="python")
     d["bus"]["listen"] = [f"tcp/127.0.0.1:{free_tcp_port()}"]
     d["sim"]["start"] = {"x_m": start[0], "y_m": start[1], "theta_rad": start[2]}
     d["amcl"]["initial_pose"].update(x_m=start[0], y_m=start[1], theta_rad=start[2])
     config = config_from_dict(d, source="a goal near the wall")
-    goal = (-0.5 + 0.46, 0.0)
+    goal = (-0.5 + 0.45, 0.0)
     async with sim_daemon(config) as run:
         res = await drive_to_goal(run, goal, timeout_s=60.0, localize_timeout_s=30.0)
         states = [s.state for s in res.statuses]
         assert res.outcome == "succeeded", (res.outcome, res.reason, res.detail, states)
-        assert "blocked" not in states and "recovering" not in states, states
+        # (a blocked on the obstacle layer at the start, its first view of the wall by the goal, is
+        # waited out; what must not happen is the monitor's hold and a recovery from it)
+        held = [s for s in res.statuses if s.state == "recovering" or (s.state == "blocked" and s.reason == "held")]
+        assert not held, [(s.state, s.reason, s.detail) for s in res.statuses]
         truth = run.world.state
         assert math.hypot(truth.x - goal[0], truth.y - goal[1]) < config.tracker.goal_tolerance_m + 0.05
         assert run.world.summary()["collisions"] == 0

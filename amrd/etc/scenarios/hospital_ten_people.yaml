@@ -9,8 +9,9 @@
 # beside its centre line, two of them through the crossings where the robot stops (in a lane 0.9-1.0 m
 # off the goal: the robot stands there between trips, and these people do not walk round it).
 # The robot runs as a delivery robot would on such a floor: the regulated pure pursuit law
-# (Nav2's, look-ahead 0.6 m; its approach speed kept above the duty-cycle dead band, 0.138 m/s, or
-# the final approach stalls short of the goal) and the wheel odometry as the scan matcher's
+# (Nav2's, look-ahead 0.6 m; its approach speed 0.15 m/s, just above the duty-cycle dead band of
+# 0.138 m/s, the slowest the wheels turn: a slower request is raised to it by the duty-cycle
+# layer anyway, so this only says what the robot really does) and the wheel odometry as the scan matcher's
 # prediction (in a featureless 2.6 m corridor the people walking along it are what the matcher
 # would otherwise lock onto).
 # Expected: every trip succeeded, no collision.

@@ -117,3 +117,29 @@ def test_re_timed_aces_keeps_its_trajectory_error():
           f"({o.reordered} reordered, lost {res.matcher.lost_scans})")
     assert o.reordered > 0 and res.matcher.lost_scans == 0
     assert jit["trans_mean_m"] < 1.3 * base["trans_mean_m"] + 0.005
+
+
+def test_a_turn_in_a_pause_stamped_in_a_burst_is_found_without_a_lost_scan():
+    """A middleware hands scans on in bursts stamped on receipt: the robot stood, turned 80 deg
+    during a 3 s pause of the log, and the scan after the turn is stamped 9 ms after the one
+    before it. The stamps say 9 ms; the time went by in the gap before the burst, and the
+    recovery search must cover what the robot can do in that time (a window grown by 9 ms
+    cannot hold an 80 deg turn)."""
+    rng = np.random.default_rng(5)
+    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid)
+    bear = np.radians(np.arange(-180.0, 180.0, 1.0))
+    m = ScanMatcher(SlamConfig().replaced(size_cells=512))
+    start = (1.0, 1.5, 0.0)
+    # (stamp, heading): at rest every 0.2 s; the scan before the pause stamped 3 s late (with the burst)
+    plan = [(0.2 * k, 0.0) for k in range(15)] + [(5.8, 0.0), (5.809, math.radians(80.0)), (6.0, math.radians(80.0)),
+                                                  (6.2, math.radians(80.0))]
+    statuses = []
+    for t, th in plan:
+        truth = (start[0], start[1], th)
+        r = caster.scan(truth, bear) + rng.normal(0.0, 0.005, bear.size)
+        ok = np.isfinite(r)
+        res = m.process(t, r[ok], bear[ok])
+        statuses.append(res.status)
+    assert LOST not in statuses and m.lost_events == 0, statuses
+    assert abs(math.degrees(math.remainder(res.pose[2] - math.radians(80.0), 2 * math.pi))) < 1.0
+    assert math.hypot(res.pose[0], res.pose[1]) < 0.05  # the matcher's frame starts at the first scan

@@ -17,10 +17,11 @@ Per scan (``ScanMatcher.process``):
      search round the prediction on the coarsest level; the clearly better match is kept;
   4. judge the match at the finest level: fraction of endpoints inside the known map, fraction on
      occupied cells, Hessian conditioning; a bad match triggers a correlative search of a pose
-     window around the prediction on a coarse level, refined again by Gauss-Newton; if that is
-     also bad the scan is declared lost: the prediction is returned (always finite) and the map
-     is not touched, so a lost scan cannot corrupt the map; lost for ``lost_remap_s``, mapping
-     resumes from the best estimate (the robot has left the mapped area);
+     window around the prediction on a coarse level (grown with the time lost), refined again
+     by Gauss-Newton; if that is also bad the scan is declared lost: the prediction is returned
+     (always finite) and the map is not touched, so a lost scan cannot corrupt the map; lost
+     for ``lost_remap_s``, mapping resumes from the best estimate (the robot has left the
+     mapped area);
   5. update every level (one compiled call) when the robot moved ``map_update_distance_m`` /
      ``map_update_angle_rad`` since the last update;
   6. update the constant-velocity model from the match, except along a weakly constrained
@@ -110,6 +111,9 @@ def _finite3(p) -> bool:
     return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
 
+_BURST_SCANS = 3  # the stamp gaps a burst's time may have gone by in (see ScanMatcher._elapsed)
+
+
 def _moved(a, b, dist_m: float, angle_rad: float) -> bool:
     return math.hypot(a[0] - b[0], a[1] - b[1]) > dist_m or abs(wrap_angle(a[2] - b[2])) > angle_rad
 
@@ -172,6 +176,7 @@ class ScanMatcher:
         self._consecutive_lost = 0
         self._time_since_good = 0.0
         self._step = (0.0, 0.0, 0.0)  # last matched increment (base frame): the per-scan model
+        self._gaps: collections.deque[float] = collections.deque(maxlen=_BURST_SCANS)  # recent stamp gaps (s)
         self._pred_per_s = self._pred_per_scan = self.pose
         self._clock_err = [0.0, 0.0]  # recent squared prediction error: per second, per scan
         self.per_scan_prediction = False
@@ -231,6 +236,8 @@ class ScanMatcher:
         dt = 0.0 if self.last_stamp is None else stamp - self.last_stamp
         if dt < 0.0:
             raise ValueError(f"scan stamp {stamp} is earlier than the previous one {self.last_stamp}")
+        if self.last_stamp is not None:
+            self._gaps.append(dt)
         pred, vel = self._predict(dt, odom)
         # De-skew only with a velocity measured independently of this matcher (odometry): with
         # its own estimate the loop closes on itself (a velocity error bends the scan, the bent
@@ -413,6 +420,15 @@ class ScanMatcher:
                 self._pred_per_s = compose(self.pose, (vx * dt, vy * dt, w * dt))
         return (self._pred_per_scan if self.per_scan_prediction else self._pred_per_s), self.velocity
 
+    def _elapsed(self, dt: float) -> float:
+        """How long the robot may have moved since the last scan: the stamp gap, except that a
+        gap shorter than ``velocity_baseline_s`` is clock noise (a middleware burst stamps scans
+        a few ms apart that were taken a period, or a pause, apart): then the longest of the
+        last ``_BURST_SCANS`` gaps, in which the time went by."""
+        if dt >= self.params.velocity_baseline_s:
+            return dt
+        return max(dt, max(self._gaps, default=0.0))
+
     def _judge_clock(self, pose) -> None:
         """Which constant-velocity model the log's clock supports: per second (motion in
         proportion to the stamp gaps: a sensor whose scans are stamped when taken, a logger that
@@ -558,7 +574,7 @@ class ScanMatcher:
         k = min(1, p.levels - 1)
         g = self.map.levels[k]
         # the longer since the last good match, the farther the robot may be from the prediction
-        t_lost = self._time_since_good + dt
+        t_lost = self._time_since_good + self._elapsed(dt)
         lin = min(p.recovery_window_m + p.recovery_speed_mps * t_lost, p.recovery_max_window_m)
         ang = min(p.recovery_window_rad + p.recovery_turn_radps * t_lost, math.pi)
         stride = max(1, n // p.recovery_max_points)

@@ -34,6 +34,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import json
+import socket
 import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -75,6 +76,15 @@ SERVER_TOKEN = "@srv"
 # At most one decode-error log line per topic per this many seconds (a fuzzing peer must not
 # flood the journal); the counters stay exact.
 _DECODE_LOG_PERIOD_S = 5.0
+
+
+def free_tcp_port() -> int:
+    """A loopback TCP port nobody listened on a moment ago (the kernel's pick for port 0): the
+    endpoint of a bus that must not meet another run's (each experiment run's daemon, tests,
+    benches)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 class BusError(RuntimeError):

@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import socket
 import struct
 import sys
 import threading
@@ -53,7 +52,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from amrd.bus import Bus, Subscription  # noqa: E402
+from amrd.bus import Bus, Subscription, free_tcp_port  # noqa: E402
 from amrd.config import AmrdConfig, BusConfig  # noqa: E402
 from amrd.messages import LaserScan, Message  # noqa: E402
 
@@ -292,12 +291,6 @@ def stage_table(records: list[list[float]]) -> dict[str, dict[str, float]]:
     return {name: {"median": float(np.nanmedian(rel[:, i])), "p99": float(np.nanpercentile(rel[:, i], 99))}
             for i, name in enumerate(STAGES) if i and np.isfinite(rel[:, i]).any()}
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def percentiles(ms: list[float]) -> dict[str, float]:
     a = np.asarray(ms)
     return {"n": len(a), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
@@ -305,7 +298,7 @@ def percentiles(ms: list[float]) -> dict[str, float]:
 
 
 async def receive(n: int, rate: float, blocks: int, tput_s: float, staged: bool) -> dict:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     bus = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint])))
     raw_lat: list[float] = []
     raw_tput: list[tuple[float, int]] = []

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import re
-import socket
 import subprocess
 import sys
 import tempfile
@@ -27,12 +26,6 @@ import venv
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class StepFailed(RuntimeError):
@@ -51,6 +44,8 @@ def step(name: str, argv: list[str], *, cwd: Path, timeout: float, env: dict[str
 
 
 def main(argv: list[str] | None = None) -> int:
+    from amrd.bus import free_tcp_port
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--goal", nargs=2, type=float, default=(1.0, 0.5), metavar=("X", "Y"))
     ap.add_argument("--sim-timeout", type=float, default=120.0, help="amrd sim --timeout (sim seconds)")
@@ -81,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise StepFailed(f"amrd warmup did not compile cold:\n{r.stdout}")
             goal = [f"{v:g}" for v in args.goal]
             r = step("amrd sim --goal", [str(bin_dir / "amrd"), "sim", "--goal", *goal, "--listen",
-                                         f"tcp/127.0.0.1:{_free_port()}", "--timeout", str(args.sim_timeout)],
+                                         f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout", str(args.sim_timeout)],
                      cwd=elsewhere, timeout=args.sim_timeout * 3 + 120, env=env, times=times)
             if f"Reached the goal ({goal[0]}, {goal[1]})" not in r.stdout:
                 raise StepFailed(f"amrd sim did not reach the goal:\n{r.stdout[-2000:]}")

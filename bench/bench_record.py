@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amrd.bus import free_tcp_port
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -105,7 +107,7 @@ async def _drive(kind: str, scans: int, folder: Path) -> dict:
     from amrd.messages.types import Pose, WheelCommand
     from amrd.simulation import drive_to_goal, sim_daemon
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     ns = argparse.Namespace(config="etc/sim.yaml", goal=[3.8, 2.8], time_scale=1.0, map_file=None, start=None,
                             i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=120.0,
                             localization_timeout=60.0, seed=None, listen=endpoint, log_level="warning", quiet=True)
@@ -209,8 +211,8 @@ async def _view_cpu(seconds: float) -> dict:
     from amrd.config import config_from_dict
     from amrd.messages import types as t
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    port = free_tcp_port()
     bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
     rng = np.random.default_rng(2)
     n = 1600
@@ -270,14 +272,6 @@ async def _view_cpu(seconds: float) -> dict:
         proc.wait(timeout=10)
         bus.close()
     return {"cpu_share": cpu / wall, "msgs_per_s": n_msgs / wall, "mb_per_s": received["bytes"] / wall / 1e6}
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(argv: list[str] | None = None) -> int:

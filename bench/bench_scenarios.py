@@ -37,6 +37,8 @@ import sys
 import time
 from pathlib import Path
 
+from amrd.bus import free_tcp_port
+
 REPO = Path(__file__).resolve().parent.parent
 SCENARIOS = REPO / "etc" / "scenarios"
 
@@ -59,7 +61,7 @@ def scenario_config(path: Path, seed: int, time_scale: float | None = None):
             set_dotted(d, key, value)
         cfg = config_from_dict(d, source=f"{path.name} '# set:' overrides")
     cfg.logging.level = "error"
-    cfg.bus.listen = [f"tcp/127.0.0.1:{_free_port()}"]
+    cfg.bus.listen = [f"tcp/127.0.0.1:{free_tcp_port()}"]
     cfg.sim.map_file = cfg.map_server.map_file = resolve_data_path(run["map"])
     x, y, th = run["start"]
     for section, (kx, ky, kt) in ((cfg.sim.start, ("x_m", "y_m", "theta_rad")),
@@ -72,14 +74,6 @@ def scenario_config(path: Path, seed: int, time_scale: float | None = None):
     cfg.sim.time_scale = time_scale
     cfg.sim.obstacles = load_scenario(path)
     return cfg, run
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 #: A physics step gap (sim seconds) beyond this means the world or the daemon fell behind the

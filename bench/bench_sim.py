@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amrd.bus import free_tcp_port
+
 REPO = Path(__file__).resolve().parents[1]
 A3_SAMPLES_PER_S = 16000.0
 
@@ -120,7 +122,7 @@ async def _drive(args) -> dict:
 
     ns = argparse.Namespace(config="etc/sim.yaml", goal=[3.8, 2.8], time_scale=args.time_scale, map_file=None,
                             start=None, i2c_corruption=None, uart_corruption=None, mcu_lag=None, timeout=120.0,
-                            localization_timeout=60.0, seed=None, listen=f"tcp/127.0.0.1:{_free_port()}",
+                            localization_timeout=60.0, seed=None, listen=f"tcp/127.0.0.1:{free_tcp_port()}",
                             log_level="warning", quiet=True)
     config = sim_cli.build_config(ns)
     config.sim.lidar.scan_rate_hz = 15.0
@@ -149,20 +151,12 @@ async def _share_of(services: list[str], seconds: float) -> float:
 
     config = load_config(REPO / "etc/sim.yaml")
     config.services = services
-    config.bus.listen = [f"tcp/127.0.0.1:{_free_port()}"]
+    config.bus.listen = [f"tcp/127.0.0.1:{free_tcp_port()}"]
     async with sim_daemon(config):
         await asyncio.sleep(1.0)
         cpu0, wall0 = time.process_time(), time.monotonic()
         await asyncio.sleep(seconds)
         return (time.process_time() - cpu0) / (time.monotonic() - wall0)
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -35,6 +35,8 @@ import time
 import tracemalloc
 from pathlib import Path
 
+from amrd.bus import free_tcp_port
+
 REPO = Path(__file__).resolve().parents[1]
 
 ATTACKER = textwrap.dedent('''
@@ -98,7 +100,7 @@ async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
     from amrd.bus import Bus
     from amrd.config import config_from_dict
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     bus_config: dict = {"listen": [endpoint], "multicast_scouting": False}
     if access:
@@ -139,7 +141,7 @@ async def client_restart_cost(n: int = 4) -> float:
     from amrd.bus import Bus
     from amrd.config import config_from_dict
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     with Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}})) as bus:
         sub = bus.subscribe("scan", None, maxsize=1)
@@ -222,7 +224,7 @@ async def soak(args: argparse.Namespace) -> dict:
     from amrd.log import configure_logging
     from amrd.simulation import drive_to_goal, sim_daemon
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     parser = argparse.ArgumentParser()
     sim_cli.add_arguments(parser)  # the sim config exactly as `amrd sim --listen E --time-scale S` builds it
     ns = parser.parse_args(["--listen", endpoint, "--time-scale", str(args.time_scale)])
@@ -377,14 +379,6 @@ def main(argv: list[str] | None = None) -> int:
           f"+ zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']} keys x {kc['declared']:.1f} kB) + the rest {g['rest']:+.1f} MB "
           f"(malloc in use {g['malloc']:+.1f} MB): {'PASS' if ok else 'FAIL'} (the rest <= {args.rest_limit_mb:g} MB)")
     return 0 if ok else 1
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 if __name__ == "__main__":

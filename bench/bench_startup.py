@@ -29,13 +29,9 @@ import threading
 import time
 from pathlib import Path
 
+from amrd.bus import free_tcp_port
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_once(cache_dir: str, timeout_s: float) -> tuple[float, str, float]:
@@ -49,7 +45,7 @@ def start_once(cache_dir: str, timeout_s: float) -> tuple[float, str, float]:
         first: list[tuple[float, str]] = []
         lock = threading.Lock()
         t0 = time.monotonic()
-        p = subprocess.Popen([sys.executable, "-m", "amrd", "sim", "--listen", f"tcp/127.0.0.1:{_free_port()}",
+        p = subprocess.Popen([sys.executable, "-m", "amrd", "sim", "--listen", f"tcp/127.0.0.1:{free_tcp_port()}",
                               "--log-level", "warning"], cwd=tmp, env=env, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
 

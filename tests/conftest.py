@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,18 +12,13 @@ from pathlib import Path
 
 import pytest
 
+from amrd.bus import free_tcp_port  # noqa: F401 - the tests' port helper (from conftest import ...)
+
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"  # CI clones the repo with shared/ beside it
 # `bench` is a top-level package of the repo (not installed): importable however pytest is run.
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
-
-
-def free_tcp_port() -> int:
-    """A TCP port that was free a moment ago (bind port 0 and read what the kernel picked)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def wait_until(pred, timeout_s: float, what: str = "the condition", poll_s: float = 0.02) -> None:

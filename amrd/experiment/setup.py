@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..bus import free_tcp_port
 from ..config import AmrdConfig, ConfigError, config_from_dict, load_config
 from ..paths import resolve_data_path
 
@@ -83,13 +83,6 @@ class ExperimentOptions:
 
 
 resolve = resolve_data_path
-
-
-def free_tcp_port() -> int:
-    """A loopback port nobody listens on now (each run's daemon gets its own bus endpoint)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def set_dotted(d: dict, dotted: str, value: Any) -> None:

@@ -93,7 +93,7 @@ KEY_CLIENT = textwrap.dedent('''
 
 
 async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
-    """The daemon-side memory (RSS of this process, a fresh one) that one client's ``n`` distinct
+    """The daemon-side memory (glibc malloc in use in this process) that one client's ``n`` distinct
     keys cost while its session is open, kB per key: declared publishers vs bare puts, and what
     is left once the session has closed. ``access``: with access control on (the loopback session
     an operator, whose role allows none of these keys)."""
@@ -114,7 +114,8 @@ async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
                                  text=True, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
             await asyncio.to_thread(p.stdout.readline)
             await asyncio.sleep(1.0)
-            out[how] = (resources()["rss_mb"] - r0["rss_mb"]) * 1024 / n
+            # malloc in use, not RSS: an earlier session's freed pages would hide the growth
+            out[how] = (resources()["malloc_mb"] - r0["malloc_mb"]) * 1e6 / 1024 / n
             if how == "killed":  # SIGKILL: the session ends without undeclaring anything
                 p.kill()
                 p.wait(timeout=20)

@@ -31,6 +31,7 @@ import numpy as np
 
 from amrd.bus import BusError, BusTimeout, NotConnected
 from amrd.cli.client_args import add_client_arguments
+from amrd.cli.tool_config import tool_config
 from amrd.client import GoalFailed, GoalRefused, RequestFailed, RobotClient
 from amrd.messages import DecodeError, Message, decode_any
 
@@ -446,14 +447,12 @@ async def cmd_snapshot(client: RobotClient, args: argparse.Namespace) -> int:
     except ImportError as exc:  # matplotlib is the 'report' extra
         print(f"amrctl snapshot: needs matplotlib ({exc}): pip install 'amrd[report]'", file=sys.stderr)
         return 1
-    from amrd.config import AmrdConfig, ConfigError, load_config
     from amrd.fsutil import atomic_write_bytes
 
-    try:
-        robot = load_config(args.config).robot if args.config else AmrdConfig().robot
-    except ConfigError as exc:
-        print(f"amrctl snapshot: {exc}", file=sys.stderr)
+    cfg = tool_config(args.config, "amrctl snapshot")
+    if cfg is None:
         return EXIT_USAGE
+    robot = cfg.robot
 
     msgs = await collect(client.bus, wait_s=args.wait)
     if "map" not in msgs and "pose" not in msgs:

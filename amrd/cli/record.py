@@ -21,6 +21,7 @@ import sys
 from typing import Any
 
 from .client_args import add_client_arguments, open_client_bus, stop_on_signals
+from .tool_config import tool_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -81,12 +82,8 @@ def run(args: argparse.Namespace) -> int:
     for error in _argument_errors(args):
         print(f"amrd record: {error}", file=sys.stderr)
         return 2
-    from ..config import AmrdConfig, ConfigError, load_config
-
-    try:
-        cfg = load_config(args.config) if args.config else AmrdConfig()
-    except ConfigError as exc:
-        print(f"amrd record: {exc}", file=sys.stderr)
+    cfg = tool_config(args.config, "amrd record")
+    if cfg is None:
         return 2
     if args.nice:
         os.nice(args.nice)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .tool_config import tool_config
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log", required=True, help="CARMEN log (.clf / .log, gzip or plain), amrd recording (.amrdlog) or MCAP recording (amrd record)")
@@ -25,14 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import AmrdConfig, ConfigError, load_config
     from ..slam.logs import LogError, read_log
     from ..slam.offline import run_offline, write_trajectory, write_trajectory_tum
 
-    try:
-        cfg = load_config(args.config) if args.config else AmrdConfig()
-    except ConfigError as exc:
-        print(f"amrd slam: {exc}", file=sys.stderr)
+    cfg = tool_config(args.config, "amrd slam")
+    if cfg is None:
         return 2
 
     from ..warmup import announce_first_run, groups

@@ -10,6 +10,7 @@ import asyncio
 import sys
 
 from .client_args import add_client_arguments, open_client_bus, stop_on_signals
+from .tool_config import tool_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,12 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..config import AmrdConfig, ConfigError, load_config
-
-    try:
-        cfg = load_config(args.config) if args.config else AmrdConfig()
-    except ConfigError as exc:
-        print(f"amrd view: {exc}", file=sys.stderr)
+    cfg = tool_config(args.config, "amrd view")
+    if cfg is None:
         return 2
     return asyncio.run(_view(args, cfg))
 

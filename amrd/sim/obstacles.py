@@ -106,6 +106,12 @@ def _ray_shapes_kernel(xs, ys, angles, shapes, out):
         out[i] = best
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _to_world(cx, cy, c, s, u, v):
+    """Point (u, v) of the frame at (cx, cy) with axes (c, s), in the world frame."""
+    return cx + c * u - s * v, cy + s * u + c * v
+
+
 @njit(cache=True, nogil=True)
 def _point_rect_distance(px, py, cx, cy, c, s, u0, u1, v0, v1):
     """Distance from (px, py) to the rectangle [u0, u1] x [v0, v1] in the frame at (cx, cy) with
@@ -116,8 +122,7 @@ def _point_rect_distance(px, py, cx, cy, c, s, u0, u1, v0, v1):
     v = -s * dx + c * dy
     qu = min(max(u, u0), u1)
     qv = min(max(v, v0), v1)
-    qx = cx + c * qu - s * qv
-    qy = cy + s * qu + c * qv
+    qx, qy = _to_world(cx, cy, c, s, qu, qv)
     return math.hypot(px - qx, py - qy), qx, qy
 
 
@@ -158,13 +163,11 @@ def _footprint_shapes_kernel(x, y, theta, front, rear, half_width, shapes, dist,
             bmin = 1e300
             bmax = -1e300
             for k in range(4):
-                wx = x + c * fu[k] - s * fv[k]
-                wy = y + s * fu[k] + c * fv[k]
+                wx, wy = _to_world(x, y, c, s, fu[k], fv[k])
                 p = wx * ax + wy * ay
                 amin = min(amin, p)
                 amax = max(amax, p)
-                wx = cx + bc * bu[k] - bs * bv[k]
-                wy = cy + bs * bu[k] + bc * bv[k]
+                wx, wy = _to_world(cx, cy, bc, bs, bu[k], bv[k])
                 p = wx * ax + wy * ay
                 bmin = min(bmin, p)
                 bmax = max(bmax, p)
@@ -180,15 +183,13 @@ def _footprint_shapes_kernel(x, y, theta, front, rear, half_width, shapes, dist,
         # disjoint convex polygons: the distance is reached at a vertex of one of them
         best = 1e300
         for k in range(4):
-            wx = x + c * fu[k] - s * fv[k]
-            wy = y + s * fu[k] + c * fv[k]
+            wx, wy = _to_world(x, y, c, s, fu[k], fv[k])
             d, _qx, _qy = _point_rect_distance(wx, wy, cx, cy, bc, bs, -hl, hl, -hw, hw)
             if d < best:
                 best = d
                 near[j, 0] = wx
                 near[j, 1] = wy
-            wx = cx + bc * bu[k] - bs * bv[k]
-            wy = cy + bs * bu[k] + bc * bv[k]
+            wx, wy = _to_world(cx, cy, bc, bs, bu[k], bv[k])
             d, qx, qy = _point_rect_distance(wx, wy, x, y, c, s, -rear, front, -half_width, half_width)
             if d < best:
                 best = d

@@ -30,10 +30,13 @@ def _config(port: int, trials: list[tuple[float, float]]):
     from amrd.config import config_from_dict
 
     fp = config_from_dict({}).robot.footprint
-    # the disc's near edge halfway into the stop zone ahead of the robot at (0, 0, 0)
+    # the disc's near edge halfway into the stop zone ahead of the robot at (0, 0, 0), whose reach
+    # follows the commanded speed
+    from amrd.safety import stop_reach_m
+
     cm = config_from_dict({}).collision_monitor
     r = 0.08
-    x = fp.front_m + cm.stop_ahead_m / 2 + r
+    x = fp.front_m + stop_reach_m(DRIVE_MPS, cm) / 2 + r
     return config_from_dict({
         "services": ["sim_world", "lidar", "arbiter", "collision_monitor", "uart_reader", "i2c_writer"],
         "bus": {"listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False},
@@ -47,12 +50,13 @@ def _config(port: int, trials: list[tuple[float, float]]):
 
 async def measure() -> dict:
     from amrd.clock import Clock
+    from amrd.control.controller import dead_band_speed_mps
     from amrd.daemon import Daemon
     from amrd.drivers import rplidar as rpl
     from amrd.experiment.setup import free_tcp_port
     from amrd.messages.types import LaserScan, VelocityCommand
     from amrd.protocol.i2c_messages import I2CCodec
-    from amrd.safety import footprint_rect, scan_to_base, zone_rect
+    from amrd.safety import footprint_rect, scan_to_base, stop_reach_m, zone_rect
     from amrd.sim.world import SimWorld
 
     rng = random.Random(7)
@@ -89,7 +93,9 @@ async def measure() -> dict:
     daemon = Daemon(cfg, clock=clock, extras=extras)
     fp = cfg.robot.footprint
     foot = footprint_rect(fp.front_m, fp.rear_m, fp.half_width_m)
-    stop = zone_rect(foot, DRIVE_MPS, cfg.collision_monitor.stop_ahead_m, cfg.collision_monitor.stop_side_m)
+    cm = cfg.collision_monitor
+    # the monitor's reach at the commanded speed (it follows the speed)
+    stop = zone_rect(foot, DRIVE_MPS, stop_reach_m(DRIVE_MPS, cm, dead_band_speed_mps(cfg.robot)), cm.stop_side_m)
     m = cfg.robot.laser
     showing: list[tuple[float, bool]] = []  # (arrival of its last packet, obstacle in the stop zone)
     try:

@@ -153,6 +153,7 @@ class Goal:
     recovery_started: float = 0.0
     recovery_held_since: float | None = None  # the monitor has stopped the recovery's commands since
     spin_tried_at: float | None = None      # the hold (its held_since) the early turn was tried for
+    pose_fresh_at: float = -math.inf        # the last lifecycle tick with a fresh pose
     tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -481,6 +482,8 @@ class NavigatorService(Service):
         now = self.clock.now()
         nc = self.config.navigator
         pose, _why = self._fresh_pose()
+        if pose is not None:
+            g.pose_fresh_at = now
         if pose is not None and g.state in ("driving", "blocked"):
             self._update_progress(g, pose)
         if map_changed and g.state in ("driving", "blocked"):
@@ -531,9 +534,11 @@ class NavigatorService(Service):
             await self._while_blocked(g, pose, now)
         elif g.state == "recovering":
             await self._while_recovering(g, pose, now)
-        elif g.state == "blocked" and g.blocked_since is not None and now - g.blocked_since > nc.blocked_timeout_s:
-            # held with the path withdrawn, so the controller is not watching the pose: we do
-            self._end(g, "failed", "pose_lost", f"blocked with no fresh pose for {now - g.blocked_since:.0f} s: {_why}")
+        elif g.state == "blocked" and g.blocked_since is not None and now - max(g.blocked_since, g.pose_fresh_at) > nc.blocked_timeout_s:
+            # held with the path withdrawn, so the controller is not watching the pose: we do (a
+            # pose late at the one tick the wait runs out is not a lost pose: it counts from the last fresh one)
+            since = max(g.blocked_since, g.pose_fresh_at)
+            self._end(g, "failed", "pose_lost", f"blocked with no fresh pose for {now - since:.0f} s: {_why}")
         if g is self.goal and not g.final and now - self._last_feedback >= 1.0 / nc.feedback_rate_hz:
             self._publish_feedback(g)
 

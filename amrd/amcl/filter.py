@@ -408,6 +408,7 @@ class Amcl:
         self.updates = 0
         self.map_odom: Pose2 = (0.0, 0.0, 0.0)
         self.last_result: UpdateResult | None = None
+        self._estimated = False
         self.field_build_s = 0.0
         self._caster = None  # ray caster on the map, for the short-reading rejection
 
@@ -602,6 +603,7 @@ class Amcl:
                     resampled = True
         pose = (float(mean[0]), float(mean[1]), float(mean[2]))
         self.map_odom = compose(pose, inverse(odom_pose))
+        self._estimated = True  # after map_odom: the service's odometry loop reads it meanwhile
         res = UpdateResult(
             pose=pose, covariance=cov, map_odom=self.map_odom, odom_pose=odom_pose, particles=pf.n,
             n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
@@ -610,6 +612,13 @@ class Amcl:
             readings_short=short, odom_jump=odom_jumped, jump=cluster_jump, jump_m=jump_m, jump_weight=jump_w)
         self.last_result = res
         return res
+
+    @property
+    def has_estimate(self) -> bool:
+        """A filter update has tied the particles to the odometry: ``map_odom`` is a correction
+        (kept through a new initial pose or a global localization), not the identity of a filter
+        that never ran."""
+        return self._estimated
 
     def is_localized(self, cov: np.ndarray) -> bool:
         return covariance_localized(cov, self.config)

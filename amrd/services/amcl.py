@@ -146,7 +146,7 @@ class AmclService(Service):
             if not self.odom.add(msg.stamp, msg.xyt):
                 self.health.inc("odom_out_of_order")
                 continue
-            if self.amcl.last_result is None:
+            if not self.amcl.has_estimate:
                 # no estimate yet (no map, or no scan weighed on it): the correction is still the
                 # identity, and the odometry pose published as a pose in map would put the robot
                 # at the odometry origin with a zero covariance, which a planner would trust

@@ -420,3 +420,38 @@ def test_an_old_version_with_an_upgrade_still_decodes():
         NavStatus.decode(bad)
     with pytest.raises(DecodeError, match="unsupported version 3"):
         NavStatus.decode(msgpack.packb({"_s": "amrd/NavStatus", "_v": 3, "stamp": 1.0, "goal_id": 1, "state": "idle"}))
+
+
+# --- the refusal every queryable sends ---------------------------------------------------------
+
+def test_a_request_error_names_its_field_for_the_refusal():
+    from amrd.messages.queries import GoalRequest, InitialPoseRequest, StopRequest
+
+    cases = ((GoalRequest, {"op": "set", "x": "one", "y": 0.0}, "x", "bad_request"),
+             (GoalRequest, {"op": "set", "x": 1.0}, "y", "bad_request"),  # its own check (__post_init__)
+             (GoalRequest, {"x": 1.0}, "op", "bad_request"),  # missing
+             (StopRequest, {"op": "halt"}, "op", "bad_request"),
+             (StopRequest, {"op": "status", "typo": 1}, "typo", "bad_request"),  # unknown key
+             (InitialPoseRequest, {"x": 0.0, "y": 0.0, "theta": float("inf")}, "theta", "not_a_number"),
+             (InitialPoseRequest, {"x": 0.0, "y": 0.0, "theta": 0.0, "cov": [1.0] * 4}, "cov", "bad_request"))
+    for request_type, wire, field, reason in cases:
+        with pytest.raises(DecodeError) as err:
+            request_type.from_wire(wire)
+        assert (err.value.field, err.value.reason) == (field, reason), (wire, str(err.value))
+        assert str(err.value).startswith(request_type._schema) and field in str(err.value)
+
+
+def test_a_refusal_is_one_typed_message_and_a_plain_one_reads_as_it():
+    from amrd.messages.queries import Refusal
+
+    refusal = Refusal(error="goal (12.0, 0.0) is outside the map", reason="off_map", detail={"kept": "seed_room"})
+    wire = msgpack.unpackb(msgpack.packb(refusal.to_reply()), raw=False)
+    assert wire["ok"] is False and wire["_s"] == "amrd/Refusal" and wire["_v"] == 1
+    assert Refusal.of(wire) == refusal == Refusal.from_wire(wire)
+    # an older daemon's or an untyped handler's plain map: its extra keys become the detail
+    plain = Refusal.of({"ok": False, "error": "no map named 'x'", "name": "x", "kept": "seed_room"})
+    assert plain == Refusal(error="no map named 'x'", reason="refused", detail={"name": "x", "kept": "seed_room"})
+    assert Refusal.of({"ok": False}).error == "refused without a reason"
+    # a refusal whose typed fields are broken still reads as a refusal, saying so
+    broken = Refusal.of({"_s": "amrd/Refusal", "_v": 1, "ok": False, "error": 3})
+    assert broken.reason == "malformed_refusal" and "Refusal.error" in broken.error

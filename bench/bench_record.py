@@ -2,23 +2,25 @@
 
 1. ``McapRecorder.write`` per message (raw channel + ROS 2 view, zstd) for a 1600-point scan, a
    500- and a 5000-particle cloud, a pose: what the writer thread spends.
-2. The full simulated daemon (15 Hz scans) driving legs back and forth in the seed room until
-   it has processed ``--scans`` scans while driving (the same number in every run), without a
-   recorder, with ``amrd record`` (every topic, ROS 2 views; its own process, as ``ros2 bag
-   record``) and with the daemon's ``recorder`` service (views on; its writer thread inside the
-   daemon), repetitions interleaved (A B C, C B A, ...) so drift of the shared machine hits all
-   alike. Per run, over exactly those scans: this process's CPU per scan (the daemon, the sim
-   world and the emulators), the recorder's own CPU per scan (its process, or its writer
-   thread), and the scan-to-wheels latency: for each ``pose`` (stamped with the scan it was
-   computed from), the time from the scan's stamp to the first ``cmd/wheels`` written after that
-   pose arrived -- the first wheel command that can have used the scan. Target: the daemon's
-   latency and CPU per scan within 5 % of the run without a recorder.
+2. The recorder's overhead on the daemon: one simulated daemon (15 Hz scans) driving legs back
+   and forth in the seed room, each leg's recorder kind cycling A B C, C B A, ... (all kinds share
+   the daemon, its map and its localization; drift of the shared machine hits them alike):
+   without a recorder, with ``amrd record`` (every topic, ROS 2 views; its own process, as
+   ``ros2 bag record``) and with the recorder service's child (``recorder_command``: the very
+   command line the daemon's ``recorder`` service runs, rotating files at nice 10). The recorder
+   subscribes before the leg's goal is sent. Per leg, over its first ``--scans`` scans: this
+   process's CPU per scan (the daemon, the sim world and the emulators), the recorder's own CPU
+   per scan (its process) and the scan-to-wheels latency: for each ``pose`` (stamped with the scan
+   it was computed from), the time from the scan's stamp to the first ``cmd/wheels`` written after
+   that pose arrived -- the first wheel command that can have used the scan. Printed: per kind the
+   median of the legs with their min-max, latency over all the kind's scans. Target: the daemon's
+   latency and CPU per scan within 5 % of the legs without a recorder.
 
 3. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
    to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
 
-``python -m bench record [--runs N] [--scans N] [--no-daemon]`` (``python -m bench record`` runs
-the defaults: 3 repetitions of 200 scans, about 10 minutes)
+``python -m bench record`` (the defaults: 3 legs of each kind, up to 150 scans each, about 5
+minutes); ``python bench/bench_record.py --legs N --scans N [--no-daemon]`` for other counts
 """
 
 from __future__ import annotations
@@ -75,32 +77,33 @@ def bench_writer() -> None:
 
 
 LEGS = [(3.8, 2.8), None]  # None: back to the start
+KINDS = {"off": "no recorder        ", "process": "amrd record process", "service": "recorder service   "}
 
 
-def _thread_cpu_s(name: str) -> float:
-    """CPU seconds of this process's thread called ``name`` (0 when there is none)."""
-    import threading
+def _recorder_cmd(kind: str, config, endpoint: str, folder: Path) -> list[str] | None:
+    """``process``: ``amrd record`` of every topic with the ROS 2 views, as a user runs it by hand;
+    ``service``: the very command line the daemon's ``recorder`` service runs as its child
+    (``recorder_command``: rotating files, ``nice`` 10, status lines)."""
+    if kind == "off":
+        return None
+    if kind == "process":
+        return [sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--out", str(folder / "rec.mcap")]
+    from amrd.services.recorder import recorder_command
 
-    for th in threading.enumerate():
-        if th.name == name and th.native_id is not None:
-            try:
-                fields = Path(f"/proc/self/task/{th.native_id}/stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                return 0.0
-            import os
-
-            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return 0.0
+    cfg = config.model_copy(deep=True)
+    cfg.recorder.folder = str(folder)
+    cfg.recorder.min_free_mb = 0.0
+    return recorder_command(cfg)
 
 
-async def _drive(kind: str, scans: int, folder: Path) -> dict:
-    """One run: the simulated daemon driving legs back and forth until ``scans`` scans were
-    processed while driving. ``kind``: ``off``; ``process`` (``amrd record`` of every topic with
-    the ROS 2 views, its own process, as ``ros2 bag record``); ``service`` (the daemon's
-    ``recorder`` service, views on, on the daemon's own writer thread). Figures over exactly
-    ``scans`` scans: this process's CPU per scan (the daemon, the sim world and the emulators:
-    what the robot's computer spends), the recorder's own CPU per scan (its process, or its
-    writer thread inside the daemon), and the scan-to-wheels latency."""
+async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
+    """One simulated daemon (15 Hz scans) driving ``legs`` legs back and forth, the recorder kind
+    of each leg cycling A B C, C B A, ... (so drift of the shared machine and of the drive hits all
+    kinds alike, and all kinds share the one daemon, its map and its localization). Per leg, over
+    its first ``scans`` scans taken while driving (the recorder subscribed before the goal was
+    sent): this process's CPU per scan (the daemon, the sim world and the emulators: what the
+    robot's computer spends), the recorder's own CPU per scan (its process) and the scan-to-wheels
+    latencies."""
     import subprocess
 
     from amrd.cli import sim as sim_cli
@@ -113,83 +116,72 @@ async def _drive(kind: str, scans: int, folder: Path) -> dict:
                             localization_timeout=60.0, seed=None, listen=endpoint, log_level="warning", quiet=True)
     config = sim_cli.build_config(ns)
     config.sim.lidar.scan_rate_hz = 15.0
-    if kind == "service":
-        config.services = config.services + ["recorder"]
-        config.recorder.folder = str(folder)
-        config.recorder.min_free_mb = 0.0
-        config.recorder.ros_views = True
     start_xy = (config.sim.start.x_m, config.sim.start.y_m)
-    # per scan taken while driving: (leg, pose arrival, scan stamp, this process's CPU, the recorder's CPU)
-    samples: list[tuple[int, float, float, float, float]] = []
-    wheels: list[float] = []
-    leg = {"n": -1, "driving": False}
-    proc = None
+    kinds = list(KINDS)
+    results: dict[str, list[dict]] = {k: [] for k in kinds}
     async with sim_daemon(config) as run:
         clock = run.clock
+        pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
+        wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
+        # per scan while driving: (pose arrival, scan stamp, this process's CPU, the recorder's CPU)
+        samples: list[tuple[float, float, float, float]] = []
+        wheels: list[float] = []
+        leg = {"driving": False, "pid": 0}
+
+        async def take_poses() -> None:
+            async for p in pose_sub:
+                if leg["driving"]:
+                    samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0))
+
+        async def take_wheels() -> None:
+            async for _ in wheel_sub:
+                wheels.append(clock.now())
+
+        watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
         try:
-            if kind == "process":
-                folder.mkdir(parents=True, exist_ok=True)
-                proc = subprocess.Popen([sys.executable, "-m", "amrd", "record", "--connect", endpoint,
-                                         "--out", str(folder / "rec.mcap")], stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.PIPE, text=True)
-                await asyncio.to_thread(proc.stderr.readline)  # "recording ..." once subscribed
-            pid = proc.pid if proc is not None else 0
-
-            def recorder_cpu() -> float:
-                if kind == "process":
-                    return _proc_cpu_s(pid)
-                return _thread_cpu_s("amrd-recorder-writer") if kind == "service" else 0.0
-
-            pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
-            wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
-
-            async def take_poses() -> None:
-                async for p in pose_sub:
-                    if leg["driving"]:
-                        samples.append((leg["n"], clock.now(), p.stamp, time.process_time(), recorder_cpu()))
-
-            async def take_wheels() -> None:
-                async for _ in wheel_sub:
-                    wheels.append(clock.now())
-
-            def accepted(_reply) -> None:
-                leg["n"] += 1
+            for k in range(legs * len(kinds)):
+                rnd, i = divmod(k, len(kinds))
+                kind = kinds[i] if rnd % 2 == 0 else kinds[::-1][i]
+                cmd = _recorder_cmd(kind, config, endpoint, folder / f"{kind}{k}")
+                (folder / f"{kind}{k}").mkdir(parents=True, exist_ok=True)
+                proc = None
+                if cmd is not None:
+                    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                    ready = proc.stdout if kind == "service" else proc.stderr  # its first status line / "recording ..."
+                    await asyncio.to_thread(ready.readline)
+                    await asyncio.sleep(0.5)  # its subscription reaches the daemon
+                    leg["pid"] = proc.pid
+                samples.clear()
                 leg["driving"] = True
-
-            watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
-            outcomes = []
-            for k in range(12):
-                if len(samples) > scans + 2 * (k + 1):
-                    break
-                r = await drive_to_goal(run, LEGS[k % 2] or start_xy, timeout_s=120.0, localize_timeout_s=60.0,
-                                        on_accepted=accepted)
+                r = await drive_to_goal(run, LEGS[k % 2] or start_xy, timeout_s=120.0, localize_timeout_s=60.0)
                 leg["driving"] = False
-                outcomes.append(r.outcome)
+                leg["pid"] = 0
+                if proc is not None:
+                    proc.terminate()
+                    await asyncio.to_thread(proc.communicate, timeout=20)
+                results[kind].append(_leg_figures(samples[:scans + 1], wheels, r.outcome))
+                f = results[kind][-1]
+                print(f"  leg {k + 1:2d} {KINDS[kind]}: daemon {f['cpu_ms_per_scan']:.2f} ms CPU/scan"
+                      + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
+                      + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} scans ({r.outcome})", flush=True)
+        finally:
             for w in watchers:
                 w.cancel()
-        finally:
-            if proc is not None:
-                proc.terminate()
-                await asyncio.to_thread(proc.wait, 20)
-    # exactly `scans` intervals between consecutive scans of one leg
-    cpu = rec_cpu = 0.0
-    used = 0
-    lat = []
+    return results
+
+
+def _leg_figures(samples: list[tuple[float, float, float, float]], wheels: list[float], outcome: str) -> dict:
     w = np.array(wheels)
-    for a, b in zip(samples, samples[1:], strict=False):
-        if used >= scans or a[0] != b[0]:
-            continue
-        used += 1
-        cpu += b[3] - a[3]
-        rec_cpu += b[4] - a[4]
-        i = np.searchsorted(w, b[1])
+    lat = []
+    for b in samples[1:]:
+        i = np.searchsorted(w, b[0])
         if i < len(w):
-            lat.append(w[i] - b[2])
-    lat_a = np.array(lat)
-    return {"outcomes": outcomes, "scans": used, "cpu_ms_per_scan": cpu * 1e3 / max(used, 1),
-            "rec_ms_per_scan": rec_cpu * 1e3 / max(used, 1),
-            "lat_med_ms": float(np.median(lat_a) * 1e3) if len(lat_a) else math.nan,
-            "lat_p95_ms": float(np.percentile(lat_a, 95) * 1e3) if len(lat_a) else math.nan}
+            lat.append(w[i] - b[1])
+    n = max(len(samples) - 1, 1)
+    return {"outcome": outcome, "scans": len(samples) - 1, "lat": lat,
+            "cpu_ms_per_scan": (samples[-1][2] - samples[0][2]) * 1e3 / n if len(samples) > 1 else math.nan,
+            "rec_ms_per_scan": (samples[-1][3] - samples[0][3]) * 1e3 / n if len(samples) > 1 else math.nan,
+            "lat_med_ms": float(np.median(lat) * 1e3) if lat else math.nan}
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -276,9 +268,9 @@ async def _view_cpu(seconds: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record")
-    p.add_argument("--runs", type=int, default=3, help="repetitions of each kind (interleaved)")
-    p.add_argument("--scans", type=int, default=200, help="scans processed while driving, per run")
-    p.add_argument("--no-daemon", action="store_true", help="only the writer figures")
+    p.add_argument("--legs", type=int, default=3, help="driven legs of each kind (interleaved, one daemon)")
+    p.add_argument("--scans", type=int, default=150, help="scans counted per leg (its first, while driving)")
+    p.add_argument("--no-daemon", action="store_true", help="only the writer and bridge figures")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])
     bench_writer()
     print("== view: amrd view streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz to one Foxglove client")
@@ -290,37 +282,32 @@ def main(argv: list[str] | None = None) -> int:
     from amrd.log import configure_logging
 
     configure_logging("warning", "console", stream=sys.stderr)
-    print(f"== record: the simulated daemon driving legs for {args.scans} scans (15 Hz), without a recorder, with "
-          "`amrd record` (its own process, every topic, ROS 2 views) and with the daemon's recorder service; "
-          f"{args.runs} interleaved repetitions")
-    kinds = {"off": "no recorder        ", "process": "amrd record process", "service": "recorder service   "}
-    results: dict[str, list[dict]] = {k: [] for k in kinds}
+    print(f"== record: one simulated daemon (15 Hz) driving {args.legs} legs of each kind, interleaved A B C C B A: "
+          "no recorder, `amrd record` (its own process, every topic, ROS 2 views), and the recorder service's "
+          f"child command (rotating files, nice 10); up to {args.scans} scans counted per leg")
     with tempfile.TemporaryDirectory() as d:
-        for k in range(args.runs):
-            order = list(kinds) if k % 2 == 0 else list(kinds)[::-1]  # A B C C B A ...: drift hits all alike
-            for kind in order:
-                r = asyncio.run(_drive(kind, args.scans, Path(d) / f"{kind}{k}"))
-                results[kind].append(r)
-                rec = f", recorder {r['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else ""
-                print(f"  {kinds[kind]}: daemon {r['cpu_ms_per_scan']:.2f} ms CPU/scan{rec}, scan-to-wheels median "
-                      f"{r['lat_med_ms']:.1f} ms, p95 {r['lat_p95_ms']:.1f} ms over {r['scans']} scans "
-                      f"({', '.join(r['outcomes'])})", flush=True)
+        results = asyncio.run(_drive(args.legs, args.scans, Path(d)))
 
-    def median(rs, key):
-        return float(np.median([r[key] for r in rs]))
+    def spread(kind: str, key: str) -> tuple[float, float, float]:
+        v = [r[key] for r in results[kind] if math.isfinite(r[key])]
+        return (float(np.median(v)), float(np.min(v)), float(np.max(v))) if v else (math.nan,) * 3
 
-    for key, label in (("cpu_ms_per_scan", "daemon CPU ms/scan"), ("lat_med_ms", "latency median ms"),
-                       ("lat_p95_ms", "latency p95 ms")):
-        a = median(results["off"], key)
-        line = f"  {label:<19} without {a:7.2f}"
-        for kind in ("process", "service"):
-            b = median(results[kind], key)
-            line += f"  {kind} {b:7.2f} (ratio {b / a:.3f})"
-        print(line + "  (target ratio <= 1.05; medians of the repetitions)")
+    def latency(kind: str) -> tuple[float, float]:
+        lat = np.concatenate([r["lat"] for r in results[kind]] or [np.zeros(0)]) * 1e3
+        return (float(np.median(lat)), float(np.percentile(lat, 95))) if len(lat) else (math.nan, math.nan)
+
+    off_cpu = spread("off", "cpu_ms_per_scan")
+    off_lat = latency("off")
+    print(f"  daemon CPU ms/scan, median of legs [min-max]: no recorder {off_cpu[0]:.2f} [{off_cpu[1]:.2f}-{off_cpu[2]:.2f}]")
     for kind in ("process", "service"):
-        print(f"  the recorder's own CPU ({kind}): {median(results[kind], 'rec_ms_per_scan'):.2f} ms per scan")
+        c = spread(kind, "cpu_ms_per_scan")
+        r = spread(kind, "rec_ms_per_scan")
+        lat = latency(kind)
+        print(f"  {KINDS[kind]}: daemon CPU {c[0]:.2f} [{c[1]:.2f}-{c[2]:.2f}] ms/scan (ratio {c[0] / off_cpu[0]:.3f}); "
+              f"scan-to-wheels median {lat[0]:.1f} ms (ratio {lat[0] / off_lat[0]:.3f}), p95 {lat[1]:.1f} "
+              f"(no recorder {off_lat[0]:.1f} / {off_lat[1]:.1f}); the recorder's own CPU {r[0]:.2f} ms/scan "
+              "(target ratios <= 1.05)")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))

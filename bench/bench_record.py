@@ -16,10 +16,15 @@
    median of the legs with their min-max, latency over all the kind's scans. Target: the daemon's
    latency and CPU per scan within 5 % of the legs without a recorder.
 
-3. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
+3. zenoh's send path: the sim daemon's message mix (about 930 messages/s, 650 of them the 13
+   ``mcu/feedback/*`` fields at 50 Hz) published by a real ``Bus``, with and without a
+   subscriber process of every topic that only counts: what one remote subscriber costs the
+   publishing process per message, apart from the subscriber's own work.
+
+4. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
    to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
 
-``python -m bench record`` (the defaults: 3 legs of each kind, up to 150 scans each, about 5
+``python -m bench record`` (the defaults: 2 legs of each kind, up to 150 scans each, about 5
 minutes); ``python bench/bench_record.py --legs N --scans N [--no-daemon]`` for other counts
 """
 
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import math
 import sys
 import tempfile
@@ -266,9 +272,100 @@ async def _view_cpu(seconds: float) -> dict:
     return {"cpu_share": cpu / wall, "msgs_per_s": n_msgs / wall, "mb_per_s": received["bytes"] / wall / 1e6}
 
 
+def _count_subscriber(endpoint: str) -> None:
+    """A subscriber process of every topic that only counts (no recording): what a subscriber
+    costs the publishing process, apart from what the subscriber itself does."""
+    from amrd.bus import Bus
+
+    async def main() -> None:
+        bus = Bus.client(endpoint)
+        sub = bus.subscribe("**", None, maxsize=100000)
+        print("subscribed", flush=True)
+        n = 0
+        reader = asyncio.ensure_future(asyncio.to_thread(sys.stdin.read))
+        while not reader.done():
+            with contextlib.suppress(TimeoutError):
+                await sub.get(timeout=0.2)
+                n += 1
+        print(n, flush=True)
+        bus.close()
+
+    asyncio.run(main())
+
+
+async def _send_path_cost(rounds: int, seconds: float) -> dict:
+    """The daemon's bus traffic (the sim daemon's mix, measured with ``**``: 13 ``mcu/feedback/*``
+    fields at 50 Hz, a 13.5 kB scan at 15 Hz, pose/odom/cmd topics, a 25 kB costmap at 5.6 Hz, a
+    80 kB particle cloud at 5 Hz) published by a real ``Bus`` in this process, with and without a
+    subscriber of every topic in another process (off/on alternating ``rounds`` times): this
+    process's CPU per second in each state, i.e. zenoh's send path for one remote subscriber."""
+    import subprocess
+
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
+    mcu = [f"mcu/feedback/f{i}" for i in range(13)]
+    small = ["sim/truth", "cmd/vel/safe", "cmd/wheels", "cmd/vel/arbitrated", "cmd/vel/nav", "tracker/target", "pose", "odom"]
+    blob = {n: bytes(n) for n in (90, 180, 13500, 25800, 80100)}
+    sent = {"n": 0}
+
+    async def publish(stop: asyncio.Event) -> None:
+        k = 0
+        while not stop.is_set():  # a 100 Hz tick: mcu every 2nd, the 18 Hz small topics every 5th ...
+            if k % 2 == 0:
+                for t in mcu:
+                    bus.publish_bytes(t, blob[90])
+                sent["n"] += len(mcu)
+            if k % 5 == 0:
+                for t in small:
+                    bus.publish_bytes(t, blob[180])
+                sent["n"] += len(small)
+            if k % 7 == 0:
+                bus.publish_bytes("scan", blob[13500])
+                sent["n"] += 1
+            if k % 18 == 0:
+                bus.publish_bytes("costmap/obstacles", blob[25800])
+                sent["n"] += 1
+            if k % 20 == 0:
+                bus.publish_bytes("amcl/particles", blob[80100])
+                sent["n"] += 1
+            k += 1
+            await asyncio.sleep(0.01)
+
+    stop = asyncio.Event()
+    task = asyncio.ensure_future(publish(stop))
+    per_state: dict[str, list[float]] = {"off": [], "on": []}
+    rate = []
+    try:
+        await asyncio.sleep(1.0)
+        for _ in range(rounds):
+            for state in ("off", "on"):
+                proc = None
+                if state == "on":
+                    proc = subprocess.Popen([sys.executable, "-c", "import bench.bench_record as b, sys; "
+                                             f"b._count_subscriber({endpoint!r})"], cwd=REPO, stdin=subprocess.PIPE,
+                                            stdout=subprocess.PIPE, text=True)
+                    await asyncio.to_thread(proc.stdout.readline)
+                    await asyncio.sleep(0.5)
+                c0, w0, n0 = time.process_time(), time.monotonic(), sent["n"]
+                await asyncio.sleep(seconds)
+                wall = time.monotonic() - w0
+                per_state[state].append((time.process_time() - c0) / wall)
+                rate.append((sent["n"] - n0) / wall)
+                if proc is not None:
+                    proc.communicate("", timeout=20)
+    finally:
+        stop.set()
+        await task
+        bus.close()
+    return {"off": per_state["off"], "on": per_state["on"], "msgs_per_s": float(np.median(rate))}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record")
-    p.add_argument("--legs", type=int, default=3, help="driven legs of each kind (interleaved, one daemon)")
+    p.add_argument("--legs", type=int, default=2, help="driven legs of each kind (interleaved, one daemon)")
     p.add_argument("--scans", type=int, default=150, help="scans counted per leg (its first, while driving)")
     p.add_argument("--no-daemon", action="store_true", help="only the writer and bridge figures")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])
@@ -277,6 +374,14 @@ def main(argv: list[str] | None = None) -> int:
     v = asyncio.run(_view_cpu(15.0))
     print(f"  bridge process CPU {v['cpu_share']:.3f} of one core (target < 0.10); {v['msgs_per_s']:.1f} messages/s, "
           f"{v['mb_per_s']:.2f} MB/s to the client")
+    print("== send path: the daemon's message mix published by a real Bus, with and without a subscriber process "
+          "of every topic that only counts (5 s per state, alternating)")
+    sp = asyncio.run(_send_path_cost(4, 5.0))
+    extra = float(np.median(sp["on"]) - np.median(sp["off"]))
+    print(f"  publisher CPU without a subscriber {np.median(sp['off']) * 1e3:.1f} ms/s [{min(sp['off']) * 1e3:.1f}-"
+          f"{max(sp['off']) * 1e3:.1f}], with {np.median(sp['on']) * 1e3:.1f} ms/s [{min(sp['on']) * 1e3:.1f}-"
+          f"{max(sp['on']) * 1e3:.1f}] at {sp['msgs_per_s']:.0f} messages/s: one remote subscriber costs "
+          f"{extra * 1e3:.1f} ms/s ({extra / sp['msgs_per_s'] * 1e6:.1f} us a message; {extra * 1e3 / 15:.2f} ms per 15 Hz scan)")
     if args.no_daemon:
         return 0
     from amrd.log import configure_logging

@@ -283,3 +283,12 @@ async def test_the_recorder_refuses_an_access_policy_that_would_leave_it_deaf(tm
     svc = RecorderService(ServiceContext("recorder", cfg, None, None, None, HealthCounters()))  # type: ignore[arg-type]
     with pytest.raises(RecorderSetupError, match="topic 'odom' is not in the subscribe list of bus.access.local_role 'viewer'"):
         await svc.start()
+
+
+def test_amrd_record_refuses_bad_rotation_options(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "amrd", "record", "--folder", str(tmp_path), "--rotate-size-mb", "0"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--rotate-size-mb" in p.stderr and "must be > 0" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "amrd", "record", "--folder", str(tmp_path), "--out", str(tmp_path / "a.mcap")],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "not allowed with argument" in p.stderr

@@ -129,15 +129,17 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
         clock = run.clock
         pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
         wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
-        # per scan while driving: (pose arrival, scan stamp, this process's CPU, the recorder's CPU)
-        samples: list[tuple[float, float, float, float]] = []
+        # per scan while driving: (pose arrival, scan stamp, this process's CPU, the recorder's CPU,
+        # zenoh's tx threads' CPU: read at the first and the last counted scan only)
+        samples: list[tuple[float, float, float, float, float]] = []
         wheels: list[float] = []
         leg = {"driving": False, "pid": 0}
 
         async def take_poses() -> None:
             async for p in pose_sub:
                 if leg["driving"]:
-                    samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0))
+                    tx = _tx_threads_cpu_s() if len(samples) in (0, scans) else math.nan
+                    samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, tx))
 
         async def take_wheels() -> None:
             async for _ in wheel_sub:
@@ -169,6 +171,7 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
                 f = results[kind][-1]
                 print(f"  leg {k + 1:2d} {KINDS[kind]}: daemon {f['cpu_ms_per_scan']:.2f} ms CPU/scan"
                       + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
+                      + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan"
                       + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} scans ({r.outcome})", flush=True)
         finally:
             for w in watchers:
@@ -176,7 +179,24 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
     return results
 
 
-def _leg_figures(samples: list[tuple[float, float, float, float]], wheels: list[float], outcome: str) -> dict:
+def _tx_threads_cpu_s() -> float:
+    """CPU seconds of this process's zenoh transmit threads (``tx-N``): busy only while a remote
+    session subscribes to what this process publishes."""
+    import os
+
+    total = 0.0
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            if not Path(f"/proc/self/task/{tid}/comm").read_text().startswith("tx-"):
+                continue
+            fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
+def _leg_figures(samples: list[tuple[float, float, float, float, float]], wheels: list[float], outcome: str) -> dict:
     w = np.array(wheels)
     lat = []
     for b in samples[1:]:
@@ -187,6 +207,7 @@ def _leg_figures(samples: list[tuple[float, float, float, float]], wheels: list[
     return {"outcome": outcome, "scans": len(samples) - 1, "lat": lat,
             "cpu_ms_per_scan": (samples[-1][2] - samples[0][2]) * 1e3 / n if len(samples) > 1 else math.nan,
             "rec_ms_per_scan": (samples[-1][3] - samples[0][3]) * 1e3 / n if len(samples) > 1 else math.nan,
+            "tx_ms_per_scan": (samples[-1][4] - samples[0][4]) * 1e3 / n if len(samples) > 1 else math.nan,
             "lat_med_ms": float(np.median(lat) * 1e3) if lat else math.nan}
 
 
@@ -401,6 +422,10 @@ def main(argv: list[str] | None = None) -> int:
         lat = np.concatenate([r["lat"] for r in results[kind]] or [np.zeros(0)]) * 1e3
         return (float(np.median(lat)), float(np.percentile(lat, 95))) if len(lat) else (math.nan, math.nan)
 
+    for kind in KINDS:
+        tx = spread(kind, "tx_ms_per_scan")
+        print(f"  {KINDS[kind]}: zenoh's tx threads in the daemon {tx[0]:.2f} [{tx[1]:.2f}-{tx[2]:.2f}] ms/scan "
+              "(the part of the daemon's CPU that only a remote subscriber causes, apart from its puts)")
     off_cpu = spread("off", "cpu_ms_per_scan")
     off_lat = latency("off")
     print(f"  daemon CPU ms/scan, median of legs [min-max]: no recorder {off_cpu[0]:.2f} [{off_cpu[1]:.2f}-{off_cpu[2]:.2f}]")

@@ -30,7 +30,7 @@ from typing import Any
 from ..service import Service
 
 _STATUS_PERIOD_S = 1.0
-_STOP_TIMEOUT_S = 10.0
+_KILL_AFTER_S = 20.0
 
 
 class RecorderSetupError(RuntimeError):
@@ -120,19 +120,26 @@ class RecorderService(Service):
         if proc.returncode is None:
             with contextlib.suppress(ProcessLookupError):
                 proc.send_signal(signal.SIGTERM)
+            # within the supervisor's stop_timeout_s; a child still closing its file then is left
+            # to finish (it had SIGTERM), and killed only if it still runs _KILL_AFTER_S later
             try:
-                async with asyncio.timeout(_STOP_TIMEOUT_S):
+                async with asyncio.timeout(0.8 * self.config.supervisor.stop_timeout_s):
                     while (status := await self._next_status()) is not None:
                         self._apply(status)  # the last line says "stopped" with the final counters
                     await proc.wait()
             except TimeoutError:
-                self.log.warning("recorder process did not stop; killed", pid=proc.pid, timeout_s=_STOP_TIMEOUT_S)
-                with contextlib.suppress(ProcessLookupError):
-                    proc.kill()
-                await proc.wait()
+                self.log.warning("recorder process still closing its file; left to finish", pid=proc.pid,
+                                 kill_after_s=_KILL_AFTER_S)
+                asyncio.get_running_loop().call_later(_KILL_AFTER_S, self._kill_if_running, proc)
         self._stderr_task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await self._stderr_task
+
+    @staticmethod
+    def _kill_if_running(proc: asyncio.subprocess.Process) -> None:
+        if proc.returncode is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
 
     # --- the child's status lines --------------------------------------------------------------
     async def _next_status(self) -> dict[str, Any] | None:

@@ -441,9 +441,10 @@ class Amcl:
 
     def reject_short_readings(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, int]:
         """The ranges with the readings much shorter than the map predicts set to NaN (dropped by
-        ``beam_endpoints``), and their count. The prediction: rays cast in the map from the laser
-        at the odometry-predicted pose (the last correction applied to ``odom_pose``). A map the
-        caster cannot take (rotated origin) or too many short readings: unchanged."""
+        ``beam_endpoints``), and their count. The prediction: for each beam the shortest of the
+        rays cast in the map from the poses the estimate holds likely (``_predicted_ranges``): a
+        reading is short only when none of them explains it as the map. A map the caster cannot
+        take (rotated origin) or too many short readings: unchanged."""
         c = self.config
         r = np.asarray(ranges, dtype=np.float64).ravel()
         b = np.asarray(bearings, dtype=np.float64).ravel()
@@ -452,14 +453,36 @@ class Amcl:
             self._caster = _map_caster(self.field.grid)
         if self._caster is None or r.shape != b.shape or r.size == 0:
             return ranges, 0
-        laser = compose(compose(self.map_odom, odom_pose), self.mount)
-        expected = self._caster.scan(laser, b, c.laser_max_range_m)  # inf: nothing within range
+        expected = self._predicted_ranges(odom_pose, b)  # inf: nothing within range
         with np.errstate(invalid="ignore"):  # inf - inf: nothing predicted, nothing is short
             short = r < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
         n = int(short.sum())
         if n == 0 or n > c.laser_short_reading_max_fraction * r.size:
             return ranges, 0
         return np.where(short, np.nan, r), n
+
+    def _predicted_ranges(self, odom_pose: Pose2, bearings: np.ndarray) -> np.ndarray:
+        """Per bearing, the shortest range the map gives from the laser at any of the poses the
+        estimate holds likely: the last estimate moved to ``odom_pose`` by the odometry, and
+        that pose plus and minus ``laser_short_reading_sigmas`` standard deviations along each
+        principal axis of the last estimate's covariance (the odometry-predicted pose alone
+        before the first estimate). Poses from the estimate, not particles drawn from the cloud:
+        the random particles of the recovery would make every reading explainable."""
+        c = self.config
+        assert self._caster is not None
+        mean = compose(self.map_odom, odom_pose)
+        poses = [mean]
+        if self.last_result is not None and c.laser_short_reading_sigmas > 0.0:
+            vals, vecs = np.linalg.eigh(0.5 * (self.last_result.covariance + self.last_result.covariance.T))
+            for lam, v in zip(np.sqrt(np.clip(vals, 0.0, None)) * c.laser_short_reading_sigmas, vecs.T, strict=True):
+                for sign in (1.0, -1.0):
+                    d = sign * lam * v  # in the map frame: x, y, heading
+                    poses.append((mean[0] + d[0], mean[1] + d[1], mean[2] + d[2]))
+        p = np.asarray([compose(q, self.mount) for q in poses])
+        nb = bearings.shape[0]
+        rays = self._caster.cast(np.repeat(p[:, 0], nb), np.repeat(p[:, 1], nb),
+                                 (p[:, 2:3] + bearings[None, :]).ravel(), c.laser_max_range_m)
+        return rays.reshape(p.shape[0], nb).min(axis=0)
 
     def _need_map(self) -> ParticleFilter:
         if self.pf is None:
@@ -532,11 +555,11 @@ class Amcl:
         # where the last estimate is now by the odometry: the tracked pose a jump is measured from
         tracked = compose(self.map_odom, odom_pose)
         short = 0
-        # the prediction is trusted when the particles agree (the covariance), whatever their
-        # effective count: a sharp likelihood makes N_eff small on a well-placed cloud, and
-        # turning the rejection off then lets the people in front of the walls drag it
-        if (c.laser_short_reading_rejection and self.last_result is not None
-                and self.is_localized(self.last_result.covariance)):
+        # the prediction spans the estimate's own uncertainty (the shortest range any likely pose
+        # predicts), so it needs no trust gate: while the cloud converges from the initial pose,
+        # people in front of the walls dragged it 0.18 m (five people, seed room) when this
+        # waited for "localized"; a global spread is left alone
+        if c.laser_short_reading_rejection and not pf.dense:
             ranges, bearings, point_poses = _candidate_beams(ranges, bearings, point_poses, c)
             ranges, short = self.reject_short_readings(odom_pose, ranges, bearings)
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,

@@ -52,9 +52,16 @@ class AmclConfig(Section):
     laser_z_rand: float = Field(0.05, ge=0, le=1, description="likelihood-field random weight")
     laser_sigma_hit_m: float = Field(0.2, gt=0, description="std dev of the hit model (m)")
     laser_likelihood_max_dist_m: float = Field(2.0, gt=0, description="distance-field saturation (m)")
-    laser_short_reading_rejection: bool = Field(True, description="while localized, leave out the readings much shorter "
-                                                "than the map predicts from the odometry-predicted pose (a person or a cart "
-                                                "between the robot and the wall): they must not drag the pose")
+    laser_short_reading_rejection: bool = Field(True, description="leave out the readings much shorter than the map "
+                                                "predicts from every pose the estimate holds likely (a person or a cart "
+                                                "between the robot and the wall): they must not drag the pose, also while the "
+                                                "cloud still converges; see laser_short_reading_sigmas")
+    laser_short_reading_sigmas: float = Field(1.0, ge=0.0, le=5.0, description="the poses a reading must fall short of, "
+                                              "all of them, to be left out: the estimate moved by the odometry, and that "
+                                              "pose plus and minus this many standard deviations along each principal axis "
+                                              "of its covariance (x, y, heading); a reading any of them explains as the map "
+                                              "stays, so a spread estimate rejects little, a tight one all that stands in "
+                                              "front of the walls")
     laser_short_reading_margin_m: float = Field(0.3, gt=0, description="a reading is short when it is under the predicted range "
                                                 "minus this margin (m) ...")
     laser_short_reading_margin_pct: float = Field(5.0, ge=0, le=50, description="... minus this share of the predicted range (%)")

@@ -114,10 +114,10 @@ def test_a_jump_of_the_virtual_odometry_is_not_taken_for_motion(room):
 def test_the_rejection_follows_the_covariance_not_the_effective_particle_count(room, tmp_path):
     """A sharp likelihood leaves few effective particles on a well-placed cloud ("not localized"
     by N_eff): the short readings of a person in front of the robot are still left out, because
-    the particles agree on the pose (the covariance). A spread-out estimate leaves out only what
-    none of its likely poses explains as the map: fewer readings, and still the person's that
-    no pose within a standard deviation puts on a wall; one spread over the whole room (its
-    poses reach past the person) leaves out none."""
+    the particles agree on the pose (the covariance). A cloud converging from a given initial
+    pose leaves out what none of the poses its covariance holds likely explains as the map (the
+    person, 0.55 m in front of the robot: no pose within a standard deviation puts a wall
+    there); a cloud that was localized and has spread out (a kidnapping) leaves out nothing."""
     import dataclasses
 
     caster = RayCaster(room)
@@ -137,9 +137,12 @@ def test_the_rejection_follows_the_covariance_not_the_effective_particle_count(r
     res = a.update((0.06, 0.0, 0.0), scan, bearings, stamp=0.3)
     tight = res.readings_short
     assert tight > 0
-    a.last_result = dataclasses.replace(res, covariance=np.diag([0.05, 0.05, 0.04]))  # the initial pose's spread
-    spread = a.update((0.08, 0.0, 0.0), scan, bearings, stamp=0.4).readings_short
-    assert 0 < spread < tight
-    a.last_result = dataclasses.replace(res, covariance=np.diag([2.0, 2.0, 1.0]))
-    assert a.update((0.10, 0.0, 0.0), scan, bearings, stamp=0.5).readings_short == 0
+    a.last_result = dataclasses.replace(res, covariance=np.diag([0.5, 0.5, 0.3]))
+    assert a.update((0.08, 0.0, 0.0), scan, bearings, stamp=0.4).readings_short == 0
+
+    b = Amcl(AmclConfig(seed=1), MOUNT, seed=1, max_speed=(1.1, 5.64))
+    b.set_map(room)
+    b.set_initial_pose(pose, np.diag([0.25 ** 2, 0.25 ** 2, 0.2 ** 2]))  # the config's initial spread
+    first = b.update((0.0, 0.0, 0.0), scan, bearings, stamp=0.0)  # before any estimate: the prior's spread
+    assert first.readings_short > 0
 

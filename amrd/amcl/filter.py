@@ -85,6 +85,12 @@ def _candidate_beams(ranges, bearings, point_poses, c: AmclConfig):
     return r[idx], b[idx], (None if point_poses is None else np.asarray(point_poses)[idx])
 
 
+def _major_std_m(cov: np.ndarray) -> float:
+    """The position standard deviation along the covariance's major axis (m)."""
+    c = np.asarray(cov, dtype=np.float64)[:2, :2]
+    return math.sqrt(max(0.0, float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1])))
+
+
 def _map_caster(grid: OccupancyGrid):
     """A ray caster on the map's occupied cells (ROS occupied_thresh), or None for a rotated map."""
     from ..sim.raycast import RayCaster  # the one grid ray caster (pure numerics)
@@ -411,6 +417,8 @@ class Amcl:
         self._estimated = False
         self.field_build_s = 0.0
         self._caster = None  # ray caster on the map, for the short-reading rejection
+        self._prior_cov = np.eye(3)  # the covariance of the last given initial pose
+        self._converging = False  # from a given initial pose until first localized
 
     # --- map and initialisation ------------------------------------------------------------
     def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
@@ -461,19 +469,25 @@ class Amcl:
             return ranges, 0
         return np.where(short, np.nan, r), n
 
+    def _rejection_cov(self) -> np.ndarray:
+        """The covariance the short-reading rejection goes by: the latest estimate's, before the
+        first one the given initial pose's."""
+        return self.last_result.covariance if self.last_result is not None else self._prior_cov
+
     def _predicted_ranges(self, odom_pose: Pose2, bearings: np.ndarray) -> np.ndarray:
         """Per bearing, the shortest range the map gives from the laser at any of the poses the
-        estimate holds likely: the last estimate moved to ``odom_pose`` by the odometry, and
-        that pose plus and minus ``laser_short_reading_sigmas`` standard deviations along each
-        principal axis of the last estimate's covariance (the odometry-predicted pose alone
-        before the first estimate). Poses from the estimate, not particles drawn from the cloud:
+        estimate holds likely: the last estimate moved to ``odom_pose`` by the odometry, and,
+        while the cloud converges from a given initial pose, that pose plus and minus
+        ``laser_short_reading_sigmas`` standard deviations along each principal axis of the last
+        estimate's covariance (before the first estimate: the predicted pose alone). Poses from the estimate, not particles drawn from the cloud:
         the random particles of the recovery would make every reading explainable."""
         c = self.config
         assert self._caster is not None
         mean = compose(self.map_odom, odom_pose)
         poses = [mean]
         if self.last_result is not None and c.laser_short_reading_sigmas > 0.0:
-            vals, vecs = np.linalg.eigh(0.5 * (self.last_result.covariance + self.last_result.covariance.T))
+            cov = self.last_result.covariance
+            vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
             for lam, v in zip(np.sqrt(np.clip(vals, 0.0, None)) * c.laser_short_reading_sigmas, vecs.T, strict=True):
                 for sign in (1.0, -1.0):
                     d = sign * lam * v  # in the map frame: x, y, heading
@@ -495,10 +509,15 @@ class Amcl:
             raise AmclError(f"initial pose must be three finite numbers, got {pose!r}")
         pf.set_gaussian((float(pose[0]), float(pose[1]), wrap_angle(float(pose[2]))), cov)
         self._reset_filter_state()
+        # a given pose and its covariance: the short-reading rejection trusts them until the
+        # cloud is localized (``update``)
+        self._prior_cov = np.array(cov, dtype=np.float64).reshape(3, 3)
+        self._converging = True
 
     def global_localization(self) -> None:
         self._need_map().set_uniform()
         self._reset_filter_state()
+        self._converging = False
 
     def odom_jump(self, odom_pose: Pose2, stamp: float | None) -> tuple[float, float] | None:
         """When the increment from the last update's odometry pose to ``odom_pose`` is faster than
@@ -555,17 +574,22 @@ class Amcl:
         # where the last estimate is now by the odometry: the tracked pose a jump is measured from
         tracked = compose(self.map_odom, odom_pose)
         short = 0
-        # the prediction spans the estimate's own uncertainty (the shortest range any likely pose
-        # predicts), so it needs no trust gate: while the cloud converges from the initial pose,
-        # people in front of the walls dragged it 0.18 m (five people, seed room) when this
-        # waited for "localized"; a global spread is left alone
-        if c.laser_short_reading_rejection and not pf.dense:
+        # The prediction spans the estimate's own uncertainty (the shortest range any likely pose
+        # predicts), so it also serves while the cloud converges from a given initial pose and
+        # when people make it wobble past "localized": people in front of the walls dragged it
+        # 0.18 m (five people, seed room) when this waited for "localized". The covariance decides,
+        # not N_eff (a sharp likelihood makes N_eff small on a well-placed cloud). A cloud spread
+        # wider than laser_short_reading_max_std_m since it left a given pose may be wrong (a
+        # kidnapping): every reading votes, or those that back the true pose would be left out.
+        if (c.laser_short_reading_rejection and not pf.dense
+                and (self._converging or _major_std_m(self._rejection_cov()) <= c.laser_short_reading_max_std_m)):
             ranges, bearings, point_poses = _candidate_beams(ranges, bearings, point_poses, c)
             ranges, short = self.reject_short_readings(odom_pose, ranges, bearings)
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
                                 max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
         if jump is not None:
             pf.diffuse(0.5 * jump[0], 0.5 * jump[1])
+            self._converging = True  # placed where the last update put it, spread by what the robot could do
         elif self.last_odom is not None:
             pf.predict(*odometry_increment(self.last_odom, odom_pose))
         self.last_odom = odom_pose
@@ -634,6 +658,8 @@ class Amcl:
             localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff, beams_skipped=skipped,
             readings_short=short, odom_jump=odom_jumped, jump=cluster_jump, jump_m=jump_m, jump_weight=jump_w)
         self.last_result = res
+        if res.localized or self.is_localized(cov):
+            self._converging = False
         return res
 
     @property

@@ -62,6 +62,10 @@ class AmclConfig(Section):
                                               "of its covariance (x, y, heading); a reading any of them explains as the map "
                                               "stays, so a spread estimate rejects little, a tight one all that stands in "
                                               "front of the walls")
+    laser_short_reading_max_std_m: float = Field(0.3, gt=0.0, le=5.0, description="the rejection stops while the "
+                                                 "estimate's position std dev (major axis) is above this (m), except while "
+                                                 "the cloud converges from a given initial pose: a cloud that was placed and "
+                                                 "spread out may be wrong (a kidnapping), and every reading must vote")
     laser_short_reading_margin_m: float = Field(0.3, gt=0, description="a reading is short when it is under the predicted range "
                                                 "minus this margin (m) ...")
     laser_short_reading_margin_pct: float = Field(5.0, ge=0, le=50, description="... minus this share of the predicted range (%)")

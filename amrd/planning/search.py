@@ -524,6 +524,19 @@ def reconstruct(parent, goal, w):  # pragma: no cover - numba
     return out
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _line_step(r, c, ix, iy, nx, ny, sx, sy):  # pragma: no cover - numba
+    """One step of the centre line from a cell centre to another ``nx`` columns and ``ny`` rows
+    away (directions ``sx``, ``sy``; ``ix``, ``iy`` steps taken): the next cell, the new step
+    counts, and whether the line passes exactly through a corner (a diagonal step)."""
+    d = (1 + 2 * ix) * ny - (1 + 2 * iy) * nx
+    if d == 0:
+        return r + sy, c + sx, ix + 1, iy + 1, True
+    if d < 0:
+        return r, c + sx, ix + 1, iy, False
+    return r + sy, c, ix, iy + 1, False
+
+
 @njit(cache=True, nogil=True)
 def segment_free(free, r0, c0, r1, c1):  # pragma: no cover - numba
     """True when every cell the segment between the centres of (r0, c0) and (r1, c1) touches is
@@ -539,20 +552,10 @@ def segment_free(free, r0, c0, r1, c1):  # pragma: no cover - numba
     ix = 0
     iy = 0
     while ix < nx or iy < ny:
-        d = (1 + 2 * ix) * ny - (1 + 2 * iy) * nx
-        if d == 0:
-            if free[r, c + sx] == 0 or free[r + sy, c] == 0:
-                return False
-            r += sy
-            c += sx
-            ix += 1
-            iy += 1
-        elif d < 0:
-            c += sx
-            ix += 1
-        else:
-            r += sy
-            iy += 1
+        r_next, c_next, ix, iy, corner = _line_step(r, c, ix, iy, nx, ny, sx, sy)
+        if corner and (free[r, c + sx] == 0 or free[r + sy, c] == 0):
+            return False
+        r, c = r_next, c_next
         if r < 0 or r >= h or c < 0 or c >= w or free[r, c] == 0:
             return False
     return True
@@ -651,21 +654,13 @@ def _centre_line_cells(r1: int, c1: int, dr: int, dc: int):
     r = c = ix = iy = 0
     cells: list[tuple[int, int]] = []
     marks: list[int] = []
+    step = _line_step.py_func  # a table built once: plain Python, no dispatch per cell
     while ix < nx or iy < ny:
-        d = (1 + 2 * ix) * ny - (1 + 2 * iy) * nx
-        if d == 0:
+        r_next, c_next, ix, iy, corner = step(r, c, ix, iy, nx, ny, sx, sy)
+        if corner:
             cells += [(r, c + sx), (r + sy, c)]
             marks += [0, 0]
-            r += sy
-            c += sx
-            ix += 1
-            iy += 1
-        elif d < 0:
-            c += sx
-            ix += 1
-        else:
-            r += sy
-            iy += 1
+        r, c = r_next, c_next
         cells.append((r, c))
         marks.append(1 if _is_lattice_point(r, c, dr, dc) else 0)
     return cells, marks

@@ -306,3 +306,28 @@ def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_shar
         assert res.jump_weight < cfg.global_jump_min_weight
     else:
         assert abs(est_x - truth[0] - 10.0) < 0.1 and amcl.jumps_taken == 1
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_a_stopped_robot_with_an_uncertain_pose_keeps_updating_until_localized(room, on):
+    """The controller stops a robot whose pose is uncertain, so the odometry stops moving: with
+    update_while_not_localized every scan still updates the filter and it localizes in place;
+    without, the filter waits for motion that never comes."""
+    cfg = AmclConfig(seed=81, update_while_not_localized=on)
+    amcl = Amcl(cfg, MOUNT, seed=81)
+    amcl.set_map(room)
+    truth = (1.0, 0.6, 0.2)
+    amcl.set_initial_pose((1.6, 0.9, 0.9), np.diag([0.8 ** 2, 0.8 ** 2, 1.0 ** 2]))
+    lidar = NoisyLidar(RayCaster(room), np.random.default_rng(81), mount=MOUNT)
+    odom = (0.0, 0.0, 0.0)
+    first = amcl.update(odom, *lidar.scan(truth))  # the first scan always updates
+    assert first is not None and not amcl.is_localized(first.covariance)
+    results = [amcl.update(odom, *lidar.scan(truth)) for _ in range(30)]  # standing still
+    done = [r for r in results if r is not None]
+    if on:
+        assert done and amcl.is_localized(done[-1].covariance)
+        assert math.hypot(done[-1].pose[0] - truth[0], done[-1].pose[1] - truth[1]) < 0.1
+        # once localized, standing still no longer updates (the scan says nothing new)
+        assert results[-1] is None
+    else:
+        assert not done

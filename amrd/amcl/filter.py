@@ -547,6 +547,9 @@ class Amcl:
     def needs_update(self, odom_pose: Pose2) -> bool:
         if self.force_update or self.last_odom is None:
             return True
+        if (self.config.update_while_not_localized and self.last_result is not None
+                and not self.is_localized(self.last_result.covariance)):
+            return True
         d = compose(inverse(self.last_odom), odom_pose)
         return math.hypot(d[0], d[1]) > self.config.update_min_d_m or abs(d[2]) > self.config.update_min_a_rad
 

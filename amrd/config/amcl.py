@@ -27,6 +27,11 @@ class AmclConfig(Section):
     kld_bin_theta_rad: float = Field(0.1745, gt=0, description="histogram bin size in theta for KLD (rad)")
     update_min_d_m: float = Field(0.01, ge=0, description="translation before a filter update (m), seed value")
     update_min_a_rad: float = Field(0.015, ge=0, description="rotation before a filter update (rad), seed value")
+    update_while_not_localized: bool = Field(True, description="while the covariance is not localized "
+                                             "(localized_max_std_*), every scan updates the filter, moving or not "
+                                             "(Nav2's no-motion update, automatic): a robot stopped because its pose is "
+                                             "uncertain gets no motion, and without these updates stays uncertain and "
+                                             "stopped for good")
     resample_interval: int = Field(1, ge=1, description="filter updates between resamplings")
     selective_resampling: bool = Field(True, description="resample only when N_eff < N/2")
     recovery_alpha_slow: float = Field(0.001, ge=0, le=1, description="long-term likelihood average rate (0 disables recovery)")

@@ -461,9 +461,7 @@ class Amcl:
             self._caster = _map_caster(self.field.grid)
         if self._caster is None or r.shape != b.shape or r.size == 0:
             return ranges, 0
-        expected = self._predicted_ranges(odom_pose, b)  # inf: nothing within range
-        with np.errstate(invalid="ignore"):  # inf - inf: nothing predicted, nothing is short
-            short = r < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
+        short = self._short(r, self._predicted_ranges(odom_pose, b, r))
         n = int(short.sum())
         if n == 0 or n > c.laser_short_reading_max_fraction * r.size:
             return ranges, 0
@@ -474,29 +472,44 @@ class Amcl:
         first one the given initial pose's."""
         return self.last_result.covariance if self.last_result is not None else self._prior_cov
 
-    def _predicted_ranges(self, odom_pose: Pose2, bearings: np.ndarray) -> np.ndarray:
+    def _short(self, ranges: np.ndarray, expected: np.ndarray) -> np.ndarray:
+        """Which readings are much shorter than the expected ranges (inf: nothing within range)."""
+        c = self.config
+        with np.errstate(invalid="ignore"):  # inf - inf: nothing predicted, nothing is short
+            return ranges < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
+
+    def _predicted_ranges(self, odom_pose: Pose2, bearings: np.ndarray, ranges: np.ndarray) -> np.ndarray:
         """Per bearing, the shortest range the map gives from the laser at any of the poses the
-        estimate holds likely: the last estimate moved to ``odom_pose`` by the odometry, and,
-        while the cloud converges from a given initial pose, that pose plus and minus
-        ``laser_short_reading_sigmas`` standard deviations along each principal axis of the last
-        estimate's covariance (before the first estimate: the predicted pose alone). Poses from the estimate, not particles drawn from the cloud:
-        the random particles of the recovery would make every reading explainable."""
+        estimate holds likely: the last estimate moved to ``odom_pose`` by the odometry, and
+        that pose plus and minus ``laser_short_reading_sigmas`` standard deviations along each
+        principal axis of the last estimate's covariance (before the first estimate: the
+        predicted pose alone). Poses from the estimate, not particles drawn from the cloud: the
+        recovery's random particles would make every reading explainable. The six other poses
+        are cast only for the readings that are short from the estimate itself (a shorter
+        prediction can only make fewer readings short): people are a few beams of a scan, and
+        casting every beam from seven poses cost 4 ms an update on the hospital floor."""
         c = self.config
         assert self._caster is not None
         mean = compose(self.map_odom, odom_pose)
-        poses = [mean]
-        if self.last_result is not None and c.laser_short_reading_sigmas > 0.0:
-            cov = self.last_result.covariance
-            vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
-            for lam, v in zip(np.sqrt(np.clip(vals, 0.0, None)) * c.laser_short_reading_sigmas, vecs.T, strict=True):
-                for sign in (1.0, -1.0):
-                    d = sign * lam * v  # in the map frame: x, y, heading
-                    poses.append((mean[0] + d[0], mean[1] + d[1], mean[2] + d[2]))
-        p = np.asarray([compose(q, self.mount) for q in poses])
-        nb = bearings.shape[0]
-        rays = self._caster.cast(np.repeat(p[:, 0], nb), np.repeat(p[:, 1], nb),
-                                 (p[:, 2:3] + bearings[None, :]).ravel(), c.laser_max_range_m)
-        return rays.reshape(p.shape[0], nb).min(axis=0)
+        expected = self._caster.scan(compose(mean, self.mount), bearings, c.laser_max_range_m)
+        if self.last_result is None or c.laser_short_reading_sigmas <= 0.0:
+            return expected
+        cand = np.flatnonzero(self._short(ranges, expected))
+        if cand.size == 0:
+            return expected
+        cov = self.last_result.covariance
+        vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+        poses = []
+        for lam, v in zip(np.sqrt(np.clip(vals, 0.0, None)) * c.laser_short_reading_sigmas, vecs.T, strict=True):
+            for sign in (1.0, -1.0):
+                d = sign * lam * v  # in the map frame: x, y, heading
+                poses.append(compose((mean[0] + d[0], mean[1] + d[1], mean[2] + d[2]), self.mount))
+        p = np.asarray(poses)
+        b = bearings[cand]
+        rays = self._caster.cast(np.repeat(p[:, 0], b.size), np.repeat(p[:, 1], b.size),
+                                 (p[:, 2:3] + b[None, :]).ravel(), c.laser_max_range_m)
+        expected[cand] = np.minimum(expected[cand], rays.reshape(p.shape[0], b.size).min(axis=0))
+        return expected
 
     def _need_map(self) -> ParticleFilter:
         if self.pf is None:

@@ -42,6 +42,13 @@ def _less(hf, hh, i, j):  # pragma: no cover - numba
     return hf[i] < hf[j] or (hf[i] == hf[j] and hh[i] < hh[j])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _heap_swap(hf, hh, hn, i, j):  # pragma: no cover - numba
+    hf[i], hf[j] = hf[j], hf[i]
+    hh[i], hh[j] = hh[j], hh[i]
+    hn[i], hn[j] = hn[j], hn[i]
+
+
 @njit(cache=True, nogil=True)
 def _heap_push(hf, hh, hn, size, f, h, node):  # pragma: no cover - numba
     i = size
@@ -51,9 +58,7 @@ def _heap_push(hf, hh, hn, size, f, h, node):  # pragma: no cover - numba
     while i > 0:
         p = (i - 1) >> 1
         if _less(hf, hh, i, p):
-            hf[i], hf[p] = hf[p], hf[i]
-            hh[i], hh[p] = hh[p], hh[i]
-            hn[i], hn[p] = hn[p], hn[i]
+            _heap_swap(hf, hh, hn, i, p)
             i = p
         else:
             break
@@ -89,9 +94,7 @@ def _heap_pop(hf, hh, hn, size):  # pragma: no cover - numba
         if right < size and _less(hf, hh, right, left):
             m = right
         if _less(hf, hh, m, i):
-            hf[i], hf[m] = hf[m], hf[i]
-            hh[i], hh[m] = hh[m], hh[i]
-            hn[i], hn[m] = hn[m], hn[i]
+            _heap_swap(hf, hh, hn, i, m)
             i = m
         else:
             break

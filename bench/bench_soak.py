@@ -274,6 +274,9 @@ async def soak(args: argparse.Namespace) -> dict:
                 if len(looks) == 1 and t_min >= args.sim_minutes / 2:
                     look("middle", world)
                 k += 1
+                if r.collision:  # the world holds the robot where it touched: every later leg would end at once
+                    print(f"  soak ended early at sim {t_min:.1f} min: the robot touched an obstacle ({r.detail})", flush=True)
+                    break
             look("end", world)
             end, sim_s, wall_s = looks[-1]["res"], clock.now() - sim0, time.monotonic() - wall0
             status = daemon.daemon_health()["counters"]

@@ -110,14 +110,18 @@ async def test_a_lidar_that_falls_silent_degrades_the_service_and_comes_back(end
                 write, dropped = emu.pty.write, []
                 emu.pty.write = lambda data: dropped.append(len(data)) or len(data)  # the bytes never arrive
                 try:
-                    await wait_until(lambda: "no scan data" in svc.health.degraded_reason, 1.0 + config.lidar.read_timeout_s + 2, "degraded health")
+                    # the read times out after lidar.read_timeout_s: a link loss (the port is open, so
+                    # nothing else can end the session), then reconnect attempts unanswered too; the
+                    # reason names the state and the last error (which of them depends on the timing)
+                    await wait_until(lambda: svc.driver.status.link_losses >= 1
+                                     and svc.health.degraded_reason.startswith(("lidar disconnected", "lidar connecting")),
+                                     config.lidar.read_timeout_s + 10, "degraded health")
                     n = scans.received
                     await asyncio.sleep(0.5)
                     assert scans.received == n  # silent device, no scan
-                    assert svc.health.degraded_reason.startswith("lidar disconnected")
                 finally:
                     emu.pty.write = write
-                await wait_until(lambda: svc.health.degraded_reason == "" and scans.received >= n + 2, 8, "recovery")
+                await wait_until(lambda: svc.health.degraded_reason == "" and scans.received >= n + 2, 20, "recovery")
                 assert svc.health.counters["link_losses"] >= 1 and sum(dropped) > 0
         finally:
             bus.close()

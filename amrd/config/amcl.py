@@ -37,9 +37,10 @@ class AmclConfig(Section):
     recovery_alpha_slow: float = Field(0.001, ge=0, le=1, description="long-term likelihood average rate (0 disables recovery)")
     recovery_alpha_fast: float = Field(0.1, ge=0, le=1, description="short-term likelihood average rate (0 disables recovery)")
     recovery_max_random_fraction: float = Field(
-        0.25, gt=0, le=1, description="at most this share of a resampling's particles is random (Nav2's "
-        "1 - w_fast / w_slow, bounded): a lost filter still spreads within a few updates, one bad scan never "
-        "replaces most of a good cluster")
+        0.05, gt=0, le=1, description="at most this share of a resampling's particles is random (Nav2's "
+        "1 - w_fast / w_slow, bounded): a kidnapped robot (1 - w_fast / w_slow at 0.05-0.06) still recovers in "
+        "seconds; on the hospital floor a fit fallen to w_fast / w_slow 0.6-0.75 injected 23-25 % a resampling "
+        "at 0.25, grew clusters 15-42 m away and moved the estimate 42 m")
     global_jump_distance_m: float = Field(
         1.0, gt=0, description="an estimate farther than this from where the odometry moved the last one is a "
         "jump (m) ...")

@@ -206,9 +206,9 @@ from amrd.safety import fastest_point_speed, stop_reach_m  # noqa: E402
 
 
 def _closing():
-    from amrd.safety import ClosingPoints, ClosingSettings
+    from amrd.safety import ClosingPoints
 
-    return ClosingPoints(FP, ClosingSettings.from_config(Z))
+    return ClosingPoints(FP, Z)
 
 
 @pytest.mark.parametrize("speed", [0.5, 0.8, 1.2])

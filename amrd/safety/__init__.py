@@ -1,6 +1,6 @@
 """Motor-path safety geometry: footprint, zones, time to collision, points closing in (pure numerics)."""
 
-from .closing import ClosingPoints, ClosingSettings
+from .closing import ClosingPoints
 from .zones import (
            Judgement,
            Rect,
@@ -16,5 +16,5 @@ from .zones import (
            zone_rect,
 )
 
-__all__ = ["ClosingPoints", "ClosingSettings", "Judgement", "Rect", "ZoneError", "arc_poses", "fastest_point_speed", "footprint_rect", "in_swept_zone", "judge", "scan_to_base",
+__all__ = ["ClosingPoints", "Judgement", "Rect", "ZoneError", "arc_poses", "fastest_point_speed", "footprint_rect", "in_swept_zone", "judge", "scan_to_base",
            "stop_reach_m", "time_to_collision", "zone_rect"]

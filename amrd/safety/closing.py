@@ -26,40 +26,13 @@ moves away.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import math
 
 import numpy as np
 
+from ..config.collision_monitor import CollisionMonitorConfig
+from ..geometry import inverse, transform_points
 from .zones import Rect
-
-
-@dataclasses.dataclass(frozen=True)
-class ClosingSettings:
-    """The ``collision_monitor`` fields ``ClosingPoints`` uses (see the config for their meaning)."""
-
-    baseline_s: float
-    max_baseline_s: float
-    min_speed_mps: float
-    max_speed_mps: float
-    min_shift_m: float
-    range_m: float
-    cluster_gap_m: float
-    max_size_m: float
-    horizon_s: float
-
-    @classmethod
-    def from_config(cls, c) -> ClosingSettings:
-        return cls(baseline_s=c.closing_baseline_s, max_baseline_s=c.closing_max_baseline_s,
-                   min_speed_mps=c.closing_min_speed_mps, max_speed_mps=c.closing_max_speed_mps,
-                   min_shift_m=c.closing_min_shift_m, range_m=c.closing_range_m, cluster_gap_m=c.closing_cluster_gap_m,
-                   max_size_m=c.closing_max_size_m, horizon_s=c.reaction_time_s)
-
-
-def _to_frame(pts: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
-    """Points of base_link at ``pose`` (x, y, theta in the odometry frame) in that frame."""
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.column_stack((pose[0] + c * pts[:, 0] - s * pts[:, 1], pose[1] + s * pts[:, 0] + c * pts[:, 1]))
 
 
 def objects(pts: np.ndarray, gap_m: float, max_size_m: float, min_points: int = 3) -> list[np.ndarray]:
@@ -78,11 +51,11 @@ def objects(pts: np.ndarray, gap_m: float, max_size_m: float, min_points: int = 
 
 class ClosingPoints:
     """Follows the objects near the robot from scan to scan and tells, for the newest scan, where
-    the points of those closing in on the footprint will be after ``horizon_s``."""
+    the points of those closing in on the footprint will be after ``reaction_time_s``."""
 
-    def __init__(self, footprint: Rect, settings: ClosingSettings) -> None:
+    def __init__(self, footprint: Rect, zones: CollisionMonitorConfig) -> None:
         self.footprint = footprint
-        self.s = settings
+        self.s = zones
         # (stamp, [(centroid in the odometry frame, its points in that frame)])
         self._hist: collections.deque[tuple[float, list[tuple[np.ndarray, np.ndarray]]]] = collections.deque()
         self.closing = 0          # points closing in on the newest scan
@@ -103,45 +76,40 @@ class ClosingPoints:
             self.reset()  # time went backwards (a restarted source): nothing to compare with
         # objects are cut from the whole scan, and only then kept when near: a wall cut at the
         # range limit would be a small object whose centroid slides as the robot drives
-        objs = objects(pts, s.cluster_gap_m, s.max_size_m)
+        objs = objects(pts, s.closing_cluster_gap_m, s.closing_max_size_m)
         dist = self.footprint.distance(pts) if len(pts) else np.zeros(0)
-        objs = [i for i in objs if float(dist[i].min()) <= s.range_m]
-        world = _to_frame(pts, pose) if len(pts) else np.zeros((0, 2))
+        objs = [i for i in objs if float(dist[i].min()) <= s.closing_range_m]
+        world = transform_points(pose, pts) if len(pts) else np.zeros((0, 2))
         now = [(world[i].mean(axis=0), world[i]) for i in objs]
         ref = None
         for t, old in reversed(h):
-            if stamp - t >= s.baseline_s:
-                ref = (t, old) if stamp - t <= s.max_baseline_s else None
+            if stamp - t >= s.closing_baseline_s:
+                ref = (t, old) if stamp - t <= s.closing_max_baseline_s else None
                 break
         h.append((stamp, now))
-        while len(h) > 1 and stamp - h[1][0] >= s.baseline_s:
+        while len(h) > 1 and stamp - h[1][0] >= s.closing_baseline_s:
             h.popleft()  # the second one is already old enough to compare with
         self.closing, self.speed_mps = 0, 0.0
         if ref is None or not now or not ref[1]:
             return np.zeros((0, 2))
         dt = stamp - ref[0]
         old_centroids = np.array([c for c, _ in ref[1]])
+        to_base = inverse(pose)
         c, sn = math.cos(pose[2]), math.sin(pose[2])
-        origin = np.array([pose[0], pose[1]])
-
-        def to_base(p: np.ndarray) -> np.ndarray:
-            rel = p - origin
-            return np.column_stack((c * rel[:, 0] + sn * rel[:, 1], -sn * rel[:, 0] + c * rel[:, 1]))
-
         out = []
         for (centroid, _), idx in zip(now, objs):
             d = np.hypot(old_centroids[:, 0] - centroid[0], old_centroids[:, 1] - centroid[1])
             j = int(np.argmin(d))
             shift, speed = float(d[j]), float(d[j]) / dt
-            if shift < s.min_shift_m or not (s.min_speed_mps <= speed <= s.max_speed_mps):
+            if shift < s.closing_min_shift_m or not (s.closing_min_speed_mps <= speed <= s.closing_max_speed_mps):
                 continue
             d_now = float(dist[idx].min())
-            d_old = float(self.footprint.distance(to_base(ref[1][j][1])).min())
-            if (d_old - d_now) / dt < 0.5 * s.min_speed_mps:
+            d_old = float(self.footprint.distance(transform_points(to_base, ref[1][j][1])).min())
+            if (d_old - d_now) / dt < 0.5 * s.closing_min_speed_mps:
                 continue  # moving, but not at the robot (walking past, or away)
             move = centroid - old_centroids[j]
             unit = np.array([c * move[0] + sn * move[1], -sn * move[0] + c * move[1]]) / shift
-            travel = min(speed * s.horizon_s, d_now)
+            travel = min(speed * s.reaction_time_s, d_now)
             out.append(pts[idx] + unit * travel)
             self.closing += len(idx)
             self.speed_mps = max(self.speed_mps, speed)

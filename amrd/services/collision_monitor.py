@@ -39,7 +39,7 @@ import numpy as np
 
 from ..control.controller import dead_band_speed_mps, keyboard_keys, keyboard_velocity
 from ..messages.types import CollisionState, LaserScan, McuFeedback, VelocityCommand
-from ..safety.closing import ClosingPoints, ClosingSettings
+from ..safety.closing import ClosingPoints
 from ..safety.zones import Judgement, arc_poses, footprint_rect, judge, scan_to_base
 from ..service import Service
 from ..slam.odometry import OdometryError, WheelOdometry
@@ -59,7 +59,7 @@ class CollisionMonitorService(Service):
         self._points = np.zeros((0, 2))
         self._closing_pts = np.zeros((0, 2))   # predicted points of those closing in (base_link)
         self.floor_speed = dead_band_speed_mps(self.config.robot)
-        self.closing = ClosingPoints(self.footprint, ClosingSettings.from_config(self.c)) if self.c.closing else None
+        self.closing = ClosingPoints(self.footprint, self.c) if self.c.closing else None
         robot = self.config.robot
         self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=0.5, max_extrapolation_s=0.1)
         self.odom_sub = self.bus.subscribe("mcu/feedback/omega_wheels", McuFeedback, maxsize=256) if self.closing else None

@@ -222,11 +222,17 @@ async def test_a_reader_that_stops_reading_loses_data_like_a_real_link():
         host = serial.Serial(emu.path, 256000, timeout=0)  # a host that opens the port and never reads
         try:
             host.write(P.request_motor_pwm(660) + P.encode_request(P.Cmd.SCAN))
-            # ~20 kB of nodes a second; the pty holds ~18 kB: loss within ~1 s, later when a
-            # loaded machine makes the emulator skip ahead; never would be a link that queues
             async with asyncio.timeout(10):
-                while emu.stats.bytes_lost == 0:
-                    await asyncio.sleep(0.05)
+                while not emu.scanning:
+                    await asyncio.sleep(0.02)
+            # ~20 kB of nodes a second; the pty holds 20 kB on this kernel (others hold more, up
+            # to a few hundred kB): loss within seconds, later when a loaded machine makes the
+            # emulator skip ahead; never would be a link that queues. The bound is in bytes sent,
+            # so a kernel with a larger buffer or a slow machine waits longer, not fails.
+            deadline = time.monotonic() + 60.0
+            while emu.stats.bytes_lost == 0:
+                assert emu.stats.bytes_sent < 2_000_000 and time.monotonic() < deadline, emu.stats
+                await asyncio.sleep(0.05)
             got = bytearray()
             end = time.monotonic() + 0.6
             while time.monotonic() < end:  # the host reads again: what it finds resynchronises

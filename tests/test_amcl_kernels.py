@@ -326,6 +326,41 @@ def test_cluster_estimate_picks_the_heaviest_cluster_with_its_covariance():
     assert np.allclose(cov, cov.T)
 
 
+def test_cluster_mean_cov_is_the_estimates_statistics_for_any_cluster():
+    rng = np.random.default_rng(9)
+    a = np.column_stack([rng.normal(1.0, 0.05, 500), rng.normal(1.0, 0.08, 500), rng.normal(math.pi - 0.02, 0.05, 500)])
+    b = np.column_stack([rng.normal(8.0, 0.05, 300), rng.normal(3.0, 0.05, 300), rng.normal(0.3, 0.05, 300)])
+    poses = np.vstack([a, b])
+    poses[:, 2] = np.mod(poses[:, 2] + np.pi, 2 * np.pi) - np.pi
+    w = rng.random(800)
+    w[500:] *= 2.0  # b is the heavier cluster
+    w /= w.sum()
+    n = poses.shape[0]
+    size = 1 << int(math.ceil(math.log2(2 * n)) + 1)
+    label = np.zeros(n, dtype=np.int64)
+    mean, cov = np.zeros(3), np.zeros((3, 3))
+    ncl, wt = K.cluster_estimate(poses, w, n, 2.0, 36 / (2 * math.pi), 36, np.full(size, -1, dtype=np.int64),
+                                 np.zeros(size, dtype=np.int64), np.zeros((n, 3), dtype=np.int64), label, mean, cov,
+                                 0.2, np.zeros((n, 3)))
+    assert ncl == 2 and len(set(label[:500])) == 1 and len(set(label[500:])) == 1
+    # the heaviest cluster: the very numbers the estimate wrote
+    m2, c2 = np.zeros(3), np.zeros((3, 3))
+    assert K.cluster_mean_cov(poses, w, n, label, label[500], m2, c2) == wt
+    assert m2.tobytes() == mean.tobytes() and c2.tobytes() == cov.tobytes()
+    # the other one (straddling +-pi): its weighted mean and covariance, the heading on the circle
+    assert K.cluster_mean_cov(poses, w, n, label, label[0], m2, c2) == pytest.approx(w[:500].sum(), rel=1e-12)
+    wn = w[:500] / w[:500].sum()
+    th = math.atan2(wn @ np.sin(a[:, 2]), wn @ np.cos(a[:, 2]))
+    assert abs(abs(th) - (math.pi - 0.02)) < 0.02
+    np.testing.assert_allclose(m2, [wn @ a[:, 0], wn @ a[:, 1], th], rtol=0, atol=1e-12)
+    d = a - m2
+    d[:, 2] = np.mod(d[:, 2] + np.pi, 2 * np.pi) - np.pi
+    np.testing.assert_allclose(c2, (d * wn[:, None]).T @ d, rtol=1e-9, atol=1e-15)
+    # weights that sum to zero: the particles count equally, and the weight said is 0
+    assert K.cluster_mean_cov(poses, np.zeros(n), n, label, label[0], m2, c2) == 0.0
+    np.testing.assert_allclose(m2[:2], a[:, :2].mean(0), rtol=0, atol=1e-12)
+
+
 def test_cluster_estimate_handles_many_bins():
     rng = np.random.default_rng(8)
     n = 30000

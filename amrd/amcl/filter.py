@@ -341,23 +341,17 @@ class ParticleFilter:
         n = self.n
         if n == 0 or self.dense:
             return None
-        p, w = self.poses[:n], self.weights[:n]
+        p = self.poses[:n]
         d2 = (p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2
         i = int(np.argmin(d2))
         if d2[i] > radius_m * radius_m:
             return None
-        members = self._label[:n] == self._label[i]
-        pm, wm = p[members], w[members]
-        total = float(wm.sum())
+        mean = np.zeros(3)
+        cov = np.zeros((3, 3))
+        total = K.cluster_mean_cov(self.poses, self.weights, n, self._label, self._label[i], mean, cov)
         if not total > 0.0:
             return None
-        wn = wm / total
-        th = math.atan2(float(wn @ np.sin(pm[:, 2])), float(wn @ np.cos(pm[:, 2])))
-        mean = np.array([float(wn @ pm[:, 0]), float(wn @ pm[:, 1]), th])
-        d = pm - mean
-        d[:, 2] = np.mod(d[:, 2] + np.pi, 2 * np.pi) - np.pi
-        cov = (d * wn[:, None]).T @ d
-        return mean, cov, total
+        return mean, cov, float(total)
 
     def particles(self) -> tuple[np.ndarray, np.ndarray]:
         return self.poses[: self.n], self.weights[: self.n]

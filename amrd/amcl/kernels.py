@@ -1,6 +1,7 @@
 """Compiled kernels of the particle filter (numba, ``cache=True, nogil=True``).
 
-Five kernels (plus small helpers they call), each run once per filter step. The likelihood
+Five kernels (plus small helpers they call), each run once per filter step; one helper,
+``cluster_mean_cov``, is also called on its own (the statistics of any one cluster). The likelihood
 field's distance transform (once or twice per map) is the shared one of ``amrd.maps.distance``.
 
 ``sample_motion``      odometry motion model (Thrun et al., Probabilistic Robotics, table 5.6)
@@ -16,8 +17,9 @@ field's distance transform (once or twice per map) is the shared one of ``amrd.m
                        KLD-sampling particle count, O(N) with a grid histogram kept in a hash
                        table (ROS amcl resamples with a linear search per sample, O(N^2)).
 ``cluster_estimate``   connected components of the occupied histogram bins, the weighted mean
-                       and 3x3 covariance of the heaviest cluster (angles on the circle), and
-                       each cluster's roughening spread for the next resampling.
+                       and 3x3 covariance of the heaviest cluster (angles on the circle:
+                       ``cluster_mean_cov``, which also serves any other cluster, AMCL's jump
+                       rule), and each cluster's roughening spread for the next resampling.
 
 Everything here takes arrays and returns arrays or scalars: no I/O, no Python objects.
 """
@@ -368,7 +370,6 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
             nclusters += 1
     cnt = np.zeros(nbins)
     mom = np.zeros((nbins, 6))  # sum x, x^2, y, y^2, cos, sin (unweighted)
-    wmom = np.zeros((nbins, 4))  # sum w x, w y, w cos, w sin
     for i in range(n):
         r = _find(parent, label[i])
         label[i] = r  # from here on: the cluster root of every particle
@@ -385,27 +386,10 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
         mom[r, 3] += y * y
         mom[r, 4] += ct
         mom[r, 5] += st
-        wmom[r, 0] += wi * x
-        wmom[r, 1] += wi * y
-        wmom[r, 2] += wi * ct
-        wmom[r, 3] += wi * st
     best = 0
     for b in range(nbins):
         if wsum[b] > wsum[best]:
             best = b
-    # weights sum to 1 after every measurement update; a zero-weight set (never produced by
-    # weigh_particles) falls back to equal weights instead of dividing by zero
-    uniform = wsum[best] <= 0.0
-    if uniform:
-        wt = cnt[best]
-        mx = mom[best, 0] / wt
-        my = mom[best, 2] / wt
-        mt = math.atan2(mom[best, 5], mom[best, 4])
-    else:
-        wt = wsum[best]
-        mx = wmom[best, 0] / wt
-        my = wmom[best, 1] / wt
-        mt = math.atan2(wmom[best, 3], wmom[best, 2])
     if rough_k > 0.0:
         for b in range(nbins):
             if cnt[b] > 0.0:
@@ -423,6 +407,47 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
             rough_sd[i, 0] = mom[r, 0]
             rough_sd[i, 1] = mom[r, 2]
             rough_sd[i, 2] = mom[r, 4]
+    return nclusters, cluster_mean_cov(poses, weights, n, label, best, mean_out, cov_out)
+
+
+@njit(cache=True, nogil=True)
+def cluster_mean_cov(poses, weights, n, label, cluster, mean_out, cov_out):
+    """The weighted mean (heading: the direction of the summed unit vectors) and the 3x3
+    covariance (heading deviations wrapped) of the particles whose ``label`` is ``cluster``,
+    written to ``mean_out`` and ``cov_out``. Returns the cluster's weight. Weights sum to 1 after
+    every measurement update; a cluster whose weights sum to 0 (never produced by
+    weigh_particles) counts its particles equally instead of dividing by zero, and returns 0."""
+    wt = 0.0
+    cnt = 0.0
+    sx = sy = sc = ss = 0.0  # sums of w x, w y, w cos, w sin
+    ux = uy = uc = us = 0.0  # the same, unweighted
+    for i in range(n):
+        if label[i] == cluster:
+            wi = weights[i]
+            x = poses[i, 0]
+            y = poses[i, 1]
+            ct = math.cos(poses[i, 2])
+            st = math.sin(poses[i, 2])
+            wt += wi
+            cnt += 1.0
+            sx += wi * x
+            sy += wi * y
+            sc += wi * ct
+            ss += wi * st
+            ux += x
+            uy += y
+            uc += ct
+            us += st
+    uniform = wt <= 0.0
+    if uniform:
+        wt = cnt
+        mx = ux / wt
+        my = uy / wt
+        mt = math.atan2(us, uc)
+    else:
+        mx = sx / wt
+        my = sy / wt
+        mt = math.atan2(ss, sc)
     mean_out[0] = mx
     mean_out[1] = my
     mean_out[2] = mt
@@ -431,7 +456,7 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
             cov_out[a, b] = 0.0
     d = np.empty(3)
     for i in range(n):
-        if label[i] == best:
+        if label[i] == cluster:
             wi = (1.0 if uniform else weights[i]) / wt
             d[0] = poses[i, 0] - mx
             d[1] = poses[i, 1] - my
@@ -439,4 +464,4 @@ def cluster_estimate(poses, weights, n, inv_bxy, inv_bth, n_th, keys, vals, bins
             for a in range(3):
                 for b in range(3):
                     cov_out[a, b] += wi * d[a] * d[b]
-    return nclusters, 0.0 if uniform else wt
+    return 0.0 if uniform else wt

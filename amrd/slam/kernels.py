@@ -49,20 +49,52 @@ HIT_MEAN_WINDOW = 32.0
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _quad_at(gx, gy):
+    """The bilinear quad around fractional cell coordinates (gx, gy): its lower-left cell's
+    column and row (floats, floored) and the point's fractions (fx, fy) inside it."""
+    u = gx - 0.5
+    v = gy - 0.5
+    fu = math.floor(u)
+    fv = math.floor(v)
+    return fu, fv, u - fu, v - fv
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _quad_outside(c0, r0, h, w):
+    """True when one of the four cells of the quad at (column c0, row r0) is off an h x w map."""
+    return c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _load_quad(value, c0, r0, v00, v01, v10, v11, i):
+    """Column i of v00..v11: the quad's four cell values (zeros off the map). Returns whether
+    all four cells are on the map."""
+    h, w = value.shape
+    if _quad_outside(c0, r0, h, w):
+        v00[i] = 0.0
+        v01[i] = 0.0
+        v10[i] = 0.0
+        v11[i] = 0.0
+        return False
+    v00[i] = value[r0, c0]
+    v01[i] = value[r0, c0 + 1]
+    v10[i] = value[r0 + 1, c0]
+    v11[i] = value[r0 + 1, c0 + 1]
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _bilinear(value, gx, gy):
     """Bilinear value and gradient (per cell unit) at fractional cell coordinates (eq. 2.2-2.7).
 
     Returns (M, dM/dgx, dM/dgy, largest of the four cell values, inside). Outside the map (any
     of the four neighbours missing) M = 0 with zero gradient, so such endpoints drop out."""
     h, w = value.shape
-    u = gx - 0.5
-    v = gy - 0.5
-    c0 = int(math.floor(u))
-    r0 = int(math.floor(v))
-    if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
+    fu, fv, fx, fy = _quad_at(gx, gy)
+    c0 = int(fu)
+    r0 = int(fv)
+    if _quad_outside(c0, r0, h, w):
         return 0.0, 0.0, 0.0, 0.0, False
-    fx = u - c0
-    fy = v - r0
     v00 = value[r0, c0]
     v01 = value[r0, c0 + 1]
     v10 = value[r0 + 1, c0]
@@ -87,14 +119,11 @@ def _bilinear_at_surface(value, hit_mean, gx, gy):
     mean hit position. The gradient is that of the shifted field (d is taken as locally
     constant, exact along a straight wall)."""
     h, w = value.shape
-    u = gx - 0.5
-    v = gy - 0.5
-    c0 = int(math.floor(u))
-    r0 = int(math.floor(v))
-    if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
+    fu, fv, fx, fy = _quad_at(gx, gy)
+    c0 = int(fu)
+    r0 = int(fv)
+    if _quad_outside(c0, r0, h, w):
         return 0.0, 0.0, 0.0, 0.0, False
-    fx = u - c0
-    fy = v - r0
     w00 = (1.0 - fx) * (1.0 - fy) * value[r0, c0]
     w01 = fx * (1.0 - fy) * value[r0, c0 + 1]
     w10 = (1.0 - fx) * fy * value[r0 + 1, c0]
@@ -207,7 +236,6 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work,
     ``_W_ROWS`` rows of at least ``n_pts`` columns, the endpoints in rows _W_PX, _W_PY; ``ok``
     (n_pts booleans) receives which endpoints fell inside the map. error_model="numpy": the one
     division is guarded (sw > 1e-9), and Python's zero-division check would keep the loop scalar."""
-    h, w = value.shape
     px = work[_W_PX]
     py = work[_W_PY]
     gxa = work[_W_GX]
@@ -230,33 +258,17 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work,
         gy = (y + s * qx + c * qy - oy) * inv_res
         gxa[i] = gx
         gya[i] = gy
-        u = gx - 0.5
-        v = gy - 0.5
-        fu = math.floor(u)
-        fv = math.floor(v)
-        fxa[i] = u - fu
-        fya[i] = v - fv
-        cola[i] = fu
-        rowa[i] = fv
+        cola[i], rowa[i], fxa[i], fya[i] = _quad_at(gx, gy)
     # stage 2: look-ups (outside the map: all four neighbours must exist)
     for i in range(n_pts):
         c0 = int(cola[i])
         r0 = int(rowa[i])
-        if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
-            ok[i] = False
-            v00[i] = 0.0
-            v01[i] = 0.0
-            v10[i] = 0.0
-            v11[i] = 0.0
+        ok[i] = _load_quad(value, c0, r0, v00, v01, v10, v11, i)
+        if not ok[i]:
             if surface:
                 for j in range(8):
                     work[_W_HM + j, i] = 0.0
             continue
-        ok[i] = True
-        v00[i] = value[r0, c0]
-        v01[i] = value[r0, c0 + 1]
-        v10[i] = value[r0 + 1, c0]
-        v11[i] = value[r0 + 1, c0 + 1]
         if surface:
             work[_W_HM, i] = hit_mean[r0, c0, 0]
             work[_W_HM + 1, i] = hit_mean[r0, c0 + 1, 0]
@@ -290,31 +302,11 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work,
             if sw > 1e-9:
                 gx = gx - (w00 * hx00[i] + w01 * hx01[i] + w10 * hx10[i] + w11 * hx11[i]) / sw
                 gy = gy - (w00 * hy00[i] + w01 * hy01[i] + w10 * hy10[i] + w11 * hy11[i]) / sw
-            u = gx - 0.5
-            v = gy - 0.5
-            fu = math.floor(u)
-            fv = math.floor(v)
-            fxa[i] = u - fu
-            fya[i] = v - fv
-            cola[i] = fu
-            rowa[i] = fv
+            cola[i], rowa[i], fxa[i], fya[i] = _quad_at(gx, gy)
         # stage 4: look-ups of the shifted quad
         for i in range(n_pts):
-            if not ok[i]:
-                continue
-            c0 = int(cola[i])
-            r0 = int(rowa[i])
-            if c0 < 0 or r0 < 0 or c0 + 1 >= w or r0 + 1 >= h:
-                ok[i] = False
-                v00[i] = 0.0
-                v01[i] = 0.0
-                v10[i] = 0.0
-                v11[i] = 0.0
-                continue
-            v00[i] = value[r0, c0]
-            v01[i] = value[r0, c0 + 1]
-            v10[i] = value[r0 + 1, c0]
-            v11[i] = value[r0 + 1, c0 + 1]
+            if ok[i]:
+                ok[i] = _load_quad(value, int(cola[i]), int(rowa[i]), v00, v01, v10, v11, i)
     # stage 5: bilinear value and gradient (eq. 2.2-2.7) and the rotation Jacobian (eq. 2.7)
     ma = gxa
     dmxa = gya

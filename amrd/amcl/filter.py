@@ -444,7 +444,7 @@ class Amcl:
     def reject_short_readings(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray) -> tuple[np.ndarray, int]:
         """The ranges with the readings much shorter than the map predicts set to NaN (dropped by
         ``beam_endpoints``), and their count. The prediction: for each beam the shortest of the
-        rays cast in the map from the poses the estimate holds likely (``_predicted_ranges``): a
+        rays cast in the map from the poses the estimate holds likely (``_short_readings``): a
         reading is short only when none of them explains it as the map. A map the caster cannot
         take (rotated origin) or too many short readings: unchanged."""
         c = self.config
@@ -455,7 +455,7 @@ class Amcl:
             self._caster = _map_caster(self.field.grid)
         if self._caster is None or r.shape != b.shape or r.size == 0:
             return ranges, 0
-        short = self._short(r, self._predicted_ranges(odom_pose, b, r))
+        short = self._short_readings(odom_pose, b, r)
         n = int(short.sum())
         if n == 0 or n > c.laser_short_reading_max_fraction * r.size:
             return ranges, 0
@@ -472,8 +472,9 @@ class Amcl:
         with np.errstate(invalid="ignore"):  # inf - inf: nothing predicted, nothing is short
             return ranges < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
 
-    def _predicted_ranges(self, odom_pose: Pose2, bearings: np.ndarray, ranges: np.ndarray) -> np.ndarray:
-        """Per bearing, the shortest range the map gives from the laser at any of the poses the
+    def _short_readings(self, odom_pose: Pose2, bearings: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+        """Which readings are short (``_short``) of the shortest range the map gives, per bearing,
+        from the laser at any of the poses the
         estimate holds likely: the last estimate moved to ``odom_pose`` by the odometry, and
         that pose plus and minus ``laser_short_reading_sigmas`` standard deviations along each
         principal axis of the last estimate's covariance (before the first estimate: the
@@ -486,11 +487,12 @@ class Amcl:
         assert self._caster is not None
         mean = compose(self.map_odom, odom_pose)
         expected = self._caster.scan(compose(mean, self.mount), bearings, c.laser_max_range_m)
+        short = self._short(ranges, expected)
         if self.last_result is None or c.laser_short_reading_sigmas <= 0.0:
-            return expected
-        cand = np.flatnonzero(self._short(ranges, expected))
+            return short
+        cand = np.flatnonzero(short)
         if cand.size == 0:
-            return expected
+            return short
         cov = self.last_result.covariance
         vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
         poses = []
@@ -502,8 +504,8 @@ class Amcl:
         b = bearings[cand]
         rays = self._caster.cast(np.repeat(p[:, 0], b.size), np.repeat(p[:, 1], b.size),
                                  (p[:, 2:3] + b[None, :]).ravel(), c.laser_max_range_m)
-        expected[cand] = np.minimum(expected[cand], rays.reshape(p.shape[0], b.size).min(axis=0))
-        return expected
+        short[cand] = self._short(ranges[cand], np.minimum(expected[cand], rays.reshape(p.shape[0], b.size).min(axis=0)))
+        return short
 
     def _need_map(self) -> ParticleFilter:
         if self.pf is None:

@@ -511,3 +511,102 @@ async def test_a_stale_obstacle_layer_is_not_a_clear_way():
         end = await s.until(gid, ("succeeded", "failed"), timeout=20)
         assert end.state == "failed" and end.reason == "blocked" and "no fresh obstacle layer" in end.detail, end
         assert "driving" not in s.states(gid)[3:]
+
+
+#: a row of people across the left passage (wall to central obstacle), at two places along it:
+#: 0.2 m apart, more than navigator.blocker_moved_m (0.15 m), so one is not the other
+BAND_NEAR = (-0.6, 1.0, 1.5, 1.3)
+BAND_FAR = (-0.6, 1.5, 1.5, 1.8)
+
+
+def _shifted(box, dy):
+    return (box[0], box[1] + dy, box[2], box[3] + dy)
+
+
+async def test_the_blocked_wait_restarts_when_another_obstacle_blocks_the_path():
+    """People crossing one after another: each time the path is blocked by something at another
+    place than what blocked it when the wait began (here a row of people, then another row 0.2 m
+    on), so the robot waits for each and arrives, though it waited longer than blocked_timeout_s
+    in all."""
+    async with nav_stack({"navigator": {"blocked_timeout_s": 3.0}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes[:] = [RIGHT_PASSAGE, BAND_NEAR]
+        first = await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path")
+        for band in (BAND_FAR, BAND_NEAR, BAND_FAR):  # one walks on, the next is in the way
+            await s.clock.sleep(2.0)  # less than the timeout
+            assert s.states(gid)[-1] != "failed", [(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid]
+            s.boxes[:] = [RIGHT_PASSAGE, band]
+        await s.clock.sleep(2.0)
+        s.boxes[:] = [RIGHT_PASSAGE]  # the last one walks on
+        end = await s.until(gid, ("succeeded", "failed"), timeout=90)
+        g = s.navigator.goal
+        assert end.state == "succeeded", ([(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid], g.no_way.restarts)
+        assert end.elapsed_s - first.elapsed_s > 2 * s.config.navigator.blocked_timeout_s
+        assert g.no_way.restarts >= 2, g.no_way.restarts
+        path = np.asarray(s.robot["path"])
+        band = path[(path[:, 1] > 1.3) & (path[:, 1] < 1.6)]
+        assert len(band) and band[:, 0].max() < 1.5  # up the left side, once it opened
+
+
+async def test_an_obstacle_that_stays_with_its_marks_jittering_fails_blocked_at_the_timeout():
+    """A row that stays, its marks one layer cell (0.05 m) off from layer to layer (the pose's
+    jitter, an edge marked by one scan and not the next): the same obstacle, so the wait runs on
+    and the goal fails at the timeout, the robot stopped short of it."""
+    timeout_s = 3.0
+    async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        s.boxes[:] = [RIGHT_PASSAGE, BAND_NEAR]
+
+        async def jitter():
+            k = 0
+            while True:
+                await s.clock.sleep(0.4)
+                k += 1
+                s.boxes[:] = [RIGHT_PASSAGE, _shifted(BAND_NEAR, 0.05 * (k % 2))]
+
+        task = asyncio.ensure_future(jitter())
+        try:
+            first = await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path")
+            end = await s.until(gid, ("succeeded", "failed"), timeout=60)
+        finally:
+            task.cancel()
+        assert end.state == "failed" and end.reason == "blocked" and "no way round" in end.detail, end
+        waited = end.elapsed_s - first.elapsed_s
+        assert timeout_s - 0.2 <= waited <= timeout_s + 1.5, (waited, s.navigator.goal.no_way.restarts)
+        assert s.navigator.goal.no_way.restarts == 0
+        assert await s.until_stopped() and s.robot["y"] < BAND_NEAR[1] - 0.3
+
+
+async def test_a_goal_someone_stands_on_is_waited_for():
+    """Someone beside the goal (inside its inflation: the planner refuses it with the layer): the
+    goal is taken and waits. One who stays: failed blocked at the timeout, not at once; one who
+    steps aside for the next one, who then walks off: the wait restarts, the goal is reached."""
+    timeout_s = 3.0
+    goal = (0.3, 1.2)
+    left_of_goal, right_of_goal = (0.05, 1.05, 0.2, 1.35), (0.4, 1.05, 0.55, 1.35)
+    async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}) as s:
+        s.boxes[:] = [left_of_goal]
+        await s.clock.sleep(0.5)
+        r = await s.goal(*goal)
+        assert r["ok"] and r["state"] == "blocked", r
+        gid = r["goal_id"]
+        end = await s.until(gid, ("succeeded", "failed"), timeout=30)
+        assert end.state == "failed" and end.reason == "blocked" and "inflation" in end.detail, end
+        assert end.elapsed_s >= timeout_s - 0.2, end
+        assert "driving" not in s.states(gid)
+        r = await s.goal(*goal)
+        assert r["ok"] and r["state"] == "blocked", r
+        gid = r["goal_id"]
+        await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path" and st.previous == "replanning")
+        await s.clock.sleep(2.0)
+        s.boxes[:] = [right_of_goal]  # the other side of the goal: another person
+        await s.clock.sleep(2.0)
+        assert s.states(gid)[-1] != "failed", [(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid]
+        s.boxes.clear()
+        end = await s.until(gid, ("succeeded", "failed"), timeout=30)
+        assert end.state == "succeeded", [(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid]
+        assert end.elapsed_s > timeout_s and s.navigator.goal.no_way.restarts >= 1

@@ -13,7 +13,8 @@ estimate a few centimetres off. Stamping those too would thicken every wall by t
 error and could close a door the static plan fits through. ``MappedObstacles`` is that test,
 built once per map.
 
-``path_blocked`` answers the navigator's question "is the path ahead free?": the first path pose
+``path_blocked`` answers the navigator's question "is the path ahead free?" (``path_blockers``
+also names the obstacle points in the way): the first path pose
 (the point, heading along the path) where the robot's rectangular footprint, grown by a margin,
 would hold an occupied layer cell, looking at most ``lookahead_m`` along the path from a given
 index -- the footprint, not the planner's circumscribed inflation, so a robot passing alongside
@@ -98,16 +99,26 @@ def stamp_obstacles(static: OccupancyGrid, layer: OccupancyGrid, *, occupied_pct
 
 def path_blocked(points: np.ndarray, start_index: int, obstacles_xy: np.ndarray, *, footprint: tuple[float, float, float],
                  margin_m: float, lookahead_m: float, robot_xy: tuple[float, float] | None = None) -> tuple[int, float] | None:
+    """``path_blockers`` without the points: the first blocked path point and its distance, or None."""
+    return path_blockers(points, start_index, obstacles_xy, footprint=footprint, margin_m=margin_m, lookahead_m=lookahead_m,
+                         robot_xy=robot_xy)[0]
+
+
+def path_blockers(points: np.ndarray, start_index: int, obstacles_xy: np.ndarray, *, footprint: tuple[float, float, float],
+                  margin_m: float, lookahead_m: float,
+                  robot_xy: tuple[float, float] | None = None) -> tuple[tuple[int, float] | None, np.ndarray]:
     """The first point of ``points[start_index:]`` (within ``lookahead_m`` of path length, counted
     from ``robot_xy`` when given) where the robot's rectangle ``footprint`` = (front, rear,
     half_width) about base_link, grown by ``margin_m`` and heading along the path, would hold an
     obstacle point, as ``(index, distance along the path to it in m)``; None when the stretch is
     free. At the first point only the part ahead of base_link counts (what is behind the robot
-    does not block it from going on)."""
+    does not block it from going on); and, second, the (K, 2) obstacle points that any of those
+    footprints holds (what blocks the stretch: empty when it is free)."""
+    none = (None, np.zeros((0, 2)))
     p = np.asarray(points, dtype=np.float64)
     obstacles_xy = np.asarray(obstacles_xy, dtype=np.float64).reshape(-1, 2)
     if len(p) == 0 or len(obstacles_xy) == 0:
-        return None
+        return none
     front, rear, half = (float(v) + margin_m for v in footprint)
     i0 = min(max(int(start_index), 0), len(p) - 1)
     ahead = p[i0:]
@@ -118,7 +129,7 @@ def path_blocked(points: np.ndarray, start_index: int, obstacles_xy: np.ndarray,
         along = along + math.hypot(ahead[0, 0] - robot_xy[0], ahead[0, 1] - robot_xy[1])
     keep = along <= lookahead_m
     if not keep.any():
-        return None
+        return none
     # the heading at each point: along the segment leaving it (the last one: the segment into it)
     if len(d):
         heading = np.arctan2(np.append(d[:, 1], d[-1, 1]), np.append(d[:, 0], d[-1, 0]))
@@ -129,7 +140,7 @@ def path_blocked(points: np.ndarray, start_index: int, obstacles_xy: np.ndarray,
     lo, hi = ahead.min(axis=0) - reach, ahead.max(axis=0) + reach
     obs = obstacles_xy[np.all((obstacles_xy >= lo) & (obstacles_xy <= hi), axis=1)]
     if len(obs) == 0:
-        return None
+        return none
     dx = obs[None, :, 0] - ahead[:, None, 0]
     dy = obs[None, :, 1] - ahead[:, None, 1]
     c, s_ = np.cos(heading)[:, None], np.sin(heading)[:, None]
@@ -140,6 +151,6 @@ def path_blocked(points: np.ndarray, start_index: int, obstacles_xy: np.ndarray,
     inside = (u <= front) & (u >= back) & (np.abs(v) <= half)
     hit = np.nonzero(inside.any(axis=1))[0]
     if len(hit) == 0:
-        return None
+        return none
     k = int(hit[0])
-    return i0 + k, float(along[k])
+    return (i0 + k, float(along[k])), obs[inside.any(axis=0)]

@@ -34,13 +34,18 @@ obstacle layer (``costmap/obstacles``; only obstacles the static map does not ho
   withdrawn (the controller stops the wheels) -- the robot never pushes on into an obstacle;
 * the path ahead clear again for ``resume_after_clear_s`` -> ``driving`` on the same path from
   where the robot is (a person who stepped aside is waited for, not planned around);
-* still blocked after ``replan_after_s`` -> ``replanning`` on the static map plus the obstacle
-  layer -> ``driving`` on the new path; no path round it -> ``blocked`` again, planning again
-  every ``retry_period_s``; no path for ``blocked_timeout_s`` -> ``failed`` (reason ``blocked``).
-  That time counts from the first failed plan until the robot has got ``blocked_lookahead_m``
-  away from where it was then, so a way that opens and closes again (the flickering edge of an
-  obstacle, someone pacing in the way) does not restart it; a stale obstacle layer is not a
-  clear way (the robot stays blocked).
+* still blocked by the same obstacle after ``replan_after_s`` -> ``replanning`` on the static map
+  plus the obstacle layer -> ``driving`` on the new path; no path round it -> ``blocked`` again,
+  planning again every ``retry_period_s``; no path for ``blocked_timeout_s`` -> ``failed`` (reason
+  ``blocked``). That time counts from the first failed plan until the robot has got
+  ``blocked_lookahead_m`` away from where it was then, so a way that opens and closes again on
+  the same obstacle (the flickering edge of a box, someone standing in the way) does not restart
+  it; a stale obstacle layer is not a clear way (the robot stays blocked). "The same obstacle"
+  (``amrd.navigation.blockers``): the layer points that block the path ahead now keep one within
+  ``blocker_moved_m`` of those that blocked it when the wait began; none -> another obstacle (a
+  person walked on, the next one crosses, or steps off the goal): both waits restart, so people
+  passing one after another are each waited for and a goal a person stands on is waited for as
+  long as a blocked way.
 
 The collision monitor (``collision_monitor/state``) stopping this goal's commands (its stop zone
 or approach: what the robot would sweep is taken, e.g. a wall the path leads too close to, or
@@ -108,8 +113,9 @@ from ..messages.types import (
     TrackingStatus,
     VelocityCommand,
 )
+from ..navigation.blockers import BlockerClock
 from ..navigation.recovery import BackUp, RecoveryBehaviour, Spin, choose_recovery, path_heading
-from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blocked
+from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blockers
 from ..safety.zones import footprint_rect, scan_to_base
 from ..service import Service
 
@@ -133,9 +139,11 @@ class Goal:
     progress: int = 0                       # index of the path point nearest the robot, monotone
     replans: int = 0
     blocked_since: float | None = None      # start of the current blocked episode
-    no_path_since: float | None = None      # first failed replan of the current episode: kept while the
-                                            # way opens and closes again, until the robot gets past
-    no_path_xy: tuple[float, float] = (math.nan, math.nan)  # where the robot was then
+    # since the first failed replan, while the same obstacle blocks the path: kept while the way
+    # opens and closes again, until the robot gets past or another obstacle blocks it
+    no_way: BlockerClock = field(default_factory=lambda: BlockerClock(0.15))
+    no_path_xy: tuple[float, float] = (math.nan, math.nan)  # where the robot was when no_way started
+    ahead: BlockerClock = field(default_factory=lambda: BlockerClock(0.15))  # the current episode's obstacle: replan_after_s
     clear_since: float | None = None        # path ahead clear since (while blocked)
     next_retry: float = -math.inf
     blocked_total_s: float = 0.0
@@ -330,14 +338,29 @@ class NavigatorService(Service):
         return pts
 
     def _blocked_ahead(self, g: Goal, pose: Pose, points: np.ndarray | None = None, start: int | None = None):
+        return self._blockers(g, pose, points, start)[0]
+
+    def _blockers(self, g: Goal, pose: Pose, points: np.ndarray | None = None,
+                  start: int | None = None) -> tuple[tuple[int, float] | None, np.ndarray]:
+        """The first blocked point of the path ahead (index, distance) or None, and the obstacle
+        points in the way."""
         p = g.path if points is None else points
         if p is None:
-            return None
+            return None, np.zeros((0, 2))
         obs = self._unmapped_obstacles()
         fp = self.config.robot.footprint
-        return path_blocked(p, g.progress if start is None else start, obs, footprint=(fp.front_m, fp.rear_m, fp.half_width_m),
-                            margin_m=self.config.navigator.blocked_margin_m,
-                            lookahead_m=self.config.navigator.blocked_lookahead_m, robot_xy=(pose.x, pose.y))
+        return path_blockers(p, g.progress if start is None else start, obs, footprint=(fp.front_m, fp.rear_m, fp.half_width_m),
+                             margin_m=self.config.navigator.blocked_margin_m,
+                             lookahead_m=self.config.navigator.blocked_lookahead_m, robot_xy=(pose.x, pose.y))
+
+    def _another_obstacle(self, g: Goal, now: float, points: np.ndarray) -> None:
+        """The path ahead is blocked by ``points``: restart the waits whose obstacle moved off
+        (``amrd.navigation.blockers``)."""
+        if g.ahead.observe(now, points):
+            self.log.info("blocker_moved", goal_id=g.goal_id, wait="replan_after", points=len(points))
+        if g.no_way.observe(now, points):
+            self.log.info("blocker_moved", goal_id=g.goal_id, wait="blocked_timeout", points=len(points),
+                          restarts=g.no_way.restarts)
 
     # --- planning ------------------------------------------------------------------------------
     async def _plan(self, g: Goal, start_xy: tuple[float, float], *, use_obstacles: bool | None = None) -> dict[str, Any]:
@@ -384,6 +407,7 @@ class NavigatorService(Service):
         await self._take_map()
         self.goal_id += 1
         g = Goal(self.goal_id, x, y, theta, accepted_at=self.clock.now())
+        g.no_way, g.ahead = BlockerClock(self.config.navigator.blocker_moved_m), BlockerClock(self.config.navigator.blocker_moved_m)
         self.health.inc("goals")
         self._transition(g, "accepted")
         self._transition(g, "planning")
@@ -409,7 +433,10 @@ class NavigatorService(Service):
             now = self.clock.now()
             g.path = np.asarray(reply["points"], dtype=np.float64)  # held: checked for the way to open
             g.path_length_m = float(reply["path_length_m"])
-            g.blocked_since = g.no_path_since = now
+            g.blocked_since = now
+            blockers = self._blockers(g, pose, start=0)[1]
+            g.no_way.start(now, blockers)
+            g.ahead.start(now, blockers)
             g.no_path_xy = (pose.x, pose.y)
             g.next_retry = now + self.config.navigator.retry_period_s
             g.blocked_events += 1
@@ -513,15 +540,20 @@ class NavigatorService(Service):
                 self._transition(g, "blocked", "held", f"the collision monitor held the commands for {now - (g.held_since or now):.1f} s: "
                                  f"{self._hold_reason()}")
         elif g.state == "driving" and pose is not None:
-            if g.no_path_since is not None and math.hypot(pose.x - g.no_path_xy[0], pose.y - g.no_path_xy[1]) > nc.blocked_lookahead_m:
-                g.no_path_since = None  # the way did open: the robot got past where it found none
-            hit = self._blocked_ahead(g, pose)
-            if hit is not None and g.no_path_since is not None and now - g.no_path_since >= nc.blocked_timeout_s:
-                # the way opened and closed again (a flickering edge, someone pacing) without the
-                # robot getting past: as long without a way round as a blocked robot waits
-                self._end(g, "failed", "blocked", f"no way round the obstacle for {now - g.no_path_since:.0f} s "
-                          f"(the way ahead opened and closed again): an obstacle {hit[1]:.2f} m ahead on the path")
+            if g.no_way.running and math.hypot(pose.x - g.no_path_xy[0], pose.y - g.no_path_xy[1]) > nc.blocked_lookahead_m:
+                g.no_way.stop()  # the way did open: the robot got past where it found none
+            hit, blockers = self._blockers(g, pose)
+            if hit is not None:
+                self._another_obstacle(g, now, blockers)
+            if hit is not None and g.no_way.elapsed(now) >= nc.blocked_timeout_s:
+                # the way opened and closed again (a flickering edge, someone standing in the way)
+                # on the same obstacle, without the robot getting past: as long without a way
+                # round as a blocked robot waits
+                self._end(g, "failed", "blocked", f"no way round the obstacle for {g.no_way.elapsed(now):.0f} s "
+                          f"(the way ahead opened and closed again on the same obstacle): an obstacle {hit[1]:.2f} m ahead on the path")
             elif hit is not None:
+                g.ahead.stop()
+                g.ahead.start(now, blockers)
                 g.blocked_since, g.clear_since, g.blocked_events = now, None, g.blocked_events + 1
                 g.speed_mps = 0.0
                 self.health.inc("blocked_events")
@@ -591,15 +623,17 @@ class NavigatorService(Service):
             if now - g.blocked_since >= nc.blocked_timeout_s:
                 self._end(g, "failed", "blocked", f"blocked with no fresh obstacle layer for {now - g.blocked_since:.0f} s")
             return
-        if self._blocked_ahead(g, pose) is None:
+        hit, blockers = self._blockers(g, pose)
+        if hit is None:
             g.clear_since = now if g.clear_since is None else g.clear_since
             if now - g.clear_since >= nc.resume_after_clear_s:
                 self._drive(g, self._remaining(g, pose))
                 self._transition(g, "driving", "", "the path ahead is clear again")
             return
         g.clear_since = None
-        assert g.blocked_since is not None
-        if now - g.blocked_since >= nc.replan_after_s and now >= g.next_retry:
+        g.ahead.start(now, blockers)  # (a goal taken blocked: the first obstacle seen on the path ahead)
+        self._another_obstacle(g, now, blockers)  # the next person crossing is waited for too
+        if g.ahead.elapsed(now) >= nc.replan_after_s and now >= g.next_retry:
             await self._replan(g, "obstacle", "an obstacle stays on the path")
 
     # --- recovery (amrd.navigation.recovery) ----------------------------------------------------
@@ -739,10 +773,11 @@ class NavigatorService(Service):
             return
         if g.blocked_since is None:
             g.blocked_since = now
-        if g.no_path_since is None:
-            g.no_path_since, g.no_path_xy = now, (pose.x, pose.y)
-        if now - g.no_path_since >= nc.blocked_timeout_s:
-            self._end(g, "failed", "blocked", f"no way round the obstacle for {now - g.no_path_since:.0f} s: {reply['error']}")
+        if not g.no_way.running:
+            g.no_way.start(now, self._blockers(g, pose)[1])
+            g.no_path_xy = (pose.x, pose.y)
+        if g.no_way.elapsed(now) >= nc.blocked_timeout_s:
+            self._end(g, "failed", "blocked", f"no way round the obstacle for {g.no_way.elapsed(now):.0f} s: {reply['error']}")
             return
         g.next_retry = now + nc.retry_period_s
         self._transition(g, "blocked", "no_path", reply["error"])

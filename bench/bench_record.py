@@ -16,8 +16,8 @@
    median of the legs with their min-max, latency over all the kind's scans. Target: the daemon's
    latency and CPU per scan within 5 % of the legs without a recorder.
 
-3. zenoh's send path: the sim daemon's message mix (about 930 messages/s, 650 of them the 13
-   ``mcu/feedback/*`` fields at 50 Hz) published by a real ``Bus``, with and without a
+3. zenoh's send path: the sim daemon's message mix (about 330 messages/s: ``mcu/feedback``, one
+   450-byte message a UART round at 50 Hz, the scan, poses, commands, costmap, particles) published by a real ``Bus``, with and without a
    subscriber process of every topic that only counts: what one remote subscriber costs the
    publishing process per message, apart from the subscriber's own work.
 
@@ -315,8 +315,8 @@ def _count_subscriber(endpoint: str) -> None:
 
 
 async def _send_path_cost(rounds: int, seconds: float) -> dict:
-    """The daemon's bus traffic (the sim daemon's mix, measured with ``**``: 13 ``mcu/feedback/*``
-    fields at 50 Hz, a 13.5 kB scan at 15 Hz, pose/odom/cmd topics, a 25 kB costmap at 5.6 Hz, a
+    """The daemon's bus traffic (the sim daemon's mix, measured with ``**``: ``mcu/feedback``, a
+    450-byte message at 50 Hz, a 13.5 kB scan at 15 Hz, pose/odom/cmd topics, a 25 kB costmap at 5.6 Hz, a
     80 kB particle cloud at 5 Hz) published by a real ``Bus`` in this process, with and without a
     subscriber of every topic in another process (off/on alternating ``rounds`` times): this
     process's CPU per second in each state, i.e. zenoh's send path for one remote subscriber."""
@@ -327,9 +327,9 @@ async def _send_path_cost(rounds: int, seconds: float) -> dict:
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
-    mcu = [f"mcu/feedback/f{i}" for i in range(13)]
+    mcu = ["mcu/feedback"]
     small = ["sim/truth", "cmd/vel/safe", "cmd/wheels", "cmd/vel/arbitrated", "cmd/vel/nav", "tracker/target", "pose", "odom"]
-    blob = {n: bytes(n) for n in (90, 180, 13500, 25800, 80100)}
+    blob = {n: bytes(n) for n in (180, 450, 13500, 25800, 80100)}
     sent = {"n": 0}
 
     async def publish(stop: asyncio.Event) -> None:
@@ -337,7 +337,7 @@ async def _send_path_cost(rounds: int, seconds: float) -> dict:
         while not stop.is_set():  # a 100 Hz tick: mcu every 2nd, the 18 Hz small topics every 5th ...
             if k % 2 == 0:
                 for t in mcu:
-                    bus.publish_bytes(t, blob[90])
+                    bus.publish_bytes(t, blob[450])
                 sent["n"] += len(mcu)
             if k % 5 == 0:
                 for t in small:

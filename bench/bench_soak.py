@@ -46,7 +46,7 @@ ATTACKER = textwrap.dedent('''
         rng = random.Random(7)
         sent = {"garbage": 0, "new_keys": 0, "oversized": 0, "goals": 0}
         topics = ["cmd/keyboard", "cmd/vel/teleop", "cmd/wheels", "scan", "pose", "odom", "map", "path",
-                  "tf/map_odom", "health/amcl", "mcu/feedback/loc_x", "amcl/pose"]
+                  "tf/map_odom", "health/amcl", "mcu/feedback", "amcl/pose"]
         bad_goals = [{"op": "set", "x": math.nan, "y": 1.0}, {"op": "set", "x": "3", "y": 2.0},
                      {"op": "set", "x": 1e9, "y": -1e9}, {"op": "set"}, {"op": "fly"}, {"x": 1.0, "y": 2.0}]
         with Bus.client(endpoint) as bus:

@@ -3,6 +3,7 @@ round trips, and fuzzing of the stream decoder."""
 
 import math
 import random
+import re
 
 import pytest
 from hypothesis import given, settings
@@ -27,12 +28,14 @@ from amrd.protocol.i2c_messages import (
 )
 from amrd.protocol.mcu_logic import McuLogic, McuParams
 from amrd.protocol.uart_frames import (
+    FRAME_IDS_BY_NAME,
     FRAME_SPECS,
     FrameError,
     UartFrameDecoder,
     UartFrameEncoder,
     decode_payload,
     encode_payload,
+    group_frames,
     xor_checksum,
 )
 
@@ -419,3 +422,53 @@ def test_uart_decoder_fuzz_10000_inputs():
 def test_xor_checksum():
     assert xor_checksum(b"\x01\x02\x04") == 7
     assert xor_checksum(b"") == 0
+
+
+# --- the bus message of a feedback round (McuFeedback v2) --------------------------------------
+
+
+def _round() -> dict:
+    return {s.name: decode_payload(i, bytes(s.payload_length)).values for i, s in FRAME_SPECS.items()}
+
+
+def test_frames_of_a_read_group_into_rounds_split_where_a_frame_repeats():
+    e, d = UartFrameEncoder(), UartFrameDecoder()
+    one = b"".join(e.encode(i, v) for i, v in [(12, {"omega_right": 1.5, "omega_left": -0.25}), (11, {"lrb": True, "prb": False})])
+    rounds = group_frames(d.feed(one + one + one[:5]))  # two whole rounds and the start of a third
+    assert rounds == [{"omega_wheels": {"omega_right": 1.5, "omega_left": -0.25}, "enable": {"lrb": True, "prb": False}}] * 2
+    assert group_frames(d.feed(one[5:])) == [rounds[0]]  # the rest of the third in the next read
+    assert group_frames([]) == []
+
+
+def test_a_feedback_round_crosses_the_bus_as_one_checked_message():
+    import msgpack
+
+    from amrd.messages import DecodeError, McuFeedback
+
+    whole = McuFeedback(stamp=3.5, frames=_round())
+    back = McuFeedback.decode(whole.encode())
+    assert back.frames == whole.frames and back.stamp == 3.5 and set(back.frames) == set(FRAME_IDS_BY_NAME)
+    assert back.frame("omega_wheels") == {"omega_right": 0.0, "omega_left": 0.0} and McuFeedback(stamp=0.0, frames={}).frame("enable") is None
+    # every frame is checked: a consumer can index its fields
+    bad = {
+        "unknown frame": ({"wheels": {"value": 1.0}}, "unknown UART frame 'wheels'"),
+        "missing field": ({"omega_wheels": {"omega_right": 1.0}}, "omega_wheels: fields must be"),
+        "extra field": ({"enable": {"lrb": True, "prb": False, "x": 1}}, "enable: fields must be"),
+        "not a number": ({"omega_wheels": {"omega_right": "1", "omega_left": 0.0}}, "omega_wheels.omega_right: expected a finite number"),
+        "NaN": ({"loc_x": {"value": math.nan}}, "loc_x.value: expected a finite number"),
+        "out of the UART's range": ({"loc_x": {"value": 300.0}}, "loc_x.value"),
+        "not a boolean": ({"enable": {"lrb": 1, "prb": False}}, "enable.lrb: expected a boolean"),
+        "not a byte": ({"i2c_bytes": {"b1": 256, "b2": 0, "b3": 0}}, "i2c_bytes.b1: expected an integer 0..255"),
+        "values not a map": ({"loc_x": [1.0]}, "loc_x: values must be a map"),
+    }
+    for frames, text in bad.values():
+        payload = msgpack.packb({"_s": "amrd/McuFeedback", "_v": 2, "stamp": 1.0, "frames": frames})
+        with pytest.raises(DecodeError, match=re.escape(text)):
+            McuFeedback.decode(payload)
+        with pytest.raises(ValueError, match=re.escape(text)):
+            McuFeedback(stamp=1.0, frames=frames)
+    # a recording made before (one frame a message, v1) reads as a round of that one frame
+    v1 = msgpack.packb({"_s": "amrd/McuFeedback", "_v": 1, "stamp": 2.0, "name": "enable", "msg_id": 11, "values": {"lrb": True, "prb": True}})
+    assert McuFeedback.decode(v1).frames == {"enable": {"lrb": True, "prb": True}}
+    with pytest.raises(DecodeError, match="does not upgrade"):
+        McuFeedback.decode(msgpack.packb({"_s": "amrd/McuFeedback", "_v": 1, "stamp": 2.0, "values": {}}))

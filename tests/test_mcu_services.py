@@ -24,6 +24,7 @@ from amrd.control import controller
 from amrd.drivers.i2c import SimulatedI2CBus
 from amrd.messages.types import McuFeedback, Pose, TrackerTarget, VelocityCommand
 from amrd.protocol.fixedpoint import I2C_SEED
+from amrd.protocol.uart_frames import FRAME_IDS_BY_NAME
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.i2c_writer import I2CWriterService
 from amrd.services.uart_reader import UartReaderService
@@ -177,9 +178,9 @@ async def test_uart_reader_publishes_feedback_and_survives_unplug_replug():
         link = os.path.join(d, "mcu-uart")
         config = make_config(uart={"port": link})
         async with mcu_link(config, link=link, with_writer=False) as rig:
-            sub = rig.bus.subscribe("mcu/feedback/enable", McuFeedback, maxsize=100)
+            sub = rig.bus.subscribe("mcu/feedback", McuFeedback, maxsize=100)
             fb = await sub.get(timeout=5)
-            assert fb.values == {"lrb": False, "prb": False} and fb.msg_id == 11
+            assert fb.frames["enable"] == {"lrb": False, "prb": False}
             assert rig.reader.health.counters["connects"] == 1
             rig.emu.pty.unplug()
             await wait_for(lambda: rig.reader.health.counters["disconnects"] == 1, what="disconnect")
@@ -191,12 +192,16 @@ async def test_uart_reader_publishes_feedback_and_survives_unplug_replug():
             rig.emu.logic.lrb = 1
             while True:
                 fb = await sub.get(timeout=5)
-                if fb.values["lrb"]:
+                if fb.frame("enable") is not None and fb.frames["enable"]["lrb"]:
                     break
             assert not rig.reader.health.degraded_reason
-            names = set(rig.bus.published)
-            assert {"mcu/feedback/loc_x", "mcu/feedback/drive", "mcu/feedback/omega_wheels", "mcu/feedback/i2c_bytes"} <= names
-            assert rig.reader.health.counters["frames"] > 20
+            assert set(rig.bus.published) == {"mcu/feedback"}  # one topic, every frame of a read in one message
+            published = rig.bus.published["mcu/feedback"]
+            # the emulator writes a whole round at once: a message is normally all 13 frames
+            whole = [m for m in published if set(m.frames) == set(FRAME_IDS_BY_NAME)]
+            assert len(whole) >= 0.8 * len(published), [sorted(m.frames) for m in published if m not in whole][:5]
+            frames = sum(len(m.frames) for m in published)
+            assert rig.reader.health.counters["frames"] == frames > 20
 
 
 async def test_uart_reader_counts_corrupted_frames():
@@ -205,8 +210,12 @@ async def test_uart_reader_counts_corrupted_frames():
         await wait_for(lambda: rig.reader.health.counters["frames"] > 300, what="frames")
         c = rig.reader.health.counters
         assert c["bad_frames"] > 0
-        # with the checksum on, nothing wrong gets through: every published loc_x is the true 0.0
-        assert all(m.values["value"] == 0.0 for m in rig.bus.published["mcu/feedback/loc_x"])
+        # with the checksum on, nothing wrong gets through: every published loc_x is the true 0.0,
+        # and a round that lost frames to the corruption still carries the others
+        published = rig.bus.published["mcu/feedback"]
+        assert all(m.frames["loc_x"] == {"value": 0.0} for m in published if "loc_x" in m.frames)
+        assert sum(len(m.frames) for m in published) == c["frames"]
+        assert any(len(m.frames) < len(FRAME_IDS_BY_NAME) for m in published)
 
 
 async def test_uart_reader_flags_a_checksum_mismatch():
@@ -390,7 +399,7 @@ async def test_mcu_link_over_zenoh_loopback():
     client = None
     try:
         client = Bus.client(endpoint)
-        enable_sub = client.subscribe("mcu/feedback/enable", McuFeedback, maxsize=50)
+        enable_sub = client.subscribe("mcu/feedback", McuFeedback, maxsize=50)
         async with mcu_link(config, bus=daemon_bus) as rig:
             emu, w = rig.emu, rig.writer
 
@@ -405,7 +414,7 @@ async def test_mcu_link_over_zenoh_loopback():
                 await wait_for(lambda: emu.logic.loc == pytest.approx([-1.5, 2.25, -2.0]) and (emu.logic.lrb, emu.logic.prb) == (1, 1), 20, "lock and enables over zenoh")
                 while True:  # the uart_reader's feedback reaches a remote client
                     fb = await enable_sub.get(timeout=5)
-                    if fb.values == {"lrb": True, "prb": True}:
+                    if fb.frame("enable") == {"lrb": True, "prb": True}:
                         break
                 assert w.path_ack.state == "acked"
             finally:

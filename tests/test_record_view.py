@@ -19,13 +19,15 @@ import numpy as np
 import pytest
 
 from amrd.messages import types as t
-from amrd.record.viewer import covariance_ellipse
+from amrd.protocol.uart_frames import FRAME_SPECS, decode_payload
+from amrd.record.mcap_file import mcu_feedback_view
+from amrd.record.viewer import covariance_ellipse, json_view
 
 from conftest import free_tcp_port, stop_process
 from test_record_mcap import _scan, publisher_bus, publishing
 
 EXPECTED = {"/map", "/scan", "/pose", "/amcl_pose", "/amcl_pose/covariance", "/particlecloud", "/path", "/tracker/target",
-            "/footprint", "/tf", "/log", "/health/amcl", "/mcu/omega_wheels", "/cmd/wheels", "/costmap/obstacles"}
+            "/footprint", "/tf", "/log", "/health/amcl", "/mcu/feedback", "/cmd/wheels", "/costmap/obstacles"}
 
 
 def _messages(i: int) -> list[tuple[str, object]]:
@@ -47,8 +49,8 @@ def _messages(i: int) -> list[tuple[str, object]]:
         ("tf/map_odom", t.Transform(stamp=s, parent="map", child="odom", x=0.5, y=2.0, theta=0.4)),
         ("health/amcl", t.Health(stamp=s, service="amcl", state="degraded" if i % 20 < 10 else "running",
                                  counters={"updates": i})),
-        ("mcu/feedback/omega_wheels", t.McuFeedback(stamp=s, name="omega_wheels", msg_id=8,
-                                                    values={"omega_right": 1.5, "omega_left": 1.25})),
+        ("mcu/feedback", t.McuFeedback(stamp=s, frames={"omega_wheels": {"omega_right": 1.5, "omega_left": 1.25},
+                                                        "dc_motor": {"dc_right": 22, "dc_left": 18, "motor_enable": True}})),
         ("cmd/wheels", t.WheelCommand(stamp=s, dc_right=22.0, dc_left=-18.5)),
     ]
 
@@ -149,7 +151,8 @@ async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel(
     assert np.allclose(pts.max(axis=0) - pts.min(axis=0), [2 * math.sqrt(5.991 * 0.04), 2 * math.sqrt(5.991 * 0.01)], rtol=0.02)
     fpts = got["/footprint"][-1].entities[0]
     assert fpts.frame_id == "base_link" and len(fpts.lines[0].points) == 4
-    assert got["/mcu/omega_wheels"][-1]["omega_right"] == 1.5
+    assert got["/mcu/feedback"][-1]["omega_wheels"]["omega_right"] == 1.5
+    assert got["/mcu/feedback"][-1]["dc_motor"] == {"dc_right": 22, "dc_left": 18, "motor_enable": True}
     assert got["/cmd/wheels"][-1]["dc_left"] == -18.5
     assert got["/health/amcl"][-1]["service"] == "amcl"
     # health/amcl flips between degraded and running every second: each flip is a log line
@@ -175,8 +178,20 @@ def test_the_shipped_layout_shows_only_channels_the_bridge_and_recordings_have()
     for key in ("Plot!duty", "Plot!speed"):
         topics |= {p["value"].split(".", 1)[0] for p in panels[key]["paths"]}
     topics.add(panels["RosOut!log"]["topicToRender"])
-    mcu = {f"/mcu/{n}" for n in ("dc_motor", "omega_wheels")}
-    assert topics <= EXPECTED | mcu, topics - EXPECTED - mcu
+    assert topics <= EXPECTED, topics - EXPECTED
+    # every plotted number is a number of the JSON the bridge and the recordings write: the
+    # MCU's whole feedback round, and a wheel command
+    round_ = {s.name: decode_payload(i, bytes(s.payload_length)).values for i, s in FRAME_SPECS.items()}
+    views = {"/mcu/feedback": mcu_feedback_view(t.McuFeedback(stamp=1.0, frames=round_)),
+             "/cmd/wheels": json_view(t.WheelCommand(stamp=1.0, dc_right=1.0, dc_left=2.0))}
+    for key in ("Plot!duty", "Plot!speed"):
+        for p in panels[key]["paths"]:
+            topic, *path = p["value"].split(".")
+            node = views[topic]
+            for part in path:
+                assert isinstance(node, dict) and part in node, f"{p['value']}: no {part!r} in {node!r}"
+                node = node[part]
+            assert isinstance(node, (int, float)), f"{p['value']} is {node!r}, not a number"
 
     def leaves(node):
         return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])

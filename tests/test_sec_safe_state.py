@@ -137,7 +137,7 @@ async def test_a_critical_failure_stops_wheels_that_are_still_commanded(endpoint
     daemon = Daemon(config, clock=clock, extras={**world.prepare(config), "crashy": {"crash_after_s": 1.5}})
     try:
         await daemon.start()
-        feedback = daemon.bus.subscribe("mcu/feedback/**", McuFeedback, maxsize=64)
+        feedback = daemon.bus.subscribe("mcu/feedback", McuFeedback, maxsize=64)
         await asyncio.wait_for(feedback.get(), 10.0)
         feedback.close()
         moving_seen = False

@@ -33,7 +33,7 @@ async def test_velocity_commands_move_the_true_robot_through_the_mcu_link(endpoi
     w_turn = 2 * v_expected / config.robot.axle_length_m
     async with sim_daemon(config) as run:
         clock, world, daemon = run.clock, run.world, run.daemon
-        feedback = daemon.bus.subscribe("mcu/feedback/**", McuFeedback, maxsize=64)
+        feedback = daemon.bus.subscribe("mcu/feedback", McuFeedback, maxsize=64)
         written = daemon.bus.subscribe("cmd/wheels", WheelCommand, maxsize=64)
         await asyncio.wait_for(feedback.get(), 10.0)  # the MCU's UART stream reaches uart_reader
         x0 = world.state.x
@@ -84,7 +84,7 @@ async def test_teleop_in_mcu_mode_goes_out_as_the_mcus_keyboard_command(endpoint
     hold_s = 2.0
     async with sim_daemon(config) as run:
         clock, world, daemon = run.clock, run.world, run.daemon
-        feedback = daemon.bus.subscribe("mcu/feedback/**", McuFeedback, maxsize=64)
+        feedback = daemon.bus.subscribe("mcu/feedback", McuFeedback, maxsize=64)
         await asyncio.wait_for(feedback.get(), 10.0)
         feedback.close()
         t_end = clock.now() + hold_s

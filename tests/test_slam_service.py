@@ -4,6 +4,7 @@ import asyncio
 import math
 import os
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -108,8 +109,7 @@ async def test_mapping_mode_publishes_the_map_and_saves_it(tmp_path):
 
 def wheel_feedback(stamp, v, w, r=0.08, d=0.39):
     """Message 12 as the uart_reader publishes it: wheel speeds (rad/s) for body (v, omega)."""
-    return McuFeedback(stamp=stamp, name="omega_wheels", msg_id=12,
-                       values={"omega_right": (v + 0.5 * d * w) / r, "omega_left": (v - 0.5 * d * w) / r})
+    return McuFeedback(stamp=stamp, frames={"omega_wheels": {"omega_right": (v + 0.5 * d * w) / r, "omega_left": (v - 0.5 * d * w) / r}})
 
 
 async def test_wheel_odometry_is_the_prediction_of_the_live_matcher():
@@ -130,7 +130,7 @@ async def test_wheel_odometry_is_the_prediction_of_the_live_matcher():
                 # the feedback up to the scan's stamp (50 Hz), then the scan
                 while t0 - 0.2 + sent / 50 <= stamp + 1e-9:
                     ts = t0 - 0.2 + sent / 50
-                    client.publish("mcu/feedback/omega_wheels",
+                    client.publish("mcu/feedback",
                                    wheel_feedback(ts, 0.0, w if ts >= t0 + 5 / 15 else 0.0))
                     sent += 1
                 await wait_for(lambda: svc.odom_sub.received >= sent)
@@ -143,13 +143,14 @@ async def test_wheel_odometry_is_the_prediction_of_the_live_matcher():
             assert svc.matcher.last_odom is not None and abs(svc.matcher.last_odom[2] - truth[-1][2]) < 0.02
             x, y, theta = svc.matcher.pose
             assert math.hypot(x, y) < 0.03 and abs(math.remainder(theta - truth[-1][2], math.tau)) < math.radians(1.0)
-            # garbage in the feedback is counted and named; the service goes on
-            client.publish("mcu/feedback/omega_wheels", McuFeedback(stamp=stamp + 0.01, name="omega_wheels", msg_id=12,
-                                                                     values={"omega_right": float("nan")}))
-            sent += 1
-            await wait_for(lambda: svc.odom_sub.received >= sent)  # in before the scan (two keys: no order between them)
+            # garbage in the feedback is counted and named by the subscription; the service goes on
+            client.publish_bytes("mcu/feedback", msgpack.packb({"_s": "amrd/McuFeedback", "_v": 2, "stamp": stamp + 0.01,
+                                                                "frames": {"omega_wheels": {"omega_right": float("nan"), "omega_left": 0.0}}}))
+            # in before the scan (two keys: no order between them)
+            await wait_for(lambda: svc.odom_sub.errors >= 1)
+            assert "omega_wheels.omega_right" in svc.odom_sub.last_error and svc.odom_sub.received == sent
             # the feed stops: the next scans (0.5 s later) have no odometry and use the motion model
             client.publish("scan", scan_msg(caster, truth[-1], stamp + 0.5))
             await wait_for(lambda: svc.health.counters["scans"] == 19)
-            assert h["odom_errors"] == 1 and "omega_wheels" in svc.health.last_error
+            assert h["odom_errors"] == 0
             assert h["odom_missing"] == 1 and svc.matcher.last_odom is None

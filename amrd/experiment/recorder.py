@@ -139,7 +139,7 @@ class Recorder:
         "pose": "Pose",
         "cmd/wheels": "WheelCommand",
         "nav/status": "NavStatus",
-        "mcu/feedback/dc_motor": "McuFeedback",
+        "mcu/feedback": "McuFeedback",
     }
 
     def __init__(self, bus, *, maxsize: int = 200_000) -> None:
@@ -211,10 +211,11 @@ class Recorder:
             self._pose.append((msg.stamp, msg.x, msg.y, msg.theta))
         elif topic == "cmd/wheels":
             self._wheels.append((msg.stamp, msg.dc_right, msg.dc_left, bool(msg.enabled)))
-        elif topic == "mcu/feedback/dc_motor":
-            v = msg.values
-            # Table 3.2 id 13 carries |DC| only: the sign is lost, but travel time needs only non-zero
-            self._mcu_dc.append((msg.stamp, float(v.get("dc_right", 0)), float(v.get("dc_left", 0)), bool(v.get("motor_enable", True))))
+        elif topic == "mcu/feedback":
+            v = msg.frame("dc_motor")
+            if v is not None:
+                # Table 3.2 id 13 carries |DC| only: the sign is lost, but travel time needs only non-zero
+                self._mcu_dc.append((msg.stamp, float(v["dc_right"]), float(v["dc_left"]), bool(v["motor_enable"])))
         elif topic == "path":
             self.paths.append(msg)
         elif topic == "nav/status":
@@ -249,7 +250,7 @@ class Recorder:
         wheels = sorted(self._mcu_dc if use_mcu_feedback else self._wheels, key=lambda r: r[0])
         status = [s for s in self.status if self.goal_id is None or s.get("goal_id") == self.goal_id]
         return RunRecord(
-            meta=dict(meta or {}, duty_cycle_source="mcu/feedback/dc_motor" if use_mcu_feedback else "cmd/wheels",
+            meta=dict(meta or {}, duty_cycle_source="mcu/feedback dc_motor" if use_mcu_feedback else "cmd/wheels",
                       replans=max([int(st.get("replans") or 0) for st in status], default=0)),
             ideal=self.ideal_path(),
             truth_t=_arr([r[0] for r in truth], ()),

@@ -12,6 +12,7 @@ from typing import Annotated, Any
 
 import numpy as np
 
+from ..protocol.uart_frames import FrameError, check_decoded_values
 from .base import Array, Message, NonFinite, message
 
 F32_1D = Annotated[np.ndarray, Array("float32", ndim=1)]
@@ -222,14 +223,39 @@ class KeyboardCommand(Message):
                 raise ValueError(f"{name} must be -1, 0 or 1, got {getattr(self, name)!r}")
 
 
-@message("amrd/McuFeedback", 1)
+def _mcu_feedback_from_v1(obj: dict[str, Any]) -> dict[str, Any]:
+    """A recorded McuFeedback v1 (one frame a message, on ``mcu/feedback/<name>``) as v2: a
+    message holding that one frame."""
+    name, values = obj["name"], obj["values"]
+    if not isinstance(name, str):
+        raise ValueError(f"name must be a string, got {name!r}")
+    return {"_s": obj["_s"], "_v": 2, "stamp": obj.get("stamp"), "frames": {name: values}}
+
+
+@message("amrd/McuFeedback", 2, upgrades={1: _mcu_feedback_from_v1})
 class McuFeedback(Message):
-    """One decoded UART feedback frame (seed Table 3.2); ``values`` by field name."""
+    """The MCU's UART feedback frames (seed Table 3.2) that one read of the port brought, as one
+    message (topic ``mcu/feedback``): ``frames`` maps a frame's name to its values by field name,
+    ``{"omega_wheels": {"omega_right": 1.2, "omega_left": 1.1}, "enable": {"lrb": True, ...}, ...}``
+    (names and fields in ``amrd.protocol.uart_frames``). The MCU sends all its frames back to back
+    each feedback period, so a message is normally the whole round; a frame that the MCU skipped,
+    or that the line lost or corrupted, is absent. ``stamp`` is the read's time. Every frame is
+    checked on construction and decode: its name known, exactly its fields, each of its kind."""
 
     stamp: float
-    name: str
-    msg_id: int
-    values: dict[str, Any]
+    frames: dict[str, Any]
+
+    def __post_init__(self) -> None:
+        for name, values in self.frames.items():
+            try:
+                check_decoded_values(name, values)
+            except FrameError as exc:
+                raise ValueError(f"McuFeedback.frames: {exc}") from None
+
+    def frame(self, name: str) -> dict[str, Any] | None:
+        """The values of frame ``name`` (``omega_wheels``, ``enable``, ...), None when absent."""
+        values = self.frames.get(name)
+        return values if isinstance(values, dict) else None
 
 
 @message("amrd/Health", 1)

@@ -32,6 +32,7 @@ Pure: no I/O.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -78,6 +79,7 @@ FRAME_SPECS: dict[int, FrameSpec] = {
     )
 }
 FRAME_IDS_BY_NAME: dict[str, int] = {s.name: i for i, s in FRAME_SPECS.items()}
+FRAME_SPECS_BY_NAME: dict[str, FrameSpec] = {s.name: s for s in FRAME_SPECS.values()}
 MAX_PAYLOAD = max(s.payload_length for s in FRAME_SPECS.values())
 
 
@@ -158,6 +160,46 @@ def decode_payload(msg_id: int, payload: bytes) -> UartFrame:
             values[name] = payload[pos]
             pos += 1
     return UartFrame(msg_id, spec.name, values)
+
+
+def check_decoded_values(name: str, values: Any) -> None:
+    """Raise ``FrameError`` naming what is wrong unless ``values`` are what ``decode_payload``
+    gives for the frame called ``name``: exactly its fields, a float finite and within the UART's
+    range, a boolean a bool, a uint8 an int 0..255 (a bus message carrying frames is checked with
+    this, so a consumer can trust a frame it reads)."""
+    spec = FRAME_SPECS_BY_NAME.get(name) if isinstance(name, str) else None
+    if spec is None:
+        raise FrameError(f"unknown UART frame {name!r}; one of {', '.join(FRAME_SPECS_BY_NAME)}")
+    if not isinstance(values, dict):
+        raise FrameError(f"{name}: values must be a map of its fields, got {type(values).__name__}")
+    if len(values) != len(spec.fields) or any(f not in values for f, _ in spec.fields):
+        raise FrameError(f"{name}: fields must be {[f for f, _ in spec.fields]}, got {sorted(map(str, values))}")
+    for field_name, kind in spec.fields:
+        v = values[field_name]
+        if kind == _F:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= UART_SEED.max_value
+        elif kind == _B:
+            ok = isinstance(v, bool)
+        else:
+            ok = isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 255
+        if not ok:
+            raise FrameError(f"{name}.{field_name}: expected {'a finite number' if kind == _F else 'a boolean' if kind == _B else 'an integer 0..255'}, got {v!r}")
+
+
+def group_frames(frames: Sequence[UartFrame]) -> list[dict[str, dict[str, Any]]]:
+    """Frames in arrival order -> rounds, each ``{name: values}``: a frame whose name the current
+    round already has starts the next round (the MCU sends each frame once per feedback period),
+    so no value is overwritten and a read that brought two periods gives two rounds."""
+    rounds: list[dict[str, dict[str, Any]]] = []
+    current: dict[str, dict[str, Any]] = {}
+    for f in frames:
+        if f.name in current:
+            rounds.append(current)
+            current = {}
+        current[f.name] = f.values
+    if current:
+        rounds.append(current)
+    return rounds
 
 
 class UartFrameEncoder:

@@ -226,17 +226,23 @@ class McapRecorder:
 
 def json_views(topic: str, msg: Any) -> list[tuple[str, bytes]]:
     """The numbers Foxglove plots (wheel duty cycles, MCU feedback, navigation state) as JSON
-    channels named as in ``amrd view`` (``/cmd/wheels``, ``/mcu/<name>``, ``/nav/status``), so one
+    channels named as in ``amrd view`` (``/cmd/wheels``, ``/mcu/feedback``, ``/nav/status``), so one
     layout serves the live view and the recordings."""
     from ..messages import types as t
 
-    if topic.startswith("mcu/feedback/") and isinstance(msg, t.McuFeedback):
-        return [(f"/mcu/{msg.name}", json.dumps({"stamp": msg.stamp, **msg.values}).encode())]
+    if topic == "mcu/feedback" and isinstance(msg, t.McuFeedback):
+        return [("/mcu/feedback", json.dumps(mcu_feedback_view(msg)).encode())]
     if topic in ("cmd/wheels", "nav/status") and isinstance(msg, t.Message):
         d = msg.to_dict()
         d.pop("schema", None)
         return [("/" + topic, json.dumps(d).encode())]
     return []
+
+
+def mcu_feedback_view(msg: Any) -> dict[str, Any]:
+    """An ``McuFeedback`` as the JSON Foxglove plots: ``{"stamp": s, <frame>: {<field>: value}}``
+    (message path ``/mcu/feedback.omega_wheels.omega_right``)."""
+    return {"stamp": msg.stamp, **msg.frames}
 
 
 # --- reading ------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ Channels (Foxglove's well-known schemas, protobuf, for the 3D panel; JSON for th
 | ``/particlecloud`` | ``foxglove.PointCloud`` (x, y, z, yaw, weight float32) | ``amcl/particles`` |
 | ``/path``, ``/tracker/target``, ``/footprint`` | ``foxglove.SceneUpdate`` | ``path``, ``tracker/target``, ``robot.footprint`` |
 | ``/tf`` | ``foxglove.FrameTransforms`` (map -> odom -> base_link -> laser) | ``tf/map_odom``, ``odom``, ``robot.laser`` |
-| ``/health/<service>``, ``/mcu/<name>``, ``/cmd/wheels``, ``/nav/status``, ... | JSON | the bus messages as dicts |
+| ``/health/<service>``, ``/mcu/feedback``, ``/cmd/wheels``, ``/nav/status``, ... | JSON | the bus messages as dicts |
 | ``/log`` | ``foxglove.Log`` | each health state change and new error |
 
 It never slows the robot: it is a separate process with its own session; every subscription
@@ -36,6 +36,7 @@ from foxglove.websocket import ServerListener
 
 from ..messages import types as t
 from . import ros2
+from .mcap_file import mcu_feedback_view
 
 CHI2_2DOF_95 = 5.991
 _STATIC_PERIOD_S = 1.0
@@ -275,8 +276,8 @@ class FoxgloveBridge:
         elif topic.startswith("health/") and isinstance(msg, t.Health):
             self._log_json("/" + topic, json_view(msg))
             self._health_log(msg)
-        elif topic.startswith("mcu/feedback/") and isinstance(msg, t.McuFeedback):
-            self._log_json("/mcu/" + msg.name, {"stamp": msg.stamp, **msg.values})
+        elif topic == "mcu/feedback" and isinstance(msg, t.McuFeedback):
+            self._log_json("/mcu/feedback", mcu_feedback_view(msg))
         elif topic in _JSON_TOPICS:
             self._log_json("/" + topic, json_view(msg))
 
@@ -306,7 +307,8 @@ class FoxgloveBridge:
                   "odom", "tf/map_odom", *_JSON_TOPICS]
         subs = [self.bus.subscribe(tp, t.Message, maxsize=1) for tp in topics]
         subs.append(self.bus.subscribe("health/*", t.Message, maxsize=64))
-        subs.append(self.bus.subscribe("mcu/feedback/*", t.Message, maxsize=64))
+        # every feedback round (50 Hz), not the newest only: the plots of the wheel speeds
+        subs.append(self.bus.subscribe("mcu/feedback", t.Message, maxsize=64))
 
         async def pump(sub: Any) -> None:
             async for topic, msg in sub.items():

@@ -20,7 +20,7 @@ cannot be scaled, a slow-down or approach scale is a stop.
 
 People walking at the robot (``collision_monitor.closing``, ``amrd.safety.closing``): each scan is
 compared with one ``closing_baseline_s`` older in the wheel odometry's frame
-(``mcu/feedback/omega_wheels`` integrated by ``amrd.slam.odometry.WheelOdometry``; without it the
+(the ``omega_wheels`` frame of ``mcu/feedback``, integrated by ``amrd.slam.odometry.WheelOdometry``; without it the
 commands sent are integrated instead), and the points closing in are judged also where they will
 be after ``reaction_time_s``. The stop zone's reach follows the command's speed, floored at the
 duty-cycle dead band's (``amrd.safety.zones.stop_reach_m``): the speed the wheels really run.
@@ -62,7 +62,7 @@ class CollisionMonitorService(Service):
         self.closing = ClosingPoints(self.footprint, self.c) if self.c.closing else None
         robot = self.config.robot
         self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=0.5, max_extrapolation_s=0.1)
-        self.odom_sub = self.bus.subscribe("mcu/feedback/omega_wheels", McuFeedback, maxsize=256) if self.closing else None
+        self.odom_sub = self.bus.subscribe("mcu/feedback", McuFeedback, maxsize=256) if self.closing else None
         self._odom_segment: int | None = None
         # the commands sent, integrated: the robot's own motion when there is no wheel odometry
         self._dr_pose = (0.0, 0.0, 0.0)
@@ -218,11 +218,14 @@ class CollisionMonitorService(Service):
     async def _odom_loop(self) -> None:
         assert self.odom_sub is not None
         async for fb in self.odom_sub:
+            wheels = fb.frame("omega_wheels")
+            if wheels is None:
+                continue
             try:
-                self.odometry.add(fb.stamp, fb.values.get("omega_right"), fb.values.get("omega_left"))
+                self.odometry.add(fb.stamp, wheels["omega_right"], wheels["omega_left"])
             except OdometryError as exc:
                 self.health.inc("odom_errors")
-                self.health.error(f"mcu/feedback/omega_wheels: {exc}")
+                self.health.error(f"mcu/feedback omega_wheels: {exc}")
 
     async def _scan_loop(self) -> None:
         async for scan in self.scan_sub:

@@ -2,7 +2,7 @@
 
 * Localization (topic ``pose``) at ``mcu.writer.localization_rate_hz``, after the §3.3 tuning
   ramp that walks the MCU's outlier filter from its held value (zero at power-up) to the pose.
-  Lock is verified on the UART echo (``mcu/feedback/loc_*``): an echo matching any pose sent in
+  Lock is verified on the UART echo (the ``loc_*`` frames of ``mcu/feedback``): an echo matching any pose sent in
   the last ``echo_window_s`` (the MCU may lag seconds behind) is "locked"; no match for
   ``lock_timeout_s`` means the filter lost the robot, and the ramp runs again from the echoed
   value. A pose jump too large for the filter (a relocalization) is ramped to directly.
@@ -77,7 +77,8 @@ class I2CWriterService(Service):
         self.target_sub = self.bus.subscribe("tracker/target", TrackerTarget, maxsize=1)
         # the end of the command chain: only this process's collision monitor may drive the wheels
         self.safe_sub = self.bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=2, local_only=True)
-        self.fb_subs = {n: self.bus.subscribe(f"mcu/feedback/{n}", McuFeedback, maxsize=4) for n in FEEDBACK_NAMES}
+        self.fb_sub = self.bus.subscribe("mcu/feedback", McuFeedback, maxsize=8)
+        # the newest feedback message that held each frame the writer checks, by frame name
         self.echo: dict[str, McuFeedback] = {}
         o = self.config.mcu.outlier
         self.lock = LocalizationLock(o.linear_threshold_m, o.angular_threshold_rad, self.w.ramp_margin,
@@ -119,7 +120,8 @@ class I2CWriterService(Service):
     # --- feedback --------------------------------------------------------------------------------
     def _fb_value(self, name: str, key: str = "value") -> Any:
         fb = self.echo.get(name)
-        return None if fb is None else fb.values.get(key)
+        values = None if fb is None else fb.frame(name)
+        return None if values is None else values.get(key)
 
     def _echo_pose(self) -> tuple[float, float, float] | None:
         vals = [self._fb_value(n) for n in ("loc_x", "loc_y", "loc_theta")]
@@ -128,27 +130,30 @@ class I2CWriterService(Service):
         return (float(vals[0]), float(vals[1]), float(vals[2]))
 
     def _on_feedback(self, fb: McuFeedback) -> None:
-        self.echo[fb.name] = fb
+        names = [n for n in FEEDBACK_NAMES if n in fb.frames]
+        for n in names:
+            self.echo[n] = fb
         now = self.clock.now()
-        if fb.name in ("path_x", "path_y") and self.path_ack.desired is not None:
+        if ("path_x" in names or "path_y" in names) and self.path_ack.desired is not None:
             px, py = self._fb_value("path_x"), self._fb_value("path_y")
             if px is not None and py is not None:
                 ex, ey = self.path_ack.desired
                 self.path_ack.echo(abs(px - ex) < 1e-6 and abs(py - ey) < 1e-6, now)
-        elif fb.name == "enable":
-            lrb, prb = fb.values.get("lrb"), fb.values.get("prb")
-            self.enable_ack.echo((int(bool(lrb)), int(bool(prb))) == self.enable_ack.desired, now)
-        elif fb.name == "drive":
+        enable = fb.frame("enable")
+        if enable is not None:
+            self.enable_ack.echo((int(bool(enable["lrb"])), int(bool(enable["prb"]))) == self.enable_ack.desired, now)
+        drive = fb.frame("drive")
+        if drive is not None:
             if self.keyboard_ack.desired is not None:
-                self.keyboard_ack.echo(drive_echo_matches(fb.values, self.keyboard_ack.desired), now, need_send=True)
-            if fb.values.get("keyboard_enable") and self._keyboard_motion_unexpected(now):
+                self.keyboard_ack.echo(drive_echo_matches(drive, self.keyboard_ack.desired), now, need_send=True)
+            if drive["keyboard_enable"] and self._keyboard_motion_unexpected(now):
                 # A corrupted write that landed on data address 0x0A with legal bytes starts a
                 # second of keyboard motion nobody asked for: cancel it at once.
-                self.log.warning("mcu_spurious_keyboard_motion", values=fb.values)
+                self.log.warning("mcu_spurious_keyboard_motion", values=drive)
                 self.health.inc("spurious_keyboard")
                 self.keyboard_ack.set((0, 0), force=True)
                 self._keyboard_time = now
-        elif fb.name.startswith("loc_"):
+        if any(n.startswith("loc_") for n in names):
             echo = self._echo_pose()
             if echo is not None:
                 self.lock.on_echo(echo, now)
@@ -162,8 +167,8 @@ class I2CWriterService(Service):
         # a real command's echo can come late (MCU lag), but not later than this
         return now - self._keyboard_time > self.config.mcu.firmware.keyboard_duration_s + self.w.echo_window_s
 
-    async def _feedback_loop(self, name: str) -> None:
-        async for fb in self.fb_subs[name]:
+    async def _feedback_loop(self) -> None:
+        async for fb in self.fb_sub:
             self._on_feedback(fb)
 
     # --- inputs ------------------------------------------------------------------------------------
@@ -343,8 +348,7 @@ class I2CWriterService(Service):
 
     # --- lifecycle -----------------------------------------------------------------------------------
     async def run(self) -> None:
-        for n in FEEDBACK_NAMES:
-            self.spawn(self._feedback_loop(n))
+        self.spawn(self._feedback_loop())
         self.spawn(self._safe_loop())
         loc_period = 1.0 / self.w.localization_rate_hz
         tick = min(loc_period, self.w.ack_timeout_s / 3.0)
@@ -389,7 +393,7 @@ class I2CWriterService(Service):
         try:
             await self._send_safe_state()
         finally:
-            subs: list[Any] = [self.pose_sub, self.target_sub, self.safe_sub, *self.fb_subs.values()]
+            subs: list[Any] = [self.pose_sub, self.target_sub, self.safe_sub, self.fb_sub]
             for sub in subs:
                 if sub is not None:
                     sub.close()
@@ -408,15 +412,17 @@ class I2CWriterService(Service):
             await self._write_all(zero)
             sends += 1
             await self.clock.sleep(self.w.ack_timeout_s)
-            for name, sub in self.fb_subs.items():
-                fb = sub.latest()
-                if fb is not None and fb.stamp >= t0:  # only echoes of what the MCU did after our writes
-                    self.echo[name] = fb
-                elif name in self.echo and self.echo[name].stamp < t0:
-                    del self.echo[name]
-            en, dr, dl = self.echo.get("enable"), self._fb_value("dc_right"), self._fb_value("dc_left")
+            fb = self.fb_sub.latest()
+            if fb is not None and fb.stamp >= t0:  # only echoes of what the MCU did after our writes
+                for name in FEEDBACK_NAMES:
+                    if name in fb.frames:
+                        self.echo[name] = fb
+            for name in [n for n, e in self.echo.items() if e.stamp < t0]:
+                del self.echo[name]
+            en, dr, dl = self._fb_value("enable", "lrb"), self._fb_value("dc_right"), self._fb_value("dc_left")
+            prb = self._fb_value("enable", "prb")
             have_echo = en is not None
-            if en is not None and not en.values.get("lrb") and not en.values.get("prb") and (self.mode != "computer" or (dr == 0.0 and dl == 0.0)):
+            if en is not None and not en and not prb and (self.mode != "computer" or (dr == 0.0 and dl == 0.0)):
                 break
             if self.clock.now() >= deadline or (not have_echo and sends >= 3):
                 self.log.warning("mcu_stop_unconfirmed", sends=sends, echo=have_echo)

@@ -13,7 +13,7 @@ Modes (``slam.mode``):
 The numerics run in a worker thread (the kernels release the GIL), one scan at a time; when the
 matcher falls behind, the bounded subscription drops the oldest scans and the drop is counted.
 With ``slam.use_wheel_odometry`` the matcher predicts each pose from the MCU's wheel speeds
-(``mcu/feedback/omega_wheels``, integrated by ``amrd.slam.odometry.WheelOdometry`` with
+(the ``omega_wheels`` frame of ``mcu/feedback``, integrated by ``amrd.slam.odometry.WheelOdometry`` with
 ``robot.wheel_radius_m`` / ``robot.axle_length_m``) instead of its constant-velocity model, and
 de-skews the scan with them; a scan with no wheel speeds around its stamp (none yet, a gap in
 the feedback, a stale feed) falls back on the motion model for that scan and is counted
@@ -84,7 +84,7 @@ class ScanMatcherService(Service):
             self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=cfg.odometry_max_gap_s,
                                           max_extrapolation_s=cfg.odometry_max_extrapolation_s)
             # drained before each scan: 50 Hz feedback, so this holds seconds of it
-            self.odom_sub = self.bus.subscribe("mcu/feedback/omega_wheels", McuFeedback, maxsize=256)
+            self.odom_sub = self.bus.subscribe("mcu/feedback", McuFeedback, maxsize=256)
             for key in ("odom_samples", "odom_missing", "odom_errors"):
                 self.health.set(key, 0)
 
@@ -152,11 +152,14 @@ class ScanMatcherService(Service):
             return None
         while sub.pending():
             fb = await sub.get(timeout=0.0)
+            wheels = fb.frame("omega_wheels")
+            if wheels is None:
+                continue
             try:
-                odo.add(fb.stamp, fb.values.get("omega_right"), fb.values.get("omega_left"))
+                odo.add(fb.stamp, wheels["omega_right"], wheels["omega_left"])
             except OdometryError as exc:
                 self.health.inc("odom_errors")
-                self.health.error(f"mcu/feedback/omega_wheels: {exc}")
+                self.health.error(f"mcu/feedback omega_wheels: {exc}")
                 continue
             self.health.inc("odom_samples")
         got = odo.pose_at(float(stamp))

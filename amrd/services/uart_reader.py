@@ -1,5 +1,9 @@
-"""``uart_reader``: decodes the MCU's UART feedback (seed Table 3.2) and publishes every frame on
-``mcu/feedback/<name>`` as ``McuFeedback``.
+"""``uart_reader``: decodes the MCU's UART feedback (seed Table 3.2) and publishes the frames of
+each read of the port as one ``McuFeedback`` on ``mcu/feedback`` (the MCU sends all its frames
+back to back each feedback period, so one message a period, as a robot driver publishes one
+odometry message per serial packet; a read holding two periods gives two messages, split where a
+frame repeats). One message instead of one per frame: a bus message costs the same transmit work
+whatever its size, and the 13 frames at 50 Hz were most of the daemon's messages.
 
 The port is ``mcu.uart.port`` (in simulation the sim world passes the emulator's pty path in
 ``extras["mcu_uart_port"]``). When the device goes away the service degrades, drops the partial
@@ -12,7 +16,7 @@ from __future__ import annotations
 
 from ..drivers.serial import SerialClosed, SerialPort, open_serial
 from ..messages.types import McuFeedback
-from ..protocol.uart_frames import UartFrameDecoder
+from ..protocol.uart_frames import UartFrameDecoder, group_frames
 from ..service import Service
 
 NO_FRAME_WARNING_S = 2.0  # bytes without a single valid frame for this long degrade the health
@@ -72,13 +76,10 @@ class UartReaderService(Service):
                         if now - last_good > NO_FRAME_WARNING_S:
                             self.health.recover()
                         last_good = now
-                        stamp = now
                         for f in frames:
-                            self.bus.publish(
-                                f"mcu/feedback/{f.name}",
-                                McuFeedback(stamp=stamp, name=f.name, msg_id=f.msg_id, values=f.values),
-                            )
                             self.health.inc(f"frames_{f.name}")
+                        for group in group_frames(frames):
+                            self.bus.publish("mcu/feedback", McuFeedback(stamp=now, frames=group))
                     self._sync_counters()
             except SerialClosed as exc:
                 self.health.inc("disconnects")

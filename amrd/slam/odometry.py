@@ -1,6 +1,6 @@
 """Wheel odometry for the live scan matcher: the MCU's wheel speeds integrated into a pose.
 
-The MCU reports its wheel speeds (``mcu/feedback/omega_wheels``, seed Table 3.2 message 12:
+The MCU reports its wheel speeds (the ``omega_wheels`` frame of ``mcu/feedback``, seed Table 3.2 message 12:
 ``omega_right``, ``omega_left`` in rad/s) at the UART feedback rate. ``WheelOdometry`` integrates
 them with the differential-drive kinematics (seed eq. 5.7-5.8: v = r (wR + wL) / 2,
 omega = r (wR - wL) / d), each interval with the mean of its two end samples and along an arc, and

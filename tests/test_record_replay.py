@@ -198,7 +198,10 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     travelled = np.hypot(np.diff([p.x for p in live]), np.diff([p.y for p in live])).sum()
     # A matcher that falls behind drops the oldest scan (queue of 2): up to the first scan one
     # of the two runs skipped, both saw the same scans and must agree to floating point; after
-    # it they matched different scan sequences, and agree to a few millimetres.
+    # it they matched different scan sequences, each match within the matcher's few millimetres,
+    # and their difference walks with the number of scans skipped (a loaded machine skips 10-15 %
+    # of them and gave 11 mm over 4 m): within 2 cm, where a replay that is wrong (another
+    # clock, scans out of order or lost) is off by decimetres.
     scan_stamps = [decode_any(b).stamp for b in recorded["scan"]][n_before:]
     replayed_stamps = {p.stamp for p in replayed}
     skipped = [s for s in scan_stamps if s not in live_by_stamp or s not in replayed_stamps]
@@ -212,7 +215,8 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     assert same_input.any()
     assert np.abs(err[same_input]).max() < 1e-6, np.abs(err[same_input]).max(axis=0)
     if (~same_input).any():
-        assert np.abs(err[~same_input][:, :2]).max() < 0.01 and np.abs(err[~same_input][:, 2]).max() < 0.01
+        assert np.abs(err[~same_input][:, :2]).max() < 0.02 and np.abs(err[~same_input][:, 2]).max() < 0.02, \
+            (np.abs(err[~same_input]).max(axis=0), len(skipped))
     # the daemon's clock followed the recording's: a replayed scan is as old as it was live (the
     # revolution's duration plus the transport), not minutes
     assert 0.0 <= lag < 0.3, lag

@@ -46,6 +46,11 @@ async def test_velocity_commands_move_the_true_robot_through_the_mcu_link(endpoi
         assert (w.dc_right, w.dc_left, w.enabled) == (pytest.approx(dc), pytest.approx(dc), True)
         assert world.state.v == pytest.approx(v_expected, rel=0.05)
         assert world.state.omega == pytest.approx(0.0, abs=1e-9)
+        # the MCU reports the wheel speeds in its feedback round, one message with every frame
+        fb = feedback.latest()
+        wheel = world.state.v / config.robot.wheel_radius_m
+        assert fb.frames["omega_wheels"] == pytest.approx({"omega_right": wheel, "omega_left": wheel}, abs=0.02)
+        assert fb.frames["dc_motor"] == {"dc_right": dc, "dc_left": dc, "motor_enable": True}
         moved = world.state.x - x0
         # 1.5 s at 0.54 m/s less the lag and the link's delay
         assert 0.5 < moved < 1.5 * v_expected

@@ -84,6 +84,35 @@ def test_slowdown_zone_scales_by_the_ratio():
     assert judge(side, FP, 0.3, 0.0, Z).state == "clear"
 
 
+def test_a_slow_down_never_scales_under_the_duty_cycle_dead_band():
+    """The wheels cannot run slower than the dead band (the duty-cycle conversion speeds such a
+    command up to it), so a scale that would put the faster wheel under it is floored there."""
+    from amrd.control.controller import dead_band_speed_mps
+
+    floor, half = dead_band_speed_mps(CFG.robot), 0.5 * CFG.robot.axle_length_m
+    assert floor == pytest.approx(0.138, abs=0.001)
+    pts = wall_x(FP.x_max + Z.stop_ahead_m + 0.1)
+    no_approach = Z.model_copy(update={"approach": False})
+
+    def slowed(v, w=0.0):
+        return judge(pts, FP, v, w, no_approach, floor_speed_mps=floor, half_axle_m=half)
+
+    fast = slowed(0.4)  # 0.2 m/s scaled: above the dead band, the ratio as it is
+    assert (fast.state, fast.zone, fast.scale) == ("slowing", "slowdown", Z.slowdown_ratio) and "dead band" not in fast.reason
+    mid = slowed(0.2)  # 0.1 m/s would be sped up to 0.138 by the wheels: say so
+    assert (mid.state, mid.zone) == ("slowing", "slowdown") and mid.scale == pytest.approx(floor / 0.2)
+    assert "dead band" in mid.reason and 0.2 * mid.scale == pytest.approx(floor)
+    arc = slowed(0.2, 0.15)  # the faster wheel counts: 0.2 + 0.15 x 0.195 m/s
+    assert arc.zone == "slowdown" and arc.scale == pytest.approx(floor / (0.2 + 0.15 * half))
+    creep = slowed(0.1)  # already under it: not slowed (nor sped up), but in the zone
+    assert (creep.state, creep.zone, creep.scale) == ("slowing", "slowdown", 1.0)
+    assert judge(pts, FP, 0.2, 0.0, no_approach).scale == Z.slowdown_ratio  # no floor given: the plain ratio
+    # the approach's scale is floored the same way: the slowest motion, later than at full speed
+    far = wall_x(FP.x_max + 0.6)
+    ap = judge(far, FP, 0.7, 0.0, Z, floor_speed_mps=floor, half_axle_m=half)
+    assert (ap.state, ap.zone) == ("slowing", "approach") and 0.7 * ap.scale >= floor - 1e-9
+
+
 def test_approach_scales_so_the_collision_is_no_sooner_than_time_before_collision():
     gap = 0.8  # beyond the slow-down zone
     pts = wall_x(FP.x_max + gap)

@@ -210,13 +210,22 @@ def stop_reach_m(speed_mps: float, z: CollisionMonitorConfig, floor_speed_mps: f
 
 
 def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMonitorConfig, *,
-          closing: np.ndarray | None = None, floor_speed_mps: float = 0.0) -> Judgement:
+          closing: np.ndarray | None = None, floor_speed_mps: float = 0.0, half_axle_m: float = 0.0) -> Judgement:
     """The scale for command (v, omega) given the scan points ``pts`` (base_link) and the zones of
     the ``collision_monitor`` section ``z``: stop zone (its reach from the command's speed,
     ``stop_reach_m``) -> 0; approach under ``stop_time_to_collision_s`` -> 0, under
     ``time_before_collision_s`` -> ttc / time_before_collision_s; slow-down zone ->
     ``slowdown_ratio``; the smallest wins. ``closing``: the predicted points of those closing in
-    (``amrd.safety.closing``), judged in the stop and slow-down zones with ``pts``."""
+    (``amrd.safety.closing``), judged in the stop and slow-down zones with ``pts``.
+
+    ``floor_speed_mps`` (the duty-cycle dead band's ground speed, > 0) with ``half_axle_m``: a
+    scale that would put the faster wheel (``|v| + |omega| half_axle_m``) under the dead band is
+    raised to it (never above 1), since the wheels cannot run slower (the duty-cycle conversion
+    speeds such a command up to the dead band): the command says what the wheels do. An
+    approach so floored meets its obstacle sooner than ``time_before_collision_s`` (never sooner
+    than ``stop_time_to_collision_s``, which stops): at the dead band's 0.138 m/s that is an
+    obstacle within 0.14 m along the arc, which the stop zone's reach (0.16 m at that speed)
+    already stops."""
     if len(pts):
         d = footprint.distance(pts)
         i = int(np.argmin(d))
@@ -248,4 +257,8 @@ def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMoni
     n_slow = int(in_swept_zone(zone_pts, footprint, v, w, z.slowdown_ahead_m, z.slowdown_side_m).sum())
     if n_slow >= z.min_points and z.slowdown_ratio < scale:
         scale, zone, reason = z.slowdown_ratio, "slowdown", f"{n_slow} scan points in the slow-down zone"
-    return Judgement("clear" if scale >= 1.0 else "slowing", zone, scale, closest, dmin, ttc, reason)
+    wheel = abs(v) + abs(w) * half_axle_m
+    if zone != "none" and floor_speed_mps > 0.0 and wheel * scale < floor_speed_mps:
+        scale = min(1.0, floor_speed_mps / wheel)
+        reason += f" (scaled to the duty-cycle dead band, {floor_speed_mps:.3f} m/s: the slowest the wheels run)"
+    return Judgement("slowing" if zone != "none" else "clear", zone, scale, closest, dmin, ttc, reason)

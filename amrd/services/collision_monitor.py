@@ -24,6 +24,10 @@ compared with one ``closing_baseline_s`` older in the wheel odometry's frame
 commands sent are integrated instead), and the points closing in are judged also where they will
 be after ``reaction_time_s``. The stop zone's reach follows the command's speed, floored at the
 duty-cycle dead band's (``amrd.safety.zones.stop_reach_m``): the speed the wheels really run.
+A slow-down or approach scale never puts the faster wheel under the dead band either: it is
+floored there (``judge``'s ``floor_speed_mps``), since the duty-cycle conversion would speed a
+slower command up to it anyway (the stop zone, whose reach counts with the dead band's speed,
+stops what the slowest motion would reach).
 
 State ``collision_monitor/state`` (CollisionState: clear / slowing / stopped, the zone, the
 closest point) on every change and at ``state_rate_hz``; the same in health; a log line per
@@ -160,7 +164,7 @@ class CollisionMonitorService(Service):
                                             reason=f"{j.reason} (the MCU's keyboard speed {abs(v):.2f} m/s, {abs(w):.2f} rad/s cannot be slowed)")
             else:
                 j = judge(self._points, self.footprint, cmd.v_mps, cmd.omega_radps, self.zones, closing=self._closing_pts,
-                          floor_speed_mps=self.floor_speed)
+                          floor_speed_mps=self.floor_speed, half_axle_m=0.5 * self.config.robot.axle_length_m)
             if not cmd.enabled:
                 out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
                                       enabled=False, reason=cmd.reason)

@@ -44,7 +44,6 @@ from amrd.amcl import (
     odometry_increment,
     warm_up,
 )
-from amrd.amcl.field import FieldParams
 from amrd.amcl.reference import systematic_resample_np, weigh_np
 from amrd.config.amcl import AmclConfig
 from amrd.maps import load_map
@@ -179,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     warm_up()
     print(f"== amcl: kernels warm-up (numba cache) {time.perf_counter() - t0:.2f} s")
     grid = load_map(args.map).grid
-    params = FieldParams()
+    params = AmclConfig()
     LikelihoodField(grid, params)  # first call pays page faults of the fresh arrays
     builds = []
     for _ in range(3):
@@ -187,10 +186,10 @@ def main(argv: list[str] | None = None) -> int:
         field = LikelihoodField(grid, params)
         builds.append(time.perf_counter() - t0)
     b = float(np.median(builds))
-    print(f"  likelihood field of {Path(args.map).name} ({grid.width}x{grid.height}, max dist {params.max_dist_m} m): "
+    print(f"  likelihood field of {Path(args.map).name} ({grid.width}x{grid.height}, max dist {params.laser_likelihood_max_dist_m} m): "
           f"median {b * 1e3:.0f} ms of {len(builds)} (two exact EDT passes -- outside and inside the walls -- "
           f"+ distance and log-p tables + free cells) | Nav2's quoted {NAV2_FIELD_S} s: {NAV2_FIELD_S / b:.1f}x")
-    occupied = grid.data >= params.occupied_threshold
+    occupied = grid.occupied_mask()
     try:
         from scipy import ndimage
     except ImportError:  # pragma: no cover - bench-only dependency

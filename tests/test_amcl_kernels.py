@@ -20,7 +20,7 @@ from amrd.amcl import (
     odometry_increment,
 )
 from amrd.amcl import kernels as K
-from amrd.amcl.field import FieldParams
+from amrd.amcl.field import log_pz
 from amrd.amcl.reference import (
     kld_count_np,
     log_likelihood_np,
@@ -90,18 +90,21 @@ def test_surface_field_is_symmetric_about_the_wall_boundary():
 
 def test_likelihood_field_tables_and_free_cells():
     g = room_grid()
-    f = LikelihoodField(g, FieldParams(sigma_hit_m=0.1, max_dist_m=0.5))
-    p = f.params
+    c = AmclConfig(laser_sigma_hit_m=0.1, laser_likelihood_max_dist_m=0.5)
+    f = LikelihoodField(g, c)
     assert f.log_pz.dtype == np.float32 and f.log_pz.shape == g.shape
-    np.testing.assert_allclose(f.log_pz, p.log_pz(f.distance), rtol=1e-5, atol=1e-5)
-    assert f.log_pz_outside == pytest.approx(float(p.log_pz(np.array(0.5))))
-    assert f.log_pz.max() <= math.log(p.z_hit + p.z_rand / p.range_max_m) + 1e-6
+    np.testing.assert_allclose(f.log_pz, log_pz(f.distance, c), rtol=1e-5, atol=1e-5)
+    assert f.log_pz_outside == pytest.approx(float(log_pz(0.5, c)))
+    assert f.log_pz_outside == pytest.approx(float(log_pz(3.0, c)))  # saturated
+    assert f.log_pz.max() <= math.log(c.laser_z_hit + c.laser_z_rand / c.laser_max_range_m) + 1e-6
     assert f.n_free == int(np.sum(g.data == 0))
     assert f.is_free(0.0, 0.0) and not f.is_free(-0.98, 0.0) and not f.is_free(100.0, 0.0)
-    with pytest.raises(ValueError, match="z_hit"):
-        FieldParams(z_hit=1.5)
-    with pytest.raises(ValueError, match="sigma_hit_m"):
-        FieldParams(sigma_hit_m=0.0)
+    with pytest.raises(ValueError, match="laser_z_hit"):
+        AmclConfig(laser_z_hit=1.5)
+    with pytest.raises(ValueError, match="laser_sigma_hit_m"):
+        AmclConfig(laser_sigma_hit_m=0.0)
+    with pytest.raises(ValueError, match="laser_z_hit"):
+        AmclConfig(laser_z_hit=0.0, laser_z_rand=0.0)
 
 
 def test_hospital_field_precompute_is_exact_near_the_walls(hospital_grid):

@@ -1,6 +1,6 @@
 """AMCL: likelihood field, odometry motion model, KLD-sampling particle filter (seed §2.3, §4.3)."""
 
-from .field import FieldParams, LikelihoodField, distance_field
+from .field import LikelihoodField, distance_field, log_pz
 from .filter import (
                      Amcl,
                      AmclError,
@@ -18,13 +18,13 @@ __all__ = [
                      "WAIT",
                      "Amcl",
                      "AmclError",
-                     "FieldParams",
                      "LikelihoodField",
                      "OdomBuffer",
                      "ParticleFilter",
                      "UpdateResult",
                      "beam_endpoints",
                      "distance_field",
+                     "log_pz",
                      "motion_noise",
                      "odometry_increment",
                      "warm_up",

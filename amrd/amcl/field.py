@@ -7,16 +7,18 @@ For every map cell: the exact Euclidean distance d to the nearest obstacle surfa
 
 the same unnormalised mixture ROS / Nav2 amcl evaluate per beam, but tabulated once so a beam
 costs one float32 load. Endpoints off the map count as d = max_dist. The free cells are kept
-as flat indices for drawing random particles (global localization, recovery).
+as flat indices for drawing random particles (global localization, recovery). The parameters
+are the ``amcl`` config section's ``laser_*`` fields; obstacle and free cells are the map's own
+(``OccupancyGrid.occupied_mask`` / ``free_mask``, ROS map_server's thresholds).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 
+from ..config.amcl import AmclConfig
 from ..maps.distance import (
     DistanceError,
     distances_into,
@@ -26,37 +28,15 @@ from ..maps.distance import (
 from ..maps.grid import OccupancyGrid
 
 
-@dataclasses.dataclass(frozen=True)
-class FieldParams:
-    z_hit: float = 0.95
-    z_rand: float = 0.05
-    sigma_hit_m: float = 0.2
-    max_dist_m: float = 2.0
-    range_max_m: float = 25.0
-    occupied_threshold: int = 65  # ROS occupied_thresh 0.65 in percent
-    free_threshold: int = 20  # cells below this (and known) are free, ROS free_thresh 0.196
-
-    def __post_init__(self) -> None:
-        for name in ("z_hit", "z_rand"):
-            v = getattr(self, name)
-            if not (0.0 <= v <= 1.0):
-                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
-        if self.z_hit + self.z_rand <= 0.0:
-            raise ValueError("z_hit + z_rand must be > 0")
-        for name in ("sigma_hit_m", "max_dist_m", "range_max_m"):
-            v = getattr(self, name)
-            if not (v > 0.0 and math.isfinite(v)):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        if not (0 < self.free_threshold <= self.occupied_threshold <= 100):
-            raise ValueError(f"need 0 < free_threshold <= occupied_threshold <= 100, got "
-                             f"{self.free_threshold}, {self.occupied_threshold}")
-
-    def log_pz(self, dist: np.ndarray) -> np.ndarray:
-        d = np.minimum(np.asarray(dist, dtype=np.float64), self.max_dist_m)
-        return np.log(self.z_hit * np.exp(-0.5 * (d / self.sigma_hit_m) ** 2) + self.z_rand / self.range_max_m)
+def log_pz(dist, config: AmclConfig) -> np.ndarray:
+    """log p(z) of a beam endpoint ``dist`` metres from the nearest surface (saturated at
+    ``laser_likelihood_max_dist_m``): the mixture above, with the section's ``laser_*`` weights."""
+    c = config
+    d = np.minimum(np.asarray(dist, dtype=np.float64), c.laser_likelihood_max_dist_m)
+    return np.log(c.laser_z_hit * np.exp(-0.5 * (d / c.laser_sigma_hit_m) ** 2) + c.laser_z_rand / c.laser_max_range_m)
 
 
-def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, params: FieldParams | None,
+def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, config: AmclConfig | None,
             surface: bool):
     try:
         occ = obstacle_mask(occupied, "occupied mask")
@@ -74,7 +54,7 @@ def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, par
     if surface:
         lut_dist = np.maximum(lut_dist - 0.5 * resolution, 0.0)
     np.minimum(lut_dist, max_dist, out=lut_dist)
-    columns = [lut_dist] if params is None else [lut_dist, params.log_pz(lut_dist)]
+    columns = [lut_dist] if config is None else [lut_dist, log_pz(lut_dist, config)]
     lut = np.ascontiguousarray(np.stack(columns, axis=1), dtype=np.float32)  # (T, 1 or 2)
     # one block, so the distance and log-p tables are each a contiguous H x W view
     tables = np.empty((lut.shape[1],) + occ.shape, dtype=np.float32)
@@ -83,7 +63,7 @@ def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, par
     if surface and occ.any():
         # inside the walls: distance to the free side, so the field is symmetric about the surface
         tabulate_distances(np.ascontiguousarray(occ ^ 1), max_cells, lut, tables)
-    return tables[0], (tables[1] if params is not None else None)
+    return tables[0], (tables[1] if config is not None else None)
 
 
 def distance_field(occupied: np.ndarray, resolution: float, max_dist: float | None = None, *,
@@ -105,14 +85,14 @@ def distance_field(occupied: np.ndarray, resolution: float, max_dist: float | No
 class LikelihoodField:
     """Precomputed tables of one map for the measurement kernel."""
 
-    def __init__(self, grid: OccupancyGrid, params: FieldParams | None = None) -> None:
+    def __init__(self, grid: OccupancyGrid, config: AmclConfig | None = None) -> None:
+        """``config``: the ``amcl`` section (its ``laser_*`` likelihood parameters)."""
         self.grid = grid
-        self.params = params or FieldParams()
-        p = self.params
-        occupied = grid.data >= p.occupied_threshold
-        self.distance, self.log_pz = _tables(occupied, grid.resolution, p.max_dist_m, p, True)
-        self.log_pz_outside = float(p.log_pz(np.array(p.max_dist_m)))
-        self.free = np.ascontiguousarray((grid.data >= 0) & (grid.data < p.free_threshold), dtype=np.uint8)
+        self.config = c = config if config is not None else AmclConfig()
+        max_dist = c.laser_likelihood_max_dist_m
+        self.distance, self.log_pz = _tables(grid.occupied_mask(), grid.resolution, max_dist, c, True)
+        self.log_pz_outside = float(log_pz(max_dist, c))
+        self.free = np.ascontiguousarray(grid.free_mask(), dtype=np.uint8)
         # flat indices, not coordinates: 4 bytes per free cell (14 MB on a 2048^2 floor plan)
         self.free_idx = np.flatnonzero(self.free.ravel()).astype(np.int32)
         ox, oy, yaw = grid.origin

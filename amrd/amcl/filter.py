@@ -21,9 +21,9 @@ import numpy as np
 
 from ..config.amcl import AmclConfig
 from ..geometry import compose, inverse, wrap_angle
-from ..maps.grid import OccupancyGrid
+from ..maps.grid import OCCUPIED_PCT, OccupancyGrid
 from . import kernels as K
-from .field import FieldParams, LikelihoodField
+from .field import LikelihoodField, log_pz
 
 Pose2 = tuple[float, float, float]
 
@@ -34,16 +34,6 @@ _MIN_TRANS_FOR_HEADING_M = 1e-3
 
 class AmclError(ValueError):
     """Bad input to the localizer (malformed pose, covariance, scan, map)."""
-
-
-def field_params(config: AmclConfig) -> FieldParams:
-    return FieldParams(
-        z_hit=config.laser_z_hit,
-        z_rand=config.laser_z_rand,
-        sigma_hit_m=config.laser_sigma_hit_m,
-        max_dist_m=config.laser_likelihood_max_dist_m,
-        range_max_m=config.laser_max_range_m,
-    )
 
 
 def odometry_increment(p0: Pose2, p1: Pose2) -> tuple[float, float, float]:
@@ -97,7 +87,7 @@ def _map_caster(grid: OccupancyGrid):
 
     if grid.origin[2] != 0.0:
         return None
-    return RayCaster(grid, occupied_threshold=FieldParams().occupied_threshold)
+    return RayCaster(grid, occupied_threshold=OCCUPIED_PCT)
 
 
 def beam_endpoints(ranges: np.ndarray, bearings: np.ndarray, *, range_min: float, range_max: float,
@@ -261,7 +251,7 @@ class ParticleFilter:
         nb = int(ex.shape[0])
         stride = max(1, -(-self.n // c.laser_beam_skip_max_particles))
         counts = np.empty(nb, dtype=np.int64)
-        agree = float(f.params.log_pz(np.array(c.laser_beam_skip_distance_m)))
+        agree = float(log_pz(c.laser_beam_skip_distance_m, f.config))
         m = K.beam_agreement(self.poses, self.n, stride, ex, ey, nb, f.log_pz, f.origin_x, f.origin_y,
                              f.cos_yaw, f.sin_yaw, f.inv_res, agree, counts)
         keep = counts >= c.laser_beam_skip_threshold * m
@@ -417,7 +407,7 @@ class Amcl:
     # --- map and initialisation ------------------------------------------------------------
     def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
         """The likelihood field of a map for this configuration (pure, may run in a thread)."""
-        return LikelihoodField(grid, field_params(self.config))
+        return LikelihoodField(grid, self.config)
 
     def set_map(self, grid: OccupancyGrid, field: LikelihoodField | None = None) -> None:
         """Use a new map: rebuild the likelihood field (unless given, built by ``build_field``);

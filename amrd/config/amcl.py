@@ -133,6 +133,8 @@ class AmclConfig(Section):
     def _particle_bounds_are_ordered(self) -> AmclConfig:
         if self.min_particles > self.max_particles:
             raise ValueError(f"min_particles ({self.min_particles}) must not exceed max_particles ({self.max_particles})")
+        if self.laser_z_hit + self.laser_z_rand <= 0.0:
+            raise ValueError("laser_z_hit + laser_z_rand must be > 0 (the likelihood of a beam endpoint would be 0 everywhere)")
         if self.laser_min_range_m >= self.laser_max_range_m:
             raise ValueError(f"laser_min_range_m ({self.laser_min_range_m}) must be below laser_max_range_m "
                              f"({self.laser_max_range_m})")

@@ -25,6 +25,10 @@ import numpy as np
 UNKNOWN = -1
 FREE = 0
 OCCUPIED = 100
+#: ROS map_server's occupied_thresh (0.65) and free_thresh (0.196) in percent: a cell at or above
+#: OCCUPIED_PCT is an obstacle, a known cell below FREE_PCT is free.
+OCCUPIED_PCT = 65
+FREE_PCT = 20
 
 
 def image_to_map(rows, cols, *, resolution: float, height: int, origin: tuple[float, float, float], center: bool = True):
@@ -123,10 +127,10 @@ class OccupancyGrid:
         return bool(self.in_bounds(r, c))
 
     # --- views ------------------------------------------------------------------------------
-    def occupied_mask(self, threshold: int = 65) -> np.ndarray:
+    def occupied_mask(self, threshold: int = OCCUPIED_PCT) -> np.ndarray:
         return self.data >= threshold
 
-    def free_mask(self, threshold: int = 20) -> np.ndarray:
+    def free_mask(self, threshold: int = FREE_PCT) -> np.ndarray:
         return (self.data >= 0) & (self.data < threshold)
 
     def unknown_mask(self) -> np.ndarray:

@@ -28,11 +28,11 @@ import math
 import numpy as np
 
 from ..maps.distance import squared_distance_transform
-from ..maps.grid import OccupancyGrid
+from ..maps.grid import OCCUPIED_PCT, OccupancyGrid
 from . import inflation as infl
 
-#: ROS map_server's occupied_thresh (0.65): a layer cell at or above this percent is an obstacle.
-DEFAULT_OCCUPIED_PCT = 65
+#: A layer cell at or above this percent is an obstacle (the map's own threshold).
+DEFAULT_OCCUPIED_PCT = OCCUPIED_PCT
 
 
 def obstacle_points(layer: OccupancyGrid, *, occupied_pct: int = DEFAULT_OCCUPIED_PCT, step_m: float | None = None) -> np.ndarray:

@@ -1,5 +1,6 @@
 """The simulated robot's physics against the differential-drive kinematics (seed eq. 5.7-5.10)."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -34,7 +35,7 @@ def open_room(size_m: float = 20.0, res: float = 0.05) -> OccupancyGrid:
 def params(**kw) -> PhysicsParams:
     base = {"motor_time_constant_s": TAU, "wheel_speed_noise_pct": 0.0, "slip_pct": 0.0}
     base.update(kw)
-    return PhysicsParams(**base)
+    return dataclasses.replace(PhysicsParams.from_config(config_from_dict({"sim": {}})), **base)
 
 
 def ramp_distance(v: float, t: float) -> float:

@@ -142,21 +142,25 @@ def _footprint_contact_kernel(occ, ox, oy, res, x, y, theta, front, rear, half_w
 
 @dataclasses.dataclass(frozen=True)
 class PhysicsParams:
-    wheel_radius_m: float = 0.08
-    axle_length_m: float = 0.39
-    dc_m: float = 37.299
-    dc_q: float = 9.855
-    dc_min_pct: float = 15.0
-    max_wheel_speed_radps: float = 13.75
-    motor_time_constant_s: float = 0.1
-    wheel_speed_noise_pct: float = 0.0
-    wheel_noise_correlation_s: float = 0.5
-    slip_pct: float = 0.0
-    footprint_front_m: float = 0.38
-    footprint_rear_m: float = 0.15
-    footprint_half_width_m: float = 0.23
-    max_step_s: float = 0.005
-    contact_fault_speed_mps: float = 0.05
+    """What the simulated body needs of the ``robot`` and ``sim.physics`` sections, flat for the
+    integrator: built by ``from_config`` only (the defaults live in the config, once); a test
+    varies one with ``dataclasses.replace``."""
+
+    wheel_radius_m: float
+    axle_length_m: float
+    dc_m: float
+    dc_q: float
+    dc_min_pct: float
+    max_wheel_speed_radps: float  # robot.max_linear_speed_mps / wheel_radius_m
+    motor_time_constant_s: float
+    wheel_speed_noise_pct: float
+    wheel_noise_correlation_s: float
+    slip_pct: float
+    footprint_front_m: float
+    footprint_rear_m: float
+    footprint_half_width_m: float
+    max_step_s: float  # 1 / sim.physics.rate_hz
+    contact_fault_speed_mps: float
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

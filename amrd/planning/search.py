@@ -174,6 +174,22 @@ def _jump_straight(free, w, r, c, dr, dc, goal, explored, record, jt):  # pragma
     return -1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _jump_entry(flat, jt, d, idx, step, side):  # pragma: no cover - numba
+    """``jt[d, idx]`` for the straight move ``step`` (flat index offset) from the entry of the
+    next cell along it (filled before): 0 when that cell is blocked, 1 when it has a forced
+    neighbour (a free cell ``side`` across whose counterpart beside ``idx`` is blocked), else one
+    step more of the next cell's distance or free run."""
+    n = idx + step
+    if flat[n] == 0:
+        jt[d, idx] = 0
+    elif (flat[n + side] != 0 and flat[n + side - step] == 0) or (flat[n - side] != 0 and flat[n - side - step] == 0):
+        jt[d, idx] = 1
+    else:
+        e = jt[d, n]
+        jt[d, idx] = e + 1 if e > 0 else e - 1
+
+
 @njit(cache=True, nogil=True)
 def jump_tables(free):  # pragma: no cover - numba
     """Per cell and straight direction (0: +col, 1: -col, 2: +row, 3: -row) the distance to the
@@ -186,48 +202,15 @@ def jump_tables(free):  # pragma: no cover - numba
     flat = free.ravel()
     jt = np.zeros((4, h * w), dtype=np.int16)
     for r in range(1, h - 1):
-        # +col: from the right to the left
-        for c in range(w - 2, 0, -1):
-            idx = r * w + c
-            n = idx + 1
-            if flat[n] == 0:
-                jt[0, idx] = 0
-            elif (flat[n + w] != 0 and flat[n + w - 1] == 0) or (flat[n - w] != 0 and flat[n - w - 1] == 0):
-                jt[0, idx] = 1
-            else:
-                e = jt[0, n]
-                jt[0, idx] = e + 1 if e > 0 else e - 1
+        for c in range(w - 2, 0, -1):  # +col: filled from the right to the left
+            _jump_entry(flat, jt, 0, r * w + c, 1, w)
         for c in range(1, w - 1):
-            idx = r * w + c
-            n = idx - 1
-            if flat[n] == 0:
-                jt[1, idx] = 0
-            elif (flat[n + w] != 0 and flat[n + w + 1] == 0) or (flat[n - w] != 0 and flat[n - w + 1] == 0):
-                jt[1, idx] = 1
-            else:
-                e = jt[1, n]
-                jt[1, idx] = e + 1 if e > 0 else e - 1
+            _jump_entry(flat, jt, 1, r * w + c, -1, w)
     for c in range(1, w - 1):
         for r in range(h - 2, 0, -1):
-            idx = r * w + c
-            n = idx + w
-            if flat[n] == 0:
-                jt[2, idx] = 0
-            elif (flat[n + 1] != 0 and flat[n + 1 - w] == 0) or (flat[n - 1] != 0 and flat[n - 1 - w] == 0):
-                jt[2, idx] = 1
-            else:
-                e = jt[2, n]
-                jt[2, idx] = e + 1 if e > 0 else e - 1
+            _jump_entry(flat, jt, 2, r * w + c, w, 1)
         for r in range(1, h - 1):
-            idx = r * w + c
-            n = idx - w
-            if flat[n] == 0:
-                jt[3, idx] = 0
-            elif (flat[n + 1] != 0 and flat[n + 1 + w] == 0) or (flat[n - 1] != 0 and flat[n - 1 + w] == 0):
-                jt[3, idx] = 1
-            else:
-                e = jt[3, n]
-                jt[3, idx] = e + 1 if e > 0 else e - 1
+            _jump_entry(flat, jt, 3, r * w + c, -w, 1)
     return jt
 
 

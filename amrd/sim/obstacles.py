@@ -126,6 +126,16 @@ def _point_rect_distance(px, py, cx, cy, c, s, u0, u1, v0, v1):
     return math.hypot(px - qx, py - qy), qx, qy
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _keep_nearer(near, j, best, d, px, py):
+    """The smaller of ``best`` and ``d``; when ``d`` is smaller, ``near[j]`` becomes (px, py)."""
+    if d < best:
+        near[j, 0] = px
+        near[j, 1] = py
+        return d
+    return best
+
+
 @njit(cache=True, nogil=True)
 def _footprint_shapes_kernel(x, y, theta, front, rear, half_width, shapes, dist, near):
     """dist[j]: distance from the footprint [-rear, front] x [-half_width, half_width] at
@@ -183,18 +193,14 @@ def _footprint_shapes_kernel(x, y, theta, front, rear, half_width, shapes, dist,
         # disjoint convex polygons: the distance is reached at a vertex of one of them
         best = 1e300
         for k in range(4):
+            # a footprint corner against the box (the corner is the footprint's nearest point),
+            # then a box corner against the footprint (its nearest point on the footprint)
             wx, wy = _to_world(x, y, c, s, fu[k], fv[k])
             d, _qx, _qy = _point_rect_distance(wx, wy, cx, cy, bc, bs, -hl, hl, -hw, hw)
-            if d < best:
-                best = d
-                near[j, 0] = wx
-                near[j, 1] = wy
+            best = _keep_nearer(near, j, best, d, wx, wy)
             wx, wy = _to_world(cx, cy, bc, bs, bu[k], bv[k])
             d, qx, qy = _point_rect_distance(wx, wy, x, y, c, s, -rear, front, -half_width, half_width)
-            if d < best:
-                best = d
-                near[j, 0] = qx
-                near[j, 1] = qy
+            best = _keep_nearer(near, j, best, d, qx, qy)
         dist[j] = best
 
 

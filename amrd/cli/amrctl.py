@@ -31,7 +31,7 @@ import numpy as np
 
 from amrd.bus import BusError, BusTimeout, NotConnected
 from amrd.cli.client_args import add_client_arguments
-from amrd.cli.tool_config import tool_config
+from amrd.cli.tool_config import add_config_argument, tool_config
 from amrd.client import GoalFailed, GoalRefused, RequestFailed, RobotClient
 from amrd.messages import DecodeError, Message, decode_any
 
@@ -545,7 +545,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("snapshot", help="draw the map, scan, pose, path and particles into OUT.png (matplotlib)")
     s.add_argument("out", metavar="OUT.png")
     s.add_argument("--wait", type=float, default=3.0, help="seconds to gather the newest messages (default 3)")
-    s.add_argument("--config", help="daemon config for the footprint and laser mount (defaults otherwise)")
+    add_config_argument(s, "the footprint and the laser mount")
     s = sub.add_parser("teleop", help="drive with the keyboard (publishes cmd/keyboard: the arbiter's teleop input, judged by the collision monitor)")
     s.add_argument("--rate", type=float, default=10.0, help="command re-send rate (Hz)")
     return p

@@ -21,7 +21,7 @@ import sys
 from typing import Any
 
 from .client_args import add_client_arguments, open_client_bus, stop_on_signals
-from .tool_config import tool_config
+from .tool_config import add_config_argument, tool_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk-period-s", type=float, default=1.0,
                    help="close a chunk at least this often (s): what a killed recorder can lose")
     p.add_argument("--no-ros-views", action="store_true", help="raw bus channels only, no ROS 2 views")
-    p.add_argument("--config", help="daemon config for the laser mount of /tf_static (defaults otherwise)")
+    add_config_argument(p, "the laser mount of /tf_static")
     p.add_argument("--laser-mount", nargs=3, type=float, metavar=("X_M", "Y_M", "THETA_RAD"),
                    help="the laser's mount on base_link for /tf_static (overrides --config)")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .tool_config import tool_config
+from .tool_config import add_config_argument, tool_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-closure", action=argparse.BooleanOptionalAction, default=None,
                    help="pose graph, loop search and optimisation behind the matcher; the trajectory and the map "
                         "from the optimised poses (default: slam.loop_closure.enabled)")
-    p.add_argument("--config", help="amrd config file (its slam and robot.laser sections); defaults otherwise")
+    add_config_argument(p, "its slam and robot.laser sections")
     p.add_argument("--max-range", type=float, default=None, help="readings at or beyond this (m) are 'no return' (CARMEN FLASER)")
     p.add_argument("--max-scans", type=int, default=None, help="stop after this many scans")
     p.add_argument("--relations", help="reference relations file: print the Kümmerle et al. relative-pose error")

@@ -10,14 +10,14 @@ import asyncio
 import sys
 
 from .client_args import add_client_arguments, open_client_bus, stop_on_signals
-from .tool_config import tool_config
+from .tool_config import add_config_argument, tool_config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_client_arguments(p)
     p.add_argument("--host", default="127.0.0.1", help="address the WebSocket server listens on (0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765, Foxglove's)")
-    p.add_argument("--config", help="daemon config for the footprint and the laser mount (defaults otherwise)")
+    add_config_argument(p, "the footprint and the laser mount")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 

@@ -152,9 +152,9 @@ class LoopCloser:
     # ------------------------------------------------------------------ per scan
     def add(self, stamp: float, pose, covariance, points: np.ndarray, status: str) -> bool:
         """One front-end result; True when it became a key pose."""
-        cov = np.asarray(covariance, dtype=np.float64).reshape(3, 3)
         if status in (LOST, RECOVERED):
             # no key pose from a lost scan; what the loss cost goes into the next edge
+            cov = np.asarray(covariance, dtype=np.float64).reshape(3, 3)
             c = cov if self._since_node_cov is None else np.maximum(self._since_node_cov, cov)
             self._since_node_cov = c
             if status == LOST:
@@ -162,12 +162,12 @@ class LoopCloser:
         pose = (float(pose[0]), float(pose[1]), float(pose[2]))
         if self.frontend:
             # (the distance and turn from the last key pose, without composing poses: this runs
-            # for every scan)
+            # for every scan, so nothing else is converted before it)
             last = self.frontend[-1]
             if (math.hypot(pose[0] - last[0], pose[1] - last[1]) < self.cfg.node_distance_m
                     and abs(math.remainder(pose[2] - last[2], math.tau)) < self.cfg.node_angle_rad):
                 return False
-        self._add_node(float(stamp), pose, cov, points)
+        self._add_node(float(stamp), pose, np.asarray(covariance, dtype=np.float64).reshape(3, 3), points)
         return True
 
     def _add_node(self, stamp, pose, cov, points) -> None:

@@ -120,7 +120,18 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
     by = 0.0
     bt = 0.0
     found = False
-    scored = n_root
+    if m > 0:
+        # the first bound: the centre's own leaf (the prediction). Where the drift is small it
+        # scores near the best, and every block that cannot beat it is cut from the start
+        # instead of after the first descent; still exact: only a strictly better leaf replaces it
+        sc0 = _score(stack, 0, cells, n_ang, m, 0, 0, pad)
+        if sc0 > best:
+            best = sc0
+            bx = center[0]
+            by = center[1]
+            bt = center[2]
+            found = True
+    scored = n_root + (1 if m > 0 else 0)
     # depth-first, best child first; each entry (a, dc, dr, h, score)
     cap = 4 * depth + 8
     st_a = np.empty(cap, dtype=np.int64)

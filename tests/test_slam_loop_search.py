@@ -63,3 +63,36 @@ def test_min_score_not_reached_reports_nothing():
     st = loopsearch.build_stack(np.zeros((20, 20), dtype=np.float32), 3)
     pose, score, _n = loopsearch.search(st, (0.0, 0.0), 0.1, np.array([[0.3, 0.0], [0.0, 0.3]]), (1.0, 1.0, 0.0), 0.5, 0.1, 0.5)
     assert score == -1.0 and pose == (1.0, 1.0, 0.0)
+
+
+def test_pack_submap_matches_numpy_and_clears_only_the_box():
+    rng = np.random.default_rng(3)
+    n = 64
+    lo = rng.normal(size=(n, n)).astype(np.float32)
+    value = rng.uniform(size=(n, n)).astype(np.float32)
+    value[0, :6] = np.float32(0.5 / 255.0) * np.arange(1, 7)  # products at .5: numpy rounds half to even
+    marks = rng.integers(1, 9, (n, n)).astype(np.int32)
+    hit = rng.uniform(-0.7, 0.7, (n, n, 3)).astype(np.float32)
+    hit[1, :6, 0] = (np.arange(6) + 0.5) / 254.0
+    r0, r1, c0, c1 = 0, 40, 2, 50
+    want_v = np.rint(value[r0:r1, c0:c1] * 255.0).astype(np.uint8)
+    want_h = np.rint(np.clip(hit[r0:r1, c0:c1, :2], -0.5, 0.5) * 254.0).astype(np.int8)
+    outside = (value[r1:].copy(), hit[:, :c0].copy(), marks[r1:].copy(), lo[:, c1:].copy())
+    got_v = np.empty((r1 - r0, c1 - c0), np.uint8)
+    got_h = np.empty((r1 - r0, c1 - c0, 2), np.int8)
+    loopsearch.pack_submap(lo, value, marks, hit, r0, r1, c0, c1, got_v, got_h)
+    assert np.array_equal(got_v, want_v) and np.array_equal(got_h, want_h)
+    for a in (lo, value, marks, hit):
+        assert not a[r0:r1, c0:c1].any()
+    assert all(np.array_equal(a, b) for a, b in zip(outside, (value[r1:], hit[:, :c0], marks[r1:], lo[:, c1:])))
+
+
+def test_prediction_as_first_bound_keeps_it_when_nothing_beats_it():
+    value = np.zeros((40, 40), dtype=np.float32)
+    value[20, 5:35] = 1.0  # one wall: every pose along it scores the same
+    pts = np.array([[x, 0.0] for x in np.linspace(-0.5, 0.5, 11)])
+    stack = loopsearch.build_stack(value, 4)
+    center = np.array([2.0, 2.05, 0.0])  # on the wall: the best score, as is any shift along it
+    out = np.zeros(5)
+    loopsearch.branch_and_bound(stack, 0.0, 0.0, 0.1, pts, len(pts), center, 8, 2, 0.05, 0.1, out)
+    assert out[3] == 1.0 and tuple(out[:3]) == (2.0, 2.05, 0.0), out

@@ -40,7 +40,7 @@ from .grid import MultiResolutionMap, logodds
 from .matcher import LOST, RECOVERED
 from .posegraph import EDGE_LOOP, EDGE_ODOMETRY, OptimiseResult, PoseGraph, rotate_covariance
 
-STACK_CACHE = 8  # submaps kept unpacked with their max-pooled stacks (a loop search revisits the same few)
+STACK_CACHE = 8  # submaps whose max-pooled stacks (and, once refined in, unpacked grids) are kept (a loop search revisits the same few)
 
 
 @dataclasses.dataclass
@@ -101,8 +101,9 @@ class LoopCloser:
         self.points: list[np.ndarray] = []  # per node: endpoints in base_link (float32)
         self._cum_var = [(0.0, 0.0)]  # per node: summed translation / rotation variance of the chain
         self.submaps: list[Submap] = []
-        # submap index -> (value, hit_mean, max-pooled stack), the most recently searched last
-        self._unpacked: collections.OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = collections.OrderedDict()
+        # submap index -> max-pooled stack, and -> (value, hit_mean); the most recently used last
+        self._stacks: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+        self._unpacked: collections.OrderedDict[int, tuple[np.ndarray, np.ndarray]] = collections.OrderedDict()
         self._since_node_cov: np.ndarray | None = None
         self._nodes_since_search = 0
         self._last_closure_node = -1  # the newest key pose an optimisation closed a loop at
@@ -246,30 +247,42 @@ class LoopCloser:
 
     def _finish_submap(self, sm: Submap) -> None:
         assert sm.drawing is not None
-        _lo, value, _marks, hit_mean = sm.drawing
+        lo, value, marks, hit_mean = sm.drawing
         res = self.slam.resolution_m
         r0, r1, c0, c1 = sm.bbox
         if r1 <= r0 or c1 <= c0:
             r0, r1, c0, c1 = 0, 1, 0, 1
-        sm.value_u8 = np.ascontiguousarray(np.rint(value[r0:r1, c0:c1] * 255.0).astype(np.uint8))
-        sm.hit_i8 = np.ascontiguousarray(np.rint(np.clip(hit_mean[r0:r1, c0:c1, :2], -0.5, 0.5) * 254.0).astype(np.int8))
-        sm.origin = (sm.origin[0] + c0 * res, sm.origin[1] + r0 * res)
+        sm.value_u8 = np.empty((r1 - r0, c1 - c0), np.uint8)
+        sm.hit_i8 = np.empty((r1 - r0, c1 - c0, 2), np.int8)
         # one submap is drawn at a time: the next one draws on the same grids, cleared where
         # this one's rays reached (a fresh 1024^2 set per submap cost more than drawing into it)
-        for a in sm.drawing:
-            a[r0:r1, c0:c1] = 0
+        loopsearch.pack_submap(lo, value, marks, hit_mean, r0, r1, c0, c1, sm.value_u8, sm.hit_i8)
+        sm.origin = (sm.origin[0] + c0 * res, sm.origin[1] + r0 * res)
         xy = np.array([self.estimate[i][:2] for i in range(sm.first_node, sm.first_node + sm.nodes)])
         ctr = xy.mean(axis=0)
         sm.centre = (float(ctr[0]), float(ctr[1]))
         sm.radius_m = float(np.max(np.hypot(xy[:, 0] - ctr[0], xy[:, 1] - ctr[1])))
         sm.drawing = None
 
-    def _grids(self, sm: Submap) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _stack(self, sm: Submap) -> np.ndarray:
+        """The submap's max-pooled stack (kept for the last ``STACK_CACHE`` submaps searched)."""
+        got = self._stacks.get(sm.index)
+        if got is None:
+            assert sm.value_u8 is not None
+            got = loopsearch.build_stack(sm.value_u8, self.cfg.branch_depth)
+            self._stacks[sm.index] = got
+            while len(self._stacks) > STACK_CACHE:
+                self._stacks.popitem(last=False)
+        else:
+            self._stacks.move_to_end(sm.index)
+        return got
+
+    def _grids(self, sm: Submap) -> tuple[np.ndarray, np.ndarray]:
+        """(value, hit mean) as the refinement's kernel reads them; unpacked only for a
+        candidate that reached ``min_score`` (half of ACES's do not), kept like the stacks."""
         got = self._unpacked.get(sm.index)
         if got is None:
-            value, hit = sm.unpacked()
-            assert sm.value_u8 is not None
-            got = (value, hit, loopsearch.build_stack(sm.value_u8, self.cfg.branch_depth))
+            got = sm.unpacked()
             self._unpacked[sm.index] = got
             while len(self._unpacked) > STACK_CACHE:
                 self._unpacked.popitem(last=False)
@@ -320,13 +333,13 @@ class LoopCloser:
             lin_i, ang_i = float(lin[i]), float(ang[i])
             t0 = time.perf_counter()
             self.candidates += 1
-            value, hit, stack = self._grids(sm)
-            found, score, _nodes = loopsearch.search(stack, sm.origin, self.slam.resolution_m, pts, pred, lin_i, ang_i,
+            found, score, _nodes = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, pts, pred, lin_i, ang_i,
                                                      c.min_score)
             matched = False
             frac = 0.0
             refined = found
             if score >= c.min_score:
+                value, hit = self._grids(sm)
                 refined, frac = self._refine(sm, value, hit, found, pts)
                 # a scan in a corridor fits the submap anywhere along it: such a loop says nothing
                 # there, and its best fit is wherever the noise put it

@@ -211,6 +211,35 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
     out[4] = scored
 
 
+@njit(cache=True, nogil=True)
+def pack_submap(logodds, value, marks, hit_mean, r0, r1, c0, c1, value_u8, hit_i8):
+    """A finished submap out of the grids it was drawn on: ``value_u8`` (r1 - r0, c1 - c0) =
+    rint(value x 255) and ``hit_i8`` (.., 2) = rint(clip(hit mean, -0.5, 0.5) x 254) over rows
+    r0 .. r1 - 1 and columns c0 .. c1 - 1 (float32 arithmetic, as numpy does it on these
+    arrays), then that box of all four grids cleared for the next submap. One pass instead of
+    numpy's eight over the box (ACES: 3.5 ms a submap)."""
+    f255 = np.float32(255.0)
+    f254 = np.float32(254.0)
+    lo = np.float32(-0.5)
+    hi = np.float32(0.5)
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            value_u8[r - r0, c - c0] = np.uint8(np.rint(value[r, c] * f255))
+            for k in range(2):
+                h = hit_mean[r, c, k]
+                if h < lo:
+                    h = lo
+                elif h > hi:
+                    h = hi
+                hit_i8[r - r0, c - c0, k] = np.int8(np.rint(h * f254))
+            logodds[r, c] = 0.0
+            value[r, c] = 0.0
+            marks[r, c] = 0
+            hit_mean[r, c, 0] = 0.0
+            hit_mean[r, c, 1] = 0.0
+            hit_mean[r, c, 2] = 0.0
+
+
 def angular_step(pts: np.ndarray, resolution: float, quantile: float = 0.9) -> float:
     """Rotation step that moves an endpoint at the ``quantile`` of the ranges by at most one
     cell (Hess et al. eq. 7 take the farthest; the few beyond then move by a little more than
@@ -258,6 +287,9 @@ def warm_up() -> None:
         v[4, :] = one
         st = build_stack(v, 3)
         search(st, (0.0, 0.0), 0.1, np.array([[0.5, 0.0], [0.0, 0.5]]), (0.3, 0.3, 0.0), 0.2, 0.05, 0.1)
+    g = np.zeros((4, 4), np.float32)
+    pack_submap(g, g.copy(), np.zeros((4, 4), np.int32), np.zeros((4, 4, 3), np.float32), 0, 2, 0, 2,
+                np.empty((2, 2), np.uint8), np.empty((2, 2, 2), np.int8))
 
 
-__all__ = ["max_pool_stack", "branch_and_bound", "build_stack", "search", "angular_step", "stack_padding"]
+__all__ = ["max_pool_stack", "branch_and_bound", "pack_submap", "build_stack", "search", "angular_step", "stack_padding"]

@@ -66,15 +66,8 @@ async def test_teleop_cannot_drive_into_an_obstacle(endpoint):
             client.close()
 
 
-async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_least_0_15_m_short(endpoint):
-    """Issue 12's stopping distance: teleop at the speed limit straight down the seed room
-    (y = 0 is free from x = -0.5 to 4.5 m), a box appears 1.0 m ahead of the robot's front: the
-    robot stops at least 0.15 m short of it, without touching it."""
-    appear_after_s = 2.5
-    v_max = 0.5
-    front = 0.38
-    # where the front will be after appear_after_s at v_max (minus the motor lag's run-up) + 1.0 m
-    box_near_x = 0.0 + front + v_max * (appear_after_s - 0.25) + 1.0
+async def _drive_at_the_box(endpoint, appear_after_s, v_max, front, box_near_x):
+    """One drive at the box; returns what it measured, with how long this process stalled."""
     config = config_from_dict({
         "services": ["sim_world", "lidar", "arbiter", "collision_monitor", "uart_reader", "i2c_writer"],
         "bus": {"listen": [endpoint], "multicast_scouting": False},
@@ -86,7 +79,8 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
     })
     assert config.robot.footprint.front_m == front
     # half real time: the world, the LiDAR emulator and the daemon share this process, and a stall
-    # of its loop on a loaded machine is blind travel (the world catches up at the last duty cycle)
+    # of its loop on a loaded machine stops the collision monitor too (the MCU's watchdog is all
+    # that stops the motors then)
     async with sim_daemon(config, clock=Clock(0.5)) as run:
         clock, world = run.clock, run.world
         client = Bus.client(endpoint)
@@ -103,13 +97,47 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
                 track.append((clock.now() - t0, world.state.x, world.state.v))
                 await clock.sleep(0.05)
             t, x, v = (np.array(c) for c in zip(*track))
-            gap_at_appearance = box_near_x - (float(np.interp(appear_after_s, t, x)) + front)
-            top_speed = float(np.interp(appear_after_s, t, v))
-            gap = box_near_x - (world.state.x + front)
-            print(f"at appearance: {gap_at_appearance:.2f} m ahead at {top_speed:.2f} m/s; stopped {gap:.2f} m short")
-            assert top_speed == pytest.approx(v_max, abs=0.05)  # the arbiter held 1.0 m/s to the limit
-            assert 0.9 <= gap_at_appearance <= 1.1
-            assert abs(world.state.v) < 0.02 and gap >= 0.15
-            assert world.physics.collision_events == 0
+            # the longest this process did not run while the robot moved after the box appeared
+            # (the test's own loop shares it with the world and the daemon)
+            moving = (t[1:] >= appear_after_s - 0.5) & (np.abs(v[:-1]) > 0.02)
+            stall = float(np.max(np.diff(t)[moving], initial=0.0))
+            return {"gap_at_appearance": box_near_x - (float(np.interp(appear_after_s, t, x)) + front),
+                    "top_speed": float(np.interp(appear_after_s, t, v)), "gap": box_near_x - (world.state.x + front),
+                    "v_end": float(world.state.v), "collisions": world.physics.collision_events, "stall_s": stall,
+                    "watchdog_gaps": world.watchdog_gaps, "max_scan_age_s": config.collision_monitor.max_scan_age_s,
+                    "watchdog_s": config.mcu.firmware.command_timeout_s}
         finally:
             client.close()
+
+
+async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_least_0_15_m_short(endpoint):
+    """Issue 12's stopping distance: teleop at the speed limit straight down the seed room
+    (y = 0 is free from x = -0.5 to 4.5 m), a box appears 1.0 m ahead of the robot's front: the
+    robot stops at least 0.15 m short of it, without touching it.
+
+    A loaded machine can stall this process for seconds, daemon and world alike: no stage of
+    the computer can stop the motors then, only the MCU's own watchdog (the world honours it). A
+    drive during which the process stalled for longer than the monitor's blind limit while the
+    robot moved measured the machine, not the monitor: it must still end stopped without a
+    collision, having driven blind no longer than the watchdog, and the drive is made again."""
+    appear_after_s = 2.5
+    v_max = 0.5
+    front = 0.38
+    # where the front will be after appear_after_s at v_max (minus the motor lag's run-up) + 1.0 m
+    box_near_x = 0.0 + front + v_max * (appear_after_s - 0.25) + 1.0
+    runs = []
+    for _attempt in range(3):
+        r = await _drive_at_the_box(endpoint, appear_after_s, v_max, front, box_near_x)
+        runs.append(r)
+        print(f"at appearance: {r['gap_at_appearance']:.2f} m ahead at {r['top_speed']:.2f} m/s; stopped {r['gap']:.2f} m short; "
+              f"longest stall {r['stall_s']:.2f} s, watchdog stops {r['watchdog_gaps']}")
+        assert abs(r["v_end"]) < 0.02 and r["collisions"] == 0, runs
+        if r["stall_s"] <= r["max_scan_age_s"] and r["watchdog_gaps"] == 0:
+            break
+        # a stalled drive: blind for the stall, but the watchdog bounds the blind travel
+        assert r["gap"] >= 0.15 - r["watchdog_s"] * v_max, runs
+    else:
+        pytest.fail(f"the process stalled in every drive (longer than the monitor's blind limit): {runs}")
+    assert r["top_speed"] == pytest.approx(v_max, abs=0.05), runs  # the arbiter held 1.0 m/s to the limit
+    assert 0.9 <= r["gap_at_appearance"] <= 1.1, runs
+    assert r["gap"] >= 0.15, runs

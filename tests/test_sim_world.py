@@ -193,3 +193,53 @@ def test_no_navigation_service_reads_the_ground_truth():
             if "sim/truth" in text or "SimTruth" in text or "sim.world" in text:
                 offenders.append(str(path.relative_to(REPO)))
     assert offenders == []
+
+
+def test_a_stalled_process_drives_on_only_until_the_mcu_watchdog():
+    """This process stalled (a loaded machine: the daemon, its collision monitor and the MCU
+    emulator did not run for 3 s): the real MCU is a processor of its own, so its DC watchdog
+    stops the motors command_timeout_s after the last write; the world integrating the gap must
+    not drive on for all of it at the last duty cycle."""
+    from amrd.protocol.i2c_messages import I2CCodec
+    from amrd.protocol.mcu_logic import McuLogic, McuParams
+
+    class McuMotors:
+        """The MCU emulator's motor interface (amrd.sim.mcu_emulator), on the real MCU program."""
+
+        def __init__(self, logic):
+            self.logic = logic
+
+        def motor_command(self):
+            return self.logic.motor_command()
+
+        def motor_command_until(self):
+            return self.logic.motor_command_until()
+
+        def set_wheel_feedback(self, wr, wl):
+            self.logic.set_wheel_feedback(wr, wl)
+
+    cfg, world = make_world()
+    codec = I2CCodec(cfg.mcu.i2c.encoding)
+    world.teleport((0.0, 0.0, 0.0))
+    logic = McuLogic(McuParams.from_config(cfg))
+    world.mcu = McuMotors(logic)
+    timeout_s = cfg.mcu.firmware.command_timeout_s
+    t0 = world.time
+    for k in range(3):  # confirmed writes (the outlier filter) at 0.1 s steps, a cycle after each
+        for d in codec.duty_cycles(35.0, 35.0):
+            logic.on_i2c(d, t0 + 0.1 * k)
+        logic.step(t0 + 0.1 * k)
+        world.advance_to(t0 + 0.1 * k)
+    assert world.mcu.motor_command() == (35.0, 35.0)
+    last_write = t0 + 0.2
+    assert world.mcu.motor_command_until() == pytest.approx(last_write + timeout_s)
+    x_before, v = world.state.x, world.state.v
+    assert v > 0.1
+    world.advance_to(last_write + 3.0)  # the gap, in one call: nothing else ran
+    assert world.watchdog_gaps == 1
+    # at most the watchdog's time at the speed it had (plus the motors' run-up), then rest
+    assert world.state.x - x_before <= (timeout_s + 0.2) * (v + 0.2)
+    assert world.state.x - x_before >= 0.5 * timeout_s * v
+    assert abs(world.state.v) < 0.01
+    logic.step(last_write + 3.0)  # the MCU's next cycle agrees: its watchdog stopped the motors
+    assert world.mcu.motor_command() == (0.0, 0.0) and world.mcu.motor_command_until() == math.inf

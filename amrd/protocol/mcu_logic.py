@@ -338,6 +338,20 @@ class McuLogic:
         """Signed (DCr, DCl) in percent from the last ``step``; 0 when the motors are disabled."""
         return self.dc_out
 
+    def motor_command_until(self) -> float:
+        """The clock time up to which ``motor_command`` holds without a new write: the keyboard's
+        end while it drives, the DC watchdog's deadline (``command_timeout_s`` after the older of
+        the two applied duty cycles) in "computer" mode, else never (inf). The MCU is a processor
+        of its own: its watchdog stops the motors then even when nothing reaches it (a stalled
+        computer), which a world integrating such a gap must honour."""
+        if self.dc_out == (0.0, 0.0):
+            return math.inf
+        if self.keyboard_active():
+            return self._keyboard_until
+        if self.p.mcu.control_mode == "computer":
+            return min(self._dc_time) + self.p.mcu.firmware.command_timeout_s
+        return math.inf
+
     # --- UART feedback -------------------------------------------------------------------------
     def feedback_values(self, msg_id: int) -> dict[str, Any]:
         """The values of UART frame ``msg_id`` (Table 3.2) from the current state."""

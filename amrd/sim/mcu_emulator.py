@@ -104,6 +104,9 @@ class McuEmulator:
     def motor_command(self) -> tuple[float, float]:
         return self.logic.motor_command()
 
+    def motor_command_until(self) -> float:
+        return self.logic.motor_command_until()
+
     def set_wheel_feedback(self, omega_right: float, omega_left: float) -> None:
         self.logic.set_wheel_feedback(omega_right, omega_left)
 

@@ -142,6 +142,7 @@ class SimWorld:
         self.history = TruthHistory(max(16, int(sim.truth_history_s * sim.physics.rate_hz)))
         self.min_clearance_m = math.inf
         self.teleports = 0
+        self.watchdog_gaps = 0  # advances that stopped the motors at the MCU's watchdog deadline (a stalled process)
         self._record()
         # devices (build_devices)
         self.lidar: Any = None
@@ -217,13 +218,33 @@ class SimWorld:
 
     def advance_to(self, t: float) -> int:
         """Integrate the physics up to clock time t in steps of at most 1/rate_hz, reading the
-        MCU's duty cycles once per call (the MCU updates them at its own cycle). Returns the
-        number of steps in which a collision stopped the robot."""
+        MCU's duty cycles once per call (the MCU updates them at its own cycle), up to the MCU's
+        watchdog deadline at most (``motor_command_until``: after a stall of this process the
+        motors stopped there, as the real MCU's would). Returns the number of steps in which a
+        collision stopped the robot."""
+        st = self.physics.state
+        if t - st.t <= 0:
+            return 0
+        dc_r, dc_l = self.motor_command()
+        # a gap longer than the MCU's watchdog (this process stalled: the MCU emulator did not
+        # run either): the real MCU stops the motors at its deadline, so they run only until then
+        # (a motor interface with no watchdog of its own, e.g. a test's fixed duty cycles, holds)
+        until = getattr(self.mcu, "motor_command_until", lambda: math.inf)() if self.mcu is not None else math.inf
+        hits = 0
+        if until < t and (dc_r != 0.0 or dc_l != 0.0):
+            hits += self._integrate(dc_r, dc_l, until)  # (nothing when the deadline is already past)
+            self.watchdog_gaps += 1
+            dc_r, dc_l = 0.0, 0.0
+        hits += self._integrate(dc_r, dc_l, t)
+        if self.mcu is not None:
+            self.mcu.set_wheel_feedback(st.omega_right, st.omega_left)
+        return hits
+
+    def _integrate(self, dc_r: float, dc_l: float, t: float) -> int:
         st = self.physics.state
         dt = t - st.t
         if dt <= 0:
             return 0
-        dc_r, dc_l = self.motor_command()
         h = self.params.max_step_s
         # stamps are epoch seconds (~1.8e9, ulp 0.24 us): a tolerance of 1e-3 step keeps the
         # count exact where dt is a whole number of steps up to rounding
@@ -236,8 +257,6 @@ class SimWorld:
                 st.t = t  # no drift of the sim time against the clock
             hits += hit
             self._record(hit)
-        if self.mcu is not None:
-            self.mcu.set_wheel_feedback(st.omega_right, st.omega_left)
         return hits
 
     def _record(self, collision: bool = False) -> None:

@@ -65,6 +65,46 @@ def _proto_class(schema_name: str, schema_b64: str):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
 
 
+class _StudioClient:
+    """The client side of the Foxglove WebSocket protocol as Foxglove Studio speaks it: every
+    advertised channel is subscribed, every message decoded by its channel's encoding."""
+
+    def __init__(self, ws) -> None:
+        self.ws = ws
+        self.channels: dict[int, dict] = {}
+        self.subscribed: dict[int, int] = {}  # subscription id -> channel id
+        self.frames = 0
+
+    async def receive(self, timeout_s: float) -> tuple[str, object] | None:
+        """The next message as (topic, decoded); None after a timeout or a text frame (an
+        advertisement is answered with a subscription to its channels)."""
+        try:
+            frame = await asyncio.wait_for(self.ws.recv(), timeout_s)
+        except TimeoutError:
+            return None
+        self.frames += 1
+        if isinstance(frame, str):
+            msg = json.loads(frame)
+            if msg["op"] == "advertise":
+                new = []
+                for ch in msg["channels"]:
+                    self.channels[ch["id"]] = ch
+                    sid = len(self.subscribed) + 1
+                    self.subscribed[sid] = ch["id"]
+                    new.append({"id": sid, "channelId": ch["id"]})
+                await self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+            return None
+        assert frame[0] == 0x01  # messageData
+        sid, _log_time = struct.unpack_from("<IQ", frame, 1)
+        ch = self.channels[self.subscribed[sid]]
+        payload = frame[13:]
+        if ch["encoding"] == "protobuf":
+            assert ch["schemaEncoding"] == "protobuf"
+            return ch["topic"], _proto_class(ch["schemaName"], ch["schema"]).FromString(payload)
+        assert ch["encoding"] == "json"
+        return ch["topic"], json.loads(payload)
+
+
 def _wait_line(p: subprocess.Popen, what: str, timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -91,40 +131,17 @@ async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel(
                 assert ws.subprotocol == "foxglove.sdk.v1"
                 info = json.loads(await asyncio.wait_for(ws.recv(), 10))
                 assert info["op"] == "serverInfo"
-                channels: dict[int, dict] = {}
-                subscribed: dict[int, int] = {}  # subscription id -> channel id
+                studio = _StudioClient(ws)
+                channels = studio.channels
                 got: dict[str, list] = {}
                 deadline = time.monotonic() + 40
                 while time.monotonic() < deadline and not EXPECTED <= set(got):
-                    try:
-                        frame = await asyncio.wait_for(ws.recv(), 2)
-                    except TimeoutError:
-                        continue
-                    if isinstance(frame, str):
-                        msg = json.loads(frame)
-                        if msg["op"] == "advertise":
-                            new = []
-                            for ch in msg["channels"]:
-                                channels[ch["id"]] = ch
-                                sid = len(subscribed) + 1
-                                subscribed[sid] = ch["id"]
-                                new.append({"id": sid, "channelId": ch["id"]})
-                            await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
-                        continue
-                    assert frame[0] == 0x01  # messageData
-                    sid, log_time = struct.unpack_from("<IQ", frame, 1)
-                    ch = channels[subscribed[sid]]
-                    payload = frame[13:]
-                    if ch["encoding"] == "protobuf":
-                        assert ch["schemaEncoding"] == "protobuf"
-                        decoded = _proto_class(ch["schemaName"], ch["schema"]).FromString(payload)
-                    else:
-                        assert ch["encoding"] == "json"
-                        decoded = json.loads(payload)
-                    got.setdefault(ch["topic"], []).append(decoded)
+                    received = await studio.receive(2.0)
+                    if received is not None:
+                        got.setdefault(received[0], []).append(received[1])
         finally:
             stop_process(p, 10)
-    assert EXPECTED <= set(got), EXPECTED - set(got)
+    assert EXPECTED <= set(got), (EXPECTED - set(got), studio.frames, len(channels))
     assert {c["topic"] for c in channels.values()} >= EXPECTED
     schemas = {c["topic"]: c["schemaName"] for c in channels.values()}
     assert schemas["/map"] == "foxglove.Grid" and schemas["/scan"] == "foxglove.LaserScan"
@@ -215,36 +232,20 @@ async def test_the_viewer_service_serves_the_daemons_bus():
     got: dict[str, object] = {}
     try:
         async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None) as ws:
-            channels: dict[int, dict] = {}
-            subs: dict[int, int] = {}
-            deadline = time.monotonic() + 20
+            studio = _StudioClient(ws)
+            # bounded by the scans sent (the service's subscription may take a while to reach
+            # the client on a loaded machine), with a wall bound far from the normal second
+            deadline = time.monotonic() + 45
             i = 0
-            while time.monotonic() < deadline and not {"/scan", "/footprint"} <= set(got):
+            while i < 1000 and time.monotonic() < deadline and not {"/scan", "/footprint"} <= set(got):
                 client.publish("scan", _scan(200.0 + i * 0.1, n=300, seed=i))
                 i += 1
-                try:
-                    frame = await asyncio.wait_for(ws.recv(), 0.2)
-                except TimeoutError:
-                    continue
-                if isinstance(frame, str):
-                    msg = json.loads(frame)
-                    if msg["op"] == "advertise":
-                        new = []
-                        for ch in msg["channels"]:
-                            channels[ch["id"]] = ch
-                            subs[len(subs) + 1] = ch["id"]
-                            new.append({"id": len(subs), "channelId": ch["id"]})
-                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
-                    continue
-                sid, _ = struct.unpack_from("<IQ", frame, 1)
-                ch = channels[subs[sid]]
-                if ch["encoding"] == "protobuf":
-                    got[ch["topic"]] = _proto_class(ch["schemaName"], ch["schema"]).FromString(frame[13:])
-                else:
-                    got[ch["topic"]] = json.loads(frame[13:])
+                received = await studio.receive(0.2)
+                if received is not None:
+                    got[received[0]] = received[1]
         health = daemon.health()["viewer"]
     finally:
         client.close()
         await daemon.stop()
-    assert {"/scan", "/footprint"} <= set(got), set(got)
+    assert {"/scan", "/footprint"} <= set(got), (set(got), f"{i} scans sent, {studio.frames} frames received")
     assert got["/scan"].frame_id == "laser" and health["state"] == "running"

@@ -160,6 +160,19 @@ def json_view(msg: Any) -> dict[str, Any]:
 
 
 # --- the bridge -----------------------------------------------------------------------------------
+#: Bus topic -> (its message type, the channels it is shown on, each with its converter).
+_CHANNELS: dict[str, tuple[type, tuple[tuple[str, Any], ...]]] = {
+    "map": (t.OccupancyGridMsg, (("/map", grid),)),
+    "costmap/obstacles": (t.OccupancyGridMsg, (("/costmap/obstacles", grid),)),
+    "scan": (t.LaserScan, (("/scan", laser_scan),)),
+    "pose": (t.Pose, (("/pose", pose_in_frame),)),
+    "amcl/pose": (t.Pose, (("/amcl_pose", pose_in_frame), ("/amcl_pose/covariance", covariance_scene))),
+    "amcl/particles": (t.ParticleCloud, (("/particlecloud", particle_cloud),)),
+    "path": (t.Path, (("/path", path_scene),)),
+    "tracker/target": (t.TrackerTarget, (("/tracker/target", target_scene),)),
+}
+
+
 class _Subscribed(ServerListener):
     """Which channels have a viewer (the SDK's ServerListener, called from its threads)."""
 
@@ -252,21 +265,10 @@ class FoxgloveBridge:
             self.last_error = f"{topic}: {type(exc).__name__}: {exc}"
 
     def _handle(self, topic: str, msg: Any) -> None:
-        if topic in ("map", "costmap/obstacles") and isinstance(msg, t.OccupancyGridMsg):
-            self._log("/" + topic, grid, msg)
-        elif topic == "scan" and isinstance(msg, t.LaserScan):
-            self._log("/scan", laser_scan, msg)
-        elif topic == "pose" and isinstance(msg, t.Pose):
-            self._log("/pose", pose_in_frame, msg)
-        elif topic == "amcl/pose" and isinstance(msg, t.Pose):
-            self._log("/amcl_pose", pose_in_frame, msg)
-            self._log("/amcl_pose/covariance", covariance_scene, msg)
-        elif topic == "amcl/particles" and isinstance(msg, t.ParticleCloud):
-            self._log("/particlecloud", particle_cloud, msg)
-        elif topic == "path" and isinstance(msg, t.Path):
-            self._log("/path", path_scene, msg)
-        elif topic == "tracker/target" and isinstance(msg, t.TrackerTarget):
-            self._log("/tracker/target", target_scene, msg)
+        shown = _CHANNELS.get(topic)
+        if shown is not None and isinstance(msg, shown[0]):
+            for channel, convert in shown[1]:
+                self._log(channel, convert, msg)
         elif topic == "odom" and isinstance(msg, t.Pose):
             self._tf_odom = frame_transform(msg.stamp, msg.frame_id, msg.child_frame_id, msg.x, msg.y, msg.theta)
             self._log("/tf", self._transforms, msg.stamp)

@@ -412,9 +412,20 @@ async def test_driving_without_progress_fails_the_goal():
         assert await s.until_stopped()
 
 
+@contextlib.asynccontextmanager
+async def _monitor(s, gid):
+    """The collision monitor's state as the monitor publishes it (5 Hz), for goal ``gid``: while
+    the yielded ``stop["on"]``, the robot does not move and the state says the stop zone holds
+    the goal's commands."""
+    stop = {"on": False, "goal_id": gid}
+    task = asyncio.ensure_future(_hold(s, stop))
+    try:
+        yield stop
+    finally:
+        task.cancel()
+
+
 async def _hold(s, stop):
-    """The collision monitor's state as the monitor publishes it (5 Hz): while ``stop["on"]``,
-    the robot does not move and the state says the stop zone holds the goal's commands."""
     while True:
         held = stop["on"]
         s.robot["frozen"] = held
@@ -430,9 +441,7 @@ async def test_a_long_monitor_stop_is_blocked_then_replanned_then_failed_blocked
     async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "replan_after_s": 0.5, "blocked_timeout_s": 4.0}}) as s:
         r = await s.goal(3.8, 2.8)
         gid = r["goal_id"]
-        stop = {"on": False, "goal_id": gid}
-        task = asyncio.ensure_future(_hold(s, stop))
-        try:
+        async with _monitor(s, gid) as stop:
             await s.until_robot(lambda rb: rb["y"] > 0.3)
             stop["on"] = True  # the monitor stops every command: a wall in the way the layer does not hold
             held = await s.until(gid, ("blocked",), timeout=20)
@@ -445,17 +454,13 @@ async def test_a_long_monitor_stop_is_blocked_then_replanned_then_failed_blocked
             assert states[:4] == ["accepted", "planning", "driving", "blocked"]
             assert states.count("replanning") >= 2 and states[4:6] == ["replanning", "driving"], states
             assert await s.until_stopped()
-        finally:
-            task.cancel()
 
 
 async def test_a_monitor_stop_that_ends_drives_on_to_the_goal():
     async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "replan_after_s": 0.5, "blocked_timeout_s": 30.0}}) as s:
         r = await s.goal(3.8, 2.8)
         gid = r["goal_id"]
-        stop = {"on": False, "goal_id": gid}
-        task = asyncio.ensure_future(_hold(s, stop))
-        try:
+        async with _monitor(s, gid) as stop:
             await s.until_robot(lambda rb: rb["y"] > 0.3)
             # a stop shorter than held_stop_blocked_s (someone stepping through the stop zone) is waited out
             stop["on"] = True
@@ -469,8 +474,6 @@ async def test_a_monitor_stop_that_ends_drives_on_to_the_goal():
             end = await s.until(gid, ("succeeded", "failed"), timeout=90)
             assert end.state == "succeeded" and end.replans >= 1, (end, s.states(gid))
             assert s.states(gid).count("blocked") == 1
-        finally:
-            task.cancel()
 
 
 async def test_a_way_that_opens_and_closes_again_still_fails_blocked():

@@ -1,4 +1,5 @@
-"""Run a bench of an older commit beside this tree's, in one locked run (``bench_codec_history``).
+"""Run a bench of an older commit beside this tree's, in one locked run (``bench_codec_history``,
+``bench_scan_to_wheels``).
 
 ``checkout(rev)`` extracts ``amrd/`` and ``bench/`` of ``rev`` from this repository's git
 history (``git archive``) into a temporary folder; ``run_tree(tree, ...)`` runs a command there
@@ -27,9 +28,10 @@ BEFORE_ONE_CODEC = "b8f8362"
 
 
 @contextlib.contextmanager
-def checkout(rev: str) -> Iterator[Path]:
-    """``amrd/`` and ``bench/`` of ``rev`` in a temporary folder (removed afterwards)."""
-    data = subprocess.run(["git", "archive", "--format=tar", rev, "amrd", "bench"], cwd=REPO,
+def checkout(rev: str, extra: tuple[str, ...] = ()) -> Iterator[Path]:
+    """``amrd/`` and ``bench/`` of ``rev`` (and the folders ``extra`` names, e.g. ``etc``) in a
+    temporary folder (removed afterwards)."""
+    data = subprocess.run(["git", "archive", "--format=tar", rev, "amrd", "bench", *extra], cwd=REPO,
                           capture_output=True, check=True).stdout
     with tempfile.TemporaryDirectory(prefix=f"amrd-{rev}-") as tmp:
         with tarfile.open(fileobj=io.BytesIO(data)) as tar:

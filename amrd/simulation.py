@@ -80,9 +80,11 @@ class SimRun:
 
 
 @contextlib.asynccontextmanager
-async def sim_daemon(config, *, clock: Clock | None = None) -> AsyncIterator[SimRun]:
+async def sim_daemon(config, *, clock: Clock | None = None, bus=None) -> AsyncIterator[SimRun]:
     """The world and a started daemon for ``config`` (a sim config); stopped and closed on exit.
-    ``MapError`` / ``ValueError`` from the world, ``ConfigError`` from the daemon go through."""
+    ``bus``: an open ``Bus`` the daemon uses instead of opening its own (for a caller whose
+    subscriptions or recorder must be there before the first service starts; the caller closes
+    it). ``MapError`` / ``ValueError`` from the world, ``ConfigError`` from the daemon go through."""
     from .daemon import Daemon
     from .sim.world import SimWorld
 
@@ -92,7 +94,7 @@ async def sim_daemon(config, *, clock: Clock | None = None) -> AsyncIterator[Sim
     world = SimWorld(config, clock)
     try:
         extras = world.prepare(config)
-        daemon = Daemon(config, clock=clock, extras=extras)
+        daemon = Daemon(config, clock=clock, extras=extras, bus=bus)
         try:
             await daemon.start()
             yield SimRun(config, clock, world, daemon)

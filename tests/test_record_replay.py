@@ -29,17 +29,12 @@ async def _record_sim_drive(out):
     what the test's own subscription of every topic saw, per topic, and the recorder's stderr."""
     from amrd.bus import Bus
     from amrd.cli import sim as sim_cli
-    from amrd.clock import Clock
-    from amrd.daemon import Daemon
-    from amrd.sim.world import SimWorld
-    from amrd.simulation import NotLocalized, SimRun, drive_to_goal
+    from amrd.simulation import NotLocalized, drive_to_goal, sim_daemon
 
     args = sim_args(goal=[1.2, 0.4], timeout=DRIVE_S, localization_timeout=20.0)
     config = sim_cli.build_config(args)
     endpoint = config.bus.listen[0]
-    clock = Clock(config.sim.time_scale)
     bus = Bus(config)
-    world = SimWorld(config, clock)
     seen: list[tuple[str, bytes]] = []
     everything = bus.subscribe("**", None, maxsize=100000)
 
@@ -52,15 +47,10 @@ async def _record_sim_drive(out):
     try:
         await asyncio.to_thread(_wait_ready, p, 60.0)
         await asyncio.sleep(0.5)
-        extras = world.prepare(config)
-        daemon = Daemon(config, clock=clock, extras=extras, bus=bus)
-        try:
-            await daemon.start()
+        async with sim_daemon(config, bus=bus) as run:
             with contextlib.suppress(asyncio.TimeoutError, NotLocalized):
-                await asyncio.wait_for(drive_to_goal(SimRun(config, clock, world, daemon), args.goal, timeout_s=DRIVE_S,
-                                                     localize_timeout_s=20.0), DRIVE_S + 25)
-        finally:
-            await daemon.stop()
+                await asyncio.wait_for(drive_to_goal(run, args.goal, timeout_s=DRIVE_S, localize_timeout_s=20.0),
+                                       DRIVE_S + 25)
         await asyncio.sleep(0.5)
         p.send_signal(signal.SIGINT)
         _, err = await asyncio.to_thread(p.communicate, timeout=30)
@@ -70,7 +60,6 @@ async def _record_sim_drive(out):
         everything.close()
         await asyncio.gather(watcher, return_exceptions=True)
         bus.close()
-        world.close()
     return config, per_topic(seen), err
 
 

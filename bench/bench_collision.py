@@ -49,15 +49,14 @@ def _config(port: int, trials: list[tuple[float, float]]):
 
 
 async def measure() -> dict:
+    from amrd.bus import free_tcp_port
     from amrd.clock import Clock
     from amrd.control.controller import dead_band_speed_mps
-    from amrd.daemon import Daemon
     from amrd.drivers import rplidar as rpl
-    from amrd.experiment.setup import free_tcp_port
     from amrd.messages.types import LaserScan, VelocityCommand
     from amrd.protocol.i2c_messages import I2CCodec
     from amrd.safety import footprint_rect, scan_to_base, stop_reach_m, zone_rect
-    from amrd.sim.world import SimWorld
+    from amrd.simulation import sim_daemon
 
     rng = random.Random(7)
     period = 1.0 / SCAN_RATE_HZ
@@ -76,21 +75,8 @@ async def measure() -> dict:
             completed_at[round(s.stamp, 6)] = t_rx
         return out
 
-    rpl.RevolutionAssembler.push = push
-    world = SimWorld(cfg, clock)
-    extras = world.prepare(cfg)
-    i2c = extras["i2c_bus"]
     zero = set(I2CCodec(cfg.mcu.i2c.encoding).duty_cycles(0.0, 0.0))
     zero_writes: list[float] = []
-    orig_write = i2c.write
-
-    def write(address, data):
-        orig_write(address, data)
-        if bytes(data) in zero:
-            zero_writes.append(clock.now())
-
-    i2c.write = write
-    daemon = Daemon(cfg, clock=clock, extras=extras)
     fp = cfg.robot.footprint
     foot = footprint_rect(fp.front_m, fp.rear_m, fp.half_width_m)
     cm = cfg.collision_monitor
@@ -98,30 +84,39 @@ async def measure() -> dict:
     stop = zone_rect(foot, DRIVE_MPS, stop_reach_m(DRIVE_MPS, cm, dead_band_speed_mps(cfg.robot)), cm.stop_side_m)
     m = cfg.robot.laser
     showing: list[tuple[float, bool]] = []  # (arrival of its last packet, obstacle in the stop zone)
+    rpl.RevolutionAssembler.push = push
     try:
-        await daemon.start()
-        scans = daemon.bus.subscribe("scan", LaserScan, maxsize=64)
-        await scans.get(timeout=30.0)
-        world.start_scenario()  # appear_s / vanish_s count from here
-        t0 = clock.now()
+        async with sim_daemon(cfg, clock=clock) as run:
+            # the simulated bus's writes (the i2c_writer looks its bus's write up on every command)
+            i2c = run.world.i2c_bus
+            orig_write = i2c.write
 
-        async def watch():
-            async for s in scans:
-                pts = scan_to_base(s.angle, s.range, m.x_m, m.y_m, m.theta_rad, s.range_min, s.range_max)
-                n = int(stop.contains(pts).sum()) if len(pts) else 0
-                at = completed_at.get(round(s.stamp, 6))
-                if at is not None:
-                    showing.append((at, n >= cfg.collision_monitor.min_points))
+            def write(address, data):
+                orig_write(address, data)
+                if bytes(data) in zero:
+                    zero_writes.append(clock.now())
 
-        watcher = asyncio.ensure_future(watch())
-        t_end = t0 + trials[-1][1] + 1.0
-        while clock.now() < t_end:
-            daemon.bus.publish("cmd/vel/nav", VelocityCommand(stamp=clock.now(), v_mps=DRIVE_MPS, omega_radps=0.0))
-            await clock.sleep(1.0 / cfg.controller.rate_hz)
-        watcher.cancel()
+            i2c.write = write
+            scans = run.bus.subscribe("scan", LaserScan, maxsize=64)
+            await scans.get(timeout=30.0)
+            run.world.start_scenario()  # appear_s / vanish_s count from here
+            t0 = clock.now()
+
+            async def watch():
+                async for s in scans:
+                    pts = scan_to_base(s.angle, s.range, m.x_m, m.y_m, m.theta_rad, s.range_min, s.range_max)
+                    n = int(stop.contains(pts).sum()) if len(pts) else 0
+                    at = completed_at.get(round(s.stamp, 6))
+                    if at is not None:
+                        showing.append((at, n >= cfg.collision_monitor.min_points))
+
+            watcher = asyncio.ensure_future(watch())
+            t_end = t0 + trials[-1][1] + 1.0
+            while clock.now() < t_end:
+                run.bus.publish("cmd/vel/nav", VelocityCommand(stamp=clock.now(), v_mps=DRIVE_MPS, omega_radps=0.0))
+                await clock.sleep(1.0 / cfg.controller.rate_hz)
+            watcher.cancel()
     finally:
-        await daemon.stop()
-        world.close()
         rpl.RevolutionAssembler.push = orig_push
     lat: list[float] = []
     prev = False

@@ -79,35 +79,42 @@ def _numpy_update(poses, weights, step, ex, ey, field, cfg, rng):
     return poses[idx], np.full(poses.shape[0], 1.0 / poses.shape[0]), (mean_xy, th, cov)
 
 
-def _update_times(grid, field, cfg, repeat):
-    """Per-update times (s) of ``repeat`` updates of a fresh localizer with ``cfg``."""
+def _fixed_config(n: int, **kw) -> AmclConfig:
+    """``n`` particles throughout, resampled on every update, no recovery; the initial pose near
+    the truth (50.0, 51.0, 0.3) of the benches' scan."""
+    return AmclConfig(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
+                      recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
+                                                                    "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2}, **kw)
+
+
+def _timed_updates(grid, field, cfg, repeat, rng):
+    """A fresh localizer with ``cfg`` on the one scan (10 cm off the truth), updated once, then
+    ``repeat`` times 2 cm and 0.005 rad of odometry apart: (the localizer, the scan's ranges and
+    bearings, the last odometry pose, per-update times in s, the timed updates' results)."""
     amcl = Amcl(cfg, MOUNT, seed=1)
     amcl.set_map(grid, field)
-    ranges, bearings = _scan(grid, (50.1, 51.0, 0.3), np.random.default_rng(3))
+    ranges, bearings = _scan(grid, (50.1, 51.0, 0.3), rng)
     odom = (0.0, 0.0, 0.0)
     amcl.update(odom, ranges, bearings)
-    times = []
+    times, results = [], []
     for _k in range(repeat):
         odom = (odom[0] + 0.02 * math.cos(odom[2]), odom[1] + 0.02 * math.sin(odom[2]), odom[2] + 0.005)
         t0 = time.perf_counter()
-        amcl.update(odom, ranges, bearings)
+        results.append(amcl.update(odom, ranges, bearings))
         times.append(time.perf_counter() - t0)
-    return np.array(times)
+    return amcl, ranges, bearings, odom, np.array(times), results
 
 
 def bench_unmapped_obstacle_defences(grid, field, n, repeat):
     """The same update with the defences against unmapped obstacles (short-reading rejection, beam
     skipping: issue 12) on and off, interleaved so the machine's load hits both alike."""
-    base = dict(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
-                recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
-                                                              "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2})
     variants = {"defaults (short-reading rejection)": {},
                 "+ beam skipping": dict(laser_beam_skip=True),
                 "both off": dict(laser_short_reading_rejection=False, laser_beam_skip=False)}
     times: dict[str, list] = {k: [] for k in variants}
     for _ in range(4):
         for name, kw in variants.items():
-            times[name].append(_update_times(grid, field, AmclConfig(**base, **kw), repeat // 4))
+            times[name].append(_timed_updates(grid, field, _fixed_config(n, **kw), repeat // 4, np.random.default_rng(3))[4])
     med = {k: float(np.median(np.concatenate(v))) * 1e3 for k, v in times.items()}
     off = med["both off"]
     print(f"  {n:5d} particles: " + " | ".join(f"{k} {v:.2f} ms ({v / off:.2f}x)" for k, v in med.items())
@@ -115,22 +122,9 @@ def bench_unmapped_obstacle_defences(grid, field, n, repeat):
 
 
 def bench_update(grid, field, n, repeat, rng):
-    cfg = AmclConfig(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
-                     recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
-                                                                   "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2})
-    amcl = Amcl(cfg, MOUNT, seed=1)
-    amcl.set_map(grid, field)
-    truth = (50.0, 51.0, 0.3)
-    ranges, bearings = _scan(grid, (truth[0] + 0.1, truth[1], truth[2]), rng)
-    odom = (0.0, 0.0, 0.0)
-    amcl.update(odom, ranges, bearings)
-    times = []
-    for _k in range(repeat):
-        odom = (odom[0] + 0.02 * math.cos(odom[2]), odom[1] + 0.02 * math.sin(odom[2]), odom[2] + 0.005)
-        t0 = time.perf_counter()
-        res = amcl.update(odom, ranges, bearings)
-        times.append(time.perf_counter() - t0)
-        assert res is not None and res.particles == n and res.beams == 60
+    cfg = _fixed_config(n)
+    amcl, ranges, bearings, odom, times, results = _timed_updates(grid, field, cfg, repeat, rng)
+    assert all(res is not None and res.particles == n and res.beams == 60 for res in results)
     tracemalloc.start()
     odom = (odom[0] + 0.02, odom[1], odom[2])
     amcl.update(odom, ranges, bearings)

@@ -520,10 +520,18 @@ async def test_a_stale_obstacle_layer_is_not_a_clear_way():
 #: 0.2 m apart, more than navigator.blocker_moved_m (0.15 m), so one is not the other
 BAND_NEAR = (-0.6, 1.0, 1.5, 1.3)
 BAND_FAR = (-0.6, 1.5, 1.5, 1.8)
+#: the waits in these tests are sim seconds at half the usual time scale, each switch of what
+#: blocks the path a third of blocked_timeout_s (or less) from the timeout: the navigator sees the
+#: new layer within a few of its 0.1 s cycles, far inside that on a loaded machine
+WAIT_SCALE = 2.0
 
 
 def _shifted(box, dy):
     return (box[0], box[1] + dy, box[2], box[3] + dy)
+
+
+def _story(s, gid):
+    return [(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid]
 
 
 async def test_the_blocked_wait_restarts_when_another_obstacle_blocks_the_path():
@@ -531,22 +539,23 @@ async def test_the_blocked_wait_restarts_when_another_obstacle_blocks_the_path()
     place than what blocked it when the wait began (here a row of people, then another row 0.2 m
     on), so the robot waits for each and arrives, though it waited longer than blocked_timeout_s
     in all."""
-    async with nav_stack({"navigator": {"blocked_timeout_s": 3.0}}) as s:
+    timeout_s = 6.0
+    async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}, scale=WAIT_SCALE) as s:
         r = await s.goal(3.8, 2.8)
         gid = r["goal_id"]
         await s.until_robot(lambda rb: rb["y"] > 0.3)
         s.boxes[:] = [RIGHT_PASSAGE, BAND_NEAR]
         first = await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path")
         for band in (BAND_FAR, BAND_NEAR, BAND_FAR):  # one walks on, the next is in the way
-            await s.clock.sleep(2.0)  # less than the timeout
-            assert s.states(gid)[-1] != "failed", [(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid]
+            await s.clock.sleep(timeout_s / 3)
+            assert s.states(gid)[-1] != "failed", _story(s, gid)
             s.boxes[:] = [RIGHT_PASSAGE, band]
-        await s.clock.sleep(2.0)
+        await s.clock.sleep(timeout_s / 3)
         s.boxes[:] = [RIGHT_PASSAGE]  # the last one walks on
         end = await s.until(gid, ("succeeded", "failed"), timeout=90)
         g = s.navigator.goal
-        assert end.state == "succeeded", ([(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid], g.no_way.restarts)
-        assert end.elapsed_s - first.elapsed_s > 2 * s.config.navigator.blocked_timeout_s
+        assert end.state == "succeeded", (_story(s, gid), g.no_way.restarts)
+        assert end.elapsed_s - first.elapsed_s > 4 * timeout_s / 3
         assert g.no_way.restarts >= 2, g.no_way.restarts
         path = np.asarray(s.robot["path"])
         band = path[(path[:, 1] > 1.3) & (path[:, 1] < 1.6)]
@@ -558,7 +567,7 @@ async def test_an_obstacle_that_stays_with_its_marks_jittering_fails_blocked_at_
     jitter, an edge marked by one scan and not the next): the same obstacle, so the wait runs on
     and the goal fails at the timeout, the robot stopped short of it."""
     timeout_s = 3.0
-    async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}) as s:
+    async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}, scale=WAIT_SCALE) as s:
         r = await s.goal(3.8, 2.8)
         gid = r["goal_id"]
         await s.until_robot(lambda rb: rb["y"] > 0.3)
@@ -579,7 +588,7 @@ async def test_an_obstacle_that_stays_with_its_marks_jittering_fails_blocked_at_
             task.cancel()
         assert end.state == "failed" and end.reason == "blocked" and "no way round" in end.detail, end
         waited = end.elapsed_s - first.elapsed_s
-        assert timeout_s - 0.2 <= waited <= timeout_s + 1.5, (waited, s.navigator.goal.no_way.restarts)
+        assert timeout_s - 0.2 <= waited <= timeout_s + 3.0, (waited, s.navigator.goal.no_way.restarts)
         assert s.navigator.goal.no_way.restarts == 0
         assert await s.until_stopped() and s.robot["y"] < BAND_NEAR[1] - 0.3
 
@@ -588,10 +597,10 @@ async def test_a_goal_someone_stands_on_is_waited_for():
     """Someone beside the goal (inside its inflation: the planner refuses it with the layer): the
     goal is taken and waits. One who stays: failed blocked at the timeout, not at once; one who
     steps aside for the next one, who then walks off: the wait restarts, the goal is reached."""
-    timeout_s = 3.0
+    timeout_s = 6.0
     goal = (0.3, 1.2)
     left_of_goal, right_of_goal = (0.05, 1.05, 0.2, 1.35), (0.4, 1.05, 0.55, 1.35)
-    async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}) as s:
+    async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}, scale=WAIT_SCALE) as s:
         s.boxes[:] = [left_of_goal]
         await s.clock.sleep(0.5)
         r = await s.goal(*goal)
@@ -605,11 +614,38 @@ async def test_a_goal_someone_stands_on_is_waited_for():
         assert r["ok"] and r["state"] == "blocked", r
         gid = r["goal_id"]
         await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path" and st.previous == "replanning")
-        await s.clock.sleep(2.0)
+        await s.clock.sleep(timeout_s / 2)
         s.boxes[:] = [right_of_goal]  # the other side of the goal: another person
-        await s.clock.sleep(2.0)
-        assert s.states(gid)[-1] != "failed", [(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid]
+        await s.clock.sleep(2 * timeout_s / 3)
+        assert s.states(gid)[-1] != "failed", _story(s, gid)
         s.boxes.clear()
         end = await s.until(gid, ("succeeded", "failed"), timeout=30)
-        assert end.state == "succeeded", [(x.state, x.reason, x.detail) for x in s.statuses if x.goal_id == gid]
+        assert end.state == "succeeded", _story(s, gid)
         assert end.elapsed_s > timeout_s and s.navigator.goal.no_way.restarts >= 1
+
+
+async def test_obstacles_that_never_stop_coming_fail_blocked_after_the_longest_wait():
+    """Each one is another obstacle (the waits restart), but a crowd that never thins must not
+    hold a goal for ever: blocked at one place for blocked_max_wait_s in all -> failed blocked."""
+    async with nav_stack({"navigator": {"blocked_timeout_s": 3.0, "blocked_max_wait_s": 6.0}}, scale=WAIT_SCALE) as s:
+        r = await s.goal(3.8, 2.8)
+        gid = r["goal_id"]
+        await s.until_robot(lambda rb: rb["y"] > 0.3)
+
+        async def crowd():
+            k = 0
+            while True:
+                s.boxes[:] = [RIGHT_PASSAGE, (BAND_NEAR, BAND_FAR)[k % 2]]
+                k += 1
+                await s.clock.sleep(1.0)
+
+        task = asyncio.ensure_future(crowd())
+        try:
+            first = await s.until(gid, ("blocked",), timeout=20)
+            end = await s.until(gid, ("succeeded", "failed"), timeout=60)
+        finally:
+            task.cancel()
+        assert end.state == "failed" and end.reason == "blocked" and "in all" in end.detail, _story(s, gid)
+        assert 6.0 - 0.2 <= end.elapsed_s - first.elapsed_s <= 6.0 + 3.0, (end, first)
+        assert s.navigator.goal.ahead.restarts >= 2  # each one waited for (none planned around)
+        assert await s.until_stopped() and s.robot["y"] < BAND_NEAR[1] - 0.3

@@ -45,7 +45,9 @@ obstacle layer (``costmap/obstacles``; only obstacles the static map does not ho
   ``blocker_moved_m`` of those that blocked it when the wait began; none -> another obstacle (a
   person walked on, the next one crosses, or steps off the goal): both waits restart, so people
   passing one after another are each waited for and a goal a person stands on is waited for as
-  long as a blocked way.
+  long as a blocked way. Blocked at one place (not ``blocked_lookahead_m`` away from where the
+  first wait there began) for ``blocked_max_wait_s`` in all, whatever blocked it -> ``failed``
+  (reason ``blocked``): a crowd that never thins does not hold a goal for ever.
 
 The collision monitor (``collision_monitor/state``) stopping this goal's commands (its stop zone
 or approach: what the robot would sweep is taken, e.g. a wall the path leads too close to, or
@@ -144,6 +146,8 @@ class Goal:
     no_way: BlockerClock = field(default_factory=lambda: BlockerClock(0.15))
     no_path_xy: tuple[float, float] = (math.nan, math.nan)  # where the robot was when no_way started
     ahead: BlockerClock = field(default_factory=lambda: BlockerClock(0.15))  # the current episode's obstacle: replan_after_s
+    wait_began_at: float | None = None      # first blocked at this place (whatever blocked it since): blocked_max_wait_s
+    wait_began_xy: tuple[float, float] = (math.nan, math.nan)
     clear_since: float | None = None        # path ahead clear since (while blocked)
     next_retry: float = -math.inf
     blocked_total_s: float = 0.0
@@ -353,10 +357,10 @@ class NavigatorService(Service):
                              margin_m=self.config.navigator.blocked_margin_m,
                              lookahead_m=self.config.navigator.blocked_lookahead_m, robot_xy=(pose.x, pose.y))
 
-    def _another_obstacle(self, g: Goal, now: float, points: np.ndarray) -> None:
+    def _another_obstacle(self, g: Goal, now: float, points: np.ndarray, *, ahead: bool = True) -> None:
         """The path ahead is blocked by ``points``: restart the waits whose obstacle moved off
-        (``amrd.navigation.blockers``)."""
-        if g.ahead.observe(now, points):
+        (``amrd.navigation.blockers``); ``ahead``: the current episode's too."""
+        if ahead and g.ahead.observe(now, points):
             self.log.info("blocker_moved", goal_id=g.goal_id, wait="replan_after", points=len(points))
         if g.no_way.observe(now, points):
             self.log.info("blocker_moved", goal_id=g.goal_id, wait="blocked_timeout", points=len(points),
@@ -433,7 +437,8 @@ class NavigatorService(Service):
             now = self.clock.now()
             g.path = np.asarray(reply["points"], dtype=np.float64)  # held: checked for the way to open
             g.path_length_m = float(reply["path_length_m"])
-            g.blocked_since = now
+            g.blocked_since = g.wait_began_at = now
+            g.wait_began_xy = (pose.x, pose.y)
             blockers = self._blockers(g, pose, start=0)[1]
             g.no_way.start(now, blockers)
             g.ahead.start(now, blockers)
@@ -542,9 +547,11 @@ class NavigatorService(Service):
         elif g.state == "driving" and pose is not None:
             if g.no_way.running and math.hypot(pose.x - g.no_path_xy[0], pose.y - g.no_path_xy[1]) > nc.blocked_lookahead_m:
                 g.no_way.stop()  # the way did open: the robot got past where it found none
+            if g.wait_began_at is not None and math.hypot(pose.x - g.wait_began_xy[0], pose.y - g.wait_began_xy[1]) > nc.blocked_lookahead_m:
+                g.wait_began_at = None
             hit, blockers = self._blockers(g, pose)
             if hit is not None:
-                self._another_obstacle(g, now, blockers)
+                self._another_obstacle(g, now, blockers, ahead=False)  # (a new episode starts its own)
             if hit is not None and g.no_way.elapsed(now) >= nc.blocked_timeout_s:
                 # the way opened and closed again (a flickering edge, someone standing in the way)
                 # on the same obstacle, without the robot getting past: as long without a way
@@ -554,6 +561,8 @@ class NavigatorService(Service):
             elif hit is not None:
                 g.ahead.stop()
                 g.ahead.start(now, blockers)
+                if g.wait_began_at is None:
+                    g.wait_began_at, g.wait_began_xy = now, (pose.x, pose.y)
                 g.blocked_since, g.clear_since, g.blocked_events = now, None, g.blocked_events + 1
                 g.speed_mps = 0.0
                 self.health.inc("blocked_events")
@@ -622,6 +631,10 @@ class NavigatorService(Service):
             assert g.blocked_since is not None
             if now - g.blocked_since >= nc.blocked_timeout_s:
                 self._end(g, "failed", "blocked", f"blocked with no fresh obstacle layer for {now - g.blocked_since:.0f} s")
+            return
+        if g.wait_began_at is not None and now - g.wait_began_at >= nc.blocked_max_wait_s:
+            self._end(g, "failed", "blocked", f"blocked here for {now - g.wait_began_at:.0f} s in all (blocked_max_wait_s) by "
+                      f"obstacles that kept coming in the way, {g.blocked_events + g.ahead.restarts} in turn")
             return
         hit, blockers = self._blockers(g, pose)
         if hit is None:

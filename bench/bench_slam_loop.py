@@ -9,7 +9,8 @@
   3. every variant of ACES (``bench/slam_variants.py``) with loop closure: against GMapping's
      0.060 m, next to the same variant without it;
   4. the hospital floor route (``bench/slam_hospital.py``) with and without loop closure.
-``BENCH_SLAM_LOOP_VARIANTS=0`` leaves out 3. Times are wall and CPU (the process's, over the
+``BENCH_SLAM_LOOP_VARIANTS=0`` leaves out 3, ``BENCH_SLAM_LOOP_HOSPITAL=0`` leaves out 4 (an outcome run,
+minutes on a loaded machine: ``python -m bench.slam_hospital`` outside the lock). Times are wall and CPU (the process's, over the
 matcher's calls and over the loop closure's): on a loaded machine the CPU ratio is the steadier.
 The logs are looked for in ``<repo>/../shared/data/slam`` (``AMRD_SLAM_DATA`` overrides it).
 Timings are one run on a shared machine (the bench lock keeps other benches off it, not other
@@ -129,7 +130,8 @@ def main() -> int:
         from bench import slam_hospital
     except ImportError:  # run as a script from bench/
         import slam_hospital  # type: ignore[no-redef]
-    slam_hospital.run(loop_closure=(False, True))
+    if os.environ.get("BENCH_SLAM_LOOP_HOSPITAL", "1") != "0":
+        slam_hospital.run(loop_closure=(False, True))
     return 0
 
 

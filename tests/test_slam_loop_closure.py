@@ -59,9 +59,12 @@ def scan(caster, pose, rng):
 
 
 def config(**loop):
-    # small submaps for a small room: a loop is searched once two submaps lie behind the robot
+    # small submaps for a small room: a loop is searched once two submaps lie behind the robot;
+    # key poses (and searches) every 0.3 m, not the default 0.5 m: the room's legs are 3 m and
+    # its front end drifts 3 % a metre, so the last correction must come from near the end
     return SlamConfig().replaced(size_cells=512, loop_closure={**SlamConfig().loop_closure.model_dump(),
-                                                               "submap_nodes": 10, "optimise_every_loops": 1, **loop})
+                                                               "submap_nodes": 10, "optimise_every_loops": 1,
+                                                               "node_distance_m": 0.3, "search_every_nodes": 3, **loop})
 
 
 def drifted(truth, heading_drift_per_m=0.03, scale=1.02):
@@ -276,3 +279,21 @@ async def test_the_live_scan_matcher_closes_loops_off_the_scan_path(room, tmp_pa
             reply = await client.query("map/save", {"name": "looped"}, timeout=10)
             assert reply["ok"] is True, reply
             assert (load_map(reply["yaml"]).grid.data == 100).sum() > 100
+
+
+def test_a_corridor_loop_is_ambiguous_a_corner_is_not():
+    """The ambiguity of a fit: the best score of the pose moved 0.5 m over its own. Along a
+    corridor (two walls, 5 cm cells) the scan fits as well a metre on; in a corner it does not."""
+    closer = LoopCloser(SlamConfig())
+    grid = np.zeros((100, 400), dtype=np.float32)  # 5 m x 20 m, origin (0, 0)
+    grid[30, :] = grid[70, :] = 0.9  # walls at y = 1.5 m and 3.5 m
+    xs = np.linspace(-3.0, 3.0, 60)
+    pts = np.concatenate([np.column_stack([xs, np.full_like(xs, -0.975)]), np.column_stack([xs, np.full_like(xs, 1.025)])])
+    pose = (10.0, 2.5, 0.0)
+    assert closer._ambiguity(grid, (0.0, 0.0), pts, pose) > closer.cfg.max_ambiguity
+    corner = grid.copy()
+    corner[:, 260] = 0.9  # a wall across the corridor at x = 13 m, which the scan sees too
+    ys = np.linspace(-0.9, 0.9, 40)
+    pts_c = np.concatenate([pts, np.column_stack([np.full_like(ys, 3.025), ys])])
+    amb = closer._ambiguity(corner, (0.0, 0.0), pts_c, pose)
+    assert amb < closer.cfg.max_ambiguity, amb

@@ -134,3 +134,19 @@ def test_information_from_a_degenerate_covariance_is_finite():
     assert np.all(np.isfinite(info))
     np.linalg.cholesky(info)
     assert info[1, 1] == pytest.approx(1 / 4.0, rel=1e-3)
+
+
+def test_written_out_3x3_factor_and_rotation_match_numpy():
+    from amrd.slam.loopclosure import _rotated_plus_diagonal
+    from amrd.slam.posegraph import _cholesky3, rotate_covariance
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a = rng.normal(size=(3, 3))
+        m = a @ a.T + 1e-6 * np.eye(3)
+        assert np.allclose(np.array(_cholesky3(m.tolist())), np.linalg.cholesky(m), rtol=1e-10, atol=1e-14)
+        th = float(rng.uniform(-4.0, 4.0))
+        want = rotate_covariance(m, th) + np.diag([0.1, 0.1, 0.2])
+        assert np.allclose(_rotated_plus_diagonal(m.tolist(), th, 0.1, 0.2), want, rtol=1e-12, atol=1e-14)
+    assert _cholesky3([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]) is None
+    assert _cholesky3([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) is None

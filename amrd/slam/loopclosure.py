@@ -13,7 +13,9 @@ covariance, status and endpoints, and:
      ``window_sigmas`` standard deviations of the drift accumulated since that submap (or the
      last closure, if later); a candidate must reach ``min_score``, and after Gauss-Newton on
      the submap (the front end's kernel, one level) ``min_refined_match_fraction`` of its
-     endpoints must lie on occupied cells; it becomes a loop edge submap anchor -> key pose;
+     endpoints must lie on occupied cells, and moved by ``ambiguity_distance_m`` in any of
+     eight directions it must score below ``max_ambiguity`` of its own (a corridor fits as well
+     a metre along); it becomes a loop edge submap anchor -> key pose;
   4. optimises the graph (``posegraph.optimise``) every ``optimise_every_loops`` accepted
      loops and at ``finish``; key poses added later are placed by the front end's motion from
      the newest optimised one. (Moving the newest key pose to where an accepted loop puts it,
@@ -38,7 +40,7 @@ from ..maps.grid import OccupancyGrid
 from . import kernels, loopsearch
 from .grid import MultiResolutionMap, logodds
 from .matcher import LOST, RECOVERED
-from .posegraph import EDGE_LOOP, EDGE_ODOMETRY, OptimiseResult, PoseGraph, rotate_covariance
+from .posegraph import EDGE_LOOP, EDGE_ODOMETRY, OptimiseResult, PoseGraph
 
 STACK_CACHE = 8  # submaps whose max-pooled stacks (and, once refined in, unpacked grids) are kept (a loop search revisits the same few)
 
@@ -86,7 +88,23 @@ class LoopEvent:
     pose: tuple[float, float, float]  # the key pose in the submap's frame, refined
     accepted: bool  # in the graph (confirmed by a second loop, or strong enough alone)
     search_ms: float
-    matched: bool = True  # passed the match tests (min_score, min_refined_match_fraction)
+    matched: bool = True  # passed the match tests (min_score, min_refined_match_fraction, max_ambiguity)
+    ambiguity: float = 0.0  # best score of the pose moved by ambiguity_distance_m, over the pose's own (1: a flat surface)
+
+
+def _rotated_plus_diagonal(m, theta: float, var_t: float, var_r: float) -> np.ndarray:
+    """R m R^T + diag(var_t, var_t, var_r), symmetrised, for a 3x3 (x, y, theta) covariance
+    ``m`` (nested lists) and R the rotation into a frame turned by ``theta``
+    (``posegraph.rotate_covariance``, written out)."""
+    c, s = math.cos(theta), math.sin(theta)
+    a, b, d = m[0][0], 0.5 * (m[0][1] + m[1][0]), m[1][1]
+    e, f, g = 0.5 * (m[0][2] + m[2][0]), 0.5 * (m[1][2] + m[2][1]), m[2][2]
+    xx = c * c * a + 2.0 * c * s * b + s * s * d + var_t
+    xy = -c * s * a + (c * c - s * s) * b + c * s * d
+    yy = s * s * a - 2.0 * c * s * b + c * c * d + var_t
+    xt = c * e + s * f
+    yt = -s * e + c * f
+    return np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, g + var_r]])
 
 
 class LoopCloser:
@@ -183,12 +201,13 @@ class LoopCloser:
             dist = math.hypot(z[0], z[1])
             st = c.odometry_sigma_m + c.odometry_sigma_per_m * dist
             sr = c.odometry_sigma_rad + c.odometry_sigma_rad_per_m * dist
-            model = np.diag([st * st, st * st, sr * sr])
             match = cov if self._since_node_cov is None else np.maximum(cov, self._since_node_cov)
-            edge_cov = model + rotate_covariance(match, prev[2])  # positive definite: the model is
+            # the match's covariance in the previous key pose's frame, plus the model (positive
+            # definite: the model is); on the 3x3 in floats (numpy's calls cost more than it)
+            edge_cov = _rotated_plus_diagonal(match.tolist(), prev[2], st * st, sr * sr)
             est = compose(self.estimate[-1], z)
             self.graph.add_node(est)
-            self.graph.add_edge(k - 1, k, z, np.linalg.inv(0.5 * (edge_cov + edge_cov.T)), EDGE_ODOMETRY)
+            self.graph.add_edge(k - 1, k, z, np.linalg.inv(edge_cov), EDGE_ODOMETRY)
             vt, vr = self._cum_var[-1]
             self._cum_var.append((vt + float(edge_cov[0, 0] + edge_cov[1, 1]) * 0.5, vr + float(edge_cov[2, 2])))
         if k == 0:
@@ -336,7 +355,7 @@ class LoopCloser:
             found, score, _nodes = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, pts, pred, lin_i, ang_i,
                                                      c.min_score)
             matched = False
-            frac = 0.0
+            frac = ambiguity = 0.0
             refined = found
             if score >= c.min_score:
                 value, hit = self._grids(sm)
@@ -345,9 +364,16 @@ class LoopCloser:
                 # there, and its best fit is wherever the noise put it
                 matched = (frac >= c.min_refined_match_fraction and self._refined_condition >= c.min_condition
                            and math.hypot(refined[0] - found[0], refined[1] - found[1]) <= 2.0 * self.slam.resolution_m * (1 << (c.branch_depth - 1)))
+                if matched:
+                    # a corridor with a few doors passes the Hessian's test (the doors' edges
+                    # constrain the fit locally) and still scores about as well a metre along
+                    # it (the hospital route: three loops 1.0-1.6 m off, scores 0.93-0.95, the
+                    # score within 3 % over +-1.5 m): the pose must stand out from its ring
+                    ambiguity = self._ambiguity(value, sm.origin, pts, refined)
+                    matched = ambiguity <= c.max_ambiguity
             dt = time.perf_counter() - t0
             self.search_s += dt
-            event = LoopEvent(q, sm.index, score, frac, refined, False, dt * 1e3, matched)
+            event = LoopEvent(q, sm.index, score, frac, refined, False, dt * 1e3, matched, ambiguity)
             self.events.append(event)
             if matched:
                 self.propose(event)
@@ -403,6 +429,25 @@ class LoopCloser:
         vr = (abs(cum[b.node][1] - cum[a.node][1]) + abs(cum[sb.first_node][1] - cum[sa.first_node][1])
               + 2.0 * c.loop_sigma_rad ** 2)
         return (ex * ex + ey * ey) / vt + er * er / vr <= c.confirm_chi2
+
+    def _ambiguity(self, value: np.ndarray, origin, pts: np.ndarray, pose) -> float:
+        """The best mean cell value under the endpoints with the pose moved by
+        ``ambiguity_distance_m`` in one of eight directions, over the pose's own: near 1 where
+        the submap fits the scan as well elsewhere (along a corridor), low at a unique fit."""
+        res = self.slam.resolution_m
+        d = self.cfg.ambiguity_distance_m
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        x = pose[0] + c * pts[:, 0] - s * pts[:, 1] - origin[0]
+        y = pose[1] + s * pts[:, 0] + c * pts[:, 1] - origin[1]
+        a = np.arange(9) * (math.tau / 8.0)
+        sx = np.where(np.arange(9) == 0, 0.0, d * np.cos(a - a[1]))  # row 0: the pose itself
+        sy = np.where(np.arange(9) == 0, 0.0, d * np.sin(a - a[1]))
+        col = np.floor((x[None, :] + sx[:, None]) / res).astype(np.int64)
+        row = np.floor((y[None, :] + sy[:, None]) / res).astype(np.int64)
+        h, w = value.shape
+        ok = (col >= 0) & (row >= 0) & (col < w) & (row < h)
+        v = np.where(ok, value[np.clip(row, 0, h - 1), np.clip(col, 0, w - 1)], 0.0).sum(axis=1)
+        return float(v[1:].max() / v[0]) if v[0] > 0.0 else 1.0
 
     def _refine(self, sm: Submap, value: np.ndarray, hit: np.ndarray, start, pts):
         """Gauss-Newton on the submap's grid (the front end's kernel, one level, ending on the

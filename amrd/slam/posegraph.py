@@ -99,15 +99,14 @@ class PoseGraph:
         if info.shape != (3, 3) or not np.all(np.isfinite(info)):
             raise ValueError(f"an edge information matrix must be 3x3 and finite, got {info!r}")
         info = 0.5 * (info + info.T)
-        try:
-            chol = np.linalg.cholesky(info)  # info = L L^T
-        except np.linalg.LinAlgError:
-            raise ValueError(f"an edge information matrix must be positive definite, got {info.tolist()}") from None
+        chol = _cholesky3(info.tolist())  # info = L L^T
+        if chol is None:
+            raise ValueError(f"an edge information matrix must be positive definite, got {info.tolist()}")
         if kind not in (EDGE_ODOMETRY, EDGE_LOOP):
             raise ValueError(f"unknown edge kind {kind!r}")
         self._ij.append((int(i), int(j)))
         self._z.append((zz[0], zz[1], zz[2]))
-        self._sqrt_info.append(chol.T)  # residual = L^T e, so |r|^2 = e^T info e
+        self._sqrt_info.append(np.array(chol).T)  # residual = L^T e, so |r|^2 = e^T info e
         self._kind.append(int(kind))
         return len(self._ij) - 1
 
@@ -428,6 +427,26 @@ def information_from_covariance(cov, min_sigma_m: float = 1e-3, min_sigma_rad: f
         return np.diag(1.0 / floor)
     c = (v * np.maximum(w, 1e-12)) @ v.T + np.diag(floor)
     return np.linalg.inv(c)
+
+
+def _cholesky3(a) -> list[list[float]] | None:
+    """The lower Cholesky factor of a symmetric 3x3 matrix (nested lists), None unless it is
+    positive definite. Written out: an edge per key pose, and LAPACK's call costs ten times
+    the arithmetic on a 3x3."""
+    if not a[0][0] > 0.0:
+        return None
+    l00 = math.sqrt(a[0][0])
+    l10 = a[1][0] / l00
+    l20 = a[2][0] / l00
+    d11 = a[1][1] - l10 * l10
+    if not d11 > 0.0:
+        return None
+    l11 = math.sqrt(d11)
+    l21 = (a[2][1] - l20 * l10) / l11
+    d22 = a[2][2] - l20 * l20 - l21 * l21
+    if not d22 > 0.0:
+        return None
+    return [[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(d22)]]
 
 
 def rotate_covariance(cov, theta: float) -> np.ndarray:

@@ -219,6 +219,14 @@ def _sign(x):  # pragma: no cover - numba
     return (x > 0) - (x < 0)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _add_dir(dirs, nd, dr, dc):  # pragma: no cover - numba
+    """Row ``nd`` of ``dirs`` := the direction (dr, dc); returns the new count."""
+    dirs[nd, 0] = dr
+    dirs[nd, 1] = dc
+    return nd + 1
+
+
 @njit(cache=True, nogil=True)
 def _successor_dirs(flat, w, r, c, p, dirs):  # pragma: no cover - numba
     """JPS pruning for the no-corner-cutting move model: the natural and forced successor
@@ -229,9 +237,7 @@ def _successor_dirs(flat, w, r, c, p, dirs):  # pragma: no cover - numba
         for ddr in range(-1, 2):
             for ddc in range(-1, 2):
                 if ddr != 0 or ddc != 0:
-                    dirs[nd, 0] = ddr
-                    dirs[nd, 1] = ddc
-                    nd += 1
+                    nd = _add_dir(dirs, nd, ddr, ddc)
     else:
         dr = _sign(r - p // w)
         dc = _sign(c - p % w)
@@ -239,65 +245,39 @@ def _successor_dirs(flat, w, r, c, p, dirs):  # pragma: no cover - numba
             walk_r = flat[(r + dr) * w + c] != 0
             walk_c = flat[r * w + c + dc] != 0
             if walk_r:
-                dirs[nd, 0] = dr
-                dirs[nd, 1] = 0
-                nd += 1
+                nd = _add_dir(dirs, nd, dr, 0)
             if walk_c:
-                dirs[nd, 0] = 0
-                dirs[nd, 1] = dc
-                nd += 1
+                nd = _add_dir(dirs, nd, 0, dc)
             if walk_r and walk_c:
-                dirs[nd, 0] = dr
-                dirs[nd, 1] = dc
-                nd += 1
+                nd = _add_dir(dirs, nd, dr, dc)
         elif dr == 0:
             nxt = flat[r * w + c + dc] != 0
             up = flat[(r + 1) * w + c] != 0
             down = flat[(r - 1) * w + c] != 0
             if nxt:
-                dirs[nd, 0] = 0
-                dirs[nd, 1] = dc
-                nd += 1
+                nd = _add_dir(dirs, nd, 0, dc)
                 if up:
-                    dirs[nd, 0] = 1
-                    dirs[nd, 1] = dc
-                    nd += 1
+                    nd = _add_dir(dirs, nd, 1, dc)
                 if down:
-                    dirs[nd, 0] = -1
-                    dirs[nd, 1] = dc
-                    nd += 1
+                    nd = _add_dir(dirs, nd, -1, dc)
             if up:
-                dirs[nd, 0] = 1
-                dirs[nd, 1] = 0
-                nd += 1
+                nd = _add_dir(dirs, nd, 1, 0)
             if down:
-                dirs[nd, 0] = -1
-                dirs[nd, 1] = 0
-                nd += 1
+                nd = _add_dir(dirs, nd, -1, 0)
         else:
             nxt = flat[(r + dr) * w + c] != 0
             right = flat[r * w + c + 1] != 0
             left = flat[r * w + c - 1] != 0
             if nxt:
-                dirs[nd, 0] = dr
-                dirs[nd, 1] = 0
-                nd += 1
+                nd = _add_dir(dirs, nd, dr, 0)
                 if right:
-                    dirs[nd, 0] = dr
-                    dirs[nd, 1] = 1
-                    nd += 1
+                    nd = _add_dir(dirs, nd, dr, 1)
                 if left:
-                    dirs[nd, 0] = dr
-                    dirs[nd, 1] = -1
-                    nd += 1
+                    nd = _add_dir(dirs, nd, dr, -1)
             if right:
-                dirs[nd, 0] = 0
-                dirs[nd, 1] = 1
-                nd += 1
+                nd = _add_dir(dirs, nd, 0, 1)
             if left:
-                dirs[nd, 0] = 0
-                dirs[nd, 1] = -1
-                nd += 1
+                nd = _add_dir(dirs, nd, 0, -1)
     return nd
 
 

@@ -66,6 +66,33 @@ def _quad_outside(c0, r0, h, w):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _quad_cell(value, gx, gy):
+    """The quad at (gx, gy) on ``value``: its lower-left cell (c0, r0) as ints, the fractions
+    (fx, fy), and whether all four cells are on the map."""
+    h, w = value.shape
+    fu, fv, fx, fy = _quad_at(gx, gy)
+    c0 = int(fu)
+    r0 = int(fv)
+    return c0, r0, fx, fy, not _quad_outside(c0, r0, h, w)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _surface_offset(fx, fy, a00, a01, a10, a11, hx00, hx01, hx10, hx11, hy00, hy01, hy10, hy11):
+    """The local surface offset d (cell units) of a quad: the mean of its cells' hit offsets
+    (hx.., hy..) weighted by bilinear weight times cell value (a..); (0, 0) where the quad holds
+    no surface (free and unknown cells carry none)."""
+    w00 = (1.0 - fx) * (1.0 - fy) * a00
+    w01 = fx * (1.0 - fy) * a01
+    w10 = (1.0 - fx) * fy * a10
+    w11 = fx * fy * a11
+    sw = w00 + w01 + w10 + w11
+    if sw > 1e-9:
+        return ((w00 * hx00 + w01 * hx01 + w10 * hx10 + w11 * hx11) / sw,
+                (w00 * hy00 + w01 * hy01 + w10 * hy10 + w11 * hy11) / sw)
+    return 0.0, 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _load_quad(value, c0, r0, v00, v01, v10, v11, i):
     """Column i of v00..v11: the quad's four cell values (zeros off the map). Returns whether
     all four cells are on the map."""
@@ -84,25 +111,26 @@ def _load_quad(value, c0, r0, v00, v01, v10, v11, i):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _bilinear_of(fx, fy, a00, a01, a10, a11):
+    """Bilinear value and gradient (per cell unit, eq. 2.2-2.7) at fractions (fx, fy) of a quad
+    whose cells hold a00 (lower left), a01 (right of it), a10 (above it), a11; and the largest."""
+    m = (1.0 - fy) * ((1.0 - fx) * a00 + fx * a01) + fy * ((1.0 - fx) * a10 + fx * a11)
+    dmx = (1.0 - fy) * (a01 - a00) + fy * (a11 - a10)
+    dmy = (1.0 - fx) * (a10 - a00) + fx * (a11 - a01)
+    return m, dmx, dmy, max(max(a00, a01), max(a10, a11))
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _bilinear(value, gx, gy):
     """Bilinear value and gradient (per cell unit) at fractional cell coordinates (eq. 2.2-2.7).
 
     Returns (M, dM/dgx, dM/dgy, largest of the four cell values, inside). Outside the map (any
     of the four neighbours missing) M = 0 with zero gradient, so such endpoints drop out."""
-    h, w = value.shape
-    fu, fv, fx, fy = _quad_at(gx, gy)
-    c0 = int(fu)
-    r0 = int(fv)
-    if _quad_outside(c0, r0, h, w):
+    c0, r0, fx, fy, inside = _quad_cell(value, gx, gy)
+    if not inside:
         return 0.0, 0.0, 0.0, 0.0, False
-    v00 = value[r0, c0]
-    v01 = value[r0, c0 + 1]
-    v10 = value[r0 + 1, c0]
-    v11 = value[r0 + 1, c0 + 1]
-    m = (1.0 - fy) * ((1.0 - fx) * v00 + fx * v01) + fy * ((1.0 - fx) * v10 + fx * v11)
-    dmx = (1.0 - fy) * (v01 - v00) + fy * (v11 - v10)
-    dmy = (1.0 - fx) * (v10 - v00) + fx * (v11 - v01)
-    return m, dmx, dmy, max(max(v00, v01), max(v10, v11)), True
+    m, dmx, dmy, vmax = _bilinear_of(fx, fy, value[r0, c0], value[r0, c0 + 1], value[r0 + 1, c0], value[r0 + 1, c0 + 1])
+    return m, dmx, dmy, vmax, True
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -118,24 +146,14 @@ def _bilinear_at_surface(value, hit_mean, gx, gy):
     the local offset d of the surface; M is read at (gx, gy) - d, so the maximum lies on the
     mean hit position. The gradient is that of the shifted field (d is taken as locally
     constant, exact along a straight wall)."""
-    h, w = value.shape
-    fu, fv, fx, fy = _quad_at(gx, gy)
-    c0 = int(fu)
-    r0 = int(fv)
-    if _quad_outside(c0, r0, h, w):
+    c0, r0, fx, fy, inside = _quad_cell(value, gx, gy)
+    if not inside:
         return 0.0, 0.0, 0.0, 0.0, False
-    w00 = (1.0 - fx) * (1.0 - fy) * value[r0, c0]
-    w01 = fx * (1.0 - fy) * value[r0, c0 + 1]
-    w10 = (1.0 - fx) * fy * value[r0 + 1, c0]
-    w11 = fx * fy * value[r0 + 1, c0 + 1]
-    sw = w00 + w01 + w10 + w11
-    if sw > 1e-9:
-        dx = (w00 * hit_mean[r0, c0, 0] + w01 * hit_mean[r0, c0 + 1, 0]
-              + w10 * hit_mean[r0 + 1, c0, 0] + w11 * hit_mean[r0 + 1, c0 + 1, 0]) / sw
-        dy = (w00 * hit_mean[r0, c0, 1] + w01 * hit_mean[r0, c0 + 1, 1]
-              + w10 * hit_mean[r0 + 1, c0, 1] + w11 * hit_mean[r0 + 1, c0 + 1, 1]) / sw
-        return _bilinear(value, gx - dx, gy - dy)
-    return _bilinear(value, gx, gy)
+    dx, dy = _surface_offset(fx, fy, value[r0, c0], value[r0, c0 + 1], value[r0 + 1, c0], value[r0 + 1, c0 + 1],
+                             hit_mean[r0, c0, 0], hit_mean[r0, c0 + 1, 0], hit_mean[r0 + 1, c0, 0],
+                             hit_mean[r0 + 1, c0 + 1, 0], hit_mean[r0, c0, 1], hit_mean[r0, c0 + 1, 1],
+                             hit_mean[r0 + 1, c0, 1], hit_mean[r0 + 1, c0 + 1, 1])
+    return _bilinear(value, gx - dx, gy - dy)
 
 
 @njit(cache=True, nogil=True)
@@ -290,19 +308,9 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work,
         # stage 3: the local surface offset d (value-weighted mean hit offset of the quad) and
         # the quad around (gx, gy) - d, where the surface read is taken
         for i in range(n_pts):
-            fx = fxa[i]
-            fy = fya[i]
-            w00 = (1.0 - fx) * (1.0 - fy) * v00[i]
-            w01 = fx * (1.0 - fy) * v01[i]
-            w10 = (1.0 - fx) * fy * v10[i]
-            w11 = fx * fy * v11[i]
-            sw = w00 + w01 + w10 + w11
-            gx = gxa[i]
-            gy = gya[i]
-            if sw > 1e-9:
-                gx = gx - (w00 * hx00[i] + w01 * hx01[i] + w10 * hx10[i] + w11 * hx11[i]) / sw
-                gy = gy - (w00 * hy00[i] + w01 * hy01[i] + w10 * hy10[i] + w11 * hy11[i]) / sw
-            cola[i], rowa[i], fxa[i], fya[i] = _quad_at(gx, gy)
+            dx, dy = _surface_offset(fxa[i], fya[i], v00[i], v01[i], v10[i], v11[i], hx00[i], hx01[i], hx10[i],
+                                     hx11[i], hy00[i], hy01[i], hy10[i], hy11[i])
+            cola[i], rowa[i], fxa[i], fya[i] = _quad_at(gxa[i] - dx, gya[i] - dy)
         # stage 4: look-ups of the shifted quad
         for i in range(n_pts):
             if ok[i]:
@@ -314,22 +322,15 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work,
     dtha = rowa
     vmaxa = work[_W_HM]  # (its offsets are consumed)
     for i in range(n_pts):
-        fx = fxa[i]
-        fy = fya[i]
-        a00 = v00[i]
-        a01 = v01[i]
-        a10 = v10[i]
-        a11 = v11[i]
-        dmx = (1.0 - fy) * (a01 - a00) + fy * (a11 - a10)
-        dmy = (1.0 - fx) * (a10 - a00) + fx * (a11 - a01)
-        ma[i] = (1.0 - fy) * ((1.0 - fx) * a00 + fx * a01) + fy * ((1.0 - fx) * a10 + fx * a11)
+        m, dmx, dmy, vmax = _bilinear_of(fxa[i], fya[i], v00[i], v01[i], v10[i], v11[i])
+        ma[i] = m
         dmxa[i] = dmx
         dmya[i] = dmy
         qx = px[i]
         qy = py[i]
         # d(gx, gy)/d(theta) in cell units (eq. 2.7, scaled by 1/res)
         dtha[i] = (dmx * (-s * qx - c * qy) + dmy * (c * qx - s * qy)) * inv_res
-        vmaxa[i] = max(max(a00, a01), max(a10, a11))
+        vmaxa[i] = vmax
     # stage 6: the sums, in endpoint order
     h00 = h01 = h02 = h11 = h12 = h22 = 0.0
     b0 = b1 = b2 = 0.0
@@ -405,17 +406,19 @@ def _weak_direction(h00, h01, h11, degenerate_condition):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _hessian_of(stats):
+    """The six distinct entries h00, h01, h02, h11, h12, h22 of the symmetric 3x3 Hessian in
+    ``stats`` (ST_H, row-major)."""
+    return stats[0], stats[1], stats[2], stats[4], stats[5], stats[8]
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _judge_stats(stats, res0, prior_w_t, prior_w_r):
     """ST_COND, ST_INFO and the covariance (ST_COV_OK, ST_COV) from the finest level's Hessian
     and residual in ``stats``. The covariance is sigma^2 (H + prior)^-1 in metres / radians, with
     sigma^2 the residual per degree of freedom: the prior is part of H so it is finite for a
     degenerate scan (large along the unconstrained direction). Closed-form symmetric 3x3 inverse."""
-    h00 = stats[0]
-    h01 = stats[1]
-    h02 = stats[2]
-    h11 = stats[4]
-    h12 = stats[5]
-    h22 = stats[8]
+    h00, h01, h02, h11, h12, h22 = _hessian_of(stats)
     tr = h00 + h11
     det2 = h00 * h11 - h01 * h01
     disc = math.sqrt(max(tr * tr / 4.0 - det2, 0.0))
@@ -522,12 +525,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
             th = pose[2]
             _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, stats, work, ok)
             fresh = surface or k > 0 or not use_surface  # level 0 reports the surface match
-            h00 = stats[0]
-            h01 = stats[1]
-            h02 = stats[2]
-            h11 = stats[4]
-            h12 = stats[5]
-            h22 = stats[8]
+            h00, h01, h02, h11, h12, h22 = _hessian_of(stats)
             # prior: w * (start - pose), translation in cell units
             ex = (start[0] - x) * inv_res
             ey = (start[1] - y) * inv_res

@@ -243,3 +243,13 @@ def test_a_stalled_process_drives_on_only_until_the_mcu_watchdog():
     assert abs(world.state.v) < 0.01
     logic.step(last_write + 3.0)  # the MCU's next cycle agrees: its watchdog stopped the motors
     assert world.mcu.motor_command() == (0.0, 0.0) and world.mcu.motor_command_until() == math.inf
+
+
+def test_static_clearance_is_the_true_distance_down_a_hospital_corridor_not_a_cap():
+    # the middle of a 2.6 m corridor: the footprint's true distance to the walls is about 1.07 m;
+    # the figure measured only up to 0.5 m read exactly 0.5 on every hospital drive
+    cfg, world = make_world(map_file="etc/maps/hospital_floor.yaml", start={"x_m": 30.0, "y_m": 18.0, "theta_rad": 0.0})
+    true = world.physics.contact(margin_m=5.0).clearance_m
+    assert 1.0 < true < cfg.sim.physics.clearance_margin_m
+    assert world.clearance() == pytest.approx(true, abs=1e-9)
+    assert world.summary()["min_clearance_static_m"] == pytest.approx(true, abs=1e-9)

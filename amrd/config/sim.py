@@ -53,7 +53,7 @@ class SimPhysicsConfig(Section):
     slip_pct: float = Field(0.0, ge=0, lt=100, description="systematic wheel slip (%): ground speed = rim speed * (1 - slip)")
     wheel_noise_correlation_s: float = Field(0.5, gt=0, description="correlation time of the wheel speed noise (s): an Ornstein-Uhlenbeck process, independent of rate_hz")
     obstacle_threshold: int = Field(50, ge=1, le=100, description="true-map cells with occupancy >= this block the footprint and the laser")
-    clearance_margin_m: float = Field(0.5, gt=0, description="clearance to obstacles is measured up to this distance (m), for evaluation")
+    clearance_margin_m: float = Field(2.0, gt=0, description="the footprint's clearance to the true map is measured up to this distance (m), for evaluation: min_clearance_static_m reads this value when nothing came nearer (2 m: more than half a 2.6 m hospital corridor, so a drive down its middle reads its true clearance, not the cap)")
     contact_fault_speed_mps: float = Field(0.05, gt=0, description="a contact with a scenario obstacle counts against the robot when the robot moved toward it faster than this (m/s); slower (a person walking into a stopped robot) it is counted separately")
 
 

@@ -310,8 +310,9 @@ class SimWorld:
     def summary(self) -> dict[str, Any]:
         """The run so far: ``collisions`` are the contacts against the robot (with the map, or with
         an obstacle it moved toward), ``contacts_total`` every contact, ``min_clearance_static_m``
-        the footprint's closest approach to the true map (capped at ``clearance_margin_m``, sampled
-        at the truth rate), ``min_clearance_obstacles_m`` to the scenario's obstacles (every
+        the footprint's closest approach to the true map (measured up to
+        ``sim.physics.clearance_margin_m``, 2 m, which it reads when nothing came nearer; sampled at
+        the truth rate), ``min_clearance_obstacles_m`` to the scenario's obstacles (every
         physics step; None when none was ever present)."""
         ph = self.physics
         st = ph.state

@@ -82,8 +82,9 @@ def scenario_config(path: Path, seed: int, time_scale: float | None = None):
 LATE_STEP_GAP_S = 0.1
 
 
-#: Goal refusals that say "not yet" rather than "no": the bench asks again for up to 60 sim s.
-RETRY_REFUSALS = ("no_map", "stale_pose")
+#: Goal refusals that say "not yet" rather than "no" (the planner still taking in the map, a stale
+#: pose): the bench asks again for up to 60 sim s.
+RETRY_REFUSALS = ("no_map", "map_loading", "stale_pose")
 
 
 class KeepUp:

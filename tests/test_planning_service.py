@@ -21,11 +21,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 async def wait_planner(client, timeout=20.0):
-    """Until the planner has a map (a plan query stops answering no_map)."""
+    """Until the planner has a map (a plan query stops answering no_map / map_loading)."""
     deadline = asyncio.get_running_loop().time() + timeout
     while True:
         r = await client.query("plan", {"start": [0.0, 0.0], "goal": [0.5, 0.0]}, timeout=10)
-        if r.get("reason") != "no_map":
+        if r.get("reason") not in ("no_map", "map_loading"):
             return r
         if asyncio.get_running_loop().time() > deadline:
             raise AssertionError(f"the planner got no map: {r}")
@@ -74,6 +74,38 @@ async def test_plans_refusals_and_request_validation():
             # the last 7 are malformed: the bus answers them (PlanRequest) before the planner runs
             assert planner.health.counters["refused"] == refused0 + len(cases) - 7
             assert plan_q.bad_requests == 7
+
+
+async def test_a_map_being_taken_in_is_refused_as_map_loading_not_no_map(monkeypatch):
+    # a 2048^2 floor takes the planner seconds to take in: "not yet", with what is loading
+    import threading
+
+    import amrd.services.planner as planner_mod
+
+    release = threading.Event()
+    real = planner_mod.make_planner
+
+    def slow_make_planner(*args, **kwargs):
+        assert release.wait(30.0), "the test never let the map build finish"
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(planner_mod, "make_planner", slow_make_planner)
+    clock = Clock()
+    async with buses() as (config, bus, client):
+        async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:
+            req = {"start": [0.0, 0.0], "goal": [3.8, 2.8]}
+            try:
+                async with asyncio.timeout(20.0):
+                    while (r := await client.query("plan", req, timeout=10))["reason"] == "no_map":
+                        await asyncio.sleep(0.05)
+                assert r["ok"] is False and r["reason"] == "map_loading", r
+                assert "map loading" in r["error"] and "seed_room" in r["error"], r
+                assert planner.health.counters["state"] == "map_loading"
+            finally:
+                release.set()
+            r = await wait_planner(client)
+            assert r["ok"], r
+            assert planner.health.counters["state"] == "ready"
 
 
 async def test_obstacle_layer_changes_the_path_only_with_use_obstacles():

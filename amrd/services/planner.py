@@ -16,7 +16,8 @@ Queryable ``plan`` (request ``amrd.messages.queries.PlanRequest``):
   ``planner.mapped_obstacle_tolerance_m`` from the static map's own). ``map_key`` identifies the map the path was planned on
   (``amrd.maps.convert.grid_msg_key``), so a caller can tell a path planned on an older map.
 * Refusals ``{"ok": false, "reason", "error"}`` with reason ``bad_request``, ``not_a_number``,
-  ``no_map``, ``outside_map``, ``goal_blocked`` (inside an obstacle or its inflation, after the
+  ``no_map`` (none received yet), ``map_loading`` (a map arrived and is being taken in: the
+  inflation and the mapped obstacles of a 2048^2 floor take seconds; ask again), ``outside_map``, ``goal_blocked`` (inside an obstacle or its inflation, after the
   optional snap within ``planner.goal_snap_radius_m``), ``start_outside_map``, ``start_blocked``
   or ``no_path``.
 
@@ -52,6 +53,8 @@ class PlannerService(Service):
         self.planner: GlobalPlanner | None = None
         self._map_key: tuple | None = None
         self._map_name = ""
+        # a map being taken in (name, width x height, clock time it arrived): "not yet", not "no map"
+        self._loading: tuple[str, str, float] | None = None
         self._plan_lock = asyncio.Lock()
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.obstacle_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1)
@@ -79,15 +82,22 @@ class PlannerService(Service):
         key = grid_msg_key(msg)
         if key == self._map_key:
             return
+        shape = msg.data.shape
+        self._loading = (msg.name, f"{shape[-1]}x{shape[0]}", self.clock.now())
+        self.health.set("state", "map_loading" if self.planner is None else "ready")
         try:
             grid = msg_to_grid(msg)
             planner = await asyncio.to_thread(make_planner, grid, self.config.planner, self.config.robot)
             mapped = await asyncio.to_thread(mapped_obstacles, grid, self.config.planner)
         except (ValueError, TypeError) as exc:
+            self._loading = None
+            if self.planner is None:
+                self.health.set("state", "no_map")
             self.health.error(f"map {msg.name!r} rejected: {exc}")
             self.log.warning("map_rejected", name=msg.name, error=str(exc))
             return
         async with self._plan_lock:
+            self._loading = None
             self.planner = planner
             self.mapped = mapped
             self._map_key = key
@@ -123,6 +133,10 @@ class PlannerService(Service):
 
     async def _plan(self, req: PlanRequest) -> PlanReply:
         if self.planner is None:
+            if self._loading is not None:
+                name, size, since = self._loading
+                raise PlanRefused("map_loading", f"map loading: {name or 'the map'!r} ({size} cells) arrived "
+                                  f"{self.clock.now() - since:.1f} s ago and is being taken in; ask again")
             raise PlanRefused("no_map", "no map received yet (is map_server running?)")
         layer, age = self._obstacle_layer() if req.use_obstacles else (None, None)
         async with self._plan_lock:

@@ -30,57 +30,113 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 MOUNT = (0.10, 0.0, 0.0)  # config.robot.laser default
+TRACE_COLUMNS = ("t_s", "true_x", "true_y", "true_theta", "x", "y", "theta", "std_x_m", "std_y_m",
+                 "std_theta_rad", "beams", "readings_short", "p_random", "particles", "clusters", "n_eff", "jump", "odom_jump")
 RULES = {"rule": {}, "nav2": {"global_jump_min_weight": 1e-9},
          "norec": {"recovery_alpha_slow": 0.0, "recovery_alpha_fast": 0.0}}
 
 
-def run(seed: int, rule: str) -> dict:
+def _truth(goals, start, rate_hz: float, stand_s: float) -> np.ndarray:
+    """The unicycle truth of the trips at ``rate_hz``, standing ``stand_s`` at each goal (as the
+    robot does between trips, at a corridor crossing, the people walking past)."""
+    from amrd.sim.synthetic import drive_route
+
+    legs, here = [np.asarray([start])], start
+    for g in goals:
+        leg = drive_route([g], here, speed_mps=0.5, rate_hz=rate_hz)[1:]
+        here = tuple(float(v) for v in leg[-1])
+        legs += [leg, np.repeat(leg[-1:], int(round(stand_s * rate_hz)), axis=0)]
+    return np.concatenate(legs)
+
+
+def _sim_lidar_noise(r: np.ndarray, rng: np.random.Generator, lidar) -> np.ndarray:
+    """The sim A3's range noise (``sim.lidar.noise_pct_*``: 1 % to 3 m, 2 % to 5 m, 2.5 % beyond)."""
+    pct = np.where(r <= 3.0, lidar.noise_pct_near, np.where(r <= 5.0, lidar.noise_pct_mid, lidar.noise_pct_far))
+    with np.errstate(invalid="ignore"):
+        return r * (1.0 + 0.01 * pct * rng.standard_normal(r.shape))
+
+
+def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path | None = None,
+        odometry: str = "matcher", stand_s: float = 5.0) -> dict:
+    """One drive of the five trips under ``rule``; ``people_speed_factor`` scales every walker's
+    speed; ``odometry``: ``matcher`` (the scan matcher with the drifting wheel odometry as its
+    prediction, as the hospital scenario runs it: what AMCL really gets, jitter of a held robot
+    included) or ``drift`` (the drifting odometry itself); ``stand_s`` at each goal; ``trace``
+    (a .npz path): every update's truth, estimate, standard deviations and what the scan gave."""
     from amrd.amcl import Amcl
-    from amrd.config.amcl import AmclConfig
+    from amrd.config import config_from_dict, load_config
+    from amrd.experiment.setup import set_dotted
     from amrd.geometry import compose
     from amrd.maps import load_map
     from amrd.sim.obstacles import ObstacleSet, cast_shapes, load_scenario, scenario_run
     from amrd.sim.raycast import RayCaster
-    from amrd.sim.synthetic import DriftingOdometry, drive_route
+    from amrd.sim.synthetic import DriftingOdometry
+    from amrd.slam.matcher import ScanMatcher
 
     path = REPO / "etc" / "scenarios" / "hospital_ten_people.yaml"
     sc = scenario_run(path)
+    full = load_config(REPO / "etc" / "sim.yaml")
+    if sc["overrides"]:  # the scenario's '# set:' lines (the matcher on the wheel odometry)
+        d = full.model_dump(mode="python")
+        for key, value in sc["overrides"].items():
+            set_dotted(d, key, value)
+        full = config_from_dict(d, source=f"{path.name} '# set:' overrides")
     grid = load_map(REPO / sc["map"]).grid
-    people = ObstacleSet(load_scenario(path))
+    people = ObstacleSet([s.model_copy(update={"speed_mps": s.speed_mps * people_speed_factor})
+                          if s.type == "person" else s for s in load_scenario(path)])
     start = tuple(float(v) for v in sc["start"])
-    truth = drive_route([tuple(g[:2]) for g in sc["goals"]], start, speed_mps=0.5)
-    cfg = AmclConfig(seed=seed, **RULES[rule])
-    amcl = Amcl(cfg, MOUNT, seed=seed, max_speed=(1.0, 2.0))
+    lidar = full.sim.lidar
+    rate = lidar.scan_rate_hz
+    truth = _truth([tuple(g[:2]) for g in sc["goals"]], start, rate, stand_s)
+    cfg = full.amcl.model_copy(update={"seed": seed, **RULES[rule]})
+    robot = full.robot
+    amcl = Amcl(cfg, MOUNT, seed=seed, max_speed=(robot.max_linear_speed_mps, robot.max_angular_speed_radps))
     amcl.set_map(grid)
     amcl.set_initial_pose(start, np.diag([0.1 ** 2, 0.1 ** 2, 0.05 ** 2]))
     rng = np.random.default_rng(seed)
-    odo = DriftingOdometry(rng)
+    odo = DriftingOdometry(rng, pose=start)
+    matcher = ScanMatcher(full.slam, initial_pose=start, laser_pose=MOUNT) if odometry == "matcher" else None
     caster = RayCaster(grid)
-    bearings = -math.pi + (np.arange(720) + 0.5) * (2.0 * math.pi / 720)
+    beams = int(round(lidar.sample_rate_hz / rate))
+    bearings = -math.pi + (np.arange(beams) + 0.5) * (2.0 * math.pi / beams)
     errs, injected = [], 0
+    rows: list[tuple[float, ...]] = []
     t0 = time.monotonic()
     for k in range(len(truth)):
+        t = k / rate
         if k:
             odo.step(tuple(truth[k - 1]), tuple(truth[k]))
         tp = tuple(float(v) for v in truth[k])
         lp = compose(tp, MOUNT)
-        r = caster.scan(lp, bearings, 25.0)
-        shapes = people.shapes_at(0.1 * k)
+        r = caster.scan(lp, bearings, lidar.range_max_m)
+        shapes = people.shapes_at(t)
         if len(shapes):
             rr = np.full(r.shape, np.inf)
             cast_shapes(np.full(r.shape, lp[0]), np.full(r.shape, lp[1]), lp[2] + bearings, shapes, rr)
             r = np.minimum(r, rr)
-        noisy = r * (1.0 + 0.01 * rng.standard_normal(r.shape))
-        keep = np.isfinite(noisy) & (noisy >= 0.2) & (noisy < 25.0) & (rng.random(r.shape) >= 0.05)
-        res = amcl.update(odo.pose, noisy[keep].astype(np.float32), bearings[keep].astype(np.float32), stamp=0.1 * k)
+        noisy = _sim_lidar_noise(r, rng, lidar)
+        keep = (np.isfinite(noisy) & (noisy >= lidar.range_min_m) & (noisy < lidar.range_max_m)
+                & (rng.random(r.shape) >= lidar.dropout_prob))
+        rk, bk = noisy[keep].astype(np.float32), bearings[keep].astype(np.float32)
+        odom = odo.pose if matcher is None else matcher.process(t, rk, bk, odom=odo.pose).pose
+        res = amcl.update(odom, rk, bk, stamp=t)
         if res is None:
             continue
         errs.append(math.hypot(res.pose[0] - tp[0], res.pose[1] - tp[1]))
         injected += res.p_random > 0.0
+        cov = res.covariance
+        rows.append((t, *tp, *res.pose, math.sqrt(max(0.0, cov[0, 0])), math.sqrt(max(0.0, cov[1, 1])),
+                     math.sqrt(max(0.0, cov[2, 2])), res.beams, res.readings_short, res.p_random, res.particles,
+                     res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2}[res.jump], float(res.odom_jump)))
     e = np.asarray(errs)
-    return {"seed": seed, "rule": rule, "updates": int(e.size), "max_err_m": float(e.max()),
+    tr = np.asarray(rows)
+    if trace is not None:
+        np.savez_compressed(trace, trace=tr, columns=np.array(TRACE_COLUMNS))
+    head_err = np.abs(np.mod(tr[:, 6] - tr[:, 3] + math.pi, 2 * math.pi) - math.pi)
+    return {"max_std_theta_rad": float(tr[:, 9].max()), "max_head_err_rad": float(head_err.max()),
+            "seed": seed, "rule": rule, "updates": int(e.size), "max_err_m": float(e.max()),
             "p95_err_m": float(np.percentile(e, 95)), "over_0_5_m": int((e > 0.5).sum()), "injected": injected,
-            "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "wall_s": time.monotonic() - t0}
+            "odom_jumps": amcl.odom_jumps, "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "wall_s": time.monotonic() - t0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,21 +144,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--first-seed", type=int, default=1)
     p.add_argument("--rules", default="rule,nav2,norec", help="comma-separated: " + ", ".join(RULES))
+    p.add_argument("--people-speed-factor", type=float, default=1.0, help="every walker's speed times this")
+    p.add_argument("--odometry", choices=("matcher", "drift"), default="matcher",
+                   help="AMCL's motion input: the scan matcher on the drifting wheel odometry, or that odometry")
+    p.add_argument("--stand-s", type=float, default=5.0, help="seconds the robot stands at each goal")
+    p.add_argument("--trace-dir", type=Path, default=None,
+                   help="write each run's per-update trace there (trace_SEED_RULE.npz)")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     rules = [r for r in args.rules.split(",") if r]
     for r in rules:
         if r not in RULES:
             p.error(f"--rules: unknown rule {r!r} (known: {', '.join(RULES)})")
-    print("| seed | rule | updates | max err m | p95 err m | updates > 0.5 m | with injection | jumps held | jumps taken | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    if not (args.people_speed_factor > 0 and math.isfinite(args.people_speed_factor)):
+        p.error(f"--people-speed-factor must be a finite number > 0, got {args.people_speed_factor}")
+    if args.trace_dir is not None:
+        args.trace_dir.mkdir(parents=True, exist_ok=True)
+    print(f"people's speed x{args.people_speed_factor:g}, odometry {args.odometry}, {args.stand_s:g} s at each goal")
+    print("| seed | rule | updates | max err m | p95 err m | updates > 0.5 m | max heading err rad | "
+          "max heading std rad | with injection | jumps held | jumps taken | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for rule in rules:
-            d = run(seed, rule)
+            trace = None if args.trace_dir is None else args.trace_dir / f"trace_{seed}_{rule}.npz"
+            d = run(seed, rule, people_speed_factor=args.people_speed_factor, trace=trace, odometry=args.odometry,
+                    stand_s=args.stand_s)
             print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['p95_err_m']:.3f} | "
-                  f"{d['over_0_5_m']} | {d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['wall_s']:.0f} |",
-                  flush=True)
+                  f"{d['over_0_5_m']} | {d['max_head_err_rad']:.3f} | {d['max_std_theta_rad']:.3f} | "
+                  f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['wall_s']:.0f} |", flush=True)
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -29,6 +29,7 @@ from amrd.amcl.reference import (
     weigh_np,
 )
 from amrd.config.amcl import AmclConfig
+from amrd.geometry import wrap_angle
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
 
@@ -130,6 +131,25 @@ def test_odometry_increment_and_noise():
     # backwards driving is not a half-turn for the noise
     assert motion_noise(math.pi, 0.5, -math.pi, (0.2, 0.2, 0.2, 0.2)) == pytest.approx(motion_noise(0.0, 0.5, 0.0, (0.2, 0.2, 0.2, 0.2)))
     assert motion_noise(0, 0, 0, (1, 1, 1, 1)) == (0.0, 0.0, 0.0)
+
+
+def test_a_held_robots_millimetre_jitter_does_not_spread_the_heading():
+    # a held robot's scan-matcher odometry moves by millimetres in any direction: that direction
+    # is not a turn (at a 1 mm threshold a 3 mm sideways step was rot1 = pi/2, heading noise 1 rad)
+    alphas = (0.2, 0.2, 0.2, 0.2)
+    for dx, dy in [(0.0005, 0.003), (0.0005, -0.004), (0.002, 0.006), (-0.003, 0.002), (0.0099, 0.0)]:
+        r1, t, r2 = odometry_increment((5.0, 2.0, 0.8), (5.0 + dx * math.cos(0.8) - dy * math.sin(0.8),
+                                                         2.0 + dx * math.sin(0.8) + dy * math.cos(0.8), 0.8))
+        assert t == pytest.approx(math.hypot(dx, dy))
+        assert r1 == (0.0 if dx >= 0 else pytest.approx(math.pi)) and wrap_angle(r1 + r2) == pytest.approx(0.0, abs=1e-12)
+        sd = motion_noise(r1, t, r2, alphas)
+        assert max(sd[0], sd[2]) < 0.005, (dx, dy, sd)  # was up to 0.7 rad
+    # a creep backward stays backward (rot1 pi), forward stays forward
+    r1, t, r2 = odometry_increment((0.0, 0.0, 0.0), (-0.005, 0.001, 0.01))
+    assert r1 == pytest.approx(math.pi) and wrap_angle(r1 + r2) == pytest.approx(0.01)
+    # from 1 cm on the step's own direction counts (a robot driving sideways on a slope would)
+    r1, _, _ = odometry_increment((0.0, 0.0, 0.0), (0.0, 0.02, 0.0))
+    assert r1 == pytest.approx(math.pi / 2)
 
 
 def test_motion_kernel_matches_numpy_and_its_spread_matches_the_model():

@@ -280,7 +280,8 @@ def _twin_rooms() -> OccupancyGrid:
 def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_share, expect):
     """The heaviest cluster in the twin room, 10 m from the tracked pose: with 60 % of the weight
     (the scan cannot tell the rooms apart) the estimate stays where the robot is tracked; with
-    97 % (the tracked cluster nearly gone) it moves there, as a relocation must."""
+    97 % (the tracked cluster nearly gone), kept for global_jump_min_updates updates, it moves
+    there, as a relocation must, and the pose is not trusted until then."""
     grid = _twin_rooms()
     cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
     amcl = Amcl(cfg, MOUNT, seed=71)
@@ -298,14 +299,24 @@ def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_shar
     pf.weights[:n] = 1.0 / n
     amcl.force_update = True
     res = amcl.update(odom, *lidar.scan(truth))
-    assert res is not None and res.jump == expect
+    assert res is not None and res.jump == "held"
     assert res.jump_m == pytest.approx(10.0, abs=0.3)
     est_x = res.pose[0]
+    assert abs(est_x - truth[0]) < 0.1 and amcl.jumps_held == 1 and amcl.jumps_taken == 0
     if expect == "held":
-        assert abs(est_x - truth[0]) < 0.1 and amcl.jumps_held == 1 and amcl.jumps_taken == 0
-        assert res.jump_weight < cfg.global_jump_min_weight
-    else:
-        assert abs(est_x - truth[0] - 10.0) < 0.1 and amcl.jumps_taken == 1
+        assert res.jump_weight < cfg.global_jump_min_weight and res.localized
+        return
+    # a clear majority: held for global_jump_min_updates updates in a row, the pose untrusted
+    # meanwhile (its covariance spans both rooms), then taken
+    results = [res]
+    while len(results) < 3 * cfg.global_jump_min_updates and results[-1].jump != "taken":
+        amcl.force_update = True
+        results.append(amcl.update(odom, *lidar.scan(truth)))
+    jumps = [r.jump for r in results]
+    assert jumps == ["held"] * (cfg.global_jump_min_updates - 1) + ["taken"], jumps
+    for r in results[:-1]:
+        assert abs(r.pose[0] - truth[0]) < 0.1 and not r.localized and math.sqrt(r.covariance[0, 0]) > 5.0, r
+    assert abs(results[-1].pose[0] - truth[0] - 10.0) < 0.1 and amcl.jumps_taken == 1
 
 
 @pytest.mark.parametrize("on", [True, False])

@@ -27,9 +27,12 @@ from .field import LikelihoodField, log_pz
 
 Pose2 = tuple[float, float, float]
 
-# Translations below this are pure rotations for the motion model: the direction of travel of
-# a sub-millimetre step is noise (ROS amcl uses the same idea with 1 cm).
-_MIN_TRANS_FOR_HEADING_M = 1e-3
+# Below this translation the direction of travel is not taken from the step itself (ROS and
+# Nav2 amcl's 1 cm): a held robot's scan-matcher odometry jitters by millimetres in any direction,
+# and at 1 mm that direction became rot1 (up to +-pi/2 off the heading), whose noise (alpha1,
+# 0.45 rad a radian) spread the heading 0.7 rad an update; with every scan updating a robot that
+# is not localized, the heading std of a robot held at a hospital corridor crossing grew to 2 rad.
+_MIN_TRANS_FOR_HEADING_M = 0.01
 
 
 class AmclError(ValueError):
@@ -37,10 +40,15 @@ class AmclError(ValueError):
 
 
 def odometry_increment(p0: Pose2, p1: Pose2) -> tuple[float, float, float]:
-    """(rot1, trans, rot2) of the odometry motion model between two odometry poses."""
+    """(rot1, trans, rot2) of the odometry motion model between two odometry poses. A step
+    shorter than ``_MIN_TRANS_FOR_HEADING_M`` goes along the heading, forward or backward by the
+    sign of its component along it (a differential drive moves no other way; rot1 0 or pi)."""
     dx, dy = p1[0] - p0[0], p1[1] - p0[1]
     trans = math.hypot(dx, dy)
-    rot1 = wrap_angle(math.atan2(dy, dx) - p0[2]) if trans >= _MIN_TRANS_FOR_HEADING_M else 0.0
+    if trans >= _MIN_TRANS_FOR_HEADING_M:
+        rot1 = wrap_angle(math.atan2(dy, dx) - p0[2])
+    else:
+        rot1 = 0.0 if dx * math.cos(p0[2]) + dy * math.sin(p0[2]) >= 0.0 else math.pi
     rot2 = wrap_angle(p1[2] - p0[2] - rot1)
     return rot1, trans, rot2
 
@@ -49,11 +57,16 @@ def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, fl
     """Standard deviations of (rot1, trans, rot2) from alpha1..alpha4 (variance form, PR table 5.6).
 
     A rotation of nearly pi (driving backwards) is as small a turn as a rotation near 0, so the
-    noise uses the smaller of the two (ROS amcl does the same).
+    noise uses the smaller of the two (ROS amcl does the same). Neither counts as more turn than
+    the whole step's heading change: a differential drive turns by that and no more (an arc is
+    rot1 = rot2 = half of it), and a rot1 beyond it is the odometry's sideways error (a scan
+    matcher's centimetre jitter beside people, slip), not a turn whose alpha1 noise (0.45 rad a
+    radian) would spread the heading by up to 0.7 rad an update at a standstill.
     """
     a1, a2, a3, a4 = alphas
-    r1 = min(abs(rot1), abs(wrap_angle(rot1 - math.pi)))
-    r2 = min(abs(rot2), abs(wrap_angle(rot2 - math.pi)))
+    turn = abs(wrap_angle(rot1 + rot2))
+    r1 = min(abs(rot1), abs(wrap_angle(rot1 - math.pi)), turn)
+    r2 = min(abs(rot2), abs(wrap_angle(rot2 - math.pi)), turn)
     sd_rot1 = math.sqrt(a1 * r1 * r1 + a2 * trans * trans)
     sd_trans = math.sqrt(a3 * trans * trans + a4 * (r1 * r1 + r2 * r2))
     sd_rot2 = math.sqrt(a1 * r2 * r2 + a2 * trans * trans)
@@ -403,6 +416,10 @@ class Amcl:
         self._caster = None  # ray caster on the map, for the short-reading rejection
         self._prior_cov = np.eye(3)  # the covariance of the last given initial pose
         self._converging = False  # from a given initial pose until first localized
+        # a far cluster that holds the weight (global_jump_*): where it is relative to the tracked
+        # pose, and for how many updates in a row it has
+        self._contender: Pose2 | None = None
+        self._contender_updates = 0
 
     # --- map and initialisation ------------------------------------------------------------
     def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
@@ -537,10 +554,24 @@ class Amcl:
     def _reset_filter_state(self) -> None:
         self.w_slow = self.w_fast = 0.0
         self.last_result = None  # a new belief: nothing tracked to hold on to, nothing to reject by
+        self._contender, self._contender_updates = None, 0
         self.force_update = True
         if self.last_odom is not None and not self.pf.dense:  # type: ignore[union-attr]
             mean, _, _, _ = self.pf.estimate()  # type: ignore[union-attr]
             self.map_odom = compose(tuple(mean), inverse(self.last_odom))
+
+    def _count_contender(self, far_mean, tracked: Pose2, strong: bool) -> None:
+        """Count the updates in a row in which a far cluster held the weight (``strong``) at the
+        same place: its mean, relative to the tracked pose (both move with the odometry), within
+        ``global_jump_distance_m`` of the last update's; another place starts the count again."""
+        rel = compose(inverse(tracked), (float(far_mean[0]), float(far_mean[1]), float(far_mean[2])))
+        if not strong:
+            self._contender, self._contender_updates = None, 0
+            return
+        same = (self._contender is not None
+                and math.hypot(rel[0] - self._contender[0], rel[1] - self._contender[1]) <= self.config.global_jump_distance_m)
+        self._contender_updates = self._contender_updates + 1 if same else 1
+        self._contender = rel
 
     # --- the filter step --------------------------------------------------------------------
     def needs_update(self, odom_pose: Pose2) -> bool:
@@ -634,18 +665,33 @@ class Amcl:
             mean, cov, ncl, jump_w = pf.estimate()
             jump_m = math.hypot(float(mean[0]) - tracked[0], float(mean[1]) - tracked[1])
             if (jump_m > c.global_jump_distance_m and self.last_result is not None
-                    and self.last_result.localized):
+                    and (self.last_result.localized or self._contender is not None)):
                 # a far cluster outweighs the tracked one: on a repetitive floor a look-alike
                 # corridor fits the scan as well as the true one, so only a clear majority of
-                # the weight (or the tracked cluster gone) moves the estimate there
+                # the weight (or the tracked cluster gone), held for global_jump_min_updates
+                # updates in a row at the same place, moves the estimate there
                 here = pf.cluster_at(tracked[0], tracked[1], c.global_jump_distance_m)
-                if here is not None and jump_w < c.global_jump_min_weight:
-                    mean, cov, _ = here
-                    cluster_jump = "held"
-                    self.jumps_held += 1
-                else:
+                strong = here is None or jump_w >= c.global_jump_min_weight
+                self._count_contender(mean, tracked, strong)
+                if strong and self._contender_updates >= c.global_jump_min_updates:
                     cluster_jump = "taken"
                     self.jumps_taken += 1
+                    self._contender, self._contender_updates = None, 0
+                else:
+                    cluster_jump = "held"
+                    self.jumps_held += 1
+                    far_mean = mean
+                    if here is not None:
+                        mean, cov, _ = here
+                    else:  # nothing left where the robot is tracked: the odometry's pose, for now
+                        mean, cov = np.asarray(tracked, dtype=np.float64), self.last_result.covariance.copy()
+                    if strong:
+                        # undecided between two places: the covariance spans both, so the pose is
+                        # not trusted (the controller holds the robot) until the evidence settles
+                        d = np.array([far_mean[0] - mean[0], far_mean[1] - mean[1], 0.0])
+                        cov = cov + np.outer(d, d)
+            else:
+                self._contender, self._contender_updates = None, 0
             if nb > 0 and self.updates % c.resample_interval == 0:
                 if (not c.selective_resampling) or n_eff < 0.5 * pf.n or p_random > 0.0:
                     pf.resample(p_random)

@@ -46,8 +46,14 @@ class AmclConfig(Section):
         "jump (m) ...")
     global_jump_min_weight: float = Field(
         0.9, gt=0, le=1, description="... and is taken only when its cluster holds at least this share of the "
-        "particle weight, or no particle is left near the tracked pose; else the cluster at the tracked pose "
-        "stays the estimate (a robot on a repetitive floor must not teleport on an even split)")
+        "particle weight, or no particle is left near the tracked pose, for global_jump_min_updates updates in a "
+        "row; else the cluster at the tracked pose stays the estimate (a robot on a repetitive floor must not "
+        "teleport on an even split)")
+    global_jump_min_updates: int = Field(
+        15, ge=1, description="... the filter updates in a row (at the same place) a far cluster must hold that weight "
+        "before the estimate moves there (15: a second of scans at the A3's 15 Hz; a not-localized robot updates on "
+        "every scan, moving or not); meanwhile the estimate stays at the tracked pose with a covariance spanning "
+        "both places, so the controller holds the robot rather than drive on either")
     laser_model: Literal["likelihood_field"] = "likelihood_field"
     laser_deskew: bool = Field(True, description="undo the robot's motion during a revolution (LaserScan.time_offset "
                                "and the odometry) before weighing")

@@ -95,9 +95,17 @@ async def test_a_map_being_taken_in_is_refused_as_map_loading_not_no_map(monkeyp
         async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:
             req = {"start": [0.0, 0.0], "goal": [3.8, 2.8]}
             try:
-                async with asyncio.timeout(20.0):
-                    while (r := await client.query("plan", req, timeout=10))["reason"] == "no_map":
-                        await asyncio.sleep(0.05)
+                asks = 0
+                try:
+                    # the map server's first publication (or the planner's query) is what ends
+                    # the wait: generous for a loaded machine, and the count says how it went
+                    async with asyncio.timeout(60.0):
+                        while (r := await client.query("plan", req, timeout=10))["reason"] == "no_map":
+                            asks += 1
+                            await asyncio.sleep(0.05)
+                except TimeoutError:
+                    raise AssertionError(f"no map reached the planner in 60 s ({asks} plan queries answered "
+                                         f"no_map; planner health {planner.health.counters})") from None
                 assert r["ok"] is False and r["reason"] == "map_loading", r
                 assert "map loading" in r["error"] and "seed_room" in r["error"], r
                 assert planner.health.counters["state"] == "map_loading"

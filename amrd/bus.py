@@ -44,6 +44,7 @@ import msgpack
 import structlog
 import zenoh
 
+from .bus_watch import SessionWatch
 from .messages.base import DecodeError, Message
 from .messages.queries import Refusal
 
@@ -123,6 +124,9 @@ def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: b
     # (zenoh#2787): a client restarted in a loop would grow the daemon by 17 MB each time. The
     # bus's messages are small (a scan is 10 kB), so they go over the socket unless configured.
     cfg.insert_json5("transport/shared_memory/enabled", json.dumps(bool(bus_config is not None and bus_config.shared_memory)))
+    # Zenoh's admin space stays off: reading it while declarations arrive deadlocks the routing
+    # (zenoh#2619), so any session that may query it could wedge the daemon.
+    cfg.insert_json5("adminspace/enabled", "false")
     if bus_config is not None:
         from .security.zenoh_config import access_control, tls_settings
 
@@ -631,6 +635,10 @@ class Bus:
                                                      bc, self.prefix))
         except zenoh.ZError as exc:
             raise self._open_error(str(exc)) from None
+        self.session_watch: SessionWatch | None = None
+        if bc.mode != "client" and bc.limits.max_declarations_per_session:
+            self.session_watch = SessionWatch(self._session, self.prefix, bc.limits.max_declarations_per_session,
+                                              bc.limits.refused_session_ban_s)
 
     def _open_error(self, text: str) -> BusError:
         human = _strip_zenoh_location(text)
@@ -944,7 +952,8 @@ class Bus:
     def stats(self) -> dict[str, Any]:
         return {"mode": self.mode, "prefix": self.prefix, "published": self.published,
                 "subscriptions": len(self._subscriptions), "queryables": len(self._queryables),
-                "callback_errors": self._callback_errors, "topics": self.topic_stats()}
+                "callback_errors": self._callback_errors, "topics": self.topic_stats(),
+                "sessions": self.session_watch.stats() if self.session_watch is not None else None}
 
     def _forget(self, obj: Any) -> None:
         for lst in (self._subscriptions, self._queryables):
@@ -969,6 +978,8 @@ class Bus:
         if self._closed:
             return
         self._closed = True
+        if self.session_watch is not None:
+            self.session_watch.close()
         for q in list(self._queryables):
             q.close()
         for s in list(self._subscriptions):

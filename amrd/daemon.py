@@ -226,6 +226,10 @@ class Daemon:
             counters[f"bus.{topic}.decode_errors"] = st["decode_errors"]
         counters["bus.callback_errors"] = self.bus._callback_errors
         counters["bus.published"] = self.bus.published
+        watch = getattr(self.bus, "session_watch", None)
+        if watch is not None:  # remote sessions over bus.limits.max_declarations_per_session
+            for k, v in watch.stats().items():
+                counters[f"bus.sessions.{k}"] = v
         states = [r.state for r in self.runners.values()]
         for s in ("running", "restarting", "failed", "stopped"):
             counters[f"services.{s}"] = states.count(s)

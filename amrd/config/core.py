@@ -42,6 +42,10 @@ class BusLimitsConfig(Section):
     # so a teleop release key right after a burst would be lost (source_rate_hz keeps the newest
     # instead). Useful against floods of queries (goal, map/load) from one client.
     remote_rate_hz: dict[str, float] = Field(default_factory=dict, description="per remote session: most puts and queries per second on these topics (zenoh downsampling, drops the excess); the daemon's own services are not limited")
+    # zenoh keeps ~3.5 kB per key a remote session declares, while it is open, with no bound of
+    # its own; amrctl publishes on a handful of topics, the viewer and the recorder on none
+    max_declarations_per_session: int = Field(500, ge=0, le=1_000_000, description="most topics one remote amrd session may publish on or serve (counted by its liveliness tokens); a session over it is closed and kept out for refused_session_ban_s (0: no bound)")
+    refused_session_ban_s: float = Field(60.0, ge=0.0, le=86400.0, description="how long a session refused for its declarations is kept out: its reconnections are closed at once (s)")
 
     @model_validator(mode="after")
     def _sane(self) -> BusLimitsConfig:

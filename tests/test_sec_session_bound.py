@@ -1,0 +1,158 @@
+"""What a remote amrd session can make the daemon keep is bounded: a client publishing on ever new
+topics is closed once over ``bus.limits.max_declarations_per_session`` and kept out for a while,
+on plain TCP and on mutual TLS; a normal client (a wildcard subscriber, a few publishers,
+queries) is not touched, with access control on too. Real zenoh sessions over loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from amrd.bus import Bus
+from amrd.config import config_from_dict
+from amrd.messages.types import KeyboardCommand, Pose
+from amrd.security import pki
+from bench.bench_soak import malloc_stats
+
+from conftest import REPO, free_tcp_port, wait_until
+from test_sec_tls import client, secure_config
+
+BOUND = 60
+
+
+@pytest.fixture(scope="module")
+def pki_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("pki")
+    pki.init_ca(d)
+    for name, role in (("vic", "viewer"), ("olga", "operator")):
+        pki.issue(d, name, role)
+    return d
+
+# an amrd client publishing on a new topic every millisecond, for ever (a publisher and a
+# liveliness token per topic, as every Bus session declares them)
+FLOODER = textwrap.dedent('''
+    import sys, time
+    from amrd.bus import Bus
+    with Bus.client(sys.argv[1]) as bus:
+        print(bus.zid, flush=True)
+        i = 0
+        while True:
+            bus.publish_bytes(f"junk/{i}", b"x")
+            i += 1
+            time.sleep(0.001)
+''')
+
+
+def limits(**extra):
+    return {"max_declarations_per_session": BOUND, "refused_session_ban_s": 600.0, **extra}
+
+
+async def normal_client_works(daemon: Bus, client: Bus) -> None:
+    """The client's wildcard subscription gets the daemon's messages and the daemon gets its puts."""
+    seen = client.subscribe("**", None, maxsize=64)
+    got = daemon.subscribe("cmd/keyboard", KeyboardCommand, maxsize=8)
+    try:
+        for i in range(200):  # until both ways carry (declarations travel first)
+            daemon.publish_bytes("status/beat", b"x")
+            client.publish("cmd/keyboard", KeyboardCommand(stamp=float(i), linear=0, angular=0))
+            await asyncio.sleep(0.02)
+            if seen.received and got.received:
+                break
+        assert seen.received and got.received, f"normal client: saw {seen.received} daemon puts, daemon got {got.received} of its commands"
+    finally:
+        seen.close()
+        got.close()
+
+
+async def test_a_client_declaring_keys_without_end_is_closed_and_kept_out_a_normal_one_is_not(endpoint):
+    cfg = config_from_dict({"services": [], "bus": {"listen": [endpoint], "limits": limits()}})
+    with Bus(cfg) as daemon, Bus.client(endpoint) as normal:
+        watch = daemon.session_watch
+        assert watch is not None
+        await normal_client_works(daemon, normal)
+        m0 = malloc_stats()["malloc_mb"]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+        flooder = subprocess.Popen([sys.executable, "-c", FLOODER, endpoint], stdout=subprocess.PIPE, text=True, env=env)
+        try:
+            zid = (await asyncio.wait_for(asyncio.to_thread(flooder.stdout.readline), 60)).strip()
+            await wait_until(lambda: watch.refused >= 1, 60, f"the flooder refused (watch: {watch.stats()})")
+            peak = malloc_stats()["malloc_mb"]
+            # it reconnects (a zenoh client does) and declares everything again: closed at once
+            seen = []
+
+            for _ in range(3000):  # bounded by progress: two reconnections closed
+                if watch.kept_out >= 1:  # from the first closed reconnection on (the refused link takes a moment to go)
+                    seen.append(watch.counts().get(zid, 0))
+                if watch.kept_out >= 2:
+                    break
+                await asyncio.sleep(0.02)
+            assert watch.kept_out >= 2, f"the flooder's reconnections were not closed: {watch.stats()}, its topics seen {seen[-10:]}"
+            assert max(seen) <= BOUND, f"a banned session's topics got in: {max(seen)} > {BOUND} ({watch.stats()})"
+            assert watch.refused == 1 and zid in watch.last_refused, watch.stats()
+            m1 = malloc_stats()["malloc_mb"]
+            print(f"daemon malloc in use: {m0:.1f} MB before the flooder, {peak:.1f} MB at its refusal "
+                  f"({watch.last_refused}), {m1:.1f} MB after {watch.kept_out} closed reconnections")
+        finally:
+            flooder.kill()
+            flooder.wait(timeout=10)
+        # the normal client was never refused and still works both ways
+        assert normal.zid not in watch.last_refused
+        await normal_client_works(daemon, normal)
+        assert daemon.stats()["sessions"]["refused"] == 1
+
+
+def test_the_bound_is_off_with_zero_and_never_watches_a_client():
+    cfg = config_from_dict({"services": [], "bus": {"listen": [f"tcp/127.0.0.1:{free_tcp_port()}"],
+                                                   "limits": {"max_declarations_per_session": 0}}})
+    with Bus(cfg) as bus:
+        assert bus.session_watch is None and bus.stats()["sessions"] is None
+
+
+async def test_over_mutual_tls_a_client_flooding_topics_is_closed_a_viewer_is_not(pki_dir):
+    d = pki_dir
+    port = free_tcp_port()
+    with Bus(secure_config(d, port, access={"enabled": False}, limits=limits())) as robot:
+        watch = robot.session_watch
+        assert watch is not None
+
+        async def status(request):
+            return {"ok": True, "state": "running"}
+
+        robot.declare_queryable("status", status)
+        with client(d, port, "vic") as viewer, client(d, port, "olga") as flooder:
+            seen = viewer.subscribe("pose", Pose, maxsize=64)
+            sent = 0
+            for i in range(20 * BOUND):  # bounded: at most this many topics, one per millisecond
+                flooder.publish_bytes(f"junk/{i}", b"x")
+                sent += 1
+                await asyncio.sleep(0.001)
+                if watch.refused:
+                    break
+            await wait_until(lambda: watch.refused >= 1, 30, f"the flooding session refused after {sent} topics ({watch.stats()})")
+            assert flooder.zid in watch.last_refused and "tls/" in watch.last_refused, watch.last_refused
+            await wait_until(lambda: watch.kept_out >= 1, 60, f"its reconnection over TLS closed ({watch.stats()})")
+            assert watch.counts().get(flooder.zid, 0) <= BOUND
+            for i in range(100):  # the viewer still receives and asks
+                robot.publish("pose", Pose(stamp=float(i), x=1.0, y=2.0, theta=0.0, frame_id="map"))
+                await asyncio.sleep(0.02)
+                if seen.received:
+                    break
+            assert seen.received, f"the viewer got nothing after the flooder's refusal ({watch.stats()})"
+            assert (await viewer.query("status", {}, timeout=5.0))["state"] == "running"
+            assert viewer.zid not in watch.last_refused and watch.refused == 1
+
+
+async def test_with_access_control_the_clients_own_tokens_are_refused_so_the_watch_counts_nothing(pki_dir):
+    d = pki_dir
+    port = free_tcp_port()
+    with Bus(secure_config(d, port, limits=limits())) as robot, client(d, port, "olga") as operator:
+        for i in range(2 * BOUND):
+            operator.publish_bytes(f"junk/{i}", b"x")
+        for _ in range(20):  # the tokens would have arrived by now
+            await asyncio.sleep(0.05)
+        assert robot.session_watch is not None and robot.session_watch.counts() == {} and robot.session_watch.refused == 0

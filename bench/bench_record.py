@@ -130,8 +130,9 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
         pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
         wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
         # per scan while driving: (pose arrival, scan stamp, this process's CPU, the recorder's CPU,
-        # zenoh's tx threads' CPU: read at the first and the last counted scan only)
-        samples: list[tuple[float, float, float, float, float]] = []
+        # zenoh's tx threads' CPU: read at the first and the last counted scan only, the messages
+        # this process has published)
+        samples: list[tuple[float, float, float, float, float, int]] = []
         wheels: list[float] = []
         leg = {"driving": False, "pid": 0}
 
@@ -139,7 +140,8 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
             async for p in pose_sub:
                 if leg["driving"]:
                     tx = _tx_threads_cpu_s() if len(samples) in (0, scans) else math.nan
-                    samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, tx))
+                    samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, tx,
+                                    run.bus.published))
 
         async def take_wheels() -> None:
             async for _ in wheel_sub:
@@ -171,7 +173,7 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
                 f = results[kind][-1]
                 print(f"  leg {k + 1:2d} {KINDS[kind]}: daemon {f['cpu_ms_per_scan']:.2f} ms CPU/scan"
                       + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
-                      + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan"
+                      + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan, {f['msgs_per_scan']:.1f} messages sent/scan"
                       + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} scans ({r.outcome})", flush=True)
         finally:
             for w in watchers:
@@ -196,7 +198,7 @@ def _tx_threads_cpu_s() -> float:
     return total
 
 
-def _leg_figures(samples: list[tuple[float, float, float, float, float]], wheels: list[float], outcome: str) -> dict:
+def _leg_figures(samples: list[tuple[float, float, float, float, float, int]], wheels: list[float], outcome: str) -> dict:
     w = np.array(wheels)
     lat = []
     for b in samples[1:]:
@@ -208,6 +210,7 @@ def _leg_figures(samples: list[tuple[float, float, float, float, float]], wheels
             "cpu_ms_per_scan": (samples[-1][2] - samples[0][2]) * 1e3 / n if len(samples) > 1 else math.nan,
             "rec_ms_per_scan": (samples[-1][3] - samples[0][3]) * 1e3 / n if len(samples) > 1 else math.nan,
             "tx_ms_per_scan": (samples[-1][4] - samples[0][4]) * 1e3 / n if len(samples) > 1 else math.nan,
+            "msgs_per_scan": (samples[-1][5] - samples[0][5]) / n if len(samples) > 1 else math.nan,
             "lat_med_ms": float(np.median(lat) * 1e3) if lat else math.nan}
 
 

@@ -32,7 +32,6 @@ Pure: no I/O.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -80,6 +79,7 @@ FRAME_SPECS: dict[int, FrameSpec] = {
 }
 FRAME_IDS_BY_NAME: dict[str, int] = {s.name: i for i, s in FRAME_SPECS.items()}
 FRAME_SPECS_BY_NAME: dict[str, FrameSpec] = {s.name: s for s in FRAME_SPECS.values()}
+_FIELD_NAMES: dict[str, frozenset[str]] = {s.name: frozenset(f for f, _ in s.fields) for s in FRAME_SPECS.values()}
 MAX_PAYLOAD = max(s.payload_length for s in FRAME_SPECS.values())
 
 
@@ -166,22 +166,25 @@ def check_decoded_values(name: str, values: Any) -> None:
     """Raise ``FrameError`` naming what is wrong unless ``values`` are what ``decode_payload``
     gives for the frame called ``name``: exactly its fields, a float finite and within the UART's
     range, a boolean a bool, a uint8 an int 0..255 (a bus message carrying frames is checked with
-    this, so a consumer can trust a frame it reads)."""
-    spec = FRAME_SPECS_BY_NAME.get(name) if isinstance(name, str) else None
+    this, so a consumer can trust a frame it reads). Runs on every decode of a 50 Hz message in
+    each subscriber: exact type tests and comparisons (NaN fails them), no per-field calls."""
+    spec = FRAME_SPECS_BY_NAME.get(name) if type(name) is str else None
     if spec is None:
         raise FrameError(f"unknown UART frame {name!r}; one of {', '.join(FRAME_SPECS_BY_NAME)}")
-    if not isinstance(values, dict):
+    if type(values) is not dict:
         raise FrameError(f"{name}: values must be a map of its fields, got {type(values).__name__}")
-    if len(values) != len(spec.fields) or any(f not in values for f, _ in spec.fields):
+    if values.keys() != _FIELD_NAMES[name]:
         raise FrameError(f"{name}: fields must be {[f for f, _ in spec.fields]}, got {sorted(map(str, values))}")
+    top = UART_SEED.max_value
     for field_name, kind in spec.fields:
         v = values[field_name]
+        t = type(v)
         if kind == _F:
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= UART_SEED.max_value
+            ok = (t is float or t is int) and -top <= v <= top
         elif kind == _B:
-            ok = isinstance(v, bool)
+            ok = t is bool
         else:
-            ok = isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 255
+            ok = t is int and 0 <= v <= 255
         if not ok:
             raise FrameError(f"{name}.{field_name}: expected {'a finite number' if kind == _F else 'a boolean' if kind == _B else 'an integer 0..255'}, got {v!r}")
 

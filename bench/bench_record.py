@@ -8,24 +8,30 @@
    without a recorder, with ``amrd record`` (every topic, ROS 2 views; its own process, as
    ``ros2 bag record``) and with the recorder service's child (``recorder_command``: the very
    command line the daemon's ``recorder`` service runs, rotating files at nice 10). The recorder
-   subscribes before the leg's goal is sent. Per leg, over its first ``--scans`` scans: this
-   process's CPU per scan (the daemon, the sim world and the emulators), the recorder's own CPU
-   per scan (its process) and the scan-to-wheels latency: for each ``pose`` (stamped with the scan
-   it was computed from), the time from the scan's stamp to the first ``cmd/wheels`` written after
-   that pose arrived -- the first wheel command that can have used the scan. Printed: per kind the
-   median of the legs with their min-max, latency over all the kind's scans. Target: the daemon's
-   latency and CPU per scan within 5 % of the legs without a recorder.
+   subscribes before the leg's goal is sent. The legs are short (2.1 m, 10-15 s) so that there are
+   many: on this shared machine the load of the other work drifts by 10-30 % within minutes, far
+   more than the 5 % to resolve. Per leg, over its first ``--scans`` scans: this process's CPU per
+   scan (the daemon, the sim world and the emulators), the recorder's own CPU per scan (its
+   process), the messages the daemon sent per scan, and the scan-to-wheels latency: for each
+   ``pose`` (stamped with the scan it was computed from), the time from the scan's stamp to the
+   first ``cmd/wheels`` written after that pose arrived -- the first wheel command that can have
+   used the scan. Printed: per kind the median of the legs with their min-max, latency over all
+   the kind's scans, and the drift-cancelling figure: per block of six legs (A B C C B A, each
+   kind's two legs symmetric about the block's middle, so a load that drifts linearly hits all
+   kinds alike) the ratio of each kind's mean to the no-recorder mean, the median of the blocks
+   with their min-max. Target: the daemon's latency and CPU per scan within 5 % of the legs
+   without a recorder.
 
-3. zenoh's send path: the sim daemon's message mix (about 330 messages/s: ``mcu/feedback``, one
-   450-byte message a UART round at 50 Hz, the scan, poses, commands, costmap, particles) published by a real ``Bus``, with and without a
+3. zenoh's send path: a message mix like the sim daemon's (``mcu/feedback``, one 450-byte message
+   a UART round at 50 Hz, the scan, poses, commands, costmap, particles) published by a real ``Bus``, with and without a
    subscriber process of every topic that only counts: what one remote subscriber costs the
    publishing process per message, apart from the subscriber's own work.
 
 4. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
    to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
 
-``python -m bench record`` (the defaults: 2 legs of each kind, up to 150 scans each, about 5
-minutes); ``python bench/bench_record.py --legs N --scans N [--no-daemon]`` for other counts
+``python -m bench record`` (the defaults: 3 blocks, 6 legs of each kind, up to 150 scans each,
+about 5 minutes); ``python bench/bench_record.py --blocks N --scans N [--no-daemon]`` for other counts
 """
 
 from __future__ import annotations
@@ -82,7 +88,7 @@ def bench_writer() -> None:
                   f"({len(payload)} bytes)")
 
 
-LEGS = [(3.8, 2.8), None]  # None: back to the start
+LEGS = [(0.8, 2.0), None]  # the seed room's route up to its first bend (2.1 m); None: back to the start
 KINDS = {"off": "no recorder        ", "process": "amrd record process", "service": "recorder service   "}
 
 
@@ -389,7 +395,7 @@ async def _send_path_cost(rounds: int, seconds: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record")
-    p.add_argument("--legs", type=int, default=2, help="driven legs of each kind (interleaved, one daemon)")
+    p.add_argument("--blocks", type=int, default=3, help="blocks of six legs, A B C C B A (two legs of each kind a block, one daemon)")
     p.add_argument("--scans", type=int, default=150, help="scans counted per leg (its first, while driving)")
     p.add_argument("--no-daemon", action="store_true", help="only the writer and bridge figures")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])
@@ -411,11 +417,11 @@ def main(argv: list[str] | None = None) -> int:
     from amrd.log import configure_logging
 
     configure_logging("warning", "console", stream=sys.stderr)
-    print(f"== record: one simulated daemon (15 Hz) driving {args.legs} legs of each kind, interleaved A B C C B A: "
+    print(f"== record: one simulated daemon (15 Hz) driving {2 * args.blocks} legs of each kind, in {args.blocks} blocks A B C C B A: "
           "no recorder, `amrd record` (its own process, every topic, ROS 2 views), and the recorder service's "
           f"child command (rotating files, nice 10); up to {args.scans} scans counted per leg")
     with tempfile.TemporaryDirectory() as d:
-        results = asyncio.run(_drive(args.legs, args.scans, Path(d)))
+        results = asyncio.run(_drive(2 * args.blocks, args.scans, Path(d)))
 
     def spread(kind: str, key: str) -> tuple[float, float, float]:
         v = [r[key] for r in results[kind] if math.isfinite(r[key])]
@@ -440,6 +446,16 @@ def main(argv: list[str] | None = None) -> int:
               f"scan-to-wheels median {lat[0]:.1f} ms (ratio {lat[0] / off_lat[0]:.3f}), p95 {lat[1]:.1f} "
               f"(no recorder {off_lat[0]:.1f} / {off_lat[1]:.1f}); the recorder's own CPU {r[0]:.2f} ms/scan "
               "(target ratios <= 1.05)")
+    blocks = len(results["off"]) // 2
+    for kind in ("process", "service"):
+        for key, label in (("cpu_ms_per_scan", "daemon CPU"), ("lat_med_ms", "scan-to-wheels median")):
+            ratios = []
+            for b in range(blocks):
+                off = np.mean([r[key] for r in results["off"][2 * b:2 * b + 2]])
+                ratios.append(float(np.mean([r[key] for r in results[kind][2 * b:2 * b + 2]]) / off))
+            if ratios:
+                print(f"  {KINDS[kind]}: {label} per block / no recorder: median {np.median(ratios):.3f} "
+                      f"[{min(ratios):.3f}-{max(ratios):.3f}] over {blocks} blocks ({', '.join(f'{x:.3f}' for x in ratios)})")
     return 0
 
 if __name__ == "__main__":

@@ -136,16 +136,16 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
         pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
         wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
         # per scan while driving: (pose arrival, scan stamp, this process's CPU, the recorder's CPU,
-        # zenoh's tx threads' CPU: read at the first and the last counted scan only, the messages
-        # this process has published)
-        samples: list[tuple[float, float, float, float, float, int]] = []
+        # the CPU of this process's threads by name: read at the first and the last counted scan
+        # only, the messages this process has published)
+        samples: list[tuple[float, float, float, float, dict[str, float] | None, int]] = []
         wheels: list[float] = []
         leg = {"driving": False, "pid": 0}
 
         async def take_poses() -> None:
             async for p in pose_sub:
                 if leg["driving"]:
-                    tx = _tx_threads_cpu_s() if len(samples) in (0, scans) else math.nan
+                    tx = _threads_cpu_s() if len(samples) in (0, scans) else None
                     samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, tx,
                                     run.bus.published))
 
@@ -187,24 +187,29 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
     return results
 
 
-def _tx_threads_cpu_s() -> float:
-    """CPU seconds of this process's zenoh transmit threads (``tx-N``): busy only while a remote
-    session subscribes to what this process publishes."""
+def _threads_cpu_s() -> dict[str, float]:
+    """CPU seconds of this process's threads, summed by name without its number (``tx`` for
+    zenoh's transmit threads ``tx-N``, busy only while a remote session subscribes to what this
+    process publishes; ``rx``, ``net``, ``app``, ``python`` the main thread, ...): which part of
+    the daemon a recorder makes work."""
     import os
+    import re
 
-    total = 0.0
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
     for tid in os.listdir("/proc/self/task"):
         try:
-            if not Path(f"/proc/self/task/{tid}/comm").read_text().startswith("tx-"):
-                continue
+            name = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
             fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return total
+        group = re.sub(r"[-_:]?\d+$", "", name) or name
+        out[group] = out.get(group, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
 
 
-def _leg_figures(samples: list[tuple[float, float, float, float, float, int]], wheels: list[float], outcome: str) -> dict:
+def _leg_figures(samples: list[tuple[float, float, float, float, dict[str, float] | None, int]], wheels: list[float],
+                 outcome: str) -> dict:
     w = np.array(wheels)
     lat = []
     for b in samples[1:]:
@@ -212,10 +217,12 @@ def _leg_figures(samples: list[tuple[float, float, float, float, float, int]], w
         if i < len(w):
             lat.append(w[i] - b[1])
     n = max(len(samples) - 1, 1)
-    return {"outcome": outcome, "scans": len(samples) - 1, "lat": lat,
+    t0, t1 = (samples[0][4], samples[-1][4]) if len(samples) > 1 else (None, None)
+    threads = {k: (t1.get(k, 0.0) - t0.get(k, 0.0)) * 1e3 / n for k in t1} if t0 is not None and t1 is not None else {}
+    return {"threads_ms_per_scan": threads,"outcome": outcome, "scans": len(samples) - 1, "lat": lat,
             "cpu_ms_per_scan": (samples[-1][2] - samples[0][2]) * 1e3 / n if len(samples) > 1 else math.nan,
             "rec_ms_per_scan": (samples[-1][3] - samples[0][3]) * 1e3 / n if len(samples) > 1 else math.nan,
-            "tx_ms_per_scan": (samples[-1][4] - samples[0][4]) * 1e3 / n if len(samples) > 1 else math.nan,
+            "tx_ms_per_scan": threads.get("tx", 0.0) if threads else math.nan,
             "msgs_per_scan": (samples[-1][5] - samples[0][5]) / n if len(samples) > 1 else math.nan,
             "lat_med_ms": float(np.median(lat) * 1e3) if lat else math.nan}
 
@@ -435,6 +442,16 @@ def main(argv: list[str] | None = None) -> int:
         tx = spread(kind, "tx_ms_per_scan")
         print(f"  {KINDS[kind]}: zenoh's tx threads in the daemon {tx[0]:.2f} [{tx[1]:.2f}-{tx[2]:.2f}] ms/scan "
               "(the part of the daemon's CPU that only a remote subscriber causes, apart from its puts)")
+    groups = sorted({g for rs in results.values() for r in rs for g in r["threads_ms_per_scan"]})
+
+    def thread_median(kind: str, group: str) -> float:
+        return float(np.median([r["threads_ms_per_scan"].get(group, 0.0) for r in results[kind]])) if results[kind] else math.nan
+
+    print("  the daemon's threads, CPU ms/scan, median of legs (no recorder / amrd record / recorder service):")
+    for g in groups:
+        m = [thread_median(k, g) for k in KINDS]
+        if max(m) >= 0.05:
+            print(f"    {g:<16} {m[0]:7.2f} {m[1]:7.2f} {m[2]:7.2f}")
     off_cpu = spread("off", "cpu_ms_per_scan")
     off_lat = latency("off")
     print(f"  daemon CPU ms/scan, median of legs [min-max]: no recorder {off_cpu[0]:.2f} [{off_cpu[1]:.2f}-{off_cpu[2]:.2f}]")

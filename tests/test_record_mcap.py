@@ -54,6 +54,9 @@ def sample_messages(stamp0: float = 1000.0) -> list[tuple[str, object]]:
         out.append(("tf/map_odom", t.Transform(stamp=s, parent="map", child="odom", x=0.5, y=0.2, theta=0.1)))
         out.append(("amcl/pose", t.Pose(stamp=s, frame_id="map", x=0.6 + 0.1 * i, y=0.2, theta=0.1, covariance=cov)))
         out.append(("tracker/target", t.TrackerTarget(stamp=s, x=1.0, y=1.0, index=1, final=False)))
+    out.append(("mcu/feedback", t.McuFeedback(stamp=stamp0, frames={"omega_wheels": {"omega_right": 2.5, "omega_left": -1.25},
+                                                                    "enable": {"lrb": True, "prb": False}})))
+    out.append(("mcu/feedback", t.McuFeedback(stamp=stamp0 + 0.02, frames={"enable": {"lrb": True, "prb": False}})))  # no wheel speeds: no view
     return out
 
 
@@ -71,9 +74,9 @@ ROS_TYPES = {"/scan": "sensor_msgs/msg/LaserScan", "/map": "nav_msgs/msg/Occupan
              "/tf_static": "tf2_msgs/msg/TFMessage", "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
              "/tracker/target": "geometry_msgs/msg/PointStamped", "/pose": "geometry_msgs/msg/PoseWithCovarianceStamped",
              "/slam/pose": "geometry_msgs/msg/PoseWithCovarianceStamped", "/slam/map": "nav_msgs/msg/OccupancyGrid",
-             "/costmap/obstacles": "nav_msgs/msg/OccupancyGrid"}
+             "/costmap/obstacles": "nav_msgs/msg/OccupancyGrid", "/joint_states": "sensor_msgs/msg/JointState"}
 SAMPLE_VIEWS = {"/scan", "/map", "/path", "/odom", "/amcl_pose", "/particlecloud", "/tf", "/tf_static", "/diagnostics",
-                "/tracker/target"}
+                "/tracker/target", "/joint_states"}
 
 
 def mcap_decoded(path: Path) -> dict[str, list]:
@@ -187,7 +190,14 @@ def test_every_ros_view_decodes_in_mcap_and_rosbags_with_ros_conventions(tmp_pat
     assert np.allclose(yaws, [0.0, math.pi / 2, 0.5])
     pa = by_rosbags["/particlecloud"][0][1]
     assert len(pa.poses) == 2 and math.isclose(pa.poses[1].position.y, 2.0)
-    assert json_decoded(path) == {"/cmd/wheels": [{"stamp": 1000.0, "dc_right": 20.0, "dc_left": -18.0, "enabled": True, "reason": ""}]}
+    assert json_decoded(path) == {"/cmd/wheels": [{"stamp": 1000.0, "dc_right": 20.0, "dc_left": -18.0, "enabled": True, "reason": ""}],
+                                  "/mcu/feedback": [{"stamp": 1000.0, "omega_wheels": {"omega_right": 2.5, "omega_left": -1.25},
+                                                     "enable": {"lrb": True, "prb": False}},
+                                                    {"stamp": 1000.02, "enable": {"lrb": True, "prb": False}}]}
+    # the MCU's wheel speeds as the joint states of the two wheels (velocities only)
+    (js,) = [m for _, m in by_rosbags["/joint_states"]]
+    assert list(js.name) == ["wheel_right_joint", "wheel_left_joint"] and list(js.velocity) == [2.5, -1.25]
+    assert len(js.position) == 0 and len(js.effort) == 0 and js.header.stamp.sec == 1000
     diag = by_rosbags["/diagnostics"][0][1].status[0]
     assert diag.name == "amrd/amcl" and diag.level == 1 and diag.message == "not localized"
     assert {kv.key: kv.value for kv in diag.values}["updates"] == "4"

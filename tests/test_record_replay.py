@@ -151,7 +151,8 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     js = json_decoded(out)
     assert len(js["/cmd/wheels"]) == len(recorded["cmd/wheels"]) and {"dc_right", "dc_left"} <= set(js["/cmd/wheels"][0])
     assert len(js["/mcu/feedback"]) == len(recorded["mcu/feedback"])
-    assert sum("omega_wheels" in m for m in js["/mcu/feedback"]) >= 0.9 * len(js["/mcu/feedback"])
+    with_wheels = sum("omega_wheels" in m for m in js["/mcu/feedback"])
+    assert with_wheels >= 0.9 * len(js["/mcu/feedback"]) and len(by_rosbags["/joint_states"]) == with_wheels
 
     # amrd slam reads the recording offline like a CARMEN log; its trajectory in TUM format
     traj = tmp_path / "traj.tum"

@@ -251,6 +251,18 @@ def diagnostics(msg: t.Health) -> Any:
     return _T("diagnostic_msgs/msg/DiagnosticArray")(header=header(msg.stamp, ""), status=[status])
 
 
+#: the wheel joints of /joint_states (ros2_control's diff_drive_controller and TurtleBot's names)
+WHEEL_JOINTS = ("wheel_right_joint", "wheel_left_joint")
+
+
+def joint_state(stamp: float, omega_right: float, omega_left: float) -> Any:
+    """The wheel speeds the MCU reports (rad/s) as ``sensor_msgs/JointState`` velocities; no
+    position (the MCU reports none) and no effort, which the message allows empty."""
+    return _T("sensor_msgs/msg/JointState")(header=header(stamp, ""), name=list(WHEEL_JOINTS),
+                                            position=np.zeros(0), velocity=np.array([omega_right, omega_left], np.float64),
+                                            effort=np.zeros(0))
+
+
 # --- the mapping from bus topics to ROS topics ------------------------------------------------
 Converter = Callable[[str, Any], list[RosMessage]]
 
@@ -276,6 +288,14 @@ def _health(_topic: str, msg: t.Health) -> list[RosMessage]:
     return [RosMessage("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", diagnostics(msg))]
 
 
+def _mcu_feedback(_topic: str, msg: t.McuFeedback) -> list[RosMessage]:
+    wheels = msg.frame("omega_wheels")
+    if wheels is None:  # a round that lost its wheel-speed frame
+        return []
+    return [RosMessage("/joint_states", "sensor_msgs/msg/JointState",
+                       joint_state(msg.stamp, wheels["omega_right"], wheels["omega_left"]))]
+
+
 def _particles(_topic: str, msg: t.ParticleCloud) -> list[RosMessage]:
     return [RosMessage("/particlecloud", "geometry_msgs/msg/PoseArray", None, cdr=pose_array_cdr(msg))]
 
@@ -294,12 +314,13 @@ CONVERSIONS: dict[str, tuple[type, Converter]] = {
     "amcl/particles": (t.ParticleCloud, _particles),
     "tf/map_odom": (t.Transform, _map_odom),
     "tracker/target": (t.TrackerTarget, _one("/tracker/target", "geometry_msgs/msg/PointStamped", point_stamped)),
+    "mcu/feedback": (t.McuFeedback, _mcu_feedback),
 }
 
 
 TYPENAMES = ("sensor_msgs/msg/LaserScan", "nav_msgs/msg/OccupancyGrid", "nav_msgs/msg/Path", "nav_msgs/msg/Odometry",
              "geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseArray", "tf2_msgs/msg/TFMessage",
-             "geometry_msgs/msg/PointStamped", "diagnostic_msgs/msg/DiagnosticArray")
+             "geometry_msgs/msg/PointStamped", "diagnostic_msgs/msg/DiagnosticArray", "sensor_msgs/msg/JointState")
 
 
 def ros_views(topic: str, msg: Any) -> list[RosMessage]:

@@ -96,3 +96,26 @@ def test_prediction_as_first_bound_keeps_it_when_nothing_beats_it():
     out = np.zeros(5)
     loopsearch.branch_and_bound(stack, 0.0, 0.0, 0.1, pts, len(pts), center, 8, 2, 0.05, 0.1, out)
     assert out[3] == 1.0 and tuple(out[:3]) == (2.0, 2.05, 0.0), out
+
+
+def test_draw_scan_is_update_map_on_the_endpoints_in_range_and_grows_the_box():
+    from amrd.slam import kernels
+
+    rng = np.random.default_rng(4)
+    n, res = 200, 0.05
+    a = np.linspace(-math.pi, math.pi, 90, endpoint=False)
+    r = rng.uniform(0.5, 6.0, a.shape)
+    pts = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    pose = np.array([5.0, 4.5, 0.4])
+    grids = [np.zeros((n, n), np.float32), np.zeros((n, n), np.float32), np.zeros((n, n), np.int32), np.zeros((n, n, 3), np.float32)]
+    want = [g.copy() for g in grids]
+    bbox = np.array([1 << 30, -1, 1 << 30, -1], dtype=np.int64)
+    m = loopsearch.draw_scan(*grids, 1, 2, 0.0, 0.0, res, pose, 0.1, 0.0, pts, len(pts), 4.0, -0.4, 0.8, -5.0, 5.0,
+                             np.empty((len(pts), 2)), bbox)
+    near = np.ascontiguousarray(pts[np.hypot(pts[:, 0] - 0.1, pts[:, 1]) <= 4.0])
+    kernels.update_map(*want, True, 1, 2, 0.0, 0.0, res, pose, 0.1, 0.0, near, len(near), -0.4, 0.8, -5.0, 5.0)
+    assert m == len(near) and 0 < m < len(pts)
+    assert all(np.array_equal(g, w) for g, w in zip(grids, want))
+    touched = np.argwhere(grids[2] > 0)  # every cell a ray reached lies in the box
+    assert bbox[0] <= touched[:, 0].min() and touched[:, 0].max() < bbox[1]
+    assert bbox[2] <= touched[:, 1].min() and touched[:, 1].max() < bbox[3]

@@ -52,7 +52,8 @@ class Submap:
     anchor: tuple[float, float, float]  # the first key pose, as it was when the submap was drawn
     nodes: int = 0
     drawing: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # while drawn: log-odds, value, marks, hit means
-    bbox: tuple[int, int, int, int] = (1 << 30, -1, 1 << 30, -1)  # while drawn: rows r0..r1, columns c0..c1 the rays reached
+    # while drawn: rows r0..r1, columns c0..c1 the rays reached (loopsearch.draw_scan grows it)
+    bbox: np.ndarray = dataclasses.field(default_factory=lambda: np.array([1 << 30, -1, 1 << 30, -1], dtype=np.int64))
     # finished, cropped and packed (3 bytes a cell instead of 16: a building's log holds hundreds
     # of submaps): probability x 255 (0 where free or unknown), and the mean hit position
     # relative to the cell centre (the matcher's sub-cell surface) x 254, in cells
@@ -141,6 +142,7 @@ class LoopCloser:
         self._mark = 0
         self._refined_condition = 0.0  # of the newest refinement: the Hessian's eigenvalue ratio
         self._buffers: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # the submap being drawn
+        self._near = np.empty((0, 2))  # draw_scan's endpoints within range
 
     # ------------------------------------------------------------------ figures
     @property
@@ -242,24 +244,16 @@ class LoopCloser:
             self.submaps.append(sm)
         assert sm.drawing is not None
         lo, value, marks, hit_mean = sm.drawing
-        lx, ly = self.laser_pose[0], self.laser_pose[1]
-        r = np.hypot(pts[:, 0] - lx, pts[:, 1] - ly)
-        near = np.ascontiguousarray(pts[r <= c.submap_max_range_m])
-        # the cells the rays can touch lie in the box of the laser and the endpoints: the crop
-        # at the end needs no pass over the whole grid
-        cs, sn = math.cos(est[2]), math.sin(est[2])
-        xs = np.append(est[0] + cs * near[:, 0] - sn * near[:, 1], est[0] + cs * lx - sn * ly)
-        ys = np.append(est[1] + sn * near[:, 0] + cs * near[:, 1], est[1] + sn * lx + cs * ly)
-        n_cells = lo.shape[0]
-        b = sm.bbox
-        sm.bbox = (min(b[0], max(int((ys.min() - sm.origin[1]) / res) - 1, 0)), max(b[1], min(int((ys.max() - sm.origin[1]) / res) + 2, n_cells)),
-                   min(b[2], max(int((xs.min() - sm.origin[0]) / res) - 1, 0)), max(b[3], min(int((xs.max() - sm.origin[0]) / res) + 2, n_cells)))
+        if self._near.shape[0] < pts.shape[0]:
+            self._near = np.empty((pts.shape[0], 2))
         self._mark += 2
-        # hector's update with the per-cell hit means: the refinement matches the sub-cell
-        # surface as the front end does (on cell centres a loop is up to half a cell off)
-        kernels.update_map(lo, value, marks, hit_mean, True, self._mark - 1, self._mark, sm.origin[0], sm.origin[1],
-                           res, np.asarray(est, dtype=np.float64), lx, ly, near, near.shape[0],
-                           self._l_free, self._l_occ, -self.slam.logodds_limit, self.slam.logodds_limit)
+        # hector's update with the per-cell hit means (the refinement matches the sub-cell
+        # surface as the front end does: on cell centres a loop is up to half a cell off); the
+        # box the rays reached grows with it, so the crop at the end needs no pass over the grid
+        loopsearch.draw_scan(lo, value, marks, hit_mean, self._mark - 1, self._mark, sm.origin[0], sm.origin[1], res,
+                             np.asarray(est, dtype=np.float64), self.laser_pose[0], self.laser_pose[1], pts, pts.shape[0],
+                             c.submap_max_range_m, self._l_free, self._l_occ, -self.slam.logodds_limit,
+                             self.slam.logodds_limit, self._near, sm.bbox)
         sm.nodes += 1
         if sm.nodes >= c.submap_nodes:
             self._finish_submap(sm)
@@ -268,7 +262,7 @@ class LoopCloser:
         assert sm.drawing is not None
         lo, value, marks, hit_mean = sm.drawing
         res = self.slam.resolution_m
-        r0, r1, c0, c1 = sm.bbox
+        r0, r1, c0, c1 = (int(v) for v in sm.bbox)
         if r1 <= r0 or c1 <= c0:
             r0, r1, c0, c1 = 0, 1, 0, 1
         sm.value_u8 = np.empty((r1 - r0, c1 - c0), np.uint8)

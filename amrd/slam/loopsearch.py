@@ -18,6 +18,8 @@ import math
 import numpy as np
 from numba import njit
 
+from . import kernels
+
 
 def stack_padding(depth: int) -> int:
     """Cells of padding before row / column 0 of every grid of a stack of ``depth`` heights."""
@@ -212,6 +214,44 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
 
 
 @njit(cache=True, nogil=True)
+def draw_scan(logodds, value, marks, hit_mean, mark_free, mark_occ, ox, oy, res, pose, lx, ly, pts, n_pts, max_range,
+              l_free, l_occ, l_min, l_max, near, bbox):
+    """One key pose's scan into a submap being drawn: the endpoints within ``max_range`` of the
+    laser (at ``lx``, ``ly`` in the base frame) copied to ``near`` and ray-cast
+    (``kernels.update_map``, with the hit means); ``bbox`` (row min, row max + 1, column min,
+    column max + 1, in cells, clamped to the grid) grown by the box of the laser and those
+    endpoints, one cell more each way (what the rays can have touched: the finished submap is
+    cropped to it). Returns the endpoints drawn."""
+    h = logodds.shape[0]
+    w = logodds.shape[1]
+    c = math.cos(pose[2])
+    s = math.sin(pose[2])
+    m = 0
+    xmin = xmax = pose[0] + c * lx - s * ly
+    ymin = ymax = pose[1] + s * lx + c * ly
+    for i in range(n_pts):
+        px = pts[i, 0]
+        py = pts[i, 1]
+        if math.hypot(px - lx, py - ly) <= max_range:
+            near[m, 0] = px
+            near[m, 1] = py
+            m += 1
+            x = pose[0] + c * px - s * py
+            y = pose[1] + s * px + c * py
+            xmin = min(xmin, x)
+            xmax = max(xmax, x)
+            ymin = min(ymin, y)
+            ymax = max(ymax, y)
+    bbox[0] = min(bbox[0], max(int((ymin - oy) / res) - 1, 0))
+    bbox[1] = max(bbox[1], min(int((ymax - oy) / res) + 2, h))
+    bbox[2] = min(bbox[2], max(int((xmin - ox) / res) - 1, 0))
+    bbox[3] = max(bbox[3], min(int((xmax - ox) / res) + 2, w))
+    kernels.update_map(logodds, value, marks, hit_mean, True, mark_free, mark_occ, ox, oy, res, pose, lx, ly,
+                       near, m, l_free, l_occ, l_min, l_max)
+    return m
+
+
+@njit(cache=True, nogil=True)
 def pack_submap(logodds, value, marks, hit_mean, r0, r1, c0, c1, value_u8, hit_i8):
     """A finished submap out of the grids it was drawn on: ``value_u8`` (r1 - r0, c1 - c0) =
     rint(value x 255) and ``hit_i8`` (.., 2) = rint(clip(hit mean, -0.5, 0.5) x 254) over rows
@@ -288,8 +328,11 @@ def warm_up() -> None:
         st = build_stack(v, 3)
         search(st, (0.0, 0.0), 0.1, np.array([[0.5, 0.0], [0.0, 0.5]]), (0.3, 0.3, 0.0), 0.2, 0.05, 0.1)
     g = np.zeros((4, 4), np.float32)
+    draw_scan(g, g.copy(), np.zeros((4, 4), np.int32), np.zeros((4, 4, 3), np.float32), 1, 2, 0.0, 0.0, 0.1,
+              np.array([0.2, 0.2, 0.0]), 0.0, 0.0, np.array([[0.1, 0.0]]), 1, 1.0, -0.4, 0.8, -5.0, 5.0,
+              np.empty((1, 2)), np.array([1 << 30, -1, 1 << 30, -1], dtype=np.int64))
     pack_submap(g, g.copy(), np.zeros((4, 4), np.int32), np.zeros((4, 4, 3), np.float32), 0, 2, 0, 2,
                 np.empty((2, 2), np.uint8), np.empty((2, 2, 2), np.int8))
 
 
-__all__ = ["max_pool_stack", "branch_and_bound", "pack_submap", "build_stack", "search", "angular_step", "stack_padding"]
+__all__ = ["max_pool_stack", "branch_and_bound", "draw_scan", "pack_submap", "build_stack", "search", "angular_step", "stack_padding"]

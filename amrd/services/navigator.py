@@ -100,6 +100,7 @@ from typing import Any
 import numpy as np
 
 from ..clock import Rate
+from ..config.navigator import NavigatorConfig
 from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.base import DecodeError
 from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest, Refusal
@@ -123,6 +124,7 @@ from ..service import Service
 
 #: Planner refusals that mean "not now" while blocked (the obstacle may still leave).
 _WAITABLE = ("no_path", "goal_blocked", "start_blocked")
+_MOVED_M = NavigatorConfig().blocker_moved_m  # (a goal's clocks take the configured one in _set_goal)
 
 
 @dataclass
@@ -143,9 +145,9 @@ class Goal:
     blocked_since: float | None = None      # start of the current blocked episode
     # since the first failed replan, while the same obstacle blocks the path: kept while the way
     # opens and closes again, until the robot gets past or another obstacle blocks it
-    no_way: BlockerClock = field(default_factory=lambda: BlockerClock(0.15))
+    no_way: BlockerClock = field(default_factory=lambda: BlockerClock(_MOVED_M))
     no_path_xy: tuple[float, float] = (math.nan, math.nan)  # where the robot was when no_way started
-    ahead: BlockerClock = field(default_factory=lambda: BlockerClock(0.15))  # the current episode's obstacle: replan_after_s
+    ahead: BlockerClock = field(default_factory=lambda: BlockerClock(_MOVED_M))  # the current episode's obstacle: replan_after_s
     wait_began_at: float | None = None      # first blocked at this place (whatever blocked it since): blocked_max_wait_s
     wait_began_xy: tuple[float, float] = (math.nan, math.nan)
     clear_since: float | None = None        # path ahead clear since (while blocked)

@@ -141,23 +141,27 @@ def test_seed_text_reconstruction_is_wrong_for_negatives():
     assert I2C_SEED.decode(b"\xff\x01\x32") == -1.5
 
 
+def _round_trip(codec, v: float, half_step: float) -> bytes:
+    """``codec``'s bytes of ``v``, checked: they decode to within half a step of ``v``, and are
+    canonical (decoding then encoding gives the same bytes)."""
+    b = codec.encode(v)
+    back = codec.decode(b)
+    assert abs(back - v) <= half_step + 1e-9
+    assert codec.encode(back) == b
+    return b
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.floats(min_value=-127.99, max_value=127.99, allow_nan=False))
 def test_i2c_seed_round_trip(v):
-    b = I2C_SEED.encode(v)
-    back = I2C_SEED.decode(b)
-    assert abs(back - v) <= 0.005 + 1e-9
-    assert I2C_SEED.encode(back) == b  # canonical: decoding then encoding gives the same bytes
+    b = _round_trip(I2C_SEED, v, 0.005)
     assert b[1] <= 127 and b[2] <= 99 and b[0] in (0x01, 0xFF)
 
 
 @settings(max_examples=300, deadline=None)
 @given(st.floats(min_value=-9999.9999, max_value=9999.9999, allow_nan=False))
 def test_i2c_wide_round_trip(v):
-    b = I2C_WIDE.encode(v)
-    back = I2C_WIDE.decode(b)
-    assert abs(back - v) <= 0.00005 + 1e-9
-    assert I2C_WIDE.encode(back) == b
+    _round_trip(I2C_WIDE, v, 0.00005)
 
 
 @settings(max_examples=300, deadline=None)

@@ -221,13 +221,19 @@ async def test_refusals_name_the_reason_and_leave_the_active_goal():
         assert rr["reason"] == "stale_pose" and "old" in rr["error"]
 
 
+async def _blocked_on_the_left_path(s):
+    """A goal to (3.8, 2.8) and, once the robot is on its way, a box on its path: (the goal's
+    id, its ``blocked`` status)."""
+    r = await s.goal(3.8, 2.8)
+    gid = r["goal_id"]
+    await s.until_robot(lambda rb: rb["y"] > 0.3)
+    s.boxes.append(ON_THE_LEFT_PATH)
+    return gid, await s.until(gid, ("blocked",), timeout=20)
+
+
 async def test_an_obstacle_that_leaves_is_waited_for():
     async with nav_stack({"navigator": {"replan_after_s": 30.0}}) as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
-        s.boxes.append(ON_THE_LEFT_PATH)  # someone steps onto the path ahead
-        blocked = await s.until(gid, ("blocked",), timeout=20)
+        gid, blocked = await _blocked_on_the_left_path(s)  # someone steps onto the path ahead
         assert blocked.reason == "obstacle" and "ahead on the path" in blocked.detail
         await asyncio.sleep(0.5)
         at = (s.robot["x"], s.robot["y"])
@@ -391,11 +397,7 @@ async def test_client_navigate_feedback_and_amrctl_goal(capsys):
 
 async def test_pose_lost_while_blocked_fails_the_goal():
     async with nav_stack({"navigator": {"replan_after_s": 30.0, "blocked_timeout_s": 2.0}}) as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
-        s.boxes.append(ON_THE_LEFT_PATH)
-        await s.until(gid, ("blocked",), timeout=20)
+        gid, _ = await _blocked_on_the_left_path(s)
         s.robot["pose"] = False  # held, path withdrawn: the navigator itself watches the pose
         end = await s.until(gid, ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "pose_lost" and "no fresh pose" in end.detail, end
@@ -504,11 +506,7 @@ async def test_a_way_that_opens_and_closes_again_still_fails_blocked():
 
 async def test_a_stale_obstacle_layer_is_not_a_clear_way():
     async with nav_stack({"navigator": {"replan_after_s": 30.0, "blocked_timeout_s": 3.0}}) as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
-        s.boxes.append(ON_THE_LEFT_PATH)
-        await s.until(gid, ("blocked",), timeout=20)
+        gid, _ = await _blocked_on_the_left_path(s)
         s.boxes.clear()
         s.boxes.append("silent")  # the layer stops coming (layer() is never called with it)
         end = await s.until(gid, ("succeeded", "failed"), timeout=20)

@@ -5,6 +5,7 @@ pacing to the link, a reader that stops reading loses data)."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 
@@ -18,6 +19,11 @@ from amrd.sim.lidar_emulator import A3_MODES, PacketGenerator, SensorModel, devi
 
 from conftest import LoopLag
 from test_rplidar_support import fast_sim_config, noise_sigma_m, room_source, running_emulator
+
+#: Rate windows a timing test may try before it says the machine left none measurable: at a load
+#: of 11 on the 2-core machine, all of five stalled in one run of six; twelve of at most 1.5 s
+#: each stay far inside the test timeout.
+MEASURE_WINDOWS = 12
 
 
 def ellipse_source(a=6.0, b=1.5, at=(0.3, 0.2)):
@@ -126,8 +132,7 @@ async def _silence(port, seconds: float) -> bytes:
 
 async def test_emulator_answers_like_an_a3_on_a_pty():
     async with running_emulator() as emu:
-        port = await open_serial(emu.path, 256000)
-        try:
+        with contextlib.closing(await open_serial(emu.path, 256000)) as port:
             info = await _ask(port, P.encode_request(P.Cmd.GET_INFO), 27)
             assert info[:7] == bytes.fromhex("A55A1400000004") and info[7:11] == bytes((0x31, 29, 1, 6))
             assert await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10) == bytes.fromhex("A55A03000000 06 000000".replace(" ", ""))
@@ -152,26 +157,36 @@ async def test_emulator_answers_like_an_a3_on_a_pty():
             # an A3 does not answer conf types it lacks: the client times out
             port.write(P.request_get_conf(0x01))
             assert await _silence(port, 0.2) == b""
-        finally:
-            port.close()
 
 
 async def test_no_scan_data_until_the_motor_spins_then_paced_to_the_mode_and_link():
     async with running_emulator(fast_sim_config(motor_spin_up_s=0.2)) as emu:
-        port = await open_serial(emu.path, 256000)
-        try:
+        with contextlib.closing(await open_serial(emu.path, 256000)) as port:
             desc = await _ask(port, P.request_express_scan(3), 7)
             assert desc == bytes.fromhex("A55A8400004084")
             assert await _silence(port, 0.3) == b""  # motor stopped: descriptor only
             port.write(P.request_motor_pwm(660))
             assert emu.scanning  # SET_MOTOR_PWM does not end the scan
             await asyncio.sleep(0.25)
-            port.reset_input()
-            t0 = time.monotonic()
-            data = await _silence(port, 1.0)
-            rate = len(data) / (time.monotonic() - t0)
             want = 132 / (96 * 63e-6)  # 21.8 kB/s: the sample rate, under the 25.6 kB/s link
-            assert abs(rate / want - 1) < 0.12, rate
+            # as in the time-scale test below: a window in which the loaded machine stalled the
+            # emulator (it skips ahead) or the reader (the pty overflowed), or whose loop
+            # lateness leaves the bound wide, measures the machine; the next is taken, up to
+            # MEASURE_WINDOWS
+            for _ in range(MEASURE_WINDOWS):
+                skips, lost = emu.stats.lag_skips, emu.stats.bytes_lost
+                port.reset_input()
+                t0 = time.monotonic()
+                async with LoopLag() as lag:
+                    data = await _silence(port, 1.0)
+                window = time.monotonic() - t0
+                rate = len(data) / window
+                tol = 0.12 + 2 * lag.quantile(1.0) / window
+                if emu.stats.lag_skips == skips and emu.stats.bytes_lost == lost and tol < 0.3:
+                    break
+            else:
+                pytest.fail(f"no window the machine left measurable: {emu.stats}, bound {tol:.2f}")
+            assert abs(rate / want - 1) < tol, (rate, tol, emu.stats)
             dec = P.CapsuleDecoder(P.StreamType.ULTRA)
             dec.feed(data)
             assert dec.bad == 0 and dec.good >= 140
@@ -179,14 +194,11 @@ async def test_no_scan_data_until_the_motor_spins_then_paced_to_the_mode_and_lin
             await asyncio.sleep(0.05)
             port.reset_input()
             assert await _silence(port, 0.2) == b""
-        finally:
-            port.close()
 
 
 async def test_time_scale_speeds_the_device_up_with_the_clock():
     async with running_emulator(fast_sim_config(motor_spin_up_s=0.0), clock=Clock(2.0)) as emu:
-        port = await open_serial(emu.path, 256000)
-        try:
+        with contextlib.closing(await open_serial(emu.path, 256000)) as port:
             port.write(P.request_motor_pwm(660))
             await _ask(port, P.request_express_scan(3), 7)
             await asyncio.sleep(0.1)
@@ -195,9 +207,10 @@ async def test_time_scale_speeds_the_device_up_with_the_clock():
             # machine, not the device. Within a window the emulator's writes and the reader may
             # each be late by the loop's lateness, so the bound grows by twice its worst over the
             # window; a window where that leaves the bound near the factor 2 under test (a device
-            # on the wall clock is off by 0.5) is not taken either: the next one is, up to five
+            # on the wall clock is off by 0.5) is not taken either: the next one is, up to
+            # MEASURE_WINDOWS
             rates, tol = [], 0.0
-            for _ in range(5):
+            for _ in range(MEASURE_WINDOWS):
                 skips, lost = emu.stats.lag_skips, emu.stats.bytes_lost
                 port.reset_input()  # count only what arrives from now on
                 t0 = time.monotonic()
@@ -211,8 +224,6 @@ async def test_time_scale_speeds_the_device_up_with_the_clock():
             else:
                 pytest.fail(f"no window the machine left measurable: {emu.stats}, bound {tol:.2f}")
             assert abs(rates[-1] / (2 * 132 / (96 * 63e-6)) - 1) < tol, (rates, tol)
-        finally:
-            port.close()
 
 
 async def test_a_reader_that_stops_reading_loses_data_like_a_real_link():
@@ -251,8 +262,7 @@ async def test_a_reader_that_stops_reading_loses_data_like_a_real_link():
 async def test_health_error_refuses_scans_until_reset_and_reset_prints_the_banner():
     async with running_emulator(fast_sim_config(reset_boot_s=0.2)) as emu:
         emu.set_health(P.HealthStatus.ERROR, 0x8001)
-        port = await open_serial(emu.path, 256000)
-        try:
+        with contextlib.closing(await open_serial(emu.path, 256000)) as port:
             h = await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10)
             assert P.HealthInfo.decode_payload(h[7:]) == P.HealthInfo(P.HealthStatus.ERROR, 0x8001)
             port.write(P.encode_request(P.Cmd.SCAN))
@@ -265,14 +275,11 @@ async def test_health_error_refuses_scans_until_reset_and_reset_prints_the_banne
             h = await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10)
             assert P.HealthInfo.decode_payload(h[7:]).status is P.HealthStatus.GOOD
             assert emu.motor_pwm == 0  # a reboot stops the motor
-        finally:
-            port.close()
 
 
 async def test_a_new_request_ends_the_scan_stream():
     async with running_emulator(fast_sim_config(motor_spin_up_s=0.0)) as emu:
-        port = await open_serial(emu.path, 256000)
-        try:
+        with contextlib.closing(await open_serial(emu.path, 256000)) as port:
             port.write(P.request_motor_pwm(660))
             await _ask(port, P.encode_request(P.Cmd.SCAN), 7)
             await asyncio.sleep(0.1)
@@ -284,20 +291,15 @@ async def test_a_new_request_ends_the_scan_stream():
             await asyncio.sleep(0.05)
             port.reset_input()
             assert await _silence(port, 0.15) == b""
-        finally:
-            port.close()
 
 
 async def test_a_client_at_the_wrong_baud_rate_gets_no_answer():
     async with running_emulator() as emu:
-        port = await open_serial(emu.path, 115200)  # the A1 default: wrong for an A3
-        try:
+        with contextlib.closing(await open_serial(emu.path, 115200)) as port:  # the A1 default: wrong for an A3
             assert emu.host_baudrate() == 115200
             port.write(P.encode_request(P.Cmd.GET_INFO))
             assert await _silence(port, 0.3) == b""
             assert emu.stats.wrong_baud_chunks >= 1 and emu.stats.requests == 0
-        finally:
-            port.close()
 
 
 async def test_a_cancelled_emulator_leaves_no_pending_read():

@@ -4,15 +4,22 @@ The daemon (``etc/sim.yaml``: sim world, LiDAR and MCU emulators, every navigati
 in this process and drives back and forth between two goals in the seed room for
 ``--sim-minutes`` of sim time (default 30; ``--time-scale`` speeds the clock up where the machine
 keeps up). Meanwhile another process, a client on the bus, sends garbage: random bytes on the
-daemon's topics, ever new keys, payloads over the topic limits, and a flood of goals that must
-be refused (NaN, strings, off the map, malformed requests). First, on fresh sessions, what zenoh
+daemon's topics, payloads over the topic limits, and a flood of goals that must be refused
+(NaN, strings, off the map, malformed requests); a third publishes on a new topic every 25 ms,
+which the daemon's session bound closes and keeps out. First, on fresh sessions, what zenoh
 keeps per key a client declares (open, closed, killed, with access control) and what the daemon
-keeps per local client process that sent a large message. Then, at the start (after the first
+keeps per local client process that sent a large message; what the session bound
+(``bus.limits.max_declarations_per_session``) leaves of a client publishing on 4000 new topics;
+and what the daemon keeps after each of three such clients has closed (malloc in use, RSS
+before and after ``malloc_trim(0)``, Python objects: bounded, or growing with every session).
+Then, at the start (after the first
 leg, numba warm), the middle and the end: resident memory, glibc malloc in use and kept free,
 live objects by type (and tracemalloc's sites with ``--tracemalloc``), threads (zenoh's
 included), open file descriptors and the sim's own history; per leg its outcome. The growth from
-start to end is split into the sim's history, zenoh's state for the keys the attacker declared
-in between, and the rest, which must stay under ``--rest-limit-mb`` (exit code 1 otherwise).
+start to end is split into the sim's history, zenoh's state for the topics the remote sessions
+hold open at the end (bounded: at most the session bound each), and the rest,
+which must stay under ``--rest-limit-mb``; the flooder must have been refused (exit code 1
+otherwise).
 
 Run: ``python -m bench soak --timeout 2400`` (30 sim minutes at time scale 2 take about 16 wall
 minutes, more than the runner's default 900 s); ``AMRD_SOAK_SIM_MINUTES=5 AMRD_SOAK_TIME_SCALE=2
@@ -42,7 +49,7 @@ REPO = Path(__file__).resolve().parents[1]
 ATTACKER = textwrap.dedent('''
     import asyncio, math, random, signal, sys, time
     from amrd.bus import Bus, BusError
-    async def main(endpoint, seconds):
+    async def main(endpoint, seconds, mode):
         rng = random.Random(7)
         sent = {"garbage": 0, "new_keys": 0, "oversized": 0, "goals": 0}
         topics = ["cmd/keyboard", "cmd/vel/teleop", "cmd/wheels", "scan", "pose", "odom", "map", "path",
@@ -54,11 +61,15 @@ ATTACKER = textwrap.dedent('''
             i = 0
             while time.monotonic() < t_end:
                 i += 1
-                bus.publish_bytes(rng.choice(topics), rng.randbytes(rng.randint(0, 300)))
-                sent["garbage"] += 1
-                if i % 5 == 0:
+                if mode == "keys":  # a new topic each round: the daemon closes this session over its bound
                     bus.publish_bytes(f"junk/{i}", b"x")
                     sent["new_keys"] += 1
+                    if i % 50 == 0:
+                        print(" ".join(f"{k}={v}" for k, v in sent.items()), flush=True)
+                    await asyncio.sleep(0.025)
+                    continue
+                bus.publish_bytes(rng.choice(topics), rng.randbytes(rng.randint(0, 300)))
+                sent["garbage"] += 1
                 if i % 200 == 0:
                     bus.publish_bytes(rng.choice(["scan", "cmd/keyboard"]), b"\\0" * (5 << 20))
                     sent["oversized"] += 1
@@ -73,7 +84,7 @@ ATTACKER = textwrap.dedent('''
                 await asyncio.sleep(0.005)
     # terminate() ends the session cleanly (a killed one leaves zenoh state behind: key_cost measures that)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    asyncio.run(main(sys.argv[1], float(sys.argv[2])))
+    asyncio.run(main(sys.argv[1], float(sys.argv[2]), sys.argv[3]))
 ''')
 
 
@@ -102,7 +113,8 @@ async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    bus_config: dict = {"listen": [endpoint], "multicast_scouting": False}
+    # the session bound off: what zenoh itself keeps per key
+    bus_config: dict = {"listen": [endpoint], "multicast_scouting": False, "limits": {"max_declarations_per_session": 0}}
     if access:
         bus_config["access"] = {"enabled": True, "local_role": "operator"}
     out = {}
@@ -123,6 +135,73 @@ async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
                 p.communicate("\n", timeout=20)
             await asyncio.sleep(1.0)  # the session has closed: what zenoh still holds (malloc in use; RSS keeps freed pages)
             out[f"{how}_after"] = (resources()["malloc_mb"] - r0["malloc_mb"]) * 1e6 / 1024 / n
+    return out
+
+
+async def bounded_cost(n: int = 4000) -> dict[str, float]:
+    """A client session declaring ``n`` topics against the daemon's default bound: the daemon's
+    malloc growth (MB) while the refused client is still running, and its own counters."""
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    with Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}})) as bus:
+        await asyncio.sleep(0.5)
+        r0 = resources()
+        p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), "declared"], env=env,
+                             text=True, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+        await asyncio.to_thread(p.stdout.readline)
+        await asyncio.sleep(1.0)
+        grown = resources()["malloc_mb"] - r0["malloc_mb"]
+        p.kill()
+        p.wait(timeout=20)
+        assert bus.session_watch is not None
+        return {"malloc_mb": grown, **bus.session_watch.stats()}
+
+
+def malloc_trim() -> float:
+    """glibc's ``malloc_trim(0)``: free memory at the top of every arena and whole free pages
+    inside them back to the system; returns the RSS it released (MB)."""
+    before = resources()["rss_mb"]
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):
+        return float("nan")
+    return before - resources()["rss_mb"]
+
+
+async def residual(sessions: int = 3, n: int = 4000) -> list[dict[str, float]]:
+    """What the daemon keeps after each of ``sessions`` client sessions that declared ``n`` keys
+    and closed: malloc in use and RSS against the start (MB), before and after
+    ``malloc_trim(0)``, and the live Python objects that grew (by type). A leak grows with every
+    session; allocator and zenoh caches that are reused do not."""
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    out = []
+    with Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False,
+                                       "limits": {"max_declarations_per_session": 0}}})):
+        await asyncio.sleep(0.5)
+        malloc_trim()
+        r0, o0 = resources(), object_counts()
+        for _ in range(sessions):
+            p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), "declared"], env=env,
+                                 text=True, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+            await asyncio.to_thread(p.stdout.readline)
+            await asyncio.sleep(1.0)
+            peak = resources()
+            p.communicate("\n", timeout=20)
+            await asyncio.sleep(1.0)
+            r1 = resources()
+            trimmed = malloc_trim()
+            r2, o2 = resources(), object_counts()
+            grown = sorted(((k, c - o0.get(k, 0)) for k, c in o2.items() if c > o0.get(k, 0)), key=lambda g: -g[1])[:4]
+            out.append({"peak_malloc": peak["malloc_mb"] - r0["malloc_mb"], "malloc": r1["malloc_mb"] - r0["malloc_mb"],
+                        "rss": r1["rss_mb"] - r0["rss_mb"], "free": r1["malloc_free_mb"], "trimmed": trimmed,
+                        "rss_trimmed": r2["rss_mb"] - r0["rss_mb"], "objects": ", ".join(f"{k} +{c}" for k, c in grown) or "none"})
     return out
 
 
@@ -233,11 +312,15 @@ async def soak(args: argparse.Namespace) -> dict:
     configure_logging("error", "console", stream=sys.stderr)
     legs = [(3.8, 2.8), (config.sim.start.x_m, config.sim.start.y_m)]
     outcomes: dict[str, int] = {}
-    attacker = log = None
+    attacker = log = flooder = flood_log = None
     looks: list[dict] = []  # start, middle, end: resources, the attacker's counts, objects, a tracemalloc snapshot
 
     def look(name: str, world) -> None:
+        watch = run.daemon.bus.session_watch
         looks.append({"name": name, "res": resources(world), "sent": dict(log.last) if log else {},
+                      "flood": dict(flood_log.last) if flood_log else {},
+                      "watch": watch.stats() if watch is not None else {},
+                      "live_topics": max(watch.counts().values(), default=0) if watch is not None else 0,
                       "objects": object_counts(),
                       "snap": tracemalloc.take_snapshot() if tracemalloc.is_tracing() else None})
 
@@ -250,9 +333,13 @@ async def soak(args: argparse.Namespace) -> dict:
             print(f"  warm-up leg {first_key}" + (f": {first.detail}" if first.detail else ""), flush=True)
             wall_budget = args.sim_minutes * 60.0 / max(args.time_scale, 1e-9) * 3 + 120
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-            attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget)], env=env,
+            attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget), "garbage"], env=env,
                                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
             log = AttackerLog(attacker)
+            # a second client publishing on ever new topics: refused over bus.limits.max_declarations_per_session
+            flooder = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget), "keys"], env=env,
+                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+            flood_log = AttackerLog(flooder)
             await clock.sleep(3.0 * args.time_scale)  # the attacker's session is up: its link counts at the start
             look("start", world)
             start, sim0, wall0 = looks[0]["res"], clock.now(), time.monotonic()
@@ -282,32 +369,39 @@ async def soak(args: argparse.Namespace) -> dict:
             status = daemon.daemon_health()["counters"]
             health = daemon.health()
         finally:
-            if attacker is not None:
-                attacker.terminate()
-        after = None
+            for p in (attacker, flooder):
+                if p is not None:
+                    p.terminate()
+        after = after_trim = None
         if attacker is not None:
-            try:
-                await asyncio.to_thread(attacker.wait, 10)
-            except subprocess.TimeoutExpired:
-                attacker.kill()
-            log.join(5.0)
+            for p, lg in ((attacker, log), (flooder, flood_log)):
+                if p is None or lg is None:
+                    continue
+                try:
+                    await asyncio.to_thread(p.wait, 10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                lg.join(5.0)
             # zenoh keeps a few kB per key a live session declared (its publishers and liveliness
             # tokens) until that session ends: memory once the attacker has gone, the daemon still driving
             await clock.sleep(5.0 * args.time_scale)
             after = resources(world)
+            trimmed = malloc_trim()
+            after_trim = {**resources(world), "trimmed": trimmed}
     return {"start": start, "end": end, "sim_s": sim_s, "wall_s": wall_s, "outcomes": outcomes,
-            "sent": log.line if log else "", "samples": samples, "counters": status, "health": health,
-            "looks": looks, "after": after}
+            "sent": log.line if log else "", "flood": flood_log.line if flood_log else "", "samples": samples,
+            "counters": status, "health": health, "looks": looks, "after": after, "after_trim": after_trim}
 
 
 def split_growth(looks: list[dict], kb_per_key: float) -> dict[str, float]:
     """Resident memory growth from the first look to the last, split into the sim's history,
-    zenoh's state for the keys the attacker declared in between (``kb_per_key`` each, measured by
-    ``key_cost``) and the rest (MB)."""
+    zenoh's state for the topics remote sessions hold open at the end (the session watch's
+    count, at most its bound per session; ``kb_per_key`` each, measured by ``key_cost``) and the
+    rest (MB)."""
     a, b = looks[0], looks[-1]
     rss = b["res"]["rss_mb"] - a["res"]["rss_mb"]
     hist = b["res"]["hist_mb"] - a["res"]["hist_mb"]
-    keys = b["sent"].get("new_keys", 0) - a["sent"].get("new_keys", 0)
+    keys = b.get("live_topics", 0) - a.get("live_topics", 0)
     zenoh_keys = keys * kb_per_key / 1024.0
     return {"rss": rss, "hist": hist, "keys": keys, "zenoh_keys": zenoh_keys, "rest": rss - hist - zenoh_keys,
             "malloc": b["res"]["malloc_mb"] - a["res"]["malloc_mb"]}
@@ -348,12 +442,23 @@ def main(argv: list[str] | None = None) -> int:
           f"on and the keys outside the client's role: {ka['declared']:.1f} / {ka['put']:.1f} kB; once the session "
           f"has closed: {kc['declared_after']:.2f} / {kc['put_after']:.2f} kB, after it was killed (SIGKILL): "
           f"{kc['killed_after']:.2f} kB per declared key")
+    b = asyncio.run(bounded_cost())
+    print(f"  with the daemon's session bound ({b['bound']} topics): a client publishing on 4000 new topics was refused "
+          f"{b['refused']} time(s), its reconnections closed {b['kept_out']}; daemon malloc in use {b['malloc_mb']:+.1f} MB "
+          f"(unbounded: {4000 * kc['declared'] / 1024:.1f} MB)")
+    for i, x in enumerate(asyncio.run(residual()), 1):
+        print(f"  after client session {i} (4000 keys) closed: malloc in use {x['malloc']:+.2f} MB against the start "
+              f"(peak {x['peak_malloc']:+.1f}), RSS {x['rss']:+.1f} MB with {x['free']:.1f} MB free in malloc's arenas; "
+              f"malloc_trim(0) gave back {x['trimmed']:.1f} MB (RSS then {x['rss_trimmed']:+.1f}); Python objects grown: {x['objects']}")
     print(f"  kept by the daemon per local client process that sent a 5 MB message and exited: {asyncio.run(client_restart_cost()):.1f} MB")
     r = asyncio.run(soak(args))
     s, e = r["start"], r["end"]
     print(f"  ran {r['sim_s'] / 60:.1f} sim min in {r['wall_s'] / 60:.1f} wall min; legs: "
           + ", ".join(f"{k} {v}" for k, v in sorted(r["outcomes"].items())))
-    print(f"  attacker sent: {r['sent'] or '(no report)'}")
+    print(f"  attacker sent: {r['sent'] or '(no report)'}; the topic flooder: {r['flood'] or '(no report)'}")
+    w = r["looks"][-1].get("watch", {})
+    print(f"  session bound {w.get('bound')} topics: {w.get('refused')} session(s) refused, {w.get('kept_out')} reconnection(s) "
+          f"closed, {w.get('banned')} banned at the end; last: {w.get('last_refused') or '-'}")
     decode = sum(v for k, v in r["counters"].items() if k.endswith(".decode_errors") and isinstance(v, int))
     print(f"  daemon counted {decode} malformed or oversized payloads; services: "
           + ", ".join(f"{n} {h['state']}/{h['restarts']}r" for n, h in r["health"].items()))
@@ -362,11 +467,13 @@ def main(argv: list[str] | None = None) -> int:
         m = x["res"]
         print(f"  {x['name']:>6}: RSS {m['rss_mb']:.1f} MB, sim history {m['hist_mb']:.1f} MB, malloc in use "
               f"{m['malloc_mb']:.1f} MB (+{m['malloc_free_mb']:.1f} free, kept), Python traced {m['py_mb']:.1f} MB, "
-              f"attacker's new keys {x['sent'].get('new_keys', 0)}")
+              f"flooder's new topics {x['flood'].get('new_keys', 0)}, of them open in the daemon {x.get('live_topics', 0)}")
     if r["after"] is not None:
         a = r["after"]
-        print(f"  5 s after the attacker's session closed: RSS {a['rss_mb']:.1f} MB, malloc in use {a['malloc_mb']:.1f} MB "
-              f"(+{a['malloc_free_mb']:.1f} free), threads {a['threads']}, fds {a['fds']}")
+        t = r["after_trim"]
+        print(f"  5 s after the attackers' sessions closed: RSS {a['rss_mb']:.1f} MB, malloc in use {a['malloc_mb']:.1f} MB "
+              f"(+{a['malloc_free_mb']:.1f} free), threads {a['threads']}, fds {a['fds']}; after malloc_trim(0): RSS "
+              f"{t['rss_mb']:.1f} MB (gave back {t['trimmed']:.1f}), malloc in use {t['malloc_mb']:.1f} MB")
     step = max(1, len(r["samples"]) // 8)
     print("  over time (sim min: RSS MB, of it sim history MB / threads / fds): " + "  ".join(
         f"{t:.1f}: {x['rss_mb']:.0f},{x['hist_mb']:.1f}/{x['threads']}/{x['fds']}" for t, x in r["samples"][::step] + r["samples"][-1:]))
@@ -378,10 +485,16 @@ def main(argv: list[str] | None = None) -> int:
             for line in _top_growth(before["snap"], after["snap"], n=8):
                 print(f"    grew: {line}")
     g = split_growth(r["looks"], kc["declared"])
-    ok = g["rest"] <= args.rest_limit_mb
+    bound = int(w.get("bound") or 0)
+    key_budget = 2 * bound * kc["declared"] / 1024.0  # two client sessions, each at most its bound
+    ok_rest = g["rest"] <= args.rest_limit_mb
+    ok_keys = bound > 0 and g["zenoh_keys"] <= key_budget and (w.get("refused") or 0) >= 1
+    ok = ok_rest and ok_keys
     print(f"  growth {r['looks'][0]['name']} -> {r['looks'][-1]['name']}: RSS {g['rss']:+.1f} MB = sim history {g['hist']:+.1f} MB "
-          f"+ zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']} keys x {kc['declared']:.1f} kB) + the rest {g['rest']:+.1f} MB "
-          f"(malloc in use {g['malloc']:+.1f} MB): {'PASS' if ok else 'FAIL'} (the rest <= {args.rest_limit_mb:g} MB)")
+          f"+ zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']:+d} topics open x {kc['declared']:.1f} kB; bounded at "
+          f"{key_budget:.1f} MB: {bound} per session) + the rest {g['rest']:+.1f} MB (malloc in use {g['malloc']:+.1f} MB): "
+          f"{'PASS' if ok else 'FAIL'} (the rest <= {args.rest_limit_mb:g} MB: {'yes' if ok_rest else 'NO'}; key state "
+          f"bounded and the flooder refused: {'yes' if ok_keys else 'NO'})")
     return 0 if ok else 1
 
 

@@ -33,6 +33,7 @@ import tempfile
 from typing import Any
 
 import numpy as np
+import structlog
 
 from ..geometry import compose, wrap_angle
 from ..maps.io import load_map
@@ -186,6 +187,12 @@ class SimWorld:
         if self._closed:
             return
         self._closed = True
+        if self.mcu is not None:
+            # what the motors were last told, after the daemon has stopped (the SIGTERM test reads it)
+            dc_right, dc_left = self.mcu.motor_command()
+            structlog.get_logger("amrd.sim").info("sim_world_closed", dc_right=round(float(dc_right), 3),
+                                                  dc_left=round(float(dc_left), 3), motor_enable=int(self.mcu.logic.motor_enable),
+                                                  dc_watchdog_stops=int(self.mcu.logic.counters.dc_watchdog_stops))
         for dev in (self.lidar, self.mcu):
             if dev is not None:
                 dev.close()

@@ -18,7 +18,7 @@ announce instead:
   (``bus_session_refused``: its zid, its count, its addresses), counted in the bus's health, its
   links closed (the link's TCP socket in this process is shut down, which makes zenoh close the
   transport and drop everything the session declared) and its zenoh id banned for
-  ``refused_session_ban_s``;
+  ``refused_session_ban_s``, doubled at each new offence of the same id (up to a day);
 * a banned session that reconnects (zenoh clients do, and declare everything again) has its
   link shut down in zenoh's link event, before its declarations are routed.
 
@@ -48,6 +48,7 @@ _log = structlog.get_logger("amrd.bus")
 _STREAM_LINKS = ("tcp/", "tls/", "ws/")
 # zenoh ids remembered: banned ones (for their reconnections) and those announcing topics
 MAX_BANNED = 256
+MAX_BAN_S = 86400.0
 MAX_TRACKED_SESSIONS = 1024
 
 
@@ -114,6 +115,7 @@ class SessionWatch:
         self.ban_s = ban_s
         self._lock = threading.Lock()
         self._banned: collections.OrderedDict[str, float] = collections.OrderedDict()  # zid -> banned until (monotonic)
+        self._offences: dict[str, int] = {}  # zid -> times refused (kept while it is remembered as banned)
         # remote zid -> its token keys, at most bound + 1 each (the watch's own memory is bounded too)
         self._topics: dict[str, set[str]] = {}
         self.refused = 0         # sessions refused for their declarations
@@ -166,11 +168,17 @@ class SessionWatch:
         already banned (its refused link not gone yet) is closed again, not counted again."""
         links = [link for link in self._session.info.links() if str(link.zid) == zid]
         with self._lock:
-            again = self._banned.get(zid, 0.0) > time.monotonic()
-            self._banned[zid] = time.monotonic() + self.ban_s
+            now = time.monotonic()
+            again = self._banned.get(zid, 0.0) > now
+            # a session back after its ban declares its whole, grown set again at once: each
+            # offence doubles its ban, so the bursts come ever rarer (at most a day apart)
+            offences = self._offences.get(zid, 0) + (0 if again else 1)
+            self._offences[zid] = offences
+            ban_s = min(self.ban_s * 2.0 ** (offences - 1), MAX_BAN_S)
+            self._banned[zid] = now + ban_s
             self._banned.move_to_end(zid)
             while len(self._banned) > MAX_BANNED:
-                self._banned.popitem(last=False)
+                self._offences.pop(self._banned.popitem(last=False)[0], None)
             self._topics.pop(zid, None)
         closed = sum(shut_down_socket(str(link.src), str(link.dst)) for link in links)
         if again:
@@ -180,7 +188,7 @@ class SessionWatch:
             self.refused += 1
             self.last_refused = f"{zid} ({where}): over {self.max_declarations} topics"
         _log.warning("bus_session_refused", zid=zid, topics=declared, bound=self.max_declarations, links=where,
-                     closed=closed, banned_s=self.ban_s,
+                     closed=closed, banned_s=ban_s, offence=offences,
                      hint="a client publishing on ever new topics; raise bus.limits.max_declarations_per_session if legitimate")
         if links and not closed:
             _log.error("bus_session_not_closed", zid=zid, links=where,

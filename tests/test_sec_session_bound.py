@@ -156,3 +156,19 @@ async def test_with_access_control_the_clients_own_tokens_are_refused_so_the_wat
         for _ in range(20):  # the tokens would have arrived by now
             await asyncio.sleep(0.05)
         assert robot.session_watch is not None and robot.session_watch.counts() == {} and robot.session_watch.refused == 0
+
+
+async def test_each_new_offence_of_a_session_doubles_its_ban(endpoint):
+    import time
+
+    cfg = config_from_dict({"services": [], "bus": {"listen": [endpoint],
+                                                   "limits": {"max_declarations_per_session": 5, "refused_session_ban_s": 0.2}}})
+    with Bus(cfg) as daemon:
+        watch = daemon.session_watch
+        assert watch is not None
+        lengths = []
+        for _ in range(3):
+            watch.refuse("0123456789abcdef", 6)  # no link: nothing to close, the ban is kept
+            lengths.append(watch._banned["0123456789abcdef"] - time.monotonic())
+            await wait_until(lambda: watch._banned["0123456789abcdef"] < time.monotonic(), 10, "the ban to end")
+        assert watch.refused == 3 and lengths[1] > 1.5 * lengths[0] and lengths[2] > 1.5 * lengths[1], lengths

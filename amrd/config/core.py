@@ -45,7 +45,7 @@ class BusLimitsConfig(Section):
     # zenoh keeps ~3.5 kB per key a remote session declares, while it is open, with no bound of
     # its own; amrctl publishes on a handful of topics, the viewer and the recorder on none
     max_declarations_per_session: int = Field(500, ge=0, le=1_000_000, description="most topics one remote amrd session may publish on or serve (counted by its liveliness tokens); a session over it is closed and kept out for refused_session_ban_s (0: no bound)")
-    refused_session_ban_s: float = Field(60.0, ge=0.0, le=86400.0, description="how long a session refused for its declarations is kept out: its reconnections are closed at once (s)")
+    refused_session_ban_s: float = Field(60.0, ge=0.0, le=86400.0, description="how long a session refused for its declarations is kept out, doubled at each new offence of the same session (s): its reconnections are closed at once")
 
     @model_validator(mode="after")
     def _sane(self) -> BusLimitsConfig:

@@ -14,7 +14,8 @@ and what the daemon keeps after each of three such clients has closed (malloc in
 before and after ``malloc_trim(0)``, Python objects: bounded, or growing with every session).
 Then, at the start (after the first
 leg, numba warm), the middle and the end: resident memory, glibc malloc in use and kept free,
-live objects by type (and tracemalloc's sites with ``--tracemalloc``), threads (zenoh's
+live objects by type (and tracemalloc's sites with ``--tracemalloc``), each after
+``malloc_trim(0)`` (so RSS counts memory in use, not freed pages glibc keeps), threads (zenoh's
 included), open file descriptors and the sim's own history; per leg its outcome. The growth from
 start to end is split into the sim's history, zenoh's state for the topics the remote sessions
 hold open at the end (bounded: at most the session bound each), and the rest,
@@ -316,6 +317,9 @@ async def soak(args: argparse.Namespace) -> dict:
     looks: list[dict] = []  # start, middle, end: resources, the attacker's counts, objects, a tracemalloc snapshot
 
     def look(name: str, world) -> None:
+        # glibc keeps freed memory in its arenas (a refused session's burst of declarations,
+        # freed at once); give it back first, so RSS counts what is in use, at every look alike
+        malloc_trim()
         watch = run.daemon.bus.session_watch
         looks.append({"name": name, "res": resources(world), "sent": dict(log.last) if log else {},
                       "flood": dict(flood_log.last) if flood_log else {},

@@ -61,10 +61,13 @@ def scan(caster, pose, rng):
 def config(**loop):
     # small submaps for a small room: a loop is searched once two submaps lie behind the robot;
     # key poses (and searches) every 0.3 m, not the default 0.5 m: the room's legs are 3 m and
-    # its front end drifts 3 % a metre, so the last correction must come from near the end
+    # its front end drifts 3 % a metre, so the last correction must come from near the end; the
+    # graph's model of the front end's heading drift is that drift (``drifted``: 0.03 rad/m; the
+    # matcher's on the simulated hospital route: 0.0035 rad at most over 327 m)
     return SlamConfig().replaced(size_cells=512, loop_closure={**SlamConfig().loop_closure.model_dump(),
                                                                "submap_nodes": 10, "optimise_every_loops": 1,
-                                                               "node_distance_m": 0.3, "search_every_nodes": 3, **loop})
+                                                               "node_distance_m": 0.3, "search_every_nodes": 3,
+                                                               "odometry_sigma_rad_per_m": 0.03, **loop})
 
 
 def drifted(truth, heading_drift_per_m=0.03, scale=1.02):

@@ -276,7 +276,7 @@ def _twin_rooms() -> OccupancyGrid:
     return OccupancyGrid(data, res)
 
 
-@pytest.mark.parametrize("far_share,expect", [(0.6, "held"), (0.97, "taken")])
+@pytest.mark.parametrize("far_share,expect", [(0.6, "held"), (0.97, "taken"), (1.0, "taken")])
 def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_share, expect):
     """The heaviest cluster in the twin room, 10 m from the tracked pose: with 60 % of the weight
     (the scan cannot tell the rooms apart) the estimate stays where the robot is tracked; with
@@ -315,7 +315,9 @@ def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_shar
     jumps = [r.jump for r in results]
     assert jumps == ["held"] * (cfg.global_jump_min_updates - 1) + ["taken"], jumps
     for r in results[:-1]:
-        assert abs(r.pose[0] - truth[0]) < 0.1 and not r.localized and math.sqrt(r.covariance[0, 0]) > 5.0, r
+        # the spread is the two places' distance, the same at every update (no particle left at
+        # the tracked pose: the odometry's pose with the tracked estimate's own covariance)
+        assert abs(r.pose[0] - truth[0]) < 0.1 and not r.localized and 9.0 < math.sqrt(r.covariance[0, 0]) < 11.0, r
     assert abs(results[-1].pose[0] - truth[0] - 10.0) < 0.1 and amcl.jumps_taken == 1
 
 

@@ -420,6 +420,7 @@ class Amcl:
         # pose, and for how many updates in a row it has
         self._contender: Pose2 | None = None
         self._contender_updates = 0
+        self._tracked_cov = np.eye(3)  # the last estimate's covariance from no contention
 
     # --- map and initialisation ------------------------------------------------------------
     def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
@@ -683,8 +684,9 @@ class Amcl:
                     far_mean = mean
                     if here is not None:
                         mean, cov, _ = here
+                        self._tracked_cov = np.array(cov, dtype=np.float64)
                     else:  # nothing left where the robot is tracked: the odometry's pose, for now
-                        mean, cov = np.asarray(tracked, dtype=np.float64), self.last_result.covariance.copy()
+                        mean, cov = np.asarray(tracked, dtype=np.float64), self._tracked_cov.copy()
                     if strong:
                         # undecided between two places: the covariance spans both, so the pose is
                         # not trusted (the controller holds the robot) until the evidence settles
@@ -692,6 +694,9 @@ class Amcl:
                         cov = cov + np.outer(d, d)
             else:
                 self._contender, self._contender_updates = None, 0
+            if cluster_jump != "held":
+                # the covariance of the tracked estimate itself (a contention widens it, above)
+                self._tracked_cov = np.array(cov, dtype=np.float64)
             if nb > 0 and self.updates % c.resample_interval == 0:
                 if (not c.selective_resampling) or n_eff < 0.5 * pf.n or p_random > 0.0:
                     pf.resample(p_random)

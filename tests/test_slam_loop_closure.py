@@ -300,3 +300,31 @@ def test_a_corridor_loop_is_ambiguous_a_corner_is_not():
     pts_c = np.concatenate([pts, np.column_stack([np.full_like(ys, 3.025), ys])])
     amb = closer._ambiguity(corner, (0.0, 0.0), pts_c, pose)
     assert amb < closer.cfg.max_ambiguity, amb
+
+
+def test_background_closer_finds_the_loops_off_the_callers_thread(room):
+    """The live service's closer: ``submit`` only queues; its thread closes the loops of a
+    drifting front end, and its correction and its map follow. ``close`` joins the thread once
+    every queued result is in (a wall bound far from the normal case)."""
+    from amrd.slam.loopclosure import BackgroundLoopCloser
+
+    rng = np.random.default_rng(3)
+    truth = laps(2)
+    fe = drifted(truth)
+    bg = BackgroundLoopCloser(config())
+    bg.warm_up()
+    try:
+        for i, (p, q) in enumerate(zip(truth, fe)):
+            r, a = scan(room, p, rng)
+            bg.submit(0.1 * i, q, np.diag([1e-4, 1e-4, 1e-5]), np.column_stack([r * np.cos(a), r * np.sin(a)]), TRACKING)
+        bg.grid()  # asks for one: the thread draws it from the optimised key poses
+    finally:
+        bg.close(timeout_s=300.0)
+    assert not bg._thread.is_alive(), f"the loop-closure thread still has {bg.backlog} results queued"
+    fig = bg.figures()
+    assert fig["loop_errors"] == 0, bg.last_error
+    assert fig["key_poses"] > 20 and fig["loops_accepted"] >= 3 and fig["optimisations"] >= 1, fig
+    # the newest front-end pose, corrected, lies nearer the truth than the front end's
+    x, y, _ = bg.correct(fe[-1])
+    assert math.hypot(x - truth[-1][0], y - truth[-1][1]) < 0.5 * math.hypot(fe[-1][0] - truth[-1][0], fe[-1][1] - truth[-1][1])
+    assert bg.grid() is not None

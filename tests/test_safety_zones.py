@@ -316,3 +316,27 @@ def test_walls_cut_by_the_followed_range_are_not_objects_that_move():
         pts = np.concatenate((ahead, side))
         pred = cp.update(t, pts, (robot_x, 0.0, 0.0))
         assert len(pred) == 0, (k, pred)
+
+
+def test_after_a_gap_in_the_scans_objects_near_are_not_followed_until_the_next_pair():
+    """A stalled chain left no scan within closing_max_baseline_s: a person near the robot cannot
+    be seen to move, so the follower says it is blind to their motion until a scan a baseline
+    older is at hand again (two scans at 15 Hz); with nothing near, there is nothing to follow."""
+    c = _closing()
+    person = _disc(0.9, 0.0)
+    dt = 1.0 / 15.0
+    c.update(0.0, person, (0.0, 0.0, 0.0))
+    assert c.blind_to_motion  # the very first scan: nothing yet to compare with
+    for k in range(1, 4):
+        c.update(k * dt, person, (0.0, 0.0, 0.0))
+    assert not c.blind_to_motion and c.followed and c.near == 1
+    t = 3 * dt + Z.closing_max_baseline_s + 0.3  # the gap
+    c.update(t, person, (0.0, 0.0, 0.0))
+    assert c.blind_to_motion
+    c.update(t + dt, person, (0.0, 0.0, 0.0))
+    assert c.blind_to_motion  # younger than closing_baseline_s: still no pair
+    c.update(t + 2 * dt, person, (0.0, 0.0, 0.0))
+    assert not c.blind_to_motion
+    far = _closing()
+    far.update(0.0, _disc(Z.closing_range_m + 1.0, 0.0), (0.0, 0.0, 0.0))
+    assert far.near == 0 and not far.blind_to_motion

@@ -21,6 +21,11 @@ the motion across the surface (the aperture problem), so a person walking past t
 seem to come at it. Walls are longer than ``closing_max_size_m`` and never paired; an object
 that jumps farther than a person moves (a new object, an occlusion) is ignored, as is one that
 moves away.
+
+``near`` and ``followed`` say whether the newest scan's objects could be followed at all: after
+a gap in the scans (a stalled chain) or a reset there is no scan within the baseline window to
+compare with, and a person walking at the robot is not seen to move until there is one
+(``blind_to_motion``).
 """
 
 from __future__ import annotations
@@ -60,11 +65,20 @@ class ClosingPoints:
         self._hist: collections.deque[tuple[float, list[tuple[np.ndarray, np.ndarray]]]] = collections.deque()
         self.closing = 0          # points closing in on the newest scan
         self.speed_mps = 0.0      # the fastest object closing in
+        self.near = 0             # objects near the robot on the newest scan
+        self.followed = False     # the newest scan had an older one to compare with
 
     def reset(self) -> None:
         """Forget the scans (the odometry frame changed: a gap in the wheel speeds)."""
         self._hist.clear()
         self.closing, self.speed_mps = 0, 0.0
+        self.near, self.followed = 0, False
+
+    @property
+    def blind_to_motion(self) -> bool:
+        """Objects are near the robot but the newest scan had none to be compared with (a gap in
+        the scans, a reset): whether they close in cannot be told yet."""
+        return self.near > 0 and not self.followed
 
     def update(self, stamp: float, pts: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
         """The scan at ``stamp`` (points in base_link, in scan order) taken with the robot at
@@ -90,6 +104,7 @@ class ClosingPoints:
         while len(h) > 1 and stamp - h[1][0] >= s.closing_baseline_s:
             h.popleft()  # the second one is already old enough to compare with
         self.closing, self.speed_mps = 0, 0.0
+        self.near, self.followed = len(objs), ref is not None
         if ref is None or not now or not ref[1]:
             return np.zeros((0, 2))
         dt = stamp - ref[0]

@@ -148,7 +148,9 @@ class Goal:
     no_way: BlockerClock = field(default_factory=lambda: BlockerClock(_MOVED_M))
     no_path_xy: tuple[float, float] = (math.nan, math.nan)  # where the robot was when no_way started
     ahead: BlockerClock = field(default_factory=lambda: BlockerClock(_MOVED_M))  # the current episode's obstacle: replan_after_s
-    wait_began_at: float | None = None      # first blocked at this place (whatever blocked it since): blocked_max_wait_s
+    # blocked_total_s when the robot was first blocked at this place (whatever blocked it since),
+    # None once it got away: the time blocked here in all (blocked_max_wait_s)
+    wait_base_s: float | None = None
     wait_began_xy: tuple[float, float] = (math.nan, math.nan)
     clear_since: float | None = None        # path ahead clear since (while blocked)
     next_retry: float = -math.inf
@@ -439,7 +441,7 @@ class NavigatorService(Service):
             now = self.clock.now()
             g.path = np.asarray(reply["points"], dtype=np.float64)  # held: checked for the way to open
             g.path_length_m = float(reply["path_length_m"])
-            g.blocked_since = g.wait_began_at = now
+            g.blocked_since, g.wait_base_s = now, g.blocked_total_s
             g.wait_began_xy = (pose.x, pose.y)
             blockers = self._blockers(g, pose, start=0)[1]
             g.no_way.start(now, blockers)
@@ -549,8 +551,8 @@ class NavigatorService(Service):
         elif g.state == "driving" and pose is not None:
             if g.no_way.running and math.hypot(pose.x - g.no_path_xy[0], pose.y - g.no_path_xy[1]) > nc.blocked_lookahead_m:
                 g.no_way.stop()  # the way did open: the robot got past where it found none
-            if g.wait_began_at is not None and math.hypot(pose.x - g.wait_began_xy[0], pose.y - g.wait_began_xy[1]) > nc.blocked_lookahead_m:
-                g.wait_began_at = None
+            if g.wait_base_s is not None and math.hypot(pose.x - g.wait_began_xy[0], pose.y - g.wait_began_xy[1]) > nc.blocked_lookahead_m:
+                g.wait_base_s = None
             hit, blockers = self._blockers(g, pose)
             if hit is not None:
                 self._another_obstacle(g, now, blockers, ahead=False)  # (a new episode starts its own)
@@ -563,8 +565,8 @@ class NavigatorService(Service):
             elif hit is not None:
                 g.ahead.stop()
                 g.ahead.start(now, blockers)
-                if g.wait_began_at is None:
-                    g.wait_began_at, g.wait_began_xy = now, (pose.x, pose.y)
+                if g.wait_base_s is None:
+                    g.wait_base_s, g.wait_began_xy = g.blocked_total_s, (pose.x, pose.y)
                 g.blocked_since, g.clear_since, g.blocked_events = now, None, g.blocked_events + 1
                 g.speed_mps = 0.0
                 self.health.inc("blocked_events")
@@ -634,8 +636,10 @@ class NavigatorService(Service):
             if now - g.blocked_since >= nc.blocked_timeout_s:
                 self._end(g, "failed", "blocked", f"blocked with no fresh obstacle layer for {now - g.blocked_since:.0f} s")
             return
-        if g.wait_began_at is not None and now - g.wait_began_at >= nc.blocked_max_wait_s:
-            self._end(g, "failed", "blocked", f"blocked here for {now - g.wait_began_at:.0f} s in all (blocked_max_wait_s) by "
+        here_s = (g.blocked_total_s + now - g.blocked_since - g.wait_base_s
+                  if g.wait_base_s is not None and g.blocked_since is not None else 0.0)
+        if here_s >= nc.blocked_max_wait_s:
+            self._end(g, "failed", "blocked", f"blocked here for {here_s:.0f} s in all (blocked_max_wait_s) by "
                       f"obstacles that kept coming in the way, {g.blocked_events + g.ahead.restarts} in turn")
             return
         hit, blockers = self._blockers(g, pose)

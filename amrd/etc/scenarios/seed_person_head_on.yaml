@@ -2,12 +2,12 @@
 # start: 0 0 0
 # goals: 3.8,2.8
 # expect: succeeded
-# Start (0, 0, 0), goal (3.8, 2.8). A person walks back and forth along the top gap (above the
-# central obstacle) where the robot's path runs east, a little toward the wall side (y = 3.2:
-# their edge 0.06 m inside the robot's lane): going west they meet the robot head-on in the 1.3 m
-# gap. Their loop (2.9 m each way at 0.9 m/s, 6.4 s round) is shorter than the robot's time
-# along the gap, so they meet it head-on whenever it gets there (a walk made once missed a robot
-# a few seconds late or early).
+# Start (0, 0, 0), goal (3.8, 2.8). A person walks round the room against the robot's way:
+# west along the top gap (above the central obstacle, a little toward the wall side: y = 3.2,
+# their edge 0.06 m inside the robot's lane), down the left side, east along the bottom wall and
+# up the right side, again and again (15 m, 17 s a round at 0.9 m/s). The robot goes up the left
+# side and east along the top gap, so they meet head-on on its way whenever it gets there (a walk
+# made once missed a robot a few seconds late or early; one pacing the gap closed it for good).
 # Expected: succeeded, no collision.
 obstacles:
-  - {type: person, radius: 0.25, speed_mps: 0.9, waypoints: [[4.2, 3.2], [1.3, 3.2]], loop: true, start_s: 8}
+  - {type: person, radius: 0.25, speed_mps: 0.9, waypoints: [[4.2, 3.2], [1.3, 3.2], [-0.2, 1.8], [-0.2, -0.2], [4.2, -0.2]], loop: true, start_s: 8}

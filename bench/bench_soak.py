@@ -300,6 +300,13 @@ class AttackerLog:
         self._thread.join(timeout)
 
 
+async def recover(clock) -> None:
+    """A look blocks the event loop for a moment (the garbage collector's walk over every object,
+    ``malloc_trim``): the pose it held up arrives again before the next leg starts, so a leg is
+    not refused for a stale pose the bench itself caused."""
+    await clock.sleep(3.0)
+
+
 async def soak(args: argparse.Namespace) -> dict:
     from amrd.cli import sim as sim_cli
     from amrd.log import configure_logging
@@ -346,6 +353,7 @@ async def soak(args: argparse.Namespace) -> dict:
             flood_log = AttackerLog(flooder)
             await clock.sleep(3.0 * args.time_scale)  # the attacker's session is up: its link counts at the start
             look("start", world)
+            await recover(clock)
             start, sim0, wall0 = looks[0]["res"], clock.now(), time.monotonic()
             samples = [(0.0, start)]
             k = 1
@@ -364,6 +372,7 @@ async def soak(args: argparse.Namespace) -> dict:
                       flush=True)
                 if len(looks) == 1 and t_min >= args.sim_minutes / 2:
                     look("middle", world)
+                    await recover(clock)
                 k += 1
                 if r.collision:  # the world holds the robot where it touched: every later leg would end at once
                     print(f"  soak ended early at sim {t_min:.1f} min: the robot touched an obstacle ({r.detail})", flush=True)

@@ -92,7 +92,10 @@ async def _drive_at_the_box(endpoint, appear_after_s, v_max, front, box_near_x):
             world.start_scenario()
             t0 = clock.now()
             track = []  # (time since the scenario started, x, v) of the true robot
-            while clock.now() - t0 < appear_after_s + 4.0:
+            # until the robot is at rest after the box appeared: a stalled machine (the MCU's
+            # watchdog stopping the motors in each stall) can leave it still on its way at +4 s
+            while (clock.now() - t0 < appear_after_s + 4.0
+                   or (clock.now() - t0 < appear_after_s + 15.0 and abs(world.state.v) > 0.01)):
                 client.publish("cmd/vel/teleop", VelocityCommand(stamp=0.0, v_mps=1.0, omega_radps=0.0, source="teleop"))
                 track.append((clock.now() - t0, world.state.x, world.state.v))
                 await clock.sleep(0.05)

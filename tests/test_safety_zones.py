@@ -318,25 +318,19 @@ def test_walls_cut_by_the_followed_range_are_not_objects_that_move():
         assert len(pred) == 0, (k, pred)
 
 
-def test_after_a_gap_in_the_scans_objects_near_are_not_followed_until_the_next_pair():
-    """A stalled chain left no scan within closing_max_baseline_s: a person near the robot cannot
-    be seen to move, so the follower says it is blind to their motion until a scan a baseline
-    older is at hand again (two scans at 15 Hz); with nothing near, there is nothing to follow."""
-    c = _closing()
-    person = _disc(0.9, 0.0)
-    dt = 1.0 / 15.0
-    c.update(0.0, person, (0.0, 0.0, 0.0))
-    assert c.blind_to_motion  # the very first scan: nothing yet to compare with
-    for k in range(1, 4):
-        c.update(k * dt, person, (0.0, 0.0, 0.0))
-    assert not c.blind_to_motion and c.followed and c.near == 1
-    t = 3 * dt + Z.closing_max_baseline_s + 0.3  # the gap
-    c.update(t, person, (0.0, 0.0, 0.0))
-    assert c.blind_to_motion
-    c.update(t + dt, person, (0.0, 0.0, 0.0))
-    assert c.blind_to_motion  # younger than closing_baseline_s: still no pair
-    c.update(t + 2 * dt, person, (0.0, 0.0, 0.0))
-    assert not c.blind_to_motion
-    far = _closing()
-    far.update(0.0, _disc(Z.closing_range_m + 1.0, 0.0), (0.0, 0.0, 0.0))
-    assert far.near == 0 and not far.blind_to_motion
+def test_a_late_scan_predicts_a_person_further_on_by_its_age():
+    """A scan that reached the monitor late (a loaded machine) shows a person where they were:
+    by the time the wheels could stop they have walked on for the scan's age plus the reaction
+    time, so the prediction reaches that much further (never past touching the footprint)."""
+    dt, speed = 1.0 / 15.0, 1.0
+    fresh, late = _closing(), _closing()
+    y0 = 0.23 + 0.25 + 0.8  # the person's centre, 0.8 m from the robot's left side, walking at it
+    for k in range(4):
+        person = _disc(0.1, y0 - speed * k * dt)
+        p_fresh = fresh.update(k * dt, person, (0.0, 0.0, 0.0))
+        p_late = late.update(k * dt, person, (0.0, 0.0, 0.0), age_s=0.2)
+    assert len(p_fresh) and len(p_late)
+    d_now = float(FP.distance(_disc(0.1, y0 - speed * 3 * dt)).min())
+    d_fresh, d_late = float(FP.distance(p_fresh).min()), float(FP.distance(p_late).min())
+    assert d_fresh == pytest.approx(d_now - speed * Z.reaction_time_s, abs=0.03)
+    assert d_late == pytest.approx(d_now - speed * (Z.reaction_time_s + 0.2), abs=0.03)

@@ -21,11 +21,6 @@ the motion across the surface (the aperture problem), so a person walking past t
 seem to come at it. Walls are longer than ``closing_max_size_m`` and never paired; an object
 that jumps farther than a person moves (a new object, an occlusion) is ignored, as is one that
 moves away.
-
-``near`` and ``followed`` say whether the newest scan's objects could be followed at all: after
-a gap in the scans (a stalled chain) or a reset there is no scan within the baseline window to
-compare with, and a person walking at the robot is not seen to move until there is one
-(``blind_to_motion``).
 """
 
 from __future__ import annotations
@@ -65,25 +60,18 @@ class ClosingPoints:
         self._hist: collections.deque[tuple[float, list[tuple[np.ndarray, np.ndarray]]]] = collections.deque()
         self.closing = 0          # points closing in on the newest scan
         self.speed_mps = 0.0      # the fastest object closing in
-        self.near = 0             # objects near the robot on the newest scan
-        self.followed = False     # the newest scan had an older one to compare with
 
     def reset(self) -> None:
         """Forget the scans (the odometry frame changed: a gap in the wheel speeds)."""
         self._hist.clear()
         self.closing, self.speed_mps = 0, 0.0
-        self.near, self.followed = 0, False
 
-    @property
-    def blind_to_motion(self) -> bool:
-        """Objects are near the robot but the newest scan had none to be compared with (a gap in
-        the scans, a reset): whether they close in cannot be told yet."""
-        return self.near > 0 and not self.followed
-
-    def update(self, stamp: float, pts: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
+    def update(self, stamp: float, pts: np.ndarray, pose: tuple[float, float, float], age_s: float = 0.0) -> np.ndarray:
         """The scan at ``stamp`` (points in base_link, in scan order) taken with the robot at
-        ``pose`` (odometry frame); returns the (M, 2) predicted base_link points of the objects
-        closing in (M may be 0)."""
+        ``pose`` (odometry frame) and judged ``age_s`` after ``stamp``; returns the (M, 2)
+        predicted base_link points of the objects closing in (M may be 0), where they will be
+        ``reaction_time_s`` from now: the scan's age is added, since a person walked on while
+        the scan reached the monitor (a late scan on a loaded machine)."""
         s = self.s
         h = self._hist
         if h and stamp <= h[-1][0]:
@@ -104,7 +92,6 @@ class ClosingPoints:
         while len(h) > 1 and stamp - h[1][0] >= s.closing_baseline_s:
             h.popleft()  # the second one is already old enough to compare with
         self.closing, self.speed_mps = 0, 0.0
-        self.near, self.followed = len(objs), ref is not None
         if ref is None or not now or not ref[1]:
             return np.zeros((0, 2))
         dt = stamp - ref[0]
@@ -124,7 +111,7 @@ class ClosingPoints:
                 continue  # moving, but not at the robot (walking past, or away)
             move = centroid - old_centroids[j]
             unit = np.array([c * move[0] + sn * move[1], -sn * move[0] + c * move[1]]) / shift
-            travel = min(speed * s.reaction_time_s, d_now)
+            travel = min(speed * (s.reaction_time_s + max(0.0, age_s)), d_now)
             out.append(pts[idx] + unit * travel)
             self.closing += len(idx)
             self.speed_mps = max(self.speed_mps, speed)

@@ -22,9 +22,7 @@ People walking at the robot (``collision_monitor.closing``, ``amrd.safety.closin
 compared with one ``closing_baseline_s`` older in the wheel odometry's frame
 (the ``omega_wheels`` frame of ``mcu/feedback``, integrated by ``amrd.slam.odometry.WheelOdometry``; without it the
 commands sent are integrated instead), and the points closing in are judged also where they will
-be after ``reaction_time_s``; after a gap in the scans (no scan within ``closing_max_baseline_s``
-to compare with) a moving command stops while objects are near, until the next pair of scans
-follows them ("blind to motion"). The stop zone's reach follows the command's speed, floored at the
+be after ``reaction_time_s`` plus the scan's age. The stop zone's reach follows the command's speed, floored at the
 duty-cycle dead band's (``amrd.safety.zones.stop_reach_m``): the speed the wheels really run.
 A slow-down or approach scale never puts the faster wheel under the dead band either: it is
 floored there (``judge``'s ``floor_speed_mps``), since the duty-cycle conversion would speed a
@@ -101,7 +99,7 @@ class CollisionMonitorService(Service):
             if frame != self._odom_segment:
                 self.closing.reset()  # another frame (wheel odometry came or went, a gap): start over
                 self._odom_segment = frame
-            self._closing_pts = self.closing.update(mid, self._points, pose)
+            self._closing_pts = self.closing.update(mid, self._points, pose, age_s=self.clock.now() - mid)
             if len(self._closing_pts):
                 self.health.inc("closing_scans")
             self.health.set("closing_points", self.closing.closing)
@@ -155,13 +153,6 @@ class CollisionMonitorService(Service):
                 j = Judgement("stopped", "blind", 0.0, (math.nan, math.nan), math.inf, math.inf, f"blind: {why}")
             elif not cmd.enabled:
                 j = judge(self._points, self.footprint, 0.0, 0.0, self.zones)
-            elif self.closing is not None and self.closing.blind_to_motion and (cmd.v_mps != 0.0 or cmd.omega_radps != 0.0):
-                # a gap in the scans left no older scan to follow the objects near the robot
-                # with: a person walking at it would not be seen to move, so wait for the next pair
-                j = judge(self._points, self.footprint, 0.0, 0.0, self.zones)
-                j = dataclasses.replace(j, state="stopped", zone="blind", scale=0.0,
-                                        reason=f"blind to motion: {self.closing.near} object(s) near and no scan within "
-                                               f"{self.c.closing_max_baseline_s:g} s to follow them with (a gap in the scans)")
             elif self._keyboard_driven(cmd):
                 # the MCU drives its own keyboard duty cycles for the signs of the command: judge
                 # that motion; it cannot be slowed, so a slow-down is a stop

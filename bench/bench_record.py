@@ -30,7 +30,7 @@
 4. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
    to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
 
-``python -m bench record`` (the defaults: 3 blocks, 6 legs of each kind, up to 150 scans each,
+``python -m bench record`` (the defaults: 2 blocks, 4 legs of each kind, up to 150 scans each,
 about 5 minutes); ``python bench/bench_record.py --blocks N --scans N [--no-daemon]`` for other counts
 """
 
@@ -402,7 +402,7 @@ async def _send_path_cost(rounds: int, seconds: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record")
-    p.add_argument("--blocks", type=int, default=3, help="blocks of six legs, A B C C B A (two legs of each kind a block, one daemon)")
+    p.add_argument("--blocks", type=int, default=2, help="blocks of six legs, A B C C B A (two legs of each kind a block, one daemon)")
     p.add_argument("--scans", type=int, default=150, help="scans counted per leg (its first, while driving)")
     p.add_argument("--no-daemon", action="store_true", help="only the writer and bridge figures")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])

@@ -89,15 +89,21 @@ def bench_writer() -> None:
 
 
 LEGS = [(0.8, 2.0), None]  # the seed room's route up to its first bend (2.1 m); None: back to the start
-KINDS = {"off": "no recorder        ", "process": "amrd record process", "service": "recorder service   "}
+KINDS = {"off": "no recorder        ", "process": "amrd record process", "service": "recorder service   ",
+         "count": "subscriber only    "}
+DEFAULT_KINDS = ("off", "process", "service")
 
 
 def _recorder_cmd(kind: str, config, endpoint: str, folder: Path) -> list[str] | None:
     """``process``: ``amrd record`` of every topic with the ROS 2 views, as a user runs it by hand;
     ``service``: the very command line the daemon's ``recorder`` service runs as its child
-    (``recorder_command``: rotating files, ``nice`` 10, status lines)."""
+    (``recorder_command``: rotating files, ``nice`` 10, status lines); ``count``: a subscriber of
+    every topic that only counts (the daemon's cost of a remote subscriber, without a recorder's
+    CPU beside it on the machine's cores)."""
     if kind == "off":
         return None
+    if kind == "count":
+        return [sys.executable, "-c", f"import bench.bench_record as b; b._count_subscriber({endpoint!r})"]
     if kind == "process":
         return [sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--out", str(folder / "rec.mcap")]
     from amrd.services.recorder import recorder_command
@@ -108,7 +114,7 @@ def _recorder_cmd(kind: str, config, endpoint: str, folder: Path) -> list[str] |
     return recorder_command(cfg)
 
 
-async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
+async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[str, list[dict]]:
     """One simulated daemon (15 Hz scans) driving ``legs`` legs back and forth, the recorder kind
     of each leg cycling A B C, C B A, ... (so drift of the shared machine and of the drive hits all
     kinds alike, and all kinds share the one daemon, its map and its localization). Per leg, over
@@ -129,7 +135,6 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
     config = sim_cli.build_config(ns)
     config.sim.lidar.scan_rate_hz = 15.0
     start_xy = (config.sim.start.x_m, config.sim.start.y_m)
-    kinds = list(KINDS)
     results: dict[str, list[dict]] = {k: [] for k in kinds}
     async with sim_daemon(config) as run:
         clock = run.clock
@@ -162,8 +167,10 @@ async def _drive(legs: int, scans: int, folder: Path) -> dict[str, list[dict]]:
                 (folder / f"{kind}{k}").mkdir(parents=True, exist_ok=True)
                 proc = None
                 if cmd is not None:
-                    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                    ready = proc.stdout if kind == "service" else proc.stderr  # its first status line / "recording ..."
+                    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                            cwd=REPO)
+                    # its first status line / "subscribed" / "recording ..."
+                    ready = proc.stdout if kind in ("service", "count") else proc.stderr
                     await asyncio.to_thread(ready.readline)
                     await asyncio.sleep(0.5)  # its subscription reaches the daemon
                     leg["pid"] = proc.pid
@@ -404,8 +411,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record")
     p.add_argument("--blocks", type=int, default=2, help="blocks of six legs, A B C C B A (two legs of each kind a block, one daemon)")
     p.add_argument("--scans", type=int, default=150, help="scans counted per leg (its first, while driving)")
+    p.add_argument("--kinds", default=",".join(DEFAULT_KINDS),
+                   help=f"comma-separated leg kinds, 'off' first: {', '.join(KINDS)} (count: a subscriber that only counts)")
     p.add_argument("--no-daemon", action="store_true", help="only the writer and bridge figures")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])
+    kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
+    if not kinds or kinds[0] != "off" or any(k not in KINDS for k in kinds) or len(set(kinds)) != len(kinds):
+        p.error(f"--kinds: 'off' first, then distinct kinds of {', '.join(KINDS)}; got {args.kinds!r}")
     bench_writer()
     print("== view: amrd view streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz to one Foxglove client")
     v = asyncio.run(_view_cpu(15.0))
@@ -428,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
           "no recorder, `amrd record` (its own process, every topic, ROS 2 views), and the recorder service's "
           f"child command (rotating files, nice 10); up to {args.scans} scans counted per leg")
     with tempfile.TemporaryDirectory() as d:
-        results = asyncio.run(_drive(2 * args.blocks, args.scans, Path(d)))
+        results = asyncio.run(_drive(2 * args.blocks, args.scans, Path(d), kinds))
 
     def spread(kind: str, key: str) -> tuple[float, float, float]:
         v = [r[key] for r in results[kind] if math.isfinite(r[key])]
@@ -438,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
         lat = np.concatenate([r["lat"] for r in results[kind]] or [np.zeros(0)]) * 1e3
         return (float(np.median(lat)), float(np.percentile(lat, 95))) if len(lat) else (math.nan, math.nan)
 
-    for kind in KINDS:
+    for kind in kinds:
         tx = spread(kind, "tx_ms_per_scan")
         print(f"  {KINDS[kind]}: zenoh's tx threads in the daemon {tx[0]:.2f} [{tx[1]:.2f}-{tx[2]:.2f}] ms/scan "
               "(the part of the daemon's CPU that only a remote subscriber causes, apart from its puts)")
@@ -447,15 +459,16 @@ def main(argv: list[str] | None = None) -> int:
     def thread_median(kind: str, group: str) -> float:
         return float(np.median([r["threads_ms_per_scan"].get(group, 0.0) for r in results[kind]])) if results[kind] else math.nan
 
-    print("  the daemon's threads, CPU ms/scan, median of legs (no recorder / amrd record / recorder service):")
+    print(f"  the daemon's threads, CPU ms/scan, median of legs ({' / '.join(KINDS[k].strip() for k in kinds)}):")
     for g in groups:
-        m = [thread_median(k, g) for k in KINDS]
+        m = [thread_median(k, g) for k in kinds]
         if max(m) >= 0.05:
-            print(f"    {g:<16} {m[0]:7.2f} {m[1]:7.2f} {m[2]:7.2f}")
+            print(f"    {g:<16} " + " ".join(f"{x:7.2f}" for x in m))
     off_cpu = spread("off", "cpu_ms_per_scan")
     off_lat = latency("off")
     print(f"  daemon CPU ms/scan, median of legs [min-max]: no recorder {off_cpu[0]:.2f} [{off_cpu[1]:.2f}-{off_cpu[2]:.2f}]")
-    for kind in ("process", "service"):
+    others = [k for k in kinds if k != "off"]
+    for kind in others:
         c = spread(kind, "cpu_ms_per_scan")
         r = spread(kind, "rec_ms_per_scan")
         lat = latency(kind)
@@ -464,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
               f"(no recorder {off_lat[0]:.1f} / {off_lat[1]:.1f}); the recorder's own CPU {r[0]:.2f} ms/scan "
               "(target ratios <= 1.05)")
     blocks = len(results["off"]) // 2
-    for kind in ("process", "service"):
+    for kind in others:
         for key, label in (("cpu_ms_per_scan", "daemon CPU"), ("lat_med_ms", "scan-to-wheels median")):
             ratios = []
             for b in range(blocks):

@@ -182,12 +182,13 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                 if proc is not None:
                     proc.terminate()
                     await asyncio.to_thread(proc.communicate, timeout=20)
-                results[kind].append(_leg_figures(samples[:scans + 1], wheels, r.outcome))
+                results[kind].append(_leg_figures(samples[:scans + 1], wheels, r.outcome, config.sim.lidar.scan_rate_hz))
                 f = results[kind][-1]
                 print(f"  leg {k + 1:2d} {KINDS[kind]}: daemon {f['cpu_ms_per_scan']:.2f} ms CPU/scan"
                       + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
                       + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan, {f['msgs_per_scan']:.1f} messages sent/scan"
-                      + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} scans ({r.outcome})", flush=True)
+                      + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} poses "
+                      + f"({f['poses_per_scan']:.2f} of the scans; {r.outcome})", flush=True)
         finally:
             for w in watchers:
                 w.cancel()
@@ -216,17 +217,22 @@ def _threads_cpu_s() -> dict[str, float]:
 
 
 def _leg_figures(samples: list[tuple[float, float, float, float, dict[str, float] | None, int]], wheels: list[float],
-                 outcome: str) -> dict:
+                 outcome: str, scan_rate_hz: float) -> dict:
+    """A leg's figures per LiDAR scan: the CPU between the first and the last counted pose over
+    the scans the LiDAR made in that time (clock seconds x its rate), not over the poses, which
+    are fewer when the matcher skips scans on a loaded machine (that would count a slower daemon
+    as a costlier one per scan); ``poses_per_scan`` is the share of scans that made a pose."""
     w = np.array(wheels)
     lat = []
     for b in samples[1:]:
         i = np.searchsorted(w, b[0])
         if i < len(w):
             lat.append(w[i] - b[1])
-    n = max(len(samples) - 1, 1)
+    n = max((samples[-1][0] - samples[0][0]) * scan_rate_hz, 1.0) if len(samples) > 1 else 1.0
     t0, t1 = (samples[0][4], samples[-1][4]) if len(samples) > 1 else (None, None)
     threads = {k: (t1.get(k, 0.0) - t0.get(k, 0.0)) * 1e3 / n for k in t1} if t0 is not None and t1 is not None else {}
-    return {"threads_ms_per_scan": threads,"outcome": outcome, "scans": len(samples) - 1, "lat": lat,
+    return {"threads_ms_per_scan": threads, "outcome": outcome, "scans": len(samples) - 1, "lat": lat,
+            "poses_per_scan": (len(samples) - 1) / n,
             "cpu_ms_per_scan": (samples[-1][2] - samples[0][2]) * 1e3 / n if len(samples) > 1 else math.nan,
             "rec_ms_per_scan": (samples[-1][3] - samples[0][3]) * 1e3 / n if len(samples) > 1 else math.nan,
             "tx_ms_per_scan": threads.get("tx", 0.0) if threads else math.nan,

@@ -140,10 +140,15 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
         clock = run.clock
         pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
         wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
+        # the scans the LiDAR driver published (raw, not decoded): the unit of work. A starved
+        # machine makes the sim and the daemon skip work (revolutions, poses), so CPU per clock
+        # second or per pose would count a slower daemon as a cheaper or costlier one
+        scan_sub = run.bus.subscribe("scan", None, maxsize=10000)
+        scans_seen = {"n": 0}
         # per scan while driving: (pose arrival, scan stamp, this process's CPU, the recorder's CPU,
         # the CPU of this process's threads by name: read at the first and the last counted scan
         # only, the messages this process has published)
-        samples: list[tuple[float, float, float, float, dict[str, float] | None, int]] = []
+        samples: list[tuple[float, float, float, float, dict[str, float] | None, int, int]] = []
         wheels: list[float] = []
         leg = {"driving": False, "pid": 0}
 
@@ -152,14 +157,23 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                 if leg["driving"]:
                     tx = _threads_cpu_s() if len(samples) in (0, scans) else None
                     samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, tx,
-                                    run.bus.published))
+                                    run.bus.published, scans_seen["n"]))
 
         async def take_wheels() -> None:
             async for _ in wheel_sub:
                 wheels.append(clock.now())
 
-        watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels())]
+        async def take_scans() -> None:
+            async for _ in scan_sub:
+                scans_seen["n"] += 1
+
+        watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels()), asyncio.ensure_future(take_scans())]
         try:
+            # one round trip first, not counted: the first leg after the start ran with fewer
+            # poses per scan and fewer messages (localization settling, first compilations) and
+            # would have been an odd block's first no-recorder leg
+            for goal in LEGS:
+                await drive_to_goal(run, goal or start_xy, timeout_s=120.0, localize_timeout_s=60.0)
             for k in range(legs * len(kinds)):
                 rnd, i = divmod(k, len(kinds))
                 kind = kinds[i] if rnd % 2 == 0 else kinds[::-1][i]
@@ -188,7 +202,7 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                       + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
                       + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan, {f['msgs_per_scan']:.1f} messages sent/scan"
                       + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} poses "
-                      + f"({f['poses_per_scan']:.2f} of the scans; {r.outcome})", flush=True)
+                      + f"({f['poses_per_scan']:.2f} of the scans, {f['scans_per_s']:.1f} scans/s; {r.outcome})", flush=True)
         finally:
             for w in watchers:
                 w.cancel()
@@ -216,23 +230,25 @@ def _threads_cpu_s() -> dict[str, float]:
     return out
 
 
-def _leg_figures(samples: list[tuple[float, float, float, float, dict[str, float] | None, int]], wheels: list[float],
+def _leg_figures(samples: list[tuple[float, float, float, float, dict[str, float] | None, int, int]], wheels: list[float],
                  outcome: str, scan_rate_hz: float) -> dict:
     """A leg's figures per LiDAR scan: the CPU between the first and the last counted pose over
-    the scans the LiDAR made in that time (clock seconds x its rate), not over the poses, which
-    are fewer when the matcher skips scans on a loaded machine (that would count a slower daemon
-    as a costlier one per scan); ``poses_per_scan`` is the share of scans that made a pose."""
+    the scans the LiDAR driver published in that time, not over the poses (fewer when the matcher
+    skips scans on a loaded machine) nor over clock time (a starved LiDAR emulator makes fewer
+    revolutions); ``poses_per_scan`` is the share of scans that made a pose, ``scans_per_s`` the
+    scan rate achieved (``scan_rate_hz`` when nothing starves)."""
     w = np.array(wheels)
     lat = []
     for b in samples[1:]:
         i = np.searchsorted(w, b[0])
         if i < len(w):
             lat.append(w[i] - b[1])
-    n = max((samples[-1][0] - samples[0][0]) * scan_rate_hz, 1.0) if len(samples) > 1 else 1.0
+    n = max(samples[-1][6] - samples[0][6], 1) if len(samples) > 1 else 1
+    elapsed = samples[-1][0] - samples[0][0] if len(samples) > 1 else 0.0
     t0, t1 = (samples[0][4], samples[-1][4]) if len(samples) > 1 else (None, None)
     threads = {k: (t1.get(k, 0.0) - t0.get(k, 0.0)) * 1e3 / n for k in t1} if t0 is not None and t1 is not None else {}
     return {"threads_ms_per_scan": threads, "outcome": outcome, "scans": len(samples) - 1, "lat": lat,
-            "poses_per_scan": (len(samples) - 1) / n,
+            "poses_per_scan": (len(samples) - 1) / n, "scans_per_s": n / elapsed if elapsed > 0 else math.nan,
             "cpu_ms_per_scan": (samples[-1][2] - samples[0][2]) * 1e3 / n if len(samples) > 1 else math.nan,
             "rec_ms_per_scan": (samples[-1][3] - samples[0][3]) * 1e3 / n if len(samples) > 1 else math.nan,
             "tx_ms_per_scan": threads.get("tx", 0.0) if threads else math.nan,

@@ -299,16 +299,6 @@ def _open_start(start, goal, w, heuristic, stamp, g, parent, query, capacity):  
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _open_push(hf, hh, hn, size, g_node, r, c, gr, gc, heuristic, node):  # pragma: no cover - numba
-    """``node`` (cell (r, c), cost so far ``g_node``) onto the open list, grown when full, ordered
-    by cost plus heuristic to the goal (gr, gc). Returns the list (hf, hh, hn) and its size."""
-    if size == hf.shape[0]:
-        hf, hh, hn = _heap_grow(hf, hh, hn)
-    hv = _heuristic(r, c, gr, gc, heuristic)
-    return hf, hh, hn, _heap_push(hf, hh, hn, size, g_node + hv, hv, node)
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _pop_open(hf, hh, hn, size, stamp, closed):  # pragma: no cover - numba
     """Pop the best open node that is not closed yet (skipping stale duplicates) and close it.
     Returns (node or -1 when the open list ran empty, new size)."""
@@ -366,7 +356,10 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
             jr, jc = j // w, j % w
             ng = g[node] + _octile(jr - r, jc - c)
             if _improves(stamp, g, parent, seen, node, j, ng):
-                hf, hh, hn, size = _open_push(hf, hh, hn, size, ng, jr, jc, gr, gc, heuristic, j)
+                if size == hf.shape[0]:
+                    hf, hh, hn = _heap_grow(hf, hh, hn)
+                hv = _heuristic(jr, jc, gr, gc, heuristic)
+                size = _heap_push(hf, hh, hn, size, ng + hv, hv, j)
     return -1.0, popped
 
 
@@ -449,7 +442,10 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
             dc = ncol - c
             ng = g[node] + math.sqrt(dr * dr + dc * dc)
             if _improves(stamp, g, parent, seen, node, n, ng):
-                hf, hh, hn, size = _open_push(hf, hh, hn, size, ng, nr, ncol, gr, gc, heuristic, n)
+                if size == hf.shape[0]:
+                    hf, hh, hn = _heap_grow(hf, hh, hn)
+                hv = _heuristic(nr, ncol, gr, gc, heuristic)
+                size = _heap_push(hf, hh, hn, size, ng + hv, hv, n)
     return -1.0, popped
 
 

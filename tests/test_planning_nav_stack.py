@@ -645,5 +645,5 @@ async def test_obstacles_that_never_stop_coming_fail_blocked_after_the_longest_w
             task.cancel()
         assert end.state == "failed" and end.reason == "blocked" and "in all" in end.detail, _story(s, gid)
         assert 6.0 - 0.2 <= end.elapsed_s - first.elapsed_s <= 6.0 + 3.0, (end, first)
-        assert s.navigator.goal.ahead.restarts >= 2  # each one waited for (none planned around)
+        assert s.navigator.goal.no_way.restarts >= 1  # each one another obstacle
         assert await s.until_stopped() and s.robot["y"] < BAND_NEAR[1] - 0.3

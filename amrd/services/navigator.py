@@ -43,9 +43,10 @@ obstacle layer (``costmap/obstacles``; only obstacles the static map does not ho
   it; a stale obstacle layer is not a clear way (the robot stays blocked). "The same obstacle"
   (``amrd.navigation.blockers``): the layer points that block the path ahead now keep one within
   ``blocker_moved_m`` of those that blocked it when the wait began; none -> another obstacle (a
-  person walked on, the next one crosses, or steps off the goal): both waits restart, so people
-  passing one after another are each waited for and a goal a person stands on is waited for as
-  long as a blocked way. Blocked at one place (not ``blocked_lookahead_m`` away from where the
+  person walked on, the next one crosses, or steps off the goal): the no-way wait restarts, so
+  people passing one after another do not fail the goal and a goal a person stands on is waited
+  for as long as a blocked way (the way blocked by one after another for ``replan_after_s`` is
+  planned round). Blocked at one place (not ``blocked_lookahead_m`` away from where the
   first wait there began) for ``blocked_max_wait_s`` in all, whatever blocked it -> ``failed``
   (reason ``blocked``): a crowd that never thins does not hold a goal for ever.
 
@@ -651,7 +652,10 @@ class NavigatorService(Service):
             return
         g.clear_since = None
         g.ahead.start(now, blockers)  # (a goal taken blocked: the first obstacle seen on the path ahead)
-        self._another_obstacle(g, now, blockers)  # the next person crossing is waited for too
+        # another obstacle restarts the no-way clock only: a way blocked by one person after
+        # another for replan_after_s is planned round (waiting for each held the robot for minutes
+        # among five people walking loops)
+        self._another_obstacle(g, now, blockers, ahead=False)
         if g.ahead.elapsed(now) >= nc.replan_after_s and now >= g.next_retry:
             await self._replan(g, "obstacle", "an obstacle stays on the path")
 

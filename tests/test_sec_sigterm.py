@@ -91,7 +91,9 @@ async def test_sigterm_to_a_driving_sim_stops_the_motors_exits_and_closes_the_re
     names = [ev.get("event") for ev in events]
     closed = next((ev for ev in events if ev.get("event") == "sim_world_closed"), None)
     assert closed is not None, f"no sim_world_closed in the log: {names[-20:]}"
-    assert closed["dc_right"] == 0.0 and closed["dc_left"] == 0.0 and closed["motor_enable"] == 0, closed
+    # zero duty and the enable bits (lrb, prb) cleared; motor_enable is the MCU's driver output,
+    # on while a fresh write holds it (in "computer" mode the writer's zero duty cycles are one)
+    assert closed["dc_right"] == 0.0 and closed["dc_left"] == 0.0 and closed["lrb"] == 0 and closed["prb"] == 0, closed
     print(f"the motors' last command: {closed}")
     assert "daemon_stopped" in names and names.index("daemon_stopped") < names.index("sim_world_closed")
     crashes = [ev for ev in events if ev.get("event") == "service_crashed" or "Traceback" in str(ev.get("exception", ""))]

@@ -191,7 +191,8 @@ class SimWorld:
             # what the motors were last told, after the daemon has stopped (the SIGTERM test reads it)
             dc_right, dc_left = self.mcu.motor_command()
             logic = getattr(self.mcu, "logic", None)  # (a test's stand-in MCU has the motor interface only)
-            state = {} if logic is None else {"motor_enable": int(logic.motor_enable),
+            state = {} if logic is None else {"lrb": int(logic.lrb), "prb": int(logic.prb),
+                                              "motor_enable": int(logic.motor_enable),
                                               "dc_watchdog_stops": int(logic.counters.dc_watchdog_stops)}
             structlog.get_logger("amrd.sim").info("sim_world_closed", dc_right=round(float(dc_right), 3),
                                                   dc_left=round(float(dc_left), 3), **state)

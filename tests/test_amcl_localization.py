@@ -276,12 +276,13 @@ def _twin_rooms() -> OccupancyGrid:
     return OccupancyGrid(data, res)
 
 
-@pytest.mark.parametrize("far_share,expect", [(0.6, "held"), (0.97, "taken"), (1.0, "taken")])
+@pytest.mark.parametrize("far_share,expect", [(0.6, "held"), (0.97, "taken"), (1.0, "at once")])
 def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_share, expect):
     """The heaviest cluster in the twin room, 10 m from the tracked pose: with 60 % of the weight
     (the scan cannot tell the rooms apart) the estimate stays where the robot is tracked; with
     97 % (the tracked cluster nearly gone), kept for global_jump_min_updates updates, it moves
-    there, as a relocation must, and the pose is not trusted until then."""
+    there, as a relocation must, and the pose is not trusted until then; with every particle
+    there (nothing left to hold on to, as after a kidnapping) it moves there at once."""
     grid = _twin_rooms()
     cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
     amcl = Amcl(cfg, MOUNT, seed=71)
@@ -299,6 +300,10 @@ def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_shar
     pf.weights[:n] = 1.0 / n
     amcl.force_update = True
     res = amcl.update(odom, *lidar.scan(truth))
+    if expect == "at once":
+        assert res is not None and res.jump == "taken" and amcl.jumps_taken == 1 and amcl.jumps_held == 0, res
+        assert abs(res.pose[0] - truth[0] - 10.0) < 0.1
+        return
     assert res is not None and res.jump == "held"
     assert res.jump_m == pytest.approx(10.0, abs=0.3)
     est_x = res.pose[0]
@@ -315,8 +320,7 @@ def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_shar
     jumps = [r.jump for r in results]
     assert jumps == ["held"] * (cfg.global_jump_min_updates - 1) + ["taken"], jumps
     for r in results[:-1]:
-        # the spread is the two places' distance, the same at every update (no particle left at
-        # the tracked pose: the odometry's pose with the tracked estimate's own covariance)
+        # the spread is the two places' distance, the same at every update
         assert abs(r.pose[0] - truth[0]) < 0.1 and not r.localized and 9.0 < math.sqrt(r.covariance[0, 0]) < 11.0, r
     assert abs(results[-1].pose[0] - truth[0] - 10.0) < 0.1 and amcl.jumps_taken == 1
 

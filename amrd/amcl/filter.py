@@ -669,12 +669,14 @@ class Amcl:
                     and (self.last_result.localized or self._contender is not None)):
                 # a far cluster outweighs the tracked one: on a repetitive floor a look-alike
                 # corridor fits the scan as well as the true one, so only a clear majority of
-                # the weight (or the tracked cluster gone), held for global_jump_min_updates
-                # updates in a row at the same place, moves the estimate there
+                # the weight, held for global_jump_min_updates updates in a row at the same
+                # place, moves the estimate there; with the tracked cluster gone (a kidnapped
+                # robot: resampling left no particle where it was tracked) there is nothing to
+                # hold on to, and the far cluster is taken at once
                 here = pf.cluster_at(tracked[0], tracked[1], c.global_jump_distance_m)
                 strong = here is None or jump_w >= c.global_jump_min_weight
                 self._count_contender(mean, tracked, strong)
-                if strong and self._contender_updates >= c.global_jump_min_updates:
+                if strong and (here is None or self._contender_updates >= c.global_jump_min_updates):
                     cluster_jump = "taken"
                     self.jumps_taken += 1
                     self._contender, self._contender_updates = None, 0

@@ -46,8 +46,8 @@ class AmclConfig(Section):
         "jump (m) ...")
     global_jump_min_weight: float = Field(
         0.9, gt=0, le=1, description="... and is taken only when its cluster holds at least this share of the "
-        "particle weight, or no particle is left near the tracked pose, for global_jump_min_updates updates in a "
-        "row; else the cluster at the tracked pose stays the estimate (a robot on a repetitive floor must not "
+        "particle weight for global_jump_min_updates updates in a row, or at once when no particle is left near "
+        "the tracked pose (nothing to hold on to: a kidnapped robot); else the cluster at the tracked pose stays the estimate (a robot on a repetitive floor must not "
         "teleport on an even split)")
     global_jump_min_updates: int = Field(
         15, ge=1, description="... the filter updates in a row (at the same place) a far cluster must hold that weight "

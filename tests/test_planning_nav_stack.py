@@ -221,12 +221,17 @@ async def test_refusals_name_the_reason_and_leave_the_active_goal():
         assert rr["reason"] == "stale_pose" and "old" in rr["error"]
 
 
+async def _on_its_way(s):
+    """A goal to (3.8, 2.8), returned once the robot is on its way up the room: the goal's id."""
+    r = await s.goal(3.8, 2.8)
+    await s.until_robot(lambda rb: rb["y"] > 0.3)
+    return r["goal_id"]
+
+
 async def _blocked_on_the_left_path(s):
     """A goal to (3.8, 2.8) and, once the robot is on its way, a box on its path: (the goal's
     id, its ``blocked`` status)."""
-    r = await s.goal(3.8, 2.8)
-    gid = r["goal_id"]
-    await s.until_robot(lambda rb: rb["y"] > 0.3)
+    gid = await _on_its_way(s)
     s.boxes.append(ON_THE_LEFT_PATH)
     return gid, await s.until(gid, ("blocked",), timeout=20)
 
@@ -250,9 +255,7 @@ async def test_an_obstacle_that_leaves_is_waited_for():
 
 async def test_an_obstacle_that_stays_is_planned_around():
     async with nav_stack() as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        gid = await _on_its_way(s)
         s.boxes.append(LEFT_PASSAGE)  # a cart closes the left passage
         end = await s.until(gid, ("succeeded", "failed"), timeout=90)
         assert end.state == "succeeded" and end.replans == 1, (end, s.states(gid))
@@ -269,9 +272,7 @@ async def test_an_obstacle_that_stays_is_planned_around():
 
 async def test_no_way_round_fails_blocked_with_the_robot_stopped():
     async with nav_stack() as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        gid = await _on_its_way(s)
         s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]  # both ways closed
         end = await s.until(gid, ("succeeded", "failed"), timeout=60)
         assert end.state == "failed" and end.reason == "blocked" and "no way round" in end.detail, end
@@ -303,9 +304,7 @@ async def test_a_goal_sent_while_the_way_is_closed_waits_blocked():
 
 async def test_cancel_while_blocked():
     async with nav_stack({"navigator": {"blocked_timeout_s": 60.0}}) as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        gid = await _on_its_way(s)
         s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]
         await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path")
         c = await s.client.query("goal", {"op": "cancel"}, timeout=5)
@@ -482,9 +481,7 @@ async def test_a_way_that_opens_and_closes_again_still_fails_blocked():
     """The edge of an obstacle seen now and then (or someone pacing in the way): each short
     opening must not restart the wait, or the robot creeps on and never fails."""
     async with nav_stack() as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        gid = await _on_its_way(s)
 
         async def flicker():
             while True:
@@ -539,9 +536,7 @@ async def test_the_blocked_wait_restarts_when_another_obstacle_blocks_the_path()
     in all."""
     timeout_s = 6.0
     async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}, scale=WAIT_SCALE) as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        gid = await _on_its_way(s)
         s.boxes[:] = [RIGHT_PASSAGE, BAND_NEAR]
         first = await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path")
         for band in (BAND_FAR, BAND_NEAR, BAND_FAR):  # one walks on, the next is in the way
@@ -566,9 +561,7 @@ async def test_an_obstacle_that_stays_with_its_marks_jittering_fails_blocked_at_
     and the goal fails at the timeout, the robot stopped short of it."""
     timeout_s = 3.0
     async with nav_stack({"navigator": {"blocked_timeout_s": timeout_s}}, scale=WAIT_SCALE) as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        gid = await _on_its_way(s)
         s.boxes[:] = [RIGHT_PASSAGE, BAND_NEAR]
 
         async def jitter():
@@ -626,9 +619,7 @@ async def test_obstacles_that_never_stop_coming_fail_blocked_after_the_longest_w
     """Each one is another obstacle (the waits restart), but a crowd that never thins must not
     hold a goal for ever: blocked at one place for blocked_max_wait_s in all -> failed blocked."""
     async with nav_stack({"navigator": {"blocked_timeout_s": 3.0, "blocked_max_wait_s": 6.0}}, scale=WAIT_SCALE) as s:
-        r = await s.goal(3.8, 2.8)
-        gid = r["goal_id"]
-        await s.until_robot(lambda rb: rb["y"] > 0.3)
+        gid = await _on_its_way(s)
 
         async def crowd():
             k = 0

@@ -31,6 +31,8 @@ import collections
 import dataclasses
 import math
 import time
+from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 
@@ -41,6 +43,8 @@ from . import kernels, loopsearch
 from .grid import MultiResolutionMap, logodds
 from .matcher import LOST, RECOVERED
 from .posegraph import EDGE_LOOP, EDGE_ODOMETRY, OptimiseResult, PoseGraph
+
+T = TypeVar("T")
 
 STACK_CACHE = 8  # submaps whose max-pooled stacks (and, once refined in, unpacked grids) are kept (a loop search revisits the same few)
 
@@ -279,29 +283,15 @@ class LoopCloser:
 
     def _stack(self, sm: Submap) -> np.ndarray:
         """The submap's max-pooled stack (kept for the last ``STACK_CACHE`` submaps searched)."""
-        got = self._stacks.get(sm.index)
-        if got is None:
+        def build() -> np.ndarray:
             assert sm.value_u8 is not None
-            got = loopsearch.build_stack(sm.value_u8, self.cfg.branch_depth)
-            self._stacks[sm.index] = got
-            while len(self._stacks) > STACK_CACHE:
-                self._stacks.popitem(last=False)
-        else:
-            self._stacks.move_to_end(sm.index)
-        return got
+            return loopsearch.build_stack(sm.value_u8, self.cfg.branch_depth)
+        return _cached(self._stacks, sm.index, build)
 
     def _grids(self, sm: Submap) -> tuple[np.ndarray, np.ndarray]:
         """(value, hit mean) as the refinement's kernel reads them; unpacked only for a
         candidate that reached ``min_score`` (half of ACES's do not), kept like the stacks."""
-        got = self._unpacked.get(sm.index)
-        if got is None:
-            got = sm.unpacked()
-            self._unpacked[sm.index] = got
-            while len(self._unpacked) > STACK_CACHE:
-                self._unpacked.popitem(last=False)
-        else:
-            self._unpacked.move_to_end(sm.index)
-        return got
+        return _cached(self._unpacked, sm.index, sm.unpacked)
 
     # ------------------------------------------------------------------ loop search
     def _search(self, q: int) -> None:
@@ -625,3 +615,17 @@ class BackgroundLoopCloser:
 
 
 __all__ = ["LoopCloser", "BackgroundLoopCloser", "LoopEvent", "Submap"]
+
+
+def _cached(cache: collections.OrderedDict[int, T], key: int, make: Callable[[], T]) -> T:
+    """``cache[key]``, made by ``make()`` when missing; the least recently used entries beyond
+    ``STACK_CACHE`` are dropped."""
+    got = cache.get(key)
+    if got is None:
+        got = make()
+        cache[key] = got
+        while len(cache) > STACK_CACHE:
+            cache.popitem(last=False)
+    else:
+        cache.move_to_end(key)
+    return got

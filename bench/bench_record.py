@@ -18,9 +18,11 @@
    used the scan. Printed: per kind the median of the legs with their min-max, latency over all
    the kind's scans, and the drift-cancelling figure: per block of six legs (A B C C B A, each
    kind's two legs symmetric about the block's middle, so a load that drifts linearly hits all
-   kinds alike) the ratio of each kind's mean to the no-recorder mean, the median of the blocks
-   with their min-max. Target: the daemon's latency and CPU per scan within 5 % of the legs
-   without a recorder.
+   kinds alike) the ratio of each kind's mean to the no-recorder mean; per kind and figure the
+   blocks' ratios, their median, and the mean ratio with its 95 % Student t-interval over the
+   blocks (the independent repeats), against the target: the daemon's latency and CPU per scan
+   within 5 % of the legs without a recorder. PASS when the interval lies below 1.05, FAIL when it
+   lies above, INCONCLUSIVE when it straddles it (more blocks narrow it).
 
 3. zenoh's send path: a message mix like the sim daemon's (``mcu/feedback``, one 450-byte message
    a UART round at 50 Hz, the scan, poses, commands, costmap, particles) published by a real ``Bus``, with and without a
@@ -207,6 +209,40 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
             for w in watchers:
                 w.cancel()
     return results
+
+
+TARGET_RATIO = 1.05  # the issue's "within 5 %" of the daemon without a recorder
+CONFIDENCE = 0.95
+
+
+def block_ratios(off: list[float], kind: list[float], legs_per_block: int = 2) -> list[float]:
+    """Per block, the mean of a kind's legs over the mean of the no-recorder legs of the same block
+    (a block is A B C C B A: each kind's two legs sit symmetric about its middle, so a load that
+    drifts linearly within the block cancels); a block with a non-finite figure is left out."""
+    out = []
+    for b in range(min(len(off), len(kind)) // legs_per_block):
+        o = off[legs_per_block * b:legs_per_block * (b + 1)]
+        k = kind[legs_per_block * b:legs_per_block * (b + 1)]
+        if all(math.isfinite(x) for x in o + k) and np.mean(o) > 0:
+            out.append(float(np.mean(k) / np.mean(o)))
+    return out
+
+
+def ratio_summary(ratios: list[float], target: float = TARGET_RATIO, confidence: float = CONFIDENCE) -> dict:
+    """The blocks' ratios against the target: median, mean and the two-sided Student t-interval of
+    the mean over blocks (the blocks are the independent repeats; the legs within one share its
+    load). PASS when the interval lies below ``target``, FAIL when above it, INCONCLUSIVE when it
+    straddles it or there are fewer than two blocks."""
+    from scipy import stats
+
+    r = np.asarray(ratios, dtype=float)
+    mean, median = float(np.mean(r)), float(np.median(r))
+    if len(r) < 2:
+        return {"mean": mean, "median": median, "low": math.nan, "high": math.nan, "verdict": "INCONCLUSIVE"}
+    half = float(stats.t.ppf(0.5 + confidence / 2, len(r) - 1) * np.std(r, ddof=1) / math.sqrt(len(r)))
+    low, high = mean - half, mean + half
+    verdict = "PASS" if high < target else "FAIL" if low > target else "INCONCLUSIVE"
+    return {"mean": mean, "median": median, "low": low, "high": high, "verdict": verdict}
 
 
 def _threads_cpu_s() -> dict[str, float]:
@@ -499,15 +535,22 @@ def main(argv: list[str] | None = None) -> int:
               f"(no recorder {off_lat[0]:.1f} / {off_lat[1]:.1f}); the recorder's own CPU {r[0]:.2f} ms/scan "
               "(target ratios <= 1.05)")
     blocks = len(results["off"]) // 2
+    print(f"  per block of six legs, each kind's mean / the no-recorder legs' mean: the blocks' ratios, their median, "
+          f"the mean ratio with its {CONFIDENCE:.0%} t-interval over the {blocks} blocks, against the "
+          f"{TARGET_RATIO - 1:.0%} target (PASS: the interval's upper end under {TARGET_RATIO:.2f}; FAIL: its lower end over it)")
+    verdicts = []
     for kind in others:
-        for key, label in (("cpu_ms_per_scan", "daemon CPU"), ("lat_med_ms", "scan-to-wheels median")):
-            ratios = []
-            for b in range(blocks):
-                off = np.mean([r[key] for r in results["off"][2 * b:2 * b + 2]])
-                ratios.append(float(np.mean([r[key] for r in results[kind][2 * b:2 * b + 2]]) / off))
-            if ratios:
-                print(f"  {KINDS[kind]}: {label} per block / no recorder: median {np.median(ratios):.3f} "
-                      f"[{min(ratios):.3f}-{max(ratios):.3f}] over {blocks} blocks ({', '.join(f'{x:.3f}' for x in ratios)})")
+        for key, label in (("cpu_ms_per_scan", "daemon CPU/scan"), ("lat_med_ms", "scan-to-wheels median")):
+            ratios = block_ratios([r[key] for r in results["off"]], [r[key] for r in results[kind]])
+            if not ratios:
+                continue
+            s = ratio_summary(ratios)
+            verdicts.append(s["verdict"])
+            print(f"  {KINDS[kind]}: {label:<22} blocks {', '.join(f'{x:.3f}' for x in ratios)}; median {s['median']:.3f}; "
+                  f"mean {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] -> {s['verdict']}")
+    if verdicts:
+        overall = "FAIL" if "FAIL" in verdicts else "PASS" if all(v == "PASS" for v in verdicts) else "INCONCLUSIVE"
+        print(f"  recorder overhead within {TARGET_RATIO - 1:.0%} ({len(verdicts)} intervals over {blocks} blocks): {overall}")
     return 0
 
 if __name__ == "__main__":

@@ -59,10 +59,10 @@ def timed(fn, repeat: int):
     return statistics.median(ts), out
 
 
-def reachable_component(free: np.ndarray, seed_cell: tuple[int, int], radius_m: float, grid) -> np.ndarray:
+def reachable_component(free: np.ndarray, seed_cell: tuple[int, int], cfg: AmrdConfig, grid) -> np.ndarray:
     """Every free cell reachable from ``seed_cell``: a plain A* (which marks every node it closes)
     towards a goal outside the component exhausts it."""
-    flood = GridPlanner(grid, inflation_radius_m=radius_m, algorithm="astar")
+    flood = GridPlanner(grid, cfg.planner.model_copy(update={"algorithm": "astar", "clearance_margin_m": 0.0}), cfg.robot)
     rr, cc = np.nonzero(free)
     for k in np.argsort(rr + cc):  # some corner room is closed off for the inflated robot
         target = (int(rr[k]), int(cc[k]))
@@ -114,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     jps = GridPlanner.from_config(mf.grid, cfg.planner, cfg.robot)
     build_s = time.perf_counter() - t0
     jps.warm_up()
-    radius_m = cfg.planner.inflation_radius_m if cfg.planner.inflation_radius_m is not None else cfg.robot.footprint.effective_radius_m
-    astar = None if args.no_plain_astar else GridPlanner(mf.grid, inflation_radius_m=radius_m, algorithm="astar")
+    radius_m = jps.inflation_radius_m
+    astar = None if args.no_plain_astar else GridPlanner(mf.grid, cfg.planner.model_copy(update={"algorithm": "astar", "clearance_margin_m": 0.0}), cfg.robot)
     free = jps.classes == FREE
     print(f"== planner: {Path(args.map).name} {mf.grid.width}x{mf.grid.height}, round inflation "
           f"{radius_m:.2f} m, {int(free.sum()):,} free cells; map preparation "
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     h, w = free.shape
     rr, cc = np.nonzero(free)
     k = int(np.argmin((rr - h // 2) ** 2 + (cc - w // 2) ** 2))
-    component = reachable_component(free, (int(rr[k]), int(cc[k])), radius_m, mf.grid)
+    component = reachable_component(free, (int(rr[k]), int(cc[k])), cfg, mf.grid)
     print(f"  {int(component.sum()):,} free cells reachable from the centre (the queries' ends are among them)")
     c2c, pairs = pick_queries(component, args.queries, args.seed)
     queries = [("corner-to-corner", *c2c)] + [(f"random {k + 1:2d}", a, b) for k, (a, b) in enumerate(pairs)]

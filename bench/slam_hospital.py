@@ -41,9 +41,11 @@ def route(grid, rng, waypoints: int, max_tries: int = 400):
     """A closed route: ``waypoints`` random free points, each reachable from the one before and
     with a way back to the first, then back to the first (the planner refuses a goal inside its
     inflation that it accepts as a start, so a point is kept only as a goal it reached)."""
+    from amrd.config import AmrdConfig
     from amrd.planning.planner import GridPlanner, PlanningError
 
-    planner = GridPlanner(grid, inflation_radius_m=0.6)
+    cfg = AmrdConfig()
+    planner = GridPlanner(grid, cfg.planner.model_copy(update={"inflation_radius_m": 0.6, "clearance_margin_m": 0.0}), cfg.robot)
     free = np.argwhere(grid.data == 0)
 
     def sample():

@@ -31,6 +31,17 @@ async def wait_until(pred, timeout_s: float, what: str = "the condition", poll_s
         await asyncio.sleep(poll_s)
 
 
+def grid_planner(grid, *, image=None, **changes):
+    """A ``GridPlanner`` of ``grid`` with the shipped ``planner`` and ``robot`` sections, the
+    planner's ``changes`` applied (``model_copy``: not validated, so a test can hand the planner's
+    own checks a bad value): a test names each value it changes, the rest is the config's."""
+    from amrd.config import AmrdConfig
+    from amrd.planning import GridPlanner
+
+    cfg = AmrdConfig()
+    return GridPlanner(grid, cfg.planner.model_copy(update=changes), cfg.robot, image=image)
+
+
 def stop_process(p: subprocess.Popen, timeout_s: float) -> None:
     """Stop a daemon the test started, as systemd would: SIGTERM, then SIGKILL after timeout_s."""
     if p.poll() is None:

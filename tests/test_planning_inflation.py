@@ -40,20 +40,20 @@ def brute_classes(cls, mode, b=0, radius=0.0):
 
 def test_seed_byte_threshold_250_is_occupancy_196_percent():
     assert occupancy_threshold_pct(250) == pytest.approx(100 * 5 / 255)
-    cls = classify_grid(np.array([[0, 1, 2, 50, 100, -1]], dtype=np.int8))
+    cls = classify_grid(np.array([[0, 1, 2, 50, 100, -1]], dtype=np.int8), free_threshold_byte=250, unknown_is_free=False)
     assert list(cls[0]) == [FREE, FREE, OBSTACLE, OBSTACLE, OBSTACLE, UNKNOWN]
-    cls = classify_grid(np.array([[-1]], dtype=np.int8), unknown_is_free=True)
+    cls = classify_grid(np.array([[-1]], dtype=np.int8), free_threshold_byte=250, unknown_is_free=True)
     assert cls[0, 0] == FREE
 
 
 def test_classify_image_uses_the_bytes_and_flips_to_the_grid_layout():
     img = np.array([[255, 250, 249], [205, 0, 254]], dtype=np.uint8)  # top row first
-    cls = classify_image(img, unknown_byte=205)
+    cls = classify_image(img, free_threshold_byte=250, unknown_is_free=False, unknown_byte=205)
     # grid row 0 is the image's bottom row
     assert list(cls[0]) == [UNKNOWN, OBSTACLE, FREE]
     assert list(cls[1]) == [FREE, FREE, OBSTACLE]
     # without an unknown byte the seed's single threshold makes 205 an obstacle
-    assert classify_image(img)[0, 0] == OBSTACLE
+    assert classify_image(img, free_threshold_byte=250, unknown_is_free=False)[0, 0] == OBSTACLE
 
 
 @pytest.mark.parametrize("mode,size", [("seed_square", 0), ("seed_square", 1), ("seed_square", 2), ("seed_square", 5),
@@ -87,9 +87,9 @@ def test_inflation_with_margin_is_the_inflation_grown_by_the_margin(mode):
     assert np.array_equal(grown, inflate(cls, mode=mode, boundary_cells=4, radius_cells=4.0))
     if mode != "none":
         assert (grown == INFLATED).sum() > (bare == INFLATED).sum()
-    assert inflate_with_margin(cls, mode=mode, radius_cells=2.5)[1] is None  # no margin: no second layer
+    assert inflate_with_margin(cls, mode=mode, boundary_cells=2, radius_cells=2.5)[1] is None  # no margin: no second layer
     with pytest.raises(InflationError, match="margin"):
-        inflate_with_margin(cls, mode=mode, margin_cells=-1.0)
+        inflate_with_margin(cls, mode=mode, boundary_cells=2, radius_cells=2.5, margin_cells=-1.0)
 
 
 def test_round_is_a_disc_and_smaller_than_the_square():
@@ -143,15 +143,15 @@ def test_distance_transform_bad_inputs_name_the_problem(call, match):
 def test_unknown_is_a_source_unless_configured_free():
     g = np.zeros((9, 9), dtype=np.int8)
     g[4, 4] = -1
-    blocked = inflate(classify_grid(g), mode="round", radius_cells=1.0)
+    blocked = inflate(classify_grid(g, free_threshold_byte=250, unknown_is_free=False), mode="round", radius_cells=1.0)
     assert blocked[4, 4] == UNKNOWN and blocked[4, 5] == INFLATED
-    free = inflate(classify_grid(g, unknown_is_free=True), mode="round", radius_cells=1.0)
+    free = inflate(classify_grid(g, free_threshold_byte=250, unknown_is_free=True), mode="round", radius_cells=1.0)
     assert np.all(free == FREE)
 
 
 def test_seed_room_boundary_increase_keeps_the_start_free_and_closes_the_obstacle():
     mf = load_map(os.path.join(REPO, "etc", "maps", "seed_room.yaml"))
-    cls = inflate(classify_image(mf.image, unknown_byte=205), mode="seed_square", boundary_cells=5)
+    cls = inflate(classify_image(mf.image, free_threshold_byte=250, unknown_is_free=False, unknown_byte=205), mode="seed_square", boundary_cells=5)
     g = mf.grid
     r, c = g.world_to_cell(0.0, 0.0)
     assert cls[int(r), int(c)] == FREE
@@ -162,11 +162,13 @@ def test_seed_room_boundary_increase_keeps_the_start_free_and_closes_the_obstacl
 
 
 @pytest.mark.parametrize("call,match", [
-    (lambda: classify_grid(np.zeros((3, 3), dtype=np.int16)), "int8"),
-    (lambda: classify_grid(np.zeros(3, dtype=np.int8)), "2-D"),
-    (lambda: classify_image(np.zeros((2, 2), dtype=np.float32)), "uint8"),
-    (lambda: classify_grid(np.zeros((2, 2), dtype=np.int8), free_threshold_byte=300), "0..255"),
+    (lambda: classify_grid(np.zeros((3, 3), dtype=np.int16), free_threshold_byte=250, unknown_is_free=False), "int8"),
+    (lambda: classify_grid(np.zeros(3, dtype=np.int8), free_threshold_byte=250, unknown_is_free=False), "2-D"),
+    (lambda: classify_image(np.zeros((2, 2), dtype=np.float32), free_threshold_byte=250, unknown_is_free=False), "uint8"),
+    (lambda: classify_grid(np.zeros((2, 2), dtype=np.int8), free_threshold_byte=300, unknown_is_free=False), "0..255"),
     (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="square"), "mode"),
+    (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="round"), "needs radius_cells"),
+    (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="seed_square", radius_cells=1.0), "needs boundary_cells"),
     (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="seed_square", boundary_cells=-1), "boundary_cells"),
     (lambda: inflate(np.zeros((2, 2), dtype=np.uint8), mode="round", radius_cells=math.nan), "radius"),
     (lambda: inflate(np.full((2, 2), 7, dtype=np.uint8), mode="round", radius_cells=1.0), "0..3"),

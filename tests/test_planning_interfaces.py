@@ -9,6 +9,8 @@ from amrd.maps import OccupancyGrid
 from amrd.planning import PLANNERS, GlobalPlanner, GridPlanner, PlanningError, make_planner, search_for
 from amrd.planning.searches import AStarSearch, JumpPointSearch, RayAStarSearch, make_search
 
+from conftest import grid_planner
+
 
 def wall_grid():
     data = np.zeros((40, 60), dtype=np.int8)
@@ -22,18 +24,18 @@ def test_the_config_selects_the_search():
     assert type(search_for(cfg.model_copy(update={"algorithm": "astar"}))) is AStarSearch
     assert type(search_for(cfg.model_copy(update={"neighbours": "rays"}))) is RayAStarSearch
     with pytest.raises(ValueError, match="heuristic"):
-        make_search("jps", "8", "manhattan")
+        make_search("jps", "8", "manhattan", ray_count=16, ray_length_cells=10)
     with pytest.raises(ValueError, match="algorithm must be one of"):
-        make_search("astar_rays", "8", "euclidean")
+        make_search("astar_rays", "8", "euclidean", ray_count=16, ray_length_cells=10)
 
 
 def test_jps_and_astar_find_the_same_cost_through_the_interface():
     g = wall_grid()
-    res = {alg: GridPlanner(g, algorithm=alg, inflation_radius_m=0.2, clearance_margin_m=0.0).plan((1.0, 2.0), (5.0, 2.0))
+    res = {alg: grid_planner(g, algorithm=alg, inflation_radius_m=0.2, clearance_margin_m=0.0).plan((1.0, 2.0), (5.0, 2.0))
            for alg in ("jps", "astar")}
     assert res["jps"].cost_cells == pytest.approx(res["astar"].cost_cells)
     assert res["jps"].expanded < res["astar"].expanded  # the jump points earn their place
-    rays = GridPlanner(g, neighbours="rays", inflation_radius_m=0.2, clearance_margin_m=0.0).plan((1.0, 2.0), (5.0, 2.0))
+    rays = grid_planner(g, neighbours="rays", inflation_radius_m=0.2, clearance_margin_m=0.0).plan((1.0, 2.0), (5.0, 2.0))
     # the seed's rays are not bound to the 8 directions: a path, not necessarily the 8-connected cost
     assert np.isfinite(rays.cost_cells) and tuple(rays.points[-1]) == pytest.approx((5.0, 2.0))
 

@@ -4,8 +4,11 @@ resolutions, only unmapped obstacles counting, and the path-ahead check."""
 import numpy as np
 import pytest
 
+from amrd.config import AmrdConfig
 from amrd.maps import OccupancyGrid
 from amrd.planning.obstacles import MappedObstacles, obstacle_points, path_blocked, stamp_obstacles
+
+PLANNER = AmrdConfig().planner  # the classification and the occupied threshold of the shipped config
 
 
 def room():
@@ -20,7 +23,7 @@ def test_a_coarse_layer_cell_covers_every_map_cell_under_it():
     lay.data[2, 3] = 100   # x [1.6, 1.8], y [0.9, 1.1]
     lay.data[5, 5] = 40    # below the occupied threshold: not an obstacle
     lay.data[6, 6] = 0     # seen free: changes nothing (the layer only adds)
-    out = stamp_obstacles(static, lay)
+    out = stamp_obstacles(static, lay, occupied_pct=PLANNER.obstacle_occupied_pct)
     added = (out.data == 100) & (static.data != 100)
     rows, cols = np.nonzero(added)
     assert added.sum() == 16  # 4 x 4 map cells of 0.05 m under one 0.2 m cell
@@ -31,17 +34,18 @@ def test_a_coarse_layer_cell_covers_every_map_cell_under_it():
 
 def test_only_unmapped_obstacles_are_stamped():
     static = room()
-    mapped = MappedObstacles(static, tolerance_m=0.15)
+    mapped = MappedObstacles(static, tolerance_m=0.15, free_threshold_byte=PLANNER.free_threshold_byte,
+                             unknown_is_free=PLANNER.unknown_is_free)
     pts = np.array([[0.1, 1.0],     # 0.1 m from the left wall (the wall seen with a pose error)
                     [1.5, 1.0],     # in the open: new
                     [5.0, 1.0]])    # outside the map
     assert mapped.unmapped(pts).tolist() == [[1.5, 1.0]]
     lay = OccupancyGrid(np.zeros((40, 60), dtype=np.int8), 0.05, (0.0, 0.0, 0.0))
     lay.data[20, 2] = lay.data[20, 30] = 100
-    out = stamp_obstacles(static, lay, mapped=mapped)
+    out = stamp_obstacles(static, lay, occupied_pct=PLANNER.obstacle_occupied_pct, mapped=mapped)
     assert out.data[20, 30] == 100 and out.data[20, 2] == 0
     with pytest.raises(ValueError, match="tolerance_m"):
-        MappedObstacles(static, tolerance_m=float("nan"))
+        MappedObstacles(static, tolerance_m=float("nan"), free_threshold_byte=250, unknown_is_free=False)
 
 
 FOOTPRINT = (0.38, 0.15, 0.23)  # front, rear, half width (the seed robot)
@@ -72,5 +76,5 @@ def test_path_blocked_is_the_footprint_along_the_path_ahead():
 def test_obstacle_points_are_the_occupied_cell_centres():
     lay = OccupancyGrid(np.zeros((3, 3), dtype=np.int8), 0.1, (1.0, 2.0, 0.0))
     lay.data[1, 2] = 100
-    np.testing.assert_allclose(obstacle_points(lay), [[1.25, 2.15]])
-    assert obstacle_points(OccupancyGrid(np.zeros((3, 3), dtype=np.int8), 0.1)).shape == (0, 2)
+    np.testing.assert_allclose(obstacle_points(lay, occupied_pct=PLANNER.obstacle_occupied_pct), [[1.25, 2.15]])
+    assert obstacle_points(OccupancyGrid(np.zeros((3, 3), dtype=np.int8), 0.1), occupied_pct=PLANNER.obstacle_occupied_pct).shape == (0, 2)

@@ -11,6 +11,8 @@ from amrd.config import AmrdConfig
 from amrd.maps import OccupancyGrid, image_to_map, load_map
 from amrd.planning import FREE, GridPlanner, PlanningError
 
+from conftest import grid_planner
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
 
@@ -52,17 +54,17 @@ def test_seed_room_path_goes_around_the_central_obstacle(room):
 
 
 def test_seed_square_from_the_pgm_bytes_and_rays_option(room):
-    sq = GridPlanner(room.grid, inflation="seed_square", boundary_cells=5, image=room.image)
+    sq = grid_planner(room.grid, inflation="seed_square", boundary_cells=5, image=room.image, clearance_margin_m=0.0)
     res = sq.plan((0.0, 0.0), (3.8, 2.8))
     assert_collision_free(sq, res.points[1:])
-    rays = GridPlanner(room.grid, neighbours="rays", ray_count=16, ray_length_cells=10, heuristic="euclidean")
+    rays = grid_planner(room.grid, neighbours="rays", ray_count=16, ray_length_cells=10, heuristic="euclidean", inflation_radius_m=0.30, clearance_margin_m=0.0)
     res2 = rays.plan((0.0, 0.0), (3.8, 2.8))
     assert_collision_free(rays, res2.points[1:])
     assert rays.algorithm == "astar"
 
 
 def test_unsmoothed_path_length_is_the_optimal_grid_cost(room):
-    p = GridPlanner(room.grid, smooth=False)
+    p = grid_planner(room.grid, smooth=False, inflation_radius_m=0.30, clearance_margin_m=0.0)
     res = p.plan((0.025, 0.025), (3.825, 2.825))  # cell centres: no partial-cell ends
     assert res.length_m == pytest.approx(res.cost_cells * room.grid.resolution)
     assert_collision_free(p, res.points)
@@ -79,9 +81,9 @@ def test_grid_cells_and_image_pixels_agree_with_eq_5_3(room):
 def test_rotated_origin_yaw_rotates_the_path():
     data = np.zeros((40, 60), dtype=np.int8)
     data[10:30, 25:30] = 100
-    plain = GridPlanner(OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0)), inflation_radius_m=0.2)
+    plain = grid_planner(OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0)), inflation_radius_m=0.2, clearance_margin_m=0.0)
     yaw = 0.6
-    rot = GridPlanner(OccupancyGrid(data, 0.1, (1.0, -2.0, yaw)), inflation_radius_m=0.2)
+    rot = grid_planner(OccupancyGrid(data, 0.1, (1.0, -2.0, yaw)), inflation_radius_m=0.2, clearance_margin_m=0.0)
     a, b = (0.55, 2.05), (5.45, 2.05)
 
     def to_rot(p):
@@ -115,7 +117,7 @@ def enclosed_map():
     ((3.75, 3.75), "no_path", "no collision-free path"),
 ])
 def test_every_refusal_reason(goal, reason, words):
-    p = GridPlanner(enclosed_map(), inflation_radius_m=0.25)
+    p = grid_planner(enclosed_map(), inflation_radius_m=0.25, clearance_margin_m=0.0)
     with pytest.raises(PlanningError) as exc:
         p.plan((1.0, 1.0), goal)
     assert exc.value.reason == reason
@@ -124,10 +126,10 @@ def test_every_refusal_reason(goal, reason, words):
 
 def test_goal_snapped_to_the_nearest_free_cell_within_the_radius():
     grid = enclosed_map()
-    strict = GridPlanner(grid, inflation_radius_m=0.25)
+    strict = grid_planner(grid, inflation_radius_m=0.25, clearance_margin_m=0.0)
     with pytest.raises(PlanningError, match="inflation"):
         strict.plan((1.0, 1.0), (2.85, 1.0 + 2.0))  # beside the box's left wall, inside its inflation
-    snap = GridPlanner(grid, inflation_radius_m=0.25, goal_snap_radius_m=0.5)
+    snap = grid_planner(grid, inflation_radius_m=0.25, goal_snap_radius_m=0.5, clearance_margin_m=0.0)
     res = snap.plan((1.0, 1.0), (2.85, 3.0))
     assert res.goal_snapped
     gx, gy = res.goal_xy
@@ -135,14 +137,14 @@ def test_goal_snapped_to_the_nearest_free_cell_within_the_radius():
     r, c = grid.world_to_cell(gx, gy)
     assert snap.classes[int(r), int(c)] == FREE
     # too far from any free cell: still refused, and the message says how far it looked
-    far = GridPlanner(grid, inflation_radius_m=0.25, goal_snap_radius_m=0.05)
+    far = grid_planner(grid, inflation_radius_m=0.25, goal_snap_radius_m=0.05, clearance_margin_m=0.0)
     with pytest.raises(PlanningError, match="no free cell within 0.05 m"):
         far.plan((1.0, 1.0), (3.05, 3.75))
 
 
 def test_start_in_the_inflation_is_snapped_out_but_not_from_deep_inside():
     grid = enclosed_map()
-    p = GridPlanner(grid, inflation_radius_m=0.25)
+    p = grid_planner(grid, inflation_radius_m=0.25, clearance_margin_m=0.0)
     res = p.plan((2.85, 3.0), (1.0, 1.0))  # the robot brushed the wall
     assert res.start_snapped and tuple(res.points[0]) == (2.85, 3.0)
     with pytest.raises(PlanningError) as exc:
@@ -150,7 +152,7 @@ def test_start_in_the_inflation_is_snapped_out_but_not_from_deep_inside():
     assert exc.value.reason == "start_outside_map"
     data = np.zeros((50, 50), dtype=np.int8)
     data[:, 20:35] = 100
-    thick = GridPlanner(OccupancyGrid(data, 0.1), inflation_radius_m=0.25)
+    thick = grid_planner(OccupancyGrid(data, 0.1), inflation_radius_m=0.25, clearance_margin_m=0.0)
     with pytest.raises(PlanningError) as exc:
         thick.plan((2.75, 2.5), (1.0, 1.0))
     assert exc.value.reason == "start_blocked"
@@ -160,13 +162,13 @@ def test_unknown_space_refused_unless_configured():
     data = np.zeros((30, 30), dtype=np.int8)
     data[:, 15:] = -1
     with pytest.raises(PlanningError, match="unknown space"):
-        GridPlanner(OccupancyGrid(data, 0.1), inflation_radius_m=0.1).plan((0.5, 0.5), (2.5, 0.5))
-    res = GridPlanner(OccupancyGrid(data, 0.1), inflation_radius_m=0.1, unknown_is_free=True).plan((0.5, 0.5), (2.5, 0.5))
+        grid_planner(OccupancyGrid(data, 0.1), inflation_radius_m=0.1, clearance_margin_m=0.0).plan((0.5, 0.5), (2.5, 0.5))
+    res = grid_planner(OccupancyGrid(data, 0.1), inflation_radius_m=0.1, unknown_is_free=True, clearance_margin_m=0.0).plan((0.5, 0.5), (2.5, 0.5))
     assert res.length_m == pytest.approx(2.0, abs=0.11)
 
 
 def test_explored_cells_recorded_for_the_debug_image(room):
-    p = GridPlanner(room.grid)
+    p = grid_planner(room.grid, inflation_radius_m=0.30, clearance_margin_m=0.0)
     res = p.plan((0.0, 0.0), (3.8, 2.8), record=True)
     assert res.explored is not None and res.explored.shape == room.grid.shape
     assert res.explored.sum() > 20
@@ -176,13 +178,13 @@ def test_explored_cells_recorded_for_the_debug_image(room):
 def test_constructor_errors():
     g = enclosed_map()
     with pytest.raises(ValueError, match="algorithm"):
-        GridPlanner(g, algorithm="dfs")
+        grid_planner(g, algorithm="dfs")
     with pytest.raises(ValueError, match="spacing_m"):
-        GridPlanner(g, spacing_m=0.0)
+        grid_planner(g, path_spacing_m=0.0)
     with pytest.raises(ValueError, match="image shape"):
-        GridPlanner(g, image=np.zeros((3, 3), dtype=np.uint8))
+        grid_planner(g, image=np.zeros((3, 3), dtype=np.uint8))
     with pytest.raises(TypeError):
-        GridPlanner(np.zeros((3, 3)))
+        grid_planner(np.zeros((3, 3)))
 
 
 def _clearance_to_box(pts, box=(1.5, 2.7, 0.9, 2.2)):
@@ -191,8 +193,8 @@ def _clearance_to_box(pts, box=(1.5, 2.7, 0.9, 2.2)):
 
 
 def test_preferred_clearance_keeps_off_the_obstacle_where_there_is_room(room):
-    tight = GridPlanner(room.grid, inflation_radius_m=0.30, clearance_margin_m=0.0)
-    roomy = GridPlanner(room.grid, inflation_radius_m=0.30, clearance_margin_m=0.15)
+    tight = grid_planner(room.grid, inflation_radius_m=0.30, clearance_margin_m=0.0)
+    roomy = grid_planner(room.grid, inflation_radius_m=0.30, clearance_margin_m=0.15)
     a = tight.plan((0.0, 0.0), (3.8, 2.8))
     b = roomy.plan((0.0, 0.0), (3.8, 2.8))
     assert a.clearance == "minimum" and b.clearance == "preferred"
@@ -207,20 +209,20 @@ def test_preferred_clearance_falls_back_through_a_narrow_door():
     data[:, 30] = 100
     data[27:34, 30] = 0  # a 0.7 m door: open for the 0.3 m radius, closed for 0.3 + 0.15
     grid = OccupancyGrid(data, 0.1)
-    p = GridPlanner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15)
+    p = grid_planner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15)
     res = p.plan((1.5, 3.0), (4.5, 3.05))
     assert res.clearance == "minimum"
     assert_collision_free(p, res.points[1:])
     # with the door wide open the margin holds
     data[20:41, 30] = 0
-    res = GridPlanner(OccupancyGrid(data, 0.1), inflation_radius_m=0.3, clearance_margin_m=0.15).plan((1.5, 3.0), (4.5, 3.05))
+    res = grid_planner(OccupancyGrid(data, 0.1), inflation_radius_m=0.3, clearance_margin_m=0.15).plan((1.5, 3.0), (4.5, 3.05))
     assert res.clearance == "preferred"
 
 
 def test_preferred_clearance_joins_a_goal_close_to_a_wall():
     data = np.zeros((50, 50), dtype=np.int8)
     data[:, 49] = 100  # a wall at x = 4.9 m
-    p = GridPlanner(OccupancyGrid(data, 0.1), inflation_radius_m=0.3, clearance_margin_m=0.2)
+    p = grid_planner(OccupancyGrid(data, 0.1), inflation_radius_m=0.3, clearance_margin_m=0.2)
     goal = (4.45, 2.55)  # 0.4 m from the wall: free, but inside the margin
     res = p.plan((0.55, 2.55), goal)
     assert res.clearance == "preferred" and not res.goal_snapped
@@ -236,7 +238,7 @@ def test_preferred_clearance_not_taken_when_the_detour_is_too_long():
     data[40, 100:115] = 0  # 1.5 m: roomy
     grid = OccupancyGrid(data, 0.1)
     a, b = (1.35, 2.0), (1.35, 6.0)
-    strict = GridPlanner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15, clearance_max_detour=0.25).plan(a, b)
+    strict = grid_planner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15, clearance_max_detour=0.25).plan(a, b)
     assert strict.clearance == "minimum" and strict.length_m < 4.5  # through the narrow door
-    lax = GridPlanner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15, clearance_max_detour=10.0).plan(a, b)
+    lax = grid_planner(grid, inflation_radius_m=0.3, clearance_margin_m=0.15, clearance_max_detour=10.0).plan(a, b)
     assert lax.clearance == "preferred" and lax.length_m > 15.0  # the long way round, through the wide door

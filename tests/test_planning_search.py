@@ -10,6 +10,8 @@ import pytest
 from amrd.maps import OccupancyGrid
 from amrd.planning import GridPlanner, search
 
+from conftest import grid_planner
+
 SQ2 = math.sqrt(2.0)
 
 
@@ -44,7 +46,7 @@ def dijkstra(free: np.ndarray, start, goal) -> float:
 
 def planner_for(free: np.ndarray, **kw) -> GridPlanner:
     data = np.where(free, 0, 100).astype(np.int8)
-    return GridPlanner(OccupancyGrid(data, 1.0), inflation="none", **kw)
+    return grid_planner(OccupancyGrid(data, 1.0), **{"inflation": "none", "inflation_radius_m": 0.30, "clearance_margin_m": 0.0, **kw})
 
 
 def path_cost_and_check(free: np.ndarray, cells: np.ndarray) -> float:
@@ -269,8 +271,8 @@ def test_hospital_floor_jps_equals_plain_astar():
     from amrd.maps import load_map
 
     mf = load_map(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "etc", "maps", "hospital_floor.yaml"))
-    jp = GridPlanner(mf.grid, inflation_radius_m=0.3)
-    ap = GridPlanner(mf.grid, inflation_radius_m=0.3, algorithm="astar", heuristic="octile")
+    jp = grid_planner(mf.grid, inflation_radius_m=0.3, clearance_margin_m=0.0)
+    ap = grid_planner(mf.grid, inflation_radius_m=0.3, algorithm="astar", heuristic="octile", clearance_margin_m=0.0)
     rng = np.random.default_rng(11)
     cf = np.argwhere(jp.classes == 0)
     checked = 0

@@ -47,21 +47,29 @@ def _fail(msg: str) -> int:
 def run(args: argparse.Namespace) -> int:
     from ..config import AmrdConfig, ConfigError, load_config
     from ..maps import MapError, load_map, resolve_map_path
-    from ..planning import GridPlanner, PlanningError
+    from ..planning import GridPlanner, PlanningError, inflation_radius_m
 
     try:
         cfg = load_config(args.config) if args.config else AmrdConfig()
     except ConfigError as exc:
         return _fail(str(exc))
-    pc = cfg.planner
-    inflation = args.inflation or pc.inflation
-    radius = args.radius if args.radius is not None else (pc.inflation_radius_m if pc.inflation_radius_m is not None else cfg.robot.footprint.effective_radius_m)
-    boundary = args.boundary_cells if args.boundary_cells is not None else pc.boundary_cells
-    spacing = args.spacing if args.spacing is not None else pc.path_spacing_m
-    snap = args.snap if args.snap is not None else pc.goal_snap_radius_m
-    margin = args.margin if args.margin is not None else pc.clearance_margin_m
-    for name, v, ok in (("--radius", radius, radius >= 0), ("--boundary-cells", boundary, boundary >= 0),
-                        ("--spacing", spacing, spacing > 0), ("--snap", snap, snap >= 0), ("--margin", margin, margin >= 0)):
+    # the options override the config's planner section, checked here as the section checks them
+    # (model_copy does not validate; --inflation none has no config equivalent: a point robot)
+    changes = {key: value for key, value in (
+        ("inflation", args.inflation), ("boundary_cells", args.boundary_cells), ("inflation_radius_m", args.radius),
+        ("algorithm", args.algorithm), ("neighbours", args.neighbours), ("heuristic", args.heuristic),
+        ("path_spacing_m", args.spacing), ("clearance_margin_m", args.margin), ("goal_snap_radius_m", args.snap))
+        if value is not None}
+    if args.no_smooth:
+        changes["smooth"] = False
+    if args.unknown_free:
+        changes["unknown_is_free"] = True
+    pc = cfg.planner.model_copy(update=changes)
+    inflation = pc.inflation
+    radius = inflation_radius_m(pc, cfg.robot)
+    for name, v, ok in (("--radius", radius, radius >= 0), ("--boundary-cells", pc.boundary_cells, pc.boundary_cells >= 0),
+                        ("--spacing", pc.path_spacing_m, pc.path_spacing_m > 0), ("--snap", pc.goal_snap_radius_m, pc.goal_snap_radius_m >= 0),
+                        ("--margin", pc.clearance_margin_m, pc.clearance_margin_m >= 0)):
         if not (ok and math.isfinite(v)):
             return _fail(f"{name} must be a finite number {'> 0' if name == '--spacing' else '>= 0'}, got {v}")
     try:
@@ -69,13 +77,7 @@ def run(args: argparse.Namespace) -> int:
     except MapError as exc:
         return _fail(str(exc))
     try:
-        planner = GridPlanner(mf.grid, inflation=inflation, boundary_cells=boundary, inflation_radius_m=radius,
-                              free_threshold_byte=pc.free_threshold_byte, unknown_is_free=args.unknown_free or pc.unknown_is_free,
-                              image=mf.image if inflation == "seed_square" else None,
-                              algorithm=args.algorithm or pc.algorithm, neighbours=args.neighbours or pc.neighbours,
-                              heuristic=args.heuristic or pc.heuristic, ray_count=pc.ray_count,
-                              ray_length_cells=pc.ray_length_cells, smooth=not args.no_smooth and pc.smooth,
-                              spacing_m=spacing, goal_snap_radius_m=snap, clearance_margin_m=margin)
+        planner = GridPlanner(mf.grid, pc, cfg.robot, image=mf.image if inflation == "seed_square" else None)
         from ..warmup import announce_first_run, groups
 
         announce_first_run("amrd plan", groups("planner"), lambda t: print(t, file=sys.stderr, flush=True))

@@ -8,9 +8,18 @@ implementation, selected by ``planner.plugin`` through ``make_planner``) and ``G
 
 from .inflation import FREE, INFLATED, OBSTACLE, UNKNOWN, InflationError, classify_grid, classify_image, inflate
 from .interface import GlobalPlanner
-from .planner import PLANNERS, GridPlanner, PlanningError, PlanResult, densify, make_planner, warm_up_kernels
+from .planner import (
+                      PLANNERS,
+                      GridPlanner,
+                      PlanningError,
+                      PlanResult,
+                      densify,
+                      inflation_radius_m,
+                      make_planner,
+                      warm_up_kernels,
+)
 from .searches import SEARCHES, GridSearch, search_for
 
 __all__ = ["FREE", "INFLATED", "OBSTACLE", "UNKNOWN", "InflationError", "classify_grid", "classify_image", "inflate",
-           "GlobalPlanner", "GridPlanner", "PLANNERS", "make_planner", "PlanningError", "PlanResult", "densify",
+           "GlobalPlanner", "GridPlanner", "PLANNERS", "inflation_radius_m", "make_planner", "PlanningError", "PlanResult", "densify",
            "warm_up_kernels", "GridSearch", "SEARCHES", "search_for"]

@@ -43,7 +43,7 @@ def occupancy_threshold_pct(free_threshold_byte: int) -> float:
     return 100.0 * (255 - int(free_threshold_byte)) / 255.0
 
 
-def classify_grid(data: np.ndarray, *, free_threshold_byte: int = 250, unknown_is_free: bool = False) -> np.ndarray:
+def classify_grid(data: np.ndarray, *, free_threshold_byte: int, unknown_is_free: bool) -> np.ndarray:
     """Cost classes (FREE / OBSTACLE / UNKNOWN) of an int8 occupancy grid, before inflation.
 
     A known cell is FREE when its occupancy is at most the percent equivalent of the byte
@@ -61,8 +61,8 @@ def classify_grid(data: np.ndarray, *, free_threshold_byte: int = 250, unknown_i
     return cls
 
 
-def classify_image(image: np.ndarray, *, free_threshold_byte: int = 250, unknown_byte: int | None = None,
-                   unknown_is_free: bool = False) -> np.ndarray:
+def classify_image(image: np.ndarray, *, free_threshold_byte: int, unknown_is_free: bool,
+                   unknown_byte: int | None = None) -> np.ndarray:
     """Cost classes straight from the PGM bytes (top row first), the seed's own rule (§5.1).
 
     Byte >= threshold: FREE, otherwise OBSTACLE. When ``unknown_byte`` is given (map_saver writes
@@ -147,12 +147,13 @@ def _check_cls(cls: np.ndarray) -> np.ndarray:
     return c
 
 
-def inflate(cls: np.ndarray, *, mode: str, boundary_cells: int = 5, radius_cells: float = 6.0) -> np.ndarray:
-    """Dispatch on the config's ``planner.inflation``."""
+def inflate(cls: np.ndarray, *, mode: str, boundary_cells: int | None = None, radius_cells: float | None = None) -> np.ndarray:
+    """Dispatch on the config's ``planner.inflation``: ``seed_square`` needs ``boundary_cells``,
+    ``round`` ``radius_cells`` (the other is not used)."""
     return inflate_with_margin(cls, mode=mode, boundary_cells=boundary_cells, radius_cells=radius_cells)[0]
 
 
-def inflate_with_margin(cls: np.ndarray, *, mode: str, boundary_cells: int = 5, radius_cells: float = 6.0,
+def inflate_with_margin(cls: np.ndarray, *, mode: str, boundary_cells: int | None = None, radius_cells: float | None = None,
                         margin_cells: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
     """The inflation and, with ``margin_cells`` > 0, the same inflation grown by the margin
     (``seed_square``: by ceil(margin) cells); ``None`` for the grown one without a margin."""
@@ -160,9 +161,13 @@ def inflate_with_margin(cls: np.ndarray, *, mode: str, boundary_cells: int = 5, 
     if not (m >= 0.0 and math.isfinite(m)):
         raise InflationError(f"margin must be a finite number >= 0 (cells), got {margin_cells!r}")
     if mode == "seed_square":
+        if boundary_cells is None:
+            raise InflationError("seed_square inflation needs boundary_cells")
         bare = inflate_square(cls, boundary_cells)
         return bare, (inflate_square(cls, boundary_cells + math.ceil(m)) if m > 0 else None)
     if mode == "round":
+        if radius_cells is None:
+            raise InflationError("round inflation needs radius_cells")
         if m == 0:
             return inflate_round(cls, radius_cells), None
         bare, grown = inflate_round_layers(cls, (radius_cells, float(radius_cells) + m))

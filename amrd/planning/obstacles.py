@@ -28,16 +28,14 @@ import math
 import numpy as np
 
 from ..maps.distance import squared_distance_transform
-from ..maps.grid import OCCUPIED_PCT, OccupancyGrid
+from ..maps.grid import OccupancyGrid
 from . import inflation as infl
 
-#: A layer cell at or above this percent is an obstacle (the map's own threshold).
-DEFAULT_OCCUPIED_PCT = OCCUPIED_PCT
 
-
-def obstacle_points(layer: OccupancyGrid, *, occupied_pct: int = DEFAULT_OCCUPIED_PCT, step_m: float | None = None) -> np.ndarray:
-    """(N, 2) map-frame points covering the occupied cells of ``layer``: the cell centres, or a
-    lattice of ``step_m`` inside each cell when the cell is larger than that."""
+def obstacle_points(layer: OccupancyGrid, *, occupied_pct: int, step_m: float | None = None) -> np.ndarray:
+    """(N, 2) map-frame points covering the cells of ``layer`` at or above ``occupied_pct``
+    (``planner.obstacle_occupied_pct``): the cell centres, or a lattice of ``step_m`` inside each
+    cell when the cell is larger than that."""
     rows, cols = np.nonzero(layer.data >= occupied_pct)
     if len(rows) == 0:
         return np.zeros((0, 2))
@@ -54,8 +52,7 @@ class MappedObstacles:
     """Which map-frame points lie within ``tolerance_m`` of an obstacle or unknown cell of the
     static map (the planner's classification: ``free_threshold_byte``, ``unknown_is_free``)."""
 
-    def __init__(self, static: OccupancyGrid, *, tolerance_m: float, free_threshold_byte: int = 250,
-                 unknown_is_free: bool = False) -> None:
+    def __init__(self, static: OccupancyGrid, *, tolerance_m: float, free_threshold_byte: int, unknown_is_free: bool) -> None:
         if not (tolerance_m >= 0 and math.isfinite(tolerance_m)):
             raise ValueError(f"tolerance_m must be a finite number >= 0, got {tolerance_m!r}")
         self.grid = static
@@ -82,7 +79,7 @@ def mapped_obstacles(static: OccupancyGrid, planner_cfg) -> MappedObstacles:
                            free_threshold_byte=planner_cfg.free_threshold_byte, unknown_is_free=planner_cfg.unknown_is_free)
 
 
-def stamp_obstacles(static: OccupancyGrid, layer: OccupancyGrid, *, occupied_pct: int = DEFAULT_OCCUPIED_PCT,
+def stamp_obstacles(static: OccupancyGrid, layer: OccupancyGrid, *, occupied_pct: int,
                     mapped: MappedObstacles | None = None) -> OccupancyGrid:
     """A copy of ``static`` with every cell under an occupied ``layer`` cell set to 100 (only the
     unmapped ones when ``mapped`` is given)."""

@@ -1,6 +1,6 @@
 """The global planner: inflated cost classes + grid search + post-processing (seed §5.1-5.3).
 
-``GridPlanner(grid, ...)`` builds the traversability of one map once (inflation, padding, the
+``GridPlanner(grid, config.planner, config.robot)`` builds the traversability of one map once (inflation, padding, the
 search's scratch arrays); ``plan(start_xy, goal_xy)`` then answers in milliseconds. Points come
 back in the ``map`` frame through the grid's frame alignment (``OccupancyGrid.cell_to_world``,
 the seed's eq. 5.3 with the origin yaw; the seed planned in image pixels and converted each point,
@@ -29,6 +29,7 @@ import dataclasses
 import math
 import threading
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,7 +37,11 @@ from ..maps.grid import OccupancyGrid
 from . import inflation as infl
 from . import search
 from .interface import GlobalPlanner
-from .searches import GridSearch, Scratch, make_search
+from .searches import GridSearch, Scratch, search_for
+
+if TYPE_CHECKING:
+    from ..config.nav import PlannerConfig
+    from ..config.robot import RobotConfig
 
 
 class PlanningError(ValueError):
@@ -80,49 +85,48 @@ def _finite_xy(name: str, xy) -> tuple[float, float]:
 class GridPlanner(GlobalPlanner):
     """Plans on one map. Thread-safe (one query at a time; the scratch arrays are shared)."""
 
-    def __init__(self, grid: OccupancyGrid, *, inflation: str = "round", boundary_cells: int = 5,
-                 inflation_radius_m: float = 0.30, free_threshold_byte: int = 250,
-                 unknown_is_free: bool = False, image: np.ndarray | None = None,
-                 algorithm: str = "jps", neighbours: str = "8", heuristic: str = "euclidean",
-                 ray_count: int = 16, ray_length_cells: int = 10, smooth: bool = True,
-                 spacing_m: float = 0.25, goal_snap_radius_m: float = 0.0, clearance_margin_m: float = 0.0,
-                 clearance_max_detour: float = 0.25) -> None:
+    def __init__(self, grid: OccupancyGrid, config: PlannerConfig, robot: RobotConfig, *,
+                 image: np.ndarray | None = None) -> None:
+        """``config``: the ``planner`` section (every parameter and its default is defined there
+        once; a test or a tool varies one with ``config.model_copy(update=...)``); ``robot``: the
+        ``robot`` section, whose footprint gives the round inflation's radius unless
+        ``config.inflation_radius_m`` sets one; ``image``: the map's PGM bytes, which the seed's
+        square inflation classifies (``seed_square``)."""
         if not isinstance(grid, OccupancyGrid):
             raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
-        if algorithm not in ("jps", "astar"):
-            raise ValueError(f"algorithm must be jps or astar, got {algorithm!r}")
-        self.grid_search = make_search(algorithm, neighbours, heuristic, ray_count=ray_count, ray_length_cells=ray_length_cells)
-        if not (spacing_m > 0 and math.isfinite(spacing_m)):
-            raise ValueError(f"spacing_m must be a finite number > 0, got {spacing_m!r}")
-        if not (goal_snap_radius_m >= 0 and math.isfinite(goal_snap_radius_m)):
-            raise ValueError(f"goal_snap_radius_m must be a finite number >= 0, got {goal_snap_radius_m!r}")
-        if not (clearance_margin_m >= 0 and math.isfinite(clearance_margin_m)):
-            raise ValueError(f"clearance_margin_m must be a finite number >= 0, got {clearance_margin_m!r}")
-        if not (clearance_max_detour >= 0 and math.isfinite(clearance_max_detour)):
-            raise ValueError(f"clearance_max_detour must be a finite number >= 0, got {clearance_max_detour!r}")
-        self.max_detour = float(clearance_max_detour)
+        c = config
+        self.grid_search = search_for(c)  # refuses an unknown algorithm, neighbours or heuristic
+        # the section is validated when loaded; these guard a copy made with model_copy(update=...)
+        for name, positive in (("path_spacing_m", True), ("goal_snap_radius_m", False), ("clearance_margin_m", False),
+                               ("clearance_max_detour", False)):
+            v = getattr(c, name)
+            if not (math.isfinite(v) and (v > 0 if positive else v >= 0)):
+                raise ValueError(f"planner.{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
+        self.config = c
+        self.max_detour = float(c.clearance_max_detour)
         self.grid = grid
-        self.algorithm = "astar" if neighbours == "rays" else algorithm
-        self.neighbours = neighbours
-        self.smooth = bool(smooth)
-        self.spacing_m = float(spacing_m)
-        self.goal_snap_cells = goal_snap_radius_m / grid.resolution
-        radius_cells = inflation_radius_m / grid.resolution
+        self.algorithm = "astar" if c.neighbours == "rays" else c.algorithm
+        self.neighbours = c.neighbours
+        self.smooth = bool(c.smooth)
+        self.spacing_m = float(c.path_spacing_m)
+        self.goal_snap_cells = c.goal_snap_radius_m / grid.resolution
+        self.inflation_radius_m = inflation_radius_m(c, robot)
+        radius_cells = self.inflation_radius_m / grid.resolution
         if image is not None:
             if np.asarray(image).shape != grid.shape:
                 raise ValueError(f"image shape {np.asarray(image).shape} differs from the grid {grid.shape}")
-            raw = infl.classify_image(image, free_threshold_byte=free_threshold_byte,
-                                      unknown_byte=205, unknown_is_free=unknown_is_free)
+            raw = infl.classify_image(image, free_threshold_byte=c.free_threshold_byte,
+                                      unknown_byte=205, unknown_is_free=c.unknown_is_free)
         else:
-            raw = infl.classify_grid(grid.data, free_threshold_byte=free_threshold_byte, unknown_is_free=unknown_is_free)
+            raw = infl.classify_grid(grid.data, free_threshold_byte=c.free_threshold_byte, unknown_is_free=c.unknown_is_free)
         # preferred clearance: the same inflation grown by the margin; a path is searched there
         # first so it keeps off the walls where there is room (the seed controller cuts corners
         # and the footprint's front reaches past the radius), and on the bare inflation otherwise
-        self.margin_cells = clearance_margin_m / grid.resolution
-        self.classes, grown = infl.inflate_with_margin(raw, mode=inflation, boundary_cells=boundary_cells,
+        self.margin_cells = c.clearance_margin_m / grid.resolution
+        self.classes, grown = infl.inflate_with_margin(raw, mode=c.inflation, boundary_cells=c.boundary_cells,
                                                        radius_cells=radius_cells, margin_cells=self.margin_cells)
         # the start may sit in the inflation (the robot brushed a wall): leave it the short way
-        self.start_snap_cells = (boundary_cells * math.sqrt(2.0) if inflation == "seed_square" else radius_cells) + 2.0
+        self.start_snap_cells = (c.boundary_cells * math.sqrt(2.0) if c.inflation == "seed_square" else radius_cells) + 2.0
         h, w = grid.shape
         if max(h, w) + 2 > np.iinfo(np.int16).max:
             raise ValueError(f"grid {h}x{w} is too large for the jump tables (at most 32765 cells a side)")
@@ -133,17 +137,8 @@ class GridPlanner(GlobalPlanner):
         self._lock = threading.Lock()
 
     @classmethod
-    def from_config(cls, grid: OccupancyGrid, planner_cfg, robot_cfg, image: np.ndarray | None = None) -> GridPlanner:
-        radius = planner_cfg.inflation_radius_m if planner_cfg.inflation_radius_m is not None else robot_cfg.footprint.effective_radius_m
-        return cls(grid, inflation=planner_cfg.inflation, boundary_cells=planner_cfg.boundary_cells,
-                   inflation_radius_m=radius, free_threshold_byte=planner_cfg.free_threshold_byte,
-                   unknown_is_free=planner_cfg.unknown_is_free, image=image,
-                   algorithm=planner_cfg.algorithm, neighbours=planner_cfg.neighbours,
-                   heuristic=planner_cfg.heuristic, ray_count=planner_cfg.ray_count,
-                   ray_length_cells=planner_cfg.ray_length_cells, smooth=planner_cfg.smooth,
-                   spacing_m=planner_cfg.path_spacing_m, goal_snap_radius_m=planner_cfg.goal_snap_radius_m,
-                   clearance_margin_m=planner_cfg.clearance_margin_m,
-                   clearance_max_detour=planner_cfg.clearance_max_detour)
+    def from_config(cls, grid: OccupancyGrid, planner_cfg: PlannerConfig, robot_cfg: RobotConfig) -> GridPlanner:
+        return cls(grid, planner_cfg, robot_cfg)
 
     # --- queries -----------------------------------------------------------------------------
     def cell_of(self, xy) -> tuple[int, int] | None:
@@ -300,6 +295,13 @@ class GridPlanner(GlobalPlanner):
     def warm_up(self) -> None:
         """Compile (or load from the cache) every kernel this planner uses, on a tiny grid."""
         warm_up_kernels()
+
+
+def inflation_radius_m(planner_cfg: PlannerConfig, robot_cfg: RobotConfig) -> float:
+    """The round inflation's radius: ``planner.inflation_radius_m``, or the footprint's."""
+    if planner_cfg.inflation_radius_m is not None:
+        return float(planner_cfg.inflation_radius_m)
+    return float(robot_cfg.footprint.effective_radius_m)
 
 
 #: The global planners by ``planner.plugin`` name.

@@ -49,7 +49,8 @@ class GridSearch(ABC):
 
     name: ClassVar[str]
 
-    def __init__(self, heuristic: int = search.H_EUCLIDEAN) -> None:
+    def __init__(self, heuristic: int) -> None:
+        """``heuristic``: ``search.H_EUCLIDEAN`` or ``search.H_OCTILE`` (``planner.heuristic``)."""
         self.heuristic = heuristic
 
     def prepare(self, free: np.ndarray) -> Any:
@@ -94,7 +95,7 @@ class RayAStarSearch(AStarSearch):
 
     name = "astar_rays"
 
-    def __init__(self, heuristic: int = search.H_EUCLIDEAN, *, ray_count: int = 16, ray_length_cells: int = 10) -> None:
+    def __init__(self, heuristic: int, *, ray_count: int, ray_length_cells: int) -> None:
         super().__init__(heuristic)
         self._tables = search.ray_tables(ray_count, ray_length_cells)
 
@@ -105,7 +106,7 @@ class RayAStarSearch(AStarSearch):
 SEARCHES: dict[str, type[GridSearch]] = {cls.name: cls for cls in (JumpPointSearch, AStarSearch, RayAStarSearch)}
 
 
-def make_search(algorithm: str, neighbours: str, heuristic: str, *, ray_count: int = 16, ray_length_cells: int = 10) -> GridSearch:
+def make_search(algorithm: str, neighbours: str, heuristic: str, *, ray_count: int, ray_length_cells: int) -> GridSearch:
     """The search the planner options name: ``neighbours: rays`` is the seed's ray A* (whatever
     ``algorithm`` says: jump points need the 8-connected grid), else ``algorithm``."""
     if neighbours not in ("8", "rays"):

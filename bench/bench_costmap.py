@@ -72,9 +72,7 @@ def time_layer(scans):
     cm, fp = cfg.costmap, cfg.robot.footprint
     best = np.full(len(scans), np.inf)
     for _ in range(REPEATS):
-        layer = ObstacleLayer(size_m=cm.size_m, resolution_m=cm.resolution_m, obstacle_max_range_m=cm.obstacle_max_range_m,
-                              raytrace_max_range_m=cm.raytrace_max_range_m,
-                              footprint=(fp.front_m, fp.rear_m, fp.half_width_m))
+        layer = ObstacleLayer(cm, fp)
         layer.warm_up()
         for i, (_t, pose, r, a) in enumerate(scans):
             t0 = time.perf_counter()

@@ -37,7 +37,7 @@ def replay(cfg, grid, points, T, seed=1, max_s=120.0):
     time). The obstacle layer the RPP law reads is the room's walls (what the scans would mark)."""
     robot, dc, c = cfg.robot, cfg.robot.duty_cycle, cfg.controller
     phys = RobotPhysics(grid, PhysicsParams.from_config(cfg), (0.0, 0.0, 0.0), seed=seed)
-    tracker = PathTracker(T, goal_tolerance_m=T)  # the seed stopped within T of the final point
+    tracker = PathTracker(cfg.tracker.model_copy(update={"threshold_m": T, "goal_tolerance_m": T}))  # the seed stopped within T of the final point
     tracker.set_path(points)
     law = make_law(c, cfg.tracker.model_copy(update={"threshold_m": T}))
     law.reset(points)

@@ -5,7 +5,14 @@ import math
 import numpy as np
 import pytest
 
+from amrd.config.nav import TrackerConfig
 from amrd.control import PathTracker, TrackerError, control_command
+
+
+def tracker(threshold_m, **changes) -> PathTracker:
+    """A tracker of the ``tracker`` section with T = ``threshold_m`` and ``changes`` (not
+    validated: the tracker's own checks see a bad value)."""
+    return PathTracker(TrackerConfig().model_copy(update={"threshold_m": threshold_m, **changes}))
 
 
 def straight(n=11, step=0.25):
@@ -14,7 +21,7 @@ def straight(n=11, step=0.25):
 
 @pytest.mark.parametrize("T", [0.15, 0.25, 0.35, 0.45])
 def test_seed_rule_target_is_first_point_not_within_T(T):
-    tr = PathTracker(T, goal_tolerance_m=0.1)
+    tr = tracker(T, goal_tolerance_m=0.1)
     pts = straight()
     tr.set_path(pts)
     for x in np.linspace(0.0, 2.4, 49):
@@ -29,7 +36,7 @@ def test_seed_rule_target_is_first_point_not_within_T(T):
 
 
 def test_final_point_stops_and_latches_reached():
-    tr = PathTracker(0.25, goal_tolerance_m=0.15)
+    tr = tracker(0.25, goal_tolerance_m=0.15)
     tr.set_path(straight(5))  # end at (1.0, 0)
     for x in np.arange(0.0, 0.81, 0.05):
         assert not tr.update(float(x), 0.0).reached
@@ -43,7 +50,7 @@ def test_final_point_stops_and_latches_reached():
 def test_passing_near_the_end_early_does_not_stop():
     # a U-shaped path whose end is close to an early point
     pts = np.array([[0, 0], [1, 0], [2, 0], [2, 1], [1, 1], [0.05, 0.1]])
-    tr = PathTracker(0.25, goal_tolerance_m=0.2)
+    tr = tracker(0.25, goal_tolerance_m=0.2)
     tr.set_path(pts)
     out = tr.update(0.0, 0.0)
     assert not out.reached and out.index == 1
@@ -51,14 +58,14 @@ def test_passing_near_the_end_early_does_not_stop():
 
 def test_seed_rule_is_sequential_a_skipped_point_is_still_the_target():
     # the seed's rule literally: a point the robot never came within T of stays the target
-    tr = PathTracker(0.25)
+    tr = tracker(0.25)
     tr.set_path(straight())
     tr.update(0.0, 0.0)
     assert tr.update(0.9, 0.0).index == 1
 
 
 def test_the_robot_is_never_steered_at_points_already_passed():
-    tr = PathTracker(0.25)
+    tr = tracker(0.25)
     tr.set_path(straight())
     for x in np.arange(0.0, 1.01, 0.05):
         tr.update(float(x), 0.0)
@@ -69,14 +76,14 @@ def test_the_robot_is_never_steered_at_points_already_passed():
 
 
 def test_distance_left_along_the_path():
-    tr = PathTracker(0.2)
+    tr = tracker(0.2)
     tr.set_path(np.array([[0, 0], [1, 0], [1, 1]]))
     out = tr.update(0.0, 0.0)
     assert out.index == 1 and out.distance_left_m == pytest.approx(2.0)
 
 
 def test_lookahead_carrot_slides_along_the_path():
-    tr = PathTracker(0.25, mode="lookahead", lookahead_m=0.5, goal_tolerance_m=0.1)
+    tr = tracker(0.25, mode="lookahead", lookahead_m=0.5, goal_tolerance_m=0.1)
     tr.set_path(np.array([[0, 0], [2, 0], [2, 2]]))
     out = tr.update(0.3, 0.1)
     assert out.target == pytest.approx((0.8, 0.0))
@@ -91,7 +98,7 @@ def test_lookahead_carrot_slides_along_the_path():
 def test_lookahead_progress_is_monotone_on_a_path_crossing_itself():
     # a loop: the robot at the crossing must keep the later part, not jump back to the start
     pts = np.array([[0, 0], [2, 0], [2, 1], [1, 1], [1, -1]])
-    tr = PathTracker(0.25, mode="lookahead", lookahead_m=0.3)
+    tr = tracker(0.25, mode="lookahead", lookahead_m=0.3)
     tr.set_path(pts)
     for x, y in [(0.5, 0), (1.5, 0), (2, 0.5), (1.5, 1), (1, 0.5)]:
         tr.update(x, y)
@@ -104,7 +111,7 @@ def test_lookahead_gives_smoother_steering_than_the_seed_rule():
     pts = np.array([[0, 0], [1.0, 0], [2.0, 0], [2.0, 1.0], [2.0, 2.0]])
     roughness = {}
     for mode in ("seed", "lookahead"):
-        tr = PathTracker(0.25, mode=mode, lookahead_m=0.4, goal_tolerance_m=0.1)
+        tr = tracker(0.25, mode=mode, lookahead_m=0.4, goal_tolerance_m=0.1)
         tr.set_path(pts)
         x = y = th = 0.0
         ws = []
@@ -125,10 +132,10 @@ def test_lookahead_gives_smoother_steering_than_the_seed_rule():
 
 def test_bad_paths_and_parameters():
     with pytest.raises(TrackerError, match="threshold_m"):
-        PathTracker(0.0)
+        tracker(0.0)
     with pytest.raises(TrackerError, match="mode"):
-        PathTracker(0.2, mode="pure")
-    tr = PathTracker(0.2)
+        tracker(0.2, mode="pure")
+    tr = tracker(0.2)
     assert tr.update(0.0, 0.0) is None
     with pytest.raises(TrackerError, match="shape"):
         tr.set_path(np.zeros((3, 3)))

@@ -6,12 +6,20 @@ import math
 import numpy as np
 import pytest
 
+from amrd.config import AmrdConfig
 from amrd.costmap import FREE, OCCUPIED, UNKNOWN, ObstacleLayer
 from amrd.maps.io import load_map
 from amrd.sim.raycast import RayCaster
 
 MOUNT = (0.10, 0.0, 0.0)
 BEARINGS = np.linspace(-math.pi, math.pi, 1600, endpoint=False)
+
+
+def obstacle_layer(**changes) -> ObstacleLayer:
+    """The layer of the shipped ``costmap`` section and footprint, with ``changes`` to the section
+    (not validated: the layer's own checks see a bad value)."""
+    cfg = AmrdConfig()
+    return ObstacleLayer(cfg.costmap.model_copy(update=changes), cfg.robot.footprint)
 
 
 def cell(layer, x, y):
@@ -26,7 +34,7 @@ def wall_scan(distance_m, n=1600, fov=math.pi / 3):
 
 
 def test_endpoints_are_marked_and_the_beams_cleared():
-    layer = ObstacleLayer(size_m=8.0, resolution_m=0.05)
+    layer = obstacle_layer()
     a, r = wall_scan(2.02)  # the wall at x = 2.12, inside a cell (not on an edge)
     marked = layer.update_scan((0.0, 0.0, 0.0), MOUNT, a, r)
     assert marked == 1600
@@ -38,7 +46,7 @@ def test_endpoints_are_marked_and_the_beams_cleared():
 
 
 def test_an_obstacle_that_moved_away_is_cleared_by_the_next_scan():
-    layer = ObstacleLayer()
+    layer = obstacle_layer()
     a, r = wall_scan(1.52, fov=0.3)
     layer.update_scan((0.0, 0.0, 0.0), MOUNT, a, r)
     assert cell(layer, 1.62, 0.0) == OCCUPIED
@@ -48,7 +56,7 @@ def test_an_obstacle_that_moved_away_is_cleared_by_the_next_scan():
 
 
 def test_readings_beyond_the_obstacle_range_only_clear_and_clearing_stops_at_the_raytrace_range():
-    layer = ObstacleLayer(size_m=12.0, obstacle_max_range_m=2.5, raytrace_max_range_m=4.0)
+    layer = obstacle_layer(size_m=12.0, obstacle_max_range_m=2.5, raytrace_max_range_m=4.0)
     a, r = wall_scan(3.02, fov=0.2)
     assert layer.update_scan((0.0, 0.0, 0.0), MOUNT, a, r) == 0
     assert cell(layer, 3.12, 0.0) == FREE and cell(layer, 2.9, 0.0) == FREE  # too far to mark: cleared
@@ -58,7 +66,7 @@ def test_readings_beyond_the_obstacle_range_only_clear_and_clearing_stops_at_the
 
 
 def test_the_footprint_is_kept_clear():
-    layer = ObstacleLayer()
+    layer = obstacle_layer()
     # a reading inside the body (a cable, a hand on the robot) and a mark left from before
     a = np.array([0.0, math.pi / 2])
     r = np.array([0.22, 0.17])
@@ -66,13 +74,13 @@ def test_the_footprint_is_kept_clear():
     assert cell(layer, 1.0 + 0.10 + 0.22, 1.0) == FREE
     assert cell(layer, 1.1, 1.0 + 0.17) == FREE
     assert (layer.data == OCCUPIED).sum() == 0
-    off = ObstacleLayer(footprint_clearing=False)
+    off = obstacle_layer(footprint_clearing=False)
     off.update_scan((1.0, 1.0, 0.0), MOUNT, a, r)
     assert (off.data == OCCUPIED).sum() == 2
 
 
 def test_the_window_rolls_with_the_robot_and_keeps_what_it_saw():
-    layer = ObstacleLayer(size_m=4.0, resolution_m=0.05)
+    layer = obstacle_layer(size_m=4.0, resolution_m=0.05)
     a, r = wall_scan(1.02, fov=0.2)
     layer.update_scan((0.0, 0.0, 0.0), MOUNT, a, r)
     assert cell(layer, 1.12, 0.0) == OCCUPIED
@@ -91,7 +99,7 @@ def test_a_room_scan_marks_its_walls_at_the_right_cells():
     pose = (0.5, 0.4, 0.3)
     laser = (pose[0] + 0.10 * math.cos(pose[2]), pose[1] + 0.10 * math.sin(pose[2]), pose[2])
     r = RayCaster(grid).scan(laser, BEARINGS, 25.0)
-    layer = ObstacleLayer(size_m=8.0, obstacle_max_range_m=4.0, raytrace_max_range_m=5.0)
+    layer = obstacle_layer()
     layer.update_scan(pose, MOUNT, BEARINGS, r)
     occ = layer.to_grid()
     rows, cols = np.nonzero(occ.data == OCCUPIED)
@@ -111,12 +119,12 @@ def test_a_room_scan_marks_its_walls_at_the_right_cells():
 
 
 def test_bad_input_is_refused_with_what_was_wrong():
-    layer = ObstacleLayer()
+    layer = obstacle_layer()
     with pytest.raises(ValueError, match="robot pose must be finite"):
         layer.update_scan((math.nan, 0.0, 0.0), MOUNT, np.zeros(1), np.ones(1))
     with pytest.raises(ValueError, match="angles .* and ranges .* must be 1-D of one length"):
         layer.update_scan((0.0, 0.0, 0.0), MOUNT, np.zeros(2), np.ones(3))
     with pytest.raises(ValueError, match="resolution_m must be a finite number > 0"):
-        ObstacleLayer(resolution_m=0.0)
+        obstacle_layer(resolution_m=0.0)
     # NaN, inf and negative ranges are skipped
     assert layer.update_scan((0.0, 0.0, 0.0), MOUNT, np.zeros(3), np.array([np.nan, np.inf, -1.0])) == 0

@@ -18,8 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from ..config.nav import TrackerConfig
 
 
 class TrackerError(ValueError):
@@ -36,23 +40,20 @@ class TrackerOutput:
 
 
 class PathTracker:
-    def __init__(self, threshold_m: float = 0.25, *, mode: str = "seed", lookahead_m: float = 0.5,
-                 goal_tolerance_m: float = 0.15) -> None:
-        for name, v in (("threshold_m", threshold_m), ("lookahead_m", lookahead_m), ("goal_tolerance_m", goal_tolerance_m)):
+    def __init__(self, config: TrackerConfig) -> None:
+        """``config``: the ``tracker`` section (every parameter and its default is defined there
+        once; a test varies one with ``config.model_copy(update=...)``)."""
+        for name in ("threshold_m", "lookahead_m", "goal_tolerance_m"):
+            v = getattr(config, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise TrackerError(f"{name} must be a finite number > 0, got {v!r}")
-        if mode not in ("seed", "lookahead"):
-            raise TrackerError(f"mode must be seed or lookahead, got {mode!r}")
-        self.threshold_m = float(threshold_m)
-        self.mode = mode
-        self.lookahead_m = float(lookahead_m)
-        self.goal_tolerance_m = float(goal_tolerance_m)
+                raise TrackerError(f"tracker.{name} must be a finite number > 0, got {v!r}")
+        if config.mode not in ("seed", "lookahead"):
+            raise TrackerError(f"tracker.mode must be seed or lookahead, got {config.mode!r}")
+        self.threshold_m = float(config.threshold_m)
+        self.mode = config.mode
+        self.lookahead_m = float(config.lookahead_m)
+        self.goal_tolerance_m = float(config.goal_tolerance_m)
         self.clear()
-
-    @classmethod
-    def from_config(cls, tracker_cfg) -> PathTracker:
-        return cls(tracker_cfg.threshold_m, mode=tracker_cfg.mode, lookahead_m=tracker_cfg.lookahead_m,
-                   goal_tolerance_m=tracker_cfg.goal_tolerance_m)
 
     def clear(self) -> None:
         self.points: np.ndarray | None = None

@@ -21,11 +21,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit
 
 from ..maps.grid import OccupancyGrid
+
+if TYPE_CHECKING:
+    from ..config.costmap import CostmapConfig
+    from ..config.robot import Footprint
 
 UNKNOWN = -1
 FREE = 0
@@ -113,24 +118,25 @@ def _scan_kernel(grid, res, ox, oy, lx, ly, lth, angles, ranges, obstacle_max, r
 
 
 class ObstacleLayer:
-    """A rolling obstacle grid (see the module docstring). ``footprint`` = (front_m, rear_m,
-    half_width_m) of the rectangle about base_link."""
+    """A rolling obstacle grid (see the module docstring), cleared under the robot's rectangular
+    footprint about base_link."""
 
-    def __init__(self, *, size_m: float = 8.0, resolution_m: float = 0.05, obstacle_max_range_m: float = 4.0,
-                 raytrace_max_range_m: float = 6.0, footprint: Sequence[float] = (0.38, 0.15, 0.23),
-                 footprint_clearing: bool = True) -> None:
-        for name, v in (("size_m", size_m), ("resolution_m", resolution_m),
-                        ("obstacle_max_range_m", obstacle_max_range_m), ("raytrace_max_range_m", raytrace_max_range_m)):
+    def __init__(self, config: CostmapConfig, footprint: Footprint) -> None:
+        """``config``: the ``costmap`` section (every parameter and its default is defined there
+        once; a test varies one with ``config.model_copy(update=...)``); ``footprint``:
+        ``robot.footprint``."""
+        for name in ("size_m", "resolution_m", "obstacle_max_range_m", "raytrace_max_range_m"):
+            v = getattr(config, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"obstacle layer: {name} must be a finite number > 0, got {v!r}")
-        self.resolution = float(resolution_m)
-        self.cells = int(round(size_m / resolution_m))
+                raise ValueError(f"obstacle layer: costmap.{name} must be a finite number > 0, got {v!r}")
+        self.resolution = float(config.resolution_m)
+        self.cells = int(round(config.size_m / config.resolution_m))
         if self.cells < 4:
-            raise ValueError(f"obstacle layer: size_m {size_m} is under 4 cells of {resolution_m} m")
-        self.obstacle_max_range = float(obstacle_max_range_m)
-        self.raytrace_max_range = float(raytrace_max_range_m)
-        self.front, self.rear, self.half_width = (float(v) for v in footprint)
-        self.footprint_clearing = bool(footprint_clearing)
+            raise ValueError(f"obstacle layer: size_m {config.size_m} is under 4 cells of {config.resolution_m} m")
+        self.obstacle_max_range = float(config.obstacle_max_range_m)
+        self.raytrace_max_range = float(config.raytrace_max_range_m)
+        self.front, self.rear, self.half_width = float(footprint.front_m), float(footprint.rear_m), float(footprint.half_width_m)
+        self.footprint_clearing = bool(config.footprint_clearing)
         self.data = np.full((self.cells, self.cells), UNKNOWN, dtype=np.int8)
         self._i0 = 0  # lattice index of column 0 / row 0 (origin = index * resolution)
         self._j0 = 0
@@ -197,4 +203,7 @@ class ObstacleLayer:
 
 def warm_up() -> None:
     """Compile the layer's kernel (``amrd warmup``; the costmap service does it in ``start()``)."""
-    ObstacleLayer(size_m=1.0).warm_up()
+    from ..config import AmrdConfig
+
+    cfg = AmrdConfig()
+    ObstacleLayer(cfg.costmap.model_copy(update={"size_m": 1.0}), cfg.robot.footprint).warm_up()

@@ -49,7 +49,7 @@ class ControllerService(Service):
 
     async def start(self) -> None:
         self.mode = self.config.mcu.control_mode
-        self.tracker = PathTracker.from_config(self.config.tracker)
+        self.tracker = PathTracker(self.config.tracker)
         self.law = make_law(self.config.controller, self.config.tracker)
         self.health.set("law", self.law.name)
         # the RPP law slows down near obstacles of the obstacle layer

@@ -35,12 +35,7 @@ class CostmapService(Service):
 
     async def start(self) -> None:
         cfg = self.config.costmap
-        fp = self.config.robot.footprint
-        self.layer = ObstacleLayer(size_m=cfg.size_m, resolution_m=cfg.resolution_m,
-                                   obstacle_max_range_m=cfg.obstacle_max_range_m,
-                                   raytrace_max_range_m=cfg.raytrace_max_range_m,
-                                   footprint=(fp.front_m, fp.rear_m, fp.half_width_m),
-                                   footprint_clearing=cfg.footprint_clearing)
+        self.layer = ObstacleLayer(cfg, self.config.robot.footprint)
         await asyncio.to_thread(self.layer.warm_up)
         laser = self.config.robot.laser
         self.mount = (laser.x_m, laser.y_m, laser.theta_rad)

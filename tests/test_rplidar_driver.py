@@ -40,7 +40,7 @@ def test_device_clockwise_degrees_become_counter_clockwise_laser_radians():
 
 def test_assembler_splits_at_start_flags_drops_invalid_sorts_and_times_points():
     T = 0.001
-    asm = RevolutionAssembler(T, 0.2, 10.0, min_points=2)
+    asm = RevolutionAssembler(T, 0.2, 10.0, min_points=2, latency_s=0.0, frame_id="laser")
     # a partial revolution (dropped), then a full one, then the start of the next
     ang = [300, 310, 0.5, 90, 180, 200, 270, 355, 1.0]
     dist = [1000, 1000, 1000, 2000, 0, 50000, 3000, 100, 1000]
@@ -63,7 +63,7 @@ def test_assembler_splits_at_start_flags_drops_invalid_sorts_and_times_points():
 
 def test_assembler_follows_the_device_sample_clock_through_reception_jitter():
     T = 0.0005
-    asm = RevolutionAssembler(T, 0.1, 30.0)
+    asm = RevolutionAssembler(T, 0.1, 30.0, min_points=1, latency_s=0.0, frame_id="laser")
     stamps, true_stamps = [], []
     rng = np.random.default_rng(1)
     n = 100
@@ -87,7 +87,7 @@ def test_assembler_stamps_never_go_back_after_a_reader_stall():
     times must still increase (the scan matcher refuses a scan older than the previous one), and
     the estimate must come back to the device clock."""
     T = 0.0005
-    asm = RevolutionAssembler(T, 0.1, 30.0)
+    asm = RevolutionAssembler(T, 0.1, 30.0, min_points=1, latency_s=0.0, frame_id="laser")
     n = 100
     scans, times = [], []
     for i in range(60):

@@ -20,10 +20,13 @@ import json
 import sys
 
 from ..clock import Clock
+from ..config.lidar import LidarConfig
 from ..drivers.rplidar import LidarError, RPLidarLink, select_mode
 from ..drivers.serial import SerialClosed, open_serial
 from ..fsutil import PartFile, part_path
 from ..protocol import rplidar as P
+
+_LIDAR = LidarConfig()  # the option defaults are the lidar section's
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,8 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _port_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", required=True, help="serial device (e.g. /dev/ttyUSB0 or an emulator pty)")
-    p.add_argument("--baud", type=int, default=256000, help="baud rate (A3: 256000)")
-    p.add_argument("--timeout", type=float, default=1.0, help="answer timeout per request (s)")
+    p.add_argument("--baud", type=int, default=_LIDAR.baudrate, help=f"baud rate (default lidar.baudrate, {_LIDAR.baudrate})")
+    p.add_argument("--timeout", type=float, default=_LIDAR.command_timeout_s,
+                   help=f"answer timeout per request (default lidar.command_timeout_s, {_LIDAR.command_timeout_s:g} s)")
 
 
 def _fail(msg: str) -> int:
@@ -55,7 +59,7 @@ def _fail(msg: str) -> int:
 
 async def _open(args: argparse.Namespace) -> tuple[RPLidarLink, P.DeviceInfo]:
     port = await open_serial(args.port, args.baud)
-    link = RPLidarLink(port, Clock(), timeout_s=args.timeout)
+    link = RPLidarLink(port, Clock(), _LIDAR.model_copy(update={"command_timeout_s": args.timeout}))
     try:
         await link.stop()
         info = await link.get_info()

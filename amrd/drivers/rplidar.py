@@ -85,7 +85,7 @@ class RevolutionAssembler:
     MAX_SAMPLES = 200_000  # a revolution without a start flag for this long is dropped
 
     def __init__(self, sample_period_s: float, min_range_m: float, max_range_m: float,
-                 min_points: int = 1, latency_s: float = 0.0, frame_id: str = "laser") -> None:
+                 min_points: int, latency_s: float, frame_id: str) -> None:
         if not sample_period_s > 0:
             raise ValueError(f"sample period must be > 0 s, got {sample_period_s!r}")
         self.T = float(sample_period_s)
@@ -192,11 +192,12 @@ _EXPECTED_LEN: dict[int, int] = {P.AnsType.DEVINFO: 20, P.AnsType.HEALTH: 3, P.A
 class RPLidarLink:
     """Commands over an open port. Timeouts are in Clock seconds (the emulator runs on the Clock)."""
 
-    def __init__(self, port: SerialPort, clock: Clock, timeout_s: float = 1.0, stop_settle_s: float = 0.05) -> None:
+    def __init__(self, port: SerialPort, clock: Clock, config: LidarConfig) -> None:
+        """``config``: the ``lidar`` section (``command_timeout_s``, ``stop_settle_s``)."""
         self.port = port
         self.clock = clock
-        self.timeout_s = timeout_s
-        self.stop_settle_s = stop_settle_s
+        self.timeout_s = float(config.command_timeout_s)
+        self.stop_settle_s = float(config.stop_settle_s)
         self._rx = bytearray()
         self.skipped_bytes = 0
 
@@ -418,7 +419,7 @@ class RPLidarDriver(LidarDriver):
                 self._lost(str(exc))
                 continue
             self._port = port
-            link = RPLidarLink(port, self.clock, cfg.command_timeout_s, cfg.stop_settle_s)
+            link = RPLidarLink(port, self.clock, cfg)
             try:
                 async for scan in self._session(link):
                     backoff = cfg.reconnect_initial_s
@@ -549,5 +550,5 @@ class RPLidarDriver(LidarDriver):
         self._closed = True
         port = self._port
         if port is not None and port.is_open:
-            await self._shutdown(RPLidarLink(port, self.clock))
+            await self._shutdown(RPLidarLink(port, self.clock, self.config))
         self.status.state = "closed"

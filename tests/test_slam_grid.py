@@ -48,7 +48,7 @@ def test_interpolation_outside_the_map_is_nan_not_garbage():
 
 
 def test_update_factors_free_along_the_ray_occupied_at_the_end():
-    m = MultiResolutionMap(64, 0.1, 1, p_free=0.4, p_occupied=0.9)
+    m = MultiResolutionMap(64, 0.1, 1, p_free=0.4, p_occupied=0.9, logodds_limit=10.0)
     g = m.finest
     pts = np.array([[1.05, 0.05]])  # one endpoint 1 m ahead, in cell (row 32, col 42)
     m.update(np.zeros(3), (0.0, 0.0), pts, 1)
@@ -63,7 +63,7 @@ def test_update_factors_free_along_the_ray_occupied_at_the_end():
 
 
 def test_a_cell_is_updated_once_per_scan_and_occupied_wins():
-    m = MultiResolutionMap(64, 0.1, 1, p_free=0.4, p_occupied=0.9)
+    m = MultiResolutionMap(64, 0.1, 1, p_free=0.4, p_occupied=0.9, logodds_limit=10.0)
     g = m.finest
     # many rays through the same cells, and one ray ends in a cell another ray crosses
     pts = np.array([[1.05, 0.05]] * 10 + [[0.55, 0.05], [1.55, 0.05]])
@@ -83,7 +83,7 @@ def test_logodds_are_clamped():
 
 
 def test_levels_halve_resolution_share_the_origin_and_update_together():
-    m = MultiResolutionMap(256, 0.05, 3, p_free=0.4, p_occupied=0.9, center=(1.0, 2.0))
+    m = MultiResolutionMap(256, 0.05, 3, p_free=0.4, p_occupied=0.9, logodds_limit=10.0, center=(1.0, 2.0))
     assert [g.size for g in m.levels] == [256, 128, 64]
     assert [g.resolution for g in m.levels] == pytest.approx([0.05, 0.1, 0.2])
     assert all(g.origin == m.levels[0].origin for g in m.levels)
@@ -94,13 +94,13 @@ def test_levels_halve_resolution_share_the_origin_and_update_together():
         v = g.interpolate(np.array([3.0 + 0.25 * g.resolution]), np.array([2.0 + 0.25 * g.resolution]))
         assert v[0, 0] > 0.3, g.resolution  # the same wall on every level
     with pytest.raises(ValueError, match="divisible"):
-        MultiResolutionMap(100, 0.05, 4, p_free=0.4, p_occupied=0.9)
+        MultiResolutionMap(100, 0.05, 4, p_free=0.4, p_occupied=0.9, logodds_limit=10.0)
     with pytest.raises(ValueError, match="p_free"):
-        MultiResolutionMap(64, 0.05, 1, p_free=0.6, p_occupied=0.9)
+        MultiResolutionMap(64, 0.05, 1, p_free=0.6, p_occupied=0.9, logodds_limit=10.0)
 
 
 def test_occupancy_grid_export_crops_and_marks_unknown():
-    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9)
+    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9, logodds_limit=10.0)
     a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
     pts = np.stack([1.0 * np.cos(a), 1.0 * np.sin(a)], axis=1)
     m.update(np.zeros(3), (0.0, 0.0), pts, pts.shape[0])
@@ -144,7 +144,7 @@ def test_surface_peaks_where_the_hits_fell_not_on_the_cell_centre():
     # a wall at x = 1.0 m, exactly on a cell line of a 0.05 m level (origin -3.2 m), hit from
     # the robot at the origin with +-2 mm noise: plain interpolation peaks on the centre of the
     # cells the hits fell in (up to half a cell off), the surface on the wall itself
-    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9)
+    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9, logodds_limit=10.0)
     rng = np.random.default_rng(3)
     y = np.linspace(-0.5, 0.5, 200)
     for _ in range(5):
@@ -168,7 +168,7 @@ def test_matcher_pass_sums_exactly_what_the_point_by_point_interpolation_gives(s
     """``kernels._sums`` (the staged Gauss-Newton pass) against ``kernels.interpolate`` (plain /
     at the surface) per endpoint, summed in endpoint order: bit-identical, including
     endpoints outside the map and endpoints in unknown space."""
-    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9)
+    m = MultiResolutionMap(128, 0.05, 1, p_free=0.4, p_occupied=0.9, logodds_limit=10.0)
     rng = np.random.default_rng(5)
     a = np.linspace(-math.pi, math.pi, 300, endpoint=False)
     r = 1.5 + 0.4 * np.cos(3 * a)

@@ -112,7 +112,7 @@ class MultiResolutionMap:
     centred on ``center`` (the start pose, usually)."""
 
     def __init__(self, size: int, resolution: float, levels: int, *, p_free: float, p_occupied: float,
-                 center: tuple[float, float] = (0.0, 0.0), logodds_limit: float = 50.0) -> None:
+                 logodds_limit: float, center: tuple[float, float] = (0.0, 0.0)) -> None:
         if levels < 1:
             raise ValueError(f"levels must be >= 1, got {levels}")
         if size % (1 << (levels - 1)):

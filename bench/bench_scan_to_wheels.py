@@ -16,6 +16,16 @@ the simulated world and the emulators: what the robot's computer spends). Figure
 and the old tree compiles its kernels afresh). The two trees differ by all that came after the
 codec's replacement too, not the codec alone.
 
+One locked run on a quiet machine (03:25 UTC, load 0.5-0.8 in every round), before b8f8362
+against after 4b69854 (round medians 104.0 / 102.7 ms before, 106.2 / 106.2 after):
+
+    quiet (load 0.5-0.8)           before    after   after/before
+    scans                            1162     1159
+    scan to wheels median (ms)      103.8    106.2    1.02
+    p90 (ms)                        123.7    123.4    1.00
+    p99 (ms)                        137.5    140.2    1.02
+    CPU per scan (ms)                29.1     27.9    0.96
+
 Two locked runs, the 2-core machine loaded by the other sessions' scenario runs and tests;
 before b8f8362 against after dc0a010 (run 1) and afb5356 (run 2):
 
@@ -34,8 +44,8 @@ before b8f8362 against after dc0a010 (run 1) and afb5356 (run 2):
 
 The median moves within the noise between runs (x0.94-1.03) and so does CPU per scan (x0.93-1.14):
 the codec's 0.14 ms cold per scan (``bench_codec_history``) is 0.1 % of a chain that waits ~120 ms
-on a loaded machine. The tails were higher after in both runs (p99 x1.6-1.9); at this load they
-are the scheduler's, and these runs cannot tell whether anything of the tree adds to them.
+on a loaded machine. The tails were higher after in both loaded runs (p99 x1.6-1.9); the quiet
+run (p99 137.5 -> 140.2 ms, x1.02) shows they were the loaded machine's scheduler, not the tree.
 """
 
 from __future__ import annotations

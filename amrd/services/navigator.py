@@ -101,7 +101,6 @@ from typing import Any
 import numpy as np
 
 from ..clock import Rate
-from ..config.navigator import NavigatorConfig
 from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.base import DecodeError
 from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest, Refusal
@@ -125,7 +124,6 @@ from ..service import Service
 
 #: Planner refusals that mean "not now" while blocked (the obstacle may still leave).
 _WAITABLE = ("no_path", "goal_blocked", "start_blocked")
-_MOVED_M = NavigatorConfig().blocker_moved_m  # (a goal's clocks take the configured one in _set_goal)
 
 
 @dataclass
@@ -146,9 +144,9 @@ class Goal:
     blocked_since: float | None = None      # start of the current blocked episode
     # since the first failed replan, while the same obstacle blocks the path: kept while the way
     # opens and closes again, until the robot gets past or another obstacle blocks it
-    no_way: BlockerClock = field(default_factory=lambda: BlockerClock(_MOVED_M))
+    no_way: BlockerClock = field(kw_only=True)
     no_path_xy: tuple[float, float] = (math.nan, math.nan)  # where the robot was when no_way started
-    ahead: BlockerClock = field(default_factory=lambda: BlockerClock(_MOVED_M))  # the current episode's obstacle: replan_after_s
+    ahead: BlockerClock = field(kw_only=True)  # the current episode's obstacle: replan_after_s
     # blocked_total_s when the robot was first blocked at this place (whatever blocked it since),
     # None once it got away: the time blocked here in all (blocked_max_wait_s)
     wait_base_s: float | None = None
@@ -415,8 +413,9 @@ class NavigatorService(Service):
             return _refuse("stale_pose" if "old" in why else "no_pose", why)
         await self._take_map()
         self.goal_id += 1
-        g = Goal(self.goal_id, x, y, theta, accepted_at=self.clock.now())
-        g.no_way, g.ahead = BlockerClock(self.config.navigator.blocker_moved_m), BlockerClock(self.config.navigator.blocker_moved_m)
+        moved_m = self.config.navigator.blocker_moved_m
+        g = Goal(self.goal_id, x, y, theta, accepted_at=self.clock.now(), no_way=BlockerClock(moved_m),
+                 ahead=BlockerClock(moved_m))
         self.health.inc("goals")
         self._transition(g, "accepted")
         self._transition(g, "planning")

@@ -239,3 +239,60 @@ async def test_mcu_mode_teleop_is_judged_at_the_speed_the_mcu_drives():
                 scans.cancel()
                 cmds.cancel()
         safe.close()
+
+
+async def test_a_burst_of_stale_revolutions_after_a_stall_does_not_end_the_blind_stop():
+    """A stall of the process (the crossing scenario on a loaded machine: 0.35 s with nothing
+    running) leaves the LiDAR's backlog to come in a burst that the driver, having seen no data
+    for a while, stamps as it arrives: revolutions a stall old with fresh stamps. By their stamps
+    the monitor ended its blind stop on such a view (a person walking at the robot's side was
+    0.3 m further off in it than in the world) and let the robot drive on. Counted at the
+    LiDAR's pace the burst is as late as it is: the stop holds through it, the robot drives on
+    once the scans are on time again, and the chain's lateness is kept for latency_window_s."""
+    clock = Clock()
+    async with buses() as (config, bus, client):
+        safe = bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=4096)
+        period = 1 / 15
+        # a box in the slow-down zone: the command passes scaled while the view is fresh
+        box = np.column_stack([np.full(9, config.robot.footprint.front_m + 0.45), np.linspace(-0.1, 0.1, 9)])
+        async with running(CollisionMonitorService, config, bus, clock) as mon:
+            cmds = asyncio.ensure_future(feed(bus, clock, lambda: ("cmd/vel/arbitrated", nav(clock, v=0.3, w=0.0)), 0.05))
+            try:
+                last_end = 0.0
+                for _ in range(20):  # on time
+                    last_end = clock.now()
+                    client.publish("scan", scan_of(box, last_end - period))
+                    await clock.sleep(period)
+                await wait_msg(safe, lambda m: m.enabled, what="the command passes while the view is fresh")
+                assert mon._late_s == 0.0
+                # the stall: no scan for 0.6 s -> blind
+                await clock.sleep(0.6)
+                await wait_msg(safe, lambda m: not m.enabled and "blind" in m.reason, what="blind stop")
+                # the backlog: three revolutions (the emulator skips the rest of a lag over
+                # max_lag_s), stamped between the last stamp and now as the driver spreads them
+                now = clock.now()
+                for k in range(3):
+                    stamp = last_end + (now - last_end) * (k + 1) / 3 - period / 3
+                    s = scan_of(box, stamp)
+                    s.scan_time = period / 3
+                    client.publish("scan", s)
+                await clock.sleep(0.15)
+                # every command judged during the burst stayed stopped (blind)
+                passed = []
+                while safe.pending():
+                    m = await safe.get(timeout=1.0)
+                    passed.append(m)
+                assert passed and not any(m.enabled for m in passed), [(m.enabled, m.reason) for m in passed]
+                # (the monitor reads the newest scan: the ones it dropped count as revolutions too)
+                assert mon.health.counters["scans_stamped_late"] >= 1, mon.health.counters
+                assert mon._late_s > 0.1, mon._late_s
+                # on time again: the count catches up (a fifth of a revolution a scan) and the command passes
+                for _ in range(60):
+                    client.publish("scan", scan_of(box, clock.now() - period))
+                    await clock.sleep(period)
+                    if mon._state != "stopped":
+                        break
+                await wait_msg(safe, lambda m: m.enabled, what="the command passes once the scans are on time")
+            finally:
+                cmds.cancel()
+        safe.close()

@@ -334,3 +334,20 @@ def test_a_late_scan_predicts_a_person_further_on_by_its_age():
     d_fresh, d_late = float(FP.distance(p_fresh).min()), float(FP.distance(p_late).min())
     assert d_fresh == pytest.approx(d_now - speed * Z.reaction_time_s, abs=0.03)
     assert d_late == pytest.approx(d_now - speed * (Z.reaction_time_s + 0.2), abs=0.03)
+
+
+def test_a_late_chain_reaches_further():
+    """The chain's measured lateness beyond reaction_latency_s (late_s): the robot runs that much
+    longer before the wheels stop, so the stop zone reaches further by what it covers then."""
+    from amrd.control.controller import dead_band_speed_mps
+
+    floor = dead_band_speed_mps(CFG.robot)
+    assert stop_reach_m(0.5, Z, floor, late_s=0.2) == pytest.approx(Z.stop_ahead_m + 0.5 * 0.2)
+    assert stop_reach_m(0.05, Z, floor, late_s=0.2) == pytest.approx(Z.stop_ahead_min_m + floor * (Z.reaction_time_s + 0.2))
+    assert stop_reach_m(0.0, Z, floor, late_s=0.2) == pytest.approx(Z.stop_ahead_min_m)
+    assert stop_reach_m(0.3, Z, floor, late_s=-1.0) == stop_reach_m(0.3, Z, floor)
+    v = 0.3
+    wall = wall_x(FP.x_max + stop_reach_m(v, Z, floor) + 0.03)
+    assert judge(wall, FP, v, 0.0, Z, floor_speed_mps=floor).zone != "stop"
+    j = judge(wall, FP, v, 0.0, Z, floor_speed_mps=floor, late_s=0.2)
+    assert j.zone == "stop" and "0.20 s late" in j.reason

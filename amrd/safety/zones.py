@@ -200,17 +200,23 @@ def fastest_point_speed(footprint: Rect, v: float, w: float) -> float:
     return float(np.max(np.hypot(v - w * c[:, 1], w * c[:, 0])))
 
 
-def stop_reach_m(speed_mps: float, z: CollisionMonitorConfig, floor_speed_mps: float = 0.0) -> float:
+def stop_reach_m(speed_mps: float, z: CollisionMonitorConfig, floor_speed_mps: float = 0.0,
+                 late_s: float = 0.0) -> float:
     """The stop zone's reach for a command whose fastest footprint point moves at ``speed_mps``:
     ``stop_ahead_min_m`` plus what the robot travels in ``reaction_time_s`` at that speed (never
     below ``floor_speed_mps``, the duty-cycle dead band's, when it moves at all), at most
-    ``stop_ahead_m`` (Nav2's velocity polygons, as one rule instead of a table)."""
+    ``stop_ahead_m`` (Nav2's velocity polygons, as one rule instead of a table). ``late_s``: the
+    chain's measured lateness beyond what ``reaction_time_s`` holds (``reaction_latency_s``): the
+    robot travels that much longer before the wheels stop, so both the reach and its cap grow by
+    what it covers at that speed."""
     s = max(abs(speed_mps), floor_speed_mps) if abs(speed_mps) > 1e-9 else 0.0
-    return min(z.stop_ahead_m, z.stop_ahead_min_m + s * z.reaction_time_s)
+    late = max(0.0, late_s)
+    return min(z.stop_ahead_m + s * late, z.stop_ahead_min_m + s * (z.reaction_time_s + late))
 
 
 def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMonitorConfig, *,
-          closing: np.ndarray | None = None, floor_speed_mps: float = 0.0, half_axle_m: float = 0.0) -> Judgement:
+          closing: np.ndarray | None = None, floor_speed_mps: float = 0.0, half_axle_m: float = 0.0,
+          late_s: float = 0.0) -> Judgement:
     """The scale for command (v, omega) given the scan points ``pts`` (base_link) and the zones of
     the ``collision_monitor`` section ``z``: stop zone (its reach from the command's speed,
     ``stop_reach_m``) -> 0; approach under ``stop_time_to_collision_s`` -> 0, under
@@ -225,7 +231,12 @@ def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMoni
     approach so floored meets its obstacle sooner than ``time_before_collision_s`` (never sooner
     than ``stop_time_to_collision_s``, which stops): at the dead band's 0.138 m/s that is an
     obstacle within 0.14 m along the arc, which the stop zone's reach (0.16 m at that speed)
-    already stops."""
+    already stops.
+
+    ``late_s`` (the monitor's measured lateness of the chain beyond ``reaction_latency_s``, s): the
+    command reaches the wheels that much later, so the stop zone reaches further (``stop_reach_m``)
+    and the approach stops under ``stop_time_to_collision_s + late_s``: a collision sooner than
+    that along the arc comes before a stop sent now takes hold."""
     if len(pts):
         d = footprint.distance(pts)
         i = int(np.argmin(d))
@@ -237,20 +248,26 @@ def judge(pts: np.ndarray, footprint: Rect, v: float, w: float, z: CollisionMoni
         return Judgement("clear", "none", 1.0, closest, dmin, math.inf, "")
     zone_pts = pts if closing is None or len(closing) == 0 else np.concatenate((pts, closing))
     n_pred = 0 if closing is None else len(closing)
-    reach = stop_reach_m(fastest_point_speed(footprint, v, w), z, floor_speed_mps)
+    late = max(0.0, late_s)
+    reach = stop_reach_m(fastest_point_speed(footprint, v, w), z, floor_speed_mps, late)
     in_stop = in_swept_zone(zone_pts, footprint, v, w, reach, z.stop_side_m)
     n_stop = int(in_stop.sum())
     if n_stop >= z.min_points:
         n_close = int(in_stop[len(pts):].sum()) if n_pred else 0
         why = f"{n_stop} scan points in the stop zone ({reach:.2f} m ahead), closest {dmin:.2f} m from the footprint"
         if n_close:
-            why += f"; {n_close} of them where points closing in will be in {z.reaction_time_s:g} s"
+            why += f"; {n_close} of them where points closing in will be in {z.reaction_time_s + late:.2g} s"
+        if late > 0.0:
+            why += f" (the chain {late:.2f} s late)"
         return Judgement("stopped", "stop", 0.0, closest, dmin, 0.0, why)
     ttc = math.inf
     if z.approach:
         ttc = time_to_collision(pts, footprint, v, w, z.time_before_collision_s, z.simulation_time_step_s, z.min_points)
-        if ttc < z.stop_time_to_collision_s:
-            return Judgement("stopped", "approach", 0.0, closest, dmin, ttc, f"collision in {ttc:.2f} s along the commanded arc")
+        if ttc < z.stop_time_to_collision_s + late:
+            why = f"collision in {ttc:.2f} s along the commanded arc"
+            if late > 0.0:
+                why += f" (the chain {late:.2f} s late)"
+            return Judgement("stopped", "approach", 0.0, closest, dmin, ttc, why)
     scale, zone, reason = 1.0, "none", ""
     if ttc < z.time_before_collision_s:
         scale, zone, reason = ttc / z.time_before_collision_s, "approach", f"collision in {ttc:.2f} s along the commanded arc"

@@ -36,6 +36,7 @@ transition. A stop is ``enabled=False`` with the reason (in mcu mode the i2c_wri
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 
@@ -72,14 +73,18 @@ class CollisionMonitorService(Service):
         self._dr_pose = (0.0, 0.0, 0.0)
         self._dr_at: float | None = None
         self._sent = (0.0, 0.0)
-        self._scan_end = -math.inf      # clock time the newest scan's revolution ended
+        self._scan_end = -math.inf      # clock time the newest scan's revolution ended (at the LiDAR's pace)
+        self._revolutions: collections.deque[float] = collections.deque(maxlen=15)  # recent scan_time (s)
+        self._scan_drops = 0            # the scan subscription's drops counted so far
+        self._lateness: collections.deque[tuple[float, float]] = collections.deque()  # (arrival, lateness) in the window
+        self._late_s = 0.0              # the chain's lateness beyond reaction_latency_s, judged with
         self._cmd: VelocityCommand | None = None
         self._cmd_at = -math.inf
         self._last_out: tuple | None = None
         self._state = ""
         self._zone = ""
         self._last_state_at = -math.inf
-        for key in ("judged", "published", "scans", "stops", "slowdowns", "blind", "closing_scans", "odom_errors"):
+        for key in ("judged", "published", "scans", "stops", "slowdowns", "blind", "closing_scans", "odom_errors", "scans_stamped_late"):
             self.health.set(key, 0)
         self.health.set("state", "stopped")
         self.health.set("zone", "blind")
@@ -91,19 +96,61 @@ class CollisionMonitorService(Service):
             self.health.error(f"scan in frame {scan.frame_id!r} ignored: the monitor needs 'laser' (robot.laser mount)")
             return
         m = self.mount
+        now = self.clock.now()
         self._points = scan_to_base(scan.angle, scan.range, m.x_m, m.y_m, m.theta_rad, scan.range_min, scan.range_max)
-        self._scan_end = scan.stamp + scan.scan_time
+        end, revolution = self._paced_end(scan)
+        self._scan_end = end
+        self._note_lateness(now, now - end)
         if self.closing is not None:
-            mid = scan.stamp + 0.5 * scan.scan_time
+            mid = end - 0.5 * revolution
             pose, frame = self._own_pose(mid)
             if frame != self._odom_segment:
                 self.closing.reset()  # another frame (wheel odometry came or went, a gap): start over
                 self._odom_segment = frame
-            self._closing_pts = self.closing.update(mid, self._points, pose, age_s=self.clock.now() - mid)
+            self._closing_pts = self.closing.update(mid, self._points, pose, age_s=now - mid + self._late_s)
             if len(self._closing_pts):
                 self.health.inc("closing_scans")
             self.health.set("closing_points", self.closing.closing)
         self._judge(self.clock.now(), new_input=False)
+
+    def _paced_end(self, scan: LaserScan) -> tuple[float, float]:
+        """When the scan's revolution ended, and the LiDAR's revolution period (the median of the
+        recent scans' ``scan_time``). A revolution cannot end sooner than one revolution after the
+        one before it (and one more for each the subscription dropped), whatever its stamp says:
+        after a stall of the process the LiDAR's backlog comes in a burst that the driver, seeing
+        no data for a while, stamps as it arrives, so revolutions up to a stall old carry fresh
+        stamps (the world's emulator bursts up to ``sim.lidar.max_lag_s`` of them, a real serial
+        port buffers them alike), and judged by their stamps the burst would end a blind stop
+        on a view a stall old. Stamps later than that pace are taken at the pace; a fifth of a
+        revolution of slack a scan lets the count catch up again where revolutions were skipped
+        (after a skip the monitor takes the scans for later than they are for a few revolutions:
+        it cannot tell a skip from a burst)."""
+        end = scan.stamp + scan.scan_time
+        if scan.scan_time > 0.0:
+            self._revolutions.append(scan.scan_time)
+        revolution = float(np.median(self._revolutions)) if self._revolutions else scan.scan_time
+        drops = self.scan_sub.drops - self._scan_drops
+        self._scan_drops = self.scan_sub.drops
+        if math.isfinite(self._scan_end) and end >= self._scan_end:
+            paced = self._scan_end + (1 + max(0, drops) + 0.2) * revolution
+            if end > paced:
+                end = paced
+                self.health.inc("scans_stamped_late")
+        return end, revolution
+
+    def _note_lateness(self, now: float, lateness: float) -> None:
+        """Keep the scans' lateness at arrival over ``latency_window_s``; ``_late_s`` is the worst
+        of it beyond ``reaction_latency_s``, at most ``max_scan_age_s`` (a scan later than that is
+        blind: the monitor stops the wheels itself)."""
+        c = self.c
+        q = self._lateness
+        while q and q[-1][1] <= lateness:
+            q.pop()  # a later one that is worse outlives it: keep the window's maxima only
+        q.append((now, lateness))
+        while q[0][0] < now - c.latency_window_s:
+            q.popleft()
+        self._late_s = min(c.max_scan_age_s, max(0.0, q[0][1] - c.reaction_latency_s))
+        self.health.set("late_s", round(self._late_s, 3))
 
     def _own_pose(self, stamp: float) -> tuple[tuple[float, float, float], int]:
         """The robot's pose at ``stamp`` in a frame fixed to the ground, and that frame's number:
@@ -158,13 +205,14 @@ class CollisionMonitorService(Service):
                 # that motion; it cannot be slowed, so a slow-down is a stop
                 v, w = keyboard_velocity(*keyboard_keys(cmd.v_mps, cmd.omega_radps), self.config.robot, self.config.mcu.firmware)
                 j = judge(self._points, self.footprint, v, w, self.zones, closing=self._closing_pts,
-                          floor_speed_mps=self.floor_speed)
+                          floor_speed_mps=self.floor_speed, late_s=self._late_s)
                 if 0.0 < j.scale < 1.0:
                     j = dataclasses.replace(j, state="stopped", scale=0.0,
                                             reason=f"{j.reason} (the MCU's keyboard speed {abs(v):.2f} m/s, {abs(w):.2f} rad/s cannot be slowed)")
             else:
                 j = judge(self._points, self.footprint, cmd.v_mps, cmd.omega_radps, self.zones, closing=self._closing_pts,
-                          floor_speed_mps=self.floor_speed, half_axle_m=0.5 * self.config.robot.axle_length_m)
+                          floor_speed_mps=self.floor_speed, half_axle_m=0.5 * self.config.robot.axle_length_m,
+                          late_s=self._late_s)
             if not cmd.enabled:
                 out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
                                       enabled=False, reason=cmd.reason)

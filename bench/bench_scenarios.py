@@ -37,6 +37,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from amrd.bus import free_tcp_port
 
 REPO = Path(__file__).resolve().parent.parent
@@ -109,8 +111,75 @@ class KeepUp:
             self.min_real_time_factor = min(self.min_real_time_factor, float(rtf))
 
 
+class Trace:
+    """A drive's timeline for explaining what happened (``--trace DIR``): the true robot and the
+    obstacles at every poll of the drive, and every ``scan`` (its stamp and end),
+    ``cmd/vel/arbitrated``, ``cmd/vel/safe``, ``collision_monitor/state`` and ``cmd/wheels`` (what
+    the i2c_writer wrote) as it arrived, each with the sim time and the wall time. One JSON
+    object a line, written by ``save``."""
+
+    def __init__(self, sim) -> None:
+        from amrd.messages.types import CollisionState, LaserScan, VelocityCommand, WheelCommand
+
+        self.sim = sim
+        self.events: list[dict] = []
+        self._subs = {"scan": sim.bus.subscribe("scan", LaserScan, maxsize=None),
+                      "arbitrated": sim.bus.subscribe("cmd/vel/arbitrated", VelocityCommand, maxsize=None),
+                      "safe": sim.bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=None),
+                      "monitor": sim.bus.subscribe("collision_monitor/state", CollisionState, maxsize=None),
+                      "wheels": sim.bus.subscribe("cmd/wheels", WheelCommand, maxsize=None)}
+        self._tasks = [asyncio.ensure_future(self._pump(k, sub)) for k, sub in self._subs.items()]
+
+    def _rec(self, kind: str, **fields) -> None:
+        fields.update(kind=kind, t=round(self.sim.clock.now(), 4), wall=round(time.monotonic(), 4))
+        self.events.append(fields)
+
+    async def _pump(self, kind: str, sub) -> None:
+        def num(v):
+            return round(float(v), 4) if math.isfinite(v) else None
+
+        async for m in sub:
+            if kind == "scan":
+                self._rec(kind, stamp=num(m.stamp), end=num(m.stamp + m.scan_time), points=len(m.range))
+            elif kind == "monitor":
+                self._rec(kind, state=m.state, zone=m.zone, closest_m=num(m.closest_distance_m), closest_x=num(m.closest_x_m),
+                          closest_y=num(m.closest_y_m), ttc_s=num(m.time_to_collision_s), scale=num(m.scale), reason=m.reason)
+            elif kind == "wheels":
+                self._rec(kind, stamp=num(m.stamp), dc_right=num(m.dc_right), dc_left=num(m.dc_left), enabled=m.enabled)
+            else:
+                self._rec(kind, stamp=num(m.stamp), v=num(m.v_mps), omega=num(m.omega_radps), enabled=m.enabled,
+                          source=m.source, reason=m.reason)
+
+    def sample(self, t: float, fb, _res) -> None:
+        world = self.sim.world
+        st = world.state
+        rows = world.obstacles.truth_rows(st.t) if len(world.obstacles) else np.zeros((0, 7))
+        self._rec("truth", world_t=round(st.t, 4), x=round(st.x, 4), y=round(st.y, 4), theta=round(st.theta, 4),
+                  v=round(st.v, 4), omega=round(st.omega, 4), nav=fb.state if fb is not None else None,
+                  obstacles=[[int(r[0]), round(float(r[2]), 3), round(float(r[3]), 3)] for r in rows])
+
+    def save(self, path: Path) -> None:
+        for task in self._tasks:
+            task.cancel()
+        for sub in self._subs.values():
+            sub.close()
+        with open(path, "w") as f:
+            for e in self.events:
+                f.write(json.dumps(e, separators=(",", ":")) + "\n")
+
+
+def _collision_event(sim) -> dict | None:
+    """The world's last contact against the robot (where, when, which obstacle, how fast the robot
+    moved toward it), or None."""
+    ev = getattr(sim.world.physics, "last_collision", None)
+    if ev is None:
+        return None
+    return {"t": round(ev.t, 3), "x": round(ev.x, 3), "y": round(ev.y, 3), "theta": round(ev.theta, 3),
+            "obstacle": ev.obstacle, "closing_speed_mps": round(ev.closing_speed_mps, 4)}
+
+
 async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_s: float | None, inspect=None,
-                       max_goals: int = 0) -> list[dict]:
+                       max_goals: int = 0, trace_dir: Path | None = None) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
     ``goal``, ``seed``, ``time_scale``, ``max_loc_error_m``, AMCL's cluster jumps so far
     ``amcl_jumps_held`` / ``amcl_jumps_taken``, the true robot's distance to the goal at the end
@@ -118,22 +187,34 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
     ``max_step_gap_s`` / ``min_real_time_factor``). The world's figures (collisions, clearances,
     path length) count from the start of the daemon, over the trips so far. ``inspect(sim, goal,
     result)``, optional, is called after each drive (tests read the truth there). ``time_scale``
-    None: the scenario's own."""
+    None: the scenario's own. ``trace_dir``: each drive's ``Trace`` goes to
+    ``<scenario>_s<seed>_g<goal index>.jsonl`` there."""
     from amrd.simulation import drive_to_goal, result_json, sim_daemon
 
     cfg, run = scenario_config(path, seed, time_scale)
     out = []
     async with sim_daemon(cfg) as sim:
-        for goal in run["goals"][: max_goals or None]:
+        for k, goal in enumerate(run["goals"][: max_goals or None]):
             keep = KeepUp(sim)
-            res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=keep.sample)
+            trace = Trace(sim) if trace_dir is not None else None
+
+            def progress(t, fb, res, keep=keep, trace=trace):
+                keep.sample(t, fb, res)
+                if trace is not None:
+                    trace.sample(t, fb, res)
+
+            res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=progress)
             t_wait = sim.clock.now()
             # a large map (the hospital floor) takes the planner seconds to take in, and a pose
             # that a loaded machine let go stale for a moment refuses a goal too: ask again
             while res.refused and res.reason in RETRY_REFUSALS and sim.clock.now() - t_wait < 60.0:
                 await sim.clock.sleep(2.0)
-                res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=keep.sample)
+                res = await drive_to_goal(sim, goal, timeout_s=timeout_s, localize_timeout_s=60.0, progress=progress)
             doc = result_json(res, sim, goal)
+            if res.collision:
+                doc.update(detail=res.detail, collision_event=_collision_event(sim))
+            if trace is not None and trace_dir is not None:
+                trace.save(trace_dir / f"{path.stem}_s{seed}_g{k}.jsonl")
             errs = [e for _t, e, _v in res.samples if math.isfinite(e)]
             # AMCL's relocations so far (cumulative over the trips): held to the tracked pose / taken
             amcl = sim.daemon.health().get("amcl", {}).get("counters", {})
@@ -246,7 +327,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="sim seconds per goal (default: amrd sim's, 300 s or the planned path at 0.05 m/s)")
     p.add_argument("--max-goals", type=int, default=int(env.get("AMRD_BENCH_MAX_GOALS", "0")),
                    help="drive at most this many of a scenario's goals (0: all)")
+    p.add_argument("--trace", type=Path, default=None, metavar="DIR",
+                   help="write each drive's timeline (truth, scans, commands, monitor states) as JSON lines to DIR")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    if args.trace is not None:
+        args.trace.mkdir(parents=True, exist_ok=True)
     from amrd.sim.obstacles import scenario_run
 
     files = sorted(f for f in SCENARIOS.glob("*.yaml") if not args.names or any(n in f.name for n in args.names))
@@ -260,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         for seed in range(args.first_seed, args.first_seed + args.seeds):
             try:
-                got = asyncio.run(run_scenario(f, seed, scale, args.timeout, max_goals=args.max_goals))
+                got = asyncio.run(run_scenario(f, seed, scale, args.timeout, max_goals=args.max_goals, trace_dir=args.trace))
             except Exception as exc:  # a crash of one run is a failed run, not the end of the bench
                 got = [{"outcome": "error", "reason": type(exc).__name__, "detail": str(exc)[:200], "goal": None,
                         "seed": seed, "collisions": 0}]

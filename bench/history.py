@@ -26,6 +26,10 @@ REPO = Path(__file__).resolve().parents[1]
 #: one encoder and one decoder (``git log -- amrd/messages/base.py``).
 BEFORE_ONE_CODEC = "b8f8362"
 
+#: The last commit whose plain A* and JPS each wrote the open-list push out (the planner's search
+#: kernels before they shared ``_push_open``; ``bench_planner_history``).
+BEFORE_SHARED_PUSH = "4b69854"
+
 
 @contextlib.contextmanager
 def checkout(rev: str, extra: tuple[str, ...] = ()) -> Iterator[Path]:

@@ -66,11 +66,15 @@ def _heap_push(hf, hh, hn, size, f, h, node):  # pragma: no cover - numba
 
 
 @njit(cache=True, nogil=True)
-def _heap_grow(hf, hh, hn):  # pragma: no cover - numba
+def _heap_grow(hf, hh, hn, need):  # pragma: no cover - numba
+    """The heap's arrays copied into ones of at least ``need`` entries (doubling)."""
     n = hf.shape[0]
-    hf2 = np.empty(2 * n)
-    hh2 = np.empty(2 * n)
-    hn2 = np.empty(2 * n, dtype=np.int64)
+    m = 2 * n
+    while m < need:
+        m *= 2
+    hf2 = np.empty(m)
+    hh2 = np.empty(m)
+    hn2 = np.empty(m, dtype=np.int64)
     hf2[:n] = hf
     hh2[:n] = hh
     hn2[:n] = hn
@@ -314,14 +318,26 @@ def _pop_open(hf, hh, hn, size, stamp, closed):  # pragma: no cover - numba
 @njit(cache=True, nogil=True, inline="always")
 def _improves(stamp, g, parent, seen, node, n, ng):  # pragma: no cover - numba
     """Reach the not closed node ``n`` from ``node`` with cost ``ng``: when ``n`` is new or this is
-    cheaper, record it (seen, cost, parent) and return True -- the caller then pushes it (a
-    helper that also pushed made the plain A* 20 % slower, even inlined)."""
+    cheaper, record it (seen, cost, parent) and return True -- the caller then pushes it with
+    ``_push_open``."""
     if stamp[n] != seen or ng < g[n]:
         stamp[n] = seen
         g[n] = ng
         parent[n] = node
         return True
     return False
+
+
+@njit(cache=True, nogil=True)
+def _push_open(hf, hh, hn, size, n, ng, nr, nc, gr, gc, heuristic):  # pragma: no cover - numba
+    """Push node ``n`` = (``nr``, ``nc``), reached with cost ``ng``, with its heuristic towards
+    (``gr``, ``gc``); returns the new size. The caller has made room (it grows the heap before its
+    successor loop) and pushes only what ``_improves`` accepted. An ordinary call, as
+    ``_heap_push`` was: inlined, or inlined together with ``_improves``, it passes the heap's
+    three arrays through an inlined call per successor, and the plain A* measured 22 % slower
+    (``bench_planner_history`` and a same-run A/B of the variants)."""
+    hv = _heuristic(nr, nc, gr, gc, heuristic)
+    return _heap_push(hf, hh, hn, size, ng + hv, hv, n)
 
 
 @njit(cache=True, nogil=True)
@@ -349,6 +365,8 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
         r, c = node // w, node % w
         # pruned successor directions, then one jump per direction
         nd = _successor_dirs(flat, w, r, c, parent[node], dirs)
+        if size + nd > hf.shape[0]:  # room for every successor's push
+            hf, hh, hn = _heap_grow(hf, hh, hn, size + nd)
         for k in range(nd):
             j = _jump(flat, w, r, c, dirs[k, 0], dirs[k, 1], goal, explored, record, jt)
             if j < 0 or stamp[j] == closed:
@@ -356,10 +374,7 @@ def jps(free, jt, start, goal, heuristic, stamp, g, parent, query, explored, rec
             jr, jc = j // w, j % w
             ng = g[node] + _octile(jr - r, jc - c)
             if _improves(stamp, g, parent, seen, node, j, ng):
-                if size == hf.shape[0]:
-                    hf, hh, hn = _heap_grow(hf, hh, hn)
-                hv = _heuristic(jr, jc, gr, gc, heuristic)
-                size = _heap_push(hf, hh, hn, size, ng + hv, hv, j)
+                size = _push_open(hf, hh, hn, size, j, ng, jr, jc, gr, gc, heuristic)
     return -1.0, popped
 
 
@@ -433,6 +448,8 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
                 nc += 1
         # with rays, the 8 adjacent cells keep narrow passages and the goal's neighbourhood reachable
         nc = _neighbours8(flat, w, r, c, cand, nc)
+        if size + nc > hf.shape[0]:  # room for every candidate's push
+            hf, hh, hn = _heap_grow(hf, hh, hn, size + nc)
         for k in range(nc):
             n = cand[k]
             if stamp[n] == closed:
@@ -442,10 +459,7 @@ def astar(free, start, goal, heuristic, stamp, g, parent, query, explored, recor
             dc = ncol - c
             ng = g[node] + math.sqrt(dr * dr + dc * dc)
             if _improves(stamp, g, parent, seen, node, n, ng):
-                if size == hf.shape[0]:
-                    hf, hh, hn = _heap_grow(hf, hh, hn)
-                hv = _heuristic(nr, ncol, gr, gc, heuristic)
-                size = _heap_push(hf, hh, hn, size, ng + hv, hv, n)
+                size = _push_open(hf, hh, hn, size, n, ng, nr, ncol, gr, gc, heuristic)
     return -1.0, popped
 
 

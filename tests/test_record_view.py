@@ -171,11 +171,34 @@ async def test_a_websocket_client_subscribes_receives_and_decodes_every_channel(
     assert got["/mcu/feedback"][-1]["omega_wheels"]["omega_right"] == 1.5
     assert got["/mcu/feedback"][-1]["dc_motor"] == {"dc_right": 22, "dc_left": 18, "motor_enable": True}
     assert got["/cmd/wheels"][-1]["dc_left"] == -18.5
+    # each JSON channel's schema names its message's fields with their types (Foxglove's Plot
+    # completes paths from it; Foxglove Studio 1.x refuses a JSON channel without properties)
+    json_schemas = {c["topic"]: (c["schemaEncoding"], json.loads(c["schema"])) for c in channels.values()
+                    if c["encoding"] == "json"}
+    assert json_schemas["/cmd/wheels"][0] == "jsonschema"
+    assert json_schemas["/cmd/wheels"][1]["properties"]["dc_left"] == {"type": "number"}
+    fb = json_schemas["/mcu/feedback"][1]["properties"]
+    assert fb["omega_wheels"]["properties"]["omega_right"] == {"type": "number"}
+    assert fb["dc_motor"]["properties"]["motor_enable"] == {"type": "boolean"}
+    assert json_schemas["/health/amcl"][1]["properties"]["service"] == {"type": "string"}
     assert got["/health/amcl"][-1]["service"] == "amcl"
     # health/amcl flips between degraded and running every second: each flip is a log line
     assert any(m.message in ("amcl: degraded", "amcl: running") and m.name == "amcl" for m in got["/log"]), got["/log"]
     assert all(m.level == (3 if "degraded" in m.message else 2) for m in got["/log"])  # Warning, Info
     assert math.isclose(got["/amcl_pose"][-1].pose.orientation.z, math.sin(0.25))
+
+
+def test_a_json_channels_schema_types_what_its_first_message_holds():
+    from amrd.record.viewer import json_schema
+
+    s = json_schema({"a": 1, "b": 2.5, "ok": True, "name": "x", "nested": {"v": [1.0, 2.0]}, "none": None,
+                     "empty": [], "mixed": [1, "x"], "rows": [{"k": 1}, {"k": 2}]})
+    assert s == {"type": "object", "properties": {
+        "a": {"type": "number"}, "b": {"type": "number"}, "ok": {"type": "boolean"}, "name": {"type": "string"},
+        "nested": {"type": "object", "properties": {"v": {"type": "array", "items": {"type": "number"}}}},
+        "rows": {"type": "array", "items": {"type": "object", "properties": {"k": {"type": "number"}}}}}}
+    with pytest.raises(ValueError, match="must be an object, got list"):
+        json_schema([1, 2])
 
 
 def test_covariance_ellipse_is_the_95_percent_contour():

@@ -55,16 +55,23 @@ def timestamp(stamp: float) -> Any:
     return _fx().Timestamp.from_epoch_secs(max(0.0, float(stamp)))
 
 
-def fpose(x: float, y: float, theta: float) -> Any:
+def fpose(x: float, y: float, theta: float, z: float = 0.0) -> Any:
     fm = _fx()
-    return fm.Pose(position=fm.Vector3(x=float(x), y=float(y), z=0.0),
+    return fm.Pose(position=fm.Vector3(x=float(x), y=float(y), z=float(z)),
                    orientation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2.0), w=math.cos(theta / 2.0)))
 
 
-def grid(msg: t.OccupancyGridMsg) -> Any:
+#: Heights of the grids in the 3D view: just under the floor plane where the scan, the particles and
+#: the path lie (z = 0), the map below the obstacle layer, so that an opaque grid never hides them.
+MAP_Z_M = -0.02
+COSTMAP_Z_M = -0.01
+
+
+def grid(msg: t.OccupancyGridMsg, z_m: float = MAP_Z_M) -> Any:
     fm = _fx()
     rows, cols = msg.data.shape
-    return fm.Grid(timestamp=timestamp(msg.stamp), frame_id=msg.frame_id, pose=fpose(msg.origin_x, msg.origin_y, msg.origin_yaw),
+    return fm.Grid(timestamp=timestamp(msg.stamp), frame_id=msg.frame_id,
+                   pose=fpose(msg.origin_x, msg.origin_y, msg.origin_yaw, z=z_m),
                    column_count=int(cols), cell_size=fm.Vector2(x=float(msg.resolution), y=float(msg.resolution)),
                    row_stride=int(cols), cell_stride=1,
                    fields=[fm.PackedElementField(name="occupancy", offset=0, type=fm.PackedElementFieldNumericType.Int8)],
@@ -159,11 +166,41 @@ def json_view(msg: Any) -> dict[str, Any]:
     return d
 
 
+def json_schema(value: Any) -> dict[str, Any]:
+    """The JSON Schema of a JSON channel, from its first message: an object's properties with their
+    types, so that Foxglove knows the message paths it can plot (its Plot panel's path completion;
+    Foxglove Studio 1.x refuses a JSON channel whose schema has no ``properties``). A value that
+    says nothing of its type (``null``, an empty or mixed array) is left out of the properties:
+    the message itself still carries it."""
+    out = _json_type(value)
+    if out is None or out.get("type") != "object":
+        raise ValueError(f"a JSON channel's message must be an object, got {type(value).__name__}")
+    return out
+
+
+def _json_type(value: Any) -> dict[str, Any] | None:
+    if isinstance(value, bool):
+        return {"type": "boolean"}
+    if isinstance(value, int | float):
+        return {"type": "number"}
+    if isinstance(value, str):
+        return {"type": "string"}
+    if isinstance(value, dict):
+        props = {str(k): s for k, v in value.items() if (s := _json_type(v)) is not None}
+        return {"type": "object", "properties": props}
+    if isinstance(value, list | tuple) and value:
+        items = [_json_type(v) for v in value]
+        first = items[0]
+        if first is not None and all(i == first for i in items):
+            return {"type": "array", "items": first}
+    return None
+
+
 # --- the bridge -----------------------------------------------------------------------------------
 #: Bus topic -> (its message type, the channels it is shown on, each with its converter).
 _CHANNELS: dict[str, tuple[type, tuple[tuple[str, Any], ...]]] = {
     "map": (t.OccupancyGridMsg, (("/map", grid),)),
-    "costmap/obstacles": (t.OccupancyGridMsg, (("/costmap/obstacles", grid),)),
+    "costmap/obstacles": (t.OccupancyGridMsg, (("/costmap/obstacles", lambda m: grid(m, COSTMAP_Z_M)),)),
     "scan": (t.LaserScan, (("/scan", laser_scan),)),
     "pose": (t.Pose, (("/pose", pose_in_frame),)),
     "amcl/pose": (t.Pose, (("/amcl_pose", pose_in_frame), ("/amcl_pose/covariance", covariance_scene))),
@@ -243,7 +280,7 @@ class FoxgloveBridge:
 
         ch = self._json.get(name)
         if ch is None:
-            ch = self._json[name] = foxglove.Channel(name, schema={"type": "object"}, context=self.context)
+            ch = self._json[name] = foxglove.Channel(name, schema=json_schema(data), context=self.context)
         if not self.listener.wanted(ch):
             self.skipped += 1
             return

@@ -87,6 +87,19 @@ def test_pack_submap_matches_numpy_and_clears_only_the_box():
     assert all(np.array_equal(a, b) for a, b in zip(outside, (value[r1:], hit[:, :c0], marks[r1:], lo[:, c1:])))
 
 
+def test_unpack_submap_is_numpys_unpacking_bit_for_bit():
+    from amrd.slam.loopclosure import Submap
+
+    rng = np.random.default_rng(5)
+    u8 = rng.integers(0, 256, (37, 53), dtype=np.uint8)
+    i8 = rng.integers(-127, 128, (37, 53, 2), dtype=np.int8)
+    value, hit = Submap(0, 0, (0.0, 0.0, 0.0), value_u8=u8, hit_i8=i8).unpacked()
+    want_h = np.zeros((37, 53, 3), np.float32)
+    want_h[:, :, :2] = i8.astype(np.float32) * np.float32(1.0 / 254.0)
+    assert value.dtype == hit.dtype == np.float32
+    assert np.array_equal(value, u8.astype(np.float32) * np.float32(1.0 / 255.0)) and np.array_equal(hit, want_h)
+
+
 def test_prediction_as_first_bound_keeps_it_when_nothing_beats_it():
     value = np.zeros((40, 40), dtype=np.float32)
     value[20, 5:35] = 1.0  # one wall: every pose along it scores the same

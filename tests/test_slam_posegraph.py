@@ -125,6 +125,11 @@ def test_bad_input_is_named():
         g.add_edge(0, 5, (1, 0, 0), np.eye(3))
     with pytest.raises(ValueError, match="finite"):
         g.add_edge(0, 1, (math.nan, 0, 0), np.eye(3))
+    for bad in (np.eye(2), np.full((3, 3), math.inf), 3.0, [[1, 0, 0], [0, 1], [0, 0, 1]], [["a", 0, 0], [0, 1, 0], [0, 0, 1]]):
+        with pytest.raises(ValueError, match="3x3 and finite"):
+            g.add_edge(0, 1, (1, 0, 0), bad)
+    g.add_edge(0, 1, (1, 0, 0), [[4.0, 1.0, 0.0], [1.0, 4.0, 0.0], [0.0, 0.0, 9.0]])  # nested lists as well as arrays
+    assert g.edges == 1 and g.arrays()[3].shape == (1, 3, 3)
     with pytest.raises(ValueError, match="three finite numbers"):
         g.add_node((0, math.inf, 0))
 
@@ -137,7 +142,7 @@ def test_information_from_a_degenerate_covariance_is_finite():
 
 
 def test_written_out_3x3_factor_and_rotation_match_numpy():
-    from amrd.slam.loopclosure import _rotated_plus_diagonal
+    from amrd.slam.loopclosure import _inverse3, _rotated_plus_diagonal
     from amrd.slam.posegraph import _cholesky3, rotate_covariance
 
     rng = np.random.default_rng(0)
@@ -148,5 +153,6 @@ def test_written_out_3x3_factor_and_rotation_match_numpy():
         th = float(rng.uniform(-4.0, 4.0))
         want = rotate_covariance(m, th) + np.diag([0.1, 0.1, 0.2])
         assert np.allclose(_rotated_plus_diagonal(m.tolist(), th, 0.1, 0.2), want, rtol=1e-12, atol=1e-14)
+        assert np.allclose(_inverse3(m.tolist()), np.linalg.inv(m), rtol=1e-6, atol=1e-9)
     assert _cholesky3([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]) is None
     assert _cholesky3([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) is None

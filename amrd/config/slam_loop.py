@@ -14,7 +14,7 @@ class LoopClosureConfig(Section):
     node_angle_rad: float = Field(0.3, gt=0.0, le=3.1416, description="or every this much rotation")
     submap_nodes: int = Field(30, ge=2, le=10000, description="key poses whose scans make one submap (the grid a later scan is searched in)")
     submap_size_cells: int = Field(1024, ge=64, le=8192, description="side of a submap's grid while it is built, round its first key pose (cells of slam.resolution_m); kept cropped to what it saw")
-    submap_max_range_m: float = Field(15.0, gt=0.0, description="endpoints farther than this from the laser do not go into submaps (far walls are seen from few poses and blur)")
+    submap_max_range_m: float = Field(10.0, gt=0.0, description="endpoints farther than this from the laser do not go into submaps nor into the loop search (far walls are seen from few poses and blur; ray-casting is most of what a submap costs, in proportion to the range: ACES, 15 -> 10 m: loop-closure CPU -4 % of the matcher's, the relative error 0.0382 -> 0.0384 m)")
     search_every_nodes: int = Field(4, ge=1, le=1000, description="a loop search for every this many key poses (every 2 m at the default spacing)")
     search_max_submaps: int = Field(3, ge=1, le=100, description="submaps searched per loop search, the nearest first")
     min_separation_submaps: int = Field(2, ge=1, le=1000, description="the newest submaps are not searched (the front end already matches against them)")

@@ -78,9 +78,9 @@ class Submap:
     def unpacked(self) -> tuple[np.ndarray, np.ndarray]:
         """(value float32 (H, W), hit_mean float32 (H, W, 3)) as the matcher's kernels read them."""
         assert self.value_u8 is not None and self.hit_i8 is not None
-        value = self.value_u8.astype(np.float32) * np.float32(1.0 / 255.0)
-        hit = np.zeros(self.value_u8.shape + (3,), dtype=np.float32)
-        hit[:, :, :2] = self.hit_i8.astype(np.float32) * np.float32(1.0 / 254.0)
+        value = np.empty(self.value_u8.shape, dtype=np.float32)
+        hit = np.empty(self.value_u8.shape + (3,), dtype=np.float32)
+        loopsearch.unpack_submap(self.value_u8, self.hit_i8, value, hit)
         return value, hit
 
 
@@ -97,10 +97,10 @@ class LoopEvent:
     ambiguity: float = 0.0  # best score of the pose moved by ambiguity_distance_m, over the pose's own (1: a flat surface)
 
 
-def _rotated_plus_diagonal(m, theta: float, var_t: float, var_r: float) -> np.ndarray:
+def _rotated_plus_diagonal(m, theta: float, var_t: float, var_r: float) -> list[list[float]]:
     """R m R^T + diag(var_t, var_t, var_r), symmetrised, for a 3x3 (x, y, theta) covariance
     ``m`` (nested lists) and R the rotation into a frame turned by ``theta``
-    (``posegraph.rotate_covariance``, written out)."""
+    (``posegraph.rotate_covariance``, written out); nested lists."""
     c, s = math.cos(theta), math.sin(theta)
     a, b, d = m[0][0], 0.5 * (m[0][1] + m[1][0]), m[1][1]
     e, f, g = 0.5 * (m[0][2] + m[2][0]), 0.5 * (m[1][2] + m[2][1]), m[2][2]
@@ -109,7 +109,24 @@ def _rotated_plus_diagonal(m, theta: float, var_t: float, var_r: float) -> np.nd
     yy = s * s * a - 2.0 * c * s * b + c * c * d + var_t
     xt = c * e + s * f
     yt = -s * e + c * f
-    return np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, g + var_r]])
+    return [[xx, xy, xt], [xy, yy, yt], [xt, yt, g + var_r]]
+
+
+def _inverse3(m) -> list[list[float]]:
+    """The inverse of a symmetric positive definite 3x3 matrix (nested lists), by cofactors: an
+    edge per key pose, and numpy's inv costs more than the arithmetic on a 3x3."""
+    a, b, c = m[0]
+    d, e = m[1][1], m[1][2]
+    f = m[2][2]
+    c00 = d * f - e * e
+    c01 = c * e - b * f
+    c02 = b * e - c * d
+    k = 1.0 / (a * c00 + b * c01 + c * c02)
+    c11 = (a * f - c * c) * k
+    c12 = (b * c - a * e) * k
+    c22 = (a * d - b * b) * k
+    c00, c01, c02 = c00 * k, c01 * k, c02 * k
+    return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
 
 
 class LoopCloser:
@@ -213,9 +230,9 @@ class LoopCloser:
             edge_cov = _rotated_plus_diagonal(match.tolist(), prev[2], st * st, sr * sr)
             est = compose(self.estimate[-1], z)
             self.graph.add_node(est)
-            self.graph.add_edge(k - 1, k, z, np.linalg.inv(edge_cov), EDGE_ODOMETRY)
+            self.graph.add_edge(k - 1, k, z, _inverse3(edge_cov), EDGE_ODOMETRY)
             vt, vr = self._cum_var[-1]
-            self._cum_var.append((vt + float(edge_cov[0, 0] + edge_cov[1, 1]) * 0.5, vr + float(edge_cov[2, 2])))
+            self._cum_var.append((vt + (edge_cov[0][0] + edge_cov[1][1]) * 0.5, vr + edge_cov[2][2]))
         if k == 0:
             self.graph.add_node(est)
         self._since_node_cov = None

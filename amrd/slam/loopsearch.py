@@ -280,6 +280,23 @@ def pack_submap(logodds, value, marks, hit_mean, r0, r1, c0, c1, value_u8, hit_i
             hit_mean[r, c, 2] = 0.0
 
 
+@njit(cache=True, nogil=True)
+def unpack_submap(value_u8, hit_i8, value, hit_mean):
+    """A packed submap as the matcher's kernels read it, in one pass: ``value`` (H, W) float32
+    = value_u8 x (1 / 255), ``hit_mean`` (H, W, 3) float32 = (hit_i8 x (1 / 254), 0), the same
+    float32 arithmetic as numpy's astype and multiply (ACES: numpy's five passes took 6.7 ms a
+    submap, this one 3.1 ms, on a loaded machine)."""
+    s255 = np.float32(1.0 / 255.0)
+    s254 = np.float32(1.0 / 254.0)
+    h, w = value_u8.shape
+    for r in range(h):
+        for c in range(w):
+            value[r, c] = np.float32(value_u8[r, c]) * s255
+            hit_mean[r, c, 0] = np.float32(hit_i8[r, c, 0]) * s254
+            hit_mean[r, c, 1] = np.float32(hit_i8[r, c, 1]) * s254
+            hit_mean[r, c, 2] = 0.0
+
+
 def angular_step(pts: np.ndarray, resolution: float, quantile: float = 0.9) -> float:
     """Rotation step that moves an endpoint at the ``quantile`` of the ranges by at most one
     cell (Hess et al. eq. 7 take the farthest; the few beyond then move by a little more than
@@ -333,6 +350,8 @@ def warm_up() -> None:
               np.empty((1, 2)), np.array([1 << 30, -1, 1 << 30, -1], dtype=np.int64))
     pack_submap(g, g.copy(), np.zeros((4, 4), np.int32), np.zeros((4, 4, 3), np.float32), 0, 2, 0, 2,
                 np.empty((2, 2), np.uint8), np.empty((2, 2, 2), np.int8))
+    unpack_submap(np.zeros((2, 2), np.uint8), np.zeros((2, 2, 2), np.int8), np.empty((2, 2), np.float32),
+                  np.empty((2, 2, 3), np.float32))
 
 
-__all__ = ["max_pool_stack", "branch_and_bound", "draw_scan", "pack_submap", "build_stack", "search", "angular_step", "stack_padding"]
+__all__ = ["max_pool_stack", "branch_and_bound", "draw_scan", "pack_submap", "unpack_submap", "build_stack", "search", "angular_step", "stack_padding"]

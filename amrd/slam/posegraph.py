@@ -58,7 +58,7 @@ class PoseGraph:
         self._poses: list[tuple[float, float, float]] = []
         self._ij: list[tuple[int, int]] = []
         self._z: list[tuple[float, float, float]] = []
-        self._sqrt_info: list[np.ndarray] = []
+        self._sqrt_info: list[list[list[float]]] = []  # per edge L^T, upper triangular
         self._kind: list[int] = []
         self._dropped: set[int] = set()  # loop edges an optimisation found inconsistent
 
@@ -95,18 +95,24 @@ class PoseGraph:
         zz = tuple(float(v) for v in z)
         if len(zz) != 3 or not all(math.isfinite(v) for v in zz):
             raise ValueError(f"an edge measurement must be three finite numbers, got {z!r}")
-        info = np.asarray(information, dtype=np.float64)
-        if info.shape != (3, 3) or not np.all(np.isfinite(info)):
-            raise ValueError(f"an edge information matrix must be 3x3 and finite, got {info!r}")
-        info = 0.5 * (info + info.T)
-        chol = _cholesky3(info.tolist())  # info = L L^T
+        # on nested floats, not a 3x3 array: an edge per key pose, and numpy's calls on a 3x3
+        # cost more than the arithmetic
+        try:
+            rows = [[float(v) for v in row] for row in information]
+        except (TypeError, ValueError):
+            rows = []
+        if len(rows) != 3 or any(len(r) != 3 for r in rows) or not all(math.isfinite(v) for r in rows for v in r):
+            raise ValueError(f"an edge information matrix must be 3x3 and finite, got {information!r}")
+        info = [[0.5 * (rows[a][b] + rows[b][a]) for b in range(3)] for a in range(3)]
+        chol = _cholesky3(info)  # info = L L^T
         if chol is None:
-            raise ValueError(f"an edge information matrix must be positive definite, got {info.tolist()}")
+            raise ValueError(f"an edge information matrix must be positive definite, got {info}")
         if kind not in (EDGE_ODOMETRY, EDGE_LOOP):
             raise ValueError(f"unknown edge kind {kind!r}")
         self._ij.append((int(i), int(j)))
         self._z.append((zz[0], zz[1], zz[2]))
-        self._sqrt_info.append(np.array(chol).T)  # residual = L^T e, so |r|^2 = e^T info e
+        # residual = L^T e, so |r|^2 = e^T info e
+        self._sqrt_info.append([[chol[0][0], chol[1][0], chol[2][0]], [0.0, chol[1][1], chol[2][1]], [0.0, 0.0, chol[2][2]]])
         self._kind.append(int(kind))
         return len(self._ij) - 1
 

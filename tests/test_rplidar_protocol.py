@@ -336,6 +336,17 @@ def test_roundtrip_dense_capsule(w0, w1, dist):
     assert (m.dist_q2 // 4).tolist() == dist
 
 
+def test_capsule_encoders_refuse_what_does_not_fit_their_words():
+    with pytest.raises(P.RPLidarProtocolError, match="dense capsule needs 40 values"):
+        P.encode_dense_capsule(0, False, np.zeros(39))
+    with pytest.raises(P.RPLidarProtocolError, match=r"dense capsule value must be 0\.\.65535"):
+        P.encode_dense_capsule(0, False, np.full(40, 70000))
+    with pytest.raises(P.RPLidarProtocolError, match="ultra capsule needs 32 values"):
+        P.encode_ultra_capsule(0, False, np.zeros((2, 16)))
+    with pytest.raises(P.RPLidarProtocolError, match=r"ultra capsule value must be 0\.\.4294967295"):
+        P.encode_ultra_capsule(0, False, np.full(32, -1))
+
+
 @settings(max_examples=150, deadline=None)
 @given(w0=starts, w1=starts, dist=st.lists(st.one_of(st.just(0), st.integers(1, 28000)), min_size=96, max_size=96),
        nxt=st.integers(0, 28000))

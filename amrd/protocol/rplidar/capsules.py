@@ -76,14 +76,22 @@ def encode_legacy_capsule(start_q6: int, new_stream: bool, dist_mm: np.ndarray, 
     return _capsule_header(start_q6, new_stream, body) + body
 
 
-def encode_dense_capsule(start_q6: int, new_stream: bool, dist_mm: np.ndarray) -> bytes:
-    d = np.asarray(dist_mm, dtype=np.int64)
-    if d.shape != (40,):
-        raise RPLidarProtocolError(f"dense capsule needs 40 distances, got {d.shape}")
-    if d.min() < 0 or d.max() > 0xFFFF:
-        raise RPLidarProtocolError("dense capsule distance must be 0..65535 mm")
-    body = d.astype("<u2").tobytes()
+def _packed_capsule(start_q6: int, new_stream: bool, values: np.ndarray, count: int, dtype: str, what: str) -> bytes:
+    """A capsule whose body is ``count`` little-endian unsigned words (``dtype`` ``<u2``: dense
+    distances, ``<u4``: ultra cabins), each checked to fit; ``what`` names them in the error."""
+    v = np.asarray(values, dtype=np.int64)
+    if v.shape != (count,):
+        raise RPLidarProtocolError(f"{what} capsule needs {count} values, got {v.shape}")
+    top = int(np.iinfo(dtype.replace("<", "")).max)
+    if v.min() < 0 or v.max() > top:
+        raise RPLidarProtocolError(f"{what} capsule value must be 0..{top}")
+    body = v.astype(dtype).tobytes()
     return _capsule_header(start_q6, new_stream, body) + body
+
+
+def encode_dense_capsule(start_q6: int, new_stream: bool, dist_mm: np.ndarray) -> bytes:
+    """A dense capsule of 40 distances (mm, u16)."""
+    return _packed_capsule(start_q6, new_stream, dist_mm, 40, "<u2", "dense")
 
 
 @dataclasses.dataclass
@@ -114,13 +122,8 @@ def encode_ultra_cabins(dist_mm: np.ndarray, next_first_mm: int) -> UltraEncodin
 
 
 def encode_ultra_capsule(start_q6: int, new_stream: bool, cabins: np.ndarray) -> bytes:
-    cabins = np.asarray(cabins, dtype=np.int64)
-    if cabins.shape != (32,):
-        raise RPLidarProtocolError(f"ultra capsule needs 32 cabins, got {cabins.shape}")
-    if cabins.min() < 0 or cabins.max() > 0xFFFFFFFF:
-        raise RPLidarProtocolError("ultra cabin must be a u32")
-    body = cabins.astype("<u4").tobytes()
-    return _capsule_header(start_q6, new_stream, body) + body
+    """An ultra capsule of 32 cabins (u32, ``encode_ultra_cabins``)."""
+    return _packed_capsule(start_q6, new_stream, cabins, 32, "<u4", "ultra")
 
 
 def ultra_offsets_q16(dist_q2: np.ndarray) -> np.ndarray:

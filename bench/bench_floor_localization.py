@@ -27,11 +27,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 REPO = Path(__file__).resolve().parent.parent
 MOUNT = (0.10, 0.0, 0.0)  # config.robot.laser default
 TRACE_COLUMNS = ("t_s", "true_x", "true_y", "true_theta", "x", "y", "theta", "std_x_m", "std_y_m",
-                 "std_theta_rad", "beams", "readings_short", "p_random", "particles", "clusters", "n_eff", "jump", "odom_jump")
+                 "std_theta_rad", "beams", "readings_short", "p_random", "particles", "clusters", "n_eff", "jump", "odom_jump", "tracked_loss", "evidence")
 RULES = {"rule": {}, "nav2": {"global_jump_min_weight": 1e-9},
          "norec": {"recovery_alpha_slow": 0.0, "recovery_alpha_fast": 0.0}}
 
@@ -57,12 +58,13 @@ def _sim_lidar_noise(r: np.ndarray, rng: np.random.Generator, lidar) -> np.ndarr
 
 
 def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path | None = None,
-        odometry: str = "matcher", stand_s: float = 5.0) -> dict:
+        odometry: str = "matcher", stand_s: float = 5.0, amcl_set: dict | None = None) -> dict:
     """One drive of the five trips under ``rule``; ``people_speed_factor`` scales every walker's
     speed; ``odometry``: ``matcher`` (the scan matcher with the drifting wheel odometry as its
     prediction, as the hospital scenario runs it: what AMCL really gets, jitter of a held robot
     included) or ``drift`` (the drifting odometry itself); ``stand_s`` at each goal; ``trace``
-    (a .npz path): every update's truth, estimate, standard deviations and what the scan gave."""
+    (a .npz path): every update's truth, estimate, standard deviations and what the scan gave;
+    ``amcl_set``: ``amcl`` fields to change (``--set``)."""
     from amrd.amcl import Amcl
     from amrd.config import config_from_dict, load_config
     from amrd.experiment.setup import set_dotted
@@ -88,7 +90,7 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     lidar = full.sim.lidar
     rate = lidar.scan_rate_hz
     truth = _truth([tuple(g[:2]) for g in sc["goals"]], start, rate, stand_s)
-    cfg = full.amcl.model_copy(update={"seed": seed, **RULES[rule]})
+    cfg = type(full.amcl).model_validate({**full.amcl.model_dump(), "seed": seed, **RULES[rule], **(amcl_set or {})})
     robot = full.robot
     amcl = Amcl(cfg, MOUNT, seed=seed, max_speed=(robot.max_linear_speed_mps, robot.max_angular_speed_radps))
     amcl.set_map(grid)
@@ -99,7 +101,7 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     caster = RayCaster(grid)
     beams = int(round(lidar.sample_rate_hz / rate))
     bearings = -math.pi + (np.arange(beams) + 0.5) * (2.0 * math.pi / beams)
-    errs, injected = [], 0
+    errs, injected, outside, along = [], 0, 0, []
     rows: list[tuple[float, ...]] = []
     t0 = time.monotonic()
     for k in range(len(truth)):
@@ -125,9 +127,18 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
         errs.append(math.hypot(res.pose[0] - tp[0], res.pose[1] - tp[1]))
         injected += res.p_random > 0.0
         cov = res.covariance
+        # the truth in the estimate's 95 % position ellipse (chi-square, 2 degrees of freedom)
+        e2 = np.array([tp[0] - res.pose[0], tp[1] - res.pose[1]])
+        try:
+            outside += float(e2 @ np.linalg.solve(cov[:2, :2], e2)) > 5.991
+        except np.linalg.LinAlgError:
+            outside += 1
+        u = np.array([math.cos(tp[2]), math.sin(tp[2])])  # along the truth's heading: along the corridor
+        along.append(math.sqrt(max(0.0, float(u @ cov[:2, :2] @ u))))
         rows.append((t, *tp, *res.pose, math.sqrt(max(0.0, cov[0, 0])), math.sqrt(max(0.0, cov[1, 1])),
                      math.sqrt(max(0.0, cov[2, 2])), res.beams, res.readings_short, res.p_random, res.particles,
-                     res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2}[res.jump], float(res.odom_jump)))
+                     res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2, "dismissed": 3}[res.jump], float(res.odom_jump),
+                     res.tracked_loss, res.evidence))
     e = np.asarray(errs)
     tr = np.asarray(rows)
     if trace is not None:
@@ -136,7 +147,8 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     return {"max_std_theta_rad": float(tr[:, 9].max()), "max_head_err_rad": float(head_err.max()),
             "seed": seed, "rule": rule, "updates": int(e.size), "max_err_m": float(e.max()),
             "p95_err_m": float(np.percentile(e, 95)), "over_0_5_m": int((e > 0.5).sum()), "injected": injected,
-            "odom_jumps": amcl.odom_jumps, "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "wall_s": time.monotonic() - t0}
+            "outside_95": outside / max(1, e.size), "along_std_median_m": float(np.median(along)),
+            "odom_jumps": amcl.odom_jumps, "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "jumps_dismissed": amcl.jumps_dismissed, "wall_s": time.monotonic() - t0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -150,7 +162,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stand-s", type=float, default=5.0, help="seconds the robot stands at each goal")
     p.add_argument("--trace-dir", type=Path, default=None,
                    help="write each run's per-update trace there (trace_SEED_RULE.npz)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="change an amcl field for every run (repeatable), e.g. laser_evidence_distance_m=0")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    amcl_set = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            p.error(f"--set: expected FIELD=VALUE, got {item!r}")
+        amcl_set[key.strip()] = yaml.safe_load(value)  # a number, a bool: as the config file would say it
     rules = [r for r in args.rules.split(",") if r]
     for r in rules:
         if r not in RULES:
@@ -159,18 +179,24 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--people-speed-factor must be a finite number > 0, got {args.people_speed_factor}")
     if args.trace_dir is not None:
         args.trace_dir.mkdir(parents=True, exist_ok=True)
-    print(f"people's speed x{args.people_speed_factor:g}, odometry {args.odometry}, {args.stand_s:g} s at each goal")
-    print("| seed | rule | updates | max err m | p95 err m | updates > 0.5 m | max heading err rad | "
-          "max heading std rad | with injection | jumps held | jumps taken | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"people's speed x{args.people_speed_factor:g}, odometry {args.odometry}, {args.stand_s:g} s at each goal"
+          + (f", amcl {amcl_set}" if amcl_set else ""))
+    print("| seed | rule | updates | max err m | p95 err m | updates > 0.5 m | truth outside 95 % ellipse | "
+          "median std along m | max heading err rad | max heading std rad | with injection | jumps held | "
+          "jumps taken | jumps dismissed | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for rule in rules:
             trace = None if args.trace_dir is None else args.trace_dir / f"trace_{seed}_{rule}.npz"
-            d = run(seed, rule, people_speed_factor=args.people_speed_factor, trace=trace, odometry=args.odometry,
-                    stand_s=args.stand_s)
+            try:
+                d = run(seed, rule, people_speed_factor=args.people_speed_factor, trace=trace, odometry=args.odometry,
+                        stand_s=args.stand_s, amcl_set=amcl_set)
+            except ValueError as exc:  # a --set the amcl section refuses
+                p.error(f"--set: {exc}")
             print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['p95_err_m']:.3f} | "
-                  f"{d['over_0_5_m']} | {d['max_head_err_rad']:.3f} | {d['max_std_theta_rad']:.3f} | "
-                  f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['wall_s']:.0f} |", flush=True)
+                  f"{d['over_0_5_m']} | {d['outside_95']:.1%} | {d['along_std_median_m']:.3f} | "
+                  f"{d['max_head_err_rad']:.3f} | {d['max_std_theta_rad']:.3f} | "
+                  f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['jumps_dismissed']} | {d['wall_s']:.0f} |", flush=True)
     return 0
 
 if __name__ == "__main__":

@@ -182,7 +182,7 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
                        max_goals: int = 0, trace_dir: Path | None = None) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
     ``goal``, ``seed``, ``time_scale``, ``max_loc_error_m``, AMCL's cluster jumps so far
-    ``amcl_jumps_held`` / ``amcl_jumps_taken``, the true robot's distance to the goal at the end
+    ``amcl_jumps_held`` / ``amcl_jumps_taken`` / ``amcl_jumps_dismissed``, the true robot's distance to the goal at the end
     ``true_goal_distance_m``, and the world's keep-up figures
     ``max_step_gap_s`` / ``min_real_time_factor``). The world's figures (collisions, clearances,
     path length) count from the start of the daemon, over the trips so far. ``inspect(sim, goal,
@@ -216,9 +216,11 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
             if trace is not None and trace_dir is not None:
                 trace.save(trace_dir / f"{path.stem}_s{seed}_g{k}.jsonl")
             errs = [e for _t, e, _v in res.samples if math.isfinite(e)]
-            # AMCL's relocations so far (cumulative over the trips): held to the tracked pose / taken
+            # AMCL's relocations so far (cumulative over the trips): held to the tracked pose / taken /
+            # dismissed (a look-alike against a tracked pose that still fits)
             amcl = sim.daemon.health().get("amcl", {}).get("counters", {})
-            doc.update(amcl_jumps_held=amcl.get("jumps_held"), amcl_jumps_taken=amcl.get("jumps_taken"))
+            doc.update(amcl_jumps_held=amcl.get("jumps_held"), amcl_jumps_taken=amcl.get("jumps_taken"),
+                       amcl_jumps_dismissed=amcl.get("jumps_dismissed"))
             # where the true robot ended, against the goal tolerance: short by the law, or by the belief
             st = sim.world.state
             doc.update(true_goal_distance_m=round(math.hypot(st.x - goal[0], st.y - goal[1]), 3))

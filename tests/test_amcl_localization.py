@@ -276,13 +276,12 @@ def _twin_rooms() -> OccupancyGrid:
     return OccupancyGrid(data, res)
 
 
-@pytest.mark.parametrize("far_share,expect", [(0.6, "held"), (0.97, "taken"), (1.0, "at once")])
-def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_share, expect):
-    """The heaviest cluster in the twin room, 10 m from the tracked pose: with 60 % of the weight
-    (the scan cannot tell the rooms apart) the estimate stays where the robot is tracked; with
-    97 % (the tracked cluster nearly gone), kept for global_jump_min_updates updates, it moves
-    there, as a relocation must, and the pose is not trusted until then; with every particle
-    there (nothing left to hold on to, as after a kidnapping) it moves there at once."""
+def _twin_room_filter(far_share: float, robot_in_twin: bool):
+    """A filter tracking the robot in the first twin room, then ``far_share`` of its particles
+    moved to the same poses in the twin room 10 m away (what injected particles and resampling
+    drift can do on a repetitive floor), equal weights; ``robot_in_twin``: the robot itself is
+    now elsewhere in the twin room (carried there unseen, turned: the tracked pose no longer fits
+    the scan), and the moved particles around it."""
     grid = _twin_rooms()
     cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
     amcl = Amcl(cfg, MOUNT, seed=71)
@@ -291,38 +290,119 @@ def test_a_look_alike_place_moves_the_estimate_only_on_a_clear_majority(far_shar
     amcl.set_initial_pose(truth, np.diag([0.05 ** 2, 0.05 ** 2, 0.03 ** 2]))
     lidar = NoisyLidar(RayCaster(grid), np.random.default_rng(71), mount=MOUNT)
     odom = (0.0, 0.0, 0.0)
-    first = amcl.update(odom, *lidar.scan(truth))
-    assert first is not None and first.localized and first.jump == ""
+    for _ in range(5):  # w_slow: the long-term fit of the tracked pose
+        amcl.force_update = True
+        first = amcl.update(odom, *lidar.scan(truth))
+        assert first is not None and first.localized and first.jump == ""
     pf = amcl.pf
     n = pf.n
     k = int(round(far_share * n))
     pf.poses[:k, 0] += 10.0  # the same poses in the twin room
+    if robot_in_twin:
+        moved = (truth[0] + 10.6, truth[1] - 0.7, truth[2] + 1.2)
+        pf.poses[:k] += np.asarray(moved) - np.asarray(truth) - np.array([10.0, 0.0, 0.0])
+        truth = moved
     pf.weights[:n] = 1.0 / n
+    return amcl, cfg, lidar, odom, truth
+
+
+@pytest.mark.parametrize("far_share", [0.6, 0.97, 1.0])
+def test_a_look_alike_place_never_takes_the_estimate_from_a_tracked_pose_that_still_fits(far_share):
+    """The heaviest cluster in the twin room, 10 m from the tracked pose, the robot where it is
+    tracked: the scan cannot tell the rooms apart, so however much of the weight the look-alike
+    holds it is no evidence against the tracked pose. With 60 % the estimate stays at the tracked
+    cluster (localized); with a clear majority, or every particle there, the look-alike is
+    dismissed and the cloud placed back at the tracked pose: the next updates track on, no jump."""
+    amcl, cfg, lidar, odom, truth = _twin_room_filter(far_share, robot_in_twin=False)
     amcl.force_update = True
     res = amcl.update(odom, *lidar.scan(truth))
-    if expect == "at once":
-        assert res is not None and res.jump == "taken" and amcl.jumps_taken == 1 and amcl.jumps_held == 0, res
-        assert abs(res.pose[0] - truth[0] - 10.0) < 0.1
+    assert res is not None and res.jump_m == pytest.approx(10.0, abs=0.3), res
+    assert abs(res.pose[0] - truth[0]) < 0.1 and amcl.jumps_taken == 0, res
+    assert res.tracked_loss < cfg.global_jump_min_loss_per_beam  # the tracked pose fits as well as ever
+    if far_share < cfg.global_jump_min_weight:
+        assert res.jump == "held" and res.localized and amcl.jumps_dismissed == 0
         return
-    assert res is not None and res.jump == "held"
-    assert res.jump_m == pytest.approx(10.0, abs=0.3)
-    est_x = res.pose[0]
-    assert abs(est_x - truth[0]) < 0.1 and amcl.jumps_held == 1 and amcl.jumps_taken == 0
-    if expect == "held":
-        assert res.jump_weight < cfg.global_jump_min_weight and res.localized
+    assert res.jump == "dismissed" and amcl.jumps_dismissed == 1 and res.localized, res
+    assert np.all(np.abs(amcl.pf.poses[: amcl.pf.n, 0] - truth[0]) < 1.0)  # no particle left in the twin room
+    for _ in range(3 * cfg.global_jump_min_updates):
+        amcl.force_update = True
+        r = amcl.update(odom, *lidar.scan(truth))
+        assert r is not None and r.jump == "" and abs(r.pose[0] - truth[0]) < 0.1 and r.localized, r
+    assert amcl.jumps_taken == 0
+
+
+@pytest.mark.parametrize("far_share", [0.97, 1.0])
+def test_a_tracked_pose_that_no_longer_fits_gives_way_on_sustained_evidence(far_share):
+    """The robot carried unseen into the twin room, where a clear majority of the particles is:
+    the tracked pose's own likelihood collapses. With part of the cloud still at the tracked pose
+    the far cluster is taken after global_jump_min_updates updates in a row, the pose untrusted
+    meanwhile (its covariance spans both rooms); with no particle left there (a kidnapped robot)
+    at once."""
+    amcl, cfg, lidar, odom, truth = _twin_room_filter(far_share, robot_in_twin=True)
+    amcl.force_update = True
+    res = amcl.update(odom, *lidar.scan(truth))
+    assert res is not None and res.tracked_loss > cfg.global_jump_min_loss_per_beam, res
+    if far_share == 1.0:
+        assert res.jump == "taken" and amcl.jumps_taken == 1 and amcl.jumps_held == 0, res
+        assert abs(res.pose[0] - truth[0]) < 0.1
         return
-    # a clear majority: held for global_jump_min_updates updates in a row, the pose untrusted
-    # meanwhile (its covariance spans both rooms), then taken
+    tracked_x = truth[0] - 10.6
+    assert res.jump == "held" and abs(res.pose[0] - tracked_x) < 0.1 and not res.localized
     results = [res]
     while len(results) < 3 * cfg.global_jump_min_updates and results[-1].jump != "taken":
         amcl.force_update = True
         results.append(amcl.update(odom, *lidar.scan(truth)))
     jumps = [r.jump for r in results]
-    assert jumps == ["held"] * (cfg.global_jump_min_updates - 1) + ["taken"], jumps
+    # held while the tracked cluster lasts (the scan weighs it down: at most global_jump_min_updates
+    # updates), then taken
+    assert jumps[-1] == "taken" and set(jumps[:-1]) == {"held"}, jumps
+    assert len(jumps) <= cfg.global_jump_min_updates, jumps
     for r in results[:-1]:
-        # the spread is the two places' distance, the same at every update
-        assert abs(r.pose[0] - truth[0]) < 0.1 and not r.localized and 9.0 < math.sqrt(r.covariance[0, 0]) < 11.0, r
-    assert abs(results[-1].pose[0] - truth[0] - 10.0) < 0.1 and amcl.jumps_taken == 1
+        # the spread is the two places' distance: the pose is not trusted
+        assert abs(r.pose[0] - tracked_x) < 0.1 and not r.localized and 9.0 < math.sqrt(r.covariance[0, 0]) < 12.0, r
+    assert math.hypot(results[-1].pose[0] - truth[0], results[-1].pose[1] - truth[1]) < 0.1 and amcl.jumps_taken == 1
+
+
+def _corridor_std_along(update_min_d_m: float, **amcl_fields) -> float:
+    """The position std along a 2.6 m x 60 m corridor after driving 3 m down its middle at
+    0.5 m/s, a scan every 1/15 s, the filter updating every ``update_min_d_m``; the odometry
+    exact, so only the filter's own model spreads the cloud; the laser's range (12 m) does not
+    reach the ends: nothing says where along it the robot is."""
+    length_m = 60.0
+    res = 0.05
+    cols = int(round(length_m / res)) + 8
+    data = np.full((60, cols), 100, np.int8)
+    data[4:56, 4:cols - 4] = 0  # 2.6 m of floor across
+    grid = OccupancyGrid(data, res)
+    cfg = AmclConfig(seed=91, update_min_d_m=update_min_d_m, update_min_a_rad=0.2, update_while_not_localized=False,
+                     recovery_alpha_slow=0.0, recovery_alpha_fast=0.0,
+                     laser_max_range_m=12.0, **amcl_fields)
+    amcl = Amcl(cfg, MOUNT, seed=91)
+    amcl.set_map(grid)
+    start = (0.5 * length_m - 1.5, 1.5, 0.0)
+    amcl.set_initial_pose(start, np.diag([0.05 ** 2, 0.05 ** 2, 0.02 ** 2]))
+    lidar = NoisyLidar(RayCaster(grid), np.random.default_rng(91), mount=MOUNT)
+    last = None
+    for k in range(int(3.0 / 0.5 * 15) + 1):
+        pose = (start[0] + 0.5 * k / 15, start[1], 0.0)
+        r = amcl.update(pose, *lidar.scan(pose))
+        last = r or last
+    assert last is not None and abs(last.pose[0] - (start[0] + 3.0)) < 0.3, last
+    return math.sqrt(last.covariance[0, 0])
+
+
+def test_the_spread_along_a_featureless_corridor_does_not_depend_on_the_update_rate():
+    """With nothing along the corridor to localize by, the spread along it is the motion model's
+    alone: with odom_noise_step_m, updating on every scan (the seed's 1 cm, 3.3 cm steps) spreads
+    the cloud as much per metre as Nav2's 0.25 m updates do. The per-step form (the default) gives
+    a third to a half of it."""
+    per_metre = {"odom_noise_step_m": 0.25, "odom_noise_step_rad": 0.2}
+    fine, coarse = _corridor_std_along(0.01, **per_metre), _corridor_std_along(0.25, **per_metre)
+    old_fine = _corridor_std_along(0.01)  # the default: the per-step form
+    print(f"\nstd along a featureless corridor after 3 m: every scan {fine:.3f} m, every 0.25 m {coarse:.3f} m, "
+          f"every scan with the per-step form {old_fine:.3f} m")
+    assert 0.75 * coarse <= fine <= 1.33 * coarse, (fine, coarse)
+    assert old_fine < 0.6 * coarse, (old_fine, coarse)  # what the scaling is for
 
 
 @pytest.mark.parametrize("on", [True, False])

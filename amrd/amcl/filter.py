@@ -33,6 +33,8 @@ Pose2 = tuple[float, float, float]
 # 0.45 rad a radian) spread the heading 0.7 rad an update; with every scan updating a robot that
 # is not localized, the heading std of a robot held at a hospital corridor crossing grew to 2 rad.
 _MIN_TRANS_FOR_HEADING_M = 0.01
+# The same jitter in heading: turns under this keep the per-step motion noise (``motion_noise``).
+_MIN_TURN_FOR_NOISE_RAD = 0.01
 
 
 class AmclError(ValueError):
@@ -53,8 +55,17 @@ def odometry_increment(p0: Pose2, p1: Pose2) -> tuple[float, float, float]:
     return rot1, trans, rot2
 
 
-def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, float, float, float]) -> tuple[float, float, float]:
+def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, float, float, float],
+                 step_m: float = 0.0, step_rad: float = 0.0) -> tuple[float, float, float]:
     """Standard deviations of (rot1, trans, rot2) from alpha1..alpha4 (variance form, PR table 5.6).
+
+    ``step_m`` / ``step_rad``: the noise of a step shorter than these is that of a step of this
+    size scaled to its length, variance alpha * length * step instead of alpha * length^2 (an
+    odometry's error grows with the distance travelled, not with the number of filter updates
+    it is cut into: at 3 cm updates the per-step form gives a third of the spread per metre that
+    it gives at 0.25 m). A translation under ``_MIN_TRANS_FOR_HEADING_M`` (a held robot's matcher
+    jitter, not travel) and turns under ``_MIN_TURN_FOR_NOISE_RAD`` keep the per-step form.
+    0: the per-step form throughout.
 
     A rotation of nearly pi (driving backwards) is as small a turn as a rotation near 0, so the
     noise uses the smaller of the two (ROS amcl does the same). Neither counts as more turn than
@@ -67,9 +78,12 @@ def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, fl
     turn = abs(wrap_angle(rot1 + rot2))
     r1 = min(abs(rot1), abs(wrap_angle(rot1 - math.pi)), turn)
     r2 = min(abs(rot2), abs(wrap_angle(rot2 - math.pi)), turn)
-    sd_rot1 = math.sqrt(a1 * r1 * r1 + a2 * trans * trans)
-    sd_trans = math.sqrt(a3 * trans * trans + a4 * (r1 * r1 + r2 * r2))
-    sd_rot2 = math.sqrt(a1 * r2 * r2 + a2 * trans * trans)
+    t2 = trans * max(trans, step_m) if trans >= _MIN_TRANS_FOR_HEADING_M else trans * trans
+    r1s = r1 * max(r1, step_rad) if r1 >= _MIN_TURN_FOR_NOISE_RAD else r1 * r1
+    r2s = r2 * max(r2, step_rad) if r2 >= _MIN_TURN_FOR_NOISE_RAD else r2 * r2
+    sd_rot1 = math.sqrt(a1 * r1s + a2 * t2)
+    sd_trans = math.sqrt(a3 * t2 + a4 * (r1s + r2s))
+    sd_rot2 = math.sqrt(a1 * r2s + a2 * t2)
     return sd_rot1, sd_trans, sd_rot2
 
 
@@ -239,7 +253,8 @@ class ParticleFilter:
     # --- the three steps --------------------------------------------------------------------
     def predict(self, rot1: float, trans: float, rot2: float) -> None:
         c = self.config
-        sd = motion_noise(rot1, trans, rot2, (c.odom_alpha1, c.odom_alpha2, c.odom_alpha3, c.odom_alpha4))
+        sd = motion_noise(rot1, trans, rot2, (c.odom_alpha1, c.odom_alpha2, c.odom_alpha3, c.odom_alpha4),
+                          c.odom_noise_step_m, c.odom_noise_step_rad)
         noise = self._noise[: self.n]
         if any(sd):
             self.rng.standard_normal(out=noise, dtype=np.float32)  # float32: half the generator cost
@@ -272,8 +287,9 @@ class ParticleFilter:
             keep[:] = True
         return keep
 
-    def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float, float]:
-        """Measurement update with beam endpoints in base_link.
+    def weigh(self, ex: np.ndarray, ey: np.ndarray, evidence: float = 1.0) -> tuple[float, float, float]:
+        """Measurement update with beam endpoints in base_link, the likelihood raised to the
+        power ``evidence`` (in (0, 1]: the share of an independent scan's evidence it brings).
 
         Returns (log sum w p(z|x), N_eff, tempering exponent beta)."""
         f = self.field
@@ -282,8 +298,19 @@ class ParticleFilter:
         log_total, sq, beta = K.weigh_particles(
             self.poses, self.weights, self.n, ex, ey, ex.shape[0], f.log_pz, f.free,
             f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside,
-            self.config.nonfree_log_penalty, min_n_eff, self._scratch)
+            self.config.nonfree_log_penalty, min_n_eff, float(evidence), self._scratch)
         return float(log_total), 1.0 / sq, float(beta)
+
+    def pose_log_likelihood(self, pose, ex: np.ndarray, ey: np.ndarray) -> float:
+        """log p(z | pose) of the beam endpoints from one pose (the laser model of ``weigh``,
+        standing in a wall included), leaving the particle set alone."""
+        f = self.field
+        one = np.array([[float(pose[0]), float(pose[1]), float(pose[2])]])
+        w = np.ones(1)
+        log_total, _, _ = K.weigh_particles(
+            one, w, 1, ex, ey, ex.shape[0], f.log_pz, f.free, f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw,
+            f.inv_res, f.log_pz_outside, self.config.nonfree_log_penalty, 0.0, 1.0, np.empty((1, 2)))
+        return float(log_total)
 
     def resample(self, p_random: float) -> int:
         """KLD resampling; call ``estimate()`` first (it computes the roughening spreads)."""
@@ -381,10 +408,15 @@ class UpdateResult:
     readings_short: int = 0  # readings left out as much shorter than the map predicts
     odom_jump: bool = False  # the odometry increment was faster than the robot can move (odom_jump_check)
     # the heaviest cluster lay farther than global_jump_distance_m from the tracked pose: "held"
-    # (too little weight: the tracked cluster stayed the estimate), "taken" (the estimate jumped)
+    # (the tracked cluster stayed the estimate), "taken" (the estimate jumped), "dismissed" (a far
+    # majority against a tracked pose that still fits: the cloud was placed back at the tracked pose)
     jump: str = ""
     jump_m: float = 0.0  # how far the heaviest cluster lay from the tracked pose (m)
     jump_weight: float = 0.0  # the heaviest cluster's share of the weight
+    # log p(z | far cluster's mean) - log p(z | tracked pose), per beam: how much worse the tracked
+    # pose explains this scan than the far cluster does (nats a beam; 0 when no jump was in question)
+    tracked_loss: float = 0.0
+    evidence: float = 1.0  # the power the scan's likelihood was raised to (scan_evidence)
 
 
 class Amcl:
@@ -401,6 +433,7 @@ class Amcl:
         self.odom_jumps = 0
         self.jumps_held = 0
         self.jumps_taken = 0
+        self.jumps_dismissed = 0  # far majorities against a tracked pose that still fit (global_jump_min_loss_per_beam)
         self._seed_seq = np.random.SeedSequence(seed)
         self.field: LikelihoodField | None = None
         self.pf: ParticleFilter | None = None
@@ -421,6 +454,10 @@ class Amcl:
         self._contender: Pose2 | None = None
         self._contender_updates = 0
         self._tracked_cov = np.eye(3)  # the last estimate's covariance from no contention
+        # localized once since the last initial pose or global localization: from then on the
+        # estimate is a tracked pose the jump rule holds on to, however wide the cloud grows
+        # along a corridor
+        self._tracking = False
 
     # --- map and initialisation ------------------------------------------------------------
     def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
@@ -556,6 +593,7 @@ class Amcl:
         self.w_slow = self.w_fast = 0.0
         self.last_result = None  # a new belief: nothing tracked to hold on to, nothing to reject by
         self._contender, self._contender_updates = None, 0
+        self._tracking = False
         self.force_update = True
         if self.last_odom is not None and not self.pf.dense:  # type: ignore[union-attr]
             mean, _, _, _ = self.pf.estimate()  # type: ignore[union-attr]
@@ -584,6 +622,18 @@ class Amcl:
         d = compose(inverse(self.last_odom), odom_pose)
         return math.hypot(d[0], d[1]) > self.config.update_min_d_m or abs(d[2]) > self.config.update_min_a_rad
 
+    def scan_evidence(self, odom_pose: Pose2) -> float:
+        """The power this update's likelihood is raised to: the share of an independent scan's
+        evidence a scan taken at ``odom_pose`` brings beside the last update's (its move over
+        ``laser_evidence_distance_m`` or its turn over ``laser_evidence_angle_rad``, at least
+        ``laser_evidence_min``); 1 for the first update on a new belief or map."""
+        c = self.config
+        if c.laser_evidence_distance_m <= 0.0 or self.force_update or self.last_odom is None:
+            return 1.0
+        d = compose(inverse(self.last_odom), odom_pose)
+        share = max(math.hypot(d[0], d[1]) / c.laser_evidence_distance_m, abs(d[2]) / c.laser_evidence_angle_rad)
+        return min(1.0, max(c.laser_evidence_min, share))
+
     def update(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray,
                point_poses: np.ndarray | None = None, stamp: float | None = None) -> UpdateResult | None:
         """One scan with the odometry pose of its stamp; None when the robot has not moved enough.
@@ -597,6 +647,7 @@ class Amcl:
             return None
         c = self.config
         t0 = time.perf_counter()
+        evidence = self.scan_evidence(odom_pose)
         jump = self.odom_jump(odom_pose, stamp)
         odom_jumped = jump is not None
         if jump is not None:
@@ -622,6 +673,7 @@ class Amcl:
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
                                 max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
         if jump is not None:
+            evidence = 1.0  # placed anew: this scan is the first look from there
             pf.diffuse(0.5 * jump[0], 0.5 * jump[1])
             self._converging = True  # placed where the last update put it, spread by what the robot could do
         elif self.last_odom is not None:
@@ -640,7 +692,7 @@ class Amcl:
         if nb == 0:  # nothing to weigh: the weights (and N_eff) stay as they were
             n_eff = 1.0 / float(np.sum(pf.weights[: pf.n] ** 2))
         else:
-            log_total, n_eff, beta = pf.weigh(ex, ey)
+            log_total, n_eff, beta = pf.weigh(ex, ey, evidence)
             if math.isfinite(log_total):
                 w_avg = math.exp(log_total / nb)  # per-beam geometric mean: independent of nb
                 if self.w_slow == 0.0:
@@ -656,7 +708,7 @@ class Amcl:
         if c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0 and self.w_slow > 0.0:
             p_random = min(c.recovery_max_random_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
         resampled = False
-        cluster_jump, jump_m, jump_w = "", 0.0, 0.0
+        cluster_jump, jump_m, jump_w, tracked_loss, reseeded = "", 0.0, 0.0, 0.0, False
         if pf.dense:  # a global spread: resample it down to [min, max] first, then estimate
             pf.resample(0.0)
             resampled = True
@@ -665,41 +717,56 @@ class Amcl:
             # the estimate comes from the weighted set (lower variance than after resampling)
             mean, cov, ncl, jump_w = pf.estimate()
             jump_m = math.hypot(float(mean[0]) - tracked[0], float(mean[1]) - tracked[1])
-            if (jump_m > c.global_jump_distance_m and self.last_result is not None
-                    and (self.last_result.localized or self._contender is not None)):
-                # a far cluster outweighs the tracked one: on a repetitive floor a look-alike
-                # corridor fits the scan as well as the true one, so only a clear majority of
-                # the weight, held for global_jump_min_updates updates in a row at the same
-                # place, moves the estimate there; with the tracked cluster gone (a kidnapped
-                # robot: resampling left no particle where it was tracked) there is nothing to
-                # hold on to, and the far cluster is taken at once
+            if jump_m > c.global_jump_distance_m and self.last_result is not None and self._tracking:
+                # a far cluster outweighs the tracked one. On a repetitive floor a look-alike
+                # corridor fits the scan as well as the true one, and an injected particle there
+                # can take the weight by resampling drift alone: a far cluster scoring a little
+                # higher is no evidence against the tracked pose. Only a tracked pose that no
+                # longer explains the scan (its likelihood per beam global_jump_min_loss_per_beam
+                # below the far cluster's) is given up: for the far cluster once it has held a
+                # clear majority for global_jump_min_updates updates in a row at the same place
+                # (the pose untrusted meanwhile), at once when no particle is left near the tracked
+                # pose (a kidnapped robot). A far majority against a tracked pose that still fits
+                # is dismissed: the cloud is placed back at the tracked pose.
                 here = pf.cluster_at(tracked[0], tracked[1], c.global_jump_distance_m)
-                strong = here is None or jump_w >= c.global_jump_min_weight
+                at = tracked if here is None else here[0]
+                if nb:
+                    tracked_loss = (pf.pose_log_likelihood(mean, ex, ey) - pf.pose_log_likelihood(at, ex, ey)) / nb
+                fits = tracked_loss < c.global_jump_min_loss_per_beam
+                majority = here is None or jump_w >= c.global_jump_min_weight
+                strong = majority and not fits
                 self._count_contender(mean, tracked, strong)
                 if strong and (here is None or self._contender_updates >= c.global_jump_min_updates):
                     cluster_jump = "taken"
                     self.jumps_taken += 1
                     self._contender, self._contender_updates = None, 0
                 else:
-                    cluster_jump = "held"
-                    self.jumps_held += 1
                     far_mean = mean
                     if here is not None:
                         mean, cov, _ = here
-                        self._tracked_cov = np.array(cov, dtype=np.float64)
-                    else:  # nothing left where the robot is tracked: the odometry's pose, for now
+                    else:  # nothing left where the robot is tracked: the odometry's pose
                         mean, cov = np.asarray(tracked, dtype=np.float64), self._tracked_cov.copy()
-                    if strong:
-                        # undecided between two places: the covariance spans both, so the pose is
-                        # not trusted (the controller holds the robot) until the evidence settles
-                        d = np.array([far_mean[0] - mean[0], far_mean[1] - mean[1], 0.0])
-                        cov = cov + np.outer(d, d)
+                    if majority and fits:
+                        cluster_jump = "dismissed"
+                        self.jumps_dismissed += 1
+                        pf.set_gaussian((float(mean[0]), float(mean[1]), float(mean[2])), cov, pf.n)
+                        reseeded = True
+                    else:
+                        cluster_jump = "held"
+                        self.jumps_held += 1
+                        self._tracked_cov = np.array(cov, dtype=np.float64)
+                        if not fits:
+                            # undecided between two places, the tracked one failing: the
+                            # covariance spans both, so the pose is not trusted (the controller
+                            # holds the robot) until the evidence settles
+                            d = np.array([far_mean[0] - mean[0], far_mean[1] - mean[1], 0.0])
+                            cov = cov + np.outer(d, d)
             else:
                 self._contender, self._contender_updates = None, 0
             if cluster_jump != "held":
                 # the covariance of the tracked estimate itself (a contention widens it, above)
                 self._tracked_cov = np.array(cov, dtype=np.float64)
-            if nb > 0 and self.updates % c.resample_interval == 0:
+            if nb > 0 and self.updates % c.resample_interval == 0 and not reseeded:
                 if (not c.selective_resampling) or n_eff < 0.5 * pf.n or p_random > 0.0:
                     pf.resample(p_random)
                     resampled = True
@@ -711,10 +778,13 @@ class Amcl:
             n_eff=float(n_eff), beams=nb, resampled=resampled, clusters=ncl, w_slow=self.w_slow,
             w_fast=self.w_fast, p_random=p_random, beta=beta, duration_s=time.perf_counter() - t0,
             localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff, beams_skipped=skipped,
-            readings_short=short, odom_jump=odom_jumped, jump=cluster_jump, jump_m=jump_m, jump_weight=jump_w)
+            readings_short=short, odom_jump=odom_jumped, jump=cluster_jump, jump_m=jump_m, jump_weight=jump_w,
+            tracked_loss=tracked_loss, evidence=evidence)
         self.last_result = res
         if res.localized or self.is_localized(cov):
             self._converging = False
+        if res.localized:
+            self._tracking = True
         return res
 
     @property

@@ -16,8 +16,10 @@ default from ``amcl.initial_pose``) and ``amcl/global_localization`` ``{}``; bot
 
 Health: updates, particles, n_eff, beams_skipped (beam skipping), readings_short, odom_jumps (odometry
 increments faster than the robot can move, taken as jumps of the virtual odometry), jumps_held /
-jumps_taken (the heaviest cluster away from the tracked pose: kept to the tracked one, or moved;
-each logged as ``amcl_jump`` with what the filter saw), w_slow, w_fast, p_random, update_ms, localized, scans,
+jumps_taken / jumps_dismissed (the heaviest cluster away from the tracked pose: kept to the tracked
+one, moved, or dismissed against a tracked pose that still fits the scan;
+each logged as ``amcl_jump`` with what the filter saw), w_slow, w_fast, p_random, evidence (the power of the last update's likelihood), update_ms,
+localized, scans,
 odom, odom_before_estimate (no ``pose`` published before the first estimate), scans_too_old,
 scans_replaced, maps, field_build_ms. Degraded while not localized.
 """
@@ -235,6 +237,8 @@ class AmclService(Service):
         h.set("odom_jumps", self.amcl.odom_jumps)
         h.set("jumps_held", self.amcl.jumps_held)
         h.set("jumps_taken", self.amcl.jumps_taken)
+        h.set("jumps_dismissed", self.amcl.jumps_dismissed)
+        h.set("evidence", round(r.evidence, 3))
         if r.jump:
             # what the filter saw when its heaviest cluster left the tracked pose: the evidence
             # to judge a relocation by (or a look-alike place it refused to move to)
@@ -243,7 +247,8 @@ class AmclService(Service):
                              theta=round(th, 3), std_xy_m=round(float(np.sqrt(max(r.covariance[0, 0], r.covariance[1, 1], 0.0))), 3),
                              n_eff=round(r.n_eff, 1), particles=r.particles,
                              clusters=r.clusters, p_random=round(r.p_random, 4), beams=r.beams,
-                             readings_short=r.readings_short, w_slow=r.w_slow, w_fast=r.w_fast)
+                             readings_short=r.readings_short, w_slow=r.w_slow, w_fast=r.w_fast,
+                             tracked_loss_per_beam=round(r.tracked_loss, 3))
         h.set("localized", r.localized)
         if r.localized:
             h.recover()

@@ -210,3 +210,13 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     # the daemon's clock followed the recording's: a replayed scan is as old as it was live (the
     # revolution's duration plus the transport), not minutes
     assert 0.0 <= lag < 0.3, lag
+
+
+def test_the_shipped_replay_config_runs_the_algorithms_without_drivers():
+    from pathlib import Path
+
+    from amrd.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parent.parent / "etc" / "replay.yaml")
+    assert set(cfg.services) == {"map_server", "scan_matcher", "amcl", "costmap"}  # no lidar, MCU or motor path
+    assert cfg.bus.listen == ["tcp/127.0.0.1:7448"]  # what the README's `amrd replay --connect` names

@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 
 from ..maps.grid import OccupancyGrid
+from ..maps.lines import line_start, line_step
 
 if TYPE_CHECKING:
     from ..config.costmap import CostmapConfig
@@ -66,11 +67,7 @@ def _scan_kernel(grid, res, ox, oy, lx, ly, lth, angles, ranges, obstacle_max, r
         keep_last = rng <= obstacle_max and rng <= raytrace_max
         c = c0
         r = r0
-        dc = abs(c1 - c)
-        dr = abs(r1 - r)
-        step_c = 1 if c1 > c else -1
-        step_r = 1 if r1 > r else -1
-        err = dc - dr
+        dr, dc, step_r, step_c, err = line_start(r0, c0, r1, c1)
         while True:
             at_end = c == c1 and r == r1
             if at_end and keep_last:
@@ -78,13 +75,7 @@ def _scan_kernel(grid, res, ox, oy, lx, ly, lth, angles, ranges, obstacle_max, r
             grid[r, c] = 0
             if at_end:
                 break
-            e2 = 2 * err
-            if e2 > -dr:
-                err -= dr
-                c += step_c
-            if e2 < dc:
-                err += dc
-                r += step_r
+            r, c, err = line_step(r, c, err, dr, dc, step_r, step_c)
             if r < 0 or r >= h or c < 0 or c >= w:
                 break  # the laser is inside the grid: a beam that left it stays out
     marked = 0

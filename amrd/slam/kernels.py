@@ -28,6 +28,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ..maps.lines import line_start, line_step
+
 # Stats vector written by gauss_newton (index names used by the Python side).
 ST_H = 0  # 9 entries: Hessian (data term only), row-major, cell units for translation
 ST_SCORE = 9  # sum of M over endpoints inside the grid
@@ -746,11 +748,7 @@ def update_map(logodds, value, marks, hit_mean, track_hits, mark_free, mark_occ,
         if c1 < 0 or r1 < 0 or c1 >= w or r1 >= h:
             continue  # hector skips rays whose endpoint leaves the map
         # Bresenham from (r0, c0) to (r1, c1), excluding the end cell
-        dc = abs(c1 - c0)
-        dr = abs(r1 - r0)
-        stc = 1 if c1 > c0 else -1
-        str_ = 1 if r1 > r0 else -1
-        err = dc - dr
+        dr, dc, str_, stc, err = line_start(r0, c0, r1, c1)
         col = c0
         row = r0
         while col != c1 or row != r1:
@@ -762,13 +760,7 @@ def update_map(logodds, value, marks, hit_mean, track_hits, mark_free, mark_occ,
                 logodds[row, col] = l
                 value[row, col] = 0.0 if l < 0.0 else 1.0 - 1.0 / (1.0 + math.exp(l))
                 touched += 1
-            e2 = 2 * err
-            if e2 > -dr:
-                err -= dr
-                col += stc
-            if e2 < dc:
-                err += dc
-                row += str_
+            row, col, err = line_step(row, col, err, dr, dc, str_, stc)
         if track_hits:
             nh = hit_mean[row, col, 2]
             if nh < HIT_MEAN_WINDOW:

@@ -282,3 +282,27 @@ async def test_amrctl_tap_prints_decoded_lines_and_malformed_payloads(robot, end
     assert json.loads(lines[0])["fields"]["x"] == 1.5 and json.loads(lines[0])["schema"] == "amrd/Pose"
     assert lines[1].startswith("pose") and "MALFORMED (13 bytes): not a msgpack payload: FormatError" in lines[1]
     assert json.loads(lines[2])["rate_hz"] is not None
+
+
+def test_the_client_side_defaults_are_the_daemon_config_defaults(monkeypatch):
+    """The client library and the tools do not import the config (about a second of start-up for
+    every tool on this machine), so their defaults for the robot id, the key prefix, the query
+    timeout and the endpoint repeat the config's; this keeps them equal."""
+    import inspect
+
+    from amrd.bus import DEFAULT_ENDPOINT
+    from amrd.cli.amrctl import build_parser
+
+    cfg = AmrdConfig()
+    for fn in (RobotClient.__init__, Bus.client):
+        params = inspect.signature(fn).parameters
+        assert params["robot_id"].default == cfg.robot_id, fn
+        assert params["key_prefix"].default == cfg.bus.key_prefix, fn
+    assert inspect.signature(RobotClient.__init__).parameters["timeout"].default == cfg.bus.query_timeout_s
+    assert inspect.signature(Bus.client).parameters["query_timeout_s"].default == cfg.bus.query_timeout_s
+    assert DEFAULT_ENDPOINT == cfg.bus.listen[0]
+    for var in ("AMRD_ROBOT", "AMRD_CONNECT"):
+        monkeypatch.delenv(var, raising=False)
+    args = build_parser().parse_args(["status"])
+    assert (args.robot, args.prefix, args.timeout, args.connect) == (cfg.robot_id, cfg.bus.key_prefix,
+                                                                    cfg.bus.query_timeout_s, cfg.bus.listen[0])

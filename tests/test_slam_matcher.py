@@ -251,6 +251,26 @@ def test_recovery_after_an_unpredicted_jump(room):
     assert abs(wrap_angle(res.pose[2] - truth[2])) < math.radians(1.0)
 
 
+def test_a_match_farther_than_the_robot_can_move_is_kept_and_reported_as_a_recovery(room):
+    """At rest, a scan 0.4 m on 0.1 s later: Gauss-Newton follows it (the room's walls are clear),
+    but no motion of the robot explains it (bound: max_correction_m 0.3 + 0.3 m/s x 0.1 s +
+    1 m/s^2 x 0.1^2 / 2 = 0.335 m). The pose is the match's, reported as a recovery with a
+    covariance that covers the correction (a back end takes the step as unknown); 0.3 m is
+    tracking."""
+    from amrd.slam.matcher import RECOVERED, TRACKING
+
+    for dx, status, jumps in ((0.3, TRACKING, 0), (0.4, RECOVERED, 1)):
+        rng = np.random.default_rng(4)
+        m = ScanMatcher(params())
+        for k in range(5):
+            m.process(0.1 * k, *a3_scan(room, (1.0, 1.0, 0.0), rng))
+        assert m._correction_bound(0.1) == pytest.approx(0.335)
+        res = m.process(0.5, *a3_scan(room, (1.0 + dx, 1.0, 0.0), rng))
+        assert (res.status, m.jumps, res.recovery_tried) == (status, jumps, False)
+        assert math.hypot(res.pose[0] - dx, res.pose[1]) < 0.02  # the match, either way
+        assert (res.covariance[0, 0] > 0.8 * dx * dx) == (status == RECOVERED)
+
+
 def test_corridor_step_stays_at_the_prediction_along_the_unconstrained_direction():
     """In a corridor the Gauss-Newton step is solved in the constrained subspace: the pose along
     the corridor stays where the prediction put it, across it the walls pull it into place."""

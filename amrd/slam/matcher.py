@@ -171,6 +171,7 @@ class ScanMatcher:
         self.lost_events = 0
         self.recoveries = 0
         self.remaps = 0  # lost for lost_remap_s: mapping resumed from the best estimate
+        self.jumps = 0  # tracking matches beyond _correction_bound (reported as recoveries)
         self.map_updates = 0
         self.recentres = 0  # the map window moved (_keep_inside)
         self._consecutive_lost = 0
@@ -263,6 +264,7 @@ class ScanMatcher:
 
         first = self.map.updates == 0
         recovery_tried = False
+        jump = False  # a tracking match farther from the prediction than the robot can have moved (_correction_bound)
         if first:
             cov = np.diag([1e-4, 1e-4, 1e-4])
             pose = self._initial if self.scans == 0 else pred
@@ -298,6 +300,7 @@ class ScanMatcher:
                 if q_c.score > 1.02 * q.score:
                     pose, q = pose_c, q_c
             status = self._judge(q, pose, pts, n)
+            jump = status != LOST and math.hypot(pose[0] - pred[0], pose[1] - pred[1]) > self._correction_bound(dt)
             if status == LOST and n > 0:
                 recovery_tried = True
                 pose2, q2 = self._recover(pred, pts, n, dt)
@@ -321,6 +324,10 @@ class ScanMatcher:
                 cov = self._lost_covariance()
             else:
                 cov = self._covariance(q)
+                if jump:
+                    # the pose is the map's, the step to it no motion: its covariance covers the correction
+                    d2 = (pose[0] - pred[0]) ** 2 + (pose[1] - pred[1]) ** 2
+                    cov = cov + np.diag([d2, d2, wrap_angle(pose[2] - pred[2]) ** 2])
 
         if odom_step is not None and self.odometry_trust is not None and q is not None and status in (TRACKING, DEGENERATE):
             self.odometry_trust.update(odom_step, between(self.pose, pose), q.condition)
@@ -389,6 +396,16 @@ class ScanMatcher:
         # a scan without odometry breaks the chain of increments: the next one has nothing to
         # start from (an increment over two scans composed onto the latest pose counts one twice)
         self.last_odom = odom
+        if jump:
+            # A correction no motion of the robot explains (ACES scan 4083: a coarse level slid
+            # 0.62 m from a prediction 0.03 m from the last pose onto space mapped before, at a
+            # junction into wider space; the bound there is 0.47 m). The pose fits the map and the
+            # front end keeps it as it was (taking it as no motion made ACES and its variants
+            # worse); it is reported as a recovery, with a covariance that covers the correction,
+            # so the back end takes the step across it as unknown and its loops say where it lies.
+            status = RECOVERED
+            self.jumps += 1
+            self.recoveries += 1
         self.status = status
         self.scans += 1
         inside = q.inside if q is not None else 1.0
@@ -419,6 +436,15 @@ class ScanMatcher:
             else:
                 self._pred_per_s = compose(self.pose, (vx * dt, vy * dt, w * dt))
         return (self._pred_per_scan if self.per_scan_prediction else self._pred_per_s), self.velocity
+
+    def _correction_bound(self, dt: float) -> float:
+        """The largest correction of the prediction (m) that a motion of the robot explains: the
+        match's and the prediction's own error (``max_correction_m``) plus how far the velocity
+        estimate's error (``correction_speed_mps``) and the robot's acceleration
+        (``max_accel_mps2``) move it from the prediction in the time since the last scan."""
+        p = self.params
+        t = self._elapsed(dt)
+        return p.max_correction_m + p.correction_speed_mps * t + 0.5 * p.max_accel_mps2 * t * t
 
     def _elapsed(self, dt: float) -> float:
         """How long the robot may have moved since the last scan: the stamp gap, except that a

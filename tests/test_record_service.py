@@ -45,7 +45,7 @@ def _all_messages(folder):
 def test_files_rotate_by_size_and_age_and_the_oldest_are_pruned(tmp_path):
     now = FakeTime()
     rec = RotatingRecorder(tmp_path, prefix="t", rotate_size_bytes=4000, rotate_period_s=10.0, max_files=3,
-                           min_free_bytes=0, recorder_kwargs={"chunk_period_s": 0.0, "ros_views": False},
+                           min_free_bytes=0, disk_check_period_s=2.0, recorder_kwargs={"chunk_period_s": 0.0, "ros_views": False},
                            monotonic=now)
     for i in range(40):  # the chunk is flushed on every write: the size grows per message
         rec.write("odom", _odom(i), i)
@@ -64,7 +64,8 @@ def test_files_rotate_by_size_and_age_and_the_oldest_are_pruned(tmp_path):
 def test_below_the_free_space_floor_it_stops_says_why_and_resumes_with_room(tmp_path):
     now = FakeTime()
     free = {"bytes": 10 << 30}
-    rec = RotatingRecorder(tmp_path, min_free_bytes=1 << 30, disk_check_period_s=1.0,
+    rec = RotatingRecorder(tmp_path, prefix="amrd", rotate_size_bytes=256 << 20, rotate_period_s=600.0, max_files=0,
+                           min_free_bytes=1 << 30, disk_check_period_s=1.0,
                            recorder_kwargs={"ros_views": False}, free_bytes=lambda p: free["bytes"], monotonic=now)
     rec.write("odom", _odom(0), 0)
     assert rec.status()["state"] == "recording" and rec.files_opened == 1

@@ -20,8 +20,11 @@ import os
 import sys
 from typing import Any
 
+from ..config.recorder import RecorderConfig
 from .client_args import add_client_arguments, open_client_bus, stop_on_signals
 from .tool_config import add_config_argument, tool_config
+
+_REC = RecorderConfig()  # the option defaults are the recorder section's (what the service passes)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,18 +35,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--out", "-o", help="MCAP file to write (FILE.part until the recording is stopped cleanly)")
     where.add_argument("--folder", help="rolling flight recorder: rotating MCAP files in this folder (created if missing)")
-    p.add_argument("--file-prefix", default="amrd", help="with --folder: file names <prefix>_<UTC date-time>.mcap")
-    p.add_argument("--rotate-size-mb", type=float, default=256.0, help="with --folder: a new file past this size (MB)")
-    p.add_argument("--rotate-period-s", type=float, default=600.0, help="with --folder: a new file after this long (s)")
-    p.add_argument("--max-files", type=int, default=0, help="with --folder: keep at most this many files (0: all)")
-    p.add_argument("--min-free-mb", type=float, default=500.0,
+    p.add_argument("--file-prefix", default=_REC.file_prefix, help="with --folder: file names <prefix>_<UTC date-time>.mcap")
+    p.add_argument("--rotate-size-mb", type=float, default=_REC.rotate_size_mb, help="with --folder: a new file past this size (MB)")
+    p.add_argument("--rotate-period-s", type=float, default=_REC.rotate_period_s, help="with --folder: a new file after this long (s)")
+    p.add_argument("--max-files", type=int, default=_REC.max_files, help="with --folder: keep at most this many files (0: all)")
+    p.add_argument("--min-free-mb", type=float, default=_REC.min_free_mb,
                    help="with --folder: pause while the disk has less free space (MB)")
     # how the paused reason names the floor: the daemon's service says its config key
     p.add_argument("--min-free-name", default="--min-free-mb", help=argparse.SUPPRESS)
-    p.add_argument("--disk-check-period-s", type=float, default=2.0, help="with --folder: free-space check period (s)")
-    p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd", help="chunk compression (default zstd)")
-    p.add_argument("--chunk-size-kib", type=int, default=1024, help="uncompressed chunk size (KiB)")
-    p.add_argument("--chunk-period-s", type=float, default=1.0,
+    p.add_argument("--disk-check-period-s", type=float, default=_REC.disk_check_period_s, help="with --folder: free-space check period (s)")
+    p.add_argument("--compression", choices=("zstd", "lz4", "none"), default=_REC.compression,
+                   help=f"chunk compression (default {_REC.compression})")
+    p.add_argument("--chunk-size-kib", type=int, default=_REC.chunk_size_kib, help="uncompressed chunk size (KiB)")
+    p.add_argument("--chunk-period-s", type=float, default=_REC.chunk_period_s,
                    help="close a chunk at least this often (s): what a killed recorder can lose")
     p.add_argument("--no-ros-views", action="store_true", help="raw bus channels only, no ROS 2 views")
     add_config_argument(p, "the laser mount of /tf_static")

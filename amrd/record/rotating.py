@@ -22,9 +22,8 @@ from .mcap_file import McapRecorder, RecordingError
 
 
 class RotatingRecorder:
-    def __init__(self, folder: str | os.PathLike[str], *, prefix: str = "amrd", rotate_size_bytes: int = 256 << 20,
-                 rotate_period_s: float = 600.0, max_files: int = 0, min_free_bytes: int = 500 << 20,
-                 disk_check_period_s: float = 2.0, recorder_kwargs: dict[str, Any] | None = None,
+    def __init__(self, folder: str | os.PathLike[str], *, prefix: str, rotate_size_bytes: int, rotate_period_s: float,
+                 max_files: int, min_free_bytes: int, disk_check_period_s: float, recorder_kwargs: dict[str, Any] | None = None,
                  free_bytes: Callable[[Path], int] | None = None, monotonic: Callable[[], float] = time.monotonic,
                  floor_setting: str = "recorder.min_free_mb") -> None:
         self.folder = Path(folder)

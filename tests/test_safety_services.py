@@ -10,7 +10,9 @@ import pytest
 
 from amrd.clock import Clock
 from amrd.control import keyboard_velocity
+from amrd.control.controller import dead_band_speed_mps
 from amrd.messages.types import ArbiterState, CollisionState, KeyboardCommand, LaserScan, VelocityCommand, WheelCommand
+from amrd.safety import stop_reach_m
 from amrd.services.arbiter import ArbiterService
 from amrd.services.collision_monitor import CollisionMonitorService
 
@@ -241,58 +243,44 @@ async def test_mcu_mode_teleop_is_judged_at_the_speed_the_mcu_drives():
         safe.close()
 
 
-async def test_a_burst_of_stale_revolutions_after_a_stall_does_not_end_the_blind_stop():
-    """A stall of the process (the crossing scenario on a loaded machine: 0.35 s with nothing
-    running) leaves the LiDAR's backlog to come in a burst that the driver, having seen no data
-    for a while, stamps as it arrives: revolutions a stall old with fresh stamps. By their stamps
-    the monitor ended its blind stop on such a view (a person walking at the robot's side was
-    0.3 m further off in it than in the world) and let the robot drive on. Counted at the
-    LiDAR's pace the burst is as late as it is: the stop holds through it, the robot drives on
-    once the scans are on time again, and the chain's lateness is kept for latency_window_s."""
+async def test_a_late_scan_gives_the_robot_more_room_for_latency_window_s():
+    """A stall of the process (the crossing scenario at load 8-10: 0.35 s with nothing running,
+    the robot driving on at its last command) shows as a scan that reaches the monitor late. A
+    machine that stalled may stall again: for latency_window_s the lateness beyond
+    reaction_latency_s is added to the reaction time, so a box the stop zone did not reach at
+    the command's speed stops the robot, until the window has passed with scans on time."""
     clock = Clock()
-    async with buses() as (config, bus, client):
+    # reaction_latency_s 0.3: what a loaded test machine adds to the scans' delivery (up to the
+    # blind limit) does not count here; the stall does
+    async with buses({"collision_monitor": {"latency_window_s": 1.5, "reaction_latency_s": 0.3}}) as (config, bus, client):
         safe = bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=4096)
-        period = 1 / 15
-        # a box in the slow-down zone: the command passes scaled while the view is fresh
-        box = np.column_stack([np.full(9, config.robot.footprint.front_m + 0.45), np.linspace(-0.1, 0.1, 9)])
+        state = client.subscribe("collision_monitor/state", CollisionState, maxsize=4096)
+        cm, period, v = config.collision_monitor, 1 / 15, 0.3
+        reach = stop_reach_m(v, cm, dead_band_speed_mps(config.robot))
+        late = min(cm.max_scan_age_s, 0.55 - cm.reaction_latency_s)
+        assert stop_reach_m(v, cm, dead_band_speed_mps(config.robot), late) > reach + 0.06
+        # a box just beyond the stop zone's reach on time (0.03 m), well inside it when 0.25 s late
+        box = np.column_stack([np.full(9, config.robot.footprint.front_m + reach + 0.03), np.linspace(-0.1, 0.1, 9)])
+        lag = {"s": 0.0}
         async with running(CollisionMonitorService, config, bus, clock) as mon:
-            cmds = asyncio.ensure_future(feed(bus, clock, lambda: ("cmd/vel/arbitrated", nav(clock, v=0.3, w=0.0)), 0.05))
+            scans = asyncio.ensure_future(feed(client, clock, lambda: ("scan", scan_of(box, clock.now() - period - lag["s"])), period))
+            cmds = asyncio.ensure_future(feed(bus, clock, lambda: ("cmd/vel/arbitrated", nav(clock, v=v, w=0.0)), 0.05))
             try:
-                last_end = 0.0
-                for _ in range(20):  # on time
-                    last_end = clock.now()
-                    client.publish("scan", scan_of(box, last_end - period))
-                    await clock.sleep(period)
-                await wait_msg(safe, lambda m: m.enabled, what="the command passes while the view is fresh")
+                await wait_msg(safe, lambda m: m.enabled, what="the command passes (slowed) on time")
                 assert mon._late_s == 0.0
-                # the stall: no scan for 0.6 s -> blind
-                await clock.sleep(0.6)
-                await wait_msg(safe, lambda m: not m.enabled and "blind" in m.reason, what="blind stop")
-                # the backlog: three revolutions (the emulator skips the rest of a lag over
-                # max_lag_s), stamped between the last stamp and now as the driver spreads them
-                now = clock.now()
-                for k in range(3):
-                    stamp = last_end + (now - last_end) * (k + 1) / 3 - period / 3
-                    s = scan_of(box, stamp)
-                    s.scan_time = period / 3
-                    client.publish("scan", s)
-                await clock.sleep(0.15)
-                # every command judged during the burst stayed stopped (blind)
-                passed = []
-                while safe.pending():
-                    m = await safe.get(timeout=1.0)
-                    passed.append(m)
-                assert passed and not any(m.enabled for m in passed), [(m.enabled, m.reason) for m in passed]
-                # (the monitor reads the newest scan: the ones it dropped count as revolutions too)
-                assert mon.health.counters["scans_stamped_late"] >= 1, mon.health.counters
-                assert mon._late_s > 0.1, mon._late_s
-                # on time again: the count catches up (a fifth of a revolution a scan) and the command passes
-                for _ in range(60):
-                    client.publish("scan", scan_of(box, clock.now() - period))
-                    await clock.sleep(period)
-                    if mon._state != "stopped":
-                        break
-                await wait_msg(safe, lambda m: m.enabled, what="the command passes once the scans are on time")
+                # one scan 0.55 s late (a stall), then on time again
+                lag["s"] = 0.55
+                await wait_msg(state, lambda s: s.zone == "blind" and "old" in s.reason, what="the late scan is blind")
+                lag["s"] = 0.0
+                s = await wait_msg(state, lambda s: s.zone == "stop", what="stopped by the box with the late chain's room")
+                assert "late" in s.reason and mon._late_s == pytest.approx(late, abs=0.05), (s.reason, mon._late_s)
+                # scans on time for the window: the room goes back to the physics' own
+                t_stop = clock.now()
+                await wait_msg(state, lambda s: s.zone != "stop", timeout=10.0, what="the stop ends once the window has passed")
+                assert mon._late_s < 0.05 and clock.now() - t_stop >= 1.0, (mon._late_s, clock.now() - t_stop)
+                await wait_msg(safe, lambda m: m.enabled and m.stamp > t_stop, what="the command passes again")
             finally:
+                scans.cancel()
                 cmds.cancel()
         safe.close()
+        state.close()

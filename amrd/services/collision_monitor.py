@@ -73,9 +73,7 @@ class CollisionMonitorService(Service):
         self._dr_pose = (0.0, 0.0, 0.0)
         self._dr_at: float | None = None
         self._sent = (0.0, 0.0)
-        self._scan_end = -math.inf      # clock time the newest scan's revolution ended (at the LiDAR's pace)
-        self._revolutions: collections.deque[float] = collections.deque(maxlen=15)  # recent scan_time (s)
-        self._scan_drops = 0            # the scan subscription's drops counted so far
+        self._scan_end = -math.inf      # clock time the newest scan's revolution ended
         self._lateness: collections.deque[tuple[float, float]] = collections.deque()  # (arrival, lateness) in the window
         self._late_s = 0.0              # the chain's lateness beyond reaction_latency_s, judged with
         self._cmd: VelocityCommand | None = None
@@ -84,7 +82,7 @@ class CollisionMonitorService(Service):
         self._state = ""
         self._zone = ""
         self._last_state_at = -math.inf
-        for key in ("judged", "published", "scans", "stops", "slowdowns", "blind", "closing_scans", "odom_errors", "scans_stamped_late"):
+        for key in ("judged", "published", "scans", "stops", "slowdowns", "blind", "closing_scans", "odom_errors"):
             self.health.set(key, 0)
         self.health.set("state", "stopped")
         self.health.set("zone", "blind")
@@ -98,11 +96,11 @@ class CollisionMonitorService(Service):
         m = self.mount
         now = self.clock.now()
         self._points = scan_to_base(scan.angle, scan.range, m.x_m, m.y_m, m.theta_rad, scan.range_min, scan.range_max)
-        end, revolution = self._paced_end(scan)
+        end = scan.stamp + scan.scan_time
         self._scan_end = end
         self._note_lateness(now, now - end)
         if self.closing is not None:
-            mid = end - 0.5 * revolution
+            mid = scan.stamp + 0.5 * scan.scan_time
             pose, frame = self._own_pose(mid)
             if frame != self._odom_segment:
                 self.closing.reset()  # another frame (wheel odometry came or went, a gap): start over
@@ -112,31 +110,6 @@ class CollisionMonitorService(Service):
                 self.health.inc("closing_scans")
             self.health.set("closing_points", self.closing.closing)
         self._judge(self.clock.now(), new_input=False)
-
-    def _paced_end(self, scan: LaserScan) -> tuple[float, float]:
-        """When the scan's revolution ended, and the LiDAR's revolution period (the median of the
-        recent scans' ``scan_time``). A revolution cannot end sooner than one revolution after the
-        one before it (and one more for each the subscription dropped), whatever its stamp says:
-        after a stall of the process the LiDAR's backlog comes in a burst that the driver, seeing
-        no data for a while, stamps as it arrives, so revolutions up to a stall old carry fresh
-        stamps (the world's emulator bursts up to ``sim.lidar.max_lag_s`` of them, a real serial
-        port buffers them alike), and judged by their stamps the burst would end a blind stop
-        on a view a stall old. Stamps later than that pace are taken at the pace; a fifth of a
-        revolution of slack a scan lets the count catch up again where revolutions were skipped
-        (after a skip the monitor takes the scans for later than they are for a few revolutions:
-        it cannot tell a skip from a burst)."""
-        end = scan.stamp + scan.scan_time
-        if scan.scan_time > 0.0:
-            self._revolutions.append(scan.scan_time)
-        revolution = float(np.median(self._revolutions)) if self._revolutions else scan.scan_time
-        drops = self.scan_sub.drops - self._scan_drops
-        self._scan_drops = self.scan_sub.drops
-        if math.isfinite(self._scan_end) and end >= self._scan_end:
-            paced = self._scan_end + (1 + max(0, drops) + 0.2) * revolution
-            if end > paced:
-                end = paced
-                self.health.inc("scans_stamped_late")
-        return end, revolution
 
     def _note_lateness(self, now: float, lateness: float) -> None:
         """Keep the scans' lateness at arrival over ``latency_window_s``; ``_late_s`` is the worst

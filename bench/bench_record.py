@@ -55,9 +55,11 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def bench_writer() -> None:
+    from amrd.config.recorder import RecorderConfig
     from amrd.messages import types as t
-    from amrd.record.mcap_file import McapRecorder
+    from amrd.record.mcap_file import McapRecorder, mcap_options
 
+    options = mcap_options(RecorderConfig())  # the shipped recorder section's writer settings
     rng = np.random.default_rng(1)
     n = 1600
     scan = t.LaserScan(stamp=1.0, angle=np.sort(rng.uniform(-math.pi, math.pi, n)).astype(np.float32),
@@ -73,7 +75,7 @@ def bench_writer() -> None:
     with tempfile.TemporaryDirectory() as d:
         for label, (topic, msg) in cases.items():
             payload = msg.encode()
-            with McapRecorder(Path(d) / "w.mcap", laser_mount=(0.1, 0.0, 0.0)) as rec:
+            with McapRecorder(Path(d) / "w.mcap", laser_mount=(0.1, 0.0, 0.0), **options) as rec:
                 rec.write(topic, payload, 0)
                 k = 10 if "5000" in label else 50
                 t0 = time.perf_counter()
@@ -81,7 +83,7 @@ def bench_writer() -> None:
                     rec.write(topic, payload, i + 1)
                 dt = (time.perf_counter() - t0) / k
             raw_only = 0.0
-            with McapRecorder(Path(d) / "r.mcap", ros_views=False) as rec:
+            with McapRecorder(Path(d) / "r.mcap", **{**options, "ros_views": False}) as rec:
                 t0 = time.perf_counter()
                 for i in range(k):
                     rec.write(topic, payload, i + 1)

@@ -19,10 +19,13 @@ import pytest
 
 from amrd.bus import Bus
 from amrd.config import config_from_dict
+from amrd.config.recorder import RecorderConfig
 from amrd.messages import types as t
-from amrd.record.mcap_file import McapRecorder, ReadReport, read_bus_messages
+from amrd.record.mcap_file import McapRecorder, ReadReport, mcap_options, read_bus_messages
 
 from conftest import free_tcp_port, stop_process
+
+OPTIONS = mcap_options(RecorderConfig())  # the writer settings of the shipped recorder section
 
 
 def _scan(stamp: float, n: int = 800, seed: int = 0) -> t.LaserScan:
@@ -62,7 +65,7 @@ def sample_messages(stamp0: float = 1000.0) -> list[tuple[str, object]]:
 
 def write_samples(path: Path, **kw) -> tuple[list[tuple[str, object]], McapRecorder]:
     msgs = sample_messages()
-    with McapRecorder(path, laser_mount=(0.1, 0.0, 0.0), **kw) as rec:
+    with McapRecorder(path, laser_mount=(0.1, 0.0, 0.0), **{**OPTIONS, **kw}) as rec:
         for i, (topic, m) in enumerate(msgs):
             rec.write(topic, m.encode(), 1_700_000_000_000_000_000 + i * 1_000_000)
     return msgs, rec
@@ -225,7 +228,7 @@ def test_raw_channels_keep_every_payload_byte_for_byte_with_an_index_and_summary
 
 def test_a_payload_that_is_not_an_amrd_message_is_kept_raw_without_a_view(tmp_path):
     path = tmp_path / "junk.mcap"
-    with McapRecorder(path) as rec:
+    with McapRecorder(path, **OPTIONS) as rec:
         rec.write("scan", b"\x93\x01\x02", 5)
         rec.write("scan", _scan(3.0).encode(), 6)
     assert rec.stats.decode_errors == 1 and "scan" in rec.stats.last_error
@@ -237,7 +240,7 @@ def test_a_missing_folder_is_a_clear_error(tmp_path):
     from amrd.record.mcap_file import RecordingError
 
     with pytest.raises(RecordingError, match="cannot create .*nowhere"):
-        McapRecorder(tmp_path / "nowhere" / "x.mcap")
+        McapRecorder(tmp_path / "nowhere" / "x.mcap", **OPTIONS)
 
 
 # --- amrd record as a process --------------------------------------------------------------------
@@ -422,7 +425,7 @@ async def test_replay_keeps_the_recorded_pace_scaled_by_rate_with_start_end_and_
 
     path = tmp_path / "paced.mcap"
     t0 = 1_800_000_000_000_000_000
-    with McapRecorder(path, ros_views=False) as rec:
+    with McapRecorder(path, **{**OPTIONS, "ros_views": False}) as rec:
         for i in range(40):  # 40 poses 50 ms apart, stamped 2 ms before they arrived
             m = t.Pose(stamp=(t0 + i * 50_000_000) / 1e9 - 0.002, frame_id="odom", x=float(i), y=0.0, theta=0.0)
             rec.write("odom", m.encode(), t0 + i * 50_000_000)

@@ -15,12 +15,15 @@ import pytest
 
 from amrd.bus import Bus
 from amrd.config import ConfigError, config_from_dict
+from amrd.config.recorder import RecorderConfig
 from amrd.daemon import Daemon
 from amrd.messages.types import Health, Pose
-from amrd.record.mcap_file import ReadReport, read_bus_messages
+from amrd.record.mcap_file import ReadReport, mcap_options, read_bus_messages
 from amrd.record.rotating import RotatingRecorder
 
 from conftest import free_tcp_port
+
+OPTIONS = mcap_options(RecorderConfig())  # the writer settings of the shipped recorder section
 
 
 def _odom(i: int) -> bytes:
@@ -45,7 +48,7 @@ def _all_messages(folder):
 def test_files_rotate_by_size_and_age_and_the_oldest_are_pruned(tmp_path):
     now = FakeTime()
     rec = RotatingRecorder(tmp_path, prefix="t", rotate_size_bytes=4000, rotate_period_s=10.0, max_files=3,
-                           min_free_bytes=0, disk_check_period_s=2.0, recorder_kwargs={"chunk_period_s": 0.0, "ros_views": False},
+                           min_free_bytes=0, disk_check_period_s=2.0, recorder_kwargs={**OPTIONS, "chunk_period_s": 0.0, "ros_views": False},
                            monotonic=now)
     for i in range(40):  # the chunk is flushed on every write: the size grows per message
         rec.write("odom", _odom(i), i)
@@ -66,7 +69,7 @@ def test_below_the_free_space_floor_it_stops_says_why_and_resumes_with_room(tmp_
     free = {"bytes": 10 << 30}
     rec = RotatingRecorder(tmp_path, prefix="amrd", rotate_size_bytes=256 << 20, rotate_period_s=600.0, max_files=0,
                            min_free_bytes=1 << 30, disk_check_period_s=1.0,
-                           recorder_kwargs={"ros_views": False}, free_bytes=lambda p: free["bytes"], monotonic=now)
+                           recorder_kwargs={**OPTIONS, "ros_views": False}, free_bytes=lambda p: free["bytes"], monotonic=now)
     rec.write("odom", _odom(0), 0)
     assert rec.status()["state"] == "recording" and rec.files_opened == 1
     assert rec.status()["file"].endswith(".mcap.part")  # the file on disk while it is being written

@@ -32,11 +32,14 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 from ..fsutil import PartFile, part_path
 from ..messages import DecodeError, decode_any
 from . import ros2
+
+if TYPE_CHECKING:
+    from ..config.recorder import RecorderConfig
 
 RAW_ENCODING = "msgpack"
 METADATA_NAME = "amrd"
@@ -67,6 +70,13 @@ def _compression(name: str) -> Any:
         raise RecordingError(f"unknown compression {name!r}; one of {', '.join(COMPRESSIONS)}") from None
 
 
+def mcap_options(recorder_cfg: RecorderConfig) -> dict[str, Any]:
+    """``McapRecorder``'s writer keywords from a ``recorder`` section: compression, chunk size and
+    period, ROS 2 views."""
+    return {"compression": recorder_cfg.compression, "chunk_size_bytes": recorder_cfg.chunk_size_kib * 1024,
+            "chunk_period_s": recorder_cfg.chunk_period_s, "ros_views": recorder_cfg.ros_views}
+
+
 class McapRecorder:
     """Writes bus payloads (and their ROS 2 views) to one MCAP file.
 
@@ -75,9 +85,11 @@ class McapRecorder:
     ``RecordingError`` naming the file; the recorder is then closed and refuses further writes.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, compression: str = "zstd", chunk_size_bytes: int = 1 << 20,
-                 chunk_period_s: float = 1.0, ros_views: bool = True, laser_mount: tuple[float, float, float] | None = None,
+    def __init__(self, path: str | os.PathLike[str], *, compression: str, chunk_size_bytes: int, chunk_period_s: float,
+                 ros_views: bool, laser_mount: tuple[float, float, float] | None = None,
                  metadata: dict[str, str] | None = None) -> None:
+        """The writer's settings are the ``recorder`` section's (``mcap_options(section)`` gives
+        them as keywords; ``amrd record`` passes its options, whose defaults are the section's)."""
         from mcap.writer import Writer
 
         self.path = Path(path)

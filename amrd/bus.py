@@ -621,7 +621,7 @@ class Bus:
         # itself only on the rate-limited topics (its own puts there are never limited).
         self._tagged: set[str] = set()
         self._source_sn: dict[str, int] = {}
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[str, zenoh.Publisher | zenoh.KeyExpr] = {}
         self._subscriptions: list[Subscription[Any]] = []
         self._queryables: list[Queryable] = []
         self._stats: dict[str, _TopicStats] = {}
@@ -635,6 +635,7 @@ class Bus:
                                                      bc, self.prefix))
         except zenoh.ZError as exc:
             raise self._open_error(str(exc)) from None
+        self._source_id = self._session.id  # a client's puts name the session as their source
         self.session_watch: SessionWatch | None = None
         if bc.mode != "client" and bc.limits.max_declarations_per_session:
             self.session_watch = SessionWatch(self._session, self.prefix, bc.limits.max_declarations_per_session,
@@ -710,8 +711,8 @@ class Bus:
         pub = self._publishers.get(topic) or self._declare_publisher(topic)
         if topic in self._tagged:
             self._put_tagged(topic, pub, msg.encode())
-        else:
-            pub.put(msg.encode())
+        else:  # an untagged topic is one of the daemon's declared publishers (every client topic is tagged)
+            pub.put(msg.encode())  # type: ignore[union-attr]
         self.published += 1
 
     def publish_bytes(self, topic: str, payload: bytes) -> None:
@@ -721,17 +722,27 @@ class Bus:
         if topic in self._tagged:
             self._put_tagged(topic, pub, payload)
         else:
-            pub.put(payload)
+            pub.put(payload)  # type: ignore[union-attr]
         self.published += 1
 
-    def _put_tagged(self, topic: str, pub: zenoh.Publisher, payload: bytes) -> None:
+    def _put_tagged(self, topic: str, pub: zenoh.Publisher | zenoh.KeyExpr, payload: bytes) -> None:
         sn = self._source_sn[topic] = (self._source_sn.get(topic, 0) + 1) & 0xFFFFFFFF
-        pub.put(payload, source_info=zenoh.SourceInfo(pub.id, sn))
+        if isinstance(pub, zenoh.KeyExpr):  # a client's topic: put through the session (see _declare_publisher)
+            self._session.put(pub, payload, source_info=zenoh.SourceInfo(self._source_id, sn))
+        else:
+            pub.put(payload, source_info=zenoh.SourceInfo(pub.id, sn))
 
-    def _declare_publisher(self, topic: str) -> zenoh.Publisher:
+    def _declare_publisher(self, topic: str) -> zenoh.Publisher | zenoh.KeyExpr:
         if any(c in topic for c in "*$?#"):
             raise ValueError(f"cannot publish on a wildcard topic {topic!r}")
-        pub = self._session.declare_publisher(self.key(topic))
+        # A client puts through its session on the topic's key and declares no zenoh publisher:
+        # the daemon (peer or router) keeps about 1 kB for good for every distinct key a remote
+        # client declared a publisher on, after that client has closed cleanly too (zenoh 1.10.2;
+        # a bare put or a liveliness token on the key leaves nothing), so a tool publishing on
+        # ever new topics would grow the daemon without end. The daemon's own topics go through
+        # declared publishers (local, and the fast path of every scan).
+        pub: zenoh.Publisher | zenoh.KeyExpr = (zenoh.KeyExpr(self.key(topic)) if self.mode == "client"
+                                                else self._session.declare_publisher(self.key(topic)))
         self._publishers[topic] = pub
         if self.mode == "client" or self.source_rate_for(topic) > 0:
             self._tagged.add(topic)
@@ -986,7 +997,8 @@ class Bus:
             s.close()
         for p in self._publishers.values():
             try:
-                p.undeclare()
+                if isinstance(p, zenoh.Publisher):
+                    p.undeclare()
             except Exception:
                 pass
         self._publishers.clear()

@@ -172,3 +172,53 @@ async def test_each_new_offence_of_a_session_doubles_its_ban(endpoint):
             lengths.append(watch._banned["0123456789abcdef"] - time.monotonic())
             await wait_until(lambda: watch._banned["0123456789abcdef"] < time.monotonic(), 10, "the ban to end")
         assert watch.refused == 3 and lengths[1] > 1.5 * lengths[0] and lengths[2] > 1.5 * lengths[1], lengths
+
+
+# a program publishing on 3000 new topics, then killed (a crashed tool; the daemon closing a refused
+# session ends it the same way, without undeclaring anything): through amrd's Bus.client, or with
+# a zenoh publisher declared per topic (what Bus.client did before)
+MANY_TOPICS = textwrap.dedent('''
+    import sys, zenoh
+    from amrd.bus import Bus
+    bus = Bus.client(sys.argv[1])
+    keep = []
+    for i in range(int(sys.argv[2])):
+        if sys.argv[3] == "bus":
+            bus.publish_bytes(f"junk/{i}", b"x")
+        else:
+            keep.append(bus._session.declare_publisher(f"{bus.prefix}/junk/{i}"))
+            keep[-1].put(b"x")
+    print("published", flush=True)
+    sys.stdin.readline()
+''')
+
+
+async def test_a_client_killed_after_publishing_on_many_new_topics_leaves_nothing_in_the_daemon(endpoint):
+    """zenoh keeps 1-2 kB for good per distinct key a remote client had a publisher declared on
+    when its session ended without undeclaring it (killed, or closed by the daemon's session
+    bound; zenoh 1.10.2): Bus.client puts through its session instead, so a tool on ever new
+    topics that crashes, or is refused and reconnects again and again, cannot grow the daemon.
+    The raw declared publishers check that the measurement sees such state."""
+    n = 3000
+    cfg = config_from_dict({"services": [], "bus": {"listen": [endpoint], "limits": {"max_declarations_per_session": 0}}})
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    kept = {}
+    with Bus(cfg) as daemon:
+        for how in ("bus", "declared"):  # each on its own keys (zenoh reuses a kept key's state)
+            m0 = malloc_stats()["malloc_mb"]
+            proc = subprocess.Popen([sys.executable, "-c", MANY_TOPICS.replace("junk/", f"{how}/"), endpoint, str(n), how],
+                                    env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            try:
+                line = await asyncio.wait_for(asyncio.to_thread(proc.stdout.readline), 120)
+                assert line.strip() == "published", f"the client did not get its {n} topics out ({how})"
+                await wait_until(lambda: len(daemon._session.info.links()) == 1, 30, "the client's link")
+            finally:
+                proc.kill()
+                proc.wait(timeout=20)
+            await wait_until(lambda: not daemon._session.info.links(), 30, "the killed client's link to go")
+            await asyncio.sleep(0.5)  # what it declared undone
+            kept[how] = (malloc_stats()["malloc_mb"] - m0) * 1e6 / 1024 / n
+    print(f"daemon malloc kept per distinct topic of a killed client: Bus.client {kept['bus']:.2f} kB, "
+          f"declared publishers {kept['declared']:.2f} kB")
+    assert kept["declared"] > 0.5, f"the measurement should see zenoh's per-key state of declared publishers: {kept}"
+    assert kept["bus"] < 0.25, f"Bus.client's topics left state in the daemon: {kept} kB per topic"

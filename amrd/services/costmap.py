@@ -19,13 +19,21 @@ from __future__ import annotations
 import asyncio
 import collections
 import time
+from collections.abc import AsyncIterator
+from typing import TYPE_CHECKING, TypeVar
 
 from ..amcl.odom_buffer import TOO_OLD, WAIT, OdomBuffer
 from ..clock import Rate
 from ..costmap import OCCUPIED, ObstacleLayer
 from ..maps.convert import grid_to_msg
+from ..messages import Message
 from ..messages.types import LaserScan, Pose
 from ..service import Service
+
+if TYPE_CHECKING:
+    from ..bus import Subscription
+
+M = TypeVar("M", bound=Message)
 
 _NO_INPUT_S = 2.0
 
@@ -50,13 +58,17 @@ class CostmapService(Service):
     async def run(self) -> None:
         await asyncio.gather(self._scans(), self._poses(), self._publish())
 
-    async def _scans(self) -> None:
+    async def _received(self, sub: Subscription[M], what: str) -> AsyncIterator[M]:
+        """The messages of ``sub``; the health says "no <what> received" while none came for
+        ``_NO_INPUT_S``."""
         while True:
             try:
-                scan = await self.scan_sub.get(timeout=_NO_INPUT_S)
+                yield await sub.get(timeout=_NO_INPUT_S)
             except TimeoutError:
-                self.health.degrade("no scans received")
-                continue
+                self.health.degrade(f"no {what} received")
+
+    async def _scans(self) -> None:
+        async for scan in self._received(self.scan_sub, "scans"):
             self.health.inc("scans")
             if scan.frame_id != "laser":
                 self.health.inc("bad_frames")
@@ -66,12 +78,7 @@ class CostmapService(Service):
             self._drain()
 
     async def _poses(self) -> None:
-        while True:
-            try:
-                pose = await self.pose_sub.get(timeout=_NO_INPUT_S)
-            except TimeoutError:
-                self.health.degrade("no pose received")
-                continue
+        async for pose in self._received(self.pose_sub, "pose"):
             if pose.frame_id != "map":
                 self.health.inc("bad_frames")
                 self.health.error(f"pose in frame {pose.frame_id!r}, expected 'map'")

@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             worst = max(worst, s["trans_mean_m"])
             print(f"  {name:32s} {'phase' if phases else 'seed'} {seed % phases if phases else seed}: "
                   f"{s['trans_mean_m']:.4f} m  rot {s['rot_mean_deg']:.3f} deg  lost {m.lost_scans}/{m.lost_events}  "
-                  f"recoveries {m.recoveries}  {'ok' if ok else 'MISSED'}",
+                  f"recoveries {m.recoveries} (jumps {m.jumps})  {'ok' if ok else 'MISSED'}",
                   flush=True)
         print(f"  {name:32s} worst {worst:.4f} m (x{worst / slam_accuracy.GMAPPING_M:.2f} of GMapping)")
     print(f"  {under} of {runs} runs under GMapping's {slam_accuracy.GMAPPING_M} m with no lost event")

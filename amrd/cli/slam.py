@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"log: {scans.scans} scans in time order; {scans.reordered} put back in order (window "
           f"{scans.window_s:g} s), {scans.duplicates} exact duplicates dropped")
     print(f"{len(result.stamps)} scans -> {args.out}; lost {m.lost_scans} scans in {m.lost_events} events, "
-          f"{m.recoveries} recoveries, {m.map_updates} map updates; per scan median {float(__import__('numpy').median(t)):.3f} ms")
+          f"{m.recoveries} recoveries ({m.jumps} of them matches farther than the robot can have moved), {m.map_updates} map updates; per scan median {float(__import__('numpy').median(t)):.3f} ms")
     lc = result.loop_closer
     if lc is not None:
         print(f"loop closure: {lc.graph.nodes} key poses, {len(lc.submaps)} submaps; {lc.candidates} loop searches, "

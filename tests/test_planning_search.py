@@ -45,8 +45,10 @@ def dijkstra(free: np.ndarray, start, goal) -> float:
 
 
 def planner_for(free: np.ndarray, **kw) -> GridPlanner:
+    """A planner on ``free`` as it is: round inflation of radius 0 inflates no cell, so the
+    search's free cells are exactly ``free`` (the reference search's)."""
     data = np.where(free, 0, 100).astype(np.int8)
-    return grid_planner(OccupancyGrid(data, 1.0), **{"inflation": "none", "inflation_radius_m": 0.30, "clearance_margin_m": 0.0, **kw})
+    return grid_planner(OccupancyGrid(data, 1.0), **{"inflation": "round", "inflation_radius_m": 0.0, "clearance_margin_m": 0.0, **kw})
 
 
 def path_cost_and_check(free: np.ndarray, cells: np.ndarray) -> float:

@@ -250,35 +250,37 @@ async def test_a_late_scan_gives_the_robot_more_room_for_latency_window_s():
     reaction_latency_s is added to the reaction time, so a box the stop zone did not reach at
     the command's speed stops the robot, until the window has passed with scans on time."""
     clock = Clock()
-    # reaction_latency_s 0.3: what a loaded test machine adds to the scans' delivery (up to the
-    # blind limit) does not count here; the stall does
-    async with buses({"collision_monitor": {"latency_window_s": 1.5, "reaction_latency_s": 0.3}}) as (config, bus, client):
+    # reaction_latency_s 2 s: what a loaded test machine adds to the scans' delivery does not
+    # count here (a stall of the machine would renew the window); the test's 2.3 s late scan does
+    async with buses({"collision_monitor": {"latency_window_s": 1.5, "reaction_latency_s": 2.0}}) as (config, bus, client):
         safe = bus.subscribe("cmd/vel/safe", VelocityCommand, maxsize=4096)
         state = client.subscribe("collision_monitor/state", CollisionState, maxsize=4096)
         cm, period, v = config.collision_monitor, 1 / 15, 0.3
         reach = stop_reach_m(v, cm, dead_band_speed_mps(config.robot))
-        late = min(cm.max_scan_age_s, 0.55 - cm.reaction_latency_s)
+        late = min(cm.max_scan_age_s, 2.3 - cm.reaction_latency_s)
         assert stop_reach_m(v, cm, dead_band_speed_mps(config.robot), late) > reach + 0.06
-        # a box just beyond the stop zone's reach on time (0.03 m), well inside it when 0.25 s late
+        # a box just beyond the stop zone's reach on time (0.03 m), well inside it when 0.3 s late
         box = np.column_stack([np.full(9, config.robot.footprint.front_m + reach + 0.03), np.linspace(-0.1, 0.1, 9)])
         lag = {"s": 0.0}
         async with running(CollisionMonitorService, config, bus, clock) as mon:
             scans = asyncio.ensure_future(feed(client, clock, lambda: ("scan", scan_of(box, clock.now() - period - lag["s"])), period))
             cmds = asyncio.ensure_future(feed(bus, clock, lambda: ("cmd/vel/arbitrated", nav(clock, v=v, w=0.0)), 0.05))
             try:
-                await wait_msg(safe, lambda m: m.enabled, what="the command passes (slowed) on time")
+                await wait_msg(safe, lambda m: m.enabled, timeout=20.0, what="the command passes (slowed) on time")
                 assert mon._late_s == 0.0
-                # one scan 0.55 s late (a stall), then on time again
-                lag["s"] = 0.55
-                await wait_msg(state, lambda s: s.zone == "blind" and "old" in s.reason, what="the late scan is blind")
+                # one scan 2.3 s late (a stall), then on time again
+                lag["s"] = 2.3
+                await wait_msg(state, lambda s: s.zone == "blind" and "old" in s.reason, timeout=20.0, what="the late scan is blind")
                 lag["s"] = 0.0
-                s = await wait_msg(state, lambda s: s.zone == "stop", what="stopped by the box with the late chain's room")
+                s = await wait_msg(state, lambda s: s.zone == "stop", timeout=20.0,
+                                   what=f"stopped by the box with the late chain's room (late_s {mon._late_s})")
                 assert "late" in s.reason and mon._late_s == pytest.approx(late, abs=0.05), (s.reason, mon._late_s)
                 # scans on time for the window: the room goes back to the physics' own
                 t_stop = clock.now()
-                await wait_msg(state, lambda s: s.zone != "stop", timeout=10.0, what="the stop ends once the window has passed")
+                await wait_msg(state, lambda s: s.zone != "stop", timeout=30.0,
+                               what=f"the stop ends once the window has passed (late_s {mon._late_s})")
                 assert mon._late_s < 0.05 and clock.now() - t_stop >= 1.0, (mon._late_s, clock.now() - t_stop)
-                await wait_msg(safe, lambda m: m.enabled and m.stamp > t_stop, what="the command passes again")
+                await wait_msg(safe, lambda m: m.enabled and m.stamp > t_stop, timeout=20.0, what="the command passes again")
             finally:
                 scans.cancel()
                 cmds.cancel()

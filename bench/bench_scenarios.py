@@ -194,6 +194,10 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
     cfg, run = scenario_config(path, seed, time_scale)
     out = []
     async with sim_daemon(cfg) as sim:
+        # the scenario's times count from a started daemon: sim_world starts first and the other
+        # services may then compile for a minute (the first run after a change), while people
+        # walked their timed walks without the robot
+        sim.world.start_scenario()
         for k, goal in enumerate(run["goals"][: max_goals or None]):
             keep = KeepUp(sim)
             trace = Trace(sim) if trace_dir is not None else None

@@ -85,8 +85,9 @@ LATE_STEP_GAP_S = 0.1
 
 
 #: Goal refusals that say "not yet" rather than "no" (the planner still taking in the map, a stale
-#: pose, a plan query that timed out on a loaded machine): the bench asks again for up to 60 sim s.
-RETRY_REFUSALS = ("no_map", "map_loading", "stale_pose", "no_planner")
+#: pose, a navigator that has not had the pose the bench saw localized, a plan query that timed
+#: out on a loaded machine): the bench asks again for up to 60 sim s.
+RETRY_REFUSALS = ("no_map", "map_loading", "stale_pose", "no_pose", "no_planner")
 
 
 class KeepUp:

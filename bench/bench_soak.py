@@ -8,7 +8,8 @@ daemon's topics, payloads over the topic limits, and a flood of goals that must 
 (NaN, strings, off the map, malformed requests); a third publishes on a new topic every 25 ms,
 which the daemon's session bound closes and keeps out. First, on fresh sessions, what zenoh
 keeps per key a client declares (open, closed, killed, with access control) and what the daemon
-keeps per local client process that sent a large message; what the session bound
+keeps per local client process that sent a large message; what each closed reconnection of a
+banned client costs; what the session bound
 (``bus.limits.max_declarations_per_session``) leaves of a client publishing on 4000 new topics;
 and what the daemon keeps after each of three such clients has closed (malloc in use, RSS
 before and after ``malloc_trim(0)``, Python objects: bounded, or growing with every session).
@@ -93,9 +94,13 @@ KEY_CLIENT = textwrap.dedent('''
     import sys, time
     from amrd.bus import Bus
     with Bus.client(sys.argv[1]) as bus:
+        keep = []
         for i in range(int(sys.argv[2])):
             if sys.argv[3] == "declared":
-                bus.publish_bytes(f"junk/{i}", b"x")   # a declared publisher (and liveliness token) per key
+                bus.publish_bytes(f"junk/{i}", b"x")   # amrd's Bus: a put and a liveliness token per key
+            elif sys.argv[3] == "raw":   # a zenoh program declaring a publisher per key
+                keep.append(bus._session.declare_publisher(f"{bus.prefix}/raw/{i}"))
+                keep[-1].put(b"x")
             else:
                 bus._session.put(f"{bus.prefix}/junk/{i}", b"x")   # a bare put
             time.sleep(0.0005)
@@ -121,15 +126,16 @@ async def key_cost(n: int = 4000, access: bool = False) -> dict[str, float]:
     out = {}
     with Bus(config_from_dict({"bus": bus_config})):
         await asyncio.sleep(0.5)
-        for how in ("put", "declared", "killed"):
+        for how in ("put", "declared", "killed", "raw_killed"):
             r0 = resources()
-            p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), "put" if how == "put" else "declared"], env=env,
+            mode = {"killed": "declared", "raw_killed": "raw"}.get(how, how)
+            p = subprocess.Popen([sys.executable, "-c", KEY_CLIENT, endpoint, str(n), mode], env=env,
                                  text=True, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
             await asyncio.to_thread(p.stdout.readline)
             await asyncio.sleep(1.0)
             # malloc in use, not RSS: an earlier session's freed pages would hide the growth
             out[how] = (resources()["malloc_mb"] - r0["malloc_mb"]) * 1e6 / 1024 / n
-            if how == "killed":  # SIGKILL: the session ends without undeclaring anything
+            if how.endswith("killed"):  # SIGKILL: the session ends without undeclaring anything
                 p.kill()
                 p.wait(timeout=20)
             else:
@@ -159,6 +165,43 @@ async def bounded_cost(n: int = 4000) -> dict[str, float]:
         p.wait(timeout=20)
         assert bus.session_watch is not None
         return {"malloc_mb": grown, **bus.session_watch.stats()}
+
+
+async def reconnect_cost(closes: int = 100, step: int = 25) -> dict:
+    """What each closed reconnection of a banned client costs the daemon: the soak's topic flooder
+    (an amrd client on a new topic every 25 ms) against a bound of 20 topics, its reconnections
+    closed by the session watch; the daemon's malloc in use every ``step`` closes from the 10th
+    on (kB per close), and once the flooder has gone."""
+    from amrd.bus import Bus
+    from amrd.config import config_from_dict
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
+    cfg = config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False,
+                                    "limits": {"max_declarations_per_session": 20, "refused_session_ban_s": 3600.0}}})
+    points: list[tuple[int, float]] = []
+    with Bus(cfg) as bus:
+        watch = bus.session_watch
+        assert watch is not None
+        p = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, "3600", "keys"], env=env,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
+        try:
+            t_end = time.monotonic() + 15 + closes * 3.0  # a banned client retries about once a second
+            while watch.kept_out < 10 and time.monotonic() < t_end:
+                await asyncio.sleep(0.1)
+            c0, m0, t0 = watch.kept_out, resources()["malloc_mb"], time.monotonic()
+            while watch.kept_out < c0 + closes and time.monotonic() < t_end:
+                await asyncio.sleep(0.1)
+                if watch.kept_out >= c0 + step * (len(points) + 1):
+                    points.append((watch.kept_out - c0, resources()["malloc_mb"] - m0))
+            wall = time.monotonic() - t0
+        finally:
+            p.kill()
+            p.wait(timeout=20)
+        await asyncio.sleep(2.0)
+        done = watch.kept_out - c0
+        left = resources()["malloc_mb"] - m0
+    return {"points": points, "closes": done, "wall_s": wall, "left_mb": left}
 
 
 def malloc_trim() -> float:
@@ -442,6 +485,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="trace Python allocations with this many frames and print the sites that grew (slow)")
     p.add_argument("--rest-limit-mb", type=float, default=float(os.environ.get("AMRD_SOAK_REST_LIMIT_MB", "8")),
                    help="fail when resident memory grew by more than this beyond the sim's history and zenoh's key state")
+    p.add_argument("--measure-only", action="store_true", help="the measurements on fresh sessions only, no soak")
     args = p.parse_args(argv if argv is not None else [])
     if args.tracemalloc:
         tracemalloc.start(args.tracemalloc)
@@ -451,10 +495,15 @@ def main(argv: list[str] | None = None) -> int:
     kc = asyncio.run(key_cost())
     ka = asyncio.run(key_cost(access=True))
     print(f"  zenoh state per distinct key a live client session uses, daemon side: {kc['declared']:.1f} kB "
-          f"with a declared publisher (what amrd's Bus does), {kc['put']:.1f} kB for a bare put; with access control "
+          f"through amrd's Bus.client (a put and a liveliness token), {kc['put']:.1f} kB for a bare put; with access control "
           f"on and the keys outside the client's role: {ka['declared']:.1f} / {ka['put']:.1f} kB; once the session "
           f"has closed: {kc['declared_after']:.2f} / {kc['put_after']:.2f} kB, after it was killed (SIGKILL): "
-          f"{kc['killed_after']:.2f} kB per declared key")
+          f"{kc['killed_after']:.2f} kB per Bus.client key, {kc['raw_killed_after']:.2f} kB per key a zenoh program "
+          f"had declared a publisher on (kept for good)")
+    rc = asyncio.run(reconnect_cost())
+    print(f"  a banned amrd client's closed reconnections: {rc['closes']} in {rc['wall_s']:.0f} s, daemon malloc in use "
+          + ", ".join(f"{c}: {m:+.2f} MB" for c, m in rc["points"])
+          + f" ({rc['left_mb'] * 1e6 / 1024 / max(rc['closes'], 1):+.1f} kB per close once it has gone)")
     b = asyncio.run(bounded_cost())
     print(f"  with the daemon's session bound ({b['bound']} topics): a client publishing on 4000 new topics was refused "
           f"{b['refused']} time(s), its reconnections closed {b['kept_out']}; daemon malloc in use {b['malloc_mb']:+.1f} MB "
@@ -464,6 +513,8 @@ def main(argv: list[str] | None = None) -> int:
               f"(peak {x['peak_malloc']:+.1f}), RSS {x['rss']:+.1f} MB with {x['free']:.1f} MB free in malloc's arenas; "
               f"malloc_trim(0) gave back {x['trimmed']:.1f} MB (RSS then {x['rss_trimmed']:+.1f}); Python objects grown: {x['objects']}")
     print(f"  kept by the daemon per local client process that sent a 5 MB message and exited: {asyncio.run(client_restart_cost()):.1f} MB")
+    if args.measure_only:
+        return 0
     r = asyncio.run(soak(args))
     s, e = r["start"], r["end"]
     print(f"  ran {r['sim_s'] / 60:.1f} sim min in {r['wall_s'] / 60:.1f} wall min; legs: "

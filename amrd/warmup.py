@@ -56,9 +56,11 @@ def _warm_up_sim_world() -> None:
     data = np.zeros((20, 20), dtype=np.int8)
     data[0, :] = data[-1, :] = data[:, 0] = data[:, -1] = 100
     grid = OccupancyGrid(data, 0.1, (0.0, 0.0, 0.0))
-    physics = RobotPhysics(grid, PhysicsParams.from_config(AmrdConfig(sim=SimConfig())), (1.0, 1.0, 0.0))
+    sim = SimConfig()
+    physics = RobotPhysics(grid, PhysicsParams.from_config(AmrdConfig(sim=sim)), (1.0, 1.0, 0.0),
+                           obstacle_threshold=sim.physics.obstacle_threshold)
     physics.warm_up()
-    RayCaster(grid).scan((1.0, 1.0, 0.0), np.linspace(-math.pi, math.pi, 8, endpoint=False), 1.0)
+    RayCaster(grid, occupied_threshold=sim.physics.obstacle_threshold).scan((1.0, 1.0, 0.0), np.linspace(-math.pi, math.pi, 8, endpoint=False), 1.0)
     lidar_emulator_warm_up()
     # scenario obstacles (a disc and a box): their kernels run only when a scenario has shapes
     from .sim.obstacles import BOX, DISC, cast_shapes, footprint_shape_distances

@@ -46,6 +46,7 @@ from amrd.amcl import (
 )
 from amrd.amcl.reference import systematic_resample_np, weigh_np
 from amrd.config.amcl import AmclConfig
+from amrd.config.sim import SimConfig
 from amrd.maps import load_map
 from amrd.sim.raycast import RayCaster
 
@@ -56,7 +57,7 @@ MOUNT = (0.10, 0.0, 0.0)
 
 def _scan(grid, pose, rng, beams=720):
     b = np.linspace(-math.pi, math.pi, beams, endpoint=False)
-    r = RayCaster(grid).scan(pose, b) * (1.0 + 0.01 * rng.standard_normal(beams))
+    r = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold).scan(pose, b) * (1.0 + 0.01 * rng.standard_normal(beams))
     ok = np.isfinite(r)
     return r[ok].astype(np.float32), b[ok].astype(np.float32)
 

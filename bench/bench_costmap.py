@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amrd.config.sim import SimConfig
+
 REPO = Path(__file__).resolve().parent.parent
 TARGET_MS = 1.0
 REPEATS = 3
@@ -47,7 +49,7 @@ def world_scans(map_file, poses, obstacles=(), seed=0):
     from amrd.sim.raycast import RayCaster
 
     grid = load_map(REPO / map_file).grid
-    caster = RayCaster(grid)
+    caster = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
     specs = config_from_dict({"sim": {"obstacles": list(obstacles)}}).sim.obstacles
     obs = ObstacleSet(specs)
     rng = np.random.default_rng(seed)

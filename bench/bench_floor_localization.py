@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from amrd.config.sim import SimConfig
+
 REPO = Path(__file__).resolve().parent.parent
 MOUNT = (0.10, 0.0, 0.0)  # config.robot.laser default
 TRACE_COLUMNS = ("t_s", "true_x", "true_y", "true_theta", "x", "y", "theta", "std_x_m", "std_y_m",
@@ -98,7 +100,7 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     rng = np.random.default_rng(seed)
     odo = DriftingOdometry(rng, pose=start)
     matcher = ScanMatcher(full.slam, initial_pose=start, laser_pose=MOUNT) if odometry == "matcher" else None
-    caster = RayCaster(grid)
+    caster = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
     beams = int(round(lidar.sample_rate_hz / rate))
     bearings = -math.pi + (np.arange(beams) + 0.5) * (2.0 * math.pi / beams)
     errs, injected, outside, along = [], 0, 0, []

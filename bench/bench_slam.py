@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amrd.config.sim import SimConfig
+
 REPO = Path(__file__).resolve().parent.parent
 ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces" / "aces.clf.gz"
 HECTOR_MS = {180: 0.04, 360: 0.085}
@@ -44,7 +46,7 @@ def synthetic_scans(n_beams: int, rng):
     from amrd.maps import load_map
     from amrd.sim.raycast import RayCaster
 
-    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid)
+    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
     from test_slam_matcher import scripted_path  # the same drive the accuracy test uses
 
     bear = np.linspace(-math.pi, math.pi, n_beams, endpoint=False)

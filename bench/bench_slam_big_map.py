@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amrd.config.sim import SimConfig
+
 RES = 0.05
 LEG_M = 500.0
 WIDTH_M = 3.0
@@ -108,7 +110,7 @@ def main() -> int:
     for i, p in enumerate(path):
         if built_at is None or max(abs(p[0] - built_at[0]), abs(p[1] - built_at[1])) > CHUNK_STEP_M:
             built_at = (p[0], p[1])
-            caster = RayCaster(chunk(built_at))
+            caster = RayCaster(chunk(built_at), occupied_threshold=SimConfig().physics.obstacle_threshold)
         r = caster.scan(p, bear, RANGE_M) + rng.normal(0.0, 0.01, bear.size)
         ok = np.isfinite(r)
         ts = time.perf_counter()

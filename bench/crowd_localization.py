@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amrd.config.sim import SimConfig
+
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
@@ -91,7 +93,7 @@ def drive(path: Path, specs: list, seed: int, *, speed_mps: float = 0.12, remove
     grid = load_map(REPO / run["map"]).grid
     path_poses, start = route(path, speed_mps)
     obstacles = ObstacleSet(specs)
-    caster = RayCaster(grid)
+    caster = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
     rng = np.random.default_rng(seed)
     bearings = np.linspace(-math.pi, math.pi, BEAMS, endpoint=False)
     matcher = ScanMatcher(cfg.slam, initial_pose=start, laser_pose=MOUNT)

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amrd.config.sim import SimConfig
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -140,7 +142,7 @@ def run(seed: int = 1, waypoints: int = 8, loop_closure: tuple[bool, ...] = (Fal
     path = route(grid, rng, waypoints)
     poses = drive(path)
     length = float(np.sum(np.hypot(*np.diff(path, axis=0).T)))
-    caster = RayCaster(grid)
+    caster = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
     bear = np.linspace(-math.pi, math.pi, 720, endpoint=False)
     print(f"hospital floor, offline mapping: seed {seed}, loop route of {length:.0f} m through {waypoints} "
           f"random points, {len(poses)} scans at 10 Hz")

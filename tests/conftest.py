@@ -13,9 +13,13 @@ from pathlib import Path
 import pytest
 
 from amrd.bus import free_tcp_port  # noqa: F401 - the tests' port helper (from conftest import ...)
+from amrd.config.sim import SimConfig
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"  # CI clones the repo with shared/ beside it
+# the occupancy at which a true world's cell blocks the simulated robot and its laser (the sim
+# section's), for the tests that build a RayCaster or a RobotPhysics of their own
+SIM_OBSTACLE_THRESHOLD = SimConfig().physics.obstacle_threshold
 # `bench` is a top-level package of the repo (not installed): importable however pytest is run.
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))

@@ -33,6 +33,8 @@ from amrd.geometry import wrap_angle
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
 
 
@@ -275,7 +277,7 @@ def test_likelihood_peaks_at_the_true_pose_and_penalises_walls():
 
     truth = (0.0, 1.6, 0.3)
     b = np.linspace(-math.pi, math.pi, 360, endpoint=False)
-    r = RayCaster(g).scan(truth, b)
+    r = RayCaster(g, occupied_threshold=SIM_OBSTACLE_THRESHOLD).scan(truth, b)
     ex, ey = beam_endpoints(r, b, range_min=0.1, range_max=25.0, max_beams=60, mount=(0, 0, 0))
     offsets = np.array([[0, 0, 0], [0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0], [0, -0.1, 0], [0, 0, 0.05], [0, 0, -0.05]])
     ll = log_likelihood_np(np.asarray(truth) + offsets, ex, ey, f, -13.8)

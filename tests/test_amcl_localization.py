@@ -30,6 +30,8 @@ from amrd.sim.synthetic import (
     pose_errors,
 )
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
 MOUNT = (0.10, 0.0, 0.0)  # config.robot.laser default
 SEED_ROUTE = [(1.0, 0.3), (3.3, 0.4), (3.8, 1.4), (3.8, 2.8)]  # start (0, 0) -> below the obstacle -> goal
@@ -52,7 +54,7 @@ class Drive:
         rng = np.random.default_rng(seed)
         self.amcl = amcl
         self.odo = DriftingOdometry(rng)
-        self.lidar = NoisyLidar(RayCaster(grid), rng, beams=beams, mount=MOUNT)
+        self.lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), rng, beams=beams, mount=MOUNT)
         self.rows: list[tuple[int, np.ndarray, object]] = []
         self.steps = 0
 
@@ -190,7 +192,7 @@ def test_a_map_change_rebuilds_the_field_and_keeps_tracking(room):
     assert amcl.field.distance[int(r), int(c)] > 0  # inside the new obstacle, to its surface
     assert first.distance[int(r), int(c)] > 0.5 > amcl.field.distance[int(r) + 6, int(c)]
     assert amcl.pf.n == n_before and amcl.force_update
-    drive.lidar.caster = RayCaster(new_grid)  # the world changed too
+    drive.lidar.caster = RayCaster(new_grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)  # the world changed too
     rows = drive.run(truth[40:120])
     pos, _, _ = _summary(rows)
     assert pos.mean() < 0.03
@@ -228,7 +230,7 @@ def _spinning_drive(room, deskew: bool, seed: int = 71):
     rng = np.random.default_rng(seed)
     amcl = Amcl(AmclConfig(seed=seed, initial_pose={"x_m": 1.0, "y_m": 2.8, "theta_rad": 0.0}), MOUNT, seed=seed)
     amcl.set_map(room)
-    caster = RayCaster(room)
+    caster = RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     n, period, omega, v = 720, 0.1, 1.5, 0.05
     bearings = -math.pi + (np.arange(n) + 0.5) * (2 * math.pi / n)
     offsets = (n - 1 - np.arange(n)) / n * period  # clockwise sweep: the last CCW bearing comes first
@@ -288,7 +290,7 @@ def _twin_room_filter(far_share: float, robot_in_twin: bool):
     amcl.set_map(grid)
     truth = (2.0, 1.6, 0.3)
     amcl.set_initial_pose(truth, np.diag([0.05 ** 2, 0.05 ** 2, 0.03 ** 2]))
-    lidar = NoisyLidar(RayCaster(grid), np.random.default_rng(71), mount=MOUNT)
+    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(71), mount=MOUNT)
     odom = (0.0, 0.0, 0.0)
     for _ in range(5):  # w_slow: the long-term fit of the tracked pose
         amcl.force_update = True
@@ -381,7 +383,7 @@ def _corridor_std_along(update_min_d_m: float, **amcl_fields) -> float:
     amcl.set_map(grid)
     start = (0.5 * length_m - 1.5, 1.5, 0.0)
     amcl.set_initial_pose(start, np.diag([0.05 ** 2, 0.05 ** 2, 0.02 ** 2]))
-    lidar = NoisyLidar(RayCaster(grid), np.random.default_rng(91), mount=MOUNT)
+    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(91), mount=MOUNT)
     last = None
     for k in range(int(3.0 / 0.5 * 15) + 1):
         pose = (start[0] + 0.5 * k / 15, start[1], 0.0)
@@ -415,7 +417,7 @@ def test_a_stopped_robot_with_an_uncertain_pose_keeps_updating_until_localized(r
     amcl.set_map(room)
     truth = (1.0, 0.6, 0.2)
     amcl.set_initial_pose((1.6, 0.9, 0.9), np.diag([0.8 ** 2, 0.8 ** 2, 1.0 ** 2]))
-    lidar = NoisyLidar(RayCaster(room), np.random.default_rng(81), mount=MOUNT)
+    lidar = NoisyLidar(RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(81), mount=MOUNT)
     odom = (0.0, 0.0, 0.0)
     first = amcl.update(odom, *lidar.scan(truth))  # the first scan always updates
     assert first is not None and not amcl.is_localized(first.covariance)

@@ -31,7 +31,7 @@ from amrd.services.amcl import AmclService
 from amrd.sim.raycast import RayCaster
 from amrd.sim.synthetic import DriftingOdometry, NoisyLidar, drive_route
 
-from conftest import free_tcp_port, wait_until
+from conftest import SIM_OBSTACLE_THRESHOLD, free_tcp_port, wait_until
 
 MAPS = Path(__file__).resolve().parents[1] / "etc" / "maps"
 DEFAULT_COV = np.diag([0.0625, 0.0625, 0.04])
@@ -171,7 +171,7 @@ async def test_amcl_service_over_zenoh_loopback():
 
         rng = np.random.default_rng(9)
         odo = DriftingOdometry(rng)
-        lidar = NoisyLidar(RayCaster(room), rng, beams=720, mount=(0.10, 0.0, 0.0))
+        lidar = NoisyLidar(RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD), rng, beams=720, mount=(0.10, 0.0, 0.0))
         truth = drive_route([(1.0, 0.3), (3.3, 0.4), (3.8, 1.4), (3.8, 2.8)], (0.0, 0.0, 0.0))
         odom_at: dict[float, tuple] = {}
         truth_at: dict[float, np.ndarray] = {}

@@ -26,6 +26,8 @@ from amrd.maps import load_map
 from amrd.planning import GridPlanner
 from amrd.sim.physics import PhysicsParams, RobotPhysics
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_MI_RMSE = {0.15: 0.079, 0.25: 0.119, 0.35: 0.135, 0.45: 0.167}
 SEED_TRAVEL_S = {0.15: 37.6, 0.25: 26.6, 0.35: 19.4, 0.45: 16.9}
@@ -36,7 +38,7 @@ def replay(cfg, grid, points, T, seed=1, max_s=120.0):
     """Drive the path at T with ``cfg.controller.law``; (reached, collisions, M-I RMSE, travel
     time). The obstacle layer the RPP law reads is the room's walls (what the scans would mark)."""
     robot, dc, c = cfg.robot, cfg.robot.duty_cycle, cfg.controller
-    phys = RobotPhysics(grid, PhysicsParams.from_config(cfg), (0.0, 0.0, 0.0), seed=seed)
+    phys = RobotPhysics(grid, PhysicsParams.from_config(cfg), (0.0, 0.0, 0.0), seed=seed, obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     tracker = PathTracker(cfg.tracker.model_copy(update={"threshold_m": T, "goal_tolerance_m": T}))  # the seed stopped within T of the final point
     tracker.set_path(points)
     law = make_law(c, cfg.tracker.model_copy(update={"threshold_m": T}))

@@ -11,6 +11,8 @@ from amrd.costmap import FREE, OCCUPIED, UNKNOWN, ObstacleLayer
 from amrd.maps.io import load_map
 from amrd.sim.raycast import RayCaster
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 MOUNT = (0.10, 0.0, 0.0)
 BEARINGS = np.linspace(-math.pi, math.pi, 1600, endpoint=False)
 
@@ -98,7 +100,7 @@ def test_a_room_scan_marks_its_walls_at_the_right_cells():
     grid = load_map("etc/maps/seed_room.yaml").grid
     pose = (0.5, 0.4, 0.3)
     laser = (pose[0] + 0.10 * math.cos(pose[2]), pose[1] + 0.10 * math.sin(pose[2]), pose[2])
-    r = RayCaster(grid).scan(laser, BEARINGS, 25.0)
+    r = RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD).scan(laser, BEARINGS, 25.0)
     layer = obstacle_layer()
     layer.update_scan(pose, MOUNT, BEARINGS, r)
     occ = layer.to_grid()

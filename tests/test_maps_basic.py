@@ -10,6 +10,8 @@ from amrd.maps import MapError, OccupancyGrid, image_to_map, load_map, map_to_im
 from amrd.sim import worldgen
 from amrd.sim.raycast import RayCaster
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MAPS = os.path.join(REPO, "etc", "maps")
 
@@ -103,7 +105,7 @@ def test_shipped_worlds_are_what_worldgen_makes():
 
 def test_ray_casting_against_hand_computed_walls():
     g = load_map(os.path.join(MAPS, "seed_room.yaml")).grid
-    rc = RayCaster(g)
+    rc = RayCaster(g, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     # from the start pose: right wall of the cabinet-free band at x = 4.5, left wall at x = -0.5,
     # bottom wall at y = -0.5; cell edges are exact at 0.05 m.
     r = rc.cast(0.0, 0.0, np.array([math.pi, -math.pi / 2]))

@@ -22,7 +22,7 @@ from amrd.drivers.rplidar import (
 )
 from amrd.protocol import rplidar as P
 
-from conftest import LoopLag
+from conftest import SIM_OBSTACLE_THRESHOLD, LoopLag
 from test_rplidar_support import fast_lidar_config, fast_sim_config, noise_sigma_m, room_source, running_emulator
 
 # --- revolution assembly (pure) ----------------------------------------------------------
@@ -298,7 +298,7 @@ async def test_driver_scans_of_the_shipped_room_match_the_ray_cast_truth():
 
     room = Path(resolve_data_path("etc/maps/seed_room.yaml"))  # shipped in the package
     pose = (0.4, 0.3, 0.7)  # a yawed laser: a sign error in the angle convention cannot hide
-    truth_of = map_scene_source(str(room), pose)
+    truth_of = map_scene_source(str(room), pose, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     cfg = fast_sim_config(dropout_prob=0.0)
     async with running_emulator(cfg, source=truth_of) as emu:
         driver = RPLidarDriver(fast_lidar_config(emu.path), Clock())

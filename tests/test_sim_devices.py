@@ -15,7 +15,7 @@ from amrd.geometry import compose
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
 
-from conftest import LoopLag
+from conftest import SIM_OBSTACLE_THRESHOLD, LoopLag
 
 
 async def test_driver_scans_of_the_world_match_the_true_ranges():
@@ -24,7 +24,7 @@ async def test_driver_scans_of_the_world_match_the_true_ranges():
     world, scans = await driver_scans_of_world(cfg, 3, 20.0)
     scan = scans[-1]
     assert scan.frame_id == "laser" and len(scan.angle) > 500  # Sensitivity mode at 15 Hz: ~1060 points
-    truth = RayCaster(world.grid).scan(compose(world.state.pose, (0.10, 0.0, 0.0)), scan.angle.astype(np.float64), 25.0)
+    truth = RayCaster(world.grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD).scan(compose(world.state.pose, (0.10, 0.0, 0.0)), scan.angle.astype(np.float64), 25.0)
     rel = (scan.range - truth) / truth
     # A3 model: 1 % std up to 3 m, 2 % to 5 m; the room is at most ~5.4 m across
     assert abs(float(np.median(rel))) < 0.005

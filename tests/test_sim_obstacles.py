@@ -17,6 +17,8 @@ from amrd.sim.obstacles import ObstacleSet, footprint_shape_distances, load_scen
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 BOX_AHEAD = {"type": "box", "x": 2.0, "y": 0.0, "length": 0.4, "width": 1.0}
 
 
@@ -102,7 +104,7 @@ def test_rays_hit_discs_and_turned_boxes_exactly():
     shapes = ObstacleSet(config_from_dict({"sim": {"obstacles": [
         {"type": "disc", "x": 2.0, "y": 0.0, "radius": 0.5},
         {"type": "box", "x": 0.0, "y": 2.0, "length": 1.0, "width": 1.0, "theta": math.pi / 4}]}}).sim.obstacles).shapes_at(0.0)
-    rc = RayCaster(make_world([])[1].grid)
+    rc = RayCaster(make_world([])[1].grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     r = rc.cast(0.0, 0.0, np.array([0.0, math.pi / 2, math.atan2(0.4, 2.0), math.pi]), 25.0, shapes)
     assert r[0] == pytest.approx(1.5, abs=1e-12)
     assert r[1] == pytest.approx(2.0 - math.sqrt(0.5), abs=1e-12)  # the box's corner points down
@@ -136,7 +138,7 @@ async def test_the_driver_reads_the_box_through_the_emulated_lidar():
     front = np.abs(scan.angle) < 0.2
     # the wall is 4.4 m ahead; the box's face 1.7 m (A3 noise 1 % up to 3 m)
     np.testing.assert_allclose(scan.range[front], 1.7 / np.cos(scan.angle[front]), rtol=0.05)
-    truth = RayCaster(world.grid).scan(compose(world.state.pose, (0.10, 0.0, 0.0)), scan.angle.astype(np.float64),
+    truth = RayCaster(world.grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD).scan(compose(world.state.pose, (0.10, 0.0, 0.0)), scan.angle.astype(np.float64),
                                        25.0, world.obstacles.shapes_at(scan.stamp))
     assert float(np.mean(np.abs(scan.range - truth) / truth < 0.06)) > 0.97
 

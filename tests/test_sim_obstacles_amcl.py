@@ -24,6 +24,8 @@ from amrd.sim.obstacles import ObstacleSet, load_scenario
 from amrd.sim.raycast import RayCaster
 from amrd.sim.synthetic import DriftingOdometry, drive_route, pose_errors
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 MOUNT = (0.10, 0.0, 0.0)
 ROUTE = [(0.5, 1.2), (1.0, 2.6), (2.5, 2.8), (3.8, 2.8)]
 BEARINGS = -math.pi + (np.arange(720) + 0.5) * (2 * math.pi / 720)
@@ -40,7 +42,7 @@ def drive(room, obstacles: ObstacleSet, seed: int, jumps=None, **amcl):
     """AMCL along ROUTE; ``jumps`` {step: (dx, dy, dtheta)}: the odometry frame jumps by that at
     the step and stays jumped (a scan matcher's recovery or a match dragged by people walking past)."""
     rng = np.random.default_rng(seed)
-    caster = RayCaster(room)
+    caster = RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     a = Amcl(AmclConfig(seed=seed, **amcl), MOUNT, seed=seed, max_speed=(1.1, 5.64))
     a.set_map(room)
     odo = DriftingOdometry(rng)
@@ -121,7 +123,7 @@ def test_the_rejection_follows_the_covariance_not_the_effective_particle_count(r
     there); a cloud that was localized and has spread out (a kidnapping) leaves out nothing."""
     import dataclasses
 
-    caster = RayCaster(room)
+    caster = RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     a = Amcl(AmclConfig(seed=1), MOUNT, seed=1, max_speed=(1.1, 5.64))
     a.set_map(room)
     pose = (0.5, 0.5, 0.0)

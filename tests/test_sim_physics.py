@@ -16,6 +16,8 @@ from amrd.sim.physics import (
     integrate_arc,
 )
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 R, D, M, Q = 0.08, 0.39, 37.299, 9.855
 TAU = 0.1
 
@@ -53,7 +55,7 @@ def test_params_from_config_are_the_seed_platform():
 
 
 def test_straight_line_matches_the_lagged_kinematics():
-    ph = RobotPhysics(open_room(), params(), (1.0, -2.0, 0.5))
+    ph = RobotPhysics(open_room(), params(), (1.0, -2.0, 0.5), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     v = 0.5
     for _ in range(300):  # 3 s in 10 ms calls, each sub-stepped to 5 ms
         ph.step(dc_for(v), dc_for(v), 0.01)
@@ -68,7 +70,7 @@ def test_straight_line_matches_the_lagged_kinematics():
 
 
 def test_turn_in_place_matches_the_kinematics():
-    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 3.0))
+    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 3.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     vw = 0.3
     for _ in range(200):
         ph.step(dc_for(vw), dc_for(-vw), 0.01)
@@ -85,7 +87,7 @@ def test_arc_at_steady_state_is_the_exact_circle_and_does_not_depend_on_the_step
     radius = v / w
     poses = []
     for dt, n in ((2.0, 1), (0.001, 2000)):
-        ph = RobotPhysics(open_room(), params(max_step_s=10.0), (0.0, 0.0, 0.0))
+        ph = RobotPhysics(open_room(), params(max_step_s=10.0), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
         ph.state.omega_right, ph.state.omega_left = vr / R, vl / R  # already at steady state
         for _ in range(n):
             ph.step(dc_for(vr), dc_for(vl), dt)
@@ -110,7 +112,7 @@ def test_integrate_arc_small_and_large_turns():
 
 @pytest.mark.parametrize("dc", [0.0, 5.0, 14.9, -14.9, 9.855])
 def test_no_motion_inside_the_dead_band(dc):
-    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0))
+    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     ph.step(dc, dc, 2.0)
     ph.step(dc, -dc, 2.0)
     assert ph.state.pose == (0.0, 0.0, 0.0)
@@ -118,7 +120,7 @@ def test_no_motion_inside_the_dead_band(dc):
 
 
 def test_dead_band_edge_and_reverse():
-    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0))
+    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     assert ph.steady_wheel_speed(15.0) == pytest.approx((15.0 - Q) / (M * R), rel=1e-9)
     assert ph.steady_wheel_speed(-20.0) == pytest.approx(-(20.0 - Q) / (M * R), rel=1e-9)
     ph.step(-20.0, -20.0, 3.0)
@@ -127,7 +129,7 @@ def test_dead_band_edge_and_reverse():
 
 
 def test_speed_limit_clamps_the_wheels():
-    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0))
+    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     assert ph.steady_wheel_speed(100.0) == pytest.approx(13.75)
     assert ph.steady_wheel_speed(-100.0) == pytest.approx(-13.75)
     ph.step(100.0, -100.0, 2.0)
@@ -135,7 +137,7 @@ def test_speed_limit_clamps_the_wheels():
 
 
 def test_first_order_lag():
-    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0))
+    ph = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     target = (30.0 - Q) / (M * R)
     ph.step(30.0, 30.0, TAU)
     assert ph.state.omega_right == pytest.approx(target * (1 - math.exp(-1)), rel=1e-9)
@@ -146,14 +148,14 @@ def test_first_order_lag():
 
 
 def test_slip_shortens_the_distance_and_noise_is_seeded():
-    base = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0))
-    slip = RobotPhysics(open_room(), params(slip_pct=10.0), (0.0, 0.0, 0.0))
+    base = RobotPhysics(open_room(), params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
+    slip = RobotPhysics(open_room(), params(slip_pct=10.0), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     for ph in (base, slip):
         ph.step(30.0, 30.0, 3.0)
     assert slip.state.x == pytest.approx(0.9 * base.state.x, rel=1e-9)
 
     def run(seed):
-        ph = RobotPhysics(open_room(), params(wheel_speed_noise_pct=5.0), (0.0, 0.0, 0.0), seed=seed)
+        ph = RobotPhysics(open_room(), params(wheel_speed_noise_pct=5.0), (0.0, 0.0, 0.0), seed=seed, obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
         speeds = []
         for _ in range(2000):  # 10 s, 5.4 m: stays inside the room
             ph.step(30.0, 30.0, 0.005)
@@ -174,7 +176,7 @@ def test_collision_stops_the_robot_and_is_reported():
     # a wall across the room at x = 2.0 .. 2.2
     c0 = round((2.0 + 5.0) / 0.05)
     grid.data[:, c0:c0 + 4] = 100
-    ph = RobotPhysics(grid, params(), (0.0, 0.0, 0.0))
+    ph = RobotPhysics(grid, params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     assert ph.contact(margin_m=5.0).clearance_m == pytest.approx(2.0 - 0.38, abs=1e-9)
     hit_any = False
     for _ in range(600):
@@ -192,14 +194,14 @@ def test_collision_stops_the_robot_and_is_reported():
     ph.step(-30.0, -30.0, 1.0)
     assert ph.state.x < 2.0 - 0.38 - 0.1 and not ph.in_collision and ph.collision_events == 1
     # turning in place next to a wall is checked too (the rear corners swing)
-    ph2 = RobotPhysics(grid, params(), (2.0 - 0.40, 0.0, 0.0))
+    ph2 = RobotPhysics(grid, params(), (2.0 - 0.40, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     ph2.step(30.0, -30.0, 2.0)
     assert ph2.collision_events == 1 and not ph2.contact().collides
 
 
 def test_leaving_the_map_is_a_collision():
     data = np.zeros((40, 40), dtype=np.int8)  # 2 m x 2 m, no walls
-    ph = RobotPhysics(OccupancyGrid(data, 0.05, (-1.0, -1.0, 0.0)), params(), (0.0, 0.0, 0.0))
+    ph = RobotPhysics(OccupancyGrid(data, 0.05, (-1.0, -1.0, 0.0)), params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     ph.step(40.0, 40.0, 3.0)
     assert ph.collision_events == 1 and ph.last_collision.outside_cells > 0
     assert ph.state.x + 0.38 <= 1.0
@@ -208,8 +210,8 @@ def test_leaving_the_map_is_a_collision():
 def test_bad_inputs_are_refused_with_a_clear_error():
     grid = open_room(4.0)
     with pytest.raises(ValueError, match="obstacle cell"):
-        RobotPhysics(grid, params(), (1.9, 0.0, 0.0))  # the front is in the wall
-    ph = RobotPhysics(grid, params(), (0.0, 0.0, 0.0))
+        RobotPhysics(grid, params(), (1.9, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)  # the front is in the wall
+    ph = RobotPhysics(grid, params(), (0.0, 0.0, 0.0), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
     with pytest.raises(ValueError, match="duty cycles must be finite"):
         ph.step(float("nan"), 0.0, 0.01)
     with pytest.raises(ValueError, match="dt must be"):
@@ -221,7 +223,7 @@ def test_bad_inputs_are_refused_with_a_clear_error():
     with pytest.raises(ValueError, match="slip_pct"):
         params(slip_pct=100.0)
     with pytest.raises(ValueError, match="axis-aligned"):
-        RobotPhysics(OccupancyGrid(grid.data, 0.05, (0.0, 0.0, 0.1)), params())
+        RobotPhysics(OccupancyGrid(grid.data, 0.05, (0.0, 0.0, 0.1)), params(), obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
 
 
 def _brute_force_contact(occ, ox, oy, res, pose, front, rear, hw, margin, spacing=0.003):

@@ -18,6 +18,8 @@ from amrd.sim.physics import integrate_arc
 from amrd.sim.raycast import RayCaster
 from amrd.sim.world import SimWorld, TruthHistory, resolve_data_path
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 REPO = Path(__file__).resolve().parents[1]
 WORLD_EXTRA = re.compile(r"""extras\s*(\[|\.get\()\s*["']world""")
 BEARINGS = np.linspace(-math.pi, math.pi, 720, endpoint=False)
@@ -44,7 +46,7 @@ def make_world(**sim):
 
 def test_scan_source_at_rest_is_the_ray_cast_from_the_laser_mount():
     cfg, world = make_world()
-    rc = RayCaster(world.grid)
+    rc = RayCaster(world.grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     mount = (cfg.robot.laser.x_m, cfg.robot.laser.y_m, cfg.robot.laser.theta_rad)
     assert mount == (0.10, 0.0, 0.0)
     for pose in [(0.0, 0.0, 0.0), (3.8, 2.8, 2.0), (0.5, 2.9, -1.2)]:
@@ -70,7 +72,7 @@ def test_scan_source_follows_the_robot_during_a_sweep():
     hist = world.history.array()
     assert len(hist) == 1 + 200  # one sample per 5 ms step after the start sample
     assert hist[-1, 0] == pytest.approx(t0 + 1.0)
-    rc = RayCaster(world.grid)
+    rc = RayCaster(world.grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     mount = (0.10, 0.0, 0.0)
     # at a step time: exactly the recorded pose; between two steps: the linear interpolation
     i = 120

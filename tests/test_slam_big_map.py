@@ -11,6 +11,8 @@ from amrd.maps.grid import OccupancyGrid
 from amrd.sim.raycast import RayCaster
 from amrd.slam import LOST, ScanMatcher
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 RES = 0.05
 
 
@@ -39,7 +41,7 @@ def corridor_world(length_m=120.0, width_m=3.0):
 
 def test_a_drive_longer_than_the_window_maps_the_whole_corridor(tmp_path):
     world = corridor_world()
-    caster = RayCaster(world)
+    caster = RayCaster(world, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     rng = np.random.default_rng(2)
     bear = np.radians(np.arange(-180.0, 180.0, 1.0))
     # a 25.6 m window for a 120 m corridor

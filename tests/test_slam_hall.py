@@ -12,6 +12,8 @@ from amrd.maps.grid import OccupancyGrid
 from amrd.sim.raycast import RayCaster
 from amrd.slam import LOST, ScanMatcher
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 RES = 0.05
 HALL_SIDE_M = 30.0
 
@@ -43,7 +45,7 @@ def route(corners, step_m=0.08, turn_scans=15):
 
 def test_an_open_hall_is_mapped_without_losing_track():
     side = HALL_SIDE_M
-    caster = RayCaster(hall_world(side))
+    caster = RayCaster(hall_world(side), occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     lo, hi = 6.6, side - 6.6  # nearest return 6 m (pillars included)
     path = route([(lo, lo), (hi, lo), (hi, 0.5 * side)])  # along one wall, turn, towards the hall's middle
     bear = np.radians(np.arange(-180.0, 180.0, 1.0))

@@ -21,6 +21,8 @@ from amrd.slam.matcher import TRACKING
 from amrd.slam.offline import run_offline
 from amrd.slam.posegraph import EDGE_LOOP
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
 BEARINGS = np.linspace(-math.pi, math.pi, 360, endpoint=False)
@@ -28,7 +30,7 @@ BEARINGS = np.linspace(-math.pi, math.pi, 360, endpoint=False)
 
 @pytest.fixture(scope="module")
 def room():
-    return RayCaster(load_map(SEED_ROOM).grid)
+    return RayCaster(load_map(SEED_ROOM).grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
 
 
 def laps(n_laps: int, v=0.4, w=1.2, rate_hz=10.0):

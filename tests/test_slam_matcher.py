@@ -13,6 +13,8 @@ from amrd.maps import load_map, save_map
 from amrd.sim.raycast import RayCaster
 from amrd.slam import LOST, ScanMatcher
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SEED_ROOM = os.path.join(REPO, "etc", "maps", "seed_room.yaml")
 BEARINGS = np.linspace(-math.pi, math.pi, 1000, endpoint=False)  # ~ the A3 in Sensitivity mode at 15 Hz
@@ -20,7 +22,7 @@ BEARINGS = np.linspace(-math.pi, math.pi, 1000, endpoint=False)  # ~ the A3 in S
 
 @pytest.fixture(scope="module")
 def room():
-    return RayCaster(load_map(SEED_ROOM).grid)
+    return RayCaster(load_map(SEED_ROOM).grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
 
 
 def a3_scan(caster, pose, rng, bearings=BEARINGS):

@@ -12,6 +12,8 @@ from amrd.sim.raycast import RayCaster
 from amrd.slam import ScanMatcher
 from amrd.slam.odometry import OdometryError, OdometryTrust, WheelOdometry
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 R, D = 0.08, 0.39
 
 
@@ -91,7 +93,7 @@ def test_with_good_odometry_the_match_does_not_slide_along_a_corridor():
     odometry of 2 % scale error: the match alone slides along the corridor far beyond the
     odometry's own error; with the odometry holding the corridor's weak direction it ends within
     the odometry's error, and better."""
-    caster = RayCaster(_corridor_world(30.0))
+    caster = RayCaster(_corridor_world(30.0), occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     bear = np.linspace(-math.pi, math.pi, 360, endpoint=False)
     rng = np.random.default_rng(1)
     truth = [(2.0, 4.0, math.remainder(2.0 * math.pi * k / 60, math.tau)) for k in range(60)]

@@ -14,6 +14,7 @@ from amrd.messages.types import LaserScan, McuFeedback, OccupancyGridMsg, Pose
 from amrd.services.scan_matcher import ScanMatcherService
 from amrd.sim.raycast import RayCaster
 
+from conftest import SIM_OBSTACLE_THRESHOLD
 from test_mapserver_service import buses, running
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -46,7 +47,7 @@ async def wait_for(pred, timeout=10.0):
 
 
 async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
-    caster = RayCaster(load_map(SEED_ROOM).grid)
+    caster = RayCaster(load_map(SEED_ROOM).grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     async with slam_buses({"mode": "odometry"}) as (config, bus, client):
         async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
             odom = client.subscribe("odom", Pose, maxsize=100)
@@ -78,7 +79,7 @@ async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
 
 
 async def test_mapping_mode_publishes_the_map_and_saves_it(tmp_path):
-    caster = RayCaster(load_map(SEED_ROOM).grid)
+    caster = RayCaster(load_map(SEED_ROOM).grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     async with slam_buses({"mode": "mapping", "map_publish_period_s": 0.3, "map_dir": str(tmp_path)}) as (config, bus, client):
         async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
             maps = client.subscribe("slam/map", OccupancyGridMsg, maxsize=2)
@@ -117,7 +118,7 @@ async def test_wheel_odometry_is_the_prediction_of_the_live_matcher():
     standstill: the constant-velocity model predicts no turn). The wheel speeds reach the
     matcher as its odometry (every sample integrated, every scan with an odometry pose): no
     recovery, and the pose follows."""
-    caster = RayCaster(load_map(SEED_ROOM).grid)
+    caster = RayCaster(load_map(SEED_ROOM).grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     async with slam_buses({"mode": "odometry", "use_wheel_odometry": True}) as (config, bus, client):
         async with running(ScanMatcherService, config, bus, Clock(), start_timeout_s=60) as svc:
             await asyncio.sleep(0.5)

@@ -13,6 +13,8 @@ from amrd.sim.raycast import RayCaster
 from amrd.slam import LOST, ScanMatcher
 from amrd.slam.logs import LogError, LogScan, TimeOrdered, read_log
 
+from conftest import SIM_OBSTACLE_THRESHOLD
+
 REPO = Path(__file__).resolve().parent.parent
 ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces"
 
@@ -54,7 +56,7 @@ def test_amrd_slam_prints_reordered_and_duplicate_counts(tmp_path, capsys):
     from amrd.cli.main import main as amrd_main
 
     rng = np.random.default_rng(3)
-    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid)
+    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     bear = np.radians(np.arange(-90.0, 90.0, 1.0))
     lines = []
     for k in range(30):
@@ -78,7 +80,7 @@ def test_a_burst_of_stamps_cannot_make_a_turn_a_runaway_prediction():
     turns 0.04 rad per scan, scans every 0.2 s, stamped in pairs 9 ms apart: the matcher must
     follow without losing track."""
     rng = np.random.default_rng(4)
-    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid)
+    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     bear = np.radians(np.arange(-180.0, 180.0, 1.0))
     m = ScanMatcher(SlamConfig().replaced(size_cells=512))
     t = 0.0
@@ -126,7 +128,7 @@ def test_a_turn_in_a_pause_stamped_in_a_burst_is_found_without_a_lost_scan():
     recovery search must cover what the robot can do in that time (a window grown by 9 ms
     cannot hold an 80 deg turn)."""
     rng = np.random.default_rng(5)
-    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid)
+    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     bear = np.radians(np.arange(-180.0, 180.0, 1.0))
     m = ScanMatcher(SlamConfig().replaced(size_cells=512))
     start = (1.0, 1.5, 0.0)

@@ -9,7 +9,7 @@ import signal
 import sys
 
 from ..clock import Clock
-from ..config.sim import SimLidarConfig
+from ..config.sim import SimLidarConfig, SimPhysicsConfig
 from ..paths import resolve_data_path
 from ..sim.lidar_emulator import LidarEmulator, ScanSource
 from ..sim.lidar_scenes import circular_room_source, map_scene_source
@@ -41,7 +41,8 @@ def scene(args: argparse.Namespace) -> tuple[ScanSource, str]:
         return circular_room_source(args.room_radius), f"circular room, radius {args.room_radius} m"
     path = resolve_data_path(args.map)
     pose = (float(args.pose[0]), float(args.pose[1]), float(args.pose[2]))
-    return map_scene_source(path, pose), f"map {path} at pose {pose}"
+    return (map_scene_source(path, pose, occupied_threshold=SimPhysicsConfig().obstacle_threshold),
+            f"map {path} at pose {pose}")
 
 
 def cli_main(args: argparse.Namespace) -> int:

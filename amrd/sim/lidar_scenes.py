@@ -27,10 +27,12 @@ def circular_room_source(radius_m: float = 4.0, offset: tuple[float, float] = (0
     return source
 
 
-def map_scene_source(map_yaml: str, pose: tuple[float, float, float], max_range_m: float = 25.0) -> ScanSource:
-    """Ray casting against a map (ROS map_server YAML) from a fixed laser pose in its frame;
-    raises ``amrd.maps.io.MapError`` for a map that cannot be read."""
-    caster = RayCaster(load_map(map_yaml).grid)
+def map_scene_source(map_yaml: str, pose: tuple[float, float, float], *, occupied_threshold: int,
+                     max_range_m: float = 25.0) -> ScanSource:
+    """Ray casting against a map (ROS map_server YAML) from a fixed laser pose in its frame, cells
+    at or above ``occupied_threshold`` blocking; raises ``amrd.maps.io.MapError`` for a map that
+    cannot be read."""
+    caster = RayCaster(load_map(map_yaml).grid, occupied_threshold=occupied_threshold)
 
     def source(bearings: np.ndarray, t: float) -> np.ndarray:
         return caster.scan(pose, bearings, max_range_m)

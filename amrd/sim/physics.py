@@ -314,7 +314,7 @@ class RobotPhysics:
     CONTACT_RELEASE_S = 0.25
 
     def __init__(self, grid: OccupancyGrid, params: PhysicsParams, start: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 *, seed: int = 1, obstacle_threshold: int = 50, t0: float = 0.0,
+                 *, obstacle_threshold: int, seed: int = 1, t0: float = 0.0,
                  obstacles: ObstacleSet | None = None) -> None:
         if grid.origin[2] != 0.0:
             raise ValueError("the true map must be axis-aligned (origin yaw 0)")

@@ -68,10 +68,11 @@ def _cast_rays_kernel(occ, ox, oy, res, xs, ys, angles, max_range, out):
 
 
 class RayCaster:
-    """Casts rays in a fixed world. ``occupied_threshold``: cells with data >= it block rays;
-    unknown cells (-1) do not (outside the walls of a true world is unknown)."""
+    """Casts rays in a fixed world. ``occupied_threshold``: cells with data >= it block rays
+    (a true world's: ``sim.physics.obstacle_threshold``); unknown cells (-1) do not (outside the
+    walls of a true world is unknown)."""
 
-    def __init__(self, grid: OccupancyGrid, occupied_threshold: int = 50) -> None:
+    def __init__(self, grid: OccupancyGrid, *, occupied_threshold: int) -> None:
         if grid.origin[2] != 0.0:
             raise ValueError("RayCaster needs an axis-aligned map (origin yaw 0)")
         self.grid = grid

@@ -84,3 +84,62 @@ async def test_the_layer_marks_a_box_the_lidar_sees_and_clears_it_when_it_is_gon
         finally:
             if client is not None:
                 client.close()
+
+
+async def test_the_service_is_degraded_while_no_scan_or_no_pose_arrives():
+    """Real sessions, no world: without input the costmap says what is missing; a scan with its
+    pose recovers it (an update); scans that stop while the pose goes on degrade it again."""
+    from amrd.services.costmap import CostmapService
+
+    from conftest import wait_until
+    from test_mapserver_service import buses, running
+
+    clock = Clock()
+    bearings = np.linspace(-np.pi, np.pi, 360, endpoint=False).astype(np.float32)
+
+    def scan(stamp: float) -> LaserScan:
+        return LaserScan(stamp=stamp, angle=bearings, range=np.full(bearings.size, 3.0, np.float32),
+                         quality=np.full(bearings.size, 47, np.uint8), time_offset=np.zeros(bearings.size, np.float32))
+
+    async with buses() as (config, bus, client), running(CostmapService, config, bus, clock) as svc:
+        h = svc.health
+
+        def counters() -> str:
+            return f"degraded {h.degraded_reason!r}, counters {h.counters}"
+
+        async def until(pred, what: str) -> None:  # a wall bound far from the normal 2-3 s
+            try:
+                await wait_until(pred, 30.0, what)
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}: {counters()}") from None
+
+        # nothing arrives: each receive loop degrades after its silence (2 s of the event loop)
+        await until(lambda: h.degraded_reason in ("no scans received", "no pose received"), "a degraded health without input")
+        assert h.counters["updates"] == 0, counters()
+
+        async def feed(with_scans: bool) -> None:  # the pose at 20 Hz, a scan at every other pose
+            k = 0
+            while True:
+                t = clock.now()
+                client.publish("pose", Pose(stamp=t, frame_id="map", x=0.0, y=0.0, theta=0.0))
+                if with_scans and k % 2:
+                    client.publish("scan", scan(t - 0.02))  # between two poses: interpolated
+                k += 1
+                await asyncio.sleep(0.05)
+
+        task = asyncio.ensure_future(feed(with_scans=True))
+        try:
+            await until(lambda: h.counters["updates"] >= 3 and h.degraded_reason == "", "recovery by updates")
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        updates = h.counters["updates"]
+        task = asyncio.ensure_future(feed(with_scans=False))
+        try:
+            await until(lambda: h.degraded_reason == "no scans received", "degraded on scans stopping")
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        assert h.counters["updates"] == updates and h.counters["bad_frames"] == 0, counters()

@@ -157,6 +157,12 @@ class VelocityCommand(Message):
 
     SOURCES = ("nav", "teleop", "wheels", "stop")
 
+    @classmethod
+    def halt(cls, stamp: float, reason: str, *, source: str = "stop", goal_id: int = 0) -> VelocityCommand:
+        """A stop: zero velocity, ``enabled=False``, ``reason`` saying why (every stage of the
+        command chain sends one when it cannot pass a motion on)."""
+        return cls(stamp=stamp, v_mps=0.0, omega_radps=0.0, source=source, goal_id=goal_id, enabled=False, reason=reason)
+
     def __post_init__(self) -> None:
         if self.source not in self.SOURCES:
             raise ValueError(f"VelocityCommand.source must be one of {', '.join(self.SOURCES)}, got {self.source!r}")

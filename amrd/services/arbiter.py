@@ -155,8 +155,7 @@ class ArbiterService(Service):
         """(active source, the command it gets): stop > teleop > nav > none."""
         c = self.config.controller
         if self.stop_latched:
-            return "stop", VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source="stop", enabled=False,
-                                           reason=f"stop latched: {self.stop_reason}")
+            return "stop", VelocityCommand.halt(now, f"stop latched: {self.stop_reason}")
         if self._teleop is not None and now - self._teleop_at <= self.a.teleop_timeout_s:
             t = self._teleop
             v, w = limit_arc(t.v_mps, t.omega_radps, c.max_linear_speed_mps, c.max_angular_speed_radps)
@@ -164,13 +163,11 @@ class ArbiterService(Service):
         if self._nav is not None and now - self._nav_at <= self.a.nav_timeout_s:
             n = self._nav
             if not n.enabled:
-                return "nav", VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source="nav", goal_id=n.goal_id,
-                                              enabled=False, reason=n.reason)
+                return "nav", VelocityCommand.halt(now, n.reason, source="nav", goal_id=n.goal_id)
             v, w = limit_arc(n.v_mps, n.omega_radps, c.max_linear_speed_mps, c.max_angular_speed_radps)
             return "nav", VelocityCommand(stamp=now, v_mps=v, omega_radps=w, source="nav", goal_id=n.goal_id, enabled=True,
                                           reason=n.reason)
-        return "none", VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source="nav", enabled=False,
-                                       reason="no command: nav and teleop silent")
+        return "none", VelocityCommand.halt(now, "no command: nav and teleop silent", source="nav")
 
     def _decide(self, now: float, fresh: str = "", force: bool = False) -> None:
         if self.bus.closed:
@@ -222,5 +219,4 @@ class ArbiterService(Service):
     async def stop(self) -> None:
         if not hasattr(self, "nav_sub") or self.bus.closed:
             return
-        self.bus.publish("cmd/vel/arbitrated", VelocityCommand(stamp=self.clock.now(), v_mps=0.0, omega_radps=0.0,
-                                                               source="stop", enabled=False, reason="arbiter stopped"))
+        self.bus.publish("cmd/vel/arbitrated", VelocityCommand.halt(self.clock.now(), "arbiter stopped"))

@@ -163,8 +163,7 @@ class CollisionMonitorService(Service):
                 self._report(now, judge(self._points, self.footprint, 0.0, 0.0, self.zones))
             return
         if now - self._cmd_at > self.config.mcu.writer.command_timeout_s:
-            out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
-                                  enabled=False, reason="no command from the arbiter")
+            out = VelocityCommand.halt(now, "no command from the arbiter", source=cmd.source, goal_id=cmd.goal_id)
             j = Judgement("stopped", "none", 0.0, (math.nan, math.nan), math.inf, math.inf, out.reason)
         else:
             age = now - self._scan_end
@@ -187,11 +186,9 @@ class CollisionMonitorService(Service):
                           floor_speed_mps=self.floor_speed, half_axle_m=0.5 * self.config.robot.axle_length_m,
                           late_s=self._late_s)
             if not cmd.enabled:
-                out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
-                                      enabled=False, reason=cmd.reason)
+                out = VelocityCommand.halt(now, cmd.reason, source=cmd.source, goal_id=cmd.goal_id)
             elif j.scale <= 0.0:
-                out = VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source=cmd.source, goal_id=cmd.goal_id,
-                                      enabled=False, reason=f"collision monitor: {j.reason}")
+                out = VelocityCommand.halt(now, f"collision monitor: {j.reason}", source=cmd.source, goal_id=cmd.goal_id)
             else:
                 out = VelocityCommand(stamp=now, v_mps=cmd.v_mps * j.scale, omega_radps=cmd.omega_radps * j.scale,
                                       source=cmd.source, goal_id=cmd.goal_id, enabled=True, reason=j.reason or cmd.reason)
@@ -273,5 +270,4 @@ class CollisionMonitorService(Service):
     async def stop(self) -> None:
         if not hasattr(self, "cmd_sub") or self.bus.closed:
             return
-        self.bus.publish("cmd/vel/safe", VelocityCommand(stamp=self.clock.now(), v_mps=0.0, omega_radps=0.0, source="stop",
-                                                         enabled=False, reason="collision monitor stopped"))
+        self.bus.publish("cmd/vel/safe", VelocityCommand.halt(self.clock.now(), "collision monitor stopped"))

@@ -79,8 +79,7 @@ class ControllerService(Service):
 
     # --- helpers ---------------------------------------------------------------------------------
     def _publish_stop(self, reason: str) -> None:
-        self.bus.publish("cmd/vel/nav", VelocityCommand(stamp=self.clock.now(), v_mps=0.0, omega_radps=0.0, source="nav",
-                                                        goal_id=self.goal_id, enabled=False, reason=reason))
+        self.bus.publish("cmd/vel/nav", VelocityCommand.halt(self.clock.now(), reason, source="nav", goal_id=self.goal_id))
         self.health.inc("stops")
         self._speed = 0.0
 

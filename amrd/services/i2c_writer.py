@@ -366,8 +366,7 @@ class I2CWriterService(Service):
                         self._last_zero_at = now
                         await self._write_duty_cycles(0.0, 0.0, False, "no cmd/vel/safe")
                     elif self.mode == "mcu" and self._teleop_keys != (0, 0):
-                        await self._teleop_to_keyboard(VelocityCommand(stamp=now, v_mps=0.0, omega_radps=0.0, source="stop",
-                                                                       enabled=False, reason="no cmd/vel/safe"), now)
+                        await self._teleop_to_keyboard(VelocityCommand.halt(now, "no cmd/vel/safe"), now)
                 self._update_targets(now)
                 await self._service_acks(now)
                 self._publish_ack_state()

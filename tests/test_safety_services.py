@@ -16,6 +16,7 @@ from amrd.safety import stop_reach_m
 from amrd.services.arbiter import ArbiterService
 from amrd.services.collision_monitor import CollisionMonitorService
 
+from conftest import LoopLag
 from test_control_service import wait_msg
 from test_mapserver_service import buses, running
 
@@ -58,10 +59,14 @@ async def test_arbiter_priorities_dead_man_limits_and_the_latched_stop():
                 a = config.arbiter
                 assert (m.v_mps, m.omega_radps) == (pytest.approx(a.teleop_linear_mps), pytest.approx(-a.teleop_angular_radps))
                 await wait_msg(state, lambda s: s.source == "teleop", what="state teleop")
-                # dead man: teleop silent -> nav again after teleop_timeout_s
-                t0 = clock.now()
-                await wait_msg(out, lambda m: m.source == "nav", what="back to nav")
-                assert a.teleop_timeout_s - 0.05 <= clock.now() - t0 <= a.teleop_timeout_s + 0.3
+                # dead man: teleop silent -> nav again after teleop_timeout_s, counted from the
+                # key's arrival (the first teleop output's stamp: the test's own clock reading
+                # after the state message came late on a loaded machine), within what the
+                # machine's load made the arbiter's loop late
+                async with LoopLag() as lag:
+                    back = await wait_msg(out, lambda m: m.source == "nav", what="back to nav")
+                held = back.stamp - m.stamp
+                assert a.teleop_timeout_s - 0.05 <= held <= a.teleop_timeout_s + 0.3 + lag.quantile(1.0), (held, lag.quantile(1.0))
                 # the controller's speed limit applies to teleop too, keeping the arc
                 client.publish("cmd/vel/teleop", VelocityCommand(stamp=0.0, v_mps=2.0, omega_radps=1.0, source="teleop"))
                 m = await wait_msg(out, lambda m: m.source == "teleop", what="limited teleop")

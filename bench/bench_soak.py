@@ -459,8 +459,10 @@ def split_growth(looks: list[dict], kb_per_key: float) -> dict[str, float]:
     hist = b["res"]["hist_mb"] - a["res"]["hist_mb"]
     keys = b.get("live_topics", 0) - a.get("live_topics", 0)
     zenoh_keys = keys * kb_per_key / 1024.0
+    malloc = b["res"]["malloc_mb"] - a["res"]["malloc_mb"]
+    free = b["res"]["malloc_free_mb"] - a["res"]["malloc_free_mb"]
     return {"rss": rss, "hist": hist, "keys": keys, "zenoh_keys": zenoh_keys, "rest": rss - hist - zenoh_keys,
-            "malloc": b["res"]["malloc_mb"] - a["res"]["malloc_mb"]}
+            "malloc": malloc, "malloc_rest": malloc - hist - zenoh_keys, "free": free}
 
 
 def _top_growth(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, n: int = 12) -> list[str]:
@@ -503,7 +505,9 @@ def main(argv: list[str] | None = None) -> int:
     rc = asyncio.run(reconnect_cost())
     print(f"  a banned amrd client's closed reconnections: {rc['closes']} in {rc['wall_s']:.0f} s, daemon malloc in use "
           + ", ".join(f"{c}: {m:+.2f} MB" for c, m in rc["points"])
-          + f" ({rc['left_mb'] * 1e6 / 1024 / max(rc['closes'], 1):+.1f} kB per close once it has gone)")
+          + (f"; {(rc['points'][-1][1] - rc['points'][0][1]) * 1e6 / 1024 / max(rc['points'][-1][0] - rc['points'][0][0], 1):+.1f} "
+             f"kB per close after the first {rc['points'][0][0]}" if len(rc["points"]) > 1 else "")
+          + f" ({rc['left_mb']:+.2f} MB once it has gone)")
     b = asyncio.run(bounded_cost())
     print(f"  with the daemon's session bound ({b['bound']} topics): a client publishing on 4000 new topics was refused "
           f"{b['refused']} time(s), its reconnections closed {b['kept_out']}; daemon malloc in use {b['malloc_mb']:+.1f} MB "
@@ -556,7 +560,8 @@ def main(argv: list[str] | None = None) -> int:
     ok = ok_rest and ok_keys
     print(f"  growth {r['looks'][0]['name']} -> {r['looks'][-1]['name']}: RSS {g['rss']:+.1f} MB = sim history {g['hist']:+.1f} MB "
           f"+ zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']:+d} topics open x {kc['declared']:.1f} kB; bounded at "
-          f"{key_budget:.1f} MB: {bound} per session) + the rest {g['rest']:+.1f} MB (malloc in use {g['malloc']:+.1f} MB): "
+          f"{key_budget:.1f} MB: {bound} per session) + the rest {g['rest']:+.1f} MB (malloc in use {g['malloc']:+.1f} MB, of it "
+          f"beyond the history and key state {g['malloc_rest']:+.1f} MB; free memory glibc keeps {g['free']:+.1f} MB): "
           f"{'PASS' if ok else 'FAIL'} (the rest <= {args.rest_limit_mb:g} MB: {'yes' if ok_rest else 'NO'}; key state "
           f"bounded and the flooder refused: {'yes' if ok_keys else 'NO'})")
     return 0 if ok else 1

@@ -13,6 +13,7 @@ Backends:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from typing import Protocol
 
 
@@ -91,10 +92,8 @@ class PySerialPort:
         transport = self._writer.transport
         ser = getattr(transport, "serial", None)
         if ser is not None:
-            try:
+            with contextlib.suppress(Exception):
                 ser.reset_input_buffer()
-            except Exception:
-                pass
 
     def close(self) -> None:
         if not self._closed:

@@ -33,6 +33,7 @@ last three with wheel odometry); degraded while lost or without scans.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import time
@@ -219,14 +220,7 @@ class ScanMatcherService(Service):
         loops = getattr(self, "loops", None)
         if loops is not None:
             await asyncio.to_thread(loops.close)
-        for q in getattr(self, "_queryables", []):
-            try:
-                q.close()
-            except Exception:  # the bus may already be closed
-                pass
-        sub = getattr(self, "sub", None)
-        if sub is not None:
-            try:
-                sub.close()
-            except Exception:
-                pass
+        for handle in (*getattr(self, "_queryables", []), getattr(self, "sub", None)):
+            if handle is not None:
+                with contextlib.suppress(Exception):  # the bus may already be closed
+                    handle.close()

@@ -14,6 +14,8 @@ from amrd.slam.odometry import OdometryError, OdometryTrust, WheelOdometry
 
 from conftest import SIM_OBSTACLE_THRESHOLD
 
+SLAM = SlamConfig()  # the odometry's parameters are the slam section's
+
 R, D = 0.08, 0.39
 
 
@@ -22,7 +24,7 @@ def wheels(v, w):
 
 
 def test_an_arc_is_integrated_exactly_and_interpolated_between_samples():
-    odo = WheelOdometry(R, D)
+    odo = WheelOdometry(R, D, max_gap_s=SLAM.odometry_max_gap_s, max_extrapolation_s=SLAM.odometry_max_extrapolation_s)
     v, w = 0.5, 0.8  # an arc of radius 0.625 m
     for k in range(101):  # 2 s at 50 Hz
         odo.add(10.0 + k / 50, *wheels(v, w))
@@ -38,7 +40,7 @@ def test_an_arc_is_integrated_exactly_and_interpolated_between_samples():
 
 
 def test_a_gap_starts_a_new_segment_and_bad_samples_are_refused():
-    odo = WheelOdometry(R, D, max_gap_s=0.5)
+    odo = WheelOdometry(R, D, max_gap_s=0.5, max_extrapolation_s=SLAM.odometry_max_extrapolation_s)
     odo.add(1.0, *wheels(0.2, 0.0))
     odo.add(1.02, *wheels(0.2, 0.0))
     odo.add(1.01, *wheels(9.0, 0.0))  # older than the last: ignored, counted
@@ -49,14 +51,14 @@ def test_a_gap_starts_a_new_segment_and_bad_samples_are_refused():
         with pytest.raises(OdometryError, match="finite numbers"):
             odo.add(*bad)
     with pytest.raises(ValueError, match="wheel radius"):
-        WheelOdometry(0.0, D)
+        WheelOdometry(0.0, D, max_gap_s=SLAM.odometry_max_gap_s, max_extrapolation_s=SLAM.odometry_max_extrapolation_s)
 
 
 # ---------------------------------------------------------------- odometry against the match
 
 def test_odometry_trust_learns_how_good_the_odometry_is_from_well_conditioned_matches():
     rng = np.random.default_rng(2)
-    good, poor = OdometryTrust(0.0025), OdometryTrust(0.0025)
+    good, poor = OdometryTrust(0.0025, learn_condition=SLAM.odometry_learn_condition), OdometryTrust(0.0025, learn_condition=SLAM.odometry_learn_condition)
     floor, ceiling = 0.02, 0.3
     assert good.degenerate_condition((0.05, 0.0, 0.0), floor, ceiling) == floor  # nothing learned yet: the match's own
     for _ in range(200):
@@ -72,7 +74,7 @@ def test_odometry_trust_learns_how_good_the_odometry_is_from_well_conditioned_ma
     # a longer step has a larger odometry variance: the match holds more of it
     assert poor.degenerate_condition((0.2, 0.0, 0.0), floor, ceiling) == floor
     with pytest.raises(ValueError, match="match_sigma_m"):
-        OdometryTrust(0.0)
+        OdometryTrust(0.0, learn_condition=SLAM.odometry_learn_condition)
 
 
 def _corridor_world(length_m):

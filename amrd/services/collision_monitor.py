@@ -66,7 +66,9 @@ class CollisionMonitorService(Service):
         self.floor_speed = dead_band_speed_mps(self.config.robot)
         self.closing = ClosingPoints(self.footprint, self.c) if self.c.closing else None
         robot = self.config.robot
-        self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=0.5, max_extrapolation_s=0.1)
+        slam = self.config.slam  # the wheel odometry's gap and extrapolation limits are declared there
+        self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=slam.odometry_max_gap_s,
+                                      max_extrapolation_s=slam.odometry_max_extrapolation_s)
         self.odom_sub = self.bus.subscribe("mcu/feedback", McuFeedback, maxsize=256) if self.closing else None
         self._odom_segment: int | None = None
         # the commands sent, integrated: the robot's own motion when there is no wheel odometry

@@ -25,8 +25,8 @@ class OdometryError(ValueError):
 
 
 class WheelOdometry:
-    def __init__(self, wheel_radius_m: float, axle_length_m: float, *, max_gap_s: float = 0.5,
-                 max_extrapolation_s: float = 0.1, history_s: float = 3.0) -> None:
+    def __init__(self, wheel_radius_m: float, axle_length_m: float, *, max_gap_s: float,
+                 max_extrapolation_s: float, history_s: float = 3.0) -> None:
         if not (wheel_radius_m > 0.0 and axle_length_m > 0.0):
             raise ValueError(f"wheel radius and axle length must be > 0, got {wheel_radius_m}, {axle_length_m}")
         self.r = float(wheel_radius_m)
@@ -124,7 +124,7 @@ class OdometryTrust:
     Pure numerics, no I/O.
     """
 
-    def __init__(self, match_sigma_m: float, *, prior_per_m: float = 0.5, learn_condition: float = 0.3,
+    def __init__(self, match_sigma_m: float, *, learn_condition: float, prior_per_m: float = 0.5,
                  window: int = 50, min_step_m: float = 0.005) -> None:
         if not (match_sigma_m > 0.0 and prior_per_m > 0.0 and window >= 1 and min_step_m > 0.0):
             raise ValueError(f"odometry trust: match_sigma_m, prior_per_m, min_step_m must be > 0 and window >= 1, "

@@ -16,7 +16,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import time
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -107,6 +107,17 @@ class Service:
             t.cancel()
         await asyncio.gather(*self._helpers, return_exceptions=True)
         self._helpers = []
+
+    async def run_ticks(self, step: Callable[[float], None], period_s: float) -> None:
+        """``step(now)`` every ``period_s`` of the clock until cancelled, raising a failed
+        helper's error first; the helpers end with it (a periodic ``run()``'s body)."""
+        try:
+            while True:
+                self.check_helpers()
+                step(self.clock.now())
+                await self.clock.sleep(period_s)
+        finally:
+            await self.cancel_helpers()
 
     async def start(self) -> None:
         return None

@@ -208,13 +208,7 @@ class ArbiterService(Service):
             self.spawn(self._input_loop(s, h))
         # timeouts (dead man, a silent controller) are noticed within one tick
         tick = min(1.0 / self.a.rate_hz, 0.05)
-        try:
-            while True:
-                self.check_helpers()
-                self._decide(self.clock.now())
-                await self.clock.sleep(tick)
-        finally:
-            await self.cancel_helpers()
+        await self.run_ticks(self._decide, tick)
 
     async def stop(self) -> None:
         if not hasattr(self, "nav_sub") or self.bus.closed:

@@ -261,13 +261,7 @@ class CollisionMonitorService(Service):
         if self.odom_sub is not None:
             self.spawn(self._odom_loop())
         period = 1.0 / self.c.check_rate_hz
-        try:
-            while True:
-                self.check_helpers()
-                self._judge(self.clock.now(), new_input=False)
-                await self.clock.sleep(period)
-        finally:
-            await self.cancel_helpers()
+        await self.run_ticks(lambda now: self._judge(now, new_input=False), period)
 
     async def stop(self) -> None:
         if not hasattr(self, "cmd_sub") or self.bus.closed:

@@ -6,7 +6,8 @@ token): about 1.4 kB per key with amrd's ``Bus.client`` (the key's resource and 
 token; it declares no zenoh publisher, whose state zenoh would keep for good after a session
 ended without undeclaring it, see ``Bus._declare_publisher``), for as long as that session is
 open, and has no setting that bounds how many a session may declare (``access_control`` does
-not help: a refused key costs as much). Zenoh's admin space lists every declaration with the sessions that made it, but
+not help: a refused key costs as much). Zenoh's admin space lists every declaration with the
+sessions that made it, but
 reading it while declarations arrive wedges zenoh's routing for good (its handlers reply while
 holding the routing tables' read lock, and a declaration queued between the two reads blocks
 both: zenoh#2619, reproduced here on zenoh 1.10.2), so the daemon counts what amrd's sessions
@@ -23,9 +24,6 @@ announce instead:
 * a banned session that reconnects (zenoh clients do, about once a second, and declare
   everything again) has its link shut down in zenoh's link event; what it re-declared
   meanwhile goes with the link.
-* a token names its zid unchecked: when tokens under a refused id outlive its links (zenoh
-  withdraws a closed session's own at once), another session declared them; the ban is lifted
-  and that id is not refused again (``spoofed`` in the stats).
 
 What it does not see: a program using zenoh directly declares no such tokens, and with
 ``bus.access`` on the clients' own tokens are refused (so no one poses as a daemon publisher),
@@ -125,10 +123,7 @@ class SessionWatch:
         self._topics: dict[str, set[str]] = {}
         self.refused = 0         # sessions refused for their declarations
         self.kept_out = 0        # reconnections of a banned session closed at once
-        self.spoofed = 0         # refusals lifted: the tokens outlived the session they name
         self.last_refused = ""
-        # zids whose tokens another session declared (their bans lifted): never refused again
-        self._spoofed: collections.OrderedDict[str, None] = collections.OrderedDict()
         self._closed = False
         self._links = session.info.declare_link_events_listener(self._on_link_event)
         self._tokens = [session.liveliness().declare_subscriber(f"{prefix}/{kind}/*/**", self._on_token, history=True)
@@ -158,8 +153,6 @@ class SessionWatch:
             while len(self._topics) > MAX_TRACKED_SESSIONS:  # ids nobody connects with any more
                 del self._topics[next(iter(self._topics))]
         if over and not self._closed:
-            if zid in self._spoofed:
-                return  # someone else's tokens under this id: closing it would punish the wrong session
             self.refuse(zid, self.max_declarations + 1)
 
     def _on_link_event(self, event: Any) -> None:
@@ -203,58 +196,7 @@ class SessionWatch:
         if links and not closed:
             _log.error("bus_session_not_closed", zid=zid, links=where,
                        error="only tcp/, tls/ and ws/ links can be closed by the daemon")
-        if closed:
-            # zenoh withdraws a session's tokens with its link: tokens under this id that outlive
-            # it were declared by another session (a token names its zid, unchecked by zenoh)
-            threading.Thread(target=self._check_tokens_left, args=(zid,), name="amrd-token-check", daemon=True).start()
         return closed
-
-    def _tokens_under(self, zid: str, timeout_s: float = 1.0) -> int:
-        n = 0
-        for kind in ("@pub", "@srv"):
-            for reply in self._session.liveliness().get(f"{self._prefix}/{kind}/{zid}/**", timeout=timeout_s):
-                n += reply.ok is not None
-        return n
-
-    def _check_tokens_left(self, zid: str, tries: int = 120, period_s: float = 0.5) -> None:
-        """After ``zid``'s links were closed: when tokens under its id stay for ``period_s`` with
-        no link of it open and no reconnection of it meanwhile (zenoh withdraws a closed session's
-        tokens within milliseconds), lift its ban and never refuse that id again. Looked at up to
-        ``tries`` times (a banned client reconnects about once a second, and is closed again)."""
-        seen_left = False
-        for _ in range(tries):
-            with self._lock:
-                kept_out = self.kept_out
-            time.sleep(period_s)
-            if self._closed:
-                return
-            try:
-                present = any(str(link.zid) == zid for link in self._session.info.links())
-                left = 0 if present else self._tokens_under(zid)
-            except Exception:  # the session is closing
-                return
-            with self._lock:
-                reconnected = self.kept_out != kept_out
-            if present or reconnected:
-                seen_left = False  # it is back (and being closed): look again
-                continue
-            if not left:
-                return  # its own tokens, gone with it: the refusal stands
-            if not seen_left:
-                seen_left = True  # once more, a period later, before calling it someone else's
-                continue
-            with self._lock:
-                self._banned.pop(zid, None)
-                self._offences.pop(zid, None)
-                self._topics.pop(zid, None)
-                self._spoofed[zid] = None
-                while len(self._spoofed) > MAX_BANNED:
-                    self._spoofed.popitem(last=False)
-                self.spoofed += 1
-            _log.warning("bus_tokens_not_from_their_session", zid=zid, tokens=left,
-                         error="another session declares liveliness tokens under this session's id; its ban is lifted and "
-                               "the id is no longer refused (the daemon cannot tell which session declared them)")
-            return
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
@@ -263,7 +205,7 @@ class SessionWatch:
             most = max((len(k) for k in self._topics.values()), default=0)
             sessions = len(self._topics)
             return {"sessions": sessions, "max_topics": most, "bound": self.max_declarations, "refused": self.refused,
-                    "kept_out": self.kept_out, "banned": banned, "spoofed": self.spoofed, "last_refused": self.last_refused}
+                    "kept_out": self.kept_out, "banned": banned, "last_refused": self.last_refused}
 
     def close(self) -> None:
         self._closed = True

@@ -223,33 +223,3 @@ async def test_a_client_killed_after_publishing_on_many_new_topics_leaves_nothin
     assert kept["declared"] > 0.5, f"the measurement should see zenoh's per-key state of declared publishers: {kept}"
     assert kept["bus"] < 0.25, f"Bus.client's topics left state in the daemon: {kept} kB per topic"
 
-
-async def test_tokens_declared_under_another_sessions_id_get_it_closed_once_then_its_ban_is_lifted(endpoint):
-    """A token names its zid and zenoh does not check it: a session declaring bound + 1 tokens
-    under a victim's id gets the victim closed. Its own tokens would have gone with its link;
-    these outlive it, so the daemon lifts the victim's ban, never refuses that id again, and the
-    victim's reconnection works."""
-    cfg = config_from_dict({"services": [], "bus": {"listen": [endpoint], "limits": limits()}})
-    with Bus(cfg) as daemon, Bus.client(endpoint) as victim, Bus.client(endpoint) as spoofer:
-        watch = daemon.session_watch
-        assert watch is not None
-        await normal_client_works(daemon, victim)
-        tokens = [spoofer._session.liveliness().declare_token(f"{spoofer.prefix}/@pub/{victim.zid}/junk/{i}")
-                  for i in range(BOUND + 1)]
-        await wait_until(lambda: watch.refused >= 1, 30, f"the victim refused for the spoofed tokens ({watch.stats()})")
-        assert victim.zid in watch.last_refused, watch.stats()
-        await wait_until(lambda: watch.spoofed >= 1, 90, f"the spoofing noticed ({watch.stats()}, links {[(str(k.zid), str(k.dst)) for k in daemon._session.info.links()]}, victim {victim.zid})")
-        assert watch.stats()["banned"] == 0, watch.stats()
-        await wait_until(lambda: any(str(link.zid) == victim.zid for link in daemon._session.info.links()), 30,
-                         f"the victim back on the bus ({watch.stats()})")
-        await normal_client_works(daemon, victim)
-        # more tokens under its id do not close it again
-        tokens += [spoofer._session.liveliness().declare_token(f"{spoofer.prefix}/@pub/{victim.zid}/more/{i}")
-                   for i in range(BOUND + 1)]
-        await normal_client_works(daemon, victim)
-        for _ in range(20):
-            await asyncio.sleep(0.05)
-        assert watch.refused == 1 and watch.spoofed == 1, watch.stats()
-        assert spoofer.zid not in watch.last_refused
-        for t in tokens:
-            t.undeclare()

@@ -317,8 +317,7 @@ def object_counts() -> collections.Counter[str]:
 
 def history_mb(world) -> float:
     """Bytes the sim's truth history holds (capped at sim.truth_history_s; it grows up to that)."""
-    data = getattr(world.history, "_data", None)
-    return float("nan") if data is None else data.nbytes / 1e6
+    return world.history.nbytes / 1e6
 
 
 class AttackerLog:

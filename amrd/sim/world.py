@@ -54,26 +54,31 @@ class TruthHistory:
         if max_samples < 16:
             raise ValueError(f"truth history needs at least 16 samples, got {max_samples}")
         self.max_samples = int(max_samples)
-        self._data = np.empty((min(4096, self.max_samples), len(self.COLUMNS)), dtype=np.float64)
+        # One allocation for the whole capacity: the kernel maps its pages as rows are written, so
+        # resident memory grows with the samples held and nothing is copied. Growing by doubling
+        # freed a large array after each copy, and each such free raises glibc's mmap threshold
+        # (up to 32 MB), so the daemon's later arrays below it come from the heap, where freed
+        # memory is kept rather than returned.
+        self._data = np.empty((self.max_samples, len(self.COLUMNS)), dtype=np.float64)
         self._n = 0
         self.dropped = 0
 
     def __len__(self) -> int:
         return self._n
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the samples held (what of the capacity is resident)."""
+        return self._n * self._data.shape[1] * self._data.itemsize
+
     def append(self, t: float, x: float, y: float, theta: float, wr: float, wl: float, collision: bool) -> None:
         if self._n and t < self._data[self._n - 1, 0]:
             raise ValueError(f"truth history must be appended in time order: {t} after {self._data[self._n - 1, 0]}")
-        if self._n == self._data.shape[0]:
-            if self._n < self.max_samples:
-                grown = np.empty((min(2 * self._n, self.max_samples), self._data.shape[1]))
-                grown[: self._n] = self._data[: self._n]
-                self._data = grown
-            else:  # full: forget the oldest quarter in one move, not one row per step
-                k = self._n // 4
-                self._data[: self._n - k] = self._data[k: self._n]
-                self._n -= k
-                self.dropped += k
+        if self._n == self.max_samples:  # full: forget the oldest quarter in one move, not one row per step
+            k = self._n // 4
+            self._data[: self._n - k] = self._data[k: self._n]
+            self._n -= k
+            self.dropped += k
         self._data[self._n] = (t, x, y, theta, wr, wl, 1.0 if collision else 0.0)
         self._n += 1
 

@@ -460,8 +460,10 @@ def split_growth(looks: list[dict], kb_per_key: float) -> dict[str, float]:
     zenoh_keys = keys * kb_per_key / 1024.0
     malloc = b["res"]["malloc_mb"] - a["res"]["malloc_mb"]
     free = b["res"]["malloc_free_mb"] - a["res"]["malloc_free_mb"]
+    # the history is one allocation of its whole capacity, in malloc in use from the first look
+    # (its pages become resident as it fills): only the resident growth has it to take out
     return {"rss": rss, "hist": hist, "keys": keys, "zenoh_keys": zenoh_keys, "rest": rss - hist - zenoh_keys,
-            "malloc": malloc, "malloc_rest": malloc - hist - zenoh_keys, "free": free}
+            "malloc": malloc, "malloc_rest": malloc - zenoh_keys, "free": free}
 
 
 def _top_growth(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, n: int = 12) -> list[str]:
@@ -560,7 +562,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  growth {r['looks'][0]['name']} -> {r['looks'][-1]['name']}: RSS {g['rss']:+.1f} MB = sim history {g['hist']:+.1f} MB "
           f"+ zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']:+d} topics open x {kc['declared']:.1f} kB; bounded at "
           f"{key_budget:.1f} MB: {bound} per session) + the rest {g['rest']:+.1f} MB (malloc in use {g['malloc']:+.1f} MB, of it "
-          f"beyond the history and key state {g['malloc_rest']:+.1f} MB; free memory glibc keeps {g['free']:+.1f} MB): "
+          f"beyond the key state {g['malloc_rest']:+.1f} MB; free memory glibc keeps {g['free']:+.1f} MB): "
           f"{'PASS' if ok else 'FAIL'} (the rest <= {args.rest_limit_mb:g} MB: {'yes' if ok_rest else 'NO'}; key state "
           f"bounded and the flooder refused: {'yes' if ok_keys else 'NO'})")
     return 0 if ok else 1

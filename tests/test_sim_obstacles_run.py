@@ -5,9 +5,8 @@ monitor and obstacle layer), slow or stop while they cross, and arrive without d
 (a person walking into the stopped robot is counted, but not against the robot). The result JSON
 is checked field by field.
 
-The box scenario (``seed_box_blocks_top.yaml``) is not the suite's case: it ends ``no_progress`` on
-most seeds (the robot stalls in the collision monitor's stop zone beside the wall after going
-round the box), which the bench reports."""
+The other scenarios (the box and its replan round the other side among them) run in the bench
+only: one whole-robot drive of about a minute is what the suite can afford."""
 
 from __future__ import annotations
 

@@ -308,13 +308,13 @@ def _twin_room_filter(far_share: float, robot_in_twin: bool):
     return amcl, cfg, lidar, odom, truth
 
 
-@pytest.mark.parametrize("far_share", [0.6, 0.97, 1.0])
+@pytest.mark.parametrize("far_share", [0.6, 0.97])
 def test_a_look_alike_place_never_takes_the_estimate_from_a_tracked_pose_that_still_fits(far_share):
     """The heaviest cluster in the twin room, 10 m from the tracked pose, the robot where it is
-    tracked: the scan cannot tell the rooms apart, so however much of the weight the look-alike
-    holds it is no evidence against the tracked pose. With 60 % the estimate stays at the tracked
-    cluster (localized); with a clear majority, or every particle there, the look-alike is
-    dismissed and the cloud placed back at the tracked pose: the next updates track on, no jump."""
+    tracked and part of the cloud still there: the scan cannot tell the rooms apart, so however
+    much of the weight the look-alike holds it is no evidence against the tracked pose. With 60 %
+    the estimate stays at the tracked cluster (localized); with a clear majority the look-alike
+    is dismissed and the cloud placed back at the tracked pose: the next updates track on, no jump."""
     amcl, cfg, lidar, odom, truth = _twin_room_filter(far_share, robot_in_twin=False)
     amcl.force_update = True
     res = amcl.update(odom, *lidar.scan(truth))
@@ -331,6 +331,19 @@ def test_a_look_alike_place_never_takes_the_estimate_from_a_tracked_pose_that_st
         r = amcl.update(odom, *lidar.scan(truth))
         assert r is not None and r.jump == "" and abs(r.pose[0] - truth[0]) < 0.1 and r.localized, r
     assert amcl.jumps_taken == 0
+
+
+def test_with_no_particle_left_at_the_tracked_pose_the_far_cluster_is_taken_even_where_the_tracked_pose_fits():
+    """Every particle in the twin room while the scan still fits the tracked pose (what a
+    kidnapped robot in a room with look-alike walls shows now and then): the filter's evidence has
+    all moved away, so the far cluster is taken at once and never dismissed (placing the cloud
+    back would throw that evidence away and hold a kidnapped robot at the wrong pose)."""
+    amcl, cfg, lidar, odom, truth = _twin_room_filter(1.0, robot_in_twin=False)
+    amcl.force_update = True
+    res = amcl.update(odom, *lidar.scan(truth))
+    assert res is not None and res.jump_m == pytest.approx(10.0, abs=0.3), res
+    assert res.tracked_loss < cfg.global_jump_min_loss_per_beam, res
+    assert res.jump == "taken" and amcl.jumps_taken == 1 and amcl.jumps_dismissed == 0, res
 
 
 @pytest.mark.parametrize("far_share", [0.97, 1.0])

@@ -734,7 +734,11 @@ class Amcl:
                     tracked_loss = (pf.pose_log_likelihood(mean, ex, ey) - pf.pose_log_likelihood(at, ex, ey)) / nb
                 fits = tracked_loss < c.global_jump_min_loss_per_beam
                 majority = here is None or jump_w >= c.global_jump_min_weight
-                strong = majority and not fits
+                # no particle left near the tracked pose (a kidnapped robot): the filter's own
+                # evidence has moved away from it, so its fit to one scan is no reason to stay
+                # (in a room with look-alike walls it fits now and then) and the far cluster is
+                # taken, never dismissed: placing the cloud back there would throw that away
+                strong = majority and (here is None or not fits)
                 self._count_contender(mean, tracked, strong)
                 if strong and (here is None or self._contender_updates >= c.global_jump_min_updates):
                     cluster_jump = "taken"
@@ -746,7 +750,7 @@ class Amcl:
                         mean, cov, _ = here
                     else:  # nothing left where the robot is tracked: the odometry's pose
                         mean, cov = np.asarray(tracked, dtype=np.float64), self._tracked_cov.copy()
-                    if majority and fits:
+                    if majority and fits and here is not None:
                         cluster_jump = "dismissed"
                         self.jumps_dismissed += 1
                         pf.set_gaussian((float(mean[0]), float(mean[1]), float(mean[2])), cov, pf.n)

@@ -488,7 +488,13 @@ async def test_a_way_that_opens_and_closes_again_still_fails_blocked():
                 s.boxes[:] = [LEFT_PASSAGE, RIGHT_PASSAGE]
                 await s.clock.sleep(1.5)   # longer than replan_after_s: a replan finds no way
                 s.boxes.clear()
-                await s.clock.sleep(0.6)   # longer than resume_after_clear_s: it drives on
+                # open until the robot drives on (resume_after_clear_s 0.3 s, plus the scans and
+                # the layer's clearing on a loaded machine), then closed again at once
+                drove = s.states(gid).count("driving")
+                for _ in range(100):
+                    if s.states(gid).count("driving") > drove:
+                        break
+                    await s.clock.sleep(0.05)
 
         task = asyncio.ensure_future(flicker())
         try:

@@ -285,7 +285,7 @@ def _twin_room_filter(far_share: float, robot_in_twin: bool):
     now elsewhere in the twin room (carried there unseen, turned: the tracked pose no longer fits
     the scan), and the moved particles around it."""
     grid = _twin_rooms()
-    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
+    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, global_jump_min_loss_per_beam=0.2)
     amcl = Amcl(cfg, MOUNT, seed=71)
     amcl.set_map(grid)
     truth = (2.0, 1.6, 0.3)

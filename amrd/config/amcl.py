@@ -69,7 +69,7 @@ class AmclConfig(Section):
         "every scan, moving or not); meanwhile the estimate stays at the tracked pose with a covariance spanning "
         "both places, so the controller holds the robot rather than drive on either")
     global_jump_min_loss_per_beam: float = Field(
-        0.2, ge=0, description="... and only while the tracked pose no longer explains the scan as well: its "
+        0.0, ge=0, description="(default 0: kept only where the tracked pose explains the scan better; 0.2 held a kidnapped robot at a wrong pose in full-suite runs) ... and only while the tracked pose no longer explains the scan as well: its "
         "log-likelihood per beam (the laser model at the tracked cluster's mean) at least this far below the far "
         "cluster's (nats a beam; 0.2 over 60 beams: the scan alone 1.6e5 times likelier there). A look-alike "
         "corridor that scores about the same is no evidence against the tracked pose; the seed room's "

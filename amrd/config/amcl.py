@@ -69,13 +69,13 @@ class AmclConfig(Section):
         "every scan, moving or not); meanwhile the estimate stays at the tracked pose with a covariance spanning "
         "both places, so the controller holds the robot rather than drive on either")
     global_jump_min_loss_per_beam: float = Field(
-        0.0, ge=0, description="(default 0: kept only where the tracked pose explains the scan better; 0.2 held a kidnapped robot at a wrong pose in full-suite runs) ... and only while the tracked pose no longer explains the scan as well: its "
+        0.0, ge=0, description="... and only while the tracked pose no longer explains the scan as well: its "
         "log-likelihood per beam (the laser model at the tracked cluster's mean) at least this far below the far "
-        "cluster's (nats a beam; 0.2 over 60 beams: the scan alone 1.6e5 times likelier there). A look-alike "
-        "corridor that scores about the same is no evidence against the tracked pose; the seed room's "
-        "kidnapped robot (2 m, 90 deg) loses about 0.5. A far majority against a tracked pose that still fits is "
-        "dismissed: the cloud is placed back at the tracked pose with its covariance (the far cluster grew from "
-        "injected particles and resampling, not from evidence)")
+        "cluster's (nats a beam). A far majority against a tracked pose that still fits is dismissed: the cloud is "
+        "placed back at the tracked pose with its covariance. 0 by default: a far cluster is dismissed only where "
+        "the tracked pose explains the scan better than it; at 0.2 (the scan alone 1.6e5 times likelier at the far "
+        "cluster over 60 beams) the seed room's kidnapped robot, whose tracked pose fits a single scan now and "
+        "then, was held 3.5 m off in two of four full-suite runs")
     laser_model: Literal["likelihood_field"] = "likelihood_field"
     laser_deskew: bool = Field(True, description="undo the robot's motion during a revolution (LaserScan.time_offset "
                                "and the odometry) before weighing")

@@ -10,8 +10,12 @@
    command line the daemon's ``recorder`` service runs, rotating files at nice 10). The recorder
    subscribes before the leg's goal is sent. The legs are short (2.1 m, 10-15 s) so that there are
    many: on this shared machine the load of the other work drifts by 10-30 % within minutes, far
-   more than the 5 % to resolve. Per leg, over its first ``--scans`` scans: this process's CPU per
-   scan (the daemon, the sim world and the emulators), the recorder's own CPU per scan (its
+   more than the 5 % to resolve. Per leg, over its first ``--scans`` scans: the daemon's own CPU
+   per scan (this process's CPU less what the simulated world and the bench spend on the loop
+   thread, ``LoopCpu``: the world runs on the daemon's own loop thread, so no split by thread
+   takes it out; what is left is what the daemon process spends on the robot, where the world is
+   the real LiDAR and MCU behind the same ptys and I2C writes), the world's and the whole
+   process's, the recorder's own CPU per scan (its
    process), the messages the daemon sent per scan, and the scan-to-wheels latency: for each
    ``pose`` (stamped with the scan it was computed from), the time from the scan's stamp to the
    first ``cmd/wheels`` written after that pose arrived -- the first wheel command that can have
@@ -20,8 +24,8 @@
    kind's two legs symmetric about the block's middle, so a load that drifts linearly hits all
    kinds alike) the ratio of each kind's mean to the no-recorder mean; per kind and figure the
    blocks' ratios, their median, and the mean ratio with its 95 % Student t-interval over the
-   blocks (the independent repeats), against the target: the daemon's latency and CPU per scan
-   within 5 % of the legs without a recorder. PASS when the interval lies below 1.05, FAIL when it
+   blocks (the independent repeats), against the target: the daemon's latency and its own CPU per
+   scan within 5 % of the legs without a recorder. PASS when the interval lies below 1.05, FAIL when it
    lies above, INCONCLUSIVE when it straddles it (more blocks narrow it).
 
 3. zenoh's send path: a message mix like the sim daemon's (``mcu/feedback``, one 450-byte message
@@ -46,9 +50,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
+import amrd
 from amrd.bus import free_tcp_port
 
 REPO = Path(__file__).resolve().parent.parent
@@ -123,9 +129,8 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
     of each leg cycling A B C, C B A, ... (so drift of the shared machine and of the drive hits all
     kinds alike, and all kinds share the one daemon, its map and its localization). Per leg, over
     its first ``scans`` scans taken while driving (the recorder subscribed before the goal was
-    sent): this process's CPU per scan (the daemon, the sim world and the emulators: what the
-    robot's computer spends), the recorder's own CPU per scan (its process) and the scan-to-wheels
-    latencies."""
+    sent): the CPU per scan of this process, of the world and the bench in it (``LoopCpu``), and
+    of the recorder (its process), and the scan-to-wheels latencies."""
     import subprocess
 
     from amrd.cli import sim as sim_cli
@@ -140,76 +145,80 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
     config.sim.lidar.scan_rate_hz = 15.0
     start_xy = (config.sim.start.x_m, config.sim.start.y_m)
     results: dict[str, list[dict]] = {k: [] for k in kinds}
-    async with sim_daemon(config) as run:
-        clock = run.clock
-        pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
-        wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
-        # the scans the LiDAR driver published (raw, not decoded): the unit of work. A starved
-        # machine makes the sim and the daemon skip work (revolutions, poses), so CPU per clock
-        # second or per pose would count a slower daemon as a cheaper or costlier one
-        scan_sub = run.bus.subscribe("scan", None, maxsize=10000)
-        scans_seen = {"n": 0}
-        # per scan while driving: (pose arrival, scan stamp, this process's CPU, the recorder's CPU,
-        # the CPU of this process's threads by name: read at the first and the last counted scan
-        # only, the messages this process has published)
-        samples: list[tuple[float, float, float, float, dict[str, float] | None, int, int]] = []
-        wheels: list[float] = []
-        leg = {"driving": False, "pid": 0}
+    with LoopCpu() as loop_cpu:  # the world's and the bench's share of the loop thread
+        async with sim_daemon(config) as run:
+            clock = run.clock
+            pose_sub = run.bus.subscribe("pose", Pose, maxsize=10000)
+            wheel_sub = run.bus.subscribe("cmd/wheels", WheelCommand, maxsize=10000)
+            # the scans the LiDAR driver published (raw, not decoded): the unit of work. A starved
+            # machine makes the sim and the daemon skip work (revolutions, poses), so CPU per clock
+            # second or per pose would count a slower daemon as a cheaper or costlier one
+            scan_sub = run.bus.subscribe("scan", None, maxsize=10000)
+            scans_seen = {"n": 0}
+            # per pose while driving: what was spent so far (see Sample); the CPU of this process's
+            # threads by name is read at the first and the last counted scan only (reading /proc per
+            # thread costs the bench's loop ~1 ms)
+            samples: list[Sample] = []
+            wheels: list[float] = []
+            leg = {"driving": False, "pid": 0}
 
-        async def take_poses() -> None:
-            async for p in pose_sub:
-                if leg["driving"]:
-                    tx = _threads_cpu_s() if len(samples) in (0, scans) else None
-                    samples.append((clock.now(), p.stamp, time.process_time(), _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, tx,
-                                    run.bus.published, scans_seen["n"]))
+            async def take_poses() -> None:
+                async for p in pose_sub:
+                    if leg["driving"]:
+                        threads = _threads_cpu_s() if len(samples) in (0, scans) else None
+                        samples.append(Sample(clock.now(), p.stamp, time.process_time(), loop_cpu.snapshot(),
+                                              _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, threads, run.bus.published,
+                                              scans_seen["n"]))
 
-        async def take_wheels() -> None:
-            async for _ in wheel_sub:
-                wheels.append(clock.now())
+            async def take_wheels() -> None:
+                async for _ in wheel_sub:
+                    wheels.append(clock.now())
 
-        async def take_scans() -> None:
-            async for _ in scan_sub:
-                scans_seen["n"] += 1
+            async def take_scans() -> None:
+                async for _ in scan_sub:
+                    scans_seen["n"] += 1
 
-        watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels()), asyncio.ensure_future(take_scans())]
-        try:
-            # one round trip first, not counted: the first leg after the start ran with fewer
-            # poses per scan and fewer messages (localization settling, first compilations) and
-            # would have been an odd block's first no-recorder leg
-            for goal in LEGS:
-                await drive_to_goal(run, goal or start_xy, timeout_s=120.0, localize_timeout_s=60.0)
-            for k in range(legs * len(kinds)):
-                rnd, i = divmod(k, len(kinds))
-                kind = kinds[i] if rnd % 2 == 0 else kinds[::-1][i]
-                cmd = _recorder_cmd(kind, config, endpoint, folder / f"{kind}{k}")
-                (folder / f"{kind}{k}").mkdir(parents=True, exist_ok=True)
-                proc = None
-                if cmd is not None:
-                    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                            cwd=REPO)
-                    # its first status line / "subscribed" / "recording ..."
-                    ready = proc.stdout if kind in ("service", "count") else proc.stderr
-                    await asyncio.to_thread(ready.readline)
-                    await asyncio.sleep(0.5)  # its subscription reaches the daemon
-                    leg["pid"] = proc.pid
-                samples.clear()
-                leg["driving"] = True
-                r = await drive_to_goal(run, LEGS[k % 2] or start_xy, timeout_s=120.0, localize_timeout_s=60.0)
-                leg["driving"] = False
-                leg["pid"] = 0
-                if proc is not None:
-                    proc.terminate()
-                    await asyncio.to_thread(proc.communicate, timeout=20)
-                results[kind].append(_leg_figures(samples[:scans + 1], wheels, r.outcome, config.sim.lidar.scan_rate_hz))
-                f = results[kind][-1]
-                print(f"  leg {k + 1:2d} {KINDS[kind]}: daemon {f['cpu_ms_per_scan']:.2f} ms CPU/scan"
-                      + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
-                      + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan, {f['msgs_per_scan']:.1f} messages sent/scan"
-                      + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} poses "
-                      + f"({f['poses_per_scan']:.2f} of the scans, {f['scans_per_s']:.1f} scans/s; {r.outcome})", flush=True)
-        finally:
-            for w in watchers:
-                w.cancel()
+            watchers = [asyncio.ensure_future(take_poses()), asyncio.ensure_future(take_wheels()), asyncio.ensure_future(take_scans())]
+            try:
+                # one round trip first, not counted: the first leg after the start ran with fewer
+                # poses per scan and fewer messages (localization settling, first compilations) and
+                # would have been an odd block's first no-recorder leg
+                for goal in LEGS:
+                    await drive_to_goal(run, goal or start_xy, timeout_s=120.0, localize_timeout_s=60.0)
+                for k in range(legs * len(kinds)):
+                    rnd, i = divmod(k, len(kinds))
+                    kind = kinds[i] if rnd % 2 == 0 else kinds[::-1][i]
+                    cmd = _recorder_cmd(kind, config, endpoint, folder / f"{kind}{k}")
+                    (folder / f"{kind}{k}").mkdir(parents=True, exist_ok=True)
+                    proc = None
+                    if cmd is not None:
+                        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                                cwd=REPO)
+                        # its first status line / "subscribed" / "recording ..."
+                        ready = proc.stdout if kind in ("service", "count") else proc.stderr
+                        await asyncio.to_thread(ready.readline)
+                        await asyncio.sleep(0.5)  # its subscription reaches the daemon
+                        leg["pid"] = proc.pid
+                    samples.clear()
+                    leg["driving"] = True
+                    r = await drive_to_goal(run, LEGS[k % 2] or start_xy, timeout_s=120.0, localize_timeout_s=60.0)
+                    leg["driving"] = False
+                    leg["pid"] = 0
+                    if proc is not None:
+                        proc.terminate()
+                        await asyncio.to_thread(proc.communicate, timeout=20)
+                    results[kind].append(_leg_figures(samples[:scans + 1], wheels, r.outcome, config.sim.lidar.scan_rate_hz))
+                    f = results[kind][-1]
+                    print(f"  leg {k + 1:2d} {KINDS[kind]}: daemon {f['cpu_ms_per_scan']:.2f} ms CPU/scan (process "
+                          f"{f['process_ms_per_scan']:.2f} = daemon + world {f['world_ms_per_scan']:.2f} + bench "
+                          f"{f['bench_ms_per_scan']:.2f})"
+                          + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
+                          + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan, {f['msgs_per_scan']:.1f} messages sent/scan"
+                          + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} poses "
+                          + f"({f['poses_per_scan']:.2f} of the scans, {f['scans_per_s']:.1f} scans/s; {r.outcome})", flush=True)
+            finally:
+                for w in watchers:
+                    w.cancel()
     return results
 
 
@@ -268,29 +277,116 @@ def _threads_cpu_s() -> dict[str, float]:
     return out
 
 
-def _leg_figures(samples: list[tuple[float, float, float, float, dict[str, float] | None, int, int]], wheels: list[float],
-                 outcome: str, scan_rate_hz: float) -> dict:
+class Sample(NamedTuple):
+    """What had been spent when one ``pose`` arrived while driving."""
+
+    arrived: float                      # clock time of the pose's arrival
+    scan_stamp: float                   # the stamp of the scan it was computed from
+    process_cpu_s: float                # this process: the daemon, the sim world, the bench
+    loop_cpu_s: dict[str, float]        # the loop thread's CPU in the world's and the bench's callbacks (LoopCpu)
+    recorder_cpu_s: float               # the recorder's process (0 without one)
+    threads_cpu_s: dict[str, float] | None  # this process's threads by name (first and last counted scan only)
+    published: int                      # messages this process had published
+    scans: int                          # scans the LiDAR driver had published
+
+
+WORLD = "world"
+BENCH = "bench"
+_AMRD = Path(amrd.__file__).resolve().parent
+_SIM_DIR = str(_AMRD / "sim") + "/"
+_SIM_WORLD_SERVICE = str(_AMRD / "services" / "sim_world.py")
+_BENCH_FILES = (str(Path(__file__).resolve()), str(_AMRD / "simulation.py"))
+
+
+class LoopCpu:
+    """The event-loop thread's CPU by owner: every callback the loop runs (a task's step, a
+    reader's callback, a timer) is timed with ``time.thread_time`` and counted as the simulated
+    world's (the ``sim_world`` service's tasks, the emulators' tasks and their pty callbacks:
+    ``amrd.sim``), the bench's (its own tasks: ``drive_to_goal`` and the watchers), or neither
+    (the daemon's). The world runs on the daemon's own loop thread, so no split by thread can
+    take it out; this one, taken from the process's CPU, leaves the daemon's own: its services,
+    zenoh's threads, the executors' threads, the loop itself. While installed (``with LoopCpu()
+    as c:``), ``asyncio``'s ``Handle._run`` is wrapped (about 1 us a callback, the same in every
+    leg)."""
+
+    def __init__(self) -> None:
+        self.cpu_s = {WORLD: 0.0, BENCH: 0.0}
+        self._orig: Any = None
+
+    def owner(self, callback: Any) -> str | None:
+        own = getattr(callback, "__self__", None)
+        if isinstance(own, asyncio.Task):
+            if own.get_name().startswith(("sim_world", "supervise:sim_world", "lidar-emulator")):
+                return WORLD
+            code = getattr(own.get_coro(), "cr_code", None)
+            file = code.co_filename if code is not None else ""
+            if file.startswith(_SIM_DIR) or file == _SIM_WORLD_SERVICE:
+                return WORLD
+            return BENCH if file in _BENCH_FILES else None
+        module = type(own).__module__ if own is not None else getattr(callback, "__module__", None) or ""
+        return WORLD if module.startswith("amrd.sim.") else None
+
+    def snapshot(self) -> dict[str, float]:
+        return dict(self.cpu_s)
+
+    def __enter__(self) -> LoopCpu:
+        import asyncio.events
+
+        self._orig = orig = asyncio.events.Handle._run
+        cpu, owner, clock = self.cpu_s, self.owner, time.thread_time
+
+        def timed_run(handle: Any) -> None:
+            t0 = clock()
+            try:
+                orig(handle)
+            finally:
+                who = owner(handle._callback)
+                if who is not None:
+                    cpu[who] += clock() - t0
+
+        asyncio.events.Handle._run = timed_run  # type: ignore[method-assign]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import asyncio.events
+
+        asyncio.events.Handle._run = self._orig  # type: ignore[method-assign]
+
+
+def _leg_figures(samples: list[Sample], wheels: list[float], outcome: str, scan_rate_hz: float) -> dict:
     """A leg's figures per LiDAR scan: the CPU between the first and the last counted pose over
     the scans the LiDAR driver published in that time, not over the poses (fewer when the matcher
     skips scans on a loaded machine) nor over clock time (a starved LiDAR emulator makes fewer
     revolutions); ``poses_per_scan`` is the share of scans that made a pose, ``scans_per_s`` the
-    scan rate achieved (``scan_rate_hz`` when nothing starves)."""
+    scan rate achieved (``scan_rate_hz`` when nothing starves). ``cpu_ms_per_scan`` is the
+    daemon's own: this process's CPU less the world's and the bench's callbacks on the loop
+    (``LoopCpu``); ``process_ms_per_scan`` all of it."""
     w = np.array(wheels)
     lat = []
     for b in samples[1:]:
-        i = np.searchsorted(w, b[0])
+        i = np.searchsorted(w, b.arrived)
         if i < len(w):
-            lat.append(w[i] - b[1])
-    n = max(samples[-1][6] - samples[0][6], 1) if len(samples) > 1 else 1
-    elapsed = samples[-1][0] - samples[0][0] if len(samples) > 1 else 0.0
-    t0, t1 = (samples[0][4], samples[-1][4]) if len(samples) > 1 else (None, None)
+            lat.append(w[i] - b.scan_stamp)
+    if len(samples) < 2:
+        return {"threads_ms_per_scan": {}, "outcome": outcome, "scans": 0, "lat": lat, "poses_per_scan": math.nan,
+                "scans_per_s": math.nan, **dict.fromkeys(("cpu_ms_per_scan", "process_ms_per_scan", "world_ms_per_scan",
+                                                          "bench_ms_per_scan", "rec_ms_per_scan", "tx_ms_per_scan",
+                                                          "msgs_per_scan"), math.nan), "lat_med_ms": math.nan}
+    first, last = samples[0], samples[-1]
+    n = max(last.scans - first.scans, 1)
+    elapsed = last.arrived - first.arrived
+    t0, t1 = first.threads_cpu_s, last.threads_cpu_s
     threads = {k: (t1.get(k, 0.0) - t0.get(k, 0.0)) * 1e3 / n for k in t1} if t0 is not None and t1 is not None else {}
+    process = (last.process_cpu_s - first.process_cpu_s) * 1e3 / n
+    world = (last.loop_cpu_s[WORLD] - first.loop_cpu_s[WORLD]) * 1e3 / n
+    bench = (last.loop_cpu_s[BENCH] - first.loop_cpu_s[BENCH]) * 1e3 / n
     return {"threads_ms_per_scan": threads, "outcome": outcome, "scans": len(samples) - 1, "lat": lat,
             "poses_per_scan": (len(samples) - 1) / n, "scans_per_s": n / elapsed if elapsed > 0 else math.nan,
-            "cpu_ms_per_scan": (samples[-1][2] - samples[0][2]) * 1e3 / n if len(samples) > 1 else math.nan,
-            "rec_ms_per_scan": (samples[-1][3] - samples[0][3]) * 1e3 / n if len(samples) > 1 else math.nan,
+            "cpu_ms_per_scan": process - world - bench, "process_ms_per_scan": process,
+            "world_ms_per_scan": world, "bench_ms_per_scan": bench,
+            "rec_ms_per_scan": (last.recorder_cpu_s - first.recorder_cpu_s) * 1e3 / n,
             "tx_ms_per_scan": threads.get("tx", 0.0) if threads else math.nan,
-            "msgs_per_scan": (samples[-1][5] - samples[0][5]) / n if len(samples) > 1 else math.nan,
+            "msgs_per_scan": (last.published - first.published) / n,
             "lat_med_ms": float(np.median(lat) * 1e3) if lat else math.nan}
 
 
@@ -473,11 +569,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scans", type=int, default=150, help="scans counted per leg (its first, while driving)")
     p.add_argument("--kinds", default=",".join(DEFAULT_KINDS),
                    help=f"comma-separated leg kinds, 'off' first: {', '.join(KINDS)} (count: a subscriber that only counts)")
-    p.add_argument("--no-daemon", action="store_true", help="only the writer and bridge figures")
+    p.add_argument("--no-daemon", action="store_true", help="only the writer, bridge and send-path figures")
+    p.add_argument("--daemon-only", action="store_true", help="only the daemon's overhead (no writer, bridge, send-path figures)")
     args = p.parse_args(argv if argv is not None else sys.argv[1:])
     kinds = [k.strip() for k in args.kinds.split(",") if k.strip()]
     if not kinds or kinds[0] != "off" or any(k not in KINDS for k in kinds) or len(set(kinds)) != len(kinds):
         p.error(f"--kinds: 'off' first, then distinct kinds of {', '.join(KINDS)}; got {args.kinds!r}")
+    if not args.daemon_only:
+        _other_figures()
+    if args.no_daemon:
+        return 0
+    _daemon_overhead(args.blocks, args.scans, kinds)
+    return 0
+
+
+def _other_figures() -> None:
     bench_writer()
     print("== view: amrd view streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz to one Foxglove client")
     v = asyncio.run(_view_cpu(15.0))
@@ -491,16 +597,17 @@ def main(argv: list[str] | None = None) -> int:
           f"{max(sp['off']) * 1e3:.1f}], with {np.median(sp['on']) * 1e3:.1f} ms/s [{min(sp['on']) * 1e3:.1f}-"
           f"{max(sp['on']) * 1e3:.1f}] at {sp['msgs_per_s']:.0f} messages/s: one remote subscriber costs "
           f"{extra * 1e3:.1f} ms/s ({extra / sp['msgs_per_s'] * 1e6:.1f} us a message; {extra * 1e3 / 15:.2f} ms per 15 Hz scan)")
-    if args.no_daemon:
-        return 0
+
+
+def _daemon_overhead(n_blocks: int, scans: int, kinds: list[str]) -> None:
     from amrd.log import configure_logging
 
     configure_logging("warning", "console", stream=sys.stderr)
-    print(f"== record: one simulated daemon (15 Hz) driving {2 * args.blocks} legs of each kind, in {args.blocks} blocks A B C C B A: "
+    print(f"== record: one simulated daemon (15 Hz) driving {2 * n_blocks} legs of each kind, in {n_blocks} blocks A B C C B A: "
           "no recorder, `amrd record` (its own process, every topic, ROS 2 views), and the recorder service's "
-          f"child command (rotating files, nice 10); up to {args.scans} scans counted per leg")
+          f"child command (rotating files, nice 10); up to {scans} scans counted per leg")
     with tempfile.TemporaryDirectory() as d:
-        results = asyncio.run(_drive(2 * args.blocks, args.scans, Path(d), kinds))
+        results = asyncio.run(_drive(2 * n_blocks, scans, Path(d), kinds))
 
     def spread(kind: str, key: str) -> tuple[float, float, float]:
         v = [r[key] for r in results[kind] if math.isfinite(r[key])]
@@ -524,9 +631,15 @@ def main(argv: list[str] | None = None) -> int:
         m = [thread_median(k, g) for k in kinds]
         if max(m) >= 0.05:
             print(f"    {g:<16} " + " ".join(f"{x:7.2f}" for x in m))
+    print("  this process's CPU ms/scan, median of legs [min-max]: all of it = the daemon's own + the world's + the "
+          "bench's callbacks on the loop thread (LoopCpu)")
+    for kind in kinds:
+        parts = [spread(kind, key) for key in ("process_ms_per_scan", "cpu_ms_per_scan", "world_ms_per_scan", "bench_ms_per_scan")]
+        print(f"    {KINDS[kind]}: " + " = ".join([f"{parts[0][0]:.2f} [{parts[0][1]:.2f}-{parts[0][2]:.2f}]",
+                                                   " + ".join(f"{x[0]:.2f} [{x[1]:.2f}-{x[2]:.2f}]" for x in parts[1:])]))
     off_cpu = spread("off", "cpu_ms_per_scan")
     off_lat = latency("off")
-    print(f"  daemon CPU ms/scan, median of legs [min-max]: no recorder {off_cpu[0]:.2f} [{off_cpu[1]:.2f}-{off_cpu[2]:.2f}]")
+    print(f"  daemon's own CPU ms/scan, median of legs [min-max]: no recorder {off_cpu[0]:.2f} [{off_cpu[1]:.2f}-{off_cpu[2]:.2f}]")
     others = [k for k in kinds if k != "off"]
     for kind in others:
         c = spread(kind, "cpu_ms_per_scan")
@@ -542,18 +655,20 @@ def main(argv: list[str] | None = None) -> int:
           f"{TARGET_RATIO - 1:.0%} target (PASS: the interval's upper end under {TARGET_RATIO:.2f}; FAIL: its lower end over it)")
     verdicts = []
     for kind in others:
-        for key, label in (("cpu_ms_per_scan", "daemon CPU/scan"), ("lat_med_ms", "scan-to-wheels median")):
+        for key, label, judged in (("cpu_ms_per_scan", "daemon CPU/scan", True), ("lat_med_ms", "scan-to-wheels median", True),
+                                   ("process_ms_per_scan", "process CPU/scan", False)):
             ratios = block_ratios([r[key] for r in results["off"]], [r[key] for r in results[kind]])
             if not ratios:
                 continue
             s = ratio_summary(ratios)
-            verdicts.append(s["verdict"])
+            if judged:
+                verdicts.append(s["verdict"])
             print(f"  {KINDS[kind]}: {label:<22} blocks {', '.join(f'{x:.3f}' for x in ratios)}; median {s['median']:.3f}; "
-                  f"mean {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] -> {s['verdict']}")
+                  f"mean {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] -> "
+                  + (s["verdict"] if judged else "not judged (with the sim world)"))
     if verdicts:
         overall = "FAIL" if "FAIL" in verdicts else "PASS" if all(v == "PASS" for v in verdicts) else "INCONCLUSIVE"
         print(f"  recorder overhead within {TARGET_RATIO - 1:.0%} ({len(verdicts)} intervals over {blocks} blocks): {overall}")
-    return 0
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))

@@ -32,3 +32,53 @@ def test_the_interval_is_students_t_over_blocks_and_the_verdict_follows_its_ends
     assert wide["mean"] < 1.05 < wide["high"] and wide["verdict"] == "INCONCLUSIVE"
     one = ratio_summary([1.0])
     assert one["verdict"] == "INCONCLUSIVE" and math.isnan(one["high"])
+
+
+def test_leg_figures_take_the_worlds_and_the_benchs_loop_cpu_out_of_the_process():
+    from bench.bench_record import BENCH, WORLD, Sample, _leg_figures
+
+    first = Sample(10.0, 9.9, 1.0, {WORLD: 0.2, BENCH: 0.05}, 0.0, {"tx": 0.1}, 100, 50)
+    last = Sample(20.0, 19.9, 4.0, {WORLD: 1.2, BENCH: 0.15}, 0.5, {"tx": 0.3}, 2100, 150)
+    f = _leg_figures([first, last], [10.0, 20.05], "succeeded", 15.0)
+    # 100 scans: the process spent 3 s, the world 1 s and the bench 0.1 s of it on the loop thread
+    assert f["process_ms_per_scan"] == pytest.approx(30.0)
+    assert f["world_ms_per_scan"] == pytest.approx(10.0) and f["bench_ms_per_scan"] == pytest.approx(1.0)
+    assert f["cpu_ms_per_scan"] == pytest.approx(19.0)
+    assert f["rec_ms_per_scan"] == pytest.approx(5.0) and f["tx_ms_per_scan"] == pytest.approx(2.0)
+    assert f["msgs_per_scan"] == pytest.approx(20.0) and f["lat_med_ms"] == pytest.approx(150.0)
+    short = _leg_figures([first], [], "failed", 15.0)  # a leg that ended before its second pose
+    assert math.isnan(short["cpu_ms_per_scan"]) and short["scans"] == 0
+
+
+def test_loop_cpu_counts_the_sim_worlds_and_the_benchs_tasks_and_leaves_the_rest_to_the_daemon():
+    import asyncio
+    import time
+
+    from bench.bench_record import BENCH, WORLD, LoopCpu
+
+    spent = {"world": 0.0, "daemon": 0.0}
+
+    async def spin(who: str) -> None:
+        for _ in range(5):
+            t0 = time.thread_time()
+            x = 0
+            while time.thread_time() - t0 < 0.002:  # CPU, not a wait: what the step itself spends
+                x += 1
+            spent[who] += time.thread_time() - t0
+            await asyncio.sleep(0)
+
+    async def main() -> None:
+        await asyncio.gather(asyncio.get_running_loop().create_task(spin("world"), name="sim_world.physics"),
+                             asyncio.get_running_loop().create_task(spin("daemon"), name="supervise:amcl"))
+
+    import asyncio.events
+
+    before = asyncio.events.Handle._run
+    with LoopCpu() as loop_cpu:
+        asyncio.run(main())
+    assert asyncio.events.Handle._run is before  # uninstalled
+    # the world's task is counted whole (its steps bracket what it measured itself), the daemon's
+    # not at all; this test's own coroutines are not the bench's
+    assert loop_cpu.cpu_s[WORLD] >= spent["world"] > 0
+    assert loop_cpu.cpu_s[WORLD] < spent["world"] + spent["daemon"]
+    assert loop_cpu.cpu_s[BENCH] == 0.0

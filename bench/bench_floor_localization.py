@@ -86,7 +86,7 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
             set_dotted(d, key, value)
         full = config_from_dict(d, source=f"{path.name} '# set:' overrides")
     grid = load_map(REPO / sc["map"]).grid
-    people = ObstacleSet([s.model_copy(update={"speed_mps": s.speed_mps * people_speed_factor})
+    people = ObstacleSet([s.replaced(speed_mps=s.speed_mps * people_speed_factor)
                           if s.type == "person" else s for s in load_scenario(path)])
     start = tuple(float(v) for v in sc["start"])
     lidar = full.sim.lidar

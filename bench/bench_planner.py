@@ -62,7 +62,7 @@ def timed(fn, repeat: int):
 def reachable_component(free: np.ndarray, seed_cell: tuple[int, int], cfg: AmrdConfig, grid) -> np.ndarray:
     """Every free cell reachable from ``seed_cell``: a plain A* (which marks every node it closes)
     towards a goal outside the component exhausts it."""
-    flood = GridPlanner(grid, cfg.planner.model_copy(update={"algorithm": "astar", "clearance_margin_m": 0.0}), cfg.robot)
+    flood = GridPlanner(grid, cfg.planner.replaced(algorithm="astar", clearance_margin_m=0.0), cfg.robot)
     rr, cc = np.nonzero(free)
     for k in np.argsort(rr + cc):  # some corner room is closed off for the inflated robot
         target = (int(rr[k]), int(cc[k]))
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     build_s = time.perf_counter() - t0
     jps.warm_up()
     radius_m = jps.inflation_radius_m
-    astar = None if args.no_plain_astar else GridPlanner(mf.grid, cfg.planner.model_copy(update={"algorithm": "astar", "clearance_margin_m": 0.0}), cfg.robot)
+    astar = None if args.no_plain_astar else GridPlanner(mf.grid, cfg.planner.replaced(algorithm="astar", clearance_margin_m=0.0), cfg.robot)
     free = jps.classes == FREE
     print(f"== planner: {Path(args.map).name} {mf.grid.width}x{mf.grid.height}, round inflation "
           f"{radius_m:.2f} m, {int(free.sum()):,} free cells; map preparation "

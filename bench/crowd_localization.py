@@ -68,13 +68,13 @@ def people(path: Path, count: int | None = None, speed_factor: float = 1.0) -> l
     from amrd.sim.obstacles import _Walk, load_scenario
 
     specs = [s for s in load_scenario(path) if s.type == "person"]
-    out = [s.model_copy(update={"speed_mps": s.speed_mps * speed_factor}) for s in specs]
+    out = [s.replaced(speed_mps=s.speed_mps * speed_factor) for s in specs]
     if count is not None and count <= len(out):
         return out[:count]
     extra = []
     for s in out[: (count or len(out)) - len(out)]:
         walk = _Walk(s.waypoints, s.speed_mps, s.loop, s.start_s)
-        extra.append(s.model_copy(update={"start_s": s.start_s + 0.5 * walk.length / s.speed_mps}))
+        extra.append(s.replaced(start_s=s.start_s + 0.5 * walk.length / s.speed_mps))
     return out + extra
 
 
@@ -97,8 +97,8 @@ def drive(path: Path, specs: list, seed: int, *, speed_mps: float = 0.12, remove
     rng = np.random.default_rng(seed)
     bearings = np.linspace(-math.pi, math.pi, BEAMS, endpoint=False)
     matcher = ScanMatcher(cfg.slam, initial_pose=start, laser_pose=MOUNT)
-    acfg = cfg.amcl.model_copy(update={"seed": seed, "initial_pose": cfg.amcl.initial_pose.model_copy(
-        update={"x_m": start[0], "y_m": start[1], "theta_rad": start[2]})})
+    acfg = cfg.amcl.replaced(seed=seed, initial_pose=cfg.amcl.initial_pose.replaced(
+        x_m=start[0], y_m=start[1], theta_rad=start[2]))
     amcl = Amcl(acfg, MOUNT, seed=seed, max_speed=(cfg.robot.max_linear_speed_mps, cfg.robot.max_angular_speed_radps))
     amcl.set_map(grid)
     truth, odom, est = [], [], []

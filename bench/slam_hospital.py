@@ -47,7 +47,7 @@ def route(grid, rng, waypoints: int, max_tries: int = 400):
     from amrd.planning.planner import GridPlanner, PlanningError
 
     cfg = AmrdConfig()
-    planner = GridPlanner(grid, cfg.planner.model_copy(update={"inflation_radius_m": 0.6, "clearance_margin_m": 0.0}), cfg.robot)
+    planner = GridPlanner(grid, cfg.planner.replaced(inflation_radius_m=0.6, clearance_margin_m=0.0), cfg.robot)
     free = np.argwhere(grid.data == 0)
 
     def sample():

@@ -25,25 +25,26 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 
-async def wait_until(pred, timeout_s: float, what: str = "the condition", poll_s: float = 0.02) -> None:
+async def wait_until(pred, timeout_s: float, what="the condition", poll_s: float = 0.02) -> None:
     """Poll ``pred()`` on the event loop until it is true; ``AssertionError`` naming ``what``
-    after ``timeout_s`` (the one wait loop of the tests: a bound on everything that waits)."""
+    after ``timeout_s`` (the one wait loop of the tests: a bound on everything that waits).
+    ``what`` may be a function, called at the timeout: the counters that explain it, as they are then."""
     deadline = time.monotonic() + timeout_s
     while not pred():
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what() if callable(what) else what}")
         await asyncio.sleep(poll_s)
 
 
 def grid_planner(grid, *, image=None, **changes):
     """A ``GridPlanner`` of ``grid`` with the shipped ``planner`` and ``robot`` sections, the
-    planner's ``changes`` applied (``model_copy``: not validated, so a test can hand the planner's
-    own checks a bad value): a test names each value it changes, the rest is the config's."""
+    planner's ``changes`` applied and validated (``Section.replaced``): a test names each value it
+    changes, the rest is the config's."""
     from amrd.config import AmrdConfig
     from amrd.planning import GridPlanner
 
     cfg = AmrdConfig()
-    return GridPlanner(grid, cfg.planner.model_copy(update=changes), cfg.robot, image=image)
+    return GridPlanner(grid, cfg.planner.replaced(**changes), cfg.robot, image=image)
 
 
 def stop_process(p: subprocess.Popen, timeout_s: float) -> None:

@@ -463,9 +463,6 @@ def test_particle_filter_initialisation_and_validation():
                      (np.diag([1, np.nan, 1]), "finite")]:
         with pytest.raises(AmclError, match=msg):
             pf.set_gaussian((0, 0, 0), bad)
-    with pytest.raises(AmclError, match="min_particles"):
-        ParticleFilter(f, AmclConfig.model_construct(**{**AmclConfig().model_dump(), "min_particles": 500,
-                                                        "max_particles": 100}))
 
 
 def test_config_refuses_inconsistent_bounds():

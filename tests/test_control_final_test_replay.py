@@ -39,9 +39,9 @@ def replay(cfg, grid, points, T, seed=1, max_s=120.0):
     time). The obstacle layer the RPP law reads is the room's walls (what the scans would mark)."""
     robot, dc, c = cfg.robot, cfg.robot.duty_cycle, cfg.controller
     phys = RobotPhysics(grid, PhysicsParams.from_config(cfg), (0.0, 0.0, 0.0), seed=seed, obstacle_threshold=SIM_OBSTACLE_THRESHOLD)
-    tracker = PathTracker(cfg.tracker.model_copy(update={"threshold_m": T, "goal_tolerance_m": T}))  # the seed stopped within T of the final point
+    tracker = PathTracker(cfg.tracker.replaced(threshold_m=T, goal_tolerance_m=T))  # the seed stopped within T of the final point
     tracker.set_path(points)
-    law = make_law(c, cfg.tracker.model_copy(update={"threshold_m": T}))
+    law = make_law(c, cfg.tracker.replaced(threshold_m=T))
     law.reset(points)
     walls = occupied_cells(grid.data, grid.resolution, grid.origin, 65)
     dt = 1.0 / c.rate_hz

@@ -44,10 +44,43 @@ def errors_of(tmp_path: Path, text: str) -> list[str]:
     ("robot_id: 'amr 1'\n", "robot_id: must match"),
     ("bus:\n  mode: client\n", "bus: mode 'client' needs at least one bus.connect endpoint"),
     ("sim:\n  lidar:\n    scan_rate_hz: 40\n", "sim.lidar.scan_rate_hz: must be <= 20, got 40"),
+    # the one check of the values the planner, the tracker and the obstacle layer take
+    ("planner:\n  path_spacing_m: 0\n", "planner.path_spacing_m: must be > 0, got 0"),
+    ("planner:\n  inflation_radius_m: -0.1\n", "planner.inflation_radius_m: must be >= 0, got -0.1"),
+    ("planner:\n  clearance_margin_m: .nan\n", "planner.clearance_margin_m: must be a finite number"),
+    ("planner:\n  algorithm: dfs\n", "planner.algorithm: must be one of 'jps' or 'astar', got 'dfs'"),
+    ("tracker:\n  mode: pure\n", "tracker.mode: must be one of 'seed' or 'lookahead', got 'pure'"),
+    ("tracker:\n  goal_tolerance_m: .inf\n", "tracker.goal_tolerance_m: must be a finite number"),
+    ("costmap:\n  resolution_m: 0\n", "costmap.resolution_m: must be > 0, got 0"),
+    ("costmap:\n  size_m: 1.0\n  resolution_m: 0.5\n", "costmap: size_m / resolution_m is 2 cells a side; 4 to 2000"),
 ])
 def test_error_names_key_path_and_expectation(tmp_path, text, expected):
     errs = errors_of(tmp_path, text)
     assert any(e.startswith(expected) for e in errs), errs
+
+
+def test_replaced_is_a_copy_its_section_validates():
+    from amrd.config.amcl import AmclConfig
+    from amrd.config.costmap import CostmapConfig
+    from amrd.config.nav import TrackerConfig
+    from amrd.config.slam import SlamConfig
+
+    shipped = TrackerConfig()
+    changed = shipped.replaced(threshold_m=0.35, mode="lookahead")
+    assert (changed.threshold_m, changed.mode, changed.goal_tolerance_m) == (0.35, "lookahead", shipped.goal_tolerance_m)
+    assert (shipped.threshold_m, shipped.mode) == (0.25, "seed")
+    with pytest.raises(ConfigError) as ei:
+        shipped.replaced(threshold_m=0.0, mode="pure", treshold_m=0.3)
+    assert str(ei.value).startswith("TrackerConfig with threshold_m, mode, treshold_m changed: invalid configuration")
+    assert sorted(ei.value.errors) == ["mode: must be one of 'seed' or 'lookahead', got 'pure'",
+                                       "threshold_m: must be > 0, got 0", "treshold_m: unknown key; did you mean 'threshold_m'?"]
+    with pytest.raises(ConfigError, match="4 to 2000"):  # the section's own validators run too
+        CostmapConfig().replaced(size_m=1.0, resolution_m=0.5)
+    amcl = AmclConfig()
+    assert amcl.replaced(initial_pose=amcl.initial_pose.replaced(x_m=1.5)).initial_pose.x_m == 1.5
+    with pytest.raises(ConfigError, match="must not exceed max_particles"):
+        amcl.replaced(min_particles=500, max_particles=100)
+    assert SlamConfig().replaced(iterations_per_level=(3, 3, 3)).iterations_per_level == [3, 3, 3]
 
 
 def test_all_errors_reported_at_once(tmp_path):

@@ -19,9 +19,9 @@ BEARINGS = np.linspace(-math.pi, math.pi, 1600, endpoint=False)
 
 def obstacle_layer(**changes) -> ObstacleLayer:
     """The layer of the shipped ``costmap`` section and footprint, with ``changes`` to the section
-    (not validated: the layer's own checks see a bad value)."""
+    (validated)."""
     cfg = AmrdConfig()
-    return ObstacleLayer(cfg.costmap.model_copy(update=changes), cfg.robot.footprint)
+    return ObstacleLayer(cfg.costmap.replaced(**changes), cfg.robot.footprint)
 
 
 def cell(layer, x, y):
@@ -126,7 +126,5 @@ def test_bad_input_is_refused_with_what_was_wrong():
         layer.update_scan((math.nan, 0.0, 0.0), MOUNT, np.zeros(1), np.ones(1))
     with pytest.raises(ValueError, match="angles .* and ranges .* must be 1-D of one length"):
         layer.update_scan((0.0, 0.0, 0.0), MOUNT, np.zeros(2), np.ones(3))
-    with pytest.raises(ValueError, match="resolution_m must be a finite number > 0"):
-        obstacle_layer(resolution_m=0.0)
     # NaN, inf and negative ranges are skipped
     assert layer.update_scan((0.0, 0.0, 0.0), MOUNT, np.zeros(3), np.array([np.nan, np.inf, -1.0])) == 0

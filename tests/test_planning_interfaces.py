@@ -21,8 +21,8 @@ def wall_grid():
 def test_the_config_selects_the_search():
     cfg = AmrdConfig().planner
     assert type(search_for(cfg)) is JumpPointSearch
-    assert type(search_for(cfg.model_copy(update={"algorithm": "astar"}))) is AStarSearch
-    assert type(search_for(cfg.model_copy(update={"neighbours": "rays"}))) is RayAStarSearch
+    assert type(search_for(cfg.replaced(algorithm="astar"))) is AStarSearch
+    assert type(search_for(cfg.replaced(neighbours="rays"))) is RayAStarSearch
     with pytest.raises(ValueError, match="heuristic"):
         make_search("jps", "8", "manhattan", ray_count=16, ray_length_cells=10)
     with pytest.raises(ValueError, match="algorithm must be one of"):

@@ -177,10 +177,6 @@ def test_explored_cells_recorded_for_the_debug_image(room):
 
 def test_constructor_errors():
     g = enclosed_map()
-    with pytest.raises(ValueError, match="algorithm"):
-        grid_planner(g, algorithm="dfs")
-    with pytest.raises(ValueError, match="spacing_m"):
-        grid_planner(g, path_spacing_m=0.0)
     with pytest.raises(ValueError, match="image shape"):
         grid_planner(g, image=np.zeros((3, 3), dtype=np.uint8))
     with pytest.raises(TypeError):

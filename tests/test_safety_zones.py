@@ -76,7 +76,7 @@ def test_min_points_ignores_a_lone_reading():
 def test_slowdown_zone_scales_by_the_ratio():
     pts = wall_x(FP.x_max + Z.stop_ahead_m + 0.1)
     assert FP.x_max + Z.stop_ahead_m + 0.1 < FP.x_max + Z.slowdown_ahead_m
-    no_approach = Z.model_copy(update={"approach": False})
+    no_approach = Z.replaced(approach=False)
     j = judge(pts, FP, 0.05, 0.0, no_approach)
     assert (j.state, j.zone, j.scale) == ("slowing", "slowdown", Z.slowdown_ratio)
     # a wall beside the way, outside the side margin, does not slow a robot driving past it
@@ -92,7 +92,7 @@ def test_a_slow_down_never_scales_under_the_duty_cycle_dead_band():
     floor, half = dead_band_speed_mps(CFG.robot), 0.5 * CFG.robot.axle_length_m
     assert floor == pytest.approx(0.138, abs=0.001)
     pts = wall_x(FP.x_max + Z.stop_ahead_m + 0.1)
-    no_approach = Z.model_copy(update={"approach": False})
+    no_approach = Z.replaced(approach=False)
 
     def slowed(v, w=0.0):
         return judge(pts, FP, v, w, no_approach, floor_speed_mps=floor, half_axle_m=half)

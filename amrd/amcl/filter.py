@@ -170,8 +170,7 @@ class ParticleFilter:
     """The particle set and the kernels that act on it."""
 
     def __init__(self, field: LikelihoodField, config: AmclConfig, *, seed: int | None = None) -> None:
-        if config.min_particles > config.max_particles:
-            raise AmclError(f"min_particles {config.min_particles} > max_particles {config.max_particles}")
+        """``config``: the ``amcl`` section, whose validators are the one check of its values."""
         self.field = field
         self.config = config
         self.rng = np.random.default_rng(seed)

@@ -20,6 +20,7 @@ import json
 import sys
 
 from ..clock import Clock
+from ..config.base import ConfigError
 from ..config.lidar import LidarConfig
 from ..drivers.rplidar import LidarError, RPLidarLink, select_mode
 from ..drivers.serial import SerialClosed, open_serial
@@ -59,7 +60,7 @@ def _fail(msg: str) -> int:
 
 async def _open(args: argparse.Namespace) -> tuple[RPLidarLink, P.DeviceInfo]:
     port = await open_serial(args.port, args.baud)
-    link = RPLidarLink(port, Clock(), _LIDAR.model_copy(update={"command_timeout_s": args.timeout}))
+    link = RPLidarLink(port, Clock(), _LIDAR.replaced(command_timeout_s=args.timeout))
     try:
         await link.stop()
         info = await link.get_info()
@@ -197,5 +198,5 @@ def run(args: argparse.Namespace) -> int:
     fn = _info if args.action == "info" else _capture
     try:
         return asyncio.run(fn(args))
-    except (SerialClosed, LidarError, P.RPLidarProtocolError, OSError) as exc:
+    except (SerialClosed, LidarError, P.RPLidarProtocolError, OSError, ConfigError) as exc:
         return _fail(str(exc))

@@ -47,31 +47,32 @@ def _fail(msg: str) -> int:
 def run(args: argparse.Namespace) -> int:
     from ..config import AmrdConfig, ConfigError, load_config
     from ..maps import MapError, load_map, resolve_map_path
-    from ..planning import GridPlanner, PlanningError, inflation_radius_m
+    from ..planning import GridPlanner, PlanningError
 
     try:
         cfg = load_config(args.config) if args.config else AmrdConfig()
     except ConfigError as exc:
         return _fail(str(exc))
-    # the options override the config's planner section, checked here as the section checks them
-    # (model_copy does not validate; --inflation none has no config equivalent: a point robot)
-    changes = {key: value for key, value in (
-        ("inflation", args.inflation), ("boundary_cells", args.boundary_cells), ("inflation_radius_m", args.radius),
-        ("algorithm", args.algorithm), ("neighbours", args.neighbours), ("heuristic", args.heuristic),
-        ("path_spacing_m", args.spacing), ("clearance_margin_m", args.margin), ("goal_snap_radius_m", args.snap))
-        if value is not None}
-    if args.no_smooth:
-        changes["smooth"] = False
-    if args.unknown_free:
-        changes["unknown_is_free"] = True
-    pc = cfg.planner.model_copy(update=changes)
-    inflation = pc.inflation
-    radius = inflation_radius_m(pc, cfg.robot)
-    for name, v, ok in (("--radius", radius, radius >= 0), ("--boundary-cells", pc.boundary_cells, pc.boundary_cells >= 0),
-                        ("--spacing", pc.path_spacing_m, pc.path_spacing_m > 0), ("--snap", pc.goal_snap_radius_m, pc.goal_snap_radius_m >= 0),
-                        ("--margin", pc.clearance_margin_m, pc.clearance_margin_m >= 0)):
-        if not (ok and math.isfinite(v)):
-            return _fail(f"{name} must be a finite number {'> 0' if name == '--spacing' else '>= 0'}, got {v}")
+    # the options override the config's planner section, which checks them; --inflation none (a
+    # point robot, which the robot's config does not offer) is the round inflation of radius 0
+    point_robot = args.inflation == "none"
+    if point_robot and args.radius not in (None, 0.0):
+        return _fail(f"--radius {args.radius:g} contradicts --inflation none (a point robot)")
+    options = (("inflation", "--inflation", "round" if point_robot else args.inflation),
+               ("boundary_cells", "--boundary-cells", args.boundary_cells),
+               ("inflation_radius_m", "--radius", 0.0 if point_robot else args.radius),
+               ("algorithm", "--algorithm", args.algorithm), ("neighbours", "--neighbours", args.neighbours),
+               ("heuristic", "--heuristic", args.heuristic), ("path_spacing_m", "--spacing", args.spacing),
+               ("clearance_margin_m", "--margin", args.margin), ("goal_snap_radius_m", "--snap", args.snap),
+               ("smooth", "--no-smooth", False if args.no_smooth else None),
+               ("unknown_is_free", "--unknown-free", True if args.unknown_free else None))
+    try:
+        pc = cfg.planner.replaced(**{key: value for key, _option, value in options if value is not None})
+    except ConfigError as exc:
+        option_of = {key: option for key, option, _value in options}
+        return _fail("; ".join(option_of.get(line.split(":")[0], line.split(":")[0]) + line[line.index(":"):]
+                               for line in exc.errors))
+    inflation = "none" if point_robot else pc.inflation
     try:
         mf = load_map(resolve_map_path(args.map))
     except MapError as exc:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import difflib
 import typing
-from typing import Any
+from typing import Any, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: F401  (re-exported)
 
@@ -23,6 +23,20 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: F401
 class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, validate_default=True, validate_assignment=True,
                               allow_inf_nan=False)
+
+    def replaced(self, **changes: Any) -> Self:
+        """A validated copy with ``changes`` applied: how a test, a bench or a tool varies a value,
+        naming each value it changes (``model_copy(update=...)`` would skip every check of the
+        section, so the section's fields and validators are the one check of a value). A tuple
+        given for a list field is taken as the list. ``ConfigError`` names each bad value."""
+        data = self.model_dump()
+        for key, value in changes.items():
+            data[key] = list(value) if isinstance(value, tuple) and isinstance(data.get(key), list) else value
+        try:
+            return self.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(f"{type(self).__name__} with {', '.join(changes)} changed",
+                              format_validation_error(exc, type(self))) from None
 
 
 class ConfigError(ValueError):

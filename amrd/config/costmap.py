@@ -19,7 +19,7 @@ class CostmapConfig(Section):
 
     @model_validator(mode="after")
     def _grid_fits(self):
-        cells = self.size_m / self.resolution_m
-        if cells > 2000:
-            raise ValueError(f"size_m / resolution_m is {cells:.0f} cells a side; at most 2000")
+        cells = round(self.size_m / self.resolution_m)  # the layer's cells a side
+        if not 4 <= cells <= 2000:
+            raise ValueError(f"size_m / resolution_m is {cells} cells a side; 4 to 2000")
         return self

@@ -16,7 +16,7 @@ class PlannerConfig(Section):
     plugin: Literal["grid"] = Field("grid", description="global planner (amrd.planning.PLANNERS): grid = inflation + grid search + smoothing on the map's cells")
     inflation: Literal["round", "seed_square"] = Field("round", description="round: by the robot radius from a distance transform; seed_square: B cells in a square (§5.1)")
     boundary_cells: int = Field(5, ge=0, description="seed_square boundary increase B (cells)")
-    inflation_radius_m: float | None = Field(None, description="round inflation radius (m); None: robot.footprint.effective_radius_m")
+    inflation_radius_m: float | None = Field(None, ge=0, description="round inflation radius (m); None: robot.footprint.effective_radius_m")
     free_threshold_byte: int = Field(250, ge=0, le=255, description="PGM byte at or above which a cell is free for planning (seed: 250, p = 0.98)")
     unknown_is_free: bool = Field(False, description="treat unknown cells as traversable")
     neighbours: Literal["8", "rays"] = Field("8", description="8-connected A*, or the seed's radial ray neighbours")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import model_validator
 
@@ -98,9 +98,3 @@ class SlamConfig(Section):
             raise ValueError(f"size_cells {self.size_cells} must be divisible by 2**(levels-1) = {1 << (self.levels - 1)}")
         return self
 
-    def replaced(self, **changes: Any) -> SlamConfig:
-        """A validated copy with ``changes`` applied (tuples accepted for list fields): how a
-        bench or a test varies one parameter without a second list of defaults."""
-        data = self.model_dump()
-        data.update({k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()})
-        return SlamConfig.model_validate(data)

@@ -208,7 +208,7 @@ def make_law(controller_cfg, tracker_cfg) -> ControlLaw:
         return SeedP(c.kv, c.kw, c.max_linear_speed_mps, c.max_angular_speed_radps)
     if c.law == "rpp":
         r = c.rpp
-        params = r.model_copy(update={"lookahead_m": float(r.lookahead_m if r.lookahead_m is not None else tracker_cfg.threshold_m)})
+        params = r.replaced(lookahead_m=float(r.lookahead_m if r.lookahead_m is not None else tracker_cfg.threshold_m))
         return RegulatedPurePursuit(params, c.max_linear_speed_mps, c.max_angular_speed_radps)
     raise ControlError(f"unknown control law {c.law!r}; known: seed_p, rpp")
 

@@ -41,14 +41,8 @@ class TrackerOutput:
 
 class PathTracker:
     def __init__(self, config: TrackerConfig) -> None:
-        """``config``: the ``tracker`` section (every parameter and its default is defined there
-        once; a test varies one with ``config.model_copy(update=...)``)."""
-        for name in ("threshold_m", "lookahead_m", "goal_tolerance_m"):
-            v = getattr(config, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise TrackerError(f"tracker.{name} must be a finite number > 0, got {v!r}")
-        if config.mode not in ("seed", "lookahead"):
-            raise TrackerError(f"tracker.mode must be seed or lookahead, got {config.mode!r}")
+        """``config``: the ``tracker`` section (every parameter, its default and its check are
+        defined there once; a test varies one with ``config.replaced(...)``)."""
         self.threshold_m = float(config.threshold_m)
         self.mode = config.mode
         self.lookahead_m = float(config.lookahead_m)

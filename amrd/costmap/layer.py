@@ -113,17 +113,11 @@ class ObstacleLayer:
     footprint about base_link."""
 
     def __init__(self, config: CostmapConfig, footprint: Footprint) -> None:
-        """``config``: the ``costmap`` section (every parameter and its default is defined there
-        once; a test varies one with ``config.model_copy(update=...)``); ``footprint``:
+        """``config``: the ``costmap`` section (every parameter, its default and its check are
+        defined there once; a test varies one with ``config.replaced(...)``); ``footprint``:
         ``robot.footprint``."""
-        for name in ("size_m", "resolution_m", "obstacle_max_range_m", "raytrace_max_range_m"):
-            v = getattr(config, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"obstacle layer: costmap.{name} must be a finite number > 0, got {v!r}")
         self.resolution = float(config.resolution_m)
         self.cells = int(round(config.size_m / config.resolution_m))
-        if self.cells < 4:
-            raise ValueError(f"obstacle layer: size_m {config.size_m} is under 4 cells of {config.resolution_m} m")
         self.obstacle_max_range = float(config.obstacle_max_range_m)
         self.raytrace_max_range = float(config.raytrace_max_range_m)
         self.front, self.rear, self.half_width = float(footprint.front_m), float(footprint.rear_m), float(footprint.half_width_m)
@@ -197,4 +191,4 @@ def warm_up() -> None:
     from ..config import AmrdConfig
 
     cfg = AmrdConfig()
-    ObstacleLayer(cfg.costmap.model_copy(update={"size_m": 1.0}), cfg.robot.footprint).warm_up()
+    ObstacleLayer(cfg.costmap.replaced(size_m=1.0), cfg.robot.footprint).warm_up()

@@ -87,8 +87,8 @@ class GridPlanner(GlobalPlanner):
 
     def __init__(self, grid: OccupancyGrid, config: PlannerConfig, robot: RobotConfig, *,
                  image: np.ndarray | None = None) -> None:
-        """``config``: the ``planner`` section (every parameter and its default is defined there
-        once; a test or a tool varies one with ``config.model_copy(update=...)``); ``robot``: the
+        """``config``: the ``planner`` section (every parameter, its default and its check are
+        defined there once; a test or a tool varies one with ``config.replaced(...)``); ``robot``: the
         ``robot`` section, whose footprint gives the round inflation's radius unless
         ``config.inflation_radius_m`` sets one; ``image``: the map's PGM bytes, which the seed's
         square inflation classifies (``seed_square``)."""
@@ -96,12 +96,6 @@ class GridPlanner(GlobalPlanner):
             raise TypeError(f"grid must be an OccupancyGrid, got {type(grid).__name__}")
         c = config
         self.grid_search = search_for(c)  # refuses an unknown algorithm, neighbours or heuristic
-        # the section is validated when loaded; these guard a copy made with model_copy(update=...)
-        for name, positive in (("path_spacing_m", True), ("goal_snap_radius_m", False), ("clearance_margin_m", False),
-                               ("clearance_max_detour", False)):
-            v = getattr(c, name)
-            if not (math.isfinite(v) and (v > 0 if positive else v >= 0)):
-                raise ValueError(f"planner.{name} must be a finite number {'> 0' if positive else '>= 0'}, got {v!r}")
         self.config = c
         self.max_detour = float(c.clearance_max_detour)
         self.grid = grid

@@ -34,7 +34,7 @@ class LidarService(Service):
         await asyncio.to_thread(driver_cls.warm_up)
         port = self.ctx.extras.get("lidar_port") or cfg.port
         if port != cfg.port:
-            cfg = cfg.model_copy(update={"port": port})
+            cfg = cfg.replaced(port=port)
         self.lidar_config = cfg
         self.driver: LidarDriver = self.ctx.extras.get("lidar_driver") or driver_cls(cfg, self.clock, log=self.log)
         self.health.set("port", cfg.port)

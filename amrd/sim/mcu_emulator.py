@@ -219,9 +219,9 @@ def cli_main(args: argparse.Namespace) -> int:
     if args.control_mode:
         updates["control_mode"] = args.control_mode
     if args.checksum:
-        updates["uart"] = config.mcu.uart.model_copy(update={"checksum": True})
+        updates["uart"] = config.mcu.uart.replaced(checksum=True)
     if updates:
-        config = config.model_copy(update={"mcu": config.mcu.model_copy(update=updates)})
+        config = config.replaced(mcu=config.mcu.replaced(**updates))
     def on_term(signum: int, frame: Any) -> None:  # SIGTERM: unwind like Ctrl-C, so the pty link is removed
         raise KeyboardInterrupt
 

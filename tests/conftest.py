@@ -16,7 +16,7 @@ from amrd.bus import free_tcp_port  # noqa: F401 - the tests' port helper (from 
 from amrd.config.sim import SimConfig
 
 REPO = Path(__file__).resolve().parent.parent
-SHARED = REPO.parent / "shared"  # CI clones the repo with shared/ beside it
+TEST_DATA = REPO / "tests" / "data"  # small recordings the tests read (nothing outside the checkout)
 # the occupancy at which a true world's cell blocks the simulated robot and its laser (the sim
 # section's), for the tests that build a RayCaster or a RobotPhysics of their own
 SIM_OBSTACLE_THRESHOLD = SimConfig().physics.obstacle_threshold

@@ -17,9 +17,10 @@ import pytest
 from amrd.cli.main import main as amrd_main
 from amrd.protocol import rplidar as P
 
+from conftest import TEST_DATA
 from test_rplidar_support import fast_sim_config, running_emulator
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "rplidar"
+DATA = TEST_DATA / "rplidar"
 
 
 class EmulatorThread:

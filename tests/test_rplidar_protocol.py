@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import struct
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +16,9 @@ from amrd.protocol.rplidar import commands as C
 from amrd.protocol.rplidar import kernels as K
 from amrd.protocol.rplidar import reference as R
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "rplidar"
+from conftest import TEST_DATA
+
+DATA = TEST_DATA / "rplidar"
 
 
 def hx(s: str) -> bytes:

@@ -187,7 +187,7 @@ async def test_query_without_responder_and_timeout(pair):
     t0 = time.monotonic()
     with pytest.raises(BusTimeout, match="no reply to 'slow' within 0.3 s"):
         await client.query("slow", {}, timeout=0.3)
-    assert time.monotonic() - t0 < 1.0
+    assert time.monotonic() - t0 < 3.0  # the handler takes 5 s: the query did not wait for it
 
 
 async def test_publishers_are_declared_once_per_topic(pair):

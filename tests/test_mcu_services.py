@@ -162,7 +162,7 @@ async def wait_for(cond, timeout=10.0, what="condition"):
     try:
         await asyncio.wait_for(poll(), timeout)
     except TimeoutError:
-        raise AssertionError(f"timed out waiting for {what}") from None
+        raise AssertionError(f"timed out waiting for {what() if callable(what) else what}") from None
 
 
 def publish_pose(rig, x, y, th):
@@ -185,8 +185,9 @@ async def test_uart_reader_publishes_feedback_and_survives_unplug_replug():
             rig.emu.pty.unplug()
             await wait_for(lambda: rig.reader.health.counters["disconnects"] == 1, what="disconnect")
             assert rig.reader.health.degraded_reason
-            await asyncio.sleep(0.3)
-            assert rig.reader.health.counters["open_failures"] >= 1  # the link is gone while unplugged
+            # the link is gone while unplugged: the reader's reopening fails
+            await wait_for(lambda: rig.reader.health.counters["open_failures"] >= 1,
+                           what=lambda: f"a failed reopen while unplugged (counters {rig.reader.health.counters})")
             rig.emu.pty.replug()
             await wait_for(lambda: rig.reader.health.counters["connects"] == 2, what="reconnect")
             rig.emu.logic.lrb = 1
@@ -330,7 +331,8 @@ async def test_writer_ignores_poses_and_targets_outside_the_map_frame():
     async with mcu_link(config) as rig:
         rig.bus.publish("pose", Pose(stamp=rig.clock.now(), frame_id="odom", x=0.3, y=0.0, theta=0.0))
         rig.bus.publish("tracker/target", TrackerTarget(stamp=rig.clock.now(), frame_id="odom", x=1.0, y=0.0, index=0, final=False))
-        await asyncio.sleep(0.3)
+        await wait_for(lambda: rig.writer.health.counters["wrong_frame"] >= 2,
+                       what=lambda: f"both messages counted (counters {rig.writer.health.counters})")
         assert rig.writer.health.counters["wrong_frame"] == 2
         assert rig.writer.loc_state == "waiting_pose" and rig.writer.path_ack.state == "idle"
         assert rig.emu.logic.counters.accepted == {"x": 0, "y": 0, "theta": 0}

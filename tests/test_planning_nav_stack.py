@@ -22,6 +22,7 @@ from amrd.services.map_server import MapServerService
 from amrd.services.navigator import NavigatorService
 from amrd.services.planner import PlannerService
 
+from conftest import wait_until
 from test_control_service import step_robot
 from test_mapserver_service import SEED_ROOM, buses, running
 
@@ -70,6 +71,28 @@ class Stack:
         async with asyncio.timeout(timeout):
             while not pred(self.robot):
                 await asyncio.sleep(0.02)
+
+    async def until_both_ways_are_closed(self, timeout: float = 30.0) -> None:
+        """Until the navigator holds a layer published after the boxes were last changed and the
+        planner, planning on its layer, finds no way to the goal: delivery, not a time, since a
+        loaded machine hands messages on late."""
+        since = self.clock.now()
+        replies: list = []
+
+        def held() -> bool:
+            m = self.navigator.obstacle_sub.latest()
+            return m is not None and m.stamp >= since
+
+        await wait_until(held, timeout, lambda: f"the navigator to hold a layer stamped after {since:.2f} "
+                         f"(holds {getattr(self.navigator.obstacle_sub.latest(), 'stamp', None)})")
+        try:
+            async with asyncio.timeout(timeout):
+                while not replies or replies[-1]["ok"]:
+                    replies.append(await self.client.query("plan", {"start": [self.robot["x"], self.robot["y"]], "goal": [3.8, 2.8],
+                                                                    "use_obstacles": True}, timeout=5))
+                    await asyncio.sleep(0.05)
+        except TimeoutError:
+            raise AssertionError(f"the planner still finds a way after {len(replies)} plans: {replies[-1:]}") from None
 
     async def goal(self, x, y, **kw):
         return await self.client.query("goal", {"op": "set", "x": x, "y": y, **kw}, timeout=20)
@@ -240,10 +263,10 @@ async def test_an_obstacle_that_leaves_is_waited_for():
     async with nav_stack({"navigator": {"replan_after_s": 30.0}}) as s:
         gid, blocked = await _blocked_on_the_left_path(s)  # someone steps onto the path ahead
         assert blocked.reason == "obstacle" and "ahead on the path" in blocked.detail
-        await asyncio.sleep(0.5)
+        assert await s.until_stopped()
         at = (s.robot["x"], s.robot["y"])
         await asyncio.sleep(1.0)
-        assert await s.until_stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01  # it does not push on
+        assert s.stopped() and math.hypot(s.robot["x"] - at[0], s.robot["y"] - at[1]) < 0.01  # it does not push on
         assert s.robot["y"] < ON_THE_LEFT_PATH[1] - 0.3
         s.boxes.clear()  # ... and steps away
         end = await s.until(gid, ("succeeded", "failed"), timeout=60)
@@ -288,7 +311,7 @@ async def test_no_way_round_fails_blocked_with_the_robot_stopped():
 async def test_a_goal_sent_while_the_way_is_closed_waits_blocked():
     async with nav_stack({"navigator": {"blocked_timeout_s": 3.0}}) as s:
         s.boxes += [LEFT_PASSAGE, RIGHT_PASSAGE]
-        await asyncio.sleep(0.3)
+        await s.until_both_ways_are_closed()
         r = await s.goal(3.8, 2.8)
         assert r["ok"] and r["state"] == "blocked", r  # a way on the map: taken, and waiting
         gid = r["goal_id"]

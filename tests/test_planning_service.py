@@ -15,6 +15,7 @@ from amrd.maps.convert import grid_to_msg
 from amrd.services.map_server import MapServerService
 from amrd.services.planner import PlannerService
 
+from conftest import wait_until
 from test_mapserver_service import buses, running
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -116,9 +117,24 @@ async def test_a_map_being_taken_in_is_refused_as_map_loading_not_no_map(monkeyp
             assert planner.health.counters["state"] == "ready"
 
 
+async def hand_over_layer(client, planner, msg):
+    """Publish ``msg`` on costmap/obstacles until the planner holds it: a publication before the
+    planner's subscription reached the client's session is lost, so the test waits on the
+    delivery, not on a time."""
+    def delivered():
+        client.publish("costmap/obstacles", msg)
+        held = planner.obstacle_sub.latest()
+        return held is not None and held.stamp == msg.stamp
+
+    await wait_until(delivered, 30, lambda: f"the planner to hold the layer stamped {msg.stamp:.3f} "
+                     f"(holds {getattr(planner.obstacle_sub.latest(), 'stamp', None)})", poll_s=0.1)
+
+
 async def test_obstacle_layer_changes_the_path_only_with_use_obstacles():
     clock = Clock()
-    async with buses() as (config, bus, client):
+    # a layer is planned on while younger than max_obstacle_age_s: 5 s, so that a loaded machine's
+    # slow delivery does not age it (the stale layer below is 10 s old)
+    async with buses({"planner": {"max_obstacle_age_s": 5.0}}) as (config, bus, client):
         async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock) as planner:
             await wait_planner(client)
             req = {"start": [0.0, 0.0], "goal": [3.8, 2.8], "use_obstacles": True}
@@ -126,8 +142,7 @@ async def test_obstacle_layer_changes_the_path_only_with_use_obstacles():
             assert static["ok"] and static["used_obstacles"] is False  # no layer yet: the static map
             # the static path passes left of the central obstacle (x ~ 1.0): a box there
             left = layer_with_box(clock, 0.6, 1.0, 1.45, 1.6)
-            client.publish("costmap/obstacles", left)
-            await asyncio.sleep(0.3)
+            await hand_over_layer(client, planner, left)
             r = await client.query("plan", req, timeout=10)
             assert r["ok"] and r["used_obstacles"] is True, r
             pts = np.asarray(r["points"])
@@ -138,15 +153,13 @@ async def test_obstacle_layer_changes_the_path_only_with_use_obstacles():
             assert np.allclose(np.asarray(plain["points"]), np.asarray(static["points"]))
             # the layer sees the walls too (shifted by the pose error): they are the map's, not new
             walls = layer_with_box(clock, 1.45, 0.85, 2.75, 2.25)  # the central obstacle itself, 5 cm larger
-            client.publish("costmap/obstacles", walls)
-            await asyncio.sleep(0.3)
+            await hand_over_layer(client, planner, walls)
             r = await client.query("plan", req, timeout=10)
             assert r["ok"] and np.allclose(np.asarray(r["points"]), np.asarray(static["points"]))
             # a stale layer is not planned on
             old = layer_with_box(clock, 0.6, 1.0, 1.45, 1.6)
             old.stamp = clock.now() - 10.0
-            client.publish("costmap/obstacles", old)
-            await asyncio.sleep(0.3)
+            await hand_over_layer(client, planner, old)
             r = await client.query("plan", req, timeout=10)
             assert r["ok"] and r["used_obstacles"] is False and r["obstacle_age_s"] > 5
             assert planner.health.counters["obstacle_plans"] == 2

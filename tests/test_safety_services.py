@@ -16,7 +16,7 @@ from amrd.safety import stop_reach_m
 from amrd.services.arbiter import ArbiterService
 from amrd.services.collision_monitor import CollisionMonitorService
 
-from conftest import LoopLag
+from conftest import LoopLag, wait_until
 from test_control_service import wait_msg
 from test_mapserver_service import buses, running
 
@@ -113,13 +113,14 @@ async def test_arbiter_rate_limits_a_keyboard_flood_and_refuses_cmd_wheels_unles
             for i in range(3000):  # a flood, as fast as the client can publish
                 client.publish("cmd/keyboard", KeyboardCommand(stamp=0.0, linear=1, angular=(i % 3) - 1))
             client.publish("cmd/keyboard", KeyboardCommand(stamp=0.0, linear=0, angular=0))  # the release
-            await asyncio.sleep(0.5)
+            # the newest message wins: the release key is not lost behind the flood (it arrives
+            # after the flood, however long a loaded machine takes to hand the flood on)
+            await wait_until(lambda: arb._teleop is not None and arb._teleop.v_mps == 0.0 and arb._teleop.omega_radps == 0.0,
+                             30, lambda: f"the release key (teleop {arb._teleop}, counters {arb.health.counters})")
             span = clock.now() - t0
             published = arb.health.counters["published"] - n0
             assert arb.health.counters["keyboard_in"] <= config.arbiter.max_input_rate_hz * span + 5
             assert published <= (config.arbiter.max_input_rate_hz + config.arbiter.rate_hz) * span + 10
-            # the newest message wins: the release key is not lost behind the flood
-            assert arb._teleop.v_mps == 0.0 and arb._teleop.omega_radps == 0.0
             client.publish("cmd/wheels", WheelCommand(stamp=0.0, dc_right=40.0, dc_left=40.0))
             await asyncio.sleep(0.3)
             assert arb.health.counters["wheels_in"] == 0

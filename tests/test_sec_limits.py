@@ -68,18 +68,24 @@ async def test_an_opt_in_rate_limit_holds_each_client_separately():
         sub = robot.subscribe("cmd/keyboard", KeyboardCommand, maxsize=10_000)
         with Bus.client(f"tcp/127.0.0.1:{port}") as a, Bus.client(f"tcp/127.0.0.1:{port}") as b:
             await asyncio.sleep(0.3)
-            t_end = time.monotonic() + 1.0
-            while time.monotonic() < t_end:  # 2 x about 300 per second
+            # at least 1 s and at least 300 rounds (a loaded machine runs fewer rounds a second):
+            # each client sends far faster than its 20 per second
+            t0 = time.monotonic()
+            rounds = 0
+            while rounds < 300 or time.monotonic() < t0 + 1.0:
                 a.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
                 b.publish("cmd/keyboard", KeyboardCommand(stamp=2.0, linear=1, angular=0))
                 robot.publish("cmd/keyboard", KeyboardCommand(stamp=3.0, linear=1, angular=0))  # the daemon's own
+                rounds += 1
                 await asyncio.sleep(0.003)
+            sent_s = time.monotonic() - t0
             await asyncio.sleep(0.3)
         while sub.pending():
             m = await sub.get(timeout=1.0)
             got[int(m.stamp)] = got.get(int(m.stamp), 0) + 1
-        assert 10 <= got[1] <= 26 and 10 <= got[2] <= 26, got   # each client at about 20 per second
-        assert got[3] > 100, got                                  # local publishers are not limited
+        most = 20.0 * sent_s + 6  # the limit over the sending time, and a few of the settle's edges
+        assert 10 <= got[1] <= most and 10 <= got[2] <= most, (got, rounds, sent_s)  # each client at about 20 per second
+        assert got[3] == rounds, (got, rounds, sent_s)                               # local publishers are not limited
 
 
 LARGE_SENDER = textwrap.dedent('''

@@ -112,9 +112,9 @@ async def test_ready_waits_for_every_critical_service(notify_socket, endpoint):
         d = Daemon(cfg, extras={"crashy": {"crash_in": "start"}})
         try:
             await asyncio.wait_for(d.start(), 10)
-            await asyncio.sleep(0.4)  # several failed starts
+            await wait_until(lambda: d.runners["crashy"].restarts >= 2, 20,
+                             lambda: f"several failed starts (restarts {d.runners['crashy'].restarts})")
             msgs = [m for _, m in drain(notify_socket)]
-            assert d.runners["crashy"].restarts >= 2
         finally:
             await asyncio.wait_for(d.stop(), 10)
         assert any(m.startswith("READY=1") for m in msgs) is expect_ready, (critical, msgs)

@@ -12,6 +12,8 @@ from amrd.daemon import Daemon
 from amrd.messages.types import SimTruth
 from amrd.simulation import sim_daemon
 
+from conftest import wait_until
+
 
 def sim_only_config(endpoint: str, **sim):
     return config_from_dict({
@@ -42,8 +44,8 @@ async def test_sim_world_publishes_truth_and_health(endpoint):
         gaps = [b - a for a, b in itertools.pairwise(stamps)]
         assert 0.03 < sum(gaps) / len(gaps) < 0.08
         assert abs(world.time - clock.now()) < 0.2
-        await asyncio.sleep(1.3)  # the gauges are set once per wall second
         counters = daemon.service("sim_world").health.counters
+        await wait_until(lambda: "real_time_factor" in counters, 30, "the gauges (set once per wall second)")
         assert counters["collisions"] == 0 and counters["min_clearance_m"] > 0
         assert counters["time_scale"] == 2.0
         assert 1.5 < counters["real_time_factor"] < 2.5

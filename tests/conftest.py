@@ -36,6 +36,19 @@ async def wait_until(pred, timeout_s: float, what="the condition", poll_s: float
         await asyncio.sleep(poll_s)
 
 
+async def until_matched(bus, topic: str, timeout_s: float = 30.0, *, query: bool = False) -> None:
+    """Until ``bus``'s zenoh session knows a subscriber of ``topic`` (``query``: a queryable): a
+    put or a query sent before then is lost, so a test waits for this rather than for a fixed
+    time (zenoh's matching status of a publisher or querier declared for the check only)."""
+    session = bus._session
+    probe = (session.declare_querier if query else session.declare_publisher)(bus.key(topic))
+    try:
+        await wait_until(lambda: probe.matching_status.matching, timeout_s,
+                         f"a {'queryable' if query else 'subscriber'} of {topic!r} known to the session")
+    finally:
+        probe.undeclare()
+
+
 def grid_planner(grid, *, image=None, **changes):
     """A ``GridPlanner`` of ``grid`` with the shipped ``planner`` and ``robot`` sections, the
     planner's ``changes`` applied and validated (``Section.replaced``): a test names each value it

@@ -17,6 +17,7 @@ from amrd.messages.types import Path, Pose, TrackerTarget, TrackingStatus, Veloc
 from amrd.planning import GridPlanner
 from amrd.services.controller import ControllerService
 
+from conftest import until_matched
 from test_mapserver_service import buses, running
 
 
@@ -100,7 +101,7 @@ async def test_computer_mode_commands_safety_and_end_states():
             m = await wait_msg(wheels, lambda m: True, what="idle zero command")
             assert (m.v_mps, m.omega_radps, m.enabled, m.source) == (0.0, 0.0, False, "nav") and "no active goal" in m.reason
             with PoseFeed(client, clock, (0.0, 0.8, 0.3)) as feed:
-                await asyncio.sleep(0.2)
+                await until_matched(client, "path")
                 client.publish("path", straight_path(clock))
                 st = await wait_msg(status, lambda s: s.state == "active" and s.goal_id == 1, what="active")
                 t = await wait_msg(targets, lambda t: t.goal_id == 1, what="a target")
@@ -171,7 +172,7 @@ async def test_goal_fails_when_the_pose_stays_untrusted():
         status = client.subscribe("controller/status", TrackingStatus, maxsize=64)
         async with running(ControllerService, config, bus, clock):
             with PoseFeed(client, clock, (0.0, 1.0, 0.0)) as feed:
-                await asyncio.sleep(0.1)
+                await until_matched(client, "path")
                 client.publish("path", straight_path(clock))
                 await wait_msg(status, lambda s: s.state == "active", what="active")
                 feed.paused = True
@@ -188,7 +189,7 @@ async def test_mcu_mode_publishes_targets_and_the_mcus_command_and_stops_with_a_
         targets = client.subscribe("tracker/target", TrackerTarget, maxsize=64)
         async with running(ControllerService, config, bus, clock):
             with PoseFeed(client, clock, (0.0, 1.0, 0.0)) as feed:
-                await asyncio.sleep(0.1)
+                await until_matched(client, "path")
                 client.publish("path", straight_path(clock))
                 t = await wait_msg(targets, lambda t: t.goal_id == 1 and not t.final, what="a target")
                 assert (t.x, t.y) == pytest.approx((0.25, 1.0))
@@ -235,7 +236,7 @@ async def test_closed_loop_drives_a_simulated_robot_to_the_goal():
         async with running(ControllerService, config, bus, clock):
             sim = asyncio.ensure_future(robot())
             try:
-                await asyncio.sleep(0.1)
+                await until_matched(client, "path")
                 client.publish("path", Path(stamp=clock.now(), frame_id="map", points=res.points, goal_id=7, goal_theta=-2.0))
                 st = await wait_msg(status, lambda s: s.state in ("reached", "failed", "aborted"), timeout=40, what="the end")
             finally:
@@ -264,7 +265,7 @@ async def test_rpp_law_drives_at_its_speed_and_slows_near_an_obstacle_of_the_lay
         async with running(ControllerService, config, bus, clock) as ctl:
             assert ctl.health.counters["law"] == "rpp"
             with PoseFeed(client, clock, (0.0, 1.0, 0.0)):
-                await asyncio.sleep(0.2)
+                await until_matched(client, "path")
                 client.publish("path", straight_path(clock))
                 m = await wait_msg(nav, lambda m: m.enabled, what="rpp drive")
                 assert m.v_mps == pytest.approx(free) and abs(m.omega_radps) < 1e-9

@@ -15,7 +15,7 @@ from amrd.bus import Bus, BusClosed, BusError, BusTimeout, EndpointInUse, NotCon
 from amrd.config import AmrdConfig, BusConfig
 from amrd.messages import LaserScan, Message, Pose, Refusal
 
-from conftest import wait_until
+from conftest import until_matched, wait_until
 
 
 def scan(n: int = 1600, stamp: float = 1.0) -> LaserScan:
@@ -37,15 +37,21 @@ async def pair(endpoint):
         daemon.close()
 
 
-async def settle() -> None:
-    await asyncio.sleep(0.15)  # declarations propagate to the other session
+async def settle(client, topic: str | None = None, *, query: bool = False) -> None:
+    """Until the client's session knows the daemon's subscriber (``query``: queryable) of
+    ``topic``; without one (several declarations, where the first known says nothing of the
+    others), a pause for the declarations to propagate."""
+    if topic is None:
+        await asyncio.sleep(0.15)
+    else:
+        await until_matched(client, topic, query=query)
 
 
 async def test_publish_subscribe_roundtrip_and_latest(pair):
     daemon, client = pair
     sub = daemon.subscribe("scan", LaserScan, maxsize=4)
     assert sub.latest() is None
-    await settle()
+    await settle(client, "scan")
     sent = scan(stamp=42.0)
     client.publish("scan", sent)
     got = await sub.get(timeout=3)
@@ -61,7 +67,7 @@ async def test_local_only_takes_this_sessions_puts_and_remote_only_the_others(pa
     local = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8, local_only=True)
     remote = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8, remote_only=True)
     both = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8)
-    await settle()
+    await settle(client)
     client.publish("cmd/vel/safe", Pose(stamp=1.0, frame_id="map", x=1.0, y=0.0, theta=0.0))
     daemon.publish("cmd/vel/safe", Pose(stamp=2.0, frame_id="map", x=2.0, y=0.0, theta=0.0))
     await wait_until(lambda: both.received == 2, 3.0)
@@ -79,7 +85,7 @@ async def test_local_only_takes_this_sessions_puts_and_remote_only_the_others(pa
 async def test_bounded_queue_drops_oldest_and_counts(pair):
     daemon, client = pair
     sub = daemon.subscribe("pose", Pose, maxsize=3)
-    await settle()
+    await settle(client, "pose")
     for i in range(10):
         client.publish("pose", Pose(stamp=float(i), frame_id="map", x=float(i), y=0.0, theta=0.0))
     await wait_until(lambda: sub.received == 10, 3.0)
@@ -94,7 +100,7 @@ async def test_bounded_queue_drops_oldest_and_counts(pair):
 async def test_malformed_payloads_are_counted_never_raised(pair):
     daemon, client = pair
     sub = daemon.subscribe("scan", LaserScan, maxsize=8)
-    await settle()
+    await settle(client, "scan")
     bad = [os.urandom(64), b"", msgpack.packb({"_s": "amrd/Pose", "_v": 1}),  # wrong schema
            msgpack.packb([1, 2, 3]), Pose(stamp=0, frame_id="map", x=1, y=2, theta=3).encode()]
     for payload in bad:
@@ -110,7 +116,7 @@ async def test_malformed_payloads_are_counted_never_raised(pair):
 async def test_wildcard_subscription_reports_topics_and_any_schema(pair):
     daemon, client = pair
     sub = daemon.subscribe("health/*", Message, maxsize=8)
-    await settle()
+    await settle(client, "health/a")
     client.publish("health/a", Pose(stamp=0, frame_id="map", x=1, y=0, theta=0))
     client.publish("other", Pose(stamp=0, frame_id="map", x=2, y=0, theta=0))
     client.publish("health/b", scan(8))
@@ -121,7 +127,7 @@ async def test_wildcard_subscription_reports_topics_and_any_schema(pair):
 async def test_async_iteration_ends_on_close(pair):
     daemon, client = pair
     sub = daemon.subscribe("pose", Pose, maxsize=8)
-    await settle()
+    await settle(client, "pose")
     for i in range(3):
         client.publish("pose", Pose(stamp=0, frame_id="map", x=float(i), y=0, theta=0))
     await wait_until(lambda: sub.received == 3, 3.0)
@@ -153,7 +159,8 @@ async def test_queryable_roundtrip_errors_and_malformed_requests(pair):
 
     daemon.declare_queryable("goal", goal)
     daemon.declare_queryable("broken", broken)
-    await settle()
+    await settle(client, "goal", query=True)
+    await settle(client, "broken", query=True)
     assert await client.query("goal", {"op": "set", "x": 1.5}) == {"ok": True, "x": 3.0}
     # a refusal, plain or typed, goes on the wire as the typed Refusal
     jump = await client.query("goal", {"op": "jump"})
@@ -183,7 +190,7 @@ async def test_query_without_responder_and_timeout(pair):
         return {}
 
     daemon.declare_queryable("slow", slow)
-    await settle()
+    await settle(client, "slow", query=True)
     t0 = time.monotonic()
     with pytest.raises(BusTimeout, match="no reply to 'slow' within 0.3 s"):
         await client.query("slow", {}, timeout=0.3)
@@ -233,7 +240,7 @@ async def test_per_topic_stats_are_bounded(pair, monkeypatch):
     monkeypatch.setattr(bus_mod, "MAX_TRACKED_TOPICS", 3)
     daemon, client = pair
     sub = daemon.subscribe("fuzz/*", Pose, maxsize=64)
-    await settle()
+    await settle(client, "fuzz/t0")
     for i in range(6):
         client.publish_bytes(f"fuzz/t{i}", b"\xc1")
     await wait_until(lambda: sub.errors == 6, 3.0)
@@ -251,7 +258,7 @@ async def test_query_all_collects_every_replier(pair):
 
     for name in ("a", "b", "c"):
         daemon.declare_queryable(f"svc/{name}/info", answer(name))
-    await settle()
+    await settle(client)
     replies = await client.query_all("svc/*/info", {}, timeout=2)
     assert sorted((t, r["name"]) for t, r in replies) == [("svc/a/info", "a"), ("svc/b/info", "b"), ("svc/c/info", "c")]
 
@@ -265,7 +272,7 @@ async def test_scope_undeclares_what_a_service_declared_and_keeps_counters(pair)
         return {}
 
     scope.declare_queryable("svc/q", handler)
-    await settle()
+    await settle(client, "pose")
     client.publish_bytes("pose", b"\xc1")
     client.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))
     await wait_until(lambda: sub.received == 1 and sub.errors == 1, 3.0)
@@ -285,7 +292,7 @@ async def test_a_burst_wakes_a_waiting_reader_once_and_a_cancelled_reader_loses_
     reader cancelled while waiting leaves the next message in the queue."""
     daemon, client = pair
     sub = daemon.subscribe("pose", Pose, maxsize=100)
-    await settle()
+    await settle(client, "pose")
     releases = []
     release = sub._release
     sub._release = lambda w: (releases.append(w), release(w))  # what call_soon_threadsafe runs
@@ -326,7 +333,7 @@ async def test_no_message_lost_when_timeouts_race_deliveries(pair):
     delivered exactly once and in order (a timeout racing a delivery leaves the message queued)."""
     daemon, client = pair
     sub = daemon.subscribe("pose", Pose, maxsize=1000)
-    await settle()
+    await settle(client, "pose")
     n = 300
 
     def send() -> None:
@@ -358,7 +365,7 @@ async def test_no_message_lost_when_timeouts_race_deliveries(pair):
 async def test_drop_oldest_while_a_reader_waits_and_close_wakes_it(pair):
     daemon, client = pair
     sub = daemon.subscribe("pose", Pose, maxsize=2)
-    await settle()
+    await settle(client, "pose")
     reader = asyncio.ensure_future(sub.get(timeout=3))
     await asyncio.sleep(0)
     assert sub._waiter is not None  # the reader waits on the queue's waiter

@@ -17,6 +17,8 @@ from amrd.config import AmrdConfig, BusConfig
 from amrd.log import configure_logging, get_logger
 from amrd.messages import GoalRequest, KeyboardCommand, LaserScan, Pose, Refusal, StatusReply, StatusRequest
 
+from conftest import until_matched
+
 STATUS_SERVICES: dict = {}
 
 
@@ -51,7 +53,7 @@ async def robot(endpoint):
 async def test_goals_status_and_refusals(robot, endpoint):
     hub, goals = robot
     async with RobotClient(endpoint, timeout=2.0) as c:
-        await asyncio.sleep(0.1)
+        await until_matched(c._bus, "goal", query=True)
         assert (await c.set_goal(1.0, 2.0, 0.5)).goal_id == 1
         assert goals == [GoalRequest(op="set", x=1.0, y=2.0, theta=0.5)]
         await c.set_goal(1, 2)
@@ -82,6 +84,7 @@ async def test_pose_subscribe_and_keyboard(robot, endpoint):
     async with RobotClient(endpoint, timeout=0.3) as c:
         with pytest.raises(BusTimeout, match="no pose received on 'pose' within 0.3 s"):
             await c.pose()
+        await until_matched(hub, "pose")
         hub.publish("pose", Pose(stamp=1.0, frame_id="map", x=1.0, y=2.0, theta=0.1))
         p = await c.pose(timeout=2.0)
         assert p.xyt == (1.0, 2.0, 0.1) and (await c.pose()).x == 1.0  # the latest, without waiting
@@ -101,7 +104,7 @@ async def test_pose_subscribe_and_keyboard(robot, endpoint):
         await asyncio.wait_for(task, 3)
         assert received == [5.0, 6.0]
 
-        await asyncio.sleep(0.1)
+        await until_matched(c._bus, "cmd/keyboard")
         c.send_keyboard(1, -1)
         m = await kb.get(timeout=2)
         assert (m.linear, m.angular) == (1, -1)

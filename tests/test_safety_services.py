@@ -16,7 +16,7 @@ from amrd.safety import stop_reach_m
 from amrd.services.arbiter import ArbiterService
 from amrd.services.collision_monitor import CollisionMonitorService
 
-from conftest import LoopLag, wait_until
+from conftest import LoopLag, until_matched, wait_until
 from test_control_service import wait_msg
 from test_mapserver_service import buses, running
 
@@ -107,7 +107,7 @@ async def test_arbiter_rate_limits_a_keyboard_flood_and_refuses_cmd_wheels_unles
         async with running(ArbiterService, config, bus, clock) as arb:
             assert arb.wheels_sub is None  # not even subscribed by default
             out = bus.subscribe("cmd/vel/arbitrated", VelocityCommand, maxsize=4096)
-            await asyncio.sleep(0.3)
+            await until_matched(client, "cmd/keyboard")
             n0 = arb.health.counters["published"]
             t0 = clock.now()
             for i in range(3000):  # a flood, as fast as the client can publish

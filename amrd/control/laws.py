@@ -135,14 +135,10 @@ class RegulatedPurePursuit(ControlLaw):
     name = "rpp"
 
     def __init__(self, params: RppConfig, max_v: float, max_w: float) -> None:
-        """``params`` is the ``controller.rpp`` section with ``lookahead_m`` resolved (``make_law``)."""
+        """``params`` is the ``controller.rpp`` section with ``lookahead_m`` resolved (``make_law``;
+        the section's fields are the one check of its values)."""
         if params.lookahead_m is None:
             raise ControlError("rpp lookahead_m must be resolved to a distance (make_law takes the tracker's T for None)")
-        for name in ("lookahead_m", "desired_linear_speed_mps", "min_radius_m", "cost_scaling_dist_m",
-                     "approach_scaling_dist_m", "rotate_speed_radps"):
-            v = getattr(params, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ControlError(f"rpp {name} must be a finite number > 0, got {v!r}")
         self.p = params
         self.lookahead_m: float = params.lookahead_m
         self.max_v, self.max_w = max_v, max_w

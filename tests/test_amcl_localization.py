@@ -175,6 +175,51 @@ def test_kidnapped_robot_recovers_only_with_recovery_on(room, recovery):
         assert back is None or back > 10.0
 
 
+def _turning_in_place(amcl: Amcl, room: OccupancyGrid, seed: int, start, scans: int, *, teleport_to=None):
+    """Turn in place at ``start`` for ``scans`` scans at the e2e test's 1.1 rad/s and 15 Hz;
+    ``teleport_to`` (x, y): the robot is carried there first, turned by 90 deg, unseen by the
+    odometry. Yields (truth, result) per update."""
+    rng = np.random.default_rng(seed)
+    odo, lidar = DriftingOdometry(rng), NoisyLidar(RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD), rng, mount=MOUNT)
+    truth = tuple(start)
+    for k in range(scans):
+        turned = (truth[0], truth[1], truth[2] + 1.12 / 15.0)
+        odo.step(truth, turned)
+        truth = turned if k or teleport_to is None else (teleport_to[0], teleport_to[1], turned[2] + math.pi / 2)
+        res = amcl.update(odo.pose, *lidar.scan(truth))
+        if res is not None:
+            yield truth, res
+
+
+@pytest.mark.parametrize("seed", [0, 6])
+def test_a_kidnapped_robot_is_found_at_its_true_place_not_at_the_rooms_look_alike(room, seed):
+    """Tracked at A, carried unseen to B and turned by 90 deg (the e2e test's kidnapping). The
+    seed room is nearly symmetric under a half turn: the look-alike of B 3.4 m away fits B's scans
+    only 0.08 nats a beam worse, and random injection that finds it first gives it the cloud;
+    the true place, never sampled close enough, could not win it back (seed 0 ended there on the
+    rule without kidnap detection, seed 6 under Nav2's heaviest cluster). The tracked pose's own
+    fit (0.6-3.3 nats a beam below the long-term one) shows the kidnapping: the filter
+    relocalizes globally and every place competes from an even start, so it ends at B."""
+    a = (0.5, 0.6, 0.0)
+    cfg = AmclConfig(seed=seed, initial_pose={"x_m": a[0], "y_m": a[1], "theta_rad": a[2]})
+    amcl = Amcl(cfg, MOUNT, seed=seed)
+    amcl.set_map(room)
+    before = list(_turning_in_place(amcl, room, seed, a, 40))
+    assert before[-1][1].localized and math.dist(before[-1][1].pose[:2], a[:2]) < 0.05
+    after = list(_turning_in_place(amcl, room, seed + 100, before[-1][0], 150, teleport_to=(0.7, 2.6)))
+    errors = [math.dist(r.pose[:2], t[:2]) for t, r in after]
+    jumps = [(i, r.jump) for i, (_, r) in enumerate(after) if r.jump]
+    back = next((i for i in range(len(errors) - 4) if max(errors[i:i + 5]) < 0.2), None)
+    print(f"\nkidnapped A -> B, seed {seed}: relocalized {amcl.relocalizations}x, back within 0.2 m at update {back}; "
+          f"jumps {jumps[:12]}; errors {[round(e, 2) for e in errors[:30]]}")
+    assert errors[0] > 1.5  # really lost
+    assert amcl.relocalizations >= 1, f"the lost tracked pose was never relocalized: jumps {jumps}"
+    first = next(i for i, j in jumps if j == "relocalized")
+    assert first < cfg.kidnapped_min_updates + 5, f"relocalized only at update {first}: jumps {jumps}"
+    assert back is not None and back < 40, f"not back at B: errors {errors}"
+    assert max(errors[back:]) < 0.2 and after[-1][1].localized, f"left B again: errors {errors[back:]}"
+
+
 def test_a_map_change_rebuilds_the_field_and_keeps_tracking(room):
     amcl = Amcl(AmclConfig(seed=51), MOUNT, seed=51)
     amcl.set_map(room)

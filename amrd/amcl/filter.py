@@ -311,6 +311,16 @@ class ParticleFilter:
             f.inv_res, f.log_pz_outside, self.config.nonfree_log_penalty, 0.0, 1.0, np.empty((1, 2)))
         return float(log_total)
 
+    def best_fit_near(self, x: float, y: float, radius_m: float) -> float:
+        """The highest log p(z | particle) of the last ``weigh`` among the particles within
+        ``radius_m`` of (x, y), -inf when there is none: how well the cloud there explains the
+        scan, its motion noise allowed for (a pose moved by a lagging odometry alone may not)."""
+        n = self.n
+        p = self.poses[:n]
+        # a particle that had no weight was not weighed (its log-likelihood slot holds 0)
+        near = ((p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2 <= radius_m * radius_m) & (self._scratch[:n, 1] > -np.inf)
+        return float(np.max(self._scratch[:n, 0][near])) if near.any() else -math.inf
+
     def resample(self, p_random: float) -> int:
         """KLD resampling; call ``estimate()`` first (it computes the roughening spreads)."""
         c = self.config
@@ -408,7 +418,8 @@ class UpdateResult:
     odom_jump: bool = False  # the odometry increment was faster than the robot can move (odom_jump_check)
     # the heaviest cluster lay farther than global_jump_distance_m from the tracked pose: "held"
     # (the tracked cluster stayed the estimate), "taken" (the estimate jumped), "dismissed" (a far
-    # majority against a tracked pose that still fits: the cloud was placed back at the tracked pose)
+    # majority against a tracked pose that still fits: the cloud was placed back at the tracked pose),
+    # "relocalized" (the tracked pose itself was lost, kidnapped_min_loss_per_beam: a global spread)
     jump: str = ""
     jump_m: float = 0.0  # how far the heaviest cluster lay from the tracked pose (m)
     jump_weight: float = 0.0  # the heaviest cluster's share of the weight
@@ -433,6 +444,7 @@ class Amcl:
         self.jumps_held = 0
         self.jumps_taken = 0
         self.jumps_dismissed = 0  # far majorities against a tracked pose that still fit (global_jump_min_loss_per_beam)
+        self.relocalizations = 0  # global relocalizations of a lost tracked pose (kidnapped_min_loss_per_beam)
         self._seed_seq = np.random.SeedSequence(seed)
         self.field: LikelihoodField | None = None
         self.pf: ParticleFilter | None = None
@@ -457,6 +469,7 @@ class Amcl:
         # estimate is a tracked pose the jump rule holds on to, however wide the cloud grows
         # along a corridor
         self._tracking = False
+        self._lost_updates = 0  # updates in a row the tracked pose failed (kidnapped_min_loss_per_beam)
 
     # --- map and initialisation ------------------------------------------------------------
     def build_field(self, grid: OccupancyGrid) -> LikelihoodField:
@@ -593,6 +606,7 @@ class Amcl:
         self.last_result = None  # a new belief: nothing tracked to hold on to, nothing to reject by
         self._contender, self._contender_updates = None, 0
         self._tracking = False
+        self._lost_updates = 0
         self.force_update = True
         if self.last_odom is not None and not self.pf.dense:  # type: ignore[union-attr]
             mean, _, _, _ = self.pf.estimate()  # type: ignore[union-attr]
@@ -703,8 +717,20 @@ class Amcl:
                 else:
                     self.w_fast += c.recovery_alpha_fast * (w_avg - self.w_fast)
         self.updates += 1
+        # a tracked pose that itself no longer explains the scans is lost (a kidnapped robot): its
+        # fit, against what the filter has seen long-term, is the evidence, whatever the far
+        # clusters injection found meanwhile (in a room with look-alike walls the first one found
+        # takes the cloud, and the true place, never sampled close enough, cannot win it back)
+        lost = False
+        recovery = c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0
+        if recovery and self._tracking and nb and self.w_slow > 0.0 and not pf.dense:
+            if pf.best_fit_near(tracked[0], tracked[1], c.global_jump_distance_m) / nb < math.log(self.w_slow) - c.kidnapped_min_loss_per_beam:
+                self._lost_updates += 1
+            else:
+                self._lost_updates = 0
+            lost = self._lost_updates >= c.kidnapped_min_updates
         p_random = 0.0
-        if c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0 and self.w_slow > 0.0:
+        if recovery and self.w_slow > 0.0:
             p_random = min(c.recovery_max_random_fraction, max(0.0, 1.0 - self.w_fast / self.w_slow))
         resampled = False
         cluster_jump, jump_m, jump_w, tracked_loss, reseeded = "", 0.0, 0.0, 0.0, False
@@ -783,6 +809,14 @@ class Amcl:
             localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff, beams_skipped=skipped,
             readings_short=short, odom_jump=odom_jumped, jump=cluster_jump, jump_m=jump_m, jump_weight=jump_w,
             tracked_loss=tracked_loss, evidence=evidence)
+        if lost:
+            # relocalize globally: every place competes from an even start (the next update
+            # weighs the spread); the pose published meanwhile is this update's, not trusted
+            self.global_localization()
+            self.relocalizations += 1
+            res.jump = "relocalized"
+            res.localized = False
+            return res
         self.last_result = res
         if res.localized or self.is_localized(cov):
             self._converging = False

@@ -76,6 +76,18 @@ class AmclConfig(Section):
         "the tracked pose explains the scan better than it; at 0.2 (the scan alone 1.6e5 times likelier at the far "
         "cluster over 60 beams) the seed room's kidnapped robot, whose tracked pose fits a single scan now and "
         "then, was held 3.5 m off in two of four full-suite runs")
+    kidnapped_min_loss_per_beam: float = Field(
+        0.5, gt=0, description="a tracked pose whose own fit to the scan (the laser model's log-likelihood per beam at "
+        "the best particle within global_jump_distance_m of the tracked pose) lies this far below the filter's long-term fit (ln w_slow) for "
+        "kidnapped_min_updates updates in a row is lost (a kidnapped robot), and the filter relocalizes globally, as "
+        "amcl/global_localization does (nats a beam): every place then competes from an even start, where random "
+        "injection alone let the first look-alike it found take the cloud (the seed room's kidnapped robot: the "
+        "tracked pose falls 0.6-3.3 below, the room's half-turn look-alike of the truth 0.08 below the truth; "
+        "relocalizing, 30 of 30 offline kidnappings were back within 5 updates, against 48 of 50 without, some only "
+        "after 100 updates; part of the recovery: off with recovery_alpha_* 0)")
+    kidnapped_min_updates: int = Field(
+        3, ge=1, description="... the updates in a row the tracked pose must fail by that much (one scan is not "
+        "sustained evidence: a person passing, a match glitch)")
     laser_model: Literal["likelihood_field"] = "likelihood_field"
     laser_deskew: bool = Field(True, description="undo the robot's motion during a revolution (LaserScan.time_offset "
                                "and the odometry) before weighing")

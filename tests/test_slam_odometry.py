@@ -57,18 +57,32 @@ def test_a_gap_starts_a_new_segment_and_bad_samples_are_refused():
 # ---------------------------------------------------------------- odometry against the match
 
 def test_odometry_trust_learns_how_good_the_odometry_is_from_well_conditioned_matches():
+    """Over baselines of half a metre of well-conditioned matches: a 2 % scale error is learned as
+    such, whatever the match's own millimetre jitter; a poor odometry (a step's increment 25 % long
+    and 10 % sideways, persisting) leaves the threshold low; a weakly conditioned match breaks the
+    baseline and teaches nothing; a turn in place carries no length."""
     rng = np.random.default_rng(2)
-    good, poor = OdometryTrust(0.0025, learn_condition=SLAM.odometry_learn_condition), OdometryTrust(0.0025, learn_condition=SLAM.odometry_learn_condition)
+    cond = SLAM.odometry_learn_condition
+    good, poor = OdometryTrust(0.0025, learn_condition=cond), OdometryTrust(0.0025, learn_condition=cond)
     floor, ceiling = 0.02, 0.3
     assert good.degenerate_condition((0.05, 0.0, 0.0), floor, ceiling) == floor  # nothing learned yet: the match's own
-    for _ in range(200):
+    for k in range(200):
         step = (0.05, 0.0, 0.0)
-        good.update((0.051, 0.0, 0.0), (0.05 + rng.normal(0, 3e-4), rng.normal(0, 3e-4), 0.0), 0.6)  # 2 % scale error
-        poor.update((0.05 * (1 + rng.normal(0, 0.25)), rng.normal(0, 0.01), 0.0), step, 0.6)  # ACES-like: ~25 % a step
-        good.update((0.051, 0.0, 0.0), (0.3, 0.0, 0.0), 0.1)  # a weakly conditioned match teaches nothing
-        good.update((0.001, 0.0, 0.0), (0.3, 0.0, 0.0), 0.9)  # nor does a step too short to measure
-    assert good.samples == poor.samples == 200
-    assert 0.01 < math.sqrt(good.var_per_m2) < 0.03 and 0.15 < math.sqrt(poor.var_per_m2) < 0.4
+        # 2 % scale error; the match jitters by 3 mm a scan against its map (its increments: differences)
+        jitter = rng.normal(0, 3e-3, (2, 2))
+        good.update((0.051, 0.0, 0.0), (0.05 + jitter[0, 0] - jitter[1, 0], jitter[0, 1] - jitter[1, 1], 0.0), 0.6)
+        poor.update((0.0625, 0.005, 0.0), step, 0.6)
+        if k % 5 == 4:
+            good.update((0.0, 0.0, 0.3), (0.0, 0.001, 0.3), 0.9)  # a turn in place: no length, its jitter only
+    assert good.samples >= 8 and poor.samples >= 10
+    taught = good.samples
+    good.update((0.051, 0.0, 0.0), (0.3, 0.0, 0.0), 0.1)  # a weakly conditioned match teaches nothing
+    for _ in range(9):  # 0.46 m: under the 0.5 m baseline counted from the weak match on
+        good.update((0.051, 0.0, 0.0), (0.05, 0.0, 0.0), 0.6)
+    assert good.samples == taught  # the baseline started again after it
+    good.update((0.051, 0.0, 0.0), (0.05, 0.0, 0.0), 0.6)
+    assert good.samples == taught + 1
+    assert 0.01 < math.sqrt(good.var_per_m2) < 0.03 and 0.08 < math.sqrt(poor.var_per_m2) < 0.2
     assert good.degenerate_condition((0.05, 0.0, 0.0), floor, ceiling) == ceiling
     assert poor.degenerate_condition((0.05, 0.0, 0.0), floor, ceiling) < 0.2
     # a longer step has a larger odometry variance: the match holds more of it
@@ -112,13 +126,25 @@ def test_with_good_odometry_the_match_does_not_slide_along_a_corridor():
         scans.append((r[ok], bear[ok]))
     odom_error = math.hypot(odom[-1][0] - truth[-1][0], odom[-1][1] - truth[-1][1])
     final = {}
+    enter = next(k for k, p in enumerate(truth) if p[0] > 7.0)  # into the corridor
     for sigma in (0.0, SlamConfig().odometry_match_sigma_m):
         m = ScanMatcher(SlamConfig().replaced(size_cells=1024, odometry_match_sigma_m=sigma), initial_pose=truth[0])
         for k, (r, a) in enumerate(scans):
             pose = m.process(0.1 * k, r, a, odom=odom[k]).pose
+            if k == enter:
+                at_entry, cov_entry = pose, m.odom_covariance
         final[sigma] = math.hypot(pose[0] - truth[-1][0], pose[1] - truth[-1][1])
         assert m.lost_scans == 0
     slid, held = final[0.0], final[SlamConfig().odometry_match_sigma_m]
-    print(f"corridor, 2 % odometry: odometry alone {odom_error:.2f} m, match without the odometry's hold {slid:.2f} m, with it {held:.2f} m")
+    # the held stretch's covariance: along the corridor it grows as the odometry's error can
+    # (2 % of 23 m), across it stays the match's
+    grown = m.odom_covariance - cov_entry
+    travel_error = abs((pose[0] - at_entry[0]) - (truth[-1][0] - truth[enter][0]))
+    along, across = math.sqrt(grown[0, 0]), math.sqrt(max(grown[1, 1], 0.0))
+    print(f"corridor, 2 % odometry: odometry alone {odom_error:.2f} m, match without the odometry's hold {slid:.2f} m, "
+          f"with it {held:.2f} m; in the corridor the travel's error {travel_error:.3f} m, the odometry covariance's "
+          f"std along {along:.3f} m, across {across:.4f} m")
     assert slid > 2.0 * odom_error  # the slide is real
     assert held < 0.5 * odom_error
+    assert travel_error < along < 0.1 * (truth[-1][0] - truth[enter][0])
+    assert across < 0.1 * along

@@ -19,6 +19,8 @@ import collections
 import math
 from typing import Any
 
+from ..geometry import compose
+
 
 class OdometryError(ValueError):
     """A wheel-speed sample that cannot be used (names what was wrong)."""
@@ -91,6 +93,10 @@ class WheelOdometry:
         return self.segment, _arc(a[1], a[2], a[3], 0.5 * (a[4] + b[4]), 0.5 * (a[5] + b[5]), stamp - a[0])
 
 
+def _finite(p) -> bool:
+    return len(p) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in p)
+
+
 def _arc(x: float, y: float, th: float, v: float, w: float, dt: float) -> tuple[float, float, float]:
     """Pose after driving (v, omega) for dt from (x, y, th): the chord along the mid heading."""
     dth = w * dt
@@ -111,10 +117,11 @@ class OdometryTrust:
     eigenvalue over its strong one), the match's variance along the weak direction is about
     ``match_sigma_m**2 / c``, ``match_sigma_m`` its precision along the strong one. The
     odometry's variance per step is learned here: the squared difference between the
-    odometry's increment and the match's, in the robot frame, per metre of the step squared,
-    from matches that constrain every direction (condition at least ``learn_condition``: only
-    then is the match's increment the better of the two everywhere), as a running mean over
-    about ``window`` such steps, starting from ``prior_per_m`` until ``window`` steps are in.
+    odometry's increment and the match's over a baseline of ``baseline_m`` travelled, in the
+    frame of its start, per metre squared (running means of both over about ``window``
+    baselines, their ratio), from matches that constrain every direction (condition at least
+    ``learn_condition``: only then is the match's increment the better of the two everywhere),
+    starting from ``prior_per_m``; used from ``min_samples`` baselines on.
     ``degenerate_condition`` says below which condition the odometry is the better along the
     weak direction, so that the matcher holds the pose there at the odometry's prediction
     (the kernel's degenerate step): ``match_sigma_m**2`` over the odometry's variance for this
@@ -125,29 +132,52 @@ class OdometryTrust:
     """
 
     def __init__(self, match_sigma_m: float, *, learn_condition: float, prior_per_m: float = 0.5,
-                 window: int = 50, min_step_m: float = 0.005) -> None:
-        if not (match_sigma_m > 0.0 and prior_per_m > 0.0 and window >= 1 and min_step_m > 0.0):
-            raise ValueError(f"odometry trust: match_sigma_m, prior_per_m, min_step_m must be > 0 and window >= 1, "
-                             f"got {match_sigma_m}, {prior_per_m}, {min_step_m}, {window}")
+                 window: int = 10, min_samples: int = 2, min_step_m: float = 0.005, baseline_m: float = 0.5) -> None:
+        if not (match_sigma_m > 0.0 and prior_per_m > 0.0 and window >= 1 and min_step_m > 0.0 and baseline_m > 0.0):
+            raise ValueError(f"odometry trust: match_sigma_m, prior_per_m, min_step_m, baseline_m must be > 0 and "
+                             f"window >= 1, got {match_sigma_m}, {prior_per_m}, {min_step_m}, {baseline_m}, {window}")
         self.match_var = float(match_sigma_m) ** 2
         self.var_per_m2 = float(prior_per_m) ** 2  # the odometry's variance per step / (step length)^2
         self.learn_condition = float(learn_condition)
         self.window = int(window)
+        self.min_samples = max(1, min(int(min_samples), self.window))
         self.min_step_m = float(min_step_m)
+        self.baseline_m = float(baseline_m)
         self.samples = 0
+        self._err2 = 0.0  # running means over the baselines: squared difference, squared length
+        self._len2 = 0.0
+        self.break_chain()
+
+    def break_chain(self) -> None:
+        """Start the next baseline afresh (a scan with no usable increment: lost, no odometry)."""
+        self._odom_chain = (0.0, 0.0, 0.0)
+        self._match_chain = (0.0, 0.0, 0.0)
+        self._chain_m = 0.0
 
     def update(self, odom_step, match_step, condition: float) -> None:
         """One scan's odometry increment and the match's (robot frame, x, y, theta) and the
-        match's condition."""
-        d = math.hypot(odom_step[0], odom_step[1])
-        if condition < self.learn_condition or d < self.min_step_m:
+        match's condition. Both are chained over consecutive well-conditioned matches until the
+        odometry has travelled ``baseline_m``; the chains' difference is one sample (a less well
+        conditioned match breaks the chain). Over a baseline the odometry's error has grown while
+        the match's stays its own few millimetres against the map; step by step the match's
+        jitter (and a turn in place: millimetres of noise over a step of millimetres) read as an
+        odometry 10-40 % off a step, which kept the pose free along the hospital's corridors."""
+        if condition < self.learn_condition or not (_finite(odom_step) and _finite(match_step)):
+            self.break_chain()
             return
-        e2 = 0.5 * ((odom_step[0] - match_step[0]) ** 2 + (odom_step[1] - match_step[1]) ** 2) / (d * d)
-        if not math.isfinite(e2):
+        self._odom_chain = compose(self._odom_chain, odom_step)
+        self._match_chain = compose(self._match_chain, match_step)
+        self._chain_m += math.hypot(odom_step[0], odom_step[1])
+        if self._chain_m < self.baseline_m:
             return
+        o, m = self._odom_chain, self._match_chain
+        e2 = 0.5 * ((o[0] - m[0]) ** 2 + (o[1] - m[1]) ** 2)
         self.samples += 1
         a = 1.0 / min(self.samples, self.window)
-        self.var_per_m2 += a * (e2 - self.var_per_m2)
+        self._err2 += a * (e2 - self._err2)
+        self._len2 += a * (self._chain_m ** 2 - self._len2)
+        self.var_per_m2 = self._err2 / self._len2
+        self.break_chain()
 
     def variance(self, step_m: float) -> float:
         """The odometry's variance (m^2, per axis) of a step this long, learned."""
@@ -155,7 +185,7 @@ class OdometryTrust:
 
     def degenerate_condition(self, odom_step, floor: float, ceiling: float) -> float:
         """Below this condition the odometry holds the weak direction of this step's match."""
-        if self.samples < self.window:
+        if self.samples < self.min_samples:
             return floor
         c = self.match_var / max(self.variance(math.hypot(odom_step[0], odom_step[1])), 1e-12)
         return min(max(c, floor), ceiling)

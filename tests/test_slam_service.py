@@ -64,7 +64,9 @@ async def test_odometry_mode_publishes_base_link_in_odom_at_scan_rate():
             assert last.stamp == pytest.approx(100.0 + 19 / 15)
             assert math.hypot(last.x - truth[-1][0], last.y - truth[-1][1]) < 0.03
             assert abs(last.theta - truth[-1][2]) < math.radians(1.0)
-            assert np.all(np.isfinite(last.covariance)) and np.all(np.linalg.eigvalsh(last.covariance) > 0)
+            # the odometry's accumulated covariance: what the map does not bound (here, a room:
+            # every direction constrained, nothing held at the prediction)
+            assert np.all(np.isfinite(last.covariance)) and np.all(np.linalg.eigvalsh(last.covariance) >= -1e-12)
             h = svc.health.counters
             assert h["scans"] == 20 and h["state"] == "tracking" and h["lost_scans"] == 0 and h["match_ms"] > 0
             # a scan in the wrong frame is refused and counted, the service goes on

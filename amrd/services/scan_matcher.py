@@ -3,7 +3,9 @@
 Modes (``slam.mode``):
 
 * ``odometry`` -- the seed's virtual odometry: every scan publishes ``odom`` (``Pose`` of
-  base_link in frame ``odom``, with the matcher's covariance); AMCL uses it as its motion input.
+  base_link in frame ``odom``, with the pose's covariance accumulated over the matcher's
+  increments, ``ScanMatcher.odom_covariance``: it grows along a direction the scan did not
+  constrain); AMCL uses it as its motion input.
 * ``mapping`` -- builds the map in frame ``map``: every scan publishes ``slam/pose``; the map is
   published on ``slam/map`` (``OccupancyGridMsg``, cropped to the known area) every
   ``slam.map_publish_period_s``; queryable ``map/save`` ``{"name": NAME}`` (mapping mode; refused with the reason in odometry mode) writes NAME.pgm +
@@ -139,8 +141,11 @@ class ScanMatcherService(Service):
                 self.health.set(key, value)
             if self.loops.errors:
                 self.health.error(f"loop closure: {self.loops.last_error}")
+        # odometry: the pose's covariance accumulated over the increments (REP 105's odom; AMCL's
+        # motion model reads a step's from two of them); mapping: the match's own, in map
+        cov = m.odom_covariance if self.mode == "odometry" else res.covariance
         pose = Pose(stamp=float(msg.stamp), frame_id=self.frame, child_frame_id="base_link", x=float(x), y=float(y),
-                    theta=float(th), covariance=res.covariance)
+                    theta=float(th), covariance=cov)
         self.bus.publish("odom" if self.mode == "odometry" else "slam/pose", pose)
 
     async def _odom_at(self, stamp: float) -> tuple[float, float, float] | None:

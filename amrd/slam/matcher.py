@@ -107,6 +107,18 @@ def _xyt(values) -> tuple[float, float, float]:
     return float(v[0]), float(v[1]), float(v[2])
 
 
+def _weak_eigenvector(h00: float, h01: float, h11: float) -> tuple[float, float]:
+    """Unit eigenvector of the smaller eigenvalue of the 2x2 translation Hessian [[h00, h01],
+    [h01, h11]] (the direction the scan constrains least)."""
+    tr, det = h00 + h11, h00 * h11 - h01 * h01
+    lmin = 0.5 * tr - math.sqrt(max(0.25 * tr * tr - det, 0.0))
+    # (H - lmin I) e = 0: e is orthogonal to the longer row of H - lmin I
+    ax, ay, bx, by = h00 - lmin, h01, h01, h11 - lmin
+    ex, ey = (-ay, ax) if ax * ax + ay * ay >= bx * bx + by * by else (-by, bx)
+    nrm = math.hypot(ex, ey)
+    return (1.0, 0.0) if nrm < 1e-300 else (ex / nrm, ey / nrm)
+
+
 def _finite3(p) -> bool:
     return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
@@ -164,6 +176,10 @@ class ScanMatcher:
         self.odometry_trust = (OdometryTrust(p.odometry_match_sigma_m, learn_condition=p.odometry_learn_condition)
                                if p.odometry_match_sigma_m > 0.0 else None)
         self._degenerate_condition = p.degenerate_condition  # this scan's (see process)
+        # the pose's covariance in the matcher's frame accumulated over the increments (an
+        # odometry's pose covariance, REP 105): what AMCL's motion model reads its steps' from
+        self._odom_cov = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # (xx, xy, xt, yy, yt, tt)
+        self._held_m = 0.0  # distance the odometry has held a direction the scan did not constrain, this stretch
         self.last_update_pose: tuple[float, float, float] | None = None
         self.status = TRACKING
         self.scans = 0
@@ -329,8 +345,11 @@ class ScanMatcher:
                     d2 = (pose[0] - pred[0]) ** 2 + (pose[1] - pred[1]) ** 2
                     cov = cov + np.diag([d2, d2, wrap_angle(pose[2] - pred[2]) ** 2])
 
-        if odom_step is not None and self.odometry_trust is not None and q is not None and status in (TRACKING, DEGENERATE):
-            self.odometry_trust.update(odom_step, between(self.pose, pose), q.condition)
+        if self.odometry_trust is not None:
+            if odom_step is not None and q is not None and status in (TRACKING, DEGENERATE) and not jump:
+                self.odometry_trust.update(odom_step, between(self.pose, pose), q.condition)
+            else:  # no increment to compare this scan's by: the baseline starts again
+                self.odometry_trust.break_chain()
         if not _finite3(pose):  # cannot happen by construction; never leak it
             pose, status = pred, LOST
         if not _finite3(pose):
@@ -390,6 +409,8 @@ class ScanMatcher:
             self.velocity = _xyt(p.lost_velocity_decay * v for v in self.velocity)
         if status == RECOVERED:
             self._track.clear()  # the jump is no motion: measure from the recovered pose on
+        if self.scans > 0:
+            self._accumulate(self.pose, pose, self._step_covariance(q, status, odom_step))
         self._track.append((float(stamp), pose))
         self.pose = pose
         self.last_stamp = float(stamp)
@@ -670,6 +691,50 @@ class ScanMatcher:
         d = between(self.last_update_pose, pose)
         return (math.hypot(d[0], d[1]) >= self.params.map_update_distance_m
                 or abs(d[2]) >= self.params.map_update_angle_rad)
+
+    def _step_covariance(self, q: _Quality | None, status: str, odom_step):
+        """The covariance this scan's increment adds to the odometry's (the matcher's frame; its
+        six distinct entries xx, xy, xt, yy, yt, tt): what does not stay bounded by the map. A
+        match fixes the pose against its map where its scan constrains it: its own millimetre
+        jitter does not add up from scan to scan, and adds nothing. Along the weak direction of a
+        match whose step the prediction held there (the kernel's subspace step,
+        ``_degenerate_condition``: the scan did not constrain it) the pose moved as the
+        prediction said, and that error adds up: with wheel odometry, a wheel's scale error
+        persists, so over a stretch of L metres held the error grows as s L (s^2: the odometry's
+        error per metre squared that ``OdometryTrust`` learned, both axes), not as the square
+        root of the steps, and each step adds s^2 ((L + d)^2 - L^2). Without odometry (or before
+        its error is learned) nothing is added: the constant-velocity model's error along a
+        corridor has no measure here. A stretch ends with a match that constrains every direction (condition at least
+        ``odometry_learn_condition``), or one that is not a plain match (lost, recovered)."""
+        trust = self.odometry_trust
+        if q is None or status not in (TRACKING, DEGENERATE) or q.condition >= self.params.odometry_learn_condition:
+            self._held_m = 0.0
+        if q is None or status not in (TRACKING, DEGENERATE) or not q.info > 0.0 or q.condition >= self._degenerate_condition:
+            return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        if odom_step is None or trust is None or trust.samples < trust.min_samples:
+            return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        ex, ey = _weak_eigenvector(q.h00, q.h01, q.h11)
+        d = math.hypot(odom_step[0], odom_step[1])
+        grow = 2.0 * trust.var_per_m2 * ((self._held_m + d) ** 2 - self._held_m ** 2)
+        self._held_m += d
+        return grow * ex * ex, grow * ex * ey, 0.0, grow * ey * ey, 0.0, 0.0
+
+    def _accumulate(self, before, after, step) -> None:
+        """The accumulated covariance carried from ``before`` to ``after`` (the compounding's
+        Jacobian [[1, 0, a], [0, 1, b], [0, 0, 1]], a = -dy, b = dx) plus the step's own."""
+        a, b = before[1] - after[1], after[0] - before[0]
+        s00, s01, s02, s11, s12, s22 = self._odom_cov
+        self._odom_cov = (s00 + 2.0 * a * s02 + a * a * s22 + step[0], s01 + a * s12 + b * s02 + a * b * s22 + step[1],
+                          s02 + a * s22 + step[2], s11 + 2.0 * b * s12 + b * b * s22 + step[3], s12 + b * s22 + step[4],
+                          s22 + step[5])
+
+    @property
+    def odom_covariance(self) -> np.ndarray:
+        """The pose's covariance in the matcher's frame accumulated over its increments (3x3,
+        m^2 / rad^2): as an odometry's pose covariance (REP 105's ``odom``) it grows with the
+        travel, and the difference between two poses' is their increment's (AMCL's motion noise)."""
+        s00, s01, s02, s11, s12, s22 = self._odom_cov
+        return np.array([[s00, s01, s02], [s01, s11, s12], [s02, s12, s22]])
 
     def _covariance(self, q: _Quality) -> np.ndarray:
         """sigma^2 H^-1 at the finest level, in metres / radians (``kernels._judge_stats``: the

@@ -122,8 +122,11 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
         keep = (np.isfinite(noisy) & (noisy >= lidar.range_min_m) & (noisy < lidar.range_max_m)
                 & (rng.random(r.shape) >= lidar.dropout_prob))
         rk, bk = noisy[keep].astype(np.float32), bearings[keep].astype(np.float32)
-        odom = odo.pose if matcher is None else matcher.process(t, rk, bk, odom=odo.pose).pose
-        res = amcl.update(odom, rk, bk, stamp=t)
+        if matcher is None:
+            odom, odom_cov = odo.pose, None
+        else:
+            odom, odom_cov = matcher.process(t, rk, bk, odom=odo.pose).pose, matcher.odom_covariance
+        res = amcl.update(odom, rk, bk, stamp=t, odom_cov=odom_cov)
         if res is None:
             continue
         errs.append(math.hypot(res.pose[0] - tp[0], res.pose[1] - tp[1]))

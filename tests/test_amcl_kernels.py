@@ -21,6 +21,7 @@ from amrd.amcl import (
 )
 from amrd.amcl import kernels as K
 from amrd.amcl.field import log_pz
+from amrd.amcl.filter import excess_noise_factor, odom_step_covariance
 from amrd.amcl.reference import (
     kld_count_np,
     log_likelihood_np,
@@ -187,7 +188,7 @@ def test_motion_kernel_matches_numpy_and_its_spread_matches_the_model():
     noise = rng.standard_normal((n, 3))
     want = sample_motion_np(poses, rot1, trans, rot2, sd, noise)
     got = poses.copy()
-    K.sample_motion(got, n, rot1, trans, rot2, sd[0], sd[1], sd[2], noise)
+    K.sample_motion(got, n, rot1, trans, rot2, sd[0], sd[1], sd[2], noise, 0.0, 0.0, 0.0, np.zeros((0, 2)))
     np.testing.assert_allclose(got, want, atol=1e-12)
     d = np.hypot(got[:, 0], got[:, 1])
     assert np.mean(d) == pytest.approx(trans, abs=3 * sd[1] / math.sqrt(n) + 1e-4)
@@ -195,6 +196,67 @@ def test_motion_kernel_matches_numpy_and_its_spread_matches_the_model():
     heading = got[:, 2] - 0.3
     assert np.mean(heading) == pytest.approx(rot1 + rot2, abs=1e-3)
     assert np.var(heading) == pytest.approx(sd[0] ** 2 + sd[2] ** 2, rel=0.05)
+
+
+def test_the_odometrys_own_step_covariance_adds_only_what_the_model_lacks():
+    """A step's odometry covariance (the robot's frame) beyond the alphas' noise spreads the
+    particles along that direction, in each particle's own frame; where the alphas' noise already
+    covers it nothing is added (the kernel is then the plain model, the same numbers)."""
+    alphas = (0.2, 0.2, 0.2, 0.2)
+    rot1, trans, rot2 = 0.0, 0.033, 0.0
+    sd = motion_noise(rot1, trans, rot2, alphas)
+    along, across = sd[1] ** 2, (trans * sd[0]) ** 2
+    # within the model: nothing
+    assert excess_noise_factor(np.diag([0.5 * along, 0.5 * across]), rot1, trans, sd) == (0.0, 0.0, 0.0)
+    # a corridor along the heading: 5 cm of odometry std along, 2 mm across
+    q = np.diag([0.05 ** 2, 0.002 ** 2])
+    l00, l10, l11 = excess_noise_factor(q, rot1, trans, sd)
+    assert l00 ** 2 == pytest.approx(0.05 ** 2 - along) and l10 == pytest.approx(0.0, abs=1e-12)
+    assert l11 ** 2 == pytest.approx(0.002 ** 2 - across)
+    # any direction: the factor's square is the positive part of the difference
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        a = rng.normal(0, 0.03, (2, 2))
+        q = a @ a.T
+        r1 = rng.uniform(-math.pi, math.pi)
+        sdr = motion_noise(r1, 0.05, -r1, alphas)
+        l00, l10, l11 = excess_noise_factor(q, r1, 0.05, sdr)
+        low = np.array([[l00, 0.0], [l10, l11]])
+        c, s_ = math.cos(r1), math.sin(r1)
+        u = np.array([[c, -s_], [s_, c]])
+        model = u @ np.diag([sdr[1] ** 2, (0.05 * sdr[0]) ** 2]) @ u.T
+        w, v = np.linalg.eigh(q - model)
+        np.testing.assert_allclose(low @ low.T, (v * np.maximum(w, 0.0)) @ v.T, atol=1e-12)
+    # the kernel against numpy, and the spread it gives: particles heading 0.3 rad
+    n = 40000
+    poses = np.zeros((n, 3))
+    poses[:, 2] = 0.3
+    noise = rng.standard_normal((n, 3))
+    noise_xy = rng.standard_normal((n, 2))
+    chol = np.array([[0.05, 0.0], [0.01, 0.02]])
+    want = sample_motion_np(poses, rot1, trans, rot2, sd, noise, chol, noise_xy)
+    got = poses.copy()
+    K.sample_motion(got, n, rot1, trans, rot2, sd[0], sd[1], sd[2], noise, chol[0, 0], chol[1, 0], chol[1, 1], noise_xy)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    c, s_ = math.cos(0.3), math.sin(0.3)
+    local = np.column_stack([c * got[:, 0] + s_ * got[:, 1], -s_ * got[:, 0] + c * got[:, 1]])
+    cov = np.cov(local.T)
+    np.testing.assert_allclose(cov, chol @ chol.T + np.diag([along, across]), rtol=0.05, atol=2e-6)
+
+
+def test_a_steps_covariance_is_the_difference_of_the_accumulated_ones():
+    """The odometry's accumulated covariance carried along a step plus the step's own is the
+    next pose's; the step's is recovered in the frame of its start, a restart counts as none."""
+    p0, p1 = (2.0, 1.0, 0.7), (2.0 + 0.5 * math.cos(0.7), 1.0 + 0.5 * math.sin(0.7), 0.75)
+    c0 = np.array([[0.04, 0.01, 0.002], [0.01, 0.03, -0.001], [0.002, -0.001, 0.0004]])
+    step_local = np.diag([0.01, 0.0004])
+    c, s_ = math.cos(0.7), math.sin(0.7)
+    u = np.array([[c, -s_], [s_, c]])
+    jac = np.array([[1.0, 0.0, p0[1] - p1[1]], [0.0, 1.0, p1[0] - p0[0]], [0.0, 0.0, 1.0]])
+    c1 = jac @ c0 @ jac.T
+    c1[:2, :2] += u @ step_local @ u.T
+    np.testing.assert_allclose(odom_step_covariance(p0, c0, p1, c1), step_local, atol=1e-12)
+    assert odom_step_covariance(p0, c0, p1, np.full((3, 3), np.nan)) is None
 
 
 # --- measurement -----------------------------------------------------------------------------------

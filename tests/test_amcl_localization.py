@@ -465,6 +465,50 @@ def test_the_spread_along_a_featureless_corridor_does_not_depend_on_the_update_r
     assert old_fine < 0.6 * coarse, (old_fine, coarse)  # what the scaling is for
 
 
+def _corridor_drive_with_odometry_covariance(use_covariance: bool):
+    """6 m down the middle of the featureless corridor of ``_corridor_std_along`` (laser range
+    12 m: nothing along it to localize by), the odometry reading 10 % short along the corridor
+    and saying so: its accumulated covariance grows along the heading as (0.12 x the distance)^2,
+    across it stays 2 mm. Returns (error along x, std along x, std across y) at the end."""
+    length_m, res = 60.0, 0.05
+    cols = int(round(length_m / res)) + 8
+    data = np.full((60, cols), 100, np.int8)
+    data[4:56, 4:cols - 4] = 0
+    grid = OccupancyGrid(data, res)
+    cfg = AmclConfig(seed=92, update_while_not_localized=False, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0,
+                     laser_max_range_m=12.0, odom_use_covariance=use_covariance)
+    amcl = Amcl(cfg, MOUNT, seed=92)
+    amcl.set_map(grid)
+    start = (0.5 * length_m - 3.0, 1.5, 0.0)
+    amcl.set_initial_pose(start, np.diag([0.05 ** 2, 0.05 ** 2, 0.02 ** 2]))
+    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(92), mount=MOUNT)
+    last, steps = None, int(6.0 / 0.5 * 15)
+    for k in range(steps + 1):
+        travelled = 0.5 * k / 15
+        truth = (start[0] + travelled, start[1], 0.0)
+        odom = (0.9 * travelled, 0.0, 0.0)
+        cov = np.diag([(0.12 * travelled) ** 2, 0.002 ** 2 * k, 1e-8 * k])
+        r = amcl.update(odom, *lidar.scan(truth), odom_cov=cov)
+        last = r or last
+    assert last is not None
+    return last.pose[0] - (start[0] + 6.0), math.sqrt(last.covariance[0, 0]), math.sqrt(last.covariance[1, 1])
+
+
+def test_the_odometrys_own_covariance_spreads_the_cloud_along_a_featureless_corridor():
+    """Along a corridor that its scans do not constrain, a scan matcher's odometry holds the pose
+    at the wheels' and says so in its covariance; AMCL's cloud then spreads along the corridor as
+    that says (the truth in its 95 % ellipse), not as the alphas alone (a cloud sure of a pose
+    0.6 m behind), and across the corridor the laser keeps it tight."""
+    err_on, along_on, across_on = _corridor_drive_with_odometry_covariance(True)
+    err_off, along_off, _ = _corridor_drive_with_odometry_covariance(False)
+    print(f"\n6 m of featureless corridor, odometry 10 % short: with its covariance error {err_on:.2f} m, std along "
+          f"{along_on:.2f} m, across {across_on:.3f} m; without error {err_off:.2f} m, std along {along_off:.2f} m")
+    assert abs(err_off) > 2.45 * along_off  # the alphas alone: the truth far outside
+    assert abs(err_on) < 2.45 * along_on  # the truth inside (95 %, 2 dof: 2.45 sigma along one axis)
+    assert along_on < 2.0 * 0.12 * 6.0  # the spread is the odometry's, not more
+    assert across_on < 0.1
+
+
 @pytest.mark.parametrize("on", [True, False])
 def test_a_stopped_robot_with_an_uncertain_pose_keeps_updating_until_localized(room, on):
     """The controller stops a robot whose pose is uncertain, so the odometry stops moving: with

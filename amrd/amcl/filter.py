@@ -87,6 +87,61 @@ def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, fl
     return sd_rot1, sd_trans, sd_rot2
 
 
+def odom_step_covariance(p0: Pose2, cov0: np.ndarray, p1: Pose2, cov1: np.ndarray) -> np.ndarray | None:
+    """The translation covariance (2x2, m^2, in the frame of ``p0``) of the odometry's step from
+    ``p0`` to ``p1``, from the two poses' accumulated covariances (3x3, the odometry's frame):
+    ``cov1`` is ``cov0`` carried along the step (the compounding's Jacobian) plus the step's own,
+    so the step's is their difference. None when it is not finite; a negative part (the
+    odometry restarted its accumulation) counts as none."""
+    c0 = np.asarray(cov0, dtype=np.float64).reshape(3, 3)
+    c1 = np.asarray(cov1, dtype=np.float64).reshape(3, 3)
+    jac = np.array([[1.0, 0.0, p0[1] - p1[1]], [0.0, 1.0, p1[0] - p0[0]], [0.0, 0.0, 1.0]])
+    q = (c1 - jac @ c0 @ jac.T)[:2, :2]
+    if not np.all(np.isfinite(q)):
+        return None
+    ct, st = math.cos(p0[2]), math.sin(p0[2])
+    rot = np.array([[ct, -st], [st, ct]])
+    return rot.T @ (0.5 * (q + q.T)) @ rot
+
+
+def excess_noise_factor(step_cov: np.ndarray, rot1: float, trans: float,
+                        sd: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The lower Cholesky factor (l00, l10, l11) of what the odometry's own translation
+    covariance of a step (2x2, the robot's frame at the step's start) has beyond the motion
+    model's (``sd`` from ``motion_noise``: ``sd_trans`` along the travel at ``rot1``,
+    ``trans * sd_rot1`` across it), direction by direction (the positive part of the
+    difference's eigenvalues); zeros where the model already covers it. The model's alphas
+    are the odometry's generic noise; where the odometry says it knows less (a scan matcher held
+    along a corridor its scan did not constrain, a wheel's persisting scale error), its own
+    figure counts."""
+    q = np.asarray(step_cov, dtype=np.float64)
+    if q.shape != (2, 2) or not np.all(np.isfinite(q)):
+        return 0.0, 0.0, 0.0
+    ca, sa = math.cos(rot1), math.sin(rot1)
+    along, across = sd[1] ** 2, (trans * sd[0]) ** 2
+    d00 = q[0, 0] - (along * ca * ca + across * sa * sa)
+    d01 = 0.5 * (q[0, 1] + q[1, 0]) - (along - across) * ca * sa
+    d11 = q[1, 1] - (along * sa * sa + across * ca * ca)
+    tr, det = d00 + d11, d00 * d11 - d01 * d01
+    disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
+    l1, l2 = max(0.5 * tr + disc, 0.0), max(0.5 * tr - disc, 0.0)
+    if l1 <= 0.0:
+        return 0.0, 0.0, 0.0
+    # the eigenvector of l1; the positive part is l1 e1 e1^T + l2 e2 e2^T
+    ax, ay, bx, by = d00 - (0.5 * tr + disc), d01, d01, d11 - (0.5 * tr + disc)
+    ex, ey = (-ay, ax) if ax * ax + ay * ay >= bx * bx + by * by else (-by, bx)
+    nrm = math.hypot(ex, ey)
+    ex, ey = (1.0, 0.0) if nrm < 1e-300 else (ex / nrm, ey / nrm)
+    p00 = l1 * ex * ex + l2 * ey * ey
+    p01 = (l1 - l2) * ex * ey
+    p11 = l1 * ey * ey + l2 * ex * ex
+    l00 = math.sqrt(max(p00, 0.0))
+    if l00 <= 0.0:
+        return 0.0, 0.0, math.sqrt(max(p11, 0.0))
+    l10 = p01 / l00
+    return l00, l10, math.sqrt(max(p11 - l10 * l10, 0.0))
+
+
 def _candidate_beams(ranges, bearings, point_poses, c: AmclConfig):
     """At most 2 x ``laser_max_beams`` valid beams, evenly spread (with their point poses): the
     short-reading test casts a ray per beam, so it looks at the candidates ``beam_endpoints``
@@ -202,6 +257,7 @@ class ParticleFilter:
         self.weights[: self.n] = weights
         self._scratch = np.empty((cap, 2))
         self._noise = np.empty((cap, 3), dtype=np.float32)
+        self._noise_xy = np.empty((cap, 2), dtype=np.float32)
         self._rough_sd = np.zeros((cap, 3))
 
     @property
@@ -250,7 +306,11 @@ class ParticleFilter:
         self.n = n
 
     # --- the three steps --------------------------------------------------------------------
-    def predict(self, rot1: float, trans: float, rot2: float) -> None:
+    def predict(self, rot1: float, trans: float, rot2: float, odom_step_cov: np.ndarray | None = None) -> None:
+        """Move every particle by the increment with the motion model's noise; ``odom_step_cov``
+        (2x2, m^2, the robot's frame at the step's start): the odometry's own covariance of the
+        step's translation, of which what exceeds the model's along any direction is added (a
+        scan matcher's odometry along a corridor its scan did not constrain)."""
         c = self.config
         sd = motion_noise(rot1, trans, rot2, (c.odom_alpha1, c.odom_alpha2, c.odom_alpha3, c.odom_alpha4),
                           c.odom_noise_step_m, c.odom_noise_step_rad)
@@ -259,7 +319,13 @@ class ParticleFilter:
             self.rng.standard_normal(out=noise, dtype=np.float32)  # float32: half the generator cost
         else:
             noise[:] = 0.0
-        K.sample_motion(self.poses, self.n, rot1, trans, rot2, sd[0], sd[1], sd[2], self._noise)
+        l00 = l10 = l11 = 0.0
+        if odom_step_cov is not None:
+            l00, l10, l11 = excess_noise_factor(odom_step_cov, rot1, trans, sd)
+            if l00 or l10 or l11:
+                self.rng.standard_normal(out=self._noise_xy[: self.n], dtype=np.float32)
+        K.sample_motion(self.poses, self.n, rot1, trans, rot2, sd[0], sd[1], sd[2], self._noise, l00, l10, l11,
+                        self._noise_xy)
 
     def diffuse(self, sd_xy: float, sd_theta: float) -> None:
         """Spread every particle by independent Gaussian noise (x, y: ``sd_xy``; heading:
@@ -449,6 +515,7 @@ class Amcl:
         self.field: LikelihoodField | None = None
         self.pf: ParticleFilter | None = None
         self.last_odom: Pose2 | None = None
+        self._last_odom_cov: np.ndarray | None = None  # the odometry's accumulated covariance at last_odom
         self.force_update = True
         self.w_slow = 0.0
         self.w_fast = 0.0
@@ -648,10 +715,14 @@ class Amcl:
         return min(1.0, max(c.laser_evidence_min, share))
 
     def update(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray,
-               point_poses: np.ndarray | None = None, stamp: float | None = None) -> UpdateResult | None:
+               point_poses: np.ndarray | None = None, stamp: float | None = None,
+               odom_cov: np.ndarray | None = None) -> UpdateResult | None:
         """One scan with the odometry pose of its stamp; None when the robot has not moved enough.
         ``point_poses``: optional de-skewing motion, see ``beam_endpoints``. ``stamp`` (s): the
-        scan's, for the odometry jump check."""
+        scan's, for the odometry jump check. ``odom_cov``: the odometry pose's accumulated
+        covariance (3x3, the odometry's frame, as the scan matcher publishes it); with
+        ``odom_use_covariance`` the step's part of it beyond the motion model spreads the
+        particles (``odom_step_covariance``)."""
         pf = self._need_map()
         if len(odom_pose) != 3 or not all(math.isfinite(float(v)) for v in odom_pose):
             raise AmclError(f"odometry pose must be three finite numbers, got {odom_pose!r}")
@@ -690,8 +761,12 @@ class Amcl:
             pf.diffuse(0.5 * jump[0], 0.5 * jump[1])
             self._converging = True  # placed where the last update put it, spread by what the robot could do
         elif self.last_odom is not None:
-            pf.predict(*odometry_increment(self.last_odom, odom_pose))
+            step_cov = None
+            if c.odom_use_covariance and odom_cov is not None and self._last_odom_cov is not None:
+                step_cov = odom_step_covariance(self.last_odom, self._last_odom_cov, odom_pose, odom_cov)
+            pf.predict(*odometry_increment(self.last_odom, odom_pose), step_cov)
         self.last_odom = odom_pose
+        self._last_odom_cov = None if odom_cov is None else np.array(odom_cov, dtype=np.float64).reshape(3, 3)
         self.last_stamp = stamp
         self.force_update = False
         skipped = 0

@@ -5,7 +5,8 @@ Five kernels (plus small helpers they call), each run once per filter step; one 
 field's distance transform (once or twice per map) is the shared one of ``amrd.maps.distance``.
 
 ``sample_motion``      odometry motion model (Thrun et al., Probabilistic Robotics, table 5.6)
-                       applied to every particle with pre-drawn standard normals.
+                       applied to every particle with pre-drawn standard normals, and the
+                       odometry's own covariance where it exceeds the model (a corridor).
 ``weigh_particles``    likelihood-field measurement update: projects the beam endpoints of every
                        particle into the precomputed log-likelihood table, multiplies the weights
                        (in the log domain, so 1000 beams cannot underflow), tempers the
@@ -47,17 +48,29 @@ def _wrap(a):
 
 
 @njit(cache=True, nogil=True)
-def sample_motion(poses, n, rot1, trans, rot2, sd_rot1, sd_trans, sd_rot2, noise):
+def sample_motion(poses, n, rot1, trans, rot2, sd_rot1, sd_trans, sd_rot2, noise, l00, l10, l11, noise_xy):
     """Move poses[0:n] by the odometry increment (rot1, trans, rot2) with Gaussian noise.
 
     ``noise`` is (>= n, 3) standard normals; the standard deviations come from alpha1..alpha4
-    (computed once per step by the caller, they are the same for every particle).
+    (computed once per step by the caller, they are the same for every particle). ``l00``,
+    ``l10``, ``l11``: the lower Cholesky factor of a further translation noise in each particle's
+    own frame before the move (x along its heading), drawn from ``noise_xy`` ((>= n, 2) standard
+    normals): the odometry's error along a direction its scan match did not constrain, beyond
+    what the alphas give. All three 0: none, and ``noise_xy`` is not read.
     """
+    extra = l00 != 0.0 or l10 != 0.0 or l11 != 0.0
     for i in range(n):
         r1 = rot1 - sd_rot1 * noise[i, 0]
         t = trans - sd_trans * noise[i, 1]
         r2 = rot2 - sd_rot2 * noise[i, 2]
         th = poses[i, 2]
+        if extra:
+            ex = l00 * noise_xy[i, 0]
+            ey = l10 * noise_xy[i, 0] + l11 * noise_xy[i, 1]
+            c = math.cos(th)
+            s = math.sin(th)
+            poses[i, 0] += c * ex - s * ey
+            poses[i, 1] += s * ex + c * ey
         poses[i, 0] += t * math.cos(th + r1)
         poses[i, 1] += t * math.sin(th + r1)
         poses[i, 2] = _wrap(th + r1 + r2)

@@ -6,6 +6,9 @@ Between two stored poses the pose is interpolated (linear in x, y; shortest way 
 ``relative_poses`` gives the motion during a revolution for de-skewing the scan: the pose at
 each point's time relative to the pose at the scan stamp (extrapolated at the last odometry
 velocity beyond the newest pose, since the odometry of a scan's end arrives with the next scan).
+Each pose may carry its accumulated covariance (the odometry's 3x3, ``covariance_at``: the
+one of the newest pose at or before a stamp, so that a step's covariance is never taken from
+beyond it).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ class OdomBuffer:
         self.tolerance_s = float(tolerance_s)
         self._stamps: collections.deque[float] = collections.deque(maxlen=maxlen)
         self._poses: collections.deque[Pose2] = collections.deque(maxlen=maxlen)
+        self._covs: collections.deque[np.ndarray | None] = collections.deque(maxlen=maxlen)
 
     def __len__(self) -> int:
         return len(self._stamps)
@@ -38,16 +42,32 @@ class OdomBuffer:
     def clear(self) -> None:
         self._stamps.clear()
         self._poses.clear()
+        self._covs.clear()
 
-    def add(self, stamp: float, pose: Pose2) -> bool:
-        """Append a pose; returns False (and ignores it) if it is not newer than the newest."""
+    def add(self, stamp: float, pose: Pose2, covariance: np.ndarray | None = None) -> bool:
+        """Append a pose (and its accumulated covariance, 3x3, or None); returns False (and ignores
+        it) if it is not newer than the newest."""
         if not (math.isfinite(stamp) and all(math.isfinite(v) for v in pose)):
             raise ValueError(f"odometry stamp and pose must be finite, got {stamp!r}, {pose!r}")
+        cov = None
+        if covariance is not None:
+            cov = np.array(covariance, dtype=np.float64)
+            if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
+                raise ValueError(f"odometry covariance must be 3x3 finite numbers, got {covariance!r}")
         if self._stamps and stamp <= self._stamps[-1]:
             return False
         self._stamps.append(float(stamp))
         self._poses.append((float(pose[0]), float(pose[1]), float(pose[2])))
+        self._covs.append(cov)
         return True
+
+    def covariance_at(self, stamp: float) -> np.ndarray | None:
+        """The accumulated covariance of the newest pose at or before ``stamp`` (within the
+        tolerance), None when there is none or it carried none."""
+        if not self._stamps or stamp < self._stamps[0] - self.tolerance_s:
+            return None
+        i = bisect.bisect_right(list(self._stamps), stamp + self.tolerance_s) - 1
+        return self._covs[max(i, 0)]
 
     @property
     def newest(self) -> tuple[float, Pose2] | None:

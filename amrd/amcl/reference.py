@@ -13,13 +13,19 @@ from .kernels import kld_limit
 
 
 def sample_motion_np(poses: np.ndarray, rot1: float, trans: float, rot2: float,
-                     sd: tuple[float, float, float], noise: np.ndarray) -> np.ndarray:
+                     sd: tuple[float, float, float], noise: np.ndarray,
+                     chol: np.ndarray | None = None, noise_xy: np.ndarray | None = None) -> np.ndarray:
     r1 = rot1 - sd[0] * noise[:, 0]
     t = trans - sd[1] * noise[:, 1]
     r2 = rot2 - sd[2] * noise[:, 2]
-    out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + t * np.cos(poses[:, 2] + r1)
-    out[:, 1] = poses[:, 1] + t * np.sin(poses[:, 2] + r1)
+    out = np.array(poses, dtype=np.float64)
+    if chol is not None and noise_xy is not None:
+        e = noise_xy @ np.asarray(chol).T  # (n, 2): each particle's extra step in its own frame
+        c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        out[:, 0] += c * e[:, 0] - s * e[:, 1]
+        out[:, 1] += s * e[:, 0] + c * e[:, 1]
+    out[:, 0] += t * np.cos(poses[:, 2] + r1)
+    out[:, 1] += t * np.sin(poses[:, 2] + r1)
     out[:, 2] = np.mod(poses[:, 2] + r1 + r2 + np.pi, 2 * np.pi) - np.pi
     return out
 

@@ -152,6 +152,12 @@ class AmclConfig(Section):
         "6 to 7.6 cm")
     odom_noise_step_rad: float = Field(0.0, ge=0, description="... and a turn shorter than this (rad; Nav2's "
                                        "update_min_a, 0.2) gets alpha * turn * this")
+    odom_use_covariance: bool = Field(
+        True, description="the odometry's own covariance (the accumulated pose covariance of ``odom``; the scan "
+        "matcher's grows along a direction its scan did not constrain, where the wheel odometry held the pose) "
+        "spreads the particles by what a step's part of it has beyond the alphas' noise: along a featureless "
+        "corridor the cloud spreads as the odometry's error does, across it and where the scan constrains the "
+        "pose the alphas' noise stays")
     odom_alpha1: float = Field(0.2, ge=0, description="rotation noise from rotation")
     odom_alpha2: float = Field(0.2, ge=0, description="rotation noise from translation")
     odom_alpha3: float = Field(0.2, ge=0, description="translation noise from translation")

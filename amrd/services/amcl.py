@@ -146,7 +146,12 @@ class AmclService(Service):
             if msg.frame_id != "odom":
                 self.health.error(f"odom: frame_id {msg.frame_id!r}, expected 'odom'")
                 continue
-            if not self.odom.add(msg.stamp, msg.xyt):
+            try:
+                added = self.odom.add(msg.stamp, msg.xyt, msg.covariance)
+            except ValueError as exc:
+                self.health.error(f"odom: {exc}")
+                continue
+            if not added:
                 self.health.inc("odom_out_of_order")
                 continue
             if not self.amcl.has_estimate:
@@ -175,8 +180,9 @@ class AmclService(Service):
     def _try_pending_scan(self) -> None:
         self._wake.set()
 
-    def _take_pending(self) -> tuple[tuple[float, float, float], LaserScan] | None:
-        """The pending scan with the odometry pose of its stamp, or None (none yet / must wait)."""
+    def _take_pending(self) -> tuple[tuple[float, float, float], np.ndarray | None, LaserScan] | None:
+        """The pending scan with the odometry pose of its stamp and its accumulated covariance,
+        or None (none yet / must wait)."""
         scan = self.pending_scan
         if scan is None or self.amcl.pf is None:
             return None
@@ -187,14 +193,14 @@ class AmclService(Service):
         if odom == TOO_OLD:
             self.health.inc("scans_too_old")
             return None
-        return odom, scan  # type: ignore[return-value]
+        return odom, self.odom.covariance_at(scan.stamp), scan  # type: ignore[return-value]
 
     async def _filter_loop(self) -> None:
         while True:
             await self._wake.wait()
             self._wake.clear()
             while (job := self._take_pending()) is not None:
-                odom, scan = job
+                odom, odom_cov, scan = job
                 point_poses = None
                 if self.config.amcl.laser_deskew and scan.time_offset.size and np.any(scan.time_offset != 0.0):
                     point_poses = self.odom.relative_poses(scan.stamp, scan.stamp + scan.time_offset.astype(np.float64))
@@ -202,7 +208,7 @@ class AmclService(Service):
                 async with self._filter_lock:
                     try:
                         result = await asyncio.to_thread(self.amcl.update, odom, scan.range, scan.angle, point_poses,
-                                                         scan.stamp)
+                                                         scan.stamp, odom_cov)
                     except AmclError as exc:
                         self.health.error(f"scan: {exc}")
                         continue

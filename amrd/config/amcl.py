@@ -153,11 +153,14 @@ class AmclConfig(Section):
     odom_noise_step_rad: float = Field(0.0, ge=0, description="... and a turn shorter than this (rad; Nav2's "
                                        "update_min_a, 0.2) gets alpha * turn * this")
     odom_use_covariance: bool = Field(
-        True, description="the odometry's own covariance (the accumulated pose covariance of ``odom``; the scan "
+        False, description="the odometry's own covariance (the accumulated pose covariance of ``odom``; the scan "
         "matcher's grows along a direction its scan did not constrain, where the wheel odometry held the pose) "
         "spreads the particles by what a step's part of it has beyond the alphas' noise: along a featureless "
         "corridor the cloud spreads as the odometry's error does, across it and where the scan constrains the "
-        "pose the alphas' noise stays")
+        "pose the alphas' noise stays. Off by default: on the hospital floor (offline, seeds 1-3) it took the "
+        "truth outside the 95 % ellipse less often (15-18 against 19-26 % of the updates) but the largest error "
+        "grew (1.07-1.59 against 0.58-0.89 m): a cloud spread past laser_short_reading_max_std_m along a "
+        "corridor stops the short-reading rejection, and the people walking the corridor then drag it")
     odom_alpha1: float = Field(0.2, ge=0, description="rotation noise from rotation")
     odom_alpha2: float = Field(0.2, ge=0, description="rotation noise from translation")
     odom_alpha3: float = Field(0.2, ge=0, description="translation noise from translation")

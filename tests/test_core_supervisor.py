@@ -15,7 +15,7 @@ from amrd.messages import Health, Refusal
 from amrd.service import Service
 from amrd.services import REGISTRY
 
-from conftest import wait_until
+from conftest import until_matched, wait_until
 
 EVENTS: list[tuple[str, str]] = []
 
@@ -220,7 +220,7 @@ async def test_state_changes_are_published_at_once(registry, endpoint):
     client = Bus.client(endpoint)
     try:
         sub = client.subscribe("health/crashy", Health, maxsize=64)
-        await asyncio.sleep(0.1)
+        await until_matched(bus, "health/crashy")  # a state published before the daemon knew the client is lost
         await asyncio.wait_for(d.start(), 10)
         states = []
         t_end = time.monotonic() + 5

@@ -15,7 +15,7 @@ from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.messages.types import KeyboardCommand
 
-from conftest import free_tcp_port
+from conftest import free_tcp_port, until_matched
 
 
 def daemon_bus(port, **limits):
@@ -33,7 +33,8 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
         robot.declare_queryable("goal", echo)
         assert robot.max_bytes_for("cmd/keyboard") == 256 and robot.max_bytes_for("scan") == 2048
         with Bus.client(f"tcp/127.0.0.1:{port}") as client:
-            await asyncio.sleep(0.3)
+            for topic in ("cmd/keyboard", "map", "scan"):
+                await until_matched(client, topic)
             client.publish_bytes("cmd/keyboard", b"\x00" * 10_000)        # over 256: counted, not decoded
             client.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
             client.publish_bytes("map", b"m" * 50_000)                   # within the map's limit
@@ -67,7 +68,8 @@ async def test_an_opt_in_rate_limit_holds_each_client_separately():
         got: dict[int, int] = {}
         sub = robot.subscribe("cmd/keyboard", KeyboardCommand, maxsize=10_000)
         with Bus.client(f"tcp/127.0.0.1:{port}") as a, Bus.client(f"tcp/127.0.0.1:{port}") as b:
-            await asyncio.sleep(0.3)
+            await until_matched(a, "cmd/keyboard")
+            await until_matched(b, "cmd/keyboard")
             # at least 1 s and at least 300 rounds (a loaded machine runs fewer rounds a second):
             # each client sends far faster than its 20 per second
             t0 = time.monotonic()

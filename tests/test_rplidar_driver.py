@@ -290,6 +290,95 @@ async def test_driver_point_times_match_when_the_emulator_measured_them(mode):
     assert np.median(errs) < med_bound and np.quantile(errs, 0.95) < p95_bound, (np.median(errs), np.quantile(errs, 0.95))
 
 
+class _StallingReads:
+    """A real serial port whose reader can be held (a loaded machine that does not get to the
+    LiDAR's task): the device goes on streaming into the port's buffers meanwhile, and the held
+    revolutions come out together once the reader goes on."""
+
+    def __init__(self, port) -> None:
+        self._port = port
+        self.running = asyncio.Event()
+        self.running.set()
+
+    def __getattr__(self, name):  # name, write, drain, reset_input, bytes_waiting, close, is_open
+        return getattr(self._port, name)
+
+    async def read(self, max_bytes: int = 4096) -> bytes:
+        await self.running.wait()
+        return await self._port.read(max_bytes)
+
+
+async def _stalled_reader_run(mode: str, stall_s: float):
+    """Scans of a driver whose reader is held ``stall_s`` after its fourth scan, each with the
+    clock time it was yielded; the time the reader went on; the emulator; the loop's lateness."""
+    from amrd.drivers.serial import open_serial
+
+    clock = Clock()
+    ports: list[_StallingReads] = []
+
+    async def open_stalling(path: str, baudrate: int):
+        ports.append(_StallingReads(await open_serial(path, baudrate)))
+        return ports[-1]
+
+    # the emulator bursts what it is late with instead of skipping ahead, so that its revolutions
+    # stay a period apart (the truth the stamps are checked against) through short loop stalls
+    async with running_emulator(fast_sim_config(max_lag_s=5.0)) as emu, LoopLag() as lag:
+        driver = RPLidarDriver(fast_lidar_config(emu.path, scan_mode=mode), clock, open_port=open_stalling)
+        got: list[tuple[float, object]] = []
+        resumed_at = math.nan
+        gen = driver.scans()
+        try:
+            async with asyncio.timeout(20):
+                async for scan in gen:
+                    got.append((clock.now(), scan))
+                    if len(got) == 4:  # streaming: the reader is held for stall_s
+                        ports[-1].running.clear()
+                        await clock.sleep(stall_s)
+                        resumed_at = clock.now()
+                        ports[-1].running.set()
+                    if math.isfinite(resumed_at) and got[-1][0] - resumed_at > 0.5:
+                        break
+        finally:
+            await gen.aclose()
+            await driver.close()
+    return got, resumed_at, emu, lag, driver.status
+
+
+@pytest.mark.parametrize("mode", ["Sensitivity", "Standard"])
+async def test_driver_stamps_a_backlog_by_the_device_timing_not_its_arrival(mode):
+    """After a stall the revolutions buffered behind the reader arrive at once; each keeps the
+    time the device measured it, a revolution period after the one before, so the collision
+    monitor, the scan matcher and AMCL see how old they are. (Stamped at their arrival, the
+    first read's revolutions came out as fresh as the last byte, the ones behind squeezed after
+    them.)"""
+    period_s = 1.0 / 15.0  # the emulated A3's revolution
+    stall_s = 0.6          # about nine revolutions
+    tries = []
+    for _attempt in range(3):
+        got, resumed_at, emu, lag, status = await _stalled_reader_run(mode, stall_s)
+        # the truth holds only while the emulated device streamed without a gap: on a machine so
+        # loaded that this loop stalled, the emulator lost bytes at the pty or skipped ahead (an
+        # emulator on a shared loop, not the driver): measure again
+        tries.append(f"lag p99 {lag.quantile(0.99):.3f} s, {emu.stats.bytes_lost} bytes lost, {emu.stats.lag_skips} skips")
+        if emu.stats.bytes_lost == 0 and emu.stats.lag_skips == 0:
+            break
+    else:
+        pytest.fail(f"the emulator could not stream without a gap in three runs (this machine's load): {tries}")
+    ref = got[3][1]  # the last one before the stall
+    after = got[4:]
+    backlog = [s for t, s in after if t > resumed_at and s.stamp + s.scan_time < resumed_at - 0.5 * period_s]
+    err = np.array([s.stamp - (ref.stamp + (j + 1) * period_s) for j, (_, s) in enumerate(after)])
+    bound = 0.1 * period_s + 2 * lag.quantile(0.99)
+    what = (f"{len(backlog)} of {len(after)} scans after the stall ended before it; stamp errors against the device's "
+            f"revolutions {np.round(err, 4)} (bound {bound:.4f} s); ages at arrival "
+            f"{[round(t - s.stamp - s.scan_time, 3) for t, s in after]}; short revolutions {status.short_revolutions}; "
+            f"runs {tries}; emulator {emu.stats}")
+    assert status.short_revolutions == 0, what  # one scan a revolution
+    assert len(backlog) >= 5, what
+    assert np.all(np.abs(err) < bound), what
+    assert np.all(np.diff([s.stamp for _, s in got]) > 0), what
+
+
 async def test_driver_scans_of_the_shipped_room_match_the_ray_cast_truth():
     from pathlib import Path
 

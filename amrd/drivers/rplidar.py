@@ -73,9 +73,11 @@ def device_to_laser_angle(angle_q6: np.ndarray) -> np.ndarray:
 class RevolutionAssembler:
     """Splits decoded samples into revolutions at the start flags and builds ``LaserScan``s.
 
-    Sample times: the newest sample of a batch received at ``t_rx`` was measured ``latency_s``
-    earlier (its wire time; capsule formats also hold a capsule back until its successor
-    arrives); samples are ``sample_period_s`` apart. Reception
+    Sample times: the newest sample of a batch whose last byte arrived at ``t_rx`` was measured
+    ``latency_s`` earlier (its wire time; capsule formats also hold a capsule back until its
+    successor arrives); samples are ``sample_period_s`` apart. The driver gives as ``t_rx`` the
+    newest byte's arrival less the device time of the bytes still waiting behind the batch (a
+    backlog after a stall is as old as the device's pace says). Reception
     times jitter with OS buffering, so the estimate follows the device's sample clock (previous
     batch + N periods), bounded by the reception time, and jumps to the reception time after a
     gap of more than 50 ms (a lost stretch of data, or a device clock running fast). Sample times
@@ -258,6 +260,10 @@ class RPLidarLink:
         if d.data_type == expect_type:
             return want is None or d.length == want
         return want is not None and d.length == want  # a known answer of another type: skip it whole
+
+    def bytes_waiting(self) -> int:
+        """Bytes received and not handed out yet (this link's buffer and the port's)."""
+        return len(self._rx) + self.port.bytes_waiting()
 
     def take_buffered(self) -> bytes:
         out = bytes(self._rx)
@@ -516,6 +522,12 @@ class RPLidarDriver(LidarDriver):
         wire_s = stream.packet_size * 10.0 / cfg.baudrate
         hold = 0 if stream is P.StreamType.STANDARD else stream.samples_per_packet
         latency = (hold + 1) * mode.sample_period_s + wire_s
+        # The device's own pace: its stream carries packet_size bytes per samples_per_packet
+        # samples. Bytes still waiting behind a read were measured after the ones read, at this
+        # pace, up to the newest byte, which has just arrived: after a stall of this process the
+        # backlog is stamped by the device's timing, counting back from the newest byte, and
+        # keeps its true age (stamped at their reception, a backlog's revolutions all looked fresh).
+        device_bytes_per_s = stream.packet_size / (stream.samples_per_packet * mode.sample_period_s)
         asm = RevolutionAssembler(mode.sample_period_s, cfg.min_range_m, cfg.max_range_m,
                                   cfg.min_points_per_scan, latency, cfg.frame_id)
         self._log("lidar_scanning", model=info.model_name, firmware=info.firmware_str, mode=mode.name,
@@ -531,11 +543,13 @@ class RPLidarDriver(LidarDriver):
         base_good, base_bad, base_disc = st.good_packets, st.bad_packets, st.discarded_bytes
         while not self._closed:
             data = await link.read_stream(cfg.read_timeout_s)
+            t_newest = self.clock.now()
+            t_rx = t_newest - link.bytes_waiting() / device_bytes_per_s  # when the last byte of data arrived
             m = decoder.feed(data)
             st.good_packets = base_good + decoder.good
             st.bad_packets = base_bad + decoder.bad
             st.discarded_bytes = base_disc + decoder.discarded_bytes
-            for scan in asm.push(m, self.clock.now()):
+            for scan in asm.push(m, t_rx):
                 st.revolutions += 1
                 st.points += len(scan.range)
                 if self._last_stamp is not None and scan.stamp > self._last_stamp:

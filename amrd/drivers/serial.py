@@ -7,12 +7,16 @@ Backends:
   ``LoopbackPort``  an in-memory pair for unit tests of protocol logic.
 
 ``read`` returns at least one byte, or raises ``SerialClosed`` when the device went away
-(unplugged adapter, closed pty); it never returns b"" silently.
+(unplugged adapter, closed pty); it never returns b"" silently. ``bytes_waiting`` is how many
+bytes have arrived behind the last ``read`` and are not read yet: after a stall of the reader
+(a loaded machine) a stream's backlog is that old, and a driver stamping by the device's
+timing counts back from the newest byte with it.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 from typing import Protocol
 
@@ -31,6 +35,8 @@ class SerialPort(Protocol):
     async def drain(self) -> None: ...
 
     def reset_input(self) -> None: ...
+
+    def bytes_waiting(self) -> int: ...
 
     def close(self) -> None: ...
 
@@ -95,6 +101,17 @@ class PySerialPort:
             with contextlib.suppress(Exception):
                 ser.reset_input_buffer()
 
+    def bytes_waiting(self) -> int:
+        """Bytes received and not read yet: the stream reader's buffer (filled by the transport's
+        reads of up to 1 kB a loop iteration) and the OS's input queue behind it (TIOCINQ)."""
+        buf = getattr(self._reader, "_buffer", None)
+        n = len(buf) if buf is not None else 0
+        ser = getattr(self._writer.transport, "serial", None)
+        if ser is not None and not self._closed:
+            with contextlib.suppress(Exception):  # a port that just went away reads as empty
+                n += int(ser.in_waiting)
+        return n
+
     def close(self) -> None:
         if not self._closed:
             self._closed = True
@@ -147,6 +164,10 @@ class LoopbackPort:
             if item is None:
                 self._rx.put_nowait(None)
                 break
+
+    def bytes_waiting(self) -> int:
+        queued: collections.deque[bytes | None] = self._rx._queue  # type: ignore[attr-defined]
+        return len(self._pending) + sum(len(b) for b in queued if b is not None)
 
     def close(self) -> None:
         if not self._closed:

@@ -131,7 +131,10 @@ async def nav_stack(extra=None, scale=4.0):
                     step_robot(robot, wheels.latest(), config, dt)
                 robot["path"].append((robot["x"], robot["y"]))
                 if robot["pose"]:
-                    client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"], y=robot["y"], theta=robot["t"]))
+                    sd = robot.get("std", 0.0)  # the localization's position std dev the pose claims
+                    ox, oy = robot.get("off", (0.0, 0.0))  # the localization's error
+                    client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"] + ox, y=robot["y"] + oy,
+                                                theta=robot["t"], covariance=np.diag([sd * sd, sd * sd, 0.0])))
                 await clock.sleep(dt)
 
         async def obstacles():
@@ -375,6 +378,44 @@ async def test_pose_lost_fails_the_goal():
         end = await s.until(gid, ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "pose_lost" and "untrusted" in end.detail, end
         assert await s.until_stopped()
+
+
+async def test_a_goal_reached_on_an_untrusted_pose_is_not_succeeded():
+    """The controller drives on a pose up to controller.max_position_std_m uncertain; arriving
+    is a claim about where the robot is, so the navigator asks for AMCL's localized std at the
+    goal, waits there goal_check_wait_s for it, and fails 'not_localized' when it stays away."""
+    async def waiting_at_the_goal(gid):
+        async with asyncio.timeout(30):
+            while not (s.navigator.goal.goal_id == gid and s.navigator.goal.reached_at is not None):
+                await asyncio.sleep(0.02)
+
+    async with nav_stack({"navigator": {"goal_check_wait_s": 8.0}}) as s:  # 2 s of the test's time
+        c, a = s.config.controller, s.config.amcl
+        s.robot["std"] = 0.5 * (c.max_position_std_m + a.localized_max_std_xy_m)  # driven on, not localized
+        r = await s.goal(1.0, 0.5)
+        end = await s.until(r["goal_id"], ("failed", "succeeded"), timeout=30)
+        assert end.state == "failed" and end.reason == "not_localized", end
+        assert "reached the goal" in end.detail and "position std" in end.detail, end
+        assert math.hypot(s.robot["x"] - 1.0, s.robot["y"] - 0.5) < s.config.tracker.goal_tolerance_m + 0.05
+        assert await s.until_stopped()
+        assert s.navigator.health.counters["succeeded"] == 0
+        # localized again while it waits at the goal: succeeded
+        r2 = await s.goal(0.4, 0.9)
+        assert r2["ok"], r2
+        await waiting_at_the_goal(r2["goal_id"])
+        s.robot["std"] = 0.5 * a.localized_max_std_xy_m
+        end2 = await s.until(r2["goal_id"], ("failed", "succeeded"), timeout=30)
+        assert end2.state == "succeeded", end2
+        # ... and localized elsewhere (the estimate was off): driven on from where it really is
+        s.robot["std"] = 0.5 * (c.max_position_std_m + a.localized_max_std_xy_m)
+        r3 = await s.goal(0.4, 1.5)
+        assert r3["ok"], r3
+        await waiting_at_the_goal(r3["goal_id"])
+        s.robot["off"] = (0.0, -0.4)  # AMCL settles 0.4 m from where it had the robot
+        s.robot["std"] = 0.5 * a.localized_max_std_xy_m
+        end3 = await s.until(r3["goal_id"], ("failed", "succeeded"), timeout=30)
+        assert end3.state == "succeeded" and "replanning" in s.states(r3["goal_id"]), (end3, s.states(r3["goal_id"]))
+        assert math.hypot(s.robot["x"] - 0.4, s.robot["y"] - 1.9) < s.config.tracker.goal_tolerance_m + 0.05
 
 
 async def test_client_navigate_feedback_and_amrctl_goal(capsys):

@@ -40,6 +40,7 @@ from ..clock import Rate
 from ..control import PathTracker, heading_error
 from ..control.laws import LawInput, make_law, nearest_obstacle_distance, occupied_cells
 from ..control.tracker import TrackerError
+from ..control.trust import pose_distrust
 from ..messages.types import NavStatus, OccupancyGridMsg, Path, Pose, TrackerTarget, TrackingStatus, VelocityCommand
 from ..service import Service
 
@@ -102,20 +103,10 @@ class ControllerService(Service):
         c = self.config.controller
         if pose is None:
             return "no pose yet"
-        if pose.frame_id != "map":
-            return f"pose is in frame {pose.frame_id!r}, not 'map'"
-        age = now - pose.stamp
-        if age > c.stale_pose_s:
-            return f"pose is stale: {age:.2f} s old (limit {c.stale_pose_s} s)"
         amcl = self.amcl_sub.latest()
         cov = amcl.covariance if amcl is not None else pose.covariance
-        pos_std = math.sqrt(max(0.0, float(cov[0, 0]), float(cov[1, 1])))
-        head_std = math.sqrt(max(0.0, float(cov[2, 2])))
-        if not (pos_std <= c.max_position_std_m):
-            return f"localization too uncertain: position std {pos_std:.2f} m > {c.max_position_std_m} m"
-        if not (head_std <= c.max_heading_std_rad):
-            return f"localization too uncertain: heading std {head_std:.2f} rad > {c.max_heading_std_rad} rad"
-        return ""
+        return pose_distrust(pose.stamp, pose.frame_id, cov, now, stale_pose_s=c.stale_pose_s,
+                             max_position_std_m=c.max_position_std_m, max_heading_std_rad=c.max_heading_std_rad)
 
     async def _take_paths(self) -> None:
         while self.path_sub.pending():

@@ -23,7 +23,10 @@ Queryable ``goal`` (the request shapes the planner served before):
 
 While driving the navigator publishes ``path`` for the controller (republished every
 ``navigator.path_republish_s``, so a restarted controller picks it up; an empty path stops the
-controller), follows the controller's ``controller/status`` (``reached`` -> ``succeeded``;
+controller), follows the controller's ``controller/status`` (``reached`` -> ``succeeded`` when
+the pose is trusted: fresh, in ``map``, position std within AMCL's ``localized_max_std_xy_m``;
+on an untrusted one the robot waits at the goal ``goal_check_wait_s`` for it, then ``failed``
+with reason ``not_localized``, or a replan when the pose trusted again is off the goal;
 ``failed`` -> ``failed``, reason ``pose_lost`` when the pose stayed untrusted, else
 ``controller``), and checks the next ``navigator.blocked_lookahead_m`` of the path against the
 obstacle layer (``costmap/obstacles``; only obstacles the static map does not hold, see
@@ -101,6 +104,7 @@ from typing import Any
 import numpy as np
 
 from ..clock import Rate
+from ..control.trust import pose_distrust
 from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.base import DecodeError
 from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest, Refusal
@@ -169,6 +173,7 @@ class Goal:
     recovery_held_since: float | None = None  # the monitor has stopped the recovery's commands since
     spin_tried_at: float | None = None      # the hold (its held_since) the early turn was tried for
     pose_fresh_at: float = -math.inf        # the last lifecycle tick with a fresh pose
+    reached_at: float | None = None         # the controller reached the goal on a pose not trusted yet
     tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -188,6 +193,7 @@ class NavigatorService(Service):
         self._last_republish = -math.inf
         self._unmapped_cache: tuple[tuple[int, int] | None, np.ndarray] = (None, np.zeros((0, 2)))
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
+        self.amcl_sub = self.bus.subscribe("amcl/pose", Pose, maxsize=1)  # its covariance: the goal check
         self.tracking_sub = self.bus.subscribe("controller/status", TrackingStatus, maxsize=32)
         self.map_sub = self.bus.subscribe("map", OccupancyGridMsg, maxsize=1)
         self.obstacle_sub = self.bus.subscribe("costmap/obstacles", OccupancyGridMsg, maxsize=1)
@@ -500,7 +506,7 @@ class NavigatorService(Service):
             if g.state != "driving":
                 continue
             if st.state == "reached":
-                self._end(g, "succeeded")
+                await self._check_goal(g, self.clock.now())
                 return
             if st.state == "failed":
                 reason = "pose_lost" if "untrusted" in st.reason else "controller"
@@ -517,6 +523,11 @@ class NavigatorService(Service):
             return
         now = self.clock.now()
         nc = self.config.navigator
+        if g.reached_at is not None and g.state == "driving":
+            await self._check_goal(g, now)  # stopped at the goal, waiting for a pose to trust
+            if g is self.goal and not g.final and now - self._last_feedback >= 1.0 / nc.feedback_rate_hz:
+                self._publish_feedback(g)
+            return
         pose, _why = self._fresh_pose()
         if pose is not None:
             g.pose_fresh_at = now
@@ -586,6 +597,52 @@ class NavigatorService(Service):
             self._end(g, "failed", "pose_lost", f"blocked with no fresh pose for {now - since:.0f} s: {_why}")
         if g is self.goal and not g.final and now - self._last_feedback >= 1.0 / nc.feedback_rate_hz:
             self._publish_feedback(g)
+
+    def _goal_distrust(self, now: float) -> str:
+        """Why the pose cannot be trusted for declaring the goal reached ('' when it can): the
+        controller's rule (in ``map``, younger than ``controller.stale_pose_s``, heading std
+        within ``controller.max_heading_std_rad``) with the position std within what AMCL calls
+        localized (``amcl.localized_max_std_xy_m``): arriving is a claim about where the robot is."""
+        pose = self.pose_sub.latest()
+        if pose is None:
+            return "no pose"
+        amcl = self.amcl_sub.latest()
+        cov = amcl.covariance if amcl is not None else pose.covariance
+        c = self.config.controller
+        return pose_distrust(pose.stamp, pose.frame_id, cov, now, stale_pose_s=c.stale_pose_s,
+                             max_position_std_m=self.config.amcl.localized_max_std_xy_m,
+                             max_heading_std_rad=c.max_heading_std_rad)
+
+    async def _check_goal(self, g: Goal, now: float) -> None:
+        """The controller reached the goal: ``succeeded`` on a trusted pose. On an untrusted one
+        the robot waits at the goal (the controller has stopped it) up to ``goal_check_wait_s``;
+        trusted again there -> ``succeeded``, or, if the trusted pose is no longer within
+        ``tracker.goal_tolerance_m`` of the goal (AMCL corrected it), a replan from there; still
+        untrusted -> ``failed`` (reason ``not_localized``)."""
+        nc = self.config.navigator
+        why = self._goal_distrust(now)
+        if g.reached_at is None:
+            if not why:
+                self._end(g, "succeeded")
+                return
+            g.reached_at = now
+            self.log.warning("goal_reached_untrusted", goal_id=g.goal_id, reason=why)
+            return
+        waited = now - g.reached_at
+        if why:
+            if waited >= nc.goal_check_wait_s:
+                self._end(g, "failed", "not_localized", f"the controller reached the goal, but the pose stayed untrusted "
+                          f"for {waited:.1f} s: {why}")
+            return
+        g.reached_at = None
+        pose = self.pose_sub.latest()
+        assert pose is not None  # trusted
+        off = math.hypot(pose.x - g.x, pose.y - g.y)
+        self.log.info("goal_pose_trusted", goal_id=g.goal_id, after_s=round(waited, 3), off_goal_m=round(off, 3))
+        if off <= self.config.tracker.goal_tolerance_m:
+            self._end(g, "succeeded")
+        else:
+            await self._replan(g, "relocalized", f"the pose trusted again at the goal is {off:.2f} m from it")
 
     def _progressing(self, g: Goal, now: float) -> bool:
         """Nav2's progress checker: False once the distance left has not shrunk by

@@ -53,6 +53,8 @@ def errors_of(tmp_path: Path, text: str) -> list[str]:
     ("tracker:\n  goal_tolerance_m: .inf\n", "tracker.goal_tolerance_m: must be a finite number"),
     ("costmap:\n  resolution_m: 0\n", "costmap.resolution_m: must be > 0, got 0"),
     ("costmap:\n  size_m: 1.0\n  resolution_m: 0.5\n", "costmap: size_m / resolution_m is 2 cells a side; 4 to 2000"),
+    ("sim:\n  physics:\n    motor_time_constant_s: 0\n", "sim.physics.motor_time_constant_s: must be > 0, got 0"),
+    ("sim:\n  physics:\n    slip_pct: 100\n", "sim.physics.slip_pct: must be < 100, got 100"),
 ])
 def test_error_names_key_path_and_expectation(tmp_path, text, expected):
     errs = errors_of(tmp_path, text)

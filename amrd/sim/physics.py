@@ -143,8 +143,8 @@ def _footprint_contact_kernel(occ, ox, oy, res, x, y, theta, front, rear, half_w
 @dataclasses.dataclass(frozen=True)
 class PhysicsParams:
     """What the simulated body needs of the ``robot`` and ``sim.physics`` sections, flat for the
-    integrator: built by ``from_config`` only (the defaults live in the config, once); a test
-    varies one with ``dataclasses.replace``."""
+    integrator: built by ``from_config`` only (the defaults and the checks live in the config,
+    once); a test varies a value in the config it builds from."""
 
     wheel_radius_m: float
     axle_length_m: float
@@ -161,20 +161,6 @@ class PhysicsParams:
     footprint_half_width_m: float
     max_step_s: float  # 1 / sim.physics.rate_hz
     contact_fault_speed_mps: float
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v)):
-                raise ValueError(f"physics parameter {f.name} must be a finite number, got {v!r}")
-        for name in ("wheel_radius_m", "axle_length_m", "dc_m", "max_wheel_speed_radps", "motor_time_constant_s",
-                     "wheel_noise_correlation_s", "footprint_front_m", "footprint_rear_m",
-                     "footprint_half_width_m", "max_step_s", "contact_fault_speed_mps"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"physics parameter {name} must be > 0, got {getattr(self, name)!r}")
-        if self.wheel_speed_noise_pct < 0 or not (0 <= self.slip_pct < 100):
-            raise ValueError(f"wheel_speed_noise_pct must be >= 0 and slip_pct in [0, 100), got "
-                             f"{self.wheel_speed_noise_pct!r}, {self.slip_pct!r}")
 
     @classmethod
     def from_config(cls, config) -> PhysicsParams:

@@ -12,7 +12,8 @@ rules: ``rule`` (the shipped one: a far cluster becomes the estimate only with
 weight, as Nav2 does) and ``norec`` (no random injection: recovery_alpha_* = 0).
 
 Printed per seed and rule: the updates, the largest and 95th-percentile position error, the
-updates with random injection, the jumps held / taken, and how many updates were more than 0.5 m
+updates with random injection, the jumps held / taken / dismissed, the global relocalizations
+(a lost tracked pose), and how many updates were more than 0.5 m
 off. Not a timing figure: run it outside the benchmark lock (``python bench/bench_floor_localization.py
 [--seeds N] [--rules rule,nav2,norec]``); ``python -m bench floor_localization`` runs the default
 (1 seed, every rule, about 3 minutes a rule on a quiet machine).
@@ -142,7 +143,7 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
         along.append(math.sqrt(max(0.0, float(u @ cov[:2, :2] @ u))))
         rows.append((t, *tp, *res.pose, math.sqrt(max(0.0, cov[0, 0])), math.sqrt(max(0.0, cov[1, 1])),
                      math.sqrt(max(0.0, cov[2, 2])), res.beams, res.readings_short, res.p_random, res.particles,
-                     res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2, "dismissed": 3}[res.jump], float(res.odom_jump),
+                     res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2, "dismissed": 3, "relocalized": 4}[res.jump], float(res.odom_jump),
                      res.tracked_loss, res.evidence))
     e = np.asarray(errs)
     tr = np.asarray(rows)
@@ -153,7 +154,8 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
             "seed": seed, "rule": rule, "updates": int(e.size), "max_err_m": float(e.max()),
             "p95_err_m": float(np.percentile(e, 95)), "over_0_5_m": int((e > 0.5).sum()), "injected": injected,
             "outside_95": outside / max(1, e.size), "along_std_median_m": float(np.median(along)),
-            "odom_jumps": amcl.odom_jumps, "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "jumps_dismissed": amcl.jumps_dismissed, "wall_s": time.monotonic() - t0}
+            "odom_jumps": amcl.odom_jumps, "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "jumps_dismissed": amcl.jumps_dismissed,
+            "relocalizations": amcl.relocalizations, "wall_s": time.monotonic() - t0}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,8 +190,8 @@ def main(argv: list[str] | None = None) -> int:
           + (f", amcl {amcl_set}" if amcl_set else ""))
     print("| seed | rule | updates | max err m | p95 err m | updates > 0.5 m | truth outside 95 % ellipse | "
           "median std along m | max heading err rad | max heading std rad | with injection | jumps held | "
-          "jumps taken | jumps dismissed | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "jumps taken | jumps dismissed | relocalized | wall s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for rule in rules:
             trace = None if args.trace_dir is None else args.trace_dir / f"trace_{seed}_{rule}.npz"
@@ -201,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['p95_err_m']:.3f} | "
                   f"{d['over_0_5_m']} | {d['outside_95']:.1%} | {d['along_std_median_m']:.3f} | "
                   f"{d['max_head_err_rad']:.3f} | {d['max_std_theta_rad']:.3f} | "
-                  f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['jumps_dismissed']} | {d['wall_s']:.0f} |", flush=True)
+                  f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['jumps_dismissed']} | {d['relocalizations']} | {d['wall_s']:.0f} |", flush=True)
     return 0
 
 if __name__ == "__main__":

@@ -132,3 +132,15 @@ def test_draw_scan_is_update_map_on_the_endpoints_in_range_and_grows_the_box():
     touched = np.argwhere(grids[2] > 0)  # every cell a ray reached lies in the box
     assert bbox[0] <= touched[:, 0].min() and touched[:, 0].max() < bbox[1]
     assert bbox[2] <= touched[:, 1].min() and touched[:, 1].max() < bbox[3]
+
+
+def test_angular_step_takes_numpys_quantile_of_the_ranges():
+    """The step moves an endpoint at the 0.9 quantile of the ranges by one cell (numpy's linear
+    quantile, from a partition), and is bounded for a scan of one point or none."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 180, 1081):
+        pts = rng.normal(scale=4.0, size=(n, 2))
+        d = max(float(np.quantile(np.hypot(pts[:, 0], pts[:, 1]), 0.9)), 0.05)
+        want = math.acos(1.0 - 0.05 ** 2 / (2.0 * d * d))
+        assert math.isclose(loopsearch.angular_step(pts, 0.05), want, rel_tol=1e-12)
+    assert math.isclose(loopsearch.angular_step(np.zeros((0, 2)), 0.05), math.acos(1.0 - 0.05 ** 2 / 2.0))

@@ -141,18 +141,30 @@ def test_information_from_a_degenerate_covariance_is_finite():
     assert info[1, 1] == pytest.approx(1 / 4.0, rel=1e-3)
 
 
-def test_written_out_3x3_factor_and_rotation_match_numpy():
-    from amrd.slam.loopclosure import _inverse3, _rotated_plus_diagonal
-    from amrd.slam.posegraph import _cholesky3, rotate_covariance
-
+def test_edges_added_at_once_are_the_edges_added_one_by_one():
+    """``add_edges`` (the loop closer's chain, one vectorised factorisation) stores what
+    ``add_edge`` stores per edge, and names a bad edge among many."""
     rng = np.random.default_rng(0)
-    for _ in range(50):
+    one, many = PoseGraph(), PoseGraph()
+    for g in (one, many):
+        for k in range(6):
+            g.add_node((float(k), 0.0, 0.0))
+    infos = []
+    for _ in range(5):
         a = rng.normal(size=(3, 3))
-        m = a @ a.T + 1e-6 * np.eye(3)
-        assert np.allclose(np.array(_cholesky3(m.tolist())), np.linalg.cholesky(m), rtol=1e-10, atol=1e-14)
-        th = float(rng.uniform(-4.0, 4.0))
-        want = rotate_covariance(m, th) + np.diag([0.1, 0.1, 0.2])
-        assert np.allclose(_rotated_plus_diagonal(m.tolist(), th, 0.1, 0.2), want, rtol=1e-12, atol=1e-14)
-        assert np.allclose(_inverse3(m.tolist()), np.linalg.inv(m), rtol=1e-6, atol=1e-9)
-    assert _cholesky3([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]) is None
-    assert _cholesky3([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) is None
+        infos.append(a @ a.T + 1e-3 * np.eye(3))
+    z = rng.normal(size=(5, 3))
+    for k in range(5):
+        one.add_edge(k, k + 1, z[k], infos[k])
+    many.add_edges([(k, k + 1) for k in range(5)], z, np.array(infos))
+    for a, b in zip(one.arrays(), many.arrays()):
+        assert np.array_equal(a, b)
+    L = one.arrays()[3]
+    assert np.allclose(np.einsum("mba,mbc->mac", L, L), np.array(infos))  # L^T per edge: info = L^T^T L^T
+    bad = np.array(infos)
+    bad[3] = np.diag([1.0, 2.0, -1.0])
+    with pytest.raises(ValueError, match="positive definite.*-1.0"):
+        many.add_edges([(k, k + 1) for k in range(5)], z, bad)
+    with pytest.raises(ValueError, match="2 -> 2"):
+        many.add_edges([(0, 1), (2, 2)], z[:2], np.array(infos[:2]))
+    assert many.edges == 5

@@ -97,44 +97,14 @@ class LoopEvent:
     ambiguity: float = 0.0  # best score of the pose moved by ambiguity_distance_m, over the pose's own (1: a flat surface)
 
 
-def _rotated_plus_diagonal(m, theta: float, var_t: float, var_r: float) -> list[list[float]]:
-    """R m R^T + diag(var_t, var_t, var_r), symmetrised, for a 3x3 (x, y, theta) covariance
-    ``m`` (nested lists) and R the rotation into a frame turned by ``theta``
-    (``posegraph.rotate_covariance``, written out); nested lists."""
-    c, s = math.cos(theta), math.sin(theta)
-    a, b, d = m[0][0], 0.5 * (m[0][1] + m[1][0]), m[1][1]
-    e, f, g = 0.5 * (m[0][2] + m[2][0]), 0.5 * (m[1][2] + m[2][1]), m[2][2]
-    xx = c * c * a + 2.0 * c * s * b + s * s * d + var_t
-    xy = -c * s * a + (c * c - s * s) * b + c * s * d
-    yy = s * s * a - 2.0 * c * s * b + c * c * d + var_t
-    xt = c * e + s * f
-    yt = -s * e + c * f
-    return [[xx, xy, xt], [xy, yy, yt], [xt, yt, g + var_r]]
-
-
-def _inverse3(m) -> list[list[float]]:
-    """The inverse of a symmetric positive definite 3x3 matrix (nested lists), by cofactors: an
-    edge per key pose, and numpy's inv costs more than the arithmetic on a 3x3."""
-    a, b, c = m[0]
-    d, e = m[1][1], m[1][2]
-    f = m[2][2]
-    c00 = d * f - e * e
-    c01 = c * e - b * f
-    c02 = b * e - c * d
-    k = 1.0 / (a * c00 + b * c01 + c * c02)
-    c11 = (a * f - c * c) * k
-    c12 = (b * c - a * e) * k
-    c22 = (a * d - b * b) * k
-    c00, c01, c02 = c00 * k, c01 * k, c02 * k
-    return [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
-
-
 class LoopCloser:
     def __init__(self, slam: SlamConfig, laser_pose=(0.0, 0.0, 0.0)) -> None:
         self.slam = slam
         self.cfg = slam.loop_closure
         self.laser_pose = tuple(float(v) for v in laser_pose)
-        self.graph = PoseGraph()
+        self._graph = PoseGraph()
+        # odometry edges not yet in the graph: (i, j, z, match covariance, heading of i, var_t, var_r)
+        self._chain: list[tuple[int, int, tuple[float, float, float], np.ndarray, float, float, float]] = []
         self.frontend: list[tuple[float, float, float]] = []  # per node, the front end's pose
         self.estimate: list[tuple[float, float, float]] = []  # per node, the graph's pose
         self.node_stamps: list[float] = []
@@ -166,6 +136,36 @@ class LoopCloser:
         self._near = np.empty((0, 2))  # draw_scan's endpoints within range
 
     # ------------------------------------------------------------------ figures
+    @property
+    def graph(self) -> PoseGraph:
+        """The pose graph, with every key pose's edge in it."""
+        self._flush_chain()
+        return self._graph
+
+    def _flush_chain(self) -> None:
+        """The pending key poses' edges into the graph: the match's covariance rotated into the
+        previous key pose's frame, plus the model (positive definite: the model is), inverted;
+        numpy over all of them at once (one edge at a time, numpy's calls on a 3x3 cost more
+        than the loop closure's search)."""
+        if not self._chain:
+            return
+        ch = self._chain
+        self._chain = []
+        cov = np.array([e[3] for e in ch], dtype=np.float64).reshape(-1, 3, 3)
+        th = np.array([e[4] for e in ch])
+        c, s = np.cos(th), np.sin(th)
+        R = np.zeros((len(ch), 3, 3))
+        R[:, 0, 0] = c
+        R[:, 0, 1] = s
+        R[:, 1, 0] = -s
+        R[:, 1, 1] = c
+        R[:, 2, 2] = 1.0
+        edge_cov = R @ cov @ R.transpose(0, 2, 1)
+        edge_cov = 0.5 * (edge_cov + edge_cov.transpose(0, 2, 1))
+        var = np.array([(e[5], e[5], e[6]) for e in ch])
+        edge_cov[:, [0, 1, 2], [0, 1, 2]] += var
+        self._graph.add_edges([(e[0], e[1]) for e in ch], np.array([e[2] for e in ch]), np.linalg.inv(edge_cov), EDGE_ODOMETRY)
+
     @property
     def accepted_loops(self) -> int:
         return sum(1 for e in self.events if e.accepted)
@@ -225,16 +225,17 @@ class LoopCloser:
             st = c.odometry_sigma_m + c.odometry_sigma_per_m * dist
             sr = c.odometry_sigma_rad + c.odometry_sigma_rad_per_m * dist
             match = cov if self._since_node_cov is None else np.maximum(cov, self._since_node_cov)
-            # the match's covariance in the previous key pose's frame, plus the model (positive
-            # definite: the model is); on the 3x3 in floats (numpy's calls cost more than it)
-            edge_cov = _rotated_plus_diagonal(match.tolist(), prev[2], st * st, sr * sr)
             est = compose(self.estimate[-1], z)
-            self.graph.add_node(est)
-            self.graph.add_edge(k - 1, k, z, _inverse3(edge_cov), EDGE_ODOMETRY)
+            self._graph.add_node(est)
+            # the edge's information is made when the graph is next read (_flush_chain), for
+            # all pending key poses in one vectorised pass
+            self._chain.append((k - 1, k, z, np.array(match, dtype=np.float64), prev[2], st * st, sr * sr))
+            # the drift variance along the chain: the translation block's trace is the same in
+            # every frame, so it needs no rotation
             vt, vr = self._cum_var[-1]
-            self._cum_var.append((vt + (edge_cov[0][0] + edge_cov[1][1]) * 0.5, vr + edge_cov[2][2]))
+            self._cum_var.append((vt + 0.5 * float(match[0, 0] + match[1, 1]) + st * st, vr + float(match[2, 2]) + sr * sr))
         if k == 0:
-            self.graph.add_node(est)
+            self._graph.add_node(est)
         self._since_node_cov = None
         self.frontend.append(pose)
         self.estimate.append(est)

@@ -302,7 +302,17 @@ def angular_step(pts: np.ndarray, resolution: float, quantile: float = 0.9) -> f
     cell (Hess et al. eq. 7 take the farthest; the few beyond then move by a little more than
     a cell, which the Gauss-Newton refinement takes up, and the search costs half as much on
     scans with a few long returns)."""
-    d = float(np.quantile(np.hypot(pts[:, 0], pts[:, 1]), quantile)) if len(pts) else 1.0
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    if r.shape[0]:
+        # numpy's linear quantile from the two order statistics round it (a partition: a loop
+        # search costs np.quantile's sort and its overheads otherwise)
+        pos = quantile * (r.shape[0] - 1)
+        lo = int(math.floor(pos))
+        hi = min(lo + 1, r.shape[0] - 1)
+        part = np.partition(r, (lo, hi))
+        d = float(part[lo] + (part[hi] - part[lo]) * (pos - lo))
+    else:
+        d = 1.0
     d = max(d, resolution)
     return math.acos(max(-1.0, 1.0 - resolution * resolution / (2.0 * d * d)))
 

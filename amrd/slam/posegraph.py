@@ -89,32 +89,59 @@ class PoseGraph:
 
     def add_edge(self, i: int, j: int, z, information, kind: int = EDGE_ODOMETRY) -> int:
         """Edge i -> j measuring ``z`` with 3x3 ``information`` (symmetric positive definite)."""
-        n = len(self._poses)
-        if not (0 <= i < n and 0 <= j < n) or i == j:
-            raise ValueError(f"an edge joins two different existing nodes, got {i} -> {j} with {n} nodes")
-        zz = tuple(float(v) for v in z)
-        if len(zz) != 3 or not all(math.isfinite(v) for v in zz):
-            raise ValueError(f"an edge measurement must be three finite numbers, got {z!r}")
-        # on nested floats, not a 3x3 array: an edge per key pose, and numpy's calls on a 3x3
-        # cost more than the arithmetic
         try:
-            rows = [[float(v) for v in row] for row in information]
+            info = np.asarray(information, dtype=np.float64)
         except (TypeError, ValueError):
-            rows = []
-        if len(rows) != 3 or any(len(r) != 3 for r in rows) or not all(math.isfinite(v) for r in rows for v in r):
+            info = np.zeros(0)
+        if info.shape != (3, 3):
             raise ValueError(f"an edge information matrix must be 3x3 and finite, got {information!r}")
-        info = [[0.5 * (rows[a][b] + rows[b][a]) for b in range(3)] for a in range(3)]
-        chol = _cholesky3(info)  # info = L L^T
-        if chol is None:
-            raise ValueError(f"an edge information matrix must be positive definite, got {info}")
+        try:
+            zz = np.asarray(z, dtype=np.float64).reshape(1, -1)
+        except (TypeError, ValueError):
+            zz = np.zeros((1, 0))
+        if zz.shape != (1, 3):
+            raise ValueError(f"an edge measurement must be three finite numbers, got {z!r}")
+        self.add_edges([(i, j)], zz, info[None], kind)
+        return len(self._ij) - 1
+
+    def add_edges(self, ij, z, information, kind: int = EDGE_ODOMETRY) -> None:
+        """Edges ``ij`` (M, 2) measuring ``z`` (M, 3) with ``information`` (M, 3, 3), each
+        symmetric positive definite, all of one ``kind``: one vectorised check and Cholesky
+        factor for many edges (the loop closer's chain of key poses)."""
+        n = len(self._poses)
+        ij = np.asarray(ij, dtype=np.int64).reshape(-1, 2)
+        z = np.asarray(z, dtype=np.float64)
+        info = np.asarray(information, dtype=np.float64)
+        m = ij.shape[0]
+        if z.shape != (m, 3):
+            raise ValueError(f"edge measurements must be three numbers per edge, got shape {z.shape} for {m} edges")
+        if info.shape != (m, 3, 3):
+            raise ValueError(f"edge information matrices must be 3x3 per edge, got shape {info.shape} for {m} edges")
+        bad = np.flatnonzero((ij[:, 0] < 0) | (ij[:, 0] >= n) | (ij[:, 1] < 0) | (ij[:, 1] >= n) | (ij[:, 0] == ij[:, 1]))
+        if bad.size:
+            i, j = (int(v) for v in ij[bad[0]])
+            raise ValueError(f"an edge joins two different existing nodes, got {i} -> {j} with {n} nodes")
+        bad = np.flatnonzero(~np.isfinite(z).all(axis=1))
+        if bad.size:
+            raise ValueError(f"an edge measurement must be three finite numbers, got {z[bad[0]].tolist()!r}")
+        bad = np.flatnonzero(~np.isfinite(info).all(axis=(1, 2)))
+        if bad.size:
+            raise ValueError(f"an edge information matrix must be 3x3 and finite, got {info[bad[0]].tolist()!r}")
         if kind not in (EDGE_ODOMETRY, EDGE_LOOP):
             raise ValueError(f"unknown edge kind {kind!r}")
-        self._ij.append((int(i), int(j)))
-        self._z.append((zz[0], zz[1], zz[2]))
+        info = 0.5 * (info + info.transpose(0, 2, 1))
+        try:
+            chol = np.linalg.cholesky(info)  # info = L L^T, per edge
+        except np.linalg.LinAlgError:
+            chol = None
+        if chol is None or not np.isfinite(chol).all():
+            pd = np.array([np.all(np.linalg.eigvalsh(a) > 0.0) for a in info])
+            raise ValueError(f"an edge information matrix must be positive definite, got {info[int(np.argmin(pd))].tolist()}")
+        self._ij.extend((int(a), int(b)) for a, b in ij.tolist())
+        self._z.extend((a, b, c) for a, b, c in z.tolist())
         # residual = L^T e, so |r|^2 = e^T info e
-        self._sqrt_info.append([[chol[0][0], chol[1][0], chol[2][0]], [0.0, chol[1][1], chol[2][1]], [0.0, 0.0, chol[2][2]]])
-        self._kind.append(int(kind))
-        return len(self._ij) - 1
+        self._sqrt_info.extend(chol.transpose(0, 2, 1).tolist())
+        self._kind.extend([int(kind)] * m)
 
     def set_poses(self, poses) -> None:
         p = np.asarray(poses, dtype=np.float64)
@@ -433,26 +460,6 @@ def information_from_covariance(cov, min_sigma_m: float = 1e-3, min_sigma_rad: f
         return np.diag(1.0 / floor)
     c = (v * np.maximum(w, 1e-12)) @ v.T + np.diag(floor)
     return np.linalg.inv(c)
-
-
-def _cholesky3(a) -> list[list[float]] | None:
-    """The lower Cholesky factor of a symmetric 3x3 matrix (nested lists), None unless it is
-    positive definite. Written out: an edge per key pose, and LAPACK's call costs ten times
-    the arithmetic on a 3x3."""
-    if not a[0][0] > 0.0:
-        return None
-    l00 = math.sqrt(a[0][0])
-    l10 = a[1][0] / l00
-    l20 = a[2][0] / l00
-    d11 = a[1][1] - l10 * l10
-    if not d11 > 0.0:
-        return None
-    l11 = math.sqrt(d11)
-    l21 = (a[2][1] - l20 * l10) / l11
-    d22 = a[2][2] - l20 * l20 - l21 * l21
-    if not d22 > 0.0:
-        return None
-    return [[l00, 0.0, 0.0], [l10, l11, 0.0], [l20, l21, math.sqrt(d22)]]
 
 
 def rotate_covariance(cov, theta: float) -> np.ndarray:

@@ -144,3 +144,34 @@ async def test_an_obstacle_appearing_1_m_ahead_at_top_speed_is_stopped_for_at_le
     assert r["top_speed"] == pytest.approx(v_max, abs=0.05), runs  # the arbiter held 1.0 m/s to the limit
     assert 0.9 <= r["gap_at_appearance"] <= 1.1, runs
     assert r["gap"] >= 0.15, runs
+
+
+async def test_the_monitor_is_blind_through_a_lidar_stall_and_sees_again_at_the_first_fresh_scan(endpoint):
+    """A LiDAR link that stalls for longer than lidar.read_timeout_s (the driver takes it for
+    lost and opens it again) makes the monitor blind, a stop, and it sees again at the first
+    fresh revolution after the link is back, not minutes later (the blind monitor of the
+    hospital runs: not reproduced by a stalled link, nor by this process stalled 3 s, which the
+    driver rides through the same way)."""
+    from conftest import wait_until
+
+    config = teleop_robot(endpoint)
+    async with sim_daemon(config, clock=Clock()) as run:
+        mon, lidar, emu = run.daemon.service("collision_monitor"), run.daemon.service("lidar"), run.world.lidar
+        counters = mon.health.counters
+        st = lidar.driver.status
+
+        def what():
+            return (f"monitor zone {counters.get('zone')!r} ({mon.health.degraded_reason}); driver {st.state}, "
+                    f"{st.revolutions} revolutions, {st.link_losses} link losses; emulator {emu.stats}")
+
+        await wait_until(lambda: counters.get("zone") not in (None, "blind"), 30, what)
+        emu.stall_link(True)
+        await wait_until(lambda: counters.get("zone") == "blind", 10, what)
+        await wait_until(lambda: st.link_losses >= 1, 10 * config.lidar.read_timeout_s, what)
+        emu.stall_link(False)
+        revs = st.revolutions
+        await wait_until(lambda: st.revolutions > revs, 30, what)  # the link is back: scans again
+        # seeing again within a second of scans (a loaded machine may make one late scan blind
+        # for a moment later on: the first sight is what counts)
+        await wait_until(lambda: counters.get("zone") != "blind" or st.revolutions > revs + 15, 30, what)
+        assert counters.get("zone") != "blind", f"still blind {st.revolutions - revs} revolutions after the link came back: {what()}"

@@ -360,6 +360,7 @@ class LidarEmulator:
         self._powered = True
         self._wake = asyncio.Event()
         self._closed = False
+        self._link_stalled = False
 
     # --- public control ------------------------------------------------------------------
     @property
@@ -380,6 +381,11 @@ class LidarEmulator:
         self.health_clears_on_reset = clears_on_reset
         if self.health.status is P.HealthStatus.ERROR:
             self._stop_scan()
+
+    def stall_link(self, stalled: bool) -> None:
+        """Test hook: the link stalls (a USB adapter that stopped passing data): what the device
+        sends meanwhile is lost, and it goes on streaming when the link comes back."""
+        self._link_stalled = bool(stalled)
 
     def unplug(self) -> None:
         """Pull the USB cable: the pty closes, the device loses power."""
@@ -430,6 +436,9 @@ class LidarEmulator:
         """Write as the UART would: what the host does not take is lost; with
         ``byte_error_prob`` > 0 some bytes arrive corrupted (a noisy cable)."""
         if not data:
+            return
+        if self._link_stalled:
+            self.stats.bytes_lost += len(data)
             return
         p = self.config.byte_error_prob
         if p > 0.0:

@@ -83,6 +83,12 @@ def test_replaced_is_a_copy_its_section_validates():
     with pytest.raises(ConfigError, match="must not exceed max_particles"):
         amcl.replaced(min_particles=500, max_particles=100)
     assert SlamConfig().replaced(iterations_per_level=(3, 3, 3)).iterations_per_level == [3, 3, 3]
+    # pydantic's model_copy(update=...) is validated too: no path leaves a section's value unchecked
+    with pytest.raises(ConfigError, match="threshold_m: must be > 0, got -1"):
+        shipped.model_copy(update={"threshold_m": -1.0})
+    assert shipped.model_copy(update={"threshold_m": 0.3}).threshold_m == 0.3
+    copy = amcl.model_copy(deep=True)
+    assert copy == amcl and copy.initial_pose is not amcl.initial_pose
 
 
 def test_all_errors_reported_at_once(tmp_path):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import difflib
 import typing
+from collections.abc import Mapping
 from typing import Any, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: F401  (re-exported)
@@ -37,6 +38,13 @@ class Section(BaseModel):
         except ValidationError as exc:
             raise ConfigError(f"{type(self).__name__} with {', '.join(changes)} changed",
                               format_validation_error(exc, type(self))) from None
+
+    def model_copy(self, *, update: Mapping[str, Any] | None = None, deep: bool = False) -> Self:
+        """pydantic's copy; with ``update`` it is ``replaced(**update)``, validated, because a
+        section's values are never left unchecked (pydantic's own ``update`` skips validation)."""
+        if update:
+            return self.replaced(**update)
+        return super().model_copy(deep=deep)
 
 
 class ConfigError(ValueError):

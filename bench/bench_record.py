@@ -36,8 +36,9 @@
 4. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
    to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
 
-``python -m bench record`` (the defaults: 2 blocks, 4 legs of each kind, up to 150 scans each,
-about 5 minutes); ``python bench/bench_record.py --blocks N --scans N [--no-daemon]`` for other counts
+``python -m bench record`` (the defaults: 4 blocks, 8 legs of each kind, up to 150 scans each,
+about 10 minutes on a quiet machine); ``python bench/bench_record.py --blocks N --scans N
+[--no-daemon | --daemon-only]`` for other counts
 """
 
 from __future__ import annotations
@@ -216,6 +217,15 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                           + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan, {f['msgs_per_scan']:.1f} messages sent/scan"
                           + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} poses "
                           + f"({f['poses_per_scan']:.2f} of the scans, {f['scans_per_s']:.1f} scans/s; {r.outcome})", flush=True)
+                    if not r.succeeded:
+                        print(f"    leg {k + 1} {r.outcome}: {r.reason} {r.detail}".rstrip(), flush=True)
+                    if run.collisions():
+                        # the world keeps its collision count and a drive waits for localization
+                        # only while it is 0, so every later leg would fail at once
+                        print(f"  stopped after leg {k + 1}: the simulated robot touched an obstacle ({run.collisions()} "
+                              "collision(s) in the world; on a loaded machine, after the daemon stalled: see the "
+                              "stale-pose warnings); the figures below are of the legs before, whole blocks only", flush=True)
+                        break
             finally:
                 for w in watchers:
                     w.cancel()
@@ -565,7 +575,7 @@ async def _send_path_cost(rounds: int, seconds: float) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench_record")
-    p.add_argument("--blocks", type=int, default=2, help="blocks of six legs, A B C C B A (two legs of each kind a block, one daemon)")
+    p.add_argument("--blocks", type=int, default=4, help="blocks of six legs, A B C C B A (two legs of each kind a block, one daemon)")
     p.add_argument("--scans", type=int, default=150, help="scans counted per leg (its first, while driving)")
     p.add_argument("--kinds", default=",".join(DEFAULT_KINDS),
                    help=f"comma-separated leg kinds, 'off' first: {', '.join(KINDS)} (count: a subscriber that only counts)")
@@ -656,7 +666,8 @@ def _daemon_overhead(n_blocks: int, scans: int, kinds: list[str]) -> None:
     verdicts = []
     for kind in others:
         for key, label, judged in (("cpu_ms_per_scan", "daemon CPU/scan", True), ("lat_med_ms", "scan-to-wheels median", True),
-                                   ("process_ms_per_scan", "process CPU/scan", False)):
+                                   ("process_ms_per_scan", "process CPU/scan", False),
+                                   ("world_ms_per_scan", "world CPU/scan", False)):
             ratios = block_ratios([r[key] for r in results["off"]], [r[key] for r in results[kind]])
             if not ratios:
                 continue
@@ -665,7 +676,9 @@ def _daemon_overhead(n_blocks: int, scans: int, kinds: list[str]) -> None:
                 verdicts.append(s["verdict"])
             print(f"  {KINDS[kind]}: {label:<22} blocks {', '.join(f'{x:.3f}' for x in ratios)}; median {s['median']:.3f}; "
                   f"mean {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] -> "
-                  + (s["verdict"] if judged else "not judged (with the sim world)"))
+                  + (s["verdict"] if judged else "not judged"))
+    print("  (the world's work per scan is the same in every leg: its ratio is how much the machine inflates CPU time "
+          "with the recorder's process beside the daemon, which the daemon's ratio contains too)")
     if verdicts:
         overall = "FAIL" if "FAIL" in verdicts else "PASS" if all(v == "PASS" for v in verdicts) else "INCONCLUSIVE"
         print(f"  recorder overhead within {TARGET_RATIO - 1:.0%} ({len(verdicts)} intervals over {blocks} blocks): {overall}")

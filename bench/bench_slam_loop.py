@@ -97,7 +97,7 @@ def aces(variants: bool = True) -> None:
             line += (f"; loop closure {res.loop_s:.2f} s = +{100 * res.loop_s / match_s:.0f} % (target +{100 * TIME_TARGET:.0f} %: "
                      f"x{res.loop_s / match_s / TIME_TARGET:.1f}), CPU {res.loop_cpu_s:.2f} s against the matcher's "
                      f"{res.match_cpu_s:.2f} s = +{100 * res.loop_cpu_s / max(res.match_cpu_s, 1e-9):.0f} %; of which optimisation {c.optimise_s:.2f} s "
-                     f"({len(c.optimisations)}), search {c.search_s:.2f} s ({c.candidates}); {c.graph.nodes} key poses, "
+                     f"({len(c.optimisations)}), search {c.search_s:.2f} s ({c.candidates}, {c.search_lookups / 1e6:.1f} M endpoints looked up); {c.graph.nodes} key poses, "
                      f"{c.accepted_loops} loops accepted, {c.rejected_loops} dropped")
         print(line, flush=True)
     if not variants:

@@ -46,6 +46,32 @@ def test_branch_and_bound_is_exact():
         assert abs(math.remainder(out[2] - (center[2] + a * step), 2 * math.pi)) < 1e-9
 
 
+def test_a_score_stopped_once_it_cannot_win_keeps_the_search_exact():
+    """With a high bound to beat, most nodes' scores stop early (fewer endpoints looked up than
+    nodes x endpoints) and the result is still the exhaustive search's, the score and the pose."""
+    rng = np.random.default_rng(5)
+    res = 0.1
+    value = np.zeros((80, 80), dtype=np.float32)
+    value[10:70, 20] = value[10:70, 60] = value[15, 10:70] = 1.0  # a room: a unique fit
+    value += (rng.uniform(size=value.shape) ** 6).astype(np.float32) * 0.3
+    ang = rng.uniform(-math.pi, math.pi, 300)
+    pts = np.c_[1.8 * np.cos(ang), 1.8 * np.sin(ang)]
+    center = (4.0, 4.0, 0.1)
+    n_lin, n_ang, step = 10, 3, 0.03
+    stack = loopsearch.build_stack(value, 4)
+    sc, (dc, dr, a) = exhaustive(value, (0.0, 0.0), res, pts, center, n_lin, n_ang, step)
+    for min_score in (0.0, 0.05, 0.8 * sc):
+        out = np.zeros(6)
+        loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, len(pts), np.array(center), n_lin, n_ang, step, min_score, out)
+        assert abs(out[3] - sc) < 1e-6, (min_score, out, sc)
+        assert abs(out[0] - (center[0] + dc * res)) < 1e-9 and abs(out[1] - (center[1] + dr * res)) < 1e-9
+        assert abs(math.remainder(out[2] - (center[2] + a * step), 2 * math.pi)) < 1e-9
+        assert out[5] < out[4] * len(pts), out  # some scores stopped early
+    out = np.zeros(6)
+    loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, len(pts), np.array(center), n_lin, n_ang, step, 1.1 * sc, out)
+    assert out[3] == -1.0  # nothing beats a bound over the best
+
+
 def test_max_pool_stack_bounds_every_block():
     rng = np.random.default_rng(1)
     v = rng.uniform(size=(9, 11)).astype(np.float32)
@@ -61,7 +87,7 @@ def test_max_pool_stack_bounds_every_block():
 
 def test_min_score_not_reached_reports_nothing():
     st = loopsearch.build_stack(np.zeros((20, 20), dtype=np.float32), 3)
-    pose, score, _n = loopsearch.search(st, (0.0, 0.0), 0.1, np.array([[0.3, 0.0], [0.0, 0.3]]), (1.0, 1.0, 0.0), 0.5, 0.1, 0.5)
+    pose, score, _n, _lookups = loopsearch.search(st, (0.0, 0.0), 0.1, np.array([[0.3, 0.0], [0.0, 0.3]]), (1.0, 1.0, 0.0), 0.5, 0.1, 0.5)
     assert score == -1.0 and pose == (1.0, 1.0, 0.0)
 
 

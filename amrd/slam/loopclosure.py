@@ -125,6 +125,7 @@ class LoopCloser:
         self.search_s = 0.0
         self.searches = 0
         self.candidates = 0
+        self.search_lookups = 0  # endpoints the branch and bound looked up (its work, whatever the machine's load)
         self._l_free = logodds(slam.update_factor_free)
         self._l_occ = logodds(slam.update_factor_occupied)
         self._stats = np.zeros(kernels.ST_LEN)
@@ -354,8 +355,9 @@ class LoopCloser:
             lin_i, ang_i = float(lin[i]), float(ang[i])
             t0 = time.perf_counter()
             self.candidates += 1
-            found, score, _nodes = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, pts, pred, lin_i, ang_i,
-                                                     c.min_score)
+            found, score, _nodes, lookups = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, pts, pred, lin_i,
+                                                              ang_i, c.min_score)
+            self.search_lookups += lookups
             matched = False
             frac = ambiguity = 0.0
             refined = found

@@ -74,15 +74,46 @@ def _score(stack, h, cells, a, m, dc, dr, pad):
     return total / m
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _score_above(stack, h, cells, a, m, dc, dr, pad, best, vmax, counter):
+    """``_score``, or -1 as soon as the endpoints left cannot lift it above ``best`` even at
+    ``vmax`` each: the search drops a node that does not beat ``best``, so this stays exact
+    (the margin keeps a rounding of the mean from deciding it). ``counter[0]`` counts the
+    endpoints looked up."""
+    H = stack.shape[1]
+    W = stack.shape[2]
+    need = best * m - 1e-9 * (m * vmax + 1.0)
+    total = 0.0
+    for k in range(m):
+        R = cells[a, k, 1] + dr + pad
+        C = cells[a, k, 0] + dc + pad
+        if 0 <= R < H and 0 <= C < W:
+            total += stack[h, R, C]
+        if (k & 15) == 15 and total + (m - 1 - k) * vmax < need:
+            counter[0] += k + 1
+            return -1.0
+    counter[0] += m
+    return total / m
+
+
 @njit(cache=True, nogil=True)
 def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_step, min_score, out):
     """Best pose within +-``n_lin`` cells and +-``n_ang`` steps of ``ang_step`` round
     ``center`` (x, y, theta of the scan's frame in the grid's world frame; ``pts`` (n, 2) the
     endpoints in that frame); ``stack`` from ``max_pool_stack`` of the grid whose cell (0, 0)
     has its lower-left corner at (ox, oy), cells of ``res``. ``out`` = (x, y, theta, score,
-    nodes scored); the score is the mean cell value under the endpoints at the finest height,
-    -1 when nothing reached ``min_score``."""
+    nodes scored[, endpoints looked up]); the score is the mean cell value under the endpoints
+    at the finest height, -1 when nothing reached ``min_score``. A node's score stops as soon
+    as it cannot beat the best so far (``_score_above``; the largest cell value bounds each
+    endpoint left)."""
     depth = stack.shape[0]
+    counter = np.zeros(1, dtype=np.int64)
+    vmax = 0.0
+    top_grid = stack[depth - 1]
+    for r in range(top_grid.shape[0]):
+        for c in range(top_grid.shape[1]):
+            if top_grid[r, c] > vmax:
+                vmax = float(top_grid[r, c])
     pad = (1 << (depth - 1)) - 1
     n_rot = 2 * n_ang + 1
     m = n_pts
@@ -114,7 +145,7 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
                 root_a[k] = a
                 root_c[k] = dc
                 root_r[k] = dr
-                root_s[k] = _score(stack, top, cells, a, m, dc, dr, pad) if m > 0 else 0.0
+                root_s[k] = _score_above(stack, top, cells, a, m, dc, dr, pad, min_score, vmax, counter) if m > 0 else 0.0
                 k += 1
     order = np.argsort(-root_s)
     best = min_score
@@ -127,6 +158,7 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
         # scores near the best, and every block that cannot beat it is cut from the start
         # instead of after the first descent; still exact: only a strictly better leaf replaces it
         sc0 = _score(stack, 0, cells, n_ang, m, 0, 0, pad)
+        counter[0] += m
         if sc0 > best:
             best = sc0
             bx = center[0]
@@ -183,7 +215,7 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
                         continue
                     ch_c[nc] = cc
                     ch_r[nc] = rr
-                    ch_s[nc] = _score(stack, h - 1, cells, a, m, cc, rr, pad)
+                    ch_s[nc] = _score_above(stack, h - 1, cells, a, m, cc, rr, pad, best, vmax, counter)
                     nc += 1
             scored += nc
             # push the worst first, so the best child is popped next
@@ -211,6 +243,8 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
         out[2] = center[2]
         out[3] = -1.0
     out[4] = scored
+    if out.shape[0] > 5:
+        out[5] = counter[0]
 
 
 @njit(cache=True, nogil=True)
@@ -319,18 +353,18 @@ def angular_step(pts: np.ndarray, resolution: float, quantile: float = 0.9) -> f
 
 def search(stack: np.ndarray, origin: tuple[float, float], resolution: float, pts: np.ndarray,
            center, lin_window_m: float, ang_window_rad: float, min_score: float):
-    """(pose, score, nodes scored) of ``branch_and_bound`` over a metric window; score -1 when
-    no pose reached ``min_score``."""
+    """(pose, score, nodes scored, endpoints looked up) of ``branch_and_bound`` over a metric
+    window; score -1 when no pose reached ``min_score``."""
     p = np.ascontiguousarray(pts, dtype=np.float64)
     step = angular_step(p, resolution)
     n_lin = max(0, int(math.ceil(lin_window_m / resolution)))
     n_ang = max(0, int(math.ceil(ang_window_rad / step)))
-    out = np.zeros(5)
+    out = np.zeros(6)
     scale = U8_SCALE if stack.dtype == np.uint8 else 1.0  # the kernel scores in the stack's units
     branch_and_bound(stack, float(origin[0]), float(origin[1]), float(resolution), p, p.shape[0],
                      np.asarray(center, dtype=np.float64), n_lin, n_ang, step, float(min_score) * scale, out)
     score = float(out[3]) / scale if out[3] >= 0.0 else -1.0
-    return (float(out[0]), float(out[1]), float(out[2])), score, int(out[4])
+    return (float(out[0]), float(out[1]), float(out[2])), score, int(out[4]), int(out[5])
 
 
 U8_SCALE = 255.0  # a uint8 grid holds probability x 255 (the packed submaps of loopclosure.py)

@@ -35,7 +35,7 @@ from amrd.config.sim import SimConfig
 REPO = Path(__file__).resolve().parent.parent
 MOUNT = (0.10, 0.0, 0.0)  # config.robot.laser default
 TRACE_COLUMNS = ("t_s", "true_x", "true_y", "true_theta", "x", "y", "theta", "std_x_m", "std_y_m",
-                 "std_theta_rad", "beams", "readings_short", "p_random", "particles", "clusters", "n_eff", "jump", "odom_jump", "tracked_loss", "evidence")
+                 "std_theta_rad", "beams", "readings_short", "p_random", "particles", "clusters", "n_eff", "jump", "odom_jump", "tracked_loss")
 RULES = {"rule": {}, "nav2": {"global_jump_min_weight": 1e-9},
          "norec": {"recovery_alpha_slow": 0.0, "recovery_alpha_fast": 0.0}}
 
@@ -144,7 +144,7 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
         rows.append((t, *tp, *res.pose, math.sqrt(max(0.0, cov[0, 0])), math.sqrt(max(0.0, cov[1, 1])),
                      math.sqrt(max(0.0, cov[2, 2])), res.beams, res.readings_short, res.p_random, res.particles,
                      res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2, "dismissed": 3, "relocalized": 4}[res.jump], float(res.odom_jump),
-                     res.tracked_loss, res.evidence))
+                     res.tracked_loss))
     e = np.asarray(errs)
     tr = np.asarray(rows)
     if trace is not None:
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trace-dir", type=Path, default=None,
                    help="write each run's per-update trace there (trace_SEED_RULE.npz)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="change an amcl field for every run (repeatable), e.g. laser_evidence_distance_m=0")
+                   help="change an amcl field for every run (repeatable), e.g. global_jump_min_loss_per_beam=0.2")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     amcl_set = {}
     for item in args.set:

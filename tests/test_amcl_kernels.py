@@ -155,29 +155,6 @@ def test_a_held_robots_millimetre_jitter_does_not_spread_the_heading():
     assert r1 == pytest.approx(math.pi / 2)
 
 
-def test_the_motion_noise_per_metre_does_not_depend_on_how_finely_the_drive_is_cut():
-    """With odom_noise_step_m / _rad the variance a drive adds grows with its length and turn, not
-    with the number of filter updates it is cut into: a metre in 3 cm steps spreads as much as in
-    0.25 m steps (the per-step form gave a third of it); steps under 1 cm keep the per-step form."""
-    alphas = (0.2, 0.2, 0.2, 0.2)
-
-    def variance(step, n, *, cut=(0.25, 0.2)):
-        sd = motion_noise(0.0, step, 0.0, alphas, *cut)
-        return n * sd[1] ** 2, n * (sd[0] ** 2 + sd[2] ** 2)
-
-    coarse, fine = variance(0.25, 4), variance(1.0 / 30, 30)
-    assert fine == pytest.approx(coarse, rel=1e-9)
-    per_step = variance(1.0 / 30, 30, cut=(0.0, 0.0))
-    assert per_step[0] == pytest.approx(coarse[0] / 7.5, rel=1e-9)  # the old form: 0.25 / (1/30) times less
-    assert variance(0.5, 2) == pytest.approx(variance(0.5, 2, cut=(0.0, 0.0)))  # longer steps: unchanged
-    # a held robot's millimetre jitter is not travel: per-step form
-    assert motion_noise(0.0, 0.004, 0.0, alphas, 0.25, 0.2) == pytest.approx(motion_noise(0.0, 0.004, 0.0, alphas))
-    # turning in place: the turn's variance grows with the angle turned
-    turn_fine = sum(s ** 2 for s in motion_noise(0.0, 0.0, 0.05, alphas, 0.25, 0.2)) * 8
-    turn_coarse = sum(s ** 2 for s in motion_noise(0.0, 0.0, 0.2, alphas, 0.25, 0.2)) * 2
-    assert turn_fine == pytest.approx(turn_coarse, rel=1e-9)
-
-
 def test_motion_kernel_matches_numpy_and_its_spread_matches_the_model():
     rng = np.random.default_rng(4)
     n = 20000
@@ -290,14 +267,14 @@ def test_weigh_kernel_matches_numpy_reference_on_a_rotated_map():
     want_w, want_lt, want_sq = weigh_np(poses, weights, ex, ey, f, -13.8)
     w = weights.copy()
     lt, sq, beta = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                     f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, 1.0, np.empty((n, 2)))
+                                     f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, np.empty((n, 2)))
     np.testing.assert_allclose(w, want_w, rtol=1e-6, atol=1e-15)
     assert lt == pytest.approx(want_lt, rel=1e-9) and sq == pytest.approx(want_sq, rel=1e-6) and beta == 1.0
     assert 1.0 / sq < 30  # random poses and a real map: very few survive untempered
     # tempering: keep at least 300 effective particles with the largest exponent that does
     w = weights.copy()
     lt2, sq2, beta = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                       f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 300.0, 1.0, np.empty((n, 2)))
+                                       f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 300.0, np.empty((n, 2)))
     assert lt2 == pytest.approx(want_lt, rel=1e-9)  # the recovery statistic stays untempered
     assert 0.0 < beta < 1.0 and 1.0 / sq2 >= 300
     ll = log_likelihood_np(poses, ex, ey, f, -13.8)
@@ -308,28 +285,6 @@ def test_weigh_kernel_matches_numpy_reference_on_a_rotated_map():
     e = np.exp(lw_more - lw_more.max())
     e /= e.sum()
     assert 1.0 / np.sum(e * e) < 300 * 1.02
-
-
-def test_weigh_raises_the_likelihood_to_the_scans_evidence():
-    """A scan that brings a fraction of an independent scan's evidence multiplies in that power of
-    its likelihood, and the recovery statistic stays the untempered likelihood."""
-    g = room_grid()
-    f = LikelihoodField(g)
-    rng = np.random.default_rng(3)
-    n = 2000
-    poses = np.column_stack([rng.uniform(-1, 4, n), rng.uniform(-1, 4, n), rng.uniform(-np.pi, np.pi, n)])
-    weights = np.full(n, 1.0 / n)
-    ex, ey = rng.uniform(-3, 3, 40), rng.uniform(-3, 3, 40)
-    _, want_lt, _ = weigh_np(poses, weights, ex, ey, f, -13.8)
-    w = weights.copy()
-    lt, sq, beta = K.weigh_particles(poses, w, n, ex, ey, 40, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                     f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, 0.2, np.empty((n, 2)))
-    assert beta == 0.2 and lt == pytest.approx(want_lt, rel=1e-9)
-    ll = log_likelihood_np(poses, ex, ey, f, -13.8)
-    lw = np.log(weights) + 0.2 * ll
-    want = np.exp(lw - lw.max())
-    np.testing.assert_allclose(w, want / want.sum(), rtol=1e-6, atol=1e-15)
-    assert sq == pytest.approx(float(np.sum(w * w)), rel=1e-9)
 
 
 def test_likelihood_peaks_at_the_true_pose_and_penalises_walls():
@@ -355,13 +310,13 @@ def test_weigh_degenerate_inputs_never_give_nan():
     # all weights zero: restart uniform instead of 0/0
     w = np.zeros(n)
     lt, sq, _ = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, 1.0, np.empty((n, 2)))
+                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)))
     assert lt == -np.inf and np.allclose(w, 1 / n) and sq == pytest.approx(1 / n)
     # every particle far off the map: equal (tiny) likelihoods, finite result
     poses[:, 0] = 1e6
     w = np.full(n, 1 / n)
     lt, sq, _ = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, 1.0, np.empty((n, 2)))
+                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)))
     assert math.isfinite(lt) and np.allclose(w, 1 / n)
 
 

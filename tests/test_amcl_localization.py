@@ -423,51 +423,9 @@ def test_a_tracked_pose_that_no_longer_fits_gives_way_on_sustained_evidence(far_
     assert math.hypot(results[-1].pose[0] - truth[0], results[-1].pose[1] - truth[1]) < 0.1 and amcl.jumps_taken == 1
 
 
-def _corridor_std_along(update_min_d_m: float, **amcl_fields) -> float:
-    """The position std along a 2.6 m x 60 m corridor after driving 3 m down its middle at
-    0.5 m/s, a scan every 1/15 s, the filter updating every ``update_min_d_m``; the odometry
-    exact, so only the filter's own model spreads the cloud; the laser's range (12 m) does not
-    reach the ends: nothing says where along it the robot is."""
-    length_m = 60.0
-    res = 0.05
-    cols = int(round(length_m / res)) + 8
-    data = np.full((60, cols), 100, np.int8)
-    data[4:56, 4:cols - 4] = 0  # 2.6 m of floor across
-    grid = OccupancyGrid(data, res)
-    cfg = AmclConfig(seed=91, update_min_d_m=update_min_d_m, update_min_a_rad=0.2, update_while_not_localized=False,
-                     recovery_alpha_slow=0.0, recovery_alpha_fast=0.0,
-                     laser_max_range_m=12.0, **amcl_fields)
-    amcl = Amcl(cfg, MOUNT, seed=91)
-    amcl.set_map(grid)
-    start = (0.5 * length_m - 1.5, 1.5, 0.0)
-    amcl.set_initial_pose(start, np.diag([0.05 ** 2, 0.05 ** 2, 0.02 ** 2]))
-    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(91), mount=MOUNT)
-    last = None
-    for k in range(int(3.0 / 0.5 * 15) + 1):
-        pose = (start[0] + 0.5 * k / 15, start[1], 0.0)
-        r = amcl.update(pose, *lidar.scan(pose))
-        last = r or last
-    assert last is not None and abs(last.pose[0] - (start[0] + 3.0)) < 0.3, last
-    return math.sqrt(last.covariance[0, 0])
-
-
-def test_the_spread_along_a_featureless_corridor_does_not_depend_on_the_update_rate():
-    """With nothing along the corridor to localize by, the spread along it is the motion model's
-    alone: with odom_noise_step_m, updating on every scan (the seed's 1 cm, 3.3 cm steps) spreads
-    the cloud as much per metre as Nav2's 0.25 m updates do. The per-step form (the default) gives
-    a third to a half of it."""
-    per_metre = {"odom_noise_step_m": 0.25, "odom_noise_step_rad": 0.2}
-    fine, coarse = _corridor_std_along(0.01, **per_metre), _corridor_std_along(0.25, **per_metre)
-    old_fine = _corridor_std_along(0.01)  # the default: the per-step form
-    print(f"\nstd along a featureless corridor after 3 m: every scan {fine:.3f} m, every 0.25 m {coarse:.3f} m, "
-          f"every scan with the per-step form {old_fine:.3f} m")
-    assert 0.75 * coarse <= fine <= 1.33 * coarse, (fine, coarse)
-    assert old_fine < 0.6 * coarse, (old_fine, coarse)  # what the scaling is for
-
-
 def _corridor_drive_with_odometry_covariance(use_covariance: bool):
-    """6 m down the middle of the featureless corridor of ``_corridor_std_along`` (laser range
-    12 m: nothing along it to localize by), the odometry reading 10 % short along the corridor
+    """6 m down the middle of a featureless 2.6 m x 60 m corridor (laser range 12 m: the ends
+    out of reach, nothing along it to localize by), the odometry reading 10 % short along the corridor
     and saying so: its accumulated covariance grows along the heading as (0.12 x the distance)^2,
     across it stays 2 mm. Returns (error along x, std along x, std across y) at the end."""
     length_m, res = 60.0, 0.05

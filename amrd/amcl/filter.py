@@ -33,8 +33,6 @@ Pose2 = tuple[float, float, float]
 # 0.45 rad a radian) spread the heading 0.7 rad an update; with every scan updating a robot that
 # is not localized, the heading std of a robot held at a hospital corridor crossing grew to 2 rad.
 _MIN_TRANS_FOR_HEADING_M = 0.01
-# The same jitter in heading: turns under this keep the per-step motion noise (``motion_noise``).
-_MIN_TURN_FOR_NOISE_RAD = 0.01
 
 
 class AmclError(ValueError):
@@ -55,17 +53,9 @@ def odometry_increment(p0: Pose2, p1: Pose2) -> tuple[float, float, float]:
     return rot1, trans, rot2
 
 
-def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, float, float, float],
-                 step_m: float = 0.0, step_rad: float = 0.0) -> tuple[float, float, float]:
+def motion_noise(rot1: float, trans: float, rot2: float,
+                 alphas: tuple[float, float, float, float]) -> tuple[float, float, float]:
     """Standard deviations of (rot1, trans, rot2) from alpha1..alpha4 (variance form, PR table 5.6).
-
-    ``step_m`` / ``step_rad``: the noise of a step shorter than these is that of a step of this
-    size scaled to its length, variance alpha * length * step instead of alpha * length^2 (an
-    odometry's error grows with the distance travelled, not with the number of filter updates
-    it is cut into: at 3 cm updates the per-step form gives a third of the spread per metre that
-    it gives at 0.25 m). A translation under ``_MIN_TRANS_FOR_HEADING_M`` (a held robot's matcher
-    jitter, not travel) and turns under ``_MIN_TURN_FOR_NOISE_RAD`` keep the per-step form.
-    0: the per-step form throughout.
 
     A rotation of nearly pi (driving backwards) is as small a turn as a rotation near 0, so the
     noise uses the smaller of the two (ROS amcl does the same). Neither counts as more turn than
@@ -78,9 +68,7 @@ def motion_noise(rot1: float, trans: float, rot2: float, alphas: tuple[float, fl
     turn = abs(wrap_angle(rot1 + rot2))
     r1 = min(abs(rot1), abs(wrap_angle(rot1 - math.pi)), turn)
     r2 = min(abs(rot2), abs(wrap_angle(rot2 - math.pi)), turn)
-    t2 = trans * max(trans, step_m) if trans >= _MIN_TRANS_FOR_HEADING_M else trans * trans
-    r1s = r1 * max(r1, step_rad) if r1 >= _MIN_TURN_FOR_NOISE_RAD else r1 * r1
-    r2s = r2 * max(r2, step_rad) if r2 >= _MIN_TURN_FOR_NOISE_RAD else r2 * r2
+    t2, r1s, r2s = trans * trans, r1 * r1, r2 * r2
     sd_rot1 = math.sqrt(a1 * r1s + a2 * t2)
     sd_trans = math.sqrt(a3 * t2 + a4 * (r1s + r2s))
     sd_rot2 = math.sqrt(a1 * r2s + a2 * t2)
@@ -312,8 +300,7 @@ class ParticleFilter:
         step's translation, of which what exceeds the model's along any direction is added (a
         scan matcher's odometry along a corridor its scan did not constrain)."""
         c = self.config
-        sd = motion_noise(rot1, trans, rot2, (c.odom_alpha1, c.odom_alpha2, c.odom_alpha3, c.odom_alpha4),
-                          c.odom_noise_step_m, c.odom_noise_step_rad)
+        sd = motion_noise(rot1, trans, rot2, (c.odom_alpha1, c.odom_alpha2, c.odom_alpha3, c.odom_alpha4))
         noise = self._noise[: self.n]
         if any(sd):
             self.rng.standard_normal(out=noise, dtype=np.float32)  # float32: half the generator cost
@@ -352,9 +339,8 @@ class ParticleFilter:
             keep[:] = True
         return keep
 
-    def weigh(self, ex: np.ndarray, ey: np.ndarray, evidence: float = 1.0) -> tuple[float, float, float]:
-        """Measurement update with beam endpoints in base_link, the likelihood raised to the
-        power ``evidence`` (in (0, 1]: the share of an independent scan's evidence it brings).
+    def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float, float]:
+        """Measurement update with beam endpoints in base_link.
 
         Returns (log sum w p(z|x), N_eff, tempering exponent beta)."""
         f = self.field
@@ -363,7 +349,7 @@ class ParticleFilter:
         log_total, sq, beta = K.weigh_particles(
             self.poses, self.weights, self.n, ex, ey, ex.shape[0], f.log_pz, f.free,
             f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside,
-            self.config.nonfree_log_penalty, min_n_eff, float(evidence), self._scratch)
+            self.config.nonfree_log_penalty, min_n_eff, self._scratch)
         return float(log_total), 1.0 / sq, float(beta)
 
     def pose_log_likelihood(self, pose, ex: np.ndarray, ey: np.ndarray) -> float:
@@ -374,7 +360,7 @@ class ParticleFilter:
         w = np.ones(1)
         log_total, _, _ = K.weigh_particles(
             one, w, 1, ex, ey, ex.shape[0], f.log_pz, f.free, f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw,
-            f.inv_res, f.log_pz_outside, self.config.nonfree_log_penalty, 0.0, 1.0, np.empty((1, 2)))
+            f.inv_res, f.log_pz_outside, self.config.nonfree_log_penalty, 0.0, np.empty((1, 2)))
         return float(log_total)
 
     def best_fit_near(self, x: float, y: float, radius_m: float) -> float:
@@ -492,7 +478,6 @@ class UpdateResult:
     # log p(z | far cluster's mean) - log p(z | tracked pose), per beam: how much worse the tracked
     # pose explains this scan than the far cluster does (nats a beam; 0 when no jump was in question)
     tracked_loss: float = 0.0
-    evidence: float = 1.0  # the power the scan's likelihood was raised to (scan_evidence)
 
 
 class Amcl:
@@ -702,18 +687,6 @@ class Amcl:
         d = compose(inverse(self.last_odom), odom_pose)
         return math.hypot(d[0], d[1]) > self.config.update_min_d_m or abs(d[2]) > self.config.update_min_a_rad
 
-    def scan_evidence(self, odom_pose: Pose2) -> float:
-        """The power this update's likelihood is raised to: the share of an independent scan's
-        evidence a scan taken at ``odom_pose`` brings beside the last update's (its move over
-        ``laser_evidence_distance_m`` or its turn over ``laser_evidence_angle_rad``, at least
-        ``laser_evidence_min``); 1 for the first update on a new belief or map."""
-        c = self.config
-        if c.laser_evidence_distance_m <= 0.0 or self.force_update or self.last_odom is None:
-            return 1.0
-        d = compose(inverse(self.last_odom), odom_pose)
-        share = max(math.hypot(d[0], d[1]) / c.laser_evidence_distance_m, abs(d[2]) / c.laser_evidence_angle_rad)
-        return min(1.0, max(c.laser_evidence_min, share))
-
     def update(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray,
                point_poses: np.ndarray | None = None, stamp: float | None = None,
                odom_cov: np.ndarray | None = None) -> UpdateResult | None:
@@ -731,7 +704,6 @@ class Amcl:
             return None
         c = self.config
         t0 = time.perf_counter()
-        evidence = self.scan_evidence(odom_pose)
         jump = self.odom_jump(odom_pose, stamp)
         odom_jumped = jump is not None
         if jump is not None:
@@ -757,7 +729,6 @@ class Amcl:
         ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
                                 max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
         if jump is not None:
-            evidence = 1.0  # placed anew: this scan is the first look from there
             pf.diffuse(0.5 * jump[0], 0.5 * jump[1])
             self._converging = True  # placed where the last update put it, spread by what the robot could do
         elif self.last_odom is not None:
@@ -780,7 +751,7 @@ class Amcl:
         if nb == 0:  # nothing to weigh: the weights (and N_eff) stay as they were
             n_eff = 1.0 / float(np.sum(pf.weights[: pf.n] ** 2))
         else:
-            log_total, n_eff, beta = pf.weigh(ex, ey, evidence)
+            log_total, n_eff, beta = pf.weigh(ex, ey)
             if math.isfinite(log_total):
                 w_avg = math.exp(log_total / nb)  # per-beam geometric mean: independent of nb
                 if self.w_slow == 0.0:
@@ -883,7 +854,7 @@ class Amcl:
             w_fast=self.w_fast, p_random=p_random, beta=beta, duration_s=time.perf_counter() - t0,
             localized=self.is_localized(cov) and n_eff >= c.localized_min_n_eff, beams_skipped=skipped,
             readings_short=short, odom_jump=odom_jumped, jump=cluster_jump, jump_m=jump_m, jump_weight=jump_w,
-            tracked_loss=tracked_loss, evidence=evidence)
+            tracked_loss=tracked_loss)
         if lost:
             # relocalize globally: every place competes from an even start (the next update
             # weighs the spread); the pose published meanwhile is this update's, not trusted

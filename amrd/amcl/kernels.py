@@ -105,17 +105,13 @@ def _normalise(scratch, n, beta, weights):
 # zero weight must keep its meaning.
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw, sin_yaw,
-                    inv_res, log_pz_outside, log_nonfree, min_n_eff, evidence, scratch):
+                    inv_res, log_pz_outside, log_nonfree, min_n_eff, scratch):
     """Multiply weights[0:n] by the likelihood-field probability of the beams and normalise.
 
     ``ex, ey`` (nb): beam endpoints in base_link (laser mount and bearing already applied).
     ``log_pz`` (H x W float32): per-cell log p(z) of an endpoint there; endpoints off the map get
     ``log_pz_outside``. A particle whose own cell is not free (``free`` uint8) is multiplied by
     exp(log_nonfree): a robot cannot stand inside a wall or in unknown space.
-
-    ``evidence`` in (0, 1]: the power the scan's likelihood is raised to, how much new evidence
-    this scan brings beside the last update's (1: an independent scan; a scan taken centimetres
-    from the last one sees the same map errors and counts for a fraction of one).
 
     Adaptive tempering: if the weighted set would keep fewer than ``min_n_eff`` effective
     particles, the likelihood is raised to the largest power beta in [0, 1] that keeps that many
@@ -126,7 +122,7 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
 
     ``scratch`` (>= n, 2) float64. Returns (log of sum_i w_i p(z | x_i) at power 1, the filter's
     estimate of the measurement likelihood for the recovery averages; sum of the squared new
-    weights, so N_eff = 1 / it; beta, the power applied, at most ``evidence``).
+    weights, so N_eff = 1 / it; beta, the power applied).
     """
     h, w = log_pz.shape
     fh = float(h)
@@ -172,12 +168,9 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
         return -np.inf, 1.0 / n, 1.0
     log_total, sq = _normalise(scratch, n, 1.0, weights)
     beta = 1.0
-    if evidence < 1.0:
-        beta = evidence
-        _, sq = _normalise(scratch, n, beta, weights)
     if min_n_eff > 0.0 and n > min_n_eff and 1.0 / sq < min_n_eff:
         lo = 0.0
-        hi = beta
+        hi = 1.0
         for _ in range(40):  # beta to 2 %: N_eff is smooth in beta, no need for more
             mid = 0.5 * (lo + hi)
             _, sq_mid = _normalise(scratch, n, mid, weights)

@@ -32,20 +32,6 @@ class AmclConfig(Section):
                                              "(Nav2's no-motion update, automatic): a robot stopped because its pose is "
                                              "uncertain gets no motion, and without these updates stays uncertain and "
                                              "stopped for good")
-    laser_evidence_distance_m: float = Field(
-        0.0, ge=0, description="when > 0, a scan is a whole new piece of evidence only once the robot has moved "
-        "this far since the filter's last update (m; Nav2 updates at 0.25 m): an update after a shorter move raises "
-        "its likelihood to the power distance / this (or angle / laser_evidence_angle_rad, the larger), for a map "
-        "whose errors successive scans see alike. Off (0, every update counts whole) by default: in the simulated "
-        "world the map is exact and the range noise independent from scan to scan, and at 0.25 m the hospital "
-        "floor's matcher odometry, sliding along a doorless corridor, was corrected too weakly (seed 3: 7.9 m "
-        "against 4.2 m off, the corrective readings then left out as short)")
-    laser_evidence_angle_rad: float = Field(0.2, gt=0, description="... the turn that makes a scan a whole new piece "
-                                            "of evidence (rad; Nav2's update_min_a)")
-    laser_evidence_min: float = Field(
-        0.04, gt=0, le=1, description="... and the least power an update's likelihood is raised to: a standing "
-        "robot's scan repeats the last one but for the sensor's own noise (1 % of the range, a few cm) and what "
-        "moved, against the hit model's 0.2 m sigma that stands mostly for the map's errors: (0.04 / 0.2)^2")
     resample_interval: int = Field(1, ge=1, description="filter updates between resamplings")
     selective_resampling: bool = Field(True, description="resample only when N_eff < N/2")
     recovery_alpha_slow: float = Field(0.001, ge=0, le=1, description="long-term likelihood average rate (0 disables recovery)")
@@ -141,17 +127,6 @@ class AmclConfig(Section):
                                       "top speed by before it is a jump (match jitter, stamp jitter) (m)")
     odom_jump_margin_rad: float = Field(0.1, ge=0, description="... rotation the odometry may exceed the robot's top "
                                         "turn rate by before it is a jump (rad)")
-    odom_noise_step_m: float = Field(
-        0.0, ge=0, description="when > 0, the motion noise's variance grows with the distance travelled, whatever "
-        "the update rate: a step shorter than this (m; Nav2's update distance, 0.25, which its alphas are set for) "
-        "gets alpha * length * this instead of alpha * length^2 (Probabilistic Robotics' per-step form, which at "
-        "2-3 cm updates gives a third of the spread per metre); steps under 1 cm (a held robot's matcher jitter, "
-        "not travel) keep the per-step form. Off (0) by default until it is measured on the seed's final test: "
-        "at 0.25 the hospital floor's truth fell outside the 95 % ellipse less often (seed 4: 8.7 against 19.7 % "
-        "of the updates, max error 0.80 against 0.89 m), but the seed room's odometry-jump case went from under "
-        "6 to 7.6 cm")
-    odom_noise_step_rad: float = Field(0.0, ge=0, description="... and a turn shorter than this (rad; Nav2's "
-                                       "update_min_a, 0.2) gets alpha * turn * this")
     odom_use_covariance: bool = Field(
         False, description="the odometry's own covariance (the accumulated pose covariance of ``odom``; the scan "
         "matcher's grows along a direction its scan did not constrain, where the wheel odometry held the pose) "

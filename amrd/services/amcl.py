@@ -19,7 +19,7 @@ increments faster than the robot can move, taken as jumps of the virtual odometr
 jumps_taken / jumps_dismissed (the heaviest cluster away from the tracked pose: kept to the tracked
 one, moved, or dismissed against a tracked pose that still fits the scan;
 each logged as ``amcl_jump`` with what the filter saw), relocalizations (a tracked pose that itself
-failed the scans, a kidnapped robot, relocalized globally; logged as ``amcl_jump`` ``relocalized``), w_slow, w_fast, p_random, evidence (the power of the last update's likelihood), update_ms,
+failed the scans, a kidnapped robot, relocalized globally; logged as ``amcl_jump`` ``relocalized``), w_slow, w_fast, p_random, update_ms,
 localized, scans,
 odom, odom_before_estimate (no ``pose`` published before the first estimate), scans_too_old,
 scans_replaced, maps, field_build_ms. Degraded while not localized.
@@ -246,7 +246,6 @@ class AmclService(Service):
         h.set("jumps_taken", self.amcl.jumps_taken)
         h.set("jumps_dismissed", self.amcl.jumps_dismissed)
         h.set("relocalizations", self.amcl.relocalizations)
-        h.set("evidence", round(r.evidence, 3))
         if r.jump:
             # what the filter saw when its heaviest cluster left the tracked pose: the evidence
             # to judge a relocation by (or a look-alike place it refused to move to)

@@ -142,6 +142,9 @@ async def test_wheel_odometry_is_the_prediction_of_the_live_matcher():
                 await wait_for(lambda: svc.health.counters["scans"] >= k + 1)
             h = svc.health.counters
             assert h["odom_samples"] == sent and h["odom_missing"] == 0 and h["odom_errors"] == 0
+            # how the odometry is judged: a turn in place travels no baseline, nothing learned yet
+            assert h["odom_baselines"] == 0 and h["odom_held_m"] == 0.0
+            assert h["odom_hold_condition"] == svc.config.slam.degenerate_condition
             assert h["recoveries"] == 0 and h["lost_scans"] == 0
             assert svc.matcher.last_odom is not None and abs(svc.matcher.last_odom[2] - truth[-1][2]) < 0.02
             x, y, theta = svc.matcher.pose

@@ -28,8 +28,9 @@ the matcher's pose moved by the newest correction of the graph, and ``slam/map``
 ``map/save`` use the map drawn from the optimised key poses once a loop has been closed.
 
 Health: scans, match_ms (last), match_ms_max, lost_scans, lost_events, recoveries, map_updates,
-state (tracking / lost), scan_errors, dropped, odom_samples, odom_missing, odom_errors (the
-last three with wheel odometry); degraded while lost or without scans.
+state (tracking / lost), scan_errors, dropped, odom_samples, odom_missing, odom_errors,
+odom_baselines, odom_error_pct, odom_hold_condition, odom_held_m (the last seven with wheel
+odometry: how the matcher judges it, ``OdometryTrust``); degraded while lost or without scans.
 """
 
 from __future__ import annotations
@@ -127,6 +128,14 @@ class ScanMatcherService(Service):
         self.health.set("recoveries", m.recoveries)
         self.health.set("map_updates", m.map_updates)
         self.health.set("dropped", self.sub.drops)
+        trust = m.odometry_trust
+        if self.odometry is not None and trust is not None:
+            # how the wheel odometry is judged: baselines learned, its error per metre, the
+            # condition below which it holds a weak direction, and the stretch it holds now
+            self.health.set("odom_baselines", trust.samples)
+            self.health.set("odom_error_pct", round(100.0 * math.sqrt(2.0 * trust.var_per_m2), 2))
+            self.health.set("odom_hold_condition", round(m.degenerate_condition_used, 3))
+            self.health.set("odom_held_m", round(m.held_m, 2))
         lost = res.status == LOST
         self.health.set("state", "lost" if lost else "tracking")
         if lost:

@@ -729,6 +729,16 @@ class ScanMatcher:
                           s22 + step[5])
 
     @property
+    def degenerate_condition_used(self) -> float:
+        """The last scan's degenerate threshold: below it the prediction held the weak direction."""
+        return self._degenerate_condition
+
+    @property
+    def held_m(self) -> float:
+        """How far the odometry has held a direction the scan did not constrain, this stretch (m)."""
+        return self._held_m
+
+    @property
     def odom_covariance(self) -> np.ndarray:
         """The pose's covariance in the matcher's frame accumulated over its increments (3x3,
         m^2 / rad^2): as an odometry's pose covariance (REP 105's ``odom``) it grows with the

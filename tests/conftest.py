@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from amrd.bus import free_tcp_port  # noqa: F401 - the tests' port helper (from conftest import ...)
 from amrd.config.sim import SimConfig
@@ -20,6 +21,10 @@ TEST_DATA = REPO / "tests" / "data"  # small recordings the tests read (nothing 
 # the occupancy at which a true world's cell blocks the simulated robot and its laser (the sim
 # section's), for the tests that build a RayCaster or a RobotPhysics of their own
 SIM_OBSTACLE_THRESHOLD = SimConfig().physics.obstacle_threshold
+# Hypothesis's timing checks (a deadline per example, "input generation is slow") measure the
+# machine, not the code: on two workers beside real-time simulations they fail correct tests.
+settings.register_profile("amrd", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("amrd")
 # `bench` is a top-level package of the repo (not installed): importable however pytest is run.
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))

@@ -71,7 +71,7 @@ def test_streaming_decoder_survives_random_and_mutated_inputs(kind):
     base = {k: _valid_stream(k, rng, 6) for k in KINDS}
     base["requests"] = b"".join(P.encode_request(c) for c in (0x25, 0x50, 0x52)) + P.request_get_conf(0x71, 3) + P.request_motor_pwm(660)
     seed_stream = base[kind]
-    t0 = time.monotonic()
+    cpu0 = time.process_time()  # the decoder's own time: a loaded machine stretches the wall time only
     own_errors = 0
     produced = 0
     for i in range(N_INPUTS):
@@ -93,8 +93,8 @@ def test_streaming_decoder_survives_random_and_mutated_inputs(kind):
             else:
                 produced += len(out)
             pos += step
-    elapsed = time.monotonic() - t0
-    assert elapsed < 40, f"{kind}: {N_INPUTS} inputs took {elapsed:.1f} s"
+    cpu_s = time.process_time() - cpu0
+    assert cpu_s < 40, f"{kind}: {N_INPUTS} inputs took {cpu_s:.1f} s of CPU (no input may make it crawl)"
     assert produced > 0  # the mutated valid streams do decode
     buffered = len(dec._buf)
     assert buffered < 4096, f"{kind}: the decoder holds {buffered} bytes: it does not discard garbage"

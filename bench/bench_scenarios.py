@@ -183,7 +183,8 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
                        max_goals: int = 0, trace_dir: Path | None = None) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
     ``goal``, ``seed``, ``time_scale``, ``max_loc_error_m``, AMCL's cluster jumps so far
-    ``amcl_jumps_held`` / ``amcl_jumps_taken`` / ``amcl_jumps_dismissed``, the true robot's distance to the goal at the end
+    ``amcl_jumps_held`` / ``amcl_jumps_taken`` / ``amcl_jumps_dismissed``, with wheel odometry how the scan
+    matcher judges it ``matcher_odom_baselines`` / ``matcher_odom_error_pct``, the true robot's distance to the goal at the end
     ``true_goal_distance_m``, and the world's keep-up figures
     ``max_step_gap_s`` / ``min_real_time_factor``). The world's figures (collisions, clearances,
     path length) count from the start of the daemon, over the trips so far. ``inspect(sim, goal,
@@ -226,6 +227,11 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
             amcl = sim.daemon.health().get("amcl", {}).get("counters", {})
             doc.update(amcl_jumps_held=amcl.get("jumps_held"), amcl_jumps_taken=amcl.get("jumps_taken"),
                        amcl_jumps_dismissed=amcl.get("jumps_dismissed"))
+            # with wheel odometry: how the scan matcher judges it (baselines learned, error per metre)
+            matcher = sim.daemon.health().get("scan_matcher", {}).get("counters", {})
+            if "odom_baselines" in matcher:
+                doc.update(matcher_odom_baselines=matcher.get("odom_baselines"),
+                           matcher_odom_error_pct=matcher.get("odom_error_pct"))
             # where the true robot ended, against the goal tolerance: short by the law, or by the belief
             st = sim.world.state
             doc.update(true_goal_distance_m=round(math.hypot(st.x - goal[0], st.y - goal[1]), 3))

@@ -7,7 +7,8 @@ keeps updating) without a path and without ever touching anything.
 
 1. Kidnapped robot: localized at the start, the true robot is teleported by 2 m and 90 degrees
    while it turns; with recovery on (config defaults) the estimate is back within 0.2 m of the
-   truth, and stays there, in under 10 s of driving. Through the pipeline the scan matcher is
+   truth, and stays there, in under 10 s of driving (or, on a machine too loaded for that many
+   updates, within RECOVER_UPDATES updates). Through the pipeline the scan matcher is
    kidnapped too: it loses track, its odometry fades to rest (few AMCL updates), and 2-3 s later
    it relocalizes in its own map of the room with an odometry jump that carries AMCL along. The
    control -- recovery off, and a scan matcher that cannot jump back -- shows AMCL stays lost.
@@ -45,6 +46,12 @@ TURN_OMEGA_RADPS = 2.0 * (TURN_DC_PCT - 9.855) / 37.299 / 0.39
 SEED = 1
 RECOVERED_M = 0.2
 STAY_UPDATES = 5  # "back" means within RECOVERED_M on this many consecutive updates, not a fly-by
+# The waits count AMCL's updates, not only seconds: on a loaded machine the scan -> matcher -> AMCL
+# chain delivers a fraction of its 15 Hz (1-2 Hz seen beside a full suite and other runs), and
+# what the filter must do takes updates. The sim-time caps are far from the normal case.
+AFTER_MIN_S = 12.0  # turning after the kidnapping: at least this long (about 170 updates normally) ...
+RECOVER_UPDATES = 60  # ... and until this many updates more than it takes to be back (normally 2-10)
+WAIT_MAX_S = 60.0  # sim seconds any one wait may take at most
 
 
 def sim_config(port: int, start, prior):
@@ -143,22 +150,26 @@ class OdomJumps:
         self._sub.close()
 
 
-async def kidnap(recovery: bool, odometry_relocalizes: bool = True):
+async def kidnap(recovery: bool, odometry_relocalizes: bool = True,
+                 updates_after: int = RECOVER_UPDATES + STAY_UPDATES):
     """Localize while turning at KIDNAP_FROM, teleport the true robot by 2 m and 90 deg, keep
-    turning for 12 s. Returns (jump m, AMCL rows after the kidnapping with times from it, time of
-    the first odometry relocalization jump after it). ``odometry_relocalizes=False`` narrows the
-    scan matcher's recovery search to a few centimetres and turns off its re-mapping from the
-    best estimate (``slam.lost_remap_s = 0``), so it cannot jump back to the truth."""
+    turning for AFTER_MIN_S and ``updates_after`` updates (WAIT_MAX_S at most). Returns (jump m,
+    AMCL rows after the kidnapping with times from it, time of the first odometry relocalization
+    jump after it). ``odometry_relocalizes=False`` narrows the scan matcher's recovery search to a
+    few centimetres and turns off its re-mapping from the best estimate (``slam.lost_remap_s =
+    0``), so it cannot jump back to the truth."""
 
     async def scenario(daemon, clock, world, rec):
         bus = daemon.bus
         odom = OdomJumps(bus)
         try:
             # localized at the start: a few updates close to the truth while turning
-            await asyncio.wait_for(turn(bus, clock, 20.0, until=lambda: len(rec.rows) >= 10 and
-                                        all(e < 0.05 for _, e, _ in rec.rows[-5:])), 30.0)
+            t0 = clock.now()
+            await asyncio.wait_for(turn(bus, clock, WAIT_MAX_S, until=lambda: len(rec.rows) >= 10 and
+                                        all(e < 0.05 for _, e, _ in rec.rows[-5:])), 2 * WAIT_MAX_S)
             before = [e for _, e, _ in rec.rows]
-            assert len(before) >= 10 and max(before[-5:]) < 0.05, f"not localized before the kidnapping: {before[-10:]}"
+            assert len(before) >= 10 and max(before[-5:]) < 0.05, (
+                f"not localized before the kidnapping: {len(before)} updates in {clock.now() - t0:.1f} s, last {before[-10:]}")
             x0, y0, th0 = world.state.pose
             target = (KIDNAP_TO_XY[0], KIDNAP_TO_XY[1], wrap_angle(th0 + math.pi / 2))
             world.teleport(target)
@@ -167,7 +178,8 @@ async def kidnap(recovery: bool, odometry_relocalizes: bool = True):
             n_before = len(rec.rows)
             jump = math.hypot(target[0] - x0, target[1] - y0)
             assert jump >= 1.95 and world.physics.contact(margin_m=0.5).clearance_m > 0.3
-            await asyncio.wait_for(turn(bus, clock, 12.0), 30.0)
+            await asyncio.wait_for(turn(bus, clock, WAIT_MAX_S, until=lambda: world.time - t_kidnap >= AFTER_MIN_S and
+                                        len(rec.rows) - n_before >= updates_after), 2 * WAIT_MAX_S)
             assert world.physics.collision_events == 0
             after = [(t - t_kidnap, e, h) for t, e, h in rec.rows[n_before:] if t >= t_kidnap]
             return jump, after, odom.first_after(t_kidnap) - t_kidnap
@@ -195,9 +207,11 @@ def _summary(after) -> str:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(300)
 async def test_kidnapped_robot_is_found_again_within_10_s_of_driving():
-    """Recovery on (config defaults): back within 0.2 m in under 10 s. The scan matcher loses
+    """Recovery on (config defaults): back within 0.2 m in under 10 s of driving, or, on a
+    machine too loaded to deliver 10 s of updates, within RECOVER_UPDATES updates (AMCL detects
+    the kidnapping in amcl.kidnapped_min_updates and relocalizes globally). The scan matcher loses
     track at the kidnapping too and, 2-3 s later, relocalizes in its own map of the room (an
     odometry jump that carries AMCL's particles along); meanwhile its odometry fades to rest, so
     AMCL gets few updates to draw recovery particles in. Whether AMCL is back before or only with
@@ -212,16 +226,19 @@ async def test_kidnapped_robot_is_found_again_within_10_s_of_driving():
           f"{len(after)} updates; errors {_summary(after)}")
     assert len(after) >= 20, "AMCL stopped updating after the kidnapping"
     assert errs[0] > 1.0, "the first update after the kidnapping already knew the new pose?"
-    assert i is not None and t_rec < 10.0, f"not back within {RECOVERED_M} m in 10 s: errors {errs}"
+    n_10s = sum(t < 10.0 for t, _, _ in after)
+    assert i is not None and (t_rec < 10.0 or i <= RECOVER_UPDATES), (
+        f"not back within {RECOVERED_M} m in 10 s ({n_10s} updates) nor in {RECOVER_UPDATES} updates: errors {errs}")
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(300)
 async def test_kidnapped_robot_without_recovery_stays_lost_while_the_odometry_does_not_relocalize():
     """The control of the test above: with alpha_slow = alpha_fast = 0 no random particles are
     drawn and, with the scan matcher unable to jump back to the truth, nothing carries AMCL
-    there: it stays lost for the whole 12 s."""
-    jump, after, t_odom_jump = await kidnap(recovery=False, odometry_relocalizes=False)
+    there: it stays lost for the whole wait (AFTER_MIN_S at least)."""
+    # its odometry at rest, a lost AMCL that believes itself localized hardly updates: 12 s it is
+    jump, after, t_odom_jump = await kidnap(recovery=False, odometry_relocalizes=False, updates_after=0)
     errs = [e for _, e, _ in after]
     print(f"kidnapped by {jump:.2f} m and 90 deg, recovery off, no odometry relocalization: {len(errs)} updates, "
           f"smallest error {min(errs) if errs else math.nan:.2f} m; errors {_summary(after)}")
@@ -231,20 +248,20 @@ async def test_kidnapped_robot_without_recovery_stays_lost_while_the_odometry_do
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(300)
 async def test_global_localization_from_a_wrong_prior_converges_within_20_updates():
     start = (0.5, 0.6, 0.3)
     wrong_prior = (3.6, 2.0, math.pi)  # 3.4 m and 160 deg away
 
     async def scenario(daemon, clock, world, rec):
         bus = daemon.bus
-        await asyncio.wait_for(turn(bus, clock, 20.0, until=lambda: len(rec.rows) >= 3), 30.0)
+        await asyncio.wait_for(turn(bus, clock, WAIT_MAX_S, until=lambda: len(rec.rows) >= 3), 2 * WAIT_MAX_S)
         assert min(e for _, e, _ in rec.rows) > 1.0, "the wrong prior was not wrong"
         reply = await bus.query("amcl/global_localization", {}, timeout=10.0)
         assert reply["ok"] is True, reply
         t_query = clock.now()
         n0 = len(rec.rows)
-        await asyncio.wait_for(turn(bus, clock, 15.0, until=lambda: len(rec.rows) >= n0 + 30), 30.0)
+        await asyncio.wait_for(turn(bus, clock, WAIT_MAX_S, until=lambda: len(rec.rows) >= n0 + 30), 2 * WAIT_MAX_S)
         assert world.physics.collision_events == 0
         # the first poses after the reply may come from scans taken before it
         return [r for r in rec.rows[n0:] if r[0] >= t_query]
@@ -255,5 +272,5 @@ async def test_global_localization_from_a_wrong_prior_converges_within_20_update
     print(f"global localization: {len(after)} updates after the query; error below {RECOVERED_M} m "
           f"(for {STAY_UPDATES} updates) from update {None if i is None else i + 1}; first errors "
           f"{[round(e, 2) for e in errs[:25]]}")
-    assert len(after) >= 25, "too few filter updates after the query"
+    assert len(after) >= 25, f"too few filter updates after the query: {len(after)}"
     assert i is not None and i + 1 <= 20, f"no convergence within 20 updates: errors {errs}"

@@ -208,7 +208,8 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                     if proc is not None:
                         proc.terminate()
                         await asyncio.to_thread(proc.communicate, timeout=20)
-                    results[kind].append(_leg_figures(samples[:scans + 1], wheels, r.outcome, config.sim.lidar.scan_rate_hz))
+                    results[kind].append(_leg_figures(samples[:scans + 1], wheels, r.outcome, config.sim.lidar.scan_rate_hz,
+                                                      min_scans=scans // 2))
                     f = results[kind][-1]
                     print(f"  leg {k + 1:2d} {KINDS[kind]}: daemon {f['cpu_ms_per_scan']:.2f} ms CPU/scan (process "
                           f"{f['process_ms_per_scan']:.2f} = daemon + world {f['world_ms_per_scan']:.2f} + bench "
@@ -363,22 +364,24 @@ class LoopCpu:
         asyncio.events.Handle._run = self._orig  # type: ignore[method-assign]
 
 
-def _leg_figures(samples: list[Sample], wheels: list[float], outcome: str, scan_rate_hz: float) -> dict:
+def _leg_figures(samples: list[Sample], wheels: list[float], outcome: str, scan_rate_hz: float, min_scans: int = 1) -> dict:
     """A leg's figures per LiDAR scan: the CPU between the first and the last counted pose over
     the scans the LiDAR driver published in that time, not over the poses (fewer when the matcher
     skips scans on a loaded machine) nor over clock time (a starved LiDAR emulator makes fewer
     revolutions); ``poses_per_scan`` is the share of scans that made a pose, ``scans_per_s`` the
     scan rate achieved (``scan_rate_hz`` when nothing starves). ``cpu_ms_per_scan`` is the
     daemon's own: this process's CPU less the world's and the bench's callbacks on the loop
-    (``LoopCpu``); ``process_ms_per_scan`` all of it."""
+    (``LoopCpu``); ``process_ms_per_scan`` all of it. A leg of fewer than ``min_scans`` counted
+    poses (it ended early: a goal refused on a stale pose after a stall) has no figures: a few
+    poses around a stall say nothing of the daemon's cost per scan."""
     w = np.array(wheels)
     lat = []
     for b in samples[1:]:
         i = np.searchsorted(w, b.arrived)
         if i < len(w):
             lat.append(w[i] - b.scan_stamp)
-    if len(samples) < 2:
-        return {"threads_ms_per_scan": {}, "outcome": outcome, "scans": 0, "lat": lat, "poses_per_scan": math.nan,
+    if len(samples) < max(2, min_scans + 1):
+        return {"threads_ms_per_scan": {}, "outcome": outcome, "scans": 0, "lat": [], "poses_per_scan": math.nan,
                 "scans_per_s": math.nan, **dict.fromkeys(("cpu_ms_per_scan", "process_ms_per_scan", "world_ms_per_scan",
                                                           "bench_ms_per_scan", "rec_ms_per_scan", "tx_ms_per_scan",
                                                           "msgs_per_scan"), math.nan), "lat_med_ms": math.nan}

@@ -48,6 +48,9 @@ def test_leg_figures_take_the_worlds_and_the_benchs_loop_cpu_out_of_the_process(
     assert f["msgs_per_scan"] == pytest.approx(20.0) and f["lat_med_ms"] == pytest.approx(150.0)
     short = _leg_figures([first], [], "failed", 15.0)  # a leg that ended before its second pose
     assert math.isnan(short["cpu_ms_per_scan"]) and short["scans"] == 0
+    # a leg that ended early (a stall, a refused goal) has no figures rather than a few poses' worth
+    few = _leg_figures([first, last], [10.0, 20.05], "succeeded", 15.0, min_scans=75)
+    assert math.isnan(few["cpu_ms_per_scan"]) and math.isnan(few["lat_med_ms"])
 
 
 def test_loop_cpu_counts_the_sim_worlds_and_the_benchs_tasks_and_leaves_the_rest_to_the_daemon():

@@ -1,9 +1,9 @@
 """The ``lidar`` service over a real zenoh session on loopback: the driver on the emulator's pty
 publishes ``scan`` to a remote subscriber; health shows the device, the counters, an unplugged
 device and a device that stays in Error. Stopping the service (cancel run, then stop(), as the
-supervisor does) takes well under 0.5 s, also when the cancellation lands in the same loop step
-in which a read of the scan stream completes (the race that made Python 3.11's wait_for swallow
-it, and the daemon wait its 3 s stop timeout)."""
+supervisor does) fits well within the supervisor's stop timeout, also when the cancellation lands
+in the same loop step in which a read of the scan stream completes (the race that made Python
+3.11's wait_for swallow it, and the daemon wait its 3 s stop timeout)."""
 
 from __future__ import annotations
 
@@ -66,30 +66,35 @@ async def test_lidar_service_publishes_scans_to_a_remote_subscriber_and_reports_
             sub = client.subscribe("scan", LaserScan, maxsize=10)
             async with lidar_service(config, bus, clock) as svc:
                 scans = []
-                end = time.monotonic() + 8
-                while len(scans) < 4 and time.monotonic() < end:
-                    scans.append(await sub.get(timeout=5))
-                assert len(scans) == 4
+                while len(scans) < 4:  # the first after connecting and spinning up; a wall bound for a stall
+                    scans.append(await sub.get(timeout=20))
                 for s in scans[1:]:
                     truth = room_source()(s.angle.astype(np.float64), 0.0)
                     sigma = noise_sigma_m(truth, fast_sim_config())
                     assert np.mean(np.abs(s.range - truth) <= 4 * sigma + 0.01) > 0.995
                     assert s.frame_id == "laser" and abs(s.scan_time - 1 / 15) < 0.01
                     assert -math.pi <= s.angle.min() and s.angle.max() <= math.pi
-                await asyncio.sleep(0.6)  # the health watcher has synced at least once
+                # every published scan syncs health; the rate gauge is smoothed over host arrival
+                # stamps, so a revolution the loaded machine delivered late moves it: wait for it
+                # to settle, bounded in revolutions (a few seconds of scanning), not in seconds
                 c = svc.health.counters
+                revs0 = c["revolutions"]
+                await wait_until(lambda: c["state"] == "scanning" and abs(c["rate_hz"] - 15.0) < 3.0
+                                 or c["revolutions"] > revs0 + SETTLE_REVOLUTIONS, 60,
+                                 lambda: f"the rate gauge to settle (counters {dict(c)})")
                 assert (c["model"], c["firmware"], c["mode"], c["state"]) == ("A3M1", "1.29", "Sensitivity", "scanning")
                 assert c["revolutions"] >= 4 and c["points"] > 3000 and c["bad_packets"] == 0
-                assert abs(c["rate_hz"] - 15.0) < 3.0  # a smoothed gauge; one stalled revolution moves it
+                assert abs(c["rate_hz"] - 15.0) < 3.0, f"rate gauge unsettled after {c['revolutions'] - revs0} revolutions: {dict(c)}"
                 assert svc.health.degraded_reason == ""
                 # pull the device: health degrades, then recovers when it is back
                 emu.unplug()
-                await wait_until(lambda: svc.health.degraded_reason.startswith("lidar disconnected"), 3, "degraded health")
+                await wait_until(lambda: svc.health.degraded_reason.startswith("lidar disconnected"), 20,
+                                 lambda: f"degraded health (reason {svc.health.degraded_reason!r}, counters {dict(c)})")
                 emu.replug()
-                await wait_until(lambda: svc.health.degraded_reason == "" and svc.health.counters["reconnects"] == 1, 6, "recovery")
+                await wait_until(lambda: svc.health.degraded_reason == "" and svc.health.counters["reconnects"] == 1, 30,
+                                 lambda: f"recovery (reason {svc.health.degraded_reason!r}, counters {dict(c)})")
                 assert svc.health.counters["link_losses"] >= 1
-            await asyncio.sleep(0.1)  # the emulator reads what the service sent on its way out
-            assert emu.motor_pwm == 0 and not emu.scanning  # stopping the service stopped the device
+            await _device_stopped(emu)  # stopping the service stopped the device
         finally:
             if client is not None:
                 client.close()
@@ -134,7 +139,8 @@ async def test_lidar_service_degrades_with_a_clear_reason_when_the_device_stays_
         bus = Bus(config)
         try:
             async with lidar_service(config, bus, Clock()) as svc:
-                await wait_until(lambda: svc.health.degraded_reason != "", 5, "degraded health")
+                await wait_until(lambda: svc.health.degraded_reason != "", 20,
+                                 lambda: f"degraded health (counters {svc.health.counters}, emulator {emu.stats})")
                 assert "device unhealthy" in svc.health.degraded_reason and "0x8003" in svc.health.degraded_reason
                 assert svc.health.counters["state"] == "health_error" and svc.health.counters["health"] == "Error"
                 assert svc.health.last_error == svc.health.degraded_reason
@@ -143,7 +149,19 @@ async def test_lidar_service_degrades_with_a_clear_reason_when_the_device_stays_
             bus.close()
 
 
-STOP_LIMIT_S = 0.5
+# The requirement: a service's stop fits within the supervisor's stop_timeout_s (a swallowed
+# cancellation made the daemon wait all of it). Normally it takes milliseconds; half the
+# supervisor's budget keeps a loaded machine's scheduling delays far from failing it.
+STOP_LIMIT_S = 0.5 * config_from_dict({}).supervisor.stop_timeout_s
+SETTLE_REVOLUTIONS = 60  # about 4 s of scanning at 15 Hz
+
+
+async def _device_stopped(emu, timeout_s: float = 20.0) -> None:
+    """Until the emulator has read what the driver sent on its way out (STOP, motor PWM 0): the
+    pty hands the bytes over when the emulator's loop gets to them, later on a loaded machine."""
+    await wait_until(lambda: emu.motor_pwm == 0 and not emu.scanning, timeout_s,
+                     lambda: f"the device stopped (motor_pwm {emu.motor_pwm}, scanning {emu.scanning}, "
+                             f"requests {emu.stats.requests})")
 
 
 class _RecordingBus:
@@ -217,7 +235,7 @@ def _bare_service(config, bus, clock, **extras) -> LidarService:
     return LidarService(ctx)
 
 
-async def test_stopping_the_lidar_service_takes_under_half_a_second():
+async def test_stopping_the_lidar_service_fits_well_within_the_supervisors_stop_timeout():
     bus = _RecordingBus()
     async with running_emulator() as emu:
         config = config_from_dict({"services": ["lidar"], "lidar": fast_lidar_config(emu.path).model_dump()})
@@ -229,8 +247,8 @@ async def test_stopping_the_lidar_service_takes_under_half_a_second():
             took = await _stop_like_the_supervisor(svc, task)
             assert took < STOP_LIMIT_S, f"stop after {delay} s of running took {took:.3f} s"
             assert svc.driver.status.state == "closed"
-        await asyncio.sleep(0.1)  # the emulator reads what the last session sent on its way out
-        assert bus.scans > 0 and emu.motor_pwm == 0 and not emu.scanning
+        assert bus.scans > 0
+        await _device_stopped(emu)  # what the last session sent on its way out
 
 
 async def test_a_cancellation_landing_with_a_completed_read_still_stops_the_service_at_once():
@@ -256,10 +274,10 @@ async def test_a_cancellation_landing_with_a_completed_read_still_stops_the_serv
         done, _ = await asyncio.wait({task}, timeout=STOP_LIMIT_S)
         assert done and task.cancelled(), "run() went on scanning after a cancellation that came with data"
         await asyncio.wait_for(svc.stop(), timeout=3.0)
-        assert time.monotonic() - t0 < STOP_LIMIT_S
+        took = time.monotonic() - t0
+        assert took < STOP_LIMIT_S, f"stop took {took:.3f} s"
         assert driver.status.state == "closed" and not ports[-1].is_open
-        await asyncio.sleep(0.1)
-        assert emu.motor_pwm == 0 and not emu.scanning
+        await _device_stopped(emu)
 
 
 def test_lidar_driver_is_chosen_by_config():

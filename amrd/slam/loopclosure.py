@@ -173,8 +173,9 @@ class LoopCloser:
 
     @property
     def rejected_loops(self) -> int:
-        """Accepted loops the optimisation dropped as inconsistent with the rest."""
-        return len(self.graph.dropped)
+        """Accepted loops the optimisation dropped as inconsistent with the rest (the chain's
+        pending edges are none of them: they need not be made for this)."""
+        return len(self._graph.dropped)
 
     @property
     def optimise_s(self) -> float:

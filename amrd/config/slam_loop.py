@@ -9,7 +9,7 @@ from .base import Field, Section
 
 
 class LoopClosureConfig(Section):
-    enabled: bool = Field(False, description="build a pose graph, search loops and optimise (amrd slam: --loop-closure / --no-loop-closure override it); off by default: on ACES it lowers the relative error (0.0399 -> 0.0379 m without odometry) but adds 31 % to the matcher's CPU time (bench slam_loop, locked, a loaded machine) where issue 13 allows 20 %, and on the simulated hospital route with odometry the map drawn from its key poses sees fewer of the walls than the front end's (68.1 against 73.8 %; bench.slam_hospital)")
+    enabled: bool = Field(False, description="build a pose graph, search loops and optimise (amrd slam: --loop-closure / --no-loop-closure override it); off by default: on ACES it lowers the relative error without odometry (0.0399 -> 0.0379 m) but raises it with odometry (0.0361 -> 0.0365 m) and adds 31 % to the matcher's CPU time (bench slam_loop, locked, a loaded machine) where issue 13 allows 20 %, and on the simulated hospital route with odometry the map drawn from its key poses sees fewer of the walls than the front end's (68.1 against 73.8 %; bench.slam_hospital)")
     node_distance_m: float = Field(0.5, gt=0.0, le=10.0, description="a key pose (graph node) every this much travel (ACES: 0.3 m cost 40 % more loop-closure CPU than 0.5 m for the same relative error, 0.0382 m)")
     node_angle_rad: float = Field(0.3, gt=0.0, le=3.1416, description="or every this much rotation")
     submap_nodes: int = Field(30, ge=2, le=10000, description="key poses whose scans make one submap (the grid a later scan is searched in)")

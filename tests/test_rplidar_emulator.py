@@ -17,7 +17,7 @@ from amrd.drivers.serial import open_serial
 from amrd.protocol import rplidar as P
 from amrd.sim.lidar_emulator import A3_MODES, PacketGenerator, SensorModel, device_deg_to_laser_rad
 
-from conftest import LoopLag
+from conftest import LoopLag, wait_until
 from test_rplidar_support import fast_sim_config, noise_sigma_m, room_source, running_emulator
 
 #: Rate windows a timing test may try before it says the machine left none measurable: at a load
@@ -110,12 +110,31 @@ def test_emulator_is_seeded():
     assert [a.next_packet()[1] for _ in range(5)] == [b.next_packet()[1] for _ in range(5)]
 
 
-async def _ask(port, packet: bytes, n: int, timeout=1.0) -> bytes:
+async def _ask(port, packet: bytes, n: int, timeout=10.0) -> bytes:
+    """Send ``packet``, then read until ``n`` bytes came (an answer takes milliseconds; the wall
+    bound is only for a device that never answers)."""
     port.write(packet)
+    return await _read(port, n, timeout)
+
+
+async def _read(port, n: int, timeout=10.0) -> bytes:
     buf = b""
     deadline = time.monotonic() + timeout
     while len(buf) < n:
-        buf += await asyncio.wait_for(port.read(4096), timeout=max(0.01, deadline - time.monotonic()))
+        try:
+            buf += await asyncio.wait_for(port.read(4096), timeout=max(0.01, deadline - time.monotonic()))
+        except TimeoutError:
+            raise AssertionError(f"{len(buf)} of {n} bytes in {timeout:g} s: {buf!r}") from None
+    return buf
+
+
+async def _drain(port, quiet_s: float = 0.1, timeout=10.0) -> bytes:
+    """Read until nothing has come for ``quiet_s``: what was on its way when the device went quiet."""
+    buf = b""
+    deadline = time.monotonic() + timeout
+    while data := await _silence(port, quiet_s):
+        buf += data
+        assert time.monotonic() < deadline, f"still {len(buf)} bytes after {timeout:g} s"
     return buf
 
 
@@ -191,8 +210,8 @@ async def test_no_scan_data_until_the_motor_spins_then_paced_to_the_mode_and_lin
             dec.feed(data)
             assert dec.bad == 0 and dec.good >= 140
             port.write(P.encode_request(P.Cmd.STOP))
-            await asyncio.sleep(0.05)
-            port.reset_input()
+            await wait_until(lambda: not emu.scanning, 10, lambda: f"the stream to end ({emu.stats})")
+            await _drain(port)  # the nodes on their way
             assert await _silence(port, 0.2) == b""
 
 
@@ -266,12 +285,13 @@ async def test_health_error_refuses_scans_until_reset_and_reset_prints_the_banne
             h = await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10)
             assert P.HealthInfo.decode_payload(h[7:]) == P.HealthInfo(P.HealthStatus.ERROR, 0x8001)
             port.write(P.encode_request(P.Cmd.SCAN))
+            await wait_until(lambda: emu.stats.scans_refused == 1, 10, lambda: f"the SCAN refused ({emu.stats})")
             assert await _silence(port, 0.2) == b""  # protection stop: ignored
-            assert emu.stats.scans_refused == 1
             port.write(P.encode_request(P.Cmd.RESET))
             port.write(P.encode_request(P.Cmd.GET_INFO))  # during the reboot: discarded
-            banner = await _silence(port, 0.45)
-            assert banner == b"RP LIDAR System.\r\nFirmware Ver 1.29 - rtm, HW Ver 6\r\nModel: 31\r\n"
+            want = b"RP LIDAR System.\r\nFirmware Ver 1.29 - rtm, HW Ver 6\r\nModel: 31\r\n"
+            banner = await _read(port, len(want))  # after the reboot, however late the loop got to it
+            assert banner + await _silence(port, 0.2) == want  # and no answer to GET_INFO
             h = await _ask(port, P.encode_request(P.Cmd.GET_HEALTH), 10)
             assert P.HealthInfo.decode_payload(h[7:]).status is P.HealthStatus.GOOD
             assert emu.motor_pwm == 0  # a reboot stops the motor
@@ -282,14 +302,10 @@ async def test_a_new_request_ends_the_scan_stream():
         with contextlib.closing(await open_serial(emu.path, 256000)) as port:
             port.write(P.request_motor_pwm(660))
             await _ask(port, P.encode_request(P.Cmd.SCAN), 7)
-            await asyncio.sleep(0.1)
-            assert emu.scanning
+            await wait_until(lambda: emu.scanning, 10, lambda: f"the scan stream ({emu.stats})")
             port.write(P.encode_request(P.Cmd.GET_HEALTH))
-            await asyncio.sleep(0.05)
-            assert not emu.scanning
-            port.reset_input()
-            await asyncio.sleep(0.05)
-            port.reset_input()
+            await wait_until(lambda: not emu.scanning, 10, lambda: f"the stream to end ({emu.stats})")
+            await _drain(port)  # the nodes on their way and the health answer
             assert await _silence(port, 0.15) == b""
 
 

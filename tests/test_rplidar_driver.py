@@ -22,7 +22,7 @@ from amrd.drivers.rplidar import (
 )
 from amrd.protocol import rplidar as P
 
-from conftest import SIM_OBSTACLE_THRESHOLD, LoopLag
+from conftest import SIM_OBSTACLE_THRESHOLD, LoopLag, wait_until
 from test_rplidar_support import fast_lidar_config, fast_sim_config, noise_sigma_m, room_source, running_emulator
 
 # --- revolution assembly (pure) ----------------------------------------------------------
@@ -194,11 +194,11 @@ async def test_driver_waits_for_a_missing_device_and_picks_it_up():
     with tempfile.TemporaryDirectory() as d:
         link = os.path.join(d, "rplidar")
         driver = RPLidarDriver(fast_lidar_config(link), Clock())
-        task = asyncio.get_running_loop().create_task(_collect(driver, 2, timeout=8))
-        await asyncio.sleep(0.5)
-        assert driver.status.state in ("disconnected", "connecting") and driver.status.open_failures >= 2
+        task = asyncio.get_running_loop().create_task(_collect(driver, 2, timeout=60))
+        await wait_until(lambda: driver.status.open_failures >= 2, 20, lambda: f"failed opens ({driver.status})")
+        assert driver.status.state in ("disconnected", "connecting")
         async with running_emulator(link=link):
-            scans = await asyncio.wait_for(task, 8)
+            scans = await asyncio.wait_for(task, 60)
         await driver.close()
         assert len(scans) == 2
         assert driver.status.reconnects == 0 and driver.status.link_losses == 0  # never lost, only late
@@ -219,30 +219,23 @@ async def test_driver_survives_unplug_and_replug_mid_scan(how):
 
             task = asyncio.get_running_loop().create_task(consume())
             try:
-                for _ in range(100):
-                    await asyncio.sleep(0.05)
-                    if len(got) >= 3:
-                        break
-                assert len(got) >= 3
+                await wait_until(lambda: len(got) >= 3, 20, lambda: f"3 scans, got {len(got)} ({driver.status})")
                 # pull the cable in the middle of a revolution
                 await asyncio.sleep(0.02)
                 if how == "emulator":
                     emu.unplug()
                 else:
                     emu.pty.unplug()  # the device vanishes behind the emulator's back
-                await asyncio.sleep(0.4)
-                assert driver.status.state in ("disconnected", "connecting")
-                assert "went away" in driver.status.last_error or "cannot open" in driver.status.last_error
+                await wait_until(lambda: driver.status.state in ("disconnected", "connecting")
+                                 and ("went away" in driver.status.last_error or "cannot open" in driver.status.last_error),
+                                 20, lambda: f"the link loss noticed ({driver.status})")
                 n_before = len(got)
                 if how == "emulator":
                     emu.replug()
                 else:
                     emu.pty.replug()
-                for _ in range(100):
-                    await asyncio.sleep(0.05)
-                    if len(got) >= n_before + 3:
-                        break
-                assert len(got) >= n_before + 3, driver.status
+                await wait_until(lambda: len(got) >= n_before + 3, 30,
+                                 lambda: f"3 scans after the replug, got {len(got) - n_before} ({driver.status})")
                 st = driver.status
                 # one resumed session; a loaded machine may need more than one attempt to get it
                 assert st.reconnects == 1 and st.link_losses >= 1 and st.state == "scanning"

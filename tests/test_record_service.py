@@ -21,7 +21,7 @@ from amrd.messages.types import Health, Pose
 from amrd.record.mcap_file import ReadReport, mcap_options, read_bus_messages
 from amrd.record.rotating import RotatingRecorder
 
-from conftest import free_tcp_port
+from conftest import free_tcp_port, until_matched, wait_until
 
 OPTIONS = mcap_options(RecorderConfig())  # the writer settings of the shipped recorder section
 
@@ -38,9 +38,9 @@ class FakeTime:
         return self.t
 
 
-def _all_messages(folder):
+def _all_messages(folder, pattern="*.mcap"):
     out = []
-    for f in sorted(folder.glob("*.mcap")):
+    for f in sorted(folder.glob(pattern)):
         out += [r.payload for r in read_bus_messages(f, report=ReadReport())]
     return out
 
@@ -107,14 +107,12 @@ async def _run_recorder_daemon(tmp_path, **recorder):
     client = Bus.client(endpoint)
     health = client.subscribe("health/recorder", Health, maxsize=100)
     try:
-        await asyncio.sleep(0.5)
+        await until_matched(client, "odom")  # the recorder child's subscription: a put before it is lost
         for i in range(30):
             client.publish_bytes("odom", _odom(i))
             await asyncio.sleep(0.01)
-        await asyncio.sleep(1.5)
-        last = None
-        while health.pending():
-            last = await health.get(timeout=1)
+        # until the child's status counts every message, recorded or skipped
+        last = await _health_where(health, lambda h: h.counters.get("messages", 0) + h.counters.get("skipped", 0) >= 30, 30)
     finally:
         health.close()
         client.close()
@@ -143,7 +141,7 @@ async def test_the_recorder_service_is_degraded_below_the_disk_floor(tmp_path):
     assert not list((tmp_path / "rec").glob("*.mcap"))
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(90)
 async def test_amrd_run_with_the_recorded_clock_stamps_in_the_recordings_time(tmp_path):
     import subprocess
     import sys
@@ -169,27 +167,37 @@ async def test_amrd_run_with_the_recorded_clock_stamps_in_the_recordings_time(tm
         assert client is not None, p.stderr.read() if p.poll() is not None else "daemon not reachable"
         try:
             health = client.subscribe("health/daemon", Health, maxsize=100)
+            await until_matched(client, "clock")  # the daemon's clock subscription
             recorded_t = 1_000_000.0  # a recording's time, far from now
-            stamps = []
-            for i in range(30):
+            stamps: list[float] = []
+            # ticks at 10 Hz until three health messages are stamped in the recording's time
+            # (normally within 2 s): bounded in ticks (30 s of the recording), not in seconds
+            for i in range(300):
                 client.publish("clock", ClockTick(stamp=recorded_t + i * 0.1, rate=1.0))
                 await asyncio.sleep(0.1)
                 while health.pending():
                     stamps.append((await health.get(timeout=1)).stamp)
+                if sum(recorded_t <= s <= recorded_t + 30.0 for s in stamps) >= 3:
+                    break
         finally:
             client.close()
     finally:
         stop_process(p, 10)
-    following = [s for s in stamps if recorded_t <= s <= recorded_t + 4.0]
-    assert len(following) >= 3, stamps  # the daemon's clock is the recording's
+    following = [s for s in stamps if recorded_t <= s <= recorded_t + 30.0]
+    assert len(following) >= 3, f"{i + 1} ticks sent, health stamps {stamps}"  # the daemon's clock is the recording's
 
 
 async def _health_where(sub, predicate, timeout_s: float) -> Health:
-    async with asyncio.timeout(timeout_s):
-        while True:
-            h = await sub.get()
-            if predicate(h):
-                return h
+    """The first health message for which ``predicate`` holds; on the wall bound, the last one seen."""
+    last = None
+    try:
+        async with asyncio.timeout(timeout_s):
+            while True:
+                last = await sub.get()
+                if predicate(last):
+                    return last
+    except TimeoutError:
+        raise AssertionError(f"no such health in {timeout_s:g} s; the last: {last}") from None
 
 
 @pytest.mark.timeout(90)
@@ -205,16 +213,20 @@ async def test_a_killed_recorder_process_is_restarted_and_its_file_stays_readabl
     health = client.subscribe("health/recorder", Health, maxsize=1000)
     try:
         first = await _health_where(health, lambda h: h.counters.get("pid"), 20)
-        await asyncio.sleep(0.5)
+        await until_matched(client, "odom")
         for i in range(10):
             client.publish_bytes("odom", _odom(i))
         await _health_where(health, lambda h: h.counters.get("messages") == 10, 20)
-        await asyncio.sleep(0.5)  # past a chunk period: the chunk is on the disk
+        # the chunk holding them on the disk (written each chunk period) before the kill
+        folder = tmp_path / "rec"
+        await wait_until(lambda: len(_all_messages(folder, "amrd_*.mcap.part")) == 10, 20,
+                         lambda: f"10 messages in the file being written: {len(_all_messages(folder, 'amrd_*.mcap.part'))}",
+                         poll_s=0.1)
         os.kill(first.counters["pid"], signal.SIGKILL)
         again = await _health_where(health, lambda h: h.state == "running" and h.counters.get("pid") not in
                                     (None, first.counters["pid"]), 40)
         assert again.restarts >= 1 and "exited while recording (code -9)" in again.last_error
-        await asyncio.sleep(0.5)
+        await until_matched(client, "odom")  # the new child's subscription
         for i in range(10, 20):
             client.publish_bytes("odom", _odom(i))
         await _health_where(health, lambda h: h.counters.get("messages") == 10, 20)

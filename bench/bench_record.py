@@ -31,7 +31,8 @@
 3. zenoh's send path: a message mix like the sim daemon's (``mcu/feedback``, one 450-byte message
    a UART round at 50 Hz, the scan, poses, commands, costmap, particles) published by a real ``Bus``, with and without a
    subscriber process of every topic that only counts: what one remote subscriber costs the
-   publishing process per message, apart from the subscriber's own work.
+   publishing process per message, apart from the subscriber's own work; and the same messages
+   cut to 200 bytes: how much of that is the count of messages rather than their bytes.
 
 4. ``amrd view`` (its own process) streaming a 15 Hz 1600-point scan and 5000 particles at 5 Hz
    to a subscribed Foxglove WebSocket client: the bridge's CPU (target: under 10 % of one core).
@@ -506,7 +507,7 @@ def _count_subscriber(endpoint: str) -> None:
     asyncio.run(main())
 
 
-async def _send_path_cost(rounds: int, seconds: float) -> dict:
+async def _send_path_cost(rounds: int, seconds: float, max_payload_bytes: int | None = None) -> dict:
     """The daemon's bus traffic (the sim daemon's mix, measured with ``**``: ``mcu/feedback``, a
     450-byte message at 50 Hz, a 13.5 kB scan at 15 Hz, pose/odom/cmd topics, a 25 kB costmap at 5.6 Hz, a
     80 kB particle cloud at 5 Hz) published by a real ``Bus`` in this process, with and without a
@@ -521,7 +522,8 @@ async def _send_path_cost(rounds: int, seconds: float) -> dict:
     bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
     mcu = ["mcu/feedback"]
     small = ["sim/truth", "cmd/vel/safe", "cmd/wheels", "cmd/vel/arbitrated", "cmd/vel/nav", "tracker/target", "pose", "odom"]
-    blob = {n: bytes(n) for n in (180, 450, 13500, 25800, 80100)}
+    # max_payload_bytes: the same messages cut to that size (what the count of messages costs, apart from their bytes)
+    blob = {n: bytes(n if max_payload_bytes is None else min(n, max_payload_bytes)) for n in (180, 450, 13500, 25800, 80100)}
     sent = {"n": 0}
 
     async def publish(stop: asyncio.Event) -> None:
@@ -603,13 +605,14 @@ def _other_figures() -> None:
     print(f"  bridge process CPU {v['cpu_share']:.3f} of one core (target < 0.10); {v['msgs_per_s']:.1f} messages/s, "
           f"{v['mb_per_s']:.2f} MB/s to the client")
     print("== send path: the daemon's message mix published by a real Bus, with and without a subscriber process "
-          "of every topic that only counts (5 s per state, alternating)")
-    sp = asyncio.run(_send_path_cost(4, 5.0))
-    extra = float(np.median(sp["on"]) - np.median(sp["off"]))
-    print(f"  publisher CPU without a subscriber {np.median(sp['off']) * 1e3:.1f} ms/s [{min(sp['off']) * 1e3:.1f}-"
-          f"{max(sp['off']) * 1e3:.1f}], with {np.median(sp['on']) * 1e3:.1f} ms/s [{min(sp['on']) * 1e3:.1f}-"
-          f"{max(sp['on']) * 1e3:.1f}] at {sp['msgs_per_s']:.0f} messages/s: one remote subscriber costs "
-          f"{extra * 1e3:.1f} ms/s ({extra / sp['msgs_per_s'] * 1e6:.1f} us a message; {extra * 1e3 / 15:.2f} ms per 15 Hz scan)")
+          "of every topic that only counts (5 s per state, alternating), then the same messages cut to 200 bytes")
+    for label, cap in (("the mix", None), ("cut to 200 B", 200)):
+        sp = asyncio.run(_send_path_cost(3, 5.0, cap))
+        extra = float(np.median(sp["on"]) - np.median(sp["off"]))
+        print(f"  {label:<12}: publisher CPU without a subscriber {np.median(sp['off']) * 1e3:.1f} ms/s [{min(sp['off']) * 1e3:.1f}-"
+              f"{max(sp['off']) * 1e3:.1f}], with {np.median(sp['on']) * 1e3:.1f} ms/s [{min(sp['on']) * 1e3:.1f}-"
+              f"{max(sp['on']) * 1e3:.1f}] at {sp['msgs_per_s']:.0f} messages/s: one remote subscriber costs "
+              f"{extra * 1e3:.1f} ms/s ({extra / sp['msgs_per_s'] * 1e6:.1f} us a message; {extra * 1e3 / 15:.2f} ms per 15 Hz scan)")
 
 
 def _daemon_overhead(n_blocks: int, scans: int, kinds: list[str]) -> None:

@@ -410,7 +410,9 @@ class ScanMatcher:
         if status == RECOVERED:
             self._track.clear()  # the jump is no motion: measure from the recovered pose on
         if self.scans > 0:
-            self._accumulate(self.pose, pose, self._step_covariance(q, status, odom_step))
+            step = self._step_covariance(q, status, odom_step)
+            if any(step) or any(self._odom_cov):  # (without odometry it stays zero: nothing to carry)
+                self._accumulate(self.pose, pose, step)
         self._track.append((float(stamp), pose))
         self.pose = pose
         self.last_stamp = float(stamp)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import resource
 import signal
@@ -23,7 +24,7 @@ from amrd.config.recorder import RecorderConfig
 from amrd.messages import types as t
 from amrd.record.mcap_file import McapRecorder, ReadReport, mcap_options, read_bus_messages
 
-from conftest import free_tcp_port, stop_process
+from conftest import LoopLag, free_tcp_port, stop_process, until_matched, wait_until
 
 OPTIONS = mcap_options(RecorderConfig())  # the writer settings of the shipped recorder section
 
@@ -262,6 +263,27 @@ def per_topic(items) -> dict[str, list[bytes]]:
     return out
 
 
+async def _subscribed(bus: Bus, *topics: str) -> None:
+    """Until the recorder's subscription of each topic reached ``bus``: a put before it is lost."""
+    for topic in topics:
+        await until_matched(bus, topic)
+
+
+def _recorded(p: subprocess.Popen, n: int, timeout_s: float = 30.0) -> dict:
+    """Read the recorder's status lines (``--status-period-s``) until it has written ``n``
+    messages; the last status on the wall bound."""
+    deadline = time.monotonic() + timeout_s
+    last: dict = {}
+    while time.monotonic() < deadline:
+        line = p.stdout.readline()
+        if not line:
+            raise AssertionError(f"recorder exited {p.poll()} after the status {last}")
+        last = json.loads(line)
+        if last["messages"] >= n:
+            return last
+    raise AssertionError(f"{n} messages not recorded in {timeout_s:g} s; the last status {last}")
+
+
 def _wait_ready(p: subprocess.Popen, timeout_s: float = 20.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -322,12 +344,12 @@ async def _publish(bus: Bus, n: int, period_s: float) -> list[tuple[str, bytes]]
 async def test_amrd_record_stops_cleanly_on_sigint_with_every_message_of_the_bus(tmp_path):
     out = tmp_path / "rec.mcap"
     async with publisher_bus() as (endpoint, bus):
-        p = _recorder(endpoint, out, "--topics", "scan", "odom", "health/*")
+        p = _recorder(endpoint, out, "--topics", "scan", "odom", "health/*", "--status-period-s", "0.1")
         try:
             await asyncio.to_thread(_wait_ready, p)
-            await asyncio.sleep(0.5)  # the subscription reaches the peer
+            await _subscribed(bus, "scan", "odom", "health/lidar")
             sent = await _publish(bus, 40, 0.02)
-            await asyncio.sleep(0.5)
+            await asyncio.to_thread(_recorded, p, len(sent))  # every message reached the recorder
             p.send_signal(signal.SIGINT)
             _, err = await asyncio.to_thread(p.communicate, timeout=20)
         finally:
@@ -352,15 +374,12 @@ async def test_a_killed_recorder_leaves_a_file_readable_up_to_its_last_chunk(tmp
         p = _recorder(endpoint, out, "--topics", "scan", "odom", "health/*", "--chunk-period-s", "0.2")
         try:
             await asyncio.to_thread(_wait_ready, p)
-            await asyncio.sleep(0.5)
+            await _subscribed(bus, "scan", "odom", "health/lidar")
             sent = await _publish(bus, 60, 0.02)
             # a chunk is closed every 0.2 s: wait until the file holds all (a loaded machine
             # may take a while), then kill
-            deadline = time.monotonic() + 20
-            while time.monotonic() < deadline:
-                await asyncio.sleep(0.3)
-                if sum(1 for _ in read_bus_messages(part, report=ReadReport())) >= len(sent):
-                    break
+            await wait_until(lambda: sum(1 for _ in read_bus_messages(part, report=ReadReport())) >= len(sent), 30,
+                             lambda: f"{len(sent)} messages in {part.name}", poll_s=0.3)
             p.send_signal(signal.SIGKILL)
             p.wait(timeout=10)
         finally:
@@ -389,7 +408,7 @@ async def test_a_full_disk_stops_the_recorder_with_a_clear_error_and_keeps_what_
         p = _recorder(endpoint, out, "--topics", "scan", "odom", "--chunk-period-s", "0.2", file_size_limit=64 << 10)
         try:
             await asyncio.to_thread(_wait_ready, p)
-            await asyncio.sleep(0.3)
+            await _subscribed(bus, "scan", "odom")
             pub = asyncio.ensure_future(_publish(bus, 400, 0.02))
             code = await asyncio.to_thread(p.wait, 30)
             pub.cancel()
@@ -437,7 +456,7 @@ async def test_replay_keeps_the_recorded_pace_scaled_by_rate_with_start_end_and_
             odom = client.subscribe("odom", t.Pose, maxsize=1000)
             health = client.subscribe("health/*", t.Health, maxsize=1000)
             clock = client.subscribe("clock", ClockTick, maxsize=1000)
-            await asyncio.sleep(0.3)
+            await _subscribed(bus, "odom", "health/lidar", "clock")  # health too: that none comes means something
             arrivals = []
 
             async def take() -> None:
@@ -445,8 +464,10 @@ async def test_replay_keeps_the_recorded_pace_scaled_by_rate_with_start_end_and_
                     arrivals.append((time.monotonic(), p.x))
 
             taker = asyncio.ensure_future(take())
-            stats = await replay(bus, path, rate=2.0, start_s=0.5, end_s=1.5, topics=["odom"])
-            await asyncio.sleep(0.3)
+            async with LoopLag() as lag:  # the replay's pacing and the arrivals share this loop
+                stats = await replay(bus, path, rate=2.0, start_s=0.5, end_s=1.5, topics=["odom"])
+                await wait_until(lambda: len(arrivals) >= stats.published and clock.pending(), 20,
+                                 lambda: f"{stats.published} poses and a tick: {len(arrivals)}, {clock.pending()}")
             taker.cancel()
             ticks = []
             while clock.pending():
@@ -457,7 +478,8 @@ async def test_replay_keeps_the_recorded_pace_scaled_by_rate_with_start_end_and_
     assert xs == [float(i) for i in range(10, 30)]  # 0.5 s .. 1.5 s of the recording, odom only
     assert health.received == 0 and stats.published == 20
     span = arrivals[-1][0] - arrivals[0][0]
-    assert 0.8 * 0.95 / 2 < span < 0.95 / 2 * 1.5  # 19 gaps of 50 ms at rate 2
+    # 19 gaps of 50 ms at rate 2; the last arrival may be late by what the loaded machine held the loop
+    assert 0.8 * 0.95 / 2 < span < 0.95 / 2 * 1.5 + 2 * lag.quantile(1.0), (span, lag.quantile(1.0))
     assert ticks and all(k.rate == 2.0 for k in ticks)
     # the clock is the recording's: stamps + the 2 ms the least delayed message took
     assert t0 / 1e9 + 0.5 - 0.05 <= ticks[0].stamp <= t0 / 1e9 + 1.5

@@ -110,6 +110,18 @@ def _map_msg(grid, name="seed_room") -> OccupancyGridMsg:
                             origin_y=grid.origin[1], origin_yaw=grid.origin[2], data=grid.data, name=name)
 
 
+async def _filter_caught_up(svc, amcl_pose, scans_sent: int, timeout_s: float = 30.0) -> None:
+    """Until AMCL has taken every scan sent (received, none pending, no update running) and its
+    every pose has reached ``amcl_pose``: what a fixed pause hoped for, on a machine of any speed."""
+    def counters() -> dict:
+        return svc.health.counters
+
+    await wait_until(lambda: counters().get("scans", 0) >= scans_sent and svc.pending_scan is None
+                     and not svc._filter_lock.locked() and amcl_pose.received >= counters().get("updates", 0),
+                     timeout_s, lambda: f"AMCL to take {scans_sent} scans: pending {svc.pending_scan is not None}, "
+                                        f"poses received {amcl_pose.received}, counters {counters()}")
+
+
 async def _drain(sub) -> list:
     """Every message received so far on a subscription."""
     out = []
@@ -223,13 +235,13 @@ async def test_amcl_service_over_zenoh_loopback():
                                                          "cov": [0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01]}, timeout=5)
         assert reply["ok"] is True and reply["_s"] == "amrd/Done"
         await drive(60, 64)
-        await asyncio.sleep(0.2)
+        await _filter_caught_up(svc, amcl_pose, 64)
         wrong = (await _drain(amcl_pose))[-1]
         assert math.hypot(wrong.x - 0.5, wrong.y - 3.0) < 0.5  # it believed the operator
         reply = await client.query("amcl/global_localization", {}, timeout=10)
         assert reply["ok"] is True, reply
         await drive(64, 100)
-        await asyncio.sleep(0.3)
+        await _filter_caught_up(svc, amcl_pose, 100)
         back = (await _drain(amcl_pose))[-1]
         bt = truth_at[round(back.stamp, 3)]
         assert math.hypot(back.x - bt[0], back.y - bt[1]) < 0.2

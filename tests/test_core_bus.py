@@ -220,10 +220,16 @@ async def test_second_listener_on_same_port_names_the_endpoint(endpoint):
 
 
 async def test_client_cannot_reach_a_missing_daemon(endpoint):
+    """It fails at once: no scouting wait (zenoh's is 3 s), no connect retries. The first session
+    a process opens also starts zenoh's runtime (a second on a loaded machine), so the second
+    attempt is the one timed: normally milliseconds."""
+    with pytest.raises(NotConnected, match=f"cannot reach {endpoint}"):
+        Bus.client(endpoint)
     t0 = time.monotonic()
     with pytest.raises(NotConnected, match=f"cannot reach {endpoint}"):
         Bus.client(endpoint)
-    assert time.monotonic() - t0 < 2.0  # fails at once, no scouting wait
+    took = time.monotonic() - t0
+    assert took < 2.0, f"a refused connection took {took:.2f} s to report"
 
 
 async def test_closed_bus_refuses_use(endpoint):

@@ -96,13 +96,25 @@ def test_daemon_and_amrctl_status_tap_and_sigterm(tmp_path, endpoint):
 
 
 def test_amrctl_when_the_daemon_is_down(endpoint):
-    t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "-m", "amrd.cli.amrctl", "--connect", endpoint, "--retries", "2",
-                        "--retry-delay", "0.1", "status"], capture_output=True, text=True, timeout=30)
-    assert r.returncode == 1
-    assert r.stderr.count("retrying in 0.1 s") == 2
-    assert f"cannot reach {endpoint}" in r.stderr.splitlines()[-1]
-    assert time.monotonic() - t0 < 15
+    """Each connection attempt fails at once (no scouting or connect wait): the time from the
+    first attempt's "retrying" line to the last attempt's error is the two later attempts and
+    two 0.1 s delays, normally about 0.2 s. The interpreter's start and the first session's
+    runtime (seconds on a loaded machine) come before the first line and are not in it."""
+    p = subprocess.Popen([sys.executable, "-m", "amrd.cli.amrctl", "--connect", endpoint, "--retries", "2",
+                          "--retry-delay", "0.1", "status"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []  # (arrival, line); Python's stderr is line-buffered, so each comes as printed
+        for line in p.stderr:
+            lines.append((time.monotonic(), line.rstrip("\n")))
+        assert p.wait(timeout=60) == 1
+    finally:
+        stop_process(p, 5)
+    text = [line for _, line in lines]
+    assert sum("retrying in 0.1 s" in line for line in text) == 2, text
+    assert f"cannot reach {endpoint}" in text[-1], text
+    first = next(t for t, line in lines if "retrying in" in line)
+    took = lines[-1][0] - first
+    assert took < 3.0, f"two more attempts and two 0.1 s delays took {took:.2f} s: {text}"
 
 
 async def test_random_bytes_on_every_subscribed_topic(tmp_path, endpoint):

@@ -321,7 +321,11 @@ async def test_every_path_point_and_enable_bit_arrives_with_10_percent_i2c_corru
                 f"bus corrupted {rig.i2c.corrupted_writes} of {rig.i2c.writes} writes; MCU dropped {emu.logic.counters.decode_errors} undecodable writes"
             )
         assert delivered == n_points
-        assert c["given_up"] == 0
+        # A value is given up after max_retries resends without its echo: a budget in writes, not
+        # seconds (at most one resend a writer tick, none while the loop stalls, each answered by
+        # the emulator on the same loop), so only corruption spends it: 10 % of the bytes cost
+        # 12-14 resends for ~42 values at load 8, against 50 allowed for each value.
+        assert c["given_up"] == 0, dict(c)
         assert c["resent"] + c["rearmed"] > 0  # the corruption really cost retries
         assert rig.i2c.corrupted_writes > 50
 

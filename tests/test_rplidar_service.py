@@ -26,7 +26,7 @@ from amrd.protocol import rplidar as P
 from amrd.service import HealthCounters, ServiceContext
 from amrd.services.lidar import LidarService
 
-from conftest import wait_until
+from conftest import LoopLag, wait_until
 from test_rplidar_support import (
     fast_lidar_config,
     fast_sim_config,
@@ -66,13 +66,18 @@ async def test_lidar_service_publishes_scans_to_a_remote_subscriber_and_reports_
             sub = client.subscribe("scan", LaserScan, maxsize=10)
             async with lidar_service(config, bus, clock) as svc:
                 scans = []
-                while len(scans) < 4:  # the first after connecting and spinning up; a wall bound for a stall
-                    scans.append(await sub.get(timeout=20))
+                # a revolution's time is measured on this loop's clock, where the emulator's writes
+                # and the driver's reads may each be late by the loop's lateness: the bound grows by it
+                async with LoopLag() as lag:
+                    while len(scans) < 4:  # the first after connecting and spinning up; a wall bound for a stall
+                        scans.append(await sub.get(timeout=20))
+                tol = 0.01 + 2 * lag.quantile(1.0)
                 for s in scans[1:]:
                     truth = room_source()(s.angle.astype(np.float64), 0.0)
                     sigma = noise_sigma_m(truth, fast_sim_config())
                     assert np.mean(np.abs(s.range - truth) <= 4 * sigma + 0.01) > 0.995
-                    assert s.frame_id == "laser" and abs(s.scan_time - 1 / 15) < 0.01
+                    assert s.frame_id == "laser"
+                    assert abs(s.scan_time - 1 / 15) < tol, f"scan time {s.scan_time:.4f} s, bound {tol:.4f} s, {emu.stats}"
                     assert -math.pi <= s.angle.min() and s.angle.max() <= math.pi
                 # every published scan syncs health; the rate gauge is smoothed over host arrival
                 # stamps, so a revolution the loaded machine delivered late moves it: wait for it

@@ -59,9 +59,10 @@ class AmclConfig(Section):
         "log-likelihood per beam (the laser model at the tracked cluster's mean) at least this far below the far "
         "cluster's (nats a beam). A far majority against a tracked pose that still fits is dismissed: the cloud is "
         "placed back at the tracked pose with its covariance. 0 by default: a far cluster is dismissed only where "
-        "the tracked pose explains the scan better than it; at 0.2 (the scan alone 1.6e5 times likelier at the far "
-        "cluster over 60 beams) the seed room's kidnapped robot, whose tracked pose fits a single scan now and "
-        "then, was held 3.5 m off in two of four full-suite runs")
+        "the tracked pose explains the scan better than it. 0.2 held the seed room's kidnapped robot 3.5 m off "
+        "before kidnapped_* relocalized it; with that, 0 and 0.2 measured alike (30 of 30 offline kidnappings back "
+        "within 5 updates either way; the hospital floor's five trips offline, seeds 1-5: no far cluster ever in "
+        "question, the same errors), so nothing measured asks for the margin")
     kidnapped_min_loss_per_beam: float = Field(
         0.5, gt=0, description="a tracked pose whose own fit to the scan (the laser model's log-likelihood per beam at "
         "the best particle within global_jump_distance_m of the tracked pose) lies this far below the filter's long-term fit (ln w_slow) for "

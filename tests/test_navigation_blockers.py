@@ -1,9 +1,11 @@
 """The blocked wait's "same obstacle" rule on hand-made layer points, and the points
 ``path_blockers`` names."""
 
+import math
+
 import numpy as np
 
-from amrd.navigation.blockers import BlockerClock, moved_off
+from amrd.navigation.blockers import BlockerClock, RecedingEdge, moved_off, near_edge
 from amrd.planning.obstacles import path_blocked, path_blockers
 
 
@@ -53,3 +55,17 @@ def test_path_blockers_names_the_points_in_the_way_and_agrees_with_path_blocked(
     assert np.all(np.abs(pts[:, 1]) <= 0.23 + 0.05 + 1e-9) and np.all(pts[:, 0] < 2.0)
     hit, pts = path_blockers(path, 0, np.vstack([beside, far]), **fp)
     assert hit is None and pts.shape == (0, 2)
+
+
+def test_receding_edge_follows_someone_walking_away_and_starts_over_on_another():
+    pts = np.array([[2.0, 0.3], [1.6, -0.1], [1.9, 0.0]])
+    assert np.allclose(near_edge((1.0, 0.0), 0.0, pts), [1.6, -0.1])       # the nearest along the path
+    assert np.allclose(near_edge((1.0, 0.0), math.pi, pts), [2.0, 0.3])    # facing the other way
+    e = RecedingEdge(window_s=1.0)
+    speeds = [e.observe(0.2 * k, np.array([1.0 + 0.16 * k, 0.02 * (-1) ** k]), 0.0) for k in range(8)]
+    assert all(v is None for v in speeds[:5])                               # not watched a whole window yet
+    assert all(abs(v - 0.8) < 0.05 for v in speeds[5:]), speeds            # walking away at 0.8 m/s
+    assert e.observe(1.6, np.array([1.3, 0.0]), 0.0) is None                # 0.8 m nearer in 0.2 s: someone else
+    e.clear()
+    coming = [e.observe(0.2 * k, np.array([3.0 - 0.1 * k, 0.0]), 0.0) for k in range(7)]
+    assert coming[-1] is not None and coming[-1] < 0                        # coming at the robot

@@ -467,6 +467,58 @@ async def test_pose_lost_while_blocked_fails_the_goal():
         assert await s.until_stopped()
 
 
+async def _walker(s, speed_mps: float, y0: float, y_end: float) -> list:
+    """A person-sized box on the path up the room's left side (x 0.1-0.5), from y0 at
+    ``speed_mps`` (clock time, + up the room) until past y_end; the robot's closest approach to it
+    (front of the footprint to the box's near side) is kept in the returned list."""
+    gaps: list = []
+
+    async def walk():
+        t0 = s.clock.now()
+        while True:
+            y = y0 + speed_mps * (s.clock.now() - t0)
+            if (speed_mps > 0 and y > y_end) or (speed_mps < 0 and y < y_end):
+                s.boxes.clear()
+                return
+            s.boxes[:] = [(0.1, y, 0.5, y + 0.4)]
+            gaps.append(y - (s.robot["y"] + s.config.robot.footprint.front_m))
+            await s.clock.sleep(0.05)
+
+    gaps.append(asyncio.ensure_future(walk()))
+    return gaps
+
+
+async def test_someone_walking_away_ahead_is_followed_and_someone_coming_is_waited_for():
+    """Someone walking ahead the way the robot goes, faster than it drives, is in the look-ahead
+    without being in its way: after follow_window_s of watching them recede the robot follows
+    (Nav2 keeps driving behind them too); someone walking at the robot is waited for."""
+    async with nav_stack() as s:
+        nc = s.config.navigator
+        r = await s.goal(0.3, 2.9)
+        await s.until_robot(lambda rb: rb["y"] > 0.2)
+        gaps = await _walker(s, 0.8, s.robot["y"] + 0.9, 3.6)
+        walk = gaps.pop(0)
+        end = await s.until(r["goal_id"], ("succeeded", "failed"), timeout=60)
+        walk.cancel()
+        states = s.states(r["goal_id"])
+        assert end.state == "succeeded", (end, states)
+        assert s.navigator.health.counters["follows"] >= 1, states
+        # the robot drove on while the walker was still in the look-ahead, never into them
+        blocked = [st for st in s.statuses if st.goal_id == r["goal_id"] and st.state == "blocked"]
+        assert len(blocked) <= 1, states
+        assert min(gaps) > 0.3, min(gaps)
+    async with nav_stack({"navigator": {"replan_after_s": 30.0}}) as s:
+        r = await s.goal(0.3, 2.9)
+        await s.until_robot(lambda rb: rb["y"] > 0.2)
+        gaps = await _walker(s, -0.5, 2.6, -1.0)  # coming down the room at the robot
+        walk = gaps.pop(0)
+        st = await s.until(r["goal_id"], ("blocked",), timeout=20)
+        assert st.reason == "obstacle"
+        await asyncio.sleep(1.5 * nc.follow_window_s / s.clock.scale)
+        assert s.states(r["goal_id"])[-1] == "blocked" and s.navigator.health.counters["follows"] == 0
+        walk.cancel()
+
+
 async def test_driving_without_progress_fails_the_goal():
     """Something the navigator does not see holds the robot (here: its wheels do nothing)."""
     async with nav_stack({"navigator": {"progress_timeout_s": 2.0}}) as s:

@@ -14,10 +14,15 @@ started; the points blocking it now, none of them within ``moved_m`` of those, a
 obstacle (or the same one moved off its place): the clock restarts, with the new points as its
 reference. A person standing still in the way, a box, a flickering edge keep at least one point
 where it was, so their clock runs on to the timeout.
+
+``RecedingEdge`` tells, from the same points, someone walking away ahead along the path (the
+robot follows them) from something that stays or comes at the robot (it waits).
 """
 
 from __future__ import annotations
 
+import collections
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,3 +83,46 @@ class BlockerClock:
     def elapsed(self, now: float) -> float:
         return 0.0 if self.since is None else max(0.0, now - self.since)
 
+
+
+def near_edge(point_xy: np.ndarray, heading_rad: float, blockers: np.ndarray) -> np.ndarray:
+    """The point of ``blockers`` (K, 2) nearest along the path: the least projection on the path's
+    direction ``heading_rad`` at ``point_xy`` (the first blocked pose), where the robot would meet it."""
+    pts = np.asarray(blockers, dtype=np.float64).reshape(-1, 2)
+    along = (pts - np.asarray(point_xy, dtype=np.float64)) @ np.array([math.cos(heading_rad), math.sin(heading_rad)])
+    return pts[int(np.argmin(along))].copy()
+
+
+@dataclass
+class RecedingEdge:
+    """How fast the near edge of what blocks the path walks away along it.
+
+    Someone walking ahead the way the robot goes, faster than it would drive, blocks the
+    look-ahead without being in the robot's way: the gap grows. ``observe(now, edge_xy,
+    heading_rad)`` takes the near edge of the blockers (``near_edge``) whenever the path is found
+    blocked and returns its speed along the path's direction over the last ``window_s`` (None until
+    it has been followed that long). An edge that jumps farther than anyone walks
+    (``max_speed_mps``) is another obstacle become the nearest: its history starts over.
+    ``clear()`` when the path is clear."""
+
+    window_s: float
+    max_speed_mps: float = 2.5
+    history: collections.deque = field(default_factory=collections.deque)
+
+    def clear(self) -> None:
+        self.history.clear()
+
+    def observe(self, now: float, edge_xy: np.ndarray, heading_rad: float) -> float | None:
+        h = self.history
+        x, y = float(edge_xy[0]), float(edge_xy[1])
+        if h:
+            t0, x0, y0 = h[-1]
+            if math.hypot(x - x0, y - y0) > self.max_speed_mps * max(0.0, now - t0) + 0.1:
+                h.clear()
+        h.append((now, x, y))
+        while len(h) > 1 and h[1][0] <= now - self.window_s:
+            h.popleft()  # the oldest kept is the newest at least window_s old
+        t0, x0, y0 = h[0]
+        if now - t0 < self.window_s:
+            return None
+        return ((x - x0) * math.cos(heading_rad) + (y - y0) * math.sin(heading_rad)) / (now - t0)

@@ -120,7 +120,7 @@ from ..messages.types import (
     TrackingStatus,
     VelocityCommand,
 )
-from ..navigation.blockers import BlockerClock
+from ..navigation.blockers import BlockerClock, RecedingEdge, near_edge
 from ..navigation.recovery import BackUp, RecoveryBehaviour, Spin, choose_recovery, path_heading
 from ..planning.obstacles import MappedObstacles, mapped_obstacles, obstacle_points, path_blockers
 from ..safety.zones import footprint_rect, scan_to_base
@@ -174,6 +174,8 @@ class Goal:
     spin_tried_at: float | None = None      # the hold (its held_since) the early turn was tried for
     pose_fresh_at: float = -math.inf        # the last lifecycle tick with a fresh pose
     reached_at: float | None = None         # the controller reached the goal on a pose not trusted yet
+    edge: RecedingEdge | None = None        # the near edge of what blocks the path ahead, followed
+    following: bool = False                 # it walks away ahead: the robot follows
     tracking: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -203,7 +205,7 @@ class NavigatorService(Service):
         self.footprint = footprint_rect(fp.front_m, fp.rear_m, fp.half_width_m)
         self.bus.declare_queryable("goal", self._on_goal, request=GoalRequest)
         for key in ("goals", "refused", "succeeded", "failed", "cancelled", "replans", "blocked_events", "held_events",
-                    "recoveries", "recoveries_refused"):
+                    "recoveries", "recoveries_refused", "follows"):
             self.health.set(key, 0)
         self.health.set("blocked_s", 0.0)
         self.health.set("state", "idle")
@@ -365,6 +367,33 @@ class NavigatorService(Service):
         return path_blockers(p, g.progress if start is None else start, obs, footprint=(fp.front_m, fp.rear_m, fp.half_width_m),
                              margin_m=self.config.navigator.blocked_margin_m,
                              lookahead_m=self.config.navigator.blocked_lookahead_m, robot_xy=(pose.x, pose.y))
+
+    def _walks_away(self, g: Goal, now: float, hit: tuple[int, float], blockers: np.ndarray) -> bool:
+        """What blocks the path ahead walks away along it at ``navigator.follow_min_speed_mps``
+        or faster, followed for ``follow_window_s`` (``amrd.navigation.blockers.RecedingEdge``)."""
+        nc = self.config.navigator
+        if nc.follow_min_speed_mps <= 0 or g.path is None or len(g.path) < 2 or len(blockers) == 0:
+            return False
+        p = g.path
+        i = min(hit[0], len(p) - 1)
+        a, b = (p[i], p[i + 1]) if i + 1 < len(p) else (p[i - 1], p[i])
+        heading = math.atan2(b[1] - a[1], b[0] - a[0])
+        if g.edge is None:
+            g.edge = RecedingEdge(nc.follow_window_s)
+        speed = g.edge.observe(now, near_edge(p[i], heading, blockers), heading)
+        following = speed is not None and speed >= nc.follow_min_speed_mps
+        if following and not g.following and speed is not None:
+            self.health.inc("follows")
+            self.log.info("following", goal_id=g.goal_id, speed_mps=round(speed, 2), ahead_m=round(hit[1], 2))
+        g.following = following
+        return following
+
+    @staticmethod
+    def _lost_edge(g: Goal) -> None:
+        """The path ahead is clear: nothing is followed."""
+        if g.edge is not None:
+            g.edge.clear()
+        g.following = False
 
     def _another_obstacle(self, g: Goal, now: float, points: np.ndarray, *, ahead: bool = True) -> None:
         """The path ahead is blocked by ``points``: restart the waits whose obstacle moved off
@@ -565,6 +594,10 @@ class NavigatorService(Service):
             if g.wait_base_s is not None and math.hypot(pose.x - g.wait_began_xy[0], pose.y - g.wait_began_xy[1]) > nc.blocked_lookahead_m:
                 g.wait_base_s = None
             hit, blockers = self._blockers(g, pose)
+            if hit is None:
+                self._lost_edge(g)
+            elif self._walks_away(g, now, hit, blockers):
+                hit = None  # someone walking ahead the way the robot goes: followed, not waited for
             if hit is not None:
                 self._another_obstacle(g, now, blockers, ahead=False)  # (a new episode starts its own)
             if hit is not None and g.no_way.elapsed(now) >= nc.blocked_timeout_s:
@@ -701,6 +734,8 @@ class NavigatorService(Service):
             return
         hit, blockers = self._blockers(g, pose)
         if hit is None:
+            self._lost_edge(g)
+        if hit is None or self._walks_away(g, now, hit, blockers):
             g.clear_since = now if g.clear_since is None else g.clear_since
             if now - g.clear_since >= nc.resume_after_clear_s:
                 self._drive(g, self._remaining(g, pose))

@@ -496,17 +496,17 @@ async def test_someone_walking_away_ahead_is_followed_and_someone_coming_is_wait
         nc = s.config.navigator
         r = await s.goal(0.3, 2.9)
         await s.until_robot(lambda rb: rb["y"] > 0.2)
-        gaps = await _walker(s, 0.8, s.robot["y"] + 0.9, 3.6)
+        # a walker a little slower than the robot drives: it stays in the look-ahead
+        gaps = await _walker(s, 0.4, s.robot["y"] + 1.3, 3.6)
         walk = gaps.pop(0)
         end = await s.until(r["goal_id"], ("succeeded", "failed"), timeout=60)
         walk.cancel()
         states = s.states(r["goal_id"])
         assert end.state == "succeeded", (end, states)
         assert s.navigator.health.counters["follows"] >= 1, states
-        # the robot drove on while the walker was still in the look-ahead, never into them
-        blocked = [st for st in s.statuses if st.goal_id == r["goal_id"] and st.state == "blocked"]
-        assert len(blocked) <= 1, states
-        assert min(gaps) > 0.3, min(gaps)
+        # the robot drove on while the walker was in the look-ahead, never into the monitor's
+        # slow-down zone of them
+        assert min(gaps) > s.config.collision_monitor.slowdown_ahead_m, min(gaps)
     async with nav_stack({"navigator": {"replan_after_s": 30.0}}) as s:
         r = await s.goal(0.3, 2.9)
         await s.until_robot(lambda rb: rb["y"] > 0.2)

@@ -370,10 +370,15 @@ class NavigatorService(Service):
 
     def _walks_away(self, g: Goal, now: float, hit: tuple[int, float], blockers: np.ndarray) -> bool:
         """What blocks the path ahead walks away along it at ``navigator.follow_min_speed_mps``
-        or faster, followed for ``follow_window_s`` (``amrd.navigation.blockers.RecedingEdge``)."""
+        or faster, followed for ``follow_window_s`` (``amrd.navigation.blockers.RecedingEdge``),
+        and the robot could drive a window at its top speed before the monitor's slow-down zone
+        (``collision_monitor.slowdown_ahead_m``) reached them."""
         nc = self.config.navigator
         if nc.follow_min_speed_mps <= 0 or g.path is None or len(g.path) < 2 or len(blockers) == 0:
             return False
+        # only with room to learn that they stopped (a window at the top speed) and still be short
+        # of the monitor's slow-down zone: someone who cuts in close and stops is waited for
+        room_m = self.config.collision_monitor.slowdown_ahead_m + self.config.controller.max_linear_speed_mps * nc.follow_window_s
         p = g.path
         i = min(hit[0], len(p) - 1)
         a, b = (p[i], p[i + 1]) if i + 1 < len(p) else (p[i - 1], p[i])
@@ -381,7 +386,7 @@ class NavigatorService(Service):
         if g.edge is None:
             g.edge = RecedingEdge(nc.follow_window_s)
         speed = g.edge.observe(now, near_edge(p[i], heading, blockers), heading)
-        following = speed is not None and speed >= nc.follow_min_speed_mps
+        following = speed is not None and speed >= nc.follow_min_speed_mps and hit[1] >= room_m
         if following and not g.following and speed is not None:
             self.health.inc("follows")
             self.log.info("following", goal_id=g.goal_id, speed_mps=round(speed, 2), ahead_m=round(hit[1], 2))

@@ -492,12 +492,14 @@ async def test_someone_walking_away_ahead_is_followed_and_someone_coming_is_wait
     """Someone walking ahead the way the robot goes, faster than it drives, is in the look-ahead
     without being in its way: after follow_window_s of watching them recede the robot follows
     (Nav2 keeps driving behind them too); someone walking at the robot is waited for."""
-    async with nav_stack() as s:
+    # at the clock's own pace: the walker is followable (watched for follow_window_s, 1.0 m
+    # ahead, in the look-ahead) for 1.4 s, which a loaded machine must not make a moment
+    async with nav_stack({"navigator": {"replan_after_s": 30.0}}, scale=1.0) as s:  # waited for, not planned round
         nc = s.config.navigator
         r = await s.goal(0.3, 2.9)
         await s.until_robot(lambda rb: rb["y"] > 0.2)
-        # a walker a little slower than the robot drives: it stays in the look-ahead
-        gaps = await _walker(s, 0.4, s.robot["y"] + 1.3, 3.6)
+        # a walker slower than the robot drives: it stays in the look-ahead
+        gaps = await _walker(s, 0.35, s.robot["y"] + s.config.robot.footprint.front_m + 0.55, 3.6)
         walk = gaps.pop(0)
         end = await s.until(r["goal_id"], ("succeeded", "failed"), timeout=60)
         walk.cancel()

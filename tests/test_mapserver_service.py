@@ -175,7 +175,7 @@ async def test_the_daemon_undeclares_what_each_nav_service_declared(monkeypatch)
     declared = {"map_server": ({"map", "map/load", "map/list"}, set()),
                 "amcl": ({"amcl/initial_pose", "amcl/global_localization"}, {"map", "odom", "scan"}),
                 "planner": ({"plan"}, {"map", "costmap/obstacles"}),
-                "navigator": ({"goal"}, {"pose", "controller/status", "map", "costmap/obstacles", "collision_monitor/state", "scan"}),
+                "navigator": ({"goal"}, {"pose", "amcl/pose", "controller/status", "map", "costmap/obstacles", "collision_monitor/state", "scan"}),
                 "controller": (set(), {"pose", "amcl/pose", "path", "nav/status"})}
 
     def owned(d, name):

@@ -106,28 +106,19 @@ def excess_noise_factor(step_cov: np.ndarray, rot1: float, trans: float,
     if q.shape != (2, 2) or not np.all(np.isfinite(q)):
         return 0.0, 0.0, 0.0
     ca, sa = math.cos(rot1), math.sin(rot1)
-    along, across = sd[1] ** 2, (trans * sd[0]) ** 2
-    d00 = q[0, 0] - (along * ca * ca + across * sa * sa)
-    d01 = 0.5 * (q[0, 1] + q[1, 0]) - (along - across) * ca * sa
-    d11 = q[1, 1] - (along * sa * sa + across * ca * ca)
-    tr, det = d00 + d11, d00 * d11 - d01 * d01
-    disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
-    l1, l2 = max(0.5 * tr + disc, 0.0), max(0.5 * tr - disc, 0.0)
-    if l1 <= 0.0:
+    u = np.array([[ca, -sa], [sa, ca]])
+    model = u @ np.diag([sd[1] ** 2, (trans * sd[0]) ** 2]) @ u.T
+    w, v = np.linalg.eigh(0.5 * (q + q.T) - model)
+    if w[-1] <= 0.0:
         return 0.0, 0.0, 0.0
-    # the eigenvector of l1; the positive part is l1 e1 e1^T + l2 e2 e2^T
-    ax, ay, bx, by = d00 - (0.5 * tr + disc), d01, d01, d11 - (0.5 * tr + disc)
-    ex, ey = (-ay, ax) if ax * ax + ay * ay >= bx * bx + by * by else (-by, bx)
-    nrm = math.hypot(ex, ey)
-    ex, ey = (1.0, 0.0) if nrm < 1e-300 else (ex / nrm, ey / nrm)
-    p00 = l1 * ex * ex + l2 * ey * ey
-    p01 = (l1 - l2) * ex * ey
-    p11 = l1 * ey * ey + l2 * ex * ex
-    l00 = math.sqrt(max(p00, 0.0))
+    p = (v * np.maximum(w, 0.0)) @ v.T
+    # the positive part is often of rank one (one unconstrained direction), which
+    # np.linalg.cholesky refuses: the 2x2 factor written out takes a singular one too
+    l00 = math.sqrt(max(p[0, 0], 0.0))
     if l00 <= 0.0:
-        return 0.0, 0.0, math.sqrt(max(p11, 0.0))
-    l10 = p01 / l00
-    return l00, l10, math.sqrt(max(p11 - l10 * l10, 0.0))
+        return 0.0, 0.0, math.sqrt(max(p[1, 1], 0.0))
+    l10 = p[0, 1] / l00
+    return l00, l10, math.sqrt(max(p[1, 1] - l10 * l10, 0.0))
 
 
 def _candidate_beams(ranges, bearings, point_poses, c: AmclConfig):

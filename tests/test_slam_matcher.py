@@ -78,10 +78,11 @@ def scripted_path(v=0.4, w=1.2, rate_hz=15.0):
     return poses
 
 
-def test_drive_through_the_seed_room_without_odometry_ends_within_2_percent(room, tmp_path):
+@pytest.mark.parametrize("local_map_length_m", [0.0, 4.0])  # against the whole map, against the latest 2-4 m
+def test_drive_through_the_seed_room_without_odometry_ends_within_2_percent(room, tmp_path, local_map_length_m):
     rng = np.random.default_rng(5)
     truth = scripted_path()
-    m = ScanMatcher(params())
+    m = ScanMatcher(params(local_map_length_m=local_map_length_m))
     m.warm_up()
     travelled = 0.0
     worst = 0.0

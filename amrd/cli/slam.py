@@ -62,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
           f"{scans.window_s:g} s), {scans.duplicates} exact duplicates dropped")
     print(f"{len(result.stamps)} scans -> {args.out}; lost {m.lost_scans} scans in {m.lost_events} events, "
           f"{m.recoveries} recoveries ({m.jumps} of them matches farther than the robot can have moved), {m.map_updates} map updates; per scan median {float(__import__('numpy').median(t)):.3f} ms")
+    if m.local_maps is not None:
+        print(f"front end: matched against the latest {0.5 * m.local_maps.length_m:g}-{m.local_maps.length_m:g} m of travel "
+              f"(slam.local_map_length_m), {m.local_maps.begun} local maps")
     lc = result.loop_closer
     if lc is not None:
         print(f"loop closure: {lc.graph.nodes} key poses, {len(lc.submaps)} submaps; {lc.candidates} loop searches, "

@@ -22,6 +22,7 @@ class SlamConfig(Section):
     update_factor_free: float = Field(0.4, gt=0, lt=0.5, description="hector update factor for free cells (probability)")
     update_factor_occupied: float = Field(0.9, gt=0.5, lt=1, description="hector update factor for occupied cells (probability)")
     map_recentre_margin_m: float = Field(10.0, gt=0.0, description="the map has no size limit: its grids are a window of size_cells round the robot, moved (centred on it) when the robot comes this close to an edge; what the window leaves is kept for the saved and published map")
+    local_map_length_m: float = Field(0.0, ge=0.0, le=1000.0, description="the front end matches each scan against the space of its latest travel only (Cartographer's active submaps, slam/grid.py ActiveSubmaps): a local multi-resolution map of size_cells holding between half this and this much travel (m); the whole map (saved, published, searched by loop closure) is kept apart, and space mapped earlier re-enters only through a loop closure; 0: the front end matches against the whole map")
     map_update_distance_m: float = Field(0.1, ge=0, description="update the map after this much travel (m)")
     map_update_angle_rad: float = Field(0.06, ge=0, description="update the map after this much rotation (rad)")
     laser_min_range_m: float = Field(0.2, ge=0, description="ignore returns nearer than this (m)")

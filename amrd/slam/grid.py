@@ -42,7 +42,9 @@ class LogOddsGrid:
         self.resolution = float(resolution)
         self.origin = (float(origin[0]), float(origin[1]))
         self.logodds = np.zeros((size, size), dtype=np.float32)
-        self.value = np.full((size, size), 0.0, dtype=np.float32)  # unknown
+        # zeros, not full(0.0): pages of a large window stay unmapped until a scan touches them,
+        # so a window's memory is the area seen (the front end makes a local map every few metres)
+        self.value = np.zeros((size, size), dtype=np.float32)  # unknown
         self.marks = np.zeros((size, size), dtype=np.int32)  # 0: never updated
         # per cell: mean hit position relative to the centre (cell units) and hit count, so the
         # matcher's optimum lies on the surface the hits came from, not on cell centres
@@ -112,7 +114,7 @@ class MultiResolutionMap:
     centred on ``center`` (the start pose, usually)."""
 
     def __init__(self, size: int, resolution: float, levels: int, *, p_free: float, p_occupied: float,
-                 logodds_limit: float, center: tuple[float, float] = (0.0, 0.0)) -> None:
+                 logodds_limit: float, center: tuple[float, float] = (0.0, 0.0), keep_left: bool = True) -> None:
         if levels < 1:
             raise ValueError(f"levels must be >= 1, got {levels}")
         if size % (1 << (levels - 1)):
@@ -135,6 +137,7 @@ class MultiResolutionMap:
         self.hit_means = tuple(g.hit_mean for g in self.levels)
         self.surface_levels = SURFACE_LEVELS
         self.pieces: list[MapPiece] = []  # what the window left behind (``recentre``)
+        self.keep_left = keep_left  # False: what the window leaves is forgotten (a local map)
 
     @property
     def finest(self) -> LogOddsGrid:
@@ -160,6 +163,27 @@ class MultiResolutionMap:
         self.updates = 0
         self.pieces = []
 
+    def restart(self, center: tuple[float, float]) -> None:
+        """Empty again, centred on ``center``, on the same arrays: only the rows and columns a
+        scan reached are cleared (found from the update marks), so a window's memory stays the
+        area it saw and a new local map costs no allocation (freeing and allocating windows of
+        16-48 MB every few metres fragments the heap)."""
+        for g in self.levels:
+            touched = g.marks != 0
+            rows = np.flatnonzero(touched.any(axis=1))
+            if rows.size:
+                cols = np.flatnonzero(touched.any(axis=0))
+                sl = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
+                for arr in (g.logodds, g.value, g.marks, g.hit_mean):
+                    arr[sl] = 0
+        half = 0.5 * self.finest.size * self.finest.resolution
+        self.origin = (float(center[0]) - half, float(center[1]) - half)
+        for g in self.levels:
+            g.origin = self.origin
+        self._scan_mark = 0
+        self.updates = 0
+        self.pieces = []
+
     @property
     def center(self) -> tuple[float, float]:
         half = 0.5 * self.finest.size * self.finest.resolution
@@ -180,7 +204,7 @@ class MultiResolutionMap:
             return
         f = self.finest
         k = 1 << (len(self.levels) - 1)
-        piece = MapPiece.outside(f, sx * k, sy * k)
+        piece = MapPiece.outside(f, sx * k, sy * k) if self.keep_left else None
         if piece is not None:
             self.pieces.append(piece)
         for i, g in enumerate(self.levels):
@@ -224,6 +248,78 @@ class MultiResolutionMap:
             out[known & (acc > 0.0)] = 100
             out[known & (acc <= 0.0)] = 0
         return OccupancyGrid(data, res, (x0, y0, 0.0))
+
+
+class ActiveSubmaps:
+    """The space the front end matches against: Cartographer's active submaps (its local SLAM).
+
+    Every inserted scan goes into the (at most two) active local maps, each a
+    ``MultiResolutionMap`` of its own. A new one begins when the newest has taken in half of
+    ``length_m`` of travel, and the oldest is then dropped: the matched one (``matched``, the
+    oldest) always holds between half of ``length_m`` and ``length_m`` of the latest travel,
+    never less than half (a map just begun holds too little to match against). Space mapped
+    earlier is not in it, so it cannot pull a match however well it fits (the first pass of a
+    place, drifted since): it re-enters only through a verified loop closure. The whole map is
+    kept apart (``ScanMatcher.map``). Travel, not scans nor turns, ages a local map: the drift
+    it guards against grows with the distance travelled (the loop closure's model of the front
+    end's error, ``slam.loop_closure.odometry_sigma_per_m``); a turn in place sees the same space.
+
+    The windows move with the robot (``recentre``) and forget what they leave."""
+
+    def __init__(self, size: int, resolution: float, levels: int, *, p_free: float, p_occupied: float,
+                 logodds_limit: float, length_m: float) -> None:
+        if not (length_m > 0.0 and math.isfinite(length_m)):
+            raise ValueError(f"a local map's length must be a finite number > 0 (m), got {length_m!r}")
+        self.length_m = float(length_m)
+        self._args = (size, resolution, levels)
+        self._probabilities = (float(p_free), float(p_occupied), float(logodds_limit))
+        self.maps: list[MultiResolutionMap] = []  # oldest (matched) first
+        self.travel_m: list[float] = []  # per active map: the travel inserted into it (m)
+        self.begun = 0  # local maps begun since the reset
+
+    def reset(self) -> None:
+        self.maps = []
+        self.travel_m = []
+        self.begun = 0
+
+    @property
+    def matched(self) -> MultiResolutionMap | None:
+        """The map the front end matches against (None before the first scan)."""
+        return self.maps[0] if self.maps else None
+
+    def insert(self, pose, laser_origin: tuple[float, float], pts: np.ndarray, n: int, travel_m: float,
+               recentre_margin_m: float) -> None:
+        """One scan into every active map; ``travel_m``: the distance since the previous insertion."""
+        if not self.maps:
+            self._begin(pose)
+        for i in range(len(self.maps)):
+            self.travel_m[i] += travel_m
+        for m in self.maps:
+            half = 0.5 * m.finest.size * m.finest.resolution
+            cx, cy = m.center
+            if max(abs(pose[0] - cx), abs(pose[1] - cy)) > half - recentre_margin_m:
+                m.recentre((pose[0], pose[1]))
+            m.update(pose, laser_origin, pts, n)
+        if self.travel_m[-1] >= 0.5 * self.length_m:
+            spare = None
+            if len(self.maps) == 2:
+                spare = self.maps.pop(0)
+                del self.travel_m[0]
+            self._begin(pose, spare)
+
+    def _begin(self, pose, spare: MultiResolutionMap | None = None) -> None:
+        """A new (empty) local map round ``pose``: the dropped one's arrays again, when there is one."""
+        center = (float(pose[0]), float(pose[1]))
+        if spare is not None:
+            spare.restart(center)
+        else:
+            size, res, levels = self._args
+            p_free, p_occ, limit = self._probabilities
+            spare = MultiResolutionMap(size, res, levels, p_free=p_free, p_occupied=p_occ, logodds_limit=limit,
+                                       center=center, keep_left=False)
+        self.maps.append(spare)
+        self.travel_m.append(0.0)
+        self.begun += 1
 
 
 class MapPiece:

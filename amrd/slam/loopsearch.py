@@ -62,21 +62,9 @@ def max_pool_stack(value, depth, out):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _score(stack, h, cells, a, m, dc, dr, pad):
-    H = stack.shape[1]
-    W = stack.shape[2]
-    total = 0.0
-    for k in range(m):
-        R = cells[a, k, 1] + dr + pad
-        C = cells[a, k, 0] + dc + pad
-        if 0 <= R < H and 0 <= C < W:
-            total += stack[h, R, C]
-    return total / m
-
-
-@njit(cache=True, nogil=True, inline="always")
 def _score_above(stack, h, cells, a, m, dc, dr, pad, best, vmax, counter):
-    """``_score``, or -1 as soon as the endpoints left cannot lift it above ``best`` even at
+    """The mean cell value of ``stack`` level ``h`` under the endpoints of angle ``a`` shifted
+    by (``dc``, ``dr``) cells, or -1 as soon as the endpoints left cannot lift it above ``best`` even at
     ``vmax`` each: the search drops a node that does not beat ``best``, so this stays exact
     (the margin keeps a rounding of the mean from deciding it). ``counter[0]`` counts the
     endpoints looked up."""
@@ -157,8 +145,7 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
         # the first bound: the centre's own leaf (the prediction). Where the drift is small it
         # scores near the best, and every block that cannot beat it is cut from the start
         # instead of after the first descent; still exact: only a strictly better leaf replaces it
-        sc0 = _score(stack, 0, cells, n_ang, m, 0, 0, pad)
-        counter[0] += m
+        sc0 = _score_above(stack, 0, cells, n_ang, m, 0, 0, pad, best, vmax, counter)
         if sc0 > best:
             best = sc0
             bx = center[0]

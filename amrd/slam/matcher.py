@@ -42,7 +42,7 @@ import numpy as np
 from ..config.slam import SlamConfig
 from ..geometry import between, compose, wrap_angle
 from . import kernels
-from .grid import MultiResolutionMap
+from .grid import ActiveSubmaps, MultiResolutionMap
 from .odometry import OdometryTrust
 
 TRACKING = "tracking"
@@ -147,9 +147,15 @@ class ScanMatcher:
         if len(mount) != 3 or not all(math.isfinite(v) for v in mount):
             raise ValueError(f"laser_pose must be three finite numbers, got {laser_pose!r}")
         self.laser_pose = _xyt(mount)
-        self.map = MultiResolutionMap(p.size_cells, p.resolution_m, p.levels, p_free=p.update_factor_free,
+        # the whole map (saved, published); with a local front end (local_map_length_m) the scans
+        # are matched against the active local maps instead, and the whole map needs its finest level only
+        local = p.local_map_length_m > 0.0
+        self.map = MultiResolutionMap(p.size_cells, p.resolution_m, 1 if local else p.levels, p_free=p.update_factor_free,
                                       p_occupied=p.update_factor_occupied, center=(init[0], init[1]),
                                       logodds_limit=p.logodds_limit)
+        self.local_maps = (ActiveSubmaps(p.size_cells, p.resolution_m, p.levels, p_free=p.update_factor_free,
+                                         p_occupied=p.update_factor_occupied, logodds_limit=p.logodds_limit,
+                                         length_m=p.local_map_length_m) if local else None)
         self._initial = init
         self._stats = np.zeros(kernels.ST_LEN)
         self._iters = np.asarray(self.params.iterations_per_level, dtype=np.int64)
@@ -167,6 +173,8 @@ class ScanMatcher:
     def reset(self, pose=(0.0, 0.0, 0.0)) -> None:
         """Forget the map and the motion; start again at ``pose``."""
         self.map.reset()
+        if self.local_maps is not None:
+            self.local_maps.reset()
         self.pose = _xyt(pose)
         self.velocity = (0.0, 0.0, 0.0)  # base frame, per second
         self.last_stamp: float | None = None
@@ -200,6 +208,13 @@ class ScanMatcher:
         self._track: collections.deque[tuple[float, tuple[float, float, float]]] = collections.deque()  # (stamp, pose)
 
     @property
+    def matched_map(self) -> MultiResolutionMap:
+        """The map a scan is matched against: the oldest active local map, or the whole map."""
+        lm = self.local_maps
+        got = lm.matched if lm is not None else None
+        return self.map if got is None else got
+
+    @property
     def points(self) -> np.ndarray:
         """The last scan's endpoints as matched (base_link, filtered; a view, valid until the next
         ``process``): what a back end (loop closure) keeps of a scan."""
@@ -215,7 +230,7 @@ class ScanMatcher:
         r = (1.0 + 0.2 * np.cos(3 * a)).astype(np.float32)
         tmp.process(0.0, r, a)
         tmp.process(0.1, r, a)
-        g = tmp.map.finest
+        g = tmp.matched_map.finest
         pts = np.ascontiguousarray(tmp._pts[:10])
         kernels.correlative_search(g.value, g.origin[0], g.origin[1], g.resolution, pts, pts.shape[0], 1,
                                    np.zeros(3), 0.1, 0.05, 0.05, 0.1, np.zeros(5))
@@ -370,6 +385,10 @@ class ScanMatcher:
         if status != LOST and n > 0 and self._needs_update(pose):
             self._keep_inside(pose)
             self.map.update(np.asarray(pose), (lx, ly), pts, n)
+            if self.local_maps is not None:
+                last = self.last_update_pose
+                travel = 0.0 if last is None else math.hypot(pose[0] - last[0], pose[1] - last[1])
+                self.local_maps.insert(np.asarray(pose), (lx, ly), pts, n, travel, p.map_recentre_margin_m)
             self.last_update_pose = pose
             self.map_updates += 1
             updated = True
@@ -574,7 +593,8 @@ class ScanMatcher:
         p = self.params
         prior = self._prior_buf
         prior[0], prior[1], prior[2] = start
-        kernels.match_levels(self.map.values, self.map.hit_means, self.map.origin[0], self.map.origin[1], self.map.finest.resolution,
+        mm = self.matched_map
+        kernels.match_levels(mm.values, mm.hit_means, mm.origin[0], mm.origin[1], mm.finest.resolution,
                              pts, n, prior, p.prior_weight_translation if prior_weight_translation is None else prior_weight_translation,
                              p.prior_weight_rotation, self._iters,
                              top_level, 3.0, 0.2, p.convergence_tol_cells, p.coarse_convergence_tol_cells,
@@ -599,7 +619,8 @@ class ScanMatcher:
         if q.n_inside < 3 or q.info <= 1e-9:
             return LOST
         if not (q.inside >= p.min_inside_fraction and q.matched >= frac):
-            g = self.map.finest
+            mm = self.matched_map
+            g = mm.finest
             sup = self._support
             kernels.match_support(g.value, g.marks, g.origin[0], g.origin[1], g.resolution, pts, n,
                                   pose[0], pose[1], pose[2], self.laser_pose[0], self.laser_pose[1], sup)
@@ -609,7 +630,7 @@ class ScanMatcher:
             # is not inserted, so the map would stay that young: until it holds
             # judge_after_map_updates scans, the endpoints with evidence need only the plain
             # share on walls.
-            mapped_frac = frac if self.map.updates < p.judge_after_map_updates else max(frac, p.min_mapped_match_fraction)
+            mapped_frac = frac if mm.updates < p.judge_after_map_updates else max(frac, p.min_mapped_match_fraction)
             if on < p.min_matched_points or on < mapped_frac * (on + against):
                 return LOST
         if q.condition < p.degenerate_condition:
@@ -621,7 +642,8 @@ class ScanMatcher:
         Gauss-Newton from the best cell down to the finest level."""
         p = self.params
         k = min(1, p.levels - 1)
-        g = self.map.levels[k]
+        mm = self.matched_map
+        g = mm.levels[k]
         # the longer since the last good match, the farther the robot may be from the prediction
         t_lost = self._time_since_good + self._elapsed(dt)
         lin = min(p.recovery_window_m + p.recovery_speed_mps * t_lost, p.recovery_max_window_m)
@@ -640,7 +662,7 @@ class ScanMatcher:
 
         while lookups(g.resolution, step) > p.recovery_max_lookups and k + 1 < p.levels:
             k += 1
-            g = self.map.levels[k]
+            g = mm.levels[k]
             step *= 2.0
         if lookups(g.resolution, step) > p.recovery_max_lookups:
             points = max(60, int(points * p.recovery_max_lookups / lookups(g.resolution, step)))
@@ -662,7 +684,7 @@ class ScanMatcher:
         then Gauss-Newton from its best pose down to the finest level."""
         p = self.params
         k = p.levels - 1
-        g = self.map.levels[k]
+        g = self.matched_map.levels[k]
         lin = min(p.presearch_window_m + p.presearch_speed_mps * dt, p.recovery_max_window_m)
         ang = min(p.presearch_window_rad + p.presearch_turn_radps * dt, math.pi)
         stride = max(1, n // p.recovery_max_points)

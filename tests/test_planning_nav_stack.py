@@ -133,7 +133,8 @@ async def nav_stack(extra=None, scale=4.0):
                 if robot["pose"]:
                     sd = robot.get("std", 0.0)  # the localization's position std dev the pose claims
                     ox, oy = robot.get("off", (0.0, 0.0))  # the localization's error
-                    client.publish("pose", Pose(stamp=clock.now(), frame_id="map", x=robot["x"] + ox, y=robot["y"] + oy,
+                    # lag: how late the localization's poses come (a starved machine: stamped by their scan)
+                    client.publish("pose", Pose(stamp=clock.now() - robot.get("lag", 0.0), frame_id="map", x=robot["x"] + ox, y=robot["y"] + oy,
                                                 theta=robot["t"], covariance=np.diag([sd * sd, sd * sd, 0.0])))
                 await clock.sleep(dt)
 
@@ -378,6 +379,13 @@ async def test_pose_lost_fails_the_goal():
         end = await s.until(gid, ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "pose_lost" and "untrusted" in end.detail, end
         assert await s.until_stopped()
+        # poses that still come, each too old (a starved machine): the same give-up says so
+        s.robot["lag"] = 2.0 * s.config.controller.stale_pose_s
+        s.robot["pose"] = True
+        r = await s.goal(0.5, 2.0)
+        assert r["ok"], r
+        end = await s.until(r["goal_id"], ("failed", "succeeded"), timeout=20)
+        assert end.state == "failed" and end.reason == "pose_stale" and "pose is stale" in end.detail, end
 
 
 async def test_a_goal_reached_on_an_untrusted_pose_is_not_succeeded():
@@ -528,6 +536,89 @@ async def test_driving_without_progress_fails_the_goal():
         r = await s.goal(3.8, 2.8)
         end = await s.until(r["goal_id"], ("failed", "succeeded"), timeout=20)
         assert end.state == "failed" and end.reason == "no_progress" and "nearer" in end.detail, end
+        assert await s.until_stopped()
+
+
+async def test_held_on_stale_poses_is_not_no_progress_and_ends_pose_stale():
+    """A starved machine: the poses come, but each older than controller.stale_pose_s. The
+    controller holds the wheels; the time held for the robot's safety is not driving without
+    progress (progress_timeout_s), so the goal ends with the hold's reason after
+    safety_hold_timeout_s held in all, and the wheels stay stopped."""
+    progress_s, hold_s = 2.0, 6.0
+    async with nav_stack({"navigator": {"progress_timeout_s": progress_s, "safety_hold_timeout_s": hold_s},
+                          "controller": {"abort_after_untrusted_s": 60.0}}, scale=WAIT_SCALE) as s:
+        gid = await _on_its_way(s)
+        s.robot["lag"] = 2.0 * s.config.controller.stale_pose_s
+        t0 = s.clock.now()
+        end = await s.until(gid, ("failed", "succeeded"), timeout=60)
+        held = s.clock.now() - t0
+        assert end.state == "failed" and end.reason == "pose_stale", (end, s.navigator.goal.safety_held_s)
+        assert "held for the robot's safety" in end.detail and "pose is stale" in end.detail, end
+        assert hold_s - 0.5 <= held <= hold_s + 4.0, (held, s.navigator.goal.safety_held_s, s.navigator.goal.unheld_s)
+        assert await s.until_stopped()
+
+
+async def test_stale_poses_that_come_fresh_again_drive_on_to_the_goal():
+    """Poses late for longer than progress_timeout_s, then fresh again: the robot was held, not
+    without progress; it drives on and arrives."""
+    progress_s = 3.0
+    async with nav_stack({"navigator": {"progress_timeout_s": progress_s}, "controller": {"abort_after_untrusted_s": 60.0}},
+                         scale=WAIT_SCALE) as s:
+        gid = await _on_its_way(s)
+        s.robot["lag"] = 2.0 * s.config.controller.stale_pose_s
+
+        def held_long() -> bool:
+            g = s.navigator.goal
+            return g.final or sum(g.safety_held_s.values()) >= progress_s + 1.0
+        await wait_until(held_long, 60, lambda: f"the navigator to count {progress_s + 1:g} s held: {_story(s, gid)}")
+        assert s.states(gid)[-1] == "driving", _story(s, gid)
+        s.robot["lag"] = 0.0
+        end = await s.until(gid, ("failed", "succeeded"), timeout=90)
+        assert end.state == "succeeded", _story(s, gid)
+
+
+async def test_a_blind_collision_monitor_is_not_no_progress_and_ends_monitor_blind():
+    """The collision monitor blind (its scans stale) stops the goal's commands: held for the
+    robot's safety, the goal ends 'monitor_blind', not 'no_progress'."""
+    progress_s, hold_s = 3.0, 6.0
+    async with nav_stack({"navigator": {"progress_timeout_s": progress_s, "safety_hold_timeout_s": hold_s}},
+                         scale=WAIT_SCALE) as s:
+        gid = await _on_its_way(s)
+
+        async def blind():
+            while True:
+                s.robot["frozen"] = True
+                s.client.publish("collision_monitor/state", CollisionState(
+                    stamp=s.clock.now(), state="stopped", zone="blind", reason="blind: scan is 0.45 s old (limit 0.3 s)",
+                    source="nav", goal_id=gid))
+                await s.clock.sleep(0.2)
+
+        task = asyncio.ensure_future(blind())
+        try:
+            t0 = s.clock.now()
+            end = await s.until(gid, ("failed", "succeeded"), timeout=60)
+        finally:
+            task.cancel()
+        assert end.state == "failed" and end.reason == "monitor_blind" and "scan is 0.45 s old" in end.detail, end
+        assert s.clock.now() - t0 >= hold_s - 0.5, end
+
+
+async def test_a_goal_reached_while_the_poses_go_stale_ends_pose_stale():
+    """Reached on a pose the goal check does not trust yet, then the poses stop coming fresh (a
+    starved machine): the goal is not judged on a stale pose; after goal_check_wait_s it ends
+    'pose_stale', not 'not_localized' and not 'succeeded'."""
+    async with nav_stack({"navigator": {"goal_check_wait_s": 4.0}}, scale=WAIT_SCALE) as s:
+        c, a = s.config.controller, s.config.amcl
+        s.robot["std"] = 0.5 * (c.max_position_std_m + a.localized_max_std_xy_m)  # driven on, not localized
+        r = await s.goal(1.0, 0.5)
+        gid = r["goal_id"]
+        async with asyncio.timeout(30):
+            while not (s.navigator.goal.goal_id == gid and s.navigator.goal.reached_at is not None):
+                await asyncio.sleep(0.02)
+        s.robot["lag"] = 2.0 * c.stale_pose_s  # every pose late ...
+        s.robot["std"] = 0.5 * a.localized_max_std_xy_m  # ... though localized
+        end = await s.until(gid, ("failed", "succeeded"), timeout=30)
+        assert end.state == "failed" and end.reason == "pose_stale" and "pose is stale" in end.detail, end
         assert await s.until_stopped()
 
 

@@ -8,6 +8,10 @@ import math
 
 import numpy as np
 
+#: the failure reasons a goal held by an untrusted pose ends with (``distrust_kind``)
+POSE_STALE, NOT_LOCALIZED = "pose_stale", "not_localized"
+_UNCERTAIN = "localization too uncertain"
+
 
 def pose_distrust(stamp: float, frame_id: str, covariance: np.ndarray, now: float, *, stale_pose_s: float,
                   max_position_std_m: float, max_heading_std_rad: float) -> str:
@@ -22,7 +26,18 @@ def pose_distrust(stamp: float, frame_id: str, covariance: np.ndarray, now: floa
     pos_std = math.sqrt(max(0.0, float(cov[0, 0]), float(cov[1, 1])))
     head_std = math.sqrt(max(0.0, float(cov[2, 2])))
     if not (pos_std <= max_position_std_m):
-        return f"localization too uncertain: position std {pos_std:.2f} m > {max_position_std_m} m"
+        return f"{_UNCERTAIN}: position std {pos_std:.2f} m > {max_position_std_m} m"
     if not (head_std <= max_heading_std_rad):
-        return f"localization too uncertain: heading std {head_std:.2f} rad > {max_heading_std_rad} rad"
+        return f"{_UNCERTAIN}: heading std {head_std:.2f} rad > {max_heading_std_rad} rad"
     return ""
+
+
+def distrust_kind(why: str) -> str:
+    """What a ``pose_distrust`` reason (also one quoted inside another text) says is wrong:
+    ``not_localized`` (no pose in ``map``, or too uncertain), ``pose_stale`` (no pose, or too
+    old), '' for no reason."""
+    if not why:
+        return ""
+    if _UNCERTAIN in why or "not 'map'" in why:
+        return NOT_LOCALIZED
+    return POSE_STALE

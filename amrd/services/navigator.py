@@ -26,9 +26,11 @@ While driving the navigator publishes ``path`` for the controller (republished e
 controller), follows the controller's ``controller/status`` (``reached`` -> ``succeeded`` when
 the pose is trusted: fresh, in ``map``, position std within AMCL's ``localized_max_std_xy_m``;
 on an untrusted one the robot waits at the goal ``goal_check_wait_s`` for it, then ``failed``
-with reason ``not_localized``, or a replan when the pose trusted again is off the goal;
-``failed`` -> ``failed``, reason ``pose_lost`` when the pose stayed untrusted, else
-``controller``), and checks the next ``navigator.blocked_lookahead_m`` of the path against the
+with reason ``not_localized`` (``pose_stale`` when the poses stopped coming fresh), or a replan
+when the pose trusted again is off the goal (the estimate is judged, as Nav2's goal checker
+does: a short approach from where the trusted pose says the robot is);
+``failed`` -> ``failed``, reason ``pose_lost`` when the poses stopped coming, ``pose_stale`` /
+``not_localized`` when they still come but too old / too uncertain, else ``controller``), and checks the next ``navigator.blocked_lookahead_m`` of the path against the
 obstacle layer (``costmap/obstacles``; only obstacles the static map does not hold, see
 ``amrd.planning.obstacles``):
 
@@ -79,7 +81,13 @@ the monitor would pass, or none left -> the held ``blocked`` above.
 
 Driving without the distance left shrinking by ``progress_min_m`` for ``progress_timeout_s``
 (the robot held by something the navigator does not see) -> ``failed`` (reason
-``no_progress``), so a goal never hangs.
+``no_progress``), so a goal never hangs. Time the robot is held for its own safety does not
+count there: the pose failing the controller's rule (stale: a starved machine's poses arriving
+late; too uncertain) or the collision monitor blind (``collision_monitor/state`` zone ``blind``
+for this goal) -- the wheels are stopped by the controller or the monitor meanwhile. Held so for
+``safety_hold_timeout_s`` in all without progress -> ``failed`` with the hold's reason
+(``pose_stale``, ``not_localized`` or ``monitor_blind``, the one that held it longest; log
+``safety_hold`` at each change).
 
 A new map (``map`` with other content) while a goal is active -> ``replanning`` from the current
 pose (on the new map: the planner's reply names the map it planned on); no path on it -> ``failed``
@@ -104,7 +112,7 @@ from typing import Any
 import numpy as np
 
 from ..clock import Rate
-from ..control.trust import pose_distrust
+from ..control.trust import NOT_LOCALIZED, POSE_STALE, distrust_kind, pose_distrust
 from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.base import DecodeError
 from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest, Refusal
@@ -162,6 +170,11 @@ class Goal:
     speed_mps: float = 0.0
     progress_at: float = 0.0                # when the distance left last shrank by progress_min_m
     progress_left_m: float = math.inf       # the distance left then
+    progress_tick: float | None = None      # the last progress check
+    unheld_s: float = 0.0                   # driving since then, not held for the robot's safety (progress_timeout_s)
+    # held for the robot's safety since then, by the hold's reason (safety_hold_timeout_s)
+    safety_held_s: dict[str, float] = field(default_factory=dict)
+    safety_hold: tuple[str, str] = ("", "")  # the hold of the last check (reason, what said so)
     ended_at: float | None = None
     held_since: float | None = None         # the collision monitor has stopped this goal's commands since
     held: bool = False                      # the current blocked episode is the monitor's hold
@@ -194,6 +207,7 @@ class NavigatorService(Service):
         self._last_feedback = -math.inf
         self._last_republish = -math.inf
         self._unmapped_cache: tuple[tuple[int, int] | None, np.ndarray] = (None, np.zeros((0, 2)))
+        self._poses_received, self._pose_arrived_at = 0, -math.inf  # when the last pose arrived (whatever its stamp)
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
         self.amcl_sub = self.bus.subscribe("amcl/pose", Pose, maxsize=1)  # its covariance: the goal check
         self.tracking_sub = self.bus.subscribe("controller/status", TrackingStatus, maxsize=32)
@@ -248,7 +262,7 @@ class NavigatorService(Service):
         g.progress = 0
         g.path_length_m = float(np.sum(np.hypot(*np.diff(g.path, axis=0).T))) if len(g.path) > 1 else 0.0
         g.path_msg = Path(stamp=self.clock.now(), frame_id="map", points=g.path, goal_id=g.goal_id, goal_theta=g.theta)
-        g.progress_at, g.progress_left_m = self.clock.now(), math.inf  # a new path: its progress counts from now
+        self._restart_progress(g, self.clock.now(), math.inf)  # a new path: its progress counts from now
         self.bus.publish("path", g.path_msg)
         self._last_republish = self.clock.now()
 
@@ -543,11 +557,18 @@ class NavigatorService(Service):
                 await self._check_goal(g, self.clock.now())
                 return
             if st.state == "failed":
-                reason = "pose_lost" if "untrusted" in st.reason else "controller"
+                reason = "controller"
+                if "untrusted" in st.reason:
+                    # poses still coming (one within controller.stale_pose_s), each too old or too
+                    # uncertain: say which; none: the localization is gone
+                    arriving = self.clock.now() - self._pose_arrived_at <= self.config.controller.stale_pose_s
+                    reason = distrust_kind(st.reason) if arriving else "pose_lost"
                 self._end(g, "failed", reason, st.reason)
                 return
 
     async def step(self) -> None:
+        if self.pose_sub.received != self._poses_received:
+            self._poses_received, self._pose_arrived_at = self.pose_sub.received, self.clock.now()
         g = self.goal
         map_changed = await self._take_map()
         if g is None or g.final:
@@ -569,9 +590,9 @@ class NavigatorService(Service):
             self._update_progress(g, pose)
         if map_changed and g.state in ("driving", "blocked"):
             await self._replan(g, "map_changed", "the map changed")
-        if g.state == "driving" and not self._progressing(g, now):
-            self._end(g, "failed", "no_progress", f"driving without getting {nc.progress_min_m:g} m nearer in "
-                      f"{nc.progress_timeout_s:g} s ({g.tracking.get('reason') or 'no reason from the controller'})")
+        stuck = self._progress_verdict(g, now) if g.state == "driving" else None
+        if stuck is not None:
+            self._end(g, "failed", *stuck)
         elif g.state == "driving" and pose is not None and (held_for := self._held_for(g, pose, now)) < nc.held_stop_blocked_s \
                 and held_for >= nc.recovery_spin_after_held_s and g.spin_tried_at != g.held_since:
             # a short hold facing away from the path: the turn in place the controller needs anyway
@@ -636,20 +657,21 @@ class NavigatorService(Service):
         if g is self.goal and not g.final and now - self._last_feedback >= 1.0 / nc.feedback_rate_hz:
             self._publish_feedback(g)
 
-    def _goal_distrust(self, now: float) -> str:
-        """Why the pose cannot be trusted for declaring the goal reached ('' when it can): the
-        controller's rule (in ``map``, younger than ``controller.stale_pose_s``, heading std
-        within ``controller.max_heading_std_rad``) with the position std within what AMCL calls
-        localized (``amcl.localized_max_std_xy_m``): arriving is a claim about where the robot is."""
+    def _goal_distrust(self, now: float) -> tuple[Pose | None, str]:
+        """The newest pose and why it cannot be trusted for declaring the goal reached ('' when
+        it can): the controller's rule (in ``map``, younger than ``controller.stale_pose_s``,
+        heading std within ``controller.max_heading_std_rad``) with the position std within
+        what AMCL calls localized (``amcl.localized_max_std_xy_m``): arriving is a claim about
+        where the robot is."""
         pose = self.pose_sub.latest()
         if pose is None:
-            return "no pose"
+            return None, "no pose"
         amcl = self.amcl_sub.latest()
         cov = amcl.covariance if amcl is not None else pose.covariance
         c = self.config.controller
-        return pose_distrust(pose.stamp, pose.frame_id, cov, now, stale_pose_s=c.stale_pose_s,
-                             max_position_std_m=self.config.amcl.localized_max_std_xy_m,
-                             max_heading_std_rad=c.max_heading_std_rad)
+        return pose, pose_distrust(pose.stamp, pose.frame_id, cov, now, stale_pose_s=c.stale_pose_s,
+                                   max_position_std_m=self.config.amcl.localized_max_std_xy_m,
+                                   max_heading_std_rad=c.max_heading_std_rad)
 
     async def _check_goal(self, g: Goal, now: float) -> None:
         """The controller reached the goal: ``succeeded`` on a trusted pose. On an untrusted one
@@ -658,7 +680,7 @@ class NavigatorService(Service):
         ``tracker.goal_tolerance_m`` of the goal (AMCL corrected it), a replan from there; still
         untrusted -> ``failed`` (reason ``not_localized``)."""
         nc = self.config.navigator
-        why = self._goal_distrust(now)
+        pose, why = self._goal_distrust(now)
         if g.reached_at is None:
             if not why:
                 self._end(g, "succeeded")
@@ -667,14 +689,14 @@ class NavigatorService(Service):
             self.log.warning("goal_reached_untrusted", goal_id=g.goal_id, reason=why)
             return
         waited = now - g.reached_at
-        if why:
+        if why or pose is None:
             if waited >= nc.goal_check_wait_s:
-                self._end(g, "failed", "not_localized", f"the controller reached the goal, but the pose stayed untrusted "
+                # a pose that stopped coming (a starved machine) is not a robot that is lost
+                reason = POSE_STALE if distrust_kind(why) == POSE_STALE else NOT_LOCALIZED
+                self._end(g, "failed", reason, f"the controller reached the goal, but the pose stayed untrusted "
                           f"for {waited:.1f} s: {why}")
             return
         g.reached_at = None
-        pose = self.pose_sub.latest()
-        assert pose is not None  # trusted
         off = math.hypot(pose.x - g.x, pose.y - g.y)
         self.log.info("goal_pose_trusted", goal_id=g.goal_id, after_s=round(waited, 3), off_goal_m=round(off, 3))
         if off <= self.config.tracker.goal_tolerance_m:
@@ -682,16 +704,72 @@ class NavigatorService(Service):
         else:
             await self._replan(g, "relocalized", f"the pose trusted again at the goal is {off:.2f} m from it")
 
-    def _progressing(self, g: Goal, now: float) -> bool:
-        """Nav2's progress checker: False once the distance left has not shrunk by
-        ``progress_min_m`` for ``progress_timeout_s`` of driving."""
+    @staticmethod
+    def _restart_progress(g: Goal, now: float, left: float) -> None:
+        g.progress_at, g.progress_left_m, g.progress_tick = now, left, now
+        g.unheld_s = 0.0
+        g.safety_held_s = {}
+
+    def _safety_hold(self, g: Goal, now: float) -> tuple[str, str]:
+        """Whether the robot is held for its own safety now, and why: (``pose_stale`` /
+        ``not_localized``, the reason) when the pose fails the controller's rule (the controller
+        stops the wheels on it: judged here at the navigator's own time, and as the controller's
+        status said it at its time), (``monitor_blind``, its reason) when the collision monitor
+        stops this goal's commands for a stale scan; ('', '') when it is not held so."""
+        c = self.config.controller
+        pose = self.pose_sub.latest()
+        if pose is None:
+            why = "no pose"
+        else:
+            amcl = self.amcl_sub.latest()
+            cov = amcl.covariance if amcl is not None else pose.covariance
+            why = pose_distrust(pose.stamp, pose.frame_id, cov, now, stale_pose_s=c.stale_pose_s,
+                                max_position_std_m=c.max_position_std_m, max_heading_std_rad=c.max_heading_std_rad)
+        said = str(g.tracking.get("reason") or "")
+        if not why and said.startswith("holding:"):
+            why = said.removeprefix("holding:").strip()
+        if why:
+            return distrust_kind(why), why
+        m = self.monitor_sub.latest()
+        if (m is not None and m.state == "stopped" and m.zone == "blind" and m.goal_id in (0, g.goal_id)
+                and now - m.stamp <= max(1.0, 2.0 / self.config.collision_monitor.state_rate_hz)):
+            return "monitor_blind", m.reason
+        return "", ""
+
+    def _progress_verdict(self, g: Goal, now: float) -> tuple[str, str] | None:
+        """Nav2's progress checker, on the time the robot could drive: (reason, detail) to fail
+        the goal with, None while it goes on. Time held for the robot's own safety
+        (``_safety_hold``: the wheels stopped on an untrusted pose or a blind monitor) is not
+        counted against ``progress_timeout_s`` (``no_progress``) but against
+        ``safety_hold_timeout_s`` (failed with the hold's reason): a starved machine whose
+        poses keep going stale ends its goal saying so. Turning to the goal heading is progress."""
         nc = self.config.navigator
         left = self._distance_left(g)
-        # the controller holding (pose untrusted: it fails the goal itself) or turning to the
-        # goal heading is not a lack of progress
-        if left <= g.progress_left_m - nc.progress_min_m or g.tracking.get("reason"):
-            g.progress_at, g.progress_left_m = now, left
-        return now - g.progress_at <= nc.progress_timeout_s
+        dt = now - g.progress_tick if g.progress_tick is not None else 0.0
+        g.progress_tick = now
+        said = str(g.tracking.get("reason") or "")
+        hold = self._safety_hold(g, now)
+        if hold[0] != g.safety_hold[0]:
+            self.log.info("safety_hold", goal_id=g.goal_id, hold=hold[0] or "none", was=g.safety_hold[0] or "none",
+                          reason=hold[1])
+        g.safety_hold = hold
+        if left <= g.progress_left_m - nc.progress_min_m or (said and not said.startswith("holding:")):
+            self._restart_progress(g, now, left)
+            return None
+        if hold[0]:
+            g.safety_held_s[hold[0]] = g.safety_held_s.get(hold[0], 0.0) + max(0.0, dt)
+        else:
+            g.unheld_s += max(0.0, dt)
+        held_s = sum(g.safety_held_s.values())
+        holds = ", ".join(f"{k} {v:.1f} s" for k, v in sorted(g.safety_held_s.items(), key=lambda kv: -kv[1]))
+        if held_s >= nc.safety_hold_timeout_s:
+            reason = max(g.safety_held_s, key=lambda k: g.safety_held_s[k])
+            return reason, (f"held for the robot's safety {held_s:.1f} s in all without getting {nc.progress_min_m:g} m nearer "
+                            f"({holds}; last: {hold[1] or 'trusted again'})")
+        if g.unheld_s > nc.progress_timeout_s:
+            return "no_progress", (f"driving without getting {nc.progress_min_m:g} m nearer in {nc.progress_timeout_s:g} s "
+                                   f"({said or 'no reason from the controller'})" + (f"; held besides: {holds}" if holds else ""))
+        return None
 
     def _hold_reason(self) -> str:
         m = self.monitor_sub.latest()

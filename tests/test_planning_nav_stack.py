@@ -819,11 +819,21 @@ async def test_a_goal_someone_stands_on_is_waited_for():
         r = await s.goal(*goal)
         assert r["ok"] and r["state"] == "blocked", r
         gid = r["goal_id"]
-        await s.until(gid, ("blocked",), timeout=20, pred=lambda st: st.reason == "no_path" and st.previous == "replanning")
-        await s.clock.sleep(timeout_s / 2)
+        g = s.navigator.goal
+        assert g.goal_id == gid and g.no_way.running  # taken blocked: its no-way wait runs from acceptance
+
+        def story() -> str:
+            return f"no-way wait {g.no_way.elapsed(s.clock.now()):.2f} s, restarts {g.no_way.restarts}: {_story(s, gid)}"
+        # the waits go by the navigator's own no-way clock, not by when the test saw a status (a
+        # loaded machine hands statuses on late): the other person steps in a third of the way
+        # into the wait, and the first wait's timeout passes after the navigator saw them
+        await wait_until(lambda: g.no_way.elapsed(s.clock.now()) >= timeout_s / 3 or g.final, 30, story)
+        began = s.clock.now() - g.no_way.elapsed(s.clock.now())
         s.boxes[:] = [right_of_goal]  # the other side of the goal: another person
-        await s.clock.sleep(2 * timeout_s / 3)
-        assert s.states(gid)[-1] != "failed", _story(s, gid)
+        await wait_until(lambda: g.no_way.restarts >= 1 or g.final, 30, story)
+        assert not g.final, story()
+        await wait_until(lambda: s.clock.now() - began > timeout_s + 0.3 or g.final, 30, story)
+        assert s.states(gid)[-1] != "failed", story()
         s.boxes.clear()
         end = await s.until(gid, ("succeeded", "failed"), timeout=30)
         assert end.state == "succeeded", _story(s, gid)

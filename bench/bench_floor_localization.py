@@ -60,23 +60,15 @@ def _sim_lidar_noise(r: np.ndarray, rng: np.random.Generator, lidar) -> np.ndarr
         return r * (1.0 + 0.01 * pct * rng.standard_normal(r.shape))
 
 
-def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path | None = None,
-        odometry: str = "matcher", stand_s: float = 5.0, amcl_set: dict | None = None) -> dict:
-    """One drive of the five trips under ``rule``; ``people_speed_factor`` scales every walker's
-    speed; ``odometry``: ``matcher`` (the scan matcher with the drifting wheel odometry as its
-    prediction, as the hospital scenario runs it: what AMCL really gets, jitter of a held robot
-    included) or ``drift`` (the drifting odometry itself); ``stand_s`` at each goal; ``trace``
-    (a .npz path): every update's truth, estimate, standard deviations and what the scan gave;
-    ``amcl_set``: ``amcl`` fields to change (``--set``)."""
-    from amrd.amcl import Amcl
+def _floor(people_speed_factor: float, stand_s: float) -> dict:
+    """The hospital floor's world for the offline drives: the config (the scenario's '# set:'
+    lines applied), the map, the people (speeds times ``people_speed_factor``), the start, the
+    truth of the five trips at the LiDAR's scan rate, the sim A3, its bearings and the caster."""
     from amrd.config import config_from_dict, load_config
     from amrd.experiment.setup import set_dotted
-    from amrd.geometry import compose
     from amrd.maps import load_map
-    from amrd.sim.obstacles import ObstacleSet, cast_shapes, load_scenario, scenario_run
+    from amrd.sim.obstacles import ObstacleSet, load_scenario, scenario_run
     from amrd.sim.raycast import RayCaster
-    from amrd.sim.synthetic import DriftingOdometry
-    from amrd.slam.matcher import ScanMatcher
 
     path = REPO / "etc" / "scenarios" / "hospital_ten_people.yaml"
     sc = scenario_run(path)
@@ -92,7 +84,47 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     start = tuple(float(v) for v in sc["start"])
     lidar = full.sim.lidar
     rate = lidar.scan_rate_hz
-    truth = _truth([tuple(g[:2]) for g in sc["goals"]], start, rate, stand_s)
+    beams = int(round(lidar.sample_rate_hz / rate))
+    return {"config": full, "grid": grid, "people": people, "start": start, "lidar": lidar, "rate": rate,
+            "truth": _truth([tuple(g[:2]) for g in sc["goals"]], start, rate, stand_s),
+            "caster": RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold),
+            "bearings": -math.pi + (np.arange(beams) + 0.5) * (2.0 * math.pi / beams)}
+
+
+def _scan(w: dict, pose, t: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The sim A3's scan from the robot at ``pose`` at time ``t``: the map's ray cast and the
+    people's, its range noise and dropouts; (ranges, bearings) of the valid readings."""
+    from amrd.geometry import compose
+    from amrd.sim.obstacles import cast_shapes
+
+    lidar, bearings = w["lidar"], w["bearings"]
+    lp = compose(pose, MOUNT)
+    r = w["caster"].scan(lp, bearings, lidar.range_max_m)
+    shapes = w["people"].shapes_at(t)
+    if len(shapes):
+        rr = np.full(r.shape, np.inf)
+        cast_shapes(np.full(r.shape, lp[0]), np.full(r.shape, lp[1]), lp[2] + bearings, shapes, rr)
+        r = np.minimum(r, rr)
+    noisy = _sim_lidar_noise(r, rng, lidar)
+    keep = (np.isfinite(noisy) & (noisy >= lidar.range_min_m) & (noisy < lidar.range_max_m)
+            & (rng.random(r.shape) >= lidar.dropout_prob))
+    return noisy[keep].astype(np.float32), bearings[keep].astype(np.float32)
+
+
+def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path | None = None,
+        odometry: str = "matcher", stand_s: float = 5.0, amcl_set: dict | None = None) -> dict:
+    """One drive of the five trips under ``rule``; ``people_speed_factor`` scales every walker's
+    speed; ``odometry``: ``matcher`` (the scan matcher with the drifting wheel odometry as its
+    prediction, as the hospital scenario runs it: what AMCL really gets, jitter of a held robot
+    included) or ``drift`` (the drifting odometry itself); ``stand_s`` at each goal; ``trace``
+    (a .npz path): every update's truth, estimate, standard deviations and what the scan gave;
+    ``amcl_set``: ``amcl`` fields to change (``--set``)."""
+    from amrd.amcl import Amcl
+    from amrd.slam.matcher import ScanMatcher
+    from amrd.sim.synthetic import DriftingOdometry
+
+    w = _floor(people_speed_factor, stand_s)
+    full, grid, start, truth, rate = w["config"], w["grid"], w["start"], w["truth"], w["rate"]
     cfg = type(full.amcl).model_validate({**full.amcl.model_dump(), "seed": seed, **RULES[rule], **(amcl_set or {})})
     robot = full.robot
     amcl = Amcl(cfg, MOUNT, seed=seed, max_speed=(robot.max_linear_speed_mps, robot.max_angular_speed_radps))
@@ -101,10 +133,8 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     rng = np.random.default_rng(seed)
     odo = DriftingOdometry(rng, pose=start)
     matcher = ScanMatcher(full.slam, initial_pose=start, laser_pose=MOUNT) if odometry == "matcher" else None
-    caster = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
-    beams = int(round(lidar.sample_rate_hz / rate))
-    bearings = -math.pi + (np.arange(beams) + 0.5) * (2.0 * math.pi / beams)
     errs, injected, outside, along = [], 0, 0, []
+    outside_along = outside_across = 0
     rows: list[tuple[float, ...]] = []
     t0 = time.monotonic()
     for k in range(len(truth)):
@@ -112,17 +142,7 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
         if k:
             odo.step(tuple(truth[k - 1]), tuple(truth[k]))
         tp = tuple(float(v) for v in truth[k])
-        lp = compose(tp, MOUNT)
-        r = caster.scan(lp, bearings, lidar.range_max_m)
-        shapes = people.shapes_at(t)
-        if len(shapes):
-            rr = np.full(r.shape, np.inf)
-            cast_shapes(np.full(r.shape, lp[0]), np.full(r.shape, lp[1]), lp[2] + bearings, shapes, rr)
-            r = np.minimum(r, rr)
-        noisy = _sim_lidar_noise(r, rng, lidar)
-        keep = (np.isfinite(noisy) & (noisy >= lidar.range_min_m) & (noisy < lidar.range_max_m)
-                & (rng.random(r.shape) >= lidar.dropout_prob))
-        rk, bk = noisy[keep].astype(np.float32), bearings[keep].astype(np.float32)
+        rk, bk = _scan(w, tp, t, rng)
         if matcher is None:
             odom, odom_cov = odo.pose, None
         else:
@@ -141,6 +161,11 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
             outside += 1
         u = np.array([math.cos(tp[2]), math.sin(tp[2])])  # along the truth's heading: along the corridor
         along.append(math.sqrt(max(0.0, float(u @ cov[:2, :2] @ u))))
+        # the same test in one dimension (95 %: 1.96 sigma) along the heading and across it: which
+        # direction the cloud is too sure in
+        n_ = np.array([-u[1], u[0]])
+        outside_along += abs(float(u @ e2)) > 1.96 * max(1e-9, along[-1])
+        outside_across += abs(float(n_ @ e2)) > 1.96 * max(1e-9, math.sqrt(max(0.0, float(n_ @ cov[:2, :2] @ n_))))
         rows.append((t, *tp, *res.pose, math.sqrt(max(0.0, cov[0, 0])), math.sqrt(max(0.0, cov[1, 1])),
                      math.sqrt(max(0.0, cov[2, 2])), res.beams, res.readings_short, res.p_random, res.particles,
                      res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2, "dismissed": 3, "relocalized": 4}[res.jump], float(res.odom_jump),
@@ -152,10 +177,62 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     head_err = np.abs(np.mod(tr[:, 6] - tr[:, 3] + math.pi, 2 * math.pi) - math.pi)
     return {"max_std_theta_rad": float(tr[:, 9].max()), "max_head_err_rad": float(head_err.max()),
             "seed": seed, "rule": rule, "updates": int(e.size), "max_err_m": float(e.max()),
-            "p95_err_m": float(np.percentile(e, 95)), "over_0_5_m": int((e > 0.5).sum()), "injected": injected,
-            "outside_95": outside / max(1, e.size), "along_std_median_m": float(np.median(along)),
+            "p95_err_m": float(np.percentile(e, 95)), "median_err_m": float(np.median(e)), "over_0_5_m": int((e > 0.5).sum()), "injected": injected,
+            "outside_95": outside / max(1, e.size), "outside_along": outside_along / max(1, e.size),
+            "outside_across": outside_across / max(1, e.size), "along_std_median_m": float(np.median(along)),
             "odom_jumps": amcl.odom_jumps, "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "jumps_dismissed": amcl.jumps_dismissed,
             "relocalizations": amcl.relocalizations, "wall_s": time.monotonic() - t0}
+
+
+def fit_along(seed: int, *, people_speed_factor: float = 1.0, stand_s: float = 5.0, every: int = 3,
+              shifts_m: tuple[float, ...] = (1.0, 2.0, 3.3, 5.0), window: int = 15) -> dict:
+    """How much better than the truth a pose shifted along the robot's heading (along the
+    corridor it drives) explains the scans on this floor: the laser model's log-likelihood per
+    beam at the truth shifted by each of ``shifts_m`` (both ways) minus at the truth, through
+    AMCL's own beam choice (the candidates, the short-reading rejection from the truth,
+    ``laser_max_beams``), on every ``every``-th scan of the drive while it moves. A shifted pose
+    that scores higher is a split along the corridor the scan cannot refute: the spread of this
+    gain is the noise a relocation's ``tracked_loss`` must stand out of. Also the gain's mean
+    over ``window`` updates in a row (the evidence summed over a contention)."""
+    from amrd.amcl import Amcl
+    from amrd.amcl.filter import _candidate_beams, beam_endpoints
+
+    w = _floor(people_speed_factor, stand_s)
+    full, truth = w["config"], w["truth"]
+    c = type(full.amcl).model_validate({**full.amcl.model_dump(), "seed": seed})
+    amcl = Amcl(c, MOUNT, seed=seed)
+    amcl.set_map(w["grid"])
+    pf = amcl.pf
+    assert pf is not None
+    rng = np.random.default_rng(seed)
+    gains: dict[float, list[float]] = {d: [] for d in shifts_m}
+    t0 = time.monotonic()
+    for k in range(1, len(truth), every):
+        tp = tuple(float(v) for v in truth[k])
+        if math.hypot(truth[k][0] - truth[k - 1][0], truth[k][1] - truth[k - 1][1]) < 1e-3:
+            continue  # standing at a goal (a crossing): no corridor direction
+        rk, bk = _scan(w, tp, k / w["rate"], rng)
+        r, b, _ = _candidate_beams(rk, bk, None, c)
+        amcl.map_odom, amcl.last_result = (0.0, 0.0, 0.0), None  # the estimate is the truth, no spread
+        r, _short = amcl.reject_short_readings(tp, r, b)
+        ex, ey = beam_endpoints(r, b, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
+                                max_beams=c.laser_max_beams, mount=MOUNT)
+        nb = int(ex.shape[0])
+        if nb == 0:
+            continue
+        at = pf.pose_log_likelihood(tp, ex, ey) / nb
+        for d in shifts_m:
+            best = max(pf.pose_log_likelihood((tp[0] + sgn * d * math.cos(tp[2]), tp[1] + sgn * d * math.sin(tp[2]), tp[2]),
+                                              ex, ey) / nb for sgn in (1.0, -1.0))
+            gains[d].append(best - at)
+    out: dict = {"seed": seed, "scans": len(gains[shifts_m[0]]), "wall_s": time.monotonic() - t0}
+    for d, g in gains.items():
+        a = np.asarray(g)
+        win = np.convolve(a, np.ones(window) / window, mode="valid") if a.size >= window else a
+        out[d] = {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "p999": float(np.percentile(a, 99.9)),
+                  "max": float(a.max()), "above_0": float(np.mean(a > 0.0)), "win_max": float(win.max()),
+                  "win_p99": float(np.percentile(win, 99))}
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,7 +247,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trace-dir", type=Path, default=None,
                    help="write each run's per-update trace there (trace_SEED_RULE.npz)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="change an amcl field for every run (repeatable), e.g. global_jump_min_loss_per_beam=0.2")
+                   help="change an amcl field for every run (repeatable), e.g. global_jump_min_loss_per_beam=0")
+    p.add_argument("--fit-along", action="store_true",
+                   help="no filter: how much better than the truth poses shifted along the corridor fit the scans "
+                   "(the noise a relocation's tracked_loss must stand out of)")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     amcl_set = {}
     for item in args.set:
@@ -178,6 +258,18 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not key:
             p.error(f"--set: expected FIELD=VALUE, got {item!r}")
         amcl_set[key.strip()] = yaml.safe_load(value)  # a number, a bool: as the config file would say it
+    if args.fit_along:
+        print(f"people's speed x{args.people_speed_factor:g}: a pose shifted along the heading minus the truth, "
+              "log-likelihood per beam (nats); every 3rd moving scan; window: the mean of 15 in a row")
+        print("| seed | shift m | scans | p50 | p99 | p99.9 | max | share above 0 | window p99 | window max |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
+            f = fit_along(seed, people_speed_factor=args.people_speed_factor, stand_s=args.stand_s)
+            for d in (1.0, 2.0, 3.3, 5.0):
+                g = f[d]
+                print(f"| {seed} | {d:g} | {f['scans']} | {g['p50']:.3f} | {g['p99']:.3f} | {g['p999']:.3f} | "
+                      f"{g['max']:.3f} | {g['above_0']:.1%} | {g['win_p99']:.3f} | {g['win_max']:.3f} |", flush=True)
+        return 0
     rules = [r for r in args.rules.split(",") if r]
     for r in rules:
         if r not in RULES:
@@ -188,10 +280,11 @@ def main(argv: list[str] | None = None) -> int:
         args.trace_dir.mkdir(parents=True, exist_ok=True)
     print(f"people's speed x{args.people_speed_factor:g}, odometry {args.odometry}, {args.stand_s:g} s at each goal"
           + (f", amcl {amcl_set}" if amcl_set else ""))
-    print("| seed | rule | updates | max err m | p95 err m | updates > 0.5 m | truth outside 95 % ellipse | "
+    print("| seed | rule | updates | max err m | median err m | p95 err m | updates > 0.5 m | truth outside 95 % ellipse | "
+          "outside 95 % along / across the heading | "
           "median std along m | max heading err rad | max heading std rad | with injection | jumps held | "
           "jumps taken | jumps dismissed | relocalized | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for seed in range(args.first_seed, args.first_seed + args.seeds):
         for rule in rules:
             trace = None if args.trace_dir is None else args.trace_dir / f"trace_{seed}_{rule}.npz"
@@ -200,8 +293,9 @@ def main(argv: list[str] | None = None) -> int:
                         stand_s=args.stand_s, amcl_set=amcl_set)
             except ValueError as exc:  # a --set the amcl section refuses
                 p.error(f"--set: {exc}")
-            print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['p95_err_m']:.3f} | "
-                  f"{d['over_0_5_m']} | {d['outside_95']:.1%} | {d['along_std_median_m']:.3f} | "
+            print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['median_err_m']:.3f} | {d['p95_err_m']:.3f} | "
+                  f"{d['over_0_5_m']} | {d['outside_95']:.1%} | {d['outside_along']:.1%} / {d['outside_across']:.1%} | "
+                  f"{d['along_std_median_m']:.3f} | "
                   f"{d['max_head_err_rad']:.3f} | {d['max_std_theta_rad']:.3f} | "
                   f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['jumps_dismissed']} | {d['relocalizations']} | {d['wall_s']:.0f} |", flush=True)
     return 0

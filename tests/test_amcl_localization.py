@@ -330,7 +330,7 @@ def _twin_room_filter(far_share: float, robot_in_twin: bool):
     now elsewhere in the twin room (carried there unseen, turned: the tracked pose no longer fits
     the scan), and the moved particles around it."""
     grid = _twin_rooms()
-    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, global_jump_min_loss_per_beam=0.2)
+    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
     amcl = Amcl(cfg, MOUNT, seed=71)
     amcl.set_map(grid)
     truth = (2.0, 1.6, 0.3)
@@ -421,6 +421,54 @@ def test_a_tracked_pose_that_no_longer_fits_gives_way_on_sustained_evidence(far_
         # the spread is the two places' distance: the pose is not trusted
         assert abs(r.pose[0] - tracked_x) < 0.1 and not r.localized and 9.0 < math.sqrt(r.covariance[0, 0]) < 12.0, r
     assert math.hypot(results[-1].pose[0] - truth[0], results[-1].pose[1] - truth[1]) < 0.1 and amcl.jumps_taken == 1
+
+
+def _corridor(length_m: float = 60.0) -> OccupancyGrid:
+    """A featureless 2.6 m wide corridor ``length_m`` long (walls 0.2 m thick)."""
+    res = 0.05
+    cols = int(round(length_m / res)) + 8
+    data = np.full((60, cols), 100, np.int8)
+    data[4:56, 4:cols - 4] = 0
+    return OccupancyGrid(data, res)
+
+
+@pytest.mark.parametrize("heading_off_rad", [0.0, 0.05])
+def test_a_split_along_a_featureless_corridor_is_no_evidence_for_a_jump(heading_off_rad):
+    """The cloud split along a corridor whose ends its laser does not reach: most of the weight
+    3.3 m ahead of the tracked pose, the tracked cluster's heading ``heading_off_rad`` off where the
+    far cluster's is right. The scan says nothing about where along the corridor the robot is, so
+    the far cluster is dismissed (the cloud placed back at the tracked pose), never held as a
+    contender and later taken: its better fit is its heading's, which the tracked place has too."""
+    grid = _corridor()
+    cfg = AmclConfig(seed=93, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, laser_max_range_m=12.0)
+    amcl = Amcl(cfg, MOUNT, seed=93)
+    amcl.set_map(grid)
+    truth = (27.0, 1.5, 0.0)
+    amcl.set_initial_pose(truth, np.diag([0.03 ** 2, 0.03 ** 2, 0.01 ** 2]))
+    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(93), mount=MOUNT)
+    odom = (0.0, 0.0, 0.0)
+    for _ in range(5):
+        amcl.force_update = True
+        first = amcl.update(odom, *lidar.scan(truth))
+        assert first is not None and first.localized and first.jump == "", first
+    pf = amcl.pf
+    n = pf.n
+    k = int(round(0.95 * n))
+    pf.poses[k:n, 2] += heading_off_rad  # the tracked cluster
+    pf.poses[:k, 0] += 3.3  # the far one, its heading right
+    pf.weights[:n] = 1.0 / n
+    results = []
+    for _ in range(2 * cfg.global_jump_min_updates):
+        amcl.force_update = True
+        r = amcl.update(odom, *lidar.scan(truth))
+        assert r is not None
+        results.append(r)
+    first = results[0]
+    assert first.jump_m == pytest.approx(3.3, abs=0.3) and first.jump == "dismissed", first
+    assert first.tracked_loss < cfg.global_jump_min_loss_per_beam, first
+    assert amcl.jumps_taken == 0 and amcl.jumps_held == 0, [(r.jump, round(r.tracked_loss, 3)) for r in results]
+    for r in results:
+        assert abs(r.pose[0] - truth[0]) < 0.2, r
 
 
 def _corridor_drive_with_odometry_covariance(use_covariance: bool):

@@ -793,7 +793,15 @@ class Amcl:
                 here = pf.cluster_at(tracked[0], tracked[1], c.global_jump_distance_m)
                 at = tracked if here is None else here[0]
                 if nb:
-                    tracked_loss = (pf.pose_log_likelihood(mean, ex, ey) - pf.pose_log_likelihood(at, ex, ey)) / nb
+                    # the evidence for the jump is what the scan says about the displacement
+                    # between the two places, not about the clusters' headings: the far cluster's
+                    # pose carried back to the tracked place is the tracked pose too. Along a
+                    # corridor the one or two beams that reach its ends carry all of the first,
+                    # within the noise of a scan (global_jump_min_loss_per_beam), while a heading
+                    # 0.05 rad off costs 0.4 nats a beam on the long beams along the walls
+                    back = (float(at[0]), float(at[1]), float(mean[2]))
+                    tracked_loss = (pf.pose_log_likelihood(mean, ex, ey)
+                                    - max(pf.pose_log_likelihood(at, ex, ey), pf.pose_log_likelihood(back, ex, ey))) / nb
                 fits = tracked_loss < c.global_jump_min_loss_per_beam
                 majority = here is None or jump_w >= c.global_jump_min_weight
                 # no particle left near the tracked pose (a kidnapped robot): the filter's own

@@ -120,8 +120,8 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     (a .npz path): every update's truth, estimate, standard deviations and what the scan gave;
     ``amcl_set``: ``amcl`` fields to change (``--set``)."""
     from amrd.amcl import Amcl
-    from amrd.slam.matcher import ScanMatcher
     from amrd.sim.synthetic import DriftingOdometry
+    from amrd.slam.matcher import ScanMatcher
 
     w = _floor(people_speed_factor, stand_s)
     full, grid, start, truth, rate = w["config"], w["grid"], w["start"], w["truth"], w["rate"]

@@ -330,7 +330,7 @@ def _twin_room_filter(far_share: float, robot_in_twin: bool):
     now elsewhere in the twin room (carried there unseen, turned: the tracked pose no longer fits
     the scan), and the moved particles around it."""
     grid = _twin_rooms()
-    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
+    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, global_jump_min_loss_per_beam=0.2)
     amcl = Amcl(cfg, MOUNT, seed=71)
     amcl.set_map(grid)
     truth = (2.0, 1.6, 0.3)
@@ -465,7 +465,7 @@ def test_a_split_along_a_featureless_corridor_is_no_evidence_for_a_jump(heading_
         results.append(r)
     first = results[0]
     assert first.jump_m == pytest.approx(3.3, abs=0.3) and first.jump == "dismissed", first
-    assert first.tracked_loss < cfg.global_jump_min_loss_per_beam, first
+    assert first.tracked_loss < cfg.global_jump_degenerate_min_loss_per_beam, first
     assert amcl.jumps_taken == 0 and amcl.jumps_held == 0, [(r.jump, round(r.tracked_loss, 3)) for r in results]
     for r in results:
         assert abs(r.pose[0] - truth[0]) < 0.2, r

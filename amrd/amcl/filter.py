@@ -792,17 +792,30 @@ class Amcl:
                 # is dismissed: the cloud is placed back at the tracked pose.
                 here = pf.cluster_at(tracked[0], tracked[1], c.global_jump_distance_m)
                 at = tracked if here is None else here[0]
+                need = c.global_jump_min_loss_per_beam
                 if nb:
                     # the evidence for the jump is what the scan says about the displacement
                     # between the two places, not about the clusters' headings: the far cluster's
-                    # pose carried back to the tracked place is the tracked pose too. Along a
-                    # corridor the one or two beams that reach its ends carry all of the first,
-                    # within the noise of a scan (global_jump_min_loss_per_beam), while a heading
-                    # 0.05 rad off costs 0.4 nats a beam on the long beams along the walls
+                    # pose carried back to the tracked place is the tracked pose too (a heading
+                    # 0.05 rad off costs 0.4 nats a beam on the long beams along a corridor's walls)
+                    at_fit = pf.pose_log_likelihood(at, ex, ey)
                     back = (float(at[0]), float(at[1]), float(mean[2]))
                     tracked_loss = (pf.pose_log_likelihood(mean, ex, ey)
-                                    - max(pf.pose_log_likelihood(at, ex, ey), pf.pose_log_likelihood(back, ex, ey))) / nb
-                fits = tracked_loss < c.global_jump_min_loss_per_beam
+                                    - max(at_fit, pf.pose_log_likelihood(back, ex, ey))) / nb
+                    # a jump along a direction the scan hardly constrains (a corridor: sliding the
+                    # tracked pose along it changes the fit of the one or two beams that reach the
+                    # ends) is the look-alike problem in one dimension: those beams, occluded by
+                    # people or dropped, make a single scan's loss noise up to about 0.2 nats a
+                    # beam, so it must stand out of that noise
+                    ux, uy = (float(mean[0]) - float(at[0])), (float(mean[1]) - float(at[1]))
+                    norm = math.hypot(ux, uy)
+                    if norm > 0.0:
+                        sl = c.global_jump_degenerate_slide_m / norm
+                        slid = max(pf.pose_log_likelihood((float(at[0]) + sgn * sl * ux, float(at[1]) + sgn * sl * uy,
+                                                           float(at[2])), ex, ey) for sgn in (1.0, -1.0))
+                        if (at_fit - slid) / nb < c.global_jump_degenerate_min_loss_per_beam:
+                            need = max(need, c.global_jump_degenerate_min_loss_per_beam)
+                fits = tracked_loss < need
                 majority = here is None or jump_w >= c.global_jump_min_weight
                 # no particle left near the tracked pose (a kidnapped robot): the filter's own
                 # evidence has moved away from it, so its fit to one scan is no reason to stay

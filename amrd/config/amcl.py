@@ -55,14 +55,24 @@ class AmclConfig(Section):
         "every scan, moving or not); meanwhile the estimate stays at the tracked pose with a covariance spanning "
         "both places, so the controller holds the robot rather than drive on either")
     global_jump_min_loss_per_beam: float = Field(
-        0.2, ge=0, description="... and only while the tracked pose no longer explains the scan as well: its "
+        0.0, ge=0, description="... and only while the tracked pose no longer explains the scan as well: its "
         "log-likelihood per beam (the laser model at the tracked cluster's mean, or at the far cluster's pose carried "
         "back there, whichever fits better) at least this far below the far cluster's (nats a beam). A far majority "
         "against a tracked pose that still fits is dismissed: the cloud is placed back at the tracked pose with its "
-        "covariance. 0.2: above the noise of a single scan along a corridor, where the one or two beams reaching its "
-        "ends carry all the evidence of where along it the robot is (the hospital floor's five trips, offline, seeds "
-        "1-5: a pose 1-5 m along the corridor from the truth fits a moving scan better than the truth on 5-8 % of "
-        "them, by up to 0.19, p99.9 0.09-0.12); a kidnapped robot's tracked pose falls 0.6-3.3 below")
+        "covariance. 0 by default: a far cluster is dismissed only where the tracked pose explains the scan better "
+        "than it; the seed room's half-turn look-alike fits its scans only 0.08 below the truth, and at 0.2 a kidnapped "
+        "robot's cloud converged there was held there (the e2e kidnapped-robot test)")
+    global_jump_degenerate_min_loss_per_beam: float = Field(
+        0.2, ge=0, description="... but along a direction the scan hardly constrains (sliding the tracked pose "
+        "global_jump_degenerate_slide_m along the jump costs it less than this, nats a beam: a corridor), at least "
+        "this: there the one or two beams that reach the corridor's ends carry all the evidence of where along it "
+        "the robot is, and people occluding them make a single scan's loss noise (the hospital floor's five trips, "
+        "offline, seeds 1-5: a pose 1-5 m along the corridor from the truth fits a moving scan better than the truth "
+        "on 5-8 % of them, by up to 0.19, p99.9 0.09-0.12; last session a 3.3 m split along a corridor was taken at "
+        "0.02-0.12)")
+    global_jump_degenerate_slide_m: float = Field(
+        0.5, gt=0, description="... the slide along the jump that tells a constrained direction from a degenerate "
+        "one (m): 2.5 sigma_hit, every beam on a wall across it then misses (about 1-3 nats a beam in a room)")
     kidnapped_min_loss_per_beam: float = Field(
         0.5, gt=0, description="a tracked pose whose own fit to the scan (the laser model's log-likelihood per beam at "
         "the best particle within global_jump_distance_m of the tracked pose) lies this far below the filter's long-term fit (ln w_slow) for "

@@ -225,7 +225,11 @@ async def test_kidnapped_robot_is_found_again_within_10_s_of_driving():
           f"relocalized, after {t_odom_jump:.2f} s); "
           f"{len(after)} updates; errors {_summary(after)}")
     assert len(after) >= 20, "AMCL stopped updating after the kidnapping"
-    assert errs[0] > 1.0, "the first update after the kidnapping already knew the new pose?"
+    # on a loaded machine the scan matcher, lost at the kidnapping, may relocalize before AMCL's
+    # first update after it (its odometry at rest meanwhile), and that jump carries AMCL along
+    assert errs[0] > 1.0 or after[0][0] >= t_odom_jump, (
+        f"the first update after the kidnapping ({after[0][0]:.2f} s after it, before the scan matcher's odometry "
+        f"relocalized at {t_odom_jump:.2f} s) already knew the new pose: error {errs[0]:.2f} m")
     n_10s = sum(t < 10.0 for t, _, _ in after)
     assert i is not None and (t_rec < 10.0 or i <= RECOVER_UPDATES), (
         f"not back within {RECOVERED_M} m in 10 s ({n_10s} updates) nor in {RECOVER_UPDATES} updates: errors {errs}")

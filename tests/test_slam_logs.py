@@ -18,6 +18,9 @@ from amrd.slam.offline import read_trajectory
 
 REPO = Path(__file__).resolve().parent.parent
 ACES = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" / "slam") / "aces"
+# a building log of our own simulated world, in ACES's formats (make_log.py beside it says how it
+# is made): what the ACES tests check, on a clean checkout
+SIM_BUILDING = REPO / "tests" / "data" / "sim_building"
 
 
 def flaser(ranges, laser, robot, ts):
@@ -144,3 +147,34 @@ def test_amrd_slam_cli_on_the_start_of_aces(tmp_path, capsys):
     bad.write_text("FLASER 2 1 1\n")
     assert amrd_main(["slam", "--log", str(bad), "--out", str(tmp_path / "x.txt")]) == 1
     assert f"{bad}:1" in capsys.readouterr().err
+
+
+def test_amrd_slam_cli_on_our_simulated_building_log(tmp_path, capsys):
+    """The ACES check on a clean checkout: ``amrd slam`` on a CARMEN log of a 60 m drive along
+    a generated office building's corridor (a SICK-like laser: 180 beams, 1 cm noise written in
+    centimetres, 1 % dropouts; ``tests/data/sim_building``), against the truth. Bounds from the
+    physics, not from a run: the map has 5 cm cells and the readings 1 cm noise, so a relation
+    over 1-5 s is off by well under half a cell (2.5 cm) and 0.5 deg (2.5 cm over the 3 m a
+    wall's points lie away); over the drive the pose may drift, not by a corridor's half width."""
+    out = tmp_path / "traj.txt"
+    rc = amrd_main(["slam", "--log", str(SIM_BUILDING / "sim_building.clf.gz"), "--out", str(out),
+                    "--map-out", str(tmp_path / "built"), "--relations", str(SIM_BUILDING / "sim_building.relations"),
+                    "--quiet"])
+    assert rc == 0
+    assert "relations:" in capsys.readouterr().out
+    stamps, poses = read_trajectory(out)
+    true_stamps, truth = read_trajectory(SIM_BUILDING / "sim_building.truth")
+    assert np.array_equal(stamps, true_stamps)  # every scan in the trajectory, none lost to the reader
+    rel = read_relations(SIM_BUILDING / "sim_building.relations")
+    e = relation_errors(stamps, poses, rel)
+    summary = e.summary()
+    # the matcher's frame starts at the first scan: into the building's frame through the first true pose
+    in_building = np.array([compose(tuple(truth[0]), tuple(p)) for p in poses])
+    drift = np.hypot(*(in_building[:, :2] - truth[:, :2]).T)
+    print(f"simulated building: {e.used} relations, trans {summary['trans_mean_m']:.4f} m, rot "
+          f"{summary['rot_mean_deg']:.3f} deg; drift max {drift.max():.3f} m")
+    assert e.used == len(rel) and e.skipped == 0
+    assert e.trans.mean() < 0.025 and e.rot_deg.mean() < 0.5, summary
+    assert drift.max() < 1.25 / 2, f"drifted {drift.max():.2f} m"
+    grid = load_map(tmp_path / "built.yaml").grid
+    assert (grid.data == 100).sum() > 500 and (grid.data == 0).sum() > 5000

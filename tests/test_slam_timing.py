@@ -121,6 +121,27 @@ def test_re_timed_aces_keeps_its_trajectory_error():
     assert jit["trans_mean_m"] < 1.3 * base["trans_mean_m"] + 0.005
 
 
+def test_re_timed_simulated_building_log_keeps_its_trajectory_error():
+    """The ACES check above on a clean checkout: our simulated office building's log (one scan
+    every 0.2 s, ``tests/data/sim_building``) with every stamp jittered by +-0.15 s, so
+    neighbours swap order; the relation error stays that of the original clock within noise."""
+    import functools
+
+    from amrd.slam.evaluation import read_relations
+    from bench.slam_variants import jitter, original, run_variant
+
+    sim = REPO / "tests" / "data" / "sim_building"
+    scans = list(read_log(sim / "sim_building.clf.gz"))
+    rel = read_relations(sim / "sim_building.relations")
+    cfg = SlamConfig()
+    base, _res, _o = run_variant(scans, original, cfg, rel)
+    jit, res, o = run_variant(scans, functools.partial(jitter, amplitude_s=0.15), cfg, rel, seed=1)
+    print(f"simulated building: original {base['trans_mean_m']:.4f} m, jittered {jit['trans_mean_m']:.4f} m "
+          f"({o.reordered} reordered, lost {res.matcher.lost_scans})")
+    assert o.reordered > 0 and res.matcher.lost_scans == 0
+    assert jit["trans_mean_m"] < 1.3 * base["trans_mean_m"] + 0.005
+
+
 def test_a_turn_in_a_pause_stamped_in_a_burst_is_found_without_a_lost_scan():
     """A middleware hands scans on in bursts stamped on receipt: the robot stood, turned 80 deg
     during a 3 s pause of the log, and the scan after the turn is stamped 9 ms after the one

@@ -41,15 +41,25 @@ async def wait_until(pred, timeout_s: float, what="the condition", poll_s: float
         await asyncio.sleep(poll_s)
 
 
-async def until_matched(bus, topic: str, timeout_s: float = 30.0, *, query: bool = False) -> None:
+async def until_matched(bus, topic: str, timeout_s: float = 30.0, *, query: bool = False,
+                        remote_only: bool = False) -> None:
     """Until ``bus``'s zenoh session knows a subscriber of ``topic`` (``query``: a queryable): a
     put or a query sent before then is lost, so a test waits for this rather than for a fixed
-    time (zenoh's matching status of a publisher or querier declared for the check only)."""
+    time (zenoh's matching status of a publisher or querier declared for the check only).
+    ``remote_only``: a subscriber in another session (the session's own subscribers of the
+    topic already match)."""
+    import zenoh
+
     session = bus._session
-    probe = (session.declare_querier if query else session.declare_publisher)(bus.key(topic))
+    if query:
+        probe = session.declare_querier(bus.key(topic))
+    else:
+        probe = session.declare_publisher(bus.key(topic),
+                                          allowed_destination=zenoh.Locality.REMOTE if remote_only else None)
     try:
         await wait_until(lambda: probe.matching_status.matching, timeout_s,
-                         f"a {'queryable' if query else 'subscriber'} of {topic!r} known to the session")
+                         f"a {'queryable' if query else 'remote subscriber' if remote_only else 'subscriber'} "
+                         f"of {topic!r} known to the session")
     finally:
         probe.undeclare()
 

@@ -17,6 +17,10 @@ from amrd.messages import LaserScan, Message, Pose, Refusal
 
 from conftest import until_matched, wait_until
 
+# the bound on one delivery over loopback (milliseconds normally): a loaded CI machine is slow,
+# never this slow
+DELIVERY_S = 10.0
+
 
 def scan(n: int = 1600, stamp: float = 1.0) -> LaserScan:
     a = np.linspace(-np.pi, np.pi, n, endpoint=False, dtype=np.float32)
@@ -37,14 +41,10 @@ async def pair(endpoint):
         daemon.close()
 
 
-async def settle(client, topic: str | None = None, *, query: bool = False) -> None:
+async def settle(client, topic: str, *, query: bool = False) -> None:
     """Until the client's session knows the daemon's subscriber (``query``: queryable) of
-    ``topic``; without one (several declarations, where the first known says nothing of the
-    others), a pause for the declarations to propagate."""
-    if topic is None:
-        await asyncio.sleep(0.15)
-    else:
-        await until_matched(client, topic, query=query)
+    ``topic``: a put or query sent before then is lost."""
+    await until_matched(client, topic, query=query)
 
 
 async def test_publish_subscribe_roundtrip_and_latest(pair):
@@ -54,7 +54,7 @@ async def test_publish_subscribe_roundtrip_and_latest(pair):
     await settle(client, "scan")
     sent = scan(stamp=42.0)
     client.publish("scan", sent)
-    got = await sub.get(timeout=3)
+    got = await sub.get(timeout=DELIVERY_S)
     assert got.stamp == 42.0 and np.array_equal(got.range, sent.range) and got.angle.dtype == np.float32
     assert sub.latest() is got
     assert daemon.key("scan") == "amr/amr1/scan" and sub.key == "amr/amr1/scan"
@@ -67,16 +67,23 @@ async def test_local_only_takes_this_sessions_puts_and_remote_only_the_others(pa
     local = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8, local_only=True)
     remote = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8, remote_only=True)
     both = daemon.subscribe("cmd/vel/safe", Pose, maxsize=8)
-    await settle(client)
+    # one key: the session that receives a remote put hands it to each of its subscribers of the
+    # key that the put's origin allows, so one subscriber known to the client is all of them
+    await settle(client, "cmd/vel/safe")
     client.publish("cmd/vel/safe", Pose(stamp=1.0, frame_id="map", x=1.0, y=0.0, theta=0.0))
     daemon.publish("cmd/vel/safe", Pose(stamp=2.0, frame_id="map", x=2.0, y=0.0, theta=0.0))
-    await wait_until(lambda: both.received == 2, 3.0)
-    await asyncio.sleep(0.2)  # time for a wrong delivery to show up
+    # a remote marker behind the first remote put: once the marker is in, that put has been
+    # handed to every subscriber it was going to reach (one link delivers in order), and the
+    # daemon's own put was handed out before publish() returned
+    client.publish("cmd/vel/safe", Pose(stamp=3.0, frame_id="map", x=3.0, y=0.0, theta=0.0))
+    await wait_until(lambda: both.received == 3 and remote.received == 2, DELIVERY_S,
+                     lambda: f"both/remote/local received {both.received}/{remote.received}/{local.received}")
+
     async def stamps(sub):
         return [(await sub.get(timeout=1.0)).stamp for _ in range(sub.pending())]
 
     assert await stamps(local) == [2.0]
-    assert await stamps(remote) == [1.0]
+    assert await stamps(remote) == [1.0, 3.0]
     assert (local.stats()["origin"], remote.stats()["origin"], both.stats()["origin"]) == ("local", "remote", "any")
     with pytest.raises(ValueError, match="exclude"):
         daemon.subscribe("cmd/vel/safe", Pose, local_only=True, remote_only=True)
@@ -88,7 +95,7 @@ async def test_bounded_queue_drops_oldest_and_counts(pair):
     await settle(client, "pose")
     for i in range(10):
         client.publish("pose", Pose(stamp=float(i), frame_id="map", x=float(i), y=0.0, theta=0.0))
-    await wait_until(lambda: sub.received == 10, 3.0)
+    await wait_until(lambda: sub.received == 10, DELIVERY_S)
     assert sub.drops == 7 and sub.pending() == 3
     assert [(await sub.get(timeout=1)).x for _ in range(3)] == [7.0, 8.0, 9.0]  # the newest survive
     assert sub.latest().x == 9.0
@@ -106,7 +113,7 @@ async def test_malformed_payloads_are_counted_never_raised(pair):
     for payload in bad:
         client.publish_bytes("scan", payload)
     client.publish("scan", scan(stamp=7.0))
-    got = await sub.get(timeout=3)
+    got = await sub.get(timeout=DELIVERY_S)
     assert got.stamp == 7.0
     assert sub.errors == len(bad) and sub.received == 1
     st = daemon.topic_stats()["scan"]
@@ -120,7 +127,7 @@ async def test_wildcard_subscription_reports_topics_and_any_schema(pair):
     client.publish("health/a", Pose(stamp=0, frame_id="map", x=1, y=0, theta=0))
     client.publish("other", Pose(stamp=0, frame_id="map", x=2, y=0, theta=0))
     client.publish("health/b", scan(8))
-    items = [await sub.get_item(timeout=3) for _ in range(2)]
+    items = [await sub.get_item(timeout=DELIVERY_S) for _ in range(2)]
     assert [(t, type(m).__name__) for t, m in items] == [("health/a", "Pose"), ("health/b", "LaserScan")]
 
 
@@ -130,7 +137,7 @@ async def test_async_iteration_ends_on_close(pair):
     await settle(client, "pose")
     for i in range(3):
         client.publish("pose", Pose(stamp=0, frame_id="map", x=float(i), y=0, theta=0))
-    await wait_until(lambda: sub.received == 3, 3.0)
+    await wait_until(lambda: sub.received == 3, DELIVERY_S)
     got = []
 
     async def consume():
@@ -139,7 +146,7 @@ async def test_async_iteration_ends_on_close(pair):
             if len(got) == 3:
                 sub.close()
 
-    await asyncio.wait_for(consume(), 3)
+    await asyncio.wait_for(consume(), DELIVERY_S)
     assert got == [0.0, 1.0, 2.0]
     with pytest.raises(BusClosed):
         await sub.get(timeout=0.1)
@@ -185,16 +192,25 @@ async def test_query_without_responder_and_timeout(pair):
     with pytest.raises(BusError, match="nobody serves 'goal'"):
         await client.query("goal", {"op": "cancel"}, timeout=1.0)
 
-    async def slow(req):
-        await asyncio.sleep(5)
+    release = asyncio.Event()
+    answered = []
+
+    async def slow(req):  # answers only once the query has given up on it
+        await release.wait()
+        answered.append(True)
         return {}
 
     daemon.declare_queryable("slow", slow)
     await settle(client, "slow", query=True)
     t0 = time.monotonic()
-    with pytest.raises(BusTimeout, match="no reply to 'slow' within 0.3 s"):
-        await client.query("slow", {}, timeout=0.3)
-    assert time.monotonic() - t0 < 3.0  # the handler takes 5 s: the query did not wait for it
+    try:
+        async with asyncio.timeout(60):  # a query that waited for its handler would wait for ever
+            with pytest.raises(BusTimeout, match="no reply to 'slow' within 0.3 s"):
+                await client.query("slow", {}, timeout=0.3)
+    finally:
+        release.set()
+    took = time.monotonic() - t0
+    assert took >= 0.29 and not answered, (took, answered)  # given up at its timeout (ms timers), not by a reply
 
 
 async def test_publishers_are_declared_once_per_topic(pair):
@@ -249,7 +265,7 @@ async def test_per_topic_stats_are_bounded(pair, monkeypatch):
     await settle(client, "fuzz/t0")
     for i in range(6):
         client.publish_bytes(f"fuzz/t{i}", b"\xc1")
-    await wait_until(lambda: sub.errors == 6, 3.0)
+    await wait_until(lambda: sub.errors == 6, DELIVERY_S)
     stats = daemon.topic_stats()
     assert len(stats) == 4 and stats[bus_mod.OTHER_TOPICS]["decode_errors"] == 3
 
@@ -264,7 +280,8 @@ async def test_query_all_collects_every_replier(pair):
 
     for name in ("a", "b", "c"):
         daemon.declare_queryable(f"svc/{name}/info", answer(name))
-    await settle(client)
+    for name in ("a", "b", "c"):  # each its own declaration: the first known says nothing of the others
+        await settle(client, f"svc/{name}/info", query=True)
     replies = await client.query_all("svc/*/info", {}, timeout=2)
     assert sorted((t, r["name"]) for t, r in replies) == [("svc/a/info", "a"), ("svc/b/info", "b"), ("svc/c/info", "c")]
 
@@ -281,7 +298,7 @@ async def test_scope_undeclares_what_a_service_declared_and_keeps_counters(pair)
     await settle(client, "pose")
     client.publish_bytes("pose", b"\xc1")
     client.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))
-    await wait_until(lambda: sub.received == 1 and sub.errors == 1, 3.0)
+    await wait_until(lambda: sub.received == 1 and sub.errors == 1, DELIVERY_S)
     assert scope.counters() == {"bus.pose.received": 1, "bus.pose.drops": 0, "bus.pose.decode_errors": 1}
     assert scope.closed is False and scope.prefix == "amr/amr1"  # unscoped attributes are the bus's
     scope.close()
@@ -302,7 +319,7 @@ async def test_a_burst_wakes_a_waiting_reader_once_and_a_cancelled_reader_loses_
     releases = []
     release = sub._release
     sub._release = lambda w: (releases.append(w), release(w))  # what call_soon_threadsafe runs
-    reader = asyncio.ensure_future(sub.get(timeout=3))
+    reader = asyncio.ensure_future(sub.get(timeout=DELIVERY_S))
     await asyncio.sleep(0)
     assert isinstance(sub._waiter, asyncio.Future)
     payload = Pose(stamp=0.0, frame_id="map", x=1.0, y=0.0, theta=0.0).encode()
@@ -321,7 +338,7 @@ async def test_a_burst_wakes_a_waiting_reader_once_and_a_cancelled_reader_loses_
     burst = threading.Thread(target=lambda: [sub._on_sample(Sample) for _ in range(20)])
     burst.start()
     burst.join()
-    assert (await asyncio.wait_for(reader, 3)).x == 1.0
+    assert (await asyncio.wait_for(reader, DELIVERY_S)).x == 1.0
     assert len(releases) == 1 and sub.pending() == 19
     for _ in range(19):
         await sub.get(timeout=1)
@@ -372,14 +389,14 @@ async def test_drop_oldest_while_a_reader_waits_and_close_wakes_it(pair):
     daemon, client = pair
     sub = daemon.subscribe("pose", Pose, maxsize=2)
     await settle(client, "pose")
-    reader = asyncio.ensure_future(sub.get(timeout=3))
+    reader = asyncio.ensure_future(sub.get(timeout=DELIVERY_S))
     await asyncio.sleep(0)
     assert sub._waiter is not None  # the reader waits on the queue's waiter
     client.publish("pose", Pose(stamp=0.0, frame_id="map", x=1.0, y=0.0, theta=0.0))
-    assert (await asyncio.wait_for(reader, 3)).x == 1.0
+    assert (await asyncio.wait_for(reader, DELIVERY_S)).x == 1.0
     for i in range(5):  # nobody reading: the two newest stay
         client.publish("pose", Pose(stamp=0.0, frame_id="map", x=float(10 + i), y=0.0, theta=0.0))
-    await wait_until(lambda: sub.received == 6, 3.0)
+    await wait_until(lambda: sub.received == 6, DELIVERY_S)
     assert sub.drops == 3 and [(await sub.get(timeout=1)).x for _ in range(2)] == [13.0, 14.0]
     second = asyncio.ensure_future(sub.get())
     await asyncio.sleep(0)
@@ -387,4 +404,4 @@ async def test_drop_oldest_while_a_reader_waits_and_close_wakes_it(pair):
         await sub.get(timeout=1)
     sub.close()
     with pytest.raises(BusClosed):
-        await asyncio.wait_for(second, 3)
+        await asyncio.wait_for(second, DELIVERY_S)

@@ -17,7 +17,7 @@ from amrd.config import AmrdConfig, BusConfig
 from amrd.log import configure_logging, get_logger
 from amrd.messages import GoalRequest, KeyboardCommand, LaserScan, Pose, Refusal, StatusReply, StatusRequest
 
-from conftest import until_matched
+from conftest import until_matched, wait_until
 
 STATUS_SERVICES: dict = {}
 
@@ -97,8 +97,14 @@ async def test_pose_subscribe_and_keyboard(robot, endpoint):
                 if len(received) == 2:
                     return
 
+        def pose_subscriptions() -> int:
+            return sum(s.topic == "pose" for s in c._bus.subscriptions())
+
+        declared = pose_subscriptions()
         task = asyncio.create_task(take())
-        await asyncio.sleep(0.15)
+        # the iterator declares its subscription on its first step; the hub already knows this
+        # session's subscriber of pose (c.pose()'s), and the session hands a put to each of them
+        await wait_until(lambda: pose_subscriptions() == declared + 1, 30.0, "the iterator's subscription")
         for x in (5.0, 6.0):
             hub.publish("pose", Pose(stamp=1.0, frame_id="map", x=x, y=0.0, theta=0.0))
         await asyncio.wait_for(task, 3)
@@ -236,11 +242,16 @@ async def test_amrctl_teleop_on_a_terminal_publishes_keyboard_commands(endpoint)
         os.write(master, b"q")
         rc = await asyncio.to_thread(proc.wait, 20)
         assert rc == 0
-        await asyncio.sleep(0.2)
+        # quitting stops the robot: its last command (on its way when the process ended) is a stop
+        t_end = time.monotonic() + 20.0
+        while seen[-1] != (0, 0):
+            assert time.monotonic() < t_end, f"no stop after quitting; got {seen[-10:]}"
+            m = await sub.get(timeout=max(0.01, t_end - time.monotonic()))
+            seen.append((m.linear, m.angular))
         while sub.pending():
             m = await sub.get(timeout=1)
             seen.append((m.linear, m.angular))
-        assert seen[-1] == (0, 0)         # quitting stops the robot
+        assert seen[-1] == (0, 0), seen[-10:]
     finally:
         if proc is not None and proc.poll() is None:
             proc.kill()
@@ -272,7 +283,7 @@ async def test_amrctl_tap_prints_decoded_lines_and_malformed_payloads(robot, end
     hub, _ = robot
 
     async def feed():
-        await asyncio.sleep(0.4)
+        await until_matched(hub, "pose")  # tap's subscriber, declared once it has connected
         hub.publish("pose", Pose(stamp=1.0, frame_id="map", x=1.5, y=0.0, theta=0.0))
         hub.publish_bytes("pose", b"\xc1 not msgpack")
         hub.publish("pose", Pose(stamp=1.1, frame_id="map", x=1.6, y=0.0, theta=0.0))

@@ -17,7 +17,7 @@ import msgpack
 
 from amrd.bus import Bus, BusError
 
-from conftest import stop_process
+from conftest import stop_process, until_matched
 
 REPO = Path(__file__).resolve().parent.parent
 PER_TOPIC = 30
@@ -58,13 +58,16 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
         client = await connect(endpoint, proc, 60)
         before = await wait_running(client, proc, 90)
         print(f"sim daemon ready after {time.monotonic() - t0:.1f} s")
-        await asyncio.sleep(0.5)
         before = await client.query("status", {}, timeout=5)
         subs = [s for s in before["subscriptions"] if s["decodes"]]
         assert len({s["topic"] for s in subs}) >= 5, subs  # the navigation services subscribe to plenty
         rng = random.Random(11)
         for topic in sorted({s["topic"] for s in subs}):
             concrete = topic.replace("**", "fuzz/deep").replace("*", "fuzz")
+            if not all(s["origin"] == "local" for s in subs if s["topic"] == topic):
+                # a put sent before the client knows a subscriber is not sent at all (a subscriber
+                # declared just before "running" may still be on its way); local-only ones never match
+                await until_matched(client, concrete)
             for _ in range(PER_TOPIC):
                 # never a valid message: random bytes are prefixed with a byte msgpack never starts with
                 client.publish_bytes(concrete, b"\xc1" + rng.randbytes(rng.randint(0, 400)))
@@ -98,7 +101,9 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
                 out[k] = b["decode_errors"] + sent - skipped
             return out
 
-        t_end = time.monotonic() + 15
+        # every garbage put is counted once it is in: wait for the counts (normally a second),
+        # bounded far from that for a loaded machine
+        t_end = time.monotonic() + 60
         while True:
             after = await client.query("status", {}, timeout=5)
             want = wanted(after["subscriptions"])
@@ -106,7 +111,8 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
             if all(got.get(k, 0) >= v for k, v in want.items()) or time.monotonic() > t_end:
                 break
             await asyncio.sleep(0.2)
-        assert got == want and set(want) == set(first)
+        short = {k: (got.get(k, 0), v) for k, v in want.items() if got.get(k, 0) != v}
+        assert got == want and set(want) == set(first), f"decode errors (counted, wanted) where they differ: {short}"
         assert proc.poll() is None
         assert after["state"] == "running"
         for name, h in before["services"].items():

@@ -15,7 +15,7 @@ from amrd.messages import Health, Refusal
 from amrd.service import Service
 from amrd.services import REGISTRY
 
-from conftest import until_matched, wait_until
+from conftest import LoopLag, until_matched, wait_until
 
 EVENTS: list[tuple[str, str]] = []
 
@@ -116,22 +116,24 @@ async def test_backoff_grows_exponentially(registry, endpoint):
         await asyncio.wait_for(d.start(), 10)
         runner = d.runners["crashy"]
         seen = runner.ctx.health.counters.get("runs", 0)
-        t_end = time.monotonic() + 5
-        while len(starts) < 4 and time.monotonic() < t_end:
-            runs = runner.ctx.health.counters.get("runs", 0)
-            if runs != seen:
-                seen = runs
-                starts.append(time.monotonic())
-            await asyncio.sleep(0.005)
+        t_end = time.monotonic() + 30  # the four starts take 1.4 s of backoff
+        async with LoopLag() as lag:
+            while len(starts) < 4 and time.monotonic() < t_end:
+                runs = runner.ctx.health.counters.get("runs", 0)
+                if runs != seen:
+                    seen = runs
+                    starts.append(time.monotonic())
+                await asyncio.sleep(0.005)
     finally:
         await asyncio.wait_for(d.stop(), 10)
     assert len(starts) == 4, starts
     gaps = [b - a for a, b in zip(starts, starts[1:])]
     # delays 0.2, 0.4, 0.8 s (crash n in the window waits initial * factor**(n-1))
+    late_s = lag.quantile(1.0)  # how late this loop ran: the restart and the poll that sees it
     for gap, want in zip(gaps, (0.2, 0.4, 0.8)):
         # never sooner than the backoff (so a constant or linear backoff fails), later only by
-        # scheduling noise on a loaded machine
-        assert want * 0.9 <= gap <= want + 0.5, gaps
+        # the loop's lateness on a loaded machine (so a factor of 3 fails)
+        assert want * 0.9 <= gap <= want + 0.5 + 2 * late_s, (gaps, late_s)
 
 
 async def test_failed_start_is_a_crash_and_does_not_block_the_others(registry, endpoint):
@@ -188,12 +190,12 @@ async def test_health_topics_and_status_queryable(registry, endpoint):
         client = Bus.client(endpoint)
         sub = client.subscribe("health/*", Health, maxsize=64)
         seen: dict[str, Health] = {}
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 60  # two restarts: a fraction of a second, normally
         while time.monotonic() < t_end and not (seen.get("crashy") and seen["crashy"].restarts >= 2 and "daemon" in seen):
-            topic, h = await sub.get_item(timeout=5)
+            topic, h = await sub.get_item(timeout=10)
             assert topic == f"health/{h.service}"
             seen[h.service] = h
-        assert seen["crashy"].restarts >= 2
+        assert seen["crashy"].restarts >= 2, {k: (h.state, h.restarts) for k, h in seen.items()}
         assert seen["rec_a"].state == "running"
         assert "bus.rec_a/in.decode_errors" in seen["rec_a"].counters
         assert seen["daemon"].counters["services.running"] >= 1
@@ -223,9 +225,9 @@ async def test_state_changes_are_published_at_once(registry, endpoint):
         await until_matched(bus, "health/crashy")  # a state published before the daemon knew the client is lost
         await asyncio.wait_for(d.start(), 10)
         states = []
-        t_end = time.monotonic() + 5
+        t_end = time.monotonic() + 30  # a crash, a restart and a crash: under a second, normally
         while "failed" not in states and time.monotonic() < t_end:
-            states.append((await sub.get(timeout=5)).state)
+            states.append((await sub.get(timeout=10)).state)
         # the 60 s period never elapsed: each of these came from the state change itself
         assert states[-1] == "failed" and "restarting" in states, states
     finally:

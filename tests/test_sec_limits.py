@@ -15,7 +15,7 @@ from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.messages.types import KeyboardCommand
 
-from conftest import free_tcp_port, until_matched
+from conftest import free_tcp_port, until_matched, wait_until
 
 
 def daemon_bus(port, **limits):
@@ -40,14 +40,13 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
             client.publish_bytes("map", b"m" * 50_000)                   # within the map's limit
             # (sent once the 50 kB map is in: zenoh may drop a fragmented message still in flight
             # when the link refuses an oversized one behind it; 1 in 6 runs lost the 50 kB map)
-            async with asyncio.timeout(10):
-                while not raw_map.received:
-                    await asyncio.sleep(0.05)
+            await wait_until(lambda: raw_map.received, 30.0, lambda: f"the 50 kB map (map: {raw_map.stats()})")
             client.publish_bytes("map", b"M" * 300_000)                  # over the map's limit and the transport cap
             client.publish_bytes("scan", b"s" * 5_000)                   # over the default
-            async with asyncio.timeout(10):  # the machine may be loaded: wait for what must arrive
-                while not (keyboard.received and robot.topic_stats().get("scan", {}).get("decode_errors")):
-                    await asyncio.sleep(0.05)
+            # the machine may be loaded: wait for what must arrive (milliseconds, normally)
+            await wait_until(lambda: keyboard.received and robot.topic_stats().get("scan", {}).get("decode_errors"), 30.0,
+                             lambda: f"the keyboard command and the scan's refusal (keyboard: {keyboard.stats()}, "
+                                     f"scan: {robot.topic_stats().get('scan')})")
             await asyncio.sleep(0.3)
             reply = await client.query("goal", {"x": "y" * 100_000}, timeout=3.0)
             small = await client.query("goal", {"op": "status"}, timeout=3.0)
@@ -94,7 +93,12 @@ LARGE_SENDER = textwrap.dedent('''
     import sys, time
     from amrd.bus import Bus
     with Bus.client(sys.argv[1]) as bus:
-        time.sleep(0.3)
+        probe = bus._session.declare_publisher(bus.key("map"))  # a put before the daemon's subscriber is known is lost
+        t_end = time.monotonic() + 30
+        while not probe.matching_status.matching:
+            assert time.monotonic() < t_end, "the daemon's subscriber of map never known"
+            time.sleep(0.01)
+        probe.undeclare()
         for _ in range(3):
             bus.publish_bytes("map", b"m" * 1_000_000)   # far over zenoh's 3 kB shared-memory threshold
             time.sleep(0.1)
@@ -115,7 +119,7 @@ async def test_a_local_clients_large_messages_do_not_pin_its_shared_memory_in_th
         r = await asyncio.to_thread(subprocess.run, [sys.executable, "-c", LARGE_SENDER, f"tcp/127.0.0.1:{port}"],
                                     capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
-        async with asyncio.timeout(10):
+        async with asyncio.timeout(30):
             while raw_map.received < 1:
                 await asyncio.sleep(0.05)
         assert len(raw_map.latest()) == 1_000_000

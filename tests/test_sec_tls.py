@@ -17,7 +17,7 @@ from amrd.config import ConfigError, config_from_dict
 from amrd.messages.types import KeyboardCommand, Pose, WheelCommand
 from amrd.security import pki
 
-from conftest import free_tcp_port
+from conftest import free_tcp_port, until_matched, wait_until
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ async def test_a_viewer_watches_but_cannot_command(certs):
         pose = robot.subscribe("pose", Pose)
         with client(d, port, "vic") as viewer:
             seen = viewer.subscribe("pose", Pose)
-            await settle()
+            await until_matched(robot, "pose", remote_only=True)  # the robot's own subscriber matches at once
             robot.publish("pose", Pose(stamp=1.0, x=1.0, y=2.0, theta=0.0, frame_id="map"))
             assert (await seen.get(timeout=3.0)).x == 1.0  # a viewer receives
             assert (await viewer.query("status", {}, timeout=2.0))["state"] == "running"
@@ -129,7 +129,8 @@ async def test_an_operator_drives_but_cannot_fake_the_daemons_topics(certs):
         wheels = robot.subscribe("cmd/wheels", WheelCommand, maxsize=64)
         own = {t: robot.subscribe(t, None, maxsize=64) for t in ("pose", "path", "map", "tf/map_odom", "health/amcl")}
         with client(d, port, "olga") as op, client(d, port, "ada") as admin:
-            await settle()
+            await until_matched(op, "cmd/keyboard")
+            await until_matched(admin, "cmd/wheels")
             reply = await op.query("goal", {"op": "set", "x": 4.0, "y": 3.2}, timeout=2.0)
             assert reply == {"ok": True, "goal_id": 7, "x": 4.0}
             for _ in range(10):  # a stream of teleop commands, as amrctl teleop sends
@@ -140,7 +141,9 @@ async def test_an_operator_drives_but_cannot_fake_the_daemons_topics(certs):
                     admin.publish_bytes(t, b"\x00")
                 admin.publish("cmd/wheels", WheelCommand(stamp=1.0, dc_right=10.0, dc_left=10.0))
                 await asyncio.sleep(0.05)
-            await settle()
+            await wait_until(lambda: keyboard.received >= 10 and wheels.received >= 10, 30.0,
+                             lambda: f"keyboard {keyboard.received}, wheels {wheels.received} of 10")
+            await settle()  # what is refused never shows up: time for a wrong delivery to show
         assert keyboard.received == 10  # every operator command arrives
         assert wheels.received == 10 and {round(w.dc_right) for w in [wheels.latest()]} == {10}  # only the admin's
         assert {t: s.received for t, s in own.items()} == dict.fromkeys(own, 0)
@@ -155,10 +158,16 @@ async def test_loopback_sessions_get_the_local_role_only_when_configured(certs):
         with Bus(secure_config(d, tls_port, listen=listen, access=access)) as robot:
             keyboard = robot.subscribe("cmd/keyboard", KeyboardCommand)
             with Bus.client(f"tcp/127.0.0.1:{tcp_port}") as local:
-                await settle()
+                if expect:
+                    await until_matched(local, "cmd/keyboard")
+                else:
+                    await settle()  # a session without a role may never learn of the subscriber
                 for _ in range(3):
                     local.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
                     await asyncio.sleep(0.05)
+                if expect:
+                    await wait_until(lambda: keyboard.received >= expect, 30.0,
+                                     lambda: f"{keyboard.received} of {expect} keyboard commands")
                 await settle()
             assert keyboard.received == expect, local_role
 
@@ -271,11 +280,20 @@ async def test_the_simulated_robot_moves_for_an_operators_teleop_and_not_for_a_v
     sim_cli.add_arguments(parser)
     config = sim_cli.build_config(parser.parse_args(["--secure", str(d), "--listen", f"tls/127.0.0.1:{port}"]))
 
-    async def drive(name, seconds):
+    def moved() -> float:
+        return abs(run.world.state.x - x0) + abs(run.world.state.y - y0)
+
+    async def drive(name, seconds, until_moved_m=None):
+        """The forward key at 10 Hz for ``seconds`` of the sim's clock (or, with ``until_moved_m``,
+        until the robot has moved that far: on a loaded machine the safety chain may hold it a
+        while first, its scans late), then at rest again."""
         with client(d, port, name) as c:
-            await asyncio.sleep(0.3)
+            if name == "olga":  # an operator's first commands are not lost to a subscriber still on its way
+                await until_matched(c, "cmd/keyboard")
+            else:
+                await asyncio.sleep(0.3)
             t_end = run.clock.now() + seconds
-            while run.clock.now() < t_end:
+            while run.clock.now() < t_end and not (until_moved_m is not None and moved() > until_moved_m):
                 c.publish("cmd/keyboard", KeyboardCommand(stamp=run.clock.now(), linear=1, angular=0))
                 await run.clock.sleep(0.1)
         await run.clock.sleep(1.5)  # dead man and the MCU's timeout: at rest again
@@ -283,9 +301,10 @@ async def test_the_simulated_robot_moves_for_an_operators_teleop_and_not_for_a_v
     async with sim_daemon(config) as run:
         x0, y0 = run.world.state.x, run.world.state.y
         await drive("vic", 2.0)
-        assert abs(run.world.state.x - x0) + abs(run.world.state.y - y0) < 0.005  # the viewer moved nothing
-        await drive("olga", 2.0)
-        assert abs(run.world.state.x - x0) + abs(run.world.state.y - y0) > 0.1   # the operator drives
+        assert moved() < 0.005  # the viewer moved nothing
+        t0 = run.clock.now()
+        await drive("olga", 30.0, until_moved_m=0.1)
+        assert moved() > 0.1, f"the operator's teleop moved the robot {moved():.3f} m in {run.clock.now() - t0:.1f} s of the sim"
 
 
 async def test_a_viewer_discovers_the_daemons_publishers_but_cannot_pose_as_one(certs):

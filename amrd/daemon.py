@@ -34,6 +34,7 @@ from typing import Any
 
 import structlog
 
+from . import allocator
 from .bus import Bus, BusError, Queryable
 from .clock import Clock
 from .config import AmrdConfig
@@ -105,6 +106,8 @@ class Daemon:
         self._ready_sent = False
         self._watchdog_task: asyncio.Task[None] | None = None
         self._safe_tasks: set[asyncio.Task[None]] = set()
+        self.malloc_policy: allocator.Policy | None = None
+        self.trimmer = allocator.Trimmer(config.allocator.trim_period_s)
 
     # --- public API -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -114,6 +117,7 @@ class Daemon:
             self.state = "starting"
             self.started_at = time.monotonic()
             self.notifier.status("starting")
+            self._apply_malloc_policy()
             if self.bus is None:
                 self.bus = Bus(self.config)  # raises EndpointInUse / NotConnected
             _log.info("bus_open", mode=self.bus.mode, listen=self.bus.listen, connect=self.bus.connect, prefix=self.bus.prefix)
@@ -235,6 +239,7 @@ class Daemon:
             counters[f"services.{s}"] = states.count(s)
         if self.started_at is not None:
             counters["uptime_s"] = round(time.monotonic() - self.started_at, 3)
+        counters.update({f"allocator.{k}": v for k, v in self._allocator_counters().items()})
         last = ""
         for topic, st in self.bus.topic_stats().items():
             if st["last_error"]:
@@ -244,6 +249,23 @@ class Daemon:
         return {"state": self.state, "restarts": 0, "last_error": last, "counters": counters}
 
     # --- internals ------------------------------------------------------------------------
+    def _apply_malloc_policy(self) -> None:
+        """The allocator section, before the bus opens (zenoh's threads take their arenas then)."""
+        cfg = self.config.allocator
+        self.malloc_policy = allocator.apply_policy(cfg.arena_max, cfg.mmap_threshold_kb * 1024, cfg.trim_threshold_kb * 1024)
+        self.trimmer.note_arenas()
+        _log.info("malloc_policy", glibc=allocator.available(), arena_max=self.malloc_policy.arena_max,
+                  arenas_before=self.malloc_policy.arenas_before, mmap_threshold_bytes=self.malloc_policy.mmap_threshold_bytes,
+                  trim_threshold_bytes=self.malloc_policy.trim_threshold_bytes, refused=self.malloc_policy.refused,
+                  trim_period_s=cfg.trim_period_s)
+
+    def _allocator_counters(self) -> dict[str, Any]:
+        if not allocator.available():
+            return {}
+        p = self.malloc_policy
+        return {"rss_mb": round(allocator.rss_bytes() / 1e6, 3), "arena_max": p.arena_max if p is not None else 0,
+                "mmap_threshold_kb": p.mmap_threshold_bytes // 1024 if p is not None else 0, **self.trimmer.counters()}
+
     def _build_runner(self, name: str) -> ServiceRunner:
         assert self.bus is not None
         scope = self.bus.scoped(name)
@@ -388,6 +410,7 @@ class Daemon:
             await asyncio.sleep(period)
             try:
                 self._hold_safe_state()
+                self.trimmer.maybe_trim()
                 self._publish_health()
                 if self.state in ("running", "degraded") and self._ready_sent:
                     summary = self._summary()

@@ -43,7 +43,9 @@ import threading
 import time
 import tracemalloc
 from pathlib import Path
+from typing import Any
 
+from amrd import allocator
 from amrd.bus import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[1]
@@ -293,20 +295,105 @@ def resources(world=None) -> dict[str, float]:
     return out
 
 
-class _MallInfo2(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_size_t) for name in
-                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-
 def malloc_stats() -> dict[str, float]:
     """glibc's ``mallinfo2`` summed over every arena (NaN on another C library)."""
-    try:
-        fn = ctypes.CDLL(None).mallinfo2
-    except (OSError, AttributeError):
-        return {"malloc_mb": float("nan"), "malloc_free_mb": float("nan")}
-    fn.restype = _MallInfo2
-    m = fn()
-    return {"malloc_mb": (m.uordblks + m.hblkhd) / 1e6, "malloc_free_mb": m.fordblks / 1e6}
+    return allocator.mallinfo()
+
+
+_HEAP_MAX = 64 << 20  # glibc's thread-arena heaps: 64 MiB reservations aligned to their size (64-bit)
+
+
+def memory_map() -> dict[str, float]:
+    """Resident memory by kind of mapping (MB), from /proc/self/smaps: the main arena's brk heap,
+    thread arenas' heaps (64 MiB-aligned reservations), thread stacks (below a guard page), the
+    other anonymous mappings (malloc's mapped chunks, Python's object arenas, numba's code),
+    files (libraries, pages of code touched), and the count of thread-arena heaps."""
+    out = {"map_heap_mb": 0.0, "map_arenas_mb": 0.0, "map_stacks_mb": 0.0, "map_anon_mb": 0.0, "map_file_mb": 0.0,
+           "map_arena_heaps": 0.0}
+    prev_end, prev_guard, arena_end = -1, False, -1
+    kind = ""
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            head = line.split(None, 5)
+            if "-" in head[0] and len(head) >= 5 and not head[0].endswith(":"):
+                lo, hi = (int(x, 16) for x in head[0].split("-"))
+                perms, path = head[1], (head[5].strip() if len(head) > 5 else "")
+                if path == "[heap]":
+                    kind = "map_heap_mb"
+                elif path.startswith("/") or (path and not path.startswith("[")):
+                    kind = "map_file_mb"
+                elif path:
+                    kind = "map_stacks_mb" if path.startswith("[stack") else "map_anon_mb"
+                elif lo % _HEAP_MAX == 0 and perms.startswith("rw"):
+                    kind, arena_end = "map_arenas_mb", lo + _HEAP_MAX
+                    out["map_arena_heaps"] += 1
+                elif lo < arena_end:
+                    kind = "map_arenas_mb"
+                elif perms.startswith("rw") and prev_guard and prev_end == lo:
+                    kind = "map_stacks_mb"
+                else:
+                    kind = "map_anon_mb"
+                prev_guard, prev_end = perms.startswith("---") and not path, hi
+            elif line.startswith("Rss:") and kind:
+                out[kind] += int(line.split()[1]) / 1024.0
+    return out
+
+
+def pymalloc_stats() -> dict[str, float]:
+    """Python's object allocator (its own 1 MiB arenas, outside malloc): arenas held, and the
+    bytes in allocated blocks, in free blocks of used pools, and in empty pools (MB)."""
+    import re
+    import tempfile
+
+    with tempfile.TemporaryFile("w+") as tmp:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        try:
+            os.dup2(tmp.fileno(), 2)
+            sys._debugmallocstats()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read()
+
+    def num(label: str) -> float:
+        m = re.search(r"^# " + re.escape(label) + r"\s*=\s*([\d,]+)", text, re.M)
+        return float(m.group(1).replace(",", "")) if m else float("nan")
+
+    return {"py_arenas": num("arenas allocated current"), "py_alloc_mb": num("bytes in allocated blocks") / 1e6,
+            "py_avail_mb": num("bytes in available blocks") / 1e6,
+            "py_empty_mb": (lambda m: float(m.group(1).replace(",", "")) / 1e6 if m else float("nan"))(
+                re.search(r"unused pools \* \d+ bytes\s*=\s*([\d,]+)", text))}
+
+
+def arena_report() -> dict[str, Any]:
+    """glibc's per-arena report summed: how many arenas, the main one's and the thread arenas'
+    system bytes, in use, free (fastbins + bins), free chunk counts; mapped chunks."""
+    info = allocator.malloc_info()
+    main = [a for a in info.arenas if a.index == 0]
+    rest = [a for a in info.arenas if a.index != 0]
+
+    def tot(xs: list, attr: str) -> float:
+        return sum(getattr(a, attr) for a in xs)
+
+    return {"arenas": len(info.arenas),
+            "main_sys_mb": tot(main, "system_bytes") / 1e6, "main_used_mb": tot(main, "in_use_bytes") / 1e6,
+            "main_free_mb": (tot(main, "free_bytes") + tot(main, "fast_free_bytes")) / 1e6,
+            "main_free_chunks": tot(main, "free_chunks") + tot(main, "fast_free_chunks"),
+            "thr_sys_mb": tot(rest, "system_bytes") / 1e6, "thr_used_mb": tot(rest, "in_use_bytes") / 1e6,
+            "thr_free_mb": (tot(rest, "free_bytes") + tot(rest, "fast_free_bytes")) / 1e6,
+            "thr_free_chunks": tot(rest, "free_chunks") + tot(rest, "fast_free_chunks"),
+            "mmapped_mb": info.mmapped_bytes / 1e6, "mmapped_chunks": info.mmapped_chunks,
+            "top_thr": sorted(((a.index, a.system_bytes / 1e6, (a.free_bytes + a.fast_free_bytes) / 1e6, a.free_chunks)
+                               for a in rest), key=lambda t: -t[1])[:4]}
+
+
+def detail() -> dict[str, Any]:
+    """A look's full memory picture: RSS by kind of mapping, glibc per arena, Python's allocator."""
+    fields = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    return {"rss_anon_mb": int(fields["RssAnon"].split()[0]) / 1024.0, "rss_file_mb": int(fields["RssFile"].split()[0]) / 1024.0,
+            **memory_map(), **arena_report(), **pymalloc_stats()}
 
 
 def object_counts() -> collections.Counter[str]:
@@ -358,7 +445,7 @@ async def soak(args: argparse.Namespace) -> dict:
     parser = argparse.ArgumentParser()
     sim_cli.add_arguments(parser)  # the sim config exactly as `amrd sim --listen E --time-scale S` builds it
     ns = parser.parse_args(["--listen", endpoint, "--time-scale", str(args.time_scale)])
-    config = sim_cli.build_config(ns)
+    config = sim_cli.build_config(ns).model_copy(update={"allocator": args.allocator.model_dump()})
     configure_logging("error", "console", stream=sys.stderr)
     legs = [(3.8, 2.8), (config.sim.start.x_m, config.sim.start.y_m)]
     outcomes: dict[str, int] = {}
@@ -368,9 +455,10 @@ async def soak(args: argparse.Namespace) -> dict:
     def look(name: str, world) -> None:
         # glibc keeps freed memory in its arenas (a refused session's burst of declarations,
         # freed at once); give it back first, so RSS counts what is in use, at every look alike
+        pre = detail()
         malloc_trim()
         watch = run.daemon.bus.session_watch
-        looks.append({"name": name, "res": resources(world), "sent": dict(log.last) if log else {},
+        looks.append({"name": name, "res": resources(world), "pre": pre, "detail": detail(), "sent": dict(log.last) if log else {},
                       "flood": dict(flood_log.last) if flood_log else {},
                       "watch": watch.stats() if watch is not None else {},
                       "live_topics": max(watch.counts().values(), default=0) if watch is not None else 0,
@@ -489,11 +577,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rest-limit-mb", type=float, default=float(os.environ.get("AMRD_SOAK_REST_LIMIT_MB", "8")),
                    help="fail when resident memory grew by more than this beyond the sim's history and zenoh's key state")
     p.add_argument("--measure-only", action="store_true", help="the measurements on fresh sessions only, no soak")
+    from amrd.config.allocator import AllocatorConfig
+
+    shipped = AllocatorConfig()
+    for name in AllocatorConfig.model_fields:
+        kind = type(getattr(shipped, name))
+        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=getattr(shipped, name),
+                       help=f"the daemon's allocator.{name} (default: the shipped {getattr(shipped, name)}; 0: glibc's own)")
+    p.add_argument("--glibc-defaults", action="store_true", help="every allocator setting 0: glibc's own policy, no trim")
     args = p.parse_args(argv if argv is not None else [])
+    if args.glibc_defaults:
+        for name in AllocatorConfig.model_fields:
+            setattr(args, name, type(getattr(shipped, name))(0))
+    args.allocator = AllocatorConfig(**{name: getattr(args, name) for name in AllocatorConfig.model_fields})
+    # the daemon's policy, applied as its start does, but before this process's first sessions
+    # (the measurements below): the arena cap binds only arenas made after it
+    policy = allocator.apply_policy(args.allocator.arena_max, args.allocator.mmap_threshold_kb * 1024,
+                                    args.allocator.trim_threshold_kb * 1024)
     if args.tracemalloc:
         tracemalloc.start(args.tracemalloc)
     print(f"== soak: the simulated daemon driving loops for {args.sim_minutes:g} sim minutes at time scale "
           f"{args.time_scale:g}, with garbage and a goal flood from another process")
+    print(f"  malloc policy: {args.allocator.model_dump()} (glibc took: arena_max {policy.arena_max}, mmap threshold "
+          f"{policy.mmap_threshold_bytes} B, trim threshold {policy.trim_threshold_bytes} B; refused {policy.refused or 'none'}; "
+          f"{policy.arenas_before} arena(s) before)")
     configure_logging("error", "console", stream=sys.stderr)
     kc = asyncio.run(key_cost())
     ka = asyncio.run(key_cost(access=True))
@@ -532,11 +639,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  daemon counted {decode} malformed or oversized payloads; services: "
           + ", ".join(f"{n} {h['state']}/{h['restarts']}r" for n, h in r["health"].items()))
     print(f"  threads {s['threads']} -> {e['threads']}; open file descriptors {s['fds']} -> {e['fds']}")
+    print("  the daemon's allocator counters: " + ", ".join(f"{k.removeprefix('allocator.')} {v}" for k, v in r["counters"].items()
+                                                         if k.startswith("allocator.")))
     for x in r["looks"]:
         m = x["res"]
         print(f"  {x['name']:>6}: RSS {m['rss_mb']:.1f} MB, sim history {m['hist_mb']:.1f} MB, malloc in use "
               f"{m['malloc_mb']:.1f} MB (+{m['malloc_free_mb']:.1f} free, kept), Python traced {m['py_mb']:.1f} MB, "
               f"flooder's new topics {x['flood'].get('new_keys', 0)}, of them open in the daemon {x.get('live_topics', 0)}")
+    for x in r["looks"]:
+        for when in ("pre", "detail"):
+            d = x[when]
+            print(f"  {x['name']:>6} {'before' if when == 'pre' else 'after'} trim: RSS anon {d['rss_anon_mb']:.1f} + file {d['rss_file_mb']:.1f} MB; "
+                  f"resident in brk heap {d['map_heap_mb']:.1f}, thread-arena heaps {d['map_arenas_mb']:.1f} ({d['map_arena_heaps']:.0f}), "
+                  f"stacks {d['map_stacks_mb']:.1f}, other anon {d['map_anon_mb']:.1f}, files {d['map_file_mb']:.1f}; glibc {d['arenas']} arenas: "
+                  f"main {d['main_sys_mb']:.1f} MB (used {d['main_used_mb']:.1f}, free {d['main_free_mb']:.1f} in {d['main_free_chunks']} chunks), "
+                  f"threads' {d['thr_sys_mb']:.1f} MB (used {d['thr_used_mb']:.1f}, free {d['thr_free_mb']:.1f} in {d['thr_free_chunks']} chunks), "
+                  f"mapped {d['mmapped_mb']:.1f} MB in {d['mmapped_chunks']}; pymalloc {d['py_arenas']:.0f} arenas, "
+                  f"{d['py_alloc_mb']:.1f} MB in blocks, {d['py_avail_mb']:.1f} free blocks, {d['py_empty_mb']:.1f} empty pools; "
+                  f"biggest thread arenas (nr, MB, free MB, free chunks): {d['top_thr']}")
     if r["after"] is not None:
         a = r["after"]
         t = r["after_trim"]

@@ -14,6 +14,7 @@ from typing import Any
 import yaml
 from pydantic import field_validator, model_validator
 
+from .allocator import AllocatorConfig
 from .amcl import AmclConfig
 from .arbiter import ArbiterConfig
 from .base import ConfigError, Field, Section, ValidationError, format_validation_error
@@ -42,6 +43,7 @@ class AmrdConfig(Section):
     logging: LoggingConfig = Field(default_factory=LoggingConfig)
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
     systemd: SystemdConfig = Field(default_factory=SystemdConfig)
+    allocator: AllocatorConfig = Field(default_factory=AllocatorConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
     lidar: LidarConfig = Field(default_factory=LidarConfig)
     mcu: McuConfig = Field(default_factory=McuConfig)

@@ -13,15 +13,23 @@ banned client costs; what the session bound
 (``bus.limits.max_declarations_per_session``) leaves of a client publishing on 4000 new topics;
 and what the daemon keeps after each of three such clients has closed (malloc in use, RSS
 before and after ``malloc_trim(0)``, Python objects: bounded, or growing with every session).
-Then, at the start (after the first
-leg, numba warm), the middle and the end: resident memory, glibc malloc in use and kept free,
-live objects by type (and tracemalloc's sites with ``--tracemalloc``), each after
-``malloc_trim(0)`` (so RSS counts memory in use, not freed pages glibc keeps), threads (zenoh's
-included), open file descriptors and the sim's own history; per leg its outcome. The growth from
-start to end is split into the sim's history, zenoh's state for the topics the remote sessions
-hold open at the end (bounded: at most the session bound each), and the rest,
-which must stay under ``--rest-limit-mb``; the flooder must have been refused (exit code 1
-otherwise).
+Then, at the start (after a first leg that succeeded, numba warm), the middle and the end:
+resident memory, glibc malloc in use and kept free, live objects by type (and tracemalloc's
+sites with ``--tracemalloc``), threads (zenoh's included), open file descriptors and the sim's
+own history; per leg its outcome; and at each look where the resident memory is (the brk heap,
+the thread arenas' heaps, stacks, other anonymous mappings, files), glibc's arenas one by one
+(``malloc_info``) and Python's object allocator. The growth from start to end is split into
+the sim's history, zenoh's state for the topics the remote sessions hold open at the end
+(bounded: at most the session bound each), and the rest, which must stay under
+``--rest-limit-mb``; the flooder must have been refused (exit code 1 otherwise).
+
+What is judged is resident memory as the daemon holds it under its own malloc policy (the
+``allocator`` section, applied by this process before its first session as the daemon's start
+applies it; ``--glibc-defaults`` for glibc's own): the operator and systemd's ``MemoryMax`` see
+that. Earlier versions read it after a ``malloc_trim(0)`` of the bench's own, which the daemon
+did not do; that figure (what a trim cannot give back: memory in use, pages pinned between live
+chunks, and the thread arenas' top chunks, which ``malloc_trim`` leaves alone) is still printed,
+not judged.
 
 Run: ``python -m bench soak --timeout 2400`` (30 sim minutes at time scale 2 take about 16 wall
 minutes, more than the runner's default 900 s); ``AMRD_SOAK_SIM_MINUTES=5 AMRD_SOAK_TIME_SCALE=2
@@ -453,12 +461,13 @@ async def soak(args: argparse.Namespace) -> dict:
     looks: list[dict] = []  # start, middle, end: resources, the attacker's counts, objects, a tracemalloc snapshot
 
     def look(name: str, world) -> None:
-        # glibc keeps freed memory in its arenas (a refused session's burst of declarations,
-        # freed at once); give it back first, so RSS counts what is in use, at every look alike
-        pre = detail()
+        # "held": memory as the daemon holds it under its own allocator policy (what is judged);
+        # then the bench's own malloc_trim(0): what is left is in use or pinned between live chunks
+        held, pre = resources(world), detail()
         malloc_trim()
         watch = run.daemon.bus.session_watch
-        looks.append({"name": name, "res": resources(world), "pre": pre, "detail": detail(), "sent": dict(log.last) if log else {},
+        looks.append({"name": name, "held": held, "res": resources(world), "pre": pre, "detail": detail(),
+                      "sent": dict(log.last) if log else {},
                       "flood": dict(flood_log.last) if flood_log else {},
                       "watch": watch.stats() if watch is not None else {},
                       "live_topics": max(watch.counts().values(), default=0) if watch is not None else 0,
@@ -468,10 +477,16 @@ async def soak(args: argparse.Namespace) -> dict:
     async with sim_daemon(config) as run:
         clock, world, daemon = run.clock, run.world, run.daemon
         try:
-            first = await drive_to_goal(run, legs[0], timeout_s=240.0)  # warm-up leg (numba, localization)
-            first_key = first.outcome if first.outcome == "succeeded" else f"{first.outcome} ({first.reason})"
-            outcomes[f"warm-up {first_key}"] = 1
-            print(f"  warm-up leg {first_key}" + (f": {first.detail}" if first.detail else ""), flush=True)
+            # warm-up legs (numba, localization) until one succeeds: the start look comes after every
+            # service runs (on a loaded machine a first start can time out and be restarted)
+            for attempt in range(4):
+                first = await drive_to_goal(run, legs[0], timeout_s=240.0)
+                first_key = first.outcome if first.outcome == "succeeded" else f"{first.outcome} ({first.reason})"
+                outcomes[f"warm-up {first_key}"] = outcomes.get(f"warm-up {first_key}", 0) + 1
+                print(f"  warm-up leg {first_key}" + (f": {first.detail}" if first.detail else ""), flush=True)
+                if first.outcome == "succeeded":
+                    break
+                await clock.sleep(10.0)
             wall_budget = args.sim_minutes * 60.0 / max(args.time_scale, 1e-9) * 3 + 120
             env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
             attacker = subprocess.Popen([sys.executable, "-c", ATTACKER, endpoint, str(wall_budget), "garbage"], env=env,
@@ -484,7 +499,7 @@ async def soak(args: argparse.Namespace) -> dict:
             await clock.sleep(3.0 * args.time_scale)  # the attacker's session is up: its link counts at the start
             look("start", world)
             await recover(clock)
-            start, sim0, wall0 = looks[0]["res"], clock.now(), time.monotonic()
+            start, sim0, wall0 = looks[0]["held"], clock.now(), time.monotonic()
             samples = [(0.0, start)]
             k = 1
             while clock.now() - sim0 < args.sim_minutes * 60.0 and time.monotonic() - wall0 < wall_budget:
@@ -508,7 +523,7 @@ async def soak(args: argparse.Namespace) -> dict:
                     print(f"  soak ended early at sim {t_min:.1f} min: the robot touched an obstacle ({r.detail})", flush=True)
                     break
             look("end", world)
-            end, sim_s, wall_s = looks[-1]["res"], clock.now() - sim0, time.monotonic() - wall0
+            end, sim_s, wall_s = looks[-1]["held"], clock.now() - sim0, time.monotonic() - wall0
             status = daemon.daemon_health()["counters"]
             health = daemon.health()
         finally:
@@ -536,18 +551,18 @@ async def soak(args: argparse.Namespace) -> dict:
             "counters": status, "health": health, "looks": looks, "after": after, "after_trim": after_trim}
 
 
-def split_growth(looks: list[dict], kb_per_key: float) -> dict[str, float]:
+def split_growth(looks: list[dict], kb_per_key: float, which: str = "held") -> dict[str, float]:
     """Resident memory growth from the first look to the last, split into the sim's history,
     zenoh's state for the topics remote sessions hold open at the end (the session watch's
     count, at most its bound per session; ``kb_per_key`` each, measured by ``key_cost``) and the
-    rest (MB)."""
-    a, b = looks[0], looks[-1]
-    rss = b["res"]["rss_mb"] - a["res"]["rss_mb"]
-    hist = b["res"]["hist_mb"] - a["res"]["hist_mb"]
-    keys = b.get("live_topics", 0) - a.get("live_topics", 0)
+    rest (MB); ``which``: memory as the daemon held it, or ``res``, after the bench's own trim."""
+    a, b = looks[0][which], looks[-1][which]
+    rss = b["rss_mb"] - a["rss_mb"]
+    hist = b["hist_mb"] - a["hist_mb"]
+    keys = looks[-1].get("live_topics", 0) - looks[0].get("live_topics", 0)
     zenoh_keys = keys * kb_per_key / 1024.0
-    malloc = b["res"]["malloc_mb"] - a["res"]["malloc_mb"]
-    free = b["res"]["malloc_free_mb"] - a["res"]["malloc_free_mb"]
+    malloc = b["malloc_mb"] - a["malloc_mb"]
+    free = b["malloc_free_mb"] - a["malloc_free_mb"]
     # the history is one allocation of its whole capacity, in malloc in use from the first look
     # (its pages become resident as it fills): only the resident growth has it to take out
     return {"rss": rss, "hist": hist, "keys": keys, "zenoh_keys": zenoh_keys, "rest": rss - hist - zenoh_keys,
@@ -641,11 +656,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  threads {s['threads']} -> {e['threads']}; open file descriptors {s['fds']} -> {e['fds']}")
     print("  the daemon's allocator counters: " + ", ".join(f"{k.removeprefix('allocator.')} {v}" for k, v in r["counters"].items()
                                                          if k.startswith("allocator.")))
+    print("  | look | RSS MB (after the bench's trim) | sim history MB | malloc in use MB | glibc free MB (after trim) "
+          "| arenas | threads | fds | flooder's topics (open) |")
+    print("  | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for x in r["looks"]:
-        m = x["res"]
-        print(f"  {x['name']:>6}: RSS {m['rss_mb']:.1f} MB, sim history {m['hist_mb']:.1f} MB, malloc in use "
-              f"{m['malloc_mb']:.1f} MB (+{m['malloc_free_mb']:.1f} free, kept), Python traced {m['py_mb']:.1f} MB, "
-              f"flooder's new topics {x['flood'].get('new_keys', 0)}, of them open in the daemon {x.get('live_topics', 0)}")
+        h, m = x["held"], x["res"]
+        print(f"  | {x['name']} | {h['rss_mb']:.1f} ({m['rss_mb']:.1f}) | {h['hist_mb']:.1f} | {h['malloc_mb']:.1f} | "
+              f"{h['malloc_free_mb']:.1f} ({m['malloc_free_mb']:.1f}) | {x['detail']['arenas']} | {h['threads']} | {h['fds']} | "
+              f"{x['flood'].get('new_keys', 0)} ({x.get('live_topics', 0)}) |")
+    print(f"  legs succeeded: {r['outcomes'].get('succeeded', 0)} of {sum(v for k, v in r['outcomes'].items() if not k.startswith('warm-up'))}")
     for x in r["looks"]:
         for when in ("pre", "detail"):
             d = x[when]
@@ -673,6 +692,9 @@ def main(argv: list[str] | None = None) -> int:
         if before["snap"] is not None and after["snap"] is not None:
             for line in _top_growth(before["snap"], after["snap"], n=8):
                 print(f"    grew: {line}")
+    t = split_growth(r["looks"], kc["declared"], "res")
+    print(f"  after the bench's own malloc_trim(0) at each look (not judged): RSS {t['rss']:+.1f} MB = sim history {t['hist']:+.1f} "
+          f"+ zenoh key state {t['zenoh_keys']:+.1f} + the rest {t['rest']:+.1f} MB")
     g = split_growth(r["looks"], kc["declared"])
     bound = int(w.get("bound") or 0)
     key_budget = 2 * bound * kc["declared"] / 1024.0  # two client sessions, each at most its bound

@@ -479,7 +479,7 @@ async def soak(args: argparse.Namespace) -> dict:
         try:
             # warm-up legs (numba, localization) until one succeeds: the start look comes after every
             # service runs (on a loaded machine a first start can time out and be restarted)
-            for attempt in range(4):
+            for _attempt in range(4):
                 first = await drive_to_goal(run, legs[0], timeout_s=240.0)
                 first_key = first.outcome if first.outcome == "succeeded" else f"{first.outcome} ({first.reason})"
                 outcomes[f"warm-up {first_key}"] = outcomes.get(f"warm-up {first_key}", 0) + 1

@@ -150,10 +150,27 @@ def main() -> int:
         print(f"  issue 13 target on ACES: median within 2x of hector_slam on the same scans (issue 13 anchor "
               f"{HECTOR_ACES_MS} ms, so <= {2 * HECTOR_ACES_MS:.3f} ms): x{medians[180] / (2 * HECTOR_ACES_MS):.2f}")
         presearch_share(cases[0][2])
+        local_front_end(cases[0][2])
     # accuracy is an outcome, not a timing: it runs outside the benchmark lock
     print("  accuracy: python -m bench.slam_accuracy (ACES, robustness), python -m bench.slam_variants "
           "(every variant x seed), python -m bench.slam_hospital")
     return 0
+
+
+LOCAL_MAP_LENGTHS_M = (0.0, 8.0)  # the whole map, and the local front end (slam.local_map_length_m)
+
+
+def local_front_end(scans) -> None:
+    """The front end against the whole map and against local maps of the latest travel: the
+    local maps take every insertion too (two of them, all levels) and empty a dropped one a
+    little at each insertion."""
+    for length in LOCAL_MAP_LENGTHS_M:
+        t_all, t_match, t_upd, _base, m, _runs = time_scans(scans, local_map_length_m=length)
+        lm = m.local_maps
+        print(f"  local_map_length_m {length:g}{' (the whole map)' if not length else ''}: median {np.median(t_all):.3f}  "
+              f"p99 {np.percentile(t_all, 99):.3f}  max {t_all.max():.2f} ms | match only {np.median(t_match):.3f}  "
+              f"with map update {np.median(t_upd):.3f} ({t_upd.size}) | {lm.begun if lm else 0} local maps; "
+              f"total {t_all.sum() / 1e3:.2f} s for the log")
 
 
 def presearch_share(scans) -> None:

@@ -129,8 +129,9 @@ def map_scores(built, truth):
     return precision, recall
 
 
-def run(seed: int = 1, waypoints: int = 8, loop_closure: tuple[bool, ...] = (False,)) -> None:
-    """``loop_closure``: run each case without (False) and / or with (True) the back end."""
+def run(seed: int = 1, waypoints: int = 8, loop_closure: tuple[bool, ...] = (False,), **slam_changes) -> None:
+    """``loop_closure``: run each case without (False) and / or with (True) the back end;
+    ``slam_changes``: the ``slam`` section's parameters changed from their defaults."""
     from amrd.config import AmrdConfig
     from amrd.geometry import between, compose
     from amrd.maps import load_map
@@ -150,7 +151,7 @@ def run(seed: int = 1, waypoints: int = 8, loop_closure: tuple[bool, ...] = (Fal
 
     for use_odom, with_loops in [(o, lc) for o in (False, True) for lc in loop_closure]:
         noise = np.random.default_rng(seed + 1)
-        cfg = AmrdConfig().slam
+        cfg = AmrdConfig().slam.replaced(**slam_changes)
         m = ScanMatcher(cfg, initial_pose=poses[0])
         m.warm_up()
         closer = LoopCloser(cfg) if with_loops else None

@@ -27,11 +27,18 @@ def test_the_matched_local_map_holds_between_half_and_all_of_its_length():
     pts = _square_scan()
     assert sub.matched is None
     held = []  # the travel in the matched map after each insertion
+    buffers = set()
     for k in range(60):
         pose = np.array([0.1 * k, 0.0, 0.0])
+        begun = sub.begun
         sub.insert(pose, (0.0, 0.0), pts, pts.shape[0], 0.0 if k == 0 else 0.1, 2.0)
         assert len(sub.maps) <= 2
         held.append(sub.travel_m[0])
+        buffers.update(id(m) for m in sub.maps)
+        if sub.begun > begun and k:  # a new local map, on a dropped one's arrays once emptied: empty
+            new = sub.maps[-1]
+            assert new.updates == 0 and not any(g.marks.any() or g.logodds.any() or g.hit_mean.any() for g in new.levels)
+    assert len(buffers) == 3  # two active and one being emptied, reused ever after
     # 6 m of travel: a local map every 1 m (half the length); from then on the matched one holds
     # 1-2 m (and the step of the insertion that reached it: the switch follows that insertion)
     assert sub.begun == 6

@@ -138,6 +138,7 @@ class MultiResolutionMap:
         self.surface_levels = SURFACE_LEVELS
         self.pieces: list[MapPiece] = []  # what the window left behind (``recentre``)
         self.keep_left = keep_left  # False: what the window leaves is forgotten (a local map)
+        self._to_clear: list[list[int]] | None = None  # being emptied (begin_clear): [level, next row, end row, c0, c1]
 
     @property
     def finest(self) -> LogOddsGrid:
@@ -163,19 +164,54 @@ class MultiResolutionMap:
         self.updates = 0
         self.pieces = []
 
+    def begin_clear(self) -> None:
+        """Start emptying the map (``clear_step``): the rows and columns any scan reached, from
+        the coarsest level's marks (small), widened by one of its cells; every level's rays run
+        between the same laser origin and endpoint as the coarsest level's, so what they marked
+        lies inside that box."""
+        top = self.levels[-1]
+        touched = top.marks != 0
+        rows = np.flatnonzero(touched.any(axis=1))
+        self._to_clear = []
+        if rows.size == 0:
+            return
+        cols = np.flatnonzero(touched.any(axis=0))
+        n = len(self.levels)
+        for k, g in enumerate(self.levels):
+            f = 1 << (n - 1 - k)  # coarsest cells -> this level's
+            r0, r1 = max((int(rows[0]) - 1) * f, 0), min((int(rows[-1]) + 2) * f, g.size)
+            c0, c1 = max((int(cols[0]) - 1) * f, 0), min((int(cols[-1]) + 2) * f, g.size)
+            self._to_clear.append([k, r0, r1, c0, c1])
+
+    def clear_step(self, max_cells: int) -> bool:
+        """Clear about ``max_cells`` more cells of what ``begin_clear`` found; True once empty."""
+        if self._to_clear is None:
+            self.begin_clear()
+        todo = self._to_clear
+        assert todo is not None
+        while todo and max_cells > 0:
+            k, r, r1, c0, c1 = todo[0]
+            g = self.levels[k]
+            n = max(1, min(r1 - r, max_cells // max(c1 - c0, 1)))
+            sl = (slice(r, r + n), slice(c0, c1))
+            g.logodds[sl] = 0.0
+            g.value[sl] = 0.0
+            g.marks[sl] = 0
+            if k < self.surface_levels:  # (coarser levels keep no hit means)
+                g.hit_mean[sl] = 0.0
+            max_cells -= n * (c1 - c0)
+            todo[0][1] = r + n
+            if r + n >= r1:
+                todo.pop(0)
+        return not todo
+
     def restart(self, center: tuple[float, float]) -> None:
-        """Empty again, centred on ``center``, on the same arrays: only the rows and columns a
-        scan reached are cleared (found from the update marks), so a window's memory stays the
-        area it saw and a new local map costs no allocation (freeing and allocating windows of
-        16-48 MB every few metres fragments the heap)."""
-        for g in self.levels:
-            touched = g.marks != 0
-            rows = np.flatnonzero(touched.any(axis=1))
-            if rows.size:
-                cols = np.flatnonzero(touched.any(axis=0))
-                sl = (slice(int(rows[0]), int(rows[-1]) + 1), slice(int(cols[0]), int(cols[-1]) + 1))
-                for arr in (g.logodds, g.value, g.marks, g.hit_mean):
-                    arr[sl] = 0
+        """Empty again (the rest of ``clear_step``), centred on ``center``, on the same arrays: a
+        new local map costs no allocation (freeing and allocating windows of 16-48 MB every few
+        metres fragments the heap), and a window's memory stays the area it saw."""
+        while not self.clear_step(1 << 30):
+            pass
+        self._to_clear = None
         half = 0.5 * self.finest.size * self.finest.resolution
         self.origin = (float(center[0]) - half, float(center[1]) - half)
         for g in self.levels:
@@ -250,6 +286,9 @@ class MultiResolutionMap:
         return OccupancyGrid(data, res, (x0, y0, 0.0))
 
 
+CLEAR_CELLS_PER_INSERT = 1 << 16  # cells of a dropped local map emptied per insertion (about 1.5 MB)
+
+
 class ActiveSubmaps:
     """The space the front end matches against: Cartographer's active submaps (its local SLAM).
 
@@ -276,11 +315,16 @@ class ActiveSubmaps:
         self.maps: list[MultiResolutionMap] = []  # oldest (matched) first
         self.travel_m: list[float] = []  # per active map: the travel inserted into it (m)
         self.begun = 0  # local maps begun since the reset
+        # the dropped map is emptied a little at every insertion (clearing all it saw at once,
+        # 30-40 MB on ACES, was one scan of 50 ms) and then begins the next local map
+        self._retired: MultiResolutionMap | None = None
+        self._spare: MultiResolutionMap | None = None
 
     def reset(self) -> None:
         self.maps = []
         self.travel_m = []
         self.begun = 0
+        self._retired = self._spare = None
 
     @property
     def matched(self) -> MultiResolutionMap | None:
@@ -300,16 +344,22 @@ class ActiveSubmaps:
             if max(abs(pose[0] - cx), abs(pose[1] - cy)) > half - recentre_margin_m:
                 m.recentre((pose[0], pose[1]))
             m.update(pose, laser_origin, pts, n)
+        if self._retired is not None and self._retired.clear_step(CLEAR_CELLS_PER_INSERT):
+            self._spare, self._retired = self._retired, None
         if self.travel_m[-1] >= 0.5 * self.length_m:
-            spare = None
             if len(self.maps) == 2:
-                spare = self.maps.pop(0)
+                if self._retired is not None:  # not emptied yet (a fast drive): the rest now
+                    self._retired.restart(self._retired.center)
+                    self._spare = self._retired
+                self._retired = self.maps.pop(0)
+                self._retired.begin_clear()
                 del self.travel_m[0]
-            self._begin(pose, spare)
+            self._begin(pose)
 
-    def _begin(self, pose, spare: MultiResolutionMap | None = None) -> None:
-        """A new (empty) local map round ``pose``: the dropped one's arrays again, when there is one."""
+    def _begin(self, pose) -> None:
+        """A new (empty) local map round ``pose``: an emptied one's arrays again, when there is one."""
         center = (float(pose[0]), float(pose[1]))
+        spare, self._spare = self._spare, None
         if spare is not None:
             spare.restart(center)
         else:

@@ -23,7 +23,9 @@ Per scan (``ScanMatcher.process``):
      for ``lost_remap_s``, mapping resumes from the best estimate (the robot has left the
      mapped area);
   5. update every level (one compiled call) when the robot moved ``map_update_distance_m`` /
-     ``map_update_angle_rad`` since the last update;
+     ``map_update_angle_rad`` since the last update; with ``local_map_length_m`` the scans are
+     matched against the active local maps (``grid.ActiveSubmaps``: the latest travel only) and
+     the whole map (``map``, finest level) is updated beside them for saving;
   6. update the constant-velocity model from the match, except along a weakly constrained
      direction, where the match corrects it only in proportion to the information (a corridor's
      noise must not become velocity).

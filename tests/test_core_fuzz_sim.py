@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import pytest
 
 from amrd.bus import Bus, BusError
 
@@ -37,17 +38,22 @@ async def wait_running(client: Bus, proc: subprocess.Popen, timeout: float) -> d
         await asyncio.sleep(0.2)
 
 
-async def connect(endpoint: str, proc: subprocess.Popen, timeout: float) -> Bus:
+async def connect(endpoint: str, proc: subprocess.Popen, timeout: float, log: Path) -> Bus:
     t_end = time.monotonic() + timeout
     while True:
         try:
             return Bus.client(endpoint)
         except BusError:
-            assert proc.poll() is None, f"amrd sim exited with {proc.returncode}"
-            assert time.monotonic() < t_end, "amrd sim never listened"
+            assert proc.poll() is None, f"amrd sim exited with {proc.returncode}: {log.read_text()[-800:]}"
+            assert time.monotonic() < t_end, f"amrd sim never listened in {timeout:g} s: {log.read_text()[-800:]}"
             await asyncio.sleep(0.2)
 
 
+# amrd sim starts in seconds, normally; at load 18 on two cores it did not listen within 60 s
+START_BOUND_S = 240
+
+
+@pytest.mark.timeout(2 * START_BOUND_S + 120)
 async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path, endpoint):
     log = open(tmp_path / "sim.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "amrd", "sim", "--listen", endpoint, "--log-level", "warning"],
@@ -55,8 +61,8 @@ async def test_fuzz_every_subscription_and_queryable_of_the_sim_daemon(tmp_path,
     client = None
     try:
         t0 = time.monotonic()
-        client = await connect(endpoint, proc, 60)
-        before = await wait_running(client, proc, 90)
+        client = await connect(endpoint, proc, START_BOUND_S, tmp_path / "sim.log")
+        before = await wait_running(client, proc, START_BOUND_S)
         print(f"sim daemon ready after {time.monotonic() - t0:.1f} s")
         before = await client.query("status", {}, timeout=5)
         subs = [s for s in before["subscriptions"] if s["decodes"]]

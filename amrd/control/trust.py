@@ -23,6 +23,8 @@ def pose_distrust(stamp: float, frame_id: str, covariance: np.ndarray, now: floa
     if age > stale_pose_s:
         return f"pose is stale: {age:.2f} s old (limit {stale_pose_s} s)"
     cov = np.asarray(covariance, dtype=np.float64)
+    if not np.all(np.isfinite(cov)):
+        return f"{_UNCERTAIN}: the covariance is not finite"  # max(0, nan) would be 0: trusted
     pos_std = math.sqrt(max(0.0, float(cov[0, 0]), float(cov[1, 1])))
     head_std = math.sqrt(max(0.0, float(cov[2, 2])))
     if not (pos_std <= max_position_std_m):

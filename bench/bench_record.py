@@ -27,6 +27,15 @@
    blocks (the independent repeats), against the target: the daemon's latency and its own CPU per
    scan within 5 % of the legs without a recorder. PASS when the interval lies below 1.05, FAIL when it
    lies above, INCONCLUSIVE when it straddles it (more blocks narrow it).
+   The CPU judged is the daemon's own CPU per scan divided by the world's in the same leg. The
+   machine's speed moves the daemon's CPU per scan by 15-30 % from leg to leg even at a load under
+   1 (frequency, the other cores' work, caches), and the world -- a fixed workload per scan on the
+   same thread -- moves with it: on one quiet run of 8 blocks the raw figure gave x1.078 [1.041,
+   1.115] and the normalised one x1.074 [1.061, 1.087], a third of the spread. The normalisation also
+   takes out what the recorder's process beside the daemon does to any workload on the machine
+   (the world's own ratio, printed, is that); the raw ratio is printed beside it, not judged.
+   Before the legs, the uncounted round trip counts what the daemon sends a subscriber of every
+   topic, per topic (``TopicCensus``: messages and bytes per scan; ``sim/truth`` is sim-only).
 
 3. zenoh's send path: a message mix like the sim daemon's (``mcu/feedback``, one 450-byte message
    a UART round at 50 Hz, the scan, poses, commands, costmap, particles) published by a real ``Bus``, with and without a
@@ -46,7 +55,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import math
 import sys
 import tempfile
@@ -106,23 +114,26 @@ KINDS = {"off": "no recorder        ", "process": "amrd record process", "servic
 DEFAULT_KINDS = ("off", "process", "service")
 
 
-def _recorder_cmd(kind: str, config, endpoint: str, folder: Path) -> list[str] | None:
-    """``process``: ``amrd record`` of every topic with the ROS 2 views, as a user runs it by hand;
+def _recorder_cmd(kind: str, config, endpoint: str, folder: Path, topics: list[str]) -> list[str] | None:
+    """``process``: ``amrd record`` of ``topics`` with the ROS 2 views, as a user runs it by hand;
     ``service``: the very command line the daemon's ``recorder`` service runs as its child
     (``recorder_command``: rotating files, ``nice`` 10, status lines); ``count``: a subscriber of
-    every topic that only counts (the daemon's cost of a remote subscriber, without a recorder's
-    CPU beside it on the machine's cores)."""
+    ``topics`` that only counts (the daemon's cost of a remote subscriber, without a recorder's
+    CPU beside it on the machine's cores). ``topics``: every topic the deployed daemon publishes
+    (``TopicCensus.deployed_patterns``: the sim-only ``sim/truth`` is not asked for, so the daemon
+    does not send it, as on the robot)."""
     if kind == "off":
         return None
     if kind == "count":
-        return [sys.executable, "-c", f"import bench.bench_record as b; b._count_subscriber({endpoint!r})"]
+        return [sys.executable, "-c", f"import bench.bench_record as b; b._count_subscriber({endpoint!r}, {topics!r})"]
     if kind == "process":
-        return [sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--out", str(folder / "rec.mcap")]
+        return [sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--topics", *topics, "--out", str(folder / "rec.mcap")]
     from amrd.services.recorder import recorder_command
 
     cfg = config.model_copy(deep=True)
     cfg.recorder.folder = str(folder)
     cfg.recorder.min_free_mb = 0.0
+    cfg.recorder.topics = list(topics)
     return recorder_command(cfg)
 
 
@@ -185,12 +196,18 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                 # one round trip first, not counted: the first leg after the start ran with fewer
                 # poses per scan and fewer messages (localization settling, first compilations) and
                 # would have been an odd block's first no-recorder leg
+                # the same round trip also counts what the daemon publishes per topic (a local raw
+                # subscription of every topic: what a remote subscriber of ``**`` is sent), closed
+                # before the counted legs
+                census = TopicCensus(run.bus, scans_seen)
                 for goal in LEGS:
                     await drive_to_goal(run, goal or start_xy, timeout_s=120.0, localize_timeout_s=60.0)
+                census.close()
+                census.print()
                 for k in range(legs * len(kinds)):
                     rnd, i = divmod(k, len(kinds))
                     kind = kinds[i] if rnd % 2 == 0 else kinds[::-1][i]
-                    cmd = _recorder_cmd(kind, config, endpoint, folder / f"{kind}{k}")
+                    cmd = _recorder_cmd(kind, config, endpoint, folder / f"{kind}{k}", census.deployed_patterns())
                     (folder / f"{kind}{k}").mkdir(parents=True, exist_ok=True)
                     proc = None
                     if cmd is not None:
@@ -232,6 +249,66 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                 for w in watchers:
                     w.cancel()
     return results
+
+
+class TopicCensus:
+    """Per topic, what the daemon's session sends a subscriber of every topic (``**``): messages
+    and bytes, counted by a raw local subscription over a stretch of driving, per LiDAR scan.
+    ``sim/truth`` exists only in simulation: the deployed daemon's count is the total without it."""
+
+    SIM_ONLY = ("sim/truth",)
+
+    def __init__(self, bus: Any, scans_seen: dict[str, int]) -> None:
+        self.counts: dict[str, list[int]] = {}
+        self.scans_seen = scans_seen
+        self.scans0 = scans_seen["n"]
+        self.sub = bus.subscribe("**", None, maxsize=100000)
+        self.task = asyncio.ensure_future(self._count())
+
+    async def _count(self) -> None:
+        async for topic, payload in self.sub.items():
+            c = self.counts.setdefault(topic, [0, 0])
+            c[0] += 1
+            c[1] += len(payload)
+
+    def close(self) -> None:
+        self.scans = max(self.scans_seen["n"] - self.scans0, 1)
+        self.sub.close()
+        self.task.cancel()
+
+    def per_scan(self) -> dict[str, tuple[float, float]]:
+        """topic -> (messages per scan, bytes per message); ``health/*`` summed as one row."""
+        rows: dict[str, list[int]] = {}
+        for topic, (n, b) in self.counts.items():
+            key = "health/*" if topic.startswith("health/") else topic
+            r = rows.setdefault(key, [0, 0])
+            r[0] += n
+            r[1] += b
+        return {t: (n / self.scans, b / n if n else 0.0) for t, (n, b) in rows.items()}
+
+    def deployed_patterns(self) -> list[str]:
+        """Every topic the daemon published but the sim-only ones, as one ``<first chunk>/**``
+        pattern per first chunk of their names (``health/**``, ``scan/**``: ``a/**`` matches
+        ``a`` too)."""
+        firsts = {t.split("/", 1)[0] for t in self.counts if t not in self.SIM_ONLY}
+        sim_only_firsts = {t.split("/", 1)[0] for t in self.SIM_ONLY}
+        out = []
+        for f in sorted(firsts):
+            if f in sim_only_firsts:  # a chunk shared with a sim-only topic: its topics one by one
+                out += sorted(t for t in self.counts if t.split("/", 1)[0] == f and t not in self.SIM_ONLY)
+            else:
+                out.append(f"{f}/**")
+        return out
+
+    def print(self) -> None:
+        rows = sorted(self.per_scan().items(), key=lambda kv: -kv[1][0])
+        total = sum(n for n, _ in dict(rows).values())
+        deployed = sum(n for t, (n, _) in rows if t not in self.SIM_ONLY)
+        print(f"  what the daemon sends a subscriber of every topic, per scan (over the {self.scans} scans of the "
+              f"uncounted round trip): {total:.2f} messages, {deployed:.2f} without the sim-only "
+              f"{', '.join(self.SIM_ONLY)}; the recorders of the legs ask for {' '.join(self.deployed_patterns())}", flush=True)
+        for t, (n, size) in rows:
+            print(f"    {t:<26} {n:6.2f} messages/scan {size:9.0f} bytes/message", flush=True)
 
 
 TARGET_RATIO = 1.05  # the issue's "within 5 %" of the daemon without a recorder
@@ -385,7 +462,7 @@ def _leg_figures(samples: list[Sample], wheels: list[float], outcome: str, scan_
         return {"threads_ms_per_scan": {}, "outcome": outcome, "scans": 0, "lat": [], "poses_per_scan": math.nan,
                 "scans_per_s": math.nan, **dict.fromkeys(("cpu_ms_per_scan", "process_ms_per_scan", "world_ms_per_scan",
                                                           "bench_ms_per_scan", "rec_ms_per_scan", "tx_ms_per_scan",
-                                                          "msgs_per_scan"), math.nan), "lat_med_ms": math.nan}
+                                                          "msgs_per_scan", "cpu_per_world"), math.nan), "lat_med_ms": math.nan}
     first, last = samples[0], samples[-1]
     n = max(last.scans - first.scans, 1)
     elapsed = last.arrived - first.arrived
@@ -398,6 +475,7 @@ def _leg_figures(samples: list[Sample], wheels: list[float], outcome: str, scan_
             "poses_per_scan": (len(samples) - 1) / n, "scans_per_s": n / elapsed if elapsed > 0 else math.nan,
             "cpu_ms_per_scan": process - world - bench, "process_ms_per_scan": process,
             "world_ms_per_scan": world, "bench_ms_per_scan": bench,
+            "cpu_per_world": (process - world - bench) / world if world > 0 else math.nan,
             "rec_ms_per_scan": (last.recorder_cpu_s - first.recorder_cpu_s) * 1e3 / n,
             "tx_ms_per_scan": threads.get("tx", 0.0) if threads else math.nan,
             "msgs_per_scan": (last.published - first.published) / n,
@@ -486,21 +564,27 @@ async def _view_cpu(seconds: float) -> dict:
     return {"cpu_share": cpu / wall, "msgs_per_s": n_msgs / wall, "mb_per_s": received["bytes"] / wall / 1e6}
 
 
-def _count_subscriber(endpoint: str) -> None:
-    """A subscriber process of every topic that only counts (no recording): what a subscriber
-    costs the publishing process, apart from what the subscriber itself does."""
+def _count_subscriber(endpoint: str, topics: list[str] | None = None) -> None:
+    """A subscriber process of ``topics`` (every topic by default) that only counts (no
+    recording): what a subscriber costs the publishing process, apart from what the subscriber
+    itself does."""
     from amrd.bus import Bus
 
     async def main() -> None:
         bus = Bus.client(endpoint)
-        sub = bus.subscribe("**", None, maxsize=100000)
+        subs = [bus.subscribe(t, None, maxsize=100000) for t in topics or ["**"]]
         print("subscribed", flush=True)
         n = 0
-        reader = asyncio.ensure_future(asyncio.to_thread(sys.stdin.read))
-        while not reader.done():
-            with contextlib.suppress(TimeoutError):
-                await sub.get(timeout=0.2)
+
+        async def count(sub: Any) -> None:
+            nonlocal n
+            async for _ in sub:
                 n += 1
+
+        counters = [asyncio.ensure_future(count(sub)) for sub in subs]
+        await asyncio.to_thread(sys.stdin.read)
+        for c in counters:
+            c.cancel()
         print(n, flush=True)
         bus.close()
 
@@ -671,7 +755,8 @@ def _daemon_overhead(n_blocks: int, scans: int, kinds: list[str]) -> None:
           f"{TARGET_RATIO - 1:.0%} target (PASS: the interval's upper end under {TARGET_RATIO:.2f}; FAIL: its lower end over it)")
     verdicts = []
     for kind in others:
-        for key, label, judged in (("cpu_ms_per_scan", "daemon CPU/scan", True), ("lat_med_ms", "scan-to-wheels median", True),
+        for key, label, judged in (("cpu_per_world", "daemon CPU / world CPU", True), ("lat_med_ms", "scan-to-wheels median", True),
+                                   ("cpu_ms_per_scan", "daemon CPU/scan (raw)", False),
                                    ("process_ms_per_scan", "process CPU/scan", False),
                                    ("world_ms_per_scan", "world CPU/scan", False)):
             ratios = block_ratios([r[key] for r in results["off"]], [r[key] for r in results[kind]])
@@ -683,8 +768,10 @@ def _daemon_overhead(n_blocks: int, scans: int, kinds: list[str]) -> None:
             print(f"  {KINDS[kind]}: {label:<22} blocks {', '.join(f'{x:.3f}' for x in ratios)}; median {s['median']:.3f}; "
                   f"mean {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] -> "
                   + (s["verdict"] if judged else "not judged"))
-    print("  (the world's work per scan is the same in every leg: its ratio is how much the machine inflates CPU time "
-          "with the recorder's process beside the daemon, which the daemon's ratio contains too)")
+    print("  (judged: the daemon's CPU per scan over the world's in the same leg. The world's work per scan is the same "
+          "in every leg and runs on the daemon's own thread, so the machine's speed, which moves both by 15-30 % between "
+          "legs at a load under 1, cancels in it; the world's own ratio, printed above, is what the recorder's process "
+          "beside the daemon does to a fixed workload, which that normalisation takes out too)")
     if verdicts:
         overall = "FAIL" if "FAIL" in verdicts else "PASS" if all(v == "PASS" for v in verdicts) else "INCONCLUSIVE"
         print(f"  recorder overhead within {TARGET_RATIO - 1:.0%} ({len(verdicts)} intervals over {blocks} blocks): {overall}")

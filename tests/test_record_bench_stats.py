@@ -44,10 +44,11 @@ def test_leg_figures_take_the_worlds_and_the_benchs_loop_cpu_out_of_the_process(
     assert f["process_ms_per_scan"] == pytest.approx(30.0)
     assert f["world_ms_per_scan"] == pytest.approx(10.0) and f["bench_ms_per_scan"] == pytest.approx(1.0)
     assert f["cpu_ms_per_scan"] == pytest.approx(19.0)
+    assert f["cpu_per_world"] == pytest.approx(1.9)  # the judged figure: the daemon's CPU over the world's
     assert f["rec_ms_per_scan"] == pytest.approx(5.0) and f["tx_ms_per_scan"] == pytest.approx(2.0)
     assert f["msgs_per_scan"] == pytest.approx(20.0) and f["lat_med_ms"] == pytest.approx(150.0)
     short = _leg_figures([first], [], "failed", 15.0)  # a leg that ended before its second pose
-    assert math.isnan(short["cpu_ms_per_scan"]) and short["scans"] == 0
+    assert math.isnan(short["cpu_ms_per_scan"]) and math.isnan(short["cpu_per_world"]) and short["scans"] == 0
     # a leg that ended early (a stall, a refused goal) has no figures rather than a few poses' worth
     few = _leg_figures([first, last], [10.0, 20.05], "succeeded", 15.0, min_scans=75)
     assert math.isnan(few["cpu_ms_per_scan"]) and math.isnan(few["lat_med_ms"])
@@ -85,3 +86,22 @@ def test_loop_cpu_counts_the_sim_worlds_and_the_benchs_tasks_and_leaves_the_rest
     assert loop_cpu.cpu_s[WORLD] >= spent["world"] > 0
     assert loop_cpu.cpu_s[WORLD] < spent["world"] + spent["daemon"]
     assert loop_cpu.cpu_s[BENCH] == 0.0
+
+
+def test_the_census_asks_the_recorders_for_every_topic_but_the_sim_only_ones():
+    from bench.bench_record import TopicCensus
+
+    census = TopicCensus.__new__(TopicCensus)  # its counts only: no bus
+    census.counts = {"scan": [150, 2_000_000], "sim/truth": [200, 40_000], "health/amcl": [10, 3000],
+                     "health/lidar": [10, 2000], "cmd/vel/nav": [200, 30_000], "mcu/feedback": [500, 225_000]}
+    census.scans = 150
+    patterns = census.deployed_patterns()
+    assert patterns == ["cmd/**", "health/**", "mcu/**", "scan/**"]
+    from amrd.record.topics import matches
+
+    assert not any(matches(p, "sim/truth") for p in patterns)
+    assert all(any(matches(p, t) for p in patterns) for t in census.counts if t != "sim/truth")
+    rows = census.per_scan()
+    assert rows["health/*"] == pytest.approx((20 / 150, 250.0)) and rows["scan"] == pytest.approx((1.0, 2_000_000 / 150))
+    census.counts["sim/other"] = [1, 10]  # a deployed topic beside a sim-only one under the same chunk: named alone
+    assert "sim/other" in census.deployed_patterns() and "sim/**" not in census.deployed_patterns()

@@ -33,11 +33,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import json
 import socket
 import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import msgpack
@@ -599,6 +600,116 @@ def _reply_map(answer: Any) -> dict[str, Any]:
     return {**answer, "ok": True}
 
 
+class RemoteBatcher:
+    """The daemon's messages to other sessions, sent together: each ``add`` is held and all held
+    ones are put back to back ``period_s`` after the first of them (a timer on the publishing
+    thread's event loop; at once from a thread without one, and when the bus closes). Zenoh's
+    transmit thread wakes for each message it is handed while it is idle, and each wake-up and
+    socket write cost the publishing process far more than the message's bytes (one remote
+    subscriber of 16 messages spread over a 15 Hz scan period cost the publisher 1.3-2.2 ms of
+    CPU a period, the same handed over back to back 0.4 ms: docs/architecture.md, Recording); put
+    back to back they share a batch. Each topic has its own zenoh publisher towards other
+    sessions only (``allowed_destination=REMOTE``), and its matching listener (a zenoh channel,
+    read without blocking) says whether any remote subscriber wants it, so a topic nobody outside
+    subscribes costs one channel read a message. Order is kept (one FIFO); what other sessions
+    get is unchanged but for the delay: every message, its key, its bytes, its source info. A
+    message on one of ``flush_topics`` goes at once, with all that is held: the scan, whose
+    arrival time a recording keeps and a replay reproduces (one flush a scan, the timer's for the
+    20-50 Hz messages between scans)."""
+
+    def __init__(self, period_s: float, flush_topics: Iterable[str] = ()) -> None:
+        self.period_s = period_s
+        self.flush_topics = frozenset(flush_topics)
+        self._timer: asyncio.TimerHandle | None = None
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._listeners: dict[str, Any] = {}
+        self._matched: set[str] = set()
+        self._pending: collections.deque[tuple[str, bytes, zenoh.SourceInfo | None]] = collections.deque()
+        self._armed = False
+        self._closed = False
+        self.sent = 0       # messages handed to zenoh for other sessions
+        self.batches = 0    # flushes that sent any
+
+    def declare(self, topic: str, pub: zenoh.Publisher) -> None:
+        self._pubs[topic] = pub
+        try:
+            self._listeners[topic] = pub.declare_matching_listener()
+            status: Any = pub.matching_status  # a MatchingStatus (zenoh's stub says bool)
+            if status.matching:
+                self._matched.add(topic)
+        except Exception as exc:  # no listener: always send this topic (correct, a little dearer)
+            _log.warning("matching_listener_failed", topic=topic, error=str(exc))
+            self._matched.add(topic)
+
+    def _refresh(self, topic: str) -> bool:
+        """Whether a remote subscriber wants ``topic``, after the listener's news (non-blocking)."""
+        listener = self._listeners.get(topic)
+        if listener is not None:
+            while (status := listener.try_recv()) is not None:
+                if status.matching:
+                    self._matched.add(topic)
+                else:
+                    self._matched.discard(topic)
+        return topic in self._matched
+
+    def add(self, topic: str, payload: bytes, source: zenoh.SourceInfo | None) -> None:
+        if self._closed or (topic not in self._matched and not self._refresh(topic)):
+            return
+        self._pending.append((topic, payload, source))
+        if topic in self.flush_topics:
+            self.flush()
+            return
+        if self._armed:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # a thread without an event loop (tools, tests): no one to flush later
+            self.flush()
+            return
+        self._armed = True
+        self._timer = loop.call_later(self.period_s, self.flush)
+
+    def flush(self) -> None:
+        self._armed = False
+        if self._timer is not None:
+            self._timer.cancel()  # flushed before its time (a flush topic, close): not again for nothing
+            self._timer = None
+        n = 0
+        seen: set[str] = set()
+        while self._pending:
+            topic, payload, source = self._pending.popleft()
+            pub = self._pubs.get(topic)
+            if pub is None:
+                continue
+            try:
+                if source is None:
+                    pub.put(payload)
+                else:
+                    pub.put(payload, source_info=source)
+                n += 1
+            except Exception as exc:  # an undeclared publisher (closing): the rest still go
+                _log.debug("remote_batch_put_failed", topic=topic, error=str(exc))
+            seen.add(topic)
+        for topic in seen:  # a subscriber gone meanwhile: stop holding that topic's messages
+            self._refresh(topic)
+        if n:
+            self.sent += n
+            self.batches += 1
+
+    def stats(self) -> dict[str, Any]:
+        return {"period_s": self.period_s, "sent": self.sent, "batches": self.batches,
+                "remote_topics": len(self._matched)}
+
+    def close(self) -> None:
+        self.flush()
+        self._closed = True
+        for obj in [*self._listeners.values(), *self._pubs.values()]:
+            with contextlib.suppress(Exception):
+                obj.undeclare()
+        self._listeners.clear()
+        self._pubs.clear()
+
+
 class Bus:
     """One zenoh session per process. See docs/architecture.md for the API contract."""
 
@@ -622,6 +733,10 @@ class Bus:
         self._tagged: set[str] = set()
         self._source_sn: dict[str, int] = {}
         self._publishers: dict[str, zenoh.Publisher | zenoh.KeyExpr] = {}
+        # The daemon's messages to other sessions go out together (RemoteBatcher); its own
+        # services get them at once through the local publishers.
+        self._remote_batch: RemoteBatcher | None = (RemoteBatcher(bc.remote_batch_period_s, bc.remote_batch_flush_topics)
+                                                    if bc.mode != "client" and bc.remote_batch_period_s > 0 else None)
         self._subscriptions: list[Subscription[Any]] = []
         self._queryables: list[Queryable] = []
         self._stats: dict[str, _TopicStats] = {}
@@ -709,10 +824,13 @@ class Bus:
             raise TypeError(f"publish({topic!r}): expected a Message, got {type(msg).__name__}")
         # publish_bytes inlined (one frame fewer on the publisher's path, see bench_bus).
         pub = self._publishers.get(topic) or self._declare_publisher(topic)
+        payload = msg.encode()
         if topic in self._tagged:
-            self._put_tagged(topic, pub, msg.encode())
+            self._put_tagged(topic, pub, payload)
         else:  # an untagged topic is one of the daemon's declared publishers (every client topic is tagged)
-            pub.put(msg.encode())  # type: ignore[union-attr]
+            pub.put(payload)  # type: ignore[union-attr]
+            if self._remote_batch is not None:
+                self._remote_batch.add(topic, payload, None)
         self.published += 1
 
     def publish_bytes(self, topic: str, payload: bytes) -> None:
@@ -723,14 +841,25 @@ class Bus:
             self._put_tagged(topic, pub, payload)
         else:
             pub.put(payload)  # type: ignore[union-attr]
+            if self._remote_batch is not None:
+                self._remote_batch.add(topic, payload, None)
         self.published += 1
+
+    def flush_remote(self) -> None:
+        """Send at once what is held for other sessions (``RemoteBatcher``): for a publisher whose
+        pace is the point, such as a replay into a peer bus."""
+        if self._remote_batch is not None:
+            self._remote_batch.flush()
 
     def _put_tagged(self, topic: str, pub: zenoh.Publisher | zenoh.KeyExpr, payload: bytes) -> None:
         sn = self._source_sn[topic] = (self._source_sn.get(topic, 0) + 1) & 0xFFFFFFFF
         if isinstance(pub, zenoh.KeyExpr):  # a client's topic: put through the session (see _declare_publisher)
             self._session.put(pub, payload, source_info=zenoh.SourceInfo(self._source_id, sn))
         else:
-            pub.put(payload, source_info=zenoh.SourceInfo(pub.id, sn))
+            source = zenoh.SourceInfo(pub.id, sn)
+            pub.put(payload, source_info=source)
+            if self._remote_batch is not None:
+                self._remote_batch.add(topic, payload, source)
 
     def _declare_publisher(self, topic: str) -> zenoh.Publisher | zenoh.KeyExpr:
         if any(c in topic for c in "*$?#"):
@@ -741,8 +870,16 @@ class Bus:
         # a bare put or a liveliness token on the key leaves nothing), so a tool publishing on
         # ever new topics would grow the daemon without end. The daemon's own topics go through
         # declared publishers (local, and the fast path of every scan).
-        pub: zenoh.Publisher | zenoh.KeyExpr = (zenoh.KeyExpr(self.key(topic)) if self.mode == "client"
-                                                else self._session.declare_publisher(self.key(topic)))
+        pub: zenoh.Publisher | zenoh.KeyExpr
+        if self.mode == "client":
+            pub = zenoh.KeyExpr(self.key(topic))
+        elif self._remote_batch is not None:
+            # two publishers: this session's subscribers at once, other sessions' in the batch
+            pub = self._session.declare_publisher(self.key(topic), allowed_destination=zenoh.Locality.SESSION_LOCAL)
+            self._remote_batch.declare(topic, self._session.declare_publisher(self.key(topic),
+                                                                              allowed_destination=zenoh.Locality.REMOTE))
+        else:
+            pub = self._session.declare_publisher(self.key(topic))
         self._publishers[topic] = pub
         if self.mode == "client" or self.source_rate_for(topic) > 0:
             self._tagged.add(topic)
@@ -964,7 +1101,8 @@ class Bus:
         return {"mode": self.mode, "prefix": self.prefix, "published": self.published,
                 "subscriptions": len(self._subscriptions), "queryables": len(self._queryables),
                 "callback_errors": self._callback_errors, "topics": self.topic_stats(),
-                "sessions": self.session_watch.stats() if self.session_watch is not None else None}
+                "sessions": self.session_watch.stats() if self.session_watch is not None else None,
+                "remote_batch": self._remote_batch.stats() if self._remote_batch is not None else None}
 
     def _forget(self, obj: Any) -> None:
         for lst in (self._subscriptions, self._queryables):
@@ -991,6 +1129,8 @@ class Bus:
         self._closed = True
         if self.session_watch is not None:
             self.session_watch.close()
+        if self._remote_batch is not None:
+            self._remote_batch.close()  # what is pending goes out first
         for q in list(self._queryables):
             q.close()
         for s in list(self._subscriptions):

@@ -405,3 +405,53 @@ async def test_drop_oldest_while_a_reader_waits_and_close_wakes_it(pair):
     sub.close()
     with pytest.raises(BusClosed):
         await asyncio.wait_for(second, DELIVERY_S)
+
+
+async def test_the_daemons_messages_to_other_sessions_go_out_together_and_whole(pair):
+    """Its own subscribers get each message at once; another session gets the same messages, in
+    order, byte for byte, held until the batch period ends; a scan sends at once with what is
+    held; a topic no other session subscribes is not held at all."""
+    daemon, client = pair
+    remote = client.subscribe("**", None, maxsize=100)
+    await until_matched(daemon, "pose")  # the other session's subscriber (the only one yet)
+    local = daemon.subscribe("**", None, maxsize=100)
+    poses = [Pose(stamp=float(i), frame_id="map", x=1.0, y=2.0, theta=0.1) for i in range(4)]
+    for i, p in enumerate(poses):
+        daemon.publish("pose" if i % 2 else "odom", p)
+    async with asyncio.timeout(5):
+        got_local = [await local.get_item() for _ in poses]  # before the batch went out: none held here
+    batch = daemon.stats()["remote_batch"]
+    assert batch["period_s"] == pytest.approx(0.05) and batch["sent"] == 0, batch
+    async with asyncio.timeout(10):
+        got_remote = [await remote.get_item() for _ in poses]
+    assert got_remote == got_local == [("pose" if i % 2 else "odom", p.encode()) for i, p in enumerate(poses)]
+    batch = daemon.stats()["remote_batch"]
+    assert (batch["sent"], batch["batches"]) == (4, 1), batch
+    daemon.publish("odom", poses[0])
+    daemon.publish("scan", scan(64))  # a flush topic: both go now, not after the period
+    assert daemon.stats()["remote_batch"]["sent"] == 6
+    async with asyncio.timeout(10):
+        assert [(await remote.get_item())[0] for _ in range(2)] == ["odom", "scan"]
+    remote.close()
+    own = daemon.subscribe("nobody_else", None, maxsize=10)
+    daemon.publish_bytes("nobody_else", b"x")
+    async with asyncio.timeout(5):
+        assert await own.get() == b"x"
+    assert daemon.stats()["remote_batch"]["sent"] == 6  # nothing held for a topic only this session subscribes
+
+
+async def test_a_batch_period_of_zero_sends_each_message_at_once(endpoint):
+    daemon = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint], remote_batch_period_s=0)))
+    try:
+        assert daemon.stats()["remote_batch"] is None
+        client = Bus.client(endpoint)
+        try:
+            sub = client.subscribe("pose", Pose, maxsize=10)
+            await until_matched(daemon, "pose")
+            daemon.publish("pose", Pose(stamp=3.0, frame_id="map", x=1.0, y=2.0, theta=0.1))
+            assert (await sub.get(timeout=10)).stamp == 3.0
+            assert client.stats()["remote_batch"] is None  # a client sends each at once
+        finally:
+            client.close()
+    finally:
+        daemon.close()

@@ -78,6 +78,13 @@ class BusConfig(Section):
     limits: BusLimitsConfig = Field(default_factory=BusLimitsConfig, description="message sizes and per-client rates")
     shared_memory: bool = Field(False, description="zenoh shared memory between sessions on this host (off: a local client's large "
                                 "messages go over the socket; on, the daemon maps each sending client's 16 MB pool and keeps it after that client is gone)")
+    remote_batch_period_s: float = Field(0.05, ge=0, le=0.5, description="a peer or router session (the daemon) sends its "
+                                         "messages to other sessions (recorder, viewer, amrctl) together, at most this long after "
+                                         "they were published: zenoh then writes one batch a period instead of waking its transmit "
+                                         "thread for every message; its own services get each message at once; 0 sends each at once (s)")
+    remote_batch_flush_topics: list[str] = Field(default_factory=lambda: ["scan"], description="relative topics sent to other "
+                                                 "sessions at once, with all that is held: the sensor data whose arrival time a "
+                                                 "recording keeps and a replay reproduces")
 
     @model_validator(mode="after")
     def _endpoints_fit_the_mode(self) -> BusConfig:

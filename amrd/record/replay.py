@@ -94,6 +94,7 @@ async def replay(bus: Any, path: str | Path, *, rate: float = 1.0, start_s: floa
         while True:
             log_ns = min(now_log_ns(), end_ns)
             bus.publish("clock", ClockTick(stamp=log_ns / 1e9 + offset_s, rate=rate))
+            bus.flush_remote()
             stats.clock_ticks += 1
             await asyncio.sleep(clock_period_s)
 
@@ -118,6 +119,7 @@ async def replay(bus: Any, path: str | Path, *, rate: float = 1.0, start_s: floa
                 if stop.is_set():
                     break
                 bus.publish_bytes(rec.topic, rec.payload)
+                bus.flush_remote()  # the recorded pace is the point: nothing held for a batch (a peer bus)
                 stats.published += 1
                 stats.per_topic[rec.topic] = stats.per_topic.get(rec.topic, 0) + 1
             stats.complete_file, stats.problem = report.complete, report.problem

@@ -32,6 +32,7 @@ DATA = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" 
 CARTOGRAPHER_M = 0.0375
 GMAPPING_M = 0.060
 TIME_TARGET = 0.20  # issue 13: loop closure adds at most 20 % to a log's time
+LOCAL_MAP_LENGTHS_M = (0.0, 8.0)  # slam.local_map_length_m: the whole map (the default), local maps
 
 
 def solver_comparison() -> None:
@@ -84,12 +85,12 @@ def aces(variants: bool = True) -> None:
     rel = read_relations(aces_dir / "aces.relations")
     cfg = AmrdConfig().slam
     run_offline(scans[:50], cfg, loop_closure=True)  # compile / load every kernel and import GTSAM first
-    print(f"  ACES, no odometry ({len(scans)} scans):")
-    for on in (False, True):
-        res = run_offline(scans, cfg, loop_closure=on)
+    print(f"  ACES, no odometry ({len(scans)} scans), the front end against the whole map and against local maps (slam.local_map_length_m):")
+    for length, on in [(length, on) for length in LOCAL_MAP_LENGTHS_M for on in (False, True)]:
+        res = run_offline(scans, cfg.replaced(local_map_length_m=length), loop_closure=on)
         s = relation_errors(res.stamps, res.poses, rel).summary()
         match_s = float(res.process_s.sum())
-        line = (f"    loop closure {'on ' if on else 'off'} trans {s['trans_mean_m']:.4f} +- {s['trans_std_m']:.4f} m "
+        line = (f"    local map {length:g} m, loop closure {'on ' if on else 'off'} trans {s['trans_mean_m']:.4f} +- {s['trans_std_m']:.4f} m "
                 f"(/ Cartographer {CARTOGRAPHER_M}: x{s['trans_mean_m'] / CARTOGRAPHER_M:.2f}), rot {s['rot_mean_deg']:.3f} deg; "
                 f"matcher {match_s:.2f} s")
         c = res.loop_closer

@@ -103,5 +103,9 @@ def test_the_census_asks_the_recorders_for_every_topic_but_the_sim_only_ones():
     assert all(any(matches(p, t) for p in patterns) for t in census.counts if t != "sim/truth")
     rows = census.per_scan()
     assert rows["health/*"] == pytest.approx((20 / 150, 250.0)) and rows["scan"] == pytest.approx((1.0, 2_000_000 / 150))
+    census.counts["controller/status"] = [40, 4000]  # every topic of the daemon is one the recorder's config takes
+    from amrd.config.recorder import RecorderConfig
+
+    assert RecorderConfig(topics=census.deployed_patterns()).topics == ["cmd/**", "controller/**", "health/**", "mcu/**", "scan/**"]
     census.counts["sim/other"] = [1, 10]  # a deployed topic beside a sim-only one under the same chunk: named alone
     assert "sim/other" in census.deployed_patterns() and "sim/**" not in census.deployed_patterns()

@@ -12,8 +12,8 @@ KNOWN_TOPICS = (
     "scan", "odom", "slam/pose", "slam/map", "map", "amcl/pose", "amcl/particles", "tf/map_odom", "pose",
     "path", "nav/status", "nav/feedback", "tracker/target", "cmd/wheels", "cmd/keyboard", "cmd/stop",
     "cmd/vel/nav", "cmd/vel/teleop", "cmd/vel/arbitrated", "cmd/vel/safe", "arbiter/state",
-    "collision_monitor/state", "costmap/obstacles", "mcu/feedback", "health/daemon", "health/lidar",
-    "sim/truth",
+    "collision_monitor/state", "controller/status", "costmap/obstacles", "mcu/feedback", "health/daemon",
+    "health/lidar", "clock", "sim/truth",
 )
 
 

@@ -181,7 +181,11 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                         threads = _threads_cpu_s() if len(samples) in (0, scans) else None
                         samples.append(Sample(clock.now(), p.stamp, time.process_time(), loop_cpu.snapshot(),
                                               _proc_cpu_s(leg["pid"]) if leg["pid"] else 0.0, threads, run.bus.published,
-                                              scans_seen["n"]))
+                                              scans_seen["n"], remote_batches()))
+
+            def remote_batches() -> int:
+                batch = getattr(run.bus, "_remote_batch", None)
+                return batch.batches if batch is not None else 0
 
             async def take_wheels() -> None:
                 async for _ in wheel_sub:
@@ -234,6 +238,7 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                           f"{f['bench_ms_per_scan']:.2f})"
                           + (f", recorder {f['rec_ms_per_scan']:.2f} ms/scan" if kind != "off" else "")
                           + f", zenoh tx threads {f['tx_ms_per_scan']:.2f} ms/scan, {f['msgs_per_scan']:.1f} messages sent/scan"
+                          + (f" in {f['batches_per_scan']:.1f} batches to the recorder" if kind != "off" else "")
                           + f", scan-to-wheels median {f['lat_med_ms']:.1f} ms over {f['scans']} poses "
                           + f"({f['poses_per_scan']:.2f} of the scans, {f['scans_per_s']:.1f} scans/s; {r.outcome})", flush=True)
                     if not r.succeeded:
@@ -377,6 +382,7 @@ class Sample(NamedTuple):
     threads_cpu_s: dict[str, float] | None  # this process's threads by name (first and last counted scan only)
     published: int                      # messages this process had published
     scans: int                          # scans the LiDAR driver had published
+    remote_batches: int = 0             # the bus's batches to other sessions so far (RemoteBatcher)
 
 
 WORLD = "world"
@@ -462,7 +468,8 @@ def _leg_figures(samples: list[Sample], wheels: list[float], outcome: str, scan_
         return {"threads_ms_per_scan": {}, "outcome": outcome, "scans": 0, "lat": [], "poses_per_scan": math.nan,
                 "scans_per_s": math.nan, **dict.fromkeys(("cpu_ms_per_scan", "process_ms_per_scan", "world_ms_per_scan",
                                                           "bench_ms_per_scan", "rec_ms_per_scan", "tx_ms_per_scan",
-                                                          "msgs_per_scan", "cpu_per_world"), math.nan), "lat_med_ms": math.nan}
+                                                          "msgs_per_scan", "cpu_per_world", "batches_per_scan"), math.nan),
+                "lat_med_ms": math.nan}
     first, last = samples[0], samples[-1]
     n = max(last.scans - first.scans, 1)
     elapsed = last.arrived - first.arrived
@@ -479,6 +486,7 @@ def _leg_figures(samples: list[Sample], wheels: list[float], outcome: str, scan_
             "rec_ms_per_scan": (last.recorder_cpu_s - first.recorder_cpu_s) * 1e3 / n,
             "tx_ms_per_scan": threads.get("tx", 0.0) if threads else math.nan,
             "msgs_per_scan": (last.published - first.published) / n,
+            "batches_per_scan": (last.remote_batches - first.remote_batches) / n,
             "lat_med_ms": float(np.median(lat) * 1e3) if lat else math.nan}
 
 

@@ -38,7 +38,7 @@ def test_leg_figures_take_the_worlds_and_the_benchs_loop_cpu_out_of_the_process(
     from bench.bench_record import BENCH, WORLD, Sample, _leg_figures
 
     first = Sample(10.0, 9.9, 1.0, {WORLD: 0.2, BENCH: 0.05}, 0.0, {"tx": 0.1}, 100, 50)
-    last = Sample(20.0, 19.9, 4.0, {WORLD: 1.2, BENCH: 0.15}, 0.5, {"tx": 0.3}, 2100, 150)
+    last = Sample(20.0, 19.9, 4.0, {WORLD: 1.2, BENCH: 0.15}, 0.5, {"tx": 0.3}, 2100, 150, 250)
     f = _leg_figures([first, last], [10.0, 20.05], "succeeded", 15.0)
     # 100 scans: the process spent 3 s, the world 1 s and the bench 0.1 s of it on the loop thread
     assert f["process_ms_per_scan"] == pytest.approx(30.0)
@@ -46,6 +46,7 @@ def test_leg_figures_take_the_worlds_and_the_benchs_loop_cpu_out_of_the_process(
     assert f["cpu_ms_per_scan"] == pytest.approx(19.0)
     assert f["cpu_per_world"] == pytest.approx(1.9)  # the judged figure: the daemon's CPU over the world's
     assert f["rec_ms_per_scan"] == pytest.approx(5.0) and f["tx_ms_per_scan"] == pytest.approx(2.0)
+    assert f["batches_per_scan"] == pytest.approx(2.5)
     assert f["msgs_per_scan"] == pytest.approx(20.0) and f["lat_med_ms"] == pytest.approx(150.0)
     short = _leg_figures([first], [], "failed", 15.0)  # a leg that ended before its second pose
     assert math.isnan(short["cpu_ms_per_scan"]) and math.isnan(short["cpu_per_world"]) and short["scans"] == 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from typing import ClassVar
 
 import pytest
 
@@ -14,6 +15,7 @@ from amrd.daemon import Daemon
 from amrd.messages import Health, Refusal
 from amrd.service import Service
 from amrd.services import REGISTRY
+from amrd.services.crashy import CrashyService
 
 from conftest import LoopLag, until_matched, wait_until
 
@@ -108,32 +110,38 @@ async def test_crash_restarts_with_backoff_then_failed(registry, endpoint):
         await asyncio.wait_for(d.stop(), 10)
 
 
-async def test_backoff_grows_exponentially(registry, endpoint):
-    cfg = make_config(endpoint, ["crashy"], backoff_initial_s=0.1, backoff_factor=2.0, backoff_max_s=10.0, max_restarts=10)
+class TimedCrashy(CrashyService):
+    """The crashy service, noting when each of its starts began (the supervisor's restart
+    times themselves, not when a poll saw them)."""
+
+    starts: ClassVar[list[float]] = []
+
+    async def start(self) -> None:
+        TimedCrashy.starts.append(time.monotonic())
+        await super().start()
+
+
+async def test_backoff_grows_exponentially(registry, endpoint, monkeypatch):
+    monkeypatch.setitem(REGISTRY, "timed_crashy", f"{__name__}:TimedCrashy")
+    monkeypatch.setattr(TimedCrashy, "starts", [])
+    cfg = make_config(endpoint, ["timed_crashy"], backoff_initial_s=0.1, backoff_factor=2.0, backoff_max_s=10.0,
+                      max_restarts=10)
     d = Daemon(cfg, extras={"crashy": {"crash_after_s": 0.0}})
-    starts: list[float] = []
+    starts = TimedCrashy.starts
     try:
-        await asyncio.wait_for(d.start(), 10)
-        runner = d.runners["crashy"]
-        seen = runner.ctx.health.counters.get("runs", 0)
-        t_end = time.monotonic() + 30  # the four starts take 1.4 s of backoff
         async with LoopLag() as lag:
-            while len(starts) < 4 and time.monotonic() < t_end:
-                runs = runner.ctx.health.counters.get("runs", 0)
-                if runs != seen:
-                    seen = runs
-                    starts.append(time.monotonic())
-                await asyncio.sleep(0.005)
+            await asyncio.wait_for(d.start(), 10)
+            # the first start and three restarts: 0.7 s of backoff
+            await wait_until(lambda: len(starts) >= 4, 30, lambda: f"four starts, seen {len(starts)}")
     finally:
         await asyncio.wait_for(d.stop(), 10)
-    assert len(starts) == 4, starts
-    gaps = [b - a for a, b in zip(starts, starts[1:])]
-    # delays 0.2, 0.4, 0.8 s (crash n in the window waits initial * factor**(n-1))
-    late_s = lag.quantile(1.0)  # how late this loop ran: the restart and the poll that sees it
-    for gap, want in zip(gaps, (0.2, 0.4, 0.8)):
+    gaps = [b - a for a, b in zip(starts, starts[1:4])]
+    # delays 0.1, 0.2, 0.4 s (crash n in the window waits initial * factor**(n-1))
+    late_s = lag.quantile(1.0)  # how late this loop ran: a restart is late by that, never early
+    for gap, want in zip(gaps, (0.1, 0.2, 0.4)):
         # never sooner than the backoff (so a constant or linear backoff fails), later only by
         # the loop's lateness on a loaded machine (so a factor of 3 fails)
-        assert want * 0.9 <= gap <= want + 0.5 + 2 * late_s, (gaps, late_s)
+        assert want * 0.9 <= gap <= want + 0.05 + 2 * late_s, (gaps, late_s)
 
 
 async def test_failed_start_is_a_crash_and_does_not_block_the_others(registry, endpoint):

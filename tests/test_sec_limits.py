@@ -11,6 +11,8 @@ import textwrap
 import time
 from pathlib import Path
 
+import zenoh
+
 from amrd.bus import Bus
 from amrd.config import config_from_dict
 from amrd.messages.types import KeyboardCommand
@@ -37,19 +39,24 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
                 await until_matched(client, topic)
             client.publish_bytes("cmd/keyboard", b"\x00" * 10_000)        # over 256: counted, not decoded
             client.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
-            client.publish_bytes("map", b"m" * 50_000)                   # within the map's limit
+            # within the map's limit; put blocking: a put's default is to drop the message when
+            # the link's queue stays full for a millisecond, and a loaded machine starving zenoh's
+            # sending thread lost this map for good (3 of 6 runs beside a CPU hog at load 7-18)
+            client._session.put(client.key("map"), b"m" * 50_000, congestion_control=zenoh.CongestionControl.BLOCK)
             # (sent once the 50 kB map is in: zenoh may drop a fragmented message still in flight
             # when the link refuses an oversized one behind it; 1 in 6 runs lost the 50 kB map)
             await wait_until(lambda: raw_map.received, 30.0, lambda: f"the 50 kB map (map: {raw_map.stats()})")
-            client.publish_bytes("map", b"M" * 300_000)                  # over the map's limit and the transport cap
-            client.publish_bytes("scan", b"s" * 5_000)                   # over the default
+            # over the default; before the 300 kB map: a message behind one the transport refuses
+            # may go with it (beside a CPU hog this scan never came, 1 in 4 runs)
+            client._session.put(client.key("scan"), b"s" * 5_000, congestion_control=zenoh.CongestionControl.BLOCK)
             # the machine may be loaded: wait for what must arrive (milliseconds, normally)
             await wait_until(lambda: keyboard.received and robot.topic_stats().get("scan", {}).get("decode_errors"), 30.0,
                              lambda: f"the keyboard command and the scan's refusal (keyboard: {keyboard.stats()}, "
                                      f"scan: {robot.topic_stats().get('scan')})")
+            client.publish_bytes("map", b"M" * 300_000)                  # over the map's limit and the transport cap
             await asyncio.sleep(0.3)
-            reply = await client.query("goal", {"x": "y" * 100_000}, timeout=3.0)
-            small = await client.query("goal", {"op": "status"}, timeout=3.0)
+            reply = await client.query("goal", {"x": "y" * 100_000}, timeout=10.0)
+            small = await client.query("goal", {"op": "status"}, timeout=10.0)
         assert keyboard.received == 1 and keyboard.errors == 1 and "exceeds the 256-byte limit" in keyboard.last_error
         # the 300 kB map is never delivered: zenoh's transport cap drops it, or (it does not always
         # before the transport's first fragments are in) the topic limit counts it

@@ -235,8 +235,10 @@ async def test_refusals_name_the_reason_and_leave_the_active_goal():
             rr = await s.client.query("goal", req, timeout=5)
             assert rr["ok"] is False and rr["reason"] == "bad_request" and words in rr["error"], (req, rr)
         # a goal refused by the planner went accepted -> planning -> failed(reason)
-        refused_ids = {x.goal_id for x in s.statuses if x.state == "failed"}
-        assert len(refused_ids) == 2
+        async with asyncio.timeout(30):  # statuses come on their topic, not with the replies
+            while len(refused_ids := {x.goal_id for x in s.statuses if x.state == "failed"}) < 2:
+                await asyncio.sleep(0.02)
+        assert len(refused_ids) == 2, [(x.goal_id, x.state) for x in s.statuses]
         for gid in refused_ids:
             assert s.states(gid) == ["accepted", "planning", "failed"]
         st = await s.client.query("goal", {"op": "status"}, timeout=5)

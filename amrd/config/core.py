@@ -82,9 +82,13 @@ class BusConfig(Section):
                                          "messages to other sessions (recorder, viewer, amrctl) together, at most this long after "
                                          "they were published: zenoh then writes one batch a period instead of waking its transmit "
                                          "thread for every message; its own services get each message at once; 0 sends each at once (s)")
-    remote_batch_flush_topics: list[str] = Field(default_factory=lambda: ["scan"], description="relative topics sent to other "
-                                                 "sessions at once, with all that is held: the sensor data whose arrival time a "
-                                                 "recording keeps and a replay reproduces")
+    remote_batch_flush_topics: list[str] = Field(default_factory=lambda: ["scan", "nav/status", "nav/feedback"],
+                                                 description="relative topics "
+                                                 "sent to other sessions at once, with all that is held: the sensor data whose arrival "
+                                                 "time a recording keeps and a replay reproduces, and a goal's transitions and feedback "
+                                                 "(rare: 2 Hz at most), which a client orders against each other and against the "
+                                                 "navigator's query replies (a refused goal's 'failed' status before the reply that "
+                                                 "refused it, the last feedback right after the final status, as without batches)")
 
     @model_validator(mode="after")
     def _endpoints_fit_the_mode(self) -> BusConfig:

@@ -311,6 +311,21 @@ def test_deskewing_the_scan_while_turning(room):
     assert fixed[:, 1].mean() < 0.5 * plain[:, 1].mean()
 
 
+def _tracking(grid: OccupancyGrid, cfg: AmclConfig, truth, std_xyt):
+    """A filter on ``grid`` started at ``truth`` (``std_xyt``: the initial std devs) and its
+    noisy LiDAR, after five forced updates from there (w_slow: the long-term fit of the
+    tracked pose); each must be localized with no jump."""
+    amcl = Amcl(cfg, MOUNT, seed=cfg.seed)
+    amcl.set_map(grid)
+    amcl.set_initial_pose(truth, np.diag(np.square(std_xyt)))
+    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(cfg.seed), mount=MOUNT)
+    for _ in range(5):
+        amcl.force_update = True
+        first = amcl.update((0.0, 0.0, 0.0), *lidar.scan(truth))
+        assert first is not None and first.localized and first.jump == "", first
+    return amcl, lidar
+
+
 def _twin_rooms() -> OccupancyGrid:
     """Two identical 4 m x 3 m rooms (same cabinet in the same corner), 6 m apart: a scan fits
     a pose in one exactly as well as the same pose in the other (a repetitive floor)."""
@@ -330,17 +345,10 @@ def _twin_room_filter(far_share: float, robot_in_twin: bool):
     now elsewhere in the twin room (carried there unseen, turned: the tracked pose no longer fits
     the scan), and the moved particles around it."""
     grid = _twin_rooms()
-    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, global_jump_min_loss_per_beam=0.2)
-    amcl = Amcl(cfg, MOUNT, seed=71)
-    amcl.set_map(grid)
     truth = (2.0, 1.6, 0.3)
-    amcl.set_initial_pose(truth, np.diag([0.05 ** 2, 0.05 ** 2, 0.03 ** 2]))
-    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(71), mount=MOUNT)
+    cfg = AmclConfig(seed=71, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, global_jump_min_loss_per_beam=0.2)
+    amcl, lidar = _tracking(grid, cfg, truth, (0.05, 0.05, 0.03))
     odom = (0.0, 0.0, 0.0)
-    for _ in range(5):  # w_slow: the long-term fit of the tracked pose
-        amcl.force_update = True
-        first = amcl.update(odom, *lidar.scan(truth))
-        assert first is not None and first.localized and first.jump == ""
     pf = amcl.pf
     n = pf.n
     k = int(round(far_share * n))
@@ -440,17 +448,10 @@ def test_a_split_along_a_featureless_corridor_is_no_evidence_for_a_jump(heading_
     the far cluster is dismissed (the cloud placed back at the tracked pose), never held as a
     contender and later taken: its better fit is its heading's, which the tracked place has too."""
     grid = _corridor()
-    cfg = AmclConfig(seed=93, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, laser_max_range_m=12.0)
-    amcl = Amcl(cfg, MOUNT, seed=93)
-    amcl.set_map(grid)
     truth = (27.0, 1.5, 0.0)
-    amcl.set_initial_pose(truth, np.diag([0.03 ** 2, 0.03 ** 2, 0.01 ** 2]))
-    lidar = NoisyLidar(RayCaster(grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD), np.random.default_rng(93), mount=MOUNT)
+    cfg = AmclConfig(seed=93, recovery_alpha_slow=0.0, recovery_alpha_fast=0.0, laser_max_range_m=12.0)
+    amcl, lidar = _tracking(grid, cfg, truth, (0.03, 0.03, 0.01))
     odom = (0.0, 0.0, 0.0)
-    for _ in range(5):
-        amcl.force_update = True
-        first = amcl.update(odom, *lidar.scan(truth))
-        assert first is not None and first.localized and first.jump == "", first
     pf = amcl.pf
     n = pf.n
     k = int(round(0.95 * n))

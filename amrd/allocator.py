@@ -8,8 +8,9 @@ after one large message every buffer up to that size is carved out of an arena i
 mapped and unmapped. ``apply_policy`` caps the arenas and fixes the thresholds with ``mallopt``
 (in force only for arenas made afterwards: the daemon calls it before its bus opens, before
 zenoh's threads exist); ``Trimmer`` gives free pages back with ``malloc_trim(0)`` at a period
-(the health loop calls it) and counts what that released and cost. On another C library
-(musl) every call is a no-op and ``available()`` is false.
+(the health loop calls it) and counts what that released and cost, and the resident memory
+right after it (the figure to watch for a leak: between two trims the arenas hold what was
+freed since). On another C library (musl) every call is a no-op and ``available()`` is false.
 
 ``malloc_info()`` reads glibc's per-arena report (``malloc_info(0, FILE*)``, XML): each arena's
 size, free bytes in fastbins and in the other bins (the top chunk included) and their counts.
@@ -133,16 +134,18 @@ def rss_bytes() -> int:
         return int(f.read().split()[1]) * _PAGE
 
 
-def trim() -> tuple[int, float]:
+def trim() -> tuple[int, float, int]:
     """``malloc_trim(0)``: the top of every arena and every whole free page inside one back to
-    the system; returns the resident bytes that released and the seconds it took."""
+    the system; returns the resident bytes that released, the seconds it took and the resident
+    bytes right after it (what the process holds: in use, or pinned between live chunks)."""
     if _LIBC is None:
-        return 0, 0.0
+        return 0, 0.0, 0
     before = rss_bytes()
     t0 = time.perf_counter()
     _LIBC.malloc_trim(0)
     took = time.perf_counter() - t0
-    return before - rss_bytes(), took
+    after = rss_bytes()
+    return before - after, took, after
 
 
 @dataclass
@@ -183,6 +186,9 @@ class Trimmer:
         self.trims = 0
         self.released_bytes = 0
         self.last_released_bytes = 0
+        # resident memory right after the last trim: the figure to trend for a leak (a look at
+        # any other moment also holds what was freed since the last trim, up to ~10 MB)
+        self.last_rss_after_bytes = 0
         self.max_s = 0.0
         self.total_s = 0.0
         self._last = self._noted = time.monotonic()
@@ -210,9 +216,10 @@ class Trimmer:
             return False
         self._noted = now
         self._last = now
-        released, took = trim()
+        released, took, after = trim()
         self.trims += 1
         self.last_released_bytes = released
+        self.last_rss_after_bytes = after
         self.released_bytes += max(released, 0)
         self.total_s += took
         self.max_s = max(self.max_s, took)
@@ -223,5 +230,6 @@ class Trimmer:
         return {"arenas": self.arenas, "malloc_in_use_mb": round(self.malloc_mb, 3), "malloc_free_mb": round(self.malloc_free_mb, 3),
                 "trims": self.trims, "trim_released_mb": round(self.released_bytes / 1e6, 3),
                 "trim_last_released_mb": round(self.last_released_bytes / 1e6, 3),
+                "rss_after_trim_mb": round(self.last_rss_after_bytes / 1e6, 3),
                 "trim_ms_max": round(self.max_s * 1e3, 3),
                 "trim_ms_mean": round(self.total_s * 1e3 / self.trims, 3) if self.trims else 0.0}

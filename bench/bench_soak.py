@@ -13,23 +13,57 @@ banned client costs; what the session bound
 (``bus.limits.max_declarations_per_session``) leaves of a client publishing on 4000 new topics;
 and what the daemon keeps after each of three such clients has closed (malloc in use, RSS
 before and after ``malloc_trim(0)``, Python objects: bounded, or growing with every session).
-Then, at the start (after a first leg that succeeded, numba warm), the middle and the end:
+Then, at the start (after a first leg that succeeded, numba warm), the end of the warm-up, the
+middle and the end:
 resident memory, glibc malloc in use and kept free, live objects by type (and tracemalloc's
 sites with ``--tracemalloc``), threads (zenoh's included), open file descriptors and the sim's
 own history; per leg its outcome; and at each look where the resident memory is (the brk heap,
 the thread arenas' heaps, stacks, other anonymous mappings, files), glibc's arenas one by one
 (``malloc_info``) and Python's object allocator. The growth from start to end is split into
 the sim's history, zenoh's state for the topics the remote sessions hold open at the end
-(bounded: at most the session bound each), and the rest, which must stay under
-``--rest-limit-mb``; the flooder must have been refused (exit code 1 otherwise).
+(bounded: at most the session bound each), and the rest; what is judged is the trend below.
 
-What is judged is resident memory as the daemon holds it under its own malloc policy (the
-``allocator`` section, applied by this process before its first session as the daemon's start
-applies it; ``--glibc-defaults`` for glibc's own): the operator and systemd's ``MemoryMax`` see
-that. Earlier versions read it after a ``malloc_trim(0)`` of the bench's own, which the daemon
-did not do; that figure (what a trim cannot give back: memory in use, pages pinned between live
-chunks, and the thread arenas' top chunks, which ``malloc_trim`` leaves alone) is still printed,
-not judged.
+The rule (what is judged, and why). A leak is growth without bound: memory that rises with the
+work done, for as long as the robot runs. Two things make resident memory move that are not
+that, and the rule must not take either for it:
+
+- the daemon's own trim cycle: between two of its ``malloc_trim(0)`` calls
+  (``allocator.trim_period_s``, 10 s) the arenas keep what was freed, up to about 10 MB, and
+  each trim gives it back; a single look falls anywhere in that swing. So the series judged is
+  the resident memory *just after each of the daemon's own trims* (``allocator.rss_after_trim_mb``
+  in ``health/daemon``, read by the daemon right after its call): what the daemon holds under its
+  own malloc policy (the ``allocator`` section, applied by this process before its first session
+  as the daemon's start applies it; ``--glibc-defaults`` for glibc's own), not what the bench
+  freed, one sample per trim (about 90 in a 30-minute soak at time scale 2). The sim's truth
+  history at that moment and zenoh's state for the topics the remote sessions then hold open
+  (bounded by the session bound; ``key_cost`` measures it per key) are taken out of each sample.
+- a one-time warm-up: the first minutes fill caches and reach the allocators' high water for a
+  repeating workload (glibc's and Python's arenas are sized by the largest working set seen so
+  far, and keep it; zenoh's per-link buffers; the first ban cycle of the topic flooder). The
+  first ``--warmup-minutes`` of sim time after the start look (5: three round trips of the two
+  legs, about 1.5 sim minutes each, and the flooder's first refusal and 60-s ban at time scale 2)
+  are left out of the fit. The exclusion cannot hide a leak: a leak does not stop at minute 5, so
+  what it adds after that shows in the fit. What the warm-up added is printed, split into malloc
+  in use, glibc's free memory, Python's object arenas and live objects by type (a look at the
+  first leg past the warm-up, each side after a trim of the bench's own), so that it is shown to
+  be caches and high water, not taken on trust.
+
+The judgement: a least-squares line through the post-warm-up samples (sim minutes against MB);
+its slope times the run's length (sim minutes from the start look to the end) is the growth the
+run shows, with its 95 % interval. Consecutive samples are not independent (what the heap holds
+drifts slowly), so the interval uses the effective sample size of the residuals' lag-1
+autocorrelation r (n (1 - r) / (1 + r), the usual correction for trends in serially correlated
+series): a wander is not taken for evidence either way. PASS when the interval's top is within
+``--rest-limit-mb`` (8 MB), FAIL when its bottom is beyond it, INCONCLUSIVE otherwise (fewer than
+three effective samples included); the exit code is 0 on PASS only. A step after the warm-up
+tilts the line (a step in mid-run by 1.5 times its size over the window) and is judged as growth;
+a step in the last tenth of the run is barely seen: the soak's length bounds what it can tell.
+The key state must stay within two sessions' bound and the flooder must have been refused.
+
+Still printed, not judged: the growth between two single looks (the start and the end, as held
+and after the bench's own ``malloc_trim(0)``), split into history, key state and the rest; a look
+after a trim of the bench's own also shows what a trim cannot give back (memory in use, pages
+pinned between live chunks, and the thread arenas' top chunks, which ``malloc_trim`` leaves alone).
 
 Run: ``python -m bench soak --timeout 2400`` (30 sim minutes at time scale 2 take about 16 wall
 minutes, more than the runner's default 900 s); ``AMRD_SOAK_SIM_MINUTES=5 AMRD_SOAK_TIME_SCALE=2
@@ -444,6 +478,22 @@ async def recover(clock) -> None:
     await clock.sleep(3.0)
 
 
+async def after_trims(daemon, world, clock, sim0: float, out: list[dict], poll_s: float = 0.2) -> None:
+    """One sample per trim of the daemon's own: sim minutes since the start look, the resident
+    memory the daemon read right after its trim, the sim's history and the topics remote sessions
+    held open then (read within ``poll_s`` of the trim: the history grows ~1 MB a sim minute)."""
+    trimmer = daemon.trimmer
+    seen = trimmer.trims
+    while True:
+        await asyncio.sleep(poll_s)
+        if trimmer.trims != seen:
+            seen = trimmer.trims
+            watch = daemon.bus.session_watch
+            out.append({"t_min": (clock.now() - sim0) / 60.0, "rss_mb": trimmer.last_rss_after_bytes / 2**20,  # MiB, as resources()
+                        "hist_mb": history_mb(world),
+                        "live_topics": max(watch.counts().values(), default=0) if watch is not None else 0})
+
+
 async def soak(args: argparse.Namespace) -> dict:
     from amrd.cli import sim as sim_cli
     from amrd.log import configure_logging
@@ -458,7 +508,9 @@ async def soak(args: argparse.Namespace) -> dict:
     legs = [(3.8, 2.8), (config.sim.start.x_m, config.sim.start.y_m)]
     outcomes: dict[str, int] = {}
     attacker = log = flooder = flood_log = None
-    looks: list[dict] = []  # start, middle, end: resources, the attacker's counts, objects, a tracemalloc snapshot
+    trim_task: asyncio.Task[None] | None = None
+    looks: list[dict] = []  # start, warm-up, middle, end: resources, the attacker's counts, objects, a tracemalloc snapshot
+    trims: list[dict] = []  # one per trim of the daemon's own from the start look on: the series judged
 
     def look(name: str, world) -> None:
         # "held": memory as the daemon holds it under its own allocator policy (what is judged);
@@ -501,6 +553,8 @@ async def soak(args: argparse.Namespace) -> dict:
             await recover(clock)
             start, sim0, wall0 = looks[0]["held"], clock.now(), time.monotonic()
             samples = [(0.0, start)]
+            trim_task = asyncio.get_running_loop().create_task(after_trims(run.daemon, world, clock, sim0, trims),
+                                                               name="soak-trims")
             k = 1
             while clock.now() - sim0 < args.sim_minutes * 60.0 and time.monotonic() - wall0 < wall_budget:
                 r = await drive_to_goal(run, legs[k % 2], timeout_s=240.0)
@@ -515,18 +569,25 @@ async def soak(args: argparse.Namespace) -> dict:
                 print(f"  leg {k} {key}: sim {t_min:.1f} min, RSS {x['rss_mb']:.1f} MB (history {x['hist_mb']:.1f}, "
                       f"malloc {x['malloc_mb']:.1f} + {x['malloc_free_mb']:.1f} free), threads {x['threads']}, fds {x['fds']}",
                       flush=True)
-                if len(looks) == 1 and t_min >= args.sim_minutes / 2:
+                names = [x["name"] for x in looks]
+                if "warm-up" not in names and t_min >= args.warmup_minutes:
+                    look("warm-up", world)  # what the warm-up added, shown (see the rule)
+                    await recover(clock)
+                elif "middle" not in names and t_min >= args.sim_minutes / 2:
                     look("middle", world)
                     await recover(clock)
                 k += 1
                 if r.collision:  # the world holds the robot where it touched: every later leg would end at once
                     print(f"  soak ended early at sim {t_min:.1f} min: the robot touched an obstacle ({r.detail})", flush=True)
                     break
+            trim_task.cancel()  # the end look's trim of the bench's own is not one of the daemon's
             look("end", world)
             end, sim_s, wall_s = looks[-1]["held"], clock.now() - sim0, time.monotonic() - wall0
             status = daemon.daemon_health()["counters"]
             health = daemon.health()
         finally:
+            if trim_task is not None:
+                trim_task.cancel()
             for p in (attacker, flooder):
                 if p is not None:
                     p.terminate()
@@ -548,7 +609,7 @@ async def soak(args: argparse.Namespace) -> dict:
             after_trim = {**resources(world), "trimmed": trimmed}
     return {"start": start, "end": end, "sim_s": sim_s, "wall_s": wall_s, "outcomes": outcomes,
             "sent": log.line if log else "", "flood": flood_log.line if flood_log else "", "samples": samples,
-            "counters": status, "health": health, "looks": looks, "after": after, "after_trim": after_trim}
+            "counters": status, "health": health, "looks": looks, "after": after, "after_trim": after_trim, "trims": trims}
 
 
 def split_growth(looks: list[dict], kb_per_key: float, which: str = "held") -> dict[str, float]:
@@ -567,6 +628,50 @@ def split_growth(looks: list[dict], kb_per_key: float, which: str = "held") -> d
     # (its pages become resident as it fills): only the resident growth has it to take out
     return {"rss": rss, "hist": hist, "keys": keys, "zenoh_keys": zenoh_keys, "rest": rss - hist - zenoh_keys,
             "malloc": malloc, "malloc_rest": malloc - zenoh_keys, "free": free}
+
+
+def trend_verdict(t_min: list[float], y_mb: list[float], run_minutes: float, warmup_minutes: float, limit_mb: float,
+                  confidence: float = 0.95) -> dict[str, Any]:
+    """The soak's rule on a series (sim minutes, MB): the least-squares line through the samples
+    from ``warmup_minutes`` on, its slope times ``run_minutes`` as the run's growth, and that
+    growth's two-sided interval at ``confidence`` with the effective sample size of the residuals'
+    lag-1 autocorrelation (n (1 - r) / (1 + r), r > 0 only). PASS when the interval's top is within
+    ``limit_mb``, FAIL when its bottom is beyond it, INCONCLUSIVE otherwise or with fewer than three
+    effective samples. Also the warm-up step: the line at ``warmup_minutes`` less the first sample."""
+    import numpy as np
+    from scipy import stats
+
+    t, y = np.asarray(t_min, dtype=float), np.asarray(y_mb, dtype=float)
+    keep = np.isfinite(t) & np.isfinite(y)
+    t, y = t[keep], y[keep]
+    post = t >= warmup_minutes
+    tp, yp = t[post], y[post]
+    out: dict[str, Any] = {"n": int(len(tp)), "n_eff": float(len(tp)), "r1": float("nan"), "slope": float("nan"),
+                           "growth": float("nan"), "low": float("nan"), "high": float("nan"), "step": float("nan"),
+                           "whole": float(y[-1] - y[0]) if len(y) >= 2 else float("nan"), "verdict": "INCONCLUSIVE"}
+    if len(tp) < 3 or np.ptp(tp) <= 0:
+        return out
+    tm = tp.mean()
+    sxx = float(((tp - tm) ** 2).sum())
+    slope = float(((tp - tm) * (yp - yp.mean())).sum() / sxx)
+    intercept = float(yp.mean() - slope * tm)
+    resid = yp - (intercept + slope * tp)
+    order = np.argsort(tp)
+    e = resid[order]
+    denom = float((e ** 2).sum())
+    # a series on its line to rounding has no serial correlation to speak of
+    r1 = float((e[1:] * e[:-1]).sum() / denom) if denom > 1e-18 * max(1.0, float((yp ** 2).sum())) else 0.0
+    n = len(tp)
+    n_eff = n * (1 - r1) / (1 + r1) if r1 > 0 else float(n)
+    out.update(slope=slope, growth=slope * run_minutes, r1=r1, n_eff=n_eff,
+               step=float(intercept + slope * warmup_minutes - y[np.argmin(t)]))
+    if n_eff < 3:
+        return out
+    se = float(np.sqrt(denom / (n_eff - 2) / sxx))
+    half = float(stats.t.ppf(0.5 + confidence / 2, n_eff - 2)) * se * run_minutes
+    low, high = slope * run_minutes - half, slope * run_minutes + half
+    out.update(low=low, high=high, verdict="PASS" if high <= limit_mb else "FAIL" if low > limit_mb else "INCONCLUSIVE")
+    return out
 
 
 def _top_growth(before: tracemalloc.Snapshot, after: tracemalloc.Snapshot, n: int = 12) -> list[str]:
@@ -590,7 +695,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tracemalloc", type=int, default=int(os.environ.get("AMRD_SOAK_TRACEMALLOC", "0")),
                    help="trace Python allocations with this many frames and print the sites that grew (slow)")
     p.add_argument("--rest-limit-mb", type=float, default=float(os.environ.get("AMRD_SOAK_REST_LIMIT_MB", "8")),
-                   help="fail when resident memory grew by more than this beyond the sim's history and zenoh's key state")
+                   help="fail when the growth over the run (the trend of RSS after the daemon's trims, less the sim's history and zenoh's key state) may exceed this")
+    p.add_argument("--warmup-minutes", type=float, default=float(os.environ.get("AMRD_SOAK_WARMUP_MINUTES", "5")),
+                   help="sim minutes after the start look left out of the rule's fit (their step is printed apart)")
     p.add_argument("--measure-only", action="store_true", help="the measurements on fresh sessions only, no soak")
     from amrd.config.allocator import AllocatorConfig
 
@@ -698,16 +805,55 @@ def main(argv: list[str] | None = None) -> int:
     g = split_growth(r["looks"], kc["declared"])
     bound = int(w.get("bound") or 0)
     key_budget = 2 * bound * kc["declared"] / 1024.0  # two client sessions, each at most its bound
-    ok_rest = g["rest"] <= args.rest_limit_mb
     ok_keys = bound > 0 and g["zenoh_keys"] <= key_budget and (w.get("refused") or 0) >= 1
-    ok = ok_rest and ok_keys
-    print(f"  growth {r['looks'][0]['name']} -> {r['looks'][-1]['name']}: RSS {g['rss']:+.1f} MB = sim history {g['hist']:+.1f} MB "
-          f"+ zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']:+d} topics open x {kc['declared']:.1f} kB; bounded at "
-          f"{key_budget:.1f} MB: {bound} per session) + the rest {g['rest']:+.1f} MB (malloc in use {g['malloc']:+.1f} MB, of it "
-          f"beyond the key state {g['malloc_rest']:+.1f} MB; free memory glibc keeps {g['free']:+.1f} MB): "
-          f"{'PASS' if ok else 'FAIL'} (the rest <= {args.rest_limit_mb:g} MB: {'yes' if ok_rest else 'NO'}; key state "
-          f"bounded and the flooder refused: {'yes' if ok_keys else 'NO'})")
+    print(f"  growth {r['looks'][0]['name']} -> {r['looks'][-1]['name']} between two single looks as held (not judged): RSS "
+          f"{g['rss']:+.1f} MB = sim history {g['hist']:+.1f} MB + zenoh key state {g['zenoh_keys']:+.1f} MB ({g['keys']:+d} topics "
+          f"open x {kc['declared']:.1f} kB; bounded at {key_budget:.1f} MB: {bound} per session) + the rest {g['rest']:+.1f} MB "
+          f"(malloc in use {g['malloc']:+.1f} MB, of it beyond the key state {g['malloc_rest']:+.1f} MB; free memory glibc keeps "
+          f"{g['free']:+.1f} MB)")
+    for a, b in zip(r["looks"], r["looks"][1:]):
+        if a["name"] in ("start", "warm-up"):
+            print("  " + what_grew(a, b))
+    series = rest_series(r["trims"], kc["declared"])
+    trend = trend_verdict([x[0] for x in series], [x[1] for x in series], r["sim_s"] / 60.0, args.warmup_minutes,
+                          args.rest_limit_mb)
+    step = max(1, len(series) // 12)
+    print(f"  RSS just after each of the daemon's {len(series)} trims, less the history and the key state (sim min: MB): "
+          + "  ".join(f"{t:.1f}: {y:.1f}" for t, y in series[::step] + series[-1:]))
+    print(f"  the rule: {trend['n']} samples after the {args.warmup_minutes:g}-min warm-up (warm-up step {trend['step']:+.1f} MB, "
+          f"the whole series' first to last {trend['whole']:+.1f} MB); slope {trend['slope'] * 60:+.2f} MB per sim hour, lag-1 "
+          f"autocorrelation {trend['r1']:.2f} (effective samples {trend['n_eff']:.1f}); growth over the run's "
+          f"{r['sim_s'] / 60:.1f} sim min {trend['growth']:+.1f} MB, 95 % interval [{trend['low']:+.1f}, {trend['high']:+.1f}] "
+          f"against {args.rest_limit_mb:g} MB: {trend['verdict']}; key state bounded and the flooder refused: "
+          f"{'yes' if ok_keys else 'NO'}")
+    ok = trend["verdict"] == "PASS" and ok_keys
+    print(f"  verdict: {'PASS' if ok else 'FAIL' if trend['verdict'] == 'FAIL' or not ok_keys else 'INCONCLUSIVE'}")
     return 0 if ok else 1
+
+
+def rest_series(trims: list[dict], kb_per_key: float) -> list[tuple[float, float]]:
+    """The series the rule judges: (sim minutes, resident MB right after a trim of the daemon's
+    own less the sim's history and zenoh's state for the topics remote sessions held open)."""
+    return [(x["t_min"], x["rss_mb"] - x["hist_mb"] - x["live_topics"] * kb_per_key / 1024.0) for x in trims]
+
+
+def what_grew(a: dict, b: dict) -> str:
+    """One look to the next, each after a trim of the bench's own: RSS less the history, with
+    malloc in use, glibc's free memory, Python's object arenas (1 MiB each) and the rest
+    (mapped code and files, stacks, pages pinned between live chunks), and the live objects that
+    grew by type: what a warm-up consists of."""
+    x, y = a["res"], b["res"]
+    rss = (y["rss_mb"] - y["hist_mb"]) - (x["rss_mb"] - x["hist_mb"])
+    malloc = y["malloc_mb"] - x["malloc_mb"]  # the history is one allocation of its capacity: in use from the start
+    free = y["malloc_free_mb"] - x["malloc_free_mb"]
+    py = (b["detail"]["py_arenas"] - a["detail"]["py_arenas"]) * 2**20 / 1e6
+    anon = b["detail"]["rss_anon_mb"] - a["detail"]["rss_anon_mb"]
+    files = b["detail"]["rss_file_mb"] - a["detail"]["rss_file_mb"]
+    grown = sorted(((n, c - a["objects"].get(n, 0)) for n, c in b["objects"].items() if c > a["objects"].get(n, 0)),
+                   key=lambda g: -g[1])[:6]
+    return (f"{a['name']} -> {b['name']} (each after the bench's trim): RSS less history {rss:+.1f} MB (anonymous {anon:+.1f}, "
+            f"files {files:+.1f}); malloc in use {malloc:+.1f} MB, glibc free {free:+.1f} MB, Python's object "
+            f"arenas {py:+.1f} MB; objects grown: " + (", ".join(f"{n} +{c}" for n, c in grown) or "none"))
 
 
 if __name__ == "__main__":

@@ -10,7 +10,9 @@ mapped and unmapped. ``apply_policy`` caps the arenas and fixes the thresholds w
 zenoh's threads exist); ``Trimmer`` gives free pages back with ``malloc_trim(0)`` at a period
 (the health loop calls it) and counts what that released and cost, and the resident memory
 right after it (the figure to watch for a leak: between two trims the arenas hold what was
-freed since). On another C library (musl) every call is a no-op and ``available()`` is false.
+freed since). ``child_environment`` gives a child process the same arena cap and thresholds as
+glibc's environment variables, in force from its first allocation. On another C library (musl)
+every call is a no-op and ``available()`` is false.
 
 ``malloc_info()`` reads glibc's per-arena report (``malloc_info(0, FILE*)``, XML): each arena's
 size, free bytes in fastbins and in the other bins (the top chunk included) and their counts.
@@ -146,6 +148,34 @@ def trim() -> tuple[int, float, int]:
     took = time.perf_counter() - t0
     after = rss_bytes()
     return before - after, took, after
+
+
+# glibc reads these at a process's start, before its first allocation (mallopt(3), "ENVIRONMENT"):
+# what ``apply_policy`` sets, for a child process
+_ENV = {"arena_max": ("MALLOC_ARENA_MAX", "glibc.malloc.arena_max"),
+        "mmap_threshold_bytes": ("MALLOC_MMAP_THRESHOLD_", "glibc.malloc.mmap_threshold"),
+        "trim_threshold_bytes": ("MALLOC_TRIM_THRESHOLD_", "glibc.malloc.trim_threshold")}
+
+
+def child_environment(arena_max: int, mmap_threshold_bytes: int, trim_threshold_bytes: int,
+                      base: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment of a child process that should run under the same policy as this one:
+    ``base`` (default: this process's environment) with glibc's variables for each setting that
+    is not 0 (0 leaves whatever the parent inherited, as ``apply_policy`` leaves glibc's own); the
+    same settings in an inherited ``GLIBC_TUNABLES`` are dropped so that only ours is in force."""
+    env = dict(os.environ if base is None else base)
+    values = {"arena_max": arena_max, "mmap_threshold_bytes": mmap_threshold_bytes, "trim_threshold_bytes": trim_threshold_bytes}
+    ours = {tunable for name, (_, tunable) in _ENV.items() if values[name] > 0}
+    for name, (var, _) in _ENV.items():
+        if values[name] > 0:
+            env[var] = str(values[name])
+    if ours and env.get("GLIBC_TUNABLES"):
+        kept = [kv for kv in env["GLIBC_TUNABLES"].split(":") if kv.split("=", 1)[0] not in ours]
+        if kept:
+            env["GLIBC_TUNABLES"] = ":".join(kept)
+        else:
+            del env["GLIBC_TUNABLES"]
+    return env
 
 
 @dataclass

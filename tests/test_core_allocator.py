@@ -118,6 +118,7 @@ def test_the_trimmer_keeps_its_period_and_counts():
     assert not t.maybe_trim(now + 15.0) and t.maybe_trim(now + 20.5) and t.trims == 2
     c = t.counters()
     assert c["trims"] == 2 and c["trim_ms_max"] >= c["trim_ms_mean"] > 0, c
+    assert c["rss_after_trim_mb"] == pytest.approx(allocator.rss_bytes() / 1e6, rel=0.5), c  # read right after the trim
     assert not allocator.Trimmer(0.0).maybe_trim(now + 1e6)  # 0: never
 
 
@@ -125,3 +126,106 @@ def test_the_allocator_section_is_bounded():
     for bad in ({"arena_max": -1}, {"mmap_threshold_kb": 1 << 20}, {"trim_period_s": float("inf")}, {"trim_period_s": -1.0}):
         with pytest.raises(ConfigError, match="allocator"):
             config_from_dict({"allocator": bad})
+
+
+CHILD = r'''
+import ctypes, json, sys, threading
+# first, before any import could free a large block (glibc's threshold rises to the largest freed)
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks",
+                                               "uordblks", "fordblks", "keepcost")]
+libc.mallinfo2.restype = MallInfo2
+mapped = libc.mallinfo2().hblks
+block = libc.malloc(200 * 1024)  # over glibc's first mmap threshold (128 kB), under the policy's 256 kB
+mapped = libc.mallinfo2().hblks - mapped
+from amrd import allocator
+barrier = threading.Barrier(9)
+def work():
+    keep = [bytearray(4000) for _ in range(50)]  # the thread's first allocations: an arena of its own while any is left
+    barrier.wait(30)
+    barrier.wait(30)
+threads = [threading.Thread(target=work) for _ in range(8)]
+for t in threads:
+    t.start()
+barrier.wait(30)  # all eight alive at once, each having allocated
+arenas = len(allocator.malloc_info().arenas)
+barrier.wait(30)
+for t in threads:
+    t.join(30)
+print(json.dumps({"arenas": arenas, "mapped": mapped}))
+'''
+
+
+def _child_report(env: dict[str, str]) -> dict:
+    import json
+
+    out = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_the_policy_is_in_force_in_a_child_given_its_environment():
+    """A real child process: with the environment ``child_environment`` gives it, eight threads
+    allocating at once share the capped arenas and a 200 kB block comes from an arena; with the
+    plain environment glibc gives the threads arenas of their own and maps the block."""
+    plain = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
+    plain["GLIBC_TUNABLES"] = "glibc.malloc.arena_max=8:glibc.malloc.tcache_count=7"  # ours replaces its arena_max
+    env = allocator.child_environment(2, 256 * 1024, 1024 * 1024, base=plain)
+    assert env["MALLOC_ARENA_MAX"] == "2" and env["MALLOC_MMAP_THRESHOLD_"] == "262144"
+    assert env["MALLOC_TRIM_THRESHOLD_"] == "1048576" and env["GLIBC_TUNABLES"] == "glibc.malloc.tcache_count=7"
+    capped = _child_report(env)
+    del plain["GLIBC_TUNABLES"]
+    glibc = _child_report(plain)
+    assert capped["arenas"] <= 2 and capped["mapped"] == 0, capped
+    assert glibc["arenas"] > 2 and glibc["mapped"] == 1, glibc
+    # 0: glibc's own, whatever the parent inherited (as apply_policy leaves it)
+    assert allocator.child_environment(0, 0, 0, base={"MALLOC_ARENA_MAX": "4"}) == {"MALLOC_ARENA_MAX": "4"}
+
+
+async def _recorder_child(tmp_path: Path, name: str, arena_max: int) -> tuple[dict, dict[str, str]]:
+    """The recorder service's child under a daemon with ``arena_max``: its health counters once
+    it has trimmed three times, and its environment as the kernel holds it."""
+    from amrd.bus import Bus
+    from amrd.daemon import Daemon
+    from amrd.messages.types import Health
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = config_from_dict({"services": ["recorder"], "bus": {"listen": [endpoint], "multicast_scouting": False},
+                            "recorder": {"folder": str(tmp_path / name), "topics": ["odom"], "ros_views": False},
+                            "allocator": {"arena_max": arena_max, "trim_period_s": 0.3},
+                            "supervisor": {"health_period_s": 0.2}})
+    daemon = Daemon(cfg)
+    await daemon.start()
+    client = Bus.client(endpoint)
+    sub = client.subscribe("health/recorder", Health, maxsize=100)
+    last = None
+    try:
+        async with asyncio.timeout(60):
+            while last is None or last.counters.get("malloc_trims", 0) < 3:
+                last = await sub.get()
+        pid = last.counters["pid"]
+        raw = Path(f"/proc/{pid}/environ").read_bytes()
+    except TimeoutError:
+        raise AssertionError(f"the recorder child did not report three trims; its last health: {last}") from None
+    finally:
+        sub.close()
+        client.close()
+        await daemon.stop()
+    env = dict(kv.split("=", 1) for kv in raw.decode(errors="replace").split("\0") if "=" in kv)
+    return last.counters, env
+
+
+@pytest.mark.timeout(150)
+async def test_the_recorders_child_process_runs_under_the_daemons_policy(tmp_path):
+    counters, env = await _recorder_child(tmp_path, "capped", 2)
+    assert env.get("MALLOC_ARENA_MAX") == "2" and env.get("MALLOC_MMAP_THRESHOLD_") == "262144", env
+    assert env.get("MALLOC_TRIM_THRESHOLD_") == "1048576", env
+    # its zenoh threads have allocated by its third trim: they share the two arenas
+    assert 1 <= counters["malloc_arenas"] <= 2 and counters["rss_mb"] > 10, counters
+    glibc, env = await _recorder_child(tmp_path, "glibc", 0)
+    assert "MALLOC_ARENA_MAX" not in env or os.environ.get("MALLOC_ARENA_MAX") == env["MALLOC_ARENA_MAX"]
+    if "MALLOC_ARENA_MAX" not in os.environ:
+        assert glibc["malloc_arenas"] > 2, glibc  # without the cap glibc gives its threads arenas of their own

@@ -20,11 +20,14 @@ import os
 import sys
 from typing import Any
 
+from .. import allocator
+from ..config.allocator import AllocatorConfig
 from ..config.recorder import RecorderConfig
 from .client_args import add_client_arguments, open_client_bus, stop_on_signals
 from .tool_config import add_config_argument, tool_config
 
 _REC = RecorderConfig()  # the option defaults are the recorder section's (what the service passes)
+_ALLOC = AllocatorConfig()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--status-period-s", type=float, default=0.0,
                    help="print the recording's state as one JSON line on stdout this often (s; 0: never)")
     p.add_argument("--nice", type=int, default=0, help="lower this process's CPU priority by this much (nice)")
+    p.add_argument("--trim-period-s", type=float, default=_ALLOC.trim_period_s,
+                   help="give free malloc pages back to the system (malloc_trim) this often (s; 0: never; the daemon's "
+                        "allocator.trim_period_s; glibc's arena cap and thresholds come from MALLOC_ARENA_MAX etc.)")
     p.add_argument("--stop-with-parent", action="store_true",
                    help="stop cleanly when the parent process is gone (a daemon's child that must not outlive it)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -72,6 +78,8 @@ def _argument_errors(args: argparse.Namespace) -> list[str]:
                       "--max-files and --min-free-mb >= 0")
     if args.status_period_s < 0 or args.nice < 0:
         errors.append("--status-period-s and --nice must be >= 0")
+    if not 0 <= args.trim_period_s < float("inf"):
+        errors.append(f"--trim-period-s must be a finite number >= 0, got {args.trim_period_s}")
     return errors
 
 
@@ -119,9 +127,9 @@ def _sink(args: argparse.Namespace, patterns: list[str], cfg: Any) -> Any:
                             recorder_kwargs=kwargs, floor_setting=args.min_free_name)
 
 
-def _status(sink: Any, stats: Any) -> dict[str, Any]:
+def _status(sink: Any, stats: Any, trimmer: Any = None) -> dict[str, Any]:
     """The recording's state as the status line carries it (RotatingRecorder.status() keys, the
-    same for a single file), plus the subscriptions' counters."""
+    same for a single file), plus the subscriptions' counters and this process's memory."""
     from ..record.rotating import RotatingRecorder
 
     if isinstance(sink, RotatingRecorder):
@@ -131,14 +139,23 @@ def _status(sink: Any, stats: Any) -> dict[str, Any]:
         out = {"state": "recording", "reason": "", "file": str(sink.file_path), "file_bytes": sink.size_bytes(),
                "messages": s.messages}
     out.update(received=stats.received, drops=stats.drops + stats.pending_drops())
+    if trimmer is not None and allocator.available():
+        out.update(rss_mb=round(allocator.rss_bytes() / 1e6, 3), malloc_arenas=trimmer.arenas, malloc_trims=trimmer.trims)
     return out
 
 
-async def _report_status(sink: Any, stats: Any, period_s: float) -> None:
+async def _report_status(sink: Any, stats: Any, period_s: float, trimmer: Any) -> None:
     while True:
-        sys.stdout.write(json.dumps(_status(sink, stats)) + "\n")
+        sys.stdout.write(json.dumps(_status(sink, stats, trimmer)) + "\n")
         sys.stdout.flush()
         await asyncio.sleep(period_s)
+
+
+async def _trim_forever(trimmer: allocator.Trimmer) -> None:
+    """The daemon's periodic trim, in this process (its arenas keep what was freed otherwise)."""
+    while True:
+        await asyncio.sleep(min(trimmer.period_s, allocator.STATS_PERIOD_S) if trimmer.period_s > 0 else allocator.STATS_PERIOD_S)
+        trimmer.maybe_trim()
 
 
 def _watch_parent(ppid: int, stop: asyncio.Event) -> None:
@@ -171,6 +188,9 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg: Any) -> in
     if args.stop_with_parent:
         _watch_parent(os.getppid(), stop)
     reporter: asyncio.Task[None] | None = None
+    trimmer = allocator.Trimmer(args.trim_period_s)
+    trimmer.note_arenas()
+    trimming = loop.create_task(_trim_forever(trimmer), name="malloc-trim") if allocator.available() else None
 
     def ready() -> None:
         nonlocal reporter
@@ -178,7 +198,7 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg: Any) -> in
             print(f"amrd record: recording {' '.join(patterns)} of {args.prefix}/{args.robot} at {args.connect} "
                   f"-> {where} (Ctrl-C to stop)", file=sys.stderr, flush=True)
         if args.status_period_s > 0:
-            reporter = asyncio.ensure_future(_report_status(sink, stats, args.status_period_s))
+            reporter = asyncio.ensure_future(_report_status(sink, stats, args.status_period_s, trimmer))
 
     code = 0
     try:
@@ -190,9 +210,11 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg: Any) -> in
     finally:
         if reporter is not None:
             reporter.cancel()
+        if trimming is not None:
+            trimming.cancel()
         bus.close()
     if args.status_period_s > 0:
-        print(json.dumps({**_status(sink, stats), "state": "stopped"}), flush=True)
+        print(json.dumps({**_status(sink, stats, trimmer), "state": "stopped"}), flush=True)
     if args.out is not None and (not args.quiet or code):
         s = sink.stats
         topics = ", ".join(f"{t} {n}" for t, n in sorted(s.per_topic.items()))

@@ -11,10 +11,13 @@ priority (``recorder.nice``): decoding, the ROS 2 conversions and compression ne
 daemon's GIL, so "recorder on" costs the daemon what any subscriber on the bus costs (zenoh's
 send path), the same as ``amrd record`` run by hand. The child prints its state once a second; a
 child that exits is a crash of this service (restarted with the supervisor's backoff); stopping the
-service stops the child cleanly (SIGTERM: the file is closed with its summary).
+service stops the child cleanly (SIGTERM: the file is closed with its summary). The child runs
+under the daemon's malloc policy (the ``allocator`` section: its arena cap and thresholds as
+glibc's environment variables, its periodic trim as ``--trim-period-s``).
 
 Health: state recording/paused, file, file_bytes, files_opened, files_deleted, messages,
-skipped (while paused), write_errors, free_mb, drops (subscription overflows), pid.
+skipped (while paused), write_errors, free_mb, drops (subscription overflows), pid, and the
+child's rss_mb, malloc_arenas and malloc_trims.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import sys
 from collections import deque
 from typing import Any
 
+from .. import allocator
 from ..service import Service
 
 _STATUS_PERIOD_S = 1.0
@@ -74,6 +78,14 @@ def _check_access(config: Any) -> None:
                                      f"{access.local_role!r}: the recorder process would not receive it")
 
 
+def recorder_environment(config: Any) -> dict[str, str]:
+    """The child's environment: the daemon's, with the ``allocator`` section's arena cap and
+    thresholds as glibc's variables (in force from the child's first allocation, before its
+    zenoh threads exist; its periodic trim is ``--trim-period-s``)."""
+    a = config.allocator
+    return allocator.child_environment(a.arena_max, a.mmap_threshold_kb * 1024, a.trim_threshold_kb * 1024)
+
+
 def recorder_command(config: Any) -> list[str]:
     """The ``amrd record`` command line of the daemon's recorder child."""
     cfg, bus, mount = config.recorder, config.bus, config.robot.laser
@@ -85,7 +97,8 @@ def recorder_command(config: Any) -> list[str]:
            "--disk-check-period-s", repr(cfg.disk_check_period_s), "--compression", cfg.compression,
            "--chunk-size-kib", str(cfg.chunk_size_kib), "--chunk-period-s", repr(cfg.chunk_period_s),
            "--laser-mount", repr(mount.x_m), repr(mount.y_m), repr(mount.theta_rad),
-           "--status-period-s", repr(_STATUS_PERIOD_S), "--nice", str(cfg.nice), "--stop-with-parent", "--quiet"]
+           "--status-period-s", repr(_STATUS_PERIOD_S), "--nice", str(cfg.nice),
+           "--trim-period-s", repr(config.allocator.trim_period_s), "--stop-with-parent", "--quiet"]
     return cmd + ([] if cfg.ros_views else ["--no-ros-views"])
 
 
@@ -99,6 +112,7 @@ class RecorderService(Service):
         self._stderr: deque[str] = deque(maxlen=20)
         self.proc = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL,
                                                          stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+                                                         env=recorder_environment(self.config),
                                                          start_new_session=True)  # a Ctrl-C of the daemon is ours to pass on
         self.health.set("pid", self.proc.pid)
         self._stderr_task = asyncio.ensure_future(self._read_stderr())
@@ -159,7 +173,7 @@ class RecorderService(Service):
 
     def _apply(self, st: dict[str, Any]) -> None:
         for key in ("state", "file", "file_bytes", "files_opened", "files_deleted", "messages", "skipped",
-                    "write_errors", "free_mb", "drops"):
+                    "write_errors", "free_mb", "drops", "rss_mb", "malloc_arenas", "malloc_trims"):
             if key in st:
                 self.health.set(key, st[key])
         reason = st.get("reason") or ""

@@ -112,13 +112,16 @@ def _scan(w: dict, pose, t: float, rng: np.random.Generator) -> tuple[np.ndarray
 
 
 def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path | None = None,
-        odometry: str = "matcher", stand_s: float = 5.0, amcl_set: dict | None = None) -> dict:
+        odometry: str = "matcher", stand_s: float = 5.0, amcl_set: dict | None = None, odom_lag_s: float = 0.0) -> dict:
     """One drive of the five trips under ``rule``; ``people_speed_factor`` scales every walker's
     speed; ``odometry``: ``matcher`` (the scan matcher with the drifting wheel odometry as its
     prediction, as the hospital scenario runs it: what AMCL really gets, jitter of a held robot
     included) or ``drift`` (the drifting odometry itself); ``stand_s`` at each goal; ``trace``
     (a .npz path): every update's truth, estimate, standard deviations and what the scan gave;
-    ``amcl_set``: ``amcl`` fields to change (``--set``)."""
+    ``amcl_set``: ``amcl`` fields to change (``--set``); ``odom_lag_s``: each scan goes to AMCL
+    with the odometry of a scan up to this much older, uniform at random but never older than the
+    last scan's (a loaded machine, whose odometry lags the scan by a varying latency: the pose AMCL
+    tracks is then stale)."""
     from amrd.amcl import Amcl
     from amrd.sim.synthetic import DriftingOdometry
     from amrd.slam.matcher import ScanMatcher
@@ -134,6 +137,9 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     odo = DriftingOdometry(rng, pose=start)
     matcher = ScanMatcher(full.slam, initial_pose=start, laser_pose=MOUNT) if odometry == "matcher" else None
     errs, injected, outside, along = [], 0, 0, []
+    lag_max = int(round(odom_lag_s * rate))
+    odoms: list = []  # the odometry (pose, covariance) of every scan so far, and the one AMCL last got
+    used = 0
     outside_along = outside_across = 0
     rows: list[tuple[float, ...]] = []
     t0 = time.monotonic()
@@ -147,6 +153,11 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
             odom, odom_cov = odo.pose, None
         else:
             odom, odom_cov = matcher.process(t, rk, bk, odom=odo.pose).pose, matcher.odom_covariance
+        if lag_max:
+            # the newest odometry there is when the scan is taken up: never older than the last one
+            odoms.append((odom, odom_cov))
+            used = max(used, len(odoms) - 1 - int(rng.integers(0, lag_max + 1)))
+            odom, odom_cov = odoms[used]
         res = amcl.update(odom, rk, bk, stamp=t, odom_cov=odom_cov)
         if res is None:
             continue
@@ -244,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--odometry", choices=("matcher", "drift"), default="matcher",
                    help="AMCL's motion input: the scan matcher on the drifting wheel odometry, or that odometry")
     p.add_argument("--stand-s", type=float, default=5.0, help="seconds the robot stands at each goal")
+    p.add_argument("--odom-lag-s", type=float, default=0.0,
+                   help="each scan reaches AMCL with the odometry of a scan up to this much older (s, uniform): a stale pose")
     p.add_argument("--trace-dir", type=Path, default=None,
                    help="write each run's per-update trace there (trace_SEED_RULE.npz)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -278,7 +291,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--people-speed-factor must be a finite number > 0, got {args.people_speed_factor}")
     if args.trace_dir is not None:
         args.trace_dir.mkdir(parents=True, exist_ok=True)
+    if not (args.odom_lag_s >= 0 and math.isfinite(args.odom_lag_s)):
+        p.error(f"--odom-lag-s must be a finite number >= 0, got {args.odom_lag_s}")
     print(f"people's speed x{args.people_speed_factor:g}, odometry {args.odometry}, {args.stand_s:g} s at each goal"
+          + (f", odometry up to {args.odom_lag_s:g} s stale" if args.odom_lag_s else "")
           + (f", amcl {amcl_set}" if amcl_set else ""))
     print("| seed | rule | updates | max err m | median err m | p95 err m | updates > 0.5 m | truth outside 95 % ellipse | "
           "outside 95 % along / across the heading | "
@@ -290,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
             trace = None if args.trace_dir is None else args.trace_dir / f"trace_{seed}_{rule}.npz"
             try:
                 d = run(seed, rule, people_speed_factor=args.people_speed_factor, trace=trace, odometry=args.odometry,
-                        stand_s=args.stand_s, amcl_set=amcl_set)
+                        stand_s=args.stand_s, amcl_set=amcl_set, odom_lag_s=args.odom_lag_s)
             except ValueError as exc:  # a --set the amcl section refuses
                 p.error(f"--set: {exc}")
             print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['median_err_m']:.3f} | {d['p95_err_m']:.3f} | "

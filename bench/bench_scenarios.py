@@ -183,7 +183,7 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
                        max_goals: int = 0, trace_dir: Path | None = None) -> list[dict]:
     """Every goal of the scenario in one daemon; one result dict per goal (the result JSON plus
     ``goal``, ``seed``, ``time_scale``, ``max_loc_error_m``, AMCL's cluster jumps so far
-    ``amcl_jumps_held`` / ``amcl_jumps_taken`` / ``amcl_jumps_dismissed``, with wheel odometry how the scan
+    ``amcl_jumps_held`` / ``amcl_jumps_taken`` / ``amcl_jumps_dismissed`` / ``amcl_relocalizations``, with wheel odometry how the scan
     matcher judges it ``matcher_odom_baselines`` / ``matcher_odom_error_pct``, the true robot's distance to the goal at the end
     ``true_goal_distance_m``, and the world's keep-up figures
     ``max_step_gap_s`` / ``min_real_time_factor``). The world's figures (collisions, clearances,
@@ -223,10 +223,12 @@ async def run_scenario(path: Path, seed: int, time_scale: float | None, timeout_
                 trace.save(trace_dir / f"{path.stem}_s{seed}_g{k}.jsonl")
             errs = [e for _t, e, _v in res.samples if math.isfinite(e)]
             # AMCL's relocations so far (cumulative over the trips): held to the tracked pose / taken /
-            # dismissed (a look-alike against a tracked pose that still fits)
+            # dismissed (a look-alike against a tracked pose that still fits) / global relocalizations
+            # of a tracked pose the kidnap rule judged lost
             amcl = sim.daemon.health().get("amcl", {}).get("counters", {})
             doc.update(amcl_jumps_held=amcl.get("jumps_held"), amcl_jumps_taken=amcl.get("jumps_taken"),
-                       amcl_jumps_dismissed=amcl.get("jumps_dismissed"))
+                       amcl_jumps_dismissed=amcl.get("jumps_dismissed"),
+                       amcl_relocalizations=amcl.get("relocalizations"))
             # with wheel odometry: how the scan matcher judges it (baselines learned, error per metre)
             matcher = sim.daemon.health().get("scan_matcher", {}).get("counters", {})
             if "odom_baselines" in matcher:

@@ -19,6 +19,7 @@ from amrd.amcl import Amcl, LikelihoodField, warm_up
 from amrd.amcl import kernels as K
 from amrd.config.amcl import AmclConfig
 from amrd.experiment.metrics import inside_ellipses
+from amrd.geometry import compose
 from amrd.maps import distance as D
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
@@ -218,6 +219,85 @@ def test_a_kidnapped_robot_is_found_at_its_true_place_not_at_the_rooms_look_alik
     assert first < cfg.kidnapped_min_updates + 5, f"relocalized only at update {first}: jumps {jumps}"
     assert back is not None and back < 40, f"not back at B: errors {errors}"
     assert max(errors[back:]) < 0.2 and after[-1][1].localized, f"left B again: errors {errors[back:]}"
+
+
+def _people_round(centre, count: int, dist_m: float, radius_m: float = 0.25) -> np.ndarray:
+    """``count`` people (discs, ``amrd.sim.obstacles`` shape rows) standing evenly round ``centre``
+    with their centres ``dist_m`` from it."""
+    a = 2.0 * math.pi * np.arange(count) / count + 0.3
+    rows = np.zeros((count, 6))
+    rows[:, 1], rows[:, 2], rows[:, 4] = centre[0] + dist_m * np.cos(a), centre[1] + dist_m * np.sin(a), radius_m
+    return rows
+
+
+def _turning_among(amcl: Amcl, room: OccupancyGrid, seed: int, start, scans: int, people: np.ndarray, *,
+                   teleport_to=None):
+    """``_turning_in_place`` with ``people`` (shape rows) standing in the LiDAR's view; with
+    ``teleport_to`` the robot is carried there first (turned by 90 deg, unseen by the odometry)
+    and the people stand there. The odometry goes on from the filter's last one. Yields (truth,
+    result, share of the readings on a person)."""
+    rng = np.random.default_rng(seed)
+    odo = DriftingOdometry(rng, pose=amcl.last_odom or (0.0, 0.0, 0.0))
+    caster = RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
+    bearings = -math.pi + (np.arange(720) + 0.5) * (2.0 * math.pi / 720)
+    truth = tuple(start)
+    for k in range(scans):
+        turned = (truth[0], truth[1], truth[2] + 1.12 / 15.0)
+        odo.step(truth, turned)
+        truth = turned if k or teleport_to is None else (teleport_to[0], teleport_to[1], turned[2] + math.pi / 2)
+        lp = compose(truth, MOUNT)
+        walls = caster.scan(lp, bearings)
+        r = caster.scan(lp, bearings, shapes=people)
+        on_person = float(np.mean(r < walls - 1e-9))
+        r = r * (1.0 + 0.01 * rng.standard_normal(r.shape))
+        ok = np.isfinite(r) & (r >= 0.2) & (r < 25.0) & (rng.random(r.shape) >= 0.05)
+        res = amcl.update(odo.pose, r[ok].astype(np.float32), bearings[ok].astype(np.float32))
+        if res is not None:
+            yield truth, res, on_person
+
+
+def test_a_crowd_round_the_robot_is_no_kidnapping(room):
+    """Localized at A, then five people stand round the robot as it turns in place (0.6 m from
+    its centre: about 70 % of the readings on them, more than laser_short_reading_max_fraction,
+    so the rejection keeps them all). Every reading on a person falls 0.6-6 nats a beam below
+    a wall's, and the tracked pose's fit over the whole scan lies far below ln w_slow: judged on
+    it, the filter relocalized globally at the third update (as on the hospital floor under
+    load). The readings that reach the walls, which no person can make, still fit the tracked
+    pose: no kidnapping, the estimate stays."""
+    a = (0.5, 0.6, 0.0)
+    cfg = AmclConfig(seed=7, initial_pose={"x_m": a[0], "y_m": a[1], "theta_rad": a[2]})
+    amcl = Amcl(cfg, MOUNT, seed=7)
+    amcl.set_map(room)
+    before = list(_turning_in_place(amcl, room, 7, a, 40))
+    assert before[-1][1].localized and math.dist(before[-1][1].pose[:2], a[:2]) < 0.05
+    crowd = _people_round(a, 5, 0.6)
+    after = list(_turning_among(amcl, room, 107, before[-1][0], 150, crowd))
+    errors = [math.dist(r.pose[:2], t[:2]) for t, r, _ in after]
+    shares = [s for _, _, s in after]
+    jumps = [(i, r.jump) for i, (_, r, _) in enumerate(after) if r.jump]
+    print(f"\na crowd round the robot: readings on people {min(shares):.0%}-{max(shares):.0%}, relocalized "
+          f"{amcl.relocalizations}x, jumps {jumps[:8]}, max error {max(errors):.3f} m, last {errors[-1]:.3f} m")
+    assert min(shares) > cfg.laser_short_reading_max_fraction  # the rejection keeps every reading
+    assert amcl.relocalizations == 0, f"the crowd was taken for a kidnapping: jumps {jumps}"
+    assert max(errors) < 0.15, f"errors {[round(e, 2) for e in errors]}"
+
+
+def test_a_robot_kidnapped_into_a_crowd_is_still_relocalized(room):
+    """Tracked at A, carried unseen to B (turned by 90 deg) where five people stand round it
+    (about 70 % of the readings on them): the readings that pass them reach walls the tracked
+    pose does not put there, so the kidnapping is still seen and the filter relocalizes."""
+    a, b = (0.5, 0.6, 0.0), (0.7, 2.6)
+    cfg = AmclConfig(seed=8, initial_pose={"x_m": a[0], "y_m": a[1], "theta_rad": a[2]})
+    amcl = Amcl(cfg, MOUNT, seed=8)
+    amcl.set_map(room)
+    before = list(_turning_in_place(amcl, room, 8, a, 40))
+    assert before[-1][1].localized
+    after = list(_turning_among(amcl, room, 108, before[-1][0], 20, _people_round(b, 5, 0.6), teleport_to=b))
+    jumps = [(i, r.jump) for i, (_, r, _) in enumerate(after) if r.jump]
+    print(f"\nkidnapped into a crowd: relocalized {amcl.relocalizations}x, jumps {jumps[:8]}")
+    assert math.dist(after[0][1].pose[:2], b) > 1.5  # really lost
+    relocalized = [i for i, j in jumps if j == "relocalized"]
+    assert relocalized and relocalized[0] < cfg.kidnapped_min_updates + 5, f"jumps {jumps}"
 
 
 def test_a_map_change_rebuilds_the_field_and_keeps_tracking(room):

@@ -120,7 +120,9 @@ def test_the_rejection_follows_the_covariance_not_the_effective_particle_count(r
     the particles agree on the pose (the covariance). A cloud converging from a given initial
     pose leaves out what none of the poses its covariance holds likely explains as the map (the
     person, 0.55 m in front of the robot: no pose within a standard deviation puts a wall
-    there); a cloud that was localized and has spread out (a kidnapping) leaves out nothing."""
+    there); a cloud that was localized and has spread out leaves them out while the readings no
+    person could have made still fit its tracked pose, and nothing once those fail (a kidnapping:
+    every reading must vote)."""
     import dataclasses
 
     caster = RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
@@ -141,7 +143,11 @@ def test_the_rejection_follows_the_covariance_not_the_effective_particle_count(r
     tight = res.readings_short
     assert tight > 0
     a.last_result = dataclasses.replace(res, covariance=np.diag([0.5, 0.5, 0.3]))
-    assert a.update((0.08, 0.0, 0.0), scan, bearings, stamp=0.4).readings_short == 0
+    res = a.update((0.08, 0.0, 0.0), scan, bearings, stamp=0.4)
+    assert res.readings_short > 0  # spread, but the walls it sees past the person are where it expects them
+    elsewhere = caster.scan(compose((0.7, 2.6, 1.5), MOUNT), BEARINGS, 25.0).astype(np.float32)  # carried away
+    a.last_result = dataclasses.replace(res, covariance=np.diag([0.5, 0.5, 0.3]))
+    assert a.update((0.10, 0.0, 0.0), elsewhere, bearings, stamp=0.5).readings_short == 0
 
     b = Amcl(AmclConfig(seed=1), MOUNT, seed=1, max_speed=(1.1, 5.64))
     b.set_map(room)

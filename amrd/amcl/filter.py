@@ -364,6 +364,23 @@ class ParticleFilter:
         near = ((p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2 <= radius_m * radius_m) & (self._scratch[:n, 1] > -np.inf)
         return float(np.max(self._scratch[:n, 0][near])) if near.any() else -math.inf
 
+    def best_fit_near_on(self, x: float, y: float, radius_m: float, ex: np.ndarray, ey: np.ndarray) -> float:
+        """The highest log p(z | particle) on the beam endpoints ``ex, ey`` (base_link) among the
+        particles with weight within ``radius_m`` of (x, y), -inf when there is none; the
+        particle set and its weights stay as they are."""
+        n = self.n
+        p = self.poses[:n]
+        near = ((p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2 <= radius_m * radius_m) & (self.weights[:n] > 0.0)
+        m = int(near.sum())
+        if m == 0:
+            return -math.inf
+        f = self.field
+        scratch = np.empty((m, 2))
+        K.weigh_particles(np.ascontiguousarray(p[near]), np.ones(m), m, ex, ey, ex.shape[0], f.log_pz, f.free,
+                          f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside,
+                          self.config.nonfree_log_penalty, 0.0, scratch)
+        return float(np.max(scratch[:, 0]))
+
     def resample(self, p_random: float) -> int:
         """KLD resampling; call ``estimate()`` first (it computes the roughening spreads)."""
         c = self.config
@@ -547,19 +564,47 @@ class Amcl:
         rays cast in the map from the poses the estimate holds likely (``_short_readings``): a
         reading is short only when none of them explains it as the map. A map the caster cannot
         take (rotated origin) or too many short readings: unchanged."""
-        c = self.config
+        short = self._short_mask(odom_pose, ranges, bearings)
+        n = 0 if short is None else int(short.sum())
+        if short is None or n == 0 or n > self.config.laser_short_reading_max_fraction * short.size:
+            return ranges, 0
+        return np.where(short, np.nan, np.asarray(ranges, dtype=np.float64).ravel()), n
+
+    def _short_mask(self, odom_pose: Pose2, ranges: np.ndarray, bearings: np.ndarray) -> np.ndarray | None:
+        """Which readings are much shorter than the map predicts (``_short_readings``); None when
+        the map's caster cannot take the map (rotated origin) or the scan is malformed or empty."""
         r = np.asarray(ranges, dtype=np.float64).ravel()
         b = np.asarray(bearings, dtype=np.float64).ravel()
         assert self.field is not None  # set_map() came first
         if self._caster is None or self._caster.grid is not self.field.grid:
             self._caster = _map_caster(self.field.grid)
         if self._caster is None or r.shape != b.shape or r.size == 0:
-            return ranges, 0
-        short = self._short_readings(odom_pose, b, r)
-        n = int(short.sum())
-        if n == 0 or n > c.laser_short_reading_max_fraction * r.size:
-            return ranges, 0
-        return np.where(short, np.nan, r), n
+            return None
+        return self._short_readings(odom_pose, b, r)
+
+    def _unobstructed_fit(self, tracked: Pose2, short_mask: np.ndarray, cand) -> float | None:
+        """The log-likelihood per beam of the best particle within ``global_jump_distance_m`` of
+        the tracked pose on the readings ``cand`` (ranges, bearings, point poses) that are not
+        short of the map's prediction from it (``short_mask``). A person, a cart, a crowd round
+        the robot only ever shortens a reading; a reading that reaches the mapped wall, or passes
+        where the tracked pose puts one, no one in the way can have made, so only those can
+        refute the tracked pose. None when fewer than ``kidnapped_min_beams`` of them are left (a
+        robot walled in by people: no evidence either way)."""
+        c = self.config
+        pf = self.pf
+        assert pf is not None
+        r, b, pp = cand
+        kx, ky = beam_endpoints(np.where(short_mask, np.nan, np.asarray(r, dtype=np.float64)), b,
+                                range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
+                                max_beams=c.laser_max_beams, mount=self.mount, point_poses=pp)
+        if kx.shape[0] < c.kidnapped_min_beams:
+            return None
+        return pf.best_fit_near_on(tracked[0], tracked[1], c.global_jump_distance_m, kx, ky) / int(kx.shape[0])
+
+    def _fits(self, fit_per_beam: float) -> bool:
+        """A tracked pose's fit (nats a beam) within ``kidnapped_min_loss_per_beam`` of the
+        filter's long-term one (ln w_slow)."""
+        return fit_per_beam >= math.log(self.w_slow) - self.config.kidnapped_min_loss_per_beam
 
     def _rejection_cov(self) -> np.ndarray:
         """The covariance the short-reading rejection goes by: the latest estimate's, before the
@@ -706,19 +751,8 @@ class Amcl:
         # where the last estimate is now by the odometry: the tracked pose a jump is measured from
         tracked = compose(self.map_odom, odom_pose)
         short = 0
-        # The prediction spans the estimate's own uncertainty (the shortest range any likely pose
-        # predicts), so it also serves while the cloud converges from a given initial pose and
-        # when people make it wobble past "localized": people in front of the walls dragged it
-        # 0.18 m (five people, seed room) when this waited for "localized". The covariance decides,
-        # not N_eff (a sharp likelihood makes N_eff small on a well-placed cloud). A cloud spread
-        # wider than laser_short_reading_max_std_m since it left a given pose may be wrong (a
-        # kidnapping): every reading votes, or those that back the true pose would be left out.
-        if (c.laser_short_reading_rejection and not pf.dense
-                and (self._converging or _major_std_m(self._rejection_cov()) <= c.laser_short_reading_max_std_m)):
-            ranges, bearings, point_poses = _candidate_beams(ranges, bearings, point_poses, c)
-            ranges, short = self.reject_short_readings(odom_pose, ranges, bearings)
-        ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
-                                max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
+        recovery = c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0
+        check_lost = recovery and self._tracking and self.w_slow > 0.0 and not pf.dense
         if jump is not None:
             pf.diffuse(0.5 * jump[0], 0.5 * jump[1])
             self._converging = True  # placed where the last update put it, spread by what the robot could do
@@ -727,6 +761,36 @@ class Amcl:
             if c.odom_use_covariance and odom_cov is not None and self._last_odom_cov is not None:
                 step_cov = odom_step_covariance(self.last_odom, self._last_odom_cov, odom_pose, odom_cov)
             pf.predict(*odometry_increment(self.last_odom, odom_pose), step_cov)
+        # The short-reading rejection's prediction spans the estimate's own uncertainty (the
+        # shortest range any likely pose predicts), so it also serves while the cloud converges
+        # from a given initial pose and when people make it wobble past "localized": people in
+        # front of the walls dragged it 0.18 m (five people, seed room) when this waited for
+        # "localized". The covariance decides, not N_eff (a sharp likelihood makes N_eff small on a
+        # well-placed cloud). A cloud spread wider than laser_short_reading_max_std_m since it left
+        # a given pose, or more than laser_short_reading_max_fraction of the readings short, may be
+        # a wrong cloud (a kidnapping), and every reading must vote, or those that back the true
+        # pose would be left out; while tracking, the readings no person could have made decide
+        # (``_unobstructed_fit``): a tracked pose that still fits them is not wrong, whatever
+        # stands in front of the walls.
+        reject_on = c.laser_short_reading_rejection and not pf.dense
+        plain = reject_on and (self._converging or _major_std_m(self._rejection_cov()) <= c.laser_short_reading_max_std_m)
+        cand, short_mask, free_fit = None, None, None
+        if reject_on or check_lost:
+            cand = _candidate_beams(ranges, bearings, point_poses, c)
+            short_mask = self._short_mask(odom_pose, cand[0], cand[1])
+        n_short = 0 if short_mask is None else int(short_mask.sum())
+        few = short_mask is not None and n_short <= c.laser_short_reading_max_fraction * short_mask.size
+        if n_short and check_lost and not (plain and few):
+            free_fit = self._unobstructed_fit(tracked, short_mask, cand)  # type: ignore[arg-type]
+        apply = reject_on and n_short > 0 and ((plain and few) or (free_fit is not None and self._fits(free_fit)))
+        if plain or apply:
+            assert cand is not None
+            ranges, bearings, point_poses = cand
+            if apply:
+                assert short_mask is not None
+                ranges, short = np.where(short_mask, np.nan, np.asarray(ranges, dtype=np.float64)), n_short
+        ex, ey = beam_endpoints(ranges, bearings, range_min=c.laser_min_range_m, range_max=c.laser_max_range_m,
+                                max_beams=c.laser_max_beams, mount=self.mount, point_poses=point_poses)
         self.last_odom = odom_pose
         self._last_odom_cov = None if odom_cov is None else np.array(odom_cov, dtype=np.float64).reshape(3, 3)
         self.last_stamp = stamp
@@ -759,12 +823,14 @@ class Amcl:
         # clusters injection found meanwhile (in a room with look-alike walls the first one found
         # takes the cloud, and the true place, never sampled close enough, cannot win it back)
         lost = False
-        recovery = c.recovery_alpha_slow > 0.0 and c.recovery_alpha_fast > 0.0
-        if recovery and self._tracking and nb and self.w_slow > 0.0 and not pf.dense:
-            if pf.best_fit_near(tracked[0], tracked[1], c.global_jump_distance_m) / nb < math.log(self.w_slow) - c.kidnapped_min_loss_per_beam:
-                self._lost_updates += 1
-            else:
-                self._lost_updates = 0
+        if check_lost and nb:
+            # judged on the readings no person could have made: the update's own likelihoods when it
+            # weighed no short reading, else the fit on the others (None: too few of them, no
+            # evidence either way)
+            fit = (free_fit if n_short and not apply
+                   else pf.best_fit_near(tracked[0], tracked[1], c.global_jump_distance_m) / nb)
+            if fit is not None:
+                self._lost_updates = 0 if self._fits(fit) else self._lost_updates + 1
             lost = self._lost_updates >= c.kidnapped_min_updates
         p_random = 0.0
         if recovery and self.w_slow > 0.0:

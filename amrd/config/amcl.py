@@ -74,7 +74,8 @@ class AmclConfig(Section):
         0.5, gt=0, description="... the slide along the jump that tells a constrained direction from a degenerate "
         "one (m): 2.5 sigma_hit, every beam on a wall across it then misses (about 1-3 nats a beam in a room)")
     kidnapped_min_loss_per_beam: float = Field(
-        0.5, gt=0, description="a tracked pose whose own fit to the scan (the laser model's log-likelihood per beam at "
+        0.5, gt=0, description="a tracked pose whose own fit to the scan (the laser model's log-likelihood per beam, on the "
+        "readings that are not short of the map's prediction from it (a person in the way only shortens a reading), at "
         "the best particle within global_jump_distance_m of the tracked pose) lies this far below the filter's long-term fit (ln w_slow) for "
         "kidnapped_min_updates updates in a row is lost (a kidnapped robot), and the filter relocalizes globally, as "
         "amcl/global_localization does (nats a beam): every place then competes from an even start, where random "
@@ -85,6 +86,10 @@ class AmclConfig(Section):
     kidnapped_min_updates: int = Field(
         3, ge=1, description="... the updates in a row the tracked pose must fail by that much (one scan is not "
         "sustained evidence: a person passing, a match glitch)")
+    kidnapped_min_beams: int = Field(
+        10, ge=1, description="... judged only on at least this many readings that are not short (of the "
+        "laser_max_beams chosen from them): a robot walled in by people has too few for any evidence, and the count "
+        "of failed updates neither grows nor restarts")
     laser_model: Literal["likelihood_field"] = "likelihood_field"
     laser_deskew: bool = Field(True, description="undo the robot's motion during a revolution (LaserScan.time_offset "
                                "and the odometry) before weighing")
@@ -108,12 +113,16 @@ class AmclConfig(Section):
     laser_short_reading_max_std_m: float = Field(0.3, gt=0.0, le=5.0, description="the rejection stops while the "
                                                  "estimate's position std dev (major axis) is above this (m), except while "
                                                  "the cloud converges from a given initial pose: a cloud that was placed and "
-                                                 "spread out may be wrong (a kidnapping), and every reading must vote")
+                                                 "spread out may be wrong (a kidnapping), and every reading must vote; while "
+                                                 "tracking, as long as the tracked pose still fits the readings that are not "
+                                                 "short (kidnapped_min_loss_per_beam), the rejection goes on")
     laser_short_reading_margin_m: float = Field(0.3, gt=0, description="a reading is short when it is under the predicted range "
                                                 "minus this margin (m) ...")
     laser_short_reading_margin_pct: float = Field(5.0, ge=0, le=50, description="... minus this share of the predicted range (%)")
     laser_short_reading_max_fraction: float = Field(0.6, gt=0, le=1, description="when more than this fraction of the readings "
-                                                    "is short, the prediction is suspect rather than the scan: keep them all")
+                                                    "is short, the prediction is suspect rather than the scan: keep them all, "
+                                                    "unless the tracked pose still fits the readings that are not short (a crowd "
+                                                    "round the robot, kidnapped_min_loss_per_beam)")
     laser_beam_skip: bool = Field(False, description="Nav2's do_beamskip: leave out of an update the beams whose endpoint "
                                   "few particles put near a mapped obstacle (a person or a cart in front of the wall). "
                                   "Off by default as in Nav2: with the short-reading rejection on it adds little "

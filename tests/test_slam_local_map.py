@@ -107,3 +107,51 @@ def test_a_corridor_drive_matches_against_recent_space_and_saves_all_of_it():
     assert m.matched_map is not m.map and m.matched_map.levels[0].origin[0] > 3.0 + 10.0
     grid = m.map.to_occupancy_grid()
     assert grid.origin[0] < 1.0 and grid.width * RES > 50.0
+
+
+def test_the_local_maps_are_allocated_before_the_first_scan_and_reused():
+    # the scan path never allocates a local map (nor maps its pages: made resident up front)
+    sub = ActiveSubmaps(256, 0.05, 3, p_free=0.4, p_occupied=0.9, logodds_limit=10.0, length_m=2.0)
+    made = {id(m) for m in sub._buffers}
+    assert len(made) == ActiveSubmaps.BUFFERS
+    pts = _square_scan()
+    for k in range(80):
+        sub.insert(np.array([0.1 * k, 0.0, 0.0]), (0.0, 0.0), pts, pts.shape[0], 0.0 if k == 0 else 0.1, 2.0)
+        assert {id(m) for m in sub.maps} <= made
+    sub.reset()
+    assert sub.maps == [] and sub.matched is None
+    sub.insert(np.array([50.0, 0.0, 0.0]), (0.0, 0.0), pts, pts.shape[0], 0.0, 2.0)
+    assert id(sub.matched) in made and sub.matched.updates == 1 and sub.matched.center == pytest.approx((50.0, 0.0))
+
+
+def test_a_local_window_holds_every_endpoint_of_its_travel_at_the_lasers_range():
+    from amrd.slam.grid import local_window_cells
+
+    length, rng_max = 8.0, 25.0
+    cells = local_window_cells(length, rng_max, 10.0, 0.05, 3, 2048)
+    assert cells % 4 == 0 and cells < 2048  # 8 m + 25 m each way: 1360 cells, not the whole map's 2048
+    assert local_window_cells(100.0, 25.0, 10.0, 0.05, 3, 2048) == 2048  # at most the whole map's window
+    sub = ActiveSubmaps(cells, 0.05, 3, p_free=0.4, p_occupied=0.9, logodds_limit=10.0, length_m=length)
+    # beams of the full range ahead, behind and to both sides from every pose of the first local
+    # map's travel, up to its longest: every endpoint is inserted (each a quarter cell off the grid lines: the cell an endpoint falls in is not a rounding)
+    far, q = rng_max - 0.0125, 0.0125
+    pts = np.array([[far, q], [q, far], [-far, q], [q, -far]])
+    step = 0.1
+    x = 0.0
+    sub.insert(np.array([x, 0.0, 0.0]), (0.0, 0.0), pts, 4, 0.0, 10.0)
+    first = sub.matched
+    held = 0.0  # the travel inserted into the first local map
+    while True:
+        x += step
+        sub.insert(np.array([x, 0.0, 0.0]), (0.0, 0.0), pts, 4, step, 10.0)
+        held += step
+        # inserted by this scan: its endpoint cells carry the scan's occupied mark (a dropped
+        # map is emptied from the next insertion on, so the last one is checked too)
+        g = first.finest
+        for ex, ey in pts + (x, 0.0):
+            c, r = int((ex - g.origin[0]) / g.resolution), int((ey - g.origin[1]) / g.resolution)
+            assert 0 <= c < g.size and 0 <= r < g.size and g.marks[r, c] == first._scan_mark, (x, ex, ey)
+        if sub.matched is not first:
+            break
+    assert held >= length - 1e-9  # the matched map was checked up to its full length of travel
+    assert not first.pieces and first.center == pytest.approx((0.0, 0.0))  # never moved

@@ -33,7 +33,11 @@ class LogOddsGrid:
     """One square level: ``size`` x ``size`` cells of ``resolution`` m, lower-left corner at
     ``origin`` (x, y) in the map frame."""
 
-    def __init__(self, size: int, resolution: float, origin: tuple[float, float]) -> None:
+    def __init__(self, size: int, resolution: float, origin: tuple[float, float], *, resident: bool = False,
+                 track_hits: bool = True) -> None:
+        """``resident``: every page of the arrays is written now (``prefault``) instead of on the
+        first scan that reaches it; ``track_hits``: the level keeps mean hit positions (only
+        those pages of ``hit_mean`` are made resident)."""
         if size < 2:
             raise ValueError(f"grid size must be >= 2 cells, got {size}")
         if not (resolution > 0 and math.isfinite(resolution)):
@@ -43,12 +47,23 @@ class LogOddsGrid:
         self.origin = (float(origin[0]), float(origin[1]))
         self.logodds = np.zeros((size, size), dtype=np.float32)
         # zeros, not full(0.0): pages of a large window stay unmapped until a scan touches them,
-        # so a window's memory is the area seen (the front end makes a local map every few metres)
+        # so a window's memory is the area seen (unless ``resident``)
         self.value = np.zeros((size, size), dtype=np.float32)  # unknown
         self.marks = np.zeros((size, size), dtype=np.int32)  # 0: never updated
         # per cell: mean hit position relative to the centre (cell units) and hit count, so the
         # matcher's optimum lies on the surface the hits came from, not on cell centres
         self.hit_mean = np.zeros((size, size, 3), dtype=np.float32)
+        if resident:
+            self.prefault(track_hits)
+
+    def prefault(self, track_hits: bool = True) -> None:
+        """Write every page of the arrays (zeros: nothing changes), so no scan pays for mapping
+        them. The first write to a page of a fresh allocation is a page fault, and a local map's
+        window is reached a little further with every local map: on ACES (8 m local maps, 2048^2
+        windows, mapped on first touch) the insertions took about 4700 page faults spread over the
+        whole log, and the scans with many of them made the front end's p99 (tens of ms each)."""
+        for arr in (self.logodds, self.value, self.marks) + ((self.hit_mean,) if track_hits else ()):
+            arr.fill(0)
 
     def reset(self) -> None:
         self.logodds[:] = 0.0
@@ -114,7 +129,10 @@ class MultiResolutionMap:
     centred on ``center`` (the start pose, usually)."""
 
     def __init__(self, size: int, resolution: float, levels: int, *, p_free: float, p_occupied: float,
-                 logodds_limit: float, center: tuple[float, float] = (0.0, 0.0), keep_left: bool = True) -> None:
+                 logodds_limit: float, center: tuple[float, float] = (0.0, 0.0), keep_left: bool = True,
+                 resident: bool = False) -> None:
+        """``resident``: every level's pages are written now (``LogOddsGrid.prefault``), not on
+        the first scan that reaches them."""
         if levels < 1:
             raise ValueError(f"levels must be >= 1, got {levels}")
         if size % (1 << (levels - 1)):
@@ -123,7 +141,8 @@ class MultiResolutionMap:
             raise ValueError(f"need p_free < 0.5 < p_occupied, got {p_free}, {p_occupied}")
         half = 0.5 * size * resolution
         self.origin = (float(center[0]) - half, float(center[1]) - half)
-        self.levels = [LogOddsGrid(size >> k, resolution * (1 << k), self.origin) for k in range(levels)]
+        self.levels = [LogOddsGrid(size >> k, resolution * (1 << k), self.origin, resident=resident,
+                                   track_hits=k < SURFACE_LEVELS) for k in range(levels)]
         self.l_free = logodds(p_free)
         self.l_occ = logodds(p_occupied)
         self.l_min = -float(logodds_limit)
@@ -303,28 +322,39 @@ class ActiveSubmaps:
     it guards against grows with the distance travelled (the loop closure's model of the front
     end's error, ``slam.loop_closure.odometry_sigma_per_m``); a turn in place sees the same space.
 
-    The windows move with the robot (``recentre``) and forget what they leave."""
+    The windows move with the robot (``recentre``) and forget what they leave.
+
+    Memory: three map buffers (two active, one being emptied), allocated and made resident here
+    (``LogOddsGrid.prefault``), before the first scan: a dropped map's arrays begin the next one,
+    so the scan path never allocates nor maps a page (it did, on first touch, and those scans
+    were the front end's p99)."""
+
+    BUFFERS = 3  # two active local maps and the one being emptied
 
     def __init__(self, size: int, resolution: float, levels: int, *, p_free: float, p_occupied: float,
                  logodds_limit: float, length_m: float) -> None:
         if not (length_m > 0.0 and math.isfinite(length_m)):
             raise ValueError(f"a local map's length must be a finite number > 0 (m), got {length_m!r}")
         self.length_m = float(length_m)
-        self._args = (size, resolution, levels)
-        self._probabilities = (float(p_free), float(p_occupied), float(logodds_limit))
         self.maps: list[MultiResolutionMap] = []  # oldest (matched) first
         self.travel_m: list[float] = []  # per active map: the travel inserted into it (m)
         self.begun = 0  # local maps begun since the reset
         # the dropped map is emptied a little at every insertion (clearing all it saw at once,
         # 30-40 MB on ACES, was one scan of 50 ms) and then begins the next local map
         self._retired: MultiResolutionMap | None = None
-        self._spare: MultiResolutionMap | None = None
+        self._buffers = [MultiResolutionMap(size, resolution, levels, p_free=p_free, p_occupied=p_occupied,
+                                            logodds_limit=logodds_limit, keep_left=False, resident=True)
+                         for _ in range(self.BUFFERS)]
+        self._spare: list[MultiResolutionMap] = list(self._buffers)  # emptied, ready to begin a local map
 
     def reset(self) -> None:
+        for m in self.maps + ([self._retired] if self._retired is not None else []):
+            m.restart(m.center)
         self.maps = []
         self.travel_m = []
         self.begun = 0
-        self._retired = self._spare = None
+        self._retired = None
+        self._spare = list(self._buffers)
 
     @property
     def matched(self) -> MultiResolutionMap | None:
@@ -345,31 +375,40 @@ class ActiveSubmaps:
                 m.recentre((pose[0], pose[1]))
             m.update(pose, laser_origin, pts, n)
         if self._retired is not None and self._retired.clear_step(CLEAR_CELLS_PER_INSERT):
-            self._spare, self._retired = self._retired, None
+            self._spare.append(self._retired)
+            self._retired = None
         if self.travel_m[-1] >= 0.5 * self.length_m:
             if len(self.maps) == 2:
                 if self._retired is not None:  # not emptied yet (a fast drive): the rest now
                     self._retired.restart(self._retired.center)
-                    self._spare = self._retired
+                    self._spare.append(self._retired)
                 self._retired = self.maps.pop(0)
                 self._retired.begin_clear()
                 del self.travel_m[0]
             self._begin(pose)
 
     def _begin(self, pose) -> None:
-        """A new (empty) local map round ``pose``: an emptied one's arrays again, when there is one."""
-        center = (float(pose[0]), float(pose[1]))
-        spare, self._spare = self._spare, None
-        if spare is not None:
-            spare.restart(center)
-        else:
-            size, res, levels = self._args
-            p_free, p_occ, limit = self._probabilities
-            spare = MultiResolutionMap(size, res, levels, p_free=p_free, p_occupied=p_occ, logodds_limit=limit,
-                                       center=center, keep_left=False)
+        """A new (empty) local map round ``pose``, on an emptied buffer's arrays."""
+        spare = self._spare.pop()
+        spare.restart((float(pose[0]), float(pose[1])))
         self.maps.append(spare)
         self.travel_m.append(0.0)
         self.begun += 1
+
+
+def local_window_cells(length_m: float, max_range_m: float, recentre_margin_m: float, resolution_m: float,
+                       levels: int, size_cells: int) -> int:
+    """Side (cells) of a local map's window: every endpoint of every scan it takes must fall
+    inside it (an endpoint outside is not inserted), and the robot must not come within
+    ``recentre_margin_m`` of its edge (a move copies the window). A local map holds at most
+    ``length_m`` of travel from the pose it began at, its centre (plus one insertion's step, the
+    1 m added for it and the laser's mount), and an endpoint lies at most ``max_range_m`` from
+    the laser: half a side of ``length_m + max(max_range_m, recentre_margin_m) + 1`` m, rounded
+    up to whole coarsest cells, at most ``size_cells`` (the whole map's window)."""
+    half_m = length_m + max(max_range_m, recentre_margin_m) + 1.0
+    unit = 1 << (levels - 1)
+    cells = unit * math.ceil(2.0 * half_m / resolution_m / unit)
+    return int(min(cells, size_cells))
 
 
 class MapPiece:

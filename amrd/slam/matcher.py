@@ -44,7 +44,7 @@ import numpy as np
 from ..config.slam import SlamConfig
 from ..geometry import between, compose, wrap_angle
 from . import kernels
-from .grid import ActiveSubmaps, MultiResolutionMap
+from .grid import ActiveSubmaps, MultiResolutionMap, local_window_cells
 from .odometry import OdometryTrust
 
 TRACKING = "tracking"
@@ -155,7 +155,10 @@ class ScanMatcher:
         self.map = MultiResolutionMap(p.size_cells, p.resolution_m, 1 if local else p.levels, p_free=p.update_factor_free,
                                       p_occupied=p.update_factor_occupied, center=(init[0], init[1]),
                                       logodds_limit=p.logodds_limit)
-        self.local_maps = (ActiveSubmaps(p.size_cells, p.resolution_m, p.levels, p_free=p.update_factor_free,
+        # (a local map's window holds what its travel sees, not the whole map's size_cells)
+        local_cells = local_window_cells(p.local_map_length_m, p.laser_max_range_m, p.map_recentre_margin_m,
+                                         p.resolution_m, p.levels, p.size_cells)
+        self.local_maps = (ActiveSubmaps(local_cells, p.resolution_m, p.levels, p_free=p.update_factor_free,
                                          p_occupied=p.update_factor_occupied, logodds_limit=p.logodds_limit,
                                          length_m=p.local_map_length_m) if local else None)
         self._initial = init

@@ -84,6 +84,13 @@ def test_path_heading_looks_past_the_points_the_robot_stands_on():
 ROOM_CORNER = np.vstack([wall_x(-0.5, -0.5, 1.5), wall_y(-0.5, -0.5, 1.5)])
 
 
+def _arcs(cmd) -> bool:
+    """What the stand-in monitor stops while it holds: the controller's arcs into the wall ahead,
+    not the navigator's recovery (judged with the monitor's own zones before each command), so
+    the turn does not wait on the test to notice it began."""
+    return not cmd.reason.startswith("recovery")
+
+
 async def _scan(s, world_pts, stop):
     """A LaserScan of the fixed ``world_pts`` (map frame) from the robot's pose, 10 Hz."""
     m = s.config.robot.laser
@@ -116,7 +123,7 @@ async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_a
                     spins.append(c)
 
         stop = {"on": True, "goal_id": 0}
-        tasks = [asyncio.ensure_future(_scan(s, ROOM_CORNER, stop)), asyncio.ensure_future(_hold(s, stop)),
+        tasks = [asyncio.ensure_future(_scan(s, ROOM_CORNER, stop)), asyncio.ensure_future(_hold(s, stop, _arcs)),
                  asyncio.ensure_future(keep_recovery_commands())]
         try:
             r = await s.goal(0.6, 1.0)  # behind the robot
@@ -127,7 +134,8 @@ async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_a
             end = await s.until(gid, ("succeeded", "failed"), timeout=60)
             assert end.state == "succeeded", (end, s.states(gid))
             states = s.states(gid)
-            assert states[:6] == ["accepted", "planning", "driving", "recovering", "replanning", "driving"], states
+            assert states[:6] == ["accepted", "planning", "driving", "recovering", "replanning", "driving"], \
+                [(st.state, st.reason, st.detail) for st in s.statuses if st.goal_id == gid]
             assert "blocked" not in states
             moving = [c for c in spins if c.enabled]
             assert moving and all(c.v_mps == 0.0 and c.omega_radps < 0 and c.goal_id == gid for c in moving)
@@ -231,7 +239,8 @@ async def test_a_turn_that_closes_in_on_something_as_it_goes_backs_up_instead(wh
         s.robot["t"] = math.pi
         await asyncio.sleep(0.3)
         stop = {"on": True, "goal_id": 0}
-        tasks = [asyncio.ensure_future(_scan(s, np.vstack([ROOM_CORNER, post]), stop)), asyncio.ensure_future(_hold(s, stop))]
+        tasks = [asyncio.ensure_future(_scan(s, np.vstack([ROOM_CORNER, post]), stop)),
+                 asyncio.ensure_future(_hold(s, stop, _arcs))]
         try:
             r = await s.goal(0.6, 1.0)
             gid = stop["goal_id"] = r["goal_id"]

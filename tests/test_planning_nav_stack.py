@@ -637,11 +637,15 @@ async def _monitor(s, gid):
         task.cancel()
 
 
-async def _hold(s, stop):
+async def _hold(s, stop, holds=None):
+    """The stand-in collision monitor (5 Hz): while ``stop["on"]`` it stops the commands that
+    ``holds(command)`` says run into something (every command when ``holds`` is None) and the
+    robot does not move on them; the others pass, as the real monitor passes a turn in place that
+    sweeps clear of a wall only the forward arcs meet."""
     while True:
-        held = stop["on"]
-        s.robot["frozen"] = held
         w = s.wheels.latest()
+        held = stop["on"] and (holds is None or w is None or holds(w))
+        s.robot["frozen"] = held
         s.client.publish("collision_monitor/state", CollisionState(
             stamp=s.clock.now(), state="stopped" if held else "clear", zone="stop" if held else "none",
             closest_distance_m=0.1, reason="5 scan points in the stop zone" if held else "",

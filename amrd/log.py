@@ -105,3 +105,48 @@ def configure_logging(level: str = "info", fmt: str = "auto", stream: IO[str] | 
 
 def get_logger(name: str = "amrd", **bound: Any) -> Any:
     return structlog.get_logger(name).bind(**bound) if bound else structlog.get_logger(name)
+
+
+class ChangeSummary:
+    """Rate limit for a state that may flicker (a safety hold on a starved machine): the first
+    change is logged in full at once, later ones within ``period_s`` of the last line are only
+    counted, and one summary line carries them (how many changes, into which states) once the
+    period has passed. ``change`` and ``due`` take the caller's clock; nothing here logs.
+
+    ``change(now, state)`` -> True when this change gets its own line now (then ``take()`` gives
+    the changes it also stands for); ``due(now)`` -> True when counted changes wait for their
+    summary (then ``take()``); ``pending()`` at the end (a goal's end) for the last summary."""
+
+    __slots__ = ("period_s", "changes", "_last_line", "_counted", "_into")
+
+    def __init__(self, period_s: float) -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self.period_s = float(period_s)
+        self.changes = 0          # every change seen, logged or not
+        self._last_line = -float("inf")
+        self._counted = 0         # changes since the last line, not logged one by one
+        self._into: dict[str, int] = {}
+
+    def change(self, now: float, state: str) -> bool:
+        self.changes += 1
+        if now - self._last_line >= self.period_s:
+            self._last_line = now
+            return True
+        self._counted += 1
+        self._into[state] = self._into.get(state, 0) + 1
+        return False
+
+    def due(self, now: float) -> bool:
+        return self._counted > 0 and now - self._last_line >= self.period_s
+
+    def pending(self) -> int:
+        return self._counted
+
+    def take(self, now: float) -> tuple[int, dict[str, int]]:
+        """The changes counted since the last line and the states they went into; a line is
+        written now."""
+        out = (self._counted, dict(self._into))
+        self._counted, self._into = 0, {}
+        self._last_line = now
+        return out

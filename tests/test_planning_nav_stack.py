@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+import structlog
 
 from amrd.clock import Clock
 from amrd.maps import OccupancyGrid, load_map, save_map
@@ -558,6 +559,43 @@ async def test_held_on_stale_poses_is_not_no_progress_and_ends_pose_stale():
         assert "held for the robot's safety" in end.detail and "pose is stale" in end.detail, end
         assert hold_s - 0.5 <= held <= hold_s + 4.0, (held, s.navigator.goal.safety_held_s, s.navigator.goal.unheld_s)
         assert await s.until_stopped()
+
+
+async def test_a_flickering_safety_hold_is_logged_once_then_summarised_with_every_change_counted():
+    """Poses late by turns (a machine starved now and then): the hold changes every few ticks.
+    Its first change is logged at once, then at most one line a safety_hold_log_period_s (a
+    change, or a summary of the changes counted meanwhile); health counts every change, and the
+    lines account for each of them."""
+    period_s = 2.0
+    with structlog.testing.capture_logs() as logs:
+        async with nav_stack({"navigator": {"progress_timeout_s": 60.0, "safety_hold_timeout_s": 120.0,
+                                            "safety_hold_log_period_s": period_s},
+                              "controller": {"abort_after_untrusted_s": 60.0}}, scale=WAIT_SCALE) as s:
+            gid = await _on_its_way(s)
+            late = 2.0 * s.config.controller.stale_pose_s
+            health = s.navigator.health.counters
+            t0 = s.clock.now()
+            while health["safety_hold_changes"] < 12:  # sim time: as many changes on a loaded machine
+                s.robot["lag"] = late if not s.robot.get("lag") else 0.0
+                changes = health["safety_hold_changes"]
+                await wait_until(lambda c=changes: health["safety_hold_changes"] > c or s.navigator.goal.final, 30,
+                                 lambda: f"the hold to change: {_story(s, gid)}, {health}")
+                assert not s.navigator.goal.final, _story(s, gid)
+                await s.clock.sleep(0.25)
+            flickered_s = s.clock.now() - t0
+            s.robot["lag"] = 0.0
+            await s.client.query("goal", {"op": "cancel"}, timeout=10)
+            await s.until(gid, ("cancelled", "failed", "succeeded"), timeout=30)
+            total, unlogged = health["safety_hold_changes"], health["safety_hold_changes_unlogged"]
+    lines = [e for e in logs if e["event"] in ("safety_hold", "safety_hold_summary") and e.get("goal_id") == gid]
+    changes_lines = [e for e in lines if e["event"] == "safety_hold"]
+    accounted = (len(changes_lines) + sum(e.get("changes_unlogged", 0) for e in changes_lines)
+                 + sum(e["changes"] for e in lines if e["event"] == "safety_hold_summary"))
+    print(f"{total} changes of hold in {flickered_s:.1f} s of sim time: {len(lines)} log lines")
+    assert accounted + unlogged == total >= 12, (accounted, unlogged, total, lines)
+    # the first change at once, then one line a period, the goal's end summarising what was left
+    assert changes_lines and changes_lines[0]["was"] == "none", lines
+    assert len(lines) <= 2 + flickered_s / period_s, (len(lines), flickered_s, lines)
 
 
 async def test_stale_poses_that_come_fresh_again_drive_on_to_the_goal():

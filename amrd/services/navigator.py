@@ -86,8 +86,10 @@ count there: the pose failing the controller's rule (stale: a starved machine's 
 late; too uncertain) or the collision monitor blind (``collision_monitor/state`` zone ``blind``
 for this goal) -- the wheels are stopped by the controller or the monitor meanwhile. Held so for
 ``safety_hold_timeout_s`` in all without progress -> ``failed`` with the hold's reason
-(``pose_stale``, ``not_localized`` or ``monitor_blind``, the one that held it longest; log
-``safety_hold`` at each change).
+(``pose_stale``, ``not_localized`` or ``monitor_blind``, the one that held it longest). Log
+``safety_hold`` at its first change, then at most one line a ``safety_hold_log_period_s``: a
+change, or ``safety_hold_summary`` with the changes counted meanwhile (a starved machine's poses
+make the hold flicker); health ``safety_hold`` (now), ``safety_hold_changes``.
 
 A new map (``map`` with other content) while a goal is active -> ``replanning`` from the current
 pose (on the new map: the planner's reply names the map it planned on); no path on it -> ``failed``
@@ -113,6 +115,7 @@ import numpy as np
 
 from ..clock import Rate
 from ..control.trust import NOT_LOCALIZED, POSE_STALE, distrust_kind, pose_distrust
+from ..log import ChangeSummary
 from ..maps.convert import grid_msg_key, msg_to_grid
 from ..messages.base import DecodeError
 from ..messages.queries import GoalReply, GoalRequest, PlanReply, PlanRequest, Refusal
@@ -223,6 +226,10 @@ class NavigatorService(Service):
             self.health.set(key, 0)
         self.health.set("blocked_s", 0.0)
         self.health.set("state", "idle")
+        self._hold_log = ChangeSummary(self.config.navigator.safety_hold_log_period_s)
+        self.health.set("safety_hold", "")
+        self.health.set("safety_hold_changes", 0)
+        self.health.set("safety_hold_changes_unlogged", 0)
 
     # --- lifecycle -----------------------------------------------------------------------------
     def _transition(self, g: Goal, state: str, reason: str = "", detail: str = "") -> None:
@@ -239,6 +246,10 @@ class NavigatorService(Service):
         if state in NAV_FINAL_STATES:
             g.ended_at = now
             self.health.inc(state)
+            if self._hold_log.pending():  # the goal's last changes of hold, not left for the next goal's line
+                self._log_hold_summary(g, now)
+            if g.safety_hold[0]:
+                self.health.set("safety_hold", "")
         if g is self.goal:
             self.health.set("state", state)
         self.log.info("nav_state", goal_id=g.goal_id, state=state, previous=previous, reason=reason, detail=detail)
@@ -736,6 +747,29 @@ class NavigatorService(Service):
             return "monitor_blind", m.reason
         return "", ""
 
+    def _log_safety_hold(self, g: Goal, hold: tuple[str, str], now: float) -> None:
+        """The first change of the hold is logged at once; a hold that flickers (poses late by
+        about controller.stale_pose_s on a starved machine) is summarised once a
+        navigator.safety_hold_log_period_s: changes counted, and the states they went into."""
+        limiter = self._hold_log
+        if hold[0] != g.safety_hold[0]:
+            self.health.set("safety_hold", hold[0])
+            if limiter.change(now, hold[0] or "none"):
+                unlogged, into = limiter.take(now)
+                self.log.info("safety_hold", goal_id=g.goal_id, hold=hold[0] or "none", was=g.safety_hold[0] or "none",
+                              reason=hold[1], **({"changes_unlogged": unlogged, "into": into} if unlogged else {}))
+            self.health.set("safety_hold_changes", limiter.changes)
+            self.health.set("safety_hold_changes_unlogged", limiter.pending())
+        elif limiter.due(now):
+            self._log_hold_summary(g, now)
+
+    def _log_hold_summary(self, g: Goal, now: float) -> None:
+        unlogged, into = self._hold_log.take(now)
+        self.health.set("safety_hold_changes_unlogged", 0)
+        self.log.info("safety_hold_summary", goal_id=g.goal_id, changes=unlogged, into=into, hold=g.safety_hold[0] or "none",
+                      reason=g.safety_hold[1], held_s={k: round(v, 1) for k, v in g.safety_held_s.items()},
+                      period_s=self._hold_log.period_s)
+
     def _progress_verdict(self, g: Goal, now: float) -> tuple[str, str] | None:
         """Nav2's progress checker, on the time the robot could drive: (reason, detail) to fail
         the goal with, None while it goes on. Time held for the robot's own safety
@@ -749,9 +783,7 @@ class NavigatorService(Service):
         g.progress_tick = now
         said = str(g.tracking.get("reason") or "")
         hold = self._safety_hold(g, now)
-        if hold[0] != g.safety_hold[0]:
-            self.log.info("safety_hold", goal_id=g.goal_id, hold=hold[0] or "none", was=g.safety_hold[0] or "none",
-                          reason=hold[1])
+        self._log_safety_hold(g, hold, now)
         g.safety_hold = hold
         if left <= g.progress_left_m - nc.progress_min_m or (said and not said.startswith("holding:")):
             self._restart_progress(g, now, left)

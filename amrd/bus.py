@@ -13,6 +13,10 @@ Key expressions are ``<bus.key_prefix>/<robot_id>/<topic>``; services use relati
 * Queryable handlers are coroutines run on the loop; the reply is sent when the ``Query`` is
   dropped, which we do explicitly in a ``finally`` so a crashing handler still answers.
 * Queries are zenoh ``get``s whose replies are handed to an asyncio future.
+* Puts to other sessions carry each topic's congestion control and priority (``bus.qos``): the
+  latched maps and a goal's outcome block until the link has room, the streams drop; every put
+  carries a source info (publisher id, sequence number per topic) and a subscription counts the
+  gaps as ``lost`` (see ``_TopicStats``), so nothing a congested link drops goes unseen.
 * Per-source rate limit (``bus.limits.source_rate_hz``, on by default for the teleop and wheel
   command topics): a typed subscription of the daemon on such a topic takes at most that many
   messages a second from each publisher (keyed by the sample's zenoh source id, which amrd's
@@ -35,6 +39,7 @@ import asyncio
 import collections
 import contextlib
 import json
+import queue
 import socket
 import threading
 import time
@@ -78,6 +83,15 @@ SERVER_TOKEN = "@srv"
 # At most one decode-error log line per topic per this many seconds (a fuzzing peer must not
 # flood the journal); the counters stay exact.
 _DECODE_LOG_PERIOD_S = 5.0
+
+
+_CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
+_PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+             "interactive_low": zenoh.Priority.INTERACTIVE_LOW, "data_high": zenoh.Priority.DATA_HIGH,
+             "data": zenoh.Priority.DATA, "data_low": zenoh.Priority.DATA_LOW, "background": zenoh.Priority.BACKGROUND}
+# Priorities whose blocking puts a peer (the daemon) sends from its sender thread, not its event
+# loop: a large message waiting for a slow link there would stall every service.
+_BULK_PRIORITIES = (zenoh.Priority.DATA_LOW, zenoh.Priority.BACKGROUND)
 
 
 def free_tcp_port() -> int:
@@ -171,9 +185,14 @@ def unpack_map(payload: bytes, what: str) -> dict[str, Any]:
 
 
 class _TopicStats:
-    """Per-topic receive counters, shared by every subscription on that topic in this process."""
+    """Per-topic receive counters, shared by every subscription on that topic in this process.
 
-    __slots__ = ("received", "drops", "decode_errors", "last_error", "_last_log")
+    ``lost``: messages that never arrived, from the gaps in each source's sequence numbers (zenoh
+    source info, which every amrd publisher sets towards other sessions): what a congested link
+    dropped on the way (``bus.qos`` drop), counted once however many subscriptions see the topic.
+    A sequence number at or below the last one (a repeat, a restarted publisher) is no gap."""
+
+    __slots__ = ("received", "drops", "decode_errors", "last_error", "_last_log", "lost", "_last_sn")
 
     def __init__(self) -> None:
         self.received = 0
@@ -181,9 +200,23 @@ class _TopicStats:
         self.decode_errors = 0
         self.last_error = ""
         self._last_log = -1e9
+        self.lost = 0
+        self._last_sn: dict[tuple[str, int], int] = {}
+
+    def note_sn(self, source: tuple[str, int], sn: int) -> int:
+        """Account for sequence number ``sn`` of ``source`` (under the bus's stats lock): the
+        messages missing before it."""
+        last = self._last_sn.get(source)
+        if last is None and len(self._last_sn) >= MAX_TRACKED_SOURCES:
+            self._last_sn.clear()  # ever new sources: start again rather than grow
+        self._last_sn[source] = sn
+        gap = sn - last - 1 if last is not None and sn > last + 1 else 0
+        self.lost += gap
+        return gap
 
     def as_dict(self) -> dict[str, Any]:
-        return {"received": self.received, "drops": self.drops, "decode_errors": self.decode_errors, "last_error": self.last_error}
+        return {"received": self.received, "drops": self.drops, "decode_errors": self.decode_errors, "lost": self.lost,
+                "last_error": self.last_error}
 
 
 class _SourceSlot:
@@ -267,6 +300,9 @@ class Subscription(Generic[M]):
             if size > limit:  # before copying or decoding anything
                 self._count_error(topic, stats, f"payload of {size} bytes exceeds the {limit}-byte limit of {topic!r} (bus.limits)")
                 return
+            info = sample.source_info
+            if info is not None:
+                self.bus._note_source(topic, stats, info)
             payload = sample.payload.to_bytes()
             if self.source_period_s > 0 and not self._admit(_source_of(sample), topic, stats, payload):
                 return  # held back: delivered when its source's period ends
@@ -448,6 +484,7 @@ class Subscription(Generic[M]):
     def stats(self) -> dict[str, Any]:
         return {"topic": self.topic, "key": self.key, "owner": self.owner, "received": self.received,
                 "drops": self.drops, "decode_errors": self.errors, "pending": len(self._queue),
+                "lost": self._stats.lost if self._stats is not None else None,
                 "decodes": self.msg_type is not None, "origin": self.origin,
                 **({"per_source_hz": round(1.0 / self.source_period_s, 3), "coalesced": self.coalesced,
                     "sources": len(self._sources)} if self.source_period_s > 0 else {})}
@@ -615,11 +652,23 @@ class RemoteBatcher:
     get is unchanged but for the delay: every message, its key, its bytes, its source info. A
     message on one of ``flush_topics`` goes at once, with all that is held: the scan, whose
     arrival time a recording keeps and a replay reproduces (one flush a scan, the timer's for the
-    20-50 Hz messages between scans)."""
+    20-50 Hz messages between scans).
+
+    Every message goes with a source info (its publisher's id, a sequence number per topic), so a
+    receiver counts what a congested link dropped (``_TopicStats.lost``). A topic that blocks on
+    a bulk priority (``bus.qos``: the latched maps) is put from a sender thread of its own, in
+    order: such a put may wait for a slow link, and the event loop that runs every service
+    must not wait with it."""
 
     def __init__(self, period_s: float, flush_topics: Iterable[str] = ()) -> None:
         self.period_s = period_s
         self.flush_topics = frozenset(flush_topics)
+        self._sn: dict[str, int] = {}
+        self._bulk: set[str] = set()
+        self._bulk_queue: queue.SimpleQueue[tuple[zenoh.Publisher, bytes, zenoh.SourceInfo] | None] = queue.SimpleQueue()
+        self._bulk_thread: threading.Thread | None = None
+        self.bulk_sent = 0
+        self.bulk_failed = 0
         self._timer: asyncio.TimerHandle | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._listeners: dict[str, Any] = {}
@@ -630,8 +679,10 @@ class RemoteBatcher:
         self.sent = 0       # messages handed to zenoh for other sessions
         self.batches = 0    # flushes that sent any
 
-    def declare(self, topic: str, pub: zenoh.Publisher) -> None:
+    def declare(self, topic: str, pub: zenoh.Publisher, *, bulk: bool = False) -> None:
         self._pubs[topic] = pub
+        if bulk:
+            self._bulk.add(topic)
         try:
             self._listeners[topic] = pub.declare_matching_listener()
             status: Any = pub.matching_status  # a MatchingStatus (zenoh's stub says bool)
@@ -681,11 +732,16 @@ class RemoteBatcher:
             pub = self._pubs.get(topic)
             if pub is None:
                 continue
+            if source is None:
+                sn = self._sn[topic] = (self._sn.get(topic, 0) + 1) & 0xFFFFFFFF
+                source = zenoh.SourceInfo(pub.id, sn)
+            if topic in self._bulk:
+                self._send_bulk(pub, payload, source)
+                n += 1
+                seen.add(topic)
+                continue
             try:
-                if source is None:
-                    pub.put(payload)
-                else:
-                    pub.put(payload, source_info=source)
+                pub.put(payload, source_info=source)
                 n += 1
             except Exception as exc:  # an undeclared publisher (closing): the rest still go
                 _log.debug("remote_batch_put_failed", topic=topic, error=str(exc))
@@ -696,13 +752,35 @@ class RemoteBatcher:
             self.sent += n
             self.batches += 1
 
+    def _send_bulk(self, pub: zenoh.Publisher, payload: bytes, source: zenoh.SourceInfo) -> None:
+        if self._bulk_thread is None:
+            self._bulk_thread = threading.Thread(target=self._bulk_sender, name="amrd-bus-bulk", daemon=True)
+            self._bulk_thread.start()
+        self._bulk_queue.put((pub, payload, source))
+
+    def _bulk_sender(self) -> None:
+        while (item := self._bulk_queue.get()) is not None:
+            pub, payload, source = item
+            try:
+                pub.put(payload, source_info=source)  # blocks while the link's queue is full
+                self.bulk_sent += 1
+            except Exception as exc:  # an undeclared publisher (closing), a link closed by zenoh
+                self.bulk_failed += 1
+                _log.warning("remote_bulk_put_failed", key=str(pub.key_expr), bytes=len(payload), error=str(exc))
+
     def stats(self) -> dict[str, Any]:
         return {"period_s": self.period_s, "sent": self.sent, "batches": self.batches,
-                "remote_topics": len(self._matched)}
+                "remote_topics": len(self._matched), "bulk_sent": self.bulk_sent, "bulk_failed": self.bulk_failed,
+                "bulk_pending": self._bulk_queue.qsize()}
 
     def close(self) -> None:
         self.flush()
         self._closed = True
+        if self._bulk_thread is not None:
+            # what is queued goes out first, within zenoh's own bound on a blocked put
+            # (block/wait_before_close, 5 s), after which it closes the link
+            self._bulk_queue.put(None)
+            self._bulk_thread.join(timeout=6.0)
         for obj in [*self._listeners.values(), *self._pubs.values()]:
             with contextlib.suppress(Exception):
                 obj.undeclare()
@@ -727,6 +805,11 @@ class Bus:
         self._limit_cache: dict[str, int] = {}
         self._limit_patterns = [(zenoh.KeyExpr(f"{self.prefix}/{t}"), n) for t, n in bc.limits.topic_max_bytes.items()]
         self._source_rate_patterns = [(zenoh.KeyExpr(f"{self.prefix}/{t}"), hz) for t, hz in bc.limits.source_rate_hz.items()]
+        self._qos_patterns = [(zenoh.KeyExpr(f"{self.prefix}/{t}"), _CONGESTION[q.congestion], _PRIORITY[q.priority])
+                              for t, q in bc.qos.items()]
+        self._qos_cache: dict[str, tuple[zenoh.CongestionControl, zenoh.Priority]] = {}
+        # A replay's or a test's every put waits for the link rather than be dropped (Bus.client(block=True)).
+        self.block_all = False
         # A client names itself on every put (zenoh source info: its publisher id and a sequence
         # number), so the daemon's per-source rate limit tells clients apart; the daemon names
         # itself only on the rate-limited topics (its own puts there are never limited).
@@ -772,11 +855,13 @@ class Bus:
     @classmethod
     def client(cls, endpoint: str = DEFAULT_ENDPOINT, *, robot_id: str = "amr1", key_prefix: str = "amr",
                query_timeout_s: float = 2.0, cert_file: str | None = None,
-               key_file: str | None = None, ca_file: str | None = None) -> Bus:
+               key_file: str | None = None, ca_file: str | None = None, block: bool = False) -> Bus:
         """A client-mode session connected to the daemon at ``endpoint`` (for tools and remote programs).
 
         A ``tls/`` endpoint needs ``ca_file`` (the CA that signed the daemon's certificate) and,
         when the daemon requires mutual TLS, this client's ``cert_file`` and ``key_file``.
+        ``block``: every put waits for room on a congested link instead of being dropped, whatever
+        ``bus.qos`` says (a replay: what was recorded is delivered, late rather than never).
         Raises ``ConfigError`` when the files are missing or do not fit together.
         """
         from .config import AmrdConfig, BusConfig, ConfigError
@@ -797,7 +882,9 @@ class Bus:
                                            query_timeout_s=query_timeout_s, tls=tls))
         except ValidationError as exc:
             raise ConfigError("client TLS", format_validation_error(exc)) from None
-        return cls(cfg)
+        bus = cls(cfg)
+        bus.block_all = block
+        return bus
 
     def __enter__(self) -> Bus:
         return self
@@ -817,7 +904,10 @@ class Bus:
 
     # --- publish --------------------------------------------------------------------------
     def publish(self, topic: str, msg: Message) -> None:
-        """Encode and send ``msg`` on ``topic``; never blocks (congestion control: drop)."""
+        """Encode and send ``msg`` on ``topic``. This session's subscribers get it at once; other
+        sessions with the topic's ``bus.qos``: dropped on a congested link (counted by the
+        receivers as lost) or, for the topics that block, waited for (a client waits here; the
+        daemon's bulk topics wait in the batcher's sender thread, not on the loop)."""
         if self._closed:
             raise BusClosed("the bus is closed")
         if not isinstance(msg, Message):
@@ -854,7 +944,9 @@ class Bus:
     def _put_tagged(self, topic: str, pub: zenoh.Publisher | zenoh.KeyExpr, payload: bytes) -> None:
         sn = self._source_sn[topic] = (self._source_sn.get(topic, 0) + 1) & 0xFFFFFFFF
         if isinstance(pub, zenoh.KeyExpr):  # a client's topic: put through the session (see _declare_publisher)
-            self._session.put(pub, payload, source_info=zenoh.SourceInfo(self._source_id, sn))
+            cc, prio = self.qos_for(topic)
+            self._session.put(pub, payload, source_info=zenoh.SourceInfo(self._source_id, sn), congestion_control=cc,
+                              priority=prio)
         else:
             source = zenoh.SourceInfo(pub.id, sn)
             pub.put(payload, source_info=source)
@@ -870,16 +962,20 @@ class Bus:
         # a bare put or a liveliness token on the key leaves nothing), so a tool publishing on
         # ever new topics would grow the daemon without end. The daemon's own topics go through
         # declared publishers (local, and the fast path of every scan).
+        # Towards other sessions each topic has the congestion control and priority bus.qos gives
+        # it (the session-local publisher delivers in this thread: no queue to be congested).
         pub: zenoh.Publisher | zenoh.KeyExpr
+        cc, prio = self.qos_for(topic)
         if self.mode == "client":
             pub = zenoh.KeyExpr(self.key(topic))
         elif self._remote_batch is not None:
             # two publishers: this session's subscribers at once, other sessions' in the batch
             pub = self._session.declare_publisher(self.key(topic), allowed_destination=zenoh.Locality.SESSION_LOCAL)
-            self._remote_batch.declare(topic, self._session.declare_publisher(self.key(topic),
-                                                                              allowed_destination=zenoh.Locality.REMOTE))
+            self._remote_batch.declare(topic, self._session.declare_publisher(self.key(topic), congestion_control=cc, priority=prio,
+                                                                              allowed_destination=zenoh.Locality.REMOTE),
+                                       bulk=cc == zenoh.CongestionControl.BLOCK and prio in _BULK_PRIORITIES)
         else:
-            pub = self._session.declare_publisher(self.key(topic))
+            pub = self._session.declare_publisher(self.key(topic), congestion_control=cc, priority=prio)
         self._publishers[topic] = pub
         if self.mode == "client" or self.source_rate_for(topic) > 0:
             self._tagged.add(topic)
@@ -968,6 +1064,19 @@ class Bus:
                 s = self._stats.setdefault(topic, _TopicStats())
         return s
 
+    def _note_source(self, topic: str, stats: _TopicStats, info: zenoh.SourceInfo) -> None:
+        """A sample's source and sequence number (zenoh thread): a gap is counted as lost, and
+        logged at most once per topic per _DECODE_LOG_PERIOD_S."""
+        sid = info.source_id
+        with self._stats_lock:
+            gap = stats.note_sn((str(sid.zid), int(sid.eid)), int(info.source_sn))
+            log_it = gap > 0 and time.monotonic() - stats._last_log >= _DECODE_LOG_PERIOD_S
+            if log_it:
+                stats._last_log = time.monotonic()
+        if log_it:
+            _log.warning("bus_messages_lost", topic=topic, missing=gap, lost=stats.lost,
+                         note="dropped on the way by a congested link (bus.qos: drop)")
+
     def max_bytes_for(self, topic: str) -> int:
         """The payload limit of a concrete topic (``bus.limits``): its first matching pattern, else the default."""
         n = self._limit_cache.get(topic)
@@ -992,6 +1101,22 @@ class Bus:
         except Exception:
             return 0.0
         return next((float(hz) for pattern, hz in self._source_rate_patterns if pattern.includes(key)), 0.0)
+
+    def qos_for(self, topic: str) -> tuple[zenoh.CongestionControl, zenoh.Priority]:
+        """Congestion control and priority of ``topic``'s puts to other sessions (``bus.qos``:
+        its first matching pattern, else drop at priority data); block for every topic when
+        ``block_all``."""
+        q = self._qos_cache.get(topic)
+        if q is None:
+            q = (zenoh.CongestionControl.DROP, zenoh.Priority.DATA)
+            try:
+                key = zenoh.KeyExpr(f"{self.prefix}/{topic}")
+                q = next(((cc, prio) for pattern, cc, prio in self._qos_patterns if pattern.includes(key)), q)
+            except Exception:  # not a key expression of ours: the default
+                pass
+            if len(self._qos_cache) < MAX_TRACKED_TOPICS:
+                self._qos_cache[topic] = q
+        return (zenoh.CongestionControl.BLOCK, q[1]) if self.block_all else q
 
     def topic_stats(self) -> dict[str, dict[str, Any]]:
         """Per received topic: received, drops, decode_errors, last_error."""
@@ -1211,6 +1336,8 @@ class BusScope:
             for name, value in (("received", s.received), ("drops", s.drops), ("decode_errors", s.errors)):
                 k = f"bus.{s.topic}.{name}"
                 out[k] = out.get(k, 0) + value
+            if s._stats is not None:  # the process's count for the topic (one per topic, not per subscription)
+                out[f"bus.{s.topic}.lost"] = s._stats.lost
         return out
 
     def close(self) -> None:

@@ -128,7 +128,8 @@ class RobotClient:
             # zenoh.open may wait on a TCP connect to a remote host: keep it off the loop.
             self._bus = await asyncio.to_thread(Bus.client, self.endpoint, robot_id=self.robot_id,
                                                 key_prefix=self.key_prefix, query_timeout_s=self.timeout,
-                                                **self.tls_files)
+                                                cert_file=self.tls_files["cert_file"], key_file=self.tls_files["key_file"],
+                                                ca_file=self.tls_files["ca_file"])
         return self
 
     async def close(self) -> None:

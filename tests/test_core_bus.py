@@ -299,7 +299,7 @@ async def test_scope_undeclares_what_a_service_declared_and_keeps_counters(pair)
     client.publish_bytes("pose", b"\xc1")
     client.publish("pose", Pose(stamp=0, frame_id="map", x=0, y=0, theta=0))
     await wait_until(lambda: sub.received == 1 and sub.errors == 1, DELIVERY_S)
-    assert scope.counters() == {"bus.pose.received": 1, "bus.pose.drops": 0, "bus.pose.decode_errors": 1}
+    assert scope.counters() == {"bus.pose.received": 1, "bus.pose.drops": 0, "bus.pose.decode_errors": 1, "bus.pose.lost": 0}
     assert scope.closed is False and scope.prefix == "amr/amr1"  # unscoped attributes are the bus's
     scope.close()
     assert daemon.subscriptions() == [] and daemon.queryables() == []
@@ -333,6 +333,7 @@ async def test_a_burst_wakes_a_waiting_reader_once_and_a_cancelled_reader_loses_
 
     class Sample:  # the part of zenoh's Sample the callback reads
         key_expr = sub.key
+        source_info = None
 
     Sample.payload = Payload()
     burst = threading.Thread(target=lambda: [sub._on_sample(Sample) for _ in range(20)])

@@ -39,15 +39,16 @@ async def test_payloads_over_their_topic_limit_are_dropped_before_decoding():
                 await until_matched(client, topic)
             client.publish_bytes("cmd/keyboard", b"\x00" * 10_000)        # over 256: counted, not decoded
             client.publish("cmd/keyboard", KeyboardCommand(stamp=1.0, linear=1, angular=0))
-            # within the map's limit; put blocking: a put's default is to drop the message when
-            # the link's queue stays full for a millisecond, and a loaded machine starving zenoh's
-            # sending thread lost this map for good (3 of 6 runs beside a CPU hog at load 7-18)
-            client._session.put(client.key("map"), b"m" * 50_000, congestion_control=zenoh.CongestionControl.BLOCK)
+            # within the map's limit; the map blocks on a congested link (bus.qos): with zenoh's
+            # default drop a loaded machine starving its sending thread lost it for good (3 of 6
+            # runs beside a CPU hog at load 7-18)
+            client.publish_bytes("map", b"m" * 50_000)
             # (sent once the 50 kB map is in: zenoh may drop a fragmented message still in flight
             # when the link refuses an oversized one behind it; 1 in 6 runs lost the 50 kB map)
             await wait_until(lambda: raw_map.received, 30.0, lambda: f"the 50 kB map (map: {raw_map.stats()})")
             # over the default; before the 300 kB map: a message behind one the transport refuses
-            # may go with it (beside a CPU hog this scan never came, 1 in 4 runs)
+            # may go with it (beside a CPU hog this scan never came, 1 in 4 runs); a scan drops on
+            # a congested link (bus.qos), and this one must arrive to be refused: put blocking
             client._session.put(client.key("scan"), b"s" * 5_000, congestion_control=zenoh.CongestionControl.BLOCK)
             # the machine may be loaded: wait for what must arrive (milliseconds, normally)
             await wait_until(lambda: keyboard.received and robot.topic_stats().get("scan", {}).get("decode_errors"), 30.0,

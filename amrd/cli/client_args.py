@@ -30,14 +30,15 @@ def add_client_arguments(p: argparse.ArgumentParser, *, connect_help: str = "dae
                    help="the CA that signed the robot's certificate (default $AMRD_CA)")
 
 
-def open_client_bus(args: argparse.Namespace, prog: str) -> Bus | None:
-    """A client session from the options of ``add_client_arguments``; None when it cannot be
-    opened (nothing listens, a bad certificate), after saying why on stderr as ``prog``."""
+def open_client_bus(args: argparse.Namespace, prog: str, *, block: bool = False) -> Bus | None:
+    """A client session from the options of ``add_client_arguments`` (``block``: see
+    ``Bus.client``); None when it cannot be opened (nothing listens, a bad certificate), after
+    saying why on stderr as ``prog``."""
     from ..bus import Bus, BusError
 
     try:
         return Bus.client(args.connect, robot_id=args.robot, key_prefix=args.prefix, cert_file=args.cert,
-                          key_file=args.key, ca_file=args.ca)
+                          key_file=args.key, ca_file=args.ca, block=block)
     except BusError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return None

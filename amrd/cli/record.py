@@ -138,7 +138,7 @@ def _status(sink: Any, stats: Any, trimmer: Any = None) -> dict[str, Any]:
         s = sink.stats
         out = {"state": "recording", "reason": "", "file": str(sink.file_path), "file_bytes": sink.size_bytes(),
                "messages": s.messages}
-    out.update(received=stats.received, drops=stats.drops + stats.pending_drops())
+    out.update(received=stats.received, drops=stats.drops + stats.pending_drops(), lost=stats.lost())
     if trimmer is not None and allocator.available():
         out.update(rss_mb=round(allocator.rss_bytes() / 1e6, 3), malloc_arenas=trimmer.arenas, malloc_trims=trimmer.trims)
     return out
@@ -219,12 +219,14 @@ async def _record(args: argparse.Namespace, patterns: list[str], cfg: Any) -> in
         s = sink.stats
         topics = ", ".join(f"{t} {n}" for t, n in sorted(s.per_topic.items()))
         print(f"amrd record: {s.messages} messages ({s.ros_messages} ROS 2 view messages) -> {sink.file_path}; "
-              f"dropped {stats.drops}, undecodable {s.decode_errors}, view errors {s.conversion_errors}"
+              f"dropped {stats.drops}, lost on the way {stats.lost()}, undecodable {s.decode_errors}, "
+              f"view errors {s.conversion_errors}"
               + (f"; {topics}" if topics else "") + (f"; last error: {s.last_error}" if s.last_error else ""),
               file=sys.stderr)
     elif args.folder is not None and not args.quiet:
         st = sink.status()
         print(f"amrd record: {st['messages']} messages into {st['files_opened']} file(s) in {sink.folder}; "
-              f"skipped {st['skipped']}, dropped {stats.drops}" + (f"; {st['reason']}" if st["reason"] else ""),
+              f"skipped {st['skipped']}, dropped {stats.drops}, lost on the way {stats.lost()}"
+              + (f"; {st['reason']}" if st["reason"] else ""),
               file=sys.stderr)
     return code

@@ -55,7 +55,8 @@ async def _replay(args: argparse.Namespace) -> int:
     from ..record.mcap_file import RecordingError
     from ..record.replay import replay
 
-    bus = open_client_bus(args, "amrd replay")
+    # every recorded message is delivered: a congested link makes the replay late, never lossy
+    bus = open_client_bus(args, "amrd replay", block=True)
     if bus is None:
         return 1
     stop = stop_on_signals()

@@ -33,6 +33,39 @@ def _default_source_rates() -> dict[str, float]:
     return {"cmd/keyboard": 50.0, "cmd/vel/teleop": 50.0, "cmd/wheels": 50.0}
 
 
+Congestion = Literal["block", "drop"]
+Priority = Literal["real_time", "interactive_high", "interactive_low", "data_high", "data", "data_low", "background"]
+
+
+class TopicQos(Section):
+    congestion: Congestion = Field("drop", description="when the link's send queue for this priority is full: 'drop' the message after zenoh's "
+                                   "wait_before_drop (1 ms; 50 ms for a message in fragments), counted by its receivers as lost (a sequence "
+                                   "gap), or 'block' the put until there is room (a message that must arrive: latched state, a goal's outcome)")
+    priority: Priority = Field("data", description="zenoh priority: each has its own send queue on a link, the higher sent first, so a "
+                               "large low-priority message does not hold back the small urgent ones behind it")
+
+
+def _default_qos() -> dict[str, TopicQos]:
+    # What each topic carries decides (the choice of rmw_zenoh too: drop for what is sent again
+    # anyway, block for what is sent once). The map is latched: sent on a change and every
+    # map publish_period_s, and a late joiner's first map (a replay, a viewer over Wi-Fi: a
+    # 16 MB map in fragments never gets through 50 ms of drop budget on a slow link) must not be
+    # lost; it goes at a low priority so its fragments queue behind the scans and commands. A
+    # goal's transitions and feedback are each sent once: blocked, on a priority of their own
+    # (they share one queue, so a feedback and the final status keep their order). The scan and
+    # the commands are superseded 15-50 times a second: a late one is worse than none. The scan
+    # stays at the priority of the odometry and the poses: a priority of its own would let it
+    # overtake the odometry published before it, and a recording (and its replay) would hold
+    # them out of order.
+    return {"map": TopicQos(congestion="block", priority="data_low"),
+            "slam/map": TopicQos(congestion="block", priority="data_low"),
+            "nav/status": TopicQos(congestion="block", priority="interactive_low"),
+            "nav/feedback": TopicQos(congestion="block", priority="interactive_low"),
+            "costmap/**": TopicQos(congestion="drop", priority="data_low"),
+            "cmd/**": TopicQos(congestion="drop", priority="interactive_high"),
+            "scan": TopicQos(congestion="drop", priority="data")}
+
+
 class BusLimitsConfig(Section):
     max_message_bytes: int = Field(1 << 20, ge=1024, le=1 << 30, description="largest payload on a topic without its own limit (bytes); larger ones are dropped before decoding and counted as decode errors")
     topic_max_bytes: dict[str, int] = Field(default_factory=_default_topic_limits, description="per-topic payload limits (bytes); topic patterns with * and **, the first match wins")
@@ -78,6 +111,9 @@ class BusConfig(Section):
     limits: BusLimitsConfig = Field(default_factory=BusLimitsConfig, description="message sizes and per-client rates")
     shared_memory: bool = Field(False, description="zenoh shared memory between sessions on this host (off: a local client's large "
                                 "messages go over the socket; on, the daemon maps each sending client's 16 MB pool and keeps it after that client is gone)")
+    qos: dict[str, TopicQos] = Field(default_factory=_default_qos, description="per topic pattern (* and **, the first match wins): "
+                                     "congestion control and priority of the puts towards other sessions; a topic matching none drops "
+                                     "at priority data (zenoh's default). The daemon's own services get every message whatever this says")
     remote_batch_period_s: float = Field(0.05, ge=0, le=0.5, description="a peer or router session (the daemon) sends its "
                                          "messages to other sessions (recorder, viewer, amrctl) together, at most this long after "
                                          "they were published: zenoh then writes one batch a period instead of waking its transmit "
@@ -92,6 +128,9 @@ class BusConfig(Section):
 
     @model_validator(mode="after")
     def _endpoints_fit_the_mode(self) -> BusConfig:
+        for topic in self.qos:
+            if not topic or topic.startswith("/") or topic.endswith("/"):
+                raise ValueError(f"qos: {topic!r} is not a relative topic pattern such as 'map' or 'cmd/**'")
         if self.mode == "client" and not self.connect:
             raise ValueError("mode 'client' needs at least one bus.connect endpoint (the daemon's, e.g. tcp/127.0.0.1:7447)")
         if self.mode != "client" and not self.listen and not self.connect and not self.multicast_scouting:

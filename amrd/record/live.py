@@ -5,7 +5,8 @@
 Messages are taken as raw bytes (no decode on zenoh's thread) and handed to one writer thread,
 which decodes them for the ROS 2 views, serialises and compresses: the event loop only moves
 bytes. Each subscription's queue is large enough to ride out a slow disk for seconds; what still
-overflows is counted as ``drops``.
+overflows is counted as ``drops``; what a congested link dropped before it reached the recorder
+(a topic whose ``bus.qos`` drops) as ``lost`` (the gaps in each publisher's sequence numbers).
 """
 
 from __future__ import annotations
@@ -32,10 +33,16 @@ class LiveStats:
     drops: int = 0  # overflows of the subscriptions already closed
     written: int = 0
     subscriptions: list[Any] = field(default_factory=list)  # the open ones
+    bus: Any = None
 
     def pending_drops(self) -> int:
         """Overflows so far of the subscriptions still open."""
         return sum(s.drops for s in self.subscriptions)
+
+    def lost(self) -> int:
+        """Messages the publishers sent that never reached this recorder (sequence gaps: dropped
+        by a congested link, ``bus.qos``), over every topic recorded."""
+        return 0 if self.bus is None else sum(int(t.get("lost", 0)) for t in self.bus.topic_stats().values())
 
 
 async def record_bus(bus: Any, patterns: list[str], sink: Sink, stop: asyncio.Event,
@@ -45,6 +52,7 @@ async def record_bus(bus: Any, patterns: list[str], sink: Sink, stop: asyncio.Ev
     the subscriptions already hold and return. An exception of the sink (``RecordingError``: a
     full disk) ends the recording and propagates."""
     stats = stats if stats is not None else LiveStats()
+    stats.bus = bus
     loop = asyncio.get_running_loop()
     items: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
     failed = asyncio.Event()

@@ -173,7 +173,7 @@ class RecorderService(Service):
 
     def _apply(self, st: dict[str, Any]) -> None:
         for key in ("state", "file", "file_bytes", "files_opened", "files_deleted", "messages", "skipped",
-                    "write_errors", "free_mb", "drops", "rss_mb", "malloc_arenas", "malloc_trims"):
+                    "write_errors", "free_mb", "drops", "lost", "rss_mb", "malloc_arenas", "malloc_trims"):
             if key in st:
                 self.health.set(key, st[key])
         reason = st.get("reason") or ""

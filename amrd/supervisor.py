@@ -5,7 +5,10 @@ A ``ServiceRunner`` owns one service name. Its supervise task runs the lifecycle
     build -> start() -> run() -> stop()
 
 and treats any exception from the constructor, ``start()`` (or a start that outlives
-``start_timeout_s``) or ``run()`` as a crash: it is logged with its traceback, ``stop()`` is
+``start_timeout_s``) or ``run()`` as a crash (the time numba spends compiling kernels during
+``start()`` is not counted against ``start_timeout_s``, up to ``compile_timeout_s``: a cold
+cache compiles for minutes under load, and that start is slow, not hung; health says
+``compiling`` and ``start_compile_s`` meanwhile): it is logged with its traceback, ``stop()`` is
 called on the crashed instance, everything the instance declared on the bus is undeclared, and a
 *fresh* instance is built after an exponential backoff (``backoff_initial_s * backoff_factor**
 (n-1)``, capped at ``backoff_max_s``, n = crashes within ``window_s``). More than
@@ -24,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import math
+import threading
 import time
 import traceback
 from collections.abc import Callable, Coroutine
@@ -31,6 +35,7 @@ from typing import Any
 
 import numpy as np
 import structlog
+from numba.core import event as numba_event
 
 from .bus import BusScope
 from .config.core import SupervisorConfig
@@ -58,6 +63,37 @@ def _plain_counter(value: Any) -> Any:
     return str(value)
 
 
+class CompileClock(numba_event.Listener):
+    """Seconds numba has spent compiling in this process (any thread) while it is installed
+    (``numba:compile`` fires on a cache miss only; nested compiles count once)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._depth = 0
+        self._since = 0.0
+        self._total = 0.0
+
+    def on_start(self, event: object) -> None:
+        with self._lock:
+            if self._depth == 0:
+                self._since = time.monotonic()
+            self._depth += 1
+
+    def on_end(self, event: object) -> None:
+        with self._lock:
+            self._depth = max(0, self._depth - 1)
+            if self._depth == 0:
+                self._total += time.monotonic() - self._since
+
+    @property
+    def compiling(self) -> bool:
+        return self._depth > 0
+
+    def seconds(self) -> float:
+        with self._lock:
+            return self._total + (time.monotonic() - self._since if self._depth else 0.0)
+
+
 class ServiceRunner:
     def __init__(self, name: str, factory: Callable[[ServiceContext], Service], ctx: ServiceContext,
                  scope: BusScope, config: SupervisorConfig,
@@ -80,6 +116,8 @@ class ServiceRunner:
         self._task: asyncio.Task[None] | None = None
         self._stop: asyncio.Future[None] | None = None
         self._first_attempt: asyncio.Event = asyncio.Event()
+        self._compile: CompileClock | None = None  # while start() runs
+        self.start_compile_s = 0.0  # numba's compiling during the last start()
 
     # --- public ---------------------------------------------------------------------------
     async def start(self) -> bool:
@@ -124,6 +162,12 @@ class ServiceRunner:
             counters["degraded_reason"] = h.degraded_reason
         if self.started_at is not None and state in ("running", "degraded"):
             counters["uptime_s"] = round(time.monotonic() - self.started_at, 3)
+        compile_clock = self._compile
+        if compile_clock is not None:
+            counters["compiling"] = compile_clock.compiling
+            counters["start_compile_s"] = round(compile_clock.seconds(), 3)
+        elif self.start_compile_s:
+            counters["start_compile_s"] = round(self.start_compile_s, 3)
         return {"kind": getattr(self.instance, "kind", "") or self.name, "state": state, "restarts": self.restarts,
                 "last_error": last_error, "counters": counters}
 
@@ -145,11 +189,38 @@ class ServiceRunner:
             except Exception as exc:  # observers must not break supervision
                 self.log.warning("service_state_observer_failed", error=f"{type(exc).__name__}: {exc}")
 
-    async def _step(self, coro: Coroutine[Any, Any, Any], timeout: float | None, what: str) -> Any:
-        """Run one lifecycle step as its own task so stop() (or a timeout) can interrupt it."""
+    async def _start(self, inst: Service) -> None:
+        """``inst.start()`` within start_timeout_s plus the time numba compiles meanwhile."""
+        clock = self._compile = CompileClock()
+        try:
+            with numba_event.install_listener("numba:compile", clock):
+                await self._step(inst.start(), self.cfg.start_timeout_s, "start()", extra=clock)
+        finally:
+            self.start_compile_s = clock.seconds()
+            self._compile = None
+            if self.start_compile_s >= 1.0:
+                self.log.info("service_start_compiled", compile_s=round(self.start_compile_s, 1),
+                              note="numba compiled kernels its cache did not hold (amrd warmup fills it)")
+
+    async def _step(self, coro: Coroutine[Any, Any, Any], timeout: float | None, what: str,
+                    extra: CompileClock | None = None) -> Any:
+        """Run one lifecycle step as its own task so stop() (or a timeout) can interrupt it;
+        ``extra``: time that does not count against ``timeout`` (up to compile_timeout_s)."""
         assert self._stop is not None
         task = asyncio.ensure_future(coro)
-        done, _ = await asyncio.wait({task, self._stop}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+        t0 = time.monotonic()
+        done: set[Any] = set()
+        allowance = 0.0
+        while True:
+            left = None
+            if timeout is not None:
+                allowance = min(extra.seconds(), self.cfg.compile_timeout_s) if extra is not None else 0.0
+                left = timeout + allowance - (time.monotonic() - t0)
+                if left <= 0:
+                    break
+            done, _ = await asyncio.wait({task, self._stop}, timeout=left, return_when=asyncio.FIRST_COMPLETED)
+            if done or extra is None:
+                break
         if task in done:
             try:
                 return task.result()
@@ -163,7 +234,8 @@ class ServiceRunner:
             self.log.warning("service_cancel_raised", step=what, error=repr(task.exception()))
         if self._stop.done():
             raise _StopRequested
-        raise TimeoutError(f"{what} did not finish within {timeout:g} s")
+        raise TimeoutError(f"{what} did not finish within {timeout:g} s"
+                           + (f" (and {allowance:.1f} s of numba compiling)" if allowance else ""))
 
     async def _stop_instance(self, inst: Service | None) -> None:
         if inst is not None:
@@ -209,7 +281,7 @@ class ServiceRunner:
                     inst = self.factory(self.ctx)
                     self.instance = inst
                     where = "start()"
-                    await self._step(inst.start(), self.cfg.start_timeout_s, where)
+                    await self._start(inst)
                     self.started_at = time.monotonic()
                     self._set_state("running")
                     self._first_attempt.set()

@@ -110,6 +110,61 @@ async def test_crash_restarts_with_backoff_then_failed(registry, endpoint):
         await asyncio.wait_for(d.stop(), 10)
 
 
+def _kernel(a):  # compiled afresh by each numba.njit() of it: a cache that holds nothing
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i] * a[i] - i
+    return s
+
+
+class CompilesInStart(Service):
+    """A start() that compiles numba kernels for COMPILE_S, as a cold cache does in a warm-up."""
+
+    COMPILE_S = 3.0
+
+    async def start(self) -> None:
+        import numba
+        import numpy as np
+
+        def compile_cold() -> int:
+            n, t0 = 0, time.monotonic()
+            while time.monotonic() - t0 < self.COMPILE_S:
+                numba.njit(cache=False)(_kernel)(np.arange(3.0))
+                n += 1
+            return n
+
+        self.health.set("compiles", await asyncio.to_thread(compile_cold))
+
+    async def run(self) -> None:
+        await asyncio.Event().wait()
+
+
+class SleepsInStart(Service):
+    async def start(self) -> None:
+        await asyncio.sleep(30)
+
+    async def run(self) -> None:  # pragma: no cover
+        pass
+
+
+async def test_numba_compiling_in_start_does_not_count_against_start_timeout_s(registry, endpoint, monkeypatch):
+    """A cold numba cache compiles in start() for longer than start_timeout_s (a minute on a
+    loaded machine): the start is slow, not hung, and is not restarted; a start that waits for
+    something else as long still times out."""
+    monkeypatch.setitem(REGISTRY, "compiles", f"{__name__}:CompilesInStart")
+    monkeypatch.setitem(REGISTRY, "sleeps", f"{__name__}:SleepsInStart")
+    d = Daemon(make_config(endpoint, ["compiles", "sleeps"], start_timeout_s=1.0, max_restarts=0))
+    try:
+        await asyncio.wait_for(d.start(), 60)
+        h = d.health()["compiles"]
+        assert h["state"] == "running" and h["counters"]["crashes"] == 0, h
+        assert h["counters"]["compiles"] >= 2 and h["counters"]["start_compile_s"] >= 0.8 * CompilesInStart.COMPILE_S, h
+        s = d.health()["sleeps"]
+        assert s["state"] == "failed" and s["last_error"] == "start(): TimeoutError: start() did not finish within 1 s", s
+    finally:
+        await asyncio.wait_for(d.stop(), 10)
+
+
 class TimedCrashy(CrashyService):
     """The crashy service, noting when each of its starts began (the supervisor's restart
     times themselves, not when a poll saw them)."""

@@ -156,7 +156,8 @@ class SupervisorConfig(Section):
     max_restarts: int = Field(5, ge=0, description="crashes within window_s that mark a service failed")
     window_s: float = Field(60.0, gt=0, description="crash counting window (s)")
     health_period_s: float = Field(1.0, gt=0, description="period of health/<name> publications (s)")
-    start_timeout_s: float = Field(60.0, gt=0, description="time allowed for one service's start(), numba warm-up included (s); longer counts as a crash")
+    start_timeout_s: float = Field(60.0, gt=0, description="time allowed for one service's start(), not counting the time numba spends compiling kernels meanwhile (compile_timeout_s) (s); longer counts as a crash")
+    compile_timeout_s: float = Field(900.0, gt=0, description="most time numba's compiling may add to one service's start_timeout_s: a cold kernel cache (a new install, a changed kernel's source) compiles in start() for minutes on a loaded or small machine (the unit's TimeoutStartSec allows 15 min) (s)")
     stop_timeout_s: float = Field(3.0, gt=0, description="time allowed for one service's stop() (s)")
     critical: dict[str, bool] = Field(default_factory=dict, description="service name -> critical or not, overriding the service's own declaration (a failed critical service stops the motors)")
 

@@ -74,7 +74,11 @@ async def test_a_failed_critical_service_degrades_the_daemon_and_stops_the_watch
         await asyncio.wait_for(d.start(), 10)
         await wait_until(lambda: d.state == "degraded" and d.motor_stop, 10, "the safe state")
         t_degraded = time.monotonic()
-        await asyncio.sleep(0.5)
+        # the pings come from the watchdog's task, which the safe state ends: once it is done
+        # none can follow, and the STATUS line has come (datagrams are read as they arrive)
+        await wait_until(lambda: d._watchdog_task is not None and d._watchdog_task.done()
+                         and any(m.startswith("STATUS=degraded") for _, m in notify_socket.got), 10,
+                         lambda: f"the watchdog task to end and STATUS=degraded ({[m for _, m in notify_socket.got][-5:]})")
         msgs = drain(notify_socket)
         with Bus.client(endpoint) as client:
             reply = await client.query("status", {}, timeout=3.0)
@@ -96,7 +100,10 @@ async def test_a_failed_noncritical_service_leaves_the_daemon_running(notify_soc
     try:
         await asyncio.wait_for(d.start(), 10)
         await wait_until(lambda: d.health()["crashy"]["state"] == "failed", 10, "crashy failed")
-        await asyncio.sleep(0.3)
+        t_failed = time.monotonic()
+        # the watchdog still fed after the failure: pings keep coming (the positive signal)
+        await wait_until(lambda: sum(1 for t, m in notify_socket.got if m == "WATCHDOG=1" and t > t_failed) >= 3, 10,
+                         lambda: f"3 pings after the failure ({[m for _, m in notify_socket.got][-5:]})")
         msgs = drain(notify_socket)
         assert d.state == "running" and d.failed_critical == []
     finally:

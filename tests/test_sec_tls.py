@@ -111,7 +111,9 @@ async def test_a_viewer_watches_but_cannot_command(certs):
                 await asyncio.sleep(0.05)
             with pytest.raises(BusError, match="may this certificate.s role ask it"):  # denied: no answer
                 await viewer.query("goal", {"op": "set", "x": 1.0, "y": 1.0}, timeout=1.0)
-            await settle()
+            # a request it may make, after its puts: the link delivers in order (the puts at the
+            # query's priority or above, bus.qos), so whatever of them got through is in by its reply
+            assert (await viewer.query("status", {}, timeout=10.0))["state"] == "running"
         assert keyboard.received == 0 and wheels.received == 0
         assert all(p.x == 1.0 for p in [pose.latest()] if p is not None) and pose.received <= 1
         assert goals == []

@@ -295,10 +295,16 @@ def _wait_ready(p: subprocess.Popen, timeout_s: float = 20.0) -> None:
     raise AssertionError("recorder never said it was recording")
 
 
+# Every topic of the tests' publisher blocks on a congested link (bus.qos): these tests check
+# that the recorder keeps every message that reached it, and a loaded machine starving zenoh's
+# sending thread would otherwise drop some on the way (counted: test_core_bus_qos.py)
+EVERY_TOPIC_BLOCKS = {"**": {"congestion": "block"}}
+
+
 @contextlib.asynccontextmanager
 async def publisher_bus():
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False}}))
+    bus = Bus(config_from_dict({"bus": {"listen": [endpoint], "multicast_scouting": False, "qos": EVERY_TOPIC_BLOCKS}}))
     try:
         yield endpoint, bus
     finally:

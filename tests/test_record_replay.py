@@ -12,13 +12,14 @@ import signal
 import numpy as np
 import pytest
 
+from amrd.config.core import TopicQos
 from amrd.messages import decode_any
 from amrd.messages.types import LaserScan, Pose
 from amrd.record.mcap_file import read_bus_messages
 
-from conftest import free_tcp_port, stop_process
+from conftest import free_tcp_port, stop_process, until_matched, wait_until
 from test_e2e_sim import sim_args
-from test_record_mcap import _recorder, _wait_ready, json_decoded, mcap_decoded, per_topic, rosbags_decoded
+from test_record_mcap import _recorded, _recorder, _wait_ready, json_decoded, mcap_decoded, per_topic, rosbags_decoded
 
 DRIVE_S = 10.0
 
@@ -33,6 +34,8 @@ async def _record_sim_drive(out):
 
     args = sim_args(goal=[1.2, 0.4], timeout=DRIVE_S, localization_timeout=20.0)
     config = sim_cli.build_config(args)
+    # the recording must hold every message: nothing dropped on a congested link on the way
+    config.bus.qos = {"**": TopicQos(congestion="block")}
     endpoint = config.bus.listen[0]
     bus = Bus(config)
     seen: list[tuple[str, bytes]] = []
@@ -43,15 +46,19 @@ async def _record_sim_drive(out):
             seen.append((topic, payload))
 
     watcher = asyncio.ensure_future(watch())
-    p = _recorder(endpoint, out, "--chunk-period-s", "0.5")
+    # a status line a second on stdout: few enough that its pipe never fills while unread
+    p = _recorder(endpoint, out, "--chunk-period-s", "0.5", "--status-period-s", "1.0")
     try:
         await asyncio.to_thread(_wait_ready, p, 60.0)
-        await asyncio.sleep(0.5)
+        # the recorder's subscription known to the daemon's session before its first message
+        await until_matched(bus, "scan", remote_only=True)
         async with sim_daemon(config, bus=bus) as run:
             with contextlib.suppress(asyncio.TimeoutError, NotLocalized):
                 await asyncio.wait_for(drive_to_goal(run, args.goal, timeout_s=DRIVE_S, localize_timeout_s=20.0),
                                        DRIVE_S + 25)
-        await asyncio.sleep(0.5)
+        await wait_until(lambda: not everything.pending(), 30, "the test's own subscription drained")
+        # every message of the bus written by the recorder before it is stopped
+        await asyncio.to_thread(_recorded, p, len(seen), 60.0)
         p.send_signal(signal.SIGINT)
         _, err = await asyncio.to_thread(p.communicate, timeout=30)
         assert p.returncode == 0, err
@@ -63,7 +70,7 @@ async def _record_sim_drive(out):
     return config, per_topic(seen), err
 
 
-async def _replay_into_scan_matcher(config, path, start_s: float):
+async def _replay_into_scan_matcher(config, path, start_s: float, n_expected: int, last_stamp: float):
     from amrd.bus import Bus
     from amrd.config import AmrdConfig
     from amrd.daemon import Daemon
@@ -94,7 +101,11 @@ async def _replay_into_scan_matcher(config, path, start_s: float):
             stderr=asyncio.subprocess.PIPE)
         _, err = await asyncio.wait_for(proc.communicate(), 120)
         assert proc.returncode == 0, err.decode()
-        await asyncio.sleep(1.0)  # the last matches
+        # every replayed scan in, and the matcher's pose of the last one (a matcher behind drops
+        # the oldest scans, never the newest)
+        await wait_until(lambda: scans.received >= n_expected, 60, lambda: f"{n_expected} scans ({scans.stats()})")
+        await wait_until(lambda: odom.latest() is not None and odom.latest().stamp >= last_stamp, 60,
+                         lambda: f"the pose of the last scan ({last_stamp}; latest {odom.latest()})")
         out = []
         while odom.pending():
             out.append(await odom.get(timeout=1))
@@ -178,7 +189,8 @@ async def test_record_a_simulated_drive_read_it_with_mcap_and_rosbags_and_replay
     first_scan = next(r for r in records if r.topic == "scan" and decode_any(r.payload).stamp == first_match)
     start_s = (first_scan.log_time_ns - records[0].log_time_ns) / 1e9 - 1e-4
     n_before = sum(1 for r in records if r.topic == "scan" and r.log_time_ns < first_scan.log_time_ns)
-    replayed, n_scans, lag = await _replay_into_scan_matcher(config, out, start_s)
+    replayed, n_scans, lag = await _replay_into_scan_matcher(config, out, start_s, len(recorded["scan"]) - n_before,
+                                                             decode_any(recorded["scan"][-1]).stamp)
     assert n_scans == len(recorded["scan"]) - n_before
     live_by_stamp = {p.stamp: p for p in live}
     common = [p for p in replayed if p.stamp in live_by_stamp]

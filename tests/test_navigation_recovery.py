@@ -91,6 +91,14 @@ def _arcs(cmd) -> bool:
     return not cmd.reason.startswith("recovery")
 
 
+def _arcs_facing_the_left_wall(robot):
+    """``_arcs`` while the robot faces the left wall 0.12 m ahead (within 45 deg of -x): the
+    monitor's own geometry, so that nothing hangs on when the test notices the turn. The
+    controller's arcs of the withdrawn path, sent for a cycle or two after the turn began, stay
+    held, as the real monitor holds them; facing up the room they pass."""
+    return lambda cmd: _arcs(cmd) and abs(math.remainder(robot["t"] - math.pi, 2 * math.pi)) < math.radians(45)
+
+
 async def _scan(s, world_pts, stop):
     """A LaserScan of the fixed ``world_pts`` (map frame) from the robot's pose, 10 Hz."""
     m = s.config.robot.laser
@@ -123,14 +131,14 @@ async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_a
                     spins.append(c)
 
         stop = {"on": True, "goal_id": 0}
-        tasks = [asyncio.ensure_future(_scan(s, ROOM_CORNER, stop)), asyncio.ensure_future(_hold(s, stop, _arcs)),
+        tasks = [asyncio.ensure_future(_scan(s, ROOM_CORNER, stop)),
+                 asyncio.ensure_future(_hold(s, stop, _arcs_facing_the_left_wall(s.robot))),
                  asyncio.ensure_future(keep_recovery_commands())]
         try:
             r = await s.goal(0.6, 1.0)  # behind the robot
             gid = stop["goal_id"] = r["goal_id"]
             rec = await s.until(gid, ("recovering",), timeout=20)
             assert rec.reason == "spin" and "held by the collision monitor" in rec.detail, rec
-            stop["on"] = False  # facing the path, the forward arcs pass
             end = await s.until(gid, ("succeeded", "failed"), timeout=60)
             assert end.state == "succeeded", (end, s.states(gid))
             states = s.states(gid)

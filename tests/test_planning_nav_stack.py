@@ -128,8 +128,10 @@ async def nav_stack(extra=None, scale=4.0):
         async def simulate():
             dt = 0.02
             while True:
-                if not robot.get("frozen"):
-                    step_robot(robot, wheels.latest(), config, dt)
+                cmd = wheels.latest()
+                held = robot.get("held")  # the stand-in monitor's judgement of a command, each step
+                if not robot.get("frozen") and not (held is not None and cmd is not None and held(cmd)):
+                    step_robot(robot, cmd, config, dt)
                 robot["path"].append((robot["x"], robot["y"]))
                 if robot["pose"]:
                     sd = robot.get("std", 0.0)  # the localization's position std dev the pose claims
@@ -678,12 +680,13 @@ async def _monitor(s, gid):
 async def _hold(s, stop, holds=None):
     """The stand-in collision monitor (5 Hz): while ``stop["on"]`` it stops the commands that
     ``holds(command)`` says run into something (every command when ``holds`` is None) and the
-    robot does not move on them; the others pass, as the real monitor passes a turn in place that
-    sweeps clear of a wall only the forward arcs meet."""
+    robot does not move on them (judged at each physics step, as the real monitor judges each
+    command); the others pass, as the real monitor passes a turn in place that sweeps clear of a
+    wall only the forward arcs meet."""
+    s.robot["held"] = lambda cmd: stop["on"] and (holds is None or holds(cmd))
     while True:
         w = s.wheels.latest()
         held = stop["on"] and (holds is None or w is None or holds(w))
-        s.robot["frozen"] = held
         s.client.publish("collision_monitor/state", CollisionState(
             stamp=s.clock.now(), state="stopped" if held else "clear", zone="stop" if held else "none",
             closest_distance_m=0.1, reason="5 scan points in the stop zone" if held else "",

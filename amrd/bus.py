@@ -89,9 +89,6 @@ _CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionC
 _PRIORITY = {"real_time": zenoh.Priority.REAL_TIME, "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
              "interactive_low": zenoh.Priority.INTERACTIVE_LOW, "data_high": zenoh.Priority.DATA_HIGH,
              "data": zenoh.Priority.DATA, "data_low": zenoh.Priority.DATA_LOW, "background": zenoh.Priority.BACKGROUND}
-# Priorities whose blocking puts a peer (the daemon) sends from its sender thread, not its event
-# loop: a large message waiting for a slow link there would stall every service.
-_BULK_PRIORITIES = (zenoh.Priority.DATA_LOW, zenoh.Priority.BACKGROUND)
 
 
 def free_tcp_port() -> int:
@@ -655,18 +652,21 @@ class RemoteBatcher:
     20-50 Hz messages between scans).
 
     Every message goes with a source info (its publisher's id, a sequence number per topic), so a
-    receiver counts what a congested link dropped (``_TopicStats.lost``). A topic that blocks on
-    a bulk priority (``bus.qos``: the latched maps) is put from a sender thread of its own, in
-    order: such a put may wait for a slow link, and the event loop that runs every service
-    must not wait with it."""
+    receiver counts what a congested link dropped (``_TopicStats.lost``). A topic that blocks
+    (``bus.qos``: the latched maps, a goal's status and feedback) is put from a sender thread, one
+    per priority, in order: such a put may wait for a slow link (a client that stopped reading:
+    up to zenoh's wait_before_close, then the link is closed), and the event loop that runs every
+    service must not wait with it; a thread per priority so that a map waiting behind a slow
+    link does not hold a goal's status behind it."""
 
     def __init__(self, period_s: float, flush_topics: Iterable[str] = ()) -> None:
         self.period_s = period_s
         self.flush_topics = frozenset(flush_topics)
         self._sn: dict[str, int] = {}
-        self._bulk: set[str] = set()
-        self._bulk_queue: queue.SimpleQueue[tuple[zenoh.Publisher, bytes, zenoh.SourceInfo] | None] = queue.SimpleQueue()
-        self._bulk_thread: threading.Thread | None = None
+        # the blocking topics' priorities (by name: zenoh's Priority is not hashable), their queues and threads
+        self._bulk: dict[str, str] = {}
+        self._bulk_queues: dict[str, queue.SimpleQueue[tuple[zenoh.Publisher, bytes, zenoh.SourceInfo] | None]] = {}
+        self._bulk_threads: dict[str, threading.Thread] = {}
         self.bulk_sent = 0
         self.bulk_failed = 0
         self._timer: asyncio.TimerHandle | None = None
@@ -679,10 +679,13 @@ class RemoteBatcher:
         self.sent = 0       # messages handed to zenoh for other sessions
         self.batches = 0    # flushes that sent any
 
-    def declare(self, topic: str, pub: zenoh.Publisher, *, bulk: bool = False) -> None:
+    def declare(self, topic: str, pub: zenoh.Publisher, *, blocking_priority: zenoh.Priority | None = None) -> None:
+        """``pub``: the topic's publisher towards other sessions; ``blocking_priority``: its
+        priority when its puts block on a congested link (they go from that priority's sender
+        thread)."""
         self._pubs[topic] = pub
-        if bulk:
-            self._bulk.add(topic)
+        if blocking_priority is not None:
+            self._bulk[topic] = str(blocking_priority).rsplit(".", 1)[-1].lower()
         try:
             self._listeners[topic] = pub.declare_matching_listener()
             status: Any = pub.matching_status  # a MatchingStatus (zenoh's stub says bool)
@@ -707,7 +710,7 @@ class RemoteBatcher:
         if self._closed or (topic not in self._matched and not self._refresh(topic)):
             return
         self._pending.append((topic, payload, source))
-        if topic in self.flush_topics:
+        if topic in self.flush_topics or self.period_s <= 0:
             self.flush()
             return
         if self._armed:
@@ -735,8 +738,9 @@ class RemoteBatcher:
             if source is None:
                 sn = self._sn[topic] = (self._sn.get(topic, 0) + 1) & 0xFFFFFFFF
                 source = zenoh.SourceInfo(pub.id, sn)
-            if topic in self._bulk:
-                self._send_bulk(pub, payload, source)
+            prio = self._bulk.get(topic)
+            if prio is not None:
+                self._send_bulk(prio, pub, payload, source)
                 n += 1
                 seen.add(topic)
                 continue
@@ -752,14 +756,17 @@ class RemoteBatcher:
             self.sent += n
             self.batches += 1
 
-    def _send_bulk(self, pub: zenoh.Publisher, payload: bytes, source: zenoh.SourceInfo) -> None:
-        if self._bulk_thread is None:
-            self._bulk_thread = threading.Thread(target=self._bulk_sender, name="amrd-bus-bulk", daemon=True)
-            self._bulk_thread.start()
-        self._bulk_queue.put((pub, payload, source))
+    def _send_bulk(self, prio: str, pub: zenoh.Publisher, payload: bytes, source: zenoh.SourceInfo) -> None:
+        q = self._bulk_queues.get(prio)
+        if q is None:
+            q = self._bulk_queues[prio] = queue.SimpleQueue()
+            t = self._bulk_threads[prio] = threading.Thread(target=self._bulk_sender, args=(q,), daemon=True,
+                                                            name=f"amrd-bus-block-{prio}")
+            t.start()
+        q.put((pub, payload, source))
 
-    def _bulk_sender(self) -> None:
-        while (item := self._bulk_queue.get()) is not None:
+    def _bulk_sender(self, q: queue.SimpleQueue) -> None:
+        while (item := q.get()) is not None:
             pub, payload, source = item
             try:
                 pub.put(payload, source_info=source)  # blocks while the link's queue is full
@@ -771,16 +778,17 @@ class RemoteBatcher:
     def stats(self) -> dict[str, Any]:
         return {"period_s": self.period_s, "sent": self.sent, "batches": self.batches,
                 "remote_topics": len(self._matched), "bulk_sent": self.bulk_sent, "bulk_failed": self.bulk_failed,
-                "bulk_pending": self._bulk_queue.qsize()}
+                "bulk_pending": sum(q.qsize() for q in self._bulk_queues.values())}
 
     def close(self) -> None:
         self.flush()
         self._closed = True
-        if self._bulk_thread is not None:
-            # what is queued goes out first, within zenoh's own bound on a blocked put
-            # (block/wait_before_close, 5 s), after which it closes the link
-            self._bulk_queue.put(None)
-            self._bulk_thread.join(timeout=6.0)
+        # what is queued goes out first, within zenoh's own bound on a blocked put
+        # (block/wait_before_close, 5 s), after which it closes the link
+        for q in self._bulk_queues.values():
+            q.put(None)
+        for t in self._bulk_threads.values():
+            t.join(timeout=6.0)
         for obj in [*self._listeners.values(), *self._pubs.values()]:
             with contextlib.suppress(Exception):
                 obj.undeclare()
@@ -818,8 +826,10 @@ class Bus:
         self._publishers: dict[str, zenoh.Publisher | zenoh.KeyExpr] = {}
         # The daemon's messages to other sessions go out together (RemoteBatcher); its own
         # services get them at once through the local publishers.
+        # a peer's puts to other sessions always go through the batcher, at period 0 each at once:
+        # its topics that block wait in a sender thread, never on the event loop
         self._remote_batch: RemoteBatcher | None = (RemoteBatcher(bc.remote_batch_period_s, bc.remote_batch_flush_topics)
-                                                    if bc.mode != "client" and bc.remote_batch_period_s > 0 else None)
+                                                    if bc.mode != "client" else None)
         self._subscriptions: list[Subscription[Any]] = []
         self._queryables: list[Queryable] = []
         self._stats: dict[str, _TopicStats] = {}
@@ -907,7 +917,7 @@ class Bus:
         """Encode and send ``msg`` on ``topic``. This session's subscribers get it at once; other
         sessions with the topic's ``bus.qos``: dropped on a congested link (counted by the
         receivers as lost) or, for the topics that block, waited for (a client waits here; the
-        daemon's bulk topics wait in the batcher's sender thread, not on the loop)."""
+        daemon's wait in the batcher's sender threads, not on the loop)."""
         if self._closed:
             raise BusClosed("the bus is closed")
         if not isinstance(msg, Message):
@@ -973,7 +983,7 @@ class Bus:
             pub = self._session.declare_publisher(self.key(topic), allowed_destination=zenoh.Locality.SESSION_LOCAL)
             self._remote_batch.declare(topic, self._session.declare_publisher(self.key(topic), congestion_control=cc, priority=prio,
                                                                               allowed_destination=zenoh.Locality.REMOTE),
-                                       bulk=cc == zenoh.CongestionControl.BLOCK and prio in _BULK_PRIORITIES)
+                                       blocking_priority=prio if cc == zenoh.CongestionControl.BLOCK else None)
         else:
             pub = self._session.declare_publisher(self.key(topic), congestion_control=cc, priority=prio)
         self._publishers[topic] = pub

@@ -444,12 +444,13 @@ async def test_the_daemons_messages_to_other_sessions_go_out_together_and_whole(
 async def test_a_batch_period_of_zero_sends_each_message_at_once(endpoint):
     daemon = Bus(AmrdConfig(services=[], bus=BusConfig(listen=[endpoint], remote_batch_period_s=0)))
     try:
-        assert daemon.stats()["remote_batch"] is None
+        assert daemon.stats()["remote_batch"]["period_s"] == 0
         client = Bus.client(endpoint)
         try:
             sub = client.subscribe("pose", Pose, maxsize=10)
             await until_matched(daemon, "pose")
             daemon.publish("pose", Pose(stamp=3.0, frame_id="map", x=1.0, y=2.0, theta=0.1))
+            assert daemon.stats()["remote_batch"]["sent"] == 1  # handed to zenoh in the publish, not held
             assert (await sub.get(timeout=10)).stamp == 3.0
             assert client.stats()["remote_batch"] is None  # a client sends each at once
         finally:

@@ -128,3 +128,33 @@ def test_qos_patterns_are_checked_and_a_blocking_client_blocks_every_topic(endpo
         assert daemon.qos_for("map") == (zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA_LOW)
         assert daemon.qos_for("odom") == (zenoh.CongestionControl.DROP, zenoh.Priority.DATA)
         assert replayer.qos_for("scan") == (zenoh.CongestionControl.BLOCK, zenoh.Priority.DATA)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("period_s", [0.05, 0.0])
+async def test_a_goals_feedback_waits_for_a_client_that_stopped_reading_off_the_event_loop(endpoint, period_s):
+    """``nav/feedback`` blocks (``bus.qos``): to a client that stopped reading, a flood of them
+    all arrive, in order, once the link has room, and not one of the daemon's puts waited for the
+    link on its event loop (with the batching off too): a stalled laptop must not stall the
+    services that drive the robot."""
+    with daemon_bus(endpoint, remote_batch_period_s=period_s) as daemon, Bus.client(endpoint) as client:
+        stall = Stall(client)
+        feedback = client.subscribe("nav/feedback", None, maxsize=2 * FLOOD)
+        try:
+            for topic in ("stall", "nav/feedback"):
+                await until_matched(daemon, topic, remote_only=True)
+            daemon.publish_bytes("stall", b"")
+            await asyncio.to_thread(stall.entered.wait, 10.0)
+            assert stall.entered.is_set()
+            for i in range(FLOOD):
+                daemon.publish_bytes("nav/feedback", i.to_bytes(4, "big") * (SCAN_BYTES // 4))
+            # back on the loop with the link still held: no put waited for it here
+            assert not stall.timed_out and not feedback.received
+            assert daemon.stats()["remote_batch"]["bulk_pending"] > 0  # the link really is congested
+            stall.release()
+            await wait_until(lambda: feedback.received == FLOOD, 60.0, lambda: f"all {FLOOD} feedbacks ({feedback.stats()})")
+        finally:
+            stall.close()
+        got = [int.from_bytes((await feedback.get(timeout=5))[:4], "big") for _ in range(FLOOD)]
+        assert got == list(range(FLOOD))
+        assert client.topic_stats()["nav/feedback"]["lost"] == 0

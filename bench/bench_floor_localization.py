@@ -120,8 +120,9 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
     (a .npz path): every update's truth, estimate, standard deviations and what the scan gave;
     ``amcl_set``: ``amcl`` fields to change (``--set``); ``odom_lag_s``: each scan goes to AMCL
     with the odometry of a scan up to this much older, uniform at random but never older than the
-    last scan's (a loaded machine, whose odometry lags the scan by a varying latency: the pose AMCL
-    tracks is then stale)."""
+    last scan's (an odometry source that lags its own stamps by a varying latency, as a wheel
+    odometry read late does to the matcher's hold along a corridor: the pose AMCL tracks is then
+    stale; the daemon's AMCL itself waits for the odometry of each scan's stamp)."""
     from amrd.amcl import Amcl
     from amrd.sim.synthetic import DriftingOdometry
     from amrd.slam.matcher import ScanMatcher

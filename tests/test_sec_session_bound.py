@@ -136,7 +136,8 @@ async def test_over_mutual_tls_a_client_flooding_topics_is_closed_a_viewer_is_no
             await wait_until(lambda: watch.refused >= 1, 30, f"the flooding session refused after {sent} topics ({watch.stats()})")
             assert flooder.zid in watch.last_refused and "tls/" in watch.last_refused, watch.last_refused
             await wait_until(lambda: watch.kept_out >= 1, 60, f"its reconnection over TLS closed ({watch.stats()})")
-            assert watch.counts().get(flooder.zid, 0) <= BOUND
+            # the count stops at the bound + 1, where the session was refused (its tokens go as its links close)
+            assert watch.counts().get(flooder.zid, 0) <= BOUND + 1
             for i in range(100):  # the viewer still receives and asks
                 robot.publish("pose", Pose(stamp=float(i), x=1.0, y=2.0, theta=0.0, frame_id="map"))
                 await asyncio.sleep(0.02)

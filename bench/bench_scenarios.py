@@ -92,19 +92,24 @@ RETRY_REFUSALS = ("no_map", "map_loading", "stale_pose", "no_pose", "no_planner"
 
 class KeepUp:
     """The sim world's own gauges (``health/sim_world``: ``max_step_gap_s``, ``real_time_factor``,
-    reset every wall second), sampled during a drive: did the world keep up with the time scale."""
+    reset every wall second), sampled during a drive: did the world keep up with the time scale.
+    Only a window that began in the drive counts: the one open when the goal was sent holds the
+    daemon's start-up (its services' first calls, on the world's event loop) before the drive."""
 
     def __init__(self, sim) -> None:
         self.sim = sim
         self.max_step_gap_s = 0.0
         self.min_real_time_factor = math.inf
         self._next = 0.0
+        self._since = sim.clock.now()
 
     def sample(self, t: float, *_args) -> None:
         if t < self._next:
             return
-        self._next = t + 0.5
         c = self.sim.daemon.health().get("sim_world", {}).get("counters", {})
+        if float(c.get("gauge_window_start_s", -math.inf)) < self._since:
+            return
+        self._next = t + 0.5
         gap, rtf = c.get("max_step_gap_s"), c.get("real_time_factor")
         if isinstance(gap, (int, float)):
             self.max_step_gap_s = max(self.max_step_gap_s, float(gap))

@@ -51,6 +51,7 @@ async def test_sim_world_publishes_truth_and_health(endpoint):
         assert counters["collisions"] == 0 and counters["min_clearance_m"] > 0
         assert counters["time_scale"] == 2.0
         assert 1.5 < counters["real_time_factor"] < 2.5
+        assert 0 <= counters["gauge_window_start_s"] < clock.now()
         # ticks per sim second (a count per wall second would read up to twice the rate here);
         # how many the loop runs is the machine's
         assert 0 < counters["physics_rate_hz"] <= 1.05 * config.sim.physics.rate_hz, counters

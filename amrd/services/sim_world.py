@@ -78,6 +78,7 @@ class SimWorldService(Service):
                 self.health.set("real_time_factor", round(sim_dt / wall, 3))
                 self.health.set("cpu_share", round((time.process_time() - cpu0) / wall, 3))
                 self.health.set("max_step_gap_s", round(max_gap, 4))
+                self.health.set("gauge_window_start_s", round(sim0, 4))  # the sim time these gauges count from
                 wall0, sim0, cpu0, ticks, max_gap = time.monotonic(), now, time.process_time(), 0, 0.0
             await rate.wait()
 

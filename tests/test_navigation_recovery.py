@@ -10,13 +10,15 @@ import pytest
 
 from amrd.config import config_from_dict, load_config
 from amrd.config.collision_monitor import CollisionMonitorConfig
-from amrd.messages.types import LaserScan, VelocityCommand
+from amrd.messages.types import LaserScan, Path, VelocityCommand
 from amrd.navigation.recovery import BackUp, Spin, choose_recovery, path_heading
 from amrd.paths import resolve_data_path
 from amrd.safety.zones import footprint_rect
+from amrd.services.arbiter import ArbiterService
 from amrd.simulation import drive_to_goal, sim_daemon
 
 from conftest import free_tcp_port
+from test_mapserver_service import running
 from test_planning_nav_stack import _hold, nav_stack
 
 FP = footprint_rect(0.38, 0.15, 0.23)  # the seed robot
@@ -93,9 +95,14 @@ def _arcs(cmd) -> bool:
 
 def _arcs_facing_the_left_wall(robot):
     """``_arcs`` while the robot faces the left wall 0.12 m ahead (within 45 deg of -x): the
-    monitor's own geometry, so that nothing hangs on when the test notices the turn. The
-    controller's arcs of the withdrawn path, sent for a cycle or two after the turn began, stay
-    held, as the real monitor holds them; facing up the room they pass."""
+    monitor's own geometry, so that nothing hangs on when the test notices the turn; facing up
+    the room they pass. The stand-in robot drives on what this remote client receives: the
+    daemon's messages to other sessions go in batches (``bus.remote_batch_period_s``, 50 ms: 0.2 s
+    of this 4x clock), so the controller's last arc, sent before the path was withdrawn, stays the
+    newest command here for up to a batch period after ``recovering`` (a flush topic) arrived, and
+    it stays held, as the real monitor holds it. (The daemon's own stages get every message at
+    once: there the controller sends no arc after the withdrawal, and the arbiter refuses any of
+    the withdrawn path, as this test checks.)"""
     return lambda cmd: _arcs(cmd) and abs(math.remainder(robot["t"] - math.pi, 2 * math.pi)) < math.radians(45)
 
 
@@ -119,21 +126,30 @@ async def _scan(s, world_pts, stop):
 async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_arrives():
     # (scan age limit at its most: at 4x the default 0.3 s is 75 ms of wall time, a loaded machine's hiccup)
     async with nav_stack({"navigator": {"held_stop_blocked_s": 1.0, "blocked_timeout_s": 30.0},
-                          "collision_monitor": {"max_scan_age_s": 2.0}}) as s:
+                          "collision_monitor": {"max_scan_age_s": 2.0}}) as s, \
+            running(ArbiterService, s.config, s.bus, s.clock):
         s.robot["t"] = math.pi  # arrived at (0, 0) facing the left wall, 0.12 m from the front
         await asyncio.sleep(0.3)
         cmds = s.client.subscribe("cmd/vel/nav", VelocityCommand, maxsize=64)
         spins: list = []
+        # the chain as the daemon's own services see it (session-local: delivered at each put)
+        chain = {t: s.bus.subscribe(t, VelocityCommand if t.startswith("cmd") else Path, maxsize=4096)
+                 for t in ("path", "cmd/vel/nav", "cmd/vel/arbitrated")}
+        seen: dict[str, list] = {t: [] for t in chain}
 
         async def keep_recovery_commands():
             async for c in cmds:
                 if c.reason.startswith("recovery"):
                     spins.append(c)
 
+        async def keep(topic):
+            async for m in chain[topic]:
+                seen[topic].append(m)
+
         stop = {"on": True, "goal_id": 0}
         tasks = [asyncio.ensure_future(_scan(s, ROOM_CORNER, stop)),
                  asyncio.ensure_future(_hold(s, stop, _arcs_facing_the_left_wall(s.robot))),
-                 asyncio.ensure_future(keep_recovery_commands())]
+                 asyncio.ensure_future(keep_recovery_commands()), *(asyncio.ensure_future(keep(t)) for t in chain)]
         try:
             r = await s.goal(0.6, 1.0)  # behind the robot
             gid = stop["goal_id"] = r["goal_id"]
@@ -151,10 +167,24 @@ async def test_held_facing_a_wall_the_navigator_turns_toward_the_path_and_then_a
             assert not spins[-1].enabled  # the recovery ends with a stop
             h = s.navigator.health.counters
             assert h["recoveries"] == 1 and h["held_events"] == 0
+            # between the withdrawal that began the turn and the next path, no arc of the
+            # withdrawn path: the controller sends none (it takes the withdrawal at its next
+            # cycle), and none leaves the arbiter
+            withdrawal = next(p for p in seen["path"] if p.goal_id == gid and len(p.points) == 0)
+            replanned = next(p.stamp for p in seen["path"] if p.goal_id == gid and p.stamp > withdrawal.stamp and len(p.points))
+
+            def arcs(topic):
+                return [c for c in seen[topic] if withdrawal.stamp <= c.stamp < replanned and c.enabled
+                        and not c.reason.startswith("recovery")]
+            assert not arcs("cmd/vel/nav"), arcs("cmd/vel/nav")[:3]
+            assert not arcs("cmd/vel/arbitrated"), arcs("cmd/vel/arbitrated")[:3]
+            assert any(c.reason.startswith("recovery") and c.enabled for c in seen["cmd/vel/arbitrated"])
         finally:
             stop["done"] = True
             for t in tasks:
                 t.cancel()
+            for sub in chain.values():
+                sub.close()
 
 
 async def test_front_and_rear_taken_the_hold_goes_blocked_and_fails_as_before():

@@ -55,6 +55,7 @@ class Stack:
     feedback: list = field(default_factory=list)
     boxes: list = field(default_factory=list)
     wheels: object = None
+    bus: object = None  # the daemon's session (the services' own, local topics)
 
     def states(self, goal_id):
         return [s.state for s in self.statuses if s.goal_id == goal_id]
@@ -161,7 +162,7 @@ async def nav_stack(extra=None, scale=4.0):
         try:
             async with running(MapServerService, config, bus, clock), running(PlannerService, config, bus, clock), \
                     running(NavigatorService, config, bus, clock) as nav, running(ControllerService, config, bus, clock):
-                stack = Stack(config, clock, client, robot, nav, boxes=boxes, wheels=wheels)
+                stack = Stack(config, clock, client, robot, nav, boxes=boxes, wheels=wheels, bus=bus)
                 tasks += [asyncio.ensure_future(keep_statuses()), asyncio.ensure_future(keep_feedback())]
                 async with asyncio.timeout(30):
                     while True:

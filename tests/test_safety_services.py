@@ -11,7 +11,15 @@ import pytest
 from amrd.clock import Clock
 from amrd.control import keyboard_velocity
 from amrd.control.controller import dead_band_speed_mps
-from amrd.messages.types import ArbiterState, CollisionState, KeyboardCommand, LaserScan, VelocityCommand, WheelCommand
+from amrd.messages.types import (
+    ArbiterState,
+    CollisionState,
+    KeyboardCommand,
+    LaserScan,
+    Path,
+    VelocityCommand,
+    WheelCommand,
+)
 from amrd.safety import stop_reach_m
 from amrd.services.arbiter import ArbiterService
 from amrd.services.collision_monitor import CollisionMonitorService
@@ -142,6 +150,66 @@ async def test_arbiter_rate_limits_a_keyboard_flood_and_refuses_cmd_wheels_unles
             m = await wait_msg(out, lambda m: m.source == "wheels" and m.v_mps > 0.3, what="fast wheels")
             assert m.v_mps == pytest.approx(config.controller.max_linear_speed_mps)
             out.close()
+
+
+async def test_no_arc_of_a_withdrawn_path_leaves_the_arbiter():
+    """A nav command belongs to the path it follows (``path_stamp``). Once the navigator withdraws
+    that path (the empty path a recovery or a hold starts with), the arbiter's held arc of it stops
+    at once, not at the controller's next command, nor is it re-sent as the keep-alive; an arc of
+    it still in flight from the controller is refused; the navigator's recovery turn (the
+    withdrawal's plan) passes, and so do the commands of the next path."""
+    clock = Clock()
+    async with buses() as (config, bus, client):
+        out = bus.subscribe("cmd/vel/arbitrated", VelocityCommand, maxsize=1024)
+        async with running(ArbiterService, config, bus, clock) as arb:
+
+            def path(n_points=2):
+                return Path(stamp=clock.now(), frame_id="map", points=np.array([[0.0, 0.0], [2.0, 0.0]][:n_points]).reshape(-1, 2),
+                            goal_id=3)
+
+            def cmd(plan, v=0.3, w=0.1, reason=""):
+                return VelocityCommand(stamp=clock.now(), v_mps=v, omega_radps=w, source="nav", goal_id=3, reason=reason,
+                                       path_stamp=plan.stamp)
+
+            first = path()
+            bus.publish("path", first)
+            bus.publish("cmd/vel/nav", cmd(first))
+            await wait_msg(out, lambda m: m.enabled and m.v_mps > 0, what="the path's arc")
+            while out.pending():  # (the arc's keep-alives so far; no task runs between this and the withdrawal)
+                await out.get(timeout=1.0)
+            withdrawal = path(0)
+            bus.publish("path", withdrawal)
+            after: list[VelocityCommand] = []
+            # with no nav command since: the held arc is a stop within a tick, and stays one (its
+            # keep-alive at arbiter.rate_hz would have re-sent the arc until nav_timeout_s)
+            async with asyncio.timeout(5):
+                while clock.now() - withdrawal.stamp < 0.8 * config.arbiter.nav_timeout_s:
+                    after.append(await out.get(timeout=1.0))
+            assert after and not after[0].enabled and after[0].reason == "path withdrawn or replaced", after[:3]
+            assert after[0].stamp - withdrawal.stamp < 0.1
+            # the controller's arcs of the withdrawn path, sent before it saw the withdrawal
+            for _ in range(3):
+                bus.publish("cmd/vel/nav", cmd(first))
+                await clock.sleep(2.0 / config.arbiter.max_input_rate_hz)
+            await wait_until(lambda: arb.health.counters["withdrawn"] >= 3, 5, lambda: f"counters {arb.health.counters}")
+            # the navigator's turn belongs to the withdrawal: it passes; an old arc after it does not replace it
+            bus.publish("cmd/vel/nav", cmd(withdrawal, v=0.0, w=-0.8, reason="recovery: spin"))
+            turn = await wait_msg(out, lambda m: m.enabled, what="the recovery's turn")
+            assert (turn.v_mps, turn.omega_radps, turn.reason) == (0.0, pytest.approx(-0.8), "recovery: spin")
+            bus.publish("cmd/vel/nav", cmd(first))
+            await wait_until(lambda: arb.health.counters["withdrawn"] >= 4, 5, lambda: f"counters {arb.health.counters}")
+            # the next path's commands drive
+            second = path()
+            bus.publish("path", second)
+            bus.publish("cmd/vel/nav", cmd(second, v=0.25, w=0.0))
+            m = await wait_msg(out, lambda m: m.enabled and m.v_mps > 0, what="the next path's arc")
+            assert m.path_stamp == second.stamp
+            while out.pending():
+                after.append(await out.get(timeout=1.0))
+            arcs = [c for c in after if c.enabled and c.v_mps != 0.0 and c.path_stamp < second.stamp]
+            assert not arcs, f"arcs of the withdrawn path reached cmd/vel/arbitrated: {arcs[:3]}"
+            assert arb.health.counters["refused"] == 0  # a withdrawn path's command is no error
+        out.close()
 
 
 def scan_of(points_base: np.ndarray, stamp: float, mount=(0.10, 0.0)) -> LaserScan:

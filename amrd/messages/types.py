@@ -145,7 +145,10 @@ class VelocityCommand(Message):
     """A body velocity command on the motor path (as Nav2's ``cmd_vel``): ``v_mps`` forward,
     ``omega_radps`` counter-clockwise. ``source`` is who asked for it (``nav``, ``teleop``,
     ``wheels``, ``stop``); ``enabled=False`` is a stop, with ``reason`` saying why. Duty cycles
-    exist only inside the i2c_writer (docs/architecture.md, the command chain)."""
+    exist only inside the i2c_writer (docs/architecture.md, the command chain). ``path_stamp``: a
+    nav command's plan, the stamp of the ``path`` message it follows (the navigator's recovery
+    commands: the stamp of the withdrawal, the empty path); 0 when none. The arbiter refuses a
+    nav command of a path older than the newest one published: a withdrawn plan never drives."""
 
     stamp: float
     v_mps: float
@@ -154,19 +157,22 @@ class VelocityCommand(Message):
     goal_id: int = 0
     enabled: bool = True
     reason: str = ""
+    path_stamp: float = 0.0
 
     SOURCES = ("nav", "teleop", "wheels", "stop")
 
     @classmethod
-    def halt(cls, stamp: float, reason: str, *, source: str = "stop", goal_id: int = 0) -> VelocityCommand:
+    def halt(cls, stamp: float, reason: str, *, source: str = "stop", goal_id: int = 0,
+             path_stamp: float = 0.0) -> VelocityCommand:
         """A stop: zero velocity, ``enabled=False``, ``reason`` saying why (every stage of the
         command chain sends one when it cannot pass a motion on)."""
-        return cls(stamp=stamp, v_mps=0.0, omega_radps=0.0, source=source, goal_id=goal_id, enabled=False, reason=reason)
+        return cls(stamp=stamp, v_mps=0.0, omega_radps=0.0, source=source, goal_id=goal_id, enabled=False, reason=reason,
+                   path_stamp=path_stamp)
 
     def __post_init__(self) -> None:
         if self.source not in self.SOURCES:
             raise ValueError(f"VelocityCommand.source must be one of {', '.join(self.SOURCES)}, got {self.source!r}")
-        for name in ("stamp", "v_mps", "omega_radps"):
+        for name in ("stamp", "v_mps", "omega_radps", "path_stamp"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"VelocityCommand.{name} must be finite, got {getattr(self, name)!r}")
 

@@ -11,8 +11,13 @@ Inputs, each a ``VelocityCommand`` source (priority order):
   back to (v, omega) with the inverse duty-cycle model). Teleop holds the robot for
   ``teleop_timeout_s`` after its last message (dead man: a client that goes silent stops the
   robot, or hands it back to nav), then yields.
-* ``nav``: ``cmd/vel/nav`` from the controller, subscribed local-only (a remote put on it is never
-  delivered); older than ``nav_timeout_s`` it is a stop.
+* ``nav``: ``cmd/vel/nav`` from the controller (and the navigator's recovery), subscribed
+  local-only (a remote put on it is never delivered); older than ``nav_timeout_s`` it is a stop.
+  A nav command belongs to a plan, the ``path`` message it follows (``path_stamp``): one of a path
+  older than the newest ``path`` published (a replacement, or the navigator's withdrawal, the empty
+  path) is refused (health ``withdrawn``), and a held one of it becomes a stop at once. The
+  controller learns of a withdrawal at its next cycle and may send an arc of the withdrawn path
+  meanwhile; ordering on the bus cannot prevent that, the plan's stamp can.
 
 Every source gets the same checks: finite numbers (the decoder refuses others), its age
 (arrival time on the daemon's clock: a remote client's stamps are on another clock), the
@@ -33,7 +38,7 @@ import math
 from ..control.controller import body_speeds, wheel_speed_from_duty_cycle
 from ..control.laws import limit_arc
 from ..messages.queries import StopReply, StopRequest
-from ..messages.types import ArbiterState, KeyboardCommand, VelocityCommand, WheelCommand
+from ..messages.types import ArbiterState, KeyboardCommand, Path, VelocityCommand, WheelCommand
 from ..service import Service
 
 
@@ -45,6 +50,9 @@ class ArbiterService(Service):
         self.a = a
         # maxsize 1: the newest message wins; the rate limit below drains at most one per period
         self.nav_sub = self.bus.subscribe("cmd/vel/nav", VelocityCommand, maxsize=1, local_only=True)
+        # the plans the nav commands follow: the paths the controller takes (from any session, as it does)
+        self.path_sub = self.bus.subscribe("path", Path, maxsize=8)
+        self._plan = 0.0  # the newest path's stamp seen
         self.teleop_sub = self.bus.subscribe("cmd/vel/teleop", VelocityCommand, maxsize=1)
         self.keyboard_sub = self.bus.subscribe("cmd/keyboard", KeyboardCommand, maxsize=1)
         # the daemon itself publishes cmd/wheels (what the i2c_writer wrote): take only other sessions'
@@ -62,7 +70,7 @@ class ArbiterService(Service):
         self._last_out_at = -math.inf
         self._source = "none"
         self._last_state_at = -math.inf
-        for key in ("published", "nav_in", "teleop_in", "keyboard_in", "wheels_in", "refused", "stops_engaged"):
+        for key in ("published", "nav_in", "teleop_in", "keyboard_in", "wheels_in", "refused", "withdrawn", "stops_engaged"):
             self.health.set(key, 0)
         self.health.set("source", self._source)
         self.health.set("stop_latched", False)
@@ -131,6 +139,14 @@ class ArbiterService(Service):
         v, w = body_speeds(wr, wl, r.wheel_radius_m, r.axle_length_m)
         self._accept_teleop(v, w, "wheels", "cmd/wheels")
 
+    def _current_plan(self) -> float:
+        """The newest path's stamp (the subscription's newest is read at once: a withdrawal
+        published before a command is known when that command is judged)."""
+        p = self.path_sub.latest()
+        if p is not None and p.stamp > self._plan:
+            self._plan = p.stamp
+        return self._plan
+
     def _on_nav(self, msg: VelocityCommand) -> None:
         self.health.inc("nav_in")
         now = self.clock.now()
@@ -139,8 +155,16 @@ class ArbiterService(Service):
             self.health.inc("refused")
             self.health.error(f"cmd/vel/nav is {now - msg.stamp:.2f} s old (limit {self.a.nav_timeout_s} s)")
             return
+        if msg.path_stamp < self._current_plan():
+            self.health.inc("withdrawn")  # (a controller's command in flight when its path went: not an error)
+            return
         self._nav, self._nav_at = msg, now
         self._decide(now, fresh="nav")
+
+    async def _follow_plans(self) -> None:
+        """A new path (or its withdrawal): judge the held nav command against it at once."""
+        async for _ in self.path_sub:
+            self._decide(self.clock.now())
 
     async def _input_loop(self, sub, handler) -> None:
         period = 1.0 / self.a.max_input_rate_hz
@@ -162,11 +186,13 @@ class ArbiterService(Service):
             return "teleop", VelocityCommand(stamp=now, v_mps=v, omega_radps=w, source=t.source, enabled=True, reason=t.reason)
         if self._nav is not None and now - self._nav_at <= self.a.nav_timeout_s:
             n = self._nav
+            if n.path_stamp < self._current_plan():
+                return "nav", VelocityCommand.halt(now, "path withdrawn or replaced", source="nav", goal_id=n.goal_id, path_stamp=self._plan)
             if not n.enabled:
-                return "nav", VelocityCommand.halt(now, n.reason, source="nav", goal_id=n.goal_id)
+                return "nav", VelocityCommand.halt(now, n.reason, source="nav", goal_id=n.goal_id, path_stamp=n.path_stamp)
             v, w = limit_arc(n.v_mps, n.omega_radps, c.max_linear_speed_mps, c.max_angular_speed_radps)
             return "nav", VelocityCommand(stamp=now, v_mps=v, omega_radps=w, source="nav", goal_id=n.goal_id, enabled=True,
-                                          reason=n.reason)
+                                          reason=n.reason, path_stamp=n.path_stamp)
         return "none", VelocityCommand.halt(now, "no command: nav and teleop silent", source="nav")
 
     def _decide(self, now: float, fresh: str = "", force: bool = False) -> None:
@@ -206,6 +232,7 @@ class ArbiterService(Service):
             inputs.append((self.wheels_sub, self._on_wheels))
         for s, h in inputs:
             self.spawn(self._input_loop(s, h))
+        self.spawn(self._follow_plans())
         # timeouts (dead man, a silent controller) are noticed within one tick
         tick = min(1.0 / self.a.rate_hz, 0.05)
         await self.run_ticks(self._decide, tick)

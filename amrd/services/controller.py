@@ -12,7 +12,8 @@ Every ``1 / controller.rate_hz`` s:
    at once (``VelocityCommand(enabled=False, reason)``), ``health.degrade(reason)``; driving resumes by
    itself when the pose is trusted again; after ``controller.abort_after_untrusted_s`` the goal fails.
 3. Tracker -> ``tracker/target`` (TrackerTarget), and (v, omega) from the control law on
-   ``cmd/vel/nav`` (VelocityCommand) for the arbiter; the i2c_writer turns it into duty cycles at
+   ``cmd/vel/nav`` (VelocityCommand, ``path_stamp`` the stamp of the path it follows, so that the
+   arbiter can refuse it once that path is withdrawn) for the arbiter; the i2c_writer turns it into duty cycles at
    the end of the chain. In "mcu" mode (``mcu.control_mode``) the i2c_writer sends pose, target
    and enable bits and the MCU runs the same ``amrd.control.controller`` code; the command is
    still published, so that the collision monitor can judge it. To stop an MCU-driven robot at once the target
@@ -79,10 +80,20 @@ class ControllerService(Service):
         self.health.set("mode", self.mode)
 
     # --- helpers ---------------------------------------------------------------------------------
+    @property
+    def _plan(self) -> float:
+        """The stamp of the path the commands follow (``VelocityCommand.path_stamp``; 0: none yet)."""
+        return self._path_stamp if math.isfinite(self._path_stamp) else 0.0
+
     def _publish_stop(self, reason: str) -> None:
-        self.bus.publish("cmd/vel/nav", VelocityCommand.halt(self.clock.now(), reason, source="nav", goal_id=self.goal_id))
+        self.bus.publish("cmd/vel/nav", VelocityCommand.halt(self.clock.now(), reason, source="nav", goal_id=self.goal_id,
+                                                             path_stamp=self._plan))
         self.health.inc("stops")
         self._speed = 0.0
+
+    def _navigator_recovering(self) -> bool:
+        nav = self.nav_status_sub.latest()
+        return nav is not None and nav.state == "recovering"
 
     def _set_state(self, state: str, reason: str = "") -> None:
         changed = state != self.state or reason != self.reason
@@ -117,10 +128,15 @@ class ControllerService(Service):
             self._path_key = key
             self.health.inc("paths")
             if len(msg.points) == 0:
-                if msg.goal_id == self.goal_id and self.state == "active" and msg.stamp >= self._path_stamp:
-                    self._publish_stop("goal cancelled")
-                    self.tracker.clear()
-                    self._set_state("aborted", "goal cancelled or its path was dropped")
+                if msg.goal_id == self.goal_id and msg.stamp >= self._path_stamp:
+                    # the path is withdrawn: what the controller sends from now on (its stops)
+                    # belongs to the withdrawal, and a path older than it is a withdrawn one
+                    self._path_stamp = msg.stamp
+                    if self.state == "active":
+                        if not self._navigator_recovering():  # (the navigator's turn is on cmd/vel/nav already)
+                            self._publish_stop("goal cancelled")
+                        self.tracker.clear()
+                        self._set_state("aborted", "goal cancelled or its path was dropped")
                 continue
             if msg.frame_id != "map":
                 self.health.error(f"path for goal {msg.goal_id} is in frame {msg.frame_id!r}, not 'map': ignored")
@@ -152,8 +168,7 @@ class ControllerService(Service):
             return
         if self.state != "active":
             # keep the motors stopped while idle (the writer may have restarted since)
-            nav = self.nav_status_sub.latest()
-            if now - self._last_idle_stop >= 0.5 and (nav is None or nav.state != "recovering"):
+            if now - self._last_idle_stop >= 0.5 and not self._navigator_recovering():
                 self._last_idle_stop = now
                 self._publish_stop(f"no active goal ({self.state})")
             self._maybe_status(now)
@@ -230,7 +245,7 @@ class ControllerService(Service):
 
     def _drive(self, now: float, v: float, w: float) -> None:
         self.bus.publish("cmd/vel/nav", VelocityCommand(stamp=now, v_mps=float(v), omega_radps=float(w), source="nav",
-                                                        goal_id=self.goal_id, enabled=True))
+                                                        goal_id=self.goal_id, enabled=True, path_stamp=self._plan))
         self.health.inc("commands")
         self._speed = v
 

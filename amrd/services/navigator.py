@@ -209,6 +209,7 @@ class NavigatorService(Service):
         self._mapped: MappedObstacles | None = None
         self._last_feedback = -math.inf
         self._last_republish = -math.inf
+        self._plan_stamp = 0.0  # the stamp of the last path published (the withdrawal's: the empty path)
         self._unmapped_cache: tuple[tuple[int, int] | None, np.ndarray] = (None, np.zeros((0, 2)))
         self._poses_received, self._pose_arrived_at = 0, -math.inf  # when the last pose arrived (whatever its stamp)
         self.pose_sub = self.bus.subscribe("pose", Pose, maxsize=1)
@@ -275,12 +276,16 @@ class NavigatorService(Service):
         g.path_msg = Path(stamp=self.clock.now(), frame_id="map", points=g.path, goal_id=g.goal_id, goal_theta=g.theta)
         self._restart_progress(g, self.clock.now(), math.inf)  # a new path: its progress counts from now
         self.bus.publish("path", g.path_msg)
+        self._plan_stamp = g.path_msg.stamp
         self._last_republish = self.clock.now()
 
     def _withdraw_path(self, g: Goal) -> None:
-        """The empty path: the controller stops and drops the goal's path."""
+        """The empty path: the controller stops and drops the goal's path, and the arbiter refuses
+        every nav command of an older path from now on (a command in flight, its held last one)."""
         g.path_msg = None
-        self.bus.publish("path", Path(stamp=self.clock.now(), frame_id="map", points=np.zeros((0, 2)), goal_id=g.goal_id))
+        withdrawal = Path(stamp=self.clock.now(), frame_id="map", points=np.zeros((0, 2)), goal_id=g.goal_id)
+        self._plan_stamp = withdrawal.stamp
+        self.bus.publish("path", withdrawal)
 
     def _remaining(self, g: Goal, pose: Pose) -> np.ndarray:
         """The rest of the held path from where the robot is."""
@@ -916,9 +921,12 @@ class NavigatorService(Service):
 
     def _publish_recovery_command(self, g: Goal, v: float, w: float, name: str) -> None:
         moving = v != 0.0 or w != 0.0
+        # (path_stamp: the withdrawal's, the plan the recovery belongs to; the arbiter refuses the
+        # arcs of the path withdrawn before it)
         self.bus.publish("cmd/vel/nav", VelocityCommand(stamp=self.clock.now(), v_mps=float(v), omega_radps=float(w), source="nav",
                                                         goal_id=g.goal_id, enabled=moving,
-                                                        reason=f"recovery: {name}" if moving else "recovery over"))
+                                                        reason=f"recovery: {name}" if moving else "recovery over",
+                                                        path_stamp=self._plan_stamp))
 
     async def _while_recovering(self, g: Goal, pose: Pose | None, now: float) -> None:
         """One step of the running recovery: its next command, or, once it is done (or must stop

@@ -134,6 +134,54 @@ def test_a_drifting_front_end_is_pulled_back_round_the_loop(looped):
     assert near.mean() > 0.9
 
 
+def test_the_map_from_the_optimised_poses_draws_the_scans_between_key_poses_too(looped):
+    """``render`` draws the scans kept between key poses (one every ``render_distance_m``), each
+    moved with the optimised key pose before it, in the order they came; the map stays right."""
+    import copy
+
+    closer = looped[2]
+    cfg = closer.cfg
+    kept = closer.render_scans
+    assert len(kept) > len(closer.estimate)  # key poses every 0.3 m, kept scans every 0.1 m
+    drawn = list(closer.scans_to_draw(0, 0))
+    # key pose k, then the scans kept after it (before key pose k + 1), each at the optimised key
+    # pose composed with the front end's motion since it
+    want = []
+    for k in range(len(closer.estimate)):
+        want.append((closer.estimate[k], closer.points[k]))
+        want += [(compose(closer.estimate[i], between(closer.frontend[i], fe)), pts) for i, fe, pts in kept if i == k]
+    assert len(drawn) == len(want) == len(closer.estimate) + len(kept)
+    for (pose, pts), (pose_w, pts_w) in zip(drawn, want):
+        assert np.allclose(pose, pose_w, atol=1e-12) and np.array_equal(pts, pts_w)
+    for (_i, a, _p), (_j, b, _q) in zip(kept[:-1], kept[1:]):
+        assert math.hypot(b[0] - a[0], b[1] - a[1]) >= cfg.render_distance_m or abs(math.remainder(b[2] - a[2], math.tau)) >= cfg.render_angle_rad
+
+    truth_grid = load_map(SEED_ROOM).grid
+
+    def on_walls(grid):
+        occ = np.argwhere(grid.data == 100)
+        c = ((grid.origin[0] + (occ[:, 1] + 0.5) * grid.resolution - truth_grid.origin[0]) / truth_grid.resolution).astype(int)
+        r = ((grid.origin[1] + (occ[:, 0] + 0.5) * grid.resolution - truth_grid.origin[1]) / truth_grid.resolution).astype(int)
+        near = np.zeros(len(c), bool)
+        for dr in (-2, -1, 0, 1, 2):
+            for dc in (-2, -1, 0, 1, 2):
+                near |= truth_grid.data[np.clip(r + dr, 0, truth_grid.height - 1), np.clip(c + dc, 0, truth_grid.width - 1)] == 100
+        return int(near.sum()), float(near.mean())
+
+    keys_only = copy.deepcopy(closer)
+    keys_only.render_scans.clear()
+    grid_all, grid_keys = closer.render().to_occupancy_grid(), keys_only.render().to_occupancy_grid()
+    n_all, share_all = on_walls(grid_all)
+    n_keys, share_keys = on_walls(grid_keys)
+    print(f"wall cells drawn: key poses only {n_keys} ({100 * share_keys:.1f} % on true walls), "
+          f"with the kept scans {n_all} ({100 * share_all:.1f} %)")
+    # the room's walls are seen from every key pose (0.3 m apart): the kept scans change the
+    # map, not what it holds (on the hospital route, key poses 0.5 m apart, they add walls:
+    # bench.slam_hospital)
+    assert grid_all.data.shape != grid_keys.data.shape or not np.array_equal(grid_all.data, grid_keys.data)
+    assert share_all > 0.9
+
+
 def test_an_injected_false_loop_is_dropped_and_bends_nothing(looped):
     import copy
 

@@ -21,7 +21,8 @@ covariance, status and endpoints, and:
      the newest optimised one. (Moving the newest key pose to where an accepted loop puts it,
      before the optimisation, made ACES worse: 0.0422 -> 0.0530 m.)
 ``corrected`` maps every scan's front-end pose through the optimised key pose before it, and
-``render`` draws the map again from the optimised key poses. Pure numerics, no I/O, no threads:
+``render`` draws the map again from the optimised key poses and the scans kept between them
+(one every ``render_distance_m``, as often as the front end draws its own map). Pure numerics, no I/O, no threads:
 the service runs ``optimise`` in a worker (see ``services/scan_matcher.py``).
 """
 
@@ -31,7 +32,7 @@ import collections
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import TypeVar
 
 import numpy as np
@@ -109,6 +110,10 @@ class LoopCloser:
         self.estimate: list[tuple[float, float, float]] = []  # per node, the graph's pose
         self.node_stamps: list[float] = []
         self.points: list[np.ndarray] = []  # per node: endpoints in base_link (float32)
+        # scans between key poses kept for ``render`` (every ``render_distance_m``): (the key pose
+        # before, the front end's pose, endpoints in base_link float32)
+        self.render_scans: list[tuple[int, tuple[float, float, float], np.ndarray]] = []
+        self._render_last = (0.0, 0.0, 0.0)  # front-end pose of the newest scan kept for render
         self._cum_var = [(0.0, 0.0)]  # per node: summed translation / rotation variance of the chain
         self.submaps: list[Submap] = []
         # submap index -> max-pooled stack, and -> (value, hit_mean); the most recently used last
@@ -210,9 +215,22 @@ class LoopCloser:
             last = self.frontend[-1]
             if (math.hypot(pose[0] - last[0], pose[1] - last[1]) < self.cfg.node_distance_m
                     and abs(math.remainder(pose[2] - last[2], math.tau)) < self.cfg.node_angle_rad):
+                self._keep_for_render(pose, points)
                 return False
         self._add_node(float(stamp), pose, np.asarray(covariance, dtype=np.float64).reshape(3, 3), points)
+        self._render_last = pose
         return True
+
+    def _keep_for_render(self, pose: tuple[float, float, float], points: np.ndarray) -> None:
+        """A scan between key poses kept for ``render`` once the front end has moved
+        ``render_distance_m`` / ``render_angle_rad`` since the last scan kept (key pose or not)."""
+        c = self.cfg
+        last = self._render_last
+        if c.render_distance_m <= 0.0 or (math.hypot(pose[0] - last[0], pose[1] - last[1]) < c.render_distance_m
+                                          and abs(math.remainder(pose[2] - last[2], math.tau)) < c.render_angle_rad):
+            return
+        self._render_last = pose
+        self.render_scans.append((len(self.frontend) - 1, pose, np.array(points, dtype=np.float32).reshape(-1, 2)))
 
     def _add_node(self, stamp, pose, cov, points) -> None:
         c = self.cfg
@@ -517,9 +535,23 @@ class LoopCloser:
         first = self.estimate[0] if self.estimate else (0.0, 0.0, 0.0)
         m = MultiResolutionMap(p.size_cells, p.resolution_m, 1, p_free=p.update_factor_free, p_occupied=p.update_factor_occupied,
                                center=(first[0], first[1]), logodds_limit=p.logodds_limit)
-        for est, pts in zip(self.estimate, self.points):
-            self.draw(m, est, np.ascontiguousarray(pts, dtype=np.float64))
+        for est, pts in self.scans_to_draw(0, 0):
+            self.draw(m, est, pts)
         return m
+
+    def scans_to_draw(self, key_from: int, kept_from: int) -> Iterator[tuple[tuple[float, float, float], np.ndarray]]:
+        """(pose in the optimised frame, endpoints float64) of the key poses from ``key_from``
+        and of the scans kept between them (``render_scans``) from ``kept_from``, in the order
+        they came; a kept scan is moved with the optimised key pose before it."""
+        kept = self.render_scans
+        j = kept_from
+        for k in range(key_from, len(self.estimate) + 1):
+            while j < len(kept) and (k == len(self.estimate) or kept[j][0] < k):
+                i, fe, pts = kept[j]
+                yield compose(self.estimate[i], between(self.frontend[i], fe)), np.ascontiguousarray(pts, dtype=np.float64)
+                j += 1
+            if k < len(self.estimate):
+                yield self.estimate[k], np.ascontiguousarray(self.points[k], dtype=np.float64)
 
     def draw(self, m: MultiResolutionMap, est, pts: np.ndarray) -> None:
         """One key pose's scan into ``m`` at ``est``, its window moved first when the pose comes
@@ -554,6 +586,7 @@ class BackgroundLoopCloser:
         self._correction = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))  # (front-end pose, optimised pose) of one key pose
         self._map: MultiResolutionMap | None = None
         self._drawn = 0  # key poses in _map
+        self._drawn_kept = 0  # and scans kept between them (LoopCloser.render_scans)
         self._optimisations = 0
         self._want_grid = threading.Event()
         self._grid: OccupancyGrid | None = None  # the newest grid of _map, made when asked for
@@ -595,19 +628,18 @@ class BackgroundLoopCloser:
 
     def _step(self, item) -> None:
         c = self.closer
-        if not c.add(*item):
-            return
-        k = len(c.estimate) - 1
-        self._correction = (c.frontend[k], c.estimate[k])
+        if c.add(*item):
+            k = len(c.estimate) - 1
+            self._correction = (c.frontend[k], c.estimate[k])
         if len(c.optimisations) != self._optimisations:
             self._optimisations = len(c.optimisations)
             self._map = c.render()
-            self._drawn = len(c.estimate)
             self._want_grid.set()
         elif self._map is not None:
-            for j in range(self._drawn, len(c.estimate)):
-                c.draw(self._map, c.estimate[j], np.ascontiguousarray(c.points[j], dtype=np.float64))
-            self._drawn = len(c.estimate)
+            for pose, pts in c.scans_to_draw(self._drawn, self._drawn_kept):
+                c.draw(self._map, pose, pts)
+        self._drawn = len(c.estimate)
+        self._drawn_kept = len(c.render_scans)
 
     def _snapshot(self) -> None:
         c = self.closer

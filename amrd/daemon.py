@@ -428,10 +428,12 @@ class Daemon:
                 return Refusal(error=f"status: no service {name!r}; running: {', '.join(services) or 'none'}",
                                reason="no_such_service", field="service")
             services = {name: services[name]}
+        # the subscriptions' counts first, the daemon's per-topic totals after: zenoh's threads
+        # go on counting meanwhile, and a total read first could be behind the counts it sums
+        subscriptions = self.bus.subscription_stats() if self.bus is not None else []
         return StatusReply(robot_id=self.config.robot_id, pid=os.getpid(), state=self.state,
                            uptime_s=round(time.monotonic() - (self.started_at or time.monotonic()), 3),
-                           services=services, daemon=self.daemon_health(),
-                           subscriptions=self.bus.subscription_stats() if self.bus is not None else [],
+                           services=services, daemon=self.daemon_health(), subscriptions=subscriptions,
                            queryables=self.bus.queryable_stats() if self.bus is not None else [])
 
 

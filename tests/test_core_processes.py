@@ -13,6 +13,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -156,6 +157,36 @@ async def test_random_bytes_on_every_subscribed_topic(tmp_path, endpoint):
             assert all(h["state"] == "running" and h["restarts"] == 0 for h in after["services"].values()), after["services"]
             assert after["daemon"]["counters"]["bus.callback_errors"] == 0
             assert any(k.endswith(".decode_errors") and v >= per_topic for k, v in after["daemon"]["counters"].items())
+            # one reply's per-topic totals are never behind the subscriptions' counts they sum,
+            # while zenoh's threads go on counting (a total read before the counts fell behind
+            # them: a locked full suite once saw no topic at 50 with every subscription there)
+            topic = next(s["topic"] for s in subs if not any(c in s["topic"] for c in "*$?#"))
+            flooding = threading.Event()
+
+            def flood() -> None:
+                r = __import__("random").Random(8)
+                while not flooding.is_set():
+                    client.publish_bytes(topic, r.randbytes(r.randint(0, 300)))
+                    time.sleep(0.0002)
+
+            flooder = threading.Thread(target=flood, daemon=True)
+            flooder.start()
+            behind = []
+            try:
+                for _ in range(60):
+                    reply = await client.query("status", {}, timeout=5)
+                    totals = reply["daemon"]["counters"]
+                    for key in ("decode_errors", "received"):
+                        summed: dict[str, int] = {}
+                        for sub in reply["subscriptions"]:
+                            if not any(c in sub["topic"] for c in "*$?#"):
+                                summed[sub["topic"]] = summed.get(sub["topic"], 0) + sub[key]
+                        behind += [(t, key, totals.get(f"bus.{t}.{key}", 0), n) for t, n in summed.items()
+                                   if totals.get(f"bus.{t}.{key}", 0) < n]
+            finally:
+                flooding.set()
+                flooder.join(timeout=10)
+            assert not behind, f"(topic, counter, the daemon's total, the subscriptions' sum): {behind[:5]}"
         finally:
             client.close()
         assert proc.poll() is None

@@ -114,27 +114,46 @@ KINDS = {"off": "no recorder        ", "process": "amrd record process", "servic
 DEFAULT_KINDS = ("off", "process", "service")
 
 
-def _recorder_cmd(kind: str, config, endpoint: str, folder: Path, topics: list[str]) -> list[str] | None:
-    """``process``: ``amrd record`` of ``topics`` with the ROS 2 views, as a user runs it by hand;
-    ``service``: the very command line the daemon's ``recorder`` service runs as its child
-    (``recorder_command``: rotating files, ``nice`` 10, status lines); ``count``: a subscriber of
-    ``topics`` that only counts (the daemon's cost of a remote subscriber, without a recorder's
-    CPU beside it on the machine's cores). ``topics``: every topic the deployed daemon publishes
+def _recorder_cmd(kind: str, config, endpoint: str, folder: Path, topics: list[str]) -> tuple[list[str], dict] | None:
+    """The command line of a leg's recorder and how its process is made (``Popen`` keywords).
+    ``process``: ``amrd record`` of ``topics`` with the ROS 2 views, as a user runs it by hand
+    (the user's environment); ``service``: the very child the daemon's ``recorder`` service runs
+    (``recorder_process``: its command line -- rotating files, ``nice`` 10, status lines -- and
+    its process, under the daemon's malloc policy); ``count``: a subscriber of ``topics`` that
+    only counts (the daemon's cost of a remote subscriber, without a recorder's CPU beside it on
+    the machine's cores). ``topics``: every topic the deployed daemon publishes
     (``TopicCensus.deployed_patterns``: the sim-only ``sim/truth`` is not asked for, so the daemon
     does not send it, as on the robot)."""
     if kind == "off":
         return None
     if kind == "count":
-        return [sys.executable, "-c", f"import bench.bench_record as b; b._count_subscriber({endpoint!r}, {topics!r})"]
+        return [sys.executable, "-c", f"import bench.bench_record as b; b._count_subscriber({endpoint!r}, {topics!r})"], {}
     if kind == "process":
-        return [sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--topics", *topics, "--out", str(folder / "rec.mcap")]
-    from amrd.services.recorder import recorder_command
+        return ([sys.executable, "-m", "amrd", "record", "--connect", endpoint, "--topics", *topics, "--out", str(folder / "rec.mcap")],
+                {})
+    from amrd.services.recorder import recorder_process
 
     cfg = config.model_copy(deep=True)
     cfg.recorder.folder = str(folder)
     cfg.recorder.min_free_mb = 0.0
     cfg.recorder.topics = list(topics)
-    return recorder_command(cfg)
+    return recorder_process(cfg)
+
+
+def start_recorder(kind: str, config, endpoint: str, folder: Path, topics: list[str]):
+    """A leg's recorder process (``_recorder_cmd``), its pipes open, once it says it is ready (its
+    first status line, ``subscribed`` or ``recording ...``); None for ``off``."""
+    import subprocess
+
+    spec = _recorder_cmd(kind, config, endpoint, folder, topics)
+    if spec is None:
+        return None
+    cmd, how = spec
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, **how)
+    ready = proc.stdout if kind in ("service", "count") else proc.stderr
+    assert ready is not None
+    ready.readline()
+    return proc
 
 
 async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[str, list[dict]]:
@@ -144,7 +163,6 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
     its first ``scans`` scans taken while driving (the recorder subscribed before the goal was
     sent): the CPU per scan of this process, of the world and the bench in it (``LoopCpu``), and
     of the recorder (its process), and the scan-to-wheels latencies."""
-    import subprocess
 
     from amrd.cli import sim as sim_cli
     from amrd.messages.types import Pose, WheelCommand
@@ -211,15 +229,10 @@ async def _drive(legs: int, scans: int, folder: Path, kinds: list[str]) -> dict[
                 for k in range(legs * len(kinds)):
                     rnd, i = divmod(k, len(kinds))
                     kind = kinds[i] if rnd % 2 == 0 else kinds[::-1][i]
-                    cmd = _recorder_cmd(kind, config, endpoint, folder / f"{kind}{k}", census.deployed_patterns())
                     (folder / f"{kind}{k}").mkdir(parents=True, exist_ok=True)
-                    proc = None
-                    if cmd is not None:
-                        proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                                cwd=REPO)
-                        # its first status line / "subscribed" / "recording ..."
-                        ready = proc.stdout if kind in ("service", "count") else proc.stderr
-                        await asyncio.to_thread(ready.readline)
+                    proc = await asyncio.to_thread(start_recorder, kind, config, endpoint, folder / f"{kind}{k}",
+                                                   census.deployed_patterns())
+                    if proc is not None:
                         await asyncio.sleep(0.5)  # its subscription reaches the daemon
                         leg["pid"] = proc.pid
                     samples.clear()

@@ -229,3 +229,27 @@ async def test_the_recorders_child_process_runs_under_the_daemons_policy(tmp_pat
     assert "MALLOC_ARENA_MAX" not in env or os.environ.get("MALLOC_ARENA_MAX") == env["MALLOC_ARENA_MAX"]
     if "MALLOC_ARENA_MAX" not in os.environ:
         assert glibc["malloc_arenas"] > 2, glibc  # without the cap glibc gives its threads arenas of their own
+
+
+@pytest.mark.timeout(120)
+async def test_the_record_bench_runs_the_recorder_child_as_the_daemon_does(tmp_path):
+    """``bench/bench_record.py``'s "service" legs start the recorder service's child the way the
+    daemon does (``recorder_process``): the child the bench measures runs under the allocator
+    section's policy, whatever the bench's own environment holds."""
+    from amrd.bus import Bus
+    from bench.bench_record import start_recorder
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = config_from_dict({"services": [], "bus": {"listen": [endpoint], "multicast_scouting": False},
+                            "allocator": {"arena_max": 3, "mmap_threshold_kb": 128, "trim_threshold_kb": 512}})
+    with Bus(cfg):  # the daemon's session the child connects to
+        proc = await asyncio.to_thread(start_recorder, "service", cfg, endpoint, tmp_path, ["odom"])
+        try:
+            raw = Path(f"/proc/{proc.pid}/environ").read_bytes()
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        finally:
+            proc.terminate()
+            await asyncio.to_thread(proc.communicate, timeout=20)
+    env = dict(kv.split("=", 1) for kv in raw.decode(errors="replace").split("\0") if "=" in kv)
+    assert (env.get("MALLOC_ARENA_MAX"), env.get("MALLOC_MMAP_THRESHOLD_"), env.get("MALLOC_TRIM_THRESHOLD_")) == \
+        ("3", str(128 * 1024), str(512 * 1024)), {k: v for k, v in env.items() if k.startswith(("MALLOC_", "GLIBC_"))}

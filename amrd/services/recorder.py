@@ -102,18 +102,25 @@ def recorder_command(config: Any) -> list[str]:
     return cmd + ([] if cfg.ros_views else ["--no-ros-views"])
 
 
+def recorder_process(config: Any) -> tuple[list[str], dict[str, Any]]:
+    """How the daemon starts its recorder child: the command line and the keywords of the
+    process's creation beside its pipes (``subprocess.Popen`` and
+    ``asyncio.create_subprocess_exec`` take both): the allocator policy's environment, and a
+    session of its own (a Ctrl-C of the daemon is the daemon's to pass on). Benchmarks start the
+    child through this too, so that what they measure is the child the daemon runs."""
+    return recorder_command(config), {"env": recorder_environment(config), "start_new_session": True}
+
+
 class RecorderService(Service):
     kind = "recorder"
     critical = False  # a lost recording cannot make motion unsafe
 
     async def start(self) -> None:
         _check_access(self.config)
-        cmd = recorder_command(self.config)
+        cmd, how = recorder_process(self.config)
         self._stderr: deque[str] = deque(maxlen=20)
         self.proc = await asyncio.create_subprocess_exec(*cmd, stdin=asyncio.subprocess.DEVNULL,
-                                                         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-                                                         env=recorder_environment(self.config),
-                                                         start_new_session=True)  # a Ctrl-C of the daemon is ours to pass on
+                                                         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, **how)
         self.health.set("pid", self.proc.pid)
         self._stderr_task = asyncio.ensure_future(self._read_stderr())
         # the first status line comes once the child is subscribed: messages from then on are recorded

@@ -19,7 +19,7 @@ from amrd.amcl import Amcl, LikelihoodField, warm_up
 from amrd.amcl import kernels as K
 from amrd.config.amcl import AmclConfig
 from amrd.experiment.metrics import inside_ellipses
-from amrd.geometry import compose
+from amrd.geometry import compose, inverse
 from amrd.maps import distance as D
 from amrd.maps import load_map
 from amrd.maps.grid import OccupancyGrid
@@ -176,16 +176,28 @@ def test_kidnapped_robot_recovers_only_with_recovery_on(room, recovery):
         assert back is None or back > 10.0
 
 
+def _continued_odometry(amcl: Amcl, rng: np.random.Generator) -> DriftingOdometry:
+    """The robot's odometry going on from where the filter last saw it (a drive after an earlier
+    one, a kidnapping the odometry does not see): a fresh one at (0, 0, 0) would hand the filter
+    an increment the robot never made (after 40 scans of turning, a 3 rad turn back)."""
+    return DriftingOdometry(rng, pose=amcl.last_odom or (0.0, 0.0, 0.0))
+
+
 def _turning_in_place(amcl: Amcl, room: OccupancyGrid, seed: int, start, scans: int, *, teleport_to=None):
     """Turn in place at ``start`` for ``scans`` scans at the e2e test's 1.1 rad/s and 15 Hz;
     ``teleport_to`` (x, y): the robot is carried there first, turned by 90 deg, unseen by the
-    odometry. Yields (truth, result) per update."""
+    odometry. The odometry goes on from the filter's last one. Yields (truth, result) per update."""
     rng = np.random.default_rng(seed)
-    odo, lidar = DriftingOdometry(rng), NoisyLidar(RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD), rng, mount=MOUNT)
+    odo = _continued_odometry(amcl, rng)
+    lidar = NoisyLidar(RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD), rng, mount=MOUNT)
     truth = tuple(start)
     for k in range(scans):
         turned = (truth[0], truth[1], truth[2] + 1.12 / 15.0)
         odo.step(truth, turned)
+        if k == 0 and amcl.last_odom is not None:
+            # the filter's first increment is this scan's turn, nothing more (a kidnapping included)
+            d = compose(inverse(amcl.last_odom), odo.pose)
+            assert math.hypot(d[0], d[1]) < 0.05 and abs(d[2]) < 0.2, f"the odometry jumped by {d} between the drives"
         truth = turned if k or teleport_to is None else (teleport_to[0], teleport_to[1], turned[2] + math.pi / 2)
         res = amcl.update(odo.pose, *lidar.scan(truth))
         if res is not None:
@@ -237,7 +249,7 @@ def _turning_among(amcl: Amcl, room: OccupancyGrid, seed: int, start, scans: int
     and the people stand there. The odometry goes on from the filter's last one. Yields (truth,
     result, share of the readings on a person)."""
     rng = np.random.default_rng(seed)
-    odo = DriftingOdometry(rng, pose=amcl.last_odom or (0.0, 0.0, 0.0))
+    odo = _continued_odometry(amcl, rng)
     caster = RayCaster(room, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
     bearings = -math.pi + (np.arange(720) + 0.5) * (2.0 * math.pi / 720)
     truth = tuple(start)

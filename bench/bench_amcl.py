@@ -9,7 +9,9 @@ with the particle count pinned (min = max) so both columns do the same work:
          gather), systematic resampling by binary search, a weighted mean and covariance.
 
 Printed: median and p90 per update (ms), particles x beams per second, the numpy/amrd ratio,
-the filter's resident arrays and the peak of Python-side allocations during one update; then the
+the filter's resident arrays and the peak of Python-side allocations during one update; the cost
+of the defences against unmapped obstacles and of the kidnap check with people in view, as
+ratios to the clear-view update of the same run; then the
 likelihood-field precompute of the 2048 x 2048 hospital map (exact EDT, distance and log-p tables)
 against the 0.3 s the issue quotes for Nav2's, and the dense first update of a global
 localization on that floor. Baselines measured in the same run: the numpy update, and
@@ -47,6 +49,7 @@ from amrd.amcl import (
 from amrd.amcl.reference import systematic_resample_np, weigh_np
 from amrd.config.amcl import AmclConfig
 from amrd.config.sim import SimConfig
+from amrd.geometry import compose, inverse
 from amrd.maps import load_map
 from amrd.sim.raycast import RayCaster
 
@@ -55,11 +58,22 @@ NAV2_FIELD_S = 0.3
 MOUNT = (0.10, 0.0, 0.0)
 
 
-def _scan(grid, pose, rng, beams=720):
+def _scan(grid, pose, rng, beams=720, shapes=None):
+    """A scan of ``grid`` from ``pose`` (and of the people or boxes ``shapes``, rows of
+    ``amrd.sim.obstacles.SHAPE_COLUMNS``, that the map does not hold), 1 % range noise."""
     b = np.linspace(-math.pi, math.pi, beams, endpoint=False)
-    r = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold).scan(pose, b) * (1.0 + 0.01 * rng.standard_normal(beams))
+    caster = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
+    r = caster.scan(pose, b, shapes=shapes) * (1.0 + 0.01 * rng.standard_normal(beams))
     ok = np.isfinite(r)
     return r[ok].astype(np.float32), b[ok].astype(np.float32)
+
+
+def _people_round(centre, count: int, dist_m: float, radius_m: float = 0.25) -> np.ndarray:
+    """``count`` people (discs) standing evenly round ``centre``, their centres ``dist_m`` from it."""
+    a = 2.0 * math.pi * np.arange(count) / count + 0.3
+    rows = np.zeros((count, 6))  # kind 0: a disc of radius a
+    rows[:, 1], rows[:, 2], rows[:, 4] = centre[0] + dist_m * np.cos(a), centre[1] + dist_m * np.sin(a), radius_m
+    return rows
 
 
 def _numpy_update(poses, weights, step, ex, ey, field, cfg, rng):
@@ -80,12 +94,14 @@ def _numpy_update(poses, weights, step, ex, ey, field, cfg, rng):
     return poses[idx], np.full(poses.shape[0], 1.0 / poses.shape[0]), (mean_xy, th, cov)
 
 
-def _fixed_config(n: int, **kw) -> AmclConfig:
-    """``n`` particles throughout, resampled on every update, no recovery; the initial pose near
-    the truth (50.0, 51.0, 0.3) of the benches' scan."""
-    return AmclConfig(min_particles=n, max_particles=n, selective_resampling=False, recovery_alpha_slow=0.0,
-                      recovery_alpha_fast=0.0, seed=1, initial_pose={"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3,
-                                                                    "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2}, **kw)
+def _fixed_config(n: int, recovery: bool = False, **kw) -> AmclConfig:
+    """``n`` particles throughout, resampled on every update, no recovery (``recovery``: the
+    defaults' random injection and kidnap check); the initial pose (unless given) near the truth
+    (50.0, 51.0, 0.3) of the benches' scan."""
+    if not recovery:
+        kw.update(recovery_alpha_slow=0.0, recovery_alpha_fast=0.0)
+    kw.setdefault("initial_pose", {"x_m": 50.0, "y_m": 51.0, "theta_rad": 0.3, "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2})
+    return AmclConfig(min_particles=n, max_particles=n, selective_resampling=False, seed=1, **kw)
 
 
 def _timed_updates(grid, field, cfg, repeat, rng):
@@ -120,6 +136,88 @@ def bench_unmapped_obstacle_defences(grid, field, n, repeat):
     off = med["both off"]
     print(f"  {n:5d} particles: " + " | ".join(f"{k} {v:.2f} ms ({v / off:.2f}x)" for k, v in med.items())
           + " (medians, interleaved runs)")
+
+
+WARM_UPDATES = 30  # clear-view updates before the timed ones: enough to localize from the initial pose
+
+
+def _drive_poses(start, n, step):
+    """The true poses of a robot moving ``step`` (forward m, turn rad) per update from ``start``,
+    as the exact odometry the bench feeds says (each update's scan is taken at its pose)."""
+    poses = [tuple(start)]
+    for _k in range(n - 1):
+        x, y, t = poses[-1]
+        poses.append((x + step[0] * math.cos(t), y + step[0] * math.sin(t), t + step[1]))
+    return poses
+
+
+def _tracked_updates(grid, field, cfg, poses, scans):
+    """A fresh localizer with ``cfg`` (its initial pose near ``poses[0]``) moving along ``poses``
+    on exact odometry, ``scans`` per update, the first ``WARM_UPDATES`` untimed (it must be
+    localized and tracking by then): (per-update times in s of the others, the localizer)."""
+    amcl = Amcl(cfg, MOUNT, seed=1)
+    amcl.set_map(grid, field)
+    first_inv = inverse(poses[0])
+    times, res = [], None
+    for k, scan in enumerate(scans):
+        t0 = time.perf_counter()
+        r = amcl.update(compose(first_inv, poses[k]), *scan)
+        if k >= WARM_UPDATES:
+            times.append(time.perf_counter() - t0)
+        elif r is not None:
+            res = r
+        if k == WARM_UPDATES - 1:
+            assert res is not None and res.localized, f"the bench's localizer is not localized at {poses[0]} after {k + 1} updates"
+    return np.array(times), amcl
+
+
+def bench_kidnap_check(grid, field, n, repeat, start, step, where):
+    """What the kidnap check costs while tracking with short readings: the update with people in
+    view, recovery off and on (its random injection and the kidnap check: an extra weighing of
+    the particles near the tracked pose on the readings no person could have made), beside the
+    clear-view update without recovery at the same place; a few people in front of the walls
+    (short readings under ``laser_short_reading_max_fraction``: rejected, no extra weighing) and
+    a crowd round the robot (more than that share: every reading weighed, and the extra weighing
+    on the others), moving with it. The robot moves ``step`` an update on exact odometry, each
+    scan taken where it is (a scan that stays while the odometry moves would be a kidnapping).
+    Interleaved rounds, so the machine's load hits all alike. A relocalization in the timed
+    updates (the people taken for a kidnapping) times another update: printed, and that case's
+    figure left out."""
+    rng = np.random.default_rng(5)
+    poses = _drive_poses(start, WARM_UPDATES + repeat // 4, step)
+    laser = [compose(p, MOUNT) for p in poses]
+    clear = [_scan(grid, lp, rng) for lp in laser]
+    views = {"a few people": (2, 1.5), "a crowd round the robot": (5, 0.6)}
+    scans = {name: clear[:WARM_UPDATES] + [_scan(grid, laser[k], rng, shapes=_people_round(poses[k], *v))
+                                           for k in range(WARM_UPDATES, len(poses))] for name, v in views.items()}
+    walls = RayCaster(grid, occupied_threshold=SimConfig().physics.obstacle_threshold)
+    b = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    shares = {name: float(np.mean(walls.scan(laser[-1], b, shapes=_people_round(poses[-1], *v)) < walls.scan(laser[-1], b) - 1e-9))
+              for name, v in views.items()}
+    init = {"x_m": start[0] - 0.1, "y_m": start[1], "theta_rad": start[2], "sigma_xy_m": 0.3, "sigma_theta_rad": 0.2}
+    cases = {"clear view, recovery off": (False, clear)}
+    for name, seq in scans.items():
+        cases[f"{name}, recovery off"] = (False, seq)
+        cases[f"{name}, recovery on"] = (True, seq)
+    times: dict[str, list] = {k: [] for k in cases}
+    relocalized: dict[str, int] = dict.fromkeys(cases, 0)
+    for _ in range(4):
+        for name, (recovery, seq) in cases.items():
+            t, amcl = _tracked_updates(grid, field, _fixed_config(n, recovery, initial_pose=init), poses, seq)
+            relocalized[name] += amcl.relocalizations
+            times[name].append(t)
+    med = {k: float(np.median(np.concatenate(v))) * 1e3 for k, v in times.items()}
+    base = med["clear view, recovery off"]
+    print(f"  {where}, {n:5d} particles, tracking: clear view, recovery off {base:.2f} ms (1.00x, medians, interleaved runs)")
+    for name in views:
+        off, on = med[f"{name}, recovery off"], med[f"{name}, recovery on"]
+        line = (f"        {name} ({shares[name]:.0%} of the readings on people): recovery off {off:.2f} ms ({off / base:.2f}x) | ")
+        if relocalized[f"{name}, recovery on"]:
+            line += (f"recovery on: RELOCALIZED {relocalized[f'{name}, recovery on']}x in 4 drives (the people taken for a "
+                     f"kidnapping), no figure")
+        else:
+            line += f"recovery on, the kidnap check {on:.2f} ms ({on / base:.2f}x; {on / off:.2f}x recovery off)"
+        print(line)
 
 
 def bench_update(grid, field, n, repeat, rng):
@@ -208,6 +306,13 @@ def main(argv: list[str] | None = None) -> int:
     print("  the defences against unmapped obstacles (people in front of the walls), their cost:")
     for n in (5000, 2000):
         bench_unmapped_obstacle_defences(grid, field, n, args.repeat)
+    print("  the kidnap check while tracking with people in view (recovery on), its cost:")
+    room = load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid
+    room_field = LikelihoodField(room, params)
+    for n in (5000, 2000):
+        # the seed room turning in place (the localization tests' kidnap place A), the hospital's lobby driving on
+        bench_kidnap_check(room, room_field, n, args.repeat, (0.5, 0.6, 0.0), (0.0, 1.12 / 15.0), "seed room")
+        bench_kidnap_check(grid, field, n, args.repeat, (50.1, 51.0, 0.3), (0.02, 0.005), "hospital lobby")
     if not args.skip_global:
         cfg = AmclConfig(global_localization_at_start=True, seed=3)
         amcl = Amcl(cfg, MOUNT, seed=3)

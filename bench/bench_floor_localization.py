@@ -2,21 +2,25 @@
 robot: does it stay with the robot on a floor of look-alike corridors.
 
 The truth is a unicycle driving the hospital scenario's trips (``etc/scenarios/hospital_ten_people.yaml``:
-start (14, 18), goals (51, 18), (51, 51), (14, 51), (14, 18), (51, 18)) at 0.5 m/s, 10 Hz; the
-odometry drifts (``amrd.sim.synthetic.DriftingOdometry``: 2 % scale, 1 deg/m); the scan is the map's
-ray cast plus the scenario's people on the same clock (``amrd.sim.obstacles.cast_shapes``, the sim
-LiDAR's caster; the truth walks through them, it only has to be seen), 720 beams, 1 % range noise,
-5 % dropouts. AMCL runs with the shipped config and the laser at the robot's mount, under three
+start (14, 18), goals (51, 18), (51, 51), (14, 51), (14, 18), (51, 18)) at 0.5 m/s, at the sim
+LiDAR's scan rate; the odometry drifts (``amrd.sim.synthetic.DriftingOdometry``: 2 % scale, 1 deg/m);
+the scan is the map's ray cast plus the scenario's people on the same clock
+(``amrd.sim.obstacles.cast_shapes``, the sim LiDAR's caster; the truth walks through them, it only
+has to be seen), with the sim A3's beam count, range noise (1 % to 3 m, 2 % to 5 m, 2.5 % beyond)
+and dropouts. AMCL runs with the shipped config and the laser at the robot's mount, under three
 rules: ``rule`` (the shipped one: a far cluster becomes the estimate only with
 ``amcl.global_jump_min_weight`` of the weight), ``nav2`` (the heaviest cluster, whatever its
-weight, as Nav2 does) and ``norec`` (no random injection: recovery_alpha_* = 0).
+weight, as Nav2 does) and ``norec`` (no random injection: recovery_alpha_* = 0), and any
+``--candidate`` configurations, every one of a seed on the same scans and odometry.
 
-Printed per seed and rule: the updates, the largest and 95th-percentile position error, the
-updates with random injection, the jumps held / taken / dismissed, the global relocalizations
-(a lost tracked pose), and how many updates were more than 0.5 m
-off. Not a timing figure: run it outside the benchmark lock (``python bench/bench_floor_localization.py
-[--seeds N] [--rules rule,nav2,norec]``); ``python -m bench floor_localization`` runs the default
-(1 seed, every rule, about 3 minutes a rule on a quiet machine).
+Printed per seed and configuration: the updates, the largest, median and 95th-percentile position
+error, how many updates were more than 0.5 m off, how often the truth lies outside the estimate's
+own 1-sigma and 95 % ellipses (and in one dimension along the truth's heading, along the corridor,
+and across it), the median std along the heading, the updates with random injection, the jumps
+held / taken / dismissed, the global relocalizations (a lost tracked pose), and AMCL's own time.
+Not a timing figure: run it outside the benchmark lock (``python bench/bench_floor_localization.py
+[--seeds N] [--rules rule,nav2,norec] [--candidate NAME:FIELD=VALUE,...]``); ``python -m bench
+floor_localization`` runs the default (1 seed, every rule, about 3 minutes a rule on a quiet machine).
 """
 
 from __future__ import annotations
@@ -111,39 +115,20 @@ def _scan(w: dict, pose, t: float, rng: np.random.Generator) -> tuple[np.ndarray
     return noisy[keep].astype(np.float32), bearings[keep].astype(np.float32)
 
 
-def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path | None = None,
-        odometry: str = "matcher", stand_s: float = 5.0, amcl_set: dict | None = None, odom_lag_s: float = 0.0) -> dict:
-    """One drive of the five trips under ``rule``; ``people_speed_factor`` scales every walker's
-    speed; ``odometry``: ``matcher`` (the scan matcher with the drifting wheel odometry as its
-    prediction, as the hospital scenario runs it: what AMCL really gets, jitter of a held robot
-    included) or ``drift`` (the drifting odometry itself); ``stand_s`` at each goal; ``trace``
-    (a .npz path): every update's truth, estimate, standard deviations and what the scan gave;
-    ``amcl_set``: ``amcl`` fields to change (``--set``); ``odom_lag_s``: each scan goes to AMCL
-    with the odometry of a scan up to this much older, uniform at random but never older than the
-    last scan's (an odometry source that lags its own stamps by a varying latency, as a wheel
-    odometry read late does to the matcher's hold along a corridor: the pose AMCL tracks is then
-    stale; the daemon's AMCL itself waits for the odometry of each scan's stamp)."""
-    from amrd.amcl import Amcl
+def _drive(w: dict, seed: int, odometry: str, odom_lag_s: float):
+    """The drive's scans, each with the odometry AMCL gets for it: (t, truth pose, ranges,
+    bearings, odometry pose, its covariance or None). The same for every AMCL configuration of a
+    seed (its own random stream), so candidates are compared on the same evidence."""
     from amrd.sim.synthetic import DriftingOdometry
     from amrd.slam.matcher import ScanMatcher
 
-    w = _floor(people_speed_factor, stand_s)
-    full, grid, start, truth, rate = w["config"], w["grid"], w["start"], w["truth"], w["rate"]
-    cfg = type(full.amcl).model_validate({**full.amcl.model_dump(), "seed": seed, **RULES[rule], **(amcl_set or {})})
-    robot = full.robot
-    amcl = Amcl(cfg, MOUNT, seed=seed, max_speed=(robot.max_linear_speed_mps, robot.max_angular_speed_radps))
-    amcl.set_map(grid)
-    amcl.set_initial_pose(start, np.diag([0.1 ** 2, 0.1 ** 2, 0.05 ** 2]))
+    full, start, truth, rate = w["config"], w["start"], w["truth"], w["rate"]
     rng = np.random.default_rng(seed)
     odo = DriftingOdometry(rng, pose=start)
     matcher = ScanMatcher(full.slam, initial_pose=start, laser_pose=MOUNT) if odometry == "matcher" else None
-    errs, injected, outside, along = [], 0, 0, []
     lag_max = int(round(odom_lag_s * rate))
     odoms: list = []  # the odometry (pose, covariance) of every scan so far, and the one AMCL last got
     used = 0
-    outside_along = outside_across = 0
-    rows: list[tuple[float, ...]] = []
-    t0 = time.monotonic()
     for k in range(len(truth)):
         t = k / rate
         if k:
@@ -159,41 +144,103 @@ def run(seed: int, rule: str, *, people_speed_factor: float = 1.0, trace: Path |
             odoms.append((odom, odom_cov))
             used = max(used, len(odoms) - 1 - int(rng.integers(0, lag_max + 1)))
             odom, odom_cov = odoms[used]
-        res = amcl.update(odom, rk, bk, stamp=t, odom_cov=odom_cov)
-        if res is None:
-            continue
-        errs.append(math.hypot(res.pose[0] - tp[0], res.pose[1] - tp[1]))
-        injected += res.p_random > 0.0
+        yield t, tp, rk, bk, odom, odom_cov
+
+
+#: chi-square quantiles, 2 degrees of freedom: the 1-sigma ellipse (holds 39.3 % of a Gaussian) and the 95 % one
+CHI2_1SIGMA, CHI2_95 = 1.0, 5.991
+
+
+class _Tally:
+    """One AMCL configuration's figures over a drive: its error against the truth and how often
+    the truth lies outside its own ellipses (1 sigma: 60.7 % expected outside; 95 %: 5 %), also
+    in one dimension along the truth's heading (along the corridor) and across it."""
+
+    def __init__(self, amcl) -> None:
+        self.amcl = amcl
+        self.errs: list[float] = []
+        self.rows: list[tuple[float, ...]] = []
+        self.injected = self.outside = self.outside_1s = self.outside_along = self.outside_across = 0
+        self.outside_along_1s = self.outside_across_1s = 0
+        self.along: list[float] = []
+        self.t_s = 0.0
+
+    def add(self, t: float, tp, res) -> None:
+        self.errs.append(math.hypot(res.pose[0] - tp[0], res.pose[1] - tp[1]))
+        self.injected += res.p_random > 0.0
         cov = res.covariance
-        # the truth in the estimate's 95 % position ellipse (chi-square, 2 degrees of freedom)
         e2 = np.array([tp[0] - res.pose[0], tp[1] - res.pose[1]])
         try:
-            outside += float(e2 @ np.linalg.solve(cov[:2, :2], e2)) > 5.991
+            m2 = float(e2 @ np.linalg.solve(cov[:2, :2], e2))
         except np.linalg.LinAlgError:
-            outside += 1
+            m2 = math.inf
+        self.outside += m2 > CHI2_95
+        self.outside_1s += m2 > CHI2_1SIGMA
         u = np.array([math.cos(tp[2]), math.sin(tp[2])])  # along the truth's heading: along the corridor
-        along.append(math.sqrt(max(0.0, float(u @ cov[:2, :2] @ u))))
-        # the same test in one dimension (95 %: 1.96 sigma) along the heading and across it: which
-        # direction the cloud is too sure in
         n_ = np.array([-u[1], u[0]])
-        outside_along += abs(float(u @ e2)) > 1.96 * max(1e-9, along[-1])
-        outside_across += abs(float(n_ @ e2)) > 1.96 * max(1e-9, math.sqrt(max(0.0, float(n_ @ cov[:2, :2] @ n_))))
-        rows.append((t, *tp, *res.pose, math.sqrt(max(0.0, cov[0, 0])), math.sqrt(max(0.0, cov[1, 1])),
-                     math.sqrt(max(0.0, cov[2, 2])), res.beams, res.readings_short, res.p_random, res.particles,
-                     res.clusters, res.n_eff, {"": 0, "held": 1, "taken": 2, "dismissed": 3, "relocalized": 4}[res.jump], float(res.odom_jump),
-                     res.tracked_loss))
-    e = np.asarray(errs)
-    tr = np.asarray(rows)
-    if trace is not None:
-        np.savez_compressed(trace, trace=tr, columns=np.array(TRACE_COLUMNS))
-    head_err = np.abs(np.mod(tr[:, 6] - tr[:, 3] + math.pi, 2 * math.pi) - math.pi)
-    return {"max_std_theta_rad": float(tr[:, 9].max()), "max_head_err_rad": float(head_err.max()),
-            "seed": seed, "rule": rule, "updates": int(e.size), "max_err_m": float(e.max()),
-            "p95_err_m": float(np.percentile(e, 95)), "median_err_m": float(np.median(e)), "over_0_5_m": int((e > 0.5).sum()), "injected": injected,
-            "outside_95": outside / max(1, e.size), "outside_along": outside_along / max(1, e.size),
-            "outside_across": outside_across / max(1, e.size), "along_std_median_m": float(np.median(along)),
-            "odom_jumps": amcl.odom_jumps, "jumps_held": amcl.jumps_held, "jumps_taken": amcl.jumps_taken, "jumps_dismissed": amcl.jumps_dismissed,
-            "relocalizations": amcl.relocalizations, "wall_s": time.monotonic() - t0}
+        s_along = max(1e-9, math.sqrt(max(0.0, float(u @ cov[:2, :2] @ u))))
+        s_across = max(1e-9, math.sqrt(max(0.0, float(n_ @ cov[:2, :2] @ n_))))
+        self.along.append(s_along)
+        # the same tests in one dimension (1 sigma: 31.7 % outside expected; 95 %: 1.96 sigma) along
+        # the heading and across it: which direction the cloud is too sure in
+        z_along, z_across = abs(float(u @ e2)) / s_along, abs(float(n_ @ e2)) / s_across
+        self.outside_along += z_along > 1.96
+        self.outside_across += z_across > 1.96
+        self.outside_along_1s += z_along > 1.0
+        self.outside_across_1s += z_across > 1.0
+        self.rows.append((t, *tp, *res.pose, math.sqrt(max(0.0, cov[0, 0])), math.sqrt(max(0.0, cov[1, 1])),
+                          math.sqrt(max(0.0, cov[2, 2])), res.beams, res.readings_short, res.p_random, res.particles,
+                          res.clusters, res.n_eff,
+                          {"": 0, "held": 1, "taken": 2, "dismissed": 3, "relocalized": 4}[res.jump],
+                          float(res.odom_jump), res.tracked_loss))
+
+    def figures(self, seed: int, rule: str, trace: Path | None) -> dict:
+        e = np.asarray(self.errs)
+        tr = np.asarray(self.rows)
+        if trace is not None:
+            np.savez_compressed(trace, trace=tr, columns=np.array(TRACE_COLUMNS))
+        head_err = np.abs(np.mod(tr[:, 6] - tr[:, 3] + math.pi, 2 * math.pi) - math.pi)
+        n, a = max(1, e.size), self.amcl
+        return {"max_std_theta_rad": float(tr[:, 9].max()), "max_head_err_rad": float(head_err.max()),
+                "seed": seed, "rule": rule, "updates": int(e.size), "max_err_m": float(e.max()),
+                "p95_err_m": float(np.percentile(e, 95)), "median_err_m": float(np.median(e)),
+                "over_0_5_m": int((e > 0.5).sum()), "injected": self.injected,
+                "outside_95": self.outside / n, "outside_1s": self.outside_1s / n,
+                "outside_along": self.outside_along / n, "outside_across": self.outside_across / n,
+                "outside_along_1s": self.outside_along_1s / n, "outside_across_1s": self.outside_across_1s / n,
+                "along_std_median_m": float(np.median(self.along)),
+                "odom_jumps": a.odom_jumps, "jumps_held": a.jumps_held, "jumps_taken": a.jumps_taken,
+                "jumps_dismissed": a.jumps_dismissed, "relocalizations": a.relocalizations, "wall_s": self.t_s}
+
+
+def run_many(seed: int, configs: dict[str, dict], *, people_speed_factor: float = 1.0,
+             trace_dir: Path | None = None, odometry: str = "matcher", stand_s: float = 5.0,
+             odom_lag_s: float = 0.0) -> list[dict]:
+    """One drive of the five trips with several AMCL configurations on the same scans and
+    odometry: ``configs`` maps a name to its ``amcl`` fields (a rule's and ``--set``'s); the
+    figures of each (``_Tally.figures``), in order; ``trace_dir``: each one's per-update trace
+    (trace_SEED_NAME.npz)."""
+    from amrd.amcl import Amcl
+
+    w = _floor(people_speed_factor, stand_s)
+    full, grid, start = w["config"], w["grid"], w["start"]
+    robot = full.robot
+    tallies = {}
+    for name, fields in configs.items():
+        cfg = type(full.amcl).model_validate({**full.amcl.model_dump(), "seed": seed, **fields})
+        amcl = Amcl(cfg, MOUNT, seed=seed, max_speed=(robot.max_linear_speed_mps, robot.max_angular_speed_radps))
+        amcl.set_map(grid)
+        amcl.set_initial_pose(start, np.diag([0.1 ** 2, 0.1 ** 2, 0.05 ** 2]))
+        tallies[name] = _Tally(amcl)
+    for t, tp, rk, bk, odom, odom_cov in _drive(w, seed, odometry, odom_lag_s):
+        for tally in tallies.values():
+            t0 = time.monotonic()
+            res = tally.amcl.update(odom, rk, bk, stamp=t, odom_cov=odom_cov)
+            tally.t_s += time.monotonic() - t0
+            if res is not None:
+                tally.add(t, tp, res)
+    return [tally.figures(seed, name, None if trace_dir is None else trace_dir / f"trace_{seed}_{name}.npz")
+            for name, tally in tallies.items()]
 
 
 def fit_along(seed: int, *, people_speed_factor: float = 1.0, stand_s: float = 5.0, every: int = 3,
@@ -262,16 +309,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="write each run's per-update trace there (trace_SEED_RULE.npz)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="change an amcl field for every run (repeatable), e.g. global_jump_min_loss_per_beam=0")
+    p.add_argument("--candidate", action="append", default=[], metavar="NAME:FIELD=VALUE[,FIELD=VALUE...]",
+                   help="also run AMCL with these amcl fields (the shipped rule's, and --set's) on the same scans and "
+                   "odometry as the rules (repeatable), e.g. alpha3:odom_alpha3=0.5")
     p.add_argument("--fit-along", action="store_true",
                    help="no filter: how much better than the truth poses shifted along the corridor fit the scans "
                    "(the noise a relocation's tracked_loss must stand out of)")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    amcl_set = {}
-    for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            p.error(f"--set: expected FIELD=VALUE, got {item!r}")
-        amcl_set[key.strip()] = yaml.safe_load(value)  # a number, a bool: as the config file would say it
+    amcl_set = _fields(p, "--set", args.set)
     if args.fit_along:
         print(f"people's speed x{args.people_speed_factor:g}: a pose shifted along the heading minus the truth, "
               "log-likelihood per beam (nats); every 3rd moving scan; window: the mean of 15 in a row")
@@ -288,6 +333,12 @@ def main(argv: list[str] | None = None) -> int:
     for r in rules:
         if r not in RULES:
             p.error(f"--rules: unknown rule {r!r} (known: {', '.join(RULES)})")
+    configs = {r: {**RULES[r], **amcl_set} for r in rules}
+    for item in args.candidate:
+        name, sep, fields = item.partition(":")
+        if not sep or not name.strip() or name.strip() in configs:
+            p.error(f"--candidate: expected a new NAME:FIELD=VALUE[,FIELD=VALUE...], got {item!r}")
+        configs[name.strip()] = {**amcl_set, **_fields(p, "--candidate", fields.split(","))}
     if not (args.people_speed_factor > 0 and math.isfinite(args.people_speed_factor)):
         p.error(f"--people-speed-factor must be a finite number > 0, got {args.people_speed_factor}")
     if args.trace_dir is not None:
@@ -296,26 +347,42 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--odom-lag-s must be a finite number >= 0, got {args.odom_lag_s}")
     print(f"people's speed x{args.people_speed_factor:g}, odometry {args.odometry}, {args.stand_s:g} s at each goal"
           + (f", odometry up to {args.odom_lag_s:g} s stale" if args.odom_lag_s else "")
-          + (f", amcl {amcl_set}" if amcl_set else ""))
-    print("| seed | rule | updates | max err m | median err m | p95 err m | updates > 0.5 m | truth outside 95 % ellipse | "
-          "outside 95 % along / across the heading | "
+          + (f", amcl {amcl_set}" if amcl_set else "")
+          + "".join(f"; {n}: {c}" for n, c in configs.items() if n not in RULES))
+    print("every configuration of a seed on the same scans and odometry; truth outside the ellipse: "
+          "1 sigma (2-D: 60.7 % expected; 1-D along / across the heading: 31.7 %), 95 % (5 %)")
+    print("| seed | rule | updates | max err m | median err m | p95 err m | updates > 0.5 m | outside 1-sigma ellipse | "
+          "outside 1 sigma along / across | truth outside 95 % ellipse | outside 95 % along / across the heading | "
           "median std along m | max heading err rad | max heading std rad | with injection | jumps held | "
-          "jumps taken | jumps dismissed | relocalized | wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "jumps taken | jumps dismissed | relocalized | AMCL s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        for rule in rules:
-            trace = None if args.trace_dir is None else args.trace_dir / f"trace_{seed}_{rule}.npz"
-            try:
-                d = run(seed, rule, people_speed_factor=args.people_speed_factor, trace=trace, odometry=args.odometry,
-                        stand_s=args.stand_s, amcl_set=amcl_set, odom_lag_s=args.odom_lag_s)
-            except ValueError as exc:  # a --set the amcl section refuses
-                p.error(f"--set: {exc}")
-            print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['median_err_m']:.3f} | {d['p95_err_m']:.3f} | "
-                  f"{d['over_0_5_m']} | {d['outside_95']:.1%} | {d['outside_along']:.1%} / {d['outside_across']:.1%} | "
-                  f"{d['along_std_median_m']:.3f} | "
+        try:
+            rows = run_many(seed, configs, people_speed_factor=args.people_speed_factor, trace_dir=args.trace_dir,
+                            odometry=args.odometry, stand_s=args.stand_s, odom_lag_s=args.odom_lag_s)
+        except ValueError as exc:  # a --set or --candidate field the amcl section refuses
+            p.error(f"--set / --candidate: {exc}")
+        for d in rows:
+            print(f"| {d['seed']} | {d['rule']} | {d['updates']} | {d['max_err_m']:.3f} | {d['median_err_m']:.3f} | "
+                  f"{d['p95_err_m']:.3f} | {d['over_0_5_m']} | {d['outside_1s']:.1%} | "
+                  f"{d['outside_along_1s']:.1%} / {d['outside_across_1s']:.1%} | {d['outside_95']:.1%} | "
+                  f"{d['outside_along']:.1%} / {d['outside_across']:.1%} | {d['along_std_median_m']:.3f} | "
                   f"{d['max_head_err_rad']:.3f} | {d['max_std_theta_rad']:.3f} | "
-                  f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['jumps_dismissed']} | {d['relocalizations']} | {d['wall_s']:.0f} |", flush=True)
+                  f"{d['injected']} | {d['jumps_held']} | {d['jumps_taken']} | {d['jumps_dismissed']} | "
+                  f"{d['relocalizations']} | {d['wall_s']:.0f} |", flush=True)
     return 0
+
+
+def _fields(p: argparse.ArgumentParser, option: str, items: list[str]) -> dict:
+    """``FIELD=VALUE`` items as a dict, each value as the config file would say it (a number, a bool)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            p.error(f"{option}: expected FIELD=VALUE, got {item!r}")
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -18,7 +18,7 @@ still hide the walls): the most that any rejection of moving points in the match
 Cases: no people; the scenario's people; the first 3 of them; 8 (three more walking the same
 loops half a loop behind); the scenario's people walking twice as fast.
 
-Run: ``python -m bench.crowd_localization [--seeds 5] [--scenario FILE]``. Outcome figures, not
+Run: ``python -m bench.crowd_localization [--seeds 5] [--scenario FILE] [--set FIELD=VALUE ...]``. Outcome figures, not
 timings: run it outside the benchmark lock (``nice``); each case takes seconds per seed.
 """
 
@@ -30,6 +30,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from amrd.config.sim import SimConfig
 
@@ -78,8 +79,10 @@ def people(path: Path, count: int | None = None, speed_factor: float = 1.0) -> l
     return out + extra
 
 
-def drive(path: Path, specs: list, seed: int, *, speed_mps: float = 0.12, remove_people_returns: bool = False) -> dict:
-    """One drive of the chain; the figures of ``summary`` for it."""
+def drive(path: Path, specs: list, seed: int, *, speed_mps: float = 0.12, remove_people_returns: bool = False,
+          amcl_set: dict | None = None) -> dict:
+    """One drive of the chain; the figures of ``summary`` for it; ``amcl_set``: ``amcl`` fields to
+    change (``--set``)."""
     from amrd.amcl import Amcl
     from amrd.config import load_config
     from amrd.geometry import between, compose
@@ -98,7 +101,7 @@ def drive(path: Path, specs: list, seed: int, *, speed_mps: float = 0.12, remove
     bearings = np.linspace(-math.pi, math.pi, BEAMS, endpoint=False)
     matcher = ScanMatcher(cfg.slam, initial_pose=start, laser_pose=MOUNT)
     acfg = cfg.amcl.replaced(seed=seed, initial_pose=cfg.amcl.initial_pose.replaced(
-        x_m=start[0], y_m=start[1], theta_rad=start[2]))
+        x_m=start[0], y_m=start[1], theta_rad=start[2]), **(amcl_set or {}))
     amcl = Amcl(acfg, MOUNT, seed=seed, max_speed=(cfg.robot.max_linear_speed_mps, cfg.robot.max_angular_speed_radps))
     amcl.set_map(grid)
     truth, odom, est = [], [], []
@@ -153,18 +156,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--scenario", type=Path, default=SCENARIO)
     ap.add_argument("--speed", type=float, default=0.12, help="the robot's speed along the path (m/s)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="change an amcl field for every drive (repeatable), e.g. odom_alpha3=0.5")
     a = ap.parse_args(argv)
+    amcl_set = {}
+    for item in a.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            ap.error(f"--set: expected FIELD=VALUE, got {item!r}")
+        amcl_set[key.strip()] = yaml.safe_load(value)  # a number, a bool: as the config file would say it
     n = len(people(a.scenario))
     cases = [("no people", []), (f"{n} people (the scenario)", people(a.scenario)),
              ("3 people", people(a.scenario, 3)), ("8 people", people(a.scenario, 8)),
              (f"{n} people, twice as fast", people(a.scenario, speed_factor=2.0))]
-    print(f"localization among people, offline ({a.scenario.name}, seeds 1-{a.seeds}, robot {a.speed} m/s):")
+    print(f"localization among people, offline ({a.scenario.name}, seeds 1-{a.seeds}, robot {a.speed} m/s"
+          + (f", amcl {amcl_set}" if amcl_set else "") + "):")
     print("| case | returns | odom 1-s increment error mean / p95 / max (cm) | AMCL error mean / max (m) | AMCL max per seed (m) |")
     print("|---|---|---|---|---|")
     for name, specs in cases:
         for removed in ((False, True) if specs else (False,)):
-            s = summary([drive(a.scenario, specs, seed, speed_mps=a.speed, remove_people_returns=removed)
-                         for seed in range(1, a.seeds + 1)])
+            try:
+                s = summary([drive(a.scenario, specs, seed, speed_mps=a.speed, remove_people_returns=removed,
+                                   amcl_set=amcl_set) for seed in range(1, a.seeds + 1)])
+            except ValueError as exc:  # a --set the amcl section refuses
+                ap.error(f"--set: {exc}")
             print(f"| {name} | {'no people' + chr(39) + 's returns' if removed else 'all'} | {s['inc_mean_cm']:.2f} / "
                   f"{s['inc_p95_cm']:.2f} / {s['inc_max_cm']:.2f} | {s['loc_mean_m']:.3f} / {s['loc_max_m']:.3f} | "
                   f"{', '.join(f'{v:.3f}' for v in s['loc_max_per_seed_m'])} |", flush=True)

@@ -146,6 +146,9 @@ def _zenoh_config(mode: str, listen: list[str], connect: list[str], multicast: b
             cfg.insert_json5("transport/link/tls", json.dumps(tls_settings(bus_config.tls, listens=mode != "client")))
         if bus_config.access.enabled and mode != "client":
             cfg.insert_json5("access_control", json.dumps(access_control(bus_config.access, prefix)))
+        # how long a blocking put waits for a link that makes no progress before zenoh closes it
+        cfg.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                         json.dumps(round(bus_config.block_wait_before_close_s * 1e6)))
         limits = bus_config.limits
         # Zenoh drops a larger message before reassembling it: the memory a peer can make us hold.
         cfg.insert_json5("transport/link/rx/max_message_size", json.dumps(limits.transport_max_bytes()))

@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 
 import pytest
 import zenoh
 
 from amrd.bus import Bus
 from amrd.config import AmrdConfig, BusConfig, ConfigError, config_from_dict
+from amrd.messages.types import NavStatus
 
 from conftest import until_matched, wait_until
 
@@ -158,3 +160,58 @@ async def test_a_goals_feedback_waits_for_a_client_that_stopped_reading_off_the_
         got = [int.from_bytes((await feedback.get(timeout=5))[:4], "big") for _ in range(FLOOD)]
         assert got == list(range(FLOOD))
         assert client.topic_stats()["nav/feedback"]["lost"] == 0
+
+
+@pytest.mark.timeout(120)
+async def test_a_client_that_stops_reading_a_blocking_topic_is_let_go_at_the_bound_and_the_others_get_everything(endpoint):
+    """bus.qos 'block' (a goal's status) towards a client that stops reading its link (its zenoh
+    thread held): the daemon's puts wait for it at most ``bus.block_wait_before_close_s``, then
+    zenoh closes that client's link. Meanwhile the daemon's loop never waits, another client
+    gets every status, late by about the bound, none lost; the frozen client, reading again,
+    reconnects, gets what comes after and counts what it missed as lost."""
+    bound = 1.0
+    with daemon_bus(endpoint, block_wait_before_close_s=bound) as daemon, Bus.client(endpoint) as frozen, \
+            Bus.client(endpoint) as healthy:
+        stall = Stall(frozen)
+        missed = frozen.subscribe("nav/status", NavStatus, maxsize=100_000)
+        got = healthy.subscribe("nav/status", NavStatus, maxsize=100_000)
+        arrivals: list[float] = []
+
+        async def keep() -> None:
+            async for _ in got:
+                arrivals.append(time.monotonic())
+
+        keeper = asyncio.ensure_future(keep())
+        try:
+            await until_matched(daemon, "stall", remote_only=True)
+            await until_matched(daemon, "nav/status", remote_only=True)
+            daemon.publish_bytes("stall", b"")
+            daemon.flush_remote()
+            await asyncio.to_thread(stall.entered.wait, 10.0)
+            assert stall.entered.is_set()
+            sent, lag = 0, 0.0
+            detail = "x" * 30_000  # 18 MB in all: more than the loopback socket buffers and zenoh's queue hold
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 3.0 * bound:
+                t = time.monotonic()
+                daemon.publish("nav/status", NavStatus(stamp=t, goal_id=1, state="driving", previous="planning", detail=detail))
+                sent += 1
+                await asyncio.sleep(0.005)
+                lag = max(lag, time.monotonic() - t)
+            await wait_until(lambda: len(arrivals) >= sent, 30.0, lambda: f"{sent} statuses at the healthy client, {len(arrivals)} came")
+            stall.release()
+            # the frozen client's link was closed: reading again, it reconnects and gets the next ones
+            async with asyncio.timeout(30):
+                while missed.received == 0 or missed.latest().state != "succeeded":
+                    daemon.publish("nav/status", NavStatus(stamp=time.monotonic(), goal_id=1, state="succeeded", previous="driving"))
+                    await asyncio.sleep(0.2)
+        finally:
+            keeper.cancel()
+            stall.close()
+        gaps = [b - a for a, b in zip(arrivals, arrivals[1:])]
+        assert healthy.topic_stats()["nav/status"]["lost"] == 0
+        # the healthy client waited for the frozen one about the bound, once, not until the release
+        assert 0.7 * bound <= max(gaps) <= bound + 2.0, max(gaps)
+        assert lag < 0.5 * bound, f"the daemon's loop waited {lag:.2f} s"
+        assert frozen.topic_stats()["nav/status"]["lost"] > 0  # what it missed while it did not read
+        assert not stall.timed_out

@@ -40,7 +40,11 @@ Priority = Literal["real_time", "interactive_high", "interactive_low", "data_hig
 class TopicQos(Section):
     congestion: Congestion = Field("drop", description="when the link's send queue for this priority is full: 'drop' the message after zenoh's "
                                    "wait_before_drop (1 ms; 50 ms for a message in fragments), counted by its receivers as lost (a sequence "
-                                   "gap), or 'block' the put until there is room (a message that must arrive: latched state, a goal's outcome)")
+                                   "gap), or 'block' the put until there is room (a message that must arrive: latched state, a goal's outcome). "
+                                   "A session that stops reading (a frozen client) holds a blocking put for bus.block_wait_before_close_s at "
+                                   "most, then zenoh closes its link: it reconnects, gets what comes after, and counts what it missed as lost; "
+                                   "meanwhile the other sessions' blocking messages of that priority wait (late, none lost) and the daemon's "
+                                   "services never do (the puts wait in a sender thread)")
     priority: Priority = Field("data", description="zenoh priority: each has its own send queue on a link, the higher sent first, so a "
                                "large low-priority message does not hold back the small urgent ones behind it")
 
@@ -114,6 +118,15 @@ class BusConfig(Section):
     qos: dict[str, TopicQos] = Field(default_factory=_default_qos, description="per topic pattern (* and **, the first match wins): "
                                      "congestion control and priority of the puts towards other sessions; a topic matching none drops "
                                      "at priority data (zenoh's default). The daemon's own services get every message whatever this says")
+    # Zenoh dispatches one put to the sessions that want it one after another, and its congestion
+    # control is per message, not per session: a blocking put to a session that stopped reading
+    # holds the put, to the others too, until this bound, then zenoh closes that session's link.
+    # zenoh's block_first (unstable) bounds the others' wait but lost a healthy client's message
+    # in a measurement here, so a frozen client is let go at this bound instead.
+    block_wait_before_close_s: float = Field(5.0, gt=0, le=60, description="a put of a blocking topic (bus.qos 'block') waits this long "
+                                             "at most for room on a session's link that makes no progress (a client that stopped "
+                                             "reading), then zenoh closes that link; the other sessions' blocking messages of that "
+                                             "priority wait as long (zenoh's wait_before_close; its default, 5 s) (s)")
     remote_batch_period_s: float = Field(0.05, ge=0, le=0.5, description="a peer or router session (the daemon) sends its "
                                          "messages to other sessions (recorder, viewer, amrctl) together, at most this long after "
                                          "they were published: zenoh then writes one batch a period instead of waking its transmit "

@@ -257,9 +257,10 @@ def test_offline_run_with_loop_closure_returns_optimised_poses(room):
 
 
 def test_amrd_slam_loop_closure_cli_on_a_robotlaser_log(room, tmp_path, capsys):
-    """``amrd slam --loop-closure`` on a CARMEN ROBOTLASER1 log (180 beams over 180 degrees, the
+    """``amrd slam`` (loop closure on by default) on a CARMEN ROBOTLASER1 log (180 beams over 180 degrees, the
     hospital log's kind) of two laps: it prints what the back end did and writes the trajectory
-    and the map drawn from the optimised poses, read back by the map reader."""
+    and the map drawn from the optimised poses, read back by the map reader; ``--no-loop-closure``
+    runs the matcher alone."""
     from amrd.cli.main import main as amrd_main
     from amrd.slam.offline import read_trajectory
 
@@ -278,11 +279,16 @@ def test_amrd_slam_loop_closure_cli_on_a_robotlaser_log(room, tmp_path, capsys):
     cfg = tmp_path / "amrd.yaml"
     cfg.write_text("slam:\n  size_cells: 512\n  loop_closure:\n    submap_nodes: 10\n    optimise_every_loops: 1\n")
     out = tmp_path / "traj.txt"
-    rc = amrd_main(["slam", "--log", str(log), "--out", str(out), "--config", str(cfg), "--loop-closure",
+    rc = amrd_main(["slam", "--log", str(log), "--out", str(out), "--config", str(cfg),  # loop closure on by default
                     "--map-out", str(tmp_path / "laps"), "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "loop closure:" in text and "loops accepted" in text and "optimisations in" in text
+    assert "(drawn from the optimised poses)" in text
+    off = tmp_path / "front_end.txt"
+    assert amrd_main(["slam", "--log", str(log), "--out", str(off), "--config", str(cfg), "--no-loop-closure", "--quiet"]) == 0
+    assert "loop closure:" not in capsys.readouterr().out
+    assert len(read_trajectory(off)[0]) == len(truth)
     stamps, poses = read_trajectory(out)
     assert len(stamps) == len(truth) and np.isfinite(poses).all()
     grid = load_map(tmp_path / "laps.yaml").grid

@@ -1,5 +1,6 @@
-"""``amrd slam --log FILE --out TRAJ.txt [--map-out NAME] [--use-odom]``: the scan matcher
-offline over a CARMEN log, an amrd recording or an MCAP recording (see ``amrd/slam/logs.py``)."""
+"""``amrd slam --log FILE --out TRAJ.txt [--map-out NAME] [--use-odom] [--no-loop-closure]``: the
+scan matcher and its loop closure offline over a CARMEN log, an amrd recording or an MCAP
+recording (see ``amrd/slam/logs.py``)."""
 
 from __future__ import annotations
 
@@ -16,9 +17,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="amrd: 'timestamp x y theta'; tum: 'timestamp tx ty tz qx qy qz qw' (TUM RGB-D, read by evo)")
     p.add_argument("--map-out", metavar="NAME", help="also save the map as NAME.pgm + NAME.yaml (ROS map_server)")
     p.add_argument("--use-odom", action="store_true", help="use the log's odometry as the prediction of each match")
-    p.add_argument("--loop-closure", action=argparse.BooleanOptionalAction, default=None,
+    p.add_argument("--loop-closure", action=argparse.BooleanOptionalAction, default=True,
                    help="pose graph, loop search and optimisation behind the matcher; the trajectory and the map "
-                        "from the optimised poses (default: slam.loop_closure.enabled)")
+                        "from the optimised poses (on by default; --no-loop-closure: the matcher alone)")
     add_config_argument(p, "its slam and robot.laser sections")
     p.add_argument("--max-range", type=float, default=None, help="readings at or beyond this (m) are 'no return' (CARMEN FLASER)")
     p.add_argument("--max-scans", type=int, default=None, help="stop after this many scans")
@@ -37,8 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from ..warmup import announce_first_run, groups
 
     if not args.quiet:
-        loops = cfg.slam.loop_closure.enabled if args.loop_closure is None else args.loop_closure
-        kernel_groups = groups("scan matcher", "loop closure") if loops else groups("scan matcher")
+        kernel_groups = groups("scan matcher", "loop closure") if args.loop_closure else groups("scan matcher")
         announce_first_run("amrd slam", kernel_groups, lambda t: print(t, file=sys.stderr, flush=True))
 
     def progress(i, m):

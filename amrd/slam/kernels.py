@@ -43,8 +43,18 @@ ST_SIZE = 14  # then the data-term gradient b (3 entries)
 ST_COND = 17  # translation eigenvalue ratio lmin / lmax of the data Hessian, 0 without information
 ST_INFO = 18  # largest translation eigenvalue of the data Hessian (per cell^2), 0 without information
 ST_COV_OK = 19  # 1 when ST_COV holds a finite covariance, else 0
-ST_COV = 20  # 9 entries: covariance sigma^2 (H + prior)^-1 over (x, y, theta), m^2 / rad^2, row-major
-ST_LEN = 29  # entries of a stats vector
+ST_COV = 20  # 9 entries: the match's covariance over (x, y, theta), m^2 / rad^2, row-major (see _judge_stats)
+ST_HLINES = 29  # 3 entries (00, 01, 11): the translation Hessian with each straight surface's terms on its normal (_surface_sums)
+ST_LEN = 32  # entries of a stats vector
+
+# The scan's surfaces (``_surface_sums``): one ends where the next endpoint is farther than a
+# straight surface seen at this incidence could put it (the adaptive breakpoint of Borges and
+# Aldon, 2004, lambda = 10 deg), plus this many cells (an endpoint's noise against a grid) ...
+SURFACE_BREAK_SIN = math.sin(math.radians(10.0))
+SURFACE_BREAK_CELLS = 3.0
+# ... and its endpoints lie on a line when their scatter's minor axis is below this share of its
+# major one (a wall seen over 0.1 m with 1 cm of range noise: 0.12; a corner, a post: near 1)
+SURFACE_LINE_RATIO = 0.2
 
 # A cell's mean hit position is a running mean over at most this many hits.
 HIT_MEAN_WINDOW = 32.0
@@ -381,6 +391,104 @@ def _sums(value, hit_mean, surface, ox, oy, inv_res, n_pts, x, y, th, acc, work,
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _line_normal(k, sx, sy, sxx, sxy, syy):
+    """The unit normal (nx, ny) of the line through k points with these sums (their scatter's
+    minor axis), or (0, 0) when they are no line (fewer than three, or a scatter whose minor
+    axis is over ``SURFACE_LINE_RATIO`` of its major)."""
+    if k < 3.0:
+        return 0.0, 0.0
+    mx = sx / k
+    my = sy / k
+    cxx = sxx / k - mx * mx
+    cxy = sxy / k - mx * my
+    cyy = syy / k - my * my
+    disc = math.sqrt(max(0.25 * (cxx - cyy) * (cxx - cyy) + cxy * cxy, 0.0))
+    lmax = 0.5 * (cxx + cyy) + disc
+    lmin = 0.5 * (cxx + cyy) - disc
+    if not (lmax > 0.0) or lmin > SURFACE_LINE_RATIO * lmax:
+        return 0.0, 0.0
+    # the eigenvector of lmin is the longer row of C - lmax I
+    ax = cxx - lmax
+    ay = cxy
+    bx = cxy
+    by = cyy - lmax
+    if ax * ax + ay * ay >= bx * bx + by * by:
+        ex, ey = ax, ay
+    else:
+        ex, ey = bx, by
+    nrm = math.sqrt(ex * ex + ey * ey)
+    if nrm < 1e-300:
+        return 0.0, 0.0
+    return ex / nrm, ey / nrm
+
+
+@njit(cache=True, nogil=True)
+def _surface_sums(n_pts, work, ok, inv_res, stats):
+    """ST_HLINES: the translation block of the data-term Hessian at the pose of the last
+    ``_sums`` pass (its per-endpoint terms are still in ``work``) with the terms of every
+    straight surface projected on its normal. A surface is a run of consecutive endpoints (beam
+    order) inside the map that no break separates (``SURFACE_BREAK_*``); it is straight when its
+    endpoints lie on a line (``_line_normal``). Along a straight wall the grid's gradient is the
+    raster of its cells, no information about where the robot is along it: what is left is the
+    information of surfaces that face a direction (the corridor's far end, a door recess, a
+    corner, a person)."""
+    px = work[_W_PX]
+    py = work[_W_PY]
+    dmxa = work[_W_GY]
+    dmya = work[_W_COL]
+    h00 = h01 = h11 = 0.0
+    a00 = a01 = a11 = 0.0
+    k = sx = sy = sxx = sxy = syy = 0.0
+    open_ = False
+    lx = ly = 0.0
+    slack = SURFACE_BREAK_CELLS / inv_res
+    for i in range(n_pts + 1):
+        inside = i < n_pts and ok[i]
+        join = False
+        bx = by = 0.0
+        if inside:
+            bx = px[i]
+            by = py[i]
+            if open_:
+                rb = math.sqrt(bx * bx + by * by)
+                dx = bx - lx
+                dy = by - ly
+                reach = abs(lx * by - ly * bx) / (max(rb, 1e-9) * SURFACE_BREAK_SIN) + slack
+                join = dx * dx + dy * dy <= reach * reach
+        if open_ and not join:
+            nx, ny = _line_normal(k, sx, sy, sxx, sxy, syy)
+            if nx != 0.0 or ny != 0.0:
+                ann = nx * nx * a00 + 2.0 * nx * ny * a01 + ny * ny * a11
+                a00 = ann * nx * nx
+                a01 = ann * nx * ny
+                a11 = ann * ny * ny
+            h00 += a00
+            h01 += a01
+            h11 += a11
+            a00 = a01 = a11 = 0.0
+            k = sx = sy = sxx = sxy = syy = 0.0
+            open_ = False
+        if inside:
+            k += 1.0
+            sx += bx
+            sy += by
+            sxx += bx * bx
+            sxy += bx * by
+            syy += by * by
+            dmx = dmxa[i]
+            dmy = dmya[i]
+            a00 += dmx * dmx
+            a01 += dmx * dmy
+            a11 += dmy * dmy
+            open_ = True
+            lx = bx
+            ly = by
+    stats[ST_HLINES] = h00
+    stats[ST_HLINES + 1] = h01
+    stats[ST_HLINES + 2] = h11
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _weak_direction(h00, h01, h11, degenerate_condition):
     """Unit eigenvector (ex, ey) of the smallest eigenvalue of the 2x2 translation Hessian when
     its ratio to the largest is below ``degenerate_condition`` (a corridor, a single wall);
@@ -418,8 +526,13 @@ def _hessian_of(stats):
 def _judge_stats(stats, res0, prior_w_t, prior_w_r):
     """ST_COND, ST_INFO and the covariance (ST_COV_OK, ST_COV) from the finest level's Hessian
     and residual in ``stats``. The covariance is sigma^2 (H + prior)^-1 in metres / radians, with
-    sigma^2 the residual per degree of freedom: the prior is part of H so it is finite for a
-    degenerate scan (large along the unconstrained direction). Closed-form symmetric 3x3 inverse."""
+    sigma^2 the residual per degree of freedom (the prior is part of H so it is finite for a
+    degenerate scan, large along the unconstrained direction; closed-form symmetric 3x3
+    inverse), plus, along the translation Hessian's weak direction e, what the grid cannot
+    resolve there: where the information along e is the raster of straight walls running along
+    it (the share of e' H e that ST_HLINES does not hold), the match finds the nearest ripple of
+    that raster, not the robot's place along e, so its error along e is uniform over a cell:
+    res^2 / 12 times that share (a corridor's walls only: a cell's 14 mm at 0.05 m)."""
     h00, h01, h02, h11, h12, h22 = _hessian_of(stats)
     tr = h00 + h11
     det2 = h00 * h11 - h01 * h01
@@ -450,8 +563,28 @@ def _judge_stats(stats, res0, prior_w_t, prior_w_r):
     c11 = a * f - c * c
     c12 = b * c - a * e
     c22 = a * d - b * b
-    cov = (k * c00 * r2, k * c01 * r2, k * c02 * res0,
-           k * c01 * r2, k * c11 * r2, k * c12 * res0,
+    # the weak direction e (unit eigenvector of lmin) and the raster's share of its information
+    ax = h00 - lmin
+    ay = h01
+    bx = h01
+    by = h11 - lmin
+    if ax * ax + ay * ay >= bx * bx + by * by:
+        ex, ey = -ay, ax
+    else:
+        ex, ey = -by, bx
+    nrm = math.sqrt(ex * ex + ey * ey)
+    raster = 0.0
+    if nrm > 1e-300 and lmax > 1e-12:
+        ex /= nrm
+        ey /= nrm
+        along = ex * ex * h00 + 2.0 * ex * ey * h01 + ey * ey * h11
+        hl = ST_HLINES
+        real = ex * ex * stats[hl] + 2.0 * ex * ey * stats[hl + 1] + ey * ey * stats[hl + 2]
+        if along > 1e-12:
+            raster = min(max(1.0 - real / along, 0.0), 1.0)
+    grid = raster * r2 / 12.0
+    cov = (k * c00 * r2 + grid * ex * ex, k * c01 * r2 + grid * ex * ey, k * c02 * res0,
+           k * c01 * r2 + grid * ex * ey, k * c11 * r2 + grid * ey * ey, k * c12 * res0,
            k * c02 * res0, k * c12 * res0, k * c22)
     ok = True
     for j in range(9):
@@ -584,6 +717,7 @@ def match_levels(values, hit_means, ox, oy, res0, pts, n_pts, start, prior_w_t, 
             # a zero-iteration level, or a failed solve in the plain phase)
             _sums(value, hit_mean, use_surface, ox, oy, inv_res, n_pts, pose[0], pose[1], pose[2], stats, work, ok)
     stats[ST_ITERS] = steps
+    _surface_sums(n_pts, work, ok, 1.0 / res0, stats)
     _judge_stats(stats, res0, prior_w_t, prior_w_r)
 
 

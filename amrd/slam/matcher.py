@@ -776,9 +776,10 @@ class ScanMatcher:
         return np.array([[s00, s01, s02], [s01, s11, s12], [s02, s12, s22]])
 
     def _covariance(self, q: _Quality) -> np.ndarray:
-        """sigma^2 H^-1 at the finest level, in metres / radians (``kernels._judge_stats``: the
-        prior is part of H so the result is finite for a degenerate scan, large along the
-        unconstrained direction); the lost covariance when it is not finite."""
+        """The finest level's covariance, in metres / radians (``kernels._judge_stats``:
+        sigma^2 (H + prior)^-1, finite for a degenerate scan, plus a cell's uniform variance along
+        a weak direction held only by the raster of walls running along it); the lost covariance
+        when it is not finite."""
         cov = q.covariance()
         return self._lost_covariance() if cov is None else cov
 

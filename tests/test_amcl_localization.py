@@ -294,6 +294,32 @@ def test_a_crowd_round_the_robot_is_no_kidnapping(room):
     assert max(errors) < 0.15, f"errors {[round(e, 2) for e in errors]}"
 
 
+def test_a_crowd_round_the_robot_in_an_open_hall_is_no_kidnapping(hospital):
+    """As above, in the hospital's lobby, where some bearings reach no wall within the laser's
+    range: there the map predicts nothing, and a reading on a person 0.3 m away is as short of
+    that as a reading can be. Taken as not short, those readings judged the tracked pose
+    (6 nats a beam each below a wall's): its fit on the "unobstructed" readings fell to -1.04
+    nats a beam against ln w_slow of -0.18, and the filter relocalized at the third update and
+    ended 40-60 m off."""
+    lobby = (50.66, 51.22, 0.45)
+    cfg = AmclConfig(seed=9, initial_pose={"x_m": lobby[0], "y_m": lobby[1], "theta_rad": lobby[2]})
+    amcl = Amcl(cfg, MOUNT, seed=9)
+    amcl.set_map(hospital)
+    before = list(_turning_in_place(amcl, hospital, 9, lobby, 40))
+    assert before[-1][1].localized and math.dist(before[-1][1].pose[:2], lobby[:2]) < 0.05
+    caster = RayCaster(hospital, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
+    open_bearings = np.isinf(caster.scan(compose(lobby, MOUNT), np.linspace(-math.pi, math.pi, 720, endpoint=False), 25.0))
+    assert open_bearings.sum() > 20  # the case: bearings with no wall within range
+    after = list(_turning_among(amcl, hospital, 109, before[-1][0], 60, _people_round(lobby, 5, 0.6)))
+    errors = [math.dist(r.pose[:2], t[:2]) for t, r, _ in after]
+    jumps = [(i, r.jump) for i, (_, r, _) in enumerate(after) if r.jump]
+    print(f"\na crowd round the robot in the lobby: relocalized {amcl.relocalizations}x, jumps {jumps[:8]}, "
+          f"max error {max(errors):.3f} m")
+    assert min(s for _, _, s in after) > cfg.laser_short_reading_max_fraction
+    assert amcl.relocalizations == 0, f"the crowd was taken for a kidnapping: jumps {jumps}"
+    assert max(errors) < 0.15, f"errors {[round(e, 2) for e in errors]}"
+
+
 def test_a_robot_kidnapped_into_a_crowd_is_still_relocalized(room):
     """Tracked at A, carried unseen to B (turned by 90 deg) where five people stand round it
     (about 70 % of the readings on them): the readings that pass them reach walls the tracked

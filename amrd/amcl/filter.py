@@ -612,10 +612,12 @@ class Amcl:
         return self.last_result.covariance if self.last_result is not None else self._prior_cov
 
     def _short(self, ranges: np.ndarray, expected: np.ndarray) -> np.ndarray:
-        """Which readings are much shorter than the expected ranges (inf: nothing within range)."""
+        """Which readings are much shorter than the expected ranges (inf: nothing within range).
+        Where the map puts nothing within the laser's range, any return comes from something it
+        does not hold (a person in an open hall), so it is measured against the range itself."""
         c = self.config
-        with np.errstate(invalid="ignore"):  # inf - inf: nothing predicted, nothing is short
-            return ranges < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
+        expected = np.minimum(expected, c.laser_max_range_m)
+        return ranges < expected - c.laser_short_reading_margin_m - 0.01 * c.laser_short_reading_margin_pct * expected
 
     def _short_readings(self, odom_pose: Pose2, bearings: np.ndarray, ranges: np.ndarray) -> np.ndarray:
         """Which readings are short (``_short``) of the shortest range the map gives, per bearing,

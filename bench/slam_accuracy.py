@@ -1,7 +1,8 @@
 """Relative-pose error of ``amrd slam`` on the ACES log (Kümmerle et al. 2009 metric).
 
-``python -m bench.slam_accuracy`` runs the offline front end (the same ``ScanMatcher`` as the
-service, default config) over ``<repo>/../shared/data/slam/aces/aces.clf.gz`` without odometry and
+``python -m bench.slam_accuracy`` runs the offline front end alone (the same ``ScanMatcher`` as
+the service, default config; ``amrd slam --no-loop-closure``: ``amrd slam`` adds loop closure by
+default, whose figures ``python -m bench slam_loop`` prints) over ``<repo>/../shared/data/slam/aces/aces.clf.gz`` without odometry and
 with ``--use-odom``, and prints translational / rotational mean +- std over all relations (and of
 their squares), next to the published baselines of ``shared/data/slam/README.md``; then issue
 13's targets on the re-timed, decimated and noisy variants (``bench.slam_variants``).

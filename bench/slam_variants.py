@@ -1,6 +1,7 @@
 """Variants of a real log that real logs have: re-timed (stamp jitter, middleware bursts,
-swapped neighbours), decimated, with range noise; and the relative-pose error of ``amrd slam``
-on each, against the reference relations of the original clock.
+swapped neighbours), decimated, with range noise; and the relative-pose error of the matcher
+alone (``amrd slam --no-loop-closure``; with loop closure: ``python -m bench slam_loop``) on
+each, against the reference relations of the original clock.
 
 Each variant is a function ``(scans, rng) -> list[LogScan]`` in FILE order, which the offline
 front end puts in time order (``TimeOrdered``, as ``amrd slam`` does), so a variant exercises

@@ -279,10 +279,11 @@ def fit_along(seed: int, *, people_speed_factor: float = 1.0, stand_s: float = 5
         nb = int(ex.shape[0])
         if nb == 0:
             continue
-        at = pf.pose_log_likelihood(tp, ex, ey) / nb
+        scale = pf.field.beam_scales(tp, ex, ey)  # the beams' own hit sigmas, as AMCL's update takes them
+        at = pf.pose_log_likelihood(tp, ex, ey, scale) / nb
         for d in shifts_m:
             best = max(pf.pose_log_likelihood((tp[0] + sgn * d * math.cos(tp[2]), tp[1] + sgn * d * math.sin(tp[2]), tp[2]),
-                                              ex, ey) / nb for sgn in (1.0, -1.0))
+                                              ex, ey, scale) / nb for sgn in (1.0, -1.0))
             gains[d].append(best - at)
     out: dict = {"seed": seed, "scans": len(gains[shifts_m[0]]), "wall_s": time.monotonic() - t0}
     for d, g in gains.items():

@@ -20,7 +20,7 @@ from amrd.amcl import (
     odometry_increment,
 )
 from amrd.amcl import kernels as K
-from amrd.amcl.field import log_pz
+from amrd.amcl.field import LUT_SIZE, log_pz, log_pz_of_u
 from amrd.amcl.filter import excess_noise_factor, odom_step_covariance
 from amrd.amcl.reference import (
     kld_count_np,
@@ -267,14 +267,16 @@ def test_weigh_kernel_matches_numpy_reference_on_a_rotated_map():
     want_w, want_lt, want_sq = weigh_np(poses, weights, ex, ey, f, -13.8)
     w = weights.copy()
     lt, sq, beta = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                     f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, np.empty((n, 2)))
+                                     f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, np.empty((n, 2)),
+                                     *_plain(f))
     np.testing.assert_allclose(w, want_w, rtol=1e-6, atol=1e-15)
     assert lt == pytest.approx(want_lt, rel=1e-9) and sq == pytest.approx(want_sq, rel=1e-6) and beta == 1.0
     assert 1.0 / sq < 30  # random poses and a real map: very few survive untempered
     # tempering: keep at least 300 effective particles with the largest exponent that does
     w = weights.copy()
     lt2, sq2, beta = K.weigh_particles(poses, w, n, ex, ey, 45, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                       f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 300.0, np.empty((n, 2)))
+                                       f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 300.0, np.empty((n, 2)),
+                                       *_plain(f))
     assert lt2 == pytest.approx(want_lt, rel=1e-9)  # the recovery statistic stays untempered
     assert 0.0 < beta < 1.0 and 1.0 / sq2 >= 300
     ll = log_likelihood_np(poses, ex, ey, f, -13.8)
@@ -285,6 +287,93 @@ def test_weigh_kernel_matches_numpy_reference_on_a_rotated_map():
     e = np.exp(lw_more - lw_more.max())
     e /= e.sum()
     assert 1.0 / np.sum(e * e) < 300 * 1.02
+
+
+def _plain(f):
+    """The weighing kernel's tables for beams with their own hit sigma, with none such beam."""
+    return f.distance, f.max_dist, f.log_pz_u, np.empty(0)
+
+
+def test_beams_with_their_own_sigma_match_the_mixture_on_the_distance_field():
+    g = OccupancyGrid(room_grid().data, 0.05, (0.3, -0.2, 0.4))  # non-zero origin yaw
+    c = AmclConfig(laser_sigma_hit_range_pct=2.5)
+    f = LikelihoodField(g, c)
+    rng = np.random.default_rng(3)
+    n, nb = 2000, 45
+    poses = np.column_stack([rng.uniform(-1, 4, n), rng.uniform(-1, 4, n), rng.uniform(-np.pi, np.pi, n)])
+    ex, ey = rng.uniform(-3, 3, nb), rng.uniform(-3, 3, nb)
+    sigma = rng.uniform(c.laser_sigma_hit_m, 3.0 * c.laser_sigma_hit_m, nb)
+    scale = LUT_SIZE / f.max_dist * c.laser_sigma_hit_m / sigma
+    scratch = np.empty((n, 2))
+    K.weigh_particles(poses, np.full(n, 1.0 / n), n, ex, ey, nb, f.log_pz, f.free, f.origin_x, f.origin_y,
+                      f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, scratch,
+                      f.distance, f.max_dist, f.log_pz_u, scale)
+    want = log_likelihood_np(poses, ex, ey, f, -13.8, sigma)
+    # the table's rounding: half a step of u at the mixture's steepest, a beam
+    u = np.linspace(0.0, f.max_dist / c.laser_sigma_hit_m, 100_001)
+    slope = float(np.max(np.abs(np.diff(log_pz_of_u(u, c)) / np.diff(u))))
+    step = f.max_dist / c.laser_sigma_hit_m / LUT_SIZE
+    np.testing.assert_allclose(scratch[:, 0], want, atol=nb * 0.5 * step * slope)
+    assert np.max(np.abs(scratch[:, 0] - want)) > 0.0  # the ranged path ran, not the per-cell table
+    # every beam at sigma_hit: the per-cell table's figures
+    plain = np.empty((n, 2))
+    K.weigh_particles(poses, np.full(n, 1.0 / n), n, ex, ey, nb, f.log_pz, f.free, f.origin_x, f.origin_y,
+                      f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, plain, *_plain(f))
+    K.weigh_particles(poses, np.full(n, 1.0 / n), n, ex, ey, nb, f.log_pz, f.free, f.origin_x, f.origin_y,
+                      f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 0.0, scratch,
+                      f.distance, f.max_dist, f.log_pz_u, np.full(nb, LUT_SIZE / f.max_dist))
+    np.testing.assert_allclose(scratch[:, 0], plain[:, 0], atol=nb * 0.5 * step * slope)
+
+
+def test_a_beams_own_sigma_is_its_range_noise_along_the_surfaces_normal():
+    # a corridor 20 m long and 3 m wide (walls one cell thick), its east end closed
+    data = np.zeros((60, 400), dtype=np.int8)
+    data[0, :] = data[-1, :] = data[:, -1] = 100
+    g = OccupancyGrid(data, 0.05, (0.0, 0.0, 0.0))
+    c = AmclConfig(laser_sigma_hit_range_pct=2.5)
+    f = LikelihoodField(g, c)
+    pose = (1.0, 1.5, 0.0)
+    head_on = 19.95 - 1.0  # the end wall's surface, straight ahead
+    b = math.asin(1.45 / 10.0)  # the north wall's surface 1.45 m away, met 10 m out at 8 deg
+    ex = np.array([head_on, 10.0 * math.cos(b), 5.0])
+    ey = np.array([0.0, 10.0 * math.sin(b), 0.0])  # the last one ends in the open corridor
+    sigma = LUT_SIZE / f.max_dist * c.laser_sigma_hit_m / f.beam_scales(pose, ex, ey)
+    assert sigma[0] == pytest.approx(math.hypot(0.2, 0.025 * head_on), rel=0.03)
+    assert sigma[1] == pytest.approx(math.hypot(0.2, 0.025 * 10.0 * math.sin(b)), abs=0.01)
+    assert sigma[1] < 0.21  # a grazing beam moves along the wall: its range noise hardly counts
+    assert sigma[2] == pytest.approx(math.hypot(0.2, 0.025 * 5.0), rel=1e-6)  # no surface there: all of it
+    # turned a quarter turn, the same endpoints in the map are found at their own ranges
+    turned = (1.0, 1.5, math.pi / 2)
+    assert np.allclose(f.beam_scales(turned, ey, -ex), f.beam_scales(pose, ex, ey))
+    assert LikelihoodField(g, AmclConfig()).beam_scales(pose, ex, ey).size == 0  # 0 %: the per-cell table
+    with pytest.raises(ValueError, match="laser_sigma_hit_range_pct"):
+        AmclConfig(laser_sigma_hit_range_pct=-1.0)
+
+
+def test_a_corridors_far_end_says_less_where_along_it_the_robot_is_its_walls_as_much_across():
+    from amrd.sim.raycast import RayCaster
+
+    data = np.zeros((60, 420), dtype=np.int8)  # 20 m x 3 m, its east end closed 15 m ahead by a 1 m wall
+    data[0, :] = data[-1, :] = data[:, 399:] = 100
+    g = OccupancyGrid(data, 0.05, (0.0, 0.0, 0.0))
+    truth = (5.0, 1.5, 0.0)
+    b = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    r = RayCaster(g, occupied_threshold=SIM_OBSTACLE_THRESHOLD).scan(truth, b)
+    ex, ey = beam_endpoints(r, b, range_min=0.2, range_max=25.0, max_beams=60, mount=(0, 0, 0))
+
+    def loss(pct, shift):
+        c = AmclConfig(laser_sigma_hit_range_pct=pct)
+        pf = ParticleFilter(LikelihoodField(g, c), c, seed=1)
+        scale = pf.field.beam_scales(truth, ex, ey)
+        moved = (truth[0] + shift[0], truth[1] + shift[1], truth[2])
+        return pf.pose_log_likelihood(truth, ex, ey, scale) - pf.pose_log_likelihood(moved, ex, ey, scale)
+
+    along, across = (0.2, 0.0), (0.0, 0.2)
+    assert loss(0.0, along) > 0.3 and loss(0.0, across) > 10 * loss(0.0, along)
+    # the beams on the end wall meet it head-on at 15 m: 0.37 m of range noise against sigma_hit 0.2
+    assert loss(2.5, along) < 0.5 * loss(0.0, along)
+    # the side walls' beams meet them at a slant or close by: their noise hardly counts
+    assert loss(2.5, across) > 0.9 * loss(0.0, across)
 
 
 def test_likelihood_peaks_at_the_true_pose_and_penalises_walls():
@@ -310,13 +399,15 @@ def test_weigh_degenerate_inputs_never_give_nan():
     # all weights zero: restart uniform instead of 0/0
     w = np.zeros(n)
     lt, sq, _ = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)))
+                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)),
+                                  *_plain(f))
     assert lt == -np.inf and np.allclose(w, 1 / n) and sq == pytest.approx(1 / n)
     # every particle far off the map: equal (tiny) likelihoods, finite result
     poses[:, 0] = 1e6
     w = np.full(n, 1 / n)
     lt, sq, _ = K.weigh_particles(poses, w, n, np.ones(3), np.ones(3), 3, f.log_pz, f.free, f.origin_x, f.origin_y,
-                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)))
+                                  f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside, -13.8, 10.0, np.empty((n, 2)),
+                                  *_plain(f))
     assert math.isfinite(lt) and np.allclose(w, 1 / n)
 
 

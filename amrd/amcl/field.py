@@ -10,6 +10,18 @@ costs one float32 load. Endpoints off the map count as d = max_dist. The free ce
 as flat indices for drawing random particles (global localization, recovery). The parameters
 are the ``amcl`` config section's ``laser_*`` fields; obstacle and free cells are the map's own
 (``OccupancyGrid.occupied_mask`` / ``free_mask``, ROS map_server's thresholds).
+
+With ``laser_sigma_hit_range_pct`` the hit model's sigma is a beam's own: the LiDAR's range noise
+grows with the range (the RPLIDAR A3's datasheet: 1 % to 3 m, 2 % to 5 m, 2.5 % beyond), and it
+moves an endpoint along its beam, so what it adds to the endpoint's distance from the surface is
+that noise times the cosine of the beam's incidence on the surface (a wall seen head-on takes it
+all, a wall seen at a grazing angle little of it):
+
+    sigma_j = sqrt(sigma_hit^2 + (pct / 100 * r_j * cos(incidence_j))^2)
+
+``laser_sigma_hit_m`` stands for the rest (the map's errors, its cells, the model). Such a beam
+is weighed from the distance table and a table of the mixture over d / sigma
+(``log_pz_of_u``), one more load a beam than the per-cell table.
 """
 
 from __future__ import annotations
@@ -34,6 +46,30 @@ def log_pz(dist, config: AmclConfig) -> np.ndarray:
     c = config
     d = np.minimum(np.asarray(dist, dtype=np.float64), c.laser_likelihood_max_dist_m)
     return np.log(c.laser_z_hit * np.exp(-0.5 * (d / c.laser_sigma_hit_m) ** 2) + c.laser_z_rand / c.laser_max_range_m)
+
+
+#: intervals of the mixture's table over the normalised distance u = d / sigma, from 0 to
+#: laser_likelihood_max_dist_m / laser_sigma_hit_m (10 at the defaults: 0.0024 a step, 0.5 mm of
+#: distance at sigma_hit; rounded to the nearest entry, at most 0.003 nats a beam off, half a step at
+#: the mixture's steepest)
+LUT_SIZE = 4096
+
+#: a beam's incidence on its surface is the growth of the distance field backed off along the beam
+#: (a straight surface: cos(incidence) a metre), taken between two points this far and half a
+#: metre farther back from the endpoint (in cells, and m): off the surface's kink, where the
+#: symmetric field's slope is not the surface's, and far enough apart for its interpolation
+_INCIDENCE_NEAR_CELLS = 2.0
+_INCIDENCE_SPAN_M = 0.5
+#: an endpoint farther than this from every surface (m) has no surface to take an incidence from
+#: (a pose that does not fit it, a reading on something off the map): its full range noise
+_INCIDENCE_MAX_DIST_M = 0.3
+
+
+def log_pz_of_u(u, config: AmclConfig) -> np.ndarray:
+    """log p(z) of an endpoint ``u`` of its own sigmas from the nearest surface: the mixture of
+    ``log_pz`` with the distance normalised, log(z_hit exp(-u^2 / 2) + z_rand / range_max)."""
+    c = config
+    return np.log(c.laser_z_hit * np.exp(-0.5 * np.asarray(u, dtype=np.float64) ** 2) + c.laser_z_rand / c.laser_max_range_m)
 
 
 def _tables(occupied: np.ndarray, resolution: float, max_dist: float | None, config: AmclConfig | None,
@@ -99,6 +135,59 @@ class LikelihoodField:
         self.origin_x, self.origin_y = float(ox), float(oy)
         self.cos_yaw, self.sin_yaw = math.cos(yaw), math.sin(yaw)
         self.inv_res = 1.0 / grid.resolution
+        self.max_dist = float(max_dist)
+        # the mixture over u = d / sigma, for beams with their own sigma (laser_sigma_hit_range_pct)
+        self.log_pz_u = log_pz_of_u(np.linspace(0.0, max_dist / c.laser_sigma_hit_m, LUT_SIZE + 1), c)
+
+    def beam_scales(self, pose, ex: np.ndarray, ey: np.ndarray) -> np.ndarray:
+        """Per beam (endpoints ``ex, ey`` in base_link), the factor that takes its endpoint's
+        distance from the surface (m) to an index of ``log_pz_u``: LUT_SIZE / max_dist x
+        sigma_hit / sigma_j, with sigma_j the beam's own (module docstring). Its incidence is
+        seen from ``pose`` (the estimate: its particles see the surfaces at about the same
+        angles), as the growth of the distance field backed off along the beam (the field is
+        symmetric about a surface, so either side of it serves). The range is the endpoint's
+        distance from base_link (the laser's mount 0.1 m off it on the seed robot: 2.5 mm of sigma). Empty when
+        ``laser_sigma_hit_range_pct`` is 0: every beam has sigma_hit, the per-cell table serves."""
+        c = self.config
+        ex = np.asarray(ex, dtype=np.float64)
+        ey = np.asarray(ey, dtype=np.float64)
+        if c.laser_sigma_hit_range_pct <= 0.0 or ex.size == 0:
+            return np.empty(0)
+        r = np.hypot(ex, ey)
+        x0, y0, ct, st = float(pose[0]), float(pose[1]), math.cos(float(pose[2])), math.sin(float(pose[2]))
+        px, py = x0 + ct * ex - st * ey, y0 + st * ex + ct * ey  # the endpoints in the map
+        near = np.minimum(_INCIDENCE_NEAR_CELLS * self.grid.resolution, r)
+        far = np.minimum(near + _INCIDENCE_SPAN_M, r)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            k_near, k_far = 1.0 - near / r, 1.0 - far / r  # along the beam from the robot to the endpoint
+            grow = (self._distance_at(x0 + k_far * (px - x0), y0 + k_far * (py - y0))
+                    - self._distance_at(x0 + k_near * (px - x0), y0 + k_near * (py - y0))) / (far - near)
+        cos_inc = np.where((far > near) & np.isfinite(grow) & (self._distance_at(px, py) <= _INCIDENCE_MAX_DIST_M),
+                           np.clip(grow, 0.0, 1.0), 1.0)
+        noise = 0.01 * c.laser_sigma_hit_range_pct * r * cos_inc
+        sigma = np.sqrt(c.laser_sigma_hit_m ** 2 + noise * noise)
+        return np.ascontiguousarray(LUT_SIZE / self.max_dist * c.laser_sigma_hit_m / sigma)
+
+    def _distance_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The distance field (m, saturated) at map points, bilinear between the cell centres;
+        max_dist off the map."""
+        dx, dy = np.asarray(x, dtype=np.float64) - self.origin_x, np.asarray(y, dtype=np.float64) - self.origin_y
+        fx = (self.cos_yaw * dx + self.sin_yaw * dy) * self.inv_res - 0.5
+        fy = (-self.sin_yaw * dx + self.cos_yaw * dy) * self.inv_res - 0.5
+        h, w = self.distance.shape
+        ok = np.isfinite(fx) & np.isfinite(fy) & (fx >= -0.5) & (fx <= w - 0.5) & (fy >= -0.5) & (fy <= h - 0.5)
+        out = np.full(np.shape(fx), self.max_dist)
+        if not ok.any():
+            return out
+        gx, gy = np.clip(fx[ok], 0.0, w - 1.0), np.clip(fy[ok], 0.0, h - 1.0)
+        c0 = np.minimum(np.floor(gx).astype(np.int64), max(w - 2, 0))
+        r0 = np.minimum(np.floor(gy).astype(np.int64), max(h - 2, 0))
+        c1, r1 = np.minimum(c0 + 1, w - 1), np.minimum(r0 + 1, h - 1)
+        tx, ty = gx - c0, gy - r0
+        d = self.distance
+        out[ok] = ((1 - ty) * ((1 - tx) * d[r0, c0] + tx * d[r0, c1])
+                   + ty * ((1 - tx) * d[r1, c0] + tx * d[r1, c1]))
+        return out
 
     @property
     def n_free(self) -> int:

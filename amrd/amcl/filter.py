@@ -183,6 +183,10 @@ def beam_endpoints(ranges: np.ndarray, bearings: np.ndarray, *, range_min: float
     return np.ascontiguousarray(px), np.ascontiguousarray(py)
 
 
+#: the weighing kernel's beam scales when every beam has laser_sigma_hit_m (its per-cell table)
+_NO_SCALE = np.empty(0)
+
+
 def _table_size(n: int) -> int:
     return 1 << max(4, int(math.ceil(math.log2(2 * max(n, 1)))))
 
@@ -330,29 +334,35 @@ class ParticleFilter:
             keep[:] = True
         return keep
 
-    def weigh(self, ex: np.ndarray, ey: np.ndarray) -> tuple[float, float, float]:
-        """Measurement update with beam endpoints in base_link.
+    def _weigh(self, poses: np.ndarray, weights: np.ndarray, n: int, ex: np.ndarray, ey: np.ndarray,
+               min_n_eff: float, scratch: np.ndarray, scale: np.ndarray | None) -> tuple[float, float, float]:
+        """The weighing kernel on the field's tables; ``scale``: the beams' own hit sigmas
+        (``LikelihoodField.beam_scales``), None or empty: every beam by laser_sigma_hit_m."""
+        f = self.field
+        if scale is None or scale.shape[0] == 0:
+            scale = _NO_SCALE
+        elif scale.shape != ex.shape:
+            raise AmclError(f"beam scales: {scale.shape[0]} for {ex.shape[0]} beams")
+        lt, sq, beta = K.weigh_particles(
+            poses, weights, n, ex, ey, ex.shape[0], f.log_pz, f.free, f.origin_x, f.origin_y, f.cos_yaw,
+            f.sin_yaw, f.inv_res, f.log_pz_outside, self.config.nonfree_log_penalty, min_n_eff, scratch,
+            f.distance, f.max_dist, f.log_pz_u, scale)
+        return float(lt), float(sq), float(beta)
+
+    def weigh(self, ex: np.ndarray, ey: np.ndarray, scale: np.ndarray | None = None) -> tuple[float, float, float]:
+        """Measurement update with beam endpoints in base_link (``scale``: see ``_weigh``).
 
         Returns (log sum w p(z|x), N_eff, tempering exponent beta)."""
-        f = self.field
         # of at most max_particles: a dense global spread keeps its best few hundred hypotheses
         min_n_eff = self.config.tempering_min_n_eff_fraction * min(self.n, self.config.max_particles)
-        log_total, sq, beta = K.weigh_particles(
-            self.poses, self.weights, self.n, ex, ey, ex.shape[0], f.log_pz, f.free,
-            f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside,
-            self.config.nonfree_log_penalty, min_n_eff, self._scratch)
-        return float(log_total), 1.0 / sq, float(beta)
+        log_total, sq, beta = self._weigh(self.poses, self.weights, self.n, ex, ey, min_n_eff, self._scratch, scale)
+        return log_total, 1.0 / sq, beta
 
-    def pose_log_likelihood(self, pose, ex: np.ndarray, ey: np.ndarray) -> float:
+    def pose_log_likelihood(self, pose, ex: np.ndarray, ey: np.ndarray, scale: np.ndarray | None = None) -> float:
         """log p(z | pose) of the beam endpoints from one pose (the laser model of ``weigh``,
         standing in a wall included), leaving the particle set alone."""
-        f = self.field
         one = np.array([[float(pose[0]), float(pose[1]), float(pose[2])]])
-        w = np.ones(1)
-        log_total, _, _ = K.weigh_particles(
-            one, w, 1, ex, ey, ex.shape[0], f.log_pz, f.free, f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw,
-            f.inv_res, f.log_pz_outside, self.config.nonfree_log_penalty, 0.0, np.empty((1, 2)))
-        return float(log_total)
+        return self._weigh(one, np.ones(1), 1, ex, ey, 0.0, np.empty((1, 2)), scale)[0]
 
     def best_fit_near(self, x: float, y: float, radius_m: float) -> float:
         """The highest log p(z | particle) of the last ``weigh`` among the particles within
@@ -364,7 +374,8 @@ class ParticleFilter:
         near = ((p[:, 0] - x) ** 2 + (p[:, 1] - y) ** 2 <= radius_m * radius_m) & (self._scratch[:n, 1] > -np.inf)
         return float(np.max(self._scratch[:n, 0][near])) if near.any() else -math.inf
 
-    def best_fit_near_on(self, x: float, y: float, radius_m: float, ex: np.ndarray, ey: np.ndarray) -> float:
+    def best_fit_near_on(self, x: float, y: float, radius_m: float, ex: np.ndarray, ey: np.ndarray,
+                         scale: np.ndarray | None = None) -> float:
         """The highest log p(z | particle) on the beam endpoints ``ex, ey`` (base_link) among the
         particles with weight within ``radius_m`` of (x, y), -inf when there is none; the
         particle set and its weights stay as they are."""
@@ -374,11 +385,8 @@ class ParticleFilter:
         m = int(near.sum())
         if m == 0:
             return -math.inf
-        f = self.field
         scratch = np.empty((m, 2))
-        K.weigh_particles(np.ascontiguousarray(p[near]), np.ones(m), m, ex, ey, ex.shape[0], f.log_pz, f.free,
-                          f.origin_x, f.origin_y, f.cos_yaw, f.sin_yaw, f.inv_res, f.log_pz_outside,
-                          self.config.nonfree_log_penalty, 0.0, scratch)
+        self._weigh(np.ascontiguousarray(p[near]), np.ones(m), m, ex, ey, 0.0, scratch, scale)
         return float(np.max(scratch[:, 0]))
 
     def resample(self, p_random: float) -> int:
@@ -599,7 +607,8 @@ class Amcl:
                                 max_beams=c.laser_max_beams, mount=self.mount, point_poses=pp)
         if kx.shape[0] < c.kidnapped_min_beams:
             return None
-        return pf.best_fit_near_on(tracked[0], tracked[1], c.global_jump_distance_m, kx, ky) / int(kx.shape[0])
+        return pf.best_fit_near_on(tracked[0], tracked[1], c.global_jump_distance_m, kx, ky,
+                                   pf.field.beam_scales(tracked, kx, ky)) / int(kx.shape[0])
 
     def _fits(self, fit_per_beam: float) -> bool:
         """A tracked pose's fit (nats a beam) within ``kidnapped_min_loss_per_beam`` of the
@@ -805,10 +814,13 @@ class Amcl:
                 ex, ey = np.ascontiguousarray(ex[keep]), np.ascontiguousarray(ey[keep])
         nb = int(ex.shape[0])
         beta = 1.0
+        # each beam's own hit sigma (laser_sigma_hit_range_pct), its incidence seen from the
+        # tracked pose; empty: every beam has laser_sigma_hit_m
+        scale = pf.field.beam_scales(tracked, ex, ey)
         if nb == 0:  # nothing to weigh: the weights (and N_eff) stay as they were
             n_eff = 1.0 / float(np.sum(pf.weights[: pf.n] ** 2))
         else:
-            log_total, n_eff, beta = pf.weigh(ex, ey)
+            log_total, n_eff, beta = pf.weigh(ex, ey, scale)
             if math.isfinite(log_total):
                 w_avg = math.exp(log_total / nb)  # per-beam geometric mean: independent of nb
                 if self.w_slow == 0.0:
@@ -866,10 +878,10 @@ class Amcl:
                     # between the two places, not about the clusters' headings: the far cluster's
                     # pose carried back to the tracked place is the tracked pose too (a heading
                     # 0.05 rad off costs 0.4 nats a beam on the long beams along a corridor's walls)
-                    at_fit = pf.pose_log_likelihood(at, ex, ey)
+                    at_fit = pf.pose_log_likelihood(at, ex, ey, scale)
                     back = (float(at[0]), float(at[1]), float(mean[2]))
-                    tracked_loss = (pf.pose_log_likelihood(mean, ex, ey)
-                                    - max(at_fit, pf.pose_log_likelihood(back, ex, ey))) / nb
+                    tracked_loss = (pf.pose_log_likelihood(mean, ex, ey, scale)
+                                    - max(at_fit, pf.pose_log_likelihood(back, ex, ey, scale))) / nb
                     # a jump along a direction the scan hardly constrains (a corridor: sliding the
                     # tracked pose along it changes the fit of the one or two beams that reach the
                     # ends) is the look-alike problem in one dimension: those beams, occluded by
@@ -880,7 +892,7 @@ class Amcl:
                     if norm > 0.0:
                         sl = c.global_jump_degenerate_slide_m / norm
                         slid = max(pf.pose_log_likelihood((float(at[0]) + sgn * sl * ux, float(at[1]) + sgn * sl * uy,
-                                                           float(at[2])), ex, ey) for sgn in (1.0, -1.0))
+                                                           float(at[2])), ex, ey, scale) for sgn in (1.0, -1.0))
                         if (at_fit - slid) / nb < c.global_jump_degenerate_min_loss_per_beam:
                             need = max(need, c.global_jump_degenerate_min_loss_per_beam)
                 fits = tracked_loss < need

@@ -8,7 +8,8 @@ field's distance transform (once or twice per map) is the shared one of ``amrd.m
                        applied to every particle with pre-drawn standard normals, and the
                        odometry's own covariance where it exceeds the model (a corridor).
 ``weigh_particles``    likelihood-field measurement update: projects the beam endpoints of every
-                       particle into the precomputed log-likelihood table, multiplies the weights
+                       particle into the precomputed log-likelihood table (or, for beams with their
+                       own hit sigma, the distance table and the mixture's), multiplies the weights
                        (in the log domain, so 1000 beams cannot underflow), tempers the
                        likelihood when too few particles would survive, and normalises.
 ``beam_agreement``     Nav2's beam skipping (``do_beamskip``): per beam, how many particles put its
@@ -105,13 +106,17 @@ def _normalise(scratch, n, beta, weights):
 # zero weight must keep its meaning.
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
 def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw, sin_yaw,
-                    inv_res, log_pz_outside, log_nonfree, min_n_eff, scratch):
+                    inv_res, log_pz_outside, log_nonfree, min_n_eff, scratch, dist, max_dist, log_pz_u, beam_scale):
     """Multiply weights[0:n] by the likelihood-field probability of the beams and normalise.
 
     ``ex, ey`` (nb): beam endpoints in base_link (laser mount and bearing already applied).
     ``log_pz`` (H x W float32): per-cell log p(z) of an endpoint there; endpoints off the map get
     ``log_pz_outside``. A particle whose own cell is not free (``free`` uint8) is multiplied by
     exp(log_nonfree): a robot cannot stand inside a wall or in unknown space.
+
+    Beams with their own hit sigma: ``beam_scale`` (nb, or empty: every beam by ``log_pz``) takes
+    an endpoint's distance from the surface (``dist``, H x W float32, metres; ``max_dist`` off the
+    map) to an index of ``log_pz_u``, the mixture over the distance in the beam's sigmas.
 
     Adaptive tempering: if the weighted set would keep fewer than ``min_n_eff`` effective
     particles, the likelihood is raised to the largest power beta in [0, 1] that keeps that many
@@ -132,6 +137,7 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
     for j in range(nb):
         bxs[j] = ex[j] * inv_res
         bys[j] = ey[j] * inv_res
+    ranged = beam_scale.shape[0] > 0
     any_weight = False
     for i in range(n):
         wi = weights[i]
@@ -152,14 +158,23 @@ def weigh_particles(poses, weights, n, ex, ey, nb, log_pz, free, ox, oy, cos_yaw
         row = int(math.floor(gy))
         if row < 0 or row >= h or col < 0 or col >= w or free[row, col] == 0:
             ll += log_nonfree
-        for j in range(nb):
-            bx = gx + c * bxs[j] - s * bys[j]
-            by = gy + s * bxs[j] + c * bys[j]
-            # compare before truncating: int() of a value in (-1, 0) would give cell 0
-            if bx >= 0.0 and by >= 0.0 and bx < fw and by < fh:
-                ll += log_pz[int(by), int(bx)]
-            else:
-                ll += log_pz_outside
+        if ranged:
+            for j in range(nb):
+                bx = gx + c * bxs[j] - s * bys[j]
+                by = gy + s * bxs[j] + c * bys[j]
+                if bx >= 0.0 and by >= 0.0 and bx < fw and by < fh:
+                    ll += log_pz_u[int(dist[int(by), int(bx)] * beam_scale[j] + 0.5)]
+                else:
+                    ll += log_pz_u[int(max_dist * beam_scale[j] + 0.5)]
+        else:
+            for j in range(nb):
+                bx = gx + c * bxs[j] - s * bys[j]
+                by = gy + s * bxs[j] + c * bys[j]
+                # compare before truncating: int() of a value in (-1, 0) would give cell 0
+                if bx >= 0.0 and by >= 0.0 and bx < fw and by < fh:
+                    ll += log_pz[int(by), int(bx)]
+                else:
+                    ll += log_pz_outside
         scratch[i, 0] = ll
         scratch[i, 1] = math.log(wi)
     if not any_weight:  # every weight was zero: nothing to learn, restart uniform

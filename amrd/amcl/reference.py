@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from .field import LikelihoodField
+from .field import LikelihoodField, log_pz_of_u
 from .kernels import kld_limit
 
 
@@ -31,8 +31,9 @@ def sample_motion_np(poses: np.ndarray, rot1: float, trans: float, rot2: float,
 
 
 def log_likelihood_np(poses: np.ndarray, ex: np.ndarray, ey: np.ndarray, field: LikelihoodField,
-                      log_nonfree: float) -> np.ndarray:
-    """Per-particle sum of log p(z) over the beams (n x nb gather)."""
+                      log_nonfree: float, sigma: np.ndarray | None = None) -> np.ndarray:
+    """Per-particle sum of log p(z) over the beams (n x nb gather); ``sigma`` (nb, m): each beam's
+    own hit sigma, the mixture evaluated on the distance table (None: the per-cell table)."""
     f = field
     dx = poses[:, 0] - f.origin_x
     dy = poses[:, 1] - f.origin_y
@@ -47,8 +48,14 @@ def log_likelihood_np(poses: np.ndarray, ex: np.ndarray, ey: np.ndarray, field: 
     row = np.floor(by).astype(np.int64)
     h, w = f.log_pz.shape
     inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
-    vals = np.full(bx.shape, f.log_pz_outside, dtype=np.float64)
-    vals[inside] = f.log_pz[row[inside], col[inside]]
+    if sigma is None:
+        vals = np.full(bx.shape, f.log_pz_outside, dtype=np.float64)
+        vals[inside] = f.log_pz[row[inside], col[inside]]
+    else:
+        d = np.full(bx.shape, f.max_dist, dtype=np.float64)
+        d[inside] = f.distance[row[inside], col[inside]]
+        u = d / np.broadcast_to(np.asarray(sigma, dtype=np.float64)[None, :], d.shape)
+        vals = log_pz_of_u(u, f.config)
     ll = vals.sum(axis=1)
     pc = np.floor(gx).astype(np.int64)
     pr = np.floor(gy).astype(np.int64)

@@ -99,6 +99,16 @@ class AmclConfig(Section):
     laser_z_hit: float = Field(0.95, ge=0, le=1, description="likelihood-field hit weight")
     laser_z_rand: float = Field(0.05, ge=0, le=1, description="likelihood-field random weight")
     laser_sigma_hit_m: float = Field(0.2, gt=0, description="std dev of the hit model (m)")
+    laser_sigma_hit_range_pct: float = Field(
+        0.0, ge=0, le=20, description="the LiDAR's range noise, std dev as a share of the range (%): a beam's hit "
+        "sigma is sqrt(laser_sigma_hit_m^2 + (this / 100 x range x cos(incidence))^2), the noise moving its endpoint "
+        "along the beam, so a surface seen head-on takes all of it and one at a grazing angle little (the RPLIDAR "
+        "A3's datasheet: 1 % to 3 m, 2 % to 5 m, 2.5 % beyond: 0.5 m at 20 m, against laser_sigma_hit_m's 0.2, "
+        "which then stands for the map's and the model's errors). 0 (every beam has laser_sigma_hit_m, as Nav2) by "
+        "default: on the hospital floor (offline, seeds 1-5) 2.5 left the truth outside the 95 % ellipse less often "
+        "(8.9-16.7 against 18.8-26.4 % of the updates) and the median error 15-26 % smaller, but the largest error "
+        "grew on two seeds (1.06 against 0.89, 0.92 against 0.84 m): the long beams it trusts less were what pulled "
+        "the cloud back from the matcher's slides along a corridor")
     laser_likelihood_max_dist_m: float = Field(2.0, gt=0, description="distance-field saturation (m)")
     laser_short_reading_rejection: bool = Field(True, description="leave out the readings much shorter than the map "
                                                 "predicts from every pose the estimate holds likely (a person or a cart "

@@ -106,9 +106,11 @@ class AmclConfig(Section):
         "A3's datasheet: 1 % to 3 m, 2 % to 5 m, 2.5 % beyond: 0.5 m at 20 m, against laser_sigma_hit_m's 0.2, "
         "which then stands for the map's and the model's errors). 0 (every beam has laser_sigma_hit_m, as Nav2) by "
         "default: on the hospital floor (offline, seeds 1-5) 2.5 left the truth outside the 95 % ellipse less often "
-        "(8.9-16.7 against 18.8-26.4 % of the updates) and the median error 15-26 % smaller, but the largest error "
-        "grew on two seeds (1.06 against 0.89, 0.92 against 0.84 m): the long beams it trusts less were what pulled "
-        "the cloud back from the matcher's slides along a corridor")
+        "(6.6-12.9 against 16.8-24.9 % of the updates) and the median error 18-28 % smaller, but the largest error "
+        "grew on two seeds (0.74 against 0.70, 1.31 against 1.13 m): the long beams it trusts less were what pulled "
+        "the cloud back from the matcher's slides along a corridor; with odom_alpha3 0.5 or odom_use_covariance as "
+        "well, 2.8-6.1 % outside and the p95 smaller on every seed, the largest error larger on one or two "
+        "(docs/architecture.md, 'The bulk and the tails')")
     laser_likelihood_max_dist_m: float = Field(2.0, gt=0, description="distance-field saturation (m)")
     laser_short_reading_rejection: bool = Field(True, description="leave out the readings much shorter than the map "
                                                 "predicts from every pose the estimate holds likely (a person or a cart "

@@ -489,17 +489,9 @@ def _surface_sums(n_pts, work, ok, inv_res, stats):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _weak_direction(h00, h01, h11, degenerate_condition):
-    """Unit eigenvector (ex, ey) of the smallest eigenvalue of the 2x2 translation Hessian when
-    its ratio to the largest is below ``degenerate_condition`` (a corridor, a single wall);
-    (0, 0) when both directions are constrained or there is no information at all."""
-    tr = h00 + h11
-    det = h00 * h11 - h01 * h01
-    disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
-    lmax = 0.5 * tr + disc
-    lmin = 0.5 * tr - disc
-    if not (lmax > 1e-12) or lmin >= degenerate_condition * lmax:
-        return 0.0, 0.0
+def _eigenvector_of(h00, h01, h11, lmin):
+    """The unit eigenvector (ex, ey) of the eigenvalue ``lmin`` of the symmetric 2x2 matrix
+    [[h00, h01], [h01, h11]]; (0, 0) where it has no direction (H = lmin I)."""
     # (H - lmin I) e = 0: e is orthogonal to the rows of H - lmin I; take the longer row
     ax = h00 - lmin
     ay = h01
@@ -513,6 +505,21 @@ def _weak_direction(h00, h01, h11, degenerate_condition):
     if nrm < 1e-300:
         return 0.0, 0.0
     return ex / nrm, ey / nrm
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _weak_direction(h00, h01, h11, degenerate_condition):
+    """Unit eigenvector (ex, ey) of the smallest eigenvalue of the 2x2 translation Hessian when
+    its ratio to the largest is below ``degenerate_condition`` (a corridor, a single wall);
+    (0, 0) when both directions are constrained or there is no information at all."""
+    tr = h00 + h11
+    det = h00 * h11 - h01 * h01
+    disc = math.sqrt(max(0.25 * tr * tr - det, 0.0))
+    lmax = 0.5 * tr + disc
+    lmin = 0.5 * tr - disc
+    if not (lmax > 1e-12) or lmin >= degenerate_condition * lmax:
+        return 0.0, 0.0
+    return _eigenvector_of(h00, h01, h11, lmin)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -564,19 +571,9 @@ def _judge_stats(stats, res0, prior_w_t, prior_w_r):
     c12 = b * c - a * e
     c22 = a * d - b * b
     # the weak direction e (unit eigenvector of lmin) and the raster's share of its information
-    ax = h00 - lmin
-    ay = h01
-    bx = h01
-    by = h11 - lmin
-    if ax * ax + ay * ay >= bx * bx + by * by:
-        ex, ey = -ay, ax
-    else:
-        ex, ey = -by, bx
-    nrm = math.sqrt(ex * ex + ey * ey)
+    ex, ey = _eigenvector_of(h00, h01, h11, lmin)
     raster = 0.0
-    if nrm > 1e-300 and lmax > 1e-12:
-        ex /= nrm
-        ey /= nrm
+    if (ex != 0.0 or ey != 0.0) and lmax > 1e-12:
         along = ex * ex * h00 + 2.0 * ex * ey * h01 + ey * ey * h11
         hl = ST_HLINES
         real = ex * ex * stats[hl] + 2.0 * ex * ey * stats[hl + 1] + ey * ey * stats[hl + 2]

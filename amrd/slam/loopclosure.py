@@ -103,6 +103,8 @@ class LoopCloser:
         self.slam = slam
         self.cfg = slam.loop_closure
         self.laser_pose = tuple(float(v) for v in laser_pose)
+        self._spacing = (float(self.cfg.node_distance_m), float(self.cfg.node_angle_rad), float(self.cfg.render_distance_m),
+                         float(self.cfg.render_angle_rad))
         self._graph = PoseGraph()
         # odometry edges not yet in the graph: (i, j, z, match covariance, heading of i, var_t, var_r)
         self._chain: list[tuple[int, int, tuple[float, float, float], np.ndarray, float, float, float]] = []
@@ -139,6 +141,7 @@ class LoopCloser:
         self._mark = 0
         self._refined_condition = 0.0  # of the newest refinement: the Hessian's eigenvalue ratio
         self._buffers: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # the submap being drawn
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # _submap_arrays
         self._near = np.empty((0, 2))  # draw_scan's endpoints within range
 
     # ------------------------------------------------------------------ figures
@@ -208,29 +211,26 @@ class LoopCloser:
             self._since_node_cov = c
             if status == LOST:
                 return False
-        pose = (float(pose[0]), float(pose[1]), float(pose[2]))
+        x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
         if self.frontend:
             # (the distance and turn from the last key pose, without composing poses: this runs
-            # for every scan, so nothing else is converted before it)
+            # for every scan, so nothing else is converted before it; the thresholds are plain
+            # floats of __init__, the model's attributes cost more than the arithmetic)
             last = self.frontend[-1]
-            if (math.hypot(pose[0] - last[0], pose[1] - last[1]) < self.cfg.node_distance_m
-                    and abs(math.remainder(pose[2] - last[2], math.tau)) < self.cfg.node_angle_rad):
-                self._keep_for_render(pose, points)
+            node_d, node_a, render_d, render_a = self._spacing
+            if math.hypot(x - last[0], y - last[1]) < node_d and abs(math.remainder(th - last[2], math.tau)) < node_a:
+                # a scan between key poses: kept for ``render`` once the front end has moved
+                # render_distance_m / render_angle_rad since the last scan kept (key pose or not)
+                kept = self._render_last
+                if render_d > 0.0 and (math.hypot(x - kept[0], y - kept[1]) >= render_d
+                                       or abs(math.remainder(th - kept[2], math.tau)) >= render_a):
+                    self._render_last = (x, y, th)
+                    self.render_scans.append((len(self.frontend) - 1, self._render_last,
+                                              np.array(points, dtype=np.float32).reshape(-1, 2)))
                 return False
-        self._add_node(float(stamp), pose, np.asarray(covariance, dtype=np.float64).reshape(3, 3), points)
-        self._render_last = pose
+        self._add_node(float(stamp), (x, y, th), np.asarray(covariance, dtype=np.float64).reshape(3, 3), points)
+        self._render_last = (x, y, th)
         return True
-
-    def _keep_for_render(self, pose: tuple[float, float, float], points: np.ndarray) -> None:
-        """A scan between key poses kept for ``render`` once the front end has moved
-        ``render_distance_m`` / ``render_angle_rad`` since the last scan kept (key pose or not)."""
-        c = self.cfg
-        last = self._render_last
-        if c.render_distance_m <= 0.0 or (math.hypot(pose[0] - last[0], pose[1] - last[1]) < c.render_distance_m
-                                          and abs(math.remainder(pose[2] - last[2], math.tau)) < c.render_angle_rad):
-            return
-        self._render_last = pose
-        self.render_scans.append((len(self.frontend) - 1, pose, np.array(points, dtype=np.float32).reshape(-1, 2)))
 
     def _add_node(self, stamp, pose, cov, points) -> None:
         c = self.cfg
@@ -319,6 +319,18 @@ class LoopCloser:
         sm.radius_m = float(np.max(np.hypot(xy[:, 0] - ctr[0], xy[:, 1] - ctr[1])))
         sm.drawing = None
 
+    def _submap_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(first key pose, anchor, centre, radius) of every finished submap, as arrays (made
+        again only when a submap has finished since)."""
+        n = len(self.submaps) - (0 if self.submaps and self.submaps[-1].finished else 1)
+        if self._arrays is None or self._arrays[0].shape[0] != n:
+            done = self.submaps[:n]
+            self._arrays = (np.array([sm.first_node for sm in done], dtype=np.int64).reshape(-1),
+                            np.array([sm.anchor for sm in done], dtype=np.float64).reshape(-1, 3),
+                            np.array([sm.centre for sm in done], dtype=np.float64).reshape(-1, 2),
+                            np.array([sm.radius_m for sm in done], dtype=np.float64).reshape(-1))
+        return self._arrays
+
     def _stack(self, sm: Submap) -> np.ndarray:
         """The submap's max-pooled stack (kept for the last ``STACK_CACHE`` submaps searched)."""
         def build() -> np.ndarray:
@@ -334,21 +346,24 @@ class LoopCloser:
     # ------------------------------------------------------------------ loop search
     def _search(self, q: int) -> None:
         c = self.cfg
+        # the submaps searched: all but the newest min_separation_submaps (every one before the
+        # submap being drawn is finished)
+        newest = len(self.submaps) - (0 if self.submaps and self.submaps[-1].finished else 1)
+        n_old = max(0, newest - c.min_separation_submaps + 1)
+        if n_old == 0:
+            return
         pts = self.points[q]
         lx, ly = self.laser_pose[0], self.laser_pose[1]
         r = np.hypot(pts[:, 0] - lx, pts[:, 1] - ly)
         pts = np.ascontiguousarray(pts[r <= c.submap_max_range_m], dtype=np.float64)
         if pts.shape[0] < c.min_points:
             return
-        newest = len(self.submaps) - (0 if self.submaps and self.submaps[-1].finished else 1)
-        older = [sm for sm in self.submaps[: max(0, newest - c.min_separation_submaps + 1)] if sm.finished]
-        if not older:
-            return
+        older = self.submaps[:n_old]
         # every older submap at once (this runs every few key poses against all of them): the
         # key pose in the submap's frame by the graph's current estimate, compose(anchor,
-        # between(first key pose, key pose)), and the window from the drift since then
-        first = np.array([sm.first_node for sm in older])
-        anchor = np.array([sm.anchor for sm in older])
+        # between(first key pose, key pose)), and the window from the drift since then; the
+        # finished submaps' fixed figures are kept as arrays (_submap_arrays)
+        first, anchor, centre, radius = (a[:n_old] for a in self._submap_arrays())
         est_first = np.array([self.estimate[i] for i in first])
         ex, ey, et = self.estimate[q]
         cf, sf = np.cos(est_first[:, 2]), np.sin(est_first[:, 2])
@@ -360,8 +375,6 @@ class LoopCloser:
         cum = np.asarray(self._cum_var[q]) - np.asarray([self._cum_var[max(int(i), self._last_closure_node, 0)] for i in first])
         lin = np.minimum(np.maximum(c.window_sigmas * np.sqrt(np.maximum(cum[:, 0], 0.0)), c.window_min_m), c.window_max_m)
         ang = np.minimum(np.maximum(c.window_sigmas * np.sqrt(np.maximum(cum[:, 1], 0.0)), c.window_min_rad), c.window_max_rad)
-        centre = np.array([sm.centre for sm in older])
-        radius = np.array([sm.radius_m for sm in older])
         dist = np.hypot(px - centre[:, 0], py - centre[:, 1])
         near = np.flatnonzero(dist <= radius + lin)
         if near.size == 0:

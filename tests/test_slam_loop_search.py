@@ -106,10 +106,12 @@ def test_pack_submap_matches_numpy_and_clears_only_the_box():
     outside = (value[r1:].copy(), hit[:, :c0].copy(), marks[r1:].copy(), lo[:, c1:].copy())
     got_v = np.empty((r1 - r0, c1 - c0), np.uint8)
     got_h = np.empty((r1 - r0, c1 - c0, 2), np.int8)
+    marks_before = marks.copy()
     loopsearch.pack_submap(lo, value, marks, hit, r0, r1, c0, c1, got_v, got_h)
     assert np.array_equal(got_v, want_v) and np.array_equal(got_h, want_h)
-    for a in (lo, value, marks, hit):
+    for a in (lo, value, hit):
         assert not a[r0:r1, c0:c1].any()
+    assert np.array_equal(marks, marks_before)  # the scan marks only grow: an old mark never counts as a new scan's
     assert all(np.array_equal(a, b) for a, b in zip(outside, (value[r1:], hit[:, :c0], marks[r1:], lo[:, c1:])))
 
 

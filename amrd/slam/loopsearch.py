@@ -39,26 +39,26 @@ def max_pool_stack(value, depth, out):
     for r in range(h_):
         for c in range(w_):
             out[0, r + pad, c + pad] = value[r, c]
+    # each height from the one below: the max of rows R and R + s, then of columns C and C + s
+    # of that, in place (C + s is read before it is written); branch-free inner loops the
+    # compiler vectorises (ACES, uint8: 1.6-1.9 -> 0.8-1.1 ms a stack; three compares a cell
+    # with bounds tests in the loop before)
     for h in range(1, depth):
         s = 1 << (h - 1)
+        src = out[h - 1]
+        dst = out[h]
         for R in range(H):
-            R2 = R + s
-            for C in range(W):
-                C2 = C + s
-                m = out[h - 1, R, C]
-                if C2 < W:
-                    v = out[h - 1, R, C2]
-                    if v > m:
-                        m = v
-                if R2 < H:
-                    v = out[h - 1, R2, C]
-                    if v > m:
-                        m = v
-                    if C2 < W:
-                        v = out[h - 1, R2, C2]
-                        if v > m:
-                            m = v
-                out[h, R, C] = m
+            a = src[R]
+            d = dst[R]
+            if R + s < H:
+                b = src[R + s]
+                for C in range(W):
+                    d[C] = max(a[C], b[C])
+            else:
+                for C in range(W):
+                    d[C] = a[C]
+            for C in range(W - s):
+                d[C] = max(d[C], d[C + s])
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -277,28 +277,31 @@ def pack_submap(logodds, value, marks, hit_mean, r0, r1, c0, c1, value_u8, hit_i
     """A finished submap out of the grids it was drawn on: ``value_u8`` (r1 - r0, c1 - c0) =
     rint(value x 255) and ``hit_i8`` (.., 2) = rint(clip(hit mean, -0.5, 0.5) x 254) over rows
     r0 .. r1 - 1 and columns c0 .. c1 - 1 (float32 arithmetic, as numpy does it on these
-    arrays), then that box of all four grids cleared for the next submap. One pass instead of
-    numpy's eight over the box (ACES: 3.5 ms a submap)."""
+    arrays), then that box of the log-odds, values and hit means cleared for the next submap,
+    row by row. ``marks`` is left as it is: the scan marks only grow (``update_map``), so a
+    mark of an older submap never counts as this scan's (ACES: 17.7 -> 13.0 ms for the 26
+    submaps, clearing all four grids in the conversion's loop)."""
     f255 = np.float32(255.0)
     f254 = np.float32(254.0)
     lo = np.float32(-0.5)
     hi = np.float32(0.5)
     for r in range(r0, r1):
+        vr = value[r]
+        hr = hit_mean[r]
+        ur = value_u8[r - r0]
+        ir = hit_i8[r - r0]
         for c in range(c0, c1):
-            value_u8[r - r0, c - c0] = np.uint8(np.rint(value[r, c] * f255))
+            ur[c - c0] = np.uint8(np.rint(vr[c] * f255))
             for k in range(2):
-                h = hit_mean[r, c, k]
+                h = hr[c, k]
                 if h < lo:
                     h = lo
                 elif h > hi:
                     h = hi
-                hit_i8[r - r0, c - c0, k] = np.int8(np.rint(h * f254))
-            logodds[r, c] = 0.0
-            value[r, c] = 0.0
-            marks[r, c] = 0
-            hit_mean[r, c, 0] = 0.0
-            hit_mean[r, c, 1] = 0.0
-            hit_mean[r, c, 2] = 0.0
+                ir[c - c0, k] = np.int8(np.rint(h * f254))
+        logodds[r, c0:c1] = 0.0
+        vr[c0:c1] = 0.0
+        hr[c0:c1, :] = 0.0
 
 
 @njit(cache=True, nogil=True)

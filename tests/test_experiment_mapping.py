@@ -54,3 +54,74 @@ async def test_mapping_phase_builds_a_map_that_matches_the_true_one(tmp_path):
     assert res["precision"] >= 0.8, res
     built = load_map(res["yaml"]).grid
     assert math.isclose(built.resolution, base.slam.resolution_m)
+
+
+def _hospital():
+    from amrd.config import AmrdConfig
+
+    return load_map("etc/maps/hospital_floor.yaml").grid, AmrdConfig()
+
+
+def test_planned_tour_on_the_hospital_floor_is_closed_long_enough_and_keeps_the_footprint_clear():
+    """The tour is planned on the true map: it ends at its start, is at least as long as asked
+    (at most a quarter more), and every point of it keeps the footprint's circumscribed radius
+    plus the clearance from every obstacle cell (the follower turns in place at its corners)."""
+    import numpy as np
+    from scipy import ndimage
+
+    grid, cfg = _hospital()
+    start = (14.0, 18.0)
+    route = MP.plan_route(grid, start, 120.0, 2, cfg.robot, cfg.planner, clearance_m=0.15)
+    pts = np.vstack([start, route])
+    assert np.allclose(route[-1], start)
+    length = float(np.sum(np.hypot(*np.diff(pts, axis=0).T)))
+    assert 120.0 <= length <= 1.25 * 120.0
+    fp = cfg.robot.footprint
+    r_circ = math.hypot(max(fp.front_m, fp.rear_m), fp.half_width_m)
+    from amrd.experiment.metrics import resample_polyline
+
+    dense = resample_polyline(pts, 0.05)
+    clearance = ndimage.distance_transform_edt(grid.data < 50) * grid.resolution
+    r = np.floor((dense[:, 1] - grid.origin[1]) / grid.resolution).astype(int)
+    c = np.floor((dense[:, 0] - grid.origin[0]) / grid.resolution).astype(int)
+    assert clearance[r, c].min() > r_circ + 0.15 - grid.resolution
+    # the same seed plans the same tour; another seed another one
+    assert np.array_equal(route, MP.plan_route(grid, start, 120.0, 2, cfg.robot, cfg.planner, clearance_m=0.15))
+    assert not np.array_equal(route, MP.plan_route(grid, start, 120.0, 3, cfg.robot, cfg.planner, clearance_m=0.15))
+
+
+def test_planned_tour_refuses_a_start_with_nowhere_to_go():
+    from amrd.experiment.setup import ExperimentError
+
+    grid, cfg = _hospital()
+    with pytest.raises(ExperimentError, match="no point of the true map is reachable"):
+        MP.plan_route(grid, (1.0, 1.0), 50.0, 1, cfg.robot, cfg.planner, max_tries=50)  # outside the building
+
+
+def test_seen_surfaces_are_the_walls_a_laser_hits_from_the_path():
+    """From the middle of a corridor the laser sees its two walls near it, never the back of a wall
+    or a room with no door in view; the recall restricted to them counts only them."""
+    import numpy as np
+
+    from amrd.config.sim import SimLidarConfig
+    from amrd.experiment.metrics import map_match
+
+    grid, _ = _hospital()
+    poses = np.array([[14.0, 30.0, math.pi / 2], [14.0, 31.0, math.pi / 2]])
+    seen = MP.seen_surfaces(grid, poses, SimLidarConfig(), 50)
+    assert seen.shape == grid.data.shape and seen.dtype == bool
+    assert np.all(grid.data[seen] >= 50)
+    res = grid.resolution
+    row = int(30.0 / res)
+    # the corridor's walls at x 12.7 and 15.3 (their faces' cells) are seen at y = 30 m
+    assert seen[row, int(12.65 / res)] and seen[row, int(15.32 / res)]
+    # the far side of the left wall (x 12.55) is not
+    assert not seen[row, int(12.52 / res)]
+    # a built map holding exactly the seen cells: recall 1 against them, far below 1 against all
+    built = np.where(seen, 100, -1).astype(np.int8)
+    got = map_match(grid.data, res, grid.origin, built, res, grid.origin, true_mask=seen)
+    everything = map_match(grid.data, res, grid.origin, built, res, grid.origin)
+    assert got.recall == pytest.approx(1.0) and got.true_cells == int(seen.sum())
+    assert everything.recall < 0.2 and got.precision == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="true_mask"):
+        map_match(grid.data, res, grid.origin, built, res, grid.origin, true_mask=seen[:10])

@@ -76,6 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="mapping phase: drive a scripted route with the scan matcher in mapping mode, save the map "
                              "(--map-name, under slam.map_dir) and compare it with the true map")
     parser.add_argument("--map-name", default="built_seed_room", metavar="NAME", help="with --mapping: saved map name")
+    parser.add_argument("--route-length", type=float, metavar="M",
+                        help="with --mapping: length of the closed tour planned on the true map (m; default 250); the "
+                             "seed room drives its fixed loop unless this is given, any other map (--map) a planned tour")
+    parser.add_argument("--route-seed", type=int, metavar="N", help="with --mapping: seed of the planned tour's random points (default 2)")
 
 
 def _fail(msg: str) -> int:
@@ -179,7 +183,9 @@ def run(args: argparse.Namespace) -> int:
     if args.mapping:
         from ..experiment.mapping import mapping_main
 
-        return mapping_main(config, args.map_name)
+        if args.route_length is not None and not (math.isfinite(args.route_length) and args.route_length > 0):
+            return _fail(f"--route-length must be a length > 0 in metres, got {args.route_length}")
+        return mapping_main(config, args.map_name, route_length_m=args.route_length, route_seed=args.route_seed)
     from ..log import configure_logging
 
     # stdout carries the progress and the result; logs go to stderr, and with --goal only

@@ -327,7 +327,7 @@ class MapMatch:
 
 def map_match(true_data, true_resolution: float, true_origin, built_data, built_resolution: float,
               built_origin, start_pose=(0.0, 0.0, 0.0), occupied_threshold: int = 65,
-              free_threshold: int = 25, tolerance_cells: int = 1) -> MapMatch:
+              free_threshold: int = 25, tolerance_cells: int = 1, true_mask=None) -> MapMatch:
     """The mapping metric (§4.1): how well a built map reproduces the true one.
 
     Grids follow ``amrd.maps.grid`` (row 0 at the origin, int8 -1 unknown / 0..100). The built
@@ -337,6 +337,8 @@ def map_match(true_data, true_resolution: float, true_origin, built_data, built_
     marks are dilated by ``tolerance_cells`` (8-connected) and the true visible occupied cells
     (``visible_occupied``) found inside count as matched. Precision is the converse, against the
     true occupied cells dilated the same way, so a map that marks everything cannot score.
+    ``true_mask``: a bool grid of the true map's shape; when given, recall counts only the true
+    occupied cells inside it (e.g. those the laser could have seen from the route driven).
     """
     td = np.asarray(true_data)
     bd = np.asarray(built_data)
@@ -354,6 +356,11 @@ def map_match(true_data, true_resolution: float, true_origin, built_data, built_
 
     true_all = td >= occupied_threshold
     true_occ = visible_occupied(true_all, (td >= 0) & (td < free_threshold))
+    if true_mask is not None:
+        mask = np.asarray(true_mask)
+        if mask.shape != td.shape or mask.dtype != bool:
+            raise MetricsError(f"true_mask: expected a bool grid of shape {td.shape}, got {mask.dtype} {mask.shape}")
+        true_occ = true_occ & mask
     rows, cols = np.nonzero(bd >= occupied_threshold)
     built_cells = int(len(rows))
     h, w = td.shape

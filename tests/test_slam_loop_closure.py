@@ -384,3 +384,31 @@ def test_background_closer_finds_the_loops_off_the_callers_thread(room):
     x, y, _ = bg.correct(fe[-1])
     assert math.hypot(x - truth[-1][0], y - truth[-1][1]) < 0.5 * math.hypot(fe[-1][0] - truth[-1][0], fe[-1][1] - truth[-1][1])
     assert bg.grid() is not None
+
+
+def test_background_closer_flush_optimises_the_loops_found_since_the_last_optimisation(room):
+    """``map/save`` flushes the live closer first: every queued result goes in, the loops found
+    since the last optimisation are optimised and the grid is drawn from them, so a saved map does
+    not miss the last loops (here no optimisation would run before: one every 1000 loops)."""
+    from amrd.slam.loopclosure import BackgroundLoopCloser
+
+    rng = np.random.default_rng(3)
+    truth = laps(2)
+    fe = drifted(truth)
+    bg = BackgroundLoopCloser(config(optimise_every_loops=1000))
+    bg.warm_up()
+    try:
+        for i, (p, q) in enumerate(zip(truth, fe)):
+            r, a = scan(room, p, rng)
+            bg.submit(0.1 * i, q, np.diag([1e-4, 1e-4, 1e-5]), np.column_stack([r * np.cos(a), r * np.sin(a)]), TRACKING)
+        assert bg.flush(timeout_s=300.0)
+        fig = bg.figures()
+        assert fig["loop_errors"] == 0, bg.last_error
+        assert fig["loops_accepted"] >= 3 and fig["optimisations"] == 1 and fig["loop_backlog"] == 0, fig
+        assert bg.grid() is not None
+        x, y, _ = bg.correct(fe[-1])
+        assert math.hypot(x - truth[-1][0], y - truth[-1][1]) < 0.5 * math.hypot(fe[-1][0] - truth[-1][0], fe[-1][1] - truth[-1][1])
+        assert bg.flush(timeout_s=60.0)  # nothing new: no second optimisation
+        assert bg.figures()["optimisations"] == 1
+    finally:
+        bg.close(timeout_s=60.0)

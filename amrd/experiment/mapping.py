@@ -67,6 +67,9 @@ SHORT_ROUTE: tuple[tuple[float, float], ...] = ((0.4, 0.4), (0.4, 1.5), (0.4, 2.
 #: On a planned tour the follower turns in place beyond this heading error (rad): its corners
 #: are the planner's, and an arc into a 2.6 m corridor beyond it swings the footprint to a wall.
 PLANNED_TURN_IN_PLACE_RAD = 0.2
+#: A planned tour's top speed (m/s): the navigation's cruising speed (a tour of hundreds of metres
+#: at the seed room's 0.25 m/s takes twenty minutes a run).
+PLANNED_MAX_SPEED_MPS = 0.5
 
 MAPPING_SERVICES = ["sim_world", "lidar", "scan_matcher", "uart_reader", "i2c_writer"]
 
@@ -376,6 +379,7 @@ def mapping_main(config: AmrdConfig, name: str, out_dir: str | None = None, log_
                           route_seed=defaults.route_seed if route_seed is None else route_seed)
     if opts.route is None:
         opts.turn_in_place_rad = PLANNED_TURN_IN_PLACE_RAD
+        opts.max_speed_mps = PLANNED_MAX_SPEED_MPS
     try:
         res = asyncio.run(run_mapping(config, opts, progress=lambda s: print(s, file=sys.stderr, flush=True)))
     except ExperimentError as exc:

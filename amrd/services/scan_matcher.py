@@ -218,6 +218,11 @@ class ScanMatcherService(Service):
         if self.matcher.map.updates == 0:
             return Refusal(error="no map yet: no scan has been inserted", reason="no_map")
         path = os.path.join(self.config.slam.map_dir, name)
+        if self.loops is not None:
+            # the loops found since the last optimisation go into the saved map (a tour that
+            # ends where it began closes its last loop in its last metres)
+            if not await asyncio.to_thread(self.loops.flush):
+                self.health.error("map/save: the loop closure did not finish in time; saving its last map")
         grid = await self._current_map()
         try:
             yaml_path = await asyncio.to_thread(save_map, grid, path)

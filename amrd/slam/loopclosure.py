@@ -31,6 +31,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
+import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import TypeVar
@@ -579,6 +580,13 @@ class LoopCloser:
 
 
 
+@dataclasses.dataclass
+class _Flush:
+    """A request queued behind the results: BackgroundLoopCloser.flush waits for ``done``."""
+
+    done: threading.Event
+
+
 class BackgroundLoopCloser:
     """A ``LoopCloser`` on its own thread, for the live scan matcher: ``submit`` only queues a
     front-end result (it never waits for a search or an optimisation), the thread feeds them
@@ -629,7 +637,9 @@ class BackgroundLoopCloser:
             if item is None:
                 return
             try:
-                if item:
+                if isinstance(item, _Flush):
+                    self._flush(item)
+                elif item:
                     self._step(item)
                 if self._want_grid.is_set() and self._map is not None:
                     self._want_grid.clear()
@@ -653,6 +663,34 @@ class BackgroundLoopCloser:
                 c.draw(self._map, pose, pts)
         self._drawn = len(c.estimate)
         self._drawn_kept = len(c.render_scans)
+
+    def _flush(self, request: _Flush) -> None:
+        """Everything queued before ``request`` is in; optimise the loops found since the last
+        optimisation (``LoopCloser.finish``), draw the map again if that moved the key poses,
+        and leave a fresh grid."""
+        try:
+            self.closer.finish()
+            if len(self.closer.optimisations) != self._optimisations:
+                self._optimisations = len(self.closer.optimisations)
+                self._map = self.closer.render()
+                self._drawn = len(self.closer.estimate)
+                self._drawn_kept = len(self.closer.render_scans)
+                k = len(self.closer.estimate) - 1
+                self._correction = (self.closer.frontend[k], self.closer.estimate[k])
+            if self._map is not None:
+                self._grid = self._map.to_occupancy_grid()
+        finally:
+            request.done.set()
+
+    def flush(self, timeout_s: float = 30.0) -> bool:
+        """Wait (blocking: call it off the event loop) until every result submitted so far is in
+        the graph, the pending loops are optimised and ``grid`` holds the map drawn from the
+        result (``map/save``: the saved map must not miss the last loop). False on timeout."""
+        import threading
+
+        request = _Flush(threading.Event())
+        self._queue.put(request)
+        return request.done.wait(timeout_s)
 
     def _snapshot(self) -> None:
         c = self.closer

@@ -412,3 +412,35 @@ def test_background_closer_flush_optimises_the_loops_found_since_the_last_optimi
         assert bg.figures()["optimisations"] == 1
     finally:
         bg.close(timeout_s=60.0)
+
+
+def test_a_loop_edge_is_measured_from_the_submaps_first_key_pose_or_the_one_drawn_nearest(room):
+    """``loop_anchor``: ``first`` measures a loop from the submap's first key pose as it was
+    drawn; ``nearest`` from the submap's key pose drawn nearest to where the scan matched, the
+    same pose in the submap's frame seen from there; both close the room's loop."""
+    rng = np.random.default_rng(3)
+    truth = laps(3)
+    fe = drifted(truth)
+    for anchor in ("first", "nearest"):
+        closer = LoopCloser(config(loop_anchor=anchor))
+        feed(closer, truth, fe, room, np.random.default_rng(rng.integers(1 << 30)))
+        closer.finish()
+        _p, ij, z, _L, kind = closer.graph.arrays()
+        loops = [e for e in closer.events if e.accepted]
+        rows = np.flatnonzero(kind == EDGE_LOOP)
+        assert len(loops) == rows.size >= 3
+        anchors = set()
+        for e, row in zip(loops, rows):
+            sm = closer.submaps[e.submap]
+            nodes = range(sm.first_node, sm.first_node + sm.nodes)
+            want = sm.first_node if anchor == "first" else min(
+                nodes, key=lambda k: math.hypot(closer.drawn[k][0] - e.pose[0], closer.drawn[k][1] - e.pose[1]))
+            assert tuple(ij[row]) == (want, e.node)
+            assert np.allclose(compose(closer.drawn[want], tuple(z[row])), e.pose, atol=1e-9)
+            anchors.add(int(ij[row][0]) - sm.first_node)
+        if anchor == "nearest":
+            assert anchors != {0}  # the loops do not all fall next to their submaps' first key poses
+        out = closer.corrected(0.1 * np.arange(len(truth)), np.asarray(fe))
+        before, after = errors(fe, truth), errors(out, truth)
+        print(f"{anchor}: {len(loops)} loops, position error worst {before.max():.2f} -> {after.max():.2f} m")
+        assert after.max() < 0.3 * before.max()

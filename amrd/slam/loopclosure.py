@@ -112,6 +112,7 @@ class LoopCloser:
         self.frontend: list[tuple[float, float, float]] = []  # per node, the front end's pose
         self.estimate: list[tuple[float, float, float]] = []  # per node, the graph's pose
         self.node_stamps: list[float] = []
+        self.drawn: list[tuple[float, float, float]] = []  # per node, the pose its scan was drawn into its submap at
         self.points: list[np.ndarray] = []  # per node: endpoints in base_link (float32)
         # scans between key poses kept for ``render`` (every ``render_distance_m``): (the key pose
         # before, the front end's pose, endpoints in base_link float32)
@@ -260,6 +261,7 @@ class LoopCloser:
         self._since_node_cov = None
         self.frontend.append(pose)
         self.estimate.append(est)
+        self.drawn.append(est)
         self.node_stamps.append(stamp)
         self.points.append(pts.astype(np.float32))
         self._insert(k, est, pts)
@@ -441,10 +443,23 @@ class LoopCloser:
         c = self.cfg
         sm = self.submaps[e.submap]
         info = np.diag([1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_m ** 2, 1.0 / c.loop_sigma_rad ** 2])
-        self.graph.add_edge(sm.first_node, e.node, between(sm.anchor, e.pose), info, EDGE_LOOP)
+        m = self._loop_anchor(sm, e.pose)
+        self.graph.add_edge(m, e.node, between(self.drawn[m], e.pose), info, EDGE_LOOP)
         e.accepted = True
         self._pending_loops += 1
         self._newest_loop_node = max(self._newest_loop_node, e.node)
+
+    def _loop_anchor(self, sm: Submap, pose) -> int:
+        """The key pose a loop into ``sm`` at ``pose`` (the submap's frame) is measured from:
+        with ``loop_anchor`` ``nearest``, the submap's key pose drawn nearest to it, so the
+        edge holds only what the scan matched, the walls seen from there (from the first key
+        pose it also claims, at ``loop_sigma_m``, the front end's drift inside the submap
+        between its first key pose and the place matched: up to ``submap_nodes`` x
+        ``node_distance_m`` of travel); ``first``: the submap's first key pose."""
+        if self.cfg.loop_anchor == "first" or sm.nodes <= 1:
+            return sm.first_node
+        xy = np.asarray(self.drawn[sm.first_node:sm.first_node + sm.nodes])[:, :2]
+        return sm.first_node + int(np.argmin(np.hypot(xy[:, 0] - pose[0], xy[:, 1] - pose[1])))
 
     def _consistent(self, a: LoopEvent, b: LoopEvent) -> bool:
         """Whether loops ``a`` and ``b`` agree: where they put b's key pose relative to a's

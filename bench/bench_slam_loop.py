@@ -4,8 +4,9 @@
   1. the pose graph's solver: a 3001-node synthetic graph (75 laps of a 10 m square, 1 m
      steps, 83 loops) optimised by GTSAM and by SciPy's least_squares: time and final cost;
   2. ACES without odometry, loop closure off and on: the relative-pose error (Kümmerle et al.)
-     as a ratio to Cartographer's 0.0375 m, the loops found / accepted / dropped, and the time
-     loop closure adds to the matcher's (issue 13: at most +20 %);
+     as a ratio to Cartographer's 0.0375 m and split into the relations under ``SPLIT_S`` and
+     the longer ones, the loops found / accepted / dropped, and the time loop closure adds to
+     the matcher's (issue 13: at most +20 %);
   3. every variant of ACES (``bench/slam_variants.py``) with loop closure: against GMapping's
      0.060 m, next to the same variant without it;
   4. the hospital floor route (``bench/slam_hospital.py``) with and without loop closure.
@@ -32,6 +33,7 @@ DATA = Path(os.environ.get("AMRD_SLAM_DATA") or REPO.parent / "shared" / "data" 
 CARTOGRAPHER_M = 0.0375
 GMAPPING_M = 0.060
 TIME_TARGET = 0.20  # issue 13: loop closure adds at most 20 % to a log's time
+SPLIT_S = 5.0  # relations spanning less: the front end's local accuracy; longer: revisits, what loop closure corrects
 LOCAL_MAP_LENGTHS_M = (0.0, 8.0)  # slam.local_map_length_m: the whole map (the default), local maps
 
 
@@ -88,11 +90,13 @@ def aces(variants: bool = True) -> None:
     print(f"  ACES, no odometry ({len(scans)} scans), the front end against the whole map and against local maps (slam.local_map_length_m):")
     for length, on in [(length, on) for length in LOCAL_MAP_LENGTHS_M for on in (False, True)]:
         res = run_offline(scans, cfg.replaced(local_map_length_m=length), loop_closure=on)
-        s = relation_errors(res.stamps, res.poses, rel).summary()
+        err = relation_errors(res.stamps, res.poses, rel)
+        s, sp = err.summary(), err.by_span(SPLIT_S)
         match_s = float(res.process_s.sum())
         line = (f"    local map {length:g} m, loop closure {'on ' if on else 'off'} trans {s['trans_mean_m']:.4f} +- {s['trans_std_m']:.4f} m "
-                f"(/ Cartographer {CARTOGRAPHER_M}: x{s['trans_mean_m'] / CARTOGRAPHER_M:.2f}), rot {s['rot_mean_deg']:.3f} deg; "
-                f"matcher {match_s:.2f} s")
+                f"(/ Cartographer {CARTOGRAPHER_M}: x{s['trans_mean_m'] / CARTOGRAPHER_M:.2f}; relations under {SPLIT_S:g} s "
+                f"{sp['short_trans_mean_m']:.4f} m ({sp['short']}), longer {sp['long_trans_mean_m']:.4f} m ({sp['long']})), "
+                f"rot {s['rot_mean_deg']:.3f} deg; matcher {match_s:.2f} s")
         c = res.loop_closer
         if c is not None:
             line += (f"; loop closure {res.loop_s:.2f} s = +{100 * res.loop_s / match_s:.0f} % (target +{100 * TIME_TARGET:.0f} %: "

@@ -124,6 +124,10 @@ def test_relation_metric():
     bad[20, 0] += 0.3
     e = relation_errors(stamps, bad, np.array(rel))
     assert e.trans[1] > 0.25 and e.summary()["trans_mean_m"] > 0.08
+    # split by the relations' span (the skipped one counts in neither): 0.9 s under 2 s; 3.3 and 7.7 s over
+    split = e.by_span(2.0)
+    assert split["short"] == 1 and split["long"] == 2
+    assert split["short_trans_mean_m"] < 1e-9 and abs(split["long_trans_mean_m"] - 0.5 * (e.trans[1] + e.trans[2])) < 1e-12
 
 
 @pytest.mark.skipif(not (ACES / "aces.clf.gz").exists(), reason="shared ACES log not beside the repo")

@@ -23,6 +23,17 @@ class RelationError:
     rot_deg: np.ndarray  # deg, per used relation
     used: int
     skipped: int  # relations whose stamps have no scan within the tolerance
+    span_s: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # t2 - t1 (s), per used relation
+
+    def by_span(self, split_s: float = 5.0) -> dict[str, float]:
+        """The translational mean over the relations spanning less than ``split_s`` and over
+        the others, and their counts: local ones measure the front end's scan-to-scan accuracy,
+        the long ones (a revisit minutes later) what loop closure can correct."""
+        short = self.span_s < split_s
+        def mean(a):
+            return float(a.mean()) if a.size else float("nan")
+        return {"short_trans_mean_m": mean(self.trans[short]), "short": int(short.sum()),
+                "long_trans_mean_m": mean(self.trans[~short]), "long": int((~short).sum())}
 
     def summary(self) -> dict[str, float]:
         def ms(a):
@@ -60,7 +71,7 @@ def relation_errors(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray
             return None
         return best
 
-    trans, rot = [], []
+    trans, rot, span = [], [], []
     skipped = 0
     for t1, t2, x, y, yaw in relations:
         i, j = nearest(t1), nearest(t2)
@@ -70,4 +81,5 @@ def relation_errors(stamps: np.ndarray, poses: np.ndarray, relations: np.ndarray
         d = between(tuple(ps[i]), tuple(ps[j]))
         trans.append(math.hypot(d[0] - x, d[1] - y))
         rot.append(abs(math.degrees(wrap_angle(d[2] - yaw))))
-    return RelationError(np.asarray(trans), np.asarray(rot), len(trans), skipped)
+        span.append(t2 - t1)
+    return RelationError(np.asarray(trans), np.asarray(rot), len(trans), skipped, np.asarray(span, dtype=np.float64))

@@ -10,7 +10,8 @@ import numpy as np
 from amrd.slam import loopsearch
 
 
-def exhaustive(value, origin, res, pts, center, n_lin, n_ang, step):
+def exhaustive(value, origin, res, pts, center, n_lin, n_ang, step, weight=None):
+    w = np.ones(len(pts)) if weight is None else np.asarray(weight, dtype=float)
     best = (-1.0, None)
     for a in range(-n_ang, n_ang + 1):
         th = center[2] + a * step
@@ -21,7 +22,7 @@ def exhaustive(value, origin, res, pts, center, n_lin, n_ang, step):
             for dc in range(-n_lin, n_lin + 1):
                 r, cc = row + dr, col + dc
                 ok = (r >= 0) & (cc >= 0) & (r < value.shape[0]) & (cc < value.shape[1])
-                sc = float(np.where(ok, value[np.clip(r, 0, value.shape[0] - 1), np.clip(cc, 0, value.shape[1] - 1)], 0.0).sum()) / len(pts)
+                sc = float((w * np.where(ok, value[np.clip(r, 0, value.shape[0] - 1), np.clip(cc, 0, value.shape[1] - 1)], 0.0)).sum()) / w.sum()
                 if sc > best[0] + 1e-12:
                     best = (sc, (dc, dr, a))
     return best
@@ -39,7 +40,7 @@ def test_branch_and_bound_is_exact():
         step = 0.05
         n_lin, n_ang = 7, 2
         out = np.zeros(5)
-        loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, len(pts), np.array(center), n_lin, n_ang, step, 0.0, out)
+        loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, np.ones(len(pts), np.int64), len(pts), np.array(center), n_lin, n_ang, step, 0.0, out)
         sc, (dc, dr, a) = exhaustive(value, (0.0, 0.0), res, pts, center, n_lin, n_ang, step)
         assert out[3] == np.float32(sc) or abs(out[3] - sc) < 1e-6
         assert abs(out[0] - (center[0] + dc * res)) < 1e-9 and abs(out[1] - (center[1] + dr * res)) < 1e-9
@@ -62,13 +63,13 @@ def test_a_score_stopped_once_it_cannot_win_keeps_the_search_exact():
     sc, (dc, dr, a) = exhaustive(value, (0.0, 0.0), res, pts, center, n_lin, n_ang, step)
     for min_score in (0.0, 0.05, 0.8 * sc):
         out = np.zeros(6)
-        loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, len(pts), np.array(center), n_lin, n_ang, step, min_score, out)
+        loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, np.ones(len(pts), np.int64), len(pts), np.array(center), n_lin, n_ang, step, min_score, out)
         assert abs(out[3] - sc) < 1e-6, (min_score, out, sc)
         assert abs(out[0] - (center[0] + dc * res)) < 1e-9 and abs(out[1] - (center[1] + dr * res)) < 1e-9
         assert abs(math.remainder(out[2] - (center[2] + a * step), 2 * math.pi)) < 1e-9
         assert out[5] < out[4] * len(pts), out  # some scores stopped early
     out = np.zeros(6)
-    loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, len(pts), np.array(center), n_lin, n_ang, step, 1.1 * sc, out)
+    loopsearch.branch_and_bound(stack, 0.0, 0.0, res, pts, np.ones(len(pts), np.int64), len(pts), np.array(center), n_lin, n_ang, step, 1.1 * sc, out)
     assert out[3] == -1.0  # nothing beats a bound over the best
 
 
@@ -135,7 +136,7 @@ def test_prediction_as_first_bound_keeps_it_when_nothing_beats_it():
     stack = loopsearch.build_stack(value, 4)
     center = np.array([2.0, 2.05, 0.0])  # on the wall: the best score, as is any shift along it
     out = np.zeros(5)
-    loopsearch.branch_and_bound(stack, 0.0, 0.0, 0.1, pts, len(pts), center, 8, 2, 0.05, 0.1, out)
+    loopsearch.branch_and_bound(stack, 0.0, 0.0, 0.1, pts, np.ones(len(pts), np.int64), len(pts), center, 8, 2, 0.05, 0.1, out)
     assert out[3] == 1.0 and tuple(out[:3]) == (2.0, 2.05, 0.0), out
 
 
@@ -172,3 +173,33 @@ def test_angular_step_takes_numpys_quantile_of_the_ranges():
         want = math.acos(1.0 - 0.05 ** 2 / (2.0 * d * d))
         assert math.isclose(loopsearch.angular_step(pts, 0.05), want, rel_tol=1e-12)
     assert math.isclose(loopsearch.angular_step(np.zeros((0, 2)), 0.05), math.acos(1.0 - 0.05 ** 2 / 2.0))
+
+
+def test_voxel_filter_keeps_the_first_endpoint_of_each_square_weighted_by_its_count():
+    pts = np.array([[0.01, 0.01], [0.5, 0.5], [0.05, 0.08], [-0.01, 0.02], [0.52, 0.44], [0.09, 0.09]])
+    kept, weight = loopsearch.voxel_filter(pts, 0.1)
+    # squares: (0, 0) holds 0, 2, 5; (5, 5) holds 1; (4, 5) holds 4; (-1, 0) holds 3
+    assert kept.tolist() == [[0.01, 0.01], [0.5, 0.5], [-0.01, 0.02], [0.52, 0.44]]
+    assert weight.tolist() == [3, 1, 1, 1] and weight.dtype == np.int64
+    every, ones = loopsearch.voxel_filter(pts, 0.0)
+    assert np.array_equal(every, pts) and ones.tolist() == [1] * len(pts)
+
+
+def test_weighted_branch_and_bound_is_the_exhaustive_weighted_search():
+    rng = np.random.default_rng(7)
+    res = 0.1
+    value = (rng.uniform(size=(50, 60)) ** 3).astype(np.float32)
+    pts = rng.uniform(-1.5, 1.5, (30, 2))
+    weight = rng.integers(1, 6, len(pts)).astype(np.int64)
+    center = (2.7, 2.4, 0.3)
+    n_lin, n_ang, step = 6, 2, 0.04
+    sc, (dc, dr, a) = exhaustive(value, (0.0, 0.0), res, pts, center, n_lin, n_ang, step, weight)
+    sc1, _ = exhaustive(value, (0.0, 0.0), res, pts, center, n_lin, n_ang, step)[0], None
+    assert abs(sc - sc1) > 1e-4  # the weights change the score: the test can tell them apart
+    for depth in (1, 3, 4):
+        out = np.zeros(6)
+        loopsearch.branch_and_bound(loopsearch.build_stack(value, depth), 0.0, 0.0, res, pts, weight, len(pts), np.array(center),
+                                    n_lin, n_ang, step, 0.2, out)
+        assert abs(out[3] - sc) < 1e-6, (depth, out, sc)
+        assert abs(out[0] - (center[0] + dc * res)) < 1e-9 and abs(out[1] - (center[1] + dr * res)) < 1e-9
+        assert abs(math.remainder(out[2] - (center[2] + a * step), 2 * math.pi)) < 1e-9

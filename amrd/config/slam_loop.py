@@ -16,6 +16,7 @@ class LoopClosureConfig(Section):
     submap_size_cells: int = Field(1024, ge=64, le=8192, description="side of a submap's grid while it is built, round its first key pose (cells of slam.resolution_m); kept cropped to what it saw")
     submap_max_range_m: float = Field(10.0, gt=0.0, description="endpoints farther than this from the laser do not go into submaps nor into the loop search (far walls are seen from few poses and blur; ray-casting is most of what a submap costs, in proportion to the range: ACES, 15 -> 10 m: loop-closure CPU -4 % of the matcher's, the relative error 0.0382 -> 0.0384 m)")
     search_every_nodes: int = Field(4, ge=1, le=1000, description="a loop search for every this many key poses (every 2 m at the default spacing)")
+    search_voxel_m: float = Field(0.0, ge=0.0, le=1.0, description="branch and bound searches the scan thinned to one endpoint per square of this side, each weighted by the endpoints of its square (m; Cartographer's voxel filter of a loop search's scan); the refinement and the ambiguity test use every endpoint; 0: every endpoint")
     search_max_submaps: int = Field(3, ge=1, le=100, description="submaps searched per loop search, the nearest first")
     min_separation_submaps: int = Field(2, ge=1, le=1000, description="the newest submaps are not searched (the front end already matches against them)")
     window_min_m: float = Field(1.0, gt=0.0, le=50.0, description="half-width of a loop search in translation, at least (m)")

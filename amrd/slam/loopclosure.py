@@ -384,14 +384,17 @@ class LoopCloser:
             return
         near = near[np.argsort(dist[near], kind="stable")]
         self.searches += 1
+        # branch and bound scores a thinned scan (one endpoint per search_voxel_m square, weighted
+        # by the endpoints it stands for), the refinement and the ambiguity test every endpoint
+        coarse, weight = loopsearch.voxel_filter(pts, c.search_voxel_m)
         for i in near[: c.search_max_submaps]:
             sm = older[int(i)]
             pred = (float(px[i]), float(py[i]), float(pt[i]))
             lin_i, ang_i = float(lin[i]), float(ang[i])
             t0 = time.perf_counter()
             self.candidates += 1
-            found, score, _nodes, lookups = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, pts, pred, lin_i,
-                                                              ang_i, c.min_score)
+            found, score, _nodes, lookups = loopsearch.search(self._stack(sm), sm.origin, self.slam.resolution_m, coarse, pred, lin_i,
+                                                              ang_i, c.min_score, weight)
             self.search_lookups += lookups
             matched = False
             frac = ambiguity = 0.0

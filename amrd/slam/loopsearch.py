@@ -62,36 +62,37 @@ def max_pool_stack(value, depth, out):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _score_above(stack, h, cells, a, m, dc, dr, pad, best, vmax, counter):
-    """The mean cell value of ``stack`` level ``h`` under the endpoints of angle ``a`` shifted
-    by (``dc``, ``dr``) cells, or -1 as soon as the endpoints left cannot lift it above ``best`` even at
-    ``vmax`` each: the search drops a node that does not beat ``best``, so this stays exact
-    (the margin keeps a rounding of the mean from deciding it). ``counter[0]`` counts the
-    endpoints looked up."""
+def _score_above(stack, h, cells, weight, rest, a, m, total_weight, dc, dr, pad, best, vmax, counter):
+    """The weighted mean cell value of ``stack`` level ``h`` under the endpoints of angle ``a``
+    shifted by (``dc``, ``dr``) cells, or -1 as soon as the endpoints left (``rest[k]``: the
+    weight after endpoint k) cannot lift it above ``best`` even at ``vmax`` each: the search
+    drops a node that does not beat ``best``, so this stays exact (the margin keeps a rounding
+    of the mean from deciding it). ``counter[0]`` counts the endpoints looked up."""
     H = stack.shape[1]
     W = stack.shape[2]
-    need = best * m - 1e-9 * (m * vmax + 1.0)
-    total = 0.0
+    need = best * total_weight - 1e-9 * (total_weight * vmax + 1.0)
+    total = 0
     for k in range(m):
         R = cells[a, k, 1] + dr + pad
         C = cells[a, k, 0] + dc + pad
         if 0 <= R < H and 0 <= C < W:
-            total += stack[h, R, C]
-        if (k & 15) == 15 and total + (m - 1 - k) * vmax < need:
+            total += weight[k] * stack[h, R, C]
+        if (k & 15) == 15 and total + rest[k] * vmax < need:
             counter[0] += k + 1
             return -1.0
     counter[0] += m
-    return total / m
+    return total / total_weight
 
 
 @njit(cache=True, nogil=True)
-def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_step, min_score, out):
+def branch_and_bound(stack, ox, oy, res, pts, weight, n_pts, center, n_lin, n_ang, ang_step, min_score, out):
     """Best pose within +-``n_lin`` cells and +-``n_ang`` steps of ``ang_step`` round
     ``center`` (x, y, theta of the scan's frame in the grid's world frame; ``pts`` (n, 2) the
-    endpoints in that frame); ``stack`` from ``max_pool_stack`` of the grid whose cell (0, 0)
+    endpoints in that frame, ``weight`` (n,) int64 the endpoints each stands for, see
+    ``voxel_filter``); ``stack`` from ``max_pool_stack`` of the grid whose cell (0, 0)
     has its lower-left corner at (ox, oy), cells of ``res``. ``out`` = (x, y, theta, score,
-    nodes scored[, endpoints looked up]); the score is the mean cell value under the endpoints
-    at the finest height, -1 when nothing reached ``min_score``. A node's score stops as soon
+    nodes scored[, endpoints looked up]); the score is the weighted mean cell value under the
+    endpoints at the finest height, -1 when nothing reached ``min_score``. A node's score stops as soon
     as it cannot beat the best so far (``_score_above``; the largest cell value bounds each
     endpoint left)."""
     depth = stack.shape[0]
@@ -106,6 +107,12 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
     n_rot = 2 * n_ang + 1
     m = n_pts
     cells = np.empty((n_rot, max(m, 1), 2), dtype=np.int64)
+    rest = np.zeros(max(m, 1), dtype=np.int64)  # rest[k]: the weight of the endpoints after k
+    total_weight = 0
+    for k in range(m - 1, -1, -1):
+        rest[k] = total_weight
+        total_weight += weight[k]
+    total_weight = max(total_weight, 1)
     inv_res = 1.0 / res
     for a in range(n_rot):
         th = center[2] + (a - n_ang) * ang_step
@@ -133,7 +140,7 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
                 root_a[k] = a
                 root_c[k] = dc
                 root_r[k] = dr
-                root_s[k] = _score_above(stack, top, cells, a, m, dc, dr, pad, min_score, vmax, counter) if m > 0 else 0.0
+                root_s[k] = _score_above(stack, top, cells, weight, rest, a, m, total_weight, dc, dr, pad, min_score, vmax, counter) if m > 0 else 0.0
                 k += 1
     order = np.argsort(-root_s)
     best = min_score
@@ -145,7 +152,7 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
         # the first bound: the centre's own leaf (the prediction). Where the drift is small it
         # scores near the best, and every block that cannot beat it is cut from the start
         # instead of after the first descent; still exact: only a strictly better leaf replaces it
-        sc0 = _score_above(stack, 0, cells, n_ang, m, 0, 0, pad, best, vmax, counter)
+        sc0 = _score_above(stack, 0, cells, weight, rest, n_ang, m, total_weight, 0, 0, pad, best, vmax, counter)
         if sc0 > best:
             best = sc0
             bx = center[0]
@@ -202,7 +209,7 @@ def branch_and_bound(stack, ox, oy, res, pts, n_pts, center, n_lin, n_ang, ang_s
                         continue
                     ch_c[nc] = cc
                     ch_r[nc] = rr
-                    ch_s[nc] = _score_above(stack, h - 1, cells, a, m, cc, rr, pad, best, vmax, counter)
+                    ch_s[nc] = _score_above(stack, h - 1, cells, weight, rest, a, m, total_weight, cc, rr, pad, best, vmax, counter)
                     nc += 1
             scored += nc
             # push the worst first, so the best child is popped next
@@ -341,17 +348,36 @@ def angular_step(pts: np.ndarray, resolution: float, quantile: float = 0.9) -> f
     return math.acos(max(-1.0, 1.0 - resolution * resolution / (2.0 * d * d)))
 
 
+def voxel_filter(pts: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """(endpoints, weights): the first of ``pts`` (n, 2) in every ``size`` x ``size`` square, in
+    their order, and how many endpoints of the square each stands for (int64). Near the laser a
+    scan samples a wall many times per cell, and each endpoint costs the branch and bound one
+    lookup per node; weighted by its square's count, the thinned scan's mean stays close to the
+    whole scan's (unweighted, the near endpoints lose their share and a true loop can fall
+    under ``min_score``: ACES decimated to every 3rd scan, 7 -> 5 loops, 0.0566 -> 0.122 m).
+    ``size`` <= 0: every endpoint, weight 1."""
+    p = np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 2)
+    if size <= 0.0 or p.shape[0] < 2:
+        return p, np.ones(p.shape[0], dtype=np.int64)
+    key = np.floor(p * (1.0 / size)).astype(np.int64)
+    key -= key.min(axis=0)
+    _u, first, count = np.unique(key[:, 0] * (int(key[:, 1].max()) + 1) + key[:, 1], return_index=True, return_counts=True)
+    order = np.argsort(first, kind="stable")
+    return np.ascontiguousarray(p[first[order]]), count[order].astype(np.int64)
+
+
 def search(stack: np.ndarray, origin: tuple[float, float], resolution: float, pts: np.ndarray,
-           center, lin_window_m: float, ang_window_rad: float, min_score: float):
+           center, lin_window_m: float, ang_window_rad: float, min_score: float, weight: np.ndarray | None = None):
     """(pose, score, nodes scored, endpoints looked up) of ``branch_and_bound`` over a metric
-    window; score -1 when no pose reached ``min_score``."""
+    window (``weight``: per endpoint, default 1); score -1 when no pose reached ``min_score``."""
     p = np.ascontiguousarray(pts, dtype=np.float64)
+    w = np.ones(p.shape[0], dtype=np.int64) if weight is None else np.ascontiguousarray(weight, dtype=np.int64)
     step = angular_step(p, resolution)
     n_lin = max(0, int(math.ceil(lin_window_m / resolution)))
     n_ang = max(0, int(math.ceil(ang_window_rad / step)))
     out = np.zeros(6)
     scale = U8_SCALE if stack.dtype == np.uint8 else 1.0  # the kernel scores in the stack's units
-    branch_and_bound(stack, float(origin[0]), float(origin[1]), float(resolution), p, p.shape[0],
+    branch_and_bound(stack, float(origin[0]), float(origin[1]), float(resolution), p, w, p.shape[0],
                      np.asarray(center, dtype=np.float64), n_lin, n_ang, step, float(min_score) * scale, out)
     score = float(out[3]) / scale if out[3] >= 0.0 else -1.0
     return (float(out[0]), float(out[1]), float(out[2])), score, int(out[4]), int(out[5])
@@ -388,4 +414,4 @@ def warm_up() -> None:
                   np.empty((2, 2, 3), np.float32))
 
 
-__all__ = ["max_pool_stack", "branch_and_bound", "draw_scan", "pack_submap", "unpack_submap", "build_stack", "search", "angular_step", "stack_padding"]
+__all__ = ["max_pool_stack", "branch_and_bound", "voxel_filter", "draw_scan", "pack_submap", "unpack_submap", "build_stack", "search", "angular_step", "stack_padding"]

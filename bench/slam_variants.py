@@ -1,7 +1,7 @@
 """Variants of a real log that real logs have: re-timed (stamp jitter, middleware bursts,
-swapped neighbours), decimated, with range noise; and the relative-pose error of the matcher
-alone (``amrd slam --no-loop-closure``; with loop closure: ``python -m bench slam_loop``) on
-each, against the reference relations of the original clock.
+swapped neighbours), decimated, with range noise; and the relative-pose error of ``amrd slam``'s
+default (the matcher and its loop closure; ``--no-loop-closure``: the matcher alone) on each,
+against the reference relations of the original clock.
 
 Each variant is a function ``(scans, rng) -> list[LogScan]`` in FILE order, which the offline
 front end puts in time order (``TimeOrdered``, as ``amrd slam`` does), so a variant exercises
@@ -108,8 +108,11 @@ VARIANTS: dict[str, Callable] = {
 }
 
 
-def run_variant(scans, variant, params, relations, *, seed: int = 0, use_odom: bool = False):
-    """(summary of the relation errors, OfflineResult, TimeOrdered) of ``variant`` of ``scans``."""
+def run_variant(scans, variant, params, relations, *, seed: int = 0, use_odom: bool = False,
+                loop_closure: bool | None = None):
+    """(summary of the relation errors, OfflineResult, TimeOrdered) of ``variant`` of ``scans``;
+    ``loop_closure`` as ``run_offline`` takes it (None: ``params.loop_closure.enabled``, the live
+    service's switch, off by default; ``amrd slam`` runs it unless told not to)."""
     from amrd.slam.evaluation import relation_errors
     from amrd.slam.offline import run_offline
 
@@ -120,20 +123,26 @@ def run_variant(scans, variant, params, relations, *, seed: int = 0, use_odom: b
     true_stamp = {}
     for r in recs:
         true_stamp.setdefault(r.stamp, scans[int(r.where[1:])].stamp)
-    res = run_offline(ordered, params, use_odom=use_odom)
+    res = run_offline(ordered, params, use_odom=use_odom, loop_closure=loop_closure)
     stamps = np.array([true_stamp[t] for t in res.stamps])
     order = np.argsort(stamps, kind="stable")
-    err = relation_errors(stamps[order], res.poses[order], relations)
-    return err.summary(), res, ordered
+    summary = relation_errors(stamps[order], res.poses[order], relations).summary()
+    if res.frontend_poses is not None:  # the matcher's own, before the loop closure
+        summary["frontend_trans_mean_m"] = relation_errors(stamps[order], res.frontend_poses[order],
+                                                           relations).summary()["trans_mean_m"]
+    return summary, res, ordered
 
 
 SEEDS = (0, 1, 2)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m bench.slam_variants [SEED ...]``: every variant of ACES x seed (decimation: seed
-    % k is the phase), no odometry, default config; one line per run and the worst per variant.
-    Outcome figures, not timings: run it outside the benchmark lock (``nice``)."""
+    """``python -m bench.slam_variants [--no-loop-closure] [SEED ...]``: every variant of ACES x
+    seed (decimation: seed % k is the phase), no odometry, ``amrd slam``'s default (loop closure
+    on; ``--no-loop-closure``: the matcher alone); one line per run and the worst per variant.
+    A lost event is the front end's. Outcome figures, not timings: run it outside the benchmark
+    lock (``nice``)."""
+    import argparse
     import sys
 
     from amrd.config import AmrdConfig
@@ -143,8 +152,12 @@ def main(argv: list[str] | None = None) -> int:
         from bench import slam_accuracy
     except ImportError:  # run as a script from bench/
         import slam_accuracy  # type: ignore[no-redef]
-    args = sys.argv[1:] if argv is None else argv
-    seeds = tuple(int(a) for a in args) or SEEDS
+    ap = argparse.ArgumentParser(prog="python -m bench.slam_variants")
+    ap.add_argument("--loop-closure", action=argparse.BooleanOptionalAction, default=True,
+                    help="the matcher's loop closure behind it, as amrd slam runs by default")
+    ap.add_argument("seeds", nargs="*", type=int)
+    args = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    seeds = tuple(args.seeds) or SEEDS
     if not (slam_accuracy.ACES / "aces.clf.gz").exists():
         print(f"slam_variants: ACES log not found under {slam_accuracy.ACES}")
         return 1
@@ -152,23 +165,26 @@ def main(argv: list[str] | None = None) -> int:
     rel = read_relations(slam_accuracy.ACES / "aces.relations")
     cfg = AmrdConfig().slam
     under = runs = 0
-    print(f"ACES variants, no odometry: relative-pose error (m) against GMapping's {slam_accuracy.GMAPPING_M} m; "
-          "lost = lost scans / events")
+    print(f"ACES variants, no odometry, {'with loop closure' if args.loop_closure else 'the matcher alone'}: "
+          f"relative-pose error (m) against GMapping's {slam_accuracy.GMAPPING_M} m; lost = lost scans / events")
     for name, variant in VARIANTS.items():
         phases = getattr(variant, "phases", 0)
         worst = 0.0
         for seed in seeds:
             if phases and seed >= phases and seed % phases in [s % phases for s in seeds if s < seed]:
                 continue  # the same phase again: the same log
-            s, res, _o = run_variant(scans, variant, cfg, rel, seed=seed)
+            s, res, _o = run_variant(scans, variant, cfg, rel, seed=seed, loop_closure=args.loop_closure)
             m = res.matcher
+            c = res.loop_closer
+            loops = (f"  loops {c.accepted_loops} ({c.rejected_loops} dropped), front end {s['frontend_trans_mean_m']:.4f} m"
+                     if c is not None else "")
             ok = s["trans_mean_m"] < slam_accuracy.GMAPPING_M and m.lost_events == 0
             under += ok
             runs += 1
             worst = max(worst, s["trans_mean_m"])
             print(f"  {name:32s} {'phase' if phases else 'seed'} {seed % phases if phases else seed}: "
                   f"{s['trans_mean_m']:.4f} m  rot {s['rot_mean_deg']:.3f} deg  lost {m.lost_scans}/{m.lost_events}  "
-                  f"recoveries {m.recoveries} (jumps {m.jumps})  {'ok' if ok else 'MISSED'}",
+                  f"recoveries {m.recoveries} (jumps {m.jumps}){loops}  {'ok' if ok else 'MISSED'}",
                   flush=True)
         print(f"  {name:32s} worst {worst:.4f} m (x{worst / slam_accuracy.GMAPPING_M:.2f} of GMapping)")
     print(f"  {under} of {runs} runs under GMapping's {slam_accuracy.GMAPPING_M} m with no lost event")

@@ -363,3 +363,63 @@ def test_match_support_sorts_endpoints_by_what_the_map_can_say():
     out = np.zeros(3)
     kernels.match_support(value, marks, 0.0, 0.0, 0.05, pts, len(pts), 0.5, 2.5, 0.0, 0.0, 0.0, out)
     assert out.tolist() == [1.0, 2.0, 2.0]
+
+
+def test_a_recovery_is_the_motion_found_so_the_next_scan_is_predicted(room):
+    """No odometry, scans 0.5 s apart (a decimated log): from rest the robot turns in place at
+    2 rad/s (1 rad a scan, beyond Gauss-Newton's basin and the pre-search's window). The recovery
+    search finds it; the motion it found becomes the velocity (bounded by the robot's angular
+    acceleration over the time), so the next scans are predicted and tracked: one recovery,
+    not one every scan (as when a recovery was taken as no motion: six of six). Then it stops,
+    and the turn rate that led into the stop is not predicted again."""
+    from amrd.slam.matcher import RECOVERED, TRACKING
+
+    rng = np.random.default_rng(5)
+    m = ScanMatcher(params())
+    th, t = 0.0, 0.0
+    for _ in range(4):
+        m.process(t, *a3_scan(room, (0.0, 0.0, th), rng))
+        t += 0.5
+    turning = []
+    for _ in range(6):
+        th = wrap_angle(th + 1.0)
+        res = m.process(t, *a3_scan(room, (0.0, 0.0, th), rng))
+        turning.append(res.status)
+        t += 0.5
+        assert res.ok and abs(wrap_angle(res.pose[2] - th)) < math.radians(1.0)
+    stopped = []
+    for _ in range(5):
+        res = m.process(t, *a3_scan(room, (0.0, 0.0, th), rng))
+        stopped.append(res.status)
+        t += 0.5
+        assert res.ok and abs(wrap_angle(res.pose[2] - th)) < math.radians(1.0)
+    print(f"turning: {turning}; stopped: {stopped}, turn rate {m.velocity[2]:.2f} rad/s")
+    assert turning.count(RECOVERED) == 1 and turning[0] == RECOVERED
+    assert stopped[-1] == TRACKING and abs(m.velocity[2]) < 0.2
+
+
+def test_the_velocity_changes_no_faster_than_the_robot_accelerates():
+    """A match that implies a speed the robot cannot reach from its estimate in the time (a
+    slide along a corridor, onto space mapped before) becomes velocity only up to it."""
+    m = ScanMatcher(params(max_accel_mps2=1.0, max_angular_accel_radps2=5.0))
+    m.velocity = (0.7, 0.0, 0.1)
+    assert m._reachable((-0.5, 0.3, -2.0), 0.2) == pytest.approx((0.5, 0.2, -0.9))
+    assert m._reachable((0.75, 0.0, 0.3), 0.2) == pytest.approx((0.75, 0.0, 0.3))  # within reach: as measured
+    free = ScanMatcher(params(max_accel_mps2=0.0, max_angular_accel_radps2=0.0))
+    free.velocity = (0.7, 0.0, 0.1)
+    assert free._reachable((-0.5, 0.3, -2.0), 0.2) == pytest.approx((-0.5, 0.3, -2.0))
+
+
+def test_a_step_across_a_gap_in_the_log_counts_for_one_period_in_the_per_scan_model():
+    """Scans about 0.5 s apart, then one 3 s after the last (scans not recorded: ACES scan 2945,
+    an 83 deg turn in the gap): repeated by the per-scan model as it was, that turn would be
+    predicted again at the next scan; it counts for its share of one period."""
+    m = ScanMatcher(params())
+    m.per_scan_prediction = True
+    m._times.extend([0.5] * 10)
+    m._step, m._step_s = (0.0, 0.0, -1.45), 3.0
+    pred, _v = m._predict(0.5, None)
+    assert pred[2] == pytest.approx(-1.45 * 0.5 / 3.0)
+    m._step_s = 0.6  # a scan a little late is one scan
+    pred, _v = m._predict(0.5, None)
+    assert pred[2] == pytest.approx(-1.45)

@@ -28,7 +28,10 @@ Per scan (``ScanMatcher.process``):
      the whole map (``map``, finest level) is updated beside them for saving;
   6. update the constant-velocity model from the match, except along a weakly constrained
      direction, where the match corrects it only in proportion to the information (a corridor's
-     noise must not become velocity).
+     noise must not become velocity), and by no more than the robot's acceleration allows in the
+     time since the last match; a recovery found one period or so after the last good match
+     is motion too (the velocity that led into it was the wrong one); a step measured across a
+     gap in the log (many scan periods) counts for one period in the per-scan model.
 
 Pure numerics: numpy + the compiled kernels, no I/O.
 """
@@ -126,6 +129,10 @@ def _finite3(p) -> bool:
 
 
 _BURST_SCANS = 3  # the stamp gaps a burst's time may have gone by in (see ScanMatcher._elapsed)
+_PERIOD_SCANS = 16  # the recent scans whose median time is the log's scan period (ScanMatcher._period)
+# A scan whose time is more than this many periods is a gap in the log (scans dropped or not
+# recorded): the per-scan model's step across it is no one scan's motion
+_GAP_PERIODS = 2.0
 
 
 def _moved(a, b, dist_m: float, angle_rad: float) -> bool:
@@ -205,8 +212,11 @@ class ScanMatcher:
         self.recentres = 0  # the map window moved (_keep_inside)
         self._consecutive_lost = 0
         self._time_since_good = 0.0
+        self._last_good = self.pose  # the pose of the last scan not lost
         self._step = (0.0, 0.0, 0.0)  # last matched increment (base frame): the per-scan model
         self._gaps: collections.deque[float] = collections.deque(maxlen=_BURST_SCANS)  # recent stamp gaps (s)
+        self._times: collections.deque[float] = collections.deque(maxlen=_PERIOD_SCANS)  # recent scans' _elapsed (s)
+        self._step_s = 0.0  # the time _step was measured over (its scan's _elapsed)
         self._pred_per_s = self._pred_per_scan = self.pose
         self._clock_err = [0.0, 0.0]  # recent squared prediction error: per second, per scan
         self.per_scan_prediction = False
@@ -275,6 +285,7 @@ class ScanMatcher:
             raise ValueError(f"scan stamp {stamp} is earlier than the previous one {self.last_stamp}")
         if self.last_stamp is not None:
             self._gaps.append(dt)
+        elapsed = self._elapsed(dt)
         pred, vel = self._predict(dt, odom)
         # De-skew only with a velocity measured independently of this matcher (odometry): with
         # its own estimate the loop closes on itself (a velocity error bends the scan, the bent
@@ -300,6 +311,7 @@ class ScanMatcher:
 
         first = self.map.updates == 0
         recovery_tried = False
+        remap = False  # lost for lost_remap_s: mapping again from the best estimate
         jump = False  # a tracking match farther from the prediction than the robot can have moved (_correction_bound)
         if first:
             cov = np.diag([1e-4, 1e-4, 1e-4])
@@ -343,7 +355,6 @@ class ScanMatcher:
                 # a recovery jumps: accept it only when it is clearly right
                 if self._judge(q2, pose2, pts, n, p.recovery_min_match_fraction) != LOST:
                     pose, q, status = pose2, q2, RECOVERED
-            remap = False
             if status == LOST and n > 0 and p.lost_remap_s > 0.0 and self._time_since_good + dt >= p.lost_remap_s:
                 # Lost for long: the robot has most likely left the mapped area, and a lost
                 # matcher never maps, so the area would stay unknown and the matcher lost for
@@ -399,13 +410,18 @@ class ScanMatcher:
             updated = True
 
         # motion model state
+        # the time the velocity may have changed in since it was last measured
+        t_motion = self._time_since_good + elapsed
         if status == LOST:
             self._time_since_good += dt
         else:
             self._time_since_good = 0.0
         anchor = self._velocity_anchor(float(stamp))
+        gap = self.scans > 0 and elapsed > _GAP_PERIODS * self._period(elapsed)
         if status not in (LOST, RECOVERED) and odom is None and self.scans > 0 and p.motion_prediction:
-            self._judge_clock(pose)
+            if not gap:
+                # (across a gap in the log neither model predicts: its error says nothing of the clock)
+                self._judge_clock(pose)
             # nonholonomic: an arc, as in _measured_velocity (no sideways step)
             d = between(self.pose, self._velocity_pose(pred, pose, q))
             if p.nonholonomic_prediction:
@@ -413,6 +429,7 @@ class ScanMatcher:
                 fwd = d[0] * math.cos(half) + d[1] * math.sin(half)
                 d = (fwd * math.cos(half), fwd * math.sin(half), d[2])
             self._step = d
+            self._step_s = elapsed
         elif status == LOST:
             self._step = _xyt(p.lost_velocity_decay * v for v in self._step)
         elif status == RECOVERED:
@@ -426,11 +443,28 @@ class ScanMatcher:
             span = max(float(stamp) - anchor[0], p.velocity_baseline_s)
             mx, my, mw = self._measured_velocity(between(anchor[1], self._velocity_pose(pred, pose, q)), span)
             vx, vy, vw = self.velocity
-            self.velocity = (a * vx + (1.0 - a) * mx, a * vy + (1.0 - a) * my, a * vw + (1.0 - a) * mw)
+            self.velocity = self._reachable((a * vx + (1.0 - a) * mx, a * vy + (1.0 - a) * my, a * vw + (1.0 - a) * mw),
+                                            t_motion)
+        elif (status == RECOVERED and recovery_tried and not remap and odom is None and p.motion_prediction
+              and t_motion <= _GAP_PERIODS * self._period(elapsed)):
+            # The recovery search found the robot where the prediction did not: the velocity
+            # that led there is stale (ACES every 3rd scan: a turn stopped, the model kept its
+            # -1 rad/s and the next five scans needed the search again). What the robot did is
+            # the step from the last good match to this one; as velocity it is bounded by what
+            # the robot can reach from the old estimate in that time. Across a gap in the log
+            # that step is the mean of a motion not seen, no velocity at its end (ACES scan
+            # 2945: -0.48 rad/s over 3 s between -1.6 rad/s before and +0.4 rad/s after): the
+            # model is left as it was.
+            span = max(t_motion, p.velocity_baseline_s)
+            self.velocity = self._reachable(self._measured_velocity(between(self._last_good, pose), span), t_motion)
         elif status == LOST:
             # no measurement: keep extrapolating (a robot rarely stops the moment the matcher
             # loses it) but let the velocity fade so a wrong one cannot run away for long
             self.velocity = _xyt(p.lost_velocity_decay * v for v in self.velocity)
+        if status != LOST:
+            self._last_good = pose
+        if self.scans > 0:
+            self._times.append(elapsed)
         if status == RECOVERED:
             self._track.clear()  # the jump is no motion: measure from the recovered pose on
         if self.scans > 0:
@@ -471,7 +505,13 @@ class ScanMatcher:
         p = self.params
         if not p.motion_prediction:
             return self.pose, (0.0, 0.0, 0.0)
-        self._pred_per_scan = compose(self.pose, self._step)
+        step = self._step
+        period = self._period(self._step_s)
+        if self._step_s > _GAP_PERIODS * period > 0.0:
+            # a step measured across a gap in the log (many scan periods: ACES scan 2945, 3 s
+            # and an 83 deg turn) is not one scan's motion: its share of one period is
+            step = _xyt(v * period / self._step_s for v in step)
+        self._pred_per_scan = compose(self.pose, step)
         if dt <= 0.0:
             self._pred_per_s = self.pose
         else:
@@ -501,6 +541,13 @@ class ScanMatcher:
         if dt >= self.params.velocity_baseline_s:
             return dt
         return max(dt, max(self._gaps, default=0.0))
+
+    def _period(self, default: float) -> float:
+        """The log's scan period (s): the median time of the last ``_PERIOD_SCANS`` scans
+        (``_elapsed``, so a burst's few-ms stamps count as the time that went by); ``default``
+        before there is any."""
+        t = self._times
+        return sorted(t)[len(t) // 2] if t else default
 
     def _judge_clock(self, pose) -> None:
         """Which constant-velocity model the log's clock supports: per second (motion in
@@ -589,6 +636,23 @@ class ScanMatcher:
             vx *= p.max_speed_mps / sp
             vy *= p.max_speed_mps / sp
         w = min(max(w, -p.max_turn_radps), p.max_turn_radps)
+        return vx, vy, w
+
+    def _reachable(self, v, t: float):
+        """The velocity ``v`` (vx, vy, omega, base frame) bounded by what the robot can reach from
+        the current estimate in ``t`` seconds (``max_accel_mps2``, ``max_angular_accel_radps2``):
+        a match that implies more is a slide of the match (a corridor, space mapped before with
+        the drift since), and as velocity it would carry the next prediction further off."""
+        p = self.params
+        vx, vy, w = v
+        ox, oy, ow = self.velocity
+        if p.max_accel_mps2 > 0.0:
+            da = p.max_accel_mps2 * t
+            vx = min(max(vx, ox - da), ox + da)
+            vy = min(max(vy, oy - da), oy + da)
+        if p.max_angular_accel_radps2 > 0.0:
+            dw = p.max_angular_accel_radps2 * t
+            w = min(max(w, ow - dw), ow + dw)
         return vx, vy, w
 
     def _refine(self, start, pts, n, top_level, prior_weight_translation=None):

@@ -125,3 +125,23 @@ def test_seen_surfaces_are_the_walls_a_laser_hits_from_the_path():
     assert everything.recall < 0.2 and got.precision == pytest.approx(1.0)
     with pytest.raises(ValueError, match="true_mask"):
         map_match(grid.data, res, grid.origin, built, res, grid.origin, true_mask=seen[:10])
+
+
+@pytest.mark.timeout(240)
+async def test_mapping_phase_on_the_hospital_floor_holds_its_pose_along_the_corridors(tmp_path):
+    """A 45 m tour planned on the hospital floor (a corridor crossing, 12 m up a 2.6 m corridor and
+    back), driven on slam/pose with the shipped mapping defaults (the wheel odometry as the
+    prediction, weighted as mapping_odometry_prior_weight_translation): the pose stays within
+    0.3 m of the truth and the map holds the walls seen. Without the wheel odometry the match slid
+    along the corridor (14 m off); with it at the offline weight it fell 0.45-1.0 m short."""
+    base = load_base_config("etc/sim.yaml")
+    base.sim.map_file = "etc/maps/hospital_floor.yaml"
+    base.sim.start.x_m, base.sim.start.y_m, base.sim.start.theta_rad = 14.0, 18.0, 0.0
+    opts = MP.MappingOptions(out=str(tmp_path), name="hospital", seed=1, time_scale=2.0, route=None, route_length_m=40.0,
+                             route_seed=2, turn_in_place_rad=MP.PLANNED_TURN_IN_PLACE_RAD, max_speed_mps=MP.PLANNED_MAX_SPEED_MPS)
+    res = await asyncio.wait_for(MP.run_mapping(base, opts), timeout=220.0)
+    assert res["route_m"] > 40.0 and res["collisions"] == 0
+    assert res["scan_matcher"]["odom_samples"] > 0 and res["scan_matcher"]["lost_scans"] == 0
+    assert res["pose_error_max_m"] < 0.3, res
+    assert res["seen_recall"] >= 0.85, res
+    assert res["precision"] >= 0.65, res

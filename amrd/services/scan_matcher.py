@@ -14,12 +14,15 @@ Modes (``slam.mode``):
 
 The numerics run in a worker thread (the kernels release the GIL), one scan at a time; when the
 matcher falls behind, the bounded subscription drops the oldest scans and the drop is counted.
-With ``slam.use_wheel_odometry`` the matcher predicts each pose from the MCU's wheel speeds
+With wheel odometry (``slam.use_wheel_odometry``; by default on in mapping mode, off in odometry
+mode) the matcher predicts each pose from the MCU's wheel speeds
 (the ``omega_wheels`` frame of ``mcu/feedback``, integrated by ``amrd.slam.odometry.WheelOdometry`` with
 ``robot.wheel_radius_m`` / ``robot.axle_length_m``) instead of its constant-velocity model, and
 de-skews the scan with them; a scan with no wheel speeds around its stamp (none yet, a gap in
 the feedback, a stale feed) falls back on the motion model for that scan and is counted
-(``odom_missing``); a feedback sample that cannot be used is counted (``odom_errors``).
+(``odom_missing``); a feedback sample that cannot be used is counted (``odom_errors``). In mapping
+mode the odometry's prediction weighs ``slam.mapping_odometry_prior_weight_translation`` in the
+match (along a corridor the wheels are surer than a match against a map that moves with it).
 
 With ``slam.loop_closure.enabled`` in mapping mode, every result also goes to a
 ``BackgroundLoopCloser`` (``amrd/slam/loopclosure.py``): key poses, submaps, loop search and
@@ -61,7 +64,12 @@ class ScanMatcherService(Service):
         self.mode = cfg.mode
         self.frame = "odom" if self.mode == "odometry" else "map"
         laser = self.config.robot.laser
-        self.matcher = ScanMatcher(cfg, laser_pose=(laser.x_m, laser.y_m, laser.theta_rad))
+        # the wheel odometry: on in mapping mode unless the config says otherwise, off in odometry mode
+        self.use_wheel_odometry = cfg.use_wheel_odometry if cfg.use_wheel_odometry is not None else self.mode == "mapping"
+        matcher_cfg = cfg
+        if self.mode == "mapping" and self.use_wheel_odometry:
+            matcher_cfg = cfg.replaced(odometry_prior_weight_translation=cfg.mapping_odometry_prior_weight_translation)
+        self.matcher = ScanMatcher(matcher_cfg, laser_pose=(laser.x_m, laser.y_m, laser.theta_rad))
         # compile (or load from the cache) every kernel before READY, off the event loop
         await asyncio.to_thread(self.matcher.warm_up)
         self.loops: BackgroundLoopCloser | None = None
@@ -83,7 +91,7 @@ class ScanMatcherService(Service):
         self.odometry: WheelOdometry | None = None
         self.odom_sub = None
         self._odom_segment: int | None = None
-        if cfg.use_wheel_odometry:
+        if self.use_wheel_odometry:
             robot = self.config.robot
             self.odometry = WheelOdometry(robot.wheel_radius_m, robot.axle_length_m, max_gap_s=cfg.odometry_max_gap_s,
                                           max_extrapolation_s=cfg.odometry_max_extrapolation_s)

@@ -149,7 +149,8 @@ def test_the_map_from_the_optimised_poses_draws_the_scans_between_key_poses_too(
     want = []
     for k in range(len(closer.estimate)):
         want.append((closer.estimate[k], closer.points[k]))
-        want += [(compose(closer.estimate[i], between(closer.frontend[i], fe)), pts) for i, fe, pts in kept if i == k]
+        want += [(compose(closer.estimate[i], between(closer.frontend[i], fe)), closer.kept_points(j))
+                 for j, (i, fe, _) in enumerate(kept) if i == k]
     assert len(drawn) == len(want) == len(closer.estimate) + len(kept)
     for (pose, pts), (pose_w, pts_w) in zip(drawn, want):
         assert np.allclose(pose, pose_w, atol=1e-12) and np.array_equal(pts, pts_w)

@@ -115,9 +115,11 @@ class LoopCloser:
         self.drawn: list[tuple[float, float, float]] = []  # per node, the pose its scan was drawn into its submap at
         self.points: list[np.ndarray] = []  # per node: endpoints in base_link (float32)
         # scans between key poses kept for ``render`` (every ``render_distance_m``): (the key pose
-        # before, the front end's pose, endpoints in base_link float32)
+        # before, the front end's pose, endpoints in base_link: int16 in _render_unit_m, _compact)
         self.render_scans: list[tuple[int, tuple[float, float, float], np.ndarray]] = []
         self._render_last = (0.0, 0.0, 0.0)  # front-end pose of the newest scan kept for render
+        # a kept endpoint's unit: 1 mm while every endpoint fits int16 (the laser's range + a metre)
+        self._render_unit_m = 1e-3 * max(1, math.ceil((slam.laser_max_range_m + 1.0) / 32.0))
         self._cum_var = [(0.0, 0.0)]  # per node: summed translation / rotation variance of the chain
         self.submaps: list[Submap] = []
         # submap index -> max-pooled stack, and -> (value, hit_mean); the most recently used last
@@ -227,12 +229,28 @@ class LoopCloser:
                 if render_d > 0.0 and (math.hypot(x - kept[0], y - kept[1]) >= render_d
                                        or abs(math.remainder(th - kept[2], math.tau)) >= render_a):
                     self._render_last = (x, y, th)
-                    self.render_scans.append((len(self.frontend) - 1, self._render_last,
-                                              np.array(points, dtype=np.float32).reshape(-1, 2)))
+                    self.render_scans.append((len(self.frontend) - 1, self._render_last, self._compact(points)))
                 return False
         self._add_node(float(stamp), (x, y, th), np.asarray(covariance, dtype=np.float64).reshape(3, 3), points)
         self._render_last = (x, y, th)
         return True
+
+    def _compact(self, points: np.ndarray) -> np.ndarray:
+        """A kept scan's endpoints as the map needs them: one per ``render_voxel_m`` square (the
+        first in scan order; Cartographer's voxel filter before insertion: at 720 beams a wall
+        a metre away has a dozen endpoints per 5 cm cell), in int16 units of ``_render_unit_m``
+        (1 mm up to 32 m): 4 bytes a point instead of 8."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        voxel = self.cfg.render_voxel_m
+        if voxel > 0.0 and len(p) > 1:
+            key = np.floor(p / voxel).astype(np.int64)
+            _, first = np.unique(key[:, 0] * 4_000_003 + key[:, 1], return_index=True)
+            p = p[np.sort(first)]
+        return np.clip(np.rint(p / self._render_unit_m), -32767, 32767).astype(np.int16)
+
+    def kept_points(self, j: int) -> np.ndarray:
+        """The endpoints (base_link, float64 metres) of kept scan ``j`` (``render_scans``)."""
+        return self.render_scans[j][2].astype(np.float64) * self._render_unit_m
 
     def _add_node(self, stamp, pose, cov, points) -> None:
         c = self.cfg
@@ -579,8 +597,8 @@ class LoopCloser:
         j = kept_from
         for k in range(key_from, len(self.estimate) + 1):
             while j < len(kept) and (k == len(self.estimate) or kept[j][0] < k):
-                i, fe, pts = kept[j]
-                yield compose(self.estimate[i], between(self.frontend[i], fe)), np.ascontiguousarray(pts, dtype=np.float64)
+                i, fe, _ = kept[j]
+                yield compose(self.estimate[i], between(self.frontend[i], fe)), self.kept_points(j)
                 j += 1
             if k < len(self.estimate):
                 yield self.estimate[k], np.ascontiguousarray(self.points[k], dtype=np.float64)

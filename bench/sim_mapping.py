@@ -61,7 +61,8 @@ async def run_case(name: str, length_m: float, time_scale: float, seed: int, rou
             opts = MP.MappingOptions(out=out, name=f"{name}_hospital", seed=seed, time_scale=time_scale, slam=slam, route=None,
                                      route_length_m=length_m, route_seed=route_seed,
                                      turn_in_place_rad=MP.PLANNED_TURN_IN_PLACE_RAD, max_speed_mps=MP.PLANNED_MAX_SPEED_MPS)
-        res[world] = await MP.run_mapping(base, opts)
+        t0 = time.monotonic()
+        res[world] = await MP.run_mapping(base, opts, progress=lambda m, t0=t0: print(f"    [{time.monotonic() - t0:5.0f} s] {m}", flush=True))
         print(_line(world, res[world]), flush=True)
     s, h = res["seed_room"], res["hospital"]
     print(f"  hospital / seed room: walls seen {h['seen_recall'] / s['seen_recall']:.3f}, precision "

@@ -166,3 +166,39 @@ def test_a_turn_in_a_pause_stamped_in_a_burst_is_found_without_a_lost_scan():
     assert LOST not in statuses and m.lost_events == 0, statuses
     assert abs(math.degrees(math.remainder(res.pose[2] - math.radians(80.0), 2 * math.pi))) < 1.0
     assert math.hypot(res.pose[0], res.pose[1]) < 0.05  # the matcher's frame starts at the first scan
+
+
+def test_a_turn_at_the_end_of_a_long_burst_is_found_without_a_lost_scan():
+    """The same pause, handed on in a burst of five scans 9 ms apart, the turn seen by the
+    burst's last one: every scan of the burst was taken in the pause that opened it, so the
+    recovery search must cover what the robot can do in that pause, however many scans lie
+    between (ACES in bursts of four: a 3.7 s pause ending in an 80 deg turn)."""
+    rng = np.random.default_rng(6)
+    caster = RayCaster(load_map(REPO / "etc" / "maps" / "seed_room.yaml").grid, occupied_threshold=SIM_OBSTACLE_THRESHOLD)
+    bear = np.radians(np.arange(-180.0, 180.0, 1.0))
+    m = ScanMatcher(SlamConfig().replaced(size_cells=512))
+    start = (1.0, 1.5, 0.0)
+    turn = math.radians(80.0)
+    plan = ([(0.2 * k, 0.0) for k in range(15)] + [(5.8 + 0.009 * k, 0.0) for k in range(4)]
+            + [(5.836, turn), (6.0, turn), (6.2, turn)])
+    statuses = []
+    for t, th in plan:
+        r = caster.scan((start[0], start[1], th), bear) + rng.normal(0.0, 0.005, bear.size)
+        ok = np.isfinite(r)
+        res = m.process(t, r[ok], bear[ok])
+        statuses.append(res.status)
+    assert LOST not in statuses and m.lost_events == 0, statuses
+    assert abs(math.degrees(math.remainder(res.pose[2] - turn, 2 * math.pi))) < 1.0
+
+
+def test_short_gaps_beyond_the_clock_noise_are_the_sensors_own_period():
+    """A fast sensor (every 25 ms, under velocity_baseline_s) after one 0.5 s dropout: the
+    scans after it are no burst of that dropout once their stamps span the baseline, so the
+    time the robot may have moved returns to the sensor's period."""
+    m = ScanMatcher(SlamConfig().replaced(size_cells=512))
+    bear = np.radians(np.arange(-180.0, 180.0, 1.0))
+    r = np.full(bear.size, 2.0)
+    stamps = [0.025 * k for k in range(5)] + [0.6 + 0.025 * k for k in range(8)]
+    for t in stamps:
+        m.process(t, r, bear)
+    assert m._elapsed(0.025) == pytest.approx(0.025)

@@ -128,7 +128,7 @@ def _finite3(p) -> bool:
     return math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])
 
 
-_BURST_SCANS = 3  # the stamp gaps a burst's time may have gone by in (see ScanMatcher._elapsed)
+_BURST_SCANS = 3  # the recent stamp gaps a short gap's time may have gone by in (see ScanMatcher._elapsed)
 _PERIOD_SCANS = 16  # the recent scans whose median time is the log's scan period (ScanMatcher._period)
 # A scan whose time is more than this many periods is a gap in the log (scans dropped or not
 # recorded): the per-scan model's step across it is no one scan's motion
@@ -215,6 +215,9 @@ class ScanMatcher:
         self._last_good = self.pose  # the pose of the last scan not lost
         self._step = (0.0, 0.0, 0.0)  # last matched increment (base frame): the per-scan model
         self._gaps: collections.deque[float] = collections.deque(maxlen=_BURST_SCANS)  # recent stamp gaps (s)
+        # the current burst (see _elapsed): the stamp gap that opened it and the stamps' span since (s)
+        self._burst_gap = 0.0
+        self._burst_span = 0.0
         self._times: collections.deque[float] = collections.deque(maxlen=_PERIOD_SCANS)  # recent scans' _elapsed (s)
         self._step_s = 0.0  # the time _step was measured over (its scan's _elapsed)
         self._pred_per_s = self._pred_per_scan = self.pose
@@ -285,6 +288,10 @@ class ScanMatcher:
             raise ValueError(f"scan stamp {stamp} is earlier than the previous one {self.last_stamp}")
         if self.last_stamp is not None:
             self._gaps.append(dt)
+            if dt >= p.velocity_baseline_s:
+                self._burst_gap, self._burst_span = dt, 0.0
+            else:
+                self._burst_span += dt
         elapsed = self._elapsed(dt)
         pred, vel = self._predict(dt, odom)
         # De-skew only with a velocity measured independently of this matcher (odometry): with
@@ -536,11 +543,17 @@ class ScanMatcher:
     def _elapsed(self, dt: float) -> float:
         """How long the robot may have moved since the last scan: the stamp gap, except that a
         gap shorter than ``velocity_baseline_s`` is clock noise (a middleware burst stamps scans
-        a few ms apart that were taken a period, or a pause, apart): then the longest of the
-        last ``_BURST_SCANS`` gaps, in which the time went by."""
-        if dt >= self.params.velocity_baseline_s:
+        a few ms apart that were taken a period, or a pause, apart): then the longest of the last
+        ``_BURST_SCANS`` gaps, in which the time went by, and the gap that opened the burst, in
+        which every scan of the burst was taken however many it holds (ACES in bursts of 4: the
+        burst a 3.7 s pause opened ends in a turn of 80 deg that its last scan sees 9 ms after
+        the one before), as long as the burst's stamps span less than ``velocity_baseline_s``
+        (beyond that the short gaps are the sensor's own period)."""
+        b = self.params.velocity_baseline_s
+        if dt >= b:
             return dt
-        return max(dt, max(self._gaps, default=0.0))
+        recent = max(dt, max(self._gaps, default=0.0))
+        return max(recent, self._burst_gap) if self._burst_span < b else recent
 
     def _period(self, default: float) -> float:
         """The log's scan period (s): the median time of the last ``_PERIOD_SCANS`` scans

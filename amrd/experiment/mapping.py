@@ -4,9 +4,10 @@ The seed moved the robot by hand, slowly, with hector_mapping running and the ma
 ``map_saver`` at the end. Here a scripted route stands in for the hand: the daemon runs with the
 scan matcher in mapping mode (no map server, AMCL, planner or controller), a route follower
 reads the mapping pose (``slam/pose``, the only localization there is while mapping: no truth
-is used to drive) and sends (v, omega) on ``cmd/vel/safe`` (on the daemon's own session: no
-arbiter or collision monitor runs in this phase), which the I2C writer turns into duty cycles for
-the MCU as in the seed's computer-control set-up. At the end the map is saved through the scan matcher's
+is used to drive) and sends (v, omega) on ``cmd/vel/teleop``, as a hand on the keyboard would:
+through the arbiter and the collision monitor, so a pose gone wrong stops the robot at a wall
+instead of driving it in, to the I2C writer, which turns it into duty cycles for the MCU as in the
+seed's computer-control set-up. At the end the map is saved through the scan matcher's
 ``map/save`` queryable (what ``amrctl map save NAME`` does) and compared with the true map
 (``metrics.map_match``): the built map's frame is the mapping start pose.
 
@@ -71,7 +72,7 @@ PLANNED_TURN_IN_PLACE_RAD = 0.2
 #: at the seed room's 0.25 m/s takes twenty minutes a run).
 PLANNED_MAX_SPEED_MPS = 0.5
 
-MAPPING_SERVICES = ["sim_world", "lidar", "scan_matcher", "uart_reader", "i2c_writer"]
+MAPPING_SERVICES = ["sim_world", "lidar", "scan_matcher", "uart_reader", "arbiter", "collision_monitor", "i2c_writer"]
 
 
 @dataclass
@@ -289,10 +290,10 @@ async def run_mapping(base: AmrdConfig, opts: MappingOptions, *, progress: Calla
                 if truth_xy and truth_xy[-1][3]:
                     raise ExperimentError(f"mapping: the robot hit an obstacle at ({truth_xy[-1][1]:.2f}, {truth_xy[-1][2]:.2f})")
                 v, w = route_command((p.x, p.y, p.theta), (wx, wy), opts)
-                bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=v, omega_radps=w, source="nav", reason="mapping route"))
+                bus.publish("cmd/vel/teleop", VelocityCommand(stamp=clock.now(), v_mps=v, omega_radps=w, source="teleop", reason="mapping route"))
                 await clock.sleep(period)
             for _ in range(int(opts.rate_hz)):  # stop, and let the last scans in
-                bus.publish("cmd/vel/safe", VelocityCommand(stamp=clock.now(), v_mps=0.0, omega_radps=0.0, source="nav", reason="mapping done"))
+                bus.publish("cmd/vel/teleop", VelocityCommand(stamp=clock.now(), v_mps=0.0, omega_radps=0.0, source="teleop", reason="mapping done"))
                 await clock.sleep(period)
             await clock.sleep(max(2.0, cfg.slam.map_publish_period_s))
             reply = await bus.query("map/save", MapSaveRequest(name=opts.name), timeout=10.0)

@@ -690,9 +690,7 @@ class BackgroundLoopCloser:
         if c.add(*item):
             k = len(c.estimate) - 1
             self._correction = (c.frontend[k], c.estimate[k])
-        if len(c.optimisations) != self._optimisations:
-            self._optimisations = len(c.optimisations)
-            self._map = c.render()
+        if self._follow_optimisation():
             self._want_grid.set()
         elif self._map is not None:
             for pose, pts in c.scans_to_draw(self._drawn, self._drawn_kept):
@@ -700,19 +698,28 @@ class BackgroundLoopCloser:
         self._drawn = len(c.estimate)
         self._drawn_kept = len(c.render_scans)
 
+    def _follow_optimisation(self) -> bool:
+        """After an optimisation the map is drawn again from the optimised key poses; True
+        when there was one since the last call."""
+        c = self.closer
+        if len(c.optimisations) == self._optimisations:
+            return False
+        self._optimisations = len(c.optimisations)
+        self._map = c.render()
+        return True
+
     def _flush(self, request: _Flush) -> None:
         """Everything queued before ``request`` is in; optimise the loops found since the last
         optimisation (``LoopCloser.finish``), draw the map again if that moved the key poses,
         and leave a fresh grid."""
         try:
-            self.closer.finish()
-            if len(self.closer.optimisations) != self._optimisations:
-                self._optimisations = len(self.closer.optimisations)
-                self._map = self.closer.render()
-                self._drawn = len(self.closer.estimate)
-                self._drawn_kept = len(self.closer.render_scans)
-                k = len(self.closer.estimate) - 1
-                self._correction = (self.closer.frontend[k], self.closer.estimate[k])
+            c = self.closer
+            c.finish()
+            if self._follow_optimisation():
+                self._drawn = len(c.estimate)
+                self._drawn_kept = len(c.render_scans)
+                k = len(c.estimate) - 1
+                self._correction = (c.frontend[k], c.estimate[k])
             if self._map is not None:
                 self._grid = self._map.to_occupancy_grid()
         finally:
@@ -722,8 +729,6 @@ class BackgroundLoopCloser:
         """Wait (blocking: call it off the event loop) until every result submitted so far is in
         the graph, the pending loops are optimised and ``grid`` holds the map drawn from the
         result (``map/save``: the saved map must not miss the last loop). False on timeout."""
-        import threading
-
         request = _Flush(threading.Event())
         self._queue.put(request)
         return request.done.wait(timeout_s)
